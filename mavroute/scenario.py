@@ -1,0 +1,209 @@
+"""Scenario files (JSON, shared/DESIGN.md): load, validate, save and generate.
+
+A scenario is a swarm snapshot: parameters, nodes with ENU positions and queues, optional
+explicit links and an optional attacked set. Every validation error names the file and field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from .topology import NetworkParams, Topology, build_topology
+
+PARAM_KEYS = {f.name for f in fields(NetworkParams)}
+MAX_NODE_ID = 254
+"""MAVLink sysids run 1..254 (255 is reserved for ground stations)."""
+
+
+class ScenarioError(ValueError):
+    """A scenario file is malformed. The message names the file and the field."""
+
+
+@dataclass(frozen=True)
+class Node:
+    id: int
+    x: float
+    y: float
+    z: float
+    queue: int
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A parsed, validated scenario."""
+
+    params: NetworkParams
+    nodes: tuple[Node, ...]
+    links: tuple[tuple[int, int], ...] | None = None
+    attacked: tuple[int, ...] = ()
+
+    @property
+    def ids(self) -> list[int]:
+        return [n.id for n in self.nodes]
+
+    def topology(self, extra_attacked=()) -> Topology:
+        """The swarm this scenario describes, with ``extra_attacked`` ids destroyed too."""
+        return build_topology(
+            self.ids,
+            [[n.x, n.y, n.z] for n in self.nodes],
+            [n.queue for n in self.nodes],
+            self.params,
+            links=self.links,
+            attacked=set(self.attacked) | set(extra_attacked),
+        )
+
+    def to_json(self) -> dict:
+        doc = {"params": asdict(self.params),
+               "nodes": [asdict(n) for n in self.nodes]}
+        if self.links is not None:
+            doc["links"] = [list(link) for link in self.links]
+        if self.attacked:
+            doc["attacked"] = list(self.attacked)
+        return doc
+
+
+def generate(n_nodes: int, seed: int, params: NetworkParams = NetworkParams(),
+             area_m: float = 1000.0, altitude_m: tuple[float, float] = (130.0, 140.0),
+             queue_range: tuple[int, int] = (1, 5)) -> Scenario:
+    """A random swarm with the paper's setup (Sec. IV-A).
+
+    Positions are uniform in an ``area_m`` square at an altitude uniform in ``altitude_m``;
+    eta is a uniform integer in ``queue_range`` (inclusive). Ids are 1..n.
+
+    Examples
+    --------
+    >>> s = generate(20, seed=1)
+    >>> len(s.nodes), s.nodes[0].id
+    (20, 1)
+    """
+    if not 1 <= n_nodes <= MAX_NODE_ID:
+        raise ValueError(f"nodes must be in 1..{MAX_NODE_ID} (MAVLink sysids), got {n_nodes}")
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0.0, area_m, size=(n_nodes, 2))
+    z = rng.uniform(*altitude_m, size=n_nodes)
+    queue = rng.integers(queue_range[0], queue_range[1] + 1, size=n_nodes)
+    nodes = tuple(Node(i + 1, round(float(xy[i, 0]), 3), round(float(xy[i, 1]), 3),
+                       round(float(z[i]), 3), int(queue[i])) for i in range(n_nodes))
+    return Scenario(params, nodes)
+
+
+def save(scenario: Scenario, path: str | Path) -> None:
+    """Write ``scenario`` as JSON."""
+    Path(path).write_text(json.dumps(scenario.to_json(), indent=1) + "\n")
+
+
+def load(path: str | Path) -> Scenario:
+    """Read and validate a scenario file.
+
+    Raises
+    ------
+    ScenarioError
+        With the file and the bad field in the message: unreadable or non-JSON file, missing
+        key, wrong type, NaN or infinite number, id outside 1..254, duplicate id, link or
+        attacked id naming an unknown node, unknown parameter.
+    """
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ScenarioError(f"{path}: not JSON: {exc}") from None
+    return parse(doc, source=str(path))
+
+
+def parse(doc, source: str = "<scenario>") -> Scenario:
+    """Validate a decoded JSON document; see :func:`load`."""
+    def fail(field: str, why: str):
+        raise ScenarioError(f"{source}: field {field}: {why}")
+
+    if not isinstance(doc, dict):
+        fail("<root>", "must be a JSON object")
+    unknown_top = set(doc) - {"params", "nodes", "links", "attacked"}
+    if unknown_top:
+        fail(sorted(unknown_top)[0], "unknown key")
+    params = _parse_params(doc.get("params", {}), fail)
+    if "nodes" not in doc:
+        fail("nodes", "missing")
+    if not isinstance(doc["nodes"], list) or not doc["nodes"]:
+        fail("nodes", "must be a non-empty list")
+    nodes, seen = [], set()
+    for k, raw in enumerate(doc["nodes"]):
+        node = _parse_node(raw, f"nodes[{k}]", fail)
+        if node.id in seen:
+            fail(f"nodes[{k}].id", f"duplicate id {node.id}")
+        seen.add(node.id)
+        nodes.append(node)
+    links = None
+    if "links" in doc:
+        if not isinstance(doc["links"], list):
+            fail("links", "must be a list of [id, id] pairs")
+        links = []
+        for k, link in enumerate(doc["links"]):
+            if (not isinstance(link, list) or len(link) != 2
+                    or not all(_is_int(v) for v in link)):
+                fail(f"links[{k}]", "must be a pair of integer ids")
+            for v in link:
+                if v not in seen:
+                    fail(f"links[{k}]", f"unknown node {v}")
+            links.append((int(link[0]), int(link[1])))
+        links = tuple(links)
+    attacked = doc.get("attacked", [])
+    if not isinstance(attacked, list):
+        fail("attacked", "must be a list of ids")
+    for k, v in enumerate(attacked):
+        if not _is_int(v) or v not in seen:
+            fail(f"attacked[{k}]", f"unknown node {v!r}")
+    return Scenario(params, tuple(nodes), links, tuple(int(v) for v in attacked))
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _parse_params(raw, fail) -> NetworkParams:
+    if not isinstance(raw, dict):
+        fail("params", "must be an object")
+    for key, value in raw.items():
+        if key not in PARAM_KEYS:
+            fail(f"params.{key}", "unknown parameter")
+        if not _is_number(value):
+            fail(f"params.{key}", f"must be a finite number, got {value!r}")
+        if value <= 0 and key != "o_min_m":
+            fail(f"params.{key}", f"must be positive, got {value!r}")
+        if value < 0:
+            fail(f"params.{key}", f"must not be negative, got {value!r}")
+    params = NetworkParams(**raw)
+    if params.o_min_m > params.o_max_m:
+        fail("params.o_min_m", f"exceeds o_max_m ({params.o_min_m} > {params.o_max_m})")
+    if not _is_int(raw.get("packet_bytes", 512)):
+        fail("params.packet_bytes", "must be an integer")
+    return params
+
+
+def _parse_node(raw, where: str, fail) -> Node:
+    if not isinstance(raw, dict):
+        fail(where, "must be an object")
+    for key in ("id", "x", "y", "z", "queue"):
+        if key not in raw:
+            fail(f"{where}.{key}", "missing")
+    extra = set(raw) - {"id", "x", "y", "z", "queue"}
+    if extra:
+        fail(f"{where}.{sorted(extra)[0]}", "unknown key")
+    if not _is_int(raw["id"]) or not 1 <= raw["id"] <= MAX_NODE_ID:
+        fail(f"{where}.id", f"must be an integer in 1..{MAX_NODE_ID}, got {raw['id']!r}")
+    for key in ("x", "y", "z"):
+        if not _is_number(raw[key]):
+            fail(f"{where}.{key}", f"must be a finite number, got {raw[key]!r}")
+    if not _is_int(raw["queue"]) or raw["queue"] < 0:
+        fail(f"{where}.queue", f"must be a non-negative integer, got {raw['queue']!r}")
+    return Node(raw["id"], float(raw["x"]), float(raw["y"]), float(raw["z"]), raw["queue"])

@@ -1,0 +1,204 @@
+"""Which UAVs are linked, and what each link costs (Sec. II-A with eq. (1)-(6), (12)).
+
+Positions plus the O_min/O_max rule give the links; an explicit link list may replace the rule.
+An attacked UAV keeps its index but loses every link (row and column zeroed). The output is the
+delay matrix, indexed by position in ``ids``, with ``inf`` where there is no link.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, replace
+
+import networkx as nx
+import numpy as np
+
+from .channel import ChannelParams, shannon_rate_bps
+from .delay import hop_delay_s
+
+
+@dataclass(frozen=True, slots=True)
+class NetworkParams:
+    """Link rule, radio and packet parameters. The defaults are the paper's (Sec. IV-A)."""
+
+    o_min_m: float = 30.0
+    """O_min, the collision distance: closer UAVs are not linked."""
+    o_max_m: float = 500.0
+    """O_max, the radio range."""
+    frequency_hz: float = 2.4e9
+    power_w: float = 40.0
+    bandwidth_hz: float = 4e6
+    noise_w: float = 4e-13
+    packet_bytes: int = 512
+    """l_p of eq. (12)."""
+
+    @property
+    def channel(self) -> ChannelParams:
+        """The radio part, for :mod:`mavroute.channel`."""
+        return ChannelParams(self.frequency_hz, self.power_w, self.bandwidth_hz, self.noise_w)
+
+
+def distance_matrix_m(positions_m: np.ndarray) -> np.ndarray:
+    """Pairwise 3D Euclidean distances d_ij of an (n, 3) array of ENU positions."""
+    p = np.asarray(positions_m, dtype=float)
+    diff = p[:, None, :] - p[None, :, :]
+    return np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+
+
+def geometric_links(distance_m: np.ndarray, o_min_m: float, o_max_m: float) -> np.ndarray:
+    """The link rule of Sec. II-A: e_ij = 1 when O_min <= d_ij <= O_max. No self-links."""
+    links = (distance_m >= o_min_m) & (distance_m <= o_max_m)
+    np.fill_diagonal(links, False)
+    return links
+
+
+def delay_matrix_s(distance_m, links, queue_packets, params: NetworkParams) -> np.ndarray:
+    """Per-hop delay T_ij of eq. (5) for every linked pair; ``inf`` elsewhere.
+
+    Row i is the sender, so its queue ``queue_packets[i]`` (eq. (12)) sets the row's queue term.
+    """
+    d = np.where(links, distance_m, 1.0)  # any positive stand-in; masked below
+    rate_bps = shannon_rate_bps(d, params.channel)
+    eta = np.asarray(queue_packets, dtype=float)[:, None]
+    delay = hop_delay_s(d, eta, params.packet_bytes, rate_bps)
+    return np.where(links, delay, np.inf)
+
+
+@dataclass(frozen=True, eq=False)
+class Topology:
+    """A swarm snapshot: node ids, positions, queues, links and the attacked set.
+
+    Build one with :func:`build_topology`. Index ``i`` of every array is node ``ids[i]``.
+    ``links`` and ``delay_s`` are derived from the other fields.
+    """
+
+    ids: tuple[int, ...]
+    positions_m: np.ndarray
+    queue_packets: np.ndarray
+    params: NetworkParams
+    base_links: np.ndarray
+    """(n, n) bool, symmetric: the links before any attack."""
+    attacked: frozenset[int] = frozenset()
+    distance_m: np.ndarray = field(init=False, repr=False)
+    links: np.ndarray = field(init=False, repr=False)
+    """(n, n) bool: ``base_links`` with the rows and columns of attacked nodes cleared."""
+    delay_s: np.ndarray = field(init=False, repr=False)
+    """(n, n) float: T_ij in seconds, ``inf`` where there is no link."""
+    _index: dict[int, int] = field(init=False, repr=False)
+
+    def __post_init__(self):
+        index = {node: i for i, node in enumerate(self.ids)}
+        unknown = self.attacked - index.keys()
+        if unknown:
+            raise KeyError(f"unknown node id(s) {sorted(unknown)}")
+        distance = distance_matrix_m(self.positions_m)
+        links = self.base_links.copy()
+        dead = [index[a] for a in self.attacked]
+        links[dead, :] = False
+        links[:, dead] = False
+        for name, value in (("_index", index), ("distance_m", distance), ("links", links),
+                            ("delay_s", delay_matrix_s(distance, links, self.queue_packets,
+                                                       self.params))):
+            object.__setattr__(self, name, value)
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+    def index(self, node_id: int) -> int:
+        """Index of ``node_id``. Raises KeyError naming the id when it is unknown."""
+        try:
+            return self._index[node_id]
+        except KeyError:
+            raise KeyError(f"unknown node id {node_id}") from None
+
+    def indices(self, node_ids: Iterable[int]) -> list[int]:
+        return [self.index(i) for i in node_ids]
+
+    def node_ids(self, indices: Iterable[int]) -> list[int]:
+        return [self.ids[int(i)] for i in indices]
+
+    def with_attacked(self, attacked: Iterable[int]) -> "Topology":
+        """The same swarm with ``attacked`` (ids) destroyed on top of those already attacked."""
+        return replace(self, attacked=self.attacked | frozenset(attacked))
+
+    def restored(self, node_ids: Iterable[int]) -> "Topology":
+        """The same swarm with ``node_ids`` no longer attacked (their links come back)."""
+        return replace(self, attacked=self.attacked - frozenset(node_ids))
+
+    def with_queues(self, queue_packets) -> "Topology":
+        """The same swarm with new queues eta (the delay matrix is recomputed)."""
+        return replace(self, queue_packets=np.asarray(queue_packets, dtype=float))
+
+    def graph(self) -> nx.Graph:
+        """An undirected networkx view. Nodes are ids; edges carry ``distance_m``.
+
+        Attacked nodes are present but isolated, as in Sec. II-A.
+        """
+        g = nx.Graph()
+        g.add_nodes_from(self.ids)
+        rows, cols = np.nonzero(np.triu(self.links, 1))
+        g.add_edges_from(
+            (self.ids[i], self.ids[j], {"distance_m": float(self.distance_m[i, j])})
+            for i, j in zip(rows.tolist(), cols.tolist())
+        )
+        return g
+
+
+def build_topology(
+    ids: Sequence[int],
+    positions_m,
+    queue_packets,
+    params: NetworkParams = NetworkParams(),
+    links: Iterable[tuple[int, int]] | None = None,
+    attacked: Iterable[int] = (),
+) -> Topology:
+    """Assemble a :class:`Topology` and its delay matrix.
+
+    Parameters
+    ----------
+    ids : sequence of int
+        Unique node ids (MAVLink sysids).
+    positions_m : array-like, shape (n, 3)
+        Local ENU positions in metres.
+    queue_packets : array-like, shape (n,)
+        eta of each node.
+    params : NetworkParams
+    links : iterable of (id, id), optional
+        Explicit undirected links that replace the O_min/O_max rule.
+    attacked : iterable of int
+        Ids destroyed from the start.
+
+    Raises
+    ------
+    ValueError
+        On duplicate ids, shape mismatches, or a link or attacked id that names no node.
+
+    Examples
+    --------
+    >>> topo = build_topology([1, 2, 3], [[0, 0, 0], [100, 0, 0], [700, 0, 0]], [1, 1, 1])
+    >>> int(topo.links.sum()) // 2   # only 1-2 lies within [30, 500] m
+    1
+    >>> topo.with_attacked([2]).links.any()
+    np.False_
+    """
+    ids = tuple(int(i) for i in ids)
+    index = {node: i for i, node in enumerate(ids)}
+    if len(index) != len(ids):
+        raise ValueError("duplicate node id")
+    pos = np.asarray(positions_m, dtype=float).reshape(len(ids), 3)
+    queue = np.asarray(queue_packets, dtype=float).reshape(len(ids))
+    if links is None:
+        base = geometric_links(distance_matrix_m(pos), params.o_min_m, params.o_max_m)
+    else:
+        base = np.zeros((len(ids), len(ids)), dtype=bool)
+        for a, b in links:
+            if a not in index or b not in index:
+                raise ValueError(f"link [{a}, {b}] names an unknown node")
+            if a != b:
+                base[index[a], index[b]] = base[index[b], index[a]] = True
+    attacked = frozenset(int(a) for a in attacked)
+    unknown = attacked - index.keys()
+    if unknown:
+        raise ValueError(f"attacked id(s) {sorted(unknown)} name no node")
+    return Topology(ids, pos, queue, params, base, attacked)
