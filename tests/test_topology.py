@@ -1,0 +1,97 @@
+"""Links, attacks and the delay matrix (Sec. II-A, eq. (5), (12))."""
+
+import numpy as np
+import pytest
+
+from mavroute.channel import shannon_rate_bps
+from mavroute.delay import hop_delay_s
+from mavroute.routing import Route, delays_to, is_valid_path, next_hops, optimal_route
+from mavroute.topology import NetworkParams, build_topology
+
+LINE = dict(ids=[1, 2, 3, 4], positions_m=[[0, 0, 130], [300, 0, 130], [600, 0, 130],
+                                           [610, 0, 130]], queue_packets=[1, 2, 3, 4])
+
+
+def test_link_rule_keeps_pairs_between_o_min_and_o_max():
+    topo = build_topology(**LINE)
+    assert topo.links[0, 1] and topo.links[1, 2]
+    assert not topo.links[0, 2]          # 600 m > O_max
+    assert not topo.links[2, 3]          # 10 m < O_min
+    assert not topo.links.diagonal().any()
+    assert (topo.links == topo.links.T).all()
+
+
+def test_link_rule_bounds_are_inclusive():
+    topo = build_topology([1, 2, 3], [[0, 0, 0], [30, 0, 0], [530, 0, 0]], [1, 1, 1])
+    assert topo.links[0, 1] and topo.links[1, 2]
+
+
+def test_delay_uses_the_senders_queue():
+    topo = build_topology(**LINE)
+    rate = shannon_rate_bps(300.0)
+    assert topo.delay_s[0, 1] == pytest.approx(hop_delay_s(300.0, 1, 512, rate))
+    assert topo.delay_s[1, 0] == pytest.approx(hop_delay_s(300.0, 2, 512, rate))
+    assert topo.delay_s[0, 2] == np.inf
+
+
+def test_attack_clears_row_and_column_but_keeps_the_index():
+    topo = build_topology(**LINE).with_attacked([2])
+    i = topo.index(2)
+    assert not topo.links[i].any() and not topo.links[:, i].any()
+    assert np.isinf(topo.delay_s[i]).all() and np.isinf(topo.delay_s[:, i]).all()
+    assert topo.ids == (1, 2, 3, 4)
+    assert topo.restored([2]).links[0, 1]
+
+
+def test_explicit_links_replace_the_geometric_rule_but_delays_use_positions():
+    topo = build_topology(**LINE, links=[(1, 3)])
+    assert topo.links[0, 2] and not topo.links[0, 1]
+    rate = shannon_rate_bps(600.0)
+    assert topo.delay_s[0, 2] == pytest.approx(hop_delay_s(600.0, 1, 512, rate))
+
+
+def test_bad_links_and_attacks_are_rejected_with_the_id():
+    with pytest.raises(ValueError, match="unknown node"):
+        build_topology(**LINE, links=[(1, 9)])
+    with pytest.raises(ValueError, match=r"\[9\]"):
+        build_topology(**LINE, attacked=[9])
+    with pytest.raises(ValueError, match="duplicate"):
+        build_topology([1, 1], [[0, 0, 0], [50, 0, 0]], [1, 1])
+
+
+def test_graph_view_has_ids_and_distances_and_isolated_attacked_nodes():
+    g = build_topology(**LINE).with_attacked([3]).graph()
+    assert set(g.nodes) == {1, 2, 3, 4}
+    assert set(g.edges) == {(1, 2), (2, 4)}   # 2-4 is 310 m; 3 is isolated
+    assert g.edges[1, 2]["distance_m"] == pytest.approx(300.0)
+
+
+def test_custom_range_changes_links():
+    topo = build_topology(**LINE, params=NetworkParams(o_min_m=5, o_max_m=700))
+    assert topo.links[0, 2] and topo.links[2, 3]
+
+
+def test_dijkstra_finds_the_least_delay_path_and_reports_unreachable():
+    inf = np.inf
+    d = np.array([[inf, 1.0, 10.0, inf], [1.0, inf, 1.0, inf],
+                  [10.0, 1.0, inf, inf], [inf, inf, inf, inf]])
+    assert optimal_route(d, 0, 2) == Route([0, 1, 2], 2.0)
+    unreachable = optimal_route(d, 0, 3)
+    assert not unreachable.reachable and unreachable.delay_s == inf
+    assert delays_to(d, 2).tolist() == [2.0, 1.0, 0.0, inf]
+
+
+def test_dijkstra_respects_asymmetric_delays():
+    inf = np.inf
+    d = np.array([[inf, 1.0, 5.0], [9.0, inf, 1.0], [1.0, 9.0, inf]])
+    assert optimal_route(d, 0, 2).path == [0, 1, 2]
+    assert optimal_route(d, 2, 0).path == [2, 0]
+
+
+def test_path_checks_and_next_hop_table():
+    inf = np.inf
+    d = np.array([[inf, 1.0, inf], [1.0, inf, 1.0], [inf, 1.0, inf]])
+    assert is_valid_path(d, [0, 1, 2], 0, 2)
+    assert not is_valid_path(d, [0, 2], 0, 2)
+    assert not is_valid_path(d, [0, 1, 0, 1, 2], 0, 2)
+    assert next_hops([5, 7, 9]) == {5: (7, 2), 7: (9, 1)}
