@@ -1,0 +1,205 @@
+"""Typed events at the MAVLink boundary: plain frozen dataclasses, no pymavlink objects.
+
+The codec (:mod:`mavroute.link.codec`) turns datagrams into the *incoming* events below and
+turns *outgoing* events into datagrams. Everything above the link layer (swarm state, the
+router, the learners) sees only these classes.
+
+Incoming (decoded by the service):
+    :class:`Heartbeat`, :class:`PositionReport`, :class:`QueueReport`, :class:`AttackNotice`,
+    :class:`FlowRequest`, and :class:`Refused` for a notice or flow refused by signing.
+Incoming at the UAV / simulator side:
+    :class:`RouteNextHop`, :class:`AttackAck`.
+Outgoing (encoded by the codec):
+    :class:`RouteUpdate` (ROUTE_NEXT_HOP), :class:`AttackAck`, and for simulators and tests
+    :class:`Heartbeat`, :class:`PositionReport`, :class:`QueueReport`, :class:`AttackNotice`,
+    :class:`FlowRequest`.
+
+``sysid``/``compid`` on an incoming event are the sender's, from the MAVLink header. Every
+id is a MAVLink sysid. Units are in the field names (``alt_mm``, ``vx_cms``, ``delay_us``).
+The integer constants equal the enums of ``mavroute.xml`` (a test checks that).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Union
+
+# ROUTE_NEXT_HOP.flags bits (enum MAVROUTE_ROUTE_FLAGS).
+FLAG_RECOVERED = 1  #: the route changed because of an attack
+FLAG_UNREACHABLE = 2  #: no route; next_hop is 0
+
+# ROUTE_ATTACK_ACK.result (enum MAVROUTE_ACK_RESULT).
+ACCEPTED = 0
+DUPLICATE = 1
+REJECTED = 2  #: unsigned or bad signature while signing is required
+UNKNOWN_SYSTEM = 3
+
+# ROUTE_ATTACK_NOTICE.state (enum MAVROUTE_ATTACK_STATE).
+STATE_RESTORED = 0
+STATE_ATTACKED = 1
+
+# ROUTE_FLOW.action (enum MAVROUTE_FLOW_ACTION).
+ACTION_REMOVE = 0
+ACTION_ADD = 1
+
+# Message ids (standard.xml and mavroute.xml).
+MSG_HEARTBEAT = 0
+MSG_GLOBAL_POSITION_INT = 33
+MSG_ROUTE_NEXT_HOP = 61500
+MSG_ROUTE_ATTACK_NOTICE = 61501
+MSG_ROUTE_ATTACK_ACK = 61502
+MSG_ROUTE_FLOW = 61503
+MSG_QUEUE_STATUS = 61504
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """HEARTBEAT (0): a system is alive. Fields as in minimal.xml."""
+
+    sysid: int
+    compid: int
+    type: int
+    autopilot: int
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    mavlink_version: int = 3
+
+
+@dataclass(frozen=True, slots=True)
+class PositionReport:
+    """GLOBAL_POSITION_INT (33): a fused position fix.
+
+    ``alt_mm`` is MSL and is what the service uses for z. A fix with
+    ``lat_e7 == lon_e7 == 0`` means "no fix yet" (see :attr:`has_fix`).
+    """
+
+    sysid: int
+    compid: int
+    time_boot_ms: int
+    lat_e7: int
+    lon_e7: int
+    alt_mm: int
+    relative_alt_mm: int = 0
+    vx_cms: int = 0
+    vy_cms: int = 0
+    vz_cms: int = 0
+    hdg_cdeg: int = 65535  # UINT16_MAX: heading unknown
+
+    @property
+    def has_fix(self) -> bool:
+        """False for the lat = lon = 0 placeholder that autopilots send before a GPS fix."""
+        return self.lat_e7 != 0 or self.lon_e7 != 0
+
+
+@dataclass(frozen=True, slots=True)
+class QueueReport:
+    """QUEUE_STATUS (61504): the sender's queue length eta and packet length l_p."""
+
+    sysid: int
+    compid: int
+    queued_packets: int
+    packet_bytes: int
+
+
+@dataclass(frozen=True, slots=True)
+class AttackNotice:
+    """ROUTE_ATTACK_NOTICE (61501): ``attacked_system`` was attacked (state 1) or restored (0).
+
+    ``signed`` is True only when the codec verified the MAVLink 2 signature with its key.
+    """
+
+    sysid: int
+    compid: int
+    time_usec: int
+    seq: int
+    attacked_system: int
+    state: int
+    signed: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class FlowRequest:
+    """ROUTE_FLOW (61503): add (action 1) or remove (0) the flow source -> destination."""
+
+    sysid: int
+    compid: int
+    source: int
+    destination: int
+    action: int
+    signed: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class RouteNextHop:
+    """ROUTE_NEXT_HOP (61500) as received by a UAV: the sender's route for ``target_system``."""
+
+    sysid: int
+    compid: int
+    time_usec: int
+    route_version: int
+    est_delay_us: int
+    target_system: int
+    target_component: int
+    destination: int
+    next_hop: int
+    hops_to_go: int
+    flags: int
+    signed: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class AttackAck:
+    """ROUTE_ATTACK_ACK (61502): the outcome of a notice.
+
+    Outgoing, ``target_system`` names the notice sender the service replies to; it is
+    addressing only, not a wire field (the message has seq, attacked_system, result).
+    Incoming, ``sysid``/``compid`` are the sender and ``target_system`` is 0 (not on the wire).
+    """
+
+    target_system: int
+    seq: int
+    attacked_system: int
+    result: int
+    sysid: int = 0
+    compid: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class RouteUpdate:
+    """Outgoing ROUTE_NEXT_HOP (61500): tell ``target_system`` its next hop to ``destination``."""
+
+    target_system: int
+    target_component: int
+    destination: int
+    next_hop: int
+    hops_to_go: int
+    est_delay_us: int
+    route_version: int
+    flags: int = 0
+    time_usec: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Refused:
+    """A ROUTE_ATTACK_NOTICE or ROUTE_FLOW refused by signing, so the service can ACK it.
+
+    ``reason`` is ``"unsigned"``, ``"bad_signature"`` or ``"replayed"`` (the same names as
+    the codec's drop counters). ``seq`` and ``attacked_system`` are read from the refused
+    notice's payload (None for a flow) so the REJECTED ack can echo them.
+    """
+
+    sysid: int
+    compid: int
+    msgid: int
+    reason: str
+    seq: Optional[int] = None
+    attacked_system: Optional[int] = None
+
+
+#: Everything :meth:`Codec.receive` can return.
+IncomingEvent = Union[
+    Heartbeat, PositionReport, QueueReport, AttackNotice, FlowRequest, RouteNextHop, AttackAck, Refused
+]
+#: Everything :meth:`Codec.encode` accepts.
+OutgoingEvent = Union[RouteUpdate, AttackAck, Heartbeat, PositionReport, QueueReport, AttackNotice, FlowRequest]
