@@ -1,0 +1,335 @@
+"""Telemetry logs (.tlog): the format MAVProxy, QGroundControl and pymavlink write.
+
+A tlog is a sequence of records, each an 8-byte big-endian UNIX timestamp in microseconds
+followed by one raw MAVLink packet (MAVLink 1 ``0xFE`` or MAVLink 2 ``0xFD`` framing, its
+length taken from the header, including a MAVLink 2 signature). There is no file header.
+
+Real logs are not always clean: a writer killed mid-record leaves a truncated last record,
+and some logs carry a few stray bytes between records. :func:`read_tlog` counts a truncated
+last record instead of failing, and resynchronises on stray bytes the way pymavlink does
+(the next timestamp within three days of the previous one that is followed by a frame).
+A file whose first record is not a record at all raises :class:`TlogFormatError`.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from os import PathLike
+from pathlib import Path
+from typing import BinaryIO, Iterator, Optional, Union
+
+__all__ = ["TlogFormatError", "TlogRecord", "TlogReader", "TlogWriter", "read_tlog", "packet_length"]
+
+STX_V1 = 0xFE
+STX_V2 = 0xFD
+_TIMESTAMP = struct.Struct(">Q")
+TIMESTAMP_LEN = _TIMESTAMP.size
+#: Timestamps of neighbouring records differ by at most this (pymavlink's rule, 3 days).
+MAX_TIMESTAMP_JUMP_US = 3 * 24 * 3600 * 1_000_000
+#: A first timestamp must be below 2**56 us (year 4253): text files fail this at once.
+MAX_TIMESTAMP_US = 1 << 56
+_CHUNK_BYTES = 1 << 20
+_MAX_PACKET_LEN = 10 + 255 + 2 + 13
+
+
+class TlogFormatError(ValueError):
+    """The file is not a tlog (its first record is not a timestamp and a MAVLink packet)."""
+
+
+@dataclass(frozen=True, slots=True)
+class TlogRecord:
+    """One tlog record: when it was logged (UNIX us) and the raw MAVLink packet."""
+
+    time_usec: int
+    packet: bytes
+
+
+def packet_length(data: bytes, offset: int = 0) -> int:
+    """Length of the MAVLink packet starting at ``data[offset]``, from its header.
+
+    Parameters
+    ----------
+    data : bytes
+        Buffer holding at least the first three bytes of the packet.
+    offset : int
+        Where the packet's start byte is.
+
+    Returns
+    -------
+    int
+        The full packet length (header, payload, CRC and any signature), or 0 when
+        ``data[offset]`` is not a start byte or the header is incomplete.
+    """
+    avail = len(data) - offset
+    if avail < 2:
+        return 0
+    stx = data[offset]
+    if stx == STX_V1:
+        return 8 + data[offset + 1]
+    if stx == STX_V2 and avail >= 3:
+        return 12 + data[offset + 1] + (13 if data[offset + 2] & 0x01 else 0)
+    return 0
+
+
+class TlogWriter:
+    """Append records to a tlog; flushed after each record so a crash loses at most one.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file to write.
+    append : bool
+        Append to an existing log instead of truncating it.
+    autoflush : bool
+        Flush after every record (default). Turn off for bulk writes; close() flushes.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> path = os.path.join(tempfile.mkdtemp(), "demo.tlog")
+    >>> with TlogWriter(path) as log:
+    ...     log.write(bytes.fromhex("fd01000000010100000003a1b2"), time_usec=1_700_000_000_000_000)
+    >>> [r.time_usec for r in read_tlog(path)]
+    [1700000000000000]
+    """
+
+    def __init__(self, path: Union[str, PathLike], append: bool = False, autoflush: bool = True) -> None:
+        self.path = Path(path)
+        self.autoflush = autoflush
+        self.records = 0
+        self._file: Optional[BinaryIO] = open(self.path, "ab" if append else "wb")
+
+    def write(self, packet: bytes, time_usec: int) -> None:
+        """Write one record.
+
+        Parameters
+        ----------
+        packet : bytes
+            Exactly one MAVLink 1 or 2 packet.
+        time_usec : int
+            UNIX time in microseconds, 0 <= time_usec < 2**64.
+
+        Raises
+        ------
+        ValueError
+            If ``packet`` is not exactly one MAVLink packet by its header, or the time is
+            out of range. Nothing is written then.
+        """
+        if self._file is None:
+            raise ValueError(f"tlog {self.path} is closed")
+        expected = packet_length(packet)
+        if expected == 0 or expected != len(packet):
+            raise ValueError(
+                f"tlog {self.path}: not one MAVLink packet ({len(packet)} bytes, header says "
+                f"{expected or 'no packet'})"
+            )
+        if not 0 <= time_usec < 1 << 64:
+            raise ValueError(f"tlog {self.path}: time_usec {time_usec} out of range")
+        self._file.write(_TIMESTAMP.pack(time_usec) + bytes(packet))
+        self.records += 1
+        if self.autoflush:
+            self._file.flush()
+
+    def flush(self) -> None:
+        """Flush buffered records to the operating system."""
+        if self._file is not None:
+            self._file.flush()
+
+    def close(self) -> None:
+        """Flush and close; closing twice is harmless."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> "TlogWriter":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+class TlogReader:
+    """Iterator over the records of a tlog, with counters for what could not be read.
+
+    Use :func:`read_tlog` to make one. Iterating reads the file lazily, in chunks.
+
+    Attributes
+    ----------
+    path : Path
+    records : int
+        Records yielded so far.
+    truncated : int
+        1 when the last record was cut short (it is not yielded), else 0.
+    skipped_bytes : int
+        Stray bytes skipped between records.
+    resyncs : int
+        How many times the reader had to skip stray bytes.
+
+    Raises
+    ------
+    TlogFormatError
+        While iterating, when the first record is not a record: the file is not a tlog.
+    """
+
+    def __init__(self, path: Union[str, PathLike]) -> None:
+        self.path = Path(path)
+        self.records = 0
+        self.truncated = 0
+        self.skipped_bytes = 0
+        self.resyncs = 0
+        self._iterator = self._records()
+
+    def __iter__(self) -> "TlogReader":
+        return self
+
+    def __next__(self) -> TlogRecord:
+        return next(self._iterator)
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        """What could not be read, by reason (``truncated``, ``tlog_garbage`` bytes)."""
+        return {"truncated": self.truncated, "tlog_garbage": self.skipped_bytes}
+
+    def _records(self) -> Iterator[TlogRecord]:
+        with open(self.path, "rb") as f:
+            window = _Window(f)
+            last_usec: Optional[int] = None
+            while True:
+                window.fill(TIMESTAMP_LEN + _MAX_PACKET_LEN)
+                if window.available == 0:
+                    return
+                data, pos = window.data, window.pos
+                state = _record_at(data, pos, last_usec)
+                if state != "ok" and last_usec is None:
+                    if state == "partial" and _plausible_start(data, pos):
+                        self.truncated = 1  # the file ends inside its first record
+                        return
+                    raise self._format_error(data, pos)
+                if state != "ok":
+                    skipped = self._resync(window, last_usec)
+                    if skipped is None:  # no record follows: the tail is a cut record
+                        self.truncated = 1
+                        return
+                    window.pos += skipped
+                    self.skipped_bytes += skipped
+                    self.resyncs += 1
+                    continue
+                (time_usec,) = _TIMESTAMP.unpack_from(data, pos)
+                start = pos + TIMESTAMP_LEN
+                end = start + packet_length(data, start)
+                yield TlogRecord(time_usec, data[start:end])
+                self.records += 1
+                last_usec = time_usec
+                window.pos = end
+
+    @staticmethod
+    def _resync(window: "_Window", last_usec: int) -> Optional[int]:
+        """Find the next record that is followed by another record or by the end of file.
+
+        Returns how many bytes to skip, or None when no record follows.
+        """
+        skip = 1
+        while True:
+            window.fill(skip + 2 * (TIMESTAMP_LEN + _MAX_PACKET_LEN))
+            if skip >= window.available:
+                return None
+            data, at = window.data, window.pos + skip
+            if _record_at(data, at, last_usec) == "ok":
+                (time_usec,) = _TIMESTAMP.unpack_from(data, at)
+                after = at + TIMESTAMP_LEN + packet_length(data, at + TIMESTAMP_LEN)
+                if after >= len(data) or _record_at(data, after, time_usec) != "bad":
+                    return skip
+            skip += 1
+
+    def _format_error(self, data: bytes, pos: int) -> TlogFormatError:
+        return TlogFormatError(
+            f"{self.path} is not a tlog: expected an 8-byte big-endian microsecond timestamp "
+            f"then a MAVLink packet (0xFE or 0xFD), found {data[pos:pos + 12]!r}"
+        )
+
+
+class _Window:
+    """A sliding window over a binary file, refilled in chunks."""
+
+    def __init__(self, f: BinaryIO) -> None:
+        self._file = f
+        self.data = b""
+        self.pos = 0
+        self._eof = False
+
+    @property
+    def available(self) -> int:
+        """Bytes from ``pos`` to the end of the window."""
+        return len(self.data) - self.pos
+
+    def fill(self, need: int) -> None:
+        """Make ``need`` bytes available from ``pos`` unless the file ends first."""
+        while not self._eof and self.available < need:
+            chunk = self._file.read(_CHUNK_BYTES)
+            if not chunk:
+                self._eof = True
+            self.data = self.data[self.pos :] + chunk
+            self.pos = 0
+
+
+def _record_at(data: bytes, pos: int, last_usec: Optional[int]) -> str:
+    """Classify the bytes at ``pos``: "ok" (a whole record), "partial" or "bad".
+
+    A record is a timestamp close to the previous one (or, for the first, below
+    :data:`MAX_TIMESTAMP_US`) followed by a readable MAVLink header.
+    """
+    if len(data) - pos < TIMESTAMP_LEN + 3:
+        return "partial" if _plausible_start(data, pos) or last_usec is not None else "bad"
+    (time_usec,) = _TIMESTAMP.unpack_from(data, pos)
+    if last_usec is None:
+        if time_usec >= MAX_TIMESTAMP_US:
+            return "bad"
+    elif abs(time_usec - last_usec) > MAX_TIMESTAMP_JUMP_US:
+        return "bad"
+    stx = data[pos + TIMESTAMP_LEN]
+    if stx == STX_V2 and data[pos + TIMESTAMP_LEN + 2] & ~0x01:
+        return "bad"  # unknown incompat flags: not a frame anyone could read
+    length = packet_length(data, pos + TIMESTAMP_LEN)
+    if length == 0:
+        return "bad"
+    return "ok" if len(data) - pos >= TIMESTAMP_LEN + length else "partial"
+
+
+def _plausible_start(data: bytes, pos: int) -> bool:
+    """True when the (possibly cut) bytes at ``pos`` begin like a first record."""
+    head = data[pos : pos + TIMESTAMP_LEN + 1]
+    if not head or head[0] != 0:  # timestamps below 2**56 us have a zero top byte
+        return False
+    return len(head) <= TIMESTAMP_LEN or head[TIMESTAMP_LEN] in (STX_V1, STX_V2)
+
+
+def read_tlog(path: Union[str, PathLike]) -> TlogReader:
+    """Open a tlog for reading; iterate the result for :class:`TlogRecord` objects.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The log file.
+
+    Returns
+    -------
+    TlogReader
+        An iterator of records whose ``truncated``, ``skipped_bytes`` and ``resyncs``
+        attributes count what could not be read.
+
+    Raises
+    ------
+    OSError
+        If the file cannot be opened (raised on first iteration).
+    TlogFormatError
+        On first iteration, if the file does not start with a tlog record.
+
+    Examples
+    --------
+    >>> reader = read_tlog("flight.tlog")          # doctest: +SKIP
+    >>> packets = [record.packet for record in reader]   # doctest: +SKIP
+    >>> reader.truncated                           # doctest: +SKIP
+    0
+    """
+    return TlogReader(path)
