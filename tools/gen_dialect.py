@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.util
 import io
 import os
 import shutil
 import sys
 import tempfile
 from pathlib import Path
+from types import ModuleType
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 XML_PATH = REPO_ROOT / "mavroute" / "link" / "mavroute.xml"
@@ -79,6 +81,30 @@ def generate(xml_path: Path, out_path: Path) -> None:
         if not ok or not generated.exists():
             raise RuntimeError(f"mavgen failed on {xml_path}: {log.getvalue()}")
         shutil.copyfile(generated, out_path)
+
+
+def load_module(path: Path, name: str) -> ModuleType:
+    """Import a generated module from ``path`` as a private module (not in ``sys.modules``).
+
+    Tests use it to load an independently generated copy beside the committed one.
+
+    Parameters
+    ----------
+    path : Path
+        The generated ``.py`` file.
+    name : str
+        The module's ``__name__``.
+
+    Returns
+    -------
+    module
+    """
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot import {path}")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def main(argv: list[str] | None = None) -> int:
