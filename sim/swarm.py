@@ -1,0 +1,504 @@
+"""The simulated swarm on real sockets: one asyncio loop drives N UAVs and an attacker.
+
+Each UAV has its own UDP endpoint on 127.0.0.1 and its own sysid (1..N). Every tick it sends
+one datagram to the service holding GLOBAL_POSITION_INT (geodetic around ``origin``, alt MSL in
+``alt_mm``) and QUEUE_STATUS, plus a HEARTBEAT at ``heartbeat_hz``; it keeps the latest
+ROUTE_NEXT_HOP per destination (:mod:`sim.routes`). The attacker (its own sysid and endpoint)
+sends ROUTE_ATTACK_NOTICE for its targets and retries until ROUTE_ATTACK_ACK
+(:mod:`sim.attacker`). Flow packets are forwarded hop by hop on the UAVs' own tables over
+the simulator's ground truth and measured there (:mod:`sim.traffic`).
+
+Everything that decides is sans-IO and lives in the modules above; this one only moves
+bytes and time. One loop, one tick task, no threads: sending is batched per tick, so N = 250
+at 10 Hz is 2 500 datagrams a second.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mavroute.geo import LocalFrame
+from mavroute.link.codec import Codec
+from mavroute.link.transport import UdpEndpoint, open_udp, parse_endpoint
+from mavroute.link.events import (
+    ACTION_ADD,
+    ACTION_REMOVE,
+    AttackAck,
+    FlowRequest,
+    Heartbeat,
+    QueueReport,
+    RouteNextHop,
+)
+from mavroute.routing import optimal_route
+from mavroute.scenario import generate
+from mavroute.topology import NetworkParams, Topology, build_topology
+
+from .attacker import ATTACKER_SYSID, Attacker, choose_targets
+from .mobility import Area, RandomWaypoint
+from .recovery import RecoveryClock
+from .routes import RouteTable, follow_tables
+from .telemetry import geodetic_fixes, position_report
+from .traffic import DEFAULT_TTL, FlowMeter
+
+Flow = tuple[int, int]
+DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
+"""lat deg, lon deg, alt m MSL: PX4 SITL's home (Zurich), a place every MAVLink tool knows."""
+UAV_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
+MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_INVALID, MAV_STATE_ACTIVE = 2, 8, 4
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    """Everything that shapes a simulated swarm. The defaults are the paper's setup."""
+
+    nodes: int = 20
+    seed: int = 0
+    speed_mps: float = 0.0
+    """Random-waypoint speed; 0 is a static swarm."""
+    area: Area = Area()
+    origin: tuple[float, float, float] = DEFAULT_ORIGIN
+    service: str = "udpout:127.0.0.1:14550"
+    """Where the routing service listens, as a ``udpout:HOST:PORT`` connection string."""
+    telemetry_hz: float = 10.0
+    """Rate of GLOBAL_POSITION_INT and QUEUE_STATUS per UAV, and of the simulator's tick."""
+    heartbeat_hz: float = 1.0
+    traffic_hz: float = 20.0
+    """Packets per second of each flow, while measuring."""
+    ttl: int = DEFAULT_TTL
+    params: NetworkParams = NetworkParams()
+    attacker_sysid: int = ATTACKER_SYSID
+    service_sysid: int = 245
+    """The service's own sysid (``mavroute serve --sysid``); no UAV may use it."""
+    retry_interval_s: float = 0.2
+    max_retries: int = 10
+    signing_key: bytes | None = None
+    """With a key every datagram is signed (the service then accepts notices and flows)."""
+
+    def __post_init__(self):
+        if not 1 <= self.nodes <= 254:
+            raise ValueError(f"nodes must be in 1..254 (MAVLink sysids), got {self.nodes}")
+        for name in ("attacker_sysid", "service_sysid"):
+            if 1 <= getattr(self, name) <= self.nodes:
+                raise ValueError(f"{name} {getattr(self, name)} is a UAV sysid (UAVs are "
+                                 f"1..{self.nodes}); choose one above {self.nodes}")
+        if self.attacker_sysid == self.service_sysid:
+            raise ValueError("attacker_sysid and service_sysid must differ")
+        if parse_endpoint(self.service).mode != "udpout":
+            raise ValueError(f"service {self.service!r}: give udpout:HOST:PORT, where the "
+                             f"service listens")
+        for name in ("telemetry_hz", "heartbeat_hz", "traffic_hz"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+
+
+@dataclass
+class SimUAV:
+    """One simulated UAV: its sysid, codec, socket and own route table."""
+
+    sysid: int
+    codec: Codec
+    table: RouteTable
+    endpoint: UdpEndpoint | None = None
+    silent: bool = False
+    """Destroyed or failed: sends nothing, receives nothing, forwards nothing."""
+    misaddressed: int = 0
+    """ROUTE_NEXT_HOP messages that named another target_system."""
+
+
+@dataclass
+class AttackRecord:
+    """One attack: its targets, when its notices went out, and its recovery clock."""
+
+    targets: list[int]
+    notice_sent_s: float
+    clock: RecoveryClock
+    truth_before: Topology = field(repr=False)
+
+
+class SimulatedSwarm:
+    """N UAVs and an attacker talking MAVLink to one routing service over loopback.
+
+    Use as ``async with SimulatedSwarm(config, flows) as swarm:``. Times are the event loop's
+    monotonic clock in seconds.
+
+    Parameters
+    ----------
+    config : SwarmConfig
+    flows : iterable of (source, destination)
+        Flows whose packets the swarm forwards and measures. ``announce`` sends a ROUTE_FLOW
+        add for each from its source UAV at start; leave it False when the service was given
+        the flows with ``--flow``.
+    """
+
+    def __init__(self, config: SwarmConfig = SwarmConfig(), flows: Iterable[Flow] = (),
+                 announce: bool = False):
+        self.config = config
+        scenario = generate(config.nodes, config.seed, config.params,
+                            area_m=config.area.size_m,
+                            altitude_m=(config.area.altitude_min_m, config.area.altitude_max_m))
+        self.ids: tuple[int, ...] = tuple(scenario.ids)
+        self.queue_packets = np.array([n.queue for n in scenario.nodes], dtype=float)
+        self.mobility = RandomWaypoint([[n.x, n.y, n.z] for n in scenario.nodes],
+                                       config.speed_mps, np.random.default_rng(config.seed + 1),
+                                       config.area)
+        self.frame = LocalFrame(*config.origin)
+        self.uavs = {i: SimUAV(i, Codec(i, UAV_COMPID, signing_key=config.signing_key),
+                               RouteTable(i)) for i in self.ids}
+        self.tables: dict[int, RouteTable] = {i: u.table for i, u in self.uavs.items()}
+        """Each UAV's own table, by sysid."""
+        self.attacker = Attacker(config.attacker_sysid, retry_interval_s=config.retry_interval_s,
+                                 max_retries=config.max_retries)
+        self._attacker_codec = Codec(config.attacker_sysid, 1, signing_key=config.signing_key)
+        self._attacker_endpoint: UdpEndpoint | None = None
+        self.flows: list[Flow] = []
+        self._announce_at_start = [tuple(f) for f in flows] if announce else []
+        self._announcing: dict[Flow, list[float]] = {}
+        """Flows added by ROUTE_FLOW whose source holds no route yet: [last sent, sends]."""
+        for flow in flows:
+            self._check_flow(flow)
+            self.flows.append((int(flow[0]), int(flow[1])))
+        self.meter = FlowMeter()
+        self.phase: str | None = None
+        """Label under which flow packets are measured; None sends no flow packets."""
+        self.attacks: list[AttackRecord] = []
+        self.acks: list[AttackAck] = []
+        self.route_messages = 0
+        self._truth: Topology | None = None
+        self._optimum: dict[Flow, float] = {}
+        self._traffic_credit = 0.0
+        self._fixes_cache: np.ndarray | None = None
+        self._changed: asyncio.Event | None = None
+        self._tick_task: asyncio.Task | None = None
+        self._started_s = 0.0
+        self._last_tick_s = 0.0
+        self._last_heartbeat_s = -math.inf
+        self.ticks = 0
+        self.late_ticks = 0
+        """Ticks that started later than one period after they were due (a loaded machine)."""
+
+    # --- life cycle -------------------------------------------------------------------
+
+    async def __aenter__(self) -> "SimulatedSwarm":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    async def start(self) -> None:
+        """Open one endpoint per UAV and one for the attacker, then start ticking."""
+        loop = asyncio.get_running_loop()
+        self._changed = asyncio.Event()
+        try:
+            for uav in self.uavs.values():
+                uav.endpoint = await self._open(lambda d, a, u=uav: self._on_uav_datagram(u, d, a))
+            self._attacker_endpoint = await self._open(self._on_attacker_datagram)
+        except BaseException:
+            await self.close()
+            raise
+        self._started_s = self._last_tick_s = loop.time()
+        self._tick()  # the first telemetry goes out now, not one period later
+        for flow in self._announce_at_start:
+            self.announce_flow(flow)
+        self._tick_task = asyncio.create_task(self._tick_forever(), name="sim-tick")
+
+    async def _open(self, on_datagram) -> UdpEndpoint:
+        """A socket of its own for one sysid, connected to the service (ephemeral port)."""
+        return await open_udp(self.config.service, on_datagram)
+
+    async def close(self) -> None:
+        """Stop ticking and close every socket. Safe to call twice."""
+        if self._tick_task is not None:
+            self._tick_task.cancel()
+            try:
+                await self._tick_task
+            except asyncio.CancelledError:
+                pass
+            self._tick_task = None
+        for endpoint in [u.endpoint for u in self.uavs.values()] + [self._attacker_endpoint]:
+            if endpoint is not None:
+                endpoint.close()
+
+    @property
+    def addresses(self) -> dict[int, tuple[str, int]]:
+        """Each UAV's local (host, port), as the service should learn it."""
+        return {i: tuple(u.endpoint.local_address[:2])
+                for i, u in self.uavs.items() if u.endpoint is not None and not u.endpoint.closed}
+
+    # --- flows --------------------------------------------------------------------------
+
+    def _check_flow(self, flow: Flow) -> None:
+        s, d = flow
+        if s not in self.uavs or d not in self.uavs or s == d:
+            raise ValueError(f"flow {s}:{d} must join two different UAVs of 1..{len(self.ids)}")
+
+    def add_flow(self, flow: Flow, announce: bool = True) -> None:
+        """Measure ``flow`` from now on; with ``announce``, send ROUTE_FLOW add from its source."""
+        self._check_flow(flow)
+        flow = (int(flow[0]), int(flow[1]))
+        if flow not in self.flows:
+            self.flows.append(flow)
+        if announce:
+            self.announce_flow(flow)
+
+    def announce_flow(self, flow: Flow, action: int = ACTION_ADD) -> None:
+        """Send ROUTE_FLOW (add or remove) for ``flow`` from its source UAV's endpoint.
+
+        ROUTE_FLOW has no ACK, so an add is re-sent every ``retry_interval_s`` (at most
+        ``max_retries`` times) until the source holds an entry for the destination.
+        """
+        self._send_flow(flow, action)
+        if action == ACTION_ADD:
+            self._announcing[flow] = [asyncio.get_running_loop().time(), 1]
+        else:
+            self._announcing.pop(flow, None)
+
+    def _send_flow(self, flow: Flow, action: int) -> None:
+        uav = self.uavs[flow[0]]
+        uav.endpoint.send(uav.codec.encode(
+            FlowRequest(uav.sysid, UAV_COMPID, flow[0], flow[1], action)))
+
+    def _reannounce_flows(self, now: float) -> None:
+        """Re-send ROUTE_FLOW add for flows whose source has still heard nothing."""
+        for flow, state in list(self._announcing.items()):
+            if self.uavs[flow[0]].table.entry(flow[1]) is not None:
+                del self._announcing[flow]
+            elif state[1] > self.config.max_retries:
+                del self._announcing[flow]  # given up; wait_routes reports the flow
+            elif now - state[0] >= self.config.retry_interval_s:
+                self._send_flow(flow, ACTION_ADD)
+                state[0], state[1] = now, state[1] + 1
+
+    def remove_flow(self, flow: Flow, announce: bool = True) -> None:
+        """Stop measuring ``flow``; with ``announce``, send ROUTE_FLOW remove."""
+        if flow in self.flows:
+            self.flows.remove(flow)
+        if announce:
+            self.announce_flow(flow, ACTION_REMOVE)
+
+    # --- ground truth -------------------------------------------------------------------
+
+    def truth(self) -> Topology:
+        """The true swarm now: positions, queues, and every silent UAV destroyed."""
+        if self._truth is None:
+            silent = [i for i, u in self.uavs.items() if u.silent]
+            self._truth = build_topology(self.ids, self.mobility.positions_m,
+                                         self.queue_packets, self.config.params,
+                                         attacked=silent)
+            self._optimum = {}
+        return self._truth
+
+    def optimal_delay_s(self, flow: Flow) -> float:
+        """Dijkstra's least end-to-end delay (eq. (6)) for ``flow`` on the ground truth now."""
+        truth = self.truth()
+        if flow not in self._optimum:
+            self._optimum[flow] = optimal_route(truth.delay_s, truth.index(flow[0]),
+                                                truth.index(flow[1])).delay_s
+        return self._optimum[flow]
+
+    def optimal_path(self, flow: Flow) -> list[int] | None:
+        truth = self.truth()
+        route = optimal_route(truth.delay_s, truth.index(flow[0]), truth.index(flow[1]))
+        return None if route.path is None else truth.node_ids(route.path)
+
+    def chain(self, flow: Flow):
+        """The path the UAVs' tables describe for ``flow`` (see :func:`sim.routes.follow_tables`)."""
+        return follow_tables(self.tables, *flow)
+
+    # --- faults and attacks -------------------------------------------------------------
+
+    def silence(self, sysid: int) -> None:
+        """``sysid`` goes silent and stops forwarding (destroyed, or a fault without a notice)."""
+        self.uavs[sysid].silent = True
+        self._truth = None
+        self._notify()
+
+    def choose_targets(self, k: int) -> list[int]:
+        """The top-``k`` NIRM UAVs of the ground truth, never a flow's source or destination."""
+        protected = {n for flow in self.flows for n in flow}
+        return choose_targets(self.truth(), k, protected=protected)
+
+    def attack(self, k: int = 3, targets: Iterable[int] | None = None) -> AttackRecord:
+        """Destroy ``targets`` (default: the top-``k`` NIRM UAVs) and notify the service.
+
+        The UAVs go silent at once. The notices go out now and are retried from the tick
+        until acknowledged. If measuring, the phase switches to ``"after"``.
+        """
+        targets = self.choose_targets(k) if targets is None else [int(t) for t in targets]
+        truth_before = self.truth()
+        now = asyncio.get_running_loop().time()
+        clock = RecoveryClock(now, targets, self.flows, self.tables)
+        for t in targets:
+            self.silence(t)
+        self.attacker.notify(targets, now)
+        record = AttackRecord(targets, now, clock, truth_before)
+        self.attacks.append(record)
+        self._send_notices(now)
+        if self.phase is not None:
+            self.phase = "after"
+        return record
+
+    # --- waiting ------------------------------------------------------------------------
+
+    def _notify(self) -> None:
+        """Wake every :meth:`until` waiter (state changed)."""
+        if self._changed is not None:
+            self._changed.set()
+            self._changed = asyncio.Event()
+
+    async def until(self, predicate: Callable[[], bool], timeout_s: float,
+                    what: str = "condition") -> None:
+        """Return once ``predicate()`` holds; raise TimeoutError naming ``what`` after
+        ``timeout_s``. The predicate is checked on every route arrival, ACK and tick."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while not predicate():
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                raise TimeoutError(f"timed out after {timeout_s:g} s waiting for {what}")
+            try:
+                await asyncio.wait_for(self._changed.wait(), remaining)
+            except asyncio.TimeoutError:
+                pass
+
+    def routed(self, flow: Flow) -> bool:
+        """True when the tables carry ``flow`` from source to destination, loop-free."""
+        return self.chain(flow).complete
+
+    async def wait_routes(self, timeout_s: float = 10.0, flows: Iterable[Flow] | None = None):
+        """Wait until every flow (default: all) has a complete chain of next hops."""
+        flows = list(self.flows if flows is None else flows)
+        await self.until(lambda: all(self.routed(f) for f in flows), timeout_s,
+                         f"routes of flows {flows}")
+
+    async def wait_recovered(self, timeout_s: float = 10.0) -> AttackRecord:
+        """Wait until every flow hit by the last attack has its recovered next hops."""
+        record = self.attacks[-1]
+        await self.until(lambda: record.clock.complete, timeout_s,
+                         f"recovery from the attack on {record.targets}")
+        return record
+
+    async def wait_acked(self, timeout_s: float = 5.0) -> None:
+        """Wait until every notice is acknowledged or out of retries."""
+        loop = asyncio.get_running_loop()
+        await self.until(lambda: self.attacker.settled(loop.time()), timeout_s, "attack ACKs")
+
+    async def run_for(self, duration_s: float) -> None:
+        """Let the swarm fly and (if measuring) send flow packets for ``duration_s``.
+
+        Measurement windows are the one place a duration is the point, not a wait.
+        """
+        await asyncio.sleep(duration_s)
+
+    # --- incoming -----------------------------------------------------------------------
+
+    def _on_uav_datagram(self, uav: SimUAV, data: bytes, addr) -> None:
+        if uav.silent:
+            return
+        now = asyncio.get_running_loop().time()
+        changed = False
+        for event in uav.codec.receive(data, addr):
+            if not isinstance(event, RouteNextHop):
+                continue
+            if event.target_system != uav.sysid:
+                uav.misaddressed += 1
+                continue
+            self.route_messages += 1
+            changed |= uav.table.accept(event, now)
+        if changed:
+            for record in self.attacks:
+                record.clock.update(self.tables)
+            self._notify()
+
+    def _on_attacker_datagram(self, data: bytes, addr) -> None:
+        now = asyncio.get_running_loop().time()
+        for event in self._attacker_codec.receive(data, addr):
+            if isinstance(event, AttackAck) and self.attacker.on_ack(event, now):
+                self.acks.append(event)
+                self._notify()
+
+    # --- the tick -----------------------------------------------------------------------
+
+    async def _tick_forever(self) -> None:
+        loop = asyncio.get_running_loop()
+        period_s = 1.0 / self.config.telemetry_hz
+        due_s = self._last_tick_s + period_s
+        while True:
+            await asyncio.sleep(max(0.0, due_s - loop.time()))
+            now = loop.time()
+            if now - due_s > period_s:
+                self.late_ticks += 1
+                due_s = now  # skip missed ticks instead of bursting to catch up
+            self._tick()
+            due_s += period_s
+
+    def _tick(self) -> None:
+        """Move, send telemetry, forward flow packets, retry notices."""
+        now = asyncio.get_running_loop().time()
+        dt_s = now - self._last_tick_s
+        self._last_tick_s = now
+        self.ticks += 1
+        if self.config.speed_mps > 0 and dt_s > 0:
+            self.mobility.step(dt_s)
+            self._truth = None
+        self._send_telemetry(now)
+        self._send_traffic(dt_s)
+        self._send_notices(now)
+        self._reannounce_flows(now)
+        self._notify()
+
+    def _send_telemetry(self, now: float) -> None:
+        """One datagram per live UAV: position and queue, plus a heartbeat when due."""
+        heartbeat = now - self._last_heartbeat_s >= 1.0 / self.config.heartbeat_hz
+        if heartbeat:
+            self._last_heartbeat_s = now
+        boot_ms = int((now - self._started_s) * 1000)
+        positions, velocity = self.mobility.positions_m, self.mobility.velocity_mps
+        fixes = self._fixes()
+        lp = self.config.params.packet_bytes
+        for k, (sysid, uav) in enumerate(self.uavs.items()):
+            if uav.silent:
+                continue
+            codec = uav.codec
+            datagram = codec.encode(position_report(sysid, UAV_COMPID, boot_ms, fixes[k],
+                                                    positions[k], velocity[k]))
+            datagram += codec.encode(QueueReport(sysid, UAV_COMPID,
+                                                 int(self.queue_packets[k]), lp))
+            if heartbeat:
+                datagram += codec.encode(Heartbeat(sysid, UAV_COMPID, MAV_TYPE_QUADROTOR,
+                                                   MAV_AUTOPILOT_INVALID,
+                                                   system_status=MAV_STATE_ACTIVE))
+            uav.endpoint.send(datagram)
+
+    def _fixes(self) -> np.ndarray:
+        """Geodetic fixes of every UAV now; a static swarm converts only once."""
+        if self._fixes_cache is None or self.config.speed_mps > 0:
+            self._fixes_cache = geodetic_fixes(self.frame, self.mobility.positions_m)
+        return self._fixes_cache
+
+    def _send_traffic(self, dt_s: float) -> None:
+        """Forward this tick's share of every flow's packets and record them."""
+        if self.phase is None or not self.flows:
+            self._traffic_credit = 0.0
+            return
+        self._traffic_credit += dt_s * self.config.traffic_hz
+        packets = int(self._traffic_credit)
+        self._traffic_credit -= packets
+        if packets == 0:
+            return
+        truth, tables = self.truth(), self.tables
+        for _ in range(packets):
+            for flow in self.flows:
+                self.meter.send(self.phase, tables, truth, flow, self.config.ttl,
+                                optimal_delay_s=self.optimal_delay_s(flow))
+
+    def _send_notices(self, now: float) -> None:
+        notices = self.attacker.due(now, time_usec=int(time.time() * 1e6))
+        for notice in notices:
+            self._attacker_endpoint.send(self._attacker_codec.encode(notice))
