@@ -1,0 +1,234 @@
+"""MAVLink 2 signing: key files, signed notices and flows, refusals, replay, telemetry policy."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import pytest
+
+from mavroute.link import dialect
+from mavroute.link.codec import SIGNING_EPOCH_UNIX_S, Codec, load_signing_key
+from mavroute.link.events import (
+    AttackNotice,
+    FlowRequest,
+    Heartbeat,
+    PositionReport,
+    QueueReport,
+    Refused,
+    RouteUpdate,
+)
+
+KEY = hashlib.sha256(b"swarm secret").digest()
+OTHER_KEY = hashlib.sha256(b"not the secret").digest()
+PEER = ("127.0.0.1", 14551)
+NOW_S = 1_760_000_000.0
+NOTICE = AttackNotice(9, 1, time_usec=1, seq=42, attacked_system=7, state=1)
+FLOW = FlowRequest(9, 1, source=1, destination=5, action=1)
+POS = PositionReport(9, 1, 1000, 473977420, 85455940, 488000)
+
+
+class Clock:
+    """A settable clock, so signing timestamps are deterministic."""
+
+    def __init__(self, now_s: float = NOW_S) -> None:
+        self.now_s = now_s
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def detector(key=KEY, link_id=0, clock=None) -> Codec:
+    return Codec(9, 1, signing_key=key, link_id=link_id, clock=clock or Clock())
+
+
+def service(key=KEY, clock=None, **kw) -> Codec:
+    return Codec(245, 191, signing_key=key, clock=clock or Clock(), **kw)
+
+
+# ---------------------------------------------------------------- key files
+
+
+def test_a_32_byte_file_is_the_raw_key(tmp_path):
+    path = tmp_path / "raw.key"
+    path.write_bytes(bytes(range(32)))
+    assert load_signing_key(path) == bytes(range(32))
+
+
+def test_a_passphrase_is_hashed_like_mavproxy_with_one_newline_stripped(tmp_path):
+    path = tmp_path / "pass.txt"
+    path.write_text("swarm secret\n")
+    assert load_signing_key(path) == hashlib.sha256("swarm secret".encode("utf-8")).digest() == KEY
+    path.write_text("swarm secret")
+    assert load_signing_key(path) == KEY
+    path.write_text("swarm secret\n\n")
+    assert load_signing_key(path) == hashlib.sha256(b"swarm secret\n").digest()
+    path.write_bytes(bytes(33))
+    assert load_signing_key(path) == hashlib.sha256(bytes(33)).digest()
+
+
+@pytest.mark.parametrize("content", [b"", b"\n"], ids=["empty", "newline-only"])
+def test_an_empty_key_file_is_a_clear_error_naming_the_file(tmp_path, content):
+    path = tmp_path / "empty.key"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=f"signing key file {path} is empty"):
+        load_signing_key(path)
+
+
+def test_a_missing_or_unreadable_key_file_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match=f"signing key file {tmp_path / 'nope.key'}: cannot read"):
+        load_signing_key(tmp_path / "nope.key")
+    with pytest.raises(ValueError, match="cannot read"):
+        load_signing_key(tmp_path)  # a directory
+
+
+# ---------------------------------------------------------------- notices and flows
+
+
+def test_correctly_signed_notice_and_flow_are_accepted_and_marked_signed():
+    sender, receiver = detector(), service()
+    assert receiver.receive(sender.encode(NOTICE), PEER) == [dataclasses.replace(NOTICE, signed=True)]
+    assert receiver.receive(sender.encode(FLOW), PEER) == [dataclasses.replace(FLOW, signed=True)]
+    assert sum(receiver.drops.values()) == 0
+
+
+def test_unsigned_notice_is_refused_with_seq_and_attacked_system_for_the_ack():
+    receiver = service()
+    events = receiver.receive(Codec(9, 1).encode(NOTICE), PEER)
+    assert events == [Refused(9, 1, 61501, "unsigned", seq=42, attacked_system=7)]
+    assert receiver.drops == {"unsigned": 1}
+
+
+def test_notice_signed_with_another_key_is_refused_bad_signature():
+    receiver = service()
+    events = receiver.receive(detector(key=OTHER_KEY).encode(NOTICE), PEER)
+    assert events == [Refused(9, 1, 61501, "bad_signature", seq=42, attacked_system=7)]
+    assert receiver.drops == {"bad_signature": 1}
+
+
+def test_tampered_signed_notice_is_refused_bad_signature():
+    packet = bytearray(detector().encode(NOTICE))
+    packet[-1] ^= 0x01  # last signature byte; the CRC does not cover the signature
+    receiver = service()
+    (refused,) = receiver.receive(bytes(packet), PEER)
+    assert refused.reason == "bad_signature" and receiver.drops == {"bad_signature": 1}
+
+
+def test_unsigned_flow_is_refused():
+    receiver = service()
+    assert receiver.receive(Codec(9, 1).encode(FLOW), PEER) == [Refused(9, 1, 61503, "unsigned")]
+
+
+def test_replayed_packet_is_refused_even_from_another_address():
+    packet = detector().encode(NOTICE)
+    receiver = service()
+    assert receiver.receive(packet, PEER)[0].signed
+    replay = receiver.receive(packet, ("127.0.0.1", 40000))  # the timestamp table is shared
+    assert replay == [Refused(9, 1, 61501, "replayed", seq=42, attacked_system=7)]
+    assert receiver.drops == {"replayed": 1}
+
+
+def test_older_timestamp_on_a_stream_is_replayed_but_newer_is_accepted():
+    clock = Clock()
+    sender = detector(clock=clock)
+    first = sender.encode(NOTICE)
+    second = sender.encode(dataclasses.replace(NOTICE, seq=43))
+    receiver = service()
+    assert receiver.receive(second, PEER)[0].signed
+    assert receiver.receive(first, PEER)[0].reason == "replayed"
+    clock.now_s += 1
+    assert receiver.receive(sender.encode(dataclasses.replace(NOTICE, seq=44)), PEER)[0].signed
+
+
+def test_streams_are_keyed_by_sysid_compid_and_link_id():
+    receiver = service()
+    on_link_0 = detector(link_id=0).encode(NOTICE)
+    on_link_1 = detector(link_id=1).encode(NOTICE)  # same timestamp, other link: a new stream
+    assert receiver.receive(on_link_0, PEER)[0].signed
+    assert receiver.receive(on_link_1, PEER)[0].signed
+
+
+def test_new_stream_older_than_a_minute_is_replayed_unless_disabled():
+    old = detector(clock=Clock(NOW_S - 61)).encode(NOTICE)
+    assert service().receive(old, PEER)[0].reason == "replayed"
+    assert service(max_stream_age_s=None).receive(old, PEER)[0].signed
+    assert service().receive(detector(clock=Clock(NOW_S - 59)).encode(NOTICE), PEER)[0].signed
+
+
+def test_forged_future_timestamp_cannot_lock_out_the_real_sender():
+    forger = detector(key=OTHER_KEY, clock=Clock(NOW_S + 3600))
+    receiver = service()
+    assert receiver.receive(forger.encode(NOTICE), PEER)[0].reason == "bad_signature"
+    assert receiver.receive(detector().encode(NOTICE), PEER)[0].signed
+
+
+def test_without_a_key_notices_are_accepted_but_never_marked_signed():
+    receiver = Codec(245, 191)
+    assert receiver.receive(detector().encode(NOTICE), PEER) == [NOTICE]
+    assert receiver.receive(Codec(9, 1).encode(NOTICE), PEER) == [NOTICE]
+
+
+# ---------------------------------------------------------------- telemetry policy
+
+
+def test_unsigned_telemetry_is_accepted_by_default():
+    plain = Codec(9, 1)
+    receiver = service()
+    events = receiver.receive(plain.encode(POS) + plain.encode(QueueReport(9, 1, 2, 512)), PEER)
+    assert events == [POS, QueueReport(9, 1, 2, 512)]
+
+
+def test_unsigned_telemetry_is_dropped_when_not_accepted():
+    plain = Codec(9, 1)
+    receiver = service(accept_unsigned_telemetry=False)
+    datagram = plain.encode(POS) + plain.encode(Heartbeat(9, 1, 2, 3)) + plain.encode(QueueReport(9, 1, 2, 512))
+    assert receiver.receive(datagram, PEER) == []
+    assert receiver.drops == {"unsigned": 3}
+
+
+def test_signed_telemetry_is_verified():
+    receiver = service(accept_unsigned_telemetry=False)
+    assert receiver.receive(detector().encode(POS), PEER) == [POS]
+    assert receiver.receive(detector(key=OTHER_KEY).encode(POS), PEER) == []
+    assert receiver.drops == {"bad_signature": 1}
+
+
+# ---------------------------------------------------------------- outgoing signatures
+
+
+def test_outgoing_packets_are_signed_as_pymavlink_verifies_them():
+    clock = Clock()
+    sender = Codec(245, 191, signing_key=KEY, link_id=3, clock=clock)
+    verifier = dialect.MAVLink(None)
+    verifier.signing.secret_key = KEY
+    verifier.signing.timestamp = int((NOW_S - 10 - SIGNING_EPOCH_UNIX_S) * 1e5)
+    update = RouteUpdate(9, 0, 5, 4, 2, 1000, 1)
+    first, second = sender.encode(update), sender.encode(update)
+    assert first[2] & 0x01 and len(first) == 12 + first[1] + 13
+    for packet in (first, second):
+        (message,) = verifier.parse_buffer(packet)
+        assert message.get_type() == "ROUTE_NEXT_HOP" and message.get_signed() and message.get_link_id() == 3
+    stamp = int.from_bytes(first[-12:-6], "little")
+    assert stamp == int((NOW_S - SIGNING_EPOCH_UNIX_S) * 100_000)
+    assert int.from_bytes(second[-12:-6], "little") == stamp + 1
+
+
+def test_signing_timestamps_follow_the_clock_and_never_go_back():
+    clock = Clock()
+    sender = detector(clock=clock)
+    first = int.from_bytes(sender.encode(NOTICE)[-12:-6], "little")
+    clock.now_s -= 100  # the wall clock jumps back
+    assert int.from_bytes(sender.encode(NOTICE)[-12:-6], "little") == first + 1
+    clock.now_s += 200
+    assert int.from_bytes(sender.encode(NOTICE)[-12:-6], "little") == int(
+        (clock.now_s - SIGNING_EPOCH_UNIX_S) * 100_000
+    )
+
+
+def test_pymavlink_signed_notice_is_accepted():
+    mav = dialect.MAVLink(None, 9, 1)
+    mav.signing.secret_key = KEY
+    mav.signing.sign_outgoing = True
+    mav.signing.timestamp = int((NOW_S - SIGNING_EPOCH_UNIX_S) * 1e5)
+    packet = mav.route_attack_notice_encode(1, 42, 7, 1).pack(mav)
+    assert service().receive(packet, PEER) == [dataclasses.replace(NOTICE, signed=True)]
