@@ -1,0 +1,106 @@
+"""Sarsa(lambda), backward view with accumulating traces (Algorithm 1, eq. (17)-(19)).
+
+Per step, in this order:
+
+1. delta = r + gamma Q(s', a') - Q(s, a)                      (17)
+2. E(s, a) <- E(s, a) + 1                                     (18)
+3. Q <- Q + alpha delta E, for every pair                     (19)
+4. E <- gamma lambda E, only after (19)
+
+Decaying E before step 3 (a known bug in public code) would scale every update by an extra
+gamma lambda. E is zero at the start of each episode and Q of the terminal state is 0.
+
+The traces are sparse: E is nonzero only on the pairs visited in this episode, so "every
+pair" of (19) is exactly those pairs; the others would add alpha delta 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .config import LearnerParams
+
+
+class Traces:
+    """Sparse accumulating eligibility traces E(s, a): the pairs visited this episode."""
+
+    __slots__ = ("index", "states", "actions", "values")
+
+    def __init__(self):
+        self.index: dict[tuple[int, int], int] = {}
+        self.states: list[int] = []
+        self.actions: list[int] = []
+        self.values: list[float] = []
+
+    def clear(self) -> None:
+        """E = 0 everywhere (the start of an episode)."""
+        self.index.clear()
+        self.states.clear()
+        self.actions.clear()
+        self.values.clear()
+
+    def accumulate(self, s: int, a: int) -> None:
+        """E(s, a) <- E(s, a) + 1, eq. (18)."""
+        k = self.index.get((s, a))
+        if k is None:
+            self.index[(s, a)] = len(self.values)
+            self.states.append(s)
+            self.actions.append(a)
+            self.values.append(1.0)
+        else:
+            self.values[k] += 1.0
+
+    def get(self, s: int, a: int) -> float:
+        k = self.index.get((s, a))
+        return 0.0 if k is None else self.values[k]
+
+
+def update(q: np.ndarray, traces: Traces, s: int, a: int, r: float, q_next: np.ndarray | None,
+           a_next: int, params: LearnerParams) -> float:
+    """One Sarsa(lambda) step. Returns the TD error delta.
+
+    Parameters
+    ----------
+    q : ndarray, shape (n, n)
+        Q-table, updated in place.
+    traces : Traces
+        This episode's eligibility traces, updated in place.
+    s, a, r : int, int, float
+        The hop just taken and its reward (13).
+    q_next : ndarray or None
+        Q(s', .) over the actions the policy could take from s'; None when s' is the
+        destination (terminal, Q = 0).
+    a_next : int
+        a', the action the policy chose from s'.
+    params : LearnerParams
+        gamma, alpha, lam.
+
+    Examples
+    --------
+    Two steps with alpha = 1, gamma = 1, lambda = 0.5. After the first step E(0, 1) has
+    decayed to 0.5, so the second step's delta moves Q(0, 1) by half of it:
+
+    >>> inf = np.inf
+    >>> q = np.array([[-inf, -1.0, -inf], [-inf, -inf, -1.0], [-inf, -inf, -inf]])
+    >>> p = LearnerParams(gamma=1.0, alpha=1.0, lam=0.5)
+    >>> e = Traces()
+    >>> update(q, e, 0, 1, -1.0, q[1], 2, p)      # delta = -1 + Q(1,2) - Q(0,1) = -1
+    -1.0
+    >>> update(q, e, 1, 2, -3.0, None, -1, p)     # delta = -3 + 0 - Q(1,2) = -2
+    -2.0
+    >>> float(q[0, 1]), float(q[1, 2])             # -1 - 1 - 0.5 * 2, and -1 - 2
+    (-3.0, -3.0)
+    """
+    target = r if q_next is None else r + params.gamma * q_next[a_next]
+    delta = target - q[s, a]                                     # (17)
+    traces.accumulate(s, a)                                      # (18)
+    step = params.alpha * delta
+    rows, cols, e = traces.states, traces.actions, traces.values
+    if len(e) == 1:
+        q[rows[0], cols[0]] += step * e[0]                       # (19)
+    else:
+        q[rows, cols] += step * np.asarray(e)                    # (19), every visited pair
+    decay = params.gamma * params.lam                            # after (19), not before
+    for k in range(len(e)):
+        e[k] *= decay
+    return float(delta)
