@@ -1,0 +1,450 @@
+"""The `mavroute` console script: one entry point, one subcommand per job.
+
+Exit codes: 0 for success, 2 for bad input (the reason goes to stderr).
+Each subcommand is a pair: ``add_<name>(subparsers)`` declares it and sets ``run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from . import importance, scenario
+from .routing import optimal_route
+
+EXIT_OK, EXIT_BAD_INPUT = 0, 2
+
+
+class UsageError(ValueError):
+    """Bad input found after argument parsing (an unknown id, an impossible combination)."""
+
+
+def id_list(text: str) -> list[int]:
+    """Parse ``"3,7,9"`` into ids; argparse reports a bad list as a usage error."""
+    try:
+        ids = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ids, got {text!r}") from None
+    if not ids:
+        raise argparse.ArgumentTypeError("expected at least one id")
+    return ids
+
+
+def non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    value = non_negative_int(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError("expected an integer >= 1, got 0")
+    return value
+
+
+def print_json(obj) -> None:
+    json.dump(obj, sys.stdout, indent=None, separators=(", ", ": "))
+    sys.stdout.write("\n")
+
+
+# --- mavroute scenario -------------------------------------------------------------------
+
+def add_scenario(sub) -> None:
+    p = sub.add_parser("scenario", help="write a random scenario with the paper's setup",
+                       description="Write a random swarm: 1 km x 1 km, 130-140 m altitude, "
+                                   "queues uniform in 1..5 (Sec. IV-A).")
+    p.add_argument("--nodes", type=positive_int, required=True, help="number of UAVs (1..254)")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("-o", "--output", required=True, help="scenario JSON file to write")
+    p.set_defaults(run=run_scenario)
+
+
+def run_scenario(args) -> int:
+    s = scenario.generate(args.nodes, seed=args.seed)
+    scenario.save(s, args.output)
+    topo = s.topology()
+    print(f"wrote {args.output}: {len(s.nodes)} nodes, {int(topo.links.sum()) // 2} links",
+          file=sys.stderr)
+    return EXIT_OK
+
+
+# --- mavroute rank -----------------------------------------------------------------------
+
+def add_rank(sub) -> None:
+    p = sub.add_parser("rank", help="rank nodes by importance (NIRM or a baseline)")
+    p.add_argument("--scenario", required=True, help="scenario JSON file")
+    p.add_argument("--method", choices=list(importance.METHODS), default="nirm")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of --method random")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=run_rank)
+
+
+def run_rank(args) -> int:
+    graph = scenario.load(args.scenario).topology().graph()
+    scores = importance.scores(graph, args.method, seed=args.seed)
+    order = importance.ranking(scores)
+    if args.json:
+        print_json({"method": args.method, "scores": {str(k): scores[k] for k in order},
+                    "order": order})
+    else:
+        for rank, node in enumerate(order, 1):
+            print(f"{rank:4d}  uav {node:3d}  {scores[node]:.6g}")
+    return EXIT_OK
+
+
+# --- mavroute route ----------------------------------------------------------------------
+
+def add_route(sub) -> None:
+    from .rl import ALGORITHMS
+
+    p = sub.add_parser("route", help="learn the least-delay path, optionally after an attack")
+    p.add_argument("--scenario", required=True, help="scenario JSON file")
+    p.add_argument("--source", type=int, required=True, help="source UAV id")
+    p.add_argument("--dest", type=int, required=True, help="destination UAV id")
+    p.add_argument("--algorithm", choices=[*ALGORITHMS, "dijkstra"], default="sarsa-lambda")
+    p.add_argument("--episodes", type=positive_int, default=None,
+                   help="episode budget (default: the learner's stopping rule)")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--attack", type=non_negative_int, default=0, metavar="K",
+                   help="destroy the K most important UAVs by NIRM, never S or D")
+    p.add_argument("--sequential", action="store_true",
+                   help="re-rank after each removal (default: static ranking)")
+    p.add_argument("--attacked", type=id_list, default=[], metavar="ID,ID",
+                   help="destroy these UAVs")
+    p.add_argument("--reward", choices=["objective", "paper"], default="objective",
+                   help="objective charges every hop; paper is eq. (13) literally")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=run_route)
+
+
+def run_route(args) -> int:
+    s = scenario.load(args.scenario)
+    intact = s.topology()
+    for name, node in (("--source", args.source), ("--dest", args.dest)):
+        if node not in intact.ids:
+            raise UsageError(f"{name} {node} is not a node of {args.scenario}")
+    if args.source == args.dest:
+        raise UsageError("--source and --dest must differ")
+    unknown = set(args.attacked) - set(intact.ids)
+    if unknown:
+        raise UsageError(f"--attacked names unknown node(s) {sorted(unknown)}")
+    if args.source in args.attacked or args.dest in args.attacked:
+        raise UsageError("--attacked must not include the source or destination")
+
+    src, dst = intact.index(args.source), intact.index(args.dest)
+    first = _learn(intact, src, dst, args, warm_start=None)
+    out = {"algorithm": args.algorithm, "source": args.source, "destination": args.dest}
+    attacked = list(args.attacked)
+    if args.attack:
+        graph = intact.with_attacked(attacked).graph()
+        graph.remove_nodes_from(attacked)
+        attacked += importance.attack_order(graph, args.attack, "nirm", args.sequential,
+                                            protected={args.source, args.dest})
+    if not attacked:
+        out.update(_route_fields(intact, first))
+        out.update(episodes=first["episodes"], train_s=first["train_s"])
+    else:
+        after = intact.with_attacked(attacked)
+        recovered = _learn(after, src, dst, args, warm_start=first.get("q"))
+        out.update(_route_fields(after, recovered))
+        out.update(episodes=first["episodes"], train_s=first["train_s"], attacked=attacked,
+                   original_path=_ids(intact, first["path"]),
+                   original_delay_s=first["delay_s"],
+                   original_optimal_delay_s=first["optimal_delay_s"],
+                   recovery_episodes=recovered["episodes"], recovery_s=recovered["train_s"])
+    if args.json:
+        print_json(out)
+    else:
+        _print_route(out)
+    return EXIT_OK
+
+
+def _learn(topo, src, dst, args, warm_start) -> dict:
+    """One training run (or Dijkstra) on ``topo``; returns plain fields plus the Q table."""
+    optimum = optimal_route(topo.delay_s, src, dst)
+    if args.algorithm == "dijkstra":
+        start = time.perf_counter()
+        route = optimal_route(topo.delay_s, src, dst)
+        return {"path": route.path, "delay_s": route.delay_s, "episodes": 0,
+                "train_s": time.perf_counter() - start, "optimal_delay_s": optimum.delay_s}
+    from .rl import learn_route
+
+    result = learn_route(topo.delay_s, src, dst, algorithm=args.algorithm,
+                         episodes=args.episodes, seed=args.seed, warm_start=warm_start,
+                         reward=args.reward)
+    return {"path": result.path, "delay_s": result.delay_s, "episodes": result.episodes,
+            "train_s": result.train_s, "optimal_delay_s": optimum.delay_s, "q": result.q}
+
+
+def _ids(topo, path):
+    return None if path is None else topo.node_ids(path)
+
+
+def _finite(x: float):
+    """JSON has no infinity: an unreachable delay is null."""
+    return x if x != float("inf") else None
+
+
+def _route_fields(topo, learned: dict) -> dict:
+    path = learned["path"]
+    return {"path": _ids(topo, path), "delay_s": _finite(learned["delay_s"]),
+            "hops": None if path is None else len(path) - 1, "reachable": path is not None,
+            "optimal_delay_s": _finite(learned["optimal_delay_s"])}
+
+
+def _print_route(out: dict) -> None:
+    def show(path, delay_s):
+        if path is None:
+            return "unreachable"
+        return f"{' -> '.join(map(str, path))}  ({delay_s * 1e6:.1f} us)"
+
+    if "attacked" in out:
+        print(f"original   {show(out['original_path'], out['original_delay_s'])}")
+        print(f"attacked   {', '.join(map(str, out['attacked']))}")
+        print(f"recovered  {show(out['path'], out['delay_s'])}  after "
+              f"{out['recovery_episodes']} episodes, {out['recovery_s'] * 1e3:.1f} ms")
+    else:
+        print(f"path       {show(out['path'], out['delay_s'])}  after {out['episodes']} "
+              f"episodes, {out['train_s'] * 1e3:.1f} ms")
+    if out["optimal_delay_s"] is not None:
+        print(f"optimum    {out['optimal_delay_s'] * 1e6:.1f} us (Dijkstra)")
+
+
+# --- mavroute serve / mavroute replay (the routing service; see mavroute/service.py) ---------
+
+def flow_spec(text: str) -> tuple[int, int]:
+    """Parse ``--flow S:D`` into (source, destination) sysids."""
+    source, sep, dest = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        flow = int(source), int(dest)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected S:D (two sysids), got {text!r}") from None
+    if not all(1 <= node <= 254 for node in flow) or flow[0] == flow[1]:
+        raise argparse.ArgumentTypeError(f"--flow {text}: give two different sysids in 1..254")
+    return flow
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
+    return value
+
+
+def origin_spec(text: str):
+    from .geo import parse_origin
+
+    try:
+        return parse_origin(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _add_routing_flags(p) -> None:
+    """The flags ``serve`` and ``replay`` share (DESIGN "Replay": the service's routing flags)."""
+    from .rl import ALGORITHMS
+    from .router import DEFAULT_DEBOUNCE_S
+    from .swarm import DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS
+
+    p.add_argument("--flow", type=flow_spec, action="append", default=[], metavar="S:D",
+                   help="route packets from sysid S to sysid D (repeatable)")
+    p.add_argument("--origin", type=origin_spec, default=None, metavar="LAT,LON,ALT",
+                   help="ENU origin in degrees, degrees, metres MSL (default: the first fix)")
+    p.add_argument("--o-min", type=non_negative_float, default=30.0, metavar="M",
+                   help="O_min, the collision distance in metres (default 30)")
+    p.add_argument("--o-max", type=positive_float, default=500.0, metavar="M",
+                   help="O_max, the radio range in metres (default 500)")
+    p.add_argument("--default-queue", type=non_negative_int, default=DEFAULT_QUEUE_PACKETS,
+                   metavar="N", help="queue eta of a UAV that sent no QUEUE_STATUS (default 3)")
+    p.add_argument("--node-timeout", type=positive_float, default=DEFAULT_NODE_TIMEOUT_S,
+                   metavar="S", help="a UAV silent this long leaves the graph "
+                                     f"(default {DEFAULT_NODE_TIMEOUT_S:g} s)")
+    p.add_argument("--sysid", type=positive_int, default=245,
+                   help="the service's sysid, never a UAV (default 245)")
+    p.add_argument("--compid", type=non_negative_int, default=191,
+                   help="the service's component id (default 191)")
+    p.add_argument("--algorithm", choices=[*ALGORITHMS, "dijkstra"], default="sarsa-lambda")
+    p.add_argument("--episodes", type=positive_int, default=None,
+                   help="episode budget per flow (default: the learner's stopping rule)")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--debounce", type=positive_float, default=DEFAULT_DEBOUNCE_S, metavar="S",
+                   help=f"recompute this long after a link change (default {DEFAULT_DEBOUNCE_S:g} s)")
+
+
+def _service_config(args, **extra):
+    from .service import ServiceConfig
+
+    if args.sysid > 255 or args.compid > 255:
+        raise UsageError("--sysid and --compid must be at most 255")
+    if args.o_min > args.o_max:
+        raise UsageError(f"--o-min {args.o_min:g} is larger than --o-max {args.o_max:g}")
+    for source, dest in args.flow:
+        if args.sysid in (source, dest):
+            raise UsageError(f"--flow {source}:{dest} names the service's own sysid {args.sysid}")
+    return ServiceConfig(origin=args.origin, flows=tuple(args.flow), sysid=args.sysid,
+                         compid=args.compid, o_min_m=args.o_min, o_max_m=args.o_max,
+                         default_queue=args.default_queue, node_timeout_s=args.node_timeout,
+                         algorithm=args.algorithm, episodes=args.episodes, seed=args.seed,
+                         debounce_s=args.debounce, **extra)
+
+
+def add_serve(sub) -> None:
+    from .router import DEFAULT_REFRESH_S
+    from .service import DEFAULT_LISTEN, DEFAULT_STATUS_S
+
+    p = sub.add_parser("serve", help="run the MAVLink routing service",
+                       description="Learn routes for the flows of a MAVLink swarm and push "
+                                   "ROUTE_NEXT_HOP to its UAVs; recover at once from attack "
+                                   "notices. Ctrl-C or SIGTERM stops it cleanly.")
+    p.add_argument("--listen", default=DEFAULT_LISTEN, metavar="udpin:HOST:PORT",
+                   help=f"UDP endpoint to serve on (default {DEFAULT_LISTEN})")
+    _add_routing_flags(p)
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing key: 32 raw bytes, or a passphrase (SHA-256); "
+                        "attack notices and flow changes must then be signed")
+    p.add_argument("--tlog", metavar="FILE", default=None,
+                   help="record every packet received and sent")
+    p.add_argument("--state-dir", metavar="DIR", default=None,
+                   help="directory for restart without loss (not implemented yet: warns)")
+    p.add_argument("--refresh", type=positive_float, default=DEFAULT_REFRESH_S, metavar="S",
+                   help=f"re-send the whole table this often (default {DEFAULT_REFRESH_S:g} s)")
+    p.add_argument("--status", type=non_negative_float, default=DEFAULT_STATUS_S, metavar="S",
+                   help=f"log a status line with drop counters this often; 0 for never "
+                        f"(default {DEFAULT_STATUS_S:g} s)")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.set_defaults(run=run_serve)
+
+
+def run_serve(args) -> int:
+    import logging
+
+    from .link.codec import load_signing_key
+    from .link.transport import parse_endpoint
+    from .service import run_service
+
+    try:
+        if parse_endpoint(args.listen).mode != "udpin":
+            raise UsageError(f"--listen {args.listen}: the service listens, give udpin:HOST:PORT")
+        key = None if args.signing_key is None else load_signing_key(args.signing_key)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    config = _service_config(args, listen=args.listen, signing_key=key, tlog_path=args.tlog,
+                             state_dir=args.state_dir, refresh_s=args.refresh,
+                             status_s=args.status)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return run_service(config)
+    except OSError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def add_replay(sub) -> None:
+    p = sub.add_parser("replay", help="replay a .tlog through the routing service's code",
+                       description="Feed a telemetry log, in its order and with its time, "
+                                   "through the same ingestion and routing as `serve`; or "
+                                   "send its packets to a running service with --to.")
+    p.add_argument("tlog", metavar="FILE.tlog", help="the telemetry log")
+    _add_routing_flags(p)
+    timing = p.add_mutually_exclusive_group()
+    timing.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
+                        help="real timing, X times faster (default 1)")
+    timing.add_argument("--fast", action="store_true", help="as fast as possible")
+    p.add_argument("--to", metavar="udpout:HOST:PORT", default=None,
+                   help="send the log's packets to a running service instead")
+    p.add_argument("--json", action="store_true", help="print one JSON summary object")
+    p.add_argument("-q", "--quiet", action="store_true", help="no recompute lines on stderr")
+    p.set_defaults(run=run_replay)
+
+
+def run_replay(args) -> int:
+    import asyncio
+
+    from .link.tlog import TlogFormatError
+    from .replay import replay, send_log
+
+    config = _service_config(args)
+    try:
+        if args.to is not None:
+            out = asyncio.run(send_log(args.tlog, args.to, speed=args.speed, fast=args.fast))
+            if args.json:
+                print_json(out)
+            else:
+                print(f"sent {out['sent']} of {out['messages']} packets to {args.to}"
+                      f" ({out['send_errors']} send errors)")
+            return EXIT_OK
+        lines = None if args.quiet else (lambda line: print(line, file=sys.stderr))
+        summary = replay(args.tlog, config, speed=args.speed, fast=args.fast, on_line=lines)
+    except (TlogFormatError, OSError, ValueError) as exc:
+        raise UsageError(str(exc)) from None
+    for warning in summary.warnings:
+        print(f"mavroute replay: warning: {warning}", file=sys.stderr)
+    if args.json:
+        print_json(summary.to_json())
+    else:
+        _print_replay(summary)
+    return EXIT_OK
+
+
+def _print_replay(summary) -> None:
+    dropped = ", ".join(f"{k} {v}" for k, v in summary.dropped.items()) or "none"
+    print(f"messages {summary.messages}, decoded {summary.decoded}, dropped: {dropped}")
+    print(f"uavs with a fix {summary.nodes}, attacked {summary.attacks}, links {summary.links}, "
+          f"recomputes {summary.recomputes}")
+    for f in summary.flows:
+        route = "unreachable" if f["path"] is None else \
+            f"{'-'.join(map(str, f['path']))} ({f['delay_s'] * 1e6:.1f} us)"
+        print(f"flow {f['source']}->{f['destination']}: {route}")
+
+
+# --- entry point -------------------------------------------------------------------------
+
+SUBCOMMANDS = [add_scenario, add_rank, add_route]
+SUBCOMMANDS += [add_serve, add_replay]  # the routing service (mavroute/service.py)
+"""Each adds one subparser. Commands in other modules register here too."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mavroute", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand; bad input exits 2 with the reason on stderr."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except (UsageError, scenario.ScenarioError) as exc:
+        print(f"mavroute {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

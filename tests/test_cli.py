@@ -1,0 +1,135 @@
+"""The `mavroute` console script: subcommands, JSON contracts and exit codes."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from mavroute.cli import main
+from mavroute.routing import optimal_route
+from mavroute.scenario import generate, load, save
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture
+def scenario_file(tmp_path):
+    path = tmp_path / "s20.json"
+    save(generate(20, seed=3), path)
+    return path
+
+
+def test_scenario_writes_a_loadable_random_swarm(tmp_path, capsys):
+    path = tmp_path / "out.json"
+    code, _, err = run(capsys, "scenario", "--nodes", "25", "--seed", "4", "-o", str(path))
+    assert code == 0 and "25 nodes" in err
+    assert load(path) == generate(25, seed=4)
+
+
+def test_rank_json_orders_by_nirm(scenario_file, capsys):
+    code, out, _ = run(capsys, "rank", "--scenario", str(scenario_file), "--json")
+    doc = json.loads(out)
+    assert code == 0 and doc["method"] == "nirm"
+    scores = [doc["scores"][str(i)] for i in doc["order"]]
+    assert scores == sorted(scores, reverse=True)
+    assert sorted(doc["order"]) == list(range(1, 21))
+
+
+@pytest.mark.parametrize("method", ["degree", "closeness", "betweenness", "random"])
+def test_rank_accepts_every_baseline(scenario_file, capsys, method):
+    code, out, _ = run(capsys, "rank", "--scenario", str(scenario_file), "--method", method,
+                       "--json")
+    assert code == 0 and json.loads(out)["method"] == method
+
+
+def test_route_json_has_the_contract_fields_and_the_optimal_path(scenario_file, capsys):
+    code, out, _ = run(capsys, "route", "--scenario", str(scenario_file), "--source", "1",
+                       "--dest", "9", "--json")
+    doc = json.loads(out)
+    assert code == 0
+    for key in ("algorithm", "source", "destination", "path", "delay_s", "hops", "reachable",
+                "episodes", "train_s"):
+        assert key in doc, key
+    topo = load(scenario_file).topology()
+    best = optimal_route(topo.delay_s, topo.index(1), topo.index(9))
+    assert doc["path"] == topo.node_ids(best.path)
+    assert doc["delay_s"] == pytest.approx(best.delay_s)
+    assert doc["hops"] == len(doc["path"]) - 1 and doc["reachable"] is True
+
+
+def test_route_with_attack_reports_original_and_recovered_paths(scenario_file, capsys):
+    code, out, _ = run(capsys, "route", "--scenario", str(scenario_file), "--source", "1",
+                       "--dest", "9", "--attack", "3", "--json")
+    doc = json.loads(out)
+    assert code == 0 and len(doc["attacked"]) == 3
+    assert 1 not in doc["attacked"] and 9 not in doc["attacked"]
+    for key in ("original_path", "original_delay_s", "recovery_episodes", "recovery_s"):
+        assert key in doc, key
+    topo = load(scenario_file).topology(extra_attacked=doc["attacked"])
+    best = optimal_route(topo.delay_s, topo.index(1), topo.index(9))
+    assert doc["reachable"] == best.reachable
+    if best.reachable:
+        assert doc["path"] == topo.node_ids(best.path)
+        assert not set(doc["path"]) & set(doc["attacked"])
+
+
+@pytest.mark.parametrize("algorithm", ["sarsa", "q-learning", "dijkstra", "q-routing"])
+def test_route_runs_every_algorithm(scenario_file, capsys, algorithm):
+    code, out, _ = run(capsys, "route", "--scenario", str(scenario_file), "--source", "2",
+                       "--dest", "7", "--algorithm", algorithm, "--episodes", "300", "--json")
+    doc = json.loads(out)
+    assert code == 0 and doc["algorithm"] == algorithm and doc["source"] == 2
+
+
+def test_route_unreachable_destination_reports_reachable_false(tmp_path, capsys):
+    doc = {"nodes": [{"id": 1, "x": 0, "y": 0, "z": 130, "queue": 1},
+                     {"id": 2, "x": 200, "y": 0, "z": 130, "queue": 1},
+                     {"id": 3, "x": 900, "y": 0, "z": 130, "queue": 1}]}
+    path = tmp_path / "far.json"
+    path.write_text(json.dumps(doc))
+    code, out, _ = run(capsys, "route", "--scenario", str(path), "--source", "1", "--dest",
+                       "3", "--json")
+    result = json.loads(out)
+    assert code == 0 and result["reachable"] is False and result["path"] is None
+
+
+def test_route_explicit_attacked_list(scenario_file, capsys):
+    code, out, _ = run(capsys, "route", "--scenario", str(scenario_file), "--source", "1",
+                       "--dest", "9", "--attacked", "4,5", "--json")
+    doc = json.loads(out)
+    assert code == 0 and doc["attacked"] == [4, 5]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--source", "99", "--dest", "9"], "--source 99"),
+    (["--source", "1", "--dest", "1"], "must differ"),
+    (["--source", "1", "--dest", "9", "--attacked", "1"], "source or destination"),
+    (["--source", "1", "--dest", "9", "--attacked", "77"], "unknown node"),
+])
+def test_route_bad_ids_exit_2_with_the_reason(scenario_file, capsys, argv, message):
+    code, _, err = run(capsys, "route", "--scenario", str(scenario_file), *argv)
+    assert code == 2 and message in err
+
+
+def test_bad_arguments_and_broken_files_exit_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["scenario", "--nodes", "zero", "-o", str(tmp_path / "x.json")])
+    assert exit_info.value.code == 2
+    broken = tmp_path / "broken.json"
+    broken.write_text("{")
+    code, _, err = run(capsys, "rank", "--scenario", str(broken))
+    assert code == 2 and "broken.json" in err
+
+
+def test_console_script_help_works_for_every_subcommand():
+    out = subprocess.run([sys.executable, "-m", "mavroute.cli", "--help"],
+                         capture_output=True, text=True, check=True).stdout
+    for command in ("scenario", "rank", "route"):
+        assert command in out
+        subprocess.run([sys.executable, "-m", "mavroute.cli", command, "--help"],
+                       capture_output=True, check=True)
