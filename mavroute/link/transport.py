@@ -123,8 +123,7 @@ class _Protocol(asyncio.DatagramProtocol):
         self._endpoint._count_send_error(exc, self._endpoint._sending_to)
 
     def connection_lost(self, exc: Optional[Exception]) -> None:
-        if exc is not None:
-            self._endpoint._count_send_error(exc, None)
+        self._endpoint._on_connection_lost(exc)
 
 
 class UdpEndpoint:
@@ -140,8 +139,8 @@ class UdpEndpoint:
         Traffic counters.
     send_errors : collections.Counter
         Failed sends by kind: an exception class name (``ConnectionRefusedError``, ...),
-        ``no_peer`` (udpin send with no address and nobody heard yet), ``buffer_full`` or
-        ``closed``.
+        ``no_peer`` (udpin send with no address and nobody heard yet), ``bad_address``,
+        ``buffer_full`` or ``closed``.
     callback_errors : int
         Exceptions raised by the datagram handler (logged; the endpoint keeps running).
     """
@@ -214,6 +213,9 @@ class UdpEndpoint:
             if target is None:
                 self._count_send_error("no_peer", None)
                 return False
+            if not _is_address(target):  # asyncio would close the socket on a TypeError
+                self._count_send_error("bad_address", target)
+                return False
         if transport.get_write_buffer_size() > MAX_WRITE_BUFFER_BYTES:
             self._count_send_error("buffer_full", target)
             return False
@@ -231,6 +233,12 @@ class UdpEndpoint:
         self.datagrams_out += 1
         self.bytes_out += len(data)
         return True
+
+    def _on_connection_lost(self, exc: Optional[Exception]) -> None:
+        """The socket is gone (closed by us or by a fatal error): later sends count ``closed``."""
+        self._transport = None
+        if exc is not None:
+            self._count_send_error(exc, None)
 
     def close(self) -> None:
         """Close the socket; closing twice is harmless."""
@@ -261,6 +269,18 @@ class UdpEndpoint:
         self._send_error_total += 1
         level = logging.WARNING if self.send_errors[kind] == 1 else logging.DEBUG
         logger.log(level, "%s: send to %s failed: %s (%d so far)", self.endpoint, addr, error, self.send_errors[kind])
+
+
+def _is_address(addr: object) -> bool:
+    """True for an (host: str, port: int, ...) tuple that a socket can send to."""
+    return (
+        isinstance(addr, tuple)
+        and len(addr) in (2, 4)
+        and isinstance(addr[0], str)
+        and isinstance(addr[1], int)
+        and not isinstance(addr[1], bool)
+        and 0 <= addr[1] <= 65535
+    )
 
 
 async def open_udp(spec: str, on_datagram: DatagramHandler) -> UdpEndpoint:

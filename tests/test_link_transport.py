@@ -1,0 +1,236 @@
+"""UDP transport over real 127.0.0.1 sockets: parsing, udpin/udpout, peers, errors."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from mavroute.link.codec import Codec
+from mavroute.link.events import PositionReport, RouteUpdate
+from mavroute.link.transport import Endpoint, open_udp, parse_endpoint
+
+pytestmark = pytest.mark.loopback
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, timeout=10))
+
+
+async def wait_for(predicate, timeout_s: float = 2.0) -> None:
+    """Poll until predicate() is true; fail the test after timeout_s."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while not predicate():
+        if loop.time() > deadline:
+            raise AssertionError("timed out waiting on loopback")
+        await asyncio.sleep(0.005)
+
+
+# ---------------------------------------------------------------- parse_endpoint
+
+
+@pytest.mark.parametrize(
+    "spec, expected",
+    [
+        ("udpin:127.0.0.1:14550", Endpoint("udpin", "127.0.0.1", 14550)),
+        ("udpout:127.0.0.1:14550", Endpoint("udpout", "127.0.0.1", 14550)),
+        ("udpin:0.0.0.0:0", Endpoint("udpin", "0.0.0.0", 0)),
+        ("udpout:localhost:1", Endpoint("udpout", "localhost", 1)),
+        ("udpin:[::1]:14550", Endpoint("udpin", "::1", 14550)),
+    ],
+)
+def test_parse_endpoint_accepts_mavutil_strings(spec, expected):
+    assert parse_endpoint(spec) == expected
+    assert str(parse_endpoint(spec)) == spec
+
+
+@pytest.mark.parametrize(
+    "spec, reason",
+    [
+        ("127.0.0.1:14550", "unknown scheme"),
+        ("tcp:127.0.0.1:5760", "unknown scheme"),
+        ("udpin:127.0.0.1", "no port"),
+        ("udpin:14550", "no port"),
+        ("udpin::14550", "no host"),
+        ("udpin:127.0.0.1:port", "not a number"),
+        ("udpin:127.0.0.1:65536", "outside 0..65535"),
+        ("udpout:127.0.0.1:0", "outside 1..65535"),
+        ("udpin:127.0.0.1:-1", "not a number"),
+        ("udpin:[::1:14550", "unclosed IPv6 bracket"),
+        ("udpin:::1:14550", "IPv6 host in brackets"),
+        ("", "expected udpin:HOST:PORT"),
+    ],
+)
+def test_parse_endpoint_rejects_bad_strings_clearly(spec, reason):
+    with pytest.raises(ValueError, match="expected udpin:HOST:PORT or udpout:HOST:PORT") as info:
+        parse_endpoint(spec)
+    assert reason in str(info.value) and repr(spec) in str(info.value)
+
+
+# ---------------------------------------------------------------- loopback traffic
+
+
+def test_udpout_reaches_udpin_which_learns_the_peer_and_replies():
+    async def scenario():
+        to_server, to_client = [], []
+        server = await open_udp("udpin:127.0.0.1:0", lambda data, addr: to_server.append((data, addr)))
+        host, port = server.local_address
+        assert host == "127.0.0.1" and port > 0
+        client = await open_udp(f"udpout:127.0.0.1:{port}", lambda data, addr: to_client.append((data, addr)))
+        try:
+            assert client.send(b"hello")
+            await wait_for(lambda: to_server)
+            data, addr = to_server[0]
+            assert data == b"hello" and addr == client.local_address
+            assert server.last_peer == addr and addr in server.peers
+            assert server.send(b"reply")  # addr=None: the most recently heard peer
+            assert server.send(b"again", addr)
+            await wait_for(lambda: len(to_client) == 2)
+            assert [d for d, _ in to_client] == [b"reply", b"again"]
+            assert to_client[0][1] == ("127.0.0.1", port)
+            assert (client.datagrams_out, server.datagrams_in, server.datagrams_out, client.datagrams_in) == (1, 1, 2, 2)
+            assert server.bytes_in == 5 and not server.send_errors and not client.send_errors
+        finally:
+            client.close()
+            server.close()
+
+    run(scenario())
+
+
+def test_codec_over_loopback_service_receives_positions_and_answers_the_uav():
+    async def scenario():
+        service_codec, uav_codec = Codec(245, 191), Codec(3, 1)
+        at_service, at_uav = [], []
+        server = await open_udp(
+            "udpin:127.0.0.1:0", lambda data, addr: at_service.extend((e, addr) for e in service_codec.receive(data, addr))
+        )
+        client = await open_udp(
+            f"udpout:127.0.0.1:{server.local_address[1]}", lambda data, addr: at_uav.extend(uav_codec.receive(data, addr))
+        )
+        try:
+            fixes = [PositionReport(3, 1, t, 473977420 + t, 85455940, 488000) for t in range(50)]
+            for fix in fixes:
+                client.send(uav_codec.encode(fix))
+            await wait_for(lambda: len(at_service) == len(fixes))
+            assert [e for e, _ in at_service] == fixes
+            uav_address = at_service[0][1]
+            server.send(service_codec.encode(RouteUpdate(3, 0, 9, 4, 2, 1000, 1)), uav_address)
+            await wait_for(lambda: at_uav)
+            assert (at_uav[0].next_hop, at_uav[0].sysid) == (4, 245)
+        finally:
+            client.close()
+            server.close()
+
+    run(scenario())
+
+
+def test_udpin_send_without_any_peer_is_counted_not_raised():
+    async def scenario():
+        server = await open_udp("udpin:127.0.0.1:0", lambda data, addr: None)
+        try:
+            assert server.send(b"x") is False
+            assert server.send_errors == {"no_peer": 1}
+        finally:
+            server.close()
+
+    run(scenario())
+
+
+def test_socket_send_errors_are_counted_and_never_crash():
+    async def scenario():
+        server = await open_udp("udpin:127.0.0.1:0", lambda data, addr: None)
+        try:
+            assert server.send(b"x", ("127.0.0.1", 0)) is False  # the kernel refuses port 0
+            assert server.send(b"x", ("not an address",)) is False
+            assert server.send(b"x", ("127.0.0.1", "14550")) is False
+            assert server.send_errors["bad_address"] == 2 and sum(server.send_errors.values()) == 3
+            assert server.datagrams_out == 0
+            assert not server.closed  # a bad address must not kill the socket
+            client = await open_udp(f"udpout:127.0.0.1:{server.local_address[1]}", lambda data, addr: None)
+            client.send(b"ping")
+            await wait_for(lambda: server.last_peer is not None)
+            assert server.send(b"pong") is True
+            client.close()
+        finally:
+            server.close()
+
+    run(scenario())
+
+
+def test_unreachable_udpout_peer_is_reported_as_connection_refused():
+    async def scenario():
+        probe = await open_udp("udpin:127.0.0.1:0", lambda data, addr: None)
+        port = probe.local_address[1]
+        probe.close()  # nothing listens on this port now
+        client = await open_udp(f"udpout:127.0.0.1:{port}", lambda data, addr: None)
+        try:
+            client.send(b"x")
+            await wait_for(lambda: client.send_errors)
+            assert client.send_errors == {"ConnectionRefusedError": 1}
+        finally:
+            client.close()
+
+    run(scenario())
+
+
+def test_udpout_refuses_another_destination():
+    async def scenario():
+        client = await open_udp("udpout:127.0.0.1:9", lambda data, addr: None)
+        try:
+            with pytest.raises(ValueError, match="sends only to"):
+                client.send(b"x", ("127.0.0.1", 10))
+        finally:
+            client.close()
+
+    run(scenario())
+
+
+def test_a_failing_handler_is_counted_and_the_endpoint_keeps_receiving():
+    async def scenario():
+        seen = []
+
+        def handler(data, addr):
+            seen.append(data)
+            if data == b"boom":
+                raise RuntimeError("handler bug")
+
+        server = await open_udp("udpin:127.0.0.1:0", handler)
+        client = await open_udp(f"udpout:127.0.0.1:{server.local_address[1]}", lambda data, addr: None)
+        try:
+            client.send(b"boom")
+            client.send(b"fine")
+            await wait_for(lambda: len(seen) == 2)
+            assert server.callback_errors == 1 and seen == [b"boom", b"fine"]
+        finally:
+            client.close()
+            server.close()
+
+    run(scenario())
+
+
+def test_close_is_idempotent_and_send_after_close_is_counted():
+    async def scenario():
+        server = await open_udp("udpin:127.0.0.1:0", lambda data, addr: None)
+        server.close()
+        server.close()
+        assert server.closed
+        assert server.send(b"x", ("127.0.0.1", 9)) is False
+        assert server.send_errors == {"closed": 1}
+        with pytest.raises(RuntimeError, match="closed"):
+            server.local_address
+
+    run(scenario())
+
+
+def test_binding_a_port_in_use_names_the_endpoint():
+    async def scenario():
+        first = await open_udp("udpin:127.0.0.1:0", lambda data, addr: None)
+        port = first.local_address[1]
+        try:
+            with pytest.raises(OSError, match=f"cannot open udpin:127.0.0.1:{port}"):
+                await open_udp(f"udpin:127.0.0.1:{port}", lambda data, addr: None)
+        finally:
+            first.close()
+
+    run(scenario())

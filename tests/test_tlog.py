@@ -1,0 +1,256 @@
+"""tlog read/write: round trip, truncation, stray bytes, non-tlogs, pymavlink compatibility."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from mavroute.link import dialect
+from mavroute.link.codec import Codec
+from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport, RouteUpdate
+from mavroute.link.tlog import TlogFormatError, TlogRecord, TlogWriter, packet_length, read_tlog
+
+REPO = Path(__file__).resolve().parent.parent
+REAL_TLOG = REPO.parent / "shared" / "data" / "tlogs" / "ardupilot-sitl-5-vehicles.tlog"
+T0_US = 1_760_000_000_000_000
+POS = PositionReport(3, 1, 1000, 473977420, 85455940, 488000, 12000, 1, 2, 3, 9000)
+
+
+def packets() -> list[bytes]:
+    """A mix: MAVLink 2 unsigned, MAVLink 2 signed, MAVLink 1."""
+    uav = Codec(3, 1)
+    signed = Codec(245, 191, signing_key=bytes(32))
+    v1 = dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3).pack(dialect.MAVLink(None, 3, 1), force_mavlink1=True)
+    return [
+        uav.encode(POS),
+        signed.encode(RouteUpdate(3, 0, 9, 4, 2, 1000, 1)),
+        v1,
+        uav.encode(QueueReport(3, 1, 5, 512)),
+    ]
+
+
+def write_log(path: Path, items: list[bytes], step_us: int = 1000) -> list[TlogRecord]:
+    with TlogWriter(path) as log:
+        for k, packet in enumerate(items):
+            log.write(packet, T0_US + k * step_us)
+    return [TlogRecord(T0_US + k * step_us, p) for k, p in enumerate(items)]
+
+
+def test_written_records_read_back_exactly(tmp_path):
+    path = tmp_path / "mix.tlog"
+    expected = write_log(path, packets())
+    reader = read_tlog(path)
+    assert list(reader) == expected
+    assert (reader.records, reader.truncated, reader.skipped_bytes, reader.resyncs) == (4, 0, 0, 0)
+    assert path.stat().st_size == sum(8 + len(p) for p in packets())
+
+
+def test_each_record_is_flushed_when_written(tmp_path):
+    path = tmp_path / "live.tlog"
+    with TlogWriter(path) as log:
+        log.write(packets()[0], T0_US)
+        assert [r.packet for r in read_tlog(path)] == [packets()[0]]
+
+
+def test_append_mode_keeps_earlier_records(tmp_path):
+    path = tmp_path / "append.tlog"
+    write_log(path, packets()[:1])
+    with TlogWriter(path, append=True) as log:
+        log.write(packets()[1], T0_US + 5)
+    assert [r.time_usec for r in read_tlog(path)] == [T0_US, T0_US + 5]
+
+
+def test_writer_refuses_what_is_not_one_packet(tmp_path):
+    with TlogWriter(tmp_path / "x.tlog") as log:
+        with pytest.raises(ValueError, match="not one MAVLink packet"):
+            log.write(b"hello", T0_US)
+        with pytest.raises(ValueError, match="not one MAVLink packet"):
+            log.write(packets()[0] + packets()[0], T0_US)
+        with pytest.raises(ValueError, match="time_usec"):
+            log.write(packets()[0], -1)
+    with pytest.raises(ValueError, match="closed"):
+        log.write(packets()[0], T0_US)
+    assert (tmp_path / "x.tlog").stat().st_size == 0
+
+
+@pytest.mark.parametrize("cut", [1, 4, 8, 9, 20], ids=lambda c: f"cut{c}")
+def test_truncated_last_record_is_counted_never_raised(tmp_path, cut):
+    path = tmp_path / "cut.tlog"
+    expected = write_log(path, packets())
+    data = path.read_bytes()
+    last_len = 8 + len(packets()[-1])
+    path.write_bytes(data[: len(data) - last_len + cut])
+    reader = read_tlog(path)
+    assert list(reader) == expected[:-1]
+    assert reader.truncated == 1
+
+
+def test_file_cut_inside_its_first_record_is_truncated_not_a_format_error(tmp_path):
+    path = tmp_path / "first.tlog"
+    write_log(path, packets()[:1])
+    path.write_bytes(path.read_bytes()[:20])
+    reader = read_tlog(path)
+    assert list(reader) == [] and reader.truncated == 1
+
+
+def test_stray_bytes_between_records_are_skipped_and_counted(tmp_path):
+    path = tmp_path / "stray.tlog"
+    expected = write_log(path, packets())
+    data = path.read_bytes()
+    cut = 8 + len(packets()[0])
+    path.write_bytes(data[:cut] + data[:4] + data[cut:])  # a torn 4-byte write, as in real logs
+    reader = read_tlog(path)
+    assert list(reader) == expected
+    assert (reader.skipped_bytes, reader.resyncs) == (4, 1)
+    assert reader.dropped == {"truncated": 0, "tlog_garbage": 4}
+
+
+def test_empty_file_has_no_records(tmp_path):
+    path = tmp_path / "empty.tlog"
+    path.write_bytes(b"")
+    reader = read_tlog(path)
+    assert list(reader) == [] and reader.truncated == 0
+
+
+@pytest.mark.parametrize(
+    "content",
+    [
+        b"this is a text file, not a telemetry log\n",
+        json.dumps({"nodes": [{"id": 1, "x": 0, "y": 0, "z": 0}]}).encode(),
+        b"{}",
+        bytes(range(256)),
+    ],
+    ids=["text", "json", "tiny-json", "binary"],
+)
+def test_a_file_that_is_not_a_tlog_is_a_format_error_naming_it(tmp_path, content):
+    path = tmp_path / "scenario.json"
+    path.write_bytes(content)
+    with pytest.raises(TlogFormatError, match=f"{path} is not a tlog"):
+        list(read_tlog(path))
+
+
+def test_missing_file_raises_oserror_naming_it(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.tlog"):
+        list(read_tlog(tmp_path / "nope.tlog"))
+
+
+def test_packet_length_reads_v1_v2_and_signed_headers():
+    for packet in packets():
+        assert packet_length(packet) == len(packet)
+    assert packet_length(b"\xfd") == 0 and packet_length(b"xyz") == 0
+
+
+def test_large_log_streams_across_read_chunks(tmp_path):
+    path = tmp_path / "big.tlog"
+    uav = Codec(3, 1)
+    items = [uav.encode(PositionReport(3, 1, k, 473977420, 85455940, 488000)) for k in range(40_000)]
+    write_log(path, items, step_us=1)
+    assert path.stat().st_size > 1 << 20
+    reader = read_tlog(path)
+    assert sum(1 for _ in reader) == 40_000 and reader.truncated == 0
+
+
+# ---------------------------------------------------------------- pymavlink compatibility
+
+
+@pytest.fixture(scope="module")
+def interop_dialect(tmp_path_factory):
+    """Directory and name of a mavgen module generated from our XML, for mavutil's loader."""
+    spec = importlib.util.spec_from_file_location("mavroute_gen_dialect", REPO / "tools" / "gen_dialect.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    directory = tmp_path_factory.mktemp("tlog-dialect")
+    gen.generate(REPO / "mavroute" / "link" / "mavroute.xml", directory / "mavroute_tlogtest.py")
+    return directory, "mavroute_tlogtest"
+
+
+def _our_log(path: Path) -> None:
+    uav, svc = Codec(3, 1), Codec(245, 191)
+    write_log(
+        path,
+        [
+            uav.encode(POS),
+            svc.encode(RouteUpdate(3, 0, 9, 4, 2, 12_345, 7)),
+            uav.encode(AttackNotice(3, 1, 5, 42, 7, 1)),
+            uav.encode(FlowRequest(3, 1, 1, 9, 1)),
+            uav.encode(QueueReport(3, 1, 6, 512)),
+        ],
+    )
+
+
+def test_mavutil_reads_back_what_we_write(tmp_path, interop_dialect, monkeypatch):
+    import pymavlink.dialects.v20 as v20
+    from pymavlink import mavutil
+
+    directory, name = interop_dialect
+    monkeypatch.setenv("MAVLINK20", "1")
+    monkeypatch.setattr(v20, "__path__", [*v20.__path__, str(directory)])
+    monkeypatch.setattr(mavutil, "mavlink", mavutil.mavlink)
+    monkeypatch.setattr(mavutil, "current_dialect", mavutil.current_dialect)
+    path = tmp_path / "ours.tlog"
+    _our_log(path)
+    log = mavutil.mavlink_connection(str(path), dialect=name)
+    try:
+        messages = []
+        while (message := log.recv_msg()) is not None:
+            messages.append(message)
+    finally:
+        log.close()
+        sys.modules.pop(f"pymavlink.dialects.v20.{name}", None)
+    assert [m.get_type() for m in messages] == [
+        "GLOBAL_POSITION_INT", "ROUTE_NEXT_HOP", "ROUTE_ATTACK_NOTICE", "ROUTE_FLOW", "QUEUE_STATUS",
+    ]  # fmt: skip
+    assert messages[0].lat == POS.lat_e7 and messages[1].next_hop == 4 and messages[4].packet_bytes == 512
+    assert [round(m._timestamp * 1e6) for m in messages] == [T0_US + k * 1000 for k in range(5)]
+
+
+def test_mavlogdump_prints_our_messages(tmp_path, interop_dialect):
+    directory, name = interop_dialect
+    path = tmp_path / "ours.tlog"
+    _our_log(path)
+    mavlogdump = Path(importlib.util.find_spec("pymavlink").origin).parent / "tools" / "mavlogdump.py"
+    runner = (
+        "import runpy, sys\n"
+        "import pymavlink.dialects.v20 as v20\n"
+        f"v20.__path__.append({str(directory)!r})\n"
+        f"sys.argv = ['mavlogdump.py', '--dialect', {name!r}, {str(path)!r}]\n"
+        f"runpy.run_path({str(mavlogdump)!r}, run_name='__main__')\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MAVLINK_DIALECT"} | {"MAVLINK20": "1"}
+    done = subprocess.run([sys.executable, "-c", runner], capture_output=True, text=True, env=env, timeout=60)
+    assert done.returncode == 0, done.stderr
+    for text in (
+        "GLOBAL_POSITION_INT {time_boot_ms : 1000, lat : 473977420",
+        "ROUTE_NEXT_HOP {time_usec : 0, route_version : 7, est_delay_us : 12345, target_system : 3",
+        "ROUTE_ATTACK_NOTICE {time_usec : 5, seq : 42, attacked_system : 7, state : 1}",
+        "ROUTE_FLOW {source : 1, destination : 9, action : 1}",
+        "QUEUE_STATUS {queued_packets : 6, packet_bytes : 512}",
+    ):
+        assert text in done.stdout
+
+
+# ---------------------------------------------------------------- the real SITL log
+
+
+@pytest.mark.skipif(not REAL_TLOG.exists(), reason="../shared/data/tlogs is not beside the repo")
+def test_real_sitl_log_reads_with_positions_from_all_five_vehicles():
+    reader = read_tlog(REAL_TLOG)
+    codec = Codec(245, 191)
+    fixes: Counter[int] = Counter()
+    for record in reader:
+        for event in codec.receive(record.packet, ("tlog", 0)):
+            if isinstance(event, PositionReport):
+                fixes[event.sysid] += 1
+    assert reader.truncated == 0
+    assert 16_000 < reader.records < 18_000  # "about 17,000 messages"
+    assert reader.resyncs > 0  # the log carries torn writes; they are counted, not fatal
+    assert sorted(fixes) == [1, 2, 3, 4, 5]
+    assert codec.decoded["GLOBAL_POSITION_INT"] == sum(fixes.values()) >= 300
+    assert codec.drops["unknown_message"] > 10_000  # ArduPilot's many other messages
