@@ -419,10 +419,48 @@ def _print_replay(summary) -> None:
         print(f"flow {f['source']}->{f['destination']}: {route}")
 
 
+# --- mavroute sim / mavroute demo (the simulator; see sim/cli.py and mavroute/demo.py) ------
+
+def add_sim(sub) -> None:
+    from sim.cli import add_arguments
+
+    p = sub.add_parser("sim", help="fly a simulated MAVLink swarm against a running service",
+                       description="N simulated UAVs (one UDP socket and sysid each) send "
+                                   "telemetry to mavroute serve, forward packets along the "
+                                   "next hops it pushes, and a top-K NIRM attack is notified; "
+                                   "prints delivery, delays against Dijkstra and recovery time.")
+    add_arguments(p)
+    p.set_defaults(run=run_sim)
+
+
+def run_sim(args) -> int:
+    from sim.cli import run
+
+    return run(args)
+
+
+def add_demo(sub) -> None:
+    from .demo import add_arguments
+
+    p = sub.add_parser("demo", help="service + 20 simulated UAVs on loopback, attacked",
+                       description="Start mavroute serve and a simulated swarm on 127.0.0.1, "
+                                   "wait for routes, destroy the top-3 NIRM UAVs, and show the "
+                                   "recovered paths, the recovery time and the delivery ratio.")
+    add_arguments(p)
+    p.set_defaults(run=run_demo)
+
+
+def run_demo(args) -> int:
+    from .demo import run
+
+    return run(args)
+
+
 # --- entry point -------------------------------------------------------------------------
 
 SUBCOMMANDS = [add_scenario, add_rank, add_route]
 SUBCOMMANDS += [add_serve, add_replay]  # the routing service (mavroute/service.py)
+SUBCOMMANDS += [add_sim, add_demo]  # the simulator (sim/) and the demo
 """Each adds one subparser. Commands in other modules register here too."""
 
 

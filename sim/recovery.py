@@ -1,10 +1,13 @@
 """How long recovery takes: from the attack notice to the recovered next hops at the UAVs.
 
 A flow is *hit* when the chain of next hops its UAVs held at notice time crosses an attacked
-UAV. It is *recovered* once the chain from its source reaches the destination, avoids every
-attacked UAV, and every entry on it arrived after the notice and is a recovered one (flag
-RECOVERED, or a route_version newer than the source held at notice time). The recovery time
-is the arrival of the last such entry, so it does not depend on when anyone looked.
+UAV. It is *recovered* once the chain from its source reaches the destination and avoids
+every attacked UAV, and every UAV of the original path that is still on it holds a recovered
+entry: one that arrived after the notice with flag RECOVERED or a route_version newer than
+the source held at notice time. A UAV that joins the path may keep an older entry: that is
+how the service splices a recovered route onto another flow's route to the same destination
+(its "junction"), and the entry is then not re-sent. The recovery time is the arrival of the
+last recovered entry on the path, so it does not depend on when anyone looked.
 """
 
 from __future__ import annotations
@@ -74,10 +77,13 @@ class RecoveryClock:
             chain = follow_tables(tables, *flow)
             if not chain.complete or self.attacked & set(chain.path):
                 continue
-            entries = [_entry(tables, node, flow[1]) for node in chain.path[:-1]]
-            if all(self._is_recovered(e, rec) for e in entries):
+            original = set(rec.original_path or ())
+            entries = {node: _entry(tables, node, flow[1]) for node in chain.path[:-1]}
+            fresh = [e for e in entries.values() if self._is_recovered(e, rec)]
+            if fresh and all(self._is_recovered(e, rec) for node, e in entries.items()
+                             if node in original):
                 rec.recovered_path = chain.path
-                rec.recovered_s = max(e.received_s for e in entries)
+                rec.recovered_s = max(e.received_s for e in fresh)
                 done.append(flow)
         return done
 

@@ -7,6 +7,7 @@ time the entry first arrived, so recovery is timed by the first copy, not by a r
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -45,9 +46,14 @@ class RouteTable:
         self.accepted = 0
         self.dropped_old = 0
         """ROUTE_NEXT_HOP messages ignored for carrying an older route_version."""
+        self.arrivals: Counter[int] = Counter()
+        """ROUTE_NEXT_HOP messages heard per destination, refreshes and old ones included."""
+        self.last_arrival_s: dict[int, float] = {}
 
     def accept(self, msg: RouteNextHop, received_s: float) -> bool:
         """Apply ``msg`` unless it is older than the entry held. True when the table changed."""
+        self.arrivals[msg.destination] += 1
+        self.last_arrival_s[msg.destination] = received_s
         old = self._entries.get(msg.destination)
         if old is not None and msg.route_version < old.route_version:
             self.dropped_old += 1

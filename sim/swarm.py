@@ -171,10 +171,9 @@ class SimulatedSwarm:
         self.route_messages = 0
         self._truth: Topology | None = None
         self._optimum: dict[Flow, float] = {}
-        self._traffic_credit = 0.0
         self._fixes_cache: np.ndarray | None = None
         self._changed: asyncio.Event | None = None
-        self._tick_task: asyncio.Task | None = None
+        self._tasks: list[asyncio.Task] = []
         self._started_s = 0.0
         self._last_tick_s = 0.0
         self._last_heartbeat_s = -math.inf
@@ -206,7 +205,8 @@ class SimulatedSwarm:
         self._tick()  # the first telemetry goes out now, not one period later
         for flow in self._announce_at_start:
             self.announce_flow(flow)
-        self._tick_task = asyncio.create_task(self._tick_forever(), name="sim-tick")
+        self._tasks = [asyncio.create_task(self._tick_forever(), name="sim-tick"),
+                       asyncio.create_task(self._traffic_forever(), name="sim-traffic")]
 
     async def _open(self, on_datagram) -> UdpEndpoint:
         """A socket of its own for one sysid, connected to the service (ephemeral port)."""
@@ -214,16 +214,22 @@ class SimulatedSwarm:
 
     async def close(self) -> None:
         """Stop ticking and close every socket. Safe to call twice."""
-        if self._tick_task is not None:
-            self._tick_task.cancel()
+        tasks, self._tasks = self._tasks, []
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
             try:
-                await self._tick_task
+                await task
             except asyncio.CancelledError:
                 pass
-            self._tick_task = None
         for endpoint in [u.endpoint for u in self.uavs.values()] + [self._attacker_endpoint]:
             if endpoint is not None:
                 endpoint.close()
+
+    @property
+    def last_tick_s(self) -> float:
+        """Loop time of the latest tick."""
+        return self._last_tick_s
 
     @property
     def addresses(self) -> dict[int, tuple[str, int]]:
@@ -359,6 +365,7 @@ class SimulatedSwarm:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
         while not predicate():
+            self._raise_if_crashed()
             remaining = deadline - loop.time()
             if remaining <= 0:
                 raise TimeoutError(f"timed out after {timeout_s:g} s waiting for {what}")
@@ -366,6 +373,13 @@ class SimulatedSwarm:
                 await asyncio.wait_for(self._changed.wait(), remaining)
             except asyncio.TimeoutError:
                 pass
+
+    def _raise_if_crashed(self) -> None:
+        """Re-raise the error of a tick or traffic task that died (a bug), not time out."""
+        for task in self._tasks:
+            if task.done() and not task.cancelled() and task.exception() is not None:
+                raise RuntimeError(f"simulator task {task.get_name()} failed") \
+                    from task.exception()
 
     def routed(self, flow: Flow) -> bool:
         """True when the tables carry ``flow`` from source to destination, loop-free."""
@@ -395,6 +409,7 @@ class SimulatedSwarm:
         Measurement windows are the one place a duration is the point, not a wait.
         """
         await asyncio.sleep(duration_s)
+        self._raise_if_crashed()
 
     # --- incoming -----------------------------------------------------------------------
 
@@ -448,7 +463,6 @@ class SimulatedSwarm:
             self.mobility.step(dt_s)
             self._truth = None
         self._send_telemetry(now)
-        self._send_traffic(dt_s)
         self._send_notices(now)
         self._reannounce_flows(now)
         self._notify()
@@ -482,21 +496,24 @@ class SimulatedSwarm:
             self._fixes_cache = geodetic_fixes(self.frame, self.mobility.positions_m)
         return self._fixes_cache
 
-    def _send_traffic(self, dt_s: float) -> None:
-        """Forward this tick's share of every flow's packets and record them."""
-        if self.phase is None or not self.flows:
-            self._traffic_credit = 0.0
+    async def _traffic_forever(self) -> None:
+        """One packet per flow every ``1 / traffic_hz`` s, evenly spaced, while measuring."""
+        loop = asyncio.get_running_loop()
+        period_s = 1.0 / self.config.traffic_hz
+        due_s = loop.time() + period_s
+        while True:
+            await asyncio.sleep(max(0.0, due_s - loop.time()))
+            due_s = max(due_s + period_s, loop.time())  # a late packet does not burst
+            self._send_traffic()
+
+    def _send_traffic(self) -> None:
+        """Forward one packet of every flow along the UAVs' tables and record it."""
+        if self.phase is None:
             return
-        self._traffic_credit += dt_s * self.config.traffic_hz
-        packets = int(self._traffic_credit)
-        self._traffic_credit -= packets
-        if packets == 0:
-            return
-        truth, tables = self.truth(), self.tables
-        for _ in range(packets):
-            for flow in self.flows:
-                self.meter.send(self.phase, tables, truth, flow, self.config.ttl,
-                                optimal_delay_s=self.optimal_delay_s(flow))
+        truth = self.truth()
+        for flow in self.flows:
+            self.meter.send(self.phase, self.tables, truth, flow, self.config.ttl,
+                            optimal_delay_s=self.optimal_delay_s(flow))
 
     def _send_notices(self, now: float) -> None:
         notices = self.attacker.due(now, time_usec=int(time.time() * 1e6))

@@ -38,15 +38,32 @@ def test_recovery_time_is_the_arrival_of_the_last_recovered_entry():
     assert abs(clock.latencies_s()[(1, 4)] - 0.007) < 1e-12
 
 
-def test_a_stale_entry_on_the_new_path_does_not_count_as_recovered():
+def test_an_old_entry_of_the_original_path_does_not_count_as_recovered():
+    # Flow 1 -> 5 over 2 and 3; 3 is attacked. The new path 1-2-4-5 keeps UAV 2 of the
+    # original path, so 2 must hear its recovered entry even though 2 -> 4 ... is new.
+    t = {i: RouteTable(i) for i in range(1, 6)}
+    push(t, 1, 5, 2, 1, 1.0)
+    push(t, 2, 5, 3, 1, 1.0)
+    push(t, 3, 5, 5, 1, 1.0)
+    clock = RecoveryClock(10.0, {3}, [(1, 5)], t)
+    push(t, 4, 5, 5, 2, 10.001, FLAG_RECOVERED)
+    push(t, 1, 5, 2, 2, 10.002, FLAG_RECOVERED)
+    assert clock.update(t) == []          # 2 still points at 3
+    push(t, 2, 5, 4, 2, 10.006, FLAG_RECOVERED)
+    assert clock.update(t) == [(1, 5)]
+    assert clock.flows[(1, 5)].recovered_path == [1, 2, 4, 5]
+    assert abs(clock.latencies_s()[(1, 5)] - 0.006) < 1e-12
+
+
+def test_a_junction_with_another_flows_older_route_counts_as_recovered():
+    # UAV 3 already routes another flow to 4 (pushed before the attack); the recovered
+    # route of 1 -> 4 splices onto it and 3 is not re-sent anything.
     t = before_attack()
-    push(t, 3, 4, 4, 1, 2.0)             # pushed long before the attack
+    push(t, 3, 4, 4, 1, 2.0)
     clock = RecoveryClock(10.0, {2}, [(1, 4)], t)
     push(t, 1, 4, 3, 2, 10.003, FLAG_RECOVERED)
-    assert clock.update(t) == []
-    push(t, 3, 4, 4, 2, 10.005)          # re-pushed with the new version
     assert clock.update(t) == [(1, 4)]
-    assert abs(clock.latencies_s()[(1, 4)] - 0.005) < 1e-12
+    assert abs(clock.latencies_s()[(1, 4)] - 0.003) < 1e-12
 
 
 def test_a_chain_still_crossing_the_attacked_uav_is_not_recovered():

@@ -1,0 +1,203 @@
+"""``mavroute sim``: fly a simulated swarm against a running ``mavroute serve``.
+
+:func:`add_arguments` declares the flags and :func:`run` runs the swarm; ``mavroute/cli.py``
+registers both under the ``sim`` subcommand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import sys
+
+from mavroute.geo import parse_origin
+from mavroute.link.codec import load_signing_key
+from mavroute.link.transport import parse_endpoint
+from mavroute.scenario import generate
+
+from .attacker import ATTACKER_SYSID
+from .flows import pick_flows
+from .mobility import Area
+from .report import format_text
+from .scenario_run import Timeline, run_scripted
+from .swarm import DEFAULT_ORIGIN, SimulatedSwarm, SwarmConfig
+
+
+def flow_arg(text: str) -> tuple[int, int]:
+    """Parse ``S:D`` into a flow; argparse reports a bad one as a usage error."""
+    try:
+        s, d = (int(part) for part in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected S:D (two sysids), got {text!r}") from None
+    return s, d
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
+    return value
+
+
+def altitude_range(text: str) -> tuple[float, float]:
+    try:
+        low, high = (float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX in metres, got {text!r}") from None
+    if not 0 <= low <= high:
+        raise argparse.ArgumentTypeError(f"expected 0 <= MIN <= MAX, got {text!r}")
+    return low, high
+
+
+def add_swarm_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags shared by ``mavroute sim`` and ``mavroute demo``: the swarm and the attack."""
+    from mavroute.cli import non_negative_int, positive_int
+
+    p.add_argument("--nodes", type=positive_int, default=20,
+                   help="number of UAVs, sysids 1..N (default 20)")
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="seed of positions, queues, waypoints and picked flows (default 0)")
+    p.add_argument("--attack", type=non_negative_int, default=3, metavar="K",
+                   help="destroy the top-K NIRM UAVs, never a flow endpoint (default 3; "
+                        "0: no attack)")
+    p.add_argument("--flows", type=positive_int, default=3, metavar="N",
+                   help="pick N flows, at least one of which the attack cuts (default 3)")
+    p.add_argument("--flow", type=flow_arg, action="append", default=[], metavar="S:D",
+                   help="route and measure this flow instead of picked ones (repeatable)")
+    p.add_argument("--speed", type=non_negative_float, default=0.0, metavar="M/S",
+                   help="random-waypoint speed; 0 is a static swarm (default 0)")
+    p.add_argument("--json", action="store_true", help="print one JSON summary object")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of ``mavroute sim``."""
+    from mavroute.cli import non_negative_int, positive_int
+
+    add_swarm_arguments(p)
+    p.add_argument("--service", default="udpout:127.0.0.1:14550", metavar="udpout:HOST:PORT",
+                   help="where mavroute serve listens (default udpout:127.0.0.1:14550)")
+    p.add_argument("--origin", default=",".join(map(str, DEFAULT_ORIGIN)),
+                   metavar="LAT,LON,ALT",
+                   help="geodetic origin of the local frame, alt metres MSL "
+                        "(default %(default)s); give the service the same --origin")
+    p.add_argument("--area", type=positive_float, default=1000.0, metavar="M",
+                   help="side of the square flight area in metres (default 1000)")
+    p.add_argument("--altitude", type=altitude_range, default=(130.0, 140.0),
+                   metavar="MIN,MAX", help="altitude band in metres above the origin "
+                                           "(default 130,140)")
+    p.add_argument("--rate", type=positive_float, default=10.0, metavar="HZ",
+                   help="GLOBAL_POSITION_INT and QUEUE_STATUS per UAV per second (default 10)")
+    p.add_argument("--heartbeat-rate", type=positive_float, default=1.0, metavar="HZ",
+                   help="HEARTBEAT per UAV per second (default 1)")
+    p.add_argument("--traffic-rate", type=positive_float, default=20.0, metavar="HZ",
+                   help="packets per second of each flow while measuring (default 20)")
+    p.add_argument("--no-announce", action="store_true",
+                   help="do not send ROUTE_FLOW add (the service was given --flow)")
+    p.add_argument("--attack-after", type=non_negative_float, default=2.0, metavar="S",
+                   help="measure this long once routes are up, then attack (default 2)")
+    p.add_argument("--measure-after", type=non_negative_float, default=2.0, metavar="S",
+                   help="measure this long after recovery (default 2)")
+    p.add_argument("--timeout", type=positive_float, default=15.0, metavar="S",
+                   help="deadline for the first routes and for recovery (default 15)")
+    p.add_argument("--attacker-sysid", type=positive_int, default=ATTACKER_SYSID,
+                   help=f"sysid of the attack notifier (default {ATTACKER_SYSID})")
+    p.add_argument("--service-sysid", type=positive_int, default=245,
+                   help="the service's --sysid, kept clear of the UAVs (default 245)")
+    p.add_argument("--retry-interval", type=positive_float, default=0.2, metavar="S",
+                   help="re-send an unacknowledged notice after this long (default 0.2)")
+    p.add_argument("--max-retries", type=non_negative_int, default=10,
+                   help="re-sends of one notice before giving up (default 10)")
+    p.add_argument("--ttl", type=positive_int, default=32,
+                   help="hop limit of a flow packet; running out counts a loop (default 32)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="sign everything with this MAVLink 2 key (32 raw bytes or a "
+                        "passphrase), as the service requires with its --signing-key")
+
+
+def quiet_refusals() -> None:
+    """Log the UAVs' send errors only at ERROR level.
+
+    Until the service has bound its port, every UAV's telemetry is refused (ICMP port
+    unreachable); the transport counts those in ``send_errors``. They are expected, not news.
+    """
+    logging.getLogger("mavroute.link.transport").setLevel(logging.ERROR)
+
+
+def config_from_args(args) -> SwarmConfig:
+    """A :class:`SwarmConfig` from parsed ``mavroute sim`` flags (UsageError on bad ones)."""
+    from mavroute.cli import UsageError
+
+    try:
+        endpoint = parse_endpoint(args.service)
+        origin = parse_origin(args.origin)
+        key = load_signing_key(args.signing_key) if args.signing_key else None
+        if endpoint.mode != "udpout":
+            raise ValueError(f"--service {args.service!r}: give udpout:HOST:PORT, where the "
+                             f"service listens")
+        return SwarmConfig(
+            nodes=args.nodes, seed=args.seed, speed_mps=args.speed,
+            area=Area(args.area, *args.altitude),
+            origin=(origin.lat_deg, origin.lon_deg, origin.alt_m), service=args.service,
+            telemetry_hz=args.rate, heartbeat_hz=args.heartbeat_rate,
+            traffic_hz=args.traffic_rate, ttl=args.ttl, attacker_sysid=args.attacker_sysid,
+            service_sysid=args.service_sysid, retry_interval_s=args.retry_interval,
+            max_retries=args.max_retries, signing_key=key)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def choose_flows(config: SwarmConfig, args) -> list[tuple[int, int]]:
+    """``--flow`` as given, or ``--flows`` N picked so the attack cuts at least one."""
+    from mavroute.cli import UsageError
+
+    if args.flow:
+        for s, d in args.flow:
+            if not (1 <= s <= config.nodes and 1 <= d <= config.nodes) or s == d:
+                raise UsageError(f"--flow {s}:{d} must join two different UAVs of "
+                                 f"1..{config.nodes}")
+        return [tuple(f) for f in args.flow]
+    scenario = generate(config.nodes, config.seed, config.params, area_m=config.area.size_m,
+                        altitude_m=(config.area.altitude_min_m, config.area.altitude_max_m))
+    flows = pick_flows(scenario.topology(), args.flows, max(args.attack, 1), seed=config.seed)
+    if not flows:
+        raise UsageError(f"no flow of this {config.nodes}-UAV swarm (seed {config.seed}) has a "
+                         f"relay that a top-{args.attack} attack cuts; try another --seed or "
+                         f"give --flow S:D")
+    return flows
+
+
+def run(args) -> int:
+    """Run ``mavroute sim``; print the summary. Exit 0, or 1 when a deadline passes."""
+    quiet_refusals()
+    config = config_from_args(args)
+    flows = choose_flows(config, args)
+    timeline = Timeline(route_timeout_s=args.timeout, before_s=args.attack_after,
+                        recovery_timeout_s=args.timeout, after_s=args.measure_after)
+
+    async def main() -> dict:
+        async with SimulatedSwarm(config, flows, announce=not args.no_announce) as swarm:
+            return await run_scripted(swarm, args.attack, timeline)
+
+    try:
+        doc = asyncio.run(main())
+    except TimeoutError as exc:
+        print(f"mavroute sim: {exc} (is mavroute serve listening on "
+              f"{args.service.split(':', 1)[1]}?)", file=sys.stderr)
+        return 1
+    print(json.dumps(doc) if args.json else format_text(doc))
+    return 0
