@@ -1,0 +1,316 @@
+"""What the service knows about the swarm: a sans-IO node table (DESIGN "Service behaviour" 2-4).
+
+For each UAV sysid the table holds its last fix (GLOBAL_POSITION_INT, turned into local ENU
+metres around the origin, z from ``alt`` MSL), its queue eta (QUEUE_STATUS, or a default), when
+it was last heard and the address it was last heard from (as mavlink-router's server mode
+learns addresses). It also holds the attacked set. From that it builds a
+:class:`~mavroute.topology.Topology` snapshot for the router, only when asked, and caches it
+until something that changes the graph arrives.
+
+Like :mod:`mavroute.link.codec` this never reads a clock or touches a socket: every method that
+needs the time takes ``now`` (seconds, on any clock, the same clock for every call).
+
+The topology uses a fixed index space, one slot per MAVLink sysid: index ``i`` is sysid
+``i + 1`` (1..254). A sysid with no fix, a silent one (a fault) and the service's own sysid are
+present but have no links; an attacked one is in ``Topology.attacked``. The indices therefore
+never move, which is what lets the learners warm-start from earlier Q-tables.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Hashable, Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geo import LocalFrame
+from .topology import NetworkParams, Topology, distance_matrix_m, geometric_links
+
+MAX_SYSID = 254
+"""UAV sysids run 1..254 (255 is the ground-station convention)."""
+SLOT_IDS: tuple[int, ...] = tuple(range(1, MAX_SYSID + 1))
+"""The node ids of every topology the swarm builds: slot ``i`` is sysid ``i + 1``."""
+DEFAULT_QUEUE_PACKETS = 3
+DEFAULT_NODE_TIMEOUT_S = 5.0
+
+
+def slot(sysid: int) -> int:
+    """Topology index of ``sysid``."""
+    return sysid - 1
+
+
+def is_uav_sysid(sysid: int, own_sysid: int) -> bool:
+    """True for a sysid that may be a UAV: 1..254 and not the service's own."""
+    return 1 <= sysid <= MAX_SYSID and sysid != own_sysid
+
+
+@dataclass(frozen=True, slots=True)
+class NodeView:
+    """A read-only view of one node, for logs, tests and the replay summary."""
+
+    sysid: int
+    position_m: tuple[float, float, float] | None
+    """Local ENU metres of the last fix; None before the first fix."""
+    queue_packets: float
+    last_seen_s: float
+    address: Hashable | None
+    live: bool
+    """In the graph: it has a fix and was heard within the node timeout."""
+    attacked: bool
+
+
+class Swarm:
+    """Node table, attacked set and topology snapshots of one swarm.
+
+    Parameters
+    ----------
+    params : NetworkParams
+        The link rule (O_min, O_max) and radio parameters.
+    origin : LocalFrame or None
+        The ENU origin. None takes the first fix received.
+    default_queue_packets : float
+        eta of a UAV from which no QUEUE_STATUS has arrived (DESIGN: default 3).
+    node_timeout_s : float
+        A UAV silent for longer than this leaves the graph. That is a fault, not an attack.
+    own_sysid : int
+        The service's sysid; traffic from it never makes a UAV.
+
+    Examples
+    --------
+    >>> from mavroute.link.events import PositionReport
+    >>> s = Swarm(NetworkParams(o_min_m=1, o_max_m=1000))
+    >>> s.observe_position(PositionReport(1, 1, 0, 473977420, 85455940, 500_000), "a", now=0.0)
+    >>> s.observe_position(PositionReport(2, 1, 0, 473986420, 85455940, 500_000), "b", now=0.0)
+    >>> s.live_sysids(now=1.0)
+    [1, 2]
+    >>> round(s.node(2).position_m[1])   # 0.0009 deg of latitude north of the origin
+    100
+    >>> bool(s.topology(now=1.0).links[slot(1), slot(2)])
+    True
+    >>> s.live_sysids(now=10.0)          # both silent for longer than the 5 s timeout
+    []
+    """
+
+    def __init__(self, params: NetworkParams = NetworkParams(), origin: LocalFrame | None = None,
+                 default_queue_packets: float = DEFAULT_QUEUE_PACKETS,
+                 node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S, own_sysid: int = 245):
+        if not node_timeout_s > 0:
+            raise ValueError(f"node_timeout_s must be > 0, got {node_timeout_s}")
+        if default_queue_packets < 0:
+            raise ValueError(f"default_queue_packets must be >= 0, got {default_queue_packets}")
+        self.params = params
+        self.origin = origin
+        self.default_queue_packets = float(default_queue_packets)
+        self.node_timeout_s = float(node_timeout_s)
+        self.own_sysid = own_sysid
+        size = MAX_SYSID + 1  # plain lists indexed by sysid: the per-packet path stays cheap
+        self._seen = [False] * size
+        self._last_seen_s = [-math.inf] * size
+        self._fix: list[tuple[int, int, int] | None] = [None] * size
+        self._queue = [self.default_queue_packets] * size
+        self._queue_reported = [False] * size
+        self._enu_m = np.zeros((MAX_SYSID, 3))
+        self._stale_enu: set[int] = set()
+        self._live: set[int] = set()
+        self.attacked: set[int] = set()
+        self.addresses: dict[int, Hashable] = {}
+        """Address last heard from each sysid (UAVs and other senders alike)."""
+        self._version = 0  # bumped on every change that can change the topology
+        self._cached: tuple[int, Topology] | None = None
+
+    # --- ingestion (one call per event; keep these cheap) ---------------------------------
+
+    def observe(self, sysid: int, address: Hashable, now: float) -> bool:
+        """Record traffic from ``sysid`` at ``address``; True when ``sysid`` may be a UAV.
+
+        Any message counts as a sign of life. A UAV with a fix that had timed out rejoins.
+        """
+        self.addresses[sysid] = address
+        if not 1 <= sysid <= MAX_SYSID or sysid == self.own_sysid:
+            return False
+        self._seen[sysid] = True
+        self._last_seen_s[sysid] = now
+        if sysid not in self._live and self._fix[sysid] is not None:
+            self._live.add(sysid)
+            self._version += 1
+        return True
+
+    def observe_position(self, event, address: Hashable, now: float) -> None:
+        """GLOBAL_POSITION_INT (a :class:`~mavroute.link.events.PositionReport`).
+
+        lat = lon = 0 is no fix: it is a sign of life only. The first fix sets the origin when
+        none was given. The ENU conversion waits until a topology is built.
+        """
+        sysid = event.sysid
+        if not self.observe(sysid, address, now):
+            return
+        lat_e7, lon_e7 = event.lat_e7, event.lon_e7
+        if lat_e7 == 0 and lon_e7 == 0:
+            return
+        if self.origin is None:
+            self.origin = LocalFrame.from_e7(lat_e7, lon_e7, event.alt_mm)
+        self._fix[sysid] = (lat_e7, lon_e7, event.alt_mm)
+        self._stale_enu.add(sysid)
+        if sysid not in self._live:
+            self._live.add(sysid)
+        self._version += 1
+
+    def observe_queue(self, event, address: Hashable, now: float) -> None:
+        """QUEUE_STATUS (a :class:`~mavroute.link.events.QueueReport`): the sender's eta.
+
+        Eq. (12) charges L = eta * l_p. The topology uses one l_p for every node
+        (``params.packet_bytes``), so a UAV reporting another l_p has its eta scaled by
+        l_p / params.packet_bytes, which gives the same L. l_p = 0 means "not given".
+        """
+        sysid = event.sysid
+        if not self.observe(sysid, address, now):
+            return
+        eta = float(event.queued_packets)
+        if event.packet_bytes:
+            eta *= event.packet_bytes / self.params.packet_bytes
+        self._queue_reported[sysid] = True
+        if eta != self._queue[sysid]:
+            self._queue[sysid] = eta
+            self._version += 1
+
+    # --- attacks ---------------------------------------------------------------------------
+
+    def known(self, sysid: int) -> bool:
+        """True when ``sysid`` is a UAV sysid this table has ever heard from."""
+        return is_uav_sysid(sysid, self.own_sysid) and self._seen[sysid]
+
+    def mark_attacked(self, sysid: int) -> bool:
+        """Mark ``sysid`` destroyed (it loses every link); True when that is news."""
+        if sysid in self.attacked:
+            return False
+        self.attacked.add(sysid)
+        self._version += 1
+        return True
+
+    def mark_restored(self, sysid: int) -> bool:
+        """Take ``sysid`` out of the attacked set; True when it was in it."""
+        if sysid not in self.attacked:
+            return False
+        self.attacked.discard(sysid)
+        self._version += 1
+        return True
+
+    # --- time ------------------------------------------------------------------------------
+
+    def expire(self, now: float) -> list[int]:
+        """Drop from the graph every UAV silent for longer than the node timeout.
+
+        Returns the sysids that left the graph on this call (a fault, not an attack: they
+        rejoin when heard again).
+        """
+        deadline_s = now - self.node_timeout_s
+        gone = [s for s in self._live if self._last_seen_s[s] < deadline_s]
+        for s in gone:
+            self._live.discard(s)
+        if gone:
+            self._version += 1
+        return sorted(gone)
+
+    def live_sysids(self, now: float) -> list[int]:
+        """UAVs in the graph at ``now`` (a fix, and heard within the timeout), attacked or not.
+
+        A pure view: it does not expire anyone (that is :meth:`expire`'s job).
+        """
+        deadline_s = now - self.node_timeout_s
+        return sorted(s for s in self._live if self._last_seen_s[s] >= deadline_s)
+
+    # --- views -----------------------------------------------------------------------------
+
+    @property
+    def version(self) -> int:
+        """Grows whenever something that can change the topology changes."""
+        return self._version
+
+    def seen_sysids(self) -> list[int]:
+        """Every UAV sysid ever heard from, with or without a fix."""
+        return [s for s in SLOT_IDS if self._seen[s]]
+
+    def fixed_sysids(self) -> list[int]:
+        """Every UAV sysid that has sent a fix."""
+        return [s for s in SLOT_IDS if self._fix[s] is not None]
+
+    def address(self, sysid: int) -> Hashable | None:
+        """Where to send ``sysid`` its messages: the address its own traffic came from."""
+        return self.addresses.get(sysid)
+
+    def node(self, sysid: int) -> NodeView:
+        """A view of one UAV. Raises KeyError naming the sysid when it was never heard."""
+        if not self.known(sysid):
+            raise KeyError(f"sysid {sysid} was never heard")
+        self._convert_stale()
+        position = None
+        if self._fix[sysid] is not None:
+            position = tuple(float(v) for v in self._enu_m[slot(sysid)])
+        return NodeView(sysid, position, self._queue[sysid], self._last_seen_s[sysid],
+                        self.addresses.get(sysid), sysid in self._live, sysid in self.attacked)
+
+    def topology(self, now: float) -> Topology:
+        """The swarm at ``now`` as a :class:`Topology` over :data:`SLOT_IDS`.
+
+        Links follow the O_min/O_max rule among live UAVs; attacked UAVs keep their slot but no
+        links. The result is cached until a fix, a queue, the live set or the attacked set
+        changes, so calling this often is cheap when nothing moved.
+        """
+        self.expire(now)
+        if self._cached is not None and self._cached[0] == self._version:
+            return self._cached[1]
+        self._convert_stale()
+        live = np.zeros(MAX_SYSID, dtype=bool)
+        live[[slot(s) for s in self._live]] = True
+        positions_m = self._enu_m.copy()
+        base = geometric_links(distance_matrix_m(positions_m), self.params.o_min_m,
+                               self.params.o_max_m)
+        base &= live[:, None] & live[None, :]
+        queue = np.asarray(self._queue[1:], dtype=float)
+        topo = Topology(SLOT_IDS, positions_m, queue, self.params, base, frozenset(self.attacked))
+        self._cached = (self._version, topo)
+        return topo
+
+    def _convert_stale(self) -> None:
+        """Turn the fixes received since the last call into ENU metres."""
+        if not self._stale_enu:
+            return
+        for sysid in self._stale_enu:
+            lat_e7, lon_e7, alt_mm = self._fix[sysid]
+            self._enu_m[slot(sysid)] = self.origin.to_enu(lat_e7, lon_e7, alt_mm)
+        self._stale_enu.clear()
+
+    # --- persistence -----------------------------------------------------------------------
+
+    def snapshot(self) -> dict:
+        """What a restart must not lose, as plain JSON-able data.
+
+        ``origin`` keeps the ENU frame stable, ``attacked`` keeps destroyed UAVs destroyed and
+        ``seen`` keeps notices about them from being answered UNKNOWN_SYSTEM. Positions,
+        queues and addresses are not kept: the UAVs' own traffic brings them back.
+        """
+        origin = None
+        if self.origin is not None:
+            origin = [self.origin.lat_deg, self.origin.lon_deg, self.origin.alt_m]
+        return {"origin": origin, "attacked": sorted(self.attacked), "seen": self.seen_sysids()}
+
+    def restore(self, state: dict) -> None:
+        """Load what :meth:`snapshot` returned (an origin given to the constructor wins)."""
+        if self.origin is None and state.get("origin") is not None:
+            self.origin = LocalFrame(*state["origin"])
+        self.attacked = {int(s) for s in state.get("attacked", ())}
+        for sysid in state.get("seen", ()):
+            if is_uav_sysid(int(sysid), self.own_sysid):
+                self._seen[int(sysid)] = True
+        self._version += 1
+
+
+def pairwise_extent_m(topology: Topology, sysids: Iterable[int]) -> tuple[float, float] | None:
+    """Smallest and largest distance between two of ``sysids`` in metres (None for < 2)."""
+    idx = [slot(s) for s in sysids]
+    if len(idx) < 2:
+        return None
+    d = topology.distance_m[np.ix_(idx, idx)]
+    upper = d[np.triu_indices(len(idx), 1)]
+    return float(upper.min()), float(upper.max())

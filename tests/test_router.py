@@ -1,0 +1,449 @@
+"""The sans-IO flow router: optimal pushes, ACKs, recovery, debounce, refresh, snapshots."""
+
+import math
+
+import numpy as np
+import pytest
+
+import mavroute.rl
+from mavroute.geo import LocalFrame
+from mavroute.link.events import (
+    ACCEPTED,
+    DUPLICATE,
+    FLAG_RECOVERED,
+    FLAG_UNREACHABLE,
+    MSG_ROUTE_ATTACK_NOTICE,
+    MSG_ROUTE_FLOW,
+    REJECTED,
+    UNKNOWN_SYSTEM,
+    AttackAck,
+    AttackNotice,
+    FlowRequest,
+    PositionReport,
+    QueueReport,
+    Refused,
+    RouteUpdate,
+)
+from mavroute.router import Router, RouterConfig, merge_paths
+from mavroute.routing import optimal_route
+from mavroute.swarm import Swarm, slot
+from mavroute.topology import NetworkParams, build_topology
+
+FRAME = LocalFrame(47.0, 8.0, 100.0)
+# A hand-placed swarm (ENU metres). With O_min 30 m and O_max 500 m the links are
+# 1-2 1-3 2-3 2-4 3-4 4-5 1-6 2-6 2-7 6-7. UAV 2's queue is long and 3's short, so
+# 1 -> 5 goes 1-3-4-5, while 7 -> 4 goes 7-2-4 (the way round through 3 is longer).
+LAYOUT = {1: (0, 0, 100), 2: (300, 200, 100), 3: (300, -200, 100), 4: (600, 0, 100),
+          5: (900, 0, 100), 6: (0, 400, 100), 7: (300, 600, 100)}
+QUEUES = {1: 3, 2: 5, 3: 1, 4: 3, 5: 3, 6: 3, 7: 3}
+GCS, GCS_ADDR = 250, ("127.0.0.1", 14600)
+T0 = 1_000.0
+
+
+def addr(sysid):
+    return ("127.0.0.1", 20000 + sysid)
+
+
+def position(sysid, xyz):
+    lat, lon, alt = FRAME.to_geodetic(*xyz)
+    return PositionReport(sysid, 1, 0, lat, lon, alt)
+
+
+def make_router(flows=((1, 5),), layout=LAYOUT, queues=QUEUES, now=T0, **config):
+    config.setdefault("debounce_s", 0.2)
+    router = Router(Swarm(origin=FRAME, node_timeout_s=5.0), RouterConfig(**config), flows)
+    feed(router, now, layout, queues)
+    return router
+
+
+def feed(router, now, layout=LAYOUT, queues=QUEUES):
+    for sysid, xyz in layout.items():
+        router.receive(position(sysid, xyz), addr(sysid), now)
+        router.receive(QueueReport(sysid, 1, queues.get(sysid, 3), 512), addr(sysid), now)
+
+
+def optimum(s, d, layout=LAYOUT, queues=QUEUES, attacked=()):
+    ids = list(layout)
+    topo = build_topology(ids, list(layout.values()), [queues[i] for i in ids],
+                          attacked=attacked)
+    route = optimal_route(topo.delay_s, topo.index(s), topo.index(d))
+    return (None if route.path is None else topo.node_ids(route.path)), route.delay_s
+
+
+def chain(router, source, destination):
+    """Follow the router's pushed next hops; raises on a loop."""
+    hops = router.next_hops(destination)
+    path, node = [source], source
+    while node != destination:
+        node = hops.get(node, 0)
+        if node == 0:
+            return None
+        assert node not in path, f"loop {path + [node]}"
+        path.append(node)
+    return path
+
+
+def notice(target, seq=1, state=1, sender=GCS, signed=False):
+    return AttackNotice(sender, 190, 0, seq, target, state, signed)
+
+
+def acks(out):
+    return [o.event for o in out if isinstance(o.event, AttackAck)]
+
+
+def updates(out):
+    return [o.event for o in out if isinstance(o.event, RouteUpdate)]
+
+
+def test_recompute_pushes_the_dijkstra_path_to_every_uav_on_it():
+    router = make_router()
+    out = router.recompute_now(T0)
+    path, delay_s = optimum(1, 5)
+    assert path == [1, 3, 4, 5]
+    sent = {o.event.target_system: o for o in out}
+    assert sorted(sent) == [1, 3, 4]
+    for k, node in enumerate(path[:-1]):
+        u = sent[node].event
+        assert (u.destination, u.next_hop, u.hops_to_go) == (5, path[k + 1], 3 - k)
+        assert u.route_version == 1 and u.flags == 0
+        assert sent[node].address == addr(node)
+    assert sent[1].event.est_delay_us == pytest.approx(delay_s * 1e6, abs=1)
+    assert router.flows[(1, 5)].path == path
+    assert router.flows[(1, 5)].delay_s == pytest.approx(delay_s, rel=1e-4)
+
+
+def test_est_delay_is_the_remaining_delay_to_the_destination():
+    router = make_router()
+    sent = {u.target_system: u for u in updates(router.recompute_now(T0))}
+    _, delay_from_3 = optimum(3, 5)
+    _, delay_from_4 = optimum(4, 5)
+    assert sent[3].est_delay_us == pytest.approx(delay_from_3 * 1e6, abs=1)
+    assert sent[4].est_delay_us == pytest.approx(delay_from_4 * 1e6, abs=1)
+
+
+def test_recompute_log_line_shows_path_delay_gap_and_time():
+    router = make_router()
+    router.recompute_now(T0)
+    line = router.reports[-1].line
+    assert line.startswith("route v1 new flow: ")
+    assert "1->5 1-3-4-5 " in line and "gap 0.00%" in line and " ms," in line
+
+
+def test_attack_notice_is_acked_and_only_the_flows_using_it_are_recomputed():
+    router = make_router(flows=((1, 5), (7, 4)))
+    router.recompute_now(T0)
+    assert router.flows[(7, 4)].path == [7, 2, 4] == optimum(7, 4)[0]
+    out = router.receive(notice(3, seq=7), GCS_ADDR, T0 + 1)
+    assert acks(out) == [AttackAck(GCS, 7, 3, ACCEPTED)] and out[0].address == GCS_ADDR
+    job = router.start_recompute(T0 + 1)
+    assert job.flows == ((1, 5),)
+    pushed = updates(router.finish_recompute(job.run(), T0 + 1))
+    recovered, _ = optimum(1, 5, attacked=[3])
+    assert chain(router, 1, 5) == recovered == router.flows[(1, 5)].path
+    assert 3 not in recovered
+    assert pushed and all(u.flags & FLAG_RECOVERED for u in pushed)
+    assert all(u.target_system != 3 for u in pushed)
+    assert router.flows[(7, 4)].path == [7, 2, 4]
+    assert "attack on 3" in router.reports[-1].line
+
+
+def test_duplicate_notice_changes_nothing():
+    router = make_router()
+    router.recompute_now(T0)
+    router.receive(notice(3, seq=7), GCS_ADDR, T0 + 1)
+    router.recompute_now(T0 + 1)
+    version = router.route_version
+    out = router.receive(notice(3, seq=7), GCS_ADDR, T0 + 2)
+    assert acks(out) == [AttackAck(GCS, 7, 3, DUPLICATE)]
+    assert router.start_recompute(T0 + 2) is None and router.route_version == version
+    # Same seq from another sender is another notice.
+    out = router.receive(notice(3, seq=7, sender=251), ("127.0.0.1", 1), T0 + 2)
+    assert acks(out)[0].result == ACCEPTED
+
+
+def test_notice_about_a_sysid_never_heard_is_unknown_and_changes_nothing():
+    router = make_router()
+    router.recompute_now(T0)
+    out = router.receive(notice(77, seq=1), GCS_ADDR, T0 + 1)
+    assert acks(out) == [AttackAck(GCS, 1, 77, UNKNOWN_SYSTEM)]
+    assert router.swarm.attacked == set() and not router.due(T0 + 1)
+    out = router.receive(notice(245, seq=2), GCS_ADDR, T0 + 1)  # the service itself
+    assert acks(out)[0].result == UNKNOWN_SYSTEM
+
+
+def test_notice_refused_by_the_codec_is_rejected_with_its_seq():
+    router = make_router()
+    refused = Refused(GCS, 190, MSG_ROUTE_ATTACK_NOTICE, "bad_signature", seq=9,
+                      attacked_system=3)
+    assert acks(router.receive(refused, GCS_ADDR, T0)) == [AttackAck(GCS, 9, 3, REJECTED)]
+    assert router.swarm.attacked == set()
+    flow_refused = Refused(GCS, 190, MSG_ROUTE_FLOW, "unsigned")
+    assert router.receive(flow_refused, GCS_ADDR, T0) == []
+    assert router.counters["flows_refused"] == 1
+
+
+def test_unsigned_notice_and_flow_are_refused_when_signing_is_required():
+    router = make_router(signing_required=True)
+    assert acks(router.receive(notice(3), GCS_ADDR, T0))[0].result == REJECTED
+    assert router.swarm.attacked == set()
+    assert acks(router.receive(notice(3, seq=2, signed=True), GCS_ADDR, T0))[0].result == ACCEPTED
+    router.receive(FlowRequest(GCS, 190, 6, 5, 1, signed=False), GCS_ADDR, T0)
+    assert (6, 5) not in router.flows
+    router.receive(FlowRequest(GCS, 190, 6, 5, 1, signed=True), GCS_ADDR, T0)
+    assert (6, 5) in router.flows
+
+
+def test_attack_on_the_destination_tells_the_source_it_is_unreachable():
+    router = make_router()
+    router.recompute_now(T0)
+    router.receive(notice(5), GCS_ADDR, T0 + 1)
+    out = router.recompute_now(T0 + 1)
+    [u] = updates(out)
+    assert (u.target_system, u.destination, u.next_hop) == (1, 5, 0)
+    assert u.flags == FLAG_UNREACHABLE | FLAG_RECOVERED
+    assert out[0].address == addr(1)
+    assert not router.flows[(1, 5)].reachable
+    assert "1->5 unreachable" in router.reports[-1].line
+
+
+def test_attack_on_a_uav_no_route_uses_recomputes_nothing():
+    router = make_router()
+    router.recompute_now(T0)
+    router.receive(notice(6), GCS_ADDR, T0 + 1)
+    for k in range(1, 20):  # well past link checks and the debounce
+        router.tick(T0 + 1 + 0.05 * k)
+        assert router.start_recompute(T0 + 1 + 0.05 * k) is None
+    assert router.route_version == 1
+
+
+def test_link_change_recomputes_every_flow_after_the_debounce():
+    router = make_router(flows=((1, 5), (7, 4)), debounce_s=0.2)
+    router.recompute_now(T0)
+    moved = {**LAYOUT, 3: (300, -900, 100)}  # 3 flies out of range of everyone
+    feed(router, T0 + 1, moved)
+    router.tick(T0 + 1)
+    assert not router.due(T0 + 1.1)  # noticed, but the debounce has not passed
+    assert router.due(T0 + 1.2)
+    job = router.start_recompute(T0 + 1.2)
+    assert job.full and set(job.flows) == {(1, 5), (7, 4)}
+    pushed = updates(router.finish_recompute(job.run(), T0 + 1.2))
+    assert all(u.flags == 0 for u in pushed)  # not an attack
+    assert chain(router, 1, 5) == optimum(1, 5, moved)[0] == [1, 2, 4, 5]
+    assert "links changed" in router.reports[-1].line
+
+
+def test_position_change_inside_the_same_links_does_not_recompute():
+    router = make_router()
+    router.recompute_now(T0)
+    nudged = {k: (x + 5, y, z) for k, (x, y, z) in LAYOUT.items()}
+    feed(router, T0 + 1, nudged)
+    for k in range(10):
+        router.tick(T0 + 1 + 0.1 * k)
+    assert not router.due(T0 + 2)
+
+
+def test_silent_uav_times_out_and_routes_leave_it_without_recovered_flag():
+    router = make_router()
+    router.recompute_now(T0)
+    alive = {k: v for k, v in LAYOUT.items() if k != 3}
+    for t in (T0 + 2, T0 + 4, T0 + 6):
+        feed(router, t, alive)
+        router.tick(t)
+    assert router.swarm.live_sysids(T0 + 6) == [1, 2, 4, 5, 6, 7]
+    assert router.counters["timeouts"] == 1
+    pushed = updates(router.recompute_now(T0 + 6.5))
+    assert chain(router, 1, 5) == [1, 2, 4, 5]
+    assert pushed and all(not u.flags & FLAG_RECOVERED for u in pushed)
+    assert router.swarm.attacked == set()
+
+
+def test_route_flow_add_computes_only_the_new_flow_and_remove_stops_it():
+    router = make_router(flows=((1, 5),))
+    router.recompute_now(T0)
+    router.receive(FlowRequest(GCS, 190, 7, 4, 1), GCS_ADDR, T0 + 1)
+    job = router.start_recompute(T0 + 1)
+    assert job.flows == ((7, 4),)
+    pushed = updates(router.finish_recompute(job.run(), T0 + 1))
+    assert {u.target_system for u in pushed} == {7, 2}
+    assert chain(router, 7, 4) == [7, 2, 4]
+    router.receive(FlowRequest(GCS, 190, 7, 4, 0), GCS_ADDR, T0 + 2)
+    assert (7, 4) not in router.flows and router.table(4) == {}
+    assert router.start_recompute(T0 + 2) is None
+    refreshed = updates(router.refresh())
+    assert {u.destination for u in refreshed} == {5}
+
+
+def test_removing_one_of_two_flows_to_a_destination_keeps_the_other():
+    router = make_router(flows=((1, 5), (6, 5)))
+    router.recompute_now(T0)
+    router.remove_flow(1, 5)
+    assert chain(router, 6, 5) == router.flows[(6, 5)].path
+    assert set(router.table(5)) == set(router.flows[(6, 5)].path[:-1])
+
+
+@pytest.mark.parametrize("flow", [(1, 1), (245, 5), (1, 245), (0, 5), (1, 255)])
+def test_invalid_flows_are_refused(flow):
+    router = make_router(flows=())
+    with pytest.raises(ValueError, match="flow"):
+        router.add_flow(*flow)
+    router.receive(FlowRequest(GCS, 190, flow[0], flow[1], 1), GCS_ADDR, T0)
+    assert router.flows == {} and router.counters["flows_refused"] == 1
+
+
+def test_route_version_grows_by_one_on_every_recompute():
+    router = make_router(flows=((1, 5), (7, 4)))
+    versions = []
+    router.recompute_now(T0)
+    versions.append(router.route_version)
+    for k, victim in enumerate((3, 2)):
+        router.receive(notice(victim, seq=k), GCS_ADDR, T0 + k + 1)
+        out = router.recompute_now(T0 + k + 1)
+        versions.append(router.route_version)
+        assert {u.route_version for u in updates(out)} == {router.route_version}
+    assert versions == [1, 2, 3]
+
+
+def test_refresh_resends_the_same_entries_every_period():
+    router = make_router(refresh_s=1.0)
+    first = updates(router.recompute_now(T0))
+    assert router.tick(T0 + 0.5) == []
+    again = updates(router.tick(T0 + 1.0))
+    assert sorted(again, key=lambda u: u.target_system) == \
+        sorted(first, key=lambda u: u.target_system)
+    assert router.tick(T0 + 1.5) == [] and updates(router.tick(T0 + 2.0))
+
+
+def test_recompute_warm_starts_the_learner_from_the_previous_q(monkeypatch):
+    calls = []
+    real = mavroute.rl.learn_route
+
+    def spy(*args, **kwargs):
+        result = real(*args, **kwargs)
+        calls.append((kwargs.get("warm_start"), result.q))
+        return result
+
+    monkeypatch.setattr(mavroute.rl, "learn_route", spy)
+    router = make_router(flows=((1, 5), (6, 5)))
+    router.recompute_now(T0)
+    assert calls[0][0] is None
+    assert calls[1][0] is calls[0][1]  # the second flow to 5 shares the Q-table
+    router.receive(notice(3), GCS_ADDR, T0 + 1)
+    router.recompute_now(T0 + 1)
+    assert calls[2][0] is calls[1][1]  # recovery starts from the Q learned before
+
+
+def test_learner_without_a_path_falls_back_to_dijkstra_and_says_so(monkeypatch):
+    real = mavroute.rl.learn_route
+
+    def out_of_budget(*args, **kwargs):  # the budget ran out before Q led anywhere
+        result = real(*args, **kwargs)
+        result.path = None
+        return result
+
+    monkeypatch.setattr(mavroute.rl, "learn_route", out_of_budget)
+    router = make_router()
+    router.recompute_now(T0)
+    assert router.flows[(1, 5)].path == optimum(1, 5)[0]
+    assert router.reports[-1].flows[0].fallback
+    assert "dijkstra fallback" in router.reports[-1].line
+    assert router.counters["learner_fallbacks"] == 1
+
+
+def test_flow_removed_while_its_job_runs_is_skipped():
+    router = make_router(flows=((1, 5),))
+    job = router.start_recompute(T0)
+    router.remove_flow(1, 5)
+    assert router.finish_recompute(job.run(), T0) == []
+    assert router.table(5) == {}
+
+
+def _random_swarm(seed, n=40):
+    rng = np.random.default_rng(seed)
+    layout = {i: (float(x), float(y), float(z)) for i, (x, y, z) in
+              enumerate(np.c_[rng.uniform(0, 1200, (n, 2)), rng.uniform(130, 140, n)], 1)}
+    queues = {i: int(q) for i, q in zip(layout, rng.integers(1, 6, n))}
+    return rng, layout, queues
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_every_pushed_chain_is_loop_free_and_avoids_attacked_uavs(seed):
+    rng, layout, queues = _random_swarm(seed)
+    dest = int(rng.integers(1, 41))
+    sources = [int(s) for s in rng.choice([i for i in layout if i != dest], 8, replace=False)]
+    router = make_router(flows=[(s, dest) for s in sources], layout=layout, queues=queues)
+    router.recompute_now(T0)
+    on_paths = [n for f in router.flows.values() if f.path for n in f.path[1:-1]]
+    victims = [int(v) for v in dict.fromkeys(on_paths)][:3]
+    for k, victim in enumerate(victims):
+        router.receive(notice(victim, seq=k), GCS_ADDR, T0 + 1 + k)
+        router.recompute_now(T0 + 1 + k)
+        dead = router.swarm.attacked
+        table = router.table(dest)
+        for node in table:
+            if node in dead:
+                continue
+            path = chain(router, node, dest)  # asserts no loop
+            if path is not None:
+                assert dead.isdisjoint(path), (node, path)
+        for f in router.flows.values():
+            best, _ = optimum(f.source, dest, layout, queues, attacked=dead)
+            assert (f.path is None) == (best is None)
+            if f.path is not None:
+                assert chain(router, f.source, dest) == f.path
+
+
+def test_merge_paths_gives_each_uav_one_next_hop_towards_the_destination():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        nodes = list(rng.permutation(np.arange(1, 15)))
+        dest = int(nodes.pop())
+        paths = []
+        for _ in range(int(rng.integers(1, 6))):
+            k = int(rng.integers(1, 6))
+            paths.append([int(x) for x in rng.choice(nodes, k, replace=False)] + [dest])
+        table, actual = merge_paths(paths, dest)
+        for path in actual:
+            assert path[-1] == dest and len(set(path)) == len(path)
+            assert all(table[a] == b for a, b in zip(path, path[1:]))
+        assert actual[0] == paths[0]
+
+
+def test_snapshot_and_restore_keep_flows_attacked_q_and_version():
+    router = make_router(flows=((1, 5), (7, 4)))
+    router.recompute_now(T0)
+    router.receive(notice(3, seq=4), GCS_ADDR, T0 + 1)
+    router.recompute_now(T0 + 1)
+    state = router.snapshot()
+    assert state["flows"] == [[1, 5], [7, 4]] and state["swarm"]["attacked"] == [3]
+    assert state["route_version"] == 2
+
+    restored = Router(Swarm(), RouterConfig())
+    restored.restore(state)
+    assert list(restored.flows) == [(1, 5), (7, 4)]
+    assert restored.swarm.attacked == {3} and restored.swarm.origin == FRAME
+    assert restored.route_version == 2
+    np.testing.assert_array_equal(restored._q[5].values, router._q[5].values)
+    # A retransmitted notice after the restart is still a duplicate.
+    out = restored.receive(notice(3, seq=4), GCS_ADDR, T0 + 2)
+    assert acks(out)[0].result == DUPLICATE
+    feed(restored, T0 + 2)
+    job = restored.start_recompute(T0 + 2)
+    assert job.warm[slot(5)] is restored._q[5]
+    restored.finish_recompute(job.run(), T0 + 2)
+    assert restored.route_version == 3
+    assert chain(restored, 1, 5) == router.flows[(1, 5)].path
+    assert 3 not in restored.flows[(1, 5)].path
+
+
+def test_finish_recompute_refuses_a_job_it_did_not_start():
+    a, b = make_router(), make_router()
+    job = a.start_recompute(T0)
+    with pytest.raises(ValueError, match="did not start"):
+        b.finish_recompute(job.run(), T0)
+
+
+def test_dijkstra_algorithm_routes_without_learning():
+    router = make_router(algorithm="dijkstra")
+    router.recompute_now(T0)
+    assert router.flows[(1, 5)].path == optimum(1, 5)[0]
+    assert not math.isinf(router.flows[(1, 5)].delay_s)

@@ -1,0 +1,155 @@
+"""The swarm node table: fixes to ENU, queues, addresses, timeouts, attacks, snapshots."""
+
+import numpy as np
+import pytest
+
+from mavroute.geo import LocalFrame
+from mavroute.link.events import PositionReport, QueueReport
+from mavroute.swarm import SLOT_IDS, Swarm, slot
+from mavroute.topology import NetworkParams, build_topology
+
+FRAME = LocalFrame(47.0, 8.0, 100.0)
+
+
+def at(sysid, xyz):
+    """GLOBAL_POSITION_INT of ``sysid`` at ENU ``xyz`` metres of FRAME."""
+    x, y, z = xyz
+    lat, lon, alt = FRAME.to_geodetic(x, y, z)
+    return PositionReport(sysid, 1, 0, lat, lon, alt)
+
+
+def test_fix_is_placed_in_enu_metres_around_the_given_origin():
+    s = Swarm(origin=FRAME)
+    s.observe_position(at(4, (120.0, -80.0, 35.0)), ("127.0.0.1", 1), now=0.0)
+    assert s.node(4).position_m == pytest.approx((120.0, -80.0, 35.0), abs=0.02)
+
+
+def test_first_fix_is_the_origin_when_none_is_given():
+    s = Swarm()
+    s.observe_position(at(1, (500.0, 500.0, 10.0)), "a", now=0.0)
+    s.observe_position(at(2, (600.0, 500.0, 10.0)), "b", now=0.0)
+    assert s.node(1).position_m == pytest.approx((0, 0, 0), abs=1e-6)
+    assert s.node(2).position_m == pytest.approx((100.0, 0, 0), abs=0.02)
+
+
+def test_z_comes_from_alt_msl_not_relative_alt():
+    s = Swarm(origin=FRAME)
+    report = at(3, (0.0, 0.0, 42.0))
+    report = PositionReport(3, 1, 0, report.lat_e7, report.lon_e7, report.alt_mm,
+                            relative_alt_mm=-999_000)
+    s.observe_position(report, "a", now=0.0)
+    assert s.node(3).position_m[2] == pytest.approx(42.0, abs=0.01)
+
+
+def test_lat_lon_zero_is_no_fix_but_still_a_sign_of_life():
+    s = Swarm(origin=FRAME)
+    s.observe_position(PositionReport(5, 1, 0, 0, 0, 0), "a", now=0.0)
+    assert s.known(5)
+    assert s.node(5).position_m is None
+    assert s.fixed_sysids() == [] and s.live_sysids(0.0) == []
+    assert s.origin is FRAME
+
+
+def test_no_fix_does_not_set_the_origin():
+    s = Swarm()
+    s.observe_position(PositionReport(5, 1, 0, 0, 0, 0), "a", now=0.0)
+    assert s.origin is None
+
+
+def test_own_sysid_is_never_a_uav():
+    s = Swarm(origin=FRAME, own_sysid=245)
+    s.observe_position(at(245, (0, 0, 0)), "self", now=0.0)
+    assert not s.known(245)
+    assert s.fixed_sysids() == []
+    assert not s.topology(0.0).links.any()
+
+
+def test_queue_defaults_then_follows_queue_status():
+    s = Swarm(origin=FRAME, default_queue_packets=3)
+    s.observe_position(at(1, (0, 0, 0)), "a", now=0.0)
+    assert s.node(1).queue_packets == 3
+    s.observe_queue(QueueReport(1, 1, queued_packets=5, packet_bytes=512), "a", now=0.1)
+    assert s.node(1).queue_packets == 5
+    assert s.topology(0.1).queue_packets[slot(1)] == 5
+
+
+def test_queue_of_other_packet_size_gives_the_same_queue_bits():
+    """eq. (12): L = eta * l_p; 4 packets of 1024 B are 8 packets of the 512 B default."""
+    s = Swarm(origin=FRAME)
+    s.observe_queue(QueueReport(1, 1, queued_packets=4, packet_bytes=1024), "a", now=0.0)
+    assert s.node(1).queue_packets == 8
+
+
+def test_address_is_learned_from_the_sysids_own_traffic_and_follows_it():
+    s = Swarm(origin=FRAME)
+    s.observe_position(at(7, (0, 0, 0)), ("127.0.0.1", 5000), now=0.0)
+    assert s.address(7) == ("127.0.0.1", 5000)
+    s.observe_queue(QueueReport(7, 1, 1, 512), ("127.0.0.1", 5001), now=0.1)
+    assert s.address(7) == ("127.0.0.1", 5001)
+    assert s.address(8) is None
+
+
+def test_silent_uav_leaves_the_graph_and_rejoins_when_heard():
+    s = Swarm(NetworkParams(o_min_m=1, o_max_m=1000), origin=FRAME, node_timeout_s=2.0)
+    s.observe_position(at(1, (0, 0, 0)), "a", now=0.0)
+    s.observe_position(at(2, (100, 0, 0)), "b", now=0.0)
+    s.observe_position(at(1, (0, 0, 0)), "a", now=1.5)
+    assert s.expire(now=2.5) == [2]
+    assert s.live_sysids(2.5) == [1]
+    assert not s.topology(2.5).links.any()
+    assert s.attacked == set()  # a fault, not an attack
+    s.observe_position(at(2, (100, 0, 0)), "b", now=3.0)
+    assert s.topology(3.0).links[slot(1), slot(2)]
+
+
+def test_topology_matches_build_topology_for_the_same_swarm():
+    xyz = {1: (0, 0, 130), 2: (300, 0, 135), 3: (300, 300, 131), 9: (900, 0, 140)}
+    queues = {1: 1, 2: 5, 3: 2, 9: 4}
+    s = Swarm(origin=FRAME)
+    for sysid, p in xyz.items():
+        s.observe_position(at(sysid, p), ("h", sysid), now=0.0)
+        s.observe_queue(QueueReport(sysid, 1, queues[sysid], 512), ("h", sysid), now=0.0)
+    topo = s.topology(0.0)
+    ref = build_topology(list(xyz), list(xyz.values()), list(queues.values()))
+    idx = [slot(i) for i in xyz]
+    assert topo.ids == SLOT_IDS
+    np.testing.assert_array_equal(topo.links[np.ix_(idx, idx)], ref.links)
+    np.testing.assert_allclose(topo.delay_s[np.ix_(idx, idx)], ref.delay_s, rtol=1e-4)  # degE7 rounding
+    others = [i for i in range(len(SLOT_IDS)) if i not in idx]
+    assert not topo.links[others].any()
+
+
+def test_attacked_uav_keeps_its_slot_but_loses_every_link():
+    s = Swarm(NetworkParams(o_min_m=1, o_max_m=1000), origin=FRAME)
+    for sysid in (1, 2, 3):
+        s.observe_position(at(sysid, (100.0 * sysid, 0, 0)), "x", now=0.0)
+    assert s.mark_attacked(2) and not s.mark_attacked(2)
+    topo = s.topology(0.0)
+    assert topo.attacked == {2}
+    assert not topo.links[slot(2)].any() and not topo.links[:, slot(2)].any()
+    assert topo.links[slot(1), slot(3)]
+    assert s.mark_restored(2) and s.topology(0.0).links[slot(1), slot(2)]
+
+
+def test_topology_is_cached_until_something_changes():
+    s = Swarm(origin=FRAME)
+    s.observe_position(at(1, (0, 0, 0)), "a", now=0.0)
+    first = s.topology(0.0)
+    assert s.topology(0.1) is first
+    s.observe_position(at(1, (1, 0, 0)), "a", now=0.2)
+    assert s.topology(0.2) is not first
+
+
+def test_snapshot_restores_origin_attacked_set_and_known_sysids():
+    s = Swarm(origin=None)
+    s.observe_position(at(3, (10, 0, 0)), "a", now=0.0)
+    s.observe_position(at(4, (50, 0, 0)), "b", now=0.0)
+    s.mark_attacked(4)
+    state = s.snapshot()
+    fresh = Swarm()
+    fresh.restore(state)
+    assert fresh.origin == s.origin
+    assert fresh.attacked == {4}
+    assert fresh.known(3) and fresh.known(4) and not fresh.known(5)
+    fresh.observe_position(at(3, (10, 0, 0)), "a", now=1.0)
+    assert fresh.node(3).position_m == pytest.approx(s.node(3).position_m, abs=1e-6)
