@@ -112,6 +112,20 @@ def test_stray_bytes_between_records_are_skipped_and_counted(tmp_path):
     assert reader.dropped == {"truncated": 0, "tlog_garbage": 4}
 
 
+def test_record_cut_short_by_the_next_one_is_yielded_cut_and_the_rest_survive(tmp_path):
+    path = tmp_path / "torn.tlog"
+    expected = write_log(path, packets())
+    data = bytearray(path.read_bytes())
+    second = 8 + len(packets()[0])
+    data[second + 8 + 1] += 5  # the second packet's length byte now claims 5 bytes too many
+    path.write_bytes(bytes(data))
+    reader = read_tlog(path)
+    records = list(reader)
+    assert records[0] == expected[0] and records[2:] == expected[2:]
+    assert records[1].packet[1] == packets()[1][1] + 5 and len(records[1].packet) == len(packets()[1])
+    assert (reader.cut_records, reader.resyncs, reader.truncated) == (1, 0, 0)
+
+
 def test_empty_file_has_no_records(tmp_path):
     path = tmp_path / "empty.tlog"
     path.write_bytes(b"")
@@ -250,7 +264,7 @@ def test_real_sitl_log_reads_with_positions_from_all_five_vehicles():
                 fixes[event.sysid] += 1
     assert reader.truncated == 0
     assert 16_000 < reader.records < 18_000  # "about 17,000 messages"
-    assert reader.resyncs > 0  # the log carries torn writes; they are counted, not fatal
+    assert reader.resyncs > 0 and reader.cut_records > 0  # torn writes: counted, not fatal
     assert sorted(fixes) == [1, 2, 3, 4, 5]
     assert codec.decoded["GLOBAL_POSITION_INT"] == sum(fixes.values()) >= 300
     assert codec.drops["unknown_message"] > 10_000  # ArduPilot's many other messages

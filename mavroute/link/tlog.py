@@ -5,9 +5,10 @@ followed by one raw MAVLink packet (MAVLink 1 ``0xFE`` or MAVLink 2 ``0xFD`` fra
 length taken from the header, including a MAVLink 2 signature). There is no file header.
 
 Real logs are not always clean: a writer killed mid-record leaves a truncated last record,
-and some logs carry a few stray bytes between records. :func:`read_tlog` counts a truncated
-last record instead of failing, and resynchronises on stray bytes the way pymavlink does
-(the next timestamp within three days of the previous one that is followed by a frame).
+and some logs carry torn writes (a few stray bytes between records, or a record cut short
+by the next one). :func:`read_tlog` counts a truncated last record instead of failing, and
+resynchronises the way pymavlink does: the next timestamp within three days of the
+previous one that is followed by a frame, and by another record or the end of the file.
 A file whose first record is not a record at all raises :class:`TlogFormatError`.
 """
 
@@ -165,6 +166,10 @@ class TlogReader:
         Stray bytes skipped between records.
     resyncs : int
         How many times the reader had to skip stray bytes.
+    cut_records : int
+        Records whose packet is shorter than its header says, because the next record
+        starts inside it (a torn write). They are yielded as they are; the codec counts
+        such a packet as ``truncated``.
 
     Raises
     ------
@@ -178,6 +183,7 @@ class TlogReader:
         self.truncated = 0
         self.skipped_bytes = 0
         self.resyncs = 0
+        self.cut_records = 0
         self._iterator = self._records()
 
     def __iter__(self) -> "TlogReader":
@@ -196,7 +202,7 @@ class TlogReader:
             window = _Window(f)
             last_usec: Optional[int] = None
             while True:
-                window.fill(TIMESTAMP_LEN + _MAX_PACKET_LEN)
+                window.fill(2 * (TIMESTAMP_LEN + _MAX_PACKET_LEN))  # this record and the next
                 if window.available == 0:
                     return
                 data, pos = window.data, window.pos
@@ -218,18 +224,29 @@ class TlogReader:
                 (time_usec,) = _TIMESTAMP.unpack_from(data, pos)
                 start = pos + TIMESTAMP_LEN
                 end = start + packet_length(data, start)
+                if end < len(data) and _record_at(data, end, time_usec) == "bad":
+                    # Nothing valid where this record says it ends: if its length byte is
+                    # corrupt, the next record starts inside it. Cut the packet there.
+                    inner = self._resync(window, time_usec, first_skip=TIMESTAMP_LEN + 1)
+                    data, pos = window.data, window.pos  # the window may have moved
+                    start = pos + TIMESTAMP_LEN
+                    end = start + packet_length(data, start)
+                    if inner is not None and pos + inner < end:
+                        end = pos + inner
+                        self.cut_records += 1
                 yield TlogRecord(time_usec, data[start:end])
                 self.records += 1
                 last_usec = time_usec
                 window.pos = end
 
     @staticmethod
-    def _resync(window: "_Window", last_usec: int) -> Optional[int]:
+    def _resync(window: "_Window", last_usec: int, first_skip: int = 1) -> Optional[int]:
         """Find the next record that is followed by another record or by the end of file.
 
-        Returns how many bytes to skip, or None when no record follows.
+        Scans from ``window.pos + first_skip``. Returns the offset of that record from
+        ``window.pos``, or None when no record follows.
         """
-        skip = 1
+        skip = first_skip
         while True:
             window.fill(skip + 2 * (TIMESTAMP_LEN + _MAX_PACKET_LEN))
             if skip >= window.available:
