@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import doctest
 import math
 import random
 
 import pymap3d
 import pytest
 
+import mavroute.geo as geo_module
 from mavroute.geo import LocalFrame, parse_origin
 
 ZURICH = LocalFrame(47.3977419, 8.5455938, 488.0)
@@ -94,3 +96,8 @@ def test_local_frame_rejects_bad_origins():
         LocalFrame(-90.5, 0.0, 0.0)
     with pytest.raises(ValueError, match="finite"):
         LocalFrame(0.0, 0.0, float("nan"))
+
+
+def test_docstring_examples_hold():
+    result = doctest.testmod(geo_module, optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import doctest
 import importlib.util
 import time
 from pathlib import Path
@@ -468,3 +469,8 @@ def test_receive_is_faster_than_bare_pymavlink_parse_buffer():
         f"codec is {ratio:.2f}x parse_buffer"
     )
     assert ratio > 1.5
+
+
+def test_docstring_examples_hold():
+    result = doctest.testmod(codec_module, optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0

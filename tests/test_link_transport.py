@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import doctest
 
 import pytest
 
+import mavroute.link.transport as transport_module
 from mavroute.link.codec import Codec
 from mavroute.link.events import PositionReport, RouteUpdate
 from mavroute.link.transport import Endpoint, open_udp, parse_endpoint
@@ -41,7 +43,8 @@ async def wait_for(predicate, timeout_s: float = 2.0) -> None:
     ],
 )
 def test_parse_endpoint_accepts_mavutil_strings(spec, expected):
-    assert parse_endpoint(spec) == expected
+    mode, host, port = parse_endpoint(spec)
+    assert (mode, host, port) == expected
     assert str(parse_endpoint(spec)) == spec
 
 
@@ -234,3 +237,8 @@ def test_binding_a_port_in_use_names_the_endpoint():
             first.close()
 
     run(scenario())
+
+
+def test_docstring_examples_hold():
+    result = doctest.testmod(transport_module, optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0

@@ -25,8 +25,7 @@ import logging
 import socket
 import time
 from collections import Counter, OrderedDict
-from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 __all__ = ["Endpoint", "UdpEndpoint", "open_udp", "parse_endpoint"]
 
@@ -42,9 +41,8 @@ Address = tuple  # (host, port) for IPv4, (host, port, flowinfo, scope_id) for I
 DatagramHandler = Callable[[bytes, Address], None]
 
 
-@dataclass(frozen=True)
-class Endpoint:
-    """A parsed connection string."""
+class Endpoint(NamedTuple):
+    """A parsed connection string: ``mode, host, port = parse_endpoint(spec)``."""
 
     mode: str
     host: str
