@@ -128,6 +128,22 @@ def test_codec_over_loopback_service_receives_positions_and_answers_the_uav():
     run(scenario())
 
 
+def test_localhost_binds_ipv4_so_ipv4_peers_reach_it():
+    async def scenario():
+        got = []
+        server = await open_udp("udpin:localhost:0", lambda data, addr: got.append(addr))
+        client = await open_udp(f"udpout:127.0.0.1:{server.local_address[1]}", lambda data, addr: None)
+        try:
+            assert server.local_address[0] == "127.0.0.1"
+            client.send(b"x")
+            await wait_for(lambda: got)
+        finally:
+            client.close()
+            server.close()
+
+    run(scenario())
+
+
 def test_udpin_send_without_any_peer_is_counted_not_raised():
     async def scenario():
         server = await open_udp("udpin:127.0.0.1:0", lambda data, addr: None)

@@ -9,10 +9,11 @@ How a datagram is read
 * Framing is ours. Each candidate frame is located from its header (MAVLink 1 ``0xFE`` or
   MAVLink 2 ``0xFD``, length, incompat flags), its CRC is checked with the message's CRC
   extra, and only then is the payload handed to the mavgen-generated pymavlink decoder
-  (:mod:`mavroute.link.dialect`). pymavlink's own ``parse_buffer`` is not used for framing
-  because after a corrupt frame it skips the claimed length and so loses the packet behind
-  it, and a fragment left in its buffer corrupts the next datagram. Here a corrupt frame is
-  resynchronised byte by byte, so every intact packet of a datagram is processed.
+  (:mod:`mavroute.link.dialect`). pymavlink's own ``parse_buffer`` is not used for framing:
+  after a frame with a corrupt length byte it skips the claimed length and so loses the
+  packet behind it, and a fragment left in its buffer swallows the first packet of the next
+  datagram. Here a corrupt frame is resynchronised byte by byte, so every intact packet of
+  a datagram is processed.
 * A frame cut off at the end of a datagram is kept per peer address. If the peer's next
   datagram continues it, the two are joined; if that datagram starts with a complete frame
   instead, the fragment is counted ``truncated``. :meth:`Codec.flush` counts what is left.
@@ -317,7 +318,9 @@ class Codec:
     drops : collections.Counter
         Dropped frames by reason (see :data:`DROP_REASONS`).
     decoded : collections.Counter
-        Accepted messages by MAVLink message name.
+        Accepted messages by MAVLink message name. Every complete frame is counted once,
+        either here or in ``drops`` (a refused notice is a drop, though it yields a
+        :class:`Refused` event).
     encoded : collections.Counter
         Encoded messages by MAVLink message name.
 

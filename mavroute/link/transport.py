@@ -322,7 +322,13 @@ async def open_udp(spec: str, on_datagram: DatagramHandler) -> UdpEndpoint:
     loop = asyncio.get_running_loop()
     udp = UdpEndpoint(endpoint, on_datagram)
     try:
-        infos = await loop.getaddrinfo(endpoint.host, endpoint.port, type=socket.SOCK_DGRAM)
+        # IPv4 unless the host is an IPv6 literal, as mavutil does: "localhost" must not
+        # bind ::1 when every MAVLink peer speaks IPv4.
+        wanted = socket.AF_INET6 if ":" in endpoint.host else socket.AF_INET
+        try:
+            infos = await loop.getaddrinfo(endpoint.host, endpoint.port, family=wanted, type=socket.SOCK_DGRAM)
+        except socket.gaierror:
+            infos = await loop.getaddrinfo(endpoint.host, endpoint.port, type=socket.SOCK_DGRAM)
         family, _, _, _, address = infos[0]
         if endpoint.mode == "udpin":
             transport, _ = await loop.create_datagram_endpoint(
