@@ -456,11 +456,20 @@ def run_demo(args) -> int:
     return run(args)
 
 
+# --- mavroute experiment (the paper's figures; see mavroute/experiments/) -----------------
+
+def add_experiment(sub) -> None:
+    from .experiments.cli import add_experiment as add
+
+    add(sub)
+
+
 # --- entry point -------------------------------------------------------------------------
 
 SUBCOMMANDS = [add_scenario, add_rank, add_route]
 SUBCOMMANDS += [add_serve, add_replay]  # the routing service (mavroute/service.py)
 SUBCOMMANDS += [add_sim, add_demo]  # the simulator (sim/) and the demo
+SUBCOMMANDS += [add_experiment]  # the paper's figures (mavroute/experiments/)
 """Each adds one subparser. Commands in other modules register here too."""
 
 

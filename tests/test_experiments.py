@@ -7,10 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mavroute import importance
-from mavroute.experiments import EXPERIMENTS, load
-from mavroute.experiments import robustness
-from mavroute.experiments.common import RunConfig, random_flows, summarise
+from mavroute import importance, scenario
+from mavroute.cli import main
+from mavroute.experiments import EXPERIMENTS, delay_nodes, hops, load, robustness, training_curves
+from mavroute.experiments.common import RunConfig, parallel_map, random_flows, summarise
+from mavroute.experiments.learners import ALGORITHMS, nirm_attack, routable_flows, score
+from mavroute.routing import optimal_route
 
 
 def read_csv(path: Path) -> tuple[list[str], list[dict]]:
@@ -92,3 +94,127 @@ def test_every_registered_experiment_module_has_the_contract():
         module = load(name)
         assert module.NAME == name
         assert module.DESCRIPTION and callable(module.run)
+
+
+# --- learner experiments -----------------------------------------------------------------
+
+def test_score_of_the_dijkstra_path_is_optimal_and_of_no_path_is_not_found():
+    topo = scenario.generate(15, seed=3).topology()
+    best = optimal_route(topo.delay_s, 0, 5)
+    sc = score(topo, 0, 5, best.path, best.delay_s)
+    assert (sc["found"], sc["optimal"], sc["gap"]) == (1, 1, 0.0)
+    assert sc["distance_m"] == pytest.approx(sc["optimal_distance_m"]) and sc["distance_m"] > 0
+    lost = score(topo, 0, 5, None, float("inf"))
+    assert (lost["found"], lost["optimal"]) == (0, 0) and np.isnan(lost["gap"])
+
+
+def test_routable_flows_spare_the_endpoints_and_survive_their_attack():
+    topo = scenario.generate(20, seed=1).topology()
+    flows = routable_flows(topo, 5, 3, np.random.default_rng(0))
+    assert len(flows) == 5
+    for s, d, attacked in flows:
+        assert len(attacked) == 3
+        assert topo.ids[s] not in attacked and topo.ids[d] not in attacked
+        assert attacked == nirm_attack(topo, 3, s, d)
+        assert optimal_route(topo.with_attacked(attacked).delay_s, s, d).reachable
+
+
+def _square(x, y):
+    return x * x + y
+
+
+def test_parallel_map_keeps_task_order_and_matches_serial():
+    tasks = [(k, 1) for k in range(6)]
+    assert parallel_map(_square, tasks, jobs=2) == parallel_map(_square, tasks, jobs=1) == [
+        k * k + 1 for k in range(6)]
+
+
+@pytest.mark.parametrize("name", ["reward-episodes", "steps-episodes"])
+def test_training_curve_experiments_quick(tmp_path, name):
+    seeds = 2
+    written = run_quick(name, tmp_path, seeds=seeds)
+    presets = ("paper", "default")
+    columns, curve = read_csv(tmp_path / f"{name}_curve.csv")
+    assert columns == training_curves.CURVE_COLUMNS
+    episodes = training_curves.QUICK["episodes"]
+    assert len(curve) == sum(2 * episodes[p] for p in presets) * len(ALGORITHMS)
+    for row in curve:
+        assert float(row["return_mean"]) < 0           # every hop costs delay
+        assert float(row["steps_mean"]) >= 1
+    _, runs = read_csv(tmp_path / f"{name}_runs.csv")
+    flows = training_curves.QUICK["flows_per_seed"] * seeds
+    assert len(runs) == flows * len(presets) * len(ALGORITHMS) * 2   # two phases
+    assert {r["phase"] for r in runs} == {"before", "after"}
+    assert all(len(r["attacked"].split()) == training_curves.ATTACK_NODES for r in runs)
+    _, summary = read_csv(tmp_path / f"{name}_summary.csv")
+    assert len(summary) == len(presets) * len(ALGORITHMS) * 2
+    assert "late_steps_std_mean" in summary[0] and "gap_max" in summary[0]
+    assert_png(tmp_path / f"{name}.png")
+    assert tmp_path / f"{name}.png" in written
+
+
+def test_delay_nodes_quick(tmp_path):
+    run_quick("delay-nodes", tmp_path, seeds=2)
+    columns, rows = read_csv(tmp_path / "delay-nodes.csv")
+    assert columns == delay_nodes.COLUMNS
+    sizes = delay_nodes.NODES_QUICK
+    expected = sum(len(sizes[p]) for p in ("paper", "default")) * 2 * \
+        delay_nodes.FLOWS_PER_SEED * len(ALGORITHMS) * 2
+    assert len(rows) == expected
+    for r in rows:
+        assert float(r["optimal_delay_s"]) > 0
+        if r["found"] == "1":
+            assert float(r["gap"]) >= -1e-9                # nothing beats Dijkstra
+            assert float(r["delay_s"]) >= float(r["optimal_delay_s"]) * (1 - 1e-9)
+        n = int(r["n_nodes"])
+        assert len(r["attacked"].split()) == delay_nodes.attack_nodes(n)
+    _, by_n = read_csv(tmp_path / "delay-nodes_by_n.csv")
+    assert {int(r["n_nodes"]) for r in by_n} == set(sizes["paper"]) | set(sizes["default"])
+    assert_png(tmp_path / "delay-nodes.png")
+
+
+def test_hops_quick(tmp_path):
+    run_quick("hops", tmp_path, seeds=2)
+    columns, rows = read_csv(tmp_path / "hops.csv")
+    assert columns == hops.COLUMNS
+    assert len(rows) == 2 * 2 * hops.QUICK["flows_per_seed"] * len(ALGORITHMS)
+    for r in rows:
+        assert int(r["train_steps"]) >= int(r["episodes"]) >= 1
+        assert int(r["optimal_hops"]) >= 1
+    _, by_hops = read_csv(tmp_path / "hops_by_hops.csv")
+    assert {r["optimal_hops"] for r in by_hops} == {r["optimal_hops"] for r in rows}
+    assert_png(tmp_path / "hops.png")
+
+
+def test_experiments_are_deterministic_for_a_seed(tmp_path):
+    run_quick("hops", tmp_path / "a", seeds=1, presets=("default",))
+    run_quick("hops", tmp_path / "b", seeds=1, presets=("default",))
+    drop_time = lambda rows: [{k: v for k, v in r.items() if k != "train_s"} for r in rows]
+    assert drop_time(read_csv(tmp_path / "a" / "hops.csv")[1]) == drop_time(
+        read_csv(tmp_path / "b" / "hops.csv")[1])
+
+
+# --- command line ------------------------------------------------------------------------
+
+def test_cli_exits_2_on_an_unknown_experiment_name(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["experiment", "fig-9", "--quick"])
+    assert exc.value.code == 2
+    assert "fig-9" in capsys.readouterr().err
+
+
+def test_cli_exits_2_on_zero_seeds(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["experiment", "robustness", "--seeds", "0"])
+    assert exc.value.code == 2
+
+
+def test_cli_runs_an_experiment_and_prints_the_files_it_wrote(tmp_path, capsys):
+    code = main(["experiment", "robustness", "--quick", "--seeds", "1", "--jobs", "1",
+                 "--out", str(tmp_path)])
+    out = capsys.readouterr()
+    assert code == 0
+    printed = [Path(line) for line in out.out.split()]
+    assert tmp_path / "robustness.csv" in printed
+    assert all(p.exists() for p in printed)
+    assert "wrote" in out.err

@@ -10,6 +10,10 @@ import importlib
 from types import ModuleType
 
 EXPERIMENTS: dict[str, str] = {
+    "reward-episodes": "reward_episodes",
+    "steps-episodes": "steps_episodes",
+    "delay-nodes": "delay_nodes",
+    "hops": "hops",
     "robustness": "robustness",
 }
 """``mavroute experiment`` name -> module of this package."""

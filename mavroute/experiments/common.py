@@ -9,7 +9,9 @@ directly (no pyplot, no global backend state), so experiments run headless and i
 from __future__ import annotations
 
 import csv
+import multiprocessing
 import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +39,10 @@ class RunConfig:
     seeds: int
     presets: tuple[str, ...] = ("paper", "default")
     quick: bool = False
+    reward: str = "objective"
+    """The learners' reward (:data:`mavroute.rl.REWARDS`): every hop charged, or eq. (13)."""
+    jobs: int = 1
+    """Worker processes for :func:`parallel_map`; results do not depend on it."""
 
     def path(self, filename: str) -> Path:
         """``out_dir / filename``, creating ``out_dir`` on first use."""
@@ -55,6 +61,22 @@ def progress(iterable: Iterable, total: int | None = None, desc: str = ""):
     """A tqdm progress bar on stderr, so stdout keeps only the list of written files."""
     return tqdm(iterable, total=total, desc=desc, file=sys.stderr, dynamic_ncols=True,
                 leave=False)
+
+
+def parallel_map(fn: Callable, tasks: Sequence, jobs: int = 1, desc: str = "") -> list:
+    """``[fn(*task) for task in tasks]`` with a progress bar, on ``jobs`` processes.
+
+    Every task seeds its own generators, so the result is the same for any ``jobs``; the order
+    of ``tasks`` is kept. ``fn`` must be a module-level function (it is pickled).
+    """
+    if jobs <= 1 or len(tasks) <= 1:
+        return [fn(*task) for task in progress(tasks, total=len(tasks), desc=desc)]
+    context = multiprocessing.get_context("fork" if sys.platform == "linux" else "spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+        futures = [pool.submit(fn, *task) for task in tasks]
+        for _ in progress(as_completed(futures), total=len(futures), desc=desc):
+            pass
+        return [f.result() for f in futures]
 
 
 # --- flows -------------------------------------------------------------------------------
@@ -103,13 +125,19 @@ def write_csv(path: Path, rows: Sequence[dict], columns: Sequence[str]) -> Path:
     return path
 
 
-def summarise(rows: Sequence[dict], by: Sequence[str], values: Sequence[str]) -> list[dict]:
-    """Mean, standard deviation and count of each ``values`` column per group of ``by``.
+STATS = ("mean", "std", "n")
 
-    NaN entries (a quantity that does not exist for that row, such as the delay of an
-    unreachable flow) are left out of the statistics; ``<value>_n`` counts the rest.
-    Groups keep the order in which they first appear.
+
+def summarise(rows: Sequence[dict], by: Sequence[str], values: Sequence[str],
+              stats: Sequence[str] = STATS) -> list[dict]:
+    """Statistics of each ``values`` column per group of ``by``, as ``<value>_<stat>``.
+
+    ``stats`` picks from mean, std (population), max and n (the count). NaN entries (a
+    quantity that does not exist for that row, such as the delay of an unreachable flow) are
+    left out; a group with none left gets NaN. Groups keep the order in which they first
+    appear.
     """
+    reducers = {"mean": np.mean, "std": np.std, "max": np.max, "min": np.min}
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
         groups.setdefault(tuple(row[k] for k in by), []).append(row)
@@ -119,16 +147,19 @@ def summarise(rows: Sequence[dict], by: Sequence[str], values: Sequence[str]) ->
         for v in values:
             x = np.array([m[v] for m in members], dtype=float)
             x = x[~np.isnan(x)]
-            summary[f"{v}_mean"] = float(x.mean()) if x.size else float("nan")
-            summary[f"{v}_std"] = float(x.std()) if x.size else float("nan")
-            summary[f"{v}_n"] = int(x.size)
+            for stat in stats:
+                if stat == "n":
+                    summary[f"{v}_n"] = int(x.size)
+                else:
+                    summary[f"{v}_{stat}"] = float(reducers[stat](x)) if x.size else float("nan")
         out.append(summary)
     return out
 
 
-def summary_columns(by: Sequence[str], values: Sequence[str]) -> list[str]:
+def summary_columns(by: Sequence[str], values: Sequence[str],
+                    stats: Sequence[str] = STATS) -> list[str]:
     """The column names :func:`summarise` produces, in order."""
-    return [*by, *(f"{v}_{stat}" for v in values for stat in ("mean", "std", "n"))]
+    return [*by, *(f"{v}_{stat}" for v in values for stat in stats)]
 
 
 # --- figures -----------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import importance, scenario
-from .common import (RunConfig, components, new_figure, plot_band, progress, random_flows,
+from .common import (RunConfig, components, new_figure, parallel_map, plot_band, random_flows,
                      save_figure, series, summarise, summary_columns, write_csv)
 
 NAME = "robustness"
@@ -107,9 +107,8 @@ def run(config: RunConfig) -> list[Path]:
     """All sizes x seeds; writes the raw CSV, a per-group summary and one PNG per N."""
     sizes = NODES_QUICK if config.quick else NODES
     tasks = [(n, seed) for n in sizes for seed in range(config.seeds)]
-    rows = []
-    for n, seed in progress(tasks, desc=NAME):
-        rows += one_scenario(n, seed)
+    rows = [row for per_task in parallel_map(one_scenario, tasks, config.jobs, desc=NAME)
+            for row in per_task]
     summary = summarise(rows, KEYS, VALUES)
     written = [write_csv(config.path(f"{NAME}.csv"), rows, COLUMNS),
                write_csv(config.path(f"{NAME}_summary.csv"), summary,
