@@ -1,0 +1,403 @@
+"""The routing service over real loopback sockets, with minimal fake UAVs built on the Codec.
+
+Every wait is a condition with a deadline; no fixed sleep is an assertion.
+"""
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from mavroute.geo import LocalFrame
+from mavroute.link.codec import Codec
+from mavroute.link.events import (
+    ACCEPTED,
+    DUPLICATE,
+    FLAG_RECOVERED,
+    REJECTED,
+    UNKNOWN_SYSTEM,
+    AttackAck,
+    AttackNotice,
+    FlowRequest,
+    PositionReport,
+    QueueReport,
+    RouteNextHop,
+    RouteUpdate,
+)
+from mavroute.link.tlog import read_tlog
+from mavroute.link.transport import open_udp
+from mavroute.routing import optimal_route
+from mavroute.service import RoutingService, ServiceConfig
+from mavroute.topology import build_topology
+
+pytestmark = pytest.mark.loopback
+
+FRAME = LocalFrame(47.0, 8.0, 100.0)
+# Same hand-placed swarm as tests/test_router.py: 1 -> 5 goes 1-3-4-5, 7 -> 4 goes 7-2-4.
+LAYOUT = {1: (0, 0, 100), 2: (300, 200, 100), 3: (300, -200, 100), 4: (600, 0, 100),
+          5: (900, 0, 100), 6: (0, 400, 100), 7: (300, 600, 100)}
+QUEUES = {1: 3, 2: 5, 3: 1, 4: 3, 5: 3, 6: 3, 7: 3}
+GCS = 250
+WAIT_S = 10.0  # generous: a loaded 2-core machine must not make these flaky
+KEY = bytes(range(32))
+
+
+def run(coro):
+    """Run one async test body with an overall deadline."""
+    return asyncio.run(asyncio.wait_for(coro, 60))
+
+
+async def until(predicate, timeout_s=WAIT_S, what="condition"):
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(0.005)
+
+
+def optimum(s, d, attacked=()):
+    ids = list(LAYOUT)
+    topo = build_topology(ids, list(LAYOUT.values()), [QUEUES[i] for i in ids],
+                          attacked=attacked)
+    route = optimal_route(topo.delay_s, topo.index(s), topo.index(d))
+    return None if route.path is None else topo.node_ids(route.path)
+
+
+class FakeUAV:
+    """One MAVLink system on its own UDP socket: sends with a Codec, keeps what it hears.
+
+    ``routes`` holds, per destination, the ROUTE_NEXT_HOP with the highest route_version
+    (older ones are dropped, as the dialect says receivers do).
+    """
+
+    def __init__(self, sysid, key=None, compid=1):
+        self.sysid = sysid
+        self.codec = Codec(sysid, compid, signing_key=key)
+        self.heard = []
+        self.routes = {}
+        self.endpoint = None
+
+    async def connect(self, address):
+        host, port = address[:2]
+        self.endpoint = await open_udp(f"udpout:{host}:{port}", self._on_datagram)
+        return self
+
+    def _on_datagram(self, data, addr):
+        for event in self.codec.receive(data, addr):
+            self.heard.append(event)
+            if isinstance(event, RouteNextHop) and event.target_system == self.sysid:
+                old = self.routes.get(event.destination)
+                if old is None or event.route_version >= old.route_version:
+                    self.routes[event.destination] = event
+
+    def send(self, event):
+        self.endpoint.send(self.codec.encode(event))
+
+    def report(self, xyz=None, queue=None):
+        xyz = LAYOUT[self.sysid] if xyz is None else xyz
+        lat, lon, alt = FRAME.to_geodetic(*xyz)
+        self.send(PositionReport(self.sysid, self.codec.compid, 0, lat, lon, alt))
+        self.send(QueueReport(self.sysid, self.codec.compid,
+                              QUEUES[self.sysid] if queue is None else queue, 512))
+
+    def acks(self):
+        return [e for e in self.heard if isinstance(e, AttackAck)]
+
+    def updates(self):
+        return [e for e in self.heard if isinstance(e, RouteNextHop)]
+
+    def close(self):
+        if self.endpoint is not None:
+            self.endpoint.close()
+
+
+class Harness:
+    """A started service and a fake swarm around it."""
+
+    def __init__(self, **config):
+        config.setdefault("listen", "udpin:127.0.0.1:0")
+        config.setdefault("origin", FRAME)
+        config.setdefault("debounce_s", 0.05)
+        config.setdefault("refresh_s", 5.0)
+        config.setdefault("tick_s", 0.01)
+        config.setdefault("status_s", 0)
+        self.service = RoutingService(ServiceConfig(**config), record_sent=True)
+        self.uavs = {}
+        self.gcs = None
+
+    async def __aenter__(self):
+        await self.service.start()
+        return self
+
+    async def __aexit__(self, *exc):
+        for uav in self.uavs.values():
+            uav.close()
+        if self.gcs is not None:
+            self.gcs.close()
+        await self.service.stop()
+
+    async def fly(self, sysids=LAYOUT, key=None):
+        for sysid in sysids:
+            self.uavs[sysid] = await FakeUAV(sysid, key).connect(self.service.local_address)
+            self.uavs[sysid].report()
+        await until(lambda: len(self.service.router.swarm.fixed_sysids()) == len(self.uavs),
+                    what="every fix")
+
+    async def ground(self, key=None):
+        self.gcs = await FakeUAV(GCS, key, compid=190).connect(self.service.local_address)
+        return self.gcs
+
+    def chain(self, source, destination):
+        """Follow what the fake UAVs were pushed; raises on a loop."""
+        path, node = [source], source
+        while node != destination:
+            route = self.uavs[node].routes.get(destination)
+            if route is None or route.next_hop == 0:
+                return None
+            node = route.next_hop
+            assert node not in path, f"loop {path + [node]}"
+            path.append(node)
+        return path
+
+    async def until_chain(self, source, destination, expected, what=None):
+        await until(lambda: self.chain(source, destination) == expected,
+                    what=what or f"chain {source}->{destination} == {expected}")
+
+
+def test_service_pushes_the_dijkstra_optimal_route_to_every_uav_on_it():
+    async def body():
+        async with Harness(flows=((1, 5),)) as h:
+            await h.fly()
+            expected = optimum(1, 5)
+            assert expected == [1, 3, 4, 5]
+            await h.until_chain(1, 5, expected)
+            route = h.uavs[1].routes[5]
+            assert route.sysid == 245 and route.compid == 191 and route.hops_to_go == 3
+            assert h.service.router.flows[(1, 5)].path == expected
+            assert all(not h.uavs[n].routes for n in (2, 6, 7))  # off the path: nothing
+
+    run(body())
+
+
+def test_attack_notice_is_acked_and_the_route_recovers_around_it():
+    async def body():
+        async with Harness(flows=((1, 5), (7, 4))) as h:
+            await h.fly()
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            await h.until_chain(7, 4, [7, 2, 4])
+            before = h.service.router.counters["recomputes"]
+            gcs = await h.ground()
+            gcs.send(AttackNotice(GCS, 190, 0, 11, 3, 1))
+            await until(lambda: gcs.acks(), what="the ACK")
+            assert [(a.seq, a.attacked_system, a.result) for a in gcs.acks()] == \
+                [(11, 3, ACCEPTED)]
+            recovered = optimum(1, 5, attacked=[3])
+            await h.until_chain(1, 5, recovered)
+            assert 3 not in recovered
+            assert h.uavs[1].routes[5].flags & FLAG_RECOVERED
+            report = h.service.router.reports[-1]
+            assert h.service.router.counters["recomputes"] == before + 1
+            assert [(f.source, f.destination) for f in report.flows] == [(1, 5)]
+            assert h.chain(7, 4) == [7, 2, 4]  # untouched flow
+            assert not any(isinstance(o.event, RouteUpdate) and o.event.target_system == 3
+                           and o.event.route_version == report.route_version
+                           for o in h.service.sent)  # nothing is sent to the destroyed UAV
+
+    run(body())
+
+
+def test_duplicate_and_unknown_notices_change_nothing():
+    async def body():
+        async with Harness(flows=((1, 5),)) as h:
+            await h.fly()
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            gcs = await h.ground()
+            gcs.send(AttackNotice(GCS, 190, 0, 5, 3, 1))
+            await h.until_chain(1, 5, optimum(1, 5, attacked=[3]))
+            version = h.service.router.route_version
+            gcs.send(AttackNotice(GCS, 190, 0, 5, 3, 1))
+            gcs.send(AttackNotice(GCS, 190, 0, 6, 99, 1))
+            await until(lambda: len(gcs.acks()) == 3, what="three ACKs")
+            assert [a.result for a in gcs.acks()] == [ACCEPTED, DUPLICATE, UNKNOWN_SYSTEM]
+            assert h.service.router.swarm.attacked == {3}
+            assert h.service.router.route_version == version
+
+    run(body())
+
+
+def test_with_a_signing_key_unsigned_notices_are_rejected_and_signed_ones_accepted():
+    async def body():
+        async with Harness(flows=((1, 5),), signing_key=KEY) as h:
+            await h.fly()  # unsigned telemetry is accepted
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            intruder = await h.ground()  # no key
+            intruder.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
+            await until(lambda: intruder.acks(), what="the REJECTED ack")
+            assert intruder.acks()[0].result == REJECTED
+            assert h.service.router.swarm.attacked == set()
+            intruder.send(FlowRequest(GCS, 190, 7, 4, 1))
+            await until(lambda: h.service.codec.drops["unsigned"] >= 2, what="the drop")
+            assert (7, 4) not in h.service.router.flows
+            intruder.close()
+            h.gcs = signed = await FakeUAV(GCS, KEY, compid=190).connect(
+                h.service.local_address)
+            signed.send(AttackNotice(GCS, 190, 0, 2, 3, 1))
+            await until(lambda: signed.acks(), what="the ACCEPTED ack")
+            assert signed.acks()[0].result == ACCEPTED
+            await h.until_chain(1, 5, optimum(1, 5, attacked=[3]))
+
+    run(body())
+
+
+def test_silent_uav_times_out_and_the_route_moves_off_it():
+    async def body():
+        async with Harness(flows=((1, 5),), node_timeout_s=0.6) as h:
+            await h.fly()
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            stop = asyncio.Event()
+
+            async def telemetry():  # everyone but 3 keeps talking
+                while not stop.is_set():
+                    for sysid, uav in h.uavs.items():
+                        if sysid != 3:
+                            uav.report()
+                    await asyncio.sleep(0.1)
+
+            task = asyncio.create_task(telemetry())
+            try:
+                await h.until_chain(1, 5, [1, 2, 4, 5], what="the route off silent UAV 3")
+            finally:
+                stop.set()
+                await task
+            assert h.service.router.swarm.attacked == set()
+            assert h.service.router.counters["timeouts"] == 1
+            assert not h.uavs[1].routes[5].flags & FLAG_RECOVERED  # a fault, not an attack
+
+    run(body())
+
+
+def test_route_flow_add_and_remove():
+    async def body():
+        async with Harness(flows=()) as h:
+            await h.fly()
+            gcs = await h.ground()
+            gcs.send(FlowRequest(GCS, 190, 7, 4, 1))
+            await h.until_chain(7, 4, [7, 2, 4])
+            assert list(h.service.router.flows) == [(7, 4)]
+            gcs.send(FlowRequest(GCS, 190, 7, 4, 0))
+            await until(lambda: not h.service.router.flows, what="the flow removed")
+            assert h.service.router.table(4) == {}
+
+    run(body())
+
+
+def test_route_version_grows_on_every_recompute():
+    async def body():
+        async with Harness(flows=((1, 5),)) as h:
+            await h.fly()
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            gcs = await h.ground()
+            seen = [h.uavs[1].routes[5].route_version]
+            for seq, victim in enumerate((3, 2), 1):
+                gcs.send(AttackNotice(GCS, 190, 0, seq, victim, 1))
+                await until(lambda: h.uavs[1].routes[5].route_version > seen[-1],
+                            what="a newer route_version")
+                seen.append(h.uavs[1].routes[5].route_version)
+            versions = [r.route_version for r in h.service.router.reports]
+            assert versions == list(range(1, len(versions) + 1))
+            assert seen == sorted(set(seen))
+            assert h.uavs[1].routes[5].next_hop == 0  # 2 and 3 gone: 5 is cut off
+
+    run(body())
+
+
+def test_refresh_resends_the_table_so_a_lost_datagram_heals():
+    async def body():
+        async with Harness(flows=((1, 5),), refresh_s=0.2) as h:
+            await h.fly()
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            version = h.service.router.route_version
+            lost = h.uavs[4].routes.pop(5)  # as if UAV 4's datagram had been lost
+            await until(lambda: 5 in h.uavs[4].routes, what="the refresh")
+            assert h.uavs[4].routes[5] == lost and lost.route_version == version
+            assert h.service.router.counters["refreshes"] >= 1
+
+    run(body())
+
+
+def test_stop_closes_the_socket_and_flushes_the_tlog(tmp_path):
+    async def body():
+        tlog = tmp_path / "service.tlog"
+        h = Harness(flows=((1, 5),), tlog_path=tlog)
+        async with h:
+            await h.fly()
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            address = h.service.local_address
+        assert h.service.endpoint.closed
+        records = list(read_tlog(tlog))
+        assert len(records) >= 2 * len(LAYOUT) + 3  # fixes and queues in, three updates out
+        decoder = Codec(200, 1)
+        events = [e for r in records for e in decoder.receive(r.packet, "log")]
+        assert sum(isinstance(e, PositionReport) for e in events) == len(LAYOUT)
+        assert any(isinstance(e, RouteNextHop) for e in events)
+        # The port is free again.
+        again = await open_udp(f"udpin:{address[0]}:{address[1]}", lambda d, a: None)
+        again.close()
+
+    run(body())
+
+
+def test_serve_stops_cleanly_on_sigterm(tmp_path):
+    tlog = tmp_path / "serve.tlog"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavroute.cli", "serve", "--listen", "udpin:127.0.0.1:0",
+         "--flow", "1:5", "--tlog", str(tlog), "--status", "0.2"],
+        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.monotonic() + WAIT_S * 2
+        lines = []
+        while time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            lines.append(line)
+            if "listening on" in line:
+                break
+        assert any("listening on" in ln for ln in lines), lines
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=WAIT_S * 2)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "stopped" in err
+    assert tlog.exists()
+
+
+def test_serve_rejects_a_bad_listen_string_with_exit_2():
+    proc = subprocess.run([sys.executable, "-m", "mavroute.cli", "serve", "--listen",
+                           "tcp:127.0.0.1:1"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "udpin" in proc.stderr
+
+
+def test_ingestion_keeps_draining_while_a_recompute_runs():
+    """A burst sent during a recompute is all decoded, none lost."""
+    async def body():
+        async with Harness(flows=((1, 5), (7, 4), (6, 5))) as h:
+            await h.fly()
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            before = h.service.codec.decoded["GLOBAL_POSITION_INT"]
+            gcs = await h.ground()
+            gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
+            for k in range(2000):
+                h.uavs[6].report()
+                if k % 100 == 0:
+                    await asyncio.sleep(0)
+            await until(lambda: h.service.codec.decoded["GLOBAL_POSITION_INT"] - before
+                        == 2000, what="every burst report decoded")
+            await h.until_chain(1, 5, optimum(1, 5, attacked=[3]))
+
+    run(body())
