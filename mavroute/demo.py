@@ -22,6 +22,9 @@ import time
 from contextlib import closing
 
 SERVICE_STOP_TIMEOUT_S = 5.0
+MAVROUTE = [sys.executable, "-c", "import sys; from mavroute.cli import main; sys.exit(main())"]
+"""The console script, run by this interpreter. Not ``-m mavroute.cli``: that would load the
+module twice (as ``__main__`` too), and a UsageError of one copy would miss the other's."""
 LOG_TAIL_LINES = 15
 
 
@@ -49,8 +52,7 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
 
 def service_command(port: int, flows, origin: str) -> list[str]:
     """The ``mavroute serve`` command line the demo runs."""
-    cmd = [sys.executable, "-m", "mavroute.cli", "serve", "--listen", f"udpin:127.0.0.1:{port}",
-           "--origin", origin]
+    cmd = [*MAVROUTE, "serve", "--listen", f"udpin:127.0.0.1:{port}", "--origin", origin]
     for s, d in flows:
         cmd += ["--flow", f"{s}:{d}"]
     return cmd

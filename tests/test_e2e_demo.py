@@ -1,0 +1,59 @@
+"""`mavroute demo` end to end, as `make demo` runs it: a subprocess, real sockets, exit 0."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+
+import pytest
+
+from mavroute.demo import MAVROUTE
+
+pytestmark = [pytest.mark.loopback, pytest.mark.slow]
+
+DEMO_TIMEOUT_S = 90  # the demo itself takes a few seconds; a loaded machine may be slower
+
+
+def demo(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*MAVROUTE, "demo", *args],
+                          capture_output=True, text=True, timeout=DEMO_TIMEOUT_S)
+
+
+def test_demo_recovers_from_the_attack_and_reports_it():
+    out = demo("--json")
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["service"].startswith("mavroute serve subprocess")
+    attack = doc["attack"]
+    assert len(attack["targets"]) == 3 and attack["hit_flows"]
+    assert attack["recovered"] and attack["given_up"] == []
+    assert sorted(attack["acked"]) == sorted(attack["targets"])
+    assert 0 < attack["recovery_s"] < 10
+    assert doc["delivery_ratio"]["before"] == 1.0
+    assert doc["delivery_ratio"]["after"] is not None
+    for flow in doc["flows"]:
+        targets = set(attack["targets"])
+        assert {flow["source"], flow["destination"]}.isdisjoint(targets)
+        assert not targets & set(flow["path"])
+        assert flow["delay_s"] >= flow["optimal_delay_s"] * (1 - 1e-9)
+        if [flow["source"], flow["destination"]] in attack["hit_flows"]:
+            assert targets & set(flow["original_path"])
+
+
+def test_demo_prints_a_readable_summary_and_exits_0():
+    out = demo("--seed", "1", "--flows", "2")
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    assert re.search(r"^attack +UAVs \d+, \d+, \d+ destroyed \(top-3 NIRM\)", text, re.M)
+    assert re.search(r"^recovery +\d+\.\d ms from the attack notice", text, re.M)
+    assert re.search(r"^delivery +100\.0% before the attack", text, re.M)
+    assert re.search(r"^flow +original path .* recovered path", text, re.M)
+    assert len(re.findall(r"^\d+->\d+ ", text, re.M)) == 2
+    assert "Traceback" not in out.stderr
+
+
+def test_demo_rejects_bad_input_with_exit_2():
+    out = demo("--nodes", "255")
+    assert out.returncode == 2
+    assert "nodes" in out.stderr

@@ -1,0 +1,58 @@
+"""`mavroute sim` against a real `mavroute serve`, both subprocesses, over 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+
+from mavroute.cli import main
+from mavroute.demo import MAVROUTE, ServiceProcess, free_udp_port, service_command
+from sim.swarm import DEFAULT_ORIGIN
+
+pytestmark = [pytest.mark.loopback, pytest.mark.slow]
+
+TIMEOUT_S = 90
+
+
+def sim(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*MAVROUTE, "sim", *args], capture_output=True, text=True,
+                          timeout=TIMEOUT_S)
+
+
+def test_sim_announces_its_flows_and_reports_the_attack_as_json():
+    port = free_udp_port()
+    service = ServiceProcess(service_command(port, [], ",".join(map(repr, DEFAULT_ORIGIN))))
+    try:
+        out = sim("--service", f"udpout:127.0.0.1:{port}", "--flows", "2", "--seed", "1",
+                  "--attack-after", "0.5", "--measure-after", "0.5", "--timeout", "30",
+                  "--json")
+        assert out.returncode == 0, out.stderr + service.log_tail()
+    finally:
+        service.stop()
+    doc = json.loads(out.stdout)
+    assert doc["nodes"] == 20 and len(doc["flows"]) == 2
+    assert doc["attack"]["recovered"] and doc["attack"]["recovery_s"] > 0
+    assert doc["delivery_ratio"]["before"] == 1.0
+    for flow in doc["flows"]:
+        assert flow["path"][0] == flow["source"] and flow["path"][-1] == flow["destination"]
+        assert not set(doc["attack"]["targets"]) & set(flow["path"])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--service", "udpin:127.0.0.1:14550"], "udpout"),
+    (["--flow", "3:3"], "--flow 3:3"),
+    (["--flow", "1:99"], "--flow 1:99"),
+    (["--nodes", "250"], "attacker_sysid 250"),
+    (["--origin", "95,0,0"], "latitude"),
+])
+def test_sim_rejects_bad_input_with_exit_2(args, message, capsys):
+    assert main(["sim", *args]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_sim_without_a_service_fails_after_its_deadline_with_exit_1(capsys):
+    assert main(["sim", "--service", f"udpout:127.0.0.1:{free_udp_port()}",
+                 "--timeout", "1"]) == 1
+    assert "timed out" in capsys.readouterr().err
