@@ -235,7 +235,6 @@ class RecomputeJob:
 
     reason: str
     delay_s: np.ndarray
-    links: np.ndarray
     groups: dict[int, list[int]]
     warm: dict[int, object]
     recovered: frozenset[Flow]
@@ -615,11 +614,13 @@ class Router:
             return None
         topo = self.swarm.topology(now)
         full = full or len(todo) == len(self.flows)  # every flow sees the current links
+        if full:  # from now on, link changes are changes from what this job routes on
+            self._set_baseline(topo.links)
         groups: dict[int, list[int]] = {}
         for f in todo:
             groups.setdefault(slot(f.destination), []).append(slot(f.source))
         warm = {d: self._q[SLOT_IDS[d]] for d in groups if SLOT_IDS[d] in self._q}
-        job = RecomputeJob(reason, topo.delay_s, topo.links, groups, warm,
+        job = RecomputeJob(reason, topo.delay_s, groups, warm,
                            frozenset(recovered), full, self.config)
         self._in_flight = job
         return job
@@ -637,8 +638,6 @@ class Router:
         self.route_version = (self.route_version + 1) & UINT32_MAX
         version = self.route_version
         time_usec = max(0, int(now * 1e6))
-        if job.full:
-            self._set_baseline(job.links)
         updates: list[RouteUpdate] = []
         results: list[FlowResult] = []
         done = set(job.flows)
@@ -715,6 +714,8 @@ class Router:
         """Forget an in-flight job that failed; its flows stay due."""
         if job is self._in_flight:
             self._in_flight = None
+            if job.full:
+                self._links_due_s = -math.inf  # its link change is still to be routed
 
     # --- views -----------------------------------------------------------------------------
 

@@ -232,6 +232,32 @@ def test_link_change_recomputes_every_flow_after_the_debounce():
     assert "links changed" in router.reports[-1].line
 
 
+def test_link_check_while_a_full_recompute_runs_does_not_schedule_another():
+    router = make_router(flows=((1, 5), (7, 4)), debounce_s=0.2)
+    router.recompute_now(T0)
+    moved = {**LAYOUT, 3: (300, -900, 100)}
+    feed(router, T0 + 1, moved)
+    router.tick(T0 + 1)
+    job = router.start_recompute(T0 + 1.2)
+    assert job.full
+    feed(router, T0 + 1.25, moved)  # same links, new reports, while the job runs
+    router.tick(T0 + 1.3)
+    router.finish_recompute(job.run(), T0 + 1.3)
+    for k in range(10):
+        router.tick(T0 + 1.3 + 0.1 * k)
+        assert not router.due(T0 + 1.3 + 0.1 * k)
+
+
+def test_an_abandoned_full_recompute_is_due_again():
+    router = make_router(flows=((1, 5),), debounce_s=0.2)
+    router.recompute_now(T0)
+    feed(router, T0 + 1, {**LAYOUT, 3: (300, -900, 100)})
+    router.tick(T0 + 1)
+    job = router.start_recompute(T0 + 1.2)
+    router.abandon(job)
+    assert router.due(T0 + 1.2) and router.start_recompute(T0 + 1.2).full
+
+
 def test_position_change_inside_the_same_links_does_not_recompute():
     router = make_router()
     router.recompute_now(T0)
