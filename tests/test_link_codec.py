@@ -234,6 +234,17 @@ def test_unknown_message_id_is_counted():
     assert receiver.drops == {"unknown_message": 1}
 
 
+def test_fake_unknown_header_inside_a_corrupt_packet_does_not_swallow_the_next_packets():
+    sender = uav()
+    flow = sender.encode(FlowRequest(3, 1, source=253, destination=10, action=1))  # payload holds 0xFD
+    after = [QueueReport(3, 1, 0, 1), QueueReport(3, 1, 0, 2)]
+    corrupt = bytes([flow[0] ^ 1]) + flow[1:]  # its start byte is hit
+    receiver = service()
+    events = receiver.receive(corrupt + b"".join(sender.encode(e) for e in after), PEER)
+    assert events == after
+    assert receiver.drops == {"not_mavlink": 1}
+
+
 def test_defined_but_unused_message_is_counted_unhandled():
     version = dialect.MAVLink_autopilot_version_message(0, 1, 2, 3, 4, [0] * 8, [0] * 8, [0] * 8, 5, 6, 7)
     receiver = service()

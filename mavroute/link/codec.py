@@ -275,6 +275,20 @@ def _position_event(sysid: int, compid: int, fields: tuple) -> Optional[Position
     return event
 
 
+def _next_known_frame(data: bytes, start: int, stop: int) -> int:
+    """Index in [start, stop) of the first complete frame of a known message with a good
+    CRC, or -1."""
+    j = _next_stx(data, start)
+    while j < stop:
+        flen = _frame_length(data, j)
+        if flen > 0 and j + flen <= len(data):
+            crc_extra = _CRC_EXTRA.get(_frame_msgid(data, j))
+            if crc_extra is not None and _crc_ok(data, j, flen, crc_extra):
+                return j
+        j = _next_stx(data, j + 1)
+    return -1
+
+
 class _Peer:
     """Reassembly state for one peer address: the fragment of a frame cut at datagram end."""
 
@@ -489,12 +503,15 @@ class Codec:
     def _parse(self, data: bytes, events: list) -> bytes:
         """Decode every frame of ``data`` into ``events``; return a trailing fragment.
 
-        A failed candidate frame is counted once; candidates that start inside the claimed
-        extent of an already counted failure are not counted again.
+        Counting: the bytes between two good frames that fail to parse count as one drop,
+        under the reason of the first failure (a corrupt packet often shows fake frame
+        headers inside it). ``inside_until`` ends the claimed extent of the last failed
+        frame: a header found before it is not trusted for an unchecked length.
         """
         n = len(data)
         i = 0
-        quiet_until = 0  # failures starting before this index are part of a counted one
+        failing = False  # in a run of failures already counted
+        inside_until = 0
         while i < n:
             stx = data[i]
             # Fast path: a complete unsigned MAVLink 2 GLOBAL_POSITION_INT.
@@ -508,11 +525,13 @@ class Codec:
                 end = i + HEADER_LEN_V2 + 2 + data[i + 1]
                 crc_end = end - 2
                 if data[crc_end] | (data[crc_end + 1] << 8) != x25crc(data[i + 1 : crc_end] + _GPI_CRC_EXTRA_BYTE):
-                    if i >= quiet_until:
+                    if not failing:
                         self._drop("bad_crc", "msgid 33", data[i + 5])
-                    quiet_until = max(quiet_until, end)
+                        failing = True
+                    inside_until = max(inside_until, end)
                     i = _next_stx(data, i + 1)
                     continue
+                failing = False
                 if self._key is not None and not self.accept_unsigned_telemetry:
                     self._drop("unsigned", "msgid 33", data[i + 5])
                 else:
@@ -527,48 +546,56 @@ class Codec:
                         self.decoded["GLOBAL_POSITION_INT"] += 1
                 i = end
                 continue
+            # Anything else: find the frame, check it, then decode it with pymavlink.
             if stx != STX_V2 and stx != STX_V1:
                 j = _next_stx(data, i + 1)
-                if i >= quiet_until:
+                if not failing:
                     self._drop("not_mavlink", f"{j - i} bytes")
-                quiet_until = max(quiet_until, j)
+                    failing = True
                 i = j
                 continue
             flen = _frame_length(data, i)
             if flen < 0:
-                if i >= quiet_until:
+                if not failing:
                     self._drop("not_mavlink", "invalid incompat flags")
-                quiet_until = max(quiet_until, i + 3)
+                    failing = True
                 i = _next_stx(data, i + 1)
                 continue
             end = i + flen
             if flen == 0 or end > n:
                 j = self._next_valid_frame(data, i + 1)
-                if j >= n:  # a fragment at the tail: keep it unless a counted failure owns it
-                    return data[i:] if i >= quiet_until else b""
-                if i >= quiet_until:
+                if j >= n:  # a fragment at the tail: keep it unless it lies in a failed frame
+                    return data[i:] if i >= inside_until else b""
+                if not failing:
                     self._drop("truncated", "frame cut by the next one")
-                quiet_until = max(quiet_until, j)
+                    failing = True
                 i = j
                 continue
             msgid = _frame_msgid(data, i)
             crc_extra = _CRC_EXTRA.get(msgid)
             if crc_extra is None:
-                if i >= quiet_until and (end == n or data[end] in (STX_V1, STX_V2)):
+                # We cannot check an unknown message's CRC. Trust its length only outside a
+                # failed frame, at a frame boundary, and when no frame we can check starts
+                # inside it (else it is a fake header in garbage or in a payload).
+                inner = _next_known_frame(data, i + 1, end)
+                if i >= inside_until and inner < 0 and (end == n or data[end] in (STX_V1, STX_V2)):
+                    failing = False
                     self._drop("unknown_message", f"msgid {msgid}")
                     i = end
                 else:
-                    if i >= quiet_until:
+                    if not failing:
                         self._drop("not_mavlink", f"unknown msgid {msgid} without a frame boundary")
-                    quiet_until = max(quiet_until, end)
-                    i = _next_stx(data, i + 1)
+                        failing = True
+                    i = inner if inner >= 0 else _next_stx(data, i + 1)
                 continue
             if not _crc_ok(data, i, flen, crc_extra):
-                if i >= quiet_until:
+                if not failing:
                     self._drop("bad_crc", f"msgid {msgid}", data[i + (5 if stx == STX_V2 else 3)])
-                quiet_until = max(quiet_until, end)
+                    failing = True
+                inside_until = max(inside_until, end)
                 i = _next_stx(data, i + 1)
                 continue
+            failing = False
             try:
                 self._handle_frame(data[i:end], msgid, events)
             except Exception:  # noqa: BLE001 - one bad frame must not lose the others
