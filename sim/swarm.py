@@ -66,7 +66,11 @@ class SwarmConfig:
     service: str = "udpout:127.0.0.1:14550"
     """Where the routing service listens, as a ``udpout:HOST:PORT`` connection string."""
     telemetry_hz: float = 10.0
-    """Rate of GLOBAL_POSITION_INT and QUEUE_STATUS per UAV, and of the simulator's tick."""
+    """Rate of GLOBAL_POSITION_INT and QUEUE_STATUS per UAV."""
+    telemetry_slots: int = 10
+    """Each telemetry period is cut into this many ticks, and each UAV sends in its own one
+    (UAV k in tick k mod slots). Real UAVs are not phase-locked: this keeps the swarm's
+    datagrams from reaching the service in one burst that an attack notice queues behind."""
     heartbeat_hz: float = 1.0
     traffic_hz: float = 20.0
     """Packets per second of each flow, while measuring."""
@@ -92,6 +96,8 @@ class SwarmConfig:
         if parse_endpoint(self.service).mode != "udpout":
             raise ValueError(f"service {self.service!r}: give udpout:HOST:PORT, where the "
                              f"service listens")
+        if self.telemetry_slots < 1:
+            raise ValueError(f"telemetry_slots must be >= 1, got {self.telemetry_slots}")
         for name in ("telemetry_hz", "heartbeat_hz", "traffic_hz"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -176,8 +182,11 @@ class SimulatedSwarm:
         self._tasks: list[asyncio.Task] = []
         self._started_s = 0.0
         self._last_tick_s = 0.0
-        self._last_heartbeat_s = -math.inf
+        self._last_heartbeat_s = np.full(len(self.ids), -math.inf)
+        self._slots = min(config.telemetry_slots, len(self.ids))
+        self._slot = 0
         self.ticks = 0
+        """Ticks so far; a tick is one slot, so there are telemetry_hz * slots a second."""
         self.late_ticks = 0
         """Ticks that started later than one period after they were due (a loaded machine)."""
 
@@ -442,19 +451,20 @@ class SimulatedSwarm:
 
     async def _tick_forever(self) -> None:
         loop = asyncio.get_running_loop()
-        period_s = 1.0 / self.config.telemetry_hz
+        telemetry_period_s = 1.0 / self.config.telemetry_hz
+        period_s = telemetry_period_s / self._slots
         due_s = self._last_tick_s + period_s
         while True:
             await asyncio.sleep(max(0.0, due_s - loop.time()))
             now = loop.time()
-            if now - due_s > period_s:
+            if now - due_s > telemetry_period_s:
                 self.late_ticks += 1
                 due_s = now  # skip missed ticks instead of bursting to catch up
             self._tick()
             due_s += period_s
 
     def _tick(self) -> None:
-        """Move, send telemetry, forward flow packets, retry notices."""
+        """Move, send this slot's telemetry, retry notices and flow announcements."""
         now = asyncio.get_running_loop().time()
         dt_s = now - self._last_tick_s
         self._last_tick_s = now
@@ -462,25 +472,28 @@ class SimulatedSwarm:
         if self.config.speed_mps > 0 and dt_s > 0:
             self.mobility.step(dt_s)
             self._truth = None
-        self._send_telemetry(now)
+        self._send_telemetry(now, self._slot)
+        self._slot = (self._slot + 1) % self._slots
         self._send_notices(now)
         self._reannounce_flows(now)
         self._notify()
 
-    def _send_telemetry(self, now: float) -> None:
-        """One datagram per live UAV: position and queue, plus a heartbeat when due."""
-        heartbeat = now - self._last_heartbeat_s >= 1.0 / self.config.heartbeat_hz
-        if heartbeat:
-            self._last_heartbeat_s = now
+    def _send_telemetry(self, now: float, slot: int) -> None:
+        """One datagram per live UAV of ``slot``: position and queue, and a heartbeat if due."""
+        members = np.arange(slot, len(self.ids), self._slots)
+        heartbeat_due = now - self._last_heartbeat_s[members] >= 1.0 / self.config.heartbeat_hz
+        self._last_heartbeat_s[members[heartbeat_due]] = now
         boot_ms = int((now - self._started_s) * 1000)
         positions, velocity = self.mobility.positions_m, self.mobility.velocity_mps
-        fixes = self._fixes()
+        fixes = self._fixes(members)
         lp = self.config.params.packet_bytes
-        for k, (sysid, uav) in enumerate(self.uavs.items()):
+        for k, fix, heartbeat in zip(members.tolist(), fixes, heartbeat_due.tolist()):
+            sysid = self.ids[k]
+            uav = self.uavs[sysid]
             if uav.silent:
                 continue
             codec = uav.codec
-            datagram = codec.encode(position_report(sysid, UAV_COMPID, boot_ms, fixes[k],
+            datagram = codec.encode(position_report(sysid, UAV_COMPID, boot_ms, fix,
                                                     positions[k], velocity[k]))
             datagram += codec.encode(QueueReport(sysid, UAV_COMPID,
                                                  int(self.queue_packets[k]), lp))
@@ -490,11 +503,13 @@ class SimulatedSwarm:
                                                    system_status=MAV_STATE_ACTIVE))
             uav.endpoint.send(datagram)
 
-    def _fixes(self) -> np.ndarray:
-        """Geodetic fixes of every UAV now; a static swarm converts only once."""
-        if self._fixes_cache is None or self.config.speed_mps > 0:
+    def _fixes(self, members: np.ndarray) -> np.ndarray:
+        """Geodetic fixes of the UAVs ``members`` (indices) now; a static swarm converts once."""
+        if self.config.speed_mps > 0:
+            return geodetic_fixes(self.frame, self.mobility.positions_m[members])
+        if self._fixes_cache is None:
             self._fixes_cache = geodetic_fixes(self.frame, self.mobility.positions_m)
-        return self._fixes_cache
+        return self._fixes_cache[members]
 
     async def _traffic_forever(self) -> None:
         """One packet per flow every ``1 / traffic_hz`` s, evenly spaced, while measuring."""

@@ -144,9 +144,10 @@ def test_service_acks_each_notice_and_the_attacker_stops_retrying():
             assert sorted(n.attacked_system for n in notices) == sorted(record.targets)
             assert all(n.result == ACCEPTED for n in notices)
             sends = [n.sends for n in notices]
-            # Several retry intervals of ticks later, nothing was re-sent.
-            ticks = swarm.ticks
-            await swarm.until(lambda: swarm.ticks >= ticks + 5, DEADLINE_S, "five ticks")
+            # Three retry intervals later (the ticks poll for retries), nothing was re-sent.
+            later_s = swarm.last_tick_s + 3 * swarm.config.retry_interval_s
+            await swarm.until(lambda: swarm.last_tick_s >= later_s, DEADLINE_S,
+                              "three retry intervals")
             assert [n.sends for n in notices] == sends
             assert service.router.counters["notices_accepted"] == len(notices)
 
