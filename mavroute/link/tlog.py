@@ -344,9 +344,16 @@ def read_tlog(path: Union[str, PathLike]) -> TlogReader:
 
     Examples
     --------
-    >>> reader = read_tlog("flight.tlog")          # doctest: +SKIP
-    >>> packets = [record.packet for record in reader]   # doctest: +SKIP
-    >>> reader.truncated                           # doctest: +SKIP
-    0
+    >>> import os, tempfile
+    >>> path = os.path.join(tempfile.mkdtemp(), "cut.tlog")
+    >>> packet = bytes.fromhex("fd01000000010100000003a1b2")
+    >>> with TlogWriter(path) as log:
+    ...     log.write(packet, time_usec=1_700_000_000_000_000)
+    ...     log.write(packet, time_usec=1_700_000_000_001_000)
+    >>> with open(path, "r+b") as f:
+    ...     _ = f.truncate(os.path.getsize(path) - 5)   # the writer died mid-record
+    >>> reader = read_tlog(path)
+    >>> [record.time_usec for record in reader], reader.truncated
+    ([1700000000000000], 1)
     """
     return TlogReader(path)
