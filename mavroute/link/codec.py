@@ -91,8 +91,6 @@ IFLAG_SIGNED = 0x01
 SIGNATURE_LEN = 13
 HEADER_LEN_V1 = 6
 HEADER_LEN_V2 = 10
-#: Largest MAVLink 2 frame: header, 255-byte payload, CRC, signature.
-MAX_FRAME_LEN = HEADER_LEN_V2 + 255 + 2 + SIGNATURE_LEN
 
 #: MAVLink signing timestamps count 10 us units from 2015-01-01T00:00:00Z.
 SIGNING_EPOCH_UNIX_S = 1420070400
