@@ -14,18 +14,21 @@ from __future__ import annotations
 
 import asyncio
 import json
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
 import time
-from contextlib import closing
+from contextlib import closing, contextmanager
 
 SERVICE_STOP_TIMEOUT_S = 5.0
 MAVROUTE = [sys.executable, "-c", "import sys; from mavroute.cli import main; sys.exit(main())"]
 """The console script, run by this interpreter. Not ``-m mavroute.cli``: that would load the
 module twice (as ``__main__`` too), and a UsageError of one copy would miss the other's."""
 LOG_TAIL_LINES = 15
+ALGORITHM = "sarsa-lambda"
+"""The service's learner in the demo: the paper's."""
 
 
 class ServiceExited(RuntimeError):
@@ -43,6 +46,19 @@ def add_arguments(p) -> None:
                    help="deadline for the first routes and for recovery (default 20)")
 
 
+@contextmanager
+def _sigterm_as_interrupt():
+    """Treat SIGTERM like Ctrl-C while the demo runs, so the subprocess is stopped too."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def free_udp_port(host: str = "127.0.0.1") -> int:
     """A UDP port that was free a moment ago (the OS picks it)."""
     with closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as s:
@@ -52,7 +68,8 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
 
 def service_command(port: int, flows, origin: str) -> list[str]:
     """The ``mavroute serve`` command line the demo runs."""
-    cmd = [*MAVROUTE, "serve", "--listen", f"udpin:127.0.0.1:{port}", "--origin", origin]
+    cmd = [*MAVROUTE, "serve", "--listen", f"udpin:127.0.0.1:{port}", "--origin", origin,
+           "--algorithm", ALGORITHM]
     for s, d in flows:
         cmd += ["--flow", f"{s}:{d}"]
     return cmd
@@ -129,7 +146,7 @@ async def _fly(config, flows, attack_k, timeline, service: ServiceProcess | None
     if service is None:
         in_process = RoutingService(ServiceConfig(
             listen="udpin:127.0.0.1:0", origin=LocalFrame(*config.origin),
-            flows=tuple(in_process_flows), status_s=0))
+            flows=tuple(in_process_flows), status_s=0, algorithm=ALGORITHM))
         await in_process.start()
         host, port = in_process.local_address[:2]
         config = _with_service(config, f"udpout:{host}:{port}")
@@ -167,29 +184,32 @@ def run(args) -> int:
     started = time.monotonic()
     how = "in-process"
     doc = None
-    if not args.in_process:
-        port = free_udp_port()
-        service = ServiceProcess(service_command(port, flows, origin))
-        how = f"mavroute serve subprocess (pid {service.pid}) on udpin:127.0.0.1:{port}"
-        try:
-            doc = asyncio.run(_fly(_with_service(config, f"udpout:127.0.0.1:{port}"), flows,
-                                   args.attack, timeline, service))
-        except ServiceExited as exc:
-            print(f"mavroute demo: {exc}\nmavroute demo: running the service in-process "
-                  f"instead", file=sys.stderr)
-            how = "in-process (the subprocess failed)"
-        except TimeoutError as exc:
-            print(f"mavroute demo: {exc}\n--- mavroute serve log (tail) ---\n"
-                  f"{service.log_tail()}", file=sys.stderr)
-            return 1
-        finally:
-            service.stop()
-    if doc is None:
-        try:
-            doc = asyncio.run(_fly(config, flows, args.attack, timeline, None, flows))
-        except TimeoutError as exc:
-            print(f"mavroute demo: {exc}", file=sys.stderr)
-            return 1
+    with _sigterm_as_interrupt():
+        if not args.in_process:
+            port = free_udp_port()
+            service = None
+            try:
+                service = ServiceProcess(service_command(port, flows, origin))
+                how = f"mavroute serve subprocess (pid {service.pid}) on udpin:127.0.0.1:{port}"
+                doc = asyncio.run(_fly(_with_service(config, f"udpout:127.0.0.1:{port}"),
+                                       flows, args.attack, timeline, service))
+            except ServiceExited as exc:
+                print(f"mavroute demo: {exc}\nmavroute demo: running the service in-process "
+                      f"instead", file=sys.stderr)
+                how = "in-process (the subprocess failed)"
+            except TimeoutError as exc:
+                print(f"mavroute demo: {exc}\n--- mavroute serve log (tail) ---\n"
+                      f"{service.log_tail()}", file=sys.stderr)
+                return 1
+            finally:
+                if service is not None:
+                    service.stop()
+        if doc is None:
+            try:
+                doc = asyncio.run(_fly(config, flows, args.attack, timeline, None, flows))
+            except TimeoutError as exc:
+                print(f"mavroute demo: {exc}", file=sys.stderr)
+                return 1
     doc["service"] = how
     doc["wall_s"] = time.monotonic() - started
     if args.json:
@@ -198,7 +218,7 @@ def run(args) -> int:
     speed = "static" if config.speed_mps == 0 else f"random waypoint at {config.speed_mps:g} m/s"
     print(f"mavroute demo: {config.nodes} simulated UAVs ({speed}, 1 km x 1 km at 130-140 m, "
           f"telemetry {config.telemetry_hz:g} Hz) on 127.0.0.1, one UDP socket each")
-    print(f"service    {how}; flows "
+    print(f"service    {how}, learner {ALGORITHM}; flows "
           f"{', '.join(f'{s}->{d}' for s, d in flows)}")
     print(format_text(doc))
     print(f"\n(paths are sysids; delays are eq. (6) on the simulator's true positions and "

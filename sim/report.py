@@ -146,8 +146,8 @@ def format_text(doc: dict) -> str:
                          _fmt_us(f["optimal_delay_s"]), _fmt_gap(f["gap"]),
                          _fmt_ratio(before.get("delivery_ratio"))])
         return "\n".join(lines + _table(rows, left={0, 1}))
-    rows = [["flow", "original path", "us", "opt us", "recovered path", "us", "opt us",
-             "recovery", "delivered before", "after"]]
+    rows = [["flow", "original path", "delay us", "opt us", "recovered path", "delay us",
+             "opt us", "recovery", "delivered before", "after"]]
     for f in flows:
         before = f["phases"].get("before", {}).get("delivery_ratio")
         after = f["phases"].get("after", {}).get("delivery_ratio")
