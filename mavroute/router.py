@@ -549,9 +549,9 @@ class Router:
         if self.swarm.version == self._checked_version:
             return
         self._last_check_s = now
-        topo = self.swarm.topology(now)
+        links = self.swarm.links(now)
         self._checked_version = self.swarm.version
-        if not np.array_equal(topo.links, self._baseline):
+        if not np.array_equal(links, self._baseline):
             self._links_due_s = now + self.config.debounce_s
 
     def refresh(self) -> list[Outgoing]:
@@ -610,7 +610,7 @@ class Router:
             self._links_due_s = None
         if not todo:
             if full:  # no flows: nothing to route, but the link change is taken in
-                self._set_baseline(self.swarm.topology(now).links)
+                self._set_baseline(self.swarm.links(now))
             return None
         topo = self.swarm.topology(now)
         full = full or len(todo) == len(self.flows)  # every flow sees the current links

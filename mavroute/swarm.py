@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .geo import LocalFrame
-from .topology import NetworkParams, Topology, distance_matrix_m, geometric_links
+from .topology import NetworkParams, Topology
 
 MAX_SYSID = 254
 """UAV sysids run 1..254 (255 is the ground-station convention)."""
@@ -118,6 +118,7 @@ class Swarm:
         """Address last heard from each sysid (UAVs and other senders alike)."""
         self._version = 0  # bumped on every change that can change the topology
         self._cached: tuple[int, Topology] | None = None
+        self._cached_links: tuple[int, np.ndarray] | None = None
 
     # --- ingestion (one call per event; keep these cheap) ---------------------------------
 
@@ -260,17 +261,48 @@ class Swarm:
         self.expire(now)
         if self._cached is not None and self._cached[0] == self._version:
             return self._cached[1]
-        self._convert_stale()
-        live = np.zeros(MAX_SYSID, dtype=bool)
-        live[[slot(s) for s in self._live]] = True
-        positions_m = self._enu_m.copy()
-        base = geometric_links(distance_matrix_m(positions_m), self.params.o_min_m,
-                               self.params.o_max_m)
-        base &= live[:, None] & live[None, :]
+        base = self._base_links()
         queue = np.asarray(self._queue[1:], dtype=float)
-        topo = Topology(SLOT_IDS, positions_m, queue, self.params, base, frozenset(self.attacked))
+        topo = Topology(SLOT_IDS, self._enu_m.copy(), queue, self.params, base,
+                        frozenset(self.attacked))
         self._cached = (self._version, topo)
         return topo
+
+    def links(self, now: float) -> np.ndarray:
+        """The (254, 254) link matrix of :meth:`topology`, without building the delays.
+
+        This is what the router compares, often, to notice link changes; it costs a fraction
+        of a full topology. Attacked UAVs have no links here either.
+        """
+        self.expire(now)
+        if self._cached is not None and self._cached[0] == self._version:
+            return self._cached[1].links
+        if self._cached_links is None or self._cached_links[0] != self._version:
+            links = self._base_links()
+            dead = [slot(a) for a in self.attacked]
+            links[dead, :] = False
+            links[:, dead] = False
+            self._cached_links = (self._version, links)
+        return self._cached_links[1]
+
+    def _base_links(self) -> np.ndarray:
+        """The O_min/O_max rule among live UAVs, before attacks (one function for both views).
+
+        Squared distances from the Gram matrix of the live positions: cheaper than the full
+        distance matrix, and the same numbers whichever view asks.
+        """
+        self._convert_stale()
+        base = np.zeros((MAX_SYSID, MAX_SYSID), dtype=bool)
+        idx = np.fromiter((slot(s) for s in self._live), dtype=np.intp, count=len(self._live))
+        if idx.size < 2:
+            return base
+        p = self._enu_m[idx]
+        sq = np.einsum("ij,ij->i", p, p)
+        d2_m2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * (p @ p.T), 0.0)
+        linked = (d2_m2 >= self.params.o_min_m ** 2) & (d2_m2 <= self.params.o_max_m ** 2)
+        np.fill_diagonal(linked, False)
+        base[np.ix_(idx, idx)] = linked
+        return base
 
     def _convert_stale(self) -> None:
         """Turn the fixes received since the last call into ENU metres."""

@@ -153,3 +153,17 @@ def test_snapshot_restores_origin_attacked_set_and_known_sysids():
     assert fresh.known(3) and fresh.known(4) and not fresh.known(5)
     fresh.observe_position(at(3, (10, 0, 0)), "a", now=1.0)
     assert fresh.node(3).position_m == pytest.approx(s.node(3).position_m, abs=1e-6)
+
+
+def test_link_view_equals_the_topology_links_attacks_and_timeouts_included():
+    rng = np.random.default_rng(5)
+    s = Swarm(origin=FRAME, node_timeout_s=1.0)
+    for sysid in range(1, 120):
+        s.observe_position(at(sysid, tuple(rng.uniform(0, 1000, 3))), "x",
+                           now=0.0 if sysid % 7 else -5.0)  # every 7th is already silent
+    for sysid in (3, 50, 99):
+        s.mark_attacked(sysid)
+    links = s.links(now=0.5).copy()
+    topo = s.topology(now=0.5)
+    np.testing.assert_array_equal(links, topo.links)
+    assert links.any() and not links[slot(7)].any() and not links[slot(50)].any()
