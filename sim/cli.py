@@ -173,11 +173,10 @@ def choose_flows(config: SwarmConfig, args) -> list[tuple[int, int]]:
         return [tuple(f) for f in args.flow]
     scenario = generate(config.nodes, config.seed, config.params, area_m=config.area.size_m,
                         altitude_m=(config.area.altitude_min_m, config.area.altitude_max_m))
-    flows = pick_flows(scenario.topology(), args.flows, max(args.attack, 1), seed=config.seed)
+    flows = pick_flows(scenario.topology(), args.flows, args.attack, seed=config.seed)
     if not flows:
-        raise UsageError(f"no flow of this {config.nodes}-UAV swarm (seed {config.seed}) has a "
-                         f"relay that a top-{args.attack} attack cuts; try another --seed or "
-                         f"give --flow S:D")
+        raise UsageError(f"no two UAVs of this {config.nodes}-UAV swarm (seed {config.seed}) "
+                         f"need a relay; give --flow S:D")
     return flows
 
 

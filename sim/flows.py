@@ -5,6 +5,10 @@ the attacker's top-K NIRM UAVs then miss its path entirely, which demonstrates n
 module draws seeded pairs and keeps a set in which at least one flow's optimal path crosses a
 target, every flow has a relay (two hops or more), every flow can still be routed after the
 attack, and no two flows share a destination (a UAV keeps one next hop per destination).
+
+Sometimes no pair qualifies: NIRM ranks by topology, eq. (8)-(10), while the least-delay
+paths avoid UAVs with long queues, eq. (12), and in some swarms the top-ranked UAVs all have
+long queues and relay nothing. Then the flows are relayed pairs that the attack misses.
 """
 
 from __future__ import annotations
@@ -66,8 +70,9 @@ def pick_flows(truth: Topology, n_flows: int, k: int, seed: int = 0) -> list[Flo
     Returns
     -------
     list of (source, destination)
-        The first flow is cut by the attack. Empty when no pair qualifies (a swarm too
-        sparse or too dense for a k-node attack to cut any relayed path).
+        When some pair qualifies, the first flow is cut by the attack and every flow survives
+        it. Otherwise (or with ``k`` 0) relayed flows that survive it. Empty only when no pair
+        needs a relay.
     """
     graph = truth.graph()
     graph.remove_nodes_from(truth.attacked)
@@ -78,25 +83,29 @@ def pick_flows(truth: Topology, n_flows: int, k: int, seed: int = 0) -> list[Flo
     def after(targets: tuple[int, ...]) -> _AllPairs:
         return _AllPairs(truth.with_attacked(targets))
 
-    def acceptable(flows: list[Flow]) -> bool:
-        """At least one flow is cut by the attack, and every flow survives it."""
+    def acceptable(flows: list[Flow], need_cut: bool) -> bool:
+        """Every flow survives the attack, and (``need_cut``) at least one is cut by it."""
         protected = {n for f in flows for n in f}
         targets = tuple([n for n in rank if n not in protected][:k])
         cut = any(set(intact.path(f)[1:-1]) & set(targets) for f in flows)
-        return cut and all(after(targets).path(f) is not None for f in flows)
+        return (cut or not need_cut) and all(after(targets).path(f) is not None for f in flows)
 
     rng = np.random.default_rng(seed)
     ids = [i for i in truth.ids if i not in truth.attacked]
     pairs = [(s, d) for s in ids for d in ids if s != d]
     relayed = [pairs[i] for i in rng.permutation(len(pairs))
                if len(intact.path(pairs[i]) or ()) >= 3]
-    first = next((f for f in relayed if acceptable([f])), None)
+    need_cut = k > 0
+    first = next((f for f in relayed if acceptable([f], need_cut)), None) if need_cut else None
     if first is None:
-        return []
+        need_cut = False
+        first = next((f for f in relayed if acceptable([f], False)), None)
+        if first is None:
+            return []
     chosen = [first]
     for flow in relayed:
         if len(chosen) >= n_flows:
             break
-        if flow[1] not in {d for _, d in chosen} and acceptable(chosen + [flow]):
+        if flow[1] not in {d for _, d in chosen} and acceptable(chosen + [flow], need_cut):
             chosen.append(flow)
     return chosen

@@ -131,6 +131,8 @@ def format_text(doc: dict) -> str:
                          f"to the recovered next hops at every UAV on the new path(s)")
         elif hit:
             lines.append("recovery   none: no hit flow got a recovered route")
+        else:
+            lines.append("recovery   not needed: no flow's route used an attacked UAV")
         lines.append(f"acks       {len(attack['acked'])}/{len(attack['targets'])} notices "
                      f"acknowledged after {attack['notice_sends']} sends "
                      f"({attack['retries']} retries)")
