@@ -723,6 +723,10 @@ class Router:
         """The current entries for ``destination``: target sysid -> its last pushed update."""
         return dict(self._tables.get(destination, {}))
 
+    def q_table(self, destination: int):
+        """The learner's Q-table for ``destination`` (warm start of its next recompute), or None."""
+        return self._q.get(destination)
+
     def next_hops(self, destination: int) -> dict[int, int]:
         """target sysid -> next hop for ``destination`` (0 for UNREACHABLE)."""
         return {n: u.next_hop for n, u in self._tables.get(destination, {}).items()}

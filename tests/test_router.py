@@ -27,7 +27,7 @@ from mavroute.link.events import (
 from mavroute.router import Router, RouterConfig, merge_paths
 from mavroute.routing import optimal_route
 from mavroute.swarm import Swarm, slot
-from mavroute.topology import NetworkParams, build_topology
+from mavroute.topology import build_topology
 
 FRAME = LocalFrame(47.0, 8.0, 100.0)
 # A hand-placed swarm (ENU metres). With O_min 30 m and O_max 500 m the links are
@@ -204,6 +204,21 @@ def test_attack_on_the_destination_tells_the_source_it_is_unreachable():
     assert out[0].address == addr(1)
     assert not router.flows[(1, 5)].reachable
     assert "1->5 unreachable" in router.reports[-1].line
+
+
+def test_restore_notice_brings_the_uav_back_after_the_debounce():
+    router = make_router(debounce_s=0.2)
+    router.recompute_now(T0)
+    router.receive(notice(3, seq=1), GCS_ADDR, T0 + 1)
+    router.recompute_now(T0 + 1)
+    assert 3 not in router.flows[(1, 5)].path
+    out = router.receive(notice(3, seq=2, state=0), GCS_ADDR, T0 + 2)
+    assert acks(out)[0].result == ACCEPTED and router.swarm.attacked == set()
+    router.tick(T0 + 2)
+    assert not router.due(T0 + 2.1) and router.due(T0 + 2.2)
+    pushed = updates(router.recompute_now(T0 + 2.2))
+    assert chain(router, 1, 5) == [1, 3, 4, 5]
+    assert all(not u.flags & FLAG_RECOVERED for u in pushed)  # a restore is not an attack
 
 
 def test_attack_on_a_uav_no_route_uses_recomputes_nothing():
@@ -448,13 +463,13 @@ def test_snapshot_and_restore_keep_flows_attacked_q_and_version():
     assert list(restored.flows) == [(1, 5), (7, 4)]
     assert restored.swarm.attacked == {3} and restored.swarm.origin == FRAME
     assert restored.route_version == 2
-    np.testing.assert_array_equal(restored._q[5].values, router._q[5].values)
+    np.testing.assert_array_equal(restored.q_table(5).values, router.q_table(5).values)
     # A retransmitted notice after the restart is still a duplicate.
     out = restored.receive(notice(3, seq=4), GCS_ADDR, T0 + 2)
     assert acks(out)[0].result == DUPLICATE
     feed(restored, T0 + 2)
     job = restored.start_recompute(T0 + 2)
-    assert job.warm[slot(5)] is restored._q[5]
+    assert job.warm[slot(5)] is restored.q_table(5)
     restored.finish_recompute(job.run(), T0 + 2)
     assert restored.route_version == 3
     assert chain(restored, 1, 5) == router.flows[(1, 5)].path
