@@ -78,6 +78,9 @@ def summarize(swarm: SimulatedSwarm) -> dict:
         "flows": [flow_summary(swarm, f, attack) for f in swarm.flows],
         "delivery_ratio": {phase: swarm.meter.total(phase).delivery_ratio
                            for phase in ("before", "after")},
+        "packets": {phase: {k: v for k, v in swarm.meter.total(phase).to_json().items()
+                            if k in ("sent", "delivered", "lost")}
+                    for phase in ("before", "after")},
         "route_messages": swarm.route_messages,
         "late_ticks": swarm.late_ticks,
     }
@@ -136,9 +139,12 @@ def format_text(doc: dict) -> str:
         lines.append(f"acks       {len(attack['acked'])}/{len(attack['targets'])} notices "
                      f"acknowledged after {attack['notice_sends']} sends "
                      f"({attack['retries']} retries)")
+        after = doc["packets"]["after"]
+        lost = sum(after["lost"].values())
+        why = ", ".join(f"{n} {reason.replace('_', ' ')}" for reason, n in after["lost"].items())
         lines.append(f"delivery   {_fmt_ratio(ratio['before'])} before the attack, "
-                     f"{_fmt_ratio(ratio['after'])} after (packets lost while recovering "
-                     f"included)")
+                     f"{_fmt_ratio(ratio['after'])} from the attack on ({lost} of "
+                     f"{after['sent']} packets lost{': ' + why if why else ''})")
     lines.append("")
     if attack is None:
         rows = [["flow", "path", "delay us", "optimum us", "gap", "delivered"]]

@@ -83,7 +83,10 @@ def test_pushed_routes_are_dijkstra_on_the_simulators_ground_truth():
                 assert entry.est_delay_us == pytest.approx(
                     swarm.optimal_delay_s(flow) * 1e6, abs=1.0)
                 assert entry.hops_to_go == len(chain.path) - 1
-            # Every UAV got its routes unicast on its own socket, nothing misaddressed.
+            # The service learned each UAV's own socket from its traffic and sent each UAV
+            # only its own routes.
+            for sysid, address in swarm.addresses.items():
+                assert tuple(service.router.swarm.address(sysid)[:2]) == address
             assert all(u.misaddressed == 0 for u in swarm.uavs.values())
 
     run(scenario())
