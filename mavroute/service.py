@@ -167,9 +167,11 @@ class RoutingService:
         self._tasks = [asyncio.create_task(self._recompute_loop(), name="mavroute-recompute"),
                        asyncio.create_task(self._timer_loop(), name="mavroute-timer")]
         host, port = self.local_address[:2]
-        logger.info("listening on %s (udpin:%s:%d), sysid %d compid %d, %d flow(s), "
-                    "O_min %g m, O_max %g m, signing %s", cfg.listen, host, port, cfg.sysid,
-                    cfg.compid, len(cfg.flows), cfg.o_min_m, cfg.o_max_m,
+        bound = f"udpin:{host}:{port}"
+        asked = "" if bound == cfg.listen else f" (--listen {cfg.listen})"
+        logger.info("listening on %s%s, sysid %d compid %d, %d flow(s), O_min %g m, "
+                    "O_max %g m, signing %s", bound, asked, cfg.sysid, cfg.compid,
+                    len(cfg.flows), cfg.o_min_m, cfg.o_max_m,
                     "required" if cfg.signing_key else "off")
         self._wake.set()  # flows given on the command line are due at once
 
