@@ -5,7 +5,7 @@ gives the project's tuned value beside it. Three presets are named:
 
 - :data:`PAPER`: exactly the paper, gamma 0.9, alpha 0.01, lambda 0.9, epsilon 0.001, Q = 0.
 - :data:`TUNED`: the project default (``learn_route(params=None)``). Why each value differs from
-  the paper is said on the field and measured in ``tools/bench/rl.py``.
+  the paper is said on the field and measured by ``python -m mavroute.rl.bench``.
 - :data:`Q_ROUTING`: the Boyan & Littman (NIPS 1993) baseline, learning rate 0.5, epsilon 0.1.
 """
 
@@ -26,33 +26,52 @@ Q_INITS = ("zero", "hop-bound")
 class LearnerParams:
     """Hyperparameters of Sarsa(lambda), Sarsa, Q-learning and Q-routing.
 
-    Defaults are the paper's; ``# tuned:`` gives the value of :data:`TUNED`.
+    Defaults are the paper's; ``# tuned:`` gives the value of :data:`TUNED`. Figures quoted
+    below come from ``python -m mavroute.rl.bench`` (200 seeded flows per N).
     """
 
     gamma: float = 0.9  # tuned: 1.0
-    """Discount, eq. (17). Episodes always terminate (destination or step bound), so the
-    undiscounted return is finite, and only gamma = 1 makes the learned optimum the least-delay
-    path of objective (7): with gamma < 1 a path whose costly hops come late looks cheaper."""
-    alpha: float = 0.01  # tuned: 0.5
-    """Step size, eq. (16)/(19). The MDP is deterministic, so a large step is safe."""
-    lam: float = 0.9  # tuned: 0.5
-    """lambda of the eligibility traces, eq. (19): E <- gamma lambda E. Sarsa(lambda) only."""
+    """Discount, eq. (17). Episodes always end (destination or step bound), so the undiscounted
+    return is finite, and only gamma = 1 makes the learned optimum the least-delay path of
+    objective (7): with gamma < 1 a path whose costly hops come late looks cheaper (at gamma
+    0.9, 4-6 % of flows end on a path that Dijkstra beats)."""
+    alpha: float = 0.01  # tuned: 1.0
+    """Step size, eq. (16)/(19). The MDP is deterministic (a hop's reward and next state never
+    vary), so nothing needs averaging: alpha = 1 reaches the stopping rule in about a tenth of
+    the episodes of alpha = 0.5, which spends them halving TD errors."""
+    lam: float = 0.9  # tuned: 0.2
+    """lambda of the eligibility traces, eq. (19): E <- gamma lambda E. Sarsa(lambda) only.
+    With an optimistic Q the traces carry a disappointing late hop back to earlier pairs even
+    when the node after them had a better action, so some pairs end below their true value
+    (0.1-0.7 % of flows suboptimal without :attr:`certify`, more as lambda grows); 0.2 needs
+    the fewest repair episodes of the lambdas > 0 measured."""
     epsilon: float = 0.001  # tuned: 0.0
-    """Exploration probability of the epsilon-greedy policy, eq. (20). With an optimistic
-    initial Q, the greedy policy explores on its own (optimism in the face of uncertainty)."""
+    """Exploration probability of the epsilon-greedy policy, eq. (20). An optimistic initial
+    Q explores by itself (every untried action looks better than a tried one); random
+    exploration on top only adds detours whose cost the traces spread (epsilon 0.01: 80-86 %
+    of flows optimal)."""
     q_init: str = "zero"  # tuned: "hop-bound"
-    """Initial Q, one of :data:`Q_INITS`."""
-    mask_revisits: bool = False  # tuned: True
+    """Initial Q, one of :data:`Q_INITS`. Zero at N = 250: 75 % of flows within 1 %, 1.3 s per
+    flow; hop-bound: 100 %, about 1 ms."""
+    mask_revisits: bool = False  # tuned: False
     """Forbid actions that return to a node already visited in this episode (unless no other
-    action is left). A least-delay path never revisits a node, since every hop costs > 0."""
+    action is left). Measured, it does not pay with the hop-bound Q (same optimality and
+    episodes), so the default leaves it off."""
     max_steps: int | None = None
     """Step bound per episode; None means the number of nodes (a loop-free path has fewer hops).
     The paper gives none."""
+    certify: bool = False  # tuned: True
+    """Stopping rule, second half: also require Q >= TQ (no pair below its one-step optimistic
+    backup) on every pair that could lie on a better path, repairing each violation with an
+    exploring-start episode. With an optimistic initial Q the stopped greedy path is then
+    provably optimal; without it the traces (see :attr:`lam`) occasionally leave a better hop
+    underestimated and never retried."""
     episode_budget: int = 3000
     """Episodes the stopping rule may use at most (``learn_route(episodes=None)``)."""
-    td_tol: float = 1e-3
+    td_tol: float = 1e-3  # tuned: 1e-6
     """Stopping rule: stop once the greedy path reaches the destination and every TD error along
-    it is at most ``td_tol`` times the path's return."""
+    it is at most ``td_tol`` times the path's return (or one cheapest hop, if larger). 1e-3
+    leaves near-ties within 0.1 % unresolved."""
 
     def __post_init__(self):
         if not 0.0 < self.gamma <= 1.0:
@@ -80,9 +99,10 @@ class LearnerParams:
 PAPER = LearnerParams()
 """The paper's values (Sec. IV-A): gamma 0.9, alpha 0.01, lambda 0.9, epsilon 0.001, Q = 0."""
 
-TUNED = LearnerParams(gamma=1.0, alpha=0.5, lam=0.2, epsilon=0.0, q_init="hop-bound",
-                      mask_revisits=True, td_tol=1e-6)
-"""The project default. See each field of :class:`LearnerParams` for why."""
+TUNED = LearnerParams(gamma=1.0, alpha=1.0, lam=0.2, epsilon=0.0, q_init="hop-bound",
+                      certify=True, td_tol=1e-6)
+"""The project default: undiscounted, alpha 1, lambda 0.2, greedy, optimistic hop-bound Q,
+certified stopping rule. See each field of :class:`LearnerParams` for why."""
 
 Q_ROUTING = LearnerParams(gamma=1.0, alpha=0.5, lam=0.0, epsilon=0.1, q_init="zero")
 """Boyan & Littman's Q-routing baseline: learning rate 0.5, epsilon 0.1, estimates start at 0."""

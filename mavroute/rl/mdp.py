@@ -23,8 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import shortest_path
 
 REWARDS = ("objective", "paper")
 REWARD_SCALE = 100.0
@@ -48,6 +46,8 @@ class RoutingMDP:
     hops_to_go : ndarray, shape (n,)
         Fewest hops from each node to the destination (``inf`` if it cannot reach it), by a
         breadth-first search on the reversed links. It is a connectivity fact, not a delay.
+    delay_s : ndarray, shape (n, n)
+        A copy of the delays with the diagonal set to ``inf`` (no self-links).
     actions : ndarray, shape (n, n), bool
         ``actions[i, j]``: hop i -> j exists and j can reach the destination.
 
@@ -66,7 +66,7 @@ class RoutingMDP:
     """
 
     def __init__(self, delay_s: np.ndarray, destination: int, reward: str = "objective"):
-        delay_s = np.asarray(delay_s, dtype=float)
+        delay_s = np.array(delay_s, dtype=float)        # a copy: its diagonal is cleared
         if delay_s.ndim != 2 or delay_s.shape[0] != delay_s.shape[1]:
             raise ValueError(f"delay_s must be a square (n, n) matrix, got shape {delay_s.shape}")
         n = delay_s.shape[0]
@@ -74,24 +74,22 @@ class RoutingMDP:
             raise ValueError(f"destination index {destination} is outside 0..{n - 1}")
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
+        np.fill_diagonal(delay_s, np.inf)
         self.delay_s = delay_s
         self.n = n
         self.destination = int(destination)
         self.reward_kind = reward
         link = np.isfinite(delay_s)
-        np.fill_diagonal(link, False)
-        rows, cols = np.nonzero(link)
-        reversed_links = csr_matrix((np.ones(rows.size), (cols, rows)), shape=(n, n))
-        self.hops_to_go = shortest_path(reversed_links, unweighted=True, indices=destination)
+        self.hops_to_go = hops_to(link, destination)
         self.actions = link & np.isfinite(self.hops_to_go)[None, :]
         self.actions[destination, :] = False
-        # H_k of (13): the hop into the destination is charged 0 under the paper's reward.
-        self._charge = np.ones(n)
-        if reward == "paper":
-            self._charge[destination] = 0.0
-        with np.errstate(invalid="ignore"):
-            self.reward_matrix = np.where(link, -REWARD_SCALE * delay_s * self._charge, -np.inf)
+        self.reward_matrix = -REWARD_SCALE * delay_s
         """r(s, a) of eq. (13) for every hop, ``-inf`` where there is no link."""
+        if reward == "paper":        # H_k = 0: the hop into the destination is free
+            self.reward_matrix[:, destination] = np.where(link[:, destination], 0.0, -np.inf)
+        cheapest_s = float(delay_s.min()) if link.any() else 1.0
+        self.cheapest_hop_reward = REWARD_SCALE * cheapest_s
+        """100 x the cheapest link delay: the reward scale of one hop, for tolerances."""
 
     def reachable(self, source: int) -> bool:
         """True when the destination can be reached from ``source``."""
@@ -106,31 +104,47 @@ class RoutingMDP:
         p = np.asarray(path, dtype=int)
         return self.reward_matrix[p[:-1], p[1:]]
 
-    def remaining_cost_bound_s(self) -> np.ndarray:
-        """A lower bound h(y) on the charged delay from each node y to the destination.
+    def remaining_cost_bound_s(self, gamma: float = 1.0) -> np.ndarray:
+        """A lower bound h(y) on the (discounted) charged delay from each node y to the destination.
 
-        Any path from y needs at least ``hops_to_go[y]`` hops; its first hop costs at least
-        y's cheapest link and every other one at least the cheapest link of the network, so
-        h(y) = min_j T_yj + (hops_to_go[y] - 1) min T (objective reward). Under the paper's
-        reward the last hop is free, so one hop fewer is charged. h(destination) = 0.
-        h is consistent (h(x) <= T_xy + h(y)), hence admissible.
+        Any path from y needs at least ``hops_to_go[y]`` hops, and k of them are charged (all of
+        them under the objective reward, all but the last under the paper's). The first costs at
+        least y's cheapest link and each other one at least the cheapest link of the network,
+        so h(y) = min_j T_yj + min T (gamma + gamma^2 + ... + gamma^(k-1)), and 0 when k <= 0.
+        h is consistent (h(x) <= T_xy + gamma h(y)), hence admissible. It uses hop counts and
+        single link delays only, never a least-delay path.
         """
-        finite = np.where(self.actions, self.delay_s, np.inf)
-        cheapest_out_s = finite.min(axis=1)
-        hops = self.hops_to_go
-        if self.reward_kind == "paper":
-            hops = hops - 1.0
-        reach = np.isfinite(hops)
-        if not reach.any() or not np.isfinite(cheapest_out_s).any():
-            return np.where(reach, 0.0, np.inf)
-        cheapest_s = float(cheapest_out_s[np.isfinite(cheapest_out_s)].min())
+        cheapest_out_s = self.delay_s.min(axis=1)      # inf for a node without links
+        cheapest_s = self.cheapest_hop_reward / REWARD_SCALE
+        charged_hops = self.hops_to_go - (1.0 if self.reward_kind == "paper" else 0.0)
+        reach = np.isfinite(charged_hops)
+        k = np.where(reach, np.maximum(charged_hops, 0.0), 0.0)
+        if gamma == 1.0:
+            later_hops = k - 1.0                      # gamma + ... + gamma^(k-1) with gamma = 1
+        else:
+            later_hops = gamma * (1.0 - gamma ** (k - 1.0)) / (1.0 - gamma)
         with np.errstate(invalid="ignore"):
-            bound = np.where(hops >= 1, cheapest_out_s + (hops - 1) * cheapest_s, 0.0)
+            bound = np.where(k >= 1, cheapest_out_s + later_hops * cheapest_s, 0.0)
         bound[self.destination] = 0.0
         return np.where(reach, bound, np.inf)
 
 
-def initial_q(mdp: RoutingMDP, q_init: str) -> np.ndarray:
+def hops_to(link: np.ndarray, destination: int) -> np.ndarray:
+    """Fewest hops from every node to ``destination`` over ``link`` (row = sender), by a
+    breadth-first search backwards from the destination; ``inf`` where it cannot be reached."""
+    hops = np.full(link.shape[0], np.inf)
+    hops[destination] = 0.0
+    frontier = np.array([destination])
+    level = 0
+    while frontier.size:
+        level += 1
+        new = link[:, frontier].any(axis=1) & np.isinf(hops)
+        hops[new] = level
+        frontier = np.flatnonzero(new)
+    return hops
+
+
+def initial_q(mdp: RoutingMDP, q_init: str, gamma: float = 1.0) -> np.ndarray:
     """The initial Q-table of Algorithm 1, which allows any initialisation.
 
     Parameters
@@ -139,9 +153,11 @@ def initial_q(mdp: RoutingMDP, q_init: str) -> np.ndarray:
     q_init : {"zero", "hop-bound"}
         ``"zero"``: Q(s, a) = 0 for every action, as in the paper (with negative rewards this is
         optimistic, so greedy exploration tries every untried action first).
-        ``"hop-bound"``: Q(s, a) = -100 (c(s, a) + h(a)), with c the charged delay of the hop
-        and h :meth:`RoutingMDP.remaining_cost_bound_s`. It never underestimates the true Q of
-        objective (7) (admissible, optimistic) and uses no delay-optimal path or distance.
+        ``"hop-bound"``: Q(s, a) = -100 (c(s, a) + gamma h(a)), with c the charged delay of
+        the hop and h :meth:`RoutingMDP.remaining_cost_bound_s`. It never underestimates the
+        true Q (admissible, optimistic) and uses no least-delay path.
+    gamma : float
+        The discount the bound is built for.
 
     Returns
     -------
@@ -151,11 +167,12 @@ def initial_q(mdp: RoutingMDP, q_init: str) -> np.ndarray:
     if q_init == "zero":
         return np.where(mdp.actions, 0.0, -np.inf)
     if q_init == "hop-bound":
-        h_s = mdp.remaining_cost_bound_s()
-        hop_s = mdp.delay_s * mdp._charge[None, :]
-        with np.errstate(invalid="ignore"):
-            q = -REWARD_SCALE * (hop_s + h_s[None, :])
-        return np.where(mdp.actions, q, -np.inf)
+        # -inf exactly where there is no action: no link (r = -inf), a next hop that cannot
+        # reach the destination (h = inf), or the destination's own row.
+        h_s = mdp.remaining_cost_bound_s(gamma)
+        q = mdp.reward_matrix - REWARD_SCALE * gamma * h_s[None, :]
+        q[mdp.destination, :] = -np.inf
+        return q
     raise ValueError(f"unknown q_init {q_init!r}")
 
 
@@ -173,12 +190,16 @@ class QTable:
     algorithm: str
 
 
-def warm_start_q(previous: QTable, mdp: RoutingMDP, fresh: np.ndarray) -> np.ndarray:
+def warm_start_q(previous: QTable, mdp: RoutingMDP, fresh: np.ndarray,
+                 tighten: bool = True) -> np.ndarray:
     """Q-values for a changed network, starting from ``previous`` (recovery after an attack).
 
     Every action that no longer exists (an attacked node's row and column are ``inf`` in the
-    new delay matrix) is removed; the surviving actions keep their learned values; actions that
-    are new take their value from ``fresh`` (the initial table of the new MDP).
+    new delay matrix) is removed; actions that are new take their value from ``fresh`` (the
+    initial table of the new MDP); the surviving actions keep their learned values, or with
+    ``tighten`` the smaller of the learned and the fresh value. Both are optimistic after an
+    attack (removing nodes only lengthens paths), so their minimum is too, and it is tighter:
+    the fresh hop bound already knows the hops that the attack added.
 
     Raises
     ------
@@ -194,5 +215,6 @@ def warm_start_q(previous: QTable, mdp: RoutingMDP, fresh: np.ndarray) -> np.nda
     if previous.reward != mdp.reward_kind:
         raise ValueError(f"warm start was learned with reward {previous.reward!r}, "
                          f"not {mdp.reward_kind!r}")
-    learned = np.isfinite(previous.values)
-    return np.where(mdp.actions, np.where(learned, previous.values, fresh), -np.inf)
+    prev = previous.values
+    kept = np.minimum(prev, fresh) if tighten else prev
+    return np.where(np.isneginf(prev) | np.isneginf(fresh), fresh, kept)

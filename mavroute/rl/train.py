@@ -24,7 +24,7 @@ from ..delay import path_delay_s
 from ..routing import optimal_route
 from . import q_learning, q_routing, sarsa, sarsa_lambda
 from .config import Q_ROUTING, TUNED, LearnerParams
-from .mdp import QTable, RoutingMDP, initial_q, warm_start_q
+from .mdp import REWARD_SCALE, QTable, RoutingMDP, hops_to, initial_q, warm_start_q
 from .policy import NO_ACTION, epsilon_greedy, greedy_path, path_td_errors
 
 ALGORITHMS = ("sarsa-lambda", "sarsa", "q-learning", "q-routing")
@@ -57,10 +57,14 @@ class LearnResult:
     q : QTable
         The learned Q-values; pass as ``warm_start`` after the network changes.
     rewards, steps : list
-        Return and number of steps of each episode.
+        Return and number of steps of each episode (repair episodes start elsewhere; see
+        ``repairs``).
     converged : bool
         The stopping rule fired (greedy path reached the destination with vanishing TD errors)
         before the episode budget ran out. Always False when ``episodes`` was given.
+    repairs : int
+        How many of the episodes were exploring starts that repaired underestimated pairs
+        (``LearnerParams.certify``).
     """
 
     path: list[int] | None
@@ -72,12 +76,17 @@ class LearnResult:
     rewards: list[float] = field(default_factory=list)
     steps: list[int] = field(default_factory=list)
     converged: bool = False
+    repairs: int = 0
 
 
 def run_episode(q: np.ndarray, mdp: RoutingMDP, source: int, update: Callable,
                 params: LearnerParams, rng: np.random.Generator,
-                traces: sarsa_lambda.Traces, max_steps: int) -> tuple[float, int]:
+                traces: sarsa_lambda.Traces, max_steps: int,
+                first_action: int | None = None) -> tuple[float, int]:
     """One episode from ``source`` until the destination or ``max_steps`` hops.
+
+    ``first_action`` forces the first hop (an exploring start); the policy (20) takes every
+    other one.
 
     Returns
     -------
@@ -102,6 +111,8 @@ def run_episode(q: np.ndarray, mdp: RoutingMDP, source: int, update: Callable,
     traces.clear()                                                    # E = 0
     s = source
     a = epsilon_greedy(actions_of(s), epsilon, rng)                   # (20)
+    if first_action is not None:
+        a = first_action
     episode_return = 0.0
     for step in range(1, max_steps + 1):
         r = reward[s, a]                                              # (13)
@@ -116,26 +127,96 @@ def run_episode(q: np.ndarray, mdp: RoutingMDP, source: int, update: Callable,
     return episode_return, max_steps
 
 
+@dataclass
+class TrainLog:
+    """What :func:`train` did: per-episode returns and steps, and how it ended."""
+
+    rewards: list[float] = field(default_factory=list)
+    steps: list[int] = field(default_factory=list)
+    converged: bool = False
+    """The stopping rule fired."""
+    repairs: int = 0
+    """Exploring-start episodes run to repair underestimated pairs (see :func:`train`)."""
+
+
+def tolerance(mdp: RoutingMDP, path_return: float, td_tol: float) -> float:
+    """Absolute TD tolerance: ``td_tol`` times the path's return, or times one cheapest hop."""
+    return td_tol * max(abs(path_return), mdp.cheapest_hop_reward)
+
+
 def greedy_path_is_stable(q: np.ndarray, mdp: RoutingMDP, source: int, gamma: float,
-                          td_tol: float) -> bool:
+                          td_tol: float) -> tuple[float, float] | None:
     """The stopping rule: the greedy path reaches the destination and its TD errors vanish.
 
-    "Vanish" means every TD error (17) along the path is at most ``td_tol`` times the
-    magnitude of the path's return. With an optimistic Q (never below the true value) this
-    certifies the path: Q(source, first hop) >= the best return, and it equals this path's.
+    "Vanish" means every TD error (17) along the path is at most :func:`tolerance`.
+
+    Returns
+    -------
+    (float, float) or None
+        The path's return and the tolerance used when the rule holds, else None.
     """
     path = greedy_path(q, source, mdp.destination)
     if path is None:
-        return False
+        return None
     rewards = mdp.rewards(path)
+    path_return = float(rewards.sum())
+    tol = tolerance(mdp, path_return, td_tol)
     td = path_td_errors(q, path, rewards, gamma)
-    return bool(np.abs(td).max() <= td_tol * abs(rewards.sum()))
+    return (path_return, tol) if np.abs(td).max() <= tol else None
+
+
+def underestimated_pairs(q: np.ndarray, mdp: RoutingMDP, gamma: float, tol: float,
+                         relevant: np.ndarray | None = None) -> list[tuple[int, int]]:
+    """Pairs whose value is below their one-step optimistic backup: r + gamma max Q(s', .) - Q > tol.
+
+    If no pair is, Q >= TQ for the Bellman optimality operator T, hence Q >= Q* (T is monotone
+    and its iterates converge to Q*), so a greedy path with vanishing TD errors is optimal.
+    Sarsa(lambda)'s traces can break this: a disappointing hop late in an episode lowers the
+    earlier pairs by gamma lambda delta even when the node after them has a better action left.
+
+    Only pairs in ``relevant`` are checked, when given (see :func:`best_through`).
+
+    Returns
+    -------
+    list of (state, action)
+        Ordered from the destination outwards (by hops to go of the action), so that a pair is
+        repaired after the pairs its backup depends on.
+    """
+    if relevant is None:
+        relevant = mdp.actions
+    rows = np.flatnonzero(relevant.any(axis=1))
+    if rows.size == 0:
+        return []
+    best_next = q.max(axis=1)
+    best_next[mdp.destination] = 0.0
+    with np.errstate(invalid="ignore"):            # -inf - -inf where there is no action
+        backup = mdp.reward_matrix[rows] + gamma * best_next[None, :]
+        low = ((backup - q[rows]) > tol) & relevant[rows]
+    k, cols = np.nonzero(low)
+    order = np.lexsort((rows[k], mdp.hops_to_go[cols]))
+    return [(int(rows[k[i]]), int(cols[i])) for i in order]
+
+
+def best_through(mdp: RoutingMDP, source: int) -> np.ndarray:
+    """An optimistic bound on the return of any path from ``source`` that uses pair (x, b).
+
+    Such a path reaches x after at least hops_from(x) hops, the first costing at least the
+    source's cheapest link and each other one the cheapest link of the network; from x via b
+    it costs at least the hop bound of :func:`initial_q`. ``-inf`` where there is no action.
+    A pair whose bound is below a known path's return cannot be on a better path.
+    """
+    upper = initial_q(mdp, "hop-bound")
+    hops_from = hops_to(mdp.actions.T, source)
+    first_s = mdp.delay_s[source].min()
+    cheapest_s = mdp.cheapest_hop_reward / REWARD_SCALE
+    with np.errstate(invalid="ignore"):
+        prefix_s = np.where(hops_from >= 1, first_s + (hops_from - 1.0) * cheapest_s, 0.0)
+        return upper - REWARD_SCALE * prefix_s[:, None]
 
 
 def train(q: np.ndarray, mdp: RoutingMDP, source: int, algorithm: str, params: LearnerParams,
           rng: np.random.Generator, episodes: int | None = None,
-          after_episode: Callable[[np.ndarray], bool] | None = None
-          ) -> tuple[list[float], list[int], bool]:
+          after_episode: Callable[[np.ndarray], bool] | None = None) -> TrainLog:
     """Train ``q`` in place.
 
     Parameters
@@ -148,33 +229,62 @@ def train(q: np.ndarray, mdp: RoutingMDP, source: int, algorithm: str, params: L
     params : LearnerParams
     rng : numpy.random.Generator
     episodes : int, optional
-        Exactly this many episodes. None: the stopping rule
-        (:func:`greedy_path_is_stable`), at most ``params.episode_budget`` episodes.
+        Exactly this many episodes from the source, no stopping rule. None: train until the
+        stopping rule (:func:`greedy_path_is_stable`) holds, at most ``params.episode_budget``
+        episodes. With ``params.certify`` the rule also requires that no pair is
+        :func:`underestimated_pairs`; each one found gets an exploring-start episode (start at
+        its state, take its action, then follow the policy), after which training goes on.
+        Undiscounted, pairs that cannot lie on a path better than the greedy one
+        (:func:`best_through`) are left out of that check.
     after_episode : callable, optional
         Called with ``q`` after every episode; returning True stops training.
 
     Returns
     -------
-    (rewards, steps, converged)
-        Per-episode returns and steps, and whether the stopping rule fired.
+    TrainLog
     """
     update = UPDATES[algorithm]
     traces = sarsa_lambda.Traces()
     max_steps = params.max_steps or mdp.n
     budget = params.episode_budget if episodes is None else episodes
-    rewards: list[float] = []
-    steps: list[int] = []
-    for _ in range(budget):
-        episode_return, n_steps = run_episode(q, mdp, source, update, params, rng, traces,
-                                              max_steps)
-        rewards.append(episode_return)
-        steps.append(n_steps)
-        if after_episode is not None and after_episode(q):
-            break
-        if episodes is None and greedy_path_is_stable(q, mdp, source, params.gamma,
-                                                      params.td_tol):
-            return rewards, steps, True
-    return rewards, steps, False
+    log = TrainLog()
+    bound = None
+
+    def episode(start: int, first_action: int | None = None) -> bool:
+        episode_return, n_steps = run_episode(q, mdp, start, update, params, rng, traces,
+                                              max_steps, first_action)
+        log.rewards.append(episode_return)
+        log.steps.append(n_steps)
+        return after_episode is not None and after_episode(q)
+
+    while len(log.rewards) < budget:
+        if episode(source):
+            return log
+        if episodes is not None:
+            continue
+        stable = greedy_path_is_stable(q, mdp, source, params.gamma, params.td_tol)
+        if stable is None:
+            continue
+        path_return, tol = stable
+        suspects = []
+        if params.certify:
+            # Undiscounted, only pairs that could lie on a better path need checking.
+            relevant = None
+            if params.gamma == 1.0:
+                if bound is None:
+                    bound = best_through(mdp, source)
+                relevant = bound >= path_return - tol     # False where there is no action
+            suspects = underestimated_pairs(q, mdp, params.gamma, tol, relevant)
+        if not suspects:
+            log.converged = True
+            return log
+        for state, action in suspects:
+            if len(log.rewards) >= budget:
+                break
+            log.repairs += 1
+            if episode(state, action):
+                return log
+    return log
 
 
 def _check(delay_s, source, destination, algorithm, reward) -> None:
@@ -243,7 +353,7 @@ def learn_route(delay_s: np.ndarray, source: int, destination: int,
     _check(delay_s, source, destination, algorithm, reward)
     params = params or default_params(algorithm)
     mdp = RoutingMDP(delay_s, destination, reward)
-    q = initial_q(mdp, params.q_init)
+    q = initial_q(mdp, params.q_init, params.gamma)
     if warm_start is not None:
         q = warm_start_q(warm_start, mdp, q)
     table = QTable(q, destination, reward, algorithm)
@@ -252,11 +362,11 @@ def learn_route(delay_s: np.ndarray, source: int, destination: int,
     if not mdp.reachable(source):
         return LearnResult(None, float("inf"), False, 0, time.perf_counter() - start, table)
     rng = np.random.default_rng(seed)
-    rewards, steps, converged = train(q, mdp, source, algorithm, params, rng, episodes)
+    log = train(q, mdp, source, algorithm, params, rng, episodes)
     path = greedy_path(q, source, destination)
     delay = path_delay_s(mdp.delay_s, path) if path is not None else float("inf")
-    return LearnResult(path, delay, True, len(rewards), time.perf_counter() - start, table,
-                       rewards, steps, converged)
+    return LearnResult(path, delay, True, len(log.rewards), time.perf_counter() - start, table,
+                       log.rewards, log.steps, log.converged, log.repairs)
 
 
 def episodes_to_optimal(delay_s: np.ndarray, source: int, destination: int,
@@ -293,7 +403,7 @@ def episodes_to_optimal(delay_s: np.ndarray, source: int, destination: int,
     if not np.isfinite(best_s):
         return None
     mdp = RoutingMDP(delay_s, destination, reward)
-    q = initial_q(mdp, params.q_init)
+    q = initial_q(mdp, params.q_init, params.gamma)
     if warm_start is not None:
         q = warm_start_q(warm_start, mdp, q)
     limit_s = best_s * (1.0 + rel_tol)

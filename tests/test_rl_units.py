@@ -1,0 +1,286 @@
+"""Hand-checkable behaviour of the learners: trace order, rewards, unreachable, step bound, warm start."""
+
+import numpy as np
+import pytest
+
+from mavroute.routing import delays_to
+from mavroute.rl import PAPER, TUNED, LearnerParams, QTable, RoutingMDP, learn_route
+from mavroute.rl.mdp import initial_q, warm_start_q
+from mavroute.rl.policy import NO_ACTION, epsilon_greedy, greedy_path, path_td_errors
+from mavroute.rl.train import ALGORITHMS, episodes_to_optimal
+from mavroute.scenario import generate
+
+INF = np.inf
+
+
+def one_way_line(*hop_delays_s):
+    """Directed line 0 -> 1 -> ... -> k: exactly one action per node, so no exploration."""
+    n = len(hop_delays_s) + 1
+    d = np.full((n, n), INF)
+    for i, t in enumerate(hop_delays_s):
+        d[i, i + 1] = t
+    return d
+
+
+def line(*hop_delays_s):
+    """Undirected line 0 - 1 - ... - k with the given hop delays (both directions)."""
+    d = one_way_line(*hop_delays_s)
+    return np.where(np.isfinite(d), d, d.T)
+
+
+# Sarsa(lambda), eq. (17)-(19): accumulate, update every pair, and only then decay.
+# One-way line 0 -> 1 -> 2, r = -1 then -2 (T = 0.01 s and 0.02 s), Q = 0, alpha = gamma = lambda = 0.5.
+#   step 1: delta = -1 + 0.5 * 0 - 0 = -1;  E(0,1) = 1;  Q(0,1) = -0.5;  E(0,1) -> 0.25
+#   step 2: delta = -2 - 0 = -2;            E(1,2) = 1;  Q(0,1) = -0.5 + 0.5 * -2 * 0.25 = -0.75
+#                                                        Q(1,2) = 0.5 * -2 = -1
+# Decaying before (19) would give Q(0,1) = -0.125 - 0.0625 = -0.1875 and Q(1,2) = -0.5.
+HAND = PAPER.with_(alpha=0.5, gamma=0.5, lam=0.5, epsilon=0.0)
+
+
+def test_sarsa_lambda_updates_every_pair_before_decaying_the_traces():
+    res = learn_route(one_way_line(0.01, 0.02), 0, 2, params=HAND, episodes=1)
+    q = res.q.values
+    assert q[0, 1] == pytest.approx(-0.75)
+    assert q[1, 2] == pytest.approx(-1.0)
+    assert q[0, 1] != pytest.approx(-0.1875)   # the decay-before-update bug
+
+
+def test_traces_start_at_zero_in_each_episode():
+    # Episode 2 from Q(0,1) = -0.75, Q(1,2) = -1:
+    #   step 1: delta = -1 + 0.5 * -1 + 0.75 = -0.75; Q(0,1) = -1.125; E(0,1) -> 0.25
+    #   step 2: delta = -2 + 1 = -1; Q(0,1) = -1.125 - 0.125 = -1.25; Q(1,2) = -1.5
+    # A trace left over from episode 1 (E(1,2) = 0.25) would also move Q(1,2) in step 1.
+    q = learn_route(one_way_line(0.01, 0.02), 0, 2, params=HAND, episodes=2).q.values
+    assert q[0, 1] == pytest.approx(-1.25)
+    assert q[1, 2] == pytest.approx(-1.5)
+
+
+def test_sarsa_moves_only_the_pair_just_taken():
+    # Sarsa (16)-(17), same line and params: step 1 Q(0,1) = 0.5 * -1 = -0.5; step 2 Q(1,2) = -1.
+    q = learn_route(one_way_line(0.01, 0.02), 0, 2, "sarsa", params=HAND, episodes=1).q.values
+    assert (q[0, 1], q[1, 2]) == pytest.approx((-0.5, -1.0))
+
+
+def test_q_learning_bootstraps_on_the_best_next_action_not_the_taken_one():
+    # 0 -> 1, then from 1 either 1 -> 2 (T 0.03) or 1 -> 3 -> 2; Q(1,3) starts better (0 vs -1).
+    d = np.full((4, 4), INF)
+    d[0, 1], d[1, 2], d[1, 3], d[3, 2] = 0.01, 0.03, 0.01, 0.01
+    p = PAPER.with_(alpha=1.0, gamma=1.0, epsilon=0.0)
+    mdp = RoutingMDP(d, 2)
+    q = initial_q(mdp, "zero")
+    q[1, 2] = -1.0
+    from mavroute.rl import q_learning
+    delta = q_learning.update(q, None, 0, 1, -1.0, q[1], 2, p)   # a' = 2 taken, max is Q(1,3) = 0
+    assert delta == pytest.approx(-1.0)
+    assert q[0, 1] == pytest.approx(-1.0)
+
+
+# Reward (13): "paper" charges every hop but the one into the destination.
+def test_objective_reward_charges_every_hop_and_paper_reward_frees_the_last_one():
+    d = line(0.01, 0.02)   # 0 - 1 - 2, destination 2
+    objective = learn_route(d, 0, 2, params=TUNED).q.values
+    paper = learn_route(d, 0, 2, params=TUNED, reward="paper").q.values
+    assert (objective[0, 1], objective[1, 2]) == pytest.approx((-3.0, -2.0), rel=1e-5)
+    assert (paper[0, 1], paper[1, 2]) == pytest.approx((-1.0, 0.0), abs=1e-5)
+    mdp = RoutingMDP(d, 2, reward="paper")
+    assert mdp.rewards([0, 1, 2]).tolist() == [-1.0, 0.0]
+
+
+def test_paper_reward_prefers_a_slow_last_hop_that_objective_7_rejects():
+    # Triangle: 0 -> 2 direct costs 3 ms; 0 -> 1 -> 2 costs 1 + 1 = 2 ms.
+    d = np.array([[INF, 1e-3, 3e-3], [1e-3, INF, 1e-3], [3e-3, 1e-3, INF]])
+    objective = learn_route(d, 0, 2)
+    paper = learn_route(d, 0, 2, reward="paper")
+    assert objective.path == [0, 1, 2] and objective.delay_s == pytest.approx(2e-3)
+    assert paper.path == [0, 2] and paper.delay_s == pytest.approx(3e-3)
+
+
+def test_gamma_below_one_can_prefer_a_longer_delay():
+    # 0 -> 2 direct: 1.0 s. 0 -> 1 -> 2: 0.1 s + 0.95 s = 1.05 s, but discounted by 0.9 the
+    # costly hop counts 0.855 s, so the discounted optimum is the slower path.
+    d = np.full((3, 3), INF)
+    d[0, 2], d[0, 1], d[1, 2] = 1.0, 0.1, 0.95
+    discounted = learn_route(d, 0, 2, params=TUNED.with_(gamma=0.9))
+    undiscounted = learn_route(d, 0, 2, params=TUNED)
+    assert discounted.path == [0, 1, 2]
+    assert undiscounted.path == [0, 2]
+
+
+# Unreachable destinations are reported, never looped on.
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_unreachable_destination_is_reported_without_training(algorithm):
+    d = np.full((4, 4), INF)
+    d[0, 1] = d[1, 0] = d[2, 3] = d[3, 2] = 1e-4    # two islands {0, 1} and {2, 3}
+    res = learn_route(d, 0, 3, algorithm, params=PAPER if algorithm != "q-routing" else None)
+    assert (res.reachable, res.path, res.delay_s, res.episodes) == (False, None, INF, 0)
+    assert res.rewards == [] and res.steps == []
+
+
+def test_attack_that_isolates_the_destination_makes_it_unreachable():
+    d = line(1e-4, 1e-4, 1e-4)
+    before = learn_route(d, 0, 3)
+    cut = d.copy()
+    cut[2, :] = cut[:, 2] = INF                      # node 2 destroyed
+    after = learn_route(cut, 0, 3, warm_start=before.q)
+    assert before.path == [0, 1, 2, 3]
+    assert not after.reachable and after.path is None and after.episodes == 0
+
+
+def test_one_way_link_out_of_reach_is_not_an_action():
+    d = np.full((3, 3), INF)
+    d[0, 1] = d[0, 2] = d[2, 0] = 1e-4               # 1 is a dead end: no link out of it
+    mdp = RoutingMDP(d, 2)
+    assert not mdp.actions[0, 1] and mdp.actions[0, 2]
+
+
+def test_source_equal_to_destination_is_a_zero_hop_route():
+    res = learn_route(line(1e-4), 1, 1)
+    assert (res.path, res.delay_s, res.reachable, res.episodes) == ([1], 0.0, True, 0)
+
+
+# The step bound (the paper gives none).
+def test_every_episode_respects_the_step_bound():
+    d = line(*[1e-4] * 9)                            # 10 nodes, destination 9 hops away
+    res = learn_route(d, 0, 9, params=PAPER.with_(max_steps=4), episodes=20)
+    assert len(res.steps) == 20
+    assert max(res.steps) == 4                       # no episode can arrive in 4 hops
+
+
+def test_default_step_bound_is_the_number_of_nodes():
+    d = line(*[1e-4] * 9)
+    res = learn_route(d, 0, 9, params=PAPER.with_(epsilon=1.0), episodes=30)
+    assert max(res.steps) <= 10 and 10 in res.steps  # a random walk hits the bound
+
+
+# Warm start after an attack.
+def test_warm_start_removes_dead_actions_and_keeps_the_rest():
+    topo = generate(20, seed=4).topology()
+    before = learn_route(topo.delay_s, 0, 19)
+    dead = before.path[1]
+    attacked = topo.with_attacked([topo.ids[dead]]).delay_s
+    mdp = RoutingMDP(attacked, 19)
+    warm = warm_start_q(before.q, mdp, initial_q(mdp, TUNED.q_init))
+    assert np.all(warm[dead, :] == -INF) and np.all(warm[:, dead] == -INF)
+    alive = np.isfinite(attacked)
+    alive[19, :] = False                             # the destination takes no action
+    assert np.array_equal(warm[alive], before.q.values[alive])
+    after = learn_route(attacked, 0, 19, warm_start=before.q)
+    assert dead not in after.path
+
+
+def test_warm_start_for_another_destination_is_rejected():
+    d = line(1e-4, 1e-4)
+    q = learn_route(d, 0, 2).q
+    with pytest.raises(ValueError, match="destination"):
+        learn_route(d, 2, 0, warm_start=q)
+    with pytest.raises(ValueError, match="reward"):
+        learn_route(d, 0, 2, warm_start=q, reward="paper")
+
+
+# Policy (20) and greedy extraction.
+def test_epsilon_one_explores_only_existing_actions():
+    rng = np.random.default_rng(0)
+    row = np.array([-INF, -5.0, -INF, -1.0, -3.0])
+    picks = {epsilon_greedy(row, 1.0, rng) for _ in range(200)}
+    assert picks == {1, 3, 4}
+    assert epsilon_greedy(np.full(3, -INF), 0.5, rng) == NO_ACTION
+
+
+def test_greedy_ties_are_broken_at_random():
+    rng = np.random.default_rng(0)
+    picks = {epsilon_greedy(np.array([0.0, -INF, 0.0, 0.0]), 0.0, rng) for _ in range(100)}
+    assert picks == {0, 2, 3}
+
+
+def test_greedy_path_is_loop_free_and_fails_honestly():
+    # Q points 0 -> 1 -> 0 -> ...; the loop-free walk takes 1 -> 2 instead of returning.
+    q = np.array([[-INF, -1.0, -INF], [-1.0, -INF, -9.0], [-INF, -INF, -INF]])
+    assert greedy_path(q, 0, 2) == [0, 1, 2]
+    stuck = np.array([[-INF, -1.0, -INF], [-1.0, -INF, -INF], [-INF, -INF, -INF]])
+    assert greedy_path(stuck, 0, 2) is None
+
+
+def test_td_errors_along_a_consistent_path_are_zero():
+    q = np.array([[-INF, -3.0, -INF], [-INF, -INF, -2.0], [-INF, -INF, -INF]])
+    td = path_td_errors(q, [0, 1, 2], np.array([-1.0, -2.0]), gamma=1.0)
+    assert td.tolist() == [0.0, 0.0]
+
+
+# The hop-bound initial Q is optimistic (admissible) and consistent.
+@pytest.mark.parametrize("seed", range(5))
+def test_hop_bound_initial_q_never_underestimates_the_true_q(seed):
+    delay = generate(40, seed=seed).topology().delay_s
+    for destination in (0, 17, 39):
+        mdp = RoutingMDP(delay, destination)
+        q0 = initial_q(mdp, "hop-bound", gamma=1.0)
+        remaining_s = delays_to(delay, destination)
+        true_q = -100.0 * (delay + remaining_s[None, :])
+        act = mdp.actions
+        assert np.all(q0[act] >= true_q[act] - 1e-12)
+        # consistency: Q0(x, y) >= r(x, y) + max_z Q0(y, z) for y != destination
+        best_next = np.where(np.arange(40) == destination, 0.0, q0.max(axis=1))
+        assert np.all(q0[act] >= (mdp.reward_matrix + best_next[None, :])[act] - 1e-12)
+
+
+def test_discounted_hop_bound_stays_optimistic_for_the_discounted_return():
+    delay = generate(40, seed=1).topology().delay_s
+    gamma, destination = 0.9, 5
+    mdp = RoutingMDP(delay, destination)
+    q0 = initial_q(mdp, "hop-bound", gamma)
+    best = np.zeros(40)                  # discounted optimum by value iteration
+    for _ in range(200):
+        q_star = mdp.reward_matrix + gamma * best[None, :]
+        best = np.where(np.arange(40) == destination, 0.0,
+                        np.where(mdp.actions, q_star, -INF).max(axis=1))
+    act = mdp.actions
+    assert np.all(q0[act] >= q_star[act] - 1e-12)
+
+
+# Determinism, API and parameter checks.
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_learn_route_is_deterministic_for_a_seed(algorithm):
+    delay = generate(20, seed=7).topology().delay_s
+    a = learn_route(delay, 2, 15, algorithm, seed=3)
+    b = learn_route(delay, 2, 15, algorithm, seed=3)
+    assert a.path == b.path and a.rewards == b.rewards and a.steps == b.steps
+    assert np.array_equal(a.q.values, b.q.values)
+
+
+def test_explicit_episode_count_is_trained_exactly():
+    delay = generate(20, seed=7).topology().delay_s
+    res = learn_route(delay, 2, 15, params=PAPER, episodes=37)
+    assert res.episodes == len(res.rewards) == len(res.steps) == 37 and not res.converged
+
+
+def test_bad_arguments_are_rejected_with_the_reason():
+    d = line(1e-4, 1e-4)
+    with pytest.raises(ValueError, match="algorithm"):
+        learn_route(d, 0, 2, algorithm="dqn")
+    with pytest.raises(ValueError, match="source"):
+        learn_route(d, 5, 2)
+    with pytest.raises(ValueError, match="reward"):
+        learn_route(d, 0, 2, reward="shaped")
+    with pytest.raises(ValueError, match="q-routing"):
+        learn_route(d, 0, 2, algorithm="q-routing", reward="paper")
+    with pytest.raises(ValueError, match="gamma"):
+        LearnerParams(gamma=0.0)
+
+
+def test_presets_carry_the_papers_values():
+    assert (PAPER.gamma, PAPER.alpha, PAPER.lam, PAPER.epsilon, PAPER.q_init) == \
+        (0.9, 0.01, 0.9, 0.001, "zero")
+    assert LearnerParams() == PAPER
+
+
+def test_episodes_to_optimal_counts_the_episodes_needed():
+    # 0 -> 1 -> 3 costs 2 ms, 0 -> 2 -> 3 costs 0.2 ms. With Q = 0 the greedy path takes the
+    # first of the tied actions, 0 -> 1, so Q-routing needs episodes; the hop bound sees the
+    # cheaper first hop at once.
+    d = np.full((4, 4), INF)
+    d[0, 1] = d[1, 0] = d[1, 3] = d[3, 1] = 1e-3
+    d[0, 2] = d[2, 0] = d[2, 3] = d[3, 2] = 1e-4
+    assert greedy_path(initial_q(RoutingMDP(d, 3), "zero"), 0, 3) == [0, 1, 3]
+    found = episodes_to_optimal(d, 0, 3, "q-routing")
+    assert found is not None and found >= 1
+    assert episodes_to_optimal(d, 0, 3, params=TUNED) == 0
+    assert episodes_to_optimal(np.full((2, 2), INF), 0, 1) is None
