@@ -9,7 +9,8 @@ import pytest
 
 from mavroute import importance, scenario
 from mavroute.cli import main
-from mavroute.experiments import EXPERIMENTS, delay_nodes, hops, load, robustness, training_curves
+from mavroute.experiments import (EXPERIMENTS, delay_nodes, hops, load, report, robustness,
+                                  training_curves)
 from mavroute.experiments.common import RunConfig, parallel_map, random_flows, summarise
 from mavroute.experiments.learners import ALGORITHMS, nirm_attack, routable_flows, score
 from mavroute.routing import optimal_route
@@ -29,6 +30,18 @@ def assert_png(path: Path) -> None:
 
 def run_quick(name: str, out: Path, seeds: int = 2, presets=("paper", "default")) -> list[Path]:
     return load(name).run(RunConfig(name, out, seeds, presets, quick=True))
+
+
+QUICK_SEEDS = 2
+
+
+@pytest.fixture(scope="module")
+def quick_runs(tmp_path_factory) -> Path:
+    """Every experiment run once with --quick and 2 seeds, into ``<root>/<name>/``."""
+    root = tmp_path_factory.mktemp("experiments")
+    for name in EXPERIMENTS:
+        run_quick(name, root / name, seeds=QUICK_SEEDS)
+    return root
 
 
 # --- framework ---------------------------------------------------------------------------
@@ -69,9 +82,9 @@ def test_attack_metrics_on_a_path_graph_cut_in_the_middle():
     assert m["alive_flows_routable_fraction"] == pytest.approx(2 / 3)  # 2-3 lost its endpoint
 
 
-def test_robustness_quick_writes_every_ranking_mode_and_fraction(tmp_path):
-    written = run_quick("robustness", tmp_path, seeds=2)
-    columns, rows = read_csv(tmp_path / "robustness.csv")
+def test_robustness_quick_writes_every_ranking_mode_and_fraction(quick_runs):
+    out = quick_runs / "robustness"
+    columns, rows = read_csv(out / "robustness.csv")
     assert columns == robustness.COLUMNS
     per_seed = len(importance.METHODS) * len(robustness.MODES) * len(robustness.ATTACKED_FRACTIONS)
     assert len(rows) == 2 * per_seed * len(robustness.NODES_QUICK)
@@ -81,12 +94,10 @@ def test_robustness_quick_writes_every_ranking_mode_and_fraction(tmp_path):
         assert 0.0 <= float(r["lcc_fraction"]) <= 1.0
         if float(r["attacked_fraction"]) == 0.0:
             assert float(r["flows_routable_fraction"]) == 1.0   # flows are connected pairs
-    _, summary = read_csv(tmp_path / "robustness_summary.csv")
+    _, summary = read_csv(out / "robustness_summary.csv")
     assert len(summary) == per_seed * len(robustness.NODES_QUICK)
-    pngs = [p for p in written if p.suffix == ".png"]
-    assert len(pngs) == len(robustness.NODES_QUICK)
-    for png in pngs:
-        assert_png(png)
+    for n in robustness.NODES_QUICK:
+        assert_png(out / f"robustness_n{n}.png")
 
 
 def test_every_registered_experiment_module_has_the_contract():
@@ -130,35 +141,33 @@ def test_parallel_map_keeps_task_order_and_matches_serial():
 
 
 @pytest.mark.parametrize("name", ["reward-episodes", "steps-episodes"])
-def test_training_curve_experiments_quick(tmp_path, name):
-    seeds = 2
-    written = run_quick(name, tmp_path, seeds=seeds)
+def test_training_curve_experiments_quick(quick_runs, name):
+    seeds, out = QUICK_SEEDS, quick_runs / name
     presets = ("paper", "default")
-    columns, curve = read_csv(tmp_path / f"{name}_curve.csv")
+    columns, curve = read_csv(out / f"{name}_curve.csv")
     assert columns == training_curves.CURVE_COLUMNS
     episodes = training_curves.QUICK["episodes"]
     assert len(curve) == sum(2 * episodes[p] for p in presets) * len(ALGORITHMS)
     for row in curve:
         assert float(row["return_mean"]) < 0           # every hop costs delay
         assert float(row["steps_mean"]) >= 1
-    _, runs = read_csv(tmp_path / f"{name}_runs.csv")
+    _, runs = read_csv(out / f"{name}_runs.csv")
     flows = training_curves.QUICK["flows_per_seed"] * seeds
     assert len(runs) == flows * len(presets) * len(ALGORITHMS) * 2   # two phases
     assert {r["phase"] for r in runs} == {"before", "after"}
     assert all(len(r["attacked"].split()) == training_curves.ATTACK_NODES for r in runs)
-    _, summary = read_csv(tmp_path / f"{name}_summary.csv")
+    _, summary = read_csv(out / f"{name}_summary.csv")
     assert len(summary) == len(presets) * len(ALGORITHMS) * 2
     assert "late_steps_std_mean" in summary[0] and "gap_max" in summary[0]
-    assert_png(tmp_path / f"{name}.png")
-    assert tmp_path / f"{name}.png" in written
+    assert_png(out / f"{name}.png")
 
 
-def test_delay_nodes_quick(tmp_path):
-    run_quick("delay-nodes", tmp_path, seeds=2)
-    columns, rows = read_csv(tmp_path / "delay-nodes.csv")
+def test_delay_nodes_quick(quick_runs):
+    out = quick_runs / "delay-nodes"
+    columns, rows = read_csv(out / "delay-nodes.csv")
     assert columns == delay_nodes.COLUMNS
     sizes = delay_nodes.NODES_QUICK
-    expected = sum(len(sizes[p]) for p in ("paper", "default")) * 2 * \
+    expected = sum(len(sizes[p]) for p in ("paper", "default")) * QUICK_SEEDS * \
         delay_nodes.FLOWS_PER_SEED * len(ALGORITHMS) * 2
     assert len(rows) == expected
     for r in rows:
@@ -168,22 +177,22 @@ def test_delay_nodes_quick(tmp_path):
             assert float(r["delay_s"]) >= float(r["optimal_delay_s"]) * (1 - 1e-9)
         n = int(r["n_nodes"])
         assert len(r["attacked"].split()) == delay_nodes.attack_nodes(n)
-    _, by_n = read_csv(tmp_path / "delay-nodes_by_n.csv")
+    _, by_n = read_csv(out / "delay-nodes_by_n.csv")
     assert {int(r["n_nodes"]) for r in by_n} == set(sizes["paper"]) | set(sizes["default"])
-    assert_png(tmp_path / "delay-nodes.png")
+    assert_png(out / "delay-nodes.png")
 
 
-def test_hops_quick(tmp_path):
-    run_quick("hops", tmp_path, seeds=2)
-    columns, rows = read_csv(tmp_path / "hops.csv")
+def test_hops_quick(quick_runs):
+    out = quick_runs / "hops"
+    columns, rows = read_csv(out / "hops.csv")
     assert columns == hops.COLUMNS
-    assert len(rows) == 2 * 2 * hops.QUICK["flows_per_seed"] * len(ALGORITHMS)
+    assert len(rows) == 2 * QUICK_SEEDS * hops.QUICK["flows_per_seed"] * len(ALGORITHMS)
     for r in rows:
         assert int(r["train_steps"]) >= int(r["episodes"]) >= 1
         assert int(r["optimal_hops"]) >= 1
-    _, by_hops = read_csv(tmp_path / "hops_by_hops.csv")
+    _, by_hops = read_csv(out / "hops_by_hops.csv")
     assert {r["optimal_hops"] for r in by_hops} == {r["optimal_hops"] for r in rows}
-    assert_png(tmp_path / "hops.png")
+    assert_png(out / "hops.png")
 
 
 def test_experiments_are_deterministic_for_a_seed(tmp_path):
@@ -192,6 +201,23 @@ def test_experiments_are_deterministic_for_a_seed(tmp_path):
     drop_time = lambda rows: [{k: v for k, v in r.items() if k != "train_s"} for r in rows]
     assert drop_time(read_csv(tmp_path / "a" / "hops.csv")[1]) == drop_time(
         read_csv(tmp_path / "b" / "hops.csv")[1])
+
+
+def test_report_renders_one_table_row_per_summary_row(quick_runs, capsys):
+    assert report.main([str(quick_runs)]) == 0
+    text = capsys.readouterr().out
+    assert "not run" not in text
+    sections = {part.split("\n", 1)[0]: part for part in text.split("### ")[1:]}
+
+    def data_rows(title_start: str) -> int:
+        (part,) = [v for k, v in sections.items() if k.startswith(title_start)]
+        return sum(line.startswith("| ") for line in part.splitlines()) - 2  # header, rule
+
+    fig2 = read_csv(quick_runs / "reward-episodes" / "reward-episodes_summary.csv")[1]
+    fig4 = read_csv(quick_runs / "hops" / "hops_by_hops.csv")[1]
+    assert data_rows("Fig. 2") == len(fig2)
+    assert data_rows("Fig. 4") == len(fig4)
+    assert data_rows("Fig. 3, recovered paths by N, paper") == len(delay_nodes.NODES_QUICK["paper"])
 
 
 # --- command line ------------------------------------------------------------------------
