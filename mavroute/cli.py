@@ -494,4 +494,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the canonical module, not this __main__ copy: otherwise exceptions such as
+    # UsageError raised by code that imports mavroute.cli would be another class here.
+    from mavroute.cli import main as canonical_main
+
+    sys.exit(canonical_main())

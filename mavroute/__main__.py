@@ -1,0 +1,7 @@
+"""``python -m mavroute`` runs the console script."""
+
+import sys
+
+from mavroute.cli import main
+
+sys.exit(main())
