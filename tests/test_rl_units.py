@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mavroute.routing import delays_to
+from mavroute.routing import delays_to, optimal_route
 from mavroute.rl import PAPER, TUNED, LearnerParams, QTable, RoutingMDP, learn_route
 from mavroute.rl.mdp import initial_q, warm_start_q
 from mavroute.rl.policy import NO_ACTION, epsilon_greedy, greedy_path, path_td_errors
@@ -284,3 +284,29 @@ def test_episodes_to_optimal_counts_the_episodes_needed():
     assert found is not None and found >= 1
     assert episodes_to_optimal(d, 0, 3, params=TUNED) == 0
     assert episodes_to_optimal(np.full((2, 2), INF), 0, 1) is None
+
+
+# The certified stopping rule.
+def test_underestimated_pairs_finds_a_value_below_its_one_step_backup():
+    # 0 -> 1 -> 2 (destination). r(0,1) = -1, r(1,2) = -1. Q(1,2) = -1 is exact, so the backup
+    # of (0,1) is -1 + Q(1,2) = -2; Q(0,1) = -5 is below it, Q(0,1) = -2 is not.
+    d = one_way_line(0.01, 0.01)
+    mdp = RoutingMDP(d, 2)
+    from mavroute.rl.train import underestimated_pairs
+    q = np.full((3, 3), -INF)
+    q[0, 1], q[1, 2] = -5.0, -1.0
+    assert underestimated_pairs(q, mdp, 1.0, 1e-9) == [(0, 1)]
+    q[0, 1] = -2.0
+    assert underestimated_pairs(q, mdp, 1.0, 1e-9) == []
+
+
+def test_certification_repairs_what_the_traces_left_underestimated():
+    # A seeded N=20 flow where Sarsa(lambda) without the certificate stops 3 % above the optimum:
+    # the traces pushed Q(17, 18), the optimal first hop, below its true value, and 17 never
+    # tried 18 again. The certificate finds Q(17, 18) below its backup and repairs it.
+    delay = generate(20, seed=474161).topology().delay_s
+    best = optimal_route(delay, 17, 5)
+    plain = learn_route(delay, 17, 5, params=TUNED.with_(certify=False))
+    certified = learn_route(delay, 17, 5)
+    assert plain.delay_s > best.delay_s * 1.01
+    assert certified.path == best.path and certified.repairs >= 1

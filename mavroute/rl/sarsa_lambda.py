@@ -22,37 +22,45 @@ from .config import LearnerParams
 
 
 class Traces:
-    """Sparse accumulating eligibility traces E(s, a): the pairs visited this episode."""
+    """Sparse accumulating eligibility traces E(s, a): the pairs visited this episode.
 
-    __slots__ = ("index", "states", "actions", "values")
+    Pair k of the episode is (``states[k]``, ``actions[k]``) with trace ``values[k]``; only the
+    first ``size`` entries are in use. The arrays grow on demand.
+    """
 
-    def __init__(self):
+    __slots__ = ("index", "states", "actions", "values", "size")
+
+    def __init__(self, capacity: int = 64):
         self.index: dict[tuple[int, int], int] = {}
-        self.states: list[int] = []
-        self.actions: list[int] = []
-        self.values: list[float] = []
+        self.states = np.zeros(capacity, dtype=np.intp)
+        self.actions = np.zeros(capacity, dtype=np.intp)
+        self.values = np.zeros(capacity)
+        self.size = 0
 
     def clear(self) -> None:
         """E = 0 everywhere (the start of an episode)."""
         self.index.clear()
-        self.states.clear()
-        self.actions.clear()
-        self.values.clear()
+        self.size = 0
 
     def accumulate(self, s: int, a: int) -> None:
         """E(s, a) <- E(s, a) + 1, eq. (18)."""
         k = self.index.get((s, a))
-        if k is None:
-            self.index[(s, a)] = len(self.values)
-            self.states.append(s)
-            self.actions.append(a)
-            self.values.append(1.0)
-        else:
+        if k is not None:
             self.values[k] += 1.0
+            return
+        k = self.size
+        if k == self.values.size:
+            self.states = np.resize(self.states, 2 * k)
+            self.actions = np.resize(self.actions, 2 * k)
+            self.values = np.resize(self.values, 2 * k)
+        self.index[(s, a)] = k
+        self.states[k], self.actions[k], self.values[k] = s, a, 1.0
+        self.size = k + 1
 
     def get(self, s: int, a: int) -> float:
+        """E(s, a)."""
         k = self.index.get((s, a))
-        return 0.0 if k is None else self.values[k]
+        return 0.0 if k is None else float(self.values[k])
 
 
 def update(q: np.ndarray, traces: Traces, s: int, a: int, r: float, q_next: np.ndarray | None,
@@ -94,13 +102,8 @@ def update(q: np.ndarray, traces: Traces, s: int, a: int, r: float, q_next: np.n
     target = r if q_next is None else r + params.gamma * q_next[a_next]
     delta = target - q[s, a]                                     # (17)
     traces.accumulate(s, a)                                      # (18)
-    step = params.alpha * delta
-    rows, cols, e = traces.states, traces.actions, traces.values
-    if len(e) == 1:
-        q[rows[0], cols[0]] += step * e[0]                       # (19)
-    else:
-        q[rows, cols] += step * np.asarray(e)                    # (19), every visited pair
-    decay = params.gamma * params.lam                            # after (19), not before
-    for k in range(len(e)):
-        e[k] *= decay
+    k = traces.size
+    e = traces.values[:k]
+    q[traces.states[:k], traces.actions[:k]] += params.alpha * delta * e   # (19), every pair
+    e *= params.gamma * params.lam                               # after (19), not before
     return float(delta)

@@ -10,6 +10,13 @@ Every learner runs the same loop (Algorithm 1); only its update rule differs:
             update(Q, E, s, a, r, Q(s', .), a')  Sarsa(lambda) (17)-(19), Sarsa (16)-(17),
                                                  Q-learning, Q-routing
             s, a = s', a'
+
+Stopping rule (``learn_route(episodes=None)``): after each episode, extract the loop-free greedy
+path; stop when it reaches the destination and every TD error along it vanishes. With
+``LearnerParams.certify`` the rule also checks that no pair that could lie on a better path is
+below its one-step optimistic backup, and repairs any such pair with an exploring-start episode
+(start at its state, take its action, then follow the policy). With an optimistic initial Q the
+path it stops on is then optimal, whatever lambda did on the way.
 """
 
 from __future__ import annotations
@@ -253,7 +260,7 @@ def train(q: np.ndarray, mdp: RoutingMDP, source: int, algorithm: str, params: L
     def episode(start: int, first_action: int | None = None) -> bool:
         episode_return, n_steps = run_episode(q, mdp, start, update, params, rng, traces,
                                               max_steps, first_action)
-        log.rewards.append(episode_return)
+        log.rewards.append(float(episode_return))
         log.steps.append(n_steps)
         return after_episode is not None and after_episode(q)
 
