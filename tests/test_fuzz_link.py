@@ -11,6 +11,7 @@ import dataclasses
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from mavroute.link import dialect
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, Heartbeat, PositionReport, QueueReport, Refused
 from mavroute.link.tlog import TlogFormatError, TlogWriter, read_tlog
@@ -110,6 +111,30 @@ def test_bit_flips_in_signed_traffic_never_raise_or_forge(events, data):
     genuine = {dataclasses.replace(e, signed=True) if isinstance(e, SECURED) else e for e in events}
     for event in decoded:
         assert isinstance(event, Refused) or event in genuine
+
+
+@FUZZ
+@given(ints(32), ints(32, True), ints(32, True), ints(32, True), ints(32, True), ints(16, True),
+       ints(16, True), ints(16, True), ints(16), st.integers(0, 255))
+def test_fast_path_decodes_every_position_as_pymavlink_does(boot_ms, lat, lon, alt, rel, vx, vy, vz, hdg, sysid):
+    """The one-struct fast path (unsigned MAVLink 2) against pymavlink's own parse_buffer,
+    over the whole range of every field, impossible values included."""
+    fields = (boot_ms, lat, lon, alt, rel, vx, vy, vz, hdg)
+    message = dialect.MAVLink_global_position_int_message(*fields)
+    v2 = message.pack(dialect.MAVLink(None, sysid, 1))
+    v1 = message.pack(dialect.MAVLink(None, sysid, 1), force_mavlink1=True)
+    (theirs,) = dialect.MAVLink(None).parse_buffer(v2)
+    fast, slow = Codec(245, 191), Codec(245, 191)
+    got, via_pymavlink = fast.receive(v2, PEER), slow.receive(v1, PEER)
+    assert got == via_pymavlink
+    assert fast.drops == slow.drops and fast.decoded == slow.decoded
+    plausible = 1 <= sysid <= 254 and abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000 \
+        and -1_000_000 <= alt <= 50_000_000
+    if plausible:
+        assert got == [PositionReport(sysid, 1, theirs.time_boot_ms, theirs.lat, theirs.lon, theirs.alt,
+                                      theirs.relative_alt, theirs.vx, theirs.vy, theirs.vz, theirs.hdg)]
+    else:
+        assert got == [] and fast.drops == {"impossible_value": 1}
 
 
 # ---------------------------------------------------------------- tlog reader

@@ -1,4 +1,6 @@
-"""Codec: decoding every event, robust framing, drop counters, encoding, interop, speed."""
+"""Codec: decoding every event, robust framing, drop counters, encoding, interop.
+
+Speed is measured by the benchmarks (tools/bench), not asserted here."""
 
 from __future__ import annotations
 
@@ -450,36 +452,6 @@ def test_mavutil_udpin_receives_our_route_next_hop_over_loopback(independent, mo
     assert message is not None, "mavutil received nothing"
     assert (message.target_system, message.destination, message.next_hop, message.route_version) == (3, 9, 4, 7)
     assert message.get_srcSystem() == 245
-
-
-# ---------------------------------------------------------------- speed
-
-
-def test_receive_is_faster_than_bare_pymavlink_parse_buffer():
-    """The ingest target is 50k GLOBAL_POSITION_INT/s end to end; the codec must not be the
-    bottleneck. Compare with pymavlink's parse_buffer on the same one-packet datagrams."""
-    sender = uav()
-    packets = [sender.encode(dataclasses.replace(POS, time_boot_ms=t, lat_e7=POS.lat_e7 + t)) for t in range(5000)]
-    receiver = service()
-    best_codec = best_pymavlink = float("inf")
-    for _ in range(5):
-        receive = receiver.receive
-        start = time.perf_counter()
-        for packet in packets:
-            receive(packet, PEER)
-        best_codec = min(best_codec, time.perf_counter() - start)
-        parse_buffer = dialect.MAVLink(None).parse_buffer
-        start = time.perf_counter()
-        for packet in packets:
-            parse_buffer(packet)
-        best_pymavlink = min(best_pymavlink, time.perf_counter() - start)
-    assert receiver.decoded["GLOBAL_POSITION_INT"] == 5 * len(packets)
-    ratio = best_pymavlink / best_codec
-    print(
-        f"codec {len(packets) / best_codec:,.0f}/s, parse_buffer {len(packets) / best_pymavlink:,.0f}/s, "
-        f"codec is {ratio:.2f}x parse_buffer"
-    )
-    assert ratio > 1.5
 
 
 def test_docstring_examples_hold():
