@@ -114,6 +114,8 @@ def load(path: str | Path) -> Scenario:
         raise ScenarioError(f"{path}: cannot read: {exc}") from None
     except json.JSONDecodeError as exc:
         raise ScenarioError(f"{path}: not JSON: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(f"{path}: not a scenario: JSON nested too deeply") from None
     return parse(doc, source=str(path))
 
 
@@ -126,7 +128,7 @@ def parse(doc, source: str = "<scenario>") -> Scenario:
         fail("<root>", "must be a JSON object")
     unknown_top = set(doc) - {"params", "nodes", "links", "attacked"}
     if unknown_top:
-        fail(sorted(unknown_top)[0], "unknown key")
+        fail(min(map(str, unknown_top)), "unknown key")
     params = _parse_params(doc.get("params", {}), fail)
     if "nodes" not in doc:
         fail("nodes", "missing")
@@ -167,7 +169,13 @@ def _is_int(v) -> bool:
 
 
 def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    """A finite JSON number that fits a float (a 400-digit integer does not)."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
 
 
 def _parse_params(raw, fail) -> NetworkParams:
@@ -198,7 +206,7 @@ def _parse_node(raw, where: str, fail) -> Node:
             fail(f"{where}.{key}", "missing")
     extra = set(raw) - {"id", "x", "y", "z", "queue"}
     if extra:
-        fail(f"{where}.{sorted(extra)[0]}", "unknown key")
+        fail(f"{where}.{min(map(str, extra))}", "unknown key")
     if not _is_int(raw["id"]) or not 1 <= raw["id"] <= MAX_NODE_ID:
         fail(f"{where}.id", f"must be an integer in 1..{MAX_NODE_ID}, got {raw['id']!r}")
     for key in ("x", "y", "z"):
