@@ -416,7 +416,7 @@ def test_our_codec_decodes_what_the_independent_module_encodes(independent, sign
     assert events == [
         RouteNextHop(3, 1, 5, 7, 12_345, 3, 0, 9, 4, 2, 1, signed),
         AttackNotice(3, 1, 5, 42, 7, 1, signed),
-        AttackAck(0, 42, 7, 2, sysid=3, compid=1),
+        AttackAck(0, 42, 7, 2, sysid=3, compid=1, signed=signed),
         FlowRequest(3, 1, 1, 9, 1, signed),
         QueueReport(3, 1, 6, 512),
     ]

@@ -10,6 +10,7 @@ import pytest
 from mavroute.link import dialect
 from mavroute.link.codec import SIGNING_EPOCH_UNIX_S, Codec, load_signing_key
 from mavroute.link.events import (
+    AttackAck,
     AttackNotice,
     FlowRequest,
     Heartbeat,
@@ -232,3 +233,66 @@ def test_pymavlink_signed_notice_is_accepted():
     mav.signing.timestamp = int((NOW_S - SIGNING_EPOCH_UNIX_S) * 1e5)
     packet = mav.route_attack_notice_encode(1, 42, 7, 1).pack(mav)
     assert service().receive(packet, PEER) == [dataclasses.replace(NOTICE, signed=True)]
+
+
+def test_signed_ack_is_marked_signed_and_an_unsigned_one_is_not():
+    ack = AttackAck(9, 42, 7, 0)
+    uav = Codec(9, 1, signing_key=KEY, clock=Clock(), accept_unsigned_telemetry=False)
+    (heard,) = uav.receive(service().encode(ack), PEER)
+    assert heard.signed and (heard.seq, heard.result) == (42, 0)
+    assert uav.receive(Codec(245, 191).encode(ack), PEER) == []  # unsigned: dropped
+    assert uav.drops == {"unsigned": 1}
+
+
+# ---------------------------------------------------------------- bounds and restarts
+
+
+def test_the_stream_table_is_bounded_and_forgets_the_least_recently_updated():
+    receiver = service(max_streams=8)
+    senders = [Codec(s, 1, signing_key=KEY, clock=Clock()) for s in range(1, 21)]
+    for sender in senders:
+        assert receiver.receive(sender.encode(PositionReport(sender.sysid, 1, 0, 1, 1, 0)), PEER)
+    assert receiver.stream_count == 8
+    streams = [tuple(s[:3]) for s in receiver.signing_state()["streams"]]
+    assert streams == [(s, 1, 0) for s in range(13, 21)]
+
+
+def test_a_forgotten_stream_still_refuses_packets_older_than_a_minute():
+    clock = Clock()
+    old = detector(clock=Clock(NOW_S - 120)).encode(NOTICE)
+    receiver = service(clock=clock, max_streams=1)
+    assert receiver.receive(old, PEER)[0].reason == "replayed"
+
+
+def test_signing_state_carried_across_a_restart_keeps_refusing_replays():
+    sender = detector()
+    first = sender.encode(NOTICE)
+    before = service()
+    assert before.receive(first, PEER)[0].signed
+    state = before.signing_state()
+    after = service()  # a restart: without the state the packet would be a new stream
+    assert after.receive(first, ("127.0.0.1", 1))[0].signed
+    restarted = service()
+    restarted.restore_signing_state(state)
+    assert restarted.receive(first, PEER)[0].reason == "replayed"
+    assert restarted.receive(sender.encode(dataclasses.replace(NOTICE, seq=43)), PEER)[0].signed
+
+
+def test_our_own_signing_timestamp_never_goes_back_across_a_restart():
+    clock = Clock()
+    before = service(clock=clock)
+    for _ in range(1000):
+        last = before.encode(RouteUpdate(9, 0, 5, 4, 2, 1000, 1))
+    clock.now_s -= 30  # the restarted process reads a clock that is behind
+    after = service(clock=clock)
+    after.restore_signing_state(before.signing_state())
+    stamp = int.from_bytes(after.encode(RouteUpdate(9, 0, 5, 4, 2, 1000, 1))[-12:-6], "little")
+    assert stamp > int.from_bytes(last[-12:-6], "little")
+
+
+@pytest.mark.parametrize("streams", [[["x", 1, 0, 5]], [[1, 2]], [[1, 1, 0, 5], [1, 2, 3, 4, 5]]])
+def test_a_malformed_signing_state_raises_value_error_and_loads_nothing(streams):
+    receiver = service()
+    with pytest.raises(ValueError):
+        receiver.restore_signing_state({"streams": streams})
+    assert receiver.stream_count == 0

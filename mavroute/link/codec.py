@@ -27,7 +27,11 @@ With a key, outgoing packets are signed by pymavlink's signing machinery (``MAVL
 link id, 48-bit timestamp in 10 us units since 2015-01-01, 48-bit SHA-256 signature).
 Incoming signatures are verified here, before the stream timestamp is recorded, so a forged
 packet cannot move a stream's clock (pymavlink records the timestamp first). The table of
-last timestamps per ``(sysid, compid, link_id)`` stream is one per codec, shared by all peers.
+last timestamps per ``(sysid, compid, link_id)`` stream is one per codec, shared by all peers,
+and holds at most ``max_streams`` streams (the least recently updated is forgotten; a
+forgotten stream is new again, so the one-minute age limit still refuses its old packets).
+:meth:`Codec.signing_state` and :meth:`Codec.restore_signing_state` carry the table and our
+own timestamp across a restart, so a restart does not reopen a replay window.
 ROUTE_ATTACK_NOTICE and ROUTE_FLOW must then be correctly signed; otherwise a
 :class:`~mavroute.link.events.Refused` is returned so the service can answer REJECTED.
 
@@ -48,6 +52,7 @@ from pathlib import Path
 from typing import Callable, Optional, Union
 
 from . import dialect as _dialect
+from ..logutil import LogLimiter
 from .events import (
     MSG_GLOBAL_POSITION_INT,
     MSG_HEARTBEAT,
@@ -98,6 +103,8 @@ SIGNING_TICKS_PER_S = 100_000
 
 #: Messages that must be correctly signed when the codec has a key.
 SECURED_MSGIDS = frozenset({MSG_ROUTE_ATTACK_NOTICE, MSG_ROUTE_FLOW})
+#: Signing streams remembered by default (pymavlink's table has no bound).
+MAX_STREAMS = 4096
 
 # Physical plausibility of a position fix.
 LAT_LIMIT_E7 = 900_000_000
@@ -324,6 +331,8 @@ class Codec:
         A signed packet that opens a new stream is refused as ``replayed`` when its
         timestamp is older than this, as the MAVLink spec advises (one minute). None
         accepts any first timestamp.
+    max_streams : int
+        Most signing streams ``(sysid, compid, link_id)`` whose last timestamp is kept.
 
     Attributes
     ----------
@@ -339,7 +348,8 @@ class Codec:
     Raises
     ------
     ValueError
-        For an id out of range, a key that is not 32 bytes or ``max_peers < 1``.
+        For an id out of range, a key that is not 32 bytes, ``max_peers < 1`` or
+        ``max_streams < 1``.
 
     Examples
     --------
@@ -361,6 +371,7 @@ class Codec:
         link_id: int = 0,
         clock: Callable[[], float] = time.time,
         max_stream_age_s: Optional[float] = 60.0,
+        max_streams: int = MAX_STREAMS,
     ) -> None:
         if not 1 <= sysid <= 255:
             raise ValueError(f"sysid must be in 1..255, got {sysid}")
@@ -370,12 +381,15 @@ class Codec:
             raise ValueError(f"link_id must be in 0..255, got {link_id}")
         if max_peers < 1:
             raise ValueError(f"max_peers must be at least 1, got {max_peers}")
+        if max_streams < 1:
+            raise ValueError(f"max_streams must be at least 1, got {max_streams}")
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError(f"signing_key must be 32 bytes, got {len(signing_key)}")
         self.sysid = sysid
         self.compid = compid
         self.accept_unsigned_telemetry = accept_unsigned_telemetry
         self.max_peers = max_peers
+        self.max_streams = max_streams
         self.drops: Counter[str] = Counter()
         self.decoded: Counter[str] = Counter()
         self.encoded: Counter[str] = Counter()
@@ -385,7 +399,8 @@ class Codec:
             None if max_stream_age_s is None else int(max_stream_age_s * SIGNING_TICKS_PER_S)
         )
         self._peers: OrderedDict[object, _Peer] = OrderedDict()
-        self._stream_timestamps: dict[tuple[int, int, int], int] = {}
+        self._stream_timestamps: OrderedDict[tuple[int, int, int], int] = OrderedDict()
+        self._errors = LogLimiter(logger)
         # One pymavlink object packs (seq, signing state); one without a key decodes payloads.
         self._packer = _dialect.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._decoder = _dialect.MAVLink(None)
@@ -416,6 +431,41 @@ class Codec:
     def peer_count(self) -> int:
         """Number of peer addresses currently tracked (at most ``max_peers``)."""
         return len(self._peers)
+
+    @property
+    def stream_count(self) -> int:
+        """Number of signing streams whose last timestamp is kept (at most ``max_streams``)."""
+        return len(self._stream_timestamps)
+
+    def signing_state(self) -> dict:
+        """Our signing timestamp and every stream's last one, as plain JSON-able data.
+
+        Returns ``{"timestamp": int, "streams": [[sysid, compid, link_id, timestamp], ...]}``
+        (least recently updated stream first); empty streams without a key.
+        """
+        streams = [[*stream, ts] for stream, ts in self._stream_timestamps.items()]
+        return {"timestamp": self._packer.signing.timestamp if self._key else 0, "streams": streams}
+
+    def restore_signing_state(self, state: dict) -> None:
+        """Load :meth:`signing_state` output saved before a restart.
+
+        A stream keeps the newer of its saved and current timestamps; our own timestamp never
+        goes back. Malformed entries raise ValueError before anything is loaded (the caller
+        treats the state as corrupt).
+        """
+        entries = [tuple(int(v) for v in entry) for entry in state.get("streams", ())]
+        if any(len(entry) != 4 for entry in entries):
+            raise ValueError("signing state: a stream is not [sysid, compid, link_id, timestamp]")
+        timestamp_now = int(state.get("timestamp", 0))
+        for sysid, compid, link_id, timestamp in entries:
+            stream = (sysid, compid, link_id)
+            self._stream_timestamps[stream] = max(timestamp, self._stream_timestamps.get(stream, 0))
+            self._stream_timestamps.move_to_end(stream)
+        while len(self._stream_timestamps) > self.max_streams:
+            self._stream_timestamps.popitem(last=False)
+        if self._key is not None:
+            signing = self._packer.signing
+            signing.timestamp = max(signing.timestamp, timestamp_now)
 
     # ------------------------------------------------------------------ receiving
 
@@ -451,7 +501,8 @@ class Codec:
             state.pending = self._parse(data, events)
         except Exception:  # noqa: BLE001 - a datagram must never crash the caller
             self.drops["handler_error"] += 1
-            logger.exception("internal error handling a datagram from %s", peer)
+            self._errors.log(logging.ERROR, "datagram", self._clock(),
+                             "internal error handling a datagram from %s", peer, exc_info=True)
         return events
 
     def flush(self, peer: object = None) -> None:
@@ -598,7 +649,9 @@ class Codec:
                 self._handle_frame(data[i:end], msgid, events)
             except Exception:  # noqa: BLE001 - one bad frame must not lose the others
                 self.drops["handler_error"] += 1
-                logger.exception("internal error handling msgid %d", msgid)
+                self._errors.log(logging.ERROR, msgid, self._clock(),
+                                 "internal error handling msgid %d from sysid %d", msgid,
+                                 data[i + (5 if stx == STX_V2 else 3)], exc_info=True)
             i = end
         return b""
 
@@ -668,7 +721,11 @@ class Codec:
                 return "replayed"
         elif timestamp <= last:
             return "replayed"
-        self._stream_timestamps[stream] = timestamp
+        streams = self._stream_timestamps
+        streams[stream] = timestamp
+        streams.move_to_end(stream)
+        if len(streams) > self.max_streams:
+            streams.popitem(last=False)
         signing = self._packer.signing
         if timestamp > signing.timestamp:  # the spec: our clock never lags a good peer's
             signing.timestamp = timestamp
@@ -729,7 +786,7 @@ class Codec:
     def _ack(m, sysid: int, compid: int, verified: bool) -> Optional[AttackAck]:
         if sysid == 0:
             return None
-        return AttackAck(0, m.seq, m.attacked_system, m.result, sysid=sysid, compid=compid)
+        return AttackAck(0, m.seq, m.attacked_system, m.result, sysid=sysid, compid=compid, signed=verified)
 
     # ------------------------------------------------------------------ encoding
 

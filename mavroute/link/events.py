@@ -154,7 +154,8 @@ class AttackAck:
 
     Outgoing, ``target_system`` names the notice sender the service replies to; it is
     addressing only, not a wire field (the message has seq, attacked_system, result).
-    Incoming, ``sysid``/``compid`` are the sender and ``target_system`` is 0 (not on the wire).
+    Incoming, ``sysid``/``compid`` are the sender and ``target_system`` is 0 (not on the wire);
+    ``signed`` is True only when the codec verified the signature with its key.
     """
 
     target_system: int
@@ -163,6 +164,7 @@ class AttackAck:
     result: int
     sysid: int = 0
     compid: int = 0
+    signed: bool = False
 
 
 @dataclass(frozen=True, slots=True)
