@@ -2,10 +2,20 @@
 
 For each UAV sysid the table holds its last fix (GLOBAL_POSITION_INT, turned into local ENU
 metres around the origin, z from ``alt`` MSL), its queue eta (QUEUE_STATUS, or a default), when
-it was last heard and the address it was last heard from (as mavlink-router's server mode
-learns addresses). It also holds the attacked set. From that it builds a
+it was last heard and the address it is heard from (as mavlink-router's server mode learns
+addresses). It also holds the attacked set. From that it builds a
 :class:`~mavroute.topology.Topology` snapshot for the router, only when asked, and caches it
 until something that changes the graph arrives.
+
+Hostile input it refuses, counting each in :attr:`Swarm.drops` (reasons :data:`DROP_REASONS`):
+
+- a fix that jumps faster than ``max_speed_mps`` from the last accepted fix (``too_fast``);
+- traffic for a UAV sysid from a second address while the first is fresh (heard within the
+  node timeout): the first address is kept until it times out, the conflict is logged and
+  counted (``address_conflict``) and the second address is kept in
+  :attr:`Swarm.address_conflicts` for the status line.
+
+Memory is bounded by the sysid space: every table is indexed by sysid (at most 256 entries).
 
 Like :mod:`mavroute.link.codec` this never reads a clock or touches a socket: every method that
 needs the time takes ``now`` (seconds, on any clock, the same clock for every call).
@@ -18,14 +28,19 @@ never move, which is what lets the learners warm-start from earlier Q-tables.
 
 from __future__ import annotations
 
+import logging
 import math
+from collections import Counter
 from collections.abc import Hashable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
 from .geo import LocalFrame
+from .logutil import LogLimiter
 from .topology import NetworkParams, Topology
+
+logger = logging.getLogger(__name__)
 
 MAX_SYSID = 254
 """UAV sysids run 1..254 (255 is the ground-station convention)."""
@@ -33,6 +48,16 @@ SLOT_IDS: tuple[int, ...] = tuple(range(1, MAX_SYSID + 1))
 """The node ids of every topology the swarm builds: slot ``i`` is sysid ``i + 1``."""
 DEFAULT_QUEUE_PACKETS = 3
 DEFAULT_NODE_TIMEOUT_S = 5.0
+DEFAULT_MAX_SPEED_MPS = 100.0
+"""Fastest believable UAV (360 km/h); a fix implying more is dropped as ``too_fast``."""
+SPEED_JITTER_S = 0.5
+"""Time added to the gap between two fixes before the speed check: datagrams queued or
+reordered on the way can arrive closer together than they were sent."""
+FIX_NOISE_M = 10.0
+"""Distance a fix may wander with no time between them (GNSS noise)."""
+DROP_REASONS = ("too_fast", "address_conflict")
+"""Reasons the swarm drops an event (keys of :attr:`Swarm.drops`)."""
+_METRES_PER_DEG = 2 * math.pi * 6_378_137.0 / 360  # WGS84 equator: 111 319.49 m
 
 
 def slot(sysid: int) -> int:
@@ -75,6 +100,18 @@ class Swarm:
         A UAV silent for longer than this leaves the graph. That is a fault, not an attack.
     own_sysid : int
         The service's sysid; traffic from it never makes a UAV.
+    max_speed_mps : float or None
+        A fix farther from the UAV's last accepted fix than ``max_speed_mps`` times the time
+        between them (plus :data:`SPEED_JITTER_S` and :data:`FIX_NOISE_M`) is dropped as
+        ``too_fast``. The next fixes are compared with the last accepted one, so a UAV that
+        really moved is believed again once enough time has passed. None turns the check off.
+
+    Attributes
+    ----------
+    drops : collections.Counter
+        Events dropped by reason (:data:`DROP_REASONS`).
+    address_conflicts : dict
+        sysid -> the last second address its traffic came from while the first was fresh.
 
     Examples
     --------
@@ -94,9 +131,12 @@ class Swarm:
 
     def __init__(self, params: NetworkParams = NetworkParams(), origin: LocalFrame | None = None,
                  default_queue_packets: float = DEFAULT_QUEUE_PACKETS,
-                 node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S, own_sysid: int = 245):
+                 node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S, own_sysid: int = 245,
+                 max_speed_mps: float | None = DEFAULT_MAX_SPEED_MPS):
         if not node_timeout_s > 0:
             raise ValueError(f"node_timeout_s must be > 0, got {node_timeout_s}")
+        if max_speed_mps is not None and not max_speed_mps > 0:
+            raise ValueError(f"max_speed_mps must be > 0, got {max_speed_mps}")
         if default_queue_packets < 0:
             raise ValueError(f"default_queue_packets must be >= 0, got {default_queue_packets}")
         self.params = params
@@ -104,10 +144,15 @@ class Swarm:
         self.default_queue_packets = float(default_queue_packets)
         self.node_timeout_s = float(node_timeout_s)
         self.own_sysid = own_sysid
+        self.max_speed_mps = max_speed_mps
+        self.drops: Counter[str] = Counter()
+        self.address_conflicts: dict[int, Hashable] = {}
+        self._warnings = LogLimiter(logger, interval_s=5.0)
         size = MAX_SYSID + 1  # plain lists indexed by sysid: the per-packet path stays cheap
         self._seen = [False] * size
         self._last_seen_s = [-math.inf] * size
         self._fix: list[tuple[int, int, int] | None] = [None] * size
+        self._fix_s = [-math.inf] * size  # when the last accepted fix arrived
         self._queue = [self.default_queue_packets] * size
         self._queue_reported = [False] * size
         self._enu_m = np.zeros((MAX_SYSID, 3))
@@ -115,7 +160,8 @@ class Swarm:
         self._live: set[int] = set()
         self.attacked: set[int] = set()
         self.addresses: dict[int, Hashable] = {}
-        """Address last heard from each sysid (UAVs and other senders alike)."""
+        """Address of each sysid: a UAV's first address until it times out; the last one
+        heard for other senders."""
         self._version = 0  # bumped on every change that can change the topology
         self._cached: tuple[int, Topology] | None = None
         self._cached_links: tuple[int, np.ndarray] | None = None
@@ -123,13 +169,23 @@ class Swarm:
     # --- ingestion (one call per event; keep these cheap) ---------------------------------
 
     def observe(self, sysid: int, address: Hashable, now: float) -> bool:
-        """Record traffic from ``sysid`` at ``address``; True when ``sysid`` may be a UAV.
+        """Record traffic from ``sysid`` at ``address``; True when it counts for a UAV.
 
         Any message counts as a sign of life. A UAV with a fix that had timed out rejoins.
+        False for a sysid that cannot be a UAV, and for a UAV heard from a second address
+        while its first one is fresh (an ``address_conflict``: counted, logged, ignored).
         """
-        self.addresses[sysid] = address
         if not 1 <= sysid <= MAX_SYSID or sysid == self.own_sysid:
+            self.addresses[sysid] = address
             return False
+        known = self.addresses.get(sysid)
+        if known is not None and known != address:
+            if now - self._last_seen_s[sysid] <= self.node_timeout_s:
+                self._conflict(sysid, known, address, now)
+                return False
+            logger.info("uav %d now heard from %s (its address %s was silent for %.1f s)",
+                        sysid, address, known, now - self._last_seen_s[sysid])
+        self.addresses[sysid] = address
         self._seen[sysid] = True
         self._last_seen_s[sysid] = now
         if sysid not in self._live and self._fix[sysid] is not None:
@@ -137,11 +193,22 @@ class Swarm:
             self._version += 1
         return True
 
+    def _conflict(self, sysid: int, known: Hashable, address: Hashable, now: float) -> None:
+        """Count and report traffic for ``sysid`` from ``address`` while ``known`` is fresh."""
+        self.drops["address_conflict"] += 1
+        self.address_conflicts[sysid] = address
+        self._warnings.log(logging.WARNING, ("conflict", sysid), now,
+                           "sysid %d heard from %s while its address %s is fresh (heard %.1f s "
+                           "ago): ignored until that one times out (%d conflicts so far)",
+                           sysid, address, known, now - self._last_seen_s[sysid],
+                           self.drops["address_conflict"])
+
     def observe_position(self, event, address: Hashable, now: float) -> None:
         """GLOBAL_POSITION_INT (a :class:`~mavroute.link.events.PositionReport`).
 
         lat = lon = 0 is no fix: it is a sign of life only. The first fix sets the origin when
-        none was given. The ENU conversion waits until a topology is built.
+        none was given. A fix faster than ``max_speed_mps`` from the last one is dropped. The
+        ENU conversion waits until a topology is built.
         """
         sysid = event.sysid
         if not self.observe(sysid, address, now):
@@ -149,13 +216,34 @@ class Swarm:
         lat_e7, lon_e7 = event.lat_e7, event.lon_e7
         if lat_e7 == 0 and lon_e7 == 0:
             return
+        fix = (lat_e7, lon_e7, event.alt_mm)
+        if self._too_fast(sysid, fix, now):
+            return
         if self.origin is None:
             self.origin = LocalFrame.from_e7(lat_e7, lon_e7, event.alt_mm)
-        self._fix[sysid] = (lat_e7, lon_e7, event.alt_mm)
+        self._fix[sysid] = fix
+        self._fix_s[sysid] = now
         self._stale_enu.add(sysid)
         if sysid not in self._live:
             self._live.add(sysid)
         self._version += 1
+
+    def _too_fast(self, sysid: int, fix: tuple[int, int, int], now: float) -> bool:
+        """True (counted, logged) when ``fix`` is farther from the last accepted fix than the
+        speed bound allows in the time between them."""
+        last = self._fix[sysid]
+        if last is None or self.max_speed_mps is None:
+            return False
+        jump_m = fix_distance_m(last, fix)
+        allowed_m = self.max_speed_mps * (now - self._fix_s[sysid] + SPEED_JITTER_S) + FIX_NOISE_M
+        if jump_m <= allowed_m:
+            return False
+        self.drops["too_fast"] += 1
+        self._warnings.log(logging.WARNING, ("too_fast", sysid), now,
+                           "GLOBAL_POSITION_INT (33) from sysid %d dropped: a %.0f m jump in "
+                           "%.2f s is faster than --max-speed %g m/s", sysid, jump_m,
+                           now - self._fix_s[sysid], self.max_speed_mps)
+        return True
 
     def observe_queue(self, event, address: Hashable, now: float) -> None:
         """QUEUE_STATUS (a :class:`~mavroute.link.events.QueueReport`): the sender's eta.
@@ -336,6 +424,26 @@ class Swarm:
             if is_uav_sysid(int(sysid), self.own_sysid):
                 self._seen[int(sysid)] = True
         self._version += 1
+
+
+def fix_distance_m(a: tuple[int, int, int], b: tuple[int, int, int]) -> float:
+    """Distance in metres between two fixes (lat_e7, lon_e7, alt_mm), flat-earth.
+
+    Exact enough for a plausibility bound (well under 1 % for jumps of a few km) and a few
+    float operations per fix, which keeps the per-packet path cheap.
+
+    Examples
+    --------
+    >>> round(fix_distance_m((473977420, 85455940, 488000), (473986420, 85455940, 488000)))
+    100
+    >>> round(fix_distance_m((0, 1_799_999_999, 0), (0, -1_799_999_999, 0)), 2)  # across 180 deg
+    0.02
+    """
+    dlon_e7 = (b[1] - a[1] + 1_800_000_000) % 3_600_000_000 - 1_800_000_000
+    north_m = (b[0] - a[0]) * 1e-7 * _METRES_PER_DEG
+    east_m = dlon_e7 * 1e-7 * _METRES_PER_DEG * math.cos(math.radians(a[0] * 1e-7))
+    up_m = (b[2] - a[2]) * 1e-3
+    return math.sqrt(north_m * north_m + east_m * east_m + up_m * up_m)
 
 
 def pairwise_extent_m(topology: Topology, sysids: Iterable[int]) -> tuple[float, float] | None:

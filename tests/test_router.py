@@ -51,7 +51,9 @@ def position(sysid, xyz):
 
 def make_router(flows=((1, 5),), layout=LAYOUT, queues=QUEUES, now=T0, **config):
     config.setdefault("debounce_s", 0.2)
-    router = Router(Swarm(origin=FRAME, node_timeout_s=5.0), RouterConfig(**config), flows)
+    # The tests move UAVs hundreds of metres at once; the speed bound has tests of its own.
+    swarm = Swarm(origin=FRAME, node_timeout_s=5.0, max_speed_mps=None)
+    router = Router(swarm, RouterConfig(**config), flows)
     feed(router, now, layout, queues)
     return router
 

@@ -80,13 +80,14 @@ def test_queue_of_other_packet_size_gives_the_same_queue_bits():
     assert s.node(1).queue_packets == 8
 
 
-def test_address_is_learned_from_the_sysids_own_traffic_and_follows_it():
-    s = Swarm(origin=FRAME)
+def test_address_is_learned_from_the_sysids_own_traffic_and_follows_it_after_a_timeout():
+    s = Swarm(origin=FRAME, node_timeout_s=5.0)
     s.observe_position(at(7, (0, 0, 0)), ("127.0.0.1", 5000), now=0.0)
     assert s.address(7) == ("127.0.0.1", 5000)
-    s.observe_queue(QueueReport(7, 1, 1, 512), ("127.0.0.1", 5001), now=0.1)
+    s.observe_queue(QueueReport(7, 1, 1, 512), ("127.0.0.1", 5001), now=5.1)  # 5000 timed out
     assert s.address(7) == ("127.0.0.1", 5001)
     assert s.address(8) is None
+    assert not s.drops and not s.address_conflicts
 
 
 def test_silent_uav_leaves_the_graph_and_rejoins_when_heard():
@@ -167,3 +168,88 @@ def test_link_view_equals_the_topology_links_attacks_and_timeouts_included():
     topo = s.topology(now=0.5)
     np.testing.assert_array_equal(links, topo.links)
     assert links.any() and not links[slot(7)].any() and not links[slot(50)].any()
+
+
+# ---------------------------------------------------------------- hostile input
+
+
+def test_a_fix_faster_than_the_speed_bound_is_dropped_and_counted():
+    s = Swarm(origin=FRAME, max_speed_mps=50.0)
+    s.observe_position(at(1, (0, 0, 100)), "a", now=0.0)
+    s.observe_position(at(1, (500, 0, 100)), "a", now=1.0)  # 500 m/s
+    assert s.node(1).position_m == pytest.approx((0, 0, 100), abs=0.01)
+    assert s.drops == {"too_fast": 1}
+    s.observe_position(at(1, (40, 0, 100)), "a", now=1.0)  # 40 m/s: believed
+    assert s.node(1).position_m[0] == pytest.approx(40, abs=0.01)
+    assert s.drops == {"too_fast": 1}
+
+
+def test_the_speed_bound_allows_jitter_and_gnss_noise():
+    s = Swarm(origin=FRAME, max_speed_mps=20.0)
+    s.observe_position(at(1, (0, 0, 100)), "a", now=0.0)
+    # Two fixes sent 0.1 s apart but delivered together: 2 m in no time is believable.
+    s.observe_position(at(1, (2, 0, 100)), "a", now=0.0)
+    # 20 m/s * (0 s + 0.5 s jitter) + 10 m noise = 20 m is the most allowed at once.
+    s.observe_position(at(1, (2, 21, 100)), "a", now=0.0)
+    assert s.drops == {"too_fast": 1}
+    assert s.node(1).position_m[:2] == pytest.approx((2, 0), abs=0.01)
+
+
+def test_altitude_jumps_count_towards_the_speed_bound():
+    s = Swarm(origin=FRAME, max_speed_mps=20.0)
+    s.observe_position(at(1, (0, 0, 100)), "a", now=0.0)
+    s.observe_position(at(1, (0, 0, 5000)), "a", now=1.0)
+    assert s.drops == {"too_fast": 1}
+
+
+def test_a_uav_that_really_moved_is_believed_once_enough_time_has_passed():
+    s = Swarm(origin=FRAME, max_speed_mps=100.0)
+    s.observe_position(at(1, (0, 0, 100)), "a", now=0.0)
+    s.observe_position(at(1, (1000, 0, 100)), "a", now=1.0)  # a glitch, or a real jump
+    s.observe_position(at(1, (1000, 0, 100)), "a", now=5.0)  # still 1000 m in 5 s: too fast
+    s.observe_position(at(1, (1000, 0, 100)), "a", now=10.0)  # 1000 m in 10 s: believed
+    assert s.drops == {"too_fast": 2}
+    assert s.node(1).position_m[0] == pytest.approx(1000, abs=0.01)
+
+
+def test_without_a_speed_bound_any_jump_is_accepted():
+    s = Swarm(origin=FRAME, max_speed_mps=None)
+    s.observe_position(at(1, (0, 0, 100)), "a", now=0.0)
+    s.observe_position(at(1, (9000, 0, 100)), "a", now=0.0)
+    assert not s.drops and s.node(1).position_m[0] == pytest.approx(9000, abs=0.01)
+
+
+def test_a_sysid_heard_from_a_second_address_keeps_the_first_until_it_times_out():
+    s = Swarm(origin=FRAME, node_timeout_s=2.0)
+    s.observe_position(at(4, (0, 0, 100)), ("10.0.0.1", 14550), now=0.0)
+    spoof = ("10.6.6.6", 666)
+    s.observe_position(at(4, (300, 0, 100)), spoof, now=1.0)  # a spoofed fix: ignored
+    s.observe_queue(QueueReport(4, 1, 50, 512), spoof, now=1.0)
+    s.observe_position(at(4, (1, 0, 100)), ("10.0.0.1", 14550), now=1.5)  # the real one
+    assert s.address(4) == ("10.0.0.1", 14550)
+    assert s.node(4).position_m[0] == pytest.approx(1, abs=0.01)
+    assert s.node(4).queue_packets == 3 and s.node(4).last_seen_s == 1.5
+    assert s.drops == {"address_conflict": 2} and s.address_conflicts == {4: spoof}
+    s.observe_position(at(4, (20, 0, 100)), spoof, now=3.6)  # the first silent for 2.1 s
+    assert s.address(4) == spoof and s.node(4).position_m[0] == pytest.approx(20, abs=0.01)
+    assert s.drops == {"address_conflict": 2}
+
+
+def test_address_conflicts_are_logged_rate_limited(caplog):
+    s = Swarm(origin=FRAME)
+    s.observe_position(at(4, (0, 0, 100)), "first", now=0.0)
+    with caplog.at_level("WARNING", logger="mavroute.swarm"):
+        for k in range(100):
+            s.observe_position(at(4, (0, 0, 100)), f"spoof-{k}", now=0.001 * k)
+    assert s.drops["address_conflict"] == 100
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 1 and "sysid 4" in lines[0] and "first" in lines[0]
+
+
+def test_the_node_table_is_bounded_by_the_sysid_space_whatever_is_spoofed():
+    s = Swarm(origin=FRAME)
+    reports = [at(sysid, (sysid, 0, 100)) for sysid in range(256)]
+    for k in range(20_000):  # every sysid, from thousands of addresses
+        s.observe_position(reports[k % 256], ("10.0.0.1", k), now=0.0)
+    assert len(s.addresses) <= 256 and len(s.address_conflicts) <= 254
+    assert len(s.seen_sysids()) == 253  # 1..254 but the service's own 245
