@@ -36,9 +36,10 @@ PHASES = ("original", "recovered")
 
 KEYS = ["preset", "n_nodes", "algorithm", "phase"]
 COLUMNS = ["preset", "n_nodes", "seed", "flow", "source", "destination", "attacked",
-           "algorithm", "phase", "episodes", "converged", "train_s", "found", "optimal",
+           "algorithm", "phase", "episodes", "repairs", "converged", "train_s", "found", "optimal",
            "gap", "delay_s", "optimal_delay_s", "hops", "optimal_hops"]
-VALUES = ["delay_s", "optimal_delay_s", "gap", "optimal", "found", "episodes", "converged",
+VALUES = ["delay_s", "optimal_delay_s", "gap", "optimal", "found", "episodes", "repairs",
+          "converged",
           "train_s"]
 TABLE_KEYS = ["preset", "algorithm", "phase"]
 TABLE_STATS = ("mean", "std", "max", "n")
@@ -67,7 +68,8 @@ def one_scenario(preset: str, n_nodes: int, seed: int, reward: str) -> list[dict
                            warm_start=first.q)
             for phase, swarm, result in (("original", topo, first), ("recovered", after, second)):
                 rows.append({**ident, "algorithm": algorithm, "phase": phase,
-                             "episodes": result.episodes, "converged": int(result.converged),
+                             "episodes": result.episodes, "repairs": result.repairs,
+                             "converged": int(result.converged),
                              "train_s": result.train_s,
                              **score(swarm, s, d, result.path, result.delay_s)})
     return rows

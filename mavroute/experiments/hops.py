@@ -7,7 +7,8 @@ most the preset's episode budget). Flows are grouped by the hop count of their D
 
 - (a) **steps to converge**, ``train_steps``: the packet hops the learner spent in training,
   summed over every episode until its stopping rule fired (or the budget ran out; column
-  ``converged`` says which). ``steps_per_episode`` is ``train_steps / episodes``.
+  ``converged`` says which), including the ``repairs`` episodes of the certified stopping
+  rule, which start elsewhere. ``steps_per_episode`` is ``train_steps / episodes``.
 - (b) **distance**, ``distance_m``: the geometric length in metres of the learned path, the sum
   of its hop distances d_ij. ``optimal_distance_m`` is that of the Dijkstra path (the
   least-delay path, which need not be the shortest in metres).
@@ -36,9 +37,9 @@ QUICK = dict(n_nodes=12, flows_per_seed=3)
 
 KEYS = ["preset", "optimal_hops", "algorithm"]
 COLUMNS = ["preset", "n_nodes", "seed", "source", "destination", "algorithm", "optimal_hops",
-           "hops", "episodes", "converged", "train_steps", "steps_per_episode", "distance_m",
+           "hops", "episodes", "repairs", "converged", "train_steps", "steps_per_episode", "distance_m",
            "optimal_distance_m", "found", "optimal", "gap"]
-VALUES = ["train_steps", "steps_per_episode", "episodes", "converged", "distance_m",
+VALUES = ["train_steps", "steps_per_episode", "episodes", "repairs", "converged", "distance_m",
           "optimal_distance_m", "found", "optimal", "gap"]
 TABLE_KEYS = ["preset", "algorithm"]
 TABLE_STATS = ("mean", "std", "max", "n")
@@ -60,6 +61,7 @@ def one_scenario(preset: str, n_nodes: int, flows_per_seed: int, seed: int,
             rows.append({"preset": preset, "n_nodes": n_nodes, "seed": seed,
                          "source": topo.ids[s], "destination": topo.ids[d],
                          "algorithm": algorithm, "episodes": result.episodes,
+                         "repairs": result.repairs,
                          "converged": int(result.converged), "train_steps": train_steps,
                          "steps_per_episode": train_steps / max(1, result.episodes),
                          **{key: sc[key] for key in ("optimal_hops", "hops", "distance_m",

@@ -56,10 +56,10 @@ def fig3_overall(out: Path) -> str:
     rows = read(out / "delay-nodes" / "delay-nodes_summary.csv")
     body = [(r["preset"], LABELS[r["algorithm"]], r["phase"], gap_pct(r["gap_mean"]),
              gap_pct(r["gap_max"]), pct(r["optimal_mean"]), pct(r["found_mean"]),
-             num(r["episodes_mean"]), pct(r["converged_mean"]), r["optimal_n"])
-            for r in rows]
+             num(r["episodes_mean"]), num(r["repairs_mean"]), pct(r["converged_mean"]),
+             r["optimal_n"]) for r in rows]
     return table(["preset", "learner", "phase", "mean gap", "max gap", "optimal", "found",
-                  "episodes", "stopping rule fired", "flows"], body)
+                  "episodes", "of which repairs", "stopping rule fired", "flows"], body)
 
 
 def fig3_by_n(out: Path, preset: str, phase: str) -> str:
@@ -84,11 +84,12 @@ def fig3_by_n(out: Path, preset: str, phase: str) -> str:
 def fig4(out: Path) -> str:
     rows = read(out / "hops" / "hops_by_hops.csv")
     body = [(r["preset"], r["optimal_hops"], LABELS[r["algorithm"]],
-             num(r["train_steps_mean"]), num(r["episodes_mean"]), num(r["distance_m_mean"], 4),
+             num(r["train_steps_mean"]), num(r["episodes_mean"]), num(r["repairs_mean"]),
+             num(r["distance_m_mean"], 4),
              num(r["optimal_distance_m_mean"], 4), pct(r["optimal_mean"]),
              pct(r["converged_mean"]), r["train_steps_n"]) for r in rows]
     return table(["preset", "optimal hops", "learner", "steps to converge", "episodes",
-                  "distance (m)", "Dijkstra distance (m)", "optimal", "stopping rule fired",
+                  "of which repairs", "distance (m)", "Dijkstra distance (m)", "optimal", "stopping rule fired",
                   "flows"], body)
 
 
