@@ -29,7 +29,7 @@ from ..importance import nirm, ranking
 from ..routing import optimal_route
 from ..scenario import generate
 from .config import PAPER, Q_ROUTING, TUNED, LearnerParams
-from .train import episodes_to_optimal, learn_route
+from .train import learn_route, measure_convergence
 
 FLOWS_PER_SCENARIO = 10
 ATTACK_FRACTION = 0.04
@@ -157,12 +157,10 @@ def convergence(n_nodes: int, count: int, budget: int = 3000, seed: int = 7,
     for algorithm, preset, params in runs:
         found, stop_episodes, start = [], [], time.process_time()
         for f in multi_hop:
-            k = episodes_to_optimal(f.delay_s, f.source, f.destination, algorithm, params,
-                                    budget=budget)
+            k, log = measure_convergence(f.delay_s, f.source, f.destination, algorithm, params,
+                                         budget=budget)
             found.append(np.inf if k is None else k)
-        for f in multi_hop:
-            stop_episodes.append(learn_route(f.delay_s, f.source, f.destination, algorithm,
-                                             params.with_(episode_budget=budget)).episodes)
+            stop_episodes.append(len(log.rewards))
         found = np.array(found)
         table.append({
             "N": n_nodes, "algorithm": algorithm, "preset": preset, "flows": len(found),

@@ -402,13 +402,26 @@ def episodes_to_optimal(delay_s: np.ndarray, source: int, destination: int,
         Episodes (0 when the initial Q already points the optimal way and stays so); None when
         training ends on a non-optimal path or the destination is unreachable.
     """
+    return measure_convergence(delay_s, source, destination, algorithm, params, budget, seed,
+                               warm_start, reward, rel_tol)[0]
+
+
+def measure_convergence(delay_s: np.ndarray, source: int, destination: int,
+                        algorithm: str = "sarsa-lambda", params: LearnerParams | None = None,
+                        budget: int | None = None, seed: int = 0,
+                        warm_start: QTable | None = None, reward: str = "objective",
+                        rel_tol: float = 1e-9) -> tuple[int | None, TrainLog]:
+    """:func:`episodes_to_optimal` and the :class:`TrainLog` of the same training run
+    (``len(log.rewards)`` is the number of episodes the stopping rule used)."""
     _check(delay_s, source, destination, algorithm, reward)
     params = params or default_params(algorithm)
     if budget is not None:
         params = params.with_(episode_budget=budget)
+    if source == destination:
+        return 0, TrainLog(converged=True)
     best_s = optimal_route(np.asarray(delay_s, dtype=float), source, destination).delay_s
     if not np.isfinite(best_s):
-        return None
+        return None, TrainLog()
     mdp = RoutingMDP(delay_s, destination, reward)
     q = initial_q(mdp, params.q_init, params.gamma)
     if warm_start is not None:
@@ -431,5 +444,6 @@ def episodes_to_optimal(delay_s: np.ndarray, source: int, destination: int,
             settled = episode
         return False
 
-    train(q, mdp, source, algorithm, params, np.random.default_rng(seed), after_episode=record)
-    return settled
+    log = train(q, mdp, source, algorithm, params, np.random.default_rng(seed),
+                after_episode=record)
+    return settled, log
