@@ -27,6 +27,8 @@ import time
 from collections import Counter, OrderedDict
 from typing import Callable, NamedTuple, Optional
 
+from ..logutil import LogLimiter
+
 __all__ = ["Endpoint", "UdpEndpoint", "open_udp", "parse_endpoint"]
 
 logger = logging.getLogger(__name__)
@@ -154,6 +156,7 @@ class UdpEndpoint:
         self.callback_errors = 0
         self._send_error_total = 0
         self._on_datagram_cb = on_datagram
+        self._errors = LogLimiter(logger)
         self._transport: Optional[asyncio.DatagramTransport] = None
         self._remote: Optional[Address] = None
         self._sending_to: Optional[Address] = None
@@ -175,6 +178,32 @@ class UdpEndpoint:
     @property
     def closed(self) -> bool:
         return self._transport is None
+
+    @property
+    def receive_buffer_bytes(self) -> int:
+        """The socket's receive buffer as the OS reports it (Linux reports twice the size
+        it granted, for its bookkeeping)."""
+        return self._socket().getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+    def set_receive_buffer(self, size_bytes: int) -> int:
+        """Ask the OS for a receive buffer of ``size_bytes``, so a burst survives a busy
+        moment; returns :attr:`receive_buffer_bytes`. The OS may grant less (on Linux,
+        ``net.core.rmem_max``): that is logged at DEBUG, not an error."""
+        sock = self._socket()
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size_bytes)
+        except OSError as exc:
+            logger.debug("%s: SO_RCVBUF %d refused: %s", self.endpoint, size_bytes, exc)
+        granted = self.receive_buffer_bytes
+        if granted < size_bytes:
+            logger.debug("%s: asked for a %d-byte receive buffer, the OS reports %d",
+                         self.endpoint, size_bytes, granted)
+        return granted
+
+    def _socket(self) -> socket.socket:
+        if self._transport is None:
+            raise RuntimeError(f"{self.endpoint} is closed")
+        return self._transport.get_extra_info("socket")
 
     def send(self, data: bytes, addr: Optional[Address] = None) -> bool:
         """Send one datagram; never raises for a network error.
@@ -258,7 +287,9 @@ class UdpEndpoint:
             self._on_datagram_cb(data, addr)
         except Exception:  # noqa: BLE001 - a handler bug must not stop the endpoint
             self.callback_errors += 1
-            logger.exception("%s: datagram handler failed on %d bytes from %s", self.endpoint, len(data), addr)
+            self._errors.log(logging.ERROR, "callback", time.monotonic(),
+                             "%s: datagram handler failed on %d bytes from %s", self.endpoint,
+                             len(data), addr, exc_info=True)
 
     def _count_send_error(self, error, addr: Optional[Address]) -> None:
         """Count a failed send by kind; log the first of each kind loudly."""
@@ -281,7 +312,8 @@ def _is_address(addr: object) -> bool:
     )
 
 
-async def open_udp(spec: str, on_datagram: DatagramHandler) -> UdpEndpoint:
+async def open_udp(spec: str, on_datagram: DatagramHandler, *,
+                   receive_buffer_bytes: Optional[int] = None) -> UdpEndpoint:
     """Open a UDP endpoint from a connection string.
 
     Parameters
@@ -291,6 +323,8 @@ async def open_udp(spec: str, on_datagram: DatagramHandler) -> UdpEndpoint:
     on_datagram : callable
         Called as ``on_datagram(data, addr)`` for each datagram received, in the event
         loop. Exceptions it raises are counted in ``callback_errors`` and logged.
+    receive_buffer_bytes : int, optional
+        Ask the OS for this receive buffer (see :meth:`UdpEndpoint.set_receive_buffer`).
 
     Returns
     -------
@@ -342,4 +376,6 @@ async def open_udp(spec: str, on_datagram: DatagramHandler) -> UdpEndpoint:
     except OSError as exc:
         raise OSError(exc.errno, f"cannot open {endpoint}: {exc.strerror or exc}") from exc
     udp._transport = transport
+    if receive_buffer_bytes is not None:
+        udp.set_receive_buffer(receive_buffer_bytes)
     return udp
