@@ -6,7 +6,9 @@ replay) drive it with three kinds of call, each taking ``now`` explicitly:
 - :meth:`Router.receive` for every decoded event. It updates the swarm, answers attack notices
   with ROUTE_ATTACK_ACK and adds or removes flows. It returns the datagrams to send.
 - :meth:`Router.tick` on a timer. It expires silent UAVs, notices link changes (which make a
-  recompute due after ``debounce_s``) and re-sends the whole table every ``refresh_s``.
+  recompute due after ``debounce_s``), repeats each new update ``repeats`` times
+  ``repeat_interval_s`` apart (so that one lost datagram does not cost a whole refresh period
+  after an attack) and re-sends the whole table every ``refresh_s``.
 - :meth:`Router.start_recompute` returns a :class:`RecomputeJob` when one is due.
   ``job.run()`` is pure (it touches no router state), so the service may run it in a worker
   thread while ingestion goes on. :meth:`Router.finish_recompute` installs the result and
@@ -27,6 +29,13 @@ Q-values"). ``route_version`` grows by one on every recompute.
 All next hops pushed for one destination form one in-tree (:func:`merge_paths`): a UAV on two
 flows' paths gets one next hop, and following the pushed next hops from any UAV of the tree
 reaches the destination without a loop.
+
+Attack notices are idempotent by (sender, seq): a notice already applied is answered DUPLICATE
+and changes nothing, also when it arrives again as a byte-identical copy of a signed packet
+(which the codec refuses as ``replayed``: the signature was good, the network duplicated it).
+Memory is bounded whatever arrives: at most :data:`NOTICE_MEMORY` seqs per sender (senders are
+sysids, so at most 255 of them) and ``max_flows`` flows. :attr:`Router.state_version` grows on
+every change a restart must not lose, for :mod:`mavroute.state`.
 """
 
 from __future__ import annotations
@@ -59,6 +68,7 @@ from .link.events import (
     Refused,
     RouteUpdate,
 )
+from .logutil import LogLimiter
 from .routing import delays_to, is_valid_path, optimal_route, optimality_gap
 from .swarm import MAX_SYSID, SLOT_IDS, Swarm, is_uav_sysid, slot
 
@@ -68,11 +78,16 @@ DIJKSTRA = "dijkstra"
 """``algorithm`` value that routes by Dijkstra instead of learning (a baseline)."""
 DEFAULT_DEBOUNCE_S = 0.2
 DEFAULT_REFRESH_S = 1.0
+DEFAULT_REPEATS = 2
+DEFAULT_REPEAT_INTERVAL_S = 0.15
+DEFAULT_MAX_FLOWS = 128
 UINT32_MAX = 0xFFFF_FFFF
 UNREACHABLE_DELAY_US = UINT32_MAX
 """est_delay_us of an UNREACHABLE update: no finite delay."""
-NOTICE_MEMORY = 4096
-"""(sender, seq) pairs remembered per sender to answer DUPLICATE."""
+NOTICE_MEMORY = 1024
+"""(sender, seq) pairs remembered per sender to answer DUPLICATE (oldest forgotten first)."""
+NOTICE_PERSIST = 64
+"""The newest seqs per sender that :meth:`Router.snapshot` keeps for a restart."""
 REPORT_MEMORY = 64
 """Recompute reports kept in :attr:`Router.reports`."""
 
@@ -101,6 +116,11 @@ class RouterConfig:
     """Delay between noticing a link change and recomputing every flow."""
     refresh_s: float = DEFAULT_REFRESH_S
     """Period of the re-send of the whole table (heals lost datagrams)."""
+    repeats: int = DEFAULT_REPEATS
+    """Re-sends of each new update, ``repeat_interval_s`` apart, while it is current."""
+    repeat_interval_s: float = DEFAULT_REPEAT_INTERVAL_S
+    max_flows: int = DEFAULT_MAX_FLOWS
+    """Most flows routed at once; more are refused (a ROUTE_FLOW flood cannot grow work)."""
     link_check_s: float | None = None
     """How often the link set is compared with the one routed on; None: ``debounce_s / 2``."""
     signing_required: bool = False
@@ -112,9 +132,12 @@ class RouterConfig:
         if self.algorithm not in (*ALGORITHMS, DIJKSTRA):
             raise ValueError(f"unknown algorithm {self.algorithm!r}; choose from "
                              f"{', '.join((*ALGORITHMS, DIJKSTRA))}")
-        for name in ("debounce_s", "refresh_s"):
+        for name in ("debounce_s", "refresh_s", "repeat_interval_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.repeats < 0 or self.max_flows < 1:
+            raise ValueError(f"repeats must be >= 0 and max_flows >= 1, got {self.repeats} "
+                             f"and {self.max_flows}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -360,9 +383,12 @@ class Router:
         Version of the last recompute (0 before the first).
     counters : collections.Counter
         Notices by result, flows added/removed/refused, recomputes, updates sent, refreshes,
-        UAVs timed out, learner fallbacks, messages with no known address.
+        repeats, UAVs timed out, learner fallbacks, messages with no known address.
     reports : collections.deque
         The last :data:`REPORT_MEMORY` :class:`RecomputeReport`, newest last.
+    state_version : int
+        Grows on every change a restart must not lose: an attack or restore, a notice
+        remembered for DUPLICATE, a flow added or removed, a recompute (new Q-values).
     """
 
     def __init__(self, swarm: Swarm, config: RouterConfig = RouterConfig(),
@@ -382,6 +408,10 @@ class Router:
         self._last_check_s = -math.inf
         self._next_refresh_s: float | None = None
         self._in_flight: RecomputeJob | None = None
+        self._repeat: dict[tuple[int, int], list] = {}  # (dest, target) -> [update, left]
+        self._next_repeat_s: float | None = None
+        self.state_version = 0
+        self._warnings = LogLimiter(logger)
         self.link_check_s = config.link_check_s or config.debounce_s / 2
         """Least time between two comparisons of the link set with the routed one."""
         self._handlers = {
@@ -423,15 +453,24 @@ class Router:
         return [Outgoing(ack, address)]
 
     def _on_refused(self, event: Refused, address, now) -> list[Outgoing]:
-        """A notice or flow refused by signing: a notice is answered REJECTED."""
-        self.swarm.observe(event.sysid, address, now)
+        """A notice or flow refused by signing: a notice is answered REJECTED.
+
+        A refused packet teaches nothing (not even its sender's address). One exception: a
+        ``replayed`` notice (good signature, old timestamp) whose (sender, seq) was already
+        applied is a copy the network made, and is answered DUPLICATE.
+        """
         if event.msgid != MSG_ROUTE_ATTACK_NOTICE:
             self.counters["flows_refused"] += 1
-            logger.warning("ROUTE_FLOW (61503) from sysid %d refused: %s", event.sysid,
-                           event.reason)
+            self._warnings.log(logging.WARNING, ("refused flow", event.reason), now,
+                               "ROUTE_FLOW (61503) from sysid %d refused: %s", event.sysid,
+                               event.reason)
             return []
-        logger.warning("ROUTE_ATTACK_NOTICE (61501) from sysid %d about sysid %s refused: %s",
-                       event.sysid, event.attacked_system, event.reason)
+        if event.reason == "replayed" and event.seq in self._notices.get(event.sysid, ()):
+            return self._ack(event, address, DUPLICATE, "duplicate")
+        self._warnings.log(logging.WARNING, ("refused notice", event.reason), now,
+                           "ROUTE_ATTACK_NOTICE (61501) seq %s from sysid %d about sysid %s "
+                           "refused: %s", event.seq, event.sysid, event.attacked_system,
+                           event.reason)
         return self._ack(event, address, REJECTED, "rejected")
 
     def _on_notice(self, notice: AttackNotice, address, now) -> list[Outgoing]:
@@ -444,18 +483,23 @@ class Router:
         self.swarm.observe(notice.sysid, address, now)
         who = f"ROUTE_ATTACK_NOTICE (61501) seq {notice.seq} from sysid {notice.sysid}"
         if self.config.signing_required and not notice.signed:
-            logger.warning("%s refused: unsigned", who)
+            self._warnings.log(logging.WARNING, "unsigned notice", now, "%s refused: unsigned",
+                               who)
             return self._ack(notice, address, REJECTED, "rejected")
-        seen = self._notices.setdefault(notice.sysid, OrderedDict())
-        if notice.seq in seen:
+        seen = self._notices.get(notice.sysid)
+        if seen is not None and notice.seq in seen:
             return self._ack(notice, address, DUPLICATE, "duplicate")
         target = notice.attacked_system
         if not self.swarm.known(target):
-            logger.warning("%s names sysid %d, never heard: ignored", who, target)
+            self._warnings.log(logging.WARNING, "unknown notice", now,
+                               "%s names sysid %d, never heard: ignored", who, target)
             return self._ack(notice, address, UNKNOWN_SYSTEM, "unknown")
+        if seen is None:
+            seen = self._notices[notice.sysid] = OrderedDict()
         seen[notice.seq] = None
         if len(seen) > NOTICE_MEMORY:
             seen.popitem(last=False)
+        self.state_version += 1
         if notice.state == STATE_ATTACKED:
             if self.swarm.mark_attacked(target):
                 i = slot(target)
@@ -470,7 +514,8 @@ class Router:
         who = f"ROUTE_FLOW (61503) from sysid {request.sysid}"
         if self.config.signing_required and not request.signed:
             self.counters["flows_refused"] += 1
-            logger.warning("%s refused: unsigned", who)
+            self._warnings.log(logging.WARNING, "unsigned flow", now, "%s refused: unsigned",
+                               who)
             return []
         try:
             if request.action == ACTION_ADD:
@@ -479,7 +524,7 @@ class Router:
                 self.remove_flow(request.source, request.destination)
         except ValueError as exc:
             self.counters["flows_refused"] += 1
-            logger.warning("%s refused: %s", who, exc)
+            self._warnings.log(logging.WARNING, "bad flow", now, "%s refused: %s", who, exc)
         return []
 
     # --- flows -----------------------------------------------------------------------------
@@ -496,13 +541,18 @@ class Router:
     def add_flow(self, source: int, destination: int) -> bool:
         """Start routing source -> destination (computed at the next recompute, at once).
 
-        Returns False when the flow already exists. Raises ValueError for an invalid flow.
+        Returns False when the flow already exists. Raises ValueError for an invalid flow and
+        when ``max_flows`` flows are routed already.
         """
         self.check_flow(source, destination)
         key = (source, destination)
         if key in self.flows:
             return False
+        if len(self.flows) >= self.config.max_flows:
+            raise ValueError(f"flow {source}:{destination}: {len(self.flows)} flows are routed "
+                             f"already, the most allowed (--max-flows)")
         self.flows[key] = FlowState(source, destination)
+        self.state_version += 1
         self.counters["flows_added"] += 1
         logger.info("flow %d->%d added", source, destination)
         return True
@@ -516,6 +566,7 @@ class Router:
         flow = self.flows.pop((source, destination), None)
         if flow is None:
             return False
+        self.state_version += 1
         self.counters["flows_removed"] += 1
         logger.info("flow %d->%d removed", source, destination)
         remaining = [f for f in self.flows.values() if f.destination == destination]
@@ -539,8 +590,29 @@ class Router:
         self._check_links(now)
         if self._next_refresh_s is not None and now >= self._next_refresh_s:
             self._next_refresh_s = now + self.config.refresh_s
+            self._repeat.clear()  # the refresh re-sends every entry anyway
+            self._next_repeat_s = None
             return self.refresh()
+        if self._next_repeat_s is not None and now >= self._next_repeat_s:
+            return self._repeat_updates(now)
         return []
+
+    def _repeat_updates(self, now: float) -> list[Outgoing]:
+        """Re-send the new updates still due a repeat, if they are still the current entry."""
+        due = []
+        for key, state in list(self._repeat.items()):
+            update, left = state
+            dest, target = key
+            if self._tables.get(dest, {}).get(target) is update:
+                due.append(update)
+                left -= 1
+            if left <= 0 or self._tables.get(dest, {}).get(target) is not update:
+                del self._repeat[key]
+            else:
+                state[1] = left
+        self._next_repeat_s = now + self.config.repeat_interval_s if self._repeat else None
+        self.counters["repeats"] += len(due)
+        return self._address(due)
 
     def _check_links(self, now: float) -> None:
         """Make a full recompute due ``debounce_s`` after the link set changes."""
@@ -562,7 +634,8 @@ class Router:
 
     def next_deadline_s(self) -> float | None:
         """The earliest time :meth:`tick` or :meth:`start_recompute` has work (None: none)."""
-        times = [t for t in (self._links_due_s, self._next_refresh_s) if t is not None]
+        times = [t for t in (self._links_due_s, self._next_refresh_s, self._next_repeat_s)
+                 if t is not None]
         return min(times) if times else None
 
     # --- recompute -------------------------------------------------------------------------
@@ -689,12 +762,18 @@ class Router:
                     self.counters["learner_fallbacks"] += 1
             self._tables[dest] = new_table
         self.counters["recomputes"] += 1
+        self.state_version += 1
         report = RecomputeReport(version, job.reason, tuple(results), result.compute_s,
                                  len(updates))
         self.reports.append(report)
         logger.info("%s", report.line)
         if self._next_refresh_s is None:
             self._next_refresh_s = now + self.config.refresh_s
+        if self.config.repeats and updates:
+            for u in updates:
+                self._repeat[(u.destination, u.target_system)] = [u, self.config.repeats]
+            if self._next_repeat_s is None:
+                self._next_repeat_s = now + self.config.repeat_interval_s
         return self._address(updates)
 
     def _set_baseline(self, links: np.ndarray) -> None:
@@ -727,6 +806,10 @@ class Router:
         """The learner's Q-table for ``destination`` (warm start of its next recompute), or None."""
         return self._q.get(destination)
 
+    def q_destinations(self) -> list[int]:
+        """The destinations that have a Q-table (the warm starts a restart keeps)."""
+        return sorted(self._q)
+
     def next_hops(self, destination: int) -> dict[int, int]:
         """target sysid -> next hop for ``destination`` (0 for UNREACHABLE)."""
         return {n: u.next_hop for n, u in self._tables.get(destination, {}).items()}
@@ -747,45 +830,65 @@ class Router:
 
     # --- persistence -----------------------------------------------------------------------
 
-    def snapshot(self) -> dict:
-        """Flows, Q-tables, route_version and the swarm's state, for a restart without loss.
+    def snapshot(self, q: bool = True) -> dict:
+        """Flows, Q-tables, route_version, notices and the swarm's state, for a restart.
 
-        Everything is plain data except the values under ``"q"``, which are the learner's
-        Q-tables (``{"values": ndarray, ...}``): store them with numpy.
+        Everything is plain JSON-able data except the values under ``"q"`` (left out when
+        ``q`` is False), which are the learner's Q-tables ``{"values": ndarray, ...}`` keyed
+        by destination sysid: store them with numpy (:mod:`mavroute.state` does). Only the
+        newest :data:`NOTICE_PERSIST` seqs of each sender are kept.
         """
-        q = {}
-        for dest, table in self._q.items():
-            if hasattr(table, "values"):
-                q[dest] = {"values": np.array(table.values), "destination": table.destination,
-                           "reward": table.reward, "algorithm": table.algorithm}
-        return {
+        state = {
             "route_version": self.route_version,
             "flows": [[f.source, f.destination] for f in self.flows.values()],
-            "notices": {s: list(seqs) for s, seqs in self._notices.items()},
-            "q": q,
+            "notices": {str(s): list(seqs)[-NOTICE_PERSIST:] for s, seqs in self._notices.items()},
             "swarm": self.swarm.snapshot(),
         }
+        if q:
+            state["q"] = {dest: {"values": np.array(t.values), "destination": t.destination,
+                                 "reward": t.reward, "algorithm": t.algorithm}
+                          for dest, t in self._q.items() if hasattr(t, "values")}
+        return state
 
     def restore(self, state: dict) -> None:
-        """Load a :meth:`snapshot`: flows are recomputed at once, warm-started from its Q."""
+        """Load a :meth:`snapshot`: flows are recomputed at once, warm-started from its Q.
+
+        Raises ValueError, before changing anything, for a malformed state. A flow this
+        configuration cannot route (e.g. its sysid is now the service's) is skipped with a
+        warning, as is a Q-table of the wrong shape.
+        """
         from .rl.mdp import QTable
 
+        try:
+            version = int(state.get("route_version", 0))
+            flows = [(int(source), int(dest)) for source, dest in state.get("flows", ())]
+            notices = {int(sender): [int(seq) for seq in seqs]
+                       for sender, seqs in state.get("notices", {}).items()}
+            tables = {int(dest): QTable(np.asarray(q["values"], dtype=float), int(q["destination"]),
+                                        str(q["reward"]), str(q["algorithm"]))
+                      for dest, q in state.get("q", {}).items()}
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:
+            raise ValueError(f"router state: {exc!r}") from None
+        if not 0 <= version <= UINT32_MAX or any(not 0 <= q <= 0xFFFF for seqs in notices.values()
+                                                 for q in seqs):
+            raise ValueError("router state: route_version or a notice seq is out of range")
         self.swarm.restore(state.get("swarm", {}))
-        self.route_version = max(self.route_version, int(state.get("route_version", 0)))
-        for source, destination in state.get("flows", ()):
+        self.route_version = max(self.route_version, version)
+        for source, destination in flows:
             try:
-                self.add_flow(int(source), int(destination))
+                self.add_flow(source, destination)
             except ValueError as exc:
-                logger.warning("snapshot flow skipped: %s", exc)
-        for sender, seqs in state.get("notices", {}).items():
-            seen = self._notices.setdefault(int(sender), OrderedDict())
-            for seq in seqs:
-                seen[int(seq)] = None
-        for dest, q in state.get("q", {}).items():
-            values = np.asarray(q["values"], dtype=float)
-            if values.shape == (MAX_SYSID, MAX_SYSID):
-                self._q[int(dest)] = QTable(values, int(q["destination"]), q["reward"],
-                                            q["algorithm"])
+                logger.warning("saved flow skipped: %s", exc)
+        for sender, seqs in list(notices.items())[:MAX_SYSID + 1]:
+            seen = self._notices.setdefault(sender, OrderedDict())
+            for seq in seqs[-NOTICE_MEMORY:]:
+                seen[seq] = None
+        for dest, table in tables.items():
+            if table.values.shape == (MAX_SYSID, MAX_SYSID) and is_uav_sysid(dest, self.config.sysid):
+                self._q[dest] = table
+            else:
+                logger.warning("saved Q-table for destination %d skipped: shape %s", dest,
+                               table.values.shape)
         for a in self.swarm.attacked:
             self._baseline[slot(a), :] = self._baseline[:, slot(a)] = False
 

@@ -24,7 +24,7 @@ from mavroute.link.events import (
     Refused,
     RouteUpdate,
 )
-from mavroute.router import Router, RouterConfig, merge_paths
+from mavroute.router import NOTICE_MEMORY, NOTICE_PERSIST, Router, RouterConfig, merge_paths
 from mavroute.routing import optimal_route
 from mavroute.swarm import Swarm, slot
 from mavroute.topology import build_topology
@@ -347,7 +347,7 @@ def test_route_version_grows_by_one_on_every_recompute():
 
 
 def test_refresh_resends_the_same_entries_every_period():
-    router = make_router(refresh_s=1.0)
+    router = make_router(refresh_s=1.0, repeats=0)
     first = updates(router.recompute_now(T0))
     assert router.tick(T0 + 0.5) == []
     again = updates(router.tick(T0 + 1.0))
@@ -490,3 +490,108 @@ def test_dijkstra_algorithm_routes_without_learning():
     router.recompute_now(T0)
     assert router.flows[(1, 5)].path == optimum(1, 5)[0]
     assert not math.isinf(router.flows[(1, 5)].delay_s)
+
+
+# ---------------------------------------------------------------- hostile input, loss, restarts
+
+
+def test_new_updates_are_repeated_while_current_then_left_to_the_refresh():
+    router = make_router(refresh_s=1.0, repeats=2, repeat_interval_s=0.1)
+    first = updates(router.recompute_now(T0))
+    assert router.tick(T0 + 0.05) == []
+    assert sorted(updates(router.tick(T0 + 0.1)), key=lambda u: u.target_system) == \
+        sorted(first, key=lambda u: u.target_system)
+    assert len(updates(router.tick(T0 + 0.2))) == len(first)
+    assert router.tick(T0 + 0.3) == [] and router.next_deadline_s() == T0 + 1.0
+    assert router.counters["repeats"] == 2 * len(first)
+
+
+def test_a_superseded_update_is_not_repeated():
+    router = make_router(refresh_s=10.0, repeats=3, repeat_interval_s=0.1)
+    router.recompute_now(T0)
+    router.receive(notice(3), GCS_ADDR, T0 + 0.05)
+    recovered = updates(router.recompute_now(T0 + 0.05))
+    repeated = updates(router.tick(T0 + 0.15))
+    assert repeated and all(u.route_version == router.route_version for u in repeated)
+    assert {u.target_system for u in repeated} == {u.target_system for u in recovered}
+
+
+def test_flow_count_is_bounded_and_a_flood_of_route_flow_is_refused():
+    router = make_router(flows=(), max_flows=4)
+    for k in range(1, 200):
+        router.receive(FlowRequest(GCS, 190, k % 7 + 1, (k + 3) % 7 + 1, 1), GCS_ADDR, T0)
+        router.receive(FlowRequest(GCS, 190, 100 + k % 50, 200 + k % 40, 1), GCS_ADDR, T0)
+    assert len(router.flows) == 4
+    assert router.counters["flows_refused"] >= 190
+
+
+def test_notice_memory_is_bounded_per_sender_with_many_spoofed_senders():
+    router = make_router()
+    for sender in range(1, 256):  # a notice's sender is a sysid: at most 255 of them
+        for seq in range(1500 if sender < 4 else 5):
+            router.receive(notice(1 + seq % 7, seq=seq, state=seq % 2, sender=sender), ("h", sender), T0)
+    assert len(router._notices) == 255
+    assert max(len(seen) for seen in router._notices.values()) == NOTICE_MEMORY
+    assert list(router._notices[1])[0] == 1500 - NOTICE_MEMORY  # the oldest were forgotten
+
+
+def test_a_duplicated_signed_notice_refused_as_replayed_is_acked_duplicate():
+    router = make_router(signing_required=True)
+    assert acks(router.receive(notice(3, seq=5, signed=True), GCS_ADDR, T0))[0].result == ACCEPTED
+    copy = Refused(GCS, 190, MSG_ROUTE_ATTACK_NOTICE, "replayed", seq=5, attacked_system=3)
+    assert acks(router.receive(copy, GCS_ADDR, T0))[0].result == DUPLICATE
+    never = Refused(GCS, 190, MSG_ROUTE_ATTACK_NOTICE, "replayed", seq=6, attacked_system=2)
+    assert acks(router.receive(never, GCS_ADDR, T0))[0].result == REJECTED
+    assert router.swarm.attacked == {3}
+
+
+def test_a_refused_packet_does_not_teach_its_senders_address():
+    router = make_router()
+    spoofed = Refused(4, 1, MSG_ROUTE_ATTACK_NOTICE, "bad_signature", seq=1, attacked_system=3)
+    router.receive(spoofed, ("10.6.6.6", 666), T0)
+    assert router.swarm.address(4) == addr(4)
+
+
+def test_state_version_grows_on_every_change_a_restart_must_keep():
+    router = make_router(flows=())
+    versions = [router.state_version]
+
+    def changed(now_version):
+        versions.append(now_version)
+        return versions[-1] > versions[-2]
+
+    router.add_flow(1, 5)
+    assert changed(router.state_version)
+    router.recompute_now(T0)
+    assert changed(router.state_version)
+    router.receive(notice(3, seq=1), GCS_ADDR, T0)
+    assert changed(router.state_version)
+    router.receive(notice(3, seq=1), GCS_ADDR, T0)  # a duplicate changes nothing
+    router.receive(notice(99, seq=2), GCS_ADDR, T0)  # nor does an unknown system
+    router.receive(position(1, LAYOUT[1]), addr(1), T0)  # nor telemetry
+    assert versions[-1] == router.state_version
+    router.remove_flow(1, 5)
+    assert changed(router.state_version)
+
+
+@pytest.mark.parametrize("bad", [
+    {"flows": [[1]]}, {"flows": [["a", 2]]}, {"route_version": "x"}, {"route_version": -1},
+    {"notices": {"250": ["x"]}}, {"notices": {"250": [70000]}}, {"notices": [1]},
+    {"q": {"5": {"values": [[1.0]]}}}, {"swarm": {"attacked": [0]}}, {"swarm": {"origin": [99, 0, 0]}},
+    {"swarm": {"seen": ["z"]}},
+])
+def test_a_malformed_state_raises_value_error_and_changes_nothing(bad):
+    router = make_router(flows=((1, 5),))
+    before = router.snapshot(q=False)
+    state = {**router.snapshot(), **bad}
+    with pytest.raises(ValueError):
+        router.restore(state)
+    assert router.snapshot(q=False) == before
+
+
+def test_snapshot_keeps_only_the_newest_notices_of_each_sender():
+    router = make_router()
+    for seq in range(200):
+        router.receive(notice(3, seq=seq), GCS_ADDR, T0)
+    kept = router.snapshot(q=False)["notices"][str(GCS)]
+    assert kept == list(range(200 - NOTICE_PERSIST, 200))
