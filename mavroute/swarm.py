@@ -416,13 +416,27 @@ class Swarm:
         return {"origin": origin, "attacked": sorted(self.attacked), "seen": self.seen_sysids()}
 
     def restore(self, state: dict) -> None:
-        """Load what :meth:`snapshot` returned (an origin given to the constructor wins)."""
-        if self.origin is None and state.get("origin") is not None:
-            self.origin = LocalFrame(*state["origin"])
-        self.attacked = {int(s) for s in state.get("attacked", ())}
-        for sysid in state.get("seen", ()):
-            if is_uav_sysid(int(sysid), self.own_sysid):
-                self._seen[int(sysid)] = True
+        """Load what :meth:`snapshot` returned (an origin given to the constructor wins).
+
+        Raises ValueError, before changing anything, for a malformed state: an origin that
+        is not a valid (lat, lon, alt), or an attacked or seen id that is not a UAV sysid.
+        """
+        try:
+            origin = state.get("origin")
+            origin = None if origin is None else LocalFrame(*(float(v) for v in origin))
+            attacked = {int(s) for s in state.get("attacked", ())}
+            seen = {int(s) for s in state.get("seen", ())}
+        except (TypeError, ValueError, AttributeError) as exc:
+            raise ValueError(f"swarm state: {exc}") from None
+        bad = sorted(s for s in attacked | seen if not 1 <= s <= MAX_SYSID)
+        if bad:
+            raise ValueError(f"swarm state: sysid {bad[0]} is not a UAV sysid (1..{MAX_SYSID})")
+        if self.origin is None:
+            self.origin = origin
+        self.attacked = attacked - {self.own_sysid}
+        for sysid in seen | attacked:
+            if is_uav_sysid(sysid, self.own_sysid):
+                self._seen[sysid] = True
         self._version += 1
 
 
