@@ -8,8 +8,19 @@ back to datagrams. This module only moves bytes and time between them:
 - one task runs recomputes, one at a time, each in a worker thread so that ingestion keeps
   draining while the learner works (a recompute at N = 250 takes milliseconds to tens of
   milliseconds);
-- one task ticks the router (timeouts, link-change debounce, refresh), flushes the tlog and
-  logs a status line.
+- one task ticks the router (timeouts, link-change debounce, repeats, refresh), flushes the
+  tlog and logs a status line;
+- with ``state_dir``, one task saves the state (:mod:`mavroute.state`) after every change that
+  a restart must not lose, at most once per ``state_save_interval_s`` (Q-tables at most once
+  per ``q_save_interval_s``), in a thread of its own.
+
+The service never dies from a packet: the codec counts what it cannot parse, an exception
+while handling one event is logged (rate-limited), counted in ``handler_errors`` and that event
+dropped, and the timer and recompute tasks survive a failing step the same way.
+
+Attack notices are never lost: the sender retries until it gets a ROUTE_ATTACK_ACK, and with a
+state directory an ACCEPTED or DUPLICATE ack is held until the state that contains the notice
+is on disk. The recompute does not wait for the disk; only the ack does.
 
 Use it in-process::
 
@@ -25,7 +36,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
-import socket
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -35,11 +45,38 @@ from pathlib import Path
 
 from .geo import LocalFrame
 from .link.codec import Codec
-from .link.events import AttackNotice, FlowRequest, Refused
+from .link.events import (
+    ACCEPTED,
+    DUPLICATE,
+    MSG_GLOBAL_POSITION_INT,
+    MSG_HEARTBEAT,
+    MSG_QUEUE_STATUS,
+    MSG_ROUTE_ATTACK_NOTICE,
+    MSG_ROUTE_FLOW,
+    AttackAck,
+    AttackNotice,
+    FlowRequest,
+    Heartbeat,
+    PositionReport,
+    QueueReport,
+    Refused,
+)
 from .link.tlog import TlogWriter, packet_length
 from .link.transport import UdpEndpoint, open_udp
-from .router import DEFAULT_DEBOUNCE_S, DEFAULT_REFRESH_S, Flow, Outgoing, Router, RouterConfig
-from .swarm import DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS, Swarm
+from .logutil import LogLimiter
+from .router import (
+    DEFAULT_DEBOUNCE_S,
+    DEFAULT_MAX_FLOWS,
+    DEFAULT_REFRESH_S,
+    DEFAULT_REPEAT_INTERVAL_S,
+    DEFAULT_REPEATS,
+    Flow,
+    Outgoing,
+    Router,
+    RouterConfig,
+)
+from .state import StateStore
+from .swarm import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS, Swarm
 from .topology import NetworkParams
 
 logger = logging.getLogger("mavroute.service")
@@ -50,8 +87,20 @@ DEFAULT_TICK_S = 0.02
 TLOG_FLUSH_S = 1.0
 RECEIVE_BUFFER_BYTES = 4 << 20
 """Asked of the OS for the listening socket, so a burst survives a busy moment."""
+STATE_SAVE_INTERVAL_S = 0.02
+"""Least time between two state saves (a burst of changes is saved once)."""
+Q_SAVE_INTERVAL_S = 1.0
+"""Least time between two saves of the Q-tables (the larger part, and only a warm start)."""
+STATE_RETRY_S = 1.0
+"""Wait after a failed save before the next try."""
+MAX_HELD_ACKS = 4096
+"""ACKs waiting for the disk; beyond this the oldest is dropped (its sender retries)."""
 _WAKES = (AttackNotice, FlowRequest, Refused)
 """Events after which a recompute may be due at once."""
+_MSG_IDS = {Heartbeat: MSG_HEARTBEAT, PositionReport: MSG_GLOBAL_POSITION_INT,
+            QueueReport: MSG_QUEUE_STATUS, AttackNotice: MSG_ROUTE_ATTACK_NOTICE,
+            FlowRequest: MSG_ROUTE_FLOW}
+"""Message id of each event, for error messages."""
 
 
 @dataclass(frozen=True)
@@ -70,10 +119,21 @@ class ServiceConfig:
     node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S
     signing_key: bytes | None = None
     """32-byte MAVLink 2 key; with it, notices and flow changes must be signed."""
+    accept_unsigned_telemetry: bool = True
+    """With a key, still accept unsigned HEARTBEAT, GLOBAL_POSITION_INT and QUEUE_STATUS
+    (``--require-signed-telemetry`` sets False). Signed telemetry is always verified."""
+    max_speed_mps: float | None = DEFAULT_MAX_SPEED_MPS
+    """Fixes implying a faster jump are dropped (``too_fast``); None turns the check off."""
+    max_flows: int = DEFAULT_MAX_FLOWS
     tlog_path: str | Path | None = None
     state_dir: str | Path | None = None
+    state_save_interval_s: float = STATE_SAVE_INTERVAL_S
+    q_save_interval_s: float = Q_SAVE_INTERVAL_S
     debounce_s: float = DEFAULT_DEBOUNCE_S
     refresh_s: float = DEFAULT_REFRESH_S
+    repeats: int = DEFAULT_REPEATS
+    """Re-sends of each new ROUTE_NEXT_HOP, ``repeat_interval_s`` apart (loss heals fast)."""
+    repeat_interval_s: float = DEFAULT_REPEAT_INTERVAL_S
     status_s: float = DEFAULT_STATUS_S
     """Period of the status log line; 0 turns it off."""
     algorithm: str = "sarsa-lambda"
@@ -83,24 +143,45 @@ class ServiceConfig:
     """Timer resolution: timeouts, debounce and refresh fire within this of their time."""
     learn_in_thread: bool = True
     """Run recomputes in a worker thread (False: on the event loop, for debugging)."""
+    receive_buffer_bytes: int = RECEIVE_BUFFER_BYTES
 
     def router_config(self) -> RouterConfig:
         return RouterConfig(sysid=self.sysid, compid=self.compid, algorithm=self.algorithm,
                             episodes=self.episodes, seed=self.seed, debounce_s=self.debounce_s,
-                            refresh_s=self.refresh_s, signing_required=self.signing_key is not None)
+                            refresh_s=self.refresh_s, repeats=self.repeats,
+                            repeat_interval_s=self.repeat_interval_s, max_flows=self.max_flows,
+                            signing_required=self.signing_key is not None)
 
     def network_params(self) -> NetworkParams:
         return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m)
 
 
-def build_core(config: ServiceConfig, clock: Callable[[], float] = time.time
-               ) -> tuple[Codec, Router]:
-    """The sans-IO part of the service, shared with :mod:`mavroute.replay`."""
-    codec = Codec(config.sysid, config.compid, signing_key=config.signing_key, clock=clock)
+def build_core(config: ServiceConfig, clock: Callable[[], float] = time.time,
+               state: dict | None = None) -> tuple[Codec, Router]:
+    """The sans-IO part of the service, shared with :mod:`mavroute.replay`.
+
+    ``state`` is what :meth:`mavroute.state.StateStore.load` returned. Its flows come first,
+    in their saved order, then the flows of ``config`` that are new. Raises ValueError for a
+    malformed state.
+    """
+    codec = Codec(config.sysid, config.compid, signing_key=config.signing_key,
+                  accept_unsigned_telemetry=config.accept_unsigned_telemetry, clock=clock)
     swarm = Swarm(config.network_params(), origin=config.origin,
                   default_queue_packets=config.default_queue,
-                  node_timeout_s=config.node_timeout_s, own_sysid=config.sysid)
-    return codec, Router(swarm, config.router_config(), flows=config.flows)
+                  node_timeout_s=config.node_timeout_s, own_sysid=config.sysid,
+                  max_speed_mps=config.max_speed_mps)
+    router = Router(swarm, config.router_config())
+    if state is not None:
+        codec.restore_signing_state(state.get("signing", {}))
+        router.restore({**state.get("router", {}), "q": state.get("q", {})})
+    for source, destination in config.flows:
+        try:
+            router.add_flow(source, destination)
+        except ValueError as exc:
+            if state is None:
+                raise
+            logger.warning("--flow %d:%d not added: %s", source, destination, exc)
+    return codec, router
 
 
 class RoutingService:
@@ -122,7 +203,10 @@ class RoutingService:
         ``router.reports`` (the recompute log lines) and ``router.counters``.
     counters : collections.Counter
         Service counters: ``datagrams_in``, ``messages_out``, ``send_failed``,
-        ``encode_failed``, ``recompute_failed``, ``tlog_unrecorded``.
+        ``encode_failed``, ``handler_errors`` (events dropped by an internal error),
+        ``recompute_failed``, ``timer_errors``, ``tlog_unrecorded``, and with a state
+        directory ``state_saves``, ``state_save_failed``, ``state_set_aside`` (corrupt files
+        renamed at start) and ``acks_dropped`` (held ACKs dropped when too many waited).
     sent : list of Outgoing or None
         When ``record_sent=True``, every message sent, in order (tests and demos).
     """
@@ -141,6 +225,14 @@ class RoutingService:
         self._executor: ThreadPoolExecutor | None = None
         self._stopped = asyncio.Event()
         self._started = False
+        self._errors = LogLimiter(logger)
+        self._store: StateStore | None = None
+        self._state_wake = asyncio.Event()
+        self._state_executor: ThreadPoolExecutor | None = None
+        self._durable_version = -1  # router.state_version on disk; -1: nothing saved yet
+        self._q_saved_version = -1  # router.route_version whose Q-tables are on disk
+        self._next_q_save_s = -float("inf")
+        self._held: list[tuple[int, Outgoing]] = []  # (state_version, ACK) waiting for disk
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -151,32 +243,63 @@ class RoutingService:
         self._started = True
         cfg = self.config
         if cfg.state_dir is not None:
-            Path(cfg.state_dir).mkdir(parents=True, exist_ok=True)
-            logger.warning("--state-dir %s: persistence is not implemented yet; the state "
-                           "(attacked set, flows, Q-values) is not saved", cfg.state_dir)
-        if cfg.tlog_path is not None:
-            self._tlog = TlogWriter(cfg.tlog_path, autoflush=False)
-        if cfg.learn_in_thread:
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mavroute-learn")
+            self._store = StateStore(cfg.state_dir)  # OSError when another service holds it
+            self._restore()
+            self._state_executor = ThreadPoolExecutor(max_workers=1,
+                                                      thread_name_prefix="mavroute-state")
         try:
-            self._endpoint = await open_udp(cfg.listen, self._on_datagram)
+            if cfg.tlog_path is not None:
+                self._tlog = TlogWriter(cfg.tlog_path, autoflush=False)
+            self._endpoint = await open_udp(cfg.listen, self._on_datagram,
+                                            receive_buffer_bytes=cfg.receive_buffer_bytes)
         except BaseException:
             self._close_files()
             raise
-        _grow_receive_buffer(self._endpoint)
+        if cfg.learn_in_thread:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mavroute-learn")
         self._tasks = [asyncio.create_task(self._recompute_loop(), name="mavroute-recompute"),
                        asyncio.create_task(self._timer_loop(), name="mavroute-timer")]
+        if self._store is not None:
+            self._tasks.append(asyncio.create_task(self._state_loop(), name="mavroute-state"))
+            self._state_wake.set()  # the first save: flows given on the command line
         host, port = self.local_address[:2]
         bound = f"udpin:{host}:{port}"
         asked = "" if bound == cfg.listen else f" (--listen {cfg.listen})"
+        signing = "off"
+        if cfg.signing_key:
+            signing = "required for notices and flows, " + (
+                "unsigned telemetry accepted" if cfg.accept_unsigned_telemetry
+                else "required for telemetry too")
         logger.info("listening on %s%s, sysid %d compid %d, %d flow(s), O_min %g m, "
                     "O_max %g m, signing %s", bound, asked, cfg.sysid, cfg.compid,
-                    len(cfg.flows), cfg.o_min_m, cfg.o_max_m,
-                    "required" if cfg.signing_key else "off")
-        self._wake.set()  # flows given on the command line are due at once
+                    len(self.router.flows), cfg.o_min_m, cfg.o_max_m, signing)
+        self._wake.set()  # flows given on the command line (or restored) are due at once
+
+    def _restore(self) -> None:
+        """Load the state directory into a new core; a malformed state is set aside."""
+        store, cfg = self._store, self.config
+        state = store.load()  # None when absent or set aside (reported there)
+        restored = False
+        if state is not None:
+            try:
+                self.codec, self.router = build_core(cfg, self.clock, state)
+                restored = True
+            except ValueError as exc:
+                store.set_aside(store.path, f"{store.path}: {exc}")
+                self.codec, self.router = build_core(cfg, self.clock)  # start clean
+        self.counters["state_set_aside"] = len(store.set_aside_paths)
+        if restored:
+            router = self.router
+            logger.info("state restored from %s: %d flow(s), attacked %s, Q-tables for %d "
+                        "destination(s), route v%d", store.directory, len(router.flows),
+                        sorted(router.swarm.attacked), len(router.q_destinations()),
+                        router.route_version)
 
     async def stop(self) -> None:
-        """Stop the tasks, close the socket, flush and close the tlog. Safe to call twice."""
+        """Stop the tasks, save the state, close the socket, flush and close the tlog.
+
+        Safe to call twice.
+        """
         tasks, self._tasks = self._tasks, []
         for task in tasks:
             task.cancel()
@@ -187,6 +310,10 @@ class RoutingService:
                 pass
             except Exception:  # noqa: BLE001 - already logged by the task; stop regardless
                 logger.exception("task %s failed", task.get_name())
+        if self._store is not None and self._state_executor is not None:
+            await self._save_state(final=True)
+            self._state_executor.shutdown(wait=True)
+            self._state_executor = None
         if self._endpoint is not None:
             self._endpoint.close()
         if self._executor is not None:
@@ -221,19 +348,31 @@ class RoutingService:
             await asyncio.sleep(poll_s)
         return True
 
+    def drops(self) -> Counter:
+        """Everything dropped, by reason: the codec's frames and the swarm's events."""
+        return self.codec.drops + self.router.swarm.drops
+
     def status_line(self) -> str:
-        """One line: UAVs, flows, route version, traffic and the codec's drops by reason."""
+        """One line: UAVs, flows, route version, traffic, notices by result, refused flows,
+        drops by reason, duplicate-address reports, internal errors and state saves."""
         now = self.clock()
         swarm, router = self.router.swarm, self.router
         live = swarm.live_sysids(now)
-        drops = ", ".join(f"{k} {v}" for k, v in sorted(self.codec.drops.items())) or "none"
-        c = router.counters
-        return (f"status: {len(live)} uavs live, {len(swarm.attacked)} attacked, "
+        drops = ", ".join(f"{k} {v}" for k, v in sorted(self.drops().items()) if v) or "none"
+        c, own = router.counters, self.counters
+        conflicts = ", ".join(f"{s} from {a}" for s, a in sorted(swarm.address_conflicts.items()))
+        line = (f"status: {len(live)} uavs live, {len(swarm.attacked)} attacked, "
                 f"{len(router.flows)} flows, route v{router.route_version}, "
-                f"{c['recomputes']} recomputes | rx {self.counters['datagrams_in']} datagrams, "
-                f"tx {self.counters['messages_out']} messages | notices accepted "
+                f"{c['recomputes']} recomputes | rx {own['datagrams_in']} datagrams, "
+                f"tx {own['messages_out']} messages | notices accepted "
                 f"{c['notices_accepted']} duplicate {c['notices_duplicate']} rejected "
-                f"{c['notices_rejected']} unknown {c['notices_unknown']} | drops: {drops}")
+                f"{c['notices_rejected']} unknown {c['notices_unknown']} | flows refused "
+                f"{c['flows_refused']} | drops: {drops} | duplicate addresses: "
+                f"{conflicts or 'none'} | errors {own['handler_errors']}")
+        if self._store is not None:
+            line += (f" | state saves {own['state_saves']} failed {own['state_save_failed']}"
+                     f" set aside {own['state_set_aside']}")
+        return line
 
     # --- ingestion (runs in the datagram callback) ----------------------------------------
 
@@ -245,16 +384,56 @@ class RoutingService:
         events = self.codec.receive(data, addr)
         if not events:
             return
-        receive = self.router.receive
+        router = self.router
+        version = router.state_version
         wake = False
         for event in events:
-            out = receive(event, addr, now)
+            try:
+                out = router.receive(event, addr, now)
+            except Exception:  # noqa: BLE001 - one bad event must not stop the service
+                self._event_failed(event, addr, now)
+                continue
             if out:
-                self._send(out, now)
+                self._send_acks(out, now)
             if type(event) in _WAKES:
                 wake = True
         if wake:
             self._wake.set()
+        if router.state_version != version and self._store is not None:
+            self._state_wake.set()
+
+    def _event_failed(self, event, addr, now: float) -> None:
+        """Count and log (rate-limited, with the traceback) an event whose handler raised."""
+        self.counters["handler_errors"] += 1
+        msgid = getattr(event, "msgid", None) or _MSG_IDS.get(type(event), "?")
+        self._errors.log(logging.ERROR, ("event", type(event)), now,
+                         "internal error handling %s (msgid %s) from sysid %s at %s: dropped "
+                         "(%d so far)", type(event).__name__, msgid, getattr(event, "sysid", "?"),
+                         addr, self.counters["handler_errors"], exc_info=True)
+
+    def _send_acks(self, out: list[Outgoing], now: float) -> None:
+        """Send the router's replies; with a state directory, an ACK saying a notice is
+        applied (ACCEPTED, DUPLICATE) waits until the state holding it is on disk."""
+        version = self.router.state_version
+        if self._store is None or version == self._durable_version:
+            self._send(out, now)
+            return
+        for item in out:
+            event = item.event
+            if isinstance(event, AttackAck) and event.result in (ACCEPTED, DUPLICATE):
+                self._held.append((version, item))
+                if len(self._held) > MAX_HELD_ACKS:
+                    del self._held[0]
+                    self.counters["acks_dropped"] += 1
+            else:
+                self._send([item], now)
+
+    def _release_acks(self, durable_version: int) -> None:
+        """Send the held ACKs whose state is on disk."""
+        ready = [item for version, item in self._held if version <= durable_version]
+        if ready:
+            self._held = [(v, item) for v, item in self._held if v > durable_version]
+            self._send(ready, self.clock())
 
     def _send(self, out: Iterable[Outgoing], now: float) -> None:
         endpoint = self._endpoint
@@ -310,7 +489,17 @@ class RoutingService:
                     await asyncio.sleep(self.config.debounce_s)
                     continue
                 now = self.clock()
-                self._send(self.router.finish_recompute(result, now), now)
+                try:
+                    out = self.router.finish_recompute(result, now)
+                except Exception:  # noqa: BLE001 - a bug installing routes must not stop us
+                    self.router.abandon(job)
+                    self.counters["recompute_failed"] += 1
+                    logger.exception("installing recompute (%s) failed", job.reason)
+                    await asyncio.sleep(self.config.debounce_s)
+                    continue
+                self._send(out, now)
+                if self._store is not None:
+                    self._state_wake.set()
 
     async def _timer_loop(self) -> None:
         """Tick the router, flush the tlog and log the status line, every ``tick_s``."""
@@ -320,34 +509,79 @@ class RoutingService:
         while True:
             await asyncio.sleep(cfg.tick_s)
             now = self.clock()
-            out = self.router.tick(now)
-            if out:
-                self._send(out, now)
-            if self.router.due(now):
-                self._wake.set()
-            if self._tlog is not None and now >= next_flush:
-                self._tlog.flush()
-                next_flush = now + TLOG_FLUSH_S
-            if cfg.status_s > 0 and now >= next_status:
-                logger.info("%s", self.status_line())
-                next_status = now + cfg.status_s
+            try:
+                out = self.router.tick(now)
+                if out:
+                    self._send(out, now)
+                if self.router.due(now):
+                    self._wake.set()
+                if self._store is not None and self._state_due(now):
+                    self._state_wake.set()
+                if self._tlog is not None and now >= next_flush:
+                    self._tlog.flush()
+                    next_flush = now + TLOG_FLUSH_S
+                if cfg.status_s > 0 and now >= next_status:
+                    next_status = now + cfg.status_s
+                    logger.info("%s", self.status_line())
+            except Exception:  # noqa: BLE001 - the timer must keep ticking
+                self.counters["timer_errors"] += 1
+                self._errors.log(logging.ERROR, "timer", now, "timer step failed",
+                                 exc_info=True)
+
+    # --- state (with --state-dir) ----------------------------------------------------------
+
+    def _state_due(self, now: float) -> bool:
+        """True when something is not on disk yet: a change, or Q-tables past their interval."""
+        router = self.router
+        return router.state_version != self._durable_version or (
+            router.route_version != self._q_saved_version and now >= self._next_q_save_s)
+
+    async def _state_loop(self) -> None:
+        """Save the state whenever it changed, at most once per ``state_save_interval_s``."""
+        while True:
+            await self._state_wake.wait()
+            self._state_wake.clear()
+            saved = await self._save_state()
+            await asyncio.sleep(self.config.state_save_interval_s if saved else STATE_RETRY_S)
+
+    async def _save_state(self, final: bool = False) -> bool:
+        """Write the state in the state thread, then send the ACKs it makes durable.
+
+        The snapshot is taken here, on the event loop, so it is consistent. Returns False
+        when the disk refused (logged and counted; the held ACKs are sent anyway, since
+        the notice is applied and holding them would only make their senders retry).
+        """
+        router, now = self.router, self.clock()
+        version, route_version = router.state_version, router.route_version
+        with_q = route_version != self._q_saved_version and (final or now >= self._next_q_save_s)
+        if version == self._durable_version and not with_q:
+            return True
+        snapshot = router.snapshot(q=with_q)
+        q = snapshot.pop("q", None)
+        state = {"router": snapshot, "signing": self.codec.signing_state()}
+        loop = asyncio.get_running_loop()
+        try:
+            await loop.run_in_executor(self._state_executor, self._store.save, state, q)
+        except Exception as exc:  # noqa: BLE001 - a full disk must not stop routing
+            self.counters["state_save_failed"] += 1
+            self._errors.log(logging.ERROR, "state save", now, "cannot save the state in %s: "
+                             "%s", self._store.directory, exc)
+            self._release_acks(version)
+            return False
+        self.counters["state_saves"] += 1
+        self._durable_version = version
+        if with_q:
+            self._q_saved_version = route_version
+            self._next_q_save_s = now + self.config.q_save_interval_s
+        self._release_acks(version)
+        return True
 
     def _close_files(self) -> None:
         if self._tlog is not None:
             self._tlog.close()
             self._tlog = None
-
-
-def _grow_receive_buffer(endpoint: UdpEndpoint) -> None:
-    """Ask for a larger socket receive buffer (the OS may grant less; that is fine)."""
-    transport = getattr(endpoint, "_transport", None)
-    sock = transport.get_extra_info("socket") if transport is not None else None
-    if sock is None:
-        return
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
-    except OSError as exc:
-        logger.debug("SO_RCVBUF %d refused: %s", RECEIVE_BUFFER_BYTES, exc)
+        if self._store is not None:
+            self._store.close()
 
 
 async def serve(config: ServiceConfig, stop: asyncio.Event | None = None) -> RoutingService:

@@ -11,8 +11,8 @@ import sys
 import time
 
 import pytest
+from fakes import GCS, KEY, LAYOUT, WAIT_S, FakeUAV, Harness, optimum, run, until
 
-from mavroute.geo import LocalFrame
 from mavroute.link.codec import Codec
 from mavroute.link.events import (
     ACCEPTED,
@@ -20,152 +20,16 @@ from mavroute.link.events import (
     FLAG_RECOVERED,
     REJECTED,
     UNKNOWN_SYSTEM,
-    AttackAck,
     AttackNotice,
     FlowRequest,
     PositionReport,
-    QueueReport,
     RouteNextHop,
     RouteUpdate,
 )
 from mavroute.link.tlog import read_tlog
 from mavroute.link.transport import open_udp
-from mavroute.routing import optimal_route
-from mavroute.service import RoutingService, ServiceConfig
-from mavroute.topology import build_topology
 
 pytestmark = pytest.mark.loopback
-
-FRAME = LocalFrame(47.0, 8.0, 100.0)
-# Same hand-placed swarm as tests/test_router.py: 1 -> 5 goes 1-3-4-5, 7 -> 4 goes 7-2-4.
-LAYOUT = {1: (0, 0, 100), 2: (300, 200, 100), 3: (300, -200, 100), 4: (600, 0, 100),
-          5: (900, 0, 100), 6: (0, 400, 100), 7: (300, 600, 100)}
-QUEUES = {1: 3, 2: 5, 3: 1, 4: 3, 5: 3, 6: 3, 7: 3}
-GCS = 250
-WAIT_S = 10.0  # generous: a loaded 2-core machine must not make these flaky
-KEY = bytes(range(32))
-
-
-def run(coro):
-    """Run one async test body with an overall deadline."""
-    return asyncio.run(asyncio.wait_for(coro, 60))
-
-
-async def until(predicate, timeout_s=WAIT_S, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        await asyncio.sleep(0.005)
-
-
-def optimum(s, d, attacked=()):
-    ids = list(LAYOUT)
-    topo = build_topology(ids, list(LAYOUT.values()), [QUEUES[i] for i in ids],
-                          attacked=attacked)
-    route = optimal_route(topo.delay_s, topo.index(s), topo.index(d))
-    return None if route.path is None else topo.node_ids(route.path)
-
-
-class FakeUAV:
-    """One MAVLink system on its own UDP socket: sends with a Codec, keeps what it hears.
-
-    ``routes`` holds, per destination, the ROUTE_NEXT_HOP with the highest route_version
-    (older ones are dropped, as the dialect says receivers do).
-    """
-
-    def __init__(self, sysid, key=None, compid=1):
-        self.sysid = sysid
-        self.codec = Codec(sysid, compid, signing_key=key)
-        self.heard = []
-        self.routes = {}
-        self.endpoint = None
-
-    async def connect(self, address):
-        host, port = address[:2]
-        self.endpoint = await open_udp(f"udpout:{host}:{port}", self._on_datagram)
-        return self
-
-    def _on_datagram(self, data, addr):
-        for event in self.codec.receive(data, addr):
-            self.heard.append(event)
-            if isinstance(event, RouteNextHop) and event.target_system == self.sysid:
-                old = self.routes.get(event.destination)
-                if old is None or event.route_version >= old.route_version:
-                    self.routes[event.destination] = event
-
-    def send(self, event):
-        self.endpoint.send(self.codec.encode(event))
-
-    def report(self, xyz=None, queue=None):
-        xyz = LAYOUT[self.sysid] if xyz is None else xyz
-        lat, lon, alt = FRAME.to_geodetic(*xyz)
-        self.send(PositionReport(self.sysid, self.codec.compid, 0, lat, lon, alt))
-        self.send(QueueReport(self.sysid, self.codec.compid,
-                              QUEUES[self.sysid] if queue is None else queue, 512))
-
-    def acks(self):
-        return [e for e in self.heard if isinstance(e, AttackAck)]
-
-    def updates(self):
-        return [e for e in self.heard if isinstance(e, RouteNextHop)]
-
-    def close(self):
-        if self.endpoint is not None:
-            self.endpoint.close()
-
-
-class Harness:
-    """A started service and a fake swarm around it."""
-
-    def __init__(self, **config):
-        config.setdefault("listen", "udpin:127.0.0.1:0")
-        config.setdefault("origin", FRAME)
-        config.setdefault("debounce_s", 0.05)
-        config.setdefault("refresh_s", 5.0)
-        config.setdefault("tick_s", 0.01)
-        config.setdefault("status_s", 0)
-        self.service = RoutingService(ServiceConfig(**config), record_sent=True)
-        self.uavs = {}
-        self.gcs = None
-
-    async def __aenter__(self):
-        await self.service.start()
-        return self
-
-    async def __aexit__(self, *exc):
-        for uav in self.uavs.values():
-            uav.close()
-        if self.gcs is not None:
-            self.gcs.close()
-        await self.service.stop()
-
-    async def fly(self, sysids=LAYOUT, key=None):
-        for sysid in sysids:
-            self.uavs[sysid] = await FakeUAV(sysid, key).connect(self.service.local_address)
-            self.uavs[sysid].report()
-        await until(lambda: len(self.service.router.swarm.fixed_sysids()) == len(self.uavs),
-                    what="every fix")
-
-    async def ground(self, key=None):
-        self.gcs = await FakeUAV(GCS, key, compid=190).connect(self.service.local_address)
-        return self.gcs
-
-    def chain(self, source, destination):
-        """Follow what the fake UAVs were pushed; raises on a loop."""
-        path, node = [source], source
-        while node != destination:
-            route = self.uavs[node].routes.get(destination)
-            if route is None or route.next_hop == 0:
-                return None
-            node = route.next_hop
-            assert node not in path, f"loop {path + [node]}"
-            path.append(node)
-        return path
-
-    async def until_chain(self, source, destination, expected, what=None):
-        await until(lambda: self.chain(source, destination) == expected,
-                    what=what or f"chain {source}->{destination} == {expected}")
 
 
 def test_service_pushes_the_dijkstra_optimal_route_to_every_uav_on_it():
@@ -317,7 +181,7 @@ def test_route_version_grows_on_every_recompute():
 
 def test_refresh_resends_the_table_so_a_lost_datagram_heals():
     async def body():
-        async with Harness(flows=((1, 5),), refresh_s=0.2) as h:
+        async with Harness(flows=((1, 5),), refresh_s=0.2, repeats=0) as h:
             await h.fly()
             await h.until_chain(1, 5, [1, 3, 4, 5])
             version = h.service.router.route_version
