@@ -266,7 +266,7 @@ def _add_routing_flags(p) -> None:
     """The flags ``serve`` and ``replay`` share (DESIGN "Replay": the service's routing flags)."""
     from .rl import ALGORITHMS
     from .router import DEFAULT_DEBOUNCE_S
-    from .swarm import DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS
+    from .swarm import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS
 
     p.add_argument("--flow", type=flow_spec, action="append", default=[], metavar="S:D",
                    help="route packets from sysid S to sysid D (repeatable)")
@@ -291,6 +291,9 @@ def _add_routing_flags(p) -> None:
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--debounce", type=positive_float, default=DEFAULT_DEBOUNCE_S, metavar="S",
                    help=f"recompute this long after a link change (default {DEFAULT_DEBOUNCE_S:g} s)")
+    p.add_argument("--max-speed", type=positive_float, default=DEFAULT_MAX_SPEED_MPS,
+                   metavar="M/S", help="drop a fix that jumps faster than this from the UAV's "
+                                       f"last one (default {DEFAULT_MAX_SPEED_MPS:g} m/s)")
 
 
 def _service_config(args, **extra):
@@ -307,11 +310,11 @@ def _service_config(args, **extra):
                          compid=args.compid, o_min_m=args.o_min, o_max_m=args.o_max,
                          default_queue=args.default_queue, node_timeout_s=args.node_timeout,
                          algorithm=args.algorithm, episodes=args.episodes, seed=args.seed,
-                         debounce_s=args.debounce, **extra)
+                         debounce_s=args.debounce, max_speed_mps=args.max_speed, **extra)
 
 
 def add_serve(sub) -> None:
-    from .router import DEFAULT_REFRESH_S
+    from .router import DEFAULT_MAX_FLOWS, DEFAULT_REFRESH_S
     from .service import DEFAULT_LISTEN, DEFAULT_STATUS_S
 
     p = sub.add_parser("serve", help="run the MAVLink routing service",
@@ -323,11 +326,24 @@ def add_serve(sub) -> None:
     _add_routing_flags(p)
     p.add_argument("--signing-key", metavar="FILE", default=None,
                    help="MAVLink 2 signing key: 32 raw bytes, or a passphrase (SHA-256); "
-                        "attack notices and flow changes must then be signed")
+                        "attack notices and flow changes must then be signed, and "
+                        "everything the service sends is signed")
+    telemetry = p.add_mutually_exclusive_group()
+    telemetry.add_argument("--require-signed-telemetry", dest="accept_unsigned_telemetry",
+                           action="store_false", default=True,
+                           help="with --signing-key, drop unsigned HEARTBEAT, "
+                                "GLOBAL_POSITION_INT and QUEUE_STATUS too")
+    telemetry.add_argument("--accept-unsigned-telemetry", dest="accept_unsigned_telemetry",
+                           action="store_true",
+                           help="with --signing-key, accept unsigned telemetry (the default)")
+    p.add_argument("--max-flows", type=positive_int, default=DEFAULT_MAX_FLOWS, metavar="N",
+                   help=f"route at most N flows; more ROUTE_FLOW adds are refused "
+                        f"(default {DEFAULT_MAX_FLOWS})")
     p.add_argument("--tlog", metavar="FILE", default=None,
                    help="record every packet received and sent")
     p.add_argument("--state-dir", metavar="DIR", default=None,
-                   help="directory for restart without loss (not implemented yet: warns)")
+                   help="keep the attacked set, flows and Q-values here and resume from them "
+                        "after a restart (a corrupt state file is set aside)")
     p.add_argument("--refresh", type=positive_float, default=DEFAULT_REFRESH_S, metavar="S",
                    help=f"re-send the whole table this often (default {DEFAULT_REFRESH_S:g} s)")
     p.add_argument("--status", type=non_negative_float, default=DEFAULT_STATUS_S, metavar="S",
@@ -350,9 +366,14 @@ def run_serve(args) -> int:
         key = None if args.signing_key is None else load_signing_key(args.signing_key)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if not args.accept_unsigned_telemetry and key is None:
+        raise UsageError("--require-signed-telemetry needs --signing-key")
+    if len(args.flow) > args.max_flows:
+        raise UsageError(f"{len(args.flow)} --flow given, more than --max-flows {args.max_flows}")
     config = _service_config(args, listen=args.listen, signing_key=key, tlog_path=args.tlog,
                              state_dir=args.state_dir, refresh_s=args.refresh,
-                             status_s=args.status)
+                             status_s=args.status, max_flows=args.max_flows,
+                             accept_unsigned_telemetry=args.accept_unsigned_telemetry)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:

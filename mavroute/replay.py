@@ -138,7 +138,7 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
             router.recompute_now(end_s)
         report_lines()
 
-    dropped = Counter({k: v for k, v in codec.drops.items() if v})
+    dropped = Counter({k: v for k, v in (codec.drops + router.swarm.drops).items() if v})
     if reader.truncated:
         dropped["truncated"] += reader.truncated  # a cut last record is a dropped message
     if reader.skipped_bytes:
