@@ -215,8 +215,8 @@ def test_report_renders_one_table_row_per_summary_row(quick_runs, capsys):
 
     fig2 = read_csv(quick_runs / "reward-episodes" / "reward-episodes_summary.csv")[1]
     fig4 = read_csv(quick_runs / "hops" / "hops_by_hops.csv")[1]
-    assert data_rows("Fig. 2") == len(fig2)
-    assert data_rows("Fig. 4") == len(fig4)
+    assert data_rows("Fig. 2 (") == len(fig2)
+    assert data_rows("Fig. 4 (") == len(fig4)
     assert data_rows("Fig. 3, recovered paths by N, paper") == len(delay_nodes.NODES_QUICK["paper"])
 
 

@@ -14,6 +14,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
+
 from .learners import ALGORITHMS, LABELS
 
 
@@ -50,6 +52,32 @@ def fig2(out: Path) -> str:
              pct(r["found_mean"]), r["gap_n"]) for r in rows]
     return table(["preset", "learner", "phase", "late return", "late steps",
                   "late steps std", "mean gap", "max gap", "optimal", "found", "runs"], body)
+
+
+def fig2_phase(out: Path) -> str:
+    """How fast each learner gets there: the return summed over a whole phase, divided by the
+    Dijkstra path's (1 = optimal from the first episode; objective reward only), and the first
+    episode of the phase from which the mean return, smoothed by a trailing mean over 1/40 of
+    the phase (50 episodes of 2000), stays within 5 % of the optimum's."""
+    rows = read(out / "reward-episodes" / "reward-episodes_curve.csv")
+    keys = list(dict.fromkeys((r["preset"], r["algorithm"], r["phase"]) for r in rows))
+    body = []
+    for preset, algorithm, phase in keys:
+        mine = [r for r in rows if (r["preset"], r["algorithm"], r["phase"])
+                == (preset, algorithm, phase)]
+        ret = np.array([float(r["return_mean"]) for r in mine])
+        best = np.array([float(r["optimal_return_mean"]) for r in mine])
+        if np.isnan(best).any():
+            return "(needs the objective reward: the paper reward's optimum is not Dijkstra's)"
+        window = max(1, len(mine) // 40)
+        smooth = np.convolve(ret, np.ones(window) / window)[:len(ret)]
+        smooth[:window - 1] = ret[:window - 1]                # until the window fills
+        outside = np.flatnonzero(smooth < 1.05 * best)      # returns are negative
+        settle = 1 if outside.size == 0 else int(outside[-1]) + 2
+        body.append((preset, LABELS[algorithm], phase, f"{ret.sum() / best.sum():.3f}",
+                     settle if settle <= len(mine) else f"> {len(mine)}", len(mine)))
+    return table(["preset", "learner", "phase", "phase return / optimal",
+                  "settles within 5 % at episode", "episodes in phase"], body)
 
 
 def fig3_overall(out: Path) -> str:
@@ -114,8 +142,53 @@ def robustness(out: Path, fractions: Sequence[str] = ("0.3", "0.5")) -> str:
     return table(header, body)
 
 
+def robustness_index(out: Path) -> str:
+    """R: the largest-component fraction averaged over the attacked fractions 0..50 %
+    (Schneider et al., PNAS 2011, truncated at 50 %). Lower means a more damaging ranking."""
+    rows = read(out / "robustness" / "robustness_summary.csv")
+    sizes = sorted({int(r["n_nodes"]) for r in rows})
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    body = []
+    for n in sizes:
+        for mode in ("static", "sequential"):
+            line = [n, mode]
+            for method in methods:
+                lcc = [float(r["lcc_fraction_mean"]) for r in rows
+                       if (int(r["n_nodes"]), r["mode"], r["method"]) == (n, mode, method)]
+                line.append(f"{sum(lcc) / len(lcc):.3f}")
+            body.append(line)
+    return table(["N", "ranking mode", *methods], body)
+
+
+def robustness_paired(out: Path) -> str:
+    """NIRM against each other ranking, paired by seed: the mean difference of R (negative:
+    NIRM breaks the swarm more), its standard error, and the seeds where NIRM is lower."""
+    rows = read(out / "robustness" / "robustness.csv")
+    lcc: dict[tuple, list[float]] = {}
+    for r in rows:
+        key = (int(r["n_nodes"]), r["mode"], r["method"], int(r["seed"]))
+        lcc.setdefault(key, []).append(float(r["lcc_fraction"]))
+    r_index = {k: float(np.mean(v)) for k, v in lcc.items()}
+    sizes = sorted({k[0] for k in r_index})
+    seeds = sorted({k[3] for k in r_index})
+    others = [m for m in dict.fromkeys(k[2] for k in r_index) if m != "nirm"]
+    body = []
+    for n in sizes:
+        for mode in ("static", "sequential"):
+            line = [n, mode]
+            for other in others:
+                d = np.array([r_index[n, mode, "nirm", s] - r_index[n, mode, other, s]
+                              for s in seeds])
+                sem = d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else float("nan")
+                line.append(f"{d.mean():+.3f} ± {sem:.3f} ({int((d < 0).sum())}/"
+                            f"{int((d > 0).sum())})")
+            body.append(line)
+    return table(["N", "ranking mode", *(f"NIRM - {m}" for m in others)], body)
+
+
 SECTIONS: list[tuple[str, Callable[[Path], str]]] = [
     ("Fig. 2 (reward-episodes, steps-episodes)", fig2),
+    ("Fig. 2(a), speed of convergence (mean curve over runs)", fig2_phase),
     ("Fig. 3 (delay-nodes), all N pooled", fig3_overall),
     ("Fig. 3, recovered paths by N, paper parameters",
      lambda out: fig3_by_n(out, "paper", "recovered")),
@@ -124,7 +197,10 @@ SECTIONS: list[tuple[str, Callable[[Path], str]]] = [
     ("Fig. 3, original paths by N, paper parameters",
      lambda out: fig3_by_n(out, "paper", "original")),
     ("Fig. 4 (hops)", fig4),
-    ("Robustness", robustness),
+    ("Robustness: R = mean largest-component fraction over 0..50 % attacked", robustness_index),
+    ("Robustness: R of NIRM minus R of each ranking, paired by seed "
+     "(mean ± s.e.m., seeds NIRM lower/higher)", robustness_paired),
+    ("Robustness at 30 % and 50 % attacked", robustness),
 ]
 
 
