@@ -106,6 +106,7 @@ class Harness:
         self.service = RoutingService(ServiceConfig(**config), record_sent=True)
         self.uavs = {}
         self.gcs = None
+        self.others = []
 
     async def __aenter__(self):
         await self.service.start()
@@ -116,18 +117,29 @@ class Harness:
             uav.close()
         if self.gcs is not None:
             self.gcs.close()
+        for other in self.others:
+            other.close()
         await self.service.stop()
 
-    async def fly(self, sysids=LAYOUT, key=None):
+    async def fly(self, sysids=LAYOUT, key=None, **codec_kw):
         for sysid in sysids:
-            self.uavs[sysid] = await FakeUAV(sysid, key).connect(self.service.local_address)
+            self.uavs[sysid] = await FakeUAV(sysid, key, **codec_kw).connect(
+                self.service.local_address)
             self.uavs[sysid].report()
         await until(lambda: len(self.service.router.swarm.fixed_sysids()) == len(self.uavs),
                     what="every fix")
 
-    async def ground(self, key=None):
-        self.gcs = await FakeUAV(GCS, key, compid=190).connect(self.service.local_address)
+    async def ground(self, key=None, **codec_kw):
+        self.gcs = await FakeUAV(GCS, key, compid=190, **codec_kw).connect(
+            self.service.local_address)
         return self.gcs
+
+    async def peer(self, sysid, key=None, compid=1, **codec_kw):
+        """Another socket speaking as ``sysid`` (an intruder, a spoofer), closed at exit."""
+        other = await FakeUAV(sysid, key, compid=compid, **codec_kw).connect(
+            self.service.local_address)
+        self.others.append(other)
+        return other
 
     def chain(self, source, destination):
         """Follow what the fake UAVs were pushed; raises on a loop."""
