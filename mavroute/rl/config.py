@@ -33,30 +33,35 @@ class LearnerParams:
     gamma: float = 0.9  # tuned: 1.0
     """Discount, eq. (17). Episodes always end (destination or step bound), so the undiscounted
     return is finite, and only gamma = 1 makes the learned optimum the least-delay path of
-    objective (7): with gamma < 1 a path whose costly hops come late looks cheaper (at gamma
-    0.9, 4-6 % of flows end on a path that Dijkstra beats)."""
+    objective (7): with gamma < 1 a path whose costly hops come late looks cheaper (gamma 0.9,
+    otherwise tuned: 98 / 96.5 / 87.5 % of flows exactly optimal at N = 20 / 100 / 250)."""
     alpha: float = 0.01  # tuned: 1.0
     """Step size, eq. (16)/(19). The MDP is deterministic (a hop's reward and next state never
-    vary), so nothing needs averaging: alpha = 1 reaches the stopping rule in about a tenth of
-    the episodes of alpha = 0.5, which spends them halving TD errors."""
+    vary), so nothing needs averaging. alpha 0.5 spends its episodes halving TD errors: median
+    17-18 episodes per flow at N = 100 / 250 against 1-2 for alpha 1."""
     lam: float = 0.9  # tuned: 0.2
     """lambda of the eligibility traces, eq. (19): E <- gamma lambda E. Sarsa(lambda) only.
     With an optimistic Q the traces carry a disappointing late hop back to earlier pairs even
-    when the node after them had a better action, so some pairs end below their true value
-    (0.1-0.7 % of flows suboptimal without :attr:`certify`, more as lambda grows); 0.2 needs
-    the fewest repair episodes of the lambdas > 0 measured."""
+    when the node after them had a better action, pushing them below their true value; without
+    :attr:`certify` that left 0.1-0.7 % of 4000 N = 20 / 50 flows suboptimal (more as lambda
+    grows, none at lambda 0). With :attr:`certify` every such pair costs a repair episode:
+    cold recovery at N = 250 takes a median 16.5 / 21 / 27.5 / 39.5 episodes for lambda
+    0 / 0.05 / 0.1 / 0.2. In exchange the traces reach the optimal path sooner (mean 14.2
+    against 16.2 episodes at N = 250, multi-hop flows). 0.2 keeps them doing that work at a cost
+    well inside the time budget."""
     epsilon: float = 0.001  # tuned: 0.0
     """Exploration probability of the epsilon-greedy policy, eq. (20). An optimistic initial
     Q explores by itself (every untried action looks better than a tried one); random
-    exploration on top only adds detours whose cost the traces spread (epsilon 0.01: 80-86 %
-    of flows optimal)."""
+    exploration on top only adds detours (epsilon 0.01 and certification: the same optimality,
+    the same or more episodes)."""
     q_init: str = "zero"  # tuned: "hop-bound"
-    """Initial Q, one of :data:`Q_INITS`. Zero at N = 250: 75 % of flows within 1 %, 1.3 s per
-    flow; hop-bound: 100 %, about 1 ms."""
+    """Initial Q, one of :data:`Q_INITS`. The lever that pays most: at N = 250 with Q = 0 (and
+    everything else tuned) a flow takes a median 277 episodes and 310 ms; with the hop bound,
+    2 episodes and 1 ms."""
     mask_revisits: bool = False  # tuned: False
     """Forbid actions that return to a node already visited in this episode (unless no other
-    action is left). Measured, it does not pay with the hop-bound Q (same optimality and
-    episodes), so the default leaves it off."""
+    action is left). Measured, it does not pay with the hop-bound Q (same optimality, same
+    episodes, slightly slower), so the default leaves it off."""
     max_steps: int | None = None
     """Step bound per episode; None means the number of nodes (a loop-free path has fewer hops).
     The paper gives none."""
@@ -65,13 +70,13 @@ class LearnerParams:
     backup) on every pair that could lie on a better path, repairing each violation with an
     exploring-start episode. With an optimistic initial Q the stopped greedy path is then
     provably optimal; without it the traces (see :attr:`lam`) occasionally leave a better hop
-    underestimated and never retried."""
+    underestimated and never retried. Costs about 0.4 ms per flow at N = 250."""
     episode_budget: int = 3000
     """Episodes the stopping rule may use at most (``learn_route(episodes=None)``)."""
     td_tol: float = 1e-3  # tuned: 1e-6
     """Stopping rule: stop once the greedy path reaches the destination and every TD error along
     it is at most ``td_tol`` times the path's return (or one cheapest hop, if larger). 1e-3
-    leaves near-ties within 0.1 % unresolved."""
+    leaves near-ties unresolved (N = 250: 99.5 % exact, worst +0.03 %)."""
 
     def __post_init__(self):
         if not 0.0 < self.gamma <= 1.0:

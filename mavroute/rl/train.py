@@ -204,6 +204,13 @@ def underestimated_pairs(q: np.ndarray, mdp: RoutingMDP, gamma: float, tol: floa
     return [(int(rows[k[i]]), int(cols[i])) for i in order]
 
 
+def _still_low(q: np.ndarray, mdp: RoutingMDP, s: int, a: int, gamma: float,
+               tol: float) -> bool:
+    """Whether pair (s, a) is still below its one-step optimistic backup."""
+    best_next = 0.0 if a == mdp.destination else q[a].max()
+    return mdp.reward_matrix[s, a] + gamma * best_next - q[s, a] > tol
+
+
 def best_through(mdp: RoutingMDP, source: int) -> np.ndarray:
     """An optimistic bound on the return of any path from ``source`` that uses pair (x, b).
 
@@ -288,6 +295,8 @@ def train(q: np.ndarray, mdp: RoutingMDP, source: int, algorithm: str, params: L
         for state, action in suspects:
             if len(log.rewards) >= budget:
                 break
+            if not _still_low(q, mdp, state, action, params.gamma, tol):
+                continue                    # an earlier repair episode fixed it already
             log.repairs += 1
             if episode(state, action):
                 return log
@@ -365,7 +374,8 @@ def learn_route(delay_s: np.ndarray, source: int, destination: int,
         q = warm_start_q(warm_start, mdp, q)
     table = QTable(q, destination, reward, algorithm)
     if source == destination:
-        return LearnResult([source], 0.0, True, 0, time.perf_counter() - start, table)
+        return LearnResult([source], 0.0, True, 0, time.perf_counter() - start, table,
+                           converged=True)
     if not mdp.reachable(source):
         return LearnResult(None, float("inf"), False, 0, time.perf_counter() - start, table)
     rng = np.random.default_rng(seed)
