@@ -49,7 +49,7 @@ def fig2(out: Path) -> str:
     body = [(r["preset"], LABELS[r["algorithm"]], r["phase"], num(r["late_return_mean"]),
              num(r["late_steps_mean_mean"]), num(r["late_steps_std_mean"]),
              gap_pct(r["gap_mean"]), gap_pct(r["gap_max"]), pct(r["optimal_mean"]),
-             pct(r["found_mean"]), r["gap_n"]) for r in rows]
+             pct(r["found_mean"]), r["late_return_n"]) for r in rows]
     return table(["preset", "learner", "phase", "late return", "late steps",
                   "late steps std", "mean gap", "max gap", "optimal", "found", "runs"], body)
 
