@@ -310,3 +310,15 @@ def test_certification_repairs_what_the_traces_left_underestimated():
     certified = learn_route(delay, 17, 5)
     assert plain.delay_s > best.delay_s * 1.01
     assert certified.path == best.path and certified.repairs >= 1
+
+
+def test_q_routing_estimates_converge_to_delivery_times():
+    # Boyan & Littman: Q_x(d, y) -> T_xy + min_z Q_y(d, z). On the one-way line 0 -> 1 -> 2 with
+    # 10 ms and 20 ms hops: Q_1(2, 2) = 20 ms, Q_0(2, 1) = 30 ms (stored as -100 x seconds).
+    res = learn_route(one_way_line(0.01, 0.02), 0, 2, "q-routing", episodes=40)
+    q = res.q.values
+    assert -q[1, 2] / 100 == pytest.approx(0.02)
+    assert -q[0, 1] / 100 == pytest.approx(0.03, rel=1e-6)
+    # lr 0.5: after one packet, Q_0(2, 1) = 0.5 (10 ms + 0) = 5 ms, Q_1(2, 2) = 10 ms.
+    one = learn_route(one_way_line(0.01, 0.02), 0, 2, "q-routing", episodes=1).q.values
+    assert (-one[0, 1] / 100, -one[1, 2] / 100) == pytest.approx((0.005, 0.01))

@@ -10,7 +10,10 @@
     times its end-to-end delay (6), so the best policy is the least-delay path of objective (7).
   - ``"paper"``: literal to (13), r = -100 T_ij H_k with H_k = 0 when the next hop u_k is the
     destination. The last hop is free, so the learner minimises the delay of every hop but the
-    last; it prefers paths whose final hop is slow, which (7) does not.
+    last; it prefers paths whose final hop is slow, which (7) does not. Measured with the
+    tuned learner (``python -m mavroute.rl.bench reward``, 200 flows per N = 20 / 50 / 100 /
+    250): 69 / 52 / 55 / 53.5 % of flows end on the least-delay path, against 100 % with the
+    objective reward; the mean excess delay is 14-31 %, the worst +217 %.
 
 - Terminal state: the destination; its Q is 0.
 
