@@ -43,7 +43,8 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import Counter, OrderedDict, deque
+from array import array
+from collections import Counter, deque
 from collections.abc import Callable, Hashable, Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -85,7 +86,8 @@ UINT32_MAX = 0xFFFF_FFFF
 UNREACHABLE_DELAY_US = UINT32_MAX
 """est_delay_us of an UNREACHABLE update: no finite delay."""
 NOTICE_MEMORY = 1024
-"""(sender, seq) pairs remembered per sender to answer DUPLICATE (oldest forgotten first)."""
+"""(sender, seq) pairs remembered per sender to answer DUPLICATE (oldest forgotten first):
+a :class:`SeqMemory` of 10 KiB per sender, so at most 2.6 MB for all 255 senders."""
 NOTICE_PERSIST = 64
 """The newest seqs per sender that :meth:`Router.snapshot` keeps for a restart."""
 REPORT_MEMORY = 64
@@ -138,6 +140,53 @@ class RouterConfig:
         if self.repeats < 0 or self.max_flows < 1:
             raise ValueError(f"repeats must be >= 0 and max_flows >= 1, got {self.repeats} "
                              f"and {self.max_flows}")
+
+
+class SeqMemory:
+    """The last ``size`` distinct seqs (uint16) of one sender, in a fixed 8 KiB bitmap plus a
+    ring of ``size`` uint16: membership is one bit test, memory never grows.
+
+    Examples
+    --------
+    >>> seen = SeqMemory(size=2)
+    >>> seen.add(7); seen.add(9); seen.add(7); seen.add(11)   # 7 is forgotten first
+    >>> 7 in seen, 9 in seen, list(seen), len(seen)
+    (False, True, [9, 11], 2)
+    """
+
+    __slots__ = ("_bits", "_ring", "_next", "_count")
+
+    def __init__(self, size: int = NOTICE_MEMORY):
+        self._bits = bytearray(65536 // 8)
+        self._ring = array("H", bytes(2 * size))
+        self._next = 0
+        self._count = 0
+
+    def __contains__(self, seq: int) -> bool:
+        return 0 <= seq <= 0xFFFF and bool(self._bits[seq >> 3] >> (seq & 7) & 1)
+
+    def add(self, seq: int) -> None:
+        """Remember ``seq`` (a no-op when remembered); forget the oldest when full."""
+        if seq in self:
+            return
+        ring = self._ring
+        if self._count == len(ring):
+            old = ring[self._next]
+            self._bits[old >> 3] &= ~(1 << (old & 7)) & 0xFF
+        else:
+            self._count += 1
+        ring[self._next] = seq
+        self._bits[seq >> 3] |= 1 << (seq & 7)
+        self._next = (self._next + 1) % len(ring)
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self):
+        """Oldest first."""
+        ring, size = self._ring, len(self._ring)
+        start = (self._next - self._count) % size
+        return (ring[(start + k) % size] for k in range(self._count))
 
 
 @dataclass(frozen=True, slots=True)
@@ -401,7 +450,7 @@ class Router:
         self.reports: deque[RecomputeReport] = deque(maxlen=REPORT_MEMORY)
         self._q: dict[int, object] = {}  # destination sysid -> Q-table
         self._tables: dict[int, dict[int, RouteUpdate]] = {}  # dest -> target -> update
-        self._notices: dict[int, OrderedDict[int, None]] = {}
+        self._notices: dict[int, SeqMemory] = {}  # sender sysid -> seqs applied
         self._baseline = np.zeros((MAX_SYSID, MAX_SYSID), dtype=bool)
         self._links_due_s: float | None = None
         self._checked_version = -1
@@ -495,10 +544,8 @@ class Router:
                                "%s names sysid %d, never heard: ignored", who, target)
             return self._ack(notice, address, UNKNOWN_SYSTEM, "unknown")
         if seen is None:
-            seen = self._notices[notice.sysid] = OrderedDict()
-        seen[notice.seq] = None
-        if len(seen) > NOTICE_MEMORY:
-            seen.popitem(last=False)
+            seen = self._notices[notice.sysid] = SeqMemory()
+        seen.add(notice.seq)
         self.state_version += 1
         if notice.state == STATE_ATTACKED:
             if self.swarm.mark_attacked(target):
@@ -880,9 +927,9 @@ class Router:
             except ValueError as exc:
                 logger.warning("saved flow skipped: %s", exc)
         for sender, seqs in list(notices.items())[:MAX_SYSID + 1]:
-            seen = self._notices.setdefault(sender, OrderedDict())
+            seen = self._notices.setdefault(sender, SeqMemory())
             for seq in seqs[-NOTICE_MEMORY:]:
-                seen[seq] = None
+                seen.add(seq)
         for dest, table in tables.items():
             if table.values.shape == (MAX_SYSID, MAX_SYSID) and is_uav_sysid(dest, self.config.sysid):
                 self._q[dest] = table

@@ -197,7 +197,7 @@ class Swarm:
         """Count and report traffic for ``sysid`` from ``address`` while ``known`` is fresh."""
         self.drops["address_conflict"] += 1
         self.address_conflicts[sysid] = address
-        self._warnings.log(logging.WARNING, ("conflict", sysid), now,
+        self._warnings.log(logging.WARNING, "address conflict", now,
                            "sysid %d heard from %s while its address %s is fresh (heard %.1f s "
                            "ago): ignored until that one times out (%d conflicts so far)",
                            sysid, address, known, now - self._last_seen_s[sysid],
@@ -239,7 +239,7 @@ class Swarm:
         if jump_m <= allowed_m:
             return False
         self.drops["too_fast"] += 1
-        self._warnings.log(logging.WARNING, ("too_fast", sysid), now,
+        self._warnings.log(logging.WARNING, "too fast", now,
                            "GLOBAL_POSITION_INT (33) from sysid %d dropped: a %.0f m jump in "
                            "%.2f s is faster than --max-speed %g m/s", sysid, jump_m,
                            now - self._fix_s[sysid], self.max_speed_mps)

@@ -96,14 +96,14 @@ class FakeUAV:
 class Harness:
     """A started service and a fake swarm around it."""
 
-    def __init__(self, **config):
+    def __init__(self, record_sent=True, **config):
         config.setdefault("listen", "udpin:127.0.0.1:0")
         config.setdefault("origin", FRAME)
         config.setdefault("debounce_s", 0.05)
         config.setdefault("refresh_s", 5.0)
         config.setdefault("tick_s", 0.01)
         config.setdefault("status_s", 0)
-        self.service = RoutingService(ServiceConfig(**config), record_sent=True)
+        self.service = RoutingService(ServiceConfig(**config), record_sent=record_sent)
         self.uavs = {}
         self.gcs = None
         self.others = []
