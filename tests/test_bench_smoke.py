@@ -1,0 +1,38 @@
+"""``python -m tools.bench --quick`` runs every benchmark and writes every row.
+
+Benchmarks are not tests: the quick run's figures are not checked against their targets
+(tiny counts on a shared machine), only that each benchmark runs end to end and reports.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.loopback, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[1]
+TIMEOUT_S = 180
+ROWS = ("optimality N=20", "optimality N=50", "optimality N=100", "optimality N=250",
+        "training N=250", "warm recovery N=250", "recovery N=20, 3 flows",
+        "ingest at 2,500/s", "ingest flat out", "memory N=20, 3 flows",
+        "convergence N=20", "convergence N=100", "convergence N=250")
+
+
+def test_quick_bench_runs_every_benchmark_and_writes_every_row(tmp_path):
+    output = tmp_path / "RESULTS.md"
+    run = subprocess.run([sys.executable, "-m", "tools.bench", "--quick", "--output",
+                          str(output)], cwd=REPO, capture_output=True, text=True,
+                         timeout=TIMEOUT_S)
+    assert run.returncode == 0, run.stderr[-3000:]
+    table = [line for line in run.stdout.splitlines() if line.startswith("| ")][1:]
+    assert [line.split(" | ")[0][2:] for line in table] == list(ROWS)
+    for line in table:
+        cells = [c.strip() for c in line.strip("|").split(" | ")]
+        assert len(cells) == 5 and cells[3] in ("pass", "**FAIL**") and cells[4], line
+    text = output.read_text()
+    assert "## Machine" in text and "load average at start" in text and "pymavlink" in text
+    assert all(f"| {name} |" in text for name in ROWS)

@@ -1,0 +1,134 @@
+"""``python -m tools.bench``: run the benchmarks side by side, print the table, write RESULTS.md.
+
+Benchmarks (``--only NAME``, repeatable), in the order of the issue "Scale and speed":
+
+  optimality   default Sarsa(lambda) vs Dijkstra on >= 200 flows per N, before/after attack
+  training     training time per flow and warm-start recovery at N = 250, vs Dijkstra
+  recovery     notice -> recovered next hops of a real `mavroute serve` under the simulator
+  ingest       GLOBAL_POSITION_INT/s through the service's UDP path vs pymavlink parse_buffer
+  memory       the service's peak RSS at N = 250 with 10 flows (same session as recovery)
+  convergence  episodes to the optimal path: every learner, paper and tuned parameters
+
+``--quick`` runs every benchmark with tiny counts (seconds, for the smoke test); its figures
+are not results, so it writes no file unless ``--output`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from . import ingest as ingest_bench
+from . import learner, machine, recovery
+from .learner import progress
+from .report import Section, results_markdown, table, write
+
+NAMES = ("optimality", "training", "recovery", "ingest", "memory", "convergence")
+SECTION_ORDER = ("Optimality", "Training time", "Recovery latency", "Ingest", "Memory",
+                 "Convergence")
+DEFAULT_OUTPUT = Path(__file__).resolve().parent / "RESULTS.md"
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Counts and durations of one run."""
+
+    optimality_nodes: tuple[int, ...] = (20, 50, 100, 250)
+    flows: int = 200
+    """Held-out flows per N (optimality, training)."""
+    service_nodes: int = 250
+    service_flows: int = 10
+    trials: int = 100
+    ingest_nodes: int = 250
+    paced_s: float = 10.0
+    blast_s: float = 4.0
+    baseline_s: float = 2.0
+    convergence_nodes: tuple[int, ...] = (20, 100, 250)
+    convergence_flows: int = 24
+    budget: int = 3000
+    seed: int = 7
+    """Seed of the learner flows (mavroute.rl.bench's held-out seed)."""
+    swarm_seed: int = 0
+
+
+FULL = Plan()
+QUICK = Plan(flows=10, service_nodes=20, service_flows=3, trials=3, paced_s=1.0, blast_s=1.5,
+             baseline_s=0.2, convergence_flows=1, budget=100)
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(prog="python -m tools.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", action="append", choices=NAMES, metavar="NAME",
+                   help=f"run only this benchmark (repeatable): {', '.join(NAMES)}")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny counts: checks that every benchmark runs (not a result)")
+    p.add_argument("--output", type=Path, default=None,
+                   help=f"markdown file to write (default {DEFAULT_OUTPUT.name} here for a "
+                        f"full run of every benchmark, none otherwise)")
+    p.add_argument("--flows", type=int, help="held-out flows per N (default 200)")
+    p.add_argument("--trials", type=int, help="attack trials of the recovery benchmark (100)")
+    p.add_argument("--convergence-flows", type=int, help="multi-hop flows per N (24)")
+    return p.parse_args(argv)
+
+
+def plan_from(args) -> Plan:
+    plan = QUICK if args.quick else FULL
+    changes = {k: v for k, v in (("flows", args.flows), ("trials", args.trials),
+                                 ("convergence_flows", args.convergence_flows))
+               if v is not None}
+    return replace(plan, **changes)
+
+
+def run(plan: Plan, want: tuple[str, ...]) -> list[Section]:
+    """Run the wanted benchmarks (sharing sessions where two read one) in canonical order."""
+    sections: list[Section] = []
+    if {"optimality", "training"} & set(want):
+        sections += learner.optimality_and_training(plan.optimality_nodes, plan.flows,
+                                                    plan.seed, want=want)
+    flows = None
+    if {"recovery", "memory"} & set(want):
+        found, flows = recovery.recovery_and_memory(plan.service_nodes, plan.service_flows,
+                                                    plan.trials, plan.swarm_seed, want=want)
+        sections += found
+    if "ingest" in want:
+        if flows is None or plan.ingest_nodes != plan.service_nodes:
+            flows = recovery.choose_flows(plan.ingest_nodes, plan.service_flows,
+                                          plan.swarm_seed)
+        sections.append(ingest_bench.ingest(flows, plan.ingest_nodes, plan.paced_s,
+                                            plan.blast_s, plan.baseline_s))
+    if "convergence" in want:
+        sections.append(learner.convergence(plan.convergence_nodes, plan.convergence_flows,
+                                            plan.budget, plan.seed))
+    return sorted(sections, key=lambda s: SECTION_ORDER.index(s.name))
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    want = tuple(args.only or NAMES)
+    plan = plan_from(args)
+    info = machine.describe()
+    command = "python -m tools.bench" + "".join(f" {shlex.quote(a)}" for a in (
+        sys.argv[1:] if argv is None else argv))
+    progress(f"{', '.join(want)}{' (quick)' if args.quick else ''}; load average "
+             f"{info['load average at start']}")
+    start = time.monotonic()
+    sections = run(plan, want)
+    wall_s = time.monotonic() - start
+    load_end = "%.2f %.2f %.2f" % machine.load_average()
+    rows = [r for s in sections for r in s.rows]
+    print(table(rows))
+    print(f"\n{sum(r.passed for r in rows)} of {len(rows)} rows meet their target; "
+          f"{wall_s / 60:.1f} min; load average {info['load average at start']} at the start, "
+          f"{load_end} at the end")
+    output = args.output
+    if output is None and not args.quick and want == NAMES:
+        output = DEFAULT_OUTPUT
+    if output is not None:
+        write(output, results_markdown(info, sections, command, wall_s, load_end))
+        progress(f"wrote {output}")
+    return 0

@@ -1,0 +1,177 @@
+"""Benchmark 4: GLOBAL_POSITION_INT ingest through the service's asyncio UDP path.
+
+Three measurements in one run, on the same pre-encoded datagrams (:mod:`tools.bench.sender`):
+
+1. pymavlink's bare ``MAVLink.parse_buffer`` in this process, one datagram per call: the
+   baseline of the ratio (parsing alone, no socket, no state);
+2. the service at the swarm's own rate (250 UAVs at 10 Hz = 2,500/s): every datagram must be
+   received and decoded;
+3. the service under a sender running flat out in another process: the rate it sustains is
+   the slope of its received-datagram counter between status lines, in the steady part of
+   the window; its CPU time over the same window says how much of a core it had.
+
+A datagram counts as decoded when the service received it and dropped nothing: the sender
+sends only valid GLOBAL_POSITION_INT, so ``decoded = rx - drops`` from the status line.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import sys
+import time
+
+from pymavlink.dialects.v20 import common
+
+from .learner import progress
+from .machine import REPO
+from .report import Row, Section, fmt
+from .sender import datagrams
+from .serve import Serve
+
+TARGET_PER_S = 50_000
+SWARM_RATE_PER_S = 2_500
+STEADY_AFTER_S = 0.5
+"""The first part of a flat-out window is left out (the service's buffer filling)."""
+STATUS_S = 0.25
+SENDER_NICE = 10
+"""Niceness of the sender: it takes the CPU the service leaves, not the service's."""
+SENDER_TIMEOUT_S = 60.0
+
+
+def parse_buffer_rate(data: list[bytes], seconds: float) -> float:
+    """Messages per second pymavlink's ``parse_buffer`` decodes, one datagram per call."""
+    mav = common.MAVLink(None)
+    n = len(data)
+    decoded = k = 0
+    start = time.perf_counter()
+    end = start + seconds
+    while time.perf_counter() < end:
+        for _ in range(n):
+            decoded += len(mav.parse_buffer(data[k % n]) or ())
+            k += 1
+    return decoded / (time.perf_counter() - start)
+
+
+class Sender:
+    """The sender subprocess (:mod:`tools.bench.sender`): one set of sockets for every phase."""
+
+    def __init__(self, port: int, nodes: int):
+        self.port, self.nodes = port, nodes
+        self.proc = None
+
+    async def start(self) -> None:
+        self.proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "tools.bench.sender", "--port", str(self.port), "--nodes",
+            str(self.nodes), "--nice", str(SENDER_NICE),
+            stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE, cwd=REPO)
+        await self._answer()  # {"ready": N}: sockets open, datagrams encoded
+
+    async def _answer(self) -> dict:
+        line = await asyncio.wait_for(self.proc.stdout.readline(), SENDER_TIMEOUT_S)
+        if not line:
+            raise RuntimeError(f"the sender exited (status {await self.proc.wait()})")
+        return json.loads(line)
+
+    async def send(self, seconds: float, rate: float | None, serve: Serve,
+                   samples: list | None = None) -> dict:
+        """One phase (``rate`` None: flat out); meanwhile sample the service's CPU time twice
+        per status period into ``samples`` as (UNIX time, CPU seconds)."""
+        self.proc.stdin.write(f"{seconds:g} {'max' if rate is None else f'{rate:g}'}\n".encode())
+        await self.proc.stdin.drain()
+        answer = asyncio.ensure_future(self._answer())
+        while not answer.done():
+            if samples is not None:
+                samples.append((time.time(), serve.cpu_s()))
+            await asyncio.wait({answer}, timeout=STATUS_S / 2)
+        return answer.result()
+
+    async def close(self) -> None:
+        if self.proc is not None and self.proc.returncode is None:
+            self.proc.stdin.close()
+            try:
+                await asyncio.wait_for(self.proc.wait(), SENDER_TIMEOUT_S)
+            except asyncio.TimeoutError:
+                self.proc.kill()
+                await self.proc.wait()
+
+
+def slope(points: list[tuple[float, float]]) -> float:
+    """(last - first) value per second of (time, value) points."""
+    (t0, v0), (t1, v1) = points[0], points[-1]
+    return (v1 - v0) / (t1 - t0) if t1 > t0 else float("nan")
+
+
+async def measure(flows, nodes: int, paced_s: float, blast_s: float) -> dict:
+    """The service's lossless check at the swarm rate, then its flat-out rate."""
+    serve = Serve(flows, status_s=STATUS_S)
+    sender = Sender(serve.port, nodes)
+    try:
+        await serve.wait_listening()
+        await sender.start()
+        before = await serve.wait_status_after(time.time())
+        progress(f"ingest: {SWARM_RATE_PER_S}/s for {paced_s:g} s from {nodes} sockets")
+        paced = await sender.send(paced_s, SWARM_RATE_PER_S, serve)
+        after = await serve.wait_quiet()
+        progress(f"ingest: flat out for {blast_s:g} s")
+        samples: list[tuple[float, float]] = []
+        blast = await sender.send(blast_s, None, serve, samples)
+        done = await serve.wait_quiet()
+        window = (blast["start_s"] + STEADY_AFTER_S, blast["end_s"])
+        rx = [(s.time_s, s.rx - s.dropped) for s in serve.statuses()
+              if window[0] <= s.time_s <= window[1]]
+        cpu = [p for p in samples if window[0] <= p[0] <= window[1]]
+        if len(rx) < 2 or len(cpu) < 2:
+            raise RuntimeError(f"the {blast_s:g} s window held too few status lines to measure "
+                               f"a rate; run longer")
+        return {"paced": paced, "blast": blast, "before": before, "after": after, "done": done,
+                "rate": slope(rx), "cpu_share": slope(cpu), "memory": serve.memory_kib()}
+    finally:
+        await sender.close()
+        serve.stop()
+
+
+def rows(m: dict, baseline: float, nodes: int) -> list[Row]:
+    paced, blast = m["paced"], m["blast"]
+    got = (m["after"].rx - m["after"].dropped) - (m["before"].rx - m["before"].dropped)
+    lost = paced["sent"] - got
+    swarm = Row(f"ingest at {SWARM_RATE_PER_S:,}/s",
+                f"{got:,} of {paced['sent']:,} decoded, {lost:,} lost "
+                f"(sender {fmt(paced['rate'])}/s, {paced['errors']} send errors; drops "
+                f"{m['after'].drops or 'none'})",
+                "0 lost", lost == 0 and paced["errors"] == 0 and paced["sent"] > 0,
+                f"decoded / sent = {got / max(paced['sent'], 1):.4f}")
+    rate, share = m["rate"], m["cpu_share"]
+    received = m["done"].rx - m["after"].rx
+    flat = Row("ingest flat out",
+               f"{fmt(rate)} GLOBAL_POSITION_INT/s decoded, service on {share:.0%} of a core "
+               f"({fmt(rate / share)} per CPU-s); sender {fmt(blast['rate'])}/s from {nodes} "
+               f"sockets, {received / max(blast['sent'], 1):.0%} of its datagrams received",
+               f">= {TARGET_PER_S:,}/s", rate >= TARGET_PER_S,
+               f"{rate / baseline:.2f}x pymavlink parse_buffer ({fmt(baseline)}/s)")
+    return [swarm, flat]
+
+
+def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
+           baseline_s: float = 2.0) -> Section:
+    """Benchmark 4: rows for the swarm rate and the flat-out rate."""
+    start = time.monotonic()
+    data = list(datagrams(nodes).values())
+    progress(f"ingest: pymavlink parse_buffer baseline for {baseline_s:g} s")
+    baseline = parse_buffer_rate(data, baseline_s)
+    m = asyncio.run(measure(flows, nodes, paced_s, blast_s))
+    out = rows(m, baseline, nodes)
+    detail = (
+        f"Sender: `python -m tools.bench.sender`, {nodes} sockets, one pre-encoded MAVLink 2 "
+        f"GLOBAL_POSITION_INT ({len(data[0])} bytes) per datagram. Service: `mavroute serve --sysid 251` "
+        f"with {len(flows)} flows, status line every {STATUS_S:g} s.\n\n"
+        f"- pymavlink `parse_buffer` (pymavlink.dialects.v20.common, one datagram per call, "
+        f"this process): {fmt(baseline)} messages/s.\n"
+        f"- At {SWARM_RATE_PER_S:,}/s for {paced_s:g} s: {out[0].figure}.\n"
+        f"- Flat out for {blast_s:g} s: the sender sent {m['blast']['sent']:,} "
+        f"datagrams ({fmt(m['blast']['rate'])}/s); the service decoded {fmt(m['rate'])}/s in "
+        f"the steady window (from {STEADY_AFTER_S:g} s after the start to the end) and used "
+        f"{m['cpu_share']:.0%} of a core there; the rest of the datagrams were dropped by the "
+        f"kernel when the socket's receive buffer was full (not counted by the service). "
+        f"RSS after: {m['memory'].get('VmRSS', 0) / 1024:.0f} MiB.\n")
+    return Section("Ingest", out, detail, time.monotonic() - start)

@@ -1,0 +1,179 @@
+"""Benchmarks 1, 2 and 6: the learner against Dijkstra, its training time, and convergence.
+
+The measurements are the RL engineer's (:mod:`mavroute.rl.bench`); this module only picks the
+counts, times Dijkstra on the very same seeded flows (the baseline of each ratio) and turns the
+results into rows.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+
+from mavroute.rl import bench
+from mavroute.routing import optimal_route
+
+from .report import Row, Section, fmt
+
+MIN_FLOWS = 200
+"""Held-out flows per N that the issue asks for."""
+TRAIN_TARGET_MS = 50.0
+WARM_TARGET_MS = 20.0
+PAPER_FACTOR = 10.0
+"""Default Sarsa(lambda) must need at least this many times fewer episodes than the paper's."""
+
+
+def progress(message: str) -> None:
+    print(f"[bench] {message}", file=sys.stderr, flush=True)
+
+
+def dijkstra_ms(n_nodes: int, count: int, seed: int) -> dict[str, float]:
+    """Median CPU ms of :func:`mavroute.routing.optimal_route` on the flows of
+    ``bench.optimality(n_nodes, count, seed=seed)``, on the intact and the attacked graph.
+
+    The flows are drawn by the same seeded :func:`mavroute.rl.bench.flows`, so these are the
+    learner's flows. The time includes building scipy's sparse graph from the delay matrix,
+    which any caller holding a delay matrix pays.
+    """
+    before, after = [], []
+    for f in bench.flows(n_nodes, count, seed):
+        for delay_s, best_s, out in ((f.delay_s, f.best_s, before),
+                                     (f.attacked_delay_s, f.attacked_best_s, after)):
+            if math.isfinite(best_s):
+                start = time.process_time()
+                optimal_route(delay_s, f.source, f.destination)
+                out.append((time.process_time() - start) * 1e3)
+    return {"before": float(np.median(before)), "after": float(np.median(after))}
+
+
+def optimality_row(r: dict) -> Row:
+    """Row of one N from a ``bench.optimality`` result."""
+    unreached, unreachable = (int(x) for x in r["unreachable reported"].split("/"))
+    ok = (r["within 1 % before"] == 100 and r["within 1 % after"] == 100
+          and unreached == unreachable and r["flows"] >= MIN_FLOWS)
+    figure = (f"{fmt(r['within 1 % before'])} % of {r['reachable']} reachable flows within 1 % "
+              f"before, {fmt(r['within 1 % after'])} % of {r['reachable after']} after; "
+              f"{unreached}/{unreachable} unreachable reported unreachable "
+              f"({r['flows']} flows, {fmt(r['exact'])} % exactly optimal)")
+    return Row(f"optimality N={r['N']}", figure,
+               f"100 % within 1 % before and after a 4 % NIRM attack, >= {MIN_FLOWS} flows",
+               ok, f"worst delay / Dijkstra = {1 + r['worst gap %'] / 100:.4f}")
+
+
+def training_rows(r: dict, dijkstra: dict[str, float]) -> list[Row]:
+    """Training time per flow and warm-start recovery at one N, as ratios to Dijkstra."""
+    n = r["N"]
+    per_flow_ms = max(r["median ms"], r["median cpu ms"])
+    train = Row(
+        f"training N={n}",
+        f"median {fmt(r['median cpu ms'])} ms CPU ({fmt(r['median ms'])} ms wall), "
+        f"p90 {fmt(r['p90 cpu ms'])} ms CPU per flow, median {fmt(r['median episodes'])} "
+        f"episodes ({r['reachable']} flows)",
+        f"median <= {TRAIN_TARGET_MS:g} ms per flow", per_flow_ms <= TRAIN_TARGET_MS,
+        f"{fmt(r['median cpu ms'] / dijkstra['before'])}x Dijkstra "
+        f"({fmt(dijkstra['before'])} ms)")
+    warm_ms = r["warm cpu ms"]
+    cut = r["cut flows"]
+    if cut:
+        figure = (f"median {fmt(warm_ms)} ms CPU, {fmt(r['warm episodes'])} episodes over {cut} "
+                  f"flows the attack cut (cold start: {fmt(r['cold cpu ms'])} ms, "
+                  f"{fmt(r['cold episodes'])} episodes)")
+        ratio = (f"{fmt(warm_ms / dijkstra['after'])}x Dijkstra on the attacked graph "
+                 f"({fmt(dijkstra['after'])} ms)")
+    else:
+        figure, ratio = "no flow's route was cut by the attack: nothing to recover", "n/a"
+    warm = Row(f"warm recovery N={n}", figure, f"median <= {WARM_TARGET_MS:g} ms",
+               bool(cut) and warm_ms <= WARM_TARGET_MS, ratio)
+    return [train, warm]
+
+
+def optimality_and_training(nodes=(20, 50, 100, 250), count: int = MIN_FLOWS, seed: int = 7,
+                            training_n: int = 250, want=("optimality", "training")
+                            ) -> list[Section]:
+    """Benchmarks 1 and 2 from one ``bench.optimality`` call per N."""
+    start = time.monotonic()
+    opt_rows, train_rows, results = [], [], []
+    for n in nodes:
+        if "optimality" not in want and n != training_n:
+            continue
+        progress(f"optimality N={n}: {count} flows, default Sarsa(lambda) vs Dijkstra")
+        r = bench.optimality(n, count, seed=seed)
+        results.append(r)
+        opt_rows.append(optimality_row(r))
+        if n == training_n:
+            train_rows = training_rows(r, dijkstra_ms(n, count, seed))
+    detail = ("Default Sarsa(lambda) (`mavroute.rl.bench.optimality`, seed "
+              f"{seed}) on held-out random flows, before and after a static NIRM attack of 4 % "
+              "of the nodes (warm start). Times are per flow; `warm`/`cold` are the flows whose "
+              "route the attack cut.\n\n" + bench.markdown(results))
+    elapsed = time.monotonic() - start
+    sections = []
+    if "optimality" in want:
+        sections.append(Section("Optimality", opt_rows, detail, elapsed))
+    if "training" in want:
+        sections.append(Section("Training time", train_rows,
+                                "" if "optimality" in want else detail, elapsed))
+    return sections
+
+
+def _row_of(rows: list[dict], algorithm: str, preset: str) -> dict:
+    return next(r for r in rows if r["algorithm"] == algorithm and r["preset"] == preset)
+
+
+def _ratio(slow: float, fast: float, budget: int) -> tuple[float, str]:
+    """``slow / fast`` episodes, and how to write it (a lower bound when ``slow`` never settled)."""
+    if math.isinf(slow):
+        bound = budget / max(fast, 1.0)
+        return math.inf, f">= {fmt(bound)}x (median never settled within {budget} episodes)"
+    if fast == 0:
+        return math.inf, "inf (ours is optimal from episode 0)"
+    return slow / fast, f"{fmt(slow / fast)}x"
+
+
+def fastest(rows: list[dict]) -> str:
+    """Which runs have the lowest median episodes to optimal (ties named together)."""
+    best = min(r["median episodes to optimal"] for r in rows)
+    names = [f"{r['algorithm']} ({r['preset']})" for r in rows
+             if r["median episodes to optimal"] == best]
+    return f"{', '.join(names)} at {fmt(best)} episodes"
+
+
+def convergence_row(n: int, rows: list[dict], budget: int) -> Row:
+    """Row of one N: our Sarsa(lambda) against Q-routing and the paper's parameters."""
+    ours = _row_of(rows, "sarsa-lambda", "tuned")["median episodes to optimal"]
+    q_routing = _row_of(rows, "q-routing", "Boyan-Littman")["median episodes to optimal"]
+    paper = _row_of(rows, "sarsa-lambda", "paper")["median episodes to optimal"]
+    paper_x, paper_text = _ratio(paper, ours, budget)
+    qr_x, qr_text = _ratio(q_routing, ours, budget)
+    flows = rows[0]["flows"]
+    figure = (f"median episodes to optimal: Sarsa(lambda) ours {fmt(ours)}, Q-routing "
+              f"{fmt(q_routing)}, Sarsa(lambda) paper {fmt(paper)} ({flows} multi-hop flows); "
+              f"fastest: {fastest(rows)}")
+    return Row(f"convergence N={n}", figure,
+               f"ours < Q-routing and >= {PAPER_FACTOR:g}x fewer than the paper's params",
+               ours < q_routing and paper_x >= PAPER_FACTOR,
+               f"paper/ours {paper_text}; Q-routing/ours {qr_text}")
+
+
+def convergence(nodes=(20, 100, 250), count: int = 24, budget: int = 3000,
+                seed: int = 7) -> Section:
+    """Benchmark 6: ``bench.convergence`` at each N, every algorithm, paper and tuned presets."""
+    start = time.monotonic()
+    rows, all_rows = [], []
+    for n in nodes:
+        progress(f"convergence N={n}: {count} multi-hop flows x 8 runs, budget {budget}")
+        result = bench.convergence(n, count, budget, seed)
+        all_rows += result
+        rows.append(convergence_row(n, result, budget))
+    lines = [f"- N={r.name.split('=')[1]}: {r.figure.split('fastest: ')[1]}." for r in rows]
+    detail = (f"`mavroute.rl.bench.convergence` (seed {seed}, budget {budget} episodes): episodes "
+              "until the greedy path settles on Dijkstra's optimum and stays there, on multi-hop "
+              "flows. `inf` is a median flow that never settled within the budget. 'paper' is "
+              "the paper's parameters (gamma 0.9, alpha 0.01, lambda 0.9, epsilon 0.001, Q = 0); "
+              "'tuned' is the project default; Q-routing's own preset is Boyan & Littman's.\n\n"
+              + bench.markdown(all_rows) + "\n\nFastest per N (lowest median):\n\n"
+              + "\n".join(lines))
+    return Section("Convergence", rows, detail, time.monotonic() - start)

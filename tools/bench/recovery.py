@@ -1,0 +1,286 @@
+"""Benchmarks 3 and 5: recovery latency and peak memory of a real ``mavroute serve``.
+
+The service runs as a subprocess with 10 ``--flow``; the simulator (:class:`sim.swarm.
+SimulatedSwarm`, one socket per UAV, telemetry at 10 Hz) flies N UAVs against it from this
+process. Each trial:
+
+1. destroys one UAV that relays a flow (seeded choice among the relays of the routes the UAVs
+   hold), which sends the ROUTE_ATTACK_NOTICE (:meth:`SimulatedSwarm.attack`);
+2. waits until every hit flow has its recovered next hops at the UAVs; the latency is from
+   the notice sent to the last recovered ROUTE_NEXT_HOP received
+   (:class:`sim.recovery.RecoveryClock`);
+3. restores the UAV (it flies again and a restore notice goes out from its own socket) and
+   waits until the link-change recompute that the restore causes has reached every flow's
+   source, so the next trial starts from the intact swarm;
+4. waits a random 0-100 ms, so notices land at every phase of the telemetry and timers.
+
+Peak memory is the service's VmHWM after all the trials.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import time
+from dataclasses import dataclass
+
+from mavroute.link.codec import Codec
+from mavroute.link.events import STATE_RESTORED, AttackAck, AttackNotice
+from mavroute.link.transport import open_udp
+from mavroute.scenario import generate
+from sim.cli import quiet_refusals
+from sim.flows import pick_flows
+from sim.swarm import SimulatedSwarm, SwarmConfig
+
+from .learner import progress
+from .report import Row, Section, fmt, percentiles_ms
+from .serve import ATTACKER_SYSID, RESTORER_SYSID, SERVICE_SYSID, Serve
+
+P50_TARGET_MS = 50.0
+P99_TARGET_MS = 250.0
+MEMORY_TARGET_MB = 200.0
+ROUTES_TIMEOUT_S = 60.0
+"""Deadline for the first routes at N = 250 (includes the service starting up)."""
+TRIAL_TIMEOUT_S = 10.0
+RETRY_S = 0.2
+RETRIES = 10
+JITTER_S = 0.1
+QUIET_WINDOW_S = 2.0
+"""Window over which the CPU cost of the flying swarm is measured, before any attack."""
+
+
+def choose_flows(nodes: int, count: int, seed: int) -> list[tuple[int, int]]:
+    """``count`` relayed flows of the simulator's swarm, distinct destinations
+    (:func:`sim.flows.pick_flows`, no attack required to cut them)."""
+    return pick_flows(generate(nodes, seed).topology(), count, 0, seed=seed)
+
+
+@dataclass
+class Trial:
+    """One attack notice and what came of it."""
+
+    target: int
+    hit_flows: int
+    latency_s: float | None
+    """Notice sent to the last recovered next hop received; None if not within the timeout."""
+    ack_s: float | None
+    """Notice sent to its ROUTE_ATTACK_ACK received."""
+    unreachable: int
+    """Hit flows the service declared unreachable instead of rerouting."""
+
+
+class Restorer:
+    """Sends restore notices (state 0) from a socket and sysid of its own, retried until ACKed."""
+
+    def __init__(self, service: str):
+        self.service = service
+        self.codec = Codec(RESTORER_SYSID, 1)
+        self.acked: set[int] = set()
+        self.seq = 0
+        self.endpoint = None
+
+    async def open(self) -> None:
+        self.endpoint = await open_udp(self.service, self._on_datagram)
+
+    def _on_datagram(self, data: bytes, addr) -> None:
+        for event in self.codec.receive(data, addr):
+            if isinstance(event, AttackAck):
+                self.acked.add(event.seq)
+
+    async def restore(self, sysid: int) -> bool:
+        """Send the notice; True once acknowledged, False after every retry went unanswered."""
+        self.seq = (self.seq + 1) % 65536
+        notice = AttackNotice(RESTORER_SYSID, 1, int(time.time() * 1e6), self.seq, sysid,
+                              STATE_RESTORED)
+        for _ in range(RETRIES + 1):
+            self.endpoint.send(self.codec.encode(notice))
+            for _ in range(int(RETRY_S / 0.01)):
+                if self.seq in self.acked:
+                    return True
+                await asyncio.sleep(0.01)
+        return False
+
+    def close(self) -> None:
+        if self.endpoint is not None:
+            self.endpoint.close()
+
+
+def relays(swarm: SimulatedSwarm) -> list[int]:
+    """UAVs that relay a flow on the routes the UAVs hold now, never a flow's endpoint."""
+    ends = {n for f in swarm.flows for n in f}
+    on_paths = {n for f in swarm.flows for n in swarm.chain(f).path[1:-1]}
+    return sorted(on_paths - ends)
+
+
+def source_versions(swarm: SimulatedSwarm) -> list[int]:
+    """route_version of each flow's entry at its source (-1 where it holds none)."""
+    out = []
+    for s, d in swarm.flows:
+        entry = swarm.tables[s].entry(d)
+        out.append(-1 if entry is None else entry.route_version)
+    return out
+
+
+def recovery_s(record) -> float | None:
+    """Notice sent to the last hit flow's recovered (or declared unreachable) next hop, or
+    None when some hit flow has neither yet."""
+    clock = record.clock
+    if not clock.complete:
+        return None
+    ends = [r.recovered_s if r.recovered_s is not None else r.unreachable_s
+            for r in clock.flows.values() if r.hit]
+    return max(ends) - clock.notice_sent_s if ends else None
+
+
+async def trial(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random) -> Trial:
+    """One attack, its recovery, and the restore that undoes it."""
+    candidates = relays(swarm)
+    if not candidates:
+        raise RuntimeError("no UAV relays a flow: nothing to attack")
+    target = rng.choice(candidates)
+    record = swarm.attack(targets=[target])
+    try:
+        await swarm.wait_recovered(TRIAL_TIMEOUT_S)
+        await swarm.wait_acked(TRIAL_TIMEOUT_S)
+    except TimeoutError:
+        pass  # reported as not recovered (or not acknowledged) below
+    notice = next(n for n in reversed(swarm.attacker.notices.values())
+                  if n.attacked_system == target)
+    ack_s = None if notice.acked_s is None else notice.acked_s - notice.first_sent_s
+    flows = [r for r in record.clock.flows.values() if r.hit]
+    unreachable = sum(r.recovered_s is None and r.unreachable_s is not None for r in flows)
+    result = Trial(target, len(flows), recovery_s(record), ack_s, unreachable)
+    # Restore: the UAV flies again, the service is told, and its link-change recompute
+    # reaches every source before the next trial.
+    swarm.uavs[target].silent = False
+    newest = max(source_versions(swarm))
+    if not await restorer.restore(target):
+        raise RuntimeError(f"the restore notice for uav {target} was never acknowledged")
+    await swarm.until(lambda: min(source_versions(swarm)) > newest, TRIAL_TIMEOUT_S,
+                      f"the recompute after restoring uav {target}")
+    await swarm.wait_routes(TRIAL_TIMEOUT_S)
+    await asyncio.sleep(rng.uniform(0.0, JITTER_S))
+    return result
+
+
+async def session(nodes: int, flows, trials: int, seed: int) -> dict:
+    """Start the service and the swarm, run the trials, read memory; always clean up."""
+    serve = Serve(flows, status_s=1.0)
+    restorer = None
+    try:
+        await serve.wait_listening()
+        idle = serve.memory_kib()
+        config = SwarmConfig(nodes=nodes, seed=seed, service=serve.endpoint,
+                             service_sysid=SERVICE_SYSID, attacker_sysid=ATTACKER_SYSID)
+        async with SimulatedSwarm(config, flows) as swarm:
+            await swarm.wait_routes(ROUTES_TIMEOUT_S)
+            restorer = Restorer(serve.endpoint)
+            await restorer.open()
+            cpu0, sim0, t0 = serve.cpu_s(), time.process_time(), time.monotonic()
+            await swarm.run_for(QUIET_WINDOW_S)
+            wall = time.monotonic() - t0
+            quiet = {"service": (serve.cpu_s() - cpu0) / wall,
+                     "sim": (time.process_time() - sim0) / wall}
+            rng = random.Random(seed)
+            results = []
+            for k in range(trials):
+                results.append(await trial(swarm, restorer, rng))
+                if (k + 1) % 10 == 0 or k + 1 == trials:
+                    done = [r.latency_s for r in results if r.latency_s is not None]
+                    progress(f"recovery: {k + 1}/{trials} trials, p50 so far "
+                             f"{fmt(percentiles_ms(done)['p50'])} ms")
+            memory = serve.memory_kib()
+            late_ticks = swarm.late_ticks
+        serve.stop()
+        final = serve.statuses()[-1]
+        return {"trials": results, "idle": idle, "memory": memory, "quiet": quiet,
+                "final": final, "recompute_ms": serve.attack_recompute_ms(),
+                "late_ticks": late_ticks, "exit": serve.exit_code}
+    finally:
+        if restorer is not None:
+            restorer.close()
+        serve.stop()
+
+
+def recovery_row(nodes: int, flows: int, m: dict) -> Row:
+    trials = m["trials"]
+    lat = [t.latency_s for t in trials if t.latency_s is not None]
+    missed = len(trials) - len(lat)
+    p = percentiles_ms(lat)
+    acks = percentiles_ms([t.ack_s for t in trials if t.ack_s is not None])
+    ok = missed == 0 and p["p50"] <= P50_TARGET_MS and p["p99"] <= P99_TARGET_MS
+    figure = (f"p50 {fmt(p['p50'])} ms, p90 {fmt(p['p90'])}, p99 {fmt(p['p99'])}, max "
+              f"{fmt(p['max'])} over {len(trials)} notices ({missed} not recovered within "
+              f"{TRIAL_TIMEOUT_S:g} s)")
+    return Row(f"recovery N={nodes}, {flows} flows", figure,
+               f"p50 <= {P50_TARGET_MS:g} ms, p99 <= {P99_TARGET_MS:g} ms", ok,
+               f"p50 / p50 notice->ACK round trip = {fmt(p['p50'] / acks['p50'])} "
+               f"(ACK p50 {fmt(acks['p50'])} ms)")
+
+
+def memory_row(nodes: int, flows: int, m: dict) -> Row:
+    peak_mb = m["memory"]["VmHWM"] * 1024 / 1e6
+    idle_mb = m["idle"]["VmRSS"] * 1024 / 1e6
+    return Row(f"memory N={nodes}, {flows} flows",
+               f"peak RSS (VmHWM) {fmt(peak_mb)} MB after {len(m['trials'])} attack trials "
+               f"(RSS at the end {fmt(m['memory']['VmRSS'] * 1024 / 1e6)} MB)",
+               f"<= {MEMORY_TARGET_MB:g} MB", peak_mb <= MEMORY_TARGET_MB,
+               f"peak / RSS at start, before any UAV = {peak_mb / idle_mb:.2f} "
+               f"({fmt(idle_mb)} MB)")
+
+
+def detail(nodes: int, flows, m: dict) -> str:
+    trials = m["trials"]
+    lat = percentiles_ms([t.latency_s for t in trials if t.latency_s is not None])
+    ack = percentiles_ms([t.ack_s for t in trials if t.ack_s is not None])
+    learn = percentiles_ms([x / 1e3 for x in m["recompute_ms"]])
+    hit = sum(t.hit_flows for t in trials)
+    unreachable = sum(t.unreachable for t in trials)
+    final = m["final"]
+    lines = [
+        f"`mavroute serve --sysid {SERVICE_SYSID}` subprocess with {len(flows)} flows "
+        f"({', '.join(f'{s}->{d}' for s, d in flows)}); `SimulatedSwarm` N={nodes}, static, "
+        f"telemetry 10 Hz, attacker sysid {ATTACKER_SYSID}, restore notices from sysid "
+        f"{RESTORER_SYSID}. {len(trials)} trials, {hit} flows hit in all, {unreachable} "
+        f"declared unreachable.",
+        "",
+        "| ms | p50 | p90 | p99 | max |",
+        "|---|---|---|---|---|",
+        "| notice -> last recovered ROUTE_NEXT_HOP | " + " | ".join(
+            fmt(lat[k]) for k in ("p50", "p90", "p99", "max")) + " |",
+        "| notice -> ROUTE_ATTACK_ACK | " + " | ".join(
+            fmt(ack[k]) for k in ("p50", "p90", "p99", "max")) + " |",
+        "| learner time of the attack recompute (service log) | " + " | ".join(
+            fmt(learn[k]) for k in ("p50", "p90", "p99", "max")) + " |",
+        "",
+        f"CPU while the swarm flies, before the attacks: service "
+        f"{m['quiet']['service']:.2f} CPU-s/s, simulator {m['quiet']['sim']:.2f} CPU-s/s. "
+        f"Simulator ticks late: {m['late_ticks']}. Service at the end: {final.live} UAVs "
+        f"live, rx {final.rx:,} datagrams, drops {final.drops or 'none'}, errors "
+        f"{final.errors}, exit status {m['exit']}.",
+        "",
+        "Latencies in trial order (ms): " + ", ".join(
+            "lost" if t.latency_s is None else f"{t.latency_s * 1e3:.0f}" for t in trials),
+    ]
+    return "\n".join(lines)
+
+
+def recovery_and_memory(nodes: int = 250, n_flows: int = 10, trials: int = 100,
+                        seed: int = 0, want=("recovery", "memory")
+                        ) -> tuple[list[Section], list[tuple[int, int]]]:
+    """Benchmarks 3 and 5 from one service session; also returns the flows it routed."""
+    start = time.monotonic()
+    quiet_refusals()
+    progress(f"recovery: picking {n_flows} flows on the {nodes}-UAV swarm")
+    flows = choose_flows(nodes, n_flows, seed)
+    progress(f"recovery: mavroute serve + SimulatedSwarm N={nodes}, {trials} attack trials")
+    m = asyncio.run(session(nodes, flows, trials, seed))
+    elapsed = time.monotonic() - start
+    sections = []
+    if "recovery" in want:
+        sections.append(Section("Recovery latency", [recovery_row(nodes, len(flows), m)],
+                                detail(nodes, flows, m), elapsed))
+    if "memory" in want:
+        sections.append(Section("Memory", [memory_row(nodes, len(flows), m)],
+                                "" if "recovery" in want else detail(nodes, flows, m), elapsed))
+    return sections, flows
