@@ -17,8 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
 
@@ -166,6 +164,10 @@ def summary_columns(by: Sequence[str], values: Sequence[str],
 
 def new_figure(rows: int, cols: int, width_in: float = 5.0, height_in: float = 3.6):
     """A figure with a ``rows`` x ``cols`` grid of axes on an Agg canvas."""
+    # Imported here: matplotlib costs ~0.4 s, and every `mavroute` command loads this module.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(width_in * cols, height_in * rows), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(rows, cols, squeeze=False)
@@ -179,7 +181,7 @@ def plot_band(ax, x, mean, std, label: str, **style) -> None:
     ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
 
 
-def save_figure(fig: Figure, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     """Write ``fig`` as a PNG."""
     fig.savefig(path, dpi=110)
     return path
