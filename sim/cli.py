@@ -12,6 +12,7 @@ import json
 import logging
 import sys
 
+from mavroute.cli import non_negative_float, positive_float
 from mavroute.geo import parse_origin
 from mavroute.link.codec import load_signing_key
 from mavroute.link.transport import parse_endpoint
@@ -32,26 +33,6 @@ def flow_arg(text: str) -> tuple[int, int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected S:D (two sysids), got {text!r}") from None
     return s, d
-
-
-def positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
-    return value
-
-
-def non_negative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
-    return value
 
 
 def altitude_range(text: str) -> tuple[float, float]:

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..cli import positive_int
 from ..rl.mdp import REWARDS
 from . import EXPERIMENTS, load
 from .common import PRESET_CHOICES, RunConfig, presets_from_choice
@@ -56,13 +57,3 @@ def run_experiment(args) -> int:
           f"in {time.perf_counter() - start:.1f} s", file=sys.stderr)
     return 0
 
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
