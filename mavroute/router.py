@@ -33,6 +33,9 @@ reaches the destination without a loop.
 Attack notices are idempotent by (sender, seq): a notice already applied is answered DUPLICATE
 and changes nothing, also when it arrives again as a byte-identical copy of a signed packet
 (which the codec refuses as ``replayed``: the signature was good, the network duplicated it).
+A ``replayed`` notice that was never applied is dropped without an ACK: it may be a replay, or
+a genuine notice the network reordered behind a newer packet of its stream, and only silence
+serves both (REJECTED would make a genuine sender give up; it retries with a fresh timestamp).
 Memory is bounded whatever arrives: at most :data:`NOTICE_MEMORY` seqs per sender (senders are
 sysids, so at most 255 of them) and ``max_flows`` flows. :attr:`Router.state_version` grows on
 every change a restart must not lose, for :mod:`mavroute.state`.
@@ -502,11 +505,13 @@ class Router:
         return [Outgoing(ack, address)]
 
     def _on_refused(self, event: Refused, address, now) -> list[Outgoing]:
-        """A notice or flow refused by signing: a notice is answered REJECTED.
+        """A notice or flow refused by signing: an unsigned or forged notice is answered
+        REJECTED.
 
-        A refused packet teaches nothing (not even its sender's address). One exception: a
-        ``replayed`` notice (good signature, old timestamp) whose (sender, seq) was already
-        applied is a copy the network made, and is answered DUPLICATE.
+        A refused packet teaches nothing (not even its sender's address). A ``replayed``
+        notice (good signature, old timestamp) is answered DUPLICATE when its (sender, seq)
+        was applied (a copy the network made), and not at all otherwise (see the module
+        docstring); ``notices_replayed`` counts those.
         """
         if event.msgid != MSG_ROUTE_ATTACK_NOTICE:
             self.counters["flows_refused"] += 1
@@ -514,8 +519,17 @@ class Router:
                                "ROUTE_FLOW (61503) from sysid %d refused: %s", event.sysid,
                                event.reason)
             return []
-        if event.reason == "replayed" and event.seq in self._notices.get(event.sysid, ()):
-            return self._ack(event, address, DUPLICATE, "duplicate")
+        if event.reason == "replayed":
+            if event.seq in self._notices.get(event.sysid, ()):
+                return self._ack(event, address, DUPLICATE, "duplicate")
+            self.counters["notices_replayed"] += 1
+            self._warnings.log(logging.WARNING, "replayed notice", now,
+                               "ROUTE_ATTACK_NOTICE (61501) seq %s from sysid %d about sysid %s "
+                               "dropped unanswered: its signature timestamp is not newer than "
+                               "its stream's (a replay, a reordered datagram or a sender clock "
+                               "over a minute behind)", event.seq, event.sysid,
+                               event.attacked_system)
+            return []
         self._warnings.log(logging.WARNING, ("refused notice", event.reason), now,
                            "ROUTE_ATTACK_NOTICE (61501) seq %s from sysid %d about sysid %s "
                            "refused: %s", event.seq, event.sysid, event.attacked_system,

@@ -366,7 +366,8 @@ class RoutingService:
                 f"{c['recomputes']} recomputes | rx {own['datagrams_in']} datagrams, "
                 f"tx {own['messages_out']} messages | notices accepted "
                 f"{c['notices_accepted']} duplicate {c['notices_duplicate']} rejected "
-                f"{c['notices_rejected']} unknown {c['notices_unknown']} | flows refused "
+                f"{c['notices_rejected']} unknown {c['notices_unknown']} replayed "
+                f"{c['notices_replayed']} | flows refused "
                 f"{c['flows_refused']} | drops: {drops} | duplicate addresses: "
                 f"{conflicts or 'none'} | errors {own['handler_errors']}")
         if self._store is not None:

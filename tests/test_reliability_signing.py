@@ -59,25 +59,31 @@ def test_only_correctly_signed_notices_are_accepted_and_each_refusal_is_counted(
             assert forger.codec.drops["bad_signature"] >= 1
             assert service.router.swarm.attacked == set()
 
-            never_sent = gcs.codec.encode(AttackNotice(GCS, 190, 0, 10, 2, 1))
+            older = gcs.codec.encode(AttackNotice(GCS, 190, 0, 10, 6, 1))
             notice = gcs.codec.encode(AttackNotice(GCS, 190, 0, 11, 3, 1))
             gcs.endpoint.send(notice)
             await until(lambda: len(gcs.acks()) == 1, what="ACCEPTED")
             gcs.endpoint.send(notice)  # the network duplicated the datagram
             await until(lambda: len(gcs.acks()) == 2, what="DUPLICATE")
-            gcs.endpoint.send(never_sent)  # an older timestamp on the stream: a replay
-            await until(lambda: len(gcs.acks()) == 3, what="REJECTED")
+            gcs.endpoint.send(older)  # an older timestamp on the stream: replayed or reordered
+            await until(lambda: service.router.counters["notices_replayed"] == 1,
+                        what="the replay dropped")
             assert [(a.seq, a.result, a.signed) for a in gcs.acks()] == \
-                [(11, ACCEPTED, True), (11, DUPLICATE, True), (10, REJECTED, True)]
+                [(11, ACCEPTED, True), (11, DUPLICATE, True)]
             assert service.router.swarm.attacked == {3}
-            await h.until_chain(1, 5, optimum(1, 5, attacked=[3]))
+            gcs.send(AttackNotice(GCS, 190, 0, 10, 6, 1))  # the sender's retry: a fresh timestamp
+            await until(lambda: len(gcs.acks()) == 3, what="the retry's ACK")
+            assert (gcs.acks()[2].seq, gcs.acks()[2].result) == (10, ACCEPTED)
+            assert service.router.swarm.attacked == {3, 6}
+            await h.until_chain(1, 5, optimum(1, 5, attacked=[3, 6]))
             drops = service.codec.drops
             assert (drops["unsigned"], drops["bad_signature"], drops["replayed"]) == (1, 1, 2)
             c = service.router.counters
-            assert (c["notices_accepted"], c["notices_duplicate"], c["notices_rejected"]) == (1, 1, 3)
+            assert (c["notices_accepted"], c["notices_duplicate"], c["notices_rejected"],
+                    c["notices_replayed"]) == (2, 1, 2, 1)
             line = service.status_line()
-            assert "rejected 3" in line and "bad_signature 1" in line and "replayed 2" in line \
-                and "unsigned 1" in line
+            assert "rejected 2" in line and "replayed 1" in line and "bad_signature 1" in line \
+                and "replayed 2" in line and "unsigned 1" in line
 
     run(body())
 

@@ -535,14 +535,19 @@ def test_notice_memory_is_bounded_per_sender_with_many_spoofed_senders():
     assert list(router._notices[1])[0] == 1500 - NOTICE_MEMORY  # the oldest were forgotten
 
 
-def test_a_duplicated_signed_notice_refused_as_replayed_is_acked_duplicate():
+def test_a_replayed_signed_notice_is_duplicate_when_applied_and_unanswered_otherwise():
     router = make_router(signing_required=True)
     assert acks(router.receive(notice(3, seq=5, signed=True), GCS_ADDR, T0))[0].result == ACCEPTED
     copy = Refused(GCS, 190, MSG_ROUTE_ATTACK_NOTICE, "replayed", seq=5, attacked_system=3)
     assert acks(router.receive(copy, GCS_ADDR, T0))[0].result == DUPLICATE
+    # Never applied: a replay, or reordered behind a newer packet. No ACK, so that a genuine
+    # sender is not told REJECTED and retries with a fresh timestamp.
     never = Refused(GCS, 190, MSG_ROUTE_ATTACK_NOTICE, "replayed", seq=6, attacked_system=2)
-    assert acks(router.receive(never, GCS_ADDR, T0))[0].result == REJECTED
-    assert router.swarm.attacked == {3}
+    assert router.receive(never, GCS_ADDR, T0) == []
+    assert router.swarm.attacked == {3} and router.counters["notices_replayed"] == 1
+    retry = notice(2, seq=6, signed=True)
+    assert acks(router.receive(retry, GCS_ADDR, T0))[0].result == ACCEPTED
+    assert router.swarm.attacked == {2, 3}
 
 
 def test_a_refused_packet_does_not_teach_its_senders_address():
