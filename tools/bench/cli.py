@@ -48,7 +48,7 @@ class Plan:
     blast_s: float = 4.0
     baseline_s: float = 2.0
     convergence_nodes: tuple[int, ...] = (20, 100, 250)
-    convergence_flows: int = 24
+    convergence_flows: int = 30
     budget: int = 3000
     seed: int = 7
     """Seed of the learner flows (mavroute.rl.bench's held-out seed)."""
@@ -56,7 +56,7 @@ class Plan:
 
 
 FULL = Plan()
-QUICK = Plan(flows=10, service_nodes=20, service_flows=3, trials=3, paced_s=1.0, blast_s=1.5,
+QUICK = Plan(flows=20, service_nodes=20, service_flows=3, trials=3, paced_s=1.0, blast_s=1.5,
              baseline_s=0.2, convergence_flows=1, budget=100)
 
 
@@ -72,7 +72,7 @@ def parse_args(argv):
                         f"full run of every benchmark, none otherwise)")
     p.add_argument("--flows", type=int, help="held-out flows per N (default 200)")
     p.add_argument("--trials", type=int, help="attack trials of the recovery benchmark (100)")
-    p.add_argument("--convergence-flows", type=int, help="multi-hop flows per N (24)")
+    p.add_argument("--convergence-flows", type=int, help="multi-hop flows per N (30)")
     return p.parse_args(argv)
 
 

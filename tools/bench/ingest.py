@@ -37,6 +37,9 @@ STATUS_S = 0.25
 SENDER_NICE = 10
 """Niceness of the sender: it takes the CPU the service leaves, not the service's."""
 SENDER_TIMEOUT_S = 60.0
+SENDER_BOUND = 0.99
+"""Received at least this share of the flat-out datagrams: the sender, not the service, was
+the limit, and the rate is a lower bound of the service's."""
 
 
 def parse_buffer_rate(data: list[bytes], seconds: float) -> float:
@@ -142,11 +145,12 @@ def rows(m: dict, baseline: float, nodes: int) -> list[Row]:
                 "0 lost", lost == 0 and paced["errors"] == 0 and paced["sent"] > 0,
                 f"decoded / sent = {got / max(paced['sent'], 1):.4f}")
     rate, share = m["rate"], m["cpu_share"]
-    received = m["done"].rx - m["after"].rx
+    received = (m["done"].rx - m["after"].rx) / max(blast["sent"], 1)
+    bound = " (sender-bound: the service kept up)" if received >= SENDER_BOUND else ""
     flat = Row("ingest flat out",
                f"{fmt(rate)} GLOBAL_POSITION_INT/s decoded, service on {share:.0%} of a core "
                f"({fmt(rate / share)} per CPU-s); sender {fmt(blast['rate'])}/s from {nodes} "
-               f"sockets, {received / max(blast['sent'], 1):.0%} of its datagrams received",
+               f"sockets, {received:.0%} of its datagrams received{bound}",
                f">= {TARGET_PER_S:,}/s", rate >= TARGET_PER_S,
                f"{rate / baseline:.2f}x pymavlink parse_buffer ({fmt(baseline)}/s)")
     return [swarm, flat]

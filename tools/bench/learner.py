@@ -12,6 +12,8 @@ import sys
 import time
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from mavroute.rl import bench
 from mavroute.routing import optimal_route
@@ -38,7 +40,7 @@ def dijkstra_ms(n_nodes: int, count: int, seed: int) -> dict[str, float]:
     learner's flows. The time includes building scipy's sparse graph from the delay matrix,
     which any caller holding a delay matrix pays.
     """
-    before, after = [], []
+    before, after, search = [], [], []
     for f in bench.flows(n_nodes, count, seed):
         for delay_s, best_s, out in ((f.delay_s, f.best_s, before),
                                      (f.attacked_delay_s, f.attacked_best_s, after)):
@@ -46,7 +48,19 @@ def dijkstra_ms(n_nodes: int, count: int, seed: int) -> dict[str, float]:
                 start = time.process_time()
                 optimal_route(delay_s, f.source, f.destination)
                 out.append((time.process_time() - start) * 1e3)
-    return {"before": float(np.median(before)), "after": float(np.median(after))}
+        if math.isfinite(f.best_s):
+            search.append(_search_only_ms(f.delay_s, f.source))
+    return {"before": float(np.median(before)), "after": float(np.median(after)),
+            "search only": float(np.median(search))}
+
+
+def _search_only_ms(delay_s: np.ndarray, source: int) -> float:
+    """CPU ms of scipy's Dijkstra alone, on a sparse graph built outside the timer."""
+    rows, cols = np.nonzero(np.isfinite(delay_s))
+    graph = csr_matrix((delay_s[rows, cols], (rows, cols)), shape=delay_s.shape)
+    start = time.process_time()
+    dijkstra(graph, directed=True, indices=source, return_predecessors=True)
+    return (time.process_time() - start) * 1e3
 
 
 def optimality_row(r: dict) -> Row:
@@ -73,15 +87,16 @@ def training_rows(r: dict, dijkstra: dict[str, float]) -> list[Row]:
         f"p90 {fmt(r['p90 cpu ms'])} ms CPU per flow, median {fmt(r['median episodes'])} "
         f"episodes ({r['reachable']} flows)",
         f"median <= {TRAIN_TARGET_MS:g} ms per flow", per_flow_ms <= TRAIN_TARGET_MS,
-        f"{fmt(r['median cpu ms'] / dijkstra['before'])}x Dijkstra "
-        f"({fmt(dijkstra['before'])} ms)")
+        f"{r['median cpu ms'] / dijkstra['before']:.2f}x Dijkstra "
+        f"({fmt(dijkstra['before'])} ms; {r['median cpu ms'] / dijkstra['search only']:.2f}x "
+        f"its search alone, {fmt(dijkstra['search only'])} ms)")
     warm_ms = r["warm cpu ms"]
     cut = r["cut flows"]
     if cut:
         figure = (f"median {fmt(warm_ms)} ms CPU, {fmt(r['warm episodes'])} episodes over {cut} "
                   f"flows the attack cut (cold start: {fmt(r['cold cpu ms'])} ms, "
                   f"{fmt(r['cold episodes'])} episodes)")
-        ratio = (f"{fmt(warm_ms / dijkstra['after'])}x Dijkstra on the attacked graph "
+        ratio = (f"{warm_ms / dijkstra['after']:.2f}x Dijkstra on the attacked graph "
                  f"({fmt(dijkstra['after'])} ms)")
     else:
         figure, ratio = "no flow's route was cut by the attack: nothing to recover", "n/a"
@@ -95,7 +110,7 @@ def optimality_and_training(nodes=(20, 50, 100, 250), count: int = MIN_FLOWS, se
                             ) -> list[Section]:
     """Benchmarks 1 and 2 from one ``bench.optimality`` call per N."""
     start = time.monotonic()
-    opt_rows, train_rows, results = [], [], []
+    opt_rows, train_rows, results, dijkstra_times = [], [], [], None
     for n in nodes:
         if "optimality" not in want and n != training_n:
             continue
@@ -104,11 +119,18 @@ def optimality_and_training(nodes=(20, 50, 100, 250), count: int = MIN_FLOWS, se
         results.append(r)
         opt_rows.append(optimality_row(r))
         if n == training_n:
-            train_rows = training_rows(r, dijkstra_ms(n, count, seed))
+            dijkstra_times = dijkstra_ms(n, count, seed)
+            train_rows = training_rows(r, dijkstra_times)
     detail = ("Default Sarsa(lambda) (`mavroute.rl.bench.optimality`, seed "
               f"{seed}) on held-out random flows, before and after a static NIRM attack of 4 % "
               "of the nodes (warm start). Times are per flow; `warm`/`cold` are the flows whose "
               "route the attack cut.\n\n" + bench.markdown(results))
+    if dijkstra_times is not None:
+        detail += (f"\n\nDijkstra on the same flows at N={training_n} (median CPU ms): "
+                   f"`routing.optimal_route` {fmt(dijkstra_times['before'])} before the attack, "
+                   f"{fmt(dijkstra_times['after'])} after; of that, scipy's search alone (sparse "
+                   f"graph built beforehand) {fmt(dijkstra_times['search only'])}. The ratios "
+                   f"use `optimal_route`, which is what a caller holding a delay matrix pays.")
     elapsed = time.monotonic() - start
     sections = []
     if "optimality" in want:
@@ -158,7 +180,7 @@ def convergence_row(n: int, rows: list[dict], budget: int) -> Row:
                f"paper/ours {paper_text}; Q-routing/ours {qr_text}")
 
 
-def convergence(nodes=(20, 100, 250), count: int = 24, budget: int = 3000,
+def convergence(nodes=(20, 100, 250), count: int = 30, budget: int = 3000,
                 seed: int = 7) -> Section:
     """Benchmark 6: ``bench.convergence`` at each N, every algorithm, paper and tuned presets."""
     start = time.monotonic()
