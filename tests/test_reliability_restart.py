@@ -1,0 +1,195 @@
+"""Restart without loss: a real ``mavroute serve`` killed with SIGKILL resumes from --state-dir.
+
+Fake UAVs on loopback fly the hand-placed swarm of tests/fakes.py. The service learns a flow
+from ROUTE_FLOW and an attack from a notice, pushes the recovered routes, and is killed -9.
+Restarted with the same command line and state directory, it must come back with the same
+attacked set and flows, push the same routes, and still know the old notice.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from fakes import GCS, LAYOUT, FakeUAV, optimum, until
+
+from mavroute.link.events import ACCEPTED, DUPLICATE, AttackNotice, FlowRequest
+from mavroute.state import STATE_FILE
+
+pytestmark = pytest.mark.loopback
+
+WAIT_S = 20.0  # generous: python start-up on a loaded 2-core machine
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Serve:
+    """A ``mavroute serve`` subprocess whose stderr lines are collected in a thread."""
+
+    def __init__(self, *args: str):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "mavroute.cli", "serve", *args], stderr=subprocess.PIPE,
+            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line.rstrip("\n"))
+
+    def find(self, pattern: str):
+        """The first stderr line matching ``pattern`` (a regex), as a match, or None."""
+        for line in list(self.lines):
+            if m := re.search(pattern, line):
+                return m
+        return None
+
+    def stop(self, sig=signal.SIGTERM) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout=WAIT_S)
+        finally:
+            self._reader.join(timeout=WAIT_S)
+
+    def text(self) -> str:
+        return "\n".join(self.lines)
+
+
+def chains(uavs, flows):
+    """The path each flow's pushed next hops describe (None when incomplete)."""
+    out = {}
+    for source, dest in flows:
+        path, node = [source], source
+        while node != dest and node is not None:
+            route = uavs[node].routes.get(dest) if node in uavs else None
+            node = route.next_hop if route is not None and route.next_hop else None
+            if node is not None:
+                path.append(node)
+        out[(source, dest)] = path if node == dest else None
+    return out
+
+
+def test_after_kill_9_a_restart_resumes_the_attacked_set_flows_q_and_routes(tmp_path):
+    port = free_udp_port()
+    state_dir = tmp_path / "state"
+    command = ("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow", "1:5",
+               "--state-dir", str(state_dir), "--debounce", "0.05", "--status", "0.5")
+    flows = [(1, 5), (7, 4)]
+    expected = {f: optimum(*f, attacked=[3]) for f in flows}
+
+    async def body():
+        uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}
+        gcs = await FakeUAV(GCS, compid=190).connect(("127.0.0.1", port))
+        stop = asyncio.Event()
+        attacked = set()
+
+        async def keep_reporting():  # a destroyed UAV falls silent
+            while not stop.is_set():
+                for sysid, uav in uavs.items():
+                    if sysid not in attacked:
+                        uav.report()
+                await asyncio.sleep(0.1)
+
+        reporter = asyncio.create_task(keep_reporting())
+        first = Serve(*command)
+        try:
+            await until(lambda: first.find("listening on"), WAIT_S, "the first service")
+            gcs.send(FlowRequest(GCS, 190, 7, 4, 1))
+            await until(lambda: chains(uavs, flows)[(7, 4)] is not None, WAIT_S, "flow 7:4")
+            gcs.send(AttackNotice(GCS, 190, 0, 42, 3, 1))
+            attacked.add(3)
+            await until(lambda: gcs.acks(), WAIT_S, "the ACK")
+            assert gcs.acks()[0].result == ACCEPTED
+            # The ACK promises the attack is on disk.
+            assert json.loads((state_dir / STATE_FILE).read_text())["router"]["swarm"][
+                "attacked"] == [3]
+            await until(lambda: chains(uavs, flows) == expected, WAIT_S, "recovered routes")
+            await until(lambda: sorted(json.loads((state_dir / STATE_FILE).read_text())["q"])
+                        == ["4", "5"], WAIT_S, "both Q-tables on disk")
+            before = chains(uavs, flows)
+            version_before = max(u.route_version for uav in uavs.values()
+                                 for u in uav.routes.values())
+        finally:
+            killed = first.stop(signal.SIGKILL)
+        assert killed == -signal.SIGKILL
+
+        for uav in uavs.values():  # forget every pushed route: only new pushes count now
+            uav.routes.clear()
+        restarted_at = time.monotonic()
+        second = Serve(*command)
+        try:
+            await until(lambda: second.find("state restored from"), WAIT_S, "the restore")
+            restored = second.find(r"state restored from \S+: (\d+) flow\(s\), attacked "
+                                   r"\[([\d, ]*)\], Q-tables for (\d+) destination\(s\)")
+            assert restored is not None, second.text()
+            assert restored.groups() == ("2", "3", "2")
+            await until(lambda: chains(uavs, flows) == before, WAIT_S, "the same routes again")
+            print(f"restart: {restored.group(0)}; the same routes {before} pushed again "
+                  f"{time.monotonic() - restarted_at:.2f} s after the new process started")
+            assert chains(uavs, flows) == before == expected
+            assert all(u.route_version > version_before for uav in uavs.values()
+                       for u in uav.routes.values())
+            gcs.send(AttackNotice(GCS, 190, 0, 42, 3, 1))  # a late retry of the old notice
+            await until(lambda: len(gcs.acks()) == 2, WAIT_S, "the second ACK")
+            assert gcs.acks()[1].result == DUPLICATE
+            # A second service cannot take the same state directory.
+            other = subprocess.run(
+                [sys.executable, "-m", "mavroute.cli", "serve", "--listen", "udpin:127.0.0.1:0",
+                 "--state-dir", str(state_dir)], capture_output=True, text=True, timeout=60)
+            assert other.returncode == 2 and "in use by another process" in other.stderr
+            await until(lambda: second.find(r"status: .*state saves [1-9]"), WAIT_S,
+                        "a status line with saves")
+        finally:
+            code = second.stop(signal.SIGTERM)
+            stop.set()
+            await reporter
+            for u in [*uavs.values(), gcs]:
+                u.close()
+        assert code == 0, second.text()
+        return first.text(), second.text()
+
+    first_log, second_log = asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
+    assert "Traceback" not in first_log + second_log
+    assert "set aside as" not in second_log and "set aside 0" in second_log
+
+
+def test_serve_sets_a_corrupt_state_file_aside_and_starts_clean(tmp_path):
+    state_dir = tmp_path / "state"
+    state_dir.mkdir()
+    (state_dir / STATE_FILE).write_bytes(b'{"format": "mavroute-state", "version": 1, "rout')
+    serve = Serve("--listen", "udpin:127.0.0.1:0", "--flow", "1:5", "--state-dir", str(state_dir),
+                  "--status", "0.2")
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while not serve.find(r"status: .* 1 flows") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert serve.find(r"status: .*0 attacked, 1 flows.*set aside 1"), serve.text()
+    finally:
+        code = serve.stop()
+    assert code == 0
+    assert serve.find(r"cannot read it.*set aside as state\.json\.corrupt-"), serve.text()
+    (aside,) = [p.name for p in state_dir.iterdir() if ".corrupt-" in p.name]
+    assert (state_dir / aside).read_bytes().startswith(b'{"format"')
+    assert json.loads((state_dir / STATE_FILE).read_text())["router"]["flows"] == [[1, 5]]
+
+
+def test_serve_rejects_flag_combinations_that_cannot_work_with_exit_2():
+    proc = subprocess.run([sys.executable, "-m", "mavroute.cli", "serve",
+                           "--require-signed-telemetry"], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and "--require-signed-telemetry needs --signing-key" in proc.stderr
