@@ -930,9 +930,11 @@ class Router:
                       for dest, q in state.get("q", {}).items()}
         except (TypeError, ValueError, KeyError, AttributeError) as exc:
             raise ValueError(f"router state: {exc!r}") from None
-        if not 0 <= version <= UINT32_MAX or any(not 0 <= q <= 0xFFFF for seqs in notices.values()
-                                                 for q in seqs):
-            raise ValueError("router state: route_version or a notice seq is out of range")
+        if not 0 <= version <= UINT32_MAX or any(
+                not 0 <= sender <= 255 or not all(0 <= q <= 0xFFFF for q in seqs)
+                for sender, seqs in notices.items()):
+            raise ValueError("router state: route_version, a notice sender or a seq is out "
+                             "of range")
         self.swarm.restore(state.get("swarm", {}))
         self.route_version = max(self.route_version, version)
         for source, destination in flows:
@@ -940,7 +942,7 @@ class Router:
                 self.add_flow(source, destination)
             except ValueError as exc:
                 logger.warning("saved flow skipped: %s", exc)
-        for sender, seqs in list(notices.items())[:MAX_SYSID + 1]:
+        for sender, seqs in notices.items():
             seen = self._notices.setdefault(sender, SeqMemory())
             for seq in seqs[-NOTICE_MEMORY:]:
                 seen.add(seq)

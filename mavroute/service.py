@@ -242,12 +242,10 @@ class RoutingService:
             raise RuntimeError("RoutingService.start() called twice")
         self._started = True
         cfg = self.config
-        if cfg.state_dir is not None:
-            self._store = StateStore(cfg.state_dir)  # OSError when another service holds it
-            self._restore()
-            self._state_executor = ThreadPoolExecutor(max_workers=1,
-                                                      thread_name_prefix="mavroute-state")
         try:
+            if cfg.state_dir is not None:
+                self._store = StateStore(cfg.state_dir)  # OSError when another service has it
+                self._restore()
             if cfg.tlog_path is not None:
                 self._tlog = TlogWriter(cfg.tlog_path, autoflush=False)
             self._endpoint = await open_udp(cfg.listen, self._on_datagram,
@@ -257,6 +255,9 @@ class RoutingService:
             raise
         if cfg.learn_in_thread:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mavroute-learn")
+        if self._store is not None:
+            self._state_executor = ThreadPoolExecutor(max_workers=1,
+                                                      thread_name_prefix="mavroute-state")
         self._tasks = [asyncio.create_task(self._recompute_loop(), name="mavroute-recompute"),
                        asyncio.create_task(self._timer_loop(), name="mavroute-timer")]
         if self._store is not None:
@@ -582,7 +583,7 @@ class RoutingService:
             self._tlog.close()
             self._tlog = None
         if self._store is not None:
-            self._store.close()
+            self._store.close()  # releases the directory's lock
 
 
 async def serve(config: ServiceConfig, stop: asyncio.Event | None = None) -> RoutingService:

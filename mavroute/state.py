@@ -105,8 +105,12 @@ class StateStore:
         with ``q`` empty when no Q file was saved or it could not be read.
         """
         self._remove_temporaries()
-        if not self.path.exists():
-            return None
+        state = self._load_state() if self.path.exists() else None
+        self._remove_unnamed_q_files()
+        return state
+
+    def _load_state(self) -> dict | None:
+        """state.json and the Q file it names; None (set aside) when state.json is corrupt."""
         try:
             doc = self._read_state()
         except StateError as exc:
@@ -120,11 +124,11 @@ class StateStore:
                 self._q_file, self._q_meta = q_file, doc["q"]
             except StateError as exc:
                 self.set_aside(self.directory / q_file, str(exc))
-        self._remove_unnamed_q_files()
         return state
 
     def _remove_unnamed_q_files(self) -> None:
-        """Delete Q files state.json does not name (left by a save that crashed midway)."""
+        """Delete Q files state.json does not name (left by a save that crashed midway, or
+        by a state that was set aside)."""
         for p in self.directory.iterdir():
             if _Q_FILE.match(p.name) and p.name != self._q_file:
                 p.unlink(missing_ok=True)

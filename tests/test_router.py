@@ -582,6 +582,7 @@ def test_state_version_grows_on_every_change_a_restart_must_keep():
 @pytest.mark.parametrize("bad", [
     {"flows": [[1]]}, {"flows": [["a", 2]]}, {"route_version": "x"}, {"route_version": -1},
     {"notices": {"250": ["x"]}}, {"notices": {"250": [70000]}}, {"notices": [1]},
+    {"notices": {"99999": [1]}},
     {"q": {"5": {"values": [[1.0]]}}}, {"swarm": {"attacked": [0]}}, {"swarm": {"origin": [99, 0, 0]}},
     {"swarm": {"seen": ["z"]}},
 ])

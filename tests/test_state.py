@@ -137,6 +137,14 @@ def test_q_files_are_never_unpickled(tmp_path):
     assert loaded["q"] == {} and len(corrupt_files(tmp_path)) == 1
 
 
+def test_q_files_of_a_state_set_aside_or_never_named_are_removed(tmp_path):
+    saved(tmp_path, q_tables())
+    (tmp_path / STATE_FILE).write_bytes(b"corrupt")
+    (tmp_path / "q-00000099.npz").write_bytes(b"orphan")
+    assert StateStore(tmp_path).load() is None
+    assert list(tmp_path.glob("q-*.npz")) == [] and len(corrupt_files(tmp_path)) == 1
+
+
 def test_two_services_cannot_share_a_state_directory(tmp_path):
     first = StateStore(tmp_path)
     with pytest.raises(OSError, match="in use by another process"):
