@@ -166,7 +166,8 @@ def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
     m = asyncio.run(measure(flows, nodes, paced_s, blast_s))
     out = rows(m, baseline, nodes)
     detail = (
-        f"Sender: `python -m tools.bench.sender`, {nodes} sockets, one pre-encoded MAVLink 2 "
+        f"Sender: `python -m tools.bench.sender` at niceness {SENDER_NICE}, {nodes} sockets, "
+        f"one pre-encoded MAVLink 2 "
         f"GLOBAL_POSITION_INT ({len(data[0])} bytes) per datagram. Service: `mavroute serve --sysid 251` "
         f"with {len(flows)} flows, status line every {STATUS_S:g} s.\n\n"
         f"- pymavlink `parse_buffer` (pymavlink.dialects.v20.common, one datagram per call, "

@@ -145,31 +145,62 @@ def _row_of(rows: list[dict], algorithm: str, preset: str) -> dict:
     return next(r for r in rows if r["algorithm"] == algorithm and r["preset"] == preset)
 
 
-def _ratio(slow: float, fast: float, budget: int) -> tuple[float, str]:
-    """``slow / fast`` episodes, and how to write it (a lower bound when ``slow`` never settled)."""
-    if math.isinf(slow):
-        bound = budget / max(fast, 1.0)
-        return math.inf, f">= {fmt(bound)}x (median never settled within {budget} episodes)"
+def _median(rows: list[dict], algorithm: str, preset: str) -> float:
+    return _row_of(rows, algorithm, preset)["median episodes to optimal"]
+
+
+def _ratio(rows: list[dict], slow: tuple[str, str], budget: int) -> tuple[float, str]:
+    """Episodes of run ``slow`` per episode of our Sarsa(lambda), and how to write it.
+
+    Medians, except when ours is 0 (the initial Q already points the optimal way on most
+    flows): then means over the settled flows, a lower bound when the slow run left flows
+    unsettled (they would only add episodes). A median that never settled gives the bound
+    ``budget / ours``.
+    """
+    ours, other = _row_of(rows, "sarsa-lambda", "tuned"), _row_of(rows, *slow)
+    key = "median episodes to optimal"
+    if ours[key] == 0:
+        key = "mean (settled)"
+    fast, value = ours[key], other[key]
+    bound = ">= " if key.startswith("mean") and other["settled %"] < 100 else ""
+    if math.isinf(value) or math.isnan(value):
+        x = budget / max(fast, 1.0)
+        return math.inf, f">= {fmt(x)}x (median never settled within {budget} episodes)"
     if fast == 0:
-        return math.inf, "inf (ours is optimal from episode 0)"
-    return slow / fast, f"{fmt(slow / fast)}x"
+        return math.inf, "inf (ours is optimal from episode 0 on every flow)"
+    what = "" if key.startswith("median") else " (means: our median is 0)"
+    return value / fast, f"{bound}{fmt(value / fast)}x{what}"
 
 
 def fastest(rows: list[dict]) -> str:
-    """Which runs have the lowest median episodes to optimal (ties named together)."""
+    """Which runs have the lowest median episodes to optimal; ties broken by the mean over
+    settled flows when every flow settled."""
     best = min(r["median episodes to optimal"] for r in rows)
-    names = [f"{r['algorithm']} ({r['preset']})" for r in rows
-             if r["median episodes to optimal"] == best]
-    return f"{', '.join(names)} at {fmt(best)} episodes"
+    tied = [r for r in rows if r["median episodes to optimal"] == best]
+
+    def names(group: list[dict]) -> str:
+        return ", ".join(f"{r['algorithm']} ({r['preset']})" for r in group)
+
+    text = f"{names(tied)} at a median of {fmt(best)} episodes"
+    complete = [r for r in tied if r["settled %"] == 100]
+    if len(tied) > 1 and complete:
+        low = min(r["mean (settled)"] for r in complete)
+        first = [r for r in complete if r["mean (settled)"] == low]
+        if len(first) < len(complete):
+            text += (f"; by mean, {names(first)} ({fmt(low)} episodes, the others up to "
+                     f"{fmt(max(r['mean (settled)'] for r in complete))})")
+        else:
+            text += f"; tied by mean too ({fmt(low)} episodes)"
+    return text
 
 
 def convergence_row(n: int, rows: list[dict], budget: int) -> Row:
     """Row of one N: our Sarsa(lambda) against Q-routing and the paper's parameters."""
-    ours = _row_of(rows, "sarsa-lambda", "tuned")["median episodes to optimal"]
-    q_routing = _row_of(rows, "q-routing", "Boyan-Littman")["median episodes to optimal"]
-    paper = _row_of(rows, "sarsa-lambda", "paper")["median episodes to optimal"]
-    paper_x, paper_text = _ratio(paper, ours, budget)
-    qr_x, qr_text = _ratio(q_routing, ours, budget)
+    ours = _median(rows, "sarsa-lambda", "tuned")
+    q_routing = _median(rows, "q-routing", "Boyan-Littman")
+    paper = _median(rows, "sarsa-lambda", "paper")
+    paper_x, paper_text = _ratio(rows, ("sarsa-lambda", "paper"), budget)
+    _, qr_text = _ratio(rows, ("q-routing", "Boyan-Littman"), budget)
     flows = rows[0]["flows"]
     figure = (f"median episodes to optimal: Sarsa(lambda) ours {fmt(ours)}, Q-routing "
               f"{fmt(q_routing)}, Sarsa(lambda) paper {fmt(paper)} ({flows} multi-hop flows); "
@@ -196,6 +227,6 @@ def convergence(nodes=(20, 100, 250), count: int = 30, budget: int = 3000,
               "flows. `inf` is a median flow that never settled within the budget. 'paper' is "
               "the paper's parameters (gamma 0.9, alpha 0.01, lambda 0.9, epsilon 0.001, Q = 0); "
               "'tuned' is the project default; Q-routing's own preset is Boyan & Littman's.\n\n"
-              + bench.markdown(all_rows) + "\n\nFastest per N (lowest median):\n\n"
+              + bench.markdown(all_rows) + "\n\nFastest per N:\n\n"
               + "\n".join(lines))
     return Section("Convergence", rows, detail, time.monotonic() - start)

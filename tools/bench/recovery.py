@@ -250,7 +250,7 @@ def detail(nodes: int, flows, m: dict) -> str:
             fmt(lat[k]) for k in ("p50", "p90", "p99", "max")) + " |",
         "| notice -> ROUTE_ATTACK_ACK | " + " | ".join(
             fmt(ack[k]) for k in ("p50", "p90", "p99", "max")) + " |",
-        "| learner time of the attack recompute (service log) | " + " | ".join(
+        "| attack recompute job: learner and Dijkstra for the gap (service log) | " + " | ".join(
             fmt(learn[k]) for k in ("p50", "p90", "p99", "max")) + " |",
         "",
         f"CPU while the swarm flies, before the attacks: service "
@@ -258,6 +258,9 @@ def detail(nodes: int, flows, m: dict) -> str:
         f"Simulator ticks late: {m['late_ticks']}. Service at the end: {final.live} UAVs "
         f"live, rx {final.rx:,} datagrams, drops {final.drops or 'none'}, errors "
         f"{final.errors}, exit status {m['exit']}.",
+        "",
+        "Percentiles interpolate linearly between samples (with 100 trials, p99 lies "
+        "between the two largest).",
         "",
         "Latencies in trial order (ms): " + ", ".join(
             "lost" if t.latency_s is None else f"{t.latency_s * 1e3:.0f}" for t in trials),
