@@ -93,6 +93,8 @@ Q_SAVE_INTERVAL_S = 1.0
 """Least time between two saves of the Q-tables (the larger part, and only a warm start)."""
 STATE_RETRY_S = 1.0
 """Wait after a failed save before the next try."""
+MAX_DATAGRAM_BYTES = 1472
+"""Largest datagram sent: an Ethernet MTU's UDP payload, so none is fragmented on the way."""
 MAX_HELD_ACKS = 4096
 """ACKs waiting for the disk; beyond this the oldest is dropped (its sender retries)."""
 _WAKES = (AttackNotice, FlowRequest, Refused)
@@ -438,7 +440,14 @@ class RoutingService:
             self._send(ready, self.clock())
 
     def _send(self, out: Iterable[Outgoing], now: float) -> None:
-        endpoint = self._endpoint
+        """Encode each message; send the packets for one address joined in datagrams of at
+        most :data:`MAX_DATAGRAM_BYTES`.
+
+        One datagram is never reordered against itself, so a UAV that checks signatures
+        accepts every packet of it (two datagrams swapped on the way would make it refuse
+        the older one as a replay), and a burst costs one send per UAV.
+        """
+        by_address: dict = {}
         for item in out:
             try:
                 data = self.codec.encode(item.event)
@@ -448,12 +457,27 @@ class RoutingService:
                 continue
             if self._tlog is not None:
                 self._tlog.write(data, int(now * 1e6))
-            if endpoint is not None and endpoint.send(data, item.address):
-                self.counters["messages_out"] += 1
-            else:
-                self.counters["send_failed"] += 1
+            by_address.setdefault(item.address, []).append(data)
             if self.sent is not None:
                 self.sent.append(item)
+        for address, packets in by_address.items():
+            datagram: list[bytes] = []
+            size = 0
+            for packet in packets:
+                if datagram and size + len(packet) > MAX_DATAGRAM_BYTES:
+                    self._send_datagram(datagram, address)
+                    datagram, size = [], 0
+                datagram.append(packet)
+                size += len(packet)
+            self._send_datagram(datagram, address)
+
+    def _send_datagram(self, packets: list[bytes], address) -> None:
+        """One datagram of ``packets``; counts each packet sent or failed."""
+        endpoint = self._endpoint
+        if endpoint is not None and endpoint.send(b"".join(packets), address):
+            self.counters["messages_out"] += len(packets)
+        else:
+            self.counters["send_failed"] += len(packets)
 
     def _record(self, data: bytes, now: float) -> None:
         """Write each whole MAVLink packet of a received datagram to the tlog."""

@@ -28,6 +28,8 @@ from mavroute.link.events import (
     PositionReport,
     QueueReport,
 )
+from mavroute.router import Outgoing
+from mavroute.service import MAX_DATAGRAM_BYTES
 
 pytestmark = pytest.mark.loopback
 
@@ -237,5 +239,29 @@ def test_a_handler_that_crashes_loses_only_its_event_and_is_logged_and_counted(c
             await until(lambda: len(calls) >= 5, what="the timer to keep ticking")
             assert h.service.counters["timer_errors"] == 1
             assert h.service.endpoint is not None and not h.service.endpoint.closed
+
+    run(body())
+
+
+def test_updates_for_one_uav_travel_in_one_datagram_so_reordering_cannot_refuse_them():
+    async def body():
+        async with Harness(flows=((1, 5), (1, 4)), signing_key=KEY, refresh_s=0.2,
+                           repeats=0) as h:
+            await h.fly(key=KEY, accept_unsigned_telemetry=False)
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            await h.until_chain(1, 4, [1, 3, 4])
+            uav = h.uavs[1]
+            datagrams, updates = uav.endpoint.datagrams_in, len(uav.updates())
+            await until(lambda: len(uav.updates()) >= updates + 4, what="two refreshes")
+            assert len(uav.updates()) - updates == 2 * (uav.endpoint.datagrams_in - datagrams)
+            assert uav.codec.drops == {}  # nothing refused as replayed
+            # A long burst is split at MAX_DATAGRAM_BYTES, never more.
+            entry = h.service.router.table(5)[1]
+            packet_bytes = len(h.service.codec.encode(entry))
+            before = h.service.endpoint.datagrams_out
+            h.service._send([Outgoing(entry, h.service.router.swarm.address(1))] * 30,
+                            h.service.clock())
+            per_datagram = MAX_DATAGRAM_BYTES // packet_bytes
+            assert h.service.endpoint.datagrams_out - before == -(-30 // per_datagram)
 
     run(body())
