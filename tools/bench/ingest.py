@@ -28,6 +28,7 @@ from .machine import REPO
 from .report import Row, Section, fmt
 from .sender import datagrams
 from .serve import Serve
+from .stages import ingest_stages_us
 
 TARGET_PER_S = 50_000
 SWARM_RATE_PER_S = 2_500
@@ -164,6 +165,7 @@ def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
     progress(f"ingest: pymavlink parse_buffer baseline for {baseline_s:g} s")
     baseline = parse_buffer_rate(data, baseline_s)
     m = asyncio.run(measure(flows, nodes, paced_s, blast_s))
+    stages = ingest_stages_us(datagrams(nodes))
     out = rows(m, baseline, nodes)
     detail = (
         f"Sender: `python -m tools.bench.sender` at niceness {SENDER_NICE}, {nodes} sockets, "
@@ -178,5 +180,10 @@ def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
         f"the steady window (from {STEADY_AFTER_S:g} s after the start to the end) and used "
         f"{m['cpu_share']:.0%} of a core there; the rest of the datagrams were dropped by the "
         f"kernel when the socket's receive buffer was full (not counted by the service). "
-        f"RSS after: {m['memory'].get('VmRSS', 0) / 1024:.0f} MiB.\n")
+        f"RSS after: {m['memory'].get('VmRSS', 0) / 1024:.0f} MiB.\n"
+        f"- Per datagram (CPU µs): the service spends {fmt(1e6 * m['cpu_share'] / m['rate'])} "
+        f"in the flat-out window; in this process its codec takes {fmt(stages['codec'])} "
+        f"and codec plus router and swarm {fmt(stages['codec + router'])}; pymavlink's "
+        f"parse_buffer {fmt(1e6 / baseline)}. The rest is the event loop, asyncio's "
+        f"datagram transport and the endpoint's bookkeeping.\n")
     return Section("Ingest", out, detail, time.monotonic() - start)

@@ -35,6 +35,7 @@ from sim.swarm import SimulatedSwarm, SwarmConfig
 from .learner import progress
 from .report import Row, Section, fmt, percentiles_ms
 from .serve import ATTACKER_SYSID, RESTORER_SYSID, SERVICE_SYSID, Serve
+from .stages import recovery_stages_ms
 
 P50_TARGET_MS = 50.0
 P99_TARGET_MS = 250.0
@@ -236,7 +237,7 @@ def detail(nodes: int, flows, m: dict) -> str:
     learn = percentiles_ms([x / 1e3 for x in m["recompute_ms"]])
     hit = sum(t.hit_flows for t in trials)
     unreachable = sum(t.unreachable for t in trials)
-    final = m["final"]
+    final, stages = m["final"], m["stages"]
     lines = [
         f"`mavroute serve --sysid {SERVICE_SYSID}` subprocess with {len(flows)} flows "
         f"({', '.join(f'{s}->{d}' for s, d in flows)}); `SimulatedSwarm` N={nodes}, static, "
@@ -262,6 +263,15 @@ def detail(nodes: int, flows, m: dict) -> str:
         "Percentiles interpolate linearly between samples (with 100 trials, p99 lies "
         "between the two largest).",
         "",
+        f"The service's stages, timed in this process on its sans-IO core over "
+        f"{stages['attacks']} attacks on relays of the same swarm and flows (median CPU ms): "
+        f"`start_recompute` on the event loop, which rebuilds the topology the attack "
+        f"changed, {fmt(stages['start_recompute'])}; `job.run` in the worker thread "
+        f"{fmt(stages['job.run'])}, which includes one Dijkstra per destination for the "
+        f"optimality gap of the log line (`delays_to`, timed alone: "
+        f"{fmt(stages['delays_to'])}). The topology always has 254 slots (one per sysid), "
+        f"so its rebuild costs the same at any N.",
+        "",
         "Latencies in trial order (ms): " + ", ".join(
             "lost" if t.latency_s is None else f"{t.latency_s * 1e3:.0f}" for t in trials),
     ]
@@ -278,6 +288,7 @@ def recovery_and_memory(nodes: int = 250, n_flows: int = 10, trials: int = 100,
     flows = choose_flows(nodes, n_flows, seed)
     progress(f"recovery: mavroute serve + SimulatedSwarm N={nodes}, {trials} attack trials")
     m = asyncio.run(session(nodes, flows, trials, seed))
+    m["stages"] = recovery_stages_ms(nodes, flows, seed)
     elapsed = time.monotonic() - start
     sections = []
     if "recovery" in want:
