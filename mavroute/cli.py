@@ -168,11 +168,10 @@ def run_route(args) -> int:
 
 def _learn(topo, src, dst, args, warm_start) -> dict:
     """One training run (or Dijkstra) on ``topo``; returns plain fields plus the Q table."""
+    start = time.perf_counter()
     optimum = optimal_route(topo.delay_s, src, dst)
     if args.algorithm == "dijkstra":
-        start = time.perf_counter()
-        route = optimal_route(topo.delay_s, src, dst)
-        return {"path": route.path, "delay_s": route.delay_s, "episodes": 0,
+        return {"path": optimum.path, "delay_s": optimum.delay_s, "episodes": 0,
                 "train_s": time.perf_counter() - start, "optimal_delay_s": optimum.delay_s}
     from .rl import learn_route
 

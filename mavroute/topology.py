@@ -126,10 +126,6 @@ class Topology:
         """The same swarm with ``node_ids`` no longer attacked (their links come back)."""
         return replace(self, attacked=self.attacked - frozenset(node_ids))
 
-    def with_queues(self, queue_packets) -> "Topology":
-        """The same swarm with new queues eta (the delay matrix is recomputed)."""
-        return replace(self, queue_packets=np.asarray(queue_packets, dtype=float))
-
     def graph(self) -> nx.Graph:
         """An undirected networkx view. Nodes are ids; edges carry ``distance_m``.
 
