@@ -12,41 +12,20 @@ import sys
 import time
 
 from . import importance, scenario
-from .routing import optimal_route
+from .argtypes import (
+    UsageError,
+    flow_spec,
+    id_list,
+    non_negative_float,
+    non_negative_int,
+    origin_spec,
+    positive_float,
+    positive_int,
+)
+from .ids import SERVICE_COMPID, SERVICE_SYSID
+from .optimum import optimal_route
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
-
-
-class UsageError(ValueError):
-    """Bad input found after argument parsing (an unknown id, an impossible combination)."""
-
-
-def id_list(text: str) -> list[int]:
-    """Parse ``"3,7,9"`` into ids; argparse reports a bad list as a usage error."""
-    try:
-        ids = [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated ids, got {text!r}") from None
-    if not ids:
-        raise argparse.ArgumentTypeError("expected at least one id")
-    return ids
-
-
-def non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
-
-
-def positive_int(text: str) -> int:
-    value = non_negative_int(text)
-    if value == 0:
-        raise argparse.ArgumentTypeError("expected an integer >= 1, got 0")
-    return value
 
 
 def print_json(obj) -> None:
@@ -218,49 +197,6 @@ def _print_route(out: dict) -> None:
 
 # --- mavroute serve / mavroute replay (the routing service; see mavroute/service.py) ---------
 
-def flow_spec(text: str) -> tuple[int, int]:
-    """Parse ``--flow S:D`` into (source, destination) sysids."""
-    source, sep, dest = text.partition(":")
-    try:
-        if not sep:
-            raise ValueError
-        flow = int(source), int(dest)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected S:D (two sysids), got {text!r}") from None
-    if not all(1 <= node <= 254 for node in flow) or flow[0] == flow[1]:
-        raise argparse.ArgumentTypeError(f"--flow {text}: give two different sysids in 1..254")
-    return flow
-
-
-def positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
-    return value
-
-
-def non_negative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 <= value < float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
-    return value
-
-
-def origin_spec(text: str):
-    from .geo import parse_origin
-
-    try:
-        return parse_origin(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def _add_routing_flags(p) -> None:
     """The flags ``serve`` and ``replay`` share (DESIGN "Replay": the service's routing flags)."""
     from .rl import ALGORITHMS
@@ -280,10 +216,10 @@ def _add_routing_flags(p) -> None:
     p.add_argument("--node-timeout", type=positive_float, default=DEFAULT_NODE_TIMEOUT_S,
                    metavar="S", help="a UAV silent this long leaves the graph "
                                      f"(default {DEFAULT_NODE_TIMEOUT_S:g} s)")
-    p.add_argument("--sysid", type=positive_int, default=245,
-                   help="the service's sysid, never a UAV (default 245)")
-    p.add_argument("--compid", type=non_negative_int, default=191,
-                   help="the service's component id (default 191)")
+    p.add_argument("--sysid", type=positive_int, default=SERVICE_SYSID,
+                   help=f"the service's sysid, never a UAV (default {SERVICE_SYSID})")
+    p.add_argument("--compid", type=non_negative_int, default=SERVICE_COMPID,
+                   help=f"the service's component id (default {SERVICE_COMPID})")
     p.add_argument("--algorithm", choices=[*ALGORITHMS, "dijkstra"], default="sarsa-lambda")
     p.add_argument("--episodes", type=positive_int, default=None,
                    help="episode budget per flow (default: the learner's stopping rule)")

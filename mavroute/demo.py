@@ -23,7 +23,7 @@ import time
 from contextlib import closing, contextmanager
 
 SERVICE_STOP_TIMEOUT_S = 5.0
-MAVROUTE = [sys.executable, "-c", "import sys; from mavroute.cli import main; sys.exit(main())"]
+MAVROUTE = [sys.executable, "-c", "import sys; from mavroute.argtypes import main; sys.exit(main())"]
 """The console script, run by this interpreter. Not ``-m mavroute.cli``: that would load the
 module twice (as ``__main__`` too), and a UsageError of one copy would miss the other's."""
 LOG_TAIL_LINES = 15
@@ -37,7 +37,8 @@ class ServiceExited(RuntimeError):
 
 def add_arguments(p) -> None:
     """The flags of ``mavroute demo``."""
-    from sim.cli import add_swarm_arguments, positive_float
+    from sim.cli import add_swarm_arguments
+    from .argtypes import positive_float
 
     add_swarm_arguments(p)
     p.add_argument("--in-process", action="store_true",
@@ -171,7 +172,7 @@ def run(args) -> int:
     from sim.scenario_run import Timeline
     from sim.swarm import SwarmConfig
 
-    from .cli import UsageError
+    from .argtypes import UsageError
 
     quiet_refusals()
     try:

@@ -151,3 +151,40 @@ def attack_order(graph: nx.Graph, k: int, method: str = "nirm", sequential: bool
         chosen.append(candidates[0])
         remaining.remove_node(candidates[0])
     return chosen
+
+
+def attack_targets(topology, k: int, protected: Collection[int] = (), method: str = "nirm",
+                   sequential: bool = False, seed: int = 0) -> list[int]:
+    """The deliberate attacker's ``k`` targets in a :class:`~mavroute.topology.Topology`.
+
+    UAVs already attacked in ``topology`` are left out of the ranking graph, and ``protected``
+    ids (a flow's source and destination) are never chosen. This is the one attack selection
+    that ``mavroute route``, the simulator's attacker, the experiments and the benchmarks use.
+
+    Parameters
+    ----------
+    topology : Topology
+    k : int
+        Number of UAVs to destroy (fewer when fewer are left).
+    protected : collection of int
+        Ids never attacked.
+    method, sequential, seed
+        As for :func:`attack_order`; the paper's attack is NIRM, static (the default).
+
+    Returns
+    -------
+    list of int
+        Ids, most important first.
+
+    Examples
+    --------
+    >>> from mavroute.topology import build_topology
+    >>> topo = build_topology([1, 2, 3], [[0, 0, 0], [100, 0, 0], [200, 0, 0]], [1, 1, 1],
+    ...                       links=[(1, 2), (2, 3)])
+    >>> attack_targets(topo, 1), attack_targets(topo, 1, protected={2})
+    ([2], [1])
+    """
+    graph = topology.graph()
+    graph.remove_nodes_from(topology.attacked)
+    return attack_order(graph, k, method, sequential=sequential, protected=set(protected),
+                        seed=seed)

@@ -24,7 +24,8 @@ from os import PathLike
 from .link.events import AttackNotice, FlowRequest, Refused
 from .link.tlog import read_tlog
 from .service import ServiceConfig, build_core
-from .swarm import pairwise_extent_m, slot
+from .ids import slot
+from .swarm import pairwise_extent_m
 
 TLOG_PEER = ("tlog", 0)
 """The address every replayed packet comes from (a log records no addresses)."""

@@ -73,8 +73,9 @@ from .link.events import (
     RouteUpdate,
 )
 from .logutil import LogLimiter
-from .routing import delays_to, is_valid_path, optimal_route, optimality_gap
-from .swarm import MAX_SYSID, SLOT_IDS, Swarm, is_uav_sysid, slot
+from .optimum import delays_to, is_valid_path, optimal_route, optimality_gap
+from .ids import MAX_UAV_SYSID, SERVICE_COMPID, SERVICE_SYSID, SLOT_IDS, is_uav_sysid, slot
+from .swarm import Swarm
 
 logger = logging.getLogger(__name__)
 
@@ -108,9 +109,9 @@ class RouterConfig:
     ``episodes``, ``seed`` and ``reward`` go to :func:`mavroute.rl.learn_route` unchanged.
     """
 
-    sysid: int = 245
+    sysid: int = SERVICE_SYSID
     """The service's own sysid (never a UAV)."""
-    compid: int = 191
+    compid: int = SERVICE_COMPID
     algorithm: str = "sarsa-lambda"
     params: object | None = None
     """A :class:`mavroute.rl.config.LearnerParams`, or None for the learner's default."""
@@ -454,7 +455,7 @@ class Router:
         self._q: dict[int, object] = {}  # destination sysid -> Q-table
         self._tables: dict[int, dict[int, RouteUpdate]] = {}  # dest -> target -> update
         self._notices: dict[int, SeqMemory] = {}  # sender sysid -> seqs applied
-        self._baseline = np.zeros((MAX_SYSID, MAX_SYSID), dtype=bool)
+        self._baseline = np.zeros((MAX_UAV_SYSID, MAX_UAV_SYSID), dtype=bool)
         self._links_due_s: float | None = None
         self._checked_version = -1
         self._last_check_s = -math.inf
@@ -595,7 +596,7 @@ class Router:
         for name, node in (("source", source), ("destination", destination)):
             if not is_uav_sysid(node, self.config.sysid):
                 raise ValueError(f"flow {source}:{destination}: {name} {node} is not a UAV "
-                                 f"sysid (1..{MAX_SYSID}, not the service's {self.config.sysid})")
+                                 f"sysid (1..{MAX_UAV_SYSID}, not the service's {self.config.sysid})")
         if source == destination:
             raise ValueError(f"flow {source}:{destination}: source and destination are equal")
 
@@ -947,7 +948,7 @@ class Router:
             for seq in seqs[-NOTICE_MEMORY:]:
                 seen.add(seq)
         for dest, table in tables.items():
-            if table.values.shape == (MAX_SYSID, MAX_SYSID) and is_uav_sysid(dest, self.config.sysid):
+            if table.values.shape == (MAX_UAV_SYSID, MAX_UAV_SYSID) and is_uav_sysid(dest, self.config.sysid):
                 self._q[dest] = table
             else:
                 logger.warning("saved Q-table for destination %d skipped: shape %s", dest,

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .geo import LocalFrame
+from .ids import SERVICE_COMPID, SERVICE_SYSID
 from .link.codec import Codec
 from .link.events import (
     ACCEPTED,
@@ -113,8 +114,8 @@ class ServiceConfig:
     origin: LocalFrame | None = None
     """ENU origin; None takes the first fix."""
     flows: tuple[Flow, ...] = ()
-    sysid: int = 245
-    compid: int = 191
+    sysid: int = SERVICE_SYSID
+    compid: int = SERVICE_COMPID
     o_min_m: float = NetworkParams().o_min_m
     o_max_m: float = NetworkParams().o_max_m
     default_queue: float = DEFAULT_QUEUE_PACKETS

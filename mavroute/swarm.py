@@ -37,15 +37,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from .geo import LocalFrame
+from .ids import MAX_UAV_SYSID, SERVICE_SYSID, SLOT_IDS, is_uav_sysid, slot
 from .logutil import LogLimiter
 from .topology import NetworkParams, Topology
 
 logger = logging.getLogger(__name__)
 
-MAX_SYSID = 254
-"""UAV sysids run 1..254 (255 is the ground-station convention)."""
-SLOT_IDS: tuple[int, ...] = tuple(range(1, MAX_SYSID + 1))
-"""The node ids of every topology the swarm builds: slot ``i`` is sysid ``i + 1``."""
 DEFAULT_QUEUE_PACKETS = 3
 DEFAULT_NODE_TIMEOUT_S = 5.0
 DEFAULT_MAX_SPEED_MPS = 100.0
@@ -58,16 +55,6 @@ FIX_NOISE_M = 10.0
 DROP_REASONS = ("too_fast", "address_conflict")
 """Reasons the swarm drops an event (keys of :attr:`Swarm.drops`)."""
 _METRES_PER_DEG = 2 * math.pi * 6_378_137.0 / 360  # WGS84 equator: 111 319.49 m
-
-
-def slot(sysid: int) -> int:
-    """Topology index of ``sysid``."""
-    return sysid - 1
-
-
-def is_uav_sysid(sysid: int, own_sysid: int) -> bool:
-    """True for a sysid that may be a UAV: 1..254 and not the service's own."""
-    return 1 <= sysid <= MAX_SYSID and sysid != own_sysid
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,7 +118,7 @@ class Swarm:
 
     def __init__(self, params: NetworkParams = NetworkParams(), origin: LocalFrame | None = None,
                  default_queue_packets: float = DEFAULT_QUEUE_PACKETS,
-                 node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S, own_sysid: int = 245,
+                 node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S, own_sysid: int = SERVICE_SYSID,
                  max_speed_mps: float | None = DEFAULT_MAX_SPEED_MPS):
         if not node_timeout_s > 0:
             raise ValueError(f"node_timeout_s must be > 0, got {node_timeout_s}")
@@ -148,14 +135,14 @@ class Swarm:
         self.drops: Counter[str] = Counter()
         self.address_conflicts: dict[int, Hashable] = {}
         self._warnings = LogLimiter(logger, interval_s=5.0)
-        size = MAX_SYSID + 1  # plain lists indexed by sysid: the per-packet path stays cheap
+        size = MAX_UAV_SYSID + 1  # plain lists indexed by sysid: the per-packet path stays cheap
         self._seen = [False] * size
         self._last_seen_s = [-math.inf] * size
         self._fix: list[tuple[int, int, int] | None] = [None] * size
         self._fix_s = [-math.inf] * size  # when the last accepted fix arrived
         self._queue = [self.default_queue_packets] * size
         self._queue_reported = [False] * size
-        self._enu_m = np.zeros((MAX_SYSID, 3))
+        self._enu_m = np.zeros((MAX_UAV_SYSID, 3))
         self._stale_enu: set[int] = set()
         self._live: set[int] = set()
         self.attacked: set[int] = set()
@@ -175,7 +162,7 @@ class Swarm:
         False for a sysid that cannot be a UAV, and for a UAV heard from a second address
         while its first one is fresh (an ``address_conflict``: counted, logged, ignored).
         """
-        if not 1 <= sysid <= MAX_SYSID or sysid == self.own_sysid:
+        if not 1 <= sysid <= MAX_UAV_SYSID or sysid == self.own_sysid:
             self.addresses[sysid] = address
             return False
         known = self.addresses.get(sysid)
@@ -380,7 +367,7 @@ class Swarm:
         distance matrix, and the same numbers whichever view asks.
         """
         self._convert_stale()
-        base = np.zeros((MAX_SYSID, MAX_SYSID), dtype=bool)
+        base = np.zeros((MAX_UAV_SYSID, MAX_UAV_SYSID), dtype=bool)
         idx = np.fromiter((slot(s) for s in self._live), dtype=np.intp, count=len(self._live))
         if idx.size < 2:
             return base
@@ -428,9 +415,9 @@ class Swarm:
             seen = {int(s) for s in state.get("seen", ())}
         except (TypeError, ValueError, AttributeError) as exc:
             raise ValueError(f"swarm state: {exc}") from None
-        bad = sorted(s for s in attacked | seen if not 1 <= s <= MAX_SYSID)
+        bad = sorted(s for s in attacked | seen if not 1 <= s <= MAX_UAV_SYSID)
         if bad:
-            raise ValueError(f"swarm state: sysid {bad[0]} is not a UAV sysid (1..{MAX_SYSID})")
+            raise ValueError(f"swarm state: sysid {bad[0]} is not a UAV sysid (1..{MAX_UAV_SYSID})")
         if self.origin is None:
             self.origin = origin
         self.attacked = attacked - {self.own_sysid}

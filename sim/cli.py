@@ -12,7 +12,7 @@ import json
 import logging
 import sys
 
-from mavroute.cli import non_negative_float, positive_float
+from mavroute.argtypes import non_negative_float, positive_float
 from mavroute.geo import parse_origin
 from mavroute.link.codec import load_signing_key
 from mavroute.link.transport import parse_endpoint
@@ -47,7 +47,7 @@ def altitude_range(text: str) -> tuple[float, float]:
 
 def add_swarm_arguments(p: argparse.ArgumentParser) -> None:
     """Flags shared by ``mavroute sim`` and ``mavroute demo``: the swarm and the attack."""
-    from mavroute.cli import non_negative_int, positive_int
+    from mavroute.argtypes import non_negative_int, positive_int
 
     p.add_argument("--nodes", type=positive_int, default=20,
                    help="number of UAVs, sysids 1..N (default 20)")
@@ -67,7 +67,7 @@ def add_swarm_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The flags of ``mavroute sim``."""
-    from mavroute.cli import non_negative_int, positive_int
+    from mavroute.argtypes import non_negative_int, positive_int
 
     add_swarm_arguments(p)
     p.add_argument("--service", default="udpout:127.0.0.1:14550", metavar="udpout:HOST:PORT",
@@ -121,7 +121,7 @@ def quiet_refusals() -> None:
 
 def config_from_args(args) -> SwarmConfig:
     """A :class:`SwarmConfig` from parsed ``mavroute sim`` flags (UsageError on bad ones)."""
-    from mavroute.cli import UsageError
+    from mavroute.argtypes import UsageError
 
     try:
         endpoint = parse_endpoint(args.service)
@@ -144,7 +144,7 @@ def config_from_args(args) -> SwarmConfig:
 
 def choose_flows(config: SwarmConfig, args) -> list[tuple[int, int]]:
     """``--flow`` as given, or ``--flows`` N picked so the attack cuts at least one."""
-    from mavroute.cli import UsageError
+    from mavroute.argtypes import UsageError
 
     if args.flow:
         for s, d in args.flow:

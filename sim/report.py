@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 from mavroute.delay import path_delay_s
-from mavroute.routing import optimal_route
+from mavroute.optimum import optimal_route
 from mavroute.topology import Topology
 
 from .swarm import AttackRecord, Flow, SimulatedSwarm

@@ -35,7 +35,7 @@ from mavroute.link.events import (
     QueueReport,
     RouteNextHop,
 )
-from mavroute.routing import optimal_route
+from mavroute.optimum import optimal_route
 from mavroute.scenario import generate
 from mavroute.topology import NetworkParams, Topology, build_topology
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mavroute.delay import path_delay_s
-from mavroute.routing import optimal_route
+from mavroute.optimum import optimal_route
 from mavroute.topology import Topology
 
 from .routes import RouteTable

@@ -10,7 +10,7 @@ from mavroute.geo import LocalFrame
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackAck, PositionReport, QueueReport, RouteNextHop
 from mavroute.link.transport import open_udp
-from mavroute.routing import optimal_route
+from mavroute.optimum import optimal_route
 from mavroute.service import RoutingService, ServiceConfig
 from mavroute.topology import build_topology
 

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from mavroute.cli import main
-from mavroute.routing import optimal_route
+from mavroute.optimum import optimal_route
 from mavroute.scenario import generate, load, save
 
 

@@ -13,7 +13,7 @@ from mavroute.experiments import (EXPERIMENTS, delay_nodes, hops, load, report, 
                                   training_curves)
 from mavroute.experiments.common import RunConfig, parallel_map, random_flows, summarise
 from mavroute.experiments.learners import ALGORITHMS, nirm_attack, routable_flows, score
-from mavroute.routing import optimal_route
+from mavroute.optimum import optimal_route
 
 
 def read_csv(path: Path) -> tuple[list[str], list[dict]]:

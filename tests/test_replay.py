@@ -13,7 +13,7 @@ from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport
 from mavroute.link.tlog import TlogWriter
 from mavroute.replay import replay, send_log
-from mavroute.routing import optimal_route
+from mavroute.optimum import optimal_route
 from mavroute.service import RoutingService, ServiceConfig
 from mavroute.topology import build_topology
 

@@ -11,7 +11,7 @@ import pytest
 from mavroute.delay import path_delay_s
 from mavroute.importance import attack_order
 from mavroute.rl import PAPER, Q_ROUTING, TUNED, episodes_to_optimal, learn_route
-from mavroute.routing import is_valid_path, optimal_route
+from mavroute.optimum import is_valid_path, optimal_route
 from mavroute.scenario import generate
 
 CASES = 60

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mavroute.routing import delays_to, optimal_route
+from mavroute.optimum import delays_to, optimal_route
 from mavroute.rl import PAPER, TUNED, LearnerParams, QTable, RoutingMDP, learn_route
 from mavroute.rl.mdp import initial_q, warm_start_q
 from mavroute.rl.policy import NO_ACTION, epsilon_greedy, greedy_path, path_td_errors

@@ -25,8 +25,9 @@ from mavroute.link.events import (
     RouteUpdate,
 )
 from mavroute.router import NOTICE_MEMORY, NOTICE_PERSIST, Router, RouterConfig, merge_paths
-from mavroute.routing import optimal_route
-from mavroute.swarm import Swarm, slot
+from mavroute.optimum import optimal_route
+from mavroute.ids import slot
+from mavroute.swarm import Swarm
 from mavroute.topology import build_topology
 
 FRAME = LocalFrame(47.0, 8.0, 100.0)

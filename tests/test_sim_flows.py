@@ -2,7 +2,7 @@
 
 import pytest
 
-from mavroute.routing import optimal_route
+from mavroute.optimum import optimal_route
 from mavroute.scenario import generate
 from sim.attacker import choose_targets
 from sim.flows import hit_flows, pick_flows

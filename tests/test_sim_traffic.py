@@ -5,7 +5,7 @@ import pytest
 
 from mavroute.delay import path_delay_s
 from mavroute.link.events import FLAG_RECOVERED, FLAG_UNREACHABLE, RouteNextHop
-from mavroute.routing import optimal_route
+from mavroute.optimum import optimal_route
 from mavroute.topology import build_topology
 from sim.routes import RouteTable, follow_tables
 from sim.traffic import FlowMeter, Outcome, forward

@@ -5,7 +5,8 @@ import pytest
 
 from mavroute.geo import LocalFrame
 from mavroute.link.events import PositionReport, QueueReport
-from mavroute.swarm import SLOT_IDS, Swarm, slot
+from mavroute.ids import SLOT_IDS, slot
+from mavroute.swarm import Swarm
 from mavroute.topology import NetworkParams, build_topology
 
 FRAME = LocalFrame(47.0, 8.0, 100.0)

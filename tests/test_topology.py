@@ -5,7 +5,7 @@ import pytest
 
 from mavroute.channel import shannon_rate_bps
 from mavroute.delay import hop_delay_s
-from mavroute.routing import Route, delays_to, is_valid_path, next_hops, optimal_route
+from mavroute.optimum import Route, delays_to, is_valid_path, next_hops, optimal_route
 from mavroute.topology import NetworkParams, build_topology
 
 LINE = dict(ids=[1, 2, 3, 4], positions_m=[[0, 0, 130], [300, 0, 130], [600, 0, 130],

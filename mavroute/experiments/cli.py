@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..cli import positive_int
+from ..argtypes import positive_int
 from ..rl.mdp import REWARDS
 from . import EXPERIMENTS, load
 from .common import PRESET_CHOICES, RunConfig, presets_from_choice

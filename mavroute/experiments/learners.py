@@ -17,7 +17,7 @@ import numpy as np
 
 from .. import importance
 from ..rl import PAPER, TUNED, LearnerParams, learn_route
-from ..routing import optimal_route, optimality_gap
+from ..optimum import optimal_route, optimality_gap
 from ..topology import Topology
 from .common import random_flows
 
@@ -69,7 +69,7 @@ def score(topo: Topology, source: int, destination: int, path: list[int] | None,
     -------
     dict
         ``found`` (1 when the learner returned a path), ``delay_s`` (NaN without a path),
-        ``optimal_delay_s``, ``gap`` (:func:`mavroute.routing.optimality_gap`, NaN without a
+        ``optimal_delay_s``, ``gap`` (:func:`mavroute.optimum.optimality_gap`, NaN without a
         path), ``optimal`` (1 when the gap is below 1e-9; 0 when not, or without a path),
         ``hops``, ``optimal_hops``, ``distance_m`` and ``optimal_distance_m``.
     """

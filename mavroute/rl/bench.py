@@ -26,7 +26,7 @@ import numpy as np
 
 from ..delay import path_delay_s
 from ..importance import nirm, ranking
-from ..routing import optimal_route
+from ..optimum import optimal_route
 from ..scenario import generate
 from .config import PAPER, Q_ROUTING, TUNED, LearnerParams
 from .train import learn_route, measure_convergence

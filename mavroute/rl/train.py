@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..delay import path_delay_s
-from ..routing import optimal_route
+from ..optimum import optimal_route
 from . import q_learning, q_routing, sarsa, sarsa_lambda
 from .config import Q_ROUTING, TUNED, LearnerParams
 from .mdp import REWARD_SCALE, QTable, RoutingMDP, hops_to, initial_q, warm_start_q
@@ -394,7 +394,7 @@ def episodes_to_optimal(delay_s: np.ndarray, source: int, destination: int,
     """Episodes until the greedy path settles on a Dijkstra-optimal path (the paper's claim).
 
     Training runs as in :func:`learn_route` (stopping rule, at most ``budget`` episodes). After
-    every episode the greedy path is compared with :func:`mavroute.routing.optimal_route` under
+    every episode the greedy path is compared with :func:`mavroute.optimum.optimal_route` under
     objective (7), whatever ``reward`` is trained on. The answer is the episode from which the
     greedy path is optimal at every check until training ends; a path that is optimal once by
     chance and then left does not count.

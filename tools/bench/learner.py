@@ -16,7 +16,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from mavroute.rl import bench
-from mavroute.routing import optimal_route
+from mavroute.optimum import optimal_route
 
 from .report import Row, Section, fmt
 
@@ -33,7 +33,7 @@ def progress(message: str) -> None:
 
 
 def dijkstra_ms(n_nodes: int, count: int, seed: int) -> dict[str, float]:
-    """Median CPU ms of :func:`mavroute.routing.optimal_route` on the flows of
+    """Median CPU ms of :func:`mavroute.optimum.optimal_route` on the flows of
     ``bench.optimality(n_nodes, count, seed=seed)``, on the intact and the attacked graph.
 
     The flows are drawn by the same seeded :func:`mavroute.rl.bench.flows`, so these are the

@@ -14,7 +14,7 @@ import numpy as np
 
 from mavroute.geo import LocalFrame
 from mavroute.link.events import STATE_ATTACKED, STATE_RESTORED, AttackNotice, PositionReport
-from mavroute.routing import delays_to
+from mavroute.optimum import delays_to
 from mavroute.scenario import generate
 from mavroute.service import ServiceConfig, build_core
 from sim.swarm import DEFAULT_ORIGIN, UAV_COMPID
