@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 
 from . import importance, scenario
 from .argtypes import (
@@ -22,8 +21,8 @@ from .argtypes import (
     positive_float,
     positive_int,
 )
-from .ids import SERVICE_COMPID, SERVICE_SYSID
-from .optimum import optimal_route
+from .ids import MAX_UAV_SYSID
+from .recovery import DIJKSTRA, recover_route
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 
@@ -39,7 +38,7 @@ def add_scenario(sub) -> None:
     p = sub.add_parser("scenario", help="write a random scenario with the paper's setup",
                        description="Write a random swarm: 1 km x 1 km, 130-140 m altitude, "
                                    "queues uniform in 1..5 (Sec. IV-A).")
-    p.add_argument("--nodes", type=positive_int, required=True, help="number of UAVs (1..254)")
+    p.add_argument("--nodes", type=positive_int, required=True, help=f"number of UAVs (1..{MAX_UAV_SYSID})")
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("-o", "--output", required=True, help="scenario JSON file to write")
     p.set_defaults(run=run_scenario)
@@ -87,7 +86,7 @@ def add_route(sub) -> None:
     p.add_argument("--scenario", required=True, help="scenario JSON file")
     p.add_argument("--source", type=int, required=True, help="source UAV id")
     p.add_argument("--dest", type=int, required=True, help="destination UAV id")
-    p.add_argument("--algorithm", choices=[*ALGORITHMS, "dijkstra"], default="sarsa-lambda")
+    p.add_argument("--algorithm", choices=[*ALGORITHMS, DIJKSTRA], default="sarsa-lambda")
     p.add_argument("--episodes", type=positive_int, default=None,
                    help="episode budget (default: the learner's stopping rule)")
     p.add_argument("--seed", type=non_negative_int, default=0)
@@ -117,27 +116,18 @@ def run_route(args) -> int:
     if args.source in args.attacked or args.dest in args.attacked:
         raise UsageError("--attacked must not include the source or destination")
 
-    src, dst = intact.index(args.source), intact.index(args.dest)
-    first = _learn(intact, src, dst, args, warm_start=None)
+    run = recover_route(intact, args.source, args.dest, algorithm=args.algorithm,
+                        attack=args.attack, attacked=args.attacked, sequential=args.sequential,
+                        episodes=args.episodes, seed=args.seed, reward=args.reward)
     out = {"algorithm": args.algorithm, "source": args.source, "destination": args.dest}
-    attacked = list(args.attacked)
-    if args.attack:
-        graph = intact.with_attacked(attacked).graph()
-        graph.remove_nodes_from(attacked)
-        attacked += importance.attack_order(graph, args.attack, "nirm", args.sequential,
-                                            protected={args.source, args.dest})
-    if not attacked:
-        out.update(_route_fields(intact, first))
-        out.update(episodes=first["episodes"], train_s=first["train_s"])
-    else:
-        after = intact.with_attacked(attacked)
-        recovered = _learn(after, src, dst, args, warm_start=first.get("q"))
-        out.update(_route_fields(after, recovered))
-        out.update(episodes=first["episodes"], train_s=first["train_s"], attacked=attacked,
-                   original_path=_ids(intact, first["path"]),
-                   original_delay_s=first["delay_s"],
-                   original_optimal_delay_s=first["optimal_delay_s"],
-                   recovery_episodes=recovered["episodes"], recovery_s=recovered["train_s"])
+    first = run.original
+    out.update(_route_fields(run.final))
+    out.update(episodes=first.episodes, train_s=first.train_s)
+    if run.recovered is not None:
+        out.update(attacked=run.attacked, original_path=first.path,
+                   original_delay_s=first.delay_s,
+                   original_optimal_delay_s=first.optimal_delay_s,
+                   recovery_episodes=run.recovered.episodes, recovery_s=run.recovered.train_s)
     if args.json:
         print_json(out)
     else:
@@ -145,36 +135,15 @@ def run_route(args) -> int:
     return EXIT_OK
 
 
-def _learn(topo, src, dst, args, warm_start) -> dict:
-    """One training run (or Dijkstra) on ``topo``; returns plain fields plus the Q table."""
-    start = time.perf_counter()
-    optimum = optimal_route(topo.delay_s, src, dst)
-    if args.algorithm == "dijkstra":
-        return {"path": optimum.path, "delay_s": optimum.delay_s, "episodes": 0,
-                "train_s": time.perf_counter() - start, "optimal_delay_s": optimum.delay_s}
-    from .rl import learn_route
-
-    result = learn_route(topo.delay_s, src, dst, algorithm=args.algorithm,
-                         episodes=args.episodes, seed=args.seed, warm_start=warm_start,
-                         reward=args.reward)
-    return {"path": result.path, "delay_s": result.delay_s, "episodes": result.episodes,
-            "train_s": result.train_s, "optimal_delay_s": optimum.delay_s, "q": result.q}
-
-
-def _ids(topo, path):
-    return None if path is None else topo.node_ids(path)
-
-
 def _finite(x: float):
     """JSON has no infinity: an unreachable delay is null."""
     return x if x != float("inf") else None
 
 
-def _route_fields(topo, learned: dict) -> dict:
-    path = learned["path"]
-    return {"path": _ids(topo, path), "delay_s": _finite(learned["delay_s"]),
-            "hops": None if path is None else len(path) - 1, "reachable": path is not None,
-            "optimal_delay_s": _finite(learned["optimal_delay_s"])}
+def _route_fields(route) -> dict:
+    """The ``path``, ``delay_s``, ``hops``, ``reachable`` and ``optimal_delay_s`` of a route."""
+    return {"path": route.path, "delay_s": _finite(route.delay_s), "hops": route.hops,
+            "reachable": route.found, "optimal_delay_s": _finite(route.optimal_delay_s)}
 
 
 def _print_route(out: dict) -> None:
@@ -198,37 +167,42 @@ def _print_route(out: dict) -> None:
 # --- mavroute serve / mavroute replay (the routing service; see mavroute/service.py) ---------
 
 def _add_routing_flags(p) -> None:
-    """The flags ``serve`` and ``replay`` share (DESIGN "Replay": the service's routing flags)."""
-    from .rl import ALGORITHMS
-    from .router import DEFAULT_DEBOUNCE_S
-    from .swarm import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS
+    """The flags ``serve`` and ``replay`` share (DESIGN "Replay": the service's routing flags).
 
+    Their defaults are :class:`~mavroute.service.ServiceConfig`'s, read from it.
+    """
+    from .rl import ALGORITHMS
+    from .service import ServiceConfig
+
+    defaults = ServiceConfig()
     p.add_argument("--flow", type=flow_spec, action="append", default=[], metavar="S:D",
                    help="route packets from sysid S to sysid D (repeatable)")
     p.add_argument("--origin", type=origin_spec, default=None, metavar="LAT,LON,ALT",
                    help="ENU origin in degrees, degrees, metres MSL (default: the first fix)")
-    p.add_argument("--o-min", type=non_negative_float, default=30.0, metavar="M",
-                   help="O_min, the collision distance in metres (default 30)")
-    p.add_argument("--o-max", type=positive_float, default=500.0, metavar="M",
-                   help="O_max, the radio range in metres (default 500)")
-    p.add_argument("--default-queue", type=non_negative_int, default=DEFAULT_QUEUE_PACKETS,
-                   metavar="N", help="queue eta of a UAV that sent no QUEUE_STATUS (default 3)")
-    p.add_argument("--node-timeout", type=positive_float, default=DEFAULT_NODE_TIMEOUT_S,
+    p.add_argument("--o-min", type=non_negative_float, default=defaults.o_min_m, metavar="M",
+                   help=f"O_min, the collision distance in metres (default {defaults.o_min_m:g})")
+    p.add_argument("--o-max", type=positive_float, default=defaults.o_max_m, metavar="M",
+                   help=f"O_max, the radio range in metres (default {defaults.o_max_m:g})")
+    p.add_argument("--default-queue", type=non_negative_int, default=defaults.default_queue,
+                   metavar="N", help="queue eta of a UAV that sent no QUEUE_STATUS "
+                                     f"(default {defaults.default_queue:g})")
+    p.add_argument("--node-timeout", type=positive_float, default=defaults.node_timeout_s,
                    metavar="S", help="a UAV silent this long leaves the graph "
-                                     f"(default {DEFAULT_NODE_TIMEOUT_S:g} s)")
-    p.add_argument("--sysid", type=positive_int, default=SERVICE_SYSID,
-                   help=f"the service's sysid, never a UAV (default {SERVICE_SYSID})")
-    p.add_argument("--compid", type=non_negative_int, default=SERVICE_COMPID,
-                   help=f"the service's component id (default {SERVICE_COMPID})")
-    p.add_argument("--algorithm", choices=[*ALGORITHMS, "dijkstra"], default="sarsa-lambda")
-    p.add_argument("--episodes", type=positive_int, default=None,
+                                     f"(default {defaults.node_timeout_s:g} s)")
+    p.add_argument("--sysid", type=positive_int, default=defaults.sysid,
+                   help=f"the service's sysid, never a UAV (default {defaults.sysid})")
+    p.add_argument("--compid", type=non_negative_int, default=defaults.compid,
+                   help=f"the service's component id (default {defaults.compid})")
+    p.add_argument("--algorithm", choices=[*ALGORITHMS, DIJKSTRA], default=defaults.algorithm)
+    p.add_argument("--episodes", type=positive_int, default=defaults.episodes,
                    help="episode budget per flow (default: the learner's stopping rule)")
-    p.add_argument("--seed", type=non_negative_int, default=0)
-    p.add_argument("--debounce", type=positive_float, default=DEFAULT_DEBOUNCE_S, metavar="S",
-                   help=f"recompute this long after a link change (default {DEFAULT_DEBOUNCE_S:g} s)")
-    p.add_argument("--max-speed", type=positive_float, default=DEFAULT_MAX_SPEED_MPS,
+    p.add_argument("--seed", type=non_negative_int, default=defaults.seed)
+    p.add_argument("--debounce", type=positive_float, default=defaults.debounce_s, metavar="S",
+                   help="recompute this long after a link change "
+                        f"(default {defaults.debounce_s:g} s)")
+    p.add_argument("--max-speed", type=positive_float, default=defaults.max_speed_mps,
                    metavar="M/S", help="drop a fix that jumps faster than this from the UAV's "
-                                       f"last one (default {DEFAULT_MAX_SPEED_MPS:g} m/s)")
+                                       f"last one (default {defaults.max_speed_mps:g} m/s)")
 
 
 def _service_config(args, **extra):
@@ -249,15 +223,16 @@ def _service_config(args, **extra):
 
 
 def add_serve(sub) -> None:
-    from .router import DEFAULT_MAX_FLOWS, DEFAULT_REFRESH_S
-    from .service import DEFAULT_LISTEN, DEFAULT_STATUS_S
+    from .service import ServiceConfig
+
+    defaults = ServiceConfig()
 
     p = sub.add_parser("serve", help="run the MAVLink routing service",
                        description="Learn routes for the flows of a MAVLink swarm and push "
                                    "ROUTE_NEXT_HOP to its UAVs; recover at once from attack "
                                    "notices. Ctrl-C or SIGTERM stops it cleanly.")
-    p.add_argument("--listen", default=DEFAULT_LISTEN, metavar="udpin:HOST:PORT",
-                   help=f"UDP endpoint to serve on (default {DEFAULT_LISTEN})")
+    p.add_argument("--listen", default=defaults.listen, metavar="udpin:HOST:PORT",
+                   help=f"UDP endpoint to serve on (default {defaults.listen})")
     _add_routing_flags(p)
     p.add_argument("--signing-key", metavar="FILE", default=None,
                    help="MAVLink 2 signing key: 32 raw bytes, or a passphrase (SHA-256); "
@@ -271,19 +246,19 @@ def add_serve(sub) -> None:
     telemetry.add_argument("--accept-unsigned-telemetry", dest="accept_unsigned_telemetry",
                            action="store_true",
                            help="with --signing-key, accept unsigned telemetry (the default)")
-    p.add_argument("--max-flows", type=positive_int, default=DEFAULT_MAX_FLOWS, metavar="N",
+    p.add_argument("--max-flows", type=positive_int, default=defaults.max_flows, metavar="N",
                    help=f"route at most N flows; more ROUTE_FLOW adds are refused "
-                        f"(default {DEFAULT_MAX_FLOWS})")
+                        f"(default {defaults.max_flows})")
     p.add_argument("--tlog", metavar="FILE", default=None,
                    help="record every packet received and sent")
     p.add_argument("--state-dir", metavar="DIR", default=None,
                    help="keep the attacked set, flows and Q-values here and resume from them "
                         "after a restart (a corrupt state file is set aside)")
-    p.add_argument("--refresh", type=positive_float, default=DEFAULT_REFRESH_S, metavar="S",
-                   help=f"re-send the whole table this often (default {DEFAULT_REFRESH_S:g} s)")
-    p.add_argument("--status", type=non_negative_float, default=DEFAULT_STATUS_S, metavar="S",
+    p.add_argument("--refresh", type=positive_float, default=defaults.refresh_s, metavar="S",
+                   help=f"re-send the whole table this often (default {defaults.refresh_s:g} s)")
+    p.add_argument("--status", type=non_negative_float, default=defaults.status_s, metavar="S",
                    help=f"log a status line with drop counters this often; 0 for never "
-                        f"(default {DEFAULT_STATUS_S:g} s)")
+                        f"(default {defaults.status_s:g} s)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(run=run_serve)
 
