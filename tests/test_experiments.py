@@ -12,7 +12,7 @@ from mavroute.cli import main
 from mavroute.experiments import (EXPERIMENTS, delay_nodes, hops, load, report, robustness,
                                   training_curves)
 from mavroute.experiments.common import RunConfig, parallel_map, random_flows, summarise
-from mavroute.experiments.learners import ALGORITHMS, nirm_attack, routable_flows, score
+from mavroute.experiments.learners import ALGORITHMS, routable_flows, score
 from mavroute.optimum import optimal_route
 
 
@@ -126,7 +126,8 @@ def test_routable_flows_spare_the_endpoints_and_survive_their_attack():
     for s, d, attacked in flows:
         assert len(attacked) == 3
         assert topo.ids[s] not in attacked and topo.ids[d] not in attacked
-        assert attacked == nirm_attack(topo, 3, s, d)
+        assert attacked == importance.attack_order(topo.graph(), 3, "nirm",
+                                                   protected={topo.ids[s], topo.ids[d]})
         assert optimal_route(topo.with_attacked(attacked).delay_s, s, d).reachable
 
 

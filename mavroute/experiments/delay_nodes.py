@@ -21,7 +21,7 @@ import numpy as np
 from .. import scenario
 from .common import (RunConfig, new_figure, parallel_map, plot_band, save_figure, series,
                      summarise, summary_columns, write_csv)
-from .learners import ALGORITHMS, LABELS, STYLES, learn, routable_flows, score
+from .learners import ALGORITHMS, LABELS, STYLES, recover, routable_flows, score
 
 NAME = "delay-nodes"
 DESCRIPTION = "Fig. 3: delay of original and recovered paths against N, learners vs Dijkstra"
@@ -63,9 +63,8 @@ def one_scenario(preset: str, n_nodes: int, seed: int, reward: str) -> list[dict
                  "attacked": " ".join(map(str, attacked))}
         run_seed = 1000 * seed + flow
         for algorithm in ALGORITHMS:
-            first = learn(topo, s, d, algorithm, preset, reward, run_seed)
-            second = learn(after, s, d, algorithm, preset, reward, run_seed + 500,
-                           warm_start=first.q)
+            run = recover(topo, s, d, attacked, algorithm, preset, reward, run_seed)
+            first, second = run.original.learned, run.final.learned
             for phase, swarm, result in (("original", topo, first), ("recovered", after, second)):
                 rows.append({**ident, "algorithm": algorithm, "phase": phase,
                              "episodes": result.episodes, "repairs": result.repairs,

@@ -1,12 +1,14 @@
-"""What the learner experiments share: the compared learners, the presets, the attack, and how
-a learned path is scored against the Dijkstra optimum.
+"""What the learner experiments share: the compared learners, the presets, the attack, the
+learn-attack-recover run, and how a learned path is scored against the Dijkstra optimum.
 
 - Learners: Sarsa(lambda), Sarsa and Q-learning, the three of Fig. 2-4.
 - Presets: ``"paper"`` is :data:`mavroute.rl.PAPER` (gamma 0.9, alpha 0.01, lambda 0.9,
   epsilon 0.001, Q = 0); ``"default"`` is what ``learn_route(params=None)`` uses, the
   project's tuned preset :data:`mavroute.rl.TUNED`.
 - Attack: the deliberate attacker of Sec. III-A, the top-k UAVs by NIRM, static ranking on the
-  intact graph, never the flow's source or destination (as ``mavroute route --attack K``).
+  intact graph, never the flow's source or destination (as ``mavroute route --attack K``):
+  :func:`mavroute.importance.attack_targets`.
+- Recovery: :func:`mavroute.recovery.recover_route`, as ``mavroute route`` runs it.
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ import math
 import numpy as np
 
 from .. import importance
-from ..rl import PAPER, TUNED, LearnerParams, learn_route
 from ..optimum import optimal_route, optimality_gap
+from ..recovery import RecoveryRun, recover_route
+from ..rl import PAPER, LearnerParams, learn_route
 from ..topology import Topology
 from .common import random_flows
 
@@ -31,18 +34,8 @@ STYLES = {"sarsa-lambda": dict(color="tab:red", marker="o"),
           "dijkstra": dict(color="black", marker="", linestyle="--")}
 PRESETS: dict[str, LearnerParams | None] = {"paper": PAPER, "default": None}
 """Preset name -> ``params`` of :func:`mavroute.rl.learn_route` (None: the project default)."""
-
-
-def preset_params(preset: str) -> LearnerParams:
-    """The :class:`~mavroute.rl.LearnerParams` a preset stands for (for budgets and labels)."""
-    return PRESETS[preset] or TUNED
-
-
-def nirm_attack(topo: Topology, k: int, source: int, destination: int) -> list[int]:
-    """Ids of the ``k`` UAVs a NIRM attacker destroys, sparing the flow's endpoints (indices)."""
-    protected = {topo.ids[source], topo.ids[destination]}
-    return importance.attack_order(topo.graph(), k, "nirm", sequential=False,
-                                   protected=protected)
+RECOVERY_SEED_OFFSET = 500
+"""The recovery's learner seed is the first search's plus this, so it explores afresh."""
 
 
 def path_distance_m(topo: Topology, path: list[int] | None) -> float:
@@ -59,6 +52,19 @@ def learn(topo: Topology, source: int, destination: int, algorithm: str, preset:
     return learn_route(topo.delay_s, source, destination, algorithm=algorithm,
                        params=PRESETS[preset], episodes=episodes, seed=seed,
                        warm_start=warm_start, reward=reward)
+
+
+def recover(topo: Topology, source: int, destination: int, attacked: list[int], algorithm: str,
+            preset: str, reward: str, seed: int, episodes: int | None = None) -> RecoveryRun:
+    """:func:`mavroute.recovery.recover_route` of one flow (indices) with ``preset``'s
+    parameters: learn on ``topo``, destroy ``attacked`` (ids), recover warm-started.
+
+    The first search uses ``seed``, the recovery ``seed + RECOVERY_SEED_OFFSET``.
+    """
+    return recover_route(topo, topo.ids[source], topo.ids[destination], algorithm=algorithm,
+                         attacked=attacked, episodes=episodes, seed=seed,
+                         recovery_seed=seed + RECOVERY_SEED_OFFSET, reward=reward,
+                         params=PRESETS[preset])
 
 
 def score(topo: Topology, source: int, destination: int, path: list[int] | None,
@@ -99,7 +105,8 @@ def routable_flows(topo: Topology, count: int, attack_nodes: int, rng: np.random
             break
         if any((s, d) == (c[0], c[1]) for c in chosen):
             continue
-        attacked = nirm_attack(topo, attack_nodes, s, d)
+        attacked = importance.attack_targets(topo, attack_nodes,
+                                             protected={topo.ids[s], topo.ids[d]})
         if optimal_route(topo.with_attacked(attacked).delay_s, s, d).reachable:
             chosen.append((s, d, attacked))
     return chosen

@@ -25,7 +25,7 @@ from .. import scenario
 from ..rl.mdp import REWARD_SCALE
 from .common import (RunConfig, new_figure, parallel_map, plot_band, save_figure, summarise,
                      summary_columns, write_csv)
-from .learners import ALGORITHMS, LABELS, STYLES, learn, routable_flows, score
+from .learners import ALGORITHMS, LABELS, STYLES, recover, routable_flows, score
 
 N_NODES = 20
 ATTACK_NODES = 3
@@ -90,10 +90,9 @@ def one_seed(seed: int, n_nodes: int, flows_per_seed: int, presets: tuple[str, .
         run_seed = 1000 * seed + flow
         for preset in presets:
             for algorithm in ALGORITHMS:
-                first = learn(topo, s, d, algorithm, preset, reward, run_seed,
+                run = recover(topo, s, d, attacked, algorithm, preset, reward, run_seed,
                               episodes=episodes[preset])
-                second = learn(after, s, d, algorithm, preset, reward, run_seed + 500,
-                               episodes=episodes[preset], warm_start=first.q)
+                first, second = run.original.learned, run.final.learned
                 out.append({
                     "seed": seed, "flow": flow, "source": topo.ids[s],
                     "destination": topo.ids[d],
