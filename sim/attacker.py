@@ -1,36 +1,19 @@
-"""The deliberate attacker: pick the top-K NIRM UAVs, notify the service, retry until ACKed.
+"""The deliberate attacker: notify the service of the destroyed UAVs, retry until ACKed.
 
-Sans-IO. :func:`choose_targets` ranks the intact swarm by NIRM (eq. (8)-(10)) and never picks
-a flow's source or destination. :class:`Attacker` keeps one pending ROUTE_ATTACK_NOTICE per
-target: :meth:`Attacker.due` says which notices to (re)send now, :meth:`Attacker.on_ack`
-settles one. A notice is re-sent every ``retry_interval_s`` until it is acknowledged or has
+Sans-IO. The targets are the top-K NIRM UAVs (eq. (8)-(10)), never a flow's source or
+destination: :func:`mavroute.importance.attack_targets`, as the simulator's swarm picks them.
+:class:`Attacker` keeps one pending ROUTE_ATTACK_NOTICE per target: :meth:`Attacker.due` says
+which notices to (re)send now, :meth:`Attacker.on_ack` settles one. A notice is re-sent every ``retry_interval_s`` until it is acknowledged or has
 been re-sent ``max_retries`` times, after which it is given up.
 """
 
 from __future__ import annotations
 
-from collections.abc import Collection, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 
-from mavroute import importance
+from mavroute.ids import NOTIFIER_SYSID
 from mavroute.link.events import STATE_ATTACKED, AttackAck, AttackNotice
-from mavroute.topology import Topology
-
-ATTACKER_SYSID = 250
-"""Default sysid of the attacker's notifier (clear of UAVs 1..N for N < 250)."""
-
-
-def choose_targets(truth: Topology, k: int, protected: Collection[int] = (),
-                   sequential: bool = False) -> list[int]:
-    """The ``k`` most important live UAVs by NIRM, never one in ``protected``.
-
-    Already destroyed UAVs are left out of the ranking graph. The static ranking (computed once
-    on the graph, the default) is the paper's deliberate attack.
-    """
-    graph = truth.graph()
-    graph.remove_nodes_from(truth.attacked)
-    return importance.attack_order(graph, k, "nirm", sequential=sequential,
-                                   protected=set(protected))
 
 
 @dataclass
@@ -64,7 +47,7 @@ class Attacker:
     (1, 1, [], [], [7])
     """
 
-    def __init__(self, sysid: int = ATTACKER_SYSID, compid: int = 1,
+    def __init__(self, sysid: int = NOTIFIER_SYSID, compid: int = 1,
                  retry_interval_s: float = 0.2, max_retries: int = 10):
         if retry_interval_s <= 0 or max_retries < 0:
             raise ValueError("retry_interval_s must be > 0 and max_retries >= 0")

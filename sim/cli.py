@@ -12,18 +12,28 @@ import json
 import logging
 import sys
 
-from mavroute.argtypes import non_negative_float, positive_float
+from mavroute.argtypes import (
+    UsageError,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+)
 from mavroute.geo import parse_origin
 from mavroute.link.codec import load_signing_key
 from mavroute.link.transport import parse_endpoint
 from mavroute.scenario import generate
 
-from .attacker import ATTACKER_SYSID
 from .flows import pick_flows
 from .mobility import Area
 from .report import format_text
 from .scenario_run import Timeline, run_scripted
-from .swarm import DEFAULT_ORIGIN, SimulatedSwarm, SwarmConfig
+from .swarm import SimulatedSwarm, SwarmConfig
+
+DEFAULT_ATTACK = 3
+"""``--attack`` of ``mavroute sim`` and ``mavroute demo``: the top-3 NIRM UAVs."""
+DEFAULT_FLOWS = 3
+"""``--flows``: how many flows to pick."""
 
 
 def flow_arg(text: str) -> tuple[int, int]:
@@ -46,47 +56,56 @@ def altitude_range(text: str) -> tuple[float, float]:
 
 
 def add_swarm_arguments(p: argparse.ArgumentParser) -> None:
-    """Flags shared by ``mavroute sim`` and ``mavroute demo``: the swarm and the attack."""
-    from mavroute.argtypes import non_negative_int, positive_int
+    """Flags shared by ``mavroute sim`` and ``mavroute demo``: the swarm and the attack.
 
-    p.add_argument("--nodes", type=positive_int, default=20,
-                   help="number of UAVs, sysids 1..N (default 20)")
-    p.add_argument("--seed", type=non_negative_int, default=0,
-                   help="seed of positions, queues, waypoints and picked flows (default 0)")
-    p.add_argument("--attack", type=non_negative_int, default=3, metavar="K",
-                   help="destroy the top-K NIRM UAVs, never a flow endpoint (default 3; "
-                        "0: no attack)")
-    p.add_argument("--flows", type=positive_int, default=3, metavar="N",
-                   help="pick N flows, at least one of which the attack cuts (default 3)")
+    Defaults are :class:`~sim.swarm.SwarmConfig`'s, read from it.
+    """
+    defaults = SwarmConfig()
+    p.add_argument("--nodes", type=positive_int, default=defaults.nodes,
+                   help=f"number of UAVs, sysids 1..N (default {defaults.nodes})")
+    p.add_argument("--seed", type=non_negative_int, default=defaults.seed,
+                   help="seed of positions, queues, waypoints and picked flows "
+                        f"(default {defaults.seed})")
+    p.add_argument("--attack", type=non_negative_int, default=DEFAULT_ATTACK, metavar="K",
+                   help="destroy the top-K NIRM UAVs, never a flow endpoint "
+                        f"(default {DEFAULT_ATTACK}; 0: no attack)")
+    p.add_argument("--flows", type=positive_int, default=DEFAULT_FLOWS, metavar="N",
+                   help="pick N flows, at least one of which the attack cuts "
+                        f"(default {DEFAULT_FLOWS})")
     p.add_argument("--flow", type=flow_arg, action="append", default=[], metavar="S:D",
                    help="route and measure this flow instead of picked ones (repeatable)")
-    p.add_argument("--speed", type=non_negative_float, default=0.0, metavar="M/S",
-                   help="random-waypoint speed; 0 is a static swarm (default 0)")
+    p.add_argument("--speed", type=non_negative_float, default=defaults.speed_mps,
+                   metavar="M/S", help="random-waypoint speed; 0 is a static swarm "
+                                       f"(default {defaults.speed_mps:g})")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The flags of ``mavroute sim``."""
-    from mavroute.argtypes import non_negative_int, positive_int
-
+    """The flags of ``mavroute sim``; defaults are :class:`~sim.swarm.SwarmConfig`'s."""
+    defaults = SwarmConfig()
+    area = defaults.area
     add_swarm_arguments(p)
-    p.add_argument("--service", default="udpout:127.0.0.1:14550", metavar="udpout:HOST:PORT",
-                   help="where mavroute serve listens (default udpout:127.0.0.1:14550)")
-    p.add_argument("--origin", default=",".join(map(str, DEFAULT_ORIGIN)),
+    p.add_argument("--service", default=defaults.service, metavar="udpout:HOST:PORT",
+                   help=f"where mavroute serve listens (default {defaults.service})")
+    p.add_argument("--origin", default=",".join(map(str, defaults.origin)),
                    metavar="LAT,LON,ALT",
                    help="geodetic origin of the local frame, alt metres MSL "
                         "(default %(default)s); give the service the same --origin")
-    p.add_argument("--area", type=positive_float, default=1000.0, metavar="M",
-                   help="side of the square flight area in metres (default 1000)")
-    p.add_argument("--altitude", type=altitude_range, default=(130.0, 140.0),
-                   metavar="MIN,MAX", help="altitude band in metres above the origin "
-                                           "(default 130,140)")
-    p.add_argument("--rate", type=positive_float, default=10.0, metavar="HZ",
-                   help="GLOBAL_POSITION_INT and QUEUE_STATUS per UAV per second (default 10)")
-    p.add_argument("--heartbeat-rate", type=positive_float, default=1.0, metavar="HZ",
-                   help="HEARTBEAT per UAV per second (default 1)")
-    p.add_argument("--traffic-rate", type=positive_float, default=20.0, metavar="HZ",
-                   help="packets per second of each flow while measuring (default 20)")
+    p.add_argument("--area", type=positive_float, default=area.size_m, metavar="M",
+                   help=f"side of the square flight area in metres (default {area.size_m:g})")
+    p.add_argument("--altitude", type=altitude_range,
+                   default=(area.altitude_min_m, area.altitude_max_m), metavar="MIN,MAX",
+                   help="altitude band in metres above the origin "
+                        f"(default {area.altitude_min_m:g},{area.altitude_max_m:g})")
+    p.add_argument("--rate", type=positive_float, default=defaults.telemetry_hz, metavar="HZ",
+                   help="GLOBAL_POSITION_INT and QUEUE_STATUS per UAV per second "
+                        f"(default {defaults.telemetry_hz:g})")
+    p.add_argument("--heartbeat-rate", type=positive_float, default=defaults.heartbeat_hz,
+                   metavar="HZ",
+                   help=f"HEARTBEAT per UAV per second (default {defaults.heartbeat_hz:g})")
+    p.add_argument("--traffic-rate", type=positive_float, default=defaults.traffic_hz,
+                   metavar="HZ", help="packets per second of each flow while measuring "
+                                      f"(default {defaults.traffic_hz:g})")
     p.add_argument("--no-announce", action="store_true",
                    help="do not send ROUTE_FLOW add (the service was given --flow)")
     p.add_argument("--attack-after", type=non_negative_float, default=2.0, metavar="S",
@@ -95,16 +114,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="measure this long after recovery (default 2)")
     p.add_argument("--timeout", type=positive_float, default=15.0, metavar="S",
                    help="deadline for the first routes and for recovery (default 15)")
-    p.add_argument("--attacker-sysid", type=positive_int, default=ATTACKER_SYSID,
-                   help=f"sysid of the attack notifier (default {ATTACKER_SYSID})")
-    p.add_argument("--service-sysid", type=positive_int, default=245,
-                   help="the service's --sysid, kept clear of the UAVs (default 245)")
-    p.add_argument("--retry-interval", type=positive_float, default=0.2, metavar="S",
-                   help="re-send an unacknowledged notice after this long (default 0.2)")
-    p.add_argument("--max-retries", type=non_negative_int, default=10,
-                   help="re-sends of one notice before giving up (default 10)")
-    p.add_argument("--ttl", type=positive_int, default=32,
-                   help="hop limit of a flow packet; running out counts a loop (default 32)")
+    p.add_argument("--attacker-sysid", type=positive_int, default=defaults.attacker_sysid,
+                   help=f"sysid of the attack notifier (default {defaults.attacker_sysid})")
+    p.add_argument("--service-sysid", type=positive_int, default=defaults.service_sysid,
+                   help="the service's --sysid, kept clear of the UAVs "
+                        f"(default {defaults.service_sysid})")
+    p.add_argument("--retry-interval", type=positive_float, default=defaults.retry_interval_s,
+                   metavar="S", help="re-send an unacknowledged notice after this long "
+                                     f"(default {defaults.retry_interval_s:g})")
+    p.add_argument("--max-retries", type=non_negative_int, default=defaults.max_retries,
+                   help=f"re-sends of one notice before giving up (default {defaults.max_retries})")
+    p.add_argument("--ttl", type=positive_int, default=defaults.ttl,
+                   help="hop limit of a flow packet; running out counts a loop "
+                        f"(default {defaults.ttl})")
     p.add_argument("--signing-key", metavar="FILE",
                    help="sign everything with this MAVLink 2 key (32 raw bytes or a "
                         "passphrase), as the service requires with its --signing-key")
@@ -121,8 +143,6 @@ def quiet_refusals() -> None:
 
 def config_from_args(args) -> SwarmConfig:
     """A :class:`SwarmConfig` from parsed ``mavroute sim`` flags (UsageError on bad ones)."""
-    from mavroute.argtypes import UsageError
-
     try:
         endpoint = parse_endpoint(args.service)
         origin = parse_origin(args.origin)
@@ -144,8 +164,6 @@ def config_from_args(args) -> SwarmConfig:
 
 def choose_flows(config: SwarmConfig, args) -> list[tuple[int, int]]:
     """``--flow`` as given, or ``--flows`` N picked so the attack cuts at least one."""
-    from mavroute.argtypes import UsageError
-
     if args.flow:
         for s, d in args.flow:
             if not (1 <= s <= config.nodes and 1 <= d <= config.nodes) or s == d:

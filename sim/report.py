@@ -11,10 +11,11 @@ from __future__ import annotations
 import math
 
 from mavroute.delay import path_delay_s
+from mavroute.ids import Flow
 from mavroute.optimum import optimal_route
 from mavroute.topology import Topology
 
-from .swarm import AttackRecord, Flow, SimulatedSwarm
+from .swarm import AttackRecord, SimulatedSwarm
 
 
 def _path_delay_s(truth: Topology, path: list[int] | None) -> float | None:

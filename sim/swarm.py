@@ -23,7 +23,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mavroute import importance
 from mavroute.geo import LocalFrame
+from mavroute.ids import MAX_UAV_SYSID, NOTIFIER_SYSID, SERVICE_SYSID, Flow
 from mavroute.link.codec import Codec
 from mavroute.link.transport import UdpEndpoint, open_udp, parse_endpoint
 from mavroute.link.events import (
@@ -39,14 +41,13 @@ from mavroute.optimum import optimal_route
 from mavroute.scenario import generate
 from mavroute.topology import NetworkParams, Topology, build_topology
 
-from .attacker import ATTACKER_SYSID, Attacker, choose_targets
+from .attacker import Attacker
 from .mobility import Area, RandomWaypoint
 from .recovery import RecoveryClock
 from .routes import RouteTable, follow_tables
 from .telemetry import geodetic_fixes, position_report
 from .traffic import DEFAULT_TTL, FlowMeter
 
-Flow = tuple[int, int]
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """lat deg, lon deg, alt m MSL: PX4 SITL's home (Zurich), a place every MAVLink tool knows."""
 UAV_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
@@ -76,8 +77,8 @@ class SwarmConfig:
     """Packets per second of each flow, while measuring."""
     ttl: int = DEFAULT_TTL
     params: NetworkParams = NetworkParams()
-    attacker_sysid: int = ATTACKER_SYSID
-    service_sysid: int = 245
+    attacker_sysid: int = NOTIFIER_SYSID
+    service_sysid: int = SERVICE_SYSID
     """The service's own sysid (``mavroute serve --sysid``); no UAV may use it."""
     retry_interval_s: float = 0.2
     max_retries: int = 10
@@ -85,8 +86,9 @@ class SwarmConfig:
     """With a key every datagram is signed (the service then accepts notices and flows)."""
 
     def __post_init__(self):
-        if not 1 <= self.nodes <= 254:
-            raise ValueError(f"nodes must be in 1..254 (MAVLink sysids), got {self.nodes}")
+        if not 1 <= self.nodes <= MAX_UAV_SYSID:
+            raise ValueError(f"nodes must be in 1..{MAX_UAV_SYSID} (MAVLink sysids), "
+                             f"got {self.nodes}")
         for name in ("attacker_sysid", "service_sysid"):
             if 1 <= getattr(self, name) <= self.nodes:
                 raise ValueError(f"{name} {getattr(self, name)} is a UAV sysid (UAVs are "
@@ -337,7 +339,7 @@ class SimulatedSwarm:
     def choose_targets(self, k: int) -> list[int]:
         """The top-``k`` NIRM UAVs of the ground truth, never a flow's source or destination."""
         protected = {n for flow in self.flows for n in flow}
-        return choose_targets(self.truth(), k, protected=protected)
+        return importance.attack_targets(self.truth(), k, protected=protected)
 
     def attack(self, k: int = 3, targets: Iterable[int] | None = None) -> AttackRecord:
         """Destroy ``targets`` (default: the top-``k`` NIRM UAVs) and notify the service.

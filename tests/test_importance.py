@@ -3,8 +3,10 @@
 import networkx as nx
 import pytest
 
-from mavroute.importance import (METHODS, attack_order, edge_importance, edge_share, nirm,
-                                 ranking)
+from mavroute import importance
+from mavroute.importance import (METHODS, attack_order, attack_targets, edge_importance,
+                                 edge_share, nirm, ranking)
+from mavroute.scenario import generate
 
 
 def approx(d):
@@ -93,3 +95,20 @@ def test_sequential_attack_reranks_after_each_removal():
 def test_unknown_method_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown ranking"):
         attack_order(nx.path_graph(3), 1, method="pagerank")
+
+
+# attack_targets over a Topology (the simulator's attacker, route --attack, the experiments)
+
+def test_targets_are_the_top_nirm_uavs_never_a_flow_endpoint():
+    truth = generate(20, seed=4).topology()
+    order = importance.ranking(importance.nirm(truth.graph()))
+    protected = {order[0], order[3]}
+    targets = attack_targets(truth, 3, protected=protected)
+    assert targets == [n for n in order if n not in protected][:3]
+
+
+def test_destroyed_uavs_are_not_targets_again():
+    truth = generate(20, seed=4).topology()
+    first = attack_targets(truth, 2)
+    again = attack_targets(truth.with_attacked(first), 2)
+    assert not set(first) & set(again)

@@ -1,26 +1,10 @@
-"""The attacker's targets, notice retries and ACKs (sim/attacker.py)."""
+"""The attacker's notice retries and ACKs (sim/attacker.py); its targets are
+importance.attack_targets (tests/test_importance.py)."""
 
 import numpy as np
 
-from mavroute import importance
 from mavroute.link.events import ACCEPTED, DUPLICATE, AttackAck
-from mavroute.scenario import generate
-from sim.attacker import Attacker, choose_targets
-
-
-def test_targets_are_the_top_nirm_uavs_never_a_flow_endpoint():
-    truth = generate(20, seed=4).topology()
-    order = importance.ranking(importance.nirm(truth.graph()))
-    protected = {order[0], order[3]}
-    targets = choose_targets(truth, 3, protected=protected)
-    assert targets == [n for n in order if n not in protected][:3]
-
-
-def test_destroyed_uavs_are_not_targets_again():
-    truth = generate(20, seed=4).topology()
-    first = choose_targets(truth, 2)
-    again = choose_targets(truth.with_attacked(first), 2)
-    assert not set(first) & set(again)
+from sim.attacker import Attacker
 
 
 def test_notice_is_retried_until_acked():

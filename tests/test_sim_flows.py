@@ -2,9 +2,9 @@
 
 import pytest
 
+from mavroute.importance import attack_targets
 from mavroute.optimum import optimal_route
 from mavroute.scenario import generate
-from sim.attacker import choose_targets
 from sim.flows import hit_flows, pick_flows
 
 
@@ -17,7 +17,7 @@ def test_first_flow_is_cut_by_the_attack_and_every_flow_survives_it(seed):
     truth = generate(20, seed).topology()
     flows = pick_flows(truth, 3, 3, seed)
     assert flows
-    targets = choose_targets(truth, 3, protected={n for f in flows for n in f})
+    targets = attack_targets(truth, 3, protected={n for f in flows for n in f})
     assert flows[0] in hit_flows(truth, flows, targets)
     after = truth.with_attacked(targets)
     assert all(survives(after, f) for f in flows)
@@ -37,7 +37,7 @@ def test_when_no_pair_is_cut_relayed_flows_that_the_attack_misses_are_returned()
     truth = generate(50, 0).topology()
     flows = pick_flows(truth, 3, 3, 0)
     assert len(flows) == 3
-    targets = choose_targets(truth, 3, protected={n for f in flows for n in f})
+    targets = attack_targets(truth, 3, protected={n for f in flows for n in f})
     assert hit_flows(truth, flows, targets) == []
 
 
