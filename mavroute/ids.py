@@ -29,6 +29,9 @@ SERVICE_COMPID = 191
 NOTIFIER_SYSID = 250
 """Default sysid of an attack notifier (the simulator's attacker, ``mavroute notice``)."""
 
+Flow = tuple[int, int]
+"""A flow: (source sysid, destination sysid)."""
+
 
 def slot(sysid: int) -> int:
     """Index of ``sysid`` in the fixed index space."""

@@ -13,11 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .ids import MAX_UAV_SYSID
 from .topology import NetworkParams, Topology, build_topology
 
 PARAM_KEYS = {f.name for f in fields(NetworkParams)}
-MAX_NODE_ID = 254
-"""MAVLink sysids run 1..254 (255 is reserved for ground stations)."""
 
 
 class ScenarioError(ValueError):
@@ -81,8 +80,8 @@ def generate(n_nodes: int, seed: int, params: NetworkParams = NetworkParams(),
     >>> len(s.nodes), s.nodes[0].id
     (20, 1)
     """
-    if not 1 <= n_nodes <= MAX_NODE_ID:
-        raise ValueError(f"nodes must be in 1..{MAX_NODE_ID} (MAVLink sysids), got {n_nodes}")
+    if not 1 <= n_nodes <= MAX_UAV_SYSID:
+        raise ValueError(f"nodes must be in 1..{MAX_UAV_SYSID} (MAVLink sysids), got {n_nodes}")
     rng = np.random.default_rng(seed)
     xy = rng.uniform(0.0, area_m, size=(n_nodes, 2))
     z = rng.uniform(*altitude_m, size=n_nodes)
@@ -207,8 +206,8 @@ def _parse_node(raw, where: str, fail) -> Node:
     extra = set(raw) - {"id", "x", "y", "z", "queue"}
     if extra:
         fail(f"{where}.{min(map(str, extra))}", "unknown key")
-    if not _is_int(raw["id"]) or not 1 <= raw["id"] <= MAX_NODE_ID:
-        fail(f"{where}.id", f"must be an integer in 1..{MAX_NODE_ID}, got {raw['id']!r}")
+    if not _is_int(raw["id"]) or not 1 <= raw["id"] <= MAX_UAV_SYSID:
+        fail(f"{where}.id", f"must be an integer in 1..{MAX_UAV_SYSID}, got {raw['id']!r}")
     for key in ("x", "y", "z"):
         if not _is_number(raw[key]):
             fail(f"{where}.{key}", f"must be a finite number, got {raw[key]!r}")

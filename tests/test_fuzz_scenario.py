@@ -13,7 +13,8 @@ import math
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mavroute.scenario import MAX_NODE_ID, Scenario, ScenarioError, load, parse
+from mavroute.ids import MAX_UAV_SYSID
+from mavroute.scenario import Scenario, ScenarioError, load, parse
 
 FUZZ = settings(max_examples=400, derandomize=True, database=None, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
@@ -62,7 +63,7 @@ def check_parse(doc) -> None:
         return
     assert isinstance(result, Scenario)
     ids = result.ids
-    assert len(ids) == len(set(ids)) and all(1 <= i <= MAX_NODE_ID for i in ids)
+    assert len(ids) == len(set(ids)) and all(1 <= i <= MAX_UAV_SYSID for i in ids)
     for node in result.nodes:
         assert all(math.isfinite(v) for v in (node.x, node.y, node.z))
 
