@@ -1,14 +1,14 @@
 """The swarm simulator: N MAVLink UAVs and an attacker on 127.0.0.1, for the routing service.
 
 Sans-IO (no sockets, no clock of their own; unit-tested without a network):
-    mobility.py   random-waypoint flight in the paper's 1 km x 1 km x 130-140 m box
-    telemetry.py  GLOBAL_POSITION_INT (geodetic around an origin) from the true state
-    routes.py     each UAV's own table: latest ROUTE_NEXT_HOP per destination
-    traffic.py    packets forwarded hop by hop on those tables (TTL, loops), eq. (6) delays
-    recovery.py   time from the attack notice to the recovered next hops at the UAVs
-    attacker.py   top-K NIRM targets; ROUTE_ATTACK_NOTICE retried until ROUTE_ATTACK_ACK
-    flows.py      flows whose optimal path the attack cuts
-    report.py     the JSON summary of a run and its text table
+    mobility.py        random-waypoint flight in the paper's 1 km x 1 km x 130-140 m box
+    telemetry.py       GLOBAL_POSITION_INT (geodetic around an origin) from the true state
+    routes.py          each UAV's own table: latest ROUTE_NEXT_HOP per destination
+    traffic.py         packets forwarded hop by hop on those tables (TTL, loops), eq. (6) delays
+    recovery_clock.py  time from the attack notice to the recovered next hops at the UAVs
+    attacker.py        ROUTE_ATTACK_NOTICE retried until ROUTE_ATTACK_ACK (targets: importance)
+    flows.py           flows whose optimal path the attack cuts
+    report.py          the JSON summary of a run and its text table
 
 asyncio (one loop, one socket per sysid, telemetry spread over slots of each period):
     swarm.py         :class:`SimulatedSwarm`, the orchestration

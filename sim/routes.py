@@ -108,9 +108,11 @@ def follow_tables(tables: Mapping[int, RouteTable], source: int, destination: in
 
     Examples
     --------
+    >>> from mavroute.ids import SERVICE_COMPID as COMPID, SERVICE_SYSID as SYSID
     >>> from mavroute.link.events import RouteNextHop
     >>> t = {i: RouteTable(i) for i in (1, 2, 3)}
-    >>> push = lambda at, nh: t[at].accept(RouteNextHop(245, 191, 0, 1, 0, at, 0, 3, nh, 1, 0), 0.0)
+    >>> hop = lambda at, nh: RouteNextHop(SYSID, COMPID, 0, 1, 0, at, 0, 3, nh, 1, 0)
+    >>> push = lambda at, nh: t[at].accept(hop(at, nh), 0.0)
     >>> _ = push(1, 2), push(2, 3)
     >>> follow_tables(t, 1, 3)
     Chain(path=[1, 2, 3], complete=True, loop=False)

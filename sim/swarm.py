@@ -43,7 +43,7 @@ from mavroute.topology import NetworkParams, Topology, build_topology
 
 from .attacker import Attacker
 from .mobility import Area, RandomWaypoint
-from .recovery import RecoveryClock
+from .recovery_clock import RecoveryClock
 from .routes import RouteTable, follow_tables
 from .telemetry import geodetic_fixes, position_report
 from .traffic import DEFAULT_TTL, FlowMeter

@@ -63,12 +63,13 @@ def forward(tables: Mapping[int, RouteTable], truth: Topology, source: int, dest
 
     Examples
     --------
+    >>> from mavroute.ids import SERVICE_COMPID as COMPID, SERVICE_SYSID as SYSID
     >>> from mavroute.link.events import RouteNextHop
     >>> from mavroute.topology import build_topology
     >>> truth = build_topology([1, 2, 3], [[0, 0, 0], [300, 0, 0], [600, 0, 0]], [1, 1, 1])
     >>> t = {i: RouteTable(i) for i in (1, 2, 3)}
-    >>> _ = t[1].accept(RouteNextHop(245, 191, 0, 1, 0, 1, 0, 3, 2, 2, 0), 0.0)
-    >>> _ = t[2].accept(RouteNextHop(245, 191, 0, 1, 0, 2, 0, 3, 3, 1, 0), 0.0)
+    >>> _ = t[1].accept(RouteNextHop(SYSID, COMPID, 0, 1, 0, 1, 0, 3, 2, 2, 0), 0.0)
+    >>> _ = t[2].accept(RouteNextHop(SYSID, COMPID, 0, 1, 0, 2, 0, 3, 3, 1, 0), 0.0)
     >>> forward(t, truth, 1, 3).path, forward(t, truth.with_attacked([2]), 1, 3).outcome
     ((1, 2, 3), <Outcome.LINK_DOWN: 'link_down'>)
     """

@@ -1,7 +1,7 @@
-"""Timing recovery from the attack notice to the recovered next hops (sim/recovery.py)."""
+"""Timing recovery from the attack notice to the recovered next hops (sim/recovery_clock.py)."""
 
 from mavroute.link.events import FLAG_RECOVERED, FLAG_UNREACHABLE, RouteNextHop
-from sim.recovery import RecoveryClock
+from sim.recovery_clock import RecoveryClock
 from sim.routes import RouteTable
 
 
