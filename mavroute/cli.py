@@ -38,7 +38,8 @@ def add_scenario(sub) -> None:
     p = sub.add_parser("scenario", help="write a random scenario with the paper's setup",
                        description="Write a random swarm: 1 km x 1 km, 130-140 m altitude, "
                                    "queues uniform in 1..5 (Sec. IV-A).")
-    p.add_argument("--nodes", type=positive_int, required=True, help=f"number of UAVs (1..{MAX_UAV_SYSID})")
+    p.add_argument("--nodes", type=positive_int, required=True,
+                   help=f"number of UAVs (1..{MAX_UAV_SYSID})")
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("-o", "--output", required=True, help="scenario JSON file to write")
     p.set_defaults(run=run_scenario)

@@ -1,4 +1,4 @@
-"""MAVLink ids and the service's defaults, in one place.
+"""MAVLink ids, the service's default ids and the flow type, in one place.
 
 Every sysid the project handles is a MAVLink system id (uint8). UAVs are 1..254; 255 is the
 ground-station convention and 0 is the broadcast id. The service's own sysid is never a UAV.

@@ -3,6 +3,8 @@
 Every ranking has the same shape as NIRM: ``f(graph) -> {node: score}``, higher is more
 important. :func:`attack_order` turns a ranking into the attacker's target list, computed
 once on the intact graph (static, the default) or again after each removal (sequential).
+:func:`attack_targets` is that list for a swarm's :class:`~mavroute.topology.Topology`: the
+one attack selection of ``mavroute route``, the simulator and the experiments.
 """
 
 from __future__ import annotations
@@ -159,7 +161,8 @@ def attack_targets(topology, k: int, protected: Collection[int] = (), method: st
 
     UAVs already attacked in ``topology`` are left out of the ranking graph, and ``protected``
     ids (a flow's source and destination) are never chosen. This is the one attack selection
-    that ``mavroute route``, the simulator's attacker, the experiments and the benchmarks use.
+    that ``mavroute route`` (through :func:`mavroute.recovery.recover_route`), the simulator, the
+    experiments and the benchmarks use.
 
     Parameters
     ----------

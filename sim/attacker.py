@@ -3,8 +3,9 @@
 Sans-IO. The targets are the top-K NIRM UAVs (eq. (8)-(10)), never a flow's source or
 destination: :func:`mavroute.importance.attack_targets`, as the simulator's swarm picks them.
 :class:`Attacker` keeps one pending ROUTE_ATTACK_NOTICE per target: :meth:`Attacker.due` says
-which notices to (re)send now, :meth:`Attacker.on_ack` settles one. A notice is re-sent every ``retry_interval_s`` until it is acknowledged or has
-been re-sent ``max_retries`` times, after which it is given up.
+which notices to (re)send now, :meth:`Attacker.on_ack` settles one. A notice is re-sent every
+``retry_interval_s`` until it is acknowledged or has been re-sent ``max_retries`` times, after
+which it is given up.
 """
 
 from __future__ import annotations

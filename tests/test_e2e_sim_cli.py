@@ -9,6 +9,7 @@ import pytest
 
 from mavroute.cli import main
 from mavroute.demo import MAVROUTE, ServiceProcess, free_udp_port, service_command
+from mavroute.ids import NOTIFIER_SYSID
 from sim.swarm import DEFAULT_ORIGIN
 
 pytestmark = [pytest.mark.loopback, pytest.mark.slow]
@@ -44,7 +45,7 @@ def test_sim_announces_its_flows_and_reports_the_attack_as_json():
     (["--service", "udpin:127.0.0.1:14550"], "udpout"),
     (["--flow", "3:3"], "--flow 3:3"),
     (["--flow", "1:99"], "--flow 1:99"),
-    (["--nodes", "250"], "attacker_sysid 250"),
+    (["--nodes", str(NOTIFIER_SYSID)], f"attacker_sysid {NOTIFIER_SYSID}"),
     (["--origin", "95,0,0"], "latitude"),
 ])
 def test_sim_rejects_bad_input_with_exit_2(args, message, capsys):

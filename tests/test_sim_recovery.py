@@ -1,12 +1,13 @@
 """Timing recovery from the attack notice to the recovered next hops (sim/recovery_clock.py)."""
 
+from mavroute.ids import SERVICE_COMPID as COMPID, SERVICE_SYSID as SYSID
 from mavroute.link.events import FLAG_RECOVERED, FLAG_UNREACHABLE, RouteNextHop
 from sim.recovery_clock import RecoveryClock
 from sim.routes import RouteTable
 
 
 def push(tables, at, destination, next_hop, version, received_s, flags=0):
-    tables[at].accept(RouteNextHop(245, 191, 0, version, 0, at, 0, destination, next_hop, 1,
+    tables[at].accept(RouteNextHop(SYSID, COMPID, 0, version, 0, at, 0, destination, next_hop, 1,
                                    flags), received_s)
 
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from mavroute.delay import path_delay_s
+from mavroute.ids import SERVICE_COMPID as COMPID, SERVICE_SYSID as SYSID
 from mavroute.link.events import FLAG_RECOVERED, FLAG_UNREACHABLE, RouteNextHop
 from mavroute.optimum import optimal_route
 from mavroute.topology import build_topology
@@ -24,7 +25,7 @@ def tables_for(*hops, destination=4, version=1, flags=0, received_s=0.0):
     """Tables with ``(at, next_hop)`` entries for ``destination``."""
     t = {i: RouteTable(i) for i in DIAMOND["ids"]}
     for at, nh in hops:
-        t[at].accept(RouteNextHop(245, 191, 0, version, 0, at, 0, destination, nh, 1, flags),
+        t[at].accept(RouteNextHop(SYSID, COMPID, 0, version, 0, at, 0, destination, nh, 1, flags),
                      received_s)
     return t
 
@@ -109,22 +110,22 @@ def test_meter_sets_the_delivered_delay_beside_the_dijkstra_optimum():
 
 def test_older_route_version_is_dropped():
     t = RouteTable(1)
-    assert t.accept(RouteNextHop(245, 191, 0, 5, 0, 1, 0, 4, 2, 2, 0), 1.0)
-    assert not t.accept(RouteNextHop(245, 191, 0, 4, 0, 1, 0, 4, 3, 2, 0), 2.0)
+    assert t.accept(RouteNextHop(SYSID, COMPID, 0, 5, 0, 1, 0, 4, 2, 2, 0), 1.0)
+    assert not t.accept(RouteNextHop(SYSID, COMPID, 0, 4, 0, 1, 0, 4, 3, 2, 0), 2.0)
     assert t.next_hop(4) == 2 and t.dropped_old == 1
-    assert t.accept(RouteNextHop(245, 191, 0, 6, 0, 1, 0, 4, 3, 2, FLAG_RECOVERED), 3.0)
+    assert t.accept(RouteNextHop(SYSID, COMPID, 0, 6, 0, 1, 0, 4, 3, 2, FLAG_RECOVERED), 3.0)
     assert t.next_hop(4) == 3 and t.entry(4).recovered
 
 
 def test_refresh_of_the_same_version_keeps_the_first_arrival_time():
     t = RouteTable(1)
-    t.accept(RouteNextHop(245, 191, 0, 5, 0, 1, 0, 4, 2, 2, 0), 1.0)
-    assert not t.accept(RouteNextHop(245, 191, 0, 5, 0, 1, 0, 4, 2, 2, 0), 9.0)
+    t.accept(RouteNextHop(SYSID, COMPID, 0, 5, 0, 1, 0, 4, 2, 2, 0), 1.0)
+    assert not t.accept(RouteNextHop(SYSID, COMPID, 0, 5, 0, 1, 0, 4, 2, 2, 0), 9.0)
     assert t.entry(4).received_s == 1.0
 
 
 def test_tables_are_per_destination():
     t = RouteTable(1)
-    t.accept(RouteNextHop(245, 191, 0, 5, 0, 1, 0, 4, 2, 2, 0), 1.0)
-    t.accept(RouteNextHop(245, 191, 0, 1, 0, 1, 0, 3, 3, 1, 0), 1.0)   # lower version, other dest
+    t.accept(RouteNextHop(SYSID, COMPID, 0, 5, 0, 1, 0, 4, 2, 2, 0), 1.0)
+    t.accept(RouteNextHop(SYSID, COMPID, 0, 1, 0, 1, 0, 3, 3, 1, 0), 1.0)  # lower version, other dest
     assert (t.next_hop(4), t.next_hop(3), t.next_hop(2)) == (2, 3, None)
