@@ -1,4 +1,4 @@
-"""MAVLink ids and the service's defaults, in one place.
+"""MAVLink ids, the service's default ids and the flow type, in one place.
 
 Every sysid the project handles is a MAVLink system id (uint8). UAVs are 1..254; 255 is the
 ground-station convention and 0 is the broadcast id. The service's own sysid is never a UAV.
@@ -28,6 +28,9 @@ SERVICE_COMPID = 191
 """Default component id of ``mavroute serve`` (``--compid``; 191 is MAV_COMP_ID_ONBOARD_COMPUTER)."""
 NOTIFIER_SYSID = 250
 """Default sysid of an attack notifier (the simulator's attacker, ``mavroute notice``)."""
+
+Flow = tuple[int, int]
+"""A flow: (source sysid, destination sysid)."""
 
 
 def slot(sysid: int) -> int:
