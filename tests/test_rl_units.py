@@ -7,7 +7,8 @@ from mavroute.optimum import delays_to, optimal_route
 from mavroute.rl import PAPER, TUNED, LearnerParams, QTable, RoutingMDP, learn_route
 from mavroute.rl.mdp import initial_q, warm_start_q
 from mavroute.rl.policy import NO_ACTION, epsilon_greedy, greedy_path, path_td_errors
-from mavroute.rl.train import ALGORITHMS, episodes_to_optimal
+from mavroute.rl.evaluate import episodes_to_optimal
+from mavroute.rl.train import ALGORITHMS
 from mavroute.scenario import generate
 
 INF = np.inf
@@ -292,7 +293,7 @@ def test_underestimated_pairs_finds_a_value_below_its_one_step_backup():
     # of (0,1) is -1 + Q(1,2) = -2; Q(0,1) = -5 is below it, Q(0,1) = -2 is not.
     d = one_way_line(0.01, 0.01)
     mdp = RoutingMDP(d, 2)
-    from mavroute.rl.train import underestimated_pairs
+    from mavroute.rl.certified import underestimated_pairs
     q = np.full((3, 3), -INF)
     q[0, 1], q[1, 2] = -5.0, -1.0
     assert underestimated_pairs(q, mdp, 1.0, 1e-9) == [(0, 1)]

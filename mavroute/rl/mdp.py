@@ -10,10 +10,8 @@
     times its end-to-end delay (6), so the best policy is the least-delay path of objective (7).
   - ``"paper"``: literal to (13), r = -100 T_ij H_k with H_k = 0 when the next hop u_k is the
     destination. The last hop is free, so the learner minimises the delay of every hop but the
-    last; it prefers paths whose final hop is slow, which (7) does not. Measured with the
-    tuned learner (``python -m mavroute.rl.bench reward``, 200 flows per N = 20 / 50 / 100 /
-    250): 69 / 52 / 55 / 53.5 % of flows end on the least-delay path, against 100 % with the
-    objective reward; the mean excess delay is 14-31 %, the worst +217 %.
+    last; it prefers paths whose final hop is slow, which (7) does not. How often that costs
+    the least-delay path is measured in ``docs/LEARNERS.md``.
 
 - Terminal state: the destination; its Q is 0.
 
@@ -156,9 +154,9 @@ def initial_q(mdp: RoutingMDP, q_init: str, gamma: float = 1.0) -> np.ndarray:
     q_init : {"zero", "hop-bound"}
         ``"zero"``: Q(s, a) = 0 for every action, as in the paper (with negative rewards this is
         optimistic, so greedy exploration tries every untried action first).
-        ``"hop-bound"``: Q(s, a) = -100 (c(s, a) + gamma h(a)), with c the charged delay of
-        the hop and h :meth:`RoutingMDP.remaining_cost_bound_s`. It never underestimates the
-        true Q (admissible, optimistic) and uses no least-delay path.
+        ``"hop-bound"`` (ours, not the paper's): Q(s, a) = -100 (c(s, a) + gamma h(a)), with
+        c the charged delay of the hop and h :meth:`RoutingMDP.remaining_cost_bound_s`. It
+        never underestimates the true Q (admissible, optimistic) and uses no least-delay path.
     gamma : float
         The discount the bound is built for.
 
@@ -173,9 +171,9 @@ def initial_q(mdp: RoutingMDP, q_init: str, gamma: float = 1.0) -> np.ndarray:
         # -inf exactly where there is no action: no link (r = -inf), a next hop that cannot
         # reach the destination (h = inf), or the destination's own row.
         h_s = mdp.remaining_cost_bound_s(gamma)
-        q = mdp.reward_matrix - REWARD_SCALE * gamma * h_s[None, :]
-        q[mdp.destination, :] = -np.inf
-        return q
+        q_values = mdp.reward_matrix - REWARD_SCALE * gamma * h_s[None, :]
+        q_values[mdp.destination, :] = -np.inf
+        return q_values
     raise ValueError(f"unknown q_init {q_init!r}")
 
 
@@ -195,7 +193,7 @@ class QTable:
 
 def warm_start_q(previous: QTable, mdp: RoutingMDP, fresh: np.ndarray,
                  tighten: bool = True) -> np.ndarray:
-    """Q-values for a changed network, starting from ``previous`` (recovery after an attack).
+    """Q-values (an ndarray) for a changed network, from ``previous`` (recovery after an attack).
 
     Every action that no longer exists (an attacked node's row and column are ``inf`` in the
     new delay matrix) is removed; actions that are new take their value from ``fresh`` (the
@@ -218,6 +216,6 @@ def warm_start_q(previous: QTable, mdp: RoutingMDP, fresh: np.ndarray,
     if previous.reward != mdp.reward_kind:
         raise ValueError(f"warm start was learned with reward {previous.reward!r}, "
                          f"not {mdp.reward_kind!r}")
-    prev = previous.values
-    kept = np.minimum(prev, fresh) if tighten else prev
-    return np.where(np.isneginf(prev) | np.isneginf(fresh), fresh, kept)
+    learned = previous.values
+    kept = np.minimum(learned, fresh) if tighten else learned
+    return np.where(np.isneginf(learned) | np.isneginf(fresh), fresh, kept)

@@ -1,4 +1,4 @@
-"""What the learner does next: the epsilon-greedy policy (20) and the greedy path it converges to.
+"""What the learner does next: the epsilon-greedy policy (22) and the greedy path it converges to.
 
 One policy serves Sarsa(lambda), Sarsa, Q-learning and Q-routing. A Q row holds ``-inf`` where
 there is no action (no link, or an action masked for this episode).
@@ -13,7 +13,7 @@ NO_ACTION = -1
 
 
 def epsilon_greedy(q_row: np.ndarray, epsilon: float, rng: np.random.Generator) -> int:
-    """Eq. (20): with probability epsilon a uniformly random action, else argmax_a Q(s, a).
+    """Eq. (22): with probability epsilon a uniformly random action, else argmax_a Q(s, a).
 
     Ties between greedy actions are broken uniformly at random (with Q = 0 everywhere, as in
     the paper's initialisation, the first action would otherwise always win).
@@ -67,8 +67,8 @@ def greedy_path(q_values: np.ndarray, source: int, destination: int) -> list[int
     Examples
     --------
     >>> inf = np.inf
-    >>> q = np.array([[-inf, -2.0, -3.0], [-1.0, -inf, -1.0], [-inf, -inf, -inf]])
-    >>> greedy_path(q, 0, 2)
+    >>> q_values = np.array([[-inf, -2.0, -3.0], [-1.0, -inf, -1.0], [-inf, -inf, -inf]])
+    >>> greedy_path(q_values, 0, 2)
     [0, 1, 2]
     """
     path = [source]
@@ -87,12 +87,12 @@ def greedy_path(q_values: np.ndarray, source: int, destination: int) -> list[int
 
 def path_td_errors(q_values: np.ndarray, path: list[int], rewards: np.ndarray,
                    gamma: float) -> np.ndarray:
-    """TD errors (17) of the greedy policy along ``path``: r_t + gamma Q(s', a') - Q(s, a).
+    """TD errors (19) of the greedy policy along ``path``: r_t + gamma Q(s', a') - Q(s, a).
 
     The destination is terminal, so the last hop's target is its reward alone. All zero means
     Q(source, first hop) equals the (discounted) return of the path.
     """
     p = np.asarray(path, dtype=int)
-    q = q_values[p[:-1], p[1:]]
-    q_next = np.append(q[1:], 0.0)
-    return rewards + gamma * q_next - q
+    q_path = q_values[p[:-1], p[1:]]                 # Q(s, a) of each hop taken
+    q_next = np.append(q_path[1:], 0.0)              # Q(s', a'); the destination's is 0
+    return rewards + gamma * q_next - q_path

@@ -7,8 +7,8 @@ import numpy as np
 from .config import LearnerParams
 
 
-def update(q: np.ndarray, traces, s: int, a: int, r: float, q_next: np.ndarray | None,
-           a_next: int, params: LearnerParams) -> float:
+def update(q_values: np.ndarray, traces, s: int, a: int, r: float,
+           q_next: np.ndarray | None, a_next: int, params: LearnerParams) -> float:
     """One Q-learning step (arguments as :func:`mavroute.rl.sarsa_lambda.update`; ``traces``
     and ``a_next`` unused). Returns delta.
 
@@ -20,13 +20,13 @@ def update(q: np.ndarray, traces, s: int, a: int, r: float, q_next: np.ndarray |
 
     Examples
     --------
-    >>> q = np.array([[0.0, -1.0], [-4.0, -2.0]])
-    >>> update(q, None, 0, 1, -1.0, q[1], 0, LearnerParams(alpha=1.0, gamma=1.0))
+    >>> q_values = np.array([[0.0, -1.0], [-4.0, -2.0]])
+    >>> update(q_values, None, 0, 1, -1.0, q_values[1], 0, LearnerParams(alpha=1.0, gamma=1.0))
     -2.0
-    >>> float(q[0, 1])      # -1 + max(-4, -2)
+    >>> float(q_values[0, 1])      # -1 + max(-4, -2)
     -3.0
     """
     target = r if q_next is None else r + params.gamma * q_next.max()
-    delta = target - q[s, a]                                     # (17) with a max target
-    q[s, a] += params.alpha * delta                              # (16)
+    delta = target - q_values[s, a]                              # (19) with a max target
+    q_values[s, a] += params.alpha * delta                       # (18)
     return float(delta)

@@ -1,17 +1,17 @@
-"""Sarsa(lambda), backward view with accumulating traces (Algorithm 1, eq. (17)-(19)).
+"""Sarsa(lambda), backward view with accumulating traces (Algorithm 1, eq. (19)-(21)).
 
 Per step, in this order:
 
-1. delta = r + gamma Q(s', a') - Q(s, a)                      (17)
-2. E(s, a) <- E(s, a) + 1                                     (18)
-3. Q <- Q + alpha delta E, for every pair                     (19)
-4. E <- gamma lambda E, only after (19)
+1. delta = r + gamma Q(s', a') - Q(s, a)                      (19)
+2. E(s, a) <- E(s, a) + 1                                     (20)
+3. Q <- Q + alpha delta E, for every pair                     (21)
+4. E <- gamma lambda E, only after (21)
 
 Decaying E before step 3 (a known bug in public code) would scale every update by an extra
 gamma lambda. E is zero at the start of each episode and Q of the terminal state is 0.
 
 The traces are sparse: E is nonzero only on the pairs visited in this episode, so "every
-pair" of (19) is exactly those pairs; the others would add alpha delta 0.
+pair" of (21) is exactly those pairs; the others would add alpha delta 0.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ class Traces:
         self.size = 0
 
     def accumulate(self, s: int, a: int) -> None:
-        """E(s, a) <- E(s, a) + 1, eq. (18)."""
+        """E(s, a) <- E(s, a) + 1, eq. (20)."""
         k = self.index.get((s, a))
         if k is not None:
             self.values[k] += 1.0
@@ -63,14 +63,14 @@ class Traces:
         return 0.0 if k is None else float(self.values[k])
 
 
-def update(q: np.ndarray, traces: Traces, s: int, a: int, r: float, q_next: np.ndarray | None,
-           a_next: int, params: LearnerParams) -> float:
+def update(q_values: np.ndarray, traces: Traces, s: int, a: int, r: float,
+           q_next: np.ndarray | None, a_next: int, params: LearnerParams) -> float:
     """One Sarsa(lambda) step. Returns the TD error delta.
 
     Parameters
     ----------
-    q : ndarray, shape (n, n)
-        Q-table, updated in place.
+    q_values : ndarray, shape (n, n)
+        Q(s, a), updated in place.
     traces : Traces
         This episode's eligibility traces, updated in place.
     s, a, r : int, int, float
@@ -89,21 +89,21 @@ def update(q: np.ndarray, traces: Traces, s: int, a: int, r: float, q_next: np.n
     decayed to 0.5, so the second step's delta moves Q(0, 1) by half of it:
 
     >>> inf = np.inf
-    >>> q = np.array([[-inf, -1.0, -inf], [-inf, -inf, -1.0], [-inf, -inf, -inf]])
+    >>> q_values = np.array([[-inf, -1.0, -inf], [-inf, -inf, -1.0], [-inf, -inf, -inf]])
     >>> p = LearnerParams(gamma=1.0, alpha=1.0, lam=0.5)
     >>> e = Traces()
-    >>> update(q, e, 0, 1, -1.0, q[1], 2, p)      # delta = -1 + Q(1,2) - Q(0,1) = -1
+    >>> update(q_values, e, 0, 1, -1.0, q_values[1], 2, p)  # delta = -1 + Q(1,2) - Q(0,1) = -1
     -1.0
-    >>> update(q, e, 1, 2, -3.0, None, -1, p)     # delta = -3 + 0 - Q(1,2) = -2
+    >>> update(q_values, e, 1, 2, -3.0, None, -1, p)        # delta = -3 + 0 - Q(1,2) = -2
     -2.0
-    >>> float(q[0, 1]), float(q[1, 2])             # -1 - 1 - 0.5 * 2, and -1 - 2
+    >>> float(q_values[0, 1]), float(q_values[1, 2])        # -1 - 1 - 0.5 * 2, and -1 - 2
     (-3.0, -3.0)
     """
     target = r if q_next is None else r + params.gamma * q_next[a_next]
-    delta = target - q[s, a]                                     # (17)
-    traces.accumulate(s, a)                                      # (18)
+    delta = target - q_values[s, a]                              # (19)
+    traces.accumulate(s, a)                                      # (20)
     k = traces.size
     e = traces.values[:k]
-    q[traces.states[:k], traces.actions[:k]] += params.alpha * delta * e   # (19), every pair
-    e *= params.gamma * params.lam                               # after (19), not before
+    q_values[traces.states[:k], traces.actions[:k]] += params.alpha * delta * e  # (21), every pair
+    e *= params.gamma * params.lam                               # after (21), not before
     return float(delta)

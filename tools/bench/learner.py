@@ -1,8 +1,8 @@
 """Benchmarks 1, 2 and 6: the learner against Dijkstra, its training time, and convergence.
 
-The measurements are the RL engineer's (:mod:`mavroute.rl.bench`); this module only picks the
-counts, times Dijkstra on the very same seeded flows (the baseline of each ratio) and turns the
-results into rows.
+The measurements are those of :mod:`tools.bench.levers`; this module only picks the counts,
+times Dijkstra on the very same seeded flows (the baseline of each ratio) and turns the results
+into rows.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from mavroute.rl import bench
 from mavroute.optimum import optimal_route
 
+from . import levers
 from .report import Row, Section, fmt
 
 MIN_FLOWS = 200
@@ -34,14 +34,14 @@ def progress(message: str) -> None:
 
 def dijkstra_ms(n_nodes: int, count: int, seed: int) -> dict[str, float]:
     """Median CPU ms of :func:`mavroute.optimum.optimal_route` on the flows of
-    ``bench.optimality(n_nodes, count, seed=seed)``, on the intact and the attacked graph.
+    ``levers.optimality(n_nodes, count, seed=seed)``, on the intact and the attacked graph.
 
-    The flows are drawn by the same seeded :func:`mavroute.rl.bench.flows`, so these are the
-    learner's flows. The time includes building scipy's sparse graph from the delay matrix,
+    The flows are drawn by the same seeded :func:`tools.bench.levers.flow_cases`, so these are
+    the learner's flows. The time includes building scipy's sparse graph from the delay matrix,
     which any caller holding a delay matrix pays.
     """
     before, after, search = [], [], []
-    for f in bench.flows(n_nodes, count, seed):
+    for f in levers.flow_cases(n_nodes, count, seed):
         for delay_s, best_s, out in ((f.delay_s, f.best_s, before),
                                      (f.attacked_delay_s, f.attacked_best_s, after)):
             if math.isfinite(best_s):
@@ -64,7 +64,7 @@ def _search_only_ms(delay_s: np.ndarray, source: int) -> float:
 
 
 def optimality_row(r: dict) -> Row:
-    """Row of one N from a ``bench.optimality`` result."""
+    """Row of one N from a ``levers.optimality`` result."""
     unreached, unreachable = (int(x) for x in r["unreachable reported"].split("/"))
     ok = (r["within 1 % before"] == 100 and r["within 1 % after"] == 100
           and unreached == unreachable and r["flows"] >= MIN_FLOWS)
@@ -108,26 +108,26 @@ def training_rows(r: dict, dijkstra: dict[str, float]) -> list[Row]:
 def optimality_and_training(nodes=(20, 50, 100, 250), count: int = MIN_FLOWS, seed: int = 7,
                             training_n: int = 250, want=("optimality", "training")
                             ) -> list[Section]:
-    """Benchmarks 1 and 2 from one ``bench.optimality`` call per N."""
+    """Benchmarks 1 and 2 from one ``levers.optimality`` call per N."""
     start = time.monotonic()
     opt_rows, train_rows, results, dijkstra_times = [], [], [], None
     for n in nodes:
         if "optimality" not in want and n != training_n:
             continue
         progress(f"optimality N={n}: {count} flows, default Sarsa(lambda) vs Dijkstra")
-        r = bench.optimality(n, count, seed=seed)
+        r = levers.optimality(n, count, seed=seed)
         results.append(r)
         opt_rows.append(optimality_row(r))
         if n == training_n:
             dijkstra_times = dijkstra_ms(n, count, seed)
             train_rows = training_rows(r, dijkstra_times)
-    detail = ("Default Sarsa(lambda) (`mavroute.rl.bench.optimality`, seed "
+    detail = ("Default Sarsa(lambda) (`tools.bench.levers.optimality`, seed "
               f"{seed}) on held-out random flows, before and after a static NIRM attack of 4 % "
               "of the nodes (warm start). Times are per flow; `warm`/`cold` are the flows whose "
-              "route the attack cut.\n\n" + bench.markdown(results))
+              "route the attack cut.\n\n" + levers.markdown(results))
     if dijkstra_times is not None:
         detail += (f"\n\nDijkstra on the same flows at N={training_n} (median CPU ms): "
-                   f"`routing.optimal_route` {fmt(dijkstra_times['before'])} before the attack, "
+                   f"`optimum.optimal_route` {fmt(dijkstra_times['before'])} before the attack, "
                    f"{fmt(dijkstra_times['after'])} after; of that, scipy's search alone (sparse "
                    f"graph built beforehand) {fmt(dijkstra_times['search only'])}. The ratios "
                    f"use `optimal_route`, which is what a caller holding a delay matrix pays.")
@@ -213,20 +213,20 @@ def convergence_row(n: int, rows: list[dict], budget: int) -> Row:
 
 def convergence(nodes=(20, 100, 250), count: int = 30, budget: int = 3000,
                 seed: int = 7) -> Section:
-    """Benchmark 6: ``bench.convergence`` at each N, every algorithm, paper and tuned presets."""
+    """Benchmark 6: ``levers.convergence`` at each N, every algorithm, paper and tuned presets."""
     start = time.monotonic()
     rows, all_rows = [], []
     for n in nodes:
         progress(f"convergence N={n}: {count} multi-hop flows x 8 runs, budget {budget}")
-        result = bench.convergence(n, count, budget, seed)
+        result = levers.convergence(n, count, budget, seed)
         all_rows += result
         rows.append(convergence_row(n, result, budget))
     lines = [f"- N={r.name.split('=')[1]}: {r.figure.split('fastest: ')[1]}." for r in rows]
-    detail = (f"`mavroute.rl.bench.convergence` (seed {seed}, budget {budget} episodes): episodes "
-              "until the greedy path settles on Dijkstra's optimum and stays there, on multi-hop "
-              "flows. `inf` is a median flow that never settled within the budget. 'paper' is "
-              "the paper's parameters (gamma 0.9, alpha 0.01, lambda 0.9, epsilon 0.001, Q = 0); "
+    detail = (f"`tools.bench.levers.convergence` (seed {seed}, budget {budget} episodes): "
+              "episodes until the greedy path settles on Dijkstra's optimum and stays there, on "
+              "multi-hop flows. `inf` is a median flow that never settled within the budget. "
+              "'paper' is the paper's parameters (gamma 0.9, alpha 0.01, lambda 0.9, epsilon 0.001, Q = 0); "
               "'tuned' is the project default; Q-routing's own preset is Boyan & Littman's.\n\n"
-              + bench.markdown(all_rows) + "\n\nFastest per N:\n\n"
+              + levers.markdown(all_rows) + "\n\nFastest per N:\n\n"
               + "\n".join(lines))
     return Section("Convergence", rows, detail, time.monotonic() - start)

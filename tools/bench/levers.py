@@ -1,18 +1,21 @@
-"""Measurements of the learners against Dijkstra: ``python -m mavroute.rl.bench``.
+"""Measurements of the learners against Dijkstra: ``python -m tools.bench.levers``.
 
-Prints markdown tables (the figures quoted in :mod:`mavroute.rl.config` and the commit log):
+Prints markdown tables (the figures quoted in ``docs/LEARNERS.md``); :mod:`tools.bench.learner`
+builds benchmarks 1, 2 and 6 of ``python -m tools.bench`` on the same functions:
 
 - ``optimality``: the default Sarsa(lambda) on random flows of scenario.generate(N), before and
   after a static NIRM attack of 4 % of the nodes (warm start), with training time per flow and
   recovery (warm start versus cold start) on the flows whose route the attack cut;
 - ``convergence``: episodes until the greedy path settles on the optimum
-  (:func:`~mavroute.rl.train.episodes_to_optimal`) for every algorithm, paper and tuned presets;
+  (:func:`mavroute.rl.evaluate.measure_convergence`) for every algorithm, paper and tuned
+  presets;
 - ``reward``: the objective reward against the paper's literal reward (13);
 - ``levers``: the tuned preset with one lever reverted at a time.
 
 Flows are drawn with a seeded generator (``--seed``, default 7, disjoint from the seeds the
-presets were tuned on); ten flows share each scenario so the NIRM ranking is computed once per
-scenario. Times are wall clock (``train_s``) and CPU (``time.process_time``) in ms.
+presets were tuned on); ten flows share each scenario. Each flow's attack is
+:func:`mavroute.importance.attack_targets` sparing its source and destination. Times are wall
+clock (``train_s``) and CPU (``time.process_time``) in ms.
 """
 
 from __future__ import annotations
@@ -24,20 +27,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..delay import path_delay_s
-from ..importance import nirm, ranking
-from ..optimum import optimal_route
-from ..scenario import generate
-from .config import PAPER, Q_ROUTING, TUNED, LearnerParams
-from .train import learn_route, measure_convergence
+from mavroute.delay import path_delay_s
+from mavroute.importance import attack_targets
+from mavroute.optimum import optimal_route
+from mavroute.rl import PAPER, Q_ROUTING, TUNED, LearnerParams, learn_route, measure_convergence
+from mavroute.scenario import generate
 
 FLOWS_PER_SCENARIO = 10
 ATTACK_FRACTION = 0.04
 
 
 @dataclass(frozen=True)
-class Flow:
-    """A random flow on a random swarm, with the delay matrix after the attack."""
+class FlowCase:
+    """A benchmark case: a random flow on a random swarm, with the delay matrix after the
+    attack (a benchmark input, not a flow the service routes)."""
 
     delay_s: np.ndarray
     attacked_delay_s: np.ndarray
@@ -50,25 +53,24 @@ class Flow:
     """Hops of Dijkstra's path before the attack (0 if unreachable)."""
 
 
-def flows(n_nodes: int, count: int, seed: int = 7,
-          attack_fraction: float = ATTACK_FRACTION) -> Iterator[Flow]:
+def flow_cases(n_nodes: int, count: int, seed: int = 7,
+               attack_fraction: float = ATTACK_FRACTION) -> Iterator[FlowCase]:
     """``count`` seeded flows on scenario.generate(n_nodes); each loses the top NIRM nodes
-    (static ranking, never its own source or destination), at least one."""
+    (:func:`mavroute.importance.attack_targets`: static ranking, never its own source or
+    destination), at least one."""
     rng = np.random.default_rng([seed, n_nodes])
     attack = max(1, round(attack_fraction * n_nodes))
     made = 0
     while made < count:
         scenario = generate(n_nodes, seed=int(rng.integers(2**31)))
         topo = scenario.topology()
-        order = ranking(nirm(topo.graph()))
         for _ in range(min(FLOWS_PER_SCENARIO, count - made)):
             s, d = (int(i) for i in rng.choice(n_nodes, size=2, replace=False))
-            protected = {topo.ids[s], topo.ids[d]}
-            victims = [v for v in order if v not in protected][:attack]
+            victims = attack_targets(topo, attack, protected={topo.ids[s], topo.ids[d]})
             attacked = scenario.topology(extra_attacked=victims).delay_s
             best = optimal_route(topo.delay_s, s, d)
-            yield Flow(topo.delay_s, attacked, s, d, best.delay_s,
-                       optimal_route(attacked, s, d).delay_s, best.hops or 0)
+            yield FlowCase(topo.delay_s, attacked, s, d, best.delay_s,
+                           optimal_route(attacked, s, d).delay_s, best.hops or 0)
             made += 1
 
 
@@ -97,7 +99,7 @@ def optimality(n_nodes: int, count: int, params: LearnerParams = TUNED,
     gaps, gaps_after, wall_ms, cpu_ms, episodes = [], [], [], [], []
     warm_ep, warm_ms, cold_ep, cold_ms = [], [], [], []
     unreachable_ok = unreachable = 0
-    for f in flows(n_nodes, count, seed):
+    for f in flow_cases(n_nodes, count, seed):
         before, cpu = _timed(f.delay_s, f.source, f.destination, algorithm, params,
                              reward=reward)
         if np.isfinite(f.best_s):
@@ -106,7 +108,7 @@ def optimality(n_nodes: int, count: int, params: LearnerParams = TUNED,
             cpu_ms.append(cpu)
             episodes.append(before.episodes)
         after, after_cpu = _timed(f.attacked_delay_s, f.source, f.destination, algorithm,
-                                  params, warm_start=before.q, reward=reward)
+                                  params, warm_start=before.q_table, reward=reward)
         if not np.isfinite(f.attacked_best_s):
             unreachable += 1
             unreachable_ok += not after.reachable
@@ -152,7 +154,7 @@ def convergence(n_nodes: int, count: int, budget: int = 3000, seed: int = 7,
     One-hop flows are left out: a direct link is almost always optimal (the source's queue is
     paid on the first hop whatever it is) and any sensible initial Q finds it at once.
     """
-    multi_hop = [f for f in flows(n_nodes, 4 * count, seed) if f.hops >= 2][:count]
+    multi_hop = [f for f in flow_cases(n_nodes, 4 * count, seed) if f.hops >= 2][:count]
     table = []
     for algorithm, preset, params in runs:
         found, stop_episodes, start = [], [], time.process_time()
@@ -179,7 +181,7 @@ def reward_comparison(n_nodes: int, count: int, seed: int = 7) -> list[dict]:
     rows = []
     for reward in ("objective", "paper"):
         gaps = []
-        for f in flows(n_nodes, count, seed):
+        for f in flow_cases(n_nodes, count, seed):
             if np.isfinite(f.best_s):
                 res = learn_route(f.delay_s, f.source, f.destination, reward=reward)
                 gaps.append(_gap(res.delay_s, f.best_s))
@@ -230,7 +232,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m mavroute.rl.bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m tools.bench.levers", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sections", nargs="*",
                         default=["optimality", "convergence", "reward", "levers"])
