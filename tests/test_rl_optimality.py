@@ -46,7 +46,7 @@ def test_default_sarsa_lambda_is_dijkstra_optimal_before_and_after_a_3_node_atta
     before_s, after_s, s, d = flow_case(20, k, attack=3)
     before = learn_route(before_s, s, d)
     assert_optimal(before_s, s, d, before, rel_tol=1e-9)
-    after = learn_route(after_s, s, d, warm_start=before.q)
+    after = learn_route(after_s, s, d, warm_start=before.q_table)
     assert_optimal(after_s, s, d, after, rel_tol=1e-9)
 
 
@@ -69,7 +69,7 @@ def test_default_sarsa_lambda_is_within_one_percent_after_a_4_percent_nirm_attac
         before_s, after_s, s, d = flow_case(n_nodes, k, attack=attack)
         before = learn_route(before_s, s, d)
         assert_optimal(before_s, s, d, before, rel_tol=0.01)
-        assert_optimal(after_s, s, d, learn_route(after_s, s, d, warm_start=before.q),
+        assert_optimal(after_s, s, d, learn_route(after_s, s, d, warm_start=before.q_table),
                        rel_tol=0.01)
 
 
@@ -109,6 +109,6 @@ def test_warm_start_recovers_in_fewer_episodes_than_a_cold_start():
         broken = before.path is not None and not np.isfinite(path_delay_s(after_s, before.path))
         if not broken or optimal_route(after_s, s, d).path is None:
             continue
-        warm.append(learn_route(after_s, s, d, warm_start=before.q).episodes)
+        warm.append(learn_route(after_s, s, d, warm_start=before.q_table).episodes)
         cold.append(learn_route(after_s, s, d).episodes)
     assert sum(warm) < sum(cold)

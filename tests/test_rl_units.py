@@ -5,6 +5,7 @@ import pytest
 
 from mavroute.optimum import delays_to, optimal_route
 from mavroute.rl import PAPER, TUNED, LearnerParams, QTable, RoutingMDP, learn_route
+from mavroute.rl.certified import StoppingRule
 from mavroute.rl.mdp import initial_q, warm_start_q
 from mavroute.rl.policy import NO_ACTION, epsilon_greedy, greedy_path, path_td_errors
 from mavroute.rl.evaluate import episodes_to_optimal
@@ -29,21 +30,21 @@ def line(*hop_delays_s):
     return np.where(np.isfinite(d), d, d.T)
 
 
-# Sarsa(lambda), eq. (17)-(19): accumulate, update every pair, and only then decay.
+# Sarsa(lambda), eq. (19)-(21): accumulate, update every pair, and only then decay.
 # One-way line 0 -> 1 -> 2, r = -1 then -2 (T = 0.01 s and 0.02 s), Q = 0, alpha = gamma = lambda = 0.5.
 #   step 1: delta = -1 + 0.5 * 0 - 0 = -1;  E(0,1) = 1;  Q(0,1) = -0.5;  E(0,1) -> 0.25
 #   step 2: delta = -2 - 0 = -2;            E(1,2) = 1;  Q(0,1) = -0.5 + 0.5 * -2 * 0.25 = -0.75
 #                                                        Q(1,2) = 0.5 * -2 = -1
-# Decaying before (19) would give Q(0,1) = -0.125 - 0.0625 = -0.1875 and Q(1,2) = -0.5.
+# Decaying before (21) would give Q(0,1) = -0.125 - 0.0625 = -0.1875 and Q(1,2) = -0.5.
 HAND = PAPER.with_(alpha=0.5, gamma=0.5, lam=0.5, epsilon=0.0)
 
 
 def test_sarsa_lambda_updates_every_pair_before_decaying_the_traces():
     res = learn_route(one_way_line(0.01, 0.02), 0, 2, params=HAND, episodes=1)
-    q = res.q.values
-    assert q[0, 1] == pytest.approx(-0.75)
-    assert q[1, 2] == pytest.approx(-1.0)
-    assert q[0, 1] != pytest.approx(-0.1875)   # the decay-before-update bug
+    q_values = res.q_table.values
+    assert q_values[0, 1] == pytest.approx(-0.75)
+    assert q_values[1, 2] == pytest.approx(-1.0)
+    assert q_values[0, 1] != pytest.approx(-0.1875)   # the decay-before-update bug
 
 
 def test_traces_start_at_zero_in_each_episode():
@@ -51,15 +52,16 @@ def test_traces_start_at_zero_in_each_episode():
     #   step 1: delta = -1 + 0.5 * -1 + 0.75 = -0.75; Q(0,1) = -1.125; E(0,1) -> 0.25
     #   step 2: delta = -2 + 1 = -1; Q(0,1) = -1.125 - 0.125 = -1.25; Q(1,2) = -1.5
     # A trace left over from episode 1 (E(1,2) = 0.25) would also move Q(1,2) in step 1.
-    q = learn_route(one_way_line(0.01, 0.02), 0, 2, params=HAND, episodes=2).q.values
-    assert q[0, 1] == pytest.approx(-1.25)
-    assert q[1, 2] == pytest.approx(-1.5)
+    q_values = learn_route(one_way_line(0.01, 0.02), 0, 2, params=HAND, episodes=2).q_table.values
+    assert q_values[0, 1] == pytest.approx(-1.25)
+    assert q_values[1, 2] == pytest.approx(-1.5)
 
 
 def test_sarsa_moves_only_the_pair_just_taken():
-    # Sarsa (16)-(17), same line and params: step 1 Q(0,1) = 0.5 * -1 = -0.5; step 2 Q(1,2) = -1.
-    q = learn_route(one_way_line(0.01, 0.02), 0, 2, "sarsa", params=HAND, episodes=1).q.values
-    assert (q[0, 1], q[1, 2]) == pytest.approx((-0.5, -1.0))
+    # Sarsa (18)-(19), same line and params: step 1 Q(0,1) = 0.5 * -1 = -0.5; step 2 Q(1,2) = -1.
+    res = learn_route(one_way_line(0.01, 0.02), 0, 2, "sarsa", params=HAND, episodes=1)
+    q_values = res.q_table.values
+    assert (q_values[0, 1], q_values[1, 2]) == pytest.approx((-0.5, -1.0))
 
 
 def test_q_learning_bootstraps_on_the_best_next_action_not_the_taken_one():
@@ -68,19 +70,20 @@ def test_q_learning_bootstraps_on_the_best_next_action_not_the_taken_one():
     d[0, 1], d[1, 2], d[1, 3], d[3, 2] = 0.01, 0.03, 0.01, 0.01
     p = PAPER.with_(alpha=1.0, gamma=1.0, epsilon=0.0)
     mdp = RoutingMDP(d, 2)
-    q = initial_q(mdp, "zero")
-    q[1, 2] = -1.0
+    q_values = initial_q(mdp, "zero")
+    q_values[1, 2] = -1.0
     from mavroute.rl import q_learning
-    delta = q_learning.update(q, None, 0, 1, -1.0, q[1], 2, p)   # a' = 2 taken, max is Q(1,3) = 0
+    # a' = 2 taken, but the max over Q(1, .) is Q(1,3) = 0
+    delta = q_learning.update(q_values, None, 0, 1, -1.0, q_values[1], 2, p)
     assert delta == pytest.approx(-1.0)
-    assert q[0, 1] == pytest.approx(-1.0)
+    assert q_values[0, 1] == pytest.approx(-1.0)
 
 
 # Reward (13): "paper" charges every hop but the one into the destination.
 def test_objective_reward_charges_every_hop_and_paper_reward_frees_the_last_one():
     d = line(0.01, 0.02)   # 0 - 1 - 2, destination 2
-    objective = learn_route(d, 0, 2, params=TUNED).q.values
-    paper = learn_route(d, 0, 2, params=TUNED, reward="paper").q.values
+    objective = learn_route(d, 0, 2, params=TUNED).q_table.values
+    paper = learn_route(d, 0, 2, params=TUNED, reward="paper").q_table.values
     assert (objective[0, 1], objective[1, 2]) == pytest.approx((-3.0, -2.0), rel=1e-5)
     assert (paper[0, 1], paper[1, 2]) == pytest.approx((-1.0, 0.0), abs=1e-5)
     mdp = RoutingMDP(d, 2, reward="paper")
@@ -122,7 +125,7 @@ def test_attack_that_isolates_the_destination_makes_it_unreachable():
     before = learn_route(d, 0, 3)
     cut = d.copy()
     cut[2, :] = cut[:, 2] = INF                      # node 2 destroyed
-    after = learn_route(cut, 0, 3, warm_start=before.q)
+    after = learn_route(cut, 0, 3, warm_start=before.q_table)
     assert before.path == [0, 1, 2, 3]
     assert not after.reachable and after.path is None and after.episodes == 0
 
@@ -160,25 +163,25 @@ def test_warm_start_removes_dead_actions_and_keeps_the_rest():
     dead = before.path[1]
     attacked = topo.with_attacked([topo.ids[dead]]).delay_s
     mdp = RoutingMDP(attacked, 19)
-    warm = warm_start_q(before.q, mdp, initial_q(mdp, TUNED.q_init))
+    warm = warm_start_q(before.q_table, mdp, initial_q(mdp, TUNED.q_init))
     assert np.all(warm[dead, :] == -INF) and np.all(warm[:, dead] == -INF)
     alive = np.isfinite(attacked)
     alive[19, :] = False                             # the destination takes no action
-    assert np.array_equal(warm[alive], before.q.values[alive])
-    after = learn_route(attacked, 0, 19, warm_start=before.q)
+    assert np.array_equal(warm[alive], before.q_table.values[alive])
+    after = learn_route(attacked, 0, 19, warm_start=before.q_table)
     assert dead not in after.path
 
 
 def test_warm_start_for_another_destination_is_rejected():
     d = line(1e-4, 1e-4)
-    q = learn_route(d, 0, 2).q
+    q_table = learn_route(d, 0, 2).q_table
     with pytest.raises(ValueError, match="destination"):
-        learn_route(d, 2, 0, warm_start=q)
+        learn_route(d, 2, 0, warm_start=q_table)
     with pytest.raises(ValueError, match="reward"):
-        learn_route(d, 0, 2, warm_start=q, reward="paper")
+        learn_route(d, 0, 2, warm_start=q_table, reward="paper")
 
 
-# Policy (20) and greedy extraction.
+# Policy (22) and greedy extraction.
 def test_epsilon_one_explores_only_existing_actions():
     rng = np.random.default_rng(0)
     row = np.array([-INF, -5.0, -INF, -1.0, -3.0])
@@ -195,15 +198,15 @@ def test_greedy_ties_are_broken_at_random():
 
 def test_greedy_path_is_loop_free_and_fails_honestly():
     # Q points 0 -> 1 -> 0 -> ...; the loop-free walk takes 1 -> 2 instead of returning.
-    q = np.array([[-INF, -1.0, -INF], [-1.0, -INF, -9.0], [-INF, -INF, -INF]])
-    assert greedy_path(q, 0, 2) == [0, 1, 2]
+    q_values = np.array([[-INF, -1.0, -INF], [-1.0, -INF, -9.0], [-INF, -INF, -INF]])
+    assert greedy_path(q_values, 0, 2) == [0, 1, 2]
     stuck = np.array([[-INF, -1.0, -INF], [-1.0, -INF, -INF], [-INF, -INF, -INF]])
     assert greedy_path(stuck, 0, 2) is None
 
 
 def test_td_errors_along_a_consistent_path_are_zero():
-    q = np.array([[-INF, -3.0, -INF], [-INF, -INF, -2.0], [-INF, -INF, -INF]])
-    td = path_td_errors(q, [0, 1, 2], np.array([-1.0, -2.0]), gamma=1.0)
+    q_values = np.array([[-INF, -3.0, -INF], [-INF, -INF, -2.0], [-INF, -INF, -INF]])
+    td = path_td_errors(q_values, [0, 1, 2], np.array([-1.0, -2.0]), gamma=1.0)
     assert td.tolist() == [0.0, 0.0]
 
 
@@ -244,7 +247,7 @@ def test_learn_route_is_deterministic_for_a_seed(algorithm):
     a = learn_route(delay, 2, 15, algorithm, seed=3)
     b = learn_route(delay, 2, 15, algorithm, seed=3)
     assert a.path == b.path and a.rewards == b.rewards and a.steps == b.steps
-    assert np.array_equal(a.q.values, b.q.values)
+    assert np.array_equal(a.q_table.values, b.q_table.values)
 
 
 def test_explicit_episode_count_is_trained_exactly():
@@ -294,11 +297,44 @@ def test_underestimated_pairs_finds_a_value_below_its_one_step_backup():
     d = one_way_line(0.01, 0.01)
     mdp = RoutingMDP(d, 2)
     from mavroute.rl.certified import underestimated_pairs
-    q = np.full((3, 3), -INF)
-    q[0, 1], q[1, 2] = -5.0, -1.0
-    assert underestimated_pairs(q, mdp, 1.0, 1e-9) == [(0, 1)]
-    q[0, 1] = -2.0
-    assert underestimated_pairs(q, mdp, 1.0, 1e-9) == []
+    q_values = np.full((3, 3), -INF)
+    q_values[0, 1], q_values[1, 2] = -5.0, -1.0
+    assert underestimated_pairs(q_values, mdp, 1.0, 1e-9) == [(0, 1)]
+    q_values[0, 1] = -2.0
+    assert underestimated_pairs(q_values, mdp, 1.0, 1e-9) == []
+
+
+def test_stopping_rule_stops_on_a_stable_path_only_once_it_is_certified():
+    # 0 -> 1 -> 3 (2 ms a hop) and 0 -> 2 -> 3 (1 ms a hop), one-way. Q is exact along the slow
+    # route and Q(0, 2) is below its backup: stable, so the plain rule stops; the certificate
+    # names (0, 2), and once Q(0, 2) is repaired the greedy path moves to the fast route.
+    d = np.full((4, 4), INF)
+    d[0, 1] = d[1, 3] = 2e-3
+    d[0, 2] = d[2, 3] = 1e-3
+    mdp = RoutingMDP(d, 3)
+    q_values = initial_q(mdp, "hop-bound")
+    q_values[0, 1], q_values[1, 3], q_values[0, 2] = -0.4, -0.2, -1.0
+    assert StoppingRule(mdp, 0, TUNED.with_(certify=False)).check(q_values).stop
+    rule = StoppingRule(mdp, 0, TUNED)
+    verdict = rule.check(q_values)
+    assert not verdict.stop and verdict.repairs == [(0, 2)]
+    assert rule.still_low(q_values, (0, 2), verdict.tol)
+    q_values[0, 2] = -0.2                            # what the repair episode learns
+    assert not rule.still_low(q_values, (0, 2), verdict.tol)
+    assert greedy_path(q_values, 0, 3) == [0, 2, 3] and rule.check(q_values).stop
+
+
+def test_stopping_rule_waits_while_the_greedy_path_has_td_errors():
+    d = one_way_line(0.01, 0.01)
+    mdp = RoutingMDP(d, 2)
+    q_values = initial_q(mdp, "zero")                # Q(0,1) = 0 but r(0,1) + Q(1,2) = -1
+    verdict = StoppingRule(mdp, 0, TUNED).check(q_values)
+    assert not verdict.stop and verdict.repairs == []
+
+
+def test_result_keeps_its_q_table_under_the_former_name_q():
+    res = learn_route(line(1e-4, 1e-4), 0, 2)
+    assert res.q is res.q_table and res.q_table.destination == 2
 
 
 def test_certification_repairs_what_the_traces_left_underestimated():
@@ -317,9 +353,9 @@ def test_q_routing_estimates_converge_to_delivery_times():
     # Boyan & Littman: Q_x(d, y) -> T_xy + min_z Q_y(d, z). On the one-way line 0 -> 1 -> 2 with
     # 10 ms and 20 ms hops: Q_1(2, 2) = 20 ms, Q_0(2, 1) = 30 ms (stored as -100 x seconds).
     res = learn_route(one_way_line(0.01, 0.02), 0, 2, "q-routing", episodes=40)
-    q = res.q.values
-    assert -q[1, 2] / 100 == pytest.approx(0.02)
-    assert -q[0, 1] / 100 == pytest.approx(0.03, rel=1e-6)
+    q_values = res.q_table.values
+    assert -q_values[1, 2] / 100 == pytest.approx(0.02)
+    assert -q_values[0, 1] / 100 == pytest.approx(0.03, rel=1e-6)
     # lr 0.5: after one packet, Q_0(2, 1) = 0.5 (10 ms + 0) = 5 ms, Q_1(2, 2) = 10 ms.
-    one = learn_route(one_way_line(0.01, 0.02), 0, 2, "q-routing", episodes=1).q.values
+    one = learn_route(one_way_line(0.01, 0.02), 0, 2, "q-routing", episodes=1).q_table.values
     assert (-one[0, 1] / 100, -one[1, 2] / 100) == pytest.approx((0.005, 0.01))
