@@ -10,7 +10,9 @@ builds benchmarks 1, 2 and 6 of ``python -m tools.bench`` on the same functions:
   (:func:`mavroute.rl.evaluate.measure_convergence`) for every algorithm, paper and tuned
   presets;
 - ``reward``: the objective reward against the paper's literal reward (13);
-- ``levers``: the tuned preset with one lever reverted at a time.
+- ``levers``: the tuned preset with one lever reverted at a time;
+- ``start``: how much of the answer the tuned learner has before its first episode (the
+  hop-bound initial Q's greedy path) and whether Sarsa and Q-learning learn different Q-tables.
 
 Flows are drawn with a seeded generator (``--seed``, default 7, disjoint from the seeds the
 presets were tuned on); ten flows share each scenario. Each flow's attack is
@@ -31,6 +33,9 @@ from mavroute.delay import path_delay_s
 from mavroute.importance import attack_targets
 from mavroute.optimum import optimal_route
 from mavroute.rl import PAPER, Q_ROUTING, TUNED, LearnerParams, learn_route, measure_convergence
+from mavroute.rl.mdp import RoutingMDP
+from mavroute.rl.policy import greedy_path
+from mavroute.rl.train import starting_q
 from mavroute.scenario import generate
 
 FLOWS_PER_SCENARIO = 10
@@ -220,6 +225,42 @@ def levers(n_nodes: int, count: int, seed: int = 7, names=None) -> list[dict]:
     return rows
 
 
+def start(n_nodes: int, count: int, seed: int = 7) -> dict:
+    """What the tuned learner knows before its first episode, and what its episodes change.
+
+    Returns
+    -------
+    dict
+        Of the reachable flows (and of the multi-hop ones), the percentage whose greedy path
+        under the initial hop-bound Q is already Dijkstra-optimal; the percentage where Sarsa
+        and Q-learning end with bit-identical Q-tables; the default learner's median episodes
+        and mean repair episodes.
+    """
+    optimal_at_start, multi_hop, multi_hop_optimal, identical = 0, 0, 0, 0
+    episodes, repairs = [], []
+    cases = [f for f in flow_cases(n_nodes, count, seed) if np.isfinite(f.best_s)]
+    for f in cases:
+        mdp = RoutingMDP(f.delay_s, f.destination)
+        path = greedy_path(starting_q(mdp, TUNED), f.source, f.destination)
+        optimal = path is not None and path_delay_s(mdp.delay_s, path) <= f.best_s * (1 + 1e-9)
+        optimal_at_start += optimal
+        multi_hop += f.hops >= 2
+        multi_hop_optimal += optimal and f.hops >= 2
+        sarsa = learn_route(f.delay_s, f.source, f.destination, "sarsa")
+        q_learning = learn_route(f.delay_s, f.source, f.destination, "q-learning")
+        identical += np.array_equal(sarsa.q_table.values, q_learning.q_table.values)
+        default = learn_route(f.delay_s, f.source, f.destination)
+        episodes.append(default.episodes)
+        repairs.append(default.repairs)
+    share = lambda k, total: 100 * k / total if total else float("nan")  # noqa: E731
+    return {"N": n_nodes, "flows": len(cases), "multi-hop": multi_hop,
+            "optimal at start %": share(optimal_at_start, len(cases)),
+            "multi-hop optimal at start %": share(multi_hop_optimal, multi_hop),
+            "sarsa == q-learning Q %": share(identical, len(cases)),
+            "median episodes": float(np.median(episodes)),
+            "mean repairs": float(np.mean(repairs))}
+
+
 def markdown(rows: list[dict]) -> str:
     """A list of dicts as a markdown table."""
     if not rows:
@@ -231,11 +272,14 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+SECTIONS = ("optimality", "convergence", "reward", "levers", "start")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m tools.bench.levers", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("sections", nargs="*",
-                        default=["optimality", "convergence", "reward", "levers"])
+    parser.add_argument("sections", nargs="*", choices=SECTIONS, default=list(SECTIONS),
+                        metavar="SECTION", help=f"any of {', '.join(SECTIONS)} (default: all)")
     parser.add_argument("--nodes", default="20,50,100,250")
     parser.add_argument("--flows", type=int, default=200, help="flows per N (optimality)")
     parser.add_argument("--convergence-flows", type=int, default=30)
@@ -267,6 +311,10 @@ def main(argv=None) -> None:
         for n in (int(x) for x in args.lever_nodes.split(",")):
             rows += levers(n, args.flows, args.seed)
         print(markdown(rows), "\n", flush=True)
+
+    if "start" in args.sections:
+        print("## What the tuned learner knows before its first episode\n")
+        print(markdown([start(n, args.flows, args.seed) for n in nodes]), "\n", flush=True)
 
 
 if __name__ == "__main__":
