@@ -3,8 +3,9 @@
 The dataclass defaults are the paper's values (Sec. IV-A, Algorithm 1); each field's comment
 gives the project's tuned value beside it. Three presets are named:
 
-- :data:`PAPER`: exactly the paper, gamma 0.9, alpha 0.01, lambda 0.9, epsilon 0.001, Q = 0,
-  and no stopping rule of its own (the paper gives none; ``certify`` is off).
+- :data:`PAPER`: exactly the paper, gamma 0.9, alpha 0.01, lambda 0.9, epsilon 0.001, Q = 0.
+  The paper gives no stopping rule: ``learn_route(episodes=K)`` runs K episodes, and with
+  ``episodes=None`` only the uncertified half of the project's rule applies.
 - :data:`TUNED`: the project default (``learn_route(params=None)`` and the service). Why each
   value differs from the paper is said on the field; the measurements behind it are in
   ``docs/LEARNERS.md``.
