@@ -9,6 +9,7 @@ one attack selection of ``mavroute route``, the simulator and the experiments.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Collection
 
 import networkx as nx
@@ -187,7 +188,25 @@ def attack_targets(topology, k: int, protected: Collection[int] = (), method: st
     >>> attack_targets(topo, 1), attack_targets(topo, 1, protected={2})
     ([2], [1])
     """
+    if sequential:
+        return attack_order(_ranking_graph(topology), k, method, sequential=True,
+                            protected=set(protected), seed=seed)
+    if k < 0:
+        raise ValueError(f"k must be >= 0, got {k}")
+    rankings = _STATIC_RANKINGS.setdefault(topology, {})
+    order = rankings.get((method, seed))
+    if order is None:  # a static ranking does not depend on protected: rank once per topology
+        order = rankings[(method, seed)] = ranking(scores(_ranking_graph(topology), method, seed))
+    protected = set(protected)
+    return [n for n in order if n not in protected][:k]
+
+
+_STATIC_RANKINGS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Topology -> {(method, seed): static ranking}; a Topology is immutable, so it is ranked once."""
+
+
+def _ranking_graph(topology) -> nx.Graph:
+    """The graph the attacker ranks: the topology without its attacked UAVs."""
     graph = topology.graph()
     graph.remove_nodes_from(topology.attacked)
-    return attack_order(graph, k, method, sequential=sequential, protected=set(protected),
-                        seed=seed)
+    return graph

@@ -46,31 +46,6 @@ class _AllPairs:
         return self.truth.node_ids(reversed(path))
 
 
-def _static_attack(truth: Topology, k: int, most_protected: int):
-    """``protected -> importance.attack_targets(truth, k, protected)`` for sets of at most
-    ``most_protected`` ids, each distinct answer ranked once.
-
-    The static attack takes the first ``k`` UAVs of one ranking that are not protected, so
-    they lie among its first ``k + most_protected``; protected ids outside those cannot change
-    the answer, and the answer is cached by the protected ids inside them.
-    """
-    if k == 0:
-        return lambda protected: ()
-    pool = frozenset(importance.attack_targets(truth, k + most_protected))
-
-    @lru_cache(maxsize=None)
-    def targets(relevant: frozenset[int]) -> tuple[int, ...]:
-        return tuple(importance.attack_targets(truth, k, protected=relevant))
-
-    def sparing(protected) -> tuple[int, ...]:
-        protected = frozenset(protected)
-        if len(protected) > most_protected:
-            return tuple(importance.attack_targets(truth, k, protected=protected))
-        return targets(pool & protected)
-
-    return sparing
-
-
 def hit_flows(truth: Topology, flows: Sequence[Flow], targets: Sequence[int]) -> list[Flow]:
     """The flows whose optimal path on ``truth`` runs through one of ``targets``."""
     paths = _AllPairs(truth)
@@ -98,7 +73,6 @@ def pick_flows(truth: Topology, n_flows: int, k: int, seed: int = 0) -> list[Flo
         it. Otherwise (or with ``k`` 0) relayed flows that survive it. Empty only when no pair
         needs a relay.
     """
-    targets_sparing = _static_attack(truth, k, most_protected=2 * n_flows)
     intact = _AllPairs(truth)
 
     @lru_cache(maxsize=None)
@@ -107,7 +81,8 @@ def pick_flows(truth: Topology, n_flows: int, k: int, seed: int = 0) -> list[Flo
 
     def acceptable(flows: list[Flow], need_cut: bool) -> bool:
         """Every flow survives the attack, and (``need_cut``) at least one is cut by it."""
-        targets = targets_sparing({n for f in flows for n in f})
+        endpoints = {n for f in flows for n in f}
+        targets = tuple(importance.attack_targets(truth, k, protected=endpoints))
         cut = any(set(intact.path(f)[1:-1]) & set(targets) for f in flows)
         return (cut or not need_cut) and all(after(targets).path(f) is not None for f in flows)
 

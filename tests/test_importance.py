@@ -112,3 +112,19 @@ def test_destroyed_uavs_are_not_targets_again():
     first = attack_targets(truth, 2)
     again = attack_targets(truth.with_attacked(first), 2)
     assert not set(first) & set(again)
+
+
+def test_attack_targets_ranks_a_topology_once_for_every_protected_set(monkeypatch):
+    from mavroute import importance
+    from mavroute.topology import build_topology
+
+    topo = build_topology(range(1, 7), [[100.0 * i, 0, 0] for i in range(6)], [1] * 6)
+    calls = []
+    real = importance.scores
+    monkeypatch.setattr(importance, "scores", lambda *a, **kw: calls.append(a) or real(*a, **kw))
+    answers = [importance.attack_targets(topo, 2, protected=p) for p in ({1}, {2, 3}, set())]
+    assert len(calls) == 1
+    order = importance.ranking(real(topo.graph(), "nirm"))
+    assert answers == [[n for n in order if n not in p][:2] for p in ({1}, {2, 3}, set())]
+    importance.attack_targets(topo, 2, sequential=True)
+    assert len(calls) > 1  # a sequential attack re-ranks after each removal
