@@ -17,8 +17,9 @@ the modules inside it (``mavroute.link`` must not import the codec eagerly, sinc
 To adjust the layering, edit :data:`LAYERS`: one entry per layer, lowest first, each with the
 module names or package prefixes that belong to it. A module belongs to the entry with the
 longest prefix that matches it, so a module not listed yet (the tree is being moved) takes
-the layer of its package; a module of ``mavroute`` matched by no entry takes the lowest layer,
-the strictest default, and violation messages say when a layer came from such a default.
+the layer of its package (``mavroute.link._framing`` is in "link"). A module that no entry
+covers (a new ``mavroute/foo.py``) takes :data:`UNLISTED_LAYER`, and violation messages say
+when a layer came from that default.
 
 A third check keeps the core sans-IO: no module below the "io" layer (nor mavroute.replay)
 imports asyncio, socket or selectors, directly or through the modules it imports.
@@ -36,7 +37,7 @@ PACKAGES = ("mavroute", "sim")
 
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("model", (
-        "mavroute",  # the package __init__, and the default for unlisted mavroute modules
+        "mavroute:",  # the package __init__ only (see layer_of)
         "mavroute.ids",
         "mavroute.argtypes",
         "mavroute.logutil",
@@ -82,7 +83,13 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "mavroute.__main__",
     )),
 ]
-"""Layers, lowest first. A module may import modules of its own layer or of a lower one."""
+"""Layers, lowest first. A module may import modules of its own layer or of a lower one.
+Each entry is a module name, which covers the modules below it too, or a name ending in
+``:``, which covers that one module only."""
+
+UNLISTED_LAYER = "demo/cli"
+"""The layer of a module no entry covers (a new top-level ``mavroute`` module): the top, so
+it may import anything, and a lower module that imports it is reported until it is listed."""
 
 _OLD_TREE = not (ROOT / "mavroute" / "control").is_dir()
 """True before the restructuring of issue 8 lands (no mavroute/control/ package yet)."""
@@ -182,17 +189,19 @@ def import_graph(module_level_only: bool = False) -> dict[str, set[str]]:
 
 
 def layer_of(module: str) -> tuple[int, str, bool]:
-    """(layer index, layer name, whether the layer came from a package-prefix default)."""
-    best: tuple[int, int, str, str] | None = None  # (prefix length, index, name, prefix)
+    """(layer index, layer name, whether the layer is :data:`UNLISTED_LAYER`'s default)."""
+    best: tuple[int, int, str] | None = None  # (prefix length, index, name)
     for index, (name, prefixes) in enumerate(LAYERS):
         for prefix in prefixes:
-            if module == prefix or module.startswith(prefix + "."):
+            exact = prefix.endswith(":")
+            prefix = prefix.rstrip(":")
+            if module == prefix or (not exact and module.startswith(prefix + ".")):
                 if best is None or len(prefix) > best[0]:
-                    best = (len(prefix), index, name, prefix)
-    if best is None:  # not in any layer: a new top-level package; give it the top layer
-        return len(LAYERS) - 1, LAYERS[-1][0], True
-    _, index, name, prefix = best
-    return index, name, prefix != module and prefix in PACKAGES
+                    best = (len(prefix), index, name)
+    if best is None:
+        index = [name for name, _ in LAYERS].index(UNLISTED_LAYER)
+        return index, UNLISTED_LAYER, True
+    return best[1], best[2], False
 
 
 def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -276,7 +285,8 @@ def upward_imports(graph: dict[str, set[str]], eager: dict[str, set[str]]) -> li
         for target in sorted(graph[module]):
             theirs, their_name, their_default = layer_of(target)
             if theirs > mine:
-                note = " (layers from package defaults)" if my_default or their_default else ""
+                note = f" (not in LAYERS: {UNLISTED_LAYER} by default)" \
+                    if my_default or their_default else ""
                 lines.append(f"{module} [{my_name}] imports {target} [{their_name}]{note}")
         parts = module.split(".")
         for k in range(1, len(parts)):
@@ -363,7 +373,8 @@ def test_layers_classify_the_target_tree():
     assert layer_of("mavroute.rl.certified")[1] == "rl"
     assert layer_of("sim.swarm")[1] == "sim"
     assert layer_of("mavroute.cli")[1] == "demo/cli"
-    assert layer_of("mavroute.newthing") == (0, "model", True)
+    assert layer_of("mavroute") == (0, "model", False)
+    assert layer_of("mavroute.newthing") == (len(LAYERS) - 1, "demo/cli", True)
 
 
 def test_a_package_init_counts_for_every_module_inside_it():
