@@ -242,6 +242,8 @@ def to_json(entry: LogEntry) -> dict:
     """
     data = entry.message.to_dict()
     data.pop("mavpackettype", None)
+    if isinstance(data.get("data"), (bytes, bytearray)):  # an UNKNOWN_ message's raw packet
+        data["data"] = list(data["data"])
     for key, value in data.items():
         if isinstance(value, (bytes, bytearray)):
             data[key] = value.decode("utf-8", errors="backslashreplace")
