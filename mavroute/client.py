@@ -8,14 +8,18 @@ an ``udpout:`` endpoint of :mod:`mavroute.link.transport`.
 A notice (ROUTE_ATTACK_NOTICE, 61501)
 -------------------------------------
 * Its ``seq`` is drawn at random (16 bits) for each notice, so that a client started again
-  does not reuse the seq it sent a moment ago (the service answers a copy of an applied
-  notice DUPLICATE and applies nothing).
+  does not reuse the seq it sent a moment ago (a service may answer a reused seq DUPLICATE
+  and apply nothing). Should that happen anyway, a DUPLICATE that answers the very first
+  send (before any retry could have been applied) is a collision with an older notice: the
+  notice is made again with a fresh seq, at most :data:`MAX_RENEWALS` times. A seq given by
+  the caller is never changed.
 * Its ``time_usec`` is the UNIX time at which the notice was made, in microseconds, fixed
   once: every retry is the same notice, same seq, same time_usec, same content. Only the
   MAVLink packet around it is new each time (packet sequence number and, with a key, a newer
   signing timestamp, without which the service would refuse the copy as replayed). The
-  service keeps, per attacked UAV, the notice with the newest time_usec; a fixed time_usec
-  makes a retry the same notice under that rule as well as under the (sender, seq) rule.
+  dialect lets the notice with the newest time_usec win per attacked UAV: with time_usec
+  fixed, a retry is never a newer notice than its first copy, and a later command (a new
+  notice) is newer than every earlier one.
 * It is sent again until a ROUTE_ATTACK_ACK (61502) with the same seq and attacked_system
   arrives, after :data:`RETRY_DELAYS_S` and then every :data:`MAX_RETRY_DELAY_S`, until the
   timeout.
@@ -35,8 +39,8 @@ from __future__ import annotations
 import asyncio
 import secrets
 import time
-from dataclasses import dataclass, field
-from typing import Optional
+from dataclasses import dataclass, field, replace
+from typing import Callable, Optional
 
 from .ids import NOTIFIER_SYSID
 from .link.codec import Codec
@@ -59,6 +63,8 @@ DEFAULT_TIMEOUT_S = 5.0
 #: Waits after the first sends of a notice; then every MAX_RETRY_DELAY_S.
 RETRY_DELAYS_S = (0.2, 0.3, 0.4)
 MAX_RETRY_DELAY_S = 0.5
+#: Fresh seqs tried after DUPLICATE answers a first send (a seq collision).
+MAX_RENEWALS = 3
 #: ROUTE_FLOW has no ACK: this many copies, this far apart.
 FLOW_COPIES = 3
 FLOW_GAP_S = 0.1
@@ -102,7 +108,8 @@ class NoticeResult:
     latest send to the ACK (None on timeout); the ACK does not say which copy it answers, so
     after several sends it may answer an earlier one. ``dropped`` counts the replies the codec
     refused by reason (``unsigned``, ``bad_signature``, ...), ``send_errors`` the sends the
-    OS refused by kind (``ConnectionRefusedError`` when nothing listens).
+    OS refused by kind (``ConnectionRefusedError`` when nothing listens). ``renewed_seqs``
+    are the seqs given up after a DUPLICATE to their first send (``seq`` is the last one).
     """
 
     to: str
@@ -116,6 +123,7 @@ class NoticeResult:
     elapsed_s: float
     dropped: dict = field(default_factory=dict)
     send_errors: dict = field(default_factory=dict)
+    renewed_seqs: tuple = ()
 
     @property
     def ok(self) -> bool:
@@ -127,7 +135,7 @@ class NoticeResult:
                 "result": self.result, "sends": self.sends, "seq": self.seq,
                 "time_usec": self.time_usec, "rtt_s": self.rtt_s,
                 "elapsed_s": self.elapsed_s, "to": self.to, "dropped": dict(self.dropped),
-                "send_errors": dict(self.send_errors)}
+                "send_errors": dict(self.send_errors), "renewed_seqs": list(self.renewed_seqs)}
 
 
 class NoticeExchange:
@@ -147,6 +155,10 @@ class NoticeExchange:
         The notice's time (UNIX microseconds); the same for every retry.
     timeout_s : float
         Give up this long after the first send.
+    renew_seq : callable or None
+        Returns a fresh seq. When given, a DUPLICATE answering the first send of a seq (a
+        collision with an older notice) makes the notice again with a fresh seq, at most
+        :data:`MAX_RENEWALS` times; ``renewed`` lists the seqs given up.
 
     Examples
     --------
@@ -162,12 +174,16 @@ class NoticeExchange:
     """
 
     def __init__(self, codec: Codec, attacked_system: int, state: int, *, seq: int,
-                 time_usec: int, timeout_s: float = DEFAULT_TIMEOUT_S) -> None:
+                 time_usec: int, timeout_s: float = DEFAULT_TIMEOUT_S,
+                 renew_seq: Optional[Callable[[], int]] = None) -> None:
         self.codec = codec
         self.notice = AttackNotice(codec.sysid, codec.compid, time_usec, seq, attacked_system,
                                    state)
         self.timeout_s = timeout_s
+        self.renew_seq = renew_seq
+        self.renewed: list[int] = []
         self.sends = 0
+        self._sends_of_seq = 0
         self.result: Optional[str] = None
         self.rtt_s: Optional[float] = None
         self._first_send: Optional[float] = None
@@ -182,7 +198,9 @@ class NoticeExchange:
         """When the next copy is due (monotonic seconds); 0 before the first send."""
         if self._last_send is None:
             return 0.0
-        return self._last_send + retry_delay_s(self.sends)
+        if self._sends_of_seq == 0:  # renewed: the new notice is due at once
+            return self._last_send
+        return self._last_send + retry_delay_s(self._sends_of_seq)
 
     def deadline(self) -> float:
         """When the exchange times out; ``inf`` before the first send."""
@@ -196,12 +214,18 @@ class NoticeExchange:
             self._first_send = now
         self._last_send = now
         self.sends += 1
+        self._sends_of_seq += 1
         return self.codec.encode(self.notice)
 
     def receive(self, datagram: bytes, peer: object, now: float) -> bool:
         """Read one datagram; True when it held the ACK of our notice (the exchange is done)."""
         for event in self.codec.receive(datagram, peer):
             if self.done or not self._answers(event):
+                continue
+            if self._collided(event):
+                self.renewed.append(self.notice.seq)
+                self.notice = replace(self.notice, seq=self.renew_seq())
+                self._sends_of_seq = 0
                 continue
             self.result = RESULT_NAMES.get(event.result, f"RESULT_{event.result}")
             self.rtt_s = now - self._last_send if self._last_send is not None else None
@@ -212,6 +236,11 @@ class NoticeExchange:
         if not self.done and now >= self.deadline():
             self.result = TIMEOUT
         return self.done
+
+    def _collided(self, ack: AttackAck) -> bool:
+        """DUPLICATE for a seq sent once: no copy of ours was applied before, an older one was."""
+        return (ack.result == DUPLICATE and self._sends_of_seq == 1
+                and self.renew_seq is not None and len(self.renewed) < MAX_RENEWALS)
 
     def _answers(self, event) -> bool:
         return (isinstance(event, AttackAck) and event.seq == self.notice.seq
@@ -240,7 +269,8 @@ async def send_notice(to: str, attacked_system: int, state: int, *,
     timeout_s : float
         Give up after this long without the ACK.
     seq : int or None
-        The notice's seq; None draws a random one (:func:`new_seq`).
+        The notice's seq; None draws a random one (:func:`new_seq`), and a fresh one should
+        the service answer DUPLICATE to its first send (see :class:`NoticeExchange`).
 
     Returns
     -------
@@ -258,21 +288,24 @@ async def send_notice(to: str, attacked_system: int, state: int, *,
                   accept_unsigned_telemetry=signing_key is None)
     exchange = NoticeExchange(codec, attacked_system, state,
                               seq=new_seq() if seq is None else seq,
-                              time_usec=int(time.time() * 1e6), timeout_s=timeout_s)
-    answered = asyncio.Event()
+                              time_usec=int(time.time() * 1e6), timeout_s=timeout_s,
+                              renew_seq=new_seq if seq is None else None)
+    heard = asyncio.Event()  # a datagram arrived: the exchange may be done or renewed
 
     def on_datagram(data: bytes, addr) -> None:
-        if exchange.receive(data, addr, time.monotonic()):
-            answered.set()
+        exchange.receive(data, addr, time.monotonic())
+        heard.set()
 
     endpoint = await _open(to, on_datagram)
     started = time.monotonic()
     try:
         while not exchange.expire(time.monotonic()):
-            endpoint.send(exchange.send(time.monotonic()))
+            if time.monotonic() >= exchange.next_send_at():
+                endpoint.send(exchange.send(time.monotonic()))
             wait_s = min(exchange.next_send_at(), exchange.deadline()) - time.monotonic()
+            heard.clear()
             try:
-                await asyncio.wait_for(answered.wait(), max(wait_s, 0.0))
+                await asyncio.wait_for(heard.wait(), max(wait_s, 0.0))
             except asyncio.TimeoutError:
                 pass
     finally:
@@ -282,7 +315,8 @@ async def send_notice(to: str, attacked_system: int, state: int, *,
                         seq=notice.seq, time_usec=notice.time_usec, result=exchange.result,
                         sends=exchange.sends, rtt_s=exchange.rtt_s,
                         elapsed_s=time.monotonic() - started, dropped=dict(codec.drops),
-                        send_errors=dict(endpoint.send_errors))
+                        send_errors=dict(endpoint.send_errors),
+                        renewed_seqs=tuple(exchange.renewed))
 
 
 async def send_flow(to: str, source: int, destination: int, action: int, *,

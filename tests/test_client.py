@@ -29,6 +29,7 @@ from mavroute.link.events import (
     ACCEPTED,
     ACTION_ADD,
     ACTION_REMOVE,
+    DUPLICATE,
     STATE_ATTACKED,
     STATE_RESTORED,
     AttackAck,
@@ -73,6 +74,29 @@ def test_only_the_ack_of_this_seq_and_uav_ends_the_exchange():
     assert not exchange.expire(now=11.9)
     assert exchange.receive(service.encode(AttackAck(250, 9, 3, 3)), "service", now=10.2)
     assert exchange.result == "UNKNOWN_SYSTEM"
+
+
+def test_duplicate_to_a_first_send_is_a_seq_collision_and_renews_the_seq():
+    client, service = Codec(250, 190), Codec(245, 191)
+    fresh = iter([500, 501])
+    exchange = NoticeExchange(client, 3, STATE_ATTACKED, seq=9, time_usec=0,
+                              renew_seq=lambda: next(fresh))
+    exchange.send(now=0.0)
+    assert not exchange.receive(service.encode(AttackAck(250, 9, 3, DUPLICATE)), "s", now=0.01)
+    assert exchange.renewed == [9] and exchange.next_send_at() == 0.0  # due at once
+    (notice,) = service.receive(exchange.send(now=0.01), "client")
+    assert (notice.seq, notice.attacked_system, notice.state) == (500, 3, STATE_ATTACKED)
+    exchange.send(now=0.3)  # a retry: now DUPLICATE may answer the first copy, applied
+    assert exchange.receive(service.encode(AttackAck(250, 500, 3, DUPLICATE)), "s", now=0.31)
+    assert exchange.result == "DUPLICATE" and exchange.sends == 3
+
+
+def test_a_seq_chosen_by_the_caller_is_never_renewed():
+    client, service = Codec(250, 190), Codec(245, 191)
+    exchange = NoticeExchange(client, 3, STATE_ATTACKED, seq=9, time_usec=0)
+    exchange.send(now=0.0)
+    assert exchange.receive(service.encode(AttackAck(250, 9, 3, DUPLICATE)), "s", now=0.01)
+    assert exchange.result == "DUPLICATE" and exchange.renewed == []
 
 
 def test_an_unanswered_exchange_times_out_at_its_deadline():
@@ -144,9 +168,36 @@ def test_a_lost_notice_is_sent_again_until_acknowledged():
                                        timeout_s=WAIT_S)
         finally:
             server.close()
-        assert result.result == "ACCEPTED" and result.sends == 3
+        assert result.result == "ACCEPTED" and result.sends >= 3  # 3 unless the ACK is slow
         assert len({(e.seq, e.time_usec, e.attacked_system, e.state) for e in heard}) == 1
         assert heard[0].seq == 123 and heard[0].time_usec == result.time_usec
+
+    run(body())
+
+
+def test_a_reused_seq_answered_duplicate_is_sent_again_as_a_new_notice():
+    """A fake service that has seen the client's first seq before (a restarted client)."""
+    async def body():
+        server_codec = Codec(245, 191)
+        heard = []
+
+        def on_datagram(data, addr):
+            for event in server_codec.receive(data, addr):
+                result = DUPLICATE if not heard or event.seq == heard[0].seq else ACCEPTED
+                heard.append(event)
+                server.send(server_codec.encode(AttackAck(250, event.seq, event.attacked_system,
+                                                          result)), addr)
+
+        server = await open_udp("udpin:127.0.0.1:0", on_datagram)
+        try:
+            result = await send_notice(to(server.local_address), 5, STATE_RESTORED,
+                                       timeout_s=WAIT_S)
+        finally:
+            server.close()
+        assert result.result == "ACCEPTED" and set(result.renewed_seqs) == {heard[0].seq}
+        assert result.seq != heard[0].seq and result.sends >= 2
+        assert {(e.time_usec, e.attacked_system, e.state) for e in heard} == \
+            {(result.time_usec, 5, STATE_RESTORED)}
 
     run(body())
 
