@@ -390,6 +390,7 @@ async def mavroute(*args):
     return proc.returncode, out.decode(), err.decode()
 
 
+@pytest.mark.slow
 def test_console_script_against_a_real_serve(tmp_path):
     with ServeProcess(tmp_path, "--flow", "1:5") as serve:
         target = to(serve.address)
@@ -405,6 +406,8 @@ def test_console_script_against_a_real_serve(tmp_path):
                 code, out, _ = await mavroute("notice", "--to", target, "--attack", "3", "--json")
                 again = json.loads(out)
                 assert code == 0 and again["result"] in ("ACCEPTED", "DUPLICATE"), out
+                assert again["seq"] != first["seq"]  # a new notice (a drawn seq the service
+                # remembers is answered DUPLICATE at once, and the client draws again)
                 code, out, _ = await mavroute("notice", "--to", target, "--attack", "99")
                 assert code == 1 and out.startswith("UNKNOWN_SYSTEM"), out
                 code, out, _ = await mavroute("notice", "--to", target, "--restore", "3")
@@ -425,6 +428,7 @@ def test_console_script_against_a_real_serve(tmp_path):
     assert "uav 3 destroyed" in log and "flow 7->4 added" in log
 
 
+@pytest.mark.slow
 def test_console_script_signing_against_a_real_serve(tmp_path):
     key_file = tmp_path / "swarm.key"
     key_file.write_text("swarm passphrase\n")

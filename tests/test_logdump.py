@@ -71,8 +71,9 @@ def test_real_log_positions_match_pymavlinks_mavlogdump(capsys, tmp_path):
 
 @needs_real_log
 def test_real_log_damage_is_reported_not_fatal(capsys):
-    code, _, err = dump(capsys, REAL_LOG, "--types", "HEARTBEAT")
-    assert code == 0
+    code, out, err = dump(capsys, REAL_LOG, "--types", "HEARTBEAT")
+    assert code == 0 and len(out) > 300  # the log has torn writes (README of its directory)
+    assert any("stray bytes skipped" in line for line in err)
     assert all(line.startswith("mavroute log: warning: ") for line in err)
 
 
@@ -99,6 +100,7 @@ def served_tlog(tmp_path_factory):
     return tlog
 
 
+@pytest.mark.loopback
 def test_served_tlog_decodes_our_dialect_by_name(capsys, served_tlog):
     code, out, err = dump(capsys, served_tlog, "--json")
     assert code == 0 and err == []
@@ -118,6 +120,7 @@ def test_served_tlog_decodes_our_dialect_by_name(capsys, served_tlog):
     assert isinstance(hop["meta"]["timestamp"], float)
 
 
+@pytest.mark.loopback
 def test_types_filters_by_name_in_any_case(capsys, served_tlog):
     code, out, _ = dump(capsys, served_tlog, "--types", "route_next_hop,Route_Attack_Ack")
     assert code == 0 and out
@@ -128,6 +131,7 @@ def test_types_filters_by_name_in_any_case(capsys, served_tlog):
                                      "result : 0}") for ack in acks)
 
 
+@pytest.mark.loopback
 def test_text_lines_look_like_mavlogdump(capsys, served_tlog):
     code, out, _ = dump(capsys, served_tlog, "--types", "ROUTE_FLOW")
     assert code == 0 and len(out) >= 1
@@ -136,6 +140,7 @@ def test_text_lines_look_like_mavlogdump(capsys, served_tlog):
     assert message == "ROUTE_FLOW {source : 7, destination : 4, action : 1}"
 
 
+@pytest.mark.loopback
 def test_console_script_prints_the_served_tlog(served_tlog):
     async def body():
         return await mavroute("log", str(served_tlog), "--types", "ROUTE_ATTACK_NOTICE",
@@ -149,6 +154,7 @@ def test_console_script_prints_the_served_tlog(served_tlog):
 
 # --- bad input ---------------------------------------------------------------------------
 
+@pytest.mark.loopback
 def test_unknown_type_is_a_usage_error_listing_ours(capsys, served_tlog):
     code, out, err = dump(capsys, served_tlog, "--types", "ROUTE_NEXT_HOPS,HEARTBEAT")
     assert code == 2 and out == [] and len(err) == 1
@@ -233,6 +239,8 @@ def _pymavlink_with_a_private_dialects_dir(root: Path) -> Path:
     return v20
 
 
+@pytest.mark.loopback
+@pytest.mark.slow
 def test_mavlogdump_recipe_decodes_our_dialect(tmp_path, served_tlog):
     """README: copy mavroute.xml into pymavlink's dialects/v20, run mavlogdump.py --dialect."""
     mavlogdump = shutil.which("mavlogdump.py", path=os.path.dirname(sys.executable))
