@@ -40,6 +40,49 @@ def _sparse(delay_s: np.ndarray) -> csr_matrix:
     return csr_matrix((delay_s[rows, cols], (rows, cols)), shape=delay_s.shape)
 
 
+class DelayGraph:
+    """One delay matrix as a sparse graph, built once, for many Dijkstra queries on it.
+
+    Building the sparse graph costs about as much as a query on it, so a recompute that asks
+    several questions of one topology builds it once.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> inf = np.inf
+    >>> g = DelayGraph(np.array([[inf, 1.0, 5.0], [1.0, inf, 1.0], [5.0, 1.0, inf]]))
+    >>> g.route(0, 2)
+    Route(path=[0, 1, 2], delay_s=2.0)
+    >>> g.delays_to(2).tolist()
+    [2.0, 1.0, 0.0]
+    """
+
+    def __init__(self, delay_s: np.ndarray):
+        self.delay_s = delay_s
+        self._forward = _sparse(delay_s)
+        self._reverse: csr_matrix | None = None
+
+    def route(self, source: int, destination: int) -> Route:
+        """The least-delay path from ``source`` to ``destination`` (see :func:`optimal_route`)."""
+        if source == destination:
+            return Route([source], 0.0)
+        dist, pred = dijkstra(self._forward, directed=True, indices=source,
+                              return_predecessors=True)
+        if not np.isfinite(dist[destination]):
+            return Route(None, float("inf"))
+        path = [destination]
+        while path[-1] != source:
+            path.append(int(pred[path[-1]]))
+        path.reverse()
+        return Route(path, float(dist[destination]))
+
+    def delays_to(self, destination: int) -> np.ndarray:
+        """The optimal remaining delay from every node to ``destination`` (see :func:`delays_to`)."""
+        if self._reverse is None:
+            self._reverse = self._forward.T.tocsr()
+        return dijkstra(self._reverse, directed=True, indices=destination)
+
+
 def optimal_route(delay_s: np.ndarray, source: int, destination: int) -> Route:
     """The least-delay path from ``source`` to ``destination`` (Dijkstra, directed).
 
@@ -63,17 +106,7 @@ def optimal_route(delay_s: np.ndarray, source: int, destination: int) -> Route:
     >>> optimal_route(d, 0, 2)
     Route(path=[0, 1, 2], delay_s=2.0)
     """
-    if source == destination:
-        return Route([source], 0.0)
-    dist, pred = dijkstra(_sparse(delay_s), directed=True, indices=source,
-                          return_predecessors=True)
-    if not np.isfinite(dist[destination]):
-        return Route(None, float("inf"))
-    path = [destination]
-    while path[-1] != source:
-        path.append(int(pred[path[-1]]))
-    path.reverse()
-    return Route(path, float(dist[destination]))
+    return DelayGraph(delay_s).route(source, destination)
 
 
 def delays_to(delay_s: np.ndarray, destination: int) -> np.ndarray:
@@ -81,7 +114,7 @@ def delays_to(delay_s: np.ndarray, destination: int) -> np.ndarray:
 
     One Dijkstra on the reversed graph. Entry ``destination`` is 0.
     """
-    return dijkstra(_sparse(delay_s).T.tocsr(), directed=True, indices=destination)
+    return DelayGraph(delay_s).delays_to(destination)
 
 
 def is_loop_free(path: Sequence[int]) -> bool:
@@ -102,15 +135,3 @@ def optimality_gap(delay_s: float, optimal_delay_s: float) -> float:
     if optimal_delay_s == 0:
         return 0.0 if delay_s == 0 else float("inf")
     return delay_s / optimal_delay_s - 1.0
-
-
-def next_hops(path: Sequence[int]) -> dict[int, tuple[int, int]]:
-    """Next-hop table of a path: node -> (next hop, hops to go). The destination is omitted.
-
-    Examples
-    --------
-    >>> next_hops([4, 2, 9])
-    {4: (2, 2), 2: (9, 1)}
-    """
-    n = len(path)
-    return {path[k]: (path[k + 1], n - 1 - k) for k in range(n - 1)}

@@ -52,6 +52,26 @@ def geometric_links(distance_m: np.ndarray, o_min_m: float, o_max_m: float) -> n
     return links
 
 
+def clear_attacked(matrix: np.ndarray, indices, value=False) -> np.ndarray:
+    """Cut every link of the nodes at ``indices``: set their rows and columns to ``value``.
+
+    The one attacked mask (Sec. II-A: a destroyed UAV keeps its index, loses every link).
+    Use ``value=False`` on a link matrix and ``value=np.inf`` on a delay matrix. Works in
+    place and returns ``matrix``.
+
+    Examples
+    --------
+    >>> m = np.ones((3, 3), dtype=bool)
+    >>> clear_attacked(m, [1]).astype(int).tolist()
+    [[1, 0, 1], [0, 0, 0], [1, 0, 1]]
+    """
+    idx = list(indices)
+    if idx:
+        matrix[idx, :] = value
+        matrix[:, idx] = value
+    return matrix
+
+
 def delay_matrix_s(distance_m, links, queue_packets, params: NetworkParams) -> np.ndarray:
     """Per-hop delay T_ij of eq. (5) for every linked pair; ``inf`` elsewhere.
 
@@ -69,7 +89,8 @@ class Topology:
     """A swarm snapshot: node ids, positions, queues, links and the attacked set.
 
     Build one with :func:`build_topology`. Index ``i`` of every array is node ``ids[i]``.
-    ``links`` and ``delay_s`` are derived from the other fields.
+    ``links`` and ``delay_s`` are derived from the other fields; ``distance_m`` too, unless
+    the caller already has it (it must then be the distance matrix of ``positions_m``).
     """
 
     ids: tuple[int, ...]
@@ -79,7 +100,8 @@ class Topology:
     base_links: np.ndarray
     """(n, n) bool, symmetric: the links before any attack."""
     attacked: frozenset[int] = frozenset()
-    distance_m: np.ndarray = field(init=False, repr=False)
+    distance_m: np.ndarray | None = field(default=None, repr=False)
+    """(n, n) float: d_ij in metres."""
     links: np.ndarray = field(init=False, repr=False)
     """(n, n) bool: ``base_links`` with the rows and columns of attacked nodes cleared."""
     delay_s: np.ndarray = field(init=False, repr=False)
@@ -91,11 +113,10 @@ class Topology:
         unknown = self.attacked - index.keys()
         if unknown:
             raise KeyError(f"unknown node id(s) {sorted(unknown)}")
-        distance = distance_matrix_m(self.positions_m)
-        links = self.base_links.copy()
-        dead = [index[a] for a in self.attacked]
-        links[dead, :] = False
-        links[:, dead] = False
+        distance = self.distance_m
+        if distance is None:
+            distance = distance_matrix_m(self.positions_m)
+        links = clear_attacked(self.base_links.copy(), (index[a] for a in self.attacked))
         for name, value in (("_index", index), ("distance_m", distance), ("links", links),
                             ("delay_s", delay_matrix_s(distance, links, self.queue_packets,
                                                        self.params))):
@@ -121,10 +142,6 @@ class Topology:
     def with_attacked(self, attacked: Iterable[int]) -> "Topology":
         """The same swarm with ``attacked`` (ids) destroyed on top of those already attacked."""
         return replace(self, attacked=self.attacked | frozenset(attacked))
-
-    def restored(self, node_ids: Iterable[int]) -> "Topology":
-        """The same swarm with ``node_ids`` no longer attacked (their links come back)."""
-        return replace(self, attacked=self.attacked - frozenset(node_ids))
 
     def graph(self) -> nx.Graph:
         """An undirected networkx view. Nodes are ids; edges carry ``distance_m``.
@@ -184,8 +201,9 @@ def build_topology(
         raise ValueError("duplicate node id")
     pos = np.asarray(positions_m, dtype=float).reshape(len(ids), 3)
     queue = np.asarray(queue_packets, dtype=float).reshape(len(ids))
+    distance = distance_matrix_m(pos)
     if links is None:
-        base = geometric_links(distance_matrix_m(pos), params.o_min_m, params.o_max_m)
+        base = geometric_links(distance, params.o_min_m, params.o_max_m)
     else:
         base = np.zeros((len(ids), len(ids)), dtype=bool)
         for a, b in links:
@@ -197,4 +215,4 @@ def build_topology(
     unknown = attacked - index.keys()
     if unknown:
         raise ValueError(f"attacked id(s) {sorted(unknown)} name no node")
-    return Topology(ids, pos, queue, params, base, attacked)
+    return Topology(ids, pos, queue, params, base, attacked, distance)

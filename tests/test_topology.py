@@ -5,7 +5,7 @@ import pytest
 
 from mavroute.channel import shannon_rate_bps
 from mavroute.delay import hop_delay_s
-from mavroute.optimum import Route, delays_to, is_valid_path, next_hops, optimal_route
+from mavroute.optimum import DelayGraph, Route, delays_to, is_valid_path, optimal_route
 from mavroute.topology import NetworkParams, build_topology
 
 LINE = dict(ids=[1, 2, 3, 4], positions_m=[[0, 0, 130], [300, 0, 130], [600, 0, 130],
@@ -40,7 +40,7 @@ def test_attack_clears_row_and_column_but_keeps_the_index():
     assert not topo.links[i].any() and not topo.links[:, i].any()
     assert np.isinf(topo.delay_s[i]).all() and np.isinf(topo.delay_s[:, i]).all()
     assert topo.ids == (1, 2, 3, 4)
-    assert topo.restored([2]).links[0, 1]
+    assert topo.base_links[0, 1] and topo.base_links[1, 2]  # the links before the attack
 
 
 def test_explicit_links_replace_the_geometric_rule_but_delays_use_positions():
@@ -88,10 +88,19 @@ def test_dijkstra_respects_asymmetric_delays():
     assert optimal_route(d, 2, 0).path == [2, 0]
 
 
-def test_path_checks_and_next_hop_table():
+def test_path_checks():
     inf = np.inf
     d = np.array([[inf, 1.0, inf], [1.0, inf, 1.0], [inf, 1.0, inf]])
     assert is_valid_path(d, [0, 1, 2], 0, 2)
     assert not is_valid_path(d, [0, 2], 0, 2)
     assert not is_valid_path(d, [0, 1, 0, 1, 2], 0, 2)
-    assert next_hops([5, 7, 9]) == {5: (7, 2), 7: (9, 1)}
+
+
+def test_delay_graph_built_once_answers_like_the_one_shot_functions():
+    rng = np.random.default_rng(1)
+    d = np.where(rng.random((12, 12)) < 0.3, rng.uniform(1, 5, (12, 12)), np.inf)
+    np.fill_diagonal(d, np.inf)
+    graph = DelayGraph(d)
+    for s, t in ((0, 5), (3, 9), (11, 2), (4, 4)):
+        assert graph.route(s, t) == optimal_route(d, s, t)
+    np.testing.assert_array_equal(graph.delays_to(7), delays_to(d, 7))
