@@ -200,8 +200,8 @@ def _print_route(out: dict) -> None:
 def _add_routing_flags(p) -> None:
     """The flags ``serve`` and ``replay`` share (DESIGN "Replay": the service's routing flags)."""
     from .rl import ALGORITHMS
-    from .router import DEFAULT_DEBOUNCE_S
-    from .swarm import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS
+    from .control.nodes import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS
+    from .control.router import DEFAULT_DEBOUNCE_S
 
     p.add_argument("--flow", type=flow_spec, action="append", default=[], metavar="S:D",
                    help="route packets from sysid S to sysid D (repeatable)")
@@ -249,7 +249,8 @@ def _service_config(args, **extra):
 
 
 def add_serve(sub) -> None:
-    from .router import DEFAULT_MAX_FLOWS, DEFAULT_REFRESH_S
+    from .control.flows import DEFAULT_MAX_FLOWS
+    from .control.router import DEFAULT_REFRESH_S
     from .service import DEFAULT_LISTEN, DEFAULT_STATUS_S
 
     p = sub.add_parser("serve", help="run the MAVLink routing service",
@@ -339,7 +340,8 @@ def run_replay(args) -> int:
     import asyncio
 
     from .link.tlog import TlogFormatError
-    from .replay import replay, send_log
+    from .replay import replay
+    from .sendlog import send_log
 
     config = _service_config(args)
     try:

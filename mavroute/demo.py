@@ -23,7 +23,7 @@ import time
 from contextlib import closing, contextmanager
 
 SERVICE_STOP_TIMEOUT_S = 5.0
-MAVROUTE = [sys.executable, "-c", "import sys; from mavroute.argtypes import main; sys.exit(main())"]
+MAVROUTE = [sys.executable, "-c", "import sys; from mavroute.cli import main; sys.exit(main())"]
 """The console script, run by this interpreter. Not ``-m mavroute.cli``: that would load the
 module twice (as ``__main__`` too), and a UsageError of one copy would miss the other's."""
 LOG_TAIL_LINES = 15

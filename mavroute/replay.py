@@ -1,19 +1,19 @@
 """Replay a telemetry log through the service's own ingestion and routing (DESIGN "Replay").
 
-:func:`replay` feeds every record of a .tlog, in the log's order, to the same
-:class:`~mavroute.link.codec.Codec` and :class:`~mavroute.router.Router` the service builds
-(:func:`mavroute.service.build_core`). The clock is the log's own: each record's timestamp is
-``now`` for ingestion, node timeouts, the link-change debounce and signing. Recomputes run
-synchronously where the service would start them. After the last record the clock advances
-by two debounce intervals (one link check, then its debounce) so that a link change seen at the
-very end is routed too.
+:func:`replay` feeds every record of a .tlog, in the log's order, to the same sans-IO
+:class:`~mavroute.control.engine.Engine` the service drives. The clock is the log's own: each
+record's timestamp is ``now`` for ingestion, node timeouts, the link-change debounce and
+signing. The engine's timers run at its deadlines, on log time; a recompute runs synchronously
+when the engine says one may be due. After the last record the clock advances by two debounce
+intervals (one link check, then its debounce) so that a link change seen at the very end is
+routed too.
 
-:func:`send_log` instead sends the log's packets to a running service (``--to``).
+No asyncio here: :func:`mavroute.sendlog.send_log` sends a log to a running service instead
+(``--to``).
 """
 
 from __future__ import annotations
 
-import asyncio
 import math
 import time
 from collections import Counter
@@ -21,15 +21,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from os import PathLike
 
-from .link.events import AttackNotice, FlowRequest, Refused
-from .link.tlog import read_tlog
-from .service import ServiceConfig, build_core
+from .control.engine import Engine, ServiceConfig
+from .control.nodes import pairwise_extent_m
 from .ids import slot
-from .swarm import pairwise_extent_m
+from .link.tlog import read_tlog
 
 TLOG_PEER = ("tlog", 0)
 """The address every replayed packet comes from (a log records no addresses)."""
-_WAKES = (AttackNotice, FlowRequest, Refused)
 
 
 @dataclass
@@ -68,7 +66,7 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
            fast: bool = False, sleep: Callable[[float], None] = time.sleep,
            monotonic: Callable[[], float] = time.monotonic,
            on_line: Callable[[str], None] | None = None) -> ReplaySummary:
-    """Feed ``path`` through the service's codec and router; return the summary.
+    """Feed ``path`` through the service's engine; return the summary.
 
     Parameters
     ----------
@@ -96,12 +94,23 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
     if not fast and not speed > 0:
         raise ValueError(f"--speed must be > 0, got {speed}")
     clock = _LogClock()
-    codec, router = build_core(config, clock)
+    engine = Engine(config, clock)
+    router = engine.router
     reader = read_tlog(path)
     decoded = 0
     first_s = last_s = None
     wall_start = monotonic()
     reported = 0
+
+    deadline_s: float | None = None
+
+    def follow(outbox, now: float) -> None:
+        """Run a recompute the outbox says may be due; remember the next deadline."""
+        nonlocal deadline_s
+        if outbox.recompute_due:
+            outbox = engine.recompute_now(now)
+            report_lines()
+        deadline_s = outbox.next_deadline_s
 
     def report_lines() -> None:
         nonlocal reported
@@ -120,40 +129,35 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
             if ahead_s > 0:
                 sleep(ahead_s)
         last_s = clock.now_s = now
-        router.tick(now)
-        events = codec.receive(record.packet, TLOG_PEER)
-        decoded += len(events)
-        wake = False
-        for event in events:
-            router.receive(event, TLOG_PEER, now)
-            wake = wake or type(event) in _WAKES
-        if wake or router.due(now):
-            router.recompute_now(now)
-            report_lines()
-    codec.flush()
+        if deadline_s is not None and now >= deadline_s:
+            follow(engine.tick(now), now)
+        outbox = engine.receive(record.packet, TLOG_PEER, now)
+        decoded += outbox.events
+        follow(outbox, now)
+    engine.flush()
     end_s = last_s if last_s is not None else 0.0
     if last_s is not None:  # let a change seen at the end settle: one check, one debounce
         for _ in range(2):
             end_s = clock.now_s = end_s + max(config.debounce_s, router.link_check_s)
-            router.tick(end_s)
-            router.recompute_now(end_s)
+            engine.tick(end_s)
+            engine.recompute_now(end_s)
         report_lines()
 
-    dropped = Counter({k: v for k, v in (codec.drops + router.swarm.drops).items() if v})
+    dropped = Counter({k: v for k, v in engine.drops().items() if v})
     if reader.truncated:
         dropped["truncated"] += reader.truncated  # a cut last record is a dropped message
     if reader.skipped_bytes:
         dropped["tlog_garbage_bytes"] += reader.skipped_bytes  # bytes, not messages
-    swarm = router.swarm
-    topo = swarm.topology(end_s)
-    live = [slot(s) for s in swarm.live_sysids(end_s)]
+    nodes = router.nodes
+    topo = nodes.topology(end_s)
+    live = [slot(s) for s in nodes.live_sysids(end_s)]
     links = int(topo.links[live][:, live].sum()) // 2 if live else 0
     summary = ReplaySummary(
         messages=reader.records + reader.truncated,
         decoded=decoded,
         dropped=dict(sorted(dropped.items())),
-        nodes=swarm.fixed_sysids(),
-        attacks=sorted(swarm.attacked),
+        nodes=nodes.fixed_sysids(),
+        attacks=sorted(nodes.attacked),
         flows=[{"source": f.source, "destination": f.destination, "path": f.path,
                 "delay_s": f.delay_s if math.isfinite(f.delay_s) else None,
                 "reachable": f.reachable} for f in router.flows.values()],
@@ -166,7 +170,7 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
 
 def _link_warnings(router, topo, links: int, config: ServiceConfig) -> list[str]:
     """Say clearly when the link rule leaves the UAVs with a fix unconnected."""
-    fixed = router.swarm.fixed_sysids()
+    fixed = router.nodes.fixed_sysids()
     if len(fixed) < 2 or links:
         return []
     extent = pairwise_extent_m(topo, fixed)
@@ -181,42 +185,3 @@ def _link_warnings(router, topo, links: int, config: ServiceConfig) -> list[str]
             f"{closest_m:.1f} to {farthest_m:.1f} m apart, and the paper's link rule links "
             f"only pairs with O_min {config.o_min_m:g} m <= d <= O_max {config.o_max_m:g} m"
             f"{hint}"]
-
-
-async def send_log(path: str | PathLike, to: str, speed: float = 1.0, fast: bool = False
-                   ) -> dict[str, int]:
-    """Send every packet of ``path`` to ``to`` (``udpout:HOST:PORT``), in the log's timing.
-
-    Returns ``{"messages": records read, "sent": datagrams sent, "send_errors": failures}``.
-    """
-    from .link.transport import open_udp, parse_endpoint
-
-    if parse_endpoint(to).mode != "udpout":
-        raise ValueError(f"--to {to!r}: give udpout:HOST:PORT (the service to send to)")
-    if not fast and not speed > 0:
-        raise ValueError(f"--speed must be > 0, got {speed}")
-    reader = read_tlog(path)
-    endpoint = await open_udp(to, lambda data, addr: None)
-    loop = asyncio.get_running_loop()
-    sent = failed = 0
-    try:
-        first_s = None
-        wall_start = loop.time()
-        for k, record in enumerate(reader):
-            now = record.time_usec / 1e6
-            if first_s is None:
-                first_s = now
-            if not fast:
-                ahead_s = (now - first_s) / speed - (loop.time() - wall_start)
-                if ahead_s > 0:
-                    await asyncio.sleep(ahead_s)
-            elif k % 64 == 0:
-                await asyncio.sleep(0)  # let the socket drain
-            if endpoint.send(record.packet):
-                sent += 1
-            else:
-                failed += 1
-        await asyncio.sleep(0)
-    finally:
-        endpoint.close()
-    return {"messages": reader.records + reader.truncated, "sent": sent, "send_errors": failed}

@@ -1,15 +1,16 @@
 """The routing service: asyncio orchestration around the sans-IO core (DESIGN "Service behaviour").
 
-Datagrams go to events (:class:`~mavroute.link.codec.Codec`), events go to state and routes
-(:class:`~mavroute.router.Router` over a :class:`~mavroute.swarm.Swarm`), and route updates go
-back to datagrams. This module only moves bytes and time between them:
+The sans-IO :class:`~mavroute.control.engine.Engine` turns datagrams into events, state, routes
+and datagrams to send (the replay drives the same engine). This module only moves bytes and
+time between it and the world:
 
-- ingestion runs in the endpoint's datagram callback: decode, apply, send ACKs;
-- one task runs recomputes, one at a time, each in a worker thread so that ingestion keeps
-  draining while the learner works (a recompute at N = 250 takes milliseconds to tens of
-  milliseconds);
-- one task ticks the router (timeouts, link-change debounce, repeats, refresh), flushes the
-  tlog and logs a status line;
+- ingestion runs in the endpoint's datagram callback: the engine decodes and applies, the ACKs
+  go out, and the engine's outbox says whether to wake the recompute task or the timer;
+- one task runs recomputes, one at a time, each in a worker thread (the delay matrix, the
+  learner and the optimality gap of the log line, the gap after the new routes are sent) so
+  that ingestion keeps draining while the learner works;
+- one task sleeps until the engine's next deadline (timeouts, link check, debounce, repeats,
+  refresh), the tlog flush or the status line, or until ingestion brings a deadline forward;
 - with ``state_dir``, one task saves the state (:mod:`mavroute.state`) after every change that
   a restart must not lose, at most once per ``state_save_interval_s`` (Q-tables at most once
   per ``q_save_interval_s``), in a thread of its own.
@@ -35,156 +36,43 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import signal
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
-from pathlib import Path
 
-from .geo import LocalFrame
-from .ids import SERVICE_COMPID, SERVICE_SYSID
-from .link.codec import Codec
-from .link.events import (
-    ACCEPTED,
-    DUPLICATE,
-    MSG_GLOBAL_POSITION_INT,
-    MSG_HEARTBEAT,
-    MSG_QUEUE_STATUS,
-    MSG_ROUTE_ATTACK_NOTICE,
-    MSG_ROUTE_FLOW,
-    AttackAck,
-    AttackNotice,
-    FlowRequest,
-    Heartbeat,
-    PositionReport,
-    QueueReport,
-    Refused,
+from .control.engine import (
+    DEFAULT_LISTEN,
+    DEFAULT_STATUS_S,
+    DEFAULT_TICK_S,
+    MAX_DATAGRAM_BYTES,
+    Q_SAVE_INTERVAL_S,
+    RECEIVE_BUFFER_BYTES,
+    STATE_SAVE_INTERVAL_S,
+    Engine,
+    Outbox,
+    ServiceConfig,
 )
+from .control.outgoing import Outgoing
+from .link.events import ACCEPTED, DUPLICATE, AttackAck
 from .link.tlog import TlogWriter, packet_length
 from .link.transport import UdpEndpoint, open_udp
 from .logutil import LogLimiter
-from .router import (
-    DEFAULT_DEBOUNCE_S,
-    DEFAULT_MAX_FLOWS,
-    DEFAULT_REFRESH_S,
-    DEFAULT_REPEAT_INTERVAL_S,
-    DEFAULT_REPEATS,
-    Flow,
-    Outgoing,
-    Router,
-    RouterConfig,
-)
 from .state import StateStore
-from .swarm import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS, Swarm
-from .topology import NetworkParams
+
+__all__ = ["DEFAULT_LISTEN", "DEFAULT_STATUS_S", "DEFAULT_TICK_S", "MAX_DATAGRAM_BYTES",
+           "Q_SAVE_INTERVAL_S", "RECEIVE_BUFFER_BYTES", "STATE_SAVE_INTERVAL_S",
+           "RoutingService", "ServiceConfig", "run_service", "serve"]
 
 logger = logging.getLogger("mavroute.service")
 
-DEFAULT_LISTEN = "udpin:127.0.0.1:14550"
-DEFAULT_STATUS_S = 10.0
-DEFAULT_TICK_S = 0.02
 TLOG_FLUSH_S = 1.0
-RECEIVE_BUFFER_BYTES = 4 << 20
-"""Asked of the OS for the listening socket, so a burst survives a busy moment."""
-STATE_SAVE_INTERVAL_S = 0.02
-"""Least time between two state saves (a burst of changes is saved once)."""
-Q_SAVE_INTERVAL_S = 1.0
-"""Least time between two saves of the Q-tables (the larger part, and only a warm start)."""
 STATE_RETRY_S = 1.0
 """Wait after a failed save before the next try."""
-MAX_DATAGRAM_BYTES = 1472
-"""Largest datagram sent: an Ethernet MTU's UDP payload, so none is fragmented on the way."""
 MAX_HELD_ACKS = 4096
 """ACKs waiting for the disk; beyond this the oldest is dropped (its sender retries)."""
-_WAKES = (AttackNotice, FlowRequest, Refused)
-"""Events after which a recompute may be due at once."""
-_MSG_IDS = {Heartbeat: MSG_HEARTBEAT, PositionReport: MSG_GLOBAL_POSITION_INT,
-            QueueReport: MSG_QUEUE_STATUS, AttackNotice: MSG_ROUTE_ATTACK_NOTICE,
-            FlowRequest: MSG_ROUTE_FLOW}
-"""Message id of each event, for error messages."""
-
-
-@dataclass(frozen=True)
-class ServiceConfig:
-    """Everything ``mavroute serve`` takes; the fields mirror its flags."""
-
-    listen: str = DEFAULT_LISTEN
-    origin: LocalFrame | None = None
-    """ENU origin; None takes the first fix."""
-    flows: tuple[Flow, ...] = ()
-    sysid: int = SERVICE_SYSID
-    compid: int = SERVICE_COMPID
-    o_min_m: float = NetworkParams().o_min_m
-    o_max_m: float = NetworkParams().o_max_m
-    default_queue: float = DEFAULT_QUEUE_PACKETS
-    node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S
-    signing_key: bytes | None = None
-    """32-byte MAVLink 2 key; with it, notices and flow changes must be signed."""
-    accept_unsigned_telemetry: bool = True
-    """With a key, still accept unsigned HEARTBEAT, GLOBAL_POSITION_INT and QUEUE_STATUS
-    (``--require-signed-telemetry`` sets False). Signed telemetry is always verified."""
-    max_speed_mps: float | None = DEFAULT_MAX_SPEED_MPS
-    """Fixes implying a faster jump are dropped (``too_fast``); None turns the check off."""
-    max_flows: int = DEFAULT_MAX_FLOWS
-    tlog_path: str | Path | None = None
-    state_dir: str | Path | None = None
-    state_save_interval_s: float = STATE_SAVE_INTERVAL_S
-    q_save_interval_s: float = Q_SAVE_INTERVAL_S
-    debounce_s: float = DEFAULT_DEBOUNCE_S
-    refresh_s: float = DEFAULT_REFRESH_S
-    repeats: int = DEFAULT_REPEATS
-    """Re-sends of each new ROUTE_NEXT_HOP, ``repeat_interval_s`` apart (loss heals fast)."""
-    repeat_interval_s: float = DEFAULT_REPEAT_INTERVAL_S
-    status_s: float = DEFAULT_STATUS_S
-    """Period of the status log line; 0 turns it off."""
-    algorithm: str = "sarsa-lambda"
-    episodes: int | None = None
-    seed: int = 0
-    tick_s: float = DEFAULT_TICK_S
-    """Timer resolution: timeouts, debounce and refresh fire within this of their time."""
-    learn_in_thread: bool = True
-    """Run recomputes in a worker thread (False: on the event loop, for debugging)."""
-    receive_buffer_bytes: int = RECEIVE_BUFFER_BYTES
-
-    def router_config(self) -> RouterConfig:
-        return RouterConfig(sysid=self.sysid, compid=self.compid, algorithm=self.algorithm,
-                            episodes=self.episodes, seed=self.seed, debounce_s=self.debounce_s,
-                            refresh_s=self.refresh_s, repeats=self.repeats,
-                            repeat_interval_s=self.repeat_interval_s, max_flows=self.max_flows,
-                            signing_required=self.signing_key is not None)
-
-    def network_params(self) -> NetworkParams:
-        return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m)
-
-
-def build_core(config: ServiceConfig, clock: Callable[[], float] = time.time,
-               state: dict | None = None) -> tuple[Codec, Router]:
-    """The sans-IO part of the service, shared with :mod:`mavroute.replay`.
-
-    ``state`` is what :meth:`mavroute.state.StateStore.load` returned. Its flows come first,
-    in their saved order, then the flows of ``config`` that are new. Raises ValueError for a
-    malformed state.
-    """
-    codec = Codec(config.sysid, config.compid, signing_key=config.signing_key,
-                  accept_unsigned_telemetry=config.accept_unsigned_telemetry, clock=clock)
-    swarm = Swarm(config.network_params(), origin=config.origin,
-                  default_queue_packets=config.default_queue,
-                  node_timeout_s=config.node_timeout_s, own_sysid=config.sysid,
-                  max_speed_mps=config.max_speed_mps)
-    router = Router(swarm, config.router_config())
-    if state is not None:
-        codec.restore_signing_state(state.get("signing", {}))
-        router.restore({**state.get("router", {}), "q": state.get("q", {})})
-    for source, destination in config.flows:
-        try:
-            router.add_flow(source, destination)
-        except ValueError as exc:
-            if state is None:
-                raise
-            logger.warning("--flow %d:%d not added: %s", source, destination, exc)
-    return codec, router
 
 
 class RoutingService:
@@ -196,46 +84,62 @@ class RoutingService:
     clock : callable
         UNIX time in seconds (default :func:`time.time`). It stamps the tlog and
         ROUTE_NEXT_HOP.time_usec and drives every timer, as log time drives a replay.
+    record_sent : bool
+        Keep every message sent in :attr:`sent` (tests and demos).
+    learn : callable, optional
+        The learner (default :func:`mavroute.rl.learn_route`; see
+        :class:`~mavroute.control.router.Router`).
 
     Attributes
     ----------
-    codec : Codec
-        ``codec.drops`` counts dropped frames by reason, ``codec.decoded`` accepted messages.
-    router : Router
-        ``router.flows``, ``router.route_version``, ``router.table(dest)``,
-        ``router.reports`` (the recompute log lines) and ``router.counters``.
+    engine : Engine
+        The sans-IO core; :attr:`codec` and :attr:`router` are its parts.
     counters : collections.Counter
-        Service counters: ``datagrams_in``, ``messages_out``, ``send_failed``,
-        ``encode_failed``, ``handler_errors`` (events dropped by an internal error),
-        ``recompute_failed``, ``timer_errors``, ``tlog_unrecorded``, and with a state
-        directory ``state_saves``, ``state_save_failed``, ``state_set_aside`` (corrupt files
-        renamed at start) and ``acks_dropped`` (held ACKs dropped when too many waited).
+        ``datagrams_in``, ``messages_out``, ``send_failed``, ``encode_failed``,
+        ``handler_errors`` (events dropped by an internal error), ``recompute_failed``,
+        ``timer_errors``, ``tlog_unrecorded``, and with a state directory ``state_saves``,
+        ``state_save_failed``, ``state_set_aside`` (corrupt files renamed at start) and
+        ``acks_dropped`` (held ACKs dropped when too many waited).
     sent : list of Outgoing or None
         When ``record_sent=True``, every message sent, in order (tests and demos).
     """
 
     def __init__(self, config: ServiceConfig = ServiceConfig(),
-                 clock: Callable[[], float] = time.time, record_sent: bool = False):
+                 clock: Callable[[], float] = time.time, record_sent: bool = False,
+                 learn: Callable | None = None):
         self.config = config
         self.clock = clock
-        self.codec, self.router = build_core(config, clock)
-        self.counters: Counter[str] = Counter()
+        self._learn = learn
+        self.engine = Engine(config, clock, learn=learn)
+        self.counters: Counter[str] = self.engine.counters
         self.sent: list[Outgoing] | None = [] if record_sent else None
         self._endpoint: UdpEndpoint | None = None
         self._tlog: TlogWriter | None = None
         self._tasks: list[asyncio.Task] = []
         self._wake = asyncio.Event()
+        self._timer_wake = asyncio.Event()
+        self._timer_at_s = -math.inf  # when the timer task will step next
         self._executor: ThreadPoolExecutor | None = None
-        self._stopped = asyncio.Event()
         self._started = False
         self._errors = LogLimiter(logger)
         self._store: StateStore | None = None
         self._state_wake = asyncio.Event()
         self._state_executor: ThreadPoolExecutor | None = None
-        self._durable_version = -1  # router.state_version on disk; -1: nothing saved yet
+        self._durable_version = -1  # engine.state_version on disk; -1: nothing saved yet
         self._q_saved_version = -1  # router.route_version whose Q-tables are on disk
-        self._next_q_save_s = -float("inf")
+        self._next_q_save_s = -math.inf
         self._held: list[tuple[int, Outgoing]] = []  # (state_version, ACK) waiting for disk
+
+    @property
+    def codec(self):
+        """The engine's :class:`~mavroute.link.codec.Codec` (``drops``, ``decoded``)."""
+        return self.engine.codec
+
+    @property
+    def router(self):
+        """The engine's :class:`~mavroute.control.router.Router`: ``flows``,
+        ``route_version``, ``table(dest)``, ``reports`` and ``counters``."""
+        return self.engine.router
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -280,23 +184,24 @@ class RoutingService:
         self._wake.set()  # flows given on the command line (or restored) are due at once
 
     def _restore(self) -> None:
-        """Load the state directory into a new core; a malformed state is set aside."""
+        """Load the state directory into a new engine; a malformed state is set aside."""
         store, cfg = self._store, self.config
         state = store.load()  # None when absent or set aside (reported there)
         restored = False
         if state is not None:
             try:
-                self.codec, self.router = build_core(cfg, self.clock, state)
+                self.engine = Engine(cfg, self.clock, state, learn=self._learn)
                 restored = True
             except ValueError as exc:
                 store.set_aside(store.path, f"{store.path}: {exc}")
-                self.codec, self.router = build_core(cfg, self.clock)  # start clean
+                self.engine = Engine(cfg, self.clock, learn=self._learn)  # start clean
+        self.counters = self.engine.counters
         self.counters["state_set_aside"] = len(store.set_aside_paths)
         if restored:
             router = self.router
             logger.info("state restored from %s: %d flow(s), attacked %s, Q-tables for %d "
                         "destination(s), route v%d", store.directory, len(router.flows),
-                        sorted(router.swarm.attacked), len(router.q_destinations()),
+                        sorted(router.nodes.attacked), len(router.q_destinations()),
                         router.route_version)
 
     async def stop(self) -> None:
@@ -324,11 +229,6 @@ class RoutingService:
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None
         self._close_files()
-        self._stopped.set()
-
-    async def wait_stopped(self) -> None:
-        """Return once :meth:`stop` has finished."""
-        await self._stopped.wait()
 
     @property
     def local_address(self) -> tuple:
@@ -353,19 +253,20 @@ class RoutingService:
         return True
 
     def drops(self) -> Counter:
-        """Everything dropped, by reason: the codec's frames and the swarm's events."""
-        return self.codec.drops + self.router.swarm.drops
+        """Everything dropped, by reason: the codec's frames and the node table's events."""
+        return self.engine.drops()
 
     def status_line(self) -> str:
         """One line: UAVs, flows, route version, traffic, notices by result, refused flows,
         drops by reason, duplicate-address reports, internal errors and state saves."""
         now = self.clock()
-        swarm, router = self.router.swarm, self.router
-        live = swarm.live_sysids(now)
+        router = self.router
+        nodes = router.nodes
+        live = nodes.live_sysids(now)
         drops = ", ".join(f"{k} {v}" for k, v in sorted(self.drops().items()) if v) or "none"
         c, own = router.counters, self.counters
-        conflicts = ", ".join(f"{s} from {a}" for s, a in sorted(swarm.address_conflicts.items()))
-        line = (f"status: {len(live)} uavs live, {len(swarm.attacked)} attacked, "
+        conflicts = ", ".join(f"{s} from {a}" for s, a in sorted(nodes.address_conflicts.items()))
+        line = (f"status: {len(live)} uavs live, {len(nodes.attacked)} attacked, "
                 f"{len(router.flows)} flows, route v{router.route_version}, "
                 f"{c['recomputes']} recomputes | rx {own['datagrams_in']} datagrams, "
                 f"tx {own['messages_out']} messages | notices accepted "
@@ -383,43 +284,26 @@ class RoutingService:
 
     def _on_datagram(self, data: bytes, addr) -> None:
         now = self.clock()
-        self.counters["datagrams_in"] += 1
         if self._tlog is not None:
             self._record(data, now)
-        events = self.codec.receive(data, addr)
-        if not events:
-            return
-        router = self.router
-        version = router.state_version
-        wake = False
-        for event in events:
-            try:
-                out = router.receive(event, addr, now)
-            except Exception:  # noqa: BLE001 - one bad event must not stop the service
-                self._event_failed(event, addr, now)
-                continue
-            if out:
-                self._send_acks(out, now)
-            if type(event) in _WAKES:
-                wake = True
-        if wake:
-            self._wake.set()
-        if router.state_version != version and self._store is not None:
-            self._state_wake.set()
+        out = self.engine.receive(data, addr, now)
+        if out.messages:
+            self._send_acks(out.messages, now)
+        self._follow(out)
 
-    def _event_failed(self, event, addr, now: float) -> None:
-        """Count and log (rate-limited, with the traceback) an event whose handler raised."""
-        self.counters["handler_errors"] += 1
-        msgid = getattr(event, "msgid", None) or _MSG_IDS.get(type(event), "?")
-        self._errors.log(logging.ERROR, ("event", type(event)), now,
-                         "internal error handling %s (msgid %s) from sysid %s at %s: dropped "
-                         "(%d so far)", type(event).__name__, msgid, getattr(event, "sysid", "?"),
-                         addr, self.counters["handler_errors"], exc_info=True)
+    def _follow(self, out: Outbox) -> None:
+        """Wake the task that the outbox asks for."""
+        if out.recompute_due:
+            self._wake.set()
+        if out.state_changed and self._store is not None:
+            self._state_wake.set()
+        if out.next_deadline_s is not None and out.next_deadline_s < self._timer_at_s:
+            self._timer_wake.set()
 
     def _send_acks(self, out: list[Outgoing], now: float) -> None:
         """Send the router's replies; with a state directory, an ACK saying a notice is
         applied (ACCEPTED, DUPLICATE) waits until the state holding it is on disk."""
-        version = self.router.state_version
+        version = self.engine.state_version
         if self._store is None or version == self._durable_version:
             self._send(out, now)
             return
@@ -441,44 +325,21 @@ class RoutingService:
             self._send(ready, self.clock())
 
     def _send(self, out: Iterable[Outgoing], now: float) -> None:
-        """Encode each message; send the packets for one address joined in datagrams of at
-        most :data:`MAX_DATAGRAM_BYTES`.
-
-        One datagram is never reordered against itself, so a UAV that checks signatures
-        accepts every packet of it (two datagrams swapped on the way would make it refuse
-        the older one as a replay), and a burst costs one send per UAV.
-        """
-        by_address: dict = {}
-        for item in out:
-            try:
-                data = self.codec.encode(item.event)
-            except (ValueError, TypeError) as exc:
-                self.counters["encode_failed"] += 1
-                logger.error("cannot encode %r: %s", item.event, exc)
-                continue
+        """Send the messages, one datagram per address (:meth:`Engine.datagrams`)."""
+        stamp = int(now * 1e6)
+        for datagram in self.engine.datagrams(out):
             if self._tlog is not None:
-                self._tlog.write(data, int(now * 1e6))
-            by_address.setdefault(item.address, []).append(data)
+                for packet in datagram.packets:
+                    self._tlog.write(packet, stamp)
             if self.sent is not None:
-                self.sent.append(item)
-        for address, packets in by_address.items():
-            datagram: list[bytes] = []
-            size = 0
-            for packet in packets:
-                if datagram and size + len(packet) > MAX_DATAGRAM_BYTES:
-                    self._send_datagram(datagram, address)
-                    datagram, size = [], 0
-                datagram.append(packet)
-                size += len(packet)
-            self._send_datagram(datagram, address)
-
-    def _send_datagram(self, packets: list[bytes], address) -> None:
-        """One datagram of ``packets``; counts each packet sent or failed."""
-        endpoint = self._endpoint
-        if endpoint is not None and endpoint.send(b"".join(packets), address):
-            self.counters["messages_out"] += len(packets)
-        else:
-            self.counters["send_failed"] += len(packets)
+                self.sent.extend(datagram.messages)
+            endpoint = self._endpoint
+            n = len(datagram.packets)
+            if endpoint is not None and endpoint.send(b"".join(datagram.packets),
+                                                      datagram.address):
+                self.counters["messages_out"] += n
+            else:
+                self.counters["send_failed"] += n
 
     def _record(self, data: bytes, now: float) -> None:
         """Write each whole MAVLink packet of a received datagram to the tlog."""
@@ -494,54 +355,89 @@ class RoutingService:
 
     # --- tasks -----------------------------------------------------------------------------
 
+    async def _in_worker(self, fn):
+        """Run ``fn()`` in the learner thread (or here, without one)."""
+        if self._executor is None:
+            return fn()
+        return await asyncio.get_running_loop().run_in_executor(self._executor, fn)
+
     async def _recompute_loop(self) -> None:
-        """Run every due recompute, one at a time; wake on notices, flows and ticks."""
-        loop = asyncio.get_running_loop()
+        """Run every due recompute, one at a time, when the engine says one may be due."""
+        engine = self.engine
         while True:
             await self._wake.wait()
             self._wake.clear()
-            while (job := self.router.start_recompute(self.clock())) is not None:
+            while (job := engine.start_recompute(self.clock())) is not None:
                 try:
-                    if self._executor is not None:
-                        result = await loop.run_in_executor(self._executor, job.run)
-                    else:
-                        result = job.run()
+                    result = await self._in_worker(job.run)
                 except asyncio.CancelledError:
-                    self.router.abandon(job)
+                    engine.abandon(job)
                     raise
                 except Exception:  # noqa: BLE001 - keep serving; the flows stay due
-                    self.router.abandon(job)
+                    engine.abandon(job)
                     self.counters["recompute_failed"] += 1
                     logger.exception("recompute (%s) failed", job.reason)
                     await asyncio.sleep(self.config.debounce_s)
                     continue
                 now = self.clock()
                 try:
-                    out = self.router.finish_recompute(result, now)
+                    out = engine.finish_recompute(result, now)
                 except Exception:  # noqa: BLE001 - a bug installing routes must not stop us
-                    self.router.abandon(job)
+                    engine.abandon(job)
                     self.counters["recompute_failed"] += 1
                     logger.exception("installing recompute (%s) failed", job.reason)
                     await asyncio.sleep(self.config.debounce_s)
                     continue
-                self._send(out, now)
-                if self._store is not None:
-                    self._state_wake.set()
+                self._send(out.messages, now)
+                self._follow(out)
+                try:  # the optimality gap of the log line, once the routes are out
+                    await self._in_worker(result.measure_optimum)
+                    engine.complete_report(result)
+                except asyncio.CancelledError:
+                    raise
+                except Exception:  # noqa: BLE001 - only the log line is lost
+                    logger.exception("optimality gap of recompute (%s) failed", job.reason)
+
+    def _timer_due_s(self, next_flush_s: float, next_status_s: float) -> float:
+        """The earliest of the engine's deadline, the tlog flush, the status line and a Q
+        save; ``inf`` when none is pending."""
+        times = [self.engine.next_deadline_s()]
+        if self._tlog is not None:
+            times.append(next_flush_s)
+        if self.config.status_s > 0:
+            times.append(next_status_s)
+        if self._store is not None and self.router.route_version != self._q_saved_version:
+            times.append(self._next_q_save_s)
+        return min((t for t in times if t is not None), default=math.inf)
 
     async def _timer_loop(self) -> None:
-        """Tick the router, flush the tlog and log the status line, every ``tick_s``."""
+        """Step the engine's timers when they are due, and no more often than ``tick_s``.
+
+        It sleeps until the next deadline; ingestion wakes it when a datagram brings one
+        forward (:meth:`_follow`).
+        """
         cfg = self.config
-        next_flush = self.clock()
-        next_status = next_flush + cfg.status_s
+        next_flush = self.clock() + TLOG_FLUSH_S
+        next_status = self.clock() + cfg.status_s
+        last_step = -math.inf
         while True:
-            await asyncio.sleep(cfg.tick_s)
             now = self.clock()
+            at = max(self._timer_due_s(next_flush, next_status), last_step + cfg.tick_s)
+            self._timer_at_s = at
+            if at > now:
+                self._timer_wake.clear()
+                try:
+                    await asyncio.wait_for(self._timer_wake.wait(),
+                                           None if math.isinf(at) else at - now)
+                except TimeoutError:
+                    pass
+                continue  # a wake may have brought a deadline forward: look again
+            last_step = now
             try:
-                out = self.router.tick(now)
-                if out:
-                    self._send(out, now)
-                if self.router.due(now):
-                    self._wake.set()
+                out = self.engine.tick(now)
+                if out.messages:
+                    self._send(out.messages, now)
+                self._follow(out)
                 if self._store is not None and self._state_due(now):
                     self._state_wake.set()
                 if self._tlog is not None and now >= next_flush:
@@ -583,9 +479,7 @@ class RoutingService:
         with_q = route_version != self._q_saved_version and (final or now >= self._next_q_save_s)
         if version == self._durable_version and not with_q:
             return True
-        snapshot = router.snapshot(q=with_q)
-        q = snapshot.pop("q", None)
-        state = {"router": snapshot, "signing": self.codec.signing_state()}
+        state, q = self.engine.snapshot(q=with_q)
         loop = asyncio.get_running_loop()
         try:
             await loop.run_in_executor(self._state_executor, self._store.save, state, q)

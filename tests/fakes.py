@@ -96,14 +96,15 @@ class FakeUAV:
 class Harness:
     """A started service and a fake swarm around it."""
 
-    def __init__(self, record_sent=True, **config):
+    def __init__(self, record_sent=True, learn=None, **config):
         config.setdefault("listen", "udpin:127.0.0.1:0")
         config.setdefault("origin", FRAME)
         config.setdefault("debounce_s", 0.05)
         config.setdefault("refresh_s", 5.0)
         config.setdefault("tick_s", 0.01)
         config.setdefault("status_s", 0)
-        self.service = RoutingService(ServiceConfig(**config), record_sent=record_sent)
+        self.service = RoutingService(ServiceConfig(**config), record_sent=record_sent,
+                                      learn=learn)
         self.uavs = {}
         self.gcs = None
         self.others = []
@@ -126,7 +127,7 @@ class Harness:
             self.uavs[sysid] = await FakeUAV(sysid, key, **codec_kw).connect(
                 self.service.local_address)
             self.uavs[sysid].report()
-        await until(lambda: len(self.service.router.swarm.fixed_sysids()) == len(self.uavs),
+        await until(lambda: len(self.service.router.nodes.fixed_sysids()) == len(self.uavs),
                     what="every fix")
 
     async def ground(self, key=None, **codec_kw):

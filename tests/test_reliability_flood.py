@@ -114,7 +114,7 @@ def test_a_flood_of_hostile_datagrams_is_counted_to_the_last_one_and_routes_stay
             async def keep_reporting():  # the real swarm goes on meanwhile
                 while not stop.is_set():
                     for sysid, uav in h.uavs.items():
-                        if sysid != 3 or not service.router.swarm.attacked:
+                        if sysid != 3 or not service.router.nodes.attacked:
                             uav.report()
                     await asyncio.sleep(0.2)
 
@@ -167,7 +167,7 @@ def test_a_flood_of_hostile_datagrams_is_counted_to_the_last_one_and_routes_stay
     # The kinds whose outcome is certain, exactly:
     assert replicas["no_stx"].drops == {"not_mavlink": PER_KIND}
     assert replicas["spoofed"].decoded == {"GLOBAL_POSITION_INT": PER_KIND}
-    assert service.router.swarm.drops["address_conflict"] == PER_KIND
+    assert service.router.nodes.drops["address_conflict"] == PER_KIND
     assert replicas["impossible"].drops == {"impossible_value": PER_KIND}
     assert not replicas["truncated"].decoded and not replicas["bit_flipped"].decoded
     for kind in ("random", "truncated", "bit_flipped"):

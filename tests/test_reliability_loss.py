@@ -136,7 +136,7 @@ async def converge_after_attack(flows, **service_kw):
             sends = [n.sends for n in swarm.attacker.notices.values()]
             return dict(converged_s=converged_s, hit=hit, still=still, avoided=avoided,
                         results=results, sends=sends, counts=relay.counts,
-                        attacked=set(service.router.swarm.attacked), targets=set(record.targets),
+                        attacked=set(service.router.nodes.attacked), targets=set(record.targets),
                         drops=dict(service.drops()), notices=dict(service.router.counters))
     finally:
         relay.close()

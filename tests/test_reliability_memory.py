@@ -21,7 +21,7 @@ from fakes import KEY, Harness, run
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport
 from mavroute.link.transport import MAX_PEERS
-from mavroute.router import NOTICE_MEMORY
+from mavroute.control.notices import NOTICE_MEMORY
 
 pytestmark = pytest.mark.loopback
 
@@ -93,15 +93,15 @@ def heap_bytes() -> int:
 
 
 def assert_bounded(service) -> None:
-    codec, router, swarm = service.codec, service.router, service.router.swarm
+    codec, router, swarm = service.codec, service.router, service.router.nodes
     assert len(service.endpoint.peers) <= MAX_PEERS
     assert codec.peer_count <= codec.max_peers
     assert codec.stream_count <= codec.max_streams
     assert len(swarm.addresses) <= 256 and len(swarm.address_conflicts) <= 254
-    assert len(router._notices) <= 255
-    assert all(len(seen) <= NOTICE_MEMORY for seen in router._notices.values())
+    assert router.notices.senders() <= 255
+    assert all(len(router.notices.remembered(s)) <= NOTICE_MEMORY for s in range(256))
     assert len(router.flows) <= MAX_FLOWS
-    assert len(router._tables) <= MAX_FLOWS and len(router.q_destinations()) <= MAX_FLOWS
+    assert len(router.tables) <= MAX_FLOWS and len(router.q_destinations()) <= MAX_FLOWS
     assert len(router.reports) <= router.reports.maxlen
     assert len(service._held) == 0  # no state dir: nothing waits
 
@@ -143,7 +143,7 @@ def test_tens_of_thousands_of_spoofed_peers_and_sysids_leave_every_table_within_
             assert service.counters["datagrams_in"] == 34_000
             assert service.codec.drops["handler_error"] == 0
             assert service.counters["handler_errors"] == 0
-            assert len(service.router.swarm.seen_sysids()) <= 253
+            assert len(service.router.nodes.seen_sysids()) <= 253
             # 8 000 more hostile datagrams, and the traced heap grew by less than half of what
             # keeping only their bytes would cost.
             assert grown - baseline < leak_bytes / 2, f"grew {grown - baseline} bytes"

@@ -28,8 +28,8 @@ from mavroute.link.events import (
     PositionReport,
     QueueReport,
 )
-from mavroute.router import Outgoing
-from mavroute.service import MAX_DATAGRAM_BYTES
+from mavroute.control.outgoing import Outgoing
+from mavroute.control.engine import MAX_DATAGRAM_BYTES
 
 pytestmark = pytest.mark.loopback
 
@@ -59,7 +59,7 @@ def test_only_correctly_signed_notices_are_accepted_and_each_refusal_is_counted(
             assert acks_sent(service, forger.endpoint.local_address)[0].result == REJECTED
             assert forger.acks() == []  # the forger cannot verify what the service signs
             assert forger.codec.drops["bad_signature"] >= 1
-            assert service.router.swarm.attacked == set()
+            assert service.router.nodes.attacked == set()
 
             older = gcs.codec.encode(AttackNotice(GCS, 190, 0, 10, 6, 1))
             notice = gcs.codec.encode(AttackNotice(GCS, 190, 0, 11, 3, 1))
@@ -72,11 +72,11 @@ def test_only_correctly_signed_notices_are_accepted_and_each_refusal_is_counted(
                         what="the replay dropped")
             assert [(a.seq, a.result, a.signed) for a in gcs.acks()] == \
                 [(11, ACCEPTED, True), (11, DUPLICATE, True)]
-            assert service.router.swarm.attacked == {3}
+            assert service.router.nodes.attacked == {3}
             gcs.send(AttackNotice(GCS, 190, 0, 10, 6, 1))  # the sender's retry: a fresh timestamp
             await until(lambda: len(gcs.acks()) == 3, what="the retry's ACK")
             assert (gcs.acks()[2].seq, gcs.acks()[2].result) == (10, ACCEPTED)
-            assert service.router.swarm.attacked == {3, 6}
+            assert service.router.nodes.attacked == {3, 6}
             await h.until_chain(1, 5, optimum(1, 5, attacked=[3, 6]))
             drops = service.codec.drops
             assert (drops["unsigned"], drops["bad_signature"], drops["replayed"]) == (1, 1, 2)
@@ -152,8 +152,8 @@ def test_unsigned_telemetry_is_accepted_by_default_and_dropped_when_signed_is_re
             plain = await h.peer(6)
             plain.report(LAYOUT[6])
             await until(lambda: h.service.codec.drops["unsigned"] >= 2 or
-                        6 in h.service.router.swarm.fixed_sysids(), what="UAV 6 handled")
-            assert (6 in h.service.router.swarm.fixed_sysids()) is not required
+                        6 in h.service.router.nodes.fixed_sysids(), what="UAV 6 handled")
+            assert (6 in h.service.router.nodes.fixed_sysids()) is not required
             assert h.service.codec.drops["unsigned"] == (2 if required else 0)
             await h.until_chain(1, 5, [1, 3, 4, 5])
 
@@ -183,15 +183,15 @@ def test_impossible_positions_spoofed_addresses_and_unknown_systems_change_nothi
             drops = h.service.drops()
             assert (drops["impossible_value"], drops["too_fast"], drops["address_conflict"]) == \
                 (2, 1, 2)
-            assert h.service.router.swarm.address(3)[:2] == uav3.endpoint.local_address[:2]
-            node = h.service.router.swarm.node(3)
+            assert h.service.router.nodes.address(3)[:2] == uav3.endpoint.local_address[:2]
+            node = h.service.router.nodes.node(3)
             assert node.position_m == pytest.approx(LAYOUT[3], abs=0.05) and node.queue_packets == 1
             assert "sysid 3 heard from" in caplog.text
             gcs = await h.ground()
             gcs.send(AttackNotice(GCS, 190, 0, 1, 99, 1))  # never heard of 99
             await until(lambda: gcs.acks(), what="the ACK")
             assert gcs.acks()[0].result == UNKNOWN_SYSTEM
-            assert h.service.router.swarm.attacked == set()
+            assert h.service.router.nodes.attacked == set()
             assert h.service.router.route_version == version and h.chain(1, 5) == [1, 3, 4, 5]
             line = h.service.status_line()
             assert "duplicate addresses: 3 from" in line and "too_fast 1" in line \
@@ -202,9 +202,9 @@ def test_impossible_positions_spoofed_addresses_and_unknown_systems_change_nothi
 
 def test_a_handler_that_crashes_loses_only_its_event_and_is_logged_and_counted(caplog):
     async def body():
-        async with Harness(flows=((1, 5),)) as h:
+        async with Harness(flows=((1, 5),), refresh_s=0.2) as h:
             router = h.service.router
-            real_queue = router._handlers[QueueReport]
+            real_queue = router.nodes.observe_queue
 
             def queue_bug(event, address, now):
                 if event.sysid == 2:
@@ -214,7 +214,7 @@ def test_a_handler_that_crashes_loses_only_its_event_and_is_logged_and_counted(c
             def heartbeat_bug(*args):
                 raise RuntimeError("injected codec bug")
 
-            router._handlers[QueueReport] = queue_bug
+            router.nodes.observe_queue = queue_bug
             h.service.codec._converters[MSG_HEARTBEAT] = heartbeat_bug
             with caplog.at_level(logging.ERROR):
                 await h.fly()
@@ -258,10 +258,11 @@ def test_updates_for_one_uav_travel_in_one_datagram_so_reordering_cannot_refuse_
             # A long burst is split at MAX_DATAGRAM_BYTES, never more.
             entry = h.service.router.table(5)[1]
             packet_bytes = len(h.service.codec.encode(entry))
-            before = h.service.endpoint.datagrams_out
-            h.service._send([Outgoing(entry, h.service.router.swarm.address(1))] * 30,
-                            h.service.clock())
+            burst = [Outgoing(entry, h.service.router.nodes.address(1))] * 30
+            datagrams = h.service.engine.datagrams(burst)
             per_datagram = MAX_DATAGRAM_BYTES // packet_bytes
-            assert h.service.endpoint.datagrams_out - before == -(-30 // per_datagram)
+            assert len(datagrams) == -(-30 // per_datagram)
+            assert all(sum(map(len, d.packets)) <= MAX_DATAGRAM_BYTES for d in datagrams)
+            assert sum(len(d.packets) for d in datagrams) == 30
 
     run(body())

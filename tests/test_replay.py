@@ -12,7 +12,8 @@ from mavroute.geo import LocalFrame
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport
 from mavroute.link.tlog import TlogWriter
-from mavroute.replay import replay, send_log
+from mavroute.replay import replay
+from mavroute.sendlog import send_log
 from mavroute.optimum import optimal_route
 from mavroute.service import RoutingService, ServiceConfig
 from mavroute.topology import build_topology
@@ -187,7 +188,7 @@ def test_service_tlog_replays_to_the_same_routes(tmp_path):
             ep = await open_endpoint(host, port)
             endpoints.append(ep)
             ep.send(gcs.encode(AttackNotice(250, 190, 0, 1, 3, 1)))
-            await wait(lambda: service.router.swarm.attacked == {3}
+            await wait(lambda: service.router.nodes.attacked == {3}
                        and not service.router.busy and not service.router.due(time.time())
                        and 3 not in service.router.flows[(1, 5)].path)
             return {k: f.path for k, f in service.router.flows.items()}

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-import mavroute.rl
 from mavroute.geo import LocalFrame
+from mavroute.rl import learn_route
 from mavroute.link.events import (
     ACCEPTED,
     DUPLICATE,
@@ -24,10 +24,12 @@ from mavroute.link.events import (
     Refused,
     RouteUpdate,
 )
-from mavroute.router import NOTICE_MEMORY, NOTICE_PERSIST, Router, RouterConfig, merge_paths
-from mavroute.optimum import optimal_route
+from mavroute.control.nodes import NodeTable
+from mavroute.control.notices import NOTICE_MEMORY, NOTICE_PERSIST
+from mavroute.control.router import Router, RouterConfig
+from mavroute.control.tables import merge_paths
 from mavroute.ids import slot
-from mavroute.swarm import Swarm
+from mavroute.optimum import optimal_route
 from mavroute.topology import build_topology
 
 FRAME = LocalFrame(47.0, 8.0, 100.0)
@@ -50,11 +52,11 @@ def position(sysid, xyz):
     return PositionReport(sysid, 1, 0, lat, lon, alt)
 
 
-def make_router(flows=((1, 5),), layout=LAYOUT, queues=QUEUES, now=T0, **config):
+def make_router(flows=((1, 5),), layout=LAYOUT, queues=QUEUES, now=T0, learn=None, **config):
     config.setdefault("debounce_s", 0.2)
     # The tests move UAVs hundreds of metres at once; the speed bound has tests of its own.
-    swarm = Swarm(origin=FRAME, node_timeout_s=5.0, max_speed_mps=None)
-    router = Router(swarm, RouterConfig(**config), flows)
+    nodes = NodeTable(origin=FRAME, node_timeout_s=5.0, max_speed_mps=None)
+    router = Router(nodes, RouterConfig(**config), flows, learn=learn)
     feed(router, now, layout, queues)
     return router
 
@@ -169,7 +171,7 @@ def test_notice_about_a_sysid_never_heard_is_unknown_and_changes_nothing():
     router.recompute_now(T0)
     out = router.receive(notice(77, seq=1), GCS_ADDR, T0 + 1)
     assert acks(out) == [AttackAck(GCS, 1, 77, UNKNOWN_SYSTEM)]
-    assert router.swarm.attacked == set() and not router.due(T0 + 1)
+    assert router.nodes.attacked == set() and not router.due(T0 + 1)
     out = router.receive(notice(245, seq=2), GCS_ADDR, T0 + 1)  # the service itself
     assert acks(out)[0].result == UNKNOWN_SYSTEM
 
@@ -179,7 +181,7 @@ def test_notice_refused_by_the_codec_is_rejected_with_its_seq():
     refused = Refused(GCS, 190, MSG_ROUTE_ATTACK_NOTICE, "bad_signature", seq=9,
                       attacked_system=3)
     assert acks(router.receive(refused, GCS_ADDR, T0)) == [AttackAck(GCS, 9, 3, REJECTED)]
-    assert router.swarm.attacked == set()
+    assert router.nodes.attacked == set()
     flow_refused = Refused(GCS, 190, MSG_ROUTE_FLOW, "unsigned")
     assert router.receive(flow_refused, GCS_ADDR, T0) == []
     assert router.counters["flows_refused"] == 1
@@ -188,7 +190,7 @@ def test_notice_refused_by_the_codec_is_rejected_with_its_seq():
 def test_unsigned_notice_and_flow_are_refused_when_signing_is_required():
     router = make_router(signing_required=True)
     assert acks(router.receive(notice(3), GCS_ADDR, T0))[0].result == REJECTED
-    assert router.swarm.attacked == set()
+    assert router.nodes.attacked == set()
     assert acks(router.receive(notice(3, seq=2, signed=True), GCS_ADDR, T0))[0].result == ACCEPTED
     router.receive(FlowRequest(GCS, 190, 6, 5, 1, signed=False), GCS_ADDR, T0)
     assert (6, 5) not in router.flows
@@ -216,7 +218,7 @@ def test_restore_notice_brings_the_uav_back_after_the_debounce():
     router.recompute_now(T0 + 1)
     assert 3 not in router.flows[(1, 5)].path
     out = router.receive(notice(3, seq=2, state=0), GCS_ADDR, T0 + 2)
-    assert acks(out)[0].result == ACCEPTED and router.swarm.attacked == set()
+    assert acks(out)[0].result == ACCEPTED and router.nodes.attacked == set()
     router.tick(T0 + 2)
     assert not router.due(T0 + 2.1) and router.due(T0 + 2.2)
     pushed = updates(router.recompute_now(T0 + 2.2))
@@ -293,12 +295,12 @@ def test_silent_uav_times_out_and_routes_leave_it_without_recovered_flag():
     for t in (T0 + 2, T0 + 4, T0 + 6):
         feed(router, t, alive)
         router.tick(t)
-    assert router.swarm.live_sysids(T0 + 6) == [1, 2, 4, 5, 6, 7]
+    assert router.nodes.live_sysids(T0 + 6) == [1, 2, 4, 5, 6, 7]
     assert router.counters["timeouts"] == 1
     pushed = updates(router.recompute_now(T0 + 6.5))
     assert chain(router, 1, 5) == [1, 2, 4, 5]
     assert pushed and all(not u.flags & FLAG_RECOVERED for u in pushed)
-    assert router.swarm.attacked == set()
+    assert router.nodes.attacked == set()
 
 
 def test_route_flow_add_computes_only_the_new_flow_and_remove_stops_it():
@@ -357,17 +359,15 @@ def test_refresh_resends_the_same_entries_every_period():
     assert router.tick(T0 + 1.5) == [] and updates(router.tick(T0 + 2.0))
 
 
-def test_recompute_warm_starts_the_learner_from_the_previous_q(monkeypatch):
+def test_recompute_warm_starts_the_learner_from_the_previous_q():
     calls = []
-    real = mavroute.rl.learn_route
 
     def spy(*args, **kwargs):
-        result = real(*args, **kwargs)
+        result = learn_route(*args, **kwargs)
         calls.append((kwargs.get("warm_start"), result.q))
         return result
 
-    monkeypatch.setattr(mavroute.rl, "learn_route", spy)
-    router = make_router(flows=((1, 5), (6, 5)))
+    router = make_router(flows=((1, 5), (6, 5)), learn=spy)
     router.recompute_now(T0)
     assert calls[0][0] is None
     assert calls[1][0] is calls[0][1]  # the second flow to 5 shares the Q-table
@@ -376,16 +376,13 @@ def test_recompute_warm_starts_the_learner_from_the_previous_q(monkeypatch):
     assert calls[2][0] is calls[1][1]  # recovery starts from the Q learned before
 
 
-def test_learner_without_a_path_falls_back_to_dijkstra_and_says_so(monkeypatch):
-    real = mavroute.rl.learn_route
-
+def test_learner_without_a_path_falls_back_to_dijkstra_and_says_so():
     def out_of_budget(*args, **kwargs):  # the budget ran out before Q led anywhere
-        result = real(*args, **kwargs)
+        result = learn_route(*args, **kwargs)
         result.path = None
         return result
 
-    monkeypatch.setattr(mavroute.rl, "learn_route", out_of_budget)
-    router = make_router()
+    router = make_router(learn=out_of_budget)
     router.recompute_now(T0)
     assert router.flows[(1, 5)].path == optimum(1, 5)[0]
     assert router.reports[-1].flows[0].fallback
@@ -421,7 +418,7 @@ def test_every_pushed_chain_is_loop_free_and_avoids_attacked_uavs(seed):
     for k, victim in enumerate(victims):
         router.receive(notice(victim, seq=k), GCS_ADDR, T0 + 1 + k)
         router.recompute_now(T0 + 1 + k)
-        dead = router.swarm.attacked
+        dead = router.nodes.attacked
         table = router.table(dest)
         for node in table:
             if node in dead:
@@ -461,10 +458,10 @@ def test_snapshot_and_restore_keep_flows_attacked_q_and_version():
     assert state["flows"] == [[1, 5], [7, 4]] and state["swarm"]["attacked"] == [3]
     assert state["route_version"] == 2
 
-    restored = Router(Swarm(), RouterConfig())
+    restored = Router(NodeTable(), RouterConfig())
     restored.restore(state)
     assert list(restored.flows) == [(1, 5), (7, 4)]
-    assert restored.swarm.attacked == {3} and restored.swarm.origin == FRAME
+    assert restored.nodes.attacked == {3} and restored.nodes.origin == FRAME
     assert restored.route_version == 2
     np.testing.assert_array_equal(restored.q_table(5).values, router.q_table(5).values)
     # A retransmitted notice after the restart is still a duplicate.
@@ -531,9 +528,9 @@ def test_notice_memory_is_bounded_per_sender_with_many_spoofed_senders():
     for sender in range(1, 256):  # a notice's sender is a sysid: at most 255 of them
         for seq in range(1500 if sender < 4 else 5):
             router.receive(notice(1 + seq % 7, seq=seq, state=seq % 2, sender=sender), ("h", sender), T0)
-    assert len(router._notices) == 255
-    assert max(len(seen) for seen in router._notices.values()) == NOTICE_MEMORY
-    assert list(router._notices[1])[0] == 1500 - NOTICE_MEMORY  # the oldest were forgotten
+    assert router.notices.senders() == 255
+    assert max(len(router.notices.remembered(s)) for s in range(1, 256)) == NOTICE_MEMORY
+    assert router.notices.remembered(1)[0] == 1500 - NOTICE_MEMORY  # the oldest were forgotten
 
 
 def test_a_replayed_signed_notice_is_duplicate_when_applied_and_unanswered_otherwise():
@@ -545,17 +542,17 @@ def test_a_replayed_signed_notice_is_duplicate_when_applied_and_unanswered_other
     # sender is not told REJECTED and retries with a fresh timestamp.
     never = Refused(GCS, 190, MSG_ROUTE_ATTACK_NOTICE, "replayed", seq=6, attacked_system=2)
     assert router.receive(never, GCS_ADDR, T0) == []
-    assert router.swarm.attacked == {3} and router.counters["notices_replayed"] == 1
+    assert router.nodes.attacked == {3} and router.counters["notices_replayed"] == 1
     retry = notice(2, seq=6, signed=True)
     assert acks(router.receive(retry, GCS_ADDR, T0))[0].result == ACCEPTED
-    assert router.swarm.attacked == {2, 3}
+    assert router.nodes.attacked == {2, 3}
 
 
 def test_a_refused_packet_does_not_teach_its_senders_address():
     router = make_router()
     spoofed = Refused(4, 1, MSG_ROUTE_ATTACK_NOTICE, "bad_signature", seq=1, attacked_system=3)
     router.receive(spoofed, ("10.6.6.6", 666), T0)
-    assert router.swarm.address(4) == addr(4)
+    assert router.nodes.address(4) == addr(4)
 
 
 def test_state_version_grows_on_every_change_a_restart_must_keep():

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -28,6 +29,7 @@ from mavroute.link.events import (
 )
 from mavroute.link.tlog import read_tlog
 from mavroute.link.transport import open_udp
+from mavroute.rl import learn_route
 
 pytestmark = pytest.mark.loopback
 
@@ -87,7 +89,7 @@ def test_duplicate_and_unknown_notices_change_nothing():
             gcs.send(AttackNotice(GCS, 190, 0, 6, 99, 1))
             await until(lambda: len(gcs.acks()) == 3, what="three ACKs")
             assert [a.result for a in gcs.acks()] == [ACCEPTED, DUPLICATE, UNKNOWN_SYSTEM]
-            assert h.service.router.swarm.attacked == {3}
+            assert h.service.router.nodes.attacked == {3}
             assert h.service.router.route_version == version
 
     run(body())
@@ -102,7 +104,7 @@ def test_with_a_signing_key_unsigned_notices_are_rejected_and_signed_ones_accept
             intruder.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
             await until(lambda: intruder.acks(), what="the REJECTED ack")
             assert intruder.acks()[0].result == REJECTED
-            assert h.service.router.swarm.attacked == set()
+            assert h.service.router.nodes.attacked == set()
             intruder.send(FlowRequest(GCS, 190, 7, 4, 1))
             await until(lambda: h.service.codec.drops["unsigned"] >= 2, what="the drop")
             assert (7, 4) not in h.service.router.flows
@@ -137,7 +139,7 @@ def test_silent_uav_times_out_and_the_route_moves_off_it():
             finally:
                 stop.set()
                 await task
-            assert h.service.router.swarm.attacked == set()
+            assert h.service.router.nodes.attacked == set()
             assert h.service.router.counters["timeouts"] == 1
             assert not h.uavs[1].routes[5].flags & FLAG_RECOVERED  # a fault, not an attack
 
@@ -248,14 +250,42 @@ def test_serve_rejects_a_bad_listen_string_with_exit_2():
 
 
 def test_ingestion_keeps_draining_while_a_recompute_runs():
-    """A burst sent during a recompute is all decoded, none lost."""
+    """A burst sent during a slow recompute is handled while the learner works, all of it.
+
+    The injected learner sleeps during the recompute after the attack; datagrams handled
+    between its start and its end prove the event loop was free. With the recompute on the
+    event loop (``learn_in_thread=False``) none can be, and this test fails.
+    """
+    slow = threading.Event()
+    learning = []  # (start, end) of the slow learner call
+
+    def slow_learner(*args, **kwargs):
+        if slow.is_set():
+            slow.clear()
+            start = time.monotonic()
+            learning.append([start, None])
+            time.sleep(0.5)
+            learning[-1][1] = time.monotonic()
+        return learn_route(*args, **kwargs)
+
     async def body():
-        async with Harness(flows=((1, 5), (7, 4), (6, 5))) as h:
+        async with Harness(flows=((1, 5), (7, 4), (6, 5)), learn=slow_learner) as h:
             await h.fly()
             await h.until_chain(1, 5, [1, 3, 4, 5])
+            handled = []
+            engine = h.service.engine
+            receive = engine.receive
+
+            def timed_receive(data, address, now):
+                handled.append(time.monotonic())
+                return receive(data, address, now)
+
+            engine.receive = timed_receive
             before = h.service.codec.decoded["GLOBAL_POSITION_INT"]
             gcs = await h.ground()
+            slow.set()
             gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
+            await until(lambda: learning, what="the slow recompute to start")
             for k in range(2000):
                 h.uavs[6].report()
                 if k % 100 == 0:
@@ -263,5 +293,9 @@ def test_ingestion_keeps_draining_while_a_recompute_runs():
             await until(lambda: h.service.codec.decoded["GLOBAL_POSITION_INT"] - before
                         == 2000, what="every burst report decoded")
             await h.until_chain(1, 5, optimum(1, 5, attacked=[3]))
+            (start, end), = learning
+            assert end is not None
+            during = [t for t in handled if start < t < end]
+            assert len(during) >= 100, f"{len(during)} datagrams handled while the learner ran"
 
     run(body())

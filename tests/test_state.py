@@ -212,7 +212,7 @@ def test_a_restart_with_the_same_state_dir_resumes_attacks_flows_q_and_routes(tm
     async def second_run():
         async with Harness(flows=((1, 5),), state_dir=tmp_path) as h:
             router = h.service.router
-            assert router.swarm.attacked == {3} and list(router.flows) == [(1, 5), (7, 4)]
+            assert router.nodes.attacked == {3} and list(router.flows) == [(1, 5), (7, 4)]
             restored_q = {d: router.q_table(d).values.copy() for d in router.q_destinations()}
             assert router.route_version >= version
             await h.fly(s for s in LAYOUT if s != 3)  # the destroyed UAV stays silent
@@ -239,7 +239,7 @@ def test_a_corrupt_state_file_makes_the_service_start_clean_and_say_so(tmp_path,
         with caplog.at_level("ERROR", logger="mavroute.state"):
             async with Harness(flows=((1, 5),), state_dir=tmp_path) as h:
                 assert list(h.service.router.flows) == [(1, 5)]
-                assert not h.service.router.swarm.attacked
+                assert not h.service.router.nodes.attacked
                 assert h.service.counters["state_set_aside"] == 1
                 assert "set aside 1" in h.service.status_line()
                 await until(lambda: (tmp_path / STATE_FILE).exists(), what="a fresh save")
@@ -263,7 +263,7 @@ def test_a_failing_disk_is_counted_and_acks_still_go_out(tmp_path, monkeypatch):
             gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
             await until(lambda: gcs.acks(), what="the ACK despite the disk")
             assert h.service.counters["state_save_failed"] >= 1
-            assert h.service.router.swarm.attacked == {3}
+            assert h.service.router.nodes.attacked == {3}
 
     run(body())
 

@@ -251,7 +251,7 @@ def detail(nodes: int, flows, m: dict) -> str:
             fmt(lat[k]) for k in ("p50", "p90", "p99", "max")) + " |",
         "| notice -> ROUTE_ATTACK_ACK | " + " | ".join(
             fmt(ack[k]) for k in ("p50", "p90", "p99", "max")) + " |",
-        "| attack recompute job: learner and Dijkstra for the gap (service log) | " + " | ".join(
+        "| attack recompute job: delay matrix and learner (service log) | " + " | ".join(
             fmt(learn[k]) for k in ("p50", "p90", "p99", "max")) + " |",
         "",
         f"CPU while the swarm flies, before the attacks: service "
@@ -263,14 +263,15 @@ def detail(nodes: int, flows, m: dict) -> str:
         "Percentiles interpolate linearly between samples (with 100 trials, p99 lies "
         "between the two largest).",
         "",
-        f"The service's stages, timed in this process on its sans-IO core over "
+        f"The service's stages, timed in this process on its sans-IO engine over "
         f"{stages['attacks']} attacks on relays of the same swarm and flows (median CPU ms): "
-        f"`start_recompute` on the event loop, which rebuilds the topology the attack "
-        f"changed, {fmt(stages['start_recompute'])}; `job.run` in the worker thread "
-        f"{fmt(stages['job.run'])}, which includes one Dijkstra per destination for the "
-        f"optimality gap of the log line (`delays_to`, timed alone: "
-        f"{fmt(stages['delays_to'])}). The topology always has 254 slots (one per sysid), "
-        f"so its rebuild costs the same at any N.",
+        f"`start_recompute` on the event loop (copies the delay inputs out of the node "
+        f"table) {fmt(stages['start_recompute'])}; `job.run` in the worker thread (masks the "
+        f"attack out of the intact delay matrix, learns) {fmt(stages['job.run'])}; "
+        f"`finish_recompute` on the loop (installs the routes) "
+        f"{fmt(stages['finish_recompute'])}; after the updates are sent, "
+        f"`measure_optimum` in the worker thread (one Dijkstra per destination for the "
+        f"optimality gap of the log line) {fmt(stages['measure_optimum'])}.",
         "",
         "Latencies in trial order (ms): " + ", ".join(
             "lost" if t.latency_s is None else f"{t.latency_s * 1e3:.0f}" for t in trials),

@@ -2,7 +2,7 @@
 
 The end-to-end benchmarks (recovery, ingest) time a real ``mavroute serve`` from outside.
 These measurements split that time into stages with the same code the service runs
-(:func:`mavroute.service.build_core`: the codec, the swarm and the router), fed the
+(:class:`mavroute.control.engine.Engine`: the codec, the node table and the router), fed the
 simulator's N = 250 swarm, so that docs/PERFORMANCE.md can say what limits each figure.
 """
 
@@ -14,9 +14,8 @@ import numpy as np
 
 from mavroute.geo import LocalFrame
 from mavroute.link.events import STATE_ATTACKED, STATE_RESTORED, AttackNotice, PositionReport
-from mavroute.optimum import delays_to
+from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.scenario import generate
-from mavroute.service import ServiceConfig, build_core
 from sim.swarm import DEFAULT_ORIGIN, UAV_COMPID
 from sim.telemetry import geodetic_fixes
 
@@ -29,8 +28,8 @@ REPEATS = 2000
 def _core(nodes: int, seed: int, flows=()):
     """The service's codec and router, and one encoded position fix per UAV of the swarm."""
     frame = LocalFrame(*DEFAULT_ORIGIN)
-    codec, router = build_core(ServiceConfig(origin=frame, sysid=SERVICE_SYSID,
-                                             flows=tuple(flows)))
+    engine = Engine(ServiceConfig(origin=frame, sysid=SERVICE_SYSID, flows=tuple(flows)))
+    codec, router = engine.codec, engine.router
     scenario = generate(nodes, seed)
     fixes = geodetic_fixes(frame, np.array([[n.x, n.y, n.z] for n in scenario.nodes]))
     reports = [PositionReport(i, UAV_COMPID, 0, *f) for i, f in zip(scenario.ids, fixes.tolist())]
@@ -65,9 +64,11 @@ def ingest_stages_us(datagrams: dict[int, bytes]) -> dict[str, float]:
 def recovery_stages_ms(nodes: int, flows, seed: int, trials: int = 10) -> dict[str, float]:
     """Median ms of each stage of an attack recompute, over attacks on the routes' relays.
 
-    ``start_recompute`` runs on the service's event loop (it builds the topology the attack
-    changed); ``job.run`` runs in its worker thread (learner plus, per destination, one
-    Dijkstra for the optimality gap: ``delays_to``, timed on its own too).
+    ``start_recompute`` runs on the service's event loop (it copies the delay inputs out of
+    the node table); ``job.run`` runs in its worker thread (the delay matrix with the attack
+    masked, and the learner); ``finish_recompute`` installs the routes on the loop; then, in
+    the worker thread again and after the updates are sent, ``measure_optimum`` runs one
+    Dijkstra per destination for the optimality gap of the log line.
     """
     _, router, reports = _core(nodes, seed, flows)
     now = 1000.0
@@ -75,7 +76,7 @@ def recovery_stages_ms(nodes: int, flows, seed: int, trials: int = 10) -> dict[s
     router.recompute_now(now)
     ends = {n for f in flows for n in f}
     relays = sorted({n for f in router.flows.values() for n in (f.path or [])[1:-1]} - ends)
-    start_ms, run_ms, gap_ms = [], [], []
+    start_ms, run_ms, finish_ms, gap_ms = [], [], [], []
     for seq, target in enumerate(relays[:trials]):
         now += 1.0
         _feed(router, reports, now)
@@ -86,16 +87,20 @@ def recovery_stages_ms(nodes: int, flows, seed: int, trials: int = 10) -> dict[s
         t1 = time.process_time()
         result = job.run()
         t2 = time.process_time()
-        for d in job.groups:
-            delays_to(job.delay_s, d)
-        t3 = time.process_time()
         router.finish_recompute(result, now)
+        t3 = time.process_time()
+        result.measure_optimum()
+        router.complete_report(result)
+        t4 = time.process_time()
         start_ms.append((t1 - t0) * 1e3)
         run_ms.append((t2 - t1) * 1e3)
-        gap_ms.append((t3 - t2) * 1e3)
+        finish_ms.append((t3 - t2) * 1e3)
+        gap_ms.append((t4 - t3) * 1e3)
         router.receive(AttackNotice(ATTACKER_SYSID, 1, 0, 2 * seq + 1, target, STATE_RESTORED),
                        ("127.0.0.1", 19999), now)
         router.tick(now)  # the restored links: a full recompute after the debounce
         router.recompute_now(now + router.config.debounce_s)
     return {"attacks": len(start_ms), "start_recompute": float(np.median(start_ms)),
-            "job.run": float(np.median(run_ms)), "delays_to": float(np.median(gap_ms))}
+            "job.run": float(np.median(run_ms)),
+            "finish_recompute": float(np.median(finish_ms)),
+            "measure_optimum": float(np.median(gap_ms))}

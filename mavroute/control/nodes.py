@@ -1,19 +1,20 @@
-"""What the service knows about the swarm: a sans-IO node table (DESIGN "Service behaviour" 2-4).
+"""What the service knows about each UAV: a sans-IO node table (DESIGN "Service behaviour" 2-4).
 
 For each UAV sysid the table holds its last fix (GLOBAL_POSITION_INT, turned into local ENU
 metres around the origin, z from ``alt`` MSL), its queue eta (QUEUE_STATUS, or a default), when
 it was last heard and the address it is heard from (as mavlink-router's server mode learns
-addresses). It also holds the attacked set. From that it builds a
-:class:`~mavroute.topology.Topology` snapshot for the router, only when asked, and caches it
-until something that changes the graph arrives.
+addresses). It also holds the attacked set. From that it gives the router the link geometry of
+the live UAVs (:meth:`NodeTable.geometry`: one distance matrix per change of the fixes or of the
+live set, on the live UAVs only, cached) and the inputs of the delay matrix that the recompute
+job builds in its worker thread (:meth:`NodeTable.delay_inputs`).
 
-Hostile input it refuses, counting each in :attr:`Swarm.drops` (reasons :data:`DROP_REASONS`):
+Hostile input it refuses, counting each in :attr:`NodeTable.drops` (reasons :data:`DROP_REASONS`):
 
 - a fix that jumps faster than ``max_speed_mps`` from the last accepted fix (``too_fast``);
 - traffic for a UAV sysid from a second address while the first is fresh (heard within the
   node timeout): the first address is kept until it times out, the conflict is logged and
   counted (``address_conflict``) and the second address is kept in
-  :attr:`Swarm.address_conflicts` for the status line.
+  :attr:`NodeTable.address_conflicts` for the status line.
 
 Memory is bounded by the sysid space: every table is indexed by sysid (at most 256 entries).
 
@@ -36,10 +37,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geo import LocalFrame
-from .ids import MAX_UAV_SYSID, SERVICE_SYSID, SLOT_IDS, is_uav_sysid, slot
-from .logutil import LogLimiter
-from .topology import NetworkParams, Topology
+from ..geo import LocalFrame
+from ..ids import MAX_UAV_SYSID, SERVICE_SYSID, SLOT_IDS, is_uav_sysid, slot
+from ..logutil import LogLimiter
+from ..topology import (
+    NetworkParams,
+    Topology,
+    clear_attacked,
+    delay_matrix_s,
+    distance_matrix_m,
+    geometric_links,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -53,7 +61,7 @@ reordered on the way can arrive closer together than they were sent."""
 FIX_NOISE_M = 10.0
 """Distance a fix may wander with no time between them (GNSS noise)."""
 DROP_REASONS = ("too_fast", "address_conflict")
-"""Reasons the swarm drops an event (keys of :attr:`Swarm.drops`)."""
+"""Reasons the swarm drops an event (keys of :attr:`NodeTable.drops`)."""
 _METRES_PER_DEG = 2 * math.pi * 6_378_137.0 / 360  # WGS84 equator: 111 319.49 m
 
 
@@ -72,8 +80,68 @@ class NodeView:
     attacked: bool
 
 
-class Swarm:
-    """Node table, attacked set and topology snapshots of one swarm.
+@dataclass(frozen=True, slots=True, eq=False)
+class LinkGeometry:
+    """The O_min/O_max links among the live UAVs at one moment, before any attack.
+
+    Index ``k`` of ``distance_m`` and ``links`` is slot ``slots[k]``; the arrays are read-only.
+    """
+
+    slots: np.ndarray
+    """(k,) slot indices of the live UAVs, ascending."""
+    positions_m: np.ndarray
+    """(k, 3) local ENU metres."""
+    distance_m: np.ndarray
+    """(k, k) d_ij in metres."""
+    links: np.ndarray
+    """(k, k) bool: :func:`~mavroute.topology.geometric_links` of ``distance_m``."""
+
+    @classmethod
+    def of(cls, slots: np.ndarray, positions_m: np.ndarray, params: NetworkParams
+           ) -> "LinkGeometry":
+        """Compute the distances and the link rule once for ``positions_m``."""
+        distance = distance_matrix_m(positions_m)
+        links = geometric_links(distance, params.o_min_m, params.o_max_m)
+        for array in (slots, positions_m, distance, links):
+            array.flags.writeable = False
+        return cls(slots, positions_m, distance, links)
+
+    def slot_links(self, size: int = MAX_UAV_SYSID) -> np.ndarray:
+        """The links as a (size, size) matrix over every slot (none outside the live UAVs)."""
+        full = np.zeros((size, size), dtype=bool)
+        full[np.ix_(self.slots, self.slots)] = self.links
+        return full
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class DelayInputs:
+    """What the delay matrix of eq. (5) needs, copied out of the node table (thread-safe)."""
+
+    geometry: LinkGeometry
+    queue_packets: np.ndarray
+    """(k,) eta of each live UAV, in the order of ``geometry.slots``."""
+    params: NetworkParams
+    attacked_slots: tuple[int, ...]
+    key: tuple[int, int]
+    """(geometry version, queue version): equal keys give equal intact delay matrices."""
+
+    def intact_delay_s(self, size: int = MAX_UAV_SYSID) -> np.ndarray:
+        """T_ij of eq. (5) over every slot before the attacks (``inf`` where no link).
+
+        The delays are computed among the live UAVs only and placed in a (size, size)
+        matrix; cut the attacked UAVs with :func:`~mavroute.topology.clear_attacked`.
+        """
+        g = self.geometry
+        full = np.full((size, size), np.inf)
+        full[np.ix_(g.slots, g.slots)] = delay_matrix_s(g.distance_m, g.links,
+                                                        self.queue_packets, self.params)
+        return full
+
+
+class NodeTable:
+    """What the service knows about each UAV: fixes, queues, addresses, the attacked set.
+
+    It was ``mavroute.swarm.Swarm``.
 
     Parameters
     ----------
@@ -103,7 +171,7 @@ class Swarm:
     Examples
     --------
     >>> from mavroute.link.events import PositionReport
-    >>> s = Swarm(NetworkParams(o_min_m=1, o_max_m=1000))
+    >>> s = NodeTable(NetworkParams(o_min_m=1, o_max_m=1000))
     >>> s.observe_position(PositionReport(1, 1, 0, 473977420, 85455940, 500_000), "a", now=0.0)
     >>> s.observe_position(PositionReport(2, 1, 0, 473986420, 85455940, 500_000), "b", now=0.0)
     >>> s.live_sysids(now=1.0)
@@ -145,13 +213,18 @@ class Swarm:
         self._enu_m = np.zeros((MAX_UAV_SYSID, 3))
         self._stale_enu: set[int] = set()
         self._live: set[int] = set()
+        self._expiry_s = math.inf  # no live UAV's silence ends before this (a lower bound)
         self.attacked: set[int] = set()
         self.addresses: dict[int, Hashable] = {}
         """Address of each sysid: a UAV's first address until it times out; the last one
         heard for other senders."""
-        self._version = 0  # bumped on every change that can change the topology
-        self._cached: tuple[int, Topology] | None = None
-        self._cached_links: tuple[int, np.ndarray] | None = None
+        # Bumped on every change of: the fixes or the live set; the queues; the attacked set.
+        self._geometry_version = 0
+        self._queue_version = 0
+        self._attack_version = 0
+        self._geometry: tuple[int, LinkGeometry] | None = None
+        self._links: tuple[tuple[int, int], np.ndarray] | None = None
+        self._topology: tuple[int, Topology] | None = None
 
     # --- ingestion (one call per event; keep these cheap) ---------------------------------
 
@@ -176,9 +249,14 @@ class Swarm:
         self._seen[sysid] = True
         self._last_seen_s[sysid] = now
         if sysid not in self._live and self._fix[sysid] is not None:
-            self._live.add(sysid)
-            self._version += 1
+            self._join(sysid, now)
         return True
+
+    def _join(self, sysid: int, now: float) -> None:
+        """``sysid`` (with a fix) enters the graph."""
+        self._live.add(sysid)
+        self._expiry_s = min(self._expiry_s, now + self.node_timeout_s)
+        self._geometry_version += 1
 
     def _conflict(self, sysid: int, known: Hashable, address: Hashable, now: float) -> None:
         """Count and report traffic for ``sysid`` from ``address`` while ``known`` is fresh."""
@@ -208,12 +286,14 @@ class Swarm:
             return
         if self.origin is None:
             self.origin = LocalFrame.from_e7(lat_e7, lon_e7, event.alt_mm)
+        moved = fix != self._fix[sysid]
         self._fix[sysid] = fix
         self._fix_s[sysid] = now
-        self._stale_enu.add(sysid)
         if sysid not in self._live:
-            self._live.add(sysid)
-        self._version += 1
+            self._join(sysid, now)
+        if moved:  # the same fix again changes nothing the graph depends on
+            self._stale_enu.add(sysid)
+            self._geometry_version += 1
 
     def _too_fast(self, sysid: int, fix: tuple[int, int, int], now: float) -> bool:
         """True (counted, logged) when ``fix`` is farther from the last accepted fix than the
@@ -248,7 +328,7 @@ class Swarm:
         self._queue_reported[sysid] = True
         if eta != self._queue[sysid]:
             self._queue[sysid] = eta
-            self._version += 1
+            self._queue_version += 1
 
     # --- attacks ---------------------------------------------------------------------------
 
@@ -261,7 +341,7 @@ class Swarm:
         if sysid in self.attacked:
             return False
         self.attacked.add(sysid)
-        self._version += 1
+        self._attack_version += 1
         return True
 
     def mark_restored(self, sysid: int) -> bool:
@@ -269,7 +349,7 @@ class Swarm:
         if sysid not in self.attacked:
             return False
         self.attacked.discard(sysid)
-        self._version += 1
+        self._attack_version += 1
         return True
 
     # --- time ------------------------------------------------------------------------------
@@ -280,13 +360,21 @@ class Swarm:
         Returns the sysids that left the graph on this call (a fault, not an attack: they
         rejoin when heard again).
         """
+        if now <= self._expiry_s:
+            return []  # nobody's silence has lasted the timeout yet
         deadline_s = now - self.node_timeout_s
         gone = [s for s in self._live if self._last_seen_s[s] < deadline_s]
         for s in gone:
             self._live.discard(s)
         if gone:
-            self._version += 1
+            self._geometry_version += 1
+        self._expiry_s = min((self._last_seen_s[s] for s in self._live),
+                             default=math.inf) + self.node_timeout_s
         return sorted(gone)
+
+    def next_expiry_s(self) -> float:
+        """No live UAV can time out before this (``inf`` with none live); cheap to ask."""
+        return self._expiry_s
 
     def live_sysids(self, now: float) -> list[int]:
         """UAVs in the graph at ``now`` (a fix, and heard within the timeout), attacked or not.
@@ -301,7 +389,7 @@ class Swarm:
     @property
     def version(self) -> int:
         """Grows whenever something that can change the topology changes."""
-        return self._version
+        return self._geometry_version + self._queue_version + self._attack_version
 
     def seen_sysids(self) -> list[int]:
         """Every UAV sysid ever heard from, with or without a fix."""
@@ -326,58 +414,60 @@ class Swarm:
         return NodeView(sysid, position, self._queue[sysid], self._last_seen_s[sysid],
                         self.addresses.get(sysid), sysid in self._live, sysid in self.attacked)
 
-    def topology(self, now: float) -> Topology:
-        """The swarm at ``now`` as a :class:`Topology` over :data:`SLOT_IDS`.
+    def geometry(self, now: float) -> LinkGeometry:
+        """Distances and links among the UAVs live at ``now``, before attacks.
 
-        Links follow the O_min/O_max rule among live UAVs; attacked UAVs keep their slot but no
-        links. The result is cached until a fix, a queue, the live set or the attacked set
-        changes, so calling this often is cheap when nothing moved.
+        Computed on the live UAVs only, once per change of their fixes or of the live set, and
+        cached: the link check, the topology and the recompute job share it.
         """
         self.expire(now)
-        if self._cached is not None and self._cached[0] == self._version:
-            return self._cached[1]
-        base = self._base_links()
-        queue = np.asarray(self._queue[1:], dtype=float)
-        topo = Topology(SLOT_IDS, self._enu_m.copy(), queue, self.params, base,
-                        frozenset(self.attacked))
-        self._cached = (self._version, topo)
-        return topo
+        cached = self._geometry
+        if cached is not None and cached[0] == self._geometry_version:
+            return cached[1]
+        self._convert_stale()
+        slots = np.fromiter(sorted(slot(s) for s in self._live), dtype=np.intp,
+                            count=len(self._live))
+        geometry = LinkGeometry.of(slots, self._enu_m[slots], self.params)
+        self._geometry = (self._geometry_version, geometry)
+        return geometry
 
     def links(self, now: float) -> np.ndarray:
-        """The (254, 254) link matrix of :meth:`topology`, without building the delays.
+        """The (254, 254) link matrix over :data:`SLOT_IDS`, attacked UAVs cut (read-only).
 
-        This is what the router compares, often, to notice link changes; it costs a fraction
-        of a full topology. Attacked UAVs have no links here either.
+        This is what the router compares to notice link changes. Cached until the geometry or
+        the attacked set changes.
         """
-        self.expire(now)
-        if self._cached is not None and self._cached[0] == self._version:
-            return self._cached[1].links
-        if self._cached_links is None or self._cached_links[0] != self._version:
-            links = self._base_links()
-            dead = [slot(a) for a in self.attacked]
-            links[dead, :] = False
-            links[:, dead] = False
-            self._cached_links = (self._version, links)
-        return self._cached_links[1]
+        geometry = self.geometry(now)
+        key = (self._geometry_version, self._attack_version)
+        if self._links is None or self._links[0] != key:
+            links = clear_attacked(geometry.slot_links(), [slot(a) for a in self.attacked])
+            links.flags.writeable = False
+            self._links = (key, links)
+        return self._links[1]
 
-    def _base_links(self) -> np.ndarray:
-        """The O_min/O_max rule among live UAVs, before attacks (one function for both views).
+    def delay_inputs(self, now: float) -> DelayInputs:
+        """What the recompute job needs to build the delay matrix, off the event loop."""
+        geometry = self.geometry(now)
+        queue = np.array([self._queue[s + 1] for s in geometry.slots.tolist()], dtype=float)
+        return DelayInputs(geometry, queue, self.params,
+                           tuple(sorted(slot(a) for a in self.attacked)),
+                           (self._geometry_version, self._queue_version))
 
-        Squared distances from the Gram matrix of the live positions: cheaper than the full
-        distance matrix, and the same numbers whichever view asks.
+    def topology(self, now: float) -> Topology:
+        """The swarm at ``now`` as a :class:`Topology` over :data:`SLOT_IDS` (for views).
+
+        Links follow the O_min/O_max rule among live UAVs (:meth:`geometry`); attacked UAVs
+        keep their slot but no links. The router never needs this: the recompute job builds
+        its delay matrix from :meth:`delay_inputs`. Cached until something it shows changes.
         """
-        self._convert_stale()
-        base = np.zeros((MAX_UAV_SYSID, MAX_UAV_SYSID), dtype=bool)
-        idx = np.fromiter((slot(s) for s in self._live), dtype=np.intp, count=len(self._live))
-        if idx.size < 2:
-            return base
-        p = self._enu_m[idx]
-        sq = np.einsum("ij,ij->i", p, p)
-        d2_m2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * (p @ p.T), 0.0)
-        linked = (d2_m2 >= self.params.o_min_m ** 2) & (d2_m2 <= self.params.o_max_m ** 2)
-        np.fill_diagonal(linked, False)
-        base[np.ix_(idx, idx)] = linked
-        return base
+        geometry = self.geometry(now)
+        if self._topology is not None and self._topology[0] == self.version:
+            return self._topology[1]
+        queue = np.asarray(self._queue[1:], dtype=float)
+        topology = Topology(SLOT_IDS, self._enu_m.copy(), queue, self.params,
+                            geometry.slot_links(), frozenset(self.attacked))
+        self._topology = (self.version, topology)
+        return topology
 
     def _convert_stale(self) -> None:
         """Turn the fixes received since the last call into ENU metres."""
@@ -424,7 +514,7 @@ class Swarm:
         for sysid in seen | attacked:
             if is_uav_sysid(sysid, self.own_sysid):
                 self._seen[sysid] = True
-        self._version += 1
+        self._attack_version += 1
 
 
 def fix_distance_m(a: tuple[int, int, int], b: tuple[int, int, int]) -> float:

@@ -6,7 +6,7 @@ import pytest
 from mavroute.geo import LocalFrame
 from mavroute.link.events import PositionReport, QueueReport
 from mavroute.ids import SLOT_IDS, slot
-from mavroute.swarm import Swarm
+from mavroute.control.nodes import NodeTable
 from mavroute.topology import NetworkParams, build_topology
 
 FRAME = LocalFrame(47.0, 8.0, 100.0)
@@ -20,13 +20,13 @@ def at(sysid, xyz):
 
 
 def test_fix_is_placed_in_enu_metres_around_the_given_origin():
-    s = Swarm(origin=FRAME)
+    s = NodeTable(origin=FRAME)
     s.observe_position(at(4, (120.0, -80.0, 35.0)), ("127.0.0.1", 1), now=0.0)
     assert s.node(4).position_m == pytest.approx((120.0, -80.0, 35.0), abs=0.02)
 
 
 def test_first_fix_is_the_origin_when_none_is_given():
-    s = Swarm()
+    s = NodeTable()
     s.observe_position(at(1, (500.0, 500.0, 10.0)), "a", now=0.0)
     s.observe_position(at(2, (600.0, 500.0, 10.0)), "b", now=0.0)
     assert s.node(1).position_m == pytest.approx((0, 0, 0), abs=1e-6)
@@ -34,7 +34,7 @@ def test_first_fix_is_the_origin_when_none_is_given():
 
 
 def test_z_comes_from_alt_msl_not_relative_alt():
-    s = Swarm(origin=FRAME)
+    s = NodeTable(origin=FRAME)
     report = at(3, (0.0, 0.0, 42.0))
     report = PositionReport(3, 1, 0, report.lat_e7, report.lon_e7, report.alt_mm,
                             relative_alt_mm=-999_000)
@@ -43,7 +43,7 @@ def test_z_comes_from_alt_msl_not_relative_alt():
 
 
 def test_lat_lon_zero_is_no_fix_but_still_a_sign_of_life():
-    s = Swarm(origin=FRAME)
+    s = NodeTable(origin=FRAME)
     s.observe_position(PositionReport(5, 1, 0, 0, 0, 0), "a", now=0.0)
     assert s.known(5)
     assert s.node(5).position_m is None
@@ -52,13 +52,13 @@ def test_lat_lon_zero_is_no_fix_but_still_a_sign_of_life():
 
 
 def test_no_fix_does_not_set_the_origin():
-    s = Swarm()
+    s = NodeTable()
     s.observe_position(PositionReport(5, 1, 0, 0, 0, 0), "a", now=0.0)
     assert s.origin is None
 
 
 def test_own_sysid_is_never_a_uav():
-    s = Swarm(origin=FRAME, own_sysid=245)
+    s = NodeTable(origin=FRAME, own_sysid=245)
     s.observe_position(at(245, (0, 0, 0)), "self", now=0.0)
     assert not s.known(245)
     assert s.fixed_sysids() == []
@@ -66,7 +66,7 @@ def test_own_sysid_is_never_a_uav():
 
 
 def test_queue_defaults_then_follows_queue_status():
-    s = Swarm(origin=FRAME, default_queue_packets=3)
+    s = NodeTable(origin=FRAME, default_queue_packets=3)
     s.observe_position(at(1, (0, 0, 0)), "a", now=0.0)
     assert s.node(1).queue_packets == 3
     s.observe_queue(QueueReport(1, 1, queued_packets=5, packet_bytes=512), "a", now=0.1)
@@ -76,13 +76,13 @@ def test_queue_defaults_then_follows_queue_status():
 
 def test_queue_of_other_packet_size_gives_the_same_queue_bits():
     """eq. (12): L = eta * l_p; 4 packets of 1024 B are 8 packets of the 512 B default."""
-    s = Swarm(origin=FRAME)
+    s = NodeTable(origin=FRAME)
     s.observe_queue(QueueReport(1, 1, queued_packets=4, packet_bytes=1024), "a", now=0.0)
     assert s.node(1).queue_packets == 8
 
 
 def test_address_is_learned_from_the_sysids_own_traffic_and_follows_it_after_a_timeout():
-    s = Swarm(origin=FRAME, node_timeout_s=5.0)
+    s = NodeTable(origin=FRAME, node_timeout_s=5.0)
     s.observe_position(at(7, (0, 0, 0)), ("127.0.0.1", 5000), now=0.0)
     assert s.address(7) == ("127.0.0.1", 5000)
     s.observe_queue(QueueReport(7, 1, 1, 512), ("127.0.0.1", 5001), now=5.1)  # 5000 timed out
@@ -92,7 +92,7 @@ def test_address_is_learned_from_the_sysids_own_traffic_and_follows_it_after_a_t
 
 
 def test_silent_uav_leaves_the_graph_and_rejoins_when_heard():
-    s = Swarm(NetworkParams(o_min_m=1, o_max_m=1000), origin=FRAME, node_timeout_s=2.0)
+    s = NodeTable(NetworkParams(o_min_m=1, o_max_m=1000), origin=FRAME, node_timeout_s=2.0)
     s.observe_position(at(1, (0, 0, 0)), "a", now=0.0)
     s.observe_position(at(2, (100, 0, 0)), "b", now=0.0)
     s.observe_position(at(1, (0, 0, 0)), "a", now=1.5)
@@ -107,7 +107,7 @@ def test_silent_uav_leaves_the_graph_and_rejoins_when_heard():
 def test_topology_matches_build_topology_for_the_same_swarm():
     xyz = {1: (0, 0, 130), 2: (300, 0, 135), 3: (300, 300, 131), 9: (900, 0, 140)}
     queues = {1: 1, 2: 5, 3: 2, 9: 4}
-    s = Swarm(origin=FRAME)
+    s = NodeTable(origin=FRAME)
     for sysid, p in xyz.items():
         s.observe_position(at(sysid, p), ("h", sysid), now=0.0)
         s.observe_queue(QueueReport(sysid, 1, queues[sysid], 512), ("h", sysid), now=0.0)
@@ -122,7 +122,7 @@ def test_topology_matches_build_topology_for_the_same_swarm():
 
 
 def test_attacked_uav_keeps_its_slot_but_loses_every_link():
-    s = Swarm(NetworkParams(o_min_m=1, o_max_m=1000), origin=FRAME)
+    s = NodeTable(NetworkParams(o_min_m=1, o_max_m=1000), origin=FRAME)
     for sysid in (1, 2, 3):
         s.observe_position(at(sysid, (100.0 * sysid, 0, 0)), "x", now=0.0)
     assert s.mark_attacked(2) and not s.mark_attacked(2)
@@ -134,7 +134,7 @@ def test_attacked_uav_keeps_its_slot_but_loses_every_link():
 
 
 def test_topology_is_cached_until_something_changes():
-    s = Swarm(origin=FRAME)
+    s = NodeTable(origin=FRAME)
     s.observe_position(at(1, (0, 0, 0)), "a", now=0.0)
     first = s.topology(0.0)
     assert s.topology(0.1) is first
@@ -143,12 +143,12 @@ def test_topology_is_cached_until_something_changes():
 
 
 def test_snapshot_restores_origin_attacked_set_and_known_sysids():
-    s = Swarm(origin=None)
+    s = NodeTable(origin=None)
     s.observe_position(at(3, (10, 0, 0)), "a", now=0.0)
     s.observe_position(at(4, (50, 0, 0)), "b", now=0.0)
     s.mark_attacked(4)
     state = s.snapshot()
-    fresh = Swarm()
+    fresh = NodeTable()
     fresh.restore(state)
     assert fresh.origin == s.origin
     assert fresh.attacked == {4}
@@ -159,7 +159,7 @@ def test_snapshot_restores_origin_attacked_set_and_known_sysids():
 
 def test_link_view_equals_the_topology_links_attacks_and_timeouts_included():
     rng = np.random.default_rng(5)
-    s = Swarm(origin=FRAME, node_timeout_s=1.0)
+    s = NodeTable(origin=FRAME, node_timeout_s=1.0)
     for sysid in range(1, 120):
         s.observe_position(at(sysid, tuple(rng.uniform(0, 1000, 3))), "x",
                            now=0.0 if sysid % 7 else -5.0)  # every 7th is already silent
@@ -175,7 +175,7 @@ def test_link_view_equals_the_topology_links_attacks_and_timeouts_included():
 
 
 def test_a_fix_faster_than_the_speed_bound_is_dropped_and_counted():
-    s = Swarm(origin=FRAME, max_speed_mps=50.0)
+    s = NodeTable(origin=FRAME, max_speed_mps=50.0)
     s.observe_position(at(1, (0, 0, 100)), "a", now=0.0)
     s.observe_position(at(1, (500, 0, 100)), "a", now=1.0)  # 500 m/s
     assert s.node(1).position_m == pytest.approx((0, 0, 100), abs=0.01)
@@ -186,7 +186,7 @@ def test_a_fix_faster_than_the_speed_bound_is_dropped_and_counted():
 
 
 def test_the_speed_bound_allows_jitter_and_gnss_noise():
-    s = Swarm(origin=FRAME, max_speed_mps=20.0)
+    s = NodeTable(origin=FRAME, max_speed_mps=20.0)
     s.observe_position(at(1, (0, 0, 100)), "a", now=0.0)
     # Two fixes sent 0.1 s apart but delivered together: 2 m in no time is believable.
     s.observe_position(at(1, (2, 0, 100)), "a", now=0.0)
@@ -197,14 +197,14 @@ def test_the_speed_bound_allows_jitter_and_gnss_noise():
 
 
 def test_altitude_jumps_count_towards_the_speed_bound():
-    s = Swarm(origin=FRAME, max_speed_mps=20.0)
+    s = NodeTable(origin=FRAME, max_speed_mps=20.0)
     s.observe_position(at(1, (0, 0, 100)), "a", now=0.0)
     s.observe_position(at(1, (0, 0, 5000)), "a", now=1.0)
     assert s.drops == {"too_fast": 1}
 
 
 def test_a_uav_that_really_moved_is_believed_once_enough_time_has_passed():
-    s = Swarm(origin=FRAME, max_speed_mps=100.0)
+    s = NodeTable(origin=FRAME, max_speed_mps=100.0)
     s.observe_position(at(1, (0, 0, 100)), "a", now=0.0)
     s.observe_position(at(1, (1000, 0, 100)), "a", now=1.0)  # a glitch, or a real jump
     s.observe_position(at(1, (1000, 0, 100)), "a", now=5.0)  # still 1000 m in 5 s: too fast
@@ -214,14 +214,14 @@ def test_a_uav_that_really_moved_is_believed_once_enough_time_has_passed():
 
 
 def test_without_a_speed_bound_any_jump_is_accepted():
-    s = Swarm(origin=FRAME, max_speed_mps=None)
+    s = NodeTable(origin=FRAME, max_speed_mps=None)
     s.observe_position(at(1, (0, 0, 100)), "a", now=0.0)
     s.observe_position(at(1, (9000, 0, 100)), "a", now=0.0)
     assert not s.drops and s.node(1).position_m[0] == pytest.approx(9000, abs=0.01)
 
 
 def test_a_sysid_heard_from_a_second_address_keeps_the_first_until_it_times_out():
-    s = Swarm(origin=FRAME, node_timeout_s=2.0)
+    s = NodeTable(origin=FRAME, node_timeout_s=2.0)
     s.observe_position(at(4, (0, 0, 100)), ("10.0.0.1", 14550), now=0.0)
     spoof = ("10.6.6.6", 666)
     s.observe_position(at(4, (300, 0, 100)), spoof, now=1.0)  # a spoofed fix: ignored
@@ -237,9 +237,9 @@ def test_a_sysid_heard_from_a_second_address_keeps_the_first_until_it_times_out(
 
 
 def test_address_conflicts_are_logged_rate_limited(caplog):
-    s = Swarm(origin=FRAME)
+    s = NodeTable(origin=FRAME)
     s.observe_position(at(4, (0, 0, 100)), "first", now=0.0)
-    with caplog.at_level("WARNING", logger="mavroute.swarm"):
+    with caplog.at_level("WARNING", logger="mavroute.control.nodes"):
         for k in range(100):
             s.observe_position(at(4, (0, 0, 100)), f"spoof-{k}", now=0.001 * k)
     assert s.drops["address_conflict"] == 100
@@ -248,9 +248,25 @@ def test_address_conflicts_are_logged_rate_limited(caplog):
 
 
 def test_the_node_table_is_bounded_by_the_sysid_space_whatever_is_spoofed():
-    s = Swarm(origin=FRAME)
+    s = NodeTable(origin=FRAME)
     reports = [at(sysid, (sysid, 0, 100)) for sysid in range(256)]
     for k in range(20_000):  # every sysid, from thousands of addresses
         s.observe_position(reports[k % 256], ("10.0.0.1", k), now=0.0)
     assert len(s.addresses) <= 256 and len(s.address_conflicts) <= 254
     assert len(s.seen_sysids()) == 253  # 1..254 but the service's own 245
+
+
+def test_geometry_is_computed_once_per_change_on_the_live_uavs_only():
+    s = NodeTable(NetworkParams(o_min_m=1, o_max_m=1000), origin=FRAME)
+    for sysid in (1, 2, 3):
+        s.observe_position(at(sysid, (100.0 * sysid, 0, 0)), "x", now=0.0)
+    g = s.geometry(0.0)
+    assert g.slots.tolist() == [slot(1), slot(2), slot(3)] and g.distance_m.shape == (3, 3)
+    s.observe_position(at(2, (200.0, 0, 0)), "x", now=0.1)  # the same fix again
+    assert s.links(0.1)[slot(1), slot(2)]
+    assert s.geometry(0.1) is g and s.delay_inputs(0.1).geometry is g
+    s.mark_attacked(2)  # an attack is a mask, not a new geometry
+    assert s.geometry(0.1) is g and not s.links(0.1)[slot(2)].any()
+    assert s.delay_inputs(0.1).attacked_slots == (slot(2),)
+    s.observe_position(at(2, (250.0, 0, 0)), "x", now=0.2)
+    assert s.geometry(0.2) is not g

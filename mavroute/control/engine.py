@@ -1,0 +1,343 @@
+"""The one sans-IO core that ``mavroute serve`` and ``mavroute replay`` both drive.
+
+An :class:`Engine` owns the :class:`~mavroute.link.codec.Codec` and the
+:class:`~mavroute.control.router.Router` (over a
+:class:`~mavroute.control.nodes.NodeTable`). Its caller feeds it datagrams and the time, and
+gets back an :class:`Outbox`: the messages to send with their addresses, whether a recompute
+may be due, whether the state a restart needs changed, and the next deadline. It never touches
+a socket, a thread or a clock of its own (the codec's signing clock is injected), in the manner
+of h11: the service (:mod:`mavroute.service`) moves bytes and time with asyncio, the replay
+(:mod:`mavroute.replay`) with the log's own timestamps.
+
+A recompute is driven in steps so that the caller decides where the job runs::
+
+    job = engine.start_recompute(now)          # None: nothing due
+    result = job.run()                         # pure: a worker thread may run it
+    outbox = engine.finish_recompute(result, now)
+    ...send outbox.messages...
+    result.measure_optimum()                   # the gap of the log line, after the send
+    engine.complete_report(result)
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable, Hashable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..geo import LocalFrame
+from ..ids import SERVICE_COMPID, SERVICE_SYSID
+from ..link.codec import Codec
+from ..link.events import (
+    MSG_GLOBAL_POSITION_INT,
+    MSG_HEARTBEAT,
+    MSG_QUEUE_STATUS,
+    MSG_ROUTE_ATTACK_NOTICE,
+    MSG_ROUTE_FLOW,
+    AttackNotice,
+    FlowRequest,
+    Heartbeat,
+    PositionReport,
+    QueueReport,
+)
+from ..logutil import LogLimiter
+from ..topology import NetworkParams
+from .flows import DEFAULT_MAX_FLOWS, Flow
+from .nodes import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS, NodeTable
+from .outgoing import Outgoing
+from .recompute import RecomputeJob, RecomputeReport, RecomputeResult
+from .router import (
+    DEFAULT_DEBOUNCE_S,
+    DEFAULT_REFRESH_S,
+    DEFAULT_REPEAT_INTERVAL_S,
+    DEFAULT_REPEATS,
+    Router,
+    RouterConfig,
+)
+
+logger = logging.getLogger("mavroute.service")
+
+DEFAULT_LISTEN = "udpin:127.0.0.1:14550"
+DEFAULT_STATUS_S = 10.0
+DEFAULT_TICK_S = 0.02
+RECEIVE_BUFFER_BYTES = 4 << 20
+"""Asked of the OS for the listening socket, so a burst survives a busy moment."""
+STATE_SAVE_INTERVAL_S = 0.02
+"""Least time between two state saves (a burst of changes is saved once)."""
+Q_SAVE_INTERVAL_S = 1.0
+"""Least time between two saves of the Q-tables (the larger part, and only a warm start)."""
+MAX_DATAGRAM_BYTES = 1472
+"""Largest datagram sent: an Ethernet MTU's UDP payload, so none is fragmented on the way."""
+_MSG_IDS = {Heartbeat: MSG_HEARTBEAT, PositionReport: MSG_GLOBAL_POSITION_INT,
+            QueueReport: MSG_QUEUE_STATUS, AttackNotice: MSG_ROUTE_ATTACK_NOTICE,
+            FlowRequest: MSG_ROUTE_FLOW}
+"""Message id of each event, for error messages, while events do not all carry ``msgid``."""
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Everything ``mavroute serve`` takes; the fields mirror its flags.
+
+    The replay takes the routing part of it. Import it from :mod:`mavroute.service`.
+    """
+
+    listen: str = DEFAULT_LISTEN
+    origin: LocalFrame | None = None
+    """ENU origin; None takes the first fix."""
+    flows: tuple[Flow, ...] = ()
+    sysid: int = SERVICE_SYSID
+    compid: int = SERVICE_COMPID
+    o_min_m: float = NetworkParams().o_min_m
+    o_max_m: float = NetworkParams().o_max_m
+    default_queue: float = DEFAULT_QUEUE_PACKETS
+    node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S
+    signing_key: bytes | None = None
+    """32-byte MAVLink 2 key; with it, notices and flow changes must be signed."""
+    accept_unsigned_telemetry: bool = True
+    """With a key, still accept unsigned HEARTBEAT, GLOBAL_POSITION_INT and QUEUE_STATUS
+    (``--require-signed-telemetry`` sets False). Signed telemetry is always verified."""
+    max_speed_mps: float | None = DEFAULT_MAX_SPEED_MPS
+    """Fixes implying a faster jump are dropped (``too_fast``); None turns the check off."""
+    max_flows: int = DEFAULT_MAX_FLOWS
+    tlog_path: str | Path | None = None
+    state_dir: str | Path | None = None
+    state_save_interval_s: float = STATE_SAVE_INTERVAL_S
+    q_save_interval_s: float = Q_SAVE_INTERVAL_S
+    debounce_s: float = DEFAULT_DEBOUNCE_S
+    refresh_s: float = DEFAULT_REFRESH_S
+    repeats: int = DEFAULT_REPEATS
+    """Re-sends of each new ROUTE_NEXT_HOP, ``repeat_interval_s`` apart (loss heals fast)."""
+    repeat_interval_s: float = DEFAULT_REPEAT_INTERVAL_S
+    status_s: float = DEFAULT_STATUS_S
+    """Period of the status log line; 0 turns it off."""
+    algorithm: str = "sarsa-lambda"
+    episodes: int | None = None
+    seed: int = 0
+    tick_s: float = DEFAULT_TICK_S
+    """Timer resolution: timeouts, debounce and refresh fire within this of their time (the
+    timer sleeps until the engine's next deadline, and at least this long between steps)."""
+    learn_in_thread: bool = True
+    """Run recomputes in a worker thread (False: on the event loop, for debugging)."""
+    receive_buffer_bytes: int = RECEIVE_BUFFER_BYTES
+
+    def router_config(self) -> RouterConfig:
+        return RouterConfig(sysid=self.sysid, compid=self.compid, algorithm=self.algorithm,
+                            episodes=self.episodes, seed=self.seed, debounce_s=self.debounce_s,
+                            refresh_s=self.refresh_s, repeats=self.repeats,
+                            repeat_interval_s=self.repeat_interval_s, max_flows=self.max_flows,
+                            signing_required=self.signing_key is not None)
+
+    def network_params(self) -> NetworkParams:
+        return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m)
+
+
+@dataclass(slots=True)
+class Outbox:
+    """What the engine wants done after one call."""
+
+    messages: list[Outgoing] = field(default_factory=list)
+    """Messages to send, each with its address (:meth:`Engine.datagrams` encodes them)."""
+    recompute_due: bool = False
+    """A recompute may be due now: call :meth:`Engine.start_recompute`."""
+    state_changed: bool = False
+    """Something a restart must not lose changed (save the state)."""
+    next_deadline_s: float | None = None
+    """Call :meth:`Engine.tick` at this time (None: no timed work)."""
+    events: int = 0
+    """Events the datagram decoded to (:meth:`Engine.receive`)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Datagram:
+    """Encoded packets for one address, at most :data:`MAX_DATAGRAM_BYTES` together."""
+
+    address: Hashable
+    packets: list[bytes]
+    messages: list[Outgoing]
+
+
+class Engine:
+    """Codec and router: datagrams and time in, an :class:`Outbox` out.
+
+    Parameters
+    ----------
+    config : ServiceConfig
+    clock : callable
+        UNIX seconds, for the codec's signing timestamps only (every other time is the
+        ``now`` of each call).
+    state : dict, optional
+        What :meth:`mavroute.state.StateStore.load` returned. Its flows come first, in their
+        saved order, then the flows of ``config`` that are new. Raises ValueError for a
+        malformed state.
+    learn : callable, optional
+        The learner (see :class:`~mavroute.control.router.Router`).
+
+    Attributes
+    ----------
+    codec : Codec
+    router : Router
+    nodes : NodeTable
+    counters : collections.Counter
+        ``datagrams_in``, ``handler_errors`` (events dropped by an internal error) and
+        ``encode_failed``; the service adds its own.
+    """
+
+    def __init__(self, config: ServiceConfig = ServiceConfig(),
+                 clock: Callable[[], float] = time.time, state: dict | None = None,
+                 learn: Callable | None = None):
+        self.config = config
+        self.counters: Counter[str] = Counter()
+        self.codec = Codec(config.sysid, config.compid, signing_key=config.signing_key,
+                           accept_unsigned_telemetry=config.accept_unsigned_telemetry,
+                           clock=clock)
+        self.nodes = NodeTable(config.network_params(), origin=config.origin,
+                               default_queue_packets=config.default_queue,
+                               node_timeout_s=config.node_timeout_s, own_sysid=config.sysid,
+                               max_speed_mps=config.max_speed_mps)
+        self.router = Router(self.nodes, config.router_config(), learn=learn)
+        self._errors = LogLimiter(logger)
+        if state is not None:
+            self.codec.restore_signing_state(state.get("signing", {}))
+            self.router.restore({**state.get("router", {}), "q": state.get("q", {})})
+        for source, destination in config.flows:
+            try:
+                self.router.add_flow(source, destination)
+            except ValueError as exc:
+                if state is None:
+                    raise
+                logger.warning("--flow %d:%d not added: %s", source, destination, exc)
+
+    # --- input -----------------------------------------------------------------------------
+
+    def receive(self, datagram: bytes, address: Hashable, now: float) -> Outbox:
+        """Decode one datagram from ``address`` and apply its events at ``now``.
+
+        An event whose handling raises is logged (rate-limited, with the traceback), counted
+        in ``handler_errors`` and dropped; the other events of the datagram still apply.
+        """
+        self.counters["datagrams_in"] += 1
+        router = self.router
+        version = router.state_version
+        messages: list[Outgoing] = []
+        events = self.codec.receive(datagram, address)
+        for event in events:
+            try:
+                out = router.receive(event, address, now)
+            except Exception:  # noqa: BLE001 - one bad event must not stop the service
+                self._event_failed(event, address, now)
+                continue
+            if out:
+                messages += out
+        return Outbox(messages, router.schedule.wake, router.state_version != version,
+                      router.next_deadline_s(), len(events))
+
+    def _event_failed(self, event, address, now: float) -> None:
+        self.counters["handler_errors"] += 1
+        msgid = getattr(event, "msgid", None) or _MSG_IDS.get(type(event), "?")
+        self._errors.log(logging.ERROR, ("event", type(event)), now,
+                         "internal error handling %s (msgid %s) from sysid %s at %s: dropped "
+                         "(%d so far)", type(event).__name__, msgid,
+                         getattr(event, "sysid", "?"), address, self.counters["handler_errors"],
+                         exc_info=True)
+
+    def tick(self, now: float) -> Outbox:
+        """Do the timed work due at ``now`` (timeouts, link check, debounce, repeats, refresh)."""
+        router = self.router
+        version = router.state_version
+        messages = router.tick(now)
+        return Outbox(messages, router.schedule.wake, router.state_version != version,
+                      router.next_deadline_s())
+
+    def next_deadline_s(self) -> float | None:
+        """When :meth:`tick` next has work (None: none)."""
+        return self.router.next_deadline_s()
+
+    def flush(self) -> None:
+        """The input has ended: count what the codec still holds as dropped."""
+        self.codec.flush()
+
+    # --- recompute -------------------------------------------------------------------------
+
+    @property
+    def busy(self) -> bool:
+        """True while a recompute job is in flight."""
+        return self.router.busy
+
+    def start_recompute(self, now: float) -> RecomputeJob | None:
+        """The recompute due now, or None (see :meth:`Router.start_recompute`)."""
+        return self.router.start_recompute(now)
+
+    def finish_recompute(self, result: RecomputeResult, now: float) -> Outbox:
+        """Install a finished job; the outbox holds its ROUTE_NEXT_HOP updates."""
+        router = self.router
+        messages = router.finish_recompute(result, now)
+        return Outbox(messages, router.schedule.wake, True, router.next_deadline_s())
+
+    def complete_report(self, result: RecomputeResult) -> RecomputeReport:
+        """Add the optimality gap to the job's report and log it (after the send)."""
+        return self.router.complete_report(result)
+
+    def abandon(self, job: RecomputeJob) -> None:
+        """Forget an in-flight job that failed; its flows stay due."""
+        self.router.abandon(job)
+
+    def recompute_now(self, now: float) -> Outbox:
+        """Start, run and finish every due recompute here and now (replay and tests)."""
+        router = self.router
+        messages = router.recompute_now(now)
+        return Outbox(messages, False, bool(messages), router.next_deadline_s())
+
+    # --- output ----------------------------------------------------------------------------
+
+    def datagrams(self, messages: Iterable[Outgoing]) -> list[Datagram]:
+        """Encode ``messages``; join the packets for one address in datagrams of at most
+        :data:`MAX_DATAGRAM_BYTES`.
+
+        One datagram is never reordered against itself, so a UAV that checks signatures
+        accepts every packet of it (two datagrams swapped on the way would make it refuse the
+        older one as a replay), and a burst costs one send per UAV. A message that cannot be
+        encoded is logged and counted (``encode_failed``).
+        """
+        by_address: dict[Hashable, list[tuple[bytes, Outgoing]]] = {}
+        for item in messages:
+            try:
+                data = self.codec.encode(item.event)
+            except (ValueError, TypeError) as exc:
+                self.counters["encode_failed"] += 1
+                logger.error("cannot encode %r: %s", item.event, exc)
+                continue
+            by_address.setdefault(item.address, []).append((data, item))
+        out = []
+        for where, encoded in by_address.items():
+            packets: list[bytes] = []
+            items: list[Outgoing] = []
+            size = 0
+            for data, item in encoded:
+                if packets and size + len(data) > MAX_DATAGRAM_BYTES:
+                    out.append(Datagram(where, packets, items))
+                    packets, items, size = [], [], 0
+                packets.append(data)
+                items.append(item)
+                size += len(data)
+            out.append(Datagram(where, packets, items))
+        return out
+
+    # --- views and state -------------------------------------------------------------------
+
+    def drops(self) -> Counter:
+        """Everything dropped, by reason: the codec's frames and the node table's events."""
+        return self.codec.drops + self.nodes.drops
+
+    @property
+    def state_version(self) -> int:
+        """Grows on every change a restart must not lose."""
+        return self.router.state_version
+
+    def snapshot(self, q: bool) -> tuple[dict, dict | None]:
+        """(state for :meth:`mavroute.state.StateStore.save`, its Q-tables or None)."""
+        router_state = self.router.snapshot(q=q)
+        tables = router_state.pop("q", None)
+        return {"router": router_state, "signing": self.codec.signing_state()}, tables

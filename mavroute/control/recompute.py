@@ -1,0 +1,224 @@
+"""The recompute job: learn the routes of some flows on one snapshot of the swarm.
+
+A :class:`RecomputeJob` holds copies of everything it needs (the delay inputs, the warm-start
+Q-tables, the learner), so :meth:`RecomputeJob.run` touches no router state and may run in a
+worker thread while ingestion goes on. It builds the delay matrix there too (eq. (5), on the
+live UAVs only, or masks the intact matrix of the previous job when the geometry and queues
+did not change), and builds the sparse graph once for every Dijkstra it needs.
+
+The learner is injected: any callable with the signature of :func:`mavroute.rl.learn_route`
+(:class:`Learner`); :func:`dijkstra_learner` routes by Dijkstra instead (a baseline). A learned
+path that is not a valid loop-free path to the destination (the budget ran out) is replaced by
+Dijkstra's and flagged as a fallback.
+
+The optimality gap of the log line needs one more Dijkstra per destination; it is measured
+apart (:meth:`RecomputeResult.measure_optimum`), so the service can send the new routes first.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from ..ids import SLOT_IDS
+from ..optimum import DelayGraph, is_valid_path, optimal_route, optimality_gap
+from ..topology import clear_attacked
+from .nodes import DelayInputs
+
+logger = logging.getLogger("mavroute.control.router")
+
+DIJKSTRA = "dijkstra"
+"""``algorithm`` value that routes by Dijkstra instead of learning (a baseline)."""
+
+Flow = tuple[int, int]
+
+
+class Learner(Protocol):
+    """What the router calls to learn one route (the signature of
+    :func:`mavroute.rl.learn_route` with the settings bound)."""
+
+    def __call__(self, delay_s: np.ndarray, source: int, destination: int, *,
+                 warm_start=None):
+        """Return an object with ``path`` (indices or None), ``episodes`` and ``q``."""
+
+
+@dataclass
+class DijkstraRoute:
+    """What :func:`dijkstra_learner` returns: Dijkstra's path, no episodes, no Q-table."""
+
+    path: list[int] | None
+    episodes: int = 0
+    q: None = None
+
+
+def dijkstra_learner(delay_s: np.ndarray, source: int, destination: int, *, warm_start=None,
+                     **_settings) -> DijkstraRoute:
+    """A :class:`Learner` that routes by Dijkstra (``--algorithm dijkstra``)."""
+    return DijkstraRoute(optimal_route(delay_s, source, destination).path)
+
+
+@dataclass(frozen=True)
+class FlowResult:
+    """One flow's outcome in a recompute, for the log line and for callers."""
+
+    source: int
+    destination: int
+    path: list[int] | None
+    delay_s: float
+    optimal_delay_s: float | None
+    """Dijkstra's delay; None until measured (:meth:`RecomputeResult.measure_optimum`)."""
+    episodes: int
+    recovered: bool
+    fallback: bool
+    """The learner gave no valid path although one exists; Dijkstra's was used."""
+
+    @property
+    def gap(self) -> float | None:
+        """Optimality gap (0.0 is optimal); None until the optimum is measured."""
+        if self.optimal_delay_s is None:
+            return None
+        if self.path is None:
+            return 0.0 if math.isinf(self.optimal_delay_s) else math.inf
+        return optimality_gap(self.delay_s, self.optimal_delay_s)
+
+    def describe(self) -> str:
+        """``1->5 1-3-5 412.3us (opt 412.3us, gap 0.00%, 12 ep)``, or ``... unreachable``."""
+        head = f"{self.source}->{self.destination}"
+        opt = self.optimal_delay_s
+        if self.path is None:
+            extra = "" if opt is None or math.isinf(opt) else \
+                f" (opt {opt * 1e6:.1f}us: learner found none)"
+            return f"{head} unreachable{extra}"
+        extra = ", dijkstra fallback" if self.fallback else ""
+        optimum = "opt not measured" if opt is None else \
+            f"opt {opt * 1e6:.1f}us, gap {self.gap:.2%}"
+        return (f"{head} {'-'.join(map(str, self.path))} {self.delay_s * 1e6:.1f}us "
+                f"({optimum}, {self.episodes} ep{extra})")
+
+
+@dataclass(frozen=True)
+class RecomputeReport:
+    """What one recompute did: the readable log line is :attr:`line`."""
+
+    route_version: int
+    reason: str
+    flows: tuple[FlowResult, ...]
+    compute_s: float
+    """Time the job took to learn (the optimality gap is measured apart)."""
+    updates: int
+    """ROUTE_NEXT_HOP messages produced (before address lookup)."""
+
+    @property
+    def line(self) -> str:
+        """``route v7 attack on 12: 3.1 ms, 4 updates | 1->5 1-3-5 412.3us (...) | ...``"""
+        parts = [f"route v{self.route_version} {self.reason}: {self.compute_s * 1e3:.1f} ms, "
+                 f"{self.updates} updates"]
+        parts += [f.describe() for f in self.flows]
+        return " | ".join(parts)
+
+
+@dataclass(frozen=True, slots=True)
+class Learned:
+    """One flow's learned route (sysids) in a job."""
+
+    path: list[int] | None
+    episodes: int
+    fallback: bool
+
+
+@dataclass(eq=False)
+class RecomputeResult:
+    """The output of :meth:`RecomputeJob.run`, for :meth:`Router.finish_recompute`."""
+
+    job: "RecomputeJob"
+    q: dict[int, object]
+    """Per destination index, the Q-table the last flow left (the next warm start)."""
+    learned: dict[Flow, Learned]
+    delay_s: np.ndarray
+    """The delay matrix the job learned on (attacked UAVs cut)."""
+    intact_delay_s: np.ndarray
+    """The same before the attacks (the next job reuses it while nothing moved)."""
+    graph: DelayGraph = field(repr=False)
+    compute_s: float
+    optimum_s: dict[int, np.ndarray] | None = None
+    """Per destination index, Dijkstra's delay from every node; None until measured."""
+    report: RecomputeReport | None = None
+    """Set by the router when it installs the result."""
+
+    def measure_optimum(self) -> dict[int, np.ndarray]:
+        """One Dijkstra per destination on the job's graph, for the optimality gap. Pure."""
+        if self.optimum_s is None:
+            self.optimum_s = {d: self.graph.delays_to(d) for d in self.job.groups}
+        return self.optimum_s
+
+
+@dataclass(eq=False)
+class RecomputeJob:
+    """A self-contained recompute: inputs copied out of the router, so it may run anywhere.
+
+    ``groups`` maps each destination index to the source indices to learn, in flow order.
+    ``intact_delay_s`` is the previous job's intact matrix when ``inputs`` has its key.
+    """
+
+    reason: str
+    inputs: DelayInputs
+    groups: dict[int, list[int]]
+    warm: dict[int, object]
+    recovered: frozenset[Flow]
+    full: bool
+    learn: Learner
+    intact_delay_s: np.ndarray | None = None
+    flows: tuple[Flow, ...] = field(init=False)
+
+    def __post_init__(self):
+        self.flows = tuple((SLOT_IDS[s], SLOT_IDS[d]) for d, srcs in self.groups.items()
+                           for s in srcs)
+
+    def run(self, timer: Callable[[], float] = time.perf_counter) -> RecomputeResult:
+        """Build the delay matrix and learn every flow of the job. Pure: reads only the job,
+        writes only the result.
+
+        Per destination the sources are learned one after another, each warm-started from the
+        Q-table the previous one left.
+        """
+        start = timer()
+        intact = self.intact_delay_s
+        if intact is None:
+            intact = self.inputs.intact_delay_s()
+        delay = clear_attacked(intact.copy(), self.inputs.attacked_slots, np.inf)
+        graph = DelayGraph(delay)
+        q_out: dict[int, object] = {}
+        learned: dict[Flow, Learned] = {}
+        for d, sources in self.groups.items():
+            q = self.warm.get(d)
+            for s in sources:
+                path, episodes, q = self._learn_one(delay, s, d, q)
+                fallback = False
+                if path is not None and not is_valid_path(delay, path, s, d):
+                    path = None
+                if path is None:
+                    path = graph.route(s, d).path
+                    fallback = path is not None
+                ids = None if path is None else [SLOT_IDS[i] for i in path]
+                learned[(SLOT_IDS[s], SLOT_IDS[d])] = Learned(ids, episodes, fallback)
+            if q is not None:
+                q_out[d] = q
+        return RecomputeResult(self, q_out, learned, delay, intact, graph, timer() - start)
+
+    def _learn_one(self, delay_s: np.ndarray, s: int, d: int, warm):
+        """One learner call; returns (path indices or None, episodes, Q-table)."""
+        try:
+            res = self.learn(delay_s, s, d, warm_start=warm)
+        except ValueError as exc:  # a warm start from another reward or a restored snapshot
+            if warm is None:
+                raise
+            logger.warning("warm start for destination %d refused (%s); learning afresh",
+                           SLOT_IDS[d], exc)
+            res = self.learn(delay_s, s, d, warm_start=None)
+        return res.path, res.episodes, res.q

@@ -1,0 +1,598 @@
+"""The flow router: events in, route updates out, sans-IO (DESIGN "Service behaviour" 5-8).
+
+:class:`Router` dispatches to its parts: the :class:`~mavroute.control.nodes.NodeTable`
+(telemetry), :class:`~mavroute.control.notices.Notices` (attack notices and their ACKs), the
+:class:`~mavroute.control.flows.FlowRegistry`, the
+:class:`~mavroute.control.tables.NextHopTables` and one
+:class:`~mavroute.control.schedule.Schedule`. Callers (:class:`~mavroute.control.engine.Engine`,
+and tests) drive it with three kinds of call, each taking ``now`` explicitly:
+
+- :meth:`Router.receive` for every decoded event. It updates the node table, answers attack
+  notices with ROUTE_ATTACK_ACK and adds or removes flows. It returns the datagrams to send.
+- :meth:`Router.tick` at :meth:`Router.next_deadline_s`. It expires silent UAVs, notices link
+  changes (which make a recompute due after ``debounce_s``), repeats each new update
+  ``repeats`` times ``repeat_interval_s`` apart and re-sends the whole table every
+  ``refresh_s``.
+- :meth:`Router.start_recompute` returns a :class:`~mavroute.control.recompute.RecomputeJob`
+  when one is due (:attr:`Router.wake` says when one may be). ``job.run()`` is pure, so it may
+  run in a worker thread. :meth:`Router.finish_recompute` installs the result and returns the
+  ROUTE_NEXT_HOP updates; :meth:`Router.complete_report` adds the optimality gap to its log
+  line. :meth:`Router.recompute_now` does it all in one go.
+
+What is recomputed, and when:
+
+- an attack notice: at once, only the flows whose current path uses a destroyed UAV; their
+  updates carry the RECOVERED flag;
+- a new flow: at once, only that flow;
+- a change of the link set (a UAV moved in or out of range, joined, timed out or was
+  restored): every flow, ``debounce_s`` after the change was noticed. An attack is not a link
+  change: the link set is compared with the routed one with the attacked UAVs cut from both
+  (:func:`~mavroute.topology.clear_attacked`).
+
+Each destination has one Q-table, shared by every flow towards it, and every recompute
+warm-starts the learner from it (DESIGN: "A recompute warm-starts the learner from the previous
+Q-values"). :attr:`Router.state_version` grows on every change a restart must not lose, for
+:mod:`mavroute.state`; :meth:`Router.snapshot` and :meth:`Router.restore` assemble the parts'
+state.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter, deque
+from collections.abc import Callable, Hashable, Iterable
+from dataclasses import dataclass
+from functools import partial
+
+import numpy as np
+
+from ..ids import MAX_UAV_SYSID, SERVICE_COMPID, SERVICE_SYSID, SLOT_IDS, is_uav_sysid, slot
+from ..link.events import (
+    ACTION_ADD,
+    FLAG_RECOVERED,
+    MSG_ROUTE_ATTACK_NOTICE,
+    AttackNotice,
+    FlowRequest,
+    Heartbeat,
+    PositionReport,
+    QueueReport,
+    Refused,
+    RouteUpdate,
+)
+from ..logutil import LogLimiter
+from ..topology import clear_attacked
+from .flows import DEFAULT_MAX_FLOWS, Flow, FlowRegistry, FlowState
+from .nodes import NodeTable
+from .notices import Notices
+from .outgoing import Outgoing
+from .recompute import (
+    DIJKSTRA,
+    FlowResult,
+    RecomputeJob,
+    RecomputeReport,
+    RecomputeResult,
+    dijkstra_learner,
+)
+from .schedule import Schedule
+from .tables import UINT32_MAX, NextHopTables, address
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_DEBOUNCE_S = 0.2
+DEFAULT_REFRESH_S = 1.0
+DEFAULT_REPEATS = 2
+DEFAULT_REPEAT_INTERVAL_S = 0.15
+REPORT_MEMORY = 64
+"""Recompute reports kept in :attr:`Router.reports`."""
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    """How the router learns and how often it acts.
+
+    ``algorithm`` is one of :data:`mavroute.rl.ALGORITHMS` or ``"dijkstra"``; ``params``,
+    ``episodes``, ``seed`` and ``reward`` go to the learner unchanged.
+    """
+
+    sysid: int = SERVICE_SYSID
+    """The service's own sysid (never a UAV)."""
+    compid: int = SERVICE_COMPID
+    algorithm: str = "sarsa-lambda"
+    params: object | None = None
+    """A :class:`mavroute.rl.config.LearnerParams`, or None for the learner's default."""
+    episodes: int | None = None
+    seed: int = 0
+    reward: str = "objective"
+    debounce_s: float = DEFAULT_DEBOUNCE_S
+    """Delay between noticing a link change and recomputing every flow."""
+    refresh_s: float = DEFAULT_REFRESH_S
+    """Period of the re-send of the whole table (heals lost datagrams)."""
+    repeats: int = DEFAULT_REPEATS
+    """Re-sends of each new update, ``repeat_interval_s`` apart, while it is current."""
+    repeat_interval_s: float = DEFAULT_REPEAT_INTERVAL_S
+    max_flows: int = DEFAULT_MAX_FLOWS
+    """Most flows routed at once; more are refused (a ROUTE_FLOW flood cannot grow work)."""
+    link_check_s: float | None = None
+    """How often the link set is compared with the one routed on; None: ``debounce_s / 2``."""
+    signing_required: bool = False
+    """Refuse unsigned attack notices and flow changes (the codec also refuses them)."""
+
+    def __post_init__(self):
+        from ..rl import ALGORITHMS
+
+        if self.algorithm not in (*ALGORITHMS, DIJKSTRA):
+            raise ValueError(f"unknown algorithm {self.algorithm!r}; choose from "
+                             f"{', '.join((*ALGORITHMS, DIJKSTRA))}")
+        for name in ("debounce_s", "refresh_s", "repeat_interval_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.repeats < 0 or self.max_flows < 1:
+            raise ValueError(f"repeats must be >= 0 and max_flows >= 1, got {self.repeats} "
+                             f"and {self.max_flows}")
+
+
+class Router:
+    """Flows, per-destination Q-tables and next-hop tables over a :class:`NodeTable`.
+
+    Parameters
+    ----------
+    nodes : NodeTable
+    config : RouterConfig
+    flows : iterable of (source, destination)
+        Flows to route from the start (``--flow S:D``).
+    learn : callable, optional
+        The learner, with the signature of :func:`mavroute.rl.learn_route` (the default);
+        the router binds ``config``'s algorithm, params, episodes, seed and reward.
+
+    Attributes
+    ----------
+    nodes : NodeTable
+    flows : dict
+        (source, destination) -> :class:`~mavroute.control.flows.FlowState`, in the order
+        they were added.
+    counters : collections.Counter
+        Notices by result, flows added/removed/refused, recomputes, updates sent, refreshes,
+        repeats, UAVs timed out, learner fallbacks, messages with no known address.
+    reports : collections.deque
+        The last :data:`REPORT_MEMORY` :class:`RecomputeReport`, newest last.
+    state_version : int
+        Grows on every change a restart must not lose: an attack or restore, a notice
+        remembered for DUPLICATE, a flow added or removed, a recompute (new Q-values).
+    schedule : Schedule
+        Every deadline, and :attr:`Schedule.wake`.
+    """
+
+    def __init__(self, nodes: NodeTable, config: RouterConfig = RouterConfig(),
+                 flows: Iterable[Flow] = (), learn: Callable | None = None):
+        self.nodes = nodes
+        self.config = config
+        self.counters: Counter[str] = Counter()
+        self.reports: deque[RecomputeReport] = deque(maxlen=REPORT_MEMORY)
+        self.tables = NextHopTables()
+        self.registry = FlowRegistry(config.sysid, self.tables, config.max_flows)
+        self.flows: dict[Flow, FlowState] = self.registry.flows
+        self.notices = Notices(nodes, config.signing_required, self.counters)
+        self.schedule = Schedule(config.debounce_s, config.refresh_s, config.repeat_interval_s,
+                                 config.link_check_s or config.debounce_s / 2)
+        self.state_version = 0
+        self._learn = self._bind_learner(learn)
+        self._q: dict[int, object] = {}  # destination sysid -> Q-table
+        self._routed_links = np.zeros((MAX_UAV_SYSID, MAX_UAV_SYSID), dtype=bool)
+        """The link set every flow was routed on (attacked UAVs cut as they were then)."""
+        self._intact: tuple[tuple[int, int], np.ndarray] | None = None
+        """(delay-inputs key, intact delay matrix) of the last job, reused while it holds."""
+        self._warnings = LogLimiter(logger)
+        self._handlers = {
+            PositionReport: self._on_position, Heartbeat: self._on_heartbeat,
+            QueueReport: self._on_queue, AttackNotice: self._on_notice,
+            FlowRequest: self._on_flow, Refused: self._on_refused,
+        }
+        for source, destination in flows:
+            self.add_flow(source, destination)
+
+    def _bind_learner(self, learn: Callable | None):
+        cfg = self.config
+        if learn is None:
+            if cfg.algorithm == DIJKSTRA:
+                return dijkstra_learner
+            from ..rl import learn_route as learn
+        return partial(learn, algorithm=cfg.algorithm, params=cfg.params,
+                       episodes=cfg.episodes, seed=cfg.seed, reward=cfg.reward)
+
+    @property
+    def swarm(self) -> NodeTable:
+        """The node table under its former name (``router.nodes`` is the name to use)."""
+        return self.nodes
+
+    @property
+    def route_version(self) -> int:
+        """Version of the last recompute (0 before the first)."""
+        return self.tables.route_version
+
+    @property
+    def link_check_s(self) -> float:
+        """Least time between two comparisons of the link set with the routed one."""
+        return self.schedule.link_check_s
+
+    @property
+    def wake(self) -> bool:
+        """True when a recompute may be due now (an attack, a new flow, a passed debounce)."""
+        return self.schedule.wake
+
+    # --- events ----------------------------------------------------------------------------
+
+    def receive(self, event, address: Hashable, now: float) -> list[Outgoing]:
+        """Apply one decoded event from ``address``; returns the ACKs to send.
+
+        Route updates are not sent from here: a recompute made due by the event raises
+        :attr:`wake` and is started with :meth:`start_recompute` (the caller decides where it
+        runs).
+        """
+        handler = self._handlers.get(type(event))
+        if handler is None:
+            return []  # ROUTE_NEXT_HOP, ROUTE_ATTACK_ACK: traffic among UAVs, not for us
+        return handler(event, address, now)
+
+    def _on_position(self, event, address, now) -> list[Outgoing]:
+        self.nodes.observe_position(event, address, now)
+        return []
+
+    def _on_heartbeat(self, event, address, now) -> list[Outgoing]:
+        self.nodes.observe(event.sysid, address, now)
+        return []
+
+    def _on_queue(self, event, address, now) -> list[Outgoing]:
+        self.nodes.observe_queue(event, address, now)
+        return []
+
+    def _on_notice(self, notice: AttackNotice, address, now) -> list[Outgoing]:
+        outcome = self.notices.receive(notice, address, now)
+        if outcome.remembered:
+            self.state_version += 1
+        if outcome.attacked is not None:
+            self.schedule.wake = True
+        return outcome.replies
+
+    def _on_refused(self, event: Refused, address, now) -> list[Outgoing]:
+        """A notice or flow refused by signing (see :meth:`Notices.refused` for notices)."""
+        if event.msgid == MSG_ROUTE_ATTACK_NOTICE:
+            return self.notices.refused(event, address, now)
+        self.counters["flows_refused"] += 1
+        self._warnings.log(logging.WARNING, ("refused flow", event.reason), now,
+                           "ROUTE_FLOW (61503) from sysid %d refused: %s", event.sysid,
+                           event.reason)
+        return []
+
+    def _on_flow(self, request: FlowRequest, address, now) -> list[Outgoing]:
+        self.nodes.observe(request.sysid, address, now)
+        who = f"ROUTE_FLOW (61503) from sysid {request.sysid}"
+        if self.config.signing_required and not request.signed:
+            self.counters["flows_refused"] += 1
+            self._warnings.log(logging.WARNING, "unsigned flow", now, "%s refused: unsigned",
+                               who)
+            return []
+        try:
+            if request.action == ACTION_ADD:
+                self.add_flow(request.source, request.destination)
+            else:
+                self.remove_flow(request.source, request.destination)
+        except ValueError as exc:
+            self.counters["flows_refused"] += 1
+            self._warnings.log(logging.WARNING, "bad flow", now, "%s refused: %s", who, exc)
+        return []
+
+    # --- flows -----------------------------------------------------------------------------
+
+    def check_flow(self, source: int, destination: int) -> None:
+        """Raise ValueError naming the problem when source -> destination cannot be a flow."""
+        self.registry.check(source, destination)
+
+    def add_flow(self, source: int, destination: int) -> bool:
+        """Start routing source -> destination (computed at the next recompute, at once).
+
+        Returns False when the flow already exists. Raises ValueError for an invalid flow and
+        when ``max_flows`` flows are routed already.
+        """
+        if not self.registry.add(source, destination):
+            return False
+        self.state_version += 1
+        self.counters["flows_added"] += 1
+        self.schedule.wake = True
+        return True
+
+    def remove_flow(self, source: int, destination: int) -> bool:
+        """Stop routing source -> destination. Returns False when there was no such flow.
+
+        The other flows to the destination keep their routes; nothing is sent. When no flow
+        to the destination is left, its Q-table is dropped.
+        """
+        if not self.registry.remove(source, destination):
+            return False
+        self.state_version += 1
+        self.counters["flows_removed"] += 1
+        if not self.registry.to(destination):
+            self._q.pop(destination, None)
+        return True
+
+    # --- timers ----------------------------------------------------------------------------
+
+    def tick(self, now: float) -> list[Outgoing]:
+        """Expire silent UAVs, notice link changes, and re-send the table when it is time."""
+        for sysid in self.nodes.expire(now):
+            self.counters["timeouts"] += 1
+            logger.info("uav %d silent for over %.1f s: it leaves the graph (a fault)",
+                        sysid, self.nodes.node_timeout_s)
+        schedule = self.schedule
+        if schedule.link_check_due(now, self.nodes.version) and self._links_changed(now):
+            schedule.links_changed(now + self.config.debounce_s)
+        schedule.fire_debounce(now)
+        if schedule.refresh_due(now):
+            self.tables.clear_repeats()  # the refresh re-sends every entry anyway
+            return self.refresh()
+        if schedule.repeat_due(now):
+            due = self.tables.due_repeats()
+            schedule.next_repeat_s = (now + self.config.repeat_interval_s
+                                      if self.tables.repeats_left() else None)
+            self.counters["repeats"] += len(due)
+            return address(due, self.nodes, self.counters)
+        return []
+
+    def _links_changed(self, now: float) -> bool:
+        """True when the link set differs from the routed one, attacks aside."""
+        links = self.nodes.links(now)
+        attacked = [slot(a) for a in self.nodes.attacked]
+        routed = clear_attacked(self._routed_links.copy(), attacked)
+        return not np.array_equal(links, routed)
+
+    def refresh(self) -> list[Outgoing]:
+        """Re-send every current entry as it was pushed (same version and flags)."""
+        self.counters["refreshes"] += 1
+        return address(self.tables.updates(), self.nodes, self.counters)
+
+    def next_deadline_s(self) -> float | None:
+        """The earliest time :meth:`tick` has work (None: none). Cheap: a few comparisons."""
+        return self.schedule.next_deadline_s(self.nodes.version, self.nodes.next_expiry_s())
+
+    # --- recompute -------------------------------------------------------------------------
+
+    @property
+    def busy(self) -> bool:
+        """True while a job from :meth:`start_recompute` has not been finished."""
+        return self.schedule.in_flight is not None
+
+    def due(self, now: float) -> bool:
+        """True when :meth:`start_recompute` would return a job."""
+        return not self.busy and bool(self._due_flows(now)[0])
+
+    def _due_flows(self, now: float) -> tuple[list[FlowState], set[Flow], str, bool]:
+        """(flows to recompute, those hit by an attack, reason, full)."""
+        dead = self.nodes.attacked
+        hit_nodes: set[int] = set()
+        recovered: set[Flow] = set()
+        flows = list(self.flows.values())
+        for f in flows:
+            path = f.path
+            if path is not None and not dead.isdisjoint(path):
+                hit_nodes |= dead.intersection(path)
+                recovered.add(f.key)
+        reasons = []
+        if recovered:
+            reasons.append(f"attack on {','.join(map(str, sorted(hit_nodes)))}")
+        if self.schedule.debounce_passed(now):
+            reasons.append("links changed")
+            return flows, recovered, ", ".join(reasons), True
+        new = [f for f in flows if not f.computed]
+        if new:
+            reasons.append("new flow" + ("s" if len(new) > 1 else ""))
+        todo = [f for f in flows if f.key in recovered or not f.computed]
+        return todo, recovered, ", ".join(reasons), False
+
+    def start_recompute(self, now: float) -> RecomputeJob | None:
+        """The recompute that is due now, or None (nothing due, or a job is in flight).
+
+        The router counts the job as in flight until :meth:`finish_recompute` gets its
+        result; only one job is in flight at a time. This clears :attr:`wake` unless a job
+        is in flight (then the caller asks again once it is finished).
+        """
+        schedule = self.schedule
+        if self.busy:
+            return None
+        schedule.wake = False
+        todo, recovered, reason, full = self._due_flows(now)
+        if full:
+            schedule.links_taken()
+        if not todo:
+            if full:  # no flows: nothing to route, but the link change is taken in
+                self._routed_links = self.nodes.links(now)
+            return None
+        inputs = self.nodes.delay_inputs(now)
+        full = full or len(todo) == len(self.flows)  # every flow sees the current links
+        if full:  # from now on, link changes are changes from what this job routes on
+            self._routed_links = self.nodes.links(now)
+        groups: dict[int, list[int]] = {}
+        for f in todo:
+            groups.setdefault(slot(f.destination), []).append(slot(f.source))
+        warm = {d: self._q[SLOT_IDS[d]] for d in groups if SLOT_IDS[d] in self._q}
+        intact = self._intact[1] if self._intact and self._intact[0] == inputs.key else None
+        job = RecomputeJob(reason, inputs, groups, warm, frozenset(recovered), full,
+                           self._learn, intact)
+        schedule.in_flight = job
+        return job
+
+    def finish_recompute(self, result: RecomputeResult, now: float) -> list[Outgoing]:
+        """Install a finished job: Q-tables, paths, one new route_version, and the updates.
+
+        Flows removed while the job ran are skipped; flows of the same destination that the
+        job did not include keep their routes and are merged first, so they do not move. The
+        report goes to :attr:`reports` at once; its log line waits for the optimality gap
+        (:meth:`complete_report`) unless the result already has it.
+        """
+        job = result.job
+        if job is not self.schedule.in_flight:
+            raise ValueError("finish_recompute got a job this router did not start")
+        self.schedule.in_flight = None
+        self._intact = (job.inputs.key, result.intact_delay_s)
+        version = self.tables.next_version()
+        time_usec = max(0, int(now * 1e6))
+        updates: list[RouteUpdate] = []
+        results: list[FlowResult] = []
+        done = set(job.flows)
+        destinations = {f.destination for f in self.flows.values()}
+        for d, q in result.q.items():
+            if SLOT_IDS[d] in destinations:
+                self._q[SLOT_IDS[d]] = q
+        attacked = self.nodes.attacked
+        for d_idx in job.groups:
+            dest = SLOT_IDS[d_idx]
+            mine = self.registry.to(dest)
+            if not mine:
+                continue
+            kept = [f.source for f in mine if f.key not in done]
+            fresh = [f for f in mine if f.key in done]
+            new, routes = self.tables.install(
+                dest, kept, [(f.source, result.learned[f.key].path,
+                              FLAG_RECOVERED if f.key in job.recovered else 0) for f in fresh],
+                result.delay_s, attacked, time_usec)
+            updates += new
+            for f, (path, delay_s) in zip(fresh, routes):
+                f.computed, f.delay_s, f.optimal_delay_s = True, delay_s, math.inf
+                learned = result.learned[f.key]
+                results.append(FlowResult(f.source, f.destination, path, delay_s, None,
+                                          learned.episodes, f.key in job.recovered,
+                                          learned.fallback))
+                if learned.fallback:
+                    self.counters["learner_fallbacks"] += 1
+        self.counters["recomputes"] += 1
+        self.state_version += 1
+        report = RecomputeReport(version, job.reason, tuple(results), result.compute_s,
+                                 len(updates))
+        self.reports.append(report)
+        result.report = report
+        if result.optimum_s is not None:
+            self.complete_report(result)
+        self.schedule.installed(now, bool(self.config.repeats and updates))
+        if self.config.repeats:
+            self.tables.repeat(updates, self.config.repeats)
+        return address(updates, self.nodes, self.counters)
+
+    def complete_report(self, result: RecomputeResult) -> RecomputeReport:
+        """Add the optimality gap to the report of an installed ``result`` and log its line.
+
+        Measures the optimum first when ``result`` has none (:meth:`RecomputeResult.
+        measure_optimum`, which a caller may run elsewhere beforehand).
+        """
+        report = result.report
+        if report is None:
+            raise ValueError("complete_report got a result that was never installed")
+        optimum = result.measure_optimum()
+        flows = []
+        for r in report.flows:
+            optimal_s = float(optimum[slot(r.destination)][slot(r.source)])
+            flows.append(FlowResult(r.source, r.destination, r.path, r.delay_s, optimal_s,
+                                    r.episodes, r.recovered, r.fallback))
+            state = self.flows.get((r.source, r.destination))
+            if state is not None and self.route_version == report.route_version:
+                state.optimal_delay_s = optimal_s
+        complete = RecomputeReport(report.route_version, report.reason, tuple(flows),
+                                   report.compute_s, report.updates)
+        for k in range(len(self.reports) - 1, -1, -1):
+            if self.reports[k] is report:
+                self.reports[k] = complete
+                break
+        result.report = complete
+        logger.info("%s", complete.line)
+        return complete
+
+    def recompute_now(self, now: float) -> list[Outgoing]:
+        """Start, run and finish every due recompute here and now (replay and tests)."""
+        out: list[Outgoing] = []
+        while (job := self.start_recompute(now)) is not None:
+            result = job.run()
+            result.measure_optimum()
+            out += self.finish_recompute(result, now)
+        return out
+
+    def abandon(self, job: RecomputeJob) -> None:
+        """Forget an in-flight job that failed; its flows stay due."""
+        if job is self.schedule.in_flight:
+            self.schedule.in_flight = None
+            self.schedule.wake = True
+            if job.full:
+                self.schedule.links_changed(-math.inf)  # its link change is still to be routed
+
+    # --- views -----------------------------------------------------------------------------
+
+    def table(self, destination: int) -> dict[int, RouteUpdate]:
+        """The current entries for ``destination``: target sysid -> its last pushed update."""
+        return self.tables.table(destination)
+
+    def next_hops(self, destination: int) -> dict[int, int]:
+        """target sysid -> next hop for ``destination`` (0 for UNREACHABLE)."""
+        return self.tables.next_hops(destination)
+
+    def q_table(self, destination: int):
+        """The learner's Q-table for ``destination`` (warm start of its next recompute), or None."""
+        return self._q.get(destination)
+
+    def q_destinations(self) -> list[int]:
+        """The destinations that have a Q-table (the warm starts a restart keeps)."""
+        return sorted(self._q)
+
+    # --- persistence -----------------------------------------------------------------------
+
+    def snapshot(self, q: bool = True) -> dict:
+        """Flows, Q-tables, route_version, notices and the node table's state, for a restart.
+
+        Everything is plain JSON-able data except the values under ``"q"`` (left out when
+        ``q`` is False), which are the learner's Q-tables ``{"values": ndarray, ...}`` keyed
+        by destination sysid: store them with numpy (:mod:`mavroute.state` does). Only the
+        newest :data:`~mavroute.control.notices.NOTICE_PERSIST` seqs of each sender are kept.
+        """
+        state = {
+            "route_version": self.route_version,
+            "flows": [[f.source, f.destination] for f in self.flows.values()],
+            "notices": self.notices.snapshot(),
+            "swarm": self.nodes.snapshot(),
+        }
+        if q:
+            state["q"] = {dest: {"values": np.array(t.values), "destination": t.destination,
+                                 "reward": t.reward, "algorithm": t.algorithm}
+                          for dest, t in self._q.items() if hasattr(t, "values")}
+        return state
+
+    def restore(self, state: dict) -> None:
+        """Load a :meth:`snapshot`: flows are recomputed at once, warm-started from its Q.
+
+        Raises ValueError, before changing anything, for a malformed state. A flow this
+        configuration cannot route (e.g. its sysid is now the service's) is skipped with a
+        warning, as is a Q-table of the wrong shape.
+        """
+        from ..rl.mdp import QTable
+
+        try:
+            version = int(state.get("route_version", 0))
+            flows = [(int(source), int(dest)) for source, dest in state.get("flows", ())]
+            notices = Notices.parse(state.get("notices", {}))
+            tables = {int(dest): QTable(np.asarray(q["values"], dtype=float), int(q["destination"]),
+                                        str(q["reward"]), str(q["algorithm"]))
+                      for dest, q in state.get("q", {}).items()}
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:
+            raise ValueError(f"router state: {exc!r}") from None
+        if not 0 <= version <= UINT32_MAX:
+            raise ValueError("router state: route_version is out of range")
+        self.nodes.restore(state.get("swarm", {}))
+        self.tables.route_version = max(self.tables.route_version, version)
+        for source, destination in flows:
+            try:
+                self.add_flow(source, destination)
+            except ValueError as exc:
+                logger.warning("saved flow skipped: %s", exc)
+        self.notices.restore(notices)
+        for dest, table in tables.items():
+            if table.values.shape == (MAX_UAV_SYSID, MAX_UAV_SYSID) and \
+                    is_uav_sysid(dest, self.config.sysid):
+                self._q[dest] = table
+            else:
+                logger.warning("saved Q-table for destination %d skipped: shape %s", dest,
+                               table.values.shape)

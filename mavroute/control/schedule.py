@@ -1,0 +1,102 @@
+"""Every time the router waits for, in one object (sans-IO: ``now`` is always passed in).
+
+- the link check: the link set is compared with the one the flows were routed on at most once
+  per ``link_check_s``, and only when the node table changed since the last check;
+- the debounce: a full recompute is due ``debounce_s`` after a link change was noticed;
+- the repeats of new updates, every ``repeat_interval_s``, and the refresh, every
+  ``refresh_s``;
+- the job in flight (at most one) and whether a recompute may be due at once (an attack, a new
+  flow, a passed debounce): :attr:`Schedule.wake`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass
+class Schedule:
+    """The router's deadlines (seconds on the caller's clock; None: not scheduled)."""
+
+    debounce_s: float
+    refresh_s: float
+    repeat_interval_s: float
+    link_check_s: float
+    last_check_s: float = -math.inf
+    checked_version: int = -1
+    """Node-table version at the last link check."""
+    links_due_s: float | None = None
+    """When the full recompute for a noticed link change is due."""
+    debounce_fired: bool = False
+    """``links_due_s`` has passed and raised :attr:`wake`."""
+    next_refresh_s: float | None = None
+    next_repeat_s: float | None = None
+    in_flight: object | None = None
+    """The :class:`~mavroute.control.recompute.RecomputeJob` started and not yet finished."""
+    wake: bool = False
+    """A recompute may be due now; cleared when one is asked for while none is in flight."""
+
+    def link_check_due(self, now: float, version: int) -> bool:
+        """True when the link set should be compared now (and record that it is)."""
+        if self.links_due_s is not None or version == self.checked_version:
+            return False
+        if now - self.last_check_s < self.link_check_s:
+            return False
+        self.last_check_s = now
+        self.checked_version = version
+        return True
+
+    def links_changed(self, due_s: float) -> None:
+        """A link change is to be routed: the full recompute is due at ``due_s``."""
+        self.links_due_s = due_s
+        self.debounce_fired = False
+
+    def links_taken(self) -> None:
+        """A full recompute took the link change in."""
+        self.links_due_s = None
+        self.debounce_fired = False
+
+    def debounce_passed(self, now: float) -> bool:
+        return self.links_due_s is not None and now >= self.links_due_s
+
+    def fire_debounce(self, now: float) -> None:
+        """Raise :attr:`wake` once when the debounce has passed."""
+        if self.debounce_passed(now) and not self.debounce_fired:
+            self.debounce_fired = True
+            self.wake = True
+
+    def refresh_due(self, now: float) -> bool:
+        """True (and the next refresh scheduled) when the refresh is due; it takes the place
+        of the pending repeats."""
+        if self.next_refresh_s is None or now < self.next_refresh_s:
+            return False
+        self.next_refresh_s = now + self.refresh_s
+        self.next_repeat_s = None
+        return True
+
+    def repeat_due(self, now: float) -> bool:
+        return self.next_repeat_s is not None and now >= self.next_repeat_s
+
+    def installed(self, now: float, repeats: bool) -> None:
+        """A recompute was installed: start the refresh, and the repeats when there are."""
+        if self.next_refresh_s is None:
+            self.next_refresh_s = now + self.refresh_s
+        if repeats and self.next_repeat_s is None:
+            self.next_repeat_s = now + self.repeat_interval_s
+
+    def next_deadline_s(self, version: int, expiry_s: float) -> float | None:
+        """The earliest time the router has timed work (None: none).
+
+        ``version`` is the node table's; ``expiry_s`` the earliest a UAV can time out. A passed
+        debounce is not a deadline any more: it raised :attr:`wake`.
+        """
+        times = [t for t in (self.next_refresh_s, self.next_repeat_s) if t is not None]
+        if self.links_due_s is not None:
+            if not self.debounce_fired:
+                times.append(self.links_due_s)
+        elif version != self.checked_version:
+            times.append(self.last_check_s + self.link_check_s)
+        if math.isfinite(expiry_s):
+            times.append(expiry_s)
+        return min(times) if times else None

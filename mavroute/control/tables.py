@@ -1,0 +1,260 @@
+"""The next-hop tables pushed to the UAVs: one in-tree per destination.
+
+Each destination has one table, target UAV -> the ROUTE_NEXT_HOP it was last pushed. All next
+hops pushed for one destination form one in-tree (:func:`merge_paths`): a UAV on two flows'
+paths gets one next hop, and following the pushed next hops from any UAV of the tree reaches
+the destination without a loop. A flow's path is read from its destination's table
+(:meth:`NextHopTables.path`); it is stored nowhere else.
+
+``route_version`` grows by one on every recompute. A new update is repeated ``repeats`` times
+while it is current (so that one lost datagram does not cost a whole refresh period), and the
+refresh re-sends every entry as it was pushed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+from ..ids import slot
+from ..link.events import FLAG_UNREACHABLE, RouteUpdate
+from .nodes import NodeTable
+from .outgoing import Outgoing
+
+UINT32_MAX = 0xFFFF_FFFF
+UNREACHABLE_DELAY_US = UINT32_MAX
+"""est_delay_us of an UNREACHABLE update: no finite delay."""
+
+
+def merge_paths(paths: Iterable[Sequence[int] | None], destination: int
+                ) -> tuple[dict[int, int], list[list[int] | None]]:
+    """Merge paths towards one destination into one loop-free next-hop table (an in-tree).
+
+    Paths are taken in order. Each one claims the next hop of its UAVs until it meets a UAV
+    that already has one; from there it follows the table. So a UAV never gets two next hops,
+    every entry points to the destination or to a UAV with an entry, and no chain loops.
+
+    Parameters
+    ----------
+    paths : iterable of sequences or None
+        Each path runs from a source to ``destination``, loop-free; None is skipped.
+    destination : int
+
+    Returns
+    -------
+    (table, actual)
+        ``table`` maps each UAV to its next hop; ``actual[k]`` is the path the table gives
+        the k-th path's source (None where the input was None).
+
+    Examples
+    --------
+    >>> table, actual = merge_paths([[1, 2, 3, 9], [4, 5, 3, 6, 9]], 9)
+    >>> table
+    {1: 2, 2: 3, 3: 9, 4: 5, 5: 3}
+    >>> actual
+    [[1, 2, 3, 9], [4, 5, 3, 9]]
+    """
+    table: dict[int, int] = {}
+    actual: list[list[int] | None] = []
+    for path in paths:
+        if path is None:
+            actual.append(None)
+            continue
+        taken: list[int] = []
+        node = path[0]
+        for k, node in enumerate(path):
+            if node == destination or node in table:
+                break
+            table[node] = path[k + 1]
+            taken.append(node)
+        while node != destination:  # follow the table from the junction
+            taken.append(node)
+            node = table[node]
+        taken.append(destination)
+        actual.append(taken)
+    return table, actual
+
+
+def remaining_delays_s(delay_s: np.ndarray, path: Sequence[int]) -> list[float]:
+    """Delay from each UAV of ``path`` (sysids) to its end along the path, eq. (6)."""
+    idx = [slot(n) for n in path]
+    hops = delay_s[idx[:-1], idx[1:]]
+    remaining = np.concatenate([np.cumsum(hops[::-1])[::-1], [0.0]])
+    return [float(x) for x in remaining]
+
+
+def delay_us(delay_s: float) -> int:
+    """A delay as a uint32 count of microseconds (saturating)."""
+    if not math.isfinite(delay_s):
+        return UNREACHABLE_DELAY_US
+    return min(UINT32_MAX - 1, max(0, round(delay_s * 1e6)))
+
+
+class NextHopTables:
+    """Per destination, target sysid -> the last ROUTE_NEXT_HOP pushed to it.
+
+    Attributes
+    ----------
+    route_version : int
+        Version of the last recompute (0 before the first).
+    """
+
+    def __init__(self) -> None:
+        self.route_version = 0
+        self._entries: dict[int, dict[int, RouteUpdate]] = {}
+        self._repeat: dict[tuple[int, int], list] = {}  # (dest, target) -> [update, left]
+
+    def __len__(self) -> int:
+        """Destinations with a table."""
+        return len(self._entries)
+
+    def next_version(self) -> int:
+        """Start a recompute: the route_version its updates carry."""
+        self.route_version = (self.route_version + 1) & UINT32_MAX
+        return self.route_version
+
+    # --- views -----------------------------------------------------------------------------
+
+    def table(self, destination: int) -> dict[int, RouteUpdate]:
+        """The current entries for ``destination``: target sysid -> its last pushed update."""
+        return dict(self._entries.get(destination, {}))
+
+    def next_hops(self, destination: int) -> dict[int, int]:
+        """target sysid -> next hop for ``destination`` (0 for UNREACHABLE)."""
+        return {n: u.next_hop for n, u in self._entries.get(destination, {}).items()}
+
+    def path(self, source: int, destination: int) -> list[int] | None:
+        """The path the pushed next hops give ``source``; None when they give none."""
+        entries = self._entries.get(destination)
+        if not entries:
+            return None
+        path, node = [source], source
+        while node != destination:
+            update = entries.get(node)
+            if update is None or update.next_hop == 0 or len(path) > len(entries):
+                return None
+            node = update.next_hop
+            path.append(node)
+        return path
+
+    def updates(self) -> list[RouteUpdate]:
+        """Every current entry (what a refresh re-sends)."""
+        return [u for entries in self._entries.values() for u in entries.values()]
+
+    # --- changes ---------------------------------------------------------------------------
+
+    def install(self, destination: int, kept: Sequence[int],
+                fresh: Sequence[tuple[int, list[int] | None, int]], delay_s: np.ndarray,
+                attacked: set[int], time_usec: int
+                ) -> tuple[list[RouteUpdate], list[tuple[list[int] | None, float]]]:
+        """Replace the table of ``destination`` with one in-tree of the kept and fresh routes.
+
+        Parameters
+        ----------
+        kept : sources whose flows keep their routes (merged first, so they do not move).
+        fresh : (source, learned path or None, flags) of the flows just recomputed.
+        delay_s : the delay matrix the fresh paths were learned on (for est_delay_us).
+        attacked : sysids destroyed (an unreachable one is not told so).
+
+        Returns
+        -------
+        (updates, routes)
+            The new ROUTE_NEXT_HOP updates, and for each fresh flow the path the table now
+            gives it with that path's delay (``inf`` when unreachable).
+        """
+        version = self.route_version
+        kept_paths = [self.path(s, destination) for s in kept]
+        _, actual = merge_paths(kept_paths + [p for _, p, _ in fresh], destination)
+        old = self._entries.get(destination, {})
+        new: dict[int, RouteUpdate] = {}
+        for source, path in zip(kept, actual[:len(kept)]):
+            for n in (path[:-1] if path else (source,)):
+                if n in old:
+                    new[n] = old[n]
+        updates: list[RouteUpdate] = []
+        routes: list[tuple[list[int] | None, float]] = []
+        for (source, _, flags), path in zip(fresh, actual[len(kept):]):
+            if path is None:
+                routes.append((None, math.inf))
+                if source not in attacked and source not in new:
+                    u = RouteUpdate(source, 0, destination, 0, 0, UNREACHABLE_DELAY_US, version,
+                                    flags | FLAG_UNREACHABLE, time_usec)
+                    new[source] = u
+                    updates.append(u)
+                continue
+            remaining = remaining_delays_s(delay_s, path)
+            routes.append((path, remaining[0]))
+            for k, n in enumerate(path[:-1]):
+                if n in new:  # the junction: the rest is already installed
+                    break
+                u = RouteUpdate(n, 0, destination, path[k + 1], len(path) - 1 - k,
+                                delay_us(remaining[k]), version, flags, time_usec)
+                new[n] = u
+                updates.append(u)
+        self._entries[destination] = new
+        return updates, routes
+
+    def keep(self, destination: int, sources: Iterable[int]) -> None:
+        """Keep only the entries on the paths of ``sources`` (a flow to ``destination`` was
+        removed; nothing is sent)."""
+        old = self._entries.get(destination, {})
+        keep = {n for s in sources for n in (self.path(s, destination) or (s,))}
+        keep.discard(destination)
+        self._entries[destination] = {n: u for n, u in old.items() if n in keep}
+
+    def drop(self, destination: int) -> None:
+        """Forget the table of ``destination`` (no flow to it is left)."""
+        self._entries.pop(destination, None)
+
+    # --- repeats ---------------------------------------------------------------------------
+
+    def repeat(self, updates: Iterable[RouteUpdate], times: int) -> None:
+        """Re-send each of ``updates`` ``times`` more times while it is current."""
+        for u in updates:
+            self._repeat[(u.destination, u.target_system)] = [u, times]
+
+    def repeats_left(self) -> bool:
+        return bool(self._repeat)
+
+    def clear_repeats(self) -> None:
+        """Forget pending repeats (a refresh re-sends every entry anyway)."""
+        self._repeat.clear()
+
+    def due_repeats(self) -> list[RouteUpdate]:
+        """The new updates still due a repeat that are still the current entry."""
+        due = []
+        for key, state in list(self._repeat.items()):
+            update, left = state
+            dest, target = key
+            current = self._entries.get(dest, {}).get(target) is update
+            if current:
+                due.append(update)
+                left -= 1
+            if left <= 0 or not current:
+                del self._repeat[key]
+            else:
+                state[1] = left
+        return due
+
+
+def address(updates: Iterable[RouteUpdate], nodes: NodeTable, counters: Counter
+            ) -> list[Outgoing]:
+    """Pair updates with their UAV's learned address; skip destroyed or unheard ones.
+
+    Counts ``route_updates`` (paired) and ``no_address`` (skipped: never heard).
+    """
+    out = []
+    attacked = nodes.attacked
+    for u in updates:
+        if u.target_system in attacked:
+            continue
+        where = nodes.address(u.target_system)
+        if where is None:
+            counters["no_address"] += 1
+            continue
+        out.append(Outgoing(u, where))
+    counters["route_updates"] += len(out)
+    return out
