@@ -118,7 +118,7 @@ class RoutingService:
         self._tasks: list[asyncio.Task] = []
         self._wake = asyncio.Event()
         self._timer_wake = asyncio.Event()
-        self._timer_at_s = -math.inf  # when the timer task will step next
+        self._timer_due_s = -math.inf  # the deadline the timer task sleeps towards
         self._executor: ThreadPoolExecutor | None = None
         self._started = False
         self._errors = LogLimiter(logger)
@@ -297,7 +297,7 @@ class RoutingService:
             self._wake.set()
         if out.state_changed and self._store is not None:
             self._state_wake.set()
-        if out.next_deadline_s is not None and out.next_deadline_s < self._timer_at_s:
+        if out.next_deadline_s is not None and out.next_deadline_s < self._timer_due_s:
             self._timer_wake.set()
 
     def _send_acks(self, out: list[Outgoing], now: float) -> None:
@@ -398,7 +398,7 @@ class RoutingService:
                 except Exception:  # noqa: BLE001 - only the log line is lost
                     logger.exception("optimality gap of recompute (%s) failed", job.reason)
 
-    def _timer_due_s(self, next_flush_s: float, next_status_s: float) -> float:
+    def _next_timer_s(self, next_flush_s: float, next_status_s: float) -> float:
         """The earliest of the engine's deadline, the tlog flush, the status line and a Q
         save; ``inf`` when none is pending."""
         times = [self.engine.next_deadline_s()]
@@ -422,8 +422,8 @@ class RoutingService:
         last_step = -math.inf
         while True:
             now = self.clock()
-            at = max(self._timer_due_s(next_flush, next_status), last_step + cfg.tick_s)
-            self._timer_at_s = at
+            self._timer_due_s = due = self._next_timer_s(next_flush, next_status)
+            at = max(due, last_step + cfg.tick_s)
             if at > now:
                 self._timer_wake.clear()
                 try:

@@ -2,6 +2,8 @@
 
 import asyncio
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -12,9 +14,9 @@ from mavroute.geo import LocalFrame
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport
 from mavroute.link.tlog import TlogWriter
+from mavroute.optimum import optimal_route
 from mavroute.replay import replay
 from mavroute.sendlog import send_log
-from mavroute.optimum import optimal_route
 from mavroute.service import RoutingService, ServiceConfig
 from mavroute.topology import build_topology
 
@@ -241,3 +243,12 @@ async def wait(predicate, timeout_s=10.0):
     while not predicate():
         assert time.monotonic() < deadline, "timed out"
         await asyncio.sleep(0.005)
+
+
+def test_replay_needs_neither_asyncio_nor_the_service():
+    code = ("import sys, mavroute.replay; "
+            "print(sorted(m for m in ('asyncio', 'mavroute.service', 'mavroute.link.transport') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True)
+    assert out.stdout.strip() == "[]"

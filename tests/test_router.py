@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from mavroute.geo import LocalFrame
-from mavroute.rl import learn_route
 from mavroute.link.events import (
     ACCEPTED,
     DUPLICATE,
@@ -30,6 +29,7 @@ from mavroute.control.router import Router, RouterConfig
 from mavroute.control.tables import merge_paths
 from mavroute.ids import slot
 from mavroute.optimum import optimal_route
+from mavroute.rl import learn_route
 from mavroute.topology import build_topology
 
 FRAME = LocalFrame(47.0, 8.0, 100.0)
@@ -224,6 +224,22 @@ def test_restore_notice_brings_the_uav_back_after_the_debounce():
     pushed = updates(router.recompute_now(T0 + 2.2))
     assert chain(router, 1, 5) == [1, 3, 4, 5]
     assert all(not u.flags & FLAG_RECOVERED for u in pushed)  # a restore is not an attack
+
+
+def test_restore_after_an_attack_that_recomputed_only_some_flows_is_a_link_change():
+    router = make_router(flows=((1, 5), (7, 4)), debounce_s=0.2)
+    router.recompute_now(T0)
+    router.receive(notice(3, seq=1), GCS_ADDR, T0 + 1)
+    job = router.start_recompute(T0 + 1)
+    assert not job.full  # only 1 -> 5 used 3
+    router.finish_recompute(job.run(), T0 + 1)
+    router.tick(T0 + 1.5)
+    assert not router.due(T0 + 1.8)  # the attack itself is not a link change
+    router.receive(notice(3, seq=2, state=0), GCS_ADDR, T0 + 2)
+    router.tick(T0 + 2)
+    assert router.due(T0 + 2.2)
+    router.recompute_now(T0 + 2.2)
+    assert chain(router, 1, 5) == [1, 3, 4, 5]
 
 
 def test_attack_on_a_uav_no_route_uses_recomputes_nothing():

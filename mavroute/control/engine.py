@@ -199,6 +199,7 @@ class Engine:
                                max_speed_mps=config.max_speed_mps)
         self.router = Router(self.nodes, config.router_config(), learn=learn)
         self._errors = LogLimiter(logger)
+        self._deadline: tuple[int, float | None] = (-1, None)  # (node-table version, deadline)
         if state is not None:
             self.codec.restore_signing_state(state.get("signing", {}))
             self.router.restore({**state.get("router", {}), "q": state.get("q", {})})
@@ -231,8 +232,11 @@ class Engine:
                 continue
             if out:
                 messages += out
+        deadline = self._deadline
+        if deadline[0] != self.nodes.version:  # only the node table can move it here
+            deadline = self._deadline = (self.nodes.version, router.next_deadline_s())
         return Outbox(messages, router.schedule.wake, router.state_version != version,
-                      router.next_deadline_s(), len(events))
+                      deadline[1], len(events))
 
     def _event_failed(self, event, address, now: float) -> None:
         self.counters["handler_errors"] += 1
@@ -249,11 +253,13 @@ class Engine:
         version = router.state_version
         messages = router.tick(now)
         return Outbox(messages, router.schedule.wake, router.state_version != version,
-                      router.next_deadline_s())
+                      self.next_deadline_s())
 
     def next_deadline_s(self) -> float | None:
         """When :meth:`tick` next has work (None: none)."""
-        return self.router.next_deadline_s()
+        deadline = self.router.next_deadline_s()
+        self._deadline = (self.nodes.version, deadline)
+        return deadline
 
     def flush(self) -> None:
         """The input has ended: count what the codec still holds as dropped."""
@@ -268,13 +274,15 @@ class Engine:
 
     def start_recompute(self, now: float) -> RecomputeJob | None:
         """The recompute due now, or None (see :meth:`Router.start_recompute`)."""
-        return self.router.start_recompute(now)
+        job = self.router.start_recompute(now)
+        self.next_deadline_s()  # a full job takes the link change in
+        return job
 
     def finish_recompute(self, result: RecomputeResult, now: float) -> Outbox:
         """Install a finished job; the outbox holds its ROUTE_NEXT_HOP updates."""
         router = self.router
         messages = router.finish_recompute(result, now)
-        return Outbox(messages, router.schedule.wake, True, router.next_deadline_s())
+        return Outbox(messages, router.schedule.wake, True, self.next_deadline_s())
 
     def complete_report(self, result: RecomputeResult) -> RecomputeReport:
         """Add the optimality gap to the job's report and log it (after the send)."""
@@ -283,12 +291,13 @@ class Engine:
     def abandon(self, job: RecomputeJob) -> None:
         """Forget an in-flight job that failed; its flows stay due."""
         self.router.abandon(job)
+        self.next_deadline_s()
 
     def recompute_now(self, now: float) -> Outbox:
         """Start, run and finish every due recompute here and now (replay and tests)."""
         router = self.router
         messages = router.recompute_now(now)
-        return Outbox(messages, False, bool(messages), router.next_deadline_s())
+        return Outbox(messages, False, bool(messages), self.next_deadline_s())
 
     # --- output ----------------------------------------------------------------------------
 

@@ -61,7 +61,7 @@ reordered on the way can arrive closer together than they were sent."""
 FIX_NOISE_M = 10.0
 """Distance a fix may wander with no time between them (GNSS noise)."""
 DROP_REASONS = ("too_fast", "address_conflict")
-"""Reasons the swarm drops an event (keys of :attr:`NodeTable.drops`)."""
+"""Reasons the node table drops an event (keys of :attr:`NodeTable.drops`)."""
 _METRES_PER_DEG = 2 * math.pi * 6_378_137.0 / 360  # WGS84 equator: 111 319.49 m
 
 

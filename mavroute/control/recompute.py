@@ -4,7 +4,7 @@ A :class:`RecomputeJob` holds copies of everything it needs (the delay inputs, t
 Q-tables, the learner), so :meth:`RecomputeJob.run` touches no router state and may run in a
 worker thread while ingestion goes on. It builds the delay matrix there too (eq. (5), on the
 live UAVs only, or masks the intact matrix of the previous job when the geometry and queues
-did not change), and builds the sparse graph once for every Dijkstra it needs.
+did not change), and builds the sparse graph once, when a Dijkstra is first needed.
 
 The learner is injected: any callable with the signature of :func:`mavroute.rl.learn_route`
 (:class:`Learner`); :func:`dijkstra_learner` routes by Dijkstra instead (a baseline). A learned
@@ -144,7 +144,8 @@ class RecomputeResult:
     """The delay matrix the job learned on (attacked UAVs cut)."""
     intact_delay_s: np.ndarray
     """The same before the attacks (the next job reuses it while nothing moved)."""
-    graph: DelayGraph = field(repr=False)
+    graph: DelayGraph | None = field(repr=False)
+    """The sparse graph of ``delay_s``, once a Dijkstra needed it."""
     compute_s: float
     optimum_s: dict[int, np.ndarray] | None = None
     """Per destination index, Dijkstra's delay from every node; None until measured."""
@@ -154,6 +155,8 @@ class RecomputeResult:
     def measure_optimum(self) -> dict[int, np.ndarray]:
         """One Dijkstra per destination on the job's graph, for the optimality gap. Pure."""
         if self.optimum_s is None:
+            if self.graph is None:
+                self.graph = DelayGraph(self.delay_s)
             self.optimum_s = {d: self.graph.delays_to(d) for d in self.job.groups}
         return self.optimum_s
 
@@ -192,7 +195,7 @@ class RecomputeJob:
         if intact is None:
             intact = self.inputs.intact_delay_s()
         delay = clear_attacked(intact.copy(), self.inputs.attacked_slots, np.inf)
-        graph = DelayGraph(delay)
+        graph = None  # built once, when a Dijkstra is needed
         q_out: dict[int, object] = {}
         learned: dict[Flow, Learned] = {}
         for d, sources in self.groups.items():
@@ -203,6 +206,7 @@ class RecomputeJob:
                 if path is not None and not is_valid_path(delay, path, s, d):
                     path = None
                 if path is None:
+                    graph = graph or DelayGraph(delay)
                     path = graph.route(s, d).path
                     fallback = path is not None
                 ids = None if path is None else [SLOT_IDS[i] for i in path]

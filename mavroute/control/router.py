@@ -180,6 +180,9 @@ class Router:
         self._q: dict[int, object] = {}  # destination sysid -> Q-table
         self._routed_links = np.zeros((MAX_UAV_SYSID, MAX_UAV_SYSID), dtype=bool)
         """The link set every flow was routed on (attacked UAVs cut as they were then)."""
+        self._cut_since: set[int] = set()
+        """UAVs attacked since: cut from the routed link set too, so that an attack is not a
+        link change and a restore is one."""
         self._intact: tuple[tuple[int, int], np.ndarray] | None = None
         """(delay-inputs key, intact delay matrix) of the last job, reused while it holds."""
         self._warnings = LogLimiter(logger)
@@ -251,6 +254,7 @@ class Router:
         if outcome.remembered:
             self.state_version += 1
         if outcome.attacked is not None:
+            self._cut_since.add(outcome.attacked)
             self.schedule.wake = True
         return outcome.replies
 
@@ -339,11 +343,16 @@ class Router:
         return []
 
     def _links_changed(self, now: float) -> bool:
-        """True when the link set differs from the routed one, attacks aside."""
-        links = self.nodes.links(now)
-        attacked = [slot(a) for a in self.nodes.attacked]
-        routed = clear_attacked(self._routed_links.copy(), attacked)
-        return not np.array_equal(links, routed)
+        """True when the link set differs from the routed one, attacks since aside."""
+        routed = self._routed_links
+        if self._cut_since:
+            routed = clear_attacked(routed.copy(), [slot(a) for a in self._cut_since])
+        return not np.array_equal(self.nodes.links(now), routed)
+
+    def _routed_on(self, now: float) -> None:
+        """From now on, link changes are changes from the link set at ``now``."""
+        self._routed_links = self.nodes.links(now)
+        self._cut_since = set()
 
     def refresh(self) -> list[Outgoing]:
         """Re-send every current entry as it was pushed (same version and flags)."""
@@ -404,12 +413,12 @@ class Router:
             schedule.links_taken()
         if not todo:
             if full:  # no flows: nothing to route, but the link change is taken in
-                self._routed_links = self.nodes.links(now)
+                self._routed_on(now)
             return None
         inputs = self.nodes.delay_inputs(now)
         full = full or len(todo) == len(self.flows)  # every flow sees the current links
         if full:  # from now on, link changes are changes from what this job routes on
-            self._routed_links = self.nodes.links(now)
+            self._routed_on(now)
         groups: dict[int, list[int]] = {}
         for f in todo:
             groups.setdefault(slot(f.destination), []).append(slot(f.source))

@@ -91,12 +91,13 @@ class Schedule:
         ``version`` is the node table's; ``expiry_s`` the earliest a UAV can time out. A passed
         debounce is not a deadline any more: it raised :attr:`wake`.
         """
-        times = [t for t in (self.next_refresh_s, self.next_repeat_s) if t is not None]
+        at = expiry_s
+        for t in (self.next_refresh_s, self.next_repeat_s):
+            if t is not None and t < at:
+                at = t
         if self.links_due_s is not None:
-            if not self.debounce_fired:
-                times.append(self.links_due_s)
+            if not self.debounce_fired and self.links_due_s < at:
+                at = self.links_due_s
         elif version != self.checked_version:
-            times.append(self.last_check_s + self.link_check_s)
-        if math.isfinite(expiry_s):
-            times.append(expiry_s)
-        return min(times) if times else None
+            at = min(at, self.last_check_s + self.link_check_s)
+        return None if at == math.inf else at

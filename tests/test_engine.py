@@ -1,0 +1,100 @@
+"""The sans-IO engine that serve and replay drive: datagrams and time in, an outbox out."""
+
+import pytest
+
+from mavroute.control.engine import MAX_DATAGRAM_BYTES, Engine, ServiceConfig
+from mavroute.control.outgoing import Outgoing
+from mavroute.geo import LocalFrame
+from mavroute.link.codec import Codec
+from mavroute.link.events import ACCEPTED, AttackAck, AttackNotice, PositionReport, QueueReport, RouteUpdate
+
+FRAME = LocalFrame(47.0, 8.0, 100.0)
+LAYOUT = {1: (0, 0, 100), 2: (300, 200, 100), 3: (300, -200, 100), 4: (600, 0, 100),
+          5: (900, 0, 100), 6: (0, 400, 100), 7: (300, 600, 100)}
+QUEUES = {1: 3, 2: 5, 3: 1, 4: 3, 5: 3, 6: 3, 7: 3}
+T0 = 1_000.0
+GCS, GCS_ADDR = 250, ("127.0.0.1", 14600)
+
+
+def addr(sysid):
+    return ("127.0.0.1", 20000 + sysid)
+
+
+def telemetry(sysid):
+    """One datagram with the UAV's fix and queue, as a UAV's own codec sends them."""
+    codec = Codec(sysid, 1)
+    lat, lon, alt = FRAME.to_geodetic(*LAYOUT[sysid])
+    return (codec.encode(PositionReport(sysid, 1, 0, lat, lon, alt))
+            + codec.encode(QueueReport(sysid, 1, QUEUES[sysid], 512)))
+
+
+def flown(**config):
+    config.setdefault("origin", FRAME)
+    config.setdefault("flows", ((1, 5),))
+    config.setdefault("debounce_s", 0.2)
+    engine = Engine(ServiceConfig(**config), clock=lambda: T0)
+    outs = [engine.receive(telemetry(s), addr(s), T0) for s in LAYOUT]
+    return engine, outs
+
+
+def test_telemetry_wakes_nothing_but_sets_a_link_check_deadline():
+    engine, outs = flown(flows=())
+    assert all(o.messages == [] and not o.recompute_due and not o.state_changed for o in outs)
+    assert all(o.events == 2 for o in outs)
+    deadline = outs[-1].next_deadline_s
+    assert deadline is not None and deadline <= T0
+    out = engine.tick(T0)
+    assert out.next_deadline_s == pytest.approx(T0 + 0.2)  # the debounce of the link change
+
+
+def test_a_new_flow_wakes_the_recompute_and_its_updates_leave_as_one_datagram_per_uav():
+    engine, outs = flown()
+    job = engine.start_recompute(T0)
+    assert job is not None and job.flows == ((1, 5),)
+    out = engine.finish_recompute(job.run(), T0)
+    assert out.state_changed
+    updates = [m.event for m in out.messages]
+    assert all(isinstance(u, RouteUpdate) for u in updates)
+    assert {u.target_system for u in updates} == {1, 3, 4}
+    datagrams = engine.datagrams(out.messages)
+    assert sorted(d.address for d in datagrams) == [addr(1), addr(3), addr(4)]
+    assert engine.start_recompute(T0) is None  # nothing due any more
+
+
+def test_an_attack_notice_is_acked_in_the_outbox_and_makes_a_recompute_due():
+    engine, _ = flown()
+    engine.recompute_now(T0)
+    gcs = Codec(GCS, 190)
+    out = engine.receive(gcs.encode(AttackNotice(GCS, 190, 0, 7, 3, 1)), GCS_ADDR, T0 + 1)
+    assert [m.event for m in out.messages] == [AttackAck(GCS, 7, 3, ACCEPTED)]
+    assert out.messages[0].address == GCS_ADDR
+    assert out.recompute_due and out.state_changed
+    job = engine.start_recompute(T0 + 1)
+    assert job.flows == ((1, 5),) and "attack on 3" in job.reason
+    result = job.run()
+    engine.finish_recompute(result, T0 + 1)
+    report = engine.router.reports[-1]
+    assert "opt not measured" in report.line  # the gap waits until the updates are out
+    result.measure_optimum()
+    assert "gap 0.00%" in engine.complete_report(result).line
+    assert engine.router.reports[-1].line.count("gap 0.00%") == 1
+
+
+def test_drops_merge_the_codec_and_the_node_table():
+    engine, _ = flown(max_speed_mps=10.0)
+    codec = Codec(1, 1)
+    lat, lon, alt = FRAME.to_geodetic(5000, 0, 100)  # 5 km away at once: too fast
+    engine.receive(codec.encode(PositionReport(1, 1, 0, lat, lon, alt)), addr(1), T0 + 0.1)
+    engine.receive(b"\xfd\x00garbage", addr(1), T0 + 0.1)
+    drops = engine.drops()
+    assert drops["too_fast"] == 1 and sum(drops.values()) >= 2
+
+
+def test_datagrams_split_a_burst_at_the_mtu():
+    engine, _ = flown()
+    engine.recompute_now(T0)
+    entry = engine.router.table(5)[1]
+    size = len(engine.codec.encode(entry))
+    datagrams = engine.datagrams([Outgoing(entry, addr(1))] * 40)
+    assert len(datagrams) == -(-40 // (MAX_DATAGRAM_BYTES // size))
+    assert all(sum(map(len, d.packets)) <= MAX_DATAGRAM_BYTES for d in datagrams)
