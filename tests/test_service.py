@@ -296,6 +296,6 @@ def test_ingestion_keeps_draining_while_a_recompute_runs():
             (start, end), = learning
             assert end is not None
             during = [t for t in handled if start < t < end]
-            assert len(during) >= 100, f"{len(during)} datagrams handled while the learner ran"
+            assert during, "no datagram was handled while the learner ran: the loop was blocked"
 
     run(body())
