@@ -6,7 +6,14 @@ from mavroute.control.engine import MAX_DATAGRAM_BYTES, Engine, ServiceConfig
 from mavroute.control.outgoing import Outgoing
 from mavroute.geo import LocalFrame
 from mavroute.link.codec import Codec
-from mavroute.link.events import ACCEPTED, AttackAck, AttackNotice, PositionReport, QueueReport, RouteUpdate
+from mavroute.link.events import (
+    ACCEPTED,
+    AttackAck,
+    AttackNotice,
+    PositionReport,
+    QueueReport,
+    RouteUpdate,
+)
 
 FRAME = LocalFrame(47.0, 8.0, 100.0)
 LAYOUT = {1: (0, 0, 100), 2: (300, 200, 100), 3: (300, -200, 100), 4: (600, 0, 100),

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from mavroute.geo import LocalFrame
-from mavroute.link.events import PositionReport, QueueReport
-from mavroute.ids import SLOT_IDS, slot
 from mavroute.control.nodes import NodeTable
+from mavroute.geo import LocalFrame
+from mavroute.ids import SLOT_IDS, slot
+from mavroute.link.events import PositionReport, QueueReport
 from mavroute.topology import NetworkParams, build_topology
 
 FRAME = LocalFrame(47.0, 8.0, 100.0)

@@ -18,10 +18,10 @@ import tracemalloc
 import pytest
 from fakes import KEY, Harness, run
 
+from mavroute.control.notices import NOTICE_MEMORY
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport
 from mavroute.link.transport import MAX_PEERS
-from mavroute.control.notices import NOTICE_MEMORY
 
 pytestmark = pytest.mark.loopback
 

@@ -12,6 +12,8 @@ import logging
 import pytest
 from fakes import GCS, KEY, LAYOUT, Harness, optimum, run, until
 
+from mavroute.control.engine import MAX_DATAGRAM_BYTES
+from mavroute.control.outgoing import Outgoing
 from mavroute.geo import LocalFrame
 from mavroute.link import dialect
 from mavroute.link.codec import Codec
@@ -26,10 +28,7 @@ from mavroute.link.events import (
     FlowRequest,
     Heartbeat,
     PositionReport,
-    QueueReport,
 )
-from mavroute.control.outgoing import Outgoing
-from mavroute.control.engine import MAX_DATAGRAM_BYTES
 
 pytestmark = pytest.mark.loopback
 

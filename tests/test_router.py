@@ -5,6 +5,10 @@ import math
 import numpy as np
 import pytest
 
+from mavroute.control.nodes import NodeTable
+from mavroute.control.notices import NOTICE_MEMORY, NOTICE_PERSIST
+from mavroute.control.router import Router, RouterConfig
+from mavroute.control.tables import merge_paths
 from mavroute.geo import LocalFrame
 from mavroute.link.events import (
     ACCEPTED,
@@ -23,10 +27,6 @@ from mavroute.link.events import (
     Refused,
     RouteUpdate,
 )
-from mavroute.control.nodes import NodeTable
-from mavroute.control.notices import NOTICE_MEMORY, NOTICE_PERSIST
-from mavroute.control.router import Router, RouterConfig
-from mavroute.control.tables import merge_paths
 from mavroute.ids import slot
 from mavroute.optimum import optimal_route
 from mavroute.rl import learn_route
@@ -615,3 +615,17 @@ def test_snapshot_keeps_only_the_newest_notices_of_each_sender():
         router.receive(notice(3, seq=seq), GCS_ADDR, T0)
     kept = router.snapshot(q=False)["notices"][str(GCS)]
     assert kept == list(range(200 - NOTICE_PERSIST, 200))
+
+
+def test_the_debounce_is_a_deadline_until_it_raises_wake_then_never_a_past_one():
+    router = make_router(flows=((1, 5),), debounce_s=0.2, refresh_s=10.0, repeats=0)
+    router.recompute_now(T0)
+    assert not router.wake
+    feed(router, T0 + 1, {**LAYOUT, 3: (300, -900, 100)})
+    router.tick(T0 + 1)
+    assert router.next_deadline_s() == pytest.approx(T0 + 1.2)
+    router.tick(T0 + 1.2)
+    assert router.wake  # a recompute is due: the caller asks for it
+    assert router.next_deadline_s() > T0 + 1.2
+    job = router.start_recompute(T0 + 1.2)
+    assert job.full and not router.wake
