@@ -264,7 +264,7 @@ def test_geometry_is_computed_once_per_change_on_the_live_uavs_only():
     assert g.slots.tolist() == [slot(1), slot(2), slot(3)] and g.distance_m.shape == (3, 3)
     s.observe_position(at(2, (200.0, 0, 0)), "x", now=0.1)  # the same fix again
     assert s.links(0.1)[slot(1), slot(2)]
-    assert s.geometry(0.1) is g and s.delay_inputs(0.1).geometry is g
+    assert s.geometry(0.1) is g and s.delay_inputs(0.1).link_geometry() is g
     s.mark_attacked(2)  # an attack is a mask, not a new geometry
     assert s.geometry(0.1) is g and not s.links(0.1)[slot(2)].any()
     assert s.delay_inputs(0.1).attacked_slots == (slot(2),)

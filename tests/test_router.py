@@ -629,3 +629,16 @@ def test_the_debounce_is_a_deadline_until_it_raises_wake_then_never_a_past_one()
     assert router.next_deadline_s() > T0 + 1.2
     job = router.start_recompute(T0 + 1.2)
     assert job.full and not router.wake
+
+
+def test_an_attack_job_computes_new_geometry_off_the_loop_and_the_node_table_keeps_it():
+    router = make_router(flows=((1, 5), (7, 4)))
+    router.recompute_now(T0)
+    nudged = {k: (x + 5, y, z) for k, (x, y, z) in LAYOUT.items()}  # same links
+    feed(router, T0 + 1, nudged)
+    router.receive(notice(3), GCS_ADDR, T0 + 1)
+    job = router.start_recompute(T0 + 1)
+    assert not job.full and job.inputs.geometry is None  # not computed on the loop
+    router.finish_recompute(job.run(), T0 + 1)
+    assert router.nodes.geometry(T0 + 1) is job.inputs.geometry
+    assert chain(router, 1, 5) == optimum(1, 5, nudged, attacked=[3])[0]

@@ -115,15 +115,31 @@ class LinkGeometry:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class DelayInputs:
-    """What the delay matrix of eq. (5) needs, copied out of the node table (thread-safe)."""
+    """What the delay matrix of eq. (5) needs, copied out of the node table (thread-safe).
 
-    geometry: LinkGeometry
+    ``geometry`` is the node table's cached one, or None when the fixes changed since: then
+    :meth:`link_geometry` computes it from ``positions_m`` where the job runs, off the event
+    loop, and the node table may adopt it (:meth:`NodeTable.adopt_geometry`).
+    """
+
+    slots: np.ndarray
+    """(k,) slot indices of the live UAVs, ascending."""
+    positions_m: np.ndarray
+    """(k, 3) their local ENU metres (a copy)."""
     queue_packets: np.ndarray
-    """(k,) eta of each live UAV, in the order of ``geometry.slots``."""
+    """(k,) eta of each live UAV, in the order of ``slots``."""
     params: NetworkParams
     attacked_slots: tuple[int, ...]
     key: tuple[int, int]
     """(geometry version, queue version): equal keys give equal intact delay matrices."""
+    geometry: LinkGeometry | None = None
+
+    def link_geometry(self) -> LinkGeometry:
+        """The geometry of these positions (computed once, here, when not given)."""
+        if self.geometry is None:
+            object.__setattr__(self, "geometry",
+                               LinkGeometry.of(self.slots, self.positions_m, self.params))
+        return self.geometry
 
     def intact_delay_s(self, size: int = MAX_UAV_SYSID) -> np.ndarray:
         """T_ij of eq. (5) over every slot before the attacks (``inf`` where no link).
@@ -131,7 +147,7 @@ class DelayInputs:
         The delays are computed among the live UAVs only and placed in a (size, size)
         matrix; cut the attacked UAVs with :func:`~mavroute.topology.clear_attacked`.
         """
-        g = self.geometry
+        g = self.link_geometry()
         full = np.full((size, size), np.inf)
         full[np.ix_(g.slots, g.slots)] = delay_matrix_s(g.distance_m, g.links,
                                                         self.queue_packets, self.params)
@@ -420,16 +436,33 @@ class NodeTable:
         Computed on the live UAVs only, once per change of their fixes or of the live set, and
         cached: the link check, the topology and the recompute job share it.
         """
+        cached = self._cached_geometry(now)
+        if cached is not None:
+            return cached
+        slots, positions = self._live_positions()
+        geometry = LinkGeometry.of(slots, positions, self.params)
+        self._geometry = (self._geometry_version, geometry)
+        return geometry
+
+    def _cached_geometry(self, now: float) -> LinkGeometry | None:
+        """The geometry at ``now`` if it is cached (after expiring the silent UAVs)."""
         self.expire(now)
         cached = self._geometry
         if cached is not None and cached[0] == self._geometry_version:
             return cached[1]
+        return None
+
+    def _live_positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(slots, positions) of the live UAVs, a copy, slots ascending."""
         self._convert_stale()
         slots = np.fromiter(sorted(slot(s) for s in self._live), dtype=np.intp,
                             count=len(self._live))
-        geometry = LinkGeometry.of(slots, self._enu_m[slots], self.params)
-        self._geometry = (self._geometry_version, geometry)
-        return geometry
+        return slots, self._enu_m[slots]
+
+    def adopt_geometry(self, version: int, geometry: LinkGeometry) -> None:
+        """Cache ``geometry``, computed elsewhere for geometry ``version``, if still current."""
+        if version == self._geometry_version:
+            self._geometry = (version, geometry)
 
     def links(self, now: float) -> np.ndarray:
         """The (254, 254) link matrix over :data:`SLOT_IDS`, attacked UAVs cut (read-only).
@@ -446,12 +479,20 @@ class NodeTable:
         return self._links[1]
 
     def delay_inputs(self, now: float) -> DelayInputs:
-        """What the recompute job needs to build the delay matrix, off the event loop."""
-        geometry = self.geometry(now)
-        queue = np.array([self._queue[s + 1] for s in geometry.slots.tolist()], dtype=float)
-        return DelayInputs(geometry, queue, self.params,
+        """What the recompute job needs to build the delay matrix, off the event loop.
+
+        A copy of the live positions and queues; the geometry too when it is cached, else the
+        job computes it.
+        """
+        geometry = self._cached_geometry(now)
+        if geometry is not None:
+            slots, positions = geometry.slots, geometry.positions_m
+        else:
+            slots, positions = self._live_positions()
+        queue = np.array([self._queue[s + 1] for s in slots.tolist()], dtype=float)
+        return DelayInputs(slots, positions, queue, self.params,
                            tuple(sorted(slot(a) for a in self.attacked)),
-                           (self._geometry_version, self._queue_version))
+                           (self._geometry_version, self._queue_version), geometry)
 
     def topology(self, now: float) -> Topology:
         """The swarm at ``now`` as a :class:`Topology` over :data:`SLOT_IDS` (for views).

@@ -415,10 +415,10 @@ class Router:
             if full:  # no flows: nothing to route, but the link change is taken in
                 self._routed_on(now)
             return None
-        inputs = self.nodes.delay_inputs(now)
         full = full or len(todo) == len(self.flows)  # every flow sees the current links
         if full:  # from now on, link changes are changes from what this job routes on
             self._routed_on(now)
+        inputs = self.nodes.delay_inputs(now)  # the geometry goes with it when cached
         groups: dict[int, list[int]] = {}
         for f in todo:
             groups.setdefault(slot(f.destination), []).append(slot(f.source))
@@ -442,6 +442,7 @@ class Router:
             raise ValueError("finish_recompute got a job this router did not start")
         self.schedule.in_flight = None
         self._intact = (job.inputs.key, result.intact_delay_s)
+        self.nodes.adopt_geometry(job.inputs.key[0], job.inputs.link_geometry())
         version = self.tables.next_version()
         time_usec = max(0, int(now * 1e6))
         updates: list[RouteUpdate] = []
