@@ -296,8 +296,9 @@ class Engine:
     def recompute_now(self, now: float) -> Outbox:
         """Start, run and finish every due recompute here and now (replay and tests)."""
         router = self.router
+        version = router.state_version
         messages = router.recompute_now(now)
-        return Outbox(messages, False, bool(messages), self.next_deadline_s())
+        return Outbox(messages, False, router.state_version != version, self.next_deadline_s())
 
     # --- output ----------------------------------------------------------------------------
 
