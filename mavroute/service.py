@@ -238,6 +238,16 @@ class RoutingService:
         return self._endpoint.local_address
 
     @property
+    def store(self) -> StateStore | None:
+        """The state directory's store (with ``state_dir``), once started."""
+        return self._store
+
+    @property
+    def held_acks(self) -> int:
+        """ACKs waiting for the state that holds their notice to reach the disk."""
+        return len(self._held)
+
+    @property
     def endpoint(self) -> UdpEndpoint | None:
         """The UDP endpoint (traffic and send-error counters), once started."""
         return self._endpoint

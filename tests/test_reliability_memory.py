@@ -103,7 +103,7 @@ def assert_bounded(service) -> None:
     assert len(router.flows) <= MAX_FLOWS
     assert len(router.tables) <= MAX_FLOWS and len(router.q_destinations()) <= MAX_FLOWS
     assert len(router.reports) <= router.reports.maxlen
-    assert len(service._held) == 0  # no state dir: nothing waits
+    assert service.held_acks == 0  # no state dir: nothing waits
 
 
 @pytest.mark.parametrize("keyed", [False, True], ids=["unsigned", "signed"])

@@ -258,7 +258,7 @@ def test_a_failing_disk_is_counted_and_acks_still_go_out(tmp_path, monkeypatch):
             def full(*args, **kwargs):
                 raise OSError(28, "No space left on device")
 
-            monkeypatch.setattr(h.service._store, "save", full)
+            monkeypatch.setattr(h.service.store, "save", full)
             gcs = await h.ground()
             gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
             await until(lambda: gcs.acks(), what="the ACK despite the disk")
