@@ -315,7 +315,8 @@ def run_replay(args) -> int:
     import asyncio
 
     from .link.tlog import TlogFormatError
-    from .replay import replay, send_log
+    from .replay import replay
+    from .sendlog import send_log
 
     config = _service_config(args)
     try:
