@@ -124,11 +124,11 @@ def test_notice_about_a_known_uav_is_accepted_and_the_route_recovers():
             assert (result.result, result.attacked_system, result.state) == \
                 ("ACCEPTED", 3, "attacked")
             assert result.ok and result.sends >= 1 and result.rtt_s is not None
-            assert h.service.router.swarm.attacked == {3}
+            assert h.service.router.nodes.attacked == {3}
             await h.until_chain(1, 5, optimum(1, 5, attacked=[3]))
             restored = await send_notice(to(h.service.local_address), 3, STATE_RESTORED)
             assert restored.result == "ACCEPTED" and restored.state == "restored"
-            assert h.service.router.swarm.attacked == set()
+            assert h.service.router.nodes.attacked == set()
 
     run(body())
 
@@ -144,7 +144,7 @@ def test_a_copy_of_an_applied_notice_is_duplicate_and_an_unknown_uav_is_refused(
             assert [first.result, again.result, unknown.result] == \
                 ["ACCEPTED", "DUPLICATE", "UNKNOWN_SYSTEM"]
             assert again.ok and not unknown.ok
-            assert h.service.router.swarm.attacked == {3}
+            assert h.service.router.nodes.attacked == {3}
 
     run(body())
 
@@ -223,10 +223,10 @@ def test_signing_unsigned_notice_rejected_signed_one_accepted():
             address = to(h.service.local_address)
             unsigned = await send_notice(address, 3, STATE_ATTACKED)
             assert unsigned.result == "REJECTED" and not unsigned.ok
-            assert h.service.router.swarm.attacked == set()
+            assert h.service.router.nodes.attacked == set()
             signed = await send_notice(address, 3, STATE_ATTACKED, signing_key=KEY)
             assert signed.result == "ACCEPTED"
-            assert h.service.router.swarm.attacked == {3}
+            assert h.service.router.nodes.attacked == {3}
 
     run(body())
 

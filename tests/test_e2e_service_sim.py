@@ -86,7 +86,7 @@ def test_pushed_routes_are_dijkstra_on_the_simulators_ground_truth():
             # The service learned each UAV's own socket from its traffic and sent each UAV
             # only its own routes.
             for sysid, address in swarm.addresses.items():
-                assert tuple(service.router.swarm.address(sysid)[:2]) == address
+                assert tuple(service.router.nodes.address(sysid)[:2]) == address
             assert all(u.misaddressed == 0 for u in swarm.uavs.values())
 
     run(scenario())
@@ -119,7 +119,7 @@ def test_attack_notice_recovers_every_hit_flow_around_the_attacked_uavs():
             assert record.clock.hit_flows, "the picked flows must cross a target"
             await swarm.wait_recovered(DEADLINE_S)
             attacked = set(record.targets)
-            assert attacked == service.router.swarm.attacked
+            assert attacked == service.router.nodes.attacked
             for flow in record.clock.hit_flows:
                 rec = record.clock.flows[flow]
                 chain = swarm.chain(flow)
@@ -216,7 +216,7 @@ def test_a_lost_ack_makes_the_attacker_retry_until_acknowledged():
                 assert relay["proto"].dropped_acks == 1
                 assert notice.sends == 2                  # the first ACK was lost
                 assert notice.result == DUPLICATE          # the service had applied it
-                assert service.router.swarm.attacked == set(record.targets)
+                assert service.router.nodes.attacked == set(record.targets)
         finally:
             relay["proto"].close()
 
@@ -236,8 +236,8 @@ def test_a_silent_uav_times_out_and_routes_go_around_it():
             await swarm.until(lambda: swarm.routed(flow) and relay not in swarm.chain(flow).path,
                               DEADLINE_S, f"a route around silent UAV {relay}")
             now = service.clock()
-            assert relay not in service.router.swarm.live_sysids(now)
-            assert relay not in service.router.swarm.attacked    # a fault, not an attack
+            assert relay not in service.router.nodes.live_sysids(now)
+            assert relay not in service.router.nodes.attacked    # a fault, not an attack
             assert service.router.counters["timeouts"] >= 1
             assert swarm.chain(flow).path == swarm.optimal_path(flow)
 
@@ -324,7 +324,7 @@ def test_with_signing_the_signed_swarm_is_obeyed_and_an_unsigned_attacker_reject
             swarm.attack(targets=swarm.choose_targets(1))
             await swarm.wait_acked(DEADLINE_S)
             [notice] = swarm.attacker.notices.values()
-            return notice.result, set(service.router.swarm.attacked)
+            return notice.result, set(service.router.nodes.attacked)
 
     result, attacked = asyncio.run(scenario(key))
     assert result == ACCEPTED and len(attacked) == 1

@@ -204,11 +204,6 @@ class Router:
                        episodes=cfg.episodes, seed=cfg.seed, reward=cfg.reward)
 
     @property
-    def swarm(self) -> NodeTable:
-        """The node table under its former name (``router.nodes`` is the name to use)."""
-        return self.nodes
-
-    @property
     def route_version(self) -> int:
         """Version of the last recompute (0 before the first)."""
         return self.tables.route_version
