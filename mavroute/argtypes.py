@@ -1,16 +1,93 @@
 """Argument types shared by every command line of the project (``mavroute``, the simulator,
-the demo and the experiments).
+the demo and the experiments), and the parser they are declared on.
 
 Each type turns one argument string into a value or raises :class:`argparse.ArgumentTypeError`
 with a message that says what was expected; argparse reports that as a usage error (exit 2).
-:class:`UsageError` is for bad input found after parsing.
+:class:`UsageError` is for bad input found after parsing. :class:`ArgumentParser` lets values
+start with a minus sign and keeps error messages short.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
+from pathlib import Path
 
 from .ids import MAX_UAV_SYSID
+
+VALUE_WITH_LEADING_MINUS = re.compile(r"^-\.?\d")
+"""A dash then a digit (``-35.36,149.16,584``, ``-1:3``, ``-5``): a value, never an option.
+No option of the project starts with a digit."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """:class:`argparse.ArgumentParser` with two changes every command line here wants.
+
+    * A value that starts with a minus sign and a digit is a value: ``--origin
+      -35.36,149.16,584`` (ArduPilot SITL's home) and ``--flow -1:3`` reach their type
+      check. Plain argparse knows only ``-5`` and ``-2.5`` and reads the others as an
+      unknown option ("expected one argument").
+    * An error prints the command's one-line usage, the error, and where the full help is,
+      instead of the whole usage block; an unrecognised argument is reported by the
+      subcommand it was given to, with that subcommand's usage. Exit status 2.
+
+    Subparsers are of this class too (argparse makes them of their parent's class).
+
+    Examples
+    --------
+    >>> p = ArgumentParser(prog="demo")
+    >>> _ = p.add_argument("--origin")
+    >>> p.parse_args(["--origin", "-35.36,149.16,584"]).origin
+    '-35.36,149.16,584'
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = VALUE_WITH_LEADING_MINUS  # argparse consults this
+        self._subcommands: argparse._SubParsersAction | None = None
+
+    def add_subparsers(self, **kwargs):
+        self._subcommands = super().add_subparsers(**kwargs)
+        return self._subcommands
+
+    def subcommand(self, name: str) -> "ArgumentParser":
+        """The subparser of subcommand ``name`` (KeyError if there is none)."""
+        if self._subcommands is None:
+            raise KeyError(name)
+        return self._subcommands.choices[name]
+
+    def parse_args(self, args=None, namespace=None):
+        namespace, extras = self.parse_known_args(args, namespace)
+        if extras:
+            self._chosen(namespace).error(f"unrecognized arguments: {' '.join(extras)}")
+        return namespace
+
+    def _chosen(self, namespace) -> "ArgumentParser":
+        """The innermost parser the parsed command line chose (self without subcommands)."""
+        if self._subcommands is None:
+            return self
+        name = getattr(namespace, self._subcommands.dest, None)
+        chosen = self._subcommands.choices.get(name)
+        return chosen._chosen(namespace) if isinstance(chosen, ArgumentParser) else self
+
+    def short_usage(self) -> str:
+        """``usage: PROG REQUIRED... [options]`` on one line."""
+        words, optional = [self.prog], False
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                words.append(f"{action.metavar or 'COMMAND'} ...")
+            elif not action.option_strings:
+                words.append(str(action.metavar or action.dest))
+            elif action.required:
+                words.append(f"{action.option_strings[-1]} {action.metavar or action.dest.upper()}")
+            elif action.dest != "help":
+                optional = True
+        return "usage: " + " ".join(words + (["[options]"] if optional else []))
+
+    def error(self, message):
+        self.exit(2, f"{self.short_usage()}\n{self.prog}: error: {message}\n"
+                     f"(run '{self.prog} --help' for every option)\n")
 
 
 class UsageError(ValueError):
@@ -28,25 +105,69 @@ def id_list(text: str) -> list[int]:
     return ids
 
 
-def non_negative_int(text: str) -> int:
+def _int_at_least(text: str, low: int) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    if value < low:
+        raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
     return value
 
 
+def non_negative_int(text: str) -> int:
+    """An integer >= 0.
+
+    Examples
+    --------
+    >>> non_negative_int("0")
+    0
+    """
+    return _int_at_least(text, 0)
+
+
 def positive_int(text: str) -> int:
-    value = non_negative_int(text)
-    if value == 0:
-        raise argparse.ArgumentTypeError("expected an integer >= 1, got 0")
+    """An integer >= 1; the message of a bad one states that bound.
+
+    Examples
+    --------
+    >>> positive_int("-5")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: expected an integer >= 1, got -5
+    """
+    return _int_at_least(text, 1)
+
+
+def uav_count(text: str) -> int:
+    """A number of UAVs, 1..MAX_UAV_SYSID (each needs a MAVLink sysid of its own).
+
+    Examples
+    --------
+    >>> uav_count("300")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: expected an integer in 1..254 (one MAVLink sysid per UAV), got 300
+    """
+    value = _int_at_least(text, -float("inf"))
+    if not 1 <= value <= MAX_UAV_SYSID:
+        raise argparse.ArgumentTypeError(f"expected an integer in 1..{MAX_UAV_SYSID} (one "
+                                         f"MAVLink sysid per UAV), got {value}")
     return value
 
 
 def flow_spec(text: str) -> tuple[int, int]:
-    """Parse ``--flow S:D`` into (source, destination) sysids."""
+    """Parse ``--flow S:D`` into (source, destination) sysids, two different ones in 1..254.
+
+    Examples
+    --------
+    >>> flow_spec("1:5")
+    (1, 5)
+    >>> flow_spec("-1:3")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: '-1:3': sysid -1 is outside 1..254
+    """
     source, sep, dest = text.partition(":")
     try:
         if not sep:
@@ -54,8 +175,13 @@ def flow_spec(text: str) -> tuple[int, int]:
         flow = int(source), int(dest)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected S:D (two sysids), got {text!r}") from None
-    if not all(1 <= node <= MAX_UAV_SYSID for node in flow) or flow[0] == flow[1]:
-        raise argparse.ArgumentTypeError(f"--flow {text}: give two different sysids in 1..{MAX_UAV_SYSID}")
+    for node in flow:
+        if not 1 <= node <= MAX_UAV_SYSID:
+            raise argparse.ArgumentTypeError(f"{text!r}: sysid {node} is outside "
+                                             f"1..{MAX_UAV_SYSID}")
+    if flow[0] == flow[1]:
+        raise argparse.ArgumentTypeError(f"{text!r}: source and destination are the same "
+                                         f"sysid; give two different sysids")
     return flow
 
 
@@ -86,3 +212,52 @@ def origin_spec(text: str):
         return parse_origin(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def output_file(text: str) -> str:
+    """A file path that can be written: not a directory, in a directory that exists.
+
+    Checked when the command line is parsed, so a command fails before it computes.
+
+    Examples
+    --------
+    >>> output_file("/")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: '/' is a directory; give a file path
+    """
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory; give a file path")
+    parent = path.parent
+    if not parent.is_dir():
+        what = "is not a directory" if parent.exists() else "does not exist"
+        raise argparse.ArgumentTypeError(f"{text!r}: directory {str(parent)!r} {what}")
+    if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and
+                                                     not os.access(path, os.W_OK)):
+        raise argparse.ArgumentTypeError(f"{text!r}: no permission to write there")
+    return text
+
+
+def prepare_output_dir(path: Path, flag: str = "--out") -> Path:
+    """Create the directory ``path`` (and its parents) and check a file can be written in it.
+
+    For commands that write several files after a long computation: call it first.
+
+    Raises
+    ------
+    UsageError
+        When ``path`` is an existing file, cannot be created, or is not writable.
+    """
+    import tempfile
+
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{flag} {path}: is a file, not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: cannot write there: "
+                         f"{exc.strerror or exc}") from None
+    return path

@@ -6,20 +6,23 @@ Each subcommand is a pair: ``add_<name>(subparsers)`` declares it and sets ``run
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from pathlib import Path
 
 from . import importance, scenario
 from .argtypes import (
+    ArgumentParser,
     UsageError,
     flow_spec,
     id_list,
     non_negative_float,
     non_negative_int,
     origin_spec,
+    output_file,
     positive_float,
     positive_int,
+    uav_count,
 )
 from .ids import MAX_UAV_SYSID
 from .recovery import DIJKSTRA, recover_route
@@ -38,16 +41,22 @@ def add_scenario(sub) -> None:
     p = sub.add_parser("scenario", help="write a random scenario with the paper's setup",
                        description="Write a random swarm: 1 km x 1 km, 130-140 m altitude, "
                                    "queues uniform in 1..5 (Sec. IV-A).")
-    p.add_argument("--nodes", type=positive_int, required=True,
+    p.add_argument("--nodes", type=uav_count, required=True,
                    help=f"number of UAVs (1..{MAX_UAV_SYSID})")
     p.add_argument("--seed", type=non_negative_int, default=0)
-    p.add_argument("-o", "--output", required=True, help="scenario JSON file to write")
+    p.add_argument("-o", "--output", type=output_file, required=True,
+                   help="scenario JSON file to write")
     p.set_defaults(run=run_scenario)
 
 
 def run_scenario(args) -> int:
-    s = scenario.generate(args.nodes, seed=args.seed)
-    scenario.save(s, args.output)
+    try:
+        s = scenario.generate(args.nodes, seed=args.seed)
+        scenario.save(s, args.output)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"-o {args.output}: cannot write: {exc.strerror or exc}") from None
     topo = s.topology()
     print(f"wrote {args.output}: {len(s.nodes)} nodes, {int(topo.links.sum()) // 2} links",
           file=sys.stderr)
@@ -281,6 +290,11 @@ def run_serve(args) -> int:
         raise UsageError("--require-signed-telemetry needs --signing-key")
     if len(args.flow) > args.max_flows:
         raise UsageError(f"{len(args.flow)} --flow given, more than --max-flows {args.max_flows}")
+    if args.state_dir is not None and Path(args.state_dir).exists() \
+            and not Path(args.state_dir).is_dir():
+        raise UsageError(f"--state-dir {args.state_dir}: is a file, not a directory (give a "
+                         f"directory; it is created if missing)")
+    _check_can_listen(args.listen)
     config = _service_config(args, listen=args.listen, signing_key=key, tlog_path=args.tlog,
                              state_dir=args.state_dir, refresh_s=args.refresh,
                              status_s=args.status, max_flows=args.max_flows,
@@ -291,6 +305,28 @@ def run_serve(args) -> int:
         return run_service(config)
     except OSError as exc:
         raise UsageError(str(exc)) from None
+
+
+def _check_can_listen(listen: str) -> None:
+    """Open and close the ``--listen`` endpoint once, through the service's own transport.
+
+    An address it cannot open (in use, not local, unresolvable, a form it does not support)
+    is then a usage error before the service starts, not a traceback from inside it.
+    """
+    import asyncio
+
+    from .link.transport import open_udp
+
+    async def probe() -> None:
+        endpoint = await open_udp(listen, lambda data, addr: None)
+        endpoint.close()
+        await asyncio.sleep(0)  # let the transport release the socket
+
+    try:
+        asyncio.run(probe())
+    except (OSError, ValueError, TypeError) as exc:  # TypeError: asyncio refusing the address
+        reason = str(exc).removeprefix(f"cannot open {listen}: ")  # the transport's prefix
+        raise UsageError(f"--listen {listen}: cannot listen there: {reason}") from None
 
 
 def add_replay(sub) -> None:
@@ -405,8 +441,19 @@ SUBCOMMANDS += [add_experiment]  # the paper's figures (mavroute/experiments/)
 """Each adds one subparser. Commands in other modules register here too."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mavroute", description=__doc__.splitlines()[0])
+def package_version() -> str:
+    """The installed distribution's version (package metadata), or "unknown" if not installed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mavroute")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def build_parser() -> ArgumentParser:
+    parser = ArgumentParser(prog="mavroute", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"mavroute {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in SUBCOMMANDS:
         add(sub)

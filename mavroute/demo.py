@@ -175,6 +175,12 @@ def run(args) -> int:
     from .argtypes import UsageError
 
     quiet_refusals()
+    defaults = SwarmConfig()
+    most = min(defaults.service_sysid, defaults.attacker_sysid) - 1
+    if args.nodes > most:
+        raise UsageError(f"--nodes {args.nodes}: the UAVs are sysids 1..N, and the demo's "
+                         f"service is sysid {defaults.service_sysid} and its attack notifier "
+                         f"{defaults.attacker_sysid}; choose --nodes {most} or fewer")
     try:
         config = SwarmConfig(nodes=args.nodes, seed=args.seed, speed_mps=args.speed)
     except ValueError as exc:

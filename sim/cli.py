@@ -18,6 +18,7 @@ from mavroute.argtypes import (
     non_negative_int,
     positive_float,
     positive_int,
+    uav_count,
 )
 from mavroute.geo import parse_origin
 from mavroute.link.codec import load_signing_key
@@ -61,7 +62,7 @@ def add_swarm_arguments(p: argparse.ArgumentParser) -> None:
     Defaults are :class:`~sim.swarm.SwarmConfig`'s, read from it.
     """
     defaults = SwarmConfig()
-    p.add_argument("--nodes", type=positive_int, default=defaults.nodes,
+    p.add_argument("--nodes", type=uav_count, default=defaults.nodes,
                    help=f"number of UAVs, sysids 1..N (default {defaults.nodes})")
     p.add_argument("--seed", type=non_negative_int, default=defaults.seed,
                    help="seed of positions, queues, waypoints and picked flows "

@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..argtypes import positive_int
+from ..argtypes import positive_int, prepare_output_dir
 from ..rl.mdp import REWARDS
 from . import EXPERIMENTS, load
 from .common import PRESET_CHOICES, RunConfig, presets_from_choice
@@ -49,6 +49,7 @@ def run_experiment(args) -> int:
     config = RunConfig(name=args.name, out_dir=args.out or Path("out") / args.name,
                        seeds=args.seeds, presets=presets_from_choice(args.preset),
                        quick=args.quick, reward=args.reward, jobs=args.jobs)
+    prepare_output_dir(config.out_dir)  # before the computation, not after it
     start = time.perf_counter()
     written = load(args.name).run(config)
     for path in written:
