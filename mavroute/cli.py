@@ -26,6 +26,7 @@ from .argtypes import (
 )
 from .ids import MAX_UAV_SYSID
 from .recovery import DIJKSTRA, recover_route
+from .text import plural
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 
@@ -58,8 +59,8 @@ def run_scenario(args) -> int:
     except OSError as exc:
         raise UsageError(f"-o {args.output}: cannot write: {exc.strerror or exc}") from None
     topo = s.topology()
-    print(f"wrote {args.output}: {len(s.nodes)} nodes, {int(topo.links.sum()) // 2} links",
-          file=sys.stderr)
+    print(f"wrote {args.output}: {plural(len(s.nodes), 'node')}, "
+          f"{plural(int(topo.links.sum()) // 2, 'link')}", file=sys.stderr)
     return EXIT_OK
 
 
@@ -122,7 +123,8 @@ def run_route(args) -> int:
         raise UsageError("--source and --dest must differ")
     unknown = set(args.attacked) - set(intact.ids)
     if unknown:
-        raise UsageError(f"--attacked names unknown node(s) {sorted(unknown)}")
+        raise UsageError(f"--attacked names {plural(len(unknown), 'unknown node')} "
+                         f"{sorted(unknown)}")
     if args.source in args.attacked or args.dest in args.attacked:
         raise UsageError("--attacked must not include the source or destination")
 
@@ -166,10 +168,10 @@ def _print_route(out: dict) -> None:
         print(f"original   {show(out['original_path'], out['original_delay_s'])}")
         print(f"attacked   {', '.join(map(str, out['attacked']))}")
         print(f"recovered  {show(out['path'], out['delay_s'])}  after "
-              f"{out['recovery_episodes']} episodes, {out['recovery_s'] * 1e3:.1f} ms")
+              f"{plural(out['recovery_episodes'], 'episode')}, {out['recovery_s'] * 1e3:.1f} ms")
     else:
-        print(f"path       {show(out['path'], out['delay_s'])}  after {out['episodes']} "
-              f"episodes, {out['train_s'] * 1e3:.1f} ms")
+        print(f"path       {show(out['path'], out['delay_s'])}  after "
+              f"{plural(out['episodes'], 'episode')}, {out['train_s'] * 1e3:.1f} ms")
     if out["optimal_delay_s"] is not None:
         print(f"optimum    {out['optimal_delay_s'] * 1e6:.1f} us (Dijkstra)")
 
@@ -360,8 +362,8 @@ def run_replay(args) -> int:
             if args.json:
                 print_json(out)
             else:
-                print(f"sent {out['sent']} of {out['messages']} packets to {args.to}"
-                      f" ({out['send_errors']} send errors)")
+                print(f"sent {out['sent']} of {plural(out['messages'], 'packet')} to "
+                      f"{args.to} ({plural(out['send_errors'], 'send error')})")
             return EXIT_OK
         lines = None if args.quiet else (lambda line: print(line, file=sys.stderr))
         summary = replay(args.tlog, config, speed=args.speed, fast=args.fast, on_line=lines)

@@ -22,6 +22,8 @@ import tempfile
 import time
 from contextlib import closing, contextmanager
 
+from .text import plural
+
 SERVICE_STOP_TIMEOUT_S = 5.0
 MAVROUTE = [sys.executable, "-c", "import sys; from mavroute.cli import main; sys.exit(main())"]
 """The console script, run by this interpreter. Not ``-m mavroute.cli``: that would load the
@@ -223,9 +225,9 @@ def run(args) -> int:
         print(json.dumps(doc))
         return 0
     speed = "static" if config.speed_mps == 0 else f"random waypoint at {config.speed_mps:g} m/s"
-    print(f"mavroute demo: {config.nodes} simulated UAVs ({speed}, 1 km x 1 km at 130-140 m, "
+    print(f"mavroute demo: {plural(config.nodes, 'simulated UAV')} ({speed}, 1 km x 1 km at 130-140 m, "
           f"telemetry {config.telemetry_hz:g} Hz) on 127.0.0.1, one UDP socket each")
-    print(f"service    {how}, learner {ALGORITHM}; flows "
+    print(f"service    {how}, learner {ALGORITHM}; {'flow' if len(flows) == 1 else 'flows'} "
           f"{', '.join(f'{s}->{d}' for s, d in flows)}")
     print(format_text(doc))
     print(f"\n(paths are sysids; delays are eq. (6) on the simulator's true positions and "

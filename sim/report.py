@@ -13,6 +13,7 @@ import math
 from mavroute.delay import path_delay_s
 from mavroute.ids import Flow
 from mavroute.optimum import optimal_route
+from mavroute.text import plural
 from mavroute.topology import Topology
 
 from .swarm import AttackRecord, SimulatedSwarm
@@ -123,29 +124,33 @@ def format_text(doc: dict) -> str:
     flows = doc["flows"]
     ratio = doc["delivery_ratio"]
     if attack is None:
-        lines.append(f"{doc['nodes']} UAVs, {len(flows)} flow(s), no attack; delivery "
-                     f"{_fmt_ratio(ratio['before'])}")
+        lines.append(f"{plural(doc['nodes'], 'UAV')}, {plural(len(flows), 'flow')}, no attack; "
+                     f"delivery {_fmt_ratio(ratio['before'])}")
     else:
         hit = len(attack["hit_flows"])
-        lines.append(f"attack     UAVs {', '.join(map(str, attack['targets']))} destroyed "
-                     f"(top-{len(attack['targets'])} NIRM); {hit} of {len(flows)} flow(s) "
-                     f"ran through them")
+        targets = attack["targets"]
+        lines.append(f"attack     {'UAV' if len(targets) == 1 else 'UAVs'} "
+                     f"{', '.join(map(str, targets))} destroyed (top-{len(targets)} NIRM); "
+                     f"{hit} of {plural(len(flows), 'flow')} ran through "
+                     f"{'it' if len(targets) == 1 else 'them'}")
         if attack["recovery_s"] is not None:
             lines.append(f"recovery   {attack['recovery_s'] * 1e3:.1f} ms from the attack notice "
-                         f"to the recovered next hops at every UAV on the new path(s)")
+                         f"to the recovered next hops at every UAV on the new "
+                         f"{'path' if hit == 1 else 'paths'}")
         elif hit:
             lines.append("recovery   none: no hit flow got a recovered route")
         else:
             lines.append("recovery   not needed: no flow's route used an attacked UAV")
-        lines.append(f"acks       {len(attack['acked'])}/{len(attack['targets'])} notices "
-                     f"acknowledged after {attack['notice_sends']} sends "
-                     f"({attack['retries']} retries)")
+        lines.append(f"acks       {len(attack['acked'])}/"
+                     f"{plural(len(attack['targets']), 'notice')} acknowledged after "
+                     f"{plural(attack['notice_sends'], 'send')} "
+                     f"({plural(attack['retries'], 'retry', 'retries')})")
         after = doc["packets"]["after"]
         lost = sum(after["lost"].values())
         why = ", ".join(f"{n} {reason.replace('_', ' ')}" for reason, n in after["lost"].items())
         lines.append(f"delivery   {_fmt_ratio(ratio['before'])} before the attack, "
                      f"{_fmt_ratio(ratio['after'])} from the attack on ({lost} of "
-                     f"{after['sent']} packets lost{': ' + why if why else ''})")
+                     f"{plural(after['sent'], 'packet')} lost{': ' + why if why else ''})")
     lines.append("")
     if attack is None:
         rows = [["flow", "path", "delay us", "optimum us", "gap", "delivered"]]

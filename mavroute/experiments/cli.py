@@ -14,6 +14,7 @@ from pathlib import Path
 from ..argtypes import positive_int, prepare_output_dir
 from ..rl.mdp import REWARDS
 from . import EXPERIMENTS, load
+from ..text import plural
 from .common import PRESET_CHOICES, RunConfig, presets_from_choice
 
 DEFAULT_SEEDS = 10
@@ -54,7 +55,7 @@ def run_experiment(args) -> int:
     written = load(args.name).run(config)
     for path in written:
         print(path)
-    print(f"mavroute experiment {args.name}: wrote {len(written)} files to {config.out_dir} "
+    print(f"mavroute experiment {args.name}: wrote {plural(len(written), 'file')} to {config.out_dir} "
           f"in {time.perf_counter() - start:.1f} s", file=sys.stderr)
     return 0
 
