@@ -32,7 +32,8 @@ def test_quick_bench_runs_every_benchmark_and_writes_every_row(tmp_path):
     assert [line.split(" | ")[0][2:] for line in table] == list(ROWS)
     for line in table:
         cells = [c.strip() for c in line.strip("|").split(" | ")]
-        assert len(cells) == 5 and cells[3] in ("pass", "**FAIL**") and cells[4], line
+        assert len(cells) == 5 and cells[3] == "not judged (--quick)" and cells[4], line
     text = output.read_text()
+    assert "none is judged against its target" in run.stdout
     assert "## Machine" in text and "load average at start" in text and "pymavlink" in text
     assert all(f"| {name} |" in text for name in ROWS)

@@ -25,7 +25,7 @@ from pathlib import Path
 from . import ingest as ingest_bench
 from . import learner, machine, recovery
 from .learner import progress
-from .report import Section, results_markdown, table, write
+from .report import Section, results_markdown, summary, table, write
 
 NAMES = ("optimality", "training", "recovery", "ingest", "memory", "convergence")
 SECTION_ORDER = ("Optimality", "Training time", "Recovery latency", "Ingest", "Memory",
@@ -121,14 +121,14 @@ def main(argv=None) -> int:
     wall_s = time.monotonic() - start
     load_end = "%.2f %.2f %.2f" % machine.load_average()
     rows = [r for s in sections for r in s.rows]
-    print(table(rows))
-    print(f"\n{sum(r.passed for r in rows)} of {len(rows)} rows meet their target; "
-          f"{wall_s / 60:.1f} min; load average {info['load average at start']} at the start, "
+    judged = not args.quick  # tiny counts show that a benchmark runs, not what it achieves
+    print(table(rows, judged))
+    print(f"\n{summary(rows, judged).rstrip('.')}; {wall_s / 60:.1f} min; load average {info['load average at start']} at the start, "
           f"{load_end} at the end")
     output = args.output
     if output is None and not args.quick and want == NAMES:
         output = DEFAULT_OUTPUT
     if output is not None:
-        write(output, results_markdown(info, sections, command, wall_s, load_end))
+        write(output, results_markdown(info, sections, command, wall_s, load_end, judged))
         progress(f"wrote {output}")
     return 0

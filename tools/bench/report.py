@@ -58,12 +58,44 @@ def fmt(value: float, digits: int = 3) -> str:
     return f"{value:.{digits}g}"
 
 
-def table(rows: list[Row]) -> str:
-    """The results table in markdown."""
+NOT_JUDGED = "not judged (--quick)"
+"""The pass cell of a ``--quick`` row: tiny counts only show that a benchmark runs."""
+
+
+def verdict(row: Row, judged: bool = True) -> str:
+    """The pass cell: ``pass``, ``**FAIL**``, or :data:`NOT_JUDGED` when not judged."""
+    if not judged:
+        return NOT_JUDGED
+    return "pass" if row.passed else "**FAIL**"
+
+
+def summary(rows: list[Row], judged: bool = True) -> str:
+    """The sentence under the table: how many rows meet their target, or that none is judged.
+
+    Examples
+    --------
+    >>> rows = [Row("a", "1", "< 2", True, ""), Row("b", "3", "< 2", False, "")]
+    >>> summary(rows)
+    '1 of 2 rows meets its target; failing: b.'
+    >>> summary(rows, judged=False)
+    '2 rows ran; none is judged against its target (--quick runs tiny counts)'
+    """
+    if not judged:
+        return (f"{len(rows)} {'row' if len(rows) == 1 else 'rows'} ran; none is judged "
+                f"against its target (--quick runs tiny counts)")
+    failed = [r.name for r in rows if not r.passed]
+    meet = "meets its" if len(rows) - len(failed) == 1 else "meet their"
+    return (f"{len(rows) - len(failed)} of {len(rows)} "
+            f"{'row' if len(rows) == 1 else 'rows'} {meet} target"
+            + (f"; failing: {', '.join(failed)}." if failed else "."))
+
+
+def table(rows: list[Row], judged: bool = True) -> str:
+    """The results table in markdown; with ``judged`` False the pass column says so."""
     lines = ["| benchmark | figure | target | pass | ratio (same run) |",
              "|---|---|---|---|---|"]
     for r in rows:
-        cells = [r.name, r.figure, r.target, "pass" if r.passed else "**FAIL**", r.ratio]
+        cells = [r.name, r.figure, r.target, verdict(r, judged), r.ratio]
         lines.append("| " + " | ".join(c.replace("|", "/") for c in cells) + " |")
     return "\n".join(lines)
 
@@ -75,19 +107,17 @@ def machine_table(info: dict) -> str:
 
 
 def results_markdown(info: dict, sections: list[Section], command: str,
-                     wall_s: float, load_end: str) -> str:
-    """The whole RESULTS.md."""
+                     wall_s: float, load_end: str, judged: bool = True) -> str:
+    """The whole RESULTS.md (``judged`` False for a ``--quick`` run)."""
     rows = [r for s in sections for r in s.rows]
-    failed = [r.name for r in rows if not r.passed]
     parts = [
         "# mavroute benchmarks\n",
         f"Written by `{command}` in {wall_s / 60:.1f} min "
         f"(load average at the end: {load_end}). Every figure below was measured in this "
         f"run; nothing is copied from an earlier one.\n",
         "## Machine\n", machine_table(info), "",
-        "## Results\n", table(rows), "",
-        f"{len(rows) - len(failed)} of {len(rows)} rows meet their target"
-        + (f"; failing: {', '.join(failed)}." if failed else "."), "",
+        "## Results\n", table(rows, judged), "",
+        summary(rows, judged), "",
     ]
     for s in sections:
         if s.detail:
