@@ -137,7 +137,7 @@ async def _watch(service: ServiceProcess | None, run):
 
 
 async def _fly(config, flows, attack_k, timeline, service: ServiceProcess | None,
-               in_process_flows=None) -> dict:
+               in_process_flows=None, progress=None) -> dict:
     """Fly the swarm against the subprocess (``service``) or against an in-process one."""
     from sim.scenario_run import run_scripted
     from sim.swarm import SimulatedSwarm
@@ -155,7 +155,7 @@ async def _fly(config, flows, attack_k, timeline, service: ServiceProcess | None
         config = _with_service(config, f"udpout:{host}:{port}")
     try:
         async with SimulatedSwarm(config, flows) as swarm:
-            return await _watch(service, run_scripted(swarm, attack_k, timeline))
+            return await _watch(service, run_scripted(swarm, attack_k, timeline, progress))
     finally:
         if in_process is not None:
             await in_process.stop()
@@ -169,7 +169,7 @@ def _with_service(config, service: str):
 
 def run(args) -> int:
     """Run the demo and print what happened. Exit 0 on success, 1 if something failed."""
-    from sim.cli import choose_flows, quiet_refusals
+    from sim.cli import choose_flows, progress_printer, quiet_refusals
     from sim.report import format_text
     from sim.scenario_run import Timeline
     from sim.swarm import SwarmConfig
@@ -189,6 +189,8 @@ def run(args) -> int:
         raise UsageError(str(exc)) from None
     flows = choose_flows(config, args)
     timeline = Timeline(route_timeout_s=args.timeout, recovery_timeout_s=args.timeout)
+    progress = progress_printer("mavroute demo", args.quiet)
+    say = progress or (lambda line: None)
     origin = ",".join(repr(v) for v in config.origin)
     started = time.monotonic()
     how = "in-process"
@@ -200,8 +202,10 @@ def run(args) -> int:
             try:
                 service = ServiceProcess(service_command(port, flows, origin))
                 how = f"mavroute serve subprocess (pid {service.pid}) on udpin:127.0.0.1:{port}"
+                say(f"started {how}; flying {plural(config.nodes, 'simulated UAV')}")
                 doc = asyncio.run(_fly(_with_service(config, f"udpout:127.0.0.1:{port}"),
-                                       flows, args.attack, timeline, service))
+                                       flows, args.attack, timeline, service,
+                                       progress=progress))
             except ServiceExited as exc:
                 print(f"mavroute demo: {exc}\nmavroute demo: running the service in-process "
                       f"instead", file=sys.stderr)
@@ -215,7 +219,10 @@ def run(args) -> int:
                     service.stop()
         if doc is None:
             try:
-                doc = asyncio.run(_fly(config, flows, args.attack, timeline, None, flows))
+                say(f"starting the service in-process; flying "
+                    f"{plural(config.nodes, 'simulated UAV')}")
+                doc = asyncio.run(_fly(config, flows, args.attack, timeline, None, flows,
+                                       progress))
             except TimeoutError as exc:
                 print(f"mavroute demo: {exc}", file=sys.stderr)
                 return 1

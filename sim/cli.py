@@ -24,6 +24,7 @@ from mavroute.geo import parse_origin
 from mavroute.link.codec import load_signing_key
 from mavroute.link.transport import parse_endpoint
 from mavroute.scenario import generate
+from mavroute.text import plural
 
 from .flows import pick_flows
 from .mobility import Area
@@ -79,6 +80,20 @@ def add_swarm_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="M/S", help="random-waypoint speed; 0 is a static swarm "
                                        f"(default {defaults.speed_mps:g})")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress lines on stderr (which phase, how many routes so far)")
+
+
+def progress_printer(command: str, quiet: bool):
+    """The ``progress`` callback of :func:`~sim.scenario_run.run_scripted`: one line on
+    stderr per call, prefixed by ``command``; None (no progress) when ``quiet``."""
+    if quiet:
+        return None
+
+    def say(line: str) -> None:
+        print(f"{command}: {line}", file=sys.stderr, flush=True)
+
+    return say
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -187,10 +202,13 @@ def run(args) -> int:
     flows = choose_flows(config, args)
     timeline = Timeline(route_timeout_s=args.timeout, before_s=args.attack_after,
                         recovery_timeout_s=args.timeout, after_s=args.measure_after)
+    progress = progress_printer("mavroute sim", args.quiet)
+    if progress is not None:
+        progress(f"{plural(config.nodes, 'simulated UAV')} sending to {args.service}")
 
     async def main() -> dict:
         async with SimulatedSwarm(config, flows, announce=not args.no_announce) as swarm:
-            return await run_scripted(swarm, args.attack, timeline)
+            return await run_scripted(swarm, args.attack, timeline, progress)
 
     try:
         doc = asyncio.run(main())

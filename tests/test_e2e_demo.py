@@ -20,9 +20,15 @@ def demo(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=DEMO_TIMEOUT_S)
 
 
+PHASES = ("waiting for routes", "routes up after", "measuring delivery for",
+          "attack sent: UAVs", "waiting for recovery", "recovered (", "done")
+"""What ``mavroute demo`` says on stderr while it runs, in this order."""
+
+
 def test_demo_recovers_from_the_attack_and_reports_it():
-    out = demo("--json")
+    out = demo("--json", "--quiet")
     assert out.returncode == 0, out.stderr
+    assert not any(phase in out.stderr for phase in PHASES), out.stderr
     doc = json.loads(out.stdout)
     assert doc["service"].startswith("mavroute serve subprocess")
     attack = doc["attack"]
@@ -51,6 +57,12 @@ def test_demo_prints_a_readable_summary_and_exits_0():
     assert re.search(r"^flow +original path .* recovered path", text, re.M)
     assert len(re.findall(r"^\d+->\d+ ", text, re.M)) == 2
     assert "Traceback" not in out.stderr
+    assert re.search(r"^mavroute demo: started mavroute serve subprocess", out.stderr, re.M)
+    positions = [out.stderr.find(f"mavroute demo: {phase}") for phase in PHASES]
+    assert -1 not in positions and positions == sorted(positions), out.stderr
+    assert re.search(r"routes up after \d+\.\d s \(2 of 2 flows routed, \d+ ROUTE_NEXT_HOP "
+                     r"messages received\)", out.stderr)
+    assert not any(phase in text for phase in PHASES)  # progress is on stderr only
 
 
 def test_demo_rejects_bad_input_with_exit_2():

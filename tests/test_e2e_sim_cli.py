@@ -33,6 +33,9 @@ def test_sim_announces_its_flows_and_reports_the_attack_as_json():
     finally:
         service.stop()
     doc = json.loads(out.stdout)
+    for phase in ("waiting for routes: 2 flows", "routes up after", "attack sent:",
+                  "waiting for recovery", "measuring delivery for", "done"):
+        assert f"mavroute sim: {phase}" in out.stderr, out.stderr
     assert doc["nodes"] == 20 and len(doc["flows"]) == 2
     assert doc["attack"]["recovered"] and doc["attack"]["recovery_s"] > 0
     assert doc["delivery_ratio"]["before"] == 1.0
