@@ -261,3 +261,24 @@ def prepare_output_dir(path: Path, flag: str = "--out") -> Path:
         raise UsageError(f"{flag} {path}: cannot write there: "
                          f"{exc.strerror or exc}") from None
     return path
+
+
+class AppendReplacingDefault(argparse._AppendAction):
+    """``action="append"`` whose first value on the command line replaces the default list.
+
+    With plain append, ``--flow`` on the command line would extend the flows a config file
+    set as the default; with this it overrides them, as every other flag does.
+
+    Examples
+    --------
+    >>> p = ArgumentParser()
+    >>> _ = p.add_argument("--flow", action=AppendReplacingDefault, default=[])
+    >>> p.set_defaults(flow=["1:5"])
+    >>> p.parse_args([]).flow, p.parse_args(["--flow", "2:7", "--flow", "3:8"]).flow
+    (['1:5'], ['2:7', '3:8'])
+    """
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if getattr(namespace, self.dest, None) is self.default:
+            setattr(namespace, self.dest, [])
+        super().__call__(parser, namespace, values, option_string)

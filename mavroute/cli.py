@@ -12,6 +12,7 @@ from pathlib import Path
 
 from . import importance, scenario
 from .argtypes import (
+    AppendReplacingDefault,
     ArgumentParser,
     UsageError,
     flow_spec,
@@ -25,6 +26,8 @@ from .argtypes import (
     uav_count,
 )
 from .ids import MAX_UAV_SYSID
+from .config_file import ConfigError, apply_config_file
+from .logsetup import LOG_FORMATS, configure_logging
 from .recovery import DIJKSTRA, recover_route
 from .text import plural
 
@@ -187,7 +190,8 @@ def _add_routing_flags(p) -> None:
     from .service import ServiceConfig
 
     defaults = ServiceConfig()
-    p.add_argument("--flow", type=flow_spec, action="append", default=[], metavar="S:D",
+    p.add_argument("--flow", type=flow_spec, action=AppendReplacingDefault, default=[],
+                   metavar="S:D",
                    help="route packets from sysid S to sysid D (repeatable)")
     p.add_argument("--origin", type=origin_spec, default=None, metavar="LAT,LON,ALT",
                    help="ENU origin in degrees, degrees, metres MSL (default: the first fix)")
@@ -243,6 +247,10 @@ def add_serve(sub) -> None:
                        description="Learn routes for the flows of a MAVLink swarm and push "
                                    "ROUTE_NEXT_HOP to its UAVs; recover at once from attack "
                                    "notices. Ctrl-C or SIGTERM stops it cleanly.")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="read these flags from a TOML file first: one key per flag, named "
+                        "without the dashes (o_min = 30, flow = [\"1:5\"], verbose = true); "
+                        "flags on the command line override it (see deploy/serve.toml)")
     p.add_argument("--listen", default=defaults.listen, metavar="udpin:HOST:PORT",
                    help=f"UDP endpoint to serve on (default {defaults.listen})")
     _add_routing_flags(p)
@@ -261,7 +269,7 @@ def add_serve(sub) -> None:
     p.add_argument("--max-flows", type=positive_int, default=defaults.max_flows, metavar="N",
                    help=f"route at most N flows; more ROUTE_FLOW adds are refused "
                         f"(default {defaults.max_flows})")
-    p.add_argument("--tlog", metavar="FILE", default=None,
+    p.add_argument("--tlog", type=output_file, metavar="FILE", default=None,
                    help="record every packet received and sent")
     p.add_argument("--state-dir", metavar="DIR", default=None,
                    help="keep the attacked set, flows and Q-values here and resume from them "
@@ -272,6 +280,11 @@ def add_serve(sub) -> None:
                    help=f"log a status line with drop counters this often; 0 for never "
                         f"(default {defaults.status_s:g} s)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("--log-format", choices=LOG_FORMATS, default="plain",
+                   help="plain lines (TIME LOGGER LEVEL MESSAGE) or JSON lines with time, "
+                        "level, logger and message (default plain)")
+    p.add_argument("--log-file", type=output_file, metavar="FILE", default=None,
+                   help="append the log to FILE instead of writing it to stderr")
     p.set_defaults(run=run_serve)
 
 
@@ -301,8 +314,12 @@ def run_serve(args) -> int:
                              state_dir=args.state_dir, refresh_s=args.refresh,
                              status_s=args.status, max_flows=args.max_flows,
                              accept_unsigned_telemetry=args.accept_unsigned_telemetry)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        configure_logging(logging.DEBUG if args.verbose else logging.INFO, args.log_format,
+                          args.log_file)
+    except OSError as exc:
+        raise UsageError(f"--log-file {args.log_file}: cannot open: "
+                         f"{exc.strerror or exc}") from None
     try:
         return run_service(config)
     except OSError as exc:
@@ -462,9 +479,38 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
+def parse_command_line(argv: list[str] | None = None):
+    """Parse ``argv`` (default ``sys.argv[1:]``), reading ``serve --config FILE`` first.
+
+    The command line is parsed once to find ``--config``; the file's keys become the
+    defaults of ``serve``'s flags (:mod:`mavroute.config_file`), and the command line is
+    parsed again over them, so that it overrides the file.
+
+    Raises
+    ------
+    ConfigError
+        For a config file that cannot be read or that a flag refuses.
+    SystemExit
+        For a bad command line (status 2), or after ``--help`` or ``--version``.
+    """
+    parser = build_parser()
+    args, _ = parser.parse_known_args(argv)
+    if getattr(args, "config", None) is not None:
+        try:
+            apply_config_file(parser.subcommand(args.command), args.config)
+        except ConfigError as exc:
+            exc.command = args.command
+            raise
+    return parser.parse_args(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one subcommand; bad input exits 2 with the reason on stderr."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = parse_command_line(argv)
+    except ConfigError as exc:
+        print(f"mavroute {exc.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         return args.run(args)
     except (UsageError, scenario.ScenarioError) as exc:
