@@ -232,8 +232,8 @@ def run(args) -> int:
         print(json.dumps(doc))
         return 0
     speed = "static" if config.speed_mps == 0 else f"random waypoint at {config.speed_mps:g} m/s"
-    print(f"mavroute demo: {plural(config.nodes, 'simulated UAV')} ({speed}, 1 km x 1 km at 130-140 m, "
-          f"telemetry {config.telemetry_hz:g} Hz) on 127.0.0.1, one UDP socket each")
+    print(f"mavroute demo: {plural(config.nodes, 'simulated UAV')} ({speed}, 1 km x 1 km "
+          f"at 130-140 m, telemetry {config.telemetry_hz:g} Hz) on 127.0.0.1, one UDP socket each")
     print(f"service    {how}, learner {ALGORITHM}; {'flow' if len(flows) == 1 else 'flows'} "
           f"{', '.join(f'{s}->{d}' for s, d in flows)}")
     print(format_text(doc))

@@ -24,8 +24,9 @@ class JsonLinesFormatter(logging.Formatter):
     >>> record = logging.LogRecord("mavroute.service", logging.INFO, __file__, 1,
     ...                            "listening on %s", ("udpin:127.0.0.1:14550",), None)
     >>> record.created = 0.0
-    >>> JsonLinesFormatter().format(record)
-    '{"time": "1970-01-01T00:00:00.000Z", "level": "INFO", "logger": "mavroute.service", "message": "listening on udpin:127.0.0.1:14550"}'
+    >>> print(JsonLinesFormatter().format(record))  # doctest: +NORMALIZE_WHITESPACE
+    {"time": "1970-01-01T00:00:00.000Z", "level": "INFO", "logger": "mavroute.service",
+     "message": "listening on udpin:127.0.0.1:14550"}
     """
 
     def format(self, record: logging.LogRecord) -> str:

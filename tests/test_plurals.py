@@ -12,7 +12,8 @@ from sim.report import format_text
 
 def test_plural_of_one_is_singular_and_of_others_plural():
     assert [plural(n, "episode") for n in (0, 1, 2)] == ["0 episodes", "1 episode", "2 episodes"]
-    assert plural(1, "retry", "retries") == "1 retry" and plural(3, "retry", "retries") == "3 retries"
+    assert plural(1, "retry", "retries") == "1 retry"
+    assert plural(3, "retry", "retries") == "3 retries"
 
 
 def test_scenario_of_one_uav_says_one_node_and_no_links(tmp_path, capsys):

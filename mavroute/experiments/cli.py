@@ -55,7 +55,8 @@ def run_experiment(args) -> int:
     written = load(args.name).run(config)
     for path in written:
         print(path)
-    print(f"mavroute experiment {args.name}: wrote {plural(len(written), 'file')} to {config.out_dir} "
+    print(f"mavroute experiment {args.name}: wrote {plural(len(written), 'file')} to "
+          f"{config.out_dir} "
           f"in {time.perf_counter() - start:.1f} s", file=sys.stderr)
     return 0
 

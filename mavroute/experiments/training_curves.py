@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import scenario
+from ..text import plural
 from ..rl.mdp import REWARD_SCALE
 from .common import (RunConfig, new_figure, parallel_map, plot_band, save_figure, summarise,
                      summary_columns, write_csv)
@@ -221,6 +222,6 @@ def plot(curves: Curves, quantity: str, ylabel: str, path: Path, title: str) -> 
             ax.set(xlabel="episode", ylabel=label)
             ax.grid(alpha=0.3)
         runs = data.shape[0]
-        axes[0, col].set_title(f"{title}, {preset} parameters ({runs} runs)")
+        axes[0, col].set_title(f"{title}, {preset} parameters ({plural(runs, 'run')})")
         axes[0, col].legend(fontsize="small")
     return save_figure(fig, path)

@@ -123,7 +123,8 @@ def main(argv=None) -> int:
     rows = [r for s in sections for r in s.rows]
     judged = not args.quick  # tiny counts show that a benchmark runs, not what it achieves
     print(table(rows, judged))
-    print(f"\n{summary(rows, judged).rstrip('.')}; {wall_s / 60:.1f} min; load average {info['load average at start']} at the start, "
+    print(f"\n{summary(rows, judged).rstrip('.')}; {wall_s / 60:.1f} min; load average "
+          f"{info['load average at start']} at the start, "
           f"{load_end} at the end")
     output = args.output
     if output is None and not args.quick and want == NAMES:
