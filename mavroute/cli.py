@@ -6,23 +6,30 @@ Each subcommand is a pair: ``add_<name>(subparsers)`` declares it and sets ``run
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from pathlib import Path
 
 from . import importance, scenario
 from .argtypes import (
+    AppendReplacingDefault,
+    ArgumentParser,
     UsageError,
     flow_spec,
     id_list,
     non_negative_float,
     non_negative_int,
     origin_spec,
+    output_file,
     positive_float,
     positive_int,
+    uav_count,
 )
 from .ids import MAX_UAV_SYSID
+from .config_file import ConfigError, apply_config_file
+from .logsetup import LOG_FORMATS, configure_logging
 from .recovery import DIJKSTRA, recover_route
+from .text import plural
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 
@@ -38,19 +45,25 @@ def add_scenario(sub) -> None:
     p = sub.add_parser("scenario", help="write a random scenario with the paper's setup",
                        description="Write a random swarm: 1 km x 1 km, 130-140 m altitude, "
                                    "queues uniform in 1..5 (Sec. IV-A).")
-    p.add_argument("--nodes", type=positive_int, required=True,
+    p.add_argument("--nodes", type=uav_count, required=True,
                    help=f"number of UAVs (1..{MAX_UAV_SYSID})")
     p.add_argument("--seed", type=non_negative_int, default=0)
-    p.add_argument("-o", "--output", required=True, help="scenario JSON file to write")
+    p.add_argument("-o", "--output", type=output_file, required=True,
+                   help="scenario JSON file to write")
     p.set_defaults(run=run_scenario)
 
 
 def run_scenario(args) -> int:
-    s = scenario.generate(args.nodes, seed=args.seed)
-    scenario.save(s, args.output)
+    try:
+        s = scenario.generate(args.nodes, seed=args.seed)
+        scenario.save(s, args.output)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"-o {args.output}: cannot write: {exc.strerror or exc}") from None
     topo = s.topology()
-    print(f"wrote {args.output}: {len(s.nodes)} nodes, {int(topo.links.sum()) // 2} links",
-          file=sys.stderr)
+    print(f"wrote {args.output}: {plural(len(s.nodes), 'node')}, "
+          f"{plural(int(topo.links.sum()) // 2, 'link')}", file=sys.stderr)
     return EXIT_OK
 
 
@@ -113,7 +126,8 @@ def run_route(args) -> int:
         raise UsageError("--source and --dest must differ")
     unknown = set(args.attacked) - set(intact.ids)
     if unknown:
-        raise UsageError(f"--attacked names unknown node(s) {sorted(unknown)}")
+        raise UsageError(f"--attacked names {plural(len(unknown), 'unknown node')} "
+                         f"{sorted(unknown)}")
     if args.source in args.attacked or args.dest in args.attacked:
         raise UsageError("--attacked must not include the source or destination")
 
@@ -157,10 +171,10 @@ def _print_route(out: dict) -> None:
         print(f"original   {show(out['original_path'], out['original_delay_s'])}")
         print(f"attacked   {', '.join(map(str, out['attacked']))}")
         print(f"recovered  {show(out['path'], out['delay_s'])}  after "
-              f"{out['recovery_episodes']} episodes, {out['recovery_s'] * 1e3:.1f} ms")
+              f"{plural(out['recovery_episodes'], 'episode')}, {out['recovery_s'] * 1e3:.1f} ms")
     else:
-        print(f"path       {show(out['path'], out['delay_s'])}  after {out['episodes']} "
-              f"episodes, {out['train_s'] * 1e3:.1f} ms")
+        print(f"path       {show(out['path'], out['delay_s'])}  after "
+              f"{plural(out['episodes'], 'episode')}, {out['train_s'] * 1e3:.1f} ms")
     if out["optimal_delay_s"] is not None:
         print(f"optimum    {out['optimal_delay_s'] * 1e6:.1f} us (Dijkstra)")
 
@@ -176,7 +190,8 @@ def _add_routing_flags(p) -> None:
     from .service import ServiceConfig
 
     defaults = ServiceConfig()
-    p.add_argument("--flow", type=flow_spec, action="append", default=[], metavar="S:D",
+    p.add_argument("--flow", type=flow_spec, action=AppendReplacingDefault, default=[],
+                   metavar="S:D",
                    help="route packets from sysid S to sysid D (repeatable)")
     p.add_argument("--origin", type=origin_spec, default=None, metavar="LAT,LON,ALT",
                    help="ENU origin in degrees, degrees, metres MSL (default: the first fix)")
@@ -232,6 +247,10 @@ def add_serve(sub) -> None:
                        description="Learn routes for the flows of a MAVLink swarm and push "
                                    "ROUTE_NEXT_HOP to its UAVs; recover at once from attack "
                                    "notices. Ctrl-C or SIGTERM stops it cleanly.")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="read these flags from a TOML file first: one key per flag, named "
+                        "without the dashes (o_min = 30, flow = [\"1:5\"], verbose = true); "
+                        "flags on the command line override it (see deploy/serve.toml)")
     p.add_argument("--listen", default=defaults.listen, metavar="udpin:HOST:PORT",
                    help=f"UDP endpoint to serve on (default {defaults.listen})")
     _add_routing_flags(p)
@@ -250,7 +269,7 @@ def add_serve(sub) -> None:
     p.add_argument("--max-flows", type=positive_int, default=defaults.max_flows, metavar="N",
                    help=f"route at most N flows; more ROUTE_FLOW adds are refused "
                         f"(default {defaults.max_flows})")
-    p.add_argument("--tlog", metavar="FILE", default=None,
+    p.add_argument("--tlog", type=output_file, metavar="FILE", default=None,
                    help="record every packet received and sent")
     p.add_argument("--state-dir", metavar="DIR", default=None,
                    help="keep the attacked set, flows and Q-values here and resume from them "
@@ -261,6 +280,11 @@ def add_serve(sub) -> None:
                    help=f"log a status line with drop counters this often; 0 for never "
                         f"(default {defaults.status_s:g} s)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("--log-format", choices=LOG_FORMATS, default="plain",
+                   help="plain lines (TIME LOGGER LEVEL MESSAGE) or JSON lines with time, "
+                        "level, logger and message (default plain)")
+    p.add_argument("--log-file", type=output_file, metavar="FILE", default=None,
+                   help="append the log to FILE instead of writing it to stderr")
     p.set_defaults(run=run_serve)
 
 
@@ -281,16 +305,47 @@ def run_serve(args) -> int:
         raise UsageError("--require-signed-telemetry needs --signing-key")
     if len(args.flow) > args.max_flows:
         raise UsageError(f"{len(args.flow)} --flow given, more than --max-flows {args.max_flows}")
+    if args.state_dir is not None and Path(args.state_dir).exists() \
+            and not Path(args.state_dir).is_dir():
+        raise UsageError(f"--state-dir {args.state_dir}: is a file, not a directory (give a "
+                         f"directory; it is created if missing)")
+    _check_can_listen(args.listen)
     config = _service_config(args, listen=args.listen, signing_key=key, tlog_path=args.tlog,
                              state_dir=args.state_dir, refresh_s=args.refresh,
                              status_s=args.status, max_flows=args.max_flows,
                              accept_unsigned_telemetry=args.accept_unsigned_telemetry)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        configure_logging(logging.DEBUG if args.verbose else logging.INFO, args.log_format,
+                          args.log_file)
+    except OSError as exc:
+        raise UsageError(f"--log-file {args.log_file}: cannot open: "
+                         f"{exc.strerror or exc}") from None
     try:
         return run_service(config)
     except OSError as exc:
         raise UsageError(str(exc)) from None
+
+
+def _check_can_listen(listen: str) -> None:
+    """Open and close the ``--listen`` endpoint once, through the service's own transport.
+
+    An address it cannot open (in use, not local, unresolvable, a form it does not support)
+    is then a usage error before the service starts, not a traceback from inside it.
+    """
+    import asyncio
+
+    from .link.transport import open_udp
+
+    async def probe() -> None:
+        endpoint = await open_udp(listen, lambda data, addr: None)
+        endpoint.close()
+        await asyncio.sleep(0)  # let the transport release the socket
+
+    try:
+        asyncio.run(probe())
+    except (OSError, ValueError, TypeError) as exc:  # TypeError: asyncio refusing the address
+        reason = str(exc).removeprefix(f"cannot open {listen}: ")  # the transport's prefix
+        raise UsageError(f"--listen {listen}: cannot listen there: {reason}") from None
 
 
 def add_replay(sub) -> None:
@@ -325,8 +380,8 @@ def run_replay(args) -> int:
             if args.json:
                 print_json(out)
             else:
-                print(f"sent {out['sent']} of {out['messages']} packets to {args.to}"
-                      f" ({out['send_errors']} send errors)")
+                print(f"sent {out['sent']} of {plural(out['messages'], 'packet')} to "
+                      f"{args.to} ({plural(out['send_errors'], 'send error')})")
             return EXIT_OK
         lines = None if args.quiet else (lambda line: print(line, file=sys.stderr))
         summary = replay(args.tlog, config, speed=args.speed, fast=args.fast, on_line=lines)
@@ -408,17 +463,57 @@ from . import ops_cli  # noqa: E402 - notice, flow, log (mavroute/ops_cli.py)
 SUBCOMMANDS += [ops_cli.add_notice, ops_cli.add_flow, ops_cli.add_log]  # a running service, its logs
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mavroute", description=__doc__.splitlines()[0])
+def package_version() -> str:
+    """The installed distribution's version (package metadata), or "unknown" if not installed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mavroute")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def build_parser() -> ArgumentParser:
+    parser = ArgumentParser(prog="mavroute", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"mavroute {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in SUBCOMMANDS:
         add(sub)
     return parser
 
 
+def parse_command_line(argv: list[str] | None = None):
+    """Parse ``argv`` (default ``sys.argv[1:]``), reading ``serve --config FILE`` first.
+
+    The command line is parsed once to find ``--config``; the file's keys become the
+    defaults of ``serve``'s flags (:mod:`mavroute.config_file`), and the command line is
+    parsed again over them, so that it overrides the file.
+
+    Raises
+    ------
+    ConfigError
+        For a config file that cannot be read or that a flag refuses.
+    SystemExit
+        For a bad command line (status 2), or after ``--help`` or ``--version``.
+    """
+    parser = build_parser()
+    args, _ = parser.parse_known_args(argv)
+    if getattr(args, "config", None) is not None:
+        try:
+            apply_config_file(parser.subcommand(args.command), args.config)
+        except ConfigError as exc:
+            exc.command = args.command
+            raise
+    return parser.parse_args(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one subcommand; bad input exits 2 with the reason on stderr."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = parse_command_line(argv)
+    except ConfigError as exc:
+        print(f"mavroute {exc.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         return args.run(args)
     except (UsageError, scenario.ScenarioError) as exc:

@@ -18,11 +18,13 @@ from mavroute.argtypes import (
     non_negative_int,
     positive_float,
     positive_int,
+    uav_count,
 )
 from mavroute.geo import parse_origin
 from mavroute.link.codec import load_signing_key
 from mavroute.link.transport import parse_endpoint
 from mavroute.scenario import generate
+from mavroute.text import plural
 
 from .flows import pick_flows
 from .mobility import Area
@@ -61,7 +63,7 @@ def add_swarm_arguments(p: argparse.ArgumentParser) -> None:
     Defaults are :class:`~sim.swarm.SwarmConfig`'s, read from it.
     """
     defaults = SwarmConfig()
-    p.add_argument("--nodes", type=positive_int, default=defaults.nodes,
+    p.add_argument("--nodes", type=uav_count, default=defaults.nodes,
                    help=f"number of UAVs, sysids 1..N (default {defaults.nodes})")
     p.add_argument("--seed", type=non_negative_int, default=defaults.seed,
                    help="seed of positions, queues, waypoints and picked flows "
@@ -78,6 +80,20 @@ def add_swarm_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="M/S", help="random-waypoint speed; 0 is a static swarm "
                                        f"(default {defaults.speed_mps:g})")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress lines on stderr (which phase, how many routes so far)")
+
+
+def progress_printer(command: str, quiet: bool):
+    """The ``progress`` callback of :func:`~sim.scenario_run.run_scripted`: one line on
+    stderr per call, prefixed by ``command``; None (no progress) when ``quiet``."""
+    if quiet:
+        return None
+
+    def say(line: str) -> None:
+        print(f"{command}: {line}", file=sys.stderr, flush=True)
+
+    return say
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -186,10 +202,13 @@ def run(args) -> int:
     flows = choose_flows(config, args)
     timeline = Timeline(route_timeout_s=args.timeout, before_s=args.attack_after,
                         recovery_timeout_s=args.timeout, after_s=args.measure_after)
+    progress = progress_printer("mavroute sim", args.quiet)
+    if progress is not None:
+        progress(f"{plural(config.nodes, 'simulated UAV')} sending to {args.service}")
 
     async def main() -> dict:
         async with SimulatedSwarm(config, flows, announce=not args.no_announce) as swarm:
-            return await run_scripted(swarm, args.attack, timeline)
+            return await run_scripted(swarm, args.attack, timeline, progress)
 
     try:
         doc = asyncio.run(main())
