@@ -68,20 +68,37 @@ class Scenario:
 
 def generate(n_nodes: int, seed: int, params: NetworkParams = NetworkParams(),
              area_m: float = 1000.0, altitude_m: tuple[float, float] = (130.0, 140.0),
-             queue_range: tuple[int, int] = (1, 5)) -> Scenario:
+             queue_range: tuple[int, int] = (1, 5),
+             max_id: int | None = MAX_UAV_SYSID) -> Scenario:
     """A random swarm with the paper's setup (Sec. IV-A).
 
     Positions are uniform in an ``area_m`` square at an altitude uniform in ``altitude_m``;
     eta is a uniform integer in ``queue_range`` (inclusive). Ids are 1..n.
+
+    ``max_id`` bounds n: by default one MAVLink network's UAV sysids (1..254), which is what a
+    scenario file and the service accept. ``max_id=None`` lifts the bound for in-memory
+    research swarms (experiments, benchmarks at N = 1,000 or more); such a scenario cannot be
+    saved (:func:`save` refuses ids past 254). docs/SCALE.md says how a real swarm that large
+    splits into several MAVLink networks.
+
+    Raises
+    ------
+    ValueError
+        When ``n_nodes`` is below 1 or above ``max_id``.
 
     Examples
     --------
     >>> s = generate(20, seed=1)
     >>> len(s.nodes), s.nodes[0].id
     (20, 1)
+    >>> generate(1000, seed=1, max_id=None).nodes[-1].id
+    1000
     """
-    if not 1 <= n_nodes <= MAX_UAV_SYSID:
-        raise ValueError(f"nodes must be in 1..{MAX_UAV_SYSID} (MAVLink sysids), got {n_nodes}")
+    if n_nodes < 1 or (max_id is not None and n_nodes > max_id):
+        if max_id is None:
+            raise ValueError(f"nodes must be at least 1, got {n_nodes}")
+        why = " (MAVLink sysids)" if max_id == MAX_UAV_SYSID else ""
+        raise ValueError(f"nodes must be in 1..{max_id}{why}, got {n_nodes}")
     rng = np.random.default_rng(seed)
     xy = rng.uniform(0.0, area_m, size=(n_nodes, 2))
     z = rng.uniform(*altitude_m, size=n_nodes)
@@ -92,7 +109,18 @@ def generate(n_nodes: int, seed: int, params: NetworkParams = NetworkParams(),
 
 
 def save(scenario: Scenario, path: str | Path) -> None:
-    """Write ``scenario`` as JSON."""
+    """Write ``scenario`` as JSON.
+
+    Raises
+    ------
+    ValueError
+        When a node id lies outside 1..254: a scenario file holds MAVLink sysids (an in-memory
+        swarm from ``generate(n, seed, max_id=None)`` with n > 254 has no file form).
+    """
+    bad = [n.id for n in scenario.nodes if not 1 <= n.id <= MAX_UAV_SYSID]
+    if bad:
+        raise ValueError(f"cannot save node id {bad[0]}: scenario files hold MAVLink sysids "
+                         f"1..{MAX_UAV_SYSID}")
     Path(path).write_text(json.dumps(scenario.to_json(), indent=1) + "\n")
 
 
