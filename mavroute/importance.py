@@ -66,9 +66,38 @@ def nirm(graph: nx.Graph) -> Scores:
     >>> s = nirm(g)
     >>> round(s["u"], 6), round(s["v"], 6), s[1]
     (5.4, 7.6, 1.0)
+
+    The triangle counts m of every edge come from one product of the adjacency matrix with
+    itself (common neighbours), not a set intersection per edge, so a dense swarm of
+    thousands of UAVs ranks in seconds. The arithmetic per edge and the order of the sums are
+    those of :func:`edge_share`, so the scores equal it exactly.
     """
-    return {i: graph.degree(i) + sum(edge_share(graph, i, j) for j in graph[i] if j != i)
-            for i in graph}
+    nodes = list(graph)
+    if not nodes:
+        return {}
+    index = {node: k for k, node in enumerate(nodes)}
+    adjacency = nx.to_numpy_array(graph, nodelist=nodes, weight=None, dtype=float)
+    np.fill_diagonal(adjacency, 0.0)
+    common = adjacency @ adjacency          # common[i, j]: neighbours shared by i and j
+    degrees = dict(graph.degree())
+    scores_out = {}
+    for i in nodes:
+        k_i = degrees[i]
+        shared = common[index[i]].tolist()
+        total = 0
+        for j in graph[i]:
+            if j == i:
+                continue
+            k_j = degrees[j]
+            denominator = k_i + k_j - 2
+            if denominator == 0:
+                total += 0.0
+                continue
+            m = int(shared[index[j]])
+            z = (k_i - m - 1) * (k_j - m - 1)
+            total += z * 2.0 / (m + 2) * (k_i - 1) / denominator     # W_ij, eq. (9)-(10)
+        scores_out[i] = k_i + total
+    return scores_out
 
 
 def degree(graph: nx.Graph) -> Scores:
