@@ -340,3 +340,25 @@ def test_train_tabular_refuses_what_it_does_not_implement():
         train_tabular(env, "dqn")
     with pytest.raises(ValueError, match="mask_revisits"):
         train_tabular(env, params=TUNED.with_(mask_revisits=True))
+
+
+# -- an agent from a well-kept library ----------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_the_maskable_ppo_example_learns_to_route_on_a_small_swarm():
+    """docs/examples/maskable_ppo.py with its defaults (10 UAVs, 20,000 steps, seed 0): the
+    greedy masked policy delivers nearly every held-out flow close to Dijkstra's delay. Runs
+    only with the `examples` extra (stable-baselines3, sb3-contrib, torch), never a core or
+    test dependency."""
+    pytest.importorskip("sb3_contrib", reason="the `examples` extra is not installed")
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "examples" / "maskable_ppo.py"
+    spec = importlib.util.spec_from_file_location("maskable_ppo_example", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    result = example.main([])
+    assert result["flows"] == 100 and result["delivered"] >= 90
+    assert 1.0 <= result["median delay / Dijkstra"] <= 1.2

@@ -286,12 +286,14 @@ class RoutingEnv(gym.Env):
                 "to_destination_m": to_destination}
 
     def _info(self, hop_delay_s=None, lost=False, stranded=False, attacked_now=()) -> dict:
+        # No "episode" key: RecordEpisodeStatistics and Stable-Baselines3's Monitor own it.
         return {"action_mask": self.action_masks(), "source": self._source,
+                "destination": self._destination,
                 "delivered": self._holder == self._destination, "lost": bool(lost),
                 "stranded": bool(stranded), "path": list(self._path),
                 "delay_s": float(self._delay_s), "hop_delay_s": hop_delay_s,
                 "attacked_now": tuple(attacked_now), "attacked_ids": self.attacked_ids,
-                "episode": self._episode}
+                "episode_index": self._episode}
 
     # -- the world --------------------------------------------------------------------------
 
