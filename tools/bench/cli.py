@@ -8,6 +8,8 @@ Benchmarks (``--only NAME``, repeatable), in the order of the issue "Scale and s
   ingest       GLOBAL_POSITION_INT/s through the service's UDP path vs pymavlink parse_buffer
   memory       the service's peak RSS at N = 250 with 10 flows (same session as recovery)
   convergence  episodes to the optimal path: every learner, paper and tuned parameters
+  scale        learning time against N up to 2,000 UAVs beside Dijkstra (only with --only
+               scale: it takes minutes; writes scale.csv and scale.png to --output-dir)
 
 ``--quick`` runs every benchmark with tiny counts (seconds, for the smoke test); its figures
 are not results, so it writes no file unless ``--output`` is given.
@@ -24,12 +26,15 @@ from pathlib import Path
 
 from . import ingest as ingest_bench
 from . import learner, machine, recovery
+from . import scale as scale_bench
 from .learner import progress
 from .report import Section, results_markdown, table, write
 
-NAMES = ("optimality", "training", "recovery", "ingest", "memory", "convergence")
+DEFAULT_NAMES = ("optimality", "training", "recovery", "ingest", "memory", "convergence")
+"""What runs without --only."""
+NAMES = DEFAULT_NAMES + ("scale",)
 SECTION_ORDER = ("Optimality", "Training time", "Recovery latency", "Ingest", "Memory",
-                 "Convergence")
+                 "Convergence", "Scale")
 DEFAULT_OUTPUT = Path(__file__).resolve().parent / "RESULTS.md"
 
 
@@ -50,6 +55,10 @@ class Plan:
     convergence_nodes: tuple[int, ...] = (20, 100, 250)
     convergence_flows: int = 30
     budget: int = 3000
+    scale_nodes: tuple[int, ...] = (50, 100, 250, 500, 1000, 2000)
+    scale_swarms: int = 3
+    scale_flows: int = 10
+    """Random connected flows per swarm (scale)."""
     seed: int = 7
     """Seed of the learner flows (mavroute.rl.bench's held-out seed)."""
     swarm_seed: int = 0
@@ -57,7 +66,8 @@ class Plan:
 
 FULL = Plan()
 QUICK = Plan(flows=20, service_nodes=20, service_flows=3, trials=3, paced_s=1.0, blast_s=1.5,
-             baseline_s=0.2, convergence_flows=1, budget=100)
+             baseline_s=0.2, convergence_flows=1, budget=100, scale_nodes=(20, 50),
+             scale_swarms=1, scale_flows=2)
 
 
 def parse_args(argv):
@@ -70,6 +80,10 @@ def parse_args(argv):
     p.add_argument("--output", type=Path, default=None,
                    help=f"markdown file to write (default {DEFAULT_OUTPUT.name} here for a "
                         f"full run of every benchmark, none otherwise)")
+    p.add_argument("--output-dir", type=Path, default=None,
+                   help="directory for the scale benchmark's scale.csv and scale.png "
+                        "(default: beside --output; a scale run without --quick writes beside "
+                        "RESULTS.md here; a quick run without either writes none)")
     p.add_argument("--flows", type=int, help="held-out flows per N (default 200)")
     p.add_argument("--trials", type=int, help="attack trials of the recovery benchmark (100)")
     p.add_argument("--convergence-flows", type=int, help="multi-hop flows per N (30)")
@@ -84,7 +98,7 @@ def plan_from(args) -> Plan:
     return replace(plan, **changes)
 
 
-def run(plan: Plan, want: tuple[str, ...]) -> list[Section]:
+def run(plan: Plan, want: tuple[str, ...], output_dir: Path | None = None) -> list[Section]:
     """Run the wanted benchmarks (sharing sessions where two read one) in canonical order."""
     sections: list[Section] = []
     if {"optimality", "training"} & set(want):
@@ -104,12 +118,15 @@ def run(plan: Plan, want: tuple[str, ...]) -> list[Section]:
     if "convergence" in want:
         sections.append(learner.convergence(plan.convergence_nodes, plan.convergence_flows,
                                             plan.budget, plan.seed))
+    if "scale" in want:
+        sections.append(scale_bench.scale(plan.scale_nodes, plan.scale_swarms,
+                                          plan.scale_flows, plan.seed, output_dir))
     return sorted(sections, key=lambda s: SECTION_ORDER.index(s.name))
 
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    want = tuple(args.only or NAMES)
+    want = tuple(args.only or DEFAULT_NAMES)
     plan = plan_from(args)
     info = machine.describe()
     command = "python -m tools.bench" + "".join(f" {shlex.quote(a)}" for a in (
@@ -117,7 +134,15 @@ def main(argv=None) -> int:
     progress(f"{', '.join(want)}{' (quick)' if args.quick else ''}; load average "
              f"{info['load average at start']}")
     start = time.monotonic()
-    sections = run(plan, want)
+    output = args.output
+    if output is None and not args.quick and want == DEFAULT_NAMES:
+        output = DEFAULT_OUTPUT
+    output_dir = args.output_dir
+    if output_dir is None and "scale" in want and not args.quick:
+        output_dir = (output or DEFAULT_OUTPUT).parent
+    elif output_dir is None and output is not None:
+        output_dir = output.parent
+    sections = run(plan, want, output_dir)
     wall_s = time.monotonic() - start
     load_end = "%.2f %.2f %.2f" % machine.load_average()
     rows = [r for s in sections for r in s.rows]
@@ -125,9 +150,6 @@ def main(argv=None) -> int:
     print(f"\n{sum(r.passed for r in rows)} of {len(rows)} rows meet their target; "
           f"{wall_s / 60:.1f} min; load average {info['load average at start']} at the start, "
           f"{load_end} at the end")
-    output = args.output
-    if output is None and not args.quick and want == NAMES:
-        output = DEFAULT_OUTPUT
     if output is not None:
         write(output, results_markdown(info, sections, command, wall_s, load_end))
         progress(f"wrote {output}")
