@@ -88,9 +88,14 @@ def test_make_after_import_builds_a_routing_env_with_the_given_options():
 def test_bad_options_are_clear_errors():
     for kwargs, match in (({"reward": "x"}, "reward"), ({"queues": "x"}, "queues"),
                           ({"attack": "x"}, "attack"), ({"flow": (0, 99)}, "outside"),
-                          ({"flow": (3, 3)}, "differ"), ({"attack_k": -1}, ">= 0")):
+                          ({"flow": (3, 3)}, "differ"), ({"attack_k": -1}, ">= 0"),
+                          ({"max_steps": 0}, "max_steps")):
         with pytest.raises(ValueError, match=match):
             RoutingEnv(nodes=10, **kwargs)
+    env = RoutingEnv(nodes=10)
+    for flow, match in (((0, 10), "outside"), ((4, 4), "differ")):
+        with pytest.raises(ValueError, match=match):
+            env.reset(seed=0, options={"flow": flow})
     lonely = scenario.generate(2, 0, area_m=1.0).topology()     # 2 UAVs closer than O_min
     with pytest.raises(ValueError, match="no links"):
         RoutingEnv(lonely)

@@ -139,6 +139,8 @@ class RoutingEnv(gym.Env):
             raise ValueError(f"attack must be one of {ATTACKS}, got {attack!r}")
         if attack_k < 0 or attack_episode < 0 or attack_step < 0:
             raise ValueError("attack_k, attack_episode and attack_step must be >= 0")
+        if max_steps is not None and max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         if not 0 <= queue_range[0] <= queue_range[1] <= max_queue_packets:
             raise ValueError(f"queue_range {queue_range} must lie in 0..{max_queue_packets}")
         n = topology.n
@@ -161,7 +163,7 @@ class RoutingEnv(gym.Env):
         self.attack_k = int(attack_k)
         self.attack_episode = int(attack_episode)
         self.attack_step = int(attack_step)
-        self.max_steps = int(max_steps or n)
+        self.max_steps = int(n if max_steps is None else max_steps)
         self.invalid_action_reward = float(invalid_action_reward)
 
         base = topology.links
@@ -222,6 +224,8 @@ class RoutingEnv(gym.Env):
         self._source, self._destination = int(flow[0]), int(flow[1])
         if not (0 <= self._source < self.n and 0 <= self._destination < self.n):
             raise ValueError(f"flow {flow} is outside 0..{self.n - 1}")
+        if self._source == self._destination:
+            raise ValueError(f"flow {flow}: source and destination must differ")
         self._holder = self._source
         self._path = [self._source]
         self._steps = 0

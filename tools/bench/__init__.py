@@ -7,6 +7,8 @@
   subprocess under the simulator (benchmarks 3, 5);
 - :mod:`tools.bench.ingest` and :mod:`tools.bench.sender`: GLOBAL_POSITION_INT ingest against
   pymavlink's parse_buffer (benchmark 4);
+- :mod:`tools.bench.scale`: learning time against N up to 2,000 UAVs beside Dijkstra
+  (``--only scale``, not in the default run);
 - :mod:`tools.bench.serve`: the serve subprocess, its status lines and ``/proc`` figures;
 - :mod:`tools.bench.machine` and :mod:`tools.bench.report`: the machine and the tables.
 
