@@ -339,6 +339,33 @@ def test_the_default_certified_learner_and_the_env_driver_reach_the_same_dijkstr
         assert greedy_rollout(env, q_values) == learn_route(topo.delay_s, s, d).path == best.path
 
 
+@pytest.mark.parametrize("attack", ["static", "path"])
+def test_our_learners_recover_through_the_env_from_an_attack_mid_episode(attack):
+    """100 episodes on the intact swarm, then two UAVs destroyed one hop into episode 100
+    (the NIRM top 2, or the relays of the route in use), then 300 more: Sarsa and Q-learning
+    end on the attacked swarm's Dijkstra path (or find none where the attack cut the flow). Sarsa(lambda) without the certified stopping
+    rule (which needs the whole reward matrix, so no env-only agent has it) ends within 1 %:
+    its traces can leave a better hop underestimated and never retried (docs/LEARNERS.md)."""
+    cut = 0
+    for topo, best in multi_hop_flows(8, sizes=(20, 30), area_m=1200.0):
+        s, d = best.path[0], best.path[-1]
+        for algorithm in ("sarsa", "q-learning", "sarsa-lambda"):
+            env = RoutingEnv(topo, flow=(s, d), attack=attack, attack_k=2, attack_episode=100,
+                             attack_step=1)
+            q_values = train_tabular(env, algorithm, TUNED, episodes=400, seed=0)
+            after = topo.with_attacked(env.attacked_ids).delay_s
+            best_after = optimal_route(after, s, d)
+            path = greedy_rollout(env, q_values)
+            if best_after.path is None:           # the attack cut the flow off
+                assert path is None
+            elif algorithm == "sarsa-lambda":
+                assert path_delay_s(after, path) <= best_after.delay_s * 1.01
+            else:
+                assert path == best_after.path
+        cut += best_after.path != best.path
+    assert cut >= (6 if attack == "path" else 1)      # the attack changed most routes
+
+
 def test_train_tabular_refuses_what_it_does_not_implement():
     env = RoutingEnv(nodes=10)
     with pytest.raises(ValueError, match="unknown algorithm"):
