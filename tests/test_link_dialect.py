@@ -32,6 +32,10 @@ TABLE = [
     (61502, "ROUTE_ATTACK_ACK", [("uint16_t", "seq"), ("uint8_t", "attacked_system"), ("uint8_t", "result")]),
     (61503, "ROUTE_FLOW", [("uint8_t", "source"), ("uint8_t", "destination"), ("uint8_t", "action")]),
     (61504, "QUEUE_STATUS", [("uint16_t", "queued_packets"), ("uint16_t", "packet_bytes")]),
+    (61505, "ROUTE_HOP_REPORT", [
+        ("uint64_t", "time_usec"), ("uint32_t", "delay_us"), ("uint8_t", "destination"),
+        ("uint8_t", "next_hop"), ("uint8_t", "lost"),
+    ]),
 ]  # fmt: skip
 _TYPE_SIZE = {"uint8_t": 1, "uint16_t": 2, "uint32_t": 4, "uint64_t": 8}
 
@@ -149,7 +153,7 @@ def test_module_is_small_mavlink2_and_names_our_dialect():
     assert dialect.WIRE_PROTOCOL_VERSION == "2.0"
     assert dialect.DIALECT == "mavroute"
     assert MODULE.stat().st_size < 200_000
-    assert set(dialect.mavlink_map) >= {0, 33, 61500, 61501, 61502, 61503, 61504}
+    assert set(dialect.mavlink_map) >= {0, 33, 61500, 61501, 61502, 61503, 61504, 61505}
 
 
 def test_event_constants_equal_the_dialect_enums():
@@ -169,5 +173,6 @@ def test_event_constants_equal_the_dialect_enums():
         dialect.MAVROUTE_FLOW_ACTION_REMOVE,
         dialect.MAVROUTE_FLOW_ACTION_ADD,
     )
-    for name in ("ROUTE_NEXT_HOP", "ROUTE_ATTACK_NOTICE", "ROUTE_ATTACK_ACK", "ROUTE_FLOW", "QUEUE_STATUS"):
+    for name in ("ROUTE_NEXT_HOP", "ROUTE_ATTACK_NOTICE", "ROUTE_ATTACK_ACK", "ROUTE_FLOW", "QUEUE_STATUS",
+                 "ROUTE_HOP_REPORT"):
         assert getattr(events, f"MSG_{name}") == getattr(dialect, f"MAVLINK_MSG_ID_{name}")

@@ -1006,6 +1006,7 @@ MAVLINK_MSG_ID_ROUTE_ATTACK_NOTICE = 61501
 MAVLINK_MSG_ID_ROUTE_ATTACK_ACK = 61502
 MAVLINK_MSG_ID_ROUTE_FLOW = 61503
 MAVLINK_MSG_ID_QUEUE_STATUS = 61504
+MAVLINK_MSG_ID_ROUTE_HOP_REPORT = 61505
 MAVLINK_MSG_ID_GLOBAL_POSITION_INT = 33
 MAVLINK_MSG_ID_AUTOPILOT_VERSION = 148
 MAVLINK_MSG_ID_HEARTBEAT = 0
@@ -1221,6 +1222,49 @@ class MAVLink_queue_status_message(MAVLink_message):
 setattr(MAVLink_queue_status_message, "name", mavlink_msg_deprecated_name_property())
 
 
+class MAVLink_route_hop_report_message(MAVLink_message):
+    """
+    UAV to service: the measured delay of one packet this UAV
+    forwarded over one hop (the paper's T_ij, measured).
+    """
+
+    id = MAVLINK_MSG_ID_ROUTE_HOP_REPORT
+    msgname = "ROUTE_HOP_REPORT"
+    fieldnames = ["time_usec", "delay_us", "destination", "next_hop", "lost"]
+    ordered_fieldnames = ["time_usec", "delay_us", "destination", "next_hop", "lost"]
+    fieldtypes = ["uint64_t", "uint32_t", "uint8_t", "uint8_t", "uint8_t"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "delay_us": "us"}
+    native_format = bytearray(b"<QIBBB")
+    orders = [0, 1, 2, 3, 4]
+    lengths = [1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0]
+    crc_extra = 224
+    unpacker = struct.Struct("<QIBBB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, delay_us: int, destination: int, next_hop: int, lost: int):
+        MAVLink_message.__init__(self, MAVLink_route_hop_report_message.id, MAVLink_route_hop_report_message.msgname)
+        self._fieldnames = MAVLink_route_hop_report_message.fieldnames
+        self._instance_field = MAVLink_route_hop_report_message.instance_field
+        self._instance_offset = MAVLink_route_hop_report_message.instance_offset
+        self.time_usec = time_usec
+        self.delay_us = delay_us
+        self.destination = destination
+        self.next_hop = next_hop
+        self.lost = lost
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.delay_us, self.destination, self.next_hop, self.lost), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_route_hop_report_message, "name", mavlink_msg_deprecated_name_property())
+
+
 class MAVLink_global_position_int_message(MAVLink_message):
     """
     The filtered global position (e.g. fused GPS and accelerometers).
@@ -1374,6 +1418,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_ROUTE_ATTACK_ACK: MAVLink_route_attack_ack_message,
     MAVLINK_MSG_ID_ROUTE_FLOW: MAVLink_route_flow_message,
     MAVLINK_MSG_ID_QUEUE_STATUS: MAVLink_queue_status_message,
+    MAVLINK_MSG_ID_ROUTE_HOP_REPORT: MAVLink_route_hop_report_message,
     MAVLINK_MSG_ID_GLOBAL_POSITION_INT: MAVLink_global_position_int_message,
     MAVLINK_MSG_ID_AUTOPILOT_VERSION: MAVLink_autopilot_version_message,
     MAVLINK_MSG_ID_HEARTBEAT: MAVLink_heartbeat_message,
@@ -1902,6 +1947,34 @@ class MAVLink(object):
 
         """
         self.send(self.queue_status_encode(queued_packets, packet_bytes), force_mavlink1=force_mavlink1)
+
+    def route_hop_report_encode(self, time_usec: int, delay_us: int, destination: int, next_hop: int, lost: int) -> MAVLink_route_hop_report_message:
+        """
+        UAV to service: the measured delay of one packet this UAV forwarded
+        over one hop (the paper's T_ij, measured).
+
+        time_usec                 : Time the measurement was taken (UNIX epoch). [us] (type:uint64_t)
+        delay_us                  : Measured delay of a packet this UAV forwarded: from its enqueue here to its receipt at next_hop; 0 when lost. [us] (type:uint32_t)
+        destination               : Destination sysid of the forwarded packet. (type:uint8_t)
+        next_hop                  : Sysid of the hop the packet took. (type:uint8_t)
+        lost                      : 1 when the packet was lost on that hop (delay_us is then 0), else 0. (type:uint8_t)
+
+        """
+        return MAVLink_route_hop_report_message(time_usec, delay_us, destination, next_hop, lost)
+
+    def route_hop_report_send(self, time_usec: int, delay_us: int, destination: int, next_hop: int, lost: int, force_mavlink1: bool = False) -> None:
+        """
+        UAV to service: the measured delay of one packet this UAV forwarded
+        over one hop (the paper's T_ij, measured).
+
+        time_usec                 : Time the measurement was taken (UNIX epoch). [us] (type:uint64_t)
+        delay_us                  : Measured delay of a packet this UAV forwarded: from its enqueue here to its receipt at next_hop; 0 when lost. [us] (type:uint32_t)
+        destination               : Destination sysid of the forwarded packet. (type:uint8_t)
+        next_hop                  : Sysid of the hop the packet took. (type:uint8_t)
+        lost                      : 1 when the packet was lost on that hop (delay_us is then 0), else 0. (type:uint8_t)
+
+        """
+        self.send(self.route_hop_report_encode(time_usec, delay_us, destination, next_hop, lost), force_mavlink1=force_mavlink1)
 
     def global_position_int_encode(self, time_boot_ms: int, lat: int, lon: int, alt: int, relative_alt: int, vx: int, vy: int, vz: int, hdg: int) -> MAVLink_global_position_int_message:
         """

@@ -5,14 +5,19 @@ turns *outgoing* events into datagrams. Everything above the link layer (swarm s
 router, the learners) sees only these classes.
 
 Incoming (decoded by the service):
-    :class:`Heartbeat`, :class:`PositionReport`, :class:`QueueReport`, :class:`AttackNotice`,
-    :class:`FlowRequest`, and :class:`Refused` for a notice or flow refused by signing.
+    :class:`Heartbeat`, :class:`PositionReport`, :class:`QueueReport`, :class:`HopReport`,
+    :class:`AttackNotice`, :class:`FlowRequest`, and :class:`Refused` for a notice or flow
+    refused by signing.
 Incoming at the UAV / simulator side:
     :class:`RouteNextHop`, :class:`AttackAck`.
 Outgoing (encoded by the codec):
     :class:`RouteUpdate` (ROUTE_NEXT_HOP), :class:`AttackAck`, and for simulators and tests
-    :class:`Heartbeat`, :class:`PositionReport`, :class:`QueueReport`, :class:`AttackNotice`,
-    :class:`FlowRequest`.
+    :class:`Heartbeat`, :class:`PositionReport`, :class:`QueueReport`, :class:`HopReport`,
+    :class:`AttackNotice`, :class:`FlowRequest`.
+
+Every class carries its MAVLink message id as the class attribute ``msgid`` (``event.msgid``
+or ``type(event).msgid``). :class:`Refused` is the exception: its ``msgid`` is a field, the
+id of the refused message, so read ``event.msgid`` there.
 
 ``sysid``/``compid`` on an incoming event are the sender's, from the MAVLink header. Every
 id is a MAVLink sysid. Units are in the field names (``alt_mm``, ``vx_cms``, ``delay_us``).
@@ -22,7 +27,7 @@ The integer constants equal the enums of ``mavroute.xml`` (a test checks that).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Union
+from typing import ClassVar, Optional, Union
 
 # ROUTE_NEXT_HOP.flags bits (enum MAVROUTE_ROUTE_FLAGS).
 FLAG_RECOVERED = 1  #: the route changed because of an attack
@@ -50,11 +55,14 @@ MSG_ROUTE_ATTACK_NOTICE = 61501
 MSG_ROUTE_ATTACK_ACK = 61502
 MSG_ROUTE_FLOW = 61503
 MSG_QUEUE_STATUS = 61504
+MSG_ROUTE_HOP_REPORT = 61505
 
 
 @dataclass(frozen=True, slots=True)
 class Heartbeat:
     """HEARTBEAT (0): a system is alive. Fields as in minimal.xml."""
+
+    msgid: ClassVar[int] = MSG_HEARTBEAT
 
     sysid: int
     compid: int
@@ -73,6 +81,8 @@ class PositionReport:
     ``alt_mm`` is MSL and is what the service uses for z. A fix with
     ``lat_e7 == lon_e7 == 0`` means "no fix yet" (see :attr:`has_fix`).
     """
+
+    msgid: ClassVar[int] = MSG_GLOBAL_POSITION_INT
 
     sysid: int
     compid: int
@@ -96,10 +106,32 @@ class PositionReport:
 class QueueReport:
     """QUEUE_STATUS (61504): the sender's queue length eta and packet length l_p."""
 
+    msgid: ClassVar[int] = MSG_QUEUE_STATUS
+
     sysid: int
     compid: int
     queued_packets: int
     packet_bytes: int
+
+
+@dataclass(frozen=True, slots=True)
+class HopReport:
+    """ROUTE_HOP_REPORT (61505): a measured per-hop delay T_ij of a packet the sender forwarded.
+
+    The sender (UAV i, ``sysid``) forwarded a packet towards ``destination`` through
+    ``next_hop`` (UAV j). ``delay_us`` is the measured T_ij, from the packet's enqueue at i to
+    its receipt at j; ``lost`` is 1 when the packet was lost on that hop (``delay_us`` is then 0).
+    """
+
+    msgid: ClassVar[int] = MSG_ROUTE_HOP_REPORT
+
+    sysid: int
+    compid: int
+    time_usec: int
+    delay_us: int
+    destination: int
+    next_hop: int
+    lost: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,6 +140,8 @@ class AttackNotice:
 
     ``signed`` is True only when the codec verified the MAVLink 2 signature with its key.
     """
+
+    msgid: ClassVar[int] = MSG_ROUTE_ATTACK_NOTICE
 
     sysid: int
     compid: int
@@ -122,6 +156,8 @@ class AttackNotice:
 class FlowRequest:
     """ROUTE_FLOW (61503): add (action 1) or remove (0) the flow source -> destination."""
 
+    msgid: ClassVar[int] = MSG_ROUTE_FLOW
+
     sysid: int
     compid: int
     source: int
@@ -133,6 +169,8 @@ class FlowRequest:
 @dataclass(frozen=True, slots=True)
 class RouteNextHop:
     """ROUTE_NEXT_HOP (61500) as received by a UAV: the sender's route for ``target_system``."""
+
+    msgid: ClassVar[int] = MSG_ROUTE_NEXT_HOP
 
     sysid: int
     compid: int
@@ -158,6 +196,8 @@ class AttackAck:
     ``signed`` is True only when the codec verified the signature with its key.
     """
 
+    msgid: ClassVar[int] = MSG_ROUTE_ATTACK_ACK
+
     target_system: int
     seq: int
     attacked_system: int
@@ -170,6 +210,8 @@ class AttackAck:
 @dataclass(frozen=True, slots=True)
 class RouteUpdate:
     """Outgoing ROUTE_NEXT_HOP (61500): tell ``target_system`` its next hop to ``destination``."""
+
+    msgid: ClassVar[int] = MSG_ROUTE_NEXT_HOP
 
     target_system: int
     target_component: int
@@ -201,7 +243,9 @@ class Refused:
 
 #: Everything :meth:`Codec.receive` can return.
 IncomingEvent = Union[
-    Heartbeat, PositionReport, QueueReport, AttackNotice, FlowRequest, RouteNextHop, AttackAck, Refused
+    Heartbeat, PositionReport, QueueReport, HopReport, AttackNotice, FlowRequest, RouteNextHop, AttackAck, Refused
 ]
 #: Everything :meth:`Codec.encode` accepts.
-OutgoingEvent = Union[RouteUpdate, AttackAck, Heartbeat, PositionReport, QueueReport, AttackNotice, FlowRequest]
+OutgoingEvent = Union[
+    RouteUpdate, AttackAck, Heartbeat, PositionReport, QueueReport, HopReport, AttackNotice, FlowRequest
+]

@@ -6,7 +6,7 @@
     The source of truth is the table in shared/DESIGN.md. Fields are written in exactly
     the order of that table: the CRC extra byte is computed from the names and types in
     wire order, so reordering or renaming a field breaks every peer that implements it.
-    Message ids 61500-61504 lie clear of every allocated range.
+    Message ids 61500-61505 lie clear of every allocated range.
 
     We include standard.xml rather than common.xml. standard.xml (with minimal.xml) carries
     the two telemetry messages the service reads, HEARTBEAT (0) and GLOBAL_POSITION_INT (33),
@@ -97,6 +97,14 @@
       <description>UAV to service: the sender's forwarding queue (eta and l_p of the paper's delay model).</description>
       <field type="uint16_t" name="queued_packets">Packets waiting in the sender's queue (eta).</field>
       <field type="uint16_t" name="packet_bytes" units="bytes">Packet length used by the sender (l_p).</field>
+    </message>
+    <message id="61505" name="ROUTE_HOP_REPORT">
+      <description>UAV to service: the measured delay of one packet this UAV forwarded over one hop (the paper's T_ij, measured).</description>
+      <field type="uint64_t" name="time_usec" units="us">Time the measurement was taken (UNIX epoch).</field>
+      <field type="uint32_t" name="delay_us" units="us">Measured delay of a packet this UAV forwarded: from its enqueue here to its receipt at next_hop; 0 when lost.</field>
+      <field type="uint8_t" name="destination">Destination sysid of the forwarded packet.</field>
+      <field type="uint8_t" name="next_hop">Sysid of the hop the packet took.</field>
+      <field type="uint8_t" name="lost">1 when the packet was lost on that hop (delay_us is then 0), else 0.</field>
     </message>
   </messages>
 </mavlink>
