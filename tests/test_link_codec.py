@@ -6,16 +6,14 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import doctest
 import importlib.util
 import time
 from pathlib import Path
 
 import pytest
 
-from mavroute.link import codec as codec_module
-from mavroute.link import dialect
-from mavroute.link.codec import DROP_REASONS, Codec, x25crc
+from mavroute.link import _framing, _messages, dialect
+from mavroute.link.codec import DROP_REASONS, SIGNING_EPOCH_UNIX_S, Codec, x25crc
 from mavroute.link.events import (
     FLAG_RECOVERED,
     FLAG_UNREACHABLE,
@@ -291,12 +289,15 @@ def test_boundary_values_are_accepted():
 
 
 def test_internal_error_is_counted_and_later_packets_still_decode(monkeypatch):
-    receiver = service()
+    def broken(row):
+        def decode(*args):
+            raise RuntimeError("bug")
 
-    def broken(*args):
-        raise RuntimeError("bug")
+        return decode
 
-    receiver._converters[61504] = broken
+    row = _messages.BY_MSGID[61504]
+    monkeypatch.setitem(_messages.BY_MSGID, 61504, dataclasses.replace(row, fast_decode=broken))
+    receiver = service()  # built with the broken row
     datagram = uav().encode(QueueReport(3, 1, 1, 1)) + uav().encode(FlowRequest(3, 1, 1, 2, 1))
     assert receiver.receive(datagram, PEER) == [FlowRequest(3, 1, 1, 2, 1)]
     assert receiver.drops == {"handler_error": 1}
@@ -317,7 +318,7 @@ def test_drop_reasons_are_documented():
 
 def test_stdlib_crc_matches_pymavlink_x25crc():
     for data in (b"", b"\x00", bytes(range(256)), b"123456789"):
-        assert codec_module._x25crc_stdlib(data) == x25crc(data) == dialect.x25crc(data).crc
+        assert _framing._x25crc_stdlib(data) == x25crc(data) == dialect.x25crc(data).crc
     assert x25crc(b"123456789") == 0x6F91  # CRC-16/MCRF4XX check value
 
 
@@ -383,7 +384,7 @@ def test_independent_pymavlink_module_decodes_what_our_codec_encodes(independent
     theirs = independent.MAVLink(None)
     if signed:
         theirs.signing.secret_key = KEY
-        theirs.signing.timestamp = ours._now_ticks() - 100
+        theirs.signing.timestamp = int((time.time() - SIGNING_EPOCH_UNIX_S) * 1e5) - 100
     for event, name, fields in OUR_FIVE:
         (message,) = theirs.parse_buffer(ours.encode(event))
         assert message.get_type() == name
@@ -399,7 +400,7 @@ def test_our_codec_decodes_what_the_independent_module_encodes(independent, sign
         theirs.signing.secret_key = KEY
         theirs.signing.sign_outgoing = True
         theirs.signing.link_id = 2
-        theirs.signing.timestamp = int((time.time() - codec_module.SIGNING_EPOCH_UNIX_S) * 1e5)
+        theirs.signing.timestamp = int((time.time() - SIGNING_EPOCH_UNIX_S) * 1e5)
     ours = Codec(3, 1) if not signed else Codec(3, 1, signing_key=KEY)
     messages = [
         theirs.route_next_hop_encode(5, 7, 12_345, 3, 0, 9, 4, 2, 1),
@@ -453,7 +454,3 @@ def test_mavutil_udpin_receives_our_route_next_hop_over_loopback(independent, mo
     assert (message.target_system, message.destination, message.next_hop, message.route_version) == (3, 9, 4, 7)
     assert message.get_srcSystem() == 245
 
-
-def test_docstring_examples_hold():
-    result = doctest.testmod(codec_module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0

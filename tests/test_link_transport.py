@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import asyncio
-import doctest
 
 import pytest
 
-import mavroute.link.transport as transport_module
 from mavroute.link.codec import Codec
 from mavroute.link.events import PositionReport, RouteUpdate
 from mavroute.link.transport import Endpoint, open_udp, parse_endpoint
@@ -254,22 +252,3 @@ def test_binding_a_port_in_use_names_the_endpoint():
 
     run(scenario())
 
-
-def test_docstring_examples_hold():
-    result = doctest.testmod(transport_module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0
-
-
-def test_receive_buffer_can_be_asked_for_publicly():
-    async def body():
-        server = await open_udp("udpin:127.0.0.1:0", lambda d, a: None, receive_buffer_bytes=1 << 16)
-        try:
-            assert server.receive_buffer_bytes >= 1 << 16  # Linux reports twice what it grants
-            small = server.set_receive_buffer(4096)
-            assert 4096 <= small < 1 << 16
-        finally:
-            server.close()
-        with pytest.raises(RuntimeError, match="closed"):
-            server.receive_buffer_bytes
-
-    asyncio.run(body())

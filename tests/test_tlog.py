@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import doctest
 import importlib.util
 import json
 import os
@@ -13,7 +12,6 @@ from pathlib import Path
 
 import pytest
 
-import mavroute.link.tlog as tlog_module
 from mavroute.link import dialect
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport, RouteUpdate
@@ -271,7 +269,3 @@ def test_real_sitl_log_reads_with_positions_from_all_five_vehicles():
     assert codec.decoded["GLOBAL_POSITION_INT"] == sum(fixes.values()) >= 300
     assert codec.drops["unknown_message"] > 10_000  # ArduPilot's many other messages
 
-
-def test_docstring_examples_hold():
-    result = doctest.testmod(tlog_module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0

@@ -1,0 +1,420 @@
+"""MAVLink framing: find the frames of a datagram, check their CRC, resynchronise, join fragments.
+
+Private to :mod:`mavroute.link`; :class:`~mavroute.link.codec.Codec` is the public face.
+
+A frame starts with ``0xFE`` (MAVLink 1: 6-byte header) or ``0xFD`` (MAVLink 2: 10-byte
+header, incompat flags, an optional 13-byte signature). Its CRC (the "X.25" CRC,
+CRC-16/MCRF4XX) covers the header after the start byte and the payload, followed by the
+message's CRC extra byte. Only a frame whose CRC checks is handed on. pymavlink's own
+``parse_buffer`` is not used: after a frame with a corrupt length byte it skips the claimed
+length and so loses the packet behind it. Here a corrupt frame is resynchronised at the next
+start byte, so every intact packet of a datagram is found.
+
+Linear time
+-----------
+Every lookup runs forward only, so a datagram costs time linear in its length whatever it
+holds:
+
+* the next start byte is searched from the last hit (:class:`_Starts`), never from scratch
+  for each candidate;
+* the two look-aheads of the resync ("is there a good frame inside this one?", "where is the
+  next valid frame?") remember their last answer (:class:`_Lookahead`), so each candidate
+  start is tested once per look-ahead, not once per enclosing frame.
+
+Each candidate start costs one header read and at most one CRC per pass (main loop and two
+look-aheads), over at most one frame (280 bytes).
+"""
+
+from __future__ import annotations
+
+import binascii
+from collections import OrderedDict
+from typing import Callable, Iterable, NamedTuple, Optional
+
+STX_V1 = 0xFE
+STX_V2 = 0xFD
+IFLAG_SIGNED = 0x01
+SIGNATURE_LEN = 13
+HEADER_LEN_V1 = 6
+HEADER_LEN_V2 = 10
+
+#: ``drop(reason, detail, sysid=None)``: count one dropped frame (see ``codec.DROP_REASONS``).
+DropCounter = Callable[..., None]
+
+
+def _crc16_stdlib(data: bytes, crc: int) -> int:
+    """CRC-16/MCRF4XX of ``data`` from register value ``crc``, with the stdlib (C code too)."""
+    crc = binascii.crc_hqx(data.translate(_BIT_REVERSED), (_BIT_REVERSED[crc & 0xFF] << 8) | _BIT_REVERSED[crc >> 8])
+    return (_BIT_REVERSED[crc & 0xFF] << 8) | _BIT_REVERSED[crc >> 8]
+
+
+_BIT_REVERSED = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+
+
+def _x25crc_stdlib(data: bytes) -> int:
+    """CRC-16/MCRF4XX from the stdlib: the reflected CCITT CRC, init 0xFFFF, no final xor.
+
+    Examples
+    --------
+    >>> hex(_x25crc_stdlib(b"123456789"))  # the catalogue's check value
+    '0x6f91'
+    """
+    return _crc16_stdlib(data, 0xFFFF)
+
+
+try:  # fastcrc's C implementation, a pymavlink dependency
+    from fastcrc.crc16 import mcrf4xx as crc16
+except ImportError:  # pragma: no cover
+    crc16 = _crc16_stdlib
+#: ``crc16(data, register)``: CRC-16/MCRF4XX, the "X.25" CRC of MAVLink, from a register value.
+#: Every checksum of this module is computed by it (tests wrap it to count the work).
+
+
+def x25crc(data: bytes) -> int:
+    """The MAVLink checksum of ``data`` (CRC-16/MCRF4XX from 0xFFFF)."""
+    return crc16(data, 0xFFFF)
+
+
+
+class Frame(NamedTuple):
+    """One frame whose CRC checked, as its header tells it."""
+
+    msgid: int
+    sysid: int
+    compid: int
+    payload: bytes  #: as on the wire: MAVLink 2 trims trailing zero bytes
+    signed: Optional[bytes]  #: the whole frame when it carries a signature (unchecked here), else None
+
+
+_frame = tuple.__new__  # Frame(...) without NamedTuple's Python-level __new__
+
+
+def frame_length(data: bytes, i: int) -> int:
+    """Length of the frame whose start byte is at ``data[i]``, from its header.
+
+    Returns 0 when the header is not yet complete, -1 when it is invalid (MAVLink 2
+    incompat flags other than "signed").
+    """
+    avail = len(data) - i
+    if data[i] == STX_V2:
+        if avail < 3:
+            return 0
+        iflags = data[i + 2]
+        if iflags & ~IFLAG_SIGNED:
+            return -1
+        return HEADER_LEN_V2 + 2 + data[i + 1] + (SIGNATURE_LEN if iflags else 0)
+    if avail < 2:
+        return 0
+    return HEADER_LEN_V1 + 2 + data[i + 1]
+
+
+def frame_msgid(data: bytes, i: int) -> int:
+    """Message id of the frame (with a complete header) at ``data[i]``."""
+    if data[i] == STX_V2:
+        return data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+    return data[i + 5]
+
+
+def frame_sysid(data: bytes, i: int) -> int:
+    """Sender sysid of the frame (with a complete header) at ``data[i]``."""
+    return data[i + (5 if data[i] == STX_V2 else 3)]
+
+
+def crc_ok(data: bytes, i: int, crc_extra: bytes) -> bool:
+    """True when the complete frame at ``data[i]`` carries the right checksum for the message's
+    CRC extra (one byte)."""
+    crc_end = i + (HEADER_LEN_V2 if data[i] == STX_V2 else HEADER_LEN_V1) + data[i + 1]
+    return data[crc_end] | (data[crc_end + 1] << 8) == crc16(data[i + 1 : crc_end] + crc_extra, 0xFFFF)
+
+
+class _Starts:
+    """The next start byte at or after a position, for positions that never decrease.
+
+    Each start byte's next hit is cached, so every byte of the datagram is searched at most
+    once per start byte (a missing ``0xFD`` is not searched for again from every ``0xFE``).
+    """
+
+    __slots__ = ("data", "n", "v1", "v2")
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+        self.n = len(data)
+        self.v1 = self.v2 = -1
+
+    def next(self, start: int) -> int:
+        """Index of the first ``0xFE`` or ``0xFD`` at or after ``start``, or ``len(data)``."""
+        v1, v2 = self.v1, self.v2
+        if v1 < start:
+            v1 = self.data.find(b"\xfe", start)
+            self.v1 = v1 = v1 if v1 >= 0 else self.n
+        if v2 < start:
+            v2 = self.data.find(b"\xfd", start)
+            self.v2 = v2 = v2 if v2 >= 0 else self.n
+        return v1 if v1 < v2 else v2
+
+
+class _Lookahead:
+    """The first start byte at or after ``x`` where ``test(data, j)`` holds, for ``x`` that
+    never decreases.
+
+    The answer for ``x`` is also the answer for every position up to it, so it is kept: each
+    candidate start is tested at most once over the whole datagram.
+    """
+
+    __slots__ = ("data", "test", "starts", "low", "hit")
+
+    def __init__(self, data: bytes, test: Callable[[bytes, int, dict], bool], crc_extras: dict) -> None:
+        self.data = data
+        self.test = lambda j: test(data, j, crc_extras)
+        self.starts = _Starts(data)
+        self.low = 0
+        self.hit = -1
+
+    def first(self, x: int) -> int:
+        """Index of the first start byte at or after ``x`` that passes the test, or ``len(data)``."""
+        if self.low <= x <= self.hit:
+            return self.hit
+        starts, test, n = self.starts, self.test, len(self.data)
+        j = starts.next(x)
+        while j < n and not test(j):
+            j = starts.next(j + 1)
+        self.low, self.hit = x, j
+        return j
+
+
+def _known_good_at(data: bytes, j: int, crc_extras: dict) -> bool:
+    """A complete frame of a message we know, with a good CRC, starts at ``j``."""
+    flen = frame_length(data, j)
+    if flen <= 0 or j + flen > len(data):
+        return False
+    crc_extra = crc_extras.get(frame_msgid(data, j))
+    return crc_extra is not None and crc_ok(data, j, crc_extra)
+
+
+def valid_frame_at(data: bytes, j: int, crc_extras: dict) -> bool:
+    """A complete frame with a good CRC, or a plausible unknown one (its end is the end of
+    the data or another start byte), starts at ``j``."""
+    flen = frame_length(data, j)
+    if flen <= 0 or j + flen > len(data):
+        return False
+    crc_extra = crc_extras.get(frame_msgid(data, j))
+    if crc_extra is None:
+        end = j + flen
+        return end == len(data) or data[end] in (STX_V1, STX_V2)
+    return crc_ok(data, j, crc_extra)
+
+
+def parse(data: bytes, crc_extras: dict, drop: DropCounter, frames: list) -> bytes:
+    """Append every CRC-valid :class:`Frame` of ``data`` to ``frames``; return a trailing fragment.
+
+    Counting: the bytes between two good frames that fail to parse count as one drop, under
+    the reason of the first failure (a corrupt packet often shows fake frame headers inside
+    it). ``inside_until`` ends the claimed extent of the last frame with a bad CRC: a header
+    found before it is not trusted for an unchecked (unknown message) length.
+
+    Parameters
+    ----------
+    data : bytes
+        One datagram (with a peer's pending fragment already joined in front).
+    crc_extras : dict
+        msgid -> CRC extra (as one byte) of every message the dialect defines.
+    drop : callable
+        ``drop(reason, detail, sysid=None)`` counts a dropped frame.
+    frames : list
+        Receives the good frames, in order.
+
+    Returns
+    -------
+    bytes
+        A frame cut off by the end of ``data`` (to join with the peer's next datagram), or
+        ``b""``.
+
+    Examples
+    --------
+    >>> frames = []
+    >>> heartbeat = bytes.fromhex("fd090000000301000000040000000203000303877b")
+    >>> parse(b"junk" + heartbeat + heartbeat[:5], {0: bytes([50])}, print, frames)
+    not_mavlink 4 bytes
+    b'\\xfd\\t\\x00\\x00\\x00'
+    >>> [(f.msgid, f.sysid, f.compid, len(f.payload), f.signed) for f in frames]
+    [(0, 3, 1, 9, None)]
+    """
+    n = len(data)
+    i = 0
+    failing = False  # in a run of failures already counted
+    inside_until = 0
+    starts = None  # made on the first failure: valid data never searches for a start byte
+    known_inside: Optional[_Lookahead] = None  # made on the first need: valid data needs neither
+    next_valid: Optional[_Lookahead] = None
+    append = frames.append
+    while i < n:
+        stx = data[i]
+        if stx == STX_V2:
+            if n - i < 3:
+                flen = 0
+            else:
+                iflags = data[i + 2]
+                if iflags & 0xFE:
+                    if not failing:
+                        drop("not_mavlink", "invalid incompat flags")
+                        failing = True
+                    starts = starts or _Starts(data)
+                    i = starts.next(i + 1)
+                    continue
+                flen = HEADER_LEN_V2 + 2 + data[i + 1] + (SIGNATURE_LEN if iflags else 0)
+        elif stx == STX_V1:
+            flen = 0 if n - i < 2 else HEADER_LEN_V1 + 2 + data[i + 1]
+        else:
+            starts = starts or _Starts(data)
+            j = starts.next(i + 1)
+            if not failing:
+                drop("not_mavlink", f"{j - i} bytes")
+                failing = True
+            i = j
+            continue
+        end = i + flen
+        if flen == 0 or end > n:
+            if next_valid is None:
+                next_valid = _Lookahead(data, valid_frame_at, crc_extras)
+            j = next_valid.first(i + 1)
+            if j >= n:  # a fragment at the tail: keep it unless it lies in a failed frame
+                return data[i:] if i >= inside_until else b""
+            if not failing:
+                drop("truncated", "frame cut by the next one")
+                failing = True
+            i = j
+            continue
+        if stx == STX_V2:
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            header_len = HEADER_LEN_V2
+        else:
+            msgid = data[i + 5]
+            header_len = HEADER_LEN_V1
+        crc_extra = crc_extras.get(msgid)
+        if crc_extra is None:
+            # We cannot check an unknown message's CRC. Trust its length only outside a
+            # failed frame, at a frame boundary, and when no frame we can check starts
+            # inside it (else it is a fake header in garbage or in a payload).
+            if known_inside is None:
+                known_inside = _Lookahead(data, _known_good_at, crc_extras)
+            inner = known_inside.first(i + 1)
+            if inner >= end:
+                inner = -1
+            if i >= inside_until and inner < 0 and (end == n or data[end] in (STX_V1, STX_V2)):
+                failing = False
+                drop("unknown_message", f"msgid {msgid}")
+                i = end
+            else:
+                if not failing:
+                    drop("not_mavlink", f"unknown msgid {msgid} without a frame boundary")
+                    failing = True
+                if inner < 0:
+                    starts = starts or _Starts(data)
+                    inner = starts.next(i + 1)
+                i = inner
+            continue
+        crc_end = i + header_len + data[i + 1]
+        if data[crc_end] | (data[crc_end + 1] << 8) != crc16(data[i + 1 : crc_end] + crc_extra, 0xFFFF):
+            if not failing:
+                drop("bad_crc", f"msgid {msgid}", data[i + 5] if stx == STX_V2 else data[i + 3])
+                failing = True
+            if end > inside_until:
+                inside_until = end
+            starts = starts or _Starts(data)
+            i = starts.next(i + 1)
+            continue
+        failing = False
+        if stx == STX_V2:
+            signed = data[i:end] if iflags else None
+            append(_frame(Frame, (msgid, data[i + 5], data[i + 6], data[i + 10 : crc_end], signed)))
+        else:
+            append(_frame(Frame, (msgid, data[i + 3], data[i + 4], data[i + 6 : crc_end], None)))
+        i = end
+    return b""
+
+
+class _Peer:
+    """Reassembly state for one peer address: the fragment of a frame cut at datagram end."""
+
+    __slots__ = ("pending",)
+
+    def __init__(self) -> None:
+        self.pending = b""
+
+
+class Framer:
+    """Frames from datagrams, with a cut frame joined across one peer's datagrams.
+
+    A frame cut off at the end of a datagram is kept per peer address. If the peer's next
+    datagram continues it, the two are joined; if that datagram starts with a complete frame
+    instead, the fragment is counted ``truncated``. At most ``max_peers`` peers are tracked;
+    the least recently heard one is evicted (its fragment counted ``truncated``).
+
+    Parameters
+    ----------
+    crc_extras : dict
+        msgid -> CRC extra (an int) of every message of the dialect.
+    max_peers : int
+        Most peer addresses whose fragment is kept.
+    drop : callable
+        ``drop(reason, detail, sysid=None)`` counts a dropped frame.
+    """
+
+    def __init__(self, crc_extras: dict, max_peers: int, drop: DropCounter) -> None:
+        self.crc_extras = {msgid: bytes((extra,)) for msgid, extra in crc_extras.items()}
+        self.max_peers = max_peers
+        self._drop = drop
+        self._peers: OrderedDict[object, _Peer] = OrderedDict()
+
+    @property
+    def peer_count(self) -> int:
+        """Number of peer addresses currently tracked."""
+        return len(self._peers)
+
+    def frames(self, datagram: bytes, peer: object) -> list[Frame]:
+        """The good frames of one datagram from ``peer`` (its pending fragment joined in front).
+
+        Raises
+        ------
+        TypeError
+            For an unhashable ``peer`` (the caller counts it).
+        """
+        data = bytes(datagram)
+        peers = self._peers
+        state = peers.get(peer)
+        if state is None:
+            state = self._add_peer(peer)
+        else:
+            peers.move_to_end(peer)
+        if state.pending:
+            data = self._join_fragment(state, data)
+        frames: list[Frame] = []
+        state.pending = parse(data, self.crc_extras, self._drop, frames)
+        return frames
+
+    def flush(self, peer: object = None) -> None:
+        """Count the fragments still waiting for a continuation as ``truncated`` (one peer's,
+        or every peer's when ``peer`` is None)."""
+        states: Iterable[_Peer] = self._peers.values() if peer is None else [self._peers.get(peer, _Peer())]
+        for state in states:
+            if state.pending:
+                self._drop("truncated", "fragment flushed")
+                state.pending = b""
+
+    def _add_peer(self, peer: object) -> _Peer:
+        """Start tracking a new peer; evict the least recently heard beyond ``max_peers``."""
+        peers = self._peers
+        state = peers[peer] = _Peer()
+        while len(peers) > self.max_peers:
+            _, evicted = peers.popitem(last=False)
+            if evicted.pending:
+                self._drop("truncated", "fragment of an evicted peer")
+        return state
+
+    def _join_fragment(self, state: _Peer, data: bytes) -> bytes:
+        """Join the peer's pending fragment to ``data`` unless ``data`` starts a new frame."""
+        fragment, state.pending = state.pending, b""
+        if data and data[0] in (STX_V1, STX_V2) and valid_frame_at(data, 0, self.crc_extras):
+            self._drop("truncated", "fragment not continued")
+            return data
+        return fragment + data
