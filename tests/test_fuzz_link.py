@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from mavroute.link import dialect
 from mavroute.link.codec import Codec
-from mavroute.link.events import AttackNotice, FlowRequest, Heartbeat, PositionReport, QueueReport, Refused
+from mavroute.link.events import AttackNotice, FlowRequest, Heartbeat, HopReport, PositionReport, QueueReport, Refused
 from mavroute.link.tlog import TlogFormatError, TlogWriter, read_tlog
 
 FUZZ = settings(
@@ -39,6 +39,8 @@ EVENTS = st.one_of(
     st.builds(AttackNotice, st.just(3), st.just(1), ints(64), ints(16), st.integers(1, 254), st.integers(0, 1)),
     st.builds(FlowRequest, st.just(3), st.just(1), st.integers(1, 254), st.integers(1, 254), st.integers(0, 1)),
     st.builds(Heartbeat, st.just(3), st.just(1), ints(8), ints(8), ints(8), ints(32), ints(8), ints(8)),
+    st.builds(HopReport, st.just(3), st.just(1), ints(64), ints(32), st.integers(1, 254), st.integers(1, 254),
+              st.just(0)),
 )  # fmt: skip
 
 

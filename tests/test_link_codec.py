@@ -22,6 +22,7 @@ from mavroute.link.events import (
     AttackNotice,
     FlowRequest,
     Heartbeat,
+    HopReport,
     PositionReport,
     QueueReport,
     RouteNextHop,
@@ -33,6 +34,7 @@ REPO = Path(__file__).resolve().parent.parent
 PEER = ("127.0.0.1", 14551)
 POS = PositionReport(3, 1, 1000, 473977420, 85455940, 488000, 12000, 10, -20, 5, 9000)
 ROUTE = RouteUpdate(3, 0, 9, 4, 2, 12_345, 7, FLAG_RECOVERED, 1_700_000_000_000_000)
+HOP = HopReport(3, 1, time_usec=1_700_000_000_000_000, delay_us=265, destination=9, next_hop=5, lost=0)
 
 
 def uav(sysid: int = 3, **kw) -> Codec:
@@ -86,6 +88,52 @@ def test_unreachable_route_update_with_no_next_hop_decodes():
     update = RouteUpdate(3, 0, 9, next_hop=0, hops_to_go=0, est_delay_us=0, route_version=8, flags=FLAG_UNREACHABLE)
     (hop,) = uav().receive(service().encode(update), PEER)
     assert (hop.next_hop, hop.flags) == (0, FLAG_UNREACHABLE)
+
+
+def test_hop_report_round_trips_and_a_lost_packet_has_no_delay():
+    lost = dataclasses.replace(HOP, delay_us=0, lost=1)
+    receiver = service()
+    assert receiver.receive(uav().encode(HOP) + uav().encode(lost), PEER) == [HOP, lost]
+    assert receiver.decoded == {"ROUTE_HOP_REPORT": 2} and total_drops(receiver) == 0
+    packet = uav().encode(HOP)
+    assert int.from_bytes(packet[7:10], "little") == 61505 == HopReport.msgid
+
+
+@pytest.mark.parametrize(
+    "event",
+    [
+        dataclasses.replace(HOP, destination=0),
+        dataclasses.replace(HOP, destination=255),
+        dataclasses.replace(HOP, next_hop=0),
+        dataclasses.replace(HOP, next_hop=255),
+        dataclasses.replace(HOP, lost=2),
+        dataclasses.replace(HOP, lost=1, delay_us=5),
+    ],
+    ids=["destination 0", "destination 255", "next_hop 0", "next_hop 255", "lost 2", "lost with a delay"],
+)
+def test_impossible_hop_reports_are_dropped_and_counted(event):
+    receiver = service()
+    assert receiver.receive(uav().encode(event), PEER) == []
+    assert receiver.drops == {"impossible_value": 1}
+
+
+def test_hop_report_from_a_sysid_that_cannot_be_a_uav_is_impossible():
+    receiver = service()
+    assert receiver.receive(Codec(255, 1).encode(dataclasses.replace(HOP, sysid=255)), PEER) == []
+    assert receiver.drops == {"impossible_value": 1}
+
+
+def test_every_event_class_carries_the_msgid_it_is_sent_as():
+    ours = {"sysid": 245, "compid": 191}
+    sent = [
+        ROUTE, AttackAck(3, 1, 7, REJECTED), Heartbeat(245, 191, 18, 8), dataclasses.replace(POS, **ours),
+        QueueReport(245, 191, 1, 1), dataclasses.replace(HOP, **ours), AttackNotice(245, 191, 0, 1, 7, 1),
+        FlowRequest(245, 191, 1, 2, 1),
+    ]  # fmt: skip
+    for event in sent:
+        assert int.from_bytes(service().encode(event)[7:10], "little") == type(event).msgid == event.msgid
+    received = uav().receive(service().encode(ROUTE), PEER) + uav().receive(service().encode(sent[1]), PEER)
+    assert [type(e).msgid for e in received] == [RouteNextHop.msgid, AttackAck.msgid] == [61500, 61502]
 
 
 def test_fast_path_position_equals_pymavlink_decode_path():
@@ -369,12 +417,14 @@ def independent(tmp_path_factory):
 
 
 KEY = bytes(range(32))
-OUR_FIVE = [
+OUR_MESSAGES = [
     (ROUTE, "ROUTE_NEXT_HOP", {"next_hop": 4, "destination": 9, "est_delay_us": 12_345, "flags": FLAG_RECOVERED}),
     (AttackNotice(245, 191, 5, 42, 7, 1), "ROUTE_ATTACK_NOTICE", {"seq": 42, "attacked_system": 7, "state": 1}),
     (AttackAck(3, 42, 7, REJECTED), "ROUTE_ATTACK_ACK", {"seq": 42, "attacked_system": 7, "result": REJECTED}),
     (FlowRequest(245, 191, 1, 9, 1), "ROUTE_FLOW", {"source": 1, "destination": 9, "action": 1}),
     (QueueReport(245, 191, 6, 512), "QUEUE_STATUS", {"queued_packets": 6, "packet_bytes": 512}),
+    (dataclasses.replace(HOP, sysid=245, compid=191), "ROUTE_HOP_REPORT",
+     {"time_usec": HOP.time_usec, "delay_us": 265, "destination": 9, "next_hop": 5, "lost": 0}),
 ]
 
 
@@ -385,7 +435,7 @@ def test_independent_pymavlink_module_decodes_what_our_codec_encodes(independent
     if signed:
         theirs.signing.secret_key = KEY
         theirs.signing.timestamp = int((time.time() - SIGNING_EPOCH_UNIX_S) * 1e5) - 100
-    for event, name, fields in OUR_FIVE:
+    for event, name, fields in OUR_MESSAGES:
         (message,) = theirs.parse_buffer(ours.encode(event))
         assert message.get_type() == name
         assert {k: getattr(message, k) for k in fields} == fields
@@ -408,6 +458,7 @@ def test_our_codec_decodes_what_the_independent_module_encodes(independent, sign
         theirs.route_attack_ack_encode(42, 7, 2),
         theirs.route_flow_encode(1, 9, 1),
         theirs.queue_status_encode(6, 512),
+        theirs.route_hop_report_encode(HOP.time_usec, 265, 9, 5, 0),
     ]
     datagram = b""
     for message in messages:
@@ -420,6 +471,7 @@ def test_our_codec_decodes_what_the_independent_module_encodes(independent, sign
         AttackAck(0, 42, 7, 2, sysid=3, compid=1, signed=signed),
         FlowRequest(3, 1, 1, 9, 1, signed),
         QueueReport(3, 1, 6, 512),
+        HOP,
     ]
     assert total_drops(ours) == 0
 
