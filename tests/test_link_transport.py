@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import socket
 
 import pytest
 
 from mavroute.link.codec import Codec
 from mavroute.link.events import PositionReport, RouteUpdate
-from mavroute.link.transport import Endpoint, open_udp, parse_endpoint
+from mavroute.link import transport
+from mavroute.link.transport import MAX_DATAGRAMS_PER_WAKEUP, Endpoint, open_udp, parse_endpoint
 
 pytestmark = pytest.mark.loopback
 
@@ -38,12 +40,18 @@ async def wait_for(predicate, timeout_s: float = 2.0) -> None:
         ("udpin:0.0.0.0:0", Endpoint("udpin", "0.0.0.0", 0)),
         ("udpout:localhost:1", Endpoint("udpout", "localhost", 1)),
         ("udpin:[::1]:14550", Endpoint("udpin", "::1", 14550)),
+        ("udpout:[::1]:14550", Endpoint("udpout", "::1", 14550)),
     ],
 )
 def test_parse_endpoint_accepts_mavutil_strings(spec, expected):
     mode, host, port = parse_endpoint(spec)
     assert (mode, host, port) == expected
     assert str(parse_endpoint(spec)) == spec
+
+
+def test_udp_is_mavutils_alias_of_udpin():
+    assert parse_endpoint("udp:0.0.0.0:14550") == Endpoint("udpin", "0.0.0.0", 14550)
+    assert parse_endpoint("udp:[::1]:14550") == Endpoint("udpin", "::1", 14550)
 
 
 @pytest.mark.parametrize(
@@ -61,6 +69,9 @@ def test_parse_endpoint_accepts_mavutil_strings(spec, expected):
         ("udpin:[::1:14550", "unclosed IPv6 bracket"),
         ("udpin:::1:14550", "IPv6 host in brackets"),
         ("", "expected udpin:HOST:PORT"),
+        ("udp:127.0.0.1", "no port"),
+        ("udpout:[::1]14550", "unclosed IPv6 bracket"),
+        ("udpin:[]:14550", "no host"),
     ],
 )
 def test_parse_endpoint_rejects_bad_strings_clearly(spec, reason):
@@ -252,3 +263,118 @@ def test_binding_a_port_in_use_names_the_endpoint():
 
     run(scenario())
 
+
+def _has_ipv6_loopback() -> bool:
+    if not socket.has_ipv6:
+        return False
+    try:
+        with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as probe:
+            probe.bind(("::1", 0))
+    except OSError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _has_ipv6_loopback(), reason="this machine has no IPv6 loopback (::1)")
+def test_ipv6_udpin_and_udpout_over_the_loopback():
+    async def scenario():
+        to_server, to_client = [], []
+        server = await open_udp("udpin:[::1]:0", lambda data, addr: to_server.append((data, addr)))
+        port = server.local_address[1]
+        client = await open_udp(f"udpout:[::1]:{port}", lambda data, addr: to_client.append(data))
+        try:
+            assert client.send(b"hello")
+            await wait_for(lambda: to_server)
+            data, addr = to_server[0]
+            assert data == b"hello" and addr[0] == "::1" and addr[:2] == client.local_address[:2]
+            assert server.send(b"reply")
+            await wait_for(lambda: to_client)
+            assert to_client == [b"reply"] and not server.send_errors and not client.send_errors
+        finally:
+            client.close()
+            server.close()
+
+    run(scenario())
+
+
+def test_udp_alias_opens_a_listening_endpoint():
+    async def scenario():
+        got = []
+        server = await open_udp("udp:127.0.0.1:0", lambda data, addr: got.append(data))
+        client = await open_udp(f"udpout:127.0.0.1:{server.local_address[1]}", lambda data, addr: None)
+        try:
+            assert server.endpoint.mode == "udpin"
+            client.send(b"x")
+            await wait_for(lambda: got)
+        finally:
+            client.close()
+            server.close()
+
+    run(scenario())
+
+
+def test_one_wakeup_reads_every_waiting_datagram_up_to_the_bound():
+    """A burst is read in few wakeups of the loop, not one per datagram, and in order."""
+    async def scenario():
+        got = []
+        server = await open_udp("udpin:127.0.0.1:0", lambda data, addr: got.append(data))
+        client = await open_udp(f"udpout:127.0.0.1:{server.local_address[1]}", lambda data, addr: None)
+        try:
+            burst = [b"%d" % k for k in range(MAX_DATAGRAMS_PER_WAKEUP + 36)]
+            for datagram in burst:  # no await: they all wait in the socket
+                client.send(datagram)
+            seen = []
+            while len(got) < len(burst):
+                await asyncio.sleep(0)  # one turn of the loop: at most one wakeup of the reader
+                if got and (not seen or seen[-1] != len(got)):
+                    seen.append(len(got))
+            assert seen == [MAX_DATAGRAMS_PER_WAKEUP, len(burst)]
+            assert got == burst and server.datagrams_in == len(burst)
+        finally:
+            client.close()
+            server.close()
+
+    run(scenario())
+
+
+class _FullSocket:
+    """A socket whose send buffer is full for the first ``full`` sends."""
+
+    def __init__(self, full: int) -> None:
+        self.full, self.sent = full, []
+
+    def sendto(self, data, addr):
+        if self.full:
+            self.full -= 1
+            raise BlockingIOError
+        self.sent.append(data)
+
+    def fileno(self) -> int:
+        return 99
+
+
+class _Loop:
+    def __init__(self) -> None:
+        self.writers = {}
+
+    def add_writer(self, fd, callback):
+        self.writers[fd] = callback
+
+    def remove_writer(self, fd):
+        self.writers.pop(fd, None)
+
+
+def test_a_send_the_socket_cannot_take_now_is_queued_in_order_and_bounded(monkeypatch):
+    udp = transport.UdpEndpoint(Endpoint("udpin", "127.0.0.1", 0), lambda data, addr: None)
+    udp._sock, udp._loop = _FullSocket(full=2), _Loop()
+    peer = ("127.0.0.1", 9)
+    assert udp.send(b"a", peer) and udp.send(b"b", peer) and udp.send(b"c", peer)
+    assert udp._sock.sent == [] and 99 in udp._loop.writers  # "a" hit the full buffer: all wait
+    udp._loop.writers[99]()  # writable: "a" still refused once, nothing lost
+    udp._loop.writers[99]()
+    assert udp._sock.sent == [b"a", b"b", b"c"] and not udp._loop.writers
+    assert udp.datagrams_out == 3 and not udp.send_errors
+    monkeypatch.setattr(transport, "MAX_WRITE_BUFFER_BYTES", 2)
+    udp._sock.full = 1
+    assert udp.send(b"xy", peer) is True and udp.send(b"z", peer) is False
+    assert udp.send_errors == {"buffer_full": 1}

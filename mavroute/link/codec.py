@@ -148,8 +148,6 @@ class Codec:
         self.sysid = sysid
         self.compid = compid
         self.accept_unsigned_telemetry = accept_unsigned_telemetry
-        self.max_peers = max_peers
-        self.max_streams = max_streams
         self.drops: Counter[str] = Counter()
         self.encoded: Counter[str] = Counter()
         self._clock = clock
@@ -165,6 +163,24 @@ class Codec:
         self._decoded = dict.fromkeys(BY_MSGID, 0)  # msgid -> count: a plain dict is the cheapest
 
     # ------------------------------------------------------------------ properties
+
+    @property
+    def max_peers(self) -> int:
+        """Most peer addresses whose reassembly state is kept (settable)."""
+        return self._framer.max_peers
+
+    @max_peers.setter
+    def max_peers(self, count: int) -> None:
+        self._framer.max_peers = count
+
+    @property
+    def max_streams(self) -> int:
+        """Most signing streams whose last timestamp is kept (settable)."""
+        return self._signing.max_streams
+
+    @max_streams.setter
+    def max_streams(self, count: int) -> None:
+        self._signing.max_streams = count
 
     @property
     def decoded(self) -> Counter:

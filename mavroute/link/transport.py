@@ -10,8 +10,15 @@ Strings, as mavutil and MAVProxy users know them:
 * ``udpout:HOST:PORT`` sends to HOST:PORT from an ephemeral port and receives the replies
   on it (a client, as a UAV or a replay runs). The socket is connected, so it only accepts
   datagrams from HOST:PORT and hears ICMP errors such as "port unreachable".
+* ``udp:HOST:PORT`` is ``udpin:HOST:PORT``, as in mavutil.
 
-An IPv6 host is written in brackets: ``udpin:[::1]:14550``.
+An IPv6 host is written in brackets: ``udpin:[::1]:14550``, ``udpout:[::1]:14550``.
+
+The endpoint owns a non-blocking socket watched by the event loop (``loop.add_reader``). On
+each wakeup it reads every datagram waiting, up to :data:`MAX_DATAGRAMS_PER_WAKEUP`, and hands
+each one to the callback: one wakeup per burst instead of one per datagram. A send the
+socket cannot take at once is queued (up to :data:`MAX_WRITE_BUFFER_BYTES`) and written when
+the socket is writable again.
 
 Send errors are never raised into the caller and never swallowed silently: each is
 counted in :attr:`UdpEndpoint.send_errors` by kind and logged (the first of each kind at
@@ -24,7 +31,7 @@ import asyncio
 import logging
 import socket
 import time
-from collections import Counter, OrderedDict
+from collections import Counter, OrderedDict, deque
 from typing import Callable, NamedTuple, Optional
 
 from ..logutil import LogLimiter
@@ -34,9 +41,16 @@ __all__ = ["Endpoint", "UdpEndpoint", "open_udp", "parse_endpoint"]
 logger = logging.getLogger(__name__)
 
 MODES = ("udpin", "udpout")
+#: mavutil's other spellings -> our mode.
+ALIASES = {"udp": "udpin"}
+#: Most datagrams read per wakeup of the event loop (the rest wait for the next one, so a
+#: flood cannot keep the loop from its other work).
+MAX_DATAGRAMS_PER_WAKEUP = 64
+#: Largest datagram read (the UDP maximum).
+MAX_DATAGRAM_BYTES = 65_535
 #: Most peers an ``udpin`` endpoint remembers (least recently heard forgotten first).
 MAX_PEERS = 1024
-#: Bytes asyncio may hold for a slow socket before send() refuses more (counted).
+#: Bytes queued for a socket that cannot take them now before send() refuses more (counted).
 MAX_WRITE_BUFFER_BYTES = 1 << 20
 
 Address = tuple  # (host, port) for IPv4, (host, port, flowinfo, scope_id) for IPv6
@@ -56,7 +70,7 @@ class Endpoint(NamedTuple):
 
 
 def parse_endpoint(spec: str) -> Endpoint:
-    """Parse ``udpin:HOST:PORT`` or ``udpout:HOST:PORT``.
+    """Parse ``udpin:HOST:PORT``, ``udpout:HOST:PORT`` or ``udp:HOST:PORT`` (= udpin).
 
     Parameters
     ----------
@@ -66,7 +80,7 @@ def parse_endpoint(spec: str) -> Endpoint:
     Returns
     -------
     Endpoint
-        ``(mode, host, port)``.
+        ``(mode, host, port)``; mode is ``udpin`` or ``udpout``.
 
     Raises
     ------
@@ -80,11 +94,14 @@ def parse_endpoint(spec: str) -> Endpoint:
     Endpoint(mode='udpin', host='127.0.0.1', port=14550)
     >>> parse_endpoint("udpout:[::1]:14550").host
     '::1'
+    >>> str(parse_endpoint("udp:0.0.0.0:14550"))
+    'udpin:0.0.0.0:14550'
     """
-    usage = f"bad endpoint {spec!r}: expected udpin:HOST:PORT or udpout:HOST:PORT"
+    usage = f"bad endpoint {spec!r}: expected udpin:HOST:PORT or udpout:HOST:PORT (udp: means udpin:)"
     if not isinstance(spec, str) or ":" not in spec:
         raise ValueError(usage)
     mode, _, rest = spec.partition(":")
+    mode = ALIASES.get(mode, mode)
     if mode not in MODES:
         raise ValueError(f"{usage} (unknown scheme {mode!r})")
     if rest.startswith("["):
@@ -107,23 +124,6 @@ def parse_endpoint(spec: str) -> Endpoint:
     if not low <= port <= 65535:
         raise ValueError(f"{usage} (port {port} is outside {low}..65535)")
     return Endpoint(mode, host, port)
-
-
-class _Protocol(asyncio.DatagramProtocol):
-    """Forwards datagrams and errors to its :class:`UdpEndpoint`."""
-
-    def __init__(self, endpoint: "UdpEndpoint") -> None:
-        self._endpoint = endpoint
-
-    def datagram_received(self, data: bytes, addr: Address) -> None:
-        self._endpoint._on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        # Inside sendto() the target is known; a late ICMP error names no address.
-        self._endpoint._count_send_error(exc, self._endpoint._sending_to)
-
-    def connection_lost(self, exc: Optional[Exception]) -> None:
-        self._endpoint._on_connection_lost(exc)
 
 
 class UdpEndpoint:
@@ -154,19 +154,19 @@ class UdpEndpoint:
         self.bytes_out = 0
         self.send_errors: Counter[str] = Counter()
         self.callback_errors = 0
-        self._send_error_total = 0
         self._on_datagram_cb = on_datagram
         self._errors = LogLimiter(logger)
-        self._transport: Optional[asyncio.DatagramTransport] = None
+        self._sock: Optional[socket.socket] = None
+        self._loop: Optional[asyncio.AbstractEventLoop] = None
         self._remote: Optional[Address] = None
-        self._sending_to: Optional[Address] = None
+        self._buffer = bytearray(MAX_DATAGRAM_BYTES)
+        self._pending: deque[tuple[bytes, Optional[Address]]] = deque()  # sends waiting for room
+        self._pending_bytes = 0
 
     @property
     def local_address(self) -> Address:
         """The bound ``(host, port)``; for port 0 this is the port the OS chose."""
-        if self._transport is None:
-            raise RuntimeError(f"{self.endpoint} is closed")
-        return self._transport.get_extra_info("sockname")
+        return self._socket().getsockname()
 
     @property
     def last_peer(self) -> Optional[Address]:
@@ -177,7 +177,7 @@ class UdpEndpoint:
 
     @property
     def closed(self) -> bool:
-        return self._transport is None
+        return self._sock is None
 
     @property
     def receive_buffer_bytes(self) -> int:
@@ -201,9 +201,9 @@ class UdpEndpoint:
         return granted
 
     def _socket(self) -> socket.socket:
-        if self._transport is None:
+        if self._sock is None:
             raise RuntimeError(f"{self.endpoint} is closed")
-        return self._transport.get_extra_info("socket")
+        return self._sock
 
     def send(self, data: bytes, addr: Optional[Address] = None) -> bool:
         """Send one datagram; never raises for a network error.
@@ -219,16 +219,16 @@ class UdpEndpoint:
         Returns
         -------
         bool
-            True when handed to the OS (UDP cannot tell more), False when counted as a
-            send error.
+            True when handed to the OS or queued for it (UDP cannot tell more), False when
+            counted as a send error.
 
         Raises
         ------
         ValueError
             udpout only: ``addr`` is not the remote it was opened for (a caller bug).
         """
-        transport = self._transport
-        if transport is None:
+        sock = self._sock
+        if sock is None:
             self._count_send_error("closed", addr)
             return False
         if self.endpoint.mode == "udpout":
@@ -240,38 +240,91 @@ class UdpEndpoint:
             if target is None:
                 self._count_send_error("no_peer", None)
                 return False
-            if not _is_address(target):  # asyncio would close the socket on a TypeError
+            if not _is_address(target):
                 self._count_send_error("bad_address", target)
                 return False
-        if transport.get_write_buffer_size() > MAX_WRITE_BUFFER_BYTES:
-            self._count_send_error("buffer_full", target)
-            return False
-        errors_before = self._send_error_total
-        self._sending_to = target if target is not None else self._remote
+        if self._pending:  # keep the order: behind what is already waiting
+            return self._queue(data, target)
         try:
-            transport.sendto(data, target)
+            if target is None:
+                sock.send(data)
+            else:
+                sock.sendto(data, target)
+        except (BlockingIOError, InterruptedError):
+            return self._queue(data, target)
         except (OSError, ValueError, TypeError) as exc:  # bad address, unreachable, ...
-            self._count_send_error(exc, target)
-            return False
-        finally:
-            self._sending_to = self._remote
-        if self._send_error_total != errors_before:  # asyncio reports via error_received
+            self._count_send_error(exc, target if target is not None else self._remote)
             return False
         self.datagrams_out += 1
         self.bytes_out += len(data)
         return True
 
-    def _on_connection_lost(self, exc: Optional[Exception]) -> None:
-        """The socket is gone (closed by us or by a fatal error): later sends count ``closed``."""
-        self._transport = None
-        if exc is not None:
-            self._count_send_error(exc, None)
+    def _queue(self, data: bytes, target: Optional[Address]) -> bool:
+        """Keep a datagram the socket could not take now; write it when the socket is writable."""
+        if self._pending_bytes + len(data) > MAX_WRITE_BUFFER_BYTES:
+            self._count_send_error("buffer_full", target)
+            return False
+        if not self._pending:
+            self._loop.add_writer(self._sock.fileno(), self._write_ready)
+        self._pending.append((data, target))
+        self._pending_bytes += len(data)
+        return True
+
+    def _write_ready(self) -> None:
+        """The socket has room again: write what waits, in order, until it is full again."""
+        sock, pending = self._sock, self._pending
+        while pending and sock is not None:
+            data, target = pending[0]
+            try:
+                if target is None:
+                    sock.send(data)
+                else:
+                    sock.sendto(data, target)
+            except (BlockingIOError, InterruptedError):
+                return
+            except (OSError, ValueError, TypeError) as exc:
+                self._count_send_error(exc, target if target is not None else self._remote)
+            else:
+                self.datagrams_out += 1
+                self.bytes_out += len(data)
+            pending.popleft()
+            self._pending_bytes -= len(data)
+        if sock is not None:
+            self._loop.remove_writer(sock.fileno())
 
     def close(self) -> None:
-        """Close the socket; closing twice is harmless."""
-        transport, self._transport = self._transport, None
-        if transport is not None:
-            transport.close()
+        """Close the socket (after one last try to write what is queued); closing twice is
+        harmless."""
+        sock = self._sock
+        if sock is None:
+            return
+        if self._pending:
+            self._write_ready()
+        self._sock = None
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            loop.remove_reader(sock.fileno())
+            loop.remove_writer(sock.fileno())
+        sock.close()
+        self._pending.clear()
+        self._pending_bytes = 0
+
+    def _read_ready(self) -> None:
+        """The socket has datagrams: read up to :data:`MAX_DATAGRAMS_PER_WAKEUP` of them."""
+        buffer = self._buffer
+        view = memoryview(buffer)
+        for _ in range(MAX_DATAGRAMS_PER_WAKEUP):
+            sock = self._sock
+            if sock is None:  # closed by the handler
+                return
+            try:
+                size, addr = sock.recvfrom_into(buffer)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # an ICMP error for an earlier send (udpout: port unreachable)
+                self._count_send_error(exc, self._remote)
+                continue
+            self._on_datagram(bytes(view[:size]), addr)
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         """Count, learn the peer (udpin) and hand the datagram to the handler."""
@@ -295,7 +348,6 @@ class UdpEndpoint:
         """Count a failed send by kind; log the first of each kind loudly."""
         kind = error if isinstance(error, str) else type(error).__name__
         self.send_errors[kind] += 1
-        self._send_error_total += 1
         level = logging.WARNING if self.send_errors[kind] == 1 else logging.DEBUG
         logger.log(level, "%s: send to %s failed: %s (%d so far)", self.endpoint, addr, error, self.send_errors[kind])
 
@@ -319,10 +371,11 @@ async def open_udp(spec: str, on_datagram: DatagramHandler, *,
     Parameters
     ----------
     spec : str
-        ``udpin:HOST:PORT`` or ``udpout:HOST:PORT`` (see :func:`parse_endpoint`).
+        ``udpin:HOST:PORT``, ``udpout:HOST:PORT`` or ``udp:HOST:PORT`` (see
+        :func:`parse_endpoint`); IPv6 hosts in brackets.
     on_datagram : callable
         Called as ``on_datagram(data, addr)`` for each datagram received, in the event
-        loop. Exceptions it raises are counted in ``callback_errors`` and logged.
+        loop (several per wakeup, each with its own call). Exceptions it raises are counted in ``callback_errors`` and logged.
     receive_buffer_bytes : int, optional
         Ask the OS for this receive buffer (see :meth:`UdpEndpoint.set_receive_buffer`).
 
@@ -355,6 +408,7 @@ async def open_udp(spec: str, on_datagram: DatagramHandler, *,
     endpoint = parse_endpoint(spec)
     loop = asyncio.get_running_loop()
     udp = UdpEndpoint(endpoint, on_datagram)
+    sock = None
     try:
         # IPv4 unless the host is an IPv6 literal, as mavutil does: "localhost" must not
         # bind ::1 when every MAVLink peer speaks IPv4.
@@ -363,19 +417,20 @@ async def open_udp(spec: str, on_datagram: DatagramHandler, *,
             infos = await loop.getaddrinfo(endpoint.host, endpoint.port, family=wanted, type=socket.SOCK_DGRAM)
         except socket.gaierror:
             infos = await loop.getaddrinfo(endpoint.host, endpoint.port, type=socket.SOCK_DGRAM)
-        family, _, _, _, address = infos[0]
+        family, kind, proto, _, address = infos[0]
+        sock = socket.socket(family, kind, proto)
+        sock.setblocking(False)
         if endpoint.mode == "udpin":
-            transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Protocol(udp), local_addr=address, family=family
-            )
+            sock.bind(address)
         else:
-            transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Protocol(udp), remote_addr=address, family=family
-            )
-            udp._remote = udp._sending_to = address
+            sock.connect(address)  # UDP: no handshake, it only fixes the peer
+            udp._remote = address
     except OSError as exc:
+        if sock is not None:
+            sock.close()
         raise OSError(exc.errno, f"cannot open {endpoint}: {exc.strerror or exc}") from exc
-    udp._transport = transport
+    udp._sock, udp._loop = sock, loop
+    loop.add_reader(sock.fileno(), udp._read_ready)
     if receive_buffer_bytes is not None:
         udp.set_receive_buffer(receive_buffer_bytes)
     return udp
