@@ -2,7 +2,8 @@
 
 The work is counted by wrapping the two things that cost per byte: the CRC (every checksum
 goes through ``_framing.crc16``) and the search for the next start byte (``_Starts.next``,
-which also checks that each search only runs forward). Wall-clock speed is measured by
+which also checks that each search only runs forward; the look-ahead for known messages
+searches with a regular expression from positions that only grow). Wall-clock speed is measured by
 tools/bench (the worst-case/valid ratio), not asserted here.
 """
 

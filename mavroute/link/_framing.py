@@ -19,7 +19,8 @@ holds:
   for each candidate;
 * the two look-aheads of the resync ("is there a good frame inside this one?", "where is the
   next valid frame?") remember their last answer (:class:`_Lookahead`), so each candidate
-  start is tested once per look-ahead, not once per enclosing frame.
+  start is tested once per look-ahead, not once per enclosing frame; the first one only
+  visits headers of known messages, found by a regular expression (:class:`CrcTable`).
 
 Each candidate start costs one header read and at most one CRC per pass (main loop and two
 look-aheads), over at most one frame (280 bytes).
@@ -28,6 +29,7 @@ look-aheads), over at most one frame (280 bytes).
 from __future__ import annotations
 
 import binascii
+import re
 from collections import OrderedDict
 from typing import Callable, Iterable, NamedTuple, Optional
 
@@ -154,41 +156,82 @@ class _Starts:
 
 
 class _Lookahead:
-    """The first start byte at or after ``x`` where ``test(data, j)`` holds, for ``x`` that
-    never decreases.
+    """The first candidate start at or after ``x`` that passes a test, for ``x`` that never
+    decreases.
 
     The answer for ``x`` is also the answer for every position up to it, so it is kept: each
     candidate start is tested at most once over the whole datagram.
+
+    Parameters
+    ----------
+    next_candidate : callable
+        ``next_candidate(x)``: the first candidate start at or after ``x``, or ``n``; called
+        with positions that never decrease.
+    test : callable
+        ``test(j)``: True when the frame at candidate ``j`` is the one looked for.
+    n : int
+        The datagram's length.
     """
 
-    __slots__ = ("data", "test", "starts", "low", "hit")
+    __slots__ = ("next_candidate", "test", "n", "low", "hit")
 
-    def __init__(self, data: bytes, test: Callable[[bytes, int, dict], bool], crc_extras: dict) -> None:
-        self.data = data
-        self.test = lambda j: test(data, j, crc_extras)
-        self.starts = _Starts(data)
+    def __init__(self, next_candidate: Callable[[int], int], test: Callable[[int], bool], n: int) -> None:
+        self.next_candidate = next_candidate
+        self.test = test
+        self.n = n
         self.low = 0
         self.hit = -1
 
     def first(self, x: int) -> int:
-        """Index of the first start byte at or after ``x`` that passes the test, or ``len(data)``."""
+        """Index of the first candidate at or after ``x`` that passes the test, or ``n``."""
         if self.low <= x <= self.hit:
             return self.hit
-        starts, test, n = self.starts, self.test, len(self.data)
-        j = starts.next(x)
+        next_candidate, test, n = self.next_candidate, self.test, self.n
+        j = next_candidate(x)
         while j < n and not test(j):
-            j = starts.next(j + 1)
+            j = next_candidate(j + 1)
         self.low, self.hit = x, j
         return j
 
 
-def _known_good_at(data: bytes, j: int, crc_extras: dict) -> bool:
-    """A complete frame of a message we know, with a good CRC, starts at ``j``."""
-    flen = frame_length(data, j)
-    if flen <= 0 or j + flen > len(data):
-        return False
-    crc_extra = crc_extras.get(frame_msgid(data, j))
-    return crc_extra is not None and crc_ok(data, j, crc_extra)
+class CrcTable(dict):
+    """msgid -> CRC extra (as one byte) of every message of a dialect, and a regular
+    expression that finds the headers of those messages.
+
+    Parameters
+    ----------
+    crc_extras : dict
+        msgid -> CRC extra (an int 0..255).
+    """
+
+    def __init__(self, crc_extras: dict) -> None:
+        super().__init__((msgid, bytes((extra,))) for msgid, extra in crc_extras.items())
+        v1 = b"".join(re.escape(bytes((msgid,))) for msgid in sorted(self) if msgid < 256)
+        v2 = b"|".join(re.escape(msgid.to_bytes(3, "little")) for msgid in sorted(self))
+        # A MAVLink 1 header of a known message, or a MAVLink 2 one with valid incompat flags.
+        self.known_header = re.compile(
+            b"\xfe.{4}[" + v1 + b"]|\xfd.[\x00\x01].{4}(?:" + v2 + b")", re.DOTALL)
+
+
+def _known_inside(data: bytes, table: CrcTable) -> _Lookahead:
+    """Look-ahead for the next complete frame of a known message with a good CRC."""
+    n = len(data)
+    search = table.known_header.search
+
+    def next_candidate(x: int) -> int:
+        match = search(data, x)
+        return match.start() if match else n
+
+    def test(j: int) -> bool:
+        flen = frame_length(data, j)
+        return 0 < flen and j + flen <= n and crc_ok(data, j, table[frame_msgid(data, j)])
+
+    return _Lookahead(next_candidate, test, n)
+
+
+def _next_valid(data: bytes, table: CrcTable) -> _Lookahead:
+    """Look-ahead for the next frame :func:`valid_frame_at` accepts."""
+    return _Lookahead(_Starts(data).next, lambda j: valid_frame_at(data, j, table), len(data))
 
 
 def valid_frame_at(data: bytes, j: int, crc_extras: dict) -> bool:
@@ -204,7 +247,7 @@ def valid_frame_at(data: bytes, j: int, crc_extras: dict) -> bool:
     return crc_ok(data, j, crc_extra)
 
 
-def parse(data: bytes, crc_extras: dict, drop: DropCounter, frames: list) -> bytes:
+def parse(data: bytes, crc_extras: CrcTable, drop: DropCounter, frames: list) -> bytes:
     """Append every CRC-valid :class:`Frame` of ``data`` to ``frames``; return a trailing fragment.
 
     Counting: the bytes between two good frames that fail to parse count as one drop, under
@@ -216,8 +259,8 @@ def parse(data: bytes, crc_extras: dict, drop: DropCounter, frames: list) -> byt
     ----------
     data : bytes
         One datagram (with a peer's pending fragment already joined in front).
-    crc_extras : dict
-        msgid -> CRC extra (as one byte) of every message the dialect defines.
+    crc_extras : CrcTable
+        The CRC extras of every message the dialect defines.
     drop : callable
         ``drop(reason, detail, sysid=None)`` counts a dropped frame.
     frames : list
@@ -233,7 +276,7 @@ def parse(data: bytes, crc_extras: dict, drop: DropCounter, frames: list) -> byt
     --------
     >>> frames = []
     >>> heartbeat = bytes.fromhex("fd090000000301000000040000000203000303877b")
-    >>> parse(b"junk" + heartbeat + heartbeat[:5], {0: bytes([50])}, print, frames)
+    >>> parse(b"junk" + heartbeat + heartbeat[:5], CrcTable({0: 50}), print, frames)
     not_mavlink 4 bytes
     b'\\xfd\\t\\x00\\x00\\x00'
     >>> [(f.msgid, f.sysid, f.compid, len(f.payload), f.signed) for f in frames]
@@ -275,7 +318,7 @@ def parse(data: bytes, crc_extras: dict, drop: DropCounter, frames: list) -> byt
         end = i + flen
         if flen == 0 or end > n:
             if next_valid is None:
-                next_valid = _Lookahead(data, valid_frame_at, crc_extras)
+                next_valid = _next_valid(data, crc_extras)
             j = next_valid.first(i + 1)
             if j >= n:  # a fragment at the tail: keep it unless it lies in a failed frame
                 return data[i:] if i >= inside_until else b""
@@ -296,7 +339,7 @@ def parse(data: bytes, crc_extras: dict, drop: DropCounter, frames: list) -> byt
             # failed frame, at a frame boundary, and when no frame we can check starts
             # inside it (else it is a fake header in garbage or in a payload).
             if known_inside is None:
-                known_inside = _Lookahead(data, _known_good_at, crc_extras)
+                known_inside = _known_inside(data, crc_extras)
             inner = known_inside.first(i + 1)
             if inner >= end:
                 inner = -1
@@ -361,7 +404,7 @@ class Framer:
     """
 
     def __init__(self, crc_extras: dict, max_peers: int, drop: DropCounter) -> None:
-        self.crc_extras = {msgid: bytes((extra,)) for msgid, extra in crc_extras.items()}
+        self.crc_extras = CrcTable(crc_extras)
         self.max_peers = max_peers
         self._drop = drop
         self._peers: OrderedDict[object, _Peer] = OrderedDict()

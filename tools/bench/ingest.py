@@ -12,6 +12,10 @@ Three measurements in one run, on the same pre-encoded datagrams (:mod:`tools.be
 
 A datagram counts as decoded when the service received it and dropped nothing: the sender
 sends only valid GLOBAL_POSITION_INT, so ``decoded = rx - drops`` from the status line.
+
+A fourth row checks that parsing is linear in the datagram's length (issue 9): the codec's
+time on the worst 64 KB datagram of a set of adversarial ones, against its time on a 64 KB
+datagram of valid GLOBAL_POSITION_INT, measured side by side in this process.
 """
 
 from __future__ import annotations
@@ -22,6 +26,9 @@ import sys
 import time
 
 from pymavlink.dialects.v20 import common
+
+from mavroute.link.codec import Codec
+from mavroute.link.events import PositionReport
 
 from .learner import progress
 from .machine import REPO
@@ -41,6 +48,71 @@ SENDER_TIMEOUT_S = 60.0
 SENDER_BOUND = 0.99
 """Received at least this share of the flat-out datagrams: the sender, not the service, was
 the limit, and the rate is a lower bound of the service's."""
+
+
+WORST_CASE_RATIO = 5.0
+"""A worst-case datagram may cost at most this many times a valid one of the same size."""
+DATAGRAM_BYTES = 65_507
+"""The largest UDP datagram over IPv4."""
+
+
+def worst_case_datagrams() -> dict[str, bytes]:
+    """64 KB datagrams built to make a resynchronising parser work hard."""
+    position = Codec(3, 1).encode(PositionReport(3, 1, 0, 473977420, 85455940, 488000))
+    bad_crc = position[:-2] + bytes([position[-2] ^ 0xFF, position[-1]])
+    patterns = {
+        "0xFE 0xF1 (issue 9)": bytes([0xFE, 0xF1]),
+        "0xFE run": b"\xfe",
+        "0xFD 0xFD 0 0": bytes([0xFD, 0xFD, 0, 0]),
+        "MAVLink 1 AUTOPILOT_VERSION headers, bad CRCs": bytes([0xFE, 0x94]),
+        "MAVLink 1 HEARTBEAT headers, bad CRCs": bytes([0xFE, 0x00]),
+        "GLOBAL_POSITION_INT with bad CRCs": bad_crc,
+        "GLOBAL_POSITION_INT each cut by the next": position[:-5],
+    }
+    return {name: (p * (DATAGRAM_BYTES // len(p) + 1))[:DATAGRAM_BYTES] for name, p in patterns.items()}
+
+
+def valid_datagram() -> bytes:
+    """64 KB of valid GLOBAL_POSITION_INT (as many whole packets as fit)."""
+    sender = Codec(3, 1)
+    packet_bytes = len(sender.encode(PositionReport(3, 1, 0, 473977420, 85455940, 488000)))
+    packets = [sender.encode(PositionReport(3, 1, k, 473977420 + k, 85455940, 488000))
+               for k in range(DATAGRAM_BYTES // packet_bytes)]
+    return b"".join(packets)
+
+
+def decode_s(datagram: bytes, repeats: int) -> float:
+    """Least CPU time of ``repeats`` decodes of ``datagram`` by a fresh service codec."""
+    best = float("inf")
+    for _ in range(repeats):
+        codec = Codec(245, 191)
+        start = time.process_time()
+        codec.receive(datagram, ("127.0.0.1", 14551))
+        codec.flush()
+        best = min(best, time.process_time() - start)
+    return best
+
+
+def worst_case_ratio(repeats: int = 5) -> dict:
+    """Decode time of each worst-case datagram and of a valid one, interleaved, least of
+    ``repeats``; the ratio is the worst over the valid."""
+    valid = valid_datagram()
+    cases = worst_case_datagrams()
+    valid_s = min(decode_s(valid, 1) for _ in range(repeats))
+    times = {name: decode_s(data, repeats) for name, data in cases.items()}
+    valid_s = min(valid_s, decode_s(valid, repeats))
+    worst = max(times, key=times.get)
+    return {"valid_s": valid_s, "valid_bytes": len(valid), "times_s": times, "worst": worst,
+            "ratio": times[worst] / valid_s}
+
+
+def worst_case_row(w: dict) -> Row:
+    return Row("ingest 64 KB worst case",
+               f"{fmt(w['times_s'][w['worst']] * 1e3)} ms CPU for the worst 64 KB datagram "
+               f"({w['worst']}), {fmt(w['valid_s'] * 1e3)} ms for 64 KB of valid "
+               f"GLOBAL_POSITION_INT",
+               f"<= {WORST_CASE_RATIO:g}x", w["ratio"] <= WORST_CASE_RATIO,
+               f"{w['ratio']:.2f}x a valid 64 KB datagram")
 
 
 def parse_buffer_rate(data: list[bytes], seconds: float) -> float:
@@ -166,7 +238,9 @@ def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
     baseline = parse_buffer_rate(data, baseline_s)
     m = asyncio.run(measure(flows, nodes, paced_s, blast_s))
     stages = ingest_stages_us(datagrams(nodes))
-    out = rows(m, baseline, nodes)
+    progress("ingest: 64 KB worst-case datagrams against a valid one")
+    worst = worst_case_ratio()
+    out = rows(m, baseline, nodes) + [worst_case_row(worst)]
     detail = (
         f"Sender: `python -m tools.bench.sender` at niceness {SENDER_NICE}, {nodes} sockets, "
         f"one pre-encoded MAVLink 2 "
@@ -185,5 +259,9 @@ def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
         f"in the flat-out window; in this process its codec takes {fmt(stages['codec'])} "
         f"and codec plus router and swarm {fmt(stages['codec + router'])}; pymavlink's "
         f"parse_buffer {fmt(1e6 / baseline)}. The rest is the event loop, asyncio's "
-        f"datagram transport and the endpoint's bookkeeping.\n")
+        f"datagram transport and the endpoint's bookkeeping.\n"
+        f"- Worst case (codec alone, this process, least CPU time of 5): "
+        + ", ".join(f"{name} {fmt(t * 1e3)} ms" for name, t in worst["times_s"].items())
+        + f"; {worst['valid_bytes']:,} bytes of valid GLOBAL_POSITION_INT "
+          f"{fmt(worst['valid_s'] * 1e3)} ms.\n")
     return Section("Ingest", out, detail, time.monotonic() - start)
