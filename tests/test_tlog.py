@@ -269,3 +269,22 @@ def test_real_sitl_log_reads_with_positions_from_all_five_vehicles():
     assert codec.decoded["GLOBAL_POSITION_INT"] == sum(fixes.values()) >= 300
     assert codec.drops["unknown_message"] > 10_000  # ArduPilot's many other messages
 
+
+
+@pytest.mark.parametrize("short_by", [0, 2], ids=["to the file's end", "to 2 bytes before it"])
+def test_a_corrupt_length_that_swallows_the_last_record_is_cut_at_it(tmp_path, short_by):
+    """Found by fuzzing: a middle record's length byte claims the bytes up to the end of the
+    file (or nearly: what is left looks like a cut record); the last record is still read."""
+    sender = Codec(3, 1)
+    first, middle, last = (sender.encode(QueueReport(3, 1, k, 512)) for k in range(3))
+    path = tmp_path / "swallow.tlog"
+    write_log(path, [first, middle, last])
+    blob = bytearray(path.read_bytes())
+    middle_at = 8 + len(first) + 8
+    claimed = len(middle) + 8 + len(last) - short_by  # the packet length it now says
+    blob[middle_at + 1] = claimed - 12  # MAVLink 2: header 10 + payload + CRC 2
+    path.write_bytes(bytes(blob))
+    reader = read_tlog(path)
+    records = [r.packet for r in reader]
+    assert records[0] == first and records[2] == last and len(records) == 3
+    assert reader.cut_records == 1 and reader.truncated == 0

@@ -224,9 +224,10 @@ class TlogReader:
                 (time_usec,) = _TIMESTAMP.unpack_from(data, pos)
                 start = pos + TIMESTAMP_LEN
                 end = start + packet_length(data, start)
-                if end < len(data) and _record_at(data, end, time_usec) == "bad":
-                    # Nothing valid where this record says it ends: if its length byte is
-                    # corrupt, the next record starts inside it. Cut the packet there.
+                if end == len(data) or _record_at(data, end, time_usec) != "ok":
+                    # No whole record where this one says it ends (the file's end, a cut
+                    # record or garbage): if its length byte is corrupt, the next record
+                    # starts inside it. Cut the packet there.
                     inner = self._resync(window, time_usec, first_skip=TIMESTAMP_LEN + 1)
                     data, pos = window.data, window.pos  # the window may have moved
                     start = pos + TIMESTAMP_LEN
