@@ -117,11 +117,6 @@ def frame_msgid(data: bytes, i: int) -> int:
     return data[i + 5]
 
 
-def frame_sysid(data: bytes, i: int) -> int:
-    """Sender sysid of the frame (with a complete header) at ``data[i]``."""
-    return data[i + (5 if data[i] == STX_V2 else 3)]
-
-
 def crc_ok(data: bytes, i: int, crc_extra: bytes) -> bool:
     """True when the complete frame at ``data[i]`` carries the right checksum for the message's
     CRC extra (one byte)."""
@@ -297,7 +292,7 @@ def parse(data: bytes, crc_extras: CrcTable, drop: DropCounter, frames: list) ->
                 flen = 0
             else:
                 iflags = data[i + 2]
-                if iflags & 0xFE:
+                if iflags & ~IFLAG_SIGNED:
                     if not failing:
                         drop("not_mavlink", "invalid incompat flags")
                         failing = True
