@@ -35,7 +35,7 @@ def test_quick_results_markdown_says_not_judged():
 
 @pytest.mark.parametrize("argv, judged", [(["--quick"], False), ([], True)])
 def test_the_bench_command_judges_only_a_full_run(monkeypatch, capsys, tmp_path, argv, judged):
-    monkeypatch.setattr(cli, "run", lambda plan, want: [Section("Optimality", ROWS)])
+    monkeypatch.setattr(cli, "run", lambda plan, want, output_dir=None: [Section("Optimality", ROWS)])
     assert cli.main([*argv, "--output", str(tmp_path / "RESULTS.md")]) == 0
     out = capsys.readouterr().out
     assert ("**FAIL**" in out) is judged

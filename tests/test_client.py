@@ -276,6 +276,7 @@ def test_a_signing_service_takes_only_signed_flows():
 # --- the console script ------------------------------------------------------------------
 
 def test_bad_arguments_exit_2_with_the_reason_last(capsys):
+    """The reason is the last line, or the line before the hint that names --help."""
     cases = [
         (["notice", "--to", "udpout:127.0.0.1:9", "--attack", "0"], "--attack"),
         (["notice", "--to", "udpout:127.0.0.1:9", "--attack", "3", "--restore", "3"],
@@ -294,7 +295,10 @@ def test_bad_arguments_exit_2_with_the_reason_last(capsys):
         with pytest.raises(SystemExit) as exc:
             cli.main(argv)
         assert exc.value.code == 2, argv
-        last = capsys.readouterr().err.strip().splitlines()[-1]
+        lines = capsys.readouterr().err.strip().splitlines()
+        if lines[-1] == f"(run 'mavroute {argv[0]} --help' for every option)":
+            lines.pop()
+        last = lines[-1]
         assert last.startswith(f"mavroute {argv[0]}: error: ") and reason in last, (argv, last)
 
 

@@ -39,8 +39,11 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("model", (
         "mavroute:",  # the package __init__ only (see layer_of)
         "mavroute.ids",
+        "mavroute.text",
         "mavroute.argtypes",
+        "mavroute.config_file",
         "mavroute.logutil",
+        "mavroute.logsetup",
         "mavroute.geo",
         "mavroute.channel",
         "mavroute.delay",
@@ -60,8 +63,6 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     )),
     ("control", (
         "mavroute.control",
-        "mavroute.router",  # before the move into mavroute/control/
-        "mavroute.swarm",  # before the move to mavroute/control/nodes.py
     )),
     ("recovery/experiments", (
         "mavroute.recovery",
@@ -73,12 +74,15 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "mavroute.service",
         "mavroute.replay",
         "mavroute.sendlog",
+        "mavroute.client",
+        "mavroute.logdump",
     )),
     ("sim", (
         "sim",
     )),
     ("demo/cli", (
         "mavroute.demo",
+        "mavroute.ops_cli",
         "mavroute.cli",
         "mavroute.__main__",
     )),
@@ -90,10 +94,6 @@ Each entry is a module name, which covers the modules below it too, or a name en
 UNLISTED_LAYER = "demo/cli"
 """The layer of a module no entry covers (a new top-level ``mavroute`` module): the top, so
 it may import anything, and a lower module that imports it is reported until it is listed."""
-
-_OLD_TREE = not (ROOT / "mavroute" / "control").is_dir()
-"""True before the restructuring of issue 8 lands (no mavroute/control/ package yet)."""
-
 
 def module_files() -> dict[str, Path]:
     """Every module of :data:`PACKAGES`: dotted name -> file (a package is its __init__)."""
@@ -379,13 +379,13 @@ def test_layers_classify_the_target_tree():
 
 def test_a_package_init_counts_for_every_module_inside_it():
     graph = {"mavroute.link": {"mavroute.link.codec"}, "mavroute.link.codec": set(),
-             "mavroute.link.events": set(), "mavroute.router": {"mavroute.cli"},
+             "mavroute.link.events": set(), "mavroute.control.router": {"mavroute.cli"},
              "mavroute.cli": set()}
-    eager = {**graph, "mavroute.router": set()}
+    eager = {**graph, "mavroute.control.router": set()}
     assert upward_imports(graph, eager) == [
+        "mavroute.control.router [control] imports mavroute.cli [demo/cli]",
         "mavroute.link.events [link.events] runs its package mavroute.link, which imports "
-        "mavroute.link.codec [link] at module level",
-        "mavroute.router [control] imports mavroute.cli [demo/cli]"]
+        "mavroute.link.codec [link] at module level"]
 
 
 # --- the tree ------------------------------------------------------------------------------
@@ -396,14 +396,6 @@ def test_no_import_cycle():
         " -> ".join(cycle) for cycle in cycles)
 
 
-_OLD_LAYERING = upward_imports(import_graph(), import_graph(True)) if _OLD_TREE else []
-_OLD_IO = io_reaches() if _OLD_TREE else []
-
-
-@pytest.mark.xfail(_OLD_TREE and bool(_OLD_LAYERING), strict=True,
-                   reason="known on the tree before issue 8's restructuring (no "
-                          "mavroute/control/ yet; armed once it lands): "
-                          + "; ".join(_OLD_LAYERING))
 def test_no_module_imports_a_higher_layer():
     violations = upward_imports(import_graph(), import_graph(True))
     order = " < ".join(name for name, _ in LAYERS)
@@ -411,9 +403,6 @@ def test_no_module_imports_a_higher_layer():
                             "tests/test_layers.py):\n" + "\n".join(violations))
 
 
-@pytest.mark.xfail(_OLD_TREE and bool(_OLD_IO), strict=True,
-                   reason="known on the tree before issue 8's restructuring (no "
-                          "mavroute/control/ yet; armed once it lands): " + "; ".join(_OLD_IO))
 def test_sans_io_modules_never_reach_asyncio_or_sockets():
     violations = io_reaches()
     assert not violations, ("only the layers from \"io\" up may use asyncio or sockets "
