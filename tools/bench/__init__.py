@@ -2,7 +2,7 @@
 
 - :mod:`tools.bench.cli`: the command, the run plan (full and ``--quick``) and RESULTS.md;
 - :mod:`tools.bench.learner`: optimality, training time and convergence (benchmarks 1, 2, 6),
-  built on :mod:`mavroute.rl.bench` with Dijkstra timed on the same flows;
+  built on :mod:`tools.bench.levers` with Dijkstra timed on the same flows;
 - :mod:`tools.bench.recovery`: recovery latency and peak memory of a ``mavroute serve``
   subprocess under the simulator (benchmarks 3, 5);
 - :mod:`tools.bench.ingest` and :mod:`tools.bench.sender`: GLOBAL_POSITION_INT ingest against

@@ -60,7 +60,7 @@ class Plan:
     scale_flows: int = 10
     """Random connected flows per swarm (scale)."""
     seed: int = 7
-    """Seed of the learner flows (mavroute.rl.bench's held-out seed)."""
+    """Seed of the learner flows (tools.bench.levers' held-out seed)."""
     swarm_seed: int = 0
 
 
