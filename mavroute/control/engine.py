@@ -22,6 +22,7 @@ A recompute is driven in steps so that the caller decides where the job runs::
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import Counter
 from collections.abc import Callable, Hashable, Iterable
@@ -49,6 +50,7 @@ from .flows import DEFAULT_MAX_FLOWS, Flow
 from .nodes import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS, NodeTable
 from .outgoing import Outgoing
 from .recompute import RecomputeJob, RecomputeReport, RecomputeResult
+from .view import RecomputeLog
 from .router import (
     DEFAULT_DEBOUNCE_S,
     DEFAULT_REFRESH_S,
@@ -71,6 +73,11 @@ Q_SAVE_INTERVAL_S = 1.0
 """Least time between two saves of the Q-tables (the larger part, and only a warm start)."""
 MAX_DATAGRAM_BYTES = 1472
 """Largest datagram sent: an Ethernet MTU's UDP payload, so none is fragmented on the way."""
+HEARTBEAT_S = 1.0
+"""Period of the service's HEARTBEAT (DESIGN: 1 Hz)."""
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
 _MSG_IDS = {Heartbeat: MSG_HEARTBEAT, PositionReport: MSG_GLOBAL_POSITION_INT,
             QueueReport: MSG_QUEUE_STATUS, AttackNotice: MSG_ROUTE_ATTACK_NOTICE,
             FlowRequest: MSG_ROUTE_FLOW}
@@ -122,6 +129,10 @@ class ServiceConfig:
     learn_in_thread: bool = True
     """Run recomputes in a worker thread (False: on the event loop, for debugging)."""
     receive_buffer_bytes: int = RECEIVE_BUFFER_BYTES
+    heartbeat_s: float = HEARTBEAT_S
+    """Period of the HEARTBEAT sent to every address heard; 0 turns it off."""
+    http: tuple[str, int] | None = None
+    """(host, port) of the live view and its API (``--http``); None: no HTTP server."""
 
     def router_config(self) -> RouterConfig:
         return RouterConfig(sysid=self.sysid, compid=self.compid, algorithm=self.algorithm,
@@ -200,6 +211,9 @@ class Engine:
         self.router = Router(self.nodes, config.router_config(), learn=learn)
         self._errors = LogLimiter(logger)
         self._deadline: tuple[int, float | None] = (-1, None)  # (node-table version, deadline)
+        self._next_heartbeat_s = -math.inf if config.heartbeat_s > 0 else None
+        self.recomputes = RecomputeLog()
+        """When each recompute was installed and how long it took (for the views)."""
         if state is not None:
             self.codec.restore_signing_state(state.get("signing", {}))
             self.router.restore({**state.get("router", {}), "q": state.get("q", {})})
@@ -236,7 +250,7 @@ class Engine:
         if deadline[0] != self.nodes.version:  # only the node table can move it here
             deadline = self._deadline = (self.nodes.version, router.next_deadline_s())
         return Outbox(messages, router.schedule.wake, router.state_version != version,
-                      deadline[1], len(events))
+                      _earliest(deadline[1], self._next_heartbeat_s), len(events))
 
     def _event_failed(self, event, address, now: float) -> None:
         self.counters["handler_errors"] += 1
@@ -252,6 +266,7 @@ class Engine:
         router = self.router
         version = router.state_version
         messages = router.tick(now)
+        messages += self.heartbeats(now)
         return Outbox(messages, router.schedule.wake, router.state_version != version,
                       self.next_deadline_s())
 
@@ -259,7 +274,26 @@ class Engine:
         """When :meth:`tick` next has work (None: none)."""
         deadline = self.router.next_deadline_s()
         self._deadline = (self.nodes.version, deadline)
-        return deadline
+        return _earliest(deadline, self._next_heartbeat_s)
+
+    # --- HEARTBEAT (the service is a MAVLink component) -------------------------------------
+
+    def heartbeats(self, now: float) -> list[Outgoing]:
+        """The HEARTBEAT due at ``now``: one to every address the node table holds, else none.
+
+        Sent every ``heartbeat_s`` from the service's sysid/compid as MAV_TYPE_ONBOARD_CONTROLLER
+        with MAV_AUTOPILOT_INVALID, so ground stations and MAVSDK discover the service. The
+        addresses are at most one per sysid (the node table's), each sent one copy.
+        """
+        due = self._next_heartbeat_s
+        if due is None or now < due:
+            return []
+        self._next_heartbeat_s = now + self.config.heartbeat_s
+        beat = Heartbeat(self.config.sysid, self.config.compid, MAV_TYPE_ONBOARD_CONTROLLER,
+                         MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3)
+        addresses = dict.fromkeys(self.nodes.addresses.values())
+        self.counters["heartbeats"] += len(addresses)
+        return [Outgoing(beat, where) for where in addresses]
 
     def flush(self) -> None:
         """The input has ended: count what the codec still holds as dropped."""
@@ -282,6 +316,7 @@ class Engine:
         """Install a finished job; the outbox holds its ROUTE_NEXT_HOP updates."""
         router = self.router
         messages = router.finish_recompute(result, now)
+        self.recomputes.record(router.route_version, result.compute_s, now)
         return Outbox(messages, router.schedule.wake, True, self.next_deadline_s())
 
     def complete_report(self, result: RecomputeResult) -> RecomputeReport:
@@ -351,3 +386,8 @@ class Engine:
         router_state = self.router.snapshot(q=q)
         tables = router_state.pop("q", None)
         return {"router": router_state, "signing": self.codec.signing_state()}, tables
+
+
+def _earliest(*deadlines: float | None) -> float | None:
+    """The earliest of ``deadlines`` that is not None (None when all are)."""
+    return min((d for d in deadlines if d is not None), default=None)
