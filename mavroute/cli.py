@@ -224,6 +224,7 @@ def _service_config(args, **extra):
 
 
 def add_serve(sub) -> None:
+    from .http import http_address
     from .service import ServiceConfig
 
     defaults = ServiceConfig()
@@ -260,6 +261,9 @@ def add_serve(sub) -> None:
     p.add_argument("--status", type=non_negative_float, default=defaults.status_s, metavar="S",
                    help=f"log a status line with drop counters this often; 0 for never "
                         f"(default {defaults.status_s:g} s)")
+    p.add_argument("--http", type=http_address, default=None, metavar="HOST:PORT",
+                   help="also serve the live view, /api/state and /metrics (loopback "
+                        "unless HOST says otherwise, e.g. 127.0.0.1:8080)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(run=run_serve)
 
@@ -284,7 +288,8 @@ def run_serve(args) -> int:
     config = _service_config(args, listen=args.listen, signing_key=key, tlog_path=args.tlog,
                              state_dir=args.state_dir, refresh_s=args.refresh,
                              status_s=args.status, max_flows=args.max_flows,
-                             accept_unsigned_telemetry=args.accept_unsigned_telemetry)
+                             accept_unsigned_telemetry=args.accept_unsigned_telemetry,
+                             http=args.http)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:

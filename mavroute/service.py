@@ -56,6 +56,7 @@ from .control.engine import (
     ServiceConfig,
 )
 from .control.outgoing import Outgoing
+from .http import HttpServer
 from .link.events import ACCEPTED, DUPLICATE, AttackAck
 from .link.tlog import TlogWriter, packet_length
 from .link.transport import UdpEndpoint, open_udp
@@ -129,6 +130,8 @@ class RoutingService:
         self._q_saved_version = -1  # router.route_version whose Q-tables are on disk
         self._next_q_save_s = -math.inf
         self._held: list[tuple[int, Outgoing]] = []  # (state_version, ACK) waiting for disk
+        self.http: HttpServer | None = None
+        """The live view's server (``http`` in the config), once started."""
 
     @property
     def codec(self):
@@ -160,6 +163,7 @@ class RoutingService:
         except BaseException:
             self._close_files()
             raise
+        await self._start_http()
         if cfg.learn_in_thread:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mavroute-learn")
         if self._store is not None:
@@ -182,6 +186,23 @@ class RoutingService:
                     "O_max %g m, signing %s", bound, asked, cfg.sysid, cfg.compid,
                     len(self.router.flows), cfg.o_min_m, cfg.o_max_m, signing)
         self._wake.set()  # flows given on the command line (or restored) are due at once
+
+    async def _start_http(self) -> None:
+        """With ``http`` in the config, serve the live view and the API (:mod:`mavroute.http`).
+
+        Raises OSError naming the address when it cannot be bound (the UDP socket and the
+        files opened so far are closed first).
+        """
+        if self.config.http is None:
+            return
+        self.http = HttpServer(lambda: self.engine, self.clock, *self.config.http)
+        try:
+            await self.http.start()
+        except BaseException:
+            self.http = None
+            self._endpoint.close()
+            self._close_files()
+            raise
 
     def _restore(self) -> None:
         """Load the state directory into a new engine; a malformed state is set aside."""
@@ -223,6 +244,8 @@ class RoutingService:
             await self._save_state(final=True)
             self._state_executor.shutdown(wait=True)
             self._state_executor = None
+        if self.http is not None:
+            await self.http.stop()
         if self._endpoint is not None:
             self._endpoint.close()
         if self._executor is not None:

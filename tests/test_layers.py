@@ -73,6 +73,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "mavroute.service",
         "mavroute.replay",
         "mavroute.sendlog",
+        "mavroute.http",
     )),
     ("sim", (
         "sim",
