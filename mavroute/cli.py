@@ -410,7 +410,8 @@ SUBCOMMANDS += [add_sim, add_demo]  # the simulator (sim/) and the demo
 SUBCOMMANDS += [add_experiment]  # the paper's figures (mavroute/experiments/)
 """Each adds one subparser. Commands in other modules register here too."""
 from . import ops_cli  # noqa: E402 - notice, flow, log (mavroute/ops_cli.py)
-SUBCOMMANDS += [ops_cli.add_notice, ops_cli.add_flow, ops_cli.add_log]  # a running service, its logs
+SUBCOMMANDS += [ops_cli.add_notice, ops_cli.add_flow, ops_cli.add_log,  # a running service,
+                ops_cli.add_status]  # its logs, what it believes
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,11 +1,11 @@
-"""``mavroute notice``, ``mavroute flow`` and ``mavroute log``: operating a running service.
+"""``mavroute notice``, ``flow``, ``log`` and ``status``: operating a running service.
 
 Each subcommand is a pair, as in :mod:`mavroute.cli`: ``add_<name>(subparsers)`` declares it
-and sets ``run``. The work is in :mod:`mavroute.client` (notice, flow) and
-:mod:`mavroute.logdump` (log).
+and sets ``run``. The work is in :mod:`mavroute.client` (notice, flow),
+:mod:`mavroute.logdump` (log) and the service's ``--http`` API (status).
 
-Exit codes: 0 for success, 1 when a notice was refused or not answered, 2 for bad input (the
-reason on stderr).
+Exit codes: 0 for success, 1 when a notice was refused or not answered (or, for status, the
+service cannot be reached), 2 for bad input (the reason on stderr).
 """
 
 from __future__ import annotations
@@ -265,3 +265,152 @@ def run_log(args) -> int:
     for warning in dump.warnings():
         print(f"mavroute log: warning: {warning}", file=sys.stderr)
     return EXIT_OK
+
+
+# --- mavroute status ---------------------------------------------------------------------
+
+DEFAULT_STATUS_TIMEOUT_S = 5.0
+
+
+def http_url(text: str) -> str:
+    """``--to``: the service's HTTP address, ``http://HOST:PORT`` (from its ``--http``)."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(text)
+    if parts.scheme != "http" or not parts.hostname:
+        hint = " (that is its MAVLink address: give its --http one)" if \
+            text.startswith(("udp", "tcp")) else ""
+        raise argparse.ArgumentTypeError(f"expected http://HOST:PORT, got {text!r}{hint}")
+    try:
+        parts.port
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: {exc}") from None
+    return text.rstrip("/")
+
+
+def http_hostport(text: str) -> str:
+    """``--http HOST:PORT``, as ``serve --http`` takes it, turned into its URL."""
+    from .http import http_address
+
+    host, port = http_address(text)
+    return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+
+
+def add_status(sub) -> None:
+    p = sub.add_parser(
+        "status", help="print what a running service believes now (its --http API)",
+        description="Ask a running `mavroute serve --http HOST:PORT` for its state "
+                    "(GET /api/state) and print the flows with their paths, the next-hop "
+                    "tables, the attacked set, the drop counters and the last recomputes. "
+                    "Exit 0 when answered, 1 when the service cannot be reached, 2 on bad "
+                    "arguments.")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--to", type=http_url, metavar="http://HOST:PORT", dest="url",
+                       help="the service's HTTP address (its --http)")
+    where.add_argument("--http", type=http_hostport, metavar="HOST:PORT", dest="url",
+                       help="the same, written as serve's --http")
+    p.add_argument("--timeout", type=positive_float, default=DEFAULT_STATUS_TIMEOUT_S,
+                   metavar="S", help=f"give up after S seconds (default "
+                                     f"{DEFAULT_STATUS_TIMEOUT_S:g})")
+    p.add_argument("--json", action="store_true", help="print /api/state's JSON as it came")
+    p.set_defaults(run=run_status)
+
+
+def fetch_state(url: str, timeout_s: float = DEFAULT_STATUS_TIMEOUT_S) -> bytes:
+    """GET ``url``/api/state; raises OSError with a readable reason when it fails."""
+    import urllib.error
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(f"{url}/api/state", timeout=timeout_s) as response:
+            return response.read()
+    except urllib.error.HTTPError as exc:
+        raise OSError(f"{url}/api/state answered {exc.code} {exc.reason}: is that a "
+                      f"mavroute serve --http?") from None
+    except urllib.error.URLError as exc:
+        raise OSError(f"cannot reach {url}: {exc.reason} (is mavroute serve running with "
+                      f"--http there?)") from None
+    except (TimeoutError, OSError) as exc:
+        raise OSError(f"cannot reach {url}: {exc}") from None
+
+
+def run_status(args) -> int:
+    try:
+        body = fetch_state(args.url, args.timeout)
+        state = json.loads(body)
+    except OSError as exc:
+        print(f"mavroute status: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
+    except ValueError:
+        print(f"mavroute status: {args.url}/api/state did not answer JSON", file=sys.stderr)
+        return EXIT_REFUSED
+    if args.json:
+        sys.stdout.write(body.decode())
+        sys.stdout.write("\n")
+    else:
+        print(format_status(state, args.url))
+    return EXIT_OK
+
+
+def _delay(delay_s) -> str:
+    return "-" if delay_s is None else f"{delay_s * 1e6:.1f} us"
+
+
+def format_status(state: dict, where: str = "") -> str:
+    """The readable ``mavroute status`` of an ``/api/state`` object.
+
+    Examples
+    --------
+    >>> print(format_status({"route_version": 3, "nodes": [{"id": 1, "live": True}],
+    ...     "attacked": [], "flows": [{"source": 1, "destination": 2, "path": [1, 2],
+    ...     "delay_s": 1e-4}], "next_hops": {"2": {"1": 2}}, "drops": {},
+    ...     "counters": {}, "recomputes": []}))
+    service: route v3, 1 uav live, 0 attacked, 1 flow
+    flows:
+      1->2  1-2  100.0 us
+    next hops:
+      to 2: 1->2
+    attacked: none
+    drops: none
+    recomputes: none yet
+    """
+    from datetime import datetime
+
+    nodes = state.get("nodes", [])
+    live = sum(1 for n in nodes if n.get("live"))
+    attacked = state.get("attacked", [])
+    flows = state.get("flows", [])
+    head = f"service{' at ' + where if where else ''}: route v{state.get('route_version', 0)}, " \
+           f"{live} uav{'s' if live != 1 else ''} live, {len(attacked)} attacked, " \
+           f"{len(flows)} flow{'s' if len(flows) != 1 else ''}"
+    timed_out = [n["id"] for n in nodes if n.get("timed_out")]
+    if timed_out:
+        head += f", timed out: {', '.join(map(str, timed_out))}"
+    lines = [head, "flows:" if flows else "flows: none"]
+    for f in flows:
+        path = "-".join(map(str, f["path"])) if f.get("path") else (
+            "unreachable" if f.get("computed", True) else "not computed yet")
+        lines.append(f"  {f['source']}->{f['destination']}  {path}  {_delay(f.get('delay_s'))}")
+    tables = state.get("next_hops", {})
+    lines.append("next hops:" if tables else "next hops: none")
+    for dest, table in sorted(tables.items(), key=lambda kv: int(kv[0])):
+        hops = ", ".join(f"{t}->{h if h else 'none'}"
+                         for t, h in sorted(table.items(), key=lambda kv: int(kv[0])))
+        lines.append(f"  to {dest}: {hops or 'none'}")
+    lines.append(f"attacked: {', '.join(map(str, attacked)) or 'none'}")
+    drops = state.get("drops", {})
+    lines.append("drops: " + (", ".join(f"{k} {v}" for k, v in sorted(drops.items())) or "none"))
+    counters = state.get("counters", {})
+    shown = [k for k in ("datagrams_in", "decoded", "messages_out", "recomputes",
+                         "notices_accepted", "notices_duplicate", "notices_rejected",
+                         "notices_unknown", "flows_refused", "timeouts") if counters.get(k)]
+    if shown:
+        lines.append("counters: " + ", ".join(f"{k} {counters[k]}" for k in shown))
+    recomputes = state.get("recomputes", [])
+    lines.append("recomputes (newest first):" if recomputes else "recomputes: none yet")
+    for r in recomputes:
+        at = "--:--:--" if r.get("time_s") is None else \
+            datetime.fromtimestamp(r["time_s"]).strftime("%H:%M:%S")
+        lines.append(f"  {at} v{r['route_version']} {r['reason']} "
+                     f"({r['compute_s'] * 1e3:.1f} ms)")
+    return "\n".join(lines)
