@@ -36,8 +36,9 @@ MAX_HEAD_BYTES = 8192
 """Largest request line plus headers accepted."""
 DEFAULT_MAX_CONNECTIONS = 32
 DEFAULT_SSE_INTERVAL_S = 0.5
-VIEW_REUSE_S = 0.1
-"""A state view is reused for requests within this of it (a burst costs one view)."""
+VIEW_REUSE_S = 0.25
+"""A state view is reused for requests within this of it while the engine's versions stay the
+same: a burst of requests, or many event streams, cost one view per period."""
 KEEPALIVE_S = 15.0
 """Longest silence on an event stream before a comment line is sent."""
 
