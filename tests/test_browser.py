@@ -91,7 +91,8 @@ def start_serve():
 
 @pytest.fixture
 def browser(tmp_path):
-    pytest.importorskip("selenium", reason="selenium is in the test extra: pip install -e '.[test]'")
+    pytest.importorskip("selenium", reason="selenium is in the test extra: "
+                                           "pip install -e '.[test]'")
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 

@@ -192,8 +192,11 @@ class Engine:
     router : Router
     nodes : NodeTable
     counters : collections.Counter
-        ``datagrams_in``, ``handler_errors`` (events dropped by an internal error) and
-        ``encode_failed``; the service adds its own.
+        ``datagrams_in``, ``handler_errors`` (events dropped by an internal error),
+        ``encode_failed`` and ``heartbeats`` (HEARTBEAT messages queued); the service adds
+        its own.
+    recomputes : RecomputeLog
+        When each recompute was installed and how long it took (:mod:`~mavroute.control.view`).
     """
 
     def __init__(self, config: ServiceConfig = ServiceConfig(),
@@ -213,7 +216,6 @@ class Engine:
         self._deadline: tuple[int, float | None] = (-1, None)  # (node-table version, deadline)
         self._next_heartbeat_s = -math.inf if config.heartbeat_s > 0 else None
         self.recomputes = RecomputeLog()
-        """When each recompute was installed and how long it took (for the views)."""
         if state is not None:
             self.codec.restore_signing_state(state.get("signing", {}))
             self.router.restore({**state.get("router", {}), "q": state.get("q", {})})
