@@ -239,6 +239,7 @@ def _service_config(args, **extra):
 
 
 def add_serve(sub) -> None:
+    from .http import http_address
     from .service import ServiceConfig
 
     defaults = ServiceConfig()
@@ -279,6 +280,9 @@ def add_serve(sub) -> None:
     p.add_argument("--status", type=non_negative_float, default=defaults.status_s, metavar="S",
                    help=f"log a status line with drop counters this often; 0 for never "
                         f"(default {defaults.status_s:g} s)")
+    p.add_argument("--http", type=http_address, default=None, metavar="HOST:PORT",
+                   help="also serve the live view, /api/state and /metrics (loopback "
+                        "unless HOST says otherwise, e.g. 127.0.0.1:8080)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.add_argument("--log-format", choices=LOG_FORMATS, default="plain",
                    help="plain lines (TIME LOGGER LEVEL MESSAGE) or JSON lines with time, "
@@ -313,7 +317,8 @@ def run_serve(args) -> int:
     config = _service_config(args, listen=args.listen, signing_key=key, tlog_path=args.tlog,
                              state_dir=args.state_dir, refresh_s=args.refresh,
                              status_s=args.status, max_flows=args.max_flows,
-                             accept_unsigned_telemetry=args.accept_unsigned_telemetry)
+                             accept_unsigned_telemetry=args.accept_unsigned_telemetry,
+                             http=args.http)
     try:
         configure_logging(logging.DEBUG if args.verbose else logging.INFO, args.log_format,
                           args.log_file)
@@ -460,7 +465,8 @@ SUBCOMMANDS += [add_sim, add_demo]  # the simulator (sim/) and the demo
 SUBCOMMANDS += [add_experiment]  # the paper's figures (mavroute/experiments/)
 """Each adds one subparser. Commands in other modules register here too."""
 from . import ops_cli  # noqa: E402 - notice, flow, log (mavroute/ops_cli.py)
-SUBCOMMANDS += [ops_cli.add_notice, ops_cli.add_flow, ops_cli.add_log]  # a running service, its logs
+SUBCOMMANDS += [ops_cli.add_notice, ops_cli.add_flow, ops_cli.add_log,  # a running service,
+                ops_cli.add_status]  # its logs, what it believes
 
 
 def package_version() -> str:

@@ -76,6 +76,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "mavroute.sendlog",
         "mavroute.client",
         "mavroute.logdump",
+        "mavroute.http",
     )),
     ("sim", (
         "sim",
