@@ -17,8 +17,12 @@ if ``x`` sends it to its neighbour ``y``, the time it waits in ``x``'s queue inc
 Each reply ``t`` is one control message (counted). A packet lost on the hop gets no reply, so
 ``x`` learns nothing from it: Q-routing as published sees delay, not loss.
 
-What is ours: the initial ``Q`` (0 by default, which is optimistic, so every neighbour is
-tried before one is preferred; the paper does not fix it) and the tie-break (lowest index).
+What is ours: the initial ``Q`` and the tie-break (lowest index). By default every estimate
+starts at ``initial_q_s`` = 0, which is optimistic, so every neighbour is tried before one is
+preferred (the paper does not fix the initial values). ``initial="zero_load"`` starts instead
+from the zero-load delay of each choice (the hop's own time plus the neighbour's shortest
+zero-load delay to ``d``), so the first routes are the static shortest paths and learning only
+has to find what load changes: the analogue of the project's hop-bound initial Q.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from .modes import RoutingMode
 
@@ -37,9 +43,13 @@ class QRoutingConfig:
     learning_rate: float = 0.5
     """eta of the update (Boyan and Littman: "usually 0.5")."""
     initial_q_s: float = 0.0
-    """Q_x(d, y) before any experience, in seconds."""
+    """Q_x(d, y) before any experience, in seconds, when ``initial`` is "constant"."""
+    initial: str = "constant"
+    """"constant" (``initial_q_s`` everywhere) or "zero_load" (module docstring)."""
 
     def __post_init__(self):
+        if self.initial not in ("constant", "zero_load"):
+            raise ValueError(f"initial must be 'constant' or 'zero_load', got {self.initial!r}")
         if not 0 < self.learning_rate <= 1:
             raise ValueError(f"learning_rate must be in (0, 1], got {self.learning_rate}")
         if self.initial_q_s < 0:
@@ -75,7 +85,15 @@ class QRouting(RoutingMode):
     def attach(self, world) -> None:
         super().attach(world)
         n = world.n
-        self.q_s = np.full((n, n, n), self.config.initial_q_s)
+        if self.config.initial == "constant":
+            self.q_s = np.full((n, n, n), self.config.initial_q_s)
+            return
+        hop_s = world.links.transmission_matrix_s(world.config.packet_bytes)
+        finite = np.isfinite(hop_s)
+        rows, cols = np.nonzero(finite)
+        rest_s = dijkstra(csr_matrix((hop_s[rows, cols], (rows, cols)), shape=hop_s.shape))
+        # q_s[x, d, y] = hop_s[x, y] + rest_s[y, d]
+        self.q_s = hop_s[:, None, :] + rest_s.T[None, :, :]
 
     def estimate_s(self, uav: int, destination: int) -> float:
         """``min_z Q_uav(destination, z)``: what ``uav`` replies (0 at the destination)."""

@@ -5,7 +5,7 @@ Drive it with :meth:`FieldWorld.run_until` or :meth:`FieldWorld.step`. What diff
 model of :mod:`mavroute.topology` (where a hop costs eq. (5) on a queue it is told):
 
 - every UAV has a real FIFO queue (:mod:`sim.queueing`) filled by the traffic it forwards, and a
-  packet's service time there is ``8 l_p / R_ij`` of the hop it takes (eq. (4), (5)), plus the
+  packet's service time there (its hop is chosen as it reaches the head of the queue) is ``8 l_p / R_ij`` of the hop it takes (eq. (4), (5)), plus the
   propagation ``d_ij / c``; flows that share a UAV delay each other;
 - packets are lost with the SNR-dependent probability of :mod:`sim.loss` (on or off);
 - UAVs fly random waypoints (:mod:`sim.mobility`); the fixes they report carry Gaussian GPS
@@ -24,6 +24,7 @@ from __future__ import annotations
 import bisect
 import heapq
 import itertools
+import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -198,14 +199,14 @@ class RadioLinks:
     67.1
     """
 
-    moving = True
-
     def __init__(self, mobility: RandomWaypoint, params: NetworkParams = NetworkParams(),
                  loss: LossModel = LossModel()):
         self.mobility = mobility
         self.params = params
         self.loss = loss
         self.n = mobility.n
+        self.moving = mobility.speed_mps > 0
+        """False for a static swarm: the world schedules no mobility steps."""
         self.down: set[int] = set()
         self._refresh()
 
@@ -280,6 +281,11 @@ class FieldConfig:
     """Compute Dijkstra on the true state for every packet at its creation."""
     keep_hops: bool = False
     """Keep every :class:`HopRecord` in :attr:`FieldWorld.hops` (the ROUTE_HOP_REPORT feed)."""
+    decide_at: str = "head"
+    """When a UAV picks a packet's next hop: "head", as the packet starts to be sent (Boyan and
+    Littman: the freshest estimates), or "arrival", as it joins the queue. With "head" the hop
+    asked at arrival is provisional: it prices the queue's unfinished work and drops packets
+    that have no route at all."""
     telemetry_period_s: float = 0.0
     """Fix period of each UAV; 0 sends no telemetry."""
     gps_sigma_m: float = 0.0
@@ -296,6 +302,8 @@ class FieldConfig:
             raise ValueError("packet_bytes, ttl_hops and mobility_step_s must be > 0")
         if self.queue_limit_packets is not None and self.queue_limit_packets < 1:
             raise ValueError("queue_limit_packets must be >= 1 or None")
+        if self.decide_at not in ("head", "arrival"):
+            raise ValueError(f"decide_at must be 'head' or 'arrival', got {self.decide_at!r}")
         if not 0 <= self.telemetry_loss <= 1:
             raise ValueError(f"telemetry_loss must be in [0, 1], got {self.telemetry_loss}")
         if min(self.telemetry_period_s, self.gps_sigma_m, self.telemetry_latency_s,
@@ -352,6 +360,7 @@ class FieldWorld:
         self.reported_at_s = np.full(self.n, np.nan)
         self._events: list = []
         self._created_times_s: list[float] = []
+        self._periodic = 0
         self._seq = itertools.count()
         self._packet_ids = itertools.count()
         if links.moving:
@@ -369,6 +378,7 @@ class FieldWorld:
         """Call ``callback(now_s)`` every ``period_s`` seconds, first at ``start_s``."""
         if period_s <= 0:
             raise ValueError(f"period must be > 0 s, got {period_s}")
+        self._periodic += 1
 
         def tick(now_s: float) -> None:
             callback(now_s)
@@ -420,7 +430,16 @@ class FieldWorld:
             self._at(first, _CALL, arrival)
 
     def run_until(self, time_s: float) -> None:
-        """Process every event up to and including ``time_s``; the clock ends at ``time_s``."""
+        """Process every event up to and including ``time_s``; the clock ends at ``time_s``.
+
+        With moving links, telemetry or a periodic callback (:meth:`every`) the world always has
+        a next event, so ``time_s`` must be finite there; otherwise the world runs dry, and
+        ``math.inf`` means "until every packet is delivered or dropped".
+        """
+        if math.isinf(time_s) and (self.links.moving or self.config.telemetry_period_s > 0
+                                   or self._periodic):
+            raise ValueError("run_until(inf) would never end: mobility, telemetry or a "
+                             "periodic callback is on")
         events = self._events
         while events and events[0][0] <= time_s:
             t, _, kind, a, b = heapq.heappop(events)
@@ -458,8 +477,10 @@ class FieldWorld:
     def true_delay_matrix_s(self) -> np.ndarray:
         """T_ij on the true state: unfinished work at i + transmission + propagation of i-j.
 
-        The first term is the queueing delay a packet joining i now would see exactly; on later
-        hops the queues will have moved, so Dijkstra on this matrix is the optimum of the
+        The first term is the queueing delay a packet joining i now would see (exactly when
+        every hop of i has the same rate, or with decide_at="arrival"; otherwise the waiting
+        packets are priced at the hops provisionally chosen for them). On later hops the queues
+        will have moved, so Dijkstra on this matrix is the optimum of the
         instant, as the service's model defines it (eq. (5)-(7)) but with true queues and rates.
         """
         work = np.array([q.work_s(self.now_s) for q in self.queues])
@@ -522,18 +543,25 @@ class FieldWorld:
             self._start(node, now_s)
 
     def _start(self, node: int, now_s: float) -> None:
-        """Send the head of ``node``'s queue; a head whose link broke is rerouted or dropped."""
+        """Send the head of ``node``'s queue, asking the mode for its hop now (decide_at="head")
+        or keeping the hop chosen at arrival unless that link broke; a head with no usable hop
+        is dropped and the next one tried."""
         queue = self.queues[node]
+        at_head = self.config.decide_at == "head"
         while (packet := queue.head()) is not None:
             nxt = packet.next_hop
-            if not self.links.linked(node, nxt):
+            if at_head or not self.links.linked(node, nxt):
                 nxt = self.mode.next_hop(node, packet.destination, now_s)
                 if nxt is None or not self.links.linked(node, nxt):
                     queue.pop_head()
-                    self._drop("link_down")
+                    self._drop("no_route" if nxt is None else "link_down")
                     continue
-                packet.next_hop = nxt
-                self.counters["rerouted"] += 1
+                if nxt != packet.next_hop:
+                    if not at_head:
+                        self.counters["rerouted"] += 1
+                    packet.next_hop = nxt
+                    queue.reprice_head(self.links.transmission_s(node, nxt,
+                                                                 self.config.packet_bytes))
             if self.links.moving:
                 queue.reprice_head(self.links.transmission_s(node, nxt, self.config.packet_bytes))
             queue.start(now_s)
