@@ -10,6 +10,17 @@ Sans-IO (no sockets, no clock of their own; unit-tested without a network):
     flows.py           flows whose optimal path the attack cuts
     report.py          the JSON summary of a run and its text table
 
+The field world (sans-IO, seeded, discrete-event; docs/FIELD.md), beside the swarm above:
+    world.py           FieldWorld: FIFO queues with L/R service, SNR loss, mobility, noisy and
+                       late fixes, Dijkstra on the true state for every packet
+    queueing.py        one UAV's FIFO queue and transmitter, its unfinished work
+    loss.py            BPSK bit error rate (AWGN, Rayleigh) -> packet error rate
+    modes.py           the RoutingMode interface, static shortest paths
+    qrouting.py        Boyan-Littman Q-routing, distributed in the UAVs
+    linkstate.py       OLSR-like link state on periodic hellos
+    hop_report.py      ROUTE_HOP_REPORT records of forwarded hops, and their codec sender
+    boyan_littman.py   the 6x6 irregular grid: Q-routing against shortest paths by load
+
 asyncio (one loop, one socket per sysid, telemetry spread over slots of each period):
     swarm.py         :class:`SimulatedSwarm`, the orchestration
     scenario_run.py  routes -> measure -> attack -> recover -> measure

@@ -299,3 +299,26 @@ def test_bad_traffic_is_a_clear_error():
         world.poisson_traffic(0.0, until_s=1.0)
     with pytest.raises(ValueError):
         FixedLinks(2, [(0, 2)])
+
+
+@pytest.mark.parametrize("mode_name", ["q_routing", "link_state"])
+@pytest.mark.parametrize("speed_mps", [0.0, 20.0])
+def test_every_packet_is_accounted_for_in_a_flying_lossy_swarm(mode_name, speed_mps):
+    from sim.linkstate import LinkState
+    from sim.mobility import Area
+    from sim.qrouting import QRouting
+
+    rng = np.random.default_rng(0)
+    m = RandomWaypoint(Area().sample_m(rng, 10), speed_mps, rng)
+    mode = QRouting() if mode_name == "q_routing" else LinkState(hello_interval_s=2.0)
+    world = FieldWorld(RadioLinks(m), mode, FieldConfig(telemetry_period_s=0.1,
+                                                        gps_sigma_m=3.0), seed=0)
+    world.poisson_traffic(300.0, until_s=3.0)
+    world.run_until(4.0)
+    s = world.summary()
+    assert s["created"] > 800
+    assert s["created"] == s["delivered"] + sum(s["dropped"].values()) + s["in_flight"]
+    assert s["dropped"]["lost"] > 0          # the Rayleigh curve loses a few percent
+    assert 0.8 < s["delivery_ratio"] < 1.0
+    if mode_name == "link_state" and speed_mps == 0.0:
+        assert s["dropped"]["not_a_neighbour"] == 0   # a static picture is never stale
