@@ -92,7 +92,7 @@ def irregular_grid_edges() -> list[tuple[int, int]]:
 
 
 def run_one(mode: str, load: float, seed: int, warmup_packets: int = 20_000,
-            packets: int = 10_000, ttl_hops: int = 64) -> dict:
+            packets: int = 10_000, ttl_hops: int = 64, decide_at: str = "head") -> dict:
     """One run: ``mode`` on the grid at ``load`` packets per time unit; the measured row.
 
     Arrivals last ``(warmup_packets + packets) / load`` time units; the packets created after
@@ -101,7 +101,8 @@ def run_one(mode: str, load: float, seed: int, warmup_packets: int = 20_000,
     growing with the run) for a saturated one, whose mean delay then depends on the run length.
     """
     links = FixedLinks(ROWS * COLS, irregular_grid_edges(), transmission_s=1.0)
-    world = FieldWorld(links, MODES[mode](), FieldConfig(ttl_hops=ttl_hops), seed=seed)
+    world = FieldWorld(links, MODES[mode](), FieldConfig(ttl_hops=ttl_hops, decide_at=decide_at),
+                       seed=seed)
     duration_s = (warmup_packets + packets) / load
     warmup_s = warmup_packets / load
     world.poisson_traffic(load, until_s=duration_s)
@@ -205,6 +206,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="packets sent before measuring (default 20000)")
     parser.add_argument("--packets", type=int, default=10_000,
                         help="packets measured after the warm-up (default 10000)")
+    parser.add_argument("--decide-at", choices=("head", "arrival"), default="head",
+                        help="when a node picks a packet's next hop (default head, as published)")
     parser.add_argument("--quick", action="store_true",
                         help="a short run (2000 + 1000 packets, one seed)")
     args = parser.parse_args(argv)
@@ -228,7 +231,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = []
     runs = [(m, x, s) for x in loads for m in modes for s in seeds]
     for k, (m, x, s) in enumerate(runs, 1):
-        rows.append(run_one(m, x, s, warmup, packets))
+        rows.append(run_one(m, x, s, warmup, packets, decide_at=args.decide_at))
         print(f"\r[{k}/{len(runs)}] {m} load {x:g} seed {s}", end="", file=sys.stderr,
               flush=True)
     print(file=sys.stderr)
