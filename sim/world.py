@@ -327,7 +327,8 @@ class FieldWorld:
     config : FieldConfig
     seed : int
         Seeds the traffic, the losses and the telemetry, each from its own stream, so two
-        modes run on the same seed see the same arrivals, the same flight and the same noise.
+        modes run on the same seed see the same arrivals and the same fix noise (the flight is
+        the mobility's own seeded generator; loss draws follow the hops each mode takes).
 
     Examples
     --------
