@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+import sim.boyan_littman
 import sim.hop_report
 import sim.linkstate
 import sim.loss
@@ -24,7 +25,7 @@ from sim.world import FieldConfig, FieldWorld, FixedLinks, RadioLinks
 
 
 @pytest.mark.parametrize("module", [sim.loss, sim.queueing, sim.world, sim.modes, sim.qrouting,
-                                    sim.linkstate, sim.hop_report])
+                                    sim.linkstate, sim.hop_report, sim.boyan_littman])
 def test_docstring_examples_run(module):
     result = doctest.testmod(module)
     assert result.attempted > 0
