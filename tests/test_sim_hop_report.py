@@ -1,14 +1,9 @@
 """ROUTE_HOP_REPORT records of the simulated UAVs (sim/hop_report.py)."""
 
-import pytest
-
-from sim.hop_report import (UINT32_MAX, HopReportRecord, HopReportUnavailable,
-                            encode_hop_report, hop_report, hop_report_event_class)
+from mavroute.link.events import HopReport
+from sim.hop_report import UINT32_MAX, encode_hop_report, hop_report
 from sim.modes import ShortestPath
 from sim.world import FieldConfig, FieldWorld, FixedLinks, HopRecord
-
-HAVE_HOP_REPORT = hop_report_event_class() is not None
-
 
 def test_every_forwarded_hop_becomes_a_report_with_sysids():
     world = FieldWorld(FixedLinks(3, [(0, 1), (1, 2)], loss_probability=0.0), ShortestPath(),
@@ -34,20 +29,11 @@ def test_delay_saturates_at_uint32():
     assert hop_report(hop, ids=(1, 2)).delay_us == UINT32_MAX
 
 
-@pytest.mark.skipif(HAVE_HOP_REPORT, reason="the dialect has ROUTE_HOP_REPORT")
-def test_encoding_refuses_while_the_dialect_lacks_the_message():
-    from mavroute.link.codec import Codec
-
-    with pytest.raises(HopReportUnavailable, match="not in the dialect yet"):
-        encode_hop_report(Codec(sysid=1, compid=1), HopReportRecord(1, 0, 10, 2, 3, 0))
-
-
-@pytest.mark.skipif(not HAVE_HOP_REPORT, reason="ROUTE_HOP_REPORT not in the dialect yet")
 def test_report_goes_through_the_codec():
     from mavroute.link.codec import Codec
 
-    record = HopReportRecord(sysid=7, time_usec=123_456, delay_us=789, destination=9,
-                             next_hop=8, lost=0)
+    record = HopReport(sysid=7, compid=1, time_usec=123_456, delay_us=789, destination=9,
+                       next_hop=8, lost=0)
     data = encode_hop_report(Codec(sysid=7, compid=1), record)
     events = Codec(sysid=245, compid=191).receive(data, "peer")
     (event,) = [e for e in events if type(e).__name__ == "HopReport"]
