@@ -1,12 +1,16 @@
 """Replay a telemetry log through the service's own ingestion and routing (DESIGN "Replay").
 
 :func:`replay` feeds every record of a .tlog, in the log's order, to the same sans-IO
-:class:`~mavroute.control.engine.Engine` the service drives. The clock is the log's own: each
-record's timestamp is ``now`` for ingestion, node timeouts, the link-change debounce and
-signing. The engine's timers run at its deadlines, on log time; a recompute runs synchronously
-when the engine says one may be due. After the last record the clock advances by two debounce
-intervals (one link check, then its debounce) so that a link change seen at the very end is
-routed too.
+:class:`~mavroute.control.engine.Engine` the service drives. The clock is the log's own,
+under the service's clock rule (timers on a clock that never goes back, wall time for
+stamps only): the engine's ``now`` (ingestion, node timeouts, the link-change debounce, the
+pacing of ``--speed``) advances by the time between two records, except that a step back, or
+a step forward of more than :data:`MAX_LOG_STEP_S`, is a clock jump (a flipped timestamp byte,
+a clock set while recording): the engine's time does not follow it, and the summary warns.
+The codec's signing clock is each record's own timestamp. The engine's timers run at its
+deadlines; a recompute runs synchronously when the engine says one may be due. After the last
+record the clock advances by two debounce intervals (one link check, then its debounce) so
+that a link change seen at the very end is routed too.
 
 No asyncio here: :func:`mavroute.sendlog.send_log` sends a log to a running service instead
 (``--to``).
@@ -28,6 +32,9 @@ from .link.tlog import read_tlog
 
 TLOG_PEER = ("tlog", 0)
 """The address every replayed packet comes from (a log records no addresses)."""
+MAX_LOG_STEP_S = 60.0
+"""The longest step forward between two records that the replay's engine time follows; a
+longer one (or any step back) is a clock jump, and the engine's time stands still over it."""
 
 
 @dataclass
@@ -53,7 +60,7 @@ class ReplaySummary:
 
 
 class _LogClock:
-    """The replay's clock: the timestamp of the record being fed (UNIX seconds)."""
+    """The replay's wall clock: the timestamp of the record being fed (UNIX seconds)."""
 
     def __init__(self) -> None:
         self.now_s = 0.0
@@ -98,7 +105,9 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
     router = engine.router
     reader = read_tlog(path)
     decoded = 0
-    first_s = last_s = None
+    first_s = None  # engine time of the first record
+    log_s = now = None  # the last record's own stamp; the engine's time
+    jumps: list[float] = []  # the steps the engine's time did not follow
     wall_start = monotonic()
     reported = 0
 
@@ -121,24 +130,32 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         reported = total
 
     for record in reader:
-        now = record.time_usec / 1e6
-        if first_s is None:
-            first_s = now
+        stamp_s = record.time_usec / 1e6
+        if now is None:
+            first_s = now = stamp_s
+        else:
+            step_s = stamp_s - log_s
+            if 0 <= step_s <= MAX_LOG_STEP_S:
+                now += step_s
+            else:
+                jumps.append(step_s)
+        log_s = clock.now_s = stamp_s
         if not fast:
             ahead_s = (now - first_s) / speed - (monotonic() - wall_start)
             if ahead_s > 0:
                 sleep(ahead_s)
-        last_s = clock.now_s = now
         if deadline_s is not None and now >= deadline_s:
             follow(engine.tick(now), now)
         outbox = engine.receive(record.packet, TLOG_PEER, now)
         decoded += outbox.events
         follow(outbox, now)
     engine.flush()
-    end_s = last_s if last_s is not None else 0.0
-    if last_s is not None:  # let a change seen at the end settle: one check, one debounce
+    end_s = now if now is not None else 0.0
+    if now is not None:  # let a change seen at the end settle: one check, one debounce
         for _ in range(2):
-            end_s = clock.now_s = end_s + max(config.debounce_s, router.link_check_s)
+            settle_s = max(config.debounce_s, router.link_check_s)
+            end_s += settle_s
+            clock.now_s += settle_s
             engine.tick(end_s)
             engine.recompute_now(end_s)
         report_lines()
@@ -164,8 +181,31 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         recomputes=router.counters["recomputes"],
         links=links,
     )
+    summary.warnings += _log_warnings(reader, jumps, router)
     summary.warnings += _link_warnings(router, topo, links, config)
     return summary
+
+
+def _log_warnings(reader, jumps: list[float], router) -> list[str]:
+    """Say when the log held nothing, when its clock jumped, and which flows name a sysid
+    the log never heard from."""
+    out = []
+    if reader.records == 0:
+        out.append(f"{reader.path} holds no records: nothing was replayed")
+    if jumps:
+        back = sum(1 for j in jumps if j < 0)
+        out.append(f"the log's clock jumped {len(jumps)} time(s) ({back} back, "
+                   f"{len(jumps) - back} forward by more than {MAX_LOG_STEP_S:g} s; the "
+                   f"largest {max(jumps, key=abs):+.3f} s): the replay's time did not follow "
+                   f"those steps")
+    nodes = router.nodes
+    for flow in router.flows.values():
+        missing = [s for s in (flow.source, flow.destination) if not nodes.known(s)]
+        if missing:
+            out.append(f"flow {flow.source}:{flow.destination}: sysid "
+                       f"{' and '.join(map(str, missing))} never appears in the log, so the "
+                       f"flow is unreachable")
+    return out
 
 
 def _link_warnings(router, topo, links: int, config: ServiceConfig) -> list[str]:

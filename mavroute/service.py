@@ -75,15 +75,39 @@ MAX_HELD_ACKS = 4096
 """ACKs waiting for the disk; beyond this the oldest is dropped (its sender retries)."""
 
 
+class AnchoredClock:
+    """Monotonic seconds that read as UNIX seconds: the wall clock at construction plus the
+    monotonic time since. A step of the wall clock later moves nothing.
+
+    >>> clock = AnchoredClock(lambda: 5.0, lambda: 1_700_000_000.0)
+    >>> clock()
+    1700000000.0
+    """
+
+    def __init__(self, monotonic: Callable[[], float], wall: Callable[[], float]):
+        self._monotonic = monotonic
+        self._offset_s = wall() - monotonic()
+
+    def __call__(self) -> float:
+        return self._monotonic() + self._offset_s
+
+
 class RoutingService:
     """The MAVLink routing service on one UDP port.
 
     Parameters
     ----------
     config : ServiceConfig
-    clock : callable
-        UNIX time in seconds (default :func:`time.time`). It stamps the tlog and
-        ROUTE_NEXT_HOP.time_usec and drives every timer, as log time drives a replay.
+    clock : callable, optional
+        One clock for both roles below (tests that step time by hand); None takes
+        ``monotonic`` and ``wall``.
+    monotonic : callable
+        Seconds that never go back (default :func:`time.monotonic`): every interval,
+        timeout, rate and deadline of the service runs on it (:attr:`clock`).
+    wall : callable
+        UNIX seconds (default :func:`time.time`), for timestamps only: the tlog records,
+        ROUTE_NEXT_HOP.time_usec and the codec's signing clock. A step of the wall clock
+        (NTP, an operator, a bad RTC) moves no timer.
     record_sent : bool
         Keep every message sent in :attr:`sent` (tests and demos).
     learn : callable, optional
@@ -97,20 +121,31 @@ class RoutingService:
     counters : collections.Counter
         ``datagrams_in``, ``messages_out``, ``send_failed``, ``encode_failed``,
         ``handler_errors`` (events dropped by an internal error), ``recompute_failed``,
-        ``timer_errors``, ``tlog_unrecorded``, and with a state directory ``state_saves``,
+        ``timer_errors``, ``tlog_unrecorded``, ``tlog_failed`` (a tlog write refused: recording
+        stopped), and with a state directory ``state_saves``,
         ``state_save_failed``, ``state_set_aside`` (corrupt files renamed at start) and
         ``acks_dropped`` (held ACKs dropped when too many waited).
     sent : list of Outgoing or None
         When ``record_sent=True``, every message sent, in order (tests and demos).
+    clock : callable
+        The engine's time: monotonic seconds, anchored to the wall clock at construction
+        (so they read as UNIX seconds until the wall clock is stepped).
+    wall : callable
+        The wall clock.
     """
 
     def __init__(self, config: ServiceConfig = ServiceConfig(),
-                 clock: Callable[[], float] = time.time, record_sent: bool = False,
-                 learn: Callable | None = None):
+                 clock: Callable[[], float] | None = None, record_sent: bool = False,
+                 learn: Callable | None = None, *,
+                 monotonic: Callable[[], float] = time.monotonic,
+                 wall: Callable[[], float] = time.time):
         self.config = config
-        self.clock = clock
+        if clock is not None:
+            monotonic = wall = clock
+        self.wall = wall
+        self.clock = clock if clock is not None else AnchoredClock(monotonic, wall)
         self._learn = learn
-        self.engine = Engine(config, clock, learn=learn)
+        self.engine = Engine(config, wall, learn=learn)
         self.counters: Counter[str] = self.engine.counters
         self.sent: list[Outgoing] | None = [] if record_sent else None
         self._endpoint: UdpEndpoint | None = None
@@ -129,6 +164,7 @@ class RoutingService:
         self._q_saved_version = -1  # router.route_version whose Q-tables are on disk
         self._next_q_save_s = -math.inf
         self._held: list[tuple[int, Outgoing]] = []  # (state_version, ACK) waiting for disk
+        self._tlog_stopped: str | None = None  # why recording stopped (a write failed)
 
     @property
     def codec(self):
@@ -190,11 +226,11 @@ class RoutingService:
         restored = False
         if state is not None:
             try:
-                self.engine = Engine(cfg, self.clock, state, learn=self._learn)
+                self.engine = Engine(cfg, self.wall, state, learn=self._learn)
                 restored = True
             except ValueError as exc:
                 store.set_aside(store.path, f"{store.path}: {exc}")
-                self.engine = Engine(cfg, self.clock, learn=self._learn)  # start clean
+                self.engine = Engine(cfg, self.wall, learn=self._learn)  # start clean
         self.counters = self.engine.counters
         self.counters["state_set_aside"] = len(store.set_aside_paths)
         if restored:
@@ -285,6 +321,9 @@ class RoutingService:
                 f"{c['notices_replayed']} | flows refused "
                 f"{c['flows_refused']} | drops: {drops} | duplicate addresses: "
                 f"{conflicts or 'none'} | errors {own['handler_errors']}")
+        if self.config.tlog_path is not None:
+            line += (f" | tlog stopped after {own['tlog_failed']} failed write(s): "
+                     f"{self._tlog_stopped}" if self._tlog_stopped else " | tlog recording")
         if self._store is not None:
             line += (f" | state saves {own['state_saves']} failed {own['state_save_failed']}"
                      f" set aside {own['state_set_aside']}")
@@ -295,7 +334,7 @@ class RoutingService:
     def _on_datagram(self, data: bytes, addr) -> None:
         now = self.clock()
         if self._tlog is not None:
-            self._record(data, now)
+            self._record(data)
         out = self.engine.receive(data, addr, now)
         if out.messages:
             self._send_acks(out.messages, now)
@@ -336,11 +375,10 @@ class RoutingService:
 
     def _send(self, out: Iterable[Outgoing], now: float) -> None:
         """Send the messages, one datagram per address (:meth:`Engine.datagrams`)."""
-        stamp = int(now * 1e6)
-        for datagram in self.engine.datagrams(out):
+        stamp = self._wall_usec()
+        for datagram in self.engine.datagrams(out, now):
             if self._tlog is not None:
-                for packet in datagram.packets:
-                    self._tlog.write(packet, stamp)
+                self._tlog_write(datagram.packets, stamp)
             if self.sent is not None:
                 self.sent.extend(datagram.messages)
             endpoint = self._endpoint
@@ -351,17 +389,51 @@ class RoutingService:
             else:
                 self.counters["send_failed"] += n
 
-    def _record(self, data: bytes, now: float) -> None:
+    def _wall_usec(self) -> int:
+        """The wall clock in microseconds, for tlog records."""
+        return int(self.wall() * 1e6)
+
+    def _record(self, data: bytes) -> None:
         """Write each whole MAVLink packet of a received datagram to the tlog."""
-        stamp = int(now * 1e6)
+        packets = []
         i, n = 0, len(data)
         while i < n:
             length = packet_length(data, i)
             if length == 0 or i + length > n:
                 self.counters["tlog_unrecorded"] += 1  # not a packet: a tlog cannot hold it
-                return
-            self._tlog.write(data[i:i + length], stamp)
+                break
+            packets.append(data[i:i + length])
             i += length
+        if packets:
+            self._tlog_write(packets, self._wall_usec())
+
+    def _tlog_write(self, packets: list[bytes], stamp: int) -> None:
+        """Record ``packets``; a failing tlog stops recording, never routing."""
+        try:
+            for packet in packets:
+                self._tlog.write(packet, stamp)
+        except (OSError, ValueError) as exc:
+            self._stop_recording(exc)
+
+    def _tlog_flush(self) -> None:
+        try:
+            self._tlog.flush()
+        except (OSError, ValueError) as exc:
+            self._stop_recording(exc)
+
+    def _stop_recording(self, exc: Exception) -> None:
+        """The tlog refused a write (a full disk, /dev/full, a bad stamp): count it, say so
+        once, and record nothing more; routing goes on."""
+        tlog, self._tlog = self._tlog, None
+        self.counters["tlog_failed"] += 1
+        self._tlog_stopped = f"{exc.__class__.__name__}: {exc}"
+        logger.error("tlog %s: write failed (%s): recording stopped, routing goes on",
+                     self.config.tlog_path, exc)
+        if tlog is not None:
+            try:
+                tlog.close()
+            except (OSError, ValueError):
+                pass  # the buffered records are lost with the disk that refused them
 
     # --- tasks -----------------------------------------------------------------------------
 
@@ -451,7 +523,7 @@ class RoutingService:
                 if self._store is not None and self._state_due(now):
                     self._state_wake.set()
                 if self._tlog is not None and now >= next_flush:
-                    self._tlog.flush()
+                    self._tlog_flush()
                     next_flush = now + TLOG_FLUSH_S
                 if cfg.status_s > 0 and now >= next_status:
                     next_status = now + cfg.status_s
@@ -509,8 +581,14 @@ class RoutingService:
 
     def _close_files(self) -> None:
         if self._tlog is not None:
-            self._tlog.close()
-            self._tlog = None
+            self._tlog_flush()
+            if self._tlog is not None:
+                tlog, self._tlog = self._tlog, None
+                try:
+                    tlog.close()
+                except (OSError, ValueError) as exc:
+                    self._tlog = tlog
+                    self._stop_recording(exc)
         if self._store is not None:
             self._store.close()  # releases the directory's lock
 

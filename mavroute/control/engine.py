@@ -25,7 +25,7 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Hashable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from ..geo import LocalFrame
@@ -42,6 +42,7 @@ from ..link.events import (
     Heartbeat,
     PositionReport,
     QueueReport,
+    RouteUpdate,
 )
 from ..logutil import LogLimiter
 from ..topology import NetworkParams
@@ -69,6 +70,9 @@ STATE_SAVE_INTERVAL_S = 0.02
 """Least time between two state saves (a burst of changes is saved once)."""
 Q_SAVE_INTERVAL_S = 1.0
 """Least time between two saves of the Q-tables (the larger part, and only a warm start)."""
+WALL_STEP_S = 1.0
+"""The wall clock and the engine's time may drift this far apart before the route stamps
+follow the wall clock (a step of the wall clock is larger)."""
 MAX_DATAGRAM_BYTES = 1472
 """Largest datagram sent: an Ethernet MTU's UDP payload, so none is fragmented on the way."""
 _MSG_IDS = {Heartbeat: MSG_HEARTBEAT, PositionReport: MSG_GLOBAL_POSITION_INT,
@@ -166,8 +170,10 @@ class Engine:
     ----------
     config : ServiceConfig
     clock : callable
-        UNIX seconds, for the codec's signing timestamps only (every other time is the
-        ``now`` of each call).
+        The wall clock (UNIX seconds), for timestamps only: the codec's signing timestamps
+        and ROUTE_NEXT_HOP.time_usec (:meth:`wall_stamped`). Every interval, timeout and
+        deadline runs on the ``now`` of each call, which must never go back (the service
+        passes a monotonic clock, the replay the log's time made monotonic).
     state : dict, optional
         What :meth:`mavroute.state.StateStore.load` returned. Its flows come first, in their
         saved order, then the flows of ``config`` that are new. Raises ValueError for a
@@ -198,6 +204,8 @@ class Engine:
                                node_timeout_s=config.node_timeout_s, own_sysid=config.sysid,
                                max_speed_mps=config.max_speed_mps)
         self.router = Router(self.nodes, config.router_config(), learn=learn)
+        self._wall = clock
+        self._wall_offset_us = 0  # wall clock minus engine time (see wall_stamped)
         self._errors = LogLimiter(logger)
         self._deadline: tuple[int, float | None] = (-1, None)  # (node-table version, deadline)
         if state is not None:
@@ -302,9 +310,13 @@ class Engine:
 
     # --- output ----------------------------------------------------------------------------
 
-    def datagrams(self, messages: Iterable[Outgoing]) -> list[Datagram]:
+    def datagrams(self, messages: Iterable[Outgoing], now: float | None = None
+                  ) -> list[Datagram]:
         """Encode ``messages``; join the packets for one address in datagrams of at most
         :data:`MAX_DATAGRAM_BYTES`.
+
+        With ``now`` (the engine time of the send), ROUTE_NEXT_HOP.time_usec is given in
+        the wall clock (see :meth:`wall_stamped`).
 
         One datagram is never reordered against itself, so a UAV that checks signatures
         accepts every packet of it (two datagrams swapped on the way would make it refuse the
@@ -312,6 +324,8 @@ class Engine:
         encoded is logged and counted (``encode_failed``).
         """
         by_address: dict[Hashable, list[tuple[bytes, Outgoing]]] = {}
+        if now is not None:
+            messages = self.wall_stamped(messages, now)
         for item in messages:
             try:
                 data = self.codec.encode(item.event)
@@ -333,6 +347,34 @@ class Engine:
                 items.append(item)
                 size += len(data)
             out.append(Datagram(where, packets, items))
+        return out
+
+    # --- clocks ----------------------------------------------------------------------------
+
+    def wall_stamped(self, messages: Iterable[Outgoing], now: float) -> list[Outgoing]:
+        """``messages`` with each ROUTE_NEXT_HOP.time_usec moved from engine time to the
+        wall clock (the ``clock`` given at construction).
+
+        The engine's ``now`` is monotonic (every timer runs on it); the router stamps routes
+        with it. Here the stamp becomes the same instant on the wall clock as it reads at
+        ``now``, so a stepped wall clock changes the stamps, never a timer. The offset
+        between the clocks is sticky: it moves only when they drift apart by more than
+        :data:`WALL_STEP_S`, so a refresh re-sends the very stamp its route was first sent
+        with. When the two clocks agree (the replay), nothing changes.
+        """
+        offset_s = self._wall() - now
+        if abs(offset_s - self._wall_offset_us / 1e6) > WALL_STEP_S:
+            self._wall_offset_us = round(offset_s * 1e6)
+        offset_us = self._wall_offset_us
+        if offset_us == 0:
+            return list(messages)
+        out = []
+        for item in messages:
+            event = item.event
+            if isinstance(event, RouteUpdate):
+                item = Outgoing(replace(event, time_usec=min(max(0, event.time_usec + offset_us),
+                                                             (1 << 64) - 1)), item.address)
+            out.append(item)
         return out
 
     # --- views and state -------------------------------------------------------------------
