@@ -12,16 +12,19 @@ time between it and the world:
 - one task sleeps until the engine's next deadline (timeouts, link check, debounce, repeats,
   refresh), the tlog flush or the status line, or until ingestion brings a deadline forward;
 - with ``state_dir``, one task saves the state (:mod:`mavroute.state`) after every change that
-  a restart must not lose, at most once per ``state_save_interval_s`` (Q-tables at most once
-  per ``q_save_interval_s``), in a thread of its own.
+  a restart must not lose, at most once per ``state_save_interval_s``, in a thread of its
+  own; the Q-tables that changed follow at most once per ``q_save_interval_s`` and at most
+  :data:`Q_SAVE_BYTES_PER_S` on average.
 
 The service never dies from a packet: the codec counts what it cannot parse, an exception
 while handling one event is logged (rate-limited), counted in ``handler_errors`` and that event
 dropped, and the timer and recompute tasks survive a failing step the same way.
 
 Attack notices are never lost: the sender retries until it gets a ROUTE_ATTACK_ACK, and with a
-state directory an ACCEPTED or DUPLICATE ack is held until the state that contains the notice
-is on disk. The recompute does not wait for the disk; only the ack does.
+state directory an ACCEPTED or DUPLICATE ack is held until the state.json that contains the
+notice is on disk (never the Q-tables: those are written apart, best-effort). A save the disk
+refuses releases nothing: it is tried again, and the sender's retries are answered once it
+succeeds. The recompute does not wait for the disk; only the ack does.
 
 Use it in-process::
 
@@ -71,6 +74,8 @@ logger = logging.getLogger("mavroute.service")
 TLOG_FLUSH_S = 1.0
 STATE_RETRY_S = 1.0
 """Wait after a failed save before the next try."""
+Q_SAVE_BYTES_PER_S = 8 << 20
+"""At most this many bytes of Q files a second, on average (one table is written at least)."""
 MAX_HELD_ACKS = 4096
 """ACKs waiting for the disk; beyond this the oldest is dropped (its sender retries)."""
 
@@ -123,7 +128,8 @@ class RoutingService:
         ``handler_errors`` (events dropped by an internal error), ``recompute_failed``,
         ``timer_errors``, ``tlog_unrecorded``, ``tlog_failed`` (a tlog write refused: recording
         stopped), and with a state directory ``state_saves``,
-        ``state_save_failed``, ``state_set_aside`` (corrupt files renamed at start) and
+        ``state_save_failed`` (state.json refused: the ACKs it holds wait), ``q_saves``,
+        ``q_save_failed``, ``state_set_aside`` (corrupt files renamed at start) and
         ``acks_dropped`` (held ACKs dropped when too many waited).
     sent : list of Outgoing or None
         When ``record_sent=True``, every message sent, in order (tests and demos).
@@ -326,7 +332,8 @@ class RoutingService:
                      f"{self._tlog_stopped}" if self._tlog_stopped else " | tlog recording")
         if self._store is not None:
             line += (f" | state saves {own['state_saves']} failed {own['state_save_failed']}"
-                     f" set aside {own['state_set_aside']}")
+                     f" set aside {own['state_set_aside']} | q saves {own['q_saves']} failed "
+                     f"{own['q_save_failed']}, {self._store.bytes_written} bytes written")
         return line
 
     # --- ingestion (runs in the datagram callback) ----------------------------------------
@@ -488,7 +495,7 @@ class RoutingService:
             times.append(next_flush_s)
         if self.config.status_s > 0:
             times.append(next_status_s)
-        if self._store is not None and self.router.route_version != self._q_saved_version:
+        if self._store is not None and self._q_due():
             times.append(self._next_q_save_s)
         return min((t for t in times if t is not None), default=math.inf)
 
@@ -535,49 +542,76 @@ class RoutingService:
 
     # --- state (with --state-dir) ----------------------------------------------------------
 
+    def _q_due(self) -> bool:
+        """Q-tables changed since they were last written (or some wait for their turn)."""
+        return self.router.route_version != self._q_saved_version or self._store.q_pending > 0
+
     def _state_due(self, now: float) -> bool:
         """True when something is not on disk yet: a change, or Q-tables past their interval."""
-        router = self.router
-        return router.state_version != self._durable_version or (
-            router.route_version != self._q_saved_version and now >= self._next_q_save_s)
+        return self.router.state_version != self._durable_version or (
+            self._q_due() and now >= self._next_q_save_s)
 
     async def _state_loop(self) -> None:
-        """Save the state whenever it changed, at most once per ``state_save_interval_s``."""
+        """Save the state whenever it changed, at most once per ``state_save_interval_s``;
+        after a failed save, try again ``STATE_RETRY_S`` later (the held ACKs wait)."""
         while True:
             await self._state_wake.wait()
             self._state_wake.clear()
             saved = await self._save_state()
+            if not saved:
+                self._state_wake.set()
             await asyncio.sleep(self.config.state_save_interval_s if saved else STATE_RETRY_S)
 
     async def _save_state(self, final: bool = False) -> bool:
-        """Write the state in the state thread, then send the ACKs it makes durable.
+        """Write state.json in the state thread, send the ACKs it makes durable, then write
+        the Q-tables that changed if they are due.
 
         The snapshot is taken here, on the event loop, so it is consistent. Returns False
-        when the disk refused (logged and counted; the held ACKs are sent anyway, since
-        the notice is applied and holding them would only make their senders retry).
+        when the disk refused state.json (logged and counted): the held ACKs stay held and
+        the save is tried again (their senders retry meanwhile); on the final save they are
+        dropped, never sent as if durable. A refused Q write is counted (``q_save_failed``)
+        and tried again at the next Q interval: Q-tables are only a warm start.
         """
         router, now = self.router, self.clock()
-        version, route_version = router.state_version, router.route_version
-        with_q = route_version != self._q_saved_version and (final or now >= self._next_q_save_s)
-        if version == self._durable_version and not with_q:
-            return True
-        state, q = self.engine.snapshot(q=with_q)
+        version = router.state_version
         loop = asyncio.get_running_loop()
-        try:
-            await loop.run_in_executor(self._state_executor, self._store.save, state, q)
-        except Exception as exc:  # noqa: BLE001 - a full disk must not stop routing
-            self.counters["state_save_failed"] += 1
-            self._errors.log(logging.ERROR, "state save", now, "cannot save the state in %s: "
-                             "%s", self._store.directory, exc)
+        if version != self._durable_version:
+            state, _ = self.engine.snapshot(q=False)
+            try:
+                await loop.run_in_executor(self._state_executor, self._store.save_state, state)
+            except Exception as exc:  # noqa: BLE001 - a full disk must not stop routing
+                self.counters["state_save_failed"] += 1
+                self._errors.log(logging.ERROR, "state save", now, "cannot save the state in "
+                                 "%s: %s (%d ACK(s) held until it is on disk)",
+                                 self._store.directory, exc, len(self._held))
+                if final and self._held:
+                    self.counters["acks_dropped"] += len(self._held)
+                    self._held.clear()
+                return False
+            self.counters["state_saves"] += 1
+            self._durable_version = version
             self._release_acks(version)
-            return False
-        self.counters["state_saves"] += 1
-        self._durable_version = version
-        if with_q:
-            self._q_saved_version = route_version
-            self._next_q_save_s = now + self.config.q_save_interval_s
-        self._release_acks(version)
+        if self._q_due() and (final or now >= self._next_q_save_s):
+            await self._save_q(final)
         return True
+
+    async def _save_q(self, final: bool) -> None:
+        """Write the changed Q-tables, at most ``Q_SAVE_BYTES_PER_S`` worth per interval."""
+        route_version, now = self.router.route_version, self.clock()
+        _, tables = self.engine.snapshot(q=True)
+        budget = None if final else int(Q_SAVE_BYTES_PER_S * self.config.q_save_interval_s)
+        self._next_q_save_s = now + self.config.q_save_interval_s
+        try:
+            await asyncio.get_running_loop().run_in_executor(
+                self._state_executor, self._store.save_q, tables or {}, budget)
+        except Exception as exc:  # noqa: BLE001 - only the warm start is not on disk
+            self.counters["q_save_failed"] += 1
+            self._errors.log(logging.ERROR, "q save", now, "cannot save the Q-tables in %s: "
+                             "%s (the attacked set and flows are on disk; tried again in "
+                             "%g s)", self._store.directory, exc, self.config.q_save_interval_s)
+            return
+        self.counters["q_saves"] += 1
+        self._q_saved_version = route_version
 
     def _close_files(self) -> None:
         if self._tlog is not None:

@@ -8,14 +8,17 @@ an in-process service with a failing store otherwise.
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import signal
+import subprocess
 
 import pytest
 from fakes import GCS, LAYOUT, FakeUAV, optimum, until
 from test_reliability_restart import WAIT_S, Serve, chains, free_udp_port
 
 from mavroute.link.events import ACCEPTED, AttackNotice
+from mavroute.state import STATE_FILE
 
 pytestmark = pytest.mark.loopback
 
@@ -71,3 +74,89 @@ def test_serve_with_tlog_on_a_full_disk_routes_acks_and_exits_0():
     assert code == 0, text
     assert "Traceback" not in text
     assert text.count("recording stopped") == 1, text  # said once, not per datagram
+
+
+def _mount_small_tmpfs(where, size="64k"):
+    """Mount a tmpfs of ``size`` at ``where``; the reason when that cannot be done here."""
+    if os.geteuid() != 0:
+        return "needs root to mount a small tmpfs"
+    where.mkdir()
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        return f"cannot mount a tmpfs here: {proc.stderr.strip()}"
+    return None
+
+
+def test_serve_on_a_state_dir_too_small_for_the_q_tables_keeps_the_attack_across_kill_9(
+        tmp_path):
+    """A 64 KB tmpfs holds state.json but no Q-table (254 x 254 doubles): the ACK still
+    promises the attack is on disk, and a restart after kill -9 routes around it."""
+    state_dir = tmp_path / "small"
+    why = _mount_small_tmpfs(state_dir)
+    if why:
+        pytest.skip(why)
+    try:
+        _kill_9_on_a_small_disk(state_dir)
+    finally:
+        subprocess.run(["umount", str(state_dir)], check=False)
+
+
+def _kill_9_on_a_small_disk(state_dir):
+    port = free_udp_port()
+    command = ("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow", "1:5",
+               "--state-dir", str(state_dir), "--debounce", "0.05", "--status", "0.5")
+    recovered = optimum(1, 5, attacked=[3])
+
+    async def body():
+        uavs, gcs = await _swarm(port)
+        stop = asyncio.Event()
+        attacked = set()
+
+        async def keep_reporting():
+            while not stop.is_set():
+                for sysid, uav in uavs.items():
+                    if sysid not in attacked:
+                        uav.report()
+                await asyncio.sleep(0.1)
+
+        reporter = asyncio.create_task(keep_reporting())
+        first = Serve(*command)
+        try:
+            await until(lambda: first.find("listening on"), WAIT_S, "the first service")
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == optimum(1, 5), WAIT_S,
+                        "the first route")
+            # the first Q-table meets the full disk (within q_save_interval_s of the route)
+            await until(lambda: first.find(r"cannot save the (Q-tables|state)"), WAIT_S,
+                        "the Q write refused by the full disk")
+            gcs.send(AttackNotice(GCS, 190, 0, 42, 3, 1))
+            attacked.add(3)
+            await until(lambda: gcs.acks(), WAIT_S, "the ACK")
+            assert gcs.acks()[0].result == ACCEPTED
+            assert json.loads((state_dir / STATE_FILE).read_text())["router"]["swarm"][
+                "attacked"] == [3]
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == recovered, WAIT_S,
+                        "the recovered route")
+        finally:
+            killed = first.stop(signal.SIGKILL)
+        assert killed == -signal.SIGKILL
+        assert not [p.name for p in state_dir.iterdir() if p.name.endswith(".tmp")]
+        for uav in uavs.values():
+            uav.routes.clear()
+        second = Serve(*command)
+        try:
+            await until(lambda: second.find("state restored from"), WAIT_S, "the restore")
+            assert second.find(r"attacked \[3\]"), second.text()
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == recovered, WAIT_S,
+                        "the route around 3 after the restart")
+        finally:
+            code = second.stop(signal.SIGTERM)
+            stop.set()
+            await reporter
+            for u in [*uavs.values(), gcs]:
+                u.close()
+        return first.text(), second.text(), code
+
+    first_log, second_log, code = asyncio.run(asyncio.wait_for(body(), 8 * WAIT_S))
+    assert code == 0, second_log
+    assert "Traceback" not in first_log + second_log

@@ -23,7 +23,7 @@ import pytest
 from fakes import GCS, LAYOUT, FakeUAV, optimum, until
 
 from mavroute.link.events import ACCEPTED, DUPLICATE, AttackNotice, FlowRequest
-from mavroute.state import STATE_FILE
+from mavroute.state import Q_INDEX_FILE, STATE_FILE
 
 pytestmark = pytest.mark.loopback
 
@@ -119,8 +119,9 @@ def test_after_kill_9_a_restart_resumes_the_attacked_set_flows_q_and_routes(tmp_
             assert json.loads((state_dir / STATE_FILE).read_text())["router"]["swarm"][
                 "attacked"] == [3]
             await until(lambda: chains(uavs, flows) == expected, WAIT_S, "recovered routes")
-            await until(lambda: sorted(json.loads((state_dir / STATE_FILE).read_text())["q"])
-                        == ["4", "5"], WAIT_S, "both Q-tables on disk")
+            await until(lambda: (state_dir / Q_INDEX_FILE).exists() and sorted(json.loads(
+                (state_dir / Q_INDEX_FILE).read_text())["tables"]) == ["4", "5"], WAIT_S,
+                "both Q-tables on disk")
             before = chains(uavs, flows)
             version_before = max(u.route_version for uav in uavs.values()
                                  for u in uav.routes.values())

@@ -14,7 +14,7 @@ from fakes import GCS, LAYOUT, Harness, optimum, run, until
 
 from mavroute import state as state_module
 from mavroute.link.events import ACCEPTED, DUPLICATE, AttackNotice, FlowRequest
-from mavroute.state import STATE_FILE, StateStore
+from mavroute.state import Q_INDEX_FILE, STATE_FILE, StateStore
 
 ROUTER = {"route_version": 3, "flows": [[1, 5]], "notices": {"250": [1, 2]},
           "swarm": {"origin": [47.0, 8.0, 100.0], "attacked": [3], "seen": [1, 3, 5]}}
@@ -60,14 +60,18 @@ def test_a_save_without_q_keeps_the_previous_q_file(tmp_path):
     assert loaded["router"]["flows"] == [[1, 5], [7, 4]] and 5 in loaded["q"]
 
 
-def test_a_new_q_file_replaces_the_old_one_only_after_state_json_names_it(tmp_path):
+def q_index(directory):
+    return json.loads((directory / Q_INDEX_FILE).read_text())["tables"]
+
+
+def test_a_new_q_file_replaces_the_old_one_only_after_the_q_index_names_it(tmp_path):
     store = StateStore(tmp_path)
     store.save({"router": ROUTER, "signing": {}}, q=q_tables(1))
-    first = json.loads((tmp_path / STATE_FILE).read_text())["q_file"]
+    first = q_index(tmp_path)["5"]["file"]
     store.save({"router": ROUTER, "signing": {}}, q=q_tables(2))
-    second = json.loads((tmp_path / STATE_FILE).read_text())["q_file"]
+    second = q_index(tmp_path)["5"]["file"]
     assert first != second
-    assert sorted(p.name for p in tmp_path.glob("q-*.npz")) == [second]
+    assert sorted(p.name for p in tmp_path.glob("q-*.npy")) == [second]
 
 
 def test_a_crash_before_the_rename_leaves_the_previous_state(tmp_path, monkeypatch):
@@ -89,9 +93,73 @@ def test_a_crash_before_the_rename_leaves_the_previous_state(tmp_path, monkeypat
     loaded = reopened.load()
     assert loaded["router"]["flows"] == [[1, 5]]
     np.testing.assert_array_equal(loaded["q"][5]["values"], q_tables(1)[5]["values"])
-    # The half-done save left a temporary and an unnamed Q file: both are gone now.
+    # The failed save left no temporary file, and no Q file the index does not name.
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
-        [STATE_FILE, "lock", json.loads((tmp_path / STATE_FILE).read_text())["q_file"]])
+        [STATE_FILE, Q_INDEX_FILE, "lock", q_index(tmp_path)["5"]["file"]])
+
+
+def test_a_q_write_that_fails_leaves_the_state_and_no_temporary_file(tmp_path, monkeypatch):
+    """ENOSPC on the Q file: state.json (written first, on its own) is on disk; the Q index
+    is unchanged; nothing half-written stays behind, whatever the number of retries."""
+    store = StateStore(tmp_path)
+    store.save({"router": ROUTER, "signing": {}}, q=q_tables(1))
+    real = np.save
+
+    def full(f, *args, **kwargs):
+        f.write(b"\x93NUMPY partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(state_module.np, "save", full)
+    new_router = {**ROUTER, "swarm": {**ROUTER["swarm"], "attacked": [3, 4]}}
+    for _ in range(3):
+        with pytest.raises(OSError):
+            store.save({"router": new_router, "signing": {}}, q=q_tables(2))
+    monkeypatch.setattr(state_module.np, "save", real)
+    assert not list(tmp_path.glob(".*.tmp"))
+    store.close()
+    loaded = StateStore(tmp_path).load()
+    assert loaded["router"]["swarm"]["attacked"] == [3, 4]
+    np.testing.assert_array_equal(loaded["q"][5]["values"], q_tables(1)[5]["values"])
+
+
+def test_only_the_q_tables_that_changed_are_written_within_the_byte_budget(tmp_path):
+    store = StateStore(tmp_path)
+    tables = {d: {**q_tables(d)[5], "destination": d} for d in range(1, 9)}
+    size = store.save_q(tables)
+    one = size // 8
+    assert store.save_q(tables) == 0  # nothing changed: nothing written
+    tables[3] = {**q_tables(99)[5], "destination": 3}
+    assert store.save_q(tables) == one  # one changed: one written
+    for d in (1, 2, 4):
+        tables[d] = {**q_tables(100 + d)[5], "destination": d}
+    assert store.save_q(tables, max_bytes=one) == one and store.q_pending == 2
+    assert store.save_q(tables, max_bytes=2 * one) == 2 * one and store.q_pending == 0
+    del tables[8]  # a destination no flow needs any more
+    store.save_q(tables)
+    assert "8" not in q_index(tmp_path) and len(list(tmp_path.glob("q-*.npy"))) == 7
+    store.close()
+    loaded = StateStore(tmp_path)
+    loaded.save_state({"router": ROUTER, "signing": {}})
+    q = loaded.load()["q"]
+    assert sorted(q) == list(range(1, 8))
+    for d in q:
+        np.testing.assert_array_equal(q[d]["values"], tables[d]["values"])
+
+
+def test_a_directory_of_the_older_layout_is_read(tmp_path):
+    """state.json naming one q-00000001.npz (the layout before per-destination files)."""
+    values = q_tables()[5]["values"]
+    with open(tmp_path / "q-00000001.npz", "wb") as f:
+        np.savez(f, q_5=values)
+    (tmp_path / STATE_FILE).write_text(json.dumps(
+        {"format": "mavroute-state", "version": 1, "router": ROUTER, "signing": SIGNING,
+         "q_file": "q-00000001.npz", "q": {"5": {"destination": 4, "array": "q_5"}}}))
+    store = StateStore(tmp_path)
+    loaded = store.load()
+    assert loaded["router"] == ROUTER
+    np.testing.assert_array_equal(loaded["q"][5]["values"], values)
+    store.save_q(loaded["q"])  # the new layout takes over; the old file goes
+    assert not (tmp_path / "q-00000001.npz").exists() and "5" in q_index(tmp_path)
 
 
 @pytest.mark.parametrize("content", [
@@ -118,21 +186,21 @@ def test_a_corrupt_state_file_is_set_aside_reported_and_loads_as_nothing(tmp_pat
 
 def test_a_corrupt_q_file_is_set_aside_and_the_state_is_used_without_it(tmp_path, caplog):
     saved(tmp_path, q_tables())
-    (q_file,) = tmp_path.glob("q-*.npz")
-    q_file.write_bytes(b"PK\x03\x04 not really a zip")
+    (q_file,) = tmp_path.glob("q-*.npy")
+    q_file.write_bytes(b"\x93NUMPY not really an array")
     with caplog.at_level("ERROR", logger="mavroute.state"):
         loaded = StateStore(tmp_path).load()
     assert loaded["router"] == ROUTER and loaded["q"] == {}
     (aside,) = corrupt_files(tmp_path)
-    assert aside.startswith(q_file.name + ".corrupt-") and "cannot read the Q-tables" in caplog.text
+    assert aside.startswith(q_file.name + ".corrupt-") and "cannot read the Q-table" in caplog.text
 
 
 def test_q_files_are_never_unpickled(tmp_path):
     """An object array in the Q file would need pickle to load: it is refused instead."""
     saved(tmp_path, q_tables())
-    (q_file,) = tmp_path.glob("q-*.npz")
+    (q_file,) = tmp_path.glob("q-*.npy")
     with open(q_file, "wb") as f:
-        np.savez(f, q_5=np.array([{"evil": 1}], dtype=object))  # written with pickle
+        np.save(f, np.array([{"evil": 1}], dtype=object), allow_pickle=True)  # with pickle
     loaded = StateStore(tmp_path).load()
     assert loaded["q"] == {} and len(corrupt_files(tmp_path)) == 1
 
@@ -141,8 +209,9 @@ def test_q_files_of_a_state_set_aside_or_never_named_are_removed(tmp_path):
     saved(tmp_path, q_tables())
     (tmp_path / STATE_FILE).write_bytes(b"corrupt")
     (tmp_path / "q-00000099.npz").write_bytes(b"orphan")
+    (tmp_path / "q-007-00000099.npy").write_bytes(b"orphan")
     assert StateStore(tmp_path).load() is None
-    assert list(tmp_path.glob("q-*.npz")) == [] and len(corrupt_files(tmp_path)) == 1
+    assert list(tmp_path.glob("q-*.np?")) == [] and len(corrupt_files(tmp_path)) == 1
 
 
 def test_two_services_cannot_share_a_state_directory(tmp_path):
@@ -250,20 +319,29 @@ def test_a_corrupt_state_file_makes_the_service_start_clean_and_say_so(tmp_path,
     assert "router state" in caplog.text and "set aside" in caplog.text
 
 
-def test_a_failing_disk_is_counted_and_acks_still_go_out(tmp_path, monkeypatch):
+def test_a_failing_disk_holds_the_ack_until_the_state_is_on_disk(tmp_path, monkeypatch):
+    """An ACCEPTED ack promises the notice is on disk: while state.json cannot be written it
+    is held (the save is retried, the sender retries too), and sent once the disk takes it."""
     async def body():
         async with Harness(flows=((1, 5),), state_dir=tmp_path) as h:
             await h.fly()
+            store = h.service.store
+            real = store.save_state
 
             def full(*args, **kwargs):
                 raise OSError(28, "No space left on device")
 
-            monkeypatch.setattr(h.service.store, "save", full)
+            monkeypatch.setattr(store, "save_state", full)
             gcs = await h.ground()
             gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
-            await until(lambda: gcs.acks(), what="the ACK despite the disk")
-            assert h.service.counters["state_save_failed"] >= 1
-            assert h.service.router.nodes.attacked == {3}
+            await until(lambda: h.service.counters["state_save_failed"] >= 2,
+                        what="a failed save and its retry")
+            assert h.service.router.nodes.attacked == {3}  # applied, routing goes on
+            assert gcs.acks() == [] and h.service.held_acks == 1
+            monkeypatch.setattr(store, "save_state", real)  # the disk has room again
+            await until(lambda: gcs.acks(), what="the ACK once the state is on disk")
+            assert gcs.acks()[0].result == ACCEPTED
+            assert read_state(tmp_path)["router"]["swarm"]["attacked"] == [3]
 
     run(body())
 
