@@ -74,8 +74,10 @@ logger = logging.getLogger("mavroute.service")
 TLOG_FLUSH_S = 1.0
 STATE_RETRY_S = 1.0
 """Wait after a failed save before the next try."""
-Q_SAVE_BYTES_PER_S = 8 << 20
-"""At most this many bytes of Q files a second, on average (one table is written at least)."""
+Q_SAVE_BYTES_PER_S = 1 << 20
+"""Q files are written at most this fast on average: a save writes tables up to
+``Q_SAVE_BYTES_PER_S * q_save_interval_s`` bytes (at least one table), and the next waits
+until the rate allows what it wrote."""
 MAX_HELD_ACKS = 4096
 """ACKs waiting for the disk; beyond this the oldest is dropped (its sender retries)."""
 
@@ -599,11 +601,14 @@ class RoutingService:
         """Write the changed Q-tables, at most ``Q_SAVE_BYTES_PER_S`` worth per interval."""
         route_version, now = self.router.route_version, self.clock()
         _, tables = self.engine.snapshot(q=True)
-        budget = None if final else int(Q_SAVE_BYTES_PER_S * self.config.q_save_interval_s)
-        self._next_q_save_s = now + self.config.q_save_interval_s
+        interval_s = self.config.q_save_interval_s
+        budget = None if final else int(Q_SAVE_BYTES_PER_S * interval_s)
+        self._next_q_save_s = now + interval_s
         try:
-            await asyncio.get_running_loop().run_in_executor(
+            written = await asyncio.get_running_loop().run_in_executor(
                 self._state_executor, self._store.save_q, tables or {}, budget)
+            # a table larger than the budget: wait until the rate allows what was written
+            self._next_q_save_s = now + max(interval_s, written / Q_SAVE_BYTES_PER_S)
         except Exception as exc:  # noqa: BLE001 - only the warm start is not on disk
             self.counters["q_save_failed"] += 1
             self._errors.log(logging.ERROR, "q save", now, "cannot save the Q-tables in %s: "

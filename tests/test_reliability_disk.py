@@ -11,14 +11,19 @@ import asyncio
 import json
 import os
 import signal
+import stat
 import subprocess
+import time
 
+import numpy as np
 import pytest
-from fakes import GCS, LAYOUT, FakeUAV, optimum, until
+from fakes import GCS, LAYOUT, FakeUAV, Harness, optimum, until
 from test_reliability_restart import WAIT_S, Serve, chains, free_udp_port
 
 from mavroute.link.events import ACCEPTED, AttackNotice
-from mavroute.state import STATE_FILE
+from mavroute import state as state_module
+from mavroute.service import Q_SAVE_BYTES_PER_S
+from mavroute.state import STATE_FILE, StateStore
 
 pytestmark = pytest.mark.loopback
 
@@ -160,3 +165,61 @@ def _kill_9_on_a_small_disk(state_dir):
     first_log, second_log, code = asyncio.run(asyncio.wait_for(body(), 8 * WAIT_S))
     assert code == 0, second_log
     assert "Traceback" not in first_log + second_log
+
+
+# --- item 14: write only what changed, at a bounded rate -------------------------------------
+
+FLAP_FLOWS = ((1, 5), (7, 4), (6, 3), (5, 2), (2, 7), (4, 1))
+
+
+def test_a_flapping_link_writes_the_q_tables_at_a_bounded_rate(tmp_path, monkeypatch):
+    """Six destinations, UAV 6 flying out of range and back every 0.25 s: every flap is a
+    recompute that changes every Q-table, yet the bytes fsynced stay within the Q write rate
+    (one 254 x 254 table is 516 KB; rewriting them all each Q interval is 15 MB/s here)."""
+    synced = [0]
+    real_fsync = os.fsync
+
+    def counting_fsync(fd):
+        st = os.fstat(fd)
+        if stat.S_ISREG(st.st_mode):
+            synced[0] += st.st_size
+        return real_fsync(fd)
+
+    monkeypatch.setattr(state_module.os, "fsync", counting_fsync)
+    table_bytes = 254 * 254 * 8
+
+    async def body():
+        async with Harness(flows=FLAP_FLOWS, state_dir=tmp_path, q_save_interval_s=0.2,
+                           max_speed_mps=None) as h:
+            await h.fly()
+            await until(lambda: all(f.computed for f in h.service.router.flows.values()),
+                        what="the first routes")
+            start_bytes, started = synced[0], time.monotonic()
+            version = h.service.router.route_version
+            far = False
+            while time.monotonic() - started < 3.0:
+                far = not far
+                h.uavs[6].report(xyz=(0, 3000, 100) if far else None)
+                for sysid, uav in h.uavs.items():
+                    if sysid != 6:
+                        uav.report()
+                await asyncio.sleep(0.25)
+            elapsed = time.monotonic() - started
+            flapped = h.service.router.route_version - version
+            written = synced[0] - start_bytes
+            router = h.service.router
+            return flapped, written, elapsed, router
+
+    flapped, written, elapsed, router = asyncio.run(asyncio.wait_for(body(), 60))
+    assert flapped >= 4, "the link did not flap"
+    bound = Q_SAVE_BYTES_PER_S * (elapsed + 0.2) + 2 * table_bytes + (256 << 10)
+    print(f"{flapped} recomputes in {elapsed:.1f} s: {written / 1e6:.1f} MB fsynced "
+          f"(bound {bound / 1e6:.1f} MB)")
+    assert written <= bound
+    # stop wrote every table that was still waiting: the disk has the final Q-tables
+    store = StateStore(tmp_path)
+    q = store.load()["q"]
+    store.close()
+    assert sorted(q) == router.q_destinations()
+    for dest in q:
+        np.testing.assert_array_equal(q[dest]["values"], router.q_table(dest).values)
