@@ -78,6 +78,10 @@ Q_SAVE_BYTES_PER_S = 1 << 20
 """Q files are written at most this fast on average: a save writes tables up to
 ``Q_SAVE_BYTES_PER_S * q_save_interval_s`` bytes (at least one table), and the next waits
 until the rate allows what it wrote."""
+MAX_TASK_RESTARTS = 5
+TASK_RESTART_WINDOW_S = 60.0
+"""A task that dies is restarted at once, at most MAX_TASK_RESTARTS times in this window;
+once more and the service stops with an error (``mavroute serve`` exits 1)."""
 MAX_HELD_ACKS = 4096
 """ACKs waiting for the disk; beyond this the oldest is dropped (its sender retries)."""
 
@@ -158,7 +162,13 @@ class RoutingService:
         self.sent: list[Outgoing] | None = [] if record_sent else None
         self._endpoint: UdpEndpoint | None = None
         self._tlog: TlogWriter | None = None
-        self._tasks: list[asyncio.Task] = []
+        self._tasks: dict[str, asyncio.Task] = {}
+        self._restarts: dict[str, list[float]] = {}  # task name -> monotonic restart times
+        self._stopping = False
+        self.failure: str | None = None
+        """Why the service stopped itself (a task kept dying), or None."""
+        self.failed = asyncio.Event()
+        """Set when a task died more often than :data:`MAX_TASK_RESTARTS` allows."""
         self._wake = asyncio.Event()
         self._timer_wake = asyncio.Event()
         self._timer_due_s = -math.inf  # the deadline the timer task sleeps towards
@@ -209,10 +219,10 @@ class RoutingService:
         if self._store is not None:
             self._state_executor = ThreadPoolExecutor(max_workers=1,
                                                       thread_name_prefix="mavroute-state")
-        self._tasks = [asyncio.create_task(self._recompute_loop(), name="mavroute-recompute"),
-                       asyncio.create_task(self._timer_loop(), name="mavroute-timer")]
+        self._spawn("mavroute-recompute", self._recompute_loop)
+        self._spawn("mavroute-timer", self._timer_loop)
         if self._store is not None:
-            self._tasks.append(asyncio.create_task(self._state_loop(), name="mavroute-state"))
+            self._spawn("mavroute-state", self._state_loop)
             self._state_wake.set()  # the first save: flows given on the command line
         host, port = self.local_address[:2]
         bound = f"udpin:{host}:{port}"
@@ -236,7 +246,8 @@ class RoutingService:
             try:
                 self.engine = Engine(cfg, self.wall, state, learn=self._learn)
                 restored = True
-            except ValueError as exc:
+            except (ValueError, TypeError, KeyError, OverflowError) as exc:
+                # a value the store's checks let through but the router or codec refuses
                 store.set_aside(store.path, f"{store.path}: {exc}")
                 self.engine = Engine(cfg, self.wall, learn=self._learn)  # start clean
         self.counters = self.engine.counters
@@ -253,7 +264,8 @@ class RoutingService:
 
         Safe to call twice.
         """
-        tasks, self._tasks = self._tasks, []
+        self._stopping = True
+        tasks, self._tasks = list(self._tasks.values()), {}
         for task in tasks:
             task.cancel()
         for task in tasks:
@@ -446,6 +458,42 @@ class RoutingService:
 
     # --- tasks -----------------------------------------------------------------------------
 
+    def _spawn(self, name: str, loop_fn: Callable) -> None:
+        """Start one of the service's tasks, supervised by :meth:`_task_done`."""
+        task = asyncio.create_task(loop_fn(), name=name)
+        task.add_done_callback(lambda t: self._task_done(name, loop_fn, t))
+        self._tasks[name] = task
+
+    def _task_done(self, name: str, loop_fn: Callable, task: asyncio.Task) -> None:
+        """A task ended: unless the service is stopping, that is a bug. Log it at once with
+        its traceback and start the task again; when it died more than
+        :data:`MAX_TASK_RESTARTS` times in :data:`TASK_RESTART_WINDOW_S`, stop the service
+        with an error (:attr:`failed`) instead of serving without it."""
+        if self._stopping or task.cancelled():
+            return
+        exc = task.exception() or RuntimeError(f"task {name} returned")
+        self.counters["task_failures"] += 1
+        logger.error("task %s died: %s: %s", name, type(exc).__name__, exc,
+                     exc_info=(type(exc), exc, exc.__traceback__))
+        now = time.monotonic()
+        recent = [t for t in self._restarts.get(name, []) if now - t < TASK_RESTART_WINDOW_S]
+        if len(recent) >= MAX_TASK_RESTARTS:
+            self.failure = (f"task {name} died {len(recent) + 1} times in "
+                            f"{TASK_RESTART_WINDOW_S:g} s; last: {type(exc).__name__}: {exc}")
+            logger.critical("stopping the service: %s", self.failure)
+            self.failed.set()
+            return
+        self._restarts[name] = [*recent, now]
+        if name == "mavroute-recompute" and self.engine.busy:
+            self.engine.abandon(self.router.schedule.in_flight)  # its flows stay due
+        logger.warning("task %s restarted (%d restart(s) in the last %g s)", name,
+                       len(recent) + 1, TASK_RESTART_WINDOW_S)
+        self._spawn(name, loop_fn)
+        self._wake.set()
+        self._timer_wake.set()
+        if self._store is not None:
+            self._state_wake.set()
+
     async def _in_worker(self, fn):
         """Run ``fn()`` in the learner thread (or here, without one)."""
         if self._executor is None:
@@ -633,13 +681,23 @@ class RoutingService:
 
 
 async def serve(config: ServiceConfig, stop: asyncio.Event | None = None) -> RoutingService:
-    """Run the service until ``stop`` is set (or the task is cancelled), then stop cleanly."""
+    """Run the service until ``stop`` is set (or the task is cancelled), then stop cleanly.
+
+    The service also stops when it fails (:attr:`RoutingService.failed`); its
+    :attr:`~RoutingService.failure` then says why.
+    """
     service = RoutingService(config)
     await service.start()
     try:
         if stop is None:
             stop = asyncio.Event()
-        await stop.wait()
+        stopped = asyncio.ensure_future(stop.wait())
+        failed = asyncio.ensure_future(service.failed.wait())
+        try:
+            await asyncio.wait({stopped, failed}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopped.cancel()
+            failed.cancel()
     finally:
         await service.stop()
         logger.info("stopped: %s", service.status_line())
@@ -647,16 +705,20 @@ async def serve(config: ServiceConfig, stop: asyncio.Event | None = None) -> Rou
 
 
 def run_service(config: ServiceConfig) -> int:
-    """``mavroute serve``: run until SIGINT or SIGTERM, then stop cleanly; returns 0.
+    """``mavroute serve``: run until SIGINT or SIGTERM, then stop cleanly; returns 0, or 1
+    when the service stopped itself on an internal failure (logged).
 
     Raises OSError (naming the endpoint) when the socket cannot be opened.
     """
-    async def main() -> None:
+    async def main() -> RoutingService:
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        await serve(config, stop)
+        return await serve(config, stop)
 
-    asyncio.run(main())
+    service = asyncio.run(main())
+    if service.failure is not None:
+        logger.error("mavroute serve failed: %s", service.failure)
+        return 1
     return 0

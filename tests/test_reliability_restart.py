@@ -20,7 +20,7 @@ import threading
 import time
 
 import pytest
-from fakes import GCS, LAYOUT, FakeUAV, optimum, until
+from fakes import GCS, KEY, LAYOUT, FakeUAV, optimum, until
 
 from mavroute.link.events import ACCEPTED, DUPLICATE, AttackNotice, FlowRequest
 from mavroute.state import Q_INDEX_FILE, STATE_FILE
@@ -187,6 +187,48 @@ def test_serve_sets_a_corrupt_state_file_aside_and_starts_clean(tmp_path):
     (aside,) = [p.name for p in state_dir.iterdir() if ".corrupt-" in p.name]
     assert (state_dir / aside).read_bytes().startswith(b'{"format"')
     assert json.loads((state_dir / STATE_FILE).read_text())["router"]["flows"] == [[1, 5]]
+
+
+@pytest.mark.parametrize("signing", [
+    {"timestamp": 2 ** 64, "streams": []},
+    {"timestamp": 5, "streams": [[250, 190, 0, 2 ** 48]]},
+    {"timestamp": 5, "streams": [[256, 190, 0, 7]]},
+], ids=["own-timestamp-2^64", "stream-timestamp-2^48", "sysid-256"])
+def test_serve_sets_aside_a_state_with_signing_values_out_of_range_and_routes(tmp_path, signing):
+    """A signing timestamp of 2**64 used to restore "fine": then every encode raised
+    struct.error, the recompute task died silently and no message was ever sent."""
+    state_dir = tmp_path / "state"
+    state_dir.mkdir()
+    (state_dir / STATE_FILE).write_text(json.dumps(
+        {"format": "mavroute-state", "version": 1, "signing": signing, "q": {},
+         "router": {"route_version": 3, "flows": [[1, 5]], "swarm": {"attacked": []}}}))
+    key_file = tmp_path / "key"
+    key_file.write_bytes(KEY)
+    port = free_udp_port()
+    serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow",
+                  "1:5", "--state-dir", str(state_dir), "--signing-key", str(key_file),
+                  "--debounce", "0.05", "--status", "0.5")
+
+    async def body():
+        uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}
+        try:
+            await until(lambda: serve.find("listening on"), WAIT_S, "the service")
+            for uav in uavs.values():
+                uav.report()
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == optimum(1, 5), WAIT_S,
+                        "the route, signed and sent")
+        finally:
+            for uav in uavs.values():
+                uav.close()
+
+    try:
+        asyncio.run(asyncio.wait_for(body(), 4 * WAIT_S))
+    finally:
+        code = serve.stop()
+    assert code == 0, serve.text()
+    assert serve.find(r"signing .* is not an integer in 0\.\.\d+.*set aside as "
+                      r"state\.json\.corrupt-"), serve.text()
+    assert "Traceback" not in serve.text()
 
 
 def test_serve_rejects_flag_combinations_that_cannot_work_with_exit_2():

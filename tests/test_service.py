@@ -299,3 +299,51 @@ def test_ingestion_keeps_draining_while_a_recompute_runs():
             assert during, "no datagram was handled while the learner ran: the loop was blocked"
 
     run(body())
+
+
+# --- supervision: a task that dies is logged at once and restarted, or stops the service ---
+
+
+def test_a_task_that_dies_is_logged_at_once_and_restarted(caplog):
+    h = Harness(flows=((1, 5),))
+    engine = h.service.engine
+    real = engine.start_recompute
+    calls = []
+
+    def dies_once(now):
+        calls.append(now)
+        if len(calls) == 1:
+            raise RuntimeError("injected failure")
+        return real(now)
+
+    engine.start_recompute = dies_once
+
+    async def body():
+        with caplog.at_level("ERROR", logger="mavroute.service"):
+            async with h:
+                await until(lambda: "task mavroute-recompute died" in caplog.text,
+                            what="the log line, while the service runs")
+                assert "injected failure" in caplog.text and "Traceback" in caplog.text
+                await h.fly()
+                await h.until_chain(1, 5, [1, 3, 4, 5])  # the restarted task routes
+                assert h.service.counters["task_failures"] == 1
+                assert h.service.failure is None
+
+    run(body())
+
+
+def test_serve_stops_with_exit_status_1_when_a_task_keeps_dying():
+    code = ("import sys\n"
+            "from mavroute.control import engine\n"
+            "def boom(self, now):\n"
+            "    raise RuntimeError('injected failure')\n"
+            "engine.Engine.start_recompute = boom\n"
+            "from mavroute.cli import main\n"
+            "sys.exit(main(['serve', '--listen', 'udpin:127.0.0.1:0', '--flow', '1:5',"
+            " '--status', '0']))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=WAIT_S * 6)
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.count("task mavroute-recompute died: RuntimeError") == 6
+    assert "stopping the service: task mavroute-recompute died 6 times" in proc.stderr
+    assert "mavroute serve failed" in proc.stderr

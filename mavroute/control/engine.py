@@ -22,6 +22,7 @@ A recompute is driven in steps so that the caller decides where the job runs::
 from __future__ import annotations
 
 import logging
+import struct
 import time
 from collections import Counter
 from collections.abc import Callable, Hashable, Iterable
@@ -329,7 +330,7 @@ class Engine:
         for item in messages:
             try:
                 data = self.codec.encode(item.event)
-            except (ValueError, TypeError) as exc:
+            except (ValueError, TypeError, struct.error) as exc:
                 self.counters["encode_failed"] += 1
                 logger.error("cannot encode %r: %s", item.event, exc)
                 continue
