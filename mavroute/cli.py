@@ -319,14 +319,32 @@ def run_replay(args) -> int:
     from .sendlog import send_log
 
     config = _service_config(args)
+    if args.to is not None:  # the service at --to routes: a routing flag here does nothing
+        from .service import ServiceConfig
+
+        unused = ServiceConfig()
+        for flag, value, default in (
+                ("--flow", args.flow, []), ("--origin", args.origin, None),
+                ("--o-min", args.o_min, unused.o_min_m), ("--o-max", args.o_max, unused.o_max_m),
+                ("--default-queue", args.default_queue, unused.default_queue),
+                ("--node-timeout", args.node_timeout, unused.node_timeout_s),
+                ("--sysid", args.sysid, unused.sysid), ("--compid", args.compid, unused.compid),
+                ("--algorithm", args.algorithm, unused.algorithm),
+                ("--episodes", args.episodes, unused.episodes), ("--seed", args.seed, unused.seed),
+                ("--debounce", args.debounce, unused.debounce_s),
+                ("--max-speed", args.max_speed, unused.max_speed_mps)):
+            if value != default:
+                raise UsageError(f"{flag} is a routing flag: with --to the service at {args.to} "
+                                 f"routes, give it to that service instead")
     try:
         if args.to is not None:
             out = asyncio.run(send_log(args.tlog, args.to, speed=args.speed, fast=args.fast))
             if args.json:
                 print_json(out)
             else:
-                print(f"sent {out['sent']} of {out['messages']} packets to {args.to}"
-                      f" ({out['send_errors']} send errors)")
+                unsent = out["messages"] - out["sent"]
+                print(f"sent {out['sent']} of the {out['messages']} packets the log holds to "
+                      f"{args.to} ({unsent} not sent, {out['send_errors']} send errors)")
             return EXIT_OK
         lines = None if args.quiet else (lambda line: print(line, file=sys.stderr))
         summary = replay(args.tlog, config, speed=args.speed, fast=args.fast, on_line=lines)
