@@ -51,7 +51,8 @@ class ReplaySummary:
     links: int
     """Undirected links among the UAVs in the final graph (an extra field)."""
     warnings: list[str] = field(default_factory=list)
-    """Things the user should know, e.g. that the link rule leaves the graph without links."""
+    """Things the user should know: the link rule leaves the graph without links, the log is
+    empty, its clock jumped, a flow names a sysid the log never has."""
 
     def to_json(self) -> dict:
         return {"messages": self.messages, "decoded": self.decoded, "dropped": self.dropped,

@@ -18,7 +18,13 @@ time between it and the world:
 
 The service never dies from a packet: the codec counts what it cannot parse, an exception
 while handling one event is logged (rate-limited), counted in ``handler_errors`` and that event
-dropped, and the timer and recompute tasks survive a failing step the same way.
+dropped, and the timer and recompute tasks survive a failing step the same way. A task that
+dies all the same is logged at once and restarted; one that keeps dying stops the service
+with an error (:attr:`RoutingService.failed`, exit status 1), never silently.
+
+Clocks: every interval, timeout, rate and deadline runs on a monotonic clock; the wall clock
+only stamps (tlog records, ROUTE_NEXT_HOP.time_usec, signing), so a stepped wall clock moves
+no timer. A refused tlog write stops recording, never routing.
 
 Attack notices are never lost: the sender retries until it gets a ROUTE_ATTACK_ACK, and with a
 state directory an ACCEPTED or DUPLICATE ack is held until the state.json that contains the

@@ -185,6 +185,8 @@ class StateStore:
         state = self._load_state() if self.path.exists() else None
         if state is not None:
             state["q"] = self._load_q(state.pop("legacy_q", None))
+        else:  # the Q index of a state set aside (or deleted) goes with it
+            self.q_index_path.unlink(missing_ok=True)
         self._remove_unnamed_q_files()
         return state
 

@@ -212,6 +212,7 @@ def test_q_files_of_a_state_set_aside_or_never_named_are_removed(tmp_path):
     (tmp_path / "q-007-00000099.npy").write_bytes(b"orphan")
     assert StateStore(tmp_path).load() is None
     assert list(tmp_path.glob("q-*.np?")) == [] and len(corrupt_files(tmp_path)) == 1
+    assert not (tmp_path / Q_INDEX_FILE).exists()
 
 
 def test_two_services_cannot_share_a_state_directory(tmp_path):
