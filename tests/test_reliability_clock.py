@@ -134,3 +134,32 @@ def test_replay_of_a_log_stepped_back_an_hour_routes_the_rest(tmp_path):
     assert all(f["reachable"] for f in summary.flows), summary.flows
     assert summary.dropped.get("too_fast", 0) == 0
     assert any("jump" in w for w in summary.warnings), summary.warnings
+
+
+# --- the engine: route stamps in wall time, timers in engine time ----------------------------
+
+
+def test_the_engine_stamps_routes_with_the_wall_clock_and_keeps_a_refresh_stamp_stable():
+    from mavroute.control.engine import Engine
+    from mavroute.link.events import RouteUpdate
+
+    wall = [T0_USEC / 1e6]
+    engine = Engine(ServiceConfig(origin=FRAME, flows=((1, 5),), debounce_s=0.05),
+                    clock=lambda: wall[0])
+    for sysid, xyz in LAYOUT.items():
+        codec = Codec(sysid, 1)
+        lat, lon, alt = FRAME.to_geodetic(*xyz)
+        engine.receive(codec.encode(PositionReport(sysid, 1, 0, lat, lon, alt)), ("uav", sysid),
+                       100.0)
+    out = engine.recompute_now(100.0)  # engine time 100 s: a monotonic clock's reading
+    assert out.messages
+
+    def stamps(now):
+        return {d.messages[0].event.time_usec for d in engine.datagrams(out.messages, now)
+                if isinstance(d.messages[0].event, RouteUpdate)}
+
+    assert stamps(100.0) == {T0_USEC}  # the wall clock's reading when the route was made
+    wall[0] += 0.25  # drift smaller than WALL_STEP_S: the same stamp on a re-send
+    assert stamps(100.0) == {T0_USEC}
+    wall[0] -= HOUR_S  # the wall clock stepped back an hour
+    assert stamps(100.0) == {T0_USEC + 250_000 - int(HOUR_S * 1e6)}
