@@ -12,16 +12,25 @@ time between it and the world:
 - one task sleeps until the engine's next deadline (timeouts, link check, debounce, repeats,
   refresh), the tlog flush or the status line, or until ingestion brings a deadline forward;
 - with ``state_dir``, one task saves the state (:mod:`mavroute.state`) after every change that
-  a restart must not lose, at most once per ``state_save_interval_s`` (Q-tables at most once
-  per ``q_save_interval_s``), in a thread of its own.
+  a restart must not lose, at most once per ``state_save_interval_s``, in a thread of its
+  own; the Q-tables that changed follow at most once per ``q_save_interval_s`` and at most
+  :data:`Q_SAVE_BYTES_PER_S` on average.
 
 The service never dies from a packet: the codec counts what it cannot parse, an exception
 while handling one event is logged (rate-limited), counted in ``handler_errors`` and that event
-dropped, and the timer and recompute tasks survive a failing step the same way.
+dropped, and the timer and recompute tasks survive a failing step the same way. A task that
+dies all the same is logged at once and restarted; one that keeps dying stops the service
+with an error (:attr:`RoutingService.failed`, exit status 1), never silently.
+
+Clocks: every interval, timeout, rate and deadline runs on a monotonic clock; the wall clock
+only stamps (tlog records, ROUTE_NEXT_HOP.time_usec, signing), so a stepped wall clock moves
+no timer. A refused tlog write stops recording, never routing.
 
 Attack notices are never lost: the sender retries until it gets a ROUTE_ATTACK_ACK, and with a
-state directory an ACCEPTED or DUPLICATE ack is held until the state that contains the notice
-is on disk. The recompute does not wait for the disk; only the ack does.
+state directory an ACCEPTED or DUPLICATE ack is held until the state.json that contains the
+notice is on disk (never the Q-tables: those are written apart, best-effort). A save the disk
+refuses releases nothing: it is tried again, and the sender's retries are answered once it
+succeeds. The recompute does not wait for the disk; only the ack does.
 
 Use it in-process::
 
@@ -72,8 +81,33 @@ logger = logging.getLogger("mavroute.service")
 TLOG_FLUSH_S = 1.0
 STATE_RETRY_S = 1.0
 """Wait after a failed save before the next try."""
+Q_SAVE_BYTES_PER_S = 1 << 20
+"""Q files are written at most this fast on average: a save writes tables up to
+``Q_SAVE_BYTES_PER_S * q_save_interval_s`` bytes (at least one table), and the next waits
+until the rate allows what it wrote."""
+MAX_TASK_RESTARTS = 5
+TASK_RESTART_WINDOW_S = 60.0
+"""A task that dies is restarted at once, at most MAX_TASK_RESTARTS times in this window;
+once more and the service stops with an error (``mavroute serve`` exits 1)."""
 MAX_HELD_ACKS = 4096
 """ACKs waiting for the disk; beyond this the oldest is dropped (its sender retries)."""
+
+
+class AnchoredClock:
+    """Monotonic seconds that read as UNIX seconds: the wall clock at construction plus the
+    monotonic time since. A step of the wall clock later moves nothing.
+
+    >>> clock = AnchoredClock(lambda: 5.0, lambda: 1_700_000_000.0)
+    >>> clock()
+    1700000000.0
+    """
+
+    def __init__(self, monotonic: Callable[[], float], wall: Callable[[], float]):
+        self._monotonic = monotonic
+        self._offset_s = wall() - monotonic()
+
+    def __call__(self) -> float:
+        return self._monotonic() + self._offset_s
 
 
 class RoutingService:
@@ -82,9 +116,16 @@ class RoutingService:
     Parameters
     ----------
     config : ServiceConfig
-    clock : callable
-        UNIX time in seconds (default :func:`time.time`). It stamps the tlog and
-        ROUTE_NEXT_HOP.time_usec and drives every timer, as log time drives a replay.
+    clock : callable, optional
+        One clock for both roles below (tests that step time by hand); None takes
+        ``monotonic`` and ``wall``.
+    monotonic : callable
+        Seconds that never go back (default :func:`time.monotonic`): every interval,
+        timeout, rate and deadline of the service runs on it (:attr:`clock`).
+    wall : callable
+        UNIX seconds (default :func:`time.time`), for timestamps only: the tlog records,
+        ROUTE_NEXT_HOP.time_usec and the codec's signing clock. A step of the wall clock
+        (NTP, an operator, a bad RTC) moves no timer.
     record_sent : bool
         Keep every message sent in :attr:`sent` (tests and demos).
     learn : callable, optional
@@ -98,25 +139,43 @@ class RoutingService:
     counters : collections.Counter
         ``datagrams_in``, ``messages_out``, ``send_failed``, ``encode_failed``,
         ``handler_errors`` (events dropped by an internal error), ``recompute_failed``,
-        ``timer_errors``, ``tlog_unrecorded``, and with a state directory ``state_saves``,
-        ``state_save_failed``, ``state_set_aside`` (corrupt files renamed at start) and
+        ``timer_errors``, ``tlog_unrecorded``, ``tlog_failed`` (a tlog write refused: recording
+        stopped), and with a state directory ``state_saves``,
+        ``state_save_failed`` (state.json refused: the ACKs it holds wait), ``q_saves``,
+        ``q_save_failed``, ``state_set_aside`` (corrupt files renamed at start) and
         ``acks_dropped`` (held ACKs dropped when too many waited).
     sent : list of Outgoing or None
         When ``record_sent=True``, every message sent, in order (tests and demos).
+    clock : callable
+        The engine's time: monotonic seconds, anchored to the wall clock at construction
+        (so they read as UNIX seconds until the wall clock is stepped).
+    wall : callable
+        The wall clock.
     """
 
     def __init__(self, config: ServiceConfig = ServiceConfig(),
-                 clock: Callable[[], float] = time.time, record_sent: bool = False,
-                 learn: Callable | None = None):
+                 clock: Callable[[], float] | None = None, record_sent: bool = False,
+                 learn: Callable | None = None, *,
+                 monotonic: Callable[[], float] = time.monotonic,
+                 wall: Callable[[], float] = time.time):
         self.config = config
-        self.clock = clock
+        if clock is not None:
+            monotonic = wall = clock
+        self.wall = wall
+        self.clock = clock if clock is not None else AnchoredClock(monotonic, wall)
         self._learn = learn
-        self.engine = Engine(config, clock, learn=learn)
+        self.engine = Engine(config, wall, learn=learn)
         self.counters: Counter[str] = self.engine.counters
         self.sent: list[Outgoing] | None = [] if record_sent else None
         self._endpoint: UdpEndpoint | None = None
         self._tlog: TlogWriter | None = None
-        self._tasks: list[asyncio.Task] = []
+        self._tasks: dict[str, asyncio.Task] = {}
+        self._restarts: dict[str, list[float]] = {}  # task name -> monotonic restart times
+        self._stopping = False
+        self.failure: str | None = None
+        """Why the service stopped itself (a task kept dying), or None."""
+        self.failed = asyncio.Event()
+        """Set when a task died more often than :data:`MAX_TASK_RESTARTS` allows."""
         self._wake = asyncio.Event()
         self._timer_wake = asyncio.Event()
         self._timer_due_s = -math.inf  # the deadline the timer task sleeps towards
@@ -132,6 +191,7 @@ class RoutingService:
         self._held: list[tuple[int, Outgoing]] = []  # (state_version, ACK) waiting for disk
         self.http: HttpServer | None = None
         """The live view's server (``http`` in the config), once started."""
+        self._tlog_stopped: str | None = None  # why recording stopped (a write failed)
 
     @property
     def codec(self):
@@ -169,10 +229,10 @@ class RoutingService:
         if self._store is not None:
             self._state_executor = ThreadPoolExecutor(max_workers=1,
                                                       thread_name_prefix="mavroute-state")
-        self._tasks = [asyncio.create_task(self._recompute_loop(), name="mavroute-recompute"),
-                       asyncio.create_task(self._timer_loop(), name="mavroute-timer")]
+        self._spawn("mavroute-recompute", self._recompute_loop)
+        self._spawn("mavroute-timer", self._timer_loop)
         if self._store is not None:
-            self._tasks.append(asyncio.create_task(self._state_loop(), name="mavroute-state"))
+            self._spawn("mavroute-state", self._state_loop)
             self._state_wake.set()  # the first save: flows given on the command line
         host, port = self.local_address[:2]
         bound = f"udpin:{host}:{port}"
@@ -211,11 +271,12 @@ class RoutingService:
         restored = False
         if state is not None:
             try:
-                self.engine = Engine(cfg, self.clock, state, learn=self._learn)
+                self.engine = Engine(cfg, self.wall, state, learn=self._learn)
                 restored = True
-            except ValueError as exc:
+            except (ValueError, TypeError, KeyError, OverflowError) as exc:
+                # a value the store's checks let through but the router or codec refuses
                 store.set_aside(store.path, f"{store.path}: {exc}")
-                self.engine = Engine(cfg, self.clock, learn=self._learn)  # start clean
+                self.engine = Engine(cfg, self.wall, learn=self._learn)  # start clean
         self.counters = self.engine.counters
         self.counters["state_set_aside"] = len(store.set_aside_paths)
         if restored:
@@ -230,7 +291,8 @@ class RoutingService:
 
         Safe to call twice.
         """
-        tasks, self._tasks = self._tasks, []
+        self._stopping = True
+        tasks, self._tasks = list(self._tasks.values()), {}
         for task in tasks:
             task.cancel()
         for task in tasks:
@@ -308,9 +370,13 @@ class RoutingService:
                 f"{c['notices_replayed']} | flows refused "
                 f"{c['flows_refused']} | drops: {drops} | duplicate addresses: "
                 f"{conflicts or 'none'} | errors {own['handler_errors']}")
+        if self.config.tlog_path is not None:
+            line += (f" | tlog stopped after {own['tlog_failed']} failed write(s): "
+                     f"{self._tlog_stopped}" if self._tlog_stopped else " | tlog recording")
         if self._store is not None:
             line += (f" | state saves {own['state_saves']} failed {own['state_save_failed']}"
-                     f" set aside {own['state_set_aside']}")
+                     f" set aside {own['state_set_aside']} | q saves {own['q_saves']} failed "
+                     f"{own['q_save_failed']}, {self._store.bytes_written} bytes written")
         return line
 
     # --- ingestion (runs in the datagram callback) ----------------------------------------
@@ -318,7 +384,7 @@ class RoutingService:
     def _on_datagram(self, data: bytes, addr) -> None:
         now = self.clock()
         if self._tlog is not None:
-            self._record(data, now)
+            self._record(data)
         out = self.engine.receive(data, addr, now)
         if out.messages:
             self._send_acks(out.messages, now)
@@ -359,11 +425,10 @@ class RoutingService:
 
     def _send(self, out: Iterable[Outgoing], now: float) -> None:
         """Send the messages, one datagram per address (:meth:`Engine.datagrams`)."""
-        stamp = int(now * 1e6)
-        for datagram in self.engine.datagrams(out):
+        stamp = self._wall_usec()
+        for datagram in self.engine.datagrams(out, now):
             if self._tlog is not None:
-                for packet in datagram.packets:
-                    self._tlog.write(packet, stamp)
+                self._tlog_write(datagram.packets, stamp)
             if self.sent is not None:
                 self.sent.extend(datagram.messages)
             endpoint = self._endpoint
@@ -374,19 +439,89 @@ class RoutingService:
             else:
                 self.counters["send_failed"] += n
 
-    def _record(self, data: bytes, now: float) -> None:
+    def _wall_usec(self) -> int:
+        """The wall clock in microseconds, for tlog records."""
+        return int(self.wall() * 1e6)
+
+    def _record(self, data: bytes) -> None:
         """Write each whole MAVLink packet of a received datagram to the tlog."""
-        stamp = int(now * 1e6)
+        packets = []
         i, n = 0, len(data)
         while i < n:
             length = packet_length(data, i)
             if length == 0 or i + length > n:
                 self.counters["tlog_unrecorded"] += 1  # not a packet: a tlog cannot hold it
-                return
-            self._tlog.write(data[i:i + length], stamp)
+                break
+            packets.append(data[i:i + length])
             i += length
+        if packets:
+            self._tlog_write(packets, self._wall_usec())
+
+    def _tlog_write(self, packets: list[bytes], stamp: int) -> None:
+        """Record ``packets``; a failing tlog stops recording, never routing."""
+        try:
+            for packet in packets:
+                self._tlog.write(packet, stamp)
+        except (OSError, ValueError) as exc:
+            self._stop_recording(exc)
+
+    def _tlog_flush(self) -> None:
+        try:
+            self._tlog.flush()
+        except (OSError, ValueError) as exc:
+            self._stop_recording(exc)
+
+    def _stop_recording(self, exc: Exception) -> None:
+        """The tlog refused a write (a full disk, /dev/full, a bad stamp): count it, say so
+        once, and record nothing more; routing goes on."""
+        tlog, self._tlog = self._tlog, None
+        self.counters["tlog_failed"] += 1
+        self._tlog_stopped = f"{exc.__class__.__name__}: {exc}"
+        logger.error("tlog %s: write failed (%s): recording stopped, routing goes on",
+                     self.config.tlog_path, exc)
+        if tlog is not None:
+            try:
+                tlog.close()
+            except (OSError, ValueError):
+                pass  # the buffered records are lost with the disk that refused them
 
     # --- tasks -----------------------------------------------------------------------------
+
+    def _spawn(self, name: str, loop_fn: Callable) -> None:
+        """Start one of the service's tasks, supervised by :meth:`_task_done`."""
+        task = asyncio.create_task(loop_fn(), name=name)
+        task.add_done_callback(lambda t: self._task_done(name, loop_fn, t))
+        self._tasks[name] = task
+
+    def _task_done(self, name: str, loop_fn: Callable, task: asyncio.Task) -> None:
+        """A task ended: unless the service is stopping, that is a bug. Log it at once with
+        its traceback and start the task again; when it died more than
+        :data:`MAX_TASK_RESTARTS` times in :data:`TASK_RESTART_WINDOW_S`, stop the service
+        with an error (:attr:`failed`) instead of serving without it."""
+        if self._stopping or task.cancelled():
+            return
+        exc = task.exception() or RuntimeError(f"task {name} returned")
+        self.counters["task_failures"] += 1
+        logger.error("task %s died: %s: %s", name, type(exc).__name__, exc,
+                     exc_info=(type(exc), exc, exc.__traceback__))
+        now = time.monotonic()
+        recent = [t for t in self._restarts.get(name, []) if now - t < TASK_RESTART_WINDOW_S]
+        if len(recent) >= MAX_TASK_RESTARTS:
+            self.failure = (f"task {name} died {len(recent) + 1} times in "
+                            f"{TASK_RESTART_WINDOW_S:g} s; last: {type(exc).__name__}: {exc}")
+            logger.critical("stopping the service: %s", self.failure)
+            self.failed.set()
+            return
+        self._restarts[name] = [*recent, now]
+        if name == "mavroute-recompute" and self.engine.busy:
+            self.engine.abandon(self.router.schedule.in_flight)  # its flows stay due
+        logger.warning("task %s restarted (%d restart(s) in the last %g s)", name,
+                       len(recent) + 1, TASK_RESTART_WINDOW_S)
+        self._spawn(name, loop_fn)
+        self._wake.set()
+        self._timer_wake.set()
+        if self._store is not None:
+            self._state_wake.set()
 
     async def _in_worker(self, fn):
         """Run ``fn()`` in the learner thread (or here, without one)."""
@@ -439,7 +574,7 @@ class RoutingService:
             times.append(next_flush_s)
         if self.config.status_s > 0:
             times.append(next_status_s)
-        if self._store is not None and self.router.route_version != self._q_saved_version:
+        if self._store is not None and self._q_due():
             times.append(self._next_q_save_s)
         return min((t for t in times if t is not None), default=math.inf)
 
@@ -474,7 +609,7 @@ class RoutingService:
                 if self._store is not None and self._state_due(now):
                     self._state_wake.set()
                 if self._tlog is not None and now >= next_flush:
-                    self._tlog.flush()
+                    self._tlog_flush()
                     next_flush = now + TLOG_FLUSH_S
                 if cfg.status_s > 0 and now >= next_status:
                     next_status = now + cfg.status_s
@@ -486,66 +621,112 @@ class RoutingService:
 
     # --- state (with --state-dir) ----------------------------------------------------------
 
+    def _q_due(self) -> bool:
+        """Q-tables changed since they were last written (or some wait for their turn)."""
+        return self.router.route_version != self._q_saved_version or self._store.q_pending > 0
+
     def _state_due(self, now: float) -> bool:
         """True when something is not on disk yet: a change, or Q-tables past their interval."""
-        router = self.router
-        return router.state_version != self._durable_version or (
-            router.route_version != self._q_saved_version and now >= self._next_q_save_s)
+        return self.router.state_version != self._durable_version or (
+            self._q_due() and now >= self._next_q_save_s)
 
     async def _state_loop(self) -> None:
-        """Save the state whenever it changed, at most once per ``state_save_interval_s``."""
+        """Save the state whenever it changed, at most once per ``state_save_interval_s``;
+        after a failed save, try again ``STATE_RETRY_S`` later (the held ACKs wait)."""
         while True:
             await self._state_wake.wait()
             self._state_wake.clear()
             saved = await self._save_state()
+            if not saved:
+                self._state_wake.set()
             await asyncio.sleep(self.config.state_save_interval_s if saved else STATE_RETRY_S)
 
     async def _save_state(self, final: bool = False) -> bool:
-        """Write the state in the state thread, then send the ACKs it makes durable.
+        """Write state.json in the state thread, send the ACKs it makes durable, then write
+        the Q-tables that changed if they are due.
 
         The snapshot is taken here, on the event loop, so it is consistent. Returns False
-        when the disk refused (logged and counted; the held ACKs are sent anyway, since
-        the notice is applied and holding them would only make their senders retry).
+        when the disk refused state.json (logged and counted): the held ACKs stay held and
+        the save is tried again (their senders retry meanwhile); on the final save they are
+        dropped, never sent as if durable. A refused Q write is counted (``q_save_failed``)
+        and tried again at the next Q interval: Q-tables are only a warm start.
         """
         router, now = self.router, self.clock()
-        version, route_version = router.state_version, router.route_version
-        with_q = route_version != self._q_saved_version and (final or now >= self._next_q_save_s)
-        if version == self._durable_version and not with_q:
-            return True
-        state, q = self.engine.snapshot(q=with_q)
+        version = router.state_version
         loop = asyncio.get_running_loop()
-        try:
-            await loop.run_in_executor(self._state_executor, self._store.save, state, q)
-        except Exception as exc:  # noqa: BLE001 - a full disk must not stop routing
-            self.counters["state_save_failed"] += 1
-            self._errors.log(logging.ERROR, "state save", now, "cannot save the state in %s: "
-                             "%s", self._store.directory, exc)
+        if version != self._durable_version:
+            state, _ = self.engine.snapshot(q=False)
+            try:
+                await loop.run_in_executor(self._state_executor, self._store.save_state, state)
+            except Exception as exc:  # noqa: BLE001 - a full disk must not stop routing
+                self.counters["state_save_failed"] += 1
+                self._errors.log(logging.ERROR, "state save", now, "cannot save the state in "
+                                 "%s: %s (%d ACK(s) held until it is on disk)",
+                                 self._store.directory, exc, len(self._held))
+                if final and self._held:
+                    self.counters["acks_dropped"] += len(self._held)
+                    self._held.clear()
+                return False
+            self.counters["state_saves"] += 1
+            self._durable_version = version
             self._release_acks(version)
-            return False
-        self.counters["state_saves"] += 1
-        self._durable_version = version
-        if with_q:
-            self._q_saved_version = route_version
-            self._next_q_save_s = now + self.config.q_save_interval_s
-        self._release_acks(version)
+        if self._q_due() and (final or now >= self._next_q_save_s):
+            await self._save_q(final)
         return True
+
+    async def _save_q(self, final: bool) -> None:
+        """Write the changed Q-tables, at most ``Q_SAVE_BYTES_PER_S`` worth per interval."""
+        route_version, now = self.router.route_version, self.clock()
+        _, tables = self.engine.snapshot(q=True)
+        interval_s = self.config.q_save_interval_s
+        budget = None if final else int(Q_SAVE_BYTES_PER_S * interval_s)
+        self._next_q_save_s = now + interval_s
+        try:
+            written = await asyncio.get_running_loop().run_in_executor(
+                self._state_executor, self._store.save_q, tables or {}, budget)
+            # a table larger than the budget: wait until the rate allows what was written
+            self._next_q_save_s = now + max(interval_s, written / Q_SAVE_BYTES_PER_S)
+        except Exception as exc:  # noqa: BLE001 - only the warm start is not on disk
+            self.counters["q_save_failed"] += 1
+            self._errors.log(logging.ERROR, "q save", now, "cannot save the Q-tables in %s: "
+                             "%s (the attacked set and flows are on disk; tried again in "
+                             "%g s)", self._store.directory, exc, self.config.q_save_interval_s)
+            return
+        self.counters["q_saves"] += 1
+        self._q_saved_version = route_version
 
     def _close_files(self) -> None:
         if self._tlog is not None:
-            self._tlog.close()
-            self._tlog = None
+            self._tlog_flush()
+            if self._tlog is not None:
+                tlog, self._tlog = self._tlog, None
+                try:
+                    tlog.close()
+                except (OSError, ValueError) as exc:
+                    self._tlog = tlog
+                    self._stop_recording(exc)
         if self._store is not None:
             self._store.close()  # releases the directory's lock
 
 
 async def serve(config: ServiceConfig, stop: asyncio.Event | None = None) -> RoutingService:
-    """Run the service until ``stop`` is set (or the task is cancelled), then stop cleanly."""
+    """Run the service until ``stop`` is set (or the task is cancelled), then stop cleanly.
+
+    The service also stops when it fails (:attr:`RoutingService.failed`); its
+    :attr:`~RoutingService.failure` then says why.
+    """
     service = RoutingService(config)
     await service.start()
     try:
         if stop is None:
             stop = asyncio.Event()
-        await stop.wait()
+        stopped = asyncio.ensure_future(stop.wait())
+        failed = asyncio.ensure_future(service.failed.wait())
+        try:
+            await asyncio.wait({stopped, failed}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopped.cancel()
+            failed.cancel()
     finally:
         await service.stop()
         logger.info("stopped: %s", service.status_line())
@@ -553,16 +734,20 @@ async def serve(config: ServiceConfig, stop: asyncio.Event | None = None) -> Rou
 
 
 def run_service(config: ServiceConfig) -> int:
-    """``mavroute serve``: run until SIGINT or SIGTERM, then stop cleanly; returns 0.
+    """``mavroute serve``: run until SIGINT or SIGTERM, then stop cleanly; returns 0, or 1
+    when the service stopped itself on an internal failure (logged).
 
     Raises OSError (naming the endpoint) when the socket cannot be opened.
     """
-    async def main() -> None:
+    async def main() -> RoutingService:
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        await serve(config, stop)
+        return await serve(config, stop)
 
-    asyncio.run(main())
+    service = asyncio.run(main())
+    if service.failure is not None:
+        logger.error("mavroute serve failed: %s", service.failure)
+        return 1
     return 0
