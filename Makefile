@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-slow test-all bench clean
+.PHONY: demo test test-slow test-all bench figures clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,42 @@ test-all: $(STAMP)
 # Options after BENCH_ARGS, e.g. make bench BENCH_ARGS="--only ingest" or BENCH_ARGS=--quick.
 bench: $(STAMP)
 	$(BIN)/python -m tools.bench $(BENCH_ARGS)
+
+# Every experiment's CSV and PNG from nothing (out/figures/), then the tables of
+# docs/RESULTS-experiments.md and docs/figures/*.png from them. FIGURES_ARGS=--workers 2 runs
+# the sweeps on a Dask LocalCluster instead of the local process pool.
+FIGURES_OUT  := out/figures
+FIGURES_ARGS ?= --jobs 2
+EXP          := $(BIN)/mavroute experiment
+figures: $(STAMP)
+	rm -rf $(FIGURES_OUT)
+	$(EXP) robustness      --seeds 20 $(FIGURES_ARGS) --out $(FIGURES_OUT)/robustness
+	$(EXP) reward-episodes --seeds 20 $(FIGURES_ARGS) --out $(FIGURES_OUT)/reward-episodes
+	$(EXP) steps-episodes  --seeds 20 $(FIGURES_ARGS) --out $(FIGURES_OUT)/steps-episodes
+	$(EXP) hops            --seeds 10 $(FIGURES_ARGS) --out $(FIGURES_OUT)/hops
+	$(EXP) delay-nodes     --seeds 10 $(FIGURES_ARGS) --out $(FIGURES_OUT)/delay-nodes
+	$(EXP) reward-episodes --seeds 20 $(FIGURES_ARGS) --attack relays \
+	    --out $(FIGURES_OUT)/variants/relays/reward-episodes
+	$(EXP) delay-nodes     --seeds 10 $(FIGURES_ARGS) --attack relays --preset default \
+	    --out $(FIGURES_OUT)/variants/relays/delay-nodes
+	$(EXP) reward-episodes --seeds 20 $(FIGURES_ARGS) --reward paper \
+	    --out $(FIGURES_OUT)/variants/paper-reward/reward-episodes
+	$(EXP) reward-episodes --seeds 20 $(FIGURES_ARGS) --preset paper --epsilon 0.1 \
+	    --out $(FIGURES_OUT)/variants/eps-0.1/reward-episodes
+	$(EXP) reward-episodes --seeds 20 $(FIGURES_ARGS) --preset paper --epsilon 0.3 \
+	    --out $(FIGURES_OUT)/variants/eps-0.3/reward-episodes
+	$(EXP) delay-nodes     --seeds 5 $(FIGURES_ARGS) --preset default --flows 4 \
+	    --nodes 20,50,100,200,500,1000 --density constant \
+	    --out $(FIGURES_OUT)/variants/density/delay-nodes
+	$(EXP) delay-nodes     --seeds 5 $(FIGURES_ARGS) --preset default --flows 4 \
+	    --nodes 20,50,100,200,500,1000 --queues grow \
+	    --out $(FIGURES_OUT)/variants/queues/delay-nodes
+	$(EXP) delay-nodes     --seeds 5 $(FIGURES_ARGS) --preset default --flows 4 \
+	    --nodes 20,50,100,200,500,1000 --budget 10 \
+	    --out $(FIGURES_OUT)/variants/budget/delay-nodes
+	$(EXP) delay-nodes     --seeds 10 $(FIGURES_ARGS) --preset default --t-max-us 150 \
+	    --out $(FIGURES_OUT)/variants/tmax/delay-nodes
+	$(BIN)/python -m mavroute.experiments.report $(FIGURES_OUT) --write docs/RESULTS-experiments.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info

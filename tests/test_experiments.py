@@ -169,7 +169,7 @@ def test_delay_nodes_quick(quick_runs):
     assert columns == delay_nodes.COLUMNS
     sizes = delay_nodes.NODES_QUICK
     expected = sum(len(sizes[p]) for p in ("paper", "default")) * QUICK_SEEDS * \
-        delay_nodes.FLOWS_PER_SEED * len(ALGORITHMS) * 2
+        delay_nodes.QUICK_FLOWS * len(ALGORITHMS) * 2
     assert len(rows) == expected
     for r in rows:
         assert float(r["optimal_delay_s"]) > 0
@@ -207,7 +207,9 @@ def test_experiments_are_deterministic_for_a_seed(tmp_path):
 def test_report_renders_one_table_row_per_summary_row(quick_runs, capsys):
     assert report.main([str(quick_runs)]) == 0
     text = capsys.readouterr().out
-    assert "not run" not in text
+    # Only the variants (out/variants/..., run by `make figures`) are missing here.
+    assert all("/variants/" in line for line in text.splitlines() if "not run" in line)
+    assert "Fig. 3 (delay-nodes)" in text and "not run" not in text.split("### Fig. 3 (")[1][:300]
     sections = {part.split("\n", 1)[0]: part for part in text.split("### ")[1:]}
 
     def data_rows(title_start: str) -> int:
@@ -245,3 +247,157 @@ def test_cli_runs_an_experiment_and_prints_the_files_it_wrote(tmp_path, capsys):
     assert tmp_path / "robustness.csv" in printed
     assert all(p.exists() for p in printed)
     assert "wrote" in out.err
+
+
+def test_report_write_replaces_only_the_marked_sections_and_copies_figures(quick_runs,
+                                                                            tmp_path):
+    doc = tmp_path / "docs" / "RESULTS.md"
+    doc.parent.mkdir()
+    doc.write_text("intro, kept\n<!-- report:fig4 -->\nstale table\n<!-- /report:fig4 -->\n"
+                   "outro, kept\n")
+    assert report.main([str(quick_runs), "--write", str(doc)]) == 0
+    text = doc.read_text()
+    assert "stale table" not in text and "intro, kept" in text and "outro, kept" in text
+    assert "| preset | optimal hops |" in text
+    assert (tmp_path / "docs" / "figures" / "hops.png").exists()
+
+
+# --- honest statistics -------------------------------------------------------------------
+
+def columns_ending(row: dict, suffixes) -> list[str]:
+    return [k for k in row if k.endswith(tuple(suffixes))]
+
+
+def test_every_band_lies_within_the_physical_range(quick_runs):
+    """Returns <= 0, steps >= 0, delays and distances >= 0: bands are quantiles or bootstrap
+    CIs of the mean, which stay within the data, never mean +/- std."""
+    for name in ("reward-episodes", "steps-episodes"):
+        _, curve = read_csv(quick_runs / name / f"{name}_curve.csv")
+        for r in curve:
+            if r["runs"] == "0":
+                continue
+            assert float(r["return_q75"]) <= 0 and float(r["return_q25"]) <= 0
+            assert float(r["steps_q25"]) >= 0 and float(r["steps_q75"]) >= 0
+            assert float(r["return_q25"]) <= float(r["return_median"]) <= float(r["return_q75"])
+            assert 0 <= float(r["steps_cut_off_share"]) <= 1
+    _, by_n = read_csv(quick_runs / "delay-nodes" / "delay-nodes_by_n.csv")
+    for r in by_n:
+        for value in ("delay_s", "optimal_delay_s", "episodes"):
+            lo, hi = r[f"{value}_ci_lo"], r[f"{value}_ci_hi"]
+            if lo != "nan":
+                assert 0 <= float(lo) <= float(r[f"{value}_mean"]) <= float(hi)
+    _, by_hops = read_csv(quick_runs / "hops" / "hops_by_hops.csv")
+    _, steps = read_csv(quick_runs / "hops" / "hops_steps.csv")
+    for r in by_hops:
+        assert 0 <= float(r["distance_m_ci_lo"]) <= float(r["distance_m_ci_hi"])
+    for r in steps:
+        assert 0 <= float(r["train_steps_q25"]) <= float(r["train_steps_q75"])
+    _, rob = read_csv(quick_runs / "robustness" / "robustness_summary.csv")
+    for r in rob:
+        assert 0 <= float(r["lcc_fraction_ci_lo"]) <= float(r["lcc_fraction_ci_hi"]) <= 1
+    for path in quick_runs.glob("*/*.csv"):
+        assert not any(c.endswith("_std") and c not in ("late_steps_std",)
+                       for c in read_csv(path)[0] if "summary" not in path.name), path
+
+
+def test_bootstrap_ci_is_seeded_and_within_the_data():
+    from mavroute.experiments.common import bootstrap_mean_ci
+    x = np.random.default_rng(3).exponential(1.0, size=50)
+    lo, hi = bootstrap_mean_ci(x)
+    assert (lo, hi) == bootstrap_mean_ci(x)
+    assert x.min() <= lo < x.mean() < hi <= x.max()
+    assert bootstrap_mean_ci([]) != bootstrap_mean_ci([])  # NaNs
+
+
+def test_recovered_rows_count_only_flows_the_attack_cut(quick_runs):
+    _, rows = read_csv(quick_runs / "delay-nodes" / "delay-nodes.csv")
+    _, by_n = read_csv(quick_runs / "delay-nodes" / "delay-nodes_by_n.csv")
+    for r in by_n:
+        if r["phase"] != "recovered":
+            continue
+        cut = [x for x in rows if (x["preset"], x["n_nodes"], x["algorithm"], x["phase"], x["cut"])
+               == (r["preset"], r["n_nodes"], r["algorithm"], "recovered", "1")]
+        assert int(r["optimal_delay_s_n"]) == len(cut) > 0
+    _, runs = read_csv(quick_runs / "reward-episodes" / "reward-episodes_runs.csv")
+    _, summary = read_csv(quick_runs / "reward-episodes" / "reward-episodes_summary.csv")
+    for r in summary:
+        mine = [x for x in runs if (x["preset"], x["algorithm"], x["phase"])
+                == (r["preset"], r["algorithm"], r["phase"])
+                and (r["phase"] == "before" or x["cut"] == "1")]
+        assert int(r["gap_n"]) == len(mine)
+
+
+def test_the_attack_on_the_relays_always_cuts_the_flow():
+    from mavroute.experiments.learners import flow_attack, flow_cut
+    topo = scenario.generate(30, seed=4).topology()
+    flows = routable_flows(topo, 6, 2, np.random.default_rng(4), attack="relays")
+    assert flows
+    for s, d, attacked in flows:
+        path = optimal_route(topo.delay_s, s, d).path
+        assert set(attacked) <= set(topo.node_ids(path[1:-1]))
+        assert flow_cut(topo, s, d, attacked)
+        assert attacked == flow_attack(topo, s, d, 2, "relays")
+
+
+def test_hops_marks_the_flows_the_budget_cut_off(quick_runs):
+    _, rows = read_csv(quick_runs / "hops" / "hops.csv")
+    assert all(int(r["censored"]) == 1 - int(r["converged"]) for r in rows)
+    _, steps = read_csv(quick_runs / "hops" / "hops_steps.csv")
+    assert {r["censored"] for r in steps} <= {"0", "1"}
+    assert sum(int(r["train_steps_n"]) for r in steps) == len(rows)
+
+
+def test_delay_nodes_pairs_learners_on_the_same_flows(quick_runs):
+    columns, paired = read_csv(quick_runs / "delay-nodes" / "delay-nodes_paired.csv")
+    assert columns == delay_nodes.PAIRED_COLUMNS
+    assert len(paired) == 2 * 2 * 3          # presets x phases x pairs
+    for r in paired:
+        if r["flows"] != "0":
+            assert float(r["gap_diff_ci_lo"]) <= float(r["gap_diff_mean"]) <= float(
+                r["gap_diff_ci_hi"])
+            assert int(r["first_better"]) + int(r["second_better"]) <= int(r["flows"])
+
+
+# --- variants ----------------------------------------------------------------------------
+
+def test_variant_swarms():
+    from mavroute.experiments.learners import swarm
+    paper = swarm(80, 1)
+    assert np.array_equal(paper.delay_s, scenario.generate(80, 1).topology().delay_s)
+    dense = swarm(80, 1, {"density": "constant"})
+    assert np.ptp(dense.positions_m[:, 0]) > 1000      # the square grew: side 2 km
+    grown = swarm(80, 1, {"queues": "grow"})
+    assert grown.queue_packets.max() > 5
+    bounded = swarm(80, 1, {"t_max_us": 100.0})
+    assert np.all(bounded.delay_s[bounded.links] <= 100e-6)
+    assert bounded.links.sum() < paper.links.sum()
+    assert swarm(300, 1).n == 300                        # past 254, in memory
+
+
+def test_cli_variant_flags_reach_the_run(tmp_path, monkeypatch):
+    import mavroute.experiments.cli as experiments_cli
+    seen = {}
+
+    class Fake:
+        @staticmethod
+        def run(config):
+            seen["config"] = config
+            return []
+
+    monkeypatch.setattr(experiments_cli, "load", lambda name: Fake)
+    assert main(["experiment", "delay-nodes", "--out", str(tmp_path), "--epsilon", "0.1",
+                 "--density", "constant", "--nodes", "50,1000", "--attack", "relays",
+                 "--budget", "7", "--t-max-us", "150", "--workers", "2"]) == 0
+    config = seen["config"]
+    assert config.variant == {"attack": "relays", "density": "constant", "budget": 7,
+                              "epsilon": 0.1, "t_max_us": 150.0, "nodes": [50, 1000]}
+    assert config.workers == 2 and config.backend.uses_dask
+
+
+@pytest.mark.parametrize("argv", [["--epsilon", "1.5"], ["--gamma", "2"], ["--nodes", "1,2"],
+                                  ["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"]])
+def test_cli_rejects_bad_variant_values(argv, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        code = main(["experiment", "hops", "--quick", "--out", str(tmp_path), *argv])
+        raise SystemExit(code)
+    assert exc.value.code == 2

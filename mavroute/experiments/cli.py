@@ -11,11 +11,13 @@ import sys
 import time
 from pathlib import Path
 
-from ..argtypes import positive_int, prepare_output_dir
+from ..argtypes import (UsageError, non_negative_float, positive_float, positive_int,
+                        prepare_output_dir)
 from ..rl.mdp import REWARDS
 from . import EXPERIMENTS, load
 from ..text import plural
 from .common import PRESET_CHOICES, RunConfig, presets_from_choice
+from .learners import ATTACKS
 
 DEFAULT_SEEDS = 10
 DEFAULT_JOBS = os.cpu_count() or 1
@@ -39,17 +41,74 @@ def add_experiment(sub) -> None:
                    help="objective charges every hop; paper is eq. (13) literally "
                         "(ignored by robustness)")
     p.add_argument("--jobs", type=positive_int, default=DEFAULT_JOBS,
-                   help=f"worker processes (default {DEFAULT_JOBS}, the CPU count); the "
+                   help=f"local worker processes (default {DEFAULT_JOBS}, the CPU count); the "
                         "results do not depend on it")
+    p.add_argument("--workers", type=positive_int, default=0, metavar="N",
+                   help="run the tasks on a Dask LocalCluster of N processes on 127.0.0.1 "
+                        "(needs the 'sweep' extra; replaces --jobs)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="run the tasks on an existing Dask cluster (needs the 'sweep' extra)")
     p.add_argument("--quick", action="store_true",
                    help="small sizes, for smoke tests (seconds, not minutes)")
+    v = p.add_argument_group("variants (the paper's open readings; see "
+                             "docs/RESULTS-experiments.md)")
+    v.add_argument("--attack", choices=ATTACKS, default=None,
+                   help="nirm: the swarm's top NIRM UAVs (default); relays: the top NIRM among "
+                        "the relays of the flow's Dijkstra path (learner experiments)")
+    v.add_argument("--density", choices=("paper", "constant"), default=None,
+                   help="constant: the square grows with N, the mean degree stays that of "
+                        "N = 20 in 1 km^2 (delay-nodes, hops)")
+    v.add_argument("--queues", choices=("paper", "grow"), default=None,
+                   help="grow: eta uniform in 1..ceil(5 N / 20) (delay-nodes, hops)")
+    v.add_argument("--budget", type=positive_int, default=None, metavar="EPISODES",
+                   help="a fixed number of episodes per phase instead of the stopping rule "
+                        "(delay-nodes, hops)")
+    v.add_argument("--epsilon", type=non_negative_float, default=None,
+                   help="override the preset's exploration probability, eq. (22)")
+    v.add_argument("--gamma", type=positive_float, default=None,
+                   help="override the preset's discount gamma")
+    v.add_argument("--t-max-us", type=positive_float, default=None, metavar="US",
+                   help="the per-hop bound (7b): remove links with T_ij > US microseconds "
+                        "(delay-nodes, hops)")
+    v.add_argument("--nodes", type=node_sizes, default=None, metavar="N,N,...",
+                   help="swarm sizes of delay-nodes (every preset; past 254 in memory)")
+    v.add_argument("--flows", type=positive_int, default=None, metavar="K",
+                   help="flows per swarm in delay-nodes")
     p.set_defaults(run=run_experiment)
 
 
+VARIANT_FLAGS = ("attack", "density", "queues", "budget", "epsilon", "gamma", "t_max_us",
+                 "nodes", "flows")
+"""The variant flags, as :attr:`RunConfig.variant` keys; a flag left out is not recorded."""
+
+
+def node_sizes(text: str) -> tuple[int, ...]:
+    """``"10,20,1000"`` -> (10, 20, 1000): swarm sizes of at least 2 UAVs."""
+    try:
+        sizes = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
+    if not sizes or min(sizes) < 2:
+        raise argparse.ArgumentTypeError(f"every size must be >= 2, got {text!r}")
+    return sizes
+
+
 def run_experiment(args) -> int:
+    variant = {}
+    for name in VARIANT_FLAGS:
+        value = getattr(args, name, None)
+        if value is not None and value != "paper":
+            variant[name] = list(value) if isinstance(value, tuple) else value
+    if variant.get("epsilon") is not None and variant["epsilon"] > 1:
+        raise UsageError(f"--epsilon must be in [0, 1], got {variant['epsilon']}")
+    if args.gamma is not None and args.gamma > 1:
+        raise UsageError(f"--gamma must be in (0, 1], got {args.gamma}")
+    if args.workers and args.scheduler:
+        raise UsageError("give --workers or --scheduler, not both")
     config = RunConfig(name=args.name, out_dir=args.out or Path("out") / args.name,
                        seeds=args.seeds, presets=presets_from_choice(args.preset),
-                       quick=args.quick, reward=args.reward, jobs=args.jobs)
+                       quick=args.quick, reward=args.reward, jobs=args.jobs,
+                       workers=args.workers or 0, scheduler=args.scheduler, variant=variant)
     prepare_output_dir(config.out_dir)  # before the computation, not after it
     start = time.perf_counter()
     written = load(args.name).run(config)

@@ -9,16 +9,18 @@ directly (no pyplot, no global backend state), so experiments run headless and i
 from __future__ import annotations
 
 import csv
-import multiprocessing
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import warnings
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy import stats as scipy_stats
 from scipy.sparse.csgraph import connected_components
 from tqdm import tqdm
+
+from .sweep import JOURNAL_NAME, Backend, run_tasks
 
 PRESET_CHOICES = ("paper", "default", "both")
 """``--preset``: the paper's learner parameters, the project's default, or both side by side."""
@@ -40,12 +42,28 @@ class RunConfig:
     reward: str = "objective"
     """The learners' reward (:data:`mavroute.rl.REWARDS`): every hop charged, or eq. (13)."""
     jobs: int = 1
-    """Worker processes for :func:`parallel_map`; results do not depend on it."""
+    """Local worker processes (``--jobs``); results do not depend on it."""
+    workers: int = 0
+    """Dask LocalCluster worker processes (``--workers``); 0: no Dask."""
+    scheduler: str | None = None
+    """An existing Dask scheduler's address (``--scheduler``)."""
+    variant: dict = field(default_factory=dict)
+    """The experiment's variant flags (the paper's open readings), by name; empty: none."""
 
     def path(self, filename: str) -> Path:
         """``out_dir / filename``, creating ``out_dir`` on first use."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
         return self.out_dir / filename
+
+    @property
+    def backend(self) -> Backend:
+        return Backend(jobs=self.jobs, workers=self.workers, scheduler=self.scheduler)
+
+    def map(self, fn: Callable, tasks: Sequence[tuple], desc: str = "") -> list:
+        """``[fn(*task) for task in tasks]`` on this run's backend, journaled under
+        ``out_dir`` (:mod:`mavroute.experiments.sweep`): a rerun skips finished tasks."""
+        return run_tasks(fn, tasks, self.backend, journal=self.path(JOURNAL_NAME),
+                         label=self.name, desc=desc or self.name)
 
 
 def presets_from_choice(choice: str) -> tuple[str, ...]:
@@ -62,19 +80,11 @@ def progress(iterable: Iterable, total: int | None = None, desc: str = ""):
 
 
 def parallel_map(fn: Callable, tasks: Sequence, jobs: int = 1, desc: str = "") -> list:
-    """``[fn(*task) for task in tasks]`` with a progress bar, on ``jobs`` processes.
-
-    Every task seeds its own generators, so the result is the same for any ``jobs``; the order
-    of ``tasks`` is kept. ``fn`` must be a module-level function (it is pickled).
+    """``[fn(*task) for task in tasks]`` with a progress bar, on ``jobs`` processes, without a
+    journal. Every task seeds its own generators, so the result is the same for any ``jobs``;
+    the order of ``tasks`` is kept. ``fn`` must be a module-level function (it is pickled).
     """
-    if jobs <= 1 or len(tasks) <= 1:
-        return [fn(*task) for task in progress(tasks, total=len(tasks), desc=desc)]
-    context = multiprocessing.get_context("fork" if sys.platform == "linux" else "spawn")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
-        futures = [pool.submit(fn, *task) for task in tasks]
-        for _ in progress(as_completed(futures), total=len(futures), desc=desc):
-            pass
-        return [f.result() for f in futures]
+    return run_tasks(fn, list(tasks), Backend(jobs=jobs), desc=desc)
 
 
 # --- flows -------------------------------------------------------------------------------
@@ -124,18 +134,62 @@ def write_csv(path: Path, rows: Sequence[dict], columns: Sequence[str]) -> Path:
 
 
 STATS = ("mean", "std", "n")
+CI_LEVEL = 0.95
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0
+
+
+def bootstrap_mean_ci(x, level: float = CI_LEVEL, seed: int = BOOTSTRAP_SEED,
+                      ) -> tuple[float, float]:
+    """Seeded percentile-bootstrap confidence interval of the mean of ``x`` (NaNs left out).
+
+    The percentile interval lies within [min(x), max(x)], so it never leaves the data's
+    physical range. One value, or all values equal, give that value twice; none gives NaNs.
+
+    Examples
+    --------
+    >>> bootstrap_mean_ci([2.0, 2.0, 2.0])
+    (2.0, 2.0)
+    >>> lo, hi = bootstrap_mean_ci([1.0, 2.0, 3.0, 4.0]); 1.0 <= lo < 2.5 < hi <= 4.0
+    True
+    """
+    x = np.asarray(x, dtype=float)
+    x = x[~np.isnan(x)]
+    if x.size == 0:
+        return float("nan"), float("nan")
+    if x.size == 1 or np.ptp(x) == 0:
+        return float(x[0]), float(x[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = scipy_stats.bootstrap((x,), np.mean, confidence_level=level, method="percentile",
+                                    n_resamples=BOOTSTRAP_RESAMPLES,
+                                    rng=np.random.default_rng(seed))
+    lo, hi = res.confidence_interval
+    return float(lo), float(hi)
+
+
+def _ci_lo(x):
+    return bootstrap_mean_ci(x)[0]
+
+
+def _ci_hi(x):
+    return bootstrap_mean_ci(x)[1]
 
 
 def summarise(rows: Sequence[dict], by: Sequence[str], values: Sequence[str],
               stats: Sequence[str] = STATS) -> list[dict]:
     """Statistics of each ``values`` column per group of ``by``, as ``<value>_<stat>``.
 
-    ``stats`` picks from mean, std (population), max and n (the count). NaN entries (a
+    ``stats`` picks from mean, std (population), max, min, median, q25 and q75 (quartiles),
+    ci_lo and ci_hi (the 95 % percentile-bootstrap interval of the mean,
+    :func:`bootstrap_mean_ci`) and n (the count). NaN entries (a
     quantity that does not exist for that row, such as the delay of an unreachable flow) are
     left out; a group with none left gets NaN. Groups keep the order in which they first
     appear.
     """
-    reducers = {"mean": np.mean, "std": np.std, "max": np.max, "min": np.min}
+    reducers = {"mean": np.mean, "std": np.std, "max": np.max, "min": np.min,
+                "median": np.median, "q25": lambda x: np.quantile(x, 0.25),
+                "q75": lambda x: np.quantile(x, 0.75), "ci_lo": _ci_lo, "ci_hi": _ci_hi}
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
         groups.setdefault(tuple(row[k] for k in by), []).append(row)
@@ -174,11 +228,13 @@ def new_figure(rows: int, cols: int, width_in: float = 5.0, height_in: float = 3
     return fig, axes
 
 
-def plot_band(ax, x, mean, std, label: str, **style) -> None:
-    """A mean curve with a shaded mean +/- 1 standard deviation band."""
-    x, mean, std = (np.asarray(a, dtype=float) for a in (x, mean, std))
-    (line,) = ax.plot(x, mean, label=label, **style)
-    ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
+def plot_band(ax, x, centre, lo, hi, label: str, **style):
+    """A curve with a shaded band from ``lo`` to ``hi`` (a confidence interval or quantiles,
+    never mean +/- std). Returns the line."""
+    x, centre, lo, hi = (np.asarray(a, dtype=float) for a in (x, centre, lo, hi))
+    (line,) = ax.plot(x, centre, label=label, **style)
+    ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    return line
 
 
 def save_figure(fig, path: Path) -> Path:
@@ -187,10 +243,11 @@ def save_figure(fig, path: Path) -> Path:
     return path
 
 
-def series(summary: Sequence[dict], x: str, y: str, where: Callable[[dict], bool]):
-    """(x, mean, std) arrays of column ``y`` against ``x`` for the summary rows ``where`` keeps,
-    sorted by x."""
+def series(summary: Sequence[dict], x: str, y: str, where: Callable[[dict], bool],
+           band: tuple[str, str, str] = ("mean", "ci_lo", "ci_hi")):
+    """(x, centre, lo, hi) arrays of column ``y`` against ``x`` for the summary rows ``where``
+    keeps, sorted by x. ``band`` names the statistics: by default the mean and its bootstrap
+    CI; ``("median", "q25", "q75")`` for the interquartile range."""
     picked = sorted((r for r in summary if where(r)), key=lambda r: r[x])
     return (np.array([r[x] for r in picked], dtype=float),
-            np.array([r[f"{y}_mean"] for r in picked], dtype=float),
-            np.array([r[f"{y}_std"] for r in picked], dtype=float))
+            *(np.array([r[f"{y}_{stat}"] for r in picked], dtype=float) for stat in band))

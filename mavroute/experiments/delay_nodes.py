@@ -3,25 +3,38 @@
 Per preset, size N and scenario seed, ``FLOWS_PER_SEED`` random flows are routed by each
 learner with its stopping rule (``learn_route(episodes=None)``, at most the preset's episode
 budget). Then the ``ceil(ATTACK_FRACTION * N)`` top UAVs by NIRM are destroyed (static ranking,
-never the flow's endpoints) and the learner recovers, warm-started from its Q-table. Flows the
-attack disconnects are not drawn (nothing to recover). Each learned path is scored against the
-Dijkstra optimum of the same swarm (:func:`~mavroute.experiments.learners.score`).
+never the flow's endpoints; ``--attack relays``: among the relays of the flow's Dijkstra path)
+and the learner recovers, warm-started from its Q-table. Flows the attack disconnects are not
+drawn (nothing to recover). Column ``cut`` says whether the attack cut the flow
+(:func:`~mavroute.experiments.learners.flow_cut`); the recovered rows of the summaries and of
+the figure count only the flows it cut. Each learned path is scored against the Dijkstra
+optimum of the same swarm (:func:`~mavroute.experiments.learners.score`).
+
+Bands are 95 % percentile-bootstrap confidence intervals of the mean over flows (columns
+``<value>_ci_lo`` and ``<value>_ci_hi``). ``delay-nodes_paired.csv`` compares the learners on
+the same flows: the mean paired difference of their gaps with its bootstrap CI.
+
+Variants (``RunConfig.variant``, one flag each): ``density``, ``queues`` and ``t_max_us``
+(:func:`~mavroute.experiments.learners.swarm`), ``budget`` (a fixed number of episodes per
+phase instead of the stopping rule), ``epsilon`` and ``gamma``, ``nodes`` (the sizes) and
+``flows`` (flows per seed).
 
 The paper's claim: the delay grows with N and Sarsa(lambda) stays lowest. The paper's
-parameters run to N = 100, the project default further (to 250; MAVLink sysids stop at 254).
+parameters run to N = 100, the project default further (to 250 by default).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
 import numpy as np
 
-from .. import scenario
-from .common import (RunConfig, new_figure, parallel_map, plot_band, save_figure, series,
+from .common import (RunConfig, bootstrap_mean_ci, new_figure, plot_band, save_figure, series,
                      summarise, summary_columns, write_csv)
-from .learners import ALGORITHMS, LABELS, STYLES, recover, routable_flows, score
+from .learners import (ALGORITHMS, LABELS, STYLES, flow_cut, recover, routable_flows, score,
+                       swarm)
 
 NAME = "delay-nodes"
 DESCRIPTION = "Fig. 3: delay of original and recovered paths against N, learners vs Dijkstra"
@@ -29,13 +42,17 @@ DESCRIPTION = "Fig. 3: delay of original and recovered paths against N, learners
 NODES = {"paper": (10, 20, 40, 60, 80, 100),
          "default": (10, 20, 40, 60, 80, 100, 150, 200, 250)}
 NODES_QUICK = {"paper": (8, 12), "default": (8, 12)}
-FLOWS_PER_SEED = 2
+QUICK_FLOWS = 2
+FLOWS_PER_SEED = {"paper": 2, "default": 20}
+"""Flows per swarm. With ``--seeds 10``, 200 flows per N under the project default; the
+paper's parameters cost about a hundred times more per flow (3000-episode budgets that Sarsa
+and Q-learning exhaust), so they get 20 per N to fit the time budget (``--flows`` overrides)."""
 ATTACK_FRACTION = 0.1
 """Share of the swarm the attacker destroys (rounded up, so at least one UAV)."""
 PHASES = ("original", "recovered")
 
 KEYS = ["preset", "n_nodes", "algorithm", "phase"]
-COLUMNS = ["preset", "n_nodes", "seed", "flow", "source", "destination", "attacked",
+COLUMNS = ["preset", "n_nodes", "seed", "flow", "source", "destination", "attacked", "cut",
            "algorithm", "phase", "episodes", "repairs", "converged", "train_s", "found", "optimal",
            "gap", "delay_s", "optimal_delay_s", "hops", "optimal_hops"]
 VALUES = ["delay_s", "optimal_delay_s", "gap", "optimal", "found", "episodes", "repairs",
@@ -43,6 +60,11 @@ VALUES = ["delay_s", "optimal_delay_s", "gap", "optimal", "found", "episodes", "
           "train_s"]
 TABLE_KEYS = ["preset", "algorithm", "phase"]
 TABLE_STATS = ("mean", "std", "max", "n")
+BY_N_STATS = ("mean", "ci_lo", "ci_hi", "n")
+"""Per N: the mean, its 95 % percentile-bootstrap CI, and the count."""
+PAIRED_KEYS = ["preset", "phase", "first", "second"]
+PAIRED_COLUMNS = [*PAIRED_KEYS, "flows", "gap_diff_mean", "gap_diff_ci_lo", "gap_diff_ci_hi",
+                  "first_better", "second_better"]
 
 
 def attack_nodes(n_nodes: int) -> int:
@@ -50,55 +72,64 @@ def attack_nodes(n_nodes: int) -> int:
     return max(1, math.ceil(ATTACK_FRACTION * n_nodes))
 
 
-def one_scenario(preset: str, n_nodes: int, seed: int, reward: str) -> list[dict]:
-    """Rows (``COLUMNS``) of every learner, flow and phase for ``scenario.generate(n, seed)``."""
-    topo = scenario.generate(n_nodes, seed).topology()
-    flows = routable_flows(topo, FLOWS_PER_SEED, attack_nodes(n_nodes),
-                           np.random.default_rng(seed))
+def one_scenario(preset: str, n_nodes: int, seed: int, reward: str,
+                 variant: dict | None = None) -> list[dict]:
+    """Rows (``COLUMNS``) of every learner, flow and phase for swarm ``(n_nodes, seed)``."""
+    variant = variant or {}
+    topo = swarm(n_nodes, seed, variant)
+    flows = routable_flows(topo, variant.get("flows") or FLOWS_PER_SEED[preset],
+                           attack_nodes(n_nodes),
+                           np.random.default_rng(seed), attack=variant.get("attack", "nirm"))
     rows = []
     for flow, (s, d, attacked) in enumerate(flows):
         after = topo.with_attacked(attacked)
         ident = {"preset": preset, "n_nodes": n_nodes, "seed": seed, "flow": flow,
                  "source": topo.ids[s], "destination": topo.ids[d],
-                 "attacked": " ".join(map(str, attacked))}
+                 "attacked": " ".join(map(str, attacked)),
+                 "cut": int(flow_cut(topo, s, d, attacked))}
         run_seed = 1000 * seed + flow
         for algorithm in ALGORITHMS:
-            run = recover(topo, s, d, attacked, algorithm, preset, reward, run_seed)
+            run = recover(topo, s, d, attacked, algorithm, preset, reward, run_seed,
+                          episodes=variant.get("budget"), variant=variant)
             first, second = run.original.learned, run.final.learned
-            for phase, swarm, result in (("original", topo, first), ("recovered", after, second)):
+            for phase, graph, result in (("original", topo, first), ("recovered", after, second)):
                 rows.append({**ident, "algorithm": algorithm, "phase": phase,
                              "episodes": result.episodes, "repairs": result.repairs,
                              "converged": int(result.converged),
                              "train_s": result.train_s,
-                             **score(swarm, s, d, result.path, result.delay_s)})
+                             **score(graph, s, d, result.path, result.delay_s)})
     return rows
 
 
 def plot(summary: list[dict], presets: tuple[str, ...], path: Path) -> Path:
-    """Columns are presets; rows: original delay, recovered delay, and % optimal against N."""
+    """Columns are presets; rows: original delay, recovered delay (flows the attack cut), and
+    % optimal against N. Bands: 95 % bootstrap CI of the mean."""
     fig, axes = new_figure(3, len(presets), width_in=5.5)
     for col, preset in enumerate(presets):
         for row, phase in enumerate(PHASES):
             ax = axes[row, col]
             for algorithm in ALGORITHMS:
-                x, mean, std = series(summary, "n_nodes", "delay_s",
-                                      lambda r: (r["preset"], r["algorithm"], r["phase"])
-                                      == (preset, algorithm, phase))
-                plot_band(ax, x, 1e6 * mean, 1e6 * std, LABELS[algorithm], markersize=4,
-                          **STYLES[algorithm])
-            x, mean, _ = series(summary, "n_nodes", "optimal_delay_s",
-                                lambda r: (r["preset"], r["algorithm"], r["phase"])
-                                == (preset, ALGORITHMS[0], phase))
-            ax.plot(x, 1e6 * mean, label=LABELS["dijkstra"], **STYLES["dijkstra"])
-            ax.set(title=f"{phase} path, {preset} parameters", xlabel="UAVs N",
-                   ylabel="end-to-end delay (µs), found paths")
+                x, mean, lo, hi = series(summary, "n_nodes", "delay_s",
+                                         lambda r: (r["preset"], r["algorithm"], r["phase"])
+                                         == (preset, algorithm, phase))
+                plot_band(ax, x, 1e6 * mean, 1e6 * lo, 1e6 * hi, LABELS[algorithm],
+                          markersize=4, **STYLES[algorithm])
+            x, mean, lo, hi = series(summary, "n_nodes", "optimal_delay_s",
+                                     lambda r: (r["preset"], r["algorithm"], r["phase"])
+                                     == (preset, ALGORITHMS[0], phase))
+            plot_band(ax, x, 1e6 * mean, 1e6 * lo, 1e6 * hi, LABELS["dijkstra"],
+                      **STYLES["dijkstra"])
+            what = "flows the attack cut" if phase == "recovered" else "all flows"
+            ax.set(title=f"{phase} path, {preset} parameters ({what})", xlabel="UAVs N",
+                   ylabel="mean delay (µs), 95 % bootstrap CI")
+            ax.set_ylim(bottom=0)
             ax.grid(alpha=0.3)
         ax = axes[2, col]
         for algorithm in ALGORITHMS:
             for phase, linestyle in zip(PHASES, ("--", "-")):
-                x, mean, _ = series(summary, "n_nodes", "optimal",
-                                    lambda r: (r["preset"], r["algorithm"], r["phase"])
-                                    == (preset, algorithm, phase))
+                x, mean, _, _ = series(summary, "n_nodes", "optimal",
+                                       lambda r: (r["preset"], r["algorithm"], r["phase"])
+                                       == (preset, algorithm, phase))
                 ax.plot(x, 100 * mean, linestyle=linestyle, markersize=4,
                         label=f"{LABELS[algorithm]}, {phase}",
                         **{k: v for k, v in STYLES[algorithm].items() if k != "linestyle"})
@@ -110,22 +141,65 @@ def plot(summary: list[dict], presets: tuple[str, ...], path: Path) -> Path:
     return save_figure(fig, path)
 
 
+def counted(rows: list[dict]) -> list[dict]:
+    """The rows a summary counts: every original path, and recovered paths of cut flows."""
+    return [r for r in rows if r["phase"] == "original" or r["cut"]]
+
+
+def paired(rows: list[dict]) -> list[dict]:
+    """Each pair of learners on the same flows (``PAIRED_COLUMNS``): the mean of first's gap
+    minus second's (negative: first closer to the optimum) over the flows both found, its
+    95 % percentile-bootstrap CI, and the flows where each was strictly better."""
+    gaps: dict[tuple, dict[str, float]] = {}
+    for r in counted(rows):
+        flow = (r["preset"], r["phase"], r["n_nodes"], r["seed"], r["flow"])
+        gaps.setdefault(flow, {})[r["algorithm"]] = r["gap"]
+    out = []
+    presets = list(dict.fromkeys(r["preset"] for r in rows))
+    for preset, phase in itertools.product(presets, PHASES):
+        for first, second in itertools.combinations(ALGORITHMS, 2):
+            d = np.array([g[first] - g[second] for (p, ph, *_), g in gaps.items()
+                          if (p, ph) == (preset, phase) and first in g and second in g
+                          and not (math.isnan(g[first]) or math.isnan(g[second]))])
+            lo, hi = bootstrap_mean_ci(d)
+            out.append({"preset": preset, "phase": phase, "first": first, "second": second,
+                        "flows": int(d.size),
+                        "gap_diff_mean": float(d.mean()) if d.size else math.nan,
+                        "gap_diff_ci_lo": lo, "gap_diff_ci_hi": hi,
+                        "first_better": int((d < -1e-9).sum()),
+                        "second_better": int((d > 1e-9).sum())})
+    return out
+
+
+def sizes_for(config: RunConfig) -> dict[str, tuple[int, ...]]:
+    """N per preset: ``variant["nodes"]`` for every preset when given, else the defaults."""
+    if config.variant.get("nodes"):
+        return {p: tuple(config.variant["nodes"]) for p in config.presets}
+    return NODES_QUICK if config.quick else NODES
+
+
 def run(config: RunConfig) -> list[Path]:
-    """Every preset x size x seed; raw rows, per-N and overall summaries, one PNG."""
-    sizes = NODES_QUICK if config.quick else NODES
+    """Every preset x size x seed; raw rows, per-N, overall and paired summaries, one PNG."""
+    sizes = sizes_for(config)
+    variant = dict(config.variant)
+    variant.pop("nodes", None)
+    if config.quick and "flows" not in variant:
+        variant["flows"] = QUICK_FLOWS
     # Largest swarms first, so the slowest tasks do not trail at the end of a parallel run.
-    tasks = sorted(((preset, n, seed, config.reward) for preset in config.presets
+    tasks = sorted(((preset, n, seed, config.reward, variant) for preset in config.presets
                     for n in sizes[preset] for seed in range(config.seeds)),
                    key=lambda t: -t[1])
-    rows = [row for per_task in parallel_map(one_scenario, tasks, config.jobs, desc=NAME)
+    rows = [row for per_task in config.map(one_scenario, tasks, desc=NAME)
             for row in per_task]
     rows.sort(key=lambda r: (config.presets.index(r["preset"]), r["n_nodes"], r["seed"],
                              r["flow"], ALGORITHMS.index(r["algorithm"]),
                              PHASES.index(r["phase"])))
-    by_n = summarise(rows, KEYS, VALUES)
-    overall = summarise(rows, TABLE_KEYS, VALUES, TABLE_STATS)
+    by_n = summarise(counted(rows), KEYS, VALUES, BY_N_STATS)
+    overall = summarise(counted(rows), TABLE_KEYS, VALUES, TABLE_STATS)
     return [write_csv(config.path(f"{NAME}.csv"), rows, COLUMNS),
-            write_csv(config.path(f"{NAME}_by_n.csv"), by_n, summary_columns(KEYS, VALUES)),
+            write_csv(config.path(f"{NAME}_by_n.csv"), by_n,
+                      summary_columns(KEYS, VALUES, BY_N_STATS)),
             write_csv(config.path(f"{NAME}_summary.csv"), overall,
                       summary_columns(TABLE_KEYS, VALUES, TABLE_STATS)),
+            write_csv(config.path(f"{NAME}_paired.csv"), paired(rows), PAIRED_COLUMNS),
             plot(by_n, config.presets, config.path(f"{NAME}.png"))]

@@ -3,13 +3,20 @@
 Every number in that document comes from here, read from the files an experiment wrote:
 
     python -m mavroute.experiments.report out/        # out/<name>/ as written by default
+    python -m mavroute.experiments.report out/ --write docs/RESULTS-experiments.md
 
-A missing experiment is skipped with a note, so a partial run still reports.
+The first prints every table; the second replaces, in the document, the text between each
+pair of markers ``<!-- report:ID -->`` and ``<!-- /report:ID -->`` by the table of section ID
+(:data:`SECTIONS`), and copies the PNGs to ``docs/figures/`` beside it. Variants run by
+``make figures`` live under ``out/variants/<variant>/<experiment>/``. A missing experiment is
+reported with a note, so a partial run still reports.
 """
 
 from __future__ import annotations
 
 import csv
+import re
+import shutil
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -91,22 +98,85 @@ def fig3_overall(out: Path) -> str:
 
 
 def fig3_by_n(out: Path, preset: str, phase: str) -> str:
-    rows = [r for r in read(out / "delay-nodes" / "delay-nodes_by_n.csv")
-            if (r["preset"], r["phase"]) == (preset, phase)]
-    sizes = sorted({int(r["n_nodes"]) for r in rows})
-    cell: Callable[[int, str], dict] = lambda n, a: next(
-        r for r in rows if int(r["n_nodes"]) == n and r["algorithm"] == a)
+    """Mean delay by N with its 95 % bootstrap CI; recovered rows count only cut flows."""
+    everything = read(out / "delay-nodes" / "delay-nodes_by_n.csv")
+    sizes = sorted({int(r["n_nodes"]) for r in everything if r["preset"] == preset})
+    rows = [r for r in everything if (r["preset"], r["phase"]) == (preset, phase)]
+
+    def cell(n: int, a: str) -> dict | None:
+        return next((r for r in rows if int(r["n_nodes"]) == n and r["algorithm"] == a), None)
+
+    def us(r: dict, value: str) -> str:
+        mean = r[f"{value}_mean"]
+        if mean in ("", "nan"):
+            return "n/a"
+        lo, hi = (1e6 * float(r[f"{value}_{b}"]) for b in ("ci_lo", "ci_hi"))
+        return f"{1e6 * float(mean):.4g} [{lo:.4g}, {hi:.4g}]"
+
     body = []
     for n in sizes:
-        line = [n, num(f"{1e6 * float(cell(n, ALGORITHMS[0])['optimal_delay_s_mean'])}", 4)]
+        first = cell(n, ALGORITHMS[0])
+        if first is None:
+            body.append([n, 0, "no flow cut", *("n/a" for _ in ALGORITHMS)])
+            continue
+        line = [n, first["optimal_delay_s_n"], us(first, "optimal_delay_s")]
         for a in ALGORITHMS:
             r = cell(n, a)
-            delay = r["delay_s_mean"]
-            line.append(f"{num(f'{1e6 * float(delay)}', 4)} ({pct(r['optimal_mean'])})"
-                        if delay not in ("", "nan") else "n/a")
+            line.append(f"{us(r, 'delay_s')} ({pct(r['optimal_mean'])})" if r else "n/a")
         body.append(line)
-    return table(["N", "Dijkstra (µs)", *(f"{LABELS[a]} µs (optimal)" for a in ALGORITHMS)],
-                 body)
+    return table(["N", "flows", "Dijkstra µs [95 % CI]",
+                  *(f"{LABELS[a]} µs [95 % CI] (optimal)" for a in ALGORITHMS)], body)
+
+
+def fig3_cut(out: Path) -> str:
+    """How many flows each attack cut, per preset and N."""
+    rows = [r for r in read(out / "delay-nodes" / "delay-nodes.csv")
+            if r["phase"] == "original" and r["algorithm"] == ALGORITHMS[0]]
+    keys = sorted({(r["preset"], int(r["n_nodes"])) for r in rows})
+    body = []
+    for preset, n in keys:
+        mine = [r for r in rows if (r["preset"], int(r["n_nodes"])) == (preset, n)]
+        body.append((preset, n, len(mine), sum(int(r["cut"]) for r in mine)))
+    return table(["preset", "N", "flows", "flows the attack cut"], body)
+
+
+def fig3_paired(out: Path) -> str:
+    """Learners on the same flows: mean paired gap difference (percentage points)."""
+    rows = read(out / "delay-nodes" / "delay-nodes_paired.csv")
+    body = []
+    for r in rows:
+        diff = "n/a" if r["gap_diff_mean"] in ("", "nan") else (
+            f"{100 * float(r['gap_diff_mean']):+.2f} [{100 * float(r['gap_diff_ci_lo']):+.2f}, "
+            f"{100 * float(r['gap_diff_ci_hi']):+.2f}]")
+        body.append((r["preset"], r["phase"], f"{LABELS[r['first']]} - {LABELS[r['second']]}",
+                     diff, r["first_better"], r["second_better"], r["flows"]))
+    return table(["preset", "phase", "pair", "gap difference, points [95 % CI]",
+                  "first better", "second better", "flows"], body)
+
+
+def fig3_trend(out: Path) -> str:
+    """The Dijkstra delay of the original paths by N (all presets' flows of the first preset),
+    the question of the variants: does the optimum grow with N?"""
+    everything = read(out / "delay-nodes" / "delay-nodes_by_n.csv")
+    preset = everything[0]["preset"]
+    rows = [r for r in everything if (r["preset"], r["phase"], r["algorithm"])
+            == (preset, "original", ALGORITHMS[0])]
+    body = []
+    for r in sorted(rows, key=lambda r: int(r["n_nodes"])):
+        lo, hi = (1e6 * float(r[f"optimal_delay_s_{b}"]) for b in ("ci_lo", "ci_hi"))
+        learners = []
+        for a in ALGORITHMS:
+            mine = next(x for x in everything if (x["preset"], x["phase"], x["algorithm"],
+                                                   x["n_nodes"])
+                        == (preset, "original", a, r["n_nodes"]))
+            delay = mine["delay_s_mean"]
+            learners.append(f"{1e6 * float(delay):.4g} ({pct(mine['optimal_mean'])})"
+                            if delay not in ("", "nan") else "n/a")
+        body.append([r["n_nodes"], r["optimal_delay_s_n"],
+                     f"{1e6 * float(r['optimal_delay_s_mean']):.4g} [{lo:.4g}, {hi:.4g}]",
+                     *learners])
+    return table(["N", "flows", "Dijkstra µs [95 % CI]",
+                  *(f"{LABELS[a]} µs (optimal)" for a in ALGORITHMS)], body)
 
 
 def fig4(out: Path) -> str:
@@ -115,9 +185,20 @@ def fig4(out: Path) -> str:
              num(r["train_steps_mean"]), num(r["episodes_mean"]), num(r["repairs_mean"]),
              num(r["distance_m_mean"], 4),
              num(r["optimal_distance_m_mean"], 4), pct(r["optimal_mean"]),
-             pct(r["converged_mean"]), r["train_steps_n"]) for r in rows]
-    return table(["preset", "optimal hops", "learner", "steps to converge", "episodes",
-                  "of which repairs", "distance (m)", "Dijkstra distance (m)", "optimal", "stopping rule fired",
+             pct(r["censored_mean"]), r["train_steps_n"]) for r in rows]
+    return table(["preset", "optimal hops", "learner", "steps (mean, all flows)", "episodes",
+                  "of which repairs", "distance (m)", "Dijkstra distance (m)", "optimal",
+                  "cut off by the budget", "flows"], body)
+
+
+def fig4_steps(out: Path) -> str:
+    """Steps to converge of the converged flows, apart from those the budget cut off."""
+    rows = read(out / "hops" / "hops_steps.csv")
+    body = [(r["preset"], r["optimal_hops"], LABELS[r["algorithm"]],
+             "cut off by the budget" if r["censored"] == "1" else "converged",
+             num(r["train_steps_median"]), f"{num(r['train_steps_q25'])} - "
+             f"{num(r['train_steps_q75'])}", r["train_steps_n"]) for r in rows]
+    return table(["preset", "optimal hops", "learner", "flows counted", "median steps", "IQR",
                   "flows"], body)
 
 
@@ -186,34 +267,103 @@ def robustness_paired(out: Path) -> str:
     return table(["N", "ranking mode", *(f"NIRM - {m}" for m in others)], body)
 
 
-SECTIONS: list[tuple[str, Callable[[Path], str]]] = [
-    ("Fig. 2 (reward-episodes, steps-episodes)", fig2),
-    ("Fig. 2(a), speed of convergence (mean curve over runs)", fig2_phase),
-    ("Fig. 3 (delay-nodes), all N pooled", fig3_overall),
-    ("Fig. 3, recovered paths by N, paper parameters",
+def variant(name: str, render: Callable[[Path], str]) -> Callable[[Path], str]:
+    """``render`` applied to ``out/variants/<name>`` instead of ``out``."""
+    return lambda out: render(out / "variants" / name)
+
+
+SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
+    ("fig2", "Fig. 2 (reward-episodes, steps-episodes)", fig2),
+    ("fig2-phase", "Fig. 2(a), speed of convergence (mean curve over runs)", fig2_phase),
+    ("fig2-relays", "Fig. 2 with the attack on the flow's relays", variant("relays", fig2)),
+    ("fig2-paper-reward", "Fig. 2 with reward (13) read literally",
+     variant("paper-reward", fig2)),
+    ("fig2-eps-0.1", "Fig. 2, paper parameters, epsilon 0.1 (1 - e_greedy)",
+     variant("eps-0.1", fig2)),
+    ("fig2-eps-0.3", "Fig. 2, paper parameters, epsilon 0.3", variant("eps-0.3", fig2)),
+    ("fig3", "Fig. 3 (delay-nodes), all N pooled", fig3_overall),
+    ("fig3-cut", "Fig. 3, flows the attack cut", fig3_cut),
+    ("fig3-paired", "Fig. 3, learners paired on the same flows", fig3_paired),
+    ("fig3-paper-recovered", "Fig. 3, recovered paths by N, paper parameters",
      lambda out: fig3_by_n(out, "paper", "recovered")),
-    ("Fig. 3, recovered paths by N, project default",
+    ("fig3-default-recovered", "Fig. 3, recovered paths by N, project default",
      lambda out: fig3_by_n(out, "default", "recovered")),
-    ("Fig. 3, original paths by N, paper parameters",
+    ("fig3-paper-original", "Fig. 3, original paths by N, paper parameters",
      lambda out: fig3_by_n(out, "paper", "original")),
-    ("Fig. 4 (hops)", fig4),
-    ("Robustness: R = mean largest-component fraction over 0..50 % attacked", robustness_index),
-    ("Robustness: R of NIRM minus R of each ranking, paired by seed "
+    ("fig3-default-original", "Fig. 3, original paths by N, project default",
+     lambda out: fig3_by_n(out, "default", "original")),
+    ("fig3-relays", "Fig. 3 with the attack on the flow's relays, recovered, project default",
+     variant("relays", lambda out: fig3_by_n(out, "default", "recovered"))),
+    ("fig3-density", "Fig. 3 variant: constant density", variant("density", fig3_trend)),
+    ("fig3-queues", "Fig. 3 variant: queues that grow with N", variant("queues", fig3_trend)),
+    ("fig3-budget", "Fig. 3 variant: a fixed training budget", variant("budget", fig3_trend)),
+    ("fig3-tmax", "Fig. 3 variant: the per-hop bound (7b)", variant("tmax", fig3_trend)),
+    ("fig4", "Fig. 4 (hops)", fig4),
+    ("fig4-steps", "Fig. 4(a), converged and cut-off flows apart", fig4_steps),
+    ("robustness-index",
+     "Robustness: R = mean largest-component fraction over 0..50 % attacked", robustness_index),
+    ("robustness-paired", "Robustness: R of NIRM minus R of each ranking, paired by seed "
      "(mean ± s.e.m., seeds NIRM lower/higher)", robustness_paired),
-    ("Robustness at 30 % and 50 % attacked", robustness),
+    ("robustness", "Robustness at 30 % and 50 % attacked", robustness),
 ]
+"""(marker id, title, renderer) of every table."""
+
+
+def render_all(out: Path) -> dict[str, str]:
+    """Section id -> its markdown table, or a note when its experiment was not run."""
+    tables = {}
+    for ident, _, render in SECTIONS:
+        try:
+            tables[ident] = render(out)
+        except FileNotFoundError as exc:
+            tables[ident] = f"(not run: {exc.filename} is missing)"
+    return tables
+
+
+def write_doc(doc: Path, tables: dict[str, str]) -> list[str]:
+    """Replace each marked section of ``doc`` by its table. Returns the ids it replaced."""
+    text = doc.read_text()
+    done = []
+    for ident, body in tables.items():
+        pattern = re.compile(rf"(<!-- report:{re.escape(ident)} -->\n).*?(<!-- /report:"
+                             rf"{re.escape(ident)} -->)", re.S)
+        text, count = pattern.subn(lambda m: m.group(1) + body + "\n" + m.group(2), text)
+        if count:
+            done.append(ident)
+    doc.write_text(text)
+    return done
+
+
+def copy_figures(out: Path, figures: Path) -> list[Path]:
+    """Copy every PNG of ``out/<experiment>/`` to ``figures/``, and those of
+    ``out/variants/<v>/<experiment>/`` as ``<v>-<name>.png``."""
+    figures.mkdir(parents=True, exist_ok=True)
+    copied = []
+    for png in sorted(out.glob("*/*.png")):
+        copied.append(Path(shutil.copy(png, figures / png.name)))
+    for png in sorted(out.glob("variants/*/*/*.png")):
+        copied.append(Path(shutil.copy(png, figures / f"{png.parent.parent.name}-{png.name}")))
+    return copied
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
+    args = sys.argv[1:] if argv is None else list(argv)
+    doc = None
+    if "--write" in args:
+        k = args.index("--write")
+        doc = Path(args[k + 1])
+        del args[k:k + 2]
     out = Path(args[0] if args else "out")
-    for title, render in SECTIONS:
-        print(f"### {title}\n")
-        try:
-            print(render(out))
-        except FileNotFoundError as exc:
-            print(f"(not run: {exc.filename} is missing)")
-        print()
+    tables = render_all(out)
+    if doc is None:
+        for ident, title, _ in SECTIONS:
+            print(f"### {title}\n")
+            print(tables[ident])
+            print()
+        return 0
+    done = write_doc(doc, tables)
+    copied = copy_figures(out, doc.parent / "figures")
+    print(f"{doc}: {len(done)} tables replaced; {len(copied)} figures copied", file=sys.stderr)
     return 0
 
 

@@ -12,7 +12,9 @@ every removal), destroy the top ``round(f * N)`` UAVs for attacked fractions f =
   it measures partitioning alone (every ranking destroys the same number of nodes, and random
   endpoints die at about the same rate under any of them).
 
-The attacker here hits the network, not one flow, so no node is protected. No learner runs, so
+Bands are 95 % percentile-bootstrap confidence intervals of the mean over seeds (summary
+columns ``<value>_ci_lo`` and ``<value>_ci_hi``). The attacker here hits the network, not one
+flow, so no node is protected. No learner runs, so
 ``--preset`` does not apply.
 """
 
@@ -23,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import importance, scenario
-from .common import (RunConfig, components, new_figure, parallel_map, plot_band, random_flows,
+from .common import (RunConfig, components, new_figure, plot_band, random_flows,
                      save_figure, series, summarise, summary_columns, write_csv)
 
 NAME = "robustness"
@@ -42,6 +44,8 @@ NODES_QUICK = (12,)
 KEYS = ["n_nodes", "method", "mode", "attacked_fraction"]
 VALUES = ["lcc_fraction", "flows_routable_fraction", "alive_flows_routable_fraction"]
 COLUMNS = ["seed", *KEYS, "attacked_nodes", *VALUES]
+STATS = ("mean", "ci_lo", "ci_hi", "n")
+"""Per group: the mean over seeds, its 95 % percentile-bootstrap CI, the count."""
 
 
 def attack_metrics(links: np.ndarray, attacked_idx: list[int],
@@ -91,13 +95,13 @@ def plot(summary: list[dict], n_nodes: int, path: Path) -> Path:
                                               ("flows_routable_fraction", "flows routable"))):
             ax = axes[row, col]
             for method in importance.METHODS:
-                x, mean, std = series(summary, "attacked_fraction", value,
-                                      lambda r: (r["n_nodes"], r["mode"], r["method"])
-                                      == (n_nodes, mode, method))
-                plot_band(ax, 100 * x, mean, std, method, marker=MARKERS[method],
+                x, mean, lo, hi = series(summary, "attacked_fraction", value,
+                                         lambda r: (r["n_nodes"], r["mode"], r["method"])
+                                         == (n_nodes, mode, method))
+                plot_band(ax, 100 * x, mean, lo, hi, method, marker=MARKERS[method],
                           markersize=4)
             ax.set(title=f"N = {n_nodes}, {mode} ranking", xlabel="attacked UAVs (%)",
-                   ylabel=label, ylim=(0, 1.05))
+                   ylabel=f"{label}: mean, 95 % CI", ylim=(0, 1.05))
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize="small")
     return save_figure(fig, path)
@@ -107,11 +111,11 @@ def run(config: RunConfig) -> list[Path]:
     """All sizes x seeds; writes the raw CSV, a per-group summary and one PNG per N."""
     sizes = NODES_QUICK if config.quick else NODES
     tasks = [(n, seed) for n in sizes for seed in range(config.seeds)]
-    rows = [row for per_task in parallel_map(one_scenario, tasks, config.jobs, desc=NAME)
+    rows = [row for per_task in config.map(one_scenario, tasks, desc=NAME)
             for row in per_task]
-    summary = summarise(rows, KEYS, VALUES)
+    summary = summarise(rows, KEYS, VALUES, STATS)
     written = [write_csv(config.path(f"{NAME}.csv"), rows, COLUMNS),
                write_csv(config.path(f"{NAME}_summary.csv"), summary,
-                         summary_columns(KEYS, VALUES))]
+                         summary_columns(KEYS, VALUES, STATS))]
     written += [plot(summary, n, config.path(f"{NAME}_n{n}.png")) for n in sizes]
     return written

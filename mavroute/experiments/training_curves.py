@@ -12,6 +12,15 @@ Setup, per scenario seed (N = 20 UAVs, the paper's size):
 
 Every episode's return (the sum of rewards (13)) and step count are kept. The learners train a
 fixed number of episodes (no stopping rule), so every run has curves of the same length.
+
+Statistics: the curves show the median over runs with the interquartile range (columns
+``return_median``, ``return_q25``, ``return_q75`` and the same for steps); after the attack
+they count only the runs whose flow the attack cut (column ``cut`` of ``<name>_runs.csv``,
+:func:`~mavroute.experiments.learners.flow_cut`), and so do the ``after`` rows of the
+summary. ``steps_cut_off_share`` is the share of runs whose episode ended on the step bound
+without reaching the destination: its step count is a cut-off, not a route length.
+``--attack relays`` destroys the top NIRM relays of the flow's Dijkstra path, which cuts
+every flow; ``--epsilon`` and ``--gamma`` override the preset (the paper's open readings).
 """
 
 from __future__ import annotations
@@ -24,9 +33,9 @@ import numpy as np
 from .. import scenario
 from ..text import plural
 from ..rl.mdp import REWARD_SCALE
-from .common import (RunConfig, new_figure, parallel_map, plot_band, save_figure, summarise,
+from .common import (RunConfig, new_figure, plot_band, save_figure, summarise,
                      summary_columns, write_csv)
-from .learners import ALGORITHMS, LABELS, STYLES, recover, routable_flows, score
+from .learners import ALGORITHMS, LABELS, STYLES, flow_cut, recover, routable_flows, score
 
 N_NODES = 20
 ATTACK_NODES = 3
@@ -39,7 +48,7 @@ LATE_FRACTION = 0.2
 """The "late episodes" of a phase: its last 20 %, where the learner should have converged."""
 PHASES = ("before", "after")
 
-RUN_KEYS = ["seed", "flow", "source", "destination", "attacked", "preset", "algorithm",
+RUN_KEYS = ["seed", "flow", "source", "destination", "attacked", "cut", "preset", "algorithm",
             "phase"]
 RUN_VALUES = ["late_return", "late_steps_mean", "late_steps_std", "found", "gap", "optimal",
               "hops", "optimal_hops", "delay_s", "optimal_delay_s"]
@@ -47,8 +56,9 @@ TABLE_KEYS = ["preset", "algorithm", "phase"]
 TABLE_VALUES = ["late_return", "late_steps_mean", "late_steps_std", "gap", "optimal", "found"]
 TABLE_STATS = ("mean", "std", "max", "n")
 CURVE_KEYS = ["preset", "algorithm", "episode", "phase"]
-CURVE_COLUMNS = [*CURVE_KEYS, "runs", "return_mean", "return_std", "steps_mean", "steps_std",
-                 "optimal_return_mean"]
+CURVE_COLUMNS = [*CURVE_KEYS, "runs", "return_mean", "return_median", "return_q25",
+                 "return_q75", "steps_mean", "steps_median", "steps_q25", "steps_q75",
+                 "steps_cut_off_share", "optimal_return_mean"]
 
 
 @dataclass(frozen=True)
@@ -58,8 +68,9 @@ class Curves:
     ``returns[(preset, algorithm)]`` and ``steps[...]`` are (runs, 2 * episodes) arrays, the
     before-phase first; ``optimal_returns[preset]`` is (runs, 2 * episodes) too: the return of
     the Dijkstra path of the swarm in that phase (NaN under the paper's reward, whose optimum
-    is not the least-delay path). ``runs`` holds one row per run and phase (``RUN_KEYS`` +
-    ``RUN_VALUES``).
+    is not the least-delay path). ``cut[preset]`` says, per run, whether the attack cut its
+    flow; ``cut_off[(preset, algorithm)]`` whether each episode ended on the step bound.
+    ``runs`` holds one row per run and phase (``RUN_KEYS`` + ``RUN_VALUES``).
     """
 
     episodes: dict[str, int]
@@ -67,6 +78,8 @@ class Curves:
     steps: dict[tuple[str, str], np.ndarray]
     optimal_returns: dict[str, np.ndarray]
     runs: list[dict]
+    cut: dict[str, np.ndarray]
+    cut_off: dict[tuple[str, str], np.ndarray]
 
 
 def late_window(values: np.ndarray) -> np.ndarray:
@@ -76,28 +89,31 @@ def late_window(values: np.ndarray) -> np.ndarray:
 
 
 def one_seed(seed: int, n_nodes: int, flows_per_seed: int, presets: tuple[str, ...],
-             episodes: dict[str, int], reward: str) -> list[dict]:
+             episodes: dict[str, int], reward: str, variant: dict | None = None) -> list[dict]:
     """Both phases of every learner and preset for the flows of scenario ``seed``.
 
     Returns one dict per (flow, preset, algorithm): the run's identity, its per-episode
     ``returns`` and ``steps`` (both phases, concatenated), the Dijkstra ``optimal_delay_s``
     of each phase, and a :func:`~mavroute.experiments.learners.score` per phase.
     """
+    variant = variant or {}
     topo = scenario.generate(n_nodes, seed).topology()
-    flows = routable_flows(topo, flows_per_seed, ATTACK_NODES, np.random.default_rng(seed))
+    flows = routable_flows(topo, flows_per_seed, ATTACK_NODES, np.random.default_rng(seed),
+                           attack=variant.get("attack", "nirm"))
     out = []
     for flow, (s, d, attacked) in enumerate(flows):
         after = topo.with_attacked(attacked)
+        cut = int(flow_cut(topo, s, d, attacked))
         run_seed = 1000 * seed + flow
         for preset in presets:
             for algorithm in ALGORITHMS:
                 run = recover(topo, s, d, attacked, algorithm, preset, reward, run_seed,
-                              episodes=episodes[preset])
+                              episodes=episodes[preset], variant=variant)
                 first, second = run.original.learned, run.final.learned
                 out.append({
                     "seed": seed, "flow": flow, "source": topo.ids[s],
                     "destination": topo.ids[d],
-                    "attacked": " ".join(map(str, attacked)), "preset": preset,
+                    "attacked": " ".join(map(str, attacked)), "cut": cut, "preset": preset,
                     "algorithm": algorithm,
                     "returns": np.array(first.rewards + second.rewards),
                     "steps": np.array(first.steps + second.steps),
@@ -123,29 +139,39 @@ def run_rows(run: dict, episodes: int) -> list[dict]:
 
 
 def measure(config: RunConfig) -> Curves:
-    """Run every seed (in parallel when ``config.jobs`` > 1) and collect the curves."""
+    """Run every seed (on ``config``'s backend, journaled) and collect the curves."""
     size = QUICK if config.quick else dict(n_nodes=N_NODES, flows_per_seed=FLOWS_PER_SEED,
                                            episodes=EPISODES)
     episodes = {p: size["episodes"][p] for p in config.presets}
     tasks = [(seed, size["n_nodes"], size["flows_per_seed"], config.presets, episodes,
-              config.reward) for seed in range(config.seeds)]
-    runs = [run for per_seed in parallel_map(one_seed, tasks, config.jobs, desc=config.name)
+              config.reward, dict(config.variant)) for seed in range(config.seeds)]
+    runs = [run for per_seed in config.map(one_seed, tasks, desc=config.name)
             for run in per_seed]
     if not runs:
         raise RuntimeError("no flow stayed routable after its attack; try more seeds")
-    returns, steps, optimal, rows = {}, {}, {}, []
+    returns, steps, optimal, rows, cut, cut_off = {}, {}, {}, [], {}, {}
     for preset in config.presets:
         e = episodes[preset]
         for algorithm in ALGORITHMS:
             mine = [r for r in runs if (r["preset"], r["algorithm"]) == (preset, algorithm)]
             returns[preset, algorithm] = np.stack([r["returns"] for r in mine])
             steps[preset, algorithm] = np.stack([r["steps"] for r in mine])
+            # The step bound is N (max_steps None in both presets): an episode that used all
+            # of it was cut off (or reached the destination on its very last allowed hop).
+            cut_off[preset, algorithm] = steps[preset, algorithm] >= size["n_nodes"]
             for r in mine:
                 rows += run_rows(r, e)
         # The optimum depends on the flow and phase only, not on the learner.
         mine = [r for r in runs if (r["preset"], r["algorithm"]) == (preset, ALGORITHMS[0])]
         optimal[preset] = np.stack([optimal_return_curve(r, e, config.reward) for r in mine])
-    return Curves(episodes, returns, steps, optimal, rows)
+        cut[preset] = np.array([bool(r["cut"]) for r in mine])
+    return Curves(episodes, returns, steps, optimal, rows, cut, cut_off)
+
+
+def counted_runs(curves: Curves, preset: str, phase: str) -> np.ndarray:
+    """Mask of the runs a statistic of ``phase`` counts: all before, the cut ones after."""
+    cut = curves.cut[preset]
+    return np.ones_like(cut) if phase == "before" else cut
 
 
 def optimal_return_curve(run: dict, episodes: int, reward: str) -> np.ndarray:
@@ -157,18 +183,26 @@ def optimal_return_curve(run: dict, episodes: int, reward: str) -> np.ndarray:
 
 
 def curve_rows(curves: Curves) -> list[dict]:
-    """Per-episode mean and std over runs (``CURVE_COLUMNS``)."""
+    """Per-episode mean, median and quartiles over the counted runs (``CURVE_COLUMNS``)."""
     rows = []
     for (preset, algorithm), returns in curves.returns.items():
         steps = curves.steps[preset, algorithm]
-        optimal = curves.optimal_returns[preset].mean(axis=0)
+        cut_off = curves.cut_off[preset, algorithm]
         e = curves.episodes[preset]
         for k in range(returns.shape[1]):
-            rows.append({"preset": preset, "algorithm": algorithm, "episode": k + 1,
-                         "phase": PHASES[k // e], "runs": returns.shape[0],
-                         "return_mean": returns[:, k].mean(), "return_std": returns[:, k].std(),
-                         "steps_mean": steps[:, k].mean(), "steps_std": steps[:, k].std(),
-                         "optimal_return_mean": optimal[k]})
+            phase = PHASES[k // e]
+            keep = counted_runs(curves, preset, phase)
+            row = {"preset": preset, "algorithm": algorithm, "episode": k + 1,
+                   "phase": phase, "runs": int(keep.sum())}
+            for name, data in (("return", returns), ("steps", steps)):
+                x = data[keep, k].astype(float)
+                q25, median, q75 = np.quantile(x, (0.25, 0.5, 0.75)) if x.size else [np.nan] * 3
+                row.update({f"{name}_mean": x.mean() if x.size else np.nan,
+                            f"{name}_median": median, f"{name}_q25": q25, f"{name}_q75": q75})
+            row["steps_cut_off_share"] = cut_off[keep, k].mean() if keep.any() else np.nan
+            best = curves.optimal_returns[preset][keep, k]
+            row["optimal_return_mean"] = best.mean() if best.size else np.nan
+            rows.append(row)
     return rows
 
 
@@ -176,7 +210,8 @@ def write_tables(curves: Curves, config: RunConfig) -> list[Path]:
     """``<name>_curve.csv`` (per episode), ``<name>_runs.csv`` (per run and phase) and
     ``<name>_summary.csv`` (per preset, learner and phase)."""
     name = config.name
-    table = summarise(curves.runs, TABLE_KEYS, TABLE_VALUES, TABLE_STATS)
+    counted = [r for r in curves.runs if r["phase"] == "before" or r["cut"]]
+    table = summarise(counted, TABLE_KEYS, TABLE_VALUES, TABLE_STATS)
     return [write_csv(config.path(f"{name}_curve.csv"), curve_rows(curves), CURVE_COLUMNS),
             write_csv(config.path(f"{name}_runs.csv"), curves.runs, RUN_KEYS + RUN_VALUES),
             write_csv(config.path(f"{name}_summary.csv"), table,
@@ -184,21 +219,24 @@ def write_tables(curves: Curves, config: RunConfig) -> list[Path]:
 
 
 def plot(curves: Curves, quantity: str, ylabel: str, path: Path, title: str) -> Path:
-    """One column per preset: the mean ``quantity`` ("returns" or "steps") of each learner per
-    episode, a mean +/- std band over runs, and the attack marked by a vertical line.
+    """One column per preset: the median ``quantity`` ("returns" or "steps") of each learner
+    per episode with its interquartile band over runs, and the attack marked by a vertical
+    line. After the attack only runs whose flow the attack cut are counted.
 
     For returns under the objective reward a second row shows each run's return divided by
     the Dijkstra path's return, i.e. the delay the episode's packet accumulated over the least
-    possible delay (1 is optimal). It removes the spread between flows of different length that
-    dominates the band of the raw return.
+    possible delay (1 is optimal). For steps a second row shows the share of runs whose
+    episode was cut off at the step bound (those step counts are not route lengths).
     """
     presets = list(curves.episodes)
     with_ratio = quantity == "returns" and not any(
         np.isnan(curves.optimal_returns[p]).all() for p in presets)
-    fig, axes = new_figure(2 if with_ratio else 1, len(presets), width_in=6.0)
+    second_row = with_ratio or quantity == "steps"
+    fig, axes = new_figure(2 if second_row else 1, len(presets), width_in=6.0)
     for col, preset in enumerate(presets):
         e = curves.episodes[preset]
         x = np.arange(1, 2 * e + 1)
+        masks = [counted_runs(curves, preset, PHASES[k // e]) for k in range(2 * e)]
         panels = [(axes[0, col], lambda data: data, ylabel)]
         if with_ratio:
             optimal = curves.optimal_returns[preset]
@@ -207,21 +245,39 @@ def plot(curves: Curves, quantity: str, ylabel: str, path: Path, title: str) -> 
         for row, (ax, transform, label) in enumerate(panels):
             for algorithm in ALGORITHMS:
                 data = transform(getattr(curves, quantity)[preset, algorithm])
+                q = np.array([np.quantile(data[m, k], (0.25, 0.5, 0.75)) if m.any()
+                              else [np.nan] * 3 for k, m in enumerate(masks)])
                 style = {k: v for k, v in STYLES[algorithm].items() if k != "marker"}
-                plot_band(ax, x, data.mean(axis=0), data.std(axis=0), LABELS[algorithm],
+                plot_band(ax, x, q[:, 1], q[:, 0], q[:, 2], LABELS[algorithm],
                           linewidth=1.0, **style)
             if with_ratio and row == 0:
-                ax.plot(x, curves.optimal_returns[preset].mean(axis=0),
-                        label=LABELS["dijkstra"], color="black", linestyle="--", linewidth=1.0)
+                best = np.array([curves.optimal_returns[preset][m, k].mean()
+                                 for k, m in enumerate(masks)])
+                ax.plot(x, best, label=f"{LABELS['dijkstra']}, mean",
+                        color="black", linestyle="--", linewidth=1.0)
             if row == 1:
                 ax.axhline(1.0, color="black", linestyle="--", linewidth=1.0)
                 ax.set_ylim(0.9, None)
             ax.axvline(e + 0.5, color="grey", linestyle=":")
             ax.text(e + 0.5, 0.02, f" attack: {ATTACK_NODES} UAVs (NIRM)",
                     transform=ax.get_xaxis_transform(), fontsize="small", color="grey")
-            ax.set(xlabel="episode", ylabel=label)
+            ax.set(xlabel="episode", ylabel=f"{label}: median, IQR band")
             ax.grid(alpha=0.3)
-        runs = data.shape[0]
-        axes[0, col].set_title(f"{title}, {preset} parameters ({plural(runs, 'run')})")
+        if quantity == "steps":
+            ax = axes[1, col]
+            for algorithm in ALGORITHMS:
+                cut_off = curves.cut_off[preset, algorithm]
+                share = [cut_off[m, k].mean() if m.any() else np.nan
+                         for k, m in enumerate(masks)]
+                style = {k: v for k, v in STYLES[algorithm].items() if k != "marker"}
+                ax.plot(x, 100 * np.asarray(share), label=LABELS[algorithm], linewidth=1.0,
+                        **style)
+            ax.axvline(e + 0.5, color="grey", linestyle=":")
+            ax.set(xlabel="episode", ylabel="episodes cut off at the step bound (%)",
+                   ylim=(-2, 102))
+            ax.grid(alpha=0.3)
+        before, after = int(masks[0].sum()), int(masks[-1].sum())
+        axes[0, col].set_title(f"{title}, {preset} parameters ({plural(before, 'run')}; "
+                               f"after: {after} the attack cut)")
         axes[0, col].legend(fontsize="small")
     return save_figure(fig, path)
