@@ -64,6 +64,8 @@ figures: $(STAMP)
 	    --out $(FIGURES_OUT)/variants/budget/delay-nodes
 	$(EXP) delay-nodes     --seeds 10 $(FIGURES_ARGS) --preset default --t-max-us 150 \
 	    --out $(FIGURES_OUT)/variants/tmax/delay-nodes
+	$(EXP) hops            --seeds 10 $(FIGURES_ARGS) --preset default --gamma 0.9 \
+	    --out $(FIGURES_OUT)/variants/gamma-0.9/hops
 	$(BIN)/python -m mavroute.experiments.report $(FIGURES_OUT) --write docs/RESULTS-experiments.md
 
 clean:

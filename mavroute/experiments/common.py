@@ -18,9 +18,8 @@ from pathlib import Path
 import numpy as np
 from scipy import stats as scipy_stats
 from scipy.sparse.csgraph import connected_components
-from tqdm import tqdm
 
-from .sweep import JOURNAL_NAME, Backend, run_tasks
+from .sweep import JOURNAL_NAME, Backend, progress, run_tasks  # noqa: F401 (progress)
 
 PRESET_CHOICES = ("paper", "default", "both")
 """``--preset``: the paper's learner parameters, the project's default, or both side by side."""
@@ -71,12 +70,6 @@ def presets_from_choice(choice: str) -> tuple[str, ...]:
     if choice not in PRESET_CHOICES:
         raise ValueError(f"preset must be one of {PRESET_CHOICES}, got {choice!r}")
     return ("paper", "default") if choice == "both" else (choice,)
-
-
-def progress(iterable: Iterable, total: int | None = None, desc: str = ""):
-    """A tqdm progress bar on stderr, so stdout keeps only the list of written files."""
-    return tqdm(iterable, total=total, desc=desc, file=sys.stderr, dynamic_ncols=True,
-                leave=False)
 
 
 def parallel_map(fn: Callable, tasks: Sequence, jobs: int = 1, desc: str = "") -> list:

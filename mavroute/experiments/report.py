@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .common import bootstrap_mean_ci
 from .learners import ALGORITHMS, LABELS
 
 
@@ -243,7 +244,7 @@ def robustness_index(out: Path) -> str:
 
 def robustness_paired(out: Path) -> str:
     """NIRM against each other ranking, paired by seed: the mean difference of R (negative:
-    NIRM breaks the swarm more), its standard error, and the seeds where NIRM is lower."""
+    NIRM breaks the swarm more), its 95 % bootstrap CI, and the seeds where NIRM is lower."""
     rows = read(out / "robustness" / "robustness.csv")
     lcc: dict[tuple, list[float]] = {}
     for r in rows:
@@ -260,8 +261,8 @@ def robustness_paired(out: Path) -> str:
             for other in others:
                 d = np.array([r_index[n, mode, "nirm", s] - r_index[n, mode, other, s]
                               for s in seeds])
-                sem = d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else float("nan")
-                line.append(f"{d.mean():+.3f} ± {sem:.3f} ({int((d < 0).sum())}/"
+                lo, hi = bootstrap_mean_ci(d)
+                line.append(f"{d.mean():+.3f} [{lo:+.3f}, {hi:+.3f}] ({int((d < 0).sum())}/"
                             f"{int((d > 0).sum())})")
             body.append(line)
     return table(["N", "ranking mode", *(f"NIRM - {m}" for m in others)], body)
@@ -300,10 +301,11 @@ SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
     ("fig3-tmax", "Fig. 3 variant: the per-hop bound (7b)", variant("tmax", fig3_trend)),
     ("fig4", "Fig. 4 (hops)", fig4),
     ("fig4-steps", "Fig. 4(a), converged and cut-off flows apart", fig4_steps),
+    ("fig4-gamma", "Fig. 4, project default with gamma 0.9", variant("gamma-0.9", fig4)),
     ("robustness-index",
      "Robustness: R = mean largest-component fraction over 0..50 % attacked", robustness_index),
     ("robustness-paired", "Robustness: R of NIRM minus R of each ranking, paired by seed "
-     "(mean ± s.e.m., seeds NIRM lower/higher)", robustness_paired),
+     "(mean [95 % bootstrap CI], seeds NIRM lower/higher)", robustness_paired),
     ("robustness", "Robustness at 30 % and 50 % attacked", robustness),
 ]
 """(marker id, title, renderer) of every table."""

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 JOURNAL_NAME = "tasks.jsonl"
 """The journal's file name under an experiment's ``--out`` directory."""
@@ -56,6 +57,12 @@ class Backend:
     @property
     def uses_dask(self) -> bool:
         return bool(self.workers or self.scheduler)
+
+
+def progress(iterable, total: int | None = None, desc: str = ""):
+    """A tqdm progress bar on stderr, so stdout keeps only the list of written files."""
+    return tqdm(iterable, total=total, desc=desc, file=sys.stderr, dynamic_ncols=True,
+                leave=False)
 
 
 # --- the journal ---------------------------------------------------------------------------
@@ -148,8 +155,6 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], backend: Backend = Backend()
     >>> run_tasks(math.hypot, [(3, 4), (5, 12)])
     [5.0, 13.0]
     """
-    from .common import progress
-
     log = Journal(journal)
     keys = [task_key(label, task) for task in tasks]
     todo = [k for k, key in enumerate(keys) if key not in log.done]

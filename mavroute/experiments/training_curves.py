@@ -80,6 +80,7 @@ class Curves:
     runs: list[dict]
     cut: dict[str, np.ndarray]
     cut_off: dict[tuple[str, str], np.ndarray]
+    attack: str = "nirm"
 
 
 def late_window(values: np.ndarray) -> np.ndarray:
@@ -165,7 +166,8 @@ def measure(config: RunConfig) -> Curves:
         mine = [r for r in runs if (r["preset"], r["algorithm"]) == (preset, ALGORITHMS[0])]
         optimal[preset] = np.stack([optimal_return_curve(r, e, config.reward) for r in mine])
         cut[preset] = np.array([bool(r["cut"]) for r in mine])
-    return Curves(episodes, returns, steps, optimal, rows, cut, cut_off)
+    return Curves(episodes, returns, steps, optimal, rows, cut, cut_off,
+                  config.variant.get("attack", "nirm"))
 
 
 def counted_runs(curves: Curves, preset: str, phase: str) -> np.ndarray:
@@ -251,15 +253,16 @@ def plot(curves: Curves, quantity: str, ylabel: str, path: Path, title: str) -> 
                 plot_band(ax, x, q[:, 1], q[:, 0], q[:, 2], LABELS[algorithm],
                           linewidth=1.0, **style)
             if with_ratio and row == 0:
-                best = np.array([curves.optimal_returns[preset][m, k].mean()
+                best = np.array([np.median(curves.optimal_returns[preset][m, k])
                                  for k, m in enumerate(masks)])
-                ax.plot(x, best, label=f"{LABELS['dijkstra']}, mean",
+                ax.plot(x, best, label=f"{LABELS['dijkstra']}, median",
                         color="black", linestyle="--", linewidth=1.0)
             if row == 1:
                 ax.axhline(1.0, color="black", linestyle="--", linewidth=1.0)
                 ax.set_ylim(0.9, None)
             ax.axvline(e + 0.5, color="grey", linestyle=":")
-            ax.text(e + 0.5, 0.02, f" attack: {ATTACK_NODES} UAVs (NIRM)",
+            target = "NIRM" if curves.attack == "nirm" else "top NIRM relays"
+            ax.text(e + 0.5, 0.02, f" attack: {ATTACK_NODES} UAVs ({target})",
                     transform=ax.get_xaxis_transform(), fontsize="small", color="grey")
             ax.set(xlabel="episode", ylabel=f"{label}: median, IQR band")
             ax.grid(alpha=0.3)
