@@ -88,6 +88,37 @@ def fig2_phase(out: Path) -> str:
                   "settles within 5 % at episode", "episodes in phase"], body)
 
 
+def fig2_paired(out: Path) -> str:
+    """Learners paired on the same runs (Fig. 2 setup): per preset and phase, the mean of the
+    per-run difference of the late return (positive: the first learner's packets accumulated
+    less delay) and of the final gap in points, each with its 95 % bootstrap CI. The after
+    phase counts only the runs the attack cut."""
+    import itertools
+
+    rows = [r for r in read(out / "reward-episodes" / "reward-episodes_runs.csv")
+            if r["phase"] == "before" or r["cut"] == "1"]
+    by_run: dict[tuple, dict[str, dict]] = {}
+    for r in rows:
+        by_run.setdefault((r["preset"], r["phase"], r["seed"], r["flow"]), {})[
+            r["algorithm"]] = r
+    keys = list(dict.fromkeys((r["preset"], r["phase"]) for r in rows))
+    body = []
+    for preset, phase in keys:
+        runs = [v for k, v in by_run.items() if k[:2] == (preset, phase)]
+        for first, second in itertools.combinations(ALGORITHMS, 2):
+            cells = []
+            for value, scale, fmt in (("late_return", 1.0, "+.4f"), ("gap", 100.0, "+.2f")):
+                d = np.array([scale * (float(v[first][value]) - float(v[second][value]))
+                              for v in runs if v[first][value] not in ("", "nan")
+                              and v[second][value] not in ("", "nan")])
+                lo, hi = bootstrap_mean_ci(d)
+                cells.append(f"{d.mean():{fmt}} [{lo:{fmt}}, {hi:{fmt}}]" if d.size else "n/a")
+            body.append((preset, phase, f"{LABELS[first]} - {LABELS[second]}", *cells,
+                         len(runs)))
+    return table(["preset", "phase", "pair", "late return difference [95 % CI]",
+                  "gap difference, points [95 % CI]", "runs"], body)
+
+
 def fig3_overall(out: Path) -> str:
     rows = read(out / "delay-nodes" / "delay-nodes_summary.csv")
     body = [(r["preset"], LABELS[r["algorithm"]], r["phase"], gap_pct(r["gap_mean"]),
@@ -276,12 +307,17 @@ def variant(name: str, render: Callable[[Path], str]) -> Callable[[Path], str]:
 SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
     ("fig2", "Fig. 2 (reward-episodes, steps-episodes)", fig2),
     ("fig2-phase", "Fig. 2(a), speed of convergence (mean curve over runs)", fig2_phase),
+    ("fig2-paired", "Fig. 2, learners paired on the same runs", fig2_paired),
     ("fig2-relays", "Fig. 2 with the attack on the flow's relays", variant("relays", fig2)),
     ("fig2-paper-reward", "Fig. 2 with reward (13) read literally",
      variant("paper-reward", fig2)),
     ("fig2-eps-0.1", "Fig. 2, paper parameters, epsilon 0.1 (1 - e_greedy)",
      variant("eps-0.1", fig2)),
+    ("fig2-eps-0.1-paired", "Fig. 2, epsilon 0.1, learners paired",
+     variant("eps-0.1", fig2_paired)),
     ("fig2-eps-0.3", "Fig. 2, paper parameters, epsilon 0.3", variant("eps-0.3", fig2)),
+    ("fig2-eps-0.3-paired", "Fig. 2, epsilon 0.3, learners paired",
+     variant("eps-0.3", fig2_paired)),
     ("fig3", "Fig. 3 (delay-nodes), all N pooled", fig3_overall),
     ("fig3-cut", "Fig. 3, flows the attack cut", fig3_cut),
     ("fig3-paired", "Fig. 3, learners paired on the same flows", fig3_paired),
