@@ -126,6 +126,22 @@ def test_a_killed_experiment_resumes_and_writes_the_uninterrupted_csv(tmp_path, 
         rows_without_timing(tmp_path / "whole" / "delay-nodes.csv")
 
 
+def test_cli_fresh_runs_every_task_again_and_a_rerun_says_it_resumed(tmp_path, capsys):
+    from mavroute.cli import main
+    argv = ["experiment", "robustness", "--quick", "--seeds", "2", "--jobs", "1",
+            "--out", str(tmp_path)]
+    assert main(argv) == 0
+    journal = tmp_path / JOURNAL_NAME
+    first = journal.read_text()
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "2 of 2 tasks read back" in capsys.readouterr().err
+    assert journal.read_text() == first                   # nothing ran again
+    assert main([*argv, "--fresh"]) == 0
+    assert "read back" not in capsys.readouterr().err
+    assert len(journal.read_text().splitlines()) == 2     # the journal was rewritten
+
+
 # --- Dask ------------------------------------------------------------------------------------
 
 distributed = pytest.importorskip("distributed")

@@ -18,6 +18,7 @@ from . import EXPERIMENTS, load
 from ..text import plural
 from .common import PRESET_CHOICES, RunConfig, presets_from_choice
 from .learners import ATTACKS
+from .sweep import JOURNAL_NAME
 
 DEFAULT_SEEDS = 10
 DEFAULT_JOBS = os.cpu_count() or 1
@@ -48,6 +49,9 @@ def add_experiment(sub) -> None:
                         "(needs the 'sweep' extra; replaces --jobs)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="run the tasks on an existing Dask cluster (needs the 'sweep' extra)")
+    p.add_argument("--fresh", action="store_true",
+                   help="delete the journal of finished tasks under --out first, so every "
+                        "task runs again (by default a rerun resumes where the last one stopped)")
     p.add_argument("--quick", action="store_true",
                    help="small sizes, for smoke tests (seconds, not minutes)")
     v = p.add_argument_group("variants (the paper's open readings; see "
@@ -110,6 +114,8 @@ def run_experiment(args) -> int:
                        quick=args.quick, reward=args.reward, jobs=args.jobs,
                        workers=args.workers or 0, scheduler=args.scheduler, variant=variant)
     prepare_output_dir(config.out_dir)  # before the computation, not after it
+    if args.fresh:
+        config.path(JOURNAL_NAME).unlink(missing_ok=True)
     start = time.perf_counter()
     written = load(args.name).run(config)
     for path in written:

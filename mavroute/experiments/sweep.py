@@ -11,7 +11,9 @@ module-level function. :func:`run_tasks` runs them
 
 Every task seeds its own generators, so the results do not depend on where it ran. Each
 finished task is appended at once to a journal (one JSON line per task, see :class:`Journal`):
-run the same command again and the tasks already in the journal are read back, not run again.
+run the same command again and the tasks already in the journal are read back, not run again
+(a note on stderr says how many). A task's key is its arguments, not the code: after changing
+the code, rerun with ``--fresh`` (which deletes the journal first).
 """
 
 from __future__ import annotations
@@ -158,6 +160,9 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], backend: Backend = Backend()
     log = Journal(journal)
     keys = [task_key(label, task) for task in tasks]
     todo = [k for k, key in enumerate(keys) if key not in log.done]
+    if len(todo) < len(tasks):
+        print(f"{desc or label}: {len(tasks) - len(todo)} of {len(tasks)} tasks read back from "
+              f"{journal} (--fresh runs them again)", file=sys.stderr)
     bar = progress(None, total=len(tasks), desc=desc)
     bar.update(len(tasks) - len(todo))
     try:
