@@ -421,8 +421,9 @@ def test_console_script_against_a_real_serve(tmp_path):
                 await until(lambda: 4 in uavs[6].routes, timeout_s=WAIT_S * 2,
                             what="UAV 7 routed to 4")
                 code, out, err = await mavroute("notice", "--to", target, "--attack", "256")
-                assert code == 2 and err.strip().splitlines()[-1].startswith(
-                    "mavroute notice: error: argument --attack"), err
+                assert code == 2 and err.strip().splitlines()[-2:] == [
+                    "mavroute notice: error: argument --attack: expected a UAV sysid in "
+                    "1..254, got 256", "(run 'mavroute notice --help' for every option)"], err
             finally:
                 for uav in uavs:
                     uav.close()
