@@ -17,6 +17,7 @@ from mavroute.link.codec import DROP_REASONS, SIGNING_EPOCH_UNIX_S, Codec, x25cr
 from mavroute.link.events import (
     FLAG_RECOVERED,
     FLAG_UNREACHABLE,
+    MSG_ROUTE_ATTACK_NOTICE,
     REJECTED,
     AttackAck,
     AttackNotice,
@@ -25,6 +26,7 @@ from mavroute.link.events import (
     HopReport,
     PositionReport,
     QueueReport,
+    Refused,
     RouteNextHop,
     RouteUpdate,
 )
@@ -308,9 +310,6 @@ def test_defined_but_unused_message_is_counted_unhandled():
         dataclasses.replace(POS, lon_e7=1_800_000_001),
         dataclasses.replace(POS, alt_mm=-1_000_001),
         dataclasses.replace(POS, alt_mm=50_000_001),
-        AttackNotice(3, 1, 0, 1, attacked_system=0, state=1),
-        AttackNotice(3, 1, 0, 1, attacked_system=255, state=1),
-        AttackNotice(3, 1, 0, 1, attacked_system=7, state=2),
         FlowRequest(3, 1, source=0, destination=9, action=1),
         FlowRequest(3, 1, source=1, destination=255, action=1),
         FlowRequest(3, 1, source=1, destination=9, action=3),
@@ -320,6 +319,16 @@ def test_defined_but_unused_message_is_counted_unhandled():
 def test_impossible_values_are_dropped_and_counted(event):
     receiver = service()
     assert receiver.receive(uav().encode(event), PEER) == []
+    assert receiver.drops == {"impossible_value": 1}
+
+
+@pytest.mark.parametrize("target, state", [(0, 1), (255, 1), (7, 2)])
+def test_an_impossible_notice_is_counted_and_delivered_refused_so_it_can_be_answered(target, state):
+    receiver = service()
+    notice = AttackNotice(3, 1, 0, 9, attacked_system=target, state=state)
+    assert receiver.receive(uav().encode(notice), PEER) == [
+        Refused(3, 1, MSG_ROUTE_ATTACK_NOTICE, "impossible", seq=9, attacked_system=target,
+                state=state)]
     assert receiver.drops == {"impossible_value": 1}
 
 

@@ -613,8 +613,8 @@ def test_snapshot_keeps_only_the_newest_notices_of_each_sender():
     router = make_router()
     for seq in range(200):
         router.receive(notice(3, seq=seq), GCS_ADDR, T0)
-    kept = router.snapshot(q=False)["notices"][str(GCS)]
-    assert kept == list(range(200 - NOTICE_PERSIST, 200))
+    kept = router.snapshot(q=False)["notices"]["senders"][f"{GCS}:190"]
+    assert kept == [[seq, 3, 1] for seq in range(200 - NOTICE_PERSIST, 200)]  # seq, system, state
 
 
 def test_the_debounce_is_a_deadline_until_it_raises_wake_then_never_a_past_one():

@@ -206,6 +206,23 @@ def _position_decoder(row: Row) -> Decoder:
     return decode
 
 
+def _notice_decoder(row: Row) -> Decoder:
+    """ROUTE_ATTACK_NOTICE: the generic rules, but an impossible value (attacked_system 0 or
+    255, a state other than 0 or 1) gives a :class:`Refused` with reason ``"impossible"``
+    instead of nothing, so that the service can answer it (its sender would retry forever);
+    the codec still counts it as ``impossible_value``. A sender sysid out of range is dropped."""
+    generic = _generic_decoder(row)
+    sender_low, sender_high = row.sender
+
+    def decode(payload: bytes, sysid: int, compid: int, verified: bool):
+        event = generic(payload, sysid, compid, verified)
+        if event is not None or not sender_low <= sysid <= sender_high:
+            return event
+        return refused(row, sysid, compid, payload, "impossible")
+
+    return decode
+
+
 def _delay_is_zero_when_lost(fields: list) -> bool:
     """ROUTE_HOP_REPORT: a lost packet has no delay (fields: time_usec, delay_us, destination,
     next_hop, lost)."""
@@ -240,7 +257,8 @@ ROWS: tuple[Row, ...] = (
         make=lambda s, c, f, v: AttackNotice(s, c, *f, v),
         encode=lambda e: (e.time_usec, e.seq, e.attacked_system, e.state),
         secured=True,
-        ranges={"attacked_system": UAV_ID, "state": BIT}),
+        ranges={"attacked_system": UAV_ID, "state": BIT},
+        fast_decode=_notice_decoder),
     Row(_dialect.MAVLink_route_flow_message, FlowRequest,
         make=lambda s, c, f, v: FlowRequest(s, c, *f, v),
         encode=lambda e: (e.source, e.destination, e.action),
@@ -268,12 +286,13 @@ CRC_EXTRAS: dict[int, int] = {msgid: cls.crc_extra for msgid, cls in _dialect.ma
 def refused(row: Row, sysid: int, compid: int, payload: bytes, reason: str) -> Refused:
     """The :class:`Refused` event for a secured message refused by signing.
 
-    A refused notice echoes its ``seq`` and ``attacked_system`` so the REJECTED ack can.
+    A refused notice echoes its ``seq``, ``attacked_system`` and ``state`` so the ack can.
     """
     if "seq" not in row.message.fieldnames or "attacked_system" not in row.message.fieldnames:
         return Refused(sysid, compid, row.msgid, reason)
     values = dict(zip(row.message.fieldnames, row.fields(payload)))
-    return Refused(sysid, compid, row.msgid, reason, seq=values["seq"], attacked_system=values["attacked_system"])
+    return Refused(sysid, compid, row.msgid, reason, seq=values["seq"],
+                   attacked_system=values["attacked_system"], state=values.get("state"))
 
 
 _TYPE_RANGES = {

@@ -35,7 +35,7 @@ from ..logutil import LogLimiter
 from ._framing import Framer, x25crc
 from ._messages import BY_MSGID, BY_OUTGOING, CRC_EXTRAS, message_of, refused
 from ._signing import MAX_STREAMS, SIGNING_EPOCH_UNIX_S, SIGNING_TICKS_PER_S, Signing, load_signing_key
-from .events import AttackAck, IncomingEvent, OutgoingEvent
+from .events import AttackAck, IncomingEvent, OutgoingEvent, Refused
 
 __all__ = [
     "DROP_REASONS", "MAX_STREAMS", "SIGNING_EPOCH_UNIX_S", "SIGNING_TICKS_PER_S", "SECURED_MSGIDS",
@@ -263,8 +263,10 @@ class Codec:
                     if verified is None:
                         continue
                 event = decode(payload, sysid, compid, verified)
-                if event is None:
+                if event is None or event.__class__ is Refused:  # Refused: an impossible notice
                     self._drop("impossible_value", f"msgid {msgid}", sysid)
+                    if event is not None:
+                        events.append(event)
                     continue
                 events.append(event)
                 decoded[msgid] += 1

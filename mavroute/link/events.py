@@ -226,11 +226,14 @@ class RouteUpdate:
 
 @dataclass(frozen=True, slots=True)
 class Refused:
-    """A ROUTE_ATTACK_NOTICE or ROUTE_FLOW refused by signing, so the service can ACK it.
+    """A ROUTE_ATTACK_NOTICE or ROUTE_FLOW refused by signing, so the service can ACK it, or a
+    ROUTE_ATTACK_NOTICE with an impossible value.
 
     ``reason`` is ``"unsigned"``, ``"bad_signature"`` or ``"replayed"`` (the same names as
-    the codec's drop counters). ``seq`` and ``attacked_system`` are read from the refused
-    notice's payload (None for a flow) so the REJECTED ack can echo them.
+    the codec's drop counters), or ``"impossible"`` (a notice value out of range, counted as
+    ``impossible_value``). ``seq``, ``attacked_system`` and ``state`` are read from the refused
+    notice's payload (None for a flow) so the ack can echo them and a replayed copy can be
+    matched with the notice it copies.
     """
 
     sysid: int
@@ -239,6 +242,7 @@ class Refused:
     reason: str
     seq: Optional[int] = None
     attacked_system: Optional[int] = None
+    state: Optional[int] = None
 
 
 #: Everything :meth:`Codec.receive` can return.
