@@ -85,10 +85,52 @@ def test_address_is_learned_from_the_sysids_own_traffic_and_follows_it_after_a_t
     s = NodeTable(origin=FRAME, node_timeout_s=5.0)
     s.observe_position(at(7, (0, 0, 0)), ("127.0.0.1", 5000), now=0.0)
     assert s.address(7) == ("127.0.0.1", 5000)
-    s.observe_queue(QueueReport(7, 1, 1, 512), ("127.0.0.1", 5001), now=5.1)  # 5000 timed out
-    assert s.address(7) == ("127.0.0.1", 5001)
+    # 5000 timed out: the UAV left the graph, and only a fresh fix brings it (and a new
+    # address) back; other traffic is dropped (issue 9 item 16).
+    s.observe_queue(QueueReport(7, 1, 1, 512), ("127.0.0.1", 5001), now=5.1)
+    assert s.address(7) == ("127.0.0.1", 5000) and s.drops == {"left_graph": 1}
+    s.observe_position(at(7, (0, 0, 0)), ("127.0.0.1", 5001), now=5.2)
+    assert s.address(7) == ("127.0.0.1", 5001) and s.live_sysids(5.2) == [7]
     assert s.address(8) is None
-    assert not s.drops and not s.address_conflicts
+    assert not s.address_conflicts
+
+
+def test_a_heartbeat_alone_does_not_bring_back_a_uav_that_left_the_graph():
+    s = NodeTable(NetworkParams(o_min_m=1, o_max_m=1000), origin=FRAME, node_timeout_s=5.0)
+    s.observe_position(at(1, (0, 0, 0)), "a", now=0.0)
+    s.observe_position(at(8, (100, 0, 0)), "uav8", now=0.0)
+    s.observe_position(at(1, (0, 0, 0)), "a", now=6.0)
+    assert s.expire(now=6.5) == [8]
+    for k in range(10):  # a spoofer sends only HEARTBEATs as sysid 8, from another socket
+        assert not s.observe(8, "spoofer", now=6.6 + 0.1 * k)
+    assert s.live_sysids(7.5) == [1] and s.address(8) == "uav8"
+    assert s.drops == {"left_graph": 10}
+    assert not s.observe(8, "uav8", now=7.6)  # the same address, still no fix: not back
+    s.observe_position(at(8, (100, 0, 0)), "uav8", now=7.7)  # a fresh fix
+    assert s.live_sysids(7.7) == [1, 8]
+    assert s.observe(8, "uav8", now=7.8)  # now its heartbeats count again
+
+
+def test_a_sysid_that_never_sent_a_fix_follows_its_last_address_without_a_conflict():
+    s = NodeTable(origin=FRAME)
+    for port in range(5):  # `mavroute notice` runs, each from a new source port
+        assert s.observe(250, ("127.0.0.1", 40000 + port), now=0.1 * port)
+    assert s.address(250) == ("127.0.0.1", 40004) and not s.drops
+
+
+def test_an_address_conflict_is_logged_once_per_sysid_with_the_time_its_address_expires(caplog):
+    s = NodeTable(origin=FRAME, node_timeout_s=5.0)
+    for sysid in (1, 2):
+        s.observe_position(at(sysid, (sysid, 0, 100)), ("first", sysid), now=0.0)
+    with caplog.at_level("WARNING", logger="mavroute.control.nodes"):
+        for k in range(50):  # a second `mavroute sim`: every sysid from a new port
+            for sysid in (1, 2):
+                s.observe_position(at(sysid, (sysid, 0, 100)), ("second", sysid), now=1.0 + 0.01 * k)
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2 and s.drops["address_conflict"] == 100
+    for sysid, line in zip((1, 2), lines):
+        assert f"sysid {sysid} heard from ('second', {sysid})" in line
+        assert "dropped (address_conflict" in line and "expires in 4.0 s" in line
 
 
 def test_silent_uav_leaves_the_graph_and_rejoins_when_heard():

@@ -14,7 +14,9 @@ Hostile input it refuses, counting each in :attr:`NodeTable.drops` (reasons :dat
 - traffic for a UAV sysid from a second address while the first is fresh (heard within the
   node timeout): the first address is kept until it times out, the conflict is logged and
   counted (``address_conflict``) and the second address is kept in
-  :attr:`NodeTable.address_conflicts` for the status line.
+  :attr:`NodeTable.address_conflicts` for the status line;
+- traffic other than a position fix from a UAV that has left the graph (``left_graph``): it
+  rejoins only with a fresh fix, so a spoofed HEARTBEAT cannot bring it back.
 
 Memory is bounded by the sysid space: every table is indexed by sysid (at most 256 entries).
 
@@ -60,7 +62,7 @@ SPEED_JITTER_S = 0.5
 reordered on the way can arrive closer together than they were sent."""
 FIX_NOISE_M = 10.0
 """Distance a fix may wander with no time between them (GNSS noise)."""
-DROP_REASONS = ("too_fast", "address_conflict")
+DROP_REASONS = ("too_fast", "address_conflict", "left_graph")
 """Reasons the node table drops an event (keys of :attr:`NodeTable.drops`)."""
 _METRES_PER_DEG = 2 * math.pi * 6_378_137.0 / 360  # WGS84 equator: 111 319.49 m
 
@@ -244,28 +246,38 @@ class NodeTable:
 
     # --- ingestion (one call per event; keep these cheap) ---------------------------------
 
-    def observe(self, sysid: int, address: Hashable, now: float) -> bool:
+    def observe(self, sysid: int, address: Hashable, now: float, fix: bool = False) -> bool:
         """Record traffic from ``sysid`` at ``address``; True when it counts for a UAV.
 
-        Any message counts as a sign of life. A UAV with a fix that had timed out rejoins.
-        False for a sysid that cannot be a UAV, and for a UAV heard from a second address
-        while its first one is fresh (an ``address_conflict``: counted, logged, ignored).
+        Any message is a sign of life of a UAV in the graph. A UAV that has left the graph
+        (silent for longer than the node timeout) comes back only with a fresh position fix
+        (``fix``: the caller is :meth:`observe_position`): other traffic from it is dropped
+        (``left_graph``), so a spoofed HEARTBEAT cannot revive a crashed UAV or take its
+        address. False for a sysid that cannot be a UAV, and for a UAV heard from a second
+        address while its first one is fresh (an ``address_conflict``: counted, logged,
+        ignored). The first-address rule holds from a UAV's first fix on: a sysid that never
+        sent one (a notifier, a ground station) is answered at the address it was last heard
+        from, with no conflict.
         """
         if not 1 <= sysid <= MAX_UAV_SYSID or sysid == self.own_sysid:
             self.addresses[sysid] = address
             return False
-        known = self.addresses.get(sysid)
-        if known is not None and known != address:
-            if now - self._last_seen_s[sysid] <= self.node_timeout_s:
-                self._conflict(sysid, known, address, now)
+        if self._fix[sysid] is not None:  # a routed UAV
+            silent_s = now - self._last_seen_s[sysid]
+            gone = sysid not in self._live or silent_s > self.node_timeout_s
+            if gone and not fix:
+                self._left_graph(sysid, address, silent_s, now)
                 return False
-            logger.info("uav %d now heard from %s (its address %s was silent for %.1f s)",
-                        sysid, address, known, now - self._last_seen_s[sysid])
+            known = self.addresses.get(sysid)
+            if known is not None and known != address:
+                if silent_s <= self.node_timeout_s:
+                    self._conflict(sysid, known, address, now)
+                    return False
+                logger.info("uav %d now heard from %s (its address %s was silent for %.1f s)",
+                            sysid, address, known, silent_s)
         self.addresses[sysid] = address
         self._seen[sysid] = True
         self._last_seen_s[sysid] = now
-        if sysid not in self._live and self._fix[sysid] is not None:
-            self._join(sysid, now)
         return True
 
     def _join(self, sysid: int, now: float) -> None:
@@ -274,14 +286,31 @@ class NodeTable:
         self._expiry_s = min(self._expiry_s, now + self.node_timeout_s)
         self._geometry_version += 1
 
+    def _left_graph(self, sysid: int, address: Hashable, silent_s: float, now: float) -> None:
+        """Count and report traffic other than a fix from a UAV that has left the graph."""
+        self.drops["left_graph"] += 1
+        self._warnings.log(logging.WARNING, ("left graph", sysid), now,
+                           "sysid %d heard from %s without a position fix after %.1f s of "
+                           "silence: ignored (left_graph); a UAV that left the graph rejoins "
+                           "only with a fresh GLOBAL_POSITION_INT", sysid, address, silent_s)
+
     def _conflict(self, sysid: int, known: Hashable, address: Hashable, now: float) -> None:
-        """Count and report traffic for ``sysid`` from ``address`` while ``known`` is fresh."""
+        """Count and report traffic for ``sysid`` from ``address`` while ``known`` is fresh.
+
+        Logged once per sysid per :attr:`_warnings` interval, with the time left until the
+        first address expires (a second ``mavroute sim``, or a UAV restarted on a new port,
+        waits that long).
+        """
         self.drops["address_conflict"] += 1
         self.address_conflicts[sysid] = address
-        self._warnings.log(logging.WARNING, "address conflict", now,
+        heard_s = now - self._last_seen_s[sysid]
+        self._warnings.log(logging.WARNING, ("address conflict", sysid), now,
                            "sysid %d heard from %s while its address %s is fresh (heard %.1f s "
-                           "ago): ignored until that one times out (%d conflicts so far)",
-                           sysid, address, known, now - self._last_seen_s[sysid],
+                           "ago): its traffic from %s is dropped (address_conflict, the "
+                           "first-address rule); the old address expires in %.1f s if it stays "
+                           "silent (--node-timeout %g s) (%d conflicts so far)",
+                           sysid, address, known, heard_s, address,
+                           max(0.0, self.node_timeout_s - heard_s), self.node_timeout_s,
                            self.drops["address_conflict"])
 
     def observe_position(self, event, address: Hashable, now: float) -> None:
@@ -292,10 +321,11 @@ class NodeTable:
         ENU conversion waits until a topology is built.
         """
         sysid = event.sysid
-        if not self.observe(sysid, address, now):
-            return
         lat_e7, lon_e7 = event.lat_e7, event.lon_e7
-        if lat_e7 == 0 and lon_e7 == 0:
+        no_fix = lat_e7 == 0 and lon_e7 == 0
+        if not self.observe(sysid, address, now, fix=not no_fix):
+            return
+        if no_fix:
             return
         fix = (lat_e7, lon_e7, event.alt_mm)
         if self._too_fast(sysid, fix, now):

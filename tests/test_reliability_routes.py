@@ -1,0 +1,107 @@
+"""Routes that follow the world against a real ``mavroute serve`` (issue 9, items 15-19).
+
+Fake UAVs on loopback (tests/fakes.py's hand-placed swarm: 1 -> 5 goes 1-3-4-5) and the
+`mavroute notice` client; the service is a subprocess.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import subprocess
+import time
+
+from fakes import GCS, LAYOUT, FakeUAV, until
+from test_reliability_restart import WAIT_S, Serve, chains, free_udp_port
+
+from mavroute.demo import MAVROUTE
+from mavroute.link.events import Heartbeat, RouteNextHop
+
+ORIGIN = "47,8,100"  # tests/fakes.py's FRAME
+
+
+async def keep_reporting(uavs, silent: set, stop: asyncio.Event, period_s: float = 0.1):
+    while not stop.is_set():
+        for sysid, uav in uavs.items():
+            if sysid not in silent:
+                uav.report()
+        await asyncio.sleep(period_s)
+
+
+def test_a_spoofed_heartbeat_does_not_bring_back_a_uav_that_left_the_graph():
+    port = free_udp_port()
+
+    async def body():
+        uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}
+        spoofer = await FakeUAV(3).connect(("127.0.0.1", port))
+        stop, silent = asyncio.Event(), set()
+        reporter = asyncio.create_task(keep_reporting(uavs, silent, stop))
+        serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
+                      "--node-timeout", "1.0", "--debounce", "0.05", "--refresh", "0.3")
+        try:
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 3, 4, 5], WAIT_S, "1-3-4-5")
+            silent.add(3)  # relay 3 crashes
+            await until(lambda: serve.find("uav 3 silent"), WAIT_S, "3 timed out")
+            await until(lambda: 3 not in (chains(uavs, [(1, 5)])[(1, 5)] or [3]), WAIT_S,
+                        "a route around 3")
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:  # only HEARTBEATs as sysid 3, from another socket
+                spoofer.send(Heartbeat(3, 1, 2, 3, 0, 0, 4, 3))
+                await asyncio.sleep(0.05)
+            assert 3 not in chains(uavs, [(1, 5)])[(1, 5)]
+            assert not [e for e in spoofer.heard if isinstance(e, RouteNextHop)]
+            assert serve.find("sysid 3 heard from .* without a position fix"), serve.text()
+            silent.discard(3)  # the real UAV 3 comes back with its fixes
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 3, 4, 5], WAIT_S,
+                        "1-3-4-5 again")
+        finally:
+            stop.set()
+            await reporter
+            code = serve.stop(signal.SIGTERM)
+            for u in [*uavs.values(), spoofer]:
+                u.close()
+        assert code == 0, serve.text()
+
+    asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
+
+
+def test_a_second_swarm_on_new_ports_is_told_why_it_is_dropped_and_notices_do_not_conflict():
+    port = free_udp_port()
+
+    async def body():
+        uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}
+        serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
+                      "--node-timeout", "3.0")
+        try:
+            await until(lambda: serve.find("listening on"), WAIT_S, "the service")
+            for uav in uavs.values():
+                uav.report()
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] is not None, WAIT_S, "a route")
+            second = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in (1, 2)}
+            for _ in range(20):  # a second swarm, every sysid from a new port
+                for uav in second.values():
+                    uav.report()
+                await asyncio.sleep(0.01)
+            await until(lambda: serve.find(r"sysid 2 heard from .* dropped \(address_conflict"),
+                        WAIT_S, "the conflict's log line")
+            for uav in second.values():
+                uav.close()
+            # `mavroute notice` twice: each run from a new source port, as sysid 250
+            for target in ("3", "6"):
+                out = await asyncio.to_thread(
+                    subprocess.run, [*MAVROUTE, "notice", "--to", f"udpout:127.0.0.1:{port}",
+                                     "--attack", target, "--timeout", "30"],
+                    capture_output=True, text=True, timeout=60)
+                assert out.returncode == 0, out.stderr + serve.text()
+        finally:
+            code = serve.stop(signal.SIGTERM)
+            for u in uavs.values():
+                u.close()
+        assert code == 0, serve.text()
+        lines = [line for line in serve.lines if "address_conflict" in line and "heard from" in line]
+        assert len(lines) == 2, lines  # once per sysid, not once per packet
+        for line in lines:
+            assert "the old address expires in" in line and "--node-timeout 3 s" in line
+        assert not serve.find(f"sysid {GCS} heard from"), serve.text()
+
+    asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
