@@ -15,7 +15,7 @@ from fakes import GCS, LAYOUT, FakeUAV, until
 from test_reliability_restart import WAIT_S, Serve, chains, free_udp_port
 
 from mavroute.demo import MAVROUTE
-from mavroute.link.events import Heartbeat, RouteNextHop
+from mavroute.link.events import ACCEPTED, AttackNotice, Heartbeat, RouteNextHop
 
 ORIGIN = "47,8,100"  # tests/fakes.py's FRAME
 
@@ -105,3 +105,69 @@ def test_a_second_swarm_on_new_ports_is_told_why_it_is_dropped_and_notices_do_no
         assert not serve.find(f"sysid {GCS} heard from"), serve.text()
 
     asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
+
+
+def route_tables(uavs):
+    """What UAVs that keep the newest route_version hold (sim/routes.py's RouteTable), from
+    every ROUTE_NEXT_HOP each fake UAV heard, in order."""
+    from sim.routes import RouteTable
+
+    tables = {}
+    for sysid, uav in uavs.items():
+        tables[sysid] = table = RouteTable(sysid)
+        for k, event in enumerate(uav.heard):
+            if isinstance(event, RouteNextHop) and event.target_system == sysid:
+                table.accept(event, float(k))
+    return tables
+
+
+def test_a_service_restarted_without_state_pushes_versions_above_its_previous_run():
+    from sim.routes import follow_tables
+
+    port = free_udp_port()
+    command = ("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
+               "--debounce", "0.05", "--algorithm", "dijkstra")
+
+    def path():
+        chain = follow_tables(route_tables(uavs), 1, 5)
+        return chain.path if chain.complete else None
+
+    async def body():
+        stop = asyncio.Event()
+        reporter = asyncio.create_task(keep_reporting(uavs, set(), stop))
+        gcs = await FakeUAV(GCS, compid=190).connect(("127.0.0.1", port))
+        first = Serve(*command)
+        try:
+            await until(lambda: path() == [1, 3, 4, 5], WAIT_S, "1-3-4-5")
+            gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))  # a recompute round 3 ...
+            await until(lambda: path() == [1, 2, 4, 5], WAIT_S, "round 3")
+            gcs.send(AttackNotice(GCS, 190, 0, 2, 3, 0))  # ... and back: a few versions
+            await until(lambda: path() == [1, 3, 4, 5], WAIT_S, "through 3 again")
+        finally:
+            assert first.stop(signal.SIGKILL) == -signal.SIGKILL
+        last_first = max(u.route_version for uav in uavs.values() for u in uav.updates())
+        second = Serve(*command)  # no --state-dir: it knows nothing of the first run
+        try:
+            await until(lambda: second.find("listening on"), WAIT_S, "the second service")
+            await until(lambda: second.find(r"route v\d+ links changed.* 1-3-4-5"), WAIT_S,
+                        "the second run's routes")
+            gcs.send(AttackNotice(GCS, 190, 1_000, 3, 3, 1))  # 3 destroyed, told the new run
+            await until(lambda: len(gcs.acks()) == 3, WAIT_S, "the ACK")
+            await until(lambda: path() == [1, 2, 4, 5], WAIT_S, "the new run's route round 3")
+        finally:
+            stop.set()
+            await reporter
+            code = second.stop(signal.SIGTERM)
+            for u in [*uavs.values(), gcs]:
+                u.close()
+        assert code == 0, second.text()
+        assert gcs.acks()[-1].result == ACCEPTED
+        assert all(t.dropped_old == 0 for t in route_tables(uavs).values())
+
+    async def main():
+        nonlocal uavs
+        uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}
+        await body()
+
+    uavs = {}
+    asyncio.run(asyncio.wait_for(main(), 8 * WAIT_S))

@@ -162,6 +162,10 @@ def test_route_flow_add_and_remove():
 
 
 def test_route_version_grows_on_every_recompute():
+    from mavroute.control.tables import version_floor
+
+    started_s = time.time()
+
     async def body():
         async with Harness(flows=((1, 5),)) as h:
             await h.fly()
@@ -174,7 +178,8 @@ def test_route_version_grows_on_every_recompute():
                             what="a newer route_version")
                 seen.append(h.uavs[1].routes[5].route_version)
             versions = [r.route_version for r in h.service.router.reports]
-            assert versions == list(range(1, len(versions) + 1))
+            # Strictly growing, from a floor on the wall clock (not from 1: issue 9 item 15).
+            assert versions == sorted(set(versions)) and versions[0] >= version_floor(started_s)
             assert seen == sorted(set(seen))
             assert h.uavs[1].routes[5].next_hop == 0  # 2 and 3 gone: 5 is cut off
 

@@ -144,6 +144,9 @@ class Router:
     learn : callable, optional
         The learner, with the signature of :func:`mavroute.rl.learn_route` (the default);
         the router binds ``config``'s algorithm, params, episodes, seed and reward.
+    wall_clock : callable, optional
+        UNIX seconds, read once per recompute for the floor of route_version
+        (:func:`~mavroute.control.tables.version_floor`); None: versions start at 1.
 
     Attributes
     ----------
@@ -164,8 +167,10 @@ class Router:
     """
 
     def __init__(self, nodes: NodeTable, config: RouterConfig = RouterConfig(),
-                 flows: Iterable[Flow] = (), learn: Callable | None = None):
+                 flows: Iterable[Flow] = (), learn: Callable | None = None,
+                 wall_clock: Callable[[], float] | None = None):
         self.nodes = nodes
+        self._wall_clock = wall_clock
         self.config = config
         self.counters: Counter[str] = Counter()
         self.reports: deque[RecomputeReport] = deque(maxlen=REPORT_MEMORY)
@@ -438,7 +443,8 @@ class Router:
         self.schedule.in_flight = None
         self._intact = (job.inputs.key, result.intact_delay_s)
         self.nodes.adopt_geometry(job.inputs.key[0], job.inputs.link_geometry())
-        version = self.tables.next_version()
+        version = self.tables.next_version(None if self._wall_clock is None
+                                           else self._wall_clock())
         time_usec = max(0, int(now * 1e6))
         updates: list[RouteUpdate] = []
         results: list[FlowResult] = []

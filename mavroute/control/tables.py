@@ -6,7 +6,8 @@ paths gets one next hop, and following the pushed next hops from any UAV of the 
 the destination without a loop. A flow's path is read from its destination's table
 (:meth:`NextHopTables.path`); it is stored nowhere else.
 
-``route_version`` grows by one on every recompute. A new update is repeated ``repeats`` times
+``route_version`` grows by one on every recompute, and never falls below a floor that grows
+with the wall clock (:func:`version_floor`), so that it keeps growing across restarts. A new update is repeated ``repeats`` times
 while it is current (so that one lost datagram does not cost a whole refresh period), and the
 refresh re-sends every entry as it was pushed.
 """
@@ -25,6 +26,11 @@ from .nodes import NodeTable
 from .outgoing import Outgoing
 
 UINT32_MAX = 0xFFFF_FFFF
+VERSION_EPOCH_UNIX_S = 1_735_689_600
+"""2025-01-01 00:00:00 UTC: route_version 0 of the wall-clock floor (:func:`version_floor`)."""
+VERSIONS_PER_S = 10
+"""Growth of the wall-clock floor of route_version: 10 per second reaches 2^32 - 1 in 13.6
+years (mid 2038)."""
 UNREACHABLE_DELAY_US = UINT32_MAX
 """est_delay_us of an UNREACHABLE update: no finite delay."""
 
@@ -86,6 +92,23 @@ def remaining_delays_s(delay_s: np.ndarray, path: Sequence[int]) -> list[float]:
     return [float(x) for x in remaining]
 
 
+def version_floor(wall_s: float) -> int:
+    """The least route_version a recompute at UNIX time ``wall_s`` may carry.
+
+    ``VERSIONS_PER_S`` per second since :data:`VERSION_EPOCH_UNIX_S`, clamped to 0..2^32 - 1.
+    A service restarted without its state starts above every version its previous run
+    pushed, unless that run recomputed faster than ``VERSIONS_PER_S`` per second over its
+    last stretch (each version is ``max(last + 1, floor)``) or the clock stepped back.
+
+    Examples
+    --------
+    >>> version_floor(VERSION_EPOCH_UNIX_S + 1.25), version_floor(0.0), version_floor(1e12)
+    (12, 0, 4294967295)
+    """
+    floor = int((wall_s - VERSION_EPOCH_UNIX_S) * VERSIONS_PER_S)
+    return min(UINT32_MAX, max(0, floor))
+
+
 def delay_us(delay_s: float) -> int:
     """A delay as a uint32 count of microseconds (saturating)."""
     if not math.isfinite(delay_s):
@@ -111,9 +134,16 @@ class NextHopTables:
         """Destinations with a table."""
         return len(self._entries)
 
-    def next_version(self) -> int:
-        """Start a recompute: the route_version its updates carry."""
-        self.route_version = (self.route_version + 1) & UINT32_MAX
+    def next_version(self, wall_s: float | None = None) -> int:
+        """Start a recompute: the route_version its updates carry.
+
+        One more than the last, and at least :func:`version_floor` of ``wall_s`` (UNIX
+        seconds; None: no floor), so versions keep growing across a restart without a state
+        directory. It saturates at 2^32 - 1 rather than wrap to 0 (a receiver that keeps the
+        newest version would drop every route after a wrap; an equal version is accepted).
+        """
+        floor = 0 if wall_s is None else version_floor(wall_s)
+        self.route_version = min(UINT32_MAX, max(self.route_version + 1, floor))
         return self.route_version
 
     # --- views -----------------------------------------------------------------------------
