@@ -166,8 +166,8 @@ class Engine:
     ----------
     config : ServiceConfig
     clock : callable
-        UNIX seconds, for the codec's signing timestamps only (every other time is the
-        ``now`` of each call).
+        UNIX seconds, for the codec's signing timestamps and the wall-clock floor of
+        route_version only (every other time is the ``now`` of each call).
     state : dict, optional
         What :meth:`mavroute.state.StateStore.load` returned. Its flows come first, in their
         saved order, then the flows of ``config`` that are new. Raises ValueError for a
@@ -197,7 +197,7 @@ class Engine:
                                default_queue_packets=config.default_queue,
                                node_timeout_s=config.node_timeout_s, own_sysid=config.sysid,
                                max_speed_mps=config.max_speed_mps)
-        self.router = Router(self.nodes, config.router_config(), learn=learn)
+        self.router = Router(self.nodes, config.router_config(), learn=learn, wall_clock=clock)
         self._errors = LogLimiter(logger)
         self._deadline: tuple[int, float | None] = (-1, None)  # (node-table version, deadline)
         if state is not None:
