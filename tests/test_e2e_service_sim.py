@@ -265,7 +265,12 @@ def test_route_flow_add_routes_a_flow_and_remove_stops_its_refreshes():
                 await swarm.until(lambda: kept_source.arrivals[kept[1]] >= start + n,
                                   DEADLINE_S, f"{n} refreshes of flow {kept}")
 
-            await kept_refreshes(1)   # sent after the removal: anything older has arrived
+            # The removed flow's entries are withdrawn (next_hop 0, UNREACHABLE), and the
+            # withdrawal is re-sent by a few refreshes only (issue 9 item 19).
+            from mavroute.control.tables import WITHDRAW_REFRESHES
+
+            await kept_refreshes(WITHDRAW_REFRESHES + 1)  # every withdrawal has been sent
+            assert source.next_hop(removed[1]) is None
             heard = source.arrivals[removed[1]]
             await kept_refreshes(2)
             assert source.arrivals[removed[1]] == heard

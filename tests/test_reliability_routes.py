@@ -15,7 +15,14 @@ from fakes import GCS, LAYOUT, FakeUAV, until
 from test_reliability_restart import WAIT_S, Serve, chains, free_udp_port
 
 from mavroute.demo import MAVROUTE
-from mavroute.link.events import ACCEPTED, AttackNotice, Heartbeat, RouteNextHop
+from mavroute.link.events import (
+    ACCEPTED,
+    FLAG_UNREACHABLE,
+    AttackNotice,
+    FlowRequest,
+    Heartbeat,
+    RouteNextHop,
+)
 
 ORIGIN = "47,8,100"  # tests/fakes.py's FRAME
 
@@ -171,3 +178,44 @@ def test_a_service_restarted_without_state_pushes_versions_above_its_previous_ru
 
     uavs = {}
     asyncio.run(asyncio.wait_for(main(), 8 * WAIT_S))
+
+
+def test_entries_on_no_route_are_withdrawn_after_a_restore_and_a_removed_flow():
+    port = free_udp_port()
+
+    async def body():
+        uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}
+        gcs = await FakeUAV(GCS, compid=190).connect(("127.0.0.1", port))
+        stop = asyncio.Event()
+        reporter = asyncio.create_task(keep_reporting(uavs, set(), stop))
+        serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
+                      "--debounce", "0.05", "--refresh", "0.5", "--algorithm", "dijkstra")
+
+        def hop(sysid, destination):  # what a UAV keeping the newest version forwards to
+            return route_tables(uavs)[sysid].next_hop(destination)
+
+        try:
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 3, 4, 5], WAIT_S, "1-3-4-5")
+            gcs.send(AttackNotice(GCS, 190, 1_000, 1, 3, 1))
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 2, 4, 5], WAIT_S, "round 3")
+            gcs.send(AttackNotice(GCS, 190, 2_000, 2, 3, 0))  # 3 restored: back through 3
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 3, 4, 5], WAIT_S, "back")
+            # 2 relayed 1 -> 5 while 3 was down; it is on no route now and must not keep it.
+            await until(lambda: hop(2, 5) is None, WAIT_S, "2's entry for 5 withdrawn")
+            gcs.send(FlowRequest(GCS, 190, 7, 4, 1))
+            await until(lambda: chains(uavs, [(7, 4)])[(7, 4)] == [7, 2, 4], WAIT_S, "7-2-4")
+            gcs.send(FlowRequest(GCS, 190, 7, 4, 0))  # the flow is removed
+            await until(lambda: hop(7, 4) is None and hop(2, 4) is None, WAIT_S,
+                        "7's and 2's entries for 4 withdrawn")
+            assert chains(uavs, [(1, 5)])[(1, 5)] == [1, 3, 4, 5]  # the other flow untouched
+            withdrawal = [u for u in uavs[7].updates() if u.destination == 4][-1]
+            assert (withdrawal.next_hop, withdrawal.flags) == (0, FLAG_UNREACHABLE)
+        finally:
+            stop.set()
+            await reporter
+            code = serve.stop(signal.SIGTERM)
+            for u in [*uavs.values(), gcs]:
+                u.close()
+        assert code == 0, serve.text()
+
+    asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))

@@ -203,10 +203,14 @@ def test_attack_on_the_destination_tells_the_source_it_is_unreachable():
     router.recompute_now(T0)
     router.receive(notice(5), GCS_ADDR, T0 + 1)
     out = router.recompute_now(T0 + 1)
-    [u] = updates(out)
+    [u] = [u for u in updates(out) if u.target_system == 1]
     assert (u.target_system, u.destination, u.next_hop) == (1, 5, 0)
     assert u.flags == FLAG_UNREACHABLE | FLAG_RECOVERED
     assert out[0].address == addr(1)
+    # The relays of the old path 1-3-4-5 are told their entries are withdrawn (issue 9 item 19).
+    withdrawn = [u for u in updates(out) if u.target_system != 1]
+    assert {(u.target_system, u.next_hop, u.flags) for u in withdrawn} == {
+        (3, 0, FLAG_UNREACHABLE), (4, 0, FLAG_UNREACHABLE)}
     assert not router.flows[(1, 5)].reachable
     assert "1->5 unreachable" in router.reports[-1].line
 
@@ -263,8 +267,11 @@ def test_link_change_recomputes_every_flow_after_the_debounce():
     job = router.start_recompute(T0 + 1.2)
     assert job.full and set(job.flows) == {(1, 5), (7, 4)}
     pushed = updates(router.finish_recompute(job.run(), T0 + 1.2))
-    assert all(u.flags == 0 for u in pushed)  # not an attack
+    assert all(u.flags == 0 for u in pushed if u.next_hop)  # not an attack
     assert chain(router, 1, 5) == optimum(1, 5, moved)[0] == [1, 2, 4, 5]
+    # 3 is on no route any more: its entry for 5 is withdrawn (issue 9 item 19).
+    assert [(u.target_system, u.destination, u.flags) for u in pushed if not u.next_hop] == [
+        (3, 5, FLAG_UNREACHABLE)]
     assert "links changed" in router.reports[-1].line
 
 
@@ -328,11 +335,16 @@ def test_route_flow_add_computes_only_the_new_flow_and_remove_stops_it():
     pushed = updates(router.finish_recompute(job.run(), T0 + 1))
     assert {u.target_system for u in pushed} == {7, 2}
     assert chain(router, 7, 4) == [7, 2, 4]
-    router.receive(FlowRequest(GCS, 190, 7, 4, 0), GCS_ADDR, T0 + 2)
+    out = router.receive(FlowRequest(GCS, 190, 7, 4, 0), GCS_ADDR, T0 + 2)
     assert (7, 4) not in router.flows and router.table(4) == {}
+    # Its entries are withdrawn at once: next_hop 0 and UNREACHABLE (issue 9 item 19).
+    assert {(u.target_system, u.destination, u.next_hop, u.flags) for u in updates(out)} == {
+        (7, 4, 0, FLAG_UNREACHABLE), (2, 4, 0, FLAG_UNREACHABLE)}
+    assert {o.address for o in out} == {addr(7), addr(2)}
     assert router.start_recompute(T0 + 2) is None
     refreshed = updates(router.refresh())
-    assert {u.destination for u in refreshed} == {5}
+    assert {u.destination for u in refreshed if u.next_hop} == {5}
+    assert {u.destination for u in refreshed if not u.next_hop} == {4}  # re-sent a few times
 
 
 def test_removing_one_of_two_flows_to_a_destination_keeps_the_other():
@@ -642,3 +654,22 @@ def test_an_attack_job_computes_new_geometry_off_the_loop_and_the_node_table_kee
     router.finish_recompute(job.run(), T0 + 1)
     assert router.nodes.geometry(T0 + 1) is job.inputs.geometry
     assert chain(router, 1, 5) == optimum(1, 5, nudged, attacked=[3])[0]
+
+
+def test_a_refresh_leaves_out_a_source_that_timed_out_and_withdrawals_wait_for_a_restore():
+    router = make_router(flows=((1, 5), (7, 4)), refresh_s=1.0, repeats=0)
+    router.recompute_now(T0)
+    assert {u.target_system for u in updates(router.refresh(T0 + 0.5))} == {1, 3, 4, 2, 7}
+    later = T0 + 6  # 7 fell silent: every other UAV keeps reporting
+    feed(router, later, {k: v for k, v in LAYOUT.items() if k != 7})
+    assert 7 not in {u.target_system for u in updates(router.refresh(later))}
+    # An entry withdrawn from a destroyed UAV is sent once it is restored.
+    router = make_router(flows=((1, 5),), repeats=0)
+    router.recompute_now(T0)
+    router.receive(notice(3), GCS_ADDR, T0 + 1)
+    out = updates(router.recompute_now(T0 + 1))
+    assert 3 not in {u.target_system for u in out}  # destroyed: nothing is sent to it
+    assert 3 not in {u.target_system for u in updates(router.refresh(T0 + 1.5))}
+    router.receive(notice(3, seq=2, state=0), GCS_ADDR, T0 + 2)
+    [w] = [u for u in updates(router.refresh(T0 + 2)) if u.target_system == 3]
+    assert (w.destination, w.next_hop, w.flags) == (5, 0, FLAG_UNREACHABLE)

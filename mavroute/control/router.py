@@ -76,6 +76,7 @@ from .recompute import (
 )
 from .schedule import Schedule
 from .tables import UINT32_MAX, NextHopTables, address
+from .tables import address as _addressed  # for handlers whose argument is named address
 
 logger = logging.getLogger(__name__)
 
@@ -284,7 +285,7 @@ class Router:
         except ValueError as exc:
             self.counters["flows_refused"] += 1
             self._warnings.log(logging.WARNING, "bad flow", now, "%s refused: %s", who, exc)
-        return []
+        return _addressed(self.tables.take_unsent(), self.nodes, self.counters)  # withdrawals
 
     # --- flows -----------------------------------------------------------------------------
 
@@ -308,8 +309,10 @@ class Router:
     def remove_flow(self, source: int, destination: int) -> bool:
         """Stop routing source -> destination. Returns False when there was no such flow.
 
-        The other flows to the destination keep their routes; nothing is sent. When no flow
-        to the destination is left, its Q-table is dropped.
+        The other flows to the destination keep their routes. The entries only this flow
+        used are withdrawn: a ROUTE_FLOW remove answers with the withdrawals at once, a call
+        here leaves them to the next :meth:`tick`. When no flow to the destination is left,
+        its Q-table is dropped.
         """
         if not self.registry.remove(source, destination):
             return False
@@ -331,16 +334,17 @@ class Router:
         if schedule.link_check_due(now, self.nodes.version) and self._links_changed(now):
             schedule.links_changed(now + self.config.debounce_s)
         schedule.fire_debounce(now)
+        out = address(self.tables.take_unsent(), self.nodes, self.counters)  # flows removed
         if schedule.refresh_due(now):
             self.tables.clear_repeats()  # the refresh re-sends every entry anyway
-            return self.refresh()
+            return out + self.refresh(now)
         if schedule.repeat_due(now):
             due = self.tables.due_repeats()
             schedule.next_repeat_s = (now + self.config.repeat_interval_s
                                       if self.tables.repeats_left() else None)
             self.counters["repeats"] += len(due)
-            return address(due, self.nodes, self.counters)
-        return []
+            return out + address(due, self.nodes, self.counters)
+        return out
 
     def _links_changed(self, now: float) -> bool:
         """True when the link set differs from the routed one, attacks since aside."""
@@ -354,10 +358,20 @@ class Router:
         self._routed_links = self.nodes.links(now)
         self._cut_since = set()
 
-    def refresh(self) -> list[Outgoing]:
-        """Re-send every current entry as it was pushed (same version and flags)."""
+    def refresh(self, now: float | None = None) -> list[Outgoing]:
+        """Re-send every current entry as it was pushed (same version and flags), and the
+        pending withdrawals.
+
+        With ``now``, UAVs out of the graph at ``now`` (silent for longer than the node
+        timeout, e.g. a flow's source that timed out) are left out, and so are destroyed
+        ones; their withdrawals wait until they are back.
+        """
         self.counters["refreshes"] += 1
-        return address(self.tables.updates(), self.nodes, self.counters)
+        held = None
+        if now is not None:
+            live, attacked = set(self.nodes.live_sysids(now)), self.nodes.attacked
+            held = lambda target: target in attacked or target not in live  # noqa: E731
+        return address(self.tables.updates(held), self.nodes, self.counters)
 
     def next_deadline_s(self) -> float | None:
         """The earliest time :meth:`tick` has work (None: none). Cheap: a few comparisons."""

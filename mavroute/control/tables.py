@@ -6,6 +6,12 @@ paths gets one next hop, and following the pushed next hops from any UAV of the 
 the destination without a loop. A flow's path is read from its destination's table
 (:meth:`NextHopTables.path`); it is stored nowhere else.
 
+An entry that is no longer part of any flow's route (the path moved, the flow was removed) is
+withdrawn: its UAV is sent ROUTE_NEXT_HOP with next_hop 0 and the UNREACHABLE flag at the
+current route_version (receivers accept an equal version), repeated like a new update and
+re-sent by the next :data:`WITHDRAW_REFRESHES` refreshes. A withdrawal to a destroyed UAV waits
+until it is restored.
+
 ``route_version`` grows by one on every recompute, and never falls below a floor that grows
 with the wall clock (:func:`version_floor`), so that it keeps growing across restarts. A new update is repeated ``repeats`` times
 while it is current (so that one lost datagram does not cost a whole refresh period), and the
@@ -16,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -33,6 +39,9 @@ VERSIONS_PER_S = 10
 years (mid 2038)."""
 UNREACHABLE_DELAY_US = UINT32_MAX
 """est_delay_us of an UNREACHABLE update: no finite delay."""
+WITHDRAW_REFRESHES = 3
+"""Refreshes that re-send a withdrawal after it was first sent (a lost datagram heals), unless
+the UAV gets a new entry for that destination first."""
 
 
 def merge_paths(paths: Iterable[Sequence[int] | None], destination: int
@@ -129,6 +138,8 @@ class NextHopTables:
         self.route_version = 0
         self._entries: dict[int, dict[int, RouteUpdate]] = {}
         self._repeat: dict[tuple[int, int], list] = {}  # (dest, target) -> [update, left]
+        self._withdrawn: dict[tuple[int, int], list] = {}  # (dest, target) -> [update, left]
+        self._unsent: list[RouteUpdate] = []  # withdrawals made outside a recompute
 
     def __len__(self) -> int:
         """Destinations with a table."""
@@ -170,9 +181,52 @@ class NextHopTables:
             path.append(node)
         return path
 
-    def updates(self) -> list[RouteUpdate]:
-        """Every current entry (what a refresh re-sends)."""
-        return [u for entries in self._entries.values() for u in entries.values()]
+    def updates(self, held: Callable[[int], bool] | None = None) -> list[RouteUpdate]:
+        """Every current entry and every pending withdrawal (what a refresh re-sends).
+
+        ``held(target)`` True leaves that UAV out (a destroyed or silent one): its entries are
+        not returned, and its withdrawals are kept back until it is not held. Each withdrawal
+        returned counts as one of its :data:`WITHDRAW_REFRESHES`.
+        """
+        out = [u for entries in self._entries.values() for u in entries.values()
+               if held is None or not held(u.target_system)]
+        for key, state in list(self._withdrawn.items()):
+            update, left = state
+            if held is not None and held(update.target_system):
+                continue
+            out.append(update)
+            if left <= 1:
+                del self._withdrawn[key]
+            else:
+                state[1] = left - 1
+        return out
+
+    def withdrawals(self) -> list[RouteUpdate]:
+        """The withdrawals still to be re-sent (a view)."""
+        return [state[0] for state in self._withdrawn.values()]
+
+    def take_unsent(self) -> list[RouteUpdate]:
+        """The withdrawals made since the last call by :meth:`keep` or :meth:`drop` (a flow
+        was removed): send them now."""
+        unsent, self._unsent = self._unsent, []
+        return unsent
+
+    def _withdraw(self, destination: int, old: dict[int, RouteUpdate], new: dict[int, RouteUpdate],
+                  time_usec: int | None = None) -> list[RouteUpdate]:
+        """Withdraw every entry of ``old`` that ``new`` does not hold; forget the withdrawals
+        of UAVs that ``new`` gives an entry."""
+        for target in new:
+            self._withdrawn.pop((destination, target), None)
+        out = []
+        for target, before in old.items():
+            if target in new or before.next_hop == 0:
+                continue  # still routed, or told UNREACHABLE already
+            u = RouteUpdate(target, 0, destination, 0, 0, UNREACHABLE_DELAY_US,
+                            self.route_version, FLAG_UNREACHABLE,
+                            before.time_usec if time_usec is None else time_usec)
+            self._withdrawn[(destination, target)] = [u, WITHDRAW_REFRESHES]
+            out.append(u)
+        return out
 
     # --- changes ---------------------------------------------------------------------------
 
@@ -225,19 +279,23 @@ class NextHopTables:
                 new[n] = u
                 updates.append(u)
         self._entries[destination] = new
+        updates += self._withdraw(destination, old, new, time_usec)
         return updates, routes
 
     def keep(self, destination: int, sources: Iterable[int]) -> None:
         """Keep only the entries on the paths of ``sources`` (a flow to ``destination`` was
-        removed; nothing is sent)."""
+        removed); the others are withdrawn (:meth:`take_unsent`)."""
         old = self._entries.get(destination, {})
         keep = {n for s in sources for n in (self.path(s, destination) or (s,))}
         keep.discard(destination)
-        self._entries[destination] = {n: u for n, u in old.items() if n in keep}
+        new = self._entries[destination] = {n: u for n, u in old.items() if n in keep}
+        self._unsent += self._withdraw(destination, old, new)
 
     def drop(self, destination: int) -> None:
-        """Forget the table of ``destination`` (no flow to it is left)."""
-        self._entries.pop(destination, None)
+        """Forget the table of ``destination`` (no flow to it is left); its entries are
+        withdrawn (:meth:`take_unsent`)."""
+        old = self._entries.pop(destination, {})
+        self._unsent += self._withdraw(destination, old, {})
 
     # --- repeats ---------------------------------------------------------------------------
 
@@ -254,12 +312,15 @@ class NextHopTables:
         self._repeat.clear()
 
     def due_repeats(self) -> list[RouteUpdate]:
-        """The new updates still due a repeat that are still the current entry."""
+        """The new updates still due a repeat that are still the current entry (or the
+        pending withdrawal)."""
         due = []
         for key, state in list(self._repeat.items()):
             update, left = state
             dest, target = key
-            current = self._entries.get(dest, {}).get(target) is update
+            withdrawal = self._withdrawn.get(key)
+            current = self._entries.get(dest, {}).get(target) is update or \
+                (withdrawal is not None and withdrawal[0] is update)
             if current:
                 due.append(update)
                 left -= 1
