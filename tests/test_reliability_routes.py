@@ -219,3 +219,37 @@ def test_entries_on_no_route_are_withdrawn_after_a_restore_and_a_removed_flow():
         assert code == 0, serve.text()
 
     asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
+
+
+def test_a_congested_relay_is_routed_around_without_any_link_change():
+    port = free_udp_port()
+
+    async def body():
+        uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}
+        queues = {}
+
+        async def reporting():
+            while not stop.is_set():
+                for sysid, uav in uavs.items():
+                    uav.report(queue=queues.get(sysid))
+                await asyncio.sleep(0.1)
+
+        stop = asyncio.Event()
+        reporter = asyncio.create_task(reporting())
+        serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
+                      "--algorithm", "dijkstra")
+        try:
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 3, 4, 5], WAIT_S, "1-3-4-5")
+            queues[3] = 100  # relay 3 reports QUEUE_STATUS of 100 packets; no link changes
+            await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 2, 4, 5], WAIT_S,
+                        "the route around the congested relay")
+            assert serve.find(r"route v\d+ cost drift: 1->5"), serve.text()
+        finally:
+            stop.set()
+            await reporter
+            code = serve.stop(signal.SIGTERM)
+            for u in uavs.values():
+                u.close()
+        assert code == 0, serve.text()
+
+    asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))

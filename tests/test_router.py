@@ -673,3 +673,28 @@ def test_a_refresh_leaves_out_a_source_that_timed_out_and_withdrawals_wait_for_a
     router.receive(notice(3, seq=2, state=0), GCS_ADDR, T0 + 2)
     [w] = [u for u in updates(router.refresh(T0 + 2)) if u.target_system == 3]
     assert (w.destination, w.next_hop, w.flags) == (5, 0, FLAG_UNREACHABLE)
+
+
+def test_a_relay_whose_queue_grows_is_routed_around_after_a_drift_check_and_noise_is_not():
+    router = make_router(flows=((1, 5),), algorithm="dijkstra", drift_check_s=1.0)
+    router.recompute_now(T0)
+    assert chain(router, 1, 5) == [1, 3, 4, 5]
+    version = router.route_version
+    router.receive(QueueReport(3, 1, 2, 512), addr(3), T0 + 0.5)  # noise: 1 -> 2 packets
+    router.tick(T0 + 1.0)
+    assert router.wake
+    assert router.recompute_now(T0 + 1.0) == [] and router.route_version == version
+    assert router.counters["drift_checks"] == 1
+    router.tick(T0 + 1.5)  # nothing changed since: no check, not even after the period
+    router.tick(T0 + 2.5)
+    assert router.start_recompute(T0 + 2.5) is None and router.counters["drift_checks"] == 1
+    router.receive(QueueReport(3, 1, 100, 512), addr(3), T0 + 2.6)  # relay 3 is congested
+    assert router.next_deadline_s() <= T0 + 2.6  # a check is due: the period has passed
+    router.tick(T0 + 2.6)
+    out = router.recompute_now(T0 + 2.6)
+    queues = {**QUEUES, 3: 100}
+    assert chain(router, 1, 5) == optimum(1, 5, queues=queues)[0] == [1, 2, 4, 5]
+    assert router.route_version > version and updates(out)
+    assert "cost drift: 1->5" in router.reports[-1].line
+    assert router.path_delay_s((1, 5), T0 + 2.6) == pytest.approx(optimum(1, 5, queues=queues)[1],
+                                                                  rel=1e-3)

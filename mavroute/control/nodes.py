@@ -437,6 +437,12 @@ class NodeTable:
         """Grows whenever something that can change the topology changes."""
         return self._geometry_version + self._queue_version + self._attack_version
 
+    @property
+    def cost_version(self) -> int:
+        """Grows whenever a fix, the live set or a queue changes (what moves the delays);
+        attacks aside."""
+        return self._geometry_version + self._queue_version
+
     def seen_sysids(self) -> list[int]:
         """Every UAV sysid ever heard from, with or without a fix."""
         return [s for s in SLOT_IDS if self._seen[s]]

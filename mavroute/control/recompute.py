@@ -13,6 +13,12 @@ Dijkstra's and flagged as a fallback.
 
 The optimality gap of the log line needs one more Dijkstra per destination; it is measured
 apart (:meth:`RecomputeResult.measure_optimum`), so the service can send the new routes first.
+
+A job may first be a drift check (:class:`DriftCheck`): queues and positions change the delays
+without changing the link set, so the router periodically asks whether a pushed path now costs
+more than the optimum by more than a threshold. The check builds the delay matrix and runs one
+Dijkstra per destination, in the job (off the event loop); when no flow drifted the result
+learns nothing (:attr:`RecomputeResult.drifted` False) and the router installs nothing.
 """
 
 from __future__ import annotations
@@ -132,6 +138,40 @@ class Learned:
     fallback: bool
 
 
+@dataclass(frozen=True)
+class DriftCheck:
+    """Which pushed paths to price, and when one has drifted from the optimum.
+
+    A flow has drifted when its pushed path's delay now exceeds the optimum by more than
+    ``max(min_excess_s, ratio * optimum)`` beyond the excess it had when it was installed (a
+    learner's own gap is not drift), or when its pushed path is broken while a path exists.
+    The band below the threshold is the hysteresis: noise smaller than it never re-routes.
+    """
+
+    paths: dict[Flow, list[int]]
+    """(source, destination) -> the pushed path (sysids)."""
+    installed_excess_s: dict[Flow, float]
+    """(source, destination) -> delay minus optimum when it was installed (0 when unknown)."""
+    ratio: float
+    min_excess_s: float
+
+    def drifted(self, delay_s: np.ndarray, optimum_s: dict[int, np.ndarray]) -> list[str]:
+        """A description of each drifted flow (empty: none drifted)."""
+        from ..ids import slot
+
+        out = []
+        for (source, dest), path in self.paths.items():
+            best = float(optimum_s[slot(dest)][slot(source)])
+            idx = [slot(n) for n in path]
+            now = float(delay_s[idx[:-1], idx[1:]].sum()) if len(idx) > 1 else 0.0
+            if math.isinf(best):
+                continue  # nothing better exists: link changes handle a cut
+            excess = now - best - self.installed_excess_s.get((source, dest), 0.0)
+            if math.isinf(now) or excess > max(self.min_excess_s, self.ratio * best):
+                out.append(f"{source}->{dest} {now * 1e6:.1f}us vs opt {best * 1e6:.1f}us")
+        return out
+
+
 @dataclass(eq=False)
 class RecomputeResult:
     """The output of :meth:`RecomputeJob.run`, for :meth:`Router.finish_recompute`."""
@@ -151,6 +191,10 @@ class RecomputeResult:
     """Per destination index, Dijkstra's delay from every node; None until measured."""
     report: RecomputeReport | None = None
     """Set by the router when it installs the result."""
+    drifted: bool = True
+    """False for a drift check that found no drift: nothing was learned, nothing to install."""
+    reason: str | None = None
+    """The reason of the report when it is not the job's (a drift check that drifted)."""
 
     def measure_optimum(self) -> dict[int, np.ndarray]:
         """One Dijkstra per destination on the job's graph, for the optimality gap. Pure."""
@@ -177,6 +221,8 @@ class RecomputeJob:
     full: bool
     learn: Learner
     intact_delay_s: np.ndarray | None = None
+    drift: DriftCheck | None = None
+    """Check for drift first; learn only when a flow drifted."""
     flows: tuple[Flow, ...] = field(init=False)
 
     def __post_init__(self):
@@ -196,6 +242,15 @@ class RecomputeJob:
             intact = self.inputs.intact_delay_s()
         delay = clear_attacked(intact.copy(), self.inputs.attacked_slots, np.inf)
         graph = None  # built once, when a Dijkstra is needed
+        reason = None
+        if self.drift is not None:
+            graph = DelayGraph(delay)
+            optimum = {d: graph.delays_to(d) for d in self.groups}
+            drifted = self.drift.drifted(delay, optimum)
+            if not drifted:
+                return RecomputeResult(self, {}, {}, delay, intact, graph, timer() - start,
+                                       optimum, drifted=False)
+            reason = "cost drift: " + ", ".join(drifted)
         q_out: dict[int, object] = {}
         learned: dict[Flow, Learned] = {}
         for d, sources in self.groups.items():
@@ -213,7 +268,8 @@ class RecomputeJob:
                 learned[(SLOT_IDS[s], SLOT_IDS[d])] = Learned(ids, episodes, fallback)
             if q is not None:
                 q_out[d] = q
-        return RecomputeResult(self, q_out, learned, delay, intact, graph, timer() - start)
+        return RecomputeResult(self, q_out, learned, delay, intact, graph, timer() - start,
+                               reason=reason)
 
     def _learn_one(self, delay_s: np.ndarray, s: int, d: int, warm):
         """One learner call; returns (path indices or None, episodes, Q-table)."""

@@ -68,6 +68,7 @@ from .notices import Notices
 from .outgoing import Outgoing
 from .recompute import (
     DIJKSTRA,
+    DriftCheck,
     FlowResult,
     RecomputeJob,
     RecomputeReport,
@@ -84,6 +85,9 @@ DEFAULT_DEBOUNCE_S = 0.2
 DEFAULT_REFRESH_S = 1.0
 DEFAULT_REPEATS = 2
 DEFAULT_REPEAT_INTERVAL_S = 0.15
+DEFAULT_DRIFT_CHECK_S = 1.0
+DEFAULT_DRIFT_RATIO = 0.2
+DEFAULT_DRIFT_MIN_EXCESS_S = 100e-6
 REPORT_MEMORY = 64
 """Recompute reports kept in :attr:`Router.reports`."""
 
@@ -118,6 +122,13 @@ class RouterConfig:
     """How often the link set is compared with the one routed on; None: ``debounce_s / 2``."""
     signing_required: bool = False
     """Refuse unsigned attack notices and flow changes (the codec also refuses them)."""
+    drift_check_s: float = DEFAULT_DRIFT_CHECK_S
+    """How often (at most) the pushed paths are priced against the optimum while queues and
+    positions change (0: never)."""
+    drift_ratio: float = DEFAULT_DRIFT_RATIO
+    drift_min_excess_s: float = DEFAULT_DRIFT_MIN_EXCESS_S
+    """A pushed path has drifted when it costs more than the optimum by more than
+    ``max(drift_min_excess_s, drift_ratio * optimum)`` beyond what it did when installed."""
 
     def __post_init__(self):
         from ..rl import ALGORITHMS
@@ -128,6 +139,9 @@ class RouterConfig:
         for name in ("debounce_s", "refresh_s", "repeat_interval_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("drift_check_s", "drift_ratio", "drift_min_excess_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.repeats < 0 or self.max_flows < 1:
             raise ValueError(f"repeats must be >= 0 and max_flows >= 1, got {self.repeats} "
                              f"and {self.max_flows}")
@@ -180,7 +194,8 @@ class Router:
         self.flows: dict[Flow, FlowState] = self.registry.flows
         self.notices = Notices(nodes, config.signing_required, self.counters)
         self.schedule = Schedule(config.debounce_s, config.refresh_s, config.repeat_interval_s,
-                                 config.link_check_s or config.debounce_s / 2)
+                                 config.link_check_s or config.debounce_s / 2,
+                                 drift_check_s=config.drift_check_s)
         self.state_version = 0
         self._learn = self._bind_learner(learn)
         self._q: dict[int, object] = {}  # destination sysid -> Q-table
@@ -334,6 +349,8 @@ class Router:
         if schedule.link_check_due(now, self.nodes.version) and self._links_changed(now):
             schedule.links_changed(now + self.config.debounce_s)
         schedule.fire_debounce(now)
+        if not self.busy and schedule.drift_due(now, self.nodes.cost_version) and self._priced():
+            schedule.drift_requested = schedule.wake = True
         out = address(self.tables.take_unsent(), self.nodes, self.counters)  # flows removed
         if schedule.refresh_due(now):
             self.tables.clear_repeats()  # the refresh re-sends every entry anyway
@@ -375,7 +392,29 @@ class Router:
 
     def next_deadline_s(self) -> float | None:
         """The earliest time :meth:`tick` has work (None: none). Cheap: a few comparisons."""
-        return self.schedule.next_deadline_s(self.nodes.version, self.nodes.next_expiry_s())
+        return self.schedule.next_deadline_s(self.nodes.version, self.nodes.next_expiry_s(),
+                                             self.nodes.cost_version if self.flows else None)
+
+    def _priced(self) -> dict[Flow, list[int]]:
+        """The flows with a pushed path, and the path: what a drift check prices."""
+        return {f.key: path for f in self.flows.values() if f.computed
+                and (path := f.path) is not None}
+
+    def path_delay_s(self, flow: Flow, now: float) -> float:
+        """The delay of ``flow``'s pushed path on the swarm as it is at ``now`` (positions,
+        queues, attacks), eq. (6); ``inf`` when it has none or a hop has no link.
+
+        Builds the delay matrix of the live UAVs (on the caller's thread): for views and the
+        replay summary, not for the per-packet path.
+        """
+        state = self.flows.get(flow)
+        path = None if state is None else state.path
+        if path is None:
+            return math.inf
+        inputs = self.nodes.delay_inputs(now)
+        delay = clear_attacked(inputs.intact_delay_s(), inputs.attacked_slots, np.inf)
+        idx = [slot(n) for n in path]
+        return float(delay[idx[:-1], idx[1:]].sum())
 
     # --- recompute -------------------------------------------------------------------------
 
@@ -428,10 +467,34 @@ class Router:
         if not todo:
             if full:  # no flows: nothing to route, but the link change is taken in
                 self._routed_on(now)
+            if schedule.drift_requested:
+                return self._start_drift_check(now)
             return None
         full = full or len(todo) == len(self.flows)  # every flow sees the current links
         if full:  # from now on, link changes are changes from what this job routes on
             self._routed_on(now)
+            schedule.drift_checked(now, self.nodes.cost_version)  # every flow sees the current costs
+        return self._start_job(now, todo, recovered, reason, full)
+
+    def _start_drift_check(self, now: float) -> RecomputeJob | None:
+        """A job that prices every pushed path and re-learns every flow if one drifted."""
+        cfg = self.config
+        self.schedule.drift_checked(now, self.nodes.cost_version)
+        priced = self._priced()
+        if not priced:
+            return None
+        excess = {}
+        for key in priced:
+            f = self.flows[key]
+            gap = f.delay_s - f.optimal_delay_s
+            excess[key] = gap if math.isfinite(gap) and gap > 0 else 0.0
+        self.counters["drift_checks"] += 1
+        drift = DriftCheck(priced, excess, cfg.drift_ratio, cfg.drift_min_excess_s)
+        return self._start_job(now, list(self.flows.values()), set(), "drift check", False, drift)
+
+    def _start_job(self, now: float, todo: list[FlowState], recovered: set[Flow], reason: str,
+                   full: bool, drift: DriftCheck | None = None) -> RecomputeJob:
+        schedule = self.schedule
         inputs = self.nodes.delay_inputs(now)  # the geometry goes with it when cached
         groups: dict[int, list[int]] = {}
         for f in todo:
@@ -439,7 +502,7 @@ class Router:
         warm = {d: self._q[SLOT_IDS[d]] for d in groups if SLOT_IDS[d] in self._q}
         intact = self._intact[1] if self._intact and self._intact[0] == inputs.key else None
         job = RecomputeJob(reason, inputs, groups, warm, frozenset(recovered), full,
-                           self._learn, intact)
+                           self._learn, intact, drift)
         schedule.in_flight = job
         return job
 
@@ -457,6 +520,12 @@ class Router:
         self.schedule.in_flight = None
         self._intact = (job.inputs.key, result.intact_delay_s)
         self.nodes.adopt_geometry(job.inputs.key[0], job.inputs.link_geometry())
+        if not result.drifted:  # a drift check that found every pushed path close enough
+            if self.schedule.drift_requested or self._due_flows(now)[0]:
+                self.schedule.wake = True
+            return []
+        if result.reason is not None:
+            self.counters["drift_recomputes"] += 1
         version = self.tables.next_version(None if self._wall_clock is None
                                            else self._wall_clock())
         time_usec = max(0, int(now * 1e6))
@@ -490,8 +559,8 @@ class Router:
                     self.counters["learner_fallbacks"] += 1
         self.counters["recomputes"] += 1
         self.state_version += 1
-        report = RecomputeReport(version, job.reason, tuple(results), result.compute_s,
-                                 len(updates))
+        report = RecomputeReport(version, result.reason or job.reason, tuple(results),
+                                 result.compute_s, len(updates))
         self.reports.append(report)
         result.report = report
         if result.optimum_s is not None:

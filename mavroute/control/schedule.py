@@ -5,8 +5,11 @@
 - the debounce: a full recompute is due ``debounce_s`` after a link change was noticed;
 - the repeats of new updates, every ``repeat_interval_s``, and the refresh, every
   ``refresh_s``;
+- the drift check: at most once per ``drift_check_s``, and only when the node table changed
+  since the last check or full recompute, a job prices the pushed paths against the optimum
+  (:class:`~mavroute.control.recompute.DriftCheck`);
 - the job in flight (at most one) and whether a recompute may be due at once (an attack, a new
-  flow, a passed debounce): :attr:`Schedule.wake`.
+  flow, a passed debounce, a drift check): :attr:`Schedule.wake`.
 """
 
 from __future__ import annotations
@@ -36,6 +39,26 @@ class Schedule:
     """The :class:`~mavroute.control.recompute.RecomputeJob` started and not yet finished."""
     wake: bool = False
     """A recompute may be due now; cleared when one is asked for while none is in flight."""
+    drift_check_s: float = 0.0
+    """Least time between two drift checks (0: never)."""
+    last_drift_s: float = -math.inf
+    drift_version: int = -1
+    """Node-table version at the last drift check or full recompute."""
+    drift_requested: bool = False
+    """A drift check is due: the next :meth:`Router.start_recompute` with nothing else to do
+    starts one."""
+
+    def drift_due(self, now: float, version: int) -> bool:
+        """True when a drift check should be asked for now."""
+        return (self.drift_check_s > 0 and not self.drift_requested
+                and self.links_due_s is None and version != self.drift_version
+                and now - self.last_drift_s >= self.drift_check_s)
+
+    def drift_checked(self, now: float, version: int) -> None:
+        """The pushed paths were priced (or all recomputed) on node-table ``version``."""
+        self.last_drift_s = now
+        self.drift_version = version
+        self.drift_requested = False
 
     def link_check_due(self, now: float, version: int) -> bool:
         """True when the link set should be compared now (and record that it is)."""
@@ -85,13 +108,20 @@ class Schedule:
         if repeats and self.next_repeat_s is None:
             self.next_repeat_s = now + self.repeat_interval_s
 
-    def next_deadline_s(self, version: int, expiry_s: float) -> float | None:
+    def next_deadline_s(self, version: int, expiry_s: float, cost_version: int | None = None
+                        ) -> float | None:
         """The earliest time the router has timed work (None: none).
 
-        ``version`` is the node table's; ``expiry_s`` the earliest a UAV can time out. A passed
-        debounce is not a deadline any more: it raised :attr:`wake`.
+        ``version`` is the node table's; ``expiry_s`` the earliest a UAV can time out;
+        ``cost_version`` the node table's cost version when there are pushed paths to check
+        for drift (None: none). A passed debounce is not a deadline any more: it raised
+        :attr:`wake`.
         """
         at = expiry_s
+        if cost_version is not None and self.in_flight is None and self.drift_check_s > 0 \
+                and not self.drift_requested and self.links_due_s is None \
+                and cost_version != self.drift_version:
+            at = min(at, self.last_drift_s + self.drift_check_s)
         for t in (self.next_refresh_s, self.next_repeat_s):
             if t is not None and t < at:
                 at = t
