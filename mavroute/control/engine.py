@@ -51,6 +51,9 @@ from .outgoing import Outgoing
 from .recompute import RecomputeJob, RecomputeReport, RecomputeResult
 from .router import (
     DEFAULT_DEBOUNCE_S,
+    DEFAULT_DRIFT_CHECK_S,
+    DEFAULT_DRIFT_MIN_EXCESS_S,
+    DEFAULT_DRIFT_RATIO,
     DEFAULT_REFRESH_S,
     DEFAULT_REPEAT_INTERVAL_S,
     DEFAULT_REPEATS,
@@ -122,13 +125,21 @@ class ServiceConfig:
     learn_in_thread: bool = True
     """Run recomputes in a worker thread (False: on the event loop, for debugging)."""
     receive_buffer_bytes: int = RECEIVE_BUFFER_BYTES
+    drift_check_s: float = DEFAULT_DRIFT_CHECK_S
+    """How often (at most) pushed paths are priced against the optimum (0: never)."""
+    drift_ratio: float = DEFAULT_DRIFT_RATIO
+    drift_min_excess_s: float = DEFAULT_DRIFT_MIN_EXCESS_S
+    """Recompute when a pushed path costs more than the optimum by more than
+    ``max(drift_min_excess_s, drift_ratio * optimum)`` beyond its excess when installed."""
 
     def router_config(self) -> RouterConfig:
         return RouterConfig(sysid=self.sysid, compid=self.compid, algorithm=self.algorithm,
                             episodes=self.episodes, seed=self.seed, debounce_s=self.debounce_s,
                             refresh_s=self.refresh_s, repeats=self.repeats,
                             repeat_interval_s=self.repeat_interval_s, max_flows=self.max_flows,
-                            signing_required=self.signing_key is not None)
+                            signing_required=self.signing_key is not None,
+                            drift_check_s=self.drift_check_s, drift_ratio=self.drift_ratio,
+                            drift_min_excess_s=self.drift_min_excess_s)
 
     def network_params(self) -> NetworkParams:
         return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m)
