@@ -174,7 +174,6 @@ def test_serve_applies_the_newest_notice_and_answers_older_and_impossible_ones()
     asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
 
 
-@pytest.mark.slow
 def test_a_second_sim_run_against_one_serve_has_its_notices_applied():
     port = free_udp_port()
     serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47.397742,8.545594,488.0",
