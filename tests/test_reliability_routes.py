@@ -68,6 +68,7 @@ def test_a_spoofed_heartbeat_does_not_bring_back_a_uav_that_left_the_graph():
             for u in [*uavs.values(), spoofer]:
                 u.close()
         assert code == 0, serve.text()
+        assert "Traceback" not in serve.text(), serve.text()
 
     asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
 
@@ -217,6 +218,7 @@ def test_entries_on_no_route_are_withdrawn_after_a_restore_and_a_removed_flow():
             for u in [*uavs.values(), gcs]:
                 u.close()
         assert code == 0, serve.text()
+        assert "Traceback" not in serve.text(), serve.text()
 
     asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
 
@@ -244,6 +246,9 @@ def test_a_congested_relay_is_routed_around_without_any_link_change():
             await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 2, 4, 5], WAIT_S,
                         "the route around the congested relay")
             assert serve.find(r"route v\d+ cost drift: 1->5"), serve.text()
+            checks_before = len(serve.lines)
+            await asyncio.sleep(2.5)  # drift checks that find no drift log nothing
+            assert not [line for line in serve.lines[checks_before:] if "route v" in line]
         finally:
             stop.set()
             await reporter
@@ -251,5 +256,6 @@ def test_a_congested_relay_is_routed_around_without_any_link_change():
             for u in uavs.values():
                 u.close()
         assert code == 0, serve.text()
+        assert "Traceback" not in serve.text(), serve.text()
 
     asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))

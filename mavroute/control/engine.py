@@ -295,7 +295,7 @@ class Engine:
         messages = router.finish_recompute(result, now)
         return Outbox(messages, router.schedule.wake, True, self.next_deadline_s())
 
-    def complete_report(self, result: RecomputeResult) -> RecomputeReport:
+    def complete_report(self, result: RecomputeResult) -> RecomputeReport | None:
         """Add the optimality gap to the job's report and log it (after the send)."""
         return self.router.complete_report(result)
 

@@ -570,13 +570,16 @@ class Router:
             self.tables.repeat(updates, self.config.repeats)
         return address(updates, self.nodes, self.counters)
 
-    def complete_report(self, result: RecomputeResult) -> RecomputeReport:
-        """Add the optimality gap to the report of an installed ``result`` and log its line.
+    def complete_report(self, result: RecomputeResult) -> RecomputeReport | None:
+        """Add the optimality gap to the report of an installed ``result`` and log its line
+        (None for a drift check that installed nothing).
 
         Measures the optimum first when ``result`` has none (:meth:`RecomputeResult.
         measure_optimum`, which a caller may run elsewhere beforehand).
         """
         report = result.report
+        if report is None and not result.drifted:
+            return None  # a drift check that found no drift: nothing was installed or reported
         if report is None:
             raise ValueError("complete_report got a result that was never installed")
         optimum = result.measure_optimum()
