@@ -96,14 +96,14 @@ def test_correctly_signed_notice_and_flow_are_accepted_and_marked_signed():
 def test_unsigned_notice_is_refused_with_seq_and_attacked_system_for_the_ack():
     receiver = service()
     events = receiver.receive(Codec(9, 1).encode(NOTICE), PEER)
-    assert events == [Refused(9, 1, 61501, "unsigned", seq=42, attacked_system=7)]
+    assert events == [Refused(9, 1, 61501, "unsigned", seq=42, attacked_system=7, state=1)]
     assert receiver.drops == {"unsigned": 1}
 
 
 def test_notice_signed_with_another_key_is_refused_bad_signature():
     receiver = service()
     events = receiver.receive(detector(key=OTHER_KEY).encode(NOTICE), PEER)
-    assert events == [Refused(9, 1, 61501, "bad_signature", seq=42, attacked_system=7)]
+    assert events == [Refused(9, 1, 61501, "bad_signature", seq=42, attacked_system=7, state=1)]
     assert receiver.drops == {"bad_signature": 1}
 
 
@@ -125,7 +125,7 @@ def test_replayed_packet_is_refused_even_from_another_address():
     receiver = service()
     assert receiver.receive(packet, PEER)[0].signed
     replay = receiver.receive(packet, ("127.0.0.1", 40000))  # the timestamp table is shared
-    assert replay == [Refused(9, 1, 61501, "replayed", seq=42, attacked_system=7)]
+    assert replay == [Refused(9, 1, 61501, "replayed", seq=42, attacked_system=7, state=1)]
     assert receiver.drops == {"replayed": 1}
 
 

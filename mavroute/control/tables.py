@@ -42,6 +42,9 @@ UNREACHABLE_DELAY_US = UINT32_MAX
 WITHDRAW_REFRESHES = 3
 """Refreshes that re-send a withdrawal after it was first sent (a lost datagram heals), unless
 the UAV gets a new entry for that destination first."""
+WITHDRAW_MEMORY = 512
+"""Pending withdrawals kept at most (the oldest is forgotten first): a flood of attacks and
+flows cannot grow them."""
 
 
 def merge_paths(paths: Iterable[Sequence[int] | None], destination: int
@@ -224,8 +227,11 @@ class NextHopTables:
             u = RouteUpdate(target, 0, destination, 0, 0, UNREACHABLE_DELAY_US,
                             self.route_version, FLAG_UNREACHABLE,
                             before.time_usec if time_usec is None else time_usec)
+            self._withdrawn.pop((destination, target), None)  # the newest last
             self._withdrawn[(destination, target)] = [u, WITHDRAW_REFRESHES]
             out.append(u)
+        while len(self._withdrawn) > WITHDRAW_MEMORY:
+            del self._withdrawn[next(iter(self._withdrawn))]
         return out
 
     # --- changes ---------------------------------------------------------------------------
