@@ -55,6 +55,9 @@ from .recompute import RecomputeJob, RecomputeReport, RecomputeResult
 from .view import RecomputeLog
 from .router import (
     DEFAULT_DEBOUNCE_S,
+    DEFAULT_DRIFT_CHECK_S,
+    DEFAULT_DRIFT_MIN_EXCESS_S,
+    DEFAULT_DRIFT_RATIO,
     DEFAULT_REFRESH_S,
     DEFAULT_REPEAT_INTERVAL_S,
     DEFAULT_REPEATS,
@@ -138,13 +141,21 @@ class ServiceConfig:
     """Period of the HEARTBEAT sent to every address heard; 0 turns it off."""
     http: tuple[str, int] | None = None
     """(host, port) of the live view and its API (``--http``); None: no HTTP server."""
+    drift_check_s: float = DEFAULT_DRIFT_CHECK_S
+    """How often (at most) pushed paths are priced against the optimum (0: never)."""
+    drift_ratio: float = DEFAULT_DRIFT_RATIO
+    drift_min_excess_s: float = DEFAULT_DRIFT_MIN_EXCESS_S
+    """Recompute when a pushed path costs more than the optimum by more than
+    ``max(drift_min_excess_s, drift_ratio * optimum)`` beyond its excess when installed."""
 
     def router_config(self) -> RouterConfig:
         return RouterConfig(sysid=self.sysid, compid=self.compid, algorithm=self.algorithm,
                             episodes=self.episodes, seed=self.seed, debounce_s=self.debounce_s,
                             refresh_s=self.refresh_s, repeats=self.repeats,
                             repeat_interval_s=self.repeat_interval_s, max_flows=self.max_flows,
-                            signing_required=self.signing_key is not None)
+                            signing_required=self.signing_key is not None,
+                            drift_check_s=self.drift_check_s, drift_ratio=self.drift_ratio,
+                            drift_min_excess_s=self.drift_min_excess_s)
 
     def network_params(self) -> NetworkParams:
         return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m)
@@ -183,7 +194,8 @@ class Engine:
     config : ServiceConfig
     clock : callable
         The wall clock (UNIX seconds), for timestamps only: the codec's signing timestamps
-        and ROUTE_NEXT_HOP.time_usec (:meth:`wall_stamped`). Every interval, timeout and
+        ROUTE_NEXT_HOP.time_usec (:meth:`wall_stamped`) and the wall-clock floor of
+        route_version. Every interval, timeout and
         deadline runs on the ``now`` of each call, which must never go back (the service
         passes a monotonic clock, the replay the log's time made monotonic).
     state : dict, optional
@@ -218,7 +230,7 @@ class Engine:
                                default_queue_packets=config.default_queue,
                                node_timeout_s=config.node_timeout_s, own_sysid=config.sysid,
                                max_speed_mps=config.max_speed_mps)
-        self.router = Router(self.nodes, config.router_config(), learn=learn)
+        self.router = Router(self.nodes, config.router_config(), learn=learn, wall_clock=clock)
         self._wall = clock
         self._wall_offset_us = 0  # wall clock minus engine time (see wall_stamped)
         self._errors = LogLimiter(logger)
@@ -330,7 +342,7 @@ class Engine:
         self.recomputes.record(router.route_version, result.compute_s, now)
         return Outbox(messages, router.schedule.wake, True, self.next_deadline_s())
 
-    def complete_report(self, result: RecomputeResult) -> RecomputeReport:
+    def complete_report(self, result: RecomputeResult) -> RecomputeReport | None:
         """Add the optimality gap to the job's report and log it (after the send)."""
         return self.router.complete_report(result)
 
