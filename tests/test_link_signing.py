@@ -64,8 +64,6 @@ def test_a_passphrase_is_hashed_like_mavproxy_with_one_newline_stripped(tmp_path
     assert load_signing_key(path) == KEY
     path.write_text("swarm secret\n\n")
     assert load_signing_key(path) == hashlib.sha256(b"swarm secret\n").digest()
-    path.write_bytes(bytes(33))
-    assert load_signing_key(path) == hashlib.sha256(bytes(33)).digest()
 
 
 @pytest.mark.parametrize("content", [b"", b"\n"], ids=["empty", "newline-only"])
@@ -296,3 +294,180 @@ def test_a_malformed_signing_state_raises_value_error_and_loads_nothing(streams)
     with pytest.raises(ValueError):
         receiver.restore_signing_state({"streams": streams})
     assert receiver.stream_count == 0
+
+
+# ---------------------------------------------------------------- key files: the MAVProxy rule
+
+
+def mavproxy_key(passphrase: str) -> bytes:
+    """MAVProxy's own passphrase -> key (MAVProxy/modules/mavproxy_signing.py,
+    SigningModule.passphrase_to_key: SHA-256 of the ASCII passphrase); without MAVProxy
+    installed, the same computation written out."""
+    try:
+        from MAVProxy.modules.mavproxy_signing import SigningModule
+    except Exception:  # noqa: BLE001 - MAVProxy (and wx, which it may want) is optional
+        return hashlib.sha256(passphrase.encode("ascii")).digest()
+    return SigningModule.passphrase_to_key(None, passphrase)
+
+
+@pytest.mark.parametrize("passphrase", ["swarm secret", "a" * 31, "b" * 32, "0123456789abcdef" * 2,
+                                        "c" * 33, "x" * 100])
+def test_a_text_key_file_is_hashed_as_mavproxy_does_whatever_its_length(tmp_path, passphrase):
+    path = tmp_path / "pass.txt"
+    path.write_text(passphrase)
+    assert load_signing_key(path) == mavproxy_key(passphrase)
+    path.write_text(passphrase + "\n")  # one trailing newline is not part of the passphrase
+    assert load_signing_key(path) == mavproxy_key(passphrase)
+
+
+def test_mavproxy_itself_agrees_on_a_32_character_passphrase(tmp_path):
+    module = pytest.importorskip("MAVProxy.modules.mavproxy_signing")
+    path = tmp_path / "pass.txt"
+    path.write_text("k" * 32)
+    assert load_signing_key(path) == module.SigningModule.passphrase_to_key(None, "k" * 32)
+
+
+@pytest.mark.parametrize("size", [31, 33, 16, 64])
+def test_a_binary_key_file_that_is_not_32_bytes_is_refused_with_the_reason(tmp_path, size):
+    path = tmp_path / "bad.key"
+    path.write_bytes(bytes(range(200, 200 + size)) if size < 56 else bytes(size))
+    with pytest.raises(ValueError, match=rf"{path}.*binary \({size} bytes.*not 32 bytes"):
+        load_signing_key(path)
+
+
+def test_a_32_byte_binary_key_with_one_unprintable_byte_is_raw(tmp_path):
+    path = tmp_path / "raw.key"
+    raw = b"A" * 31 + b"\x00"
+    path.write_bytes(raw)
+    assert load_signing_key(path) == raw
+
+
+def test_the_kind_of_key_is_logged_but_never_the_key(tmp_path, caplog):
+    caplog.set_level("INFO", logger="mavroute.link.codec")
+    raw, text = tmp_path / "raw.key", tmp_path / "pass.txt"
+    raw.write_bytes(bytes(range(32)))
+    text.write_text("swarm secret\n")
+    key = load_signing_key(raw)
+    hashed = load_signing_key(text)
+    log = caplog.text
+    assert "32-byte raw key" in log and "passphrase of 12 characters" in log
+    for secret in (key, hashed):
+        assert secret.hex() not in log and repr(secret) not in log
+    assert "swarm secret" not in log
+
+
+# ---------------------------------------------------------------- far-future timestamps
+
+
+def test_a_timestamp_too_far_ahead_is_refused_and_moves_nothing():
+    receiver = service()
+    ahead = detector(clock=Clock(NOW_S + 5 * 365 * 86400))  # a key holder 5 years ahead
+    refused = receiver.receive(ahead.encode(NOTICE), PEER)
+    assert refused[0].reason == "signature_future" and receiver.drops["signature_future"] == 1
+    assert receiver.stream_count == 0
+    # The correct-clock sender on the same stream is still heard ...
+    assert receiver.receive(detector().encode(dataclasses.replace(NOTICE, seq=43)), PEER)[0].signed
+    # ... and our own timestamp did not jump.
+    stamp = int.from_bytes(receiver.encode(RouteUpdate(9, 0, 5, 4, 2, 1000, 1))[-12:-6], "little")
+    assert stamp <= int((NOW_S - SIGNING_EPOCH_UNIX_S) * 100_000) + 2
+
+
+def test_a_timestamp_within_the_future_bound_is_accepted_and_bounds_our_clock():
+    receiver = service()
+    assert receiver.receive(detector(clock=Clock(NOW_S + 59)).encode(NOTICE), PEER)[0].signed
+    assert receiver.receive(detector(clock=Clock(NOW_S + 61)).encode(
+        dataclasses.replace(NOTICE, seq=43)), ("127.0.0.1", 2))[0].reason == "signature_future"
+    stamp = int.from_bytes(receiver.encode(RouteUpdate(9, 0, 5, 4, 2, 1000, 1))[-12:-6], "little")
+    assert stamp <= int((NOW_S + 60 - SIGNING_EPOCH_UNIX_S) * 100_000)
+
+
+def test_our_timestamp_saturates_at_2_48_minus_1_instead_of_wrapping(caplog):
+    top = (1 << 48) - 1
+    end_of_48_bits_s = SIGNING_EPOCH_UNIX_S + top / 100_000
+    clock = Clock(end_of_48_bits_s - 0.00002)  # two ticks before the end
+    sender = service(clock=clock)
+    stamps = [int.from_bytes(sender.encode(RouteUpdate(9, 0, 5, 4, 2, 1000, 1))[-12:-6], "little")
+              for _ in range(5)]
+    assert stamps == sorted(stamps) and stamps[-1] == top and 0 not in stamps
+    clock.now_s += 10  # the clock itself past the 48 bits
+    assert int.from_bytes(sender.encode(RouteUpdate(9, 0, 5, 4, 2, 1000, 1))[-12:-6], "little") == top
+    assert "2**48 - 1" in caplog.text
+
+
+def test_a_far_future_saved_timestamp_is_lowered_to_the_bound_on_restore():
+    clock = Clock()
+    before = service(clock=clock)
+    state = before.signing_state()
+    far = int((NOW_S + 5 * 365 * 86400 - SIGNING_EPOCH_UNIX_S) * 100_000)
+    state = {"timestamp": far, "streams": [[9, 1, 0, far]]}
+    after = service(clock=clock)
+    after.restore_signing_state(state)
+    clock.now_s += 1
+    assert after.receive(detector(clock=clock).encode(NOTICE), PEER)[0].signed  # not locked out
+    stamp = int.from_bytes(after.encode(RouteUpdate(9, 0, 5, 4, 2, 1000, 1))[-12:-6], "little")
+    assert stamp <= int((clock.now_s + 60 - SIGNING_EPOCH_UNIX_S) * 100_000)
+
+
+# ---------------------------------------------------------------- restore: the restart floor
+
+
+def test_after_a_restore_nothing_signed_before_the_restart_is_accepted():
+    clock = Clock()
+    sender = detector(clock=clock)
+    old_stream = service(clock=clock)
+    assert old_stream.receive(sender.encode(NOTICE), PEER)[0].signed
+    state = old_stream.signing_state()  # the last save
+    clock.now_s += 10
+    captured = sender.encode(dataclasses.replace(NOTICE, seq=43))  # after the save, before a crash
+    new_sender = detector(link_id=7, clock=clock)
+    captured_new_stream = new_sender.encode(dataclasses.replace(NOTICE, seq=44))
+    clock.now_s += 1  # the crash and the restart
+    restarted = service(clock=clock)
+    restarted.restore_signing_state(state)
+    assert restarted.receive(captured, PEER)[0].reason == "replayed"
+    assert restarted.receive(captured_new_stream, PEER)[0].reason == "replayed"
+    # Genuine senders sign with their current clock, which is past the restart.
+    clock.now_s += 0.001
+    assert restarted.receive(sender.encode(dataclasses.replace(NOTICE, seq=45)), PEER)[0].signed
+    assert restarted.receive(new_sender.encode(dataclasses.replace(NOTICE, seq=46)), PEER)[0].signed
+
+
+def test_without_a_restore_a_new_stream_within_a_minute_is_still_accepted():
+    clock = Clock()
+    captured = detector(clock=Clock(NOW_S - 10)).encode(NOTICE)
+    assert service(clock=clock).receive(captured, PEER)[0].signed
+
+
+# ---------------------------------------------------------------- restore: every value checked
+
+
+@pytest.mark.parametrize("state, field", [
+    ({"timestamp": 1 << 64}, "timestamp"),
+    ({"timestamp": -1}, "timestamp"),
+    ({"timestamp": "5"}, "timestamp"),
+    ({"streams": [[9, 1, 0, 1 << 64]]}, "timestamp"),
+    ({"streams": [[9, 1, 0, 1 << 48]]}, "timestamp"),
+    ({"streams": [[256, 1, 0, 5]]}, "sysid"),
+    ({"streams": [[-1, 1, 0, 5]]}, "sysid"),
+    ({"streams": [[9, 300, 0, 5]]}, "compid"),
+    ({"streams": [[9, 1, 256, 5]]}, "link_id"),
+    ({"streams": [[9, 1, 0, 5.5]]}, "timestamp"),
+    ({"streams": [[9, True, 0, 5]]}, "compid"),
+    ({"streams": {"9": 5}}, "streams"),
+    ({"streams": [[9, 1, 0, 5]] * ((1 << 20) + 1)}, "streams"),
+    ([], "not an object"),
+])
+def test_restore_validates_every_value_and_names_the_field_before_changing_anything(state, field):
+    receiver = service()
+    assert receiver.receive(detector().encode(NOTICE), PEER)[0].signed
+    before = receiver.signing_state()
+    with pytest.raises(ValueError, match=field):
+        receiver.restore_signing_state(state)
+    assert receiver.signing_state() == before
+
+
+def test_a_2_64_timestamp_in_the_state_never_reaches_struct_pack():
+    receiver = service()
+    with pytest.raises(ValueError, match="timestamp"):
+        receiver.restore_signing_state({"timestamp": 1 << 64, "streams": []})
+    receiver.encode(RouteUpdate(9, 0, 5, 4, 2, 1000, 1))  # still encodes: no struct.error

@@ -12,12 +12,26 @@ before the stream timestamp is recorded, so a forged packet cannot move a stream
 ``(sysid, compid, link_id)`` stream holds at most ``max_streams`` streams (the least recently
 updated is forgotten; a forgotten stream is new again, so the age limit still refuses its
 old packets).
+
+Clock rules (issue 9):
+
+* A timestamp more than ``max_future_s`` (:data:`MAX_FUTURE_S`) ahead of our clock is refused
+  as ``signature_future`` and never recorded, so a key holder whose clock runs ahead can
+  neither lock its stream out nor drag our own timestamp: our timestamp follows a good peer's
+  only up to the same bound.
+* Our timestamp never wraps: it saturates at 2**48 - 1 (logged once).
+* After a restore (a restart with ``--state-dir``), every stream's last timestamp is at least
+  the restart time, and a stream first seen after the restart must also be newer than the
+  restart time. A packet signed before the restart (before a crash, so after the last save
+  too) is therefore refused as ``replayed``. The cost: a sender whose clock lags ours by d
+  seconds is refused for the first d seconds after a restart.
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 from collections import OrderedDict
 from os import PathLike
 from pathlib import Path
@@ -28,14 +42,29 @@ SIGNING_EPOCH_UNIX_S = 1420070400
 SIGNING_TICKS_PER_S = 100_000
 #: Signing streams remembered by default (pymavlink's table has no bound).
 MAX_STREAMS = 4096
+#: Largest signing timestamp (48 bits); ours saturates here instead of wrapping to 0.
+MAX_TIMESTAMP = (1 << 48) - 1
+#: A signed timestamp more than this far ahead of our clock is refused (``signature_future``).
+MAX_FUTURE_S = 60.0
+#: Most streams a saved signing state may hold (a sanity bound on the file, not the table).
+MAX_RESTORED_STREAMS = 1 << 20
+
+logger = logging.getLogger("mavroute.link.codec")
 
 
 def load_signing_key(path: Union[str, PathLike]) -> bytes:
     """Read a MAVLink 2 signing key from a file.
 
-    A file of exactly 32 bytes is the raw key. Any other content is a passphrase: one
-    trailing newline is stripped and the rest is hashed with SHA-256, as MAVProxy's
-    ``signing setup PASSPHRASE`` does.
+    The rule (shared with MAVProxy and QGroundControl, which hash every passphrase):
+
+    * a file of exactly 32 bytes with at least one byte outside printable ASCII is the raw
+      key (a single trailing newline after 31 printable characters counts as text);
+    * text (UTF-8 whose only control characters are tabs and line ends; one trailing newline
+      stripped) is a passphrase,
+      hashed with SHA-256 whatever its length, a 32-character passphrase too;
+    * a binary file of any other length is refused, with the reason.
+
+    Which kind was read is logged at INFO (never the key).
 
     Parameters
     ----------
@@ -50,7 +79,8 @@ def load_signing_key(path: Union[str, PathLike]) -> bytes:
     Raises
     ------
     ValueError
-        If the file cannot be read or holds no passphrase; the message names the file.
+        If the file cannot be read, holds no passphrase, or is binary but not 32 bytes; the
+        message names the file and the reason.
 
     Examples
     --------
@@ -66,13 +96,30 @@ def load_signing_key(path: Union[str, PathLike]) -> bytes:
         data = key_path.read_bytes()
     except OSError as exc:
         raise ValueError(f"signing key file {key_path}: cannot read it ({exc.strerror or exc})") from exc
-    if len(data) == 32:
+    text = data[:-1] if data.endswith(b"\n") else data
+    if len(data) == 32 and not all(0x20 <= byte <= 0x7E for byte in text):
+        logger.info("signing key file %s: a 32-byte raw key", key_path)
         return data
-    if data.endswith(b"\n"):
-        data = data[:-1]
-    if not data:
+    passphrase = _passphrase(text)
+    if passphrase is None:
+        raise ValueError(
+            f"signing key file {key_path} is binary ({len(data)} bytes, not text) but not 32 bytes: "
+            "give a 32-byte raw key or a text passphrase"
+        )
+    if not passphrase:
         raise ValueError(f"signing key file {key_path} is empty: give a 32-byte key or a passphrase")
-    return hashlib.sha256(data).digest()
+    logger.info("signing key file %s: a passphrase of %d characters, hashed with SHA-256 "
+                "(as MAVProxy and QGroundControl do)", key_path, len(passphrase))
+    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+
+
+def _passphrase(data: bytes) -> Optional[str]:
+    """The passphrase in ``data`` (its newline already stripped), or None when it is binary."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    return text if text.replace("\t", " ").replace("\r", " ").replace("\n", " ").isprintable() else None
 
 
 class Signing:
@@ -93,21 +140,28 @@ class Signing:
         A new stream's first timestamp older than this is refused as ``replayed``.
     max_streams : int
         Most streams whose last timestamp is kept.
+    max_future_s : float
+        A timestamp further than this ahead of the clock is refused as ``signature_future``;
+        our own timestamp never runs further ahead of the clock than this either.
     """
 
     def __init__(self, key: Optional[bytes], outgoing, link_id: int, clock: Callable[[], float],
-                 max_stream_age_s: Optional[float], max_streams: int) -> None:
+                 max_stream_age_s: Optional[float], max_streams: int,
+                 max_future_s: float = MAX_FUTURE_S) -> None:
         self.key = key
         self.max_streams = max_streams
         self._outgoing = outgoing
         self._clock = clock
         self._max_age_ticks = None if max_stream_age_s is None else int(max_stream_age_s * SIGNING_TICKS_PER_S)
+        self._max_future_ticks = int(max_future_s * SIGNING_TICKS_PER_S)
+        self._floor = 0  # after a restore: every timestamp must be newer than the restart time
+        self._saturated = False
         self._streams: OrderedDict[tuple[int, int, int], int] = OrderedDict()
         if key is not None:
             outgoing.secret_key = key
             outgoing.link_id = link_id
             outgoing.sign_outgoing = True
-            outgoing.timestamp = self.now_ticks()
+            outgoing.timestamp = min(self.now_ticks(), MAX_TIMESTAMP)
 
     @property
     def stream_count(self) -> int:
@@ -122,25 +176,31 @@ class Signing:
         """Check a signed frame; return None when accepted, else the drop reason.
 
         The signature is checked first and the stream timestamp is recorded only for a
-        good signature, so forged packets cannot lock a stream out.
+        good signature that is not too far in the future, so neither forged packets nor a
+        key holder with a fast clock can lock a stream out.
 
         Returns
         -------
         None or str
-            None, ``"bad_signature"`` or ``"replayed"`` (not newer than the stream's last
-            timestamp, or a new stream older than the age limit).
+            None, ``"bad_signature"``, ``"signature_future"`` (more than ``max_future_s``
+            ahead of our clock) or ``"replayed"`` (not newer than the stream's last
+            timestamp, a new stream older than the age limit, or not newer than the restart
+            time after a restore).
         """
         link_id = frame[-13]
         timestamp = int.from_bytes(frame[-12:-6], "little")
         expected = hashlib.sha256(self.key + frame[:-6]).digest()[:6]
         if not hmac.compare_digest(expected, frame[-6:]):
             return "bad_signature"
+        now = self.now_ticks()
+        if timestamp > now + self._max_future_ticks:
+            return "signature_future"
         stream = (sysid, compid, link_id)
         streams = self._streams
         last = streams.get(stream)
         if last is None:
             max_age = self._max_age_ticks
-            if max_age is not None and timestamp + max_age < self.now_ticks():
+            if timestamp <= self._floor or (max_age is not None and timestamp + max_age < now):
                 return "replayed"
         elif timestamp <= last:
             return "replayed"
@@ -149,13 +209,22 @@ class Signing:
         if len(streams) > self.max_streams:
             streams.popitem(last=False)
         if timestamp > self._outgoing.timestamp:  # the spec: our clock never lags a good peer's
-            self._outgoing.timestamp = timestamp
+            self._outgoing.timestamp = timestamp  # (bounded: timestamp is at most now + max_future)
         return None
 
     def stamp_outgoing(self) -> None:
-        """Before packing a signed packet: our timestamp is at least the clock's."""
+        """Before packing a signed packet: our timestamp is at least the clock's, at most
+        2**48 - 1 (it saturates there, logged once, instead of wrapping to 0)."""
         outgoing = self._outgoing
-        outgoing.timestamp = max(outgoing.timestamp, self.now_ticks())
+        timestamp = max(outgoing.timestamp, self.now_ticks())
+        if timestamp > MAX_TIMESTAMP:
+            timestamp = MAX_TIMESTAMP
+            if not self._saturated:
+                self._saturated = True
+                logger.error("our signing timestamp reached 2**48 - 1 (the clock is past year 2104 "
+                             "or was pushed there): it stays there instead of wrapping to 0, so "
+                             "receivers refuse our packets as replayed; check the clock")
+        outgoing.timestamp = timestamp
 
     def state(self) -> dict:
         """Our timestamp and every stream's last one, as plain JSON-able data.
@@ -169,24 +238,77 @@ class Signing:
     def restore(self, state: dict) -> None:
         """Load :meth:`state` output saved before a restart.
 
-        A stream keeps the newer of its saved and current timestamps; our own timestamp never
-        goes back.
+        Every value is checked before anything changes. Then the restart time (our clock
+        now) becomes a floor: each stream's last timestamp is raised to it, and a stream
+        first seen later must be newer than it, so nothing signed before the restart is
+        accepted after it. A saved timestamp further ahead of the clock than
+        ``max_future_s`` cannot be genuine (logged): a stream's is set to the restart time,
+        ours is lowered to that bound. A stream keeps the newer of its
+        saved and current timestamps; our own timestamp never goes back.
 
         Raises
         ------
         ValueError
-            For a malformed entry, before anything is loaded.
+            Naming the bad field, for a malformed state, before anything is loaded.
         """
-        entries = [tuple(int(v) for v in entry) for entry in state.get("streams", ())]
-        if any(len(entry) != 4 for entry in entries):
-            raise ValueError("signing state: a stream is not [sysid, compid, link_id, timestamp]")
-        timestamp_now = int(state.get("timestamp", 0))
+        entries, timestamp_saved = _checked_state(state)
+        now = self.now_ticks()
+        ceiling = min(now + self._max_future_ticks, MAX_TIMESTAMP)
+        future = sum(1 for *_, ts in entries if ts > ceiling) + (timestamp_saved > ceiling)
+        if future:
+            logger.warning("signing state: %d saved timestamp(s) more than %g s ahead of the clock: "
+                           "a stream's is set to the restart time, ours to the bound", future,
+                           self._max_future_ticks / SIGNING_TICKS_PER_S)
+        floor = max(0, min(now, MAX_TIMESTAMP))
+        self._floor = max(self._floor, floor)
         streams = self._streams
         for sysid, compid, link_id, timestamp in entries:
             stream = (sysid, compid, link_id)
+            if timestamp > ceiling:  # never a genuine clock: forget it (the floor below holds)
+                timestamp = 0
             streams[stream] = max(timestamp, streams.get(stream, 0))
             streams.move_to_end(stream)
+        for stream, timestamp in streams.items():
+            if timestamp < floor:
+                streams[stream] = floor
         while len(streams) > self.max_streams:
             streams.popitem(last=False)
         if self.key is not None:
-            self._outgoing.timestamp = max(self._outgoing.timestamp, timestamp_now)
+            self._outgoing.timestamp = max(self._outgoing.timestamp, min(timestamp_saved, ceiling))
+
+
+def _checked_state(state: object) -> tuple[list[tuple[int, int, int, int]], int]:
+    """The streams and our timestamp of a saved signing state, every value range-checked.
+
+    Raises
+    ------
+    ValueError
+        Naming the field: not a dict, ``streams`` not a list or longer than
+        :data:`MAX_RESTORED_STREAMS`, an entry not four integers, a sysid, compid or link id
+        outside 0..255, a timestamp outside 0..2**48 - 1.
+    """
+    if not isinstance(state, dict):
+        raise ValueError(f"signing state: not an object but {type(state).__name__}")
+    timestamp = state.get("timestamp", 0)
+    if not _is_int(timestamp) or not 0 <= timestamp <= MAX_TIMESTAMP:
+        raise ValueError(f"signing state: timestamp {timestamp!r} is not an integer in 0..2**48-1")
+    raw = state.get("streams", [])
+    if not isinstance(raw, list):
+        raise ValueError(f"signing state: streams is not a list but {type(raw).__name__}")
+    if len(raw) > MAX_RESTORED_STREAMS:
+        raise ValueError(f"signing state: {len(raw)} streams, more than {MAX_RESTORED_STREAMS}")
+    entries = []
+    for index, entry in enumerate(raw):
+        if not isinstance(entry, (list, tuple)) or len(entry) != 4:
+            raise ValueError(f"signing state: streams[{index}] is not [sysid, compid, link_id, timestamp]")
+        for name, value, high in zip(("sysid", "compid", "link_id", "timestamp"), entry,
+                                     (255, 255, 255, MAX_TIMESTAMP)):
+            if not _is_int(value) or not 0 <= value <= high:
+                raise ValueError(f"signing state: streams[{index}] {name} {value!r} is not an "
+                                 f"integer in 0..{'2**48-1' if high == MAX_TIMESTAMP else high}")
+        entries.append(tuple(entry))
+    return entries, timestamp
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)

@@ -34,11 +34,13 @@ from . import dialect as _dialect
 from ..logutil import LogLimiter
 from ._framing import Framer, x25crc
 from ._messages import BY_MSGID, BY_OUTGOING, CRC_EXTRAS, message_of, refused
-from ._signing import MAX_STREAMS, SIGNING_EPOCH_UNIX_S, SIGNING_TICKS_PER_S, Signing, load_signing_key
+from ._signing import (MAX_FUTURE_S, MAX_STREAMS, MAX_TIMESTAMP, SIGNING_EPOCH_UNIX_S, SIGNING_TICKS_PER_S,
+                       Signing, load_signing_key)
 from .events import AttackAck, IncomingEvent, OutgoingEvent
 
 __all__ = [
-    "DROP_REASONS", "MAX_STREAMS", "SIGNING_EPOCH_UNIX_S", "SIGNING_TICKS_PER_S", "SECURED_MSGIDS",
+    "DROP_REASONS", "MAX_FUTURE_S", "MAX_STREAMS", "MAX_TIMESTAMP", "SIGNING_EPOCH_UNIX_S",
+    "SIGNING_TICKS_PER_S", "SECURED_MSGIDS",
     "Codec", "load_signing_key", "x25crc",
 ]  # fmt: skip
 
@@ -53,6 +55,7 @@ DROP_REASONS = (
     "bad_signature",  # signed, but not with our key
     "unsigned",  # unsigned where a signature is required
     "replayed",  # signature timestamp not newer than its stream's last (or too old)
+    "signature_future",  # signature timestamp too far ahead of our clock (max_future_s)
     "impossible_value",  # a field outside its physical or id range
     "not_mavlink",  # bytes that do not form a MAVLink frame
     "handler_error",  # an internal error while handling a datagram (a bug; logged)
@@ -92,6 +95,10 @@ class Codec:
         accepts any first timestamp.
     max_streams : int
         Most signing streams ``(sysid, compid, link_id)`` whose last timestamp is kept.
+    max_future_s : float
+        A signed packet whose timestamp is further than this ahead of ``clock`` is refused
+        as ``signature_future``; our own signing timestamp never runs further ahead either,
+        and it saturates at 2**48 - 1 instead of wrapping.
 
     Attributes
     ----------
@@ -132,6 +139,7 @@ class Codec:
         clock: Callable[[], float] = time.time,
         max_stream_age_s: Optional[float] = 60.0,
         max_streams: int = MAX_STREAMS,
+        max_future_s: float = MAX_FUTURE_S,
     ) -> None:
         if not 1 <= sysid <= 255:
             raise ValueError(f"sysid must be in 1..255, got {sysid}")
@@ -156,7 +164,7 @@ class Codec:
         # One pymavlink object packs outgoing messages (seq, signing); it never parses.
         self._packer = _dialect.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._signing = Signing(None if signing_key is None else bytes(signing_key), self._packer.signing,
-                                link_id, clock, max_stream_age_s, max_streams)
+                                link_id, clock, max_stream_age_s, max_streams, max_future_s)
         # msgid -> the row's decoder (one dict lookup per frame).
         self._converters = {msgid: row.decoder() for msgid, row in BY_MSGID.items()}
         self._names = {msgid: row.name for msgid, row in BY_MSGID.items()}
@@ -214,9 +222,17 @@ class Codec:
     def restore_signing_state(self, state: dict) -> None:
         """Load :meth:`signing_state` output saved before a restart.
 
-        A stream keeps the newer of its saved and current timestamps; our own timestamp never
-        goes back. Malformed entries raise ValueError before anything is loaded (the caller
-        treats the state as corrupt).
+        Every value is range-checked first (48-bit timestamps, ids and link ids 0..255, at
+        most ``MAX_RESTORED_STREAMS`` streams): a bad one raises ValueError naming the field
+        before anything is loaded (the caller treats the state as corrupt). Then the clock
+        now, the restart time, is a floor: every stream's last timestamp is raised to it and
+        a stream first heard later must be newer, so no packet signed before the restart
+        (a capture taken before a crash, after the last save) is accepted after it. A sender
+        whose clock lags ours by d seconds is refused for the first d seconds. A saved
+        stream timestamp more than ``max_future_s`` ahead is set to the restart time, our own
+        is lowered to that bound. A stream
+        keeps the newer of its saved and current timestamps; our own timestamp never goes
+        back.
         """
         self._signing.restore(state)
 
