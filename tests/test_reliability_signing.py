@@ -265,3 +265,40 @@ def test_updates_for_one_uav_travel_in_one_datagram_so_reordering_cannot_refuse_
             assert sum(len(d.packets) for d in datagrams) == 30
 
     run(body())
+
+
+def test_a_key_holder_5_years_ahead_is_refused_and_locks_out_nobody():
+    """Issue 9 item 8: the fast clock's notice is answered REJECTED (signature_future), the
+    correct-clock notice on the same stream is then ACCEPTED, and the service's own signing
+    clock does not jump."""
+    import time
+
+    from mavroute.link.codec import SIGNING_EPOCH_UNIX_S
+
+    ahead_s = 5 * 365 * 86400.0
+
+    async def body():
+        async with Harness(flows=((1, 5),), signing_key=KEY) as h:
+            await h.fly()
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            service = h.service
+            fast = await h.peer(GCS, KEY, compid=190, clock=lambda: time.time() + ahead_s)
+            fast.send(AttackNotice(GCS, 190, 0, 1, 6, 1))
+            await until(lambda: acks_sent(service, fast.endpoint.local_address),
+                        what="the refusal's ACK")
+            assert service.codec.drops["signature_future"] == 1
+            assert service.router.nodes.attacked == set()
+            gcs = await h.ground(KEY)  # the same stream (250, 190, link 0), a correct clock
+            gcs.send(AttackNotice(GCS, 190, 0, 2, 3, 1))
+            await until(lambda: gcs.acks(), what="the correct-clock ACK")
+            ack = gcs.acks()[-1]
+            assert (ack.seq, ack.result) == (2, ACCEPTED)
+            assert service.router.nodes.attacked == {3}
+            # The service's own signing clock stayed near the real one.
+            stamp = int.from_bytes(service.engine.codec.encode(
+                AttackAck(GCS, 2, 3, ACCEPTED))[-12:-6], "little")
+            assert stamp < (time.time() + 120 - SIGNING_EPOCH_UNIX_S) * 100_000
+            acks = acks_sent(service, fast.endpoint.local_address)
+            assert [(a.seq, a.result) for a in acks] == [(1, REJECTED)]
+
+    run(body())
