@@ -288,3 +288,98 @@ def test_a_corrupt_length_that_swallows_the_last_record_is_cut_at_it(tmp_path, s
     records = [r.packet for r in reader]
     assert records[0] == first and records[2] == last and len(records) == 3
     assert reader.cut_records == 1 and reader.truncated == 0
+
+
+# ---------------------------------------------------------------- clock jumps, damaged starts
+
+
+def mixed_log(path: Path, times_us: list[int]) -> list[TlogRecord]:
+    sender = Codec(3, 1)
+    items = [sender.encode(QueueReport(3, 1, k % 100, 512)) for k in range(len(times_us))]
+    with TlogWriter(path) as log:
+        for packet, t in zip(items, times_us):
+            log.write(packet, t)
+    return [TlogRecord(t, p) for t, p in zip(times_us, items)]
+
+
+EPOCH_1970_US = 1_000_000  # a vehicle without a GPS date logs from 1970
+T_2023_US = 1_690_000_000_000_000
+
+
+@pytest.mark.parametrize("first, second", [(EPOCH_1970_US, T_2023_US), (T_2023_US, EPOCH_1970_US)],
+                         ids=["1970 then 2023", "2023 then 1970"])
+def test_a_clock_jump_of_years_in_either_direction_is_read_through(tmp_path, first, second):
+    path = tmp_path / "jump.tlog"
+    times = [first + k * 100_000 for k in range(200)] + [second + k * 100_000 for k in range(300)]
+    written = mixed_log(path, times)
+    reader = read_tlog(path)
+    assert list(reader) == written  # pymavlink reads all 500 too
+    assert reader.truncated == 0 and reader.skipped_bytes == 0
+
+
+def test_a_clock_jump_after_stray_bytes_is_read_through(tmp_path):
+    path = tmp_path / "jump.tlog"
+    times = [EPOCH_1970_US + k for k in range(50)] + [T_2023_US + k for k in range(50)]
+    written = mixed_log(path, times)
+    blob = path.read_bytes()
+    cut = sum(8 + len(r.packet) for r in written[:50])
+    path.write_bytes(blob[:cut] + b"\x55" * 9 + blob[cut:])
+    reader = read_tlog(path)
+    assert list(reader) == written and reader.skipped_bytes == 9 and reader.truncated == 0
+
+
+def test_a_single_far_timestamp_between_good_ones_is_not_a_jump(tmp_path):
+    """One corrupt timestamp (a flipped top byte) is not followed by records near it: the
+    reader keeps the old time base, as before."""
+    path = tmp_path / "flip.tlog"
+    times = [T_2023_US + k * 1000 for k in range(20)]
+    written = mixed_log(path, times)
+    blob = bytearray(path.read_bytes())
+    at = sum(8 + len(r.packet) for r in written[:10])
+    blob[at + 1] ^= 0x40  # record 10's timestamp now years away
+    path.write_bytes(bytes(blob))
+    reader = read_tlog(path)
+    got = list(reader)
+    assert [r.time_usec for r in got] == times[:10] + times[11:]
+    assert reader.truncated == 0 and reader.resyncs == 1
+
+
+@pytest.mark.parametrize("damage", ["cut 3 bytes", "37 garbage bytes"])
+def test_a_damaged_first_record_is_skipped_and_the_rest_read(tmp_path, damage):
+    path = tmp_path / "damaged.tlog"
+    written = mixed_log(path, [T_2023_US + k * 1000 for k in range(50)])
+    blob = path.read_bytes()
+    if damage == "cut 3 bytes":
+        path.write_bytes(blob[3:])
+        expected, skipped = written[1:], 8 + len(written[0].packet) - 3
+    else:
+        path.write_bytes(bytes((k * 37 + 11) % 256 for k in range(37)) + blob)
+        expected, skipped = written, 37
+    reader = read_tlog(path)
+    assert list(reader) == expected
+    assert reader.skipped_bytes == skipped and reader.truncated == 0
+
+
+def test_a_file_with_no_whole_record_is_still_not_a_tlog(tmp_path):
+    path = tmp_path / "noise.bin"
+    path.write_bytes(bytes((k * 7919 + 13) % 251 for k in range(100_000)))
+    with pytest.raises(TlogFormatError, match="is not a tlog"):
+        list(read_tlog(path))
+
+
+def test_replay_reads_a_damaged_start_and_refuses_noise_with_exit_2(tmp_path):
+    damaged, noise = tmp_path / "damaged.tlog", tmp_path / "noise.tlog"
+    written = mixed_log(damaged, [T_2023_US + k * 1000 for k in range(40)])
+    damaged.write_bytes(damaged.read_bytes()[3:])
+    noise.write_bytes(bytes((k * 7919 + 13) % 251 for k in range(5000)))
+    ok = subprocess.run([sys.executable, "-m", "mavroute.cli", "replay", "--fast", "--json", "-q",
+                         str(damaged)],
+                        capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    summary = json.loads(ok.stdout)
+    assert (summary["messages"], summary["decoded"]) == (39, 39)  # all but the cut first record
+    assert summary["dropped"] == {"tlog_garbage_bytes": 8 + len(written[0].packet) - 3}
+    bad = subprocess.run([sys.executable, "-m", "mavroute.cli", "replay", str(noise)],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "is not a tlog" in bad.stderr
+    assert len(written) == 40

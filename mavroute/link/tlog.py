@@ -9,7 +9,14 @@ and some logs carry torn writes (a few stray bytes between records, or a record 
 by the next one). :func:`read_tlog` counts a truncated last record instead of failing, and
 resynchronises the way pymavlink does: the next timestamp within three days of the
 previous one that is followed by a frame, and by another record or the end of the file.
-A file whose first record is not a record at all raises :class:`TlogFormatError`.
+
+A log's clock may also jump (a vehicle that logged 1970 until its GPS gave it the date):
+a record further than three days from the previous one is still read when the records
+after it keep to three days of *it*, in either direction (one such record right where the
+previous one ends, two after stray bytes). A file whose first record is damaged (cut at
+the start, or garbage before it) is read from its first whole record, found within
+:data:`MAX_LEADING_GARBAGE_BYTES`; a file with no whole record there raises
+:class:`TlogFormatError`.
 """
 
 from __future__ import annotations
@@ -30,6 +37,8 @@ TIMESTAMP_LEN = _TIMESTAMP.size
 MAX_TIMESTAMP_JUMP_US = 3 * 24 * 3600 * 1_000_000
 #: A first timestamp must be below 2**56 us (year 4253): text files fail this at once.
 MAX_TIMESTAMP_US = 1 << 56
+#: The first whole record of a damaged file is looked for this far in (then: not a tlog).
+MAX_LEADING_GARBAGE_BYTES = 1 << 16
 _CHUNK_BYTES = 1 << 20
 _MAX_PACKET_LEN = 10 + 255 + 2 + 13
 
@@ -174,7 +183,8 @@ class TlogReader:
     Raises
     ------
     TlogFormatError
-        While iterating, when the first record is not a record: the file is not a tlog.
+        While iterating, when no whole record starts within the first
+        :data:`MAX_LEADING_GARBAGE_BYTES`: the file is not a tlog.
     """
 
     def __init__(self, path: Union[str, PathLike]) -> None:
@@ -202,16 +212,22 @@ class TlogReader:
             window = _Window(f)
             last_usec: Optional[int] = None
             while True:
-                window.fill(2 * (TIMESTAMP_LEN + _MAX_PACKET_LEN))  # this record and the next
+                window.fill(3 * (TIMESTAMP_LEN + _MAX_PACKET_LEN))  # this record and two more
                 if window.available == 0:
                     return
                 data, pos = window.data, window.pos
-                state = _record_at(data, pos, last_usec)
+                state = _record_at(data, pos, last_usec, jump_links=1)
                 if state != "ok" and last_usec is None:
                     if state == "partial" and _plausible_start(data, pos):
                         self.truncated = 1  # the file ends inside its first record
                         return
-                    raise self._format_error(data, pos)
+                    skipped = self._resync(window, None, limit=MAX_LEADING_GARBAGE_BYTES)
+                    if skipped is None:
+                        raise self._format_error(data, pos)
+                    window.pos += skipped  # a damaged first record: read from the first whole one
+                    self.skipped_bytes += skipped
+                    self.resyncs += 1
+                    continue
                 if state != "ok":
                     skipped = self._resync(window, last_usec)
                     if skipped is None:  # no record follows: the tail is a cut record
@@ -224,7 +240,7 @@ class TlogReader:
                 (time_usec,) = _TIMESTAMP.unpack_from(data, pos)
                 start = pos + TIMESTAMP_LEN
                 end = start + packet_length(data, start)
-                if end == len(data) or _record_at(data, end, time_usec) != "ok":
+                if end == len(data) or _record_at(data, end, time_usec, jump_links=1) != "ok":
                     # No whole record where this one says it ends (the file's end, a cut
                     # record or garbage): if its length byte is corrupt, the next record
                     # starts inside it. Cut the packet there.
@@ -241,24 +257,28 @@ class TlogReader:
                 window.pos = end
 
     @staticmethod
-    def _resync(window: "_Window", last_usec: int, first_skip: int = 1) -> Optional[int]:
+    def _resync(window: "_Window", last_usec: Optional[int], first_skip: int = 1,
+                limit: Optional[int] = None) -> Optional[int]:
         """Find the next record that is followed by another record or by the end of file.
 
-        Scans from ``window.pos + first_skip``. Returns the offset of that record from
-        ``window.pos``, or None when no record follows.
+        Scans from ``window.pos + first_skip`` (up to ``limit`` bytes on, when given). A
+        record within three days of ``last_usec`` needs one record after it; one further away
+        (a clock jump) needs two, each within three days of the one before. Returns the
+        offset of that record from ``window.pos``, or None when no record follows.
         """
         skip = first_skip
-        while True:
-            window.fill(skip + 2 * (TIMESTAMP_LEN + _MAX_PACKET_LEN))
+        while limit is None or skip <= limit:
+            window.fill(skip + 3 * (TIMESTAMP_LEN + _MAX_PACKET_LEN))
             if skip >= window.available:
                 return None
             data, at = window.data, window.pos + skip
-            if _record_at(data, at, last_usec) == "ok":
+            if _record_at(data, at, last_usec, jump_links=2) == "ok":
                 (time_usec,) = _TIMESTAMP.unpack_from(data, at)
                 after = at + TIMESTAMP_LEN + packet_length(data, at + TIMESTAMP_LEN)
                 if after >= len(data) or _record_at(data, after, time_usec) != "bad":
                     return skip
             skip += 1
+        return None
 
     def _format_error(self, data: bytes, pos: int) -> TlogFormatError:
         return TlogFormatError(
@@ -291,11 +311,14 @@ class _Window:
             self.pos = 0
 
 
-def _record_at(data: bytes, pos: int, last_usec: Optional[int]) -> str:
+def _record_at(data: bytes, pos: int, last_usec: Optional[int], jump_links: int = 0) -> str:
     """Classify the bytes at ``pos``: "ok" (a whole record), "partial" or "bad".
 
     A record is a timestamp close to the previous one (or, for the first, below
-    :data:`MAX_TIMESTAMP_US`) followed by a readable MAVLink header.
+    :data:`MAX_TIMESTAMP_US`) followed by a readable MAVLink header. With ``jump_links`` > 0,
+    a timestamp further from the previous one (a clock jump, either way) is "ok" too when
+    the next ``jump_links`` records each keep within three days of the one before (or the
+    data ends after a whole record).
     """
     if len(data) - pos < TIMESTAMP_LEN + 3:
         return "partial" if _plausible_start(data, pos) or last_usec is not None else "bad"
@@ -304,7 +327,9 @@ def _record_at(data: bytes, pos: int, last_usec: Optional[int]) -> str:
         if time_usec >= MAX_TIMESTAMP_US:
             return "bad"
     elif abs(time_usec - last_usec) > MAX_TIMESTAMP_JUMP_US:
-        return "bad"
+        if not jump_links or time_usec >= MAX_TIMESTAMP_US or _record_at(data, pos, None) != "ok":
+            return "bad"
+        return "ok" if _chain_holds(data, pos, jump_links) else "bad"
     stx = data[pos + TIMESTAMP_LEN]
     if stx == STX_V2 and data[pos + TIMESTAMP_LEN + 2] & ~0x01:
         return "bad"  # unknown incompat flags: not a frame anyone could read
@@ -312,6 +337,19 @@ def _record_at(data: bytes, pos: int, last_usec: Optional[int]) -> str:
     if length == 0:
         return "bad"
     return "ok" if len(data) - pos >= TIMESTAMP_LEN + length else "partial"
+
+
+def _chain_holds(data: bytes, pos: int, links: int) -> bool:
+    """True when the ``links`` records after the whole record at ``pos`` each keep within
+    three days of the one before; a record that ends the data ends the chain early."""
+    for _ in range(links):
+        (time_usec,) = _TIMESTAMP.unpack_from(data, pos)
+        pos += TIMESTAMP_LEN + packet_length(data, pos + TIMESTAMP_LEN)
+        if pos == len(data):
+            return True
+        if _record_at(data, pos, time_usec) != "ok":
+            return False
+    return True
 
 
 def _plausible_start(data: bytes, pos: int) -> bool:
@@ -341,7 +379,8 @@ def read_tlog(path: Union[str, PathLike]) -> TlogReader:
     OSError
         If the file cannot be opened (raised on first iteration).
     TlogFormatError
-        On first iteration, if the file does not start with a tlog record.
+        On first iteration, if no whole tlog record starts within the first
+        :data:`MAX_LEADING_GARBAGE_BYTES` (a damaged first record is skipped and counted).
 
     Examples
     --------
