@@ -378,3 +378,105 @@ def test_a_send_the_socket_cannot_take_now_is_queued_in_order_and_bounded(monkey
     udp._sock.full = 1
     assert udp.send(b"xy", peer) is True and udp.send(b"z", peer) is False
     assert udp.send_errors == {"buffer_full": 1}
+
+
+# ---------------------------------------------------------------- fairness under a flood
+
+
+async def _burst_then_one(flood: list, last: bytes, *, priority=transport.SECURED_FIRST):
+    """``flood`` from one socket, then ``last`` from another, all waiting in the socket before
+    the server reads; returns the order (source, data) in which the server handed them on."""
+    handled = []
+    server = await open_udp("udpin:127.0.0.1:0", lambda data, addr: handled.append((addr, data)),
+                            receive_buffer_bytes=4 << 20, priority=priority)
+    port = server.local_address[1]
+    flooder = await open_udp(f"udpout:127.0.0.1:{port}", lambda data, addr: None)
+    other = await open_udp(f"udpout:127.0.0.1:{port}", lambda data, addr: None)
+    try:
+        for datagram in flood:  # no await: they all wait in the socket
+            assert flooder.send(datagram)
+        assert other.send(last)
+        await asyncio.sleep(0)
+        for _ in range(2000):
+            if len(handled) == len(flood) + 1:
+                break
+            await asyncio.sleep(0.005)
+        assert len(handled) == len(flood) + 1, "every datagram handed on"
+        mine = other.local_address
+        return [data for addr, data in handled if addr[:2] == mine[:2] and addr[1] == mine[1]], \
+            [k for k, (addr, _) in enumerate(handled) if addr[1] == mine[1]][0], handled
+    finally:
+        flooder.close()
+        other.close()
+        server.close()
+
+
+def test_a_source_flooding_the_socket_gets_one_share_per_round_not_the_whole_wakeup():
+    junk = [bytes([k % 250]) * 40 for k in range(200)]
+    telemetry = Codec(3, 1).encode(PositionReport(3, 1, 0, 473977420, 85455940, 488000))
+    mine, position, handled = run(_burst_then_one(junk, telemetry))
+    assert mine == [telemetry]
+    assert position == MAX_DATAGRAMS_PER_WAKEUP  # after the flooder's first share, not after all 200
+    flooded = [data for addr, data in handled if data != telemetry]
+    assert flooded == junk  # one source's order is kept
+
+
+def test_a_notice_goes_ahead_of_its_round():
+    from mavroute.link.events import AttackNotice
+
+    junk = [b"\xfd" + bytes(39)] * 200
+    notice = Codec(250, 190).encode(AttackNotice(250, 190, 0, 1, 3, 1))
+    _, position, _ = run(_burst_then_one(junk, notice))
+    assert position == 0
+    _, position, _ = run(_burst_then_one(junk, notice, priority=None))  # arrival order in its round
+    assert position == MAX_DATAGRAMS_PER_WAKEUP
+
+
+def test_64_kb_datagrams_cost_their_source_one_datagram_per_round():
+    big = [bytes([0xFE, 0xF1]) * 30_000 for _ in range(3)]  # the worst case of issue 9, 60 KB each
+    telemetry = Codec(3, 1).encode(PositionReport(3, 1, 0, 473977420, 85455940, 488000))
+    _, position, _ = run(_burst_then_one(big, telemetry))
+    assert position == 1  # after one big datagram, not after all three
+
+
+class _FloodSocket:
+    """A socket with ``count`` datagrams waiting from one address, then nothing."""
+
+    def __init__(self, count: int, size: int = 40) -> None:
+        self.count, self.size = count, size
+
+    def recvfrom_into(self, buffer):
+        if not self.count:
+            raise BlockingIOError
+        self.count -= 1
+        buffer[: self.size] = bytes(self.size)
+        return self.size, ("127.0.0.1", 9)
+
+    def fileno(self) -> int:
+        return 98
+
+
+class _RoundLoop:
+    def __init__(self) -> None:
+        self.soon = []
+
+    def call_soon(self, callback):
+        self.soon.append(callback)
+
+
+def test_a_source_with_too_much_waiting_has_the_rest_dropped_and_counted():
+    handled = []
+    udp = transport.UdpEndpoint(parse_endpoint("udpin:127.0.0.1:0"), lambda d, a: handled.append(d))
+    udp._sock, udp._loop = _FloodSocket(100_000), _RoundLoop()
+    reads = 0
+    while udp._sock.count:  # the socket is read faster than the handler keeps up
+        udp._read_ready()
+        reads += 1
+    assert len(handled) == reads * MAX_DATAGRAMS_PER_WAKEUP
+    # full after the last read, less the share the round after it handed on
+    assert udp.queued_datagrams == transport.MAX_QUEUED_PER_SOURCE - MAX_DATAGRAMS_PER_WAKEUP
+    assert udp.flood_drops == 100_000 - len(handled) - udp.queued_datagrams > 0
+    while udp._loop.soon:  # the rounds run: what was queued is handed on
+        udp._loop.soon.pop(0)()
+    assert udp.queued_datagrams == 0 and len(handled) + udp.flood_drops == 100_000
+    udp._sock = None

@@ -41,7 +41,7 @@ from .events import AttackAck, IncomingEvent, OutgoingEvent
 __all__ = [
     "DROP_REASONS", "MAX_FUTURE_S", "MAX_STREAMS", "MAX_TIMESTAMP", "SIGNING_EPOCH_UNIX_S",
     "SIGNING_TICKS_PER_S", "SECURED_MSGIDS",
-    "Codec", "load_signing_key", "x25crc",
+    "Codec", "is_secured_datagram", "load_signing_key", "x25crc",
 ]  # fmt: skip
 
 logger = logging.getLogger(__name__)
@@ -63,6 +63,24 @@ DROP_REASONS = (
 
 #: Messages that must be correctly signed when the codec has a key.
 SECURED_MSGIDS = frozenset(row.msgid for row in BY_MSGID.values() if row.secured)
+
+
+def is_secured_datagram(datagram: bytes) -> bool:
+    """True when a datagram starts with a MAVLink 2 frame of a secured message (a notice, a
+    flow), read from the header alone: the transport's cheap pre-classification, so those
+    are handled ahead of telemetry. Nothing is verified here; the codec still checks all.
+
+    Examples
+    --------
+    >>> from mavroute.link.events import AttackNotice, QueueReport
+    >>> gcs = Codec(250, 190)
+    >>> is_secured_datagram(gcs.encode(AttackNotice(250, 190, 0, 1, 3, 1)))
+    True
+    >>> is_secured_datagram(gcs.encode(QueueReport(250, 190, 3, 512))), is_secured_datagram(b"")
+    (False, False)
+    """
+    return (len(datagram) >= 10 and datagram[0] == 0xFD
+            and (datagram[7] | datagram[8] << 8 | datagram[9] << 16) in SECURED_MSGIDS)
 
 
 class Codec:

@@ -15,10 +15,22 @@ Strings, as mavutil and MAVProxy users know them:
 An IPv6 host is written in brackets: ``udpin:[::1]:14550``, ``udpout:[::1]:14550``.
 
 The endpoint owns a non-blocking socket watched by the event loop (``loop.add_reader``). On
-each wakeup it reads every datagram waiting, up to :data:`MAX_DATAGRAMS_PER_WAKEUP`, and hands
-each one to the callback: one wakeup per burst instead of one per datagram. A send the
-socket cannot take at once is queued (up to :data:`MAX_WRITE_BUFFER_BYTES`) and written when
-the socket is writable again.
+each wakeup it reads every datagram waiting, up to :data:`MAX_READ_PER_WAKEUP`, into one queue
+per source address, then hands them to the callback in rounds: one wakeup per burst instead
+of one per datagram. A send the socket cannot take at once is queued (up to
+:data:`MAX_WRITE_BUFFER_BYTES`) and written when the socket is writable again.
+
+Fairness under a flood (issue 9): reading is cheap and handling is not, so one source must
+not buy all the handling. A round hands on at most :data:`MAX_DATAGRAMS_PER_WAKEUP`
+datagrams and :data:`MAX_SOURCE_BYTES_PER_ROUND` bytes (at least one datagram) of each source,
+round-robin, and the next round runs on the next turn of the loop, after its other work. A
+source whose queue holds :data:`MAX_QUEUED_PER_SOURCE` datagrams or
+:data:`MAX_QUEUED_BYTES_PER_SOURCE` bytes has what it sends next dropped unread, counted in
+:attr:`UdpEndpoint.flood_drops`; so does any source that is not quiet once every queue
+together holds :data:`MAX_QUEUED_BYTES`. Within a round, datagrams the ``priority``
+function picks (by default: MAVLink 2 frames of a message that must be signed, from the
+header alone) go first. A source is an address (host and port): a flooder that spreads over
+many ports gets a share per port.
 
 Send errors are never raised into the caller and never swallowed silently: each is
 counted in :attr:`UdpEndpoint.send_errors` by kind and logged (the first of each kind at
@@ -43,9 +55,18 @@ logger = logging.getLogger(__name__)
 MODES = ("udpin", "udpout")
 #: mavutil's other spellings -> our mode.
 ALIASES = {"udp": "udpin"}
-#: Most datagrams read per wakeup of the event loop (the rest wait for the next one, so a
-#: flood cannot keep the loop from its other work).
+#: Most datagrams of one source handed on per round (the rest wait for the next round, on
+#: the next turn of the loop, so a flood cannot keep the loop from its other work).
 MAX_DATAGRAMS_PER_WAKEUP = 64
+#: Most bytes of one source handed on per round (but always one datagram).
+MAX_SOURCE_BYTES_PER_ROUND = 65_536
+#: Most datagrams read from the socket per wakeup (reading costs little; handling is budgeted).
+MAX_READ_PER_WAKEUP = 256
+#: What one source may have waiting before more from it is dropped unread (``flood_drops``).
+MAX_QUEUED_PER_SOURCE = 512
+MAX_QUEUED_BYTES_PER_SOURCE = 1 << 20
+#: What every source together may have waiting; beyond it only a quiet source is admitted.
+MAX_QUEUED_BYTES = 8 << 20
 #: Largest datagram read (the UDP maximum).
 MAX_DATAGRAM_BYTES = 65_535
 #: Most peers an ``udpin`` endpoint remembers (least recently heard forgotten first).
@@ -53,8 +74,12 @@ MAX_PEERS = 1024
 #: Bytes queued for a socket that cannot take them now before send() refuses more (counted).
 MAX_WRITE_BUFFER_BYTES = 1 << 20
 
+#: open_udp's default priority: secured messages first (resolved when an endpoint opens).
+SECURED_FIRST = object()
+
 Address = tuple  # (host, port) for IPv4, (host, port, flowinfo, scope_id) for IPv6
 DatagramHandler = Callable[[bytes, Address], None]
+Priority = Callable[[bytes], bool]
 
 
 class Endpoint(NamedTuple):
@@ -143,9 +168,13 @@ class UdpEndpoint:
         ``buffer_full`` or ``closed``.
     callback_errors : int
         Exceptions raised by the datagram handler (logged; the endpoint keeps running).
+    flood_drops : int
+        Datagrams dropped unread because their source had too much waiting (see the module
+        docstring); ``datagrams_in`` counts only those handed on.
     """
 
-    def __init__(self, endpoint: Endpoint, on_datagram: DatagramHandler) -> None:
+    def __init__(self, endpoint: Endpoint, on_datagram: DatagramHandler,
+                 priority: Optional[Priority] = None) -> None:
         self.endpoint = endpoint
         self.peers: OrderedDict[Address, float] = OrderedDict()
         self.datagrams_in = 0
@@ -154,7 +183,13 @@ class UdpEndpoint:
         self.bytes_out = 0
         self.send_errors: Counter[str] = Counter()
         self.callback_errors = 0
+        self.flood_drops = 0
         self._on_datagram_cb = on_datagram
+        self._priority = priority
+        # source -> [deque of datagrams, bytes queued]; sources with something waiting.
+        self._inbox: OrderedDict[Address, list] = OrderedDict()
+        self._inbox_bytes = 0
+        self._round_scheduled = False
         self._errors = LogLimiter(logger)
         self._sock: Optional[socket.socket] = None
         self._loop: Optional[asyncio.AbstractEventLoop] = None
@@ -308,23 +343,73 @@ class UdpEndpoint:
         sock.close()
         self._pending.clear()
         self._pending_bytes = 0
+        self._inbox.clear()
+        self._inbox_bytes = 0
+
+    @property
+    def queued_datagrams(self) -> int:
+        """Datagrams read from the socket and not handed on yet."""
+        return sum(len(entry[0]) for entry in self._inbox.values())
 
     def _read_ready(self) -> None:
-        """The socket has datagrams: read up to :data:`MAX_DATAGRAMS_PER_WAKEUP` of them."""
+        """The socket has datagrams: read up to :data:`MAX_READ_PER_WAKEUP` of them into their
+        sources' queues, then run a round."""
         buffer = self._buffer
         view = memoryview(buffer)
-        for _ in range(MAX_DATAGRAMS_PER_WAKEUP):
+        inbox = self._inbox
+        for _ in range(MAX_READ_PER_WAKEUP):
             sock = self._sock
-            if sock is None:  # closed by the handler
+            if sock is None:  # closed
                 return
             try:
                 size, addr = sock.recvfrom_into(buffer)
             except (BlockingIOError, InterruptedError):
-                return
+                break
             except OSError as exc:  # an ICMP error for an earlier send (udpout: port unreachable)
                 self._count_send_error(exc, self._remote)
                 continue
-            self._on_datagram(bytes(view[:size]), addr)
+            entry = inbox.get(addr)
+            if entry is None:  # a quiet source is always admitted, even over MAX_QUEUED_BYTES
+                entry = inbox[addr] = [deque(), 0]
+            elif (len(entry[0]) >= MAX_QUEUED_PER_SOURCE or entry[1] >= MAX_QUEUED_BYTES_PER_SOURCE
+                  or self._inbox_bytes >= MAX_QUEUED_BYTES):
+                self.flood_drops += 1
+                continue
+            entry[0].append(bytes(view[:size]))
+            entry[1] += size
+            self._inbox_bytes += size
+        self._round()
+
+    def _round(self) -> None:
+        """Hand on one round: each waiting source's share, prioritised datagrams first."""
+        self._round_scheduled = False
+        inbox = self._inbox
+        if not inbox or self._sock is None:
+            return
+        urgent: list[tuple[bytes, Address]] = []
+        normal: list[tuple[bytes, Address]] = []
+        priority = self._priority
+        for addr in list(inbox):
+            entry = inbox[addr]
+            queue = entry[0]
+            taken = budget = 0
+            while queue and taken < MAX_DATAGRAMS_PER_WAKEUP and (taken == 0 or budget + len(queue[0])
+                                                                 <= MAX_SOURCE_BYTES_PER_ROUND):
+                data = queue.popleft()
+                taken += 1
+                budget += len(data)
+                (urgent if priority is not None and priority(data) else normal).append((data, addr))
+            entry[1] -= budget
+            self._inbox_bytes -= budget
+            if not queue:
+                del inbox[addr]
+        for data, addr in urgent + normal:
+            if self._sock is None:  # closed by the handler
+                return
+            self._on_datagram(data, addr)
+        if inbox and not self._round_scheduled and self._loop is not None:
+            self._round_scheduled = True
+            self._loop.call_soon(self._round)
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         """Count, learn the peer (udpin) and hand the datagram to the handler."""
@@ -365,7 +450,8 @@ def _is_address(addr: object) -> bool:
 
 
 async def open_udp(spec: str, on_datagram: DatagramHandler, *,
-                   receive_buffer_bytes: Optional[int] = None) -> UdpEndpoint:
+                   receive_buffer_bytes: Optional[int] = None,
+                   priority: Optional[Priority] = SECURED_FIRST) -> UdpEndpoint:
     """Open a UDP endpoint from a connection string.
 
     Parameters
@@ -378,6 +464,10 @@ async def open_udp(spec: str, on_datagram: DatagramHandler, *,
         loop (several per wakeup, each with its own call). Exceptions it raises are counted in ``callback_errors`` and logged.
     receive_buffer_bytes : int, optional
         Ask the OS for this receive buffer (see :meth:`UdpEndpoint.set_receive_buffer`).
+    priority : callable or None
+        ``priority(data)`` True for a datagram to hand on ahead of the others of its round.
+        By default, :func:`mavroute.link.codec.is_secured_datagram` (notices and flows
+        first); None keeps arrival order.
 
     Returns
     -------
@@ -407,7 +497,11 @@ async def open_udp(spec: str, on_datagram: DatagramHandler, *,
     """
     endpoint = parse_endpoint(spec)
     loop = asyncio.get_running_loop()
-    udp = UdpEndpoint(endpoint, on_datagram)
+    if priority is SECURED_FIRST:
+        from .codec import is_secured_datagram  # the message table, loaded when first needed
+
+        priority = is_secured_datagram
+    udp = UdpEndpoint(endpoint, on_datagram, priority)
     sock = None
     try:
         # IPv4 unless the host is an IPv6 literal, as mavutil does: "localhost" must not
