@@ -172,3 +172,39 @@ def test_a_flood_of_hostile_datagrams_is_counted_to_the_last_one_and_routes_stay
     assert not replicas["truncated"].decoded and not replicas["bit_flipped"].decoded
     for kind in ("random", "truncated", "bit_flipped"):
         assert 0 < sum(replicas[kind].drops.values()) <= PER_KIND
+
+
+def test_under_a_burst_from_one_socket_the_notice_is_handled_first(tmp_path):
+    """Issue 9 item 5: 200 datagrams of telemetry from one socket wait in the service's
+    socket ahead of a notice from another. The service hands on the notice first (the
+    ground station's share of the round, secured messages ahead), not after the burst: the
+    tlog, written in handling order, shows it."""
+    from mavroute.link.tlog import read_tlog
+
+    tlog = tmp_path / "order.tlog"
+
+    async def body():
+        async with Harness(flows=((1, 5),), record_sent=False, tlog_path=tlog) as h:
+            await h.fly()
+            await h.until_chain(1, 5, optimum(1, 5))
+            host, port = h.service.local_address[:2]
+            flooder = await open_udp(f"udpout:{host}:{port}", lambda d, a: None)
+            stranger = Codec(100, 1)
+            gcs = await h.ground()
+            try:
+                burst = [stranger.encode(QueueReport(100, 1, k, 512)) for k in range(200)]
+                for datagram in burst:  # no await: all wait in the socket, then the notice
+                    assert flooder.send(datagram)
+                gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
+                await until(lambda: gcs.acks(), what="the ACK")
+                assert gcs.acks()[0].result == ACCEPTED
+                await until(lambda: h.service.counters["datagrams_in"] >= 200, what="the burst")
+            finally:
+                flooder.close()
+        return [record.packet for record in read_tlog(tlog)]
+
+    packets = run(body())
+    received = [p for p in packets if p[5 if p[0] == 0xFD else 3] in (100, GCS)]  # sysid byte
+    order = ["notice" if p[5] == GCS else "burst" for p in received if p[0] == 0xFD]
+    assert order.count("burst") == 200 and order.count("notice") == 1
+    assert order.index("notice") == 0, order[:70]
