@@ -263,8 +263,12 @@ class RoutingService:
         return True
 
     def drops(self) -> Counter:
-        """Everything dropped, by reason: the codec's frames and the node table's events."""
-        return self.engine.drops()
+        """Everything dropped, by reason: the codec's frames, the node table's events and
+        ``flood`` (datagrams the endpoint dropped unread: their source had too much waiting)."""
+        drops = self.engine.drops()
+        if self._endpoint is not None and self._endpoint.flood_drops:
+            drops["flood"] += self._endpoint.flood_drops
+        return drops
 
     def status_line(self) -> str:
         """One line: UAVs, flows, route version, traffic, notices by result, refused flows,
