@@ -6,6 +6,8 @@ Benchmarks (``--only NAME``, repeatable), in the order of the issue "Scale and s
   training     training time per flow and warm-start recovery at N = 250, vs Dijkstra
   recovery     notice -> recovered next hops of a real `mavroute serve` under the simulator
   ingest       GLOBAL_POSITION_INT/s through the service's UDP path vs pymavlink parse_buffer
+  flood        notice -> ACK of a real `mavroute serve` under a junk flood and a 64 KB
+               worst-case flood from one socket, against the same without a flood
   memory       the service's peak RSS at N = 250 with 10 flows (same session as recovery)
   convergence  episodes to the optimal path: every learner, paper and tuned parameters
   scale        learning time against N up to 2,000 UAVs beside Dijkstra (only with --only
@@ -24,16 +26,17 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from . import flood as flood_bench
 from . import ingest as ingest_bench
 from . import learner, machine, recovery
 from . import scale as scale_bench
 from .learner import progress
 from .report import Section, results_markdown, summary, table, write
 
-DEFAULT_NAMES = ("optimality", "training", "recovery", "ingest", "memory", "convergence")
+DEFAULT_NAMES = ("optimality", "training", "recovery", "ingest", "flood", "memory", "convergence")
 """What runs without --only."""
 NAMES = DEFAULT_NAMES + ("scale",)
-SECTION_ORDER = ("Optimality", "Training time", "Recovery latency", "Ingest", "Memory",
+SECTION_ORDER = ("Optimality", "Training time", "Recovery latency", "Ingest", "Flood", "Memory",
                  "Convergence", "Scale")
 DEFAULT_OUTPUT = Path(__file__).resolve().parent / "RESULTS.md"
 
@@ -52,6 +55,10 @@ class Plan:
     paced_s: float = 10.0
     blast_s: float = 4.0
     baseline_s: float = 2.0
+    flood_nodes: int = 100
+    """UAVs at 10 Hz beside the flood (scaled to a 2-core machine)."""
+    flood_trials: int = 20
+    """Notices per flood phase."""
     convergence_nodes: tuple[int, ...] = (20, 100, 250)
     convergence_flows: int = 30
     budget: int = 3000
@@ -66,7 +73,7 @@ class Plan:
 
 FULL = Plan()
 QUICK = Plan(flows=20, service_nodes=20, service_flows=3, trials=3, paced_s=1.0, blast_s=1.5,
-             baseline_s=0.2, convergence_flows=1, budget=100, scale_nodes=(20, 50),
+             baseline_s=0.2, flood_nodes=20, flood_trials=2, convergence_flows=1, budget=100, scale_nodes=(20, 50),
              scale_swarms=1, scale_flows=2)
 
 
@@ -115,6 +122,8 @@ def run(plan: Plan, want: tuple[str, ...], output_dir: Path | None = None) -> li
                                           plan.swarm_seed)
         sections.append(ingest_bench.ingest(flows, plan.ingest_nodes, plan.paced_s,
                                             plan.blast_s, plan.baseline_s))
+    if "flood" in want:
+        sections.append(flood_bench.flood(plan.flood_nodes, plan.flood_trials))
     if "convergence" in want:
         sections.append(learner.convergence(plan.convergence_nodes, plan.convergence_flows,
                                             plan.budget, plan.seed))
