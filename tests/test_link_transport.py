@@ -468,14 +468,17 @@ def test_a_source_with_too_much_waiting_has_the_rest_dropped_and_counted():
     handled = []
     udp = transport.UdpEndpoint(parse_endpoint("udpin:127.0.0.1:0"), lambda d, a: handled.append(d))
     udp._sock, udp._loop = _FloodSocket(100_000), _RoundLoop()
-    reads = 0
+    shares = []
     while udp._sock.count:  # the socket is read faster than the handler keeps up
+        before = len(handled)
         udp._read_ready()
-        reads += 1
-    assert len(handled) == reads * MAX_DATAGRAMS_PER_WAKEUP
-    # full after the last read, less the share the round after it handed on
-    assert udp.queued_datagrams == transport.MAX_QUEUED_PER_SOURCE - MAX_DATAGRAMS_PER_WAKEUP
-    assert udp.flood_drops == 100_000 - len(handled) - udp.queued_datagrams > 0
+        shares.append(len(handled) - before)
+    # Each wakeup reads more than the source may queue: it floods, so it gets a small share
+    # (a source that keeps within its queue gets MAX_DATAGRAMS_PER_WAKEUP, tested above).
+    assert transport.MAX_READ_PER_WAKEUP > transport.MAX_QUEUED_PER_SOURCE
+    assert set(shares) == {transport.FLOODING_SOURCE_DATAGRAMS}
+    assert 0 < udp.queued_datagrams <= transport.MAX_QUEUED_PER_SOURCE
+    assert udp.flood_drops == 100_000 - len(handled) - udp.queued_datagrams > 90_000
     while udp._loop.soon:  # the rounds run: what was queued is handed on
         udp._loop.soon.pop(0)()
     assert udp.queued_datagrams == 0 and len(handled) + udp.flood_drops == 100_000

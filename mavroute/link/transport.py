@@ -27,7 +27,9 @@ round-robin, and the next round runs on the next turn of the loop, after its oth
 source whose queue holds :data:`MAX_QUEUED_PER_SOURCE` datagrams or
 :data:`MAX_QUEUED_BYTES_PER_SOURCE` bytes has what it sends next dropped unread, counted in
 :attr:`UdpEndpoint.flood_drops`; so does any source that is not quiet once every queue
-together holds :data:`MAX_QUEUED_BYTES`. Within a round, datagrams the ``priority``
+together holds :data:`MAX_QUEUED_BYTES`. A source that had such drops gets only
+:data:`FLOODING_SOURCE_DATAGRAMS` in its next round, so that reading (cheap) outpaces
+handling and the socket's buffer has room for the others. Within a round, datagrams the ``priority``
 function picks (by default: MAVLink 2 frames of a message that must be signed, from the
 header alone) go first. A source is an address (host and port): a flooder that spreads over
 many ports gets a share per port.
@@ -60,8 +62,12 @@ ALIASES = {"udp": "udpin"}
 MAX_DATAGRAMS_PER_WAKEUP = 64
 #: Most bytes of one source handed on per round (but always one datagram).
 MAX_SOURCE_BYTES_PER_ROUND = 65_536
+#: A source that had datagrams dropped unread since its last round (it floods) gets this
+#: share instead, so the socket is read faster than it is handled: the kernel then drops
+#: less of the others' traffic.
+FLOODING_SOURCE_DATAGRAMS = 8
 #: Most datagrams read from the socket per wakeup (reading costs little; handling is budgeted).
-MAX_READ_PER_WAKEUP = 256
+MAX_READ_PER_WAKEUP = 1024
 #: What one source may have waiting before more from it is dropped unread (``flood_drops``).
 MAX_QUEUED_PER_SOURCE = 512
 MAX_QUEUED_BYTES_PER_SOURCE = 1 << 20
@@ -186,7 +192,8 @@ class UdpEndpoint:
         self.flood_drops = 0
         self._on_datagram_cb = on_datagram
         self._priority = priority
-        # source -> [deque of datagrams, bytes queued]; sources with something waiting.
+        # source -> [deque of datagrams, bytes queued, dropped since its last round];
+        # only sources with something waiting.
         self._inbox: OrderedDict[Address, list] = OrderedDict()
         self._inbox_bytes = 0
         self._round_scheduled = False
@@ -370,10 +377,11 @@ class UdpEndpoint:
                 continue
             entry = inbox.get(addr)
             if entry is None:  # a quiet source is always admitted, even over MAX_QUEUED_BYTES
-                entry = inbox[addr] = [deque(), 0]
+                entry = inbox[addr] = [deque(), 0, False]
             elif (len(entry[0]) >= MAX_QUEUED_PER_SOURCE or entry[1] >= MAX_QUEUED_BYTES_PER_SOURCE
                   or self._inbox_bytes >= MAX_QUEUED_BYTES):
                 self.flood_drops += 1
+                entry[2] = True
                 continue
             entry[0].append(bytes(view[:size]))
             entry[1] += size
@@ -392,9 +400,11 @@ class UdpEndpoint:
         for addr in list(inbox):
             entry = inbox[addr]
             queue = entry[0]
+            share = FLOODING_SOURCE_DATAGRAMS if entry[2] else MAX_DATAGRAMS_PER_WAKEUP
+            entry[2] = False
             taken = budget = 0
-            while queue and taken < MAX_DATAGRAMS_PER_WAKEUP and (taken == 0 or budget + len(queue[0])
-                                                                 <= MAX_SOURCE_BYTES_PER_ROUND):
+            while queue and taken < share and (taken == 0 or budget + len(queue[0])
+                                               <= MAX_SOURCE_BYTES_PER_ROUND):
                 data = queue.popleft()
                 taken += 1
                 budget += len(data)
