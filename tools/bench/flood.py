@@ -7,8 +7,9 @@ every :data:`RETRY_S` until it is acknowledged, as a real ground station does. T
 in one run, on the same service and swarm:
 
 1. no flood: the baseline of the ratios;
-2. a junk flood: one more socket sending random bytes (40..300 per datagram) flat out
-   (``python -m tools.bench.flood flooder``, its own process);
+2. a junk flood: one more socket sending random bytes (40..300 per datagram) at
+   :data:`JUNK_RATE_PER_S` (``python -m tools.bench.flood flooder``, its own process; the
+   rate it reached is in the row);
 3. a worst-case flood: one socket sending 64 KB datagrams built to make a resynchronising
    parser work hard (``0xFE 0xF1`` repeated, the datagram of issue 9) at a fixed rate.
 
@@ -50,6 +51,9 @@ GIVE_UP_S = 15.0
 """A notice still unanswered after this counts as lost."""
 GAP_S = 0.2
 """Between one notice's ACK and the next notice."""
+JUNK_RATE_PER_S = 200_000
+"""Junk datagrams per second in the junk phase (the issue saw 220k/s; fixed, so that runs
+compare; ``--rate max`` of the flooder sends flat out)."""
 WORST_RATE_PER_S = 20
 """64 KB worst-case datagrams per second (1.3 MB/s) in the worst-case phase."""
 FLOODER_NICE = 0
@@ -211,7 +215,7 @@ async def measure(nodes: int, trials: int) -> dict:
         await asyncio.sleep(1.0)  # every UAV heard
         progress(f"flood: {trials} notices without a flood, {nodes} UAVs at {RATE_HZ} Hz")
         out["none"] = await phase(gcs, nodes, trials, 0)
-        for kind, rate in (("junk", None), ("worst", WORST_RATE_PER_S)):
+        for kind, rate in (("junk", JUNK_RATE_PER_S), ("worst", WORST_RATE_PER_S)):
             progress(f"flood: {trials} notices under a {kind} flood"
                      f" ({'flat out' if rate is None else f'{rate}/s'})")
             flood = Flooder(serve.port, kind, rate)
@@ -253,7 +257,7 @@ def rows(m: dict, nodes: int) -> list[Row]:
             f"{names[kind]}, N={nodes}",
             f"notice -> ACK p50 {fmt(f['p50'] * 1e3)} ms, p90 {fmt(f['p90'] * 1e3)} ms, max "
             f"{fmt(f['max'] * 1e3)} ms; {f['retries']} retries, {f['lost']} lost of "
-            f"{f['trials']}; {what} from one socket, service on "
+            f"{f['trials']}; {what} sent from one socket, service on "
             f"{f['service_cpu_share']:.0%} of a core",
             f"p90 <= {TARGET_P90_S:g} s, 0 lost",
             f["lost"] == 0 and f["p90"] <= TARGET_P90_S,
@@ -272,7 +276,8 @@ def flood(nodes: int = 100, trials: int = 20) -> Section:
         f"`tools.bench.sender`); a ground station (this process) sends {m['none']['trials']} "
         f"notices per phase (attack and restore in turn), retrying every {RETRY_S:g} s, "
         f"{GAP_S:g} s between one ACK and the next notice. The flooder is one socket in its "
-        f"own process at niceness {FLOODER_NICE}: random 40..300-byte datagrams flat out, "
+        f"own process at niceness {FLOODER_NICE}: random 40..300-byte datagrams at "
+        f"{JUNK_RATE_PER_S:,}/s, "
         f"or {WORST_RATE_PER_S} 64 KB `0xFE 0xF1` datagrams a second. Scaled to this 2-core "
         f"machine (the issue's run: 250 UAVs, 220k junk datagrams/s).\n\n"
         + "".join(f"- {r.name}: {r.figure} ({r.ratio}).\n" for r in out)
