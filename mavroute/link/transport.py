@@ -69,7 +69,7 @@ FLOODING_SOURCE_DATAGRAMS = 8
 #: Most datagrams read from the socket per wakeup (reading costs little; handling is budgeted).
 MAX_READ_PER_WAKEUP = 1024
 #: What one source may have waiting before more from it is dropped unread (``flood_drops``).
-MAX_QUEUED_PER_SOURCE = 512
+MAX_QUEUED_PER_SOURCE = 256
 MAX_QUEUED_BYTES_PER_SOURCE = 1 << 20
 #: What every source together may have waiting; beyond it only a quiet source is admitted.
 MAX_QUEUED_BYTES = 8 << 20
