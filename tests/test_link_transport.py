@@ -473,12 +473,12 @@ def test_a_source_with_too_much_waiting_has_the_rest_dropped_and_counted():
         before = len(handled)
         udp._read_ready()
         shares.append(len(handled) - before)
-    # Each wakeup reads more than the source may queue: it floods, so it gets a small share
-    # (a source that keeps within its queue gets MAX_DATAGRAMS_PER_WAKEUP, tested above).
-    assert transport.MAX_READ_PER_WAKEUP > transport.MAX_QUEUED_PER_SOURCE
+    # Each wakeup reads more than a backlog: the source floods, so it gets a small share
+    # (a source without a backlog gets MAX_DATAGRAMS_PER_WAKEUP, tested above).
+    assert transport.MAX_READ_PER_WAKEUP > transport.BACKLOG_DATAGRAMS
     assert set(shares) == {transport.FLOODING_SOURCE_DATAGRAMS}
-    assert 0 < udp.queued_datagrams <= transport.MAX_QUEUED_PER_SOURCE
-    assert udp.flood_drops == 100_000 - len(handled) - udp.queued_datagrams > 90_000
+    assert udp.queued_datagrams == transport.MAX_QUEUED_PER_SOURCE - transport.FLOODING_SOURCE_DATAGRAMS
+    assert udp.flood_drops == 100_000 - len(handled) - udp.queued_datagrams > 80_000
     while udp._loop.soon:  # the rounds run: what was queued is handed on
         udp._loop.soon.pop(0)()
     assert udp.queued_datagrams == 0 and len(handled) + udp.flood_drops == 100_000

@@ -27,9 +27,10 @@ round-robin, and the next round runs on the next turn of the loop, after its oth
 source whose queue holds :data:`MAX_QUEUED_PER_SOURCE` datagrams or
 :data:`MAX_QUEUED_BYTES_PER_SOURCE` bytes has what it sends next dropped unread, counted in
 :attr:`UdpEndpoint.flood_drops`; so does any source that is not quiet once every queue
-together holds :data:`MAX_QUEUED_BYTES`. A source that had such drops gets only
-:data:`FLOODING_SOURCE_DATAGRAMS` in its next round, so that reading (cheap) outpaces
-handling and the socket's buffer has room for the others. Within a round, datagrams the ``priority``
+together holds :data:`MAX_QUEUED_BYTES`. A source with a backlog
+(:data:`BACKLOG_DATAGRAMS` waiting) gets only :data:`FLOODING_SOURCE_DATAGRAMS` per round, so
+that reading (cheap) outpaces its handling and the socket's buffer keeps room for the
+others; a burst is handed on in full, only more slowly. Within a round, datagrams the ``priority``
 function picks (by default: MAVLink 2 frames of a message that must be signed, from the
 header alone) go first. A source is an address (host and port): a flooder that spreads over
 many ports gets a share per port.
@@ -62,17 +63,18 @@ ALIASES = {"udp": "udpin"}
 MAX_DATAGRAMS_PER_WAKEUP = 64
 #: Most bytes of one source handed on per round (but always one datagram).
 MAX_SOURCE_BYTES_PER_ROUND = 65_536
-#: A source that had datagrams dropped unread since its last round (it floods) gets this
-#: share instead, so the socket is read faster than it is handled: the kernel then drops
-#: less of the others' traffic.
+#: A source with :data:`BACKLOG_DATAGRAMS` or more waiting (it sends faster than it is
+#: handled) gets this share instead, so that the socket is read faster than that source is
+#: handled: the kernel's buffer keeps room for the others' traffic.
 FLOODING_SOURCE_DATAGRAMS = 8
+BACKLOG_DATAGRAMS = 256
 #: Most datagrams read from the socket per wakeup (reading costs little; handling is budgeted).
 MAX_READ_PER_WAKEUP = 1024
 #: What one source may have waiting before more from it is dropped unread (``flood_drops``).
-MAX_QUEUED_PER_SOURCE = 256
-MAX_QUEUED_BYTES_PER_SOURCE = 1 << 20
+MAX_QUEUED_PER_SOURCE = 8192
+MAX_QUEUED_BYTES_PER_SOURCE = 4 << 20
 #: What every source together may have waiting; beyond it only a quiet source is admitted.
-MAX_QUEUED_BYTES = 8 << 20
+MAX_QUEUED_BYTES = 16 << 20
 #: Largest datagram read (the UDP maximum).
 MAX_DATAGRAM_BYTES = 65_535
 #: Most peers an ``udpin`` endpoint remembers (least recently heard forgotten first).
@@ -192,8 +194,7 @@ class UdpEndpoint:
         self.flood_drops = 0
         self._on_datagram_cb = on_datagram
         self._priority = priority
-        # source -> [deque of datagrams, bytes queued, dropped since its last round];
-        # only sources with something waiting.
+        # source -> [deque of datagrams, bytes queued]; only sources with something waiting.
         self._inbox: OrderedDict[Address, list] = OrderedDict()
         self._inbox_bytes = 0
         self._round_scheduled = False
@@ -377,11 +378,10 @@ class UdpEndpoint:
                 continue
             entry = inbox.get(addr)
             if entry is None:  # a quiet source is always admitted, even over MAX_QUEUED_BYTES
-                entry = inbox[addr] = [deque(), 0, False]
+                entry = inbox[addr] = [deque(), 0]
             elif (len(entry[0]) >= MAX_QUEUED_PER_SOURCE or entry[1] >= MAX_QUEUED_BYTES_PER_SOURCE
                   or self._inbox_bytes >= MAX_QUEUED_BYTES):
                 self.flood_drops += 1
-                entry[2] = True
                 continue
             entry[0].append(bytes(view[:size]))
             entry[1] += size
@@ -400,8 +400,7 @@ class UdpEndpoint:
         for addr in list(inbox):
             entry = inbox[addr]
             queue = entry[0]
-            share = FLOODING_SOURCE_DATAGRAMS if entry[2] else MAX_DATAGRAMS_PER_WAKEUP
-            entry[2] = False
+            share = FLOODING_SOURCE_DATAGRAMS if len(queue) >= BACKLOG_DATAGRAMS else MAX_DATAGRAMS_PER_WAKEUP
             taken = budget = 0
             while queue and taken < share and (taken == 0 or budget + len(queue[0])
                                                <= MAX_SOURCE_BYTES_PER_ROUND):
