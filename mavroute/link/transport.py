@@ -360,8 +360,12 @@ class UdpEndpoint:
         return sum(len(entry[0]) for entry in self._inbox.values())
 
     def _read_ready(self) -> None:
-        """The socket has datagrams: read up to :data:`MAX_READ_PER_WAKEUP` of them into their
-        sources' queues, then run a round."""
+        """The socket has datagrams: read them into their sources' queues, run a round."""
+        self._round()
+
+    def _read_socket(self) -> None:
+        """Read up to :data:`MAX_READ_PER_WAKEUP` waiting datagrams into their sources' queues
+        (or drop them, counted, when their source has too much waiting)."""
         buffer = self._buffer
         view = memoryview(buffer)
         inbox = self._inbox
@@ -386,11 +390,15 @@ class UdpEndpoint:
             entry[0].append(bytes(view[:size]))
             entry[1] += size
             self._inbox_bytes += size
-        self._round()
 
     def _round(self) -> None:
-        """Hand on one round: each waiting source's share, prioritised datagrams first."""
+        """Read what waits in the socket, then hand on one round: each waiting source's
+        share, prioritised datagrams first. Every round reads first, so that under a flood
+        the socket is read faster than the flooder is handled."""
         self._round_scheduled = False
+        if self._sock is None:
+            return
+        self._read_socket()
         inbox = self._inbox
         if not inbox or self._sock is None:
             return
