@@ -14,17 +14,18 @@ Strings, as mavutil and MAVProxy users know them:
 
 An IPv6 host is written in brackets: ``udpin:[::1]:14550``, ``udpout:[::1]:14550``.
 
-The endpoint owns a non-blocking socket watched by the event loop (``loop.add_reader``). On
-each wakeup it reads every datagram waiting, up to :data:`MAX_READ_PER_WAKEUP`, into one queue
-per source address, then hands them to the callback in rounds: one wakeup per burst instead
-of one per datagram. A send the socket cannot take at once is queued (up to
+The endpoint owns a non-blocking socket watched by the event loop (``loop.add_reader``). It
+hands datagrams to the callback in rounds, one per turn of the loop while any wait: each
+round first reads every datagram waiting, up to :data:`MAX_READ_PER_WAKEUP`, into one queue
+per source address, then hands on each source's share. One wakeup per burst instead of one
+per datagram. A send the socket cannot take at once is queued (up to
 :data:`MAX_WRITE_BUFFER_BYTES`) and written when the socket is writable again.
 
 Fairness under a flood (issue 9): reading is cheap and handling is not, so one source must
 not buy all the handling. A round hands on at most :data:`MAX_DATAGRAMS_PER_WAKEUP`
 datagrams and :data:`MAX_SOURCE_BYTES_PER_ROUND` bytes (at least one datagram) of each source,
-round-robin, and the next round runs on the next turn of the loop, after its other work. A
-source whose queue holds :data:`MAX_QUEUED_PER_SOURCE` datagrams or
+round-robin, and the next round (which reads again first) runs on the next turn of the
+loop, after its other work. A source whose queue holds :data:`MAX_QUEUED_PER_SOURCE` datagrams or
 :data:`MAX_QUEUED_BYTES_PER_SOURCE` bytes has what it sends next dropped unread, counted in
 :attr:`UdpEndpoint.flood_drops`; so does any source that is not quiet once every queue
 together holds :data:`MAX_QUEUED_BYTES`. A source with a backlog
