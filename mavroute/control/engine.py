@@ -193,11 +193,11 @@ class Engine:
     ----------
     config : ServiceConfig
     clock : callable
-        The wall clock (UNIX seconds), for timestamps only: the codec's signing timestamps
+        The wall clock (UNIX seconds), for timestamps only: the codec's signing timestamps,
         ROUTE_NEXT_HOP.time_usec (:meth:`wall_stamped`) and the wall-clock floor of
-        route_version. Every interval, timeout and
-        deadline runs on the ``now`` of each call, which must never go back (the service
-        passes a monotonic clock, the replay the log's time made monotonic).
+        route_version. Every interval, timeout and deadline runs on the ``now`` of each
+        call, which must never go back (the service passes a monotonic clock, the replay
+        the log's time made monotonic).
     state : dict, optional
         What :meth:`mavroute.state.StateStore.load` returned. Its flows come first, in their
         saved order, then the flows of ``config`` that are new. Raises ValueError for a
