@@ -176,9 +176,7 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         dropped=dict(sorted(dropped.items())),
         nodes=nodes.fixed_sysids(),
         attacks=sorted(nodes.attacked),
-        flows=[{"source": f.source, "destination": f.destination, "path": f.path,
-                "delay_s": f.delay_s if math.isfinite(f.delay_s) else None,
-                "reachable": f.reachable} for f in router.flows.values()],
+        flows=[_flow_summary(router, f, end_s) for f in router.flows.values()],
         recomputes=router.counters["recomputes"],
         links=links,
     )
@@ -207,6 +205,15 @@ def _log_warnings(reader, jumps: list[float], router) -> list[str]:
                        f"{' and '.join(map(str, missing))} never appears in the log, so the "
                        f"flow is unreachable")
     return out
+
+
+def _flow_summary(router, flow, end_s: float) -> dict:
+    """A flow's final route; ``delay_s`` is its pushed path priced on the final positions and
+    queues (not the figure of the last recompute), None when it has no route."""
+    delay_s = router.path_delay_s(flow.key, end_s)
+    return {"source": flow.source, "destination": flow.destination, "path": flow.path,
+            "delay_s": delay_s if math.isfinite(delay_s) else None,
+            "reachable": flow.reachable}
 
 
 def _link_warnings(router, topo, links: int, config: ServiceConfig) -> list[str]:

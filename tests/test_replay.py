@@ -252,3 +252,25 @@ def test_replay_needs_neither_asyncio_nor_the_service():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_replay_reports_the_delay_of_the_final_positions_and_queues(tmp_path):
+    """A queue that grows in the last record, too little to move the route, still shows in
+    the summary's delay_s: the pushed path priced on the final state, not the recompute's."""
+    log = write_log(tmp_path / "swarm.tlog")
+    path = optimum(1, 5)
+    relay = path[1]
+    with TlogWriter(log, append=True) as out:
+        out.write(Codec(relay, 1).encode(QueueReport(relay, 1, QUEUES[relay] + 1, 512)),
+                  T0_US + 2_000_000)
+    summary = replay(log, config(flows=((1, 5),)), fast=True)
+    (flow,) = summary.flows
+    assert flow["path"] == path
+    queues = {**QUEUES, relay: QUEUES[relay] + 1}
+    ids = list(LAYOUT)
+    topo = build_topology(ids, list(LAYOUT.values()), [queues[i] for i in ids])
+    expected = sum(topo.delay_s[topo.index(a), topo.index(b)] for a, b in zip(path, path[1:]))
+    assert flow["delay_s"] == pytest.approx(expected, rel=1e-4)  # fixes are degE7 and mm
+    before = build_topology(ids, list(LAYOUT.values()), [QUEUES[i] for i in ids])
+    assert flow["delay_s"] > sum(before.delay_s[before.index(a), before.index(b)]
+                                 for a, b in zip(path, path[1:]))

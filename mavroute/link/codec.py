@@ -34,8 +34,15 @@ from . import dialect as _dialect
 from ..logutil import LogLimiter
 from ._framing import Framer, x25crc
 from ._messages import BY_MSGID, BY_OUTGOING, CRC_EXTRAS, message_of, refused
-from ._signing import (MAX_FUTURE_S, MAX_STREAMS, MAX_TIMESTAMP, SIGNING_EPOCH_UNIX_S, SIGNING_TICKS_PER_S,
-                       Signing, load_signing_key)
+from ._signing import (
+    MAX_FUTURE_S,
+    MAX_STREAMS,
+    MAX_TIMESTAMP,
+    SIGNING_EPOCH_UNIX_S,
+    SIGNING_TICKS_PER_S,
+    Signing,
+    load_signing_key,
+)
 from .events import AttackAck, IncomingEvent, OutgoingEvent, Refused
 
 __all__ = [
