@@ -71,6 +71,7 @@ from .link.tlog import TlogWriter, packet_length
 from .link.transport import UdpEndpoint, open_udp
 from .logutil import LogLimiter
 from .state import StateStore
+from .text import plural
 
 __all__ = ["DEFAULT_LISTEN", "DEFAULT_STATUS_S", "DEFAULT_TICK_S", "MAX_DATAGRAM_BYTES",
            "Q_SAVE_INTERVAL_S", "RECEIVE_BUFFER_BYTES", "STATE_SAVE_INTERVAL_S",
@@ -242,9 +243,9 @@ class RoutingService:
             signing = "required for notices and flows, " + (
                 "unsigned telemetry accepted" if cfg.accept_unsigned_telemetry
                 else "required for telemetry too")
-        logger.info("listening on %s%s, sysid %d compid %d, %d flow(s), O_min %g m, "
+        logger.info("listening on %s%s, sysid %d compid %d, %s, O_min %g m, "
                     "O_max %g m, signing %s", bound, asked, cfg.sysid, cfg.compid,
-                    len(self.router.flows), cfg.o_min_m, cfg.o_max_m, signing)
+                    plural(len(self.router.flows), "flow"), cfg.o_min_m, cfg.o_max_m, signing)
         self._wake.set()  # flows given on the command line (or restored) are due at once
 
     async def _start_http(self) -> None:
@@ -281,9 +282,10 @@ class RoutingService:
         self.counters["state_set_aside"] = len(store.set_aside_paths)
         if restored:
             router = self.router
-            logger.info("state restored from %s: %d flow(s), attacked %s, Q-tables for %d "
-                        "destination(s), route v%d", store.directory, len(router.flows),
-                        sorted(router.nodes.attacked), len(router.q_destinations()),
+            logger.info("state restored from %s: %s, attacked %s, Q-tables for %s, "
+                        "route v%d", store.directory, plural(len(router.flows), "flow"),
+                        sorted(router.nodes.attacked),
+                        plural(len(router.q_destinations()), "destination"),
                         router.route_version)
 
     async def stop(self) -> None:
@@ -365,17 +367,19 @@ class RoutingService:
         drops = ", ".join(f"{k} {v}" for k, v in sorted(self.drops().items()) if v) or "none"
         c, own = router.counters, self.counters
         conflicts = ", ".join(f"{s} from {a}" for s, a in sorted(nodes.address_conflicts.items()))
-        line = (f"status: {len(live)} uavs live, {len(nodes.attacked)} attacked, "
-                f"{len(router.flows)} flows, route v{router.route_version}, "
-                f"{c['recomputes']} recomputes | rx {own['datagrams_in']} datagrams, "
-                f"tx {own['messages_out']} messages | notices accepted "
+        line = (f"status: {plural(len(live), 'uav')} live, {len(nodes.attacked)} attacked, "
+                f"{plural(len(router.flows), 'flow')}, route v{router.route_version}, "
+                f"{plural(c['recomputes'], 'recompute')} | rx "
+                f"{plural(own['datagrams_in'], 'datagram')}, tx "
+                f"{plural(own['messages_out'], 'message')} | notices accepted "
                 f"{c['notices_accepted']} duplicate {c['notices_duplicate']} rejected "
                 f"{c['notices_rejected']} unknown {c['notices_unknown']} replayed "
-                f"{c['notices_replayed']} | flows refused "
+                f"{c['notices_replayed']} superseded {c['notices_superseded']} impossible "
+                f"{c['notices_impossible']} | flows refused "
                 f"{c['flows_refused']} | drops: {drops} | duplicate addresses: "
                 f"{conflicts or 'none'} | errors {own['handler_errors']}")
         if self.config.tlog_path is not None:
-            line += (f" | tlog stopped after {own['tlog_failed']} failed write(s): "
+            line += (f" | tlog stopped after {plural(own['tlog_failed'], 'failed write')}: "
                      f"{self._tlog_stopped}" if self._tlog_stopped else " | tlog recording")
         if self._store is not None:
             line += (f" | state saves {own['state_saves']} failed {own['state_save_failed']}"

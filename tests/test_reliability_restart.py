@@ -135,8 +135,8 @@ def test_after_kill_9_a_restart_resumes_the_attacked_set_flows_q_and_routes(tmp_
         second = Serve(*command)
         try:
             await until(lambda: second.find("state restored from"), WAIT_S, "the restore")
-            restored = second.find(r"state restored from \S+: (\d+) flow\(s\), attacked "
-                                   r"\[([\d, ]*)\], Q-tables for (\d+) destination\(s\)")
+            restored = second.find(r"state restored from \S+: (\d+) flows?, attacked "
+                                   r"\[([\d, ]*)\], Q-tables for (\d+) destinations?")
             assert restored is not None, second.text()
             assert restored.groups() == ("2", "3", "2")
             await until(lambda: chains(uavs, flows) == before, WAIT_S, "the same routes again")
@@ -177,9 +177,9 @@ def test_serve_sets_a_corrupt_state_file_aside_and_starts_clean(tmp_path):
                   "--status", "0.2")
     try:
         deadline = time.monotonic() + WAIT_S
-        while not serve.find(r"status: .* 1 flows") and time.monotonic() < deadline:
+        while not serve.find(r"status: .* 1 flow,") and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert serve.find(r"status: .*0 attacked, 1 flows.*set aside 1"), serve.text()
+        assert serve.find(r"status: .*0 attacked, 1 flow,.*set aside 1"), serve.text()
     finally:
         code = serve.stop()
     assert code == 0

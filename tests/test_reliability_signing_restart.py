@@ -97,7 +97,7 @@ def test_a_packet_captured_after_the_last_save_is_refused_after_kill_9(tmp_path)
         try:
             await until(lambda: first.last("listening on"), WAIT_S, "the first service")
             uav8.send(fix(uav8))
-            await until(lambda: first.last(r"status: 1 uavs live"), WAIT_S, "uav 8 heard")
+            await until(lambda: first.last(r"status: 1 uav live"), WAIT_S, "uav 8 heard")
             gcs.send(FlowRequest(GCS, 190, 1, 8, 1))  # a state change: the last save
             await until(lambda: any(s[0] == 8 for s in saved_streams(state_dir)), WAIT_S,
                         "uav 8's stream on disk")
@@ -121,7 +121,7 @@ def test_a_packet_captured_after_the_last_save_is_refused_after_kill_9(tmp_path)
                         "the capture refused as replayed")
             assert second.last(r"status: 0 uavs live"), second.text()
             uav8.send(fix(uav8))  # the genuine UAV signs with its current clock
-            await until(lambda: second.last(r"status: 1 uavs live"), WAIT_S, "uav 8 heard again")
+            await until(lambda: second.last(r"status: 1 uav live"), WAIT_S, "uav 8 heard again")
             assert second.last(r"drops: .*replayed 1"), second.text()
         finally:
             code = second.stop(signal.SIGTERM)

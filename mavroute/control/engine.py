@@ -33,19 +33,7 @@ from pathlib import Path
 from ..geo import LocalFrame
 from ..ids import SERVICE_COMPID, SERVICE_SYSID
 from ..link.codec import Codec
-from ..link.events import (
-    MSG_GLOBAL_POSITION_INT,
-    MSG_HEARTBEAT,
-    MSG_QUEUE_STATUS,
-    MSG_ROUTE_ATTACK_NOTICE,
-    MSG_ROUTE_FLOW,
-    AttackNotice,
-    FlowRequest,
-    Heartbeat,
-    PositionReport,
-    QueueReport,
-    RouteUpdate,
-)
+from ..link.events import Heartbeat, RouteUpdate
 from ..logutil import LogLimiter
 from ..topology import NetworkParams
 from .flows import DEFAULT_MAX_FLOWS, Flow
@@ -86,10 +74,6 @@ HEARTBEAT_S = 1.0
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
-_MSG_IDS = {Heartbeat: MSG_HEARTBEAT, PositionReport: MSG_GLOBAL_POSITION_INT,
-            QueueReport: MSG_QUEUE_STATUS, AttackNotice: MSG_ROUTE_ATTACK_NOTICE,
-            FlowRequest: MSG_ROUTE_FLOW}
-"""Message id of each event, for error messages, while events do not all carry ``msgid``."""
 
 
 @dataclass(frozen=True)
@@ -277,7 +261,7 @@ class Engine:
 
     def _event_failed(self, event, address, now: float) -> None:
         self.counters["handler_errors"] += 1
-        msgid = getattr(event, "msgid", None) or _MSG_IDS.get(type(event), "?")
+        msgid = event.msgid
         self._errors.log(logging.ERROR, ("event", type(event)), now,
                          "internal error handling %s (msgid %s) from sysid %s at %s: dropped "
                          "(%d so far)", type(event).__name__, msgid,

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..ids import SLOT_IDS
 from ..optimum import DelayGraph, is_valid_path, optimal_route, optimality_gap
+from ..text import plural
 from ..topology import clear_attacked
 from .nodes import DelayInputs
 
@@ -105,7 +106,7 @@ class FlowResult:
         optimum = "opt not measured" if opt is None else \
             f"opt {opt * 1e6:.1f}us, gap {self.gap:.2%}"
         return (f"{head} {'-'.join(map(str, self.path))} {self.delay_s * 1e6:.1f}us "
-                f"({optimum}, {self.episodes} ep{extra})")
+                f"({optimum}, {plural(self.episodes, 'episode')}{extra})")
 
 
 @dataclass(frozen=True)
@@ -124,7 +125,7 @@ class RecomputeReport:
     def line(self) -> str:
         """``route v7 attack on 12: 3.1 ms, 4 updates | 1->5 1-3-5 412.3us (...) | ...``"""
         parts = [f"route v{self.route_version} {self.reason}: {self.compute_s * 1e3:.1f} ms, "
-                 f"{self.updates} updates"]
+                 f"{plural(self.updates, 'update')}"]
         parts += [f.describe() for f in self.flows]
         return " | ".join(parts)
 

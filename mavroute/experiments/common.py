@@ -9,9 +9,8 @@ directly (no pyplot, no global backend state), so experiments run headless and i
 from __future__ import annotations
 
 import csv
-import sys
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import numpy as np
 from scipy import stats as scipy_stats
 from scipy.sparse.csgraph import connected_components
 
-from .sweep import JOURNAL_NAME, Backend, progress, run_tasks  # noqa: F401 (progress)
+from .sweep import JOURNAL_NAME, Backend, run_tasks
 
 PRESET_CHOICES = ("paper", "default", "both")
 """``--preset``: the paper's learner parameters, the project's default, or both side by side."""

@@ -27,8 +27,8 @@ RESTORER_SYSID = 253
 STOP_TIMEOUT_S = 10.0
 _CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 _STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ")
-_STATUS = re.compile(r"status: (\d+) uavs live, (\d+) attacked, .*? \| rx (\d+) datagrams, "
-                     r"tx (\d+) messages .*? \| drops: (.*?) \| .*? errors (\d+)")
+_STATUS = re.compile(r"status: (\d+) uavs? live, (\d+) attacked, .*? \| rx (\d+) datagrams?, "
+                     r"tx (\d+) messages? .*? \| drops: (.*?) \| .*? errors (\d+)")
 _ATTACK_RECOMPUTE = re.compile(r"route v\d+ attack on [\d,]+: ([\d.]+) ms")
 
 
