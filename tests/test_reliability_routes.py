@@ -245,7 +245,9 @@ def test_a_congested_relay_is_routed_around_without_any_link_change():
             queues[3] = 100  # relay 3 reports QUEUE_STATUS of 100 packets; no link changes
             await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 2, 4, 5], WAIT_S,
                         "the route around the congested relay")
-            assert serve.find(r"route v\d+ cost drift: 1->5"), serve.text()
+            # The log line follows the send (the gap is measured after the updates are out).
+            await until(lambda: serve.find(r"route v\d+ cost drift: 1->5"), WAIT_S,
+                        "the drift recompute's log line")
             checks_before = len(serve.lines)
             await asyncio.sleep(2.5)  # drift checks that find no drift log nothing
             assert not [line for line in serve.lines[checks_before:] if "route v" in line]

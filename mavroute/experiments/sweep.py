@@ -153,6 +153,7 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], backend: Backend = Backend()
 
     Examples
     --------
+    >>> import math
     >>> run_tasks(math.hypot, [(3, 4), (5, 12)])
     [5.0, 13.0]
     """
