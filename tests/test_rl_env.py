@@ -13,7 +13,7 @@ gym = pytest.importorskip("gymnasium")  # in the `test` extra; the core does not
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-import mavroute.rl  # noqa: E402,F401  (registers mavroute/Routing-v0)
+import mavroute.rl.env  # noqa: E402,F401  (registers mavroute/Routing-v0)
 from mavroute import scenario  # noqa: E402
 from mavroute.delay import path_delay_s  # noqa: E402
 from mavroute.importance import attack_targets  # noqa: E402

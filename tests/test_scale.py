@@ -117,7 +117,7 @@ def test_the_gymnasium_env_runs_on_a_thousand_uav_swarm():
     gym = pytest.importorskip("gymnasium")
     from gymnasium.utils.env_checker import check_env
 
-    import mavroute.rl  # noqa: F401  (registers mavroute/Routing-v0)
+    import mavroute.rl.env  # noqa: F401  (registers mavroute/Routing-v0)
 
     topo = scenario.generate(1000, seed=2023, max_id=None).topology()
     env = gym.make("mavroute/Routing-v0", topology=topo, attack="static", attack_k=40).unwrapped

@@ -26,7 +26,7 @@ from gymnasium import spaces
 from sb3_contrib import MaskablePPO
 from sb3_contrib.common.wrappers import ActionMasker
 
-import mavroute.rl  # noqa: F401  (registers mavroute/Routing-v0)
+import mavroute.rl.env  # noqa: F401  (registers mavroute/Routing-v0)
 from mavroute.optimum import optimal_route
 
 FEATURES = ("distance_m", "queue_packets", "to_destination_m")

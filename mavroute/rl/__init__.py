@@ -20,18 +20,21 @@ What the default learner really is, and the measurements behind its settings, ar
 ``docs/LEARNERS.md``.
 """
 
-import importlib.util
-
 from .config import PAPER, Q_ROUTING, TUNED, LearnerParams
 from .evaluate import episodes_to_optimal, measure_convergence
 from .mdp import REWARDS, QTable, RoutingMDP
 from .train import ALGORITHMS, LearnResult, learn_route
 
-if importlib.util.find_spec("gymnasium") is not None:   # optional: the `rl` extra
-    from .env import RoutingEnv  # noqa: F401  (importing it registers mavroute/Routing-v0)
-
 __all__ = ["ALGORITHMS", "REWARDS", "LearnResult", "LearnerParams", "PAPER", "QTable",
-           "Q_ROUTING", "RoutingMDP", "TUNED", "episodes_to_optimal", "learn_route",
-           "measure_convergence"]
-if "RoutingEnv" in globals():
-    __all__.append("RoutingEnv")
+           "Q_ROUTING", "RoutingEnv", "RoutingMDP", "TUNED", "episodes_to_optimal",
+           "learn_route", "measure_convergence"]
+
+
+def __getattr__(name: str):
+    """``RoutingEnv`` on first use: importing :mod:`mavroute.rl.env` loads gymnasium (the
+    ``rl`` extra) and registers ``mavroute/Routing-v0``; the service never pays for it."""
+    if name == "RoutingEnv":
+        from .env import RoutingEnv
+
+        return RoutingEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -344,7 +344,8 @@ class RoutingEnv(gym.Env):
 
 
 def register() -> None:
-    """Register :class:`RoutingEnv` as ``mavroute/Routing-v0`` (done on import; idempotent)."""
+    """Register :class:`RoutingEnv` as ``mavroute/Routing-v0`` (done when this module is imported,
+    which ``mavroute.rl.RoutingEnv`` does on first use; idempotent)."""
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point=RoutingEnv)
 
