@@ -58,6 +58,13 @@ class Serve:
                 return m
         return None
 
+    def last(self, pattern: str):
+        """The last stderr line matching ``pattern``, as a match, or None."""
+        for line in reversed(list(self.lines)):
+            if m := re.search(pattern, line):
+                return m
+        return None
+
     def stop(self, sig=signal.SIGTERM) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)

@@ -11,64 +11,16 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import re
 import signal
-import socket
-import subprocess
-import sys
-import threading
 
 import pytest
 from fakes import FRAME, GCS, KEY, FakeUAV, until
+from test_reliability_restart import WAIT_S, Serve, free_udp_port
 
 from mavroute.link.events import FlowRequest, PositionReport
 from mavroute.state import STATE_FILE
 
 pytestmark = pytest.mark.loopback
-
-WAIT_S = 20.0  # generous: python start-up on a loaded 2-core machine
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Serve:
-    """A ``mavroute serve`` subprocess whose stderr lines are collected in a thread."""
-
-    def __init__(self, *args: str):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "mavroute.cli", "serve", *args], stderr=subprocess.PIPE,
-            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stderr:
-            self.lines.append(line.rstrip("\n"))
-
-    def last(self, pattern: str):
-        """The last stderr line matching ``pattern``, as a match, or None."""
-        for line in reversed(list(self.lines)):
-            if m := re.search(pattern, line):
-                return m
-        return None
-
-    def stop(self, sig=signal.SIGTERM) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            return self.proc.wait(timeout=WAIT_S)
-        finally:
-            self._reader.join(timeout=WAIT_S)
-
-    def text(self) -> str:
-        return "\n".join(self.lines)
-
 
 def saved_streams(state_dir) -> list:
     try:
