@@ -37,6 +37,16 @@ async def until(predicate, timeout_s=WAIT_S, what="condition"):
         await asyncio.sleep(0.005)
 
 
+async def keep_reporting(uavs, silent: set, stop, period_s: float = 0.1):
+    """Every UAV of ``uavs`` not in ``silent`` reports its fix every ``period_s`` until
+    ``stop`` is set (a destroyed UAV falls silent: add it to ``silent``)."""
+    while not stop.is_set():
+        for sysid, uav in uavs.items():
+            if sysid not in silent:
+                uav.report()
+        await asyncio.sleep(period_s)
+
+
 def optimum(s, d, attacked=()):
     ids = list(LAYOUT)
     topo = build_topology(ids, list(LAYOUT.values()), [QUEUES[i] for i in ids],

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 import pytest
-from fakes import GCS, LAYOUT, FakeUAV, Harness, optimum, until
+from fakes import GCS, LAYOUT, FakeUAV, Harness, keep_reporting, optimum, until
 from test_reliability_restart import WAIT_S, Serve, chains, free_udp_port
 
 from mavroute.link.events import ACCEPTED, AttackNotice
@@ -45,14 +45,7 @@ def test_serve_with_tlog_on_a_full_disk_routes_acks_and_exits_0():
         stop = asyncio.Event()
         attacked = set()
 
-        async def keep_reporting():
-            while not stop.is_set():
-                for sysid, uav in uavs.items():
-                    if sysid not in attacked:
-                        uav.report()
-                await asyncio.sleep(0.1)
-
-        reporter = asyncio.create_task(keep_reporting())
+        reporter = asyncio.create_task(keep_reporting(uavs, attacked, stop))  # the attacked fall silent
         try:
             await until(lambda: serve.find("listening on"), WAIT_S, "the service")
             await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == optimum(1, 5), WAIT_S,
@@ -118,14 +111,7 @@ def _kill_9_on_a_small_disk(state_dir):
         stop = asyncio.Event()
         attacked = set()
 
-        async def keep_reporting():
-            while not stop.is_set():
-                for sysid, uav in uavs.items():
-                    if sysid not in attacked:
-                        uav.report()
-                await asyncio.sleep(0.1)
-
-        reporter = asyncio.create_task(keep_reporting())
+        reporter = asyncio.create_task(keep_reporting(uavs, attacked, stop))  # the attacked fall silent
         first = Serve(*command)
         try:
             await until(lambda: first.find("listening on"), WAIT_S, "the first service")

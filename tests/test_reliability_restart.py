@@ -20,7 +20,7 @@ import threading
 import time
 
 import pytest
-from fakes import GCS, KEY, LAYOUT, FakeUAV, optimum, until
+from fakes import GCS, KEY, LAYOUT, FakeUAV, keep_reporting, optimum, until
 
 from mavroute.link.events import ACCEPTED, DUPLICATE, AttackNotice, FlowRequest
 from mavroute.state import Q_INDEX_FILE, STATE_FILE
@@ -105,14 +105,7 @@ def test_after_kill_9_a_restart_resumes_the_attacked_set_flows_q_and_routes(tmp_
         stop = asyncio.Event()
         attacked = set()
 
-        async def keep_reporting():  # a destroyed UAV falls silent
-            while not stop.is_set():
-                for sysid, uav in uavs.items():
-                    if sysid not in attacked:
-                        uav.report()
-                await asyncio.sleep(0.1)
-
-        reporter = asyncio.create_task(keep_reporting())
+        reporter = asyncio.create_task(keep_reporting(uavs, attacked, stop))  # the attacked fall silent
         first = Serve(*command)
         try:
             await until(lambda: first.find("listening on"), WAIT_S, "the first service")

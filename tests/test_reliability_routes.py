@@ -11,7 +11,7 @@ import signal
 import subprocess
 import time
 
-from fakes import GCS, LAYOUT, FakeUAV, until
+from fakes import GCS, LAYOUT, FakeUAV, keep_reporting, until
 from test_reliability_restart import WAIT_S, Serve, chains, free_udp_port
 
 from mavroute.demo import MAVROUTE
@@ -25,14 +25,6 @@ from mavroute.link.events import (
 )
 
 ORIGIN = "47,8,100"  # tests/fakes.py's FRAME
-
-
-async def keep_reporting(uavs, silent: set, stop: asyncio.Event, period_s: float = 0.1):
-    while not stop.is_set():
-        for sysid, uav in uavs.items():
-            if sysid not in silent:
-                uav.report()
-        await asyncio.sleep(period_s)
 
 
 def test_a_spoofed_heartbeat_does_not_bring_back_a_uav_that_left_the_graph():
@@ -154,6 +146,7 @@ def test_a_service_restarted_without_state_pushes_versions_above_its_previous_ru
         finally:
             assert first.stop(signal.SIGKILL) == -signal.SIGKILL
         last_first = max(u.route_version for uav in uavs.values() for u in uav.updates())
+        seen_first = {sysid: len(uav.updates()) for sysid, uav in uavs.items()}
         second = Serve(*command)  # no --state-dir: it knows nothing of the first run
         try:
             await until(lambda: second.find("listening on"), WAIT_S, "the second service")
@@ -171,6 +164,8 @@ def test_a_service_restarted_without_state_pushes_versions_above_its_previous_ru
         assert code == 0, second.text()
         assert gcs.acks()[-1].result == ACCEPTED
         assert all(t.dropped_old == 0 for t in route_tables(uavs).values())
+        assert all(u.route_version > last_first for sysid, uav in uavs.items()
+                   for u in uav.updates()[seen_first[sysid]:])
 
     async def main():
         nonlocal uavs
