@@ -207,3 +207,36 @@ def test_tlog_bit_flips_never_raise_past_the_first_record(tmp_path_factory, even
     receiver.flush()
     assert receiver.drops["handler_error"] == 0
     assert sum(receiver.decoded.values()) >= len(packets) - 1
+
+
+# ---------------------------------------------------------------- the MAVLink 1 length rule
+
+
+V1_MESSAGES = sorted(m for m in dialect.mavlink_map if m < 256)
+
+
+@FUZZ
+@given(st.sampled_from(V1_MESSAGES), st.data(), st.booleans(), st.binary(max_size=40))
+def test_the_v1_length_check_never_rejects_a_valid_frame(msgid, data, base_only, junk):
+    """Every MAVLink 1 frame pymavlink packs (all fields), or the C library would (base fields
+    only), of every v1 message of the dialect, with any field values, passes the fast length
+    check and is framed, also behind junk; so does every MAVLink 2 frame."""
+    from mavroute.link import _framing
+    from mavroute.link._messages import CRC_EXTRAS, V1_LENGTHS
+
+    cls = dialect.mavlink_map[msgid]
+    payload = data.draw(st.binary(min_size=cls.unpacker.size, max_size=cls.unpacker.size))
+    if base_only:
+        payload = payload[: V1_LENGTHS[msgid][0]]
+    body = bytes([len(payload), 0, 3, 1, msgid]) + payload
+    frame = b"\xfe" + body + _framing.x25crc(body + bytes([CRC_EXTRAS[msgid]])).to_bytes(2, "little")
+    table = _framing.CrcTable(CRC_EXTRAS, V1_LENGTHS)
+    assert _framing.plausible_length(frame, 0, table)
+    v2 = dialect.mavlink_map[msgid].unpacker  # a v2 frame of the same payload, trimmed
+    trimmed = payload.rstrip(b"\x00") or b"\x00"
+    head = bytes([len(trimmed), 0, 0, 0, 3, 1]) + msgid.to_bytes(3, "little")
+    frame2 = b"\xfd" + head + trimmed + _framing.x25crc(head + trimmed + bytes([CRC_EXTRAS[msgid]])).to_bytes(2, "little")
+    assert v2.size >= len(trimmed) and _framing.plausible_length(frame2, 0, table)
+    frames: list = []
+    _framing.parse(junk + frame + frame2, table, lambda *a: None, frames)
+    assert [(f.msgid, f.payload) for f in frames[-2:]] == [(msgid, payload), (msgid, trimmed)]

@@ -127,3 +127,55 @@ def test_starts_finds_each_start_byte_in_order():
     data = b"\x00\xfe\x00\xfd\xfd\x00"
     starts = _framing._Starts(data)
     assert [starts.next(k) for k in range(7)] == [1, 1, 3, 3, 4, 6, 6]
+
+
+# ---------------------------------------------------------------- MAVLink 1 length rule
+
+
+def _v1_frame(msgid: int, payload: bytes, sysid: int = 3, compid: int = 1, seq: int = 0) -> bytes:
+    """A MAVLink 1 frame with a correct CRC, whatever its length."""
+    from mavroute.link._messages import CRC_EXTRAS
+
+    body = bytes([len(payload), seq, sysid, compid, msgid]) + payload
+    crc = _framing.x25crc(body + bytes([CRC_EXTRAS[msgid]]))
+    return b"\xfe" + body + crc.to_bytes(2, "little")
+
+
+def test_v1_lengths_are_the_base_and_full_payloads():
+    from mavroute.link._messages import V1_LENGTHS
+
+    # HEARTBEAT and GLOBAL_POSITION_INT have no extensions; AUTOPILOT_VERSION's uid2 is one.
+    assert V1_LENGTHS == {0: (9, 9), 33: (28, 28), 148: (60, 78)}
+
+
+def test_a_v1_frame_of_a_length_its_message_cannot_have_is_a_counted_bad_length_drop():
+    from mavroute.link import dialect
+
+    message = dialect.MAVLink_global_position_int_message(POS.time_boot_ms, POS.lat_e7, POS.lon_e7, POS.alt_mm,
+                                                          0, 0, 0, 0, 65535)
+    good = message.pack(dialect.MAVLink(None, 3, 1), force_mavlink1=True)
+    short = _v1_frame(33, good[6:-2][:20])  # a correct CRC over 20 bytes: not a GLOBAL_POSITION_INT
+    long = _v1_frame(33, good[6:-2] + bytes(4))
+    for bad in (short, long):
+        codec = Codec(245, 191)
+        assert codec.receive(bad + good, PEER) == [POS]
+        assert codec.drops == {"bad_length": 1}
+
+
+def test_bad_length_is_decided_before_any_crc(monkeypatch):
+    work = Work(monkeypatch)
+    codec = Codec(245, 191)
+    codec.receive(bytes([0xFE, 0x94]) * 5000, PEER)  # AUTOPILOT_VERSION claiming 148 bytes
+    assert codec.drops == {"bad_length": 1} and work.counts["crc_calls"] == 0
+
+
+def test_v1_autopilot_version_passes_with_and_without_its_extension():
+    from mavroute.link import dialect
+
+    message = dialect.MAVLink_autopilot_version_message(1, 2, 3, 4, 5, [1] * 8, [2] * 8, [3] * 8, 6, 7, 8, [9] * 18)
+    full = message.pack(dialect.MAVLink(None, 3, 1), force_mavlink1=True)
+    assert full[1] == 78
+    base = _v1_frame(148, full[6:-2][:60])  # as the C library sends it: no extension
+    codec = Codec(245, 191)
+    codec.receive(full + base, PEER)
+    assert codec.drops == {"unhandled_message": 2}  # both framed; AUTOPILOT_VERSION is not an event

@@ -189,23 +189,46 @@ class _Lookahead:
         return j
 
 
+V1_UNKNOWN = 0  #: a MAVLink 1 header of a message the dialect does not define
+V1_PLAUSIBLE = 1  #: a MAVLink 1 header of a known message, with a length it can have
+V1_BAD_LENGTH = 2  #: a MAVLink 1 header of a known message, with a length it cannot have
+
+
 class CrcTable(dict):
-    """msgid -> CRC extra (as one byte) of every message of a dialect, and a regular
-    expression that finds the headers of those messages.
+    """msgid -> CRC extra (as one byte) of every message of a dialect, a regular expression
+    that finds the headers of those messages, and what a MAVLink 1 header's length and msgid
+    say.
 
     Parameters
     ----------
     crc_extras : dict
         msgid -> CRC extra (an int 0..255).
+    v1_lengths : dict, optional
+        msgid -> (least, most) payload bytes of a MAVLink 1 frame of that message (MAVLink 1
+        never trims a payload). A v1 frame of a known message with another length is
+        ``bad_length``, dropped before its CRC is computed. Without it, any length passes.
+
+    Attributes
+    ----------
+    v1_kind : bytes
+        ``v1_kind[length << 8 | msgid]``: :data:`V1_UNKNOWN`, :data:`V1_PLAUSIBLE` or
+        :data:`V1_BAD_LENGTH`, one index per MAVLink 1 header.
     """
 
-    def __init__(self, crc_extras: dict) -> None:
+    def __init__(self, crc_extras: dict, v1_lengths: Optional[dict] = None) -> None:
         super().__init__((msgid, bytes((extra,))) for msgid, extra in crc_extras.items())
         v1 = b"".join(re.escape(bytes((msgid,))) for msgid in sorted(self) if msgid < 256)
         v2 = b"|".join(re.escape(msgid.to_bytes(3, "little")) for msgid in sorted(self))
         # A MAVLink 1 header of a known message, or a MAVLink 2 one with valid incompat flags.
         self.known_header = re.compile(
             b"\xfe.{4}[" + v1 + b"]|\xfd.[\x00\x01].{4}(?:" + v2 + b")", re.DOTALL)
+        kind = bytearray(1 << 16)
+        for msgid in self:
+            if msgid < 256:
+                low, high = (v1_lengths or {}).get(msgid, (0, 255))
+                for length in range(256):
+                    kind[length << 8 | msgid] = V1_PLAUSIBLE if low <= length <= high else V1_BAD_LENGTH
+        self.v1_kind = bytes(kind)
 
 
 def _known_inside(data: bytes, table: CrcTable) -> _Lookahead:
@@ -219,7 +242,8 @@ def _known_inside(data: bytes, table: CrcTable) -> _Lookahead:
 
     def test(j: int) -> bool:
         flen = frame_length(data, j)
-        return 0 < flen and j + flen <= n and crc_ok(data, j, table[frame_msgid(data, j)])
+        return (0 < flen and j + flen <= n and plausible_length(data, j, table)
+                and crc_ok(data, j, table[frame_msgid(data, j)]))
 
     return _Lookahead(next_candidate, test, n)
 
@@ -229,9 +253,16 @@ def _next_valid(data: bytes, table: CrcTable) -> _Lookahead:
     return _Lookahead(_Starts(data).next, lambda j: valid_frame_at(data, j, table), len(data))
 
 
-def valid_frame_at(data: bytes, j: int, crc_extras: dict) -> bool:
-    """A complete frame with a good CRC, or a plausible unknown one (its end is the end of
-    the data or another start byte), starts at ``j``."""
+def plausible_length(data: bytes, j: int, table: CrcTable) -> bool:
+    """False for a MAVLink 1 frame (complete header at ``data[j]``) of a known message whose
+    length that message cannot have; True otherwise (MAVLink 2 trims payloads, and a newer
+    dialect may extend them, so any MAVLink 2 length passes)."""
+    return data[j] != STX_V1 or table.v1_kind[data[j + 1] << 8 | data[j + 5]] != V1_BAD_LENGTH
+
+
+def valid_frame_at(data: bytes, j: int, crc_extras: CrcTable) -> bool:
+    """A complete frame with a good CRC (and a length its message can have), or a plausible
+    unknown one (its end is the end of the data or another start byte), starts at ``j``."""
     flen = frame_length(data, j)
     if flen <= 0 or j + flen > len(data):
         return False
@@ -239,7 +270,7 @@ def valid_frame_at(data: bytes, j: int, crc_extras: dict) -> bool:
     if crc_extra is None:
         end = j + flen
         return end == len(data) or data[end] in (STX_V1, STX_V2)
-    return crc_ok(data, j, crc_extra)
+    return plausible_length(data, j, crc_extras) and crc_ok(data, j, crc_extra)
 
 
 def parse(data: bytes, crc_extras: CrcTable, drop: DropCounter, frames: list) -> bytes:
@@ -281,10 +312,17 @@ def parse(data: bytes, crc_extras: CrcTable, drop: DropCounter, frames: list) ->
     i = 0
     failing = False  # in a run of failures already counted
     inside_until = 0
-    starts = None  # made on the first failure: valid data never searches for a start byte
+    # The next 0xFE and 0xFD at or after the last search: each is searched for only after a
+    # failure, forward only (valid data never searches), so every byte is read at most once
+    # per start byte.
+    find = data.find
+    next_v1 = next_v2 = -1
     known_inside: Optional[_Lookahead] = None  # made on the first need: valid data needs neither
     next_valid: Optional[_Lookahead] = None
     append = frames.append
+    crc_extra_of = crc_extras.get
+    v1_kind = crc_extras.v1_kind
+    crc = crc16
     while i < n:
         stx = data[i]
         if stx == STX_V2:
@@ -296,15 +334,31 @@ def parse(data: bytes, crc_extras: CrcTable, drop: DropCounter, frames: list) ->
                     if not failing:
                         drop("not_mavlink", "invalid incompat flags")
                         failing = True
-                    starts = starts or _Starts(data)
-                    i = starts.next(i + 1)
+                    j = i + 1
+                    if next_v1 < j:
+                        next_v1 = find(b"\xfe", j)
+                        if next_v1 < 0:
+                            next_v1 = n
+                    if next_v2 < j:
+                        next_v2 = find(b"\xfd", j)
+                        if next_v2 < 0:
+                            next_v2 = n
+                    i = next_v1 if next_v1 < next_v2 else next_v2
                     continue
                 flen = HEADER_LEN_V2 + 2 + data[i + 1] + (SIGNATURE_LEN if iflags else 0)
         elif stx == STX_V1:
             flen = 0 if n - i < 2 else HEADER_LEN_V1 + 2 + data[i + 1]
         else:
-            starts = starts or _Starts(data)
-            j = starts.next(i + 1)
+            j = i + 1
+            if next_v1 < j:
+                next_v1 = find(b"\xfe", j)
+                if next_v1 < 0:
+                    next_v1 = n
+            if next_v2 < j:
+                next_v2 = find(b"\xfd", j)
+                if next_v2 < 0:
+                    next_v2 = n
+            j = next_v1 if next_v1 < next_v2 else next_v2
             if not failing:
                 drop("not_mavlink", f"{j - i} bytes")
                 failing = True
@@ -324,50 +378,62 @@ def parse(data: bytes, crc_extras: CrcTable, drop: DropCounter, frames: list) ->
             continue
         if stx == STX_V2:
             msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-            header_len = HEADER_LEN_V2
+            crc_end = i + HEADER_LEN_V2 + data[i + 1]
+            crc_extra = crc_extra_of(msgid)
+            reason = "bad_crc"
         else:
             msgid = data[i + 5]
-            header_len = HEADER_LEN_V1
-        crc_extra = crc_extras.get(msgid)
+            crc_end = i + HEADER_LEN_V1 + data[i + 1]
+            kind = v1_kind[data[i + 1] << 8 | msgid]
+            crc_extra = crc_extra_of(msgid) if kind else None
+            reason = "bad_length" if kind == V1_BAD_LENGTH else "bad_crc"
         if crc_extra is None:
             # We cannot check an unknown message's CRC. Trust its length only outside a
             # failed frame, at a frame boundary, and when no frame we can check starts
             # inside it (else it is a fake header in garbage or in a payload).
             if known_inside is None:
                 known_inside = _known_inside(data, crc_extras)
-            inner = known_inside.first(i + 1)
+            j = i + 1
+            inner = known_inside.hit if known_inside.low <= j <= known_inside.hit else known_inside.first(j)
             if inner >= end:
                 inner = -1
             if i >= inside_until and inner < 0 and (end == n or data[end] in (STX_V1, STX_V2)):
                 failing = False
                 drop("unknown_message", f"msgid {msgid}")
                 i = end
-            else:
-                if not failing:
-                    drop("not_mavlink", f"unknown msgid {msgid} without a frame boundary")
-                    failing = True
-                if inner < 0:
-                    starts = starts or _Starts(data)
-                    inner = starts.next(i + 1)
-                i = inner
-            continue
-        crc_end = i + header_len + data[i + 1]
-        if data[crc_end] | (data[crc_end + 1] << 8) != crc16(data[i + 1 : crc_end] + crc_extra, 0xFFFF):
+                continue
             if not failing:
-                drop("bad_crc", f"msgid {msgid}", data[i + 5] if stx == STX_V2 else data[i + 3])
+                drop("not_mavlink", f"unknown msgid {msgid} without a frame boundary")
+                failing = True
+            if inner >= 0:
+                i = inner
+                continue
+        elif reason == "bad_crc" and (data[crc_end] | (data[crc_end + 1] << 8)
+                                      == crc(crc_extra, crc(data[i + 1 : crc_end], 0xFFFF))):
+            failing = False
+            if stx == STX_V2:
+                signed = data[i:end] if iflags else None
+                append(_frame(Frame, (msgid, data[i + 5], data[i + 6], data[i + 10 : crc_end], signed)))
+            else:
+                append(_frame(Frame, (msgid, data[i + 3], data[i + 4], data[i + 6 : crc_end], None)))
+            i = end
+            continue
+        else:  # a bad CRC, or a MAVLink 1 length the message cannot have (no CRC computed)
+            if not failing:
+                drop(reason, f"msgid {msgid}", data[i + 5] if stx == STX_V2 else data[i + 3])
                 failing = True
             if end > inside_until:
                 inside_until = end
-            starts = starts or _Starts(data)
-            i = starts.next(i + 1)
-            continue
-        failing = False
-        if stx == STX_V2:
-            signed = data[i:end] if iflags else None
-            append(_frame(Frame, (msgid, data[i + 5], data[i + 6], data[i + 10 : crc_end], signed)))
-        else:
-            append(_frame(Frame, (msgid, data[i + 3], data[i + 4], data[i + 6 : crc_end], None)))
-        i = end
+        j = i + 1
+        if next_v1 < j:
+            next_v1 = find(b"\xfe", j)
+            if next_v1 < 0:
+                next_v1 = n
+        if next_v2 < j:
+            next_v2 = find(b"\xfd", j)
+            if next_v2 < 0:
+                next_v2 = n
+        i = next_v1 if next_v1 < next_v2 else next_v2
     return b""
 
 
@@ -396,10 +462,13 @@ class Framer:
         Most peer addresses whose fragment is kept.
     drop : callable
         ``drop(reason, detail, sysid=None)`` counts a dropped frame.
+    v1_lengths : dict, optional
+        msgid -> (least, most) payload bytes of a MAVLink 1 frame (see :class:`CrcTable`).
     """
 
-    def __init__(self, crc_extras: dict, max_peers: int, drop: DropCounter) -> None:
-        self.crc_extras = CrcTable(crc_extras)
+    def __init__(self, crc_extras: dict, max_peers: int, drop: DropCounter,
+                 v1_lengths: Optional[dict] = None) -> None:
+        self.crc_extras = CrcTable(crc_extras, v1_lengths)
         self.max_peers = max_peers
         self._drop = drop
         self._peers: OrderedDict[object, _Peer] = OrderedDict()

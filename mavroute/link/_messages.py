@@ -282,6 +282,55 @@ BY_OUTGOING: dict[type, Row] = {cls: row for row in ROWS for cls in row.outgoing
 #: msgid -> CRC extra of every message the dialect defines (handled or not).
 CRC_EXTRAS: dict[int, int] = {msgid: cls.crc_extra for msgid, cls in _dialect.mavlink_map.items()}
 
+_TYPE_BYTES = {"char": 1, "int8_t": 1, "uint8_t": 1, "int16_t": 2, "uint16_t": 2, "int32_t": 4,
+               "uint32_t": 4, "float": 4, "int64_t": 8, "uint64_t": 8, "double": 8}
+
+
+def _crc_extra_of(name: str, fields: list) -> int:
+    """mavgen's CRC extra of a message named ``name`` whose CRC covers ``fields`` (type, name,
+    array length), in wire order."""
+    text = bytearray(f"{name} ".encode())
+    for ftype, fname, array_length in fields:
+        text += f"{ftype} {fname} ".encode()
+        if array_length:
+            text.append(array_length)
+    crc = _dialect.x25crc(bytes(text)).crc
+    return (crc & 0xFF) ^ (crc >> 8)
+
+
+def base_length(message: type) -> int:
+    """Payload bytes of a message's base fields: every field but its extensions.
+
+    The generated class does not mark its extensions, but its CRC extra covers exactly the
+    base fields, which come first in wire order: the base is the prefix of the wire-ordered
+    fields whose CRC extra is the message's.
+
+    Examples
+    --------
+    >>> base_length(_dialect.MAVLink_autopilot_version_message)  # without uid2 (18 bytes)
+    60
+    >>> base_length(_dialect.MAVLink_heartbeat_message)
+    9
+    """
+    types = dict(zip(message.fieldnames, message.fieldtypes))
+    wire = [(types[name], name, message.array_lengths[k])
+            for k, name in enumerate(message.ordered_fieldnames)]
+    size = sum(_TYPE_BYTES[t] * max(1, n) for t, _, n in wire)
+    for count in range(len(wire), -1, -1):
+        if _crc_extra_of(message.msgname, wire[:count]) == message.crc_extra:
+            return size
+        if count:
+            size -= _TYPE_BYTES[wire[count - 1][0]] * max(1, wire[count - 1][2])
+    raise ValueError(f"{message.msgname}: no prefix of its fields gives its CRC extra")
+
+
+#: msgid -> (base length, full length) of every message a MAVLink 1 frame can carry (msgid <
+#: 256). MAVLink 1 has no payload trimming: a sender writes the base fields (the C library)
+#: or every field (pymavlink), so a v1 frame of another length is not that message.
+V1_LENGTHS: dict[int, tuple[int, int]] = {
+    msgid: (base_length(cls), cls.unpacker.size)
+    for msgid, cls in _dialect.mavlink_map.items() if msgid < 256}
+
 
 def refused(row: Row, sysid: int, compid: int, payload: bytes, reason: str) -> Refused:
     """The :class:`Refused` event for a secured message refused by signing.

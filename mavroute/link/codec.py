@@ -33,7 +33,7 @@ from typing import Callable, Optional
 from . import dialect as _dialect
 from ..logutil import LogLimiter
 from ._framing import Framer, x25crc
-from ._messages import BY_MSGID, BY_OUTGOING, CRC_EXTRAS, message_of, refused
+from ._messages import BY_MSGID, BY_OUTGOING, CRC_EXTRAS, V1_LENGTHS, message_of, refused
 from ._signing import (
     MAX_FUTURE_S,
     MAX_STREAMS,
@@ -56,6 +56,7 @@ logger = logging.getLogger(__name__)
 #: Every reason the codec counts in :attr:`Codec.drops`.
 DROP_REASONS = (
     "bad_crc",  # a frame whose checksum does not match (after CRC extra)
+    "bad_length",  # a MAVLink 1 frame whose length its message cannot have (no CRC computed)
     "truncated",  # a frame cut short (end of datagram, fragment never completed)
     "unknown_message",  # a message id this dialect does not define
     "unhandled_message",  # defined by the dialect (e.g. AUTOPILOT_VERSION) but not an event
@@ -185,7 +186,7 @@ class Codec:
         self.encoded: Counter[str] = Counter()
         self._clock = clock
         self._errors = LogLimiter(logger)
-        self._framer = Framer(CRC_EXTRAS, max_peers, self._drop)
+        self._framer = Framer(CRC_EXTRAS, max_peers, self._drop, V1_LENGTHS)
         # One pymavlink object packs outgoing messages (seq, signing); it never parses.
         self._packer = _dialect.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._signing = Signing(None if signing_key is None else bytes(signing_key), self._packer.signing,
