@@ -219,7 +219,7 @@ class RoutingService:
                 self._restore()
             if cfg.tlog_path is not None:
                 self._tlog = TlogWriter(cfg.tlog_path, autoflush=False)
-            self._endpoint = await open_udp(cfg.listen, self._on_datagram,
+            self._endpoint = await open_udp(cfg.listen, None, on_batch=self._on_datagrams,
                                             receive_buffer_bytes=cfg.receive_buffer_bytes)
         except BaseException:
             self._close_files()
@@ -389,11 +389,14 @@ class RoutingService:
 
     # --- ingestion (runs in the datagram callback) ----------------------------------------
 
-    def _on_datagram(self, data: bytes, addr) -> None:
+    def _on_datagrams(self, batch: list) -> None:
+        """One round of the endpoint: every datagram at one ``now``, one outbox."""
         now = self.clock()
-        if self._tlog is not None:
+        for data, _ in batch:
+            if self._tlog is None:  # none, or a write failed and recording stopped
+                break
             self._record(data)
-        out = self.engine.receive(data, addr, now)
+        out = self.engine.receive_many(batch, now)
         if out.messages:
             self._send_acks(out.messages, now)
         self._follow(out)

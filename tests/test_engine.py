@@ -105,3 +105,31 @@ def test_datagrams_split_a_burst_at_the_mtu():
     datagrams = engine.datagrams([Outgoing(entry, addr(1))] * 40)
     assert len(datagrams) == -(-40 // (MAX_DATAGRAM_BYTES // size))
     assert all(sum(map(len, d.packets)) <= MAX_DATAGRAM_BYTES for d in datagrams)
+
+
+def test_receive_many_equals_receive_one_by_one():
+    """A batch is the same datagrams applied in order: the same ACKs, state, drops and
+    deadline; one outbox with every message and the total of events."""
+    gcs = Codec(GCS, 190)
+    notice = gcs.encode(AttackNotice(GCS, 190, 0, 7, 3, 1))
+    items = [(telemetry(s), addr(s)) for s in LAYOUT] + [(b"\xfd\x00garbage", addr(2)),
+                                                          (notice, GCS_ADDR), (notice, GCS_ADDR)]
+    one = Engine(ServiceConfig(origin=FRAME, flows=((1, 5),)), clock=lambda: T0)
+    outs = [one.receive(data, where, T0) for data, where in items]
+    many = Engine(ServiceConfig(origin=FRAME, flows=((1, 5),)), clock=lambda: T0)
+    out = many.receive_many(items, T0)
+    assert [m.event for m in out.messages] == [m.event for o in outs for m in o.messages]
+    assert [m.event.result for m in out.messages] == [ACCEPTED, 1]  # the copy: DUPLICATE
+    assert out.events == sum(o.events for o in outs) == 2 * len(LAYOUT) + 2
+    assert out.recompute_due == outs[-1].recompute_due and out.state_changed
+    assert out.next_deadline_s == outs[-1].next_deadline_s
+    assert many.drops() == one.drops() and many.counters == one.counters
+    assert many.nodes.version == one.nodes.version and many.router.state_version == one.router.state_version
+
+
+def test_receive_many_of_nothing_changes_nothing():
+    engine, _ = flown()
+    version = engine.state_version
+    out = engine.receive_many([], T0)
+    assert out.messages == [] and out.events == 0 and not out.state_changed
+    assert engine.state_version == version

@@ -483,3 +483,59 @@ def test_a_source_with_too_much_waiting_has_the_rest_dropped_and_counted():
         udp._loop.soon.pop(0)()
     assert udp.queued_datagrams == 0 and len(handled) + udp.flood_drops == 100_000
     udp._sock = None
+
+
+# ---------------------------------------------------------------- rounds handed on whole
+
+
+def test_a_batch_handler_gets_each_round_whole_with_the_prioritised_datagrams_first():
+    from mavroute.link.events import AttackNotice
+
+    async def go():
+        calls = []
+        server = await open_udp("udpin:127.0.0.1:0", None, on_batch=calls.append,
+                                receive_buffer_bytes=4 << 20)
+        port = server.local_address[1]
+        flooder = await open_udp(f"udpout:127.0.0.1:{port}", lambda data, addr: None)
+        gcs = await open_udp(f"udpout:127.0.0.1:{port}", lambda data, addr: None)
+        junk = [bytes([k]) * 40 for k in range(100)]
+        notice = Codec(250, 190).encode(AttackNotice(250, 190, 0, 1, 3, 1))
+        try:
+            for datagram in junk:
+                assert flooder.send(datagram)
+            assert gcs.send(notice)
+            for _ in range(2000):
+                if sum(len(c) for c in calls) == len(junk) + 1:
+                    break
+                await asyncio.sleep(0.005)
+            return calls, junk, notice, server.datagrams_in, server.bytes_in, \
+                set(server.peers), {flooder.local_address[1], gcs.local_address[1]}
+        finally:
+            flooder.close()
+            gcs.close()
+            server.close()
+
+    calls, junk, notice, count, size, peers, ports = run(go())
+    assert calls[0] == [(notice, calls[0][0][1])]  # the notice, in a call of its own
+    assert [len(c) for c in calls[1:]] == [MAX_DATAGRAMS_PER_WAKEUP, len(junk) - MAX_DATAGRAMS_PER_WAKEUP]
+    assert [data for c in calls[1:] for data, _ in c] == junk  # one source's order is kept
+    assert count == len(junk) + 1 and size == 40 * len(junk) + len(notice)
+    assert {p[1] for p in peers} == ports
+
+
+def test_an_endpoint_takes_exactly_one_handler():
+    where = Endpoint("udpin", "127.0.0.1", 0)
+    with pytest.raises(ValueError, match="exactly one"):
+        transport.UdpEndpoint(where, None)
+    with pytest.raises(ValueError, match="exactly one"):
+        transport.UdpEndpoint(where, lambda d, a: None, on_batch=lambda items: None)
+
+
+def test_a_failing_batch_handler_is_counted_and_the_endpoint_keeps_reading():
+    def boom(items):
+        raise RuntimeError("handler bug")
+
+    udp = transport.UdpEndpoint(parse_endpoint("udpin:127.0.0.1:0"), None, on_batch=boom)
+    udp._sock, udp._loop = _FloodSocket(3), _RoundLoop()
+    udp._read_ready()
+    assert udp.callback_errors == 1 and udp.datagrams_in == 3 and not udp._sock.count

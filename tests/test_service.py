@@ -279,13 +279,13 @@ def test_ingestion_keeps_draining_while_a_recompute_runs():
             await h.until_chain(1, 5, [1, 3, 4, 5])
             handled = []
             engine = h.service.engine
-            receive = engine.receive
+            receive_many = engine.receive_many  # the service hands on a round at a time
 
-            def timed_receive(data, address, now):
-                handled.append(time.monotonic())
-                return receive(data, address, now)
+            def timed_receive(items, now):
+                handled.extend([time.monotonic()] * len(items))
+                return receive_many(items, now)
 
-            engine.receive = timed_receive
+            engine.receive_many = timed_receive
             before = h.service.codec.decoded["GLOBAL_POSITION_INT"]
             gcs = await h.ground()
             slow.set()

@@ -259,6 +259,39 @@ class Engine:
         return Outbox(messages, router.schedule.wake, router.state_version != version,
                       _earliest(deadline[1], self._next_heartbeat_s), len(events))
 
+    def receive_many(self, datagrams: Iterable[tuple[bytes, Hashable]], now: float) -> Outbox:
+        """:meth:`receive` for many datagrams at once (``(data, address)`` pairs, in order),
+        all at ``now``: one outbox for them all, so the per-call work (the outbox, the
+        deadline, the counters) is paid once per batch instead of once per datagram.
+
+        Each datagram is decoded and applied exactly as :meth:`receive` does, in order; the
+        outbox's messages are theirs in that order, ``events`` their total.
+        """
+        router = self.router
+        version = router.state_version
+        messages: list[Outgoing] = []
+        decode = self.codec.receive
+        apply = router.receive
+        count = events = 0
+        for datagram, address in datagrams:
+            count += 1
+            decoded = decode(datagram, address)
+            events += len(decoded)
+            for event in decoded:
+                try:
+                    out = apply(event, address, now)
+                except Exception:  # noqa: BLE001 - one bad event must not stop the service
+                    self._event_failed(event, address, now)
+                    continue
+                if out:
+                    messages += out
+        self.counters["datagrams_in"] += count
+        deadline = self._deadline
+        if deadline[0] != self.nodes.version:  # only the node table can move it here
+            deadline = self._deadline = (self.nodes.version, router.next_deadline_s())
+        return Outbox(messages, router.schedule.wake, router.state_version != version,
+                      _earliest(deadline[1], self._next_heartbeat_s), events)
+
     def _event_failed(self, event, address, now: float) -> None:
         self.counters["handler_errors"] += 1
         msgid = event.msgid

@@ -310,6 +310,34 @@ def parse(data: bytes, crc_extras: CrcTable, drop: DropCounter, frames: list) ->
     """
     n = len(data)
     i = 0
+    # The common datagram first: whole, unsigned or signed MAVLink 2 frames of known messages
+    # with good CRCs, back to back. The first frame that is anything else goes to the loop
+    # below, which starts from it as if it had found the frames before it itself.
+    crc_extra_of = crc_extras.get
+    crc = crc16
+    append = frames.append
+    while n - i >= 12 and data[i] == STX_V2:
+        iflags = data[i + 2]
+        crc_end = i + HEADER_LEN_V2 + data[i + 1]
+        end = crc_end + 2 + (SIGNATURE_LEN if iflags else 0)
+        if iflags & ~IFLAG_SIGNED or end > n:
+            break
+        msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+        crc_extra = crc_extra_of(msgid)
+        if crc_extra is None or (data[crc_end] | (data[crc_end + 1] << 8)
+                                 != crc(crc_extra, crc(data[i + 1 : crc_end], 0xFFFF))):
+            break
+        append(_frame(Frame, (msgid, data[i + 5], data[i + 6], data[i + 10 : crc_end],
+                              data[i:end] if iflags else None)))
+        i = end
+    if i == n:
+        return b""
+    return _parse_from(data, i, crc_extras, drop, frames)
+
+
+def _parse_from(data: bytes, i: int, crc_extras: CrcTable, drop: DropCounter, frames: list) -> bytes:
+    """:func:`parse` from ``data[i]`` on, any input (``i`` starts a frame or ``i == 0``)."""
+    n = len(data)
     failing = False  # in a run of failures already counted
     inside_until = 0
     # The next 0xFE and 0xFD at or after the last search: each is searched for only after a

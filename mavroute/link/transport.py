@@ -36,6 +36,11 @@ function picks (by default: MAVLink 2 frames of a message that must be signed, f
 header alone) go first. A source is an address (host and port): a flooder that spreads over
 many ports gets a share per port.
 
+The handler takes datagrams one at a time (``on_datagram(data, addr)``) or a round at a time
+(``on_batch(items)``, the prioritised datagrams first in a call of their own): the service
+takes rounds, so that its per-call work (the clock, the outbox, the deadline) is paid once
+per round rather than once per datagram.
+
 Send errors are never raised into the caller and never swallowed silently: each is
 counted in :attr:`UdpEndpoint.send_errors` by kind and logged (the first of each kind at
 WARNING, the rest at DEBUG).
@@ -88,6 +93,8 @@ SECURED_FIRST = object()
 
 Address = tuple  # (host, port) for IPv4, (host, port, flowinfo, scope_id) for IPv6
 DatagramHandler = Callable[[bytes, Address], None]
+#: ``on_batch(items)``: every datagram of one round as a list of (data, addr), in order.
+BatchHandler = Callable[[list], None]
 Priority = Callable[[bytes], bool]
 
 
@@ -182,8 +189,11 @@ class UdpEndpoint:
         docstring); ``datagrams_in`` counts only those handed on.
     """
 
-    def __init__(self, endpoint: Endpoint, on_datagram: DatagramHandler,
-                 priority: Optional[Priority] = None) -> None:
+    def __init__(self, endpoint: Endpoint, on_datagram: Optional[DatagramHandler],
+                 priority: Optional[Priority] = None,
+                 on_batch: Optional[BatchHandler] = None) -> None:
+        if (on_datagram is None) == (on_batch is None):
+            raise ValueError("give exactly one of on_datagram and on_batch")
         self.endpoint = endpoint
         self.peers: OrderedDict[Address, float] = OrderedDict()
         self.datagrams_in = 0
@@ -194,6 +204,7 @@ class UdpEndpoint:
         self.callback_errors = 0
         self.flood_drops = 0
         self._on_datagram_cb = on_datagram
+        self._on_batch_cb = on_batch
         self._priority = priority
         # source -> [deque of datagrams, bytes queued]; only sources with something waiting.
         self._inbox: OrderedDict[Address, list] = OrderedDict()
@@ -367,30 +378,36 @@ class UdpEndpoint:
     def _read_socket(self) -> None:
         """Read up to :data:`MAX_READ_PER_WAKEUP` waiting datagrams into their sources' queues
         (or drop them, counted, when their source has too much waiting)."""
+        sock = self._sock
+        if sock is None:  # closed
+            return
+        recvfrom_into = sock.recvfrom_into
         buffer = self._buffer
         view = memoryview(buffer)
         inbox = self._inbox
-        for _ in range(MAX_READ_PER_WAKEUP):
-            sock = self._sock
-            if sock is None:  # closed
-                return
-            try:
-                size, addr = sock.recvfrom_into(buffer)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as exc:  # an ICMP error for an earlier send (udpout: port unreachable)
-                self._count_send_error(exc, self._remote)
-                continue
-            entry = inbox.get(addr)
-            if entry is None:  # a quiet source is always admitted, even over MAX_QUEUED_BYTES
-                entry = inbox[addr] = [deque(), 0]
-            elif (len(entry[0]) >= MAX_QUEUED_PER_SOURCE or entry[1] >= MAX_QUEUED_BYTES_PER_SOURCE
-                  or self._inbox_bytes >= MAX_QUEUED_BYTES):
-                self.flood_drops += 1
-                continue
-            entry[0].append(bytes(view[:size]))
-            entry[1] += size
-            self._inbox_bytes += size
+        queued_bytes = self._inbox_bytes
+        try:
+            for _ in range(MAX_READ_PER_WAKEUP):
+                try:
+                    size, addr = recvfrom_into(buffer)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError as exc:  # an ICMP error for an earlier send (udpout: port unreachable)
+                    self._count_send_error(exc, self._remote)
+                    continue
+                entry = inbox.get(addr)
+                if entry is None:  # a quiet source is always admitted, even over MAX_QUEUED_BYTES
+                    inbox[addr] = [deque((bytes(view[:size]),)), size]
+                elif (len(entry[0]) >= MAX_QUEUED_PER_SOURCE or entry[1] >= MAX_QUEUED_BYTES_PER_SOURCE
+                      or queued_bytes >= MAX_QUEUED_BYTES):
+                    self.flood_drops += 1
+                    continue
+                else:
+                    entry[0].append(bytes(view[:size]))
+                    entry[1] += size
+                queued_bytes += size
+        finally:
+            self._inbox_bytes = queued_bytes
 
     def _round(self) -> None:
         """Read what waits in the socket, then hand on one round: each waiting source's
@@ -406,9 +423,15 @@ class UdpEndpoint:
         urgent: list[tuple[bytes, Address]] = []
         normal: list[tuple[bytes, Address]] = []
         priority = self._priority
-        for addr in list(inbox):
-            entry = inbox[addr]
+        handed_bytes = 0
+        for addr, entry in list(inbox.items()):
             queue = entry[0]
+            if len(queue) == 1:  # the common case: one datagram waiting, within any share
+                data = queue[0]
+                del inbox[addr]
+                handed_bytes += entry[1]
+                (urgent if priority is not None and priority(data) else normal).append((data, addr))
+                continue
             share = FLOODING_SOURCE_DATAGRAMS if len(queue) >= BACKLOG_DATAGRAMS else MAX_DATAGRAMS_PER_WAKEUP
             taken = budget = 0
             while queue and taken < share and (taken == 0 or budget + len(queue[0])
@@ -418,19 +441,32 @@ class UdpEndpoint:
                 budget += len(data)
                 (urgent if priority is not None and priority(data) else normal).append((data, addr))
             entry[1] -= budget
-            self._inbox_bytes -= budget
+            handed_bytes += budget
             if not queue:
                 del inbox[addr]
-        for data, addr in urgent + normal:
-            if self._sock is None:  # closed by the handler
-                return
-            self._on_datagram(data, addr)
+        self._inbox_bytes -= handed_bytes
+        if self._on_batch_cb is not None:
+            # The prioritised datagrams as a round of their own: their replies do not wait
+            # for the telemetry of the round.
+            if urgent:
+                self._on_batch(urgent)
+            if normal and self._sock is not None:
+                self._on_batch(normal)
+        else:
+            for data, addr in urgent + normal:
+                if self._sock is None:  # closed by the handler
+                    return
+                self._on_datagram(data, addr)
         if inbox and not self._round_scheduled and self._loop is not None:
             self._round_scheduled = True
             self._loop.call_soon(self._round)
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
-        """Count, learn the peer (udpin) and hand the datagram to the handler."""
+        """Count, learn the peer (udpin) and hand the datagram to the handler (a batch
+        handler gets it as a round of one)."""
+        if self._on_batch_cb is not None:
+            self._on_batch([(data, addr)])
+            return
         self.datagrams_in += 1
         self.bytes_in += len(data)
         if self.endpoint.mode == "udpin":
@@ -446,6 +482,32 @@ class UdpEndpoint:
             self._errors.log(logging.ERROR, "callback", time.monotonic(),
                              "%s: datagram handler failed on %d bytes from %s", self.endpoint,
                              len(data), addr, exc_info=True)
+
+    def _on_batch(self, batch: list) -> None:
+        """Count, learn the peers (udpin) and hand the whole round to the batch handler."""
+        self.datagrams_in += len(batch)
+        if self.endpoint.mode == "udpin":
+            peers = self.peers
+            now = time.monotonic()
+            move_to_end = peers.move_to_end
+            last = None
+            for data, addr in batch:
+                self.bytes_in += len(data)
+                if addr != last:  # a run from one source: learn it once
+                    peers[addr] = now
+                    move_to_end(addr)
+                    last = addr
+            while len(peers) > MAX_PEERS:
+                peers.popitem(last=False)
+        else:
+            self.bytes_in += sum(len(data) for data, _ in batch)
+        try:
+            self._on_batch_cb(batch)
+        except Exception:  # noqa: BLE001 - a handler bug must not stop the endpoint
+            self.callback_errors += 1
+            self._errors.log(logging.ERROR, "callback", time.monotonic(),
+                             "%s: datagram handler failed on a round of %d datagrams", self.endpoint,
+                             len(batch), exc_info=True)
 
     def _count_send_error(self, error, addr: Optional[Address]) -> None:
         """Count a failed send by kind; log the first of each kind loudly."""
@@ -467,9 +529,10 @@ def _is_address(addr: object) -> bool:
     )
 
 
-async def open_udp(spec: str, on_datagram: DatagramHandler, *,
+async def open_udp(spec: str, on_datagram: Optional[DatagramHandler], *,
                    receive_buffer_bytes: Optional[int] = None,
-                   priority: Optional[Priority] = SECURED_FIRST) -> UdpEndpoint:
+                   priority: Optional[Priority] = SECURED_FIRST,
+                   on_batch: Optional[BatchHandler] = None) -> UdpEndpoint:
     """Open a UDP endpoint from a connection string.
 
     Parameters
@@ -477,9 +540,17 @@ async def open_udp(spec: str, on_datagram: DatagramHandler, *,
     spec : str
         ``udpin:HOST:PORT``, ``udpout:HOST:PORT`` or ``udp:HOST:PORT`` (see
         :func:`parse_endpoint`); IPv6 hosts in brackets.
-    on_datagram : callable
+    on_datagram : callable or None
         Called as ``on_datagram(data, addr)`` for each datagram received, in the event
         loop (several per wakeup, each with its own call). Exceptions it raises are counted in ``callback_errors`` and logged.
+        None when ``on_batch`` is given.
+    on_batch : callable, optional
+        Instead of ``on_datagram``: called once per round as ``on_batch(items)`` with every
+        datagram of the round, a list of ``(data, addr)`` in the order ``on_datagram`` would
+        have seen them, so that a handler pays its per-call work once per round (the
+        prioritised datagrams come first, in a call of their own). It must
+        handle each datagram on its own (an exception is counted once in
+        ``callback_errors`` and logged, and the rest of that round is lost).
     receive_buffer_bytes : int, optional
         Ask the OS for this receive buffer (see :meth:`UdpEndpoint.set_receive_buffer`).
     priority : callable or None
@@ -519,7 +590,7 @@ async def open_udp(spec: str, on_datagram: DatagramHandler, *,
         from .codec import is_secured_datagram  # the message table, loaded when first needed
 
         priority = is_secured_datagram
-    udp = UdpEndpoint(endpoint, on_datagram, priority)
+    udp = UdpEndpoint(endpoint, on_datagram, priority, on_batch)
     sock = None
     try:
         # IPv4 unless the host is an IPv6 literal, as mavutil does: "localhost" must not

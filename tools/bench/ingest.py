@@ -115,18 +115,20 @@ def worst_case_row(w: dict) -> Row:
                f"{w['ratio']:.2f}x a valid 64 KB datagram")
 
 
-def parse_buffer_rate(data: list[bytes], seconds: float) -> float:
-    """Messages per second pymavlink's ``parse_buffer`` decodes, one datagram per call."""
+def parse_buffer_rate(data: list[bytes], seconds: float) -> dict:
+    """Messages pymavlink's ``parse_buffer`` decodes, one datagram per call, per second of
+    wall time (``wall``) and per CPU-second of this process (``cpu``)."""
     mav = common.MAVLink(None)
     n = len(data)
     decoded = k = 0
-    start = time.perf_counter()
+    start, cpu0 = time.perf_counter(), time.process_time()
     end = start + seconds
     while time.perf_counter() < end:
         for _ in range(n):
             decoded += len(mav.parse_buffer(data[k % n]) or ())
             k += 1
-    return decoded / (time.perf_counter() - start)
+    return {"wall": decoded / (time.perf_counter() - start),
+            "cpu": decoded / (time.process_time() - cpu0)}
 
 
 class Sender:
@@ -207,7 +209,17 @@ async def measure(flows, nodes: int, paced_s: float, blast_s: float) -> dict:
         serve.stop()
 
 
-def rows(m: dict, baseline: float, nodes: int) -> list[Row]:
+PARSE_BUFFER_RATIO = 0.8
+"""The service must decode at least this share of what parse_buffer does, per CPU-second."""
+SERVICE_DOES = ("reads each datagram from its UDP socket into a per-source queue, hands it on "
+                "in rounds, finds the frame and checks its CRC, decodes it with the plausibility "
+                "checks (sender sysid, latitude, longitude and altitude ranges) and applies it to "
+                "the node table (the first-address rule, the speed check, the fix)")
+PARSE_BUFFER_DOES = ("finds the frame in a buffer already in memory, checks its CRC and decodes "
+                     "it into a pymavlink message object, nothing more")
+
+
+def rows(m: dict, baseline: dict, nodes: int) -> list[Row]:
     paced, blast = m["paced"], m["blast"]
     got = (m["after"].rx - m["after"].dropped) - (m["before"].rx - m["before"].dropped)
     lost = paced["sent"] - got
@@ -225,8 +237,17 @@ def rows(m: dict, baseline: float, nodes: int) -> list[Row]:
                f"({fmt(rate / share)} per CPU-s); sender {fmt(blast['rate'])}/s from {nodes} "
                f"sockets, {received:.0%} of its datagrams received{bound}",
                f">= {TARGET_PER_S:,}/s", rate >= TARGET_PER_S,
-               f"{rate / baseline:.2f}x pymavlink parse_buffer ({fmt(baseline)}/s)")
-    return [swarm, flat]
+               f"{rate / baseline['wall']:.2f}x pymavlink parse_buffer ({fmt(baseline['wall'])}/s "
+               f"wall)")
+    per_cpu = rate / share
+    ratio = per_cpu / baseline["cpu"]
+    versus = Row("ingest / parse_buffer",
+                 f"the service {fmt(per_cpu)} GLOBAL_POSITION_INT per CPU-second (socket to node "
+                 f"table), pymavlink parse_buffer {fmt(baseline['cpu'])} per CPU-second "
+                 f"(parsing alone), both in the flat-out run",
+                 f">= {PARSE_BUFFER_RATIO:g}x", ratio >= PARSE_BUFFER_RATIO,
+                 f"{ratio:.2f}x per CPU-second ({rate / baseline['wall']:.2f}x wall)")
+    return [swarm, flat, versus]
 
 
 def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
@@ -247,7 +268,10 @@ def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
         f"GLOBAL_POSITION_INT ({len(data[0])} bytes) per datagram. Service: `mavroute serve --sysid 251` "
         f"with {len(flows)} flows, status line every {STATUS_S:g} s.\n\n"
         f"- pymavlink `parse_buffer` (pymavlink.dialects.v20.common, one datagram per call, "
-        f"this process): {fmt(baseline)} messages/s.\n"
+        f"this process): {fmt(baseline['wall'])} messages/s wall, {fmt(baseline['cpu'])} per "
+        f"CPU-second. It {PARSE_BUFFER_DOES}. The service {SERVICE_DOES}. The ratio is taken "
+        f"per CPU-second on both sides, so that other load on the machine (and a sender that "
+        f"cannot keep the service busy) does not move it; wall rates are given too.\n"
         f"- At {SWARM_RATE_PER_S:,}/s for {paced_s:g} s: {out[0].figure}.\n"
         f"- Flat out for {blast_s:g} s: the sender sent {m['blast']['sent']:,} "
         f"datagrams ({fmt(m['blast']['rate'])}/s); the service decoded {fmt(m['rate'])}/s in "
@@ -258,7 +282,7 @@ def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
         f"- Per datagram (CPU µs): the service spends {fmt(1e6 * m['cpu_share'] / m['rate'])} "
         f"in the flat-out window; in this process its codec takes {fmt(stages['codec'])} "
         f"and codec plus router and swarm {fmt(stages['codec + router'])}; pymavlink's "
-        f"parse_buffer {fmt(1e6 / baseline)}. The rest is the event loop, asyncio's "
+        f"parse_buffer {fmt(1e6 / baseline['cpu'])}. The rest is the event loop, asyncio's "
         f"datagram transport and the endpoint's bookkeeping.\n"
         f"- Worst case (codec alone, this process, least CPU time of 5): "
         + ", ".join(f"{name} {fmt(t * 1e3)} ms" for name, t in worst["times_s"].items())
