@@ -1,10 +1,11 @@
 """Framing works in time linear in the datagram's length, counted without a clock.
 
 The work is counted by wrapping the two things that cost per byte: the CRC (every checksum
-goes through ``_framing.crc16``) and the search for the next start byte (``_Starts.next``,
-which also checks that each search only runs forward; the look-ahead for known messages
-searches with a regular expression from positions that only grow). Wall-clock speed is measured by
-tools/bench (the worst-case/valid ratio), not asserted here.
+goes through ``_framing.crc16``) and the search for the next start byte (``_Starts.next`` of
+the look-ahead, and the main loop's own ``data.find``, counted on a ``bytes`` subclass; each
+search must run forward only; the look-aheads for known messages and the inner loop's search
+for MAVLink 2 starts use regular expressions from positions that only grow). Wall-clock speed
+is measured by tools/bench (the worst-case/valid ratio), not asserted here.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from collections import Counter
 
 import pytest
 
-from mavroute.link import _framing
+from mavroute.link import _framing, _messages
 from mavroute.link.codec import Codec
 from mavroute.link.events import PositionReport, QueueReport
 
@@ -99,6 +100,32 @@ def test_work_is_linear_in_the_datagram_length(monkeypatch, name):
     assert counts["searched_bytes"] <= 3 * 2 * n, counts
     assert counts["crc_bytes"] <= 3 * 280 * n, counts  # at most one frame (280 bytes) per check
     assert codec.drops["handler_error"] == 0
+
+
+class _CountingBytes(bytes):
+    """bytes whose ``find`` counts its calls and the bytes each reads, and checks that the
+    searches for one start byte only run forward."""
+
+    def find(self, sub, start=0, *args):
+        hit = bytes.find(self, sub, start, *args)
+        last = self.last.get(sub, 0)
+        assert start >= last, f"a search for {sub!r} went backwards ({start} < {last})"
+        self.last[sub] = start
+        self.counts["finds"] += 1
+        self.counts["found_bytes"] += (hit if hit >= 0 else len(self)) - start
+        return hit
+
+
+@pytest.mark.parametrize("name", list(_adversarial()))
+def test_the_main_loop_searches_forward_only_and_reads_each_byte_a_bounded_number_of_times(name):
+    data = _CountingBytes(_adversarial()[name])
+    data.last, data.counts = {}, Counter()
+    frames: list = []
+    table = _framing.CrcTable(_messages.CRC_EXTRAS, _messages.V1_LENGTHS)
+    _framing.parse(data, table, lambda *a: None, frames)
+    n = len(data)
+    assert data.counts["finds"] <= 2 * n, data.counts
+    assert data.counts["found_bytes"] <= 2 * n, data.counts  # one pass per start byte
 
 
 def test_the_work_of_a_resync_grows_linearly_not_quadratically(monkeypatch):

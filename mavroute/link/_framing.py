@@ -335,8 +335,22 @@ def parse(data: bytes, crc_extras: CrcTable, drop: DropCounter, frames: list) ->
     return _parse_from(data, i, crc_extras, drop, frames)
 
 
+_V2_START = re.compile(rb"\xfd[\x00-\xff][\x00\x01]")
+"""A MAVLink 2 start byte followed by valid incompat flags."""
+MAX_FRAME_LEN = HEADER_LEN_V2 + 255 + 2 + SIGNATURE_LEN
+"""The longest frame (MAVLink 2, signed): a candidate this far from the end is complete."""
+
+
 def _parse_from(data: bytes, i: int, crc_extras: CrcTable, drop: DropCounter, frames: list) -> bytes:
-    """:func:`parse` from ``data[i]`` on, any input (``i`` starts a frame or ``i == 0``)."""
+    """:func:`parse` from ``data[i]`` on, any input (``i`` starts a frame or ``i == 0``).
+
+    After a failure the loop is in a run of failures (``failing``) that is already counted,
+    so the candidates that fail in turn cost no count: a short inner loop skips them (a
+    header with invalid incompat flags, a MAVLink 1 length its message cannot have, a bad CRC,
+    an unknown message not at a frame boundary) and hands the first other candidate back to
+    the main loop, which decides it as for any. The inner loop takes only candidates whose
+    longest frame fits in the data, so it never meets a cut header or frame.
+    """
     n = len(data)
     failing = False  # in a run of failures already counted
     inside_until = 0
@@ -351,6 +365,11 @@ def _parse_from(data: bytes, i: int, crc_extras: CrcTable, drop: DropCounter, fr
     crc_extra_of = crc_extras.get
     v1_kind = crc_extras.v1_kind
     crc = crc16
+    whole = n - MAX_FRAME_LEN  # a candidate before this holds any frame it claims
+    # The inner loop looks for MAVLink 2 starts with valid incompat flags only (the others
+    # fail at once), with a search of its own, forward only too.
+    search_v2 = _V2_START.search
+    next_v2_valid = -1
     while i < n:
         stx = data[i]
         if stx == STX_V2:
@@ -362,18 +381,9 @@ def _parse_from(data: bytes, i: int, crc_extras: CrcTable, drop: DropCounter, fr
                     if not failing:
                         drop("not_mavlink", "invalid incompat flags")
                         failing = True
-                    j = i + 1
-                    if next_v1 < j:
-                        next_v1 = find(b"\xfe", j)
-                        if next_v1 < 0:
-                            next_v1 = n
-                    if next_v2 < j:
-                        next_v2 = find(b"\xfd", j)
-                        if next_v2 < 0:
-                            next_v2 = n
-                    i = next_v1 if next_v1 < next_v2 else next_v2
-                    continue
-                flen = HEADER_LEN_V2 + 2 + data[i + 1] + (SIGNATURE_LEN if iflags else 0)
+                    flen = -1
+                else:
+                    flen = HEADER_LEN_V2 + 2 + data[i + 1] + (SIGNATURE_LEN if iflags else 0)
         elif stx == STX_V1:
             flen = 0 if n - i < 2 else HEADER_LEN_V1 + 2 + data[i + 1]
         else:
@@ -392,76 +402,117 @@ def _parse_from(data: bytes, i: int, crc_extras: CrcTable, drop: DropCounter, fr
                 failing = True
             i = j
             continue
-        end = i + flen
-        if flen == 0 or end > n:
-            if next_valid is None:
-                next_valid = _next_valid(data, crc_extras)
-            j = next_valid.first(i + 1)
-            if j >= n:  # a fragment at the tail: keep it unless it lies in a failed frame
-                return data[i:] if i >= inside_until else b""
-            if not failing:
-                drop("truncated", "frame cut by the next one")
-                failing = True
-            i = j
-            continue
-        if stx == STX_V2:
-            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-            crc_end = i + HEADER_LEN_V2 + data[i + 1]
-            crc_extra = crc_extra_of(msgid)
-            reason = "bad_crc"
-        else:
-            msgid = data[i + 5]
-            crc_end = i + HEADER_LEN_V1 + data[i + 1]
-            kind = v1_kind[data[i + 1] << 8 | msgid]
-            crc_extra = crc_extra_of(msgid) if kind else None
-            reason = "bad_length" if kind == V1_BAD_LENGTH else "bad_crc"
-        if crc_extra is None:
-            # We cannot check an unknown message's CRC. Trust its length only outside a
-            # failed frame, at a frame boundary, and when no frame we can check starts
-            # inside it (else it is a fake header in garbage or in a payload).
-            if known_inside is None:
-                known_inside = _known_inside(data, crc_extras)
-            j = i + 1
-            inner = known_inside.hit if known_inside.low <= j <= known_inside.hit else known_inside.first(j)
-            if inner >= end:
-                inner = -1
-            if i >= inside_until and inner < 0 and (end == n or data[end] in (STX_V1, STX_V2)):
+        if flen >= 0:
+            end = i + flen
+            if flen == 0 or end > n:
+                if next_valid is None:
+                    next_valid = _next_valid(data, crc_extras)
+                j = next_valid.first(i + 1)
+                if j >= n:  # a fragment at the tail: keep it unless it lies in a failed frame
+                    return data[i:] if i >= inside_until else b""
+                if not failing:
+                    drop("truncated", "frame cut by the next one")
+                    failing = True
+                i = j
+                continue
+            if stx == STX_V2:
+                msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+                crc_end = i + HEADER_LEN_V2 + data[i + 1]
+                crc_extra = crc_extra_of(msgid)
+                reason = "bad_crc"
+            else:
+                msgid = data[i + 5]
+                crc_end = i + HEADER_LEN_V1 + data[i + 1]
+                kind = v1_kind[data[i + 1] << 8 | msgid]
+                crc_extra = crc_extra_of(msgid) if kind else None
+                reason = "bad_length" if kind == V1_BAD_LENGTH else "bad_crc"
+            if crc_extra is None:
+                # We cannot check an unknown message's CRC. Trust its length only outside a
+                # failed frame, at a frame boundary, and when no frame we can check starts
+                # inside it (else it is a fake header in garbage or in a payload).
+                if known_inside is None:
+                    known_inside = _known_inside(data, crc_extras)
+                j = i + 1
+                inner = known_inside.hit if known_inside.low <= j <= known_inside.hit else known_inside.first(j)
+                if inner >= end:
+                    inner = -1
+                if i >= inside_until and inner < 0 and (end == n or data[end] in (STX_V1, STX_V2)):
+                    failing = False
+                    drop("unknown_message", f"msgid {msgid}")
+                    i = end
+                    continue
+                if not failing:
+                    drop("not_mavlink", f"unknown msgid {msgid} without a frame boundary")
+                    failing = True
+                if inner >= 0:
+                    i = inner
+                    continue
+            elif reason == "bad_crc" and (data[crc_end] | (data[crc_end + 1] << 8)
+                                          == crc(crc_extra, crc(data[i + 1 : crc_end], 0xFFFF))):
                 failing = False
-                drop("unknown_message", f"msgid {msgid}")
+                if stx == STX_V2:
+                    signed = data[i:end] if iflags else None
+                    append(_frame(Frame, (msgid, data[i + 5], data[i + 6], data[i + 10 : crc_end], signed)))
+                else:
+                    append(_frame(Frame, (msgid, data[i + 3], data[i + 4], data[i + 6 : crc_end], None)))
                 i = end
                 continue
-            if not failing:
-                drop("not_mavlink", f"unknown msgid {msgid} without a frame boundary")
-                failing = True
-            if inner >= 0:
-                i = inner
-                continue
-        elif reason == "bad_crc" and (data[crc_end] | (data[crc_end + 1] << 8)
-                                      == crc(crc_extra, crc(data[i + 1 : crc_end], 0xFFFF))):
-            failing = False
-            if stx == STX_V2:
-                signed = data[i:end] if iflags else None
-                append(_frame(Frame, (msgid, data[i + 5], data[i + 6], data[i + 10 : crc_end], signed)))
+            else:  # a bad CRC, or a MAVLink 1 length the message cannot have (no CRC computed)
+                if not failing:
+                    drop(reason, f"msgid {msgid}", data[i + 5] if stx == STX_V2 else data[i + 3])
+                    failing = True
+                if end > inside_until:
+                    inside_until = end
+        # A failure (counted): skip the candidates after it that fail too.
+        j = i + 1
+        while True:
+            if next_v1 < j:
+                next_v1 = find(b"\xfe", j)
+                if next_v1 < 0:
+                    next_v1 = n
+            if next_v2_valid < j:
+                match = search_v2(data, j)
+                next_v2_valid = match.start() if match else n
+            i = next_v1 if next_v1 < next_v2_valid else next_v2_valid
+            if i >= whole:  # near the end: the main loop takes every start byte from here
+                i = whole if whole > j else j
+                break
+            j = i + 1
+            length = data[j]
+            if data[i] == STX_V1:
+                msgid = data[i + 5]
+                kind = v1_kind[length << 8 | msgid]
+                end = i + HEADER_LEN_V1 + 2 + length
+                if kind == V1_BAD_LENGTH:
+                    if end > inside_until:
+                        inside_until = end
+                    continue
+                if kind == V1_UNKNOWN:
+                    if data[end] in (STX_V1, STX_V2):
+                        break  # at a frame boundary: the main loop decides
+                    if known_inside is None:
+                        known_inside = _known_inside(data, crc_extras)
+                    inner = known_inside.hit if known_inside.low <= j <= known_inside.hit else known_inside.first(j)
+                    if inner < end:
+                        break  # a frame inside: the main loop goes there
+                    continue
+                crc_end = end - 2
             else:
-                append(_frame(Frame, (msgid, data[i + 3], data[i + 4], data[i + 6 : crc_end], None)))
-            i = end
-            continue
-        else:  # a bad CRC, or a MAVLink 1 length the message cannot have (no CRC computed)
-            if not failing:
-                drop(reason, f"msgid {msgid}", data[i + 5] if stx == STX_V2 else data[i + 3])
-                failing = True
+                iflags = data[i + 2]
+                crc_extra = crc_extra_of(data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16))
+                if crc_extra is None:
+                    break  # an unknown MAVLink 2 message: the main loop decides
+                crc_end = i + HEADER_LEN_V2 + length
+                end = crc_end + 2 + (SIGNATURE_LEN if iflags else 0)
+                if data[crc_end] | (data[crc_end + 1] << 8) == crc(crc_extra, crc(data[j:crc_end], 0xFFFF)):
+                    break  # a good frame
+                if end > inside_until:
+                    inside_until = end
+                continue
+            if data[crc_end] | (data[crc_end + 1] << 8) == crc(crc_extra_of(msgid), crc(data[j:crc_end], 0xFFFF)):
+                break  # a good frame
             if end > inside_until:
                 inside_until = end
-        j = i + 1
-        if next_v1 < j:
-            next_v1 = find(b"\xfe", j)
-            if next_v1 < 0:
-                next_v1 = n
-        if next_v2 < j:
-            next_v2 = find(b"\xfd", j)
-            if next_v2 < 0:
-                next_v2 = n
-        i = next_v1 if next_v1 < next_v2 else next_v2
     return b""
 
 

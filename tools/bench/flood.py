@@ -1,10 +1,10 @@
-"""Benchmark: notice -> ACK under a flood from one socket, against the same without (issue 9).
+"""Benchmark: recovery under a flood from one socket, against the same without (issue 9).
 
-One real ``mavroute serve`` (its own process), N UAVs reporting GLOBAL_POSITION_INT at 10 Hz
-from N sockets (:mod:`tools.bench.sender`), and a ground station in this process that sends
-attack notices (alternately attack and restore, one UAV after another) and retries each one
-every :data:`RETRY_S` until it is acknowledged, as a real ground station does. Three phases
-in one run, on the same service and swarm:
+One real ``mavroute serve`` (its own process) with :data:`FLOWS` flows, the simulator's swarm
+of N UAVs (:class:`sim.swarm.SimulatedSwarm`, one socket per UAV, telemetry at 10 Hz, in this
+process) that holds the routes the service pushes, and its attacker, which notifies the
+service and retries every :data:`RETRY_S` until acknowledged, as a real ground station does.
+Three phases in one run, on the same service and swarm:
 
 1. no flood: the baseline of the ratios;
 2. a junk flood: one more socket sending random bytes (40..300 per datagram) at
@@ -13,8 +13,11 @@ in one run, on the same service and swarm:
 3. a worst-case flood: one socket sending 64 KB datagrams built to make a resynchronising
    parser work hard (``0xFE 0xF1`` repeated, the datagram of issue 9) at a fixed rate.
 
-Each notice's latency is from its first send to its ACK; the rows give the median and the
-90th percentile, the retries and the ratio to the phase without a flood.
+Each trial is a trial of the recovery benchmark (:func:`tools.bench.recovery.trial`): one
+relay of a flow is destroyed and its notice sent; two latencies are timed from the notice's
+first send, to its ACK and to the last recovered ROUTE_NEXT_HOP received by the UAVs; then
+the UAV is restored. The rows give the median and the 90th percentile of both, the retries,
+and the ratio to the phase without a flood.
 
 Run it alone: ``python -m tools.bench --only flood``.
 """
@@ -31,26 +34,24 @@ import socket
 import sys
 import time
 
-import numpy as np
+from sim.cli import quiet_refusals
+from sim.swarm import SimulatedSwarm, SwarmConfig
 
-from mavroute.link.codec import Codec
-from mavroute.link.events import AttackAck, AttackNotice
-from mavroute.link.transport import open_udp
-
-from .ingest import DATAGRAM_BYTES, Sender
+from .ingest import DATAGRAM_BYTES
 from .learner import progress
 from .machine import REPO
-from .report import Row, Section, fmt
-from .serve import ATTACKER_SYSID, Serve
+from .recovery import ROUTES_TIMEOUT_S, Restorer, choose_flows, trial
+from .report import Row, Section, fmt, percentiles_ms
+from .serve import ATTACKER_SYSID, SERVICE_SYSID, Serve
 
 RATE_HZ = 10
 """Each UAV reports this often."""
+FLOWS = 5
+"""Relayed flows the service routes (each trial destroys one relay of one)."""
 RETRY_S = 0.5
-"""The ground station resends an unanswered notice this often (same seq)."""
-GIVE_UP_S = 15.0
-"""A notice still unanswered after this counts as lost."""
-GAP_S = 0.2
-"""Between one notice's ACK and the next notice."""
+"""The attacker resends an unanswered notice this often (same seq)."""
+MAX_RETRIES = 30
+"""A notice still unanswered after this many retries (15 s) counts as lost."""
 JUNK_RATE_PER_S = 200_000
 """Junk datagrams per second in the junk phase (the issue saw 220k/s; fixed, so that runs
 compare; ``--rate max`` of the flooder sends flat out)."""
@@ -133,153 +134,125 @@ class Flooder:
         return json.loads(out.decode().strip().splitlines()[-1]) if out.strip() else {}
 
 
-# ---------------------------------------------------------------- the ground station
+# ---------------------------------------------------------------- the trials
 
 
-class GroundStation:
-    """Sends notices and waits for their ACK, retrying, from a socket of its own."""
-
-    def __init__(self, service: str):
-        self.service = service
-        self.codec = Codec(ATTACKER_SYSID, 190)
-        self.acked: dict[int, float] = {}
-        self.seq = 0
-        self.endpoint = None
-
-    async def open(self) -> None:
-        self.endpoint = await open_udp(self.service, self._on_datagram)
-
-    def _on_datagram(self, data: bytes, addr) -> None:
-        now = time.perf_counter()
-        for event in self.codec.receive(data, addr):
-            if isinstance(event, AttackAck):
-                self.acked.setdefault(event.seq, now)
-
-    async def notice(self, target: int, state: int) -> tuple[float | None, int]:
-        """(seconds from the first send to the ACK or None, retries)."""
-        self.seq = (self.seq + 1) % 65536
-        seq = self.seq
-        packet = self.codec.encode(AttackNotice(ATTACKER_SYSID, 190, int(time.time() * 1e6),
-                                                seq, target, state))
-        start = time.perf_counter()
-        retries = 0
-        self.endpoint.send(packet)
-        while True:
-            await asyncio.sleep(0.002)
-            if seq in self.acked:
-                return self.acked[seq] - start, retries
-            elapsed = time.perf_counter() - start
-            if elapsed > GIVE_UP_S:
-                return None, retries
-            if elapsed > RETRY_S * (retries + 1):
-                retries += 1
-                self.endpoint.send(self.codec.encode(AttackNotice(
-                    ATTACKER_SYSID, 190, int(time.time() * 1e6), seq, target, state)))
-
-    def close(self) -> None:
-        if self.endpoint is not None:
-            self.endpoint.close()
+def summary(results: list, retries: list[int]) -> dict:
+    """Percentiles (ms) of the ACK and recovery latencies of one phase, retries, losses."""
+    ack = [t.ack_s for t in results if t.ack_s is not None]
+    recovered = [t.latency_s for t in results if t.latency_s is not None]
+    return {"ack": percentiles_ms(ack), "recovery": percentiles_ms(recovered),
+            "retries": sum(retries), "trials": len(results),
+            "ack_lost": len(results) - len(ack), "not_recovered": len(results) - len(recovered),
+            "unreachable": sum(t.unreachable for t in results)}
 
 
-async def phase(gcs: GroundStation, nodes: int, trials: int, first: int) -> dict:
-    """``trials`` notices (attack, restore, attack, ...) about UAVs from ``first`` on."""
-    latencies, retries, lost = [], 0, 0
-    for k in range(trials):
-        target = 1 + (first + k // 2) % nodes
-        latency, tried = await gcs.notice(target, 1 if k % 2 == 0 else 0)
-        retries += tried
-        if latency is None:
-            lost += 1
-        else:
-            latencies.append(latency)
-        await asyncio.sleep(GAP_S)
-    if trials % 2:  # leave the swarm whole
-        await gcs.notice(1 + (first + (trials - 1) // 2) % nodes, 0)
-    a = np.asarray(latencies) if latencies else np.asarray([np.nan])
-    return {"p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
-            "max": float(a.max()), "retries": retries, "lost": lost, "trials": trials}
+async def phase(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random,
+                trials: int) -> dict:
+    """``trials`` attacks on relays, each recovered and then restored."""
+    results, retries = [], []
+    for _ in range(trials):
+        result = await trial(swarm, restorer, rng)
+        notice = next(n for n in reversed(swarm.attacker.notices.values())
+                      if n.attacked_system == result.target)
+        results.append(result)
+        retries.append(notice.retries)
+    return summary(results, retries)
 
 
-async def measure(nodes: int, trials: int) -> dict:
-    serve = Serve(status_s=STATUS_S)
-    sender = Sender(serve.port, nodes)
-    gcs = GroundStation(serve.endpoint)
-    out: dict = {}
+async def measure(nodes: int, trials: int, seed: int = 0) -> dict:
+    flows = choose_flows(nodes, FLOWS, seed)
+    serve = Serve(flows, status_s=STATUS_S)
+    restorer = None
+    out: dict = {"flows": flows}
     try:
         await serve.wait_listening()
-        await sender.start()
-        await gcs.open()
-        # Telemetry for the whole run (stopped at the end).
-        sender.proc.stdin.write(f"3600 {nodes * RATE_HZ}\n".encode())
-        await sender.proc.stdin.drain()
-        await asyncio.sleep(1.0)  # every UAV heard
-        progress(f"flood: {trials} notices without a flood, {nodes} UAVs at {RATE_HZ} Hz")
-        out["none"] = await phase(gcs, nodes, trials, 0)
-        for kind, rate in (("junk", JUNK_RATE_PER_S), ("worst", WORST_RATE_PER_S)):
-            progress(f"flood: {trials} notices under a {kind} flood"
-                     f" ({'flat out' if rate is None else f'{rate}/s'})")
-            flood = Flooder(serve.port, kind, rate)
-            await flood.start()
-            cpu0, t0 = serve.cpu_s(), time.monotonic()
-            try:
-                out[kind] = await phase(gcs, nodes, trials, trials)
-            finally:
-                out[kind]["flooder"] = await flood.stop()
-            out[kind]["service_cpu_share"] = (serve.cpu_s() - cpu0) / (time.monotonic() - t0)
-            await asyncio.sleep(1.0)  # the service's socket drains
-        status = await serve.wait_status_after(time.time())
-        out["drops"] = status.drops
+        config = SwarmConfig(nodes=nodes, seed=seed, service=serve.endpoint,
+                             service_sysid=SERVICE_SYSID, attacker_sysid=ATTACKER_SYSID,
+                             telemetry_hz=RATE_HZ, retry_interval_s=RETRY_S,
+                             max_retries=MAX_RETRIES)
+        async with SimulatedSwarm(config, flows) as swarm:
+            await swarm.wait_routes(ROUTES_TIMEOUT_S)
+            restorer = Restorer(serve.endpoint)
+            await restorer.open()
+            rng = random.Random(seed)
+            progress(f"flood: {trials} attacks without a flood, {nodes} UAVs at {RATE_HZ} Hz")
+            out["none"] = await phase(swarm, restorer, rng, trials)
+            for kind, rate in (("junk", JUNK_RATE_PER_S), ("worst", WORST_RATE_PER_S)):
+                progress(f"flood: {trials} attacks under a {kind} flood"
+                         f" ({'flat out' if rate is None else f'{rate}/s'})")
+                flood = Flooder(serve.port, kind, rate)
+                await flood.start()
+                cpu0, t0 = serve.cpu_s(), time.monotonic()
+                try:
+                    result = await phase(swarm, restorer, rng, trials)
+                finally:
+                    stopped = await flood.stop()
+                out[kind] = {**result, "flooder": stopped}
+                out[kind]["service_cpu_share"] = (serve.cpu_s() - cpu0) / (time.monotonic() - t0)
+                await asyncio.sleep(1.0)  # the service's socket drains
+            status = await serve.wait_status_after(time.time())
+            out["drops"] = status.drops
         return out
     finally:
-        gcs.close()
-        if sender.proc is not None and sender.proc.returncode is None:
-            sender.proc.kill()
-            await sender.proc.wait()
+        if restorer is not None:
+            restorer.close()
         serve.stop()
+
+
+def _latencies(f: dict) -> str:
+    ack, rec = f["ack"], f["recovery"]
+    return (f"notice -> ACK p50 {fmt(ack['p50'])} ms, p90 {fmt(ack['p90'])} ms; notice -> "
+            f"recovered ROUTE_NEXT_HOP p50 {fmt(rec['p50'])} ms, p90 {fmt(rec['p90'])} ms, max "
+            f"{fmt(rec['max'])} ms; {f['retries']} retries, {f['ack_lost']} not acknowledged and "
+            f"{f['not_recovered']} not recovered of {f['trials']}")
+
+
+def _ok(f: dict) -> bool:
+    return (f["ack_lost"] == 0 and f["not_recovered"] == 0
+            and f["ack"]["p90"] <= TARGET_P90_S * 1e3 and f["recovery"]["p90"] <= TARGET_P90_S * 1e3)
 
 
 def rows(m: dict, nodes: int) -> list[Row]:
     base = m["none"]
-    out = [Row(f"flood none, N={nodes}",
-               f"notice -> ACK p50 {fmt(base['p50'] * 1e3)} ms, p90 {fmt(base['p90'] * 1e3)} ms, "
-               f"max {fmt(base['max'] * 1e3)} ms; {base['retries']} retries, {base['lost']} lost "
-               f"of {base['trials']}",
-               f"p90 <= {TARGET_P90_S:g} s", base["lost"] == 0 and base["p90"] <= TARGET_P90_S,
-               "the baseline")]
+    target = f"p90 <= {TARGET_P90_S:g} s (ACK and recovery), none lost"
+    out = [Row(f"flood none, N={nodes}", _latencies(base), target, _ok(base), "the baseline")]
     names = {"junk": "flood junk", "worst": "flood 64 KB worst case"}
     for kind in ("junk", "worst"):
         f = m[kind]
         flood = f.get("flooder", {})
         what = (f"{fmt(flood.get('rate', 0))} junk datagrams/s" if kind == "junk"
                 else f"{fmt(flood.get('rate', 0))} x 64 KB/s")
-        ratio50, ratio90 = f["p50"] / base["p50"], f["p90"] / base["p90"]
+        ratio = (f"recovery p50 {f['recovery']['p50'] / base['recovery']['p50']:.2f}x, p90 "
+                 f"{f['recovery']['p90'] / base['recovery']['p90']:.2f}x; ACK p50 "
+                 f"{f['ack']['p50'] / base['ack']['p50']:.2f}x, p90 "
+                 f"{f['ack']['p90'] / base['ack']['p90']:.2f}x no flood")
         out.append(Row(
             f"{names[kind]}, N={nodes}",
-            f"notice -> ACK p50 {fmt(f['p50'] * 1e3)} ms, p90 {fmt(f['p90'] * 1e3)} ms, max "
-            f"{fmt(f['max'] * 1e3)} ms; {f['retries']} retries, {f['lost']} lost of "
-            f"{f['trials']}; {what} sent from one socket, service on "
-            f"{f['service_cpu_share']:.0%} of a core",
-            f"p90 <= {TARGET_P90_S:g} s, 0 lost",
-            f["lost"] == 0 and f["p90"] <= TARGET_P90_S,
-            f"p50 {ratio50:.2f}x, p90 {ratio90:.2f}x no flood"))
+            f"{_latencies(f)}; {what} sent from one socket, service on "
+            f"{f['service_cpu_share']:.0%} of a core", target, _ok(f), ratio))
     return out
 
 
 def flood(nodes: int = 100, trials: int = 20) -> Section:
     """The flood benchmark: rows for no flood, a junk flood and a worst-case flood."""
     start = time.monotonic()
+    quiet_refusals()
     m = asyncio.run(measure(nodes, trials))
     out = rows(m, nodes)
     detail = (
-        f"One `mavroute serve --sysid 251`; {nodes} UAVs at {RATE_HZ} Hz "
-        f"({nodes * RATE_HZ:,} GLOBAL_POSITION_INT/s from {nodes} sockets, "
-        f"`tools.bench.sender`); a ground station (this process) sends {m['none']['trials']} "
-        f"notices per phase (attack and restore in turn), retrying every {RETRY_S:g} s, "
-        f"{GAP_S:g} s between one ACK and the next notice. The flooder is one socket in its "
-        f"own process at niceness {FLOODER_NICE}: random 40..300-byte datagrams at "
-        f"{JUNK_RATE_PER_S:,}/s, "
-        f"or {WORST_RATE_PER_S} 64 KB `0xFE 0xF1` datagrams a second. Scaled to this 2-core "
-        f"machine (the issue's run: 250 UAVs, 220k junk datagrams/s).\n\n"
+        f"One `mavroute serve --sysid {SERVICE_SYSID}` with {len(m['flows'])} flows "
+        f"({', '.join(f'{a}->{b}' for a, b in m['flows'])}); `SimulatedSwarm` N={nodes} in "
+        f"this process, static, telemetry {RATE_HZ} Hz ({nodes * RATE_HZ:,} GLOBAL_POSITION_INT "
+        f"and as many QUEUE_STATUS a second from {nodes} sockets), holding the routes the "
+        f"service pushes. Per phase {m['none']['trials']} trials as in the recovery benchmark: "
+        f"a relay of a flow is destroyed, its notice sent (retried every {RETRY_S:g} s until "
+        f"acknowledged), and two latencies timed from the notice's first send: to its ACK, and "
+        f"to the last recovered ROUTE_NEXT_HOP received by the UAVs; then the UAV is restored. "
+        f"The flooder is one socket in its own process at niceness {FLOODER_NICE}: random "
+        f"40..300-byte datagrams at {JUNK_RATE_PER_S:,}/s, or {WORST_RATE_PER_S} 64 KB "
+        f"`0xFE 0xF1` datagrams a second. Scaled to this 2-core machine (the issue's run: 250 "
+        f"UAVs, 220k junk datagrams/s).\n\n"
         + "".join(f"- {r.name}: {r.figure} ({r.ratio}).\n" for r in out)
         + f"- The service's drop counters at the end: {m['drops'] or 'none'} (`flood`: "
           f"dropped unread because the source had too much waiting).\n")

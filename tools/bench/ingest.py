@@ -57,17 +57,30 @@ DATAGRAM_BYTES = 65_507
 
 
 def worst_case_datagrams() -> dict[str, bytes]:
-    """64 KB datagrams built to make a resynchronising parser work hard."""
+    """64 KB datagrams built to make a resynchronising parser work hard, and the densest
+    valid ones."""
     position = Codec(3, 1).encode(PositionReport(3, 1, 0, 473977420, 85455940, 488000))
     bad_crc = position[:-2] + bytes([position[-2] ^ 0xFF, position[-1]])
+    signed = Codec(3, 1, signing_key=bytes(32)).encode(
+        PositionReport(3, 1, 0, 473977420, 85455940, 488000))
     patterns = {
         "0xFE 0xF1 (issue 9)": bytes([0xFE, 0xF1]),
         "0xFE run": b"\xfe",
+        "0xFD run": b"\xfd",
         "0xFD 0xFD 0 0": bytes([0xFD, 0xFD, 0, 0]),
         "MAVLink 1 AUTOPILOT_VERSION headers, bad CRCs": bytes([0xFE, 0x94]),
         "MAVLink 1 HEARTBEAT headers, bad CRCs": bytes([0xFE, 0x00]),
+        # Every third byte a v1 header of a known message with a length it can have: the
+        # densest v1 headers that need a CRC each (the length rule refuses the rest).
+        "MAVLink 1 AUTOPILOT_VERSION headers of its length, bad CRCs": bytes([0xFE, 78, 148]),
+        "MAVLink 1 HEARTBEAT headers of its length, bad CRCs": bytes([0xFE, 9, 0]),
+        "MAVLink 1 GLOBAL_POSITION_INT headers of its length, bad CRCs": bytes([0xFE, 28, 33]),
+        # Every fifth byte a v2 HEARTBEAT header (msgid 0 0 0) claiming 255 bytes.
+        "MAVLink 2 HEARTBEAT headers claiming 255 bytes, bad CRCs": bytes([0xFD, 0xFF, 0, 0, 0]),
         "GLOBAL_POSITION_INT with bad CRCs": bad_crc,
         "GLOBAL_POSITION_INT each cut by the next": position[:-5],
+        "signed GLOBAL_POSITION_INT, signatures cut off": signed[:-13],
+        "signed GLOBAL_POSITION_INT, half the signature": signed[:-6],
     }
     return {name: (p * (DATAGRAM_BYTES // len(p) + 1))[:DATAGRAM_BYTES] for name, p in patterns.items()}
 
