@@ -486,13 +486,14 @@ class UdpEndpoint:
     def _on_batch(self, batch: list) -> None:
         """Count, learn the peers (udpin) and hand the whole round to the batch handler."""
         self.datagrams_in += len(batch)
+        size = 0
         if self.endpoint.mode == "udpin":
             peers = self.peers
             now = time.monotonic()
             move_to_end = peers.move_to_end
             last = None
             for data, addr in batch:
-                self.bytes_in += len(data)
+                size += len(data)
                 if addr != last:  # a run from one source: learn it once
                     peers[addr] = now
                     move_to_end(addr)
@@ -500,7 +501,9 @@ class UdpEndpoint:
             while len(peers) > MAX_PEERS:
                 peers.popitem(last=False)
         else:
-            self.bytes_in += sum(len(data) for data, _ in batch)
+            for data, _ in batch:
+                size += len(data)
+        self.bytes_in += size
         try:
             self._on_batch_cb(batch)
         except Exception:  # noqa: BLE001 - a handler bug must not stop the endpoint

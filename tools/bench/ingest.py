@@ -128,6 +128,82 @@ def worst_case_row(w: dict) -> Row:
                f"{w['ratio']:.2f}x a valid 64 KB datagram")
 
 
+PIPELINE_ROUND = 1000
+"""Datagrams waiting in the socket per round of the side-by-side measurement (the endpoint
+reads up to MAX_READ_PER_WAKEUP per wakeup: a saturated service reads full rounds)."""
+PIPELINE_ROUNDS = 40
+
+
+def pipeline_ratio(data: list[bytes], rounds: int = PIPELINE_ROUNDS) -> dict:
+    """CPU per datagram of the service's ingest path against pymavlink's ``parse_buffer``,
+    side by side in this process, interleaved round by round.
+
+    The service's path is its own code on a real loopback socket: ``len(data)`` sockets (one
+    per UAV) fill the socket with :data:`PIPELINE_ROUND` datagrams, then the endpoint
+    (:class:`mavroute.link.transport.UdpEndpoint`, the service's receive rounds) reads and
+    hands them to the engine (:meth:`Engine.receive_many`: framing, CRC, decode with the
+    plausibility checks, the node table), as ``mavroute serve`` does when it is busy; only
+    the event loop's wakeup is left out. Timed with ``process_time`` (the recvfrom system
+    calls included), the sends excluded. Then ``parse_buffer`` parses the same datagrams,
+    one per call.
+    """
+    import socket
+
+    from mavroute.control.engine import Engine, ServiceConfig
+    from mavroute.geo import LocalFrame
+    from mavroute.link import transport
+    from sim.swarm import DEFAULT_ORIGIN
+
+    async def run() -> dict:
+        engine = Engine(ServiceConfig(origin=LocalFrame(*DEFAULT_ORIGIN), sysid=251))
+        handled = [0]
+        clock = [1000.0]
+
+        def on_batch(items):
+            handled[0] += len(items)
+            clock[0] += 0.001
+            engine.receive_many(items, clock[0])
+
+        endpoint = await transport.open_udp("udpin:127.0.0.1:0", None, on_batch=on_batch,
+                                            receive_buffer_bytes=8 << 20)
+        asyncio.get_running_loop().remove_reader(endpoint._sock.fileno())  # rounds by hand
+        port = endpoint.local_address[1]
+        socks = []
+        mav = common.MAVLink(None)
+        service_s = parse_s = 0.0
+        count = decoded = 0
+        try:
+            for _ in data:
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                sock.connect(("127.0.0.1", port))
+                socks.append(sock)
+            n = len(data)
+            for _ in range(rounds):
+                for k in range(PIPELINE_ROUND):
+                    socks[k % n].send(data[k % n])
+                before = handled[0]
+                start = time.process_time()
+                while handled[0] - before < PIPELINE_ROUND:
+                    endpoint._round()
+                service_s += time.process_time() - start
+                start = time.process_time()
+                for k in range(PIPELINE_ROUND):
+                    decoded += len(mav.parse_buffer(data[k % n]) or ())
+                parse_s += time.process_time() - start
+                count += PIPELINE_ROUND
+        finally:
+            endpoint.close()
+            for sock in socks:
+                sock.close()
+        return {"service_us": service_s / count * 1e6, "parse_buffer_us": parse_s / count * 1e6,
+                "datagrams": count, "events": engine.codec.decoded["GLOBAL_POSITION_INT"],
+                "parsed": decoded, "drops": dict(engine.drops())}
+
+    m = asyncio.run(run())
+    m["ratio"] = m["parse_buffer_us"] / m["service_us"]
+    return m
+
+
 def parse_buffer_rate(data: list[bytes], seconds: float) -> dict:
     """Messages pymavlink's ``parse_buffer`` decodes, one datagram per call, per second of
     wall time (``wall``) and per CPU-second of this process (``cpu``)."""
@@ -252,15 +328,19 @@ def rows(m: dict, baseline: dict, nodes: int) -> list[Row]:
                f">= {TARGET_PER_S:,}/s", rate >= TARGET_PER_S,
                f"{rate / baseline['wall']:.2f}x pymavlink parse_buffer ({fmt(baseline['wall'])}/s "
                f"wall)")
-    per_cpu = rate / share
-    ratio = per_cpu / baseline["cpu"]
-    versus = Row("ingest / parse_buffer",
-                 f"the service {fmt(per_cpu)} GLOBAL_POSITION_INT per CPU-second (socket to node "
-                 f"table), pymavlink parse_buffer {fmt(baseline['cpu'])} per CPU-second "
-                 f"(parsing alone), both in the flat-out run",
-                 f">= {PARSE_BUFFER_RATIO:g}x", ratio >= PARSE_BUFFER_RATIO,
-                 f"{ratio:.2f}x per CPU-second ({rate / baseline['wall']:.2f}x wall)")
-    return [swarm, flat, versus]
+    return [swarm, flat]
+
+
+def versus_row(p: dict) -> Row:
+    """The side-by-side row (:func:`pipeline_ratio`)."""
+    return Row("ingest / parse_buffer",
+               f"{fmt(p['service_us'])} µs CPU per GLOBAL_POSITION_INT datagram through the "
+               f"service's path (socket, receive rounds, framing, CRC, decode with plausibility "
+               f"checks, node table), {fmt(p['parse_buffer_us'])} µs through pymavlink "
+               f"parse_buffer (parsing alone); {p['datagrams']:,} datagrams each, interleaved, "
+               f"this process",
+               f">= {PARSE_BUFFER_RATIO:g}x", p["ratio"] >= PARSE_BUFFER_RATIO,
+               f"{p['ratio']:.2f}x parse_buffer's rate")
 
 
 def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
@@ -272,9 +352,14 @@ def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
     baseline = parse_buffer_rate(data, baseline_s)
     m = asyncio.run(measure(flows, nodes, paced_s, blast_s))
     stages = ingest_stages_us(datagrams(nodes))
+    progress("ingest: the service's path against parse_buffer, side by side")
+    pipeline = pipeline_ratio(data)
+    if pipeline["events"] != pipeline["datagrams"] or pipeline["parsed"] != pipeline["datagrams"]:
+        raise RuntimeError(f"the side-by-side run did not decode every datagram: {pipeline}")
     progress("ingest: 64 KB worst-case datagrams against a valid one")
     worst = worst_case_ratio()
-    out = rows(m, baseline, nodes) + [worst_case_row(worst)]
+    out = rows(m, baseline, nodes) + [versus_row(pipeline), worst_case_row(worst)]
+    per_cpu = m["rate"] / m["cpu_share"]
     detail = (
         f"Sender: `python -m tools.bench.sender` at niceness {SENDER_NICE}, {nodes} sockets, "
         f"one pre-encoded MAVLink 2 "
@@ -282,9 +367,16 @@ def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
         f"with {len(flows)} flows, status line every {STATUS_S:g} s.\n\n"
         f"- pymavlink `parse_buffer` (pymavlink.dialects.v20.common, one datagram per call, "
         f"this process): {fmt(baseline['wall'])} messages/s wall, {fmt(baseline['cpu'])} per "
-        f"CPU-second. It {PARSE_BUFFER_DOES}. The service {SERVICE_DOES}. The ratio is taken "
-        f"per CPU-second on both sides, so that other load on the machine (and a sender that "
-        f"cannot keep the service busy) does not move it; wall rates are given too.\n"
+        f"CPU-second. It {PARSE_BUFFER_DOES}. The service {SERVICE_DOES}.\n"
+        f"- Side by side in this process (the row ingest / parse_buffer): {fmt(pipeline['service_us'])} "
+        f"against {fmt(pipeline['parse_buffer_us'])} µs CPU per datagram, {pipeline['ratio']:.2f}x, "
+        f"over {pipeline['datagrams']:,} datagrams in rounds of {PIPELINE_ROUND} (a busy "
+        f"service's rounds). End to end in the flat-out window the service decoded "
+        f"{fmt(per_cpu)} per CPU-second, {per_cpu / baseline['cpu']:.2f}x parse_buffer's "
+        f"{fmt(baseline['cpu'])} per CPU-second: that figure is the service's capacity only when "
+        f"the sender keeps it busy (it received {(m['done'].rx - m['after'].rx) / max(m['blast']['sent'], 1):.0%} "
+        f"of what was sent; a sender-bound service wakes for a few datagrams at a time and pays "
+        f"each wakeup's fixed cost over fewer of them).\n"
         f"- At {SWARM_RATE_PER_S:,}/s for {paced_s:g} s: {out[0].figure}.\n"
         f"- Flat out for {blast_s:g} s: the sender sent {m['blast']['sent']:,} "
         f"datagrams ({fmt(m['blast']['rate'])}/s); the service decoded {fmt(m['rate'])}/s in "
