@@ -40,7 +40,16 @@ from sim.swarm import SimulatedSwarm, SwarmConfig
 from .ingest import DATAGRAM_BYTES
 from .learner import progress
 from .machine import REPO
-from .recovery import ROUTES_TIMEOUT_S, Restorer, choose_flows, trial
+from .recovery import (
+    ROUTES_TIMEOUT_S,
+    TRIAL_TIMEOUT_S,
+    Restorer,
+    Trial,
+    choose_flows,
+    recovery_s,
+    relays,
+    source_versions,
+)
 from .report import Row, Section, fmt, percentiles_ms
 from .serve import ATTACKER_SYSID, SERVICE_SYSID, Serve
 
@@ -147,17 +156,52 @@ def summary(results: list, retries: list[int]) -> dict:
             "unreachable": sum(t.unreachable for t in results)}
 
 
+RESTORE_TIMEOUT_S = 30.0
+"""Deadline for the swarm to be whole again after a restore, under a flood."""
+
+
+async def trial(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random
+                ) -> tuple[Trial, int, bool]:
+    """One attack and its recovery, timed as :func:`tools.bench.recovery.trial` times them,
+    then the restore that undoes it; (the trial, the notice's retries, whether the swarm was
+    whole again within :data:`RESTORE_TIMEOUT_S`). Unlike the recovery benchmark, a slow
+    restore under a flood is counted, not fatal."""
+    target = rng.choice(relays(swarm))
+    record = swarm.attack(targets=[target])
+    try:
+        await swarm.wait_recovered(TRIAL_TIMEOUT_S)
+        await swarm.wait_acked(TRIAL_TIMEOUT_S)
+    except TimeoutError:
+        pass  # reported as not recovered (or not acknowledged)
+    notice = next(n for n in reversed(swarm.attacker.notices.values())
+                  if n.attacked_system == target)
+    ack_s = None if notice.acked_s is None else notice.acked_s - notice.first_sent_s
+    flows = [r for r in record.clock.flows.values() if r.hit]
+    unreachable = sum(r.recovered_s is None and r.unreachable_s is not None for r in flows)
+    result = Trial(target, len(flows), recovery_s(record), ack_s, unreachable)
+    swarm.uavs[target].silent = False
+    newest = max(source_versions(swarm))
+    whole = await restorer.restore(target)
+    try:
+        await swarm.until(lambda: min(source_versions(swarm)) > newest, RESTORE_TIMEOUT_S,
+                          f"the recompute after restoring uav {target}")
+        await swarm.wait_routes(RESTORE_TIMEOUT_S)
+    except TimeoutError:
+        whole = False
+    await asyncio.sleep(rng.uniform(0.0, 0.1))
+    return result, notice.retries, whole
+
+
 async def phase(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random,
                 trials: int) -> dict:
     """``trials`` attacks on relays, each recovered and then restored."""
-    results, retries = [], []
+    results, retries, slow = [], [], 0
     for _ in range(trials):
-        result = await trial(swarm, restorer, rng)
-        notice = next(n for n in reversed(swarm.attacker.notices.values())
-                      if n.attacked_system == result.target)
+        result, tried, whole = await trial(swarm, restorer, rng)
         results.append(result)
-        retries.append(notice.retries)
-    return summary(results, retries)
+        retries.append(tried)
+        slow += not whole
+    return {**summary(results, retries), "slow_restores": slow}
 
 
 async def measure(nodes: int, trials: int, seed: int = 0) -> dict:
@@ -205,7 +249,9 @@ def _latencies(f: dict) -> str:
     return (f"notice -> ACK p50 {fmt(ack['p50'])} ms, p90 {fmt(ack['p90'])} ms; notice -> "
             f"recovered ROUTE_NEXT_HOP p50 {fmt(rec['p50'])} ms, p90 {fmt(rec['p90'])} ms, max "
             f"{fmt(rec['max'])} ms; {f['retries']} retries, {f['ack_lost']} not acknowledged and "
-            f"{f['not_recovered']} not recovered of {f['trials']}")
+            f"{f['not_recovered']} not recovered of {f['trials']}"
+            + (f" ({f['slow_restores']} restores not whole within {RESTORE_TIMEOUT_S:g} s)"
+               if f["slow_restores"] else ""))
 
 
 def _ok(f: dict) -> bool:
