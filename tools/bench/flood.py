@@ -221,18 +221,22 @@ async def measure(nodes: int, trials: int, seed: int = 0) -> dict:
             await restorer.open()
             rng = random.Random(seed)
             progress(f"flood: {trials} attacks without a flood, {nodes} UAVs at {RATE_HZ} Hz")
+            jobs = len(serve.attack_recompute_ms())
             out["none"] = await phase(swarm, restorer, rng, trials)
+            out["none"]["jobs_ms"] = percentiles_ms([x / 1e3 for x in serve.attack_recompute_ms()[jobs:]])
             for kind, rate in (("junk", JUNK_RATE_PER_S), ("worst", WORST_RATE_PER_S)):
                 progress(f"flood: {trials} attacks under a {kind} flood"
                          f" ({'flat out' if rate is None else f'{rate}/s'})")
                 flood = Flooder(serve.port, kind, rate)
                 await flood.start()
+                jobs = len(serve.attack_recompute_ms())
                 cpu0, t0 = serve.cpu_s(), time.monotonic()
                 try:
                     result = await phase(swarm, restorer, rng, trials)
                 finally:
                     stopped = await flood.stop()
-                out[kind] = {**result, "flooder": stopped}
+                out[kind] = {**result, "flooder": stopped, "jobs_ms": percentiles_ms(
+                    [x / 1e3 for x in serve.attack_recompute_ms()[jobs:]])}
                 out[kind]["service_cpu_share"] = (serve.cpu_s() - cpu0) / (time.monotonic() - t0)
                 await asyncio.sleep(1.0)  # the service's socket drains
             status = await serve.wait_status_after(time.time())
@@ -300,6 +304,10 @@ def flood(nodes: int = 100, trials: int = 20) -> Section:
         f"`0xFE 0xF1` datagrams a second. Scaled to this 2-core machine (the issue's run: 250 "
         f"UAVs, 220k junk datagrams/s).\n\n"
         + "".join(f"- {r.name}: {r.figure} ({r.ratio}).\n" for r in out)
+        + "- The attack recompute jobs (learner and delay matrix, in the service's worker "
+          "thread, from its log), p50 / p90 ms: " + ", ".join(
+              f"{kind} {fmt(m[kind]['jobs_ms']['p50'])} / {fmt(m[kind]['jobs_ms']['p90'])}"
+              for kind in ("none", "junk", "worst")) + ".\n"
         + f"- The service's drop counters at the end: {m['drops'] or 'none'} (`flood`: "
           f"dropped unread because the source had too much waiting).\n")
     return Section("Flood", out, detail, time.monotonic() - start)

@@ -387,8 +387,9 @@ def ingest(flows, nodes: int = 250, paced_s: float = 10.0, blast_s: float = 4.0,
         f"- Per datagram (CPU µs): the service spends {fmt(1e6 * m['cpu_share'] / m['rate'])} "
         f"in the flat-out window; in this process its codec takes {fmt(stages['codec'])} "
         f"and codec plus router and swarm {fmt(stages['codec + router'])}; pymavlink's "
-        f"parse_buffer {fmt(1e6 / baseline['cpu'])}. The rest is the event loop, asyncio's "
-        f"datagram transport and the endpoint's bookkeeping.\n"
+        f"parse_buffer {fmt(1e6 / baseline['cpu'])} (the stages are one call per datagram; the "
+        f"service applies a round at a time). The rest is the socket reads, the endpoint's "
+        f"rounds and the event loop's wakeups.\n"
         f"- Worst case (codec alone, this process, least CPU time of 5): "
         + ", ".join(f"{name} {fmt(t * 1e3)} ms" for name, t in worst["times_s"].items())
         + f"; {worst['valid_bytes']:,} bytes of valid GLOBAL_POSITION_INT "
