@@ -24,6 +24,14 @@ holds:
 
 Each candidate start costs one header read and at most one CRC per pass (main loop and two
 look-aheads), over at most one frame (280 bytes).
+
+Cheap rejections
+----------------
+A MAVLink 1 frame of a known message whose length that message cannot have (MAVLink 1 never
+trims a payload: a sender writes the base fields or all of them) is refused from its header,
+before any CRC (``bad_length``). And once a run of failures is counted, a short inner loop
+passes over the candidates that fail too, without the main loop's bookkeeping: a dense run
+of fake headers costs little more than its CRCs.
 """
 
 from __future__ import annotations
