@@ -8,7 +8,11 @@ time between it and the world:
   go out, and the engine's outbox says whether to wake the recompute task or the timer;
 - one task runs recomputes, one at a time, each in a worker thread (the delay matrix, the
   learner and the optimality gap of the log line, the gap after the new routes are sent) so
-  that ingestion keeps draining while the learner works;
+  that ingestion keeps draining while the learner works. A job of a few flows (an attack
+  usually cuts one or two) with the built-in learner first runs on the event loop within
+  :data:`INLINE_BUDGET_S` of CPU time, which spares the two thread hand-offs on the way to
+  the recovered routes; one that needs more is abandoned there and run in the worker thread
+  (ingestion waits at most the budget and one episode);
 - one task sleeps until the engine's next deadline (timeouts, link check, debounce, repeats,
   refresh), the tlog flush or the status line, or until ingestion brings a deadline forward;
 - with ``state_dir``, one task saves the state (:mod:`mavroute.state`) after every change that
@@ -65,6 +69,7 @@ from .control.engine import (
     ServiceConfig,
 )
 from .control.outgoing import Outgoing
+from .control.recompute import OverBudget, RecomputeJob
 from .http import HttpServer
 from .link.events import ACCEPTED, DUPLICATE, AttackAck
 from .link.tlog import TlogWriter, packet_length
@@ -90,6 +95,11 @@ MAX_TASK_RESTARTS = 5
 TASK_RESTART_WINDOW_S = 60.0
 """A task that dies is restarted at once, at most MAX_TASK_RESTARTS times in this window;
 once more and the service stops with an error (``mavroute serve`` exits 1)."""
+INLINE_MAX_FLOWS = 4
+"""A recompute of at most this many flows (an attack usually cuts one or two) is small."""
+INLINE_BUDGET_S = 0.005
+"""CPU time a small recompute (a built-in learner, not a drift check) may take on the event
+loop before it moves to the worker thread (0: never on the loop)."""
 MAX_HELD_ACKS = 4096
 """ACKs waiting for the disk; beyond this the oldest is dropped (its sender retries)."""
 
@@ -140,6 +150,8 @@ class RoutingService:
     counters : collections.Counter
         ``datagrams_in``, ``messages_out``, ``send_failed``, ``encode_failed``,
         ``handler_errors`` (events dropped by an internal error), ``recompute_failed``,
+        ``recomputes_inline`` (small recomputes done on the event loop),
+        ``recomputes_over_budget`` (small ones moved to the worker thread),
         ``timer_errors``, ``tlog_unrecorded``, ``tlog_failed`` (a tlog write refused: recording
         stopped), and with a state directory ``state_saves``,
         ``state_save_failed`` (state.json refused: the ACKs it holds wait), ``q_saves``,
@@ -181,6 +193,8 @@ class RoutingService:
         self._timer_wake = asyncio.Event()
         self._timer_due_s = -math.inf  # the deadline the timer task sleeps towards
         self._executor: ThreadPoolExecutor | None = None
+        self.inline_budget_s = INLINE_BUDGET_S
+        """CPU seconds a small recompute may run on the event loop (0: always the worker)."""
         self._started = False
         self._errors = LogLimiter(logger)
         self._store: StateStore | None = None
@@ -537,6 +551,21 @@ class RoutingService:
             return fn()
         return await asyncio.get_running_loop().run_in_executor(self._executor, fn)
 
+    async def _run_job(self, job: RecomputeJob):
+        """Run ``job``: on the event loop within :attr:`inline_budget_s` when it is small and
+        its learner can be stopped between episodes, else (or once over budget) in the
+        worker thread."""
+        if (self._executor is not None and self.inline_budget_s > 0 and job.interruptible
+                and len(job.flows) <= INLINE_MAX_FLOWS and job.drift is None):
+            try:
+                result = job.run(budget_s=self.inline_budget_s)
+            except OverBudget:
+                self.counters["recomputes_over_budget"] += 1
+            else:
+                self.counters["recomputes_inline"] += 1
+                return result
+        return await self._in_worker(job.run)
+
     async def _recompute_loop(self) -> None:
         """Run every due recompute, one at a time, when the engine says one may be due."""
         engine = self.engine
@@ -545,7 +574,7 @@ class RoutingService:
             self._wake.clear()
             while (job := engine.start_recompute(self.clock())) is not None:
                 try:
-                    result = await self._in_worker(job.run)
+                    result = await self._run_job(job)
                 except asyncio.CancelledError:
                     engine.abandon(job)
                     raise
@@ -741,12 +770,48 @@ async def serve(config: ServiceConfig, stop: asyncio.Event | None = None) -> Rou
     return service
 
 
+HEAP_MMAP_THRESHOLD_BYTES = 32 << 20
+HEAP_TRIM_THRESHOLD_BYTES = 64 << 20
+
+
+def keep_freed_heap(mmap_threshold_bytes: int = HEAP_MMAP_THRESHOLD_BYTES,
+                    trim_threshold_bytes: int = HEAP_TRIM_THRESHOLD_BYTES) -> bool:
+    """Ask glibc's malloc to serve blocks up to ``mmap_threshold_bytes`` from its heap and to
+    keep up to ``trim_threshold_bytes`` of freed memory there instead of returning it.
+
+    A recompute allocates and frees a few n x n float matrices per flow (0.5 MB each at
+    N = 250). By default glibc maps such a block fresh from the kernel or trims the freed
+    heap, so every new matrix pays a page fault per 4 KiB page on first touch; reused heap
+    memory pays none. Process-wide, so only ``mavroute serve`` (:func:`run_service`) calls it.
+
+    Returns
+    -------
+    bool
+        True when both settings were taken; False elsewhere than glibc (nothing changes).
+    """
+    import ctypes
+    import ctypes.util
+
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # malloc.h
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, int(mmap_threshold_bytes))
+                and mallopt(M_TRIM_THRESHOLD, int(trim_threshold_bytes)))
+
+
 def run_service(config: ServiceConfig) -> int:
     """``mavroute serve``: run until SIGINT or SIGTERM, then stop cleanly; returns 0, or 1
     when the service stopped itself on an internal failure (logged).
 
+    The process's malloc keeps freed matrices for reuse (:func:`keep_freed_heap`).
+
     Raises OSError (naming the endpoint) when the socket cannot be opened.
     """
+    keep_freed_heap()
+
     async def main() -> RoutingService:
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()

@@ -172,6 +172,72 @@ def test_warm_start_removes_dead_actions_and_keeps_the_rest():
     assert dead not in after.path
 
 
+@pytest.mark.parametrize("tighten", [True, False])
+def test_warm_start_is_fresh_where_either_table_has_no_action_else_the_kept_value(tighten):
+    rng = np.random.default_rng(3)
+    learned = -rng.random((30, 30))
+    fresh = -rng.random((30, 30))
+    learned[rng.random((30, 30)) < 0.4] = -INF       # gone actions, and new ones
+    fresh[rng.random((30, 30)) < 0.4] = -INF
+    learned[0, :3] = np.nan                          # a corrupt value: fresh where fresh is -inf
+    fresh[0, 0] = -INF
+    mdp = RoutingMDP(np.where(np.isfinite(fresh), 1e-3, INF), 29)
+    kept = np.minimum(learned, fresh) if tighten else learned
+    either = np.isneginf(learned) | np.isneginf(fresh)
+    expected = np.where(either, fresh, kept)
+    got = warm_start_q(QTable(learned, 29, "objective", "sarsa-lambda"), mdp, fresh, tighten)
+    np.testing.assert_array_equal(got, expected)
+    assert got is not learned and got is not fresh
+
+
+def test_learn_route_calls_after_episode_and_stops_or_abandons_on_its_word():
+    d = generate(20, seed=2).topology().delay_s
+    seen = []
+    res = learn_route(d, 0, 19, params=PAPER, episodes=5,
+                      after_episode=lambda q: seen.append(q.shape) or False)
+    assert len(seen) == res.episodes == 5
+    stopped = learn_route(d, 0, 19, params=PAPER, episodes=5, after_episode=lambda q: True)
+    assert stopped.episodes == 1 and not stopped.converged
+
+    class Abandon(Exception):
+        pass
+
+    def abandon(q):
+        raise Abandon
+
+    with pytest.raises(Abandon):
+        learn_route(d, 0, 19, after_episode=abandon)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_rule_checks_exactly_the_pairs_the_whole_bound_matrix_names(seed):
+    """The stopping rule builds the bound of best_through row by row; the pairs it finds
+    below their backup are those the whole matrix finds, in the same order."""
+    from mavroute.rl.certified import best_through, underestimated_pairs
+
+    topo = generate(40, seed=seed).topology()
+    rng = np.random.default_rng(seed)
+    found = 0
+    for _ in range(5):
+        s, d = (int(i) for i in rng.choice(40, 2, replace=False))
+        mdp = RoutingMDP(topo.delay_s, d)
+        # Q*: exact, so the greedy path is optimal and stable; then lower some pairs.
+        q_values = mdp.reward_matrix - 100.0 * delays_to(mdp.delay_s, d)[None, :]
+        q_values[~mdp.actions] = -INF
+        path = greedy_path(q_values, s, d)
+        lowered = np.isfinite(q_values) & (rng.random(q_values.shape) < 0.3)
+        lowered[path[:-1], path[1:]] = False
+        q_values[lowered] -= 1.0
+        verdict = StoppingRule(mdp, s, TUNED).check(q_values)
+        assert greedy_path(q_values, s, d) == path and verdict.tol > 0
+        threshold = float(mdp.rewards(path).sum()) - verdict.tol
+        whole = underestimated_pairs(q_values, mdp, 1.0, verdict.tol,
+                                     best_through(mdp, s) >= threshold)
+        assert verdict.repairs == whole and verdict.stop == (not whole)
+        found += len(whole)
+    assert found  # the check had pairs to find
+
+
 def test_warm_start_for_another_destination_is_rejected():
     d = line(1e-4, 1e-4)
     q_table = learn_route(d, 0, 2).q_table

@@ -418,6 +418,43 @@ def test_learner_without_a_path_falls_back_to_dijkstra_and_says_so():
     assert router.counters["learner_fallbacks"] == 1
 
 
+def test_a_job_over_its_budget_raises_and_runs_again_to_the_same_result():
+    """A budget stops the job between episodes (built-in learner) and keeps nothing; run
+    again without one, the job gives what an unbudgeted run gives."""
+    from mavroute.control.recompute import OverBudget
+
+    router = make_router(flows=((1, 5), (7, 4)))
+    router.recompute_now(T0)
+    router.receive(notice(3), GCS_ADDR, T0 + 1)
+    job = router.start_recompute(T0 + 1)
+    assert job.interruptible
+    clock = iter(range(1000))  # one CPU "second" per reading: the first check is over
+    with pytest.raises(OverBudget):
+        job.run(budget_s=0.5, cpu_clock=lambda: next(clock))
+    assert job.run(budget_s=60.0).learned == job.run().learned
+    router.finish_recompute(job.run(), T0 + 1)
+    assert chain(router, 1, 5) == optimum(1, 5, attacked=[3])[0]
+
+
+def test_only_a_built_in_learner_is_stopped_between_episodes():
+    seen = []
+
+    def spy(*args, **kwargs):
+        seen.append(sorted(kwargs))
+        return learn_route(*args, **kwargs)
+
+    router = make_router(learn=spy)
+    job = router.start_recompute(T0)
+    assert not job.interruptible
+    job.run(budget_s=60.0)  # checked between flows only: the injected learner gets no hook
+    assert "after_episode" not in seen[-1]
+    built_in = make_router().start_recompute(T0)
+    assert built_in.interruptible
+    calls = []
+    built_in.run(budget_s=60.0, cpu_clock=lambda: calls.append(1) or 0.0)
+    assert len(calls) >= 3  # the start, after each episode, after the flow
+
+
 def test_flow_removed_while_its_job_runs_is_skipped():
     router = make_router(flows=((1, 5),))
     job = router.start_recompute(T0)

@@ -306,6 +306,31 @@ def test_ingestion_keeps_draining_while_a_recompute_runs():
     run(body())
 
 
+@pytest.mark.parametrize("budget_s, counter", [(None, "recomputes_inline"),
+                                                (1e-9, "recomputes_over_budget")])
+def test_a_small_recompute_runs_on_the_loop_within_its_budget_else_in_the_worker(budget_s,
+                                                                                 counter):
+    """The attack recompute with the built-in learner runs on the event loop when it fits the
+    budget; over it, it is abandoned there and run in the worker thread, with the same route."""
+    async def body():
+        async with Harness(flows=((1, 5),)) as h:
+            if budget_s is not None:
+                h.service.inline_budget_s = budget_s
+            await h.fly()
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            counters = h.service.counters
+            before = counters[counter]
+            gcs = await h.ground()
+            gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
+            await h.until_chain(1, 5, optimum(1, 5, attacked=[3]))
+            assert h.uavs[1].routes[5].flags & FLAG_RECOVERED
+            assert counters[counter] == before + 1
+            other = ({"recomputes_inline", "recomputes_over_budget"} - {counter}).pop()
+            assert counters[other] == 0
+
+    run(body())
+
+
 # --- supervision: a task that dies is logged at once and restarted, or stops the service ---
 
 
@@ -352,3 +377,13 @@ def test_serve_stops_with_exit_status_1_when_a_task_keeps_dying():
     assert proc.stderr.count("task mavroute-recompute died: RuntimeError") == 6
     assert "stopping the service: task mavroute-recompute died 6 times" in proc.stderr
     assert "mavroute serve failed" in proc.stderr
+
+
+def test_serve_keeps_freed_matrices_in_the_heap_on_glibc():
+    import platform
+
+    from mavroute.service import keep_freed_heap
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("mallopt is glibc's")
+    assert keep_freed_heap()

@@ -11,6 +11,12 @@ The learner is injected: any callable with the signature of :func:`mavroute.rl.l
 path that is not a valid loop-free path to the destination (the budget ran out) is replaced by
 Dijkstra's and flagged as a fallback.
 
+A job may be given a budget (:meth:`RecomputeJob.run` with ``budget_s``): it then raises
+:class:`OverBudget` as soon as it has used more CPU time than that, checked after every flow
+and, with a learner that takes ``after_episode`` (``interruptible``), after every episode. The
+service uses it to run a small job on its event loop and move one that turns out large to its
+worker thread.
+
 The optimality gap of the log line needs one more Dijkstra per destination; it is measured
 apart (:meth:`RecomputeResult.measure_optimum`), so the service can send the new routes first.
 
@@ -46,13 +52,20 @@ DIJKSTRA = "dijkstra"
 Flow = tuple[int, int]
 
 
+class OverBudget(Exception):
+    """A job ran out of its budget (:meth:`RecomputeJob.run`); nothing of it was kept."""
+
+
 class Learner(Protocol):
     """What the router calls to learn one route (the signature of
     :func:`mavroute.rl.learn_route` with the settings bound)."""
 
     def __call__(self, delay_s: np.ndarray, source: int, destination: int, *,
                  warm_start=None):
-        """Return an object with ``path`` (indices or None), ``episodes`` and ``q``."""
+        """Return an object with ``path`` (indices or None), ``episodes`` and ``q``.
+
+        An ``interruptible`` learner also takes ``after_episode``, called with the Q-values
+        after every episode (it may raise to abandon the call)."""
 
 
 @dataclass
@@ -224,20 +237,43 @@ class RecomputeJob:
     intact_delay_s: np.ndarray | None = None
     drift: DriftCheck | None = None
     """Check for drift first; learn only when a flow drifted."""
+    interruptible: bool = False
+    """``learn`` takes ``after_episode`` (:class:`Learner`), so a budget is checked between
+    its episodes too, not only between flows."""
     flows: tuple[Flow, ...] = field(init=False)
 
     def __post_init__(self):
         self.flows = tuple((SLOT_IDS[s], SLOT_IDS[d]) for d, srcs in self.groups.items()
                            for s in srcs)
 
-    def run(self, timer: Callable[[], float] = time.perf_counter) -> RecomputeResult:
+    def run(self, timer: Callable[[], float] = time.perf_counter,
+            budget_s: float | None = None,
+            cpu_clock: Callable[[], float] = time.thread_time) -> RecomputeResult:
         """Build the delay matrix and learn every flow of the job. Pure: reads only the job,
-        writes only the result.
+        writes only the result, so it may be run again (in another thread) after a failure.
 
         Per destination the sources are learned one after another, each warm-started from the
         Q-table the previous one left.
+
+        Parameters
+        ----------
+        timer : callable
+            Seconds, for :attr:`RecomputeResult.compute_s`.
+        budget_s : float, optional
+            Raise :class:`OverBudget` once the job has used more than this many seconds of
+            ``cpu_clock`` (the calling thread's CPU time by default), checked after every flow
+            and, when :attr:`interruptible`, after every episode of the learner.
         """
         start = timer()
+        check = None
+        if budget_s is not None:
+            deadline = cpu_clock() + budget_s
+
+            def check(_q_values=None) -> bool:
+                if cpu_clock() > deadline:
+                    raise OverBudget(f"recompute ({self.reason}) needs more than "
+                                     f"{budget_s * 1e3:g} ms")
+                return False
         intact = self.intact_delay_s
         if intact is None:
             intact = self.inputs.intact_delay_s()
@@ -257,7 +293,7 @@ class RecomputeJob:
         for d, sources in self.groups.items():
             q = self.warm.get(d)
             for s in sources:
-                path, episodes, q = self._learn_one(delay, s, d, q)
+                path, episodes, q = self._learn_one(delay, s, d, q, check)
                 fallback = False
                 if path is not None and not is_valid_path(delay, path, s, d):
                     path = None
@@ -267,19 +303,22 @@ class RecomputeJob:
                     fallback = path is not None
                 ids = None if path is None else [SLOT_IDS[i] for i in path]
                 learned[(SLOT_IDS[s], SLOT_IDS[d])] = Learned(ids, episodes, fallback)
+                if check is not None:
+                    check()
             if q is not None:
                 q_out[d] = q
         return RecomputeResult(self, q_out, learned, delay, intact, graph, timer() - start,
                                reason=reason)
 
-    def _learn_one(self, delay_s: np.ndarray, s: int, d: int, warm):
+    def _learn_one(self, delay_s: np.ndarray, s: int, d: int, warm, check=None):
         """One learner call; returns (path indices or None, episodes, Q-table)."""
+        more = {"after_episode": check} if check is not None and self.interruptible else {}
         try:
-            res = self.learn(delay_s, s, d, warm_start=warm)
+            res = self.learn(delay_s, s, d, warm_start=warm, **more)
         except ValueError as exc:  # a warm start from another reward or a restored snapshot
             if warm is None:
                 raise
             logger.warning("warm start for destination %d refused (%s); learning afresh",
                            SLOT_IDS[d], exc)
-            res = self.learn(delay_s, s, d, warm_start=None)
+            res = self.learn(delay_s, s, d, warm_start=None, **more)
         return res.path, res.episodes, res.q

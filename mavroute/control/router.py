@@ -198,6 +198,7 @@ class Router:
                                  drift_check_s=config.drift_check_s)
         self.state_version = 0
         self._learn = self._bind_learner(learn)
+        self._interruptible = learn is None  # the built-in learners take after_episode
         self._q: dict[int, object] = {}  # destination sysid -> Q-table
         self._routed_links = np.zeros((MAX_UAV_SYSID, MAX_UAV_SYSID), dtype=bool)
         """The link set every flow was routed on (attacked UAVs cut as they were then)."""
@@ -502,7 +503,7 @@ class Router:
         warm = {d: self._q[SLOT_IDS[d]] for d in groups if SLOT_IDS[d] in self._q}
         intact = self._intact[1] if self._intact and self._intact[0] == inputs.key else None
         job = RecomputeJob(reason, inputs, groups, warm, frozenset(recovered), full,
-                           self._learn, intact, drift)
+                           self._learn, intact, drift, self._interruptible)
         schedule.in_flight = job
         return job
 

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import LearnerParams
-from .mdp import REWARD_SCALE, RoutingMDP, hops_to, initial_q
+from .mdp import REWARD_SCALE, RoutingMDP, hops_to
 from .policy import greedy_path, path_td_errors
 
 
@@ -100,16 +100,27 @@ def underestimated_pairs(q_values: np.ndarray, mdp: RoutingMDP, gamma: float, to
     if relevant is None:
         relevant = mdp.actions
     rows = np.flatnonzero(relevant.any(axis=1))
-    if rows.size == 0:
+    return _underestimated(q_values, mdp, gamma, tol, rows, relevant[rows])
+
+
+def _underestimated(q_values: np.ndarray, mdp: RoutingMDP, gamma: float, tol: float,
+                    rows: np.ndarray, relevant_rows: np.ndarray) -> list[tuple[int, int]]:
+    """:func:`underestimated_pairs` given the rows that hold a relevant pair and the
+    ``relevant`` mask of those rows only."""
+    k, cols = np.nonzero(relevant_rows)            # the relevant pairs, row by row
+    if cols.size == 0:
         return []
-    best_next = q_values.max(axis=1)
-    best_next[mdp.destination] = 0.0
+    states = rows[k]
+    # max Q(s', .) only for the s' of a relevant pair; the destination's is 0 (terminal).
+    needed, at = np.unique(cols, return_inverse=True)
+    best_next = q_values[needed].max(axis=1)
+    best_next[needed == mdp.destination] = 0.0
     with np.errstate(invalid="ignore"):            # -inf - -inf where there is no action
-        backup = mdp.reward_matrix[rows] + gamma * best_next[None, :]
-        low = ((backup - q_values[rows]) > tol) & relevant[rows]
-    k, cols = np.nonzero(low)
-    order = np.lexsort((rows[k], mdp.hops_to_go[cols]))
-    return [(int(rows[k[i]]), int(cols[i])) for i in order]
+        backup = mdp.reward_matrix[states, cols] + gamma * best_next[at]
+        low = (backup - q_values[states, cols]) > tol
+    states, cols = states[low], cols[low]
+    order = np.lexsort((states, mdp.hops_to_go[cols]))
+    return [(int(states[i]), int(cols[i])) for i in order]
 
 
 def still_low(q_values: np.ndarray, mdp: RoutingMDP, s: int, a: int, gamma: float,
@@ -129,13 +140,40 @@ def best_through(mdp: RoutingMDP, source: int) -> np.ndarray:
     there is no action. A pair whose bound is below a known path's return cannot be on a
     better path.
     """
-    upper = initial_q(mdp, "hop-bound")
+    upper = mdp.initial_values("hop-bound")
+    with np.errstate(invalid="ignore"):
+        return upper - _prefix_reward(mdp, source)[:, None]
+
+
+def _prefix_reward(mdp: RoutingMDP, source: int) -> np.ndarray:
+    """100 x the least delay any path from ``source`` needs to reach each node (the term
+    :func:`best_through` subtracts from each row of the hop bound)."""
     hops_from = hops_to(mdp.actions.T, source)
     first_s = mdp.delay_s[source].min()
     cheapest_s = mdp.cheapest_hop_reward / REWARD_SCALE
     with np.errstate(invalid="ignore"):
         prefix_s = np.where(hops_from >= 1, first_s + (hops_from - 1.0) * cheapest_s, 0.0)
-        return upper - REWARD_SCALE * prefix_s[:, None]
+    return REWARD_SCALE * prefix_s
+
+
+class _Bound:
+    """:func:`best_through` of one flow, kept by rows: the row maxima once, and a row's bound
+    only when the row can hold a relevant pair (same floats as the whole matrix: subtracting
+    a row's constant keeps the order of its entries, so it commutes with the row maximum)."""
+
+    def __init__(self, mdp: RoutingMDP, source: int):
+        self.upper = mdp.initial_values("hop-bound")
+        self.prefix = _prefix_reward(mdp, source)
+        with np.errstate(invalid="ignore"):
+            self.row_best = self.upper.max(axis=1) - self.prefix
+
+    def relevant(self, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+        """The rows that hold a pair whose bound is >= ``threshold``, and those rows of the
+        mask ``best_through(...) >= threshold``."""
+        rows = np.flatnonzero(self.row_best >= threshold)
+        with np.errstate(invalid="ignore"):
+            bound = self.upper[rows] - self.prefix[rows, None]
+        return rows, bound >= threshold
 
 
 @dataclass(frozen=True)
@@ -168,7 +206,7 @@ class StoppingRule:
         self.gamma = params.gamma
         self.td_tol = params.td_tol
         self.certify = params.certify
-        self._bound: np.ndarray | None = None       # best_through, built on first need
+        self._bound: _Bound | None = None           # best_through, built on first need
 
     def check(self, q_values: np.ndarray) -> Verdict:
         """Whether training may stop, or which pairs to repair first."""
@@ -179,13 +217,14 @@ class StoppingRule:
         path_return, tol = stable
         if not self.certify:
             return Verdict(stop=True, tol=tol)
-        relevant = None
         if self.gamma == 1.0:
             # Undiscounted, only pairs that could lie on a better path need checking.
             if self._bound is None:
-                self._bound = best_through(self.mdp, self.source)
-            relevant = self._bound >= path_return - tol     # False where there is no action
-        suspects = underestimated_pairs(q_values, self.mdp, self.gamma, tol, relevant)
+                self._bound = _Bound(self.mdp, self.source)
+            rows, relevant = self._bound.relevant(path_return - tol)  # False: no action
+            suspects = _underestimated(q_values, self.mdp, self.gamma, tol, rows, relevant)
+        else:
+            suspects = underestimated_pairs(q_values, self.mdp, self.gamma, tol)
         return Verdict(stop=not suspects, repairs=suspects, tol=tol)
 
     def still_low(self, q_values: np.ndarray, pair: tuple[int, int], tol: float) -> bool:

@@ -88,9 +88,11 @@ class RoutingMDP:
         """r(s, a) of eq. (13) for every hop, ``-inf`` where there is no link."""
         if reward == "paper":        # H_k = 0: the hop into the destination is free
             self.reward_matrix[:, destination] = np.where(link[:, destination], 0.0, -np.inf)
-        cheapest_s = float(delay_s.min()) if link.any() else 1.0
+        self._cheapest_out_s = delay_s.min(axis=1)  # each node's cheapest link; inf: none
+        cheapest_s = float(self._cheapest_out_s.min()) if link.any() else 1.0
         self.cheapest_hop_reward = REWARD_SCALE * cheapest_s
         """100 x the cheapest link delay: the reward scale of one hop, for tolerances."""
+        self._initial: dict[tuple[str, float], np.ndarray] = {}  # initial_values, built once
 
     def reachable(self, source: int) -> bool:
         """True when the destination can be reached from ``source``."""
@@ -105,6 +107,18 @@ class RoutingMDP:
         p = np.asarray(path, dtype=int)
         return self.reward_matrix[p[:-1], p[1:]]
 
+    def initial_values(self, q_init: str, gamma: float = 1.0) -> np.ndarray:
+        """:func:`initial_q` for this MDP, built once and shared: a read-only array (the
+        learner's warm start and the stopping rule's bound read it; :func:`initial_q` returns
+        a copy to train in place)."""
+        key = (q_init, float(gamma))
+        values = self._initial.get(key)
+        if values is None:
+            values = _initial_q(self, q_init, gamma)
+            values.flags.writeable = False
+            self._initial[key] = values
+        return values
+
     def remaining_cost_bound_s(self, gamma: float = 1.0) -> np.ndarray:
         """A lower bound h(y) on the (discounted) charged delay from each node y to the destination.
 
@@ -115,7 +129,7 @@ class RoutingMDP:
         h is consistent (h(x) <= T_xy + gamma h(y)), hence admissible. It uses hop counts and
         single link delays only, never a least-delay path.
         """
-        cheapest_out_s = self.delay_s.min(axis=1)      # inf for a node without links
+        cheapest_out_s = self._cheapest_out_s          # inf for a node without links
         cheapest_s = self.cheapest_hop_reward / REWARD_SCALE
         charged_hops = self.hops_to_go - (1.0 if self.reward_kind == "paper" else 0.0)
         reach = np.isfinite(charged_hops)
@@ -163,8 +177,13 @@ def initial_q(mdp: RoutingMDP, q_init: str, gamma: float = 1.0) -> np.ndarray:
     Returns
     -------
     ndarray, shape (n, n)
-        Q-values, ``-inf`` where there is no action.
+        Q-values, ``-inf`` where there is no action (a new array, free to train in place).
     """
+    return np.array(mdp.initial_values(q_init, gamma))
+
+
+def _initial_q(mdp: RoutingMDP, q_init: str, gamma: float) -> np.ndarray:
+    """:func:`initial_q`, computed."""
     if q_init == "zero":
         return np.where(mdp.actions, 0.0, -np.inf)
     if q_init == "hop-bound":
@@ -217,5 +236,10 @@ def warm_start_q(previous: QTable, mdp: RoutingMDP, fresh: np.ndarray,
         raise ValueError(f"warm start was learned with reward {previous.reward!r}, "
                          f"not {mdp.reward_kind!r}")
     learned = previous.values
-    kept = np.minimum(learned, fresh) if tighten else learned
-    return np.where(np.isneginf(learned) | np.isneginf(fresh), fresh, kept)
+    values = np.minimum(learned, fresh) if tighten else np.array(learned, dtype=float)
+    # fresh where either is -inf; there ``values`` is fresh already except at the actions
+    # that are new (learned -inf, fresh not), which are few: patch only those.
+    wrong = ((learned == -np.inf) | (fresh == -np.inf)) & (values != fresh)
+    index = np.flatnonzero(wrong)
+    values.flat[index] = fresh.flat[index]
+    return values

@@ -244,16 +244,16 @@ def starting_q(mdp: RoutingMDP, params: LearnerParams,
                warm_start: QTable | None = None) -> np.ndarray:
     """The Q-values training starts from: the initial Q of ``params.q_init``, or
     ``warm_start`` adapted to ``mdp`` (:func:`~mavroute.rl.mdp.warm_start_q`)."""
-    q_values = initial_q(mdp, params.q_init, params.gamma)
-    if warm_start is not None:
-        q_values = warm_start_q(warm_start, mdp, q_values)
-    return q_values
+    if warm_start is not None:  # a new array; the shared initial Q is only read
+        return warm_start_q(warm_start, mdp, mdp.initial_values(params.q_init, params.gamma))
+    return initial_q(mdp, params.q_init, params.gamma)
 
 
 def learn_route(delay_s: np.ndarray, source: int, destination: int,
                 algorithm: str = "sarsa-lambda", params: LearnerParams | None = None,
                 episodes: int | None = None, seed: int = 0, warm_start: QTable | None = None,
-                reward: str = "objective") -> LearnResult:
+                reward: str = "objective",
+                after_episode: Callable[[np.ndarray], bool] | None = None) -> LearnResult:
     """Learn a route from ``source`` to ``destination`` over the delay matrix ``delay_s``.
 
     Parameters
@@ -276,6 +276,10 @@ def learn_route(delay_s: np.ndarray, source: int, destination: int,
         Actions that no longer exist are removed; the rest keep their values.
     reward : {"objective", "paper"}
         See :mod:`mavroute.rl.mdp`.
+    after_episode : callable, optional
+        Called with the Q-values after every episode; returning True stops training (the
+        result is then not ``converged``). An exception it raises abandons the call (the
+        service's recompute budget does).
 
     Returns
     -------
@@ -308,7 +312,7 @@ def learn_route(delay_s: np.ndarray, source: int, destination: int,
     if not mdp.reachable(source):
         return LearnResult(None, float("inf"), False, 0, time.perf_counter() - start, q_table)
     rng = np.random.default_rng(seed)
-    log = train(q_values, mdp, source, algorithm, params, rng, episodes)
+    log = train(q_values, mdp, source, algorithm, params, rng, episodes, after_episode)
     path = greedy_path(q_values, source, destination)
     delay = path_delay_s(mdp.delay_s, path) if path is not None else float("inf")
     return LearnResult(path, delay, True, len(log.rewards), time.perf_counter() - start,

@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass
 
 from mavroute.link.codec import Codec
+from mavroute.service import INLINE_BUDGET_S, INLINE_MAX_FLOWS
 from mavroute.link.events import STATE_RESTORED, AttackAck, AttackNotice
 from mavroute.link.transport import open_udp
 from mavroute.scenario import generate
@@ -266,8 +267,10 @@ def detail(nodes: int, flows, m: dict) -> str:
         f"The service's stages, timed in this process on its sans-IO engine over "
         f"{stages['attacks']} attacks on relays of the same swarm and flows (median CPU ms): "
         f"`start_recompute` on the event loop (copies the delay inputs out of the node "
-        f"table) {fmt(stages['start_recompute'])}; `job.run` in the worker thread (masks the "
-        f"attack out of the intact delay matrix, learns) {fmt(stages['job.run'])}; "
+        f"table) {fmt(stages['start_recompute'])}; `job.run` (masks the attack out of the "
+        f"intact delay matrix, learns; on the event loop when it fits the service's "
+        f"{INLINE_BUDGET_S * 1e3:g} ms CPU budget for a job of at most {INLINE_MAX_FLOWS} "
+        f"flows, else in the worker thread) {fmt(stages['job.run'])}; "
         f"`finish_recompute` on the loop (installs the routes) "
         f"{fmt(stages['finish_recompute'])}; after the updates are sent, "
         f"`measure_optimum` in the worker thread (one Dijkstra per destination for the "

@@ -15,6 +15,7 @@ import numpy as np
 from mavroute.geo import LocalFrame
 from mavroute.link.events import STATE_ATTACKED, STATE_RESTORED, AttackNotice, PositionReport
 from mavroute.control.engine import Engine, ServiceConfig
+from mavroute.service import keep_freed_heap
 from mavroute.scenario import generate
 from sim.swarm import DEFAULT_ORIGIN, UAV_COMPID
 from sim.telemetry import geodetic_fixes
@@ -65,11 +66,13 @@ def recovery_stages_ms(nodes: int, flows, seed: int, trials: int = 10) -> dict[s
     """Median ms of each stage of an attack recompute, over attacks on the routes' relays.
 
     ``start_recompute`` runs on the service's event loop (it copies the delay inputs out of
-    the node table); ``job.run`` runs in its worker thread (the delay matrix with the attack
-    masked, and the learner); ``finish_recompute`` installs the routes on the loop; then, in
-    the worker thread again and after the updates are sent, ``measure_optimum`` runs one
-    Dijkstra per destination for the optimality gap of the log line.
+    the node table); ``job.run`` (the delay matrix with the attack masked, and the learner)
+    runs on the loop too when it fits the service's budget for a small job, else in its
+    worker thread; ``finish_recompute`` installs the routes on the loop; then, in the worker
+    thread and after the updates are sent, ``measure_optimum`` runs one Dijkstra per
+    destination for the optimality gap of the log line.
     """
+    keep_freed_heap()  # the allocator settings of `mavroute serve`
     _, router, reports = _core(nodes, seed, flows)
     now = 1000.0
     _feed(router, reports, now)
