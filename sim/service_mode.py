@@ -1,0 +1,275 @@
+"""The service itself as a routing mode of the field world: its sans-IO engine, in-process.
+
+:class:`ServiceMode` runs :class:`mavroute.control.engine.Engine` (the core of ``mavroute
+serve``) inside a :class:`sim.world.FieldWorld` and talks to it in MAVLink bytes, as the UAVs
+would over the air, with the world's simulated seconds as the engine's clock:
+
+- every fix the ground station receives (noisy, late, or lost by the world) becomes the UAV's
+  GLOBAL_POSITION_INT (:func:`sim.telemetry.position_report`);
+- every ``queue_period_s`` each UAV sends QUEUE_STATUS with the packets queued at it now
+  (``world.queue_packets``), unless ``queue_period_s`` is None (the service is never told the
+  queues and prices them at its default) or ``queue_report`` says something else (a liar);
+- every hop a UAV forwarded becomes its ROUTE_HOP_REPORT (:func:`sim.hop_report.hop_report`),
+  unless ``report_hops`` is False;
+- every ``tick_s`` the engine's timed work runs (timeouts, link checks, drift checks, repeats,
+  refresh) and every due recompute runs at once; its ROUTE_NEXT_HOP messages are decoded into
+  one :class:`sim.routes.RouteTable` per UAV, which :meth:`ServiceMode.next_hop` reads.
+
+What this simplifies: a recompute takes no simulated time (the learner runs between two events,
+so a push lands the instant it is due), and the control messages are delivered without loss or
+delay. Their number is counted by kind (:attr:`ServiceMode.messages`) and in
+:attr:`control_messages`.
+
+``learning`` is ``"model"`` (``serve --learning model``: routes learned on the model of fixes and
+QUEUE_STATUS, with the measured hop delays replacing the model's cost where fresh) or
+``"online"`` (``serve --learning online``: Q-values learned from the measured hop delays).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from mavroute.geo import LocalFrame
+from mavroute.ids import is_uav_sysid
+from mavroute.link.codec import Codec
+from mavroute.link.events import ACTION_ADD, FlowRequest, QueueReport, RouteNextHop
+
+from .hop_report import hop_report
+from .modes import RoutingMode
+from .routes import RouteTable
+from .telemetry import geodetic_fixes, position_report
+
+LEARNING_MODES = ("model", "online")
+DEFAULT_QUEUE_PERIOD_S = 0.5
+"""QUEUE_STATUS period of each UAV (the field world's default for this mode)."""
+DEFAULT_TICK_S = 0.02
+"""How often the engine's timed work runs (``serve``'s default timer resolution)."""
+EPOCH_S = 1_700_000_000.0
+"""The wall-clock instant of world time 0 (UNIX seconds), for time_usec stamps."""
+ORIGIN = LocalFrame(47.3977419, 8.5455938, 488.0)
+"""Where the world's ENU origin is on the globe (the fixes are geodetic)."""
+UAV_COMPID = 1
+
+
+class ServiceMode(RoutingMode):
+    """``mavroute serve``'s engine as a :class:`~sim.modes.RoutingMode` of a field world.
+
+    Parameters
+    ----------
+    learning : {"model", "online"}
+        ``serve --learning``.
+    flows : iterable of (source, destination), optional
+        World indices of the flows the service routes from the start (``--flow``). A packet
+        at a UAV with no route to its destination asks for one: the UAV sends ROUTE_FLOW
+        (uav, destination) once (``auto_flows``), and the packet is dropped (``no_route``).
+    ids : sequence of int, optional
+        The sysid of each world index; default ``index + 1``. Never the service's sysid.
+    explore : float
+        ``serve --explore``: the fraction of pushes the online mode may send over a
+        non-greedy next hop (0: none).
+    queue_period_s : float or None
+        QUEUE_STATUS period; None sends none (the service never learns the queues).
+    queue_report : callable, optional
+        ``queue_report(uav, now_s) -> packets``: what a UAV says is queued (default: the
+        truth, ``world.queue_packets(uav)``). A lying UAV for the tests.
+    report_hops : bool
+        Send a ROUTE_HOP_REPORT for every forwarded hop.
+    auto_flows : bool
+        See ``flows``.
+    tick_s : float
+        Period of the engine's timed work.
+    config : ServiceConfig, optional
+        The service's settings; ``learning`` and ``explore`` of this constructor override
+        its own. Default: ``ServiceConfig(heartbeat_s=0, learn_in_thread=False)`` with the
+        world's O_min/O_max when its links are radio links.
+
+    Attributes
+    ----------
+    engine : Engine
+    tables : dict
+        World index -> :class:`~sim.routes.RouteTable` of what the service pushed to it.
+    messages : collections.Counter
+        Control messages by kind: ``fix``, ``queue``, ``hop_report``, ``flow`` (sent to the
+        service) and ``push`` (ROUTE_NEXT_HOP received by a UAV).
+    """
+
+    name = "service"
+
+    def __init__(self, learning: str = "model", *, flows: Iterable[tuple[int, int]] = (),
+                 ids: Sequence[int] | None = None, explore: float = 0.0,
+                 queue_period_s: float | None = DEFAULT_QUEUE_PERIOD_S,
+                 queue_report: Callable[[int, float], int] | None = None,
+                 report_hops: bool = True, auto_flows: bool = True,
+                 tick_s: float = DEFAULT_TICK_S, config=None):
+        super().__init__()
+        if learning not in LEARNING_MODES:
+            raise ValueError(f"learning must be one of {', '.join(LEARNING_MODES)}, "
+                             f"got {learning!r}")
+        if not 0 <= explore <= 1:
+            raise ValueError(f"explore must be in [0, 1], got {explore}")
+        if queue_period_s is not None and not queue_period_s > 0:
+            raise ValueError(f"queue_period_s must be > 0 or None, got {queue_period_s}")
+        if not tick_s > 0:
+            raise ValueError(f"tick_s must be > 0, got {tick_s}")
+        self.learning = learning
+        self.name = f"service_{learning}"
+        self.explore = float(explore)
+        self.initial_flows = tuple((int(s), int(d)) for s, d in flows)
+        self.ids = None if ids is None else [int(i) for i in ids]
+        self.queue_period_s = queue_period_s
+        self.queue_report = queue_report
+        self.report_hops = report_hops
+        self.auto_flows = auto_flows
+        self.tick_s = float(tick_s)
+        self._config = config
+        self.messages: Counter[str] = Counter()
+        self.engine = None
+        self.tables: dict[int, RouteTable] = {}
+        self._asked: set[tuple[int, int]] = set()
+
+    # --- setting up --------------------------------------------------------------------
+
+    def attach(self, world) -> None:
+        from mavroute.control.engine import Engine, ServiceConfig
+
+        super().attach(world)
+        if world.links.positions_m is None:
+            raise ValueError("ServiceMode needs a world with positions (RadioLinks): the "
+                             "service builds its links from the UAVs' fixes")
+        if not world.config.telemetry_period_s > 0:
+            raise ValueError("ServiceMode needs telemetry (FieldConfig.telemetry_period_s > 0): "
+                             "the service knows a UAV only from its fixes")
+        n = world.n
+        ids = self.ids if self.ids is not None else list(range(1, n + 1))
+        if len(ids) != n or len(set(ids)) != n:
+            raise ValueError(f"ids must be {n} distinct sysids, got {ids}")
+        config = self._config
+        if config is None:
+            params = getattr(world.links, "params", None)
+            config = ServiceConfig(heartbeat_s=0.0, learn_in_thread=False,
+                                   **({} if params is None else
+                                      {"o_min_m": params.o_min_m, "o_max_m": params.o_max_m}))
+        config = _with_learning(config, self.learning, self.explore)
+        bad = [i for i in ids if not is_uav_sysid(i, config.sysid)]
+        if bad:
+            raise ValueError(f"ids {bad} cannot be UAV sysids (the service is {config.sysid})")
+        self.ids = ids
+        self.index = {sysid: i for i, sysid in enumerate(ids)}
+        self.config = config
+        self.engine = Engine(replace(config, origin=ORIGIN, flows=tuple(
+            (ids[s], ids[d]) for s, d in self.initial_flows)),
+            clock=lambda: EPOCH_S + world.now_s)
+        self.tables = {i: RouteTable(ids[i]) for i in range(n)}
+        self._codecs = [Codec(sysid, UAV_COMPID) for sysid in ids]
+        self._uav_rx = Codec(254, UAV_COMPID)
+        """Decodes what the service sends (one decoder stands for every UAV's radio)."""
+        self._boot_ms = 0
+        world.every(self.tick_s, self._tick, start_s=world.now_s)
+        if self.queue_period_s is not None:
+            world.every(self.queue_period_s, self._send_queues)
+
+    def add_flow(self, source: int, destination: int) -> None:
+        """Ask the service to route ``source -> destination`` (world indices): a ROUTE_FLOW."""
+        self._asked.add((source, destination))
+        ids = self.ids
+        self._send(source, FlowRequest(ids[source], UAV_COMPID, ids[source], ids[destination],
+                                       ACTION_ADD), "flow")
+
+    # --- the four hooks ----------------------------------------------------------------
+
+    def next_hop(self, uav: int, destination: int, now_s: float) -> int | None:
+        hop = self.tables[uav].next_hop(self.ids[destination])
+        if hop is None:
+            if self.auto_flows and (uav, destination) not in self._asked:
+                self.add_flow(uav, destination)
+            return None
+        return self.index.get(hop)
+
+    def on_hop(self, hop, now_s: float) -> None:
+        if self.report_hops:
+            report = hop_report(hop, self.ids, epoch_usec=round(EPOCH_S * 1e6))
+            self._send(hop.uav, report, "hop_report")
+
+    def on_fix(self, fix, now_s: float) -> None:
+        position = np.asarray(fix.position_m, dtype=float)
+        lat_lon_alt = geodetic_fixes(ORIGIN, position[None, :])[0]
+        boot_ms = max(0, round(fix.sent_s * 1000))
+        report = position_report(self.ids[fix.uav], UAV_COMPID, boot_ms, lat_lon_alt, position,
+                                 (0.0, 0.0, 0.0))
+        self._send(fix.uav, report, "fix")
+
+    # --- the exchange ------------------------------------------------------------------
+
+    def _send(self, uav: int, event, kind: str) -> None:
+        """UAV ``uav`` sends ``event`` to the service (one datagram)."""
+        now = self.world.now_s
+        self.messages[kind] += 1
+        self.control_messages += 1
+        outbox = self.engine.receive(self._codecs[uav].encode(event), ("uav", uav), now)
+        self._deliver(outbox.messages, now)
+
+    def _send_queues(self, now_s: float) -> None:
+        world = self.world
+        for uav in range(world.n):
+            if uav in world.links.down:
+                continue
+            packets = (world.queue_packets(uav) if self.queue_report is None
+                       else self.queue_report(uav, now_s))
+            packets = min(max(0, int(packets)), 0xFFFF)
+            self._send(uav, QueueReport(self.ids[uav], UAV_COMPID, packets,
+                                        world.config.packet_bytes), "queue")
+
+    def _tick(self, now_s: float) -> None:
+        engine = self.engine
+        out = engine.tick(now_s)
+        messages = list(out.messages)
+        if out.recompute_due or engine.router.due(now_s) or engine.router.wake:
+            messages += engine.recompute_now(now_s).messages
+        self._deliver(messages, now_s)
+
+    def _deliver(self, messages, now_s: float) -> None:
+        """Encode the service's messages and hand each ROUTE_NEXT_HOP to its UAV's table."""
+        if not messages:
+            return
+        for datagram in self.engine.datagrams(messages, now_s):
+            address = datagram.address
+            if not (isinstance(address, tuple) and address[0] == "uav"):
+                continue
+            uav = address[1]
+            for packet in datagram.packets:
+                for event in self._uav_rx.receive(packet, "service"):
+                    if isinstance(event, RouteNextHop):
+                        self.messages["push"] += 1
+                        self.control_messages += 1
+                        target = self.index.get(event.target_system)
+                        if target is not None:
+                            self.tables[target].accept(event, now_s)
+                        elif uav in self.tables:
+                            self.tables[uav].accept(event, now_s)
+
+    # --- views -------------------------------------------------------------------------
+
+    def route(self, source: int, destination: int) -> list[int] | None:
+        """The path the pushed tables give from ``source`` (world indices), or None."""
+        from .routes import follow_tables
+
+        tables = {self.ids[i]: t for i, t in self.tables.items()}
+        chain = follow_tables(tables, self.ids[source], self.ids[destination])
+        return [self.index[s] for s in chain.path] if chain.complete else None
+
+
+def _with_learning(config, learning: str, explore: float):
+    """``config`` with the learning mode and exploration of this mode, where it has them."""
+    fields = getattr(config, "__dataclass_fields__", {})
+    changes = {}
+    if "learning" in fields:
+        changes["learning"] = learning
+    elif learning != "model":
+        raise ValueError("this ServiceConfig has no learning field: the online mode needs it")
+    if "explore" in fields:
+        changes["explore"] = explore
+    return replace(config, **changes)
