@@ -30,8 +30,8 @@ def test_model_mode_routes_round_a_relay_its_queue_status_shows_congested():
     assert mode.route(0, 3) == [0, 2, 3]
     assert world.counters["delivered"] > 0.8 * world.counters["created"]
     kinds = mode.messages
-    assert kinds["fix"] == 4 * 10          # every 0.2 s for 2 s, four UAVs
-    assert kinds["queue"] == 4 * 4         # every 0.5 s (first at 0.5)
+    assert kinds["fix"] == 4 * 11          # at 0, 0.2, ..., 2.0 s, four UAVs
+    assert kinds["queue"] == 4 * 4         # at 0.5, 1, 1.5 and 2 s
     assert kinds["hop_report"] == world.counters["data_hops"]
     assert kinds["push"] > 0 and kinds["flow"] == 0
     assert mode.control_messages == sum(kinds.values())
