@@ -129,7 +129,8 @@ class ServiceMode(RoutingMode):
         self.messages: Counter[str] = Counter()
         self.engine = None
         self.tables: dict[int, RouteTable] = {}
-        self._asked: set[tuple[int, int]] = set()
+        self._asked: set[tuple[int, int]] = set(self.initial_flows)
+        """Flows the service was given or asked for (a UAV asks once)."""
 
     # --- setting up --------------------------------------------------------------------
 
