@@ -270,6 +270,16 @@ def add_serve(sub) -> None:
     p.add_argument("--max-flows", type=positive_int, default=defaults.max_flows, metavar="N",
                    help=f"route at most N flows; more ROUTE_FLOW adds are refused "
                         f"(default {defaults.max_flows})")
+    p.add_argument("--learning", choices=["model", "online"], default=defaults.learning,
+                   help="model: learn routes on the model of fixes and QUEUE_STATUS, its "
+                        "links priced by the hop delays UAVs measured (ROUTE_HOP_REPORT) "
+                        "where fresh; online: keep Q-values per (UAV, destination, next hop) "
+                        "learned from those measured delays, Sarsa(lambda), and push their "
+                        f"greedy next hops (default {defaults.learning})")
+    p.add_argument("--explore", type=_fraction, default=defaults.explore, metavar="F",
+                   help="with --learning online: at most this fraction of pushes may send a "
+                        "flow over a non-greedy next hop (never a link the model has down, "
+                        f"never an attacked UAV; default {defaults.explore:g})")
     p.add_argument("--tlog", type=output_file, metavar="FILE", default=None,
                    help="record every packet received and sent")
     p.add_argument("--state-dir", metavar="DIR", default=None,
@@ -313,12 +323,15 @@ def run_serve(args) -> int:
             and not Path(args.state_dir).is_dir():
         raise UsageError(f"--state-dir {args.state_dir}: is a file, not a directory (give a "
                          f"directory; it is created if missing)")
+    if args.explore > 0 and args.learning != "online":
+        raise UsageError(f"--explore {args.explore:g} needs --learning online (the model "
+                         f"mode does not explore)")
     _check_can_listen(args.listen)
     config = _service_config(args, listen=args.listen, signing_key=key, tlog_path=args.tlog,
                              state_dir=args.state_dir, refresh_s=args.refresh,
                              status_s=args.status, max_flows=args.max_flows,
                              accept_unsigned_telemetry=args.accept_unsigned_telemetry,
-                             http=args.http)
+                             http=args.http, learning=args.learning, explore=args.explore)
     try:
         configure_logging(logging.DEBUG if args.verbose else logging.INFO, args.log_format,
                           args.log_file)
@@ -329,6 +342,16 @@ def run_serve(args) -> int:
         return run_service(config)
     except OSError as exc:
         raise UsageError(str(exc)) from None
+
+
+def _fraction(text: str) -> float:
+    """A number in [0, 1] (``--explore``)."""
+    import argparse
+
+    value = non_negative_float(text)
+    if value > 1:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {text}")
+    return value
 
 
 def _check_can_listen(listen: str) -> None:

@@ -131,6 +131,12 @@ class ServiceConfig:
     drift_min_excess_s: float = DEFAULT_DRIFT_MIN_EXCESS_S
     """Recompute when a pushed path costs more than the optimum by more than
     ``max(drift_min_excess_s, drift_ratio * optimum)`` beyond its excess when installed."""
+    learning: str = "model"
+    """``--learning``: "model" (routes learned on the model, its links priced by the measured
+    hop delays where fresh) or "online" (Q-values learned from ROUTE_HOP_REPORT's delays)."""
+    explore: float = 0.0
+    """``--explore``: with ``--learning online``, the most fraction of pushes that may send a
+    flow over a non-greedy next hop."""
 
     def router_config(self) -> RouterConfig:
         return RouterConfig(sysid=self.sysid, compid=self.compid, algorithm=self.algorithm,
@@ -139,7 +145,8 @@ class ServiceConfig:
                             repeat_interval_s=self.repeat_interval_s, max_flows=self.max_flows,
                             signing_required=self.signing_key is not None,
                             drift_check_s=self.drift_check_s, drift_ratio=self.drift_ratio,
-                            drift_min_excess_s=self.drift_min_excess_s)
+                            drift_min_excess_s=self.drift_min_excess_s,
+                            learning=self.learning, explore=self.explore)
 
     def network_params(self) -> NetworkParams:
         return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m)
@@ -414,8 +421,9 @@ class Engine:
     # --- views and state -------------------------------------------------------------------
 
     def drops(self) -> Counter:
-        """Everything dropped, by reason: the codec's frames and the node table's events."""
-        return self.codec.drops + self.nodes.drops
+        """Everything dropped, by reason: the codec's frames, the node table's events and the
+        hop reports refused (:data:`~mavroute.control.measured.DROP_REASONS`)."""
+        return self.codec.drops + self.nodes.drops + self.router.measured.drops
 
     @property
     def state_version(self) -> int:

@@ -224,6 +224,9 @@ class RecomputeJob:
     intact_delay_s: np.ndarray | None = None
     drift: DriftCheck | None = None
     """Check for drift first; learn only when a flow drifted."""
+    measured: object | None = None
+    """A :class:`~mavroute.control.measured.MeasuredCosts`: the measured hop delays that
+    price the model's links (:meth:`~mavroute.control.measured.MeasuredCosts.apply`)."""
     flows: tuple[Flow, ...] = field(init=False)
 
     def __post_init__(self):
@@ -241,7 +244,10 @@ class RecomputeJob:
         intact = self.intact_delay_s
         if intact is None:
             intact = self.inputs.intact_delay_s()
-        delay = clear_attacked(intact.copy(), self.inputs.attacked_slots, np.inf)
+        delay = intact.copy()
+        if self.measured is not None:  # the measured hop delays, where fresh (the model's intact matrix stays cached)
+            self.measured.apply(delay, self.inputs)
+        delay = clear_attacked(delay, self.inputs.attacked_slots, np.inf)
         graph = None  # built once, when a Dijkstra is needed
         reason = None
         if self.drift is not None:

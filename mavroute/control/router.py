@@ -55,6 +55,7 @@ from ..link.events import (
     AttackNotice,
     FlowRequest,
     Heartbeat,
+    HopReport,
     PositionReport,
     QueueReport,
     Refused,
@@ -63,6 +64,7 @@ from ..link.events import (
 from ..logutil import LogLimiter
 from ..topology import clear_attacked
 from .flows import DEFAULT_MAX_FLOWS, Flow, FlowRegistry, FlowState
+from .measured import MeasuredDelays
 from .nodes import NodeTable
 from .notices import Notices
 from .outgoing import Outgoing
@@ -90,6 +92,12 @@ DEFAULT_DRIFT_RATIO = 0.2
 DEFAULT_DRIFT_MIN_EXCESS_S = 100e-6
 REPORT_MEMORY = 64
 """Recompute reports kept in :attr:`Router.reports`."""
+LEARNING_MODES = ("model", "online")
+"""``serve --learning``: routes learned on the model (priced by measured delays where fresh),
+or Q-values learned online from the measured delays (:mod:`mavroute.rl.online`)."""
+DEFAULT_EXPLORE_S = 1.0
+"""With ``--learning online --explore F > 0``, the flows are re-pushed this often so that a
+fraction F of the pushes can explore."""
 
 
 @dataclass(frozen=True)
@@ -129,8 +137,21 @@ class RouterConfig:
     drift_min_excess_s: float = DEFAULT_DRIFT_MIN_EXCESS_S
     """A pushed path has drifted when it costs more than the optimum by more than
     ``max(drift_min_excess_s, drift_ratio * optimum)`` beyond what it did when installed."""
+    learning: str = "model"
+    """One of :data:`LEARNING_MODES`. "online" replaces ``algorithm`` by the online learner
+    and the drift check by its own trigger (a greedy next hop on a pushed path changed)."""
+    explore: float = 0.0
+    """Online only: the most fraction of pushes that may take a non-greedy next hop."""
+    online_params: object | None = None
+    """Online only: a :class:`mavroute.rl.online.OnlineParams` (None: its defaults with
+    ``explore``)."""
 
     def __post_init__(self):
+        if self.learning not in LEARNING_MODES:
+            raise ValueError(f"unknown learning {self.learning!r}; choose from "
+                             f"{', '.join(LEARNING_MODES)}")
+        if not 0 <= self.explore <= 1:
+            raise ValueError(f"explore must be in [0, 1], got {self.explore}")
         from ..rl import ALGORITHMS
 
         if self.algorithm not in (*ALGORITHMS, DIJKSTRA):
@@ -193,10 +214,28 @@ class Router:
         self.registry = FlowRegistry(config.sysid, self.tables, config.max_flows)
         self.flows: dict[Flow, FlowState] = self.registry.flows
         self.notices = Notices(nodes, config.signing_required, self.counters)
+        online = config.learning == "online"
         self.schedule = Schedule(config.debounce_s, config.refresh_s, config.repeat_interval_s,
                                  config.link_check_s or config.debounce_s / 2,
-                                 drift_check_s=config.drift_check_s)
+                                 drift_check_s=0.0 if online else config.drift_check_s)
         self.state_version = 0
+        self.measured = MeasuredDelays()
+        """The measured hop delays (ROUTE_HOP_REPORT): they price the model's links."""
+        self.online = None
+        """The online learner (``learning="online"``), else None."""
+        if online:
+            from ..rl.online import OnlineParams, OnlineQ
+
+            params = config.online_params or OnlineParams(explore=config.explore)
+            self.online = OnlineQ(params, seed=config.seed)
+        self._learned_due_s: float | None = None
+        """Online: when a recompute for a changed greedy next hop is due."""
+        self._learned_reason = ""
+        self._learned_last_s = -math.inf
+        """Online: when the last full recompute started (the trigger waits drift_check_s)."""
+        self._next_explore_s = -math.inf
+        self._paths: tuple[tuple[int, int], dict[int, list[list[int]]]] | None = None
+        """((route_version, flows), destination -> pushed paths), for the traces."""
         self._learn = self._bind_learner(learn)
         self._q: dict[int, object] = {}  # destination sysid -> Q-table
         self._routed_links = np.zeros((MAX_UAV_SYSID, MAX_UAV_SYSID), dtype=bool)
@@ -210,13 +249,15 @@ class Router:
         self._handlers = {
             PositionReport: self._on_position, Heartbeat: self._on_heartbeat,
             QueueReport: self._on_queue, AttackNotice: self._on_notice,
-            FlowRequest: self._on_flow, Refused: self._on_refused,
+            FlowRequest: self._on_flow, Refused: self._on_refused, HopReport: self._on_hop_report,
         }
         for source, destination in flows:
             self.add_flow(source, destination)
 
     def _bind_learner(self, learn: Callable | None):
         cfg = self.config
+        if self.online is not None:
+            return self.online.route
         if learn is None:
             if cfg.algorithm == DIJKSTRA:
                 return dijkstra_learner
@@ -264,6 +305,67 @@ class Router:
     def _on_queue(self, event, address, now) -> list[Outgoing]:
         self.nodes.observe_queue(event, address, now)
         return []
+
+    def _on_hop_report(self, report: HopReport, address, now) -> list[Outgoing]:
+        """ROUTE_HOP_REPORT: a measured hop delay (:mod:`~mavroute.control.measured`); the
+        online learner learns from it (:mod:`mavroute.rl.online`)."""
+        if not self.nodes.observe(report.sysid, address, now):
+            self.measured.drops["hop_unknown_uav"] += 1
+            return []
+        wall_s = None if self._wall_clock is None else self._wall_clock()
+        hop = self.measured.observe(report, self.nodes, now, wall_s)
+        if hop is None:
+            return []
+        self.counters["hop_reports"] += 1
+        if self.online is not None and not hop.lost:
+            self._learn_online(hop, now)
+        return []
+
+    def _learn_online(self, hop, now: float) -> None:
+        """One online update from an accepted report; a recompute is made due (after the
+        debounce) when a greedy next hop on a pushed path now differs from the pushed one."""
+        dest = SLOT_IDS[hop.destination]
+        pushed = self.tables.next_hops(dest)
+        x, y, d = hop.sender, hop.next_hop, hop.destination
+        a_next = pushed.get(SLOT_IDS[y]) if y != d else None
+        upstream = self._upstream(dest, SLOT_IDS[x], SLOT_IDS[y])
+        if self.online.observe(x, y, d, hop.delay_s, None if not a_next else slot(a_next),
+                               upstream) is None:
+            return
+        if self._learned_due_s is not None:
+            return
+        links = self.nodes.links(now)
+        cfg = self.config
+        for u in {x, *(u for u, _, _ in upstream)}:
+            was = pushed.get(SLOT_IDS[u])
+            best = was and self.online.better(d, u, slot(was), links[u], cfg.drift_min_excess_s,
+                                              cfg.drift_ratio)
+            if best is not None and best is not False and was:
+                # after the debounce, and at most once per drift_check_s (as the drift check)
+                self._learned_due_s = max(now + cfg.debounce_s,
+                                          self._learned_last_s + cfg.drift_check_s)
+                self._learned_reason = (f"learned: {SLOT_IDS[u]} now sends to {SLOT_IDS[best]} "
+                                        f"for {dest} (was {was})")
+                return
+
+    def _upstream(self, dest: int, x: int, y: int) -> list[tuple[int, int, int]]:
+        """(u, v, k) in slots: the pairs k hops before x on the pushed paths to ``dest`` that
+        take x -> y, each once with its nearest k (the trace of :mod:`mavroute.rl.online`)."""
+        key = (self.route_version, len(self.flows))
+        if self._paths is None or self._paths[0] != key:
+            paths: dict[int, list[list[int]]] = {}
+            for f in self.flows.values():
+                if (p := f.path) is not None:
+                    paths.setdefault(f.destination, []).append(p)
+            self._paths = (key, paths)
+        nearest: dict[tuple[int, int], int] = {}
+        for path in self._paths[1].get(dest, ()):
+            for at in range(1, len(path) - 1):
+                if path[at] == x and path[at + 1] == y:
+                    for k in range(1, at + 1):
+                        pair = (slot(path[at - k]), slot(path[at - k + 1]))
+                        nearest[pair] = min(nearest.get(pair, k), k)
+        return [(u, v, k) for (u, v), k in nearest.items()]
 
     def _on_notice(self, notice: AttackNotice, address, now) -> list[Outgoing]:
         outcome = self.notices.receive(notice, address, now)
@@ -335,6 +437,8 @@ class Router:
         self.counters["flows_removed"] += 1
         if not self.registry.to(destination):
             self._q.pop(destination, None)
+            if self.online is not None:
+                self.online.forget(slot(destination))
         return True
 
     # --- timers ----------------------------------------------------------------------------
@@ -349,8 +453,11 @@ class Router:
         if schedule.link_check_due(now, self.nodes.version) and self._links_changed(now):
             schedule.links_changed(now + self.config.debounce_s)
         schedule.fire_debounce(now)
-        if not self.busy and schedule.drift_due(now, self.nodes.cost_version) and self._priced():
+        self.measured.expire(now)
+        if not self.busy and schedule.drift_due(now, self.cost_version) and self._priced():
             schedule.drift_requested = schedule.wake = True
+        if self.online is not None:
+            self._online_due(now)
         out = address(self.tables.take_unsent(), self.nodes, self.counters)  # flows removed
         if schedule.refresh_due(now):
             self.tables.clear_repeats()  # the refresh re-sends every entry anyway
@@ -362,6 +469,22 @@ class Router:
             self.counters["repeats"] += len(due)
             return out + address(due, self.nodes, self.counters)
         return out
+
+    def _online_due(self, now: float) -> None:
+        """Online: raise :attr:`wake` when a learned change's debounce passed, or when an
+        exploring re-push is due (every :data:`DEFAULT_EXPLORE_S` with ``explore`` > 0)."""
+        if self._learned_due_s is None and self.config.explore > 0 and self._priced() \
+                and now >= self._next_explore_s:
+            self._next_explore_s = now + DEFAULT_EXPLORE_S
+            self._learned_due_s, self._learned_reason = now, "explore"
+        if self._learned_due_s is not None and now >= self._learned_due_s:
+            self.schedule.wake = True
+
+    @property
+    def cost_version(self) -> int:
+        """Grows when what prices the links changes: the node table's costs (fixes, live set,
+        queues) or the measured hop delays."""
+        return self.nodes.cost_version + self.measured.version
 
     def _links_changed(self, now: float) -> bool:
         """True when the link set differs from the routed one, attacks since aside."""
@@ -392,8 +515,15 @@ class Router:
 
     def next_deadline_s(self) -> float | None:
         """The earliest time :meth:`tick` has work (None: none). Cheap: a few comparisons."""
-        return self.schedule.next_deadline_s(self.nodes.version, self.nodes.next_expiry_s(),
-                                             self.nodes.cost_version if self.flows else None)
+        at = self.schedule.next_deadline_s(self.nodes.version, self.nodes.next_expiry_s(),
+                                           self.cost_version if self.flows else None)
+        if self.online is not None and self.flows:
+            due = self._learned_due_s
+            if due is None and self.config.explore > 0:
+                due = self._next_explore_s
+            if due is not None and (at is None or due < at):
+                at = due
+        return at
 
     def _priced(self) -> dict[Flow, list[int]]:
         """The flows with a pushed path, and the path: what a drift check prices."""
@@ -412,7 +542,8 @@ class Router:
         if path is None:
             return math.inf
         inputs = self.nodes.delay_inputs(now)
-        delay = clear_attacked(inputs.intact_delay_s(), inputs.attacked_slots, np.inf)
+        delay = self.measured.costs(now).apply(inputs.intact_delay_s(), inputs)
+        delay = clear_attacked(delay, inputs.attacked_slots, np.inf)
         idx = [slot(n) for n in path]
         return float(delay[idx[:-1], idx[1:]].sum())
 
@@ -444,6 +575,9 @@ class Router:
         if self.schedule.debounce_passed(now):
             reasons.append("links changed")
             return flows, recovered, ", ".join(reasons), True
+        if self._learned_due_s is not None and now >= self._learned_due_s and flows:
+            reasons.append(self._learned_reason)
+            return flows, recovered, ", ".join(reasons), True
         new = [f for f in flows if not f.computed]
         if new:
             reasons.append("new flow" + ("s" if len(new) > 1 else ""))
@@ -473,13 +607,14 @@ class Router:
         full = full or len(todo) == len(self.flows)  # every flow sees the current links
         if full:  # from now on, link changes are changes from what this job routes on
             self._routed_on(now)
-            schedule.drift_checked(now, self.nodes.cost_version)  # every flow sees the current costs
+            schedule.drift_checked(now, self.cost_version)  # every flow sees the current costs
+            self._learned_due_s, self._learned_last_s = None, now
         return self._start_job(now, todo, recovered, reason, full)
 
     def _start_drift_check(self, now: float) -> RecomputeJob | None:
         """A job that prices every pushed path and re-learns every flow if one drifted."""
         cfg = self.config
-        self.schedule.drift_checked(now, self.nodes.cost_version)
+        self.schedule.drift_checked(now, self.cost_version)
         priced = self._priced()
         if not priced:
             return None
@@ -499,10 +634,13 @@ class Router:
         groups: dict[int, list[int]] = {}
         for f in todo:
             groups.setdefault(slot(f.destination), []).append(slot(f.source))
-        warm = {d: self._q[SLOT_IDS[d]] for d in groups if SLOT_IDS[d] in self._q}
+        if self.online is not None:  # copies: the job may run in a thread while reports learn
+            warm = {d: t for d in groups if (t := self.online.table(d)) is not None}
+        else:
+            warm = {d: self._q[SLOT_IDS[d]] for d in groups if SLOT_IDS[d] in self._q}
         intact = self._intact[1] if self._intact and self._intact[0] == inputs.key else None
         job = RecomputeJob(reason, inputs, groups, warm, frozenset(recovered), full,
-                           self._learn, intact, drift)
+                           self._learn, intact, drift, measured=self.measured.costs(now))
         schedule.in_flight = job
         return job
 
@@ -535,7 +673,10 @@ class Router:
         destinations = {f.destination for f in self.flows.values()}
         for d, q in result.q.items():
             if SLOT_IDS[d] in destinations:
-                self._q[SLOT_IDS[d]] = q
+                if self.online is not None:
+                    self.online.adopt(d, q)  # the primed entries; what reports learned meanwhile stays
+                else:
+                    self._q[SLOT_IDS[d]] = q
         attacked = self.nodes.attacked
         for d_idx in job.groups:
             dest = SLOT_IDS[d_idx]

@@ -137,7 +137,10 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         ``attacked`` (ids); ``route_version``; ``counters`` (the engine's and the router's,
         with ``decoded`` the messages decoded); ``drops`` (reason -> count);
         ``recomputes``: newest first, each ``route_version``, ``reason``, ``time_s`` (None
-        when forgotten), ``compute_s``, ``updates`` and ``flows`` (their log line parts).
+        when forgotten), ``compute_s``, ``updates`` and ``flows`` (their log line parts);
+        ``learning`` ("model" or "online"); ``measured``: the hop delays measured
+        (ROUTE_HOP_REPORT), each ``from``, ``to``, ``delay_s``, ``loss``, ``samples``,
+        ``lost``, ``age_s``, ``fresh`` (:meth:`~mavroute.control.measured.MeasuredDelays.view`).
     """
     router, nodes, cfg = engine.router, engine.nodes, engine.config
     live = set(nodes.live_sysids(now))
@@ -165,6 +168,7 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
     next_hops = {str(d): {str(t): hop for t, hop in sorted(router.next_hops(d).items())}
                  for d in destinations}
     counters = {**dict(engine.counters), **dict(router.counters),
+                **(dict(router.online.counters) if router.online is not None else {}),
                 "decoded": sum(engine.codec.decoded.values())}
     origin = nodes.origin
     log = getattr(engine, "recomputes", None)
@@ -192,6 +196,8 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         "counters": dict(sorted(counters.items())),
         "drops": {k: v for k, v in sorted(engine.drops().items()) if v},
         "recomputes": recomputes,
+        "learning": router.config.learning,
+        "measured": router.measured.view(now),
     }
 
 

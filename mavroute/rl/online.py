@@ -1,0 +1,298 @@
+"""Online Sarsa(lambda) from measured hop delays: ``mavroute serve --learning online``.
+
+The service keeps one Q-table per destination d, ``Q_d[x, y]``: the value of UAV x sending a
+packet for d to neighbour y, in the reward units of :mod:`mavroute.rl.mdp` (r = -100 T, so
+-100 times the delay to go). Nothing here plans on a model: every update comes from a
+ROUTE_HOP_REPORT, a delay some UAV really measured. The model enters twice, and only as
+bounds: a Q entry no report has updated holds the model's estimate (the prior,
+:meth:`OnlineQ.prime`: the link's delay and the least delay on from its far end, on the model's
+delay matrix priced by the measured delays where fresh, re-primed at every recompute), and a
+next hop must be a link the model has (never a link it says is down, never an attacked UAV).
+
+The update, for a report "x sent a packet for d to y, it took T" (numbers as in PAPER.md):
+
+    r      = -100 T                                              reward, eq. (13) objective
+    a'     = the next hop y was pushed for d (the policy's action at s' = y), Q_d[d, .] = 0
+    delta  = r + gamma Q_d[y, a'] - Q_d[x, y]                                          (19)
+    E(x, y) = 1; E(u_k, v_k) = (gamma lambda)^k for the pair k hops upstream of x  (20), ours
+    Q_d   <- Q_d + alpha delta E                                                       (21)
+
+(19) and (21) are the paper's. The trace (20) is the paper's accumulating trace as one
+packet's episode would hold it when its hop at x is reported: 1 for the pair just taken,
+(gamma lambda)^k for the pair taken k hops earlier, 0 elsewhere. What is ours is where the
+earlier pairs come from: the service never sees one packet's whole path (reports of many
+packets interleave), so the pairs upstream of x are read off the pushed paths of the flows
+to d that run through the reported hop, each pair credited once with its nearest k. With
+lambda = 0 this is one-step Sarsa (18)-(19): a measured delay reaches the UAVs upstream only
+through later reports bootstrapping on it.
+
+Pushes use the greedy next hops of Q_d (argmax over the model's links, eq. (22) with epsilon
+0), except that a push may explore (:meth:`OnlineQ.route`): with probability ``explore``, and
+only while explored pushes stay at most that fraction of all pushes, one UAV of the flow's
+greedy path sends over a random other neighbour from which the destination can be reached;
+the path continues greedily from there, and a detour that loops is not taken.
+
+Defaults (:class:`OnlineParams`): alpha 0.1, gamma 1, lambda 0.9. Ours against the paper's
+0.01 / 0.9 / 0.9 (PAPER.md): gamma 1 makes the return the end-to-end delay of eq. (6), so the
+greedy path is objective (7)'s; alpha 0.1 follows a measured mean over about the last ten
+reports of a hop instead of a hundred (measured delays are noisy, and queues move).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mdp import REWARD_SCALE
+
+SLOTS = 254
+
+
+@dataclass(frozen=True)
+class OnlineParams:
+    """Hyperparameters of the online learner (see the module docstring)."""
+
+    alpha: float = 0.1
+    """Step size of (21). Ours; the paper's is 0.01."""
+    gamma: float = 1.0
+    """Discount of (19). Ours; the paper's is 0.9."""
+    lam: float = 0.9
+    """lambda of the trace (20): the paper's. 0 is one-step Sarsa."""
+    explore: float = 0.0
+    """Most fraction of pushes that may send a flow over a non-greedy next hop."""
+
+    def __post_init__(self):
+        if not 0 < self.alpha <= 1 or not 0 < self.gamma <= 1 or not 0 <= self.lam <= 1:
+            raise ValueError(f"need 0 < alpha <= 1, 0 < gamma <= 1, 0 <= lambda <= 1; got "
+                             f"{self.alpha}, {self.gamma}, {self.lam}")
+        if not 0 <= self.explore <= 1:
+            raise ValueError(f"explore must be in [0, 1], got {self.explore}")
+
+
+@dataclass
+class OnlineRoute:
+    """What :meth:`OnlineQ.route` returns (the router's learner result): the path, no
+    episodes (nothing is simulated), the primed Q-table, and whether the push explored."""
+
+    path: list[int] | None
+    q: np.ndarray
+    explored: bool = False
+    episodes: int = 0
+
+
+class OnlineQ:
+    """Q-values per (uav, destination, next hop), learned from measured hop delays.
+
+    Indices are slots (sysid - 1). Entries are ``nan`` until primed from the model.
+
+    Parameters
+    ----------
+    params : OnlineParams
+    seed : int
+        Seeds the exploration.
+
+    Attributes
+    ----------
+    counters : collections.Counter
+        ``online_updates`` (TD updates), ``online_unprimed`` (reports on an entry the model
+        has not primed yet: recorded as a measurement, not learned), ``online_pushes``,
+        ``online_explored`` (pushes over a non-greedy next hop).
+
+    Examples
+    --------
+    A line 0 - 1 - 2 to destination 2, primed at 1 ms a hop; the hop 1 -> 2 is measured at
+    3 ms. With alpha 1 and lambda 1 the trace carries the error to the hop upstream at once:
+
+    >>> inf = np.inf
+    >>> delay = np.full((254, 254), inf); delay[0, 1] = delay[1, 0] = delay[1, 2] = 1e-3
+    >>> learner = OnlineQ(OnlineParams(alpha=1.0, lam=1.0))
+    >>> learner.adopt(2, learner.route(delay, 0, 2).q)
+    >>> round(float(learner.q[2][0, 1]), 6), round(float(learner.q[2][1, 2]), 6)
+    (-0.2, -0.1)
+    >>> round(learner.observe(1, 2, 2, 3e-3, next_hop=None, upstream=[(0, 1, 1)]), 6)
+    -0.2
+    >>> round(float(learner.q[2][0, 1]), 6), round(float(learner.q[2][1, 2]), 6)
+    (-0.4, -0.3)
+    """
+
+    def __init__(self, params: OnlineParams = OnlineParams(), seed: int = 0):
+        self.params = params
+        self.q: dict[int, np.ndarray] = {}
+        """Destination slot -> Q_d, shape (254, 254)."""
+        self.visited: dict[int, np.ndarray] = {}
+        """Destination slot -> bool (254, 254): the entries a report has updated. The others
+        hold the model's prior, re-primed at every recompute (see :meth:`table`)."""
+        self.counters: Counter[str] = Counter()
+        self._rng = np.random.default_rng(seed)
+
+    # --- learning from a report ----------------------------------------------------------
+
+    def observe(self, x: int, y: int, d: int, delay_s: float, next_hop: int | None,
+                upstream: list[tuple[int, int, int]] = ()) -> float | None:
+        """One measured hop x -> y of a packet for d (slots); returns delta, or None.
+
+        ``next_hop`` is a', the hop y was pushed for d (None when y is d, or has none: then
+        the target is the reward alone when y is d, and the report is not learned
+        otherwise). ``upstream`` lists (u, v, k): pair (u, v) was taken k hops before x on
+        a pushed path through x -> y. Reports of a lost packet carry no delay: do not pass
+        them here.
+        """
+        q = self.q.get(d)
+        if q is None or math.isnan(q[x, y]):
+            self.counters["online_unprimed"] += 1
+            return None
+        p = self.params
+        r = -REWARD_SCALE * delay_s
+        if y == d:
+            q_next = 0.0                                                # terminal
+        elif next_hop is None or math.isnan(q[y, next_hop]):
+            self.counters["online_unprimed"] += 1
+            return None
+        else:
+            q_next = float(q[y, next_hop])
+        delta = r + p.gamma * q_next - float(q[x, y])                   # (19)
+        q[x, y] += p.alpha * delta                                      # (21), E(x, y) = 1
+        visited = self.visited[d]
+        visited[x, y] = True
+        decay = p.gamma * p.lam
+        if decay > 0:
+            for u, v, k in upstream:                                    # (20): (gamma lambda)^k
+                if not math.isnan(q[u, v]):
+                    q[u, v] += p.alpha * delta * decay ** k             # (21)
+                    visited[u, v] = True
+        self.counters["online_updates"] += 1
+        return delta
+
+    def greedy(self, d: int, x: int, allowed: np.ndarray) -> int | None:
+        """x's greedy next hop for d among ``allowed`` (bool over slots); None if none."""
+        q = self.q.get(d)
+        if q is None:
+            return None
+        row = np.where(allowed & ~np.isnan(q[x]), q[x], -np.inf)
+        best = int(np.argmax(row))
+        return best if math.isfinite(row[best]) else None
+
+    def better(self, d: int, x: int, pushed: int, allowed: np.ndarray, min_excess_s: float,
+               ratio: float) -> int | None:
+        """x's greedy next hop for d when it beats the ``pushed`` one by more than
+        ``max(min_excess_s, ratio * delay to go over pushed)`` (the drift check's hysteresis,
+        so noise in the measured delays does not re-push); else None."""
+        best = self.greedy(d, x, allowed)
+        if best is None or best == pushed:
+            return None
+        q = self.q[d]
+        now = float(q[x, pushed])
+        if math.isnan(now):
+            return best
+        margin = REWARD_SCALE * max(min_excess_s, ratio * -now / REWARD_SCALE)
+        return best if q[x, best] > now + margin else None
+
+    # --- the prior and the pushes (run in the recompute job: pure but for the counters) --
+
+    def prime(self, delay_s: np.ndarray, d: int, table: np.ndarray | None = None,
+              value_s: np.ndarray | None = None) -> np.ndarray:
+        """A copy of Q_d with every unset entry of a model link set from the model.
+
+        The prior of hop x -> y is ``-100 (T_xy + V_y)``, V the model's least delay from y to
+        d (Dijkstra on ``delay_s``, or ``value_s`` when given); ``-inf`` when d cannot be
+        reached from y. Entries already learned are kept.
+        """
+        q = np.full((SLOTS, SLOTS), np.nan) if table is None else table.copy()
+        if value_s is None:
+            from ..optimum import DelayGraph
+
+            value_s = DelayGraph(delay_s).delays_to(d)
+        unset = np.isnan(q) & np.isfinite(delay_s)
+        prior = -REWARD_SCALE * (delay_s + value_s[None, :])
+        q[unset] = prior[unset]
+        return q
+
+    def route(self, delay_s: np.ndarray, source: int, destination: int, *, warm_start=None,
+              **_settings) -> OnlineRoute:
+        """The path to push for a flow: greedy on Q_d over the model's links, maybe explored.
+
+        ``warm_start`` is a copy of Q_d (:meth:`table`) or None; the result carries it primed
+        (give it to :meth:`adopt`). The path is None when the greedy walk loops or dead-ends
+        (the router then falls back to Dijkstra and counts it).
+        """
+        d = destination
+        from ..optimum import DelayGraph
+
+        value_s = DelayGraph(delay_s).delays_to(d)
+        q = self.prime(delay_s, d, warm_start, value_s)
+        allowed = np.isfinite(delay_s)
+        reach = np.isfinite(value_s)
+        path = _greedy_path(q, allowed, reach, source, d)
+        self.counters["online_pushes"] += 1
+        explored = False
+        p = self.params
+        if path is not None and p.explore > 0 and len(path) > 1 and \
+                self.counters["online_explored"] + 1 <= p.explore * self.counters["online_pushes"] \
+                and self._rng.random() < p.explore:
+            detour = self._explore(q, allowed, reach, path, d)
+            if detour is not None:
+                path, explored = detour, True
+                self.counters["online_explored"] += 1
+        return OnlineRoute(path, q, explored)
+
+    def _explore(self, q, allowed, reach, path, d) -> list[int] | None:
+        """``path`` with one UAV sending over a random non-greedy neighbour (None: no such
+        detour that reaches d without a loop)."""
+        rng = self._rng
+        for at in rng.permutation(len(path) - 1).tolist():
+            x = path[at]
+            options = [y for y in np.flatnonzero(allowed[x] & reach).tolist()
+                       if y != path[at + 1] and y not in path[:at + 1]]
+            if not options:
+                continue
+            y = options[int(rng.integers(len(options)))]
+            rest = [y] if y == d else _greedy_path(q, allowed, reach, y, d)
+            if rest is not None and set(rest).isdisjoint(path[:at + 1]):
+                return path[:at + 1] + rest
+        return None
+
+    def adopt(self, d: int, primed: np.ndarray) -> None:
+        """Take a recompute's priors for every entry no report has updated (learned ones
+        win, also those learned while the job ran)."""
+        q = self.q.get(d)
+        if q is None:
+            self.q[d] = primed.copy()
+            self.visited[d] = np.zeros(primed.shape, dtype=bool)
+            return
+        prior = ~self.visited[d] & ~np.isnan(primed)
+        q[prior] = primed[prior]
+
+    def table(self, d: int) -> np.ndarray | None:
+        """A copy of Q_d for a recompute job, with the entries no report has updated unset:
+        the job primes them again from its delay matrix, which holds the measured delays, so
+        an untried detour is priced with what was measured since. None when there is none."""
+        q = self.q.get(d)
+        if q is None:
+            return None
+        out = q.copy()
+        out[~self.visited[d]] = np.nan
+        return out
+
+    def forget(self, d: int) -> None:
+        """Drop Q_d (no flow goes to d any more)."""
+        self.q.pop(d, None)
+        self.visited.pop(d, None)
+
+
+def _greedy_path(q: np.ndarray, allowed: np.ndarray, reach: np.ndarray, source: int,
+                 destination: int) -> list[int] | None:
+    """Follow argmax Q from ``source`` over allowed links to reachable nodes; None on a loop
+    or a dead end."""
+    path, seen, x = [source], {source}, source
+    while x != destination:
+        row = np.where(allowed[x] & reach & ~np.isnan(q[x]), q[x], -np.inf)
+        y = int(np.argmax(row))
+        if not math.isfinite(row[y]) or y in seen:
+            return None
+        path.append(y)
+        seen.add(y)
+        x = y
+    return path

@@ -1,0 +1,187 @@
+"""ROUTE_HOP_REPORT (61505) into a real ``mavroute serve`` over loopback.
+
+A real service runs as a subprocess (``--http``); fake UAVs on their own sockets send their
+fixes and QUEUE_STATUS, then UAV 3, the model's relay of flow 1 -> 5 (1-3-4-5), reports that
+its hops to 4 take 50 ms. The model never hears it from QUEUE_STATUS (3 keeps saying 1 packet):
+only the measured delays move the route, in both learning modes. /api/state shows the
+measured link, the counted reports and the counted drops of bad reports.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+
+import pytest
+
+from mavroute.link.codec import Codec
+from mavroute.link.events import HopReport, PositionReport, QueueReport, RouteNextHop
+from tests.fakes import FRAME, LAYOUT, QUEUES
+
+WAIT_S = 20.0
+
+
+class Swarm(threading.Thread):
+    """Every UAV of LAYOUT reports fix and queue every ``period_s`` from one socket each,
+    and keeps the ROUTE_NEXT_HOP it hears (the newest route_version per destination)."""
+
+    def __init__(self, address, period_s=0.1):
+        super().__init__(daemon=True)
+        self.address = address
+        self.period_s = period_s
+        self.stop = threading.Event()
+        self.codecs = {s: Codec(s, 1) for s in LAYOUT}
+        self.socks = {s: socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for s in LAYOUT}
+        for sock in self.socks.values():
+            sock.bind(("127.0.0.1", 0))
+            sock.settimeout(0.01)
+        self.routes: dict[int, dict[int, RouteNextHop]] = {s: {} for s in LAYOUT}
+        self.lock = threading.Lock()
+
+    def send(self, sysid, event):
+        with self.lock:
+            self.socks[sysid].sendto(self.codecs[sysid].encode(event), self.address)
+
+    def run(self):
+        while not self.stop.is_set():
+            for sysid, xyz in LAYOUT.items():
+                lat, lon, alt = FRAME.to_geodetic(*xyz)
+                self.send(sysid, PositionReport(sysid, 1, 0, lat, lon, alt))
+                self.send(sysid, QueueReport(sysid, 1, QUEUES[sysid], 512))
+            deadline = time.monotonic() + self.period_s
+            while time.monotonic() < deadline:
+                for sysid, sock in self.socks.items():
+                    try:
+                        data = sock.recv(65536)
+                    except (TimeoutError, socket.timeout, BlockingIOError):
+                        continue
+                    for event in self.codecs[sysid].receive(data, "service"):
+                        if isinstance(event, RouteNextHop) and event.target_system == sysid:
+                            old = self.routes[sysid].get(event.destination)
+                            if old is None or event.route_version >= old.route_version:
+                                self.routes[sysid][event.destination] = event
+        for sock in self.socks.values():
+            sock.close()
+
+    def chain(self, source, destination):
+        path, node = [source], source
+        while node != destination:
+            route = self.routes[node].get(destination)
+            if route is None or route.next_hop == 0 or route.next_hop in path:
+                return None
+            node = route.next_hop
+            path.append(node)
+        return path
+
+
+def until(predicate, what, timeout_s=WAIT_S):
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def start_serve(*args):
+    origin = f"{FRAME.lat_deg},{FRAME.lon_deg},{FRAME.alt_m}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavroute", "serve", "--listen", "udpin:127.0.0.1:0",
+         "--http", "127.0.0.1:0", f"--origin={origin}", "--flow", "1:5",
+         "--node-timeout", "30", "--status", "0", *args],
+        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    udp = http = None
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if m := re.search(r"listening on udpin:([\d.]+):(\d+)", line):
+            udp = (m[1], int(m[2]))
+        if m := re.search(r"live view on http://([\d.]+):(\d+)/", line):
+            http = f"http://{m[1]}:{m[2]}"
+        if udp and http:
+            break
+    if not (udp and http):
+        proc.kill()
+        pytest.fail(f"serve did not start (rc {proc.poll()}): {''.join(lines)}")
+    threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep its pipe drained
+    return proc, udp, http
+
+
+def api_state(http):
+    with urllib.request.urlopen(f"{http}/api/state", timeout=5) as response:
+        return json.loads(response.read())
+
+
+def stamp_usec():
+    return int(time.time() * 1e6)
+
+
+@pytest.mark.parametrize("learning", ["model", "online"])
+def test_measured_hop_delays_move_a_real_services_route(learning):
+    proc, udp, http = start_serve("--learning", learning)
+    swarm = Swarm(udp)
+    swarm.start()
+    try:
+        until(lambda: swarm.chain(1, 5) == [1, 3, 4, 5], "the model's route 1-3-4-5")
+        state = api_state(http)
+        assert state["learning"] == learning and state["measured"] == []
+        for _ in range(40):  # UAV 3: each packet for 5 took 50 ms to reach 4
+            swarm.send(3, HopReport(3, 1, stamp_usec(), 50_000, 5, 4, 0))
+            time.sleep(0.01)
+        until(lambda: swarm.chain(1, 5) == [1, 2, 4, 5], "the route round the slow hop")
+        state = api_state(http)
+        (link,) = [m for m in state["measured"] if (m["from"], m["to"]) == (3, 4)]
+        assert link["samples"] == 40 and link["fresh"] and link["lost"] == 0
+        assert link["delay_s"] == pytest.approx(0.05)
+        assert state["counters"]["hop_reports"] == 40
+        assert next(n for n in state["nodes"] if n["id"] == 3)["queue_packets"] == 1
+        (flow,) = state["flows"]
+        assert flow["path"] == [1, 2, 4, 5]
+    finally:
+        swarm.stop.set()
+        swarm.join(5)
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_bad_hop_reports_are_counted_drops_of_a_real_service():
+    proc, udp, http = start_serve()
+    swarm = Swarm(udp)
+    swarm.start()
+    try:
+        until(lambda: swarm.chain(1, 5) == [1, 3, 4, 5], "the model's route")
+        intruder = Codec(99, 1)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(intruder.encode(HopReport(99, 1, stamp_usec(), 100, 5, 4, 0)), udp)
+        bad = [
+            HopReport(3, 1, stamp_usec(), 100, 5, 6, 0),           # 6 is out of 3's range
+            HopReport(3, 1, stamp_usec(), 100, 5, 245, 0),         # the service is no UAV
+            HopReport(3, 1, stamp_usec(), 100, 3, 4, 0),           # a packet for itself
+            HopReport(3, 1, stamp_usec(), 4_000_000_000, 5, 4, 0),  # 67 minutes on one hop
+            HopReport(3, 1, stamp_usec(), 0, 5, 4, 7),             # lost is 0 or 1: the codec's
+            HopReport(3, 1, stamp_usec() - 3_600_000_000, 100, 5, 4, 0),  # an hour old
+            HopReport(3, 1, stamp_usec(), 100, 5, 4, 0),           # good
+        ]
+        for report in bad:
+            swarm.send(3, report)
+        expected = {"hop_unknown_uav": 1, "hop_not_neighbour": 2, "hop_bad_destination": 1,
+                    "hop_absurd_delay": 1, "impossible_value": 1, "hop_time_off": 1}
+        try:
+            until(lambda: all(api_state(http)["drops"].get(k) == v for k, v in expected.items())
+                  and api_state(http)["counters"].get("hop_reports") == 1, "the counted drops")
+        except AssertionError:
+            state = api_state(http)
+            raise AssertionError(f"drops {state['drops']}, {state['counters']}") from None
+        assert proc.poll() is None  # still serving
+        assert swarm.chain(1, 5) == [1, 3, 4, 5]  # one 100 us sample moves nothing
+    finally:
+        swarm.stop.set()
+        swarm.join(5)
+        proc.terminate()
+        proc.wait(10)
