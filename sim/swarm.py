@@ -6,7 +6,10 @@ one datagram to the service holding GLOBAL_POSITION_INT (geodetic around ``origi
 ROUTE_NEXT_HOP per destination (:mod:`sim.routes`). The attacker (its own sysid and endpoint)
 sends ROUTE_ATTACK_NOTICE for its targets and retries until ROUTE_ATTACK_ACK
 (:mod:`sim.attacker`). Flow packets are forwarded hop by hop on the UAVs' own tables over
-the simulator's ground truth and measured there (:mod:`sim.traffic`).
+the simulator's ground truth and measured there (:mod:`sim.traffic`); each UAV reports the
+hops it forwarded in ROUTE_HOP_REPORT (at most ``hop_report_hz`` a second per UAV), with the
+delay of the ground truth's model, T_ij of eq. (5) on its true queue, or ``lost`` when the
+next hop was gone.
 
 Everything that decides is sans-IO and lives in the modules above; this one only moves
 bytes and time. One loop, one tick task, no threads: sending is batched per tick, so N = 250
@@ -34,6 +37,7 @@ from mavroute.link.events import (
     AttackAck,
     FlowRequest,
     Heartbeat,
+    HopReport,
     QueueReport,
     RouteNextHop,
 )
@@ -46,7 +50,7 @@ from .mobility import Area, RandomWaypoint
 from .recovery_clock import RecoveryClock
 from .routes import RouteTable, follow_tables
 from .telemetry import geodetic_fixes, position_report
-from .traffic import DEFAULT_TTL, FlowMeter
+from .traffic import DEFAULT_TTL, FlowMeter, Outcome
 
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """lat deg, lon deg, alt m MSL: PX4 SITL's home (Zurich), a place every MAVLink tool knows."""
@@ -75,6 +79,10 @@ class SwarmConfig:
     heartbeat_hz: float = 1.0
     traffic_hz: float = 20.0
     """Packets per second of each flow, while measuring."""
+    hop_report_hz: float = 10.0
+    """Most ROUTE_HOP_REPORT a UAV sends a second: one per hop it forwarded, at least
+    ``1 / hop_report_hz`` apart; the hops in between are not reported (counted in
+    :attr:`SimulatedSwarm.hop_reports_skipped`). 0 sends none."""
     ttl: int = DEFAULT_TTL
     params: NetworkParams = NetworkParams()
     attacker_sysid: int = NOTIFIER_SYSID
@@ -103,6 +111,8 @@ class SwarmConfig:
         for name in ("telemetry_hz", "heartbeat_hz", "traffic_hz"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.hop_report_hz < math.inf:
+            raise ValueError(f"hop_report_hz must be >= 0, got {self.hop_report_hz}")
 
 
 @dataclass
@@ -191,6 +201,12 @@ class SimulatedSwarm:
         """Ticks so far; a tick is one slot, so there are telemetry_hz * slots a second."""
         self.late_ticks = 0
         """Ticks that started later than one period after they were due (a loaded machine)."""
+        self.hop_reports = 0
+        """ROUTE_HOP_REPORT sent by the UAVs."""
+        self.hop_reports_skipped = 0
+        """Forwarded hops not reported (the UAV had reported one less than
+        ``1 / hop_report_hz`` before)."""
+        self._next_report_s = dict.fromkeys(self.ids, -math.inf)
 
     # --- life cycle -------------------------------------------------------------------
 
@@ -528,9 +544,39 @@ class SimulatedSwarm:
         if self.phase is None:
             return
         truth = self.truth()
+        now = asyncio.get_running_loop().time()
         for flow in self.flows:
-            self.meter.send(self.phase, self.tables, truth, flow, self.config.ttl,
-                            optimal_delay_s=self.optimal_delay_s(flow))
+            trip = self.meter.send(self.phase, self.tables, truth, flow, self.config.ttl,
+                                   optimal_delay_s=self.optimal_delay_s(flow))
+            if self.config.hop_report_hz > 0:
+                self._report_hops(trip, truth, flow[1], now)
+
+    def _report_hops(self, trip, truth: Topology, destination: int, now: float) -> None:
+        """Each UAV that forwarded ``trip`` reports its hop (ROUTE_HOP_REPORT), rate-bounded.
+
+        A hop's delay is the ground truth's T_ij (eq. (5) on the sender's true queue): the
+        delay the swarm charges the packet. The last hop of a trip that ended on a link that
+        was down is reported lost.
+        """
+        path = trip.path
+        lost_at = len(path) - 2 if trip.outcome is Outcome.LINK_DOWN else -1
+        gap_s = 1.0 / self.config.hop_report_hz
+        stamp = int(time.time() * 1e6)
+        for k in range(len(path) - 1):
+            sender, hop = path[k], path[k + 1]
+            uav = self.uavs[sender]
+            if uav.silent:
+                continue
+            if now < self._next_report_s[sender]:
+                self.hop_reports_skipped += 1
+                continue
+            self._next_report_s[sender] = now + gap_s
+            lost = k == lost_at
+            delay_us = 0 if lost else min(0xFFFFFFFF, round(
+                float(truth.delay_s[truth.index(sender), truth.index(hop)]) * 1e6))
+            uav.endpoint.send(uav.codec.encode(HopReport(sender, UAV_COMPID, stamp, delay_us,
+                                                         destination, hop, int(lost))))
+            self.hop_reports += 1
 
     def _send_notices(self, now: float) -> None:
         notices = self.attacker.due(now, time_usec=int(time.time() * 1e6))
