@@ -77,7 +77,12 @@ class ServiceMode(RoutingMode):
         ``queue_report(uav, now_s) -> packets``: what a UAV says is queued (default: the
         truth, ``world.queue_packets(uav)``). A lying UAV for the tests.
     report_hops : bool
-        Send a ROUTE_HOP_REPORT for every forwarded hop.
+        Send a ROUTE_HOP_REPORT for the hops a UAV forwards.
+    hop_report_hz : float, optional
+        Most reports a UAV sends a second (one per forwarded hop, at least
+        ``1 / hop_report_hz`` apart, as :class:`sim.swarm.SimulatedSwarm` bounds them; the hops
+        in between are not reported and counted in ``messages["hop_unreported"]``, not a
+        control message). None reports every hop.
     auto_flows : bool
         See ``flows``.
     tick_s : float
@@ -86,6 +91,9 @@ class ServiceMode(RoutingMode):
         The service's settings; ``learning`` and ``explore`` of this constructor override
         its own. Default: ``ServiceConfig(heartbeat_s=0, learn_in_thread=False)`` with the
         world's O_min/O_max when its links are radio links.
+    online_params : mavroute.rl.online.OnlineParams, optional
+        The online learner's alpha, gamma, lambda (``serve`` has no flag for them; its
+        defaults are these' defaults); ``explore`` above still applies.
 
     Attributes
     ----------
@@ -104,7 +112,8 @@ class ServiceMode(RoutingMode):
                  queue_period_s: float | None = DEFAULT_QUEUE_PERIOD_S,
                  queue_report: Callable[[int, float], int] | None = None,
                  report_hops: bool = True, auto_flows: bool = True,
-                 tick_s: float = DEFAULT_TICK_S, config=None):
+                 tick_s: float = DEFAULT_TICK_S, config=None, online_params=None,
+                 hop_report_hz: float | None = None):
         super().__init__()
         if learning not in LEARNING_MODES:
             raise ValueError(f"learning must be one of {', '.join(LEARNING_MODES)}, "
@@ -123,9 +132,14 @@ class ServiceMode(RoutingMode):
         self.queue_period_s = queue_period_s
         self.queue_report = queue_report
         self.report_hops = report_hops
+        if hop_report_hz is not None and not hop_report_hz > 0:
+            raise ValueError(f"hop_report_hz must be > 0 or None, got {hop_report_hz}")
+        self.hop_report_hz = hop_report_hz
+        self._next_report_s: dict[int, float] = {}
         self.auto_flows = auto_flows
         self.tick_s = float(tick_s)
         self._config = config
+        self.online_params = online_params
         self.messages: Counter[str] = Counter()
         self.engine = None
         self.tables: dict[int, RouteTable] = {}
@@ -164,6 +178,11 @@ class ServiceMode(RoutingMode):
         self.engine = Engine(replace(config, origin=ORIGIN, flows=tuple(
             (ids[s], ids[d]) for s, d in self.initial_flows)),
             clock=lambda: EPOCH_S + world.now_s)
+        online = self.engine.router.online
+        if self.online_params is not None:
+            if online is None:
+                raise ValueError("online_params needs learning='online'")
+            online.params = replace(self.online_params, explore=self.explore)
         self.tables = {i: RouteTable(ids[i]) for i in range(n)}
         self._codecs = [Codec(sysid, UAV_COMPID) for sysid in ids]
         self._uav_rx = Codec(254, UAV_COMPID)
@@ -192,6 +211,11 @@ class ServiceMode(RoutingMode):
 
     def on_hop(self, hop, now_s: float) -> None:
         if self.report_hops:
+            if self.hop_report_hz is not None:
+                if now_s < self._next_report_s.get(hop.uav, -1.0):
+                    self.messages["hop_unreported"] += 1
+                    return
+                self._next_report_s[hop.uav] = now_s + 1.0 / self.hop_report_hz
             report = hop_report(hop, self.ids, epoch_usec=round(EPOCH_S * 1e6))
             self._send(hop.uav, report, "hop_report")
 
