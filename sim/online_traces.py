@@ -18,6 +18,11 @@ delays can say so. For each lambda the run reports:
 - ``final_ok``: whether the final pushed path is Dijkstra's on the true delays.
 
 One seed draws the traffic and the learner's exploration; the geometry is fixed.
+
+``--credit`` measures the learner alone (:func:`credit_packets`), without the world's noise or
+the service's push schedule: on a chain of ``hops`` UAVs whose last hop's delay jumps from
+1 ms to 10 ms, how many packets must cross before the source's Q of its first hop is within
+10 % of the new delay to go, when every UAV reports every hop, or only every m-th packet's.
 """
 
 from __future__ import annotations
@@ -92,6 +97,38 @@ def run_once(lam: float, seed: int = 0, flow_pps: float = 100.0, background_pps:
                     final == optimal_route(truth, SOURCE, DESTINATION).path)
 
 
+def credit_packets(lam: float, hops: int = 4, every: int = 1, alpha: float = 0.1,
+                   tolerance: float = 0.1, limit: int = 100_000) -> int:
+    """Packets until Q(source, first hop) is within ``tolerance`` of the true delay to go.
+
+    A chain 0 - 1 - ... - ``hops`` (the destination), 1 ms a hop, primed from that; then the
+    last hop takes 10 ms. Each packet crosses the chain in order; UAV k reports its hop of
+    packet p when ``(p + k) % every == 0`` (a rate bound, staggered so that the UAVs do not
+    all report the same packets), with the pushed path's pairs upstream as its trace.
+    Returns ``limit`` when it never gets there.
+    """
+    from mavroute.rl.mdp import REWARD_SCALE
+    from mavroute.rl.online import OnlineQ
+
+    delay = np.full((254, 254), np.inf)
+    for i in range(hops):
+        delay[i, i + 1] = delay[i + 1, i] = 1e-3
+    learner = OnlineQ(OnlineParams(alpha=alpha, lam=lam))
+    learner.adopt(hops, learner.route(delay, 0, hops).q)
+    q = learner.q[hops]
+    true_value = -REWARD_SCALE * (1e-3 * (hops - 1) + 10e-3)
+    for packet in range(1, limit + 1):
+        for k in range(hops):
+            if (packet + k) % every:
+                continue
+            hop_s = 10e-3 if k == hops - 1 else 1e-3
+            upstream = [(j, j + 1, k - j) for j in range(k)]
+            learner.observe(k, k + 1, hops, hop_s, None if k + 1 == hops else k + 2, upstream)
+        if abs(q[0, 1] - true_value) <= tolerance * abs(true_value):
+            return packet
+    return limit
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim.online_traces", description=__doc__.split(
         "\n")[0])
@@ -99,11 +136,20 @@ def main(argv=None) -> int:
     p.add_argument("--lambdas", default="0,0.9")
     p.add_argument("--flow-pps", type=float, default=100.0)
     p.add_argument("--explore", type=float, default=0.2)
+    p.add_argument("--credit", action="store_true",
+                   help="measure the learner alone on a chain (see the module docstring)")
     p.add_argument("--end", type=float, default=8.0, help="seconds simulated (onset at 2)")
     p.add_argument("--hop-report-hz", type=float, default=None,
                    help="most reports per UAV a second (default: every hop)")
     args = p.parse_args(argv)
     lambdas = [float(v) for v in args.lambdas.split(",")]
+    if args.credit:
+        print("hops  every  " + "  ".join(f"lambda={lam:g}" for lam in lambdas))
+        for hops in (2, 4, 8):
+            for every in (1, 10):
+                counts = [credit_packets(lam, hops, every) for lam in lambdas]
+                print(f"{hops:4d}  {every:5d}  " + "  ".join(f"{c:10d}" for c in counts))
+        return 0
     print("lambda  seed  switch_s  reports  over_optimum  final_ok")
     summary = {}
     for lam in lambdas:

@@ -160,3 +160,12 @@ def test_model_mode_with_a_lying_queue_status_ends_costed_by_its_measured_hops()
     assert router.path_delay_s((2, 5), 3.0) == pytest.approx(measured.delay_s)
     inputs = router.nodes.delay_inputs(3.0)
     assert measured.delay_s > 2 * inputs.intact_delay_s()[1, 4]
+
+
+def test_traces_carry_a_measured_delay_back_in_fewer_packets_than_one_step_sarsa():
+    from sim.online_traces import credit_packets
+
+    for hops in (2, 4, 8):
+        one_step, traced = credit_packets(0.0, hops), credit_packets(0.9, hops)
+        assert traced < one_step < 100_000
+    assert credit_packets(0.9, 8) * 3 < credit_packets(0.0, 8)  # the longer the path, the more
