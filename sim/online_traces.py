@@ -19,6 +19,9 @@ delays can say so. For each lambda the run reports:
 
 One seed draws the traffic and the learner's exploration; the geometry is fixed.
 
+``--diamond`` prints, per mode and seed, the diamond's path cost over the true optimum
+(:func:`diamond_run`, the world of tests/test_online_learning.py).
+
 ``--credit`` measures the learner alone (:func:`credit_packets`), without the world's noise or
 the service's push schedule: on a chain of ``hops`` UAVs whose last hop's delay jumps from
 1 ms to 10 ms, how many packets must cross before the source's Q of its first hop is within
@@ -97,6 +100,44 @@ def run_once(lam: float, seed: int = 0, flow_pps: float = 100.0, background_pps:
                     final == optimal_route(truth, SOURCE, DESTINATION).path)
 
 
+# The diamond: source 0 and destination 3 are 800 m apart, relays 1 (the nearer: the model's
+# choice) and 2 join them, and a leaf 4 only relay 1 reaches.
+DIAMOND_M = [[0, 0, 100], [400, 40, 100], [400, -90, 100], [800, 0, 100], [300, 480, 100]]
+DIAMOND_MODES = {
+    "model, no QUEUE_STATUS": dict(learning="model", queue_period_s=None),
+    "model, true QUEUE_STATUS every 0.5 s": dict(learning="model"),
+    "online, no QUEUE_STATUS, explore 0": dict(learning="online", queue_period_s=None),
+    "online, no QUEUE_STATUS, explore 0.1": dict(learning="online", queue_period_s=None,
+                                                 explore=0.1),
+}
+
+
+def diamond_run(mode, seconds: float = 4.0, seed: int = 1, flow_pps: float = 300.0,
+                background_pps: float = 12_000.0) -> tuple[FieldWorld, float]:
+    """The diamond with relay 1 secretly congested (it sends ``background_pps`` to the leaf),
+    routed by ``mode`` (flows (0, 3) and (1, 4)). Returns the world and the mean, over the
+    last simulated second sampled every 50 ms, of the pushed path's cost on the true delays
+    over Dijkstra's on the true delays."""
+    mobility = RandomWaypoint(DIAMOND_M, 0.0, np.random.default_rng(0))
+    world = FieldWorld(RadioLinks(mobility, loss=LossModel(enabled=False)), mode,
+                       FieldConfig(telemetry_period_s=0.2, track_optimum=False), seed=seed)
+    world.poisson_traffic(flow_pps, seconds, pairs=[(0, 3)])
+    world.poisson_traffic(background_pps, seconds, pairs=[(1, 4)])
+    ratios = []
+
+    def sample(now_s: float) -> None:
+        if now_s >= seconds - 1.0:
+            truth = world.true_delay_matrix_s()
+            path = mode.route(0, 3)
+            best = optimal_route(truth, 0, 3).delay_s
+            cost = math.inf if path is None else float(truth[path[:-1], path[1:]].sum())
+            ratios.append(cost / best)
+
+    world.every(0.05, sample)
+    world.run_until(seconds)
+    return world, float(np.mean(ratios))
+
+
 def credit_packets(lam: float, hops: int = 4, every: int = 1, alpha: float = 0.1,
                    tolerance: float = 0.1, limit: int = 100_000) -> int:
     """Packets until Q(source, first hop) is within ``tolerance`` of the true delay to go.
@@ -138,11 +179,23 @@ def main(argv=None) -> int:
     p.add_argument("--explore", type=float, default=0.2)
     p.add_argument("--credit", action="store_true",
                    help="measure the learner alone on a chain (see the module docstring)")
+    p.add_argument("--diamond", action="store_true",
+                   help="the diamond with a secretly congested relay: each mode's path cost "
+                        "over the true optimum, per seed (seeds 1..N)")
     p.add_argument("--end", type=float, default=8.0, help="seconds simulated (onset at 2)")
     p.add_argument("--hop-report-hz", type=float, default=None,
                    help="most reports per UAV a second (default: every hop)")
     args = p.parse_args(argv)
     lambdas = [float(v) for v in args.lambdas.split(",")]
+    if args.diamond:
+        for name, kw in DIAMOND_MODES.items():
+            cells = []
+            for seed in range(1, args.seeds + 1):
+                mode = ServiceMode(flows=[(0, 3), (1, 4)], **kw)
+                _, ratio = diamond_run(mode, seed=seed)
+                cells.append(f"{ratio:.3f} {'-'.join(map(str, mode.route(0, 3) or []))}")
+            print(f"{name:40s} " + " | ".join(cells))
+        return 0
     if args.credit:
         print("hops  every  " + "  ".join(f"lambda={lam:g}" for lam in lambdas))
         for hops in (2, 4, 8):

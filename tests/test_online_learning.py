@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from mavroute.control.engine import ServiceConfig
-from mavroute.optimum import optimal_route
 from mavroute.rl.mdp import REWARD_SCALE
 from mavroute.rl.online import OnlineParams, OnlineQ
+from sim import online_traces
 from sim.loss import LossModel
 from sim.mobility import RandomWaypoint
 from sim.service_mode import ServiceMode
@@ -97,36 +97,18 @@ def test_exploration_stays_within_its_fraction_and_on_links_the_model_has():
     assert not any(quiet.route(delay, 0, 15).explored for _ in range(200))
 
 
-# The field world: a diamond 0 - {1, 2} - 3, relay 1 the nearer (the model's choice), and a
-# leaf 4 that only relay 1 reaches. Relay 1 sends 12,000 packets/s to the leaf: secretly
-# congested. The true optimum of 0 -> 3 goes over relay 2.
-DIAMOND_M = [[0, 0, 100], [400, 40, 100], [400, -90, 100], [800, 0, 100], [300, 480, 100]]
+# The field world (sim.online_traces.diamond_run): a diamond 0 - {1, 2} - 3, relay 1 the
+# nearer (the model's choice), and a leaf 4 that only relay 1 reaches. Relay 1 sends 12,000
+# packets/s to the leaf: secretly congested. The true optimum of 0 -> 3 goes over relay 2.
+DIAMOND_M = online_traces.DIAMOND_M
+field_run = online_traces.diamond_run
 
 
-def field_run(mode, seconds=4.0, seed=1):
-    mobility = RandomWaypoint(DIAMOND_M, 0.0, np.random.default_rng(0))
-    world = FieldWorld(RadioLinks(mobility, loss=LossModel(enabled=False)), mode,
-                       FieldConfig(telemetry_period_s=0.2, track_optimum=False), seed=seed)
-    world.poisson_traffic(300, seconds, pairs=[(0, 3)])
-    world.poisson_traffic(12_000, seconds, pairs=[(1, 4)])
-    ratios = []
-
-    def sample(now_s):
-        if now_s >= seconds - 1.0:  # the last second: the pushed path on the true delays
-            truth = world.true_delay_matrix_s()
-            path = mode.route(0, 3)
-            best = optimal_route(truth, 0, 3).delay_s
-            ratios.append(float(truth[path[:-1], path[1:]].sum()) / best)
-
-    world.every(0.05, sample)
-    world.run_until(seconds)
-    return world, float(np.mean(ratios))
-
-
-@pytest.mark.parametrize("explore", [0.0, 0.1])
-def test_online_learning_converges_to_the_true_optimum_from_measured_delays_alone(explore):
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_online_learning_converges_to_the_true_optimum_from_measured_delays_alone(seed):
+    explore = 0.1  # without it seed 2 stays on the congested relay (docs/FIELD.md)
     mode = ServiceMode("online", flows=[(0, 3), (1, 4)], queue_period_s=None, explore=explore)
-    world, ratio = field_run(mode)
+    world, ratio = field_run(mode, seed=seed)
     assert mode.messages["queue"] == 0  # never told a queue: every UAV is at the default 3
     assert all(mode.engine.nodes.node(s).queue_packets == 3 for s in (1, 2, 3, 4))
     assert mode.messages["hop_report"] > 10_000
