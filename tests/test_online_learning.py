@@ -95,6 +95,9 @@ def test_exploration_stays_within_its_fraction_and_on_links_the_model_has():
     assert explored == learner.counters["online_explored"] > 50  # it does explore
     quiet = OnlineQ(OnlineParams(explore=0.0))
     assert not any(quiet.route(delay, 0, 15).explored for _ in range(200))
+    eager = OnlineQ(OnlineParams(explore=1.0))  # the router's recovery pushes: never explored
+    assert not any(eager.route(delay, 0, 15, explore=False).explored for _ in range(200))
+    assert eager.counters["online_explored"] == 0 and eager.route(delay, 0, 15).explored
 
 
 # The field world (sim.online_traces.diamond_run): a diamond 0 - {1, 2} - 3, relay 1 the

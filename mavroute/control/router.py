@@ -639,8 +639,11 @@ class Router:
         else:
             warm = {d: self._q[SLOT_IDS[d]] for d in groups if SLOT_IDS[d] in self._q}
         intact = self._intact[1] if self._intact and self._intact[0] == inputs.key else None
+        learn = self._learn
+        if self.online is not None and recovered:  # a recovery from an attack never explores
+            learn = partial(self.online.route, explore=False)
         job = RecomputeJob(reason, inputs, groups, warm, frozenset(recovered), full,
-                           self._learn, intact, drift, measured=self.measured.costs(now))
+                           learn, intact, drift, measured=self.measured.costs(now))
         schedule.in_flight = job
         return job
 

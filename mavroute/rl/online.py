@@ -211,12 +211,13 @@ class OnlineQ:
         return q
 
     def route(self, delay_s: np.ndarray, source: int, destination: int, *, warm_start=None,
-              **_settings) -> OnlineRoute:
+              explore: bool = True, **_settings) -> OnlineRoute:
         """The path to push for a flow: greedy on Q_d over the model's links, maybe explored.
 
         ``warm_start`` is a copy of Q_d (:meth:`table`) or None; the result carries it primed
         (give it to :meth:`adopt`). The path is None when the greedy walk loops or dead-ends
-        (the router then falls back to Dijkstra and counts it).
+        (the router then falls back to Dijkstra and counts it). ``explore`` False keeps this
+        push greedy (the router's recovery from an attack).
         """
         d = destination
         from ..optimum import DelayGraph
@@ -229,7 +230,7 @@ class OnlineQ:
         self.counters["online_pushes"] += 1
         explored = False
         p = self.params
-        if path is not None and p.explore > 0 and len(path) > 1 and \
+        if explore and path is not None and p.explore > 0 and len(path) > 1 and \
                 self.counters["online_explored"] + 1 <= p.explore * self.counters["online_pushes"] \
                 and self._rng.random() < p.explore:
             detour = self._explore(q, allowed, reach, path, d)
