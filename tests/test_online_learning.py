@@ -107,7 +107,8 @@ DIAMOND_M = online_traces.DIAMOND_M
 field_run = online_traces.diamond_run
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow),
+                                  pytest.param(3, marks=pytest.mark.slow)])
 def test_online_learning_converges_to_the_true_optimum_from_measured_delays_alone(seed):
     explore = 0.1  # without it seed 2 stays on the congested relay (docs/FIELD.md)
     mode = ServiceMode("online", flows=[(0, 3), (1, 4)], queue_period_s=None, explore=explore)
