@@ -276,7 +276,7 @@ def add_serve(sub) -> None:
                         "where fresh; online: keep Q-values per (UAV, destination, next hop) "
                         "learned from those measured delays, Sarsa(lambda), and push their "
                         f"greedy next hops (default {defaults.learning})")
-    p.add_argument("--explore", type=_fraction, default=defaults.explore, metavar="F",
+    p.add_argument("--explore", type=non_negative_float, default=defaults.explore, metavar="F",
                    help="with --learning online: at most this fraction of pushes may send a "
                         "flow over a non-greedy next hop (never a link the model has down, "
                         f"never an attacked UAV; default {defaults.explore:g})")
@@ -323,6 +323,8 @@ def run_serve(args) -> int:
             and not Path(args.state_dir).is_dir():
         raise UsageError(f"--state-dir {args.state_dir}: is a file, not a directory (give a "
                          f"directory; it is created if missing)")
+    if args.explore > 1:
+        raise UsageError(f"--explore {args.explore:g}: a fraction of pushes, at most 1")
     if args.explore > 0 and args.learning != "online":
         raise UsageError(f"--explore {args.explore:g} needs --learning online (the model "
                          f"mode does not explore)")
@@ -342,16 +344,6 @@ def run_serve(args) -> int:
         return run_service(config)
     except OSError as exc:
         raise UsageError(str(exc)) from None
-
-
-def _fraction(text: str) -> float:
-    """A number in [0, 1] (``--explore``)."""
-    import argparse
-
-    value = non_negative_float(text)
-    if value > 1:
-        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {text}")
-    return value
 
 
 def _check_can_listen(listen: str) -> None:

@@ -185,3 +185,19 @@ def test_bad_hop_reports_are_counted_drops_of_a_real_service():
         swarm.join(5)
         proc.terminate()
         proc.wait(10)
+
+
+@pytest.mark.parametrize("argv, reason", [
+    (["--explore", "0.1"], "--explore 0.1 needs --learning online"),
+    (["--learning", "online", "--explore", "1.5"], "--explore 1.5: a fraction of pushes"),
+    (["--learning", "psychic"], "invalid choice: 'psychic'"),
+])
+def test_serve_refuses_learning_flags_that_make_no_sense(capsys, argv, reason):
+    from mavroute import cli
+
+    try:
+        code = cli.main(["serve", "--listen", "udpin:127.0.0.1:0", *argv])
+    except SystemExit as exc:  # argparse's own refusals
+        code = exc.code
+    assert code == 2
+    assert reason in capsys.readouterr().err

@@ -54,6 +54,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     )),
     ("rl", (
         "mavroute.rl",
+        "mavroute.rl.online",  # learns from measured hop delays; no model, no control
     )),
     ("link.events", (
         "mavroute.link.events",
@@ -63,6 +64,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     )),
     ("control", (
         "mavroute.control",
+        "mavroute.control.measured",  # ROUTE_HOP_REPORT's estimates
     )),
     ("recovery/experiments", (
         "mavroute.recovery",
@@ -80,6 +82,8 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     )),
     ("sim", (
         "sim",
+        "sim.service_mode",  # the service's engine as a field-world mode
+        "sim.online_traces",
     )),
     ("demo/cli", (
         "mavroute.demo",

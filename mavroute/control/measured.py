@@ -233,7 +233,12 @@ class MeasuredDelays:
             return "hop_not_neighbour"
         if sender in nodes.attacked or hop in nodes.attacked:
             return "hop_destroyed"
-        if not nodes.links(now)[slot(sender), slot(hop)]:
+        # the link rule on the two fixes (O(1): a report must not rebuild the geometry)
+        far = nodes.node(hop) if nodes.known(hop) else None
+        if far is None or not far.live or far.position_m is None:
+            return "hop_not_neighbour"
+        params = nodes.params
+        if not params.o_min_m <= math.dist(view.position_m, far.position_m) <= params.o_max_m:
             return "hop_not_neighbour"
         if report.lost not in (0, 1):
             return "hop_bad_lost"

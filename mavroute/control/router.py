@@ -234,6 +234,9 @@ class Router:
         self._learned_last_s = -math.inf
         """Online: when the last full recompute started (the trigger waits drift_check_s)."""
         self._next_explore_s = -math.inf
+        self._online_links: np.ndarray | None = None
+        """Online: the links of the last installed job (attacked UAVs cut), where a learned
+        change may send (the link set changing makes a full recompute anyway)."""
         self._paths: tuple[tuple[int, int], dict[int, list[list[int]]]] | None = None
         """((route_version, flows), destination -> pushed paths), for the traces."""
         self._learn = self._bind_learner(learn)
@@ -334,13 +337,17 @@ class Router:
             return
         if self._learned_due_s is not None:
             return
-        links = self.nodes.links(now)
+        allowed = self._online_links
+        if allowed is None:
+            return
         cfg = self.config
         for u in {x, *(u for u, _, _ in upstream)}:
             was = pushed.get(SLOT_IDS[u])
-            best = was and self.online.better(d, u, slot(was), links[u], cfg.drift_min_excess_s,
-                                              cfg.drift_ratio)
-            if best is not None and best is not False and was:
+            if not was:
+                continue
+            best = self.online.better(d, u, slot(was), allowed[u], cfg.drift_min_excess_s,
+                                      cfg.drift_ratio)
+            if best is not None:
                 # after the debounce, and at most once per drift_check_s (as the drift check)
                 self._learned_due_s = max(now + cfg.debounce_s,
                                           self._learned_last_s + cfg.drift_check_s)
@@ -678,6 +685,7 @@ class Router:
             if SLOT_IDS[d] in destinations:
                 if self.online is not None:
                     self.online.adopt(d, q)  # the primed entries; what reports learned meanwhile stays
+                    self._online_links = np.isfinite(result.delay_s)
                 else:
                     self._q[SLOT_IDS[d]] = q
         attacked = self.nodes.attacked
