@@ -291,11 +291,13 @@ CONFIGS = [
     ("sarsa-lambda", TUNED.with_(q_init="zero"), "zero"),
     ("q-learning", TUNED.with_(q_init="zero"), "zero"),
     ("sarsa-lambda", PAPER, "zero"),
+    ("sarsa-lambda", PAPER.with_(traces="replacing"), "zero"),
 ]
 
 
 @pytest.mark.parametrize("algorithm,params,q_init", CONFIGS,
-                         ids=["tuned-hop-bound", "tuned-zero", "q-learning-zero", "paper"])
+                         ids=["tuned-hop-bound", "tuned-zero", "q-learning-zero", "paper",
+                              "paper-replacing"])
 def test_our_learners_through_the_env_learn_what_learn_route_learns(algorithm, params, q_init):
     """A tabular driver that sees only the environment's interface (train_tabular) runs our
     update rules and policy for the same number of episodes with the same seed as
@@ -312,7 +314,7 @@ def test_our_learners_through_the_env_learn_what_learn_route_learns(algorithm, p
     (with ``episodes`` given, learn_route skips the stopping rule). The "zero" and "paper"
     configurations start from Q = 0, the paper's initialisation, which needs nothing global.
     """
-    episodes = 3000 if params is PAPER else 200
+    episodes = 3000 if params.alpha == PAPER.alpha else 200
     for topo, best in multi_hop_flows(5):
         s, d = best.path[0], best.path[-1]
         ref = learn_route(topo.delay_s, s, d, algorithm=algorithm, params=params,

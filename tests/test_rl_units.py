@@ -57,6 +57,63 @@ def test_traces_start_at_zero_in_each_episode():
     assert q_values[1, 2] == pytest.approx(-1.5)
 
 
+# Replacing against accumulating traces: one episode 0 -> 1 -> 0 -> 1 -> 2 on the line
+# 0 - 1 - 2 takes (0, 1) twice. r = -1 a hop, Q = 0, alpha = 0.5, gamma = 1, lambda = 0.5.
+#   step 1 (0,1): delta = -1;               E(0,1) = 1;   Q(0,1) = -0.5;   E(0,1) -> 0.5
+#   step 2 (1,0): delta = -1 - 0.5 = -1.5;  E(1,0) = 1;   Q(0,1) = -0.5 - 0.375 = -0.875
+#                                                         Q(1,0) = -0.75;  E -> 0.25, 0.5
+#   step 3 (0,1) again, delta = -1 + 0 + 0.875 = -0.125:
+#     accumulating E(0,1) = 0.25 + 1 = 1.25: Q(0,1) = -0.875 - 0.078125 = -0.953125
+#     replacing    E(0,1) = 1:               Q(0,1) = -0.875 - 0.0625   = -0.9375
+#     both: Q(1,0) = -0.75 - 0.5 * 0.125 * 0.5 = -0.78125; E(0,1) -> 0.625 or 0.5
+#   step 4 (1,2) into the destination, delta = -1, E(1,2) = 1:
+#     accumulating Q(0,1) = -0.953125 - 0.5 * 0.625 = -1.265625
+#     replacing    Q(0,1) = -0.9375   - 0.5 * 0.5   = -1.1875
+#     both: Q(1,2) = -0.5, Q(1,0) = -0.78125 - 0.5 * 0.25 = -0.90625
+REVISIT = [(0, 1, 0), (1, 0, 1), (0, 1, 2), (1, 2, None)]   # (s, a, a'); None: terminal
+
+
+def revisiting_episode(traces_kind: str) -> tuple[np.ndarray, list[float]]:
+    """Runs REVISIT through sarsa_lambda.update; returns Q and E(0, 1) after step 3's (20)."""
+    from mavroute.rl import sarsa_lambda
+    params = PAPER.with_(alpha=0.5, gamma=1.0, lam=0.5, epsilon=0.0, traces=traces_kind)
+    q_values = np.where(np.isfinite(line(1.0, 1.0)), 0.0, -INF)
+    e = sarsa_lambda.Traces()
+    seen = []
+    for s, a, a_next in REVISIT:
+        q_next = None if a_next is None else q_values[a]
+        sarsa_lambda.update(q_values, e, s, a, -1.0, q_next, -1 if a_next is None else a_next,
+                            params)
+        seen.append(e.get(0, 1))
+    return q_values, seen
+
+
+def test_replacing_traces_differ_from_accumulating_only_on_a_revisit():
+    acc, acc_e = revisiting_episode("accumulating")
+    rep, rep_e = revisiting_episode("replacing")
+    # E(0, 1) after each step's decay: equal until (0, 1) is taken again in step 3.
+    assert acc_e == [0.5, 0.25, 0.625, 0.3125]
+    assert rep_e == [0.5, 0.25, 0.5, 0.25]
+    assert acc[0, 1] == -1.265625 and rep[0, 1] == -1.1875
+    for q_values in (acc, rep):
+        assert q_values[1, 0] == -0.90625 and q_values[1, 2] == -0.5
+
+
+def test_traces_kind_is_the_papers_accumulating_unless_asked():
+    from mavroute.rl.config import TRACES
+    assert PAPER.traces == TUNED.traces == "accumulating" and "replacing" in TRACES
+    with pytest.raises(ValueError, match="traces"):
+        LearnerParams(traces="dutch")
+
+
+def test_replacing_traces_equal_accumulating_on_a_path_without_revisits():
+    # One-way line: no pair can be taken twice, so the kind of trace cannot matter.
+    d = one_way_line(0.01, 0.02, 0.01)
+    a = learn_route(d, 0, 3, params=HAND, episodes=5).q_table.values
+    b = learn_route(d, 0, 3, params=HAND.with_(traces="replacing"), episodes=5).q_table.values
+    assert np.array_equal(a, b)
+
+
 def test_sarsa_moves_only_the_pair_just_taken():
     # Sarsa (18)-(19), same line and params: step 1 Q(0,1) = 0.5 * -1 = -0.5; step 2 Q(1,2) = -1.
     res = learn_route(one_way_line(0.01, 0.02), 0, 2, "sarsa", params=HAND, episodes=1)

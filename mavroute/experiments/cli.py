@@ -13,6 +13,7 @@ from pathlib import Path
 
 from ..argtypes import (UsageError, non_negative_float, positive_float, positive_int,
                         prepare_output_dir)
+from ..rl.config import TRACES
 from ..rl.mdp import REWARDS
 from . import EXPERIMENTS, load
 from ..text import plural
@@ -71,6 +72,10 @@ def add_experiment(sub) -> None:
                    help="override the preset's exploration probability, eq. (22)")
     v.add_argument("--gamma", type=positive_float, default=None,
                    help="override the preset's discount gamma")
+    v.add_argument("--traces", choices=TRACES, default=None,
+                   help="Sarsa(lambda)'s eligibility trace: accumulating, E += 1 (eq. (20), "
+                        "the paper's and both presets'), or replacing, E = 1 (Singh and "
+                        "Sutton 1996)")
     v.add_argument("--t-max-us", type=positive_float, default=None, metavar="US",
                    help="the per-hop bound (7b): remove links with T_ij > US microseconds "
                         "(delay-nodes, hops)")
@@ -81,9 +86,11 @@ def add_experiment(sub) -> None:
     p.set_defaults(run=run_experiment)
 
 
-VARIANT_FLAGS = ("attack", "density", "queues", "budget", "epsilon", "gamma", "t_max_us",
-                 "nodes", "flows")
-"""The variant flags, as :attr:`RunConfig.variant` keys; a flag left out is not recorded."""
+VARIANT_FLAGS = ("attack", "density", "queues", "budget", "epsilon", "gamma", "traces",
+                 "t_max_us", "nodes", "flows")
+"""The variant flags, as :attr:`RunConfig.variant` keys; a flag left out, or given its
+default reading ("paper", or "accumulating" traces), is not recorded."""
+DEFAULT_READINGS = ("paper", "accumulating")
 
 
 def node_sizes(text: str) -> tuple[int, ...]:
@@ -101,7 +108,7 @@ def run_experiment(args) -> int:
     variant = {}
     for name in VARIANT_FLAGS:
         value = getattr(args, name, None)
-        if value is not None and value != "paper":
+        if value is not None and value not in DEFAULT_READINGS:
             variant[name] = list(value) if isinstance(value, tuple) else value
     if variant.get("epsilon") is not None and variant["epsilon"] > 1:
         raise UsageError(f"--epsilon must be in [0, 1], got {variant['epsilon']}")

@@ -12,7 +12,7 @@ learn-attack-recover run, and how a learned path is scored against the Dijkstra 
   so every such attack cuts the flow.
 - Variants (the paper's open readings, ``RunConfig.variant``): :func:`swarm` builds the swarm
   at constant density, with queues that grow with N, or with the per-hop bound (7b);
-  :func:`params_for` overrides epsilon or gamma of a preset.
+  :func:`params_for` overrides epsilon, gamma or the kind of traces of a preset.
 - Recovery: :func:`mavroute.recovery.recover_route`, as ``mavroute route`` runs it.
 """
 
@@ -80,16 +80,18 @@ def swarm(n_nodes: int, seed: int, variant: dict | None = None) -> Topology:
 
 
 def params_for(preset: str, variant: dict | None = None) -> LearnerParams | None:
-    """``preset``'s parameters with the variant's ``epsilon`` and ``gamma`` applied; None is
-    the project default unchanged.
+    """``preset``'s parameters with the variant's ``epsilon``, ``gamma`` and ``traces``
+    applied; None is the project default unchanged.
 
     Examples
     --------
     >>> params_for("paper", {"epsilon": 0.1}).epsilon, params_for("default") is None
     (0.1, True)
+    >>> params_for("default", {"traces": "replacing"}).traces
+    'replacing'
     """
     variant = variant or {}
-    changes = {name: variant[name] for name in ("epsilon", "gamma")
+    changes = {name: variant[name] for name in ("epsilon", "gamma", "traces")
                if variant.get(name) is not None}
     base = PRESETS[preset]
     if not changes:

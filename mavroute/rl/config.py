@@ -28,6 +28,14 @@ Q_INITS = ("zero", "hop-bound")
   :func:`mavroute.rl.mdp.initial_q`.
 """
 
+TRACES = ("accumulating", "replacing")
+"""The eligibility trace of Sarsa(lambda) on a visit to (s, a):
+
+- ``"accumulating"``: E(s, a) <- E(s, a) + 1, eq. (20) of the paper.
+- ``"replacing"``: E(s, a) <- 1, the variant of Singh and Sutton (1996); the two differ only
+  when an episode visits the same (s, a) again while its trace is still nonzero.
+"""
+
 
 @dataclass(frozen=True, slots=True)
 class LearnerParams:
@@ -62,6 +70,9 @@ class LearnerParams:
     as lambda grows, never at lambda 0), and with it every such pair costs a repair episode.
     In exchange the traces reach the optimal path in fewer episodes. 0.2 keeps them doing that
     work at a small cost in repairs."""
+    traces: str = "accumulating"  # tuned: "accumulating"
+    """Sarsa(lambda) only: the trace of a visited pair, one of :data:`TRACES`. Both presets
+    keep the paper's accumulating traces (20); docs/LEARNERS.md measures the replacing ones."""
     epsilon: float = 0.001  # tuned: 0.0
     """Exploration probability of the epsilon-greedy policy, eq. (22). An optimistic initial
     Q explores by itself (every untried action looks better than a tried one); random
@@ -96,6 +107,8 @@ class LearnerParams:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if not 0.0 <= self.lam <= 1.0:
             raise ValueError(f"lam must be in [0, 1], got {self.lam}")
+        if self.traces not in TRACES:
+            raise ValueError(f"traces must be one of {TRACES}, got {self.traces!r}")
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon}")
         if self.q_init not in Q_INITS:

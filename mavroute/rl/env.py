@@ -380,8 +380,10 @@ def train_tabular(env: gym.Env, algorithm: str = "sarsa-lambda",
     env : RoutingEnv (or a wrapper of it)
     algorithm : str
     params : LearnerParams
-        gamma, alpha, lam, epsilon; ``q_init`` is not read (pass ``q_values``), and there is
-        no stopping rule: exactly ``episodes`` episodes run.
+        gamma, alpha, lam, epsilon and ``traces`` (accumulating or replacing, as in
+        :func:`~mavroute.rl.train.learn_route`: the kind of trace is the learner's, not the
+        environment's); ``q_init`` is not read (pass ``q_values``), and there is no stopping
+        rule: exactly ``episodes`` episodes run.
     episodes : int
     seed : int
         Seeds the exploration (the learner's own generator).

@@ -1,11 +1,17 @@
-"""Sarsa(lambda), backward view with accumulating traces (Algorithm 1, eq. (19)-(21)).
+"""Sarsa(lambda), backward view with eligibility traces (Algorithm 1, eq. (19)-(21)).
 
 Per step, in this order:
 
 1. delta = r + gamma Q(s', a') - Q(s, a)                      (19)
-2. E(s, a) <- E(s, a) + 1                                     (20)
+2. E(s, a) <- E(s, a) + 1 (accumulating, the paper's (20))
+   or E(s, a) <- 1 (replacing, Singh and Sutton 1996)
 3. Q <- Q + alpha delta E, for every pair                     (21)
 4. E <- gamma lambda E, only after (21)
+
+``LearnerParams.traces`` picks step 2. The two differ only when an episode takes the same
+(s, a) again before its trace has decayed away: an accumulating trace then exceeds 1, so
+that pair takes more than the full TD error of later steps; a replacing trace never exceeds
+1. Both presets keep the paper's accumulating traces.
 
 Decaying E before step 3 (a known bug in public code) would scale every update by an extra
 gamma lambda. E is zero at the start of each episode and Q of the terminal state is 0.
@@ -22,7 +28,7 @@ from .config import LearnerParams
 
 
 class Traces:
-    """Sparse accumulating eligibility traces E(s, a): the pairs visited this episode.
+    """Sparse eligibility traces E(s, a): the pairs visited this episode.
 
     Pair k of the episode is (``states[k]``, ``actions[k]``) with trace ``values[k]``; only the
     first ``size`` entries are in use. The arrays grow on demand.
@@ -43,11 +49,23 @@ class Traces:
         self.size = 0
 
     def accumulate(self, s: int, a: int) -> None:
-        """E(s, a) <- E(s, a) + 1, eq. (20)."""
+        """E(s, a) <- E(s, a) + 1, eq. (20) (accumulating traces)."""
         k = self.index.get((s, a))
         if k is not None:
             self.values[k] += 1.0
             return
+        self._append(s, a)
+
+    def replace(self, s: int, a: int) -> None:
+        """E(s, a) <- 1 (replacing traces, Singh and Sutton 1996)."""
+        k = self.index.get((s, a))
+        if k is not None:
+            self.values[k] = 1.0
+            return
+        self._append(s, a)
+
+    def _append(self, s: int, a: int) -> None:
+        """A new pair with E(s, a) = 1."""
         k = self.size
         if k == self.values.size:
             self.states = np.resize(self.states, 2 * k)
@@ -81,7 +99,7 @@ def update(q_values: np.ndarray, traces: Traces, s: int, a: int, r: float,
     a_next : int
         a', the action the policy chose from s'.
     params : LearnerParams
-        gamma, alpha, lam.
+        gamma, alpha, lam, and ``traces`` ("accumulating" or "replacing").
 
     Examples
     --------
@@ -101,7 +119,10 @@ def update(q_values: np.ndarray, traces: Traces, s: int, a: int, r: float,
     """
     target = r if q_next is None else r + params.gamma * q_next[a_next]
     delta = target - q_values[s, a]                              # (19)
-    traces.accumulate(s, a)                                      # (20)
+    if params.traces == "replacing":
+        traces.replace(s, a)                                     # E(s, a) = 1
+    else:
+        traces.accumulate(s, a)                                  # (20)
     k = traces.size
     e = traces.values[:k]
     q_values[traces.states[:k], traces.actions[:k]] += params.alpha * delta * e  # (21), every pair
