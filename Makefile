@@ -31,8 +31,10 @@ bench: $(STAMP)
 	$(BIN)/python -m tools.bench $(BENCH_ARGS)
 
 # Every experiment's CSV and PNG from nothing (out/figures/), then the tables of
-# docs/RESULTS-experiments.md and docs/figures/*.png from them. FIGURES_ARGS=--workers 2 runs
-# the sweeps on a Dask LocalCluster instead of the local process pool.
+# docs/RESULTS-experiments.md and docs/figures/*.png from them. delay-nodes routes 200 flows
+# per N with both presets (--seeds 10 x 20 flows); its paper-parameter half is most of the
+# wall time. FIGURES_ARGS=--workers 2 runs the sweeps on a Dask LocalCluster instead of the
+# local process pool.
 FIGURES_OUT  := out/figures
 FIGURES_ARGS ?= --jobs 2
 EXP          := $(BIN)/mavroute experiment
@@ -66,6 +68,10 @@ figures: $(STAMP)
 	    --out $(FIGURES_OUT)/variants/tmax/delay-nodes
 	$(EXP) hops            --seeds 10 $(FIGURES_ARGS) --preset default --gamma 0.9 \
 	    --out $(FIGURES_OUT)/variants/gamma-0.9/hops
+	$(EXP) reward-episodes --seeds 20 $(FIGURES_ARGS) --traces replacing \
+	    --out $(FIGURES_OUT)/variants/traces/reward-episodes
+	$(EXP) hops            --seeds 10 $(FIGURES_ARGS) --traces replacing \
+	    --out $(FIGURES_OUT)/variants/traces/hops
 	$(BIN)/python -m mavroute.experiments.report $(FIGURES_OUT) --write docs/RESULTS-experiments.md
 
 clean:

@@ -2,6 +2,7 @@
 the framework pieces the experiments rely on."""
 
 import csv
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -392,6 +393,79 @@ def test_cli_variant_flags_reach_the_run(tmp_path, monkeypatch):
     assert config.variant == {"attack": "relays", "density": "constant", "budget": 7,
                               "epsilon": 0.1, "t_max_us": 150.0, "nodes": [50, 1000]}
     assert config.workers == 2 and config.backend.uses_dask
+
+
+def test_cli_traces_flag_is_recorded_only_when_it_changes_the_reading(tmp_path, monkeypatch):
+    import mavroute.experiments.cli as experiments_cli
+    seen = []
+
+    class Fake:
+        @staticmethod
+        def run(config):
+            seen.append(config.variant)
+            return []
+
+    monkeypatch.setattr(experiments_cli, "load", lambda name: Fake)
+    for kind in ("replacing", "accumulating"):
+        assert main(["experiment", "hops", "--out", str(tmp_path), "--traces", kind]) == 0
+    assert seen == [{"traces": "replacing"}, {}]   # accumulating is (20), both presets'
+
+
+def test_traces_variant_changes_only_sarsa_lambda_and_reports_paired(quick_runs, tmp_path):
+    """hops and reward-episodes with --traces replacing: Sarsa and Q-learning rows equal the
+    accumulating run's (they have no traces); the report pairs Sarsa(lambda) on the same
+    flows and runs."""
+    root = tmp_path / "out"
+    shutil.copytree(quick_runs / "hops", root / "hops")
+    shutil.copytree(quick_runs / "reward-episodes", root / "reward-episodes")
+    for name in ("hops", "reward-episodes"):
+        load(name).run(RunConfig(name, root / "variants" / "traces" / name, QUICK_SEEDS,
+                                 quick=True, variant={"traces": "replacing"}))
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "train_s"} for r in rows
+                         if r["algorithm"] != "sarsa-lambda"]
+    for name, csv_name in (("hops", "hops.csv"), ("reward-episodes", "reward-episodes_runs.csv")):
+        assert drop(read_csv(root / name / csv_name)[1]) == drop(
+            read_csv(root / "variants" / "traces" / name / csv_name)[1])
+    tables = report.render_all(root, only=["traces"])
+    assert set(tables) == {"traces-fig2", "traces-fig4"}
+    hops_groups = {(r["preset"], r["optimal_hops"]) for r in read_csv(root / "hops" / "hops.csv")[1]}
+    assert sum(line.startswith("| ") for line in tables["traces-fig4"].splitlines()) - 2 == \
+        len(hops_groups)
+    assert "replacing - accumulating" in tables["traces-fig2"]
+    assert "not run" not in tables["traces-fig2"] + tables["traces-fig4"]
+
+
+def test_report_only_writes_the_sections_asked_for(quick_runs, tmp_path):
+    doc = tmp_path / "docs" / "RESULTS.md"
+    doc.parent.mkdir()
+    doc.write_text("<!-- report:fig4 -->\nkept\n<!-- /report:fig4 -->\n"
+                   "<!-- report:fig3-paired -->\nstale\n<!-- /report:fig3-paired -->\n")
+    assert report.main([str(quick_runs), "--write", str(doc), "--only", "fig3"]) == 0
+    text = doc.read_text()
+    assert "kept" in text and "stale" not in text and "delay difference, µs" in text
+
+
+def test_delay_nodes_pairs_learners_per_n_with_delay_differences(quick_runs):
+    columns, rows = read_csv(quick_runs / "delay-nodes" / "delay-nodes_paired_by_n.csv")
+    assert columns == delay_nodes.PAIRED_BY_N_COLUMNS
+    sizes = delay_nodes.NODES_QUICK
+    assert len(rows) == sum(len(sizes[p]) for p in ("paper", "default")) * 2 * 3
+    _, flows = read_csv(quick_runs / "delay-nodes" / "delay-nodes.csv")
+    for r in rows:
+        mine = [f for f in flows if (f["preset"], f["n_nodes"], f["phase"])
+                == (r["preset"], r["n_nodes"], r["phase"])]
+        by_flow = {}
+        for f in mine:
+            if f["phase"] == "original" or f["cut"] == "1":
+                by_flow.setdefault((f["seed"], f["flow"]), {})[f["algorithm"]] = f
+        d = [float(v[r["first"]]["delay_s"]) - float(v[r["second"]]["delay_s"])
+             for v in by_flow.values() if v[r["first"]]["delay_s"] not in ("", "nan")
+             and v[r["second"]]["delay_s"] not in ("", "nan")]
+        assert int(r["flows"]) == len(d)
+        if d:
+            assert float(r["delay_diff_s_mean"]) == pytest.approx(np.mean(d), abs=1e-12)
+            assert float(r["delay_diff_s_ci_lo"]) <= float(r["delay_diff_s_mean"]) <= float(
+                r["delay_diff_s_ci_hi"])
 
 
 @pytest.mark.parametrize("argv", [["--epsilon", "1.5"], ["--gamma", "2"], ["--nodes", "1,2"],

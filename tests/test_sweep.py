@@ -3,9 +3,11 @@
 same CSV as the serial run."""
 
 import csv
+import json
 import math
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -52,6 +54,16 @@ def test_journal_ignores_a_last_line_cut_short_by_a_kill(tmp_path):
     with path.open("a") as f:
         f.write('{"key": "b", "resu')
     assert Journal(path).done == {"a": 1}
+
+
+def test_the_next_task_after_a_cut_line_is_not_lost(tmp_path):
+    # A kill mid-write leaves no newline; the next run's first line must not run into it.
+    path = tmp_path / JOURNAL_NAME
+    Journal(path).add("a", 1)
+    with path.open("a") as f:
+        f.write('{"key": "b", "resu')
+    Journal(path).add("c", 3)
+    assert Journal(path).done == {"a": 1, "c": 3}
 
 
 def test_task_keys_differ_with_the_label_and_every_argument():
@@ -140,6 +152,62 @@ def test_cli_fresh_runs_every_task_again_and_a_rerun_says_it_resumed(tmp_path, c
     assert main([*argv, "--fresh"]) == 0
     assert "read back" not in capsys.readouterr().err
     assert len(journal.read_text().splitlines()) == 2     # the journal was rewritten
+
+
+KILL_SEEDS = 8
+
+
+def journal_keys(path: Path) -> list[str]:
+    """The keys of the journal's complete lines (a line a kill cut short is left out)."""
+    keys = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            keys.append(json.loads(line)["key"])
+        except json.JSONDecodeError:
+            pass
+    return keys
+
+
+@pytest.mark.slow
+def test_a_sigkilled_experiment_process_resumes_and_writes_the_uninterrupted_csv(tmp_path):
+    """`mavroute experiment delay-nodes` as a real process, SIGKILLed once its journal holds
+    finished tasks, then started again in the same --out: it reads those tasks back, runs
+    only the others (every key once in the journal), and writes an uninterrupted run's CSV."""
+    out = tmp_path / "killed"
+    journal = out / JOURNAL_NAME
+    argv = [sys.executable, "-m", "mavroute", "experiment", "delay-nodes", "--quick",
+            "--preset", "default", "--seeds", str(KILL_SEEDS), "--jobs", "1",
+            "--out", str(out)]
+    total = KILL_SEEDS * len(delay_nodes.NODES_QUICK["default"])
+    # Its own session, so the kill reaches the process group this test started, nothing else.
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while len(journal_keys(journal)) < 2:
+            assert proc.poll() is None, "the sweep ended before it could be killed"
+            assert time.monotonic() < deadline, "no task finished within 120 s"
+            time.sleep(0.01)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    before = journal_keys(journal)
+    assert 2 <= len(before) < total and not (out / "delay-nodes.csv").exists()
+
+    rerun = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"{len(before)} of {total} tasks read back" in rerun.stderr
+    after = journal_keys(journal)
+    assert after[:len(before)] == before                # the killed run's lines kept
+    assert len(after) == len(set(after)) == total       # no finished task ran again
+
+    load("delay-nodes").run(RunConfig("delay-nodes", tmp_path / "whole", seeds=KILL_SEEDS,
+                                      presets=("default",), quick=True, jobs=1))
+    assert rows_without_timing(out / "delay-nodes.csv") == \
+        rows_without_timing(tmp_path / "whole" / "delay-nodes.csv")
 
 
 # --- Dask ------------------------------------------------------------------------------------

@@ -12,7 +12,8 @@ optimum of the same swarm (:func:`~mavroute.experiments.learners.score`).
 
 Bands are 95 % percentile-bootstrap confidence intervals of the mean over flows (columns
 ``<value>_ci_lo`` and ``<value>_ci_hi``). ``delay-nodes_paired.csv`` compares the learners on
-the same flows: the mean paired difference of their gaps with its bootstrap CI.
+the same flows, pooled over N: the mean per-flow difference of their delays and of their
+gaps, each with its bootstrap CI; ``delay-nodes_paired_by_n.csv`` does the same per N.
 
 Variants (``RunConfig.variant``, one flag each): ``density``, ``queues`` and ``t_max_us``
 (:func:`~mavroute.experiments.learners.swarm`), ``budget`` (a fixed number of episodes per
@@ -43,10 +44,10 @@ NODES = {"paper": (10, 20, 40, 60, 80, 100),
          "default": (10, 20, 40, 60, 80, 100, 150, 200, 250)}
 NODES_QUICK = {"paper": (8, 12), "default": (8, 12)}
 QUICK_FLOWS = 2
-FLOWS_PER_SEED = {"paper": 2, "default": 20}
-"""Flows per swarm. With ``--seeds 10``, 200 flows per N under the project default; the
-paper's parameters cost about a hundred times more per flow (3000-episode budgets that Sarsa
-and Q-learning exhaust), so they get 20 per N to fit the time budget (``--flows`` overrides)."""
+FLOWS_PER_SEED = {"paper": 20, "default": 20}
+"""Flows per swarm: with ``--seeds 10``, 200 flows per N for both presets (``--flows``
+overrides). The flow count is part of every task's arguments, so it names the task in the
+journal."""
 ATTACK_FRACTION = 0.1
 """Share of the swarm the attacker destroys (rounded up, so at least one UAV)."""
 PHASES = ("original", "recovered")
@@ -63,8 +64,10 @@ TABLE_STATS = ("mean", "std", "max", "n")
 BY_N_STATS = ("mean", "ci_lo", "ci_hi", "n")
 """Per N: the mean, its 95 % percentile-bootstrap CI, and the count."""
 PAIRED_KEYS = ["preset", "phase", "first", "second"]
-PAIRED_COLUMNS = [*PAIRED_KEYS, "flows", "gap_diff_mean", "gap_diff_ci_lo", "gap_diff_ci_hi",
+PAIRED_COLUMNS = [*PAIRED_KEYS, "flows", "delay_diff_s_mean", "delay_diff_s_ci_lo",
+                  "delay_diff_s_ci_hi", "gap_diff_mean", "gap_diff_ci_lo", "gap_diff_ci_hi",
                   "first_better", "second_better"]
+PAIRED_BY_N_COLUMNS = ["preset", "n_nodes", *PAIRED_COLUMNS[1:]]
 
 
 def attack_nodes(n_nodes: int) -> int:
@@ -146,28 +149,39 @@ def counted(rows: list[dict]) -> list[dict]:
     return [r for r in rows if r["phase"] == "original" or r["cut"]]
 
 
-def paired(rows: list[dict]) -> list[dict]:
-    """Each pair of learners on the same flows (``PAIRED_COLUMNS``): the mean of first's gap
-    minus second's (negative: first closer to the optimum) over the flows both found, its
-    95 % percentile-bootstrap CI, and the flows where each was strictly better."""
-    gaps: dict[tuple, dict[str, float]] = {}
+def paired(rows: list[dict], by_n: bool = False) -> list[dict]:
+    """Each pair of learners on the same flows (``PAIRED_COLUMNS``, with ``n_nodes`` after
+    ``preset`` when ``by_n``): over the flows both found, the mean of first's delay minus
+    second's (``delay_diff_s``, seconds) and of first's gap minus second's (``gap_diff``;
+    negative: first closer to the optimum), each with its 95 % percentile-bootstrap CI, and
+    the flows where each was strictly better. Pooled over N unless ``by_n``."""
+    flows: dict[tuple, dict[str, tuple[float, float]]] = {}
     for r in counted(rows):
         flow = (r["preset"], r["phase"], r["n_nodes"], r["seed"], r["flow"])
-        gaps.setdefault(flow, {})[r["algorithm"]] = r["gap"]
-    out = []
+        flows.setdefault(flow, {})[r["algorithm"]] = (r["delay_s"], r["gap"])
     presets = list(dict.fromkeys(r["preset"] for r in rows))
-    for preset, phase in itertools.product(presets, PHASES):
+    groups = []
+    for preset in presets:
+        sizes = sorted({r["n_nodes"] for r in rows if r["preset"] == preset}) if by_n else [None]
+        groups += [(preset, n, phase) for n in sizes for phase in PHASES]
+    out = []
+    for preset, n, phase in groups:
+        mine = [f for (p, ph, size, *_), f in flows.items()
+                if (p, ph) == (preset, phase) and (n is None or size == n)]
         for first, second in itertools.combinations(ALGORITHMS, 2):
-            d = np.array([g[first] - g[second] for (p, ph, *_), g in gaps.items()
-                          if (p, ph) == (preset, phase) and first in g and second in g
-                          and not (math.isnan(g[first]) or math.isnan(g[second]))])
-            lo, hi = bootstrap_mean_ci(d)
-            out.append({"preset": preset, "phase": phase, "first": first, "second": second,
-                        "flows": int(d.size),
-                        "gap_diff_mean": float(d.mean()) if d.size else math.nan,
-                        "gap_diff_ci_lo": lo, "gap_diff_ci_hi": hi,
-                        "first_better": int((d < -1e-9).sum()),
-                        "second_better": int((d > 1e-9).sum())})
+            both = [(f[first], f[second]) for f in mine if first in f and second in f
+                    and not (math.isnan(f[first][1]) or math.isnan(f[second][1]))]
+            delay = np.array([a[0] - b[0] for a, b in both])
+            gap = np.array([a[1] - b[1] for a, b in both])
+            row = {"preset": preset, **({"n_nodes": n} if by_n else {}), "phase": phase,
+                   "first": first, "second": second, "flows": int(gap.size)}
+            for name, d in (("delay_diff_s", delay), ("gap_diff", gap)):
+                lo, hi = bootstrap_mean_ci(d)
+                row.update({f"{name}_mean": float(d.mean()) if d.size else math.nan,
+                            f"{name}_ci_lo": lo, f"{name}_ci_hi": hi})
+            row.update({"first_better": int((gap < -1e-9).sum()),
+                        "second_better": int((gap > 1e-9).sum())})
+            out.append(row)
     return out
 
 
@@ -183,10 +197,14 @@ def run(config: RunConfig) -> list[Path]:
     sizes = sizes_for(config)
     variant = dict(config.variant)
     variant.pop("nodes", None)
-    if config.quick and "flows" not in variant:
-        variant["flows"] = QUICK_FLOWS
+
+    def of(preset: str) -> dict:
+        """The preset's variant with its flow count, which names the task in the journal."""
+        flows = variant.get("flows") or (QUICK_FLOWS if config.quick else FLOWS_PER_SEED[preset])
+        return {**variant, "flows": flows}
+
     # Largest swarms first, so the slowest tasks do not trail at the end of a parallel run.
-    tasks = sorted(((preset, n, seed, config.reward, variant) for preset in config.presets
+    tasks = sorted(((preset, n, seed, config.reward, of(preset)) for preset in config.presets
                     for n in sizes[preset] for seed in range(config.seeds)),
                    key=lambda t: -t[1])
     rows = [row for per_task in config.map(one_scenario, tasks, desc=NAME)
@@ -202,4 +220,6 @@ def run(config: RunConfig) -> list[Path]:
             write_csv(config.path(f"{NAME}_summary.csv"), overall,
                       summary_columns(TABLE_KEYS, VALUES, TABLE_STATS)),
             write_csv(config.path(f"{NAME}_paired.csv"), paired(rows), PAIRED_COLUMNS),
+            write_csv(config.path(f"{NAME}_paired_by_n.csv"), paired(rows, by_n=True),
+                      PAIRED_BY_N_COLUMNS),
             plot(by_n, config.presets, config.path(f"{NAME}.png"))]

@@ -7,7 +7,9 @@ Every number in that document comes from here, read from the files an experiment
 
 The first prints every table; the second replaces, in the document, the text between each
 pair of markers ``<!-- report:ID -->`` and ``<!-- /report:ID -->`` by the table of section ID
-(:data:`SECTIONS`), and copies the PNGs to ``docs/figures/`` beside it. Variants run by
+(:data:`SECTIONS`), and copies the PNGs to ``docs/figures/`` beside it. ``--only fig3,traces``
+keeps the sections whose id starts with one of those prefixes (after rerunning only those
+experiments); the other tables of the document are left as they are. Variants run by
 ``make figures`` live under ``out/variants/<variant>/<experiment>/``. A missing experiment is
 reported with a note, so a partial run still reports.
 """
@@ -172,18 +174,43 @@ def fig3_cut(out: Path) -> str:
     return table(["preset", "N", "flows", "flows the attack cut"], body)
 
 
+def ci_cell(r: dict, name: str, scale: float, fmt: str) -> str:
+    """``mean [lo, hi]`` of columns ``<name>_mean``, ``_ci_lo``, ``_ci_hi`` times ``scale``."""
+    if r[f"{name}_mean"] in ("", "nan"):
+        return "n/a"
+    mean, lo, hi = (scale * float(r[f"{name}_{b}"]) for b in ("mean", "ci_lo", "ci_hi"))
+    return f"{mean:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
+
+
 def fig3_paired(out: Path) -> str:
-    """Learners on the same flows: mean paired gap difference (percentage points)."""
+    """Learners on the same flows, pooled over N: mean paired delay difference (µs) and gap
+    difference (percentage points), each with its 95 % bootstrap CI."""
     rows = read(out / "delay-nodes" / "delay-nodes_paired.csv")
+    body = [(r["preset"], r["phase"], f"{LABELS[r['first']]} - {LABELS[r['second']]}",
+             ci_cell(r, "delay_diff_s", 1e6, "+.1f"), ci_cell(r, "gap_diff", 100.0, "+.2f"),
+             r["first_better"], r["second_better"], r["flows"]) for r in rows]
+    return table(["preset", "phase", "pair", "delay difference, µs [95 % CI]",
+                  "gap difference, points [95 % CI]", "first better", "second better",
+                  "flows"], body)
+
+
+def fig3_paired_by_n(out: Path, preset: str, phase: str) -> str:
+    """Learners on the same flows, per N: mean paired delay difference (µs) with its 95 %
+    bootstrap CI and the flows where each was strictly better, one column per pair."""
+    rows = [r for r in read(out / "delay-nodes" / "delay-nodes_paired_by_n.csv")
+            if (r["preset"], r["phase"]) == (preset, phase)]
+    pairs = list(dict.fromkeys((r["first"], r["second"]) for r in rows))
     body = []
-    for r in rows:
-        diff = "n/a" if r["gap_diff_mean"] in ("", "nan") else (
-            f"{100 * float(r['gap_diff_mean']):+.2f} [{100 * float(r['gap_diff_ci_lo']):+.2f}, "
-            f"{100 * float(r['gap_diff_ci_hi']):+.2f}]")
-        body.append((r["preset"], r["phase"], f"{LABELS[r['first']]} - {LABELS[r['second']]}",
-                     diff, r["first_better"], r["second_better"], r["flows"]))
-    return table(["preset", "phase", "pair", "gap difference, points [95 % CI]",
-                  "first better", "second better", "flows"], body)
+    for n in sorted({int(r["n_nodes"]) for r in rows}):
+        mine = {(r["first"], r["second"]): r for r in rows if int(r["n_nodes"]) == n}
+        line = [n, mine[pairs[0]]["flows"]]
+        for pair in pairs:
+            r = mine[pair]
+            line.append(f"{ci_cell(r, 'delay_diff_s', 1e6, '+.1f')} "
+                        f"({r['first_better']}/{r['second_better']})")
+        body.append(line)
+    return table(["N", "flows", *(f"{LABELS[a]} - {LABELS[b]} µs [95 % CI] (better/worse)"
+                                  for a, b in pairs)], body)
 
 
 def fig3_trend(out: Path) -> str:
@@ -299,6 +326,91 @@ def robustness_paired(out: Path) -> str:
     return table(["N", "ranking mode", *(f"NIRM - {m}" for m in others)], body)
 
 
+def paired_variant(base: list[dict], other: list[dict], key: Sequence[str], value: str,
+                   scale: float = 1.0) -> np.ndarray:
+    """Per matching ``key``: ``scale`` times ``other``'s ``value`` minus ``base``'s (rows
+    whose value is missing in either are left out)."""
+    index = {tuple(r[k] for k in key): r for r in base}
+    d = []
+    for r in other:
+        b = index.get(tuple(r[k] for k in key))
+        if b is not None and r[value] not in ("", "nan") and b[value] not in ("", "nan"):
+            d.append(scale * (float(r[value]) - float(b[value])))
+    return np.array(d)
+
+
+def diff_cell(d: np.ndarray, fmt: str) -> str:
+    lo, hi = bootstrap_mean_ci(d)
+    return f"{d.mean():{fmt}} [{lo:{fmt}}, {hi:{fmt}}]" if d.size else "n/a"
+
+
+def traces_fig2(out: Path) -> str:
+    """Sarsa(lambda) with replacing against accumulating traces on the same Fig. 2 runs
+    (``variants/traces/reward-episodes`` against ``reward-episodes``): per preset and phase,
+    the late return and final gap of each, and the paired difference (replacing minus
+    accumulating) with its 95 % bootstrap CI. The after phase counts only the runs cut."""
+    def runs(root: Path) -> list[dict]:
+        return [r for r in read(root / "reward-episodes" / "reward-episodes_runs.csv")
+                if r["algorithm"] == ALGORITHMS[0] and (r["phase"] == "before" or r["cut"] == "1")]
+
+    base, other = runs(out), runs(out / "variants" / "traces")
+    key = ("preset", "phase", "seed", "flow")
+    body = []
+    for preset, phase in dict.fromkeys((r["preset"], r["phase"]) for r in base):
+        b = [r for r in base if (r["preset"], r["phase"]) == (preset, phase)]
+        o = [r for r in other if (r["preset"], r["phase"]) == (preset, phase)]
+        if not o:
+            continue
+
+        def mean(rows, value, scale=1.0):
+            x = [scale * float(r[value]) for r in rows if r[value] not in ("", "nan")]
+            return float(np.mean(x)) if x else float("nan")
+
+        body.append((preset, phase, f"{mean(b, 'late_return'):.4g}", f"{mean(o, 'late_return'):.4g}",
+                     diff_cell(paired_variant(b, o, key, "late_return"), "+.4f"),
+                     f"{mean(b, 'gap', 100):.2f} %", f"{mean(o, 'gap', 100):.2f} %",
+                     diff_cell(paired_variant(b, o, key, "gap", 100.0), "+.2f"),
+                     f"{mean(b, 'optimal', 100):.0f} %", f"{mean(o, 'optimal', 100):.0f} %",
+                     len(o)))
+    return table(["preset", "phase", "late return, accumulating", "late return, replacing",
+                  "replacing - accumulating [95 % CI]", "mean gap, accumulating",
+                  "mean gap, replacing", "gap difference, points [95 % CI]",
+                  "optimal, accumulating", "optimal, replacing", "runs"], body)
+
+
+def traces_fig4(out: Path) -> str:
+    """Sarsa(lambda) with replacing against accumulating traces on the same Fig. 4 flows
+    (``variants/traces/hops`` against ``hops``): per preset and optimal hop count, the mean
+    steps to converge (the budget's cut-off steps included, with the share cut off), repairs,
+    and the share optimal of each, and the paired step difference with its 95 % CI."""
+    def flows(root: Path) -> list[dict]:
+        return [r for r in read(root / "hops" / "hops.csv") if r["algorithm"] == ALGORITHMS[0]]
+
+    base, other = flows(out), flows(out / "variants" / "traces")
+    key = ("preset", "seed", "source", "destination")
+    body = []
+    groups = sorted({(r["preset"], int(r["optimal_hops"])) for r in other},
+                    key=lambda g: (g[0] != "paper", g[1]))
+    for preset, hops in groups:
+        b = [r for r in base if (r["preset"], int(r["optimal_hops"])) == (preset, hops)]
+        o = [r for r in other if (r["preset"], int(r["optimal_hops"])) == (preset, hops)]
+
+        def mean(rows, value, scale=1.0):
+            return scale * float(np.mean([float(r[value]) for r in rows]))
+
+        body.append((preset, hops, f"{mean(b, 'train_steps'):.4g}",
+                     f"{mean(o, 'train_steps'):.4g}",
+                     diff_cell(paired_variant(b, o, key, "train_steps"), "+.4g"),
+                     f"{mean(b, 'repairs'):.3g} / {mean(o, 'repairs'):.3g}",
+                     f"{mean(b, 'censored', 100):.0f} % / {mean(o, 'censored', 100):.0f} %",
+                     f"{mean(b, 'optimal', 100):.0f} % / {mean(o, 'optimal', 100):.0f} %",
+                     len(o)))
+    return table(["preset", "optimal hops", "steps, accumulating", "steps, replacing",
+                  "replacing - accumulating [95 % CI]", "repairs (acc. / rep.)",
+                  "cut off by the budget (acc. / rep.)", "optimal (acc. / rep.)", "flows"],
+                 body)
+
+
 def variant(name: str, render: Callable[[Path], str]) -> Callable[[Path], str]:
     """``render`` applied to ``out/variants/<name>`` instead of ``out``."""
     return lambda out: render(out / "variants" / name)
@@ -321,6 +433,10 @@ SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
     ("fig3", "Fig. 3 (delay-nodes), all N pooled", fig3_overall),
     ("fig3-cut", "Fig. 3, flows the attack cut", fig3_cut),
     ("fig3-paired", "Fig. 3, learners paired on the same flows", fig3_paired),
+    ("fig3-paired-paper-original", "Fig. 3, learners paired by N, original paths, paper "
+     "parameters", lambda out: fig3_paired_by_n(out, "paper", "original")),
+    ("fig3-paired-paper-recovered", "Fig. 3, learners paired by N, recovered paths, paper "
+     "parameters", lambda out: fig3_paired_by_n(out, "paper", "recovered")),
     ("fig3-paper-recovered", "Fig. 3, recovered paths by N, paper parameters",
      lambda out: fig3_by_n(out, "paper", "recovered")),
     ("fig3-default-recovered", "Fig. 3, recovered paths by N, project default",
@@ -338,6 +454,10 @@ SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
     ("fig4", "Fig. 4 (hops)", fig4),
     ("fig4-steps", "Fig. 4(a), converged and cut-off flows apart", fig4_steps),
     ("fig4-gamma", "Fig. 4, project default with gamma 0.9", variant("gamma-0.9", fig4)),
+    ("traces-fig2", "Sarsa(lambda), replacing against accumulating traces, Fig. 2 runs",
+     traces_fig2),
+    ("traces-fig4", "Sarsa(lambda), replacing against accumulating traces, Fig. 4 flows",
+     traces_fig4),
     ("robustness-index",
      "Robustness: R = mean largest-component fraction over 0..50 % attacked", robustness_index),
     ("robustness-paired", "Robustness: R of NIRM minus R of each ranking, paired by seed "
@@ -347,10 +467,13 @@ SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
 """(marker id, title, renderer) of every table."""
 
 
-def render_all(out: Path) -> dict[str, str]:
-    """Section id -> its markdown table, or a note when its experiment was not run."""
+def render_all(out: Path, only: Sequence[str] | None = None) -> dict[str, str]:
+    """Section id -> its markdown table, or a note when its experiment was not run; only the
+    sections whose id starts with one of ``only`` when given."""
     tables = {}
     for ident, _, render in SECTIONS:
+        if only is not None and not any(ident.startswith(prefix) for prefix in only):
+            continue
         try:
             tables[ident] = render(out)
         except FileNotFoundError as exc:
@@ -391,10 +514,17 @@ def main(argv: list[str] | None = None) -> int:
         k = args.index("--write")
         doc = Path(args[k + 1])
         del args[k:k + 2]
+    only = None
+    if "--only" in args:
+        k = args.index("--only")
+        only = args[k + 1].split(",")
+        del args[k:k + 2]
     out = Path(args[0] if args else "out")
-    tables = render_all(out)
+    tables = render_all(out, only)
     if doc is None:
         for ident, title, _ in SECTIONS:
+            if ident not in tables:
+                continue
             print(f"### {title}\n")
             print(tables[ident])
             print()

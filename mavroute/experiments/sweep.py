@@ -99,20 +99,25 @@ class Journal:
     to disk as soon as the task ends.
 
     Floats round-trip exactly through JSON (Python writes the shortest repr), NaN included,
-    so a result read back equals the one computed. A last line cut short by a kill is ignored.
+    so a result read back equals the one computed. A last line cut short by a kill is ignored
+    and cut off the file, so the next task's line does not run into it.
     """
 
     def __init__(self, path: Path | None):
         self.path = path
         self.done: dict[str, object] = {}
         if path is not None and path.exists():
-            with path.open() as f:
-                for line in f:
-                    try:
-                        entry = json.loads(line, object_hook=_decode)
-                    except json.JSONDecodeError:
-                        continue                    # the line a kill cut short
-                    self.done[entry["key"]] = entry["result"]
+            data = path.read_bytes()
+            complete = data.rfind(b"\n") + 1
+            for line in data[:complete].splitlines():
+                try:
+                    entry = json.loads(line, object_hook=_decode)
+                except json.JSONDecodeError:
+                    continue                        # not a journal line: skipped
+                self.done[entry["key"]] = entry["result"]
+            if complete < len(data):                # the line a kill cut short
+                with path.open("r+b") as f:
+                    f.truncate(complete)
 
     def add(self, key: str, result) -> None:
         self.done[key] = result
