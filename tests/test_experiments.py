@@ -426,7 +426,7 @@ def test_traces_variant_changes_only_sarsa_lambda_and_reports_paired(quick_runs,
     for name, csv_name in (("hops", "hops.csv"), ("reward-episodes", "reward-episodes_runs.csv")):
         assert drop(read_csv(root / name / csv_name)[1]) == drop(
             read_csv(root / "variants" / "traces" / name / csv_name)[1])
-    tables = report.render_all(root, only=["traces"])
+    tables = report.render_all(root, only=["traces-fig2", "traces-fig4"])
     assert set(tables) == {"traces-fig2", "traces-fig4"}
     hops_groups = {(r["preset"], r["optimal_hops"]) for r in read_csv(root / "hops" / "hops.csv")[1]}
     assert sum(line.startswith("| ") for line in tables["traces-fig4"].splitlines()) - 2 == \
@@ -440,9 +440,11 @@ def test_report_only_writes_the_sections_asked_for(quick_runs, tmp_path):
     doc.parent.mkdir()
     doc.write_text("<!-- report:fig4 -->\nkept\n<!-- /report:fig4 -->\n"
                    "<!-- report:fig3-paired -->\nstale\n<!-- /report:fig3-paired -->\n")
-    assert report.main([str(quick_runs), "--write", str(doc), "--only", "fig3"]) == 0
+    assert report.main([str(quick_runs), "--write", str(doc), "--only", "fig3-paired"]) == 0
     text = doc.read_text()
     assert "kept" in text and "stale" not in text and "delay difference, µs" in text
+    with pytest.raises(KeyError, match="fig9"):
+        report.render_all(quick_runs, only=["fig9"])
 
 
 def test_delay_nodes_pairs_learners_per_n_with_delay_differences(quick_runs):

@@ -7,9 +7,9 @@ Every number in that document comes from here, read from the files an experiment
 
 The first prints every table; the second replaces, in the document, the text between each
 pair of markers ``<!-- report:ID -->`` and ``<!-- /report:ID -->`` by the table of section ID
-(:data:`SECTIONS`), and copies the PNGs to ``docs/figures/`` beside it. ``--only fig3,traces``
-keeps the sections whose id starts with one of those prefixes (after rerunning only those
-experiments); the other tables of the document are left as they are. Variants run by
+(:data:`SECTIONS`), and copies the PNGs to ``docs/figures/`` beside it. ``--only ID,ID,...``
+renders only those sections (after rerunning only their experiments); the other tables of the
+document are left as they are. Variants run by
 ``make figures`` live under ``out/variants/<variant>/<experiment>/``. A missing experiment is
 reported with a note, so a partial run still reports.
 """
@@ -160,6 +160,24 @@ def fig3_by_n(out: Path, preset: str, phase: str) -> str:
         body.append(line)
     return table(["N", "flows", "Dijkstra µs [95 % CI]",
                   *(f"{LABELS[a]} µs [95 % CI] (optimal)" for a in ALGORITHMS)], body)
+
+
+def fig3_budget(out: Path, preset: str) -> str:
+    """Per N and learner, original paths: the share of flows whose stopping rule never fired,
+    so the episode budget cut their training off (a censored time to converge, and a path
+    taken as it stood), and the mean episodes used."""
+    rows = [r for r in read(out / "delay-nodes" / "delay-nodes_by_n.csv")
+            if (r["preset"], r["phase"]) == (preset, "original")]
+    body = []
+    for n in sorted({int(r["n_nodes"]) for r in rows}):
+        line = [n]
+        for a in ALGORITHMS:
+            r = next(r for r in rows if int(r["n_nodes"]) == n and r["algorithm"] == a)
+            line.append(f"{pct(str(1 - float(r['converged_mean'])))} ({num(r['episodes_mean'])})")
+        line.append(next(r for r in rows if int(r["n_nodes"]) == n)["converged_n"])
+        body.append(line)
+    return table(["N", *(f"{LABELS[a]}: cut off by the budget (mean episodes)"
+                         for a in ALGORITHMS), "flows"], body)
 
 
 def fig3_cut(out: Path) -> str:
@@ -433,6 +451,8 @@ SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
     ("fig3", "Fig. 3 (delay-nodes), all N pooled", fig3_overall),
     ("fig3-cut", "Fig. 3, flows the attack cut", fig3_cut),
     ("fig3-paired", "Fig. 3, learners paired on the same flows", fig3_paired),
+    ("fig3-paper-budget", "Fig. 3, original paths, paper parameters: flows the budget cut off",
+     lambda out: fig3_budget(out, "paper")),
     ("fig3-paired-paper-original", "Fig. 3, learners paired by N, original paths, paper "
      "parameters", lambda out: fig3_paired_by_n(out, "paper", "original")),
     ("fig3-paired-paper-recovered", "Fig. 3, learners paired by N, recovered paths, paper "
@@ -469,10 +489,20 @@ SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
 
 def render_all(out: Path, only: Sequence[str] | None = None) -> dict[str, str]:
     """Section id -> its markdown table, or a note when its experiment was not run; only the
-    sections whose id starts with one of ``only`` when given."""
+    sections ``only`` names when given.
+
+    Raises
+    ------
+    KeyError
+        When ``only`` names a section that does not exist.
+    """
+    known = [ident for ident, _, _ in SECTIONS]
+    unknown = sorted(set(only or ()) - set(known))
+    if unknown:
+        raise KeyError(f"unknown report sections {unknown}; choose from {', '.join(known)}")
     tables = {}
     for ident, _, render in SECTIONS:
-        if only is not None and not any(ident.startswith(prefix) for prefix in only):
+        if only is not None and ident not in only:
             continue
         try:
             tables[ident] = render(out)
