@@ -64,6 +64,25 @@ def fig2(out: Path) -> str:
                   "late steps std", "mean gap", "max gap", "optimal", "found", "runs"], body)
 
 
+def phase_speed(curve: list[dict]) -> tuple[float, int] | None:
+    """(phase return / optimal, settling episode) of one learner's curve rows in one phase,
+    as :func:`fig2_phase` defines them; None under the paper reward (no Dijkstra optimum)."""
+    ret = np.array([float(r["return_mean"]) for r in curve])
+    best = np.array([float(r["optimal_return_mean"]) for r in curve])
+    if np.isnan(best).any():
+        return None
+    window = max(1, len(curve) // 40)
+    smooth = np.convolve(ret, np.ones(window) / window)[:len(ret)]
+    smooth[:window - 1] = ret[:window - 1]                # until the window fills
+    outside = np.flatnonzero(smooth < 1.05 * best)      # returns are negative
+    settle = 1 if outside.size == 0 else int(outside[-1]) + 2
+    return float(ret.sum() / best.sum()), settle
+
+
+def settle_text(settle: int, episodes: int) -> str:
+    return str(settle) if settle <= episodes else f"> {episodes}"
+
+
 def fig2_phase(out: Path) -> str:
     """How fast each learner gets there: the return summed over a whole phase, divided by the
     Dijkstra path's (1 = optimal from the first episode; objective reward only), and the first
@@ -75,17 +94,12 @@ def fig2_phase(out: Path) -> str:
     for preset, algorithm, phase in keys:
         mine = [r for r in rows if (r["preset"], r["algorithm"], r["phase"])
                 == (preset, algorithm, phase)]
-        ret = np.array([float(r["return_mean"]) for r in mine])
-        best = np.array([float(r["optimal_return_mean"]) for r in mine])
-        if np.isnan(best).any():
+        speed = phase_speed(mine)
+        if speed is None:
             return "(needs the objective reward: the paper reward's optimum is not Dijkstra's)"
-        window = max(1, len(mine) // 40)
-        smooth = np.convolve(ret, np.ones(window) / window)[:len(ret)]
-        smooth[:window - 1] = ret[:window - 1]                # until the window fills
-        outside = np.flatnonzero(smooth < 1.05 * best)      # returns are negative
-        settle = 1 if outside.size == 0 else int(outside[-1]) + 2
-        body.append((preset, LABELS[algorithm], phase, f"{ret.sum() / best.sum():.3f}",
-                     settle if settle <= len(mine) else f"> {len(mine)}", len(mine)))
+        ratio, settle = speed
+        body.append((preset, LABELS[algorithm], phase, f"{ratio:.3f}",
+                     settle_text(settle, len(mine)), len(mine)))
     return table(["preset", "learner", "phase", "phase return / optimal",
                   "settles within 5 % at episode", "episodes in phase"], body)
 
@@ -365,13 +379,19 @@ def diff_cell(d: np.ndarray, fmt: str) -> str:
 def traces_fig2(out: Path) -> str:
     """Sarsa(lambda) with replacing against accumulating traces on the same Fig. 2 runs
     (``variants/traces/reward-episodes`` against ``reward-episodes``): per preset and phase,
-    the late return and final gap of each, and the paired difference (replacing minus
-    accumulating) with its 95 % bootstrap CI. The after phase counts only the runs cut."""
+    the late return and final gap of each with the paired difference (replacing minus
+    accumulating) and its 95 % bootstrap CI, the share optimal, and the speed of
+    :func:`fig2_phase`. The after phase counts only the runs cut."""
     def runs(root: Path) -> list[dict]:
         return [r for r in read(root / "reward-episodes" / "reward-episodes_runs.csv")
                 if r["algorithm"] == ALGORITHMS[0] and (r["phase"] == "before" or r["cut"] == "1")]
 
+    def curves(root: Path) -> list[dict]:
+        return [r for r in read(root / "reward-episodes" / "reward-episodes_curve.csv")
+                if r["algorithm"] == ALGORITHMS[0]]
+
     base, other = runs(out), runs(out / "variants" / "traces")
+    base_curve, other_curve = curves(out), curves(out / "variants" / "traces")
     key = ("preset", "phase", "seed", "flow")
     body = []
     for preset, phase in dict.fromkeys((r["preset"], r["phase"]) for r in base):
@@ -379,6 +399,12 @@ def traces_fig2(out: Path) -> str:
         o = [r for r in other if (r["preset"], r["phase"]) == (preset, phase)]
         if not o:
             continue
+        speeds = []
+        for curve in (base_curve, other_curve):
+            mine = [r for r in curve if (r["preset"], r["phase"]) == (preset, phase)]
+            speed = phase_speed(mine)
+            speeds.append(("n/a", "n/a") if speed is None
+                          else (f"{speed[0]:.3f}", settle_text(speed[1], len(mine))))
 
         def mean(rows, value, scale=1.0):
             x = [scale * float(r[value]) for r in rows if r[value] not in ("", "nan")]
@@ -388,12 +414,14 @@ def traces_fig2(out: Path) -> str:
                      diff_cell(paired_variant(b, o, key, "late_return"), "+.4f"),
                      f"{mean(b, 'gap', 100):.2f} %", f"{mean(o, 'gap', 100):.2f} %",
                      diff_cell(paired_variant(b, o, key, "gap", 100.0), "+.2f"),
-                     f"{mean(b, 'optimal', 100):.0f} %", f"{mean(o, 'optimal', 100):.0f} %",
+                     f"{mean(b, 'optimal', 100):.0f} % / {mean(o, 'optimal', 100):.0f} %",
+                     f"{speeds[0][0]} / {speeds[1][0]}", f"{speeds[0][1]} / {speeds[1][1]}",
                      len(o)))
     return table(["preset", "phase", "late return, accumulating", "late return, replacing",
                   "replacing - accumulating [95 % CI]", "mean gap, accumulating",
                   "mean gap, replacing", "gap difference, points [95 % CI]",
-                  "optimal, accumulating", "optimal, replacing", "runs"], body)
+                  "optimal (acc. / rep.)", "phase return / optimal (acc. / rep.)",
+                  "settles within 5 % at episode (acc. / rep.)", "runs"], body)
 
 
 def traces_fig4(out: Path) -> str:
