@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
+import time
 from importlib.metadata import version
 
 import pytest
@@ -162,13 +164,21 @@ def test_serve_on_an_address_it_cannot_open_is_exit_2(capsys, listen):
 def test_serve_on_ipv6_loopback_never_shows_a_traceback():
     """Listens once the transport speaks IPv6; a clean exit 2 until then, never a traceback."""
     run = subprocess.Popen([*MAVROUTE, "serve", "--listen", "udpin:[::1]:0", "--status", "0"],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        _, err = run.communicate(timeout=3)
-    except subprocess.TimeoutExpired:  # it is serving: stop it the way a user would
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(run.stderr), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 60  # a loaded machine can take seconds to start a serve
+    while (run.poll() is None and time.monotonic() < deadline
+           and not any("listening on" in line for line in lines)):
+        time.sleep(0.05)
+    if run.poll() is None:  # it is serving: stop it the way a user would
         run.terminate()
-        _, err = run.communicate(timeout=10)
-        assert "listening on" in err
+        run.wait(timeout=10)
+    reader.join(timeout=10)
+    err = "".join(lines)
+    if "listening on" in err:
+        assert run.returncode == 0
     else:
         assert run.returncode == 2 and "cannot listen there" in err
     assert "Traceback" not in err
