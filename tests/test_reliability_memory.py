@@ -85,10 +85,13 @@ async def quiet(service) -> None:
 
 
 def heap_bytes() -> int:
-    """Traced heap, without the topology's numpy matrices: those live in the fixed 254-slot
-    space and one may be mid-recompute at either measurement."""
+    """Traced heap, without the topology's numpy matrices (they live in the fixed 254-slot
+    space and one may be mid-recompute at either measurement) and without log records, which
+    pytest's capture keeps for the report (on a loaded machine UAVs time out and warn while
+    the datagrams are fed; a running service keeps no record)."""
     snapshot = tracemalloc.take_snapshot().filter_traces([
-        tracemalloc.Filter(False, "*/topology.py"), tracemalloc.Filter(False, "*/numpy/*")])
+        tracemalloc.Filter(False, "*/topology.py"), tracemalloc.Filter(False, "*/numpy/*"),
+        tracemalloc.Filter(False, "*/logging/*"), tracemalloc.Filter(False, "*/_pytest/*")])
     return sum(stat.size for stat in snapshot.statistics("filename"))
 
 
