@@ -81,6 +81,9 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("sim", (
         "sim",
     )),
+    ("field experiment", (
+        "mavroute.experiments.field",  # runs the field world of sim/ (loaded by name)
+    )),
     ("demo/cli", (
         "mavroute.demo",
         "mavroute.ops_cli",

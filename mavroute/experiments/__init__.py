@@ -15,6 +15,7 @@ EXPERIMENTS: dict[str, str] = {
     "delay-nodes": "delay_nodes",
     "hops": "hops",
     "robustness": "robustness",
+    "field": "field",
 }
 """``mavroute experiment`` name -> module of this package."""
 

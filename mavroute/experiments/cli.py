@@ -33,8 +33,8 @@ def add_experiment(sub) -> None:
                    help=f"one of: {', '.join(EXPERIMENTS)}")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="output directory (default: out/NAME/)")
-    p.add_argument("--seeds", type=positive_int, default=DEFAULT_SEEDS,
-                   help=f"number of scenario seeds (default {DEFAULT_SEEDS})")
+    p.add_argument("--seeds", type=positive_int, default=None,
+                   help=f"number of scenario seeds (default {DEFAULT_SEEDS}; field: 3)")
     p.add_argument("--preset", choices=PRESET_CHOICES, default="both",
                    help="learner parameters: the paper's, the project default, or both "
                         "(default both; ignored by robustness, which runs no learner)")
@@ -78,11 +78,13 @@ def add_experiment(sub) -> None:
                    help="swarm sizes of delay-nodes (every preset; past 254 in memory)")
     v.add_argument("--flows", type=positive_int, default=None, metavar="K",
                    help="flows per swarm in delay-nodes")
+    v.add_argument("--full", action="store_true", default=None,
+                   help="field: the full grid of conditions (default: a small one)")
     p.set_defaults(run=run_experiment)
 
 
 VARIANT_FLAGS = ("attack", "density", "queues", "budget", "epsilon", "gamma", "t_max_us",
-                 "nodes", "flows")
+                 "nodes", "flows", "full")
 """The variant flags, as :attr:`RunConfig.variant` keys; a flag left out is not recorded."""
 
 
@@ -109,8 +111,9 @@ def run_experiment(args) -> int:
         raise UsageError(f"--gamma must be in (0, 1], got {args.gamma}")
     if args.workers and args.scheduler:
         raise UsageError("give --workers or --scheduler, not both")
+    seeds = args.seeds or getattr(load(args.name), "DEFAULT_SEEDS", DEFAULT_SEEDS)
     config = RunConfig(name=args.name, out_dir=args.out or Path("out") / args.name,
-                       seeds=args.seeds, presets=presets_from_choice(args.preset),
+                       seeds=seeds, presets=presets_from_choice(args.preset),
                        quick=args.quick, reward=args.reward, jobs=args.jobs,
                        workers=args.workers or 0, scheduler=args.scheduler, variant=variant)
     prepare_output_dir(config.out_dir)  # before the computation, not after it

@@ -1,0 +1,504 @@
+"""Routing modes in the field world: delivery, delay over the true optimum, recovery, cost.
+
+``mavroute experiment field`` runs every routing mode on the field world of :mod:`sim.world`
+(real queues, SNR-based loss, random-waypoint flight, noisy, late and lost telemetry, the ground
+truth kept) under a few conditions, several seeds each, and measures per run:
+
+- ``delivery_ratio``: of the packets created in the measured window, those delivered;
+- ``mean_delay_s`` and ``p95_delay_s``: end-to-end delay of the delivered ones;
+- ``over_optimum``: mean of delay / (Dijkstra on the true state at the packet's creation) - 1;
+- ``recovery_s`` (attacked runs): from the (last) attack until every flow delivers again, a
+  flow having recovered at the creation of its first packet after which at least
+  :data:`RECOVERED_SHARE` of its packets created within :data:`RECOVERY_WINDOW_S` are
+  delivered; a flow that never does counts the rest of the run (a lower bound) and is counted
+  in ``unrecovered_flows``;
+- ``control_per_s``: the mode's control messages (replies, hellos and floods, fixes, queue
+  reports, pushes, notices) per simulated second.
+
+The swarm (:func:`swarm`): :data:`N_UAVS` UAVs in the paper's 1 km square at 130-140 m, the
+paper's link rule and radio except the bandwidth, scaled to :data:`BANDWIDTH_HZ` so a hop takes
+milliseconds instead of about 70 microseconds (saturating load is then a few hundred packets per
+second, which a pure-Python event loop runs in seconds; SNR and so loss are unchanged).
+:data:`FLOWS` random connected flows carry Poisson traffic, the offered load split evenly.
+Telemetry: a fix every 0.5 s per UAV, 5 m GPS noise per axis, 10 % lost, 0.1-0.15 s late.
+
+Conditions: one factor at a time around :data:`BASE` (speed, offered load, loss, attack);
+:data:`DEFAULT_GRID` is small (a few minutes on two cores), ``--full`` runs :data:`FULL_GRID`.
+Attacks (at :data:`ATTACK_AT` of the run, :data:`ATTACK_K` UAVs, never a flow's endpoint):
+``static``, the top NIRM of the true graph at that instant
+(:func:`mavroute.importance.attack_targets`); ``sequential``, one UAV at a time
+:data:`SEQUENTIAL_GAP_S` apart, re-ranked on the graph left; ``relays``, the top NIRM among the
+relays of the flows' current paths under the mode being measured. The ground-station modes
+receive the attack notice as it happens (as ``serve`` does); Q-routing and link state learn of
+it from their own radios.
+
+Modes (:data:`MODES`): static shortest paths on zero-load delays; Boyan-Littman Q-routing as
+published; OLSR-like link state (hellos every 2 s); the paper's Sarsa(lambda), Sarsa and
+Q-learning with the paper's parameters and the tuned ones (:class:`sim.learner_modes.LearnerMode`,
+planning every second on the reported picture); and the service's model-based and online
+modes (:class:`sim.service_mode.ServiceMode`) when that module is present.
+
+Intervals are 95 % percentile-bootstrap intervals of the mean over seeds.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from scipy.sparse.csgraph import connected_components
+
+from .. import importance
+from ..topology import NetworkParams, build_topology, geometric_links, distance_matrix_m
+from .common import (RunConfig, new_figure, save_figure, summarise, summary_columns,
+                     write_csv)
+
+NAME = "field"
+DESCRIPTION = ("routing modes in the field world: delivery, delay over the true optimum, "
+               "recovery and control cost against speed, load, loss and attacks")
+DEFAULT_SEEDS = 3
+"""Seeds when ``--seeds`` is not given (the field runs are long)."""
+
+N_UAVS = 20
+FLOWS = 6
+BANDWIDTH_HZ = 40e3
+"""The paper's 4 MHz scaled down 100 times (module docstring)."""
+TELEMETRY = dict(telemetry_period_s=0.5, gps_sigma_m=5.0, telemetry_loss=0.1,
+                 telemetry_latency_s=0.1, telemetry_jitter_s=0.05)
+PLAN_INTERVAL_S = 1.0
+"""How often the learner modes plan."""
+LOADS_PPS = {"light": 50.0, "medium": 200.0, "heavy": 400.0, "saturating": 800.0}
+"""Offered load (packets per second, over all flows) by name."""
+SPEEDS_MPS = (0.0, 5.0, 10.0, 20.0)
+LOSSES = ("off", "on")
+"""``on``: the Rayleigh BPSK curve of :mod:`sim.loss`; ``off``: no link loses a packet."""
+ATTACKS = ("none", "static", "sequential", "relays")
+ATTACK_K = 2
+"""UAVs destroyed by an attack (10 % of 20)."""
+SEQUENTIAL_GAP_S = 2.0
+RECOVERY_WINDOW_S = 1.0
+RECOVERED_SHARE = 0.75
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One condition of the grid."""
+
+    speed_mps: float = 5.0
+    load: str = "medium"
+    loss: str = "on"
+    attack: str = "none"
+
+    @property
+    def label(self) -> str:
+        return f"{self.speed_mps:g} m/s, {self.load}, loss {self.loss}, attack {self.attack}"
+
+
+@dataclass(frozen=True)
+class Timing:
+    """The run's clock (simulated seconds)."""
+
+    duration_s: float = 16.0
+    """Arrivals from 0 to here."""
+    warmup_s: float = 4.0
+    """Packets created before this are not measured."""
+    attack_s: float = 9.0
+    drain_s: float = 2.0
+    """The world runs this long after the last arrival."""
+
+
+BASE = Condition()
+TIMING = Timing()
+FULL_TIMING = Timing(duration_s=30.0, warmup_s=5.0, attack_s=15.0, drain_s=3.0)
+QUICK_TIMING = Timing(duration_s=5.0, warmup_s=1.5, attack_s=3.0, drain_s=1.0)
+
+
+def one_at_a_time(speeds=(), loads=(), losses=(), attacks=()) -> list[Condition]:
+    """:data:`BASE` and, for each factor, BASE with that factor changed to each value given."""
+    grid = [BASE]
+    grid += [replace(BASE, speed_mps=float(s)) for s in speeds]
+    grid += [replace(BASE, load=x) for x in loads]
+    grid += [replace(BASE, loss=x) for x in losses]
+    grid += [replace(BASE, attack=x) for x in attacks]
+    return list(dict.fromkeys(grid))
+
+
+DEFAULT_GRID = one_at_a_time(speeds=(0.0, 20.0), loads=("light", "saturating"),
+                             losses=("off",), attacks=("static", "relays"))
+FULL_GRID = one_at_a_time(speeds=SPEEDS_MPS, loads=tuple(LOADS_PPS), losses=LOSSES,
+                          attacks=ATTACKS)
+QUICK_GRID = [BASE, replace(BASE, attack="static")]
+
+LEARNER_MODES = tuple(f"{a}-{p}" for a in ("sarsa-lambda", "sarsa", "q-learning")
+                      for p in ("paper", "tuned"))
+SERVICE_MODES = ("service_model", "service_online")
+MODES = ("shortest_path", "q_routing", "link_state", *LEARNER_MODES, *SERVICE_MODES)
+QUICK_MODES = ("shortest_path", "q_routing", "link_state", "sarsa-lambda-tuned")
+
+
+def service_available() -> bool:
+    """Whether :mod:`sim.service_mode` (the service as a field-world mode) is present."""
+    try:
+        import sim.service_mode  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def network() -> NetworkParams:
+    """The paper's link rule and radio with the scaled bandwidth."""
+    return NetworkParams(bandwidth_hz=BANDWIDTH_HZ)
+
+
+def swarm(seed: int, n: int = N_UAVS, flows: int = FLOWS) -> tuple[np.ndarray, list]:
+    """Start positions (connected under the link rule) and ``flows`` random flows of ``seed``.
+
+    Positions are redrawn until the swarm is connected (at most 100 draws; the last is kept).
+    Flows are distinct ordered pairs of distinct UAVs, drawn uniformly.
+    """
+    from sim.mobility import Area
+
+    rng = np.random.default_rng([seed, 11])
+    params = network()
+    for _ in range(100):
+        positions = Area().sample_m(rng, n)
+        links = geometric_links(distance_matrix_m(positions), params.o_min_m, params.o_max_m)
+        if connected_components(links, directed=False)[0] == 1:
+            break
+    pairs = [(s, d) for s in range(n) for d in range(n) if s != d]
+    picks = rng.choice(len(pairs), size=min(flows, len(pairs)), replace=False)
+    return positions, [pairs[int(k)] for k in picks]
+
+
+def make_mode(name: str, flows: list, params: NetworkParams):
+    """The routing mode ``name`` of :data:`MODES` for ``flows``."""
+    from sim.learner_modes import LearnerMode
+    from sim.linkstate import LinkState
+    from sim.modes import ShortestPath
+    from sim.qrouting import QRouting
+
+    if name == "shortest_path":
+        return ShortestPath(metric="delay")
+    if name == "q_routing":
+        return QRouting()
+    if name == "link_state":
+        return LinkState()
+    if name in LEARNER_MODES:
+        algorithm, preset = name.rsplit("-", 1)
+        return LearnerMode(flows, algorithm, preset, interval_s=PLAN_INTERVAL_S, network=params)
+    if name in SERVICE_MODES:
+        from sim.service_mode import ServiceMode
+
+        return ServiceMode(name.split("_", 1)[1], flows=flows)
+    raise ValueError(f"unknown mode {name!r}; choose from {', '.join(MODES)}")
+
+
+# --- the attacks --------------------------------------------------------------------------
+
+def true_topology(world, params: NetworkParams):
+    """The true swarm now as a :class:`~mavroute.topology.Topology` (ids are indices)."""
+    n = world.n
+    return build_topology(range(n), world.links.positions_m, np.zeros(n), params,
+                          attacked=sorted(world.links.down))
+
+
+def current_path(mode, source: int, destination: int, now_s: float, n: int) -> list[int]:
+    """The path a packet from ``source`` would follow now under ``mode`` (may stop short)."""
+    path = [source]
+    while path[-1] != destination and len(path) <= n:
+        hop = mode.next_hop(path[-1], destination, now_s)
+        if hop is None or hop in path:
+            break
+        path.append(hop)
+    return path
+
+
+def choose_victims(world, mode, attack: str, k: int, flows: list, params: NetworkParams,
+                   now_s: float) -> list[int]:
+    """The ``k`` UAVs ``attack`` destroys now (``sequential`` chooses one: see the caller)."""
+    topo = true_topology(world, params)
+    ends = {u for flow in flows for u in flow}
+    order = importance.attack_targets(topo, world.n, protected=ends)
+    if attack == "relays":
+        relays = {u for s, d in flows for u in current_path(mode, s, d, now_s, world.n)[1:]
+                  if u not in ends}
+        first = [u for u in order if u in relays]
+        return (first + [u for u in order if u not in relays])[:k]
+    return order[:k]
+
+
+def notify(mode, victims: list[int], now_s: float) -> None:
+    """Tell a ground-station mode of the attack (its ROUTE_ATTACK notice)."""
+    if hasattr(mode, "on_attack"):
+        mode.on_attack(victims, now_s)
+
+
+def schedule_attack(world, attack: str, at_s: float, flows: list, params: NetworkParams,
+                    log: list) -> None:
+    """Schedule ``attack`` on ``world`` from ``at_s``; each destruction goes to ``log``."""
+    if attack == "none":
+        return
+    if attack not in ATTACKS:
+        raise ValueError(f"unknown attack {attack!r}; choose from {', '.join(ATTACKS)}")
+
+    def strike(now_s: float, count: int) -> None:
+        victims = choose_victims(world, world.mode, attack, count, flows, params, now_s)
+        for v in victims:
+            world.destroy(v)
+        log.append((now_s, victims))
+        notify(world.mode, victims, now_s)
+
+    if attack == "sequential":
+        for j in range(ATTACK_K):
+            world.call_at(at_s + j * SEQUENTIAL_GAP_S, lambda t: strike(t, 1))
+    else:
+        world.call_at(at_s, lambda t: strike(t, ATTACK_K))
+
+
+# --- one run ------------------------------------------------------------------------------
+
+def arrivals(flows: list, rate_pps: float, until_s: float, seed: int) -> tuple[np.ndarray, ...]:
+    """Poisson arrivals of ``rate_pps`` in all, split evenly over ``flows``, sorted by time.
+
+    Returns (times_s, flow index of each packet)."""
+    rng = np.random.default_rng([seed, 13])
+    times, which = [], []
+    for k in range(len(flows)):
+        t = rng.exponential(len(flows) / rate_pps, size=int(3 * rate_pps * until_s + 50))
+        t = np.cumsum(t)
+        t = t[t < until_s]
+        times.append(t)
+        which.append(np.full(len(t), k))
+    times, which = np.concatenate(times), np.concatenate(which)
+    order = np.argsort(times, kind="stable")
+    return times[order], which[order]
+
+
+def recovery(created_s: np.ndarray, flow_of: np.ndarray, delivered: np.ndarray, flows: list,
+             since_s: float, end_s: float, reachable: Sequence[bool]) -> tuple[float, int]:
+    """(recovery time, flows never recovered) after an attack at ``since_s`` (module docstring).
+
+    ``reachable[k]``: flow k still had a path on the true graph just after the attack; the
+    others are left out (no mode can recover them).
+    """
+    worst, never = 0.0, 0
+    for k in range(len(flows)):
+        if not reachable[k]:
+            continue
+        sel = (flow_of == k) & (created_s >= since_s)
+        t, ok = created_s[sel], delivered[sel]
+        found = None
+        for i in range(len(t)):
+            if t[i] + RECOVERY_WINDOW_S > end_s:
+                break
+            window = ok[i:][t[i:] < t[i] + RECOVERY_WINDOW_S]
+            if ok[i] and window.mean() >= RECOVERED_SHARE:
+                found = t[i] - since_s
+                break
+        if found is None:
+            never += 1
+            found = end_s - since_s
+        worst = max(worst, found)
+    return worst, never
+
+
+def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N_UAVS,
+            flows_count: int = FLOWS) -> dict:
+    """One run of ``mode_name`` under ``condition`` (a :class:`Condition` as a dict) and
+    ``timing`` (a :class:`Timing` as a dict); the row of the raw CSV."""
+    from sim.loss import LossModel
+    from sim.mobility import RandomWaypoint
+    from sim.world import FieldConfig, FieldWorld, RadioLinks
+
+    cond, tm = Condition(**condition), Timing(**timing)
+    params = network()
+    positions, flows = swarm(seed, n, flows_count)
+    mobility = RandomWaypoint(positions, cond.speed_mps, np.random.default_rng([seed, 12]))
+    links = RadioLinks(mobility, params, LossModel(enabled=cond.loss == "on"))
+    mode = make_mode(mode_name, flows, params)
+    world = FieldWorld(links, mode, FieldConfig(packet_bytes=params.packet_bytes, **TELEMETRY),
+                       seed=seed)
+    created_s, flow_of = arrivals(flows, LOADS_PPS[cond.load], tm.duration_s, seed)
+    for t, k in zip(created_s, flow_of):
+        world.send(*flows[k], at_s=float(t))
+    attacks: list = []
+    schedule_attack(world, cond.attack, tm.attack_s, flows, params, attacks)
+    reachable: list[bool] = []
+    if cond.attack != "none":
+        last_s = tm.attack_s + (ATTACK_K - 1) * SEQUENTIAL_GAP_S * (cond.attack == "sequential")
+        world.run_until(last_s)              # the last strike, at last_s, has run
+        labels = connected_components(world.links.links, directed=False)[1]
+        reachable = [labels[s] == labels[d] for s, d in flows]
+    end_s = tm.duration_s + tm.drain_s
+    world.run_until(end_s)
+
+    # packet k of the world is arrival k (all sent in time order): ids index created_s
+    delivered = np.zeros(len(created_s), dtype=bool)
+    delay = np.full(len(created_s), np.nan)
+    optimum = np.full(len(created_s), np.nan)
+    hops = np.full(len(created_s), np.nan)
+    for d in world.deliveries:
+        delivered[d.packet_id] = True
+        delay[d.packet_id] = d.delay_s
+        optimum[d.packet_id] = d.optimum_s
+        hops[d.packet_id] = d.hops
+    window = (created_s >= tm.warmup_s) & (created_s < tm.duration_s)
+    got = window & delivered
+    good = got & np.isfinite(optimum) & (optimum > 0)
+    row = {"mode": mode_name, "seed": seed, **asdict(cond),
+           "created": int(window.sum()), "delivered": int(got.sum()),
+           "delivery_ratio": float(got.sum() / max(1, window.sum())),
+           "mean_delay_s": float(np.mean(delay[got])) if got.any() else math.nan,
+           "p95_delay_s": float(np.percentile(delay[got], 95)) if got.any() else math.nan,
+           "over_optimum": float(np.mean(delay[good] / optimum[good] - 1)) if good.any()
+           else math.nan,
+           "mean_hops": float(np.mean(hops[got])) if got.any() else math.nan,
+           "control_per_s": mode.control_messages / end_s,
+           "recovery_s": math.nan, "unrecovered_flows": 0,
+           "victims": " ".join(str(v) for _, vs in attacks for v in vs)}
+    if attacks:
+        row["recovery_s"], row["unrecovered_flows"] = recovery(
+            created_s, flow_of, delivered, flows, attacks[-1][0], tm.duration_s, reachable)
+    for reason in ("lost", "link_down", "no_route", "not_a_neighbour", "ttl", "destroyed"):
+        row[f"dropped_{reason}"] = world.counters["dropped_" + reason]
+    row["episodes"] = getattr(mode, "episodes", 0)
+    row["interactions"] = getattr(mode, "interactions", 0)
+    row["plan_cpu_s"] = getattr(mode, "plan_cpu_s", math.nan)
+    return row
+
+
+# --- tables and figure --------------------------------------------------------------------
+
+KEYS = ["mode", "speed_mps", "load", "loss", "attack"]
+VALUES = ["delivery_ratio", "mean_delay_s", "p95_delay_s", "over_optimum", "recovery_s",
+          "control_per_s", "mean_hops", "unrecovered_flows"]
+STATS = ("mean", "ci_lo", "ci_hi", "n")
+COLUMNS = ["mode", "seed", "speed_mps", "load", "loss", "attack", "created", "delivered",
+           "delivery_ratio", "mean_delay_s", "p95_delay_s", "over_optimum", "mean_hops",
+           "control_per_s", "recovery_s", "unrecovered_flows", "victims", "dropped_lost",
+           "dropped_link_down", "dropped_no_route", "dropped_not_a_neighbour", "dropped_ttl",
+           "dropped_destroyed", "episodes", "interactions", "plan_cpu_s"]
+
+
+def _cell(r: dict, value: str, digits: int = 2, scale: float = 1.0) -> str:
+    mean = r[f"{value}_mean"]
+    if math.isnan(mean):
+        return "n/a"
+    lo, hi = r[f"{value}_ci_lo"] * scale, r[f"{value}_ci_hi"] * scale
+    return f"{mean * scale:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def condition_of(r: dict) -> Condition:
+    return Condition(r["speed_mps"], r["load"], r["loss"], r["attack"])
+
+
+def markdown(summary: list[dict], grid: Sequence[Condition], modes: Sequence[str]) -> str:
+    """One table per measure: a row per condition, a column per mode, mean [95 % CI]."""
+    cell = {(condition_of(r), r["mode"]): r for r in summary}
+    parts = []
+    measures = [("delivery_ratio", "delivery ratio", 3, 1.0),
+                ("over_optimum", "delay over the true optimum (delay / optimum - 1)", 2, 1.0),
+                ("mean_delay_s", "mean end-to-end delay (ms)", 1, 1e3),
+                ("p95_delay_s", "p95 end-to-end delay (ms)", 1, 1e3),
+                ("control_per_s", "control messages per second", 0, 1.0)]
+    for value, title, digits, scale in measures:
+        lines = [f"**{title}**", "", "| condition | " + " | ".join(modes) + " |",
+                 "| --- |" + " --- |" * len(modes)]
+        for cond in grid:
+            cells = [(_cell(cell[cond, m], value, digits, scale) if (cond, m) in cell else "")
+                     for m in modes]
+            lines.append(f"| {cond.label} | " + " | ".join(cells) + " |")
+        parts.append("\n".join(lines))
+    attacked = [c for c in grid if c.attack != "none"]
+    if attacked:
+        lines = ["**recovery time after the attack (s; unrecovered flows per run in "
+                 "parentheses)**", "", "| condition | " + " | ".join(modes) + " |",
+                 "| --- |" + " --- |" * len(modes)]
+        for cond in attacked:
+            cells = []
+            for m in modes:
+                r = cell.get((cond, m))
+                cells.append("" if r is None else
+                             f"{_cell(r, 'recovery_s', 2)} ({r['unrecovered_flows_mean']:.1f})")
+            lines.append(f"| {cond.label} | " + " | ".join(cells) + " |")
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts) + "\n"
+
+
+def plot(summary: list[dict], modes: Sequence[str], path: Path) -> Path:
+    """2 x 3: delivery and delay over optimum against speed and load; recovery; control."""
+    fig, axes = new_figure(2, 3, width_in=4.6, height_in=3.4)
+    loads = list(LOADS_PPS)
+
+    def pick(m, **fixed):
+        return [r for r in summary if r["mode"] == m and all(
+            (r[k] == v) for k, v in fixed.items())]
+
+    base = asdict(BASE)
+    for m in modes:
+        along_speed = sorted(pick(m, load=base["load"], loss=base["loss"], attack="none"),
+                             key=lambda r: r["speed_mps"])
+        along_load = sorted(pick(m, speed_mps=base["speed_mps"], loss=base["loss"],
+                                 attack="none"), key=lambda r: loads.index(r["load"]))
+        for col, (rows, x) in enumerate(((along_speed, [r["speed_mps"] for r in along_speed]),
+                                         (along_load, [LOADS_PPS[r["load"]]
+                                                       for r in along_load]))):
+            for row, value in enumerate(("delivery_ratio", "over_optimum")):
+                mean = np.array([r[f"{value}_mean"] for r in rows])
+                lo = np.array([r[f"{value}_ci_lo"] for r in rows])
+                hi = np.array([r[f"{value}_ci_hi"] for r in rows])
+                axes[row, col].errorbar(x, mean, yerr=[mean - lo, hi - mean], marker="o",
+                                        markersize=3, capsize=2, label=m)
+    for row, value in enumerate(("delivery ratio", "delay / true optimum - 1")):
+        axes[row, 0].set(xlabel="speed (m/s)", ylabel=f"{value}, 95 % CI")
+        axes[row, 1].set(xlabel="offered load (packets/s)", ylabel=value)
+    axes[1, 0].set_yscale("symlog", linthresh=0.1)
+    axes[1, 1].set_yscale("symlog", linthresh=0.1)
+    attacks = [a for a in ATTACKS if a != "none" and any(r["attack"] == a for r in summary)]
+    width = 0.8 / max(1, len(modes))
+    for k, m in enumerate(modes):
+        for ax, value in ((axes[0, 2], "recovery_s"), (axes[1, 2], "control_per_s")):
+            if value == "recovery_s":
+                rows = [next(iter(pick(m, attack=a)), None) for a in attacks]
+                xs = np.arange(len(attacks))
+            else:
+                rows = [next(iter(pick(m, **base)), None)]
+                xs = np.arange(1)
+            heights = [r[f"{value}_mean"] if r else np.nan for r in rows]
+            ax.bar(xs + k * width, heights, width, label=m)
+    axes[0, 2].set(xticks=np.arange(len(attacks)) + 0.4, xticklabels=attacks,
+                   ylabel="recovery time (s), mean over seeds")
+    axes[1, 2].set(xticks=[], ylabel="control messages / s (base condition)", yscale="log")
+    axes[0, 0].legend(fontsize="x-small", ncol=2)
+    fig.suptitle(f"field world, N = {N_UAVS} UAVs, {FLOWS} flows; base: {BASE.label}",
+                 fontsize="small")
+    return save_figure(fig, path)
+
+
+def run(config: RunConfig) -> list[Path]:
+    """The grid x modes x seeds; writes the raw CSV, the summary, a Markdown table, a PNG."""
+    full = bool(config.variant.get("full"))
+    if config.quick:
+        grid, timing, modes, n, flows = QUICK_GRID, QUICK_TIMING, QUICK_MODES, 10, 3
+    else:
+        grid, timing, n, flows = ((FULL_GRID, FULL_TIMING) if full else
+                                  (DEFAULT_GRID, TIMING)) + (N_UAVS, FLOWS)
+        modes = MODES
+    if not service_available():
+        modes = tuple(m for m in modes if m not in SERVICE_MODES)
+        print(f"{NAME}: sim.service_mode is not present; the service's modes are left out",
+              file=sys.stderr)
+    tasks = [(m, seed, asdict(c), asdict(timing), n, flows)
+             for c in grid for m in modes for seed in range(config.seeds)]
+    rows = config.map(run_one, tasks, desc=NAME)
+    summary = summarise(rows, KEYS, VALUES, STATS)
+    table = config.path(f"{NAME}.md")
+    table.write_text(markdown(summary, grid, modes))
+    return [write_csv(config.path(f"{NAME}.csv"), rows, COLUMNS),
+            write_csv(config.path(f"{NAME}_summary.csv"), summary,
+                      summary_columns(KEYS, VALUES, STATS)),
+            table, plot(summary, modes, config.path(f"{NAME}.png"))]

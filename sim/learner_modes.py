@@ -1,0 +1,209 @@
+"""The paper's learners as field-world routing modes: plan on the ground station's picture, sans-IO.
+
+:class:`LearnerMode` does what the service does with a learner, inside the field world of
+:mod:`sim.world`: every ``interval_s`` the ground station builds its model of the swarm from
+what it was told, and learns each flow's route on that model with Sarsa(lambda), Sarsa or
+Q-learning (:func:`mavroute.rl.learn_route`); it pushes the next hops that changed to the UAVs
+on the route, and the UAVs forward by the table they were pushed.
+
+The model is the picture the service has, not the world:
+
+- positions: the last fix received of each UAV (:attr:`sim.world.FieldWorld.reported_positions_m`:
+  GPS noise, lost fixes, latency); a UAV silent for more than ``node_timeout_s`` (the
+  service's node timeout) or named by an attack notice is left out;
+- links: the O_min/O_max rule of the model on those positions (the true links may differ);
+- queues: each UAV's QUEUE_STATUS, sent at the plan tick and lost as fixes are
+  (``FieldConfig.telemetry_loss``); the last one received is kept;
+- per-hop cost: eq. (5) with ``eta`` = the reported queue + 1 (the packet itself), so a hop
+  costs ``d / c + (eta + 1) 8 l_p / R`` on the reported distance, the cost the world charges
+  when the reports are exact.
+
+An attack notice (:meth:`LearnerMode.on_attack`, called by the experiment as the attacker's
+ROUTE_ATTACK reaches the service) removes the victims from the model and replans at once, as
+the service's recompute does.
+
+Control messages counted (:attr:`~sim.modes.RoutingMode.control_messages`): every fix sent
+(received or lost), every QUEUE_STATUS sent, every ROUTE_NEXT_HOP pushed (one per UAV whose
+next hop for a destination changed) and every attack notice. The learning work is counted too:
+episodes and environment interactions (hops taken in episodes, :attr:`LearnerMode.interactions`).
+
+The UAVs do exactly what they were pushed: a packet whose pushed next hop is out of range, or
+that reaches a UAV with no entry for its destination, is dropped by the world (``link_down``,
+``no_route``), as a real UAV without a fallback would.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+from mavroute.rl import PAPER, TUNED, LearnerParams, learn_route
+from mavroute.topology import NetworkParams, delay_matrix_s, distance_matrix_m, geometric_links
+
+from .modes import RoutingMode
+
+ALGORITHMS = ("sarsa-lambda", "sarsa", "q-learning")
+"""The paper's learners (Q-routing runs distributed, :mod:`sim.qrouting`)."""
+PRESETS = {"paper": PAPER, "tuned": TUNED}
+"""Parameter presets by name: the paper's values and the project's matched ones."""
+NODE_TIMEOUT_S = 5.0
+"""A UAV whose last fix is older than this is taken as gone (the service's default)."""
+
+
+class LearnerMode(RoutingMode):
+    """Routes planned every ``interval_s`` by one of the paper's learners on the reported picture.
+
+    Parameters
+    ----------
+    flows : sequence of (source, destination)
+        The flows the ground station routes (node indices).
+    algorithm : {"sarsa-lambda", "sarsa", "q-learning"}
+    preset : {"paper", "tuned"}
+        :data:`mavroute.rl.PAPER` or :data:`mavroute.rl.TUNED`.
+    interval_s : float
+        Time between two plans.
+    network : NetworkParams
+        The model's link rule and radio (use the world's, e.g. a scaled bandwidth).
+    episode_budget : int, optional
+        Episodes a plan may use per flow (the stopping rule ends it sooner); None keeps the
+        preset's.
+    first_plan_s : float, optional
+        Time of the first plan (default ``interval_s``: after the first fixes have arrived).
+    node_timeout_s : float
+
+    Examples
+    --------
+    >>> from sim.mobility import RandomWaypoint
+    >>> from sim.world import FieldConfig, FieldWorld, RadioLinks
+    >>> from sim.loss import LossModel
+    >>> m = RandomWaypoint([[0, 0, 130], [300, 0, 130], [600, 0, 130]], 0.0,
+    ...                    np.random.default_rng(0))
+    >>> mode = LearnerMode([(0, 2)], "sarsa-lambda", "tuned", interval_s=1.0)
+    >>> world = FieldWorld(RadioLinks(m, loss=LossModel(enabled=False)), mode,
+    ...                    FieldConfig(telemetry_period_s=0.5))
+    >>> world.run_until(1.0)
+    >>> mode.next_hop(0, 2, 1.0), mode.next_hop(1, 2, 1.0)
+    (1, 2)
+    """
+
+    def __init__(self, flows: Sequence[tuple[int, int]], algorithm: str = "sarsa-lambda",
+                 preset: str = "tuned", interval_s: float = 1.0,
+                 network: NetworkParams = NetworkParams(), episode_budget: int | None = None,
+                 first_plan_s: float | None = None, node_timeout_s: float = NODE_TIMEOUT_S):
+        super().__init__()
+        if algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
+        if preset not in PRESETS:
+            raise ValueError(f"preset must be one of {tuple(PRESETS)}, got {preset!r}")
+        if interval_s <= 0 or node_timeout_s <= 0:
+            raise ValueError("interval_s and node_timeout_s must be > 0")
+        self.flows = [(int(s), int(d)) for s, d in flows]
+        if not self.flows or any(s == d for s, d in self.flows):
+            raise ValueError("need at least one flow, each with two distinct ends")
+        self.algorithm = algorithm
+        self.preset = preset
+        params: LearnerParams = PRESETS[preset]
+        if episode_budget is not None:
+            params = params.with_(episode_budget=episode_budget)
+        self.params = params
+        self.interval_s = float(interval_s)
+        self.network = network
+        self.first_plan_s = first_plan_s
+        self.node_timeout_s = float(node_timeout_s)
+        self.name = f"{algorithm}-{preset}"
+        self.table: dict[tuple[int, int], int] = {}
+        """(uav, destination) -> the next hop last pushed to ``uav``."""
+        self.attacked: set[int] = set()
+        """UAVs the ground station was told are destroyed."""
+        self.episodes = 0
+        self.interactions = 0
+        """Environment interactions: hops taken in all episodes of all plans."""
+        self.plans = 0
+        self.unrouted_plans = 0
+        """Flow plans that ended without a loop-free greedy path (the old entries stay)."""
+        self.plan_cpu_s = 0.0
+        self._q: dict[tuple[int, int], object] = {}
+        self._queue_packets: np.ndarray | None = None
+
+    @property
+    def control_messages(self) -> int:
+        """Fixes sent (received or lost), QUEUE_STATUS sent, pushes and notices so far."""
+        lost = 0 if self.world is None else self.world.counters["telemetry_lost"]
+        return self._messages + lost
+
+    @control_messages.setter
+    def control_messages(self, value: int) -> None:
+        self._messages = value
+
+    def attach(self, world) -> None:
+        super().attach(world)
+        n = world.n
+        for s, d in self.flows:
+            if not (0 <= s < n and 0 <= d < n):
+                raise ValueError(f"flow ({s}, {d}) is outside 0..{n - 1}")
+        self._queue_packets = np.zeros(n)
+        start = self.interval_s if self.first_plan_s is None else self.first_plan_s
+        world.every(self.interval_s, self._tick, start_s=start)
+
+    # ------------------------------------------------------------ what the ground station hears
+    def on_fix(self, fix, now_s: float) -> None:
+        self._messages += 1
+
+    def on_attack(self, victims: Iterable[int], now_s: float) -> None:
+        """An attack notice naming ``victims`` reached the ground station: replan now."""
+        self.attacked.update(int(v) for v in victims)
+        self._messages += 1
+        self._plan(now_s)
+
+    def _tick(self, now_s: float) -> None:
+        world = self.world
+        loss = world.config.telemetry_loss
+        for uav in range(world.n):
+            if uav in world.links.down:
+                continue
+            self._messages += 1                          # QUEUE_STATUS
+            if not loss or world.mode_rng.random() >= loss:
+                self._queue_packets[uav] = world.queue_packets(uav)
+        self._plan(now_s)
+
+    # ------------------------------------------------------------ planning
+    def model_delay_s(self, now_s: float) -> np.ndarray:
+        """The ground station's delay matrix now (module docstring), ``inf`` where no link."""
+        world = self.world
+        seen = world.reported_at_s
+        alive = np.isfinite(seen) & (now_s - np.nan_to_num(seen, nan=-np.inf)
+                                     <= self.node_timeout_s)
+        alive[list(self.attacked)] = False
+        positions = np.nan_to_num(world.reported_positions_m)
+        distance = distance_matrix_m(positions)
+        links = geometric_links(distance, self.network.o_min_m, self.network.o_max_m)
+        links &= alive[:, None] & alive[None, :]
+        return delay_matrix_s(distance, links, self._queue_packets + 1, self.network)
+
+    def _plan(self, now_s: float) -> None:
+        start = time.process_time()
+        delay_s = self.model_delay_s(now_s)
+        for flow in self.flows:
+            source, destination = flow
+            result = learn_route(delay_s, source, destination, self.algorithm, self.params,
+                                 seed=int(self.world.mode_rng.integers(2**31)),
+                                 warm_start=self._q.get(flow))
+            self.plans += 1
+            if not result.reachable:
+                continue
+            self._q[flow] = result.q_table
+            self.episodes += result.episodes
+            self.interactions += int(sum(result.steps))
+            if result.path is None:
+                self.unrouted_plans += 1
+                continue
+            for uav, hop in zip(result.path, result.path[1:]):
+                if self.table.get((uav, destination)) != hop:
+                    self.table[uav, destination] = hop
+                    self._messages += 1                  # ROUTE_NEXT_HOP
+        self.plan_cpu_s += time.process_time() - start
+
+    def next_hop(self, uav: int, destination: int, now_s: float) -> int | None:
+        return self.table.get((uav, destination))
