@@ -20,7 +20,9 @@ ROWS = ("optimality N=20", "optimality N=50", "optimality N=100", "optimality N=
         "training N=250", "warm recovery N=250", "recovery N=20, 3 flows",
         "ingest at 2,500/s", "ingest flat out", "ingest 64 KB worst case", "flood none, N=20", "flood junk, N=20",
         "flood 64 KB worst case, N=20", "memory N=20, 3 flows",
-        "convergence N=20", "convergence N=100", "convergence N=250")
+        "convergence N=20", "convergence N=100", "convergence N=250",
+        "matched convergence N=20", "matched convergence N=100", "matched convergence N=250",
+        "learner vs Dijkstra N=20", "learner vs Dijkstra N=100", "learner vs Dijkstra N=250")
 
 
 def test_quick_bench_runs_every_benchmark_and_writes_every_row(tmp_path):

@@ -10,6 +10,11 @@ Benchmarks (``--only NAME``, repeatable), in the order of the issue "Scale and s
                worst-case flood from one socket, against the same without a flood
   memory       the service's peak RSS at N = 250 with 10 flows (same session as recovery)
   convergence  episodes to the optimal path: every learner, paper and tuned parameters
+  matched      episodes and hops (environment interactions) to the optimal path: every
+               learner under matched settings (Boyan-Littman's, and the tuned preset),
+               the paper's setting beside them
+  dijkstra     the default learner's time per flow against Dijkstra on a graph built once
+               per topology, and against optimal_route (which builds it per call)
   scale        learning time against N up to 2,000 UAVs beside Dijkstra (only with --only
                scale: it takes minutes; writes scale.csv and scale.png to --output-dir)
 
@@ -28,16 +33,17 @@ from pathlib import Path
 
 from . import flood as flood_bench
 from . import ingest as ingest_bench
-from . import learner, machine, recovery
+from . import learner, machine, matched, recovery
 from . import scale as scale_bench
 from .learner import progress
 from .report import Section, results_markdown, summary, table, write
 
-DEFAULT_NAMES = ("optimality", "training", "recovery", "ingest", "flood", "memory", "convergence")
+DEFAULT_NAMES = ("optimality", "training", "recovery", "ingest", "flood", "memory", "convergence",
+                 "matched", "dijkstra")
 """What runs without --only."""
 NAMES = DEFAULT_NAMES + ("scale",)
 SECTION_ORDER = ("Optimality", "Training time", "Recovery latency", "Ingest", "Flood", "Memory",
-                 "Convergence", "Scale")
+                 "Convergence", "Matched convergence", "Learner vs Dijkstra", "Scale")
 DEFAULT_OUTPUT = Path(__file__).resolve().parent / "RESULTS.md"
 
 
@@ -62,6 +68,10 @@ class Plan:
     convergence_nodes: tuple[int, ...] = (20, 100, 250)
     convergence_flows: int = 30
     budget: int = 3000
+    matched_nodes: tuple[int, ...] = (20, 100, 250)
+    matched_flows: int = 30
+    dijkstra_nodes: tuple[int, ...] = (20, 100, 250)
+    dijkstra_flows: int = 200
     scale_nodes: tuple[int, ...] = (50, 100, 250, 500, 1000, 2000)
     scale_swarms: int = 3
     scale_flows: int = 10
@@ -74,6 +84,7 @@ class Plan:
 FULL = Plan()
 QUICK = Plan(flows=20, service_nodes=20, service_flows=3, trials=3, paced_s=1.0, blast_s=1.5,
              baseline_s=0.2, flood_nodes=20, flood_trials=2, convergence_flows=1, budget=100, scale_nodes=(20, 50),
+             matched_flows=1, dijkstra_flows=10,
              scale_swarms=1, scale_flows=2)
 
 
@@ -127,6 +138,11 @@ def run(plan: Plan, want: tuple[str, ...], output_dir: Path | None = None) -> li
     if "convergence" in want:
         sections.append(learner.convergence(plan.convergence_nodes, plan.convergence_flows,
                                             plan.budget, plan.seed))
+    if "matched" in want:
+        sections.append(matched.matched(plan.matched_nodes, plan.matched_flows, plan.budget,
+                                        plan.seed))
+    if "dijkstra" in want:
+        sections.append(matched.dijkstra(plan.dijkstra_nodes, plan.dijkstra_flows, plan.seed))
     if "scale" in want:
         sections.append(scale_bench.scale(plan.scale_nodes, plan.scale_swarms,
                                           plan.scale_flows, plan.seed, output_dir))
