@@ -87,9 +87,9 @@ def training_rows(r: dict, dijkstra: dict[str, float]) -> list[Row]:
         f"p90 {fmt(r['p90 cpu ms'])} ms CPU per flow, median {fmt(r['median episodes'])} "
         f"episodes ({r['reachable']} flows)",
         f"median <= {TRAIN_TARGET_MS:g} ms per flow", per_flow_ms <= TRAIN_TARGET_MS,
-        f"{r['median cpu ms'] / dijkstra['before']:.2f}x Dijkstra "
-        f"({fmt(dijkstra['before'])} ms; {r['median cpu ms'] / dijkstra['search only']:.2f}x "
-        f"its search alone, {fmt(dijkstra['search only'])} ms)")
+        f"{r['median cpu ms'] / dijkstra['search only']:.2f}x Dijkstra on a prebuilt graph "
+        f"({fmt(dijkstra['search only'])} ms); {r['median cpu ms'] / dijkstra['before']:.2f}x "
+        f"optimal_route, which builds the graph per call ({fmt(dijkstra['before'])} ms)")
     warm_ms = r["warm cpu ms"]
     cut = r["cut flows"]
     if cut:
@@ -129,8 +129,10 @@ def optimality_and_training(nodes=(20, 50, 100, 250), count: int = MIN_FLOWS, se
         detail += (f"\n\nDijkstra on the same flows at N={training_n} (median CPU ms): "
                    f"`optimum.optimal_route` {fmt(dijkstra_times['before'])} before the attack, "
                    f"{fmt(dijkstra_times['after'])} after; of that, scipy's search alone (sparse "
-                   f"graph built beforehand) {fmt(dijkstra_times['search only'])}. The ratios "
-                   f"use `optimal_route`, which is what a caller holding a delay matrix pays.")
+                   f"graph built beforehand) {fmt(dijkstra_times['search only'])}. The training "
+                   f"ratio leads with the search on a prebuilt graph (one topology serves "
+                   f"many flows; see the Learner vs Dijkstra section); the warm recovery's "
+                   f"ratio uses `optimal_route` on the attacked graph, built per call.")
     elapsed = time.monotonic() - start
     sections = []
     if "optimality" in want:
@@ -205,10 +207,13 @@ def convergence_row(n: int, rows: list[dict], budget: int) -> Row:
     figure = (f"median episodes to optimal: Sarsa(lambda) ours {fmt(ours)}, Q-routing "
               f"{fmt(q_routing)}, Sarsa(lambda) paper {fmt(paper)} ({flows} multi-hop flows); "
               f"fastest: {fastest(rows)}")
+    # Q-routing runs in its published setting here, ours in the tuned one: the two are not
+    # compared on matched settings (that is the "matched" benchmark), so no target rests on it.
     return Row(f"convergence N={n}", figure,
-               f"ours < Q-routing and >= {PAPER_FACTOR:g}x fewer than the paper's params",
-               ours < q_routing and paper_x >= PAPER_FACTOR,
-               f"paper/ours {paper_text}; Q-routing/ours {qr_text}")
+               f">= {PAPER_FACTOR:g}x fewer episodes than the paper's params",
+               paper_x >= PAPER_FACTOR,
+               f"paper/ours {paper_text}; Q-routing (published setting, not matched)/ours "
+               f"{qr_text}")
 
 
 def convergence(nodes=(20, 100, 250), count: int = 30, budget: int = 3000,
