@@ -25,7 +25,7 @@ def test_quick_grid_writes_every_mode_condition_and_seed(tmp_path):
                                          "field.png"]
     rows = read_rows(tmp_path / "field.csv")
     modes = [m for m in field.QUICK_MODES if m not in field.SERVICE_MODES or
-             field.service_available()]
+             m in field.service_modes()]
     assert len(rows) == len(field.QUICK_GRID) * len(modes) * 2
     for r in rows:
         assert 0 <= float(r["delivery_ratio"]) <= 1

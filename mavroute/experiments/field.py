@@ -36,7 +36,8 @@ Modes (:data:`MODES`): static shortest paths on zero-load delays; Boyan-Littman 
 published; OLSR-like link state (hellos every 2 s); the paper's Sarsa(lambda), Sarsa and
 Q-learning with the paper's parameters and the tuned ones (:class:`sim.learner_modes.LearnerMode`,
 planning every second on the reported picture); and the service's model-based and online
-modes (:class:`sim.service_mode.ServiceMode`) when that module is present.
+modes (:class:`sim.service_mode.ServiceMode`) where this tree's service runs them
+(:func:`service_modes`).
 
 Intervals are 95 % percentile-bootstrap intervals of the mean over seeds.
 """
@@ -137,16 +138,20 @@ LEARNER_MODES = tuple(f"{a}-{p}" for a in ("sarsa-lambda", "sarsa", "q-learning"
                       for p in ("paper", "tuned"))
 SERVICE_MODES = ("service_model", "service_online")
 MODES = ("shortest_path", "q_routing", "link_state", *LEARNER_MODES, *SERVICE_MODES)
-QUICK_MODES = ("shortest_path", "q_routing", "link_state", "sarsa-lambda-tuned")
+QUICK_MODES = ("shortest_path", "q_routing", "link_state", "sarsa-lambda-tuned", "service_model")
 
 
-def service_available() -> bool:
-    """Whether :mod:`sim.service_mode` (the service as a field-world mode) is present."""
+def service_modes() -> tuple[str, ...]:
+    """The service modes of :data:`SERVICE_MODES` this tree can run: :mod:`sim.service_mode`
+    must be present, and the online one needs the service's ``learning`` setting."""
     try:
         import sim.service_mode  # noqa: F401
     except ImportError:
-        return False
-    return True
+        return ()
+    from ..control.engine import ServiceConfig
+
+    online = "learning" in ServiceConfig.__dataclass_fields__
+    return SERVICE_MODES if online else ("service_model",)
 
 
 def network() -> NetworkParams:
@@ -231,10 +236,38 @@ def choose_victims(world, mode, attack: str, k: int, flows: list, params: Networ
     return order[:k]
 
 
+ATTACKER_SYSID = 252
+"""The sysid the attack notices come from (as in the benchmarks' simulator)."""
+
+
 def notify(mode, victims: list[int], now_s: float) -> None:
-    """Tell a ground-station mode of the attack (its ROUTE_ATTACK notice)."""
+    """Tell a ground-station mode of the attack, as its ROUTE_ATTACK_NOTICE would.
+
+    A :class:`sim.learner_modes.LearnerMode` gets :meth:`~sim.learner_modes.LearnerMode.on_attack`;
+    a :class:`sim.service_mode.ServiceMode` gets one encoded ROUTE_ATTACK_NOTICE (61501) per
+    victim into its engine, and the pushes that answer it reach the UAVs' tables. Q-routing and
+    link state get nothing: they learn of the loss from their own radios.
+    """
     if hasattr(mode, "on_attack"):
         mode.on_attack(victims, now_s)
+        return
+    engine = getattr(mode, "engine", None)
+    if engine is None:
+        return
+    from sim.service_mode import EPOCH_S
+
+    from ..link.codec import Codec
+    from ..link.events import STATE_ATTACKED, AttackNotice
+
+    codec = Codec(ATTACKER_SYSID, 1)
+    for victim in victims:
+        notice = AttackNotice(ATTACKER_SYSID, 1, round((EPOCH_S + now_s) * 1e6),
+                              (round(now_s * 1000) + victim) % 65536, mode.ids[victim],
+                              STATE_ATTACKED)
+        outbox = engine.receive(codec.encode(notice), ("attacker", ATTACKER_SYSID), now_s)
+        mode.messages["notice"] += 1
+        mode.control_messages += 1
+        mode._deliver(outbox.messages, now_s)   # ServiceMode's own hand-off of pushes
 
 
 def schedule_attack(world, attack: str, at_s: float, flows: list, params: NetworkParams,
@@ -488,9 +521,11 @@ def run(config: RunConfig) -> list[Path]:
         grid, timing, n, flows = ((FULL_GRID, FULL_TIMING) if full else
                                   (DEFAULT_GRID, TIMING)) + (N_UAVS, FLOWS)
         modes = MODES
-    if not service_available():
-        modes = tuple(m for m in modes if m not in SERVICE_MODES)
-        print(f"{NAME}: sim.service_mode is not present; the service's modes are left out",
+    missing = [m for m in SERVICE_MODES if m in modes and m not in service_modes()]
+    if missing:
+        modes = tuple(m for m in modes if m not in missing)
+        print(f"{NAME}: {', '.join(missing)} left out: this tree's service cannot run "
+              f"{'it' if len(missing) == 1 else 'them'} (sim.service_mode, serve --learning)",
               file=sys.stderr)
     tasks = [(m, seed, asdict(c), asdict(timing), n, flows)
              for c in grid for m in modes for seed in range(config.seeds)]
