@@ -170,8 +170,22 @@ class LearnerMode(RoutingMode):
 
     # ------------------------------------------------------------ planning
     def model_delay_s(self, now_s: float) -> np.ndarray:
-        """The ground station's delay matrix now (module docstring), ``inf`` where no link."""
+        """The ground station's delay matrix now (module docstring), ``inf`` where no link.
+
+        On a world without positions (:class:`sim.world.FixedLinks`, a wired grid) the links
+        and their transmission times are known and fixed: a hop costs (the reported queue + 1)
+        times its transmission time, plus its propagation, and only attack notices remove UAVs.
+        """
         world = self.world
+        if world.links.positions_m is None:
+            lp = world.config.packet_bytes
+            hop_s = world.links.transmission_matrix_s(lp).copy()
+            known = list(self.attacked)
+            hop_s[known, :] = np.inf
+            hop_s[:, known] = np.inf
+            tx_s = np.array([[world.links.transmission_s(i, j, lp) for j in range(world.n)]
+                             for i in range(world.n)]) if np.isfinite(hop_s).any() else 0.0
+            return hop_s + self._queue_packets[:, None] * tx_s
         seen = world.reported_at_s
         alive = np.isfinite(seen) & (now_s - np.nan_to_num(seen, nan=-np.inf)
                                      <= self.node_timeout_s)
@@ -207,3 +221,65 @@ class LearnerMode(RoutingMode):
 
     def next_hop(self, uav: int, destination: int, now_s: float) -> int | None:
         return self.table.get((uav, destination))
+
+
+# ---------------------------------------------------------------------------- Boyan-Littman grid
+
+def grid_learner(algorithm: str = "sarsa-lambda", preset: str = "tuned",
+                 interval_s: float = 10.0) -> LearnerMode:
+    """A learner mode for Boyan and Littman's 6x6 grid (:mod:`sim.boyan_littman`): every
+    ordered pair of its 36 nodes is a flow (their traffic is uniform), planned every
+    ``interval_s`` time units (link state's hello interval there) on the reported queues."""
+    from .boyan_littman import COLS, ROWS
+
+    n = ROWS * COLS
+    return LearnerMode([(s, d) for s in range(n) for d in range(n) if s != d], algorithm,
+                       preset, interval_s=interval_s, first_plan_s=0.0)
+
+
+def main(argv=None) -> int:
+    """``python -m sim.learner_modes``: the learner modes on Boyan and Littman's grid, beside
+    that module's modes, same seeds and loads (``--help``)."""
+    import argparse
+    import sys
+
+    from . import boyan_littman as bl
+
+    parser = argparse.ArgumentParser(prog="python -m sim.learner_modes",
+                                     description=main.__doc__.split("\n")[0])
+    parser.add_argument("--loads", default="1,1.5,2,2.5")
+    parser.add_argument("--seeds", default="0")
+    parser.add_argument("--modes", default="shortest_path,q_routing,link_state,"
+                                           "sarsa-lambda-tuned")
+    parser.add_argument("--interval", type=float, default=10.0,
+                        help="plan interval of the learner modes, time units (default 10)")
+    parser.add_argument("--warmup-packets", type=int, default=2000)
+    parser.add_argument("--packets", type=int, default=1000)
+    args = parser.parse_args(argv)
+    loads = [float(x) for x in args.loads.split(",")]
+    seeds = [int(x) for x in args.seeds.split(",")]
+    modes = args.modes.split(",")
+    for name in modes:
+        if name in bl.MODES:
+            continue
+        algorithm, _, preset = name.rpartition("-")
+        if algorithm not in ALGORITHMS or preset not in PRESETS:
+            parser.error(f"unknown mode {name!r}")
+        bl.MODES[name] = (lambda a=algorithm, p=preset: grid_learner(a, p, args.interval))
+    rows = []
+    runs = [(m, x, s) for x in loads for m in modes for s in seeds]
+    for k, (m, x, s) in enumerate(runs, 1):
+        print(f"\r[{k}/{len(runs)}] {m} load {x:g} seed {s}", end="", file=sys.stderr,
+              flush=True)
+        rows.append(bl.run_one(m, x, s, args.warmup_packets, args.packets))
+    print(file=sys.stderr)
+    print(bl.markdown(bl.table(rows)))
+    for r in rows:
+        print(f"- {r['mode']} load {r['load']:g} seed {r['seed']}: delivered "
+              f"{r['delivery_ratio']:.3f}, mean hops {r['mean_hops']:.2f}, control "
+              f"{r['control_per_packet']:.1f} per packet, backlog {r['backlog_at_end']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
