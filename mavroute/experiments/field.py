@@ -16,9 +16,12 @@ truth kept) under a few conditions, several seeds each, and measures per run:
   reports, pushes, notices) per simulated second.
 
 The swarm (:func:`swarm`): :data:`N_UAVS` UAVs in the paper's 1 km square at 130-140 m, the
-paper's link rule and radio except the bandwidth, scaled to :data:`BANDWIDTH_HZ` so a hop takes
-milliseconds instead of about 70 microseconds (saturating load is then a few hundred packets per
-second, which a pure-Python event loop runs in seconds; SNR and so loss are unchanged).
+paper's link rule and radio, and packets of :data:`PACKET_BYTES` on the air (100 times the
+paper's 512 B), so a hop takes milliseconds instead of about 70 microseconds: saturating load is
+then a few hundred packets per second, which a pure-Python event loop runs in seconds. Each hop
+loses a packet with the probability of a 512-B packet (:class:`ScaledPacketLinks`; the loss
+curve of :mod:`sim.loss` is stated for the paper's size). Every mode is told that size (the
+learner modes' model, the service's QUEUE_STATUS), so its model's units match the world's.
 :data:`FLOWS` random connected flows carry Poisson traffic, the offered load split evenly.
 Telemetry: a fix every 0.5 s per UAV, 5 m GPS noise per axis, 10 % lost, 0.1-0.15 s late.
 
@@ -66,8 +69,10 @@ DEFAULT_SEEDS = 3
 
 N_UAVS = 20
 FLOWS = 6
-BANDWIDTH_HZ = 40e3
-"""The paper's 4 MHz scaled down 100 times (module docstring)."""
+PACKET_BYTES = 51_200
+"""l_p on the air: the paper's 512 B times 100 (module docstring)."""
+LOSS_PACKET_BYTES = 512
+"""The packet size the loss is drawn for (the paper's)."""
 TELEMETRY = dict(telemetry_period_s=0.5, gps_sigma_m=5.0, telemetry_loss=0.1,
                  telemetry_latency_s=0.1, telemetry_jitter_s=0.05)
 PLAN_INTERVAL_S = 1.0
@@ -103,11 +108,11 @@ class Condition:
 class Timing:
     """The run's clock (simulated seconds)."""
 
-    duration_s: float = 16.0
+    duration_s: float = 12.0
     """Arrivals from 0 to here."""
-    warmup_s: float = 4.0
+    warmup_s: float = 3.0
     """Packets created before this are not measured."""
-    attack_s: float = 9.0
+    attack_s: float = 6.0
     drain_s: float = 2.0
     """The world runs this long after the last arrival."""
 
@@ -115,7 +120,7 @@ class Timing:
 BASE = Condition()
 TIMING = Timing()
 FULL_TIMING = Timing(duration_s=30.0, warmup_s=5.0, attack_s=15.0, drain_s=3.0)
-QUICK_TIMING = Timing(duration_s=5.0, warmup_s=1.5, attack_s=3.0, drain_s=1.0)
+QUICK_TIMING = Timing(duration_s=3.5, warmup_s=1.5, attack_s=2.0, drain_s=0.5)
 
 
 def one_at_a_time(speeds=(), loads=(), losses=(), attacks=()) -> list[Condition]:
@@ -155,8 +160,24 @@ def service_modes() -> tuple[str, ...]:
 
 
 def network() -> NetworkParams:
-    """The paper's link rule and radio with the scaled bandwidth."""
-    return NetworkParams(bandwidth_hz=BANDWIDTH_HZ)
+    """The paper's link rule and radio with the packets of :data:`PACKET_BYTES`."""
+    return NetworkParams(packet_bytes=PACKET_BYTES)
+
+
+def scaled_links(mobility, loss_on: bool):
+    """:class:`ScaledPacketLinks` on ``mobility`` with the loss curve on or off."""
+    from sim.loss import LossModel
+    from sim.world import RadioLinks
+
+    class ScaledPacketLinks(RadioLinks):
+        """Radio links whose loss is that of a :data:`LOSS_PACKET_BYTES` packet whatever the
+        size sent (the airtime is the size's)."""
+
+        def loss_probability(self, i: int, j: int, packet_bytes: int) -> float:
+            return float(self.per[i, j])
+
+    return ScaledPacketLinks(mobility, NetworkParams(packet_bytes=LOSS_PACKET_BYTES),
+                             LossModel(enabled=loss_on))
 
 
 def swarm(seed: int, n: int = N_UAVS, flows: int = FLOWS) -> tuple[np.ndarray, list]:
@@ -343,15 +364,14 @@ def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N
             flows_count: int = FLOWS) -> dict:
     """One run of ``mode_name`` under ``condition`` (a :class:`Condition` as a dict) and
     ``timing`` (a :class:`Timing` as a dict); the row of the raw CSV."""
-    from sim.loss import LossModel
     from sim.mobility import RandomWaypoint
-    from sim.world import FieldConfig, FieldWorld, RadioLinks
+    from sim.world import FieldConfig, FieldWorld
 
     cond, tm = Condition(**condition), Timing(**timing)
     params = network()
     positions, flows = swarm(seed, n, flows_count)
     mobility = RandomWaypoint(positions, cond.speed_mps, np.random.default_rng([seed, 12]))
-    links = RadioLinks(mobility, params, LossModel(enabled=cond.loss == "on"))
+    links = scaled_links(mobility, cond.loss == "on")
     mode = make_mode(mode_name, flows, params)
     world = FieldWorld(links, mode, FieldConfig(packet_bytes=params.packet_bytes, **TELEMETRY),
                        seed=seed)
