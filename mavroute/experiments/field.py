@@ -119,7 +119,9 @@ class Timing:
 
 BASE = Condition()
 TIMING = Timing()
-FULL_TIMING = Timing(duration_s=30.0, warmup_s=5.0, attack_s=15.0, drain_s=3.0)
+FULL_TIMING = TIMING
+"""The full grid runs as long as the default one (a longer run would change little but the
+CPU bill on a shared machine)."""
 QUICK_TIMING = Timing(duration_s=3.5, warmup_s=1.5, attack_s=2.0, drain_s=0.5)
 
 
