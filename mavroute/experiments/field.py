@@ -101,7 +101,21 @@ class Condition:
 
     @property
     def label(self) -> str:
-        return f"{self.speed_mps:g} m/s, {self.load}, loss {self.loss}, attack {self.attack}"
+        return (f"{self.speed_mps:g} m/s, {self.load} ({LOADS_PPS[self.load]:g} packets/s), "
+                f"loss {self.loss}, attack {self.attack}")
+
+    def short(self, base: "Condition") -> str:
+        """The factors that differ from ``base``, or "base"."""
+        changed = []
+        if self.speed_mps != base.speed_mps:
+            changed.append(f"speed {self.speed_mps:g} m/s")
+        if self.load != base.load:
+            changed.append(f"load {self.load} ({LOADS_PPS[self.load]:g}/s)")
+        if self.loss != base.loss:
+            changed.append(f"loss {self.loss}")
+        if self.attack != base.attack:
+            changed.append(f"attack {self.attack}")
+        return ", ".join(changed) or "base"
 
 
 @dataclass(frozen=True)
@@ -451,27 +465,37 @@ def condition_of(r: dict) -> Condition:
     return Condition(r["speed_mps"], r["load"], r["loss"], r["attack"])
 
 
+SHORT = {"shortest_path": "SP", "q_routing": "QR", "link_state": "LS",
+         "sarsa-lambda-paper": "SL-p", "sarsa-lambda-tuned": "SL-t", "sarsa-paper": "S-p",
+         "sarsa-tuned": "S-t", "q-learning-paper": "QL-p", "q-learning-tuned": "QL-t",
+         "service_model": "svc-m", "service_online": "svc-o"}
+"""Column heads of the Markdown tables."""
+
+
 def markdown(summary: list[dict], grid: Sequence[Condition], modes: Sequence[str]) -> str:
     """One table per measure: a row per condition, a column per mode, mean [95 % CI]."""
     cell = {(condition_of(r), r["mode"]): r for r in summary}
-    parts = []
+    parts = [f"Base: {BASE.label}. Columns: "
+             + "; ".join(f"{SHORT.get(m, m)} = {m}" for m in modes) + "."]
     measures = [("delivery_ratio", "delivery ratio", 3, 1.0),
                 ("over_optimum", "delay over the true optimum (delay / optimum - 1)", 2, 1.0),
                 ("mean_delay_s", "mean end-to-end delay (ms)", 1, 1e3),
                 ("p95_delay_s", "p95 end-to-end delay (ms)", 1, 1e3),
                 ("control_per_s", "control messages per second", 0, 1.0)]
     for value, title, digits, scale in measures:
-        lines = [f"**{title}**", "", "| condition | " + " | ".join(modes) + " |",
+        lines = [f"**{title}**", "", "| condition | " + " | ".join(SHORT.get(m, m) for m in modes)
+                 + " |",
                  "| --- |" + " --- |" * len(modes)]
         for cond in grid:
             cells = [(_cell(cell[cond, m], value, digits, scale) if (cond, m) in cell else "")
                      for m in modes]
-            lines.append(f"| {cond.label} | " + " | ".join(cells) + " |")
+            lines.append(f"| {cond.short(BASE)} | " + " | ".join(cells) + " |")
         parts.append("\n".join(lines))
     attacked = [c for c in grid if c.attack != "none"]
     if attacked:
         lines = ["**recovery time after the attack (s; unrecovered flows per run in "
-                 "parentheses)**", "", "| condition | " + " | ".join(modes) + " |",
+                 "parentheses)**", "", "| condition | "
+                 + " | ".join(SHORT.get(m, m) for m in modes) + " |",
                  "| --- |" + " --- |" * len(modes)]
         for cond in attacked:
             cells = []
@@ -479,9 +503,17 @@ def markdown(summary: list[dict], grid: Sequence[Condition], modes: Sequence[str
                 r = cell.get((cond, m))
                 cells.append("" if r is None else
                              f"{_cell(r, 'recovery_s', 2)} ({r['unrecovered_flows_mean']:.1f})")
-            lines.append(f"| {cond.label} | " + " | ".join(cells) + " |")
+            lines.append(f"| {cond.short(BASE)} | " + " | ".join(cells) + " |")
         parts.append("\n".join(lines))
     return "\n\n".join(parts) + "\n"
+
+
+def style(mode: str) -> dict:
+    """Colour and marker of ``mode`` (one of 20 colours, so eleven modes stay apart)."""
+    from matplotlib import colormaps
+
+    k = MODES.index(mode) if mode in MODES else len(MODES)
+    return {"color": colormaps["tab20"](k % 20), "marker": "osD^vP*Xhp<>"[k % 12]}
 
 
 def plot(summary: list[dict], modes: Sequence[str], path: Path) -> Path:
@@ -506,11 +538,11 @@ def plot(summary: list[dict], modes: Sequence[str], path: Path) -> Path:
                 mean = np.array([r[f"{value}_mean"] for r in rows])
                 lo = np.array([r[f"{value}_ci_lo"] for r in rows])
                 hi = np.array([r[f"{value}_ci_hi"] for r in rows])
-                axes[row, col].errorbar(x, mean, yerr=[mean - lo, hi - mean], marker="o",
-                                        markersize=3, capsize=2, label=m)
+                axes[row, col].errorbar(x, mean, yerr=[mean - lo, hi - mean], capsize=2,
+                                        markersize=4, label=m, **style(m))
     for row, value in enumerate(("delivery ratio", "delay / true optimum - 1")):
         axes[row, 0].set(xlabel="speed (m/s)", ylabel=f"{value}, 95 % CI")
-        axes[row, 1].set(xlabel="offered load (packets/s)", ylabel=value)
+        axes[row, 1].set(xlabel="offered load (packets/s)", ylabel=value, xscale="log")
     axes[1, 0].set_yscale("symlog", linthresh=0.1)
     axes[1, 1].set_yscale("symlog", linthresh=0.1)
     attacks = [a for a in ATTACKS if a != "none" and any(r["attack"] == a for r in summary)]
@@ -524,7 +556,7 @@ def plot(summary: list[dict], modes: Sequence[str], path: Path) -> Path:
                 rows = [next(iter(pick(m, **base)), None)]
                 xs = np.arange(1)
             heights = [r[f"{value}_mean"] if r else np.nan for r in rows]
-            ax.bar(xs + k * width, heights, width, label=m)
+            ax.bar(xs + k * width, heights, width, label=m, color=style(m)["color"])
     axes[0, 2].set(xticks=np.arange(len(attacks)) + 0.4, xticklabels=attacks,
                    ylabel="recovery time (s), mean over seeds")
     axes[1, 2].set(xticks=[], ylabel="control messages / s (base condition)", yscale="log")

@@ -105,7 +105,12 @@ def convergence_row(n: int, rows: list[dict]) -> Row:
     for setting in ("matched B-L", "matched tuned"):
         ours = _cell(rows, setting, "sarsa-lambda", "median hops to optimal")
         theirs = _cell(rows, setting, "q-routing", "median hops to optimal")
-        ratios.append(f"{setting} {fmt(theirs / ours) if ours else 'n/a'}x")
+        if math.isinf(ours) and not math.isinf(theirs):
+            ratios.append(f"{setting} < 1 (Sarsa(lambda)'s median never settled)")
+        elif ours and not math.isinf(ours):
+            ratios.append(f"{setting} {fmt(theirs / ours)}x")
+        else:
+            ratios.append(f"{setting} n/a (median {fmt(ours)} hops)")
     return Row(f"matched convergence N={n}",
                "median hops to optimal (episodes): " + "; ".join(parts)
                + f" ({rows[0]['flows']} multi-hop flows)",
