@@ -65,7 +65,7 @@ class LearnerMode(RoutingMode):
     interval_s : float
         Time between two plans.
     network : NetworkParams
-        The model's link rule and radio (use the world's, e.g. a scaled bandwidth).
+        The model's link rule, radio and packet size (use the world's).
     episode_budget : int, optional
         Episodes a plan may use per flow (the stopping rule ends it sooner); None keeps the
         preset's.

@@ -1,4 +1,4 @@
-"""Benchmarks 8 and 9: the learners under matched settings, and the learner against a prebuilt Dijkstra.
+"""Benchmarks 8 and 9: learners under matched settings; the learner against a prebuilt Dijkstra.
 
 ``matched`` (``python -m tools.bench --only matched``): Sarsa(lambda), Sarsa, Q-learning and
 Q-routing (:mod:`mavroute.rl.q_routing`) on the same multi-hop flows, under three settings:
