@@ -111,12 +111,13 @@ def run_experiment(args) -> int:
         raise UsageError(f"--gamma must be in (0, 1], got {args.gamma}")
     if args.workers and args.scheduler:
         raise UsageError("give --workers or --scheduler, not both")
+    out_dir = args.out or Path("out") / args.name
+    prepare_output_dir(out_dir)  # before the computation, not after it
     seeds = args.seeds or getattr(load(args.name), "DEFAULT_SEEDS", DEFAULT_SEEDS)
-    config = RunConfig(name=args.name, out_dir=args.out or Path("out") / args.name,
+    config = RunConfig(name=args.name, out_dir=out_dir,
                        seeds=seeds, presets=presets_from_choice(args.preset),
                        quick=args.quick, reward=args.reward, jobs=args.jobs,
                        workers=args.workers or 0, scheduler=args.scheduler, variant=variant)
-    prepare_output_dir(config.out_dir)  # before the computation, not after it
     if args.fresh:
         config.path(JOURNAL_NAME).unlink(missing_ok=True)
     start = time.perf_counter()
