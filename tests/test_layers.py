@@ -85,6 +85,9 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "sim.service_mode",  # the service's engine as a field-world mode
         "sim.online_traces",
     )),
+    ("field experiment", (
+        "mavroute.experiments.field",  # runs the field world of sim/ (loaded by name)
+    )),
     ("demo/cli", (
         "mavroute.demo",
         "mavroute.ops_cli",
