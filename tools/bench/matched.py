@@ -92,15 +92,16 @@ def _cell(rows: list[dict], setting: str, algorithm: str, key: str) -> float:
 
 def convergence_row(n: int, rows: list[dict]) -> Row:
     """Row of one N: hops to optimal of every learner under both matched settings."""
-    parts, ok = [], True
+    parts = []
     for setting in ("matched B-L", "matched tuned"):
         cells = ", ".join(
             f"{a} {fmt(_cell(rows, setting, a, 'median hops to optimal'))} "
             f"({fmt(_cell(rows, setting, a, 'median episodes to optimal'))} ep)"
             for a in ALGORITHMS)
         parts.append(f"{setting}: {cells}")
-        ok &= (_cell(rows, setting, "sarsa-lambda", "median hops to optimal")
-               <= _cell(rows, setting, "q-routing", "median hops to optimal"))
+    # What the project requires: with the service's setting every learner ends on the optimum.
+    # Which learner needs fewer hops is a finding, reported in the ratio column, not a target.
+    ok = all(_cell(rows, "matched tuned", a, "settled %") == 100.0 for a in ALGORITHMS)
     ratios = []
     for setting in ("matched B-L", "matched tuned"):
         ours = _cell(rows, setting, "sarsa-lambda", "median hops to optimal")
@@ -114,7 +115,7 @@ def convergence_row(n: int, rows: list[dict]) -> Row:
     return Row(f"matched convergence N={n}",
                "median hops to optimal (episodes): " + "; ".join(parts)
                + f" ({rows[0]['flows']} multi-hop flows)",
-               "Sarsa(lambda) needs no more hops than Q-routing under matched settings",
+               "matched tuned: every learner settles on the optimum of every flow",
                ok, "Q-routing / Sarsa(lambda) hops: " + ", ".join(ratios))
 
 
