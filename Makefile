@@ -72,7 +72,9 @@ figures: $(STAMP)
 	    --out $(FIGURES_OUT)/variants/traces/reward-episodes
 	$(EXP) hops            --seeds 10 $(FIGURES_ARGS) --traces replacing \
 	    --out $(FIGURES_OUT)/variants/traces/hops
+	$(EXP) field           --full $(FIGURES_ARGS) --out $(FIGURES_OUT)/field
 	$(BIN)/python -m mavroute.experiments.report $(FIGURES_OUT) --write docs/RESULTS-experiments.md
+	$(BIN)/python -m mavroute.experiments.report $(FIGURES_OUT) --only field --write docs/FIELD.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -462,6 +462,11 @@ def variant(name: str, render: Callable[[Path], str]) -> Callable[[Path], str]:
     return lambda out: render(out / "variants" / name)
 
 
+def field_tables(out: Path) -> str:
+    """The tables ``mavroute experiment field`` wrote (``out/field/field.md``), as they are."""
+    return (out / "field" / "field.md").read_text().strip()
+
+
 SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
     ("fig2", "Fig. 2 (reward-episodes, steps-episodes)", fig2),
     ("fig2-phase", "Fig. 2(a), speed of convergence (mean curve over runs)", fig2_phase),
@@ -511,6 +516,7 @@ SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
     ("robustness-paired", "Robustness: R of NIRM minus R of each ranking, paired by seed "
      "(mean [95 % bootstrap CI], seeds NIRM lower/higher)", robustness_paired),
     ("robustness", "Robustness at 30 % and 50 % attacked", robustness),
+    ("field", "The field experiment (docs/FIELD.md)", field_tables),
 ]
 """(marker id, title, renderer) of every table."""
 
