@@ -42,12 +42,10 @@ from .learner import progress
 from .machine import REPO
 from .recovery import (
     ROUTES_TIMEOUT_S,
-    TRIAL_TIMEOUT_S,
     Restorer,
     Trial,
+    attack_once,
     choose_flows,
-    recovery_s,
-    relays,
     source_versions,
 )
 from .report import Row, Section, fmt, percentiles_ms
@@ -166,19 +164,8 @@ async def trial(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random
     then the restore that undoes it; (the trial, the notice's retries, whether the swarm was
     whole again within :data:`RESTORE_TIMEOUT_S`). Unlike the recovery benchmark, a slow
     restore under a flood is counted, not fatal."""
-    target = rng.choice(relays(swarm))
-    record = swarm.attack(targets=[target])
-    try:
-        await swarm.wait_recovered(TRIAL_TIMEOUT_S)
-        await swarm.wait_acked(TRIAL_TIMEOUT_S)
-    except TimeoutError:
-        pass  # reported as not recovered (or not acknowledged)
-    notice = next(n for n in reversed(swarm.attacker.notices.values())
-                  if n.attacked_system == target)
-    ack_s = None if notice.acked_s is None else notice.acked_s - notice.first_sent_s
-    flows = [r for r in record.clock.flows.values() if r.hit]
-    unreachable = sum(r.recovered_s is None and r.unreachable_s is not None for r in flows)
-    result = Trial(target, len(flows), recovery_s(record), ack_s, unreachable)
+    result, notice = await attack_once(swarm, rng)
+    target = result.target
     swarm.uavs[target].silent = False
     newest = max(source_versions(swarm))
     whole = await restorer.restore(target)

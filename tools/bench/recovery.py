@@ -134,8 +134,9 @@ def recovery_s(record) -> float | None:
     return max(ends) - clock.notice_sent_s if ends else None
 
 
-async def trial(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random) -> Trial:
-    """One attack, its recovery, and the restore that undoes it."""
+async def attack_once(swarm: SimulatedSwarm, rng: random.Random):
+    """Attack one relay of a flow at random and wait for the recovery and the ACK; returns
+    (the timed :class:`Trial`, the attack notice as the attacker holds it)."""
     candidates = relays(swarm)
     if not candidates:
         raise RuntimeError("no UAV relays a flow: nothing to attack")
@@ -151,7 +152,13 @@ async def trial(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random) -
     ack_s = None if notice.acked_s is None else notice.acked_s - notice.first_sent_s
     flows = [r for r in record.clock.flows.values() if r.hit]
     unreachable = sum(r.recovered_s is None and r.unreachable_s is not None for r in flows)
-    result = Trial(target, len(flows), recovery_s(record), ack_s, unreachable)
+    return Trial(target, len(flows), recovery_s(record), ack_s, unreachable), notice
+
+
+async def trial(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random) -> Trial:
+    """One attack, its recovery, and the restore that undoes it."""
+    result, _ = await attack_once(swarm, rng)
+    target = result.target
     # Restore: the UAV flies again, the service is told, and its link-change recompute
     # reaches every source before the next trial.
     swarm.uavs[target].silent = False
