@@ -300,13 +300,19 @@ class UdpEndpoint:
                 return False
         if self._pending:  # keep the order: behind what is already waiting
             return self._queue(data, target)
+        sent = self._write(sock, data, target)
+        return self._queue(data, target) if sent is None else sent
+
+    def _write(self, sock, data: bytes, target: Optional[Address]) -> Optional[bool]:
+        """Write one datagram now: True when sent, False when counted as a send error, None
+        when the socket has no room (the caller queues it)."""
         try:
             if target is None:
                 sock.send(data)
             else:
                 sock.sendto(data, target)
         except (BlockingIOError, InterruptedError):
-            return self._queue(data, target)
+            return None
         except (OSError, ValueError, TypeError) as exc:  # bad address, unreachable, ...
             self._count_send_error(exc, target if target is not None else self._remote)
             return False
@@ -330,18 +336,8 @@ class UdpEndpoint:
         sock, pending = self._sock, self._pending
         while pending and sock is not None:
             data, target = pending[0]
-            try:
-                if target is None:
-                    sock.send(data)
-                else:
-                    sock.sendto(data, target)
-            except (BlockingIOError, InterruptedError):
+            if self._write(sock, data, target) is None:
                 return
-            except (OSError, ValueError, TypeError) as exc:
-                self._count_send_error(exc, target if target is not None else self._remote)
-            else:
-                self.datagrams_out += 1
-                self.bytes_out += len(data)
             pending.popleft()
             self._pending_bytes -= len(data)
         if sock is not None:
