@@ -247,24 +247,7 @@ class Engine:
         An event whose handling raises is logged (rate-limited, with the traceback), counted
         in ``handler_errors`` and dropped; the other events of the datagram still apply.
         """
-        self.counters["datagrams_in"] += 1
-        router = self.router
-        version = router.state_version
-        messages: list[Outgoing] = []
-        events = self.codec.receive(datagram, address)
-        for event in events:
-            try:
-                out = router.receive(event, address, now)
-            except Exception:  # noqa: BLE001 - one bad event must not stop the service
-                self._event_failed(event, address, now)
-                continue
-            if out:
-                messages += out
-        deadline = self._deadline
-        if deadline[0] != self.nodes.version:  # only the node table can move it here
-            deadline = self._deadline = (self.nodes.version, router.next_deadline_s())
-        return Outbox(messages, router.schedule.wake, router.state_version != version,
-                      _earliest(deadline[1], self._next_heartbeat_s), len(events))
+        return self.receive_many(((datagram, address),), now)
 
     def receive_many(self, datagrams: Iterable[tuple[bytes, Hashable]], now: float) -> Outbox:
         """:meth:`receive` for many datagrams at once (``(data, address)`` pairs, in order),
