@@ -46,9 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..ids import SLOTS
 from .mdp import REWARD_SCALE
-
-SLOTS = 254
 
 
 @dataclass(frozen=True)
