@@ -147,6 +147,33 @@ def test_objective_reward_charges_every_hop_and_paper_reward_frees_the_last_one(
     assert mdp.rewards([0, 1, 2]).tolist() == [-1.0, 0.0]
 
 
+@pytest.mark.parametrize("reward", ["objective", "paper"])
+def test_single_rewards_are_the_floats_of_the_reward_matrix(reward):
+    topo = generate(20, seed=4).topology()
+    mdp = RoutingMDP(topo.delay_s, 7, reward=reward)
+    s, a = np.nonzero(np.isfinite(mdp.delay_s))
+    np.testing.assert_array_equal(mdp.rewards_of(s, a), mdp.reward_matrix[s, a])
+    some = slice(0, 50)
+    assert [mdp.reward(i, j) for i, j in zip(s[some], a[some])] == \
+        mdp.reward_matrix[s[some], a[some]].tolist()
+    assert np.all(mdp.reward_matrix[~np.isfinite(mdp.delay_s)] == -INF)
+
+
+def test_mdp_shares_a_read_only_matrix_with_no_self_links_and_copies_any_other():
+    d = line(0.01, 0.02)
+    np.fill_diagonal(d, INF)
+    d.flags.writeable = False
+    assert RoutingMDP(d, 2).delay_s is d                 # nobody can change it under the MDP
+    writable = line(0.01, 0.02)
+    writable[1, 1] = 0.0                                 # a self-link: cleared in the copy
+    mdp = RoutingMDP(writable, 2)
+    assert mdp.delay_s is not writable and mdp.delay_s[1, 1] == INF and writable[1, 1] == 0.0
+    self_link = d.copy()
+    self_link[0, 0] = 1.0
+    self_link.flags.writeable = False
+    assert RoutingMDP(self_link, 2).delay_s[0, 0] == INF
+
+
 def test_paper_reward_prefers_a_slow_last_hop_that_objective_7_rejects():
     # Triangle: 0 -> 2 direct costs 3 ms; 0 -> 1 -> 2 costs 1 + 1 = 2 ms.
     d = np.array([[INF, 1e-3, 3e-3], [1e-3, INF, 1e-3], [3e-3, 1e-3, INF]])

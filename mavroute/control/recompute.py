@@ -284,6 +284,7 @@ class RecomputeJob:
         if self.measured is not None:  # the measured hop delays, where fresh (the model's intact matrix stays cached)
             self.measured.apply(delay, self.inputs)
         delay = clear_attacked(delay, self.inputs.attacked_slots, np.inf)
+        delay.flags.writeable = False  # shared, not copied, by every learner call below
         graph = None  # built once, when a Dijkstra is needed
         reason = None
         if self.drift is not None:

@@ -116,7 +116,7 @@ def _underestimated(q_values: np.ndarray, mdp: RoutingMDP, gamma: float, tol: fl
     best_next = q_values[needed].max(axis=1)
     best_next[needed == mdp.destination] = 0.0
     with np.errstate(invalid="ignore"):            # -inf - -inf where there is no action
-        backup = mdp.reward_matrix[states, cols] + gamma * best_next[at]
+        backup = mdp.rewards_of(states, cols) + gamma * best_next[at]
         low = (backup - q_values[states, cols]) > tol
     states, cols = states[low], cols[low]
     order = np.lexsort((states, mdp.hops_to_go[cols]))
@@ -128,7 +128,7 @@ def still_low(q_values: np.ndarray, mdp: RoutingMDP, s: int, a: int, gamma: floa
     """Whether pair (s, a) is still below its one-step optimistic backup (an earlier repair
     episode may have fixed it already)."""
     best_next = 0.0 if a == mdp.destination else q_values[a].max()
-    return mdp.reward_matrix[s, a] + gamma * best_next - q_values[s, a] > tol
+    return mdp.reward(s, a) + gamma * best_next - q_values[s, a] > tol
 
 
 def best_through(mdp: RoutingMDP, source: int) -> np.ndarray:

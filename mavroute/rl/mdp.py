@@ -22,6 +22,7 @@ where there is no action. Higher is better; values are in reward units (-100 x s
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -48,7 +49,9 @@ class RoutingMDP:
         Fewest hops from each node to the destination (``inf`` if it cannot reach it), by a
         breadth-first search on the reversed links. It is a connectivity fact, not a delay.
     delay_s : ndarray, shape (n, n)
-        A copy of the delays with the diagonal set to ``inf`` (no self-links).
+        The delays with the diagonal set to ``inf`` (no self-links): a copy, or the given
+        matrix itself when it is read-only with an ``inf`` diagonal already (the service's
+        recompute passes one matrix to every learner call of a job this way).
     actions : ndarray, shape (n, n), bool
         ``actions[i, j]``: hop i -> j exists and j can reach the destination.
 
@@ -67,7 +70,7 @@ class RoutingMDP:
     """
 
     def __init__(self, delay_s: np.ndarray, destination: int, reward: str = "objective"):
-        delay_s = np.array(delay_s, dtype=float)        # a copy: its diagonal is cleared
+        delay_s = _without_self_links(delay_s)
         if delay_s.ndim != 2 or delay_s.shape[0] != delay_s.shape[1]:
             raise ValueError(f"delay_s must be a square (n, n) matrix, got shape {delay_s.shape}")
         n = delay_s.shape[0]
@@ -75,7 +78,6 @@ class RoutingMDP:
             raise ValueError(f"destination index {destination} is outside 0..{n - 1}")
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
-        np.fill_diagonal(delay_s, np.inf)
         self.delay_s = delay_s
         self.n = n
         self.destination = int(destination)
@@ -84,15 +86,18 @@ class RoutingMDP:
         self.hops_to_go = hops_to(link, destination)
         self.actions = link & np.isfinite(self.hops_to_go)[None, :]
         self.actions[destination, :] = False
-        self.reward_matrix = -REWARD_SCALE * delay_s
-        """r(s, a) of eq. (13) for every hop, ``-inf`` where there is no link."""
-        if reward == "paper":        # H_k = 0: the hop into the destination is free
-            self.reward_matrix[:, destination] = np.where(link[:, destination], 0.0, -np.inf)
+        self._free_last = reward == "paper"          # H_k = 0: the hop into the destination
         self._cheapest_out_s = delay_s.min(axis=1)  # each node's cheapest link; inf: none
         cheapest_s = float(self._cheapest_out_s.min()) if link.any() else 1.0
         self.cheapest_hop_reward = REWARD_SCALE * cheapest_s
         """100 x the cheapest link delay: the reward scale of one hop, for tolerances."""
         self._initial: dict[tuple[str, float], np.ndarray] = {}  # initial_values, built once
+
+    @cached_property
+    def reward_matrix(self) -> np.ndarray:
+        """r(s, a) of eq. (13) for every hop, ``-inf`` where there is no link (built on first
+        use: the learners read single rewards, :meth:`reward` and :meth:`rewards_of`)."""
+        return _reward_matrix(self)
 
     def reachable(self, source: int) -> bool:
         """True when the destination can be reached from ``source``."""
@@ -100,12 +105,23 @@ class RoutingMDP:
 
     def reward(self, s: int, a: int) -> float:
         """r of eq. (13) for the hop s -> a: -100 T_sa, times H_k under the paper's reward."""
-        return float(self.reward_matrix[s, a]) + 0.0
+        t_s = self.delay_s[s, a]
+        if self._free_last and a == self.destination and t_s < np.inf:
+            return 0.0
+        return float(-REWARD_SCALE * t_s) + 0.0
+
+    def rewards_of(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """r of eq. (13) for the hops ``states[k] -> actions[k]`` (the same floats as
+        :attr:`reward_matrix`)."""
+        r = -REWARD_SCALE * self.delay_s[states, actions]
+        if self._free_last:
+            r[(actions == self.destination) & np.isfinite(r)] = 0.0
+        return r
 
     def rewards(self, path) -> np.ndarray:
         """Rewards of every hop of ``path`` (a list of indices)."""
         p = np.asarray(path, dtype=int)
-        return self.reward_matrix[p[:-1], p[1:]]
+        return self.rewards_of(p[:-1], p[1:])
 
     def initial_values(self, q_init: str, gamma: float = 1.0) -> np.ndarray:
         """:func:`initial_q` for this MDP, built once and shared: a read-only array (the
@@ -142,6 +158,29 @@ class RoutingMDP:
             bound = np.where(k >= 1, cheapest_out_s + later_hops * cheapest_s, 0.0)
         bound[self.destination] = 0.0
         return np.where(reach, bound, np.inf)
+
+
+def _without_self_links(delay_s) -> np.ndarray:
+    """``delay_s`` as a float array with an ``inf`` diagonal: the array itself when it is
+    read-only and has one already (nobody can change it under the MDP), else a copy."""
+    given = np.asarray(delay_s)
+    if (given.dtype == np.float64 and not given.flags.writeable and given.ndim == 2
+            and (np.diagonal(given) == np.inf).all()):
+        return given
+    delay_s = np.array(delay_s, dtype=float)        # a copy: its diagonal is cleared
+    if delay_s.ndim == 2:
+        np.fill_diagonal(delay_s, np.inf)
+    return delay_s
+
+
+def _reward_matrix(mdp: "RoutingMDP") -> np.ndarray:
+    """-100 T of eq. (13) for every hop, with the hop into the destination free (0) under
+    the paper's reward."""
+    reward = -REWARD_SCALE * mdp.delay_s
+    if mdp._free_last:
+        column = reward[:, mdp.destination]
+        column[np.isfinite(column)] = 0.0
+    return reward
 
 
 def hops_to(link: np.ndarray, destination: int) -> np.ndarray:
@@ -190,7 +229,8 @@ def _initial_q(mdp: RoutingMDP, q_init: str, gamma: float) -> np.ndarray:
         # -inf exactly where there is no action: no link (r = -inf), a next hop that cannot
         # reach the destination (h = inf), or the destination's own row.
         h_s = mdp.remaining_cost_bound_s(gamma)
-        q_values = mdp.reward_matrix - REWARD_SCALE * gamma * h_s[None, :]
+        q_values = _reward_matrix(mdp)                # r, in a new array
+        q_values -= REWARD_SCALE * gamma * h_s[None, :]
         q_values[mdp.destination, :] = -np.inf
         return q_values
     raise ValueError(f"unknown q_init {q_init!r}")

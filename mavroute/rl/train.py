@@ -37,7 +37,7 @@ from ..delay import path_delay_s
 from . import q_learning, q_routing, sarsa, sarsa_lambda
 from .certified import StoppingRule
 from .config import Q_ROUTING, TUNED, LearnerParams
-from .mdp import QTable, RoutingMDP, initial_q, warm_start_q
+from .mdp import REWARD_SCALE, QTable, RoutingMDP, initial_q, warm_start_q
 from .policy import NO_ACTION, epsilon_greedy, greedy_path
 
 ALGORITHMS = ("sarsa-lambda", "sarsa", "q-learning", "q-routing")
@@ -126,7 +126,8 @@ def run_episode(q_values: np.ndarray, mdp: RoutingMDP, source: int, update: Call
     (float, int)
         The (undiscounted) return and the number of steps.
     """
-    reward = mdp.reward_matrix
+    delay_s = mdp.delay_s                                   # r = -100 T (13), hop by hop
+    free_last = mdp.reward_kind == "paper"                  # H_k = 0 into the destination
     destination = mdp.destination
     epsilon = params.epsilon
     # ours (mask_revisits): visited nodes get -inf added to their column, so a revisit is
@@ -148,7 +149,8 @@ def run_episode(q_values: np.ndarray, mdp: RoutingMDP, source: int, update: Call
         a = first_action                                    # ours: exploring start (repair)
     episode_return = 0.0
     for step in range(1, max_steps + 1):                    # ours: the step bound
-        r = reward[s, a]                                    # paper: take a, observe r (13), s'
+        # paper: take a, observe r (13), s'
+        r = 0.0 if free_last and a == destination else -REWARD_SCALE * delay_s[s, a]
         episode_return += r
         if a == destination:                                # paper: s' terminal, Q(s', .) = 0
             update(q_values, traces, s, a, r, None, NO_ACTION, params)
