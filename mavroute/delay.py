@@ -82,3 +82,27 @@ def path_delay_s(delay_s: np.ndarray, path: Sequence[int]) -> float:
     if p.size < 2:
         return 0.0
     return float(delay_s[p[:-1], p[1:]].sum())
+
+
+def check_delay_matrix(delay_s: np.ndarray) -> None:
+    """Raise ValueError unless ``delay_s`` is a square matrix whose entries off the diagonal
+    are all delays >= 0 or ``inf`` (no link).
+
+    The learners and Dijkstra assume it: a NaN or a negative entry gives a wrong route, an
+    obscure error or, in SciPy's Dijkstra, an abort of the process.
+
+    >>> check_delay_matrix(np.array([[np.inf, -1.0], [1e-3, np.inf]]))
+    Traceback (most recent call last):
+    ...
+    ValueError: delay_s must hold delays >= 0 or inf (no link) off its diagonal; (0, 1) is -1.0
+    """
+    delay_s = np.asarray(delay_s)
+    if delay_s.ndim != 2 or delay_s.shape[0] != delay_s.shape[1]:
+        raise ValueError(f"delay_s must be a square (n, n) matrix, got shape {delay_s.shape}")
+    bad = ~(delay_s >= 0)                      # NaN or negative
+    np.fill_diagonal(bad, False)
+    if bad.any():
+        i, j = (int(k) for k in np.argwhere(bad)[0])
+        raise ValueError("delay_s must hold delays >= 0 or inf (no link) off its diagonal; "
+                         f"({i}, {j}) is {float(delay_s[i, j])!r}")
+

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from .delay import path_delay_s
+from .delay import check_delay_matrix, path_delay_s
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,7 +44,9 @@ class DelayGraph:
     """One delay matrix as a sparse graph, built once, for many Dijkstra queries on it.
 
     Building the sparse graph costs about as much as a query on it, so a recompute that asks
-    several questions of one topology builds it once.
+    several questions of one topology builds it once. A matrix with a NaN or negative entry
+    raises ValueError (:func:`~mavroute.delay.check_delay_matrix`): SciPy's Dijkstra would
+    give a wrong route or abort the process on it.
 
     Examples
     --------
@@ -58,6 +60,7 @@ class DelayGraph:
     """
 
     def __init__(self, delay_s: np.ndarray):
+        check_delay_matrix(delay_s)
         self.delay_s = delay_s
         self._forward = _sparse(delay_s)
         self._reverse: csr_matrix | None = None

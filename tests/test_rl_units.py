@@ -174,6 +174,18 @@ def test_mdp_shares_a_read_only_matrix_with_no_self_links_and_copies_any_other()
     assert RoutingMDP(self_link, 2).delay_s[0, 0] == INF
 
 
+@pytest.mark.parametrize("bad", [np.nan, -1e-3])
+def test_a_nan_or_negative_delay_is_a_clear_error_for_the_learner_and_for_dijkstra(bad):
+    d = line(0.01, 0.02, 0.01)
+    d[3, 1] = bad                                    # off every path from 0 to 3
+    for call in (lambda: learn_route(d, 0, 3), lambda: optimal_route(d, 0, 3),
+                 lambda: delays_to(d, 3)):
+        with pytest.raises(ValueError, match=r"delays >= 0 or inf .* \(3, 1\) is"):
+            call()
+    d[3, 1] = 0.0                                    # zero is a delay: accepted
+    assert learn_route(d, 0, 3).path == optimal_route(d, 0, 3).path == [0, 1, 2, 3]
+
+
 def test_paper_reward_prefers_a_slow_last_hop_that_objective_7_rejects():
     # Triangle: 0 -> 2 direct costs 3 ms; 0 -> 1 -> 2 costs 1 + 1 = 2 ms.
     d = np.array([[INF, 1e-3, 3e-3], [1e-3, INF, 1e-3], [3e-3, 1e-3, INF]])

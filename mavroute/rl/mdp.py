@@ -26,6 +26,8 @@ from functools import cached_property
 
 import numpy as np
 
+from ..delay import check_delay_matrix
+
 REWARDS = ("objective", "paper")
 REWARD_SCALE = 100.0
 """The factor 100 of eq. (13)."""
@@ -71,8 +73,7 @@ class RoutingMDP:
 
     def __init__(self, delay_s: np.ndarray, destination: int, reward: str = "objective"):
         delay_s = _without_self_links(delay_s)
-        if delay_s.ndim != 2 or delay_s.shape[0] != delay_s.shape[1]:
-            raise ValueError(f"delay_s must be a square (n, n) matrix, got shape {delay_s.shape}")
+        check_delay_matrix(delay_s)
         n = delay_s.shape[0]
         if not 0 <= destination < n:
             raise ValueError(f"destination index {destination} is outside 0..{n - 1}")

@@ -292,7 +292,8 @@ def learn_route(delay_s: np.ndarray, source: int, destination: int,
     Raises
     ------
     ValueError
-        For an index out of range, an unknown algorithm or reward, or a mismatched warm start.
+        For an index out of range, an unknown algorithm or reward, a mismatched warm start, or
+        a delay matrix with a NaN or negative entry (:func:`~mavroute.delay.check_delay_matrix`).
 
     Examples
     --------
