@@ -7,6 +7,7 @@ ROUTE_HOP_REPORT, never QUEUE_STATUS.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -109,10 +110,16 @@ field_run = online_traces.diamond_run
 
 @pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow),
                                   pytest.param(3, marks=pytest.mark.slow)])
-def test_online_learning_converges_to_the_true_optimum_from_measured_delays_alone(seed):
+def test_online_learning_converges_to_the_true_optimum_from_measured_delays_alone(seed, caplog):
     explore = 0.1  # without it seed 2 stays on the congested relay (docs/FIELD.md)
     mode = ServiceMode("online", flows=[(0, 3), (1, 4)], queue_period_s=None, explore=explore)
-    world, ratio = field_run(mode, seed=seed)
+    with caplog.at_level(logging.DEBUG, logger="mavroute.control.router"):
+        world, ratio = field_run(mode, seed=seed)
+    lines = [(r.levelno, r.getMessage()) for r in caplog.records
+             if r.getMessage().startswith("route v")]
+    # the once-a-second exploring re-pushes log at DEBUG, every other recompute at INFO
+    assert sum(level == logging.DEBUG and " explore: " in m for level, m in lines) >= 1
+    assert all((level == logging.DEBUG) == (" explore: " in m) for level, m in lines)
     assert mode.messages["queue"] == 0  # never told a queue: every UAV is at the default 3
     assert all(mode.engine.nodes.node(s).queue_packets == 3 for s in (1, 2, 3, 4))
     assert mode.messages["hop_report"] > 10_000

@@ -82,6 +82,9 @@ from .tables import UINT32_MAX, NextHopTables, address
 from .tables import address as _addressed  # for handlers whose argument is named address
 
 logger = logging.getLogger(__name__)
+EXPLORE_REASON = "explore"
+"""The reason of a recompute that only re-pushes the flows so that some pushes explore; its
+report is logged at DEBUG."""
 
 DEFAULT_DEBOUNCE_S = 0.2
 DEFAULT_REFRESH_S = 1.0
@@ -486,7 +489,7 @@ class Router:
         if self._learned_due_s is None and self.config.explore > 0 and self._priced() \
                 and now >= self._next_explore_s:
             self._next_explore_s = now + DEFAULT_EXPLORE_S
-            self._learned_due_s, self._learned_reason = now, "explore"
+            self._learned_due_s, self._learned_reason = now, EXPLORE_REASON
         if self._learned_due_s is not None and now >= self._learned_due_s:
             self.schedule.wake = True
 
@@ -754,7 +757,9 @@ class Router:
                 self.reports[k] = complete
                 break
         result.report = complete
-        logger.info("%s", complete.line)
+        # an exploring re-push comes about once a second: not a line each at INFO
+        logger.log(logging.DEBUG if complete.reason == EXPLORE_REASON else logging.INFO,
+                   "%s", complete.line)
         return complete
 
     def recompute_now(self, now: float) -> list[Outgoing]:
