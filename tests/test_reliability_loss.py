@@ -160,4 +160,10 @@ def test_every_flow_converges_to_the_optimal_recovered_path_within_3_s_under_los
         n = counts[f"{way}_in"]
         four_sigma = 4 * math.sqrt(LOSS * (1 - LOSS) / n)  # a binomial count of n datagrams
         assert counts[f"{way}_lost"] / n == pytest.approx(LOSS, abs=four_sigma)
-        assert counts[f"{way}_duplicated"] > 0 and counts[f"{way}_overflow"] == 0
+        # duplicates are a binomial count too, of the datagrams kept: 30-odd downstream ones
+        # have none 4 % of the time, so their count is checked like the losses
+        kept = n - counts[f"{way}_lost"]
+        four_sigma = 4 * math.sqrt(DUPLICATE * (1 - DUPLICATE) / kept)
+        assert counts[f"{way}_duplicated"] / kept == pytest.approx(DUPLICATE, abs=four_sigma)
+        assert counts[f"{way}_overflow"] == 0
+    assert counts["up_duplicated"] > 0  # 100-odd datagrams: none duplicated is p < 1e-4
