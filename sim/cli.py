@@ -30,7 +30,7 @@ from .flows import pick_flows
 from .mobility import Area
 from .report import format_text
 from .scenario_run import Timeline, run_scripted
-from .swarm import SimulatedSwarm, SwarmConfig
+from .swarm import RoutesTimeout, SimulatedSwarm, SwarmConfig
 
 DEFAULT_ATTACK = 3
 """``--attack`` of ``mavroute sim`` and ``mavroute demo``: the top-3 NIRM UAVs."""
@@ -195,6 +195,18 @@ def choose_flows(config: SwarmConfig, args) -> list[tuple[int, int]]:
     return flows
 
 
+def timeout_hint(exc: TimeoutError, service: str) -> str:
+    """What a timeout says about the service: silent, or answering without these routes."""
+    address = service.split(":", 1)[1]
+    if isinstance(exc, RoutesTimeout) and exc.heard:
+        return (f"mavroute serve on {address} answered with "
+                f"{plural(exc.heard, 'ROUTE_NEXT_HOP message')} but found no route for these: no "
+                "path joins them, or it holds one of their UAVs as attacked; a service "
+                "started with --state-dir keeps the UAVs attacked in an earlier run until "
+                "`mavroute notice --restore ID`, and its log names them at start")
+    return f"is mavroute serve listening on {address}?"
+
+
 def run(args) -> int:
     """Run ``mavroute sim``; print the summary. Exit 0, or 1 when a deadline passes."""
     quiet_refusals()
@@ -213,8 +225,7 @@ def run(args) -> int:
     try:
         doc = asyncio.run(main())
     except TimeoutError as exc:
-        print(f"mavroute sim: {exc} (is mavroute serve listening on "
-              f"{args.service.split(':', 1)[1]}?)", file=sys.stderr)
+        print(f"mavroute sim: {exc} ({timeout_hint(exc, args.service)})", file=sys.stderr)
         return 1
     print(json.dumps(doc) if args.json else format_text(doc))
     return 0

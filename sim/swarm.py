@@ -43,6 +43,7 @@ from mavroute.link.events import (
 )
 from mavroute.optimum import optimal_route
 from mavroute.scenario import generate
+from mavroute.text import plural
 from mavroute.topology import NetworkParams, Topology, build_topology
 
 from .attacker import Attacker
@@ -137,6 +138,20 @@ class AttackRecord:
     notice_sent_s: float
     clock: RecoveryClock
     truth_before: Topology = field(repr=False)
+
+
+class RoutesTimeout(TimeoutError):
+    """Some flows had no complete chain of next hops by the deadline.
+
+    ``heard`` is how many ROUTE_NEXT_HOP the UAVs had received: 0 means the service never
+    answered; more means it answers but routed none of ``missing`` (no path, or a UAV of the
+    flow that it holds as attacked).
+    """
+
+    def __init__(self, message: str, missing: list[Flow], heard: int):
+        super().__init__(message)
+        self.missing = missing
+        self.heard = heard
 
 
 class SimulatedSwarm:
@@ -413,10 +428,20 @@ class SimulatedSwarm:
         return self.chain(flow).complete
 
     async def wait_routes(self, timeout_s: float = 10.0, flows: Iterable[Flow] | None = None):
-        """Wait until every flow (default: all) has a complete chain of next hops."""
+        """Wait until every flow (default: all) has a complete chain of next hops.
+
+        Raises :class:`RoutesTimeout` (a TimeoutError) naming the flows still without one.
+        """
         flows = list(self.flows if flows is None else flows)
-        await self.until(lambda: all(self.routed(f) for f in flows), timeout_s,
-                         f"routes of flows {flows}")
+        try:
+            await self.until(lambda: all(self.routed(f) for f in flows), timeout_s,
+                             f"routes of flows {flows}")
+        except TimeoutError:
+            missing = [f for f in flows if not self.routed(f)]
+            raise RoutesTimeout(f"timed out after {timeout_s:g} s waiting for routes: "
+                                f"{len(missing)} of {plural(len(flows), 'flow')} without one "
+                                f"({', '.join(f'{s}->{d}' for s, d in missing)})",
+                                missing, self.route_messages) from None
 
     async def wait_recovered(self, timeout_s: float = 10.0) -> AttackRecord:
         """Wait until every flow hit by the last attack has its recovered next hops."""

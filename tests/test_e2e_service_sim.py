@@ -335,3 +335,29 @@ def test_with_signing_the_signed_swarm_is_obeyed_and_an_unsigned_attacker_reject
     assert result == ACCEPTED and len(attacked) == 1
     result, attacked = asyncio.run(scenario(None))
     assert result == REJECTED and attacked == set()
+
+
+def test_a_route_wait_names_the_flows_left_without_a_route_and_that_the_service_answered():
+    from sim.cli import timeout_hint
+    from sim.swarm import RoutesTimeout
+
+    flows = picked_flows(n_flows=2)
+    lost = (next(n for n in range(1, NODES + 1) if n not in {x for f in flows for x in f}),
+            flows[0][1])
+
+    async def scenario():
+        async with service_and_swarm([*flows, lost]) as (service, swarm):
+            swarm.attack(targets=[lost[0]])        # the service holds the source as attacked
+            await swarm.wait_acked(DEADLINE_S)
+            await swarm.wait_routes(DEADLINE_S, flows)
+            with pytest.raises(RoutesTimeout) as info:
+                await swarm.wait_routes(1.0)
+            return info.value
+
+    exc = asyncio.run(asyncio.wait_for(scenario(), 3 * DEADLINE_S))
+    assert exc.missing == [lost] and exc.heard > 0
+    assert f"1 of 3 flows without one ({lost[0]}->{lost[1]})" in str(exc)
+    assert "answered with" in timeout_hint(exc, "udpout:127.0.0.1:14550")
+    silent = RoutesTimeout("timed out", [lost], heard=0)
+    assert timeout_hint(silent, "udpout:127.0.0.1:14550") == \
+        "is mavroute serve listening on 127.0.0.1:14550?"
