@@ -67,10 +67,11 @@ def spoofed_datagrams(rng: random.Random, count: int, key: bytes | None = None):
 
 
 async def feed(service, datagrams) -> None:
-    """Hand each datagram to the endpoint as its socket would, letting the loop run."""
-    deliver = service.endpoint._on_datagram
+    """Hand each datagram to the endpoint as its socket would (a round of one), letting the
+    loop run."""
+    deliver = service.endpoint._deliver
     for k, (data, addr) in enumerate(datagrams):
-        deliver(data, addr)
+        deliver([(data, addr)])
         if k % 256 == 0:
             await asyncio.sleep(0)
 

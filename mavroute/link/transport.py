@@ -441,72 +441,58 @@ class UdpEndpoint:
             if not queue:
                 del inbox[addr]
         self._inbox_bytes -= handed_bytes
-        if self._on_batch_cb is not None:
-            # The prioritised datagrams as a round of their own: their replies do not wait
-            # for the telemetry of the round.
-            if urgent:
-                self._on_batch(urgent)
-            if normal and self._sock is not None:
-                self._on_batch(normal)
-        else:
-            for data, addr in urgent + normal:
-                if self._sock is None:  # closed by the handler
-                    return
-                self._on_datagram(data, addr)
+        # The prioritised datagrams as a round of their own: their replies do not wait for
+        # the telemetry of the round.
+        if urgent:
+            self._deliver(urgent)
+        if normal and self._sock is not None:
+            self._deliver(normal)
         if inbox and not self._round_scheduled and self._loop is not None:
             self._round_scheduled = True
             self._loop.call_soon(self._round)
 
-    def _on_datagram(self, data: bytes, addr: Address) -> None:
-        """Count, learn the peer (udpin) and hand the datagram to the handler (a batch
-        handler gets it as a round of one)."""
-        if self._on_batch_cb is not None:
-            self._on_batch([(data, addr)])
+    def _deliver(self, batch: list) -> None:
+        """Count the datagrams, learn their sources (udpin) and hand them on: the whole round
+        to a batch handler, else one at a time, each source learnt just before its datagram
+        is handled (a reply to :attr:`last_peer` goes to it) and none after a close."""
+        if self._on_batch_cb is None:
+            for data, addr in batch:
+                if self._sock is None:  # closed by the handler
+                    return
+                self._received(data, addr, time.monotonic())
+                self._call(self._on_datagram_cb, (data, addr), f"{len(data)} bytes from {addr}")
             return
+        now = time.monotonic()
+        last = None
+        for data, addr in batch:
+            if addr != last:  # a run from one source: learn it once
+                self._received(data, addr, now)
+                last = addr
+            else:
+                self.datagrams_in += 1
+                self.bytes_in += len(data)
+        self._call(self._on_batch_cb, (batch,), f"a round of {len(batch)} datagrams")
+
+    def _received(self, data: bytes, addr: Address, now: float) -> None:
+        """Count one datagram and, on a udpin endpoint, make its source the latest peer."""
         self.datagrams_in += 1
         self.bytes_in += len(data)
         if self.endpoint.mode == "udpin":
             peers = self.peers
-            peers[addr] = time.monotonic()
+            peers[addr] = now
             peers.move_to_end(addr)
-            if len(peers) > MAX_PEERS:
-                peers.popitem(last=False)
-        try:
-            self._on_datagram_cb(data, addr)
-        except Exception:  # noqa: BLE001 - a handler bug must not stop the endpoint
-            self.callback_errors += 1
-            self._errors.log(logging.ERROR, "callback", time.monotonic(),
-                             "%s: datagram handler failed on %d bytes from %s", self.endpoint,
-                             len(data), addr, exc_info=True)
-
-    def _on_batch(self, batch: list) -> None:
-        """Count, learn the peers (udpin) and hand the whole round to the batch handler."""
-        self.datagrams_in += len(batch)
-        size = 0
-        if self.endpoint.mode == "udpin":
-            peers = self.peers
-            now = time.monotonic()
-            move_to_end = peers.move_to_end
-            last = None
-            for data, addr in batch:
-                size += len(data)
-                if addr != last:  # a run from one source: learn it once
-                    peers[addr] = now
-                    move_to_end(addr)
-                    last = addr
             while len(peers) > MAX_PEERS:
                 peers.popitem(last=False)
-        else:
-            for data, _ in batch:
-                size += len(data)
-        self.bytes_in += size
+
+    def _call(self, handler, args: tuple, what: str) -> None:
+        """``handler(*args)``; a handler bug is counted and logged, and the endpoint goes on."""
         try:
-            self._on_batch_cb(batch)
+            handler(*args)
         except Exception:  # noqa: BLE001 - a handler bug must not stop the endpoint
             self.callback_errors += 1
             self._errors.log(logging.ERROR, "callback", time.monotonic(),
-                             "%s: datagram handler failed on a round of %d datagrams", self.endpoint,
-                             len(batch), exc_info=True)
+                             "%s: datagram handler failed on %s", self.endpoint, what,
+                             exc_info=True)
 
     def _count_send_error(self, error, addr: Optional[Address]) -> None:
         """Count a failed send by kind; log the first of each kind loudly."""
