@@ -201,7 +201,7 @@ class RoutingService:
         self._state_wake = asyncio.Event()
         self._state_executor: ThreadPoolExecutor | None = None
         self._durable_version = -1  # engine.state_version on disk; -1: nothing saved yet
-        self._q_saved_version = -1  # router.route_version whose Q-tables are on disk
+        self._q_saved_version = (-1, -1)  # the router.q_version whose Q-tables are on disk
         self._next_q_save_s = -math.inf
         self._held: list[tuple[int, Outgoing]] = []  # (state_version, ACK) waiting for disk
         self.http: HttpServer | None = None
@@ -661,9 +661,19 @@ class RoutingService:
 
     # --- state (with --state-dir) ----------------------------------------------------------
 
-    def _q_due(self) -> bool:
-        """Q-tables changed since they were last written (or some wait for their turn)."""
-        return self.router.route_version != self._q_saved_version or self._store.q_pending > 0
+    def _q_due(self, final: bool = False) -> bool:
+        """Q-tables changed since they were last written (or some wait for their turn).
+
+        A recompute changes them; so does each learned report of the online mode, but that
+        alone counts only for the last save: online values written every second while
+        reports flow would keep the disk busy for a warm start.
+        """
+        if self._store.q_pending > 0:
+            return True
+        version = self.router.q_version
+        if final:
+            return version != self._q_saved_version
+        return version[0] != self._q_saved_version[0]
 
     def _state_due(self, now: float) -> bool:
         """True when something is not on disk yet: a change, or Q-tables past their interval."""
@@ -710,13 +720,13 @@ class RoutingService:
             self.counters["state_saves"] += 1
             self._durable_version = version
             self._release_acks(version)
-        if self._q_due() and (final or now >= self._next_q_save_s):
+        if self._q_due(final) and (final or now >= self._next_q_save_s):
             await self._save_q(final)
         return True
 
     async def _save_q(self, final: bool) -> None:
         """Write the changed Q-tables, at most ``Q_SAVE_BYTES_PER_S`` worth per interval."""
-        route_version, now = self.router.route_version, self.clock()
+        q_version, now = self.router.q_version, self.clock()
         _, tables = self.engine.snapshot(q=True)
         interval_s = self.config.q_save_interval_s
         budget = None if final else int(Q_SAVE_BYTES_PER_S * interval_s)
@@ -733,7 +743,7 @@ class RoutingService:
                              "%g s)", self._store.directory, exc, self.config.q_save_interval_s)
             return
         self.counters["q_saves"] += 1
-        self._q_saved_version = route_version
+        self._q_saved_version = q_version
 
     def _close_files(self) -> None:
         if self._tlog is not None:

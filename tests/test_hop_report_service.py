@@ -201,3 +201,49 @@ def test_serve_refuses_learning_flags_that_make_no_sense(capsys, argv, reason):
         code = exc.code
     assert code == 2
     assert reason in capsys.readouterr().err
+
+
+def test_an_online_service_restarted_on_its_state_dir_keeps_what_it_learned(tmp_path):
+    state_dir = str(tmp_path / "state")
+    proc, udp, http = start_serve("--learning", "online", "--state-dir", state_dir)
+    swarm = Swarm(udp)
+    swarm.start()
+    try:
+        until(lambda: swarm.chain(1, 5) == [1, 3, 4, 5], "the model's route 1-3-4-5")
+        for _ in range(40):  # as above: UAV 3's hops to 4 take 50 ms
+            swarm.send(3, HopReport(3, 1, stamp_usec(), 50_000, 5, 4, 0))
+            time.sleep(0.01)
+        until(lambda: swarm.chain(1, 5) == [1, 2, 4, 5], "the route round the slow hop")
+    finally:
+        swarm.stop.set()
+        swarm.join(5)
+        proc.terminate()  # SIGTERM: the last save writes the Q-tables
+        assert proc.wait(10) == 0
+    q_index = json.loads((tmp_path / "state" / "q.json").read_text())
+    assert [t["algorithm"] for t in q_index["tables"].values()] == ["online"]
+    # a new service on the same directory, and not one report more: the learned values
+    # alone keep flow 1 -> 5 off UAV 3 (the model alone would route it over 3 again)
+    proc, udp, http = start_serve("--learning", "online", "--state-dir", state_dir)
+    swarm = Swarm(udp)
+    swarm.start()
+    try:
+        until(lambda: swarm.chain(1, 5) is not None, "a route after the restart")
+        assert swarm.chain(1, 5) == [1, 2, 4, 5]
+        state = api_state(http)
+        assert state["measured"] == [] and state["counters"].get("hop_reports", 0) == 0
+    finally:
+        swarm.stop.set()
+        swarm.join(5)
+        proc.terminate()
+        proc.wait(10)
+    # the model mode refuses the online tables (and says so), and routes from the model
+    proc, udp, http = start_serve("--state-dir", state_dir)
+    swarm = Swarm(udp)
+    swarm.start()
+    try:
+        until(lambda: swarm.chain(1, 5) == [1, 3, 4, 5], "the model's route again")
+    finally:
+        swarm.stop.set()
+        swarm.join(5)
+        proc.terminate()
+        proc.wait(10)

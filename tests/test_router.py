@@ -541,6 +541,34 @@ def test_snapshot_and_restore_keep_flows_attacked_q_and_version():
     assert 3 not in restored.flows[(1, 5)].path
 
 
+def test_an_online_router_snapshot_keeps_only_the_learned_q_entries_and_restores_them(caplog):
+    router = make_router(learning="online")
+    router.recompute_now(T0)
+    learner = router.online
+    d = slot(5)
+    learner.visited[d][slot(3), slot(4)] = True   # as if a report had updated 3 -> 4
+    learner.q[d][slot(3), slot(4)] = -7.5
+    state = router.snapshot()
+    (saved,) = state["q"].values()
+    assert saved["algorithm"] == "online"
+    assert np.count_nonzero(~np.isnan(saved["values"])) == 1   # unset: primed again later
+    restored = Router(NodeTable(), RouterConfig(learning="online"))
+    restored.restore(state)
+    assert restored.q_destinations() == [5]
+    assert restored.online.q[d][slot(3), slot(4)] == -7.5
+    np.testing.assert_array_equal(restored.online.visited[d], ~np.isnan(saved["values"]))
+    model = Router(NodeTable(), RouterConfig())
+    with caplog.at_level("WARNING"):
+        model.restore(state)                     # online values are no model warm start
+        assert model.q_destinations() == []
+        bad = {**state, "q": {5: {**saved, "values": np.full_like(saved["values"], 1.0)}}}
+        online = Router(NodeTable(), RouterConfig(learning="online"))
+        online.restore(bad)                      # a Q-value above 0 is not -100 x a delay
+        assert online.q_destinations() == []
+    assert "learned online, and this service learns from the model" in caplog.text
+    assert "holds a value above 0" in caplog.text
+
+
 def test_finish_recompute_refuses_a_job_it_did_not_start():
     a, b = make_router(), make_router()
     job = a.start_recompute(T0)

@@ -82,6 +82,8 @@ from .tables import UINT32_MAX, NextHopTables, address
 from .tables import address as _addressed  # for handlers whose argument is named address
 
 logger = logging.getLogger(__name__)
+ONLINE_TABLE = "online"
+"""The ``algorithm`` of a saved online Q-table (``--learning online``)."""
 EXPLORE_REASON = "explore"
 """The reason of a recompute that only re-pushes the flows so that some pushes explore; its
 report is logged at DEBUG."""
@@ -795,7 +797,15 @@ class Router:
 
     def q_destinations(self) -> list[int]:
         """The destinations that have a Q-table (the warm starts a restart keeps)."""
+        if self.online is not None:
+            return sorted(SLOT_IDS[d] for d in self.online.q)
         return sorted(self._q)
+
+    @property
+    def q_version(self) -> tuple[int, int]:
+        """Changes whenever a Q-table may have: a recompute, or (online) a learned report."""
+        online = 0 if self.online is None else self.online.counters["online_updates"]
+        return self.route_version, online
 
     # --- persistence -----------------------------------------------------------------------
 
@@ -813,7 +823,11 @@ class Router:
             "notices": self.notices.snapshot(),
             "swarm": self.nodes.snapshot(),
         }
-        if q:
+        if q and self.online is not None:  # the learned entries; the rest are primed again
+            state["q"] = {SLOT_IDS[d]: {"values": self.online.table(d), "destination": d,
+                                        "reward": "objective", "algorithm": ONLINE_TABLE}
+                          for d in self.online.q}
+        elif q:
             state["q"] = {dest: {"values": np.array(t.values), "destination": t.destination,
                                  "reward": t.reward, "algorithm": t.algorithm}
                           for dest, t in self._q.items() if hasattr(t, "values")}
@@ -848,9 +862,19 @@ class Router:
                 logger.warning("saved flow skipped: %s", exc)
         self.notices.restore(notices)
         for dest, table in tables.items():
-            if table.values.shape == (MAX_UAV_SYSID, MAX_UAV_SYSID) and \
-                    is_uav_sysid(dest, self.config.sysid):
-                self._q[dest] = table
-            else:
+            if table.values.shape != (MAX_UAV_SYSID, MAX_UAV_SYSID) or \
+                    not is_uav_sysid(dest, self.config.sysid):
                 logger.warning("saved Q-table for destination %d skipped: shape %s", dest,
                                table.values.shape)
+            elif (table.algorithm == ONLINE_TABLE) != (self.online is not None):
+                logger.warning("saved Q-table for destination %d skipped: learned %s, and "
+                               "this service learns %s", dest,
+                               "online" if table.algorithm == ONLINE_TABLE else "from the model",
+                               "online" if self.online is not None else "from the model")
+            elif self.online is not None:
+                try:
+                    self.online.restore(slot(dest), table.values)
+                except ValueError as exc:
+                    logger.warning("saved Q-table for destination %d skipped: %s", dest, exc)
+            else:
+                self._q[dest] = table

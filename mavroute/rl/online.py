@@ -276,6 +276,25 @@ class OnlineQ:
         out[~self.visited[d]] = np.nan
         return out
 
+    def restore(self, d: int, values: np.ndarray) -> None:
+        """Take back a saved :meth:`table` of destination ``d`` (a restart with
+        ``--state-dir``): its learned entries stay learned, the ``nan`` ones are primed again
+        by the next recompute.
+
+        Raises
+        ------
+        ValueError
+            For a table of the wrong shape, or with an entry above 0 (a Q-value is -100 times
+            a delay) or +inf.
+        """
+        values = np.array(values, dtype=float)
+        if values.shape != (SLOTS, SLOTS):
+            raise ValueError(f"online Q-table has shape {values.shape}, not {(SLOTS, SLOTS)}")
+        if np.any(values > 0):  # nan compares False: unset entries pass
+            raise ValueError("online Q-table holds a value above 0")
+        self.q[d] = values
+        self.visited[d] = ~np.isnan(values)
+
     def forget(self, d: int) -> None:
         """Drop Q_d (no flow goes to d any more)."""
         self.q.pop(d, None)
