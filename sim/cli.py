@@ -201,9 +201,10 @@ def timeout_hint(exc: TimeoutError, service: str) -> str:
     if isinstance(exc, RoutesTimeout) and exc.heard:
         return (f"mavroute serve on {address} answered with "
                 f"{plural(exc.heard, 'ROUTE_NEXT_HOP message')} but found no route for these: no "
-                "path joins them, or it holds one of their UAVs as attacked; a service "
-                "started with --state-dir keeps the UAVs attacked in an earlier run until "
-                "`mavroute notice --restore ID`, and its log names them at start")
+                "path joins them, or it holds one of their UAVs or every relay between them "
+                "as attacked; a service keeps the UAVs attacked in an earlier run (with "
+                "--state-dir across restarts too) until `mavroute notice --restore ID`, and "
+                "its status line counts them and /api/state (--http) names them")
     return f"is mavroute serve listening on {address}?"
 
 
