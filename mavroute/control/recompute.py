@@ -152,6 +152,21 @@ class Learned:
     fallback: bool
 
 
+def priced_delay_s(inputs, measured=None, intact: np.ndarray | None = None) -> np.ndarray:
+    """The delay matrix a recompute learns on, as a new read-only array.
+
+    The model's eq. (5) for ``inputs`` (``intact`` when the caller has it already: it is
+    copied, never changed), priced by the fresh measured hop delays of ``measured`` (a
+    :class:`~mavroute.control.measured.MeasuredCosts`, or None), with the attacked UAVs cut.
+    """
+    delay = inputs.intact_delay_s() if intact is None else intact.copy()
+    if measured is not None:
+        measured.apply(delay, inputs)
+    delay = clear_attacked(delay, inputs.attacked_slots, np.inf)
+    delay.flags.writeable = False
+    return delay
+
+
 @dataclass(frozen=True)
 class DriftCheck:
     """Which pushed paths to price, and when one has drifted from the optimum.
@@ -280,11 +295,7 @@ class RecomputeJob:
         intact = self.intact_delay_s
         if intact is None:
             intact = self.inputs.intact_delay_s()
-        delay = intact.copy()
-        if self.measured is not None:  # the measured hop delays, where fresh (the model's intact matrix stays cached)
-            self.measured.apply(delay, self.inputs)
-        delay = clear_attacked(delay, self.inputs.attacked_slots, np.inf)
-        delay.flags.writeable = False  # shared, not copied, by every learner call below
+        delay = priced_delay_s(self.inputs, self.measured, intact)  # every learner call shares it
         graph = None  # built once, when a Dijkstra is needed
         reason = None
         if self.drift is not None:

@@ -76,6 +76,7 @@ from .recompute import (
     RecomputeReport,
     RecomputeResult,
     dijkstra_learner,
+    priced_delay_s,
 )
 from .schedule import Schedule
 from .tables import UINT32_MAX, NextHopTables, address
@@ -556,9 +557,7 @@ class Router:
         path = None if state is None else state.path
         if path is None:
             return math.inf
-        inputs = self.nodes.delay_inputs(now)
-        delay = self.measured.costs(now).apply(inputs.intact_delay_s(), inputs)
-        delay = clear_attacked(delay, inputs.attacked_slots, np.inf)
+        delay = priced_delay_s(self.nodes.delay_inputs(now), self.measured.costs(now))
         idx = [slot(n) for n in path]
         return float(delay[idx[:-1], idx[1:]].sum())
 
