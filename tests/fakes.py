@@ -4,7 +4,14 @@ Every wait is a condition with a deadline; no fixed sleep is an assertion.
 """
 
 import asyncio
+import os
+import re
+import subprocess
+import sys
+import threading
 import time
+
+import pytest
 
 from mavroute.geo import LocalFrame
 from mavroute.link.codec import Codec
@@ -22,6 +29,33 @@ QUEUES = {1: 3, 2: 5, 3: 1, 4: 3, 5: 3, 6: 3, 7: 3}
 GCS = 250
 WAIT_S = 10.0  # generous: a loaded 2-core machine must not make these flaky
 KEY = bytes(range(32))
+
+
+def start_serve_http(*args: str):
+    """A real ``mavroute serve`` subprocess on free loopback ports with ``--http``, origin
+    FRAME, and ``args``; returns (process, (udp host, port), "http://host:port") once it
+    says where both listen (the test fails with its log if it never does). Its stderr is
+    kept drained."""
+    origin = f"{FRAME.lat_deg},{FRAME.lon_deg},{FRAME.alt_m}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavroute", "serve", "--listen", "udpin:127.0.0.1:0",
+         "--http", "127.0.0.1:0", f"--origin={origin}", *args],
+        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    udp = http = None
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if m := re.search(r"listening on udpin:([\d.]+):(\d+)", line):
+            udp = (m[1], int(m[2]))
+        if m := re.search(r"live view on http://([\d.]+):(\d+)/", line):
+            http = f"http://{m[1]}:{m[2]}"
+        if udp and http:
+            break
+    if not (udp and http):
+        proc.kill()
+        pytest.fail(f"serve did not start (rc {proc.poll()}): {''.join(lines)}")
+    threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep its pipe drained
+    return proc, udp, http
 
 
 def run(coro):

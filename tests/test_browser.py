@@ -13,7 +13,6 @@ Chromium and its driver come from Debian's packages (``.ci/run`` installs ``chro
 """
 
 import os
-import re
 import shutil
 import socket
 import subprocess
@@ -22,7 +21,7 @@ import threading
 
 import pytest
 
-from fakes import FRAME, LAYOUT, QUEUES, optimum
+from fakes import FRAME, LAYOUT, QUEUES, optimum, start_serve_http
 from mavroute.link.codec import Codec
 from mavroute.link.events import PositionReport, QueueReport
 
@@ -68,25 +67,9 @@ class Swarm(threading.Thread):
 
 
 def start_serve():
-    origin = f"{FRAME.lat_deg},{FRAME.lon_deg},{FRAME.alt_m}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mavroute.cli", "serve", "--listen", "udpin:127.0.0.1:0",
-         "--http", "127.0.0.1:0", f"--origin={origin}", "--flow", "1:5", "--flow", "7:4",
-         "--node-timeout", "4", "--status", "0"],
-        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    udp = http = None
-    for line in proc.stderr:
-        if m := re.search(r"listening on udpin:([\d.]+):(\d+)", line):
-            udp = (m[1], int(m[2]))
-        if m := re.search(r"live view on http://([\d.]+):(\d+)/", line):
-            http = f"http://{m[1]}:{m[2]}/"
-        if udp and http:
-            break
-    if not (udp and http):
-        proc.kill()
-        pytest.fail(f"serve did not start (rc {proc.poll()})")
-    threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep its pipe drained
-    return proc, udp, http
+    proc, udp, http = start_serve_http("--flow", "1:5", "--flow", "7:4", "--node-timeout", "4",
+                                       "--status", "0")
+    return proc, udp, http + "/"
 
 
 @pytest.fixture

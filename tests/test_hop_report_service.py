@@ -10,11 +10,7 @@ measured link, the counted reports and the counted drops of bad reports.
 from __future__ import annotations
 
 import json
-import os
-import re
 import socket
-import subprocess
-import sys
 import threading
 import time
 import urllib.request
@@ -23,7 +19,7 @@ import pytest
 
 from mavroute.link.codec import Codec
 from mavroute.link.events import HopReport, PositionReport, QueueReport, RouteNextHop
-from tests.fakes import FRAME, LAYOUT, QUEUES
+from tests.fakes import FRAME, LAYOUT, QUEUES, start_serve_http
 
 WAIT_S = 20.0
 
@@ -90,27 +86,7 @@ def until(predicate, what, timeout_s=WAIT_S):
 
 
 def start_serve(*args):
-    origin = f"{FRAME.lat_deg},{FRAME.lon_deg},{FRAME.alt_m}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mavroute", "serve", "--listen", "udpin:127.0.0.1:0",
-         "--http", "127.0.0.1:0", f"--origin={origin}", "--flow", "1:5",
-         "--node-timeout", "30", "--status", "0", *args],
-        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    udp = http = None
-    lines = []
-    for line in proc.stderr:
-        lines.append(line)
-        if m := re.search(r"listening on udpin:([\d.]+):(\d+)", line):
-            udp = (m[1], int(m[2]))
-        if m := re.search(r"live view on http://([\d.]+):(\d+)/", line):
-            http = f"http://{m[1]}:{m[2]}"
-        if udp and http:
-            break
-    if not (udp and http):
-        proc.kill()
-        pytest.fail(f"serve did not start (rc {proc.poll()}): {''.join(lines)}")
-    threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep its pipe drained
-    return proc, udp, http
+    return start_serve_http("--flow", "1:5", "--node-timeout", "30", "--status", "0", *args)
 
 
 def api_state(http):
