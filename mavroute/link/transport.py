@@ -453,36 +453,37 @@ class UdpEndpoint:
 
     def _deliver(self, batch: list) -> None:
         """Count the datagrams, learn their sources (udpin) and hand them on: the whole round
-        to a batch handler, else one at a time, each source learnt just before its datagram
-        is handled (a reply to :attr:`last_peer` goes to it) and none after a close."""
+        to a batch handler, else one at a time, each counted and its source learnt just
+        before it is handled (a reply to :attr:`last_peer` goes to it), none after a close."""
         if self._on_batch_cb is None:
             for data, addr in batch:
                 if self._sock is None:  # closed by the handler
                     return
-                self._received(data, addr, time.monotonic())
-                self._call(self._on_datagram_cb, (data, addr), f"{len(data)} bytes from {addr}")
-            return
-        now = time.monotonic()
-        last = None
-        for data, addr in batch:
-            if addr != last:  # a run from one source: learn it once
-                self._received(data, addr, now)
-                last = addr
-            else:
                 self.datagrams_in += 1
                 self.bytes_in += len(data)
+                self._learn_peer(addr, time.monotonic())
+                self._call(self._on_datagram_cb, (data, addr), f"{len(data)} bytes from {addr}")
+            return
+        self.datagrams_in += len(batch)
+        self.bytes_in += sum(len(data) for data, _ in batch)
+        now = time.monotonic()
+        last = None
+        for _, addr in batch:
+            if addr != last:  # a run from one source: learn it once
+                self._learn_peer(addr, now)
+                last = addr
         self._call(self._on_batch_cb, (batch,), f"a round of {len(batch)} datagrams")
 
-    def _received(self, data: bytes, addr: Address, now: float) -> None:
-        """Count one datagram and, on a udpin endpoint, make its source the latest peer."""
-        self.datagrams_in += 1
-        self.bytes_in += len(data)
-        if self.endpoint.mode == "udpin":
-            peers = self.peers
-            peers[addr] = now
-            peers.move_to_end(addr)
-            while len(peers) > MAX_PEERS:
-                peers.popitem(last=False)
+    def _learn_peer(self, addr: Address, now: float) -> None:
+        """On a udpin endpoint, make ``addr`` the latest peer (oldest ones beyond
+        :data:`MAX_PEERS` forgotten)."""
+        if self.endpoint.mode != "udpin":
+            return
+        peers = self.peers
+        peers[addr] = now
+        peers.move_to_end(addr)
+        while len(peers) > MAX_PEERS:
+            peers.popitem(last=False)
 
     def _call(self, handler, args: tuple, what: str) -> None:
         """``handler(*args)``; a handler bug is counted and logged, and the endpoint goes on."""
