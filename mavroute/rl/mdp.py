@@ -87,12 +87,16 @@ class RoutingMDP:
         self.hops_to_go = hops_to(link, destination)
         self.actions = link & np.isfinite(self.hops_to_go)[None, :]
         self.actions[destination, :] = False
-        self._free_last = reward == "paper"          # H_k = 0: the hop into the destination
         self._cheapest_out_s = delay_s.min(axis=1)  # each node's cheapest link; inf: none
         cheapest_s = float(self._cheapest_out_s.min()) if link.any() else 1.0
         self.cheapest_hop_reward = REWARD_SCALE * cheapest_s
         """100 x the cheapest link delay: the reward scale of one hop, for tolerances."""
         self._initial: dict[tuple[str, float], np.ndarray] = {}  # initial_values, built once
+
+    @property
+    def last_hop_free(self) -> bool:
+        """The paper's reward (13): H_k = 0, the hop into the destination costs nothing."""
+        return self.reward_kind == "paper"
 
     @cached_property
     def reward_matrix(self) -> np.ndarray:
@@ -107,7 +111,7 @@ class RoutingMDP:
     def reward(self, s: int, a: int) -> float:
         """r of eq. (13) for the hop s -> a: -100 T_sa, times H_k under the paper's reward."""
         t_s = self.delay_s[s, a]
-        if self._free_last and a == self.destination and t_s < np.inf:
+        if self.last_hop_free and a == self.destination and t_s < np.inf:
             return 0.0
         return float(-REWARD_SCALE * t_s) + 0.0
 
@@ -115,7 +119,7 @@ class RoutingMDP:
         """r of eq. (13) for the hops ``states[k] -> actions[k]`` (the same floats as
         :attr:`reward_matrix`)."""
         r = -REWARD_SCALE * self.delay_s[states, actions]
-        if self._free_last:
+        if self.last_hop_free:
             r[(actions == self.destination) & np.isfinite(r)] = 0.0
         return r
 
@@ -178,7 +182,7 @@ def _reward_matrix(mdp: "RoutingMDP") -> np.ndarray:
     """-100 T of eq. (13) for every hop, with the hop into the destination free (0) under
     the paper's reward."""
     reward = -REWARD_SCALE * mdp.delay_s
-    if mdp._free_last:
+    if mdp.last_hop_free:
         column = reward[:, mdp.destination]
         column[np.isfinite(column)] = 0.0
     return reward

@@ -127,7 +127,7 @@ def run_episode(q_values: np.ndarray, mdp: RoutingMDP, source: int, update: Call
         The (undiscounted) return and the number of steps.
     """
     delay_s = mdp.delay_s                                   # r = -100 T (13), hop by hop
-    free_last = mdp.reward_kind == "paper"                  # H_k = 0 into the destination
+    free_last = mdp.last_hop_free                           # H_k = 0 into the destination
     destination = mdp.destination
     epsilon = params.epsilon
     # ours (mask_revisits): visited nodes get -inf added to their column, so a revisit is
