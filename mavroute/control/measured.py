@@ -45,7 +45,7 @@ import numpy as np
 
 from ..channel import SPEED_OF_LIGHT_M_S, shannon_rate_bps
 from ..delay import BITS_PER_BYTE
-from ..ids import is_uav_sysid, slot
+from ..ids import SLOT_IDS, is_uav_sysid, slot
 
 DEFAULT_WEIGHT = 0.2
 """Weight of a new sample in the exponentially weighted mean (about the last 5 samples)."""
@@ -316,13 +316,15 @@ class MeasuredDelays:
     def fresh(self, i: int, j: int, now: float) -> bool:
         """True when link (i, j) has enough samples, the last within ``max_age_s``."""
         est = self.links.get((i, j))
-        return est is not None and est.samples >= self.min_samples and \
-            now - est.last_s <= self.max_age_s
+        return est is not None and self._fresh(est, now)
+
+    def _fresh(self, est: LinkEstimate, now: float) -> bool:
+        return est.samples >= self.min_samples and now - est.last_s <= self.max_age_s
 
     def costs(self, now: float) -> MeasuredCosts:
         """The fresh estimates at ``now``, copied for a recompute job."""
         rows = [(i, j, e.delay_s, e.samples) for (i, j), e in self.links.items()
-                if e.samples >= self.min_samples and now - e.last_s <= self.max_age_s]
+                if self._fresh(e, now)]
         if not rows:
             return NO_COSTS
         i, j, d, n = zip(*rows)
@@ -333,10 +335,8 @@ class MeasuredDelays:
         """Every estimate as JSON-able rows (sysids), for ``/api/state``."""
         out = []
         for (i, j), e in sorted(self.links.items()):
-            out.append({"from": i + 1, "to": j + 1,
+            out.append({"from": SLOT_IDS[i], "to": SLOT_IDS[j],
                         "delay_s": None if math.isnan(e.delay_s) else e.delay_s,
                         "loss": round(e.loss, 6), "samples": e.samples, "lost": e.lost,
-                        "age_s": round(now - e.last_s, 3),
-                        "fresh": e.samples >= self.min_samples and
-                        now - e.last_s <= self.max_age_s})
+                        "age_s": round(now - e.last_s, 3), "fresh": self._fresh(e, now)})
         return out
