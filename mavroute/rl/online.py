@@ -168,11 +168,7 @@ class OnlineQ:
     def greedy(self, d: int, x: int, allowed: np.ndarray) -> int | None:
         """x's greedy next hop for d among ``allowed`` (bool over slots); None if none."""
         q = self.q.get(d)
-        if q is None:
-            return None
-        row = np.where(allowed & ~np.isnan(q[x]), q[x], -np.inf)
-        best = int(np.argmax(row))
-        return best if math.isfinite(row[best]) else None
+        return None if q is None else _best_next(q[x], allowed)
 
     def better(self, d: int, x: int, pushed: int, allowed: np.ndarray, min_excess_s: float,
                ratio: float) -> int | None:
@@ -307,11 +303,18 @@ def _greedy_path(q: np.ndarray, allowed: np.ndarray, reach: np.ndarray, source: 
     or a dead end."""
     path, seen, x = [source], {source}, source
     while x != destination:
-        row = np.where(allowed[x] & reach & ~np.isnan(q[x]), q[x], -np.inf)
-        y = int(np.argmax(row))
-        if not math.isfinite(row[y]) or y in seen:
+        y = _best_next(q[x], allowed[x] & reach)
+        if y is None or y in seen:
             return None
         path.append(y)
         seen.add(y)
         x = y
     return path
+
+
+def _best_next(q_row: np.ndarray, allowed: np.ndarray) -> int | None:
+    """The next hop of highest Q among ``allowed`` (unset, nan, entries never count); None
+    when no allowed entry is finite."""
+    row = np.where(allowed & ~np.isnan(q_row), q_row, -np.inf)
+    best = int(np.argmax(row))
+    return best if math.isfinite(row[best]) else None
