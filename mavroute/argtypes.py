@@ -282,3 +282,23 @@ class AppendReplacingDefault(argparse._AppendAction):
         if getattr(namespace, self.dest, None) is self.default:
             setattr(namespace, self.dest, [])
         super().__call__(parser, namespace, values, option_string)
+
+
+class StoreOnce(argparse.Action):
+    """Store the value, and refuse the flag a second time (exit 2) instead of letting the
+    last one win: for a flag that names the one thing a command acts on.
+
+    Examples
+    --------
+    >>> p = ArgumentParser(prog="notice")
+    >>> _ = p.add_argument("--restore", type=int, action=StoreOnce)
+    >>> p.parse_args(["--restore", "4"]).restore
+    4
+    """
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if getattr(namespace, self.dest, None) is not None:
+            parser.error(f"{option_string} given twice: one per command; run the command "
+                         "again for the next one")
+        setattr(namespace, self.dest, values)
+

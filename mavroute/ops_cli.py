@@ -16,7 +16,7 @@ import logging
 import sys
 from contextlib import contextmanager
 
-from .argtypes import UsageError, flow_spec, positive_float
+from .argtypes import StoreOnce, UsageError, flow_spec, positive_float
 from .ids import MAX_UAV_SYSID, NOTIFIER_SYSID
 
 EXIT_OK, EXIT_REFUSED, EXIT_BAD_INPUT = 0, 1, 2
@@ -133,8 +133,10 @@ def add_notice(sub) -> None:
                     "bad arguments.")
     _add_to(p)
     what = p.add_mutually_exclusive_group(required=True)
-    what.add_argument("--attack", type=uav_sysid, metavar="ID", help="this UAV was destroyed")
-    what.add_argument("--restore", type=uav_sysid, metavar="ID", help="this UAV is back")
+    what.add_argument("--attack", type=uav_sysid, metavar="ID", action=StoreOnce,
+                      help="this UAV was destroyed")
+    what.add_argument("--restore", type=uav_sysid, metavar="ID", action=StoreOnce,
+                      help="this UAV is back")
     p.add_argument("--timeout", type=positive_float, default=DEFAULT_TIMEOUT_S, metavar="S",
                    help=f"give up after S seconds without the ACK (default {DEFAULT_TIMEOUT_S:g})")
     _add_sender_flags(p)
@@ -197,8 +199,10 @@ def add_flow(sub) -> None:
                     f"2 on bad arguments.")
     _add_to(p)
     what = p.add_mutually_exclusive_group(required=True)
-    what.add_argument("--add", type=flow_pair, metavar="S:D", help="start routing S -> D")
-    what.add_argument("--remove", type=flow_pair, metavar="S:D", help="stop routing S -> D")
+    what.add_argument("--add", type=flow_pair, metavar="S:D", action=StoreOnce,
+                      help="start routing S -> D")
+    what.add_argument("--remove", type=flow_pair, metavar="S:D", action=StoreOnce,
+                      help="stop routing S -> D")
     _add_sender_flags(p)
     p.set_defaults(run=run_flow)
 

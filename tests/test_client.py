@@ -290,6 +290,11 @@ def test_bad_arguments_exit_2_with_the_reason_last(capsys):
          "--sysid"),
         (["flow", "--to", "udpout:127.0.0.1:9", "--add", "3:3"], "two different"),
         (["flow", "--to", "udpout:127.0.0.1:9", "--remove", "3"], "S:D"),
+        # one notice or flow change per command: a second one is refused, not the last taken
+        (["notice", "--to", "udpout:127.0.0.1:9", "--restore", "4", "--restore", "10"],
+         "--restore given twice"),
+        (["flow", "--to", "udpout:127.0.0.1:9", "--add", "1:5", "--add", "2:6"],
+         "--add given twice"),
     ]
     for argv, reason in cases:
         with pytest.raises(SystemExit) as exc:
