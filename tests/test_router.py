@@ -7,7 +7,7 @@ import pytest
 
 from mavroute.control.nodes import NodeTable
 from mavroute.control.notices import NOTICE_MEMORY, NOTICE_PERSIST
-from mavroute.control.router import Router, RouterConfig
+from mavroute.control.router import DEFAULT_EXPLORE_S, Router, RouterConfig
 from mavroute.control.tables import merge_paths
 from mavroute.geo import LocalFrame
 from mavroute.link.events import (
@@ -706,6 +706,22 @@ def test_the_debounce_is_a_deadline_until_it_raises_wake_then_never_a_past_one()
     assert router.next_deadline_s() > T0 + 1.2
     job = router.start_recompute(T0 + 1.2)
     assert job.full and not router.wake
+
+
+def test_an_online_router_gives_no_exploring_deadline_while_no_flow_has_a_path():
+    # Before: the deadline was the next re-push even with nothing pushed, which tick never
+    # moves on, so a service with only an unreachable flow woke every tick_s for ever.
+    router = make_router(flows=((1, 99),), learning="online", explore=0.1, repeats=0)
+    router.recompute_now(T0)
+    router.tick(T0 + 1)
+    deadline = router.next_deadline_s()
+    assert deadline is None or deadline > T0 + 1
+    routed = make_router(flows=((1, 5),), learning="online", explore=0.1, repeats=0)
+    routed.recompute_now(T0)
+    routed.tick(T0 + 1)              # the first re-push falls due at once
+    assert routed.wake
+    routed.finish_recompute(routed.start_recompute(T0 + 1).run(), T0 + 1)
+    assert T0 + 1 < routed.next_deadline_s() <= T0 + 1 + DEFAULT_EXPLORE_S
 
 
 def test_an_attack_job_computes_new_geometry_off_the_loop_and_the_node_table_keeps_it():

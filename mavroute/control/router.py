@@ -488,13 +488,22 @@ class Router:
 
     def _online_due(self, now: float) -> None:
         """Online: raise :attr:`wake` when a learned change's debounce passed, or when an
-        exploring re-push is due (every :data:`DEFAULT_EXPLORE_S` with ``explore`` > 0)."""
-        if self._learned_due_s is None and self.config.explore > 0 and self._priced() \
-                and now >= self._next_explore_s:
+        exploring re-push is due (:meth:`_explore_due_s`)."""
+        explore_s = self._explore_due_s()
+        if self._learned_due_s is None and explore_s is not None and now >= explore_s:
             self._next_explore_s = now + DEFAULT_EXPLORE_S
             self._learned_due_s, self._learned_reason = now, EXPLORE_REASON
         if self._learned_due_s is not None and now >= self._learned_due_s:
             self.schedule.wake = True
+
+    def _explore_due_s(self) -> float | None:
+        """When the next exploring re-push is due: every :data:`DEFAULT_EXPLORE_S` with
+        ``explore`` > 0 while some flow has a pushed path; None otherwise (nothing to explore
+        from, so no deadline)."""
+        if self.config.explore <= 0:
+            return None
+        pushed = any(f.computed and f.path is not None for f in self.flows.values())
+        return self._next_explore_s if pushed else None
 
     @property
     def cost_version(self) -> int:
@@ -535,8 +544,8 @@ class Router:
                                            self.cost_version if self.flows else None)
         if self.online is not None and self.flows:
             due = self._learned_due_s
-            if due is None and self.config.explore > 0:
-                due = self._next_explore_s
+            if due is None:
+                due = self._explore_due_s()
             if due is not None and (at is None or due < at):
                 at = due
         return at
