@@ -99,6 +99,8 @@ def check_delay_matrix(delay_s: np.ndarray) -> None:
     delay_s = np.asarray(delay_s)
     if delay_s.ndim != 2 or delay_s.shape[0] != delay_s.shape[1]:
         raise ValueError(f"delay_s must be a square (n, n) matrix, got shape {delay_s.shape}")
+    if (delay_s >= 0).all():                   # the usual case, diagonal included: one pass
+        return
     bad = ~(delay_s >= 0)                      # NaN or negative
     np.fill_diagonal(bad, False)
     if bad.any():
