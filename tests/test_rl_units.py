@@ -466,6 +466,26 @@ def test_underestimated_pairs_finds_a_value_below_its_one_step_backup():
     assert underestimated_pairs(q_values, mdp, 1.0, 1e-9) == []
 
 
+@pytest.mark.parametrize("reward", ["objective", "paper"])
+def test_the_pair_by_pair_certificate_check_matches_the_array_one(reward):
+    # _underestimated_few is the loop the certificate takes for a recovery's dozen pairs;
+    # it must name the same pairs in the same order as the array version, on random Q with
+    # ties (equal hop counts), a NaN and the destination among the next states.
+    from mavroute.rl.certified import _underestimated_few, _underestimated_many
+    rng = np.random.default_rng(5)
+    for case in range(40):
+        n = int(rng.integers(5, 40))
+        d = np.where(rng.random((n, n)) < 0.4, rng.choice([1e-3, 2e-3], (n, n)), INF)
+        mdp = RoutingMDP(d, int(rng.integers(n)), reward)
+        q_values = initial_q(mdp, "hop-bound") - rng.choice([0.0, 0.1, 0.3], (n, n))
+        if case % 4 == 0:
+            q_values[np.unravel_index(int(rng.integers(n * n)), (n, n))] = np.nan
+        states, cols = np.nonzero(mdp.actions)
+        for tol in (1e-9, 0.05):
+            assert _underestimated_few(q_values, mdp, 1.0, tol, states, cols) == \
+                _underestimated_many(q_values, mdp, 1.0, tol, states, cols)
+
+
 def test_stopping_rule_stops_on_a_stable_path_only_once_it_is_certified():
     # 0 -> 1 -> 3 (2 ms a hop) and 0 -> 2 -> 3 (1 ms a hop), one-way. Q is exact along the slow
     # route and Q(0, 2) is below its backup: stable, so the plain rule stops; the certificate

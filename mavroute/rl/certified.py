@@ -45,6 +45,7 @@ stable but not certified, and the rule names (0, 2) for repair:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,15 +61,15 @@ def tolerance(mdp: RoutingMDP, path_return: float, td_tol: float) -> float:
 
 
 def greedy_path_is_stable(q_values: np.ndarray, mdp: RoutingMDP, source: int, gamma: float,
-                          td_tol: float) -> tuple[float, float] | None:
+                          td_tol: float) -> tuple[list[int], float, float] | None:
     """First half of the rule: the greedy path reaches the destination and its TD errors vanish.
 
     "Vanish" means every TD error (19) along the path is at most :func:`tolerance`.
 
     Returns
     -------
-    (float, float) or None
-        The path's return and the tolerance used when the rule holds, else None.
+    (list of int, float, float) or None
+        The greedy path, its return and the tolerance used when the rule holds, else None.
     """
     path = greedy_path(q_values, source, mdp.destination)
     if path is None:
@@ -77,7 +78,7 @@ def greedy_path_is_stable(q_values: np.ndarray, mdp: RoutingMDP, source: int, ga
     path_return = float(rewards.sum())
     tol = tolerance(mdp, path_return, td_tol)
     td = path_td_errors(q_values, path, rewards, gamma)
-    return (path_return, tol) if np.abs(td).max() <= tol else None
+    return (path, path_return, tol) if np.abs(td).max() <= tol else None
 
 
 def underestimated_pairs(q_values: np.ndarray, mdp: RoutingMDP, gamma: float, tol: float,
@@ -111,6 +112,14 @@ def _underestimated(q_values: np.ndarray, mdp: RoutingMDP, gamma: float, tol: fl
     if cols.size == 0:
         return []
     states = rows[k]
+    if cols.size <= FEW_PAIRS:
+        return _underestimated_few(q_values, mdp, gamma, tol, states, cols)
+    return _underestimated_many(q_values, mdp, gamma, tol, states, cols)
+
+
+def _underestimated_many(q_values: np.ndarray, mdp: RoutingMDP, gamma: float, tol: float,
+                         states: np.ndarray, cols: np.ndarray) -> list[tuple[int, int]]:
+    """:func:`_underestimated` for the pairs ``(states[k], cols[k])``, as array operations."""
     # max Q(s', .) only for the s' of a relevant pair; the destination's is 0 (terminal).
     needed, at = np.unique(cols, return_inverse=True)
     best_next = q_values[needed].max(axis=1)
@@ -121,6 +130,32 @@ def _underestimated(q_values: np.ndarray, mdp: RoutingMDP, gamma: float, tol: fl
     states, cols = states[low], cols[low]
     order = np.lexsort((states, mdp.hops_to_go[cols]))
     return [(int(states[i]), int(cols[i])) for i in order]
+
+
+FEW_PAIRS = 64
+"""Up to this many relevant pairs, :func:`_underestimated` checks them one by one: a
+recovery's certificate usually has a dozen, and a dozen array operations on a dozen
+elements cost more than the loop."""
+
+
+def _underestimated_few(q_values: np.ndarray, mdp: RoutingMDP, gamma: float, tol: float,
+                        states: np.ndarray, cols: np.ndarray) -> list[tuple[int, int]]:
+    """:func:`_underestimated_many` pair by pair: the same floats, the same order."""
+    destination, delay_s, free_last = mdp.destination, mdp.delay_s, mdp.last_hop_free
+    needed = sorted(set(cols.tolist()))
+    best_next = dict(zip(needed, q_values[needed].max(axis=1).tolist()))
+    if destination in best_next:
+        best_next[destination] = 0.0                # terminal
+    hops = mdp.hops_to_go
+    low = []
+    for s, a in zip(states.tolist(), cols.tolist()):
+        r = -REWARD_SCALE * float(delay_s[s, a])      # as RoutingMDP.rewards_of
+        if free_last and a == destination and math.isfinite(r):
+            r = 0.0
+        if r + gamma * best_next[a] - float(q_values[s, a]) > tol:
+            low.append((float(hops[a]), s, a))
+    low.sort(key=lambda pair: pair[:2])         # stable: ties keep the row-by-row order
+    return [(s, a) for _, s, a in low]
 
 
 def still_low(q_values: np.ndarray, mdp: RoutingMDP, s: int, a: int, gamma: float,
@@ -187,6 +222,8 @@ class Verdict:
     unless the greedy path is stable and the certificate failed."""
     tol: float = 0.0
     """The absolute TD tolerance the check used (for :meth:`StoppingRule.still_low`)."""
+    path: list[int] | None = None
+    """The greedy path of the checked Q-values when it was stable (the route, on a stop)."""
 
 
 class StoppingRule:
@@ -214,9 +251,9 @@ class StoppingRule:
                                        self.td_tol)
         if stable is None:
             return Verdict(stop=False)
-        path_return, tol = stable
+        path, path_return, tol = stable
         if not self.certify:
-            return Verdict(stop=True, tol=tol)
+            return Verdict(stop=True, tol=tol, path=path)
         if self.gamma == 1.0:
             # Undiscounted, only pairs that could lie on a better path need checking.
             if self._bound is None:
@@ -225,7 +262,7 @@ class StoppingRule:
             suspects = _underestimated(q_values, self.mdp, self.gamma, tol, rows, relevant)
         else:
             suspects = underestimated_pairs(q_values, self.mdp, self.gamma, tol)
-        return Verdict(stop=not suspects, repairs=suspects, tol=tol)
+        return Verdict(stop=not suspects, repairs=suspects, tol=tol, path=path)
 
     def still_low(self, q_values: np.ndarray, pair: tuple[int, int], tol: float) -> bool:
         """:func:`still_low` for ``pair`` under this rule's discount."""

@@ -110,6 +110,8 @@ class TrainLog:
     """The stopping rule fired."""
     repairs: int = 0
     """Exploring-start episodes run to repair underestimated pairs (see :func:`train`)."""
+    path: list[int] | None = None
+    """The greedy path the stopping rule accepted (the Q-values have not changed since)."""
 
 
 def run_episode(q_values: np.ndarray, mdp: RoutingMDP, source: int, update: Callable,
@@ -210,7 +212,7 @@ def train(q_values: np.ndarray, mdp: RoutingMDP, source: int, algorithm: str,
             continue
         verdict = rule.check(q_values)                      # ours: the stopping rule
         if verdict.stop:
-            log.converged = True
+            log.converged, log.path = True, verdict.path
             return log
         for pair in verdict.repairs:                        # ours: repair episodes
             if len(log.rewards) >= budget:
@@ -221,6 +223,27 @@ def train(q_values: np.ndarray, mdp: RoutingMDP, source: int, algorithm: str,
             if episode(*pair):
                 return log
     return log
+
+
+class SeededOnUse:
+    """``numpy.random.default_rng(seed)``, created when first drawn from: the same stream,
+    but a call that never draws (epsilon 0 and no tied actions, the usual case of the tuned
+    learner) does not pay the ~10 us of creating a generator.
+
+    >>> int(SeededOnUse(7).integers(100)) == int(np.random.default_rng(7).integers(100))
+    True
+    """
+
+    __slots__ = ("seed", "_rng")
+
+    def __init__(self, seed):
+        self.seed = seed
+        self._rng = None
+
+    def __getattr__(self, name: str):
+        if self._rng is None:
+            self._rng = np.random.default_rng(self.seed)
+        return getattr(self._rng, name)
 
 
 def check_arguments(delay_s, source: int, destination: int, algorithm: str,
@@ -314,9 +337,9 @@ def learn_route(delay_s: np.ndarray, source: int, destination: int,
                            converged=True)
     if not mdp.reachable(source):
         return LearnResult(None, float("inf"), False, 0, time.perf_counter() - start, q_table)
-    rng = np.random.default_rng(seed)
+    rng = SeededOnUse(seed)
     log = train(q_values, mdp, source, algorithm, params, rng, episodes, after_episode)
-    path = greedy_path(q_values, source, destination)
+    path = log.path if log.converged else greedy_path(q_values, source, destination)
     delay = path_delay_s(mdp.delay_s, path) if path is not None else float("inf")
     return LearnResult(path, delay, True, len(log.rewards), time.perf_counter() - start,
                        q_table, log.rewards, log.steps, log.converged, log.repairs)
