@@ -129,7 +129,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--measure-after", type=non_negative_float, default=2.0, metavar="S",
                    help="measure this long after recovery (default 2)")
     p.add_argument("--timeout", type=positive_float, default=15.0, metavar="S",
-                   help="deadline for the first routes and for recovery (default 15)")
+                   help="deadline for the first routes and for recovery (default 15); the "
+                        "route wait ends sooner once the service has answered every flow, "
+                        "some with no route, and sent nothing new for 2 s")
     p.add_argument("--attacker-sysid", type=positive_int, default=defaults.attacker_sysid,
                    help=f"sysid of the attack notifier (default {defaults.attacker_sysid})")
     p.add_argument("--service-sysid", type=positive_int, default=defaults.service_sysid,

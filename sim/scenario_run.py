@@ -28,6 +28,10 @@ class Timeline:
 
     route_timeout_s: float = 15.0
     """Deadline for the first routes (includes the service starting up)."""
+    route_settle_s: float | None = 2.0
+    """Stop waiting for routes earlier once the service has answered every flow, some with
+    no route, and sent nothing new for this long (:class:`sim.swarm.RoutesSettled`); None
+    waits for the deadline."""
     before_s: float = 1.5
     """Measuring before the attack."""
     recovery_timeout_s: float = 10.0
@@ -88,7 +92,9 @@ async def run_scripted(swarm: SimulatedSwarm, attack_k: int, timeline: Timeline 
     Raises
     ------
     TimeoutError
-        When the routes, the recovery or the ACKs do not come in time.
+        When the routes, the recovery or the ACKs do not come in time, or
+        (:class:`sim.swarm.RoutesSettled`) when the service has settled without a route for
+        some flow.
     """
     say = progress or (lambda line: None)
     loop = asyncio.get_running_loop()
@@ -97,7 +103,7 @@ async def run_scripted(swarm: SimulatedSwarm, attack_k: int, timeline: Timeline 
     say(f"waiting for routes: {plural(len(swarm.flows), 'flow')}, "
         f"deadline {timeline.route_timeout_s:g} s")
     async with _reporting(progress, interval_s, lambda: _routes_seen(swarm)):
-        await swarm.wait_routes(timeline.route_timeout_s)
+        await swarm.wait_routes(timeline.route_timeout_s, settle_s=timeline.route_settle_s)
     say(f"routes up after {loop.time() - started:.1f} s ({_routes_seen(swarm)})")
     swarm.phase = "before"
     if attack_k <= 0:

@@ -154,6 +154,17 @@ class RoutesTimeout(TimeoutError):
         self.heard = heard
 
 
+class RoutesSettled(RoutesTimeout):
+    """The service settled without routing every flow (:meth:`SimulatedSwarm.wait_routes`
+    with ``settle_s``): each flow in ``missing`` was declared unreachable at its source or has
+    no entry there, and no table changed for ``settle_s`` seconds. A :class:`RoutesTimeout`,
+    raised before the deadline because waiting longer would not change the answer."""
+
+
+def _flow_list(flows: Iterable[Flow]) -> str:
+    return ", ".join(f"{s}->{d}" for s, d in flows)
+
+
 class SimulatedSwarm:
     """N UAVs and an attacker talking MAVLink to one routing service over loopback.
 
@@ -202,6 +213,8 @@ class SimulatedSwarm:
         self.attacks: list[AttackRecord] = []
         self.acks: list[AttackAck] = []
         self.route_messages = 0
+        self._last_route_change_s = -math.inf
+        """Loop time a ROUTE_NEXT_HOP last changed a UAV's table."""
         self._truth: Topology | None = None
         self._optimum: dict[Flow, float] = {}
         self._fixes_cache: np.ndarray | None = None
@@ -427,21 +440,47 @@ class SimulatedSwarm:
         """True when the tables carry ``flow`` from source to destination, loop-free."""
         return self.chain(flow).complete
 
-    async def wait_routes(self, timeout_s: float = 10.0, flows: Iterable[Flow] | None = None):
+    def settled_without_route(self, flow: Flow) -> bool:
+        """True when ``flow``'s source holds no usable entry for its destination: the service
+        declared it unreachable there, or sent the source nothing for it (an attacked source).
+        A source with a usable entry whose chain breaks further on is not settled: the next
+        refresh may bring the missing entry."""
+        entry = self.tables[flow[0]].entry(flow[1])
+        return entry is None or not entry.usable
+
+    async def wait_routes(self, timeout_s: float = 10.0, flows: Iterable[Flow] | None = None,
+                          settle_s: float | None = None):
         """Wait until every flow (default: all) has a complete chain of next hops.
 
         Raises :class:`RoutesTimeout` (a TimeoutError) naming the flows still without one.
+        With ``settle_s``, gives up early with :class:`RoutesSettled` once the service has
+        answered (some ROUTE_NEXT_HOP came in), every flow is routed or
+        :meth:`settled_without_route`, and no table changed for ``settle_s`` seconds.
         """
         flows = list(self.flows if flows is None else flows)
+        loop = asyncio.get_running_loop()
+
+        def settled() -> bool:
+            return (settle_s is not None and self.route_messages > 0
+                    and loop.time() - self._last_route_change_s >= settle_s
+                    and all(self.routed(f) or self.settled_without_route(f) for f in flows))
+
+        def missing() -> list[Flow]:
+            return [f for f in flows if not self.routed(f)]
+
         try:
-            await self.until(lambda: all(self.routed(f) for f in flows), timeout_s,
-                             f"routes of flows {flows}")
+            await self.until(lambda: all(self.routed(f) for f in flows) or settled(),
+                             timeout_s, f"routes of flows {flows}")
         except TimeoutError:
-            missing = [f for f in flows if not self.routed(f)]
+            left = missing()
             raise RoutesTimeout(f"timed out after {timeout_s:g} s waiting for routes: "
-                                f"{len(missing)} of {plural(len(flows), 'flow')} without one "
-                                f"({', '.join(f'{s}->{d}' for s, d in missing)})",
-                                missing, self.route_messages) from None
+                                f"{len(left)} of {plural(len(flows), 'flow')} without one "
+                                f"({_flow_list(left)})", left, self.route_messages) from None
+        left = missing()
+        if left:
+            raise RoutesSettled(f"no route for {len(left)} of {plural(len(flows), 'flow')} "
+                                f"({_flow_list(left)}), and nothing new from the service for "
+                                f"{settle_s:g} s", left, self.route_messages)
 
     async def wait_recovered(self, timeout_s: float = 10.0) -> AttackRecord:
         """Wait until every flow hit by the last attack has its recovered next hops."""
@@ -479,6 +518,7 @@ class SimulatedSwarm:
             self.route_messages += 1
             changed |= uav.table.accept(event, now)
         if changed:
+            self._last_route_change_s = now
             for record in self.attacks:
                 record.clock.update(self.tables)
             self._notify()

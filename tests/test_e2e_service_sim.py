@@ -337,6 +337,37 @@ def test_with_signing_the_signed_swarm_is_obeyed_and_an_unsigned_attacker_reject
     assert result == REJECTED and attacked == set()
 
 
+def test_a_route_wait_with_settle_stops_once_the_service_answered_every_flow():
+    # Before: `mavroute sim` waited its whole --timeout for a flow the service had already
+    # declared unreachable (or whose source it holds as attacked). With settle_s the wait
+    # ends once every flow is routed or settled without a route and nothing changed.
+    from sim.swarm import RoutesSettled
+
+    flows = picked_flows(n_flows=2)
+    ends = {x for f in flows for x in f}
+    spare = [n for n in range(1, NODES + 1) if n not in ends]
+    cut_source = (spare[0], flows[0][1])           # its source is attacked: no entry at all
+    cut_dest = (flows[1][0], spare[1])             # its destination is: UNREACHABLE at 1
+
+    async def scenario():
+        async with service_and_swarm([*flows, cut_source, cut_dest]) as (service, swarm):
+            swarm.attack(targets=[spare[0], spare[1]])
+            await swarm.wait_acked(DEADLINE_S)
+            await swarm.wait_routes(DEADLINE_S, flows, settle_s=0.5)   # routed: returns
+            loop = asyncio.get_running_loop()
+            started = loop.time()
+            with pytest.raises(RoutesSettled) as info:
+                await swarm.wait_routes(DEADLINE_S, settle_s=0.5)
+            return info.value, loop.time() - started, swarm
+
+    exc, waited_s, swarm = asyncio.run(asyncio.wait_for(scenario(), 3 * DEADLINE_S))
+    assert sorted(exc.missing) == sorted([cut_source, cut_dest]) and exc.heard > 0
+    assert waited_s < DEADLINE_S / 4
+    assert swarm.tables[cut_source[0]].entry(cut_source[1]) is None
+    assert not swarm.tables[cut_dest[0]].entry(cut_dest[1]).usable
+    assert "no route for 2 of 4 flows" in str(exc) and "for 0.5 s" in str(exc)
+
+
 def test_a_route_wait_names_the_flows_left_without_a_route_and_that_the_service_answered():
     from sim.cli import timeout_hint
     from sim.swarm import RoutesTimeout

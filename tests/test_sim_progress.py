@@ -34,7 +34,7 @@ class FakeSwarm:
         while len([line for line in self.lines if "..." in line]) == seen:
             await asyncio.sleep(0.001)
 
-    async def wait_routes(self, timeout_s):
+    async def wait_routes(self, timeout_s, settle_s=None):
         if self.route_messages >= 3:
             return
         await self._until_a_tick_was_reported()
