@@ -207,6 +207,12 @@ def timeout_hint(exc: TimeoutError, service: str) -> str:
                 "as attacked; a service keeps the UAVs attacked in an earlier run (with "
                 "--state-dir across restarts too) until `mavroute notice --restore ID`, and "
                 "its status line counts them and /api/state (--http) names them")
+    if isinstance(exc, RoutesTimeout) and exc.heartbeats:
+        return (f"mavroute serve on {address} is up ({plural(exc.heartbeats, 'HEARTBEAT')} "
+                "came in) but sent no ROUTE_NEXT_HOP: a service started with --signing-key "
+                "refuses unsigned ROUTE_FLOW, so give mavroute sim the same --signing-key "
+                "(or the service --flow); one that holds a flow's source as attacked sends it "
+                "nothing until `mavroute notice --restore ID`")
     return f"is mavroute serve listening on {address}?"
 
 

@@ -145,13 +145,15 @@ class RoutesTimeout(TimeoutError):
 
     ``heard`` is how many ROUTE_NEXT_HOP the UAVs had received: 0 means the service never
     answered; more means it answers but routed none of ``missing`` (no path, or a UAV of the
-    flow that it holds as attacked).
+    flow that it holds as attacked). ``heartbeats`` counts the service's HEARTBEATs the UAVs
+    received: with ``heard`` 0, more than none means the service is up but sent no route.
     """
 
-    def __init__(self, message: str, missing: list[Flow], heard: int):
+    def __init__(self, message: str, missing: list[Flow], heard: int, heartbeats: int = 0):
         super().__init__(message)
         self.missing = missing
         self.heard = heard
+        self.heartbeats = heartbeats
 
 
 class RoutesSettled(RoutesTimeout):
@@ -213,6 +215,8 @@ class SimulatedSwarm:
         self.attacks: list[AttackRecord] = []
         self.acks: list[AttackAck] = []
         self.route_messages = 0
+        self.service_heartbeats = 0
+        """HEARTBEATs from the service's sysid that the UAVs received."""
         self._last_route_change_s = -math.inf
         """Loop time a ROUTE_NEXT_HOP last changed a UAV's table."""
         self._truth: Topology | None = None
@@ -475,12 +479,14 @@ class SimulatedSwarm:
             left = missing()
             raise RoutesTimeout(f"timed out after {timeout_s:g} s waiting for routes: "
                                 f"{len(left)} of {plural(len(flows), 'flow')} without one "
-                                f"({_flow_list(left)})", left, self.route_messages) from None
+                                f"({_flow_list(left)})", left, self.route_messages,
+                                self.service_heartbeats) from None
         left = missing()
         if left:
             raise RoutesSettled(f"no route for {len(left)} of {plural(len(flows), 'flow')} "
                                 f"({_flow_list(left)}), and nothing new from the service for "
-                                f"{settle_s:g} s", left, self.route_messages)
+                                f"{settle_s:g} s", left, self.route_messages,
+                                self.service_heartbeats)
 
     async def wait_recovered(self, timeout_s: float = 10.0) -> AttackRecord:
         """Wait until every flow hit by the last attack has its recovered next hops."""
@@ -511,6 +517,8 @@ class SimulatedSwarm:
         changed = False
         for event in uav.codec.receive(data, addr):
             if not isinstance(event, RouteNextHop):
+                if isinstance(event, Heartbeat) and event.sysid == self.config.service_sysid:
+                    self.service_heartbeats += 1
                 continue
             if event.target_system != uav.sysid:
                 uav.misaddressed += 1

@@ -392,3 +392,25 @@ def test_a_route_wait_names_the_flows_left_without_a_route_and_that_the_service_
     silent = RoutesTimeout("timed out", [lost], heard=0)
     assert timeout_hint(silent, "udpout:127.0.0.1:14550") == \
         "is mavroute serve listening on 127.0.0.1:14550?"
+    up = RoutesTimeout("timed out", [lost], heard=0, heartbeats=3)
+    assert "is up (3 HEARTBEATs came in)" in timeout_hint(up, "udpout:127.0.0.1:14550")
+
+
+def test_a_route_wait_on_a_service_that_refused_the_unsigned_flows_heard_its_heartbeat():
+    # Before: with no ROUTE_NEXT_HOP the sim asked whether the service was listening, though
+    # its HEARTBEATs were coming in and it had refused the unsigned ROUTE_FLOW announcements.
+    from sim.cli import timeout_hint
+    from sim.swarm import RoutesTimeout
+
+    flows = picked_flows(n_flows=1)
+
+    async def scenario():
+        async with service_and_swarm(flows, service_flows=(), announce=True,
+                                     signing_key=bytes(range(32))) as (service, swarm):
+            with pytest.raises(RoutesTimeout) as info:
+                await swarm.wait_routes(2.5)
+            return info.value, service.router.counters["flows_refused"]
+
+    exc, refused = asyncio.run(asyncio.wait_for(scenario(), DEADLINE_S))
+    assert exc.heard == 0 and exc.heartbeats > 0 and refused > 0
+    assert "--signing-key" in timeout_hint(exc, "udpout:127.0.0.1:14550")
