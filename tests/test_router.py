@@ -436,6 +436,27 @@ def test_a_job_over_its_budget_raises_and_runs_again_to_the_same_result():
     assert chain(router, 1, 5) == optimum(1, 5, attacked=[3])[0]
 
 
+def test_a_job_over_its_budget_keeps_the_intact_matrix_it_built_for_its_run_again():
+    # In a flying swarm the attack job builds the intact delay matrix (the fixes moved since
+    # the last job); a run again after OverBudget, in the worker thread, starts from it.
+    from mavroute.control.recompute import OverBudget
+
+    router = make_router(flows=((1, 5), (7, 4)))
+    router.recompute_now(T0)
+    feed(router, T0 + 1, {**LAYOUT, 6: (10, 420, 100)})   # UAV 6 moved: a new geometry
+    router.receive(notice(3), GCS_ADDR, T0 + 1)
+    job = router.start_recompute(T0 + 1)
+    assert job.intact_delay_s is None
+    clock = iter(range(1000))
+    with pytest.raises(OverBudget):
+        job.run(budget_s=0.5, cpu_clock=lambda: next(clock))
+    built = job.intact_delay_s
+    assert built is not None
+    np.testing.assert_array_equal(built, job.inputs.intact_delay_s())
+    result = job.run()
+    assert result.intact_delay_s is built
+
+
 def test_only_a_built_in_learner_is_stopped_between_episodes():
     seen = []
 

@@ -239,7 +239,9 @@ class RecomputeJob:
     """A self-contained recompute: inputs copied out of the router, so it may run anywhere.
 
     ``groups`` maps each destination index to the source indices to learn, in flow order.
-    ``intact_delay_s`` is the previous job's intact matrix when ``inputs`` has its key.
+    ``intact_delay_s`` is the previous job's intact matrix when ``inputs`` has its key; else
+    :meth:`run` builds it and keeps it here (a pure function of ``inputs``), so a run again
+    after :class:`OverBudget` starts from it.
     """
 
     reason: str
@@ -293,8 +295,8 @@ class RecomputeJob:
                                      f"{budget_s * 1e3:g} ms")
                 return False
         intact = self.intact_delay_s
-        if intact is None:
-            intact = self.inputs.intact_delay_s()
+        if intact is None:  # kept, so a rerun after OverBudget does not build it again
+            intact = self.intact_delay_s = self.inputs.intact_delay_s()
         delay = priced_delay_s(self.inputs, self.measured, intact)  # every learner call shares it
         graph = None  # built once, when a Dijkstra is needed
         reason = None
