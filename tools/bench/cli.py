@@ -5,6 +5,7 @@ Benchmarks (``--only NAME``, repeatable), in the order of the issue "Scale and s
   optimality   default Sarsa(lambda) vs Dijkstra on >= 200 flows per N, before/after attack
   training     training time per flow and warm-start recovery at N = 250, vs Dijkstra
   recovery     notice -> recovered next hops of a real `mavroute serve` under the simulator
+  flying       the same with the swarm flying at 10 m/s (the world moves between the jobs)
   ingest       GLOBAL_POSITION_INT/s through the service's UDP path vs pymavlink parse_buffer
   flood        notice -> ACK of a real `mavroute serve` under a junk flood and a 64 KB
                worst-case flood from one socket, against the same without a flood
@@ -38,12 +39,13 @@ from . import scale as scale_bench
 from .learner import progress
 from .report import Section, results_markdown, summary, table, write
 
-DEFAULT_NAMES = ("optimality", "training", "recovery", "ingest", "flood", "memory", "convergence",
-                 "matched", "dijkstra")
+DEFAULT_NAMES = ("optimality", "training", "recovery", "flying", "ingest", "flood", "memory",
+                 "convergence", "matched", "dijkstra")
 """What runs without --only."""
 NAMES = DEFAULT_NAMES + ("scale",)
-SECTION_ORDER = ("Optimality", "Training time", "Recovery latency", "Ingest", "Flood", "Memory",
-                 "Convergence", "Matched convergence", "Learner vs Dijkstra", "Scale")
+SECTION_ORDER = ("Optimality", "Training time", "Recovery latency", "Recovery, flying swarm",
+                 "Ingest", "Flood", "Memory", "Convergence", "Matched convergence",
+                 "Learner vs Dijkstra", "Scale")
 DEFAULT_OUTPUT = Path(__file__).resolve().parent / "RESULTS.md"
 
 
@@ -57,6 +59,8 @@ class Plan:
     service_nodes: int = 250
     service_flows: int = 10
     trials: int = 100
+    flying_trials: int = 60
+    flying_speed_mps: float = 10.0
     ingest_nodes: int = 250
     paced_s: float = 10.0
     blast_s: float = 4.0
@@ -82,7 +86,8 @@ class Plan:
 
 
 FULL = Plan()
-QUICK = Plan(flows=20, service_nodes=20, service_flows=3, trials=3, paced_s=1.0, blast_s=1.5,
+QUICK = Plan(flows=20, service_nodes=20, service_flows=3, trials=3, flying_trials=3,
+             paced_s=1.0, blast_s=1.5,
              baseline_s=0.2, flood_nodes=20, flood_trials=2, convergence_flows=1, budget=100, scale_nodes=(20, 50),
              matched_flows=1, dijkstra_flows=10,
              scale_swarms=1, scale_flows=2)
@@ -127,6 +132,10 @@ def run(plan: Plan, want: tuple[str, ...], output_dir: Path | None = None) -> li
         found, flows = recovery.recovery_and_memory(plan.service_nodes, plan.service_flows,
                                                     plan.trials, plan.swarm_seed, want=want)
         sections += found
+    if "flying" in want:
+        sections.append(recovery.flying(plan.service_nodes, plan.service_flows,
+                                        plan.flying_trials, plan.swarm_seed,
+                                        plan.flying_speed_mps))
     if "ingest" in want:
         if flows is None or plan.ingest_nodes != plan.service_nodes:
             flows = recovery.choose_flows(plan.ingest_nodes, plan.service_flows,

@@ -137,10 +137,9 @@ def recovery_s(record) -> float | None:
 async def attack_once(swarm: SimulatedSwarm, rng: random.Random):
     """Attack one relay of a flow at random and wait for the recovery and the ACK; returns
     (the timed :class:`Trial`, the attack notice as the attacker holds it)."""
-    candidates = relays(swarm)
-    if not candidates:
-        raise RuntimeError("no UAV relays a flow: nothing to attack")
-    target = rng.choice(candidates)
+    # a flying swarm's chains change; wait (within the trial's timeout) for one to have a relay
+    await swarm.until(lambda: bool(relays(swarm)), TRIAL_TIMEOUT_S, "a UAV that relays a flow")
+    target = rng.choice(relays(swarm))
     record = swarm.attack(targets=[target])
     try:
         await swarm.wait_recovered(TRIAL_TIMEOUT_S)
@@ -172,15 +171,17 @@ async def trial(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random) -
     return result
 
 
-async def session(nodes: int, flows, trials: int, seed: int) -> dict:
-    """Start the service and the swarm, run the trials, read memory; always clean up."""
+async def session(nodes: int, flows, trials: int, seed: int, speed_mps: float = 0.0) -> dict:
+    """Start the service and the swarm (flying at ``speed_mps``; 0: static), run the trials,
+    read memory; always clean up."""
     serve = Serve(flows, status_s=1.0)
     restorer = None
     try:
         await serve.wait_listening()
         idle = serve.memory_kib()
         config = SwarmConfig(nodes=nodes, seed=seed, service=serve.endpoint,
-                             service_sysid=SERVICE_SYSID, attacker_sysid=ATTACKER_SYSID)
+                             service_sysid=SERVICE_SYSID, attacker_sysid=ATTACKER_SYSID,
+                             speed_mps=speed_mps)
         async with SimulatedSwarm(config, flows) as swarm:
             await swarm.wait_routes(ROUTES_TIMEOUT_S)
             restorer = Restorer(serve.endpoint)
@@ -211,7 +212,7 @@ async def session(nodes: int, flows, trials: int, seed: int) -> dict:
         serve.stop()
 
 
-def recovery_row(nodes: int, flows: int, m: dict) -> Row:
+def recovery_row(nodes: int, flows: int, m: dict, flying_mps: float = 0.0) -> Row:
     trials = m["trials"]
     lat = [t.latency_s for t in trials if t.latency_s is not None]
     missed = len(trials) - len(lat)
@@ -221,7 +222,9 @@ def recovery_row(nodes: int, flows: int, m: dict) -> Row:
     figure = (f"p50 {fmt(p['p50'])} ms, p90 {fmt(p['p90'])}, p99 {fmt(p['p99'])}, max "
               f"{fmt(p['max'])} over {len(trials)} notices ({missed} not recovered within "
               f"{TRIAL_TIMEOUT_S:g} s)")
-    return Row(f"recovery N={nodes}, {flows} flows", figure,
+    name = f"recovery N={nodes}, {flows} flows" + (f", flying {flying_mps:g} m/s"
+                                                    if flying_mps else "")
+    return Row(name, figure,
                f"p50 <= {P50_TARGET_MS:g} ms, p99 <= {P99_TARGET_MS:g} ms", ok,
                f"p50 / p50 notice->ACK round trip = {fmt(p['p50'] / acks['p50'])} "
                f"(ACK p50 {fmt(acks['p50'])} ms)")
@@ -309,3 +312,37 @@ def recovery_and_memory(nodes: int = 250, n_flows: int = 10, trials: int = 100,
         sections.append(Section("Memory", [memory_row(nodes, len(flows), m)],
                                 "" if "recovery" in want else detail(nodes, flows, m), elapsed))
     return sections, flows
+
+
+def flying(nodes: int = 250, n_flows: int = 10, trials: int = 60, seed: int = 0,
+           speed_mps: float = 10.0) -> Section:
+    """The recovery benchmark with the swarm flying: the world moves between the jobs."""
+    start = time.monotonic()
+    quiet_refusals()
+    flows = choose_flows(nodes, n_flows, seed)
+    progress(f"recovery, flying: mavroute serve + SimulatedSwarm N={nodes} at {speed_mps:g} m/s, "
+             f"{trials} attack trials")
+    m = asyncio.run(session(nodes, flows, trials, seed, speed_mps))
+    trials_ = m["trials"]
+    lat = percentiles_ms([t.latency_s for t in trials_ if t.latency_s is not None])
+    learn = percentiles_ms([x / 1e3 for x in m["recompute_ms"]])
+    text = "\n".join([
+        f"The recovery benchmark above with every UAV flying at {speed_mps:g} m/s (the "
+        f"simulator's random waypoints), the same service, flows and trials otherwise: "
+        f"{len(trials_)} trials, {sum(t.hit_flows for t in trials_)} flows hit.",
+        "",
+        "| ms | p50 | p90 | p99 | max |",
+        "|---|---|---|---|---|",
+        "| notice -> last recovered ROUTE_NEXT_HOP | " + " | ".join(
+            fmt(lat[k]) for k in ("p50", "p90", "p99", "max")) + " |",
+        "| attack recompute job (service log) | " + " | ".join(
+            fmt(learn[k]) for k in ("p50", "p90", "p99", "max")) + " |",
+        "",
+        "The fixes move between two jobs, so an attack job builds the delay matrix afresh "
+        "instead of masking the previous one, and its warm start comes from Q-values learned "
+        "on delays that have changed since, which the certificate repairs episode by episode; "
+        f"a job past the {INLINE_BUDGET_S * 1e3:g} ms inline budget finishes in the worker "
+        f"thread. Simulator ticks late: {m['late_ticks']}; service exit status {m['exit']}.",
+    ])
+    return Section("Recovery, flying swarm", [recovery_row(nodes, len(flows), m, speed_mps)],
+                   text, time.monotonic() - start)
