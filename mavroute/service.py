@@ -12,7 +12,9 @@ time between it and the world:
   usually cuts one or two) with the built-in learner first runs on the event loop within
   :data:`INLINE_BUDGET_S` of CPU time, which spares the two thread hand-offs on the way to
   the recovered routes; one that needs more is abandoned there and run in the worker thread
-  (ingestion waits at most the budget and one episode);
+  (ingestion waits at most the budget and one episode), and one whose fixes moved since the
+  last job (a flying swarm) goes there at once, since building the geometry and the delay
+  matrix takes most of the budget;
 - one task sleeps until the engine's next deadline (timeouts, link check, debounce, repeats,
   refresh), the tlog flush or the status line, or until ingestion brings a deadline forward;
 - with ``state_dir``, one task saves the state (:mod:`mavroute.state`) after every change that
@@ -152,6 +154,8 @@ class RoutingService:
         ``handler_errors`` (events dropped by an internal error), ``recompute_failed``,
         ``recomputes_inline`` (small recomputes done on the event loop),
         ``recomputes_over_budget`` (small ones moved to the worker thread),
+        ``recomputes_new_geometry`` (small ones run in the worker thread at once because the
+        fixes moved since the last job: they build the geometry),
         ``timer_errors``, ``tlog_unrecorded``, ``tlog_failed`` (a tlog write refused: recording
         stopped), and with a state directory ``state_saves``,
         ``state_save_failed`` (state.json refused: the ACKs it holds wait), ``q_saves``,
@@ -555,11 +559,15 @@ class RoutingService:
         return await asyncio.get_running_loop().run_in_executor(self._executor, fn)
 
     async def _run_job(self, job: RecomputeJob):
-        """Run ``job``: on the event loop within :attr:`inline_budget_s` when it is small and
-        its learner can be stopped between episodes, else (or once over budget) in the
-        worker thread."""
-        if (self._executor is not None and self.inline_budget_s > 0 and job.interruptible
-                and len(job.flows) <= INLINE_MAX_FLOWS and job.drift is None):
+        """Run ``job``: on the event loop within :attr:`inline_budget_s` when it is small, its
+        learner can be stopped between episodes and the node table's geometry is current,
+        else (or once over budget) in the worker thread. A job that must build the geometry
+        (the fixes moved since the last one) goes to the worker at once: the geometry and
+        the delay matrix alone take most of the budget, and the geometry stays off the loop."""
+        where = job_placement(job, self.inline_budget_s, self._executor is not None)
+        if where == NEW_GEOMETRY:
+            self.counters["recomputes_new_geometry"] += 1
+        elif where == INLINE:
             try:
                 result = job.run(budget_s=self.inline_budget_s)
             except OverBudget:
@@ -785,6 +793,25 @@ async def serve(config: ServiceConfig, stop: asyncio.Event | None = None) -> Rou
 
 HEAP_MMAP_THRESHOLD_BYTES = 32 << 20
 HEAP_TRIM_THRESHOLD_BYTES = 64 << 20
+
+
+INLINE, WORKER, NEW_GEOMETRY = "inline", "worker", "worker: new geometry"
+"""Where :func:`job_placement` runs a recompute job."""
+
+
+def job_placement(job: RecomputeJob, inline_budget_s: float, worker: bool) -> str:
+    """Where the service runs ``job``: :data:`INLINE` (on the event loop, within
+    ``inline_budget_s`` of CPU, then in the worker if over it), or in the worker thread at
+    once: :data:`NEW_GEOMETRY` for a small job whose fixes moved since the last job (it would
+    build the geometry and the delay matrix, most of the budget, on the loop) and
+    :data:`WORKER` for the rest (many flows, a drift check, a learner that cannot be stopped
+    between episodes), and for every job when there is no worker thread (the service then
+    runs it where it is, unbudgeted)."""
+    small = (worker and inline_budget_s > 0 and job.interruptible
+             and len(job.flows) <= INLINE_MAX_FLOWS and job.drift is None)
+    if not small:
+        return WORKER
+    return NEW_GEOMETRY if job.inputs.geometry is None else INLINE
 
 
 def keep_freed_heap(mmap_threshold_bytes: int = HEAP_MMAP_THRESHOLD_BYTES,

@@ -457,6 +457,31 @@ def test_a_job_over_its_budget_keeps_the_intact_matrix_it_built_for_its_run_agai
     assert result.intact_delay_s is built
 
 
+def test_a_small_job_whose_fixes_moved_is_placed_in_the_worker_at_once():
+    # The service tries a small recovery on its event loop, except when the fixes moved since
+    # the last job: then it would build the geometry there (most of the budget), so the job
+    # goes to the worker thread at once. No worker thread, or no budget: as before.
+    from mavroute.service import INLINE, NEW_GEOMETRY, WORKER, job_placement
+
+    def attack_job(moved):
+        router = make_router(flows=((1, 5), (7, 4)))        # 1-3-4-5 and 7-2-4
+        router.recompute_now(T0)
+        if moved:
+            feed(router, T0 + 1, {**LAYOUT, 6: (1, 401, 100)})   # 1.4 m: the same links
+        router.receive(notice(3), GCS_ADDR, T0 + 1)        # cuts 1 -> 5 only
+        return router.start_recompute(T0 + 1)
+
+    still, moved = attack_job(False), attack_job(True)
+    assert still.flows == moved.flows == ((1, 5),)
+    assert still.inputs.geometry is not None and moved.inputs.geometry is None
+    assert job_placement(still, 0.005, worker=True) == INLINE
+    assert job_placement(moved, 0.005, worker=True) == NEW_GEOMETRY
+    for job in (still, moved):
+        assert job_placement(job, 0.005, worker=False) == WORKER   # run where it is
+        assert job_placement(job, 0.0, worker=True) == WORKER      # inline runs turned off
+    assert moved.run().learned[(1, 5)].path == optimum(1, 5, attacked=[3])[0]
+
+
 def test_only_a_built_in_learner_is_stopped_between_episodes():
     seen = []
 
