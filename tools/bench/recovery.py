@@ -241,6 +241,14 @@ def memory_row(nodes: int, flows: int, m: dict) -> Row:
                f"({fmt(idle_mb)} MB)")
 
 
+def percentile_table(rows: list[tuple[str, dict]]) -> list[str]:
+    """Markdown lines of a table of p50 / p90 / p99 / max in ms, one row per (label,
+    :func:`~tools.bench.report.percentiles_ms`)."""
+    keys = ("p50", "p90", "p99", "max")
+    return ["| ms | p50 | p90 | p99 | max |", "|---|---|---|---|---|"] + [
+        f"| {label} | " + " | ".join(fmt(p[k]) for k in keys) + " |" for label, p in rows]
+
+
 def detail(nodes: int, flows, m: dict) -> str:
     trials = m["trials"]
     lat = percentiles_ms([t.latency_s for t in trials if t.latency_s is not None])
@@ -256,14 +264,10 @@ def detail(nodes: int, flows, m: dict) -> str:
         f"{RESTORER_SYSID}. {len(trials)} trials, {hit} flows hit in all, {unreachable} "
         f"declared unreachable.",
         "",
-        "| ms | p50 | p90 | p99 | max |",
-        "|---|---|---|---|---|",
-        "| notice -> last recovered ROUTE_NEXT_HOP | " + " | ".join(
-            fmt(lat[k]) for k in ("p50", "p90", "p99", "max")) + " |",
-        "| notice -> ROUTE_ATTACK_ACK | " + " | ".join(
-            fmt(ack[k]) for k in ("p50", "p90", "p99", "max")) + " |",
-        "| attack recompute job: delay matrix and learner (service log) | " + " | ".join(
-            fmt(learn[k]) for k in ("p50", "p90", "p99", "max")) + " |",
+        *percentile_table([("notice -> last recovered ROUTE_NEXT_HOP", lat),
+                           ("notice -> ROUTE_ATTACK_ACK", ack),
+                           ("attack recompute job: delay matrix and learner (service log)",
+                            learn)]),
         "",
         f"CPU while the swarm flies, before the attacks: service "
         f"{m['quiet']['service']:.2f} CPU-s/s, simulator {m['quiet']['sim']:.2f} CPU-s/s. "
@@ -331,12 +335,8 @@ def flying(nodes: int = 250, n_flows: int = 10, trials: int = 60, seed: int = 0,
         f"simulator's random waypoints), the same service, flows and trials otherwise: "
         f"{len(trials_)} trials, {sum(t.hit_flows for t in trials_)} flows hit.",
         "",
-        "| ms | p50 | p90 | p99 | max |",
-        "|---|---|---|---|---|",
-        "| notice -> last recovered ROUTE_NEXT_HOP | " + " | ".join(
-            fmt(lat[k]) for k in ("p50", "p90", "p99", "max")) + " |",
-        "| attack recompute job (service log) | " + " | ".join(
-            fmt(learn[k]) for k in ("p50", "p90", "p99", "max")) + " |",
+        *percentile_table([("notice -> last recovered ROUTE_NEXT_HOP", lat),
+                           ("attack recompute job (service log)", learn)]),
         "",
         "The fixes move between two jobs, so an attack job builds the delay matrix afresh "
         "instead of masking the previous one, and its warm start comes from Q-values learned "
