@@ -500,10 +500,9 @@ class Router:
         """When the next exploring re-push is due: every :data:`DEFAULT_EXPLORE_S` with
         ``explore`` > 0 while some flow has a pushed path; None otherwise (nothing to explore
         from, so no deadline)."""
-        if self.config.explore <= 0:
+        if self.config.explore <= 0 or next(self._pushed_paths(), None) is None:
             return None
-        pushed = any(f.computed and f.path is not None for f in self.flows.values())
-        return self._next_explore_s if pushed else None
+        return self._next_explore_s
 
     @property
     def cost_version(self) -> int:
@@ -552,8 +551,12 @@ class Router:
 
     def _priced(self) -> dict[Flow, list[int]]:
         """The flows with a pushed path, and the path: what a drift check prices."""
-        return {f.key: path for f in self.flows.values() if f.computed
-                and (path := f.path) is not None}
+        return dict(self._pushed_paths())
+
+    def _pushed_paths(self):
+        """(flow, pushed path) of each flow that has one, lazily (the first one is cheap)."""
+        return ((f.key, path) for f in self.flows.values()
+                if f.computed and (path := f.path) is not None)
 
     def path_delay_s(self, flow: Flow, now: float) -> float:
         """The delay of ``flow``'s pushed path on the swarm as it is at ``now`` (positions,
