@@ -45,7 +45,6 @@ stable but not certified, and the rule names (0, 2) for repair:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -141,17 +140,14 @@ elements cost more than the loop."""
 def _underestimated_few(q_values: np.ndarray, mdp: RoutingMDP, gamma: float, tol: float,
                         states: np.ndarray, cols: np.ndarray) -> list[tuple[int, int]]:
     """:func:`_underestimated_many` pair by pair: the same floats, the same order."""
-    destination, delay_s, free_last = mdp.destination, mdp.delay_s, mdp.last_hop_free
     needed = sorted(set(cols.tolist()))
     best_next = dict(zip(needed, q_values[needed].max(axis=1).tolist()))
-    if destination in best_next:
-        best_next[destination] = 0.0                # terminal
+    if mdp.destination in best_next:
+        best_next[mdp.destination] = 0.0            # terminal
     hops = mdp.hops_to_go
+    rewards = mdp.rewards_of(states, cols).tolist()
     low = []
-    for s, a in zip(states.tolist(), cols.tolist()):
-        r = -REWARD_SCALE * float(delay_s[s, a])      # as RoutingMDP.rewards_of
-        if free_last and a == destination and math.isfinite(r):
-            r = 0.0
+    for s, a, r in zip(states.tolist(), cols.tolist(), rewards):
         if r + gamma * best_next[a] - float(q_values[s, a]) > tol:
             low.append((float(hops[a]), s, a))
     low.sort(key=lambda pair: pair[:2])         # stable: ties keep the row-by-row order
