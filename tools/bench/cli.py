@@ -133,9 +133,11 @@ def run(plan: Plan, want: tuple[str, ...], output_dir: Path | None = None) -> li
                                                     plan.trials, plan.swarm_seed, want=want)
         sections += found
     if "flying" in want:
-        sections.append(recovery.flying(plan.service_nodes, plan.service_flows,
-                                        plan.flying_trials, plan.swarm_seed,
-                                        plan.flying_speed_mps))
+        if flows is None:
+            flows = recovery.choose_flows(plan.service_nodes, plan.service_flows,
+                                          plan.swarm_seed)
+        sections.append(recovery.flying(plan.service_nodes, flows, plan.flying_trials,
+                                        plan.swarm_seed, plan.flying_speed_mps))
     if "ingest" in want:
         if flows is None or plan.ingest_nodes != plan.service_nodes:
             flows = recovery.choose_flows(plan.ingest_nodes, plan.service_flows,

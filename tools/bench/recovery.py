@@ -318,31 +318,31 @@ def recovery_and_memory(nodes: int = 250, n_flows: int = 10, trials: int = 100,
     return sections, flows
 
 
-def flying(nodes: int = 250, n_flows: int = 10, trials: int = 60, seed: int = 0,
+def flying(nodes: int, flows, trials: int = 60, seed: int = 0,
            speed_mps: float = 10.0) -> Section:
-    """The recovery benchmark with the swarm flying: the world moves between the jobs."""
+    """The recovery benchmark on ``flows`` with the swarm flying: the world moves between
+    the jobs."""
     start = time.monotonic()
     quiet_refusals()
-    flows = choose_flows(nodes, n_flows, seed)
     progress(f"recovery, flying: mavroute serve + SimulatedSwarm N={nodes} at {speed_mps:g} m/s, "
              f"{trials} attack trials")
     m = asyncio.run(session(nodes, flows, trials, seed, speed_mps))
-    trials_ = m["trials"]
-    lat = percentiles_ms([t.latency_s for t in trials_ if t.latency_s is not None])
+    results = m["trials"]
+    lat = percentiles_ms([t.latency_s for t in results if t.latency_s is not None])
     learn = percentiles_ms([x / 1e3 for x in m["recompute_ms"]])
     text = "\n".join([
         f"The recovery benchmark above with every UAV flying at {speed_mps:g} m/s (the "
-        f"simulator's random waypoints), the same service, flows and trials otherwise: "
-        f"{len(trials_)} trials, {sum(t.hit_flows for t in trials_)} flows hit.",
+        f"simulator's random waypoints), the same service and flows: {len(results)} trials, "
+        f"{sum(t.hit_flows for t in results)} flows hit.",
         "",
         *percentile_table([("notice -> last recovered ROUTE_NEXT_HOP", lat),
                            ("attack recompute job (service log)", learn)]),
         "",
-        "The fixes move between two jobs, so an attack job builds the delay matrix afresh "
-        "instead of masking the previous one, and its warm start comes from Q-values learned "
-        "on delays that have changed since, which the certificate repairs episode by episode; "
-        f"a job past the {INLINE_BUDGET_S * 1e3:g} ms inline budget finishes in the worker "
-        f"thread. Simulator ticks late: {m['late_ticks']}; service exit status {m['exit']}.",
+        "The fixes move between two jobs, so an attack job builds the geometry and the delay "
+        "matrix afresh instead of masking the previous one, in the worker thread "
+        "(`mavroute.service.job_placement`), and its warm start comes from Q-values learned "
+        "on delays that have changed since, which the certificate repairs episode by episode. "
+        f"Simulator ticks late: {m['late_ticks']}; service exit status {m['exit']}.",
     ])
     return Section("Recovery, flying swarm", [recovery_row(nodes, len(flows), m, speed_mps)],
                    text, time.monotonic() - start)
