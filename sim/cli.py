@@ -131,7 +131,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=positive_float, default=15.0, metavar="S",
                    help="deadline for the first routes and for recovery (default 15); the "
                         "route wait ends sooner once the service has answered every flow, "
-                        "some with no route, and sent nothing new for 2 s")
+                        "some with no route, and sent nothing new for "
+                        f"{Timeline.route_settle_s:g} s")
     p.add_argument("--attacker-sysid", type=positive_int, default=defaults.attacker_sysid,
                    help=f"sysid of the attack notifier (default {defaults.attacker_sysid})")
     p.add_argument("--service-sysid", type=positive_int, default=defaults.service_sysid,
