@@ -38,6 +38,17 @@ class LogLimiter:
         """Records not logged so far, over every key."""
         self._keys: OrderedDict[Hashable, list] = OrderedDict()  # key -> [last logged s, skipped]
 
+    def __len__(self) -> int:
+        """Keys remembered, at most ``max_keys``.
+
+        >>> limiter = LogLimiter(logging.getLogger("doctest"), max_keys=2)
+        >>> _ = [limiter.log(logging.DEBUG - 1, k, 0.0, "x") for k in range(3)]  # disabled
+        >>> _ = [limiter.log(logging.WARNING, k, 0.0, "x %d", k) for k in range(3)]
+        >>> len(limiter)
+        2
+        """
+        return len(self._keys)
+
     def log(self, level: int, key: Hashable, now: float, msg: str, *args,
             exc_info: bool = False) -> bool:
         """Log ``msg % args`` unless ``key`` was logged less than ``interval_s`` ago.

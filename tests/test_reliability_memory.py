@@ -22,6 +22,7 @@ from mavroute.control.notices import NOTICE_MEMORY
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport
 from mavroute.link.transport import MAX_PEERS
+from mavroute.logutil import MAX_KEYS, LogLimiter
 
 pytestmark = pytest.mark.loopback
 
@@ -89,10 +90,13 @@ def heap_bytes() -> int:
     """Traced heap, without the topology's numpy matrices (they live in the fixed 254-slot
     space and one may be mid-recompute at either measurement) and without log records, which
     pytest's capture keeps for the report (on a loaded machine UAVs time out and warn while
-    the datagrams are fed; a running service keeps no record)."""
+    the datagrams are fed; a running service keeps no record), nor the rate limiters' keys
+    and messages that go with them (each limiter keeps at most MAX_KEYS keys: asserted in
+    :func:`assert_bounded`)."""
     snapshot = tracemalloc.take_snapshot().filter_traces([
         tracemalloc.Filter(False, "*/topology.py"), tracemalloc.Filter(False, "*/numpy/*"),
-        tracemalloc.Filter(False, "*/logging/*"), tracemalloc.Filter(False, "*/_pytest/*")])
+        tracemalloc.Filter(False, "*/logging/*"), tracemalloc.Filter(False, "*/_pytest/*"),
+        tracemalloc.Filter(False, "*/mavroute/logutil.py")])
     return sum(stat.size for stat in snapshot.statistics("filename"))
 
 
@@ -108,6 +112,10 @@ def assert_bounded(service) -> None:
     assert len(router.tables) <= MAX_FLOWS and len(router.q_destinations()) <= MAX_FLOWS
     assert len(router.reports) <= router.reports.maxlen
     assert service.held_acks == 0  # no state dir: nothing waits
+    limiters = [v for owner in (service, service.engine, router, router.notices, swarm, codec,
+                                service.endpoint)
+                for v in vars(owner).values() if isinstance(v, LogLimiter)]
+    assert len(limiters) >= 5 and all(len(limiter) <= MAX_KEYS for limiter in limiters)
 
 
 @pytest.mark.parametrize("keyed", [False, True], ids=["unsigned", "signed"])
