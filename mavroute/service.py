@@ -123,6 +123,20 @@ class AnchoredClock:
         return self._monotonic() + self._offset_s
 
 
+async def wait_event(event: asyncio.Event, timeout_s: float | None) -> bool:
+    """Wait until ``event`` is set or ``timeout_s`` passed (None: no limit); True if set.
+
+    Not ``asyncio.wait_for``: on Python 3.11 it swallows a cancellation that arrives as the
+    event is set, and a task that loops on it then never stops.
+    """
+    try:
+        async with asyncio.timeout(timeout_s):
+            await event.wait()
+    except TimeoutError:
+        return False
+    return True
+
+
 class RoutingService:
     """The MAVLink routing service on one UDP port.
 
@@ -642,11 +656,7 @@ class RoutingService:
             at = max(due, last_step + cfg.tick_s)
             if at > now:
                 self._timer_wake.clear()
-                try:
-                    await asyncio.wait_for(self._timer_wake.wait(),
-                                           None if math.isinf(at) else at - now)
-                except TimeoutError:
-                    pass
+                await wait_event(self._timer_wake, None if math.isinf(at) else at - now)
                 continue  # a wake may have brought a deadline forward: look again
             last_step = now
             try:

@@ -30,6 +30,7 @@ from mavroute.link.events import (
 from mavroute.link.tlog import read_tlog
 from mavroute.link.transport import open_udp
 from mavroute.rl import learn_route
+from mavroute.service import wait_event
 
 pytestmark = pytest.mark.loopback
 
@@ -332,6 +333,32 @@ def test_a_small_recompute_runs_on_the_loop_within_its_budget_else_in_the_worker
 
 
 # --- supervision: a task that dies is logged at once and restarted, or stops the service ---
+
+
+def test_a_task_waiting_on_its_wake_stops_when_cancelled_as_the_wake_is_set():
+    """The service's loops wait on an event with a timeout; a stop that cancels them in the
+    loop step that sets the event must still end them (asyncio.wait_for on 3.11 does not)."""
+    async def body():
+        wake = asyncio.Event()
+        waits = 0
+
+        async def loop():
+            nonlocal waits
+            while True:
+                await wait_event(wake, 10.0)
+                wake.clear()
+                waits += 1
+
+        task = asyncio.create_task(loop())
+        await asyncio.sleep(0)
+        wake.set()
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await asyncio.wait_for(task, 2.0)
+        assert waits == 0
+        assert await wait_event(asyncio.Event(), 0.01) is False
+
+    run(body())
 
 
 def test_a_task_that_dies_is_logged_at_once_and_restarted(caplog):
