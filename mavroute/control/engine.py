@@ -39,6 +39,7 @@ from ..topology import NetworkParams
 from .flows import DEFAULT_MAX_FLOWS, Flow
 from .nodes import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS, NodeTable
 from .outgoing import Outgoing
+from .prepared import DEFAULT_PREPARED_RECOVERIES
 from .recompute import RecomputeJob, RecomputeReport, RecomputeResult
 from .view import RecomputeLog
 from .router import (
@@ -137,6 +138,9 @@ class ServiceConfig:
     explore: float = 0.0
     """``--explore``: with ``--learning online``, the most fraction of pushes that may send a
     flow over a non-greedy next hop."""
+    prepared_recoveries: int = DEFAULT_PREPARED_RECOVERIES
+    """``--prepare``: relays whose recovery is learned before an attack on them, in the
+    worker thread while nothing else is due (0: none; :mod:`mavroute.control.prepared`)."""
 
     def router_config(self) -> RouterConfig:
         return RouterConfig(sysid=self.sysid, compid=self.compid, algorithm=self.algorithm,
@@ -146,7 +150,8 @@ class ServiceConfig:
                             signing_required=self.signing_key is not None,
                             drift_check_s=self.drift_check_s, drift_ratio=self.drift_ratio,
                             drift_min_excess_s=self.drift_min_excess_s,
-                            learning=self.learning, explore=self.explore)
+                            learning=self.learning, explore=self.explore,
+                            prepared_recoveries=self.prepared_recoveries)
 
     def network_params(self) -> NetworkParams:
         return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m)
@@ -352,6 +357,18 @@ class Engine:
     def complete_report(self, result: RecomputeResult) -> RecomputeReport | None:
         """Add the optimality gap to the job's report and log it (after the send)."""
         return self.router.complete_report(result)
+
+    def next_preparation(self, now: float) -> RecomputeJob | None:
+        """A recovery to learn before its notice, or None (:meth:`Router.next_preparation`)."""
+        return self.router.next_preparation(now)
+
+    def keep_prepared(self, job: RecomputeJob, result: RecomputeResult, now: float) -> bool:
+        """Keep a prepared recovery (:meth:`Router.keep_prepared`)."""
+        return self.router.keep_prepared(job, result, now)
+
+    def take_prepared(self, job: RecomputeJob, now: float) -> RecomputeResult | None:
+        """The prepared result of the job just started, or None (:meth:`Router.take_prepared`)."""
+        return self.router.take_prepared(job, now)
 
     def abandon(self, job: RecomputeJob) -> None:
         """Forget an in-flight job that failed; its flows stay due."""

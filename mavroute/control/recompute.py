@@ -133,12 +133,25 @@ class RecomputeReport:
     """Time the job took to learn (the optimality gap is measured apart)."""
     updates: int
     """ROUTE_NEXT_HOP messages produced (before address lookup)."""
+    prepared_age_s: float | None = None
+    """Learned this long before the notice (:mod:`mavroute.control.prepared`): ``compute_s``
+    was spent then, not after it; None: learned after it."""
+    prepared_exact: bool = True
+    """The prepared job had the same costs as the notice's (else those of then)."""
+
+    @property
+    def prepared(self) -> bool:
+        return self.prepared_age_s is not None
 
     @property
     def line(self) -> str:
         """``route v7 attack on 12: 3.1 ms, 4 updates | 1->5 1-3-5 412.3us (...) | ...``"""
-        parts = [f"route v{self.route_version} {self.reason}: {self.compute_s * 1e3:.1f} ms, "
-                 f"{plural(self.updates, 'update')}"]
+        when = ""
+        if self.prepared:
+            when = (f" (prepared {self.prepared_age_s:.2f} s before the notice"
+                    f"{'' if self.prepared_exact else ', on the delays of then'})")
+        parts = [f"route v{self.route_version} {self.reason}: {self.compute_s * 1e3:.1f} ms"
+                 f"{when}, {plural(self.updates, 'update')}"]
         parts += [f.describe() for f in self.flows]
         return " | ".join(parts)
 
@@ -224,6 +237,18 @@ class RecomputeResult:
     """False for a drift check that found no drift: nothing was learned, nothing to install."""
     reason: str | None = None
     """The reason of the report when it is not the job's (a drift check that drifted)."""
+    prepared_age_s: float | None = None
+    """Computed this long before the job started, for a job of the same structure
+    (:mod:`mavroute.control.prepared`); None: computed by the job."""
+    prepared_exact: bool = True
+    """... and of the same costs."""
+    intact_key: tuple | None = None
+    """The delay-inputs key ``intact_delay_s`` is of, when not the job's (prepared on other
+    queues)."""
+
+    @property
+    def prepared(self) -> bool:
+        return self.prepared_age_s is not None
 
     def measure_optimum(self) -> dict[int, np.ndarray]:
         """One Dijkstra per destination on the job's graph, for the optimality gap. Pure."""

@@ -38,6 +38,7 @@ state.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import Counter, deque
@@ -68,6 +69,7 @@ from .measured import MeasuredDelays
 from .nodes import NodeTable
 from .notices import Notices
 from .outgoing import Outgoing
+from .prepared import DEFAULT_PREPARED_RECOVERIES, PreparedRecoveries, cost_key
 from .recompute import (
     DIJKSTRA,
     DriftCheck,
@@ -151,6 +153,9 @@ class RouterConfig:
     online_params: object | None = None
     """Online only: a :class:`mavroute.rl.online.OnlineParams` (None: its defaults with
     ``explore``)."""
+    prepared_recoveries: int = DEFAULT_PREPARED_RECOVERIES
+    """Relays whose recovery may be learned before an attack on them (0: none;
+    :mod:`mavroute.control.prepared`)."""
 
     def __post_init__(self):
         if self.learning not in LEARNING_MODES:
@@ -257,6 +262,8 @@ class Router:
         link change and a restore is one."""
         self._intact: tuple[tuple[int, int], np.ndarray] | None = None
         """(delay-inputs key, intact delay matrix) of the last job, reused while it holds."""
+        self.prepared = PreparedRecoveries(config.prepared_recoveries, 2 * config.drift_check_s)
+        """Recoveries learned before the notice, for the current route version."""
         self._warnings = LogLimiter(logger)
         self._handlers = {
             PositionReport: self._on_position, Heartbeat: self._on_heartbeat,
@@ -655,8 +662,15 @@ class Router:
 
     def _start_job(self, now: float, todo: list[FlowState], recovered: set[Flow], reason: str,
                    full: bool, drift: DriftCheck | None = None) -> RecomputeJob:
-        schedule = self.schedule
-        inputs = self.nodes.delay_inputs(now)  # the geometry goes with it when cached
+        job = self._build_job(now, todo, recovered, reason, full, drift)
+        self.schedule.in_flight = job
+        return job
+
+    def _build_job(self, now: float, todo: list[FlowState], recovered: set[Flow], reason: str,
+                   full: bool, drift: DriftCheck | None = None, inputs=None) -> RecomputeJob:
+        """The job for ``todo`` on ``inputs`` (default: the node table at ``now``)."""
+        if inputs is None:
+            inputs = self.nodes.delay_inputs(now)  # the geometry goes with it when cached
         groups: dict[int, list[int]] = {}
         for f in todo:
             groups.setdefault(slot(f.destination), []).append(slot(f.source))
@@ -668,11 +682,63 @@ class Router:
         learn = self._learn
         if self.online is not None and recovered:  # a recovery from an attack never explores
             learn = partial(self.online.route, explore=False)
-        job = RecomputeJob(reason, inputs, groups, warm, frozenset(recovered), full,
-                           learn, intact, drift, self._interruptible,
-                           measured=self.measured.costs(now))
-        schedule.in_flight = job
-        return job
+        return RecomputeJob(reason, inputs, groups, warm, frozenset(recovered), full,
+                            learn, intact, drift, self._interruptible,
+                            measured=self.measured.costs(now))
+
+    # --- recoveries prepared before the notice (mavroute.control.prepared) -----------------
+
+    def next_preparation(self, now: float) -> RecomputeJob | None:
+        """The recovery job an attack on one more relay alone would start now, to run before
+        any notice; None when there is none to prepare: a job is due or in flight, the
+        fixes moved since the last job (its geometry would have to be built), the learner is
+        the online one or an injected one (it may keep state), or every relay was tried in
+        this round (:class:`~mavroute.control.prepared.PreparedRecoveries`).
+
+        Relays come in order of the flows they carry, most first, then sysid.
+        """
+        if (self.prepared.limit <= 0 or not self._interruptible or not self.flows
+                or self.busy or self.schedule.wake or self._intact is None or self.due(now)):
+            return None
+        inputs = self.nodes.delay_inputs(now)
+        if inputs.geometry is None or inputs.key[0] != self._intact[0][0]:
+            return None
+        carried: Counter[int] = Counter()
+        ends = {n for key in self.flows for n in key}
+        for _, path in self._pushed_paths():
+            carried.update(n for n in path[1:-1] if n not in ends)
+        relays = sorted(carried, key=lambda n: (-carried[n], n))
+        costs = cost_key(inputs, self.measured.costs(now))
+        target = self.prepared.next_target(self._prepared_basis(), relays, costs, now)
+        if target is None:
+            return None
+        todo = [f for f in self.flows.values() if f.path is not None and target in f.path]
+        attacked = tuple(sorted({*inputs.attacked_slots, slot(target)}))
+        inputs = dataclasses.replace(inputs, attacked_slots=attacked)
+        return self._build_job(now, todo, {f.key for f in todo}, f"attack on {target}",
+                               len(todo) == len(self.flows), inputs=inputs)
+
+    def keep_prepared(self, job: RecomputeJob, result: RecomputeResult, now: float) -> bool:
+        """Keep the result of a job from :meth:`next_preparation`, finished at ``now``;
+        False when a job was installed since (it is dropped)."""
+        kept = self.prepared.keep(job, result, self._prepared_basis(), now)
+        if kept:
+            self.counters["recoveries_prepared"] += 1
+        return kept
+
+    def _prepared_basis(self) -> tuple:
+        """What every job starts from now: (route version, geometry version of the last job)."""
+        return self.route_version, None if self._intact is None else self._intact[0][0]
+
+    def take_prepared(self, job: RecomputeJob, now: float) -> RecomputeResult | None:
+        """The prepared result of the job just started at ``now``, if one has its structure
+        (then the job need not run); every prepared result is dropped either way."""
+        result = self.prepared.take(job, now)
+        if result is not None:
+            self.counters["recoveries_from_prepared"] += 1
+            if not result.prepared_exact:
+                self.counters["recoveries_from_prepared_on_older_costs"] += 1
+        return result
 
     def finish_recompute(self, result: RecomputeResult, now: float) -> list[Outgoing]:
         """Install a finished job: Q-tables, paths, one new route_version, and the updates.
@@ -686,7 +752,7 @@ class Router:
         if job is not self.schedule.in_flight:
             raise ValueError("finish_recompute got a job this router did not start")
         self.schedule.in_flight = None
-        self._intact = (job.inputs.key, result.intact_delay_s)
+        self._intact = (result.intact_key or job.inputs.key, result.intact_delay_s)
         self.nodes.adopt_geometry(job.inputs.key[0], job.inputs.link_geometry())
         if not result.drifted:  # a drift check that found every pushed path close enough
             if self.schedule.drift_requested or self._due_flows(now)[0]:
@@ -732,7 +798,8 @@ class Router:
         self.counters["recomputes"] += 1
         self.state_version += 1
         report = RecomputeReport(version, result.reason or job.reason, tuple(results),
-                                 result.compute_s, len(updates))
+                                 result.compute_s, len(updates), result.prepared_age_s,
+                                 result.prepared_exact)
         self.reports.append(report)
         result.report = report
         if result.optimum_s is not None:
@@ -764,7 +831,8 @@ class Router:
             if state is not None and self.route_version == report.route_version:
                 state.optimal_delay_s = optimal_s
         complete = RecomputeReport(report.route_version, report.reason, tuple(flows),
-                                   report.compute_s, report.updates)
+                                   report.compute_s, report.updates, report.prepared_age_s,
+                                   report.prepared_exact)
         for k in range(len(self.reports) - 1, -1, -1):
             if self.reports[k] is report:
                 self.reports[k] = complete
@@ -779,7 +847,7 @@ class Router:
         """Start, run and finish every due recompute here and now (replay and tests)."""
         out: list[Outgoing] = []
         while (job := self.start_recompute(now)) is not None:
-            result = job.run()
+            result = self.take_prepared(job, now) or job.run()
             result.measure_optimum()
             out += self.finish_recompute(result, now)
         return out

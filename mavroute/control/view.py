@@ -234,7 +234,8 @@ def render_metrics(engine, now: float) -> str:
     """The engine's counters in Prometheus' text exposition format (``/metrics``).
 
     Every name has the ``mavroute_`` prefix: datagrams in, messages out, drops by ``reason``,
-    notices by ``result``, recomputes, the recompute duration histogram, live and attacked
+    notices by ``result``, recomputes, recoveries prepared before their notice and those
+    used, the recompute duration histogram, live and attacked
     UAVs, flows (and how many are reachable), the route version.
 
     Examples
@@ -266,6 +267,12 @@ def render_metrics(engine, now: float) -> str:
             [(_labels(result=r), rc[f"notices_{r}"]) for r in NOTICE_RESULTS])
     _family(lines, "mavroute_recomputes_total", "counter", "Route recomputes installed.",
             [("", rc["recomputes"])])
+    _family(lines, "mavroute_prepared_recoveries_total", "counter",
+            "Recoveries learned before their attack notice, for one relay each.",
+            [("", rc["recoveries_prepared"])])
+    _family(lines, "mavroute_prepared_recoveries_used_total", "counter",
+            "Attack recomputes installed from a prepared recovery (no learning after the "
+            "notice).", [("", rc["recoveries_from_prepared"])])
     log = getattr(engine, "recomputes", None)
     if log is not None:
         buckets = [(_labels(le=_number(b)), n) for b, n in log.cumulative()]
