@@ -280,6 +280,12 @@ def add_serve(sub) -> None:
                    help="with --learning online: at most this fraction of pushes may send a "
                         "flow over a non-greedy next hop (never a link the model has down, "
                         f"never an attacked UAV; default {defaults.explore:g})")
+    p.add_argument("--prepare", type=non_negative_int, default=defaults.prepared_recoveries,
+                   metavar="N",
+                   help="while the swarm holds still, learn in advance the recovery from an "
+                        "attack on each of up to N relays of the pushed paths, so that such a "
+                        "notice installs it at once (the same routes as learning after it); "
+                        f"0 for never (default {defaults.prepared_recoveries})")
     p.add_argument("--tlog", type=output_file, metavar="FILE", default=None,
                    help="record every packet received and sent")
     p.add_argument("--state-dir", metavar="DIR", default=None,
@@ -333,7 +339,8 @@ def run_serve(args) -> int:
                              state_dir=args.state_dir, refresh_s=args.refresh,
                              status_s=args.status, max_flows=args.max_flows,
                              accept_unsigned_telemetry=args.accept_unsigned_telemetry,
-                             http=args.http, learning=args.learning, explore=args.explore)
+                             http=args.http, learning=args.learning, explore=args.explore,
+                             prepared_recoveries=args.prepare)
     try:
         configure_logging(logging.DEBUG if args.verbose else logging.INFO, args.log_format,
                           args.log_file)

@@ -208,6 +208,7 @@ class RoutingService:
         self.failed = asyncio.Event()
         """Set when a task died more often than :data:`MAX_TASK_RESTARTS` allows."""
         self._wake = asyncio.Event()
+        self._prepare_wake = asyncio.Event()
         self._timer_wake = asyncio.Event()
         self._timer_due_s = -math.inf  # the deadline the timer task sleeps towards
         self._executor: ThreadPoolExecutor | None = None
@@ -263,6 +264,8 @@ class RoutingService:
             self._state_executor = ThreadPoolExecutor(max_workers=1,
                                                       thread_name_prefix="mavroute-state")
         self._spawn("mavroute-recompute", self._recompute_loop)
+        if self._executor is not None and cfg.prepared_recoveries > 0:
+            self._spawn("mavroute-prepare", self._prepare_loop)
         self._spawn("mavroute-timer", self._timer_loop)
         if self._store is not None:
             self._spawn("mavroute-state", self._state_loop)
@@ -399,9 +402,11 @@ class RoutingService:
         drops = ", ".join(f"{k} {v}" for k, v in sorted(self.drops().items()) if v) or "none"
         c, own = router.counters, self.counters
         conflicts = ", ".join(f"{s} from {a}" for s, a in sorted(nodes.address_conflicts.items()))
+        prepared = (f" ({c['recoveries_from_prepared']} from recoveries prepared before the "
+                    f"notice)" if c["recoveries_from_prepared"] else "")
         line = (f"status: {plural(len(live), 'uav')} live, {len(nodes.attacked)} attacked, "
                 f"{plural(len(router.flows), 'flow')}, route v{router.route_version}, "
-                f"{plural(c['recomputes'], 'recompute')} | rx "
+                f"{plural(c['recomputes'], 'recompute')}{prepared} | rx "
                 f"{plural(own['datagrams_in'], 'datagram')}, tx "
                 f"{plural(own['messages_out'], 'message')} | notices accepted "
                 f"{c['notices_accepted']} duplicate {c['notices_duplicate']} rejected "
@@ -562,6 +567,7 @@ class RoutingService:
                        len(recent) + 1, TASK_RESTART_WINDOW_S)
         self._spawn(name, loop_fn)
         self._wake.set()
+        self._prepare_wake.set()
         self._timer_wake.set()
         if self._store is not None:
             self._state_wake.set()
@@ -578,6 +584,9 @@ class RoutingService:
         else (or once over budget) in the worker thread. A job that must build the geometry
         (the fixes moved since the last one) goes to the worker at once: the geometry and
         the delay matrix alone take most of the budget, and the geometry stays off the loop."""
+        prepared = self.engine.take_prepared(job, self.clock())
+        if prepared is not None:
+            return prepared
         where = job_placement(job, self.inline_budget_s, self._executor is not None)
         if where == NEW_GEOMETRY:
             self.counters["recomputes_new_geometry"] += 1
@@ -620,6 +629,7 @@ class RoutingService:
                     continue
                 self._send(out.messages, now)
                 self._follow(out)
+                self._prepare_wake.set()  # a new route version: its recoveries to prepare
                 try:  # the optimality gap of the log line, once the routes are out
                     await self._in_worker(result.measure_optimum)
                     engine.complete_report(result)
@@ -627,6 +637,27 @@ class RoutingService:
                     raise
                 except Exception:  # noqa: BLE001 - only the log line is lost
                     logger.exception("optimality gap of recompute (%s) failed", job.reason)
+
+    async def _prepare_loop(self) -> None:
+        """Learn recoveries before their notices in the worker thread, one at a time, while
+        the engine has one to prepare (:mod:`mavroute.control.prepared`): after every job,
+        and twice per round while the costs move. A job that fails is logged and the rest
+        of its round left unprepared."""
+        engine = self.engine
+        again_s = self.router.prepared.round_s / 2 or None  # costs that move: a new round
+        while True:
+            await wait_event(self._prepare_wake, again_s)
+            self._prepare_wake.clear()
+            while (job := engine.next_preparation(self.clock())) is not None:
+                try:
+                    result = await self._in_worker(job.run)
+                except asyncio.CancelledError:
+                    raise
+                except Exception:  # noqa: BLE001 - the notice's own job still runs
+                    self.counters["prepare_failed"] += 1
+                    logger.exception("preparing the recovery (%s) failed", job.reason)
+                    break
+                engine.keep_prepared(job, result, self.clock())
 
     def _next_timer_s(self, next_flush_s: float, next_status_s: float) -> float:
         """The earliest of the engine's deadline, the tlog flush, the status line and a Q

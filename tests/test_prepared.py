@@ -3,13 +3,15 @@ and never used when anything the job reads has changed."""
 
 import copy
 import dataclasses
+import re
 
 import numpy as np
 import pytest
-from fakes import GCS
+from fakes import GCS, WAIT_S, Harness, run, until
 from test_router import GCS_ADDR, QUEUES, T0, addr, feed, make_router, optimum, position
 
 from mavroute.control.prepared import PreparedRecoveries, cost_key, job_key
+from mavroute.control.view import render_metrics
 from mavroute.link.events import FLAG_RECOVERED, AttackNotice, FlowRequest
 from mavroute.rl import learn_route
 
@@ -199,3 +201,31 @@ def test_the_store_tries_each_relay_once_per_round_and_drops_an_old_basis():
     assert not store.keep(job, job.run(), other, T0)  # built on another basis: dropped
     assert store.next_target(other, [3, 2], moved, T0) == 3 and len(store) == 0
 
+
+def test_the_service_prepares_in_its_worker_and_recovers_from_the_prepared_result():
+    async def body():
+        async with Harness(flows=FLOWS) as h:
+            await h.fly()
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            await h.until_chain(7, 4, [7, 2, 4])
+            counters, router = h.service.counters, h.service.router
+            await until(lambda: router.counters["recoveries_prepared"] == 2, WAIT_S,
+                        "both relays prepared")
+            inline = counters["recomputes_inline"]
+            gcs = await h.ground()
+            gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
+            await h.until_chain(1, 5, optimum(1, 5, attacked=[3])[0])
+            assert h.uavs[1].routes[5].flags & FLAG_RECOVERED
+            assert router.counters["recoveries_from_prepared"] == 1
+            assert counters["recomputes_inline"] == inline  # no job learned after the notice
+            await until(lambda: router.reports[-1].flows[0].optimal_delay_s is not None,
+                        WAIT_S, "the optimality gap of the report")
+            assert router.reports[-1].prepared
+            assert router.reports[-1].flows[0].gap == 0.0
+            assert "1 from recoveries prepared before the notice" in h.service.status_line()
+            metrics = render_metrics(h.service.engine, h.service.clock())
+            assert "mavroute_prepared_recoveries_used_total 1\n" in metrics
+            # the new routes' relays may be prepared by now too
+            assert re.search(r"^mavroute_prepared_recoveries_total ([2-9]|\d\d+)$", metrics, re.M)
+
+    run(body())

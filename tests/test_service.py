@@ -312,9 +312,10 @@ def test_ingestion_keeps_draining_while_a_recompute_runs():
 def test_a_small_recompute_runs_on_the_loop_within_its_budget_else_in_the_worker(budget_s,
                                                                                  counter):
     """The attack recompute with the built-in learner runs on the event loop when it fits the
-    budget; over it, it is abandoned there and run in the worker thread, with the same route."""
+    budget; over it, it is abandoned there and run in the worker thread, with the same route.
+    (Nothing is prepared: a prepared recovery would need no job at all, test_prepared.py.)"""
     async def body():
-        async with Harness(flows=((1, 5),)) as h:
+        async with Harness(flows=((1, 5),), prepared_recoveries=0) as h:
             if budget_s is not None:
                 h.service.inline_budget_s = budget_s
             await h.fly()
