@@ -18,6 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 180
 ROWS = ("optimality N=20", "optimality N=50", "optimality N=100", "optimality N=250",
         "training N=250", "warm recovery N=250", "recovery N=20, 3 flows",
+        "recovery N=20, 3 flows, --prepare 0",
         "recovery N=20, 3 flows, flying 10 m/s",
         "ingest at 2,500/s", "ingest flat out", "ingest / parse_buffer", "ingest 64 KB worst case",
         "flood none, N=20", "flood junk, N=20",

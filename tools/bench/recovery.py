@@ -14,7 +14,9 @@ process. Each trial:
    source, so the next trial starts from the intact swarm;
 4. waits a random 0-100 ms, so notices land at every phase of the telemetry and timers.
 
-Peak memory is the service's VmHWM after all the trials.
+The same trials then run against a second service with ``--prepare 0``, which learns every
+recovery after its notice (the first prepares them before, :mod:`mavroute.control.prepared`).
+Peak memory is the first service's VmHWM after all its trials.
 """
 
 from __future__ import annotations
@@ -171,10 +173,12 @@ async def trial(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random) -
     return result
 
 
-async def session(nodes: int, flows, trials: int, seed: int, speed_mps: float = 0.0) -> dict:
-    """Start the service and the swarm (flying at ``speed_mps``; 0: static), run the trials,
-    read memory; always clean up."""
-    serve = Serve(flows, status_s=1.0)
+async def session(nodes: int, flows, trials: int, seed: int, speed_mps: float = 0.0,
+                  prepare: int | None = None) -> dict:
+    """Start the service (``--prepare`` when not None) and the swarm (flying at
+    ``speed_mps``; 0: static), run the trials, read memory; always clean up."""
+    serve = Serve(flows, status_s=1.0,
+                  extra=() if prepare is None else ("--prepare", str(prepare)))
     restorer = None
     try:
         await serve.wait_listening()
@@ -205,6 +209,7 @@ async def session(nodes: int, flows, trials: int, seed: int, speed_mps: float = 
         final = serve.statuses()[-1]
         return {"trials": results, "idle": idle, "memory": memory, "quiet": quiet,
                 "final": final, "recompute_ms": serve.attack_recompute_ms(),
+                "prepared": serve.attack_recomputes_prepared(),
                 "late_ticks": late_ticks, "exit": serve.exit_code}
     finally:
         if restorer is not None:
@@ -212,22 +217,39 @@ async def session(nodes: int, flows, trials: int, seed: int, speed_mps: float = 
         serve.stop()
 
 
-def recovery_row(nodes: int, flows: int, m: dict, flying_mps: float = 0.0) -> Row:
+RATIO_TARGET = 2.0
+"""The static swarm's recovery p50 at most this many notice->ACK round trips (issue 8)."""
+
+
+def recovery_row(nodes: int, flows: int, m: dict, flying_mps: float = 0.0,
+                 label: str = "", ratio_target: float | None = None) -> Row:
+    """The row of one session; ``ratio_target`` adds ``p50 <= k x ACK p50`` to its target."""
     trials = m["trials"]
     lat = [t.latency_s for t in trials if t.latency_s is not None]
     missed = len(trials) - len(lat)
     p = percentiles_ms(lat)
     acks = percentiles_ms([t.ack_s for t in trials if t.ack_s is not None])
+    ratio = p["p50"] / acks["p50"]
     ok = missed == 0 and p["p50"] <= P50_TARGET_MS and p["p99"] <= P99_TARGET_MS
+    target = f"p50 <= {P50_TARGET_MS:g} ms, p99 <= {P99_TARGET_MS:g} ms"
+    if ratio_target is not None:
+        ok = ok and ratio <= ratio_target
+        target += f", p50 <= {ratio_target:g}x ACK p50"
     figure = (f"p50 {fmt(p['p50'])} ms, p90 {fmt(p['p90'])}, p99 {fmt(p['p99'])}, max "
               f"{fmt(p['max'])} over {len(trials)} notices ({missed} not recovered within "
               f"{TRIAL_TIMEOUT_S:g} s)")
     name = f"recovery N={nodes}, {flows} flows" + (f", flying {flying_mps:g} m/s"
-                                                    if flying_mps else "")
-    return Row(name, figure,
-               f"p50 <= {P50_TARGET_MS:g} ms, p99 <= {P99_TARGET_MS:g} ms", ok,
-               f"p50 / p50 notice->ACK round trip = {fmt(p['p50'] / acks['p50'])} "
-               f"(ACK p50 {fmt(acks['p50'])} ms)")
+                                                    if flying_mps else "") + label
+    return Row(name, figure, target, ok,
+               f"p50 / p50 notice->ACK round trip = {fmt(ratio)} (ACK p50 {fmt(acks['p50'])} "
+               f"ms)")
+
+
+def prepared_line(m: dict) -> str:
+    """How many attack recomputes of a session were prepared before their notice."""
+    jobs = len(m["recompute_ms"])
+    return (f"Attack recomputes installed from a recovery prepared before the notice: "
+            f"{m['prepared']} of {jobs}; the rest learned after it.")
 
 
 def memory_row(nodes: int, flows: int, m: dict) -> Row:
@@ -249,10 +271,21 @@ def percentile_table(rows: list[tuple[str, dict]]) -> list[str]:
         f"| {label} | " + " | ".join(fmt(p[k]) for k in keys) + " |" for label, p in rows]
 
 
-def detail(nodes: int, flows, m: dict) -> str:
+def latency_ms(m: dict) -> dict[str, float]:
+    """Percentiles of notice -> last recovered next hop over a session's trials."""
+    return percentiles_ms([t.latency_s for t in m["trials"] if t.latency_s is not None])
+
+
+def ack_ms(m: dict) -> dict[str, float]:
+    """Percentiles of notice -> ROUTE_ATTACK_ACK over a session's trials."""
+    return percentiles_ms([t.ack_s for t in m["trials"] if t.ack_s is not None])
+
+
+def detail(nodes: int, flows, m: dict, after: dict | None = None) -> str:
+    """The recovery section: ``m`` the service as it runs by default, ``after`` (if any) the
+    same trials against ``--prepare 0`` (every recovery learned after its notice)."""
     trials = m["trials"]
-    lat = percentiles_ms([t.latency_s for t in trials if t.latency_s is not None])
-    ack = percentiles_ms([t.ack_s for t in trials if t.ack_s is not None])
+    lat, ack = latency_ms(m), ack_ms(m)
     learn = percentiles_ms([x / 1e3 for x in m["recompute_ms"]])
     hit = sum(t.hit_flows for t in trials)
     unreachable = sum(t.unreachable for t in trials)
@@ -264,10 +297,25 @@ def detail(nodes: int, flows, m: dict) -> str:
         f"{RESTORER_SYSID}. {len(trials)} trials, {hit} flows hit in all, {unreachable} "
         f"declared unreachable.",
         "",
-        *percentile_table([("notice -> last recovered ROUTE_NEXT_HOP", lat),
-                           ("notice -> ROUTE_ATTACK_ACK", ack),
-                           ("attack recompute job: delay matrix and learner (service log)",
-                            learn)]),
+        *percentile_table([
+            ("notice -> last recovered ROUTE_NEXT_HOP", lat),
+            ("notice -> ROUTE_ATTACK_ACK", ack),
+            ("attack recompute job: delay matrix and learner (service log)", learn),
+            *([] if after is None else [
+                ("`--prepare 0`: notice -> last recovered ROUTE_NEXT_HOP", latency_ms(after)),
+                ("`--prepare 0`: notice -> ROUTE_ATTACK_ACK", ack_ms(after))])]),
+        "",
+        prepared_line(m) + " A prepared recovery is learned in the worker thread while "
+        "the swarm holds still, one per relay of the pushed paths, before any notice "
+        "(`mavroute.control.prepared`, the project's addition after IP fast reroute, not the "
+        "paper's method); the notice's own job is then not run, and its time in the table "
+        "above is the one it took then.",
+        *([] if after is None else [
+            "",
+            "The `--prepare 0` rows are a second service session, after the first, with the "
+            f"same flows, swarm seed and {len(after['trials'])} trials, where every recovery "
+            "is learned after its notice as the paper's is: the figure to compare with a "
+            "router that does not prepare."]),
         "",
         f"CPU while the swarm flies, before the attacks: service "
         f"{m['quiet']['service']:.2f} CPU-s/s, simulator {m['quiet']['sim']:.2f} CPU-s/s. "
@@ -306,15 +354,23 @@ def recovery_and_memory(nodes: int = 250, n_flows: int = 10, trials: int = 100,
     flows = choose_flows(nodes, n_flows, seed)
     progress(f"recovery: mavroute serve + SimulatedSwarm N={nodes}, {trials} attack trials")
     m = asyncio.run(session(nodes, flows, trials, seed))
+    after = None
+    if "recovery" in want:
+        progress("recovery: the same with --prepare 0 (every recovery learned after its "
+                 "notice)")
+        after = asyncio.run(session(nodes, flows, trials, seed, prepare=0))
     m["stages"] = recovery_stages_ms(nodes, flows, seed)
     elapsed = time.monotonic() - start
     sections = []
     if "recovery" in want:
-        sections.append(Section("Recovery latency", [recovery_row(nodes, len(flows), m)],
-                                detail(nodes, flows, m), elapsed))
+        rows = [recovery_row(nodes, len(flows), m, ratio_target=RATIO_TARGET),
+                recovery_row(nodes, len(flows), after, label=", --prepare 0")]
+        sections.append(Section("Recovery latency", rows, detail(nodes, flows, m, after),
+                                elapsed))
     if "memory" in want:
         sections.append(Section("Memory", [memory_row(nodes, len(flows), m)],
-                                "" if "recovery" in want else detail(nodes, flows, m), elapsed))
+                                "" if "recovery" in want else detail(nodes, flows, m, after),
+                                elapsed))
     return sections, flows
 
 
@@ -342,6 +398,8 @@ def flying(nodes: int, flows, trials: int = 60, seed: int = 0,
         "matrix afresh instead of masking the previous one, in the worker thread "
         "(`mavroute.service.job_placement`), and its warm start comes from Q-values learned "
         "on delays that have changed since, which the certificate repairs episode by episode. "
+        "A recovery is prepared only on the positions of the last job, which a flying swarm "
+        f"has left by the notice. {prepared_line(m)} "
         f"Simulator ticks late: {m['late_ticks']}; service exit status {m['exit']}.",
     ])
     return Section("Recovery, flying swarm", [recovery_row(nodes, len(flows), m, speed_mps)],

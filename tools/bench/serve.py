@@ -29,7 +29,7 @@ _CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 _STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ")
 _STATUS = re.compile(r"status: (\d+) uavs? live, (\d+) attacked, .*? \| rx (\d+) datagrams?, "
                      r"tx (\d+) messages? .*? \| drops: (.*?) \| .*? errors (\d+)")
-_ATTACK_RECOMPUTE = re.compile(r"route v\d+ attack on [\d,]+: ([\d.]+) ms")
+_ATTACK_RECOMPUTE = re.compile(r"route v\d+ attack on [\d,]+: ([\d.]+) ms( \(prepared)?")
 
 
 class ServiceDied(RuntimeError):
@@ -84,15 +84,19 @@ class Serve:
         Passed as ``--flow S:D``.
     status_s : float
         Period of the status line (the benchmarks read the counters from it).
+    extra : sequence of str
+        More ``serve`` arguments (e.g. ``("--prepare", "0")``).
     """
 
-    def __init__(self, flows=(), status_s: float = 1.0, sysid: int = SERVICE_SYSID):
+    def __init__(self, flows=(), status_s: float = 1.0, sysid: int = SERVICE_SYSID,
+                 extra=()):
         self.port = free_udp_port()
         origin = ",".join(repr(v) for v in DEFAULT_ORIGIN)
         cmd = [*MAVROUTE, "serve", "--listen", f"udpin:127.0.0.1:{self.port}",
                "--sysid", str(sysid), "--origin", origin, "--status", f"{status_s:g}"]
         for s, d in flows:
             cmd += ["--flow", f"{s}:{d}"]
+        cmd += list(extra)
         self.process = ServiceProcess(cmd)
         self.pid = self.process.pid
         self.exit_code: int | None = None
@@ -113,8 +117,13 @@ class Serve:
         return [s for s in map(parse_status, self.log().splitlines()) if s is not None]
 
     def attack_recompute_ms(self) -> list[float]:
-        """The learner time of every attack recompute, from the router's log lines."""
+        """The learner time of every attack recompute, from the router's log lines (for a
+        recovery prepared before its notice, the time it took then)."""
         return [float(m.group(1)) for m in _ATTACK_RECOMPUTE.finditer(self.log())]
+
+    def attack_recomputes_prepared(self) -> int:
+        """Attack recomputes installed from a recovery prepared before the notice."""
+        return sum(m.group(2) is not None for m in _ATTACK_RECOMPUTE.finditer(self.log()))
 
     async def wait_listening(self, timeout_s: float = 30.0) -> None:
         """Return once the service logged its listening line; ServiceDied if it exits."""
