@@ -16,7 +16,8 @@ from mavroute.link.events import FLAG_RECOVERED, AttackNotice, FlowRequest
 from mavroute.rl import learn_route
 
 FLOWS = ((1, 5), (7, 4))
-"""1-3-4-5 and 7-2-4 on the hand-placed swarm: the relays are 3 and 2."""
+"""1-3-4-5 and 7-2-4 on the hand-placed swarm: the relays are 2, 3 and 4 (4 also the
+destination of 7->4)."""
 
 
 def prepare_all(router, now=T0):
@@ -40,17 +41,19 @@ def test_each_relay_is_prepared_once_most_carried_first():
     router = make_router(flows=FLOWS + ((6, 4),))  # 6-1-3-4: UAV 3 carries two flows
     router.recompute_now(T0)
     assert [f.path for f in router.flows.values()] == [[1, 3, 4, 5], [7, 2, 4], [6, 1, 3, 4]]
-    assert prepare_all(router) == ["attack on 3", "attack on 2"]
-    assert len(router.prepared) == 2 and router.counters["recoveries_prepared"] == 2
+    # 1 relays 6->4 and is the source of 1->5: a notice may name it too
+    assert prepare_all(router) == ["attack on 3", "attack on 1", "attack on 2", "attack on 4"]
+    assert len(router.prepared) == 4 and router.counters["recoveries_prepared"] == 4
     assert prepare_all(router) == []  # nothing more on the same basis
 
 
-@pytest.mark.parametrize("target", [3, 2])
-def test_a_prepared_recovery_installs_what_learning_after_the_notice_does(target):
-    prepared, plain = make_router(flows=FLOWS), make_router(flows=FLOWS, prepared_recoveries=0)
+@pytest.mark.parametrize("flows, target", [(FLOWS, 3), (FLOWS, 2), (FLOWS + ((6, 4),), 1)],
+                         ids=["relay 3", "relay 2", "relay and source 1"])
+def test_a_prepared_recovery_installs_what_learning_after_the_notice_does(flows, target):
+    prepared, plain = make_router(flows=flows), make_router(flows=flows, prepared_recoveries=0)
     for router in (prepared, plain):
         router.recompute_now(T0)
-    assert prepare_all(prepared) == ["attack on 2", "attack on 3"]
+    assert f"attack on {target}" in prepare_all(prepared)
     assert prepare_all(plain) == []
     now = T0 + 1.0
     out = {}
@@ -62,14 +65,15 @@ def test_a_prepared_recovery_installs_what_learning_after_the_notice_does(target
     assert plain.counters["recoveries_from_prepared"] == 0
     assert [o.event for o in out["prepared"]] == [o.event for o in out["plain"]]
     assert any(o.event.flags & FLAG_RECOVERED for o in out["prepared"])
-    for dest in (4, 5):
+    for dest in {d for _, d in flows}:
         assert np.array_equal(q_values(prepared, dest), q_values(plain, dest))
     mine, theirs = prepared.reports[-1], plain.reports[-1]
     assert mine.prepared and not theirs.prepared
     assert mine.prepared_exact and "(prepared 1.00 s before the notice)," in mine.line
     assert [(f.path, f.episodes, f.optimal_delay_s) for f in mine.flows] == \
         [(f.path, f.episodes, f.optimal_delay_s) for f in theirs.flows]
-    assert target not in mine.flows[0].path
+    assert all(f.path is None or target not in f.path for f in mine.flows)
+    assert any(f.path is not None for f in mine.flows)
     assert len(prepared.prepared) == 0  # the install made every other one stale
 
 
@@ -89,7 +93,7 @@ def new_flow(router, now):
 def test_a_prepared_recovery_is_not_used_once_the_structure_of_its_job_changed(change):
     router = make_router(flows=FLOWS)
     router.recompute_now(T0)
-    assert len(prepare_all(router)) == 2
+    assert len(prepare_all(router)) == 3
     now = T0 + 0.5
     change(router, now)
     if change is move:  # the swarm is not the one the last job routed on
@@ -108,7 +112,7 @@ def test_a_recovery_prepared_on_other_queues_is_used_only_while_it_is_young(age_
     queues[6] += 1  # UAV 6 is on neither path: the same recovery, other costs
     router = make_router(flows=FLOWS)
     router.recompute_now(T0)
-    assert len(prepare_all(router)) == 2
+    assert len(prepare_all(router)) == 3
     now = T0 + age_s
     feed(router, now, queues=queues)
     attack(router, 3, now=now)
@@ -128,12 +132,12 @@ def test_a_recovery_prepared_on_other_queues_is_used_only_while_it_is_young(age_
 def test_after_a_queue_change_the_relays_are_prepared_again_on_the_new_queues():
     router = make_router(flows=FLOWS)
     router.recompute_now(T0)
-    assert len(prepare_all(router)) == 2
+    assert len(prepare_all(router)) == 3
     queues = dict(QUEUES)
     queues[6] += 1
     feed(router, T0 + 0.2, queues=queues)
     assert prepare_all(router, T0 + 0.2) == []  # the round is younger than round_s (0.5 s)
-    assert prepare_all(router, T0 + 0.6) == ["attack on 2", "attack on 3"]
+    assert prepare_all(router, T0 + 0.6) == ["attack on 2", "attack on 3", "attack on 4"]
     attack(router, 3, now=T0 + 0.7)
     router.recompute_now(T0 + 0.7)
     assert router.reports[-1].prepared_exact
@@ -209,8 +213,8 @@ def test_the_service_prepares_in_its_worker_and_recovers_from_the_prepared_resul
             await h.until_chain(1, 5, [1, 3, 4, 5])
             await h.until_chain(7, 4, [7, 2, 4])
             counters, router = h.service.counters, h.service.router
-            await until(lambda: router.counters["recoveries_prepared"] == 2, WAIT_S,
-                        "both relays prepared")
+            await until(lambda: router.counters["recoveries_prepared"] == 3, WAIT_S,
+                        "the three relays prepared")
             inline = counters["recomputes_inline"]
             gcs = await h.ground()
             gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))
@@ -226,6 +230,6 @@ def test_the_service_prepares_in_its_worker_and_recovers_from_the_prepared_resul
             metrics = render_metrics(h.service.engine, h.service.clock())
             assert "mavroute_prepared_recoveries_used_total 1\n" in metrics
             # the new routes' relays may be prepared by now too
-            assert re.search(r"^mavroute_prepared_recoveries_total ([2-9]|\d\d+)$", metrics, re.M)
+            assert re.search(r"^mavroute_prepared_recoveries_total ([3-9]|\d\d+)$", metrics, re.M)
 
     run(body())

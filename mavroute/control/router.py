@@ -695,7 +695,8 @@ class Router:
         the online one or an injected one (it may keep state), or every relay was tried in
         this round (:class:`~mavroute.control.prepared.PreparedRecoveries`).
 
-        Relays come in order of the flows they carry, most first, then sysid.
+        Relays are the UAVs inside pushed paths (an endpoint of another flow too: a notice
+        can name it), in order of the flows they carry, most first, then sysid.
         """
         if (self.prepared.limit <= 0 or not self._interruptible or not self.flows
                 or self.busy or self.schedule.wake or self._intact is None or self.due(now)):
@@ -704,9 +705,8 @@ class Router:
         if inputs.geometry is None or inputs.key[0] != self._intact[0][0]:
             return None
         carried: Counter[int] = Counter()
-        ends = {n for key in self.flows for n in key}
         for _, path in self._pushed_paths():
-            carried.update(n for n in path[1:-1] if n not in ends)
+            carried.update(path[1:-1])
         relays = sorted(carried, key=lambda n: (-carried[n], n))
         costs = cost_key(inputs, self.measured.costs(now))
         target = self.prepared.next_target(self._prepared_basis(), relays, costs, now)
