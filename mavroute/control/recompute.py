@@ -246,10 +246,6 @@ class RecomputeResult:
     """The delay-inputs key ``intact_delay_s`` is of, when not the job's (prepared on other
     queues)."""
 
-    @property
-    def prepared(self) -> bool:
-        return self.prepared_age_s is not None
-
     def measure_optimum(self) -> dict[int, np.ndarray]:
         """One Dijkstra per destination on the job's graph, for the optimality gap. Pure."""
         if self.optimum_s is None:

@@ -42,7 +42,7 @@ import dataclasses
 import logging
 import math
 from collections import Counter, deque
-from collections.abc import Callable, Hashable, Iterable
+from collections.abc import Callable, Hashable, Iterable, Set
 from dataclasses import dataclass
 from functools import partial
 
@@ -591,9 +591,12 @@ class Router:
         """True when :meth:`start_recompute` would return a job."""
         return not self.busy and bool(self._due_flows(now)[0])
 
-    def _due_flows(self, now: float) -> tuple[list[FlowState], set[Flow], str, bool]:
-        """(flows to recompute, those hit by an attack, reason, full)."""
-        dead = self.nodes.attacked
+    def _due_flows(self, now: float, dead: Set[int] | None = None
+                   ) -> tuple[list[FlowState], set[Flow], str, bool]:
+        """(flows to recompute, those hit by an attack, reason, full), with ``dead`` the
+        attacked UAVs (default: the node table's; a prepared recovery adds its relay)."""
+        if dead is None:
+            dead = self.nodes.attacked
         hit_nodes: set[int] = set()
         recovered: set[Flow] = set()
         flows = list(self.flows.values())
@@ -712,11 +715,11 @@ class Router:
         target = self.prepared.next_target(self._prepared_basis(), relays, costs, now)
         if target is None:
             return None
-        todo = [f for f in self.flows.values() if f.path is not None and target in f.path]
+        todo, recovered, reason, _ = self._due_flows(now, self.nodes.attacked | {target})
         attacked = tuple(sorted({*inputs.attacked_slots, slot(target)}))
         inputs = dataclasses.replace(inputs, attacked_slots=attacked)
-        return self._build_job(now, todo, {f.key for f in todo}, f"attack on {target}",
-                               len(todo) == len(self.flows), inputs=inputs)
+        return self._build_job(now, todo, recovered, reason, len(todo) == len(self.flows),
+                               inputs=inputs)
 
     def keep_prepared(self, job: RecomputeJob, result: RecomputeResult, now: float) -> bool:
         """Keep the result of a job from :meth:`next_preparation`, finished at ``now``;
@@ -825,14 +828,11 @@ class Router:
         flows = []
         for r in report.flows:
             optimal_s = float(optimum[slot(r.destination)][slot(r.source)])
-            flows.append(FlowResult(r.source, r.destination, r.path, r.delay_s, optimal_s,
-                                    r.episodes, r.recovered, r.fallback))
+            flows.append(dataclasses.replace(r, optimal_delay_s=optimal_s))
             state = self.flows.get((r.source, r.destination))
             if state is not None and self.route_version == report.route_version:
                 state.optimal_delay_s = optimal_s
-        complete = RecomputeReport(report.route_version, report.reason, tuple(flows),
-                                   report.compute_s, report.updates, report.prepared_age_s,
-                                   report.prepared_exact)
+        complete = dataclasses.replace(report, flows=tuple(flows))
         for k in range(len(self.reports) - 1, -1, -1):
             if self.reports[k] is report:
                 self.reports[k] = complete
