@@ -217,6 +217,16 @@ async def session(nodes: int, flows, trials: int, seed: int, speed_mps: float = 
         serve.stop()
 
 
+def latency_ms(m: dict) -> dict[str, float]:
+    """Percentiles of notice -> last recovered next hop over a session's trials."""
+    return percentiles_ms([t.latency_s for t in m["trials"] if t.latency_s is not None])
+
+
+def ack_ms(m: dict) -> dict[str, float]:
+    """Percentiles of notice -> ROUTE_ATTACK_ACK over a session's trials."""
+    return percentiles_ms([t.ack_s for t in m["trials"] if t.ack_s is not None])
+
+
 RATIO_TARGET = 2.0
 """The static swarm's recovery p50 at most this many notice->ACK round trips (issue 8)."""
 
@@ -225,10 +235,8 @@ def recovery_row(nodes: int, flows: int, m: dict, flying_mps: float = 0.0,
                  label: str = "", ratio_target: float | None = None) -> Row:
     """The row of one session; ``ratio_target`` adds ``p50 <= k x ACK p50`` to its target."""
     trials = m["trials"]
-    lat = [t.latency_s for t in trials if t.latency_s is not None]
-    missed = len(trials) - len(lat)
-    p = percentiles_ms(lat)
-    acks = percentiles_ms([t.ack_s for t in trials if t.ack_s is not None])
+    missed = sum(t.latency_s is None for t in trials)
+    p, acks = latency_ms(m), ack_ms(m)
     ratio = p["p50"] / acks["p50"]
     ok = missed == 0 and p["p50"] <= P50_TARGET_MS and p["p99"] <= P99_TARGET_MS
     target = f"p50 <= {P50_TARGET_MS:g} ms, p99 <= {P99_TARGET_MS:g} ms"
@@ -269,16 +277,6 @@ def percentile_table(rows: list[tuple[str, dict]]) -> list[str]:
     keys = ("p50", "p90", "p99", "max")
     return ["| ms | p50 | p90 | p99 | max |", "|---|---|---|---|---|"] + [
         f"| {label} | " + " | ".join(fmt(p[k]) for k in keys) + " |" for label, p in rows]
-
-
-def latency_ms(m: dict) -> dict[str, float]:
-    """Percentiles of notice -> last recovered next hop over a session's trials."""
-    return percentiles_ms([t.latency_s for t in m["trials"] if t.latency_s is not None])
-
-
-def ack_ms(m: dict) -> dict[str, float]:
-    """Percentiles of notice -> ROUTE_ATTACK_ACK over a session's trials."""
-    return percentiles_ms([t.ack_s for t in m["trials"] if t.ack_s is not None])
 
 
 def detail(nodes: int, flows, m: dict, after: dict | None = None) -> str:
@@ -384,7 +382,7 @@ def flying(nodes: int, flows, trials: int = 60, seed: int = 0,
              f"{trials} attack trials")
     m = asyncio.run(session(nodes, flows, trials, seed, speed_mps))
     results = m["trials"]
-    lat = percentiles_ms([t.latency_s for t in results if t.latency_s is not None])
+    lat = latency_ms(m)
     learn = percentiles_ms([x / 1e3 for x in m["recompute_ms"]])
     text = "\n".join([
         f"The recovery benchmark above with every UAV flying at {speed_mps:g} m/s (the "
