@@ -10,6 +10,7 @@ from mavroute.link.events import (
     ACCEPTED,
     AttackAck,
     AttackNotice,
+    HopReport,
     PositionReport,
     QueueReport,
     RouteUpdate,
@@ -133,3 +134,63 @@ def test_receive_many_of_nothing_changes_nothing():
     out = engine.receive_many([], T0)
     assert out.messages == [] and out.events == 0 and not out.state_changed
     assert engine.state_version == version
+
+
+# A diamond: 1 and 4 are 800 m apart (no link); relays 2 and 3 link them. 2 is nearer the
+# line, so on equal queues the model routes 1 -> 4 through 2.
+DIAMOND = {1: (0, 0, 100), 2: (350, 40, 100), 3: (400, -90, 100), 4: (800, 0, 100)}
+
+
+def test_online_a_learned_reroute_is_pushed_within_the_debounce_not_the_refresh():
+    """With --learning online, hop reports that make 3 the better relay make a recompute
+    due after the debounce (0.2 s); a driver that sleeps until the outbox's deadline, as
+    serve does, pushes it within the debounce plus one tick, not at the next refresh (1 s)."""
+    tick_s = 0.02
+    engine = Engine(ServiceConfig(origin=FRAME, flows=((1, 4),), heartbeat_s=0,
+                                  learning="online", debounce_s=0.2, refresh_s=1.0),
+                    clock=lambda: T0)
+    codecs = {s: Codec(s, 1) for s in DIAMOND}
+    deadline = [None]
+    pushed: list[tuple[float, RouteUpdate]] = []
+
+    def follow(out, now):
+        if out.recompute_due:
+            out = engine.recompute_now(now)
+            pushed.extend((now, m.event) for m in out.messages
+                          if isinstance(m.event, RouteUpdate))
+        deadline[0] = out.next_deadline_s
+
+    def send(sysid, event, now):
+        follow(engine.receive(codecs[sysid].encode(event), ("uav", sysid), now), now)
+
+    def run_timers(until):
+        """Tick at the outbox's deadline (at most once per tick_s) up to ``until``."""
+        now = run_timers.now
+        while True:
+            due = deadline[0]
+            if due is None:
+                break
+            now = max(due, now + tick_s)
+            if now > until:
+                break
+            follow(engine.tick(now), now)
+        run_timers.now = max(now if now <= until else run_timers.now, until)
+
+    run_timers.now = T0
+    for sysid, xyz in DIAMOND.items():
+        send(sysid, PositionReport(sysid, 1, 0, *FRAME.to_geodetic(*xyz)), T0)
+        send(sysid, QueueReport(sysid, 1, 0, 512), T0)
+    run_timers(T0 + 1.5)
+    assert engine.router.flows[(1, 4)].path == [1, 2, 4]
+    # 2 says its hop to 4 takes 20 ms, well past the 3 route; 1.5 s after the last full
+    # recompute, so only the debounce holds the learned change back
+    reported_s = T0 + 1.5
+    pushed.clear()
+    for k in range(20):
+        send(2, HopReport(2, 1, 0, 20_000, 4, 4, 0), reported_s)
+    assert engine.router.online.counters["online_updates"] > 0
+    run_timers(reported_s + 2.0)
+    moved = [t for t, u in pushed if u.target_system == 1 and u.next_hop == 3]
+    assert moved, "the learned re-route was never pushed"
+    assert moved[0] <= reported_s + 0.2 + tick_s + 1e-9, moved[0] - reported_s
+    assert engine.router.flows[(1, 4)].path == [1, 3, 4]

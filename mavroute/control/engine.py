@@ -230,7 +230,7 @@ class Engine:
         self._wall = clock
         self._wall_offset_us = 0  # wall clock minus engine time (see wall_stamped)
         self._errors = LogLimiter(logger)
-        self._deadline: tuple[int, float | None] = (-1, None)  # (node-table version, deadline)
+        self._deadline: tuple[tuple | None, float | None] = (None, None)  # (key, deadline)
         self._next_heartbeat_s = -math.inf if config.heartbeat_s > 0 else None
         self.recomputes = RecomputeLog()
         if state is not None:
@@ -281,9 +281,9 @@ class Engine:
                 if out:
                     messages += out
         self.counters["datagrams_in"] += count
-        deadline = self._deadline
-        if deadline[0] != self.nodes.version:  # only the node table can move it here
-            deadline = self._deadline = (self.nodes.version, router.next_deadline_s())
+        deadline, key = self._deadline, router.deadline_key()
+        if deadline[0] != key:  # only what the key holds can move it here
+            deadline = self._deadline = (key, router.next_deadline_s())
         return Outbox(messages, router.schedule.wake, router.state_version != version,
                       _earliest(deadline[1], self._next_heartbeat_s), events)
 
@@ -308,7 +308,7 @@ class Engine:
     def next_deadline_s(self) -> float | None:
         """When :meth:`tick` next has work (None: none)."""
         deadline = self.router.next_deadline_s()
-        self._deadline = (self.nodes.version, deadline)
+        self._deadline = (self.router.deadline_key(), deadline)
         return _earliest(deadline, self._next_heartbeat_s)
 
     # --- HEARTBEAT (the service is a MAVLink component) -------------------------------------

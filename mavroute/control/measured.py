@@ -299,6 +299,10 @@ class MeasuredDelays:
                 nxt = min(nxt, est.last_s + self.max_age_s)
         self._next_stale_s = nxt
 
+    def next_deadline_s(self) -> float | None:
+        """The earliest a link can go stale (when :meth:`expire` may have work); None: none."""
+        return None if self._next_stale_s == math.inf else self._next_stale_s
+
     def forget(self, sysid: int) -> None:
         """Drop every estimate of links from or to ``sysid`` (it was attacked or restored)."""
         s = slot(sysid)

@@ -548,6 +548,9 @@ class Router:
         """The earliest time :meth:`tick` has work (None: none). Cheap: a few comparisons."""
         at = self.schedule.next_deadline_s(self.nodes.version, self.nodes.next_expiry_s(),
                                            self.cost_version if self.flows else None)
+        stale = self.measured.next_deadline_s()
+        if stale is not None and (at is None or stale < at):
+            at = stale
         if self.online is not None and self.flows:
             due = self._learned_due_s
             if due is None:
@@ -555,6 +558,12 @@ class Router:
             if due is not None and (at is None or due < at):
                 at = due
         return at
+
+    def deadline_key(self) -> tuple:
+        """Changes whenever an event can have moved :meth:`next_deadline_s` (the node table,
+        the measured delays, a learned change): a caller may keep the deadline while it holds."""
+        return (self.nodes.version, self.measured.version, self.measured.next_deadline_s(),
+                self._learned_due_s)
 
     def _priced(self) -> dict[Flow, list[int]]:
         """The flows with a pushed path, and the path: what a drift check prices."""
