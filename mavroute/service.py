@@ -74,7 +74,8 @@ from .control.outgoing import Outgoing
 from .control.recompute import OverBudget, RecomputeJob
 from .http import HttpServer
 from .link.events import ACCEPTED, DUPLICATE, AttackAck
-from .link.tlog import TlogWriter, packet_length
+from .link.tlog import TlogWriter
+from .link.wire import frame_length
 from .link.transport import UdpEndpoint, open_udp
 from .logutil import LogLimiter
 from .state import StateStore
@@ -496,8 +497,8 @@ class RoutingService:
         packets = []
         i, n = 0, len(data)
         while i < n:
-            length = packet_length(data, i)
-            if length == 0 or i + length > n:
+            length = frame_length(data, i)
+            if length <= 0 or i + length > n:
                 self.counters["tlog_unrecorded"] += 1  # not a packet: a tlog cannot hold it
                 break
             packets.append(data[i:i + length])

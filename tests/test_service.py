@@ -201,6 +201,21 @@ def test_refresh_resends_the_table_so_a_lost_datagram_heals():
     run(body())
 
 
+def test_the_tlog_records_the_whole_packets_of_a_datagram_and_counts_the_rest(tmp_path):
+    async def body():
+        tlog = tmp_path / "service.tlog"
+        async with Harness(tlog_path=tlog) as h:
+            uav = await h.peer(3)
+            good = uav.codec.encode(PositionReport(3, 1, 0, 473977420, 85455940, 488000))
+            unknown_flags = bytearray(good)
+            unknown_flags[2] |= 0x02  # an incompat flag no reader knows: no frame
+            uav.endpoint.send(good + bytes(unknown_flags))
+            await until(lambda: h.service.counters["tlog_unrecorded"] == 1, what="the count")
+        assert [r.packet for r in read_tlog(tlog)] == [good]
+
+    run(body())
+
+
 def test_stop_closes_the_socket_and_flushes_the_tlog(tmp_path):
     async def body():
         tlog = tmp_path / "service.tlog"

@@ -15,7 +15,7 @@ import pytest
 from mavroute.link import dialect
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport, RouteUpdate
-from mavroute.link.tlog import TlogFormatError, TlogRecord, TlogWriter, packet_length, read_tlog
+from mavroute.link.tlog import TlogFormatError, TlogRecord, TlogWriter, read_tlog
 
 REPO = Path(__file__).resolve().parent.parent
 REAL_TLOG = REPO.parent / "shared" / "data" / "tlogs" / "ardupilot-sitl-5-vehicles.tlog"
@@ -71,6 +71,8 @@ def test_writer_refuses_what_is_not_one_packet(tmp_path):
     with TlogWriter(tmp_path / "x.tlog") as log:
         with pytest.raises(ValueError, match="not one MAVLink packet"):
             log.write(b"hello", T0_US)
+        with pytest.raises(ValueError, match="not one MAVLink packet"):
+            log.write(b"", T0_US)
         with pytest.raises(ValueError, match="not one MAVLink packet"):
             log.write(packets()[0] + packets()[0], T0_US)
         with pytest.raises(ValueError, match="time_usec"):
@@ -155,10 +157,14 @@ def test_missing_file_raises_oserror_naming_it(tmp_path):
         list(read_tlog(tmp_path / "nope.tlog"))
 
 
-def test_packet_length_reads_v1_v2_and_signed_headers():
-    for packet in packets():
-        assert packet_length(packet) == len(packet)
-    assert packet_length(b"\xfd") == 0 and packet_length(b"xyz") == 0
+def test_writer_refuses_a_packet_with_unknown_incompat_flags(tmp_path):
+    # The reader would drop such a record as no frame: the writer must not write it.
+    packet = bytearray(packets()[0])
+    packet[2] |= 0x02
+    with TlogWriter(tmp_path / "x.tlog") as log:
+        with pytest.raises(ValueError, match="no packet"):
+            log.write(bytes(packet), T0_US)
+    assert (tmp_path / "x.tlog").stat().st_size == 0
 
 
 def test_large_log_streams_across_read_chunks(tmp_path):

@@ -3,7 +3,8 @@
 Private to :mod:`mavroute.link`; :class:`~mavroute.link.codec.Codec` is the public face.
 
 A frame starts with ``0xFE`` (MAVLink 1: 6-byte header) or ``0xFD`` (MAVLink 2: 10-byte
-header, incompat flags, an optional 13-byte signature). Its CRC (the "X.25" CRC,
+header, incompat flags, an optional 13-byte signature); :mod:`mavroute.link.wire` holds that
+layout and a frame's length from its header. Its CRC (the "X.25" CRC,
 CRC-16/MCRF4XX) covers the header after the start byte and the payload, followed by the
 message's CRC extra byte. Only a frame whose CRC checks is handed on. pymavlink's own
 ``parse_buffer`` is not used: after a frame with a corrupt length byte it skips the claimed
@@ -41,12 +42,8 @@ import re
 from collections import OrderedDict
 from typing import Callable, Iterable, NamedTuple, Optional
 
-STX_V1 = 0xFE
-STX_V2 = 0xFD
-IFLAG_SIGNED = 0x01
-SIGNATURE_LEN = 13
-HEADER_LEN_V1 = 6
-HEADER_LEN_V2 = 10
+from .wire import (HEADER_LEN_V1, HEADER_LEN_V2, IFLAG_SIGNED, MAX_FRAME_LEN, SIGNATURE_LEN, STX_V1,
+                   STX_V2, frame_length)
 
 #: ``drop(reason, detail, sysid=None)``: count one dropped frame (see ``codec.DROP_REASONS``).
 DropCounter = Callable[..., None]
@@ -97,25 +94,6 @@ class Frame(NamedTuple):
 
 
 _frame = tuple.__new__  # Frame(...) without NamedTuple's Python-level __new__
-
-
-def frame_length(data: bytes, i: int) -> int:
-    """Length of the frame whose start byte is at ``data[i]``, from its header.
-
-    Returns 0 when the header is not yet complete, -1 when it is invalid (MAVLink 2
-    incompat flags other than "signed").
-    """
-    avail = len(data) - i
-    if data[i] == STX_V2:
-        if avail < 3:
-            return 0
-        iflags = data[i + 2]
-        if iflags & ~IFLAG_SIGNED:
-            return -1
-        return HEADER_LEN_V2 + 2 + data[i + 1] + (SIGNATURE_LEN if iflags else 0)
-    if avail < 2:
-        return 0
-    return HEADER_LEN_V1 + 2 + data[i + 1]
 
 
 def frame_msgid(data: bytes, i: int) -> int:
@@ -345,8 +323,6 @@ def parse(data: bytes, crc_extras: CrcTable, drop: DropCounter, frames: list) ->
 
 _V2_START = re.compile(rb"\xfd[\x00-\xff][\x00\x01]")
 """A MAVLink 2 start byte followed by valid incompat flags."""
-MAX_FRAME_LEN = HEADER_LEN_V2 + 255 + 2 + SIGNATURE_LEN
-"""The longest frame (MAVLink 2, signed): a candidate this far from the end is complete."""
 
 
 def _parse_from(data: bytes, i: int, crc_extras: CrcTable, drop: DropCounter, frames: list) -> bytes:

@@ -27,10 +27,10 @@ from os import PathLike
 from pathlib import Path
 from typing import BinaryIO, Iterator, Optional, Union
 
-__all__ = ["TlogFormatError", "TlogRecord", "TlogReader", "TlogWriter", "read_tlog", "packet_length"]
+from .wire import MAX_FRAME_LEN, STX_V1, STX_V2, frame_length
 
-STX_V1 = 0xFE
-STX_V2 = 0xFD
+__all__ = ["TlogFormatError", "TlogRecord", "TlogReader", "TlogWriter", "read_tlog"]
+
 _TIMESTAMP = struct.Struct(">Q")
 TIMESTAMP_LEN = _TIMESTAMP.size
 #: Timestamps of neighbouring records differ by at most this (pymavlink's rule, 3 days).
@@ -40,7 +40,6 @@ MAX_TIMESTAMP_US = 1 << 56
 #: The first whole record of a damaged file is looked for this far in (then: not a tlog).
 MAX_LEADING_GARBAGE_BYTES = 1 << 16
 _CHUNK_BYTES = 1 << 20
-_MAX_PACKET_LEN = 10 + 255 + 2 + 13
 
 
 class TlogFormatError(ValueError):
@@ -53,33 +52,6 @@ class TlogRecord:
 
     time_usec: int
     packet: bytes
-
-
-def packet_length(data: bytes, offset: int = 0) -> int:
-    """Length of the MAVLink packet starting at ``data[offset]``, from its header.
-
-    Parameters
-    ----------
-    data : bytes
-        Buffer holding at least the first three bytes of the packet.
-    offset : int
-        Where the packet's start byte is.
-
-    Returns
-    -------
-    int
-        The full packet length (header, payload, CRC and any signature), or 0 when
-        ``data[offset]`` is not a start byte or the header is incomplete.
-    """
-    avail = len(data) - offset
-    if avail < 2:
-        return 0
-    stx = data[offset]
-    if stx == STX_V1:
-        return 8 + data[offset + 1]
-    if stx == STX_V2 and avail >= 3:
-        return 12 + data[offset + 1] + (13 if data[offset + 2] & 0x01 else 0)
-    return 0
 
 
 class TlogWriter:
@@ -128,11 +100,11 @@ class TlogWriter:
         """
         if self._file is None:
             raise ValueError(f"tlog {self.path} is closed")
-        expected = packet_length(packet)
-        if expected == 0 or expected != len(packet):
+        expected = frame_length(packet)
+        if expected <= 0 or expected != len(packet):
             raise ValueError(
                 f"tlog {self.path}: not one MAVLink packet ({len(packet)} bytes, header says "
-                f"{expected or 'no packet'})"
+                f"{expected if expected > 0 else 'no packet'})"
             )
         if not 0 <= time_usec < 1 << 64:
             raise ValueError(f"tlog {self.path}: time_usec {time_usec} out of range")
@@ -212,7 +184,7 @@ class TlogReader:
             window = _Window(f)
             last_usec: Optional[int] = None
             while True:
-                window.fill(3 * (TIMESTAMP_LEN + _MAX_PACKET_LEN))  # this record and two more
+                window.fill(3 * (TIMESTAMP_LEN + MAX_FRAME_LEN))  # this record and two more
                 if window.available == 0:
                     return
                 data, pos = window.data, window.pos
@@ -239,7 +211,7 @@ class TlogReader:
                     continue
                 (time_usec,) = _TIMESTAMP.unpack_from(data, pos)
                 start = pos + TIMESTAMP_LEN
-                end = start + packet_length(data, start)
+                end = start + frame_length(data, start)
                 if end == len(data) or _record_at(data, end, time_usec, jump_links=1) != "ok":
                     # No whole record where this one says it ends (the file's end, a cut
                     # record or garbage): if its length byte is corrupt, the next record
@@ -247,7 +219,7 @@ class TlogReader:
                     inner = self._resync(window, time_usec, first_skip=TIMESTAMP_LEN + 1)
                     data, pos = window.data, window.pos  # the window may have moved
                     start = pos + TIMESTAMP_LEN
-                    end = start + packet_length(data, start)
+                    end = start + frame_length(data, start)
                     if inner is not None and pos + inner < end:
                         end = pos + inner
                         self.cut_records += 1
@@ -268,13 +240,13 @@ class TlogReader:
         """
         skip = first_skip
         while limit is None or skip <= limit:
-            window.fill(skip + 3 * (TIMESTAMP_LEN + _MAX_PACKET_LEN))
+            window.fill(skip + 3 * (TIMESTAMP_LEN + MAX_FRAME_LEN))
             if skip >= window.available:
                 return None
             data, at = window.data, window.pos + skip
             if _record_at(data, at, last_usec, jump_links=2) == "ok":
                 (time_usec,) = _TIMESTAMP.unpack_from(data, at)
-                after = at + TIMESTAMP_LEN + packet_length(data, at + TIMESTAMP_LEN)
+                after = at + TIMESTAMP_LEN + frame_length(data, at + TIMESTAMP_LEN)
                 if after >= len(data) or _record_at(data, after, time_usec) != "bad":
                     return skip
             skip += 1
@@ -330,11 +302,8 @@ def _record_at(data: bytes, pos: int, last_usec: Optional[int], jump_links: int 
         if not jump_links or time_usec >= MAX_TIMESTAMP_US or _record_at(data, pos, None) != "ok":
             return "bad"
         return "ok" if _chain_holds(data, pos, jump_links) else "bad"
-    stx = data[pos + TIMESTAMP_LEN]
-    if stx == STX_V2 and data[pos + TIMESTAMP_LEN + 2] & ~0x01:
-        return "bad"  # unknown incompat flags: not a frame anyone could read
-    length = packet_length(data, pos + TIMESTAMP_LEN)
-    if length == 0:
+    length = frame_length(data, pos + TIMESTAMP_LEN)
+    if length <= 0:  # no start byte, or unknown incompat flags: not a frame anyone could read
         return "bad"
     return "ok" if len(data) - pos >= TIMESTAMP_LEN + length else "partial"
 
@@ -344,7 +313,7 @@ def _chain_holds(data: bytes, pos: int, links: int) -> bool:
     three days of the one before; a record that ends the data ends the chain early."""
     for _ in range(links):
         (time_usec,) = _TIMESTAMP.unpack_from(data, pos)
-        pos += TIMESTAMP_LEN + packet_length(data, pos + TIMESTAMP_LEN)
+        pos += TIMESTAMP_LEN + frame_length(data, pos + TIMESTAMP_LEN)
         if pos == len(data):
             return True
         if _record_at(data, pos, time_usec) != "ok":
