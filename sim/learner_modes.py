@@ -40,7 +40,8 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from mavroute.rl import PAPER, TUNED, LearnerParams, learn_route
-from mavroute.topology import NetworkParams, delay_matrix_s, distance_matrix_m, geometric_links
+from mavroute.topology import (NetworkParams, clear_attacked, delay_matrix_s, distance_matrix_m,
+                               geometric_links)
 
 from .modes import RoutingMode
 
@@ -179,10 +180,7 @@ class LearnerMode(RoutingMode):
         world = self.world
         if world.links.positions_m is None:
             lp = world.config.packet_bytes
-            hop_s = world.links.transmission_matrix_s(lp).copy()
-            known = list(self.attacked)
-            hop_s[known, :] = np.inf
-            hop_s[:, known] = np.inf
+            hop_s = clear_attacked(world.links.transmission_matrix_s(lp).copy(), self.attacked, np.inf)
             tx_s = np.array([[world.links.transmission_s(i, j, lp) for j in range(world.n)]
                              for i in range(world.n)]) if np.isfinite(hop_s).any() else 0.0
             return hop_s + self._queue_packets[:, None] * tx_s

@@ -34,7 +34,7 @@ import numpy as np
 from mavroute.channel import SPEED_OF_LIGHT_M_S, shannon_rate_bps, snr
 from mavroute.delay import BITS_PER_BYTE
 from mavroute.optimum import optimal_route
-from mavroute.topology import NetworkParams, distance_matrix_m, geometric_links
+from mavroute.topology import NetworkParams, clear_attacked, distance_matrix_m, geometric_links
 
 from .loss import LossModel
 from .mobility import RandomWaypoint
@@ -143,10 +143,7 @@ class FixedLinks:
         self._refresh()
 
     def _refresh(self) -> None:
-        adj = self.adjacency.copy()
-        dead = sorted(self.down)
-        adj[dead, :] = False
-        adj[:, dead] = False
+        adj = clear_attacked(self.adjacency.copy(), self.down)
         self.links = adj
         self._neighbours = tuple(tuple(np.flatnonzero(row).tolist()) for row in adj)
         self._neighbour_sets = tuple(frozenset(nb) for nb in self._neighbours)
@@ -217,10 +214,7 @@ class RadioLinks:
     def _refresh(self) -> None:
         p = self.params
         self.distance_m = distance_matrix_m(self.mobility.positions_m)
-        links = geometric_links(self.distance_m, p.o_min_m, p.o_max_m)
-        dead = sorted(self.down)
-        links[dead, :] = False
-        links[:, dead] = False
+        links = clear_attacked(geometric_links(self.distance_m, p.o_min_m, p.o_max_m), self.down)
         self.links = links
         d = np.where(links, self.distance_m, 1.0)
         self.rate_bps = np.where(links, shannon_rate_bps(d, p.channel), 0.0)
