@@ -1,16 +1,30 @@
 """Recoveries prepared before the notice: the same routes and Q-values as learning after it,
-and never used when anything the job reads has changed."""
+re-priced on the costs of the notice and used only within the drift band there, never when
+anything that decides the route (the links, the attacked set, the flows) has changed."""
 
+import asyncio
 import copy
 import dataclasses
+import os
 import re
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
 
 import numpy as np
 import pytest
-from fakes import GCS, WAIT_S, Harness, run, until
-from test_router import GCS_ADDR, QUEUES, T0, addr, feed, make_router, optimum, position
+from fakes import FRAME, GCS, WAIT_S, FakeUAV, Harness, run, until
+from test_router import GCS_ADDR, LAYOUT, QUEUES, T0, addr, feed, make_router, optimum, position
 
-from mavroute.control.prepared import PreparedRecoveries, cost_key, job_key
+from mavroute.control.prepared import (
+    PreparedRecoveries,
+    cost_key,
+    job_key,
+    link_key,
+    within_band,
+)
 from mavroute.control.view import render_metrics
 from mavroute.link.events import FLAG_RECOVERED, AttackNotice, FlowRequest
 from mavroute.rl import learn_route
@@ -81,6 +95,10 @@ def move(router, now):
     router.receive(position(6, (1, 401, 100)), addr(6), now)  # 1 m: no link changes
 
 
+def move_out_of_range(router, now):
+    router.receive(position(6, (-200, 450, 100)), addr(6), now)  # 6 loses its link to 2
+
+
 def second_attack(router, now):
     attack(router, 2, seq=2, now=now)
 
@@ -89,25 +107,50 @@ def new_flow(router, now):
     router.receive(FlowRequest(GCS, 190, 6, 5, 1), GCS_ADDR, now)
 
 
-@pytest.mark.parametrize("change", [move, second_attack, new_flow])
+@pytest.mark.parametrize("change", [move_out_of_range, second_attack, new_flow])
 def test_a_prepared_recovery_is_not_used_once_the_structure_of_its_job_changed(change):
     router = make_router(flows=FLOWS)
     router.recompute_now(T0)
     assert len(prepare_all(router)) == 3
     now = T0 + 0.5
     change(router, now)
-    if change is move:  # the swarm is not the one the last job routed on
-        assert router.next_preparation(now) is None
     attack(router, 3, now=now)
     router.recompute_now(now)
     assert router.counters["recoveries_from_prepared"] == 0
+    # only the link set is checked once the rest of the structure matched
+    assert router.counters["recoveries_prepared_refused"] == int(change is move_out_of_range)
     assert router.flows[(1, 5)].path == optimum(1, 5, attacked=sorted(router.nodes.attacked))[0]
 
 
-@pytest.mark.parametrize("age_s, used", [(0.5, True), (2.5, False)])
-def test_a_recovery_prepared_on_other_queues_is_used_only_while_it_is_young(age_s, used):
-    """A queue that changed after the preparation: the prepared routes are used (the
-    next drift check prices them) only within twice the drift-check period."""
+def test_a_move_that_changes_no_link_keeps_the_prepared_recovery_repriced():
+    """GPS noise: a fix that moved 1 m bumps the geometry but changes no link, so the
+    prepared recovery is used, priced on the new positions, with the gap measured there."""
+    router = make_router(flows=FLOWS)
+    router.recompute_now(T0)
+    assert len(prepare_all(router)) == 3
+    now = T0 + 0.5
+    move(router, now)
+    assert router.next_preparation(now) is None  # the round's relays are prepared
+    attack(router, 3, now=now)
+    router.recompute_now(now)
+    assert router.counters["recoveries_from_prepared"] == 1
+    assert router.counters["recoveries_from_prepared_on_older_costs"] == 1
+    report = router.reports[-1]
+    assert report.prepared and not report.prepared_exact
+    assert "s before the notice, re-priced on the delays of now)" in report.line
+    path, best_s = optimum(1, 5, layout=LAYOUT_MOVED, attacked=[3])
+    flow = next(f for f in report.flows if (f.source, f.destination) == (1, 5))
+    assert flow.path == path and flow.optimal_delay_s == pytest.approx(best_s, rel=1e-6)
+    assert flow.delay_s == pytest.approx(best_s, rel=1e-6)
+
+
+LAYOUT_MOVED = {**LAYOUT, 6: (1, 401, 100)}
+
+
+@pytest.mark.parametrize("age_s", [0.3, 30.0])
+def test_a_recovery_prepared_on_other_queues_is_repriced_on_the_queues_of_now(age_s):
+    """A queue that changed after the preparation, off the recovered path: the prepared
+    routes are used at any age, priced on today's queues, and the log shows that gap."""
     queues = dict(QUEUES)
     queues[6] += 1  # UAV 6 is on neither path: the same recovery, other costs
     router = make_router(flows=FLOWS)
@@ -117,16 +160,54 @@ def test_a_recovery_prepared_on_other_queues_is_used_only_while_it_is_young(age_
     feed(router, now, queues=queues)
     attack(router, 3, now=now)
     router.recompute_now(now)
-    assert router.counters["recoveries_from_prepared"] == int(used)
-    assert router.counters["recoveries_from_prepared_on_older_costs"] == int(used)
+    assert router.counters["recoveries_from_prepared"] == 1
+    assert router.counters["recoveries_from_prepared_on_older_costs"] == 1
     report = router.reports[-1]
-    assert report.prepared is used
-    if used:
-        assert report.prepared_age_s == pytest.approx(age_s) and not report.prepared_exact
-        assert "s before the notice, on the delays of then)" in report.line
-    assert router.flows[(1, 5)].path == optimum(1, 5, queues=queues, attacked=[3])[0]
-    router.tick(now + 1.0)  # the next drift check prices the pushed paths on today's queues
-    assert router.schedule.drift_requested
+    assert report.prepared_age_s == pytest.approx(age_s) and not report.prepared_exact
+    path, best_s = optimum(1, 5, queues=queues, attacked=[3])
+    assert router.flows[(1, 5)].path == path
+    flow = next(f for f in report.flows if (f.source, f.destination) == (1, 5))
+    assert flow.optimal_delay_s == pytest.approx(best_s, rel=1e-6)
+    assert f"opt {best_s * 1e6:.1f}us, gap 0.00%" in report.line
+
+
+def test_the_drift_band_is_the_drift_checks():
+    assert within_band(200e-6, 100e-6, 0.2, 100e-6)  # the absolute floor
+    assert not within_band(201e-6, 100e-6, 0.2, 100e-6)
+    assert within_band(1.2e-3, 1e-3, 0.2, 100e-6) and not within_band(1.21e-3, 1e-3, 0.2, 100e-6)
+    assert within_band(float("inf"), float("inf"), 0.2, 100e-6)
+    assert not within_band(float("inf"), 1e-3, 0.2, 100e-6)
+
+
+GRID = {3 * r + c + 1: (300 * c, 300 * r, 100) for r in range(3) for c in range(3)}
+"""UAVs 1-9 on a 300 m grid (1 at a corner, 5 in the middle, 9 at the far corner)."""
+GRID_QUEUES = {**dict.fromkeys(GRID, 3), 2: 4}
+"""1 -> 9 goes 1-5-9; without 5, 1-4-8-9 (2's longer queue breaks the tie with 1-2-6-9)."""
+
+
+def test_a_prepared_path_that_the_queues_made_slow_is_refused_and_the_recovery_learned():
+    """Relay 4's queue goes 3 -> 400 after the recovery from an attack on 5 was prepared
+    (1-4-8-9): re-priced it costs 46.7 times the optimum, far outside the drift band, so
+    the job learns after the notice, and the log's gap is the one measured now."""
+    router = make_router(flows=((1, 9),), layout=GRID, queues=GRID_QUEUES)
+    router.recompute_now(T0)
+    assert router.flows[(1, 9)].path == [1, 5, 9]
+    assert prepare_all(router) == ["attack on 5"]
+    kept = next(iter(router.prepared._results.values())).result
+    assert kept.learned[(1, 9)].path == [1, 4, 8, 9]
+    queues = {**GRID_QUEUES, 4: 400}
+    now = T0 + 0.2
+    feed(router, now, GRID, queues)
+    attack(router, 5, now=now)
+    router.recompute_now(now)
+    assert router.counters["recoveries_from_prepared"] == 0
+    assert router.counters["recoveries_prepared_refused"] == 1
+    path, best_s = optimum(1, 9, GRID, queues, attacked=[5])
+    assert path == [1, 2, 6, 9] and router.flows[(1, 9)].path == path
+    report = router.reports[-1]
+    assert not report.prepared
+    assert report.flows[0].optimal_delay_s == pytest.approx(best_s, rel=1e-5)
+    assert "1->9 1-2-6-9" in report.line and f"opt {best_s * 1e6:.1f}us" in report.line
 
 
 def test_after_a_queue_change_the_relays_are_prepared_again_on_the_new_queues():
@@ -171,29 +252,36 @@ def test_the_keys_are_equal_for_an_equal_job_and_differ_with_any_input():
     again = router.next_preparation(T0)
     assert first is not again and first.reason == again.reason == "attack on 2"
     assert job_key(first) == job_key(again) and cost_key(first.inputs, first.measured) == cost_key(again.inputs, again.measured)
+    assert link_key(first.inputs) == link_key(again.inputs)
     inputs = again.inputs
     queues = dataclasses.replace(again, inputs=dataclasses.replace(
         inputs, queue_packets=inputs.queue_packets + 1))
     assert job_key(queues) == job_key(again) and cost_key(queues.inputs, queues.measured) != \
         cost_key(again.inputs, again.measured)
+    # positions are no part of the structure; the links among them are
+    moved = dataclasses.replace(inputs, key=(-1, inputs.key[1]), geometry=None,
+                                positions_m=inputs.positions_m + 1.0)
+    assert job_key(dataclasses.replace(again, inputs=moved)) == job_key(again)
+    assert link_key(moved) == link_key(inputs)
+    far = inputs.positions_m.copy()
+    far[0] += 5000.0  # the first live UAV out of everyone's range
+    assert link_key(dataclasses.replace(inputs, geometry=None, positions_m=far)) != \
+        link_key(inputs)
     changed = [
         dataclasses.replace(again, warm={d: copy.deepcopy(q) for d, q in again.warm.items()}),
         dataclasses.replace(again, inputs=dataclasses.replace(inputs, attacked_slots=(1, 2))),
-        dataclasses.replace(again, inputs=dataclasses.replace(inputs, key=(-1, inputs.key[1]))),
         dataclasses.replace(again, reason="attack on 2,3"),
         dataclasses.replace(again, full=not again.full),
         dataclasses.replace(again, learn=lambda *a, **k: None),
     ]
     assert all(job_key(job) != job_key(again) for job in changed)
-    assert job_key(dataclasses.replace(again, inputs=dataclasses.replace(
-        inputs, geometry=None))) is None  # it would build its geometry: never prepared
 
 
 def test_the_store_tries_each_relay_once_per_round_and_drops_an_old_basis():
     router = make_router(flows=FLOWS)
     router.recompute_now(T0)
     job = router.next_preparation(T0)
-    store = PreparedRecoveries(limit=2, max_age_s=1.0)
+    store = PreparedRecoveries(limit=2, round_s=0.25)
     basis, other = (1, 0), (2, 0)
     costs, moved = ("q", None), ("q2", None)
     assert [store.next_target(basis, [3, 2, 9], costs, T0) for _ in range(3)] == [3, 2, None]
@@ -233,3 +321,104 @@ def test_the_service_prepares_in_its_worker_and_recovers_from_the_prepared_resul
             assert re.search(r"^mavroute_prepared_recoveries_total ([3-9]|\d\d+)$", metrics, re.M)
 
     run(body())
+
+
+def start_serve(*args):
+    """A real ``mavroute serve`` on free loopback ports (UDP and ``--http``); returns (process,
+    udp address, http base, the log lines so far, kept growing by a thread)."""
+    origin = f"{FRAME.lat_deg},{FRAME.lon_deg},{FRAME.alt_m}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mavroute", "serve", "--listen", "udpin:127.0.0.1:0",
+         "--http", "127.0.0.1:0", f"--origin={origin}", *args],
+        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    lines, udp, http = [], None, None
+    for line in proc.stderr:
+        lines.append(line)
+        if m := re.search(r"listening on udpin:([\d.]+):(\d+)", line):
+            udp = (m[1], int(m[2]))
+        if m := re.search(r"live view on http://([\d.]+):(\d+)/", line):
+            http = f"http://{m[1]}:{m[2]}"
+        if udp and http:
+            break
+    if not (udp and http):
+        proc.kill()
+        pytest.fail(f"serve did not start (rc {proc.poll()}): {''.join(lines)}")
+    threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True).start()
+    return proc, udp, http, lines
+
+
+def metric(http, name):
+    with urllib.request.urlopen(f"{http}/metrics", timeout=5) as response:
+        text = response.read().decode()
+    found = re.search(rf"^{name} (\d+)$", text, re.M)
+    return 0 if found is None else int(found[1])
+
+
+@pytest.mark.loopback
+@pytest.mark.slow
+def test_a_real_service_never_installs_a_prepared_path_that_a_queue_change_made_slow():
+    """Over loopback against ``mavroute serve``: 1 -> 9 runs 1-5-9 and the recovery from an
+    attack on 5 (1-4-8-9) is prepared; relay 4's queue then goes 3 -> 400 and the attack on
+    5 follows at once. The recovery installed is the one that is optimal on the queues the
+    service has (1-2-6-9, not 1-4-8-9 at 46.7 times the cost), and the log line prices
+    the path and its optimum on those queues."""
+    proc, udp, http, lines = start_serve("--flow", "1:9", "--debounce", "0.05")
+
+    async def body():
+        uavs = {i: await FakeUAV(i).connect(udp) for i in GRID}
+        gcs = await FakeUAV(GCS, compid=190).connect(udp)
+        queues, silent = dict(GRID_QUEUES), set()
+
+        def report_all():
+            for i, uav in uavs.items():
+                if i not in silent:
+                    uav.report(GRID[i], queues[i])
+
+        async def chain():
+            path, node = [1], 1
+            while node != 9 and len(path) < 10:
+                route = uavs[node].routes.get(9)
+                if route is None or route.next_hop == 0:
+                    return None
+                node = route.next_hop
+                path.append(node)
+            return path
+
+        try:
+            deadline = time.monotonic() + 30
+            while (await chain()) != [1, 5, 9] or \
+                    metric(http, "mavroute_prepared_recoveries_total") < 1:
+                assert time.monotonic() < deadline, "1-5-9 and a prepared recovery"
+                report_all()
+                await asyncio.sleep(0.1)
+            queues[4] = 400
+            report_all()  # the queue change, and at once the attack on 5
+            silent.add(5)
+            await asyncio.sleep(0.02)
+            gcs.send(AttackNotice(GCS, 190, 0, 1, 5, 1))
+            await until(lambda: uavs[1].routes[9].flags & FLAG_RECOVERED, WAIT_S,
+                        "the recovered entry at UAV 1")
+            recovered = [u for u in uavs[1].updates()
+                         if u.destination == 9 and u.flags & FLAG_RECOVERED]
+            assert {u.next_hop for u in recovered} == {2}, "1-4-8-9 was installed"
+            for _ in range(10):  # let the log line (gap measured after the push) arrive
+                if any("attack on 5" in line for line in lines):
+                    break
+                report_all()
+                await asyncio.sleep(0.1)
+        finally:
+            for uav in [*uavs.values(), gcs]:
+                uav.close()
+
+    try:
+        run(body())
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    line = next(line for line in lines if "attack on 5" in line)
+    path, best_s = optimum(1, 9, GRID, {**GRID_QUEUES, 4: 400}, attacked=[5])
+    found = re.search(r"1->9 ([\d-]+) ([\d.]+)us \(opt ([\d.]+)us, gap ([\d.]+)%", line)
+    assert found, line
+    assert found[1] == "-".join(map(str, path)) == "1-2-6-9"
+    assert float(found[2]) == pytest.approx(best_s * 1e6, abs=0.2)
+    assert float(found[3]) == pytest.approx(best_s * 1e6, abs=0.2)

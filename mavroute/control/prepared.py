@@ -4,38 +4,45 @@ Not the paper's method: its learner recovers after the notice, and so does the r
 recompute job. This is the project's addition, after IP fast reroute (RFC 5714), which
 computes a repair for each likely failure before it happens.
 
-While nothing is due and the swarm holds the geometry the last job routed on, the router
-builds, for each UAV that relays a pushed path, the recovery job that an attack on it alone
-would start (:meth:`~mavroute.control.router.Router.next_preparation`), and the service runs
-it (:meth:`~mavroute.control.recompute.RecomputeJob.run`) in its worker thread. Its
-optimality gap is measured after it is installed, as for any job, so that every relay is
-covered sooner.
+While nothing is due, the router builds, for each UAV that relays a pushed path, the recovery
+job that an attack on it alone would start
+(:meth:`~mavroute.control.router.Router.next_preparation`), and the service runs it
+(:meth:`~mavroute.control.recompute.RecomputeJob.run`) in its worker thread.
 
-When a notice comes, the job it starts is compared with the prepared ones in two parts:
+A prepared result is kept under what decides its route (:func:`job_key` and
+:func:`link_key`): the reason, the live UAVs and the links among them, the attacked UAVs, the
+flows, the warm-start Q-tables and the learner. The positions and the queues are not in the
+key: a fix that moved by 1 cm (or 1 m of GPS noise) that changes no link, or a queue that
+changed, leaves a prepared result usable if it is still good on the new costs.
 
-- its **structure** (:func:`job_key`): the reason, the positions (geometry version), the live
-  and attacked UAVs, the flows, the warm-start Q-tables and the learner. A prepared result
-  is used only when all of it is equal, so its paths have the same links and avoid the same
-  UAVs.
-- its **costs** (:func:`cost_key`): the queues and the measured hop delays that price the
-  links. When they are equal too the result is exact: the job is pure and its learner
-  seeded, so the routes, Q-values and report are the ones learning after the notice gives.
-  When they moved since, the result is used if it is at most ``max_age_s`` old (the
-  service gives twice its drift-check period): every pushed route is priced on delays that
-  get older until the next drift check prices it again, and that check prices this one too.
+When a notice comes, the job it starts is matched with the prepared ones and the match is
+**re-priced** (:func:`reprice`) on the job's own delay matrix (the costs of now): each of its
+paths is priced, Dijkstra's optimum is computed, and the result is used only when every path
+is within the drift band of :class:`~mavroute.control.recompute.DriftCheck`, ``excess <=
+max(min_excess_s, ratio * optimum)``, the band within which a pushed route is never moved.
+Otherwise the job learns after the notice as before. The result installed carries the
+matrix it was re-priced on and that optimum, so the optimality gap of the log line is the gap
+on the swarm as the service sees it at the notice. When the job's delay inputs equal the
+prepared job's (the same fixes, queues and measured delays), the result is exact: the job is
+pure and its learner seeded, so the routes, Q-values and report are those that learning after
+the notice gives.
 
-A second UAV in the notice, a UAV timed out, a flow added, a fix that moved or any job
-installed since (new Q-values) changes the structure, and the job runs after the notice as
-before. Prepared results belong to one basis (the route version and the geometry of the last
-job) and are dropped with it; while the costs keep changing, each is prepared again every
-:attr:`PreparedRecoveries.round_s` (a quarter of ``max_age_s``).
+A second UAV in the notice, a UAV timed out, a flow added, a link that came or went, or any
+job installed since (new Q-values) changes the key, and the job runs after the notice. Results
+belong to one basis (the route version) and are dropped with it; while the queues or the
+measured delays move, each relay is prepared again every :attr:`PreparedRecoveries.round_s`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
-from .recompute import RecomputeJob, RecomputeResult
+import numpy as np
+
+from ..ids import slot
+from ..optimum import DelayGraph
+from .recompute import RecomputeJob, RecomputeResult, priced_delay_s
 
 DEFAULT_PREPARED_RECOVERIES = 16
 """Relays whose recovery is prepared per basis (each holds about 1 MB at N = 250:
@@ -43,60 +50,129 @@ the new Q-table of each destination it recovers and the delay matrix)."""
 
 
 def job_key(job: RecomputeJob) -> tuple | None:
-    """The structure of a job (all it reads but the costs) as a hashable value; None for a
-    job that is never prepared (a drift check, or one that must build its geometry).
+    """The structure of a job as a hashable value, the link set aside (:func:`link_key`);
+    None for a job that is never prepared (a drift check).
 
     The warm-start Q-tables and the learner enter by identity: the router replaces a
     Q-table when it installs a job and never changes one in place, and a kept job holds
     them, so an identity is not reused while its key is.
     """
-    inputs = job.inputs
-    if job.drift is not None or inputs.geometry is None:
+    if job.drift is not None:
         return None
-    return (job.reason, inputs.key[0], inputs.slots.tobytes(), frozenset(inputs.attacked_slots),
+    return (job.reason, frozenset(job.inputs.attacked_slots),
             tuple((d, tuple(sources)) for d, sources in job.groups.items()),
             tuple((d, id(q)) for d, q in job.warm.items()), job.recovered, job.full,
             id(job.learn))
 
 
+def link_key(inputs) -> tuple:
+    """The live UAVs and the O_min/O_max links among them, before attacks, of a job's
+    :class:`~mavroute.control.nodes.DelayInputs` (computes its geometry if it has none)."""
+    geometry = inputs.link_geometry()
+    return geometry.slots.tobytes(), np.packbits(geometry.links).tobytes()
+
+
 def cost_key(inputs, measured) -> tuple:
-    """What prices a job's links: the queues (eta) of its
+    """What prices a job's links besides the positions: the queues (eta) of its
     :class:`~mavroute.control.nodes.DelayInputs` and its measured hop delays (a
-    :class:`~mavroute.control.measured.MeasuredCosts` or None). Two jobs with equal
-    :func:`job_key` and equal cost keys return equal results."""
+    :class:`~mavroute.control.measured.MeasuredCosts` or None). A change starts a new round
+    of preparations (:meth:`PreparedRecoveries.next_target`)."""
     costs = None if measured is None else tuple(
         a.tobytes() for a in (measured.senders, measured.receivers, measured.delay_s,
                               measured.samples))
     return inputs.queue_packets.tobytes(), costs
 
 
+def within_band(delay_s: float, optimum_s: float, ratio: float, min_excess_s: float) -> bool:
+    """True when a path of ``delay_s`` is close enough to the optimum ``optimum_s`` to
+    install: ``delay - optimum <= max(min_excess_s, ratio * optimum)`` (the drift band), or
+    both are ``inf`` (nothing reaches the destination).
+
+    >>> within_band(110e-6, 100e-6, 0.2, 100e-6), within_band(1e-3, 100e-6, 0.2, 100e-6)
+    (True, False)
+    """
+    if math.isinf(optimum_s):
+        return math.isinf(delay_s)
+    return delay_s - optimum_s <= max(min_excess_s, ratio * optimum_s)
+
+
 @dataclasses.dataclass(frozen=True, slots=True)
 class Prepared:
-    """One kept result: the job's cost key and when it was prepared."""
+    """One kept result: its link set, its delay-inputs key and costs, when it was made."""
 
     result: RecomputeResult
+    links: tuple
     costs: tuple
     made_s: float
+
+
+def reprice(kept: Prepared, job: RecomputeJob, now: float, ratio: float,
+            min_excess_s: float) -> RecomputeResult | None:
+    """``kept`` as the result of ``job`` (a job just started with its structure), priced on
+    the job's own delay matrix, or None when its link set differs or a path is outside the
+    drift band there (:func:`within_band`).
+
+    Pure but for what the job caches for its own run: its intact delay matrix and its
+    geometry, so a job that must learn after all does not build them again. Costs one delay
+    matrix and one Dijkstra per destination.
+    """
+    inputs = job.inputs
+    made = kept.result.job
+    age_s = max(0.0, now - kept.made_s)
+    if made.inputs.key == inputs.key and kept.costs == cost_key(inputs, job.measured):
+        # the same fixes, queues and measured delays: learning now gives this very result
+        return dataclasses.replace(kept.result, job=job, report=None, prepared_age_s=age_s,
+                                   prepared_exact=True, intact_key=made.inputs.key)
+    if link_key(inputs) != kept.links:
+        return None
+    if job.intact_delay_s is None:
+        job.intact_delay_s = inputs.intact_delay_s()
+    delay = priced_delay_s(inputs, job.measured, job.intact_delay_s)
+    graph = DelayGraph(delay)
+    optimum = {d: graph.delays_to(d) for d in job.groups}
+    learned = kept.result.learned
+    for flow in job.flows:
+        if flow not in learned:
+            return None
+        path = learned[flow].path
+        best = float(optimum[slot(flow[1])][slot(flow[0])])
+        if path is None:
+            if not math.isinf(best):
+                return None
+            continue
+        idx = [slot(n) for n in path]
+        cost = float(delay[idx[:-1], idx[1:]].sum())
+        if not within_band(cost, best, ratio, min_excess_s):
+            return None
+    return dataclasses.replace(
+        kept.result, job=job, delay_s=delay, intact_delay_s=job.intact_delay_s, graph=graph,
+        optimum_s=optimum, report=None, prepared_age_s=age_s, prepared_exact=False,
+        intact_key=None)
 
 
 class PreparedRecoveries:
     """The prepared results of one basis, by :func:`job_key`.
 
-    A basis is what every job of the router starts from: (route version, geometry version of
-    the last job). Results of an older basis can never match a job again.
+    A basis is what every job of the router starts from: the route version (the flows'
+    paths and Q-tables). Results of an older basis can never match a job again.
 
     Parameters
     ----------
     limit : int
         Most relays prepared per basis (0: none).
-    max_age_s : float
-        Oldest a result may be when the costs moved since it was prepared (0: it must be
-        exact).
+    round_s : float
+        How often the relays are prepared again while the queues or measured delays move
+        (0: never).
+    ratio, min_excess_s : float
+        The drift band a re-priced path must be within to be installed (:func:`within_band`).
     """
 
-    def __init__(self, limit: int = DEFAULT_PREPARED_RECOVERIES, max_age_s: float = 2.0):
+    def __init__(self, limit: int = DEFAULT_PREPARED_RECOVERIES, round_s: float = 0.5,
+                 ratio: float = 0.2, min_excess_s: float = 100e-6):
         self.limit = limit
-        self.max_age_s = max_age_s
+        self.round_s = round_s
+        self.ratio = ratio
+        self.min_excess_s = min_excess_s
         self._basis: tuple | None = None
         self._round: tuple[float, tuple | None] = (0.0, None)  # (start, cost key) of the round
         self._tried: set[int] = set()
@@ -104,11 +180,6 @@ class PreparedRecoveries:
 
     def __len__(self) -> int:
         return len(self._results)
-
-    @property
-    def round_s(self) -> float:
-        """How often the relays are prepared again while the costs move (0: never)."""
-        return self.max_age_s / 4
 
     def next_target(self, basis: tuple, relays: list[int], costs: tuple, now: float
                     ) -> int | None:
@@ -123,7 +194,7 @@ class PreparedRecoveries:
             self.clear()
             self._basis = basis
             self._round = (now, costs)
-        elif (costs != self._round[1] and self.max_age_s > 0
+        elif (costs != self._round[1] and self.round_s > 0
               and now - self._round[0] >= self.round_s):
             self._tried.clear()
             self._round = (now, costs)
@@ -141,28 +212,25 @@ class PreparedRecoveries:
         key = job_key(job)
         if basis != self._basis or key is None:
             return False
-        self._results[key] = Prepared(result, cost_key(job.inputs, job.measured), now)
+        self._results[key] = Prepared(result, link_key(job.inputs),
+                                      cost_key(job.inputs, job.measured), now)
         return True
 
-    def take(self, job: RecomputeJob, now: float) -> RecomputeResult | None:
-        """The prepared result for ``job`` (a job just started), as ``job``'s own result;
-        None when none has its structure, or its costs moved and it is older than
-        ``max_age_s``. Either way, unless ``job`` is one that is never prepared (a drift
-        check), every prepared result is dropped: the job installs new Q-values."""
+    def take(self, job: RecomputeJob, now: float) -> tuple[RecomputeResult | None, bool]:
+        """(the prepared result for ``job``, a job just started, re-priced as its own result
+        (:func:`reprice`), or None; whether one had its structure but was refused there).
+
+        Unless ``job`` is one that is never prepared (a drift check), every prepared result
+        is dropped either way: the job installs new Q-values."""
         key = job_key(job)
         if key is None or not self._results:
-            return None
+            return None, False
         kept = self._results.get(key)
         self.clear()
         if kept is None:
-            return None
-        exact = kept.costs == cost_key(job.inputs, job.measured)
-        age_s = now - kept.made_s
-        if not exact and (self.max_age_s <= 0 or age_s > self.max_age_s):
-            return None
-        return dataclasses.replace(kept.result, job=job, prepared_age_s=max(0.0, age_s),
-                                   prepared_exact=exact,
-                                   intact_key=kept.result.job.inputs.key)
+            return None, False
+        result = reprice(kept, job, now, self.ratio, self.min_excess_s)
+        return result, result is None
 
     def clear(self) -> None:
         """Drop every prepared result and start the relays again."""

@@ -137,7 +137,8 @@ class RecomputeReport:
     """Learned this long before the notice (:mod:`mavroute.control.prepared`): ``compute_s``
     was spent then, not after it; None: learned after it."""
     prepared_exact: bool = True
-    """The prepared job had the same costs as the notice's (else those of then)."""
+    """The prepared job had the notice's delay inputs (else its paths were re-priced on the
+    notice's and found within the drift band)."""
 
     @property
     def prepared(self) -> bool:
@@ -149,7 +150,7 @@ class RecomputeReport:
         when = ""
         if self.prepared:
             when = (f" (prepared {self.prepared_age_s:.2f} s before the notice"
-                    f"{'' if self.prepared_exact else ', on the delays of then'})")
+                    f"{'' if self.prepared_exact else ', re-priced on the delays of now'})")
         parts = [f"route v{self.route_version} {self.reason}: {self.compute_s * 1e3:.1f} ms"
                  f"{when}, {plural(self.updates, 'update')}"]
         parts += [f.describe() for f in self.flows]
@@ -241,10 +242,9 @@ class RecomputeResult:
     """Computed this long before the job started, for a job of the same structure
     (:mod:`mavroute.control.prepared`); None: computed by the job."""
     prepared_exact: bool = True
-    """... and of the same costs."""
+    """... on the same delay inputs (else re-priced on the job's)."""
     intact_key: tuple | None = None
-    """The delay-inputs key ``intact_delay_s`` is of, when not the job's (prepared on other
-    queues)."""
+    """The delay-inputs key ``intact_delay_s`` is of, when not the job's."""
 
     def measure_optimum(self) -> dict[int, np.ndarray]:
         """One Dijkstra per destination on the job's graph, for the optimality gap. Pure."""

@@ -262,7 +262,8 @@ class Router:
         link change and a restore is one."""
         self._intact: tuple[tuple[int, int], np.ndarray] | None = None
         """(delay-inputs key, intact delay matrix) of the last job, reused while it holds."""
-        self.prepared = PreparedRecoveries(config.prepared_recoveries, 2 * config.drift_check_s)
+        self.prepared = PreparedRecoveries(config.prepared_recoveries, config.drift_check_s / 2,
+                                           config.drift_ratio, config.drift_min_excess_s)
         """Recoveries learned before the notice, for the current route version."""
         self._warnings = LogLimiter(logger)
         self._handlers = {
@@ -703,9 +704,10 @@ class Router:
     def next_preparation(self, now: float) -> RecomputeJob | None:
         """The recovery job an attack on one more relay alone would start now, to run before
         any notice; None when there is none to prepare: a job is due or in flight, the
-        fixes moved since the last job (its geometry would have to be built), the learner is
-        the online one or an injected one (it may keep state), or every relay was tried in
-        this round (:class:`~mavroute.control.prepared.PreparedRecoveries`).
+        learner is the online one or an injected one (it may keep state), or every relay was
+        tried in this round (:class:`~mavroute.control.prepared.PreparedRecoveries`). Fixes
+        that moved since the last job do not stop it: the job builds its geometry where it
+        runs, and the result is re-priced when it is used.
 
         Relays are the UAVs inside pushed paths (an endpoint of another flow too: a notice
         can name it), in order of the flows they carry, most first, then sysid.
@@ -714,8 +716,6 @@ class Router:
                 or self.busy or self.schedule.wake or self._intact is None or self.due(now)):
             return None
         inputs = self.nodes.delay_inputs(now)
-        if inputs.geometry is None or inputs.key[0] != self._intact[0][0]:
-            return None
         carried: Counter[int] = Counter()
         for _, path in self._pushed_paths():
             carried.update(path[1:-1])
@@ -739,13 +739,16 @@ class Router:
         return kept
 
     def _prepared_basis(self) -> tuple:
-        """What every job starts from now: (route version, geometry version of the last job)."""
-        return self.route_version, None if self._intact is None else self._intact[0][0]
+        """What every job starts from now: its flows' paths and Q-tables (the route version)."""
+        return (self.route_version,)
 
     def take_prepared(self, job: RecomputeJob, now: float) -> RecomputeResult | None:
         """The prepared result of the job just started at ``now``, if one has its structure
-        (then the job need not run); every prepared result is dropped either way."""
-        result = self.prepared.take(job, now)
+        and is within the drift band on the job's costs (then the job need not run); every
+        prepared result is dropped either way."""
+        result, refused = self.prepared.take(job, now)
+        if refused:
+            self.counters["recoveries_prepared_refused"] += 1
         if result is not None:
             self.counters["recoveries_from_prepared"] += 1
             if not result.prepared_exact:
