@@ -45,11 +45,28 @@ def distance_matrix_m(positions_m: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
 
 
+def _within(distance_m, o_min_m: float, o_max_m: float):
+    """O_min <= d <= O_max, for a distance or an array of them (elementwise)."""
+    return (distance_m >= o_min_m) & (distance_m <= o_max_m)
+
+
 def geometric_links(distance_m: np.ndarray, o_min_m: float, o_max_m: float) -> np.ndarray:
     """The link rule of Sec. II-A: e_ij = 1 when O_min <= d_ij <= O_max. No self-links."""
-    links = (distance_m >= o_min_m) & (distance_m <= o_max_m)
+    links = _within(distance_m, o_min_m, o_max_m)
     np.fill_diagonal(links, False)
     return links
+
+
+def linked(distance_m: float, params: NetworkParams) -> bool:
+    """The link rule of Sec. II-A for one pair of distinct UAVs ``distance_m`` apart: the
+    scalar form of :func:`geometric_links`, for a check that must not build a matrix.
+
+    Examples
+    --------
+    >>> [linked(d, NetworkParams()) for d in (29.9, 30.0, 500.0, 500.1)]
+    [False, True, True, False]
+    """
+    return bool(_within(distance_m, params.o_min_m, params.o_max_m))
 
 
 def clear_attacked(matrix: np.ndarray, indices, value=False) -> np.ndarray:

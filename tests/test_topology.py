@@ -6,7 +6,7 @@ import pytest
 from mavroute.channel import shannon_rate_bps
 from mavroute.delay import hop_delay_s
 from mavroute.optimum import DelayGraph, Route, delays_to, is_valid_path, optimal_route
-from mavroute.topology import NetworkParams, build_topology
+from mavroute.topology import NetworkParams, build_topology, distance_matrix_m, geometric_links, linked
 
 LINE = dict(ids=[1, 2, 3, 4], positions_m=[[0, 0, 130], [300, 0, 130], [600, 0, 130],
                                            [610, 0, 130]], queue_packets=[1, 2, 3, 4])
@@ -24,6 +24,18 @@ def test_link_rule_keeps_pairs_between_o_min_and_o_max():
 def test_link_rule_bounds_are_inclusive():
     topo = build_topology([1, 2, 3], [[0, 0, 0], [30, 0, 0], [530, 0, 0]], [1, 1, 1])
     assert topo.links[0, 1] and topo.links[1, 2]
+
+
+def test_the_scalar_link_rule_agrees_with_the_matrix_on_every_pair():
+    rng = np.random.default_rng(3)
+    positions = rng.uniform(0, 700, (40, 3))
+    params = NetworkParams(o_min_m=60.0, o_max_m=400.0)
+    distance = distance_matrix_m(positions)
+    links = geometric_links(distance, params.o_min_m, params.o_max_m)
+    pairs = [(i, j) for i in range(40) for j in range(40) if i != j]
+    assert all(linked(float(distance[i, j]), params) == links[i, j] for i, j in pairs)
+    assert links.any() and not links[~np.eye(40, dtype=bool)].all()
+    assert linked(60.0, params) and linked(400.0, params) and not linked(400.01, params)
 
 
 def test_delay_uses_the_senders_queue():

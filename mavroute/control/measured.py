@@ -46,6 +46,7 @@ import numpy as np
 from ..channel import SPEED_OF_LIGHT_M_S, shannon_rate_bps
 from ..delay import BITS_PER_BYTE
 from ..ids import SLOT_IDS, is_uav_sysid, slot
+from ..topology import linked
 
 DEFAULT_WEIGHT = 0.2
 """Weight of a new sample in the exponentially weighted mean (about the last 5 samples)."""
@@ -237,8 +238,7 @@ class MeasuredDelays:
         far = nodes.node(hop) if nodes.known(hop) else None
         if far is None or not far.live or far.position_m is None:
             return "hop_not_neighbour"
-        params = nodes.params
-        if not params.o_min_m <= math.dist(view.position_m, far.position_m) <= params.o_max_m:
+        if not linked(math.dist(view.position_m, far.position_m), nodes.params):
             return "hop_not_neighbour"
         if report.lost not in (0, 1):
             return "hop_bad_lost"
