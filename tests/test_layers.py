@@ -54,7 +54,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     )),
     ("rl", (
         "mavroute.rl",
-        "mavroute.rl.online",  # learns from measured hop delays; no model, no control
+        "mavroute.rl.online",  # learns from measured hop delays; no control
     )),
     ("link.events", (
         "mavroute.link.events",

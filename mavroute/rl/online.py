@@ -2,12 +2,17 @@
 
 The service keeps one Q-table per destination d, ``Q_d[x, y]``: the value of UAV x sending a
 packet for d to neighbour y, in the reward units of :mod:`mavroute.rl.mdp` (r = -100 T, so
--100 times the delay to go). Nothing here plans on a model: every update comes from a
-ROUTE_HOP_REPORT, a delay some UAV really measured. The model enters twice, and only as
-bounds: a Q entry no report has updated holds the model's estimate (the prior,
-:meth:`OnlineQ.prime`: the link's delay and the least delay on from its far end, on the model's
-delay matrix priced by the measured delays where fresh, re-primed at every recompute), and a
-next hop must be a link the model has (never a link it says is down, never an attacked UAV).
+-100 times the delay to go). Every update comes from a ROUTE_HOP_REPORT, a delay some UAV
+really measured, but the model is planned on too, in two places:
+
+- the prior: a Q entry no report has updated holds ``-100 (T_xy + V_y)``, the link's delay
+  and the least delay on from its far end, by Dijkstra on the model's delay matrix (priced by
+  the measured delays where fresh), computed again by every recompute job for each flow
+  it routes (:meth:`OnlineQ.route`, :meth:`OnlineQ.prime`). It is an estimate, not a
+  bound: the true delay may be above or below it, and a greedy push follows it wherever no
+  report has reached, so an unmeasured path is chosen on the model's word;
+- the links: a next hop must be a link the model has (never a link it says is down, never an
+  attacked UAV).
 
 The update, for a report "x sent a packet for d to y, it took T" (numbers as in PAPER.md):
 
@@ -193,7 +198,8 @@ class OnlineQ:
 
         The prior of hop x -> y is ``-100 (T_xy + V_y)``, V the model's least delay from y to
         d (Dijkstra on ``delay_s``, or ``value_s`` when given); ``-inf`` when d cannot be
-        reached from y. Entries already learned are kept.
+        reached from y. Entries already learned are kept. The prior is the model's estimate
+        of the delay to go, not a bound on it.
         """
         q = np.full((SLOTS, SLOTS), np.nan) if table is None else table.copy()
         if value_s is None:
