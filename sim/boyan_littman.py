@@ -50,7 +50,8 @@ MODES = {
     "shortest_path": lambda: ShortestPath(metric="hops"),
     "q_routing": lambda: QRouting(),
     "q_routing_zero_load": lambda: QRouting(QRoutingConfig(initial="zero_load")),
-    "link_state": lambda: LinkState(hello_interval_s=10.0, metric="delay"),
+    "link_state": lambda: LinkState(hello_interval_s=10.0, metric="delay", first_hello_s=0.0,
+                                    max_jitter_s=0.0),
 }
 """Mode name -> factory. ``q_routing`` is as published (eta 0.5, Q starts at 0);
 ``q_routing_zero_load`` is ours (Q starts at the zero-load delays); link state routes on

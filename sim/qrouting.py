@@ -14,8 +14,15 @@ if ``x`` sends it to its neighbour ``y``, the time it waits in ``x``'s queue inc
 
   with ``eta = 0.5``, the value "usually" used in the paper.
 
-Each reply ``t`` is one control message (counted). A packet lost on the hop gets no reply, so
-``x`` learns nothing from it: Q-routing as published sees delay, not loss.
+Each reply ``t`` is one control message (counted); it crosses the world's control channel
+(:mod:`sim.control`: late, and lost with its probability), and ``x`` updates when it arrives.
+A packet lost on the hop gets no reply, so ``x`` learns nothing from it: Q-routing as
+published sees delay, not loss.
+
+Neighbours: with ``hello_interval_s`` set, each UAV knows its neighbours from hellos
+(:class:`sim.control.Hellos`: RFC 5148 jitter, lost after a hold time of 3 intervals), as
+link state does, and the hellos are counted; with None it reads the radio's true neighbour set
+at no cost (Boyan and Littman's fixed network, where nothing appears or dies).
 
 What is ours: the initial ``Q`` and the tie-break (lowest index). By default every estimate
 starts at ``initial_q_s`` = 0, which is optimistic, so every neighbour is tried before one is
@@ -77,14 +84,32 @@ class QRouting(RoutingMode):
 
     name = "q_routing"
 
-    def __init__(self, config: QRoutingConfig = QRoutingConfig()):
+    def __init__(self, config: QRoutingConfig = QRoutingConfig(),
+                 hello_interval_s: float | None = None):
         super().__init__()
         self.config = config
+        self.hello_interval_s = hello_interval_s
+        self.hellos = None
         self.q_s: np.ndarray | None = None
+
+    @property
+    def control_messages(self) -> int:
+        if self.world is None:
+            return 0
+        sent = self.world.control.sent
+        return sent["q_reply"] + sent["hello"]
+
+    @control_messages.setter
+    def control_messages(self, value: int) -> None:
+        pass  # counted by the control channel
 
     def attach(self, world) -> None:
         super().attach(world)
         n = world.n
+        if self.hello_interval_s is not None:
+            from .control import Hellos
+
+            self.hellos = Hellos(world, self.hello_interval_s)
         if self.config.initial == "constant":
             self.q_s = np.full((n, n, n), self.config.initial_q_s)
             return
@@ -99,13 +124,19 @@ class QRouting(RoutingMode):
         """``min_z Q_uav(destination, z)``: what ``uav`` replies (0 at the destination)."""
         if uav == destination:
             return 0.0
-        nbrs = self.world.neighbours(uav)
+        nbrs = self.neighbours(uav)
         if not nbrs:
             return float(self.q_s[uav, destination].max())
         return float(self.q_s[uav, destination, list(nbrs)].min())
 
+    def neighbours(self, uav: int) -> tuple[int, ...]:
+        """Who ``uav`` believes it can send to: its held hello neighbours, or the radio's."""
+        if self.hellos is not None:
+            return self.hellos.neighbours(uav)
+        return self.world.neighbours(uav)
+
     def next_hop(self, uav: int, destination: int, now_s: float) -> int | None:
-        nbrs = self.world.neighbours(uav)
+        nbrs = self.neighbours(uav)
         if not nbrs:
             return None
         row = self.q_s[uav, destination]
@@ -115,10 +146,12 @@ class QRouting(RoutingMode):
         if hop.lost:
             return
         x, y, d = hop.uav, hop.next_hop, hop.destination
-        t = self.estimate_s(y, d)
-        self.control_messages += 1  # y's reply carrying t
-        sample = hop.queue_s + hop.transmission_s + hop.propagation_s + t
-        self.q_s[x, d, y] += self.config.learning_rate * (sample - self.q_s[x, d, y])
+        sample = hop.queue_s + hop.transmission_s + hop.propagation_s + self.estimate_s(y, d)
+        self.world.control.send("q_reply", lambda t: self._update(x, d, y, sample))
+
+    def _update(self, x: int, d: int, y: int, sample_s: float) -> None:
+        """y's reply reached x: Q_x(d, y) moves towards ``sample_s``."""
+        self.q_s[x, d, y] += self.config.learning_rate * (sample_s - self.q_s[x, d, y])
 
     def greedy_path(self, source: int, destination: int, max_hops: int = 64) -> list[int] | None:
         """The path the current tables give (None if it loops or dead-ends within max_hops)."""

@@ -24,6 +24,8 @@ class Packet:
     created_s: float
     optimum_s: float = float("nan")
     """Dijkstra's delay on the true state at ``created_s`` (nan when not tracked)."""
+    zero_load_optimum_s: float = float("nan")
+    """The same with every queue empty (nan when not tracked)."""
     path: list[int] = field(default_factory=list)
     next_hop: int | None = None
     enqueued_s: float = 0.0

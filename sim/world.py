@@ -36,6 +36,7 @@ from mavroute.delay import BITS_PER_BYTE
 from mavroute.optimum import optimal_route
 from mavroute.topology import NetworkParams, clear_attacked, distance_matrix_m, geometric_links
 
+from .control import ControlChannel, ControlConfig
 from .loss import LossModel
 from .mobility import RandomWaypoint
 from .queueing import NodeQueue, Packet
@@ -79,6 +80,10 @@ class Delivery:
     delivered_s: float
     hops: int
     optimum_s: float
+    zero_load_optimum_s: float = float("nan")
+    """Dijkstra's delay at creation with every queue empty: the same for every mode."""
+    path: tuple[int, ...] = ()
+    """The UAVs it crossed, source to destination."""
 
     @property
     def delay_s(self) -> float:
@@ -140,9 +145,11 @@ class FixedLinks:
         self._propagation_s = float(propagation_s)
         self._loss = float(loss_probability)
         self.down: set[int] = set()
+        self.version = 0
         self._refresh()
 
     def _refresh(self) -> None:
+        self.version += 1
         adj = clear_attacked(self.adjacency.copy(), self.down)
         self.links = adj
         self._neighbours = tuple(tuple(np.flatnonzero(row).tolist()) for row in adj)
@@ -205,6 +212,8 @@ class RadioLinks:
         self.moving = mobility.speed_mps > 0
         """False for a static swarm: the world schedules no mobility steps."""
         self.down: set[int] = set()
+        self.version = 0
+        """Bumped whenever the links or their rates may have changed."""
         self._refresh()
 
     @property
@@ -212,6 +221,7 @@ class RadioLinks:
         return self.mobility.positions_m
 
     def _refresh(self) -> None:
+        self.version += 1
         p = self.params
         self.distance_m = distance_matrix_m(self.mobility.positions_m)
         links = clear_attacked(geometric_links(self.distance_m, p.o_min_m, p.o_max_m), self.down)
@@ -290,6 +300,8 @@ class FieldConfig:
     """Fixed delay of every fix that arrives."""
     telemetry_jitter_s: float = 0.0
     """Extra uniform delay in [0, jitter) on top of the latency."""
+    control: ControlConfig = ControlConfig()
+    """Latency and loss of every control message (:mod:`sim.control`); free by default."""
 
     def __post_init__(self):
         if self.packet_bytes <= 0 or self.ttl_hops <= 0 or self.mobility_step_s <= 0:
@@ -308,6 +320,9 @@ class FieldConfig:
 _CREATE, _ARRIVE, _TX_DONE, _CALL = 0, 1, 2, 3
 DROP_REASONS = ("no_route", "not_a_neighbour", "link_down", "queue_full", "ttl", "lost",
                 "destroyed")
+STRANDING = ("no_route", "not_a_neighbour", "link_down")
+"""Drops that strand a packet when they happen at a UAV other than its source: it was
+forwarded there and then found no usable next hop (counted in ``counters["stranded"]``)."""
 
 
 class FieldWorld:
@@ -340,12 +355,18 @@ class FieldWorld:
         self.config = config
         self.n = links.n
         self.now_s = 0.0
-        traffic_ss, loss_ss, telemetry_ss, mode_ss = np.random.SeedSequence(seed).spawn(4)
+        traffic_ss, loss_ss, telemetry_ss, mode_ss, control_ss = \
+            np.random.SeedSequence(seed).spawn(5)
         self._traffic_rng = np.random.default_rng(traffic_ss)
         self._loss_rng = np.random.default_rng(loss_ss)
         self._telemetry_rng = np.random.default_rng(telemetry_ss)
         self.mode_rng = np.random.default_rng(mode_ss)
         """A stream a mode may draw from (exploration), independent of the world's."""
+        self.control_rng = np.random.default_rng(control_ss)
+        """The control channel's and the hellos' stream."""
+        self.control = ControlChannel(self, config.control, self.control_rng)
+        self._zero_load: dict[int, np.ndarray] = {}
+        self._zero_load_version = -1
         self.queues = [NodeQueue(config.queue_limit_packets) for _ in range(self.n)]
         self.deliveries: list[Delivery] = []
         self.hops: list[HopRecord] = []
@@ -485,6 +506,23 @@ class FieldWorld:
         """Dijkstra's delay from ``source`` to ``destination`` on the true state now."""
         return optimal_route(self.true_delay_matrix_s(), source, destination).delay_s
 
+    def zero_load_optimum_s(self, source: int, destination: int) -> float:
+        """Dijkstra's delay from ``source`` to ``destination`` now with every queue empty
+        (transmission and propagation only): a denominator no routing mode can change."""
+        if self._zero_load_version != self.links.version:
+            self._zero_load.clear()
+            self._zero_load_version = self.links.version
+        row = self._zero_load.get(source)
+        if row is None:
+            from scipy.sparse import csr_matrix
+            from scipy.sparse.csgraph import dijkstra
+
+            hop_s = self.links.transmission_matrix_s(self.config.packet_bytes)
+            rows, cols = np.nonzero(np.isfinite(hop_s))
+            graph = csr_matrix((hop_s[rows, cols], (rows, cols)), shape=hop_s.shape)
+            row = self._zero_load[source] = dijkstra(graph, indices=source)
+        return float(row[destination])
+
     def destroy(self, uav: int) -> None:
         """``uav`` is gone: its links vanish and the packets queued there are dropped."""
         self.links.destroy(uav)
@@ -492,13 +530,16 @@ class FieldWorld:
             self.counters["dropped_destroyed"] += 1
 
     # ------------------------------------------------------------ the packet's life
-    def _drop(self, reason: str) -> None:
+    def _drop(self, reason: str, packet: Packet | None = None, node: int | None = None) -> None:
         self.counters["dropped_" + reason] += 1
+        if packet is not None and node != packet.source and reason in STRANDING:
+            self.counters["stranded"] += 1
 
     def _create(self, source: int, destination: int, now_s: float) -> None:
         packet = Packet(next(self._packet_ids), source, destination, now_s)
         if self.config.track_optimum:
             packet.optimum_s = self.true_optimum_s(source, destination)
+            packet.zero_load_optimum_s = self.zero_load_optimum_s(source, destination)
         self.counters["created"] += 1
         self._created_times_s.append(now_s)
         self._arrive(packet, source, now_s, None)
@@ -515,7 +556,8 @@ class FieldWorld:
             self.counters["delivered"] += 1
             self.deliveries.append(Delivery(packet.packet_id, packet.source, node,
                                             packet.created_s, now_s, len(packet.path) - 1,
-                                            packet.optimum_s))
+                                            packet.optimum_s, packet.zero_load_optimum_s,
+                                            tuple(packet.path)))
             self.mode.on_delivered(packet, now_s)
             return
         if len(packet.path) > self.config.ttl_hops:
@@ -523,10 +565,10 @@ class FieldWorld:
             return
         nxt = self.mode.next_hop(node, packet.destination, now_s)
         if nxt is None:
-            self._drop("no_route")
+            self._drop("no_route", packet, node)
             return
         if not self.links.linked(node, nxt):
-            self._drop("not_a_neighbour")
+            self._drop("not_a_neighbour", packet, node)
             return
         packet.next_hop = nxt
         packet.service_s = self.links.transmission_s(node, nxt, self.config.packet_bytes)
@@ -549,7 +591,7 @@ class FieldWorld:
                 nxt = self.mode.next_hop(node, packet.destination, now_s)
                 if nxt is None or not self.links.linked(node, nxt):
                     queue.pop_head()
-                    self._drop("no_route" if nxt is None else "link_down")
+                    self._drop("no_route" if nxt is None else "link_down", packet, node)
                     continue
                 if nxt != packet.next_hop:
                     if not at_head:
@@ -625,7 +667,10 @@ class FieldWorld:
 
         The ratio counts, among the packets created since ``since_s``, those delivered; packets
         still queued when the run stopped count as not delivered. Delays are of the delivered
-        ones; ``over_optimum`` is the mean of delay / true optimum - 1.
+        ones; ``over_zero_load`` is the mean of delay / zero-load optimum - 1 (the headline: its
+        denominator does not depend on the mode), ``over_optimum`` the mean of delay / true
+        optimum at creation - 1 (a diagnostic: the sender's queue, which the mode fills, is
+        in its denominator).
         """
         done = [d for d in self.deliveries if d.created_s >= since_s]
         delays = np.array([d.delay_s for d in done])
@@ -642,6 +687,11 @@ class FieldWorld:
             "dropped": {r: self.counters["dropped_" + r] for r in DROP_REASONS},
             "in_flight": self.in_flight(),
         }
+        zero = np.array([d.zero_load_optimum_s for d in done])
+        zok = np.isfinite(zero) & (zero > 0)
+        out["over_zero_load"] = float(np.mean(delays[zok] / zero[zok] - 1.0)) if zok.any() \
+            else float("nan")
+        out["stranded"] = self.counters["stranded"]
         ok = np.isfinite(optimum) & (optimum > 0)
         out["over_optimum"] = float(np.mean(delays[ok] / optimum[ok] - 1.0)) if ok.any() \
             else float("nan")

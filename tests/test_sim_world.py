@@ -311,7 +311,8 @@ def test_every_packet_is_accounted_for_in_a_flying_lossy_swarm(mode_name, speed_
 
     rng = np.random.default_rng(0)
     m = RandomWaypoint(Area().sample_m(rng, 10), speed_mps, rng)
-    mode = QRouting() if mode_name == "q_routing" else LinkState(hello_interval_s=2.0)
+    mode = QRouting() if mode_name == "q_routing" else LinkState(hello_interval_s=2.0,
+                                                                 first_hello_s=0.0)
     world = FieldWorld(RadioLinks(m), mode, FieldConfig(telemetry_period_s=0.1,
                                                         gps_sigma_m=3.0), seed=0)
     world.poisson_traffic(300.0, until_s=3.0)
