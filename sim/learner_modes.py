@@ -12,8 +12,9 @@ The model is the picture the service has, not the world:
   GPS noise, lost fixes, latency); a UAV silent for more than ``node_timeout_s`` (the
   service's node timeout) or named by an attack notice is left out;
 - links: the O_min/O_max rule of the model on those positions (the true links may differ);
-- queues: each UAV's QUEUE_STATUS, sent at the plan tick and lost as fixes are
-  (``FieldConfig.telemetry_loss``); the last one received is kept;
+- queues: each UAV's QUEUE_STATUS every ``queue_period_s`` (0.5 s, as the service's mode
+  gets it), over the world's control channel (:mod:`sim.control`: late, lossy); the last one
+  received is kept;
 - per-hop cost: eq. (5) with ``eta`` = the reported queue + 1 (the packet itself), so a hop
   costs ``d / c + (eta + 1) 8 l_p / R`` on the reported distance, the cost the world charges
   when the reports are exact.
@@ -22,9 +23,15 @@ An attack notice (:meth:`LearnerMode.on_attack`, called by the experiment as the
 ROUTE_ATTACK reaches the service) removes the victims from the model and replans at once, as
 the service's recompute does.
 
+A plan takes simulated time: the CPU time it really took (measured), after which its pushes
+leave; each ROUTE_NEXT_HOP crosses the control channel and is re-sent ``repeats`` times
+``repeat_interval_s`` apart (the service's defaults), and a UAV keeps the newest version it
+received.
+
 Control messages counted (:attr:`~sim.modes.RoutingMode.control_messages`): every fix sent
-(received or lost), every QUEUE_STATUS sent, every ROUTE_NEXT_HOP pushed (one per UAV whose
-next hop for a destination changed) and every attack notice. The learning work is counted too:
+(received or lost), and every message on the control channel: QUEUE_STATUS, ROUTE_NEXT_HOP
+(one per UAV whose next hop for a destination changed, and its repeats), attack notices and
+their ACKs. The learning work is counted too:
 episodes and environment interactions (hops taken in episodes, :attr:`LearnerMode.interactions`).
 
 The UAVs do exactly what they were pushed: a packet whose pushed next hop is out of range, or
@@ -51,6 +58,11 @@ PRESETS = {"paper": PAPER, "tuned": TUNED}
 """Parameter presets by name: the paper's values and the project's matched ones."""
 NODE_TIMEOUT_S = 5.0
 """A UAV whose last fix is older than this is taken as gone (the service's default)."""
+QUEUE_PERIOD_S = 0.5
+"""QUEUE_STATUS period of each UAV (the same as the service mode's)."""
+REPEATS = 2
+REPEAT_INTERVAL_S = 0.15
+"""Re-sends of each push and their spacing (``serve``'s defaults)."""
 
 
 class LearnerMode(RoutingMode):
@@ -73,6 +85,10 @@ class LearnerMode(RoutingMode):
     first_plan_s : float, optional
         Time of the first plan (default ``interval_s``: after the first fixes have arrived).
     node_timeout_s : float
+    queue_period_s : float
+        QUEUE_STATUS period.
+    repeats, repeat_interval_s : int, float
+        Re-sends of each push.
 
     Examples
     --------
@@ -84,22 +100,29 @@ class LearnerMode(RoutingMode):
     >>> mode = LearnerMode([(0, 2)], "sarsa-lambda", "tuned", interval_s=1.0)
     >>> world = FieldWorld(RadioLinks(m, loss=LossModel(enabled=False)), mode,
     ...                    FieldConfig(telemetry_period_s=0.5))
-    >>> world.run_until(1.0)
-    >>> mode.next_hop(0, 2, 1.0), mode.next_hop(1, 2, 1.0)
+    >>> world.run_until(1.5)                 # the plan at 1.0 pushes after its CPU time
+    >>> mode.next_hop(0, 2, 1.5), mode.next_hop(1, 2, 1.5)
     (1, 2)
     """
 
     def __init__(self, flows: Sequence[tuple[int, int]], algorithm: str = "sarsa-lambda",
                  preset: str = "tuned", interval_s: float = 1.0,
                  network: NetworkParams = NetworkParams(), episode_budget: int | None = None,
-                 first_plan_s: float | None = None, node_timeout_s: float = NODE_TIMEOUT_S):
+                 first_plan_s: float | None = None, node_timeout_s: float = NODE_TIMEOUT_S,
+                 queue_period_s: float = QUEUE_PERIOD_S, repeats: int = REPEATS,
+                 repeat_interval_s: float = REPEAT_INTERVAL_S):
         super().__init__()
         if algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
         if preset not in PRESETS:
             raise ValueError(f"preset must be one of {tuple(PRESETS)}, got {preset!r}")
-        if interval_s <= 0 or node_timeout_s <= 0:
-            raise ValueError("interval_s and node_timeout_s must be > 0")
+        if interval_s <= 0 or node_timeout_s <= 0 or queue_period_s <= 0:
+            raise ValueError("interval_s, node_timeout_s and queue_period_s must be > 0")
+        if repeats < 0 or repeat_interval_s <= 0:
+            raise ValueError("repeats must be >= 0 and repeat_interval_s > 0")
+        self.queue_period_s = float(queue_period_s)
+        self.repeats = int(repeats)
+        self.repeat_interval_s = float(repeat_interval_s)
         self.flows = [(int(s), int(d)) for s, d in flows]
         if not self.flows or any(s == d for s, d in self.flows):
             raise ValueError("need at least one flow, each with two distinct ends")
@@ -115,7 +138,12 @@ class LearnerMode(RoutingMode):
         self.node_timeout_s = float(node_timeout_s)
         self.name = f"{algorithm}-{preset}"
         self.table: dict[tuple[int, int], int] = {}
-        """(uav, destination) -> the next hop last pushed to ``uav``."""
+        """(uav, destination) -> the next hop ``uav`` holds (the newest push it received)."""
+        self.pushed: dict[tuple[int, int], int] = {}
+        """(uav, destination) -> the next hop the ground station last pushed to ``uav``."""
+        self._version: dict[tuple[int, int], int] = {}
+        self._held_version: dict[tuple[int, int], int] = {}
+        self._pushes = 0
         self.attacked: set[int] = set()
         """UAVs the ground station was told are destroyed."""
         self.episodes = 0
@@ -130,9 +158,11 @@ class LearnerMode(RoutingMode):
 
     @property
     def control_messages(self) -> int:
-        """Fixes sent (received or lost), QUEUE_STATUS sent, pushes and notices so far."""
-        lost = 0 if self.world is None else self.world.counters["telemetry_lost"]
-        return self._messages + lost
+        """Fixes sent (received or lost) and every control-channel message so far."""
+        if self.world is None:
+            return self._messages
+        return (self._messages + self.world.counters["telemetry_lost"]
+                + self.world.control.messages)
 
     @control_messages.setter
     def control_messages(self, value: int) -> None:
@@ -146,7 +176,8 @@ class LearnerMode(RoutingMode):
                 raise ValueError(f"flow ({s}, {d}) is outside 0..{n - 1}")
         self._queue_packets = np.zeros(n)
         start = self.interval_s if self.first_plan_s is None else self.first_plan_s
-        world.every(self.interval_s, self._tick, start_s=start)
+        world.every(self.interval_s, self._plan, start_s=start)
+        world.every(self.queue_period_s, self._send_queues)
 
     # ------------------------------------------------------------ what the ground station hears
     def on_fix(self, fix, now_s: float) -> None:
@@ -155,19 +186,18 @@ class LearnerMode(RoutingMode):
     def on_attack(self, victims: Iterable[int], now_s: float) -> None:
         """An attack notice naming ``victims`` reached the ground station: replan now."""
         self.attacked.update(int(v) for v in victims)
-        self._messages += 1
         self._plan(now_s)
 
-    def _tick(self, now_s: float) -> None:
+    def _send_queues(self, now_s: float) -> None:
         world = self.world
-        loss = world.config.telemetry_loss
         for uav in range(world.n):
             if uav in world.links.down:
                 continue
-            self._messages += 1                          # QUEUE_STATUS
-            if not loss or world.mode_rng.random() >= loss:
-                self._queue_packets[uav] = world.queue_packets(uav)
-        self._plan(now_s)
+            packets = world.queue_packets(uav)
+            world.control.send("queue", lambda t, u=uav, q=packets: self._heard_queue(u, q))
+
+    def _heard_queue(self, uav: int, packets: int) -> None:
+        self._queue_packets[uav] = packets
 
     # ------------------------------------------------------------ planning
     def model_delay_s(self, now_s: float) -> np.ndarray:
@@ -196,6 +226,7 @@ class LearnerMode(RoutingMode):
 
     def _plan(self, now_s: float) -> None:
         start = time.process_time()
+        changed = []
         delay_s = self.model_delay_s(now_s)
         for flow in self.flows:
             source, destination = flow
@@ -212,10 +243,29 @@ class LearnerMode(RoutingMode):
                 self.unrouted_plans += 1
                 continue
             for uav, hop in zip(result.path, result.path[1:]):
-                if self.table.get((uav, destination)) != hop:
-                    self.table[uav, destination] = hop
-                    self._messages += 1                  # ROUTE_NEXT_HOP
-        self.plan_cpu_s += time.process_time() - start
+                if self.pushed.get((uav, destination)) != hop:
+                    self.pushed[uav, destination] = hop
+                    version = self._version[uav, destination] = \
+                        self._version.get((uav, destination), 0) + 1
+                    changed.append(((uav, destination), hop, version))
+        cpu_s = time.process_time() - start
+        self.plan_cpu_s += cpu_s
+        if changed:
+            for k in range(self.repeats + 1):
+                self.world.call_at(now_s + cpu_s + k * self.repeat_interval_s,
+                                   lambda t: self._push(changed))
+
+    def _push(self, entries) -> None:
+        """Send one copy of each ROUTE_NEXT_HOP of ``entries`` over the control channel."""
+        for key, hop, version in entries:
+            self.world.control.send("push", lambda t, k=key, h=hop, v=version:
+                                    self._received(k, h, v))
+
+    def _received(self, key: tuple[int, int], hop: int, version: int) -> None:
+        """A UAV received a push: it keeps the newest version."""
+        if version >= self._held_version.get(key, 0):
+            self._held_version[key] = version
+            self.table[key] = hop
 
     def next_hop(self, uav: int, destination: int, now_s: float) -> int | None:
         return self.table.get((uav, destination))
