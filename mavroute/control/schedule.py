@@ -10,12 +10,23 @@
   (:class:`~mavroute.control.recompute.DriftCheck`);
 - the job in flight (at most one) and whether a recompute may be due at once (an attack, a new
   flow, a passed debounce, a drift check): :attr:`Schedule.wake`.
+
+Its fields are read from outside, never written: the router's parts tell it what happened
+through its verbs (:meth:`Schedule.request`, :meth:`Schedule.poll`, :meth:`Schedule.job_started`,
+:meth:`Schedule.job_finished`, :meth:`Schedule.job_abandoned`, :meth:`Schedule.repeated`, ...).
+The other deadlines of the router live with the parts that own them (the node table's
+timeouts, the measured delays' staleness, the online trigger, the prepared recoveries' round);
+:meth:`mavroute.control.router.Router.next_deadline_s` is the earliest of them all.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+ATTACK, FLOW, DRIFT, LEARNED, RETRY = "attack", "flow", "drift", "learned", "retry"
+REQUESTS = (ATTACK, FLOW, DRIFT, LEARNED, RETRY)
+"""Why a recompute may be due at once (:meth:`Schedule.request`)."""
 
 
 @dataclass
@@ -47,6 +58,57 @@ class Schedule:
     drift_requested: bool = False
     """A drift check is due: the next :meth:`Router.start_recompute` with nothing else to do
     starts one."""
+
+    # --- verbs -----------------------------------------------------------------------------
+
+    def request(self, reason: str) -> None:
+        """A recompute may be due at once (one of :data:`REQUESTS`); a :data:`DRIFT` request
+        also asks the next :meth:`poll` with nothing else to do for a drift check."""
+        if reason not in REQUESTS:
+            raise ValueError(f"unknown request {reason!r}; choose from {', '.join(REQUESTS)}")
+        if reason == DRIFT:
+            self.drift_requested = True
+        self.wake = True
+
+    @property
+    def busy(self) -> bool:
+        """A job was started and is not finished yet."""
+        return self.in_flight is not None
+
+    def poll(self) -> bool:
+        """A recompute is asked for: False while a job is in flight (ask again once it is
+        finished), else True and :attr:`wake` cleared."""
+        if self.in_flight is not None:
+            return False
+        self.wake = False
+        return True
+
+    def job_started(self, job) -> None:
+        """``job`` runs now; it is the one in flight until :meth:`job_finished`."""
+        if self.in_flight is not None:
+            raise ValueError("a job is in flight already")
+        self.in_flight = job
+
+    def job_finished(self, job) -> None:
+        """``job``'s result is being installed. Raises ValueError for a job not in flight."""
+        if job is not self.in_flight:
+            raise ValueError("finish_recompute got a job this router did not start")
+        self.in_flight = None
+
+    def job_abandoned(self, job) -> bool:
+        """``job`` failed: its flows stay due (a full job's link change too). False when it
+        was not the job in flight (nothing changes)."""
+        if job is not self.in_flight:
+            return False
+        self.in_flight = None
+        self.wake = True
+        if job.full:
+            self.links_changed(-math.inf)  # its link change is still to be routed
+        return True
+
+    def repeated(self, now: float, more: bool) -> None:
+        """The due repeats were sent at ``now``; ``more``: some are left."""
+        self.next_repeat_s = now + self.repeat_interval_s if more else None
 
     def drift_due(self, now: float, version: int) -> bool:
         """True when a drift check should be asked for now."""
