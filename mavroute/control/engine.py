@@ -42,7 +42,8 @@ from .outgoing import Outgoing
 from .prepared import DEFAULT_PREPARED_RECOVERIES
 from .recompute import RecomputeJob, RecomputeReport, RecomputeResult
 from .view import RecomputeLog
-from .router import (
+from .router import Router, RouterConfig
+from .config import (
     DEFAULT_DEBOUNCE_S,
     DEFAULT_DRIFT_CHECK_S,
     DEFAULT_DRIFT_MIN_EXCESS_S,
@@ -50,8 +51,6 @@ from .router import (
     DEFAULT_REFRESH_S,
     DEFAULT_REPEAT_INTERVAL_S,
     DEFAULT_REPEATS,
-    Router,
-    RouterConfig,
 )
 
 logger = logging.getLogger("mavroute.service")

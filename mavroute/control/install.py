@@ -1,0 +1,182 @@
+"""Installing a finished recompute: its paths into the next-hop tables and the flows, its report.
+
+:class:`Installer` turns a :class:`~mavroute.control.recompute.RecomputeResult` into one new
+route_version: the ROUTE_NEXT_HOP updates of the flows the job learned (flows of the same
+destination that the job left out keep their routes and are merged first, so they do not
+move), each flow's delay, and a :class:`~mavroute.control.recompute.RecomputeReport`. The
+report's log line waits for the optimality gap (:meth:`Installer.complete_report`), which the
+service measures after the updates are sent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections import Counter, deque
+
+from ..ids import SLOT_IDS, slot
+from ..link.events import FLAG_RECOVERED, RouteUpdate
+from .config import REPORT_MEMORY
+from .online_trigger import EXPLORE_REASON
+from .outgoing import Outgoing
+from .recompute import FlowResult, RecomputeReport, RecomputeResult
+from .tables import address
+
+logger = logging.getLogger("mavroute.control.router")
+
+
+class Installer:
+    """Installs results into the tables and flows; keeps the last reports.
+
+    Parameters
+    ----------
+    tables : NextHopTables
+    registry : FlowRegistry
+    nodes : NodeTable
+        The attacked set and where each UAV is (its address).
+    schedule : Schedule
+        Told of every install (the refresh and the repeats start).
+    qstore : QStore
+    trigger : OnlineTrigger or None
+    repeats : int
+        Re-sends of each new update, ``repeat_interval_s`` apart, while it is current.
+    counters : collections.Counter
+        The router's (``recomputes``, ``drift_recomputes``, ``learner_fallbacks``,
+        ``refreshes``, ``repeats``, messages with no known address).
+
+    Attributes
+    ----------
+    reports : collections.deque
+        The last :data:`~mavroute.control.config.REPORT_MEMORY` reports, newest last.
+    """
+
+    def __init__(self, tables, registry, nodes, schedule, qstore, trigger, repeats: int,
+                 counters: Counter):
+        self._tables = tables
+        self._registry = registry
+        self._nodes = nodes
+        self._schedule = schedule
+        self._qstore = qstore
+        self._trigger = trigger
+        self._repeats = repeats
+        self._counters = counters
+        self.reports: deque[RecomputeReport] = deque(maxlen=REPORT_MEMORY)
+
+    def install(self, result: RecomputeResult, wall_s: float | None, now: float
+                ) -> list[Outgoing]:
+        """Install ``result`` as one new route_version (``wall_s``: the floor of its number,
+        None: none): its Q-tables, paths and report; returns its updates, addressed. Flows
+        removed while the job ran are skipped."""
+        destinations = {f.destination for f in self._registry.flows.values()}
+        learned = {d: q for d, q in result.q.items() if SLOT_IDS[d] in destinations}
+        online = self._qstore.adopt(learned)
+        if self._trigger is not None:
+            self._trigger.installed(online, result.delay_s)
+        updates = self._install(result, self._nodes.attacked, wall_s, now)
+        self._schedule.installed(now, bool(self._repeats and updates))
+        if self._repeats:
+            self._tables.repeat(updates, self._repeats)
+        return address(updates, self._nodes, self._counters)
+
+    def resend(self, now: float) -> list[Outgoing]:
+        """The re-sends due at ``now``: the refresh of every entry, else the due repeats of
+        new updates (none when neither is due)."""
+        schedule, tables = self._schedule, self._tables
+        if schedule.refresh_due(now):
+            tables.clear_repeats()  # the refresh re-sends every entry anyway
+            return self.refresh(now)
+        if schedule.repeat_due(now):
+            due = tables.due_repeats()
+            schedule.repeated(now, tables.repeats_left())
+            self._counters["repeats"] += len(due)
+            return address(due, self._nodes, self._counters)
+        return []
+
+    def refresh(self, now: float | None = None) -> list[Outgoing]:
+        """Re-send every current entry as it was pushed (same version and flags), and the
+        pending withdrawals.
+
+        With ``now``, UAVs out of the graph at ``now`` (silent for longer than the node
+        timeout, e.g. a flow's source that timed out) are left out, and so are destroyed
+        ones; their withdrawals wait until they are back.
+        """
+        self._counters["refreshes"] += 1
+        held = None
+        if now is not None:
+            nodes = self._nodes
+            live, attacked = set(nodes.live_sysids(now)), nodes.attacked
+            held = lambda target: target in attacked or target not in live  # noqa: E731
+        return address(self._tables.updates(held), self._nodes, self._counters)
+
+    def _install(self, result: RecomputeResult, attacked, wall_s: float | None, now: float
+                 ) -> list[RouteUpdate]:
+        job, counters = result.job, self._counters
+        if result.reason is not None:
+            counters["drift_recomputes"] += 1
+        version = self._tables.next_version(wall_s)
+        time_usec = max(0, int(now * 1e6))
+        updates: list[RouteUpdate] = []
+        results: list[FlowResult] = []
+        done = set(job.flows)
+        for d_idx in job.groups:
+            mine = self._registry.to(SLOT_IDS[d_idx])
+            if not mine:
+                continue
+            kept = [f.source for f in mine if f.key not in done]
+            fresh = [f for f in mine if f.key in done]
+            new, routes = self._tables.install(
+                SLOT_IDS[d_idx], kept,
+                [(f.source, result.learned[f.key].path,
+                  FLAG_RECOVERED if f.key in job.recovered else 0) for f in fresh],
+                result.delay_s, attacked, time_usec)
+            updates += new
+            for f, (path, delay_s) in zip(fresh, routes):
+                f.computed, f.delay_s, f.optimal_delay_s = True, delay_s, math.inf
+                learned = result.learned[f.key]
+                results.append(FlowResult(f.source, f.destination, path, delay_s, None,
+                                          learned.episodes, f.key in job.recovered,
+                                          learned.fallback))
+                if learned.fallback:
+                    counters["learner_fallbacks"] += 1
+        counters["recomputes"] += 1
+        report = RecomputeReport(version, result.reason or job.reason, tuple(results),
+                                 result.compute_s, len(updates), result.prepared_age_s,
+                                 result.prepared_exact)
+        self.reports.append(report)
+        result.report = report
+        if result.optimum_s is not None:
+            self.complete_report(result)
+        return updates
+
+    def complete_report(self, result: RecomputeResult) -> RecomputeReport | None:
+        """Add the optimality gap to the report of an installed ``result`` and log its line
+        (None for a drift check that installed nothing).
+
+        Measures the optimum first when ``result`` has none (:meth:`RecomputeResult.
+        measure_optimum`, which a caller may run elsewhere beforehand).
+        """
+        report = result.report
+        if report is None and not result.drifted:
+            return None  # a drift check that found no drift: nothing was installed or reported
+        if report is None:
+            raise ValueError("complete_report got a result that was never installed")
+        optimum = result.measure_optimum()
+        flows = []
+        current = self._tables.route_version == report.route_version
+        for r in report.flows:
+            optimal_s = float(optimum[slot(r.destination)][slot(r.source)])
+            flows.append(dataclasses.replace(r, optimal_delay_s=optimal_s))
+            state = self._registry.flows.get((r.source, r.destination))
+            if state is not None and current:
+                state.optimal_delay_s = optimal_s
+        complete = dataclasses.replace(report, flows=tuple(flows))
+        for k in range(len(self.reports) - 1, -1, -1):
+            if self.reports[k] is report:
+                self.reports[k] = complete
+                break
+        result.report = complete
+        # an exploring re-push comes about once a second: not a line each at INFO
+        logger.log(logging.DEBUG if complete.reason == EXPLORE_REASON else logging.INFO,
+                   "%s", complete.line)
+        return complete

@@ -1,0 +1,221 @@
+"""What to recompute, and the job that does it: the router's planning part.
+
+- an attack notice: at once, only the flows whose current path uses a destroyed UAV; their
+  updates carry the RECOVERED flag;
+- a new flow: at once, only that flow;
+- a change of the link set (a UAV moved in or out of range, joined, timed out or was
+  restored): every flow, ``debounce_s`` after the change was noticed. An attack is not a link
+  change: the link set is compared with the routed one with the attacked UAVs cut from both
+  (:func:`~mavroute.topology.clear_attacked`);
+- online, a learned change (:mod:`~mavroute.control.online_trigger`): every flow;
+- a drift check, when asked for and nothing else is due: a job that prices every pushed path
+  against the optimum and re-learns every flow only if one drifted.
+
+:class:`Planner` builds the :class:`~mavroute.control.recompute.RecomputeJob` (its inputs, the
+warm starts of the :class:`~mavroute.control.qstore.QStore`, the bound learner) and keeps what
+the next job starts from: the link set every flow was routed on and the intact delay matrix of
+the last job.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Set
+from functools import partial
+
+import numpy as np
+
+from ..ids import MAX_UAV_SYSID, slot
+from ..topology import clear_attacked
+from .flows import Flow, FlowState
+from .recompute import DIJKSTRA, DriftCheck, RecomputeJob, dijkstra_learner, priced_delay_s
+
+
+class Planner:
+    """Due flows and the jobs that recompute them.
+
+    Parameters
+    ----------
+    config : RouterConfig
+    nodes : NodeTable
+    measured : MeasuredDelays
+    flows : dict
+        The router's flows, (source, destination) -> FlowState, in the order added.
+    schedule : Schedule
+    qstore : QStore
+    trigger : OnlineTrigger or None
+    counters : collections.Counter
+        The router's (``drift_checks``).
+    learn : callable, optional
+        The injected learner (None: the built-in one of ``config.algorithm``).
+    """
+
+    def __init__(self, config, nodes, measured, flows, schedule, qstore, trigger, counters,
+                 learn: Callable | None = None):
+        self._config = config
+        self._counters = counters
+        self._nodes = nodes
+        self._measured = measured
+        self._flows = flows
+        self._schedule = schedule
+        self._qstore = qstore
+        self._trigger = trigger
+        self.learn = self._bind_learner(learn)
+        self.interruptible = learn is None and trigger is None
+        """The built-in offline learners take after_episode; the online one has side effects
+        (counters, exploration draws), so it is never rerun after a budget stop."""
+        self._routed_links = np.zeros((MAX_UAV_SYSID, MAX_UAV_SYSID), dtype=bool)
+        """The link set every flow was routed on (attacked UAVs cut as they were then)."""
+        self._cut_since: set[int] = set()
+        """UAVs attacked since: cut from the routed link set too, so that an attack is not a
+        link change and a restore is one."""
+        self.intact: tuple[tuple[int, int], np.ndarray] | None = None
+        """(delay-inputs key, intact delay matrix) of the last job, reused while it holds."""
+
+    def _bind_learner(self, learn: Callable | None):
+        cfg = self._config
+        if self._trigger is not None:
+            return self._trigger.online.route
+        if learn is None:
+            if cfg.algorithm == DIJKSTRA:
+                return dijkstra_learner
+            from ..rl import learn_route as learn
+        return partial(learn, algorithm=cfg.algorithm, params=cfg.params,
+                       episodes=cfg.episodes, seed=cfg.seed, reward=cfg.reward)
+
+    @property
+    def cost_version(self) -> int:
+        """Grows when what prices the links changes: the node table's costs (fixes, live set,
+        queues) or the measured hop delays."""
+        return self._nodes.cost_version + self._measured.version
+
+    # --- the link set ----------------------------------------------------------------------
+
+    def attacked(self, sysid: int) -> None:
+        """``sysid`` was attacked: it is cut from the routed link set too."""
+        self._cut_since.add(sysid)
+
+    def links_changed(self, now: float) -> bool:
+        """True when the link set differs from the routed one, attacks since aside."""
+        routed = self._routed_links
+        if self._cut_since:
+            routed = clear_attacked(routed.copy(), [slot(a) for a in self._cut_since])
+        return not np.array_equal(self._nodes.links(now), routed)
+
+    def _routed_on(self, now: float) -> None:
+        """From now on, link changes are changes from the link set at ``now``."""
+        self._routed_links = self._nodes.links(now)
+        self._cut_since = set()
+
+    # --- due flows -------------------------------------------------------------------------
+
+    def pushed_paths(self):
+        """(flow, pushed path) of each flow that has one, lazily (the first one is cheap)."""
+        return ((f.key, path) for f in self._flows.values()
+                if f.computed and (path := f.path) is not None)
+
+    def due_flows(self, now: float, dead: Set[int] | None = None
+                  ) -> tuple[list[FlowState], set[Flow], str, bool]:
+        """(flows to recompute, those hit by an attack, reason, full), with ``dead`` the
+        attacked UAVs (default: the node table's; a prepared recovery adds its relay)."""
+        if dead is None:
+            dead = self._nodes.attacked
+        hit_nodes: set[int] = set()
+        recovered: set[Flow] = set()
+        flows = list(self._flows.values())
+        for f in flows:
+            path = f.path
+            if path is not None and not dead.isdisjoint(path):
+                hit_nodes |= dead.intersection(path)
+                recovered.add(f.key)
+        reasons = []
+        if recovered:
+            reasons.append(f"attack on {','.join(map(str, sorted(hit_nodes)))}")
+        if self._schedule.debounce_passed(now):
+            reasons.append("links changed")
+            return flows, recovered, ", ".join(reasons), True
+        learned = None if self._trigger is None else self._trigger.due(now)
+        if learned is not None:
+            reasons.append(learned)
+            return flows, recovered, ", ".join(reasons), True
+        new = [f for f in flows if not f.computed]
+        if new:
+            reasons.append("new flow" + ("s" if len(new) > 1 else ""))
+        todo = [f for f in flows if f.key in recovered or not f.computed]
+        return todo, recovered, ", ".join(reasons), False
+
+    # --- jobs ------------------------------------------------------------------------------
+
+    def next_job(self, now: float) -> RecomputeJob | None:
+        """The job due now (the schedule has been polled), or None."""
+        schedule = self._schedule
+        todo, recovered, reason, full = self.due_flows(now)
+        if full:
+            schedule.links_taken()
+        if not todo:
+            if full:  # no flows: nothing to route, but the link change is taken in
+                self._routed_on(now)
+            if schedule.drift_requested:
+                return self._drift_check(now)
+            return None
+        full = full or len(todo) == len(self._flows)  # every flow sees the current links
+        if full:  # from now on, link changes are changes from what this job routes on
+            self._routed_on(now)
+            schedule.drift_checked(now, self.cost_version)  # every flow sees the current costs
+            if self._trigger is not None:
+                self._trigger.full_started(now)
+        return self.build_job(now, todo, recovered, reason, full)
+
+    def _drift_check(self, now: float) -> RecomputeJob | None:
+        """A job that prices every pushed path and re-learns every flow if one drifted."""
+        cfg = self._config
+        self._schedule.drift_checked(now, self.cost_version)
+        priced = dict(self.pushed_paths())
+        if not priced:
+            return None
+        excess = {}
+        for key in priced:
+            f = self._flows[key]
+            gap = f.delay_s - f.optimal_delay_s
+            excess[key] = gap if math.isfinite(gap) and gap > 0 else 0.0
+        self._counters["drift_checks"] += 1
+        drift = DriftCheck(priced, excess, cfg.drift_ratio, cfg.drift_min_excess_s)
+        return self.build_job(now, list(self._flows.values()), set(), "drift check", False,
+                              drift)
+
+    def build_job(self, now: float, todo: list[FlowState], recovered: set[Flow], reason: str,
+                  full: bool, drift: DriftCheck | None = None, inputs=None) -> RecomputeJob:
+        """The job for ``todo`` on ``inputs`` (default: the node table at ``now``)."""
+        if inputs is None:
+            inputs = self._nodes.delay_inputs(now)  # the geometry goes with it when cached
+        groups: dict[int, list[int]] = {}
+        for f in todo:
+            groups.setdefault(slot(f.destination), []).append(slot(f.source))
+        warm = self._qstore.warm(groups)
+        intact = self.intact[1] if self.intact and self.intact[0] == inputs.key else None
+        learn = self.learn
+        if self._trigger is not None and recovered:  # a recovery from an attack never explores
+            learn = partial(self._trigger.online.route, explore=False)
+        return RecomputeJob(reason, inputs, groups, warm, frozenset(recovered), full,
+                            learn, intact, drift, self.interruptible,
+                            measured=self._measured.costs(now))
+
+    def finished(self, result) -> None:
+        """A job's result is being installed: its intact matrix and geometry are what the
+        next job starts from."""
+        job = result.job
+        self.intact = (result.intact_key or job.inputs.key, result.intact_delay_s)
+        self._nodes.adopt_geometry(job.inputs.key[0], job.inputs.link_geometry())
+
+    # --- views -----------------------------------------------------------------------------
+
+    def path_delay_s(self, flow: Flow, now: float) -> float:
+        """The delay of ``flow``'s pushed path on the swarm as it is at ``now`` (positions,
+        queues, attacks), eq. (6); ``inf`` when it has none or a hop has no link."""
+        state = self._flows.get(flow)
+        path = None if state is None else state.path
+        if path is None:
+            return math.inf
+        delay = priced_delay_s(self._nodes.delay_inputs(now), self._measured.costs(now))
+        idx = [slot(n) for n in path]
+        return float(delay[idx[:-1], idx[1:]].sum())
