@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 import os
 import re
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from .ids import MAX_UAV_SYSID
@@ -88,6 +90,17 @@ class ArgumentParser(argparse.ArgumentParser):
     def error(self, message):
         self.exit(2, f"{self.short_usage()}\n{self.prog}: error: {message}\n"
                      f"(run '{self.prog} --help' for every option)\n")
+
+
+@dataclass(frozen=True)
+class Command:
+    """One subcommand of a command line: its name and one-line help, and the function that
+    declares it (registered in :data:`mavroute.cli.COMMANDS`)."""
+
+    name: str
+    help: str
+    add: Callable
+    """``add(subparsers)``: ``subparsers.add_parser(name, ...)``, its flags, ``run``."""
 
 
 class UsageError(ValueError):
@@ -210,6 +223,47 @@ def origin_spec(text: str):
 
     try:
         return parse_origin(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def parse_http_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT``, ``:PORT`` (loopback), ``PORT`` or ``[V6]:PORT`` -> (host, port).
+
+    Raises ValueError with the reason for anything else (a port outside 0..65535, an empty
+    host in brackets).
+
+    Examples
+    --------
+    >>> parse_http_address("127.0.0.1:8080"), parse_http_address("8080")
+    (('127.0.0.1', 8080), ('127.0.0.1', 8080))
+    >>> parse_http_address("[::1]:9000")
+    ('::1', 9000)
+    """
+    text = text.strip()
+    if text.startswith("["):
+        host, sep, port = text[1:].partition("]:")
+        if not sep or not host:
+            raise ValueError(f"expected [HOST]:PORT, got {text!r}")
+    elif ":" in text:
+        host, _, port = text.rpartition(":")
+        if ":" in host:
+            raise ValueError(f"write an IPv6 host in brackets, as [{host}]:{port}")
+    else:
+        host, port = "", text
+    try:
+        number = int(port)
+    except ValueError:
+        raise ValueError(f"expected HOST:PORT with a numeric port, got {text!r}") from None
+    if not 0 <= number <= 65535:
+        raise ValueError(f"port {number} is not in 0..65535")
+    return host or "127.0.0.1", number
+
+
+def http_address(text: str) -> tuple[str, int]:
+    """argparse type of ``--http``: :func:`parse_http_address`, its reason in the error."""
+    try:
+        return parse_http_address(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 

@@ -1,21 +1,27 @@
 """The `mavroute` console script: one entry point, one subcommand per job.
 
 Exit codes: 0 for success, 2 for bad input (the reason goes to stderr).
-Each subcommand is a pair: ``add_<name>(subparsers)`` declares it and sets ``run``.
+Each subcommand is a pair: ``add_<name>(subparsers)`` declares it and sets ``run``, and one
+row of :data:`COMMANDS` registers it. Only the subcommand the command line names is declared
+in full (the others get their name and help), and every module a subcommand needs is imported
+inside its functions: ``mavroute --version`` or ``mavroute notice`` loads no learner, no
+networkx and no scipy.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
 
-from . import importance, scenario
 from .argtypes import (
     AppendReplacingDefault,
     ArgumentParser,
+    Command,
     UsageError,
     flow_spec,
+    http_address,
     id_list,
     non_negative_float,
     non_negative_int,
@@ -25,10 +31,9 @@ from .argtypes import (
     positive_int,
     uav_count,
 )
-from .ids import MAX_UAV_SYSID
 from .config_file import ConfigError, apply_config_file
+from .ids import MAX_UAV_SYSID
 from .logsetup import LOG_FORMATS, configure_logging
-from .recovery import DIJKSTRA, recover_route
 from .text import plural
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
@@ -42,9 +47,10 @@ def print_json(obj) -> None:
 # --- mavroute scenario -------------------------------------------------------------------
 
 def add_scenario(sub) -> None:
-    p = sub.add_parser("scenario", help="write a random scenario with the paper's setup",
-                       description="Write a random swarm: 1 km x 1 km, 130-140 m altitude, "
-                                   "queues uniform in 1..5 (Sec. IV-A).")
+    p = sub.add_parser(
+        "scenario",
+        description="Write a random swarm: 1 km x 1 km, 130-140 m altitude, "
+                    "queues uniform in 1..5 (Sec. IV-A).")
     p.add_argument("--nodes", type=uav_count, required=True,
                    help=f"number of UAVs (1..{MAX_UAV_SYSID})")
     p.add_argument("--seed", type=non_negative_int, default=0)
@@ -54,6 +60,8 @@ def add_scenario(sub) -> None:
 
 
 def run_scenario(args) -> int:
+    from . import scenario
+
     try:
         s = scenario.generate(args.nodes, seed=args.seed)
         scenario.save(s, args.output)
@@ -70,7 +78,9 @@ def run_scenario(args) -> int:
 # --- mavroute rank -----------------------------------------------------------------------
 
 def add_rank(sub) -> None:
-    p = sub.add_parser("rank", help="rank nodes by importance (NIRM or a baseline)")
+    from . import importance
+
+    p = sub.add_parser("rank")
     p.add_argument("--scenario", required=True, help="scenario JSON file")
     p.add_argument("--method", choices=list(importance.METHODS), default="nirm")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of --method random")
@@ -79,6 +89,8 @@ def add_rank(sub) -> None:
 
 
 def run_rank(args) -> int:
+    from . import importance, scenario
+
     graph = scenario.load(args.scenario).topology().graph()
     scores = importance.scores(graph, args.method, seed=args.seed)
     order = importance.ranking(scores)
@@ -94,9 +106,10 @@ def run_rank(args) -> int:
 # --- mavroute route ----------------------------------------------------------------------
 
 def add_route(sub) -> None:
+    from .recovery import DIJKSTRA
     from .rl import ALGORITHMS
 
-    p = sub.add_parser("route", help="learn the least-delay path, optionally after an attack")
+    p = sub.add_parser("route")
     p.add_argument("--scenario", required=True, help="scenario JSON file")
     p.add_argument("--source", type=int, required=True, help="source UAV id")
     p.add_argument("--dest", type=int, required=True, help="destination UAV id")
@@ -117,6 +130,9 @@ def add_route(sub) -> None:
 
 
 def run_route(args) -> int:
+    from . import scenario
+    from .recovery import recover_route
+
     s = scenario.load(args.scenario)
     intact = s.topology()
     for name, node in (("--source", args.source), ("--dest", args.dest)):
@@ -186,6 +202,7 @@ def _add_routing_flags(p) -> None:
 
     Their defaults are :class:`~mavroute.service.ServiceConfig`'s, read from it.
     """
+    from .recovery import DIJKSTRA
     from .rl import ALGORITHMS
     from .service import ServiceConfig
 
@@ -239,15 +256,15 @@ def _service_config(args, **extra):
 
 
 def add_serve(sub) -> None:
-    from .http import http_address
     from .service import ServiceConfig
 
     defaults = ServiceConfig()
 
-    p = sub.add_parser("serve", help="run the MAVLink routing service",
-                       description="Learn routes for the flows of a MAVLink swarm and push "
-                                   "ROUTE_NEXT_HOP to its UAVs; recover at once from attack "
-                                   "notices. Ctrl-C or SIGTERM stops it cleanly.")
+    p = sub.add_parser(
+        "serve",
+        description="Learn routes for the flows of a MAVLink swarm and push "
+                    "ROUTE_NEXT_HOP to its UAVs; recover at once from attack "
+                    "notices. Ctrl-C or SIGTERM stops it cleanly.")
     p.add_argument("--config", metavar="FILE", default=None,
                    help="read these flags from a TOML file first: one key per flag, named "
                         "without the dashes (o_min = 30, flow = [\"1:5\"], verbose = true); "
@@ -376,10 +393,11 @@ def _check_can_listen(listen: str) -> None:
 
 
 def add_replay(sub) -> None:
-    p = sub.add_parser("replay", help="replay a .tlog through the routing service's code",
-                       description="Feed a telemetry log, in its order and with its time, "
-                                   "through the same ingestion and routing as `serve`; or "
-                                   "send its packets to a running service with --to.")
+    p = sub.add_parser(
+        "replay",
+        description="Feed a telemetry log, in its order and with its time, "
+                    "through the same ingestion and routing as `serve`; or "
+                    "send its packets to a running service with --to.")
     p.add_argument("tlog", metavar="FILE.tlog", help="the telemetry log")
     _add_routing_flags(p)
     timing = p.add_mutually_exclusive_group()
@@ -457,11 +475,12 @@ def _print_replay(summary) -> None:
 def add_sim(sub) -> None:
     from sim.cli import add_arguments
 
-    p = sub.add_parser("sim", help="fly a simulated MAVLink swarm against a running service",
-                       description="N simulated UAVs (one UDP socket and sysid each) send "
-                                   "telemetry to mavroute serve, forward packets along the "
-                                   "next hops it pushes, and a top-K NIRM attack is notified; "
-                                   "prints delivery, delays against Dijkstra and recovery time.")
+    p = sub.add_parser(
+        "sim",
+        description="N simulated UAVs (one UDP socket and sysid each) send "
+                    "telemetry to mavroute serve, forward packets along the "
+                    "next hops it pushes, and a top-K NIRM attack is notified; "
+                    "prints delivery, delays against Dijkstra and recovery time.")
     add_arguments(p)
     p.set_defaults(run=run_sim)
 
@@ -475,10 +494,11 @@ def run_sim(args) -> int:
 def add_demo(sub) -> None:
     from .demo import add_arguments
 
-    p = sub.add_parser("demo", help="service + 20 simulated UAVs on loopback, attacked",
-                       description="Start mavroute serve and a simulated swarm on 127.0.0.1, "
-                                   "wait for routes, destroy the top-3 NIRM UAVs, and show the "
-                                   "recovered paths, the recovery time and the delivery ratio.")
+    p = sub.add_parser(
+        "demo",
+        description="Start mavroute serve and a simulated swarm on 127.0.0.1, "
+                    "wait for routes, destroy the top-3 NIRM UAVs, and show the "
+                    "recovered paths, the recovery time and the delivery ratio.")
     add_arguments(p)
     p.set_defaults(run=run_demo)
 
@@ -499,14 +519,35 @@ def add_experiment(sub) -> None:
 
 # --- entry point -------------------------------------------------------------------------
 
-SUBCOMMANDS = [add_scenario, add_rank, add_route]
-SUBCOMMANDS += [add_serve, add_replay]  # the routing service (mavroute/service.py)
-SUBCOMMANDS += [add_sim, add_demo]  # the simulator (sim/) and the demo
-SUBCOMMANDS += [add_experiment]  # the paper's figures (mavroute/experiments/)
-"""Each adds one subparser. Commands in other modules register here too."""
-from . import ops_cli  # noqa: E402 - notice, flow, log (mavroute/ops_cli.py)
-SUBCOMMANDS += [ops_cli.add_notice, ops_cli.add_flow, ops_cli.add_log,  # a running service,
-                ops_cli.add_status]  # its logs, what it believes
+COMMANDS = [
+    Command("scenario", "write a random scenario with the paper's setup", add_scenario),
+    Command("rank", "rank nodes by importance (NIRM or a baseline)", add_rank),
+    Command("route", "learn the least-delay path, optionally after an attack", add_route),
+    # the routing service (mavroute/service.py)
+    Command("serve", "run the MAVLink routing service", add_serve),
+    Command("replay", "replay a .tlog through the routing service's code", add_replay),
+    # the simulator (sim/) and the demo
+    Command("sim", "fly a simulated MAVLink swarm against a running service", add_sim),
+    Command("demo", "service + 20 simulated UAVs on loopback, attacked", add_demo),
+    # the paper's figures (mavroute/experiments/)
+    Command("experiment", "reproduce a figure of the paper (CSV + PNG)", add_experiment),
+]
+"""Every subcommand, in the order ``mavroute --help`` lists them. Commands in other modules
+register here too."""
+from . import ops_cli  # noqa: E402 - notice, flow, log, status (mavroute/ops_cli.py)
+COMMANDS += ops_cli.COMMANDS  # a running service, its logs, what it believes
+
+
+class _Subparsers:
+    """The subparsers as an ``add_<name>`` sees them: ``add_parser`` fills in the help of the
+    command's row, so that it is written once."""
+
+    def __init__(self, action, helps: dict[str, str]):
+        self._action, self._helps = action, helps
+
+    def add_parser(self, name: str, **kwargs):
+        kwargs.setdefault("help", self._helps[name])
+        return self._action.add_parser(name, **kwargs)
 
 
 def package_version() -> str:
@@ -519,13 +560,41 @@ def package_version() -> str:
         return "unknown (not installed)"
 
 
-def build_parser() -> ArgumentParser:
+def build_parser(command: str | None = None, *, only: bool = False) -> ArgumentParser:
+    """The ``mavroute`` parser, every subcommand declared in full.
+
+    With ``only``, only ``command`` is (the one a command line names: see
+    :func:`command_of`); the others get their name and help, so that a start imports what
+    that command needs and no more.
+    """
     parser = ArgumentParser(prog="mavroute", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"mavroute {package_version()}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in SUBCOMMANDS:
-        add(sub)
+    wrapped = _Subparsers(sub, {c.name: c.help for c in COMMANDS})
+    for c in COMMANDS:
+        if only and c.name != command:
+            sub.add_parser(c.name, help=c.help, add_help=False)
+        else:
+            c.add(wrapped)
     return parser
+
+
+class _Version(argparse.Action):
+    """``--version``: the package metadata is read only when the version is printed."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show the version and exit"):
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"mavroute {package_version()}")
+        parser.exit()
+
+
+def command_of(argv: list[str]) -> str | None:
+    """The subcommand ``argv`` names: its first word that is not an option (``mavroute``'s
+    own options, --help and --version, take no value)."""
+    return next((word for word in argv if not word.startswith("-")), None)
 
 
 def parse_command_line(argv: list[str] | None = None):
@@ -542,7 +611,8 @@ def parse_command_line(argv: list[str] | None = None):
     SystemExit
         For a bad command line (status 2), or after ``--help`` or ``--version``.
     """
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(command_of(argv), only=True)
     args, _ = parser.parse_known_args(argv)
     if getattr(args, "config", None) is not None:
         try:
@@ -551,6 +621,13 @@ def parse_command_line(argv: list[str] | None = None):
             exc.command = args.command
             raise
     return parser.parse_args(argv)
+
+
+def _scenario_error() -> type:
+    """:class:`~mavroute.scenario.ScenarioError` if a command loaded scenarios, else a class
+    nothing raises (the module is not imported for a command that reads none)."""
+    scenario = sys.modules.get("mavroute.scenario")
+    return UsageError if scenario is None else scenario.ScenarioError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -562,7 +639,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     try:
         return args.run(args)
-    except (UsageError, scenario.ScenarioError) as exc:
+    except ValueError as exc:
+        if not isinstance(exc, (UsageError, _scenario_error())):
+            raise
         print(f"mavroute {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

@@ -20,7 +20,6 @@ must fit in :data:`MAX_HEAD_BYTES`. Anything else gets a plain error status, nev
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import logging
@@ -247,44 +246,3 @@ class HttpServer:
             await writer.drain()  # a client that stops reading is dropped when its buffer fills
             await asyncio.sleep(self.sse_interval_s)
             quiet_s += self.sse_interval_s
-
-
-def parse_http_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT``, ``:PORT`` (loopback), ``PORT`` or ``[V6]:PORT`` -> (host, port).
-
-    Raises ValueError with the reason for anything else (a port outside 0..65535, an empty
-    host in brackets).
-
-    Examples
-    --------
-    >>> parse_http_address("127.0.0.1:8080"), parse_http_address("8080")
-    (('127.0.0.1', 8080), ('127.0.0.1', 8080))
-    >>> parse_http_address("[::1]:9000")
-    ('::1', 9000)
-    """
-    text = text.strip()
-    if text.startswith("["):
-        host, sep, port = text[1:].partition("]:")
-        if not sep or not host:
-            raise ValueError(f"expected [HOST]:PORT, got {text!r}")
-    elif ":" in text:
-        host, _, port = text.rpartition(":")
-        if ":" in host:
-            raise ValueError(f"write an IPv6 host in brackets, as [{host}]:{port}")
-    else:
-        host, port = "", text
-    try:
-        number = int(port)
-    except ValueError:
-        raise ValueError(f"expected HOST:PORT with a numeric port, got {text!r}") from None
-    if not 0 <= number <= 65535:
-        raise ValueError(f"port {number} is not in 0..65535")
-    return host or "127.0.0.1", number
-
-
-def http_address(text: str) -> tuple[str, int]:
-    """argparse type of ``--http``: :func:`parse_http_address`, its reason in the error."""
-    try:
-        return parse_http_address(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None

@@ -16,7 +16,7 @@ import logging
 import sys
 from contextlib import contextmanager
 
-from .argtypes import StoreOnce, UsageError, flow_spec, positive_float
+from .argtypes import Command, StoreOnce, UsageError, flow_spec, positive_float
 from .ids import MAX_UAV_SYSID, NOTIFIER_SYSID
 
 EXIT_OK, EXIT_REFUSED, EXIT_BAD_INPUT = 0, 1, 2
@@ -126,7 +126,7 @@ def add_notice(sub) -> None:
     from .client import DEFAULT_TIMEOUT_S
 
     p = sub.add_parser(
-        "notice", help="tell a running service that a UAV was attacked or restored",
+        "notice",
         description="Send one ROUTE_ATTACK_NOTICE (61501) to a running mavroute serve and "
                     "send it again until its ROUTE_ATTACK_ACK (61502) arrives. Exit 0 on "
                     "ACCEPTED or DUPLICATE, 1 on REJECTED, UNKNOWN_SYSTEM or timeout, 2 on "
@@ -191,7 +191,7 @@ def add_flow(sub) -> None:
     from .client import FLOW_COPIES, FLOW_GAP_S
 
     p = sub.add_parser(
-        "flow", help="add or remove a flow in a running service",
+        "flow",
         description=f"Send ROUTE_FLOW (61503) to a running mavroute serve. The dialect has no "
                     f"acknowledgement for it, so it is sent {FLOW_COPIES} times, "
                     f"{FLOW_GAP_S:g} s apart (adding or removing a flow twice changes "
@@ -236,7 +236,7 @@ def run_flow(args) -> int:
 
 def add_log(sub) -> None:
     p = sub.add_parser(
-        "log", help="print the messages of a .tlog, decoded with the mavroute dialect",
+        "log",
         description="Print every message of a telemetry log, one line each (time, message "
                     "type, fields) as pymavlink's mavlogdump.py does. The mavroute messages "
                     "(ROUTE_NEXT_HOP, ROUTE_ATTACK_NOTICE, ...) are decoded by name, and so "
@@ -294,7 +294,7 @@ def http_url(text: str) -> str:
 
 def http_hostport(text: str) -> str:
     """``--http HOST:PORT``, as ``serve --http`` takes it, turned into its URL."""
-    from .http import http_address
+    from .argtypes import http_address
 
     host, port = http_address(text)
     return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
@@ -302,7 +302,7 @@ def http_hostport(text: str) -> str:
 
 def add_status(sub) -> None:
     p = sub.add_parser(
-        "status", help="print what a running service believes now (its --http API)",
+        "status",
         description="Ask a running `mavroute serve --http HOST:PORT` for its state "
                     "(GET /api/state) and print the flows with their paths, the next-hop "
                     "tables, the attacked set, the drop counters and the last recomputes. "
@@ -418,3 +418,13 @@ def format_status(state: dict, where: str = "") -> str:
         lines.append(f"  {at} v{r['route_version']} {r['reason']} "
                      f"({r['compute_s'] * 1e3:.1f} ms)")
     return "\n".join(lines)
+
+
+COMMANDS = [
+    Command("notice", "tell a running service that a UAV was attacked or restored", add_notice),
+    Command("flow", "add or remove a flow in a running service", add_flow),
+    Command("log", "print the messages of a .tlog, decoded with the mavroute dialect", add_log),
+    Command("status", "print what a running service believes now (its --http API)",
+            add_status),
+]
+"""The subcommands of this module, for :data:`mavroute.cli.COMMANDS`."""

@@ -25,7 +25,9 @@ ROWS = ("optimality N=20", "optimality N=50", "optimality N=100", "optimality N=
         "flood 64 KB worst case, N=20", "memory N=20, 3 flows",
         "convergence N=20", "convergence N=100", "convergence N=250",
         "matched convergence N=20", "matched convergence N=100", "matched convergence N=250",
-        "learner vs Dijkstra N=20", "learner vs Dijkstra N=100", "learner vs Dijkstra N=250")
+        "learner vs Dijkstra N=20", "learner vs Dijkstra N=100", "learner vs Dijkstra N=250",
+        "startup mavroute --version", "startup mavroute notice --help",
+        "startup mavroute flow --help", "startup mavroute status --help")
 
 
 def test_quick_bench_runs_every_benchmark_and_writes_every_row(tmp_path):

@@ -133,3 +133,34 @@ def test_console_script_help_works_for_every_subcommand():
         assert command in out
         subprocess.run([sys.executable, "-m", "mavroute.cli", command, "--help"],
                        capture_output=True, check=True)
+
+
+HEAVY_MODULES = ("scipy", "networkx", "mavroute.rl", "mavroute.recovery", "mavroute.service",
+                 "mavroute.control")
+
+
+@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["notice", "--help"],
+                                  ["flow", "--help"], ["status", "--help"], ["log", "--help"]])
+def test_the_operators_commands_start_without_the_learner(argv):
+    # An operator's `mavroute notice` must not wait for scipy, networkx or the learner.
+    probe = ("import sys\nfrom mavroute.cli import main\ntry:\n    main(sys.argv[1:])\n"
+             "except SystemExit:\n    pass\n"
+             f"print(sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY_MODULES!r} "
+             f"or m.startswith({HEAVY_MODULES!r})), file=sys.stderr)")
+    run = subprocess.run([sys.executable, "-c", probe, *argv], capture_output=True, text=True,
+                         timeout=60)
+    assert run.stderr.strip().splitlines()[-1] == "[]", run.stderr
+
+
+def test_the_help_of_every_command_is_written_once():
+    from mavroute.cli import COMMANDS, build_parser
+
+    listing = subprocess.run([sys.executable, "-m", "mavroute.cli", "--help"],
+                             capture_output=True, text=True, check=True).stdout
+    full = build_parser()  # every subcommand declared in full
+    choices = next(a for a in full._actions if a.dest == "command").choices
+    assert list(choices) == [c.name for c in COMMANDS]
+    for c in COMMANDS:
+        assert c.help in " ".join(listing.split())
+        sub_help = next(a for a in full._actions if a.dest == "command")._choices_actions
+        assert [a.help for a in sub_help if a.dest == c.name] == [c.help]

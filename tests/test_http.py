@@ -16,7 +16,7 @@ from fakes import GCS, LAYOUT, Harness, optimum, run, until
 from mavroute.cli import main
 from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.control.view import RecomputeLog, render_metrics, state_view
-from mavroute.http import parse_http_address
+from mavroute.argtypes import parse_http_address
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, PositionReport
 from mavroute.ops_cli import format_status

@@ -1,6 +1,6 @@
 """``mavroute experiment NAME``: run one reproduction and print the files it wrote.
 
-Registered in :data:`mavroute.cli.SUBCOMMANDS`. An unknown NAME is a usage error (exit 2).
+Registered in :data:`mavroute.cli.COMMANDS`. An unknown NAME is a usage error (exit 2).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ DEFAULT_JOBS = os.cpu_count() or 1
 
 
 def add_experiment(sub) -> None:
-    p = sub.add_parser("experiment", help="reproduce a figure of the paper (CSV + PNG)",
+    p = sub.add_parser("experiment",
                        description="Run one experiment over several seeds and write CSV "
                                    "tables and PNG plots. Progress goes to stderr; the written "
                                    "paths go to stdout.")

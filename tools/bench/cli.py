@@ -16,6 +16,8 @@ Benchmarks (``--only NAME``, repeatable), in the order of the issue "Scale and s
                the paper's setting beside them
   dijkstra     the default learner's time per flow against Dijkstra on a graph built once
                per topology, and against optimal_route (which builds it per call)
+  startup      `mavroute --version`, `notice --help`, `flow --help`, `status --help` as
+               fresh processes beside `python -c "import pymavlink.mavutil"`
   scale        learning time against N up to 2,000 UAVs beside Dijkstra (only with --only
                scale: it takes minutes; writes scale.csv and scale.png to --output-dir)
 
@@ -36,16 +38,17 @@ from . import flood as flood_bench
 from . import ingest as ingest_bench
 from . import learner, machine, matched, recovery
 from . import scale as scale_bench
+from . import startup as startup_bench
 from .learner import progress
 from .report import Section, results_markdown, summary, table, write
 
 DEFAULT_NAMES = ("optimality", "training", "recovery", "flying", "ingest", "flood", "memory",
-                 "convergence", "matched", "dijkstra")
+                 "convergence", "matched", "dijkstra", "startup")
 """What runs without --only."""
 NAMES = DEFAULT_NAMES + ("scale",)
 SECTION_ORDER = ("Optimality", "Training time", "Recovery latency", "Recovery, flying swarm",
                  "Ingest", "Flood", "Memory", "Convergence", "Matched convergence",
-                 "Learner vs Dijkstra", "Scale")
+                 "Learner vs Dijkstra", "Start-up", "Scale")
 DEFAULT_OUTPUT = Path(__file__).resolve().parent / "RESULTS.md"
 
 
@@ -76,6 +79,8 @@ class Plan:
     matched_flows: int = 30
     dijkstra_nodes: tuple[int, ...] = (20, 100, 250)
     dijkstra_flows: int = 200
+    startup_rounds: int = 11
+    """Rounds of the start-up benchmark (each runs every command once)."""
     scale_nodes: tuple[int, ...] = (50, 100, 250, 500, 1000, 2000)
     scale_swarms: int = 3
     scale_flows: int = 10
@@ -90,7 +95,7 @@ QUICK = Plan(flows=20, service_nodes=20, service_flows=3, trials=3, flying_trial
              paced_s=1.0, blast_s=1.5,
              baseline_s=0.2, flood_nodes=20, flood_trials=2, convergence_flows=1, budget=100, scale_nodes=(20, 50),
              matched_flows=1, dijkstra_flows=10,
-             scale_swarms=1, scale_flows=2)
+             scale_swarms=1, scale_flows=2, startup_rounds=2)
 
 
 def parse_args(argv):
@@ -154,6 +159,8 @@ def run(plan: Plan, want: tuple[str, ...], output_dir: Path | None = None) -> li
                                         plan.seed))
     if "dijkstra" in want:
         sections.append(matched.dijkstra(plan.dijkstra_nodes, plan.dijkstra_flows, plan.seed))
+    if "startup" in want:
+        sections.append(startup_bench.startup(plan.startup_rounds))
     if "scale" in want:
         sections.append(scale_bench.scale(plan.scale_nodes, plan.scale_swarms,
                                           plan.scale_flows, plan.seed, output_dir))
