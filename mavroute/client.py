@@ -186,6 +186,8 @@ class NoticeExchange:
         self._sends_of_seq = 0
         self.result: Optional[str] = None
         self.rtt_s: Optional[float] = None
+        self.acked_s: Optional[float] = None
+        """When the ACK arrived (the caller's clock); None until then."""
         self._first_send: Optional[float] = None
         self._last_send: Optional[float] = None
 
@@ -201,6 +203,11 @@ class NoticeExchange:
         if self._sends_of_seq == 0:  # renewed: the new notice is due at once
             return self._last_send
         return self._last_send + retry_delay_s(self._sends_of_seq)
+
+    @property
+    def first_sent_s(self) -> Optional[float]:
+        """When the first copy went out; None before it."""
+        return self._first_send
 
     def deadline(self) -> float:
         """When the exchange times out; ``inf`` before the first send."""
@@ -220,16 +227,23 @@ class NoticeExchange:
     def receive(self, datagram: bytes, peer: object, now: float) -> bool:
         """Read one datagram; True when it held the ACK of our notice (the exchange is done)."""
         for event in self.codec.receive(datagram, peer):
-            if self.done or not self._answers(event):
-                continue
-            if self._collided(event):
-                self.renewed.append(self.notice.seq)
-                self.notice = replace(self.notice, seq=self.renew_seq())
-                self._sends_of_seq = 0
-                continue
-            self.result = RESULT_NAMES.get(event.result, f"RESULT_{event.result}")
-            self.rtt_s = now - self._last_send if self._last_send is not None else None
+            self.on_event(event, now)
         return self.done
+
+    def on_event(self, event, now: float) -> bool:
+        """Read one decoded event (for a caller whose codec serves several exchanges); True
+        when it was the ACK that ends this exchange."""
+        if self.done or not self._answers(event):
+            return False
+        if self._collided(event):
+            self.renewed.append(self.notice.seq)
+            self.notice = replace(self.notice, seq=self.renew_seq())
+            self._sends_of_seq = 0
+            return False
+        self.result = RESULT_NAMES.get(event.result, f"RESULT_{event.result}")
+        self.acked_s = now
+        self.rtt_s = now - self._last_send if self._last_send is not None else None
+        return True
 
     def expire(self, now: float) -> bool:
         """Mark the exchange timed out when its deadline passed; True when it is done."""

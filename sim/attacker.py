@@ -2,111 +2,83 @@
 
 Sans-IO. The targets are the top-K NIRM UAVs (eq. (8)-(10)), never a flow's source or
 destination: :func:`mavroute.importance.attack_targets`, as the simulator's swarm picks them.
-:class:`Attacker` keeps one pending ROUTE_ATTACK_NOTICE per target: :meth:`Attacker.due` says
-which notices to (re)send now, :meth:`Attacker.on_ack` settles one. A notice is re-sent every
-``retry_interval_s`` until it is acknowledged or has been re-sent ``max_retries`` times, after
-which it is given up.
+Each target's ROUTE_ATTACK_NOTICE is one :class:`mavroute.client.NoticeExchange`, the
+exchange ``mavroute notice`` drives, so the simulated attacker follows the operator's rules: a
+random seq renewed on a collision, ``time_usec`` fixed when the notice is made, retries after
+:func:`mavroute.client.retry_delay_s` until the ACK or ``timeout_s``.
+:meth:`Attacker.due` gives the packets to send now, :meth:`Attacker.receive` reads the answers.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
 
-from mavroute.ids import NOTIFIER_SYSID
-from mavroute.link.events import STATE_ATTACKED, AttackAck, AttackNotice
-
-
-@dataclass
-class PendingNotice:
-    """One notice and its delivery state."""
-
-    seq: int
-    attacked_system: int
-    first_sent_s: float | None = None
-    last_sent_s: float | None = None
-    sends: int = 0
-    acked_s: float | None = None
-    result: int | None = None
-    """ROUTE_ATTACK_ACK.result once acknowledged."""
-
-    @property
-    def retries(self) -> int:
-        return max(0, self.sends - 1)
+from mavroute.client import DEFAULT_TIMEOUT_S, TIMEOUT, NoticeExchange, new_seq
+from mavroute.link.codec import Codec
+from mavroute.link.events import STATE_ATTACKED, AttackAck
 
 
 class Attacker:
-    """Notice bookkeeping of one attacker sysid.
+    """The notices of one attacker sysid, each an exchange over the attacker's one codec.
 
     Examples
     --------
-    >>> a = Attacker(retry_interval_s=0.5, max_retries=2)
-    >>> a.notify([7], now_s=0.0)
-    >>> [n.attacked_system for n in a.due(0.0)], a.due(0.1)
-    ([7], [])
-    >>> len(a.due(0.6)), len(a.due(1.2)), a.given_up(1.3), a.due(9.9), a.given_up(9.9)
-    (1, 1, [], [], [7])
+    >>> service = Codec(245, 191)
+    >>> a = Attacker(Codec(250, 1), timeout_s=1.0)
+    >>> a.notify([7], now_s=0.0, time_usec=0)
+    >>> [notice] = [e for p in a.due(0.0) for e in service.receive(p, "attacker")]
+    >>> notice.attacked_system, a.due(0.1), len(a.due(0.2))
+    (7, [], 1)
+    >>> a.due(1.1), a.given_up(1.1), a.settled(1.1)
+    ([], [7], True)
     """
 
-    def __init__(self, sysid: int = NOTIFIER_SYSID, compid: int = 1,
-                 retry_interval_s: float = 0.2, max_retries: int = 10):
-        if retry_interval_s <= 0 or max_retries < 0:
-            raise ValueError("retry_interval_s must be > 0 and max_retries >= 0")
-        self.sysid, self.compid = sysid, compid
-        self.retry_interval_s = retry_interval_s
-        self.max_retries = max_retries
-        self.notices: dict[int, PendingNotice] = {}
-        """seq -> notice."""
-        self._next_seq = 0
+    def __init__(self, codec: Codec, timeout_s: float = DEFAULT_TIMEOUT_S):
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        self.codec = codec
+        self.timeout_s = timeout_s
+        self.notices: list[NoticeExchange] = []
+        """Every notice made, in order."""
 
-    def notify(self, targets: Iterable[int], now_s: float) -> None:
-        """Queue a notice for each target; the next :meth:`due` sends them."""
-        del now_s  # queued now, stamped when sent
+    def notify(self, targets: Iterable[int], now_s: float, time_usec: int) -> None:
+        """Make a notice for each target (``time_usec``: UNIX time now); :meth:`due` sends them."""
+        del now_s  # made now, first sent by the next due()
         for target in targets:
-            self.notices[self._next_seq] = PendingNotice(self._next_seq, int(target))
-            self._next_seq = (self._next_seq + 1) % 65536
+            self.notices.append(NoticeExchange(
+                self.codec, int(target), STATE_ATTACKED, seq=self._fresh_seq(),
+                time_usec=time_usec, timeout_s=self.timeout_s, renew_seq=self._fresh_seq))
 
-    def due(self, now_s: float, time_usec: int = 0) -> list[AttackNotice]:
-        """The notices to send at ``now_s``: first sends and retries whose interval passed.
+    def due(self, now_s: float) -> list[bytes]:
+        """The packets to send at ``now_s``: first sends and the retries that are due."""
+        return [n.send(now_s) for n in self.notices
+                if not n.expire(now_s) and now_s >= n.next_send_at()]
 
-        ``time_usec`` (UNIX epoch) goes into the notices' time of detection.
-        """
-        out = []
-        for n in self.notices.values():
-            if n.acked_s is not None or n.sends > self.max_retries:
-                continue
-            if n.last_sent_s is not None and now_s - n.last_sent_s < self.retry_interval_s:
-                continue
-            if n.first_sent_s is None:
-                n.first_sent_s = now_s
-            n.last_sent_s = now_s
-            n.sends += 1
-            out.append(AttackNotice(self.sysid, self.compid, time_usec=time_usec, seq=n.seq,
-                                    attacked_system=n.attacked_system, state=STATE_ATTACKED))
-        return out
-
-    def on_ack(self, ack: AttackAck, now_s: float) -> bool:
-        """Settle the notice ``ack`` answers. False for an ack that matches no open notice."""
-        n = self.notices.get(ack.seq)
-        if n is None or n.attacked_system != ack.attacked_system or n.acked_s is not None:
-            return False
-        n.acked_s, n.result = now_s, ack.result
-        return True
-
-    def _gave_up(self, n: PendingNotice, now_s: float) -> bool:
-        """No ACK, no retry left, and the last send has had its interval to be answered."""
-        return (n.acked_s is None and n.sends > self.max_retries
-                and now_s - n.last_sent_s >= self.retry_interval_s)
+    def receive(self, datagram: bytes, peer: object, now_s: float) -> list[AttackAck]:
+        """Read one datagram; the ACKs in it that settled a notice of ours."""
+        settled = []
+        for event in self.codec.receive(datagram, peer):
+            if any(n.on_event(event, now_s) for n in self.notices):
+                settled.append(event)
+        return settled
 
     def settled(self, now_s: float) -> bool:
-        """True when every notice is acknowledged or given up."""
-        return all(n.acked_s is not None or self._gave_up(n, now_s)
-                   for n in self.notices.values())
+        """True when every notice is acknowledged or timed out."""
+        return all(n.expire(now_s) for n in self.notices)
 
     @property
     def acked(self) -> list[int]:
-        return [n.attacked_system for n in self.notices.values() if n.acked_s is not None]
+        """Targets whose notice was acknowledged."""
+        return [n.notice.attacked_system for n in self.notices if n.acked_s is not None]
 
     def given_up(self, now_s: float) -> list[int]:
-        """Targets whose notice ran out of retries without an ACK."""
-        return [n.attacked_system for n in self.notices.values() if self._gave_up(n, now_s)]
+        """Targets whose notice timed out without an ACK."""
+        return [n.notice.attacked_system for n in self.notices
+                if n.expire(now_s) and n.result == TIMEOUT]
+
+    def _fresh_seq(self) -> int:
+        """A random seq (:func:`mavroute.client.new_seq`) no open notice of ours holds."""
+        held = {n.notice.seq for n in self.notices if not n.done}
+        while (seq := new_seq()) in held:
+            pass
+        return seq

@@ -139,10 +139,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the service's --sysid, kept clear of the UAVs "
                         f"(default {defaults.service_sysid})")
     p.add_argument("--retry-interval", type=positive_float, default=defaults.retry_interval_s,
-                   metavar="S", help="re-send an unacknowledged notice after this long "
+                   metavar="S", help="re-send a ROUTE_FLOW add (it has no ACK) after this long "
+                                     "while its source holds no route "
                                      f"(default {defaults.retry_interval_s:g})")
     p.add_argument("--max-retries", type=non_negative_int, default=defaults.max_retries,
-                   help=f"re-sends of one notice before giving up (default {defaults.max_retries})")
+                   help="re-sends of one ROUTE_FLOW add before giving up "
+                        f"(default {defaults.max_retries})")
+    p.add_argument("--notice-timeout", type=positive_float, default=defaults.notice_timeout_s,
+                   metavar="S", help="give an attack notice up this long after its first send "
+                                     "without an ACK; it is retried as `mavroute notice` "
+                                     f"retries (default {defaults.notice_timeout_s:g})")
     p.add_argument("--ttl", type=positive_int, default=defaults.ttl,
                    help="hop limit of a flow packet; running out counts a loop "
                         f"(default {defaults.ttl})")
@@ -176,7 +182,8 @@ def config_from_args(args) -> SwarmConfig:
             telemetry_hz=args.rate, heartbeat_hz=args.heartbeat_rate,
             traffic_hz=args.traffic_rate, ttl=args.ttl, attacker_sysid=args.attacker_sysid,
             service_sysid=args.service_sysid, retry_interval_s=args.retry_interval,
-            max_retries=args.max_retries, signing_key=key)
+            max_retries=args.max_retries, notice_timeout_s=args.notice_timeout,
+            signing_key=key)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 

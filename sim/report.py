@@ -88,16 +88,16 @@ def summarize(swarm: SimulatedSwarm) -> dict:
     }
     if attack is not None:
         loop_now = swarm.last_tick_s
-        notices = list(swarm.attacker.notices.values())
+        notices = swarm.attacker.notices
         latencies = [v for v in attack.clock.latencies_s().values() if v is not None]
         doc["attack"] = {
             "targets": attack.targets,
             "hit_flows": [list(f) for f in attack.clock.hit_flows],
             "acked": swarm.attacker.acked,
-            "ack_results": {str(n.attacked_system): n.result for n in notices
+            "ack_results": {str(n.notice.attacked_system): n.result for n in notices
                             if n.result is not None},
             "notice_sends": sum(n.sends for n in notices),
-            "retries": sum(n.retries for n in notices),
+            "retries": sum(max(0, n.sends - 1) for n in notices),
             "given_up": swarm.attacker.given_up(loop_now),
             "recovered": attack.clock.complete,
             "recovery_s": max(latencies) if latencies else None,

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mavroute import importance
+from mavroute.client import DEFAULT_TIMEOUT_S
 from mavroute.geo import LocalFrame
 from mavroute.ids import MAX_UAV_SYSID, NOTIFIER_SYSID, SERVICE_SYSID, Flow
 from mavroute.link.codec import Codec
@@ -90,7 +91,12 @@ class SwarmConfig:
     service_sysid: int = SERVICE_SYSID
     """The service's own sysid (``mavroute serve --sysid``); no UAV may use it."""
     retry_interval_s: float = 0.2
+    """A ROUTE_FLOW add (no ACK) is re-sent this often until the source holds a route."""
     max_retries: int = 10
+    """Re-sends of one ROUTE_FLOW add before it is given up."""
+    notice_timeout_s: float = DEFAULT_TIMEOUT_S
+    """The attacker gives a notice up this long after its first send without an ACK (its
+    retries follow :class:`mavroute.client.NoticeExchange`, as ``mavroute notice``)."""
     signing_key: bytes | None = None
     """With a key every datagram is signed (the service then accepts notices and flows)."""
 
@@ -198,9 +204,8 @@ class SimulatedSwarm:
                                RouteTable(i)) for i in self.ids}
         self.tables: dict[int, RouteTable] = {i: u.table for i, u in self.uavs.items()}
         """Each UAV's own table, by sysid."""
-        self.attacker = Attacker(config.attacker_sysid, retry_interval_s=config.retry_interval_s,
-                                 max_retries=config.max_retries)
-        self._attacker_codec = Codec(config.attacker_sysid, 1, signing_key=config.signing_key)
+        self.attacker = Attacker(Codec(config.attacker_sysid, 1, signing_key=config.signing_key),
+                                 timeout_s=config.notice_timeout_s)
         self._attacker_endpoint: UdpEndpoint | None = None
         self.flows: list[Flow] = []
         self._announce_at_start = [tuple(f) for f in flows] if announce else []
@@ -401,7 +406,7 @@ class SimulatedSwarm:
         clock = RecoveryClock(now, targets, self.flows, self.tables)
         for t in targets:
             self.silence(t)
-        self.attacker.notify(targets, now)
+        self.attacker.notify(targets, now, time_usec=int(time.time() * 1e6))
         record = AttackRecord(targets, now, clock, truth_before)
         self.attacks.append(record)
         self._send_notices(now)
@@ -533,10 +538,10 @@ class SimulatedSwarm:
 
     def _on_attacker_datagram(self, data: bytes, addr) -> None:
         now = asyncio.get_running_loop().time()
-        for event in self._attacker_codec.receive(data, addr):
-            if isinstance(event, AttackAck) and self.attacker.on_ack(event, now):
-                self.acks.append(event)
-                self._notify()
+        acks = self.attacker.receive(data, addr, now)
+        if acks:
+            self.acks.extend(acks)
+            self._notify()
 
     # --- the tick -----------------------------------------------------------------------
 
@@ -652,6 +657,5 @@ class SimulatedSwarm:
             self.hop_reports += 1
 
     def _send_notices(self, now: float) -> None:
-        notices = self.attacker.due(now, time_usec=int(time.time() * 1e6))
-        for notice in notices:
-            self._attacker_endpoint.send(self._attacker_codec.encode(notice))
+        for packet in self.attacker.due(now):
+            self._attacker_endpoint.send(packet)

@@ -15,6 +15,7 @@ from contextlib import asynccontextmanager
 
 import pytest
 
+from mavroute.client import MAX_RETRY_DELAY_S, RESULT_NAMES
 from mavroute.geo import LocalFrame
 from mavroute.link.events import ACCEPTED, DUPLICATE, MSG_ROUTE_ATTACK_ACK, REJECTED
 from mavroute.link.transport import open_udp
@@ -143,12 +144,13 @@ def test_service_acks_each_notice_and_the_attacker_stops_retrying():
             await swarm.wait_routes(DEADLINE_S)
             record = swarm.attack(3)
             await swarm.wait_acked(DEADLINE_S)
-            notices = list(swarm.attacker.notices.values())
-            assert sorted(n.attacked_system for n in notices) == sorted(record.targets)
-            assert all(n.result == ACCEPTED for n in notices)
+            notices = swarm.attacker.notices
+            assert sorted(n.notice.attacked_system for n in notices) == sorted(record.targets)
+            assert all(n.result == RESULT_NAMES[ACCEPTED] for n in notices)
             sends = [n.sends for n in notices]
-            # Three retry intervals later (the ticks poll for retries), nothing was re-sent.
-            later_s = swarm.last_tick_s + 3 * swarm.config.retry_interval_s
+            # Three of the longest retry waits later (the ticks poll for retries), nothing
+            # was re-sent.
+            later_s = swarm.last_tick_s + 3 * MAX_RETRY_DELAY_S
             await swarm.until(lambda: swarm.last_tick_s >= later_s, DEADLINE_S,
                               "three retry intervals")
             assert [n.sends for n in notices] == sends
@@ -212,10 +214,10 @@ def test_a_lost_ack_makes_the_attacker_retry_until_acknowledged():
                 await swarm.wait_routes(DEADLINE_S)
                 record = swarm.attack(targets=swarm.choose_targets(1))
                 await swarm.wait_acked(DEADLINE_S)
-                [notice] = swarm.attacker.notices.values()
+                [notice] = swarm.attacker.notices
                 assert relay["proto"].dropped_acks == 1
                 assert notice.sends == 2                  # the first ACK was lost
-                assert notice.result == DUPLICATE          # the service had applied it
+                assert notice.result == RESULT_NAMES[DUPLICATE]  # the service had applied it
                 assert service.router.nodes.attacked == set(record.targets)
         finally:
             relay["proto"].close()
@@ -328,13 +330,13 @@ def test_with_signing_the_signed_swarm_is_obeyed_and_an_unsigned_attacker_reject
             await swarm.wait_routes(DEADLINE_S)
             swarm.attack(targets=swarm.choose_targets(1))
             await swarm.wait_acked(DEADLINE_S)
-            [notice] = swarm.attacker.notices.values()
+            [notice] = swarm.attacker.notices
             return notice.result, set(service.router.nodes.attacked)
 
     result, attacked = asyncio.run(scenario(key))
-    assert result == ACCEPTED and len(attacked) == 1
+    assert result == RESULT_NAMES[ACCEPTED] and len(attacked) == 1
     result, attacked = asyncio.run(scenario(None))
-    assert result == REJECTED and attacked == set()
+    assert result == RESULT_NAMES[REJECTED] and attacked == set()
 
 
 def test_a_route_wait_with_settle_stops_once_the_service_answered_every_flow():

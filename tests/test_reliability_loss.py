@@ -17,6 +17,7 @@ from collections import Counter
 
 import pytest
 
+from mavroute.client import SUCCESS_RESULTS
 from mavroute.geo import LocalFrame
 from mavroute.link.transport import open_udp
 from mavroute.scenario import generate
@@ -132,8 +133,8 @@ async def converge_after_attack(flows, **service_kw):
             still = all(swarm.chain(f).path == swarm.optimal_path(f) for f in flows)
             avoided = all(not set(record.targets) & set(swarm.chain(f).path) for f in flows)
             await swarm.wait_acked(DEADLINE_S)
-            results = [n.result for n in swarm.attacker.notices.values()]
-            sends = [n.sends for n in swarm.attacker.notices.values()]
+            results = [n.result for n in swarm.attacker.notices]
+            sends = [n.sends for n in swarm.attacker.notices]
             return dict(converged_s=converged_s, hit=hit, still=still, avoided=avoided,
                         results=results, sends=sends, counts=relay.counts,
                         attacked=set(service.router.nodes.attacked), targets=set(record.targets),
@@ -155,7 +156,7 @@ def test_every_flow_converges_to_the_optimal_recovered_path_within_3_s_under_los
     assert out["converged_s"] <= CONVERGE_S
     assert out["still"] and out["avoided"]
     assert out["attacked"] == out["targets"]
-    assert all(r in (0, 1) for r in out["results"])  # ACCEPTED, or DUPLICATE for a retry
+    assert all(r in SUCCESS_RESULTS for r in out["results"])  # ACCEPTED, or DUPLICATE for a retry
     for way in ("up", "down"):  # the impairment really happened, both ways
         n = counts[f"{way}_in"]
         four_sigma = 4 * math.sqrt(LOSS * (1 - LOSS) / n)  # a binomial count of n datagrams

@@ -20,6 +20,7 @@ from fakes import GCS, LAYOUT, FakeUAV, until
 from test_reliability_restart import WAIT_S, Serve, free_udp_port
 from test_router import GCS_ADDR, T0, acks, make_router
 
+from mavroute.client import RESULT_NAMES
 from mavroute.demo import MAVROUTE
 from mavroute.link.events import (
     ACCEPTED,
@@ -190,6 +191,6 @@ def test_a_second_sim_run_against_one_serve_has_its_notices_applied():
     finally:
         assert serve.stop(signal.SIGTERM) == 0, serve.text()
     first, second = runs
-    assert set(second["ack_results"].values()) == {ACCEPTED}, second
+    assert set(second["ack_results"].values()) == {RESULT_NAMES[ACCEPTED]}, second
     for target in set(second["targets"]) - set(first["targets"]):
         assert serve.find(rf"uav {target} destroyed"), serve.text()

@@ -3,7 +3,7 @@
 One real ``mavroute serve`` (its own process) with :data:`FLOWS` flows, the simulator's swarm
 of N UAVs (:class:`sim.swarm.SimulatedSwarm`, one socket per UAV, telemetry at 10 Hz, in this
 process) that holds the routes the service pushes, and its attacker, which notifies the
-service and retries every :data:`RETRY_S` until acknowledged, as a real ground station does.
+service and retries until acknowledged as ``mavroute notice`` does (:mod:`mavroute.client`).
 Three phases in one run, on the same service and swarm:
 
 1. no flood: the baseline of the ratios;
@@ -34,6 +34,7 @@ import socket
 import sys
 import time
 
+from mavroute.client import MAX_RETRY_DELAY_S, RETRY_DELAYS_S
 from sim.cli import quiet_refusals
 from sim.swarm import SimulatedSwarm, SwarmConfig
 
@@ -55,10 +56,8 @@ RATE_HZ = 10
 """Each UAV reports this often."""
 FLOWS = 5
 """Relayed flows the service routes (each trial destroys one relay of one)."""
-RETRY_S = 0.5
-"""The attacker resends an unanswered notice this often (same seq)."""
-MAX_RETRIES = 30
-"""A notice still unanswered after this many retries (15 s) counts as lost."""
+NOTICE_TIMEOUT_S = 15.0
+"""A notice still unanswered this long after its first send counts as lost."""
 JUNK_RATE_PER_S = 200_000
 """Junk datagrams per second in the junk phase (the issue saw 220k/s; fixed, so that runs
 compare; ``--rate max`` of the flooder sends flat out)."""
@@ -176,7 +175,7 @@ async def trial(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random
     except TimeoutError:
         whole = False
     await asyncio.sleep(rng.uniform(0.0, 0.1))
-    return result, notice.retries, whole
+    return result, max(0, notice.sends - 1), whole
 
 
 async def phase(swarm: SimulatedSwarm, restorer: Restorer, rng: random.Random,
@@ -200,8 +199,7 @@ async def measure(nodes: int, trials: int, seed: int = 0) -> dict:
         await serve.wait_listening()
         config = SwarmConfig(nodes=nodes, seed=seed, service=serve.endpoint,
                              service_sysid=SERVICE_SYSID, attacker_sysid=ATTACKER_SYSID,
-                             telemetry_hz=RATE_HZ, retry_interval_s=RETRY_S,
-                             max_retries=MAX_RETRIES)
+                             telemetry_hz=RATE_HZ, notice_timeout_s=NOTICE_TIMEOUT_S)
         async with SimulatedSwarm(config, flows) as swarm:
             await swarm.wait_routes(ROUTES_TIMEOUT_S)
             restorer = Restorer(serve.endpoint)
@@ -277,14 +275,16 @@ def flood(nodes: int = 100, trials: int = 20) -> Section:
     quiet_refusals()
     m = asyncio.run(measure(nodes, trials))
     out = rows(m, nodes)
+    retry_delays = ", ".join(f"{s:g}" for s in RETRY_DELAYS_S)
     detail = (
         f"One `mavroute serve --sysid {SERVICE_SYSID}` with {len(m['flows'])} flows "
         f"({', '.join(f'{a}->{b}' for a, b in m['flows'])}); `SimulatedSwarm` N={nodes} in "
         f"this process, static, telemetry {RATE_HZ} Hz ({nodes * RATE_HZ:,} GLOBAL_POSITION_INT "
         f"and as many QUEUE_STATUS a second from {nodes} sockets), holding the routes the "
         f"service pushes. Per phase {m['none']['trials']} trials as in the recovery benchmark: "
-        f"a relay of a flow is destroyed, its notice sent (retried every {RETRY_S:g} s until "
-        f"acknowledged), and two latencies timed from the notice's first send: to its ACK, and "
+        f"a relay of a flow is destroyed, its notice sent (retried as `mavroute notice` "
+        f"retries, after {retry_delays} s and then every {MAX_RETRY_DELAY_S:g} s, until "
+        f"acknowledged or {NOTICE_TIMEOUT_S:g} s passed), and two latencies timed from the notice's first send: to its ACK, and "
         f"to the last recovered ROUTE_NEXT_HOP received by the UAVs; then the UAV is restored. "
         f"The flooder is one socket in its own process at niceness {FLOODER_NICE}: random "
         f"40..300-byte datagrams at {JUNK_RATE_PER_S:,}/s, or {WORST_RATE_PER_S} 64 KB "

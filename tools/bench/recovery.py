@@ -148,8 +148,8 @@ async def attack_once(swarm: SimulatedSwarm, rng: random.Random):
         await swarm.wait_acked(TRIAL_TIMEOUT_S)
     except TimeoutError:
         pass  # reported as not recovered (or not acknowledged) below
-    notice = next(n for n in reversed(swarm.attacker.notices.values())
-                  if n.attacked_system == target)
+    notice = next(n for n in reversed(swarm.attacker.notices)
+                  if n.notice.attacked_system == target)
     ack_s = None if notice.acked_s is None else notice.acked_s - notice.first_sent_s
     flows = [r for r in record.clock.flows.values() if r.hit]
     unreachable = sum(r.recovered_s is None and r.unreachable_s is not None for r in flows)
