@@ -443,8 +443,11 @@ def run_replay(args) -> int:
                 print_json(out)
             else:
                 unsent = out["messages"] - out["sent"]
+                jumps = out["clock_jumps"]
                 print(f"sent {out['sent']} of the {out['messages']} packets the log holds to "
-                      f"{args.to} ({unsent} not sent, {plural(out['send_errors'], 'send error')})")
+                      f"{args.to} ({unsent} not sent, {plural(out['send_errors'], 'send error')}"
+                      + (f", {plural(jumps, 'clock jump')} not slept through" if jumps else "")
+                      + ")")
             return EXIT_OK
         lines = None if args.quiet else (lambda line: print(line, file=sys.stderr))
         summary = replay(args.tlog, config, speed=args.speed, fast=args.fast, on_line=lines)

@@ -4,9 +4,12 @@
 :class:`~mavroute.control.engine.Engine` the service drives. The clock is the log's own,
 under the service's clock rule (timers on a clock that never goes back, wall time for
 stamps only): the engine's ``now`` (ingestion, node timeouts, the link-change debounce, the
-pacing of ``--speed``) advances by the time between two records, except that a step back, or
-a step forward of more than :data:`MAX_LOG_STEP_S`, is a clock jump (a flipped timestamp byte,
-a clock set while recording): the engine's time does not follow it, and the summary warns.
+pacing of ``--speed``) is the log's time as :class:`~mavroute.link.tlog.LogTimeline` reads
+it: it follows the highest stamp so far, so a vehicle's block written late (a step back of a
+few seconds) is fed at the time it was written and no vehicle's time drifts from its stamps;
+a step forward of more than :data:`MAX_LOG_STEP_S`, or back by more than it, is a clock jump
+(a flipped timestamp byte, a clock set while recording): the engine's time stands still over
+it, and the summary warns. ``replay --to`` paces its sends on the same timeline.
 The codec's signing clock is each record's own timestamp. The engine's timers run at its
 deadlines; a recompute runs synchronously when the engine says one may be due. After the last
 record the clock advances by two debounce intervals (one link check, then its debounce) so
@@ -28,13 +31,11 @@ from os import PathLike
 from .control.engine import Engine, ServiceConfig
 from .control.nodes import pairwise_extent_m
 from .ids import slot
-from .link.tlog import read_tlog
+from .link.tlog import MAX_LOG_STEP_S, LogTimeline, read_tlog
 
 TLOG_PEER = ("tlog", 0)
 """The address every replayed packet comes from (a log records no addresses)."""
-MAX_LOG_STEP_S = 60.0
-"""The longest step forward between two records that the replay's engine time follows; a
-longer one (or any step back) is a clock jump, and the engine's time stands still over it."""
+__all__ = ["MAX_LOG_STEP_S", "TLOG_PEER", "ReplaySummary", "replay"]
 
 
 @dataclass
@@ -50,6 +51,9 @@ class ReplaySummary:
     recomputes: int
     links: int
     """Undirected links among the UAVs in the final graph (an extra field)."""
+    live: list[int] = field(default_factory=list)
+    """The UAVs in the graph at the end: a fix, and heard within the node timeout of the
+    log's last record (an extra field)."""
     warnings: list[str] = field(default_factory=list)
     """Things the user should know: the link rule leaves the graph without links, the log is
     empty, its clock jumped, a flow names a sysid the log never has."""
@@ -57,7 +61,7 @@ class ReplaySummary:
     def to_json(self) -> dict:
         return {"messages": self.messages, "decoded": self.decoded, "dropped": self.dropped,
                 "nodes": self.nodes, "attacks": self.attacks, "flows": self.flows,
-                "recomputes": self.recomputes, "links": self.links}
+                "recomputes": self.recomputes, "links": self.links, "live": self.live}
 
 
 class _LogClock:
@@ -106,9 +110,8 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
     router = engine.router
     reader = read_tlog(path)
     decoded = 0
-    first_s = None  # engine time of the first record
-    log_s = now = None  # the last record's own stamp; the engine's time
-    jumps: list[float] = []  # the steps the engine's time did not follow
+    timeline = LogTimeline()
+    first_s = now = None  # the first record's stamp; the engine's time
     wall_start = monotonic()
     reported = 0
 
@@ -131,16 +134,10 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         reported = total
 
     for record in reader:
-        stamp_s = record.time_usec / 1e6
-        if now is None:
-            first_s = now = stamp_s
-        else:
-            step_s = stamp_s - log_s
-            if 0 <= step_s <= MAX_LOG_STEP_S:
-                now += step_s
-            else:
-                jumps.append(step_s)
-        log_s = clock.now_s = stamp_s
+        stamp_s = clock.now_s = record.time_usec / 1e6
+        if first_s is None:
+            first_s = stamp_s
+        now = first_s + timeline.advance(stamp_s)
         if not fast:
             ahead_s = (now - first_s) / speed - (monotonic() - wall_start)
             if ahead_s > 0:
@@ -168,7 +165,8 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         dropped["tlog_garbage_bytes"] += reader.skipped_bytes  # bytes, not messages
     nodes = router.nodes
     topo = nodes.topology(end_s)
-    live = [slot(s) for s in nodes.live_sysids(end_s)]
+    live_sysids = nodes.live_sysids(end_s)
+    live = [slot(s) for s in live_sysids]
     links = int(topo.links[live][:, live].sum()) // 2 if live else 0
     summary = ReplaySummary(
         messages=reader.records + reader.truncated,
@@ -179,9 +177,11 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         flows=[_flow_summary(router, f, end_s) for f in router.flows.values()],
         recomputes=router.counters["recomputes"],
         links=links,
+        live=sorted(live_sysids),
     )
-    summary.warnings += _log_warnings(reader, jumps, router)
-    summary.warnings += _link_warnings(router, topo, links, config)
+    summary.warnings += _log_warnings(reader, timeline.jumps, router)
+    summary.warnings += _live_warnings(router, live_sysids, end_s)
+    summary.warnings += _link_warnings(router, topo, links, live_sysids, config)
     return summary
 
 
@@ -216,12 +216,29 @@ def _flow_summary(router, flow, end_s: float) -> dict:
             "reachable": flow.reachable}
 
 
-def _link_warnings(router, topo, links: int, config: ServiceConfig) -> list[str]:
-    """Say clearly when the link rule leaves the UAVs with a fix unconnected."""
-    fixed = router.nodes.fixed_sysids()
-    if len(fixed) < 2 or links:
+def _live_warnings(router, live: list[int], end_s: float) -> list[str]:
+    """Name the UAVs with a fix that had timed out by the end, and when each was last heard."""
+    nodes = router.nodes
+    gone = [s for s in nodes.fixed_sysids() if s not in live and s not in nodes.attacked]
+    if not gone:
         return []
-    extent = pairwise_extent_m(topo, fixed)
+    heard = ", ".join(f"{s} ({end_s - nodes.node(s).last_seen_s:.1f} s)" for s in gone)
+    return [f"{_plural(len(gone), 'UAV')} with a fix had timed out by the log's end "
+            f"(--node-timeout {nodes.node_timeout_s:g} s; silent for): {heard}; live at the "
+            f"end: {sorted(live) or 'none'}"]
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def _link_warnings(router, topo, links: int, live: list[int],
+                   config: ServiceConfig) -> list[str]:
+    """Say clearly when the link rule leaves the live UAVs unconnected (fewer than two live
+    is the timeout's doing, which :func:`_live_warnings` says, not the link rule's)."""
+    if len(live) < 2 or links:
+        return []
+    extent = pairwise_extent_m(topo, live)
     closest_m, farthest_m = extent
     hint = ""
     if farthest_m < config.o_min_m:
@@ -229,7 +246,7 @@ def _link_warnings(router, topo, links: int, config: ServiceConfig) -> list[str]
                 f"{max(100, math.ceil(farthest_m * 2))}")
     elif closest_m > config.o_max_m:
         hint = f"; every pair is farther than O_max, so try --o-max {math.ceil(closest_m) + 1}"
-    return [f"the graph has no links: the {len(fixed)} UAVs with a fix are "
+    return [f"the graph has no links: the {len(live)} live UAVs with a fix are "
             f"{closest_m:.1f} to {farthest_m:.1f} m apart, and the paper's link rule links "
             f"only pairs with O_min {config.o_min_m:g} m <= d <= O_max {config.o_max_m:g} m"
             f"{hint}"]

@@ -1,7 +1,10 @@
 """``mavroute replay FILE --to udpout:HOST:PORT``: send a log's packets to a running service.
 
 Unlike :mod:`mavroute.replay`, which feeds the log to an engine in this process, this sends
-every recorded packet over UDP, in the log's timing (or as fast as possible).
+every recorded packet over UDP, in the log's timing (or as fast as possible). The timing is
+the in-process replay's: :class:`~mavroute.link.tlog.LogTimeline`, so a block written late is
+sent at once, and a clock jump (a step of more than a minute either way: a flipped timestamp
+byte, two logs joined) is not slept through.
 
 Real logs are bursty (a thousand records stamped within a few milliseconds), and a receiver on
 the same machine loses datagrams its socket buffer cannot hold while it is busy. So bursts are
@@ -17,7 +20,7 @@ from __future__ import annotations
 import asyncio
 from os import PathLike
 
-from .link.tlog import read_tlog
+from .link.tlog import LogTimeline, read_tlog
 from .link.transport import open_udp, parse_endpoint
 
 PACE_DATAGRAMS = 8
@@ -36,7 +39,8 @@ async def send_log(path: str | PathLike, to: str, speed: float = 1.0, fast: bool
     -------
     dict
         ``{"messages": records the log held, "sent": datagrams handed to the OS,
-        "send_errors": failed sends (also those the OS reported after the send)}``.
+        "send_errors": failed sends (also those the OS reported after the send),
+        "clock_jumps": steps of the log's clock not slept through}``.
 
     Raises
     ------
@@ -53,16 +57,14 @@ async def send_log(path: str | PathLike, to: str, speed: float = 1.0, fast: bool
     endpoint = await open_udp(to, lambda data, addr: None)
     loop = asyncio.get_running_loop()
     sent = failed = 0
+    timeline = LogTimeline()
     try:
-        first_s = None
         wall_start = loop.time()
         back_to_back = 0
         for record in reader:
-            now = record.time_usec / 1e6
-            if first_s is None:
-                first_s = now
+            log_s = timeline.advance(record.time_usec / 1e6)
             if not fast:
-                ahead_s = (now - first_s) / speed - (loop.time() - wall_start)
+                ahead_s = log_s / speed - (loop.time() - wall_start)
                 if ahead_s > 0:
                     await asyncio.sleep(ahead_s)
                     back_to_back = 0
@@ -81,7 +83,8 @@ async def send_log(path: str | PathLike, to: str, speed: float = 1.0, fast: bool
         endpoint.close()
     messages = reader.records + reader.truncated
     errors = max(failed, sum(endpoint.send_errors.values()))  # also those reported late
-    return {"messages": messages, "sent": sent, "send_errors": errors}
+    return {"messages": messages, "sent": sent, "send_errors": errors,
+            "clock_jumps": len(timeline.jumps)}
 
 
 def _check_refused(endpoint, to: str, sent: int) -> None:

@@ -217,7 +217,8 @@ def test_replay_to_sends_the_log_to_a_running_service(tmp_path, capsys):
         try:
             host, port = service.local_address
             out = await send_log(log, f"udpout:{host}:{port}", fast=True)
-            assert out == {"messages": 70, "sent": 70, "send_errors": 0}  # 5 Hz x 7 x 2
+            assert out == {"messages": 70, "sent": 70, "send_errors": 0,
+                           "clock_jumps": 0}  # 5 Hz x 7 x 2
             await wait(lambda: service.codec.decoded["GLOBAL_POSITION_INT"] == 35)
             await wait(lambda: service.router.flows[(1, 5)].path == optimum(1, 5))
         finally:

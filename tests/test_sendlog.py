@@ -60,7 +60,7 @@ def test_replay_to_a_real_serve_delivers_every_datagram_of_a_bursty_log(tmp_path
                                        f"udpout:127.0.0.1:{port}", "--json")
         assert proc.returncode == 0, proc.stderr
         out = json.loads(proc.stdout)
-        assert out == {"messages": n, "sent": n, "send_errors": 0}
+        assert out == {"messages": n, "sent": n, "send_errors": 0, "clock_jumps": 0}
         pattern = rf"status: .*rx {n} datagrams"
         try:
             await until(lambda: serve.find(pattern), WAIT_S, f"rx {n} datagrams")

@@ -29,7 +29,8 @@ from typing import BinaryIO, Iterator, Optional, Union
 
 from .wire import MAX_FRAME_LEN, STX_V1, STX_V2, frame_length
 
-__all__ = ["TlogFormatError", "TlogRecord", "TlogReader", "TlogWriter", "read_tlog"]
+__all__ = ["TlogFormatError", "TlogRecord", "TlogReader", "TlogWriter", "LogTimeline",
+           "read_tlog"]
 
 _TIMESTAMP = struct.Struct(">Q")
 TIMESTAMP_LEN = _TIMESTAMP.size
@@ -40,6 +41,11 @@ MAX_TIMESTAMP_US = 1 << 56
 #: The first whole record of a damaged file is looked for this far in (then: not a tlog).
 MAX_LEADING_GARBAGE_BYTES = 1 << 16
 _CHUNK_BYTES = 1 << 20
+
+
+#: The longest step forward that a :class:`LogTimeline` follows; a longer one, or a step back
+#: by more than this, is a clock jump.
+MAX_LOG_STEP_S = 60.0
 
 
 class TlogFormatError(ValueError):
@@ -327,6 +333,55 @@ def _plausible_start(data: bytes, pos: int) -> bool:
     if not head or head[0] != 0:  # timestamps below 2**56 us have a zero top byte
         return False
     return len(head) <= TIMESTAMP_LEN or head[TIMESTAMP_LEN] in (STX_V1, STX_V2)
+
+
+class LogTimeline:
+    """A log's own time as a clock that never goes back and never runs ahead of the log.
+
+    Logs are written by several vehicles (or links) at once, and a writer may flush one
+    vehicle's records late: the log's stamps then step back a few seconds and climb again to
+    where they were. :meth:`advance` maps each record's stamp to seconds since the first
+    record: the time follows the highest stamp seen so far, so a late block is fed at the time
+    it was written and no vehicle's time drifts from its stamps (adding every step forward
+    after a step back would run the clock ahead by the size of the step back each time).
+
+    A step forward of more than ``max_step_s`` past that highest stamp, or a step back by more
+    than it, is a clock jump (a flipped timestamp byte, a clock set while recording, two logs
+    joined): the time stands still over it and continues from the new stamp; :attr:`jumps`
+    lists those steps. Smaller steps back are counted in :attr:`late_records`.
+
+    Examples
+    --------
+    >>> t = LogTimeline()
+    >>> [t.advance(s) for s in (100.0, 101.0, 90.0, 95.0, 101.5, 5000.0, 5001.0)]
+    [0.0, 1.0, 1.0, 1.0, 1.5, 1.5, 2.5]
+    >>> t.jumps, t.late_records
+    ([4898.5], 2)
+    """
+
+    def __init__(self, max_step_s: float = MAX_LOG_STEP_S) -> None:
+        self.max_step_s = max_step_s
+        self.now_s: Optional[float] = None
+        """Seconds since the first record (None before it)."""
+        self.jumps: list[float] = []
+        self.late_records = 0
+        self._high_s = 0.0  # the highest stamp since the last jump
+
+    def advance(self, stamp_s: float) -> float:
+        """Take the next record's stamp (UNIX s); return the log time to feed it at."""
+        if self.now_s is None:
+            self.now_s, self._high_s = 0.0, stamp_s
+            return self.now_s
+        step_s = stamp_s - self._high_s
+        if 0 <= step_s <= self.max_step_s:
+            self.now_s += step_s
+            self._high_s = stamp_s
+        elif -self.max_step_s <= step_s < 0:
+            self.late_records += 1  # written late: fed now, the time stands
+        else:
+            self.jumps.append(step_s)
+            self._high_s = stamp_s
+        return self.now_s
 
 
 def read_tlog(path: Union[str, PathLike]) -> TlogReader:
