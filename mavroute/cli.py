@@ -205,6 +205,7 @@ def _add_routing_flags(p) -> None:
     from .recovery import DIJKSTRA
     from .rl import ALGORITHMS
     from .service import ServiceConfig
+    from .topology import COST_MODELS
 
     defaults = ServiceConfig()
     p.add_argument("--flow", type=flow_spec, action=AppendReplacingDefault, default=[],
@@ -219,6 +220,10 @@ def _add_routing_flags(p) -> None:
     p.add_argument("--default-queue", type=non_negative_int, default=defaults.default_queue,
                    metavar="N", help="queue eta of a UAV that sent no QUEUE_STATUS "
                                      f"(default {defaults.default_queue:g})")
+    p.add_argument("--cost-model", choices=list(COST_MODELS), default=defaults.cost_model,
+                   help="hop price: own_transmission = d/c + (eta+1) l_p/R, the queue and the "
+                        "packet's own transmission; paper = eq. (5) as written, d/c + eta l_p/R "
+                        f"(default {defaults.cost_model})")
     p.add_argument("--node-timeout", type=positive_float, default=defaults.node_timeout_s,
                    metavar="S", help="a UAV silent this long leaves the graph "
                                      f"(default {defaults.node_timeout_s:g} s)")
@@ -250,7 +255,8 @@ def _service_config(args, **extra):
             raise UsageError(f"--flow {source}:{dest} names the service's own sysid {args.sysid}")
     return ServiceConfig(origin=args.origin, flows=tuple(args.flow), sysid=args.sysid,
                          compid=args.compid, o_min_m=args.o_min, o_max_m=args.o_max,
-                         default_queue=args.default_queue, node_timeout_s=args.node_timeout,
+                         default_queue=args.default_queue, cost_model=args.cost_model,
+                         node_timeout_s=args.node_timeout,
                          algorithm=args.algorithm, episodes=args.episodes, seed=args.seed,
                          debounce_s=args.debounce, max_speed_mps=args.max_speed, **extra)
 
@@ -427,6 +433,7 @@ def run_replay(args) -> int:
                 ("--flow", args.flow, []), ("--origin", args.origin, None),
                 ("--o-min", args.o_min, unused.o_min_m), ("--o-max", args.o_max, unused.o_max_m),
                 ("--default-queue", args.default_queue, unused.default_queue),
+                ("--cost-model", args.cost_model, unused.cost_model),
                 ("--node-timeout", args.node_timeout, unused.node_timeout_s),
                 ("--sysid", args.sysid, unused.sysid), ("--compid", args.compid, unused.compid),
                 ("--algorithm", args.algorithm, unused.algorithm),

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .ids import MAX_UAV_SYSID
-from .topology import NetworkParams, Topology, build_topology
+from .topology import COST_MODELS, NetworkParams, Topology, build_topology
 
 PARAM_KEYS = {f.name for f in fields(NetworkParams)}
 
@@ -211,6 +211,10 @@ def _parse_params(raw, fail) -> NetworkParams:
     for key, value in raw.items():
         if key not in PARAM_KEYS:
             fail(f"params.{key}", "unknown parameter")
+        if key == "cost_model":
+            if value not in COST_MODELS:
+                fail(f"params.{key}", f"must be one of {', '.join(COST_MODELS)}, got {value!r}")
+            continue
         if not _is_number(value):
             fail(f"params.{key}", f"must be a finite number, got {value!r}")
         if value <= 0 and key != "o_min_m":

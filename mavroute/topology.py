@@ -17,6 +17,12 @@ from .channel import ChannelParams, shannon_rate_bps
 from .delay import hop_delay_s
 
 
+COST_MODELS = ("paper", "own_transmission")
+"""How a hop prices the sender's queue (:func:`delay_matrix_s`): "paper", eq. (5) as written,
+``d / c + eta l_p / R`` (an idle sender's hop costs its propagation only); "own_transmission",
+``d / c + (eta + 1) l_p / R``, the queue ahead plus the packet's own transmission."""
+
+
 @dataclass(frozen=True, slots=True)
 class NetworkParams:
     """Link rule, radio and packet parameters. The defaults are the paper's (Sec. IV-A)."""
@@ -31,6 +37,14 @@ class NetworkParams:
     noise_w: float = 4e-13
     packet_bytes: int = 512
     """l_p of eq. (12)."""
+    cost_model: str = "paper"
+    """One of :data:`COST_MODELS`. The service's default is "own_transmission"
+    (``ServiceConfig.cost_model``)."""
+
+    def __post_init__(self):
+        if self.cost_model not in COST_MODELS:
+            raise ValueError(f"cost_model must be one of {', '.join(COST_MODELS)}, "
+                             f"got {self.cost_model!r}")
 
     @property
     def channel(self) -> ChannelParams:
@@ -92,11 +106,14 @@ def clear_attacked(matrix: np.ndarray, indices, value=False) -> np.ndarray:
 def delay_matrix_s(distance_m, links, queue_packets, params: NetworkParams) -> np.ndarray:
     """Per-hop delay T_ij of eq. (5) for every linked pair; ``inf`` elsewhere.
 
-    Row i is the sender, so its queue ``queue_packets[i]`` (eq. (12)) sets the row's queue term.
+    Row i is the sender, so its queue ``queue_packets[i]`` (eq. (12)) sets the row's queue term;
+    with ``params.cost_model == "own_transmission"`` the packet itself counts as one more.
     """
     d = np.where(links, distance_m, 1.0)  # any positive stand-in; masked below
     rate_bps = shannon_rate_bps(d, params.channel)
     eta = np.asarray(queue_packets, dtype=float)[:, None]
+    if params.cost_model == "own_transmission":
+        eta = eta + 1.0
     delay = hop_delay_s(d, eta, params.packet_bytes, rate_bps)
     return np.where(links, delay, np.inf)
 

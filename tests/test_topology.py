@@ -6,7 +6,8 @@ import pytest
 from mavroute.channel import shannon_rate_bps
 from mavroute.delay import hop_delay_s
 from mavroute.optimum import DelayGraph, Route, delays_to, is_valid_path, optimal_route
-from mavroute.topology import NetworkParams, build_topology, distance_matrix_m, geometric_links, linked
+from mavroute.topology import (NetworkParams, build_topology, delay_matrix_s, distance_matrix_m,
+                               geometric_links, linked)
 
 LINE = dict(ids=[1, 2, 3, 4], positions_m=[[0, 0, 130], [300, 0, 130], [600, 0, 130],
                                            [610, 0, 130]], queue_packets=[1, 2, 3, 4])
@@ -116,3 +117,30 @@ def test_delay_graph_built_once_answers_like_the_one_shot_functions():
     for s, t in ((0, 5), (3, 9), (11, 2), (4, 4)):
         assert graph.route(s, t) == optimal_route(d, s, t)
     np.testing.assert_array_equal(graph.delays_to(7), delays_to(d, 7))
+
+
+def test_the_own_transmission_cost_model_adds_one_packet_to_the_senders_queue():
+    from mavroute.channel import shannon_rate_bps
+    from mavroute.topology import COST_MODELS
+
+    positions = [[0, 0, 0], [300, 0, 0], [600, 0, 0]]
+    distance = distance_matrix_m(np.array(positions, dtype=float))
+    links = geometric_links(distance, 30.0, 500.0)
+    queue = np.array([0.0, 4.0, 0.0])
+    paper = delay_matrix_s(distance, links, queue, NetworkParams())
+    own = delay_matrix_s(distance, links, queue, NetworkParams(cost_model="own_transmission"))
+    tx_s = 8 * 512 / shannon_rate_bps(300.0)
+    assert own[0, 1] - paper[0, 1] == pytest.approx(tx_s, rel=1e-12)   # idle sender: +1 packet
+    assert own[1, 2] - paper[1, 2] == pytest.approx(tx_s, rel=1e-12)   # eta 4 -> 5
+    assert paper[0, 1] < 2e-6 < own[0, 1]          # the paper's idle hop: propagation only
+    assert np.isinf(own[0, 2]) and np.isinf(paper[0, 2])
+    assert COST_MODELS == ("paper", "own_transmission")
+    with pytest.raises(ValueError, match="cost_model"):
+        NetworkParams(cost_model="free")
+
+
+def test_the_service_prices_its_own_transmission_by_default():
+    from mavroute.service import ServiceConfig
+
+    assert ServiceConfig().network_params().cost_model == "own_transmission"
+    assert ServiceConfig(cost_model="paper").network_params().cost_model == "paper"

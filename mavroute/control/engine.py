@@ -92,6 +92,10 @@ class ServiceConfig:
     o_min_m: float = NetworkParams().o_min_m
     o_max_m: float = NetworkParams().o_max_m
     default_queue: float = DEFAULT_QUEUE_PACKETS
+    cost_model: str = "own_transmission"
+    """``--cost-model``: "own_transmission" prices a hop ``d / c + (eta + 1) l_p / R`` (the queue
+    ahead and the packet's own transmission); "paper" is eq. (5) as written, ``d / c +
+    eta l_p / R`` (:data:`mavroute.topology.COST_MODELS`)."""
     node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S
     signing_key: bytes | None = None
     """32-byte MAVLink 2 key; with it, notices and flow changes must be signed."""
@@ -153,7 +157,8 @@ class ServiceConfig:
                             prepared_recoveries=self.prepared_recoveries)
 
     def network_params(self) -> NetworkParams:
-        return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m)
+        return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m,
+                             cost_model=self.cost_model)
 
 
 @dataclass(slots=True)
