@@ -322,6 +322,10 @@ def add_serve(sub) -> None:
     p.add_argument("--http", type=http_address, default=None, metavar="HOST:PORT",
                    help="also serve the live view, /api/state and /metrics (loopback "
                         "unless HOST says otherwise, e.g. 127.0.0.1:8080)")
+    p.add_argument("--http-allow-host", action="append", default=[], metavar="NAME",
+                   help="also accept requests whose Host is NAME (repeatable); by default "
+                        "only the --http address, and localhost on loopback, so that no web "
+                        "page can read the service by DNS rebinding")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.add_argument("--log-format", choices=LOG_FORMATS, default="plain",
                    help="plain lines (TIME LOGGER LEVEL MESSAGE) or JSON lines with time, "
@@ -352,6 +356,8 @@ def run_serve(args) -> int:
             and not Path(args.state_dir).is_dir():
         raise UsageError(f"--state-dir {args.state_dir}: is a file, not a directory (give a "
                          f"directory; it is created if missing)")
+    if args.http_allow_host and args.http is None:
+        raise UsageError("--http-allow-host needs --http")
     if args.explore > 1:
         raise UsageError(f"--explore {args.explore:g}: a fraction of pushes, at most 1")
     if args.explore > 0 and args.learning != "online":
@@ -362,7 +368,8 @@ def run_serve(args) -> int:
                              state_dir=args.state_dir, refresh_s=args.refresh,
                              status_s=args.status, max_flows=args.max_flows,
                              accept_unsigned_telemetry=args.accept_unsigned_telemetry,
-                             http=args.http, learning=args.learning, explore=args.explore,
+                             http=args.http, http_allow_hosts=tuple(args.http_allow_host),
+                             learning=args.learning, explore=args.explore,
                              prepared_recoveries=args.prepare)
     try:
         configure_logging(logging.DEBUG if args.verbose else logging.INFO, args.log_format,

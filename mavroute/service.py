@@ -292,7 +292,8 @@ class RoutingService:
         """
         if self.config.http is None:
             return
-        self.http = HttpServer(lambda: self.engine, self.clock, *self.config.http)
+        self.http = HttpServer(lambda: self.engine, self.clock, *self.config.http,
+                               allow_hosts=self.config.http_allow_hosts)
         try:
             await self.http.start()
         except BaseException:

@@ -148,7 +148,7 @@ def test_api_metrics_and_events_follow_an_attack():
             assert exc.value.code == 404
 
             reader, writer = await asyncio.open_connection("127.0.0.1", port)
-            writer.write(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
+            writer.write(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
             await writer.drain()
             head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 10)
             assert b"text/event-stream" in head
@@ -163,7 +163,7 @@ def test_api_metrics_and_events_follow_an_attack():
             assert (await asyncio.wait_for(reader.read(), 10)).startswith(b"HTTP/1.1 400")
             writer.close()
             reader, writer = await asyncio.open_connection("127.0.0.1", port)
-            writer.write(b"POST / HTTP/1.1\r\n\r\n")
+            writer.write(b"POST / HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
             assert (await asyncio.wait_for(reader.read(), 10)).startswith(b"HTTP/1.1 405")
             writer.close()
             assert (await aget(port, "/api/state"))[0] == 200  # still serving

@@ -129,6 +129,8 @@ class ServiceConfig:
     """Period of the HEARTBEAT sent to every address heard; 0 turns it off."""
     http: tuple[str, int] | None = None
     """(host, port) of the live view and its API (``--http``); None: no HTTP server."""
+    http_allow_hosts: tuple[str, ...] = ()
+    """Names the HTTP server accepts in ``Host`` besides its address (``--http-allow-host``)."""
     drift_check_s: float = DEFAULT_DRIFT_CHECK_S
     """How often (at most) pushed paths are priced against the optimum (0: never)."""
     drift_ratio: float = DEFAULT_DRIFT_RATIO
