@@ -169,8 +169,10 @@ def uav_count(text: str) -> int:
     return value
 
 
-def flow_spec(text: str) -> tuple[int, int]:
+def flow_spec(text: str | tuple[int, int]) -> tuple[int, int]:
     """Parse ``--flow S:D`` into (source, destination) sysids, two different ones in 1..254.
+
+    A (source, destination) pair already parsed is checked the same way.
 
     Examples
     --------
@@ -181,11 +183,16 @@ def flow_spec(text: str) -> tuple[int, int]:
     ...
     argparse.ArgumentTypeError: '-1:3': sysid -1 is outside 1..254
     """
-    source, sep, dest = text.partition(":")
     try:
-        if not sep:
-            raise ValueError
-        flow = int(source), int(dest)
+        if isinstance(text, tuple):
+            if len(text) != 2 or not all(isinstance(n, int) for n in text):
+                raise ValueError
+            flow = text
+        else:
+            source, sep, dest = text.partition(":")
+            if not sep:
+                raise ValueError
+            flow = int(source), int(dest)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected S:D (two sysids), got {text!r}") from None
     for node in flow:
@@ -196,6 +203,66 @@ def flow_spec(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"{text!r}: source and destination are the same "
                                          f"sysid; give two different sysids")
     return flow
+
+
+class Number:
+    """An argparse type and a value check: a number in ``low..high``.
+
+    Called with a command-line string it parses it; called with an int or float (a config
+    file's value, a field of a config) it checks it. Either way the result is an int for an
+    ``integer`` check, else a float, and a number out of range raises
+    :class:`argparse.ArgumentTypeError` that states the range. ``low_open``: ``low`` itself
+    is refused. :attr:`toml_types` says which TOML values :mod:`mavroute.config_file` passes.
+
+    Examples
+    --------
+    >>> Number(0, 60, low_open=True)("0.5")
+    0.5
+    >>> Number(1, 100, integer=True)(10**20)
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: expected an integer in 1..100, got 100000000000000000000
+    """
+
+    def __init__(self, low: float, high: float, *, integer: bool = False,
+                 low_open: bool = False):
+        self.low, self.high, self.integer, self.low_open = low, high, integer, low_open
+        self.toml_types = (int,) if integer else (int, float)
+        self.__name__ = "an integer" if integer else "a number"  # argparse's messages
+
+    def describe(self) -> str:
+        """``an integer in 1..100``, ``a number in (0, 60]``."""
+        if self.integer:
+            return f"an integer in {self.low}..{self.high}"
+        return f"a number in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}]"
+
+    def __call__(self, value) -> int | float:
+        if isinstance(value, str):
+            try:
+                value = int(value) if self.integer else float(value)
+            except ValueError:
+                raise argparse.ArgumentTypeError(
+                    f"expected {self.describe()}, got {value!r}") from None
+        elif isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or (self.integer and not isinstance(value, int)):
+            raise argparse.ArgumentTypeError(f"expected {self.describe()}, got {value!r}")
+        inside = self.low < value if self.low_open else self.low <= value
+        if not (inside and value <= self.high):  # NaN is inside nothing
+            raise argparse.ArgumentTypeError(f"expected {self.describe()}, got {value:g}"
+                                             if isinstance(value, float) else
+                                             f"expected {self.describe()}, got {value}")
+        return int(value) if self.integer else float(value)
+
+    def __contains__(self, value) -> bool:
+        """``value in check``: the check passes ``value``."""
+        try:
+            self(value)
+        except argparse.ArgumentTypeError:
+            return False
+        return True
+
+    def __repr__(self) -> str:
+        return f"Number({self.describe()})"
 
 
 def positive_float(text: str) -> float:

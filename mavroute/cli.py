@@ -20,12 +20,8 @@ from .argtypes import (
     ArgumentParser,
     Command,
     UsageError,
-    flow_spec,
-    http_address,
     id_list,
-    non_negative_float,
     non_negative_int,
-    origin_spec,
     output_file,
     positive_float,
     positive_int,
@@ -34,6 +30,7 @@ from .argtypes import (
 from .config_file import ConfigError, apply_config_file
 from .ids import MAX_UAV_SYSID
 from .logsetup import LOG_FORMATS, configure_logging
+from .settings import add_flags, changed_flags, from_args
 from .text import plural
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
@@ -197,74 +194,33 @@ def _print_route(out: dict) -> None:
 
 # --- mavroute serve / mavroute replay (the routing service; see mavroute/service.py) ---------
 
+ROUTING_SETTINGS = ("flows", "origin", "o_min_m", "o_max_m", "default_queue", "cost_model",
+                    "node_timeout_s", "sysid", "compid", "algorithm", "episodes", "seed",
+                    "debounce_s", "max_speed_mps")
+"""The settings of :class:`~mavroute.service.ServiceConfig` that ``serve`` and ``replay``
+share: what routes, not what is served."""
+
+
 def _add_routing_flags(p) -> None:
-    """The flags ``serve`` and ``replay`` share (DESIGN "Replay": the service's routing flags).
-
-    Their defaults are :class:`~mavroute.service.ServiceConfig`'s, read from it.
-    """
-    from .recovery import DIJKSTRA
-    from .rl import ALGORITHMS
-    from .service import ServiceConfig
-    from .topology import COST_MODELS
-
-    defaults = ServiceConfig()
-    p.add_argument("--flow", type=flow_spec, action=AppendReplacingDefault, default=[],
-                   metavar="S:D",
-                   help="route packets from sysid S to sysid D (repeatable)")
-    p.add_argument("--origin", type=origin_spec, default=None, metavar="LAT,LON,ALT",
-                   help="ENU origin in degrees, degrees, metres MSL (default: the first fix)")
-    p.add_argument("--o-min", type=non_negative_float, default=defaults.o_min_m, metavar="M",
-                   help=f"O_min, the collision distance in metres (default {defaults.o_min_m:g})")
-    p.add_argument("--o-max", type=positive_float, default=defaults.o_max_m, metavar="M",
-                   help=f"O_max, the radio range in metres (default {defaults.o_max_m:g})")
-    p.add_argument("--default-queue", type=non_negative_int, default=defaults.default_queue,
-                   metavar="N", help="queue eta of a UAV that sent no QUEUE_STATUS "
-                                     f"(default {defaults.default_queue:g})")
-    p.add_argument("--cost-model", choices=list(COST_MODELS), default=defaults.cost_model,
-                   help="hop price: own_transmission = d/c + (eta+1) l_p/R, the queue and the "
-                        "packet's own transmission; paper = eq. (5) as written, d/c + eta l_p/R "
-                        f"(default {defaults.cost_model})")
-    p.add_argument("--node-timeout", type=positive_float, default=defaults.node_timeout_s,
-                   metavar="S", help="a UAV silent this long leaves the graph "
-                                     f"(default {defaults.node_timeout_s:g} s)")
-    p.add_argument("--sysid", type=positive_int, default=defaults.sysid,
-                   help=f"the service's sysid, never a UAV (default {defaults.sysid})")
-    p.add_argument("--compid", type=non_negative_int, default=defaults.compid,
-                   help=f"the service's component id (default {defaults.compid})")
-    p.add_argument("--algorithm", choices=[*ALGORITHMS, DIJKSTRA], default=defaults.algorithm)
-    p.add_argument("--episodes", type=positive_int, default=defaults.episodes,
-                   help="episode budget per flow (default: the learner's stopping rule)")
-    p.add_argument("--seed", type=non_negative_int, default=defaults.seed)
-    p.add_argument("--debounce", type=positive_float, default=defaults.debounce_s, metavar="S",
-                   help="recompute this long after a link change "
-                        f"(default {defaults.debounce_s:g} s)")
-    p.add_argument("--max-speed", type=positive_float, default=defaults.max_speed_mps,
-                   metavar="M/S", help="drop a fix that jumps faster than this from the UAV's "
-                                       f"last one (default {defaults.max_speed_mps:g} m/s)")
-
-
-def _service_config(args, **extra):
+    """The flags ``serve`` and ``replay`` share, generated from the service's settings."""
     from .service import ServiceConfig
 
-    if args.sysid > 255 or args.compid > 255:
-        raise UsageError("--sysid and --compid must be at most 255")
-    if args.o_min > args.o_max:
-        raise UsageError(f"--o-min {args.o_min:g} is larger than --o-max {args.o_max:g}")
-    for source, dest in args.flow:
-        if args.sysid in (source, dest):
-            raise UsageError(f"--flow {source}:{dest} names the service's own sysid {args.sysid}")
-    return ServiceConfig(origin=args.origin, flows=tuple(args.flow), sysid=args.sysid,
-                         compid=args.compid, o_min_m=args.o_min, o_max_m=args.o_max,
-                         default_queue=args.default_queue, cost_model=args.cost_model,
-                         node_timeout_s=args.node_timeout,
-                         algorithm=args.algorithm, episodes=args.episodes, seed=args.seed,
-                         debounce_s=args.debounce, max_speed_mps=args.max_speed, **extra)
+    add_flags(p, ServiceConfig, ROUTING_SETTINGS, action_for=AppendReplacingDefault)
+
+
+def _service_config(args, names=None):
+    """The :class:`~mavroute.service.ServiceConfig` of the parsed flags (``names`` only);
+    a value or combination it refuses is a UsageError."""
+    from .service import ServiceConfig
+
+    try:
+        return ServiceConfig(**from_args(ServiceConfig, args, names))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def add_serve(sub) -> None:
     from .service import ServiceConfig
-
-    defaults = ServiceConfig()
 
     p = sub.add_parser(
         "serve",
@@ -275,57 +231,7 @@ def add_serve(sub) -> None:
                    help="read these flags from a TOML file first: one key per flag, named "
                         "without the dashes (o_min = 30, flow = [\"1:5\"], verbose = true); "
                         "flags on the command line override it (see deploy/serve.toml)")
-    p.add_argument("--listen", default=defaults.listen, metavar="udpin:HOST:PORT",
-                   help=f"UDP endpoint to serve on (default {defaults.listen})")
-    _add_routing_flags(p)
-    p.add_argument("--signing-key", metavar="FILE", default=None,
-                   help="MAVLink 2 signing key: 32 raw bytes, or a passphrase (SHA-256); "
-                        "attack notices and flow changes must then be signed, and "
-                        "everything the service sends is signed")
-    telemetry = p.add_mutually_exclusive_group()
-    telemetry.add_argument("--require-signed-telemetry", dest="accept_unsigned_telemetry",
-                           action="store_false", default=True,
-                           help="with --signing-key, drop unsigned HEARTBEAT, "
-                                "GLOBAL_POSITION_INT and QUEUE_STATUS too")
-    telemetry.add_argument("--accept-unsigned-telemetry", dest="accept_unsigned_telemetry",
-                           action="store_true",
-                           help="with --signing-key, accept unsigned telemetry (the default)")
-    p.add_argument("--max-flows", type=positive_int, default=defaults.max_flows, metavar="N",
-                   help=f"route at most N flows; more ROUTE_FLOW adds are refused "
-                        f"(default {defaults.max_flows})")
-    p.add_argument("--learning", choices=["model", "online"], default=defaults.learning,
-                   help="model: learn routes on the model of fixes and QUEUE_STATUS, its "
-                        "links priced by the hop delays UAVs measured (ROUTE_HOP_REPORT) "
-                        "where fresh; online: keep Q-values per (UAV, destination, next hop) "
-                        "learned from those measured delays, Sarsa(lambda), and push their "
-                        f"greedy next hops (default {defaults.learning})")
-    p.add_argument("--explore", type=non_negative_float, default=defaults.explore, metavar="F",
-                   help="with --learning online: at most this fraction of pushes may send a "
-                        "flow over a non-greedy next hop (never a link the model has down, "
-                        f"never an attacked UAV; default {defaults.explore:g})")
-    p.add_argument("--prepare", type=non_negative_int, default=defaults.prepared_recoveries,
-                   metavar="N",
-                   help="while the swarm holds still, learn in advance the recovery from an "
-                        "attack on each of up to N relays of the pushed paths, so that such a "
-                        "notice installs it at once (the same routes as learning after it); "
-                        f"0 for never (default {defaults.prepared_recoveries})")
-    p.add_argument("--tlog", type=output_file, metavar="FILE", default=None,
-                   help="record every packet received and sent")
-    p.add_argument("--state-dir", metavar="DIR", default=None,
-                   help="keep the attacked set, flows and Q-values here and resume from them "
-                        "after a restart (a corrupt state file is set aside)")
-    p.add_argument("--refresh", type=positive_float, default=defaults.refresh_s, metavar="S",
-                   help=f"re-send the whole table this often (default {defaults.refresh_s:g} s)")
-    p.add_argument("--status", type=non_negative_float, default=defaults.status_s, metavar="S",
-                   help=f"log a status line with drop counters this often; 0 for never "
-                        f"(default {defaults.status_s:g} s)")
-    p.add_argument("--http", type=http_address, default=None, metavar="HOST:PORT",
-                   help="also serve the live view, /api/state and /metrics (loopback "
-                        "unless HOST says otherwise, e.g. 127.0.0.1:8080)")
-    p.add_argument("--http-allow-host", action="append", default=[], metavar="NAME",
-                   help="also accept requests whose Host is NAME (repeatable); by default "
-                        "only the --http address, and localhost on loopback, so that no web "
-                        "page can read the service by DNS rebinding")
+    add_flags(p, ServiceConfig, action_for=AppendReplacingDefault)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.add_argument("--log-format", choices=LOG_FORMATS, default="plain",
                    help="plain lines (TIME LOGGER LEVEL MESSAGE) or JSON lines with time, "
@@ -338,39 +244,20 @@ def add_serve(sub) -> None:
 def run_serve(args) -> int:
     import logging
 
-    from .link.codec import load_signing_key
     from .link.transport import parse_endpoint
     from .service import run_service
 
     try:
         if parse_endpoint(args.listen).mode != "udpin":
             raise UsageError(f"--listen {args.listen}: the service listens, give udpin:HOST:PORT")
-        key = None if args.signing_key is None else load_signing_key(args.signing_key)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    if not args.accept_unsigned_telemetry and key is None:
-        raise UsageError("--require-signed-telemetry needs --signing-key")
-    if len(args.flow) > args.max_flows:
-        raise UsageError(f"{len(args.flow)} --flow given, more than --max-flows {args.max_flows}")
     if args.state_dir is not None and Path(args.state_dir).exists() \
             and not Path(args.state_dir).is_dir():
         raise UsageError(f"--state-dir {args.state_dir}: is a file, not a directory (give a "
                          f"directory; it is created if missing)")
-    if args.http_allow_host and args.http is None:
-        raise UsageError("--http-allow-host needs --http")
-    if args.explore > 1:
-        raise UsageError(f"--explore {args.explore:g}: a fraction of pushes, at most 1")
-    if args.explore > 0 and args.learning != "online":
-        raise UsageError(f"--explore {args.explore:g} needs --learning online (the model "
-                         f"mode does not explore)")
+    config = _service_config(args)
     _check_can_listen(args.listen)
-    config = _service_config(args, listen=args.listen, signing_key=key, tlog_path=args.tlog,
-                             state_dir=args.state_dir, refresh_s=args.refresh,
-                             status_s=args.status, max_flows=args.max_flows,
-                             accept_unsigned_telemetry=args.accept_unsigned_telemetry,
-                             http=args.http, http_allow_hosts=tuple(args.http_allow_host),
-                             learning=args.learning, explore=args.explore,
-                             prepared_recoveries=args.prepare)
     try:
         configure_logging(logging.DEBUG if args.verbose else logging.INFO, args.log_format,
                           args.log_file)
@@ -431,25 +318,13 @@ def run_replay(args) -> int:
     from .replay import replay
     from .sendlog import send_log
 
-    config = _service_config(args)
+    config = _service_config(args, ROUTING_SETTINGS)
     if args.to is not None:  # the service at --to routes: a routing flag here does nothing
         from .service import ServiceConfig
 
-        unused = ServiceConfig()
-        for flag, value, default in (
-                ("--flow", args.flow, []), ("--origin", args.origin, None),
-                ("--o-min", args.o_min, unused.o_min_m), ("--o-max", args.o_max, unused.o_max_m),
-                ("--default-queue", args.default_queue, unused.default_queue),
-                ("--cost-model", args.cost_model, unused.cost_model),
-                ("--node-timeout", args.node_timeout, unused.node_timeout_s),
-                ("--sysid", args.sysid, unused.sysid), ("--compid", args.compid, unused.compid),
-                ("--algorithm", args.algorithm, unused.algorithm),
-                ("--episodes", args.episodes, unused.episodes), ("--seed", args.seed, unused.seed),
-                ("--debounce", args.debounce, unused.debounce_s),
-                ("--max-speed", args.max_speed, unused.max_speed_mps)):
-            if value != default:
-                raise UsageError(f"{flag} is a routing flag: with --to the service at {args.to} "
-                                 f"routes, give it to that service instead")
+        for flag in changed_flags(ServiceConfig, args, ROUTING_SETTINGS)[:1]:
+            raise UsageError(f"{flag} is a routing flag: with --to the service at {args.to} "
+                             f"routes, give it to that service instead")
     try:
         if args.to is not None:
             out = asyncio.run(send_log(args.tlog, args.to, speed=args.speed, fast=args.fast))

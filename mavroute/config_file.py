@@ -21,6 +21,7 @@ import tomllib
 from pathlib import Path
 
 from .argtypes import (
+    Number,
     UsageError,
     non_negative_float,
     non_negative_int,
@@ -31,7 +32,8 @@ from .argtypes import (
 
 NUMERIC_TYPES = {non_negative_int: (int,), positive_int: (int,), uav_count: (int,),
                  positive_float: (int, float), non_negative_float: (int, float)}
-"""The TOML types each numeric argument type accepts (a float flag takes ``30`` too)."""
+"""The TOML types each numeric argument type accepts (a float flag takes ``30`` too); a
+:class:`~mavroute.argtypes.Number` check says its own (``toml_types``)."""
 NOT_KEYS = {"help", "version", "config"}
 """Flags that are not keys: a config file names no other config file."""
 
@@ -74,13 +76,13 @@ def keys_of(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
 
 def _convert(action: argparse.Action, value, fail):
     """One scalar ``value`` for ``action``, checked as the command line would check it."""
-    allowed = NUMERIC_TYPES.get(action.type, (str,))
+    allowed = getattr(action.type, "toml_types", None) or NUMERIC_TYPES.get(action.type, (str,))
     if isinstance(value, bool) or not isinstance(value, allowed):
         wanted = {(int,): "an integer", (int, float): "a number"}.get(allowed, "a string")
         fail(f"expected {wanted}, got {_toml_type(value)}")
     if action.type is not None:
         try:
-            value = action.type(str(value))
+            value = action.type(value if isinstance(action.type, Number) else str(value))
         except (argparse.ArgumentTypeError, ValueError, TypeError) as exc:
             fail(str(exc))
     if action.choices is not None and value not in action.choices:

@@ -46,13 +46,13 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from mavroute.rl import PAPER, TUNED, LearnerParams, learn_route
+from mavroute.rl import PAPER, PAPER_ALGORITHMS, TUNED, LearnerParams, learn_route
 from mavroute.topology import (NetworkParams, clear_attacked, delay_matrix_s, distance_matrix_m,
                                geometric_links)
 
 from .modes import RoutingMode
 
-ALGORITHMS = ("sarsa-lambda", "sarsa", "q-learning")
+ALGORITHMS = PAPER_ALGORITHMS
 """The paper's learners (Q-routing runs distributed, :mod:`sim.qrouting`)."""
 PRESETS = {"paper": PAPER, "tuned": TUNED}
 """Parameter presets by name: the paper's values and the project's matched ones."""

@@ -33,21 +33,21 @@ from dataclasses import replace
 
 import numpy as np
 
+from mavroute.control.config import LEARNING_MODES
+from mavroute.control.engine import DEFAULT_TICK_S
 from mavroute.geo import LocalFrame
 from mavroute.ids import is_uav_sysid
 from mavroute.link.codec import Codec
 from mavroute.link.events import ACTION_ADD, FlowRequest, QueueReport, RouteNextHop
+from mavroute.rl.online import EXPLORE_FRACTION
 
 from .hop_report import hop_report
 from .modes import RoutingMode
 from .routes import RouteTable
 from .telemetry import geodetic_fixes, position_report
 
-LEARNING_MODES = ("model", "online")
 DEFAULT_QUEUE_PERIOD_S = 0.5
 """QUEUE_STATUS period of each UAV (the field world's default for this mode)."""
-DEFAULT_TICK_S = 0.02
-"""How often the engine's timed work runs (``serve``'s default timer resolution)."""
 EPOCH_S = 1_700_000_000.0
 """The wall-clock instant of world time 0 (UNIX seconds), for time_usec stamps."""
 ORIGIN = LocalFrame(47.3977419, 8.5455938, 488.0)
@@ -118,7 +118,7 @@ class ServiceMode(RoutingMode):
         if learning not in LEARNING_MODES:
             raise ValueError(f"learning must be one of {', '.join(LEARNING_MODES)}, "
                              f"got {learning!r}")
-        if not 0 <= explore <= 1:
+        if explore not in EXPLORE_FRACTION:
             raise ValueError(f"explore must be in [0, 1], got {explore}")
         if queue_period_s is not None and not queue_period_s > 0:
             raise ValueError(f"queue_period_s must be > 0 or None, got {queue_period_s}")

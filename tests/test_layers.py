@@ -42,6 +42,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "mavroute.text",
         "mavroute.argtypes",
         "mavroute.config_file",
+        "mavroute.settings",  # how a config's fields declare their flags and checks
         "mavroute.logutil",
         "mavroute.logsetup",
         "mavroute.geo",

@@ -1,10 +1,19 @@
-"""How the router learns and how often it acts: :class:`RouterConfig` and its defaults."""
+"""How the router learns and how often it acts: :class:`RouterConfig` and its defaults.
+
+Each setting of :class:`RouterConfig` declares its flag, help and check here
+(:mod:`mavroute.settings`); the service's config carries them under the same names.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..ids import SERVICE_COMPID, SERVICE_SYSID
+from ..argtypes import Number
+from ..ids import MAX_UAV_SYSID, SERVICE_COMPID, SERVICE_SYSID
+from ..rl.mdp import REWARDS
+from ..rl.online import EXPLORE_FRACTION
+from ..rl.train import ALGORITHMS
+from ..settings import check_fields, setting
 from .flows import DEFAULT_MAX_FLOWS
 from .prepared import DEFAULT_PREPARED_RECOVERIES
 from .recompute import DIJKSTRA
@@ -21,6 +30,14 @@ REPORT_MEMORY = 64
 LEARNING_MODES = ("model", "online")
 """``serve --learning``: routes learned on the model (priced by measured delays where fresh),
 or Q-values learned online from the measured delays (:mod:`mavroute.rl.online`)."""
+MAX_FLOWS = MAX_UAV_SYSID * (MAX_UAV_SYSID - 1)
+"""The most flows there can be: one per ordered pair of UAV sysids."""
+MAX_EPISODES = 10_000_000
+"""Bound of ``--episodes``: far above any stopping rule, below a budget that never ends."""
+PRESETS_NO_FLAG = "the learners' presets are measured (docs/LEARNERS.md); experiments pass others"
+"""Why the learners' parameters have no flag."""
+DRIFT_NO_FLAG = "the drift trigger's margins, the same for every deployment (docs/OPERATING.md)"
+"""Why the drift check's settings have no flag."""
 DEFAULT_EXPLORE_S = 1.0
 """With ``--learning online --explore F > 0``, the flows are re-pushed this often so that a
 fraction F of the pushes can explore."""
@@ -28,70 +45,95 @@ fraction F of the pushes can explore."""
 
 @dataclass(frozen=True)
 class RouterConfig:
-    """How the router learns and how often it acts.
+    """How the router learns and how often it acts: the router layer's settings.
 
-    ``algorithm`` is one of :data:`mavroute.rl.ALGORITHMS` or ``"dijkstra"``; ``params``,
-    ``episodes``, ``seed`` and ``reward`` go to the learner unchanged.
+    Each setting declares its flag, help and check here (:mod:`mavroute.settings`); the
+    service's config carries them under the same names, and ``serve``'s flags and config
+    keys are generated from them. ``params``, ``episodes``, ``seed`` and ``reward`` go to the
+    learner unchanged.
     """
 
-    sysid: int = SERVICE_SYSID
-    """The service's own sysid (never a UAV)."""
-    compid: int = SERVICE_COMPID
-    algorithm: str = "sarsa-lambda"
-    params: object | None = None
-    """A :class:`mavroute.rl.config.LearnerParams`, or None for the learner's default."""
-    episodes: int | None = None
-    seed: int = 0
-    reward: str = "objective"
-    debounce_s: float = DEFAULT_DEBOUNCE_S
-    """Delay between noticing a link change and recomputing every flow."""
-    refresh_s: float = DEFAULT_REFRESH_S
-    """Period of the re-send of the whole table (heals lost datagrams)."""
-    repeats: int = DEFAULT_REPEATS
-    """Re-sends of each new update, ``repeat_interval_s`` apart, while it is current."""
-    repeat_interval_s: float = DEFAULT_REPEAT_INTERVAL_S
-    max_flows: int = DEFAULT_MAX_FLOWS
-    """Most flows routed at once; more are refused (a ROUTE_FLOW flood cannot grow work)."""
-    link_check_s: float | None = None
-    """How often the link set is compared with the one routed on; None: ``debounce_s / 2``."""
-    signing_required: bool = False
-    """Refuse unsigned attack notices and flow changes (the codec also refuses them)."""
-    drift_check_s: float = DEFAULT_DRIFT_CHECK_S
-    """How often (at most) the pushed paths are priced against the optimum while queues and
-    positions change (0: never)."""
-    drift_ratio: float = DEFAULT_DRIFT_RATIO
-    drift_min_excess_s: float = DEFAULT_DRIFT_MIN_EXCESS_S
-    """A pushed path has drifted when it costs more than the optimum by more than
-    ``max(drift_min_excess_s, drift_ratio * optimum)`` beyond what it did when installed."""
-    learning: str = "model"
-    """One of :data:`LEARNING_MODES`. "online" replaces ``algorithm`` by the online learner
-    and the drift check by its own trigger (a greedy next hop on a pushed path changed)."""
-    explore: float = 0.0
-    """Online only: the most fraction of pushes that may take a non-greedy next hop."""
-    online_params: object | None = None
-    """Online only: a :class:`mavroute.rl.online.OnlineParams` (None: its defaults with
-    ``explore``)."""
-    prepared_recoveries: int = DEFAULT_PREPARED_RECOVERIES
-    """Relays whose recovery may be learned before an attack on them (0: none;
-    :mod:`mavroute.control.prepared`)."""
+    sysid: int = setting(SERVICE_SYSID, flag="--sysid", check=Number(1, 255, integer=True),
+                         help="the service's sysid, never a UAV")
+    compid: int = setting(SERVICE_COMPID, flag="--compid", check=Number(0, 255, integer=True),
+                          help="the service's component id")
+    algorithm: str = setting("sarsa-lambda", flag="--algorithm",
+                             choices=(*ALGORITHMS, DIJKSTRA), help="the learner of every route")
+    params: object | None = setting(
+        None, no_flag=PRESETS_NO_FLAG,
+        help="a mavroute.rl.config.LearnerParams, or None for the learner's default")
+    episodes: int | None = setting(None, flag="--episodes", metavar="N",
+                                   check=Number(1, MAX_EPISODES, integer=True),
+                                   help="episode budget per flow (default: the learner's "
+                                        "stopping rule)")
+    seed: int = setting(0, flag="--seed", check=Number(0, 2**63 - 1, integer=True),
+                        help="seed of the learner")
+    reward: str = setting("objective", choices=REWARDS,
+                          no_flag="the paper's literal reward is for the experiments "
+                                  "(mavroute experiment --reward)",
+                          help="objective charges every hop; paper is eq. (13) literally")
+    debounce_s: float = setting(DEFAULT_DEBOUNCE_S, flag="--debounce", metavar="S", unit="s",
+                                check=Number(0, 60, low_open=True),
+                                help="recompute this long after a link change")
+    refresh_s: float = setting(DEFAULT_REFRESH_S, flag="--refresh", metavar="S", unit="s",
+                               check=Number(0, 3600, low_open=True),
+                               help="re-send the whole table this often")
+    repeats: int = setting(DEFAULT_REPEATS, check=Number(0, 100, integer=True),
+                           no_flag="part of the dialect's push schedule (docs/PROTOCOL.md)",
+                           help="re-sends of each new update, repeat_interval_s apart, while "
+                                "it is current")
+    repeat_interval_s: float = setting(DEFAULT_REPEAT_INTERVAL_S, unit="s",
+                                       check=Number(0, 60, low_open=True),
+                                       no_flag="part of the dialect's push schedule "
+                                               "(docs/PROTOCOL.md)",
+                                       help="time between two re-sends of a new update")
+    max_flows: int = setting(DEFAULT_MAX_FLOWS, flag="--max-flows", metavar="N",
+                             check=Number(1, MAX_FLOWS, integer=True),
+                             help="route at most N flows; more ROUTE_FLOW adds are refused")
+    link_check_s: float | None = setting(None, unit="s", check=Number(0, 60, low_open=True),
+                                         no_flag="follows --debounce",
+                                         help="how often the link set is compared with the "
+                                              "one routed on (None: debounce_s / 2)")
+    signing_required: bool = setting(
+        False, no_flag="follows --signing-key (the service sets it when it has a key)",
+        help="refuse unsigned attack notices and flow changes (the codec also refuses them)")
+    drift_check_s: float = setting(DEFAULT_DRIFT_CHECK_S, unit="s", check=Number(0, 3600),
+                                   no_flag=DRIFT_NO_FLAG,
+                                   help="how often (at most) the pushed paths are priced "
+                                        "against the optimum while queues and positions "
+                                        "change (0: never)")
+    drift_ratio: float = setting(DEFAULT_DRIFT_RATIO, check=Number(0, 100),
+                                 no_flag=DRIFT_NO_FLAG,
+                                 help="see drift_min_excess_s")
+    drift_min_excess_s: float = setting(DEFAULT_DRIFT_MIN_EXCESS_S, unit="s",
+                                        check=Number(0, 60), no_flag=DRIFT_NO_FLAG,
+                                        help="a pushed path has drifted when it costs more "
+                                             "than the optimum by more than max(this, "
+                                             "drift_ratio * optimum) beyond what it did when "
+                                             "installed")
+    learning: str = setting(
+        "model", flag="--learning", choices=LEARNING_MODES,
+        help="model: learn routes on the model of fixes and QUEUE_STATUS, its links priced "
+             "by the hop delays UAVs measured (ROUTE_HOP_REPORT) where fresh; online: keep "
+             "Q-values per (UAV, destination, next hop) learned from those measured delays, "
+             "Sarsa(lambda), and push their greedy next hops in place of --algorithm's")
+    explore: float = setting(0.0, flag="--explore", metavar="F", check=EXPLORE_FRACTION,
+                             help="with --learning online: at most this fraction of pushes may "
+                                  "send a flow over a non-greedy next hop (never a link the "
+                                  "model has down, never an attacked UAV)")
+    online_params: object | None = setting(
+        None, no_flag=PRESETS_NO_FLAG,
+        help="online only: a mavroute.rl.online.OnlineParams (None: its defaults with "
+             "explore)")
+    prepared_recoveries: int = setting(
+        DEFAULT_PREPARED_RECOVERIES, flag="--prepare", metavar="N",
+        check=Number(0, MAX_UAV_SYSID, integer=True),
+        help="while the swarm holds still, learn in advance the recovery from an attack on "
+             "each of up to N relays of the pushed paths, so that such a notice installs it "
+             "at once (the same routes as learning after it); 0 for never")
 
     def __post_init__(self):
-        if self.learning not in LEARNING_MODES:
-            raise ValueError(f"unknown learning {self.learning!r}; choose from "
-                             f"{', '.join(LEARNING_MODES)}")
-        if not 0 <= self.explore <= 1:
-            raise ValueError(f"explore must be in [0, 1], got {self.explore}")
-        from ..rl import ALGORITHMS
-
-        if self.algorithm not in (*ALGORITHMS, DIJKSTRA):
-            raise ValueError(f"unknown algorithm {self.algorithm!r}; choose from "
-                             f"{', '.join((*ALGORITHMS, DIJKSTRA))}")
-        for name in ("debounce_s", "refresh_s", "repeat_interval_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("drift_check_s", "drift_ratio", "drift_min_excess_s"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.repeats < 0 or self.max_flows < 1:
-            raise ValueError(f"repeats must be >= 0 and max_flows >= 1, got {self.repeats} "
-                             f"and {self.max_flows}")
+        check_fields(self)
+        if self.explore > 0 and self.learning != "online":
+            raise ValueError(f"--explore {self.explore:g} needs --learning online (the model "
+                             f"mode does not explore)")

@@ -30,34 +30,33 @@ from collections.abc import Callable, Hashable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from ..argtypes import Number, flow_spec, http_address, origin_spec, output_file
 from ..geo import LocalFrame
-from ..ids import SERVICE_COMPID, SERVICE_SYSID
-from ..link.codec import Codec
+from ..link.codec import Codec, load_signing_key
 from ..link.events import Heartbeat, RouteUpdate
 from ..logutil import LogLimiter
-from ..topology import NetworkParams
-from .flows import DEFAULT_MAX_FLOWS, Flow
+from ..settings import check_fields, copy_into, same_as, setting
+from ..topology import COST_MODELS, NetworkParams
+from .flows import Flow
 from .nodes import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS, NodeTable
 from .outgoing import Outgoing
-from .prepared import DEFAULT_PREPARED_RECOVERIES
 from .recompute import RecomputeJob, RecomputeReport, RecomputeResult
 from .view import RecomputeLog
 from .router import Router, RouterConfig
-from .config import (
-    DEFAULT_DEBOUNCE_S,
-    DEFAULT_DRIFT_CHECK_S,
-    DEFAULT_DRIFT_MIN_EXCESS_S,
-    DEFAULT_DRIFT_RATIO,
-    DEFAULT_REFRESH_S,
-    DEFAULT_REPEAT_INTERVAL_S,
-    DEFAULT_REPEATS,
-)
 
 logger = logging.getLogger("mavroute.service")
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14550"
 DEFAULT_STATUS_S = 10.0
 DEFAULT_TICK_S = 0.02
+"""``ServiceConfig.tick_s``: the timer resolution of serve, replay and the simulator."""
+PACING_NO_FLAG = "pacing of the state store's writes, not a routing choice; tests set it in code"
+"""Why the save intervals have no flag."""
+MAX_DISTANCE_M = 100_000.0
+"""Bound of ``--o-min`` and ``--o-max``: no radio link reaches 100 km."""
+MAX_QUEUE_PACKETS = 1_000_000
+MAX_SPEED_MPS = 10_000.0
+"""Bound of ``--max-speed``: ten times faster than any UAV."""
 RECEIVE_BUFFER_BYTES = 4 << 20
 """Asked of the OS for the listening socket, so a burst survives a busy moment."""
 STATE_SAVE_INTERVAL_S = 0.02
@@ -78,85 +77,138 @@ MAV_STATE_ACTIVE = 4
 
 @dataclass(frozen=True)
 class ServiceConfig:
-    """Everything ``mavroute serve`` takes; the fields mirror its flags.
+    """Everything ``mavroute serve`` takes: the service layer's settings.
 
+    Each field that is a setting declares its flag, help and check here or, for the
+    router's, in :class:`~mavroute.control.router.RouterConfig` (:func:`same_as`);
+    ``serve``'s flags and config keys are generated from them (:mod:`mavroute.settings`).
     The replay takes the routing part of it. Import it from :mod:`mavroute.service`.
+    Construction checks every value (ValueError naming the flag).
     """
 
-    listen: str = DEFAULT_LISTEN
-    origin: LocalFrame | None = None
-    """ENU origin; None takes the first fix."""
-    flows: tuple[Flow, ...] = ()
-    sysid: int = SERVICE_SYSID
-    compid: int = SERVICE_COMPID
-    o_min_m: float = NetworkParams().o_min_m
-    o_max_m: float = NetworkParams().o_max_m
-    default_queue: float = DEFAULT_QUEUE_PACKETS
-    cost_model: str = "own_transmission"
-    """``--cost-model``: "own_transmission" prices a hop ``d / c + (eta + 1) l_p / R`` (the queue
-    ahead and the packet's own transmission); "paper" is eq. (5) as written, ``d / c +
-    eta l_p / R`` (:data:`mavroute.topology.COST_MODELS`)."""
-    node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S
-    signing_key: bytes | None = None
-    """32-byte MAVLink 2 key; with it, notices and flow changes must be signed."""
-    accept_unsigned_telemetry: bool = True
-    """With a key, still accept unsigned HEARTBEAT, GLOBAL_POSITION_INT and QUEUE_STATUS
-    (``--require-signed-telemetry`` sets False). Signed telemetry is always verified."""
-    max_speed_mps: float | None = DEFAULT_MAX_SPEED_MPS
-    """Fixes implying a faster jump are dropped (``too_fast``); None turns the check off."""
-    max_flows: int = DEFAULT_MAX_FLOWS
-    tlog_path: str | Path | None = None
-    state_dir: str | Path | None = None
-    state_save_interval_s: float = STATE_SAVE_INTERVAL_S
-    q_save_interval_s: float = Q_SAVE_INTERVAL_S
-    debounce_s: float = DEFAULT_DEBOUNCE_S
-    refresh_s: float = DEFAULT_REFRESH_S
-    repeats: int = DEFAULT_REPEATS
-    """Re-sends of each new ROUTE_NEXT_HOP, ``repeat_interval_s`` apart (loss heals fast)."""
-    repeat_interval_s: float = DEFAULT_REPEAT_INTERVAL_S
-    status_s: float = DEFAULT_STATUS_S
-    """Period of the status log line; 0 turns it off."""
-    algorithm: str = "sarsa-lambda"
-    episodes: int | None = None
-    seed: int = 0
-    tick_s: float = DEFAULT_TICK_S
-    """Timer resolution: timeouts, debounce and refresh fire within this of their time (the
-    timer sleeps until the engine's next deadline, and at least this long between steps)."""
-    learn_in_thread: bool = True
-    """Run recomputes in a worker thread (False: on the event loop, for debugging)."""
-    receive_buffer_bytes: int = RECEIVE_BUFFER_BYTES
-    heartbeat_s: float = HEARTBEAT_S
-    """Period of the HEARTBEAT sent to every address heard; 0 turns it off."""
-    http: tuple[str, int] | None = None
-    """(host, port) of the live view and its API (``--http``); None: no HTTP server."""
-    http_allow_hosts: tuple[str, ...] = ()
-    """Names the HTTP server accepts in ``Host`` besides its address (``--http-allow-host``)."""
-    drift_check_s: float = DEFAULT_DRIFT_CHECK_S
-    """How often (at most) pushed paths are priced against the optimum (0: never)."""
-    drift_ratio: float = DEFAULT_DRIFT_RATIO
-    drift_min_excess_s: float = DEFAULT_DRIFT_MIN_EXCESS_S
-    """Recompute when a pushed path costs more than the optimum by more than
-    ``max(drift_min_excess_s, drift_ratio * optimum)`` beyond its excess when installed."""
-    learning: str = "model"
-    """``--learning``: "model" (routes learned on the model, its links priced by the measured
-    hop delays where fresh) or "online" (Q-values learned from ROUTE_HOP_REPORT's delays)."""
-    explore: float = 0.0
-    """``--explore``: with ``--learning online``, the most fraction of pushes that may send a
-    flow over a non-greedy next hop."""
-    prepared_recoveries: int = DEFAULT_PREPARED_RECOVERIES
-    """``--prepare``: relays whose recovery is learned before an attack on them, in the
-    worker thread while nothing else is due (0: none; :mod:`mavroute.control.prepared`)."""
+    listen: str = setting(DEFAULT_LISTEN, flag="--listen", metavar="udpin:HOST:PORT",
+                          help="UDP endpoint to serve on")
+    origin: LocalFrame | None = setting(
+        None, flag="--origin", check=origin_spec, metavar="LAT,LON,ALT", validate=False,
+        help="ENU origin in degrees, degrees, metres MSL (default: the first fix)")
+    flows: tuple[Flow, ...] = setting((), flag="--flow", check=flow_spec, metavar="S:D",
+                                      repeatable=True, convert=tuple,
+                                      help="route packets from sysid S to sysid D (repeatable)")
+    sysid: int = same_as(RouterConfig, "sysid")
+    compid: int = same_as(RouterConfig, "compid")
+    o_min_m: float = setting(NetworkParams().o_min_m, flag="--o-min", metavar="M", unit="m",
+                             check=Number(0, MAX_DISTANCE_M),
+                             help="O_min, the collision distance in metres")
+    o_max_m: float = setting(NetworkParams().o_max_m, flag="--o-max", metavar="M", unit="m",
+                             check=Number(0, MAX_DISTANCE_M, low_open=True),
+                             help="O_max, the radio range in metres")
+    default_queue: float = setting(DEFAULT_QUEUE_PACKETS, flag="--default-queue", metavar="N",
+                                   check=Number(0, MAX_QUEUE_PACKETS, integer=True),
+                                   help="queue eta of a UAV that sent no QUEUE_STATUS")
+    cost_model: str = setting(
+        "own_transmission", flag="--cost-model", choices=COST_MODELS,
+        help="hop price: own_transmission = d/c + (eta+1) l_p/R, the queue and the packet's "
+             "own transmission; paper = eq. (5) as written, d/c + eta l_p/R")
+    node_timeout_s: float = setting(DEFAULT_NODE_TIMEOUT_S, flag="--node-timeout", metavar="S",
+                                    unit="s", check=Number(0, 86400, low_open=True),
+                                    help="a UAV silent this long leaves the graph")
+    signing_key: bytes | None = setting(
+        None, flag="--signing-key", metavar="FILE", convert=load_signing_key, validate=False,
+        help="MAVLink 2 signing key: 32 raw bytes, or a passphrase (SHA-256); attack notices "
+             "and flow changes must then be signed, and everything the service sends is "
+             "signed")
+    accept_unsigned_telemetry: bool = setting(
+        True, flag="--accept-unsigned-telemetry", off_flag="--require-signed-telemetry",
+        help="with --signing-key, accept unsigned telemetry (the default)\n"
+             "with --signing-key, drop unsigned HEARTBEAT, GLOBAL_POSITION_INT and "
+             "QUEUE_STATUS too")
+    max_speed_mps: float | None = setting(
+        DEFAULT_MAX_SPEED_MPS, flag="--max-speed", metavar="M/S", unit="m/s",
+        check=Number(0, MAX_SPEED_MPS, low_open=True),
+        help="drop a fix that jumps faster than this from the UAV's last one (counted "
+             "too_fast)")
+    """None (in code) turns the check off."""
+    max_flows: int = same_as(RouterConfig, "max_flows")
+    tlog_path: str | Path | None = setting(None, flag="--tlog", check=output_file,
+                                           metavar="FILE", validate=False,
+                                           help="record every packet received and sent")
+    state_dir: str | Path | None = setting(
+        None, flag="--state-dir", metavar="DIR", validate=False,
+        help="keep the attacked set, flows and Q-values here and resume from them after a "
+             "restart (a corrupt state file is set aside)")
+    state_save_interval_s: float = setting(STATE_SAVE_INTERVAL_S, unit="s",
+                                           check=Number(0, 3600), no_flag=PACING_NO_FLAG,
+                                           help="least time between two state saves")
+    q_save_interval_s: float = setting(Q_SAVE_INTERVAL_S, unit="s", check=Number(0, 3600),
+                                       no_flag=PACING_NO_FLAG,
+                                       help="least time between two saves of the Q-tables")
+    debounce_s: float = same_as(RouterConfig, "debounce_s")
+    refresh_s: float = same_as(RouterConfig, "refresh_s")
+    repeats: int = same_as(RouterConfig, "repeats")
+    repeat_interval_s: float = same_as(RouterConfig, "repeat_interval_s")
+    status_s: float = setting(DEFAULT_STATUS_S, flag="--status", metavar="S", unit="s",
+                              check=Number(0, 86400),
+                              help="log a status line with drop counters this often; 0 for "
+                                   "never")
+    algorithm: str = same_as(RouterConfig, "algorithm")
+    episodes: int | None = same_as(RouterConfig, "episodes")
+    seed: int = same_as(RouterConfig, "seed")
+    tick_s: float = setting(DEFAULT_TICK_S, unit="s", check=Number(0, 1, low_open=True),
+                            no_flag="a resolution well under --debounce; the simulator and "
+                                    "tests set it in code",
+                            help="timer resolution: timeouts, debounce and refresh fire "
+                                 "within this of their time (the timer sleeps until the "
+                                 "engine's next deadline, and at least this long between "
+                                 "steps)")
+    learn_in_thread: bool = setting(
+        True, no_flag="debugging only: on the event loop a recompute stalls the service",
+        help="run recomputes in a worker thread (False: on the event loop)")
+    receive_buffer_bytes: int = setting(RECEIVE_BUFFER_BYTES,
+                                        check=Number(0, 1 << 30, integer=True),
+                                        no_flag="the OS caps it (net.core.rmem_max); "
+                                                "tests set it in code",
+                                        help="asked of the OS for the listening socket")
+    heartbeat_s: float = setting(HEARTBEAT_S, unit="s", check=Number(0, 3600),
+                                 no_flag="the dialect's 1 Hz sign of life (docs/PROTOCOL.md); "
+                                         "the simulator turns it off in code",
+                                 help="period of the HEARTBEAT sent to every address heard; "
+                                      "0 turns it off")
+    http: tuple[str, int] | None = setting(
+        None, flag="--http", check=http_address, metavar="HOST:PORT", validate=False,
+        help="also serve the live view, /api/state and /metrics (loopback unless HOST says "
+             "otherwise, e.g. 127.0.0.1:8080)")
+    http_allow_hosts: tuple[str, ...] = setting(
+        (), flag="--http-allow-host", metavar="NAME", repeatable=True, convert=tuple,
+        help="also accept requests whose Host is NAME (repeatable); by default only the "
+             "--http address, and localhost on loopback, so that no web page can read the "
+             "service by DNS rebinding")
+    drift_check_s: float = same_as(RouterConfig, "drift_check_s")
+    drift_ratio: float = same_as(RouterConfig, "drift_ratio")
+    drift_min_excess_s: float = same_as(RouterConfig, "drift_min_excess_s")
+    learning: str = same_as(RouterConfig, "learning")
+    explore: float = same_as(RouterConfig, "explore")
+    prepared_recoveries: int = same_as(RouterConfig, "prepared_recoveries")
+
+    def __post_init__(self):
+        check_fields(self)
+        if self.o_min_m > self.o_max_m:
+            raise ValueError(f"--o-min {self.o_min_m:g} is larger than --o-max "
+                             f"{self.o_max_m:g}")
+        for source, dest in self.flows:
+            if self.sysid in (source, dest):
+                raise ValueError(f"--flow {source}:{dest} names the service's own sysid "
+                                 f"{self.sysid}")
+        if len(self.flows) > self.max_flows:
+            raise ValueError(f"{len(self.flows)} --flow given, more than --max-flows "
+                             f"{self.max_flows}")
+        if not self.accept_unsigned_telemetry and self.signing_key is None:
+            raise ValueError("--require-signed-telemetry needs --signing-key")
+        if self.http_allow_hosts and self.http is None:
+            raise ValueError("--http-allow-host needs --http")
+        self.router_config()  # the router's own checks (--explore needs --learning online)
 
     def router_config(self) -> RouterConfig:
-        return RouterConfig(sysid=self.sysid, compid=self.compid, algorithm=self.algorithm,
-                            episodes=self.episodes, seed=self.seed, debounce_s=self.debounce_s,
-                            refresh_s=self.refresh_s, repeats=self.repeats,
-                            repeat_interval_s=self.repeat_interval_s, max_flows=self.max_flows,
-                            signing_required=self.signing_key is not None,
-                            drift_check_s=self.drift_check_s, drift_ratio=self.drift_ratio,
-                            drift_min_excess_s=self.drift_min_excess_s,
-                            learning=self.learning, explore=self.explore,
-                            prepared_recoveries=self.prepared_recoveries)
+        return copy_into(RouterConfig, self, signing_required=self.signing_key is not None)
 
     def network_params(self) -> NetworkParams:
         return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m,

@@ -57,6 +57,7 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 from .. import importance
+from ..rl.train import PAPER_ALGORITHMS
 from ..topology import NetworkParams, build_topology, geometric_links, distance_matrix_m
 from .common import (RunConfig, new_figure, save_figure, summarise, summary_columns,
                      write_csv)
@@ -155,8 +156,7 @@ FULL_GRID = one_at_a_time(speeds=SPEEDS_MPS, loads=tuple(LOADS_PPS), losses=LOSS
                           attacks=ATTACKS)
 QUICK_GRID = [BASE, replace(BASE, attack="static")]
 
-LEARNER_MODES = tuple(f"{a}-{p}" for a in ("sarsa-lambda", "sarsa", "q-learning")
-                      for p in ("paper", "tuned"))
+LEARNER_MODES = tuple(f"{a}-{p}" for a in PAPER_ALGORITHMS for p in ("paper", "tuned"))
 SERVICE_MODES = ("service_model", "service_online")
 MODES = ("shortest_path", "q_routing", "link_state", *LEARNER_MODES, *SERVICE_MODES)
 QUICK_MODES = ("shortest_path", "q_routing", "link_state", "sarsa-lambda-tuned", "service_model")

@@ -26,11 +26,11 @@ import numpy as np
 from .. import importance, scenario
 from ..optimum import optimal_route, optimality_gap
 from ..recovery import RecoveryRun, recover_route
-from ..rl import PAPER, TUNED, LearnerParams, learn_route
+from ..rl import PAPER, PAPER_ALGORITHMS, TUNED, LearnerParams, learn_route
 from ..topology import Topology
 from .common import random_flows
 
-ALGORITHMS = ("sarsa-lambda", "sarsa", "q-learning")
+ALGORITHMS = PAPER_ALGORITHMS
 """The learners the paper compares."""
 LABELS = {"sarsa-lambda": "Sarsa(λ)", "sarsa": "Sarsa", "q-learning": "Q-learning",
           "dijkstra": "Dijkstra (optimum)"}

@@ -23,11 +23,11 @@ What the default learner really is, and the measurements behind its settings, ar
 from .config import PAPER, Q_ROUTING, TUNED, LearnerParams
 from .evaluate import episodes_to_optimal, measure_convergence
 from .mdp import REWARDS, QTable, RoutingMDP
-from .train import ALGORITHMS, LearnResult, learn_route
+from .train import ALGORITHMS, PAPER_ALGORITHMS, LearnResult, learn_route
 
-__all__ = ["ALGORITHMS", "REWARDS", "LearnResult", "LearnerParams", "PAPER", "QTable",
-           "Q_ROUTING", "RoutingEnv", "RoutingMDP", "TUNED", "episodes_to_optimal",
-           "learn_route", "measure_convergence"]
+__all__ = ["ALGORITHMS", "PAPER_ALGORITHMS", "REWARDS", "LearnResult", "LearnerParams",
+           "PAPER", "QTable", "Q_ROUTING", "RoutingEnv", "RoutingMDP", "TUNED",
+           "episodes_to_optimal", "learn_route", "measure_convergence"]
 
 
 def __getattr__(name: str):

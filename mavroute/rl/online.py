@@ -51,8 +51,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..argtypes import Number
 from ..ids import SLOTS
 from .mdp import REWARD_SCALE
+
+EXPLORE_FRACTION = Number(0, 1)
+"""The check of ``explore`` wherever it is set (``serve --explore``, the simulator): the
+most fraction of pushes over a non-greedy next hop."""
 
 
 @dataclass(frozen=True)
@@ -72,7 +77,7 @@ class OnlineParams:
         if not 0 < self.alpha <= 1 or not 0 < self.gamma <= 1 or not 0 <= self.lam <= 1:
             raise ValueError(f"need 0 < alpha <= 1, 0 < gamma <= 1, 0 <= lambda <= 1; got "
                              f"{self.alpha}, {self.gamma}, {self.lam}")
-        if not 0 <= self.explore <= 1:
+        if self.explore not in EXPLORE_FRACTION:
             raise ValueError(f"explore must be in [0, 1], got {self.explore}")
 
 

@@ -40,7 +40,9 @@ from .config import Q_ROUTING, TUNED, LearnerParams
 from .mdp import REWARD_SCALE, QTable, RoutingMDP, initial_q, warm_start_q
 from .policy import NO_ACTION, epsilon_greedy, greedy_path
 
-ALGORITHMS = ("sarsa-lambda", "sarsa", "q-learning", "q-routing")
+PAPER_ALGORITHMS = ("sarsa-lambda", "sarsa", "q-learning")
+"""The learners the paper compares (Q-routing is the distributed baseline beside them)."""
+ALGORITHMS = (*PAPER_ALGORITHMS, "q-routing")
 UPDATES: dict[str, Callable] = {
     "sarsa-lambda": sarsa_lambda.update,
     "sarsa": sarsa.update,
