@@ -430,6 +430,24 @@ from . import ops_cli  # noqa: E402 - notice, flow, log, status (mavroute/ops_cl
 COMMANDS += ops_cli.COMMANDS  # a running service, its logs, what it believes
 
 
+def _add_agent(sub) -> None:  # mavroute/agent/ loads only when its command is declared
+    from .agent.cli import add_agent
+
+    add_agent(sub)
+
+
+def _add_testbed(sub) -> None:  # mavroute/testbed/ likewise
+    from .testbed.cli import add_testbed
+
+    add_testbed(sub)
+
+
+COMMANDS += [  # beside a real swarm (docs/TESTBED.md)
+    Command("agent", "the UAV side: install the service's routes in the kernel", _add_agent),
+    Command("testbed", "the swarm in network namespaces, routed by the kernel", _add_testbed),
+]
+
+
 class _Subparsers:
     """The subparsers as an ``add_<name>`` sees them: ``add_parser`` fills in the help of the
     command's row, so that it is written once."""
