@@ -3,12 +3,12 @@ route changes out.
 
 :class:`AgentCore` is one UAV's side of the service:
 
-* **Routes.** Every ROUTE_NEXT_HOP from the service addressed to our sysid (or to 0, all)
-  updates our table, one entry per destination. An older ``route_version`` than the entry's
-  is dropped (the dialect's rule); ``next_hop`` 0 or the UNREACHABLE flag removes the route.
-  Each change is returned as an :class:`Install` or a :class:`Remove` for the kernel layer.
-  After the service was silent for ``service_timeout_s`` the held versions are forgotten
-  (a restarted service counts its versions again from 1); the routes stay until it speaks.
+* **Routes.** Every ROUTE_NEXT_HOP from the service addressed to our sysid updates our
+  table, one entry per destination. An older ``route_version`` than the entry's is dropped
+  (the dialect's rule); ``next_hop`` 0 or the UNREACHABLE flag removes the route. Each change
+  is returned as an :class:`Install` or a :class:`Remove` for the kernel layer. After the
+  service was silent for ``service_timeout_s`` the held versions are forgotten (a restarted
+  service counts its versions again from 1); the routes stay until it speaks.
 * **Telemetry.** HEARTBEAT, GLOBAL_POSITION_INT and QUEUE_STATUS go to the service as our
   sysid. With an autopilot, its GLOBAL_POSITION_INT and QUEUE_STATUS (those of our sysid) are
   relayed as they arrive; our own fixed position and our own measured queue are sent only
@@ -123,6 +123,9 @@ class AgentCore:
         self.config = config
         self.codec = codec if codec is not None else Codec(config.sysid, config.compid)
         self.routes: dict[int, Entry] = {}
+        """The routes we hold (as installed in the kernel), by destination."""
+        self.versions: dict[int, int] = {}
+        """The newest route_version heard per destination, a removed route's included."""
         self.counts: Counter[str] = Counter()
         """Everything the agent dropped or did, by name (see docs/TESTBED.md)."""
         self._service_heard_s: float | None = None
@@ -148,7 +151,7 @@ class AgentCore:
             self._heard(now)
             if not isinstance(event, RouteNextHop):
                 continue
-            if event.target_system not in (0, self.config.sysid):
+            if event.target_system != self.config.sysid:
                 self.counts["not_for_us"] += 1
                 continue
             change = self._apply(event)
@@ -161,13 +164,14 @@ class AgentCore:
         if not 1 <= dest <= 254 or dest == me or hop == me or hop > 254:
             self.counts["impossible_route"] += 1
             return None
-        old = self.routes.get(dest)
-        if old is not None and msg.route_version < old.route_version:
+        newest = self.versions.get(dest)
+        if newest is not None and msg.route_version < newest:
             self.counts["older_version"] += 1
             return None
         self.counts["route_next_hop"] += 1
-        removes = hop == 0 or bool(msg.flags & FLAG_UNREACHABLE)
-        if removes:
+        self.versions[dest] = msg.route_version   # kept after a removal too
+        old = self.routes.get(dest)
+        if hop == 0 or msg.flags & FLAG_UNREACHABLE:
             if old is None:
                 return None
             del self.routes[dest]
@@ -179,8 +183,13 @@ class AgentCore:
 
     def _heard(self, now: float) -> None:
         if self._service_silent:
-            self.routes = {d: Entry(e.next_hop, -1, e.flags) for d, e in self.routes.items()}
+            self.versions.clear()
         self._service_heard_s = now
+
+    def forget(self, destination: int) -> None:
+        """The kernel refused our route to ``destination``: drop it, so that the next push
+        for it (whatever its next hop) is an :class:`Install` again."""
+        self.routes.pop(destination, None)
 
     def next_hops(self) -> set[int]:
         """The neighbours our routes use (the ones to probe)."""

@@ -16,6 +16,7 @@ connected route (scope link, no gateway) that covers N's address, longest prefix
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 
 from .plan import AddressPlan
@@ -167,5 +168,8 @@ class KernelRoutes:
         try:
             getattr(self._ipr, route)(command, **fields)
         except NetlinkError as exc:
+            why = exc.args[1] if len(exc.args) > 1 else str(exc)
+            if exc.code == errno.EPERM:
+                why += " (the agent needs root or CAP_NET_ADMIN)"
             raise KernelError(f"netlink {route} {command} {fields.get('dst', '')}: "
-                              f"{exc.args[1] if len(exc.args) > 1 else exc}") from None
+                              f"{why}") from None

@@ -26,6 +26,8 @@ from .probe import PROBE_PORT, Prober, echo_reply
 
 logger = logging.getLogger("mavroute.agent")
 
+IP_PKTINFO = getattr(socket, "IP_PKTINFO", 8)
+"""Linux's IP_PKTINFO (8); the socket module of some Pythons does not export it."""
 TICK_S = 0.05
 """Resolution of the agent's timers (telemetry, probes, the service's silence)."""
 
@@ -127,6 +129,8 @@ class Agent:
                     logger.info("no route to %d", change.destination)
                 self.core.counts["kernel_ok"] += 1
             except KernelError as exc:
+                if isinstance(change, Install):
+                    self.core.forget(change.destination)
                 self.core.counts["kernel_failed"] += 1
                 self._errors.log(logging.WARNING, "kernel", time.monotonic(), "%s", exc)
 
@@ -169,7 +173,7 @@ class Agent:
 
 def _probe_socket() -> socket.socket:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.setsockopt(socket.IPPROTO_IP, socket.IP_PKTINFO, 1)
+    sock.setsockopt(socket.IPPROTO_IP, IP_PKTINFO, 1)
     sock.bind(("0.0.0.0", PROBE_PORT))
     sock.setblocking(False)
     return sock
@@ -181,12 +185,12 @@ def _send_on(sock: socket.socket, data: bytes, address, ifindex: int | None) -> 
         sock.sendto(data, address)
         return
     pktinfo = struct.pack("=I4s4s", ifindex, bytes(4), bytes(4))
-    sock.sendmsg([data], [(socket.IPPROTO_IP, socket.IP_PKTINFO, pktinfo)], 0, address)
+    sock.sendmsg([data], [(socket.IPPROTO_IP, IP_PKTINFO, pktinfo)], 0, address)
 
 
 def _arrival_ifindex(ancillary) -> int | None:
     for level, kind, data in ancillary:
-        if level == socket.IPPROTO_IP and kind == socket.IP_PKTINFO and len(data) >= 4:
+        if level == socket.IPPROTO_IP and kind == IP_PKTINFO and len(data) >= 4:
             return struct.unpack("=I", data[:4])[0]
     return None
 
