@@ -52,6 +52,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "mavroute.importance",
         "mavroute.optimum",
         "mavroute.scenario",
+        "mavroute.testbed.metrics",  # what a testbed's packets say
     )),
     ("rl", (
         "mavroute.rl",
@@ -66,6 +67,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("control", (
         "mavroute.control",
         "mavroute.control.measured",  # ROUTE_HOP_REPORT's estimates
+        "mavroute.agent",  # the UAV side's sans-IO core: address plan, probes, routes
     )),
     ("recovery/experiments", (
         "mavroute.recovery",
@@ -80,6 +82,8 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "mavroute.client",
         "mavroute.logdump",
         "mavroute.http",
+        "mavroute.agent.run",
+        "mavroute.agent.kernel",
     )),
     ("sim", (
         "sim",
@@ -94,6 +98,8 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "mavroute.ops_cli",
         "mavroute.cli",
         "mavroute.__main__",
+        "mavroute.agent.cli",
+        "mavroute.testbed",
     )),
 ]
 """Layers, lowest first. A module may import modules of its own layer or of a lower one.

@@ -52,8 +52,9 @@ def add_testbed(sub) -> None:
                    help="this flow instead of picked ones (repeatable)")
     p.add_argument("--attack", type=non_negative_int, default=1, metavar="K",
                    help="destroy the top-K NIRM UAVs, never a flow endpoint (default 1)")
-    p.add_argument("--attack-target", type=id_list, default=None, metavar="ID,ID",
-                   help="destroy these UAVs instead")
+    p.add_argument("--attack-target", type=_targets, default=None, metavar="ID,ID|path",
+                   help="destroy these UAVs instead; path: the first relay of the first "
+                        "flow's path as the kernels hold it just before the attack")
     p.add_argument("--attack-mode", choices=["silent", "links-down"], default="silent",
                    help="silent: processes killed, forwarding off, links up (a radio); "
                         "links-down: the same with its links set down (default silent)")
@@ -83,13 +84,27 @@ def add_testbed(sub) -> None:
     p.set_defaults(run=run_testbed)
 
 
+def _targets(text: str):
+    return "path" if text == "path" else id_list(text)
+
+
 def _runs(args) -> list[tuple[str, bool]]:
     if args.protocol == "all":
         return [("mavroute", True), ("mavroute", False), ("babel", True), ("ospf", True)]
     return [(args.protocol, not args.no_notice)]
 
 
+_MAIN_PID = os.getpid()
+
+
 def _terminate(signum, frame):
+    """SIGTERM unwinds the run like SIGINT, so that its finally blocks remove everything.
+
+    pyroute2 forks short-lived children (to open a socket in a namespace) and stops them with
+    SIGTERM: a child must leave at once, not unwind the parent's stack and tear the run down.
+    """
+    if os.getpid() != _MAIN_PID:
+        os._exit(0)
     raise KeyboardInterrupt(f"signal {signum}")
 
 
@@ -142,7 +157,8 @@ def run_testbed(args) -> int:
             say("interrupted; everything of this run was removed")
             return 130
     doc = {"seed": args.seed, "nodes": len(plan.ids), "flows": [list(f) for f in plan.flows],
-           "attacked": list(plan.targets), "attack_at_s": plan.attack_at_s,
+           "attacked": "path" if plan.target_on_path else list(plan.targets),
+           "attack_at_s": plan.attack_at_s,
            "rate_scale": args.rate_scale, "runs": results}
     if args.json:
         print(json.dumps(doc))

@@ -26,6 +26,9 @@ from .plan import SERVICE_ADDRESS, SERVICE_PORT, TestbedPlan, data_address
 PROTOCOLS = ("mavroute", "babel", "ospf")
 BINARIES = {"babel": "babeld", "ospf": "bird"}
 DEBIAN_PACKAGES = {"babel": "babeld", "ospf": "bird2"}
+ROUTE_PROTOCOLS = {"mavroute": 77, "babel": 42, "ospf": 12}
+"""The protocol number each one's kernel routes carry (the agent's default, RTPROT_BABEL,
+RTPROT_BIRD)."""
 
 
 def missing_binary(protocol: str) -> str | None:

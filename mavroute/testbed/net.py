@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import re
 import signal
 import subprocess
 import time
@@ -61,8 +62,19 @@ def _run_alive(run_id: str) -> bool:
         return False
 
 
+def temp_link_name(run_id: str, index: int, end: str) -> str:
+    """The name a veth end has in the root namespace, before it moves into its own."""
+    return f"t{run_id}x{index:05d}{end}"
+
+
+TEMP_LINK = re.compile(r"^t([0-9a-f]+)x\d{5}[ab]$")
+
+
 def remove_leftovers(prefix: str) -> list[str]:
-    """Remove the namespaces (and every process in them) of dead runs with ``prefix``."""
+    """Remove what dead runs with ``prefix`` left: their namespaces (with every process and
+    link in them) and any veth end still in the root namespace; the names removed."""
+    from pyroute2 import IPRoute
+
     removed = []
     for name in run_namespaces(prefix):
         parts = name.split("-")
@@ -70,6 +82,25 @@ def remove_leftovers(prefix: str) -> list[str]:
             continue
         remove_namespace(name)
         removed.append(name)
+    return removed + remove_temp_links(lambda run_id: not _run_alive(run_id))
+
+
+def remove_temp_links(whose) -> list[str]:
+    """Delete the veth ends in the root namespace of the runs for which ``whose(run_id)``
+    is true (a build cut short between making a pair and moving it); their names."""
+    from pyroute2 import IPRoute, NetlinkError
+
+    removed = []
+    with IPRoute() as root:
+        for link in root.get_links():
+            name = link.get_attr("IFLA_IFNAME") or ""
+            found = TEMP_LINK.match(name)
+            if found and whose(found.group(1)):
+                try:
+                    root.link("del", index=link["index"])
+                    removed.append(name)
+                except NetlinkError:  # its peer's removal took it already
+                    pass
     return removed
 
 
@@ -136,10 +167,15 @@ def read_sysctl(name: str, key: str) -> str:
 
 
 def netns_ipr(name: str):
-    """An IPRoute talking to namespace ``name`` (close it)."""
-    from pyroute2 import NetNS
+    """An IPRoute talking to namespace ``name`` (close it).
 
-    return NetNS(name)
+    Its netlink socket is opened inside ``name`` and stays there; pyroute2's NetNS would
+    fork a helper process for each, ten times the cost.
+    """
+    from pyroute2 import IPRoute
+
+    with inside(name):
+        return IPRoute()
 
 
 # --- building ------------------------------------------------------------------------------
@@ -178,7 +214,7 @@ def build(plan: TestbedPlan, progress=lambda line: None) -> None:
         def pair(ns_a: str, name_a: str, ns_b: str, name_b: str):
             nonlocal tmp
             tmp += 1
-            ta, tb = f"t{plan.run_id}{tmp:05d}a", f"t{plan.run_id}{tmp:05d}b"
+            ta, tb = temp_link_name(plan.run_id, tmp, "a"), temp_link_name(plan.run_id, tmp, "b")
             root.link("add", ifname=ta, kind="veth", peer={"ifname": tb})
             root.link("set", index=root.link_lookup(ifname=ta)[0], net_ns_fd=ns_a, ifname=name_a)
             root.link("set", index=root.link_lookup(ifname=tb)[0], net_ns_fd=ns_b, ifname=name_b)
@@ -217,6 +253,7 @@ def teardown(plan: TestbedPlan) -> list[str]:
     """Remove every namespace of the run (and its processes); the names still left after."""
     for name in plan.namespaces():
         remove_namespace(name)
+    remove_temp_links(lambda run_id: run_id == plan.run_id)
     return run_namespaces(plan.prefix, plan.run_id)
 
 
@@ -311,6 +348,31 @@ def trace_path(plan: TestbedPlan, source: int, destination: int, max_hops: int =
         path.append(hop)
         node = hop
     return path
+
+
+def routes_of(plan: TestbedPlan, sysid: int, proto: int) -> dict[int, int]:
+    """The routes to other UAVs that routing protocol number ``proto`` installed in UAV
+    ``sysid``'s kernel, any table, read back through netlink: {destination: next hop}, a
+    sorted list of next hops for a multipath route (0: a route without a gateway)."""
+    from ..agent.plan import AddressPlan
+    from .plan import DATA_PLAN
+
+    addresses = AddressPlan.parse(DATA_PLAN)
+
+    def hop(message) -> int:
+        return addresses.sysid_of(message.get_attr("RTA_GATEWAY") or "") or 0
+
+    out: dict = {}
+    with netns_ipr(plan.ns(sysid)) as ipr:
+        for route in ipr.get_routes(family=2):
+            if route["proto"] != proto or route["dst_len"] != 32:
+                continue
+            dest = addresses.sysid_of(route.get_attr("RTA_DST") or "")
+            if dest is None or dest == sysid:
+                continue
+            paths = route.get_attr("RTA_MULTIPATH")
+            out[dest] = sorted(hop(nh) for nh in paths) if paths else hop(route)
+    return out
 
 
 def _peers(plan: TestbedPlan, node: int) -> set[str]:

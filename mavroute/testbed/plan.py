@@ -60,6 +60,9 @@ class TestbedPlan:
     attack_at_s: float
     """Seconds after the measured traffic starts."""
     neighbours: dict = field(default_factory=dict, compare=False)
+    target_on_path: bool = False
+    """Destroy the first relay of the first flow's path as the kernels hold it just before
+    the attack (``--attack-target path``), instead of :attr:`targets`."""
 
     @property
     def ids(self) -> list[int]:
@@ -91,9 +94,9 @@ def make_plan(scenario: Scenario, *, run_id: str, prefix: str = DEFAULT_PREFIX,
     """The plan of one run.
 
     Flows are ``flows`` when given, else ``n_flows`` picked as ``mavroute sim`` picks them
-    (relayed pairs, the first cut by the attack). Targets are ``targets`` when given, else the
-    top-``attack`` NIRM UAVs that are no flow endpoint (``mavroute rank``'s ranking). The
-    attack falls at ``attack_at_s`` plus a seeded uniform draw in ``[0, attack_jitter_s)``.
+    (relayed pairs, the first cut by the attack). Targets are ``targets`` when given (``"path"``:
+    :attr:`TestbedPlan.target_on_path`), else the top-``attack`` NIRM UAVs that are no flow
+    endpoint (``mavroute rank``'s ranking). The attack falls at ``attack_at_s`` plus a seeded uniform draw in ``[0, attack_jitter_s)``.
 
     Raises ValueError for a flow or target that names no UAV, or a swarm with no relayed pair.
     """
@@ -122,7 +125,10 @@ def make_plan(scenario: Scenario, *, run_id: str, prefix: str = DEFAULT_PREFIX,
         if not flows:
             raise ValueError("no two UAVs of this swarm need a relay: give --flow S:D")
     endpoints = {n for f in flows for n in f}
-    if targets is None:
+    on_path = targets == "path"
+    if on_path:
+        targets = ()
+    elif targets is None:
         targets = attack_targets(topology, attack, protected=endpoints)
     targets = tuple(int(t) for t in targets)
     for t in targets:
@@ -136,4 +142,4 @@ def make_plan(scenario: Scenario, *, run_id: str, prefix: str = DEFAULT_PREFIX,
         neighbours[link.a].append(link.b)
         neighbours[link.b].append(link.a)
     return TestbedPlan(prefix, run_id, scenario, tuple(links), flows, targets, round(at, 3),
-                       neighbours)
+                       neighbours, on_path)

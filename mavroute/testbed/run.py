@@ -210,7 +210,8 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
         progress(f"{options.label}: waiting for a route for every flow")
         deadline = routing_started + options.route_timeout_s
         seq = 0
-        while len(first_route) < len(flows) and time.monotonic() < deadline:
+        while len(first_route) < len(flows) and time.monotonic() < deadline \
+                and not procs.exited():
             for i in range(len(flows)):
                 if i not in first_route:
                     send(i, 0, seq)
@@ -236,7 +237,9 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
             (after["packets"] - before["packets"]) / options.control_s, 1)
         # 4. flows and the attack
         progress(f"{options.label}: {plural(len(flows), 'flow')} at {options.traffic_hz:g} "
-                 f"packets/s; attack on {plan.targets} at {plan.attack_at_s:g} s")
+                 f"packets/s; attack on "
+                 f"{'the used relay' if plan.target_on_path else list(plan.targets)} "
+                 f"at {plan.attack_at_s:g} s")
         t0 = time.monotonic()
         stop_at = [t0 + plan.attack_at_s + options.after_s]
 
@@ -251,14 +254,23 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
         tasks = [asyncio.create_task(sender(i)) for i in range(len(flows))]
         await asyncio.sleep(max(0.0, t0 + plan.attack_at_s - 1.0 - time.monotonic()))
         paths_before = [net.trace_path(plan, s, d) for s, d in flows]
+        targets = plan.targets
+        if plan.target_on_path:
+            relays = [u for u in paths_before[0][1:-1] if u is not None]
+            targets = tuple(relays[:1])
+        out["attacked"] = list(targets)
+        proto = daemons.ROUTE_PROTOCOLS[options.protocol]
+        out["kernel_routes_before"] = {
+            str(u): net.routes_of(plan, u, proto)
+            for u in sorted({u for p in paths_before for u in p if u is not None})}
         await asyncio.sleep(max(0.0, t0 + plan.attack_at_s - time.monotonic()))
-        for target in plan.targets:
+        for target in targets:
             net.silence(plan, target, options.attack_mode == "links-down")
         attack_s = time.monotonic()
         notices = None
-        if options.protocol == "mavroute" and options.notice and plan.targets:
-            notices = await asyncio.gather(*(_notify(plan, t) for t in plan.targets))
-        progress(f"{options.label}: attacked {list(plan.targets)}"
+        if options.protocol == "mavroute" and options.notice and targets:
+            notices = await asyncio.gather(*(_notify(plan, t) for t in targets))
+        progress(f"{options.label}: attacked {list(targets)}"
                  + (f"; notices {[n['result'] for n in notices]}" if notices else ""))
         stop_at[0] = attack_s + options.after_s
         await asyncio.gather(*tasks)
@@ -274,7 +286,7 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
                                  "path_after": paths_after[i], **m})
         exited = procs.exited()
         dead = [line for line in exited
-                if not any(line.startswith(f"uav {t}:") for t in plan.targets)]
+                if not any(line.startswith(f"uav {t}:") for t in targets)]
         if dead:
             out["exited"] = dead
         return out

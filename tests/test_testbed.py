@@ -1,0 +1,240 @@
+"""`mavroute testbed`: the plan, the daemons' configurations and the packet metrics (no root),
+then whole runs in network namespaces (root): a 5-UAV swarm with two disjoint relays
+between the flow's source and destination, routed by mavroute's agents, by babeld and by bird's OSPF; the
+used relay destroyed; and nothing of a run left behind on any exit path."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from mavroute.cli import main
+from mavroute.scenario import Node, Scenario
+from mavroute.testbed import daemons
+from mavroute.testbed.metrics import flow_metrics
+from mavroute.testbed.plan import make_plan
+from mavroute.topology import NetworkParams
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# 1 - {2, 3} - 4: two disjoint relays (2 and 3 are 600 m apart, past O_max); 5 hangs off 1.
+# UAV 3's longer queue makes 2 mavroute's relay; babel may take either.
+DIAMOND = Scenario(NetworkParams(), (
+    Node(1, 0.0, 0.0, 100.0, 1), Node(2, 300.0, 300.0, 100.0, 1),
+    Node(3, 300.0, -300.0, 100.0, 2), Node(4, 600.0, 0.0, 100.0, 1),
+    Node(5, -300.0, 0.0, 100.0, 1)))
+
+
+def test_plan_links_the_o_min_o_max_pairs_and_shapes_each_at_its_scaled_rate():
+    plan = make_plan(DIAMOND, run_id="1f", flows=[(1, 4)], targets=[2], seed=3)
+    assert [(link.a, link.b) for link in plan.links] == [(1, 2), (1, 3), (1, 5), (2, 4), (3, 4)]
+    assert plan.neighbours[1] == [2, 3, 5] and plan.neighbours[4] == [2, 3]
+    full = make_plan(DIAMOND, run_id="1f", flows=[(1, 4)], targets=[2], rate_scale=1.0)
+    assert all(a.rate_bps == pytest.approx(b.rate_bps * 0.01)
+               for a, b in zip(plan.links, full.links))
+    assert plan.ns(4) == "mrtb-1f-u4" and plan.service_ns == "mrtb-1f-svc"
+    same = make_plan(DIAMOND, run_id="20", flows=[(1, 4)], targets=[2], seed=3)
+    other = make_plan(DIAMOND, run_id="20", flows=[(1, 4)], targets=[2], seed=4)
+    assert plan.attack_at_s == same.attack_at_s != other.attack_at_s
+    assert 10.0 <= plan.attack_at_s < 15.0
+
+
+def test_plan_picks_nirm_targets_and_refuses_bad_flows_and_targets():
+    plan = make_plan(DIAMOND, run_id="1f", flows=[(1, 4)], attack=1)
+    assert len(plan.targets) == 1 and plan.targets[0] not in (1, 4)
+    assert make_plan(DIAMOND, run_id="1f", flows=[(1, 4)], targets="path").target_on_path
+    for kwargs, message in (({"flows": [(1, 9)]}, "two different UAVs"),
+                            ({"flows": [(1, 4)], "targets": [1]}, "flow endpoint"),
+                            ({"flows": [(1, 4)], "targets": [8]}, "not a UAV"),
+                            ({"flows": [(1, 4)], "prefix": "a-b"}, "prefix"),
+                            ({"flows": [(1, 4)], "rate_scale": 0.0}, "rate scale")):
+        with pytest.raises(ValueError, match=message):
+            make_plan(DIAMOND, run_id="1f", **kwargs)
+
+
+def test_daemon_configurations_carry_the_timers_and_only_the_radio_links():
+    plan = make_plan(DIAMOND, run_id="1f", flows=[(1, 4)], targets=[2])
+    babel = daemons.babeld_config(plan, 1, fast=False)
+    assert "interface v2\ninterface v3\ninterface v5\n" in babel and "ctl" not in babel
+    assert "hello-interval" not in babel
+    assert "default hello-interval 1" in daemons.babeld_config(plan, 1, fast=True)
+    assert "hello 10; dead 40;" in daemons.bird_config(plan, 4, fast=False)
+    assert "hello 1; dead 4;" in daemons.bird_config(plan, 4, fast=True)
+    assert "router id 10.77.0.4;" in daemons.bird_config(plan, 4, fast=False)
+    serve = daemons.serve_argv(plan, "47.4,8.5,488", fast=True)
+    assert serve[serve.index("--flow") + 1] == "1:4" and "--node-timeout" in serve
+
+
+def test_metrics_with_no_packet_after_the_attack_report_no_recovery():
+    sent = [(i, i * 0.1) for i in range(100)]
+    got = {i: t + 0.01 for i, t in sent if i < 50}
+    m = flow_metrics(sent, got, attack_s=5.0, end_s=10.0, drain_s=0.45)   # sent to 9.5 s
+    assert m["recovery_s"] is None and m["delivery_during"] == 0.0 == m["delivery_after"]
+    assert m["lost_in_recovery"] == 46 and m["delivery_before"] == 1.0
+    assert m["delay_after_ms"] == {"mean": None, "p95": None}
+    assert flow_metrics(sent, got, None, 10.0, 0.45)["delivery_before"] == round(50 / 96, 4)
+
+
+def test_testbed_exits_2_with_the_reason_when_namespaces_cannot_be_made(monkeypatch, capsys):
+    monkeypatch.setattr(os, "geteuid", lambda: 1000)
+    assert main(["testbed", "--nodes", "6", "--seed", "1", "--json"]) == 2
+    assert "need root" in capsys.readouterr().err
+
+
+# --- in network namespaces (root) ---------------------------------------------------------
+
+def _can_build() -> str | None:
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    try:
+        import pyroute2  # noqa: F401
+    except ModuleNotFoundError:
+        return "pyroute2 is not installed (pip install 'mavroute[testbed]')"
+    return None
+
+
+needs_root = pytest.mark.skipif(_can_build() is not None, reason=_can_build() or "")
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and int(entry) != os.getpid():
+            try:
+                with open(f"/proc/{entry}/cmdline", "rb") as f:
+                    if text.encode() in f.read():
+                        found.append(int(entry))
+            except OSError:
+                pass
+    return found
+
+
+def _root_links(run_id: str) -> list[str]:
+    from pyroute2 import IPRoute
+
+    with IPRoute() as root:
+        return [n for n in (link.get_attr("IFLA_IFNAME") for link in root.get_links())
+                if n.startswith(f"t{run_id}x")]
+
+
+def _run_diamond(protocol: str, tmp_path) -> dict:
+    from mavroute.testbed import net
+    from mavroute.testbed.run import RunOptions, run_protocol
+
+    plan = make_plan(DIAMOND, run_id=f"{os.getpid():x}", prefix="mrtbt", flows=[(1, 4)],
+                     targets="path", attack_at_s=3.0, attack_jitter_s=2.0, seed=1)
+    workdir = str(tmp_path / protocol)
+    out = run_protocol(plan, RunOptions(protocol, fast=True, route_timeout_s=90.0,
+                                        control_s=2.0, after_s=8.0, workdir=workdir))
+    assert out["left_behind"] == [] and net.run_namespaces("mrtbt") == []
+    assert _root_links(plan.run_id) == [] and _processes_mentioning(workdir) == []
+    assert "error" not in out, out
+    [flow] = out["flows"]
+    before, after = flow["path_before"], flow["path_after"]
+    assert len(before) == 3 and before[0] == 1 and before[2] == 4 and before[1] in (2, 3)
+    assert out["attacked"] == [before[1]]
+    assert after == [1, 5 - before[1], 4]                      # over the other relay
+    assert flow["delivery_before"] >= 0.9 and flow["recovery_s"] is not None
+    assert flow["delivery_after"] >= 0.9
+    return out
+
+
+@pytest.mark.slow
+@needs_root
+def test_mavroute_agents_route_the_kernel_and_the_attack_moves_the_route(tmp_path):
+    out = _run_diamond("mavroute", tmp_path)
+    relay = out["flows"][0]["path_before"][1]
+    # the agents' own routes (protocol 77), read back through netlink before the attack
+    assert out["kernel_routes_before"]["1"] == {4: relay}
+    assert out["kernel_routes_before"][str(relay)].get(4) in (None, 4)
+    assert out["notices"][0]["result"] == "ACCEPTED"
+
+
+@pytest.mark.slow
+@needs_root
+@pytest.mark.skipif(daemons.missing_binary("babel") is not None,
+                    reason=daemons.missing_binary("babel") or "")
+def test_babeld_routes_the_kernel_and_the_attack_moves_the_route(tmp_path):
+    out = _run_diamond("babel", tmp_path)
+    assert out["kernel_routes_before"]["1"] == {4: out["flows"][0]["path_before"][1]}
+
+
+@pytest.mark.slow
+@needs_root
+@pytest.mark.skipif(daemons.missing_binary("ospf") is not None,
+                    reason=daemons.missing_binary("ospf") or "")
+def test_bird_ospf_routes_the_kernel_and_the_attack_moves_the_route(tmp_path):
+    out = _run_diamond("ospf", tmp_path)
+    assert out["kernel_routes_before"]["1"][4] in ([2, 3], 2, 3)   # equal-cost: both relays
+
+
+def _start_testbed(tmp_path, prefix: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    scenario = tmp_path / "diamond.json"
+    scenario.write_text(json.dumps(DIAMOND.to_json()))
+    return subprocess.Popen(
+        [sys.executable, "-m", "mavroute", "testbed", "--scenario", str(scenario), "--flow",
+         "1:4", "--attack-target", "path", "--prefix", prefix, "--fast-timers", "--logs",
+         str(tmp_path / "logs"), "--json"], env=env, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE)
+
+
+def _wait_for_agents(proc, tmp_path, prefix: str) -> str:
+    from mavroute.testbed import net
+
+    run = f"{prefix}-{proc.pid:x}-"
+    end = time.monotonic() + 60
+    while time.monotonic() < end:
+        names = [n for n in net.list_namespaces() if n.startswith(run)]
+        if len(names) == 6 and len(_processes_mentioning(str(tmp_path / "logs"))) >= 6:
+            return f"{proc.pid:x}"
+        assert proc.poll() is None, proc.stderr.read().decode()
+        time.sleep(0.2)
+    raise AssertionError("the testbed did not start its namespaces and processes")
+
+
+@pytest.mark.slow
+@needs_root
+def test_sigterm_removes_every_namespace_link_and_process(tmp_path):
+    from mavroute.testbed import net
+
+    proc = _start_testbed(tmp_path, "mrtbs")
+    try:
+        run_id = _wait_for_agents(proc, tmp_path, "mrtbs")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 130
+        assert "interrupted" in proc.stderr.read().decode()
+        assert net.run_namespaces("mrtbs") == [] and _root_links(run_id) == []
+        assert _processes_mentioning(str(tmp_path / "logs")) == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        net.remove_leftovers("mrtbs")
+
+
+@pytest.mark.slow
+@needs_root
+def test_a_sigkilled_run_takes_its_processes_along_and_the_next_start_removes_the_rest(
+        tmp_path):
+    from mavroute.testbed import net
+
+    proc = _start_testbed(tmp_path, "mrtbk")
+    try:
+        run_id = _wait_for_agents(proc, tmp_path, "mrtbk")
+        proc.kill()
+        proc.wait()
+        end = time.monotonic() + 10
+        while _processes_mentioning(str(tmp_path / "logs")) and time.monotonic() < end:
+            time.sleep(0.1)
+        assert _processes_mentioning(str(tmp_path / "logs")) == []   # PR_SET_PDEATHSIG
+        left = net.run_namespaces("mrtbk", run_id)
+        assert len(left) == 6
+        assert sorted(net.remove_leftovers("mrtbk")) == left
+        assert net.run_namespaces("mrtbk") == []
+    finally:
+        net.remove_leftovers("mrtbk")
