@@ -19,13 +19,12 @@ def _plan(text: str) -> AddressPlan:
 
 
 def add_agent(sub) -> None:
-    p = sub.add_parser("agent", help="the UAV side: install the service's routes in the kernel",
-                       description="One per UAV, on its companion computer: send the UAV's "
-                                   "position, queue and probed hop delays to mavroute serve "
-                                   "as its sysid, and install every ROUTE_NEXT_HOP addressed "
-                                   "to it as a kernel route (netlink; needs root or "
-                                   "CAP_NET_ADMIN). SIGINT or SIGTERM removes its routes and "
-                                   "stops; a restart removes what an earlier agent left.")
+    p = sub.add_parser("agent", description=(
+        "One per UAV, on its companion computer: send the UAV's position, queue and probed "
+        "hop delays to mavroute serve as its sysid, and install every ROUTE_NEXT_HOP "
+        "addressed to it as a kernel route (netlink; needs root or CAP_NET_ADMIN). SIGINT "
+        "or SIGTERM removes its routes and stops; a restart removes what an earlier agent "
+        "left."))
     p.add_argument("--sysid", type=non_negative_int, required=True, help="the UAV's sysid")
     p.add_argument("--service", required=True, metavar="udpout:HOST:PORT",
                    help="where mavroute serve listens")

@@ -24,14 +24,12 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def add_testbed(sub) -> None:
-    p = sub.add_parser("testbed", help="the swarm in network namespaces, routed by the kernel",
-                       description="One network namespace per UAV, a shaped veth pair per "
-                                   "linked pair, the routing under test in each (mavroute's "
-                                   "agents and service, babeld, or bird2 OSPF), UDP flows, a "
-                                   "NIRM attack at a seeded random time, and the data-plane "
-                                   "recovery measured. Needs root. Everything is removed on "
-                                   "exit, SIGINT and SIGTERM; a later start removes what a "
-                                   "killed run left.")
+    p = sub.add_parser("testbed", description=(
+        "One network namespace per UAV, a shaped veth pair per linked pair, the routing "
+        "under test in each (mavroute's agents and service, babeld, or bird2 OSPF), UDP "
+        "flows, a NIRM attack at a seeded random time, and the data-plane recovery "
+        "measured. Needs root. Everything is removed on exit, SIGINT and SIGTERM; a later "
+        "start removes what a killed run left."))
     swarm = p.add_mutually_exclusive_group(required=True)
     swarm.add_argument("--nodes", type=uav_count, help="a random swarm of N UAVs, as "
                                                        "`mavroute scenario --nodes N`")
