@@ -6,27 +6,22 @@ Every wait is a condition with a deadline; no fixed sleep is an assertion.
 import asyncio
 import os
 import re
+import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
 
+import handplaced
 import pytest
+from handplaced import FRAME, GCS, LAYOUT, QUEUES  # 1 -> 5 goes 1-3-4-5, 7 -> 4 goes 7-2-4
 
-from mavroute.geo import LocalFrame
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackAck, PositionReport, QueueReport, RouteNextHop
 from mavroute.link.transport import open_udp
-from mavroute.optimum import optimal_route
 from mavroute.service import RoutingService, ServiceConfig
-from mavroute.topology import build_topology
 
-FRAME = LocalFrame(47.0, 8.0, 100.0)
-# Same hand-placed swarm as tests/test_router.py: 1 -> 5 goes 1-3-4-5, 7 -> 4 goes 7-2-4.
-LAYOUT = {1: (0, 0, 100), 2: (300, 200, 100), 3: (300, -200, 100), 4: (600, 0, 100),
-          5: (900, 0, 100), 6: (0, 400, 100), 7: (300, 600, 100)}
-QUEUES = {1: 3, 2: 5, 3: 1, 4: 3, 5: 3, 6: 3, 7: 3}
-GCS = 250
 WAIT_S = 10.0  # generous: a loaded 2-core machine must not make these flaky
 KEY = bytes(range(32))
 
@@ -82,11 +77,8 @@ async def keep_reporting(uavs, silent: set, stop, period_s: float = 0.1):
 
 
 def optimum(s, d, attacked=()):
-    ids = list(LAYOUT)
-    topo = build_topology(ids, list(LAYOUT.values()), [QUEUES[i] for i in ids],
-                          attacked=attacked)
-    route = optimal_route(topo.delay_s, topo.index(s), topo.index(d))
-    return None if route.path is None else topo.node_ids(route.path)
+    """Dijkstra's path on the hand-placed swarm (sysids, None when cut off)."""
+    return handplaced.optimum(s, d, attacked=attacked)[0]
 
 
 class FakeUAV:
@@ -201,3 +193,129 @@ class Harness:
     async def until_chain(self, source, destination, expected, what=None):
         await until(lambda: self.chain(source, destination) == expected,
                     what=what or f"chain {source}->{destination} == {expected}")
+
+
+# --- a real `mavroute serve` -------------------------------------------------------------
+
+SERVE_WAIT_S = 20.0
+"""Waits on a ``mavroute serve`` subprocess: python start-up on a loaded 2-core machine."""
+LISTEN_ANY = ("--listen", "udpin:127.0.0.1:0")
+
+
+def free_udp_port() -> int:
+    """A loopback UDP port free now (for a service started twice on the same one)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Serve:
+    """A ``mavroute serve ARGS`` subprocess whose stderr lines are collected in a thread.
+
+    tests/conftest.py's ``serve`` fixture starts them and stops every one at the end of the
+    test; :meth:`stop` stops one earlier and gives its exit code.
+    """
+
+    def __init__(self, *args: str):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "mavroute.cli", "serve", *args], stderr=subprocess.PIPE,
+            stdout=subprocess.DEVNULL, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.lines: list[str] = []
+        self.address = None
+        """(host, port) it listens on, once :meth:`wait_listening` saw it say so."""
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line.rstrip("\n"))
+
+    def find(self, pattern: str):
+        """The first stderr line matching ``pattern`` (a regex), as a match, or None."""
+        for line in list(self.lines):
+            if m := re.search(pattern, line):
+                return m
+        return None
+
+    def last(self, pattern: str):
+        """The last stderr line matching ``pattern``, as a match, or None."""
+        for line in reversed(list(self.lines)):
+            if m := re.search(pattern, line):
+                return m
+        return None
+
+    def wait_listening(self, timeout_s: float = 3 * SERVE_WAIT_S):
+        """Block until it says where it listens; that (host, port). Fails with its log when
+        it exits or stays silent."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if bound := self.find(r"listening on udpin:(\S+):(\d+)[ ,]"):
+                self.address = bound[1], int(bound[2])
+                return self.address
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        self.stop(signal.SIGKILL)
+        raise AssertionError(f"mavroute serve did not start (rc {self.proc.returncode}):\n"
+                             f"{self.text()}")
+
+    def stop(self, sig=signal.SIGTERM) -> int:
+        """Send ``sig`` (unless it has exited) and wait; its exit code. One that ignores
+        ``sig`` for :data:`SERVE_WAIT_S` is killed and the wait fails."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout=SERVE_WAIT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            raise
+        finally:
+            self._reader.join(timeout=SERVE_WAIT_S)
+
+    def text(self) -> str:
+        return "\n".join(self.lines)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.proc.poll() is None:
+            self.stop()
+
+
+def chains(uavs, flows):
+    """The path each flow's pushed next hops describe among FakeUAVs (None when incomplete)."""
+    out = {}
+    for source, dest in flows:
+        path, node = [source], source
+        while node != dest and node is not None:
+            route = uavs[node].routes.get(dest) if node in uavs else None
+            node = route.next_hop if route is not None and route.next_hop else None
+            if node is not None:
+                path.append(node)
+        out[(source, dest)] = path if node == dest else None
+    return out
+
+
+def to(address) -> str:
+    """The client's ``udpout:HOST:PORT`` for a service at ``address``."""
+    return f"udpout:{address[0]}:{address[1]}"
+
+
+async def fly_until_routed(address, sysids=LAYOUT, key=None):
+    """Fake UAVs report to the service until UAV 1 holds a route to 5 (the fixes are in)."""
+    uavs = [await FakeUAV(s, key).connect(address) for s in sysids]
+    for uav in uavs:
+        uav.report()
+    await until(lambda: 5 in uavs[0].routes, timeout_s=WAIT_S * 2, what="a route 1->5")
+    return uavs
+
+
+async def mavroute(*args):
+    """Run the real console script; return (exit code, stdout, stderr)."""
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "mavroute", *args, stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE)
+    out, err = await asyncio.wait_for(proc.communicate(), WAIT_S * 3)
+    return proc.returncode, out.decode(), err.decode()

@@ -4,18 +4,25 @@ The service runs in-process (tests/fakes.py's Harness) or as a real `mavroute se
 subprocess driven by the real console script. Every wait is a condition with a deadline.
 """
 
-import asyncio
 import json
-import os
-import re
 import socket
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
-from fakes import KEY, LAYOUT, WAIT_S, FakeUAV, Harness, optimum, run, until
+from fakes import (
+    KEY,
+    LISTEN_ANY,
+    WAIT_S,
+    Harness,
+    Serve,
+    fly_until_routed,
+    mavroute,
+    optimum,
+    run,
+    to,
+    until,
+)
 
 from mavroute import cli
 from mavroute.client import (
@@ -39,9 +46,8 @@ from mavroute.link.transport import open_udp
 
 pytestmark = pytest.mark.loopback
 
-
-def to(address):
-    return f"udpout:{address[0]}:{address[1]}"
+QUIET_SERVE = (*LISTEN_ANY, "--status", "0", "--node-timeout", "60")
+"""A real service on a free port, without status lines, that forgets no UAV during a test."""
 
 
 # --- the exchange, without sockets ---------------------------------------------------------
@@ -337,72 +343,10 @@ def test_notice_to_a_closed_port_says_nothing_listens(capsys):
     assert captured.err == ""  # the transport's warnings are folded into that one line
 
 
-class ServeProcess:
-    """A real `mavroute serve` subprocess on a free loopback port, logging to a file."""
-
-    def __init__(self, tmp_path: Path, *args: str):
-        self.log_path = tmp_path / f"serve-{time.monotonic_ns()}.log"
-        self._log = open(self.log_path, "w")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "mavroute", "serve", "--listen", "udpin:127.0.0.1:0",
-             "--status", "0", "--node-timeout", "60", *args],
-            stderr=self._log, stdout=subprocess.DEVNULL,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        self.address = self._wait_listening()
-
-    def _wait_listening(self):
-        deadline = time.monotonic() + WAIT_S * 3
-        while time.monotonic() < deadline:
-            for line in self.log_path.read_text().splitlines():
-                bound = re.search(r"listening on udpin:(\S+):(\d+)[ ,]", line)
-                if bound:
-                    return bound.group(1), int(bound.group(2))
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.05)
-        self.stop()
-        raise AssertionError(f"mavroute serve did not start: {self.log_path.read_text()}")
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=WAIT_S * 2)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        return self.proc.returncode
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.stop()
-
-
-async def fly_until_routed(address, sysids=LAYOUT, key=None):
-    """Fake UAVs report to the service until UAV 1 holds a route to 5 (the fixes are in)."""
-    uavs = [await FakeUAV(s, key).connect(address) for s in sysids]
-    for uav in uavs:
-        uav.report()
-    await until(lambda: 5 in uavs[0].routes, timeout_s=WAIT_S * 2, what="a route 1->5")
-    return uavs
-
-
-async def mavroute(*args):
-    """Run the real console script; return (exit code, stdout, stderr)."""
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "mavroute", *args, stdout=asyncio.subprocess.PIPE,
-        stderr=asyncio.subprocess.PIPE)
-    out, err = await asyncio.wait_for(proc.communicate(), WAIT_S * 3)
-    return proc.returncode, out.decode(), err.decode()
-
-
 @pytest.mark.slow
-def test_console_script_against_a_real_serve(tmp_path):
-    with ServeProcess(tmp_path, "--flow", "1:5") as serve:
-        target = to(serve.address)
+def test_console_script_against_a_real_serve():
+    with Serve(*QUIET_SERVE, "--flow", "1:5") as serve:
+        target = to(serve.wait_listening())
 
         async def body():
             uavs = await fly_until_routed(serve.address)
@@ -434,7 +378,7 @@ def test_console_script_against_a_real_serve(tmp_path):
                     uav.close()
 
         run(body())
-        log = serve.log_path.read_text()
+        log = serve.text()
     assert "uav 3 destroyed" in log and "flow 7->4 added" in log
 
 
@@ -442,8 +386,8 @@ def test_console_script_against_a_real_serve(tmp_path):
 def test_console_script_signing_against_a_real_serve(tmp_path):
     key_file = tmp_path / "swarm.key"
     key_file.write_text("swarm passphrase\n")
-    with ServeProcess(tmp_path, "--flow", "1:5", "--signing-key", str(key_file)) as serve:
-        target = to(serve.address)
+    with Serve(*QUIET_SERVE, "--flow", "1:5", "--signing-key", str(key_file)) as serve:
+        target = to(serve.wait_listening())
 
         async def body():
             uavs = await fly_until_routed(serve.address)
@@ -458,5 +402,5 @@ def test_console_script_signing_against_a_real_serve(tmp_path):
                     uav.close()
 
         run(body())
-        log = serve.log_path.read_text()
+        log = serve.text()
     assert "uav 3 destroyed" in log

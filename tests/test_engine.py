@@ -1,10 +1,10 @@
 """The sans-IO engine that serve and replay drive: datagrams and time in, an outbox out."""
 
 import pytest
+from handplaced import FRAME, GCS, GCS_ADDR, LAYOUT, QUEUES, T0, addr
 
 from mavroute.control.engine import MAX_DATAGRAM_BYTES, Engine, ServiceConfig
 from mavroute.control.outgoing import Outgoing
-from mavroute.geo import LocalFrame
 from mavroute.link.codec import Codec
 from mavroute.link.events import (
     ACCEPTED,
@@ -15,18 +15,6 @@ from mavroute.link.events import (
     QueueReport,
     RouteUpdate,
 )
-
-FRAME = LocalFrame(47.0, 8.0, 100.0)
-LAYOUT = {1: (0, 0, 100), 2: (300, 200, 100), 3: (300, -200, 100), 4: (600, 0, 100),
-          5: (900, 0, 100), 6: (0, 400, 100), 7: (300, 600, 100)}
-QUEUES = {1: 3, 2: 5, 3: 1, 4: 3, 5: 3, 6: 3, 7: 3}
-T0 = 1_000.0
-GCS, GCS_ADDR = 250, ("127.0.0.1", 14600)
-
-
-def addr(sysid):
-    return ("127.0.0.1", 20000 + sysid)
-
 
 def telemetry(sysid):
     """One datagram with the UAV's fix and queue, as a UAV's own codec sends them."""

@@ -13,8 +13,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from fakes import run
-from test_client import ServeProcess, fly_until_routed, mavroute, to
+from fakes import LISTEN_ANY, Serve, fly_until_routed, mavroute, run, to
 
 from mavroute import cli, logdump
 from mavroute.client import send_flow, send_notice
@@ -84,7 +83,10 @@ def served_tlog(tmp_path_factory):
     """A tlog from `mavroute serve --tlog`: fixes, a route, a flow, an attack and its ACK."""
     tmp_path = tmp_path_factory.mktemp("served")
     tlog = tmp_path / "serve.tlog"
-    with ServeProcess(tmp_path, "--flow", "1:5", "--tlog", str(tlog)) as serve:
+    with Serve(*LISTEN_ANY, "--status", "0", "--node-timeout", "60", "--flow", "1:5",
+               "--tlog", str(tlog)) as serve:
+        serve.wait_listening()
+
         async def body():
             uavs = await fly_until_routed(serve.address)
             try:

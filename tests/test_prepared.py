@@ -16,7 +16,7 @@ import urllib.request
 import numpy as np
 import pytest
 from fakes import FRAME, GCS, WAIT_S, FakeUAV, Harness, run, until
-from test_router import GCS_ADDR, LAYOUT, QUEUES, T0, addr, feed, make_router, optimum, position
+from handplaced import GCS_ADDR, LAYOUT, QUEUES, T0, addr, feed, make_router, optimum, position
 
 from mavroute.control.prepared import (
     PreparedRecoveries,

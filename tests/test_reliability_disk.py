@@ -17,8 +17,19 @@ import time
 
 import numpy as np
 import pytest
-from fakes import GCS, LAYOUT, FakeUAV, Harness, keep_reporting, optimum, until
-from test_reliability_restart import WAIT_S, Serve, chains, free_udp_port
+from fakes import (
+    GCS,
+    LAYOUT,
+    FakeUAV,
+    Harness,
+    Serve,
+    chains,
+    free_udp_port,
+    keep_reporting,
+    optimum,
+    until,
+)
+from fakes import SERVE_WAIT_S as WAIT_S
 
 from mavroute.link.events import ACCEPTED, AttackNotice
 from mavroute import state as state_module
@@ -35,9 +46,9 @@ async def _swarm(port):
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="no /dev/full here")
-def test_serve_with_tlog_on_a_full_disk_routes_acks_and_exits_0():
+def test_serve_with_tlog_on_a_full_disk_routes_acks_and_exits_0(start_serve):
     port = free_udp_port()
-    serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow",
+    serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow",
                   "1:5", "--debounce", "0.05", "--status", "0.5", "--tlog", "/dev/full")
 
     async def body():

@@ -16,9 +16,9 @@ import signal
 import subprocess
 
 import pytest
-from fakes import GCS, LAYOUT, FakeUAV, until
-from test_reliability_restart import WAIT_S, Serve, free_udp_port
-from test_router import GCS_ADDR, T0, acks, make_router
+from fakes import GCS, LAYOUT, FakeUAV, free_udp_port, until
+from fakes import SERVE_WAIT_S as WAIT_S
+from handplaced import GCS_ADDR, T0, acks, make_router
 
 from mavroute.client import RESULT_NAMES
 from mavroute.demo import MAVROUTE
@@ -136,14 +136,14 @@ def test_an_impossible_notice_is_answered_and_counted(target, state, expected):
 
 # --- over loopback, against a real serve ---------------------------------------------------
 
-def test_serve_applies_the_newest_notice_and_answers_older_and_impossible_ones():
+def test_serve_applies_the_newest_notice_and_answers_older_and_impossible_ones(start_serve):
     port = free_udp_port()
 
     async def body():
         uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}
         gcs = await FakeUAV(GCS, compid=190).connect(("127.0.0.1", port))
         other = await FakeUAV(GCS, compid=191).connect(("127.0.0.1", port))
-        serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100",
+        serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100",
                       "--flow", "1:5")
         try:
             await until(lambda: serve.find("listening on"), WAIT_S, "the service")
@@ -175,9 +175,9 @@ def test_serve_applies_the_newest_notice_and_answers_older_and_impossible_ones()
     asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
 
 
-def test_a_second_sim_run_against_one_serve_has_its_notices_applied():
+def test_a_second_sim_run_against_one_serve_has_its_notices_applied(start_serve):
     port = free_udp_port()
-    serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47.397742,8.545594,488.0",
+    serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47.397742,8.545594,488.0",
                   "--algorithm", "dijkstra")
     runs = []
     try:

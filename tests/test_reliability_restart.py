@@ -10,88 +10,32 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import re
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
-from fakes import GCS, KEY, LAYOUT, FakeUAV, keep_reporting, optimum, until
+from fakes import (
+    GCS,
+    KEY,
+    LAYOUT,
+    FakeUAV,
+    chains,
+    free_udp_port,
+    keep_reporting,
+    optimum,
+    until,
+)
+from fakes import SERVE_WAIT_S as WAIT_S
 
 from mavroute.link.events import ACCEPTED, DUPLICATE, AttackNotice, FlowRequest
 from mavroute.state import Q_INDEX_FILE, STATE_FILE
 
 pytestmark = pytest.mark.loopback
 
-WAIT_S = 20.0  # generous: python start-up on a loaded 2-core machine
 
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Serve:
-    """A ``mavroute serve`` subprocess whose stderr lines are collected in a thread."""
-
-    def __init__(self, *args: str):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "mavroute.cli", "serve", *args], stderr=subprocess.PIPE,
-            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stderr:
-            self.lines.append(line.rstrip("\n"))
-
-    def find(self, pattern: str):
-        """The first stderr line matching ``pattern`` (a regex), as a match, or None."""
-        for line in list(self.lines):
-            if m := re.search(pattern, line):
-                return m
-        return None
-
-    def last(self, pattern: str):
-        """The last stderr line matching ``pattern``, as a match, or None."""
-        for line in reversed(list(self.lines)):
-            if m := re.search(pattern, line):
-                return m
-        return None
-
-    def stop(self, sig=signal.SIGTERM) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            return self.proc.wait(timeout=WAIT_S)
-        finally:
-            self._reader.join(timeout=WAIT_S)
-
-    def text(self) -> str:
-        return "\n".join(self.lines)
-
-
-def chains(uavs, flows):
-    """The path each flow's pushed next hops describe (None when incomplete)."""
-    out = {}
-    for source, dest in flows:
-        path, node = [source], source
-        while node != dest and node is not None:
-            route = uavs[node].routes.get(dest) if node in uavs else None
-            node = route.next_hop if route is not None and route.next_hop else None
-            if node is not None:
-                path.append(node)
-        out[(source, dest)] = path if node == dest else None
-    return out
-
-
-def test_after_kill_9_a_restart_resumes_the_attacked_set_flows_q_and_routes(tmp_path):
+def test_after_kill_9_a_restart_resumes_the_attacked_set_flows_q_and_routes(start_serve, tmp_path):
     port = free_udp_port()
     state_dir = tmp_path / "state"
     command = ("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow", "1:5",
@@ -106,7 +50,7 @@ def test_after_kill_9_a_restart_resumes_the_attacked_set_flows_q_and_routes(tmp_
         attacked = set()
 
         reporter = asyncio.create_task(keep_reporting(uavs, attacked, stop))  # the attacked fall silent
-        first = Serve(*command)
+        first = start_serve(*command)
         try:
             await until(lambda: first.find("listening on"), WAIT_S, "the first service")
             gcs.send(FlowRequest(GCS, 190, 7, 4, 1))
@@ -132,7 +76,7 @@ def test_after_kill_9_a_restart_resumes_the_attacked_set_flows_q_and_routes(tmp_
         for uav in uavs.values():  # forget every pushed route: only new pushes count now
             uav.routes.clear()
         restarted_at = time.monotonic()
-        second = Serve(*command)
+        second = start_serve(*command)
         try:
             await until(lambda: second.find("state restored from"), WAIT_S, "the restore")
             restored = second.find(r"state restored from \S+: (\d+) flows?, attacked "
@@ -169,11 +113,11 @@ def test_after_kill_9_a_restart_resumes_the_attacked_set_flows_q_and_routes(tmp_
     assert "set aside as" not in second_log and "set aside 0" in second_log
 
 
-def test_serve_sets_a_corrupt_state_file_aside_and_starts_clean(tmp_path):
+def test_serve_sets_a_corrupt_state_file_aside_and_starts_clean(start_serve, tmp_path):
     state_dir = tmp_path / "state"
     state_dir.mkdir()
     (state_dir / STATE_FILE).write_bytes(b'{"format": "mavroute-state", "version": 1, "rout')
-    serve = Serve("--listen", "udpin:127.0.0.1:0", "--flow", "1:5", "--state-dir", str(state_dir),
+    serve = start_serve("--listen", "udpin:127.0.0.1:0", "--flow", "1:5", "--state-dir", str(state_dir),
                   "--status", "0.2")
     try:
         deadline = time.monotonic() + WAIT_S
@@ -194,7 +138,7 @@ def test_serve_sets_a_corrupt_state_file_aside_and_starts_clean(tmp_path):
     {"timestamp": 5, "streams": [[250, 190, 0, 2 ** 48]]},
     {"timestamp": 5, "streams": [[256, 190, 0, 7]]},
 ], ids=["own-timestamp-2^64", "stream-timestamp-2^48", "sysid-256"])
-def test_serve_sets_aside_a_state_with_signing_values_out_of_range_and_routes(tmp_path, signing):
+def test_serve_sets_aside_a_state_with_signing_values_out_of_range_and_routes(start_serve, tmp_path, signing):
     """A signing timestamp of 2**64 used to restore "fine": then every encode raised
     struct.error, the recompute task died silently and no message was ever sent."""
     state_dir = tmp_path / "state"
@@ -205,7 +149,7 @@ def test_serve_sets_aside_a_state_with_signing_values_out_of_range_and_routes(tm
     key_file = tmp_path / "key"
     key_file.write_bytes(KEY)
     port = free_udp_port()
-    serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow",
+    serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow",
                   "1:5", "--state-dir", str(state_dir), "--signing-key", str(key_file),
                   "--debounce", "0.05", "--status", "0.5")
 

@@ -11,8 +11,8 @@ import signal
 import subprocess
 import time
 
-from fakes import GCS, LAYOUT, FakeUAV, keep_reporting, until
-from test_reliability_restart import WAIT_S, Serve, chains, free_udp_port
+from fakes import GCS, LAYOUT, FakeUAV, chains, free_udp_port, keep_reporting, until
+from fakes import SERVE_WAIT_S as WAIT_S
 
 from mavroute.demo import MAVROUTE
 from mavroute.link.events import (
@@ -27,7 +27,7 @@ from mavroute.link.events import (
 ORIGIN = "47,8,100"  # tests/fakes.py's FRAME
 
 
-def test_a_spoofed_heartbeat_does_not_bring_back_a_uav_that_left_the_graph():
+def test_a_spoofed_heartbeat_does_not_bring_back_a_uav_that_left_the_graph(start_serve):
     port = free_udp_port()
 
     async def body():
@@ -35,7 +35,7 @@ def test_a_spoofed_heartbeat_does_not_bring_back_a_uav_that_left_the_graph():
         spoofer = await FakeUAV(3).connect(("127.0.0.1", port))
         stop, silent = asyncio.Event(), set()
         reporter = asyncio.create_task(keep_reporting(uavs, silent, stop))
-        serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
+        serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
                       "--node-timeout", "1.0", "--debounce", "0.05", "--refresh", "0.3")
         try:
             await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 3, 4, 5], WAIT_S, "1-3-4-5")
@@ -65,12 +65,12 @@ def test_a_spoofed_heartbeat_does_not_bring_back_a_uav_that_left_the_graph():
     asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
 
 
-def test_a_second_swarm_on_new_ports_is_told_why_it_is_dropped_and_notices_do_not_conflict():
+def test_a_second_swarm_on_new_ports_is_told_why_it_is_dropped_and_notices_do_not_conflict(start_serve):
     port = free_udp_port()
 
     async def body():
         uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}
-        serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
+        serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
                       "--node-timeout", "3.0")
         try:
             await until(lambda: serve.find("listening on"), WAIT_S, "the service")
@@ -121,7 +121,7 @@ def route_tables(uavs):
     return tables
 
 
-def test_a_service_restarted_without_state_pushes_versions_above_its_previous_run():
+def test_a_service_restarted_without_state_pushes_versions_above_its_previous_run(start_serve):
     from sim.routes import follow_tables
 
     port = free_udp_port()
@@ -136,7 +136,7 @@ def test_a_service_restarted_without_state_pushes_versions_above_its_previous_ru
         stop = asyncio.Event()
         reporter = asyncio.create_task(keep_reporting(uavs, set(), stop))
         gcs = await FakeUAV(GCS, compid=190).connect(("127.0.0.1", port))
-        first = Serve(*command)
+        first = start_serve(*command)
         try:
             await until(lambda: path() == [1, 3, 4, 5], WAIT_S, "1-3-4-5")
             gcs.send(AttackNotice(GCS, 190, 0, 1, 3, 1))  # a recompute round 3 ...
@@ -147,7 +147,7 @@ def test_a_service_restarted_without_state_pushes_versions_above_its_previous_ru
             assert first.stop(signal.SIGKILL) == -signal.SIGKILL
         last_first = max(u.route_version for uav in uavs.values() for u in uav.updates())
         seen_first = {sysid: len(uav.updates()) for sysid, uav in uavs.items()}
-        second = Serve(*command)  # no --state-dir: it knows nothing of the first run
+        second = start_serve(*command)  # no --state-dir: it knows nothing of the first run
         try:
             await until(lambda: second.find("listening on"), WAIT_S, "the second service")
             await until(lambda: second.find(r"route v\d+ links changed.* 1-3-4-5"), WAIT_S,
@@ -176,7 +176,7 @@ def test_a_service_restarted_without_state_pushes_versions_above_its_previous_ru
     asyncio.run(asyncio.wait_for(main(), 8 * WAIT_S))
 
 
-def test_entries_on_no_route_are_withdrawn_after_a_restore_and_a_removed_flow():
+def test_entries_on_no_route_are_withdrawn_after_a_restore_and_a_removed_flow(start_serve):
     port = free_udp_port()
 
     async def body():
@@ -184,7 +184,7 @@ def test_entries_on_no_route_are_withdrawn_after_a_restore_and_a_removed_flow():
         gcs = await FakeUAV(GCS, compid=190).connect(("127.0.0.1", port))
         stop = asyncio.Event()
         reporter = asyncio.create_task(keep_reporting(uavs, set(), stop))
-        serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
+        serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
                       "--debounce", "0.05", "--refresh", "0.5", "--algorithm", "dijkstra")
 
         def hop(sysid, destination):  # what a UAV keeping the newest version forwards to
@@ -218,7 +218,7 @@ def test_entries_on_no_route_are_withdrawn_after_a_restore_and_a_removed_flow():
     asyncio.run(asyncio.wait_for(body(), 6 * WAIT_S))
 
 
-def test_a_congested_relay_is_routed_around_without_any_link_change():
+def test_a_congested_relay_is_routed_around_without_any_link_change(start_serve):
     port = free_udp_port()
 
     async def body():
@@ -233,7 +233,7 @@ def test_a_congested_relay_is_routed_around_without_any_link_change():
 
         stop = asyncio.Event()
         reporter = asyncio.create_task(reporting())
-        serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
+        serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
                       "--algorithm", "dijkstra")
         try:
             await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 3, 4, 5], WAIT_S, "1-3-4-5")

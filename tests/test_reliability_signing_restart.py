@@ -14,8 +14,8 @@ import json
 import signal
 
 import pytest
-from fakes import FRAME, GCS, KEY, FakeUAV, until
-from test_reliability_restart import WAIT_S, Serve, free_udp_port
+from fakes import FRAME, GCS, KEY, FakeUAV, free_udp_port, until
+from fakes import SERVE_WAIT_S as WAIT_S
 
 from mavroute.link.events import FlowRequest, PositionReport
 from mavroute.state import STATE_FILE
@@ -29,7 +29,7 @@ def saved_streams(state_dir) -> list:
         return []
 
 
-def test_a_packet_captured_after_the_last_save_is_refused_after_kill_9(tmp_path):
+def test_a_packet_captured_after_the_last_save_is_refused_after_kill_9(start_serve, tmp_path):
     port = free_udp_port()
     key_file = tmp_path / "swarm.key"
     key_file.write_bytes(KEY)
@@ -45,7 +45,7 @@ def test_a_packet_captured_after_the_last_save_is_refused_after_kill_9(tmp_path)
     async def body():
         uav8 = await FakeUAV(8, KEY).connect(("127.0.0.1", port))
         gcs = await FakeUAV(GCS, KEY, compid=190).connect(("127.0.0.1", port))
-        first = Serve(*command)
+        first = start_serve(*command)
         try:
             await until(lambda: first.last("listening on"), WAIT_S, "the first service")
             uav8.send(fix(uav8))
@@ -62,7 +62,7 @@ def test_a_packet_captured_after_the_last_save_is_refused_after_kill_9(tmp_path)
         finally:
             assert first.stop(signal.SIGKILL) == -signal.SIGKILL
 
-        second = Serve(*command)
+        second = start_serve(*command)
         attacker = await FakeUAV(66).connect(("127.0.0.1", port))
         try:
             await until(lambda: second.last("state restored from"), WAIT_S, "the restore")

@@ -8,13 +8,12 @@ import time
 from pathlib import Path
 
 import pytest
+from fakes import FRAME, LAYOUT, QUEUES, optimum
 
 from mavroute import cli
-from mavroute.geo import LocalFrame
 from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport
 from mavroute.link.tlog import TlogWriter
-from mavroute.optimum import optimal_route
 from mavroute.replay import replay
 from mavroute.sendlog import send_log
 from mavroute.service import RoutingService, ServiceConfig
@@ -25,19 +24,7 @@ REAL_LOG = Path(__file__).resolve().parents[2] / "shared" / "data" / "tlogs" / \
 needs_real_log = pytest.mark.skipif(not REAL_LOG.exists(),
                                     reason=f"real ArduPilot log not found at {REAL_LOG}")
 
-FRAME = LocalFrame(47.0, 8.0, 100.0)
-LAYOUT = {1: (0, 0, 100), 2: (300, 200, 100), 3: (300, -200, 100), 4: (600, 0, 100),
-          5: (900, 0, 100), 6: (0, 400, 100), 7: (300, 600, 100)}
-QUEUES = {1: 3, 2: 5, 3: 1, 4: 3, 5: 3, 6: 3, 7: 3}
 T0_US = 1_700_000_000_000_000
-
-
-def optimum(s, d, attacked=()):
-    ids = list(LAYOUT)
-    topo = build_topology(ids, list(LAYOUT.values()), [QUEUES[i] for i in ids],
-                          attacked=attacked)
-    route = optimal_route(topo.delay_s, topo.index(s), topo.index(d))
-    return None if route.path is None else topo.node_ids(route.path)
 
 
 def write_log(path, seconds=2.0, rate_hz=5, attack_at_s=None, flow=None):

@@ -14,8 +14,8 @@ import subprocess
 import sys
 
 import pytest
-from fakes import FRAME, LAYOUT, until
-from test_reliability_restart import WAIT_S, Serve, free_udp_port
+from fakes import FRAME, LAYOUT, free_udp_port, until
+from fakes import SERVE_WAIT_S as WAIT_S
 
 from mavroute.link.codec import Codec
 from mavroute.link.events import Heartbeat, PositionReport
@@ -47,11 +47,11 @@ def replay_to(*args, timeout=WAIT_S * 6):
 
 
 @pytest.mark.loopback
-def test_replay_to_a_real_serve_delivers_every_datagram_of_a_bursty_log(tmp_path):
+def test_replay_to_a_real_serve_delivers_every_datagram_of_a_bursty_log(start_serve, tmp_path):
     log = tmp_path / "bursty.tlog"
     n = bursty_log(log)
     port = free_udp_port()
-    serve = Serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100",
+    serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100",
                   "--flow", "1:5", "--flow", "7:4", "--status", "0.25")
 
     async def received():
