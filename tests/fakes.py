@@ -202,6 +202,13 @@ SERVE_WAIT_S = 20.0
 LISTEN_ANY = ("--listen", "udpin:127.0.0.1:0")
 
 
+def free_tcp_port() -> int:
+    """A loopback TCP port free now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def free_udp_port() -> int:
     """A loopback UDP port free now (for a service started twice on the same one)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

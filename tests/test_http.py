@@ -12,7 +12,7 @@ import urllib.request
 
 import pytest
 
-from fakes import GCS, LAYOUT, Harness, optimum, run, until
+from fakes import GCS, LAYOUT, Harness, free_tcp_port, optimum, run, until
 from mavroute.cli import main
 from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.control.view import RecomputeLog, render_metrics, state_view
@@ -177,12 +177,6 @@ def test_metrics_render_without_a_service():
     text = render_metrics(Engine(), now=0.0)
     assert "mavroute_datagrams_in_total 0" in text
     assert 'mavroute_recompute_seconds_bucket{le="+Inf"} 0' in text
-
-
-def free_tcp_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_serve_http_port_in_use_is_exit_2():

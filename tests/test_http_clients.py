@@ -12,8 +12,8 @@ import socket
 import time
 
 import pytest
-from test_http import free_tcp_port
-from test_reliability_restart import WAIT_S, Serve, free_udp_port
+from fakes import SERVE_WAIT_S as WAIT_S
+from fakes import Serve, free_tcp_port, free_udp_port
 
 from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.http import HttpServer

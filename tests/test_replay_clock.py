@@ -16,8 +16,8 @@ import sys
 import time
 
 import pytest
-from fakes import FRAME, LAYOUT, QUEUES, until
-from test_reliability_restart import WAIT_S, Serve, free_udp_port
+from fakes import FRAME, LAYOUT, QUEUES, Serve, free_udp_port, until
+from fakes import SERVE_WAIT_S as WAIT_S
 
 from mavroute.control.engine import ServiceConfig
 from mavroute.link.codec import Codec
