@@ -404,10 +404,12 @@ def format_status(state: dict, where: str = "") -> str:
     lines.append(f"attacked: {', '.join(map(str, attacked)) or 'none'}")
     drops = state.get("drops", {})
     lines.append("drops: " + (", ".join(f"{k} {v}" for k, v in sorted(drops.items())) or "none"))
+    from .link.events import NOTICE_RESULTS
+
     counters = state.get("counters", {})
     shown = [k for k in ("datagrams_in", "decoded", "messages_out", "recomputes",
-                         "notices_accepted", "notices_duplicate", "notices_rejected",
-                         "notices_unknown", "flows_refused", "timeouts") if counters.get(k)]
+                         *(f"notices_{r}" for r in NOTICE_RESULTS), "flows_refused",
+                         "timeouts") if counters.get(k)]
     if shown:
         lines.append("counters: " + ", ".join(f"{k} {counters[k]}" for k in shown))
     recomputes = state.get("recomputes", [])

@@ -73,7 +73,7 @@ from .control.engine import (
 from .control.outgoing import Outgoing
 from .control.recompute import OverBudget, RecomputeJob
 from .http import HttpServer
-from .link.events import ACCEPTED, DUPLICATE, AttackAck
+from .link.events import ACCEPTED, DUPLICATE, NOTICE_RESULTS, AttackAck
 from .link.tlog import TlogWriter
 from .link.wire import frame_length
 from .link.transport import UdpEndpoint, open_udp
@@ -406,15 +406,12 @@ class RoutingService:
         conflicts = ", ".join(f"{s} from {a}" for s, a in sorted(nodes.address_conflicts.items()))
         prepared = (f" ({c['recoveries_from_prepared']} from recoveries prepared before the "
                     f"notice)" if c["recoveries_from_prepared"] else "")
+        notices = " ".join(f"{r} {c['notices_' + r]}" for r in NOTICE_RESULTS)
         line = (f"status: {plural(len(live), 'uav')} live, {len(nodes.attacked)} attacked, "
                 f"{plural(len(router.flows), 'flow')}, route v{router.route_version}, "
                 f"{plural(c['recomputes'], 'recompute')}{prepared} | rx "
                 f"{plural(own['datagrams_in'], 'datagram')}, tx "
-                f"{plural(own['messages_out'], 'message')} | notices accepted "
-                f"{c['notices_accepted']} duplicate {c['notices_duplicate']} rejected "
-                f"{c['notices_rejected']} unknown {c['notices_unknown']} replayed "
-                f"{c['notices_replayed']} superseded {c['notices_superseded']} impossible "
-                f"{c['notices_impossible']} | flows refused "
+                f"{plural(own['messages_out'], 'message')} | notices {notices} | flows refused "
                 f"{c['flows_refused']} | drops: {drops} | duplicate addresses: "
                 f"{conflicts or 'none'} | errors {own['handler_errors']}")
         if self.config.tlog_path is not None:

@@ -243,3 +243,23 @@ def test_format_status_shows_tables_attacks_and_drops():
     assert "to 5: 1->2, 2->4, 4->5, 6->none" in text
     assert "attacked: 3" in text and "drops: bad_crc 2" in text
     assert "v4 attack on 3 (3.0 ms)" in text
+
+
+def test_metrics_and_the_status_line_list_the_same_notice_results():
+    from mavroute.link.events import NOTICE_RESULTS
+    from mavroute.service import RoutingService
+
+    service = RoutingService(ServiceConfig(status_s=0))
+    for n, result in enumerate(NOTICE_RESULTS, start=1):
+        service.router.counters[f"notices_{result}"] = n
+    metrics = dict(re.findall(r'^mavroute_notices_total\{result="(\w+)"\} (\d+)$',
+                              render_metrics(service.engine, now=0.0), re.M))
+    notices = re.search(r"\| notices ((?:\w+ \d+ ?)+) \|", service.status_line()).group(1)
+    status = dict(zip(notices.split()[::2], notices.split()[1::2]))
+    assert list(metrics) == list(status) == list(NOTICE_RESULTS)
+    assert metrics == status == {r: str(n) for n, r in enumerate(NOTICE_RESULTS, start=1)}
+    assert {"superseded", "impossible"} <= set(metrics)
+    shown = format_status({"route_version": 1, "nodes": [], "attacked": [], "flows": [],
+                           "next_hops": {}, "drops": {}, "recomputes": [],
+                           "counters": {f"notices_{r}": 1 for r in NOTICE_RESULTS}})
+    assert all(f"notices_{r} 1" in shown for r in NOTICE_RESULTS)

@@ -21,6 +21,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from ..link.events import NOTICE_RESULTS
 from ..topology import distance_matrix_m, geometric_links
 
 RECOMPUTE_BUCKETS_S: tuple[float, ...] = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25,
@@ -28,8 +29,6 @@ RECOMPUTE_BUCKETS_S: tuple[float, ...] = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.0
 """Upper bounds of the ``mavroute_recompute_seconds`` histogram's buckets (``+Inf`` added)."""
 RECENT_RECOMPUTES = 10
 """Recomputes listed in a state view, newest first."""
-NOTICE_RESULTS = ("accepted", "duplicate", "rejected", "unknown", "replayed")
-"""Suffixes of the router's ``notices_*`` counters: the ``result`` label of the metric."""
 
 
 class RecomputeLog:
@@ -263,7 +262,7 @@ def render_metrics(engine, now: float) -> str:
             "Frames and events dropped, by reason.",
             [(_labels(reason=k), v) for k, v in sorted(drops.items())])
     _family(lines, "mavroute_notices_total", "counter",
-            "ROUTE_ATTACK_NOTICE messages, by the result they were answered with.",
+            "ROUTE_ATTACK_NOTICE messages by what became of them (link.events.NOTICE_RESULTS).",
             [(_labels(result=r), rc[f"notices_{r}"]) for r in NOTICE_RESULTS])
     _family(lines, "mavroute_recomputes_total", "counter", "Route recomputes installed.",
             [("", rc["recomputes"])])

@@ -39,6 +39,15 @@ DUPLICATE = 1
 REJECTED = 2  #: unsigned or bad signature while signing is required
 UNKNOWN_SYSTEM = 3
 
+NOTICE_RESULTS = ("accepted", "duplicate", "rejected", "unknown", "replayed", "superseded",
+                  "impossible")
+"""What became of a ROUTE_ATTACK_NOTICE, in the order every report lists them: the router's
+counter ``notices_<result>``, the ``result`` label of ``/metrics``, the status line and
+``mavroute status``. The first four are the ACK's results; ``replayed`` was dropped
+unanswered (an old signature timestamp), ``superseded`` was answered DUPLICATE but not
+applied (older than the newest notice about its UAV), and ``impossible`` (a value out of
+range) is counted under the result it was answered with too."""
+
 # ROUTE_ATTACK_NOTICE.state (enum MAVROUTE_ATTACK_STATE).
 STATE_RESTORED = 0
 STATE_ATTACKED = 1
