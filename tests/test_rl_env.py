@@ -19,7 +19,7 @@ from mavroute.delay import path_delay_s  # noqa: E402
 from mavroute.importance import attack_targets  # noqa: E402
 from mavroute.optimum import optimal_route  # noqa: E402
 from mavroute.rl import PAPER, TUNED, RoutingEnv, learn_route  # noqa: E402
-from mavroute.rl.env import ENV_ID, greedy_rollout, train_tabular  # noqa: E402
+from mavroute.rl.env import ENV_ID, greedy_geographic, greedy_rollout, train_tabular  # noqa: E402
 from mavroute.rl.mdp import RoutingMDP, initial_q  # noqa: E402
 
 
@@ -117,8 +117,39 @@ def test_observation_is_the_holders_neighbourhood_padded_to_the_largest_degree()
     np.testing.assert_allclose(obs["queue_packets"][:k], topo.queue_packets[nb])
     np.testing.assert_allclose(obs["to_destination_m"][:k], topo.distance_m[nb, 17], rtol=1e-6)
     assert not obs["distance_m"][k:].any() and not obs["queue_packets"][k:].any()
-    assert info["action_mask"].tolist() == [True] * k + [False] * (env.max_degree - k)
+    assert info["action_mask"].tolist() == [1] * k + [0] * (env.max_degree - k)
     assert np.array_equal(env.action_masks(), info["action_mask"])
+
+
+def test_the_mask_is_int8_so_that_discrete_sample_takes_it_and_draws_only_live_slots():
+    env = RoutingEnv(swarm(20, seed=4), flow=(0, 19))
+    _, info = env.reset(seed=0)
+    mask = env.action_masks()
+    assert mask.dtype == np.int8 and info["action_mask"].dtype == np.int8
+    env.action_space.seed(0)
+    draws = {int(env.action_space.sample(mask=mask)) for _ in range(200)}
+    assert draws == set(np.flatnonzero(mask).tolist())
+
+
+def test_action_masks_before_reset_is_all_zero_and_step_before_reset_is_a_clear_error():
+    env = RoutingEnv(swarm(20, seed=4), flow=(0, 19))
+    mask = env.action_masks()
+    assert mask.dtype == np.int8 and mask.shape == (env.max_degree,) and not mask.any()
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(0)
+    _, info = env.reset(seed=0)
+    assert info["action_mask"].any()
+
+
+def test_greedy_geographic_sends_to_the_live_neighbour_nearest_the_destination():
+    topo = swarm(30, seed=1)
+    env = RoutingEnv(topo, flow=(0, 17))
+    obs, info = env.reset(seed=0)
+    a = greedy_geographic(obs, info["action_mask"])
+    live = np.flatnonzero(info["action_mask"])
+    nearest = min(live, key=lambda k: (topo.distance_m[obs["neighbours"][k], 17], k))
+    assert a == nearest
+    assert greedy_geographic(obs, np.zeros_like(info["action_mask"])) == -1
 
 
 class NoDelayMatrix:
@@ -179,7 +210,7 @@ def test_the_paper_reward_makes_the_hop_into_the_destination_free():
 def test_an_invalid_action_takes_no_hop_and_costs_the_invalid_action_reward():
     env = RoutingEnv(swarm(20, seed=4), flow=(0, 19), invalid_action_reward=-5.0)
     obs, info = env.reset(seed=0)
-    dead = int(np.flatnonzero(~info["action_mask"])[0])
+    dead = int(np.flatnonzero(info["action_mask"] == 0)[0])
     obs2, r, terminated, truncated, info2 = env.step(dead)
     assert r == -5.0 and int(obs2["current"]) == 0 and info2["path"] == [0]
     assert not terminated and not truncated
@@ -188,7 +219,7 @@ def test_an_invalid_action_takes_no_hop_and_costs_the_invalid_action_reward():
 def test_an_episode_is_truncated_at_the_step_bound():
     env = RoutingEnv(swarm(20, seed=4), flow=(0, 19), max_steps=3, invalid_action_reward=-1.0)
     _, info = env.reset(seed=0)
-    dead = int(np.flatnonzero(~info["action_mask"])[0])
+    dead = int(np.flatnonzero(info["action_mask"] == 0)[0])
     flags = [env.step(dead)[2:4] for _ in range(3)]
     assert flags == [(False, False), (False, False), (False, True)]
 
@@ -381,10 +412,11 @@ def test_train_tabular_refuses_what_it_does_not_implement():
 
 @pytest.mark.slow
 def test_the_maskable_ppo_example_learns_to_route_on_a_small_swarm():
-    """docs/examples/maskable_ppo.py with its defaults (10 UAVs, 20,000 steps, seed 0): the
-    greedy masked policy delivers nearly every held-out flow close to Dijkstra's delay. Runs
-    only with the `examples` extra (stable-baselines3, sb3-contrib, torch), never a core or
-    test dependency."""
+    """docs/examples/maskable_ppo.py with its defaults (10 UAVs, 20,000 steps, seed 0): on
+    the training swarm the greedy masked policy delivers nearly every flow close to
+    Dijkstra's delay, and the table holds it and greedy geographic forwarding on 5 unseen
+    swarms. Runs only with the `examples` extra (stable-baselines3, sb3-contrib, torch), never
+    a core or test dependency."""
     pytest.importorskip("sb3_contrib", reason="the `examples` extra is not installed")
     import importlib.util
     from pathlib import Path
@@ -394,5 +426,9 @@ def test_the_maskable_ppo_example_learns_to_route_on_a_small_swarm():
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
     result = example.main([])
-    assert result["flows"] == 100 and result["delivered"] >= 90
-    assert 1.0 <= result["median delay / Dijkstra"] <= 1.2
+    assert set(result) == {(policy, where) for policy in ("MaskablePPO", "greedy geographic")
+                           for where in ("training swarm", "5 unseen swarms")}
+    trained = result[("MaskablePPO", "training swarm")]
+    assert trained["flows"] == 100 and trained["delivered"] >= 90
+    assert 1.0 <= trained["median delay / Dijkstra"] <= 1.2
+    assert result[("greedy geographic", "5 unseen swarms")]["flows"] == 500

@@ -18,8 +18,11 @@ Spaces
 ``action_space`` is ``Discrete(max_degree)``: action k is "send to the holder's k-th neighbour",
 neighbours sorted by index, padded to the largest degree of the swarm. Which slots are live
 links right now is ``info["action_mask"]`` and :meth:`RoutingEnv.action_masks` (the
-sb3-contrib convention for maskable agents). An action on a dead or padding slot takes no hop:
-the packet stays, the step costs ``invalid_action_reward`` and counts toward the step bound.
+sb3-contrib convention for maskable agents): an ``int8`` array, 1 on a live slot, the dtype
+``Discrete.sample(mask=...)`` takes, so ``env.action_space.sample(mask=env.action_masks())``
+draws a live action (before the first ``reset()`` every slot is 0: there is no packet yet).
+An action on a dead or padding slot takes no hop: the packet stays, the step costs
+``invalid_action_reward`` and counts toward the step bound.
 
 ``observation_space`` is a :class:`gymnasium.spaces.Dict`, chosen over one flat Box because its
 parts are of different kinds: the holder and the destination are categorical
@@ -235,7 +238,11 @@ class RoutingEnv(gym.Env):
         return self._observation(), self._info(**info_extra)
 
     def step(self, action):
-        """Send the packet to neighbour slot ``action``; reward only for the hop taken."""
+        """Send the packet to neighbour slot ``action``; reward only for the hop taken.
+
+        Raises RuntimeError before the first :meth:`reset` (there is no packet to send)."""
+        if self._episode < 0:
+            raise RuntimeError("call reset() before step(): there is no packet yet")
         action = int(action)
         mask = self.action_masks()
         self._steps += 1
@@ -265,8 +272,12 @@ class RoutingEnv(gym.Env):
                 self._info(hop_delay_s=hop_delay, lost=lost, stranded=stranded, **info_extra))
 
     def action_masks(self) -> np.ndarray:
-        """Which action slots are live links of the holder now (bool, ``max_degree``)."""
-        mask = np.zeros(self.max_degree, dtype=bool)
+        """Which action slots are live links of the holder now: ``int8`` of length
+        ``max_degree``, 1 on a live slot (the dtype of ``Discrete.sample(mask=...)``); all 0
+        before the first :meth:`reset`."""
+        mask = np.zeros(self.max_degree, dtype=np.int8)
+        if self._episode < 0:
+            return mask
         nb = self._neighbours[self._holder]
         mask[:nb.size] = self._alive[nb] & self._alive[self._holder]
         return mask
@@ -357,10 +368,12 @@ register()
 
 
 def slot_row(q_values: np.ndarray, obs: dict, mask: np.ndarray) -> np.ndarray:
-    """Q(current, .) over the action slots: the neighbour's value on a live slot, else -inf."""
-    row = np.full(mask.size, -np.inf)
+    """Q(current, .) over the action slots: the neighbour's value on a live slot (``mask``
+    nonzero), else -inf."""
+    live = np.asarray(mask, dtype=bool)
+    row = np.full(live.size, -np.inf)
     nb = obs["neighbours"]
-    row[mask] = q_values[int(obs["current"]), nb[mask]]
+    row[live] = q_values[int(obs["current"]), nb[live]]
     return row
 
 
@@ -435,6 +448,23 @@ def train_tabular(env: gym.Env, algorithm: str = "sarsa-lambda",
     return q_values
 
 
+def greedy_geographic(obs: dict, mask: np.ndarray) -> int:
+    """Greedy geographic forwarding, a rule with no parameters: the live slot whose neighbour
+    is nearest the destination (the destination itself when it is a neighbour; lowest slot
+    on ties), or -1 when no slot is live. It reads only what the environment shows the
+    holder, so it is the baseline for an agent on the same observations.
+
+    >>> greedy_geographic({"to_destination_m": np.array([300.0, 120.0, 0.0])},
+    ...                   np.array([1, 1, 0], dtype=np.int8))
+    1
+    """
+    live = np.asarray(mask, dtype=bool)
+    if not live.any():
+        return -1
+    to_destination = np.where(live, obs["to_destination_m"], np.inf)
+    return int(to_destination.argmin())
+
+
 def greedy_rollout(env: gym.Env, q_values: np.ndarray, options: dict | None = None
                    ) -> list[int] | None:
     """The loop-free greedy path of ``q_values`` walked through ``env`` (one episode, no
@@ -443,7 +473,7 @@ def greedy_rollout(env: gym.Env, q_values: np.ndarray, options: dict | None = No
     obs, info = env.reset(options=options)
     visited = {int(obs["current"])}
     while True:
-        mask = info["action_mask"] & ~np.isin(obs["neighbours"], list(visited))
+        mask = info["action_mask"].astype(bool) & ~np.isin(obs["neighbours"], list(visited))
         row = slot_row(q_values, obs, mask)
         a = int(row.argmax())
         if row[a] == -np.inf:
