@@ -22,7 +22,7 @@ from mavroute.control.prepared import (
     PreparedRecoveries,
     cost_key,
     job_key,
-    link_key,
+    warm_key,
     within_band,
 )
 from mavroute.control.view import render_metrics
@@ -99,6 +99,12 @@ def move_out_of_range(router, now):
     router.receive(position(6, (-200, 450, 100)), addr(6), now)  # 6 loses its link to 2
 
 
+def cut_the_prepared_path(router, now):
+    # 2 loses its link to 4: 1-2-4-5, the recovery from an attack on 3, is cut (and 4 has
+    # no other way in without 3: 1->5 is unreachable)
+    router.receive(position(2, (-50, 300, 100)), addr(2), now)
+
+
 def second_attack(router, now):
     attack(router, 2, seq=2, now=now)
 
@@ -107,8 +113,8 @@ def new_flow(router, now):
     router.receive(FlowRequest(GCS, 190, 6, 5, 1), GCS_ADDR, now)
 
 
-@pytest.mark.parametrize("change", [move_out_of_range, second_attack, new_flow])
-def test_a_prepared_recovery_is_not_used_once_the_structure_of_its_job_changed(change):
+@pytest.mark.parametrize("change", [cut_the_prepared_path, second_attack, new_flow])
+def test_a_prepared_recovery_is_not_used_once_its_structure_or_its_path_changed(change):
     router = make_router(flows=FLOWS)
     router.recompute_now(T0)
     assert len(prepare_all(router)) == 3
@@ -117,9 +123,32 @@ def test_a_prepared_recovery_is_not_used_once_the_structure_of_its_job_changed(c
     attack(router, 3, now=now)
     router.recompute_now(now)
     assert router.counters["recoveries_from_prepared"] == 0
-    # only the link set is checked once the rest of the structure matched
-    assert router.counters["recoveries_prepared_refused"] == int(change is move_out_of_range)
-    assert router.flows[(1, 5)].path == optimum(1, 5, attacked=sorted(router.nodes.attacked))[0]
+    # the links are checked by re-pricing once the structure matched
+    assert router.counters["recoveries_prepared_refused"] == int(change is cut_the_prepared_path)
+    layout = {**LAYOUT, 2: (-50, 300, 100)} if change is cut_the_prepared_path else LAYOUT
+    assert router.flows[(1, 5)].path == optimum(1, 5, layout=layout,
+                                                attacked=sorted(router.nodes.attacked))[0]
+    if change is cut_the_prepared_path:
+        assert router.flows[(1, 5)].path is None
+
+
+def test_a_link_change_off_the_prepared_path_keeps_the_prepared_recovery():
+    """With GPS noise the links at the edge of the range come and go; one that no prepared
+    path uses leaves the prepared recovery usable, priced on the links of now."""
+    router = make_router(flows=FLOWS)
+    router.recompute_now(T0)
+    assert len(prepare_all(router)) == 3
+    now = T0 + 0.5
+    move_out_of_range(router, now)
+    attack(router, 3, now=now)
+    router.recompute_now(now)
+    assert router.counters["recoveries_from_prepared"] == 1
+    assert router.counters["recoveries_prepared_refused"] == 0
+    layout = {**LAYOUT, 6: (-200, 450, 100)}
+    path, best_s = optimum(1, 5, layout=layout, attacked=[3])
+    assert router.flows[(1, 5)].path == path
+    flow = next(f for f in router.reports[-1].flows if (f.source, f.destination) == (1, 5))
+    assert flow.optimal_delay_s == pytest.approx(best_s, rel=1e-6)
 
 
 def test_a_move_that_changes_no_link_keeps_the_prepared_recovery_repriced():
@@ -224,15 +253,26 @@ def test_after_a_queue_change_the_relays_are_prepared_again_on_the_new_queues():
     assert router.reports[-1].prepared_exact
 
 
-def test_a_result_prepared_before_an_install_is_dropped():
+def test_a_result_prepared_before_another_install_is_kept_and_repriced_when_used():
+    """A job installed while the preparation ran (here a new flow's to the same destination)
+    replaces the Q-table: the result is kept, and used on a later notice re-priced (not exact:
+    another warm start)."""
     router = make_router(flows=FLOWS)
     router.recompute_now(T0)
     job = router.next_preparation(T0)
+    assert job.reason == "attack on 2"
     result = job.run()
-    attack(router, 2, now=T0)
+    router.receive(FlowRequest(GCS, 190, 5, 4, 1), GCS_ADDR, T0)  # a new Q-table for 4
     router.recompute_now(T0)  # a new route version while the preparation ran
-    assert not router.keep_prepared(job, result, T0)
-    assert len(router.prepared) == 0
+    assert router.flows[(5, 4)].path == [5, 4]
+    assert router.keep_prepared(job, result, T0) and len(router.prepared) == 1
+    now = T0 + 0.1
+    attack(router, 2, now=now)
+    router.recompute_now(now)
+    report = router.reports[-1]
+    assert router.counters["recoveries_from_prepared"] == 1 and not report.prepared_exact
+    assert router.flows[(7, 4)].path == optimum(7, 4, attacked=[2])[0]
+    assert len(router.prepared) == 0  # a recovery from an attack drops every result
 
 
 @pytest.mark.parametrize("config", [{"prepared_recoveries": 0}, {"learning": "online"},
@@ -252,23 +292,21 @@ def test_the_keys_are_equal_for_an_equal_job_and_differ_with_any_input():
     again = router.next_preparation(T0)
     assert first is not again and first.reason == again.reason == "attack on 2"
     assert job_key(first) == job_key(again) and cost_key(first.inputs, first.measured) == cost_key(again.inputs, again.measured)
-    assert link_key(first.inputs) == link_key(again.inputs)
+    assert warm_key(first) == warm_key(again)
     inputs = again.inputs
     queues = dataclasses.replace(again, inputs=dataclasses.replace(
         inputs, queue_packets=inputs.queue_packets + 1))
     assert job_key(queues) == job_key(again) and cost_key(queues.inputs, queues.measured) != \
         cost_key(again.inputs, again.measured)
-    # positions are no part of the structure; the links among them are
-    moved = dataclasses.replace(inputs, key=(-1, inputs.key[1]), geometry=None,
-                                positions_m=inputs.positions_m + 1.0)
-    assert job_key(dataclasses.replace(again, inputs=moved)) == job_key(again)
-    assert link_key(moved) == link_key(inputs)
+    # positions (and so links) are no part of the structure: re-pricing judges them
     far = inputs.positions_m.copy()
     far[0] += 5000.0  # the first live UAV out of everyone's range
-    assert link_key(dataclasses.replace(inputs, geometry=None, positions_m=far)) != \
-        link_key(inputs)
+    moved = dataclasses.replace(inputs, key=(-1, inputs.key[1]), geometry=None, positions_m=far)
+    assert job_key(dataclasses.replace(again, inputs=moved)) == job_key(again)
+    # nor the warm start: it only decides whether a match is exact
+    rewarmed = dataclasses.replace(again, warm={d: copy.deepcopy(q) for d, q in again.warm.items()})
+    assert job_key(rewarmed) == job_key(again) and warm_key(rewarmed) != warm_key(again)
     changed = [
-        dataclasses.replace(again, warm={d: copy.deepcopy(q) for d, q in again.warm.items()}),
         dataclasses.replace(again, inputs=dataclasses.replace(inputs, attacked_slots=(1, 2))),
         dataclasses.replace(again, reason="attack on 2,3"),
         dataclasses.replace(again, full=not again.full),
@@ -277,21 +315,25 @@ def test_the_keys_are_equal_for_an_equal_job_and_differ_with_any_input():
     assert all(job_key(job) != job_key(again) for job in changed)
 
 
-def test_the_store_tries_each_relay_once_per_round_and_drops_an_old_basis():
+def test_the_store_tries_each_relay_once_per_round_and_keeps_results_across_bases():
     router = make_router(flows=FLOWS)
     router.recompute_now(T0)
     job = router.next_preparation(T0)
     store = PreparedRecoveries(limit=2, round_s=0.25)
-    basis, other = (1, 0), (2, 0)
+    basis, other = (1,), (2,)
     costs, moved = ("q", None), ("q2", None)
     assert [store.next_target(basis, [3, 2, 9], costs, T0) for _ in range(3)] == [3, 2, None]
-    assert store.keep(job, job.run(), basis, T0) and len(store) == 1
+    assert store.keep(job, job.run(), T0) and len(store) == 1
     assert store.round_s == 0.25
     assert store.next_target(basis, [3, 2], costs, T0 + 0.9) is None  # same costs: no round
     assert store.next_target(basis, [3, 2], moved, T0 + 0.2) is None  # a round is 0.25 s
     assert store.next_target(basis, [3, 2], moved, T0 + 0.25) == 3 and len(store) == 1
-    assert not store.keep(job, job.run(), other, T0)  # built on another basis: dropped
-    assert store.next_target(other, [3, 2], moved, T0) == 3 and len(store) == 0
+    assert store.next_target(basis, [3, 2], moved, T0 + 0.25) == 2
+    # a new basis starts a new round too, once the round is old enough; results stay
+    assert store.next_target(other, [3, 2], moved, T0 + 0.3) is None
+    assert store.next_target(other, [3, 2], moved, T0 + 0.5) == 3 and len(store) == 1
+    assert store.keep(job, job.run(), T0 + 0.5) and len(store) == 1  # replaces its own
+    assert not PreparedRecoveries(limit=0).keep(job, job.run(), T0)
 
 
 def test_the_service_prepares_in_its_worker_and_recovers_from_the_prepared_result():
@@ -362,7 +404,9 @@ def test_a_real_service_never_installs_a_prepared_path_that_a_queue_change_made_
     5 follows at once. The recovery installed is the one that is optimal on the queues the
     service has (1-2-6-9, not 1-4-8-9 at 46.7 times the cost), and the log line prices
     the path and its optimum on those queues."""
-    proc, udp, http, lines = start_serve("--flow", "1:9", "--debounce", "0.05")
+    # the paper's eq. (5), as the sans-IO optimum of these tests prices it
+    proc, udp, http, lines = start_serve("--flow", "1:9", "--debounce", "0.05",
+                                         "--cost-model", "paper")
 
     async def body():
         uavs = {i: await FakeUAV(i).connect(udp) for i in GRID}

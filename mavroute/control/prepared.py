@@ -9,11 +9,12 @@ job that an attack on it alone would start
 (:meth:`~mavroute.control.router.Router.next_preparation`), and the service runs it
 (:meth:`~mavroute.control.recompute.RecomputeJob.run`) in its worker thread.
 
-A prepared result is kept under what decides its route (:func:`job_key` and
-:func:`link_key`): the reason, the live UAVs and the links among them, the attacked UAVs, the
-flows, the warm-start Q-tables and the learner. The positions and the queues are not in the
-key: a fix that moved by 1 cm (or 1 m of GPS noise) that changes no link, or a queue that
-changed, leaves a prepared result usable if it is still good on the new costs.
+A prepared result is kept under the structure of its job (:func:`job_key`): the reason, the
+attacked UAVs, the flows it routes and those it recovers, and the learner. The positions, the
+queues, the measured delays and the links among the UAVs are not in the key but are checked
+when the result is used: with 1 m of GPS noise the links of a swarm near the O_max range
+come and go with every fix, and each of those link changes installs a new route version, so
+a key on the link set or on the route version (its Q-tables) holds for a few hundred ms.
 
 When a notice comes, the job it starts is matched with the prepared ones and the match is
 **re-priced** (:func:`reprice`) on the job's own delay matrix (the costs of now): each of its
@@ -25,20 +26,23 @@ matrix it was re-priced on and that optimum, so the optimality gap of the log li
 on the swarm as the service sees it at the notice. When the job's delay inputs equal the
 prepared job's (the same fixes, queues and measured delays), the result is exact: the job is
 pure and its learner seeded, so the routes, Q-values and report are those that learning after
-the notice gives.
+the notice gives, if no job was installed since (the same warm-start Q-tables).
 
-A second UAV in the notice, a UAV timed out, a flow added, a link that came or went, or any
-job installed since (new Q-values) changes the key, and the job runs after the notice. Results
-belong to one basis (the route version) and are dropped with it; while the queues or the
-measured delays move, each relay is prepared again every :attr:`PreparedRecoveries.round_s`.
+Re-pricing is what checks the links: a path over a link that is gone costs ``inf`` and is
+refused, and a link that came gives a better optimum, which the path must be within the band
+of. A second UAV in the notice, a UAV timed out, a flow added or a flow whose pushed path
+moved onto or off the attacked relay changes the key, and the job runs after the notice. A
+result outlives the route version it was prepared on (a link change elsewhere, a drift
+re-push): the Q-tables it installs were learned from the warm start of then, and its paths
+are judged on the swarm of now. Each relay is prepared again, at most every
+:attr:`PreparedRecoveries.round_s`, when the route version, the queues or the measured delays
+moved; a recovery installed from an attack drops every result.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-
-import numpy as np
 
 from ..ids import slot
 from ..optimum import DelayGraph
@@ -50,26 +54,25 @@ the new Q-table of each destination it recovers and the delay matrix)."""
 
 
 def job_key(job: RecomputeJob) -> tuple | None:
-    """The structure of a job as a hashable value, the link set aside (:func:`link_key`);
-    None for a job that is never prepared (a drift check).
+    """The structure of a job as a hashable value: its reason, attacked UAVs, flows (by
+    destination), recovered flows, whether it routes every flow, and its learner; None for a
+    job that is never prepared (a drift check). The costs and the links are checked by
+    :func:`reprice`, the warm start by :func:`warm_key`.
 
-    The warm-start Q-tables and the learner enter by identity: the router replaces a
-    Q-table when it installs a job and never changes one in place, and a kept job holds
-    them, so an identity is not reused while its key is.
+    The learner enters by identity (the router's own, for as long as the router lives).
     """
     if job.drift is not None:
         return None
     return (job.reason, frozenset(job.inputs.attacked_slots),
-            tuple((d, tuple(sources)) for d, sources in job.groups.items()),
-            tuple((d, id(q)) for d, q in job.warm.items()), job.recovered, job.full,
-            id(job.learn))
+            tuple((d, tuple(sources)) for d, sources in job.groups.items()), job.recovered,
+            job.full, id(job.learn))
 
 
-def link_key(inputs) -> tuple:
-    """The live UAVs and the O_min/O_max links among them, before attacks, of a job's
-    :class:`~mavroute.control.nodes.DelayInputs` (computes its geometry if it has none)."""
-    geometry = inputs.link_geometry()
-    return geometry.slots.tobytes(), np.packbits(geometry.links).tobytes()
+def warm_key(job: RecomputeJob) -> tuple:
+    """The warm-start Q-tables of a job by identity: equal when no job was installed between
+    two jobs (the router replaces a Q-table when it installs a job and never changes one in
+    place, and a kept job holds its tables, so an identity is not reused while kept)."""
+    return tuple((d, id(q)) for d, q in job.warm.items())
 
 
 def cost_key(inputs, measured) -> tuple:
@@ -98,10 +101,10 @@ def within_band(delay_s: float, optimum_s: float, ratio: float, min_excess_s: fl
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class Prepared:
-    """One kept result: its link set, its delay-inputs key and costs, when it was made."""
+    """One kept result: its warm start and costs (for an exact match), when it was made."""
 
     result: RecomputeResult
-    links: tuple
+    warm: tuple
     costs: tuple
     made_s: float
 
@@ -109,8 +112,8 @@ class Prepared:
 def reprice(kept: Prepared, job: RecomputeJob, now: float, ratio: float,
             min_excess_s: float) -> RecomputeResult | None:
     """``kept`` as the result of ``job`` (a job just started with its structure), priced on
-    the job's own delay matrix, or None when its link set differs or a path is outside the
-    drift band there (:func:`within_band`).
+    the job's own delay matrix, or None when a path is outside the drift band there
+    (:func:`within_band`; a path over a link that is gone costs ``inf``).
 
     Pure but for what the job caches for its own run: its intact delay matrix and its
     geometry, so a job that must learn after all does not build them again. Costs one delay
@@ -119,12 +122,11 @@ def reprice(kept: Prepared, job: RecomputeJob, now: float, ratio: float,
     inputs = job.inputs
     made = kept.result.job
     age_s = max(0.0, now - kept.made_s)
-    if made.inputs.key == inputs.key and kept.costs == cost_key(inputs, job.measured):
-        # the same fixes, queues and measured delays: learning now gives this very result
+    if (made.inputs.key == inputs.key and kept.costs == cost_key(inputs, job.measured)
+            and kept.warm == warm_key(job)):
+        # the same fixes, queues, measured delays and Q-tables: learning now gives this result
         return dataclasses.replace(kept.result, job=job, report=None, prepared_age_s=age_s,
                                    prepared_exact=True, intact_key=made.inputs.key)
-    if link_key(inputs) != kept.links:
-        return None
     if job.intact_delay_s is None:
         job.intact_delay_s = inputs.intact_delay_s()
     delay = priced_delay_s(inputs, job.measured, job.intact_delay_s)
@@ -142,8 +144,8 @@ def reprice(kept: Prepared, job: RecomputeJob, now: float, ratio: float,
             continue
         idx = [slot(n) for n in path]
         cost = float(delay[idx[:-1], idx[1:]].sum())
-        if not within_band(cost, best, ratio, min_excess_s):
-            return None
+        if math.isinf(cost) or not within_band(cost, best, ratio, min_excess_s):
+            return None  # a hop whose link is gone, or too slow now
     return dataclasses.replace(
         kept.result, job=job, delay_s=delay, intact_delay_s=job.intact_delay_s, graph=graph,
         optimum_s=optimum, report=None, prepared_age_s=age_s, prepared_exact=False,
@@ -151,18 +153,20 @@ def reprice(kept: Prepared, job: RecomputeJob, now: float, ratio: float,
 
 
 class PreparedRecoveries:
-    """The prepared results of one basis, by :func:`job_key`.
+    """The prepared results, by :func:`job_key`.
 
     A basis is what every job of the router starts from: the route version (the flows'
-    paths and Q-tables). Results of an older basis can never match a job again.
+    paths and Q-tables). A new basis starts a new round of preparations, but its results
+    stay until replaced: :func:`reprice` judges them when used.
 
     Parameters
     ----------
     limit : int
-        Most relays prepared per basis (0: none).
+        Most relays prepared per round, and most results kept (the oldest go first; 0:
+        none).
     round_s : float
-        How often the relays are prepared again while the queues or measured delays move
-        (0: never).
+        How often the relays are prepared again while the basis, the queues or the measured
+        delays move (0: never after the first round).
     ratio, min_excess_s : float
         The drift band a re-priced path must be within to be installed (:func:`within_band`).
     """
@@ -187,17 +191,15 @@ class PreparedRecoveries:
         None when every one, or :attr:`limit` of them, was tried in this round. ``costs`` is
         the :func:`cost_key` of the swarm now.
 
-        A new basis drops every result; costs that moved since the round began start a new
-        round once it is :attr:`round_s` old (its results stay until replaced).
+        A basis or costs that moved since the round began start a new round once it is
+        :attr:`round_s` old (the first round starts at once); results stay until replaced.
         """
-        if basis != self._basis:
-            self.clear()
-            self._basis = basis
-            self._round = (now, costs)
-        elif (costs != self._round[1] and self.round_s > 0
+        if self._basis is None:
+            self._basis, self._round = basis, (now, costs)
+        elif ((basis, costs) != (self._basis, self._round[1]) and self.round_s > 0
               and now - self._round[0] >= self.round_s):
             self._tried.clear()
-            self._round = (now, costs)
+            self._basis, self._round = basis, (now, costs)
         if len(self._tried) >= self.limit:
             return None
         target = next((r for r in relays if r not in self._tried), None)
@@ -205,28 +207,32 @@ class PreparedRecoveries:
             self._tried.add(target)
         return target
 
-    def keep(self, job: RecomputeJob, result: RecomputeResult, basis: tuple, now: float
-             ) -> bool:
-        """Keep ``result`` of a prepared ``job`` (made at ``now``) while ``basis`` is the one
-        it was built on; False (dropped) when a job was installed since."""
+    def keep(self, job: RecomputeJob, result: RecomputeResult, now: float) -> bool:
+        """Keep ``result`` of a prepared ``job`` (made at ``now``), in place of an older one
+        of the same structure; False (dropped) for a job that is never prepared, or when
+        nothing is prepared (:attr:`limit` 0)."""
         key = job_key(job)
-        if basis != self._basis or key is None:
+        if key is None or self.limit <= 0:
             return False
-        self._results[key] = Prepared(result, link_key(job.inputs),
-                                      cost_key(job.inputs, job.measured), now)
+        self._results.pop(key, None)
+        self._results[key] = Prepared(result, warm_key(job), cost_key(job.inputs, job.measured),
+                                      now)
+        while len(self._results) > self.limit:
+            del self._results[next(iter(self._results))]  # the oldest
         return True
 
     def take(self, job: RecomputeJob, now: float) -> tuple[RecomputeResult | None, bool]:
         """(the prepared result for ``job``, a job just started, re-priced as its own result
         (:func:`reprice`), or None; whether one had its structure but was refused there).
 
-        Unless ``job`` is one that is never prepared (a drift check), every prepared result
-        is dropped either way: the job installs new Q-values."""
+        A job that recovers flows from an attack drops every prepared result either way:
+        the swarm lost a UAV, and the relays are prepared again on what it routes."""
         key = job_key(job)
         if key is None or not self._results:
             return None, False
         kept = self._results.get(key)
-        self.clear()
+        if job.recovered:
+            self.clear()
         if kept is None:
             return None, False
         result = reprice(kept, job, now, self.ratio, self.min_excess_s)

@@ -19,7 +19,7 @@ from .recompute import RecomputeJob, RecomputeResult
 
 
 class Preparations:
-    """Prepared recoveries for the current route version.
+    """Prepared recoveries: a new route version starts a new round of them.
 
     Parameters
     ----------
@@ -51,7 +51,8 @@ class Preparations:
         self._asked = False
 
     def basis(self) -> tuple:
-        """What every job starts from now: its flows' paths and Q-tables (the route version)."""
+        """What every job starts from now: its flows' paths and Q-tables (the route version);
+        a new one starts a new round (:meth:`PreparedRecoveries.next_target`)."""
         return (self._tables.route_version,)
 
     def next_job(self, now: float) -> RecomputeJob | None:
@@ -92,17 +93,17 @@ class Preparations:
                                  inputs=inputs)
 
     def keep(self, job: RecomputeJob, result: RecomputeResult, now: float) -> bool:
-        """Keep the result of a job from :meth:`next_job`, finished at ``now``; False when a
-        job was installed since (it is dropped)."""
-        kept = self.prepared.keep(job, result, self.basis(), now)
+        """Keep the result of a job from :meth:`next_job`, finished at ``now``, also when a
+        job was installed since (it is re-priced when used); False when nothing is kept."""
+        kept = self.prepared.keep(job, result, now)
         if kept:
             self._counters["recoveries_prepared"] += 1
         return kept
 
     def take(self, job: RecomputeJob, now: float) -> RecomputeResult | None:
         """The prepared result of the job just started at ``now``, if one has its structure
-        and is within the drift band on the job's costs (then the job need not run); every
-        prepared result is dropped either way."""
+        and is within the drift band on the job's costs (then the job need not run); a job
+        that recovers from an attack drops every prepared result either way."""
         result, refused = self.prepared.take(job, now)
         if refused:
             self._counters["recoveries_prepared_refused"] += 1
