@@ -83,6 +83,7 @@ def test_attack_metrics_on_a_path_graph_cut_in_the_middle():
     assert m["alive_flows_routable_fraction"] == pytest.approx(2 / 3)  # 2-3 lost its endpoint
 
 
+@pytest.mark.slow
 def test_robustness_quick_writes_every_ranking_mode_and_fraction(quick_runs):
     out = quick_runs / "robustness"
     columns, rows = read_csv(out / "robustness.csv")
@@ -142,6 +143,7 @@ def test_parallel_map_keeps_task_order_and_matches_serial():
         k * k + 1 for k in range(6)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["reward-episodes", "steps-episodes"])
 def test_training_curve_experiments_quick(quick_runs, name):
     seeds, out = QUICK_SEEDS, quick_runs / name
@@ -164,6 +166,7 @@ def test_training_curve_experiments_quick(quick_runs, name):
     assert_png(out / f"{name}.png")
 
 
+@pytest.mark.slow
 def test_delay_nodes_quick(quick_runs):
     out = quick_runs / "delay-nodes"
     columns, rows = read_csv(out / "delay-nodes.csv")
@@ -184,6 +187,7 @@ def test_delay_nodes_quick(quick_runs):
     assert_png(out / "delay-nodes.png")
 
 
+@pytest.mark.slow
 def test_hops_quick(quick_runs):
     out = quick_runs / "hops"
     columns, rows = read_csv(out / "hops.csv")
@@ -205,6 +209,7 @@ def test_experiments_are_deterministic_for_a_seed(tmp_path):
         read_csv(tmp_path / "b" / "hops.csv")[1])
 
 
+@pytest.mark.slow
 def test_report_renders_one_table_row_per_summary_row(quick_runs, capsys):
     assert report.main([str(quick_runs)]) == 0
     text = capsys.readouterr().out
@@ -250,6 +255,7 @@ def test_cli_runs_an_experiment_and_prints_the_files_it_wrote(tmp_path, capsys):
     assert "wrote" in out.err
 
 
+@pytest.mark.slow
 def test_report_write_replaces_only_the_marked_sections_and_copies_figures(quick_runs,
                                                                             tmp_path):
     doc = tmp_path / "docs" / "RESULTS.md"
@@ -269,6 +275,7 @@ def columns_ending(row: dict, suffixes) -> list[str]:
     return [k for k in row if k.endswith(tuple(suffixes))]
 
 
+@pytest.mark.slow
 def test_every_band_lies_within_the_physical_range(quick_runs):
     """Returns <= 0, steps >= 0, delays and distances >= 0: bands are quantiles or bootstrap
     CIs of the mean, which stay within the data, never mean +/- std."""
@@ -310,6 +317,7 @@ def test_bootstrap_ci_is_seeded_and_within_the_data():
     assert bootstrap_mean_ci([]) != bootstrap_mean_ci([])  # NaNs
 
 
+@pytest.mark.slow
 def test_recovered_rows_count_only_flows_the_attack_cut(quick_runs):
     _, rows = read_csv(quick_runs / "delay-nodes" / "delay-nodes.csv")
     _, by_n = read_csv(quick_runs / "delay-nodes" / "delay-nodes_by_n.csv")
@@ -340,6 +348,7 @@ def test_the_attack_on_the_relays_always_cuts_the_flow():
         assert attacked == flow_attack(topo, s, d, 2, "relays")
 
 
+@pytest.mark.slow
 def test_hops_marks_the_flows_the_budget_cut_off(quick_runs):
     _, rows = read_csv(quick_runs / "hops" / "hops.csv")
     assert all(int(r["censored"]) == 1 - int(r["converged"]) for r in rows)
@@ -348,6 +357,7 @@ def test_hops_marks_the_flows_the_budget_cut_off(quick_runs):
     assert sum(int(r["train_steps_n"]) for r in steps) == len(rows)
 
 
+@pytest.mark.slow
 def test_delay_nodes_pairs_learners_on_the_same_flows(quick_runs):
     columns, paired = read_csv(quick_runs / "delay-nodes" / "delay-nodes_paired.csv")
     assert columns == delay_nodes.PAIRED_COLUMNS
@@ -411,6 +421,7 @@ def test_cli_traces_flag_is_recorded_only_when_it_changes_the_reading(tmp_path, 
     assert seen == [{"traces": "replacing"}, {}]   # accumulating is (20), both presets'
 
 
+@pytest.mark.slow
 def test_traces_variant_changes_only_sarsa_lambda_and_reports_paired(quick_runs, tmp_path):
     """hops and reward-episodes with --traces replacing: Sarsa and Q-learning rows equal the
     accumulating run's (they have no traces); the report pairs Sarsa(lambda) on the same
@@ -435,6 +446,7 @@ def test_traces_variant_changes_only_sarsa_lambda_and_reports_paired(quick_runs,
     assert "not run" not in tables["traces-fig2"] + tables["traces-fig4"]
 
 
+@pytest.mark.slow
 def test_report_only_writes_the_sections_asked_for(quick_runs, tmp_path):
     doc = tmp_path / "docs" / "RESULTS.md"
     doc.parent.mkdir()
@@ -447,6 +459,7 @@ def test_report_only_writes_the_sections_asked_for(quick_runs, tmp_path):
         report.render_all(quick_runs, only=["fig9"])
 
 
+@pytest.mark.slow
 def test_delay_nodes_pairs_learners_per_n_with_delay_differences(quick_runs):
     columns, rows = read_csv(quick_runs / "delay-nodes" / "delay-nodes_paired_by_n.csv")
     assert columns == delay_nodes.PAIRED_BY_N_COLUMNS

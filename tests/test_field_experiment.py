@@ -19,6 +19,7 @@ def read_rows(path):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_quick_grid_writes_every_mode_condition_and_seed(tmp_path):
     written = field.run(RunConfig("field", tmp_path, seeds=2, quick=True))
     assert [p.name for p in written] == ["field.csv", "field_summary.csv", "field.md",
@@ -90,6 +91,7 @@ def test_relays_attack_hits_a_relay_of_the_current_path():
     assert relays == [0, 1, 2, 3]
 
 
+@pytest.mark.slow
 def test_cli_runs_the_quick_grid(tmp_path, capsys):
     assert main(["experiment", "field", "--quick", "--seeds", "1", "--jobs", "1",
                  "--out", str(tmp_path)]) == 0

@@ -95,6 +95,7 @@ def offline_counts(datagrams: list[bytes]) -> Codec:
     return replica
 
 
+@pytest.mark.slow
 def test_a_flood_of_hostile_datagrams_is_counted_to_the_last_one_and_routes_stay_optimal():
     kinds = flood(random.Random(2024))
 

@@ -118,6 +118,7 @@ def assert_bounded(service) -> None:
     assert len(limiters) >= 5 and all(len(limiter) <= MAX_KEYS for limiter in limiters)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("keyed", [False, True], ids=["unsigned", "signed"])
 def test_tens_of_thousands_of_spoofed_peers_and_sysids_leave_every_table_within_its_cap(keyed):
     async def body():

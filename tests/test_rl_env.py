@@ -321,8 +321,9 @@ CONFIGS = [
     ("sarsa-lambda", TUNED, "hop-bound"),
     ("sarsa-lambda", TUNED.with_(q_init="zero"), "zero"),
     ("q-learning", TUNED.with_(q_init="zero"), "zero"),
-    ("sarsa-lambda", PAPER, "zero"),
-    ("sarsa-lambda", PAPER.with_(traces="replacing"), "zero"),
+    # the paper's parameters need many more episodes: the whole-run checks are slow
+    pytest.param("sarsa-lambda", PAPER, "zero", marks=pytest.mark.slow),
+    pytest.param("sarsa-lambda", PAPER.with_(traces="replacing"), "zero", marks=pytest.mark.slow),
 ]
 
 

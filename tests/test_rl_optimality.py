@@ -83,6 +83,7 @@ def multi_hop_flows(n_nodes: int, count: int):
     return found
 
 
+@pytest.mark.slow
 def test_default_needs_fewer_episodes_than_q_routing_and_the_papers_params():
     """Convergence (the paper's claim), on multi-hop N = 20 flows: episodes until the greedy
     path settles on the optimum, median over flows (a failure counts as the budget)."""

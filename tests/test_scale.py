@@ -68,7 +68,8 @@ def corner_flow(topo):
     return int(np.argmin((xy ** 2).sum(axis=1))), int(np.argmin(((xy - far) ** 2).sum(axis=1)))
 
 
-@pytest.mark.parametrize("n_nodes", [1000, pytest.param(2000, marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("n_nodes", [1000, 2000])
 def test_nirm_learner_and_optimum_run_at_thousands_of_uavs(n_nodes):
     """One seeded swarm of the paper's setup (1 km square, so every UAV has hundreds of
     links), one corner-to-corner flow: the learned path is Dijkstra's before and after a
@@ -113,6 +114,7 @@ def test_scale_bench_quick_row_writes_its_csv_and_png(tmp_path):
     assert (tmp_path / "scale.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_the_gymnasium_env_runs_on_a_thousand_uav_swarm():
     gym = pytest.importorskip("gymnasium")
     from gymnasium.utils.env_checker import check_env

@@ -46,6 +46,7 @@ def replay_to(*args, timeout=WAIT_S * 6):
                           capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 @pytest.mark.loopback
 def test_replay_to_a_real_serve_delivers_every_datagram_of_a_bursty_log(start_serve, tmp_path):
     log = tmp_path / "bursty.tlog"

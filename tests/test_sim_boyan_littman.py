@@ -55,6 +55,7 @@ def test_q_routing_beats_shortest_paths_past_their_saturation():
     assert low_sp["mean_delay_s"] < low_q["mean_delay_s"]
 
 
+@pytest.mark.slow
 def test_generator_writes_csv_and_png(tmp_path, capsys):
     rc = bl.main(["--out", str(tmp_path), "--loads", "1", "--seeds", "0,1", "--modes",
                   "shortest_path,link_state", "--warmup-packets", "100", "--packets", "200"])

@@ -107,6 +107,7 @@ def test_a_sweep_that_raised_after_k_tasks_resumes_without_running_them_again(tm
     assert calls(log) == []                            # all journaled
 
 
+@pytest.mark.slow
 def test_a_killed_experiment_resumes_and_writes_the_uninterrupted_csv(tmp_path, monkeypatch):
     """delay-nodes raises inside its K+1-th task, then reruns in the same --out: the tasks
     already journaled are not run again, and the CSV equals an uninterrupted run's."""
@@ -138,6 +139,7 @@ def test_a_killed_experiment_resumes_and_writes_the_uninterrupted_csv(tmp_path, 
         rows_without_timing(tmp_path / "whole" / "delay-nodes.csv")
 
 
+@pytest.mark.slow
 def test_cli_fresh_runs_every_task_again_and_a_rerun_says_it_resumed(tmp_path, capsys):
     from mavroute.cli import main
     argv = ["experiment", "robustness", "--quick", "--seeds", "2", "--jobs", "1",
@@ -246,6 +248,7 @@ def wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float = 60.0) ->
     raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
 
 
+@pytest.mark.slow
 @pytest.mark.loopback
 def test_sweep_through_a_separate_dask_scheduler_and_worker(tmp_path):
     """`dask scheduler` and `dask worker` as their own processes; `mavroute experiment
