@@ -2,17 +2,23 @@
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+# The runtime dependencies only (demo, bench, figures), and those with the test extras (test).
+RUNTIME := $(VENV)/.installed-runtime
+STAMP   := $(VENV)/.installed
 
 .PHONY: demo test test-slow test-all bench figures clean
 
-$(STAMP): pyproject.toml
+$(RUNTIME): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e .
+	touch $(RUNTIME)
+
+$(STAMP): $(RUNTIME)
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+demo: $(RUNTIME)
 	$(BIN)/mavroute demo
 
 # The default run leaves out the tests marked slow (whole-system runs of tens of seconds);
@@ -27,7 +33,7 @@ test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 # Options after BENCH_ARGS, e.g. make bench BENCH_ARGS="--only ingest" or BENCH_ARGS=--quick.
-bench: $(STAMP)
+bench: $(RUNTIME)
 	$(BIN)/python -m tools.bench $(BENCH_ARGS)
 
 # Every experiment's CSV and PNG from nothing (out/figures/), then the tables of
@@ -38,7 +44,7 @@ bench: $(STAMP)
 FIGURES_OUT  := out/figures
 FIGURES_ARGS ?= --jobs 2
 EXP          := $(BIN)/mavroute experiment
-figures: $(STAMP)
+figures: $(RUNTIME)
 	rm -rf $(FIGURES_OUT)
 	$(EXP) robustness      --seeds 20 $(FIGURES_ARGS) --out $(FIGURES_OUT)/robustness
 	$(EXP) reward-episodes --seeds 20 $(FIGURES_ARGS) --out $(FIGURES_OUT)/reward-episodes
