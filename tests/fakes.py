@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import handplaced
 import pytest
@@ -24,6 +25,11 @@ from mavroute.service import RoutingService, ServiceConfig
 
 WAIT_S = 10.0  # generous: a loaded 2-core machine must not make these flaky
 KEY = bytes(range(32))
+REAL_LOG = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tlogs" / \
+    "ardupilot-sitl-5-vehicles.tlog"
+"""Five ArduPilot SITL vehicles recorded by MAVProxy (shared/ beside the checkout)."""
+needs_real_log = pytest.mark.skipif(not REAL_LOG.exists(),
+                                    reason=f"{REAL_LOG} is absent (../shared not mounted)")
 
 
 def start_serve_http(*args: str):

@@ -13,7 +13,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from fakes import LISTEN_ANY, Serve, fly_until_routed, mavroute, run, to
+from fakes import LISTEN_ANY, REAL_LOG, Serve, fly_until_routed, mavroute, needs_real_log, run, to
 
 from mavroute import cli, logdump
 from mavroute.client import send_flow, send_notice
@@ -21,10 +21,6 @@ from mavroute.link.codec import Codec
 from mavroute.link.events import ACTION_ADD, STATE_ATTACKED, FlowRequest
 from mavroute.link.tlog import TlogWriter
 
-REAL_LOG = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tlogs" / \
-    "ardupilot-sitl-5-vehicles.tlog"
-needs_real_log = pytest.mark.skipif(not REAL_LOG.exists(),
-                                    reason=f"{REAL_LOG} is absent (../shared not mounted)")
 
 
 def dump(capsys, *argv):

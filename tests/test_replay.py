@@ -5,10 +5,9 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
-from fakes import FRAME, LAYOUT, QUEUES, optimum
+from fakes import FRAME, LAYOUT, QUEUES, REAL_LOG, needs_real_log, optimum
 
 from mavroute import cli
 from mavroute.link.codec import Codec
@@ -19,10 +18,6 @@ from mavroute.sendlog import send_log
 from mavroute.service import RoutingService, ServiceConfig
 from mavroute.topology import build_topology
 
-REAL_LOG = Path(__file__).resolve().parents[2] / "shared" / "data" / "tlogs" / \
-    "ardupilot-sitl-5-vehicles.tlog"
-needs_real_log = pytest.mark.skipif(not REAL_LOG.exists(),
-                                    reason=f"real ArduPilot log not found at {REAL_LOG}")
 
 T0_US = 1_700_000_000_000_000
 

@@ -16,7 +16,7 @@ import sys
 import time
 
 import pytest
-from fakes import FRAME, LAYOUT, QUEUES, Serve, free_udp_port, until
+from fakes import FRAME, LAYOUT, QUEUES, REAL_LOG, Serve, free_udp_port, until
 from fakes import SERVE_WAIT_S as WAIT_S
 
 from mavroute.control.engine import ServiceConfig
@@ -122,8 +122,6 @@ def test_a_vehicle_that_did_time_out_is_named_with_its_silence(tmp_path):
 def test_the_real_log_replays_in_its_own_time(capsys):
     """The real ArduPilot log steps back by about 0.6 s a hundred times; its replay's clock
     must end where the log's stamps end (87.2 s), not 143.7 s on, and all five are live."""
-    from test_replay import REAL_LOG
-
     if not REAL_LOG.exists():
         pytest.skip(f"real ArduPilot log not found at {REAL_LOG}")
     timeline = LogTimeline()
