@@ -155,7 +155,7 @@ def test_service_tlog_replays_to_the_same_routes(tmp_path):
 
     async def record():
         service = RoutingService(ServiceConfig(listen="udpin:127.0.0.1:0", origin=FRAME,
-                                               flows=flows, tlog_path=tlog, debounce_s=0.05,
+                                               flows=flows, tlog=tlog, debounce_s=0.05,
                                                tick_s=0.01, status_s=0))
         await service.start()
         host, port = service.local_address
@@ -246,14 +246,16 @@ def test_replay_reports_the_delay_of_the_final_positions_and_queues(tmp_path):
     with TlogWriter(log, append=True) as out:
         out.write(Codec(relay, 1).encode(QueueReport(relay, 1, QUEUES[relay] + 1, 512)),
                   T0_US + 2_000_000)
-    summary = replay(log, config(flows=((1, 5),)), fast=True)
+    served = config(flows=((1, 5),))
+    summary = replay(log, served, fast=True)
     (flow,) = summary.flows
     assert flow["path"] == path
     queues = {**QUEUES, relay: QUEUES[relay] + 1}
     ids = list(LAYOUT)
-    topo = build_topology(ids, list(LAYOUT.values()), [queues[i] for i in ids])
+    params = served.network_params()  # the service's hop-cost model, not the paper's default
+    topo = build_topology(ids, list(LAYOUT.values()), [queues[i] for i in ids], params)
     expected = sum(topo.delay_s[topo.index(a), topo.index(b)] for a, b in zip(path, path[1:]))
     assert flow["delay_s"] == pytest.approx(expected, rel=1e-4)  # fixes are degE7 and mm
-    before = build_topology(ids, list(LAYOUT.values()), [QUEUES[i] for i in ids])
+    before = build_topology(ids, list(LAYOUT.values()), [QUEUES[i] for i in ids], params)
     assert flow["delay_s"] > sum(before.delay_s[before.index(a), before.index(b)]
                                  for a, b in zip(path, path[1:]))
