@@ -86,7 +86,7 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         The .tlog file.
     config : ServiceConfig
         The routing flags (flows, O_min/O_max, origin, default queue, node timeout, sysid,
-        algorithm, debounce). ``listen``, ``tlog_path`` and ``state_dir`` are not used.
+        algorithm, debounce). ``listen``, ``tlog`` and ``state_dir`` are not used.
     speed : float
         Real timing, ``speed`` times faster than recorded (ignored with ``fast``).
     fast : bool

@@ -251,8 +251,8 @@ class RoutingService:
             if cfg.state_dir is not None:
                 self._store = StateStore(cfg.state_dir)  # OSError when another service has it
                 self._restore()
-            if cfg.tlog_path is not None:
-                self._tlog = TlogWriter(cfg.tlog_path, autoflush=False)
+            if cfg.tlog is not None:
+                self._tlog = TlogWriter(cfg.tlog, autoflush=False)
             self._endpoint = await open_udp(cfg.listen, None, on_batch=self._on_datagrams,
                                             receive_buffer_bytes=cfg.receive_buffer_bytes)
         except BaseException:
@@ -265,7 +265,7 @@ class RoutingService:
             self._state_executor = ThreadPoolExecutor(max_workers=1,
                                                       thread_name_prefix="mavroute-state")
         self._spawn("mavroute-recompute", self._recompute_loop)
-        if self._executor is not None and cfg.prepared_recoveries > 0:
+        if self._executor is not None and cfg.prepare > 0:
             self._spawn("mavroute-prepare", self._prepare_loop)
         self._spawn("mavroute-timer", self._timer_loop)
         if self._store is not None:
@@ -414,7 +414,7 @@ class RoutingService:
                 f"{plural(own['messages_out'], 'message')} | notices {notices} | flows refused "
                 f"{c['flows_refused']} | drops: {drops} | duplicate addresses: "
                 f"{conflicts or 'none'} | errors {own['handler_errors']}")
-        if self.config.tlog_path is not None:
+        if self.config.tlog is not None:
             line += (f" | tlog stopped after {plural(own['tlog_failed'], 'failed write')}: "
                      f"{self._tlog_stopped}" if self._tlog_stopped else " | tlog recording")
         if self._store is not None:
@@ -525,7 +525,7 @@ class RoutingService:
         self.counters["tlog_failed"] += 1
         self._tlog_stopped = f"{exc.__class__.__name__}: {exc}"
         logger.error("tlog %s: write failed (%s): recording stopped, routing goes on",
-                     self.config.tlog_path, exc)
+                     self.config.tlog, exc)
         if tlog is not None:
             try:
                 tlog.close()

@@ -64,7 +64,7 @@ def test_each_relay_is_prepared_once_most_carried_first():
 @pytest.mark.parametrize("flows, target", [(FLOWS, 3), (FLOWS, 2), (FLOWS + ((6, 4),), 1)],
                          ids=["relay 3", "relay 2", "relay and source 1"])
 def test_a_prepared_recovery_installs_what_learning_after_the_notice_does(flows, target):
-    prepared, plain = make_router(flows=flows), make_router(flows=flows, prepared_recoveries=0)
+    prepared, plain = make_router(flows=flows), make_router(flows=flows, prepare=0)
     for router in (prepared, plain):
         router.recompute_now(T0)
     assert f"attack on {target}" in prepare_all(prepared)
@@ -275,7 +275,7 @@ def test_a_result_prepared_before_another_install_is_kept_and_repriced_when_used
     assert len(router.prepared) == 0  # a recovery from an attack drops every result
 
 
-@pytest.mark.parametrize("config", [{"prepared_recoveries": 0}, {"learning": "online"},
+@pytest.mark.parametrize("config", [{"prepare": 0}, {"learning": "online"},
                                     {"learn": learn_route}])
 def test_nothing_is_prepared_when_off_or_the_learner_may_keep_state(config):
     router = make_router(flows=FLOWS, **config)

@@ -185,7 +185,7 @@ def test_under_a_burst_from_one_socket_the_notice_is_handled_first(tmp_path):
     tlog = tmp_path / "order.tlog"
 
     async def body():
-        async with Harness(flows=((1, 5),), record_sent=False, tlog_path=tlog) as h:
+        async with Harness(flows=((1, 5),), record_sent=False, tlog=tlog) as h:
             await h.fly()
             await h.until_chain(1, 5, optimum(1, 5))
             host, port = h.service.local_address[:2]

@@ -204,7 +204,7 @@ def test_refresh_resends_the_table_so_a_lost_datagram_heals():
 def test_the_tlog_records_the_whole_packets_of_a_datagram_and_counts_the_rest(tmp_path):
     async def body():
         tlog = tmp_path / "service.tlog"
-        async with Harness(tlog_path=tlog) as h:
+        async with Harness(tlog=tlog) as h:
             uav = await h.peer(3)
             good = uav.codec.encode(PositionReport(3, 1, 0, 473977420, 85455940, 488000))
             unknown_flags = bytearray(good)
@@ -219,7 +219,7 @@ def test_the_tlog_records_the_whole_packets_of_a_datagram_and_counts_the_rest(tm
 def test_stop_closes_the_socket_and_flushes_the_tlog(tmp_path):
     async def body():
         tlog = tmp_path / "service.tlog"
-        h = Harness(flows=((1, 5),), tlog_path=tlog)
+        h = Harness(flows=((1, 5),), tlog=tlog)
         async with h:
             await h.fly()
             await h.until_chain(1, 5, [1, 3, 4, 5])
@@ -330,7 +330,7 @@ def test_a_small_recompute_runs_on_the_loop_within_its_budget_else_in_the_worker
     budget; over it, it is abandoned there and run in the worker thread, with the same route.
     (Nothing is prepared: a prepared recovery would need no job at all, test_prepared.py.)"""
     async def body():
-        async with Harness(flows=((1, 5),), prepared_recoveries=0) as h:
+        async with Harness(flows=((1, 5),), prepare=0) as h:
             if budget_s is not None:
                 h.service.inline_budget_s = budget_s
             await h.fly()

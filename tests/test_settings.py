@@ -25,6 +25,24 @@ def test_every_field_has_a_flag_or_says_why_not():
             assert s.help, f"{cls.__name__}.{f.name} has no help"
 
 
+UNIT_SUFFIXES = ("_s", "_m", "_mps")
+
+
+def test_a_flag_is_named_as_its_field():
+    # The flag is the field's name without its unit (--debounce: debounce_s); a repeatable
+    # flag names one of the field's items (--flow: flows).
+    for cls in (ServiceConfig, RouterConfig):
+        for f, s in settings_of(cls):
+            if s.flag is None:
+                continue
+            name = f.name
+            for suffix in UNIT_SUFFIXES:
+                name = name.removesuffix(suffix)
+            if s.repeatable:
+                name = name.removesuffix("s")
+            assert s.key == name, f"{cls.__name__}.{f.name} has the flag {s.flag}"
+
+
 def test_a_setting_without_a_flag_or_a_reason_is_refused_where_it_is_declared():
     with pytest.raises(TypeError, match="give a flag or no_flag"):
         setting(1, help="a knob nobody can set")
@@ -44,7 +62,7 @@ def test_serve_has_one_flag_and_one_config_key_per_flagged_setting():
 
 
 def test_the_router_settings_the_service_carries_are_declared_once():
-    for name in ("sysid", "debounce_s", "learning", "explore", "prepared_recoveries"):
+    for name in ("sysid", "debounce_s", "learning", "explore", "prepare"):
         assert setting_of(ServiceConfig, name) is setting_of(RouterConfig, name)
     config = ServiceConfig(debounce_s=0.5, learning="online", explore=0.1,
                            signing_key=bytes(32))

@@ -125,7 +125,7 @@ class RouterConfig:
         None, no_flag=PRESETS_NO_FLAG,
         help="online only: a mavroute.rl.online.OnlineParams (None: its defaults with "
              "explore)")
-    prepared_recoveries: int = setting(
+    prepare: int = setting(
         DEFAULT_PREPARED_RECOVERIES, flag="--prepare", metavar="N",
         check=Number(0, MAX_UAV_SYSID, integer=True),
         help="while the swarm holds still, learn in advance the recovery from an attack on "

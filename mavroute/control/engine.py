@@ -129,7 +129,7 @@ class ServiceConfig:
              "too_fast)")
     """None (in code) turns the check off."""
     max_flows: int = same_as(RouterConfig, "max_flows")
-    tlog_path: str | Path | None = setting(None, flag="--tlog", check=output_file,
+    tlog: str | Path | None = setting(None, flag="--tlog", check=output_file,
                                            metavar="FILE", validate=False,
                                            help="record every packet received and sent")
     state_dir: str | Path | None = setting(
@@ -187,7 +187,7 @@ class ServiceConfig:
     drift_min_excess_s: float = same_as(RouterConfig, "drift_min_excess_s")
     learning: str = same_as(RouterConfig, "learning")
     explore: float = same_as(RouterConfig, "explore")
-    prepared_recoveries: int = same_as(RouterConfig, "prepared_recoveries")
+    prepare: int = same_as(RouterConfig, "prepare")
 
     def __post_init__(self):
         check_fields(self)

@@ -99,7 +99,7 @@ class Router:
                                self.qstore, self.trigger, self.counters, learn)
         self.installer = Installer(self.tables, self.registry, nodes, self.schedule, self.qstore,
                                    self.trigger, config.repeats, self.counters)
-        self.prepared = PreparedRecoveries(config.prepared_recoveries, config.drift_check_s / 2,
+        self.prepared = PreparedRecoveries(config.prepare, config.drift_check_s / 2,
                                            config.drift_ratio, config.drift_min_excess_s)
         self.preparations = Preparations(self.prepared, self.planner, nodes, self.measured,
                                          self.tables, self.flows, self.schedule, self.counters)
