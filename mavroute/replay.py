@@ -1,4 +1,4 @@
-"""Replay a telemetry log through the service's own ingestion and routing (DESIGN "Replay").
+"""Replay a telemetry log through the service's own ingestion and routing.
 
 :func:`replay` feeds every record of a .tlog, in the log's order, to the same sans-IO
 :class:`~mavroute.control.engine.Engine` the service drives. The clock is the log's own,

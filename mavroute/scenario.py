@@ -1,4 +1,4 @@
-"""Scenario files (JSON, shared/DESIGN.md): load, validate, save and generate.
+"""Scenario files (JSON, docs/FORMATS.md): load, validate, save and generate.
 
 A scenario is a swarm snapshot: parameters, nodes with ENU positions and queues, optional
 explicit links and an optional attacked set. Every validation error names the file and field.

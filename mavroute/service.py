@@ -1,4 +1,4 @@
-"""The routing service: asyncio orchestration around the sans-IO core (DESIGN "Service behaviour").
+"""The routing service: asyncio orchestration around the sans-IO core.
 
 The sans-IO :class:`~mavroute.control.engine.Engine` turns datagrams into events, state, routes
 and datagrams to send (the replay drives the same engine). This module only moves bytes and

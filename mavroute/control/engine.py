@@ -69,7 +69,7 @@ follow the wall clock (a step of the wall clock is larger)."""
 MAX_DATAGRAM_BYTES = 1472
 """Largest datagram sent: an Ethernet MTU's UDP payload, so none is fragmented on the way."""
 HEARTBEAT_S = 1.0
-"""Period of the service's HEARTBEAT (DESIGN: 1 Hz)."""
+"""Period of the service's HEARTBEAT (1 Hz, docs/PROTOCOL.md)."""
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4

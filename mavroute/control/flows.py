@@ -1,4 +1,4 @@
-"""The flow registry: which (source, destination) pairs are routed (DESIGN "Service behaviour" 5).
+"""The flow registry: which (source, destination) pairs are routed.
 
 A flow's path is not stored here: it is what the next-hop table of its destination gives its
 source (:meth:`mavroute.control.tables.NextHopTables.path`), so it cannot disagree with what

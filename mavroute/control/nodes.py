@@ -1,4 +1,4 @@
-"""What the service knows about each UAV: a sans-IO node table (DESIGN "Service behaviour" 2-4).
+"""What the service knows about each UAV: a sans-IO node table.
 
 For each UAV sysid the table holds its last fix (GLOBAL_POSITION_INT, turned into local ENU
 metres around the origin, z from ``alt`` MSL), its queue eta (QUEUE_STATUS, or a default), when
@@ -168,7 +168,7 @@ class NodeTable:
     origin : LocalFrame or None
         The ENU origin. None takes the first fix received.
     default_queue_packets : float
-        eta of a UAV from which no QUEUE_STATUS has arrived (DESIGN: default 3).
+        eta of a UAV from which no QUEUE_STATUS has arrived (default 3).
     node_timeout_s : float
         A UAV silent for longer than this leaves the graph. That is a fault, not an attack.
     own_sysid : int

@@ -1,5 +1,5 @@
-"""Attack notices: identity, order, apply, and the ACK policy (DESIGN "Notice identity and
-order", "Service behaviour" 6).
+"""Attack notices: identity, order, apply, and the ACK policy (docs/PROTOCOL.md, "Notices:
+identity and order").
 
 Identity. A notice is the same notice only when its sender (sysid, compid), seq,
 attacked_system and state are all equal: such a copy is answered DUPLICATE and changes nothing.

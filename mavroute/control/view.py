@@ -1,7 +1,7 @@
 """What the service believes now, as plain data: the state view and the Prometheus metrics.
 
 :func:`state_view` reads an :class:`~mavroute.control.engine.Engine` and returns one JSON-able
-dict (the ``/api/state`` of ``mavroute serve --http``, DESIGN "CLI"): the UAVs with their ENU
+dict (the ``/api/state`` of ``mavroute serve --http``): the UAVs with their ENU
 positions, the live links, every flow with its current path, the next-hop tables, the
 attacked set, the route version, the counters and the last recomputes with their reasons and
 times. :func:`render_metrics` turns the same engine into Prometheus' text format.

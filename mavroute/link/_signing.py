@@ -13,7 +13,7 @@ before the stream timestamp is recorded, so a forged packet cannot move a stream
 updated is forgotten; a forgotten stream is new again, so the age limit still refuses its
 old packets).
 
-Clock rules (issue 9):
+Clock rules:
 
 * A timestamp more than ``max_future_s`` (:data:`MAX_FUTURE_S`) ahead of our clock is refused
   as ``signature_future`` and never recorded, so a key holder whose clock runs ahead can

@@ -21,7 +21,7 @@ per source address, then hands on each source's share. One wakeup per burst inst
 per datagram. A send the socket cannot take at once is queued (up to
 :data:`MAX_WRITE_BUFFER_BYTES`) and written when the socket is writable again.
 
-Fairness under a flood (issue 9): reading is cheap and handling is not, so one source must
+Fairness under a flood: reading is cheap and handling is not, so one source must
 not buy all the handling. A round hands on at most :data:`MAX_DATAGRAMS_PER_WAKEUP`
 datagrams and :data:`MAX_SOURCE_BYTES_PER_ROUND` bytes (at least one datagram) of each source,
 round-robin, and the next round (which reads again first) runs on the next turn of the

@@ -1,4 +1,4 @@
-"""The benchmarks of the issue "Scale and speed": ``make bench`` or ``python -m tools.bench``.
+"""The benchmarks: ``make bench`` or ``python -m tools.bench``.
 
 - :mod:`tools.bench.cli`: the command, the run plan (full and ``--quick``) and RESULTS.md;
 - :mod:`tools.bench.learner`: optimality, training time and convergence (benchmarks 1, 2, 6),

@@ -1,6 +1,6 @@
 """``python -m tools.bench``: run the benchmarks side by side, print the table, write RESULTS.md.
 
-Benchmarks (``--only NAME``, repeatable), in the order of the issue "Scale and speed":
+Benchmarks (``--only NAME``, repeatable), in the order of the table:
 
   optimality   default Sarsa(lambda) vs Dijkstra on >= 200 flows per N, before/after attack
   training     training time per flow and warm-start recovery at N = 250, vs Dijkstra

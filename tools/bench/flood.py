@@ -1,4 +1,4 @@
-"""Benchmark: recovery under a flood from one socket, against the same without (issue 9).
+"""Benchmark: recovery under a flood from one socket, against the same without.
 
 One real ``mavroute serve`` (its own process) with :data:`FLOWS` flows, the simulator's swarm
 of N UAVs (:class:`sim.swarm.SimulatedSwarm`, one socket per UAV, telemetry at 10 Hz, in this
@@ -11,7 +11,7 @@ Three phases in one run, on the same service and swarm:
    :data:`JUNK_RATE_PER_S` (``python -m tools.bench.flood flooder``, its own process; the
    rate it reached is in the row);
 3. a worst-case flood: one socket sending 64 KB datagrams built to make a resynchronising
-   parser work hard (``0xFE 0xF1`` repeated, the datagram of issue 9) at a fixed rate.
+   parser work hard (``0xFE 0xF1`` repeated: an unknown-message header every second byte) at a fixed rate.
 
 Each trial is a trial of the recovery benchmark (:func:`tools.bench.recovery.trial`): one
 relay of a flow is destroyed and its notice sent; two latencies are timed from the notice's
@@ -79,7 +79,7 @@ def junk(rng: random.Random, count: int = 1024) -> list[bytes]:
 
 
 def worst_case() -> bytes:
-    """One 64 KB datagram of ``0xFE 0xF1`` repeated (issue 9's)."""
+    """One 64 KB datagram of ``0xFE 0xF1`` repeated."""
     return (bytes([0xFE, 0xF1]) * (DATAGRAM_BYTES // 2 + 1))[:DATAGRAM_BYTES]
 
 

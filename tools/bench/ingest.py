@@ -13,7 +13,7 @@ Three measurements in one run, on the same pre-encoded datagrams (:mod:`tools.be
 A datagram counts as decoded when the service received it and dropped nothing: the sender
 sends only valid GLOBAL_POSITION_INT, so ``decoded = rx - drops`` from the status line.
 
-A fourth row checks that parsing is linear in the datagram's length (issue 9): the codec's
+A fourth row checks that parsing is linear in the datagram's length: the codec's
 time on the worst 64 KB datagram of a set of adversarial ones, against its time on a 64 KB
 datagram of valid GLOBAL_POSITION_INT, measured side by side in this process.
 """
@@ -64,7 +64,7 @@ def worst_case_datagrams() -> dict[str, bytes]:
     signed = Codec(3, 1, signing_key=bytes(32)).encode(
         PositionReport(3, 1, 0, 473977420, 85455940, 488000))
     patterns = {
-        "0xFE 0xF1 (issue 9)": bytes([0xFE, 0xF1]),
+        "0xFE 0xF1": bytes([0xFE, 0xF1]),
         "0xFE run": b"\xfe",
         "0xFD run": b"\xfd",
         "0xFD 0xFD 0 0": bytes([0xFD, 0xFD, 0, 0]),

@@ -228,7 +228,7 @@ def ack_ms(m: dict) -> dict[str, float]:
 
 
 RATIO_TARGET = 2.0
-"""The static swarm's recovery p50 at most this many notice->ACK round trips (issue 8)."""
+"""The static swarm's recovery p50 at most this many notice->ACK round trips."""
 
 
 def recovery_row(nodes: int, flows: int, m: dict, flying_mps: float = 0.0,
