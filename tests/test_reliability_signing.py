@@ -14,6 +14,7 @@ from fakes import GCS, KEY, LAYOUT, Harness, optimum, run, until
 
 from mavroute.control.engine import MAX_DATAGRAM_BYTES
 from mavroute.control.outgoing import Outgoing
+from mavroute.control.nodes import NodeTable
 from mavroute.geo import LocalFrame
 from mavroute.link import dialect
 from mavroute.link.codec import Codec
@@ -199,21 +200,25 @@ def test_impossible_positions_spoofed_addresses_and_unknown_systems_change_nothi
     run(body())
 
 
-def test_a_handler_that_crashes_loses_only_its_event_and_is_logged_and_counted(caplog):
+def test_a_handler_that_crashes_loses_only_its_event_and_is_logged_and_counted(
+        caplog, monkeypatch):
+    real_queue = NodeTable.observe_queue
+
+    def queue_bug(self, event, address, now):
+        if event.sysid == 2:
+            raise RuntimeError("injected bug")
+        return real_queue(self, event, address, now)
+
+    # patched on the class before the service exists: the router binds its handlers once
+    monkeypatch.setattr(NodeTable, "observe_queue", queue_bug)
+
     async def body():
         async with Harness(flows=((1, 5),), refresh_s=0.2) as h:
             router = h.service.router
-            real_queue = router.nodes.observe_queue
-
-            def queue_bug(event, address, now):
-                if event.sysid == 2:
-                    raise RuntimeError("injected bug")
-                return real_queue(event, address, now)
 
             def heartbeat_bug(*args):
                 raise RuntimeError("injected codec bug")
 
-            router.nodes.observe_queue = queue_bug
             h.service.codec._converters[MSG_HEARTBEAT] = heartbeat_bug
             with caplog.at_level(logging.ERROR):
                 await h.fly()
