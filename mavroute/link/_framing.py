@@ -325,179 +325,227 @@ _V2_START = re.compile(rb"\xfd[\x00-\xff][\x00\x01]")
 """A MAVLink 2 start byte followed by valid incompat flags."""
 
 
+class _Scan:
+    """The state of one :func:`_parse_from` pass over a datagram, shared by its steps.
+
+    ``failing``: in a run of failures already counted (the next failures of the run cost no
+    count). ``inside_until``: the end of the claimed extent of the last frame that failed; a
+    header before it is not trusted for an unchecked length. ``next_v1``, ``next_v2`` and
+    ``next_v2_valid``: the next ``0xFE``, ``0xFD`` and ``0xFD`` with valid incompat flags at
+    or after the last search, searched forward only, so every byte is read at most once per
+    start byte. The two look-aheads are made on their first need: valid data needs neither.
+    ``tail``: the fragment cut by the end of the datagram, to keep.
+    """
+
+    __slots__ = ("data", "n", "table", "drop", "frames", "failing", "inside_until", "next_v1",
+                 "next_v2", "next_v2_valid", "known_inside", "next_valid", "tail")
+
+    def __init__(self, data: bytes, table: CrcTable, drop: DropCounter, frames: list) -> None:
+        self.data, self.n, self.table, self.drop, self.frames = data, len(data), table, drop, frames
+        self.failing = False
+        self.inside_until = 0
+        self.next_v1 = self.next_v2 = self.next_v2_valid = -1
+        self.known_inside: Optional[_Lookahead] = None
+        self.next_valid: Optional[_Lookahead] = None
+        self.tail = b""
+
+    def fail(self, reason: str, detail: str, sysid: Optional[int] = None) -> None:
+        """Count a failure, unless the run of failures it belongs to is counted already."""
+        if not self.failing:
+            if sysid is None:
+                self.drop(reason, detail)
+            else:
+                self.drop(reason, detail, sysid)
+            self.failing = True
+
+    def failed_until(self, end: int) -> None:
+        """A frame claiming the bytes up to ``end`` failed its checks."""
+        if end > self.inside_until:
+            self.inside_until = end
+
+
 def _parse_from(data: bytes, i: int, crc_extras: CrcTable, drop: DropCounter, frames: list) -> bytes:
     """:func:`parse` from ``data[i]`` on, any input (``i`` starts a frame or ``i == 0``).
 
-    After a failure the loop is in a run of failures (``failing``) that is already counted,
-    so the candidates that fail in turn cost no count: a short inner loop skips them (a
-    header with invalid incompat flags, a MAVLink 1 length its message cannot have, a bad CRC,
-    an unknown message not at a frame boundary) and hands the first other candidate back to
-    the main loop, which decides it as for any. The inner loop takes only candidates whose
-    longest frame fits in the data, so it never meets a cut header or frame.
+    Each step decides the candidate at ``i`` by its first byte (:func:`_at_v2`,
+    :func:`_at_v1`, :func:`_at_other`) and gives the next one. After a failure the pass is in
+    a run of failures that is already counted, so the candidates that fail in turn cost no
+    count: :func:`_skip_failures` passes over them and hands the first other candidate back
+    to this loop, which decides it as for any.
     """
-    n = len(data)
-    failing = False  # in a run of failures already counted
-    inside_until = 0
-    # The next 0xFE and 0xFD at or after the last search: each is searched for only after a
-    # failure, forward only (valid data never searches), so every byte is read at most once
-    # per start byte.
-    find = data.find
-    next_v1 = next_v2 = -1
-    known_inside: Optional[_Lookahead] = None  # made on the first need: valid data needs neither
-    next_valid: Optional[_Lookahead] = None
-    append = frames.append
-    crc_extra_of = crc_extras.get
-    v1_kind = crc_extras.v1_kind
-    crc = crc16
-    whole = n - MAX_FRAME_LEN  # a candidate before this holds any frame it claims
-    # The inner loop looks for MAVLink 2 starts with valid incompat flags only (the others
-    # fail at once), with a search of its own, forward only too.
-    search_v2 = _V2_START.search
-    next_v2_valid = -1
+    scan = _Scan(data, crc_extras, drop, frames)
+    n = scan.n
     while i < n:
         stx = data[i]
         if stx == STX_V2:
-            if n - i < 3:
-                flen = 0
-            else:
-                iflags = data[i + 2]
-                if iflags & ~IFLAG_SIGNED:
-                    if not failing:
-                        drop("not_mavlink", "invalid incompat flags")
-                        failing = True
-                    flen = -1
-                else:
-                    flen = HEADER_LEN_V2 + 2 + data[i + 1] + (SIGNATURE_LEN if iflags else 0)
+            i = _at_v2(scan, i)
         elif stx == STX_V1:
-            flen = 0 if n - i < 2 else HEADER_LEN_V1 + 2 + data[i + 1]
+            i = _at_v1(scan, i)
         else:
-            j = i + 1
-            if next_v1 < j:
-                next_v1 = find(b"\xfe", j)
-                if next_v1 < 0:
-                    next_v1 = n
-            if next_v2 < j:
-                next_v2 = find(b"\xfd", j)
-                if next_v2 < 0:
-                    next_v2 = n
-            j = next_v1 if next_v1 < next_v2 else next_v2
-            if not failing:
-                drop("not_mavlink", f"{j - i} bytes")
-                failing = True
-            i = j
-            continue
-        if flen >= 0:
-            end = i + flen
-            if flen == 0 or end > n:
-                if next_valid is None:
-                    next_valid = _next_valid(data, crc_extras)
-                j = next_valid.first(i + 1)
-                if j >= n:  # a fragment at the tail: keep it unless it lies in a failed frame
-                    return data[i:] if i >= inside_until else b""
-                if not failing:
-                    drop("truncated", "frame cut by the next one")
-                    failing = True
-                i = j
-                continue
-            if stx == STX_V2:
-                msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-                crc_end = i + HEADER_LEN_V2 + data[i + 1]
-                crc_extra = crc_extra_of(msgid)
-                reason = "bad_crc"
-            else:
-                msgid = data[i + 5]
-                crc_end = i + HEADER_LEN_V1 + data[i + 1]
-                kind = v1_kind[data[i + 1] << 8 | msgid]
-                crc_extra = crc_extra_of(msgid) if kind else None
-                reason = "bad_length" if kind == V1_BAD_LENGTH else "bad_crc"
-            if crc_extra is None:
-                # We cannot check an unknown message's CRC. Trust its length only outside a
-                # failed frame, at a frame boundary, and when no frame we can check starts
-                # inside it (else it is a fake header in garbage or in a payload).
-                if known_inside is None:
-                    known_inside = _known_inside(data, crc_extras)
-                j = i + 1
-                inner = known_inside.hit if known_inside.low <= j <= known_inside.hit else known_inside.first(j)
-                if inner >= end:
-                    inner = -1
-                if i >= inside_until and inner < 0 and (end == n or data[end] in (STX_V1, STX_V2)):
-                    failing = False
-                    drop("unknown_message", f"msgid {msgid}")
-                    i = end
-                    continue
-                if not failing:
-                    drop("not_mavlink", f"unknown msgid {msgid} without a frame boundary")
-                    failing = True
-                if inner >= 0:
-                    i = inner
-                    continue
-            elif reason == "bad_crc" and (data[crc_end] | (data[crc_end + 1] << 8)
-                                          == crc(crc_extra, crc(data[i + 1 : crc_end], 0xFFFF))):
-                failing = False
-                if stx == STX_V2:
-                    signed = data[i:end] if iflags else None
-                    append(_frame(Frame, (msgid, data[i + 5], data[i + 6], data[i + 10 : crc_end], signed)))
-                else:
-                    append(_frame(Frame, (msgid, data[i + 3], data[i + 4], data[i + 6 : crc_end], None)))
-                i = end
-                continue
-            else:  # a bad CRC, or a MAVLink 1 length the message cannot have (no CRC computed)
-                if not failing:
-                    drop(reason, f"msgid {msgid}", data[i + 5] if stx == STX_V2 else data[i + 3])
-                    failing = True
-                if end > inside_until:
-                    inside_until = end
-        # A failure (counted): skip the candidates after it that fail too.
+            i = _at_other(scan, i)
+    return scan.tail
+
+
+def _at_v2(scan: _Scan, i: int) -> int:
+    """Decide the MAVLink 2 candidate at ``data[i]``; the next candidate."""
+    data, n = scan.data, scan.n
+    if n - i < 3:
+        return _cut(scan, i)
+    iflags = data[i + 2]
+    if iflags & ~IFLAG_SIGNED:
+        scan.fail("not_mavlink", "invalid incompat flags")
+        return _skip_failures(scan, i)
+    crc_end = i + HEADER_LEN_V2 + data[i + 1]
+    end = crc_end + 2 + (SIGNATURE_LEN if iflags else 0)
+    if end > n:
+        return _cut(scan, i)
+    msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+    crc_extra = scan.table.get(msgid)
+    if crc_extra is None:
+        return _unknown(scan, i, end, msgid)
+    if data[crc_end] | (data[crc_end + 1] << 8) == crc16(crc_extra, crc16(data[i + 1 : crc_end], 0xFFFF)):
+        scan.failing = False
+        scan.frames.append(_frame(Frame, (msgid, data[i + 5], data[i + 6], data[i + 10 : crc_end],
+                                          data[i:end] if iflags else None)))
+        return end
+    scan.fail("bad_crc", f"msgid {msgid}", data[i + 5])
+    scan.failed_until(end)
+    return _skip_failures(scan, i)
+
+
+def _at_v1(scan: _Scan, i: int) -> int:
+    """Decide the MAVLink 1 candidate at ``data[i]``; the next candidate. A known message
+    with a length it cannot have fails from its header, without a CRC."""
+    data, n = scan.data, scan.n
+    if n - i < 2:
+        return _cut(scan, i)
+    end = i + HEADER_LEN_V1 + 2 + data[i + 1]
+    if end > n:
+        return _cut(scan, i)
+    msgid = data[i + 5]
+    kind = scan.table.v1_kind[data[i + 1] << 8 | msgid]
+    if kind == V1_UNKNOWN:
+        return _unknown(scan, i, end, msgid)
+    crc_end = end - 2
+    if kind == V1_PLAUSIBLE and (data[crc_end] | (data[crc_end + 1] << 8)
+                                 == crc16(scan.table[msgid], crc16(data[i + 1 : crc_end], 0xFFFF))):
+        scan.failing = False
+        scan.frames.append(_frame(Frame, (msgid, data[i + 3], data[i + 4], data[i + 6 : crc_end], None)))
+        return end
+    scan.fail("bad_length" if kind == V1_BAD_LENGTH else "bad_crc", f"msgid {msgid}", data[i + 3])
+    scan.failed_until(end)
+    return _skip_failures(scan, i)
+
+
+def _at_other(scan: _Scan, i: int) -> int:
+    """``data[i]`` is no start byte: count the bytes up to the next one; that one."""
+    data, n, j = scan.data, scan.n, i + 1
+    if scan.next_v1 < j:
+        found = data.find(b"\xfe", j)
+        scan.next_v1 = found if found >= 0 else n
+    if scan.next_v2 < j:
+        found = data.find(b"\xfd", j)
+        scan.next_v2 = found if found >= 0 else n
+    j = min(scan.next_v1, scan.next_v2)
+    scan.fail("not_mavlink", f"{j - i} bytes")
+    return j
+
+
+def _cut(scan: _Scan, i: int) -> int:
+    """The frame at ``data[i]`` is cut (its header or its end lies past the data): the next
+    valid frame, or at the tail keep the fragment unless it lies in a failed frame."""
+    if scan.next_valid is None:
+        scan.next_valid = _next_valid(scan.data, scan.table)
+    j = scan.next_valid.first(i + 1)
+    if j >= scan.n:
+        scan.tail = scan.data[i:] if i >= scan.inside_until else b""
+        return scan.n
+    scan.fail("truncated", "frame cut by the next one")
+    return j
+
+
+def _unknown(scan: _Scan, i: int, end: int, msgid: int) -> int:
+    """A whole frame of a message the dialect does not define, at ``data[i:end]``.
+
+    Its CRC cannot be checked, so its length is trusted only outside a failed frame, at a
+    frame boundary, and when no frame we can check starts inside it (else it is a fake
+    header in garbage or in a payload): then it is one ``unknown_message``.
+    """
+    if scan.known_inside is None:
+        scan.known_inside = _known_inside(scan.data, scan.table)
+    inner = scan.known_inside.first(i + 1)
+    if inner >= end:
+        inner = -1
+    if (i >= scan.inside_until and inner < 0
+            and (end == scan.n or scan.data[end] in (STX_V1, STX_V2))):
+        scan.failing = False
+        scan.drop("unknown_message", f"msgid {msgid}")
+        return end
+    scan.fail("not_mavlink", f"unknown msgid {msgid} without a frame boundary")
+    return inner if inner >= 0 else _skip_failures(scan, i)
+
+
+def _skip_failures(scan: _Scan, i: int) -> int:
+    """After the counted failure at ``data[i]``: pass over the candidates after it that fail
+    too (a header with invalid incompat flags, a MAVLink 1 length its message cannot have, a
+    bad CRC, an unknown message not at a frame boundary); the first other candidate.
+
+    It takes only candidates whose longest frame fits in the data, so it never meets a cut
+    header or frame; near the end the main loop takes every start byte. The state it moves
+    is held in locals while it runs: this is the loop a dense run of fake headers costs.
+    """
+    data, n, table = scan.data, scan.n, scan.table
+    find, search_v2, crc_extra_of, v1_kind = data.find, _V2_START.search, table.get, table.v1_kind
+    next_v1, next_v2_valid, inside_until = scan.next_v1, scan.next_v2_valid, scan.inside_until
+    whole = n - MAX_FRAME_LEN  # a candidate before this holds any frame it claims
+    crc = crc16
+    j = i + 1
+    while True:
+        if next_v1 < j:
+            next_v1 = find(b"\xfe", j)
+            if next_v1 < 0:
+                next_v1 = n
+        if next_v2_valid < j:
+            match = search_v2(data, j)
+            next_v2_valid = match.start() if match else n
+        i = next_v1 if next_v1 < next_v2_valid else next_v2_valid
+        if i >= whole:
+            i = whole if whole > j else j
+            break
         j = i + 1
-        while True:
-            if next_v1 < j:
-                next_v1 = find(b"\xfe", j)
-                if next_v1 < 0:
-                    next_v1 = n
-            if next_v2_valid < j:
-                match = search_v2(data, j)
-                next_v2_valid = match.start() if match else n
-            i = next_v1 if next_v1 < next_v2_valid else next_v2_valid
-            if i >= whole:  # near the end: the main loop takes every start byte from here
-                i = whole if whole > j else j
-                break
-            j = i + 1
-            length = data[j]
-            if data[i] == STX_V1:
-                msgid = data[i + 5]
-                kind = v1_kind[length << 8 | msgid]
-                end = i + HEADER_LEN_V1 + 2 + length
-                if kind == V1_BAD_LENGTH:
-                    if end > inside_until:
-                        inside_until = end
-                    continue
-                if kind == V1_UNKNOWN:
-                    if data[end] in (STX_V1, STX_V2):
-                        break  # at a frame boundary: the main loop decides
-                    if known_inside is None:
-                        known_inside = _known_inside(data, crc_extras)
-                    inner = known_inside.hit if known_inside.low <= j <= known_inside.hit else known_inside.first(j)
-                    if inner < end:
-                        break  # a frame inside: the main loop goes there
-                    continue
-                crc_end = end - 2
-            else:
-                iflags = data[i + 2]
-                crc_extra = crc_extra_of(data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16))
-                if crc_extra is None:
-                    break  # an unknown MAVLink 2 message: the main loop decides
-                crc_end = i + HEADER_LEN_V2 + length
-                end = crc_end + 2 + (SIGNATURE_LEN if iflags else 0)
-                if data[crc_end] | (data[crc_end + 1] << 8) == crc(crc_extra, crc(data[j:crc_end], 0xFFFF)):
-                    break  # a good frame
+        length = data[j]
+        if data[i] == STX_V1:
+            msgid = data[i + 5]
+            kind = v1_kind[length << 8 | msgid]
+            end = i + HEADER_LEN_V1 + 2 + length
+            if kind == V1_BAD_LENGTH:
                 if end > inside_until:
                     inside_until = end
                 continue
-            if data[crc_end] | (data[crc_end + 1] << 8) == crc(crc_extra_of(msgid), crc(data[j:crc_end], 0xFFFF)):
-                break  # a good frame
-            if end > inside_until:
-                inside_until = end
-    return b""
+            if kind == V1_UNKNOWN:
+                if data[end] in (STX_V1, STX_V2):
+                    break  # at a frame boundary: the main loop decides
+                inside = scan.known_inside
+                if inside is None:
+                    inside = scan.known_inside = _known_inside(data, table)
+                if (inside.hit if inside.low <= j <= inside.hit else inside.first(j)) < end:
+                    break  # a frame inside: the main loop goes there
+                continue
+            crc_end = end - 2
+            crc_extra = crc_extra_of(msgid)
+        else:
+            iflags = data[i + 2]
+            crc_extra = crc_extra_of(data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16))
+            if crc_extra is None:
+                break  # an unknown MAVLink 2 message: the main loop decides
+            crc_end = i + HEADER_LEN_V2 + length
+            end = crc_end + 2 + (SIGNATURE_LEN if iflags else 0)
+        if data[crc_end] | (data[crc_end + 1] << 8) == crc(crc_extra, crc(data[j:crc_end], 0xFFFF)):
+            break  # a good frame
+        if end > inside_until:
+            inside_until = end
+    scan.next_v1, scan.next_v2_valid, scan.inside_until = next_v1, next_v2_valid, inside_until
+    return i
 
 
 class _Peer:
