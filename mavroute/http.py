@@ -205,7 +205,7 @@ class HttpServer:
         """
         engine = self._engine()
         now = time.monotonic()
-        key = (id(engine), engine.router.route_version, engine.nodes.version,
+        key = (id(engine), engine.route_version, engine.nodes.version,
                engine.state_version)
         cached = self._view
         if cached is not None and cached[1] == key and now - cached[0] < VIEW_REUSE_S:

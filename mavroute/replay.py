@@ -107,7 +107,6 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         raise ValueError(f"--speed must be > 0, got {speed}")
     clock = _LogClock()
     engine = Engine(config, clock)
-    router = engine.router
     reader = read_tlog(path)
     decoded = 0
     timeline = LogTimeline()
@@ -127,9 +126,9 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
 
     def report_lines() -> None:
         nonlocal reported
-        total = router.counters["recomputes"]
+        total = engine.count("recomputes")
         if on_line is not None:
-            for rep in list(router.reports)[-(total - reported):] if total > reported else ():
+            for rep in engine.reports()[-(total - reported):] if total > reported else ():
                 on_line(rep.line)
         reported = total
 
@@ -151,7 +150,7 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
     end_s = now if now is not None else 0.0
     if now is not None:  # let a change seen at the end settle: one check, one debounce
         for _ in range(2):
-            settle_s = max(config.debounce_s, router.link_check_s)
+            settle_s = max(config.debounce_s, engine.link_check_s)
             end_s += settle_s
             clock.now_s += settle_s
             engine.tick(end_s)
@@ -163,7 +162,7 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         dropped["truncated"] += reader.truncated  # a cut last record is a dropped message
     if reader.skipped_bytes:
         dropped["tlog_garbage_bytes"] += reader.skipped_bytes  # bytes, not messages
-    nodes = router.nodes
+    nodes = engine.nodes
     topo = nodes.topology(end_s)
     live_sysids = nodes.live_sysids(end_s)
     live = [slot(s) for s in live_sysids]
@@ -174,18 +173,18 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         dropped=dict(sorted(dropped.items())),
         nodes=nodes.fixed_sysids(),
         attacks=sorted(nodes.attacked),
-        flows=[_flow_summary(router, f, end_s) for f in router.flows.values()],
-        recomputes=router.counters["recomputes"],
+        flows=[_flow_summary(engine, f, end_s) for f in engine.flows()],
+        recomputes=engine.count("recomputes"),
         links=links,
         live=sorted(live_sysids),
     )
-    summary.warnings += _log_warnings(reader, timeline.jumps, router)
-    summary.warnings += _live_warnings(router, live_sysids, end_s)
-    summary.warnings += _link_warnings(router, topo, links, live_sysids, config)
+    summary.warnings += _log_warnings(reader, timeline.jumps, engine)
+    summary.warnings += _live_warnings(engine, live_sysids, end_s)
+    summary.warnings += _link_warnings(engine, topo, links, live_sysids, config)
     return summary
 
 
-def _log_warnings(reader, jumps: list[float], router) -> list[str]:
+def _log_warnings(reader, jumps: list[float], engine: Engine) -> list[str]:
     """Say when the log held nothing, when its clock jumped, and which flows name a sysid
     the log never heard from."""
     out = []
@@ -197,8 +196,8 @@ def _log_warnings(reader, jumps: list[float], router) -> list[str]:
                    f"{len(jumps) - back} forward by more than {MAX_LOG_STEP_S:g} s; the "
                    f"largest {max(jumps, key=abs):+.3f} s): the replay's time did not follow "
                    f"those steps")
-    nodes = router.nodes
-    for flow in router.flows.values():
+    nodes = engine.nodes
+    for flow in engine.flows():
         missing = [s for s in (flow.source, flow.destination) if not nodes.known(s)]
         if missing:
             out.append(f"flow {flow.source}:{flow.destination}: sysid "
@@ -207,18 +206,18 @@ def _log_warnings(reader, jumps: list[float], router) -> list[str]:
     return out
 
 
-def _flow_summary(router, flow, end_s: float) -> dict:
+def _flow_summary(engine, flow, end_s: float) -> dict:
     """A flow's final route; ``delay_s`` is its pushed path priced on the final positions and
     queues (not the figure of the last recompute), None when it has no route."""
-    delay_s = router.path_delay_s(flow.key, end_s)
+    delay_s = engine.path_delay_s(flow.key, end_s)
     return {"source": flow.source, "destination": flow.destination, "path": flow.path,
             "delay_s": delay_s if math.isfinite(delay_s) else None,
             "reachable": flow.reachable}
 
 
-def _live_warnings(router, live: list[int], end_s: float) -> list[str]:
+def _live_warnings(engine, live: list[int], end_s: float) -> list[str]:
     """Name the UAVs with a fix that had timed out by the end, and when each was last heard."""
-    nodes = router.nodes
+    nodes = engine.nodes
     gone = [s for s in nodes.fixed_sysids() if s not in live and s not in nodes.attacked]
     if not gone:
         return []
@@ -232,7 +231,7 @@ def _plural(n: int, word: str) -> str:
     return f"{n} {word}" + ("" if n == 1 else "s")
 
 
-def _link_warnings(router, topo, links: int, live: list[int],
+def _link_warnings(engine: Engine, topo, links: int, live: list[int],
                    config: ServiceConfig) -> list[str]:
     """Say clearly when the link rule leaves the live UAVs unconnected (fewer than two live
     is the timeout's doing, which :func:`_live_warnings` says, not the link rule's)."""

@@ -163,7 +163,8 @@ class RoutingService:
     Attributes
     ----------
     engine : Engine
-        The sans-IO core; :attr:`codec` and :attr:`router` are its parts.
+        The sans-IO core, driven through its public verbs only (:attr:`router` is a handle
+        for tests).
     counters : collections.Counter
         ``datagrams_in``, ``messages_out``, ``send_failed``, ``encode_failed``,
         ``handler_errors`` (events dropped by an internal error), ``recompute_failed``,
@@ -221,7 +222,7 @@ class RoutingService:
         self._state_wake = asyncio.Event()
         self._state_executor: ThreadPoolExecutor | None = None
         self._durable_version = -1  # engine.state_version on disk; -1: nothing saved yet
-        self._q_saved_version = (-1, -1)  # the router.q_version whose Q-tables are on disk
+        self._q_saved_version = (-1, -1)  # the engine.q_version whose Q-tables are on disk
         self._next_q_save_s = -math.inf
         self._held: list[tuple[int, Outgoing]] = []  # (state_version, ACK) waiting for disk
         self.http: HttpServer | None = None
@@ -235,9 +236,9 @@ class RoutingService:
 
     @property
     def router(self):
-        """The engine's :class:`~mavroute.control.router.Router`: ``flows``,
-        ``route_version``, ``table(dest)``, ``reports`` and ``counters``."""
-        return self.engine.router
+        """The engine's :class:`~mavroute.control.router.Router`, for tests and debugging
+        only: the service itself drives the engine through its public verbs."""
+        return self.engine.router  # noqa: driver-protocol - an inspection handle, unused here
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -281,7 +282,8 @@ class RoutingService:
                 else "required for telemetry too")
         logger.info("listening on %s%s, sysid %d compid %d, %s, O_min %g m, "
                     "O_max %g m, signing %s", bound, asked, cfg.sysid, cfg.compid,
-                    plural(len(self.router.flows), "flow"), cfg.o_min_m, cfg.o_max_m, signing)
+                    plural(len(self.engine.flows()), "flow"), cfg.o_min_m, cfg.o_max_m,
+                    signing)
         self._wake.set()  # flows given on the command line (or restored) are due at once
 
     async def _start_http(self) -> None:
@@ -318,12 +320,12 @@ class RoutingService:
         self.counters = self.engine.counters
         self.counters["state_set_aside"] = len(store.set_aside_paths)
         if restored:
-            router = self.router
+            engine = self.engine
             logger.info("state restored from %s: %s, attacked %s, Q-tables for %s, "
-                        "route v%d", store.directory, plural(len(router.flows), "flow"),
-                        sorted(router.nodes.attacked),
-                        plural(len(router.q_destinations()), "destination"),
-                        router.route_version)
+                        "route v%d", store.directory, plural(len(engine.flows()), "flow"),
+                        sorted(engine.nodes.attacked),
+                        plural(len(engine.q_destinations()), "destination"),
+                        engine.route_version)
 
     async def stop(self) -> None:
         """Stop the tasks, save the state, close the socket, flush and close the tlog.
@@ -398,21 +400,21 @@ class RoutingService:
         """One line: UAVs, flows, route version, traffic, notices by result, refused flows,
         drops by reason, duplicate-address reports, internal errors and state saves."""
         now = self.clock()
-        router = self.router
-        nodes = router.nodes
+        engine = self.engine
+        nodes = engine.nodes
         live = nodes.live_sysids(now)
         drops = ", ".join(f"{k} {v}" for k, v in sorted(self.drops().items()) if v) or "none"
-        c, own = router.counters, self.counters
+        count, own = engine.count, self.counters
         conflicts = ", ".join(f"{s} from {a}" for s, a in sorted(nodes.address_conflicts.items()))
-        prepared = (f" ({c['recoveries_from_prepared']} from recoveries prepared before the "
-                    f"notice)" if c["recoveries_from_prepared"] else "")
-        notices = " ".join(f"{r} {c['notices_' + r]}" for r in NOTICE_RESULTS)
+        prepared = (f" ({count('recoveries_from_prepared')} from recoveries prepared before the "
+                    f"notice)" if count("recoveries_from_prepared") else "")
+        notices = " ".join(f"{r} {count('notices_' + r)}" for r in NOTICE_RESULTS)
         line = (f"status: {plural(len(live), 'uav')} live, {len(nodes.attacked)} attacked, "
-                f"{plural(len(router.flows), 'flow')}, route v{router.route_version}, "
-                f"{plural(c['recomputes'], 'recompute')}{prepared} | rx "
+                f"{plural(len(engine.flows()), 'flow')}, route v{engine.route_version}, "
+                f"{plural(count('recomputes'), 'recompute')}{prepared} | rx "
                 f"{plural(own['datagrams_in'], 'datagram')}, tx "
                 f"{plural(own['messages_out'], 'message')} | notices {notices} | flows refused "
-                f"{c['flows_refused']} | drops: {drops} | duplicate addresses: "
+                f"{count('flows_refused')} | drops: {drops} | duplicate addresses: "
                 f"{conflicts or 'none'} | errors {own['handler_errors']}")
         if self.config.tlog is not None:
             line += (f" | tlog stopped after {plural(own['tlog_failed'], 'failed write')}: "
@@ -443,6 +445,8 @@ class RoutingService:
             self._wake.set()
         if out.state_changed and self._store is not None:
             self._state_wake.set()
+        if out.prepare_due:
+            self._prepare_wake.set()
         if out.next_deadline_s is not None and out.next_deadline_s < self._timer_due_s:
             self._timer_wake.set()
 
@@ -561,7 +565,7 @@ class RoutingService:
             return
         self._restarts[name] = [*recent, now]
         if name == "mavroute-recompute" and self.engine.busy:
-            self.engine.abandon(self.router.schedule.in_flight)  # its flows stay due
+            self.engine.abandon()  # the job in flight: its flows stay due
         logger.warning("task %s restarted (%d restart(s) in the last %g s)", name,
                        len(recent) + 1, TASK_RESTART_WINDOW_S)
         self._spawn(name, loop_fn)
@@ -640,12 +644,11 @@ class RoutingService:
     async def _prepare_loop(self) -> None:
         """Learn recoveries before their notices in the worker thread, one at a time, while
         the engine has one to prepare (:mod:`mavroute.control.prepared`): after every job,
-        and twice per round while the costs move. A job that fails is logged and the rest
-        of its round left unprepared."""
+        and when the engine's deadline says so (twice per round while the costs move). A job
+        that fails is logged and the rest of its round left unprepared."""
         engine = self.engine
-        again_s = self.router.prepared.round_s / 2 or None  # costs that move: a new round
         while True:
-            await wait_event(self._prepare_wake, again_s)
+            await self._prepare_wake.wait()
             self._prepare_wake.clear()
             while (job := engine.next_preparation(self.clock())) is not None:
                 try:
@@ -657,6 +660,9 @@ class RoutingService:
                     logger.exception("preparing the recovery (%s) failed", job.reason)
                     break
                 engine.keep_prepared(job, result, self.clock())
+            deadline_s = engine.next_deadline_s()  # when to ask again
+            if deadline_s is not None and deadline_s < self._timer_due_s:
+                self._timer_wake.set()
 
     def _next_timer_s(self, next_flush_s: float, next_status_s: float) -> float:
         """The earliest of the engine's deadline, the tlog flush, the status line and a Q
@@ -718,14 +724,14 @@ class RoutingService:
         """
         if self._store.q_pending > 0:
             return True
-        version = self.router.q_version
+        version = self.engine.q_version
         if final:
             return version != self._q_saved_version
         return version[0] != self._q_saved_version[0]
 
     def _state_due(self, now: float) -> bool:
         """True when something is not on disk yet: a change, or Q-tables past their interval."""
-        return self.router.state_version != self._durable_version or (
+        return self.engine.state_version != self._durable_version or (
             self._q_due() and now >= self._next_q_save_s)
 
     async def _state_loop(self) -> None:
@@ -749,8 +755,8 @@ class RoutingService:
         dropped, never sent as if durable. A refused Q write is counted (``q_save_failed``)
         and tried again at the next Q interval: Q-tables are only a warm start.
         """
-        router, now = self.router, self.clock()
-        version = router.state_version
+        now = self.clock()
+        version = self.engine.state_version
         loop = asyncio.get_running_loop()
         if version != self._durable_version:
             state, _ = self.engine.snapshot(q=False)
@@ -774,7 +780,7 @@ class RoutingService:
 
     async def _save_q(self, final: bool) -> None:
         """Write the changed Q-tables, at most ``Q_SAVE_BYTES_PER_S`` worth per interval."""
-        q_version, now = self.router.q_version, self.clock()
+        q_version, now = self.engine.q_version, self.clock()
         _, tables = self.engine.snapshot(q=True)
         interval_s = self.config.q_save_interval_s
         budget = None if final else int(Q_SAVE_BYTES_PER_S * interval_s)

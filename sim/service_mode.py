@@ -175,14 +175,14 @@ class ServiceMode(RoutingMode):
         self.ids = ids
         self.index = {sysid: i for i, sysid in enumerate(ids)}
         self.config = config
+        online_params = None
+        if self.online_params is not None:
+            if config.learning != "online":
+                raise ValueError("online_params needs learning='online'")
+            online_params = replace(self.online_params, explore=self.explore)
         self.engine = Engine(replace(config, origin=ORIGIN, flows=tuple(
             (ids[s], ids[d]) for s, d in self.initial_flows)),
-            clock=lambda: EPOCH_S + world.now_s)
-        online = self.engine.router.online
-        if self.online_params is not None:
-            if online is None:
-                raise ValueError("online_params needs learning='online'")
-            online.params = replace(self.online_params, explore=self.explore)
+            clock=lambda: EPOCH_S + world.now_s, online_params=online_params)
         self.tables = {i: RouteTable(ids[i]) for i in range(n)}
         self._codecs = [Codec(sysid, UAV_COMPID) for sysid in ids]
         self._uav_rx = Codec(254, UAV_COMPID)
@@ -252,7 +252,7 @@ class ServiceMode(RoutingMode):
         engine = self.engine
         out = engine.tick(now_s)
         messages = list(out.messages)
-        if out.recompute_due or engine.router.due(now_s) or engine.router.wake:
+        if out.recompute_due:
             messages += engine.recompute_now(now_s).messages
         self._deliver(messages, now_s)
 

@@ -182,3 +182,24 @@ def test_online_a_learned_reroute_is_pushed_within_the_debounce_not_the_refresh(
     assert moved, "the learned re-route was never pushed"
     assert moved[0] <= reported_s + 0.2 + tick_s + 1e-9, moved[0] - reported_s
     assert engine.router.flows[(1, 4)].path == [1, 3, 4]
+
+
+def test_the_prepare_round_is_a_deadline_of_the_engine_not_a_timer_of_the_driver():
+    """A driver that asked for a preparation is told, by the deadline and then a tick's
+    outbox, to ask again half a round later (drift_check_s / 4): it never polls."""
+    engine, _ = flown(heartbeat_s=0, drift_check_s=1.0, prepare=4)
+    engine.recompute_now(T0)
+    assert not engine.tick(T0).prepare_due  # nobody asked yet: no round to repeat
+    prepared = 0
+    while (job := engine.next_preparation(T0)) is not None:
+        assert engine.keep_prepared(job, job.run(), T0)
+        prepared += 1
+    assert prepared > 0
+    again_s = T0 + 1.0 / 4
+    while (due := engine.next_deadline_s()) < again_s - 1e-9:  # the repeats, a link check
+        assert not engine.tick(due).prepare_due
+    assert due == pytest.approx(again_s)  # else the next would be a repeat, at T0 + 0.30
+    assert engine.tick(again_s).prepare_due
+    assert not engine.tick(again_s + 0.01).prepare_due  # once: the driver asks again now
+    engine.next_preparation(again_s + 0.01)
+    assert engine.tick(again_s + 0.01 + 0.25).prepare_due

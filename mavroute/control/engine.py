@@ -229,6 +229,9 @@ class Outbox:
     """Call :meth:`Engine.tick` at this time (None: no timed work)."""
     events: int = 0
     """Events the datagram decoded to (:meth:`Engine.receive`)."""
+    prepare_due: bool = False
+    """Ask again for a recovery to prepare (:meth:`Engine.next_preparation`): half a round
+    passed since there was none (:meth:`Engine.tick` only)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -258,6 +261,9 @@ class Engine:
         malformed state.
     learn : callable, optional
         The learner (see :class:`~mavroute.control.router.Router`).
+    online_params : mavroute.rl.online.OnlineParams, optional
+        With ``learning="online"``: the online learner's parameters (None: its defaults
+        with ``explore``).
 
     Attributes
     ----------
@@ -274,7 +280,7 @@ class Engine:
 
     def __init__(self, config: ServiceConfig = ServiceConfig(),
                  clock: Callable[[], float] = time.time, state: dict | None = None,
-                 learn: Callable | None = None):
+                 learn: Callable | None = None, online_params=None):
         self.config = config
         self.counters: Counter[str] = Counter()
         self.codec = Codec(config.sysid, config.compid, signing_key=config.signing_key,
@@ -284,7 +290,10 @@ class Engine:
                                default_queue_packets=config.default_queue,
                                node_timeout_s=config.node_timeout_s, own_sysid=config.sysid,
                                max_speed_mps=config.max_speed_mps)
-        self.router = Router(self.nodes, config.router_config(), learn=learn, wall_clock=clock)
+        router_config = config.router_config()
+        if online_params is not None:
+            router_config = replace(router_config, online_params=online_params)
+        self.router = Router(self.nodes, router_config, learn=learn, wall_clock=clock)
         self._wall = clock
         self._wall_offset_us = 0  # wall clock minus engine time (see wall_stamped)
         self._errors = LogLimiter(logger)
@@ -342,7 +351,7 @@ class Engine:
         deadline, key = self._deadline, router.deadline_key()
         if deadline[0] != key:  # only what the key holds can move it here
             deadline = self._deadline = (key, router.next_deadline_s())
-        return Outbox(messages, router.schedule.wake, router.state_version != version,
+        return Outbox(messages, router.wake, router.state_version != version,
                       _earliest(deadline[1], self._next_heartbeat_s), events)
 
     def _event_failed(self, event, address, now: float) -> None:
@@ -355,16 +364,18 @@ class Engine:
                          exc_info=True)
 
     def tick(self, now: float) -> Outbox:
-        """Do the timed work due at ``now`` (timeouts, link check, debounce, repeats, refresh)."""
+        """Do the timed work due at ``now`` (timeouts, link check, debounce, repeats, refresh,
+        HEARTBEAT, the prepare round)."""
         router = self.router
         version = router.state_version
         messages = router.tick(now)
         messages += self.heartbeats(now)
-        return Outbox(messages, router.schedule.wake, router.state_version != version,
-                      self.next_deadline_s())
+        return Outbox(messages, router.wake, router.state_version != version,
+                      self.next_deadline_s(), prepare_due=router.preparation_due(now))
 
     def next_deadline_s(self) -> float | None:
-        """When :meth:`tick` next has work (None: none)."""
+        """When :meth:`tick` next has work (None: none): the earliest deadline of the router's
+        parts (:meth:`Router.next_deadline_s`) and the HEARTBEAT."""
         deadline = self.router.next_deadline_s()
         self._deadline = (self.router.deadline_key(), deadline)
         return _earliest(deadline, self._next_heartbeat_s)
@@ -410,15 +421,19 @@ class Engine:
         router = self.router
         messages = router.finish_recompute(result, now)
         self.recomputes.record(router.route_version, result.compute_s, now)
-        return Outbox(messages, router.schedule.wake, True, self.next_deadline_s())
+        return Outbox(messages, router.wake, True, self.next_deadline_s())
 
     def complete_report(self, result: RecomputeResult) -> RecomputeReport | None:
         """Add the optimality gap to the job's report and log it (after the send)."""
         return self.router.complete_report(result)
 
     def next_preparation(self, now: float) -> RecomputeJob | None:
-        """A recovery to learn before its notice, or None (:meth:`Router.next_preparation`)."""
-        return self.router.next_preparation(now)
+        """A recovery to learn before its notice, or None (:meth:`Router.next_preparation`);
+        after None, an :meth:`tick` outbox says when to ask again (``prepare_due``), and
+        :meth:`next_deadline_s` has that time."""
+        job = self.router.next_preparation(now)
+        self.next_deadline_s()
+        return job
 
     def keep_prepared(self, job: RecomputeJob, result: RecomputeResult, now: float) -> bool:
         """Keep a prepared recovery (:meth:`Router.keep_prepared`)."""
@@ -428,9 +443,10 @@ class Engine:
         """The prepared result of the job just started, or None (:meth:`Router.take_prepared`)."""
         return self.router.take_prepared(job, now)
 
-    def abandon(self, job: RecomputeJob) -> None:
-        """Forget an in-flight job that failed; its flows stay due."""
-        self.router.abandon(job)
+    def abandon(self, job: RecomputeJob | None = None) -> None:
+        """Forget an in-flight job that failed (None: whichever is in flight); its flows stay
+        due."""
+        self.router.abandon(job if job is not None else self.router.in_flight)
         self.next_deadline_s()
 
     def recompute_now(self, now: float) -> Outbox:
@@ -520,6 +536,44 @@ class Engine:
     def state_version(self) -> int:
         """Grows on every change a restart must not lose."""
         return self.router.state_version
+
+    @property
+    def q_version(self) -> tuple[int, int]:
+        """Changes whenever a Q-table may have (:attr:`Router.q_version`)."""
+        return self.router.q_version
+
+    @property
+    def route_version(self) -> int:
+        """Version of the last recompute installed (0 before the first)."""
+        return self.router.route_version
+
+    @property
+    def link_check_s(self) -> float:
+        """Least time between two comparisons of the link set (a change is routed at most
+        this plus ``debounce_s`` after it)."""
+        return self.router.link_check_s
+
+    def count(self, name: str) -> int:
+        """The counter ``name`` of the engine or of its router (``recomputes``,
+        ``hop_reports``, ``notices_accepted``, ...; 0 when never counted)."""
+        return self.counters[name] or self.router.counters[name]
+
+    def flows(self) -> list:
+        """The flows routed (:class:`~mavroute.control.flows.FlowState`), in the order added."""
+        return list(self.router.flows.values())
+
+    def q_destinations(self) -> list[int]:
+        """The destinations that have a Q-table (the warm starts a restart keeps)."""
+        return self.router.q_destinations()
+
+    def reports(self) -> list[RecomputeReport]:
+        """The last recompute reports (:data:`~mavroute.control.config.REPORT_MEMORY`),
+        newest last."""
+        return list(self.router.reports)
+
+    def path_delay_s(self, flow: Flow, now: float) -> float:
+        """The delay of ``flow``'s pushed path on the swarm at ``now`` (inf: none)."""
+        return self.router.path_delay_s(flow, now)
 
     def snapshot(self, q: bool) -> tuple[dict, dict | None]:
         """(state for :meth:`mavroute.state.StateStore.save`, its Q-tables or None)."""

@@ -3,9 +3,9 @@
 :class:`Preparations` decides when a preparation may run (nothing due or in flight, a job
 installed, a built-in learner), picks the relay through
 :class:`~mavroute.control.prepared.PreparedRecoveries`, builds its job with the planner, and
-owns the round's deadline: once a driver asks for preparations, each time there is none to
-prepare it may ask again half a round later (the costs may have moved since, which starts a new
-round), and :meth:`Preparations.next_deadline_s` says when.
+owns the round's deadline: a driver that asked for preparations may ask again half a round
+later (the costs may have moved since, which starts a new round), and
+:meth:`Preparations.next_deadline_s` says when.
 """
 
 from __future__ import annotations
@@ -46,9 +46,8 @@ class Preparations:
         self._tables = tables
         self._schedule = schedule
         self._counters = counters
-        self._idle_s: float | None = None
-        """When a driver last asked and there was none to prepare (None: not since)."""
-        self._asked = False
+        self._asked_s: float | None = None
+        """When a driver last asked for a preparation (None: not since :meth:`due`)."""
 
     def basis(self) -> tuple:
         """What every job starts from now: its flows' paths and Q-tables (the route version);
@@ -66,10 +65,8 @@ class Preparations:
         Relays are the UAVs inside pushed paths (an endpoint of another flow too: a notice
         can name it), in order of the flows they carry, most first, then sysid.
         """
-        self._asked = True
-        job = self._next_job(now, self._flows)
-        self._idle_s = now if job is None else None
-        return job
+        self._asked_s = now
+        return self._next_job(now, self._flows)
 
     def _next_job(self, now: float, flows: dict) -> RecomputeJob | None:
         planner, schedule = self._planner, self._schedule
@@ -113,24 +110,20 @@ class Preparations:
                 self._counters["recoveries_from_prepared_on_older_costs"] += 1
         return result
 
-    @property
-    def active(self) -> bool:
-        """A driver asks for preparations (it called :meth:`next_job` once at least)."""
-        return self._asked and self.prepared.limit > 0
-
     def due(self, now: float) -> bool:
-        """True (once) when the driver should ask again: half a round after it last found
-        none to prepare."""
+        """True (once) when the driver should ask again: half a round after it last asked
+        (the costs may have moved: a new round; or a preparation failed and the rest of the
+        round waits)."""
         at = self.next_deadline_s()
         if at is None or now < at:
             return False
-        self._idle_s = None
+        self._asked_s = None
         return True
 
     def next_deadline_s(self) -> float | None:
         """When to ask again for a preparation (None: no driver asks, or the round never
         repeats)."""
         again_s = self.prepared.round_s / 2
-        if self._idle_s is None or again_s <= 0 or self.prepared.limit <= 0:
+        if self._asked_s is None or again_s <= 0 or self.prepared.limit <= 0:
             return None
-        return self._idle_s + again_s
+        return self._asked_s + again_s

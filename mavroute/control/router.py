@@ -120,6 +120,7 @@ class Router:
         self.refresh, self.complete_report = self.installer.refresh, self.installer.complete_report
         self.path_delay_s = self.planner.path_delay_s
         self.next_preparation = self.preparations.next_job
+        self.preparation_due = self.preparations.due
         self.keep_prepared, self.take_prepared = self.preparations.keep, self.preparations.take
         self.abandon = self.schedule.job_abandoned  # a failed job's flows stay due
         for source, destination in flows:
@@ -133,6 +134,8 @@ class Router:
                     doc="True when a recompute may be due now (:meth:`start_recompute`).")
     busy = property(lambda self: self.schedule.busy,
                     doc="True while a job from :meth:`start_recompute` is not finished.")
+    in_flight = property(lambda self: self.schedule.in_flight,
+                         doc="The job from :meth:`start_recompute` not finished yet, or None.")
     cost_version = property(lambda self: self.planner.cost_version,
                             doc="Grows when what prices the links changes.")
     reports = property(lambda self: self.installer.reports,
