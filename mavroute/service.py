@@ -36,7 +36,8 @@ Attack notices are never lost: the sender retries until it gets a ROUTE_ATTACK_A
 state directory an ACCEPTED or DUPLICATE ack is held until the state.json that contains the
 notice is on disk (never the Q-tables: those are written apart, best-effort). A save the disk
 refuses releases nothing: it is tried again, and the sender's retries are answered once it
-succeeds. The recompute does not wait for the disk; only the ack does.
+succeeds. The recompute does not wait for the disk; only the ack does. The engine holds them
+(:mod:`mavroute.control.durable`); the service tells it when a state is on disk.
 
 Use it in-process::
 
@@ -73,7 +74,7 @@ from .control.engine import (
 from .control.outgoing import Outgoing
 from .control.recompute import OverBudget, RecomputeJob
 from .http import HttpServer
-from .link.events import ACCEPTED, DUPLICATE, NOTICE_RESULTS, AttackAck
+from .link.events import NOTICE_RESULTS
 from .link.tlog import TlogWriter
 from .link.wire import frame_length
 from .link.transport import UdpEndpoint, open_udp
@@ -103,8 +104,6 @@ INLINE_MAX_FLOWS = 4
 INLINE_BUDGET_S = 0.005
 """CPU time a small recompute (a built-in learner, not a drift check) may take on the event
 loop before it moves to the worker thread (0: never on the loop)."""
-MAX_HELD_ACKS = 4096
-"""ACKs waiting for the disk; beyond this the oldest is dropped (its sender retries)."""
 
 
 class AnchoredClock:
@@ -197,7 +196,7 @@ class RoutingService:
         self.wall = wall
         self.clock = clock if clock is not None else AnchoredClock(monotonic, wall)
         self._learn = learn
-        self.engine = Engine(config, wall, learn=learn)
+        self.engine = Engine(config, wall, learn=learn, hold_acks=config.state_dir is not None)
         self.counters: Counter[str] = self.engine.counters
         self.sent: list[Outgoing] | None = [] if record_sent else None
         self._endpoint: UdpEndpoint | None = None
@@ -221,10 +220,8 @@ class RoutingService:
         self._store: StateStore | None = None
         self._state_wake = asyncio.Event()
         self._state_executor: ThreadPoolExecutor | None = None
-        self._durable_version = -1  # engine.state_version on disk; -1: nothing saved yet
         self._q_saved_version = (-1, -1)  # the engine.q_version whose Q-tables are on disk
         self._next_q_save_s = -math.inf
-        self._held: list[tuple[int, Outgoing]] = []  # (state_version, ACK) waiting for disk
         self.http: HttpServer | None = None
         """The live view's server (``http`` in the config), once started."""
         self._tlog_stopped: str | None = None  # why recording stopped (a write failed)
@@ -311,12 +308,13 @@ class RoutingService:
         restored = False
         if state is not None:
             try:
-                self.engine = Engine(cfg, self.wall, state, learn=self._learn)
+                self.engine = Engine(cfg, self.wall, state, learn=self._learn, hold_acks=True)
                 restored = True
             except (ValueError, TypeError, KeyError, OverflowError) as exc:
                 # a value the store's checks let through but the router or codec refuses
                 store.set_aside(store.path, f"{store.path}: {exc}")
-                self.engine = Engine(cfg, self.wall, learn=self._learn)  # start clean
+                self.engine = Engine(cfg, self.wall, learn=self._learn,  # start clean
+                                     hold_acks=True)
         self.counters = self.engine.counters
         self.counters["state_set_aside"] = len(store.set_aside_paths)
         if restored:
@@ -371,7 +369,7 @@ class RoutingService:
     @property
     def held_acks(self) -> int:
         """ACKs waiting for the state that holds their notice to reach the disk."""
-        return len(self._held)
+        return self.engine.held_acks
 
     @property
     def endpoint(self) -> UdpEndpoint | None:
@@ -434,9 +432,9 @@ class RoutingService:
             if self._tlog is None:  # none, or a write failed and recording stopped
                 break
             self._record(data)
-        out = self.engine.receive_many(batch, now)
+        out = self.engine.receive_many(batch, now)  # ACKs of applied notices wait for the disk
         if out.messages:
-            self._send_acks(out.messages, now)
+            self._send(out.messages, now)
         self._follow(out)
 
     def _follow(self, out: Outbox) -> None:
@@ -449,30 +447,6 @@ class RoutingService:
             self._prepare_wake.set()
         if out.next_deadline_s is not None and out.next_deadline_s < self._timer_due_s:
             self._timer_wake.set()
-
-    def _send_acks(self, out: list[Outgoing], now: float) -> None:
-        """Send the router's replies; with a state directory, an ACK saying a notice is
-        applied (ACCEPTED, DUPLICATE) waits until the state holding it is on disk."""
-        version = self.engine.state_version
-        if self._store is None or version == self._durable_version:
-            self._send(out, now)
-            return
-        for item in out:
-            event = item.event
-            if isinstance(event, AttackAck) and event.result in (ACCEPTED, DUPLICATE):
-                self._held.append((version, item))
-                if len(self._held) > MAX_HELD_ACKS:
-                    del self._held[0]
-                    self.counters["acks_dropped"] += 1
-            else:
-                self._send([item], now)
-
-    def _release_acks(self, durable_version: int) -> None:
-        """Send the held ACKs whose state is on disk."""
-        ready = [item for version, item in self._held if version <= durable_version]
-        if ready:
-            self._held = [(v, item) for v, item in self._held if v > durable_version]
-            self._send(ready, self.clock())
 
     def _send(self, out: Iterable[Outgoing], now: float) -> None:
         """Send the messages, one datagram per address (:meth:`Engine.datagrams`)."""
@@ -731,7 +705,8 @@ class RoutingService:
 
     def _state_due(self, now: float) -> bool:
         """True when something is not on disk yet: a change, or Q-tables past their interval."""
-        return self.engine.state_version != self._durable_version or (
+        engine = self.engine
+        return engine.state_version != engine.durable_version or (
             self._q_due() and now >= self._next_q_save_s)
 
     async def _state_loop(self) -> None:
@@ -755,10 +730,10 @@ class RoutingService:
         dropped, never sent as if durable. A refused Q write is counted (``q_save_failed``)
         and tried again at the next Q interval: Q-tables are only a warm start.
         """
-        now = self.clock()
-        version = self.engine.state_version
+        now, engine = self.clock(), self.engine
+        version = engine.state_version
         loop = asyncio.get_running_loop()
-        if version != self._durable_version:
+        if version != engine.durable_version:
             state, _ = self.engine.snapshot(q=False)
             try:
                 await loop.run_in_executor(self._state_executor, self._store.save_state, state)
@@ -766,14 +741,12 @@ class RoutingService:
                 self.counters["state_save_failed"] += 1
                 self._errors.log(logging.ERROR, "state save", now, "cannot save the state in "
                                  "%s: %s (%d ACK(s) held until it is on disk)",
-                                 self._store.directory, exc, len(self._held))
-                if final and self._held:
-                    self.counters["acks_dropped"] += len(self._held)
-                    self._held.clear()
+                                 self._store.directory, exc, engine.held_acks)
+                if final:
+                    engine.drop_held_acks()
                 return False
             self.counters["state_saves"] += 1
-            self._durable_version = version
-            self._release_acks(version)
+            self._send(engine.mark_durable(version), self.clock())
         if self._q_due(final) and (final or now >= self._next_q_save_s):
             await self._save_q(final)
         return True

@@ -1,5 +1,7 @@
 """The sans-IO engine that serve and replay drive: datagrams and time in, an outbox out."""
 
+from collections import Counter
+
 import pytest
 from handplaced import FRAME, GCS, GCS_ADDR, LAYOUT, QUEUES, T0, addr
 
@@ -24,11 +26,11 @@ def telemetry(sysid):
             + codec.encode(QueueReport(sysid, 1, QUEUES[sysid], 512)))
 
 
-def flown(**config):
+def flown(hold_acks=False, **config):
     config.setdefault("origin", FRAME)
     config.setdefault("flows", ((1, 5),))
     config.setdefault("debounce_s", 0.2)
-    engine = Engine(ServiceConfig(**config), clock=lambda: T0)
+    engine = Engine(ServiceConfig(**config), clock=lambda: T0, hold_acks=hold_acks)
     outs = [engine.receive(telemetry(s), addr(s), T0) for s in LAYOUT]
     return engine, outs
 
@@ -203,3 +205,45 @@ def test_the_prepare_round_is_a_deadline_of_the_engine_not_a_timer_of_the_driver
     assert not engine.tick(again_s + 0.01).prepare_due  # once: the driver asks again now
     engine.next_preparation(again_s + 0.01)
     assert engine.tick(again_s + 0.01 + 0.25).prepare_due
+
+
+def _notice(seq, target):
+    return Codec(GCS, 190).encode(AttackNotice(GCS, 190, 0, seq, target, 1))
+
+
+def test_held_acks_wait_for_the_durable_state_that_holds_their_notice():
+    """With hold_acks (serve --state-dir), an ACCEPTED ACK leaves only once the state
+    version that holds its notice is on disk; a REJECTED one (nothing to keep) at once."""
+    engine, _ = flown(hold_acks=True)
+    out = engine.receive(_notice(0, 3), GCS_ADDR, T0)
+    assert out.messages == [] and out.state_changed and engine.held_acks == 1
+    first = engine.state_version
+    out = engine.receive(_notice(1, 2), GCS_ADDR, T0)
+    assert out.messages == [] and engine.held_acks == 2
+    assert engine.mark_durable(first - 1) == []  # an older state: nothing it makes true
+    released = engine.mark_durable(first)
+    assert [(m.event.attacked_system, m.event.result) for m in released] == [(3, ACCEPTED)]
+    assert released[0].address == GCS_ADDR and engine.held_acks == 1
+    assert engine.durable_version == first
+    rejected = engine.receive(_notice(2, 254), GCS_ADDR, T0)  # sysid 254 never heard of
+    assert [m.event.result for m in rejected.messages] != [ACCEPTED] and rejected.messages
+    assert engine.drop_held_acks() == 1 and engine.count("acks_dropped") == 1
+    assert engine.mark_durable(engine.state_version) == []
+
+
+def test_without_hold_acks_every_ack_goes_at_once():
+    engine, _ = flown()
+    out = engine.receive(_notice(0, 3), GCS_ADDR, T0)
+    assert [m.event.result for m in out.messages] == [ACCEPTED]
+    assert engine.held_acks == 0 and engine.mark_durable(engine.state_version) == []
+
+
+def test_the_held_acks_are_bounded_and_the_oldest_dropped_is_counted():
+    from mavroute.control.durable import DurableAcks
+
+    counters = Counter()
+    acks = DurableAcks(counters, limit=2)
+    items = [Outgoing(AttackAck(GCS, seq, 3, ACCEPTED), GCS_ADDR) for seq in range(3)]
+    assert acks.hold(items, version=1) == []
+    assert len(acks) == 2 and counters["acks_dropped"] == 1
+    assert [m.event.seq for m in acks.mark_durable(1)] == [1, 2]

@@ -43,6 +43,7 @@ from .outgoing import Outgoing
 from .recompute import RecomputeJob, RecomputeReport, RecomputeResult
 from .view import RecomputeLog
 from .router import Router, RouterConfig
+from .durable import DurableAcks
 
 logger = logging.getLogger("mavroute.service")
 
@@ -264,6 +265,10 @@ class Engine:
     online_params : mavroute.rl.online.OnlineParams, optional
         With ``learning="online"``: the online learner's parameters (None: its defaults
         with ``explore``).
+    hold_acks : bool
+        Hold each ACK of an applied notice until :meth:`mark_durable` says the state that
+        holds it is on disk (:mod:`~mavroute.control.durable`; the service with
+        ``state_dir``).
 
     Attributes
     ----------
@@ -280,9 +285,10 @@ class Engine:
 
     def __init__(self, config: ServiceConfig = ServiceConfig(),
                  clock: Callable[[], float] = time.time, state: dict | None = None,
-                 learn: Callable | None = None, online_params=None):
+                 learn: Callable | None = None, online_params=None, hold_acks: bool = False):
         self.config = config
         self.counters: Counter[str] = Counter()
+        self._acks = DurableAcks(self.counters) if hold_acks else None
         self.codec = Codec(config.sysid, config.compid, signing_key=config.signing_key,
                            accept_unsigned_telemetry=config.accept_unsigned_telemetry,
                            clock=clock)
@@ -327,7 +333,8 @@ class Engine:
         deadline, the counters) is paid once per batch instead of once per datagram.
 
         Each datagram is decoded and applied exactly as :meth:`receive` does, in order; the
-        outbox's messages are theirs in that order, ``events`` their total.
+        outbox's messages are theirs in that order, ``events`` their total. With
+        ``hold_acks``, the ACKs of applied notices wait for :meth:`mark_durable`.
         """
         router = self.router
         version = router.state_version
@@ -348,6 +355,8 @@ class Engine:
                 if out:
                     messages += out
         self.counters["datagrams_in"] += count
+        if self._acks is not None and messages:
+            messages = self._acks.hold(messages, router.state_version)
         deadline, key = self._deadline, router.deadline_key()
         if deadline[0] != key:  # only what the key holds can move it here
             deadline = self._deadline = (key, router.next_deadline_s())
@@ -536,6 +545,26 @@ class Engine:
     def state_version(self) -> int:
         """Grows on every change a restart must not lose."""
         return self.router.state_version
+
+    def mark_durable(self, version: int) -> list[Outgoing]:
+        """State ``version`` (a :attr:`state_version`) is on disk: the held ACKs it makes
+        true, to send now (none without ``hold_acks``)."""
+        return [] if self._acks is None else self._acks.mark_durable(version)
+
+    @property
+    def durable_version(self) -> int:
+        """The newest state version :meth:`mark_durable` was told of (-1: none)."""
+        return -1 if self._acks is None else self._acks.durable_version
+
+    @property
+    def held_acks(self) -> int:
+        """ACKs waiting for the state that holds their notice to be durable."""
+        return 0 if self._acks is None else len(self._acks)
+
+    def drop_held_acks(self) -> int:
+        """The state will never be durable (the final save failed): drop the held ACKs,
+        never sent as if durable; returns how many (``acks_dropped``)."""
+        return 0 if self._acks is None else self._acks.drop()
 
     @property
     def q_version(self) -> tuple[int, int]:
