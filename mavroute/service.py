@@ -20,7 +20,7 @@ time between it and the world:
 - with ``state_dir``, one task saves the state (:mod:`mavroute.state`) after every change that
   a restart must not lose, at most once per ``state_save_interval_s``, in a thread of its
   own; the Q-tables that changed follow at most once per ``q_save_interval_s`` and at most
-  :data:`Q_SAVE_BYTES_PER_S` on average.
+  :data:`Q_SAVE_BYTES_PER_S` on average (:mod:`mavroute.control.saving` decides).
 
 The service never dies from a packet: the codec counts what it cannot parse, an exception
 while handling one event is logged (rate-limited), counted in ``handler_errors`` and that event
@@ -73,6 +73,7 @@ from .control.engine import (
 )
 from .control.outgoing import Outgoing
 from .control.recompute import OverBudget, RecomputeJob
+from .control.saving import Q_SAVE_BYTES_PER_S, SavePolicy  # noqa: F401 - re-exported
 from .http import HttpServer
 from .link.events import NOTICE_RESULTS
 from .link.tlog import TlogWriter
@@ -91,10 +92,6 @@ logger = logging.getLogger("mavroute.service")
 TLOG_FLUSH_S = 1.0
 STATE_RETRY_S = 1.0
 """Wait after a failed save before the next try."""
-Q_SAVE_BYTES_PER_S = 1 << 20
-"""Q files are written at most this fast on average: a save writes tables up to
-``Q_SAVE_BYTES_PER_S * q_save_interval_s`` bytes (at least one table), and the next waits
-until the rate allows what it wrote."""
 MAX_TASK_RESTARTS = 5
 TASK_RESTART_WINDOW_S = 60.0
 """A task that dies is restarted at once, at most MAX_TASK_RESTARTS times in this window;
@@ -220,8 +217,7 @@ class RoutingService:
         self._store: StateStore | None = None
         self._state_wake = asyncio.Event()
         self._state_executor: ThreadPoolExecutor | None = None
-        self._q_saved_version = (-1, -1)  # the engine.q_version whose Q-tables are on disk
-        self._next_q_save_s = -math.inf
+        self._saving = SavePolicy(config.q_save_interval_s)
         self.http: HttpServer | None = None
         """The live view's server (``http`` in the config), once started."""
         self._tlog_stopped: str | None = None  # why recording stopped (a write failed)
@@ -646,8 +642,9 @@ class RoutingService:
             times.append(next_flush_s)
         if self.config.status_s > 0:
             times.append(next_status_s)
-        if self._store is not None and self._q_due():
-            times.append(self._next_q_save_s)
+        if self._store is not None:
+            times.append(self._saving.next_deadline_s(self.engine.q_version,
+                                                      self._store.q_pending))
         return min((t for t in times if t is not None), default=math.inf)
 
     async def _timer_loop(self) -> None:
@@ -689,25 +686,11 @@ class RoutingService:
 
     # --- state (with --state-dir) ----------------------------------------------------------
 
-    def _q_due(self, final: bool = False) -> bool:
-        """Q-tables changed since they were last written (or some wait for their turn).
-
-        A recompute changes them; so does each learned report of the online mode, but that
-        alone counts only for the last save: online values written every second while
-        reports flow would keep the disk busy for a warm start.
-        """
-        if self._store.q_pending > 0:
-            return True
-        version = self.engine.q_version
-        if final:
-            return version != self._q_saved_version
-        return version[0] != self._q_saved_version[0]
-
     def _state_due(self, now: float) -> bool:
         """True when something is not on disk yet: a change, or Q-tables past their interval."""
         engine = self.engine
-        return engine.state_version != engine.durable_version or (
-            self._q_due() and now >= self._next_q_save_s)
+        return self._saving.state_due(engine.state_version, engine.durable_version,
+                                      engine.q_version, self._store.q_pending, now)
 
     async def _state_loop(self) -> None:
         """Save the state whenever it changed, at most once per ``state_save_interval_s``;
@@ -747,22 +730,19 @@ class RoutingService:
                 return False
             self.counters["state_saves"] += 1
             self._send(engine.mark_durable(version), self.clock())
-        if self._q_due(final) and (final or now >= self._next_q_save_s):
+        if self._saving.q_save_now(engine.q_version, self._store.q_pending, now, final):
             await self._save_q(final)
         return True
 
     async def _save_q(self, final: bool) -> None:
-        """Write the changed Q-tables, at most ``Q_SAVE_BYTES_PER_S`` worth per interval."""
-        q_version, now = self.engine.q_version, self.clock()
+        """Write the changed Q-tables, at most the policy's budget (:mod:`mavroute.control.
+        saving`)."""
+        q_version, now, saving = self.engine.q_version, self.clock(), self._saving
         _, tables = self.engine.snapshot(q=True)
-        interval_s = self.config.q_save_interval_s
-        budget = None if final else int(Q_SAVE_BYTES_PER_S * interval_s)
-        self._next_q_save_s = now + interval_s
+        saving.q_started(now)
         try:
             written = await asyncio.get_running_loop().run_in_executor(
-                self._state_executor, self._store.save_q, tables or {}, budget)
-            # a table larger than the budget: wait until the rate allows what was written
-            self._next_q_save_s = now + max(interval_s, written / Q_SAVE_BYTES_PER_S)
+                self._state_executor, self._store.save_q, tables or {}, saving.q_budget(final))
         except Exception as exc:  # noqa: BLE001 - only the warm start is not on disk
             self.counters["q_save_failed"] += 1
             self._errors.log(logging.ERROR, "q save", now, "cannot save the Q-tables in %s: "
@@ -770,7 +750,7 @@ class RoutingService:
                              "%g s)", self._store.directory, exc, self.config.q_save_interval_s)
             return
         self.counters["q_saves"] += 1
-        self._q_saved_version = q_version
+        saving.q_saved(q_version, written, now)  # the next waits until the rate allows it
 
     def _close_files(self) -> None:
         if self._tlog is not None:
