@@ -1,7 +1,7 @@
 """`mavroute testbed`: the plan, the daemons' configurations and the packet metrics (no root),
 then whole runs in network namespaces (root): a 5-UAV swarm with two disjoint relays
-between the flow's source and destination, routed by mavroute's agents, by babeld and by bird's OSPF; the
-used relay destroyed; and nothing of a run left behind on any exit path."""
+between the flow's source and destination, routed by mavroute's agents, by babeld and by
+bird's OSPF; the used relay destroyed; and nothing of a run left behind on any exit path."""
 
 import json
 import os
@@ -238,3 +238,23 @@ def test_a_sigkilled_run_takes_its_processes_along_and_the_next_start_removes_th
         assert net.run_namespaces("mrtbk") == []
     finally:
         net.remove_leftovers("mrtbk")
+
+
+def test_the_bench_table_pairs_seeds_and_says_no_difference_when_the_interval_covers_0():
+    from tools.bench.testbed import table
+
+    def record(seed, run, recovery, during=0.0):
+        flows = [{"recovery_s": recovery, "delivery_during": during}]
+        return {"seed": seed, "run": run, "result": {"flows": flows,
+                                                      "control_bytes_per_s": 100.0}}
+
+    records = [record(s, "mavroute", 0.1 + 0.01 * s) for s in range(1, 6)]
+    records += [record(s, "babel", 3.0 + 0.1 * s) for s in range(1, 6)]
+    records += [record(s, "ospf", 0.1 + 0.01 * s + (0.05 if s % 2 else -0.05))
+                for s in range(1, 6)]
+    records += [{"seed": 6, "run": "babel", "result": {"error": "no route"}},
+                record(6, "mavroute", None), record(6, "ospf", 0.2)]
+    text = table(records, ["mavroute", "babel", "ospf"])
+    assert "| mavroute | 5/6 |" in text and "| babel | 5/6 |" in text
+    assert "| babel - mavroute | 5 | +3.17 [+2.99, +3.35] | mavroute faster |" in text
+    assert "| ospf - mavroute | 5 | +0.01 [-0.06, +0.08] | no difference |" in text

@@ -34,7 +34,7 @@ class AddressPlan:
         >>> AddressPlan.parse("10.77.0.0/25")
         Traceback (most recent call last):
         ...
-        ValueError: address plan 10.77.0.0/25: holds 128 addresses, fewer than the 256 UAV sysids 1..254 need
+        ValueError: address plan 10.77.0.0/25: holds 128 addresses; sysids 1..254 need a /24 or more
         """
         try:
             network = ipaddress.IPv4Network(text, strict=True)
@@ -42,8 +42,8 @@ class AddressPlan:
             raise ValueError(f"address plan {text}: expected an IPv4 network A.B.C.D/P "
                              f"with no host bits set ({exc})") from None
         if network.num_addresses < MAX_UAV_SYSID + 2:
-            raise ValueError(f"address plan {text}: holds {network.num_addresses} addresses, "
-                             f"fewer than the {MAX_UAV_SYSID + 2} UAV sysids 1..{MAX_UAV_SYSID} need")
+            raise ValueError(f"address plan {text}: holds {network.num_addresses} addresses; "
+                             f"sysids 1..{MAX_UAV_SYSID} need a /24 or more")
         return cls(network)
 
     def address(self, sysid: int) -> str:

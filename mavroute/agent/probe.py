@@ -43,7 +43,7 @@ class Sample:
 
 
 def echo_reply(datagram: bytes) -> bytes | None:
-    """The reply to a probe request, or None when ``datagram`` is not one (counted by the caller)."""
+    """The reply to a probe request, or None when ``datagram`` is not one."""
     try:
         magic, kind, sysid, seq, sent_ns = _FORMAT.unpack(datagram)
     except struct.error:

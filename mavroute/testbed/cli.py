@@ -1,4 +1,4 @@
-"""``mavroute testbed``: the command line of :mod:`mavroute.testbed` (registered in mavroute.cli)."""
+"""``mavroute testbed``: the command line of :mod:`mavroute.testbed` (in mavroute.cli)."""
 
 from __future__ import annotations
 

@@ -96,7 +96,8 @@ def make_plan(scenario: Scenario, *, run_id: str, prefix: str = DEFAULT_PREFIX,
     Flows are ``flows`` when given, else ``n_flows`` picked as ``mavroute sim`` picks them
     (relayed pairs, the first cut by the attack). Targets are ``targets`` when given (``"path"``:
     :attr:`TestbedPlan.target_on_path`), else the top-``attack`` NIRM UAVs that are no flow
-    endpoint (``mavroute rank``'s ranking). The attack falls at ``attack_at_s`` plus a seeded uniform draw in ``[0, attack_jitter_s)``.
+    endpoint (``mavroute rank``'s ranking). The attack falls at ``attack_at_s`` plus a
+    seeded uniform draw in ``[0, attack_jitter_s)``.
 
     Raises ValueError for a flow or target that names no UAV, or a swarm with no relayed pair.
     """

@@ -83,9 +83,12 @@ class Processes:
                 p.wait()
 
     def exited(self) -> list[str]:
-        return [f"{'service' if uav is None else f'uav {uav}'}: {p.args[2] if len(p.args) > 2 else p.args[0]} "
-                f"exited {p.returncode}" for uav, ps in self.by_uav.items() for p in ps
-                if p.poll() is not None]
+        def who(uav, p) -> str:
+            program = p.args[2] if len(p.args) > 2 else p.args[0]
+            return f"{'service' if uav is None else f'uav {uav}'}: {program}"
+
+        return [f"{who(uav, p)} exited {p.returncode}" for uav, ps in self.by_uav.items()
+                for p in ps if p.poll() is not None]
 
 
 def start_routing(plan: TestbedPlan, options: RunOptions, workdir: str) -> Processes:
@@ -232,7 +235,8 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
         before = net.counters(plan)
         await asyncio.sleep(options.control_s)
         after = net.counters(plan)
-        out["control_bytes_per_s"] = round((after["bytes"] - before["bytes"]) / options.control_s, 1)
+        out["control_bytes_per_s"] = round(
+            (after["bytes"] - before["bytes"]) / options.control_s, 1)
         out["control_packets_per_s"] = round(
             (after["packets"] - before["packets"]) / options.control_s, 1)
         # 4. flows and the attack
