@@ -295,6 +295,48 @@ class AgentCore:
                                            delay_us, min(destinations), next_hop, int(lost)))
 
 
+class QueueMeter:
+    """Our queue eta as a time average: the backlog sampled every ``period_s``, reported as
+    the mean of the samples since the last report, rounded.
+
+    One instantaneous sample under light load is 0 or 1 packet by chance, and 1 doubles a
+    hop's (eta + 1) l_p / R: in the testbed, routes flapped between two equal relays every
+    few seconds on such samples.
+
+    >>> meter = QueueMeter(period_s=0.1)
+    >>> for t, backlog in ((0.0, 0), (0.05, 9), (0.1, 1), (0.2, 0), (0.3, 0)):
+    ...     if meter.due(t):
+    ...         meter.add(backlog, t)
+    >>> meter.take(), meter.take()
+    (0, None)
+    """
+
+    def __init__(self, period_s: float = 0.1) -> None:
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s}")
+        self.period_s = period_s
+        self._next_s = float("-inf")
+        self._sum = 0
+        self._n = 0
+
+    def due(self, now: float) -> bool:
+        """True when a sample is due at ``now``."""
+        return now >= self._next_s
+
+    def add(self, packets: int, now: float) -> None:
+        self._next_s = now + self.period_s
+        self._sum += max(int(packets), 0)
+        self._n += 1
+
+    def take(self) -> int | None:
+        """The mean backlog since the last take (None: no sample), and start again."""
+        if self._n == 0:
+            return None
+        mean = int(self._sum / self._n + 0.5)
+        self._sum = self._n = 0
+        return mean
+
+
 def _as_ours(event, compid: int):
     """The same report from our component (a codec encodes only for its own sysid/compid)."""
     from dataclasses import replace

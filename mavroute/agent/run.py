@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 from ..link.transport import open_udp
 from ..logutil import LogLimiter
-from .core import AgentConfig, AgentCore, Install
+from .core import AgentConfig, AgentCore, Install, QueueMeter
 from .kernel import KernelError, KernelRoutes
 from .plan import AddressPlan
 from .probe import PROBE_PORT, Prober, echo_reply
@@ -30,6 +30,8 @@ IP_PKTINFO = getattr(socket, "IP_PKTINFO", 8)
 """Linux's IP_PKTINFO (8); the socket module of some Pythons does not export it."""
 TICK_S = 0.05
 """Resolution of the agent's timers (telemetry, probes, the service's silence)."""
+QUEUE_SAMPLE_S = 0.1
+"""The qdisc backlog is sampled this often; QUEUE_STATUS sends the mean (QueueMeter)."""
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,7 @@ class Agent:
         self.options = options
         self.core = AgentCore(options.config)
         self.kernel = kernel
+        self.queue = QueueMeter(QUEUE_SAMPLE_S)
         self.prober = Prober(options.config.sysid, options.probe_period_s,
                              options.probe_timeout_s)
         self._errors = LogLimiter(logger)
@@ -93,13 +96,12 @@ class Agent:
 
     def _tick(self, now: float) -> None:
         core = self.core
-        queue = None
         try:
-            if core.telemetry_due(now):
-                queue = self.kernel.queue_packets(core.next_hops())
+            if self.queue.due(now):
+                self.queue.add(self.kernel.queue_packets(core.next_hops()), now)
         except Exception as exc:  # noqa: BLE001 - a netlink hiccup must not stop the agent
             self._errors.log(logging.WARNING, "queue", now, "cannot read the queues: %s", exc)
-        tick = core.tick(now, queue)
+        tick = core.tick(now, self.queue.take() if core.telemetry_due(now) else None)
         for note in tick.notes:
             logger.warning(note) if core.service_silent else logger.info(note)
         for datagram in tick.datagrams:
