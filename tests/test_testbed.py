@@ -200,12 +200,16 @@ def _wait_for_agents(proc, tmp_path, prefix: str) -> str:
 @pytest.mark.slow
 @needs_root
 def test_sigterm_removes_every_namespace_link_and_process(tmp_path):
+    """Also when more signals follow during the clean-up (timeout(1) forwards its own): a
+    second SIGTERM once cut the clean-up short and left the namespaces."""
     from mavroute.testbed import net
 
     proc = _start_testbed(tmp_path, "mrtbs")
     try:
         run_id = _wait_for_agents(proc, tmp_path, "mrtbs")
-        proc.send_signal(signal.SIGTERM)
+        for _ in range(4):
+            proc.send_signal(signal.SIGTERM)
+            time.sleep(0.15)
         assert proc.wait(30) == 130
         assert "interrupted" in proc.stderr.read().decode()
         assert net.run_namespaces("mrtbs") == [] and _root_links(run_id) == []

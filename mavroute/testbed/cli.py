@@ -96,14 +96,17 @@ _MAIN_PID = os.getpid()
 
 
 def _terminate(signum, frame):
-    """SIGTERM unwinds the run like SIGINT, so that its finally blocks remove everything.
+    """SIGINT and SIGTERM unwind the run, so that its finally blocks remove everything; one
+    that arrives during that clean-up waits for its end (:func:`net.cleaning`).
 
     pyroute2 forks short-lived children (to open a socket in a namespace) and stops them with
     SIGTERM: a child must leave at once, not unwind the parent's stack and tear the run down.
     """
+    from . import net
+
     if os.getpid() != _MAIN_PID:
         os._exit(0)
-    raise KeyboardInterrupt(f"signal {signum}")
+    net.interrupt(signum)
 
 
 def run_testbed(args) -> int:
@@ -133,8 +136,9 @@ def run_testbed(args) -> int:
         raise UsageError(f"cannot build a testbed here: {exc}") from None
     removed = net.remove_leftovers(args.prefix)
     if removed:
-        say(f"removed {plural(len(removed), 'namespace')} a killed run left: {', '.join(removed)}")
+        say(f"removed what a killed run left: {', '.join(removed)}")
     signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGINT, _terminate)
     after = args.after if args.after is not None else (20.0 if args.fast_timers else 60.0)
     results = []
     for protocol, notice in _runs(args):
@@ -152,6 +156,8 @@ def run_testbed(args) -> int:
             results.append({"protocol": protocol, "error": str(exc)})
             say(f"{protocol}: skipped: {exc}")
         except KeyboardInterrupt:
+            for sig in (signal.SIGINT, signal.SIGTERM):  # more of them: exit 130 all the same
+                signal.signal(sig, signal.SIG_IGN)
             say("interrupted; everything of this run was removed")
             return 130
     doc = {"seed": args.seed, "nodes": len(plan.ids), "flows": [list(f) for f in plan.flows],

@@ -39,6 +39,37 @@ def check_can_build() -> None:
         raise TestbedError("this kernel has no network namespaces")
 
 
+# --- signals -------------------------------------------------------------------------------
+
+_cleaning = False
+_held_signal: int | None = None
+
+
+def interrupt(signum: int) -> None:
+    """What SIGINT and SIGTERM do: raise KeyboardInterrupt, or, during a clean-up, hold the
+    signal until the clean-up is over (a second signal must not cut it short)."""
+    global _held_signal
+    if _cleaning:
+        _held_signal = signum
+        return
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+@contextmanager
+def cleaning():
+    """A block that SIGINT and SIGTERM do not interrupt; a signal held meanwhile is raised as
+    KeyboardInterrupt after it."""
+    global _cleaning, _held_signal
+    _cleaning = True
+    try:
+        yield
+    finally:
+        _cleaning = False
+    if _held_signal is not None:
+        signum, _held_signal = _held_signal, None
+        raise KeyboardInterrupt(f"signal {signum}")
+
+
 # --- namespaces ----------------------------------------------------------------------------
 
 def list_namespaces() -> list[str]:

@@ -13,8 +13,8 @@ The phases, in order (times on one monotonic clock):
    destroyed (:func:`~mavroute.testbed.net.silence`), and for mavroute with a notice the
    attack notice goes to the service at once, as ``mavroute sim`` sends it (sysid 250,
    resent until acknowledged); ``after_s`` later the flows stop;
-5. the paths the kernels hold are traced before the attack and at the end; every process is
-   stopped and every namespace removed, and what is left (nothing) is reported.
+5. the paths the kernels hold are traced just before the attack and at the end; every
+   process is stopped and every namespace removed, and what is left (nothing) is reported.
 """
 
 from __future__ import annotations
@@ -27,6 +27,12 @@ import tempfile
 import time
 from dataclasses import dataclass
 
+# Imported here, not when the notice is due: a first import right after the attack held the
+# event loop (and the flows' senders) for 0.3 s, which counted against mavroute's recovery.
+from ..client import NOTIFIER_COMPID, NoticeExchange, new_seq
+from ..ids import NOTIFIER_SYSID
+from ..link.codec import Codec
+from ..link.events import STATE_ATTACKED
 from ..text import plural
 from . import daemons, net
 from .metrics import flow_metrics
@@ -145,8 +151,9 @@ def run_protocol(plan: TestbedPlan, options: RunOptions, progress=lambda line: N
         routing_started = time.monotonic()
         out = asyncio.run(_measure(plan, options, procs, routing_started, progress))
     finally:
-        procs.stop()
-        left = net.teardown(plan)
+        with net.cleaning():
+            procs.stop()
+            left = net.teardown(plan)
     out.update(left_behind=left, wall_s=round(time.monotonic() - started, 1), logs=workdir)
     progress(f"{options.label}: done in {out['wall_s']:.0f} s; "
              f"{plural(len(left), 'namespace')} left behind")
@@ -256,8 +263,8 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
                 await asyncio.sleep(max(0.0, next_s - time.monotonic()))
 
         tasks = [asyncio.create_task(sender(i)) for i in range(len(flows))]
-        await asyncio.sleep(max(0.0, t0 + plan.attack_at_s - 1.0 - time.monotonic()))
-        paths_before = [net.trace_path(plan, s, d) for s, d in flows]
+        await asyncio.sleep(max(0.0, t0 + plan.attack_at_s - time.monotonic()))
+        paths_before = [net.trace_path(plan, s, d) for s, d in flows]  # a few ms
         targets = plan.targets
         if plan.target_on_path:
             relays = [u for u in paths_before[0][1:-1] if u is not None]
@@ -267,7 +274,6 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
         out["kernel_routes_before"] = {
             str(u): net.routes_of(plan, u, proto)
             for u in sorted({u for p in paths_before for u in p if u is not None})}
-        await asyncio.sleep(max(0.0, t0 + plan.attack_at_s - time.monotonic()))
         for target in targets:
             net.silence(plan, target, options.attack_mode == "links-down")
         attack_s = time.monotonic()
@@ -304,11 +310,6 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
 
 async def _notify(plan: TestbedPlan, target: int) -> dict:
     """Send the attack notice for ``target`` from the service's namespace until acknowledged."""
-    from ..client import NOTIFIER_COMPID, NoticeExchange, new_seq
-    from ..ids import NOTIFIER_SYSID
-    from ..link.codec import Codec
-    from ..link.events import STATE_ATTACKED
-
     loop = asyncio.get_running_loop()
     sock = _socket_in(plan.service_ns, ("0.0.0.0", 0))
     sock.connect((SERVICE_ADDRESS, SERVICE_PORT))
