@@ -47,6 +47,8 @@ def run_one(name: str, seed: int, args) -> dict:
         argv.append("--fast-timers")
     if args.after is not None:
         argv += ["--after", str(args.after)]
+    if args.attack_target is not None:
+        argv += ["--attack-target", args.attack_target]
     done = subprocess.run(argv, capture_output=True, text=True, timeout=900)
     try:
         doc = json.loads(done.stdout)
@@ -108,6 +110,8 @@ def main(argv=None) -> int:
     p.add_argument("--attack", type=int, default=1)
     p.add_argument("--runs", default="mavroute,babel", metavar="NAME,NAME",
                    help=f"of {', '.join(RUNS)}; the first is the base of the pairs")
+    p.add_argument("--attack-target", default=None, metavar="ID,ID|path",
+                   help="as mavroute testbed's; path: each protocol's own used relay")
     p.add_argument("--fast-timers", action="store_true")
     p.add_argument("--after", type=float, default=None)
     p.add_argument("--out", default=None, metavar="FILE.jsonl", help="append every run here")
@@ -132,7 +136,8 @@ def main(argv=None) -> int:
             started = time.monotonic()
             result = run_one(name, seed, args)
             record = {"seed": seed, "run": name, "nodes": args.nodes,
-                      "timers": "fast" if args.fast_timers else "default", "result": result}
+                      "timers": "fast" if args.fast_timers else "default",
+                      "attack_target": args.attack_target, "result": result}
             records.append(record)
             if args.out:
                 with open(args.out, "a") as f:
