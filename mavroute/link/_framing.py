@@ -297,7 +297,7 @@ def parse(data: bytes, crc_extras: CrcTable, drop: DropCounter, frames: list) ->
     n = len(data)
     i = 0
     # The common datagram first: whole, unsigned or signed MAVLink 2 frames of known messages
-    # with good CRCs, back to back. The first frame that is anything else goes to the loop
+    # with good CRCs, back to back (wire.frame_length inlined: this loop is the valid data's). The first frame that is anything else goes to the loop
     # below, which starts from it as if it had found the frames before it itself.
     crc_extra_of = crc_extras.get
     crc = crc16
@@ -388,17 +388,16 @@ def _parse_from(data: bytes, i: int, crc_extras: CrcTable, drop: DropCounter, fr
 
 def _at_v2(scan: _Scan, i: int) -> int:
     """Decide the MAVLink 2 candidate at ``data[i]``; the next candidate."""
-    data, n = scan.data, scan.n
-    if n - i < 3:
-        return _cut(scan, i)
-    iflags = data[i + 2]
-    if iflags & ~IFLAG_SIGNED:
+    data = scan.data
+    flen = frame_length(data, i)
+    if flen < 0:
         scan.fail("not_mavlink", "invalid incompat flags")
         return _skip_failures(scan, i)
-    crc_end = i + HEADER_LEN_V2 + data[i + 1]
-    end = crc_end + 2 + (SIGNATURE_LEN if iflags else 0)
-    if end > n:
+    end = i + flen
+    if flen == 0 or end > scan.n:
         return _cut(scan, i)
+    iflags = data[i + 2]
+    crc_end = i + HEADER_LEN_V2 + data[i + 1]
     msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
     crc_extra = scan.table.get(msgid)
     if crc_extra is None:
@@ -416,11 +415,10 @@ def _at_v2(scan: _Scan, i: int) -> int:
 def _at_v1(scan: _Scan, i: int) -> int:
     """Decide the MAVLink 1 candidate at ``data[i]``; the next candidate. A known message
     with a length it cannot have fails from its header, without a CRC."""
-    data, n = scan.data, scan.n
-    if n - i < 2:
-        return _cut(scan, i)
-    end = i + HEADER_LEN_V1 + 2 + data[i + 1]
-    if end > n:
+    data = scan.data
+    flen = frame_length(data, i)
+    end = i + flen
+    if flen == 0 or end > scan.n:
         return _cut(scan, i)
     msgid = data[i + 5]
     kind = scan.table.v1_kind[data[i + 1] << 8 | msgid]
@@ -492,7 +490,8 @@ def _skip_failures(scan: _Scan, i: int) -> int:
 
     It takes only candidates whose longest frame fits in the data, so it never meets a cut
     header or frame; near the end the main loop takes every start byte. The state it moves
-    is held in locals while it runs: this is the loop a dense run of fake headers costs.
+    is held in locals while it runs, and wire.frame_length is inlined: this is the loop a
+    dense run of fake headers costs.
     """
     data, n, table = scan.data, scan.n, scan.table
     find, search_v2, crc_extra_of, v1_kind = data.find, _V2_START.search, table.get, table.v1_kind
