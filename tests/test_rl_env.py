@@ -131,6 +131,18 @@ def test_the_mask_is_int8_so_that_discrete_sample_takes_it_and_draws_only_live_s
     assert draws == set(np.flatnonzero(mask).tolist())
 
 
+def test_max_degree_pads_the_action_slots_so_that_one_policy_fits_other_swarms():
+    small, other = swarm(10, seed=0), swarm(10, seed=3)
+    envs = [RoutingEnv(t, max_degree=9) for t in (small, other)]
+    assert all(e.action_space.n == 9 and e.observation_space["neighbours"].shape == (9,)
+               for e in envs)
+    obs, info = envs[1].reset(seed=0)
+    k = int(other.links[int(obs["current"])].sum())
+    assert info["action_mask"].tolist() == [1] * k + [0] * (9 - k)
+    with pytest.raises(ValueError, match="largest degree"):
+        RoutingEnv(small, max_degree=1)
+
+
 def test_action_masks_before_reset_is_all_zero_and_step_before_reset_is_a_clear_error():
     env = RoutingEnv(swarm(20, seed=4), flow=(0, 19))
     mask = env.action_masks()

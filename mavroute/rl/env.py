@@ -16,7 +16,7 @@ with two differences that make it an honest learning problem rather than a plann
 Spaces
 ------
 ``action_space`` is ``Discrete(max_degree)``: action k is "send to the holder's k-th neighbour",
-neighbours sorted by index, padded to the largest degree of the swarm. Which slots are live
+neighbours sorted by index, padded to the largest degree of the swarm (or to ``max_degree``). Which slots are live
 links right now is ``info["action_mask"]`` and :meth:`RoutingEnv.action_masks` (the
 sb3-contrib convention for maskable agents): an ``int8`` array, 1 on a live slot, the dtype
 ``Discrete.sample(mask=...)`` takes, so ``env.action_space.sample(mask=env.action_masks())``
@@ -109,6 +109,10 @@ class RoutingEnv(gym.Env):
         Step bound per episode (truncation); default the number of nodes.
     invalid_action_reward : float
         Reward of an action on a dead or padding slot (no hop is taken).
+    max_degree : int, optional
+        Action slots (the size of ``action_space``), at least the swarm's largest degree;
+        default that degree. Give environments over different swarms the same one (``n - 1``
+        fits any swarm of n) so that one policy acts in all of them.
 
     Raises
     ------
@@ -131,7 +135,7 @@ class RoutingEnv(gym.Env):
                  queue_range: tuple[int, int] = (1, 5), load_packets: int = 1,
                  max_queue_packets: int = 100, attack: str | None = None, attack_k: int = 1,
                  attack_episode: int = 0, attack_step: int = 1, max_steps: int | None = None,
-                 invalid_action_reward: float = -1.0):
+                 invalid_action_reward: float = -1.0, max_degree: int | None = None):
         if topology is None:
             topology = scenario_mod.generate(nodes, scenario_seed, max_id=None).topology()
         if reward not in REWARDS:
@@ -174,7 +178,10 @@ class RoutingEnv(gym.Env):
         degree = max((nb.size for nb in self._neighbours), default=0)
         if degree == 0:
             raise ValueError("the swarm has no links: there is no action to take")
-        self.max_degree = int(degree)
+        if max_degree is not None and max_degree < degree:
+            raise ValueError(f"max_degree {max_degree} is below the swarm's largest degree "
+                             f"{degree}")
+        self.max_degree = int(degree if max_degree is None else max_degree)
         # The radio model of each link (eq. (4)), computed as topology.delay_matrix_s does, so
         # a hop's delay here equals its entry of the delay matrix bit for bit.
         distance = topology.distance_m
