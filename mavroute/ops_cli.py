@@ -263,6 +263,8 @@ def run_log(args) -> int:
         for entry in dump:
             sys.stdout.write(fmt(entry))
             sys.stdout.write("\n")
+    except BrokenPipeError:
+        raise  # the reader (head) has what it wanted: cli.main ends quietly
     except (TlogFormatError, OSError) as exc:
         sys.stdout.flush()
         raise UsageError(getattr(exc, "strerror", None) or str(exc)) from None

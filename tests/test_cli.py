@@ -164,3 +164,20 @@ def test_the_help_of_every_command_is_written_once():
         assert c.help in " ".join(listing.split())
         sub_help = next(a for a in full._actions if a.dest == "command")._choices_actions
         assert [a.help for a in sub_help if a.dest == c.name] == [c.help]
+
+
+def test_log_piped_into_head_ends_quietly(tmp_path):
+    from mavroute.link.codec import Codec
+    from mavroute.link.events import PositionReport
+    from mavroute.link.tlog import TlogWriter
+
+    log = tmp_path / "long.tlog"
+    codec = Codec(3, 1)
+    with TlogWriter(log) as out:  # more lines than a pipe holds
+        for i in range(5000):
+            out.write(codec.encode(PositionReport(3, 1, i, 473977420, 85455940, 488000)),
+                      1_700_000_000_000_000 + i * 100_000)
+    run = subprocess.run(f"{sys.executable} -m mavroute log {log} | head -1", shell=True,
+                         capture_output=True, text=True, timeout=60)
+    assert run.stdout.count("\n") == 1 and "GLOBAL_POSITION_INT" in run.stdout
+    assert run.stderr == "", run.stderr

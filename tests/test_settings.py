@@ -4,12 +4,10 @@ declarations of ServiceConfig and RouterConfig (mavroute/settings.py)."""
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 
 import pytest
 
-from mavroute.cli import build_parser
+from mavroute.cli import build_parser, main
 from mavroute.config_file import keys_of
 from mavroute.control.config import LEARNING_MODES, RouterConfig
 from mavroute.control.engine import ServiceConfig
@@ -98,10 +96,12 @@ def test_the_learning_modes_are_one_constant():
     (["--explore", "0.5"], "--explore 0.5 needs --learning online"),
     (["--learning", "offline"], "argument --learning: invalid choice: 'offline'"),
 ])
-def test_a_bad_serve_value_exits_2_with_the_reason(argv, message):
-    run = subprocess.run([sys.executable, "-m", "mavroute", "serve", "--listen",
-                          "udpin:127.0.0.1:0", *argv], capture_output=True, text=True,
-                         timeout=60)
-    assert run.returncode == 2, run.stderr
-    assert message in run.stderr
-    assert "Traceback" not in run.stderr
+def test_a_bad_serve_value_exits_2_with_the_reason(argv, message, capsys):
+    # In process: the command line is refused before the service would start.
+    try:
+        code = main(["serve", "--listen", "udpin:127.0.0.1:0", *argv])
+    except SystemExit as exc:  # argparse's own refusals
+        code = exc.code
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert message in err and "Traceback" not in err
