@@ -729,6 +729,7 @@ class RoutingService:
                     engine.drop_held_acks()
                 return False
             self.counters["state_saves"] += 1
+            engine.codec.signing_saved(state["signing"])
             self._send(engine.mark_durable(version), self.clock())
         if self._saving.q_save_now(engine.q_version, self._store.q_pending, now, final):
             await self._save_q(final)

@@ -65,7 +65,8 @@ def check_signing_state(signing: dict) -> None:
     """Raise ValueError unless ``signing`` is a codec signing state with every value in range.
 
     ``{"timestamp": 0..2**48-1, "streams": [[sysid 0..255, compid 0..255, link_id 0..255,
-    timestamp 0..2**48-1], ...]}``; both keys may be missing.
+    timestamp 0..2**48-1], ...], "leads": [[sysid, compid, link_id, lead 0..2**48-1], ...]}``;
+    every key may be missing.
 
     Examples
     --------
@@ -81,18 +82,19 @@ def check_signing_state(signing: dict) -> None:
 
     if "timestamp" in signing:
         integer(signing["timestamp"], MAX_SIGNING_TIMESTAMP, "signing timestamp")
-    streams = signing.get("streams", [])
-    if not isinstance(streams, list):
-        raise ValueError("signing streams must be a list")
-    for entry in streams:
-        if not isinstance(entry, list) or len(entry) != 4:
-            raise ValueError(f"signing stream {entry!r} is not [sysid, compid, link_id, "
-                             f"timestamp]")
-        sysid, compid, link_id, timestamp = entry
-        integer(sysid, 255, "signing stream sysid")
-        integer(compid, 255, "signing stream compid")
-        integer(link_id, 255, "signing stream link_id")
-        integer(timestamp, MAX_SIGNING_TIMESTAMP, "signing stream timestamp")
+    for key, what, last in (("streams", "stream", "timestamp"), ("leads", "lead", "lead")):
+        streams = signing.get(key, [])
+        if not isinstance(streams, list):
+            raise ValueError(f"signing {key} must be a list")
+        for entry in streams:
+            if not isinstance(entry, list) or len(entry) != 4:
+                raise ValueError(f"signing {what} {entry!r} is not [sysid, compid, link_id, "
+                                 f"{last}]")
+            sysid, compid, link_id, value = entry
+            integer(sysid, 255, f"signing {what} sysid")
+            integer(compid, 255, f"signing {what} compid")
+            integer(link_id, 255, f"signing {what} link_id")
+            integer(value, MAX_SIGNING_TIMESTAMP, f"signing {what} {last}")
 
 
 def q_digest(table: dict) -> str:

@@ -9,6 +9,7 @@ import pytest
 
 from mavroute.link import dialect
 from mavroute.link.codec import SIGNING_EPOCH_UNIX_S, Codec, load_signing_key
+from mavroute.link._signing import LEAD_MARGIN_S, LEAD_SLACK_S
 from mavroute.link.events import (
     AttackAck,
     AttackNotice,
@@ -263,16 +264,18 @@ def test_a_forgotten_stream_still_refuses_packets_older_than_a_minute():
 
 
 def test_signing_state_carried_across_a_restart_keeps_refusing_replays():
-    sender = detector()
+    clock = Clock()
+    sender = detector(clock=clock)
     first = sender.encode(NOTICE)
-    before = service()
+    before = service(clock=clock)
     assert before.receive(first, PEER)[0].signed
     state = before.signing_state()
-    after = service()  # a restart: without the state the packet would be a new stream
+    after = service(clock=clock)  # a restart: without the state the packet would be a new stream
     assert after.receive(first, ("127.0.0.1", 1))[0].signed
-    restarted = service()
+    restarted = service(clock=clock)
     restarted.restore_signing_state(state)
     assert restarted.receive(first, PEER)[0].reason == "replayed"
+    clock.now_s += LEAD_MARGIN_S + 0.01  # a sender's packets pass once past the restart's margin
     assert restarted.receive(sender.encode(dataclasses.replace(NOTICE, seq=43)), PEER)[0].signed
 
 
@@ -426,8 +429,8 @@ def test_after_a_restore_nothing_signed_before_the_restart_is_accepted():
     restarted.restore_signing_state(state)
     assert restarted.receive(captured, PEER)[0].reason == "replayed"
     assert restarted.receive(captured_new_stream, PEER)[0].reason == "replayed"
-    # Genuine senders sign with their current clock, which is past the restart.
-    clock.now_s += 0.001
+    # Genuine senders sign with their current clock, which is past the restart's margin.
+    clock.now_s += LEAD_MARGIN_S + 0.001
     assert restarted.receive(sender.encode(dataclasses.replace(NOTICE, seq=45)), PEER)[0].signed
     assert restarted.receive(new_sender.encode(dataclasses.replace(NOTICE, seq=46)), PEER)[0].signed
 
@@ -471,3 +474,32 @@ def test_a_2_64_timestamp_in_the_state_never_reaches_struct_pack():
     with pytest.raises(ValueError, match="timestamp"):
         receiver.restore_signing_state({"timestamp": 1 << 64, "streams": []})
     receiver.encode(RouteUpdate(9, 0, 5, 4, 2, 1000, 1))  # still encodes: no struct.error
+
+
+def test_a_sender_ahead_is_taken_once_its_lead_is_saved_and_not_replayed_after_a_restart():
+    """A sender 30 s ahead: with the restart time as the only floor, its packets captured
+    before a crash passed for 30 s after the restart."""
+    clock = Clock()
+    ahead = detector(clock=Clock(NOW_S + 30))
+    receiver = service(clock=clock)
+    receiver.durable_signing_leads = True
+    first = ahead.encode(NOTICE)
+    assert receiver.receive(first, PEER)[0].reason == "signature_ahead"
+    assert receiver.signing_lead_version == 1
+    state = receiver.signing_state()  # the save the lead asks for
+    receiver.signing_saved(state)
+    assert receiver.receive(first, PEER)[0].signed  # the retry is taken
+    captured = ahead.encode(dataclasses.replace(NOTICE, seq=43))
+    assert receiver.receive(captured, PEER)[0].signed and receiver.signing_lead_version == 1
+    clock.now_s += 2  # the crash and the restart; the saved state is the one above
+    restarted = service(clock=clock)
+    restarted.restore_signing_state(state)
+    assert restarted.receive(captured, PEER)[0].reason == "replayed"
+    ahead._clock.now_s += 2 + LEAD_SLACK_S + 0.01  # the genuine sender, 30 s ahead still, is
+    clock.now_s += LEAD_SLACK_S  # refused for at most the slack of its saved lead
+    assert restarted.receive(ahead.encode(dataclasses.replace(NOTICE, seq=44)), PEER)[0].signed
+
+
+def test_without_a_state_directory_a_sender_ahead_is_taken_at_once():
+    receiver = service()
+    assert receiver.receive(detector(clock=Clock(NOW_S + 30)).encode(NOTICE), PEER)[0].signed

@@ -292,6 +292,7 @@ class Engine:
         self.codec = Codec(config.sysid, config.compid, signing_key=config.signing_key,
                            accept_unsigned_telemetry=config.accept_unsigned_telemetry,
                            clock=clock)
+        self.codec.durable_signing_leads = config.state_dir is not None
         self.nodes = NodeTable(config.network_params(), origin=config.origin,
                                default_queue_packets=config.default_queue,
                                node_timeout_s=config.node_timeout_s, own_sysid=config.sysid,
@@ -337,7 +338,7 @@ class Engine:
         ``hold_acks``, the ACKs of applied notices wait for :meth:`mark_durable`.
         """
         router = self.router
-        version = router.state_version
+        version = self.state_version
         messages: list[Outgoing] = []
         decode = self.codec.receive
         apply = router.receive
@@ -356,11 +357,11 @@ class Engine:
                     messages += out
         self.counters["datagrams_in"] += count
         if self._acks is not None and messages:
-            messages = self._acks.hold(messages, router.state_version)
+            messages = self._acks.hold(messages, self.state_version)
         deadline, key = self._deadline, router.deadline_key()
         if deadline[0] != key:  # only what the key holds can move it here
             deadline = self._deadline = (key, router.next_deadline_s())
-        return Outbox(messages, router.wake, router.state_version != version,
+        return Outbox(messages, router.wake, self.state_version != version,
                       _earliest(deadline[1], self._next_heartbeat_s), events)
 
     def _event_failed(self, event, address, now: float) -> None:
@@ -543,8 +544,8 @@ class Engine:
 
     @property
     def state_version(self) -> int:
-        """Grows on every change a restart must not lose."""
-        return self.router.state_version
+        """Grows on every change a restart must not lose (a signing lead to save too)."""
+        return self.router.state_version + self.codec.signing_lead_version
 
     def mark_durable(self, version: int) -> list[Outgoing]:
         """State ``version`` (a :attr:`state_version`) is on disk: the held ACKs it makes

@@ -271,8 +271,9 @@ class Notices:
         value out of range): UNKNOWN_SYSTEM for an attacked_system outside 1..254, REJECTED
         otherwise (``notices_impossible``). ``replayed`` (good signature, old timestamp):
         DUPLICATE when it matches a remembered notice (a copy the network made), no answer
-        otherwise (see the module docstring; ``notices_replayed``). Unsigned or forged:
-        REJECTED.
+        otherwise (see the module docstring; ``notices_replayed``). ``signature_ahead`` (a
+        sender clock further ahead than its saved lead): no answer, so that the sender retries
+        once the lead is saved. Unsigned or forged: REJECTED.
         """
         if event.reason == "impossible":
             return self._impossible(event, address, now)
@@ -286,6 +287,12 @@ class Notices:
                                "its stream's (a replay, a reordered datagram or a sender clock "
                                "over a minute behind)", event.seq, event.sysid,
                                event.attacked_system)
+            return []
+        if event.reason == "signature_ahead":
+            self._warnings.log(logging.WARNING, "notice ahead", now,
+                               "ROUTE_ATTACK_NOTICE (61501) seq %s from sysid %d unanswered "
+                               "until its stream's clock lead is saved (its clock runs ahead "
+                               "of ours); its retry is taken", event.seq, event.sysid)
             return []
         self._warnings.log(logging.WARNING, ("refused notice", event.reason), now,
                            "ROUTE_ATTACK_NOTICE (61501) seq %s from sysid %d about sysid %s "

@@ -21,10 +21,20 @@ Clock rules:
   only up to the same bound.
 * Our timestamp never wraps: it saturates at 2**48 - 1 (logged once).
 * After a restore (a restart with ``--state-dir``), every stream's last timestamp is at least
-  the restart time, and a stream first seen after the restart must also be newer than the
-  restart time. A packet signed before the restart (before a crash, so after the last save
-  too) is therefore refused as ``replayed``. The cost: a sender whose clock lags ours by d
-  seconds is refused for the first d seconds after a restart.
+  the restart time plus the stream's *lead*, and a stream first seen after the restart must
+  be newer than the restart time plus :data:`LEAD_MARGIN_S`. A sender may stamp up to
+  ``max_future_s`` ahead of our clock, so the restart time alone would let a capture from a
+  fast-clocked sender pass for that long. So with ``durable_leads`` (a state directory), a
+  packet that runs further ahead of our clock than its stream's saved lead (at first
+  :data:`LEAD_MARGIN_S`) is refused as ``signature_ahead`` and the lead it needs (plus
+  :data:`LEAD_SLACK_S`) becomes part of the state to save (:attr:`Signing.lead_version`
+  grows); once that state is on disk (:meth:`Signing.saved`) the stream's packets are
+  accepted. Every packet accepted before a crash was therefore stamped at most its saved
+  lead after the crash, and is refused as ``replayed`` after the restart. The costs: a
+  sender whose clock lags ours by d seconds is refused for the first d seconds after a
+  restart, one whose clock runs ahead loses its packets until its lead is saved (once), and
+  after a restart every sender is refused for :data:`LEAD_MARGIN_S`, one that runs ahead
+  for up to :data:`LEAD_SLACK_S` more.
 """
 
 from __future__ import annotations
@@ -48,6 +58,12 @@ MAX_TIMESTAMP = (1 << 48) - 1
 MAX_FUTURE_S = 60.0
 #: Most streams a saved signing state may hold (a sanity bound on the file, not the table).
 MAX_RESTORED_STREAMS = 1 << 20
+#: How far ahead of our clock any sender may stamp without a saved lead (with a state
+#: directory): NTP-synchronised clocks are within milliseconds.
+LEAD_MARGIN_S = 0.1
+#: A lead saved for a stream covers what its packet needed plus this (clock jitter and drift
+#: do not ask for a save on every packet).
+LEAD_SLACK_S = 1.0
 
 logger = logging.getLogger("mavroute.link.codec")
 
@@ -154,9 +170,17 @@ class Signing:
         self._clock = clock
         self._max_age_ticks = None if max_stream_age_s is None else int(max_stream_age_s * SIGNING_TICKS_PER_S)
         self._max_future_ticks = int(max_future_s * SIGNING_TICKS_PER_S)
-        self._floor = 0  # after a restore: every timestamp must be newer than the restart time
+        self._floor = 0  # after a restore: a new stream must be newer than restart + margin
         self._saturated = False
         self._streams: OrderedDict[tuple[int, int, int], int] = OrderedDict()
+        self.durable_leads = False
+        """Require a stream's lead to be saved before its packets are accepted (set with a
+        state directory, see the module's clock rules)."""
+        self._margin_ticks = int(LEAD_MARGIN_S * SIGNING_TICKS_PER_S)
+        self._leads: dict[tuple[int, int, int], int] = {}  # stream -> saved lead (ticks)
+        self._wanted: dict[tuple[int, int, int], int] = {}  # stream -> lead not saved yet
+        self.lead_version = 0
+        """Grows when a stream needs a larger lead saved (a state change to save)."""
         if key is not None:
             outgoing.secret_key = key
             outgoing.link_id = link_id
@@ -183,9 +207,10 @@ class Signing:
         -------
         None or str
             None, ``"bad_signature"``, ``"signature_future"`` (more than ``max_future_s``
-            ahead of our clock) or ``"replayed"`` (not newer than the stream's last
+            ahead of our clock), ``"replayed"`` (not newer than the stream's last
             timestamp, a new stream older than the age limit, or not newer than the restart
-            time after a restore).
+            time after a restore) or ``"signature_ahead"`` (with ``durable_leads``: further
+            ahead of our clock than its stream's saved lead; accepted once it is saved).
         """
         link_id = frame[-13]
         timestamp = int.from_bytes(frame[-12:-6], "little")
@@ -204,10 +229,19 @@ class Signing:
                 return "replayed"
         elif timestamp <= last:
             return "replayed"
+        if self.durable_leads and timestamp - now > self._leads.get(stream, self._margin_ticks):
+            wanted = min(timestamp - now + int(LEAD_SLACK_S * SIGNING_TICKS_PER_S),
+                         self._max_future_ticks)
+            if wanted > self._wanted.get(stream, 0) and (
+                    stream in self._wanted or len(self._wanted) < self.max_streams):
+                self._wanted[stream] = wanted
+                self.lead_version += 1
+            return "signature_ahead"
         streams[stream] = timestamp
         streams.move_to_end(stream)
         if len(streams) > self.max_streams:
-            streams.popitem(last=False)
+            gone, _ = streams.popitem(last=False)
+            self._leads.pop(gone, None)
         if timestamp > self._outgoing.timestamp:  # the spec: our clock never lags a good peer's
             self._outgoing.timestamp = timestamp  # (bounded: timestamp is at most now + max_future)
         return None
@@ -229,19 +263,33 @@ class Signing:
     def state(self) -> dict:
         """Our timestamp and every stream's last one, as plain JSON-able data.
 
-        Returns ``{"timestamp": int, "streams": [[sysid, compid, link_id, timestamp], ...]}``
-        (least recently updated stream first); timestamp 0 without a key.
+        Returns ``{"timestamp": int, "streams": [[sysid, compid, link_id, timestamp], ...],
+        "leads": [[sysid, compid, link_id, lead], ...]}`` (least recently updated stream
+        first; a lead in timestamp units, those saved and those wanted); timestamp 0 without
+        a key.
         """
         streams = [[*stream, ts] for stream, ts in self._streams.items()]
-        return {"timestamp": self._outgoing.timestamp if self.key else 0, "streams": streams}
+        leads = {**self._leads}
+        for stream, lead in self._wanted.items():
+            leads[stream] = max(lead, leads.get(stream, 0))
+        return {"timestamp": self._outgoing.timestamp if self.key else 0, "streams": streams,
+                "leads": [[*stream, lead] for stream, lead in sorted(leads.items())]}
+
+    def saved(self, state: dict) -> None:
+        """:meth:`state` output is on disk: its leads hold from now (see the clock rules)."""
+        for sysid, compid, link_id, lead in state.get("leads", []):
+            stream = (sysid, compid, link_id)
+            self._leads[stream] = max(lead, self._leads.get(stream, 0))
+            if self._wanted.get(stream, 0) <= lead:
+                self._wanted.pop(stream, None)
 
     def restore(self, state: dict) -> None:
         """Load :meth:`state` output saved before a restart.
 
         Every value is checked before anything changes. Then the restart time (our clock
-        now) becomes a floor: each stream's last timestamp is raised to it, and a stream
-        first seen later must be newer than it, so nothing signed before the restart is
-        accepted after it. A saved timestamp further ahead of the clock than
+        now) plus a stream's saved lead becomes its floor: its last timestamp is raised to
+        it, and a stream first seen later must be newer than the restart time plus
+        :data:`LEAD_MARGIN_S`, so nothing accepted before the restart is accepted after it. A saved timestamp further ahead of the clock than
         ``max_future_s`` cannot be genuine (logged): a stream's is set to the restart time,
         ours is lowered to that bound. A stream keeps the newer of its
         saved and current timestamps; our own timestamp never goes back.
@@ -251,7 +299,7 @@ class Signing:
         ValueError
             Naming the bad field, for a malformed state, before anything is loaded.
         """
-        entries, timestamp_saved = _checked_state(state)
+        entries, timestamp_saved, leads = _checked_state(state)
         now = self.now_ticks()
         ceiling = min(now + self._max_future_ticks, MAX_TIMESTAMP)
         future = sum(1 for *_, ts in entries if ts > ceiling) + (timestamp_saved > ceiling)
@@ -259,8 +307,12 @@ class Signing:
             logger.warning("signing state: %d saved timestamp(s) more than %g s ahead of the clock: "
                            "a stream's is set to the restart time, ours to the bound", future,
                            self._max_future_ticks / SIGNING_TICKS_PER_S)
+        for sysid, compid, link_id, lead in leads:
+            stream = (sysid, compid, link_id)
+            self._leads[stream] = max(min(lead, self._max_future_ticks),
+                                      self._leads.get(stream, 0))
         floor = max(0, min(now, MAX_TIMESTAMP))
-        self._floor = max(self._floor, floor)
+        self._floor = max(self._floor, min(floor + self._margin_ticks, MAX_TIMESTAMP))
         streams = self._streams
         for sysid, compid, link_id, timestamp in entries:
             stream = (sysid, compid, link_id)
@@ -268,46 +320,59 @@ class Signing:
                 timestamp = 0
             streams[stream] = max(timestamp, streams.get(stream, 0))
             streams.move_to_end(stream)
+        for stream in self._leads:  # a lead saved for a stream not saved yet holds too
+            streams.setdefault(stream, 0)
         for stream, timestamp in streams.items():
-            if timestamp < floor:
-                streams[stream] = floor
+            lead = max(self._leads.get(stream, 0), self._margin_ticks)
+            streams[stream] = max(timestamp, min(floor + lead, MAX_TIMESTAMP))
         while len(streams) > self.max_streams:
-            streams.popitem(last=False)
+            gone, _ = streams.popitem(last=False)
+            self._leads.pop(gone, None)
         if self.key is not None:
             self._outgoing.timestamp = max(self._outgoing.timestamp, min(timestamp_saved, ceiling))
 
 
-def _checked_state(state: object) -> tuple[list[tuple[int, int, int, int]], int]:
-    """The streams and our timestamp of a saved signing state, every value range-checked.
+def _checked_state(state: object) -> tuple[list[tuple[int, int, int, int]], int,
+                                           list[tuple[int, int, int, int]]]:
+    """The streams, our timestamp and the leads of a saved signing state, every value
+    range-checked.
 
     Raises
     ------
     ValueError
         Naming the field: not a dict, ``streams`` not a list or longer than
         :data:`MAX_RESTORED_STREAMS`, an entry not four integers, a sysid, compid or link id
-        outside 0..255, a timestamp outside 0..2**48 - 1.
+        outside 0..255, a timestamp or lead outside 0..2**48 - 1 (``leads`` is checked as
+        ``streams`` is; a state saved before leads existed has none).
     """
     if not isinstance(state, dict):
         raise ValueError(f"signing state: not an object but {type(state).__name__}")
     timestamp = state.get("timestamp", 0)
     if not _is_int(timestamp) or not 0 <= timestamp <= MAX_TIMESTAMP:
         raise ValueError(f"signing state: timestamp {timestamp!r} is not an integer in 0..2**48-1")
-    raw = state.get("streams", [])
+    return _checked_streams(state, "streams"), timestamp, _checked_streams(state, "leads")
+
+
+def _checked_streams(state: dict, key: str) -> list[tuple[int, int, int, int]]:
+    """``state[key]``: a list of [sysid, compid, link_id, 48-bit value], each checked."""
+    raw = state.get(key, [])
     if not isinstance(raw, list):
-        raise ValueError(f"signing state: streams is not a list but {type(raw).__name__}")
+        raise ValueError(f"signing state: {key} is not a list but {type(raw).__name__}")
     if len(raw) > MAX_RESTORED_STREAMS:
-        raise ValueError(f"signing state: {len(raw)} streams, more than {MAX_RESTORED_STREAMS}")
+        raise ValueError(f"signing state: {len(raw)} {key}, more than {MAX_RESTORED_STREAMS}")
+    last = "timestamp" if key == "streams" else "lead"
     entries = []
     for index, entry in enumerate(raw):
         if not isinstance(entry, (list, tuple)) or len(entry) != 4:
-            raise ValueError(f"signing state: streams[{index}] is not [sysid, compid, link_id, timestamp]")
-        for name, value, high in zip(("sysid", "compid", "link_id", "timestamp"), entry,
+            raise ValueError(f"signing state: {key}[{index}] is not [sysid, compid, link_id, "
+                             f"{last}]")
+        for name, value, high in zip(("sysid", "compid", "link_id", last), entry,
                                      (255, 255, 255, MAX_TIMESTAMP)):
             if not _is_int(value) or not 0 <= value <= high:
-                raise ValueError(f"signing state: streams[{index}] {name} {value!r} is not an "
+                raise ValueError(f"signing state: {key}[{index}] {name} {value!r} is not an "
                                  f"integer in 0..{'2**48-1' if high == MAX_TIMESTAMP else high}")
         entries.append(tuple(entry))
-    return entries, timestamp
+    return entries
 
 
 def _is_int(value: object) -> bool:

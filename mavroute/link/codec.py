@@ -64,6 +64,7 @@ DROP_REASONS = (
     "unsigned",  # unsigned where a signature is required
     "replayed",  # signature timestamp not newer than its stream's last (or too old)
     "signature_future",  # signature timestamp too far ahead of our clock (max_future_s)
+    "signature_ahead",  # further ahead of our clock than its stream's saved lead (not saved yet)
     "impossible_value",  # a field outside its physical or id range
     "not_mavlink",  # bytes that do not form a MAVLink frame
     "handler_error",  # an internal error while handling a datagram (a bug; logged)
@@ -244,6 +245,27 @@ class Codec:
         (least recently updated stream first); empty streams without a key.
         """
         return self._signing.state()
+
+    @property
+    def durable_signing_leads(self) -> bool:
+        """With a state directory: a signed packet further ahead of our clock than its
+        stream's saved lead is refused (``signature_ahead``) until the lead it needs is saved
+        (:meth:`signing_saved`), so that no packet accepted before a crash passes after the
+        restart (see :mod:`mavroute.link._signing`)."""
+        return self._signing.durable_leads
+
+    @durable_signing_leads.setter
+    def durable_signing_leads(self, value: bool) -> None:
+        self._signing.durable_leads = bool(value)
+
+    @property
+    def signing_lead_version(self) -> int:
+        """Grows when a stream needs a larger lead saved: a state change to save."""
+        return self._signing.lead_version
+
+    def signing_saved(self, state: dict) -> None:
+        """:meth:`signing_state` output is on disk: the leads it holds apply from now."""
+        self._signing.saved(state)
 
     def restore_signing_state(self, state: dict) -> None:
         """Load :meth:`signing_state` output saved before a restart.
