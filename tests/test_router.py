@@ -98,6 +98,22 @@ def test_recompute_log_line_shows_path_delay_gap_and_time():
     assert "1->5 1-3-4-5 " in line and "gap 0.00%" in line and " ms," in line
 
 
+def test_a_result_that_brings_its_optimum_is_logged_once(caplog):
+    """A result whose gap is known before the install (a prepared recovery, re-priced with
+    its optimum) is logged at the install; the driver's complete_report after the send
+    returns the same report and logs nothing more."""
+    router = make_router()
+    job = router.start_recompute(T0)
+    result = job.run()
+    result.measure_optimum()
+    with caplog.at_level("INFO", logger="mavroute.control.router"):
+        router.finish_recompute(result, T0)
+        again = router.complete_report(result)
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("route v1")]
+    assert len(lines) == 1 and "gap 0.00%" in lines[0]
+    assert again is router.reports[-1] and again.line == lines[0]
+
+
 def test_attack_notice_is_acked_and_only_the_flows_using_it_are_recomputed():
     router = make_router(flows=((1, 5), (7, 4)))
     router.recompute_now(T0)

@@ -62,6 +62,8 @@ class Installer:
         self._repeats = repeats
         self._counters = counters
         self.reports: deque[RecomputeReport] = deque(maxlen=REPORT_MEMORY)
+        self._logged: deque[RecomputeReport] = deque(maxlen=REPORT_MEMORY)
+        """Reports completed and logged already (a second call returns them as they are)."""
 
     def install(self, result: RecomputeResult, wall_s: float | None, now: float
                 ) -> list[Outgoing]:
@@ -154,13 +156,17 @@ class Installer:
         (None for a drift check that installed nothing).
 
         Measures the optimum first when ``result`` has none (:meth:`RecomputeResult.
-        measure_optimum`, which a caller may run elsewhere beforehand).
+        measure_optimum`, which a caller may run elsewhere beforehand). A report completed
+        already (its result brought the optimum to the install) is returned as it is, and
+        not logged again.
         """
         report = result.report
         if report is None and not result.drifted:
             return None  # a drift check that found no drift: nothing was installed or reported
         if report is None:
             raise ValueError("complete_report got a result that was never installed")
+        if any(done is report for done in self._logged):
+            return report
         optimum = result.measure_optimum()
         flows = []
         current = self._tables.route_version == report.route_version
@@ -176,6 +182,7 @@ class Installer:
                 self.reports[k] = complete
                 break
         result.report = complete
+        self._logged.append(complete)
         # an exploring re-push comes about once a second: not a line each at INFO
         logger.log(logging.DEBUG if complete.reason == EXPLORE_REASON else logging.INFO,
                    "%s", complete.line)
