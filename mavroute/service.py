@@ -74,8 +74,8 @@ from .control.engine import (
 from .control.outgoing import Outgoing
 from .control.recompute import OverBudget, RecomputeJob
 from .control.saving import Q_SAVE_BYTES_PER_S, SavePolicy  # noqa: F401 - re-exported
+from .control.view import status_line
 from .http import HttpServer
-from .link.events import NOTICE_RESULTS
 from .link.tlog import TlogWriter
 from .link.wire import frame_length
 from .link.transport import UdpEndpoint, open_udp
@@ -391,25 +391,10 @@ class RoutingService:
         return drops
 
     def status_line(self) -> str:
-        """One line: UAVs, flows, route version, traffic, notices by result, refused flows,
-        drops by reason, duplicate-address reports, internal errors and state saves."""
-        now = self.clock()
-        engine = self.engine
-        nodes = engine.nodes
-        live = nodes.live_sysids(now)
-        drops = ", ".join(f"{k} {v}" for k, v in sorted(self.drops().items()) if v) or "none"
-        count, own = engine.count, self.counters
-        conflicts = ", ".join(f"{s} from {a}" for s, a in sorted(nodes.address_conflicts.items()))
-        prepared = (f" ({count('recoveries_from_prepared')} from recoveries prepared before the "
-                    f"notice)" if count("recoveries_from_prepared") else "")
-        notices = " ".join(f"{r} {count('notices_' + r)}" for r in NOTICE_RESULTS)
-        line = (f"status: {plural(len(live), 'uav')} live, {len(nodes.attacked)} attacked, "
-                f"{plural(len(engine.flows()), 'flow')}, route v{engine.route_version}, "
-                f"{plural(count('recomputes'), 'recompute')}{prepared} | rx "
-                f"{plural(own['datagrams_in'], 'datagram')}, tx "
-                f"{plural(own['messages_out'], 'message')} | notices {notices} | flows refused "
-                f"{count('flows_refused')} | drops: {drops} | duplicate addresses: "
-                f"{conflicts or 'none'} | errors {own['handler_errors']}")
+        """One line (:func:`~mavroute.control.view.status_line`: UAVs, flows, route version,
+        traffic, notices by result, refused flows, drops by reason, duplicate-address reports,
+        internal errors), then the tlog and the state saves."""
+        line, own = status_line(self.engine, self.clock(), self.drops()), self.counters
         if self.config.tlog is not None:
             line += (f" | tlog stopped after {plural(own['tlog_failed'], 'failed write')}: "
                      f"{self._tlog_stopped}" if self._tlog_stopped else " | tlog recording")

@@ -247,3 +247,20 @@ def test_the_held_acks_are_bounded_and_the_oldest_dropped_is_counted():
     assert acks.hold(items, version=1) == []
     assert len(acks) == 2 and counters["acks_dropped"] == 1
     assert [m.event.seq for m in acks.mark_durable(1)] == [1, 2]
+
+
+def test_the_status_line_is_a_view_of_the_engine():
+    """The status line is sans-IO (control/view.py): every notice result, as /metrics has."""
+    from mavroute.control.view import status_line
+    from mavroute.link.events import NOTICE_RESULTS
+
+    engine, _ = flown()
+    engine.recompute_now(T0)
+    engine.receive(_notice(0, 3), GCS_ADDR, T0)
+    engine.receive(_notice(0, 3), GCS_ADDR, T0)  # the same notice again: a duplicate
+    line = status_line(engine, T0, {"bad_crc": 2, "too_fast": 0})
+    assert line.startswith("status: 7 uavs live, 1 attacked, 1 flow, route v1, 1 recompute | ")
+    assert "| notices " + " ".join(f"{r} {int(r in ('accepted', 'duplicate'))}"
+                                   for r in NOTICE_RESULTS) + " |" in line
+    assert "| drops: bad_crc 2 |" in line and line.endswith("| errors 0")
+    assert "| drops: none |" in status_line(engine, T0, {})

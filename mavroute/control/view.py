@@ -4,7 +4,8 @@
 dict (the ``/api/state`` of ``mavroute serve --http``): the UAVs with their ENU
 positions, the live links, every flow with its current path, the next-hop tables, the
 attacked set, the route version, the counters and the last recomputes with their reasons and
-times. :func:`render_metrics` turns the same engine into Prometheus' text format.
+times. :func:`render_metrics` turns the same engine into Prometheus' text format, and
+:func:`status_line` into the service's status log line.
 :class:`RecomputeLog` is the record of recompute times and durations the engine keeps for both.
 
 Like the rest of the control package this is sans-IO: ``now`` is an argument, nothing here
@@ -22,6 +23,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from ..link.events import NOTICE_RESULTS
+from ..text import plural
 from ..topology import distance_matrix_m, geometric_links
 
 RECOMPUTE_BUCKETS_S: tuple[float, ...] = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25,
@@ -293,3 +295,26 @@ def render_metrics(engine, now: float) -> str:
     _family(lines, "mavroute_route_version", "gauge", "Version of the last recompute.",
             [("", router.route_version)])
     return "\n".join(lines) + "\n"
+
+
+def status_line(engine, now: float, drops: dict | None = None) -> str:
+    """The status line of ``mavroute serve`` at ``now``: UAVs live and attacked, flows, route
+    version, recomputes (and those from prepared recoveries), traffic, notices by every result
+    of :data:`~mavroute.link.events.NOTICE_RESULTS` (as ``/metrics``), refused flows, drops by
+    reason (``drops``, default the engine's), duplicate-address reports and internal errors.
+    The service adds its tlog's and its state directory's parts."""
+    nodes, count, own = engine.nodes, engine.count, engine.counters
+    live = nodes.live_sysids(now)
+    drops = engine.drops() if drops is None else drops
+    dropped = ", ".join(f"{k} {v}" for k, v in sorted(drops.items()) if v) or "none"
+    conflicts = ", ".join(f"{s} from {a}" for s, a in sorted(nodes.address_conflicts.items()))
+    prepared = (f" ({count('recoveries_from_prepared')} from recoveries prepared before the "
+                f"notice)" if count("recoveries_from_prepared") else "")
+    notices = " ".join(f"{r} {count('notices_' + r)}" for r in NOTICE_RESULTS)
+    return (f"status: {plural(len(live), 'uav')} live, {len(nodes.attacked)} attacked, "
+            f"{plural(len(engine.flows()), 'flow')}, route v{engine.route_version}, "
+            f"{plural(count('recomputes'), 'recompute')}{prepared} | rx "
+            f"{plural(own['datagrams_in'], 'datagram')}, tx "
+            f"{plural(own['messages_out'], 'message')} | notices {notices} | flows refused "
+            f"{count('flows_refused')} | drops: {dropped} | duplicate addresses: "
+            f"{conflicts or 'none'} | errors {own['handler_errors']}")
