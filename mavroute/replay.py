@@ -1,9 +1,10 @@
 """Replay a telemetry log through the service's own ingestion and routing.
 
 :func:`replay` feeds every record of a .tlog, in the log's order, to the same sans-IO
-:class:`~mavroute.control.engine.Engine` the service drives. The clock is the log's own,
-under the service's clock rule (timers on a clock that never goes back, wall time for
-stamps only): the engine's ``now`` (ingestion, node timeouts, the link-change debounce, the
+:class:`~mavroute.control.engine.Engine` the service drives, through a
+:class:`ReplayStepper` (one record at a time; it reads no file and never sleeps). The clock
+is the log's own, under the service's clock rule (timers on a clock that never goes back, wall
+time for stamps only): the engine's ``now`` (ingestion, node timeouts, the link-change debounce, the
 pacing of ``--speed``) is the log's time as :class:`~mavroute.link.tlog.LogTimeline` reads
 it: it follows the highest stamp so far, so a vehicle's block written late (a step back of a
 few seconds) is fed at the time it was written and no vehicle's time drifts from its stamps;
@@ -35,7 +36,7 @@ from .link.tlog import MAX_LOG_STEP_S, LogTimeline, read_tlog
 
 TLOG_PEER = ("tlog", 0)
 """The address every replayed packet comes from (a log records no addresses)."""
-__all__ = ["MAX_LOG_STEP_S", "TLOG_PEER", "ReplaySummary", "replay"]
+__all__ = ["MAX_LOG_STEP_S", "TLOG_PEER", "ReplayStepper", "ReplaySummary", "replay"]
 
 
 @dataclass
@@ -74,11 +75,87 @@ class _LogClock:
         return self.now_s
 
 
+class ReplayStepper:
+    """The engine driven by a log, one record at a time: :meth:`at` moves the clock to a
+    record's stamp, :meth:`feed` gives the engine its packet (after the timed work that is due
+    by then, and a recompute when the outbox says one may be due), :meth:`finish` lets a change
+    seen at the end settle. Sans-IO: the caller reads the log and paces it.
+
+    Attributes: ``engine``, ``timeline`` (its ``jumps``), ``decoded`` (events so far), ``now``
+    (the engine's time of the last record; None before the first).
+    """
+
+    def __init__(self, config: ServiceConfig = ServiceConfig(),
+                 on_line: Callable[[str], None] | None = None):
+        self._clock = _LogClock()
+        self.engine = Engine(config, self._clock)
+        self.timeline = LogTimeline()
+        self.decoded = 0
+        self.now: float | None = None
+        self.first_s: float | None = None
+        """The first record's stamp (UNIX seconds)."""
+        self._on_line = on_line
+        self._deadline_s: float | None = None
+        self._reported = 0
+
+    def at(self, stamp_s: float) -> float:
+        """The next record has the stamp ``stamp_s`` (UNIX seconds): the engine's time it is
+        fed at (:class:`~mavroute.link.tlog.LogTimeline`); the codec's clock reads the stamp."""
+        self._clock.now_s = stamp_s
+        if self.first_s is None:
+            self.first_s = stamp_s
+        self.now = self.first_s + self.timeline.advance(stamp_s)
+        return self.now
+
+    def feed(self, packet: bytes) -> None:
+        """Give the engine the record's ``packet`` at the time of the last :meth:`at`."""
+        now = self.now
+        if now is None:
+            raise ValueError("feed() before at(): a record has a stamp")
+        if self._deadline_s is not None and now >= self._deadline_s:
+            self._follow(self.engine.tick(now), now)
+        outbox = self.engine.receive(packet, TLOG_PEER, now)
+        self.decoded += outbox.events
+        self._follow(outbox, now)
+
+    def finish(self) -> float:
+        """The log ended: what the codec holds is dropped, and the clock advances by one link
+        check and one debounce so that a change seen at the very end is routed too. Returns
+        the engine's time at the end (0 for a log with no record)."""
+        engine = self.engine
+        engine.flush()
+        if self.now is None:
+            return 0.0
+        end_s = self.now
+        for _ in range(2):
+            settle_s = max(engine.config.debounce_s, engine.link_check_s)
+            end_s += settle_s
+            self._clock.now_s += settle_s
+            engine.tick(end_s)
+            engine.recompute_now(end_s)
+        self._report_lines()
+        return end_s
+
+    def _follow(self, outbox, now: float) -> None:
+        """Run a recompute the outbox says may be due; remember the next deadline."""
+        if outbox.recompute_due:
+            outbox = self.engine.recompute_now(now)
+            self._report_lines()
+        self._deadline_s = outbox.next_deadline_s
+
+    def _report_lines(self) -> None:
+        total = self.engine.count("recomputes")
+        if self._on_line is not None and total > self._reported:
+            for rep in self.engine.reports()[-(total - self._reported):]:
+                self._on_line(rep.line)
+        self._reported = total
+
+
 def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed: float = 1.0,
            fast: bool = False, sleep: Callable[[float], None] = time.sleep,
            monotonic: Callable[[], float] = time.monotonic,
            on_line: Callable[[str], None] | None = None) -> ReplaySummary:
-    """Feed ``path`` through the service's engine; return the summary.
+    """Feed ``path`` through the service's engine (:class:`ReplayStepper`); return the summary.
 
     Parameters
     ----------
@@ -105,58 +182,24 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
     """
     if not fast and not speed > 0:
         raise ValueError(f"--speed must be > 0, got {speed}")
-    clock = _LogClock()
-    engine = Engine(config, clock)
+    stepper = ReplayStepper(config, on_line)
     reader = read_tlog(path)
-    decoded = 0
-    timeline = LogTimeline()
-    first_s = now = None  # the first record's stamp; the engine's time
     wall_start = monotonic()
-    reported = 0
-
-    deadline_s: float | None = None
-
-    def follow(outbox, now: float) -> None:
-        """Run a recompute the outbox says may be due; remember the next deadline."""
-        nonlocal deadline_s
-        if outbox.recompute_due:
-            outbox = engine.recompute_now(now)
-            report_lines()
-        deadline_s = outbox.next_deadline_s
-
-    def report_lines() -> None:
-        nonlocal reported
-        total = engine.count("recomputes")
-        if on_line is not None:
-            for rep in engine.reports()[-(total - reported):] if total > reported else ():
-                on_line(rep.line)
-        reported = total
-
     for record in reader:
-        stamp_s = clock.now_s = record.time_usec / 1e6
-        if first_s is None:
-            first_s = stamp_s
-        now = first_s + timeline.advance(stamp_s)
+        now = stepper.at(record.time_usec / 1e6)
         if not fast:
-            ahead_s = (now - first_s) / speed - (monotonic() - wall_start)
+            ahead_s = (now - stepper.first_s) / speed - (monotonic() - wall_start)
             if ahead_s > 0:
                 sleep(ahead_s)
-        if deadline_s is not None and now >= deadline_s:
-            follow(engine.tick(now), now)
-        outbox = engine.receive(record.packet, TLOG_PEER, now)
-        decoded += outbox.events
-        follow(outbox, now)
-    engine.flush()
-    end_s = now if now is not None else 0.0
-    if now is not None:  # let a change seen at the end settle: one check, one debounce
-        for _ in range(2):
-            settle_s = max(config.debounce_s, engine.link_check_s)
-            end_s += settle_s
-            clock.now_s += settle_s
-            engine.tick(end_s)
-            engine.recompute_now(end_s)
-        report_lines()
+        stepper.feed(record.packet)
+    end_s = stepper.finish()
+    return _summary(stepper, reader, end_s, config)
 
+
+def _summary(stepper: ReplayStepper, reader, end_s: float, config: ServiceConfig
+             ) -> ReplaySummary:
+    """What the replay saw and the routes it ended with, with its warnings."""
+    engine = stepper.engine
     dropped = Counter({k: v for k, v in engine.drops().items() if v})
     if reader.truncated:
         dropped["truncated"] += reader.truncated  # a cut last record is a dropped message
@@ -169,7 +212,7 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
     links = int(topo.links[live][:, live].sum()) // 2 if live else 0
     summary = ReplaySummary(
         messages=reader.records + reader.truncated,
-        decoded=decoded,
+        decoded=stepper.decoded,
         dropped=dict(sorted(dropped.items())),
         nodes=nodes.fixed_sysids(),
         attacks=sorted(nodes.attacked),
@@ -178,7 +221,7 @@ def replay(path: str | PathLike, config: ServiceConfig = ServiceConfig(), speed:
         links=links,
         live=sorted(live_sysids),
     )
-    summary.warnings += _log_warnings(reader, timeline.jumps, engine)
+    summary.warnings += _log_warnings(reader, stepper.timeline.jumps, engine)
     summary.warnings += _live_warnings(engine, live_sysids, end_s)
     summary.warnings += _link_warnings(engine, topo, links, live_sysids, config)
     return summary

@@ -259,3 +259,28 @@ def test_replay_reports_the_delay_of_the_final_positions_and_queues(tmp_path):
     before = build_topology(ids, list(LAYOUT.values()), [QUEUES[i] for i in ids], params)
     assert flow["delay_s"] > sum(before.delay_s[before.index(a), before.index(b)]
                                  for a, b in zip(path, path[1:]))
+
+
+def test_the_replay_stepper_routes_records_fed_one_at_a_time_without_a_file():
+    """ReplayStepper is the replay's loop without the file and the pacing: at(stamp) then
+    feed(packet) per record; a recompute runs when the outbox says so, each line reported."""
+    from mavroute.replay import ReplayStepper
+
+    lines = []
+    stepper = ReplayStepper(config(flows=((1, 5),)), on_line=lines.append)
+    with pytest.raises(ValueError, match="before at"):
+        stepper.feed(b"")
+    codecs = {s: Codec(s, 1) for s in LAYOUT}
+    t0 = T0_US / 1e6
+    for k in range(10):
+        for sysid, xyz in LAYOUT.items():
+            assert stepper.at(t0 + k * 0.2) == pytest.approx(t0 + k * 0.2)
+            stepper.feed(codecs[sysid].encode(PositionReport(sysid, 1, k,
+                                                             *FRAME.to_geodetic(*xyz))))
+    assert stepper.at(t0 - 100.0) == pytest.approx(t0 + 1.8)  # a jump back: time stands still
+    assert len(stepper.timeline.jumps) == 1
+    end_s = stepper.finish()
+    assert end_s > t0 + 1.8 and stepper.decoded == 10 * len(LAYOUT)
+    flow = stepper.engine.flows()[0]
+    assert flow.path == optimum(1, 5)
+    assert lines and lines[0].startswith("route v") and "1->5" in lines[0]
