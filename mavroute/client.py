@@ -313,15 +313,7 @@ async def send_notice(to: str, attacked_system: int, state: int, *,
     endpoint = await _open(to, on_datagram)
     started = time.monotonic()
     try:
-        while not exchange.expire(time.monotonic()):
-            if time.monotonic() >= exchange.next_send_at():
-                endpoint.send(exchange.send(time.monotonic()))
-            wait_s = min(exchange.next_send_at(), exchange.deadline()) - time.monotonic()
-            heard.clear()
-            try:
-                await asyncio.wait_for(heard.wait(), max(wait_s, 0.0))
-            except asyncio.TimeoutError:
-                pass
+        await drive(exchange, endpoint, heard)
     finally:
         endpoint.close()
     notice = exchange.notice
@@ -331,6 +323,21 @@ async def send_notice(to: str, attacked_system: int, state: int, *,
                         elapsed_s=time.monotonic() - started, dropped=dict(codec.drops),
                         send_errors=dict(endpoint.send_errors),
                         renewed_seqs=tuple(exchange.renewed))
+
+
+async def drive(exchange: NoticeExchange, endpoint, heard: asyncio.Event) -> None:
+    """Send each copy of ``exchange``'s notice over ``endpoint`` when it is due, until the
+    exchange is done (on the monotonic clock). The caller feeds the datagrams it receives to
+    ``exchange.receive`` and sets ``heard`` after each, which wakes the wait at once."""
+    while not exchange.expire(time.monotonic()):
+        if time.monotonic() >= exchange.next_send_at():
+            endpoint.send(exchange.send(time.monotonic()))
+        wait_s = min(exchange.next_send_at(), exchange.deadline()) - time.monotonic()
+        heard.clear()
+        try:
+            await asyncio.wait_for(heard.wait(), max(wait_s, 0.0))
+        except asyncio.TimeoutError:
+            pass
 
 
 async def send_flow(to: str, source: int, destination: int, action: int, *,

@@ -26,9 +26,10 @@ import random
 import time
 from dataclasses import dataclass
 
+from mavroute.client import SUCCESS_RESULTS, NoticeExchange, drive, new_seq
 from mavroute.link.codec import Codec
 from mavroute.service import INLINE_BUDGET_S, INLINE_MAX_FLOWS
-from mavroute.link.events import STATE_RESTORED, AttackAck, AttackNotice
+from mavroute.link.events import STATE_RESTORED
 from mavroute.link.transport import open_udp
 from mavroute.scenario import generate
 from sim.cli import quiet_refusals
@@ -46,8 +47,6 @@ MEMORY_TARGET_MB = 200.0
 ROUTES_TIMEOUT_S = 60.0
 """Deadline for the first routes at N = 250 (includes the service starting up)."""
 TRIAL_TIMEOUT_S = 10.0
-RETRY_S = 0.2
-RETRIES = 10
 JITTER_S = 0.1
 QUIET_WINDOW_S = 2.0
 """Window over which the CPU cost of the flying swarm is measured, before any attack."""
@@ -74,35 +73,31 @@ class Trial:
 
 
 class Restorer:
-    """Sends restore notices (state 0) from a socket and sysid of its own, retried until ACKed."""
+    """Sends restore notices (state 0) from a socket and sysid of its own: each one a
+    :class:`mavroute.client.NoticeExchange` driven as ``mavroute notice --restore`` drives it
+    (a random seq, time_usec fixed, retries until the ACK or the client's timeout)."""
 
     def __init__(self, service: str):
         self.service = service
         self.codec = Codec(RESTORER_SYSID, 1)
-        self.acked: set[int] = set()
-        self.seq = 0
         self.endpoint = None
+        self._exchange: NoticeExchange | None = None
+        self._heard = asyncio.Event()
 
     async def open(self) -> None:
         self.endpoint = await open_udp(self.service, self._on_datagram)
 
     def _on_datagram(self, data: bytes, addr) -> None:
-        for event in self.codec.receive(data, addr):
-            if isinstance(event, AttackAck):
-                self.acked.add(event.seq)
+        if self._exchange is not None:
+            self._exchange.receive(data, addr, time.monotonic())
+            self._heard.set()
 
     async def restore(self, sysid: int) -> bool:
-        """Send the notice; True once acknowledged, False after every retry went unanswered."""
-        self.seq = (self.seq + 1) % 65536
-        notice = AttackNotice(RESTORER_SYSID, 1, int(time.time() * 1e6), self.seq, sysid,
-                              STATE_RESTORED)
-        for _ in range(RETRIES + 1):
-            self.endpoint.send(self.codec.encode(notice))
-            for _ in range(int(RETRY_S / 0.01)):
-                if self.seq in self.acked:
-                    return True
-                await asyncio.sleep(0.01)
-        return False
+        """Send the notice; True once the service applied it (ACCEPTED or DUPLICATE)."""
+        self._exchange = NoticeExchange(self.codec, sysid, STATE_RESTORED, seq=new_seq(),
+                                        time_usec=int(time.time() * 1e6), renew_seq=new_seq)
+        await drive(self._exchange, self.endpoint, self._heard)
+        return self._exchange.result in SUCCESS_RESULTS
 
     def close(self) -> None:
         if self.endpoint is not None:
