@@ -95,7 +95,7 @@ QUICK = Plan(flows=20, service_nodes=20, service_flows=3, trials=3, flying_trial
              paced_s=1.0, blast_s=1.5,
              baseline_s=0.2, flood_nodes=20, flood_trials=2, convergence_flows=1, budget=100, scale_nodes=(20, 50),
              matched_flows=1, dijkstra_flows=10,
-             scale_swarms=1, scale_flows=2, startup_rounds=2)
+             scale_swarms=1, scale_flows=2, startup_rounds=1)
 
 
 def parse_args(argv):
