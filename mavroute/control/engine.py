@@ -56,6 +56,7 @@ PACING_NO_FLAG = "pacing of the state store's writes, not a routing choice; test
 MAX_DISTANCE_M = 100_000.0
 """Bound of ``--o-min`` and ``--o-max``: no radio link reaches 100 km."""
 MAX_QUEUE_PACKETS = 1_000_000
+"""Bound of ``--default-queue``, far above what QUEUE_STATUS can carry (a uint16)."""
 MAX_SPEED_MPS = 10_000.0
 """Bound of ``--max-speed``: ten times faster than any UAV."""
 RECEIVE_BUFFER_BYTES = 4 << 20
@@ -103,7 +104,7 @@ class ServiceConfig:
     o_max_m: float = setting(NetworkParams().o_max_m, flag="--o-max", metavar="M", unit="m",
                              check=Number(0, MAX_DISTANCE_M, low_open=True),
                              help="O_max, the radio range in metres")
-    default_queue: float = setting(DEFAULT_QUEUE_PACKETS, flag="--default-queue", metavar="N",
+    default_queue: int = setting(DEFAULT_QUEUE_PACKETS, flag="--default-queue", metavar="N",
                                    check=Number(0, MAX_QUEUE_PACKETS, integer=True),
                                    help="queue eta of a UAV that sent no QUEUE_STATUS")
     cost_model: str = setting(
