@@ -33,30 +33,20 @@ needs_real_log = pytest.mark.skipif(not REAL_LOG.exists(),
 
 
 def start_serve_http(*args: str):
-    """A real ``mavroute serve`` subprocess on free loopback ports with ``--http``, origin
-    FRAME, and ``args``; returns (process, (udp host, port), "http://host:port") once it
-    says where both listen (the test fails with its log if it never does). Its stderr is
-    kept drained."""
+    """A real ``mavroute serve`` (:class:`Serve`) on free loopback ports with ``--http``,
+    origin FRAME, and ``args``; returns (process, (udp host, port), "http://host:port") once
+    it says where both listen (the test fails with its log if it never does)."""
     origin = f"{FRAME.lat_deg},{FRAME.lon_deg},{FRAME.alt_m}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mavroute", "serve", "--listen", "udpin:127.0.0.1:0",
-         "--http", "127.0.0.1:0", f"--origin={origin}", *args],
-        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    udp = http = None
-    lines = []
-    for line in proc.stderr:
-        lines.append(line)
-        if m := re.search(r"listening on udpin:([\d.]+):(\d+)", line):
-            udp = (m[1], int(m[2]))
-        if m := re.search(r"live view on http://([\d.]+):(\d+)/", line):
-            http = f"http://{m[1]}:{m[2]}"
-        if udp and http:
-            break
-    if not (udp and http):
-        proc.kill()
-        pytest.fail(f"serve did not start (rc {proc.poll()}): {''.join(lines)}")
-    threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep its pipe drained
-    return proc, udp, http
+    serve = Serve(*LISTEN_ANY, "--http", "127.0.0.1:0", f"--origin={origin}", *args)
+    udp = serve.wait_listening()
+    deadline = time.monotonic() + 3 * SERVE_WAIT_S
+    while not (live := serve.find(r"live view on (http://[\d.]+:\d+)/")):
+        if serve.proc.poll() is not None or time.monotonic() > deadline:
+            serve.stop(signal.SIGKILL)
+            pytest.fail(f"serve did not start its live view (rc {serve.proc.returncode}):\n"
+                        f"{serve.text()}")
+        time.sleep(0.05)
+    return serve.proc, udp, live[1]
 
 
 def run(coro):

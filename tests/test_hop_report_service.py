@@ -19,7 +19,7 @@ import pytest
 
 from mavroute.link.codec import Codec
 from mavroute.link.events import HopReport, PositionReport, QueueReport, RouteNextHop
-from tests.fakes import FRAME, LAYOUT, QUEUES, start_serve_http
+from fakes import FRAME, LAYOUT, QUEUES, start_serve_http
 
 WAIT_S = 20.0
 
