@@ -184,9 +184,12 @@ class LearnerMode(RoutingMode):
         self._messages += 1
 
     def on_attack(self, victims: Iterable[int], now_s: float) -> None:
-        """An attack notice naming ``victims`` reached the ground station: replan now."""
-        self.attacked.update(int(v) for v in victims)
-        self._plan(now_s)
+        """An attack notice naming ``victims`` reached the ground station: replan now, unless
+        it names none it did not know (a repeated notice)."""
+        new = {int(v) for v in victims} - self.attacked
+        if new:
+            self.attacked.update(new)
+            self._plan(now_s)
 
     def _send_queues(self, now_s: float) -> None:
         world = self.world

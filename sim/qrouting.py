@@ -34,6 +34,8 @@ has to find what load changes: the analogue of the project's hop-bound initial Q
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -150,7 +152,11 @@ class QRouting(RoutingMode):
         self.world.control.send("q_reply", lambda t: self._update(x, d, y, sample))
 
     def _update(self, x: int, d: int, y: int, sample_s: float) -> None:
-        """y's reply reached x: Q_x(d, y) moves towards ``sample_s``."""
+        """y's reply reached x: Q_x(d, y) moves towards ``sample_s`` (or starts there, where
+        the zero-load start had no link to y)."""
+        if not math.isfinite(self.q_s[x, d, y]):
+            self.q_s[x, d, y] = sample_s
+            return
         self.q_s[x, d, y] += self.config.learning_rate * (sample_s - self.q_s[x, d, y])
 
     def greedy_path(self, source: int, destination: int, max_hops: int = 64) -> list[int] | None:

@@ -15,10 +15,13 @@ would over the air, with the world's simulated seconds as the engine's clock:
   refresh) and every due recompute runs at once; its ROUTE_NEXT_HOP messages are decoded into
   one :class:`sim.routes.RouteTable` per UAV, which :meth:`ServiceMode.next_hop` reads.
 
-What this simplifies: a recompute takes no simulated time (the learner runs between two events,
-so a push lands the instant it is due), and the control messages are delivered without loss or
-delay. Their number is counted by kind (:attr:`ServiceMode.messages`) and in
-:attr:`control_messages`.
+Control traffic costs what it costs every mode of the world: each QUEUE_STATUS, hop report,
+ROUTE_FLOW and ROUTE_NEXT_HOP crosses the world's control channel (:mod:`sim.control`: late,
+lossy; the fixes are the world's telemetry, already late and lossy), and a recompute takes the
+CPU time it really took (measured) in simulated time: its pushes leave that long after it
+started. Attack notices reach the engine through :meth:`ServiceMode.receive_notice`, which the
+caller drives over the same channel. The messages are counted by kind
+(:attr:`ServiceMode.messages`, a lost one too) and in :attr:`control_messages`.
 
 ``learning`` is ``"model"`` (``serve --learning model``: routes learned on the model of fixes and
 QUEUE_STATUS, with the measured hop delays replacing the model's cost where fresh) or
@@ -27,6 +30,7 @@ QUEUE_STATUS, with the measured hop delays replacing the model's cost where fres
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
@@ -141,6 +145,8 @@ class ServiceMode(RoutingMode):
         self._config = config
         self.online_params = online_params
         self.messages: Counter[str] = Counter()
+        self.recompute_cpu_s = 0.0
+        """CPU time of every recompute so far (each delays its pushes by its own)."""
         self.engine = None
         self.tables: dict[int, RouteTable] = {}
         self._asked: set[tuple[int, int]] = set(self.initial_flows)
@@ -230,12 +236,29 @@ class ServiceMode(RoutingMode):
     # --- the exchange ------------------------------------------------------------------
 
     def _send(self, uav: int, event, kind: str) -> None:
-        """UAV ``uav`` sends ``event`` to the service (one datagram)."""
-        now = self.world.now_s
+        """UAV ``uav`` sends ``event`` to the service (one datagram): a fix at once (the world
+        delayed it already), anything else over the control channel."""
         self.messages[kind] += 1
         self.control_messages += 1
-        outbox = self.engine.receive(self._codecs[uav].encode(event), ("uav", uav), now)
+        data = self._codecs[uav].encode(event)
+        if kind == "fix":
+            self._receive(uav, data)
+        else:
+            self.world.control.send(kind, lambda t: self._receive(uav, data))
+
+    def _receive(self, uav: int, data: bytes) -> None:
+        now = self.world.now_s
+        outbox = self.engine.receive(data, ("uav", uav), now)
         self._deliver(outbox.messages, now)
+
+    def receive_notice(self, data: bytes, sender, now_s: float) -> list:
+        """An encoded attack notice from ``sender`` reached the service: the engine takes it
+        and its pushes go out; returns what the engine sent back to ``sender`` (the ACK)."""
+        outbox = self.engine.receive(data, sender, now_s)
+        self.messages["notice"] += 1
+        self.control_messages += 1
+        self._deliver(outbox.messages, now_s)
+        return [m for m in outbox.messages if m.address == sender]
 
     def _send_queues(self, now_s: float) -> None:
         world = self.world
@@ -251,13 +274,18 @@ class ServiceMode(RoutingMode):
     def _tick(self, now_s: float) -> None:
         engine = self.engine
         out = engine.tick(now_s)
-        messages = list(out.messages)
+        self._deliver(out.messages, now_s)
         if out.recompute_due:
-            messages += engine.recompute_now(now_s).messages
-        self._deliver(messages, now_s)
+            start = time.process_time()
+            messages = engine.recompute_now(now_s).messages
+            cpu_s = time.process_time() - start
+            self.recompute_cpu_s += cpu_s
+            if messages:
+                self.world.call_at(now_s + cpu_s, lambda t: self._deliver(messages, t))
 
     def _deliver(self, messages, now_s: float) -> None:
-        """Encode the service's messages and hand each ROUTE_NEXT_HOP to its UAV's table."""
+        """Encode the service's messages; each ROUTE_NEXT_HOP crosses the control channel to
+        its UAV's table."""
         if not messages:
             return
         for datagram in self.engine.datagrams(messages, now_s):
@@ -271,10 +299,10 @@ class ServiceMode(RoutingMode):
                         self.messages["push"] += 1
                         self.control_messages += 1
                         target = self.index.get(event.target_system)
-                        if target is not None:
-                            self.tables[target].accept(event, now_s)
-                        elif uav in self.tables:
-                            self.tables[uav].accept(event, now_s)
+                        table = self.tables.get(target if target is not None else uav)
+                        if table is not None:
+                            self.world.control.send(
+                                "push", lambda t, table=table, e=event: table.accept(e, t))
 
     # --- views -------------------------------------------------------------------------
 

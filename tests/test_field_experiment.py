@@ -9,6 +9,7 @@ from dataclasses import asdict, replace
 import numpy as np
 import pytest
 
+from mavroute.argtypes import UsageError
 from mavroute.cli import main
 from mavroute.experiments import field
 from mavroute.experiments.common import RunConfig
@@ -33,13 +34,18 @@ def test_quick_grid_writes_every_mode_condition_and_seed(tmp_path):
         assert int(r["delivered"]) <= int(r["created"]) and int(r["created"]) > 0
         attacked = r["attack"] != "none"
         assert math.isnan(float(r["recovery_s"])) != attacked
+        assert (r["recovery_data_s"] == "nan") == (not attacked or r["cut_flows"] == "0")
+        assert float(r["zero_load_optimum_s"]) > 0 and int(r["stranded"]) >= 0
+        assert float(r["goodput_per_s"]) == pytest.approx(
+            int(r["delivered"]) / (field.QUICK_TIMING.duration_s - field.QUICK_TIMING.warmup_s))
         assert len(r["victims"].split()) == (field.ATTACK_K if attacked else 0)
         if r["mode"] == "shortest_path":
             assert float(r["control_per_s"]) == 0
         else:
             assert float(r["control_per_s"]) > 0
     table = (tmp_path / "field.md").read_text()
-    assert "**delivery ratio**" in table and "**recovery time" in table
+    assert "**delivery ratio**" in table and "**recovery in the data plane" in table
+    assert "paired difference from link_state" in table and "2 seeds" in table
     assert (tmp_path / "field.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -115,3 +121,101 @@ def test_grids_vary_one_factor_at_a_time_around_the_base():
     assert {c.speed_mps for c in field.FULL_GRID} == set(field.SPEEDS_MPS)
     assert {c.attack for c in field.FULL_GRID} == set(field.ATTACKS)
     assert replace(field.BASE, load="light") in field.DEFAULT_GRID
+
+
+class _Delivery:
+    def __init__(self, packet_id, delivered_s, path):
+        self.packet_id, self.delivered_s, self.path = packet_id, delivered_s, tuple(path)
+
+
+def test_data_plane_recovery_by_hand():
+    # flow 0 (0 -> 3) every 0.1 s from t = 10; struck at 10.0, its relay 1 destroyed
+    created = np.round(np.arange(10.0, 14.0, 0.1), 6)
+    flow_of = np.zeros(len(created), dtype=int)
+    deliveries = [_Delivery(0, 10.02, [0, 1, 3])]           # crossed 1 before the strike
+    deliveries += [_Delivery(k, created[k] + 0.03, [0, 2, 3]) for k in range(7, len(created))]
+    delivered = np.zeros(len(created), dtype=bool)
+    delivered[[d.packet_id for d in deliveries]] = True
+    strikes = [(10.0, [1], [0])]
+    mean, lost, cut, never = field.data_plane_recovery(deliveries, created, flow_of, delivered,
+                                                       strikes, 14.0, [True])
+    # the first delivery over a path without 1: packet 7, created 10.7, delivered 10.73
+    assert (mean, lost, cut, never) == (pytest.approx(0.73), 6, 1, 0)   # packets 1..6 lost
+    # never again: the rest of the run, unrecovered; a disconnected flow is left out
+    assert field.data_plane_recovery(deliveries[:1], created, flow_of, delivered & False,
+                                     strikes, 14.0, [True])[::2] == (pytest.approx(4.0), 1)
+    assert field.data_plane_recovery(deliveries, created, flow_of, delivered, strikes, 14.0,
+                                     [False])[2] == 0
+    # no cut flow: no recovery time
+    assert math.isnan(field.data_plane_recovery(deliveries, created, flow_of, delivered,
+                                                [(10.0, [1], [])], 14.0, [True])[0])
+
+
+def test_attack_times_are_random_per_seed_and_the_same_for_every_mode():
+    tm = field.TIMING
+    times = [field.attack_time_s(seed, tm) for seed in range(40)]
+    assert all(tm.attack_s <= t < tm.attack_s + field.ATTACK_SPREAD_S for t in times)
+    assert np.ptp(times) > 0.8 * field.ATTACK_SPREAD_S      # spread over the hello interval
+    cond = asdict(replace(field.BASE, attack="static"))
+    timing = asdict(field.QUICK_TIMING)
+    a = field.run_one("shortest_path", 4, cond, timing, 10, 3)
+    b = field.run_one("link_state", 4, cond, timing, 10, 3)
+    assert a["attack_s"] == b["attack_s"] == field.attack_time_s(4, field.QUICK_TIMING)
+
+
+def test_a_lost_notice_is_sent_again_until_its_ack_arrives():
+    from sim.control import ControlConfig
+    from sim.learner_modes import LearnerMode
+    from sim.mobility import RandomWaypoint
+    from sim.world import FieldConfig, FieldWorld, RadioLinks
+    from sim.loss import LossModel
+
+    positions = [[0, 0, 130], [300, 200, 130], [300, -250, 130], [600, 0, 130]]
+    mode = LearnerMode([(0, 3)])
+    world = FieldWorld(RadioLinks(RandomWaypoint(positions, 0.0, np.random.default_rng(0)),
+                                  loss=LossModel(enabled=False)), mode,
+                       FieldConfig(telemetry_period_s=0.5,
+                                   control=ControlConfig(latency_s=0.01, loss=0.5)), seed=3)
+    world.run_until(1.5)
+    field.notify(world, [1], 1.5)
+    world.run_until(7.0)
+    sent, lost = world.control.sent, world.control.lost
+    assert mode.attacked == {1}
+    # every send but the last went unanswered (the notice or its ACK lost)
+    assert sent["notice"] >= 2 and sent["ack"] >= 1         # seed 3: 4 sends, 1 ACK back
+    assert sent["notice"] - lost["notice"] == sent["ack"]
+    assert sent["ack"] - lost["ack"] == 1 or sent["notice"] == 10  # acked, or gave up at 5 s
+
+
+def test_modes_and_conditions_are_selected_by_name(tmp_path):
+    assert field.select("link_state,q_routing", field.MODES, str, "mode") == ["link_state",
+                                                                             "q_routing"]
+    names = [field.condition_name(c) for c in field.FULL_GRID]
+    assert names[0] == "base" and "load light" in names and "attack static" in names
+    picked = field.select("base,attack static", field.FULL_GRID, field.condition_name, "c")
+    assert picked == [field.BASE, replace(field.BASE, attack="static")]
+    with pytest.raises(UsageError, match="unknown mode 'dijkstra'"):
+        field.select("dijkstra", field.MODES, str, "mode")
+    rows = field.run(RunConfig("field", tmp_path, seeds=1, quick=True,
+                               variant={"modes": "shortest_path", "conditions": "base"}))
+    got = read_rows(tmp_path / "field.csv")
+    assert [(r["mode"], r["attack"]) for r in got] == [("shortest_path", "none")]
+
+
+def test_q_routing_runs_as_published_and_from_zero_load_delays():
+    params = field.network()
+    assert field.make_mode("q_routing", [(0, 1)], params).config.initial == "constant"
+    zero = field.make_mode("q_routing_zero_load", [(0, 1)], params)
+    assert zero.config.initial == "zero_load" and zero.hello_interval_s == field.HELLO_INTERVAL_S
+
+
+def test_paired_differences_say_no_difference_when_the_interval_covers_zero():
+    base = field.BASE
+    rows = [{"mode": m, "seed": k, **asdict(base), "over_zero_load": v}
+            for k in range(20) for m, v in (("link_state", 0.1 + 0.01 * k),
+                                             ("a", 0.1 + 0.01 * k + 0.05),
+                                             ("b", 0.1 + 0.01 * k + (0.05 if k % 2 else -0.05)))]
+    worse = field.paired(rows, "over_zero_load", "a", "link_state", base)
+    assert worse.mean == pytest.approx(0.05) and worse.excludes_zero
+    level = field.paired(rows, "over_zero_load", "b", "link_state", base)
+    assert not level.excludes_zero

@@ -85,11 +85,16 @@ def add_experiment(sub) -> None:
                    help="flows per swarm in delay-nodes")
     v.add_argument("--full", action="store_true", default=None,
                    help="field: the full grid of conditions (default: a small one)")
+    v.add_argument("--modes", default=None, metavar="M,M,...",
+                   help="field: run only these routing modes")
+    v.add_argument("--conditions", default=None, metavar="C,C,...",
+                   help="field: run only these conditions, by their labels in field.md "
+                        "(base, speed 0 m/s, load light, loss off, attack static, ...)")
     p.set_defaults(run=run_experiment)
 
 
 VARIANT_FLAGS = ("attack", "density", "queues", "budget", "epsilon", "gamma", "traces",
-                 "t_max_us", "nodes", "flows", "full")
+                 "t_max_us", "nodes", "flows", "full", "modes", "conditions")
 """The variant flags, as :attr:`RunConfig.variant` keys; a flag left out, or given its
 default reading ("paper", or "accumulating" traces), is not recorded."""
 DEFAULT_READINGS = ("paper", "accumulating")

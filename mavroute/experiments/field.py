@@ -1,19 +1,28 @@
-"""Routing modes in the field world: delivery, delay over the true optimum, recovery, cost.
+"""Routing modes in the field world: delivery, delay, recovery in the data plane, cost.
 
 ``mavroute experiment field`` runs every routing mode on the field world of :mod:`sim.world`
-(real queues, SNR-based loss, random-waypoint flight, noisy, late and lost telemetry, the ground
-truth kept) under a few conditions, several seeds each, and measures per run:
+(real queues, SNR-based loss, random-waypoint flight, noisy, late and lost telemetry, a lossy,
+late control channel, the ground truth kept) under a few conditions, on the same seeds for every
+mode, and measures per run. The headline measures do not depend on the mode's own congestion:
 
 - ``delivery_ratio``: of the packets created in the measured window, those delivered;
+  ``goodput_per_s``: those delivered per second of the window;
 - ``mean_delay_s`` and ``p95_delay_s``: end-to-end delay of the delivered ones;
-- ``over_optimum``: mean of delay / (Dijkstra on the true state at the packet's creation) - 1;
-- ``recovery_s`` (attacked runs): from the (last) attack until every flow delivers again, a
-  flow having recovered at the creation of its first packet after which at least
-  :data:`RECOVERED_SHARE` of its packets created within :data:`RECOVERY_WINDOW_S` are
-  delivered; a flow that never does counts the rest of the run (a lower bound) and is counted
-  in ``unrecovered_flows``;
-- ``control_per_s``: the mode's control messages (replies, hellos and floods, fixes, queue
-  reports, pushes, notices) per simulated second.
+- ``over_zero_load``: mean of delay / (Dijkstra on the true links at the packet's creation
+  with every queue empty) - 1, the same denominator for every mode
+  (``zero_load_optimum_s`` is its mean);
+- ``over_optimum`` (diagnostic only): the same over Dijkstra on the true state with the true
+  queues, a denominator the mode's own congestion inflates;
+- ``stranded``: packets dropped for want of a usable next hop at a UAV other than their
+  source (they had been forwarded there);
+- ``recovery_data_s`` (attacked runs): per cut flow (one whose path under the mode crossed a
+  victim at the strike), from the strike to the delivery of its first packet over a path that
+  avoids every destroyed UAV, averaged over the run's cut flows; a cut flow that never
+  recovers counts the rest of the run (a lower bound) and is counted in ``unrecovered_flows``;
+  flows the attack disconnects are left out. ``lost_in_recovery``: packets of the cut flows
+  created between the strike and that delivery and never delivered;
+- ``recovery_s``: the older control-plane-like measure (until every flow delivers again);
+- ``control_per_s``: the mode's control messages per simulated second.
 
 The swarm (:func:`swarm`): :data:`N_UAVS` UAVs in the paper's 1 km square at 130-140 m, the
 paper's link rule and radio, and packets of :data:`PACKET_BYTES` on the air (100 times the
@@ -25,24 +34,40 @@ learner modes' model, the service's QUEUE_STATUS), so its model's units match th
 :data:`FLOWS` random connected flows carry Poisson traffic, the offered load split evenly.
 Telemetry: a fix every 0.5 s per UAV, 5 m GPS noise per axis, 10 % lost, 0.1-0.15 s late.
 
+One information set and one cost of control for every mode: every control message (push,
+notice, ACK, QUEUE_STATUS, hop report, flow request, hello, link-state flood hop, Q-routing
+reply) crosses a separate control channel (:data:`CONTROL`: :mod:`sim.control`) with the same
+latency and loss; QUEUE_STATUS every 0.5 s from every UAV for every mode that uses it; a
+ground-station plan or recompute takes the CPU time it really took before its pushes leave;
+hops are priced with the packet's own transmission (``own_transmission``,
+:data:`mavroute.topology.COST_MODELS`) by the service, the learner modes and link state; link
+state and Q-routing sense neighbours by hellos every :data:`HELLO_INTERVAL_S` with RFC 5148
+jitter and lose them after 3 silent intervals. An attack notice is sent over the channel and
+re-sent on the schedule of :mod:`mavroute.client` until its ACK comes back.
+
 Conditions: one factor at a time around :data:`BASE` (speed, offered load, loss, attack);
-:data:`DEFAULT_GRID` is small (a few minutes on two cores), ``--full`` runs :data:`FULL_GRID`.
-Attacks (at :data:`ATTACK_AT` of the run, :data:`ATTACK_K` UAVs, never a flow's endpoint):
-``static``, the top NIRM of the true graph at that instant
-(:func:`mavroute.importance.attack_targets`); ``sequential``, one UAV at a time
+:data:`DEFAULT_GRID` is small, ``--full`` runs :data:`FULL_GRID`; ``--modes`` and
+``--conditions`` (labels as in field.md) select a subset. Attacks (:data:`ATTACK_K` UAVs, never
+a flow's endpoint) strike at a time drawn per seed uniformly in ``[attack_s, attack_s +``
+:data:`ATTACK_SPREAD_S` ``)``, the same for every mode and random against every periodic clock
+(hellos, plans, refresh, QUEUE_STATUS): ``static``, the top NIRM of the true graph at that
+instant (:func:`mavroute.importance.attack_targets`); ``sequential``, one UAV at a time
 :data:`SEQUENTIAL_GAP_S` apart, re-ranked on the graph left; ``relays``, the top NIRM among the
 relays of the flows' current paths under the mode being measured. The ground-station modes
-receive the attack notice as it happens (as ``serve`` does); Q-routing and link state learn of
-it from their own radios.
+receive the attack notice over the control channel; Q-routing and link state learn of it from
+their own hellos.
 
 Modes (:data:`MODES`): static shortest paths on zero-load delays; Boyan-Littman Q-routing as
-published; OLSR-like link state (hellos every 2 s); the paper's Sarsa(lambda), Sarsa and
-Q-learning with the paper's parameters and the tuned ones (:class:`sim.learner_modes.LearnerMode`,
-planning every second on the reported picture); and the service's model-based and online
-modes (:class:`sim.service_mode.ServiceMode`) where this tree's service runs them
+published (estimates start at 0) and with the zero-load initialisation (``q_routing_zero_load``);
+OLSR-like link state; the paper's Sarsa(lambda), Sarsa and Q-learning with the paper's
+parameters and the tuned ones (:class:`sim.learner_modes.LearnerMode`, planning every second on
+the reported picture); and the service's model-based and online modes
+(:class:`sim.service_mode.ServiceMode`) where this tree's service runs them
 (:func:`service_modes`).
 
-Intervals are 95 % percentile-bootstrap intervals of the mean over seeds.
+Statistics (:mod:`mavroute.stats`): the mean over seeds with its Student-t 95 % interval, and
+paired differences against a reference mode seed by seed, "no difference" when the interval
+covers 0.
 """
 
 from __future__ import annotations
@@ -56,11 +81,11 @@ from pathlib import Path
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from .. import importance
+from .. import importance, stats
 from ..rl.train import PAPER_ALGORITHMS
 from ..topology import NetworkParams, build_topology, geometric_links, distance_matrix_m
-from .common import (RunConfig, new_figure, save_figure, summarise, summary_columns,
-                     write_csv)
+from ..argtypes import UsageError
+from .common import RunConfig, new_figure, save_figure, summary_columns, write_csv
 
 NAME = "field"
 DESCRIPTION = ("routing modes in the field world: delivery, delay over the true optimum, "
@@ -87,6 +112,16 @@ ATTACKS = ("none", "static", "sequential", "relays")
 ATTACK_K = 2
 """UAVs destroyed by an attack (10 % of 20)."""
 SEQUENTIAL_GAP_S = 2.0
+ATTACK_SPREAD_S = 2.0
+"""An attack strikes uniformly within this long after ``Timing.attack_s`` (the longest
+periodic clock of any mode: the hello interval)."""
+HELLO_INTERVAL_S = 2.0
+"""Link state's and Q-routing's HELLO_INTERVAL (OLSR's default)."""
+CONTROL_LATENCY_S = 0.02
+CONTROL_JITTER_S = 0.02
+CONTROL_LOSS = 0.05
+"""Each control transmission (one air hop, or the ground link) arrives 20-40 ms late or is
+lost with this probability (:class:`sim.control.ControlConfig`)."""
 RECOVERY_WINDOW_S = 1.0
 RECOVERED_SHARE = 0.75
 
@@ -158,7 +193,10 @@ QUICK_GRID = [BASE, replace(BASE, attack="static")]
 
 LEARNER_MODES = tuple(f"{a}-{p}" for a in PAPER_ALGORITHMS for p in ("paper", "tuned"))
 SERVICE_MODES = ("service_model", "service_online")
-MODES = ("shortest_path", "q_routing", "link_state", *LEARNER_MODES, *SERVICE_MODES)
+MODES = ("shortest_path", "q_routing", "q_routing_zero_load", "link_state", *LEARNER_MODES,
+         *SERVICE_MODES)
+REFERENCE = "link_state"
+"""The mode every other is compared with, seed by seed, in field.md."""
 QUICK_MODES = ("shortest_path", "q_routing", "link_state", "sarsa-lambda-tuned", "service_model")
 
 
@@ -225,10 +263,13 @@ def make_mode(name: str, flows: list, params: NetworkParams):
 
     if name == "shortest_path":
         return ShortestPath(metric="delay")
-    if name == "q_routing":
-        return QRouting()
+    if name in ("q_routing", "q_routing_zero_load"):
+        from sim.qrouting import QRoutingConfig
+
+        initial = "zero_load" if name.endswith("zero_load") else "constant"
+        return QRouting(QRoutingConfig(initial=initial), hello_interval_s=HELLO_INTERVAL_S)
     if name == "link_state":
-        return LinkState()
+        return LinkState(hello_interval_s=HELLO_INTERVAL_S)
     if name in LEARNER_MODES:
         algorithm, preset = name.rsplit("-", 1)
         return LearnerMode(flows, algorithm, preset, interval_s=PLAN_INTERVAL_S, network=params)
@@ -266,7 +307,7 @@ def choose_victims(world, mode, attack: str, k: int, flows: list, params: Networ
     ends = {u for flow in flows for u in flow}
     order = importance.attack_targets(topo, world.n, protected=ends)
     if attack == "relays":
-        relays = {u for s, d in flows for u in current_path(mode, s, d, now_s, world.n)[1:]
+        relays = {u for s, d in flows for u in quiet_path(mode, s, d, now_s, world.n)[1:]
                   if u not in ends}
         first = [u for u in order if u in relays]
         return (first + [u for u in order if u not in relays])[:k]
@@ -277,56 +318,115 @@ ATTACKER_SYSID = 252
 """The sysid the attack notices come from (as in the benchmarks' simulator)."""
 
 
-def notify(mode, victims: list[int], now_s: float) -> None:
-    """Tell a ground-station mode of the attack, as its ROUTE_ATTACK_NOTICE would.
+def notify(world, victims: list[int], now_s: float) -> None:
+    """Send one ROUTE_ATTACK_NOTICE per victim to a ground-station mode over the control
+    channel, re-sent after :func:`mavroute.client.retry_delay_s` until its ACK comes back (at
+    most :data:`mavroute.client.DEFAULT_TIMEOUT_S`).
 
-    A :class:`sim.learner_modes.LearnerMode` gets :meth:`~sim.learner_modes.LearnerMode.on_attack`;
-    a :class:`sim.service_mode.ServiceMode` gets one encoded ROUTE_ATTACK_NOTICE (61501) per
-    victim into its engine, and the pushes that answer it reach the UAVs' tables. Q-routing and
-    link state get nothing: they learn of the loss from their own radios.
+    A :class:`sim.learner_modes.LearnerMode` takes it as
+    :meth:`~sim.learner_modes.LearnerMode.on_attack`; a :class:`sim.service_mode.ServiceMode`
+    as the encoded notice into its engine (:meth:`~sim.service_mode.ServiceMode.receive_notice`),
+    whose ACK goes back. Q-routing and link state get nothing: they learn of the loss from
+    their own hellos.
     """
-    if hasattr(mode, "on_attack"):
-        mode.on_attack(victims, now_s)
+    mode = world.mode
+    if not hasattr(mode, "on_attack") and getattr(mode, "engine", None) is None:
         return
-    engine = getattr(mode, "engine", None)
-    if engine is None:
-        return
-    from sim.service_mode import EPOCH_S
-
-    from ..link.codec import Codec
-    from ..link.events import STATE_ATTACKED, AttackNotice
-
-    codec = Codec(ATTACKER_SYSID, 1)
     for victim in victims:
-        notice = AttackNotice(ATTACKER_SYSID, 1, round((EPOCH_S + now_s) * 1e6),
-                              (round(now_s * 1000) + victim) % 65536, mode.ids[victim],
-                              STATE_ATTACKED)
-        outbox = engine.receive(codec.encode(notice), ("attacker", ATTACKER_SYSID), now_s)
-        mode.messages["notice"] += 1
-        mode.control_messages += 1
-        mode._deliver(outbox.messages, now_s)   # ServiceMode's own hand-off of pushes
+        _Notice(world, victim, now_s).send(now_s)
+
+
+class _Notice:
+    """One attack notice in flight: sent, re-sent until its ACK arrives or it times out."""
+
+    def __init__(self, world, victim: int, now_s: float):
+        self.world, self.victim, self.start_s = world, victim, now_s
+        self.seq = (round(now_s * 1000) + victim) % 65536
+        self.sends = 0
+        self.acked = False
+
+    def _count(self) -> None:
+        mode = self.world.mode
+        if not hasattr(mode, "on_attack"):      # the learner modes count the channel's
+            mode.control_messages += 1
+
+    def send(self, now_s: float) -> None:
+        from ..client import DEFAULT_TIMEOUT_S, retry_delay_s
+
+        if self.acked or now_s - self.start_s > DEFAULT_TIMEOUT_S:
+            return
+        self.sends += 1
+        self._count()
+        self.world.control.send("notice", self._arrive)
+        self.world.call_at(now_s + retry_delay_s(self.sends), self.send)
+
+    def _arrive(self, now_s: float) -> None:
+        mode = self.world.mode
+        if hasattr(mode, "on_attack"):
+            mode.on_attack([self.victim], now_s)
+            acked = True
+        else:
+            from sim.service_mode import EPOCH_S
+
+            from ..link.codec import Codec
+            from ..link.events import STATE_ATTACKED, AttackNotice
+
+            notice = AttackNotice(ATTACKER_SYSID, 1, round((EPOCH_S + self.start_s) * 1e6),
+                                  self.seq, mode.ids[self.victim], STATE_ATTACKED)
+            acked = bool(mode.receive_notice(Codec(ATTACKER_SYSID, 1).encode(notice),
+                                             ("attacker", ATTACKER_SYSID), now_s))
+        if acked:
+            self._count()
+            self.world.control.send("ack", self._acked)
+
+    def _acked(self, now_s: float) -> None:
+        self.acked = True
 
 
 def schedule_attack(world, attack: str, at_s: float, flows: list, params: NetworkParams,
                     log: list) -> None:
-    """Schedule ``attack`` on ``world`` from ``at_s``; each destruction goes to ``log``."""
+    """Schedule ``attack`` on ``world`` from ``at_s``; each strike goes to ``log`` as
+    (time, victims, the indices of the flows whose path under the mode crossed a victim)."""
     if attack == "none":
         return
     if attack not in ATTACKS:
         raise ValueError(f"unknown attack {attack!r}; choose from {', '.join(ATTACKS)}")
 
     def strike(now_s: float, count: int) -> None:
-        victims = choose_victims(world, world.mode, attack, count, flows, params, now_s)
+        mode = world.mode
+        victims = choose_victims(world, mode, attack, count, flows, params, now_s)
+        hit = set(victims)
+        cut = [k for k, (s, d) in enumerate(flows)
+               if hit & set(quiet_path(mode, s, d, now_s, world.n))]
         for v in victims:
             world.destroy(v)
-        log.append((now_s, victims))
-        notify(world.mode, victims, now_s)
+        log.append((now_s, victims, cut))
+        notify(world, victims, now_s)
 
     if attack == "sequential":
         for j in range(ATTACK_K):
             world.call_at(at_s + j * SEQUENTIAL_GAP_S, lambda t: strike(t, 1))
     else:
         world.call_at(at_s, lambda t: strike(t, ATTACK_K))
+
+
+def quiet_path(mode, source: int, destination: int, now_s: float, n: int) -> list[int]:
+    """:func:`current_path` without side effects: a service-mode UAV does not ask for a flow
+    because the experiment looked at its table."""
+    auto = getattr(mode, "auto_flows", None)
+    if auto is not None:
+        mode.auto_flows = False
+    try:
+        return current_path(mode, source, destination, now_s, n)
+    finally:
+        if auto is not None:
+            mode.auto_flows = auto
+
+
+def attack_time_s(seed: int, timing: "Timing") -> float:
+    """When the (first) strike of seed ``seed`` falls: uniform in ``[attack_s, attack_s +``
+    :data:`ATTACK_SPREAD_S` ``)``, the same for every mode."""
+    return timing.attack_s + float(np.random.default_rng([seed, 14]).random()) * ATTACK_SPREAD_S
 
 
 # --- one run ------------------------------------------------------------------------------
@@ -376,10 +476,52 @@ def recovery(created_s: np.ndarray, flow_of: np.ndarray, delivered: np.ndarray, 
     return worst, never
 
 
+def data_plane_recovery(deliveries, created_s: np.ndarray, flow_of: np.ndarray,
+                        delivered: np.ndarray, strikes: list, end_s: float,
+                        connected: Sequence[bool]) -> tuple[float, int, int, int]:
+    """(mean recovery over cut flows, packets lost in recovery, cut flows, never recovered).
+
+    ``strikes``: (time, victims, cut flow indices) per strike; the victims of a strike and of
+    every earlier one are the destroyed UAVs its cut flows must avoid. A cut flow recovers at
+    the delivery of its first packet, after the strike, over a path with no destroyed UAV;
+    lost in recovery are its packets created from the strike to that packet's delivery and
+    never delivered. ``connected[k]``: flow k's ends were still connected after the attack
+    (the others are left out). A flow that never recovers counts ``end_s`` - strike.
+    """
+    times, lost, cut_flows, never = [], 0, 0, 0
+    dead: set[int] = set()
+    by_flow: dict[int, list] = {}
+    pairs = {}
+    for strike_s, victims, cut in strikes:
+        dead |= set(victims)
+        for k in cut:
+            if not connected[k]:
+                continue
+            pairs[k] = (strike_s, frozenset(dead))
+    for d in deliveries:
+        k = int(flow_of[d.packet_id])
+        if k in pairs:
+            by_flow.setdefault(k, []).append(d)
+    for k, (strike_s, gone) in pairs.items():
+        cut_flows += 1
+        good = [d.delivered_s for d in by_flow.get(k, ())
+                if d.delivered_s > strike_s and not gone & set(d.path)]
+        if good:
+            back_s = min(good)
+        else:
+            back_s = end_s
+            never += 1
+        times.append(back_s - strike_s)
+        sel = (flow_of == k) & (created_s >= strike_s) & (created_s < back_s)
+        lost += int((sel & ~delivered).sum())
+    return (float(np.mean(times)) if times else math.nan), lost, cut_flows, never
+
+
 def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N_UAVS,
             flows_count: int = FLOWS) -> dict:
     """One run of ``mode_name`` under ``condition`` (a :class:`Condition` as a dict) and
     ``timing`` (a :class:`Timing` as a dict); the row of the raw CSV."""
+    from sim.control import ControlConfig
     from sim.mobility import RandomWaypoint
     from sim.world import FieldConfig, FieldWorld
 
@@ -389,16 +531,18 @@ def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N
     mobility = RandomWaypoint(positions, cond.speed_mps, np.random.default_rng([seed, 12]))
     links = scaled_links(mobility, cond.loss == "on")
     mode = make_mode(mode_name, flows, params)
-    world = FieldWorld(links, mode, FieldConfig(packet_bytes=params.packet_bytes, **TELEMETRY),
-                       seed=seed)
+    control = ControlConfig(CONTROL_LATENCY_S, CONTROL_JITTER_S, CONTROL_LOSS)
+    world = FieldWorld(links, mode, FieldConfig(packet_bytes=params.packet_bytes,
+                                                control=control, **TELEMETRY), seed=seed)
     created_s, flow_of = arrivals(flows, LOADS_PPS[cond.load], tm.duration_s, seed)
     for t, k in zip(created_s, flow_of):
         world.send(*flows[k], at_s=float(t))
     attacks: list = []
-    schedule_attack(world, cond.attack, tm.attack_s, flows, params, attacks)
+    attack_s = attack_time_s(seed, tm)
+    schedule_attack(world, cond.attack, attack_s, flows, params, attacks)
     reachable: list[bool] = []
     if cond.attack != "none":
-        last_s = tm.attack_s + (ATTACK_K - 1) * SEQUENTIAL_GAP_S * (cond.attack == "sequential")
+        last_s = attack_s + (ATTACK_K - 1) * SEQUENTIAL_GAP_S * (cond.attack == "sequential")
         world.run_until(last_s)              # the last strike, at last_s, has run
         labels = connected_components(world.links.links, directed=False)[1]
         reachable = [labels[s] == labels[d] for s, d in flows]
@@ -409,48 +553,107 @@ def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N
     delivered = np.zeros(len(created_s), dtype=bool)
     delay = np.full(len(created_s), np.nan)
     optimum = np.full(len(created_s), np.nan)
+    zero = np.full(len(created_s), np.nan)
     hops = np.full(len(created_s), np.nan)
     for d in world.deliveries:
         delivered[d.packet_id] = True
         delay[d.packet_id] = d.delay_s
         optimum[d.packet_id] = d.optimum_s
+        zero[d.packet_id] = d.zero_load_optimum_s
         hops[d.packet_id] = d.hops
     window = (created_s >= tm.warmup_s) & (created_s < tm.duration_s)
     got = window & delivered
     good = got & np.isfinite(optimum) & (optimum > 0)
+    zok = got & np.isfinite(zero) & (zero > 0)
+
+    def mean(x, sel):
+        return float(np.mean(x[sel])) if sel.any() else math.nan
+
     row = {"mode": mode_name, "seed": seed, **asdict(cond),
            "created": int(window.sum()), "delivered": int(got.sum()),
            "delivery_ratio": float(got.sum() / max(1, window.sum())),
-           "mean_delay_s": float(np.mean(delay[got])) if got.any() else math.nan,
+           "goodput_per_s": float(got.sum()) / (tm.duration_s - tm.warmup_s),
+           "mean_delay_s": mean(delay, got),
            "p95_delay_s": float(np.percentile(delay[got], 95)) if got.any() else math.nan,
-           "over_optimum": float(np.mean(delay[good] / optimum[good] - 1)) if good.any()
-           else math.nan,
-           "mean_hops": float(np.mean(hops[got])) if got.any() else math.nan,
+           "zero_load_optimum_s": mean(zero, zok),
+           "over_zero_load": mean(delay / zero - 1, zok),
+           "over_optimum": mean(delay / optimum - 1, good),
+           "mean_hops": mean(hops, got),
+           "stranded": int(world.counters["stranded"]),
            "control_per_s": mode.control_messages / end_s,
            "recovery_s": math.nan, "unrecovered_flows": 0,
-           "victims": " ".join(str(v) for _, vs in attacks for v in vs)}
+           "recovery_data_s": math.nan, "lost_in_recovery": 0, "cut_flows": 0,
+           "attack_s": attacks[0][0] if attacks else math.nan,
+           "victims": " ".join(str(v) for _, vs, _ in attacks for v in vs)}
     if attacks:
-        row["recovery_s"], row["unrecovered_flows"] = recovery(
-            created_s, flow_of, delivered, flows, attacks[-1][0], tm.duration_s, reachable)
+        row["recovery_s"], _ = recovery(created_s, flow_of, delivered, flows, attacks[-1][0],
+                                        tm.duration_s, reachable)
+        (row["recovery_data_s"], row["lost_in_recovery"], row["cut_flows"],
+         row["unrecovered_flows"]) = data_plane_recovery(
+            world.deliveries, created_s, flow_of, delivered, attacks, end_s, reachable)
     for reason in ("lost", "link_down", "no_route", "not_a_neighbour", "ttl", "destroyed"):
         row[f"dropped_{reason}"] = world.counters["dropped_" + reason]
     row["episodes"] = getattr(mode, "episodes", 0)
     row["interactions"] = getattr(mode, "interactions", 0)
-    row["plan_cpu_s"] = getattr(mode, "plan_cpu_s", math.nan)
+    row["plan_cpu_s"] = getattr(mode, "plan_cpu_s", getattr(mode, "recompute_cpu_s", math.nan))
     return row
 
 
 # --- tables and figure --------------------------------------------------------------------
 
 KEYS = ["mode", "speed_mps", "load", "loss", "attack"]
-VALUES = ["delivery_ratio", "mean_delay_s", "p95_delay_s", "over_optimum", "recovery_s",
-          "control_per_s", "mean_hops", "unrecovered_flows"]
+VALUES = ["delivery_ratio", "goodput_per_s", "mean_delay_s", "p95_delay_s", "over_zero_load",
+          "zero_load_optimum_s", "over_optimum", "stranded", "recovery_data_s",
+          "lost_in_recovery", "recovery_s", "control_per_s", "mean_hops", "unrecovered_flows"]
 STATS = ("mean", "ci_lo", "ci_hi", "n")
+"""``ci_lo``/``ci_hi``: the Student-t 95 % interval of the mean over seeds (:mod:`mavroute.stats`)."""
 COLUMNS = ["mode", "seed", "speed_mps", "load", "loss", "attack", "created", "delivered",
-           "delivery_ratio", "mean_delay_s", "p95_delay_s", "over_optimum", "mean_hops",
-           "control_per_s", "recovery_s", "unrecovered_flows", "victims", "dropped_lost",
-           "dropped_link_down", "dropped_no_route", "dropped_not_a_neighbour", "dropped_ttl",
-           "dropped_destroyed", "episodes", "interactions", "plan_cpu_s"]
+           "delivery_ratio", "goodput_per_s", "mean_delay_s", "p95_delay_s",
+           "zero_load_optimum_s", "over_zero_load", "over_optimum", "mean_hops", "stranded",
+           "control_per_s", "attack_s", "recovery_data_s", "lost_in_recovery", "cut_flows",
+           "recovery_s", "unrecovered_flows", "victims", "dropped_lost", "dropped_link_down",
+           "dropped_no_route", "dropped_not_a_neighbour", "dropped_ttl", "dropped_destroyed",
+           "episodes", "interactions", "plan_cpu_s"]
+HEADLINE = [("delivery_ratio", "delivery ratio", 3, 1.0, False),
+            ("goodput_per_s", "goodput (packets/s)", 1, 1.0, False),
+            ("mean_delay_s", "mean end-to-end delay (ms)", 1, 1e3, True),
+            ("p95_delay_s", "p95 end-to-end delay (ms)", 1, 1e3, True),
+            ("over_zero_load", "delay over the zero-load optimum of the same packet "
+             "(delay / zero-load optimum - 1)", 2, 1.0, True)]
+"""(column, title, digits, scale, lower is better) of the headline measures."""
+DIAGNOSTIC = [("over_optimum", "diagnostic: delay over the instantaneous optimum (its "
+               "denominator holds the sender's true queue, which the mode fills)", 2, 1.0),
+              ("stranded", "stranded packets per run (no usable next hop past the source)",
+               0, 1.0),
+              ("control_per_s", "control messages per second", 0, 1.0)]
+
+
+def summarise_t(rows: Sequence[dict]) -> list[dict]:
+    """Mean and Student-t 95 % interval over seeds of every :data:`VALUES` column per
+    :data:`KEYS` group, as ``<value>_<stat>`` for :data:`STATS`."""
+    groups: dict[tuple, list[dict]] = {}
+    for row in rows:
+        groups.setdefault(tuple(row[k] for k in KEYS), []).append(row)
+    out = []
+    for key, members in groups.items():
+        summary = dict(zip(KEYS, key))
+        for v in VALUES:
+            iv = stats.t_interval([float(m[v]) for m in members])
+            summary.update({f"{v}_mean": iv.mean, f"{v}_ci_lo": iv.lo, f"{v}_ci_hi": iv.hi,
+                            f"{v}_n": iv.n})
+        out.append(summary)
+    return out
+
+
+def paired(rows: Sequence[dict], value: str, mode: str, reference: str,
+           cond: Condition) -> stats.Interval:
+    """``mode`` - ``reference`` in ``value`` under ``cond``, paired by seed."""
+    def by_seed(m):
+        return {r["seed"]: float(r[value]) for r in rows
+                if r["mode"] == m and condition_of(r) == cond}
+    a, b = by_seed(mode), by_seed(reference)
+    seeds = sorted(a.keys() & b.keys())
+    return stats.paired_difference([a[k] for k in seeds], [b[k] for k in seeds])
 
 
 def _cell(r: dict, value: str, digits: int = 2, scale: float = 1.0) -> str:
@@ -458,53 +661,69 @@ def _cell(r: dict, value: str, digits: int = 2, scale: float = 1.0) -> str:
     if math.isnan(mean):
         return "n/a"
     lo, hi = r[f"{value}_ci_lo"] * scale, r[f"{value}_ci_hi"] * scale
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return f"{mean * scale:.{digits}f}"
     return f"{mean * scale:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
 def condition_of(r: dict) -> Condition:
-    return Condition(r["speed_mps"], r["load"], r["loss"], r["attack"])
+    return Condition(float(r["speed_mps"]), r["load"], r["loss"], r["attack"])
 
 
-SHORT = {"shortest_path": "SP", "q_routing": "QR", "link_state": "LS",
-         "sarsa-lambda-paper": "SL-p", "sarsa-lambda-tuned": "SL-t", "sarsa-paper": "S-p",
-         "sarsa-tuned": "S-t", "q-learning-paper": "QL-p", "q-learning-tuned": "QL-t",
-         "service_model": "svc-m", "service_online": "svc-o"}
+SHORT = {"shortest_path": "SP", "q_routing": "QR", "q_routing_zero_load": "QR-z",
+         "link_state": "LS", "sarsa-lambda-paper": "SL-p", "sarsa-lambda-tuned": "SL-t",
+         "sarsa-paper": "S-p", "sarsa-tuned": "S-t", "q-learning-paper": "QL-p",
+         "q-learning-tuned": "QL-t", "service_model": "svc-m", "service_online": "svc-o"}
 """Column heads of the Markdown tables."""
 
 
-def markdown(summary: list[dict], grid: Sequence[Condition], modes: Sequence[str]) -> str:
-    """One table per measure: a row per condition, a column per mode, mean [95 % CI]."""
+def _table(title, grid, modes, cell_of) -> str:
+    lines = [f"**{title}**", "", "| condition | " + " | ".join(SHORT.get(m, m) for m in modes)
+             + " |", "| --- |" + " --- |" * len(modes)]
+    for cond in grid:
+        lines.append(f"| {cond.short(BASE)} | " + " | ".join(cell_of(cond, m) for m in modes)
+                     + " |")
+    return "\n".join(lines)
+
+
+def markdown(summary: list[dict], grid: Sequence[Condition], modes: Sequence[str],
+             rows: Sequence[dict] = (), reference: str = REFERENCE) -> str:
+    """Tables per measure (a row per condition, a column per mode, mean [95 % t interval]
+    over seeds), then each mode's paired difference from ``reference``, seed by seed."""
     cell = {(condition_of(r), r["mode"]): r for r in summary}
-    parts = [f"Base: {BASE.label}. Columns: "
+    seeds = sorted({r["seed"] for r in rows})
+    parts = [f"Base: {BASE.label}. {len(seeds)} seeds, the same for every mode. Columns: "
              + "; ".join(f"{SHORT.get(m, m)} = {m}" for m in modes) + "."]
-    measures = [("delivery_ratio", "delivery ratio", 3, 1.0),
-                ("over_optimum", "delay over the true optimum (delay / optimum - 1)", 2, 1.0),
-                ("mean_delay_s", "mean end-to-end delay (ms)", 1, 1e3),
-                ("p95_delay_s", "p95 end-to-end delay (ms)", 1, 1e3),
-                ("control_per_s", "control messages per second", 0, 1.0)]
-    for value, title, digits, scale in measures:
-        lines = [f"**{title}**", "", "| condition | " + " | ".join(SHORT.get(m, m) for m in modes)
-                 + " |",
-                 "| --- |" + " --- |" * len(modes)]
-        for cond in grid:
-            cells = [(_cell(cell[cond, m], value, digits, scale) if (cond, m) in cell else "")
-                     for m in modes]
-            lines.append(f"| {cond.short(BASE)} | " + " | ".join(cells) + " |")
-        parts.append("\n".join(lines))
+
+    def plain(value, digits, scale):
+        return lambda c, m: (_cell(cell[c, m], value, digits, scale) if (c, m) in cell else "")
+
+    for value, title, digits, scale, _ in HEADLINE:
+        parts.append(_table(title, grid, modes, plain(value, digits, scale)))
     attacked = [c for c in grid if c.attack != "none"]
     if attacked:
-        lines = ["**recovery time after the attack (s; unrecovered flows per run in "
-                 "parentheses)**", "", "| condition | "
-                 + " | ".join(SHORT.get(m, m) for m in modes) + " |",
-                 "| --- |" + " --- |" * len(modes)]
-        for cond in attacked:
-            cells = []
-            for m in modes:
-                r = cell.get((cond, m))
-                cells.append("" if r is None else
-                             f"{_cell(r, 'recovery_s', 2)} ({r['unrecovered_flows_mean']:.1f})")
-            lines.append(f"| {cond.short(BASE)} | " + " | ".join(cells) + " |")
-        parts.append("\n".join(lines))
+        parts.append(_table("recovery in the data plane (s, mean over cut flows; unrecovered "
+                            "cut flows per run in parentheses)", attacked, modes,
+                            lambda c, m: "" if (c, m) not in cell else
+                            f"{_cell(cell[c, m], 'recovery_data_s', 2)} "
+                            f"({cell[c, m]['unrecovered_flows_mean']:.1f})"))
+        parts.append(_table("packets lost in recovery (cut flows, per run)", attacked, modes,
+                            plain("lost_in_recovery", 0, 1.0)))
+    for value, title, digits, scale in DIAGNOSTIC:
+        parts.append(_table(title, grid, modes, plain(value, digits, scale)))
+    if rows and reference in modes and len(seeds) >= 2:
+        others = [m for m in modes if m != reference]
+        for value, title, digits, scale, lower in HEADLINE:
+            def diff(c, m, value=value, digits=digits, scale=scale, lower=lower):
+                iv = paired(rows, value, m, reference, c)
+                if iv.n < 2 or not math.isfinite(iv.mean):
+                    return "n/a"
+                word = stats.verdict(iv, lower_is_better=lower)
+                word = {"a better": "better", "b better": "worse"}.get(word, word)
+                return f"{iv.format(digits, scale)} {word}"
+            parts.append(_table(f"paired difference from {reference} ({SHORT[reference]}): "
+                                f"{title}, mode - {SHORT[reference]}, mean [95 % t interval] "
+                                "over seeds", grid, others, diff))
     return "\n\n".join(parts) + "\n"
 
 
@@ -534,13 +753,13 @@ def plot(summary: list[dict], modes: Sequence[str], path: Path) -> Path:
         for col, (rows, x) in enumerate(((along_speed, [r["speed_mps"] for r in along_speed]),
                                          (along_load, [LOADS_PPS[r["load"]]
                                                        for r in along_load]))):
-            for row, value in enumerate(("delivery_ratio", "over_optimum")):
+            for row, value in enumerate(("delivery_ratio", "over_zero_load")):
                 mean = np.array([r[f"{value}_mean"] for r in rows])
                 lo = np.array([r[f"{value}_ci_lo"] for r in rows])
                 hi = np.array([r[f"{value}_ci_hi"] for r in rows])
                 axes[row, col].errorbar(x, mean, yerr=[mean - lo, hi - mean], capsize=2,
                                         markersize=4, label=m, **style(m))
-    for row, value in enumerate(("delivery ratio", "delay / true optimum - 1")):
+    for row, value in enumerate(("delivery ratio", "delay / zero-load optimum - 1")):
         axes[row, 0].set(xlabel="speed (m/s)", ylabel=f"{value}, 95 % CI")
         axes[row, 1].set(xlabel="offered load (packets/s)", ylabel=value, xscale="log")
     axes[1, 0].set_yscale("symlog", linthresh=0.1)
@@ -548,8 +767,8 @@ def plot(summary: list[dict], modes: Sequence[str], path: Path) -> Path:
     attacks = [a for a in ATTACKS if a != "none" and any(r["attack"] == a for r in summary)]
     width = 0.8 / max(1, len(modes))
     for k, m in enumerate(modes):
-        for ax, value in ((axes[0, 2], "recovery_s"), (axes[1, 2], "control_per_s")):
-            if value == "recovery_s":
+        for ax, value in ((axes[0, 2], "recovery_data_s"), (axes[1, 2], "control_per_s")):
+            if value == "recovery_data_s":
                 rows = [next(iter(pick(m, attack=a)), None) for a in attacks]
                 xs = np.arange(len(attacks))
             else:
@@ -558,12 +777,31 @@ def plot(summary: list[dict], modes: Sequence[str], path: Path) -> Path:
             heights = [r[f"{value}_mean"] if r else np.nan for r in rows]
             ax.bar(xs + k * width, heights, width, label=m, color=style(m)["color"])
     axes[0, 2].set(xticks=np.arange(len(attacks)) + 0.4, xticklabels=attacks,
-                   ylabel="recovery time (s), mean over seeds")
+                   ylabel="data-plane recovery (s), mean over seeds")
     axes[1, 2].set(xticks=[], ylabel="control messages / s (base condition)", yscale="log")
     axes[0, 0].legend(fontsize="x-small", ncol=2)
     fig.suptitle(f"field world, N = {N_UAVS} UAVs, {FLOWS} flows; base: {BASE.label}",
                  fontsize="small")
     return save_figure(fig, path)
+
+
+def select(names: str | None, choices: Sequence, label, what: str) -> list:
+    """The items of ``choices`` named in the comma list ``names`` (all when None)."""
+    if names is None:
+        return list(choices)
+    by_name = {label(c): c for c in choices}
+    picked = []
+    for name in (part.strip() for part in names.split(",")):
+        if name not in by_name:
+            raise UsageError(f"unknown {what} {name!r}; choose from "
+                             f"{', '.join(by_name)}")
+        picked.append(by_name[name])
+    return list(dict.fromkeys(picked))
+
+
+def condition_name(cond: Condition) -> str:
+    """The label of ``cond`` in field.md without its packet rate: "base", "load light"."""
+    return cond.short(BASE).split(" (")[0]
 
 
 def run(config: RunConfig) -> list[Path]:
@@ -575,6 +813,10 @@ def run(config: RunConfig) -> list[Path]:
         grid, timing, n, flows = ((FULL_GRID, FULL_TIMING) if full else
                                   (DEFAULT_GRID, TIMING)) + (N_UAVS, FLOWS)
         modes = MODES
+    if config.variant.get("conditions") is not None:
+        grid = select(config.variant["conditions"], list(dict.fromkeys(FULL_GRID + grid)),
+                      condition_name, "condition")
+    modes = select(config.variant.get("modes"), modes, str, "mode")
     missing = [m for m in SERVICE_MODES if m in modes and m not in service_modes()]
     if missing:
         modes = tuple(m for m in modes if m not in missing)
@@ -584,9 +826,9 @@ def run(config: RunConfig) -> list[Path]:
     tasks = [(m, seed, asdict(c), asdict(timing), n, flows)
              for c in grid for m in modes for seed in range(config.seeds)]
     rows = config.map(run_one, tasks, desc=NAME)
-    summary = summarise(rows, KEYS, VALUES, STATS)
+    summary = summarise_t(rows)
     table = config.path(f"{NAME}.md")
-    table.write_text(markdown(summary, grid, modes))
+    table.write_text(markdown(summary, grid, modes, rows))
     return [write_csv(config.path(f"{NAME}.csv"), rows, COLUMNS),
             write_csv(config.path(f"{NAME}_summary.csv"), summary,
                       summary_columns(KEYS, VALUES, STATS)),
