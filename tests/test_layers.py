@@ -53,6 +53,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
         "mavroute.optimum",
         "mavroute.scenario",
         "mavroute.testbed.metrics",  # what a testbed's packets say
+        "mavroute.stats",  # paired intervals over seeds: numpy and scipy only
     )),
     ("rl", (
         "mavroute.rl",
