@@ -249,7 +249,7 @@ def test_the_bench_table_pairs_seeds_and_says_no_difference_when_the_interval_co
 
     def record(seed, run, recovery, during=0.0):
         flows = [{"recovery_s": recovery, "delivery_during": during}]
-        return {"seed": seed, "run": run, "result": {"flows": flows,
+        return {"seed": seed, "run": run, "result": {"flows": flows, "left_behind": [],
                                                       "control_bytes_per_s": 100.0}}
 
     records = [record(s, "mavroute", 0.1 + 0.01 * s) for s in range(1, 6)]
@@ -262,3 +262,24 @@ def test_the_bench_table_pairs_seeds_and_says_no_difference_when_the_interval_co
     assert "| mavroute | 5/6 |" in text and "| babel | 5/6 |" in text
     assert "| babel - mavroute | 5 | +3.17 [+2.99, +3.35] | mavroute faster |" in text
     assert "| ospf - mavroute | 5 | +0.01 [-0.06, +0.08] | no difference |" in text
+    assert "17 of 18 runs finished; namespaces left behind after them: 0" in text
+    assert "- failed: no route" in text
+
+
+@needs_root
+def test_the_next_start_removes_veth_ends_a_killed_build_left_in_the_root_namespace():
+    from pyroute2 import IPRoute
+
+    from mavroute.testbed import net
+
+    dead = "3ffff0"                         # no such pid (pid_max is at most 0x400000)
+    assert not os.path.exists(f"/proc/{int(dead, 16)}")
+    a, b = net.temp_link_name(dead, 7, "a"), net.temp_link_name(dead, 7, "b")
+    with IPRoute() as root:
+        root.link("add", ifname=a, kind="veth", peer={"ifname": b})
+    try:
+        removed = net.remove_leftovers("mrzz")
+        assert a in removed or b in removed
+        assert _root_links(dead) == []
+    finally:
+        net.remove_temp_links(lambda run_id: run_id == dead)

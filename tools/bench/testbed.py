@@ -86,6 +86,11 @@ def table(records: list[dict], names: list[str]) -> str:
         ok = sum(math.isfinite(v) for v in rec)
         lines.append(f"| {name} | {ok}/{len(seeds)} | {iv.format(2).lstrip('+')} | "
                      f"{_mean(during):.3f} | {_mean(control):.0f} |")
+    finished = [r["result"] for r in records if "left_behind" in r["result"]]
+    errors = sorted({r["result"]["error"] for r in records if "error" in r["result"]})
+    lines += ["", f"{len(finished)} of {len(records)} runs finished; namespaces left behind "
+              f"after them: {sum(len(r['left_behind']) for r in finished)}"
+              + "".join(f"\n- failed: {e}" for e in errors)]
     base = names[0]
     lines += ["", f"| paired: run - {base} | pairs | recovery s, mean [95 %] | verdict |",
               "|---|---|---|---|"]
