@@ -21,18 +21,20 @@ from mavroute.topology import NetworkParams
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# 1 - {2, 3} - 4: two disjoint relays (2 and 3 are 600 m apart, past O_max); 5 hangs off 1.
+# 1 - {2, 3} - 4: two disjoint relays (2 and 3 are 600 m apart, past O_max); 5 hangs off 1;
+# 6 is out of everyone's range (babeld refuses to run on no interface: it is not started).
 # UAV 3's longer queue makes 2 mavroute's relay; babel may take either.
 DIAMOND = Scenario(NetworkParams(), (
     Node(1, 0.0, 0.0, 100.0, 1), Node(2, 300.0, 300.0, 100.0, 1),
     Node(3, 300.0, -300.0, 100.0, 2), Node(4, 600.0, 0.0, 100.0, 1),
-    Node(5, -300.0, 0.0, 100.0, 1)))
+    Node(5, -300.0, 0.0, 100.0, 1), Node(6, -3000.0, 0.0, 100.0, 1)))
 
 
 def test_plan_links_the_o_min_o_max_pairs_and_shapes_each_at_its_scaled_rate():
     plan = make_plan(DIAMOND, run_id="1f", flows=[(1, 4)], targets=[2], seed=3)
     assert [(link.a, link.b) for link in plan.links] == [(1, 2), (1, 3), (1, 5), (2, 4), (3, 4)]
     assert plan.neighbours[1] == [2, 3, 5] and plan.neighbours[4] == [2, 3]
+    assert plan.neighbours[6] == []
     full = make_plan(DIAMOND, run_id="1f", flows=[(1, 4)], targets=[2], rate_scale=1.0)
     assert all(a.rate_bps == pytest.approx(b.rate_bps * 0.01)
                for a, b in zip(plan.links, full.links))
@@ -190,7 +192,7 @@ def _wait_for_agents(proc, tmp_path, prefix: str) -> str:
     end = time.monotonic() + 60
     while time.monotonic() < end:
         names = [n for n in net.list_namespaces() if n.startswith(run)]
-        if len(names) == 6 and len(_processes_mentioning(str(tmp_path / "logs"))) >= 6:
+        if len(names) == 7 and len(_processes_mentioning(str(tmp_path / "logs"))) >= 7:
             return f"{proc.pid:x}"
         assert proc.poll() is None, proc.stderr.read().decode()
         time.sleep(0.2)
@@ -237,7 +239,7 @@ def test_a_sigkilled_run_takes_its_processes_along_and_the_next_start_removes_th
             time.sleep(0.1)
         assert _processes_mentioning(str(tmp_path / "logs")) == []   # PR_SET_PDEATHSIG
         left = net.run_namespaces("mrtbk", run_id)
-        assert len(left) == 6
+        assert len(left) == 7
         assert sorted(net.remove_leftovers("mrtbk")) == left
         assert net.run_namespaces("mrtbk") == []
     finally:

@@ -116,6 +116,8 @@ def start_routing(plan: TestbedPlan, options: RunOptions, workdir: str) -> Proce
                 plan, s, scenario_file, options.origin, options.fast), log(f"agent-{s}"), env))
     elif options.protocol == "babel":
         for s in plan.ids:
+            if not plan.neighbours[s]:  # babeld refuses to run on no interface
+                continue
             conf = os.path.join(workdir, f"babeld-{s}.conf")
             with open(conf, "w") as f:
                 f.write(daemons.babeld_config(plan, s, options.fast))
