@@ -77,7 +77,7 @@ from .control.saving import Q_SAVE_BYTES_PER_S, SavePolicy  # noqa: F401 - re-ex
 from .control.view import status_line
 from .http import HttpServer
 from .link.tlog import TlogWriter
-from .link.wire import frame_length
+from .link.wire import split_frames
 from .link.transport import UdpEndpoint, open_udp
 from .logutil import LogLimiter
 from .state import StateStore
@@ -450,16 +450,11 @@ class RoutingService:
         return int(self.wall() * 1e6)
 
     def _record(self, data: bytes) -> None:
-        """Write each whole MAVLink packet of a received datagram to the tlog."""
-        packets = []
-        i, n = 0, len(data)
-        while i < n:
-            length = frame_length(data, i)
-            if length <= 0 or i + length > n:
-                self.counters["tlog_unrecorded"] += 1  # not a packet: a tlog cannot hold it
-                break
-            packets.append(data[i:i + length])
-            i += length
+        """Write each whole MAVLink packet of a received datagram to the tlog
+        (:func:`~mavroute.link.wire.split_frames`); what is not one is counted."""
+        packets, whole = split_frames(data)
+        if not whole:
+            self.counters["tlog_unrecorded"] += 1  # not a packet: a tlog cannot hold it
         if packets:
             self._tlog_write(packets, self._wall_usec())
 

@@ -3,7 +3,7 @@
 from mavroute.link import dialect
 from mavroute.link.codec import Codec
 from mavroute.link.events import PositionReport, RouteUpdate
-from mavroute.link.wire import MAX_FRAME_LEN, frame_length
+from mavroute.link.wire import MAX_FRAME_LEN, frame_length, split_frames
 
 
 def packets() -> list[bytes]:
@@ -31,3 +31,16 @@ def test_a_cut_header_is_0_and_no_frame_is_minus_1():
 
 def test_the_longest_frame_is_signed_with_255_payload_bytes():
     assert frame_length(bytes([0xFD, 255, 0x01])) == MAX_FRAME_LEN == 280
+
+
+def test_a_datagram_splits_into_its_frames_up_to_the_first_bytes_that_are_none():
+    """The service's tlog recorder splits each datagram with the same rule: signed, unsigned
+    and MAVLink 1 frames back to back; the split stops at garbage, a cut frame or an unknown
+    incompat flag, and says the rest was not recorded."""
+    frames = packets()
+    assert split_frames(b"".join(frames)) == (frames, True)
+    unknown_flag = bytearray(frames[0])
+    unknown_flag[2] = 0x02
+    for tail in (b"\x00\x01", frames[1][:-1], bytes(unknown_flag)):
+        assert split_frames(b"".join(frames) + tail) == (frames, False)
+    assert split_frames(b"x" + frames[0]) == ([], False)

@@ -69,3 +69,31 @@ def frame_length(data: bytes, i: int = 0) -> int:
     if stx == STX_V1:
         return HEADER_LEN_V1 + CRC_LEN + data[i + 1] if len(data) - i >= 2 else 0
     return -1
+
+
+def split_frames(data: bytes) -> tuple[list[bytes], bool]:
+    """The whole frames ``data`` holds back to back from its start (a datagram of packets, as
+    a tlog records them), and whether they are all of it.
+
+    The split stops at the first bytes that start no frame or a frame cut short: a tlog
+    record holds one packet, so those bytes cannot be recorded (False).
+
+    Examples
+    --------
+    >>> heartbeat = bytes.fromhex("fd090000000301000000040000000203000303877b")
+    >>> split_frames(heartbeat * 2) == ([heartbeat, heartbeat], True)
+    True
+    >>> split_frames(heartbeat + b"junk") == ([heartbeat], False)
+    True
+    >>> split_frames(heartbeat[:-1]), split_frames(b"")
+    (([], False), ([], True))
+    """
+    frames = []
+    i, n = 0, len(data)
+    while i < n:
+        length = frame_length(data, i)
+        if length <= 0 or i + length > n:
+            return frames, False
+        frames.append(data[i:i + length])
+        i += length
+    return frames, True
