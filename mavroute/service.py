@@ -72,6 +72,14 @@ from .control.engine import (
     ServiceConfig,
 )
 from .control.outgoing import Outgoing
+from .control.placement import (  # noqa: F401 - re-exported
+    INLINE,
+    INLINE_BUDGET_S,
+    INLINE_MAX_FLOWS,
+    NEW_GEOMETRY,
+    WORKER,
+    job_placement,
+)
 from .control.recompute import OverBudget, RecomputeJob
 from .control.saving import Q_SAVE_BYTES_PER_S, SavePolicy  # noqa: F401 - re-exported
 from .control.view import status_line
@@ -96,11 +104,6 @@ MAX_TASK_RESTARTS = 5
 TASK_RESTART_WINDOW_S = 60.0
 """A task that dies is restarted at once, at most MAX_TASK_RESTARTS times in this window;
 once more and the service stops with an error (``mavroute serve`` exits 1)."""
-INLINE_MAX_FLOWS = 4
-"""A recompute of at most this many flows (an attack usually cuts one or two) is small."""
-INLINE_BUDGET_S = 0.005
-"""CPU time a small recompute (a built-in learner, not a drift check) may take on the event
-loop before it moves to the worker thread (0: never on the loop)."""
 
 
 class AnchoredClock:
@@ -773,25 +776,6 @@ async def serve(config: ServiceConfig, stop: asyncio.Event | None = None) -> Rou
 
 HEAP_MMAP_THRESHOLD_BYTES = 32 << 20
 HEAP_TRIM_THRESHOLD_BYTES = 64 << 20
-
-
-INLINE, WORKER, NEW_GEOMETRY = "inline", "worker", "worker: new geometry"
-"""Where :func:`job_placement` runs a recompute job."""
-
-
-def job_placement(job: RecomputeJob, inline_budget_s: float, worker: bool) -> str:
-    """Where the service runs ``job``: :data:`INLINE` (on the event loop, within
-    ``inline_budget_s`` of CPU, then in the worker if over it), or in the worker thread at
-    once: :data:`NEW_GEOMETRY` for a small job whose fixes moved since the last job (it would
-    build the geometry and the delay matrix, most of the budget, on the loop) and
-    :data:`WORKER` for the rest (many flows, a drift check, a learner that cannot be stopped
-    between episodes), and for every job when there is no worker thread (the service then
-    runs it where it is, unbudgeted)."""
-    small = (worker and inline_budget_s > 0 and job.interruptible
-             and len(job.flows) <= INLINE_MAX_FLOWS and job.drift is None)
-    if not small:
-        return WORKER
-    return NEW_GEOMETRY if job.inputs.geometry is None else INLINE
 
 
 def keep_freed_heap(mmap_threshold_bytes: int = HEAP_MMAP_THRESHOLD_BYTES,
