@@ -15,6 +15,8 @@ from __future__ import annotations
 from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass
 
+from mavroute.link.events import route_version_older
+
 from .routes import RouteEntry, RouteTable, follow_tables
 
 
@@ -90,7 +92,8 @@ class RecoveryClock:
     def _is_recovered(self, entry: RouteEntry | None, rec: FlowRecovery) -> bool:
         if entry is None or entry.received_s < self.notice_sent_s:
             return False
-        newer = rec.version_at_notice is None or entry.route_version > rec.version_at_notice
+        newer = rec.version_at_notice is None or route_version_older(rec.version_at_notice,
+                                                                     entry.route_version)
         return entry.recovered or newer
 
     @property

@@ -11,7 +11,8 @@ from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from mavroute.link.events import FLAG_RECOVERED, FLAG_UNREACHABLE, RouteNextHop
+from mavroute.link.events import (FLAG_RECOVERED, FLAG_UNREACHABLE, RouteNextHop,
+                                  route_version_older)
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,7 +56,7 @@ class RouteTable:
         self.arrivals[msg.destination] += 1
         self.last_arrival_s[msg.destination] = received_s
         old = self._entries.get(msg.destination)
-        if old is not None and msg.route_version < old.route_version:
+        if old is not None and route_version_older(msg.route_version, old.route_version):
             self.dropped_old += 1
             return False
         self.accepted += 1

@@ -19,7 +19,8 @@ import pytest
 from handplaced import FRAME, GCS, LAYOUT, QUEUES  # 1 -> 5 goes 1-3-4-5, 7 -> 4 goes 7-2-4
 
 from mavroute.link.codec import Codec
-from mavroute.link.events import AttackAck, PositionReport, QueueReport, RouteNextHop
+from mavroute.link.events import (AttackAck, PositionReport, QueueReport, RouteNextHop,
+                                  route_version_older)
 from mavroute.link.transport import open_udp
 from mavroute.service import RoutingService, ServiceConfig
 
@@ -101,7 +102,8 @@ class FakeUAV:
             self.heard.append(event)
             if isinstance(event, RouteNextHop) and event.target_system == self.sysid:
                 old = self.routes.get(event.destination)
-                if old is None or event.route_version >= old.route_version:
+                if old is None or not route_version_older(event.route_version,
+                                                          old.route_version):
                     self.routes[event.destination] = event
 
     def send(self, event):

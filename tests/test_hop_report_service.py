@@ -18,7 +18,8 @@ import urllib.request
 import pytest
 
 from mavroute.link.codec import Codec
-from mavroute.link.events import HopReport, PositionReport, QueueReport, RouteNextHop
+from mavroute.link.events import (HopReport, PositionReport, QueueReport, RouteNextHop,
+                                  route_version_older)
 from fakes import FRAME, LAYOUT, QUEUES, start_serve_http
 
 WAIT_S = 20.0
@@ -61,7 +62,8 @@ class Swarm(threading.Thread):
                     for event in self.codecs[sysid].receive(data, "service"):
                         if isinstance(event, RouteNextHop) and event.target_system == sysid:
                             old = self.routes[sysid].get(event.destination)
-                            if old is None or event.route_version >= old.route_version:
+                            if old is None or not route_version_older(event.route_version,
+                                                                      old.route_version):
                                 self.routes[sysid][event.destination] = event
         for sock in self.socks.values():
             sock.close()

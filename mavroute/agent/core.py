@@ -33,6 +33,7 @@ from ..link.events import (
     PositionReport,
     QueueReport,
     RouteNextHop,
+    route_version_older,
 )
 
 ONBOARD_COMPID = 191
@@ -165,7 +166,7 @@ class AgentCore:
             self.counts["impossible_route"] += 1
             return None
         newest = self.versions.get(dest)
-        if newest is not None and msg.route_version < newest:
+        if newest is not None and route_version_older(msg.route_version, newest):
             self.counts["older_version"] += 1
             return None
         self.counts["route_next_hop"] += 1

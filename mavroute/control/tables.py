@@ -12,8 +12,12 @@ current route_version (receivers accept an equal version), repeated like a new u
 re-sent by the next :data:`WITHDRAW_REFRESHES` refreshes. A withdrawal to a destroyed UAV waits
 until it is restored.
 
-``route_version`` grows by one on every recompute, and never falls below a floor that grows
-with the wall clock (:func:`version_floor`), so that it keeps growing across restarts. A new update is repeated ``repeats`` times
+``route_version`` grows by one on every recompute (:func:`version_after`). The wall clock is
+read once, for the first version of a run (:func:`version_floor`), so that versions keep
+growing across a restart without a state directory; a clock step while the service runs
+never moves them, and a floor more than :data:`MAX_VERSION_STEP` ahead of the restored
+version is not followed. Past 2^32 - 1 versions wrap to 1: receivers compare them by the wrap
+rule (:func:`~mavroute.link.events.route_version_older`). A new update is repeated ``repeats`` times
 while it is current (so that one lost datagram does not cost a whole refresh period), and the
 refresh re-sends every entry as it was pushed.
 """
@@ -37,6 +41,9 @@ VERSION_EPOCH_UNIX_S = 1_735_689_600
 VERSIONS_PER_S = 10
 """Growth of the wall-clock floor of route_version: 10 per second reaches 2^32 - 1 in 13.6
 years (mid 2038)."""
+MAX_VERSION_STEP = 1 << 30
+"""Most the first version of a run moves ahead of the restored one (under half the 32-bit
+circle, so that receivers see it as newer by the wrap rule)."""
 UNREACHABLE_DELAY_US = UINT32_MAX
 """est_delay_us of an UNREACHABLE update: no finite delay."""
 WITHDRAW_REFRESHES = 3
@@ -121,6 +128,29 @@ def version_floor(wall_s: float) -> int:
     return min(UINT32_MAX, max(0, floor))
 
 
+def version_after(last: int, floor: int = 0) -> int:
+    """The route_version after ``last``: one more, or ``floor`` when that is ahead of ``last``
+    by less than :data:`MAX_VERSION_STEP` on the 32-bit circle (any floor when ``last`` is 0,
+    "none yet"); after 2^32 - 1 comes 1.
+
+    Examples
+    --------
+    >>> version_after(7), version_after(7, 500), version_after(7, 3), version_after(0xFFFFFFFF)
+    (8, 500, 8, 1)
+    >>> version_after(0xFFFFFFFF, 600_000_000)  # after a clock far ahead, set right again
+    600000000
+    >>> version_after(600_000_000, 0xFFFFFFFF)  # a floor far ahead is not followed
+    600000001
+    >>> version_after(0, 2_000_000_000), version_after(0)
+    (2000000000, 1)
+    """
+    if last == 0:
+        return max(floor, 1)
+    ahead = (floor - last) & UINT32_MAX
+    step = ahead if 1 < ahead <= MAX_VERSION_STEP else 1
+    return ((last + step) & UINT32_MAX) or 1
+
+
 def delay_us(delay_s: float) -> int:
     """A delay as a uint32 count of microseconds (saturating)."""
     if not math.isfinite(delay_s):
@@ -139,6 +169,7 @@ class NextHopTables:
 
     def __init__(self) -> None:
         self.route_version = 0
+        self._floor_read = False  # the wall clock gave this run's first version
         self._entries: dict[int, dict[int, RouteUpdate]] = {}
         self._repeat: dict[tuple[int, int], list] = {}  # (dest, target) -> [update, left]
         self._withdrawn: dict[tuple[int, int], list] = {}  # (dest, target) -> [update, left]
@@ -151,13 +182,18 @@ class NextHopTables:
     def next_version(self, wall_s: float | None = None) -> int:
         """Start a recompute: the route_version its updates carry.
 
-        One more than the last, and at least :func:`version_floor` of ``wall_s`` (UNIX
-        seconds; None: no floor), so versions keep growing across a restart without a state
-        directory. It saturates at 2^32 - 1 rather than wrap to 0 (a receiver that keeps the
-        newest version would drop every route after a wrap; an equal version is accepted).
+        One more than the last (:func:`version_after`); the first of a run is at least
+        :func:`version_floor` of ``wall_s`` (UNIX seconds; None: no floor) when that is less
+        than :data:`MAX_VERSION_STEP` ahead, so versions keep growing across a restart
+        without a state directory. Later calls ignore ``wall_s``: a wall clock stepped while
+        the service runs (14 years ahead for a second, say) never moves the versions. They
+        wrap from 2^32 - 1 to 1, never saturate: receivers compare them by the wrap rule.
         """
-        floor = 0 if wall_s is None else version_floor(wall_s)
-        self.route_version = min(UINT32_MAX, max(self.route_version + 1, floor))
+        floor = 0
+        if wall_s is not None and not self._floor_read:
+            self._floor_read = True
+            floor = version_floor(wall_s)
+        self.route_version = version_after(self.route_version, floor)
         return self.route_version
 
     # --- views -----------------------------------------------------------------------------

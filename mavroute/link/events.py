@@ -33,6 +33,22 @@ from typing import ClassVar, Optional, Union
 FLAG_RECOVERED = 1  #: the route changed because of an attack
 FLAG_UNREACHABLE = 2  #: no route; next_hop is 0
 
+
+def route_version_older(version: int, than: int) -> bool:
+    """ROUTE_NEXT_HOP's wrap rule: ``version`` is older than ``than`` when it lies behind it
+    on the 32-bit circle (RFC 1982 serial numbers): ``0 < (than - version) mod 2^32 < 2^31``.
+    A receiver drops an update older than the one it holds; an equal one is accepted. The
+    service steps versions by less than 2^31, so a version after 2^32 - 1 (which is 1) is
+    newer, not older.
+
+    >>> route_version_older(5, 6), route_version_older(6, 6), route_version_older(0xFFFFFFFF, 1)
+    (True, False, True)
+    >>> route_version_older(1, 0xFFFFFFFF)
+    False
+    """
+    behind = (than - version) & 0xFFFF_FFFF
+    return 0 < behind < 0x8000_0000
+
 # ROUTE_ATTACK_ACK.result (enum MAVROUTE_ACK_RESULT).
 ACCEPTED = 0
 DUPLICATE = 1
