@@ -33,21 +33,21 @@ needs_real_log = pytest.mark.skipif(not REAL_LOG.exists(),
                                     reason=f"{REAL_LOG} is absent (../shared not mounted)")
 
 
-def start_serve_http(*args: str):
+def serve_http(*args: str) -> "Serve":
     """A real ``mavroute serve`` (:class:`Serve`) on free loopback ports with ``--http``,
-    origin FRAME, and ``args``; returns (process, (udp host, port), "http://host:port") once
-    it says where both listen (the test fails with its log if it never does)."""
+    origin FRAME, and ``args``, once it says where both listen (the test fails with its log
+    if it never does); its ``http`` is the live view's "http://host:port"."""
     origin = f"{FRAME.lat_deg},{FRAME.lon_deg},{FRAME.alt_m}"
     serve = Serve(*LISTEN_ANY, "--http", "127.0.0.1:0", f"--origin={origin}", *args)
-    udp = serve.wait_listening()
-    deadline = time.monotonic() + 3 * SERVE_WAIT_S
-    while not (live := serve.find(r"live view on (http://[\d.]+:\d+)/")):
-        if serve.proc.poll() is not None or time.monotonic() > deadline:
-            serve.stop(signal.SIGKILL)
-            pytest.fail(f"serve did not start its live view (rc {serve.proc.returncode}):\n"
-                        f"{serve.text()}")
-        time.sleep(0.05)
-    return serve.proc, udp, live[1]
+    serve.wait_listening()
+    serve.http = serve.wait_for(r"live view on (http://[\d.]+:\d+)/")[1]
+    return serve
+
+
+def start_serve_http(*args: str):
+    """:func:`serve_http` as (process, (udp host, port), "http://host:port")."""
+    serve = serve_http(*args)
+    return serve.proc, serve.address, serve.http
 
 
 def run(coro):
@@ -228,6 +228,8 @@ class Serve:
         self.lines: list[str] = []
         self.address = None
         """(host, port) it listens on, once :meth:`wait_listening` saw it say so."""
+        self.http = None
+        """Its live view's "http://host:port", once :func:`serve_http` saw it say so."""
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -249,20 +251,25 @@ class Serve:
                 return m
         return None
 
-    def wait_listening(self, timeout_s: float = 3 * SERVE_WAIT_S):
-        """Block until it says where it listens; that (host, port). Fails with its log when
-        it exits or stays silent."""
+    def wait_for(self, pattern: str, timeout_s: float = 3 * SERVE_WAIT_S):
+        """Block until a stderr line matches ``pattern``; that match. Kills it and fails
+        with its log when it exits or says nothing so for ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if bound := self.find(r"listening on udpin:(\S+):(\d+)[ ,]"):
-                self.address = bound[1], int(bound[2])
-                return self.address
+            if found := self.find(pattern):
+                return found
             if self.proc.poll() is not None:
                 break
             time.sleep(0.05)
         self.stop(signal.SIGKILL)
-        raise AssertionError(f"mavroute serve did not start (rc {self.proc.returncode}):\n"
-                             f"{self.text()}")
+        raise AssertionError(f"mavroute serve never logged {pattern!r} "
+                             f"(rc {self.proc.returncode}):\n{self.text()}")
+
+    def wait_listening(self, timeout_s: float = 3 * SERVE_WAIT_S):
+        """Block until it says where it listens; that (host, port) (see :meth:`wait_for`)."""
+        bound = self.wait_for(r"listening on udpin:(\S+):(\d+)[ ,]", timeout_s)
+        self.address = bound[1], int(bound[2])
+        return self.address
 
     def stop(self, sig=signal.SIGTERM) -> int:
         """Send ``sig`` (unless it has exited) and wait; its exit code. One that ignores

@@ -2,7 +2,6 @@
 
 import asyncio
 import json
-import os
 import re
 import socket
 import subprocess
@@ -12,7 +11,7 @@ import urllib.request
 
 import pytest
 
-from fakes import GCS, LAYOUT, Harness, free_tcp_port, optimum, run, until
+from fakes import GCS, LAYOUT, LISTEN_ANY, Harness, free_tcp_port, optimum, run, until
 from mavroute.cli import main
 from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.control.view import RecomputeLog, render_metrics, state_view
@@ -191,18 +190,12 @@ def test_serve_http_port_in_use_is_exit_2():
     assert f"127.0.0.1:{port}" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_status_against_a_running_serve_and_when_unreachable():
+def test_status_against_a_running_serve_and_when_unreachable(start_serve):
     port = free_tcp_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mavroute.cli", "serve", "--listen", "udpin:127.0.0.1:0",
-         "--flow", "1:5", "--http", f"127.0.0.1:{port}", "--status", "0"],
-        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    serve = start_serve(*LISTEN_ANY, "--flow", "1:5", "--http", f"127.0.0.1:{port}",
+                        "--status", "0")
     try:
-        for line in proc.stderr:
-            if "live view on" in line:
-                break
-        else:
-            pytest.fail("serve never said where its live view is")
+        serve.wait_for("live view on")
         cmd = [sys.executable, "-m", "mavroute.cli", "status"]
         out = subprocess.run(cmd + ["--to", f"http://127.0.0.1:{port}"], capture_output=True,
                              text=True, timeout=60)
@@ -215,8 +208,7 @@ def test_status_against_a_running_serve_and_when_unreachable():
         state = json.loads(out.stdout)
         assert state["flows"][0]["source"] == 1 and "next_hops" in state
     finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+        serve.stop()
     out = subprocess.run(cmd + ["--to", f"http://127.0.0.1:{port}", "--timeout", "2"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 1

@@ -5,17 +5,13 @@ anything that decides the route (the links, the attacked set, the flows) has cha
 import asyncio
 import copy
 import dataclasses
-import os
 import re
-import subprocess
-import sys
-import threading
 import time
 import urllib.request
 
 import numpy as np
 import pytest
-from fakes import FRAME, GCS, WAIT_S, FakeUAV, Harness, run, until
+from fakes import GCS, WAIT_S, FakeUAV, Harness, run, serve_http, until
 from handplaced import GCS_ADDR, LAYOUT, QUEUES, T0, addr, feed, make_router, optimum, position
 
 from mavroute.control.prepared import (
@@ -368,25 +364,8 @@ def test_the_service_prepares_in_its_worker_and_recovers_from_the_prepared_resul
 def start_serve(*args):
     """A real ``mavroute serve`` on free loopback ports (UDP and ``--http``); returns (process,
     udp address, http base, the log lines so far, kept growing by a thread)."""
-    origin = f"{FRAME.lat_deg},{FRAME.lon_deg},{FRAME.alt_m}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mavroute", "serve", "--listen", "udpin:127.0.0.1:0",
-         "--http", "127.0.0.1:0", f"--origin={origin}", *args],
-        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    lines, udp, http = [], None, None
-    for line in proc.stderr:
-        lines.append(line)
-        if m := re.search(r"listening on udpin:([\d.]+):(\d+)", line):
-            udp = (m[1], int(m[2]))
-        if m := re.search(r"live view on http://([\d.]+):(\d+)/", line):
-            http = f"http://{m[1]}:{m[2]}"
-        if udp and http:
-            break
-    if not (udp and http):
-        proc.kill()
-        pytest.fail(f"serve did not start (rc {proc.poll()}): {''.join(lines)}")
-    threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True).start()
-    return proc, udp, http, lines
+    serve = serve_http(*args)
+    return serve.proc, serve.address, serve.http, serve.lines
 
 
 def metric(http, name):

@@ -4,7 +4,6 @@ Every wait is a condition with a deadline; no fixed sleep is an assertion.
 """
 
 import asyncio
-import os
 import signal
 import subprocess
 import sys
@@ -12,7 +11,7 @@ import threading
 import time
 
 import pytest
-from fakes import GCS, KEY, LAYOUT, WAIT_S, FakeUAV, Harness, optimum, run, until
+from fakes import GCS, KEY, LAYOUT, LISTEN_ANY, WAIT_S, FakeUAV, Harness, optimum, run, until
 
 from mavroute.link.codec import Codec
 from mavroute.link.events import (
@@ -238,28 +237,12 @@ def test_stop_closes_the_socket_and_flushes_the_tlog(tmp_path):
     run(body())
 
 
-def test_serve_stops_cleanly_on_sigterm(tmp_path):
+def test_serve_stops_cleanly_on_sigterm(start_serve, tmp_path):
     tlog = tmp_path / "serve.tlog"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mavroute.cli", "serve", "--listen", "udpin:127.0.0.1:0",
-         "--flow", "1:5", "--tlog", str(tlog), "--status", "0.2"],
-        stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
-        deadline = time.monotonic() + WAIT_S * 2
-        lines = []
-        while time.monotonic() < deadline:
-            line = proc.stderr.readline()
-            lines.append(line)
-            if "listening on" in line:
-                break
-        assert any("listening on" in ln for ln in lines), lines
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=WAIT_S * 2)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, err
-    assert "stopped" in err
+    serve = start_serve(*LISTEN_ANY, "--flow", "1:5", "--tlog", str(tlog), "--status", "0.2")
+    serve.wait_listening()
+    assert serve.stop(signal.SIGTERM) == 0, serve.text()
+    assert serve.find("stopped"), serve.text()
     assert tlog.exists()
 
 
