@@ -253,7 +253,7 @@ class Engine:
     config : ServiceConfig
     clock : callable
         The wall clock (UNIX seconds), for timestamps only: the codec's signing timestamps,
-        ROUTE_NEXT_HOP.time_usec (:meth:`wall_stamped`) and the wall-clock floor of
+        ROUTE_NEXT_HOP.time_usec (:meth:`_wall_stamped`) and the wall-clock floor of
         route_version. Every interval, timeout and deadline runs on the ``now`` of each
         call, which must never go back (the service passes a monotonic clock, the replay
         the log's time made monotonic).
@@ -303,7 +303,7 @@ class Engine:
             router_config = replace(router_config, online_params=online_params)
         self.router = Router(self.nodes, router_config, learn=learn, wall_clock=clock)
         self._wall = clock
-        self._wall_offset_us = 0  # wall clock minus engine time (see wall_stamped)
+        self._wall_offset_us = 0  # wall clock minus engine time (see _wall_stamped)
         self._errors = LogLimiter(logger)
         self._deadline: tuple[tuple | None, float | None] = (None, None)  # (key, deadline)
         self._next_heartbeat_s = -math.inf if config.heartbeat_s > 0 else None
@@ -380,7 +380,7 @@ class Engine:
         router = self.router
         version = router.state_version
         messages = router.tick(now)
-        messages += self.heartbeats(now)
+        messages += self._heartbeats(now)
         return Outbox(messages, router.wake, router.state_version != version,
                       self.next_deadline_s(), prepare_due=router.preparation_due(now))
 
@@ -393,7 +393,7 @@ class Engine:
 
     # --- HEARTBEAT (the service is a MAVLink component) -------------------------------------
 
-    def heartbeats(self, now: float) -> list[Outgoing]:
+    def _heartbeats(self, now: float) -> list[Outgoing]:
         """The HEARTBEAT due at ``now``: one to every address the node table holds, else none.
 
         Sent every ``heartbeat_s`` from the service's sysid/compid as MAV_TYPE_ONBOARD_CONTROLLER
@@ -475,7 +475,7 @@ class Engine:
         :data:`MAX_DATAGRAM_BYTES`.
 
         With ``now`` (the engine time of the send), ROUTE_NEXT_HOP.time_usec is given in
-        the wall clock (see :meth:`wall_stamped`).
+        the wall clock (see :meth:`_wall_stamped`).
 
         One datagram is never reordered against itself, so a UAV that checks signatures
         accepts every packet of it (two datagrams swapped on the way would make it refuse the
@@ -484,7 +484,7 @@ class Engine:
         """
         by_address: dict[Hashable, list[tuple[bytes, Outgoing]]] = {}
         if now is not None:
-            messages = self.wall_stamped(messages, now)
+            messages = self._wall_stamped(messages, now)
         for item in messages:
             try:
                 data = self.codec.encode(item.event)
@@ -510,7 +510,7 @@ class Engine:
 
     # --- clocks ----------------------------------------------------------------------------
 
-    def wall_stamped(self, messages: Iterable[Outgoing], now: float) -> list[Outgoing]:
+    def _wall_stamped(self, messages: Iterable[Outgoing], now: float) -> list[Outgoing]:
         """``messages`` with each ROUTE_NEXT_HOP.time_usec moved from engine time to the
         wall clock (the ``clock`` given at construction).
 
