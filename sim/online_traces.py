@@ -74,18 +74,18 @@ def run_once(lam: float, seed: int = 0, flow_pps: float = 100.0, background_pps:
                        FieldConfig(telemetry_period_s=0.2, track_optimum=False), seed=seed)
     world.poisson_traffic(flow_pps, end_s, pairs=[(SOURCE, DESTINATION)])
     world.poisson_traffic(background_pps, end_s, pairs=[(CONGESTED, LEAF)], start_s=onset_s)
-    router = mode.engine.router
+    engine = mode.engine
     state = {"switch_s": math.inf, "reports_at_onset": 0, "reports": 0}
     ratios: list[float] = []
 
     def sample(now_s: float) -> None:
         if now_s < onset_s:
-            state["reports_at_onset"] = router.counters["hop_reports"]
+            state["reports_at_onset"] = engine.count("hop_reports")
             return
         path = mode.route(SOURCE, DESTINATION)
         if math.isinf(state["switch_s"]) and path is not None and CONGESTED not in path:
             state["switch_s"] = now_s - onset_s
-            state["reports"] = router.counters["hop_reports"] - state["reports_at_onset"]
+            state["reports"] = engine.count("hop_reports") - state["reports_at_onset"]
         truth = world.true_delay_matrix_s()
         best = optimal_route(truth, SOURCE, DESTINATION).delay_s
         cost = math.inf if path is None else float(truth[path[:-1], path[1:]].sum())

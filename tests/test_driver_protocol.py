@@ -1,5 +1,5 @@
-"""The drivers of the engine (serve, replay, the simulator's service mode, the HTTP view's
-server) use only :class:`~mavroute.control.engine.Engine`'s public members, never the router.
+"""The drivers of the engine (serve, replay, the simulator's service mode and its online
+traces, the HTTP view's server) use only :class:`~mavroute.control.engine.Engine`'s public members, never the router.
 
 Checked from the source with :mod:`ast`, without importing anything: every ``X.name`` where
 ``X`` is an engine (a name ``engine``, an attribute ``.engine``, or a call ``self._engine()``)
@@ -16,7 +16,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 ENGINE = ROOT / "mavroute" / "control" / "engine.py"
 DRIVERS = ("mavroute/service.py", "mavroute/replay.py", "sim/service_mode.py",
-           "mavroute/http.py")
+           "sim/online_traces.py", "mavroute/http.py")
 ROUTER_PARTS = ("router", "schedule", "plan", "install", "online_trigger", "preparing",
                 "qstore", "persist", "flow_requests")
 """Modules of :mod:`mavroute.control` that only the router composes."""
