@@ -21,6 +21,7 @@ from mavroute.link.events import ACCEPTED, DUPLICATE, MSG_ROUTE_ATTACK_ACK, REJE
 from mavroute.link.transport import open_udp
 from mavroute.scenario import generate
 from mavroute.service import RoutingService, ServiceConfig
+from mavroute.topology import NetworkParams
 from sim.flows import pick_flows
 from sim.routes import follow_tables
 from sim.swarm import DEFAULT_ORIGIN, SimulatedSwarm, SwarmConfig
@@ -51,7 +52,9 @@ async def service_and_swarm(flows, service_flows=None, announce=False, swarm_ser
     try:
         host, port = service.local_address[:2]
         target = f"udpout:{host}:{port}" if swarm_service is None else await swarm_service(port)
-        swarm_config = SwarmConfig(nodes=NODES, seed=SEED, service=target, **(swarm_kw or {}))
+        # the swarm's ground truth prices a hop with the service's cost model
+        swarm_kw = {"params": NetworkParams(cost_model=config.cost_model), **(swarm_kw or {})}
+        swarm_config = SwarmConfig(nodes=NODES, seed=SEED, service=target, **swarm_kw)
         async with SimulatedSwarm(swarm_config, flows, announce=announce) as swarm:
             yield service, swarm
     finally:

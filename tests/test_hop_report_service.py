@@ -167,7 +167,7 @@ def test_bad_hop_reports_are_counted_drops_of_a_real_service():
 
 @pytest.mark.parametrize("argv, reason", [
     (["--explore", "0.1"], "--explore 0.1 needs --learning online"),
-    (["--learning", "online", "--explore", "1.5"], "--explore 1.5: a fraction of pushes"),
+    (["--learning", "online", "--explore", "1.5"], "--explore: expected a number in [0, 1], got 1.5"),
     (["--learning", "psychic"], "invalid choice: 'psychic'"),
 ])
 def test_serve_refuses_learning_flags_that_make_no_sense(capsys, argv, reason):
