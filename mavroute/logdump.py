@@ -154,8 +154,10 @@ class LogDump:
         self.types = types
         self.messages = 0
         self.undecoded: Counter[str] = Counter()
-        self._reader = read_tlog(path)
         ours, theirs, self._own = _dialects()
+        extras = {msgid: cls.crc_extra for dialect in (theirs, ours)
+                  for msgid, cls in dialect.mavlink_map.items()}
+        self._reader = read_tlog(path, crc_extras=extras)  # a CRC-valid frame after damage
         self._ours, self._theirs = ours.MAVLink(None), theirs.MAVLink(None)
         self._error = ours.MAVError, theirs.MAVError
         self._names_by_id = {msgid: cls.msgname

@@ -270,3 +270,29 @@ def test_mavlogdump_recipe_decodes_our_dialect(tmp_path, served_tlog):
     assert both == ours and "ROUTE_ATTACK_ACK" in both
     # Without --dialect, mavlogdump.py (ardupilotmega) cannot name them: why the recipe exists.
     assert "UNKNOWN_61500" in mavlogdump_types()
+
+
+@needs_real_log
+def test_every_crc_valid_message_of_the_real_log_is_printed():
+    """An independent scan: every MAVLink 2 frame in the file whose checksum matches is a
+    message ``mavroute log`` prints. One, written where a torn record's tail was and followed
+    by stray bytes, was lost."""
+    from pymavlink.dialects.v20 import ardupilotmega
+    from pymavlink.generator.mavcrc import x25crc
+
+    from mavroute.link import dialect
+
+    extras = {m: c.crc_extra for d in (ardupilotmega, dialect) for m, c in d.mavlink_map.items()}
+    data = REAL_LOG.read_bytes()
+    valid = 0
+    for i in range(len(data) - 12):
+        if data[i] != 0xFD:
+            continue
+        n, msgid = data[i + 1], int.from_bytes(data[i + 7:i + 10], "little")
+        if msgid not in extras or i + 12 + n > len(data):
+            continue
+        crc = x25crc(data[i + 1:i + 10 + n])
+        crc.accumulate(bytes((extras[msgid],)))
+        valid += crc.crc == int.from_bytes(data[i + 10 + n:i + 12 + n], "little")
+    dump = logdump.LogDump(REAL_LOG)
+    assert sum(1 for _ in dump) == valid

@@ -389,3 +389,46 @@ def test_replay_reads_a_damaged_start_and_refuses_noise_with_exit_2(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "is not a tlog" in bad.stderr
     assert len(written) == 40
+
+
+def record_bytes(time_usec: int, packet: bytes) -> bytes:
+    return time_usec.to_bytes(8, "big") + packet
+
+
+def test_a_record_alone_between_damage_and_a_clock_jump_is_kept(tmp_path):
+    """Resynchronising after damage needed a record followed by a record within three days,
+    so the one record between the damage and a jump of more than three days was lost."""
+    uav = Codec(3, 1)
+    days_us = 4 * 24 * 3600 * 1_000_000
+    before = [record_bytes(T0_US + k * 1000, uav.encode(POS)) for k in range(3)]
+    alone = TlogRecord(T0_US + 5000, uav.encode(QueueReport(3, 1, 5, 512)))
+    after = [TlogRecord(T0_US + days_us + k * 1000, uav.encode(POS)) for k in range(3)]
+    path = tmp_path / "jump.tlog"
+    path.write_bytes(b"".join(before) + b"\x01\x02\x03\x04\x05"
+                     + b"".join(record_bytes(r.time_usec, r.packet) for r in [alone, *after]))
+    reader = read_tlog(path)
+    records = list(reader)
+    assert records[3:] == [alone, *after]
+    assert (reader.records, reader.skipped_bytes) == (7, 5)
+
+
+def test_a_crc_valid_record_inside_a_torn_one_is_read_when_garbage_follows_it(tmp_path):
+    """A torn write: the next record overwrote the tail of the one before and was itself
+    followed by a few stray bytes. Without a following record it was not taken as one, and
+    ``mavroute log`` lost a CRC-valid message (one in the real ArduPilot log). With the
+    dialect's CRC extras given, a CRC-valid frame is a record wherever it sits."""
+    from mavroute.link._messages import CRC_EXTRAS
+
+    uav = Codec(3, 1)
+    torn = uav.encode(POS)
+    inner = TlogRecord(T0_US + 2000, uav.encode(QueueReport(3, 1, 7, 512)))
+    tail = [TlogRecord(T0_US + 3000 + k * 1000, uav.encode(POS)) for k in range(3)]
+    head = record_bytes(T0_US, uav.encode(POS))
+    data = (head + record_bytes(T0_US + 1000, torn)[:8 + len(torn) - 6]
+            + record_bytes(inner.time_usec, inner.packet) + b"\xaa\xbb\xcc\xdd\xee"
+            + b"".join(record_bytes(r.time_usec, r.packet) for r in tail))
+    path = tmp_path / "torn.tlog"
+    path.write_bytes(data)
+    assert inner not in list(read_tlog(path))  # nothing to check it by: not a record
+    records = list(read_tlog(path, crc_extras=CRC_EXTRAS))
+    assert inner in records and records[-3:] == tail

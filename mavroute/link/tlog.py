@@ -25,8 +25,9 @@ import struct
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
-from typing import BinaryIO, Iterator, Optional, Union
+from typing import BinaryIO, Iterator, Mapping, Optional, Union
 
+from ._framing import x25crc
 from .wire import MAX_FRAME_LEN, STX_V1, STX_V2, frame_length
 
 __all__ = ["TlogFormatError", "TlogRecord", "TlogReader", "TlogWriter", "LogTimeline",
@@ -165,8 +166,10 @@ class TlogReader:
         :data:`MAX_LEADING_GARBAGE_BYTES`: the file is not a tlog.
     """
 
-    def __init__(self, path: Union[str, PathLike]) -> None:
+    def __init__(self, path: Union[str, PathLike],
+                 crc_extras: Optional[Mapping[int, int]] = None) -> None:
         self.path = Path(path)
+        self._crc_extras = crc_extras
         self.records = 0
         self.truncated = 0
         self.skipped_bytes = 0
@@ -234,15 +237,16 @@ class TlogReader:
                 last_usec = time_usec
                 window.pos = end
 
-    @staticmethod
-    def _resync(window: "_Window", last_usec: Optional[int], first_skip: int = 1,
+    def _resync(self, window: "_Window", last_usec: Optional[int], first_skip: int = 1,
                 limit: Optional[int] = None) -> Optional[int]:
-        """Find the next record that is followed by another record or by the end of file.
+        """Find the next record that is followed by another record or by the end of file, or
+        whose frame's CRC checks (with ``crc_extras``, for the messages they name).
 
         Scans from ``window.pos + first_skip`` (up to ``limit`` bytes on, when given). A
-        record within three days of ``last_usec`` needs one record after it; one further away
-        (a clock jump) needs two, each within three days of the one before. Returns the
-        offset of that record from ``window.pos``, or None when no record follows.
+        record within three days of ``last_usec`` needs one record after it (which may be a
+        clock jump that two more records confirm); one further away (a clock jump) needs two,
+        each within three days of the one before. Returns the offset of that record from
+        ``window.pos``, or None when no record follows.
         """
         skip = first_skip
         while limit is None or skip <= limit:
@@ -253,10 +257,28 @@ class TlogReader:
             if _record_at(data, at, last_usec, jump_links=2) == "ok":
                 (time_usec,) = _TIMESTAMP.unpack_from(data, at)
                 after = at + TIMESTAMP_LEN + frame_length(data, at + TIMESTAMP_LEN)
-                if after >= len(data) or _record_at(data, after, time_usec) != "bad":
+                if after >= len(data) or _record_at(data, after, time_usec, jump_links=2) != \
+                        "bad" or self._crc_checks(data, at + TIMESTAMP_LEN):
                     return skip
             skip += 1
         return None
+
+    def _crc_checks(self, data: bytes, start: int) -> bool:
+        """True when the whole frame at ``start`` names a message of ``crc_extras`` and its
+        checksum matches (False without ``crc_extras``)."""
+        extras = self._crc_extras
+        length = frame_length(data, start)
+        if extras is None or length <= 0 or start + length > len(data):
+            return False
+        v2 = data[start] == STX_V2
+        header = 10 if v2 else 6
+        msgid = int.from_bytes(data[start + 7:start + 10], "little") if v2 else data[start + 5]
+        extra = extras.get(msgid)
+        if extra is None:
+            return False
+        end = start + header + data[start + 1]
+        crc = x25crc(data[start + 1:end] + bytes((extra,)))
+        return crc == int.from_bytes(data[end:end + 2], "little")
 
     def _format_error(self, data: bytes, pos: int) -> TlogFormatError:
         return TlogFormatError(
@@ -384,13 +406,17 @@ class LogTimeline:
         return self.now_s
 
 
-def read_tlog(path: Union[str, PathLike]) -> TlogReader:
+def read_tlog(path: Union[str, PathLike],
+              crc_extras: Optional[Mapping[int, int]] = None) -> TlogReader:
     """Open a tlog for reading; iterate the result for :class:`TlogRecord` objects.
 
     Parameters
     ----------
     path : str or path-like
         The log file.
+    crc_extras : mapping of msgid to CRC extra, optional
+        The dialect's: after damage, a frame whose checksum matches is a record even when
+        no record follows it (stray bytes after a torn write).
 
     Returns
     -------
@@ -420,4 +446,4 @@ def read_tlog(path: Union[str, PathLike]) -> TlogReader:
     >>> [record.time_usec for record in reader], reader.truncated
     ([1700000000000000], 1)
     """
-    return TlogReader(path)
+    return TlogReader(path, crc_extras)
