@@ -58,6 +58,8 @@ DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """lat deg, lon deg, alt m MSL: PX4 SITL's home (Zurich), a place every MAVLink tool knows."""
 UAV_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_INVALID, MAV_STATE_ACTIVE = 2, 8, 4
+CHANGED_QUEUE_RANGE = (1, 5)
+"""Queues (packets, inclusive) drawn by :attr:`SwarmConfig.queue_change_hz`: the scenario's."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +80,19 @@ class SwarmConfig:
     """Each telemetry period is cut into this many ticks, and each UAV sends in its own one
     (UAV k in tick k mod slots). Real UAVs are not phase-locked: this keeps the swarm's
     datagrams from reaching the service in one burst that an attack notice queues behind."""
+    telemetry_jitter: float = 0.0
+    """Asynchronous telemetry: with a jitter > 0 each UAV sends at times of its own instead of
+    in its slot, from a random first phase, each period ``(1 + u) / telemetry_hz`` with u
+    drawn uniformly in [-jitter, jitter] per send, so the UAVs drift apart as real ones do.
+    0 keeps the slots. In [0, 1)."""
+    gps_noise_m: float = 0.0
+    """Standard deviation, per axis (east, north, up), of the error of each reported fix, in
+    metres (5 cm: RTK; 1 m: a consumer GNSS receiver). Each fix draws its own error; the
+    ground truth keeps the true positions. 0 reports them exactly."""
+    queue_change_hz: float = 0.0
+    """Queues that change: each UAV's queue is drawn again, uniformly in
+    :data:`CHANGED_QUEUE_RANGE`, at random times, this often a second on average per UAV
+    (Poisson); the ground truth and QUEUE_STATUS follow it. 0 keeps the scenario's queues."""
     heartbeat_hz: float = 1.0
     traffic_hz: float = 20.0
     """Packets per second of each flow, while measuring."""
@@ -113,6 +128,11 @@ class SwarmConfig:
         if parse_endpoint(self.service).mode != "udpout":
             raise ValueError(f"service {self.service!r}: give udpout:HOST:PORT, where the "
                              f"service listens")
+        if not 0 <= self.telemetry_jitter < 1:
+            raise ValueError(f"telemetry_jitter must be in [0, 1), got {self.telemetry_jitter}")
+        for name in ("gps_noise_m", "queue_change_hz"):
+            if not 0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"{name} must be >= 0 and finite, got {getattr(self, name)}")
         if self.telemetry_slots < 1:
             raise ValueError(f"telemetry_slots must be >= 1, got {self.telemetry_slots}")
         for name in ("telemetry_hz", "heartbeat_hz", "traffic_hz"):
@@ -234,6 +254,14 @@ class SimulatedSwarm:
         self._last_heartbeat_s = np.full(len(self.ids), -math.inf)
         self._slots = min(config.telemetry_slots, len(self.ids))
         self._slot = 0
+        # each disturbance its own stream, so turning one on leaves the others' draws alone
+        self._noise_rng = np.random.default_rng([config.seed, 2])
+        self._telemetry_rng = np.random.default_rng([config.seed, 3])
+        self._queue_rng = np.random.default_rng([config.seed, 4])
+        self._next_telemetry_s = np.zeros(len(self.ids))
+        """Loop time each UAV's next telemetry is due (asynchronous telemetry only)."""
+        self.queue_changes = 0
+        """Queues drawn again so far (:attr:`SwarmConfig.queue_change_hz`)."""
         self.ticks = 0
         """Ticks so far; a tick is one slot, so there are telemetry_hz * slots a second."""
         self.late_ticks = 0
@@ -266,6 +294,9 @@ class SimulatedSwarm:
             await self.close()
             raise
         self._started_s = self._last_tick_s = loop.time()
+        period_s = 1.0 / self.config.telemetry_hz
+        self._next_telemetry_s = self._started_s + self._telemetry_rng.uniform(
+            0.0, period_s, len(self.ids))
         self._tick()  # the first telemetry goes out now, not one period later
         for flow in self._announce_at_start:
             self.announce_flow(flow)
@@ -568,15 +599,43 @@ class SimulatedSwarm:
         if self.config.speed_mps > 0 and dt_s > 0:
             self.mobility.step(dt_s)
             self._truth = None
-        self._send_telemetry(now, self._slot)
-        self._slot = (self._slot + 1) % self._slots
+        self._change_queues(dt_s)
+        self._send_telemetry(now, self._due_members(now))
         self._send_notices(now)
         self._reannounce_flows(now)
         self._notify()
 
-    def _send_telemetry(self, now: float, slot: int) -> None:
-        """One datagram per live UAV of ``slot``: position and queue, and a heartbeat if due."""
-        members = np.arange(slot, len(self.ids), self._slots)
+    def _due_members(self, now: float) -> np.ndarray:
+        """The UAVs (indices) whose telemetry is due in this tick: this slot's, or with
+        asynchronous telemetry those whose own next time has come (then drawn again)."""
+        jitter = self.config.telemetry_jitter
+        if jitter == 0:
+            members = np.arange(self._slot, len(self.ids), self._slots)
+            self._slot = (self._slot + 1) % self._slots
+            return members
+        members = np.flatnonzero(self._next_telemetry_s <= now)
+        period_s = 1.0 / self.config.telemetry_hz
+        later = self._next_telemetry_s[members] + period_s * (
+            1.0 + self._telemetry_rng.uniform(-jitter, jitter, members.size))
+        self._next_telemetry_s[members] = np.maximum(later, now)  # a late tick skips, not bursts
+        return members
+
+    def _change_queues(self, dt_s: float) -> None:
+        """Draw again the queue of each UAV whose Poisson clock fired in the last ``dt_s``."""
+        rate = self.config.queue_change_hz
+        if rate == 0 or dt_s <= 0:
+            return
+        rng = self._queue_rng
+        fired = np.flatnonzero(rng.random(len(self.ids)) < -math.expm1(-rate * dt_s))
+        if fired.size:
+            low, high = CHANGED_QUEUE_RANGE
+            self.queue_packets[fired] = rng.integers(low, high + 1, fired.size)
+            self.queue_changes += int(fired.size)
+            self._truth = None
+
+    def _send_telemetry(self, now: float, members: np.ndarray) -> None:
+        """One datagram per live UAV of ``members`` (indices): position and queue, and a
+        heartbeat if due."""
         heartbeat_due = now - self._last_heartbeat_s[members] >= 1.0 / self.config.heartbeat_hz
         self._last_heartbeat_s[members[heartbeat_due]] = now
         boot_ms = int((now - self._started_s) * 1000)
@@ -600,7 +659,12 @@ class SimulatedSwarm:
             uav.endpoint.send(datagram)
 
     def _fixes(self, members: np.ndarray) -> np.ndarray:
-        """Geodetic fixes of the UAVs ``members`` (indices) now; a static swarm converts once."""
+        """Geodetic fixes of the UAVs ``members`` (indices) now, with their GPS error; a
+        static swarm without one converts once."""
+        sigma = self.config.gps_noise_m
+        if sigma > 0:
+            error = self._noise_rng.normal(0.0, sigma, (members.size, 3))
+            return geodetic_fixes(self.frame, self.mobility.positions_m[members] + error)
         if self.config.speed_mps > 0:
             return geodetic_fixes(self.frame, self.mobility.positions_m[members])
         if self._fixes_cache is None:

@@ -15,9 +15,12 @@ import pytest
 pytestmark = [pytest.mark.loopback, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[1]
-TIMEOUT_S = 180
+TIMEOUT_S = 240  # the quick run of every benchmark, on a loaded 2-core machine
 ROWS = ("optimality N=20", "optimality N=50", "optimality N=100", "optimality N=250",
-        "training N=250", "warm recovery N=250", "recovery N=20, 3 flows",
+        "training N=250", "warm recovery N=250",
+        "recovery N=20, 3 flows, flying 5 m/s, 1 m GPS noise, 1-UAV attacks",
+        "recovery N=20, 3 flows, flying 5 m/s, 1 m GPS noise, 1-UAV attacks, --prepare 0",
+        "recovery N=20, 3 flows",
         "recovery N=20, 3 flows, --prepare 0",
         "recovery N=20, 3 flows, flying 10 m/s",
         "ingest at 2,500/s", "ingest flat out", "ingest / parse_buffer", "ingest 64 KB worst case",

@@ -4,7 +4,11 @@ Benchmarks (``--only NAME``, repeatable), in the order of the table:
 
   optimality   default Sarsa(lambda) vs Dijkstra on >= 200 flows per N, before/after attack
   training     training time per flow and warm-start recovery at N = 250, vs Dijkstra
+  noise        the headline recovery rows: a real `mavroute serve` under a swarm with GPS
+               noise (5 cm, 1 m), asynchronous telemetry, queues that change and NIRM
+               attacks at random times, each beside `--prepare 0` on the same trace
   recovery     notice -> recovered next hops of a real `mavroute serve` under the simulator
+               (exact fixes, constant queues, attacks on relays after a settled swarm)
   flying       the same with the swarm flying at 10 m/s (the world moves between the jobs)
   ingest       GLOBAL_POSITION_INT/s through the service's UDP path vs pymavlink parse_buffer
   flood        notice -> ACK of a real `mavroute serve` under a junk flood and a 64 KB
@@ -36,17 +40,18 @@ from pathlib import Path
 
 from . import flood as flood_bench
 from . import ingest as ingest_bench
-from . import learner, machine, matched, recovery
+from . import fair_recovery, learner, machine, matched, recovery
 from . import scale as scale_bench
 from . import startup as startup_bench
 from .learner import progress
 from .report import Section, results_markdown, summary, table, write
 
-DEFAULT_NAMES = ("optimality", "training", "recovery", "flying", "ingest", "flood", "memory",
-                 "convergence", "matched", "dijkstra", "startup")
+DEFAULT_NAMES = ("optimality", "training", "noise", "recovery", "flying", "ingest", "flood",
+                 "memory", "convergence", "matched", "dijkstra", "startup")
 """What runs without --only."""
 NAMES = DEFAULT_NAMES + ("scale",)
-SECTION_ORDER = ("Optimality", "Training time", "Recovery latency", "Recovery, flying swarm",
+SECTION_ORDER = ("Optimality", "Training time", "Recovery, as a swarm reports itself",
+                 "Recovery latency", "Recovery, flying swarm",
                  "Ingest", "Flood", "Memory", "Convergence", "Matched convergence",
                  "Learner vs Dijkstra", "Start-up", "Scale")
 DEFAULT_OUTPUT = Path(__file__).resolve().parent / "RESULTS.md"
@@ -64,6 +69,11 @@ class Plan:
     trials: int = 100
     flying_trials: int = 60
     flying_speed_mps: float = 10.0
+    noise_nodes: int = 40
+    noise_flows: int = 10
+    noise_trials: int = 40
+    """Attacks per session of the noise benchmark (each condition runs two sessions)."""
+    noise_conditions: tuple = fair_recovery.CONDITIONS
     ingest_nodes: int = 250
     paced_s: float = 10.0
     blast_s: float = 4.0
@@ -92,6 +102,8 @@ class Plan:
 
 FULL = Plan()
 QUICK = Plan(flows=20, service_nodes=20, service_flows=3, trials=3, flying_trials=3,
+             noise_nodes=20, noise_flows=3, noise_trials=1,
+             noise_conditions=fair_recovery.CONDITIONS[:1],
              paced_s=1.0, blast_s=1.5,
              baseline_s=0.2, flood_nodes=20, flood_trials=2, convergence_flows=1, budget=100, scale_nodes=(20, 50),
              matched_flows=1, dijkstra_flows=10,
@@ -132,6 +144,10 @@ def run(plan: Plan, want: tuple[str, ...], output_dir: Path | None = None) -> li
     if {"optimality", "training"} & set(want):
         sections += learner.optimality_and_training(plan.optimality_nodes, plan.flows,
                                                     plan.seed, want=want)
+    if "noise" in want:
+        sections.append(fair_recovery.fair_recovery(plan.noise_nodes, plan.noise_flows,
+                                                    plan.noise_trials, plan.swarm_seed,
+                                                    plan.noise_conditions))
     flows = None
     if {"recovery", "memory"} & set(want):
         found, flows = recovery.recovery_and_memory(plan.service_nodes, plan.service_flows,
