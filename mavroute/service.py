@@ -517,8 +517,8 @@ class RoutingService:
             self.failed.set()
             return
         self._restarts[name] = [*recent, now]
-        if name == "mavroute-recompute" and self.engine.busy:
-            self.engine.abandon()  # the job in flight: its flows stay due
+        if name == "mavroute-recompute":
+            self.engine.abandon()  # the job in flight, if any: its flows stay due
         logger.warning("task %s restarted (%d restart(s) in the last %g s)", name,
                        len(recent) + 1, TASK_RESTART_WINDOW_S)
         self._spawn(name, loop_fn)

@@ -264,3 +264,13 @@ def test_the_status_line_is_a_view_of_the_engine():
                                    for r in NOTICE_RESULTS) + " |" in line
     assert "| drops: bad_crc 2 |" in line and line.endswith("| errors 0")
     assert "| drops: none |" in status_line(engine, T0, {})
+
+
+def test_abandon_forgets_only_the_job_in_flight_and_its_flows_stay_due():
+    engine, _ = flown()
+    assert engine.abandon() is False  # nothing in flight: nothing to forget, no error
+    job = engine.start_recompute(T0)
+    assert engine.busy and engine.abandon() is True and not engine.busy
+    assert engine.abandon(job) is False  # forgotten already
+    again = engine.start_recompute(T0)
+    assert again is not None and again.flows == job.flows  # its flow is still due

@@ -454,11 +454,14 @@ class Engine:
         """The prepared result of the job just started, or None (:meth:`Router.take_prepared`)."""
         return self.router.take_prepared(job, now)
 
-    def abandon(self, job: RecomputeJob | None = None) -> None:
+    def abandon(self, job: RecomputeJob | None = None) -> bool:
         """Forget an in-flight job that failed (None: whichever is in flight); its flows stay
-        due."""
-        self.router.abandon(job if job is not None else self.router.in_flight)
+        due. False when it is not the job in flight (or none is): nothing changes."""
+        job = job if job is not None else self.router.in_flight
+        if job is None or not self.router.abandon(job):
+            return False
         self.next_deadline_s()
+        return True
 
     def recompute_now(self, now: float) -> Outbox:
         """Start, run and finish every due recompute here and now (replay and tests)."""
