@@ -201,7 +201,8 @@ def test_the_prepare_round_is_a_deadline_of_the_engine_not_a_timer_of_the_driver
     while (due := engine.next_deadline_s()) < again_s - 1e-9:  # the repeats, a link check
         assert not engine.tick(due).prepare_due
     assert due == pytest.approx(again_s)  # else the next would be a repeat, at T0 + 0.30
-    assert engine.tick(again_s).prepare_due
+    out = engine.tick(again_s)
+    assert out.prepare_due and out.next_deadline_s > again_s  # the round's deadline is taken
     assert not engine.tick(again_s + 0.01).prepare_due  # once: the driver asks again now
     engine.next_preparation(again_s + 0.01)
     assert engine.tick(again_s + 0.01 + 0.25).prepare_due

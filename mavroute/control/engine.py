@@ -381,8 +381,9 @@ class Engine:
         version = router.state_version
         messages = router.tick(now)
         messages += self._heartbeats(now)
+        prepare_due = router.preparation_due(now)  # before the deadline: it takes its own
         return Outbox(messages, router.wake, router.state_version != version,
-                      self.next_deadline_s(), prepare_due=router.preparation_due(now))
+                      self.next_deadline_s(), prepare_due=prepare_due)
 
     def next_deadline_s(self) -> float | None:
         """When :meth:`tick` next has work (None: none): the earliest deadline of the router's
