@@ -280,6 +280,8 @@ class RoutingService:
                     "O_max %g m, signing %s", bound, asked, cfg.sysid, cfg.compid,
                     plural(len(self.engine.flows()), "flow"), cfg.o_min_m, cfg.o_max_m,
                     signing)
+        if cfg.signing_key:  # read before logging was set up: say here what it was
+            logger.info("%s", getattr(cfg.signing_key, "source", "signing key given as bytes"))
         self._wake.set()  # flows given on the command line (or restored) are due at once
 
     async def _start_http(self) -> None:

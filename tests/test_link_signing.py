@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import time
 
 import pytest
+from fakes import LISTEN_ANY
 
 from mavroute.link import dialect
 from mavroute.link.codec import SIGNING_EPOCH_UNIX_S, Codec, load_signing_key
@@ -503,3 +505,19 @@ def test_a_sender_ahead_is_taken_once_its_lead_is_saved_and_not_replayed_after_a
 def test_without_a_state_directory_a_sender_ahead_is_taken_at_once():
     receiver = service()
     assert receiver.receive(detector(clock=Clock(NOW_S + 30)).encode(NOTICE), PEER)[0].signed
+
+
+@pytest.mark.loopback
+def test_serve_logs_which_kind_of_key_it_read(start_serve, tmp_path):
+    """The key is read while the command line is parsed, before logging is set up, so the
+    line saying which kind it was never reached the log."""
+    key_file = tmp_path / "swarm.key"
+    key_file.write_text("swarm secret\n")
+    serve = start_serve(*LISTEN_ANY, "--signing-key", str(key_file), "--status", "0")
+    serve.wait_listening()
+    deadline = time.monotonic() + 10
+    while not serve.find("a passphrase of 12 characters"):
+        assert time.monotonic() < deadline, serve.text()
+        time.sleep(0.05)
+    assert serve.stop() == 0
+    assert "swarm secret" not in serve.text()

@@ -68,6 +68,19 @@ LEAD_SLACK_S = 1.0
 logger = logging.getLogger("mavroute.link.codec")
 
 
+class SigningKey(bytes):
+    """A 32-byte signing key (it is ``bytes``) that says which kind of file it was read from,
+    never the key: :attr:`source`. The service logs it once logging is set up (a key is read
+    when the command line is parsed, before that)."""
+
+    source: str = "given as bytes"
+
+    def __new__(cls, key: bytes, source: str) -> "SigningKey":
+        self = super().__new__(cls, key)
+        self.source = source
+        return self
+
+
 def load_signing_key(path: Union[str, PathLike]) -> bytes:
     """Read a MAVLink 2 signing key from a file.
 
@@ -80,7 +93,8 @@ def load_signing_key(path: Union[str, PathLike]) -> bytes:
       hashed with SHA-256 whatever its length, a 32-character passphrase too;
     * a binary file of any other length is refused, with the reason.
 
-    Which kind was read is logged at INFO (never the key).
+    Which kind was read is logged at INFO (never the key), and kept in the result's
+    :attr:`SigningKey.source` for a caller whose logging starts later.
 
     Parameters
     ----------
@@ -89,8 +103,8 @@ def load_signing_key(path: Union[str, PathLike]) -> bytes:
 
     Returns
     -------
-    bytes
-        The 32-byte secret key.
+    SigningKey
+        The 32-byte secret key (a ``bytes``).
 
     Raises
     ------
@@ -114,8 +128,9 @@ def load_signing_key(path: Union[str, PathLike]) -> bytes:
         raise ValueError(f"signing key file {key_path}: cannot read it ({exc.strerror or exc})") from exc
     text = data[:-1] if data.endswith(b"\n") else data
     if len(data) == 32 and not all(0x20 <= byte <= 0x7E for byte in text):
-        logger.info("signing key file %s: a 32-byte raw key", key_path)
-        return data
+        source = f"signing key file {key_path}: a 32-byte raw key"
+        logger.info("%s", source)
+        return SigningKey(data, source)
     passphrase = _passphrase(text)
     if passphrase is None:
         raise ValueError(
@@ -124,9 +139,10 @@ def load_signing_key(path: Union[str, PathLike]) -> bytes:
         )
     if not passphrase:
         raise ValueError(f"signing key file {key_path} is empty: give a 32-byte key or a passphrase")
-    logger.info("signing key file %s: a passphrase of %d characters, hashed with SHA-256 "
-                "(as MAVProxy and QGroundControl do)", key_path, len(passphrase))
-    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+    source = (f"signing key file {key_path}: a passphrase of {len(passphrase)} characters, "
+              f"hashed with SHA-256 (as MAVProxy and QGroundControl do)")
+    logger.info("%s", source)
+    return SigningKey(hashlib.sha256(passphrase.encode("utf-8")).digest(), source)
 
 
 def _passphrase(data: bytes) -> Optional[str]:
