@@ -234,7 +234,7 @@ class RoutingService:
     def router(self):
         """The engine's :class:`~mavroute.control.router.Router`, for tests and debugging
         only: the service itself drives the engine through its public verbs."""
-        return self.engine.router  # noqa: driver-protocol - an inspection handle, unused here
+        return self.engine.router  # the one exception tests/test_driver_protocol.py allows
 
     # --- lifecycle -------------------------------------------------------------------------
 
