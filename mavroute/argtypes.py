@@ -118,6 +118,27 @@ def id_list(text: str) -> list[int]:
     return ids
 
 
+def sysid_set(text: str) -> set[int]:
+    """Parse ``"1-20,31"`` into UAV sysids (ranges inclusive); a bad list is a usage error."""
+    out: set[int] = set()
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        low, _, high = part.partition("-")
+        try:
+            a, b = int(low), int(high or low)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected sysids and ranges like 1-20,31, got {text!r}") from None
+        if not 1 <= a <= b <= MAX_UAV_SYSID:
+            raise argparse.ArgumentTypeError(
+                f"{part!r}: a range of UAV sysids runs low-high within 1..{MAX_UAV_SYSID}")
+        out.update(range(a, b + 1))
+    if not out:
+        raise argparse.ArgumentTypeError("expected at least one sysid")
+    return out
+
+
 def _int_at_least(text: str, low: int) -> int:
     try:
         value = int(text)

@@ -11,6 +11,7 @@ networkx and no scipy.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -257,6 +258,10 @@ def run_serve(args) -> int:
         raise UsageError(f"--state-dir {args.state_dir}: is a file, not a directory (give a "
                          f"directory; it is created if missing)")
     config = _service_config(args)
+    if config.probation_s is None:  # serve's default (a config built in code admits at once)
+        from .control.engine import SERVE_PROBATION_S
+
+        config = dataclasses.replace(config, probation_s=SERVE_PROBATION_S)
     _check_can_listen(args.listen)
     try:
         configure_logging(logging.DEBUG if args.verbose else logging.INFO, args.log_format,

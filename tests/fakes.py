@@ -4,6 +4,7 @@ Every wait is a condition with a deadline; no fixed sleep is an assertion.
 """
 
 import asyncio
+import json
 import os
 import re
 import signal
@@ -12,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 import handplaced
@@ -331,3 +333,72 @@ async def mavroute(*args):
         stderr=asyncio.subprocess.PIPE)
     out, err = await asyncio.wait_for(proc.communicate(), WAIT_S * 3)
     return proc.returncode, out.decode(), err.decode()
+
+
+# --- a swarm that reports its hops (ROUTE_HOP_REPORT tests) ----------------------------
+
+class HopSwarm(threading.Thread):
+    """Every UAV of LAYOUT reports fix and queue every ``period_s`` from one socket each,
+    and keeps the ROUTE_NEXT_HOP it hears (the newest route_version per destination)."""
+
+    def __init__(self, address, period_s=0.1):
+        super().__init__(daemon=True)
+        self.address = address
+        self.period_s = period_s
+        self.stop = threading.Event()
+        self.codecs = {s: Codec(s, 1) for s in LAYOUT}
+        self.socks = {s: socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for s in LAYOUT}
+        for sock in self.socks.values():
+            sock.bind(("127.0.0.1", 0))
+            sock.settimeout(0.01)
+        self.routes: dict[int, dict[int, RouteNextHop]] = {s: {} for s in LAYOUT}
+        self.queues = dict(QUEUES)
+        """What each UAV's QUEUE_STATUS says (a test may change it while it runs)."""
+        self.lock = threading.Lock()
+
+    def send(self, sysid, event):
+        with self.lock:
+            self.socks[sysid].sendto(self.codecs[sysid].encode(event), self.address)
+
+    def run(self):
+        while not self.stop.is_set():
+            for sysid, xyz in LAYOUT.items():
+                lat, lon, alt = FRAME.to_geodetic(*xyz)
+                self.send(sysid, PositionReport(sysid, 1, 0, lat, lon, alt))
+                self.send(sysid, QueueReport(sysid, 1, self.queues[sysid], 512))
+            deadline = time.monotonic() + self.period_s
+            while time.monotonic() < deadline:
+                for sysid, sock in self.socks.items():
+                    try:
+                        data = sock.recv(65536)
+                    except (TimeoutError, socket.timeout, BlockingIOError):
+                        continue
+                    for event in self.codecs[sysid].receive(data, "service"):
+                        if isinstance(event, RouteNextHop) and event.target_system == sysid:
+                            old = self.routes[sysid].get(event.destination)
+                            if old is None or not route_version_older(event.route_version,
+                                                                      old.route_version):
+                                self.routes[sysid][event.destination] = event
+        for sock in self.socks.values():
+            sock.close()
+
+    def chain(self, source, destination):
+        path, node = [source], source
+        while node != destination:
+            if node not in self.routes:
+                return path  # through a sysid that is not in the swarm
+            route = self.routes[node].get(destination)
+            if route is None or route.next_hop == 0 or route.next_hop in path:
+                return None
+            node = route.next_hop
+            path.append(node)
+        return path
+
+
+def api_state(http):
+    with urllib.request.urlopen(f"{http}/api/state", timeout=5) as response:
+        return json.loads(response.read())
+
+
+def stamp_usec():
+    return int(time.time() * 1e6)

@@ -2,81 +2,26 @@
 
 A real service runs as a subprocess (``--http``); fake UAVs on their own sockets send their
 fixes and QUEUE_STATUS, then UAV 3, the model's relay of flow 1 -> 5 (1-3-4-5), reports that
-its hops to 4 take 50 ms. The model never hears it from QUEUE_STATUS (3 keeps saying 1 packet):
-only the measured delays move the route, in both learning modes. /api/state shows the
-measured link, the counted reports and the counted drops of bad reports.
+its hops to 4 take 2 ms. The model never hears it from QUEUE_STATUS (3 keeps saying 1 packet;
+2 ms is about 32 packets ahead, within the slack a queue may move between two QUEUE_STATUS,
+docs/TRUST.md): only the measured delays move the route, in both learning modes. /api/state
+shows the measured link, the counted reports and the counted drops of bad reports.
 """
 
 from __future__ import annotations
 
 import json
 import socket
-import threading
 import time
-import urllib.request
 
 import pytest
 
 from mavroute.link.codec import Codec
-from mavroute.link.events import (HopReport, PositionReport, QueueReport, RouteNextHop,
-                                  route_version_older)
-from fakes import FRAME, LAYOUT, QUEUES, start_serve_http
+from mavroute.link.events import HopReport
+from fakes import HopSwarm as Swarm
+from fakes import api_state, stamp_usec, start_serve_http
 
 WAIT_S = 20.0
-
-
-class Swarm(threading.Thread):
-    """Every UAV of LAYOUT reports fix and queue every ``period_s`` from one socket each,
-    and keeps the ROUTE_NEXT_HOP it hears (the newest route_version per destination)."""
-
-    def __init__(self, address, period_s=0.1):
-        super().__init__(daemon=True)
-        self.address = address
-        self.period_s = period_s
-        self.stop = threading.Event()
-        self.codecs = {s: Codec(s, 1) for s in LAYOUT}
-        self.socks = {s: socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for s in LAYOUT}
-        for sock in self.socks.values():
-            sock.bind(("127.0.0.1", 0))
-            sock.settimeout(0.01)
-        self.routes: dict[int, dict[int, RouteNextHop]] = {s: {} for s in LAYOUT}
-        self.lock = threading.Lock()
-
-    def send(self, sysid, event):
-        with self.lock:
-            self.socks[sysid].sendto(self.codecs[sysid].encode(event), self.address)
-
-    def run(self):
-        while not self.stop.is_set():
-            for sysid, xyz in LAYOUT.items():
-                lat, lon, alt = FRAME.to_geodetic(*xyz)
-                self.send(sysid, PositionReport(sysid, 1, 0, lat, lon, alt))
-                self.send(sysid, QueueReport(sysid, 1, QUEUES[sysid], 512))
-            deadline = time.monotonic() + self.period_s
-            while time.monotonic() < deadline:
-                for sysid, sock in self.socks.items():
-                    try:
-                        data = sock.recv(65536)
-                    except (TimeoutError, socket.timeout, BlockingIOError):
-                        continue
-                    for event in self.codecs[sysid].receive(data, "service"):
-                        if isinstance(event, RouteNextHop) and event.target_system == sysid:
-                            old = self.routes[sysid].get(event.destination)
-                            if old is None or not route_version_older(event.route_version,
-                                                                      old.route_version):
-                                self.routes[sysid][event.destination] = event
-        for sock in self.socks.values():
-            sock.close()
-
-    def chain(self, source, destination):
-        path, node = [source], source
-        while node != destination:
-            route = self.routes[node].get(destination)
-            if route is None or route.next_hop == 0 or route.next_hop in path:
-                return None
-            node = route.next_hop
-            path.append(node)
-        return path
 
 
 def until(predicate, what, timeout_s=WAIT_S):
@@ -91,15 +36,6 @@ def start_serve(*args):
     return start_serve_http("--flow", "1:5", "--node-timeout", "30", "--status", "0", *args)
 
 
-def api_state(http):
-    with urllib.request.urlopen(f"{http}/api/state", timeout=5) as response:
-        return json.loads(response.read())
-
-
-def stamp_usec():
-    return int(time.time() * 1e6)
-
-
 @pytest.mark.parametrize("learning", ["model", "online"])
 def test_measured_hop_delays_move_a_real_services_route(learning):
     proc, udp, http = start_serve("--learning", learning)
@@ -109,14 +45,14 @@ def test_measured_hop_delays_move_a_real_services_route(learning):
         until(lambda: swarm.chain(1, 5) == [1, 3, 4, 5], "the model's route 1-3-4-5")
         state = api_state(http)
         assert state["learning"] == learning and state["measured"] == []
-        for _ in range(40):  # UAV 3: each packet for 5 took 50 ms to reach 4
-            swarm.send(3, HopReport(3, 1, stamp_usec(), 50_000, 5, 4, 0))
+        for _ in range(40):  # UAV 3: each packet for 5 took 2 ms to reach 4
+            swarm.send(3, HopReport(3, 1, stamp_usec(), 2_000, 5, 4, 0))
             time.sleep(0.01)
         until(lambda: swarm.chain(1, 5) == [1, 2, 4, 5], "the route round the slow hop")
         state = api_state(http)
         (link,) = [m for m in state["measured"] if (m["from"], m["to"]) == (3, 4)]
         assert link["samples"] == 40 and link["fresh"] and link["lost"] == 0
-        assert link["delay_s"] == pytest.approx(0.05)
+        assert link["delay_s"] == pytest.approx(0.002)
         assert state["counters"]["hop_reports"] == 40
         assert next(n for n in state["nodes"] if n["id"] == 3)["queue_packets"] == 1
         (flow,) = state["flows"]
@@ -167,7 +103,8 @@ def test_bad_hop_reports_are_counted_drops_of_a_real_service():
 
 @pytest.mark.parametrize("argv, reason", [
     (["--explore", "0.1"], "--explore 0.1 needs --learning online"),
-    (["--learning", "online", "--explore", "1.5"], "--explore: expected a number in [0, 1], got 1.5"),
+    (["--learning", "online", "--explore", "1.5"],
+     "--explore: expected a number in [0, 1], got 1.5"),
     (["--learning", "psychic"], "invalid choice: 'psychic'"),
 ])
 def test_serve_refuses_learning_flags_that_make_no_sense(capsys, argv, reason):
@@ -188,8 +125,8 @@ def test_an_online_service_restarted_on_its_state_dir_keeps_what_it_learned(tmp_
     swarm.start()
     try:
         until(lambda: swarm.chain(1, 5) == [1, 3, 4, 5], "the model's route 1-3-4-5")
-        for _ in range(40):  # as above: UAV 3's hops to 4 take 50 ms
-            swarm.send(3, HopReport(3, 1, stamp_usec(), 50_000, 5, 4, 0))
+        for _ in range(40):  # as above: UAV 3's hops to 4 take 2 ms
+            swarm.send(3, HopReport(3, 1, stamp_usec(), 2_000, 5, 4, 0))
             time.sleep(0.01)
         until(lambda: swarm.chain(1, 5) == [1, 2, 4, 5], "the route round the slow hop")
     finally:

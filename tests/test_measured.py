@@ -10,7 +10,12 @@ import pytest
 
 from mavroute.channel import SPEED_OF_LIGHT_M_S, shannon_rate_bps
 from mavroute.control.engine import Engine, ServiceConfig
-from mavroute.control.measured import MeasuredDelays
+from mavroute.control.measured import (
+    MeasuredCosts,
+    MeasuredDelays,
+    physics_floor_s,
+    queue_ceiling_s,
+)
 from mavroute.control.nodes import NodeTable
 from mavroute.geo import LocalFrame
 from mavroute.ids import slot
@@ -36,24 +41,27 @@ def report(sender, next_hop, delay_us, destination=4, lost=0, time_usec=0):
     return HopReport(sender, 1, time_usec, delay_us, destination, next_hop, lost)
 
 
-def test_the_mean_is_exponentially_weighted_and_a_link_is_fresh_after_three_samples():
-    m = MeasuredDelays()  # weight 0.2, 3 samples, 5 s
+def test_the_estimate_is_a_median_and_a_link_is_fresh_after_three_reports():
+    m = MeasuredDelays()  # median of 9, loss weight 0.2, 3 reports, 5 s
     m.record(0, 1, 100e-6, False, now=0.0)
     m.record(0, 1, 200e-6, False, now=1.0)
-    assert m.estimate(0, 1).delay_s == pytest.approx(120e-6)  # 0.8 * 100 + 0.2 * 200
+    assert m.estimate(0, 1).delay_s == pytest.approx(150e-6)  # the mean of two
     assert not m.fresh(0, 1, now=1.0) and len(m.costs(1.0)) == 0
     version = m.version
     m.record(0, 1, 120e-6, False, now=2.0)
-    assert m.estimate(0, 1).delay_s == pytest.approx(120e-6)
+    assert m.estimate(0, 1).delay_s == pytest.approx(120e-6)  # the median of three
     assert m.fresh(0, 1, now=2.0) and m.version == version + 1  # became fresh
     m.record(0, 1, 0.0, True, now=2.5)  # a loss: no delay sample, loss mean 0.2
     est = m.estimate(0, 1)
     assert (est.samples, est.lost, est.loss) == (3, 1, pytest.approx(0.2))
-    m.record(0, 1, 140e-6, False, now=3.0)  # 124 us: a 3 % move bumps nothing
+    assert m.version == version + 1  # the loss factor 1.25 is no 25 % move
+    m.record(0, 1, 140e-6, False, now=3.0)  # median 130 us: an 8 % move bumps nothing
     assert m.version == version + 1
+    m.record(0, 1, 50e-3, False, now=3.0)  # one outlier moves the median by one sample
+    assert m.estimate(0, 1).delay_s == pytest.approx(140e-6) and m.version == version + 1
     for _ in range(5):
-        m.record(0, 1, 1e-3, False, now=3.0)  # the mean climbs past +25 %: bumps
-    assert m.version > version + 1
+        m.record(0, 1, 1e-3, False, now=3.0)  # a majority moves it past +25 %: bumps
+    assert m.estimate(0, 1).delay_s == pytest.approx(1e-3) and m.version > version + 1
     bumped = m.version
     m.expire(7.9)
     assert m.version == bumped and m.fresh(0, 1, now=7.9)
@@ -151,3 +159,108 @@ def test_a_uav_whose_queue_status_lies_is_routed_round_by_its_measured_hops():
     assert engine.nodes.node(2).queue_packets == 0  # the model was still told 0
     assert router.counters["hop_reports"] == 40
     assert router.path_delay_s((1, 4), now) < 1e-3  # priced with the measured 2 ms away
+
+
+def test_a_delay_below_physics_is_refused_and_one_far_above_the_senders_queue_bounded():
+    params = NetworkParams()
+    nodes = NodeTable(params)
+    fixes(nodes)
+    nodes.observe_queue(QueueReport(2, 1, 1, 512), 2, T0)
+    d24 = math.dist(DIAMOND[2], DIAMOND[4])
+    floor_s, ceiling_s = physics_floor_s(d24, params), queue_ceiling_s(d24, 3, params)
+    m = MeasuredDelays()
+    # the floor is propagation plus one packet's transmission; 10 % below it is allowed
+    assert floor_s == pytest.approx(d24 / SPEED_OF_LIGHT_M_S
+                                    + 512 * 8 / shannon_rate_bps(d24, params.channel))
+    assert m.observe(report(2, 4, 0), nodes, T0) is None
+    assert m.observe(report(2, 4, int(0.8 * floor_s * 1e6)), nodes, T0) is None
+    assert m.observe(report(2, 4, math.ceil(0.95 * floor_s * 1e6)), nodes, T0) is not None
+    # the ceiling: 4 times its queue (1, under the default 3: the default counts) + 32 packets
+    for delay_us in (9_900_000, int(1.1 * ceiling_s * 1e6)):  # recorded at the ceiling
+        bounded = m.observe(report(2, 4, delay_us), nodes, T0)
+        assert bounded.bounded and bounded.delay_s == pytest.approx(ceiling_s, rel=1e-5)
+    within = m.observe(report(2, 4, int(0.99 * ceiling_s * 1e6)), nodes, T0)
+    assert not within.bounded and within.delay_s == pytest.approx(0.99 * ceiling_s, rel=1e-3)
+    assert m.drops["hop_below_physics"] == 2 and m.bounded["hop_above_queue"] == 2
+    assert m.estimate(slot(2), slot(4)).delay_s <= ceiling_s
+    # a lost packet has no delay to check
+    assert m.observe(report(2, 4, 0, lost=1), nodes, T0) is not None
+
+
+def test_a_queue_the_sender_reported_lately_raises_its_ceiling_for_ten_seconds():
+    params = NetworkParams()
+    nodes = NodeTable(params)
+    fixes(nodes)
+    nodes.observe_queue(QueueReport(2, 1, 400, 512), 2, T0)
+    nodes.observe_queue(QueueReport(2, 1, 1, 512), 2, T0 + 1)
+    assert nodes.queue_peak(2, T0 + 1) == 400 and nodes.node(2).queue_packets == 1
+    m = MeasuredDelays()
+    slow = report(2, 4, 20_000)  # 20 ms: about 320 packets ahead
+    assert not m.observe(slow, nodes, T0 + 5).bounded
+    assert nodes.queue_peak(2, T0 + 12) == 1
+    assert m.observe(slow, nodes, T0 + 12).bounded
+    assert m.bounded["hop_above_queue"] == 1
+
+
+def test_one_reporter_is_rate_limited_and_a_liar_loses_weight_with_the_reason():
+    nodes = NodeTable(NetworkParams())
+    fixes(nodes)
+    m = MeasuredDelays(rate_hz=10, burst=20)
+    for _ in range(25):
+        m.observe(report(2, 4, 100), nodes, T0)
+    assert m.drops["hop_rate_limited"] == 5 and m.accepted == 20
+    m.observe(report(2, 4, 100), nodes, T0 + 0.1)  # one token back after 0.1 s
+    assert m.accepted == 21 and m.drops["hop_rate_limited"] == 5
+    assert m.reporter_weight(2) == 1.0 and m.trust_view() == []
+    version = m.version
+    for k in range(10):  # 3 says its hop to 4 takes nothing
+        m.observe(report(3, 4, 0), nodes, T0 + k)
+    weight = m.reporter_weight(3)
+    assert weight == 0.0 and m.version > version
+    (row,) = m.trust_view()
+    assert row["uav"] == 3 and row["weight"] == 0.0 and row["implausible"] == {"hop_below_physics": 10}
+    assert "10 of its 10 reports implausible" in row["reason"]
+    # weight 0: its plausible reports are recorded but make nothing cheaper
+    for k in range(3):
+        m.observe(report(3, 4, 100), nodes, T0 + 10 + k)
+    inputs = nodes.delay_inputs(T0)  # (a later time would expire the fixes)
+    model = inputs.intact_delay_s()
+    assert m.fresh(slot(3), slot(4), T0 + 13) and m.costs(T0 + 13).weight.tolist() == [0.0]
+    np.testing.assert_array_equal(m.costs(T0 + 13).apply(model.copy(), inputs), model)
+    for k in range(40):  # plausible reports win its weight back
+        m.observe(report(3, 4, 100), nodes, T0 + 14 + k)
+    assert m.reporter_weight(3) == 1.0 and m.costs(T0 + 54).weight.tolist() == [1.0]
+    assert m.costs(T0 + 54).apply(model.copy(), inputs)[slot(3), slot(4)] == pytest.approx(1e-4)
+
+
+def test_loss_enters_the_cost_and_a_reporters_weight_bounds_its_move():
+    nodes = NodeTable(NetworkParams())
+    fixes(nodes)
+    inputs = nodes.delay_inputs(T0)
+    model = inputs.intact_delay_s()
+    m = MeasuredDelays(min_samples=1)
+    for _ in range(40):
+        m.record(slot(2), slot(4), 0.0, True, now=T0)  # every packet lost, no delay sample
+    priced = m.costs(T0).apply(model.copy(), inputs)
+    assert priced[slot(2), slot(4)] == pytest.approx(100 * model[slot(2), slot(4)], rel=1e-3)
+    t = model[slot(2), slot(4)]
+    for measured_s, expected_s in ((t / 2, 0.75 * t), (2e-3, 2e-3)):
+        # weight 0.5: a pull-in moves half way, a push-away (bounded by the ceiling) whole
+        m = MeasuredDelays(min_samples=1)
+        m.record(slot(2), slot(4), measured_s, False, now=T0)
+        costs = m.costs(T0)
+        half = MeasuredCosts(costs.senders, costs.receivers, costs.delay_s, costs.samples,
+                             costs.loss, np.array([0.5]))
+        assert half.apply(model.copy(), inputs)[slot(2), slot(4)] == pytest.approx(expected_s)
+
+
+def test_the_online_learner_learns_the_delay_times_the_loss_factor():
+    nodes = NodeTable(NetworkParams())
+    fixes(nodes)
+    m = MeasuredDelays()
+    first = m.observe(report(2, 4, 100), nodes, T0)
+    assert m.learning_delay_s(first) == pytest.approx(100e-6)
+    lost = m.observe(report(2, 4, 0, lost=1), nodes, T0)  # loss mean 0.2: factor 1.25
+    assert m.learning_delay_s(lost) == pytest.approx(125e-6)
+    m2 = MeasuredDelays()
+    assert m2.learning_delay_s(m2.observe(report(2, 4, 0, lost=1), nodes, T0)) is None

@@ -312,3 +312,45 @@ def test_geometry_is_computed_once_per_change_on_the_live_uavs_only():
     assert s.delay_inputs(0.1).attacked_slots == (slot(2),)
     s.observe_position(at(2, (250.0, 0, 0)), "x", now=0.2)
     assert s.geometry(0.2) is not g
+
+
+def test_a_uav_relays_only_after_a_probation_of_fixes_and_telemetry():
+    s = NodeTable(probation_s=2.0, node_timeout_s=5.0)
+    for sysid, x in ((1, 0.0), (2, 300.0)):
+        s.observe_position(at(sysid, (x, 0.0, 10.0)), sysid, now=0.0)
+    s.observe_position(at(9, (150.0, 0.0, 10.0)), 9, now=0.0)  # one fix, nothing else
+    assert s.next_expiry_s() == 2.0
+    s.observe_telemetry(1, 1, now=0.5)
+    s.observe_queue(QueueReport(2, 1, 3, 512), 2, now=0.5)
+    for sysid, x in ((1, 0.0), (2, 300.0)):
+        s.observe_position(at(sysid, (x, 0.0, 10.0)), sysid, now=1.0)
+    s.expire(1.9)
+    assert not s.admitted(1) and not s.links(1.9).any()  # on probation: no link at all
+    s.expire(2.0)
+    assert s.admitted(1) and s.admitted(2) and not s.admitted(9)
+    links = s.links(2.0)
+    assert links[slot(1), slot(2)] and not links[slot(9)].any() and not links[:, slot(9)].any()
+    assert s.node(9).live and not s.node(9).admitted
+    # silent past the timeout, then back: a new stay, a new probation
+    for t in (3.0, 4.0, 5.0, 6.0):
+        s.observe_position(at(2, (300.0, 0.0, 10.0)), 2, now=t)
+        s.observe_telemetry(2, 2, now=t)
+    s.expire(6.5)
+    assert not s.node(1).live and not s.admitted(1)
+    s.observe_position(at(1, (0.0, 0.0, 10.0)), 1, now=7.0)
+    s.observe_telemetry(1, 1, now=7.0)
+    s.observe_position(at(1, (0.0, 0.0, 10.0)), 1, now=8.0)
+    s.expire(8.9)
+    assert not s.admitted(1)
+    s.expire(9.0)
+    assert s.admitted(1)
+
+
+def test_a_sysid_outside_the_configured_swarm_never_joins():
+    s = NodeTable(uavs={1, 2})
+    s.observe_position(at(1, (0.0, 0.0, 10.0)), 1, now=0.0)
+    s.observe_position(at(200, (100.0, 0.0, 10.0)), 200, now=0.0)
+    assert s.drops["not_configured"] == 1 and not s.known(200)
+    assert s.live_sysids(0.0) == [1] and s.configured(2) and not s.configured(200)
+    with pytest.raises(ValueError, match="not a UAV sysid"):
+        NodeTable(uavs={0, 1})

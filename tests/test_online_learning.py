@@ -167,3 +167,30 @@ def test_traces_carry_a_measured_delay_back_in_fewer_packets_than_one_step_sarsa
         one_step, traced = credit_packets(0.0, hops), credit_packets(0.9, hops)
         assert traced < one_step < 100_000
     assert credit_packets(0.9, 8) * 3 < credit_packets(0.0, 8)  # the longer the path, the more
+
+
+def test_a_learned_entry_no_report_refreshes_returns_to_the_prior():
+    delay = line(3)
+    learner = primed(delay, 3, OnlineParams(lam=0.0, forget_s=5.0))
+    prior = learner.q[3].copy()
+    learner.observe(2, 3, 3, 10e-3, next_hop=None, now=100.0)
+    learner.observe(1, 2, 3, 10e-3, next_hop=3, now=103.0)
+    assert learner.q[3][2, 3] < prior[2, 3]
+    assert not learner.expire(104.9)
+    assert learner.expire(105.1)  # 2 -> 3: 5.1 s without a report; 1 -> 2 is younger
+    assert not learner.visited[3][2, 3] and learner.visited[3][1, 2]
+    learner.adopt(3, learner.route(delay, 0, 3).q)  # the next recompute primes it again
+    assert learner.q[3][2, 3] == pytest.approx(prior[2, 3])
+    assert learner.forget_sender(1) and not learner.visited[3].any()
+    assert learner.counters["online_forgotten"] == 2
+
+
+def test_a_reporters_weight_scales_a_step_that_makes_a_hop_cheaper():
+    delay = line(3)
+    before = -0.1  # primed at 1 ms a hop
+    for delay_s, share in ((0.2e-3, 0.5), (10e-3, 1.0)):  # a pull-in is halved, not a push
+        full = primed(delay, 3, OnlineParams(alpha=0.1, lam=0.0))
+        half = primed(delay, 3, OnlineParams(alpha=0.1, lam=0.0))
+        full.observe(2, 3, 3, delay_s, next_hop=None)
+        half.observe(2, 3, 3, delay_s, next_hop=None, weight=0.5)
+        assert half.q[3][2, 3] - before == pytest.approx(share * (full.q[3][2, 3] - before))

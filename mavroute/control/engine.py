@@ -30,7 +30,7 @@ from collections.abc import Callable, Hashable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from ..argtypes import Number, flow_spec, http_address, origin_spec, output_file
+from ..argtypes import Number, flow_spec, http_address, origin_spec, output_file, sysid_set
 from ..geo import LocalFrame
 from ..link.codec import Codec, load_signing_key
 from ..link.events import Heartbeat, RouteUpdate
@@ -70,6 +70,8 @@ WALL_STEP_S = 1.0
 follow the wall clock (a step of the wall clock is larger)."""
 MAX_DATAGRAM_BYTES = 1472
 """Largest datagram sent: an Ethernet MTU's UDP payload, so none is fragmented on the way."""
+SERVE_PROBATION_S = 2.0
+"""``serve --probation``'s default: seconds of fixes and telemetry before a UAV may relay."""
 HEARTBEAT_S = 1.0
 """Period of the service's HEARTBEAT (1 Hz, docs/PROTOCOL.md)."""
 MAV_TYPE_ONBOARD_CONTROLLER = 18
@@ -130,6 +132,17 @@ class ServiceConfig:
         help="drop a fix that jumps faster than this from the UAV's last one (counted "
              "too_fast)")
     """None (in code) turns the check off."""
+    uavs: frozenset[int] | None = setting(
+        None, flag="--uavs", check=sysid_set, convert=frozenset, metavar="LIST", validate=False,
+        help="the swarm's sysids, e.g. 1-20,31: a fix from any other sysid is dropped "
+             "(not_configured) and it never relays (default: any UAV sysid; docs/TRUST.md)")
+    probation_s: float | None = setting(
+        None, flag="--probation", metavar="S", unit="s", check=Number(0, 3600),
+        help="a UAV relays traffic and its ROUTE_HOP_REPORTs count only once it has sent "
+             f"position fixes and telemetry (HEARTBEAT or QUEUE_STATUS) for S seconds in the "
+             f"graph; 0 admits it with its first fix (default {SERVE_PROBATION_S:g} s)")
+    """None: ``serve`` uses :data:`SERVE_PROBATION_S`; a config built in code (tests, the
+    simulator, the replay) admits at once."""
     max_flows: int = same_as(RouterConfig, "max_flows")
     tlog: str | Path | None = setting(None, flag="--tlog", check=output_file,
                                            metavar="FILE", validate=False,
@@ -205,6 +218,8 @@ class ServiceConfig:
                              f"{self.max_flows}")
         if not self.accept_unsigned_telemetry and self.signing_key is None:
             raise ValueError("--require-signed-telemetry needs --signing-key")
+        if self.uavs is not None and self.sysid in self.uavs:
+            raise ValueError(f"--uavs names the service's own sysid {self.sysid}")
         if self.http_allow_hosts and self.http is None:
             raise ValueError("--http-allow-host needs --http")
         self.router_config()  # the router's own checks (--explore needs --learning online)
@@ -297,7 +312,8 @@ class Engine:
         self.nodes = NodeTable(config.network_params(), origin=config.origin,
                                default_queue_packets=config.default_queue,
                                node_timeout_s=config.node_timeout_s, own_sysid=config.sysid,
-                               max_speed_mps=config.max_speed_mps)
+                               max_speed_mps=config.max_speed_mps, uavs=config.uavs,
+                               probation_s=config.probation_s or 0.0)
         router_config = config.router_config()
         if online_params is not None:
             router_config = replace(router_config, online_params=online_params)

@@ -2,44 +2,76 @@
 
 Each report says: UAV i (the sender) forwarded a packet towards ``destination`` through
 ``next_hop`` j, and it took ``delay_us`` from its enqueue at i to its receipt at j, or it was
-lost on the way. :class:`MeasuredDelays` keeps, per directed link (i, j):
+lost on the way. A report is evidence, not truth (docs/TRUST.md): :class:`MeasuredDelays`
+checks it, bounds what one reporter can do with it, and keeps, per directed link (i, j):
 
-- ``delay_s``: an exponentially weighted mean of the measured delays, each new sample weighted
-  :data:`DEFAULT_WEIGHT` (``mean <- (1 - w) mean + w sample``; the first sample is the mean);
-- ``loss``: the same mean over 0/1 of ``lost`` (a lost hop brings no delay sample);
+- ``delay_s``: the median of the last :data:`DEFAULT_WINDOW` delay samples (a robust
+  estimate: a few outlying samples cannot move it);
+- ``loss``: an exponentially weighted mean of ``lost`` (weight :data:`DEFAULT_WEIGHT`);
 - ``samples``, ``lost``: counts; ``last_s``: when the last report arrived (the caller's clock).
 
-A link is *fresh* while it has at least :data:`DEFAULT_MIN_SAMPLES` delay samples and its last
-report is younger than :data:`DEFAULT_MAX_AGE_S`. :meth:`MeasuredDelays.costs` gives the fresh
-estimates to the recompute job, which prices the model's delay matrix with them
-(:meth:`MeasuredCosts.apply`):
+What is refused, and counted in :attr:`MeasuredDelays.drops` (:data:`DROP_REASONS`):
 
-1. a fresh link costs its measured mean;
-2. the other links of a UAV with fresh links cost eq. (5) with that UAV's *measured* queue:
+- reports from a sysid that is not an admitted UAV in the graph (not configured, no fix, on
+  probation: :mod:`mavroute.control.nodes`), about a hop the model does not have, or with
+  impossible fields;
+- more than :data:`DEFAULT_RATE_HZ` reports a second from one reporter (a token bucket of
+  :data:`DEFAULT_BURST` reports): ``hop_rate_limited``;
+- a delay below what physics allows, the propagation plus one packet's transmission at the
+  link's rate on the two fixes (:func:`physics_floor_s`, less :data:`FLOOR_TOLERANCE`):
+  ``hop_below_physics``.
+
+What is bounded: a delay far above any queue the sender reported, more than the transmission
+of :data:`QUEUE_FACTOR` times its highest recent QUEUE_STATUS (or the default queue) plus
+:data:`QUEUE_SLACK_PACKETS` packets (:func:`queue_ceiling_s`), is recorded at that ceiling
+and counted in :attr:`MeasuredDelays.bounded` (``hop_above_queue``). A UAV whose hops are
+slower than it says keeps the traffic off it (its QUEUE_STATUS may be what is wrong), but no
+report can make a hop cost more than its ceiling.
+
+Each reporter has a *weight* in [0, 1]: 1 less twice the exponentially weighted fraction of
+its reports that were implausible (below physics, above its queue), so a reporter whose
+reports keep disagreeing with physics and with its own telemetry loses weight, and at half of
+them implausible its reports no longer make any link cheaper. The weight, with the reason, is in
+:meth:`MeasuredDelays.trust_view` (``/api/state``'s ``trust``) and in the log when it changes.
+
+A link is *fresh* while it has at least :data:`DEFAULT_MIN_SAMPLES` reports, the last younger
+than :data:`DEFAULT_MAX_AGE_S`; a link no report refreshes falls back to the model's prior.
+:meth:`MeasuredDelays.costs` gives the fresh estimates to the recompute job, which prices
+the model's delay matrix with them (:meth:`MeasuredCosts.apply`). A measurement below the
+model's T_ij (one that pulls traffic in) moves the cost by the reporter's weight w
+(``T <- T + w (measured - T)``); one above it (bounded by the ceiling) moves it whole:
+
+1. a fresh link with delay samples costs its estimate;
+2. the other links of a UAV with fresh delays cost eq. (5) with that UAV's *measured* queue:
    eta solved from each fresh link's T = d/c + eta l_p / R (the packet's own transmission
    included, as it is in the measurement), averaged over the UAV's fresh links weighted by
    their sample counts; the queue is the sender's, so it prices every link out of it;
-3. every other link keeps the model's T_ij (its QUEUE_STATUS, or the default queue).
+3. every other link keeps the model's T_ij (its QUEUE_STATUS, or the default queue);
+4. loss enters the cost: a fresh link with loss p costs T / (1 - p) (the expected delay with
+   retransmissions), p capped at :data:`MAX_LOSS`; a link with only lost reports is the
+   model's T so priced.
 
-So a UAV whose QUEUE_STATUS says one thing while its measured hops say another is costed by
-what was measured. A link the model says is down (out of range, a silent or attacked UAV)
-stays down: measurements never add a link.
+A link the model says is down (out of range, a silent, attacked or unadmitted UAV) stays
+down: measurements never add a link.
 
 :attr:`MeasuredDelays.version` grows when the costs moved enough to be worth a drift check: a
-link became fresh or stale, or its mean moved by more than :data:`DEFAULT_CHANGE_RATIO` from its
-value at the last bump. The router adds it to the node table's cost version, so the drift check
-of :mod:`mavroute.control.schedule` re-prices the pushed paths (and re-learns them when one
+link became fresh or stale, its estimate or loss factor moved by more than
+:data:`DEFAULT_CHANGE_RATIO` from its value at the last bump, or a reporter's weight changed.
+The router adds it to the node table's cost version, so the drift check of
+:mod:`mavroute.control.schedule` re-prices the pushed paths (and re-learns them when one
 drifted past its threshold).
 
-Bad reports are dropped and counted in :attr:`MeasuredDelays.drops` (:data:`DROP_REASONS`),
-never raised. Memory is bounded: one entry per directed link the model has, at most 254 x 253.
+Bad reports are dropped and counted, never raised. Memory is bounded: one entry per directed
+link the model has and one per reporter, at most 254 x 253 and 254.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
-from collections import Counter
-from dataclasses import dataclass
+from collections import Counter, deque
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -48,28 +80,81 @@ from ..delay import BITS_PER_BYTE
 from ..ids import SLOT_IDS, is_uav_sysid, slot
 from ..topology import linked
 
+logger = logging.getLogger(__name__)
+
 DEFAULT_WEIGHT = 0.2
-"""Weight of a new sample in the exponentially weighted mean (about the last 5 samples)."""
+"""Weight of a new report in the loss mean (about the last 5 reports)."""
+DEFAULT_WINDOW = 9
+"""Delay samples whose median is a link's estimate."""
 DEFAULT_MIN_SAMPLES = 3
-"""Delay samples a link needs before its mean replaces the model's cost."""
+"""Reports a link needs before its estimate replaces the model's cost."""
 DEFAULT_MAX_AGE_S = 5.0
 """A link whose last report is older than this is stale: the model prices it again."""
 DEFAULT_CHANGE_RATIO = 0.25
-"""A link's mean must move this much (relative) from its last published value to bump the
+"""A link's estimate must move this much (relative) from its last published value to bump the
 version (smaller moves are noise the drift check need not see)."""
+DEFAULT_RATE_HZ = 200.0
+"""Reports a second one reporter may send (more are ``hop_rate_limited``)."""
+DEFAULT_BURST = 200
+"""Reports one reporter may send at once (the token bucket's depth)."""
 MAX_HOP_DELAY_S = 10.0
 """A reported hop delay above this is absurd (a packet that waited this long is not a
 measurement of the route): dropped as ``hop_absurd_delay``."""
 MAX_REPORT_SKEW_S = 300.0
 """A report whose time_usec is further than this from the service's wall clock is dropped as
 ``hop_time_off`` (time_usec 0 means "not given" and is accepted)."""
-DROP_REASONS = ("hop_unknown_uav", "hop_destroyed", "hop_not_neighbour", "hop_bad_destination",
-                "hop_bad_lost", "hop_absurd_delay", "hop_time_off")
+FLOOR_TOLERANCE = 0.1
+"""A delay may fall this fraction below :func:`physics_floor_s` (fixes are a few metres off,
+and delays are whole microseconds)."""
+QUEUE_FACTOR = 4.0
+"""A delay is above the sender's queue when it exceeds the transmission of this many times its
+highest recent queue ..."""
+QUEUE_SLACK_PACKETS = 32.0
+"""... plus this many packets (queues move between two QUEUE_STATUS)."""
+MAX_LOSS = 0.99
+"""Highest loss priced: a link lost every time costs 100 times its delay."""
+TRUST_WEIGHT = 0.1
+"""Weight of a new report in a reporter's fraction of implausible reports."""
+DISTRUST_AT = 0.5
+"""A reporter with this fraction of its reports implausible has weight 0."""
+IMPLAUSIBLE = ("hop_below_physics", "hop_above_queue")
+"""The refusals that cost a reporter weight: its report contradicts physics or its own
+telemetry."""
+DROP_REASONS = ("hop_unknown_uav", "hop_not_admitted", "hop_destroyed", "hop_not_neighbour",
+                "hop_bad_destination", "hop_bad_lost", "hop_absurd_delay", "hop_time_off",
+                "hop_rate_limited", "hop_below_physics")
 """Why a ROUTE_HOP_REPORT is dropped (keys of :attr:`MeasuredDelays.drops`):
-the sender is not a live UAV with a fix; the sender or the next hop is attacked; the next
-hop is not a UAV linked to the sender in the model; the destination is not a UAV or is the
-sender; ``lost`` is neither 0 nor 1; the delay is above :data:`MAX_HOP_DELAY_S`; the stamp
-is too far from the wall clock."""
+the sender is not a live UAV with a fix; it is on probation (not admitted); the sender or
+the next hop is attacked; the next hop is not an admitted UAV linked to the sender in the
+model; the destination is not a UAV or is the sender; ``lost`` is neither 0 nor 1; the delay
+is above :data:`MAX_HOP_DELAY_S`; the stamp is too far from the wall clock; the reporter sent
+too many; the delay is below physics. (``hop_above_queue`` is a bound, not a drop.)"""
+_EXPLAINED = {"hop_below_physics": "delays below propagation plus one packet's transmission "
+                                    "(refused)",
+              "hop_above_queue": "delays far above any queue it reported (bounded)"}
+
+
+def physics_floor_s(distance_m: float, params) -> float:
+    """The least delay of a hop over ``distance_m``: propagation plus the transmission of one
+    packet at the link's rate (eq. (5) with an empty queue but the packet itself).
+
+    Examples
+    --------
+    >>> from mavroute.topology import NetworkParams
+    >>> round(physics_floor_s(300.0, NetworkParams()) * 1e6, 1)   # microseconds
+    62.2
+    """
+    rate = float(shannon_rate_bps(max(distance_m, 1e-9), params.channel))
+    return distance_m / SPEED_OF_LIGHT_M_S + params.packet_bytes * BITS_PER_BYTE / rate
+
+
+def queue_ceiling_s(distance_m: float, queue_packets: float, params) -> float:
+    """The most a hop over ``distance_m`` can take from a sender whose highest recent queue
+    is ``queue_packets``: :data:`QUEUE_FACTOR` times it plus :data:`QUEUE_SLACK_PACKETS`
+    packets ahead, then the packet itself."""
+    rate = float(shannon_rate_bps(max(distance_m, 1e-9), params.channel))
+    ahead = QUEUE_FACTOR * queue_packets + QUEUE_SLACK_PACKETS
+    return distance_m / SPEED_OF_LIGHT_M_S + (ahead + 1) * params.packet_bytes * BITS_PER_BYTE / rate
 
 
 @dataclass(slots=True)
@@ -77,7 +162,7 @@ class LinkEstimate:
     """The measurements of one directed link (i -> j)."""
 
     delay_s: float = math.nan
-    """Exponentially weighted mean of the measured delays (nan before the first)."""
+    """Median of the last ``window`` delay samples (nan before the first)."""
     loss: float = 0.0
     """Exponentially weighted mean of ``lost``."""
     samples: int = 0
@@ -87,27 +172,65 @@ class LinkEstimate:
     last_s: float = -math.inf
     """When the last report of this link arrived."""
     published_s: float = math.nan
-    """The mean at the last version bump (nan: not fresh then)."""
+    """The estimate at the last version bump (nan: not fresh then)."""
+    published_loss: float = 1.0
+    """The loss factor 1 / (1 - loss) at the last version bump."""
+    recent: deque = field(default_factory=deque)
+    """The last delay samples, oldest first."""
+
+    @property
+    def reports(self) -> int:
+        return self.samples + self.lost
+
+
+@dataclass(slots=True)
+class Reporter:
+    """What one reporting UAV has earned: its rate budget and its weight."""
+
+    tokens: float
+    refill_s: float
+    implausible: float = 0.0
+    """Exponentially weighted fraction of its reports that were implausible."""
+    weight: float = 1.0
+    reports: int = 0
+    flagged: Counter = field(default_factory=Counter)
+    """Its implausible reports by reason (:data:`IMPLAUSIBLE`)."""
+
+
+def loss_factor(loss):
+    """1 / (1 - p), p capped at :data:`MAX_LOSS`: the expected transmissions of a packet."""
+    return 1.0 / (1.0 - np.minimum(loss, MAX_LOSS))
 
 
 @dataclass(frozen=True)
 class MeasuredCosts:
     """The fresh estimates, copied out for a recompute job (thread-safe, immutable).
 
-    ``senders``, ``receivers``: slot indices of the fresh links; ``delay_s`` their means;
-    ``samples`` their sample counts.
+    ``senders``, ``receivers``: slot indices of the fresh links; ``delay_s`` their estimates
+    (nan: only lost reports); ``samples`` their delay sample counts; ``loss`` their loss
+    means; ``weight`` their reporter's weight.
     """
 
     senders: np.ndarray
     receivers: np.ndarray
     delay_s: np.ndarray
     samples: np.ndarray
+    loss: np.ndarray = None
+    weight: np.ndarray = None
+
+    def __post_init__(self):
+        n = len(self.delay_s)
+        if self.loss is None:
+            object.__setattr__(self, "loss", np.zeros(n))
+        if self.weight is None:
+            object.__setattr__(self, "weight", np.ones(n))
 
     def __len__(self) -> int:
         return len(self.delay_s)
 
     def measured_eta(self, distance_m: np.ndarray, params) -> dict[int, float]:
-        """Each measured sender's queue eta, solved from eq. (5) on its fresh links.
+        """Each measured sender's queue eta, solved from eq. (5) on its fresh links with delay
+        samples (the others are skipped).
 
         ``distance_m`` is d_ij of each fresh link (same order). The eta of a link is
         ``max(0, T - d/c) R / (8 l_p)``; a sender's is the sample-weighted mean of its links'.
@@ -118,8 +241,9 @@ class MeasuredCosts:
         out: dict[int, float] = {}
         weight: dict[int, float] = {}
         for i, e, w in zip(self.senders.tolist(), eta.tolist(), self.samples.tolist()):
-            out[i] = out.get(i, 0.0) + e * w
-            weight[i] = weight.get(i, 0.0) + w
+            if w > 0 and math.isfinite(e):
+                out[i] = out.get(i, 0.0) + e * w
+                weight[i] = weight.get(i, 0.0) + w
         return {i: out[i] / weight[i] for i in out}
 
     def apply(self, delay_s: np.ndarray, inputs) -> np.ndarray:
@@ -127,8 +251,9 @@ class MeasuredCosts:
 
         ``inputs`` is the job's :class:`~mavroute.control.nodes.DelayInputs` (its geometry
         gives d_ij and R_ij). Only finite entries change: a link the model has not stays
-        absent. Returns ``delay_s``.
-
+        absent. A priced entry below the model's value moves towards it by its reporter's
+        weight, one above it moves whole; the loss factor is scaled by the weight.
+        Returns ``delay_s``.
         """
         if not len(self):
             return delay_s
@@ -139,20 +264,32 @@ class MeasuredCosts:
         if not keep:
             return delay_s
         senders, receivers = self.senders[keep], self.receivers[keep]
+        weight = self.weight[keep]
+        model = delay_s.copy() if len(keep) else delay_s
         pi = np.array([where[i] for i in senders.tolist()])
         pj = np.array([where[j] for j in receivers.tolist()])
         sub = MeasuredCosts(senders, receivers, self.delay_s[keep], self.samples[keep])
         eta = sub.measured_eta(geometry.distance_m[pi, pj], inputs.params)
+        sender_weight = {int(i): float(w) for i, w in zip(senders.tolist(), weight.tolist())}
         params = inputs.params
         for i, eta_i in eta.items():
             p = where[i]
-            row = delay_s[i, geometry.slots]
-            linked = np.isfinite(row)
-            d = np.where(linked, geometry.distance_m[p], 1.0)
+            has_link = np.isfinite(model[i, geometry.slots])
+            row = np.where(has_link, model[i, geometry.slots], 0.0)
+            d = np.where(has_link, geometry.distance_m[p], 1.0)
             rate = shannon_rate_bps(np.maximum(d, 1e-9), params.channel)
             priced = d / SPEED_OF_LIGHT_M_S + eta_i * params.packet_bytes * BITS_PER_BYTE / rate
-            delay_s[i, geometry.slots] = np.where(linked, priced, np.inf)
-        delay_s[senders, receivers] = sub.delay_s
+            w = np.where(priced < row, sender_weight[i], 1.0)  # only a pull-in is weighted
+            delay_s[i, geometry.slots] = np.where(has_link, row + w * (priced - row), np.inf)
+        measured = self.delay_s[keep]
+        prior = model[senders, receivers]
+        has_delay = np.isfinite(measured)
+        measured = np.where(has_delay, measured, 0)
+        pull = np.where(measured < prior, weight, 1.0)
+        value = np.where(has_delay, prior + pull * (measured - prior),
+                         delay_s[senders, receivers])
+        factor = 1.0 + weight * (loss_factor(self.loss[keep]) - 1.0)
+        delay_s[senders, receivers] = value * factor
         return delay_s
 
 
@@ -169,48 +306,73 @@ class Accepted:
     destination: int
     delay_s: float
     lost: bool
+    weight: float = 1.0
+    """The reporter's weight when it was accepted."""
+    bounded: bool = False
+    """The delay was above the sender's queue ceiling and is that ceiling."""
 
 
 class MeasuredDelays:
-    """Per-link estimates from ROUTE_HOP_REPORT, with counted drops. Sans-IO.
+    """Per-link estimates from ROUTE_HOP_REPORT, with counted drops and reporter weights.
+
+    Sans-IO.
 
     Parameters
     ----------
     weight : float
-        Weight of a new sample in the means, in (0, 1].
+        Weight of a new report in the loss mean, in (0, 1].
     min_samples : int
-        Delay samples before a link is used.
+        Reports before a link is used.
     max_age_s : float
         A link with no report for longer is stale.
     change_ratio : float
-        Relative move of a mean that bumps :attr:`version`.
+        Relative move of an estimate that bumps :attr:`version`.
+    window : int
+        Delay samples whose median is the estimate.
+    rate_hz, burst : float, int
+        Each reporter's token bucket.
 
     Examples
     --------
-    >>> m = MeasuredDelays(weight=0.5, min_samples=1)
+    >>> m = MeasuredDelays(min_samples=1)
     >>> m.record(0, 1, 0.002, False, now=0.0)
     >>> m.record(0, 1, 0.004, False, now=1.0)
+    >>> m.record(0, 1, 0.900, False, now=1.0)   # an outlier moves the median one sample only
     >>> e = m.estimate(0, 1)
     >>> e.delay_s, e.samples, m.fresh(0, 1, now=2.0), m.fresh(0, 1, now=10.0)
-    (0.003, 2, True, False)
+    (0.004, 3, True, False)
     """
 
     def __init__(self, weight: float = DEFAULT_WEIGHT, min_samples: int = DEFAULT_MIN_SAMPLES,
                  max_age_s: float = DEFAULT_MAX_AGE_S,
-                 change_ratio: float = DEFAULT_CHANGE_RATIO):
+                 change_ratio: float = DEFAULT_CHANGE_RATIO, window: int = DEFAULT_WINDOW,
+                 rate_hz: float = DEFAULT_RATE_HZ, burst: int = DEFAULT_BURST):
         if not 0 < weight <= 1:
             raise ValueError(f"weight must be in (0, 1], got {weight}")
-        if min_samples < 1 or not max_age_s > 0 or not change_ratio >= 0:
-            raise ValueError("min_samples must be >= 1, max_age_s > 0 and change_ratio >= 0")
+        if min_samples < 1 or not max_age_s > 0 or not change_ratio >= 0 or window < 1:
+            raise ValueError("min_samples and window must be >= 1, max_age_s > 0 and "
+                             "change_ratio >= 0")
+        if not rate_hz > 0 or burst < 1:
+            raise ValueError(f"rate_hz must be > 0 and burst >= 1, got {rate_hz} and {burst}")
         self.weight = float(weight)
         self.min_samples = int(min_samples)
         self.max_age_s = float(max_age_s)
         self.change_ratio = float(change_ratio)
+        self.window = int(window)
+        self.rate_hz = float(rate_hz)
+        self.burst = int(burst)
         self.links: dict[tuple[int, int], LinkEstimate] = {}
         """(sender slot, receiver slot) -> its estimate."""
+        self.reporters: dict[int, Reporter] = {}
+        """Reporting sysid -> its rate budget and weight."""
         self.drops: Counter[str] = Counter()
+        self.bounded: Counter[str] = Counter()
+        """Reports recorded at a bound, by reason (``hop_above_queue``)."""
         self.accepted = 0
         self.version = 0
+        self.loss_version = 0
+        """Grows when a published loss factor moved (a subset of :attr:`version`'s bumps):
+        what the online learner cannot learn from delays (its prior prices it)."""
         self._next_stale_s = math.inf
 
     # --- input -------------------------------------------------------------------------
@@ -219,7 +381,8 @@ class MeasuredDelays:
         """The report in slot indices, or the reason it is dropped (see :data:`DROP_REASONS`).
 
         ``nodes`` is the :class:`~mavroute.control.nodes.NodeTable`; ``wall_s`` the wall
-        clock (None: the stamp is not checked).
+        clock (None: the stamp is not checked). Pure: the rate limit and the weights are
+        :meth:`observe`'s.
         """
         sender, hop, dest = report.sysid, report.next_hop, report.destination
         own = nodes.own_sysid
@@ -228,6 +391,8 @@ class MeasuredDelays:
         view = nodes.node(sender)
         if not view.live or view.position_m is None:
             return "hop_unknown_uav"
+        if not view.admitted:
+            return "hop_not_admitted"
         if not is_uav_sysid(dest, own) or dest == sender:
             return "hop_bad_destination"
         if not is_uav_sysid(hop, own) or hop == sender:
@@ -236,9 +401,11 @@ class MeasuredDelays:
             return "hop_destroyed"
         # the link rule on the two fixes (O(1): a report must not rebuild the geometry)
         far = nodes.node(hop) if nodes.known(hop) else None
-        if far is None or not far.live or far.position_m is None:
+        if far is None or not far.live or far.position_m is None or not far.admitted:
             return "hop_not_neighbour"
-        if not linked(math.dist(view.position_m, far.position_m), nodes.params):
+        params = nodes.params
+        distance_m = math.dist(view.position_m, far.position_m)
+        if not linked(distance_m, params):
             return "hop_not_neighbour"
         if report.lost not in (0, 1):
             return "hop_bad_lost"
@@ -248,39 +415,115 @@ class MeasuredDelays:
         if wall_s is not None and report.time_usec and \
                 abs(report.time_usec / 1e6 - wall_s) > MAX_REPORT_SKEW_S:
             return "hop_time_off"
+        if not report.lost:
+            if delay_s < (1 - FLOOR_TOLERANCE) * physics_floor_s(distance_m, params):
+                return "hop_below_physics"
+            peak = max(nodes.queue_peak(sender, now), nodes.default_queue_packets)
+            ceiling_s = queue_ceiling_s(distance_m, peak, params)
+            if delay_s > ceiling_s:
+                return Accepted(slot(sender), slot(hop), slot(dest), ceiling_s, False,
+                                bounded=True)
         return Accepted(slot(sender), slot(hop), slot(dest), delay_s, bool(report.lost))
 
     def observe(self, report, nodes, now: float, wall_s: float | None = None
                 ) -> Accepted | None:
-        """Check ``report`` and record it; the accepted report, or None (counted drop)."""
+        """Check ``report``, charge its reporter, and record it; the accepted report (with
+        its reporter's weight; a delay above the queue ceiling at that ceiling, counted in
+        :attr:`bounded`), or None (a counted drop)."""
         checked = self.check(report, nodes, now, wall_s)
-        if isinstance(checked, str):
+        if checked in ("hop_unknown_uav", "hop_not_admitted"):
             self.drops[checked] += 1
             return None
+        reporter = self._reporter(report.sysid, now)
+        if reporter.tokens < 1:
+            self.drops["hop_rate_limited"] += 1
+            return None
+        reporter.tokens -= 1
+        if isinstance(checked, str):
+            self.drops[checked] += 1
+            if checked in IMPLAUSIBLE:
+                reporter.flagged[checked] += 1
+                self._judge(report.sysid, reporter, True, now)
+            return None
+        if checked.bounded:
+            self.bounded["hop_above_queue"] += 1
+            reporter.flagged["hop_above_queue"] += 1
+        self._judge(report.sysid, reporter, checked.bounded, now)
         self.record(checked.sender, checked.next_hop, checked.delay_s, checked.lost, now)
+        if reporter.weight != 1.0:
+            checked = dataclasses.replace(checked, weight=reporter.weight)
         return checked
+
+    def _reporter(self, sysid: int, now: float) -> Reporter:
+        """``sysid``'s budget, refilled to ``now``."""
+        r = self.reporters.get(sysid)
+        if r is None:
+            r = self.reporters[sysid] = Reporter(float(self.burst), now)
+        elif now > r.refill_s:
+            r.tokens = min(float(self.burst), r.tokens + (now - r.refill_s) * self.rate_hz)
+            r.refill_s = now
+        return r
+
+    def _judge(self, sysid: int, r: Reporter, implausible: bool, now: float) -> None:
+        """One more report of ``sysid``: its weight follows its fraction of implausible ones
+        (a change of a tenth or more, or to 0 or 1, bumps the version and is logged)."""
+        r.reports += 1
+        r.implausible = (1 - TRUST_WEIGHT) * r.implausible + TRUST_WEIGHT * implausible
+        weight = max(0.0, 1.0 - r.implausible / DISTRUST_AT)
+        if weight > 0.98:
+            weight = 1.0  # the fraction only tends to 0: call it whole again
+        if abs(weight - r.weight) >= 0.1 or (weight != r.weight and weight in (0.0, 1.0)):
+            level = logging.INFO if weight == 1.0 else logging.WARNING
+            if weight == 1.0:
+                logger.log(level, "uav %d regains full weight as a reporter", sysid)
+            else:
+                logger.log(level, "uav %d %s weight %.1f as a reporter: %s", sysid,
+                           "loses" if weight < r.weight else "regains", weight,
+                           self._reason(r))
+            r.weight = weight
+            self.version += 1
+
+    @staticmethod
+    def _reason(r: Reporter) -> str:
+        """Why a reporter lost weight, in words."""
+        if not r.flagged:
+            return "its recent reports are plausible"
+        reason, count = r.flagged.most_common(1)[0]
+        total = sum(r.flagged.values())
+        return (f"{total} of its {r.reports} reports implausible, {count} for "
+                f"{_EXPLAINED[reason]} ({reason})")
 
     def record(self, i: int, j: int, delay_s: float, lost: bool, now: float) -> None:
         """One measurement of link (i, j) (slot indices) at ``now``, already checked."""
         est = self.links.get((i, j))
         if est is None:
-            est = self.links[(i, j)] = LinkEstimate()
+            est = self.links[(i, j)] = LinkEstimate(recent=deque(maxlen=self.window))
         w = self.weight
         self.accepted += 1
         est.last_s = now
-        est.loss = float(lost) if est.samples + est.lost == 0 else \
-            (1 - w) * est.loss + w * float(lost)
+        est.loss = float(lost) if est.reports == 0 else (1 - w) * est.loss + w * float(lost)
         if lost:
             est.lost += 1
         else:
-            est.delay_s = delay_s if est.samples == 0 else (1 - w) * est.delay_s + w * delay_s
+            est.recent.append(delay_s)
+            est.delay_s = float(np.median(est.recent)) if len(est.recent) > 2 else \
+                float(sum(est.recent) / len(est.recent))
             est.samples += 1
         self._next_stale_s = min(self._next_stale_s, now + self.max_age_s)
-        fresh = est.samples >= self.min_samples
-        published = est.published_s
-        if fresh and (math.isnan(published) or
-                      abs(est.delay_s - published) > self.change_ratio * published):
-            est.published_s = est.delay_s
+        if est.reports < self.min_samples:
+            return
+        factor = float(loss_factor(est.loss))
+        published, published_loss = est.published_s, est.published_loss
+        moved = math.isnan(published) or abs(factor - published_loss) > \
+            self.change_ratio * published_loss
+        if not moved and not math.isnan(est.delay_s):
+            moved = published == 0.0 or math.isinf(published) or \
+                abs(est.delay_s - published) > self.change_ratio * published
+        if moved:
+            est.published_s = est.delay_s if not math.isnan(est.delay_s) else math.inf
+            if factor != published_loss:
+                self.loss_version += 1
+            est.published_loss = factor
             self.version += 1
 
     def expire(self, now: float) -> None:
@@ -293,7 +536,10 @@ class MeasuredDelays:
         for est in self.links.values():
             if est.last_s < horizon:
                 if not math.isnan(est.published_s):
+                    if est.published_loss != 1.0:
+                        self.loss_version += 1
                     est.published_s = math.nan
+                    est.published_loss = 1.0
                     self.version += 1
             else:
                 nxt = min(nxt, est.last_s + self.max_age_s)
@@ -311,29 +557,50 @@ class MeasuredDelays:
             if not math.isnan(self.links.pop(k).published_s):
                 self.version += 1
 
+    def learning_delay_s(self, hop: Accepted) -> float | None:
+        """What the online learner learns from an accepted report: its delay (for a lost
+        packet, the link's estimate; None when it has none) times the link's loss factor
+        1 / (1 - p), so that loss enters the learned cost as it enters the model's."""
+        est = self.links.get((hop.sender, hop.next_hop))
+        if est is None:
+            return None if hop.lost else hop.delay_s
+        delay_s = est.delay_s if hop.lost else hop.delay_s
+        if math.isnan(delay_s):
+            return None
+        return delay_s * float(loss_factor(est.loss))
+
     # --- views -------------------------------------------------------------------------
 
     def estimate(self, i: int, j: int) -> LinkEstimate | None:
         """The estimate of link (i, j) (slot indices), or None."""
         return self.links.get((i, j))
 
+    def reporter_weight(self, sysid: int) -> float:
+        """The weight of ``sysid``'s reports (1 for a UAV that never reported)."""
+        r = self.reporters.get(sysid)
+        return 1.0 if r is None else r.weight
+
     def fresh(self, i: int, j: int, now: float) -> bool:
-        """True when link (i, j) has enough samples, the last within ``max_age_s``."""
+        """True when link (i, j) has enough reports, the last within ``max_age_s``."""
         est = self.links.get((i, j))
         return est is not None and self._fresh(est, now)
 
     def _fresh(self, est: LinkEstimate, now: float) -> bool:
-        return est.samples >= self.min_samples and now - est.last_s <= self.max_age_s
+        return est.reports >= self.min_samples and now - est.last_s <= self.max_age_s
 
     def costs(self, now: float) -> MeasuredCosts:
-        """The fresh estimates at ``now``, copied for a recompute job."""
-        rows = [(i, j, e.delay_s, e.samples) for (i, j), e in self.links.items()
-                if self._fresh(e, now)]
+        """The fresh estimates at ``now`` with their reporter's weight, for a job."""
+        rows = []
+        for (i, j), e in self.links.items():
+            if self._fresh(e, now):
+                rows.append((i, j, e.delay_s, e.samples, e.loss,
+                             self.reporter_weight(SLOT_IDS[i])))
         if not rows:
             return NO_COSTS
-        i, j, d, n = zip(*rows)
+        i, j, d, n, loss, w = zip(*rows)
         return MeasuredCosts(np.array(i, dtype=np.intp), np.array(j, dtype=np.intp),
-                             np.array(d, dtype=float), np.array(n, dtype=np.int64))
+                             np.array(d, dtype=float), np.array(n, dtype=np.int64),
+                             np.array(loss, dtype=float), np.array(w, dtype=float))
 
     def view(self, now: float) -> list[dict]:
         """Every estimate as JSON-able rows (sysids), for ``/api/state``."""
@@ -342,5 +609,14 @@ class MeasuredDelays:
             out.append({"from": SLOT_IDS[i], "to": SLOT_IDS[j],
                         "delay_s": None if math.isnan(e.delay_s) else e.delay_s,
                         "loss": round(e.loss, 6), "samples": e.samples, "lost": e.lost,
-                        "age_s": round(now - e.last_s, 3), "fresh": self._fresh(e, now)})
+                        "age_s": round(now - e.last_s, 3), "fresh": self._fresh(e, now),
+                        "weight": round(self.reporter_weight(SLOT_IDS[i]), 3)})
         return out
+
+    def trust_view(self) -> list[dict]:
+        """Every reporter with an implausible report or a weight below 1, as JSON-able rows:
+        ``uav``, ``weight``, ``reports``, ``implausible`` (reason -> count), ``reason``."""
+        return [{"uav": sysid, "weight": round(r.weight, 3), "reports": r.reports,
+                 "implausible": dict(sorted(r.flagged.items())), "reason": self._reason(r)}
+                for sysid, r in sorted(self.reporters.items())
+                if r.weight < 1.0 or r.flagged]

@@ -16,7 +16,16 @@ Hostile input it refuses, counting each in :attr:`NodeTable.drops` (reasons :dat
   counted (``address_conflict``) and the second address is kept in
   :attr:`NodeTable.address_conflicts` for the status line;
 - traffic other than a position fix from a UAV that has left the graph (``left_graph``): it
-  rejoins only with a fresh fix, so a spoofed HEARTBEAT cannot bring it back.
+  rejoins only with a fresh fix, so a spoofed HEARTBEAT cannot bring it back;
+- a position fix from a sysid outside the configured swarm (``uavs``, ``serve --uavs``):
+  ``not_configured``; such a sysid never becomes a UAV.
+
+Admission (the trust model's first rule). A UAV in the graph is *admitted* once it has been
+in the graph for ``probation_s`` with at least :data:`PROBATION_FIXES` position fixes and some
+other telemetry (a HEARTBEAT or a QUEUE_STATUS) in that stay. Only admitted UAVs have links
+(:meth:`NodeTable.geometry`): a UAV on probation is routed neither through, to nor from, and
+its ROUTE_HOP_REPORTs are refused. Every new stay in the graph (a first fix, a rejoin after a
+timeout) starts a new probation. ``probation_s = 0`` admits a UAV with its first fix.
 
 Memory is bounded by the sysid space: every table is indexed by sysid (at most 256 entries).
 
@@ -62,7 +71,14 @@ SPEED_JITTER_S = 0.5
 reordered on the way can arrive closer together than they were sent."""
 FIX_NOISE_M = 10.0
 """Distance a fix may wander with no time between them (GNSS noise)."""
-DROP_REASONS = ("too_fast", "address_conflict", "left_graph")
+PROBATION_FIXES = 2
+"""Position fixes a UAV must send during its probation (besides other telemetry)."""
+DEFAULT_PROBATION_S = 0.0
+"""The node table's default probation (the library's; ``serve`` sets its own)."""
+QUEUE_PEAK_HOLD_S = 10.0
+"""A reported queue counts towards :meth:`NodeTable.queue_peak` for this long after a lower
+one replaced it."""
+DROP_REASONS = ("too_fast", "address_conflict", "left_graph", "not_configured")
 """Reasons the node table drops an event (keys of :attr:`NodeTable.drops`)."""
 _METRES_PER_DEG = 2 * math.pi * 6_378_137.0 / 360  # WGS84 equator: 111 319.49 m
 
@@ -80,6 +96,8 @@ class NodeView:
     live: bool
     """In the graph: it has a fix and was heard within the node timeout."""
     attacked: bool
+    admitted: bool = True
+    """Past its probation (see the module docstring): it may relay and report hops."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -178,6 +196,11 @@ class NodeTable:
         between them (plus :data:`SPEED_JITTER_S` and :data:`FIX_NOISE_M`) is dropped as
         ``too_fast``. The next fixes are compared with the last accepted one, so a UAV that
         really moved is believed again once enough time has passed. None turns the check off.
+    uavs : set of int or None
+        The configured swarm: fixes from other sysids are dropped (``not_configured``).
+        None accepts any UAV sysid.
+    probation_s : float
+        How long a UAV must send fixes and telemetry before it is admitted (0: at once).
 
     Attributes
     ----------
@@ -205,13 +228,23 @@ class NodeTable:
     def __init__(self, params: NetworkParams = NetworkParams(), origin: LocalFrame | None = None,
                  default_queue_packets: float = DEFAULT_QUEUE_PACKETS,
                  node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S, own_sysid: int = SERVICE_SYSID,
-                 max_speed_mps: float | None = DEFAULT_MAX_SPEED_MPS):
+                 max_speed_mps: float | None = DEFAULT_MAX_SPEED_MPS,
+                 uavs: Iterable[int] | None = None, probation_s: float = DEFAULT_PROBATION_S):
         if not node_timeout_s > 0:
             raise ValueError(f"node_timeout_s must be > 0, got {node_timeout_s}")
         if max_speed_mps is not None and not max_speed_mps > 0:
             raise ValueError(f"max_speed_mps must be > 0, got {max_speed_mps}")
         if default_queue_packets < 0:
             raise ValueError(f"default_queue_packets must be >= 0, got {default_queue_packets}")
+        if not 0 <= probation_s < math.inf:
+            raise ValueError(f"probation_s must be >= 0 and finite, got {probation_s}")
+        self.uavs = None if uavs is None else frozenset(int(s) for s in uavs)
+        if self.uavs is not None:
+            bad = sorted(s for s in self.uavs if not is_uav_sysid(s, own_sysid))
+            if bad:
+                raise ValueError(f"uavs: {bad[0]} is not a UAV sysid (1..{MAX_UAV_SYSID}, "
+                                 f"not the service's {own_sysid})")
+        self.probation_s = float(probation_s)
         self.params = params
         self.origin = origin
         self.default_queue_packets = float(default_queue_packets)
@@ -228,6 +261,12 @@ class NodeTable:
         self._fix_s = [-math.inf] * size  # when the last accepted fix arrived
         self._queue = [self.default_queue_packets] * size
         self._queue_reported = [False] * size
+        self._queue_peak = [(0.0, -math.inf)] * size  # (a higher queue replaced, when)
+        self._stay_s = [math.inf] * size  # when the current stay in the graph began
+        self._stay_fixes = [0] * size  # fixes in the current stay
+        self._stay_telemetry = [False] * size  # a HEARTBEAT or QUEUE_STATUS in the stay
+        self._admitted: set[int] = set()
+        self._admit_s = math.inf  # no UAV on probation can be admitted before this
         self._enu_m = np.zeros((MAX_UAV_SYSID, 3))
         self._stale_enu: set[int] = set()
         self._live: set[int] = set()
@@ -259,7 +298,8 @@ class NodeTable:
         sent one (a notifier, a ground station) is answered at the address it was last heard
         from, with no conflict.
         """
-        if not 1 <= sysid <= MAX_UAV_SYSID or sysid == self.own_sysid:
+        if not 1 <= sysid <= MAX_UAV_SYSID or sysid == self.own_sysid or \
+                (self.uavs is not None and sysid not in self.uavs):
             self.addresses[sysid] = address
             return False
         if self._fix[sysid] is not None:  # a routed UAV
@@ -280,11 +320,51 @@ class NodeTable:
         self._last_seen_s[sysid] = now
         return True
 
+    def observe_telemetry(self, sysid: int, address: Hashable, now: float) -> bool:
+        """HEARTBEAT (or other telemetry): :meth:`observe`, and it counts for the probation."""
+        if not self.observe(sysid, address, now):
+            return False
+        self._stay_telemetry[sysid] = True
+        return True
+
+    def configured(self, sysid: int) -> bool:
+        """True when ``sysid`` may be a UAV of this swarm (``uavs``, or any UAV sysid)."""
+        return is_uav_sysid(sysid, self.own_sysid) and (self.uavs is None or sysid in self.uavs)
+
     def _join(self, sysid: int, now: float) -> None:
-        """``sysid`` (with a fix) enters the graph."""
+        """``sysid`` (with a fix) enters the graph: its probation begins (or it is admitted
+        at once with ``probation_s`` 0)."""
         self._live.add(sysid)
         self._expiry_s = min(self._expiry_s, now + self.node_timeout_s)
+        self._stay_s[sysid] = now
+        self._stay_fixes[sysid] = 0
+        if self.probation_s == 0:
+            self._admitted.add(sysid)
+        else:
+            self._admit_s = min(self._admit_s, now + self.probation_s)
         self._geometry_version += 1
+
+    def admitted(self, sysid: int) -> bool:
+        """True when ``sysid`` is in the graph and past its probation."""
+        return sysid in self._admitted
+
+    def _admit_due(self, now: float) -> None:
+        """Admit the UAVs whose probation ended at ``now`` with enough fixes and telemetry."""
+        if now < self._admit_s:
+            return
+        nxt = math.inf
+        for sysid in self._live - self._admitted:
+            ends_s = self._stay_s[sysid] + self.probation_s
+            if now < ends_s:
+                nxt = min(nxt, ends_s)
+            elif self._stay_fixes[sysid] >= PROBATION_FIXES and self._stay_telemetry[sysid]:
+                self._admitted.add(sysid)
+                self._geometry_version += 1
+                logger.info("uav %d admitted: %d fixes and telemetry in its %.1f s probation",
+                            sysid, self._stay_fixes[sysid], now - self._stay_s[sysid])
+            else:  # still short of fixes or telemetry: checked again on its next message
+                nxt = min(nxt, now + min(self.probation_s, 0.5))
+        self._admit_s = nxt
 
     def _left_graph(self, sysid: int, address: Hashable, silent_s: float, now: float) -> None:
         """Count and report traffic other than a fix from a UAV that has left the graph."""
@@ -323,6 +403,10 @@ class NodeTable:
         sysid = event.sysid
         lat_e7, lon_e7 = event.lat_e7, event.lon_e7
         no_fix = lat_e7 == 0 and lon_e7 == 0
+        if self.uavs is not None and sysid not in self.uavs and \
+                is_uav_sysid(sysid, self.own_sysid):
+            self._not_configured(sysid, address, now)
+            return
         if not self.observe(sysid, address, now, fix=not no_fix):
             return
         if no_fix:
@@ -337,9 +421,18 @@ class NodeTable:
         self._fix_s[sysid] = now
         if sysid not in self._live:
             self._join(sysid, now)
+        self._stay_fixes[sysid] += 1
         if moved:  # the same fix again changes nothing the graph depends on
             self._stale_enu.add(sysid)
             self._geometry_version += 1
+
+    def _not_configured(self, sysid: int, address: Hashable, now: float) -> None:
+        """Count and report a fix from a sysid outside the configured swarm."""
+        self.drops["not_configured"] += 1
+        self._warnings.log(logging.WARNING, ("not configured", sysid), now,
+                           "GLOBAL_POSITION_INT (33) from sysid %d at %s dropped: not one of "
+                           "the configured UAVs (--uavs), so it never joins "
+                           "the graph (not_configured)", sysid, address)
 
     def _too_fast(self, sysid: int, fix: tuple[int, int, int], now: float) -> bool:
         """True (counted, logged) when ``fix`` is farther from the last accepted fix than the
@@ -358,23 +451,37 @@ class NodeTable:
                            now - self._fix_s[sysid], self.max_speed_mps)
         return True
 
-    def observe_queue(self, event, address: Hashable, now: float) -> None:
+    def observe_queue(self, event, address: Hashable, now: float) -> float | None:
         """QUEUE_STATUS (a :class:`~mavroute.link.events.QueueReport`): the sender's eta.
 
         Eq. (12) charges L = eta * l_p. The topology uses one l_p for every node
         (``params.packet_bytes``), so a UAV reporting another l_p has its eta scaled by
         l_p / params.packet_bytes, which gives the same L. l_p = 0 means "not given".
+        Returns the queue it replaced when it changed, else None.
         """
         sysid = event.sysid
         if not self.observe(sysid, address, now):
-            return
+            return None
+        self._stay_telemetry[sysid] = True
         eta = float(event.queued_packets)
         if event.packet_bytes:
             eta *= event.packet_bytes / self.params.packet_bytes
         self._queue_reported[sysid] = True
-        if eta != self._queue[sysid]:
-            self._queue[sysid] = eta
-            self._queue_version += 1
+        old = self._queue[sysid]
+        if eta == old:
+            return None
+        if old > eta and old >= self.queue_peak(sysid, now):
+            self._queue_peak[sysid] = (old, now)
+        self._queue[sysid] = eta
+        self._queue_version += 1
+        return old
+
+    def queue_peak(self, sysid: int, now: float) -> float:
+        """The highest queue ``sysid`` reported within :data:`QUEUE_PEAK_HOLD_S` (its current
+        one at least; the default for a UAV that never sent QUEUE_STATUS)."""
+        peak, since_s = self._queue_peak[sysid]
+        current = self._queue[sysid]
+        return max(current, peak) if now - since_s <= QUEUE_PEAK_HOLD_S else current
 
     # --- attacks ---------------------------------------------------------------------------
 
@@ -406,12 +513,15 @@ class NodeTable:
         Returns the sysids that left the graph on this call (a fault, not an attack: they
         rejoin when heard again).
         """
+        self._admit_due(now)
         if now <= self._expiry_s:
             return []  # nobody's silence has lasted the timeout yet
         deadline_s = now - self.node_timeout_s
         gone = [s for s in self._live if self._last_seen_s[s] < deadline_s]
         for s in gone:
             self._live.discard(s)
+            self._admitted.discard(s)
+            self._stay_telemetry[s] = False
         if gone:
             self._geometry_version += 1
         self._expiry_s = min((self._last_seen_s[s] for s in self._live),
@@ -419,8 +529,9 @@ class NodeTable:
         return sorted(gone)
 
     def next_expiry_s(self) -> float:
-        """No live UAV can time out before this (``inf`` with none live); cheap to ask."""
-        return self._expiry_s
+        """No live UAV can time out, and none on probation be admitted, before this (``inf``
+        with none live); cheap to ask."""
+        return min(self._expiry_s, self._admit_s)
 
     def live_sysids(self, now: float) -> list[int]:
         """UAVs in the graph at ``now`` (a fix, and heard within the timeout), attacked or not.
@@ -464,10 +575,11 @@ class NodeTable:
         if self._fix[sysid] is not None:
             position = tuple(float(v) for v in self._enu_m[slot(sysid)])
         return NodeView(sysid, position, self._queue[sysid], self._last_seen_s[sysid],
-                        self.addresses.get(sysid), sysid in self._live, sysid in self.attacked)
+                        self.addresses.get(sysid), sysid in self._live, sysid in self.attacked,
+                        sysid in self._admitted)
 
     def geometry(self, now: float) -> LinkGeometry:
-        """Distances and links among the UAVs live at ``now``, before attacks.
+        """Distances and links among the admitted UAVs live at ``now``, before attacks.
 
         Computed on the live UAVs only, once per change of their fixes or of the live set, and
         cached: the link check, the topology and the recompute job share it.
@@ -489,10 +601,10 @@ class NodeTable:
         return None
 
     def _live_positions(self) -> tuple[np.ndarray, np.ndarray]:
-        """(slots, positions) of the live UAVs, a copy, slots ascending."""
+        """(slots, positions) of the admitted live UAVs, a copy, slots ascending."""
         self._convert_stale()
-        slots = np.fromiter(sorted(slot(s) for s in self._live), dtype=np.intp,
-                            count=len(self._live))
+        routed = self._live & self._admitted
+        slots = np.fromiter(sorted(slot(s) for s in routed), dtype=np.intp, count=len(routed))
         return slots, self._enu_m[slots]
 
     def adopt_geometry(self, version: int, geometry: LinkGeometry) -> None:

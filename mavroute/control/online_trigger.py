@@ -8,6 +8,21 @@ once per ``drift_check_s`` (as the model mode's drift check). With ``explore`` >
 are also re-pushed every :data:`~mavroute.control.config.DEFAULT_EXPLORE_S` so that a
 fraction of the pushes can explore.
 
+What reports taught is evidence with an age (docs/TRUST.md). The flows are also re-pushed
+(a full recompute, which primes every entry no report holds from the model):
+
+- when learned entries no report refreshed went back to the prior
+  (:meth:`~mavroute.rl.online.OnlineQ.expire`): a route abandoned because of reports is tried
+  again, so a lie cannot hold it once it stops;
+- when a UAV's QUEUE_STATUS moved far (:func:`queue_moved_far`): its learned entries go back
+  to the prior, which the new queue prices;
+- when a measured loss rate the prior is priced with moved (a delay is learned from the
+  reports themselves, a loss only through the prior's loss factor).
+
+A report's cost is its delay times the link's loss factor
+(:meth:`~mavroute.control.measured.MeasuredDelays.learning_delay_s`), its step scaled by the
+reporter's weight.
+
 The trigger owns that deadline: :meth:`OnlineTrigger.next_deadline_s` says when it may be due,
 :meth:`OnlineTrigger.due` whether it is and why.
 """
@@ -20,6 +35,23 @@ import numpy as np
 
 from ..ids import SLOT_IDS, slot
 from .config import DEFAULT_EXPLORE_S
+
+QUEUE_MOVE_FACTOR = 4.0
+QUEUE_MOVE_PACKETS = 8.0
+
+
+def queue_moved_far(old: float, new: float) -> bool:
+    """True when a reported queue moved by a factor of :data:`QUEUE_MOVE_FACTOR` or more and
+    by :data:`QUEUE_MOVE_PACKETS` packets or more (the learner then forgets that UAV's hops).
+
+    Examples
+    --------
+    >>> queue_moved_far(1, 400), queue_moved_far(1, 4), queue_moved_far(20, 60)
+    (True, False, False)
+    """
+    low, high = min(old, new), max(old, new)
+    return high - low >= QUEUE_MOVE_PACKETS and high >= QUEUE_MOVE_FACTOR * low
+
 
 EXPLORE_REASON = "explore"
 """The reason of a recompute that only re-pushes the flows so that some pushes explore; its
@@ -39,13 +71,18 @@ class OnlineTrigger:
         What was pushed (the next hop each report is compared with).
     flows : dict
         The router's flows (their pushed paths carry the traces).
+    measured : MeasuredDelays
+        The measured hop delays (each report's loss-priced cost; their version).
     """
 
-    def __init__(self, online, config, tables, flows):
+    def __init__(self, online, config, tables, flows, measured):
         self.online = online
         self._config = config
         self._tables = tables
         self._flows = flows
+        self._measured = measured
+        self._primed_loss = measured.loss_version
+        """The measured loss version the last full recompute primed the prior with."""
         self.due_s: float | None = None
         """When a recompute for a changed greedy next hop (or an exploring push) is due."""
         self.reason = ""
@@ -68,9 +105,12 @@ class OnlineTrigger:
         pushed = self._tables.next_hops(dest)
         x, y, d = hop.sender, hop.next_hop, hop.destination
         a_next = pushed.get(SLOT_IDS[y]) if y != d else None
+        delay_s = self._measured.learning_delay_s(hop)
+        if delay_s is None:
+            return
         upstream = self._upstream(dest, SLOT_IDS[x], SLOT_IDS[y])
-        if self.online.observe(x, y, d, hop.delay_s, None if not a_next else slot(a_next),
-                               upstream) is None:
+        if self.online.observe(x, y, d, delay_s, None if not a_next else slot(a_next), upstream,
+                               now, hop.weight) is None:
             return
         if self.due_s is not None or self._links is None:
             return
@@ -88,9 +128,28 @@ class OnlineTrigger:
                                f"{dest} (was {was})")
                 return
 
+    def queue_moved(self, sysid: int, old: float, new: float, now: float) -> None:
+        """``sysid``'s QUEUE_STATUS went from ``old`` to ``new``: when that is far
+        (:func:`queue_moved_far`), what was learned of its hops goes back to the prior and the
+        flows are re-pushed after the debounce."""
+        if not queue_moved_far(old, new):
+            return
+        self.online.forget_sender(slot(sysid))
+        if self.due_s is None:
+            self.due_s = now + self._config.debounce_s
+            self.reason = f"queue of {sysid} {old:g} -> {new:g}"
+
     def tick(self, now: float) -> bool:
-        """The timed work at ``now``: start an exploring re-push when one is due. True when
-        a recompute is due now (:meth:`due`)."""
+        """The timed work at ``now``: re-push when learned values expired or the measured
+        costs moved, or for an exploring push. True when a recompute is due now
+        (:meth:`due`)."""
+        if self.online.expire(now) and self.due_s is None and self._flows:
+            self.due_s, self.reason = now, "learned values expired"
+        if self._measured.loss_version != self._primed_loss and self.due_s is None \
+                and self._flows:
+            cfg = self._config
+            self.due_s = max(now + cfg.debounce_s, self._last_full_s + cfg.drift_check_s)
+            self.reason = "measured loss moved"
         explore_s = self._explore_due_s()
         if self.due_s is None and explore_s is not None and now >= explore_s:
             self._next_explore_s = now + DEFAULT_EXPLORE_S
@@ -106,6 +165,7 @@ class OnlineTrigger:
     def full_started(self, now: float) -> None:
         """A full recompute started at ``now``: it takes in what was learned."""
         self.due_s, self._last_full_s = None, now
+        self._primed_loss = self._measured.loss_version
 
     def installed(self, q: dict, delay_s: np.ndarray) -> None:
         """A job was installed: its primed Q-tables (destination slot -> values; what the
@@ -119,7 +179,12 @@ class OnlineTrigger:
         """When :meth:`tick` may find a recompute due (None: never, or no flows)."""
         if not self._flows:
             return None
-        return self.due_s if self.due_s is not None else self._explore_due_s()
+        if self.due_s is not None:
+            return self.due_s
+        at = [t for t in (self._explore_due_s(), self.online.next_expiry_s()) if t is not None]
+        if self._measured.loss_version != self._primed_loss:
+            at.append(self._last_full_s + self._config.drift_check_s)
+        return min(at, default=None)
 
     # --- helpers ---------------------------------------------------------------------------
 

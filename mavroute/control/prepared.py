@@ -82,7 +82,7 @@ def cost_key(inputs, measured) -> tuple:
     of preparations (:meth:`PreparedRecoveries.next_target`)."""
     costs = None if measured is None else tuple(
         a.tobytes() for a in (measured.senders, measured.receivers, measured.delay_s,
-                              measured.samples))
+                              measured.samples, measured.loss, measured.weight))
     return inputs.queue_packets.tobytes(), costs
 
 

@@ -93,7 +93,7 @@ class Router:
                                  drift_check_s=0.0 if online else config.drift_check_s)
         self.state_version = 0
         self.trigger = None if online is None else OnlineTrigger(online, config, self.tables,
-                                                                 self.flows)
+                                                                 self.flows, self.measured)
         self.qstore = QStore(online, config.sysid)
         self.planner = Planner(config, nodes, self.measured, self.flows, self.schedule,
                                self.qstore, self.trigger, self.counters, learn)
@@ -108,7 +108,7 @@ class Router:
                                           self._changed)
         self._handlers = {
             PositionReport: nodes.observe_position, Heartbeat: self._on_heartbeat,
-            QueueReport: nodes.observe_queue, AttackNotice: self._on_notice,
+            QueueReport: self._on_queue, AttackNotice: self._on_notice,
             FlowRequest: self.flow_requests.on_request, Refused: self._on_refused,
             HopReport: self._on_hop_report,
         }
@@ -152,7 +152,14 @@ class Router:
         return handler(event, address, now) or []  # the node table's handlers return None
 
     def _on_heartbeat(self, event, address, now) -> None:
-        self.nodes.observe(event.sysid, address, now)
+        self.nodes.observe_telemetry(event.sysid, address, now)
+
+    def _on_queue(self, event, address, now) -> None:
+        """QUEUE_STATUS: the node table's; online, a far move re-pushes (the trigger's)."""
+        old = self.nodes.observe_queue(event, address, now)
+        if old is not None and self.trigger is not None:
+            self.trigger.queue_moved(event.sysid, old, self.nodes.node(event.sysid).queue_packets,
+                                     now)
 
     def _on_hop_report(self, report: HopReport, address, now) -> list[Outgoing]:
         """A measured hop delay (:mod:`~mavroute.control.measured`); online, the trigger
@@ -164,7 +171,7 @@ class Router:
         hop = self.measured.observe(report, self.nodes, now, wall_s)
         if hop is not None:
             self.counters["hop_reports"] += 1
-            if self.trigger is not None and not hop.lost:
+            if self.trigger is not None:
                 self.trigger.observe(hop, now)
         return []
 

@@ -95,13 +95,15 @@ def _finite(value: float) -> float | None:
 
 
 def live_links(engine, now: float) -> list[list[int]]:
-    """The O_min/O_max links among the UAVs live at ``now``, attacked ones cut: [[a, b], ...].
+    """The O_min/O_max links among the admitted UAVs live at ``now`` (attacked ones cut):
+    [[a, b], ...].
 
     Each pair once, ``a < b``. Computed from the node table's views (no cache is touched and
     nobody is expired), with the link rule the router uses.
     """
     nodes = engine.nodes
-    live = [s for s in nodes.live_sysids(now) if s not in nodes.attacked]
+    live = [s for s in nodes.live_sysids(now)
+            if s not in nodes.attacked and nodes.admitted(s)]
     if len(live) < 2:
         return []
     positions = np.array([nodes.node(s).position_m for s in live], dtype=float)
@@ -129,19 +131,22 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         ``o_min_m``, ``o_max_m``, ``node_timeout_s``;
         ``nodes``: each ``id``, ``x``, ``y``, ``z`` (ENU metres, None before its first fix),
         ``fix``, ``live``, ``attacked``, ``timed_out`` (a fix, silent past the node timeout),
-        ``silent_s``, ``queue_packets``;
+        ``silent_s``, ``queue_packets``, ``admitted`` (past its probation);
         ``links``: [a, b] id pairs among the live UAVs (attacked ones cut);
         ``flows``: each ``source``, ``destination``, ``path`` (ids, None when unreachable or
         not computed yet), ``delay_s`` and ``optimal_delay_s`` (None when unknown),
         ``computed``, ``reachable``;
         ``next_hops``: {destination: {target: next hop (0: no route)}} as strings of ids;
-        ``attacked`` (ids); ``route_version``; ``counters`` (the engine's and the router's,
-        with ``decoded`` the messages decoded); ``drops`` (reason -> count);
+        ``attacked`` (ids); ``route_version``; ``counters`` (the engine's and the router's, the
+        bounded hop reports, with ``decoded`` the messages decoded); ``drops`` (reason -> count);
         ``recomputes``: newest first, each ``route_version``, ``reason``, ``time_s`` (None
         when forgotten), ``compute_s``, ``updates`` and ``flows`` (their log line parts);
         ``learning`` ("model" or "online"); ``measured``: the hop delays measured
         (ROUTE_HOP_REPORT), each ``from``, ``to``, ``delay_s``, ``loss``, ``samples``,
-        ``lost``, ``age_s``, ``fresh`` (:meth:`~mavroute.control.measured.MeasuredDelays.view`).
+        ``lost``, ``age_s``, ``fresh``, ``weight`` (the reporter's)
+        (:meth:`~mavroute.control.measured.MeasuredDelays.view`); ``trust``: each reporter
+        with an implausible report or a weight below 1, its ``uav``, ``weight``, ``reports``,
+        ``implausible`` (reason -> count) and ``reason`` (:meth:`~mavroute.control.measured.MeasuredDelays.trust_view`).
     """
     router, nodes, cfg = engine.router, engine.nodes, engine.config
     live = set(nodes.live_sysids(now))
@@ -156,7 +161,7 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
             "live": sysid in live, "attacked": view.attacked,
             "timed_out": view.position_m is not None and sysid not in live,
             "silent_s": _finite(round(now - view.last_seen_s, 3)),
-            "queue_packets": view.queue_packets,
+            "queue_packets": view.queue_packets, "admitted": view.admitted,
         })
     flows = []
     for f in router.flows.values():
@@ -170,6 +175,7 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
                  for d in destinations}
     counters = {**dict(engine.counters), **dict(router.counters),
                 **(dict(router.online.counters) if router.online is not None else {}),
+                **dict(router.measured.bounded),
                 "decoded": sum(engine.codec.decoded.values())}
     origin = nodes.origin
     log = getattr(engine, "recomputes", None)
@@ -199,6 +205,7 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         "recomputes": recomputes,
         "learning": router.config.learning,
         "measured": router.measured.view(now),
+        "trust": router.measured.trust_view(),
     }
 
 

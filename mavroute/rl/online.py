@@ -37,6 +37,14 @@ only while explored pushes stay at most that fraction of all pushes, one UAV of 
 greedy path sends over a random other neighbour from which the destination can be reached;
 the path continues greedily from there, and a detour that loops is not taken.
 
+A learned value is evidence with an age (docs/TRUST.md): an entry no report has updated for
+``forget_s`` goes back to the model's prior (:meth:`OnlineQ.expire`), and the router then
+re-pushes the flows, so a route abandoned because of reports is tried again (probed) and a
+lie cannot hold it once it stops; a UAV whose QUEUE_STATUS moves far has its learned entries
+returned to the prior too (:meth:`OnlineQ.forget_sender`). A report's step is scaled by its
+reporter's weight when it makes a hop cheaper, and a hop's cost is its delay times its loss
+factor 1 / (1 - p) (:mod:`mavroute.control.measured`).
+
 Defaults (:class:`OnlineParams`): alpha 0.1, gamma 1, lambda 0.9. Ours against the paper's
 0.01 / 0.9 / 0.9 (PAPER.md): gamma 1 makes the return the end-to-end delay of eq. (6), so the
 greedy path is objective (7)'s; alpha 0.1 follows a measured mean over about the last ten
@@ -72,6 +80,8 @@ class OnlineParams:
     """lambda of the trace (20): the paper's. 0 is one-step Sarsa."""
     explore: float = 0.0
     """Most fraction of pushes that may send a flow over a non-greedy next hop."""
+    forget_s: float = 5.0
+    """A learned entry no report updated for this long returns to the model's prior."""
 
     def __post_init__(self):
         if not 0 < self.alpha <= 1 or not 0 < self.gamma <= 1 or not 0 <= self.lam <= 1:
@@ -79,6 +89,8 @@ class OnlineParams:
                              f"{self.alpha}, {self.gamma}, {self.lam}")
         if self.explore not in EXPLORE_FRACTION:
             raise ValueError(f"explore must be in [0, 1], got {self.explore}")
+        if not self.forget_s > 0:
+            raise ValueError(f"forget_s must be > 0, got {self.forget_s}")
 
 
 @dataclass
@@ -108,7 +120,9 @@ class OnlineQ:
     counters : collections.Counter
         ``online_updates`` (TD updates), ``online_unprimed`` (reports on an entry the model
         has not primed yet: recorded as a measurement, not learned), ``online_pushes``,
-        ``online_explored`` (pushes over a non-greedy next hop).
+        ``online_explored`` (pushes over a non-greedy next hop), ``online_forgotten``
+        (learned entries returned to the prior: no report for ``forget_s``, or the sender's
+        queue moved).
 
     Examples
     --------
@@ -134,20 +148,31 @@ class OnlineQ:
         self.visited: dict[int, np.ndarray] = {}
         """Destination slot -> bool (254, 254): the entries a report has updated. The others
         hold the model's prior, re-primed at every recompute (see :meth:`table`)."""
+        self.updated_s: dict[int, np.ndarray] = {}
+        """Destination slot -> float (254, 254): when each visited entry was last updated
+        (``+inf`` for entries restored from a saved table until the first :meth:`expire`
+        stamps them: they age from then)."""
         self.counters: Counter[str] = Counter()
+        self._next_expiry_s = math.inf
         self._rng = np.random.default_rng(seed)
 
     # --- learning from a report ----------------------------------------------------------
 
     def observe(self, x: int, y: int, d: int, delay_s: float, next_hop: int | None,
-                upstream: list[tuple[int, int, int]] = ()) -> float | None:
-        """One measured hop x -> y of a packet for d (slots); returns delta, or None.
+                upstream: list[tuple[int, int, int]] = (), now: float = 0.0,
+                weight: float = 1.0) -> float | None:
+        """One measured hop x -> y of a packet for d (slots) at ``now``; returns delta, or
+        None.
 
         ``next_hop`` is a', the hop y was pushed for d (None when y is d, or has none: then
         the target is the reward alone when y is d, and the report is not learned
         otherwise). ``upstream`` lists (u, v, k): pair (u, v) was taken k hops before x on
-        a pushed path through x -> y. Reports of a lost packet carry no delay: do not pass
-        them here.
+        a pushed path through x -> y. ``delay_s`` is the cost to learn: the router passes
+        the measured delay times the link's loss factor, and for a lost packet the link's
+        estimate so priced (:meth:`~mavroute.control.measured.MeasuredDelays.learning_delay_s`).
+        ``weight`` (the reporter's, in [0, 1]) scales the step alpha of an update that makes
+        the hop cheaper (a pull-in); one that makes it dearer is bounded by the measured
+        ceiling instead and taken whole.
         """
         q = self.q.get(d)
         if q is None or math.isnan(q[x, y]):
@@ -163,17 +188,58 @@ class OnlineQ:
         else:
             q_next = float(q[y, next_hop])
         delta = r + p.gamma * q_next - float(q[x, y])                   # (19)
-        q[x, y] += p.alpha * delta                                      # (21), E(x, y) = 1
-        visited = self.visited[d]
+        alpha = p.alpha * (weight if delta > 0 else 1.0)  # only a pull-in is weighted
+        q[x, y] += alpha * delta                                        # (21), E(x, y) = 1
+        visited, updated = self.visited[d], self.updated_s[d]
         visited[x, y] = True
+        updated[x, y] = now
         decay = p.gamma * p.lam
         if decay > 0:
             for u, v, k in upstream:                                    # (20): (gamma lambda)^k
                 if not math.isnan(q[u, v]):
-                    q[u, v] += p.alpha * delta * decay ** k             # (21)
+                    q[u, v] += alpha * delta * decay ** k               # (21)
                     visited[u, v] = True
+                    updated[u, v] = now
+        self._next_expiry_s = min(self._next_expiry_s, now + p.forget_s)
         self.counters["online_updates"] += 1
         return delta
+
+    def expire(self, now: float) -> bool:
+        """Return every entry no report updated for ``forget_s`` to the prior (it is primed
+        again by the next recompute); True when one was. Cheap when none can be due."""
+        if now < self._next_expiry_s:
+            return False
+        horizon = now - self.params.forget_s
+        forgot, nxt = 0, math.inf
+        for d, visited in self.visited.items():
+            updated = self.updated_s[d]
+            updated[np.isposinf(updated)] = now  # restored: they age from now
+            old = visited & (updated < horizon)
+            n = int(old.sum())
+            if n:
+                visited[old] = False
+                forgot += n
+            if visited.any():
+                nxt = min(nxt, float(updated[visited].min()) + self.params.forget_s)
+        self._next_expiry_s = nxt
+        self.counters["online_forgotten"] += forgot
+        return forgot > 0
+
+    def next_expiry_s(self) -> float | None:
+        """The earliest time :meth:`expire` may return an entry to the prior (None: none)."""
+        return None if self._next_expiry_s == math.inf else self._next_expiry_s
+
+    def forget_sender(self, x: int) -> bool:
+        """Return every learned entry of UAV ``x`` (a slot) sending to a neighbour to the
+        prior, for every destination; True when there was one."""
+        forgot = 0
+        for visited in self.visited.values():
+            n = int(visited[x].sum())
+            if n:
+                visited[x] = False
+                forgot += n
+        self.counters["online_forgotten"] += forgot
+        return forgot > 0
 
     def greedy(self, d: int, x: int, allowed: np.ndarray) -> int | None:
         """x's greedy next hop for d among ``allowed`` (bool over slots); None if none."""
@@ -268,6 +334,7 @@ class OnlineQ:
         if q is None:
             self.q[d] = primed.copy()
             self.visited[d] = np.zeros(primed.shape, dtype=bool)
+            self.updated_s[d] = np.full(primed.shape, -math.inf)
             return
         prior = ~self.visited[d] & ~np.isnan(primed)
         q[prior] = primed[prior]
@@ -301,11 +368,14 @@ class OnlineQ:
             raise ValueError("online Q-table holds a value above 0")
         self.q[d] = values
         self.visited[d] = ~np.isnan(values)
+        self.updated_s[d] = np.full(values.shape, math.inf)
+        self._next_expiry_s = -math.inf  # restored values age from the first expiry
 
     def forget(self, d: int) -> None:
         """Drop Q_d (no flow goes to d any more)."""
         self.q.pop(d, None)
         self.visited.pop(d, None)
+        self.updated_s.pop(d, None)
 
 
 def _greedy_path(q: np.ndarray, allowed: np.ndarray, reach: np.ndarray, source: int,
