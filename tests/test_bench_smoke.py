@@ -15,7 +15,7 @@ import pytest
 pytestmark = [pytest.mark.loopback, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[1]
-TIMEOUT_S = 240  # the quick run of every benchmark, on a loaded 2-core machine
+TIMEOUT_S = 300  # the quick run of every benchmark (sinkhole ~40 s) on a loaded 2-core machine
 ROWS = ("optimality N=20", "optimality N=50", "optimality N=100", "optimality N=250",
         "training N=250", "warm recovery N=250",
         "recovery N=20, 3 flows, flying 5 m/s, 1 m GPS noise, 1-UAV attacks",
@@ -29,6 +29,7 @@ ROWS = ("optimality N=20", "optimality N=50", "optimality N=100", "optimality N=
         "convergence N=20", "convergence N=100", "convergence N=250",
         "matched convergence N=20", "matched convergence N=100", "matched convergence N=250",
         "learner vs Dijkstra N=20", "learner vs Dijkstra N=100", "learner vs Dijkstra N=250",
+        "sinkhole model", "sinkhole online",
         "startup mavroute --version", "startup mavroute notice --help",
         "startup mavroute flow --help", "startup mavroute status --help")
 

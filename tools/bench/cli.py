@@ -20,6 +20,9 @@ Benchmarks (``--only NAME``, repeatable), in the order of the table:
                the paper's setting beside them
   dijkstra     the default learner's time per flow against Dijkstra on a graph built once
                per topology, and against optimal_route (which builds it per call)
+  sinkhole     lying ROUTE_HOP_REPORTs (1, 2, 5 liars of 20; pull-in and push-away; model
+               and online): the flows' excess delay over the same run without a liar, and
+               how long a lie steers after it stops (docs/TRUST.md)
   startup      `mavroute --version`, `notice --help`, `flow --help`, `status --help` as
                fresh processes beside `python -c "import pymavlink.mavutil"`
   scale        learning time against N up to 2,000 UAVs beside Dijkstra (only with --only
@@ -42,18 +45,19 @@ from . import flood as flood_bench
 from . import ingest as ingest_bench
 from . import fair_recovery, learner, machine, matched, recovery
 from . import scale as scale_bench
+from . import sinkhole as sinkhole_bench
 from . import startup as startup_bench
 from .learner import progress
 from .report import Section, results_markdown, summary, table, write
 
 DEFAULT_NAMES = ("optimality", "training", "noise", "recovery", "flying", "ingest", "flood",
-                 "memory", "convergence", "matched", "dijkstra", "startup")
+                 "memory", "convergence", "matched", "dijkstra", "sinkhole", "startup")
 """What runs without --only."""
 NAMES = DEFAULT_NAMES + ("scale",)
 SECTION_ORDER = ("Optimality", "Training time", "Recovery, as a swarm reports itself",
                  "Recovery latency", "Recovery, flying swarm",
                  "Ingest", "Flood", "Memory", "Convergence", "Matched convergence",
-                 "Learner vs Dijkstra", "Start-up", "Scale")
+                 "Learner vs Dijkstra", "Sinkhole", "Start-up", "Scale")
 DEFAULT_OUTPUT = Path(__file__).resolve().parent / "RESULTS.md"
 
 
@@ -89,6 +93,8 @@ class Plan:
     matched_flows: int = 30
     dijkstra_nodes: tuple[int, ...] = (20, 100, 250)
     dijkstra_flows: int = 200
+    sinkhole_seeds: int = 20
+    sinkhole_liars: tuple[int, ...] = (1, 2, 5)
     startup_rounds: int = 11
     """Rounds of the start-up benchmark (each runs every command once)."""
     scale_nodes: tuple[int, ...] = (50, 100, 250, 500, 1000, 2000)
@@ -107,7 +113,8 @@ QUICK = Plan(flows=20, service_nodes=20, service_flows=3, trials=3, flying_trial
              paced_s=1.0, blast_s=1.5,
              baseline_s=0.2, flood_nodes=20, flood_trials=2, convergence_flows=1, budget=100, scale_nodes=(20, 50),
              matched_flows=1, dijkstra_flows=10,
-             scale_swarms=1, scale_flows=2, startup_rounds=1)
+             scale_swarms=1, scale_flows=2, startup_rounds=1, sinkhole_seeds=1,
+             sinkhole_liars=(1,))
 
 
 def parse_args(argv):
@@ -175,6 +182,8 @@ def run(plan: Plan, want: tuple[str, ...], output_dir: Path | None = None) -> li
                                         plan.seed))
     if "dijkstra" in want:
         sections.append(matched.dijkstra(plan.dijkstra_nodes, plan.dijkstra_flows, plan.seed))
+    if "sinkhole" in want:
+        sections.append(sinkhole_bench.sinkhole(plan.sinkhole_seeds, plan.sinkhole_liars))
     if "startup" in want:
         sections.append(startup_bench.startup(plan.startup_rounds))
     if "scale" in want:
