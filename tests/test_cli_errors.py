@@ -7,14 +7,12 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 import time
 from importlib.metadata import version
 
 import pytest
 
 from mavroute.cli import build_parser, main
-from mavroute.demo import MAVROUTE
 from mavroute.ids import MAX_UAV_SYSID
 
 SITL_HOME = "-35.36,149.16,584"
@@ -161,26 +159,19 @@ def test_serve_on_an_address_it_cannot_open_is_exit_2(capsys, listen):
 
 
 @pytest.mark.loopback
-def test_serve_on_ipv6_loopback_never_shows_a_traceback():
+def test_serve_on_ipv6_loopback_never_shows_a_traceback(start_serve):
     """Listens once the transport speaks IPv6; a clean exit 2 until then, never a traceback."""
-    run = subprocess.Popen([*MAVROUTE, "serve", "--listen", "udpin:[::1]:0", "--status", "0"],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(run.stderr), daemon=True)
-    reader.start()
+    serve = start_serve("--listen", "udpin:[::1]:0", "--status", "0")
     deadline = time.monotonic() + 60  # a loaded machine can take seconds to start a serve
-    while (run.poll() is None and time.monotonic() < deadline
-           and not any("listening on" in line for line in lines)):
+    while (serve.proc.poll() is None and time.monotonic() < deadline
+           and not serve.find("listening on")):
         time.sleep(0.05)
-    if run.poll() is None:  # it is serving: stop it the way a user would
-        run.terminate()
-        run.wait(timeout=10)
-    reader.join(timeout=10)
-    err = "".join(lines)
+    code = serve.stop()  # SIGTERM while it serves, as a user stops it
+    err = serve.text()
     if "listening on" in err:
-        assert run.returncode == 0
+        assert code == 0
     else:
-        assert run.returncode == 2 and "cannot listen there" in err
+        assert code == 2 and "cannot listen there" in err
     assert "Traceback" not in err
 
 

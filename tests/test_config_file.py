@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
 import time
 
 import pytest
+from fakes import LISTEN_ANY
 
 from mavroute.cli import build_parser, main, parse_command_line
 from mavroute.config_file import keys_of
-from mavroute.demo import MAVROUTE
 from mavroute.service import ServiceConfig
 
 
@@ -118,12 +117,8 @@ def test_a_log_into_a_missing_directory_is_refused_before_starting(tmp_path, cap
     assert exc.value.code == 2 and "does not exist" in capsys.readouterr().err
 
 
-def _run_serve_briefly(*argv):
-    """A ``mavroute serve`` subprocess on a free loopback port, logging no status lines."""
-    proc = subprocess.Popen([*MAVROUTE, "serve", "--listen", "udpin:127.0.0.1:0",
-                             "--status", "0", *argv],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    return proc
+QUIET = (*LISTEN_ANY, "--status", "0")
+"""A service on a free loopback port, logging no status lines."""
 
 
 def _wait_for_text(path, text, proc, deadline_s=30.0):
@@ -136,16 +131,15 @@ def _wait_for_text(path, text, proc, deadline_s=30.0):
 
 
 @pytest.mark.loopback
-def test_json_log_lines_go_to_the_log_file(tmp_path):
+def test_json_log_lines_go_to_the_log_file(start_serve, tmp_path):
     log = tmp_path / "serve.log"
-    proc = _run_serve_briefly("--log-format", "json", "--log-file", str(log))
+    serve = start_serve(*QUIET, "--log-format", "json", "--log-file", str(log))
     try:
-        _wait_for_text(log, "listening on", proc)
+        _wait_for_text(log, "listening on", serve.proc)
     finally:
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=20)
-    assert proc.returncode == 0, err
-    assert err == ""  # the log went to the file, not to stderr
+        code = serve.stop(signal.SIGTERM)
+    assert code == 0, serve.text()
+    assert serve.text() == ""  # the log went to the file, not to stderr
     records = [json.loads(line) for line in log.read_text().splitlines()]
     assert all(set(r) == {"time", "level", "logger", "message"} for r in records), records
     first = records[0]
@@ -156,13 +150,9 @@ def test_json_log_lines_go_to_the_log_file(tmp_path):
 
 
 @pytest.mark.loopback
-def test_plain_log_lines_stay_as_they_were_on_stderr(tmp_path):
-    proc = _run_serve_briefly()
-    deadline = time.monotonic() + 30
-    line = proc.stderr.readline()
-    while "listening on" not in line and time.monotonic() < deadline and line:
-        line = proc.stderr.readline()
-    proc.send_signal(signal.SIGTERM)
-    proc.communicate(timeout=20)
+def test_plain_log_lines_stay_as_they_were_on_stderr(start_serve):
+    serve = start_serve(*QUIET)
+    line = serve.wait_for("listening on").string
+    serve.stop(signal.SIGTERM)
     parts = line.split(" ", 4)
     assert parts[2:4] == ["mavroute.service", "INFO"] and parts[4].startswith("listening on")
