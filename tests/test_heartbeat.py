@@ -1,4 +1,4 @@
-"""The service is a MAVLink component: HEARTBEAT at 1 Hz to every address it has heard."""
+"""The service is a MAVLink component: HEARTBEAT at 1 Hz to every address heard lately."""
 
 import asyncio
 import time
@@ -94,3 +94,25 @@ def test_pymavlink_udpin_peer_hears_the_service_heartbeat(monkeypatch):
     assert message is not None, "pymavlink heard no HEARTBEAT"
     assert (message.get_srcSystem(), message.get_srcComponent()) == (245, 191)
     assert (message.type, message.autopilot) == (18, 8)
+
+
+def test_an_address_silent_past_the_node_timeout_gets_no_more_heartbeats():
+    """The service sent a HEARTBEAT every second to every address it had ever heard, for
+    good (21 a second for minutes with no UAV live): one silent past the node timeout now
+    gets none until it is heard again."""
+    engine = Engine(ServiceConfig(node_timeout_s=5.0))
+    heard_from(engine, 1, ("127.0.0.1", 1001), 0.0)
+    heard_from(engine, 2, ("127.0.0.1", 1002), 0.0)
+
+    def beats(now):
+        return sorted(m.address[1] for m in engine.tick(now).messages
+                      if isinstance(m.event, Heartbeat))
+
+    assert beats(1.0) == [1001, 1002]
+    heard_from(engine, 2, ("127.0.0.1", 1002), 4.0)
+    assert beats(5.0) == [1001, 1002]
+    assert beats(6.0) == [1002]  # 1 silent for 6 s
+    assert beats(10.0) == []  # both silent past the timeout
+    assert beats(60.0) == []
+    heard_from(engine, 1, ("127.0.0.1", 1001), 61.0)
+    assert beats(62.0) == [1001]

@@ -323,6 +323,7 @@ class Engine:
         self._errors = LogLimiter(logger)
         self._deadline: tuple[tuple | None, float | None] = (None, None)  # (key, deadline)
         self._next_heartbeat_s = -math.inf if config.heartbeat_s > 0 else None
+        self._heard_s: dict[Hashable, float] = {}  # address -> last decoded datagram (HEARTBEAT)
         self.recomputes = RecomputeLog()
         if state is not None:
             self.codec.restore_signing_state(state.get("signing", {}))
@@ -360,10 +361,13 @@ class Engine:
         decode = self.codec.receive
         apply = router.receive
         count = events = 0
+        heard = self._heard_s
         for datagram, address in datagrams:
             count += 1
             decoded = decode(datagram, address)
             events += len(decoded)
+            if decoded:
+                heard[address] = now
             for event in decoded:
                 try:
                     out = apply(event, address, now)
@@ -411,11 +415,13 @@ class Engine:
     # --- HEARTBEAT (the service is a MAVLink component) -------------------------------------
 
     def _heartbeats(self, now: float) -> list[Outgoing]:
-        """The HEARTBEAT due at ``now``: one to every address the node table holds, else none.
+        """The HEARTBEAT due at ``now``: one to every address the node table holds that was
+        heard within the node timeout, else none.
 
         Sent every ``heartbeat_s`` from the service's sysid/compid as MAV_TYPE_ONBOARD_CONTROLLER
         with MAV_AUTOPILOT_INVALID, so ground stations and MAVSDK discover the service. The
-        addresses are at most one per sysid (the node table's), each sent one copy.
+        addresses are at most one per sysid (the node table's), each sent one copy; one silent
+        for longer than ``node_timeout_s`` gets none until it is heard again.
         """
         due = self._next_heartbeat_s
         if due is None or now < due:
@@ -423,7 +429,9 @@ class Engine:
         self._next_heartbeat_s = now + self.config.heartbeat_s
         beat = Heartbeat(self.config.sysid, self.config.compid, MAV_TYPE_ONBOARD_CONTROLLER,
                          MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3)
-        addresses = dict.fromkeys(self.nodes.addresses.values())
+        cutoff_s = now - self.nodes.node_timeout_s
+        heard = self._heard_s = {a: t for a, t in self._heard_s.items() if t >= cutoff_s}
+        addresses = dict.fromkeys(a for a in self.nodes.addresses.values() if a in heard)
         self.counters["heartbeats"] += len(addresses)
         return [Outgoing(beat, where) for where in addresses]
 
