@@ -275,3 +275,22 @@ def test_abandon_forgets_only_the_job_in_flight_and_its_flows_stay_due():
     assert engine.abandon(job) is False  # forgotten already
     again = engine.start_recompute(T0)
     assert again is not None and again.flows == job.flows  # its flow is still due
+
+
+def test_a_drift_check_that_installs_nothing_is_not_a_recompute_in_the_log():
+    """The recompute log (the histogram on /metrics, the times on /api/state) counts the jobs
+    that installed a route_version, as ``recomputes`` does; a version's time is its install."""
+    engine, _ = flown(heartbeat_s=0, algorithm="dijkstra", drift_check_s=1.0)
+    engine.finish_recompute(engine.start_recompute(T0).run(), T0)
+    version = engine.router.route_version
+    noise = Codec(3, 1).encode(QueueReport(3, 1, 2, 512))  # 1 -> 2 packets: no drift
+    engine.receive(noise, addr(3), T0 + 0.5)
+    engine.tick(T0 + 1.0)
+    job = engine.start_recompute(T0 + 1.0)
+    assert job is not None
+    engine.finish_recompute(job.run(), T0 + 1.0)
+    assert engine.router.route_version == version and engine.router.counters["drift_checks"] == 1
+    log = engine.recomputes
+    assert log.count == engine.router.counters["recomputes"] == 1
+    assert log.cumulative()[-1][1] == 1
+    assert log.time_of(version) == T0

@@ -456,7 +456,8 @@ class Engine:
         """Install a finished job; the outbox holds its ROUTE_NEXT_HOP updates."""
         router = self.router
         messages = router.finish_recompute(result, now)
-        self.recomputes.record(router.route_version, result.compute_s, now)
+        if result.drifted:  # a drift check that kept every path installed nothing
+            self.recomputes.record(router.route_version, result.compute_s, now)
         return Outbox(messages, router.wake, True, self.next_deadline_s())
 
     def complete_report(self, result: RecomputeResult) -> RecomputeReport | None:

@@ -36,6 +36,10 @@ RECENT_RECOMPUTES = 10
 class RecomputeLog:
     """When each recompute was installed and how long it took: the last few, and a histogram.
 
+    Only jobs that installed a route_version are recorded (a drift check that kept every
+    path is not), so the count is ``mavroute_recomputes_total`` and a version's time is
+    the install that produced it.
+
     Parameters
     ----------
     memory : int
