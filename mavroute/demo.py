@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -78,14 +79,40 @@ def service_command(port: int, flows, origin: str) -> list[str]:
     return cmd
 
 
+PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal the calling process gets when its parent dies (Linux)."""
+
+
+def _die_with_parent(parent_pid: int):
+    """A ``preexec_fn`` that asks Linux for SIGTERM when the demo dies, even by SIGKILL
+    (which runs none of the demo's clean-up); None where prctl is not there."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() != parent_pid:  # the demo died before the prctl took
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return preexec
+
+
 class ServiceProcess:
-    """A ``mavroute serve`` subprocess whose log goes to a temporary file."""
+    """A ``mavroute serve`` subprocess whose log goes to a temporary file; on Linux it is
+    sent SIGTERM when the demo dies, however it dies."""
 
     def __init__(self, cmd: list[str]):
         self.cmd = cmd
         self._log = tempfile.TemporaryFile(mode="w+b")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log,
-                                     stderr=subprocess.STDOUT)
+                                     stderr=subprocess.STDOUT,
+                                     preexec_fn=_die_with_parent(os.getpid()))
 
     @property
     def pid(self) -> int:

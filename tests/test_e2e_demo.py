@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
 import subprocess
+import sys
+import time
 
 import pytest
 
@@ -69,3 +73,39 @@ def test_demo_rejects_bad_input_with_exit_2():
     out = demo("--nodes", "255")
     assert out.returncode == 2
     assert "nodes" in out.stderr
+
+
+def _gone(pid: int) -> bool:
+    """True when ``pid`` has ended (a zombie nobody reaped yet counts as ended)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_the_serve_child_ends_when_the_demo_is_killed_with_sigkill():
+    demo = subprocess.Popen([*MAVROUTE, "demo", "--timeout", "60"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    child = None
+    try:
+        for line in demo.stderr:  # the demo names its child's pid as it starts it
+            found = re.search(r"mavroute serve subprocess \(pid (\d+)\)", line)
+            if found:
+                child = int(found[1])
+                break
+        assert child is not None, "the demo never said it started mavroute serve"
+        assert not _gone(child)
+        demo.send_signal(signal.SIGKILL)
+        demo.wait(10)
+        deadline = time.monotonic() + 5.0
+        while not _gone(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(child), f"mavroute serve (pid {child}) outlived the demo's SIGKILL"
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+        if child is not None and not _gone(child):
+            os.kill(child, signal.SIGKILL)
