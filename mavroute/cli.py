@@ -144,6 +144,11 @@ def run_route(args) -> int:
                          f"{sorted(unknown)}")
     if args.source in args.attacked or args.dest in args.attacked:
         raise UsageError("--attacked must not include the source or destination")
+    spare = len(set(intact.ids) - intact.attacked - set(args.attacked)) - 2
+    if args.attack > spare:  # else the attack would quietly destroy fewer than asked
+        raise UsageError(f"--attack {args.attack}: only {plural(spare, 'UAV')} of "
+                         f"{args.scenario} can be destroyed (not the source, the destination "
+                         f"or one attacked already); choose --attack {spare} or fewer")
 
     run = recover_route(intact, args.source, args.dest, algorithm=args.algorithm,
                         attack=args.attack, attacked=args.attacked, sequential=args.sequential,

@@ -26,7 +26,7 @@ from mavroute.link.transport import parse_endpoint
 from mavroute.scenario import generate
 from mavroute.text import plural
 
-from .flows import pick_flows
+from .flows import joined_pairs, pick_flows
 from .mobility import Area
 from .report import format_text
 from .scenario_run import Timeline, run_scripted
@@ -195,14 +195,34 @@ def choose_flows(config: SwarmConfig, args) -> list[tuple[int, int]]:
             if not (1 <= s <= config.nodes and 1 <= d <= config.nodes) or s == d:
                 raise UsageError(f"--flow {s}:{d} must join two different UAVs of "
                                  f"1..{config.nodes}")
-        return [tuple(f) for f in args.flow]
+    swarm = f"this {config.nodes}-UAV swarm (seed {config.seed})"
     scenario = generate(config.nodes, config.seed, config.params, area_m=config.area.size_m,
                         altitude_m=(config.area.altitude_min_m, config.area.altitude_max_m))
-    flows = pick_flows(scenario.topology(), args.flows, args.attack, seed=config.seed)
+    truth = scenario.topology()
+    if args.flow:
+        if config.speed_mps == 0:  # a static swarm keeps its links: an unjoined pair never routes
+            joined = set(joined_pairs(truth))
+            for s, d in args.flow:
+                if (min(s, d), max(s, d)) not in joined:
+                    raise UsageError(f"--flow {s}:{d}: no path joins UAVs {s} and {d} in "
+                                     f"{swarm}, which does not move; "
+                                     f"{_joined_hint(truth, config.params.o_max_m)}")
+        return [tuple(f) for f in args.flow]
+    flows = pick_flows(truth, args.flows, args.attack, seed=config.seed)
     if not flows:
-        raise UsageError(f"no two UAVs of this {config.nodes}-UAV swarm (seed {config.seed}) "
-                         f"need a relay; give --flow S:D")
+        raise UsageError(f"no two UAVs of {swarm} need a relay; "
+                         f"{_joined_hint(truth, config.params.o_max_m)}")
     return flows
+
+
+def _joined_hint(truth, o_max_m: float) -> str:
+    """What to try instead: a few pairs that a path joins, or more UAVs."""
+    joined = joined_pairs(truth)
+    if not joined:
+        return (f"no two of its UAVs are within O_max ({o_max_m:g} m) of each "
+                "other: choose more --nodes or another --seed")
+    return "give --flow S:D for one of the joined pairs " + ", ".join(
+        f"{s}:{d}" for s, d in joined[:5])
 
 
 def timeout_hint(exc: TimeoutError, service: str) -> str:

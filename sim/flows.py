@@ -46,6 +46,13 @@ class _AllPairs:
         return self.truth.node_ids(reversed(path))
 
 
+def joined_pairs(truth: Topology) -> list[Flow]:
+    """The pairs ``(s, d)``, ``s < d``, of live UAVs that some path joins on ``truth``."""
+    paths = _AllPairs(truth)
+    ids = [i for i in truth.ids if i not in truth.attacked]
+    return [(s, d) for s in ids for d in ids if s < d and paths.path((s, d)) is not None]
+
+
 def hit_flows(truth: Topology, flows: Sequence[Flow], targets: Sequence[int]) -> list[Flow]:
     """The flows whose optimal path on ``truth`` runs through one of ``targets``."""
     paths = _AllPairs(truth)

@@ -98,6 +98,13 @@ def test_route_unreachable_destination_reports_reachable_false(tmp_path, capsys)
     assert code == 0 and result["reachable"] is False and result["path"] is None
 
 
+def test_route_attack_of_every_relay_is_allowed_and_reports_unreachable(scenario_file, capsys):
+    code, out, _ = run(capsys, "route", "--scenario", str(scenario_file), "--source", "1",
+                       "--dest", "9", "--attack", "18", "--json")
+    doc = json.loads(out)
+    assert code == 0 and sorted(doc["attacked"]) == sorted(set(range(1, 21)) - {1, 9})
+
+
 def test_route_explicit_attacked_list(scenario_file, capsys):
     code, out, _ = run(capsys, "route", "--scenario", str(scenario_file), "--source", "1",
                        "--dest", "9", "--attacked", "4,5", "--json")
@@ -110,6 +117,9 @@ def test_route_explicit_attacked_list(scenario_file, capsys):
     (["--source", "1", "--dest", "1"], "must differ"),
     (["--source", "1", "--dest", "9", "--attacked", "1"], "source or destination"),
     (["--source", "1", "--dest", "9", "--attacked", "77"], "unknown node"),
+    (["--source", "1", "--dest", "9", "--attack", "30"], "choose --attack 18 or fewer"),
+    (["--source", "1", "--dest", "9", "--attacked", "4,5", "--attack", "17"],
+     "choose --attack 16 or fewer"),
 ])
 def test_route_bad_ids_exit_2_with_the_reason(scenario_file, capsys, argv, message):
     code, _, err = run(capsys, "route", "--scenario", str(scenario_file), *argv)
@@ -181,3 +191,28 @@ def test_log_piped_into_head_ends_quietly(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert run.stdout.count("\n") == 1 and "GLOBAL_POSITION_INT" in run.stdout
     assert run.stderr == "", run.stderr
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--nodes", "3"], "no two of its UAVs are within O_max (500 m)"),
+    (["--nodes", "3", "--flow", "1:3"], "--flow 1:3: no path joins UAVs 1 and 3"),
+    (["--nodes", "3", "--seed", "3", "--flow", "1:2"], "one of the joined pairs 1:3"),
+])
+def test_demo_suggests_only_a_flow_that_a_path_joins(capsys, argv, message):
+    """Seed 0's three UAVs are out of each other's range; seed 3's join only 1 and 3: a flow
+    no path joins in a swarm that does not move would end in "no route", so it is refused."""
+    code, out, err = run(capsys, "demo", *argv)
+    assert code == 2 and message in err and out == ""
+
+
+def test_demo_suggestion_of_a_joined_pair():
+    from sim.cli import choose_flows
+    from sim.flows import joined_pairs
+    from sim.swarm import SwarmConfig
+
+    config = SwarmConfig(nodes=3, seed=3)
+    args = type("Args", (), {"flow": [(1, 3)], "flows": 1, "attack": 3})()
+    assert choose_flows(config, args) == [(1, 3)]
+    truth = generate(3, 3, config.params, area_m=config.area.size_m,
+                     altitude_m=(config.area.altitude_min_m, config.area.altitude_max_m))
+    assert joined_pairs(truth.topology()) == [(1, 3)]
