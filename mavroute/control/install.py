@@ -82,18 +82,20 @@ class Installer:
         return address(updates, self._nodes, self._counters)
 
     def resend(self, now: float) -> list[Outgoing]:
-        """The re-sends due at ``now``: the refresh of every entry, else the due repeats of
-        new updates (none when neither is due)."""
+        """The withdrawals of entries drained by ``now``
+        (:meth:`~mavroute.control.tables.NextHopTables.expire_drained`), then the re-sends due:
+        the refresh of every entry, else the due repeats of new updates."""
         schedule, tables = self._schedule, self._tables
+        drained = address(tables.expire_drained(now), self._nodes, self._counters)
         if schedule.refresh_due(now):
             tables.clear_repeats()  # the refresh re-sends every entry anyway
-            return self.refresh(now)
+            return drained + self.refresh(now)
         if schedule.repeat_due(now):
             due = tables.due_repeats()
             schedule.repeated(now, tables.repeats_left())
             self._counters["repeats"] += len(due)
-            return address(due, self._nodes, self._counters)
-        return []
+            return drained + address(due, self._nodes, self._counters)
+        return drained
 
     def refresh(self, now: float | None = None) -> list[Outgoing]:
         """Re-send every current entry as it was pushed (same version and flags), and the
@@ -131,7 +133,7 @@ class Installer:
                 SLOT_IDS[d_idx], kept,
                 [(f.source, result.learned[f.key].path,
                   FLAG_RECOVERED if f.key in job.recovered else 0) for f in fresh],
-                result.delay_s, attacked, time_usec)
+                result.delay_s, attacked, time_usec, now)
             updates += new
             for f, (path, delay_s) in zip(fresh, routes):
                 f.computed, f.delay_s, f.optimal_delay_s = True, delay_s, math.inf

@@ -75,7 +75,7 @@ class Router:
                  wall_clock: Callable[[], float] | None = None):
         self.nodes, self.config, self._wall_clock = nodes, config, wall_clock
         self.counters: Counter[str] = Counter()
-        self.tables = NextHopTables()
+        self.tables = NextHopTables(self.counters)
         self.registry = FlowRegistry(config.sysid, self.tables, config.max_flows)
         self.flows: dict[Flow, FlowState] = self.registry.flows
         self.notices = Notices(nodes, config.signing_required, self.counters)
@@ -222,13 +222,13 @@ class Router:
                                           self.cost_version if self.flows else None),
             self.measured.next_deadline_s(),
             None if self.trigger is None else self.trigger.next_deadline_s(),
-            self.preparations.next_deadline_s())
+            self.preparations.next_deadline_s(), self.tables.next_drain_s())
 
     def deadline_key(self) -> tuple:
         """Changes whenever an event can have moved :meth:`next_deadline_s` (the node table,
         the measured delays, a learned change): a caller may keep the deadline while it holds."""
         return (self.nodes.version, self.measured.version, self.measured.next_deadline_s(),
-                None if self.trigger is None else self.trigger.due_s)
+                None if self.trigger is None else self.trigger.due_s, self.tables.next_drain_s())
 
     # --- recompute -------------------------------------------------------------------------
 

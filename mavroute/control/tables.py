@@ -6,11 +6,15 @@ paths gets one next hop, and following the pushed next hops from any UAV of the 
 the destination without a loop. A flow's path is read from its destination's table
 (:meth:`NextHopTables.path`); it is stored nowhere else.
 
-An entry that is no longer part of any flow's route (the path moved, the flow was removed) is
-withdrawn: its UAV is sent ROUTE_NEXT_HOP with next_hop 0 and the UNREACHABLE flag at the
-current route_version (receivers accept an equal version), repeated like a new update and
-re-sent by the next :data:`WITHDRAW_REFRESHES` refreshes. A withdrawal to a destroyed UAV waits
-until it is restored.
+Updates are make-before-break: a recompute's new entries come nearest the destination first,
+so no UAV is told a next hop that has no entry yet. An entry whose UAV left every path (the
+path moved) is not withdrawn at once: it drains (:meth:`NextHopTables.install`), pointing
+straight into the new tree, until its queue can have drained (:func:`drain_bound_s`) or it
+has no live link into the tree. An entry is withdrawn when it stops draining, and at once
+when its flow is removed or its UAV is destroyed. Its UAV is sent ROUTE_NEXT_HOP with
+next_hop 0 and the UNREACHABLE flag at the current route_version (receivers accept an equal
+version), repeated like a new update and re-sent by the next :data:`WITHDRAW_REFRESHES`
+refreshes. A withdrawal to a destroyed UAV waits until it is restored.
 
 ``route_version`` grows by one on every recompute (:func:`version_after`). The wall clock is
 read once, for the first version of a run (:func:`version_floor`), so that versions keep
@@ -49,6 +53,10 @@ UNREACHABLE_DELAY_US = UINT32_MAX
 WITHDRAW_REFRESHES = 3
 """Refreshes that re-send a withdrawal after it was first sent (a lost datagram heals), unless
 the UAV gets a new entry for that destination first."""
+DRAIN_SLACK = 2.0
+"""Times the hop delay a draining UAV keeps its entry (:func:`drain_bound_s`)."""
+DRAIN_MARGIN_S = 0.5
+"""Seconds a draining UAV keeps its entry beyond its scaled hop delay: reports are late."""
 WITHDRAW_MEMORY = 512
 """Pending withdrawals kept at most (the oldest is forgotten first): a flood of attacks and
 flows cannot grow them."""
@@ -111,6 +119,38 @@ def remaining_delays_s(delay_s: np.ndarray, path: Sequence[int]) -> list[float]:
     return [float(x) for x in remaining]
 
 
+def drain_bound_s(hop_delay_s: float) -> float:
+    """How long a UAV that left a path keeps its entry: :data:`DRAIN_SLACK` times the delay
+    of its hop (its reported queue and itself sent at the link's rate, eq. (5)) plus
+    :data:`DRAIN_MARGIN_S`.
+
+    >>> drain_bound_s(0.1), drain_bound_s(float("inf"))
+    (0.7, 0.5)
+    """
+    if not math.isfinite(hop_delay_s):
+        return DRAIN_MARGIN_S
+    return DRAIN_SLACK * max(0.0, hop_delay_s) + DRAIN_MARGIN_S
+
+
+def into_tree(uav: int, tree: dict[int, RouteUpdate], destination: int, delay_s: np.ndarray,
+              attacked: set[int]) -> tuple[int, float] | None:
+    """The best hop from ``uav`` (not in ``tree``) straight into the in-tree ``tree`` of
+    ``destination``: (next hop, delay to the destination through it), None when ``uav`` has no
+    link to the destination or to a routed UAV of the tree. Loop-free: the tree never leads
+    back to ``uav``. Destroyed UAVs are not taken.
+    """
+    best = None
+    row = delay_s[slot(uav)]
+    for hop in (destination, *tree):
+        u = tree.get(hop)
+        if hop in attacked or (u is not None and u.next_hop == 0):
+            continue
+        cost = float(row[slot(hop)]) + (0.0 if u is None else u.est_delay_us / 1e6)
+        if math.isfinite(cost) and (best is None or cost < best[1]):
+            best = (hop, cost)
+    return best
+
+
 def version_floor(wall_s: float) -> int:
     """The least route_version a recompute at UNIX time ``wall_s`` may carry.
 
@@ -167,13 +207,17 @@ class NextHopTables:
         Version of the last recompute (0 before the first).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, counters: Counter | None = None) -> None:
+        self.counters = Counter() if counters is None else counters
+        """``drain_kept`` (entries kept after their UAV left a path), ``drain_withdrawn``
+        (those withdrawn later: drained, or no link into the tree), ``withdrawals`` (all)."""
         self.route_version = 0
         self._floor_read = False  # the wall clock gave this run's first version
         self._entries: dict[int, dict[int, RouteUpdate]] = {}
         self._repeat: dict[tuple[int, int], list] = {}  # (dest, target) -> [update, left]
         self._withdrawn: dict[tuple[int, int], list] = {}  # (dest, target) -> [update, left]
         self._unsent: list[RouteUpdate] = []  # withdrawals made outside a recompute
+        self._drain_until: dict[tuple[int, int], float] = {}  # (dest, target) -> deadline
 
     def __len__(self) -> int:
         """Destinations with a table."""
@@ -266,6 +310,10 @@ class NextHopTables:
             self._withdrawn.pop((destination, target), None)  # the newest last
             self._withdrawn[(destination, target)] = [u, WITHDRAW_REFRESHES]
             out.append(u)
+        for target in old:
+            if target not in new:
+                self._drain_until.pop((destination, target), None)
+        self.counters["withdrawals"] += len(out)
         while len(self._withdrawn) > WITHDRAW_MEMORY:
             del self._withdrawn[next(iter(self._withdrawn))]
         return out
@@ -274,22 +322,31 @@ class NextHopTables:
 
     def install(self, destination: int, kept: Sequence[int],
                 fresh: Sequence[tuple[int, list[int] | None, int]], delay_s: np.ndarray,
-                attacked: set[int], time_usec: int
+                attacked: set[int], time_usec: int, now: float | None = None
                 ) -> tuple[list[RouteUpdate], list[tuple[list[int] | None, float]]]:
-        """Replace the table of ``destination`` with one in-tree of the kept and fresh routes.
+        """Replace the table of ``destination`` with one in-tree of the kept and fresh routes,
+        make-before-break.
+
+        A UAV whose entry is on no route any more drains (:meth:`_drain`): it keeps an entry
+        into the new tree until ``now`` plus its :func:`drain_bound_s` (kept from when it
+        first left), then :meth:`expire_drained` withdraws it. It is withdrawn at once when
+        it is destroyed or has no link into the tree, and always with ``now`` None.
 
         Parameters
         ----------
         kept : sources whose flows keep their routes (merged first, so they do not move).
         fresh : (source, learned path or None, flags) of the flows just recomputed.
-        delay_s : the delay matrix the fresh paths were learned on (for est_delay_us).
+        delay_s : the delay matrix the fresh paths were learned on (for est_delay_us and the
+            links of the draining UAVs).
         attacked : sysids destroyed (an unreachable one is not told so).
+        now : the router's clock, seconds (None: no draining).
 
         Returns
         -------
         (updates, routes)
-            The new ROUTE_NEXT_HOP updates, and for each fresh flow the path the table now
-            gives it with that path's delay (``inf`` when unreachable).
+            The new ROUTE_NEXT_HOP updates, nearest the destination first (fewest
+            ``hops_to_go``), then the withdrawals; and for each fresh flow the path the table
+            now gives it with that path's delay (``inf`` when unreachable).
         """
         version = self.route_version
         kept_paths = [self.path(s, destination) for s in kept]
@@ -320,9 +377,73 @@ class NextHopTables:
                                 delay_us(remaining[k]), version, flags, time_usec)
                 new[n] = u
                 updates.append(u)
+        for n in new:
+            self._drain_until.pop((destination, n), None)  # on a route again
+        if now is not None:
+            updates += self._drain(destination, old, new, delay_s, attacked, time_usec, now)
+        updates.sort(key=lambda u: u.hops_to_go)  # nearest the destination first
         self._entries[destination] = new
         updates += self._withdraw(destination, old, new, time_usec)
         return updates, routes
+
+    def _drain(self, destination: int, old: dict[int, RouteUpdate], tree: dict[int, RouteUpdate],
+               delay_s: np.ndarray, attacked: set[int], time_usec: int, now: float
+               ) -> list[RouteUpdate]:
+        """Add to ``tree`` an entry for each UAV of ``old`` on no route of it (a UAV that left
+        a path, or one draining already) that is not destroyed, not past its deadline and has
+        a link into ``tree`` (:func:`into_tree`); returns the entries that changed.
+
+        The entry points straight into the tree, so the table stays loop-free; its deadline
+        is set when the UAV first leaves: ``now`` plus :func:`drain_bound_s` of its hop.
+        """
+        changed: list[RouteUpdate] = []
+        routed = dict(tree)  # the draining UAVs point into the routes only
+        for target, before in old.items():
+            if target in tree or before.next_hop == 0 or target in attacked:
+                continue
+            key = (destination, target)
+            hop = into_tree(target, routed, destination, delay_s, attacked)
+            ahead = routed.get(before.next_hop)
+            if hop is not None and before.next_hop not in attacked and \
+                    (before.next_hop == destination or (ahead is not None and ahead.next_hop)) \
+                    and math.isfinite(delay_s[slot(target), slot(before.next_hop)]):
+                hop = (before.next_hop, hop[1])  # its next hop still leads in: no push
+            if hop is None or self._drain_until.get(key, math.inf) <= now:
+                if key in self._drain_until:
+                    self.counters["drain_withdrawn"] += 1
+                continue
+            next_hop, cost = hop
+            if key not in self._drain_until:
+                self.counters["drain_kept"] += 1
+                self._drain_until[key] = now + drain_bound_s(
+                    float(delay_s[slot(target), slot(next_hop)]))
+            u = before
+            if before.next_hop != next_hop:
+                ahead = routed.get(next_hop)
+                u = RouteUpdate(target, 0, destination, next_hop,
+                                1 + (0 if ahead is None else ahead.hops_to_go), delay_us(cost),
+                                self.route_version, 0, time_usec)
+                changed.append(u)
+            tree[target] = u
+        return changed
+
+    def next_drain_s(self) -> float | None:
+        """When the next draining entry is due its withdrawal (None: none drains)."""
+        return min(self._drain_until.values(), default=None)
+
+    def expire_drained(self, now: float) -> list[RouteUpdate]:
+        """Withdraw the draining entries whose deadline is ``now`` or past: their withdrawals."""
+        out: list[RouteUpdate] = []
+        for key, until in list(self._drain_until.items()):
+            if until > now:
+                continue
+            destination, target = key
+            entries = self._entries.get(destination, {})
+            gone = {target: entries.pop(target)} if target in entries else {}
+            del self._drain_until[key]
+            self.counters["drain_withdrawn"] += 1
+            out += self._withdraw(destination, gone, entries)
+        return out
 
     def keep(self, destination: int, sources: Iterable[int]) -> None:
         """Keep only the entries on the paths of ``sources`` (a flow to ``destination`` was
