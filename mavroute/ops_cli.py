@@ -196,6 +196,7 @@ def add_flow(sub) -> None:
                     f"acknowledgement for it, so it is sent {FLOW_COPIES} times, "
                     f"{FLOW_GAP_S:g} s apart (adding or removing a flow twice changes "
                     f"nothing); check the service's log for the result. Exit 0 when sent, "
+                    f"1 when every send was refused (nothing listens there), "
                     f"2 on bad arguments.")
     _add_to(p)
     what = p.add_mutually_exclusive_group(required=True)
@@ -222,14 +223,18 @@ def run_flow(args) -> int:
                                         compid=args.compid, signing_key=key))
     except (OSError, ValueError) as exc:
         raise UsageError(str(exc)) from None
+    refused = sum(out["send_errors"].values()) >= out["sends"]
     if args.json:
         _print_json(out)
+    elif refused:
+        print(f"not sent: ROUTE_FLOW {out['action']} {source}->{destination} to {args.to} "
+              f"was refused all {out['sends']} times{_send_error_hint(out['send_errors'])}")
     else:
         signed = ", signed" if key is not None else ""
         print(f"sent ROUTE_FLOW {out['action']} {source}->{destination} to {args.to} "
               f"{out['sends']} times{signed} (ROUTE_FLOW has no acknowledgement: the "
               f"service's log says whether it took it){_send_error_hint(out['send_errors'])}")
-    return EXIT_OK
+    return EXIT_REFUSED if refused else EXIT_OK
 
 
 # --- mavroute log ------------------------------------------------------------------------

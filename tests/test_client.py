@@ -321,6 +321,18 @@ def test_an_unreadable_signing_key_is_a_usage_error(capsys, tmp_path):
     assert len(err) == 1 and "nope.key" in err[0]
 
 
+def test_flow_to_a_closed_port_is_exit_1_and_says_nothing_was_sent(capsys):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        closed = probe.getsockname()  # free again once closed: "port unreachable"
+    assert cli.main(["flow", "--to", to(closed), "--add", "1:5"]) == 1
+    out = capsys.readouterr().out
+    assert out.startswith("not sent: ROUTE_FLOW add 1->5") and "listening" in out, out
+    assert cli.main(["flow", "--to", to(closed), "--remove", "1:5", "--json"]) == 1
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["send_errors"] == {"ConnectionRefusedError": doc["sends"]}
+
+
 def test_notice_with_nothing_listening_times_out_with_exit_1(capsys):
     # A bound socket that never reads: no ICMP either, so the client hears only silence.
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as silent:
