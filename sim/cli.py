@@ -225,6 +225,15 @@ def _joined_hint(truth, o_max_m: float) -> str:
         f"{s}:{d}" for s, d in joined[:5])
 
 
+ADDRESS_CONFLICT_HINT = (
+    "; or another swarm (a `mavroute sim` still running, or stopped less than the service's "
+    "--node-timeout ago) sent from these sysids first: the service keeps its addresses and "
+    "drops this swarm's traffic as address_conflict, counted on its status line and "
+    "/api/state (--http)")
+"""The cause a swarm cannot see from its side: the service tells a conflicting address
+nothing, it only drops what comes from it."""
+
+
 def timeout_hint(exc: TimeoutError, service: str) -> str:
     """What a timeout says about the service: silent, or answering without these routes."""
     address = service.split(":", 1)[1]
@@ -234,14 +243,15 @@ def timeout_hint(exc: TimeoutError, service: str) -> str:
                 "path joins them, or it holds one of their UAVs or every relay between them "
                 "as attacked; a service keeps the UAVs attacked in an earlier run (with "
                 "--state-dir across restarts too) until `mavroute notice --restore ID`, and "
-                "its status line counts them and /api/state (--http) names them")
+                "its status line counts them and /api/state (--http) names them"
+                + ADDRESS_CONFLICT_HINT)
     if isinstance(exc, RoutesTimeout) and exc.heartbeats:
         return (f"mavroute serve on {address} is up ({plural(exc.heartbeats, 'HEARTBEAT')} "
                 "came in) but sent no ROUTE_NEXT_HOP: a service started with --signing-key "
                 "refuses unsigned ROUTE_FLOW, so give mavroute sim the same --signing-key "
                 "(or the service --flow); one that holds a flow's source as attacked sends it "
-                "nothing until `mavroute notice --restore ID`")
-    return f"is mavroute serve listening on {address}?"
+                "nothing until `mavroute notice --restore ID`" + ADDRESS_CONFLICT_HINT)
+    return f"is mavroute serve listening on {address}?" + ADDRESS_CONFLICT_HINT
 
 
 def run(args) -> int:

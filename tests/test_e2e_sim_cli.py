@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
+import threading
+import time
 
 import pytest
 
 from mavroute.cli import main
 from mavroute.demo import MAVROUTE, ServiceProcess, free_udp_port, service_command
 from mavroute.ids import NOTIFIER_SYSID
+from mavroute.link.codec import Codec
+from mavroute.link.events import PositionReport
 from sim.swarm import DEFAULT_ORIGIN
 
 pytestmark = [pytest.mark.loopback, pytest.mark.slow]
@@ -60,3 +65,39 @@ def test_sim_without_a_service_fails_after_its_deadline_with_exit_1(capsys):
     assert main(["sim", "--service", f"udpout:127.0.0.1:{free_udp_port()}",
                  "--timeout", "1"]) == 1
     assert "timed out" in capsys.readouterr().err
+
+
+def test_a_second_sim_on_the_first_ones_sysids_names_the_address_conflicts():
+    """A first swarm holds sysids 1..20 from one socket; the service drops the sim's traffic
+    from its own addresses as address_conflict, which the sim cannot see: its message names
+    that cause."""
+    port = free_udp_port()
+    service = ServiceProcess(service_command(port, [], ",".join(map(repr, DEFAULT_ORIGIN))))
+    lat, lon, alt = (round(DEFAULT_ORIGIN[0] * 1e7), round(DEFAULT_ORIGIN[1] * 1e7),
+                     round(DEFAULT_ORIGIN[2] * 1e3) + 130_000)
+    fixes = [Codec(s, 1).encode(PositionReport(s, 1, 0, lat + 2_000 * s, lon, alt))
+             for s in range(1, 21)]
+    stop = threading.Event()
+
+    def first_swarm():
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            while not stop.wait(0.2):
+                for fix in fixes:
+                    try:
+                        sock.sendto(fix, ("127.0.0.1", port))
+                    except OSError:
+                        pass  # the service not up yet
+
+    thread = threading.Thread(target=first_swarm, daemon=True)
+    thread.start()
+    try:
+        time.sleep(1.0)
+        second = sim("--service", f"udpout:127.0.0.1:{port}", "--timeout", "5", "--quiet")
+        log = service.log_tail(400)
+    finally:
+        stop.set()
+        thread.join()
+        service.stop()
+    assert second.returncode == 1, second.stderr
+    assert "address_conflict" in second.stderr and "another swarm" in second.stderr
+    assert "address_conflict" in log  # what the service saw
