@@ -249,8 +249,8 @@ def test_a_sigkilled_run_takes_its_processes_along_and_the_next_start_removes_th
 def test_the_bench_table_pairs_seeds_and_says_no_difference_when_the_interval_covers_0():
     from tools.bench.testbed import table
 
-    def record(seed, run, recovery, during=0.0):
-        flows = [{"recovery_s": recovery, "delivery_during": during}]
+    def record(seed, run, recovery, lost=3):
+        flows = [{"recovery_s": recovery, "lost_in_recovery": lost}]
         return {"seed": seed, "run": run, "result": {"flows": flows, "left_behind": [],
                                                       "control_bytes_per_s": 100.0}}
 
@@ -261,11 +261,12 @@ def test_the_bench_table_pairs_seeds_and_says_no_difference_when_the_interval_co
     records += [{"seed": 6, "run": "babel", "result": {"error": "no route"}},
                 record(6, "mavroute", None), record(6, "ospf", 0.2)]
     text = table(records, ["mavroute", "babel", "ospf"])
-    assert "| mavroute | 5/6 |" in text and "| babel | 5/6 |" in text
+    assert "| mavroute | 5/6 | 0.13 [0.11, 0.15] | 0.15 | 3.0 | 100 | nan |" in text
+    assert "| babel | 5/6 |" in text
     assert "| babel - mavroute | 5 | +3.17 [+2.99, +3.35] | mavroute faster |" in text
     assert "| ospf - mavroute | 5 | +0.01 [-0.06, +0.08] | no difference |" in text
-    assert "17 of 18 runs finished; namespaces left behind after them: 0" in text
-    assert "- failed: no route" in text
+    assert "18 runs, 1 failed; namespaces left behind after them: 0" in text
+    assert "- failed: seed 6 babel: no route" in text
 
 
 @needs_root

@@ -5,7 +5,7 @@ Each seed is one swarm (``mavroute testbed --nodes N --seed S``), its flows and 
 time, the same for every protocol; each protocol runs it in turn as its own ``mavroute
 testbed`` process (root). Per protocol the table gives the mean data-plane recovery time
 (attack to the first packet delivered over a path avoiding every destroyed UAV), the
-delivery during recovery and the control bytes a second; then the paired difference of
+packets lost until then and the control bytes and packets a second; then the paired difference of
 each protocol's recovery against the first one's, with its Student-t 95 % interval and
 "no difference" when the interval covers 0 (mavroute.stats). A seed where a run fails or
 never recovers is left out of the pairs that need it (and counted). Every run's JSON
@@ -68,6 +68,7 @@ def row_values(run: dict, key: str) -> float:
 def table(records: list[dict], names: list[str]) -> str:
     from mavroute.stats import paired_difference, t_interval, verdict
 
+    records = list({(r["seed"], r["run"]): r for r in records}.values())  # a rerun wins
     seeds = sorted({r["seed"] for r in records})
     by = {(r["seed"], r["run"]): r["result"] for r in records}
 
@@ -76,21 +77,25 @@ def table(records: list[dict], names: list[str]) -> str:
 
     lines = [f"{len(seeds)} seeds; recovery: attack to the first packet over a path avoiding "
              "every destroyed UAV", "",
-             "| run | recovered | recovery s, mean [95 %] | delivery during recovery | "
-             "control B/s |", "|---|---|---|---|---|"]
+             "| run | recovered | recovery s, mean [95 %] | max | packets lost in recovery | "
+             "control B/s | control packets/s |", "|---|---|---|---|---|---|---|"]
     for name in names:
         rec = series(name, "recovery_s")
-        during = series(name, "delivery_during")
+        lost = [v if math.isfinite(r) else math.nan
+                for v, r in zip(series(name, "lost_in_recovery"), rec)]
         control = [by.get((s, name), {}).get("control_bytes_per_s", math.nan) for s in seeds]
+        packets = [by.get((s, name), {}).get("control_packets_per_s", math.nan) for s in seeds]
         iv = t_interval(rec)
-        ok = sum(math.isfinite(v) for v in rec)
-        lines.append(f"| {name} | {ok}/{len(seeds)} | {iv.format(2).lstrip('+')} | "
-                     f"{_mean(during):.3f} | {_mean(control):.0f} |")
-    finished = [r["result"] for r in records if "left_behind" in r["result"]]
-    errors = sorted({r["result"]["error"] for r in records if "error" in r["result"]})
-    lines += ["", f"{len(finished)} of {len(records)} runs finished; namespaces left behind "
-              f"after them: {sum(len(r['left_behind']) for r in finished)}"
-              + "".join(f"\n- failed: {e}" for e in errors)]
+        ok = [v for v in rec if math.isfinite(v)]
+        lines.append(f"| {name} | {len(ok)}/{len(seeds)} | "
+                     f"{iv.mean:.2f} [{iv.lo:.2f}, {iv.hi:.2f}] | "
+                     f"{max(ok, default=math.nan):.2f} | {_mean(lost):.1f} | "
+                     f"{_mean(control):.0f} | {_mean(packets):.1f} |")
+    left = sum(len(r["result"].get("left_behind", ())) for r in records)
+    errors = [r for r in records if "error" in r["result"]]
+    lines += ["", f"{len(records)} runs, {len(errors)} failed; namespaces left behind after "
+              f"them: {left}"]
+    lines += [f"- failed: seed {r['seed']} {r['run']}: {r['result']['error']}" for r in errors]
     base = names[0]
     lines += ["", f"| paired: run - {base} | pairs | recovery s, mean [95 %] | verdict |",
               "|---|---|---|---|"]
