@@ -252,6 +252,7 @@ def test_the_bench_table_pairs_seeds_and_says_no_difference_when_the_interval_co
     def record(seed, run, recovery, lost=3):
         flows = [{"recovery_s": recovery, "lost_in_recovery": lost}]
         return {"seed": seed, "run": run, "result": {"flows": flows, "left_behind": [],
+                                                      "attacked": [2],
                                                       "control_bytes_per_s": 100.0}}
 
     records = [record(s, "mavroute", 0.1 + 0.01 * s) for s in range(1, 6)]
@@ -260,12 +261,16 @@ def test_the_bench_table_pairs_seeds_and_says_no_difference_when_the_interval_co
                 for s in range(1, 6)]
     records += [{"seed": 6, "run": "babel", "result": {"error": "no route"}},
                 record(6, "mavroute", None), record(6, "ospf", 0.2)]
+    direct = record(7, "mavroute", 0.01)
+    direct["result"]["attacked"] = []               # nothing destroyed: not a recovery
+    records += [direct, record(7, "babel", 3.5), record(7, "ospf", 0.3)]
     text = table(records, ["mavroute", "babel", "ospf"])
-    assert "| mavroute | 5/6 | 0.13 [0.11, 0.15] | 0.15 | 3.0 | 100 | nan |" in text
-    assert "| babel | 5/6 |" in text
+    assert "| mavroute | 5/7 | 0.13 [0.11, 0.15] | 0.15 | 3.0 | 100 | nan |" in text
+    assert "| babel | 6/7 |" in text
     assert "| babel - mavroute | 5 | +3.17 [+2.99, +3.35] | mavroute faster |" in text
     assert "| ospf - mavroute | 5 | +0.01 [-0.06, +0.08] | no difference |" in text
-    assert "18 runs, 1 failed; namespaces left behind after them: 0" in text
+    assert "21 runs, 1 failed; namespaces left behind after them: 0" in text
+    assert "- no relay on the path, nothing destroyed: seed 7 mavroute" in text
     assert "- failed: seed 6 babel: no route" in text
 
 

@@ -59,8 +59,9 @@ def run_one(name: str, seed: int, args) -> dict:
 
 
 def row_values(run: dict, key: str) -> float:
-    """The first flow's ``key`` (NaN when the run failed or has none)."""
-    flows = run.get("flows") or []
+    """The first flow's ``key`` (NaN when the run failed, has none, or destroyed no UAV: with
+    ``--attack-target path``, a flow its protocol routed without a relay)."""
+    flows = run.get("flows") or [] if run.get("attacked") else []
     value = flows[0].get(key) if flows else None
     return math.nan if value is None else float(value)
 
@@ -92,10 +93,14 @@ def table(records: list[dict], names: list[str]) -> str:
                      f"{max(ok, default=math.nan):.2f} | {_mean(lost):.1f} | "
                      f"{_mean(control):.0f} | {_mean(packets):.1f} |")
     left = sum(len(r["result"].get("left_behind", ())) for r in records)
+    unattacked = [f"seed {r['seed']} {r['run']}" for r in records
+                  if "flows" in r["result"] and not r["result"].get("attacked")]
     errors = [r for r in records if "error" in r["result"]]
     lines += ["", f"{len(records)} runs, {len(errors)} failed; namespaces left behind after "
               f"them: {left}"]
     lines += [f"- failed: seed {r['seed']} {r['run']}: {r['result']['error']}" for r in errors]
+    if unattacked:
+        lines.append(f"- no relay on the path, nothing destroyed: {', '.join(unattacked)}")
     base = names[0]
     lines += ["", f"| paired: run - {base} | pairs | recovery s, mean [95 %] | verdict |",
               "|---|---|---|---|"]
