@@ -219,3 +219,23 @@ def test_paired_differences_say_no_difference_when_the_interval_covers_zero():
     assert worse.mean == pytest.approx(0.05) and worse.excludes_zero
     level = field.paired(rows, "over_zero_load", "b", "link_state", base)
     assert not level.excludes_zero
+
+
+def test_the_union_of_two_subset_runs_renders_as_one_run(tmp_path):
+    from mavroute.experiments import field_union
+
+    for mode, cond in (("shortest_path", "base"), ("link_state", "attack static")):
+        field.run(RunConfig("field", tmp_path / mode, seeds=2, quick=True,
+                            variant={"modes": mode, "conditions": cond}))
+    rows = field_union.rows_of([tmp_path / "shortest_path", tmp_path / "link_state"])
+    assert sorted((r["mode"], r["attack"], r["seed"]) for r in rows) == [
+        ("link_state", "static", 0), ("link_state", "static", 1),
+        ("shortest_path", "none", 0), ("shortest_path", "none", 1)]
+    assert field_union.main([str(tmp_path / "both"), str(tmp_path / "shortest_path"),
+                             str(tmp_path / "link_state")]) == 0
+    table = (tmp_path / "both" / "field.md").read_text()
+    assert "SP = shortest_path; LS = link_state" in table
+    assert "| base | " in table and "| attack static | " in table
+    assert len(read_rows(tmp_path / "both" / "field.csv")) == 4
+    with pytest.raises(FileNotFoundError):
+        field_union.rows_of([tmp_path / "nothing"])

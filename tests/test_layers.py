@@ -93,6 +93,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     )),
     ("field experiment", (
         "mavroute.experiments.field",  # runs the field world of sim/ (loaded by name)
+        "mavroute.experiments.field_union",  # the field tables of several subset runs
     )),
     ("demo/cli", (
         "mavroute.demo",

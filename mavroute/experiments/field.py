@@ -686,6 +686,15 @@ def _table(title, grid, modes, cell_of) -> str:
     return "\n".join(lines)
 
 
+def _paired_cell(iv: stats.Interval, digits: int, scale: float, lower_is_better: bool) -> str:
+    """``+mean [lo, hi] better|worse|no difference`` (n/a with fewer than 2 pairs)."""
+    if iv.n < 2 or not math.isfinite(iv.mean):
+        return "n/a"
+    word = stats.verdict(iv, lower_is_better=lower_is_better)
+    word = {"a better": "better", "b better": "worse"}.get(word, word)
+    return f"{iv.format(digits, scale)} {word}"
+
+
 def markdown(summary: list[dict], grid: Sequence[Condition], modes: Sequence[str],
              rows: Sequence[dict] = (), reference: str = REFERENCE) -> str:
     """Tables per measure (a row per condition, a column per mode, mean [95 % t interval]
@@ -715,15 +724,21 @@ def markdown(summary: list[dict], grid: Sequence[Condition], modes: Sequence[str
         others = [m for m in modes if m != reference]
         for value, title, digits, scale, lower in HEADLINE:
             def diff(c, m, value=value, digits=digits, scale=scale, lower=lower):
-                iv = paired(rows, value, m, reference, c)
-                if iv.n < 2 or not math.isfinite(iv.mean):
-                    return "n/a"
-                word = stats.verdict(iv, lower_is_better=lower)
-                word = {"a better": "better", "b better": "worse"}.get(word, word)
-                return f"{iv.format(digits, scale)} {word}"
+                return _paired_cell(paired(rows, value, m, reference, c), digits, scale, lower)
             parts.append(_table(f"paired difference from {reference} ({SHORT[reference]}): "
                                 f"{title}, mode - {SHORT[reference]}, mean [95 % t interval] "
                                 "over seeds", grid, others, diff))
+        for value, title, digits in (
+                ("recovery_data_s", "recovery in the data plane (s), over the seeds where "
+                                    "both had a cut flow", 2),
+                ("lost_in_recovery", "packets lost in recovery (0 without a cut flow)", 0)):
+            if attacked:
+                parts.append(_table(
+                    f"paired difference from {reference} ({SHORT[reference]}): {title}, "
+                    f"mode - {SHORT[reference]}",
+                    attacked, others,
+                    lambda c, m, value=value, digits=digits: _paired_cell(
+                        paired(rows, value, m, reference, c), digits, 1.0, True)))
     return "\n\n".join(parts) + "\n"
 
 
