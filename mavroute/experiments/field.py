@@ -686,13 +686,15 @@ def _table(title, grid, modes, cell_of) -> str:
     return "\n".join(lines)
 
 
-def _paired_cell(iv: stats.Interval, digits: int, scale: float, lower_is_better: bool) -> str:
-    """``+mean [lo, hi] better|worse|no difference`` (n/a with fewer than 2 pairs)."""
+def _paired_cell(iv: stats.Interval, digits: int, scale: float, lower_is_better: bool,
+                 show_n: bool = False) -> str:
+    """``+mean [lo, hi] better|worse|no difference`` (n/a with fewer than 2 pairs), with the
+    number of pairs when ``show_n``."""
     if iv.n < 2 or not math.isfinite(iv.mean):
         return "n/a"
     word = stats.verdict(iv, lower_is_better=lower_is_better)
     word = {"a better": "better", "b better": "worse"}.get(word, word)
-    return f"{iv.format(digits, scale)} {word}"
+    return f"{iv.format(digits, scale)} {word}" + (f" (n = {iv.n})" if show_n else "")
 
 
 def markdown(summary: list[dict], grid: Sequence[Condition], modes: Sequence[str],
@@ -738,7 +740,8 @@ def markdown(summary: list[dict], grid: Sequence[Condition], modes: Sequence[str
                     f"mode - {SHORT[reference]}",
                     attacked, others,
                     lambda c, m, value=value, digits=digits: _paired_cell(
-                        paired(rows, value, m, reference, c), digits, 1.0, True)))
+                        paired(rows, value, m, reference, c), digits, 1.0, True,
+                        show_n=value == "recovery_data_s")))
     return "\n\n".join(parts) + "\n"
 
 
