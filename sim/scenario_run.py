@@ -13,6 +13,7 @@ from collections.abc import Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 
+from mavroute.control.engine import SERVE_PROBATION_S
 from mavroute.text import plural
 
 from .report import summarize
@@ -28,10 +29,12 @@ class Timeline:
 
     route_timeout_s: float = 15.0
     """Deadline for the first routes (includes the service starting up)."""
-    route_settle_s: float | None = 2.0
+    route_settle_s: float | None = SERVE_PROBATION_S + 1.0
     """Stop waiting for routes earlier once the service has answered every flow, some with
     no route, and sent nothing new for this long (:class:`sim.swarm.RoutesSettled`); None
-    waits for the deadline."""
+    waits for the deadline. Longer than serve's probation: a service answers "no route"
+    while the UAVs are on probation, and routes them once they are admitted
+    (docs/TRUST.md)."""
     before_s: float = 1.5
     """Measuring before the attack."""
     recovery_timeout_s: float = 10.0

@@ -41,27 +41,31 @@ def report(sender, next_hop, delay_us, destination=4, lost=0, time_usec=0):
     return HopReport(sender, 1, time_usec, delay_us, destination, next_hop, lost)
 
 
-def test_the_estimate_is_a_median_and_a_link_is_fresh_after_three_reports():
-    m = MeasuredDelays()  # median of 9, loss weight 0.2, 3 reports, 5 s
+def test_the_estimate_is_a_trimmed_mean_and_a_link_is_fresh_after_three_reports():
+    m = MeasuredDelays()  # trimmed mean of 9, loss weight 0.2, 3 reports, 5 s
     m.record(0, 1, 100e-6, False, now=0.0)
     m.record(0, 1, 200e-6, False, now=1.0)
     assert m.estimate(0, 1).delay_s == pytest.approx(150e-6)  # the mean of two
     assert not m.fresh(0, 1, now=1.0) and len(m.costs(1.0)) == 0
     version = m.version
     m.record(0, 1, 120e-6, False, now=2.0)
-    assert m.estimate(0, 1).delay_s == pytest.approx(120e-6)  # the median of three
+    assert m.estimate(0, 1).delay_s == pytest.approx(120e-6)  # three less the extremes
     assert m.fresh(0, 1, now=2.0) and m.version == version + 1  # became fresh
     m.record(0, 1, 0.0, True, now=2.5)  # a loss: no delay sample, loss mean 0.2
     est = m.estimate(0, 1)
     assert (est.samples, est.lost, est.loss) == (3, 1, pytest.approx(0.2))
     assert m.version == version + 1  # the loss factor 1.25 is no 25 % move
-    m.record(0, 1, 140e-6, False, now=3.0)  # median 130 us: an 8 % move bumps nothing
+    m.record(0, 1, 140e-6, False, now=3.0)  # 130 us: an 8 % move bumps nothing
+    assert m.estimate(0, 1).delay_s == pytest.approx(130e-6) and m.version == version + 1
+    for _ in range(5):
+        m.record(0, 1, 130e-6, False, now=3.0)
+    m.record(0, 1, 50e-3, False, now=3.0)  # one outlier is trimmed away: 141 us, no bump
+    assert m.estimate(0, 1).delay_s == pytest.approx((140 + 200 + 5 * 130) * 1e-6 / 7)
     assert m.version == version + 1
-    m.record(0, 1, 50e-3, False, now=3.0)  # one outlier moves the median by one sample
-    assert m.estimate(0, 1).delay_s == pytest.approx(140e-6) and m.version == version + 1
     for _ in range(5):
         m.record(0, 1, 1e-3, False, now=3.0)  # a majority moves it past +25 %: bumps
-    assert m.estimate(0, 1).delay_s == pytest.approx(1e-3) and m.version > version + 1
+    assert m.estimate(0, 1).delay_s == pytest.approx((2 * 130 + 5 * 1000) * 1e-6 / 7)
+    assert m.version > version + 1
     bumped = m.version
     m.expire(7.9)
     assert m.version == bumped and m.fresh(0, 1, now=7.9)

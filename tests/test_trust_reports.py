@@ -3,9 +3,10 @@
 Every attack runs over loopback against a subprocess service (``--http``) and the swarm of
 tests/fakes.py: flow 1 -> 5 goes 1-3-4-5 on the model, 1-2-4-5 is the way round UAV 3.
 What the service must do is docs/TRUST.md's: a report is evidence, refused when physics says
-it cannot be true, bounded by the reporter's own queue, outvoted by the median; a sysid that never
-was a configured UAV with a probation of fixes and telemetry relays nothing; what reports
-taught the online learner goes back to the model's prior once they stop.
+it cannot be true, bounded by the reporter's own queue, trimmed away when it is one outlier;
+a sysid that never was a configured UAV with a probation of fixes and telemetry relays
+nothing; what reports taught the online learner goes back to the model's prior once they
+stop.
 """
 
 from __future__ import annotations

@@ -5,8 +5,8 @@ Each report says: UAV i (the sender) forwarded a packet towards ``destination`` 
 lost on the way. A report is evidence, not truth (docs/TRUST.md): :class:`MeasuredDelays`
 checks it, bounds what one reporter can do with it, and keeps, per directed link (i, j):
 
-- ``delay_s``: the median of the last :data:`DEFAULT_WINDOW` delay samples (a robust
-  estimate: a few outlying samples cannot move it);
+- ``delay_s``: the mean of the last :data:`DEFAULT_WINDOW` delay samples without their highest
+  and lowest (:func:`trimmed_mean`: one outlying sample cannot move it far);
 - ``loss``: an exponentially weighted mean of ``lost`` (weight :data:`DEFAULT_WEIGHT`);
 - ``samples``, ``lost``: counts; ``last_s``: when the last report arrived (the caller's clock).
 
@@ -85,7 +85,7 @@ logger = logging.getLogger(__name__)
 DEFAULT_WEIGHT = 0.2
 """Weight of a new report in the loss mean (about the last 5 reports)."""
 DEFAULT_WINDOW = 9
-"""Delay samples whose median is a link's estimate."""
+"""Delay samples whose trimmed mean is a link's estimate."""
 DEFAULT_MIN_SAMPLES = 3
 """Reports a link needs before its estimate replaces the model's cost."""
 DEFAULT_MAX_AGE_S = 5.0
@@ -93,10 +93,12 @@ DEFAULT_MAX_AGE_S = 5.0
 DEFAULT_CHANGE_RATIO = 0.25
 """A link's estimate must move this much (relative) from its last published value to bump the
 version (smaller moves are noise the drift check need not see)."""
-DEFAULT_RATE_HZ = 200.0
-"""Reports a second one reporter may send (more are ``hop_rate_limited``)."""
-DEFAULT_BURST = 200
-"""Reports one reporter may send at once (the token bucket's depth)."""
+DEFAULT_RATE_HZ = 20_000.0
+"""Reports a second one reporter may send (more are ``hop_rate_limited``): about the packets
+a second its radio can send at the best rate (one 512-byte packet in some 50 us), so a UAV
+that reports every hop it forwards stays under it."""
+DEFAULT_BURST = 2_000
+"""Reports one reporter may send at once (the token bucket's depth: 0.1 s of the rate)."""
 MAX_HOP_DELAY_S = 10.0
 """A reported hop delay above this is absurd (a packet that waited this long is not a
 measurement of the route): dropped as ``hop_absurd_delay``."""
@@ -154,7 +156,8 @@ def queue_ceiling_s(distance_m: float, queue_packets: float, params) -> float:
     packets ahead, then the packet itself."""
     rate = float(shannon_rate_bps(max(distance_m, 1e-9), params.channel))
     ahead = QUEUE_FACTOR * queue_packets + QUEUE_SLACK_PACKETS
-    return distance_m / SPEED_OF_LIGHT_M_S + (ahead + 1) * params.packet_bytes * BITS_PER_BYTE / rate
+    bits = (ahead + 1) * params.packet_bytes * BITS_PER_BYTE
+    return distance_m / SPEED_OF_LIGHT_M_S + bits / rate
 
 
 @dataclass(slots=True)
@@ -195,6 +198,22 @@ class Reporter:
     reports: int = 0
     flagged: Counter = field(default_factory=Counter)
     """Its implausible reports by reason (:data:`IMPLAUSIBLE`)."""
+
+
+def trimmed_mean(samples) -> float:
+    """The mean of ``samples`` without their highest and lowest (all of them when fewer than
+    three): one outlier cannot move it far, and it follows the mean delay a route is priced
+    by, where a median would not (most packets of a busy queue find it empty).
+
+    Examples
+    --------
+    >>> round(trimmed_mean([70e-6] * 8 + [2e-3]) * 1e6, 3)
+    70.0
+    """
+    ordered = sorted(samples)
+    if len(ordered) > 2:
+        ordered = ordered[1:-1]
+    return float(sum(ordered) / len(ordered))
 
 
 def loss_factor(loss):
@@ -328,7 +347,7 @@ class MeasuredDelays:
     change_ratio : float
         Relative move of an estimate that bumps :attr:`version`.
     window : int
-        Delay samples whose median is the estimate.
+        Delay samples whose trimmed mean is the estimate.
     rate_hz, burst : float, int
         Each reporter's token bucket.
 
@@ -337,7 +356,7 @@ class MeasuredDelays:
     >>> m = MeasuredDelays(min_samples=1)
     >>> m.record(0, 1, 0.002, False, now=0.0)
     >>> m.record(0, 1, 0.004, False, now=1.0)
-    >>> m.record(0, 1, 0.900, False, now=1.0)   # an outlier moves the median one sample only
+    >>> m.record(0, 1, 0.900, False, now=1.0)   # an outlier is trimmed away
     >>> e = m.estimate(0, 1)
     >>> e.delay_s, e.samples, m.fresh(0, 1, now=2.0), m.fresh(0, 1, now=10.0)
     (0.004, 3, True, False)
@@ -506,8 +525,7 @@ class MeasuredDelays:
             est.lost += 1
         else:
             est.recent.append(delay_s)
-            est.delay_s = float(np.median(est.recent)) if len(est.recent) > 2 else \
-                float(sum(est.recent) / len(est.recent))
+            est.delay_s = trimmed_mean(est.recent)
             est.samples += 1
         self._next_stale_s = min(self._next_stale_s, now + self.max_age_s)
         if est.reports < self.min_samples:
