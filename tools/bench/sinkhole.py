@@ -18,8 +18,12 @@ and honest reports), over :data:`SEEDS` seeds:
 - the excess delay: the flows' pushed paths summed on the true delays, over Dijkstra's on the
   true delays, less 1, averaged over the lie (0.5 s samples), minus the same in the liar-free
   run; the 95 % Student-t interval, and "no difference" when it covers 0;
-- the time until the lie stops steering: from :data:`STOP_S`, the first sample after which the
-  flows' true delay stays within 1 % of the liar-free run's to the end (:data:`END_S`).
+- the time until the lie stops steering: from :data:`STOP_S`, the first sample after which no
+  flow's path costs more on the true delays than the liar-free run's by more than the
+  service's drift band, max(100 us, 20 % of the optimum), to the end (:data:`END_S`). A route
+  the lie chose that is within the band is kept, as the service keeps any such route (it is
+  its hysteresis); the detail also gives the time until the flows' true delay is within 1 %
+  of the liar-free run's ("back", :data:`END_S` - :data:`STOP_S` when never).
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import time
 
 import numpy as np
 
+from mavroute.control.config import DEFAULT_DRIFT_MIN_EXCESS_S, DEFAULT_DRIFT_RATIO
 from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.control.measured import physics_floor_s
 from mavroute.geo import LocalFrame
@@ -128,17 +133,17 @@ class Run:
                         floor_us = math.ceil(physics_floor_s(dist, self.params) * 1e6)
                         self.send(liar, HopReport(liar, 1, stamp, floor_us, d, b, 0), now)
 
-    def true_excess(self) -> float:
-        """The flows' pushed paths on the true delays over Dijkstra's, less 1."""
-        cost = best = 0.0
+    def true_costs(self) -> dict:
+        """(source, destination) -> (its pushed path on the true delays, Dijkstra's)."""
+        out = {}
         for (s, d), path in self.paths().items():
             idx = [p - 1 for p in path] if path is not None else None
-            cost += math.inf if idx is None else float(self.truth[idx[:-1], idx[1:]].sum())
-            best += optimal_route(self.truth, s - 1, d - 1).delay_s
-        return cost / best - 1
+            cost = math.inf if idx is None else float(self.truth[idx[:-1], idx[1:]].sum())
+            out[(s, d)] = (cost, optimal_route(self.truth, s - 1, d - 1).delay_s)
+        return out
 
-    def run(self) -> list[tuple[float, float]]:
-        """(time, true excess) every SAMPLE_S."""
+    def run(self) -> list[tuple[float, dict]]:
+        """(time, :meth:`true_costs`) every SAMPLE_S."""
         out, now, next_sample = [], 0.0, 0.0
         while now <= END_S + 1e-9:
             self.telemetry(now)
@@ -148,26 +153,47 @@ class Run:
             self.engine.tick(now)
             self.engine.recompute_now(now)
             if now >= next_sample - 1e-9:
-                out.append((now, self.true_excess()))
+                out.append((now, self.true_costs()))
                 next_sample += SAMPLE_S
             now = round(now + TELEMETRY_S, 6)
         return out
 
 
-def _figures(lied, clean):
-    """(mean excess during the lie, seconds after STOP_S until it stops steering)."""
-    during = [e for (t, e) in lied if LIE_S + 1.0 <= t < STOP_S]
-    base = [e for (t, e) in clean if LIE_S + 1.0 <= t < STOP_S]
-    times = [t for t, _ in lied]
-    steer = 0.0
+def _excess(costs: dict) -> float:
+    """The flows' true delay over Dijkstra's, less 1."""
+    return sum(c for c, _ in costs.values()) / sum(o for _, o in costs.values()) - 1
+
+
+def _steered(lied: dict, clean: dict) -> bool:
+    """True when some flow costs more than in the liar-free run by more than the drift band."""
+    return any(c - clean[f][0] > max(DEFAULT_DRIFT_MIN_EXCESS_S, DEFAULT_DRIFT_RATIO * o)
+               for f, (c, o) in lied.items())
+
+
+def _off(lied: dict, clean: dict) -> bool:
+    """True when the flows' true delay is more than 1 % off the liar-free run's."""
+    a, b = _excess(lied), _excess(clean)
+    return abs(a - b) > STEERING_TOLERANCE * (1 + b)
+
+
+def _until(lied, clean, differs) -> float:
+    """Seconds from STOP_S until ``differs`` holds at no later sample."""
     for k in range(len(lied) - 1, -1, -1):
-        t, e = lied[k]
+        t = lied[k][0]
         if t < STOP_S:
             break
-        if abs((1 + e) - (1 + clean[k][1])) > STEERING_TOLERANCE * (1 + clean[k][1]):
-            steer = (times[k + 1] if k + 1 < len(times) else END_S) - STOP_S
-            break
-    return float(np.mean(during)) - float(np.mean(base)), steer
+        if differs(lied[k][1], clean[k][1]):
+            return (lied[k + 1][0] if k + 1 < len(lied) else END_S) - STOP_S
+    return 0.0
+
+
+def _figures(lied, clean):
+    """(mean excess during the lie over the liar-free run's, seconds after STOP_S until it
+    stops steering, seconds until the flows are back within 1 %)."""
+    during = [_excess(c) for (t, c) in lied if LIE_S + 1.0 <= t < STOP_S]
+    base = [_excess(c) for (t, c) in clean if LIE_S + 1.0 <= t < STOP_S]
+    return (float(np.mean(during)) - float(np.mean(base)), _until(lied, clean, _steered),
+            _until(lied, clean, _off))
 
 
 def sinkhole(seeds: int = SEEDS, liars=LIARS) -> Section:
@@ -176,6 +202,7 @@ def sinkhole(seeds: int = SEEDS, liars=LIARS) -> Section:
     cases = [(mode, kind, k) for mode in MODES for kind in KINDS for k in liars]
     excess = {c: [] for c in cases}
     steer = {c: [] for c in cases}
+    back = {c: [] for c in cases}
     for seed in range(seeds):
         scenario, flows = _swarm(seed)
         rng = np.random.default_rng(10_000 + seed)
@@ -187,13 +214,14 @@ def sinkhole(seeds: int = SEEDS, liars=LIARS) -> Section:
             for kind in KINDS:
                 for k in liars:
                     lied = Run(scenario, flows, mode, order[:k], kind).run()
-                    e, s = _figures(lied, clean)
+                    e, s, b = _figures(lied, clean)
                     excess[(mode, kind, k)].append(e)
                     steer[(mode, kind, k)].append(s)
+                    back[(mode, kind, k)].append(b)
         progress(f"sinkhole: seed {seed + 1} of {seeds} ({time.monotonic() - start:.0f} s)")
     rows, lines = [], ["| mode | lie | liars | excess delay over the liar-free run (95 % CI) | "
-                       "verdict | steering after the lie stops: mean, max |",
-                       "|---|---|---|---|---|---|"]
+                       "verdict | steering after the lie stops: mean, max | back within 1 %: "
+                       "mean, max |", "|---|---|---|---|---|---|---|"]
     worst_steer = 0.0
     for c in cases:
         mode, kind, k = c
@@ -201,7 +229,8 @@ def sinkhole(seeds: int = SEEDS, liars=LIARS) -> Section:
         st = t_interval(steer[c])
         worst_steer = max(worst_steer, max(steer[c]))
         lines.append(f"| {mode} | {kind} | {k} of {NODES} | {iv.format(1, 100)} % | "
-                     f"{verdict(iv)} (liar vs none) | {fmt(st.mean)} s, {fmt(max(steer[c]))} s |")
+                     f"{verdict(iv)} (liar vs none) | {fmt(st.mean)} s, {fmt(max(steer[c]))} s | "
+                     f"{fmt(float(np.mean(back[c])))} s, {fmt(max(back[c]))} s |")
     for mode in MODES:
         worst = max((np.mean(excess[(mode, kind, k)]), kind, k) for kind in KINDS for k in liars)
         st = max(max(steer[(mode, kind, k)]) for kind in KINDS for k in liars)
