@@ -1,5 +1,6 @@
 """The sans-IO flow router: optimal pushes, ACKs, recovery, debounce, refresh, snapshots."""
 
+import logging
 import math
 
 import numpy as np
@@ -289,6 +290,23 @@ def test_position_change_inside_the_same_links_does_not_recompute():
     for k in range(10):
         router.tick(T0 + 1 + 0.1 * k)
     assert not router.due(T0 + 2)
+
+
+def test_a_uav_a_view_of_the_links_drops_is_still_logged_and_counted_at_the_tick(caplog):
+    """The geometry a recompute (or any view) asks for expires silent UAVs first; the
+    router's next tick still says "uav N silent" and counts the timeout."""
+    router = make_router()
+    router.recompute_now(T0)
+    alive = {k: v for k, v in LAYOUT.items() if k != 3}
+    feed(router, T0 + 4, alive)
+    router.nodes.geometry(T0 + 6)  # UAV 3 silent for 6 s: out of the graph here
+    assert router.nodes.live_sysids(T0 + 6) == [1, 2, 4, 5, 6, 7]
+    with caplog.at_level(logging.INFO, logger="mavroute.control.router"):
+        router.tick(T0 + 6)
+    assert router.counters["timeouts"] == 1
+    assert "uav 3 silent for over" in caplog.text
+    router.tick(T0 + 7)
+    assert router.counters["timeouts"] == 1  # once
 
 
 def test_silent_uav_times_out_and_routes_leave_it_without_recovered_flag():

@@ -271,6 +271,7 @@ class NodeTable:
         self._stale_enu: set[int] = set()
         self._live: set[int] = set()
         self._expiry_s = math.inf  # no live UAV's silence ends before this (a lower bound)
+        self._expired_unreported: list[int] = []  # left the graph in a view, not yet returned
         self.attacked: set[int] = set()
         self.addresses: dict[int, Hashable] = {}
         """Address of each sysid: a UAV's first address until it times out; the last one
@@ -510,9 +511,16 @@ class NodeTable:
     def expire(self, now: float) -> list[int]:
         """Drop from the graph every UAV silent for longer than the node timeout.
 
-        Returns the sysids that left the graph on this call (a fault, not an attack: they
-        rejoin when heard again).
+        Returns the sysids that left the graph since the last call (a fault, not an attack:
+        they rejoin when heard again), those a view's :meth:`geometry` dropped first too, so
+        that the caller logs and counts each one.
         """
+        gone = self._expire(now) + self._expired_unreported
+        self._expired_unreported = []
+        return sorted(gone)
+
+    def _expire(self, now: float) -> list[int]:
+        """:meth:`expire`'s work: the sysids that left the graph on this call."""
         self._admit_due(now)
         if now <= self._expiry_s:
             return []  # nobody's silence has lasted the timeout yet
@@ -593,8 +601,9 @@ class NodeTable:
         return geometry
 
     def _cached_geometry(self, now: float) -> LinkGeometry | None:
-        """The geometry at ``now`` if it is cached (after expiring the silent UAVs)."""
-        self.expire(now)
+        """The geometry at ``now`` if it is cached (after expiring the silent UAVs, whom the
+        next :meth:`expire` returns)."""
+        self._expired_unreported += self._expire(now)
         cached = self._geometry
         if cached is not None and cached[0] == self._geometry_version:
             return cached[1]
