@@ -39,7 +39,8 @@ def test_after_kill_9_a_restart_resumes_the_attacked_set_flows_q_and_routes(star
     port = free_udp_port()
     state_dir = tmp_path / "state"
     command = ("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow", "1:5",
-               "--state-dir", str(state_dir), "--debounce", "0.05", "--status", "0.5")
+               "--state-dir", str(state_dir), "--debounce", "0.05", "--status", "0.5",
+                  "--probation", "0")  # each fake UAV reports once: admit at the first fix
     flows = [(1, 5), (7, 4)]
     expected = {f: optimum(*f, attacked=[3]) for f in flows}
 
@@ -151,7 +152,8 @@ def test_serve_sets_aside_a_state_with_signing_values_out_of_range_and_routes(st
     port = free_udp_port()
     serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow",
                   "1:5", "--state-dir", str(state_dir), "--signing-key", str(key_file),
-                  "--debounce", "0.05", "--status", "0.5")
+                  "--debounce", "0.05", "--status", "0.5",
+                  "--probation", "0")  # each fake UAV reports once: admit at the first fix
 
     async def body():
         uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}

@@ -71,7 +71,7 @@ def test_a_second_swarm_on_new_ports_is_told_why_it_is_dropped_and_notices_do_no
     async def body():
         uavs = {s: await FakeUAV(s).connect(("127.0.0.1", port)) for s in LAYOUT}
         serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
-                      "--node-timeout", "3.0")
+                      "--node-timeout", "3.0", "--probation", "0")  # one report per UAV
         try:
             await until(lambda: serve.find("listening on"), WAIT_S, "the service")
             for uav in uavs.values():
