@@ -395,8 +395,9 @@ def test_a_route_wait_names_the_flows_left_without_a_route_and_that_the_service_
     assert f"1 of 3 flows without one ({lost[0]}->{lost[1]})" in str(exc)
     assert "answered with" in timeout_hint(exc, "udpout:127.0.0.1:14550")
     silent = RoutesTimeout("timed out", [lost], heard=0)
-    assert timeout_hint(silent, "udpout:127.0.0.1:14550") == \
-        "is mavroute serve listening on 127.0.0.1:14550?"
+    hint = timeout_hint(silent, "udpout:127.0.0.1:14550")
+    assert hint.startswith("is mavroute serve listening on 127.0.0.1:14550?") \
+        and "address_conflict" in hint
     up = RoutesTimeout("timed out", [lost], heard=0, heartbeats=3)
     assert "is up (3 HEARTBEATs came in)" in timeout_hint(up, "udpout:127.0.0.1:14550")
 
