@@ -7,6 +7,7 @@ import pytest
 
 from fakes import GCS, Harness, run, until
 from mavroute.control.engine import (
+    HEARD_MAX,
     MAV_AUTOPILOT_INVALID,
     MAV_TYPE_ONBOARD_CONTROLLER,
     Engine,
@@ -116,3 +117,16 @@ def test_an_address_silent_past_the_node_timeout_gets_no_more_heartbeats():
     assert beats(60.0) == []
     heard_from(engine, 1, ("127.0.0.1", 1001), 61.0)
     assert beats(62.0) == [1001]
+
+
+def test_a_flood_from_spoofed_sources_keeps_the_heard_times_bounded_and_the_uavs_beaten():
+    """Each decoded datagram's source had its time kept until the next heartbeat: a flood
+    from thousands of spoofed addresses grew that memory without bound for a second."""
+    engine = Engine(ServiceConfig(node_timeout_s=5.0))
+    heard_from(engine, 1, ("127.0.0.1", 1001), 0.0)
+    codec = Codec(2, 1)
+    frame = codec.encode(Heartbeat(2, 1, 2, 3))
+    engine.receive_many([(frame, ("127.0.9.9", port)) for port in range(3000)], 0.5)
+    assert len(engine._heard_s) <= HEARD_MAX
+    beats = [m.address for m in engine.tick(1.0).messages if isinstance(m.event, Heartbeat)]
+    assert ("127.0.0.1", 1001) in beats and len(beats) <= 2  # sysid 2 keeps one address

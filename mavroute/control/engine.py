@@ -73,6 +73,9 @@ MAX_DATAGRAM_BYTES = 1472
 SERVE_PROBATION_S = 2.0
 """``serve --probation``'s default: seconds of fixes and telemetry before a UAV may relay."""
 HEARTBEAT_S = 1.0
+HEARD_MAX = 512
+"""Addresses whose last datagram time is kept for the HEARTBEAT before the ones outside the
+node table (at most one per sysid) are forgotten: a flood from spoofed sources stays bounded."""
 """Period of the service's HEARTBEAT (1 Hz, docs/PROTOCOL.md)."""
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
@@ -368,6 +371,8 @@ class Engine:
             events += len(decoded)
             if decoded:
                 heard[address] = now
+                if len(heard) > HEARD_MAX:  # spoofed sources: keep the node table's only
+                    heard = self._heard_s = self._heard_of_nodes()
             for event in decoded:
                 try:
                     out = apply(event, address, now)
@@ -434,6 +439,11 @@ class Engine:
         addresses = dict.fromkeys(a for a in self.nodes.addresses.values() if a in heard)
         self.counters["heartbeats"] += len(addresses)
         return [Outgoing(beat, where) for where in addresses]
+
+    def _heard_of_nodes(self) -> dict[Hashable, float]:
+        """The heard times of the node table's addresses alone (what a HEARTBEAT can go to)."""
+        addresses = set(self.nodes.addresses.values())
+        return {a: t for a, t in self._heard_s.items() if a in addresses}
 
     def flush(self) -> None:
         """The input has ended: count what the codec still holds as dropped."""
