@@ -129,10 +129,20 @@ class FakeUAV:
             self.endpoint.close()
 
 
+class SteppedWall:
+    """The real wall clock, plus a step the test sets (``Harness(wall=...)``)."""
+
+    def __init__(self):
+        self.step_s = 0.0
+
+    def __call__(self):
+        return time.time() + self.step_s
+
+
 class Harness:
     """A started service and a fake swarm around it."""
 
-    def __init__(self, record_sent=True, learn=None, **config):
+    def __init__(self, record_sent=True, learn=None, wall=time.time, **config):
         config.setdefault("listen", "udpin:127.0.0.1:0")
         config.setdefault("origin", FRAME)
         config.setdefault("debounce_s", 0.05)
@@ -140,7 +150,7 @@ class Harness:
         config.setdefault("tick_s", 0.01)
         config.setdefault("status_s", 0)
         self.service = RoutingService(ServiceConfig(**config), record_sent=record_sent,
-                                      learn=learn)
+                                      learn=learn, wall=wall)
         self.uavs = {}
         self.gcs = None
         self.others = []

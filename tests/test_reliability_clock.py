@@ -9,40 +9,22 @@ from __future__ import annotations
 import asyncio
 import time
 
-from fakes import FRAME, GCS, LAYOUT, Harness, optimum, run, until
+from fakes import FRAME, GCS, LAYOUT, Harness, SteppedWall, optimum, run, until
 
 from mavroute.control.engine import ServiceConfig
 from mavroute.link.codec import Codec
 from mavroute.link.events import ACCEPTED, AttackNotice, Heartbeat, PositionReport, QueueReport
 from mavroute.link.tlog import TlogWriter
 from mavroute.replay import replay
-from mavroute.service import RoutingService
 
 HOUR_S = 3600.0
-
-
-class SteppedWall:
-    """The real wall clock, plus a step the test sets."""
-
-    def __init__(self):
-        self.step_s = 0.0
-
-    def __call__(self):
-        return time.time() + self.step_s
-
-
-def stepped_harness(wall, **config):
-    """A Harness whose service reads ``wall`` as its wall clock (timers stay monotonic)."""
-    h = Harness(**config)
-    h.service = RoutingService(h.service.config, record_sent=True, wall=wall)
-    return h
 
 
 def test_a_wall_clock_stepped_back_an_hour_moves_no_timer_and_routing_goes_on():
     wall = SteppedWall()
 
     async def body():
-        async with stepped_harness(wall, flows=((1, 5),), node_timeout_s=2.0) as h:
+        async with Harness(wall=wall, flows=((1, 5),), node_timeout_s=2.0) as h:
             await h.fly()
             await h.until_chain(1, 5, [1, 3, 4, 5])
             wall.step_s = -HOUR_S

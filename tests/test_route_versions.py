@@ -10,32 +10,14 @@ wrap from 2^32 - 1 to 1, which receivers compare by the wrap rule.
 from __future__ import annotations
 
 import json
-import time
 
-from fakes import FRAME, GCS, LAYOUT, Harness, optimum, run, until
+from fakes import FRAME, GCS, LAYOUT, Harness, SteppedWall, optimum, run, until
 
 from mavroute.link.events import ACCEPTED, AttackNotice, route_version_older
-from mavroute.service import RoutingService
 from mavroute.state import STATE_FILE
 
 YEAR_S = 365.25 * 24 * 3600
 UINT32_MAX = 0xFFFF_FFFF
-
-
-class SteppedWall:
-    """The real wall clock plus a step the test sets."""
-
-    def __init__(self):
-        self.step_s = 0.0
-
-    def __call__(self):
-        return time.time() + self.step_s
-
-
-def stepped_harness(wall, **config):
-    h = Harness(**config)
-    h.service = RoutingService(h.service.config, record_sent=True, wall=wall)
-    return h
 
 
 def newest_version(h) -> int:
@@ -56,7 +38,7 @@ def test_a_forward_clock_step_does_not_freeze_route_version(tmp_path):
     config = dict(flows=((1, 5),), state_dir=str(state_dir), origin=FRAME)
 
     async def first_run():
-        async with stepped_harness(wall, **config) as h:
+        async with Harness(wall=wall, **config) as h:
             await h.fly()
             await h.until_chain(1, 5, optimum(1, 5))
             before = newest_version(h)
@@ -75,7 +57,7 @@ def test_a_forward_clock_step_does_not_freeze_route_version(tmp_path):
     assert json.loads((state_dir / STATE_FILE).read_text())["router"]["route_version"] == last
 
     async def restarted():
-        async with stepped_harness(wall, **config) as h:
+        async with Harness(wall=wall, **config) as h:
             await h.fly()
             await h.until_chain(1, 5, optimum(1, 5))
             first = newest_version(h)
