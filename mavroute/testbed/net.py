@@ -216,6 +216,16 @@ def tbf_burst_bytes(rate_bps: float) -> int:
     return max(4500, int(rate_bps / 8 * 0.01))
 
 
+def shape(ipr, command: str, index: int, rate_bps: float) -> None:
+    """``command`` ("add" or "change") the tbf of interface ``index`` to ``rate_bps``.
+
+    The rate goes to pyroute2 as a string in bits: a bare int would be bytes a second.
+    """
+    rate = int(rate_bps)
+    ipr.tc(command, "tbf", index=index, rate=f"{rate}bit", burst=tbf_burst_bytes(rate),
+           latency="200ms")
+
+
 def build(plan: TestbedPlan, progress=lambda line: None) -> None:
     """Make the run's namespaces, links, addresses and shaping (see :mod:`.plan`)."""
     from pyroute2 import IPRoute, netns
@@ -274,9 +284,7 @@ def build(plan: TestbedPlan, progress=lambda line: None) -> None:
                 ipr.addr("add", index=index, local=data_address(s), address=data_address(peer),
                          prefixlen=32)
                 ipr.link("set", index=index, state="up")
-                rate = int(rates[(s, peer)])
-                ipr.tc("add", "tbf", index=index, rate=rate, burst=tbf_burst_bytes(rate),
-                       latency="200ms")
+                shape(ipr, "add", index, rates[(s, peer)])
         progress(f"uav {s}: {len(plan.neighbours[s])} links")
 
 
