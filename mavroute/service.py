@@ -273,7 +273,7 @@ class RoutingService:
         asked = "" if bound == cfg.listen else f" (--listen {cfg.listen})"
         signing = "off"
         if cfg.signing_key:
-            signing = "required for notices and flows, " + (
+            signing = "required for notices, flows and hop reports, " + (
                 "unsigned telemetry accepted" if cfg.accept_unsigned_telemetry
                 else "required for telemetry too")
         logger.info("listening on %s%s, sysid %d compid %d, %s, O_min %g m, "

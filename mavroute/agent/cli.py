@@ -67,6 +67,11 @@ def add_agent(sub) -> None:
                    help=f"the service's sysid (default {AgentConfig.service_sysid})")
     p.add_argument("--compid", type=non_negative_int, default=ONBOARD_COMPID,
                    help=f"the agent's component id (default {ONBOARD_COMPID})")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="sign everything with this MAVLink 2 key file (the service's "
+                        "--signing-key, or this UAV's N.key of its --signing-keys); then only "
+                        "signed ROUTE_NEXT_HOP are installed (a service with a key signs "
+                        "them, and refuses unsigned ROUTE_HOP_REPORT)")
     p.add_argument("--keep-routes", action="store_true",
                    help="leave the routes in the kernel when stopping (the next start "
                         "removes them)")
@@ -111,11 +116,20 @@ def options_from_args(args):
     if position is None and args.autopilot is None:
         raise UsageError("give --autopilot, --position or --scenario: the service routes only "
                          "UAVs whose position it knows")
+    key = None
+    if args.signing_key is not None:
+        from ..link.codec import load_signing_key
+
+        try:
+            key = load_signing_key(args.signing_key)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     try:
         config = AgentConfig(sysid=args.sysid, compid=args.compid,
                              service_sysid=args.service_sysid, telemetry_hz=args.rate,
                              report_hz=args.report_rate, service_timeout_s=args.service_timeout,
-                             position=position, relative_alt_mm=relative_alt_mm)
+                             position=position, relative_alt_mm=relative_alt_mm,
+                             signing_key=key)
     except ValueError as exc:
         raise UsageError(f"--sysid {args.sysid}: {exc}") from None
     return AgentOptions(config=config, service=args.service, plan=args.address_plan,

@@ -59,6 +59,9 @@ class AgentConfig:
     position: tuple[int, int, int] | None = None
     """Fixed (lat_e7, lon_e7, alt_mm) to report when no autopilot sends one."""
     relative_alt_mm: int = 0
+    signing_key: bytes | None = field(default=None, repr=False)
+    """The 32-byte key to sign everything with (the service's ``--signing-key``, or this
+    UAV's own file of ``--signing-keys``); with it, only signed ROUTE_NEXT_HOP count."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.sysid <= 254 or self.sysid == self.service_sysid:
@@ -122,7 +125,8 @@ class AgentCore:
 
     def __init__(self, config: AgentConfig, codec: Codec | None = None) -> None:
         self.config = config
-        self.codec = codec if codec is not None else Codec(config.sysid, config.compid)
+        self.codec = codec if codec is not None else Codec(
+            config.sysid, config.compid, signing_key=config.signing_key)
         self.routes: dict[int, Entry] = {}
         """The routes we hold (as installed in the kernel), by destination."""
         self.versions: dict[int, int] = {}
@@ -154,6 +158,9 @@ class AgentCore:
                 continue
             if event.target_system != self.config.sysid:
                 self.counts["not_for_us"] += 1
+                continue
+            if self.codec.signing and not event.signed:  # anyone may send unsigned ones
+                self.counts["unsigned_route"] += 1
                 continue
             change = self._apply(event)
             if change is not None:

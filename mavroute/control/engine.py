@@ -121,12 +121,14 @@ class ServiceConfig:
                                     help="a UAV silent this long leaves the graph")
     signing_key: bytes | None = setting(
         None, flag="--signing-key", metavar="FILE", convert=load_signing_key, validate=False,
-        help="MAVLink 2 signing key: 32 raw bytes, or a passphrase (SHA-256); attack notices "
-             "and flow changes must then be signed, and everything the service sends is "
-             "signed")
+        help="MAVLink 2 signing key: 32 raw bytes, or a passphrase (SHA-256); attack notices, "
+             "flow changes and ROUTE_HOP_REPORT must then be signed, and everything the "
+             "service sends is signed")
     accept_unsigned_telemetry: bool = setting(
         True, flag="--accept-unsigned-telemetry", off_flag="--require-signed-telemetry",
-        help="with --signing-key, accept unsigned telemetry (the default)\n"
+        help="with --signing-key, accept unsigned HEARTBEAT, GLOBAL_POSITION_INT and "
+             "QUEUE_STATUS (the default; ROUTE_HOP_REPORT must be signed whenever there is a "
+             "key)\n"
              "with --signing-key, drop unsigned HEARTBEAT, GLOBAL_POSITION_INT and "
              "QUEUE_STATUS too")
     max_speed_mps: float | None = setting(

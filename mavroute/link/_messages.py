@@ -73,6 +73,11 @@ class Row:
     secured : bool
         With a key, the message must be correctly signed; otherwise the codec returns a
         :class:`~mavroute.link.events.Refused` so that the service can answer it.
+    always_signed : bool
+        With a key, the message must be signed even where unsigned telemetry is accepted
+        (else dropped as ``unsigned``): ROUTE_HOP_REPORT, which only mavroute's own agent
+        and simulator send, so they can always sign it, while a stock autopilot's
+        telemetry may not be signed.
     sender : (int, int)
         Inclusive range of the sender's sysid.
     ranges : dict
@@ -89,6 +94,7 @@ class Row:
     encode: Callable[[object], tuple]
     outgoing: tuple = ()
     secured: bool = False
+    always_signed: bool = False
     sender: tuple[int, int] = ANY_SENDER
     ranges: dict = field(default_factory=dict)
     rule: Optional[Callable[[list], bool]] = None
@@ -250,6 +256,7 @@ ROWS: tuple[Row, ...] = (
     Row(_dialect.MAVLink_route_hop_report_message, HopReport,
         make=lambda s, c, f, v: HopReport(s, c, *f),
         encode=lambda e: (e.time_usec, e.delay_us, e.destination, e.next_hop, e.lost),
+        always_signed=True,
         sender=UAV_SENDER,
         ranges={"destination": UAV_ID, "next_hop": UAV_ID, "lost": BIT},
         rule=_delay_is_zero_when_lost),

@@ -17,6 +17,8 @@ This module is the hub; the work is done by three private modules:
 
 With a key, ROUTE_ATTACK_NOTICE and ROUTE_FLOW must be correctly signed; otherwise a
 :class:`~mavroute.link.events.Refused` is returned so the service can answer REJECTED.
+ROUTE_HOP_REPORT must be signed too (an unsigned one is dropped); other telemetry may be
+unsigned unless ``accept_unsigned_telemetry`` is False.
 :meth:`Codec.signing_state` and :meth:`Codec.restore_signing_state` carry the stream table and
 our own timestamp across a restart, so a restart does not reopen a replay window.
 
@@ -105,9 +107,10 @@ class Codec:
         32-byte MAVLink 2 signing key (see :func:`load_signing_key`). With a key, outgoing
         packets are signed and incoming notices and flows must be signed.
     accept_unsigned_telemetry : bool
-        With a key: accept unsigned HEARTBEAT, GLOBAL_POSITION_INT, QUEUE_STATUS,
-        ROUTE_HOP_REPORT (and, at a UAV, ROUTE_NEXT_HOP and ROUTE_ATTACK_ACK). When False
-        they are dropped as ``unsigned``. Signed telemetry is always verified. Ignored without a key.
+        With a key: accept unsigned HEARTBEAT, GLOBAL_POSITION_INT, QUEUE_STATUS (and, at a
+        UAV, ROUTE_NEXT_HOP and ROUTE_ATTACK_ACK). When False they are dropped as
+        ``unsigned``. ROUTE_HOP_REPORT must be signed whenever there is a key. Signed
+        telemetry is always verified. Ignored without a key.
     max_peers : int
         Most peer addresses whose reassembly state is kept; the least recently heard is
         evicted (its fragment, if any, counted ``truncated``).
@@ -361,7 +364,7 @@ class Codec:
         row = BY_MSGID[msgid]
         if row.secured:
             events.append(refused(row, sysid, compid, payload, refusal))
-        elif refusal == "unsigned" and self.accept_unsigned_telemetry:
+        elif refusal == "unsigned" and self.accept_unsigned_telemetry and not row.always_signed:
             return False
         self._drop(refusal, f"msgid {msgid}", sysid)
         return None
