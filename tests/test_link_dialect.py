@@ -64,12 +64,29 @@ def _spec_crc_extra(name: str, fields: list[tuple[str, str]]) -> int:
     return (crc & 0xFF) ^ (crc >> 8)
 
 
-def _xml_messages() -> dict[str, tuple[int, list[tuple[str, str]]]]:
+# MAVLink 2 extensions of the project's own (not in DESIGN.md's table): after <extensions/>,
+# outside the CRC extra, zero-extended for a sender that does not send them.
+EXTENSIONS = {
+    "ROUTE_NEXT_HOP": [
+        ("uint8_t", "next_hop_weight"), ("uint8_t", "next_hop_2"), ("uint8_t", "next_hop_2_weight"),
+        ("uint8_t", "next_hop_3"), ("uint8_t", "next_hop_3_weight"),
+    ],
+}  # fmt: skip
+
+
+def _xml_messages(extensions: bool = False) -> dict[str, tuple[int, list[tuple[str, str]]]]:
+    """name -> (id, the fields before <extensions/>), or with ``extensions`` the ones after."""
     root = ET.parse(XML).getroot()
-    return {
-        m.get("name"): (int(m.get("id")), [(f.get("type"), f.get("name")) for f in m.iter("field")])
-        for m in root.iter("message")
-    }
+    out = {}
+    for m in root.iter("message"):
+        base, extra, after = [], [], False
+        for child in m:
+            if child.tag == "extensions":
+                after = True
+            elif child.tag == "field":
+                (extra if after else base).append((child.get("type"), child.get("name")))
+        out[m.get("name")] = (int(m.get("id")), extra if extensions else base)
+    return out
 
 
 def test_xml_messages_are_exactly_the_design_table_in_order():
@@ -77,6 +94,8 @@ def test_xml_messages_are_exactly_the_design_table_in_order():
     assert sorted(messages) == sorted(name for _, name, _ in TABLE)
     for msgid, name, fields in TABLE:
         assert messages[name] == (msgid, fields), name
+    extended = {name: fields for name, (_, fields) in _xml_messages(extensions=True).items() if fields}
+    assert extended == EXTENSIONS
 
 
 @pytest.mark.skipif(not DESIGN.exists(), reason="../shared/DESIGN.md is not beside the repo")

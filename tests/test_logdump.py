@@ -114,7 +114,8 @@ def test_served_tlog_decodes_our_dialect_by_name(capsys, served_tlog):
     hop = next(m for m in messages if m["meta"]["type"] == "ROUTE_NEXT_HOP")
     assert set(hop["data"]) == {"time_usec", "route_version", "est_delay_us", "target_system",
                                 "target_component", "destination", "next_hop", "hops_to_go",
-                                "flags"}
+                                "flags", "next_hop_weight", "next_hop_2", "next_hop_2_weight",
+                                "next_hop_3", "next_hop_3_weight"}  # the multipath extension
     assert isinstance(hop["meta"]["timestamp"], float)
 
 

@@ -60,15 +60,16 @@ import numpy as np
 
 from ..channel import SPEED_OF_LIGHT_M_S, shannon_rate_bps
 from ..delay import BITS_PER_BYTE
+from ..link.events import MAX_ALTERNATES, WEIGHT_SCALE
 from ..optimum import delays_to
 from ..topology import NetworkParams
 
 DEFAULT_PATHS = 2
 """Next hops per (UAV, destination) by default (``serve --paths``)."""
-MAX_PATHS = 3
+MAX_PATHS = 1 + MAX_ALTERNATES
 """Most next hops a set may hold: ROUTE_NEXT_HOP carries a primary and two more."""
-WEIGHT_SCALE = 255
-"""The weights of one set are integers summing to this (one uint8 each on the wire)."""
+# WEIGHT_SCALE (255): the weights of one set are integers summing to it (a uint8 each on
+# the wire), from mavroute.link.events.
 STEP = 0.25
 """Gallager's step size eta: a hop whose marginal delay exceeds the smallest by a fraction x
 gives up ``STEP * x`` of the node's traffic per drift check (at most :data:`MAX_SHIFT`)."""

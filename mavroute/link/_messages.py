@@ -31,6 +31,8 @@ from .events import (
     Refused,
     RouteNextHop,
     RouteUpdate,
+    MAX_ALTERNATES,
+    WEIGHT_SCALE,
 )
 
 #: Any sender; sysid 0 is a broadcast address, never a sender.
@@ -236,6 +238,42 @@ def _delay_is_zero_when_lost(fields: list) -> bool:
     return not lost or delay_us == 0
 
 
+def _next_hops_are_a_split(fields: list) -> bool:
+    """ROUTE_NEXT_HOP's extension (fields 9-13: next_hop_weight, next_hop_2, its weight,
+    next_hop_3, its weight): the next hops are distinct, not the target, no hop without
+    next_hop, no next_hop_3 without next_hop_2, a hop of 0 has weight 0, and the weights sum
+    to 0 (none sent) or 255."""
+    target, next_hop = fields[3], fields[6]
+    w1, h2, w2, h3, w3 = fields[9:14]
+    hops = [h for h in (next_hop, h2, h3) if h]
+    return bool((next_hop or not (h2 or h3 or w1)) and (h2 or not h3)
+            and (h2 or not w2) and (h3 or not w3)
+            and len(set(hops)) == len(hops) and target not in hops
+            and w1 + w2 + w3 in (0, WEIGHT_SCALE))
+
+
+def _next_hop_event(sysid: int, compid: int, fields: list, verified: bool) -> RouteNextHop:
+    w1, h2, w2, h3, w3 = fields[9:14]
+    alternates = tuple(h for h in (h2, h3) if h)
+    weights = (w1, w2, w3)[:1 + len(alternates)] if w1 + w2 + w3 else ()
+    return RouteNextHop(sysid, compid, *fields[:9], verified, alternates, weights)
+
+
+def _next_hop_fields(e: RouteUpdate) -> tuple:
+    """ROUTE_NEXT_HOP's fields of a RouteUpdate; the extension is all 0 without weights."""
+    alternates, weights = tuple(e.alternates), tuple(e.weights)
+    if len(alternates) > MAX_ALTERNATES:
+        raise ValueError(f"ROUTE_NEXT_HOP carries at most {MAX_ALTERNATES} alternates, got "
+                         f"{alternates} for target_system {e.target_system}")
+    if weights and (len(weights) != 1 + len(alternates) or sum(weights) != WEIGHT_SCALE):
+        raise ValueError(f"ROUTE_NEXT_HOP weights {weights} for target_system "
+                         f"{e.target_system} are not one per next hop summing to {WEIGHT_SCALE}")
+    hops = list(alternates) + [0] * (MAX_ALTERNATES - len(alternates))
+    w = list(weights) + [0] * (1 + MAX_ALTERNATES - len(weights))
+    return (e.time_usec, e.route_version, e.est_delay_us, e.target_system, e.target_component,
+            e.destination, e.next_hop, e.hops_to_go, e.flags, w[0], hops[0], w[1], hops[1], w[2])
+
+
 #: The table. The order is documentation only.
 ROWS: tuple[Row, ...] = (
     Row(_dialect.MAVLink_heartbeat_message, Heartbeat,
@@ -272,11 +310,12 @@ ROWS: tuple[Row, ...] = (
         secured=True,
         ranges={"source": UAV_ID, "destination": UAV_ID, "action": BIT}),
     Row(_dialect.MAVLink_route_next_hop_message, RouteNextHop,
-        make=lambda s, c, f, v: RouteNextHop(s, c, *f, v),
-        encode=lambda e: (e.time_usec, e.route_version, e.est_delay_us, e.target_system, e.target_component,
-                          e.destination, e.next_hop, e.hops_to_go, e.flags),
+        make=_next_hop_event,
+        encode=_next_hop_fields,
         outgoing=(RouteUpdate,),
-        ranges={"target_system": UAV_ID, "destination": UAV_ID, "next_hop": (0, MAX_UAV_SYSID)}),
+        ranges={"target_system": UAV_ID, "destination": UAV_ID, "next_hop": (0, MAX_UAV_SYSID),
+                "next_hop_2": (0, MAX_UAV_SYSID), "next_hop_3": (0, MAX_UAV_SYSID)},
+        rule=_next_hops_are_a_split),
     Row(_dialect.MAVLink_route_attack_ack_message, AttackAck,
         make=lambda s, c, f, v: AttackAck(0, *f, sysid=s, compid=c, signed=v),
         encode=lambda e: (e.seq, e.attacked_system, e.result)),

@@ -1020,22 +1020,22 @@ class MAVLink_route_next_hop_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_ROUTE_NEXT_HOP
     msgname = "ROUTE_NEXT_HOP"
-    fieldnames = ["time_usec", "route_version", "est_delay_us", "target_system", "target_component", "destination", "next_hop", "hops_to_go", "flags"]
-    ordered_fieldnames = ["time_usec", "route_version", "est_delay_us", "target_system", "target_component", "destination", "next_hop", "hops_to_go", "flags"]
-    fieldtypes = ["uint64_t", "uint32_t", "uint32_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t"]
+    fieldnames = ["time_usec", "route_version", "est_delay_us", "target_system", "target_component", "destination", "next_hop", "hops_to_go", "flags", "next_hop_weight", "next_hop_2", "next_hop_2_weight", "next_hop_3", "next_hop_3_weight"]
+    ordered_fieldnames = ["time_usec", "route_version", "est_delay_us", "target_system", "target_component", "destination", "next_hop", "hops_to_go", "flags", "next_hop_weight", "next_hop_2", "next_hop_2_weight", "next_hop_3", "next_hop_3_weight"]
+    fieldtypes = ["uint64_t", "uint32_t", "uint32_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t"]
     fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
     fieldenums_by_name: Dict[str, str] = {"flags": "MAVROUTE_ROUTE_FLAGS"}
     fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "est_delay_us": "us"}
-    native_format = bytearray(b"<QIIBBBBBB")
-    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8]
-    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1]
-    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0]
+    native_format = bytearray(b"<QIIBBBBBBBBBBB")
+    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
     crc_extra = 250
-    unpacker = struct.Struct("<QIIBBBBBB")
+    unpacker = struct.Struct("<QIIBBBBBBBBBBB")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_usec: int, route_version: int, est_delay_us: int, target_system: int, target_component: int, destination: int, next_hop: int, hops_to_go: int, flags: int):
+    def __init__(self, time_usec: int, route_version: int, est_delay_us: int, target_system: int, target_component: int, destination: int, next_hop: int, hops_to_go: int, flags: int, next_hop_weight: int = 0, next_hop_2: int = 0, next_hop_2_weight: int = 0, next_hop_3: int = 0, next_hop_3_weight: int = 0):
         MAVLink_message.__init__(self, MAVLink_route_next_hop_message.id, MAVLink_route_next_hop_message.msgname)
         self._fieldnames = MAVLink_route_next_hop_message.fieldnames
         self._instance_field = MAVLink_route_next_hop_message.instance_field
@@ -1049,9 +1049,14 @@ class MAVLink_route_next_hop_message(MAVLink_message):
         self.next_hop = next_hop
         self.hops_to_go = hops_to_go
         self.flags = flags
+        self.next_hop_weight = next_hop_weight
+        self.next_hop_2 = next_hop_2
+        self.next_hop_2_weight = next_hop_2_weight
+        self.next_hop_3 = next_hop_3
+        self.next_hop_3_weight = next_hop_3_weight
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.route_version, self.est_delay_us, self.target_system, self.target_component, self.destination, self.next_hop, self.hops_to_go, self.flags), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.route_version, self.est_delay_us, self.target_system, self.target_component, self.destination, self.next_hop, self.hops_to_go, self.flags, self.next_hop_weight, self.next_hop_2, self.next_hop_2_weight, self.next_hop_3, self.next_hop_3_weight), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -1818,7 +1823,7 @@ class MAVLink(object):
         m._header = MAVLink_header(msgId, incompat_flags, compat_flags, mlen, seq, srcSystem, srcComponent)
         return m
 
-    def route_next_hop_encode(self, time_usec: int, route_version: int, est_delay_us: int, target_system: int, target_component: int, destination: int, next_hop: int, hops_to_go: int, flags: int) -> MAVLink_route_next_hop_message:
+    def route_next_hop_encode(self, time_usec: int, route_version: int, est_delay_us: int, target_system: int, target_component: int, destination: int, next_hop: int, hops_to_go: int, flags: int, next_hop_weight: int = 0, next_hop_2: int = 0, next_hop_2_weight: int = 0, next_hop_3: int = 0, next_hop_3_weight: int = 0) -> MAVLink_route_next_hop_message:
         """
         Service to UAV: the next hop that target_system uses to reach
         destination.
@@ -1832,11 +1837,16 @@ class MAVLink(object):
         next_hop                  : Sysid to forward to; 0 when there is no route. (type:uint8_t)
         hops_to_go                : Hops remaining from target_system to destination. (type:uint8_t)
         flags                     : Route flags: bit 0 RECOVERED (changed because of an attack), bit 1 UNREACHABLE. (type:uint8_t, values:MAVROUTE_ROUTE_FLAGS)
+        next_hop_weight           : Share of the traffic to destination that target_system sends to next_hop, in 255ths. All weights 0 (a sender without multipath): all of it goes to next_hop. (type:uint8_t)
+        next_hop_2                : A second next hop, strictly closer to destination in the service's cost (the next hops never loop); 0 for none. (type:uint8_t)
+        next_hop_2_weight         : Share of the traffic to destination sent to next_hop_2, in 255ths; 0 when next_hop_2 is 0. (type:uint8_t)
+        next_hop_3                : A third next hop, like next_hop_2; 0 for none (always 0 when next_hop_2 is). (type:uint8_t)
+        next_hop_3_weight         : Share of the traffic to destination sent to next_hop_3, in 255ths; 0 when next_hop_3 is 0. (type:uint8_t)
 
         """
-        return MAVLink_route_next_hop_message(time_usec, route_version, est_delay_us, target_system, target_component, destination, next_hop, hops_to_go, flags)
+        return MAVLink_route_next_hop_message(time_usec, route_version, est_delay_us, target_system, target_component, destination, next_hop, hops_to_go, flags, next_hop_weight, next_hop_2, next_hop_2_weight, next_hop_3, next_hop_3_weight)
 
-    def route_next_hop_send(self, time_usec: int, route_version: int, est_delay_us: int, target_system: int, target_component: int, destination: int, next_hop: int, hops_to_go: int, flags: int, force_mavlink1: bool = False) -> None:
+    def route_next_hop_send(self, time_usec: int, route_version: int, est_delay_us: int, target_system: int, target_component: int, destination: int, next_hop: int, hops_to_go: int, flags: int, next_hop_weight: int = 0, next_hop_2: int = 0, next_hop_2_weight: int = 0, next_hop_3: int = 0, next_hop_3_weight: int = 0, force_mavlink1: bool = False) -> None:
         """
         Service to UAV: the next hop that target_system uses to reach
         destination.
@@ -1850,9 +1860,14 @@ class MAVLink(object):
         next_hop                  : Sysid to forward to; 0 when there is no route. (type:uint8_t)
         hops_to_go                : Hops remaining from target_system to destination. (type:uint8_t)
         flags                     : Route flags: bit 0 RECOVERED (changed because of an attack), bit 1 UNREACHABLE. (type:uint8_t, values:MAVROUTE_ROUTE_FLAGS)
+        next_hop_weight           : Share of the traffic to destination that target_system sends to next_hop, in 255ths. All weights 0 (a sender without multipath): all of it goes to next_hop. (type:uint8_t)
+        next_hop_2                : A second next hop, strictly closer to destination in the service's cost (the next hops never loop); 0 for none. (type:uint8_t)
+        next_hop_2_weight         : Share of the traffic to destination sent to next_hop_2, in 255ths; 0 when next_hop_2 is 0. (type:uint8_t)
+        next_hop_3                : A third next hop, like next_hop_2; 0 for none (always 0 when next_hop_2 is). (type:uint8_t)
+        next_hop_3_weight         : Share of the traffic to destination sent to next_hop_3, in 255ths; 0 when next_hop_3 is 0. (type:uint8_t)
 
         """
-        self.send(self.route_next_hop_encode(time_usec, route_version, est_delay_us, target_system, target_component, destination, next_hop, hops_to_go, flags), force_mavlink1=force_mavlink1)
+        self.send(self.route_next_hop_encode(time_usec, route_version, est_delay_us, target_system, target_component, destination, next_hop, hops_to_go, flags, next_hop_weight, next_hop_2, next_hop_2_weight, next_hop_3, next_hop_3_weight), force_mavlink1=force_mavlink1)
 
     def route_attack_notice_encode(self, time_usec: int, seq: int, attacked_system: int, state: int) -> MAVLink_route_attack_notice_message:
         """

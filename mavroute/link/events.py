@@ -34,6 +34,26 @@ FLAG_RECOVERED = 1  #: the route changed because of an attack
 FLAG_UNREACHABLE = 2  #: no route; next_hop is 0
 
 
+MAX_ALTERNATES = 2
+"""ROUTE_NEXT_HOP carries next_hop and at most two more (next_hop_2, next_hop_3)."""
+WEIGHT_SCALE = 255
+"""ROUTE_NEXT_HOP's weights are 255ths of the destination's traffic."""
+
+
+def split_weights(hops: tuple[int, ...], weights: tuple[int, ...]) -> tuple[int, ...]:
+    """The weight of each of ``hops`` (the primary first): ``weights`` when given, else all
+    on the primary (a ROUTE_NEXT_HOP without the extension, or with every weight 0).
+
+    >>> split_weights((4, 7), ()), split_weights((4, 7), (55, 200)), split_weights((), ())
+    ((255, 0), (55, 200), ())
+    """
+    if not hops:
+        return ()
+    if len(weights) == len(hops) and any(weights):
+        return tuple(weights)
+    return (WEIGHT_SCALE,) + (0,) * (len(hops) - 1)
+
+
 def route_version_older(version: int, than: int) -> bool:
     """ROUTE_NEXT_HOP's wrap rule: ``version`` is older than ``than`` when it lies behind it
     on the 32-bit circle (RFC 1982 serial numbers): ``0 < (than - version) mod 2^32 < 2^31``.
@@ -209,6 +229,22 @@ class RouteNextHop:
     hops_to_go: int
     flags: int
     signed: bool = False
+    alternates: tuple[int, ...] = ()
+    """The extension's further next hops (next_hop_2, next_hop_3 that are not 0)."""
+    weights: tuple[int, ...] = ()
+    """The split weights of ``(next_hop, *alternates)`` in 255ths; () when the sender sent none
+    (all 0 on the wire: every packet goes to ``next_hop``)."""
+
+    @property
+    def hops(self) -> tuple[int, ...]:
+        """Every next hop, the primary first (none for no route)."""
+        return () if self.next_hop == 0 else (self.next_hop, *self.alternates)
+
+    @property
+    def split(self) -> tuple[int, ...]:
+        """The weight of each of :attr:`hops`, summing to 255 (all on the primary without
+        weights)."""
+        return split_weights(self.hops, self.weights)
 
 
 @dataclass(frozen=True, slots=True)
@@ -247,6 +283,12 @@ class RouteUpdate:
     route_version: int
     flags: int = 0
     time_usec: int = 0
+    alternates: tuple[int, ...] = ()
+    """Further next hops (at most :data:`MAX_ALTERNATES`), each strictly closer to the
+    destination in the service's cost; the ROUTE_NEXT_HOP extension carries them."""
+    weights: tuple[int, ...] = ()
+    """Split weights of ``(next_hop, *alternates)``, integers summing to 255; () sends none
+    (single path: the wire's extension is all 0, and the packet is today's byte for byte)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -6,7 +6,9 @@
     The source of truth is the table in shared/DESIGN.md. Fields are written in exactly
     the order of that table: the CRC extra byte is computed from the names and types in
     wire order, so reordering or renaming a field breaks every peer that implements it.
-    Message ids 61500-61505 lie clear of every allocated range.
+    Message ids 61500-61505 lie clear of every allocated range. Fields after <extensions/>
+    (ROUTE_NEXT_HOP's extra next hops and weights) are MAVLink 2 extensions: not in the CRC
+    extra, and a receiver built without them still decodes the message (docs/PROTOCOL.md).
 
     We include standard.xml rather than common.xml. standard.xml (with minimal.xml) carries
     the two telemetry messages the service reads, HEARTBEAT (0) and GLOBAL_POSITION_INT (33),
@@ -73,6 +75,12 @@
       <field type="uint8_t" name="next_hop">Sysid to forward to; 0 when there is no route.</field>
       <field type="uint8_t" name="hops_to_go">Hops remaining from target_system to destination.</field>
       <field type="uint8_t" name="flags" enum="MAVROUTE_ROUTE_FLAGS" display="bitmask">Route flags: bit 0 RECOVERED (changed because of an attack), bit 1 UNREACHABLE.</field>
+      <extensions/>
+      <field type="uint8_t" name="next_hop_weight">Share of the traffic to destination that target_system sends to next_hop, in 255ths. All weights 0 (a sender without multipath): all of it goes to next_hop.</field>
+      <field type="uint8_t" name="next_hop_2">A second next hop, strictly closer to destination in the service's cost (the next hops never loop); 0 for none.</field>
+      <field type="uint8_t" name="next_hop_2_weight">Share of the traffic to destination sent to next_hop_2, in 255ths; 0 when next_hop_2 is 0.</field>
+      <field type="uint8_t" name="next_hop_3">A third next hop, like next_hop_2; 0 for none (always 0 when next_hop_2 is).</field>
+      <field type="uint8_t" name="next_hop_3_weight">Share of the traffic to destination sent to next_hop_3, in 255ths; 0 when next_hop_3 is 0.</field>
     </message>
     <message id="61501" name="ROUTE_ATTACK_NOTICE">
       <description>Detector or GCS to service: a system was attacked (destroyed) or restored. Must be signed when the service has a signing key.</description>
