@@ -201,7 +201,7 @@ def _print_route(out: dict) -> None:
 # --- mavroute serve / mavroute replay (the routing service; see mavroute/service.py) ---------
 
 ROUTING_SETTINGS = ("flows", "origin", "o_min_m", "o_max_m", "default_queue", "cost_model",
-                    "node_timeout_s", "sysid", "compid", "algorithm", "episodes", "seed",
+                    "link_hysteresis_m", "node_timeout_s", "sysid", "compid", "algorithm", "episodes", "seed",
                     "debounce_s", "max_speed_mps")
 """The settings of :class:`~mavroute.service.ServiceConfig` that ``serve`` and ``replay``
 share: what routes, not what is served."""

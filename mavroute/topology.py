@@ -40,8 +40,17 @@ class NetworkParams:
     cost_model: str = "paper"
     """One of :data:`COST_MODELS`. The service's default is "own_transmission"
     (``ServiceConfig.cost_model``)."""
+    link_hysteresis_m: float = 0.0
+    """h of :func:`hysteretic_links`: a link that has a history appears within
+    [O_min + h, O_max - h] and goes outside [O_min - h, O_max + h]. Only a link rule that
+    remembers the last links uses it (the service's node table); a snapshot
+    (:func:`build_topology`) has no history and follows the rule as written."""
 
     def __post_init__(self):
+        h = self.link_hysteresis_m
+        if not h >= 0 or (h > 0 and 2 * h >= self.o_max_m - self.o_min_m):
+            raise ValueError(f"link_hysteresis_m must be >= 0 and under half of O_max - O_min, "
+                             f"got {self.link_hysteresis_m!r}")
         if self.cost_model not in COST_MODELS:
             raise ValueError(f"cost_model must be one of {', '.join(COST_MODELS)}, "
                              f"got {self.cost_model!r}")
@@ -67,6 +76,35 @@ def _within(distance_m, o_min_m: float, o_max_m: float):
 def geometric_links(distance_m: np.ndarray, o_min_m: float, o_max_m: float) -> np.ndarray:
     """The link rule of Sec. II-A: e_ij = 1 when O_min <= d_ij <= O_max. No self-links."""
     links = _within(distance_m, o_min_m, o_max_m)
+    np.fill_diagonal(links, False)
+    return links
+
+
+def hysteretic_links(distance_m: np.ndarray, held: np.ndarray, known: np.ndarray,
+                     o_min_m: float, o_max_m: float, h_m: float) -> np.ndarray:
+    """The link rule of Sec. II-A with hysteresis ``h_m`` at both range limits.
+
+    A pair linked before (``held``) stays linked while O_min - h <= d <= O_max + h; a pair not
+    linked before is linked once O_min + h <= d <= O_max - h; a pair with no history
+    (``known`` False: a UAV that was not in the last link set) follows the rule as written.
+    So a distance that wanders within +-h of a limit (GPS noise) does not make the link come
+    and go. ``held`` and ``known`` are (n, n) bool over the same nodes as ``distance_m``.
+
+    Examples
+    --------
+    >>> d = np.array([[0.0, 503.0], [503.0, 0.0]])
+    >>> yes, no = np.ones((2, 2), bool), np.zeros((2, 2), bool)
+    >>> [bool(hysteretic_links(d, held, yes, 30.0, 500.0, 5.0)[0, 1]) for held in (yes, no)]
+    [True, False]
+    >>> bool(hysteretic_links(d, yes, no, 30.0, 500.0, 5.0)[0, 1])  # no history: the rule
+    False
+    """
+    plain = geometric_links(distance_m, o_min_m, o_max_m)
+    if h_m <= 0 or not known.any():
+        return plain
+    keep = _within(distance_m, o_min_m - h_m, o_max_m + h_m)
+    appear = _within(distance_m, o_min_m + h_m, o_max_m - h_m)
+    links = np.where(known, np.where(held, keep, appear), plain)
     np.fill_diagonal(links, False)
     return links
 

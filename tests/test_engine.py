@@ -42,7 +42,9 @@ def test_telemetry_wakes_nothing_but_sets_a_link_check_deadline():
     deadline = outs[-1].next_deadline_s
     assert deadline is not None and deadline <= T0
     out = engine.tick(T0)
-    assert out.next_deadline_s == pytest.approx(T0 + 0.2)  # the debounce of the link change
+    # no flow needs the links that came: they are taken in without a debounce or a recompute,
+    # and the next deadline is the HEARTBEAT's
+    assert not out.recompute_due and out.next_deadline_s == pytest.approx(T0 + 1.0)
 
 
 def test_a_new_flow_wakes_the_recompute_and_its_updates_leave_as_one_datagram_per_uav():

@@ -116,6 +116,11 @@ class ServiceConfig:
         "own_transmission", flag="--cost-model", choices=COST_MODELS,
         help="hop price: own_transmission = d/c + (eta+1) l_p/R, the queue and the packet's "
              "own transmission; paper = eq. (5) as written, d/c + eta l_p/R")
+    link_hysteresis_m: float = setting(
+        0.0, flag="--link-hysteresis", metavar="M", unit="m", check=Number(0, MAX_DISTANCE_M),
+        help="a link comes at O_max - M and goes at O_max + M (the same at O_min), so that "
+             "fixes wandering by GPS noise do not make links come and go; about 5 times the "
+             "receivers' 1-sigma error per axis (docs/OPERATING.md); 0: the rule as written")
     node_timeout_s: float = setting(DEFAULT_NODE_TIMEOUT_S, flag="--node-timeout", metavar="S",
                                     unit="s", check=Number(0, 86400, low_open=True),
                                     help="a UAV silent this long leaves the graph")
@@ -214,6 +219,10 @@ class ServiceConfig:
         if self.o_min_m > self.o_max_m:
             raise ValueError(f"--o-min {self.o_min_m:g} is larger than --o-max "
                              f"{self.o_max_m:g}")
+        if self.link_hysteresis_m > 0 and 2 * self.link_hysteresis_m >= \
+                self.o_max_m - self.o_min_m:
+            raise ValueError(f"--link-hysteresis {self.link_hysteresis_m:g} must be under half "
+                             f"of --o-max minus --o-min")
         for source, dest in self.flows:
             if self.sysid in (source, dest):
                 raise ValueError(f"--flow {source}:{dest} names the service's own sysid "
@@ -234,7 +243,8 @@ class ServiceConfig:
 
     def network_params(self) -> NetworkParams:
         return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m,
-                             cost_model=self.cost_model)
+                             cost_model=self.cost_model,
+                             link_hysteresis_m=self.link_hysteresis_m)
 
 
 @dataclass(slots=True)

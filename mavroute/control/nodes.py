@@ -58,6 +58,7 @@ from ..topology import (
     delay_matrix_s,
     distance_matrix_m,
     geometric_links,
+    hysteretic_links,
 )
 
 logger = logging.getLogger(__name__)
@@ -114,14 +115,25 @@ class LinkGeometry:
     distance_m: np.ndarray
     """(k, k) d_ij in metres."""
     links: np.ndarray
-    """(k, k) bool: :func:`~mavroute.topology.geometric_links` of ``distance_m``."""
+    """(k, k) bool: :func:`~mavroute.topology.geometric_links` of ``distance_m`` (with the
+    hysteresis of :func:`~mavroute.topology.hysteretic_links` over the previous links)."""
 
     @classmethod
-    def of(cls, slots: np.ndarray, positions_m: np.ndarray, params: NetworkParams
-           ) -> "LinkGeometry":
-        """Compute the distances and the link rule once for ``positions_m``."""
+    def of(cls, slots: np.ndarray, positions_m: np.ndarray, params: NetworkParams,
+           previous: "LinkGeometry | None" = None) -> "LinkGeometry":
+        """Compute the distances and the link rule once for ``positions_m``; with a
+        ``previous`` geometry, the rule has its hysteresis
+        (:func:`~mavroute.topology.hysteretic_links`, ``params.link_hysteresis_m``)."""
         distance = distance_matrix_m(positions_m)
-        links = geometric_links(distance, params.o_min_m, params.o_max_m)
+        if previous is None or params.link_hysteresis_m <= 0:
+            links = geometric_links(distance, params.o_min_m, params.o_max_m)
+        else:
+            was = np.zeros(MAX_UAV_SYSID, dtype=bool)
+            was[previous.slots] = True
+            known = np.logical_and.outer(was[slots], was[slots])
+            held = previous.slot_links()[np.ix_(slots, slots)]
+            links = hysteretic_links(distance, held, known, params.o_min_m, params.o_max_m,
+                                     params.link_hysteresis_m)
         for array in (slots, positions_m, distance, links):
             array.flags.writeable = False
         return cls(slots, positions_m, distance, links)
@@ -153,12 +165,14 @@ class DelayInputs:
     key: tuple[int, int]
     """(geometry version, queue version): equal keys give equal intact delay matrices."""
     geometry: LinkGeometry | None = None
+    previous: LinkGeometry | None = None
+    """The node table's last geometry, when ``geometry`` is None: the links' history."""
 
     def link_geometry(self) -> LinkGeometry:
         """The geometry of these positions (computed once, here, when not given)."""
         if self.geometry is None:
-            object.__setattr__(self, "geometry",
-                               LinkGeometry.of(self.slots, self.positions_m, self.params))
+            object.__setattr__(self, "geometry", LinkGeometry.of(
+                self.slots, self.positions_m, self.params, self.previous))
         return self.geometry
 
     def intact_delay_s(self, size: int = MAX_UAV_SYSID) -> np.ndarray:
@@ -596,7 +610,7 @@ class NodeTable:
         if cached is not None:
             return cached
         slots, positions = self._live_positions()
-        geometry = LinkGeometry.of(slots, positions, self.params)
+        geometry = LinkGeometry.of(slots, positions, self.params, self._last_geometry())
         self._geometry = (self._geometry_version, geometry)
         return geometry
 
@@ -615,6 +629,10 @@ class NodeTable:
         routed = self._live & self._admitted
         slots = np.fromiter(sorted(slot(s) for s in routed), dtype=np.intp, count=len(routed))
         return slots, self._enu_m[slots]
+
+    def _last_geometry(self) -> LinkGeometry | None:
+        """The last geometry computed, current or not: the history of the links' hysteresis."""
+        return None if self._geometry is None else self._geometry[1]
 
     def adopt_geometry(self, version: int, geometry: LinkGeometry) -> None:
         """Cache ``geometry``, computed elsewhere for geometry ``version``, if still current."""
@@ -649,7 +667,8 @@ class NodeTable:
         queue = np.array([self._queue[s + 1] for s in slots.tolist()], dtype=float)
         return DelayInputs(slots, positions, queue, self.params,
                            tuple(sorted(slot(a) for a in self.attacked)),
-                           (self._geometry_version, self._queue_version), geometry)
+                           (self._geometry_version, self._queue_version), geometry,
+                           None if geometry is not None else self._last_geometry())
 
     def topology(self, now: float) -> Topology:
         """The swarm at ``now`` as a :class:`Topology` over :data:`SLOT_IDS` (for views).

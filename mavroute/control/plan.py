@@ -3,9 +3,12 @@
 - an attack notice: at once, only the flows whose current path uses a destroyed UAV; their
   updates carry the RECOVERED flag;
 - a new flow: at once, only that flow;
-- a change of the link set (a UAV moved in or out of range, joined, timed out or was
-  restored): every flow, ``debounce_s`` after the change was noticed. An attack is not a link
-  change: the link set is compared with the routed one with the attacked UAVs cut from both
+- a change of the link set that a route needs now: a link of a pushed path went (a UAV moved
+  out of range or timed out), a UAV was restored, or a link came while a flow is unreachable:
+  every flow, ``debounce_s`` after the change was noticed. Any other change (a link came, a
+  link no pushed path uses went) becomes the routed link set without a recompute: the next
+  drift check prices what it offers. An attack is not a link change: the link set is compared
+  with the routed one with the attacked UAVs cut from both
   (:func:`~mavroute.topology.clear_attacked`);
 - online, a learned change (:mod:`~mavroute.control.online_trigger`): every flow;
 - a drift check, when asked for and nothing else is due: a job that prices every pushed path
@@ -69,6 +72,9 @@ class Planner:
         self._cut_since: set[int] = set()
         """UAVs attacked since: cut from the routed link set too, so that an attack is not a
         link change and a restore is one."""
+        self._routed_attacked: frozenset[int] = frozenset()
+        """The attacked UAVs when the link set was routed on (one restored since is a change
+        to route at once)."""
         self.intact: tuple[tuple[int, int], np.ndarray] | None = None
         """(delay-inputs key, intact delay matrix) of the last job, reused while it holds."""
 
@@ -96,15 +102,38 @@ class Planner:
         self._cut_since.add(sysid)
 
     def links_changed(self, now: float) -> bool:
-        """True when the link set differs from the routed one, attacks since aside."""
+        """True when the link set differs from the routed one (attacks since aside) in a way a
+        route needs at once: a pushed path lost a link, a UAV was restored, or a link came
+        while a flow is unreachable. Any other difference is taken in as the routed link set
+        (no recompute: the next drift check prices a link that came)."""
         routed = self._routed_links
         if self._cut_since:
             routed = clear_attacked(routed.copy(), [slot(a) for a in self._cut_since])
-        return not np.array_equal(self._nodes.links(now), routed)
+        links = self._nodes.links(now)
+        if np.array_equal(links, routed):
+            return False
+        if (self._routed_attacked | self._cut_since) - self._nodes.attacked:
+            return True  # restored: the operator's word that a UAV is back
+        if (routed & ~links).any() and self._path_lost(links):
+            return True
+        if (links & ~routed).any() and any(
+                f.computed and f.path is None for f in self._flows.values()):
+            return True  # an unreachable flow may have a path now
+        self._routed_on(now)
+        return False
+
+    def _path_lost(self, links: np.ndarray) -> bool:
+        """True when a hop of a pushed path has no link in ``links``."""
+        for _, path in self.pushed_paths():
+            idx = [slot(n) for n in path]
+            if not links[idx[:-1], idx[1:]].all():
+                return True
+        return False
 
     def _routed_on(self, now: float) -> None:
         """From now on, link changes are changes from the link set at ``now``."""
         self._routed_links = self._nodes.links(now)
+        self._routed_attacked = frozenset(self._nodes.attacked)
         self._cut_since = set()
 
     # --- due flows -------------------------------------------------------------------------

@@ -20,7 +20,8 @@ whose telemetry is what a swarm sends:
   the attack can cut, as the paper's are chosen; an attack that cuts none is counted but
   times nothing.
 
-Each condition runs twice on the same trace: the service as it runs by default, and the
+Each condition runs twice on the same trace, both with ``--link-hysteresis`` set for the
+condition's noise (:data:`HYSTERESIS_PER_NOISE`): the service as it runs by default, and the
 same with ``--prepare 0`` (every recovery learned after its notice): the same seed, so the
 same waypoints, noise draws, telemetry clocks, queue draws, attack times and target draws
 (a flying swarm is integrated in wall time, so the two runs' positions at an attack agree to
@@ -81,6 +82,9 @@ GAP_OPTIMAL = 5e-5
 """A path within this fraction of the optimum (the log's 0.00 %) is at the optimum."""
 P50_TARGET_MS = 50.0
 P99_TARGET_MS = 250.0
+HYSTERESIS_PER_NOISE = 5.0
+"""Both services run with ``--link-hysteresis`` this many times the GPS noise (1-sigma per
+axis), as docs/OPERATING.md tells an operator to set it for the receivers."""
 
 
 @dataclass(frozen=True)
@@ -245,8 +249,9 @@ async def fair_session(nodes: int, flows, condition: Condition, trials: int, see
                        prepare: int | None = None) -> dict:
     """One service (``--prepare`` when not None) and one swarm of ``condition``, the
     attacks of :func:`schedule`; always cleans up."""
+    extra = ("--link-hysteresis", f"{HYSTERESIS_PER_NOISE * condition.gps_noise_m:g}")
     serve = Serve(flows, status_s=1.0,
-                  extra=() if prepare is None else ("--prepare", str(prepare)))
+                  extra=extra if prepare is None else (*extra, "--prepare", str(prepare)))
     restorer = None
     loop = asyncio.get_running_loop()
     try:
@@ -395,7 +400,9 @@ def detail(nodes: int, flows, results: list[tuple[Condition, dict, dict]]) -> st
         f"again at {QUEUE_CHANGE_HZ:g}/s per UAV, attacks due every {GAP_S[0]:g}-{GAP_S[1]:g} "
         f"s (uniform, drawn in advance), targets drawn among the top {RANKED_PER_TARGET}k of "
         f"the true swarm's NIRM ranking at the attack. Each condition ran twice on the same "
-        f"trace, the second with `--prepare 0` (every recovery learned after its notice).",
+        f"trace, the second with `--prepare 0` (every recovery learned after its notice), "
+        f"both with `--link-hysteresis` {HYSTERESIS_PER_NOISE:g} times the condition's GPS "
+        f"noise.",
         "",
         "A recovery is an attack that cut a flow, timed from the notice sent to the last cut "
         "flow's recovered ROUTE_NEXT_HOP. 'From a prepared recovery': the service's log line "

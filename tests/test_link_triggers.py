@@ -1,0 +1,146 @@
+"""When a change of the links recomputes: the hysteresis at the range limits, and which link
+changes are routed at once (a pushed path lost a link, a restore, a link while a flow is
+unreachable) and which wait for the drift check (a link came)."""
+
+import random
+
+import numpy as np
+import pytest
+from handplaced import FRAME, LAYOUT, QUEUES, T0, addr, feed, make_router, position
+
+from mavroute.control.engine import ServiceConfig
+from mavroute.control.nodes import NodeTable
+from mavroute.control.router import Router, RouterConfig
+from mavroute.ids import slot
+from mavroute.topology import NetworkParams
+
+
+def nodes_table(h_m):
+    return NodeTable(NetworkParams(link_hysteresis_m=h_m), origin=FRAME, node_timeout_s=5.0,
+                     max_speed_mps=None)
+
+
+def linked_at(nodes, now, a=1, b=2):
+    return bool(nodes.links(now)[slot(a), slot(b)])
+
+
+def test_a_link_comes_at_o_max_minus_h_and_goes_at_o_max_plus_h():
+    nodes = nodes_table(5.0)
+    seen = []
+    for k, x in enumerate((498.0, 503.0, 504.9, 506.0, 498.0, 496.0, 494.0, 504.0)):
+        now = T0 + 0.1 * k
+        nodes.observe_position(position(1, (0, 0, 100)), addr(1), now)
+        nodes.observe_position(position(2, (x, 0, 100)), addr(2), now)
+        seen.append(linked_at(nodes, now))
+    # no history: the rule as written; then held to 505 m, and back only under 495 m
+    assert seen == [True, True, True, False, False, False, True, True]
+
+
+def test_the_same_at_o_min_and_a_new_uav_follows_the_rule_as_written():
+    nodes = nodes_table(5.0)
+    for k, x in enumerate((31.0, 27.0, 24.0, 33.0)):
+        now = T0 + 0.1 * k
+        nodes.observe_position(position(1, (0, 0, 100)), addr(1), now)
+        nodes.observe_position(position(2, (x, 0, 100)), addr(2), now)
+        linked_at(nodes, now)
+    assert not linked_at(nodes, now)  # went at 24 m (O_min - h), not back at 33 m
+    nodes.observe_position(position(3, (0, 499, 100)), addr(3), now)
+    assert linked_at(nodes, now, 1, 3)  # 3 has no history: linked by O_min <= d <= O_max
+
+
+def test_the_job_prices_the_links_the_link_check_holds():
+    nodes = nodes_table(5.0)
+    for k, x in enumerate((498.0, 503.0)):
+        now = T0 + 0.1 * k
+        nodes.observe_position(position(1, (0, 0, 100)), addr(1), now)
+        nodes.observe_position(position(2, (x, 0, 100)), addr(2), now)
+        if k == 0:
+            nodes.links(now)
+    inputs = nodes.delay_inputs(now)  # the geometry of now is not cached: the job builds it
+    assert inputs.geometry is None
+    assert np.isfinite(inputs.intact_delay_s()[slot(1), slot(2)])
+    assert linked_at(nodes, now)
+
+
+def test_the_hysteresis_is_a_serve_setting_with_a_checked_range():
+    assert ServiceConfig(link_hysteresis_m=5.0).network_params().link_hysteresis_m == 5.0
+    with pytest.raises(ValueError, match="--link-hysteresis"):
+        ServiceConfig(link_hysteresis_m=300.0)
+    with pytest.raises(ValueError, match="link-hysteresis"):
+        ServiceConfig(link_hysteresis_m=-1.0)
+
+
+def _edge_chain(h_m, seed):
+    """1 - 2 - 3 with both hops at about 500 m; fixes jitter by up to 2 m per axis."""
+    nodes = nodes_table(h_m)
+    router = Router(nodes, RouterConfig(debounce_s=0.2), [(1, 3)])
+    layout = {1: (0.0, 0.0, 100.0), 2: (499.0, 0.0, 100.0), 3: (998.0, 0.0, 100.0)}
+    rng = random.Random(seed)
+
+    def fly(now, noise_m=2.0):
+        for sysid, (x, y, z) in layout.items():
+            router.receive(position(sysid, (x + rng.uniform(-noise_m, noise_m),
+                                            y + rng.uniform(-noise_m, noise_m), z)),
+                           addr(sysid), now)
+    fly(T0, 0.0)
+    router.recompute_now(T0)
+    assert router.flows[(1, 3)].path == [1, 2, 3]
+    for k in range(1, 100):
+        now = T0 + 0.1 * k
+        fly(now)
+        router.tick(now)
+        router.recompute_now(now)
+    return router
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_noisy_fixes_at_the_range_limit_recompute_only_without_hysteresis(seed):
+    held, plain = _edge_chain(5.0, seed), _edge_chain(0.0, seed)
+    assert held.route_version == 1  # 10 s of +-2 m noise: the first route only
+    assert plain.route_version > 1
+    assert any("links changed" in r.line for r in plain.reports)
+
+
+def test_a_link_that_came_off_the_pushed_path_waits_for_the_drift_check():
+    router = make_router(debounce_s=0.2, drift_check_s=1.0)
+    router.recompute_now(T0)
+    assert router.flows[(1, 5)].path == [1, 3, 4, 5]
+    moved = {**LAYOUT, 7: (250, 400, 100)}  # 7 comes within 472 m of 1: a link 1-7
+    feed(router, T0 + 0.5, moved)
+    for k in range(1, 6):
+        router.tick(T0 + 0.5 + 0.1 * k)
+        assert not router.due(T0 + 0.5 + 0.1 * k)  # no recompute for "links changed"
+    assert router.nodes.links(T0 + 1.0)[slot(1), slot(7)]
+    router.tick(T0 + 1.0)
+    job = router.start_recompute(T0 + 1.0)  # a second after the first job: the drift check
+    assert job is not None and job.drift is not None and not job.full
+    router.finish_recompute(job.run(), T0 + 1.0)
+    assert router.route_version == 1  # 1-7 offers 1 -> 5 nothing: nothing moved
+
+
+def test_a_link_that_comes_while_a_flow_is_unreachable_routes_it_after_the_debounce():
+    far = {**LAYOUT, 5: (1500, 0, 100)}  # 5 is out of range of everyone
+    router = make_router(layout=far, debounce_s=0.2, drift_check_s=0.0)
+    router.recompute_now(T0)
+    assert router.flows[(1, 5)].computed and router.flows[(1, 5)].path is None
+    feed(router, T0 + 1, LAYOUT)  # 5 comes back within range of 4
+    router.tick(T0 + 1)
+    assert not router.due(T0 + 1.1) and router.due(T0 + 1.2)
+    router.recompute_now(T0 + 1.2)
+    assert router.flows[(1, 5)].path == [1, 3, 4, 5]
+    assert "links changed" in router.reports[-1].line
+
+
+def test_a_pushed_path_that_loses_a_link_is_rerouted_after_the_debounce():
+    router = make_router(debounce_s=0.2, drift_check_s=0.0)
+    router.recompute_now(T0)
+    away = {**LAYOUT, 6: (-900, 900, 100)}  # 6 leaves: 1-6, 2-6 and 6-7 go, no path's
+    feed(router, T0 + 1, away)
+    router.tick(T0 + 1)
+    assert not router.due(T0 + 1.2)  # the pushed path kept its links: nothing to do
+    feed(router, T0 + 2, {**away, 3: (300, -900, 100)})  # 3 leaves: 1-3 and 3-4 go
+    router.tick(T0 + 2)
+    assert router.due(T0 + 2.2)
+    router.recompute_now(T0 + 2.2)
+    assert router.flows[(1, 5)].path == [1, 2, 4, 5]
+    assert QUEUES[2] > QUEUES[3]  # the detour is through the longer queue: only a loss moves it
