@@ -34,6 +34,8 @@ class Packet:
     """When that UAV began to send it."""
     service_s: float = 0.0
     """Transmission time of the hop it is queued for."""
+    held_until_s: float | None = None
+    """While the UAV it is at keeps it aside for want of a next hop: until when."""
 
 
 class NodeQueue:

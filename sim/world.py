@@ -302,6 +302,12 @@ class FieldConfig:
     """Extra uniform delay in [0, jitter) on top of the latency."""
     control: ControlConfig = ControlConfig()
     """Latency and loss of every control message (:mod:`sim.control`); free by default."""
+    route_wait_s: float = 0.0
+    """How long a UAV keeps a packet it has no usable next hop for (no route, a next hop that
+    is not its radio neighbour now, a link that went down) before dropping it; the same rule
+    for every mode. 0 drops at once."""
+    route_retry_s: float = 0.05
+    """While it keeps such a packet, how often the UAV asks its mode again."""
 
     def __post_init__(self):
         if self.packet_bytes <= 0 or self.ttl_hops <= 0 or self.mobility_step_s <= 0:
@@ -315,6 +321,8 @@ class FieldConfig:
         if min(self.telemetry_period_s, self.gps_sigma_m, self.telemetry_latency_s,
                self.telemetry_jitter_s) < 0:
             raise ValueError("telemetry times and gps_sigma_m must be >= 0")
+        if not (self.route_wait_s >= 0 and self.route_retry_s > 0):
+            raise ValueError("route_wait_s must be >= 0 and route_retry_s > 0")
 
 
 _CREATE, _ARRIVE, _TX_DONE, _CALL = 0, 1, 2, 3
@@ -368,6 +376,9 @@ class FieldWorld:
         self._zero_load: dict[int, np.ndarray] = {}
         self._zero_load_version = -1
         self.queues = [NodeQueue(config.queue_limit_packets) for _ in range(self.n)]
+        self._held: list[list[Packet]] = [[] for _ in range(self.n)]
+        """Packets each UAV keeps aside for want of a usable next hop (``route_wait_s``)."""
+        self._retry_due: set[int] = set()
         self.deliveries: list[Delivery] = []
         self.hops: list[HopRecord] = []
         self.counters: Counter[str] = Counter()
@@ -526,8 +537,9 @@ class FieldWorld:
     def destroy(self, uav: int) -> None:
         """``uav`` is gone: its links vanish and the packets queued there are dropped."""
         self.links.destroy(uav)
-        for _ in self.queues[uav].clear():
+        for _ in self.queues[uav].clear() + self._held[uav]:
             self.counters["dropped_destroyed"] += 1
+        self._held[uav] = []
 
     # ------------------------------------------------------------ the packet's life
     def _drop(self, reason: str, packet: Packet | None = None, node: int | None = None) -> None:
@@ -563,13 +575,18 @@ class FieldWorld:
         if len(packet.path) > self.config.ttl_hops:
             self._drop("ttl")
             return
+        self._route(packet, node, now_s)
+
+    def _route(self, packet: Packet, node: int, now_s: float) -> None:
+        """Give ``packet`` at ``node`` its (provisional) next hop and queue it there; without a
+        usable one, hold it or drop it (:meth:`_no_hop`)."""
         nxt = self.mode.next_hop(node, packet.destination, now_s)
-        if nxt is None:
-            self._drop("no_route", packet, node)
+        if nxt is None or not self.links.linked(node, nxt):
+            self._no_hop(packet, node, now_s, "no_route" if nxt is None else "not_a_neighbour")
             return
-        if not self.links.linked(node, nxt):
-            self._drop("not_a_neighbour", packet, node)
-            return
+        if packet.held_until_s is not None:
+            packet.held_until_s = None
+            self.counters["held_routed"] += 1
         packet.next_hop = nxt
         packet.service_s = self.links.transmission_s(node, nxt, self.config.packet_bytes)
         queue = self.queues[node]
@@ -578,6 +595,33 @@ class FieldWorld:
             return
         if queue.in_service is None:
             self._start(node, now_s)
+
+    def _no_hop(self, packet: Packet, node: int, now_s: float, reason: str) -> None:
+        """``node`` has no usable next hop for ``packet``: keep it aside for up to
+        ``route_wait_s``, asking the mode again every ``route_retry_s`` (the first retry past
+        the wait drops it), or drop it for ``reason`` at once when the wait is 0."""
+        cfg = self.config
+        if cfg.route_wait_s <= 0:
+            self._drop(reason, packet, node)
+            return
+        if packet.held_until_s is None:
+            packet.held_until_s = now_s + cfg.route_wait_s
+            self.counters["held"] += 1
+        elif now_s >= packet.held_until_s:
+            packet.held_until_s = None
+            self._drop(reason, packet, node)
+            return
+        self._held[node].append(packet)
+        if node not in self._retry_due:
+            self._retry_due.add(node)
+            self._at(now_s + cfg.route_retry_s, _CALL, lambda t, u=node: self._retry_held(u, t))
+
+    def _retry_held(self, node: int, now_s: float) -> None:
+        """Ask the mode again for each packet ``node`` holds (oldest first)."""
+        self._retry_due.discard(node)
+        held, self._held[node] = self._held[node], []
+        for packet in held:
+            self._route(packet, node, now_s)
 
     def _start(self, node: int, now_s: float) -> None:
         """Send the head of ``node``'s queue, asking the mode for its hop now (decide_at="head")
@@ -591,7 +635,7 @@ class FieldWorld:
                 nxt = self.mode.next_hop(node, packet.destination, now_s)
                 if nxt is None or not self.links.linked(node, nxt):
                     queue.pop_head()
-                    self._drop("no_route" if nxt is None else "link_down", packet, node)
+                    self._no_hop(packet, node, now_s, "no_route" if nxt is None else "link_down")
                     continue
                 if nxt != packet.next_hop:
                     if not at_head:
@@ -659,7 +703,7 @@ class FieldWorld:
     # ------------------------------------------------------------ results
     def in_flight(self) -> int:
         """Packets created and neither delivered nor dropped yet."""
-        return sum(q.queue_packets for q in self.queues) + sum(
+        return sum(q.queue_packets for q in self.queues) + sum(map(len, self._held)) + sum(
             1 for e in self._events if e[2] == _ARRIVE)
 
     def summary(self, since_s: float = 0.0) -> dict:

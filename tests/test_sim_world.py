@@ -254,6 +254,82 @@ def test_a_mode_pointing_at_a_non_neighbour_is_a_counted_drop():
     assert world.counters["dropped_not_a_neighbour"] == 1
 
 
+class LateRoute(RoutingMode):
+    """1 has no route to 2 before ``until_s``, then forwards to 2; 0 always sends to 1."""
+
+    def __init__(self, until_s):
+        super().__init__()
+        self.until_s = until_s
+
+    def next_hop(self, uav, destination, now_s):
+        if uav == 1 and now_s < self.until_s:
+            return None
+        return uav + 1
+
+
+def test_a_held_packet_goes_on_when_its_route_arrives_within_the_wait():
+    # 0 -> 2 on the line 0-1-2, unit hops: the packet reaches 1 at t = 1, where the route
+    # appears at 1.3; retried every 0.1 s, it leaves 1 at the retry at 1.3 (+- a float's step)
+    # and is delivered at 2.3.
+    world = FieldWorld(line(3), LateRoute(1.3),
+                       FieldConfig(route_wait_s=0.5, route_retry_s=0.1))
+    world.send(0, 2, at_s=0.0)
+    world.run_until(1.2)
+    assert world.summary()["in_flight"] == 1        # held at 1, not lost from the books
+    world.run_until(10.0)
+    (d,) = world.deliveries
+    assert d.delivered_s == pytest.approx(2.3, abs=0.1 + 1e-9)
+    assert d.delivered_s >= 2.3 - 1e-9
+    assert (world.counters["held"], world.counters["held_routed"]) == (1, 1)
+    assert world.counters["stranded"] == 0
+
+
+@pytest.mark.parametrize("wait_s", [0.0, 0.2])
+def test_a_packet_held_past_the_wait_is_dropped_and_counted_stranded(wait_s):
+    world = FieldWorld(line(3), LateRoute(5.0),
+                       FieldConfig(route_wait_s=wait_s, route_retry_s=0.05))
+    world.send(0, 2, at_s=0.0)
+    world.run_until(1.01)                           # it reached 1 at t = 1
+    assert world.summary()["in_flight"] == (1 if wait_s else 0)
+    world.run_until(10.0)
+    assert world.counters["delivered"] == 0
+    assert world.counters["dropped_no_route"] == 1
+    assert world.counters["stranded"] == 1
+    assert world.counters["held"] == (1 if wait_s else 0)
+    assert world.summary()["in_flight"] == 0
+
+
+def test_a_next_hop_out_of_range_is_held_until_it_is_a_neighbour_again():
+    # The mode points 0 at 2, linked only after t = 0.35 (the link is added by hand).
+    class Direct(RoutingMode):
+        def next_hop(self, uav, destination, now_s):
+            return destination
+
+    links = FixedLinks(3, [(0, 1), (1, 2)])
+    world = FieldWorld(links, Direct(), FieldConfig(route_wait_s=1.0, route_retry_s=0.1))
+    world.send(0, 2, at_s=0.0)
+
+    def link(now_s):
+        links.adjacency[0, 2] = links.adjacency[2, 0] = True
+        links._refresh()
+
+    world.call_at(0.35, link)
+    world.run_until(5.0)
+    (d,) = world.deliveries
+    assert d.path == (0, 2) and d.delivered_s == pytest.approx(1.4)
+    assert world.counters["dropped_not_a_neighbour"] == 0
+
+
+def test_a_destroyed_uav_drops_what_it_holds():
+    world = FieldWorld(line(3), LateRoute(5.0), FieldConfig(route_wait_s=2.0))
+    world.send(0, 2, at_s=0.0)
+    world.run_until(1.5)
+    world.destroy(1)
+    world.run_until(10.0)
+    assert world.counters["dropped_destroyed"] == 1
+    assert world.summary()["in_flight"] == 0
+
+
 def test_decide_at_arrival_keeps_the_first_choice():
     class Flip(RoutingMode):
         """0's choice towards 3 changes after t = 0.5; 1 and 2 forward to 3."""
@@ -284,7 +360,8 @@ def test_summary_of_a_warm_up_window():
 
 @pytest.mark.parametrize("kwargs", [dict(packet_bytes=0), dict(ttl_hops=0),
                                     dict(queue_limit_packets=0), dict(telemetry_loss=1.5),
-                                    dict(gps_sigma_m=-1.0), dict(decide_at="later")])
+                                    dict(gps_sigma_m=-1.0), dict(decide_at="later"),
+                                    dict(route_wait_s=-1.0), dict(route_retry_s=0.0)])
 def test_bad_config_is_a_clear_error(kwargs):
     with pytest.raises(ValueError):
         FieldConfig(**kwargs)

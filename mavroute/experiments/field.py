@@ -43,7 +43,9 @@ hops are priced with the packet's own transmission (``own_transmission``,
 :data:`mavroute.topology.COST_MODELS`) by the service, the learner modes and link state; link
 state and Q-routing sense neighbours by hellos every :data:`HELLO_INTERVAL_S` with RFC 5148
 jitter and lose them after 3 silent intervals. An attack notice is sent over the channel and
-re-sent on the schedule of :mod:`mavroute.client` until its ACK comes back.
+re-sent on the schedule of :mod:`mavroute.client` until its ACK comes back. Every UAV of
+every mode keeps a packet it has no usable next hop for up to :data:`ROUTE_WAIT_S` before
+dropping it (:attr:`sim.world.FieldConfig.route_wait_s`).
 
 Conditions: one factor at a time around :data:`BASE` (speed, offered load, loss, attack);
 :data:`DEFAULT_GRID` is small, ``--full`` runs :data:`FULL_GRID`; ``--modes`` and
@@ -122,6 +124,11 @@ CONTROL_JITTER_S = 0.02
 CONTROL_LOSS = 0.05
 """Each control transmission (one air hop, or the ground link) arrives 20-40 ms late or is
 lost with this probability (:class:`sim.control.ControlConfig`)."""
+ROUTE_WAIT_S = 1.0
+"""How long every UAV, in every mode, keeps a packet it has no usable next hop for before
+dropping it (:attr:`sim.world.FieldConfig.route_wait_s`), asking its mode again every
+:data:`ROUTE_RETRY_S`."""
+ROUTE_RETRY_S = 0.05
 RECOVERY_WINDOW_S = 1.0
 RECOVERED_SHARE = 0.75
 
@@ -533,7 +540,9 @@ def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N
     mode = make_mode(mode_name, flows, params)
     control = ControlConfig(CONTROL_LATENCY_S, CONTROL_JITTER_S, CONTROL_LOSS)
     world = FieldWorld(links, mode, FieldConfig(packet_bytes=params.packet_bytes,
-                                                control=control, **TELEMETRY), seed=seed)
+                                                control=control, route_wait_s=ROUTE_WAIT_S,
+                                                route_retry_s=ROUTE_RETRY_S, **TELEMETRY),
+                       seed=seed)
     created_s, flow_of = arrivals(flows, LOADS_PPS[cond.load], tm.duration_s, seed)
     for t, k in zip(created_s, flow_of):
         world.send(*flows[k], at_s=float(t))
@@ -580,6 +589,7 @@ def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N
            "over_optimum": mean(delay / optimum - 1, good),
            "mean_hops": mean(hops, got),
            "stranded": int(world.counters["stranded"]),
+           "held": int(world.counters["held"]), "held_routed": int(world.counters["held_routed"]),
            "control_per_s": mode.control_messages / end_s,
            "recovery_s": math.nan, "unrecovered_flows": 0,
            "recovery_data_s": math.nan, "lost_in_recovery": 0, "cut_flows": 0,
@@ -613,7 +623,7 @@ COLUMNS = ["mode", "seed", "speed_mps", "load", "loss", "attack", "created", "de
            "control_per_s", "attack_s", "recovery_data_s", "lost_in_recovery", "cut_flows",
            "recovery_s", "unrecovered_flows", "victims", "dropped_lost", "dropped_link_down",
            "dropped_no_route", "dropped_not_a_neighbour", "dropped_ttl", "dropped_destroyed",
-           "episodes", "interactions", "plan_cpu_s"]
+           "held", "held_routed", "episodes", "interactions", "plan_cpu_s"]
 HEADLINE = [("delivery_ratio", "delivery ratio", 3, 1.0, False),
             ("goodput_per_s", "goodput (packets/s)", 1, 1.0, False),
             ("mean_delay_s", "mean end-to-end delay (ms)", 1, 1e3, True),
