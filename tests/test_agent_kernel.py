@@ -197,3 +197,34 @@ def test_agent_installs_versions_removes_reports_and_cleans_up_exactly_its_own(p
             agent.kill()
             agent.wait()
         service.sock.close()
+
+
+def test_a_link_that_goes_down_and_up_gets_its_routes_back(pair):
+    """The kernel drops the routes through a link set down; the agent puts the ones it holds
+    back once the link is up again (the service sends nothing new meanwhile)."""
+    ns, tmp = pair
+    service = Service(ns)
+    agent = start_agent(ns, service.port, str(tmp / "agent.log"))
+    try:
+        service.wait_heartbeat()
+        service.push(8, 2, 1)
+        assert until(lambda: kernel_state(ns)[0] == {8: (2, "v2")})
+        with net.netns_ipr(ns) as ipr:
+            v2 = ipr.link_lookup(ifname="v2")[0]
+            ipr.link("set", index=v2, state="down")
+            assert until(lambda: kernel_state(ns)[0] == {})       # gone with the link
+            service.pump(1.5)                                      # no interface: not yet
+            assert kernel_state(ns)[0] == {}
+            ipr.link("set", index=v2, state="up")
+        assert until(lambda: kernel_state(ns)[0] == {8: (2, "v2")}, timeout_s=5.0)
+        agent.send_signal(signal.SIGTERM)
+        assert agent.wait(15) == 0
+        with open(tmp / "agent.log") as f:
+            text = f.read()
+        assert "put back" in text and '"kernel_restored": 1' in text
+        assert '"kernel_restore_failed"' in text                # tried while it was down
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait()
+        service.sock.close()

@@ -32,6 +32,9 @@ TICK_S = 0.05
 """Resolution of the agent's timers (telemetry, probes, the service's silence)."""
 QUEUE_SAMPLE_S = 0.1
 """The qdisc backlog is sampled this often; QUEUE_STATUS sends the mean (QueueMeter)."""
+RESTORE_S = 1.0
+"""The kernel's routes are checked against the held ones this often: a link that goes down
+takes its routes along, and they come back only when put back."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,7 @@ class Agent:
         self._errors = LogLimiter(logger)
         self._service = None
         self._probe_sock: socket.socket | None = None
+        self._next_restore_s = 0.0
 
     async def run(self, stop: asyncio.Event) -> None:
         loop = asyncio.get_running_loop()
@@ -110,6 +114,29 @@ class Agent:
             self._send_probe(hop, datagram, now)
         for sample in self.prober.expire(now):
             self._report(sample, now)
+        if now >= self._next_restore_s:
+            self._next_restore_s = now + RESTORE_S
+            self._restore(now)
+
+    def _restore(self, now: float) -> None:
+        """Put back every held route the kernel no longer has (``kernel_restored``; one it
+        refuses is tried again next time, ``kernel_restore_failed``)."""
+        try:
+            there = self.kernel.own_routes()
+        except Exception as exc:  # noqa: BLE001 - a netlink hiccup must not stop the agent
+            self._errors.log(logging.WARNING, "restore", now, "cannot read the routes: %s", exc)
+            return
+        for destination, entry in sorted(self.core.routes.items()):
+            if there.get(destination, (None,))[0] == entry.next_hop:
+                continue
+            try:
+                dev = self.kernel.install(destination, entry.next_hop)
+            except KernelError as exc:
+                self.core.counts["kernel_restore_failed"] += 1
+                self._errors.log(logging.WARNING, "restore", now, "%s", exc)
+                continue
+            self.core.counts["kernel_restored"] += 1
+            logger.info("route to %d via %d (%s) put back", destination, entry.next_hop, dev)
 
     def _report(self, sample, now: float) -> None:
         packet = self.core.hop_report(sample.next_hop, sample.delay_s, sample.lost, now,
