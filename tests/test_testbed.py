@@ -81,6 +81,51 @@ def test_metrics_with_no_packet_after_the_attack_report_no_recovery():
     assert flow_metrics(sent, got, None, 10.0, 0.45)["delivery_before"] == round(50 / 96, 4)
 
 
+def test_a_flight_moves_the_uavs_and_links_them_by_the_o_min_o_max_rule_at_their_rates():
+    import numpy as np
+
+    from mavroute.scenario import generate
+    from mavroute.testbed.plan import Flight, flight_pairs, shaped_rate_bps
+
+    swarm = generate(6, seed=1)
+    flight = Flight(swarm, 20.0, seed=3, rate_scale=0.01)
+    steps = [flight.now()] + [flight.step() for _ in range(60)]
+    for before, now in zip(steps, steps[1:]):
+        moved = [np.linalg.norm(np.subtract(now.positions_m[s], before.positions_m[s]))
+                 for s in swarm.ids]
+        assert max(moved) == pytest.approx(20.0) and all(m <= 20.0 + 1e-9 for m in moved)
+        for a in swarm.ids:
+            for b in swarm.ids:
+                if a < b:
+                    d = float(np.linalg.norm(np.subtract(now.positions_m[a],
+                                                         now.positions_m[b])))
+                    link = now.links.get((a, b))
+                    assert (link is not None) == (30.0 <= d <= 500.0)
+                    if link is not None:
+                        assert link.distance_m == pytest.approx(d)
+                        assert link.rate_bps == pytest.approx(
+                            shaped_rate_bps(d, swarm, 0.01))
+    sets = [set(step.links) for step in steps]
+    assert any(a - b for a, b in zip(sets, sets[1:]))          # links disappear...
+    assert any(b - a for a, b in zip(sets, sets[1:]))          # ...and appear
+    assert sets[0] == {(link.a, link.b) for link in make_plan(
+        swarm, run_id="1f", seed=3).links}                     # it starts where the swarm is
+    again = Flight(swarm, 20.0, seed=3, rate_scale=0.01)
+    assert [again.step().positions_m for _ in range(60)] == [s.positions_m for s in steps[1:]]
+    assert Flight(swarm, 20.0, seed=4, rate_scale=0.01).step().positions_m != \
+        steps[1].positions_m
+    ever = flight_pairs(swarm, 20.0, 3, 0.01, horizon_s=60.0)
+    assert set(ever) == set().union(*sets)
+    plan = make_plan(swarm, run_id="1f", seed=3, speed_mps=20.0, horizon_s=60.0)
+    assert {(link.a, link.b) for link in plan.pairs} == set(ever)
+    assert all(b in plan.neighbours[a] and a in plan.neighbours[b] for a, b in ever)
+    static = make_plan(swarm, run_id="1f", seed=3)
+    assert static.pairs == static.links and static.speed_mps == 0.0
+    listed = Scenario(NetworkParams(), DIAMOND.nodes[:4], links=((1, 2), (2, 4)))
+    with pytest.raises(ValueError, match="lists its links"):
+        make_plan(listed, run_id="1f", flows=[(1, 4)], targets=[2], speed_mps=5.0)
+
+
 def test_testbed_exits_2_with_the_reason_when_namespaces_cannot_be_made(monkeypatch, capsys):
     monkeypatch.setattr(os, "geteuid", lambda: 1000)
     assert main(["testbed", "--nodes", "6", "--seed", "1", "--json"]) == 2
@@ -172,6 +217,37 @@ def test_babeld_routes_the_kernel_and_the_attack_moves_the_route(tmp_path):
 def test_bird_ospf_routes_the_kernel_and_the_attack_moves_the_route(tmp_path):
     out = _run_diamond("ospf", tmp_path)
     assert out["kernel_routes_before"]["1"][4] in ([2, 3], 2, 3)   # equal-cost: both relays
+
+
+@pytest.mark.slow
+@needs_root
+def test_flying_uavs_links_follow_them_and_the_agents_hear_where_they_are(tmp_path):
+    """6 UAVs at 25 m/s under mavroute: links come and go and are re-shaped every second,
+    read back equal to the flight's at the end; each agent relays its flown positions."""
+    from mavroute.scenario import generate
+    from mavroute.testbed import net
+    from mavroute.testbed.run import RunOptions, run_protocol
+
+    plan = make_plan(generate(6, seed=1), run_id=f"{os.getpid():x}", prefix="mrtbf",
+                     seed=1, attack=1, attack_at_s=3.0, attack_jitter_s=1.0,
+                     speed_mps=25.0, horizon_s=200.0)
+    assert len(plan.pairs) > len(plan.links)
+    workdir = str(tmp_path / "mavroute")
+    out = run_protocol(plan, RunOptions("mavroute", fast=True, route_timeout_s=90.0,
+                                        control_s=2.0, after_s=8.0, workdir=workdir))
+    assert out["left_behind"] == [] and net.run_namespaces("mrtbf") == []
+    assert _root_links(plan.run_id) == [] and _processes_mentioning(workdir) == []
+    assert "error" not in out, out
+    m = out["mobility"]
+    assert m["steps"] >= 10 and m["unbuilt"] == 0 and m["state_mismatches"] == 0, m
+    assert m["up"] + m["down"] > 0 and m["reshaped"] >= m["steps"], m
+    assert out["flows"][0]["delivery_before"] > 0
+    for s in plan.ids:
+        if s in out["attacked"]:
+            continue
+        with open(os.path.join(workdir, f"agent-{s}.log")) as f:
+            relayed = json.loads(f.read().split("agent stopping: ")[1].splitlines()[0])
+        assert relayed["relayed"] >= m["steps"] - 5, (s, relayed)
 
 
 def _start_testbed(tmp_path, prefix: str) -> subprocess.Popen:

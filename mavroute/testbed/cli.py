@@ -64,6 +64,10 @@ def add_testbed(sub) -> None:
     p.add_argument("--after", type=positive_float, default=None, metavar="S",
                    help="measure this long after the attack (default 20 with --fast-timers, "
                         "60 without)")
+    p.add_argument("--speed", type=non_negative_float, default=0.0, metavar="M/S",
+                   help="the UAVs fly at this speed (random waypoint, as in mavroute sim); "
+                        "every second the links follow the O_min/O_max rule (brought up and "
+                        "down) and are re-shaped at their new rates (default 0: they stay)")
     p.add_argument("--rate-scale", type=positive_float, default=0.01, metavar="X",
                    help="shape each link at its eq. (4) rate times X (default 0.01)")
     p.add_argument("--traffic-rate", type=positive_float, default=20.0, metavar="HZ",
@@ -80,6 +84,17 @@ def add_testbed(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(run=run_testbed)
+
+
+FLIGHT_MARGIN_S = 30.0
+
+
+def flight_horizon_s(args, after_s: float) -> float:
+    """The longest a run can last from the start of its routing (the pairs to build for a
+    flight are those linked within it): the route wait's limit, the control window, the
+    attack's latest time, the time measured after it, and a margin."""
+    return (args.route_timeout + args.control_window + args.attack_at + args.attack_jitter
+            + after_s + FLIGHT_MARGIN_S)
 
 
 def _targets(text: str):
@@ -121,11 +136,13 @@ def run_testbed(args) -> int:
         swarm = scenarios.generate(args.nodes, seed=args.seed)
     else:
         swarm = scenarios.load(args.scenario)
+    after = args.after if args.after is not None else (20.0 if args.fast_timers else 60.0)
     try:
         plan = make_plan(swarm, run_id=f"{os.getpid():x}", prefix=args.prefix,
                          rate_scale=args.rate_scale, flows=args.flow, n_flows=args.flows,
                          attack=args.attack, targets=args.attack_target, seed=args.seed,
-                         attack_at_s=args.attack_at, attack_jitter_s=args.attack_jitter)
+                         attack_at_s=args.attack_at, attack_jitter_s=args.attack_jitter,
+                         speed_mps=args.speed, horizon_s=flight_horizon_s(args, after))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     say = (lambda line: None) if args.quiet else \
@@ -139,7 +156,6 @@ def run_testbed(args) -> int:
         say(f"removed what a killed run left: {', '.join(removed)}")
     signal.signal(signal.SIGTERM, _terminate)
     signal.signal(signal.SIGINT, _terminate)
-    after = args.after if args.after is not None else (20.0 if args.fast_timers else 60.0)
     results = []
     for protocol, notice in _runs(args):
         options = RunOptions(protocol=protocol, notice=notice, fast=args.fast_timers,
@@ -163,7 +179,7 @@ def run_testbed(args) -> int:
     doc = {"seed": args.seed, "nodes": len(plan.ids), "flows": [list(f) for f in plan.flows],
            "attacked": "path" if plan.target_on_path else list(plan.targets),
            "attack_at_s": plan.attack_at_s,
-           "rate_scale": args.rate_scale, "runs": results}
+           "rate_scale": args.rate_scale, "speed_mps": args.speed, "runs": results}
     if args.json:
         print(json.dumps(doc))
     else:

@@ -61,11 +61,18 @@ def serve_argv(plan: TestbedPlan, origin: str, fast: bool) -> list[str]:
     return argv
 
 
+AUTOPILOT_PORT = 14560
+"""With ``--speed``, each agent hears its UAV's position here (127.0.0.1 in its namespace),
+from the testbed playing the autopilot."""
+
+
 def agent_argv(plan: TestbedPlan, sysid: int, scenario_file: str, origin: str,
                fast: bool) -> list[str]:
     argv = mavroute_command() + [
         "agent", "--sysid", str(sysid), "--service", f"udpout:{SERVICE_ADDRESS}:{SERVICE_PORT}",
         "--scenario", scenario_file, "--origin", origin]
+    if plan.speed_mps > 0:   # the scenario's place until the first position from the flight
+        argv += ["--autopilot", f"udpin:127.0.0.1:{AUTOPILOT_PORT}"]
     if fast:
         argv += ["--rate", "5", "--probe-period", "0.2", "--probe-timeout", "0.5"]
     return argv

@@ -262,7 +262,7 @@ def build(plan: TestbedPlan, progress=lambda line: None) -> None:
 
         for s in plan.ids:
             pair(plan.ns(s), "ctl", plan.service_ns, f"c{s}")
-        for link in plan.links:
+        for link in plan.pairs:
             pair(plan.ns(link.a), f"v{link.b}", plan.ns(link.b), f"v{link.a}")
     with netns_ipr(plan.service_ns) as svc:
         br = svc.link_lookup(ifname="br0")[0]
@@ -270,8 +270,9 @@ def build(plan: TestbedPlan, progress=lambda line: None) -> None:
             port = svc.link_lookup(ifname=f"c{s}")[0]
             svc.link("set", index=port, master=br, state="up")
     rates = {}
-    for link in plan.links:
+    for link in plan.pairs:
         rates[(link.a, link.b)] = rates[(link.b, link.a)] = link.rate_bps
+    up = {(link.a, link.b) for link in plan.links}
     for s in plan.ids:
         name = plan.ns(s)
         sysctl(name, "net.ipv6.conf.ctl.disable_ipv6", "1")
@@ -283,7 +284,8 @@ def build(plan: TestbedPlan, progress=lambda line: None) -> None:
                 index = ipr.link_lookup(ifname=f"v{peer}")[0]
                 ipr.addr("add", index=index, local=data_address(s), address=data_address(peer),
                          prefixlen=32)
-                ipr.link("set", index=index, state="up")
+                if (min(s, peer), max(s, peer)) in up:  # the rest wait for the UAVs to fly
+                    ipr.link("set", index=index, state="up")
                 shape(ipr, "add", index, rates[(s, peer)])
         progress(f"uav {s}: {len(plan.neighbours[s])} links")
 
@@ -335,6 +337,72 @@ def silence(plan: TestbedPlan, sysid: int, links_down: bool) -> None:
         with netns_ipr(name) as ipr:
             for peer in plan.neighbours[sysid]:
                 ipr.link("set", index=ipr.link_lookup(ifname=f"v{peer}")[0], state="down")
+
+
+class LinkControl:
+    """The run's radio links while the UAVs fly: one netlink socket per UAV namespace, opened
+    once (a socket stays in the namespace it was opened in, so the flight's thread can use
+    them without entering namespaces), and each link end's interface index. Close it."""
+
+    def __init__(self, plan: TestbedPlan) -> None:
+        self.plan = plan
+        self.built = {(link.a, link.b) for link in plan.pairs}
+        self._ipr, self._index = {}, {}
+        try:
+            for s in plan.ids:
+                self._ipr[s] = ipr = netns_ipr(plan.ns(s))
+                for peer in plan.neighbours[s]:
+                    self._index[(s, peer)] = ipr.link_lookup(ifname=f"v{peer}")[0]
+        except Exception:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        for ipr in self._ipr.values():
+            ipr.close()
+        self._ipr = {}
+
+    def fly(self, before: dict, after: dict, frozen=()) -> dict[str, int]:
+        """From linked pairs ``before`` to ``after`` (both {(a, b): Link}): the pairs no
+        longer linked set down at both ends, the new ones set up, and every linked pair's
+        tbf set to its rate now. The links of the UAVs in ``frozen`` (the destroyed) are
+        left as they are. Counts of what changed (``unbuilt``: linked but not built)."""
+        counts = {"up": 0, "down": 0, "reshaped": 0, "unbuilt": 0}
+        for key in sorted(set(before) | set(after)):
+            if set(frozen) & set(key):
+                continue
+            if key not in self.built:
+                counts["unbuilt"] += 1
+                continue
+            a, b = key
+            for me, peer in ((a, b), (b, a)):
+                ipr, index = self._ipr[me], self._index[(me, peer)]
+                if key not in after:
+                    ipr.link("set", index=index, state="down")
+                    continue
+                if key not in before:
+                    ipr.link("set", index=index, state="up")
+                shape(ipr, "change", index, after[key].rate_bps)
+            if key not in after:
+                counts["down"] += 1
+            else:
+                counts["reshaped"] += 1
+                counts["up"] += key not in before
+        return counts
+
+    def states(self) -> dict[tuple[int, int], tuple[bool, float | None]]:
+        """Every built link end read back: {(uav, peer): (administratively up, tbf rate in
+        bit/s)}."""
+        out = {}
+        for (s, peer), index in self._index.items():
+            ipr = self._ipr[s]
+            [link] = ipr.link("get", index=index)
+            rate = None
+            for qdisc in ipr.get_qdiscs(index=index):
+                if qdisc.get_attr("TCA_KIND") == "tbf":
+                    rate = qdisc.get_attr("TCA_OPTIONS").get_attr("TCA_TBF_PARMS")["rate"] * 8
+            out[(s, peer)] = (bool(link["flags"] & 1), rate)
+        return out
 
 
 def counters(plan: TestbedPlan) -> dict[str, int]:

@@ -15,6 +15,12 @@ The phases, in order (times on one monotonic clock):
    resent until acknowledged); ``after_s`` later the flows stop;
 5. the paths the kernels hold are traced just before the attack and at the end; every
    process is stopped and every namespace removed, and what is left (nothing) is reported.
+
+With ``plan.speed_mps`` > 0 the UAVs fly from the start of the routing (:class:`.plan.Flight`):
+every :data:`~.plan.MOBILITY_STEP_S` the links follow them (:func:`.net.fly`) and, for
+mavroute, the testbed plays each UAV's autopilot: it sends the UAV's new GLOBAL_POSITION_INT
+to its agent's ``--autopilot`` port, which relays it to the service. At the end the links
+are read back and compared with the flight's (``mobility.state_mismatches``).
 """
 
 from __future__ import annotations
@@ -24,19 +30,21 @@ import os
 import socket
 import struct
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 
 # Imported here, not when the notice is due: a first import right after the attack held the
 # event loop (and the flows' senders) for 0.3 s, which counted against mavroute's recovery.
 from ..client import NOTIFIER_COMPID, NoticeExchange, new_seq
+from ..geo import parse_origin
 from ..ids import NOTIFIER_SYSID
 from ..link.codec import Codec
-from ..link.events import STATE_ATTACKED
+from ..link.events import STATE_ATTACKED, PositionReport
 from ..text import plural
 from . import daemons, net
 from .metrics import flow_metrics
-from .plan import SERVICE_ADDRESS, SERVICE_PORT, TestbedPlan, data_address
+from .plan import SERVICE_ADDRESS, SERVICE_PORT, Flight, TestbedPlan, data_address
 
 DEFAULT_ORIGIN = "47.3977419,8.5455938,488"
 PACKET = struct.Struct("<BHIQ")  # phase (0 route wait, 1 measured), flow, seq, send time ns
@@ -170,6 +178,116 @@ def _socket_in(ns: str, bind: tuple[str, int]) -> socket.socket:
     return sock
 
 
+class Flying:
+    """The UAVs in flight during a run (``plan.speed_mps`` > 0), in a thread of its own so
+    that the flows' senders never wait for it: each step the links follow the UAVs
+    (:class:`.net.LinkControl`) and, for mavroute, each live UAV's agent hears its new
+    position as from its autopilot (the UAV's sysid, component 1). The UAVs in
+    :meth:`destroy` keep their links as they are."""
+
+    def __init__(self, plan: TestbedPlan, options: RunOptions) -> None:
+        self.plan = plan
+        self.flight = Flight(plan.scenario, plan.speed_mps, plan.seed, plan.rate_scale)
+        self.current = self.flight.now()
+        self.destroyed: set[int] = set()
+        self.counts = {"steps": 0, "up": 0, "down": 0, "reshaped": 0, "unbuilt": 0}
+        self.step_ms_max = 0.0
+        self.links_sum = 0
+        self.failed: str | None = None
+        self.frame = parse_origin(options.origin)
+        self.sockets: dict[int, socket.socket] = {}
+        self.links = net.LinkControl(plan)
+        try:
+            if options.protocol == "mavroute":
+                for s in plan.ids:
+                    with net.inside(plan.ns(s)):
+                        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                    self.sockets[s] = sock
+                    sock.connect(("127.0.0.1", daemons.AUTOPILOT_PORT))
+        except Exception:
+            self.close()
+            raise
+        self.codecs = {s: Codec(s, 1) for s in self.sockets}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._fly, name="flight", daemon=True)
+        self.started = time.monotonic()
+        self._thread.start()
+
+    def destroy(self, targets) -> None:
+        """From now on the links of ``targets`` stay as they are (waits for a step in
+        progress)."""
+        with self._lock:
+            self.destroyed.update(targets)
+
+    def _fly(self) -> None:
+        next_s = time.monotonic()
+        while True:
+            next_s += self.flight.step_s
+            if self._stop.wait(max(0.0, next_s - time.monotonic())):
+                return
+            try:
+                with self._lock:
+                    self.step()
+            except Exception as exc:  # noqa: BLE001 - reported, never a run that stops moving
+                self.failed = f"the flight stopped at {self.flight.t_s:g} s: {exc}"
+                return
+
+    def step(self) -> None:
+        began = time.monotonic()
+        after = self.flight.step()
+        for key, value in self.links.fly(self.current.links, after.links,
+                                         self.destroyed).items():
+            self.counts[key] += value
+        self.counts["steps"] += 1
+        self.links_sum += len(after.links)
+        self.current = after
+        boot_ms = round((time.monotonic() - self.started) * 1000) & 0xFFFFFFFF
+        for s, sock in self.sockets.items():
+            if s in self.destroyed:
+                continue
+            x, y, z = after.positions_m[s]
+            vx, vy, vz = after.velocities_mps[s]
+            lat, lon, alt = self.frame.to_geodetic(x, y, z)
+            report = PositionReport(s, 1, boot_ms, lat, lon, alt, relative_alt_mm=round(z * 1e3),
+                                    vx_cms=round(vy * 100), vy_cms=round(vx * 100),
+                                    vz_cms=round(-vz * 100))   # NED
+            try:
+                sock.send(self.codecs[s].encode(report))
+            except OSError:  # the agent is not listening yet: it sends its scenario place
+                pass
+        self.step_ms_max = max(self.step_ms_max, (time.monotonic() - began) * 1e3)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def summary(self) -> dict:
+        """What the flight did, and the links read back against where it is now (call
+        after :meth:`stop`)."""
+        want = self.current.links
+        mismatches = 0
+        for (s, peer), (up, rate) in self.links.states().items():
+            if {s, peer} & self.destroyed:
+                continue
+            link = want.get((min(s, peer), max(s, peer)))
+            if up != (link is not None) or \
+                    (link is not None and abs(rate - link.rate_bps) > 0.01 * link.rate_bps):
+                mismatches += 1
+        steps = max(self.counts["steps"], 1)
+        return {"speed_mps": self.plan.speed_mps, **self.counts,
+                "links_mean": round(self.links_sum / steps, 1),
+                "links_built": len(self.plan.pairs), "step_ms_max": round(self.step_ms_max, 1),
+                "state_mismatches": mismatches}
+
+    def close(self) -> None:
+        if getattr(self, "_thread", None) is not None:
+            self.stop()
+        for sock in self.sockets.values():
+            sock.close()
+        self.links.close()
+
+
 async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
                    routing_started: float, progress) -> dict:
     loop = asyncio.get_running_loop()
@@ -217,7 +335,10 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
            options.protocol == "mavroute" else None,
            "timers": "fast" if options.fast else "default", "attack_mode": options.attack_mode,
            "nodes": len(plan.ids), "links": len(plan.links), "attacked": list(plan.targets)}
+    flying = None
     try:
+        if plan.speed_mps > 0:
+            flying = Flying(plan, options)
         # 2. routes
         progress(f"{options.label}: waiting for a route for every flow")
         deadline = routing_started + options.route_timeout_s
@@ -276,6 +397,8 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
         out["kernel_routes_before"] = {
             str(u): net.routes_of(plan, u, proto)
             for u in sorted({u for p in paths_before for u in p if u is not None})}
+        if flying is not None:
+            flying.destroy(targets)
         for target in targets:
             net.silence(plan, target, options.attack_mode == "links-down")
         attack_s = time.monotonic()
@@ -296,6 +419,11 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
             m = flow_metrics(sent[i], received[i], attack_s, end_s, DRAIN_S)
             out["flows"].append({"source": s, "destination": d, "path_before": paths_before[i],
                                  "path_after": paths_after[i], **m})
+        if flying is not None:
+            flying.stop()
+            out["mobility"] = flying.summary()
+            if flying.failed is not None:
+                out["error"] = flying.failed
         exited = procs.exited()
         dead = [line for line in exited
                 if not any(line.startswith(f"uav {t}:") for t in targets)]
@@ -303,6 +431,8 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
             out["exited"] = dead
         return out
     finally:
+        if flying is not None:
+            flying.close()
         for sock in receivers:
             loop.remove_reader(sock.fileno())
             sock.close()
