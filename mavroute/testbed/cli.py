@@ -90,11 +90,9 @@ FLIGHT_MARGIN_S = 30.0
 
 
 def flight_horizon_s(args, after_s: float) -> float:
-    """The longest a run can last from the start of its routing (the pairs to build for a
-    flight are those linked within it): the route wait's limit, the control window, the
-    attack's latest time, the time measured after it, and a margin."""
-    return (args.route_timeout + args.control_window + args.attack_at + args.attack_jitter
-            + after_s + FLIGHT_MARGIN_S)
+    """The longest the UAVs fly (from the start of the flows; the pairs to build are those
+    linked within it): the attack's latest time, the time measured after it, a margin."""
+    return args.attack_at + args.attack_jitter + after_s + FLIGHT_MARGIN_S
 
 
 def _targets(text: str):

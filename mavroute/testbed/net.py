@@ -339,6 +339,10 @@ def silence(plan: TestbedPlan, sysid: int, links_down: bool) -> None:
                 ipr.link("set", index=ipr.link_lookup(ifname=f"v{peer}")[0], state="down")
 
 
+RESHAPE_TOLERANCE = 0.01
+"""A linked pair's tbf is changed when its rate has moved by more than this fraction."""
+
+
 class LinkControl:
     """The run's radio links while the UAVs fly: one netlink socket per UAV namespace, opened
     once (a socket stays in the namespace it was opened in, so the flight's thread can use
@@ -347,6 +351,7 @@ class LinkControl:
     def __init__(self, plan: TestbedPlan) -> None:
         self.plan = plan
         self.built = {(link.a, link.b) for link in plan.pairs}
+        self._shaped = {(link.a, link.b): link.rate_bps for link in plan.pairs}
         self._ipr, self._index = {}, {}
         try:
             for s in plan.ids:
@@ -365,8 +370,9 @@ class LinkControl:
     def fly(self, before: dict, after: dict, frozen=()) -> dict[str, int]:
         """From linked pairs ``before`` to ``after`` (both {(a, b): Link}): the pairs no
         longer linked set down at both ends, the new ones set up, and every linked pair's
-        tbf set to its rate now. The links of the UAVs in ``frozen`` (the destroyed) are
-        left as they are. Counts of what changed (``unbuilt``: linked but not built)."""
+        tbf set to its rate now (when it moved by more than :data:`RESHAPE_TOLERANCE`). The
+        links of the UAVs in ``frozen`` (the destroyed) are left as they are. Counts of what
+        changed (``unbuilt``: linked but not built)."""
         counts = {"up": 0, "down": 0, "reshaped": 0, "unbuilt": 0}
         for key in sorted(set(before) | set(after)):
             if set(frozen) & set(key):
@@ -375,6 +381,9 @@ class LinkControl:
                 counts["unbuilt"] += 1
                 continue
             a, b = key
+            rate = after[key].rate_bps if key in after else None
+            reshape = rate is not None and \
+                abs(rate - self._shaped[key]) > RESHAPE_TOLERANCE * self._shaped[key]
             for me, peer in ((a, b), (b, a)):
                 ipr, index = self._ipr[me], self._index[(me, peer)]
                 if key not in after:
@@ -382,12 +391,15 @@ class LinkControl:
                     continue
                 if key not in before:
                     ipr.link("set", index=index, state="up")
-                shape(ipr, "change", index, after[key].rate_bps)
+                if reshape:
+                    shape(ipr, "change", index, rate)
             if key not in after:
                 counts["down"] += 1
-            else:
+                continue
+            counts["up"] += key not in before
+            if reshape:
+                self._shaped[key] = rate
                 counts["reshaped"] += 1
-                counts["up"] += key not in before
         return counts
 
     def states(self) -> dict[tuple[int, int], tuple[bool, float | None]]:

@@ -16,7 +16,7 @@ The phases, in order (times on one monotonic clock):
 5. the paths the kernels hold are traced just before the attack and at the end; every
    process is stopped and every namespace removed, and what is left (nothing) is reported.
 
-With ``plan.speed_mps`` > 0 the UAVs fly from the start of the routing (:class:`.plan.Flight`):
+With ``plan.speed_mps`` > 0 the UAVs fly from the start of the flows (:class:`.plan.Flight`):
 every :data:`~.plan.MOBILITY_STEP_S` the links follow them (:func:`.net.fly`) and, for
 mavroute, the testbed plays each UAV's autopilot: it sends the UAV's new GLOBAL_POSITION_INT
 to its agent's ``--autopilot`` port, which relays it to the service. At the end the links
@@ -211,6 +211,11 @@ class Flying:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._fly, name="flight", daemon=True)
+        self.started = None
+
+    def start(self) -> None:
+        """Take off (at the start of the flows: every protocol's attack then falls on the
+        same swarm)."""
         self.started = time.monotonic()
         self._thread.start()
 
@@ -260,7 +265,8 @@ class Flying:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join()
+        if self.started is not None:
+            self._thread.join()
 
     def summary(self) -> dict:
         """What the flight did, and the links read back against where it is now (call
@@ -271,8 +277,8 @@ class Flying:
             if {s, peer} & self.destroyed:
                 continue
             link = want.get((min(s, peer), max(s, peer)))
-            if up != (link is not None) or \
-                    (link is not None and abs(rate - link.rate_bps) > 0.01 * link.rate_bps):
+            if up != (link is not None) or (link is not None and abs(
+                    rate - link.rate_bps) > (net.RESHAPE_TOLERANCE + 1e-4) * link.rate_bps):
                 mismatches += 1
         steps = max(self.counts["steps"], 1)
         return {"speed_mps": self.plan.speed_mps, **self.counts,
@@ -376,6 +382,8 @@ async def _measure(plan: TestbedPlan, options: RunOptions, procs: Processes,
                  f"at {plan.attack_at_s:g} s")
         t0 = time.monotonic()
         stop_at = [t0 + plan.attack_at_s + options.after_s]
+        if flying is not None:
+            flying.start()
 
         async def sender(i: int) -> None:
             period, k, next_s = 1.0 / options.traffic_hz, 0, t0
