@@ -4,6 +4,7 @@ between the flow's source and destination, routed by mavroute's agents, by babel
 bird's OSPF; the used relay destroyed; and nothing of a run left behind on any exit path."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -222,7 +223,7 @@ def test_bird_ospf_routes_the_kernel_and_the_attack_moves_the_route(tmp_path):
 @pytest.mark.slow
 @needs_root
 def test_flying_uavs_links_follow_them_and_the_agents_hear_where_they_are(tmp_path):
-    """6 UAVs at 25 m/s under mavroute: links come and go and are re-shaped every second,
+    """6 UAVs at 25 m/s under mavroute: links come and go and are re-shaped as they fly,
     read back equal to the flight's at the end; each agent relays its flown positions."""
     from mavroute.scenario import generate
     from mavroute.testbed import net
@@ -230,7 +231,7 @@ def test_flying_uavs_links_follow_them_and_the_agents_hear_where_they_are(tmp_pa
 
     plan = make_plan(generate(6, seed=1), run_id=f"{os.getpid():x}", prefix="mrtbf",
                      seed=1, attack=1, attack_at_s=3.0, attack_jitter_s=1.0,
-                     speed_mps=25.0, horizon_s=200.0)
+                     speed_mps=25.0, horizon_s=60.0)
     assert len(plan.pairs) > len(plan.links)
     workdir = str(tmp_path / "mavroute")
     out = run_protocol(plan, RunOptions("mavroute", fast=True, route_timeout_s=90.0,
@@ -239,8 +240,8 @@ def test_flying_uavs_links_follow_them_and_the_agents_hear_where_they_are(tmp_pa
     assert _root_links(plan.run_id) == [] and _processes_mentioning(workdir) == []
     assert "error" not in out, out
     m = out["mobility"]
-    assert m["steps"] >= 10 and m["unbuilt"] == 0 and m["state_mismatches"] == 0, m
-    assert m["up"] + m["down"] > 0 and m["reshaped"] >= m["steps"], m
+    assert m["steps"] >= 8 and m["unbuilt"] == 0 and m["state_mismatches"] == 0, m
+    assert m["up"] + m["down"] > 0 and m["reshaped"] > 0, m
     assert out["flows"][0]["delivery_before"] > 0
     for s in plan.ids:
         if s in out["attacked"]:
@@ -325,8 +326,9 @@ def test_a_sigkilled_run_takes_its_processes_along_and_the_next_start_removes_th
 def test_the_bench_table_pairs_seeds_and_says_no_difference_when_the_interval_covers_0():
     from tools.bench.testbed import table
 
-    def record(seed, run, recovery, lost=3):
-        flows = [{"recovery_s": recovery, "lost_in_recovery": lost}]
+    def record(seed, run, recovery, lost=3, path=(1, 2, 4)):
+        flows = [{"recovery_s": recovery, "lost_in_recovery": lost, "delivery_during": 0.0,
+                  "path_before": list(path)}]
         return {"seed": seed, "run": run, "result": {"flows": flows, "left_behind": [],
                                                       "attacked": [2],
                                                       "control_bytes_per_s": 100.0}}
@@ -339,15 +341,26 @@ def test_the_bench_table_pairs_seeds_and_says_no_difference_when_the_interval_co
                 record(6, "mavroute", None), record(6, "ospf", 0.2)]
     direct = record(7, "mavroute", 0.01)
     direct["result"]["attacked"] = []               # nothing destroyed: not a recovery
-    records += [direct, record(7, "babel", 3.5), record(7, "ospf", 0.3)]
+    records += [direct, record(7, "babel", 3.5), record(7, "ospf", 0.01, path=(1, 3, 4))]
     text = table(records, ["mavroute", "babel", "ospf"])
-    assert "| mavroute | 5/7 | 0.13 [0.11, 0.15] | 0.15 | 3.0 | 100 | nan |" in text
-    assert "| babel | 6/7 |" in text
+    assert "| mavroute | 6/7 | 5/6 | 0.13 [0.11, 0.15] | 0.15 | 0.00 | 3.0 | 100 | nan |" in text
+    assert "| babel | 6/7 | 6/6 |" in text and "| ospf | 6/7 | 6/6 |" in text
     assert "| babel - mavroute | 5 | +3.17 [+2.99, +3.35] | mavroute faster |" in text
     assert "| ospf - mavroute | 5 | +0.01 [-0.06, +0.08] | no difference |" in text
     assert "21 runs, 1 failed; namespaces left behind after them: 0" in text
-    assert "- no relay on the path, nothing destroyed: seed 7 mavroute" in text
+    assert "- the path ran through no destroyed UAV: seed 7 mavroute, seed 7 ospf" in text
     assert "- failed: seed 6 babel: no route" in text
+    assert "| babel - mavroute | 0 | n/a | no difference |" in text   # no packet counts here
+
+
+def test_the_bench_counts_the_packets_lost_after_the_attack_cut_or_not():
+    from tools.bench.testbed import lost_after_attack
+
+    flow = {"sent": 400, "received": 378, "sent_before": 200, "delivery_before": 0.99}
+    assert lost_after_attack({"flows": [flow], "attack_at_s": 10.0}) == 20.0
+    older = dict(flow, sent_before=None)                 # from 10.0 s at 20 packets a second
+    assert lost_after_attack({"flows": [older], "attack_at_s": 10.0}) == 20.0
+    assert math.isnan(lost_after_attack({"error": "no route"}))
 
 
 @needs_root

@@ -54,7 +54,7 @@ def flow_metrics(sent, received: dict, attack_s: float | None, end_s: float,
     later = [(s, t) for s, t in sent if t >= cut]
     first = next(((s, t) for s, t in later if s in received), None)
     out = {"sent": len(sent), "received": sum(s in received for s, _ in sent),
-           "delivery_before": _ratio(before, received),
+           "sent_before": len(before), "delivery_before": _ratio(before, received),
            "delay_before_ms": _delays_ms(before, sent_at, received)}
     if attack_s is None:
         return out
