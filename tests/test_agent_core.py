@@ -50,13 +50,14 @@ def test_newest_version_wins_per_destination_and_next_hop_zero_removes():
 
 def test_pushes_for_others_from_others_or_impossible_change_nothing():
     a = agent()
-    assert a.receive_service(push(9, 4, 1, target=4), 1.0) == []
+    assert a.receive_service(push(9, 5, 1, target=4), 1.0) == []
     assert a.receive_service(push(9, 4, 1, sysid=7), 1.0) == []
     assert a.receive_service(push(ME, 4, 1), 1.0) == []      # a route to ourselves
-    assert a.receive_service(push(9, ME, 1), 1.0) == []      # through ourselves
+    assert a.receive_service(push(9, ME, 1), 1.0) == []      # through ourselves: the codec
     assert a.receive_service(b"\xfd garbage", 1.0) == []
     assert (a.counts["not_for_us"], a.counts["foreign_sender"],
-            a.counts["impossible_route"]) == (1, 1, 2)
+            a.counts["impossible_route"]) == (1, 1, 1)
+    assert a.codec.drops["impossible_value"] == 1            # (3fe00cc) drops it first
     assert a.receive_service(push(9, 4, 1), 1.0) == [Install(9, 4)]
 
 
