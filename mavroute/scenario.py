@@ -217,11 +217,14 @@ def _parse_params(raw, fail) -> NetworkParams:
             continue
         if not _is_number(value):
             fail(f"params.{key}", f"must be a finite number, got {value!r}")
-        if value <= 0 and key != "o_min_m":
+        if value <= 0 and key not in ("o_min_m", "link_hysteresis_m"):
             fail(f"params.{key}", f"must be positive, got {value!r}")
         if value < 0:
             fail(f"params.{key}", f"must not be negative, got {value!r}")
-    params = NetworkParams(**raw)
+    try:
+        params = NetworkParams(**raw)
+    except ValueError as exc:   # e.g. a hysteresis of half the O_min..O_max band or more
+        fail("params", str(exc))
     if params.o_min_m > params.o_max_m:
         fail("params.o_min_m", f"exceeds o_max_m ({params.o_min_m} > {params.o_max_m})")
     if not _is_int(raw.get("packet_bytes", 512)):

@@ -57,6 +57,8 @@ def test_explicit_links_are_loaded(tmp_path):
     (lambda d: d["params"].update(colour=1), "params.colour"),
     (lambda d: d["nodes"][0].update(queue=-2), "nodes[0].queue"),
     (lambda d: d["nodes"][0].update(y="north"), "nodes[0].y"),
+    (lambda d: d["params"].update(link_hysteresis_m=-1), "params.link_hysteresis_m"),
+    (lambda d: d["params"].update(link_hysteresis_m=300), "link_hysteresis_m"),
 ])
 def test_malformed_file_error_names_the_file_and_field(tmp_path, mutate, field):
     doc = json.loads(json.dumps(GOOD))
