@@ -372,6 +372,54 @@ def _print_replay(summary) -> None:
         print(f"flow {f['source']}->{f['destination']}: {route}")
 
 
+# --- mavroute keys (per-UAV signing keys; see mavroute/keys.py) ---------------------------
+
+def add_keys(sub) -> None:
+    from .argtypes import sysid_set
+
+    p = sub.add_parser(
+        "keys",
+        description="Make the signing keys of a swarm: DIR/ground.key, the detector's and "
+                    "operator's key, and DIR/uavs/N.key for each UAV sysid N, 32 random bytes "
+                    "each, files of mode 0600 in directories of mode 0700. An existing key is "
+                    "kept, so a second call adds only the new sysids' keys.")
+    p.add_argument("directory", metavar="DIR", help="where to write them (created if missing)")
+    p.add_argument("--uavs", type=sysid_set, required=True, metavar="LIST",
+                   help="the UAV sysids, e.g. 1-20,31 (as serve --uavs)")
+    p.add_argument("--service-sysid", type=positive_int, default=None, metavar="N",
+                   help="the service's sysid, which no UAV may have (default serve's, 245)")
+    p.set_defaults(run=run_keys)
+
+
+def run_keys(args) -> int:
+    from .ids import SERVICE_SYSID
+    from .keys import GROUND_FILE, UAV_DIR, make_key_directory
+
+    service = SERVICE_SYSID if args.service_sysid is None else args.service_sysid
+    if service in args.uavs:
+        raise UsageError(f"--uavs names {service}, the service's sysid: no UAV may have it")
+    try:
+        out = make_key_directory(args.directory, args.uavs)
+    except OSError as exc:
+        raise UsageError(f"{args.directory}: cannot write the keys: "
+                         f"{exc.strerror or exc}") from None
+    except ValueError as exc:  # what serve would refuse in the directory
+        raise UsageError(str(exc)) from None
+    root = Path(args.directory)
+    uavs, ground = root / UAV_DIR, root / GROUND_FILE
+    kept = f", kept {plural(len(out['kept']), 'existing key')}" if out["kept"] else ""
+    print(f"wrote {plural(len(out['written']), 'UAV key')} in {uavs}{kept}; the ground key "
+          f"{ground} {'written' if out['ground'] == 'written' else 'kept'}", file=sys.stderr)
+    for warning in out["warnings"]:
+        print(f"mavroute keys: warning: {warning}", file=sys.stderr)
+    print(f"mavroute serve --signing-keys {uavs} --signing-key {ground} ...")
+    print(f"mavroute sim --signing-keys {uavs} --signing-key {ground} ...")
+    print(f"mavroute notice --signing-key {ground} ...")
+    print(f"mavroute agent --sysid N --signing-key {uavs}/N.key ...   "
+          f"(copy to UAV N its own file only)")
+    return EXIT_OK
+
+
 # --- mavroute sim / mavroute demo (the simulator; see sim/cli.py and mavroute/demo.py) ------
 
 def add_sim(sub) -> None:
@@ -428,6 +476,7 @@ COMMANDS = [
     # the routing service (mavroute/service.py)
     Command("serve", "run the MAVLink routing service", add_serve),
     Command("replay", "replay a .tlog through the routing service's code", add_replay),
+    Command("keys", "make per-UAV signing keys for serve --signing-keys", add_keys),
     # the simulator (sim/) and the demo
     Command("sim", "fly a simulated MAVLink swarm against a running service", add_sim),
     Command("demo", "service + 20 simulated UAVs on loopback, attacked", add_demo),

@@ -85,7 +85,8 @@ def _add_sender_flags(p) -> None:
                    help=f"our MAVLink component id (default {NOTIFIER_COMPID})")
     p.add_argument("--signing-key", metavar="FILE", default=None,
                    help="sign with this MAVLink 2 key (the service's --signing-key file: "
-                        "32 raw bytes, or a passphrase)")
+                        "32 raw bytes, or a passphrase; with serve --signing-keys that ground "
+                        "key, or UAV N's N.key for a flow from N with --sysid N)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -179,7 +180,8 @@ def _describe_notice(r) -> str:
     meaning = {"ACCEPTED": f"uav {r.attacked_system} {r.state}",
                "DUPLICATE": f"uav {r.attacked_system} {r.state} already (a copy)",
                "REJECTED": "refused: unsigned or bad signature (give the service's "
-                           "--signing-key)",
+                           "--signing-key; with --signing-keys only that ground key signs "
+                           "notices, from a sysid that is no UAV)",
                "UNKNOWN_SYSTEM": f"the service has never heard uav {r.attacked_system}"}
     return (f"{r.result}: {meaning.get(r.result, 'unknown result')} (seq {r.seq}, {sends}, "
             f"rtt {r.rtt_s * 1e3:.1f} ms, {r.to})")

@@ -276,12 +276,20 @@ class RoutingService:
             signing = "required for notices, flows and hop reports, " + (
                 "unsigned telemetry accepted" if cfg.accept_unsigned_telemetry
                 else "required for telemetry too")
+            if cfg.signing_keys:
+                signing += (f"; {plural(len(cfg.signing_keys), 'UAV')} with keys of their own, "
+                            f"which must sign everything")
         logger.info("listening on %s%s, sysid %d compid %d, %s, O_min %g m, "
                     "O_max %g m, signing %s", bound, asked, cfg.sysid, cfg.compid,
                     plural(len(self.engine.flows()), "flow"), cfg.o_min_m, cfg.o_max_m,
                     signing)
         if cfg.signing_key:  # read before logging was set up: say here what it was
             logger.info("%s", getattr(cfg.signing_key, "source", "signing key given as bytes"))
+        if cfg.signing_keys:
+            logger.info("%s; only the ground key (--signing-key) signs notices",
+                        getattr(cfg.signing_keys, "source", "signing keys given in code"))
+            for warning in getattr(cfg.signing_keys, "warnings", ()):
+                logger.warning("%s", warning)
         self._wake.set()  # flows given on the command line (or restored) are due at once
 
     async def _start_http(self) -> None:

@@ -21,7 +21,7 @@ from mavroute.argtypes import (
     uav_count,
 )
 from mavroute.geo import parse_origin
-from mavroute.link.codec import load_signing_key
+from mavroute.link.codec import load_signing_key, load_signing_keys
 from mavroute.link.transport import parse_endpoint
 from mavroute.scenario import generate
 from mavroute.text import plural
@@ -155,6 +155,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--signing-key", metavar="FILE",
                    help="sign everything with this MAVLink 2 key (32 raw bytes or a "
                         "passphrase), as the service requires with its --signing-key")
+    p.add_argument("--signing-keys", metavar="DIR",
+                   help="each UAV N signs with DIR/N.key instead, as the service requires "
+                        "with its --signing-keys (the attacker still uses --signing-key)")
 
 
 def quiet_refusals() -> None:
@@ -172,6 +175,7 @@ def config_from_args(args) -> SwarmConfig:
         endpoint = parse_endpoint(args.service)
         origin = parse_origin(args.origin)
         key = load_signing_key(args.signing_key) if args.signing_key else None
+        keys = load_signing_keys(args.signing_keys) if args.signing_keys else None
         if endpoint.mode != "udpout":
             raise ValueError(f"--service {args.service!r}: give udpout:HOST:PORT, where the "
                              f"service listens")
@@ -183,7 +187,7 @@ def config_from_args(args) -> SwarmConfig:
             traffic_hz=args.traffic_rate, ttl=args.ttl, attacker_sysid=args.attacker_sysid,
             service_sysid=args.service_sysid, retry_interval_s=args.retry_interval,
             max_retries=args.max_retries, notice_timeout_s=args.notice_timeout,
-            signing_key=key)
+            signing_key=key, signing_keys=keys)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -114,6 +114,9 @@ class SwarmConfig:
     retries follow :class:`mavroute.client.NoticeExchange`, as ``mavroute notice``)."""
     signing_key: bytes | None = None
     """With a key every datagram is signed (the service then accepts notices and flows)."""
+    signing_keys: Mapping[int, bytes] | None = field(default=None, repr=False)
+    """Per-UAV keys (``mavroute serve --signing-keys``): UAV i signs with its own, the
+    attacker with ``signing_key``. Every UAV needs one, and ``signing_key`` is needed."""
 
     def __post_init__(self):
         if not 1 <= self.nodes <= MAX_UAV_SYSID:
@@ -125,6 +128,15 @@ class SwarmConfig:
                                  f"1..{self.nodes}); choose one above {self.nodes}")
         if self.attacker_sysid == self.service_sysid:
             raise ValueError("attacker_sysid and service_sysid must differ")
+        if self.signing_keys is not None:
+            missing = [i for i in range(1, self.nodes + 1) if i not in self.signing_keys]
+            if missing:
+                raise ValueError(f"signing keys: no key for UAV {missing[0]} (of "
+                                 f"{len(missing)} without one; every UAV 1..{self.nodes} "
+                                 f"signs with its own)")
+            if self.signing_key is None:
+                raise ValueError("signing keys need the ground key too (the attacker's "
+                                 "notices; the service's --signing-key)")
         if parse_endpoint(self.service).mode != "udpout":
             raise ValueError(f"service {self.service!r}: give udpout:HOST:PORT, where the "
                              f"service listens")
@@ -220,7 +232,9 @@ class SimulatedSwarm:
                                        config.speed_mps, np.random.default_rng(config.seed + 1),
                                        config.area)
         self.frame = LocalFrame(*config.origin)
-        self.uavs = {i: SimUAV(i, Codec(i, UAV_COMPID, signing_key=config.signing_key),
+        keys = config.signing_keys or {}
+        self.uavs = {i: SimUAV(i, Codec(i, UAV_COMPID,
+                                        signing_key=keys.get(i, config.signing_key)),
                                RouteTable(i)) for i in self.ids}
         self.tables: dict[int, RouteTable] = {i: u.table for i, u in self.uavs.items()}
         """Each UAV's own table, by sysid."""

@@ -369,8 +369,8 @@ def test_receive_never_raises_even_for_an_unhashable_peer():
 def test_drop_reasons_are_documented():
     assert set(DROP_REASONS) == {
         "bad_crc", "bad_length", "truncated", "unknown_message", "unhandled_message", "bad_signature",
-        "unsigned", "replayed", "signature_future", "signature_ahead", "impossible_value", "not_mavlink",
-        "handler_error",
+        "unsigned", "replayed", "signature_future", "signature_ahead", "uav_key", "impossible_value",
+        "not_mavlink", "handler_error",
     }  # fmt: skip
 
 

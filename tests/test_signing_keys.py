@@ -1,18 +1,27 @@
-"""Signing against a real ``mavroute serve`` over loopback: what ``--signing-key`` covers
-(docs/TRUST.md, "What signing covers").
+"""Signing against a real ``mavroute serve`` over loopback: what ``--signing-key`` covers,
+and per-UAV keys (``--signing-keys DIR``, docs/TRUST.md "What signing covers").
 
 The swarm is tests/fakes.py's: flow 1 -> 5 goes 1-3-4-5 on the model.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+import socket
+import threading
 import time
+from pathlib import Path
 
 import pytest
 
+from mavroute.cli import main
 from mavroute.link.codec import Codec
-from mavroute.link.events import HopReport
-from fakes import KEY, LAYOUT, HopSwarm, api_state, serve_http, stamp_usec
+from mavroute.link.events import (ACCEPTED, ACTION_ADD, AttackAck, AttackNotice,
+                                  FlowRequest, HopReport, PositionReport, QueueReport,
+                                  RouteNextHop, route_version_older)
+from fakes import (FRAME, GCS, KEY, LAYOUT, QUEUES, HopSwarm, api_state, serve_http,
+                   stamp_usec)
 
 pytestmark = pytest.mark.loopback
 
@@ -117,3 +126,306 @@ def test_agent_signing_key_errors_are_usage_errors(tmp_path):
                               timeout=60)
         assert proc.returncode == 2 and reason in proc.stderr and str(path) in proc.stderr
         assert "Traceback" not in proc.stderr
+
+
+# --- per-UAV keys --------------------------------------------------------------------------
+
+UAV_KEYS = {s: hashlib.sha256(b"uav %d" % s).digest() for s in LAYOUT}
+GROUND_KEY = hashlib.sha256(b"the detector and the operator").digest()
+
+
+def key_dir(tmp_path, keys=UAV_KEYS):
+    directory = tmp_path / "uavs"
+    directory.mkdir(mode=0o700)
+    for sysid, key in keys.items():
+        (directory / f"{sysid}.key").write_bytes(key)
+        os.chmod(directory / f"{sysid}.key", 0o600)
+    return directory
+
+
+def per_uav(tmp_path, *args):
+    """``mavroute serve`` with every UAV's own key and the ground key apart."""
+    return served("--signing-keys", str(key_dir(tmp_path)), "--signing-key",
+                  str(key_file(tmp_path, GROUND_KEY, "ground.key")), *args)
+
+
+class KeyedSwarm(threading.Thread):
+    """Every UAV of LAYOUT reports fix and queue every 0.1 s, signed with its own key of
+    UAV_KEYS; ``shared`` sysids send from one socket (a companion router relaying them),
+    the others from one socket each. Keeps the newest ROUTE_NEXT_HOP each UAV verified."""
+
+    def __init__(self, address, shared=()):
+        super().__init__(daemon=True)
+        self.address = address
+        self.stop = threading.Event()
+        self.lock = threading.Lock()
+        self.codecs = {s: Codec(s, 1, signing_key=UAV_KEYS[s]) for s in LAYOUT}
+        relay = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.socks = {s: relay if s in shared else socket.socket(socket.AF_INET,
+                                                                 socket.SOCK_DGRAM)
+                      for s in LAYOUT}
+        for sock in set(self.socks.values()):
+            sock.bind(("127.0.0.1", 0))
+            sock.settimeout(0.01)
+        self.routes = {s: {} for s in LAYOUT}
+
+    def send(self, sysid, event, codec=None):
+        """``event`` from ``sysid``'s socket, encoded by its codec (or ``codec``)."""
+        with self.lock:
+            self.socks[sysid].sendto((codec or self.codecs[sysid]).encode(event), self.address)
+
+    def run(self):
+        sockets = {}
+        for sysid, sock in self.socks.items():
+            sockets.setdefault(sock, []).append(sysid)
+        while not self.stop.is_set():
+            for sysid, xyz in LAYOUT.items():
+                lat, lon, alt = FRAME.to_geodetic(*xyz)
+                self.send(sysid, PositionReport(sysid, 1, 0, lat, lon, alt))
+                self.send(sysid, QueueReport(sysid, 1, QUEUES[sysid], 512))
+            deadline = time.monotonic() + 0.1
+            while time.monotonic() < deadline:
+                for sock, sysids in sockets.items():
+                    try:
+                        data = sock.recv(65536)
+                    except (TimeoutError, socket.timeout, BlockingIOError):
+                        continue
+                    for sysid in sysids:  # behind a relay, each UAV checks with its own key
+                        for event in self.codecs[sysid].receive(data, "service"):
+                            self._keep(sysid, event)
+        for sock in set(self.socks.values()):
+            sock.close()
+
+    def _keep(self, sysid, event):
+        if isinstance(event, RouteNextHop) and event.target_system == sysid and event.signed:
+            old = self.routes[sysid].get(event.destination)
+            if old is None or not route_version_older(event.route_version, old.route_version):
+                self.routes[sysid][event.destination] = event
+
+    def chain(self, source, destination):
+        path, node = [source], source
+        while node != destination:
+            route = self.routes[node].get(destination)
+            if route is None or route.next_hop == 0 or route.next_hop in path:
+                return None
+            node = route.next_hop
+            path.append(node)
+        return path
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.join(5)
+
+
+def far_fix(sysid):
+    lat, lon, alt = FRAME.to_geodetic(300, 5000, 100)
+    return PositionReport(sysid, 1, 0, lat, lon, alt)
+
+
+def node(state, sysid):
+    (found,) = [n for n in state["nodes"] if n["id"] == sysid]
+    return found
+
+
+def test_a_uav_key_cannot_speak_for_another_uav_nor_lock_its_stream(tmp_path):
+    with per_uav(tmp_path) as service, KeyedSwarm(service.address) as swarm:
+        # each UAV verified its own routes: the service signs what it sends 3 with 3's key
+        until(lambda: swarm.chain(1, 5) == HONEST, "the model's route, signed per UAV")
+        assert service.find(r"signing keys \S+: 7 UAV keys \(1-7\)")
+        holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # holds UAV 3's key only
+        as_5 = Codec(5, 1, signing_key=UAV_KEYS[3], clock=lambda: time.time() + 30)
+        try:
+            for event in [far_fix(5), HopReport(5, 1, stamp_usec(), 0, 1, 4, 0)] * 3:
+                holder.sendto(as_5.encode(event), service.address)
+            holder.sendto(Codec(5, 1).encode(far_fix(5)), service.address)  # unsigned
+        finally:
+            holder.close()
+        until(lambda: api_state(service.http)["drops"].get("bad_signature") == 6,
+              "6 packets as 5 under 3's key refused")
+        time.sleep(0.5)  # UAV 5 keeps reporting on its own stream
+        state = api_state(service.http)
+        assert state["drops"].get("unsigned") == 1  # a UAV with its own key must sign
+        assert state["drops"].get("replayed", 0) == 0  # 5's stream was not moved ahead
+        assert (node(state, 5)["x"], node(state, 5)["y"]) == LAYOUT[5][:2]
+        assert state["counters"].get("hop_reports", 0) == 0
+        assert swarm.chain(1, 5) == HONEST
+
+
+def test_only_the_ground_key_sends_notices_and_a_uav_key_only_its_own_flows(tmp_path):
+    with per_uav(tmp_path) as service, KeyedSwarm(service.address) as swarm:
+        until(lambda: swarm.chain(1, 5) == HONEST, "the model's route")
+        gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        gcs.bind(("127.0.0.1", 0))
+        gcs.settimeout(5)
+        try:
+            # UAV 3's key signs a notice about 4 from 3's own socket: refused, REJECTED
+            swarm.send(3, AttackNotice(3, 1, stamp_usec(), 1, 4, 1))
+            until(lambda: api_state(service.http)["drops"].get("uav_key") == 1, "the refusal")
+            # UAV 2's key may add its own flow 2 -> 5, not one from 7
+            swarm.send(2, FlowRequest(2, 1, 2, 5, ACTION_ADD))
+            swarm.send(2, FlowRequest(2, 1, 7, 5, ACTION_ADD))
+            until(lambda: swarm.chain(2, 5) is not None, "flow 2 -> 5 routed")
+            until(lambda: api_state(service.http)["drops"].get("uav_key") == 2, "7 -> 5 refused")
+            assert {(f["source"], f["destination"]) for f in api_state(service.http)["flows"]} \
+                == {(1, 5), (2, 5)}
+            # the ground key sends the notice: accepted, and the ACK is signed with it
+            ground = Codec(GCS, 190, signing_key=GROUND_KEY)
+            gcs.sendto(ground.encode(AttackNotice(GCS, 190, stamp_usec(), 2, 3, 1)),
+                       service.address)
+            acks = []
+            while not acks:
+                acks = [e for e in ground.receive(gcs.recv(65536), "service")
+                        if isinstance(e, AttackAck)]
+            assert acks[0].result == ACCEPTED and acks[0].signed
+            until(lambda: swarm.chain(1, 5) == [1, 2, 4, 5], "the route round 3")
+        finally:
+            gcs.close()
+
+
+def test_behind_one_address_each_uav_still_speaks_only_with_its_own_key(tmp_path):
+    # 3 and 4 share one socket (a companion router relaying both); one of them, or anyone
+    # behind that address holding 3's key, sends as 4: refused; 4 itself is heard
+    with per_uav(tmp_path) as service, KeyedSwarm(service.address, shared=(3, 4)) as swarm:
+        until(lambda: swarm.chain(1, 5) == HONEST, "the route through both relayed UAVs")
+        as_4 = Codec(4, 1, signing_key=UAV_KEYS[3])
+        for event in [far_fix(4), HopReport(4, 1, stamp_usec(), 0, 5, 5, 0)] * 3:
+            swarm.send(3, event, as_4)
+        until(lambda: api_state(service.http)["drops"].get("bad_signature") == 6,
+              "6 packets as 4 under 3's key refused")
+        state = api_state(service.http)
+        assert (node(state, 4)["x"], node(state, 4)["y"]) == LAYOUT[4][:2]
+        assert node(state, 4)["admitted"] and node(state, 3)["admitted"]
+        assert state["counters"].get("hop_reports", 0) == 0
+        time.sleep(0.5)
+        assert swarm.chain(1, 5) == HONEST
+
+
+# --- bad key directories -------------------------------------------------------------------
+
+def serve_error(capsys, *args):
+    """``mavroute serve ARGS`` in process: its exit code and stderr (it must not start)."""
+    code = main(["serve", "--listen", "udpin:127.0.0.1:0", *args])
+    return code, capsys.readouterr().err
+
+
+def test_bad_key_directories_are_clear_errors(tmp_path, capsys):
+    ground = str(key_file(tmp_path, GROUND_KEY, "ground.key"))
+    good = key_dir(tmp_path, {1: UAV_KEYS[1], 2: UAV_KEYS[2]})
+
+    def case(name, files=(), mode=0o700):
+        directory = tmp_path / name
+        directory.mkdir(mode=mode)
+        for file, data in files:
+            (directory / file).write_bytes(data)
+        return str(directory)
+
+    cases = [
+        ([str(tmp_path / "missing")], "no such directory"),
+        ([ground], "not a directory"),
+        ([case("empty")], "holds no key file"),
+        ([case("junk", [("1.key", UAV_KEYS[1]), ("notes.txt", b"x")])],
+         "'notes.txt' is not a UAV key file"),
+        ([case("backup", [("1.key", UAV_KEYS[1]), ("1.key~", UAV_KEYS[1])])],
+         "'1.key~' is not a UAV key file"),
+        ([case("zero", [("01.key", UAV_KEYS[1])])], "'01.key' is not a UAV key file"),
+        ([case("high", [("255.key", UAV_KEYS[1])])], "'255.key' is not a UAV key file"),
+        ([case("short", [("1.key", b"\x00" * 31)])], "binary (31 bytes, not text) but not 32"),
+        ([case("blank", [("1.key", b"\n")])], "is empty"),
+        ([case("same", [("1.key", UAV_KEYS[1]), ("2.key", UAV_KEYS[1])])],
+         "1.key and 2.key hold the same key"),
+        ([case("own", [("245.key", UAV_KEYS[1])])], "245.key, the service's own sysid"),
+        ([str(good), "--uavs", "1-3"], "--uavs names 3 without a key"),
+    ]
+    sub = tmp_path / "subdir"
+    sub.mkdir()
+    (sub / "1.key").mkdir()
+    cases.append(([str(sub)], "1.key: not a regular file"))
+    for args, reason in cases:
+        code, err = serve_error(capsys, "--signing-key", ground, "--signing-keys", *args)
+        assert code == 2 and reason in err and "Traceback" not in err, (args, err)
+    code, err = serve_error(capsys, "--signing-keys", str(good))
+    assert code == 2 and "--signing-keys needs --signing-key" in err
+    code, err = serve_error(capsys, "--signing-keys", str(good), "--signing-key",
+                            str(good / "1.key"))
+    assert code == 2 and "--signing-key is also a UAV's key" in err
+
+
+def test_an_unreadable_key_file_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    directory = key_dir(tmp_path, {1: UAV_KEYS[1], 2: UAV_KEYS[2]})
+    os.chmod(directory / "2.key", 0)
+    if os.geteuid() == 0:  # root reads any file: the read fails as it would for a user
+        read = Path.read_bytes
+
+        def refuse(path):
+            if path.name == "2.key":
+                raise PermissionError(13, "Permission denied", str(path))
+            return read(path)
+
+        monkeypatch.setattr(Path, "read_bytes", refuse)
+    code, err = serve_error(capsys, "--signing-key",
+                            str(key_file(tmp_path, GROUND_KEY, "ground.key")),
+                            "--signing-keys", str(directory))
+    assert code == 2 and "2.key: cannot read it" in err
+
+
+# --- mavroute keys, and the clients that sign with them --------------------------------------
+
+def test_mavroute_keys_writes_safe_keys_that_serve_reads_and_keeps_them(tmp_path, capsys):
+    from mavroute.link.codec import load_signing_key, load_signing_keys
+
+    root = tmp_path / "swarm"
+    assert main(["keys", str(root), "--uavs", "1-3"]) == 0
+    out = capsys.readouterr().out
+    assert f"--signing-keys {root / 'uavs'} --signing-key {root / 'ground.key'}" in out
+    keys = load_signing_keys(root / "uavs")
+    assert sorted(keys) == [1, 2, 3] and keys.warnings == ()
+    ground = load_signing_key(root / "ground.key")
+    assert "raw key" in ground.source and len({ground, *keys.values()}) == 4
+    for path in [root / "ground.key", *(root / "uavs").iterdir()]:
+        assert path.stat().st_mode & 0o777 == 0o600
+    assert (root / "uavs").stat().st_mode & 0o777 == 0o700
+    assert main(["keys", str(root), "--uavs", "1-5"]) == 0  # adds 4 and 5, keeps the rest
+    again = load_signing_keys(root / "uavs")
+    assert sorted(again) == [1, 2, 3, 4, 5] and all(again[s] == keys[s] for s in keys)
+    assert load_signing_key(root / "ground.key") == ground
+    assert "wrote 2 UAV keys" in capsys.readouterr().err
+    (root / "uavs" / "3.key~").write_bytes(b"x")
+    assert main(["keys", str(root), "--uavs", "1-5"]) == 2
+    assert "'3.key~' is not a UAV key file" in capsys.readouterr().err
+    assert main(["keys", str(tmp_path / "other"), "--uavs", "240-250"]) == 2
+    assert "245, the service's sysid" in capsys.readouterr().err
+
+
+def test_loose_permissions_are_warned_when_serve_starts(tmp_path):
+    directory = key_dir(tmp_path, {s: UAV_KEYS[s] for s in LAYOUT})
+    os.chmod(directory / "3.key", 0o644)
+    with served("--signing-keys", str(directory), "--signing-key",
+                str(key_file(tmp_path, GROUND_KEY, "ground.key"))) as service:
+        service.wait_listening()
+        assert service.wait_for(r"WARNING signing keys \S+: 1 key files may be read by other "
+                                r"users")
+
+
+def test_the_sim_swarm_signs_each_uav_with_its_own_key():
+    from sim.swarm import SimulatedSwarm, SwarmConfig
+
+    with pytest.raises(ValueError, match="no key for UAV 3"):
+        SwarmConfig(nodes=3, signing_key=GROUND_KEY, signing_keys={1: UAV_KEYS[1],
+                                                                   2: UAV_KEYS[2]})
+    with pytest.raises(ValueError, match="need the ground key"):
+        SwarmConfig(nodes=2, signing_keys={1: UAV_KEYS[1], 2: UAV_KEYS[2]})
+    swarm = SimulatedSwarm(SwarmConfig(nodes=2, signing_key=GROUND_KEY,
+                                       signing_keys={1: UAV_KEYS[1], 2: UAV_KEYS[2]}))
+    service = Codec(245, 191, signing_key=GROUND_KEY, signing_keys={1: UAV_KEYS[1],
+                                                                    2: UAV_KEYS[2]})
+    for sysid, uav in swarm.uavs.items():
+        packet = uav.codec.encode(QueueReport(sysid, uav.codec.compid, 1, 512))
+        assert service.receive(packet, sysid) and service.drops == {}
+        assert Codec(245, 191, signing_key=GROUND_KEY).receive(packet, sysid) == []
+    notice = swarm.attacker.codec.encode(AttackNotice(250, 1, stamp_usec(), 1, 2, 1))
+    (event,) = service.receive(notice, "attacker")
+    assert isinstance(event, AttackNotice) and event.signed

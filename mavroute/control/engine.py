@@ -32,7 +32,7 @@ from pathlib import Path
 
 from ..argtypes import Number, flow_spec, http_address, origin_spec, output_file, sysid_set
 from ..geo import LocalFrame
-from ..link.codec import Codec, load_signing_key
+from ..link.codec import Codec, SigningKeys, load_signing_key, load_signing_keys
 from ..link.events import Heartbeat, RouteUpdate
 from ..logutil import LogLimiter
 from ..settings import check_fields, copy_into, same_as, setting
@@ -129,6 +129,12 @@ class ServiceConfig:
         help="MAVLink 2 signing key: 32 raw bytes, or a passphrase (SHA-256); attack notices, "
              "flow changes and ROUTE_HOP_REPORT must then be signed, and everything the "
              "service sends is signed")
+    signing_keys: SigningKeys | None = setting(
+        None, flag="--signing-keys", metavar="DIR", convert=load_signing_keys, validate=False,
+        help="per-UAV signing keys: DIR/N.key is UAV N's key, in --signing-key's format "
+             "(`mavroute keys` makes them). UAV N must then sign all it sends with its own "
+             "key, and no other key can speak as N; --signing-key stays the detector's and "
+             "operator's key, and --uavs defaults to DIR's sysids (docs/TRUST.md)")
     accept_unsigned_telemetry: bool = setting(
         True, flag="--accept-unsigned-telemetry", off_flag="--require-signed-telemetry",
         help="with --signing-key, accept unsigned HEARTBEAT, GLOBAL_POSITION_INT and "
@@ -232,11 +238,37 @@ class ServiceConfig:
                              f"{self.max_flows}")
         if not self.accept_unsigned_telemetry and self.signing_key is None:
             raise ValueError("--require-signed-telemetry needs --signing-key")
+        if self.signing_keys is not None:
+            self._check_signing_keys()
         if self.uavs is not None and self.sysid in self.uavs:
             raise ValueError(f"--uavs names the service's own sysid {self.sysid}")
         if self.http_allow_hosts and self.http is None:
             raise ValueError("--http-allow-host needs --http")
         self.router_config()  # the router's own checks (--explore needs --learning online)
+
+    def _check_signing_keys(self) -> None:
+        keys, where = self.signing_keys, self.signing_keys.directory
+        if self.signing_key is None:
+            raise ValueError("--signing-keys needs --signing-key: the detector's and "
+                             "operator's key (attack notices, flow changes), kept apart from "
+                             "the UAVs' keys")
+        if self.sysid in keys:
+            raise ValueError(f"--signing-keys {where} holds {self.sysid}.key, the service's "
+                             f"own sysid: it is no UAV")
+        if any(bytes(key) == bytes(self.signing_key) for key in keys.values()):
+            raise ValueError(f"--signing-key is also a UAV's key in --signing-keys {where}: "
+                             f"that UAV could send notices; give the ground side its own key")
+        if self.uavs is not None and not self.uavs <= set(keys):
+            missing = ", ".join(map(str, sorted(self.uavs - set(keys))))
+            raise ValueError(f"--uavs names {missing} without a key in --signing-keys {where}: "
+                             f"every UAV needs its own N.key (`mavroute keys`)")
+
+    def swarm(self) -> frozenset[int] | None:
+        """The sysids that may be UAVs: ``--uavs``, else the sysids of ``--signing-keys``,
+        else None (any)."""
+        if self.uavs is not None or self.signing_keys is None:
+            return self.uavs
+        return frozenset(self.signing_keys)
 
     def router_config(self) -> RouterConfig:
         return copy_into(RouterConfig, self, signing_required=self.signing_key is not None)
@@ -322,12 +354,12 @@ class Engine:
         self._acks = DurableAcks(self.counters) if hold_acks else None
         self.codec = Codec(config.sysid, config.compid, signing_key=config.signing_key,
                            accept_unsigned_telemetry=config.accept_unsigned_telemetry,
-                           clock=clock)
+                           clock=clock, signing_keys=config.signing_keys)
         self.codec.durable_signing_leads = config.state_dir is not None
         self.nodes = NodeTable(config.network_params(), origin=config.origin,
                                default_queue_packets=config.default_queue,
                                node_timeout_s=config.node_timeout_s, own_sysid=config.sysid,
-                               max_speed_mps=config.max_speed_mps, uavs=config.uavs,
+                               max_speed_mps=config.max_speed_mps, uavs=config.swarm(),
                                probation_s=config.probation_s or 0.0)
         router_config = config.router_config()
         if online_params is not None:
@@ -448,9 +480,12 @@ class Engine:
                          MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3)
         cutoff_s = now - self.nodes.node_timeout_s
         heard = self._heard_s = {a: t for a, t in self._heard_s.items() if t >= cutoff_s}
-        addresses = dict.fromkeys(a for a in self.nodes.addresses.values() if a in heard)
+        addresses: dict[Hashable, int] = {}  # address -> its first sysid (whose key signs)
+        for sysid, where in sorted(self.nodes.addresses.items()):
+            if where in heard:
+                addresses.setdefault(where, sysid)
         self.counters["heartbeats"] += len(addresses)
-        return [Outgoing(beat, where) for where in addresses]
+        return [Outgoing(beat, where, sysid) for where, sysid in addresses.items()]
 
     def _heard_of_nodes(self) -> dict[Hashable, float]:
         """The heard times of the node table's addresses alone (what a HEARTBEAT can go to)."""
@@ -538,7 +573,7 @@ class Engine:
             messages = self._wall_stamped(messages, now)
         for item in messages:
             try:
-                data = self.codec.encode(item.event)
+                data = self.codec.encode(item.event, item.for_sysid)
             except (ValueError, TypeError, struct.error) as exc:
                 self.counters["encode_failed"] += 1
                 logger.error("cannot encode %r: %s", item.event, exc)
@@ -583,7 +618,8 @@ class Engine:
             event = item.event
             if isinstance(event, RouteUpdate):
                 item = Outgoing(replace(event, time_usec=min(max(0, event.time_usec + offset_us),
-                                                             (1 << 64) - 1)), item.address)
+                                                             (1 << 64) - 1)), item.address,
+                                item.for_sysid)
             out.append(item)
         return out
 

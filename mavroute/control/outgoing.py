@@ -14,3 +14,6 @@ class Outgoing:
 
     event: RouteUpdate | AttackAck
     address: Hashable
+    for_sysid: int | None = None
+    """With per-UAV keys, whose key signs it (None: the event's target_system's); a
+    HEARTBEAT to an address is signed with the key of the lowest sysid heard there."""

@@ -20,6 +20,7 @@ _LAZY = {
     "DROP_REASONS": "codec",
     "Codec": "codec",
     "load_signing_key": "codec",
+    "load_signing_keys": "codec",
     "TlogFormatError": "tlog",
     "TlogReader": "tlog",
     "TlogRecord": "tlog",

@@ -75,6 +75,10 @@ class Row:
     secured : bool
         With a key, the message must be correctly signed; otherwise the codec returns a
         :class:`~mavroute.link.events.Refused` so that the service can answer it.
+    uav_signs : str or None
+        With per-UAV keys, a secured message signed with a UAV's own key is taken only when
+        this field names the signer (ROUTE_FLOW's ``source``: a UAV may start and stop its own
+        flows); None: only the ground key may sign it (a notice).
     always_signed : bool
         With a key, the message must be signed even where unsigned telemetry is accepted
         (else dropped as ``unsigned``): ROUTE_HOP_REPORT, which only mavroute's own agent
@@ -97,6 +101,7 @@ class Row:
     outgoing: tuple = ()
     secured: bool = False
     always_signed: bool = False
+    uav_signs: Optional[str] = None
     sender: tuple[int, int] = ANY_SENDER
     ranges: dict = field(default_factory=dict)
     rule: Optional[Callable[[list], bool]] = None
@@ -307,7 +312,7 @@ ROWS: tuple[Row, ...] = (
     Row(_dialect.MAVLink_route_flow_message, FlowRequest,
         make=lambda s, c, f, v: FlowRequest(s, c, *f, v),
         encode=lambda e: (e.source, e.destination, e.action),
-        secured=True,
+        secured=True, uav_signs="source",
         ranges={"source": UAV_ID, "destination": UAV_ID, "action": BIT}),
     Row(_dialect.MAVLink_route_next_hop_message, RouteNextHop,
         make=_next_hop_event,
@@ -376,6 +381,14 @@ def base_length(message: type) -> int:
 V1_LENGTHS: dict[int, tuple[int, int]] = {
     msgid: (base_length(cls), cls.unpacker.size)
     for msgid, cls in _dialect.mavlink_map.items() if msgid < 256}
+
+
+def uav_may_sign(row: Row, payload: bytes, sysid: int) -> bool:
+    """True when a UAV's own key may sign this secured message from ``sysid`` (see
+    :attr:`Row.uav_signs`)."""
+    if row.uav_signs is None:
+        return False
+    return dict(zip(row.message.fieldnames, row.fields(payload)))[row.uav_signs] == sysid
 
 
 def refused(row: Row, sysid: int, compid: int, payload: bytes, reason: str) -> Refused:

@@ -42,10 +42,15 @@ from __future__ import annotations
 import hashlib
 import hmac
 import logging
+import re
+import stat
 from collections import OrderedDict
+from collections.abc import Mapping
 from os import PathLike
 from pathlib import Path
 from typing import Callable, Optional, Union
+
+from ..ids import MAX_UAV_SYSID
 
 #: MAVLink signing timestamps count 10 us units from 2015-01-01T00:00:00Z.
 SIGNING_EPOCH_UNIX_S = 1420070400
@@ -154,6 +159,121 @@ def _passphrase(data: bytes) -> Optional[str]:
     return text if text.replace("\t", " ").replace("\r", " ").replace("\n", " ").isprintable() else None
 
 
+KEY_FILE = re.compile(r"([1-9][0-9]{0,2})\.key")
+"""A UAV's file in a ``--signing-keys`` directory: ``N.key``, N its sysid in decimal."""
+
+
+class SigningKeys(Mapping):
+    """Per-UAV signing keys read from a directory: sysid -> :class:`SigningKey`.
+
+    :attr:`source` says what was read (never a key) and :attr:`warnings` what is unsafe
+    about it (files other users may read), for the service to log once logging is set up.
+    """
+
+    def __init__(self, keys: dict[int, bytes], directory: Union[str, PathLike] = "",
+                 warnings: tuple[str, ...] = ()) -> None:
+        self._keys = dict(sorted(keys.items()))
+        self.directory = Path(directory)
+        self.source = (f"signing keys {self.directory}: {len(self._keys)} UAV keys "
+                       f"({_ranges(self._keys)})")
+        self.warnings = tuple(warnings)
+
+    def __getitem__(self, sysid: int) -> bytes:
+        return self._keys[sysid]
+
+    def __iter__(self):
+        return iter(self._keys)
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+    def __hash__(self) -> int:
+        return hash(frozenset(self._keys.items()))
+
+    def __repr__(self) -> str:  # never the keys
+        return f"SigningKeys({str(self.directory)!r}, sysids {_ranges(self._keys)})"
+
+
+def load_signing_keys(path: Union[str, PathLike]) -> SigningKeys:
+    """Read a directory of per-UAV signing keys: ``N.key`` is UAV N's key (N = 1..254).
+
+    Each file is read as :func:`load_signing_key` reads one (32 raw bytes or a passphrase).
+    The directory must hold nothing else, so that a misnamed key (``3.key~``, ``03.key``,
+    ``uav3.key``) is an error rather than a UAV without a key; and no two files may hold
+    the same key (holding one would let you speak for the other). A file or the directory
+    that other users may read is named in :attr:`SigningKeys.warnings`.
+
+    Raises
+    ------
+    ValueError
+        Naming the directory or the file and the reason: not a directory, unreadable, empty,
+        an entry that is not ``N.key`` with N in 1..254 or not a file, a bad key file, or
+        two files with the same key.
+    """
+    directory = Path(path)
+    if not directory.is_dir():
+        why = "no such directory" if not directory.exists() else "not a directory"
+        raise ValueError(f"signing keys {directory}: {why} (give a directory of N.key files, "
+                         f"one per UAV sysid N)")
+    try:
+        names = sorted(entry.name for entry in directory.iterdir())
+    except OSError as exc:
+        raise ValueError(f"signing keys {directory}: cannot list it "
+                         f"({exc.strerror or exc})") from exc
+    keys: dict[int, bytes] = {}
+    owner: dict[bytes, str] = {}
+    loose = []
+    for name in names:
+        entry = directory / name
+        match = KEY_FILE.fullmatch(name)
+        if match is None or not 1 <= int(match[1]) <= MAX_UAV_SYSID:
+            raise ValueError(f"signing keys {directory}: {name!r} is not a UAV key file (each "
+                             f"file is N.key, N a UAV sysid 1..{MAX_UAV_SYSID}; the detector's "
+                             f"and operator's key goes apart, in --signing-key)")
+        if not entry.is_file():
+            raise ValueError(f"signing keys {entry}: not a regular file")
+        key = load_signing_key(entry)
+        if bytes(key) in owner:
+            raise ValueError(f"signing keys {directory}: {owner[bytes(key)]} and {name} hold "
+                             f"the same key: each UAV needs its own")
+        owner[bytes(key)] = name
+        keys[int(match[1])] = key
+        if _readable_by_others(entry):
+            loose.append(name)
+    if not keys:
+        raise ValueError(f"signing keys {directory}: holds no key file (N.key, one per UAV "
+                         f"sysid N; `mavroute keys` makes them)")
+    warnings = []
+    if loose or _readable_by_others(directory):
+        what = f"{len(loose)} key files" if loose else "the directory"
+        warnings.append(f"signing keys {directory}: {what} may be read by other users "
+                        f"(chmod 700 the directory, 600 its files)")
+    return SigningKeys(keys, directory, tuple(warnings))
+
+
+def _readable_by_others(path: Path) -> bool:
+    """True when the group or others may read ``path`` (or list it, for a directory)."""
+    try:
+        return bool(path.stat().st_mode & (stat.S_IRGRP | stat.S_IROTH))
+    except OSError:
+        return False
+
+
+def _ranges(sysids) -> str:
+    """``1-3,7``: sorted sysids as ranges."""
+    out: list[str] = []
+    ids = sorted(sysids)
+    start = previous = None
+    for sysid in ids + [None]:
+        if sysid is not None and previous is not None and sysid == previous + 1:
+            previous = sysid
+            continue
+        if start is not None:
+            out.append(str(start) if start == previous else f"{start}-{previous}")
+        start = previous = sysid
+    return ",".join(out)
+
+
 class Signing:
     """The signing state of one codec: key, stream table, and our own timestamp.
 
@@ -175,12 +295,18 @@ class Signing:
     max_future_s : float
         A timestamp further than this ahead of the clock is refused as ``signature_future``;
         our own timestamp never runs further ahead of the clock than this either.
+    keys : mapping or None
+        Per-sysid keys (:class:`SigningKeys`): a packet from a sysid here is checked with its
+        key, never ``key``, and what we send to it is signed with it. ``key`` is every other
+        sysid's. A stream (sysid, compid, link_id) is so checked with one key only: a
+        holder of another key can neither sign into it nor move its timestamp.
     """
 
     def __init__(self, key: Optional[bytes], outgoing, link_id: int, clock: Callable[[], float],
                  max_stream_age_s: Optional[float], max_streams: int,
-                 max_future_s: float = MAX_FUTURE_S) -> None:
+                 max_future_s: float = MAX_FUTURE_S, keys: Optional[Mapping] = None) -> None:
         self.key = key
+        self.keys: dict[int, bytes] = {sysid: bytes(k) for sysid, k in (keys or {}).items()}
         self.max_streams = max_streams
         self._outgoing = outgoing
         self._clock = clock
@@ -230,7 +356,8 @@ class Signing:
         """
         link_id = frame[-13]
         timestamp = int.from_bytes(frame[-12:-6], "little")
-        expected = hashlib.sha256(self.key + frame[:-6]).digest()[:6]
+        key = self.keys.get(sysid, self.key) if self.keys else self.key
+        expected = hashlib.sha256(key + frame[:-6]).digest()[:6]
         if not hmac.compare_digest(expected, frame[-6:]):
             return "bad_signature"
         now = self.now_ticks()
@@ -262,10 +389,14 @@ class Signing:
             self._outgoing.timestamp = timestamp  # (bounded: timestamp is at most now + max_future)
         return None
 
-    def stamp_outgoing(self) -> None:
-        """Before packing a signed packet: our timestamp is at least the clock's, at most
-        2**48 - 1 (it saturates there, logged once, instead of wrapping to 0)."""
+    def stamp_outgoing(self, sysid: Optional[int] = None) -> None:
+        """Before packing a signed packet for ``sysid`` (None: anyone): sign with its key of
+        ``keys`` (else ``key``); our timestamp is at least the clock's, at most 2**48 - 1 (it
+        saturates there, logged once, instead of wrapping to 0). One timestamp serves every
+        key, so it never goes back for any receiver."""
         outgoing = self._outgoing
+        if self.keys:
+            outgoing.secret_key = self.keys.get(sysid, self.key)
         timestamp = max(outgoing.timestamp, self.now_ticks())
         if timestamp > MAX_TIMESTAMP:
             timestamp = MAX_TIMESTAMP

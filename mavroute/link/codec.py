@@ -35,7 +35,8 @@ from typing import Callable, Optional
 from . import dialect as _dialect
 from ..logutil import LogLimiter
 from ._framing import Framer, x25crc
-from ._messages import BY_MSGID, BY_OUTGOING, CRC_EXTRAS, V1_LENGTHS, message_of, refused
+from ._messages import (BY_MSGID, BY_OUTGOING, CRC_EXTRAS, V1_LENGTHS, message_of, refused,
+                        uav_may_sign)
 from ._signing import (
     MAX_FUTURE_S,
     MAX_STREAMS,
@@ -43,14 +44,17 @@ from ._signing import (
     SIGNING_EPOCH_UNIX_S,
     SIGNING_TICKS_PER_S,
     Signing,
+    SigningKeys,
     load_signing_key,
+    load_signing_keys,
 )
 from .events import AttackAck, IncomingEvent, OutgoingEvent, Refused
 
 __all__ = [
     "DROP_REASONS", "MAX_FUTURE_S", "MAX_STREAMS", "MAX_TIMESTAMP", "SIGNING_EPOCH_UNIX_S",
     "SIGNING_TICKS_PER_S", "SECURED_MSGIDS",
-    "Codec", "is_secured_datagram", "load_signing_key", "x25crc",
+    "Codec", "SigningKeys", "is_secured_datagram", "load_signing_key", "load_signing_keys",
+    "x25crc",
 ]  # fmt: skip
 
 logger = logging.getLogger(__name__)
@@ -67,6 +71,7 @@ DROP_REASONS = (
     "replayed",  # signature timestamp not newer than its stream's last (or too old)
     "signature_future",  # signature timestamp too far ahead of our clock (max_future_s)
     "signature_ahead",  # further ahead of our clock than its stream's saved lead (not saved yet)
+    "uav_key",  # a notice, or a flow not from its signer, signed with a UAV's own key
     "impossible_value",  # a field outside its physical or id range
     "not_mavlink",  # bytes that do not form a MAVLink frame
     "handler_error",  # an internal error while handling a datagram (a bug; logged)
@@ -129,6 +134,12 @@ class Codec:
         A signed packet whose timestamp is further than this ahead of ``clock`` is refused
         as ``signature_future``; our own signing timestamp never runs further ahead either,
         and it saturates at 2**48 - 1 instead of wrapping.
+    signing_keys : mapping or None
+        Per-UAV keys, sysid -> 32-byte key (:func:`load_signing_keys`; needs ``signing_key``,
+        which stays every other sysid's key: the ground side's). A sysid here must sign
+        everything it sends with its own key (unsigned telemetry from it is dropped, and
+        another key is a ``bad_signature``); its key may sign a ROUTE_FLOW whose source it is,
+        never a notice (refused as ``uav_key``); what we send it is signed with its key.
 
     Attributes
     ----------
@@ -170,6 +181,7 @@ class Codec:
         max_stream_age_s: Optional[float] = 60.0,
         max_streams: int = MAX_STREAMS,
         max_future_s: float = MAX_FUTURE_S,
+        signing_keys=None,
     ) -> None:
         if not 1 <= sysid <= 255:
             raise ValueError(f"sysid must be in 1..255, got {sysid}")
@@ -183,6 +195,12 @@ class Codec:
             raise ValueError(f"max_streams must be at least 1, got {max_streams}")
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError(f"signing_key must be 32 bytes, got {len(signing_key)}")
+        if signing_keys and signing_key is None:
+            raise ValueError("signing_keys needs signing_key (the key of every other sysid)")
+        for keyed, key in (signing_keys or {}).items():
+            if not 1 <= keyed <= 255 or len(key) != 32:
+                raise ValueError(f"signing_keys: sysid {keyed} must be in 1..255 with a "
+                                 f"32-byte key")
         self.sysid = sysid
         self.compid = compid
         self.accept_unsigned_telemetry = accept_unsigned_telemetry
@@ -194,7 +212,8 @@ class Codec:
         # One pymavlink object packs outgoing messages (seq, signing); it never parses.
         self._packer = _dialect.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._signing = Signing(None if signing_key is None else bytes(signing_key), self._packer.signing,
-                                link_id, clock, max_stream_age_s, max_streams, max_future_s)
+                                link_id, clock, max_stream_age_s, max_streams, max_future_s,
+                                signing_keys)
         # msgid -> the row's decoder (one dict lookup per frame).
         self._converters = {msgid: row.decoder() for msgid, row in BY_MSGID.items()}
         self._names = {msgid: row.name for msgid, row in BY_MSGID.items()}
@@ -358,13 +377,18 @@ class Codec:
         """With a key: True for a verified frame, False for unsigned telemetry we accept, None
         for a refused frame (counted; a secured one also yields a :class:`Refused`)."""
         msgid, sysid, compid, payload, signed = frame
-        refusal = "unsigned" if signed is None else self._signing.verify(signed, sysid, compid)
-        if refusal is None:
-            return True
+        signing = self._signing
+        refusal = "unsigned" if signed is None else signing.verify(signed, sysid, compid)
         row = BY_MSGID[msgid]
+        own_key = sysid in signing.keys
+        if refusal is None:
+            if not (row.secured and own_key) or uav_may_sign(row, payload, sysid):
+                return True
+            refusal = "uav_key"
         if row.secured:
             events.append(refused(row, sysid, compid, payload, refusal))
-        elif refusal == "unsigned" and self.accept_unsigned_telemetry and not row.always_signed:
+        elif refusal == "unsigned" and self.accept_unsigned_telemetry and not row.always_signed \
+                and not own_key:
             return False
         self._drop(refusal, f"msgid {msgid}", sysid)
         return None
@@ -378,10 +402,12 @@ class Codec:
 
     # ------------------------------------------------------------------ encoding
 
-    def encode(self, event: OutgoingEvent) -> bytes:
+    def encode(self, event: OutgoingEvent, for_sysid: Optional[int] = None) -> bytes:
         """Encode an outgoing event as one MAVLink 2 packet from our sysid/compid.
 
-        The sequence number increments per packet; with a key the packet is signed.
+        The sequence number increments per packet; with a key the packet is signed, with
+        ``signing_keys`` by the key of ``for_sysid`` (None: the event's ``target_system``),
+        or ``signing_key`` for a sysid without one of its own.
 
         Parameters
         ----------
@@ -415,7 +441,7 @@ class Codec:
         who = f"for target_system {target}" if target is not None else f"from sysid {self.sysid}"
         message = message_of(row, event, who)
         if self._signing.key is not None:
-            self._signing.stamp_outgoing()
+            self._signing.stamp_outgoing(target if for_sysid is None else for_sysid)
         packet = message.pack(self._packer)
         self._packer.seq = (self._packer.seq + 1) & 0xFF
         self.encoded[row.name] += 1
