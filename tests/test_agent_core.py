@@ -61,6 +61,33 @@ def test_pushes_for_others_from_others_or_impossible_change_nothing():
     assert a.receive_service(push(9, 4, 1), 1.0) == [Install(9, 4)]
 
 
+def split_push(dest, hops, weights, version):
+    return Codec(245, 191).encode(RouteUpdate(ME, 0, dest, hops[0], 2, 900, version,
+                                              alternates=tuple(hops[1:]),
+                                              weights=tuple(weights)))
+
+
+def test_a_split_over_next_hops_becomes_one_weighted_install_and_its_hops_are_probed():
+    a = agent()
+    assert a.receive_service(split_push(9, (4, 7), (200, 55), 1), 1.0) == [
+        Install(9, 4, ((4, 200), (7, 55)))]
+    assert a.next_hops() == {4, 7}
+    assert a.receive_service(split_push(9, (4, 7), (200, 55), 2), 1.1) == []   # the same
+    assert a.receive_service(split_push(9, (4, 7), (100, 155), 3), 1.2) == [
+        Install(9, 4, ((4, 100), (7, 155)))]                                   # new weights
+    assert a.receive_service(split_push(9, (4, 7), (0, 255), 4), 1.3) == [
+        Install(9, 7)]                                           # all on one: a plain route
+    assert a.receive_service(split_push(9, (7, 4), (), 5), 1.4) == []   # no weights: all on 7
+    assert a.receive_service(push(9, 4, 6), 1.5) == [Install(9, 4)]
+    assert a.next_hops() == {4}
+    assert Install(9, 4, ((4, 200), (7, 55))).hops == {4: 200, 7: 55}
+    assert Install(9, 4).hops == {4: 255}
+    # the hop report for 7 names the destination its split serves
+    a.receive_service(split_push(8, (5, 7), (128, 127), 7), 1.6)
+    report = a.hop_report(7, 0.002, False, 2.0, time_usec=1)
+    assert report is not None and Codec(245, 191).receive(report, "a")[0].destination == 8
+
+
 def test_a_refused_route_is_installed_again_on_the_next_push():
     a = agent()
     assert a.receive_service(push(9, 4, 1), 1.0) == [Install(9, 4)]

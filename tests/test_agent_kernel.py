@@ -228,3 +228,76 @@ def test_a_link_that_goes_down_and_up_gets_its_routes_back(pair):
             agent.kill()
             agent.wait()
         service.sock.close()
+
+
+@pytest.fixture
+def triangle(tmp_path):
+    """Namespace A (UAV 1, the agent's) with a veth to B (UAV 2) and one to C (UAV 3)."""
+    from pyroute2 import IPRoute, netns
+
+    tag = f"{os.getpid():x}"
+    names = {1: f"mrak-{tag}-a", 2: f"mrak-{tag}-b", 3: f"mrak-{tag}-c"}
+    for name in names.values():
+        netns.create(name)
+    try:
+        with IPRoute() as root:
+            for peer in (2, 3):
+                a, b = f"tm{tag}x{peer}a", f"tm{tag}x{peer}b"
+                root.link("add", ifname=a, kind="veth", peer={"ifname": b})
+                root.link("set", index=root.link_lookup(ifname=a)[0], net_ns_fd=names[1],
+                          ifname=f"v{peer}")
+                root.link("set", index=root.link_lookup(ifname=b)[0], net_ns_fd=names[peer],
+                          ifname="v1")
+        for me, peers in ((1, (2, 3)), (2, (1,)), (3, (1,))):
+            with net.netns_ipr(names[me]) as ipr:
+                ipr.link("set", index=1, state="up")
+                ipr.addr("add", index=1, address=PLAN.address(me), prefixlen=32)
+                for peer in peers:
+                    v = ipr.link_lookup(ifname=f"v{peer}")[0]
+                    ipr.addr("add", index=v, local=PLAN.address(me),
+                             address=PLAN.address(peer), prefixlen=32)
+                    ipr.link("set", index=v, state="up")
+        yield names[1], tmp_path
+    finally:
+        for name in names.values():
+            net.remove_namespace(name)
+    assert not set(names.values()) & set(net.list_namespaces())
+
+
+def own_hops(ns: str):
+    with net.inside(ns):
+        kernel = KernelRoutes(PLAN)
+    try:
+        return kernel.own_hops()
+    finally:
+        kernel.close()
+
+
+def test_a_split_becomes_a_weighted_multipath_route_that_follows_its_links(triangle):
+    """ROUTE_NEXT_HOP's split over next hops 2 and 3 is one kernel route with both next hops
+    and their weights; with 3's link down the route goes on through 2 alone, and the split
+    comes back with the link. A plain push replaces it."""
+    ns, tmp = triangle
+    service = Service(ns)
+    agent = start_agent(ns, service.port, str(tmp / "agent.log"))
+    try:
+        service.wait_heartbeat()
+        service.sock.sendto(service.codec.encode(RouteUpdate(
+            1, 0, 9, 2, 2, 900, 1, alternates=(3,), weights=(200, 55))), service.peer)
+        assert until(lambda: own_hops(ns) == {9: {2: 200, 3: 55}}), own_hops(ns)
+        with net.netns_ipr(ns) as ipr:
+            v3 = ipr.link_lookup(ifname="v3")[0]
+            ipr.link("set", index=v3, state="down")
+            assert until(lambda: own_hops(ns) == {9: {2: 255}}, timeout_s=5.0), own_hops(ns)
+            ipr.link("set", index=v3, state="up")
+        assert until(lambda: own_hops(ns) == {9: {2: 200, 3: 55}}, timeout_s=5.0), own_hops(ns)
+        service.push(9, 3, 2)
+        assert until(lambda: own_hops(ns) == {9: {3: 255}})
+        agent.send_signal(signal.SIGTERM)
+        assert agent.wait(15) == 0
+        assert own_hops(ns) == {}
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait()
+        service.sock.close()

@@ -6,7 +6,9 @@ route changes out.
 * **Routes.** Every ROUTE_NEXT_HOP from the service addressed to our sysid updates our
   table, one entry per destination. An older ``route_version`` than the entry's is dropped
   (the dialect's rule); ``next_hop`` 0 or the UNREACHABLE flag removes the route. Each change
-  is returned as an :class:`Install` or a :class:`Remove` for the kernel layer. After the
+  is returned as an :class:`Install` or a :class:`Remove` for the kernel layer. A
+  ROUTE_NEXT_HOP whose extension splits the traffic over more than one next hop becomes an
+  :class:`Install` with its :attr:`~Install.split` (the hops with a weight). After the
   service was silent for ``service_timeout_s`` the held versions are forgotten (a restarted
   service counts its versions again from 1); the routes stay until it speaks.
 * **Telemetry.** HEARTBEAT, GLOBAL_POSITION_INT and QUEUE_STATUS go to the service as our
@@ -28,6 +30,7 @@ from ..ids import SERVICE_SYSID
 from ..link.codec import Codec
 from ..link.events import (
     FLAG_UNREACHABLE,
+    WEIGHT_SCALE,
     Heartbeat,
     HopReport,
     PositionReport,
@@ -79,6 +82,14 @@ class Install:
 
     destination: int
     next_hop: int
+    split: tuple[tuple[int, int], ...] = ()
+    """Several next hops: every (next hop, weight in 255ths) with a weight, ``next_hop``
+    first; () for one next hop."""
+
+    @property
+    def hops(self) -> dict[int, int]:
+        """{next hop: weight} of every next hop used (255 for a single one)."""
+        return dict(self.split) if self.split else {self.next_hop: WEIGHT_SCALE}
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,6 +107,12 @@ class Entry:
     next_hop: int
     route_version: int
     flags: int
+    split: tuple[tuple[int, int], ...] = ()
+    """As :attr:`Install.split`."""
+
+    @property
+    def hops(self) -> dict[int, int]:
+        return dict(self.split) if self.split else {self.next_hop: WEIGHT_SCALE}
 
 
 @dataclass
@@ -116,7 +133,7 @@ class AgentCore:
     >>> agent = AgentCore(AgentConfig(sysid=3, position=(473977419, 85455938, 618000)))
     >>> push = lambda hop, version: service.encode(RouteUpdate(3, 0, 9, hop, 2, 900, version))
     >>> agent.receive_service(push(4, 7), now=1.0)
-    [Install(destination=9, next_hop=4)]
+    [Install(destination=9, next_hop=4, split=())]
     >>> agent.receive_service(push(5, 6), now=1.1)   # older version: dropped
     []
     >>> agent.receive_service(push(0, 8), now=1.2)   # next hop 0: no route
@@ -169,7 +186,9 @@ class AgentCore:
 
     def _apply(self, msg: RouteNextHop) -> RouteChange | None:
         me, dest, hop = self.config.sysid, msg.destination, msg.next_hop
-        if not 1 <= dest <= 254 or dest == me or hop == me or hop > 254:
+        if not 1 <= dest <= 254 or dest == me or hop == me or hop > 254 or \
+                any(h in (me, 0) or h > 254 for h in msg.alternates) or \
+                len(set(msg.hops)) < len(msg.hops):
             self.counts["impossible_route"] += 1
             return None
         newest = self.versions.get(dest)
@@ -184,10 +203,13 @@ class AgentCore:
                 return None
             del self.routes[dest]
             return Remove(dest)
-        self.routes[dest] = Entry(hop, msg.route_version, msg.flags)
-        if old is not None and old.next_hop == hop:
+        used = tuple((h, w) for h, w in zip(msg.hops, msg.split) if w > 0)
+        split = used if len(used) > 1 else ()
+        hop = used[0][0] if used else hop
+        self.routes[dest] = Entry(hop, msg.route_version, msg.flags, split)
+        if old is not None and old.next_hop == hop and old.split == split:
             return None
-        return Install(dest, hop)
+        return Install(dest, hop, split)
 
     def _heard(self, now: float) -> None:
         if self._service_silent:
@@ -201,7 +223,7 @@ class AgentCore:
 
     def next_hops(self) -> set[int]:
         """The neighbours our routes use (the ones to probe)."""
-        return {entry.next_hop for entry in self.routes.values()}
+        return {h for entry in self.routes.values() for h in entry.hops}
 
     # --- the autopilot -------------------------------------------------------------------
 
@@ -285,7 +307,7 @@ class AgentCore:
 
         The report names the lowest destination whose route uses ``next_hop``.
         """
-        destinations = [d for d, e in self.routes.items() if e.next_hop == next_hop]
+        destinations = [d for d, e in self.routes.items() if next_hop in e.hops]
         if not destinations:
             self.counts["sample_unused_hop"] += 1
             return None

@@ -12,6 +12,9 @@ its own and never touches another's:
 A route for UAV D through neighbour N is ``<D>/32 via <N> dev <the interface that reaches N>
 onlink``. The interface is ``interface`` when given, else the one of the main table's
 connected route (scope link, no gateway) that covers N's address, longest prefix first.
+Through several neighbours with weights (ROUTE_NEXT_HOP's split, in 255ths) it is one
+multipath route, ``nexthop via <N> dev <its interface> weight <w> onlink`` for each; a
+neighbour that no interface reaches is left out of it.
 """
 
 from __future__ import annotations
@@ -94,17 +97,28 @@ class KernelRoutes:
         self._request("add", route="rule", table=self.table, priority=self.priority,
                       protocol=self.proto)
 
-    def install(self, destination: int, next_hop: int) -> str:
-        """Route UAV ``destination`` through UAV ``next_hop``; the interface used."""
-        gateway = self.plan.address(next_hop)
-        oif = self.oif_for(next_hop)
-        if oif is None:
-            raise KernelError(f"no interface reaches next hop {next_hop} ({gateway}): no "
-                              "connected route covers it (give --interface)")
-        self._request("replace", route="route", dst=f"{self.plan.address(destination)}/32",
-                      gateway=gateway, oif=oif, table=self.table, proto=self.proto,
-                      flags=RTNH_F_ONLINK)
-        return self.ifname(oif)
+    def install(self, destination: int, next_hop: int, split=()) -> str:
+        """Route UAV ``destination`` through UAV ``next_hop``, or, with ``split`` ((next hop,
+        weight in 255ths), ...), through each of those that an interface reaches, weighted;
+        the interfaces used. KernelError when no interface reaches any of them."""
+        hops = tuple(split) or ((next_hop, 255),)
+        oifs = self.reachable([h for h, _ in hops])
+        usable = [(h, w, oifs[h]) for h, w in hops if h in oifs]
+        if not usable:
+            missing = ", ".join(f"{h} ({self.plan.address(h)})" for h, _ in hops)
+            raise KernelError(f"no interface reaches next hop {missing}: no connected route "
+                              "covers it (give --interface)")
+        dst = f"{self.plan.address(destination)}/32"
+        if len(usable) == 1:
+            [(hop, _, oif)] = usable
+            self._request("replace", route="route", dst=dst, gateway=self.plan.address(hop),
+                          oif=oif, table=self.table, proto=self.proto, flags=RTNH_F_ONLINK)
+        else:
+            self._request("replace", route="route", dst=dst, table=self.table,
+                          proto=self.proto, multipath=[
+                              {"gateway": self.plan.address(h), "oif": oif, "hops": w - 1,
+                               "flags": RTNH_F_ONLINK} for h, w, oif in usable])
+        return ",".join(self.ifname(oif) for _, _, oif in usable)
 
     def remove(self, destination: int) -> bool:
         """Remove our route to UAV ``destination``; False when there was none."""
@@ -124,6 +138,23 @@ class KernelRoutes:
                 out[dest] = (hop, self.ifname(route.get("oif")))
         return out
 
+    def own_hops(self) -> dict[int, dict[int, int]]:
+        """Our routes as read back from the kernel: destination sysid -> {next hop: weight}
+        (255ths as installed; 255 for a route with one next hop)."""
+        out = {}
+        for route in self._own_route_messages():
+            dest = self.plan.sysid_of(route.get_attr("RTA_DST") or "")
+            if dest is None:
+                continue
+            paths = route.get_attr("RTA_MULTIPATH")
+            if paths:
+                hops = {self.plan.sysid_of(nh.get_attr("RTA_GATEWAY") or ""): nh["hops"] + 1
+                        for nh in paths}
+            else:
+                hops = {self.plan.sysid_of(route.get_attr("RTA_GATEWAY") or ""): 255}
+            out[dest] = {h: w for h, w in hops.items() if h is not None}
+        return out
+
     def _own_route_messages(self):
         return [r for r in self._ipr.route("dump", family=2, table=self.table)
                 if r.get("table") == self.table and r["proto"] == self.proto]
@@ -132,18 +163,28 @@ class KernelRoutes:
 
     def oif_for(self, next_hop: int) -> int | None:
         """The interface index that reaches UAV ``next_hop`` directly, or None."""
+        return self.reachable([next_hop]).get(next_hop)
+
+    def reachable(self, next_hops) -> dict[int, int]:
+        """{next hop: the interface index that reaches it directly} for those of
+        ``next_hops`` that one reaches (one read of the main table)."""
         if self._oif_forced is not None:
-            return self._oif_forced
-        address = ipaddress.IPv4Address(self.plan.address(next_hop))
-        best = None
+            return {hop: self._oif_forced for hop in next_hops}
+        connected = []
         for route in self._ipr.route("dump", family=2, table=MAIN_TABLE):
             if route["scope"] != SCOPE_LINK or route.get("gateway") or route.get("oif") is None:
                 continue
-            network = ipaddress.IPv4Network(f"{route.get('dst') or '0.0.0.0'}/{route['dst_len']}",
-                                            strict=False)
-            if address in network and (best is None or network.prefixlen > best[0]):
-                best = (network.prefixlen, route.get("oif"))
-        return None if best is None else best[1]
+            connected.append((ipaddress.IPv4Network(
+                f"{route.get('dst') or '0.0.0.0'}/{route['dst_len']}", strict=False),
+                route.get("oif")))
+        out = {}
+        for hop in next_hops:
+            address = ipaddress.IPv4Address(self.plan.address(hop))
+            best = max(((net.prefixlen, oif) for net, oif in connected if address in net),
+                       default=None)
+            if best is not None:
+                out[hop] = best[1]
+        return out
 
     def ifname(self, index) -> str:
         links = self._ipr.link("get", index=index) if index else []
@@ -152,7 +193,7 @@ class KernelRoutes:
     def queue_packets(self, next_hops) -> int:
         """Packets waiting in the root qdiscs of the interfaces that reach ``next_hops``."""
         total = 0
-        for oif in {self.oif_for(hop) for hop in next_hops} - {None}:
+        for oif in set(self.reachable(next_hops).values()):
             for qdisc in self._ipr.get_qdiscs(index=oif):
                 if qdisc["parent"] != 0xFFFFFFFF:
                     continue

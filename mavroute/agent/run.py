@@ -119,24 +119,29 @@ class Agent:
             self._restore(now)
 
     def _restore(self, now: float) -> None:
-        """Put back every held route the kernel no longer has (``kernel_restored``; one it
-        refuses is tried again next time, ``kernel_restore_failed``)."""
+        """Put back what the kernel lost of the held routes: a route it no longer has, or a
+        next hop of a multipath route whose link is back (``kernel_restored``; a route no
+        interface reaches is tried again next time, ``kernel_restore_failed``)."""
         try:
-            there = self.kernel.own_routes()
+            there = self.kernel.own_hops()
+            reach = self.kernel.reachable(self.core.next_hops())
         except Exception as exc:  # noqa: BLE001 - a netlink hiccup must not stop the agent
             self._errors.log(logging.WARNING, "restore", now, "cannot read the routes: %s", exc)
             return
         for destination, entry in sorted(self.core.routes.items()):
-            if there.get(destination, (None,))[0] == entry.next_hop:
+            want = {h: w for h, w in entry.hops.items() if h in reach}
+            held = there.get(destination, {})
+            if want and (held == want or (len(want) == 1 and set(held) == set(want))):
                 continue
             try:
-                dev = self.kernel.install(destination, entry.next_hop)
+                dev = self.kernel.install(destination, entry.next_hop, entry.split)
             except KernelError as exc:
                 self.core.counts["kernel_restore_failed"] += 1
                 self._errors.log(logging.WARNING, "restore", now, "%s", exc)
                 continue
             self.core.counts["kernel_restored"] += 1
-            logger.info("route to %d via %d (%s) put back", destination, entry.next_hop, dev)
+            logger.info("route to %d via %s (%s) put back", destination,
+                        _hops_text(entry.hops), dev)
 
     def _report(self, sample, now: float) -> None:
         packet = self.core.hop_report(sample.next_hop, sample.delay_s, sample.lost, now,
@@ -150,9 +155,10 @@ class Agent:
         for change in self.core.receive_service(data, time.monotonic()):
             try:
                 if isinstance(change, Install):
-                    dev = self.kernel.install(change.destination, change.next_hop)
-                    logger.info("route to %d via %d (%s)", change.destination,
-                                change.next_hop, dev)
+                    dev = self.kernel.install(change.destination, change.next_hop,
+                                              change.split)
+                    logger.info("route to %d via %s (%s)", change.destination,
+                                _hops_text(change.hops), dev)
                 else:
                     self.kernel.remove(change.destination)
                     logger.info("no route to %d", change.destination)
@@ -198,6 +204,13 @@ class Agent:
             sample = self.prober.receive(data, now)
             if sample is not None:
                 self._report(sample, now)
+
+
+def _hops_text(hops: dict[int, int]) -> str:
+    """``4`` for one next hop, ``4 (200/255), 7 (55/255)`` for a split."""
+    if len(hops) == 1:
+        return str(next(iter(hops)))
+    return ", ".join(f"{h} ({w}/255)" for h, w in hops.items())
 
 
 def _probe_socket() -> socket.socket:
