@@ -174,6 +174,9 @@ def _describe_notice(r) -> str:
         why = f"; replies dropped: {dropped}" if dropped else ""
         if "unsigned" in r.dropped:
             why += " (the service does not sign: it runs without --signing-key?)"
+        elif "bad_signature" in r.dropped:
+            why += (" (the service signs with another key: give its --signing-key, with "
+                    "--signing-keys the ground key)")
         return (f"timeout: no ROUTE_ATTACK_ACK from {r.to} for uav {r.attacked_system} "
                 f"{r.state} (seq {r.seq}) after {sends} in {r.elapsed_s:.1f} s"
                 f"{why}{_send_error_hint(r.send_errors)}")

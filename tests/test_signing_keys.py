@@ -429,3 +429,25 @@ def test_the_sim_swarm_signs_each_uav_with_its_own_key():
     notice = swarm.attacker.codec.encode(AttackNotice(250, 1, stamp_usec(), 1, 2, 1))
     (event,) = service.receive(notice, "attacker")
     assert isinstance(event, AttackNotice) and event.signed
+
+
+def test_mavroute_notice_with_a_uav_key_is_refused_and_says_why(tmp_path):
+    import subprocess
+    import sys
+
+    directory = tmp_path / "uavs"
+    with per_uav(tmp_path) as service:
+        to = f"udpout:{service.address[0]}:{service.address[1]}"
+
+        def notice(*args):
+            return subprocess.run([sys.executable, "-m", "mavroute", "notice", "--to", to,
+                                   "--restore", "5", "--timeout", "1", *args],
+                                  capture_output=True, text=True, timeout=60)
+
+        as_uav = notice("--sysid", "3", "--signing-key", str(directory / "3.key"))
+        assert as_uav.returncode == 1 and as_uav.stdout.startswith("REJECTED")
+        assert "only that ground key signs notices" in as_uav.stdout
+        as_ground = notice("--signing-key", str(directory / "3.key"))  # sysid 250, wrong key
+        assert as_ground.returncode == 1 and "bad_signature" in as_ground.stdout
+        assert "the service signs with another key" in as_ground.stdout
+        assert service.find(r"from sysid 3 about sysid 5 refused: uav_key")
