@@ -23,6 +23,56 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
+
+OLSR_PACKET_HEADER_BYTES = 4
+OLSR_MESSAGE_HEADER_BYTES = 12
+"""RFC 3626 Sec. 3.3-3.4 (IPv4): a packet header and, per message, a message header."""
+ADDRESS_BYTES = 4
+"""One IPv4 interface address in an OLSR message."""
+
+
+def hello_bytes(neighbours: int) -> int:
+    """Bytes of one OLSR HELLO listing ``neighbours`` addresses in one link-code block
+    (RFC 3626 Sec. 6.1: packet and message headers, 4 B of HELLO header, 4 B of link message
+    header, 4 B per address)."""
+    return (OLSR_PACKET_HEADER_BYTES + OLSR_MESSAGE_HEADER_BYTES + 4 + 4
+            + ADDRESS_BYTES * neighbours)
+
+
+def advertisement_bytes(neighbours: int) -> int:
+    """Bytes of one link-state advertisement as an OLSR TC message (RFC 3626 Sec. 9.1: headers,
+    4 B of ANSN and reserved, 4 B per advertised neighbour) plus 4 B for the queue work it
+    carries here."""
+    return (OLSR_PACKET_HEADER_BYTES + OLSR_MESSAGE_HEADER_BYTES + 4
+            + ADDRESS_BYTES * neighbours + 4)
+
+
+Q_REPLY_BYTES = OLSR_PACKET_HEADER_BYTES + OLSR_MESSAGE_HEADER_BYTES + ADDRESS_BYTES + 4
+"""A Q-routing reply: headers, the destination's address and the 4-byte estimate t."""
+
+
+@lru_cache(maxsize=None)
+def mavlink_bytes(kind: str) -> int:
+    """Bytes of one unsigned MAVLink 2 frame of the service's dialect for a control message of
+    ``kind`` (``fix``, ``queue``, ``push``, ``notice``, ``ack``), encoded by the project's codec
+    with typical values (MAVLink 2 drops trailing zero bytes, so the size depends a little on
+    the values): what a ground-station mode that does not encode its messages is billed."""
+    from mavroute.link.codec import Codec
+    from mavroute.link.events import AttackAck, AttackNotice, QueueReport, RouteUpdate
+
+    from .telemetry import position_report
+
+    event = {
+        "fix": lambda: position_report(1, 1, 1000, (473977419, 85455938, 618000),
+                                       (100.0, 200.0, 130.0), (1.0, 2.0, 0.0)),
+        "queue": lambda: QueueReport(1, 1, 3, 51_200),
+        "push": lambda: RouteUpdate(2, 0, 3, 4, 2, 12_000, 7, 0, 1_700_000_000_000_000),
+        "notice": lambda: AttackNotice(252, 1, 1_700_000_000_000_000, 7, 5, 1),
+        "ack": lambda: AttackAck(252, 7, 5, 0),
+    }[kind]()
+    sender = (event.sysid, event.compid) if getattr(event, "sysid", 0) else (250, 190)
+    return len(Codec(*sender).encode(event))
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,6 +108,8 @@ class ControlChannel:
     ----------
     sent, lost : collections.Counter
         Transmissions by kind (a flood counts one per hop it crosses).
+    bytes : collections.Counter
+        Bytes on the air by kind: each billed transmission times its ``size_bytes``.
     """
 
     def __init__(self, world, config: ControlConfig, rng):
@@ -66,6 +118,7 @@ class ControlChannel:
         self.rng = rng
         self.sent: Counter[str] = Counter()
         self.lost: Counter[str] = Counter()
+        self.bytes: Counter[str] = Counter()
 
     def delay_s(self, hops: int = 1) -> float:
         """One draw of the time ``hops`` transmissions in a row take."""
@@ -75,15 +128,17 @@ class ControlChannel:
         return hops * c.latency_s + float(self.rng.random(hops).sum()) * c.jitter_s
 
     def send(self, kind: str, on_arrival: Callable[[float], None], hops: int = 1,
-             count: int | None = None) -> bool:
+             count: int | None = None, size_bytes: int = 0) -> bool:
         """Send one message of ``kind``: ``on_arrival(t)`` runs when it arrives, unless lost.
 
         ``hops`` transmissions in a row (a flood's depth) each add latency and may lose it;
-        ``count`` is how many transmissions to bill (default ``hops``). With a free channel
-        the callback runs now. Returns False when the message was lost.
+        ``count`` is how many transmissions to bill (default ``hops``), each of ``size_bytes``.
+        With a free channel the callback runs now. Returns False when the message was lost.
         """
         c = self.config
-        self.sent[kind] += hops if count is None else count
+        billed = hops if count is None else count
+        self.sent[kind] += billed
+        self.bytes[kind] += billed * size_bytes
         if c.free:
             on_arrival(self.world.now_s)
             return True
@@ -96,6 +151,10 @@ class ControlChannel:
     @property
     def messages(self) -> int:
         return sum(self.sent.values())
+
+    @property
+    def total_bytes(self) -> int:
+        return sum(self.bytes.values())
 
 
 RFC3626_HOLD_INTERVALS = 3
@@ -172,6 +231,7 @@ class Hellos:
             return
         self.sent += 1
         world.control.sent["hello"] += 1            # one broadcast, heard by each neighbour
+        world.control.bytes["hello"] += hello_bytes(len(self._sets[uav]))
         for j in world.neighbours(uav):
             world.control.send("hello", lambda t, i=j: self._heard(i, uav, t), count=0)
         if self.on_hello is not None:

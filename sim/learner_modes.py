@@ -50,6 +50,7 @@ from mavroute.rl import PAPER, PAPER_ALGORITHMS, TUNED, LearnerParams, learn_rou
 from mavroute.topology import (NetworkParams, clear_attacked, delay_matrix_s, distance_matrix_m,
                                geometric_links)
 
+from .control import mavlink_bytes
 from .modes import RoutingMode
 
 ALGORITHMS = PAPER_ALGORITHMS
@@ -168,6 +169,14 @@ class LearnerMode(RoutingMode):
     def control_messages(self, value: int) -> None:
         self._messages = value
 
+    @property
+    def control_bytes(self) -> int:
+        """The fixes' bytes (GLOBAL_POSITION_INT frames) and the control channel's."""
+        if self.world is None:
+            return 0
+        fixes = self.world.counters["telemetry_lost"] + self.world.counters["telemetry_received"]
+        return fixes * mavlink_bytes("fix") + self.world.control.total_bytes
+
     def attach(self, world) -> None:
         super().attach(world)
         n = world.n
@@ -197,7 +206,8 @@ class LearnerMode(RoutingMode):
             if uav in world.links.down:
                 continue
             packets = world.queue_packets(uav)
-            world.control.send("queue", lambda t, u=uav, q=packets: self._heard_queue(u, q))
+            world.control.send("queue", lambda t, u=uav, q=packets: self._heard_queue(u, q),
+                               size_bytes=mavlink_bytes("queue"))
 
     def _heard_queue(self, uav: int, packets: int) -> None:
         self._queue_packets[uav] = packets
@@ -262,7 +272,7 @@ class LearnerMode(RoutingMode):
         """Send one copy of each ROUTE_NEXT_HOP of ``entries`` over the control channel."""
         for key, hop, version in entries:
             self.world.control.send("push", lambda t, k=key, h=hop, v=version:
-                                    self._received(k, h, v))
+                                    self._received(k, h, v), size_bytes=mavlink_bytes("push"))
 
     def _received(self, key: tuple[int, int], hop: int, version: int) -> None:
         """A UAV received a push: it keeps the newest version."""

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import breadth_first_order
 
-from .control import Hellos
+from .control import Hellos, advertisement_bytes
 from .modes import RoutingMode, next_hop_table
 
 
@@ -112,7 +112,8 @@ class LinkState(RoutingMode):
             depth[node] = depth[pred[node]] + 1
         work = world.work_s(uav)
         world.control.send("lsa", lambda t: self._advertised(uav, work, t),
-                           hops=max(1, int(depth.max())), count=len(order))
+                           hops=max(1, int(depth.max())), count=len(order),
+                           size_bytes=advertisement_bytes(len(self.hellos.neighbours(uav))))
 
     def _advertised(self, uav: int, work_s: float, now_s: float) -> None:
         self.advertised_work_s[uav] = work_s

@@ -37,6 +37,12 @@ class RoutingMode:
         """Control messages this mode put on the air so far (not data packets)."""
         self.world = None
 
+    @property
+    def control_bytes(self) -> int:
+        """Bytes of :attr:`control_messages` on the air so far; by default what the world's
+        control channel billed (:attr:`sim.control.ControlChannel.bytes`)."""
+        return 0 if self.world is None else self.world.control.total_bytes
+
     def attach(self, world) -> None:
         """Called once by the world it runs in (schedule periodic work with ``world.every``)."""
         self.world = world
@@ -44,6 +50,12 @@ class RoutingMode:
     def next_hop(self, uav: int, destination: int, now_s: float) -> int | None:
         """The neighbour ``uav`` sends a packet for ``destination`` to; None: no route."""
         raise NotImplementedError
+
+    def provisional_hop(self, uav: int, destination: int, now_s: float) -> int | None:
+        """The hop a packet joining ``uav``'s queue is priced at when the hop is chosen at the
+        head (``decide_at="head"``); a mode that splits traffic answers without counting it
+        as a pick. Default: :meth:`next_hop`."""
+        return self.next_hop(uav, destination, now_s)
 
     def on_hop(self, hop, now_s: float) -> None:
         """A hop ended (received by ``hop.next_hop``, or lost): what ``hop.uav`` measured."""

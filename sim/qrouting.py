@@ -42,6 +42,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from .control import Q_REPLY_BYTES
 from .modes import RoutingMode
 
 
@@ -149,7 +150,8 @@ class QRouting(RoutingMode):
             return
         x, y, d = hop.uav, hop.next_hop, hop.destination
         sample = hop.queue_s + hop.transmission_s + hop.propagation_s + self.estimate_s(y, d)
-        self.world.control.send("q_reply", lambda t: self._update(x, d, y, sample))
+        self.world.control.send("q_reply", lambda t: self._update(x, d, y, sample),
+                                size_bytes=Q_REPLY_BYTES)
 
     def _update(self, x: int, d: int, y: int, sample_s: float) -> None:
         """y's reply reached x: Q_x(d, y) moves towards ``sample_s`` (or starts there, where

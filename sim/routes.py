@@ -3,6 +3,9 @@
 A UAV keeps one entry per destination. A message with an older ``route_version`` than the
 entry it holds is dropped (the dialect's rule); an equal version is a refresh and keeps the
 time the entry first arrived, so recovery is timed by the first copy, not by a re-send.
+An entry holds every next hop the message named (the multipath extension: the primary and up
+to two alternates) with their split weights in 255ths; :meth:`RouteTable.next_hop` is the
+primary alone (a receiver without multipath), :meth:`RouteTable.next_hops` the whole set.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from mavroute.link.events import (FLAG_RECOVERED, FLAG_UNREACHABLE, RouteNextHop,
-                                  route_version_older)
+                                  route_version_older, split_weights)
 
 
 @dataclass(frozen=True, slots=True)
@@ -27,6 +30,20 @@ class RouteEntry:
     flags: int
     received_s: float
     """Monotonic time this version (with this next hop) first arrived."""
+    alternates: tuple[int, ...] = ()
+    """The further next hops of the multipath extension (none for a single path)."""
+    weights: tuple[int, ...] = ()
+    """Split weights of ``(next_hop, *alternates)`` in 255ths as sent; () for none."""
+
+    @property
+    def hops(self) -> tuple[int, ...]:
+        """Every next hop, the primary first; () when there is no route."""
+        return (self.next_hop, *self.alternates) if self.usable else ()
+
+    @property
+    def split(self) -> tuple[int, ...]:
+        """The weight of each of :attr:`hops` (all on the primary when none were sent)."""
+        return split_weights(self.hops, self.weights)
 
     @property
     def usable(self) -> bool:
@@ -61,7 +78,8 @@ class RouteTable:
             return False
         self.accepted += 1
         new = RouteEntry(msg.destination, msg.next_hop, msg.hops_to_go, msg.est_delay_us,
-                         msg.route_version, msg.flags, received_s)
+                         msg.route_version, msg.flags, received_s, tuple(msg.alternates),
+                         tuple(msg.weights))
         if old is not None and _same_route(old, new):
             return False  # a refresh: keep the first arrival time
         self._entries[msg.destination] = new
@@ -75,6 +93,14 @@ class RouteTable:
         entry = self._entries.get(destination)
         return entry.next_hop if entry is not None and entry.usable else None
 
+    def next_hops(self, destination: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """Every next hop for ``destination`` (the primary first) and its split weight in
+        255ths; ``((), ())`` when this UAV has no route."""
+        entry = self._entries.get(destination)
+        if entry is None or not entry.usable:
+            return (), ()
+        return entry.hops, entry.split
+
     def destinations(self) -> list[int]:
         return sorted(self._entries)
 
@@ -83,8 +109,8 @@ class RouteTable:
 
 
 def _same_route(a: RouteEntry, b: RouteEntry) -> bool:
-    return (a.route_version, a.next_hop, a.hops_to_go, a.flags) == \
-        (b.route_version, b.next_hop, b.hops_to_go, b.flags)
+    return (a.route_version, a.next_hop, a.hops_to_go, a.flags, a.alternates, a.weights) == \
+        (b.route_version, b.next_hop, b.hops_to_go, b.flags, b.alternates, b.weights)
 
 
 @dataclass(frozen=True, slots=True)

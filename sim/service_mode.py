@@ -13,7 +13,11 @@ would over the air, with the world's simulated seconds as the engine's clock:
   unless ``report_hops`` is False;
 - every ``tick_s`` the engine's timed work runs (timeouts, link checks, drift checks, repeats,
   refresh) and every due recompute runs at once; its ROUTE_NEXT_HOP messages are decoded into
-  one :class:`sim.routes.RouteTable` per UAV, which :meth:`ServiceMode.next_hop` reads.
+  one :class:`sim.routes.RouteTable` per UAV, which :meth:`ServiceMode.next_hop` reads. With
+  several next hops (``serve --paths``: the multipath extension) a UAV splits per packet by
+  their weights (:class:`mavroute.control.multipath.Splitter`, smooth weighted round robin)
+  over those that are its radio neighbours now; a hop out of range gets no packet until it is
+  back, and when none is a neighbour the packet waits for the primary like a single path's.
 
 Control traffic costs what it costs every mode of the world: each QUEUE_STATUS, hop report,
 ROUTE_FLOW and ROUTE_NEXT_HOP crosses the world's control channel (:mod:`sim.control`: late,
@@ -39,6 +43,7 @@ import numpy as np
 
 from mavroute.control.config import LEARNING_MODES
 from mavroute.control.engine import DEFAULT_TICK_S
+from mavroute.control.multipath import Splitter
 from mavroute.geo import LocalFrame
 from mavroute.ids import is_uav_sysid
 from mavroute.link.codec import Codec
@@ -95,6 +100,9 @@ class ServiceMode(RoutingMode):
         The service's settings; ``learning`` and ``explore`` of this constructor override
         its own. Default: ``ServiceConfig(heartbeat_s=0, learn_in_thread=False)`` with the
         world's O_min/O_max when its links are radio links.
+    paths : int, optional
+        ``serve --paths``: next hops per (UAV, destination); None keeps the config's (the
+        service's default). 1 is the paper's single next hop.
     online_params : mavroute.rl.online.OnlineParams, optional
         The online learner's alpha, gamma, lambda (``serve`` has no flag for them; its
         defaults are these' defaults); ``explore`` above still applies.
@@ -117,7 +125,7 @@ class ServiceMode(RoutingMode):
                  queue_report: Callable[[int, float], int] | None = None,
                  report_hops: bool = True, auto_flows: bool = True,
                  tick_s: float = DEFAULT_TICK_S, config=None, online_params=None,
-                 hop_report_hz: float | None = None):
+                 hop_report_hz: float | None = None, paths: int | None = None):
         super().__init__()
         if learning not in LEARNING_MODES:
             raise ValueError(f"learning must be one of {', '.join(LEARNING_MODES)}, "
@@ -128,6 +136,10 @@ class ServiceMode(RoutingMode):
             raise ValueError(f"queue_period_s must be > 0 or None, got {queue_period_s}")
         if not tick_s > 0:
             raise ValueError(f"tick_s must be > 0, got {tick_s}")
+        if paths is not None and not 1 <= int(paths) <= 3:
+            raise ValueError(f"paths must be 1, 2 or 3 (ROUTE_NEXT_HOP carries up to 3 next "
+                             f"hops), got {paths}")
+        self.paths = None if paths is None else int(paths)
         self.learning = learning
         self.name = f"service_{learning}"
         self.explore = float(explore)
@@ -145,12 +157,20 @@ class ServiceMode(RoutingMode):
         self._config = config
         self.online_params = online_params
         self.messages: Counter[str] = Counter()
+        self.fix_bytes = 0
+        """Bytes of the GLOBAL_POSITION_INT frames the UAVs sent (not on the control channel)."""
         self.recompute_cpu_s = 0.0
         """CPU time of every recompute so far (each delays its pushes by its own)."""
         self.engine = None
         self.tables: dict[int, RouteTable] = {}
         self._asked: set[tuple[int, int]] = set(self.initial_flows)
         """Flows the service was given or asked for (a UAV asks once)."""
+
+    @property
+    def control_bytes(self) -> int:
+        """The encoded bytes of every control message: the fixes' and the control channel's
+        (pushes, QUEUE_STATUS, hop reports, flow requests, notices and their ACKs)."""
+        return self.fix_bytes + (0 if self.world is None else self.world.control.total_bytes)
 
     # --- setting up --------------------------------------------------------------------
 
@@ -175,6 +195,7 @@ class ServiceMode(RoutingMode):
                                    **({} if params is None else
                                       {"o_min_m": params.o_min_m, "o_max_m": params.o_max_m}))
         config = _with_learning(config, self.learning, self.explore)
+        config = _with_paths(config, self.paths)
         bad = [i for i in ids if not is_uav_sysid(i, config.sysid)]
         if bad:
             raise ValueError(f"ids {bad} cannot be UAV sysids (the service is {config.sysid})")
@@ -190,6 +211,7 @@ class ServiceMode(RoutingMode):
             (ids[s], ids[d]) for s, d in self.initial_flows)),
             clock=lambda: EPOCH_S + world.now_s, online_params=online_params)
         self.tables = {i: RouteTable(ids[i]) for i in range(n)}
+        self._splitters = [Splitter() for _ in range(n)]
         self._codecs = [Codec(sysid, UAV_COMPID) for sysid in ids]
         self._uav_rx = Codec(254, UAV_COMPID)
         """Decodes what the service sends (one decoder stands for every UAV's radio)."""
@@ -208,12 +230,40 @@ class ServiceMode(RoutingMode):
     # --- the four hooks ----------------------------------------------------------------
 
     def next_hop(self, uav: int, destination: int, now_s: float) -> int | None:
-        hop = self.tables[uav].next_hop(self.ids[destination])
-        if hop is None:
+        """The next hop of this packet: the split's pick among the next hops in range."""
+        hops = self._hops(uav, destination)
+        if hops is None:
+            return None
+        near, weights = hops
+        return self._splitters[uav].pick(destination, near, weights)
+
+    def provisional_hop(self, uav: int, destination: int, now_s: float) -> int | None:
+        """The heaviest next hop in range, without counting a pick of the split."""
+        hops = self._hops(uav, destination)
+        if hops is None:
+            return None
+        near, weights = hops
+        return near[max(range(len(near)), key=weights.__getitem__)]
+
+    def _hops(self, uav: int, destination: int):
+        """(next hops of ``uav`` for ``destination`` that are its radio neighbours now, their
+        weights); the primary alone when none is in range; None without a route (the UAV then
+        asks for a flow, once)."""
+        hops, weights = self.tables[uav].next_hops(self.ids[destination])
+        if not hops:
             if self.auto_flows and (uav, destination) not in self._asked:
                 self.add_flow(uav, destination)
             return None
-        return self.index.get(hop)
+        index = self.index
+        primary = index.get(hops[0])
+        if len(hops) == 1:
+            return None if primary is None else ((primary,), (1,))
+        linked = self.world.links.linked
+        near = [(index[h], w) for h, w in zip(hops, weights)
+                if h in index and linked(uav, index[h])]
+        if not near:
+            return None if primary is None else ((primary,), (1,))
+        return tuple(h for h, _ in near), tuple(w for _, w in near)
 
     def on_hop(self, hop, now_s: float) -> None:
         if self.report_hops:
@@ -242,9 +292,11 @@ class ServiceMode(RoutingMode):
         self.control_messages += 1
         data = self._codecs[uav].encode(event)
         if kind == "fix":
+            self.fix_bytes += len(data)
             self._receive(uav, data)
         else:
-            self.world.control.send(kind, lambda t: self._receive(uav, data))
+            self.world.control.send(kind, lambda t: self._receive(uav, data),
+                                    size_bytes=len(data))
 
     def _receive(self, uav: int, data: bytes) -> None:
         now = self.world.now_s
@@ -302,7 +354,8 @@ class ServiceMode(RoutingMode):
                         table = self.tables.get(target if target is not None else uav)
                         if table is not None:
                             self.world.control.send(
-                                "push", lambda t, table=table, e=event: table.accept(e, t))
+                                "push", lambda t, table=table, e=event: table.accept(e, t),
+                                size_bytes=len(packet))
 
     # --- views -------------------------------------------------------------------------
 
@@ -313,6 +366,18 @@ class ServiceMode(RoutingMode):
         tables = {self.ids[i]: t for i, t in self.tables.items()}
         chain = follow_tables(tables, self.ids[source], self.ids[destination])
         return [self.index[s] for s in chain.path] if chain.complete else None
+
+
+def _with_paths(config, paths: int | None):
+    """``config`` with ``paths`` next hops per (UAV, destination); None keeps its own."""
+    if paths is None:
+        return config
+    if "paths" in getattr(config, "__dataclass_fields__", {}):
+        return replace(config, paths=paths)
+    if paths != 1:
+        raise ValueError("this ServiceConfig has no paths field (serve --paths): it routes "
+                         "over one next hop")
+    return config
 
 
 def _with_learning(config, learning: str, explore: float):

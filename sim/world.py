@@ -580,7 +580,9 @@ class FieldWorld:
     def _route(self, packet: Packet, node: int, now_s: float) -> None:
         """Give ``packet`` at ``node`` its (provisional) next hop and queue it there; without a
         usable one, hold it or drop it (:meth:`_no_hop`)."""
-        nxt = self.mode.next_hop(node, packet.destination, now_s)
+        mode = self.mode
+        choose = mode.next_hop if self.config.decide_at == "arrival" else mode.provisional_hop
+        nxt = choose(node, packet.destination, now_s)
         if nxt is None or not self.links.linked(node, nxt):
             self._no_hop(packet, node, now_s, "no_route" if nxt is None else "not_a_neighbour")
             return

@@ -39,10 +39,11 @@ def test_quick_grid_writes_every_mode_condition_and_seed(tmp_path):
         assert float(r["goodput_per_s"]) == pytest.approx(
             int(r["delivered"]) / (field.QUICK_TIMING.duration_s - field.QUICK_TIMING.warmup_s))
         assert len(r["victims"].split()) == (field.ATTACK_K if attacked else 0)
+        per_s, bytes_per_s = float(r["control_per_s"]), float(r["control_bytes_per_s"])
         if r["mode"] == "shortest_path":
-            assert float(r["control_per_s"]) == 0
-        else:
-            assert float(r["control_per_s"]) > 0
+            assert per_s == 0 and bytes_per_s == 0
+        else:   # MAVLink 2 frames and OLSR messages of 14 to 100 bytes
+            assert per_s > 0 and 14 * per_s < bytes_per_s < 100 * per_s
     table = (tmp_path / "field.md").read_text()
     assert "**delivery ratio**" in table and "**recovery in the data plane" in table
     assert "paired difference from link_state" in table and "2 seeds" in table
@@ -239,3 +240,16 @@ def test_the_union_of_two_subset_runs_renders_as_one_run(tmp_path):
     assert len(read_rows(tmp_path / "both" / "field.csv")) == 4
     with pytest.raises(FileNotFoundError):
         field_union.rows_of([tmp_path / "nothing"])
+
+
+def test_control_bytes_are_billed_per_message_by_every_mode():
+    from sim.control import Q_REPLY_BYTES, advertisement_bytes, hello_bytes, mavlink_bytes
+
+    assert (hello_bytes(0), hello_bytes(3), advertisement_bytes(3), Q_REPLY_BYTES) == \
+        (24, 36, 36, 24)                         # RFC 3626 IPv4 sizes (sim/control.py)
+    assert 20 <= mavlink_bytes("fix") <= 42 and 12 < mavlink_bytes("queue") <= 18
+    cond, timing = asdict(field.BASE), asdict(field.QUICK_TIMING)
+    for mode in ("link_state", "q_routing", "sarsa-lambda-tuned", "service_model"):
+        row = field.run_one(mode, 1, cond, timing, 10, 3)
+        per_message = row["control_bytes_per_s"] / row["control_per_s"]
+        assert 14 < per_message < 60, (mode, per_message)

@@ -59,3 +59,89 @@ def test_service_mode_needs_positions_and_telemetry():
         ServiceMode("psychic")
     with pytest.raises(ValueError, match="explore"):
         ServiceMode("online", explore=1.5)
+
+
+def pushed(mode, at: int, destination: int, hops, weights, version: int = 1):
+    """Put a ROUTE_NEXT_HOP naming ``hops`` (world indices, primary first) with ``weights``
+    in UAV ``at``'s table, as the codec would decode it."""
+    from mavroute.ids import SERVICE_COMPID, SERVICE_SYSID
+    from mavroute.link.events import RouteNextHop
+
+    ids = mode.ids
+    msg = RouteNextHop(SERVICE_SYSID, SERVICE_COMPID, 0, version, 0, ids[at], 0, ids[destination],
+                       ids[hops[0]], 2, 0, alternates=tuple(ids[h] for h in hops[1:]),
+                       weights=tuple(weights))
+    assert mode.tables[at].accept(msg, 0.0)
+
+
+def test_a_uav_splits_per_packet_by_the_pushed_weights():
+    # The service routes no flow here (none given, none asked), so the tables hold only what
+    # the test put there: 0 -> 3 over relays 1 and 2, two thirds to relay 2.
+    mode = ServiceMode("model", auto_flows=False)
+    world = diamond_world(mode, keep_hops=True)
+    pushed(mode, 0, 3, (1, 2), (85, 170))
+    for relay in (1, 2):
+        pushed(mode, relay, 3, (3,), ())
+    for k in range(30):
+        world.send(0, 3, at_s=0.01 * k)
+    world.run_until(1.0)
+    first = [h.next_hop for h in world.hops if h.uav == 0]
+    assert len(first) == 30 and world.counters["delivered"] == 30
+    assert (first.count(1), first.count(2)) == (10, 20)     # exactly, and interleaved:
+    assert first[:6] == [2, 1, 2, 2, 1, 2]
+    # asking for the provisional hop (as the world does at arrival) does not move the split
+    assert mode.provisional_hop(0, 3, 1.0) == 2
+    assert [mode.next_hop(0, 3, 1.0) for _ in range(3)] == [2, 1, 2]
+
+
+def test_a_next_hop_out_of_range_gets_no_packet_while_the_other_one_is_there():
+    # Relay 1 is moved out of 0's range; 0 holds (1, 2) with most weight on 1: every packet
+    # goes to 2, and none is stranded or held.
+    mode = ServiceMode("model", auto_flows=False)
+    far = [list(p) for p in DIAMOND_M]
+    far[1] = [400, 600, 100]
+    mobility = RandomWaypoint(far, 0.0, np.random.default_rng(0))
+    world = FieldWorld(RadioLinks(mobility, loss=LossModel(enabled=False)), mode,
+                       FieldConfig(telemetry_period_s=0.2, track_optimum=False, keep_hops=True,
+                                   route_wait_s=1.0))
+    assert not world.links.linked(0, 1)
+    pushed(mode, 0, 3, (1, 2), (200, 55))
+    pushed(mode, 2, 3, (3,), ())
+    for k in range(10):
+        world.send(0, 3, at_s=0.01 * k)
+    world.run_until(1.0)
+    assert {h.next_hop for h in world.hops if h.uav == 0} == {2}
+    assert world.counters["delivered"] == 10 and world.counters["held"] == 0
+    # with only the out-of-range hop, the packet waits for it (held), as on a single path
+    pushed(mode, 0, 3, (1,), (), version=2)
+    world.send(0, 3, at_s=1.0)
+    world.run_until(1.1)
+    assert world.counters["held"] == 1
+
+
+def test_paths_is_checked():
+    with pytest.raises(ValueError, match="paths"):
+        ServiceMode("model", paths=4)
+    with pytest.raises(ValueError, match="paths"):
+        ServiceMode("model", paths=0)
+
+
+def test_a_route_table_keeps_the_next_hop_set_and_its_weights():
+    from mavroute.link.events import FLAG_UNREACHABLE, RouteNextHop
+    from sim.routes import RouteTable
+
+    def msg(version, next_hop, alternates=(), weights=(), flags=0):
+        return RouteNextHop(250, 190, 0, version, 0, 5, 0, 9, next_hop, 2, flags,
+                            alternates=alternates, weights=weights)
+
+    table = RouteTable(5)
+    assert table.next_hops(9) == ((), ())
+    table.accept(msg(1, 7), 0.0)                              # a single-path sender
+    assert table.next_hops(9) == ((7,), (255,)) and table.next_hop(9) == 7
+    assert table.accept(msg(2, 7, (8,), (55, 200)), 1.0)
+    assert table.next_hops(9) == ((7, 8), (55, 200)) and table.next_hop(9) == 7
+    assert table.accept(msg(2, 7, (8,), (100, 155)), 1.5)      # weights alone changed
+    assert table.next_hops(9) == ((7, 8), (100, 155))
+    assert not table.accept(msg(1, 8), 2.0)                   # older: dropped
+    table.accept(msg(3, 0, flags=FLAG_UNREACHABLE), 3.0)
+    assert table.next_hops(9) == ((), ()) and table.next_hop(9) is None

@@ -199,7 +199,10 @@ FULL_GRID = one_at_a_time(speeds=SPEEDS_MPS, loads=tuple(LOADS_PPS), losses=LOSS
 QUICK_GRID = [BASE, replace(BASE, attack="static")]
 
 LEARNER_MODES = tuple(f"{a}-{p}" for a in PAPER_ALGORITHMS for p in ("paper", "tuned"))
-SERVICE_MODES = ("service_model", "service_online")
+SERVICE_MODES = ("service_model", "service_online", "service_model_paths1")
+"""The service with ``--learning model`` and ``online`` at the engine's default
+``--paths``, and the model one with ``--paths 1`` (a single next hop, the paper's method), so
+that multipath and single path run paired in the same run."""
 MODES = ("shortest_path", "q_routing", "q_routing_zero_load", "link_state", *LEARNER_MODES,
          *SERVICE_MODES)
 REFERENCE = "link_state"
@@ -217,7 +220,7 @@ def service_modes() -> tuple[str, ...]:
     from ..control.engine import ServiceConfig
 
     online = "learning" in ServiceConfig.__dataclass_fields__
-    return SERVICE_MODES if online else ("service_model",)
+    return SERVICE_MODES if online else ("service_model", "service_model_paths1")
 
 
 def network() -> NetworkParams:
@@ -283,7 +286,8 @@ def make_mode(name: str, flows: list, params: NetworkParams):
     if name in SERVICE_MODES:
         from sim.service_mode import ServiceMode
 
-        return ServiceMode(name.split("_", 1)[1], flows=flows)
+        learning, _, paths = name.split("_", 1)[1].partition("_paths")
+        return ServiceMode(learning, flows=flows, paths=int(paths) if paths else None)
     raise ValueError(f"unknown mode {name!r}; choose from {', '.join(MODES)}")
 
 
@@ -297,10 +301,11 @@ def true_topology(world, params: NetworkParams):
 
 
 def current_path(mode, source: int, destination: int, now_s: float, n: int) -> list[int]:
-    """The path a packet from ``source`` would follow now under ``mode`` (may stop short)."""
+    """The path a packet from ``source`` would follow now under ``mode`` (may stop short;
+    where a mode splits, the hops it would price a packet at, without counting a pick)."""
     path = [source]
     while path[-1] != destination and len(path) <= n:
-        hop = mode.next_hop(path[-1], destination, now_s)
+        hop = mode.provisional_hop(path[-1], destination, now_s)
         if hop is None or hop in path:
             break
         path.append(hop)
@@ -358,16 +363,20 @@ class _Notice:
             mode.control_messages += 1
 
     def send(self, now_s: float) -> None:
+        from sim.control import mavlink_bytes
+
         from ..client import DEFAULT_TIMEOUT_S, retry_delay_s
 
         if self.acked or now_s - self.start_s > DEFAULT_TIMEOUT_S:
             return
         self.sends += 1
         self._count()
-        self.world.control.send("notice", self._arrive)
+        self.world.control.send("notice", self._arrive, size_bytes=mavlink_bytes("notice"))
         self.world.call_at(now_s + retry_delay_s(self.sends), self.send)
 
     def _arrive(self, now_s: float) -> None:
+        from sim.control import mavlink_bytes
+
         mode = self.world.mode
         if hasattr(mode, "on_attack"):
             mode.on_attack([self.victim], now_s)
@@ -384,7 +393,7 @@ class _Notice:
                                              ("attacker", ATTACKER_SYSID), now_s))
         if acked:
             self._count()
-            self.world.control.send("ack", self._acked)
+            self.world.control.send("ack", self._acked, size_bytes=mavlink_bytes("ack"))
 
     def _acked(self, now_s: float) -> None:
         self.acked = True
@@ -591,6 +600,7 @@ def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N
            "stranded": int(world.counters["stranded"]),
            "held": int(world.counters["held"]), "held_routed": int(world.counters["held_routed"]),
            "control_per_s": mode.control_messages / end_s,
+           "control_bytes_per_s": mode.control_bytes / end_s,
            "recovery_s": math.nan, "unrecovered_flows": 0,
            "recovery_data_s": math.nan, "lost_in_recovery": 0, "cut_flows": 0,
            "attack_s": attacks[0][0] if attacks else math.nan,
@@ -614,13 +624,14 @@ def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N
 KEYS = ["mode", "speed_mps", "load", "loss", "attack"]
 VALUES = ["delivery_ratio", "goodput_per_s", "mean_delay_s", "p95_delay_s", "over_zero_load",
           "zero_load_optimum_s", "over_optimum", "stranded", "recovery_data_s",
-          "lost_in_recovery", "recovery_s", "control_per_s", "mean_hops", "unrecovered_flows"]
+          "lost_in_recovery", "recovery_s", "control_per_s", "control_bytes_per_s", "mean_hops",
+          "unrecovered_flows"]
 STATS = ("mean", "ci_lo", "ci_hi", "n")
 """``ci_lo``/``ci_hi``: the Student-t 95 % interval of the mean over seeds (:mod:`mavroute.stats`)."""
 COLUMNS = ["mode", "seed", "speed_mps", "load", "loss", "attack", "created", "delivered",
            "delivery_ratio", "goodput_per_s", "mean_delay_s", "p95_delay_s",
            "zero_load_optimum_s", "over_zero_load", "over_optimum", "mean_hops", "stranded",
-           "control_per_s", "attack_s", "recovery_data_s", "lost_in_recovery", "cut_flows",
+           "control_per_s", "control_bytes_per_s", "attack_s", "recovery_data_s", "lost_in_recovery", "cut_flows",
            "recovery_s", "unrecovered_flows", "victims", "dropped_lost", "dropped_link_down",
            "dropped_no_route", "dropped_not_a_neighbour", "dropped_ttl", "dropped_destroyed",
            "held", "held_routed", "episodes", "interactions", "plan_cpu_s"]
@@ -635,7 +646,8 @@ DIAGNOSTIC = [("over_optimum", "diagnostic: delay over the instantaneous optimum
                "denominator holds the sender's true queue, which the mode fills)", 2, 1.0),
               ("stranded", "stranded packets per run (no usable next hop past the source)",
                0, 1.0),
-              ("control_per_s", "control messages per second", 0, 1.0)]
+              ("control_per_s", "control messages per second", 0, 1.0),
+              ("control_bytes_per_s", "control bytes per second (kB/s)", 1, 1e-3)]
 
 
 def summarise_t(rows: Sequence[dict]) -> list[dict]:
@@ -683,7 +695,8 @@ def condition_of(r: dict) -> Condition:
 SHORT = {"shortest_path": "SP", "q_routing": "QR", "q_routing_zero_load": "QR-z",
          "link_state": "LS", "sarsa-lambda-paper": "SL-p", "sarsa-lambda-tuned": "SL-t",
          "sarsa-paper": "S-p", "sarsa-tuned": "S-t", "q-learning-paper": "QL-p",
-         "q-learning-tuned": "QL-t", "service_model": "svc-m", "service_online": "svc-o"}
+         "q-learning-tuned": "QL-t", "service_model": "svc-m", "service_online": "svc-o",
+         "service_model_paths1": "svc-m1"}
 """Column heads of the Markdown tables."""
 
 
