@@ -451,3 +451,27 @@ def test_mavroute_notice_with_a_uav_key_is_refused_and_says_why(tmp_path):
         assert as_ground.returncode == 1 and "bad_signature" in as_ground.stdout
         assert "the service signs with another key" in as_ground.stdout
         assert service.find(r"from sysid 3 about sysid 5 refused: uav_key")
+
+
+def test_mavroute_sim_flies_with_the_keys_mavroute_keys_made(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    root = tmp_path / "swarm"
+    assert main(["keys", str(root), "--uavs", "1-12"]) == 0
+    uavs, ground = str(root / "uavs"), str(root / "ground.key")
+    with serve_http("--signing-keys", uavs, "--signing-key", ground, "--status", "0") as service:
+        sim = subprocess.run(
+            [sys.executable, "-m", "mavroute", "sim", "--service",
+             f"udpout:{service.address[0]}:{service.address[1]}", "--nodes", "12",
+             "--attack", "1", "--flows", "1", "--origin",
+             f"{FRAME.lat_deg},{FRAME.lon_deg},{FRAME.alt_m}", "--signing-keys", uavs,
+             "--signing-key", ground, "--json", "-q"], capture_output=True, text=True,
+            timeout=120)
+        assert sim.returncode == 0, sim.stderr
+        (flow,) = json.loads(sim.stdout)["flows"]
+        assert flow["hit"] and not flow["unreachable"]
+        state = api_state(service.http)
+        assert state["counters"]["notices_accepted"] == 1 and state["counters"]["hop_reports"] > 0
+        assert not {"bad_signature", "unsigned", "uav_key"} & set(state["drops"])
