@@ -242,6 +242,10 @@ def test_a_uav_key_cannot_speak_for_another_uav_nor_lock_its_stream(tmp_path):
             for event in [far_fix(5), HopReport(5, 1, stamp_usec(), 0, 1, 4, 0)] * 3:
                 holder.sendto(as_5.encode(event), service.address)
             holder.sendto(Codec(5, 1).encode(far_fix(5)), service.address)  # unsigned
+            # the ground key signs for a sysid without a key file, but that is no UAV:
+            # --uavs defaults to the key directory's sysids
+            holder.sendto(Codec(200, 1, signing_key=GROUND_KEY).encode(far_fix(200)),
+                          service.address)
         finally:
             holder.close()
         until(lambda: api_state(service.http)["drops"].get("bad_signature") == 6,
@@ -249,6 +253,8 @@ def test_a_uav_key_cannot_speak_for_another_uav_nor_lock_its_stream(tmp_path):
         time.sleep(0.5)  # UAV 5 keeps reporting on its own stream
         state = api_state(service.http)
         assert state["drops"].get("unsigned") == 1  # a UAV with its own key must sign
+        assert state["drops"].get("not_configured") == 1
+        assert all(n["id"] != 200 for n in state["nodes"])
         assert state["drops"].get("replayed", 0) == 0  # 5's stream was not moved ahead
         assert (node(state, 5)["x"], node(state, 5)["y"]) == LAYOUT[5][:2]
         assert state["counters"].get("hop_reports", 0) == 0
