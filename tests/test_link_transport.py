@@ -432,6 +432,20 @@ def test_a_notice_goes_ahead_of_its_round():
     assert position == MAX_DATAGRAMS_PER_WAKEUP
 
 
+def test_a_notice_goes_ahead_with_what_its_source_sent_before_it_in_order():
+    from mavroute.link.events import AttackNotice
+
+    gcs = Codec(250, 190, signing_key=bytes(range(32)))
+    first, second = (gcs.encode(PositionReport(250, 190, k, 473977420, 85455940, 488000))
+                     for k in (1, 2))
+    notice = gcs.encode(AttackNotice(250, 190, 0, 1, 3, 1))
+    other = Codec(3, 1).encode(PositionReport(3, 1, 0, 473977420, 85455940, 488000))
+    _, position, handled = run(_burst_then_one([first, notice, second], other))
+    # before: the notice alone went first, and the service refused first as replayed
+    assert [data for _, data in handled if data != other] == [first, notice, second]
+    assert position == 3
+
+
 def test_64_kb_datagrams_cost_their_source_one_datagram_per_round():
     big = [bytes([0xFE, 0xF1]) * 30_000 for _ in range(3)]  # the worst case of issue 9, 60 KB each
     telemetry = Codec(3, 1).encode(PositionReport(3, 1, 0, 473977420, 85455940, 488000))

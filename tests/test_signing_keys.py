@@ -481,3 +481,20 @@ def test_mavroute_sim_flies_with_the_keys_mavroute_keys_made(tmp_path):
         state = api_state(service.http)
         assert state["counters"]["notices_accepted"] == 1 and state["counters"]["hop_reports"] > 0
         assert not {"bad_signature", "unsigned", "uav_key"} & set(state["drops"])
+
+
+def test_a_uavs_own_flow_does_not_overtake_its_telemetry(tmp_path):
+    # a ROUTE_FLOW is handed on ahead of the telemetry of its read round; that of the same
+    # UAV went behind it, and its stream then refused that older telemetry as replayed
+    with per_uav(tmp_path) as service, KeyedSwarm(service.address) as swarm:
+        until(lambda: swarm.chain(1, 5) == HONEST, "the model's route")
+        for _ in range(20):
+            with swarm.lock:  # three datagrams back to back: one read round
+                for event in (QueueReport(2, 1, QUEUES[2], 512),
+                              FlowRequest(2, 1, 2, 5, ACTION_ADD),
+                              QueueReport(2, 1, QUEUES[2], 512)):
+                    swarm.socks[2].sendto(swarm.codecs[2].encode(event), service.address)
+            time.sleep(0.02)
+        until(lambda: swarm.chain(2, 5) is not None, "flow 2 -> 5 routed")
+        time.sleep(0.3)
+        assert api_state(service.http)["drops"].get("replayed", 0) == 0

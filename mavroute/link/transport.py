@@ -33,7 +33,9 @@ together holds :data:`MAX_QUEUED_BYTES`. A source with a backlog
 that reading (cheap) outpaces its handling and the socket's buffer keeps room for the
 others; a burst is handed on in full, only more slowly. Within a round, datagrams the ``priority``
 function picks (by default: MAVLink 2 frames of a message that must be signed, from the
-header alone) go first. A source is an address (host and port): a flooder that spreads over
+header alone) go first, each with what its source sent before it in the round, so that
+no source's datagrams are reordered (a MAVLink signing stream refuses a packet older than
+one it took). A source is an address (host and port): a flooder that spreads over
 many ports gets a share per port.
 
 The handler takes datagrams one at a time (``on_datagram(data, addr)``) or a round at a time
@@ -429,13 +431,19 @@ class UdpEndpoint:
                 (urgent if priority is not None and priority(data) else normal).append((data, addr))
                 continue
             share = FLOODING_SOURCE_DATAGRAMS if len(queue) >= BACKLOG_DATAGRAMS else MAX_DATAGRAMS_PER_WAKEUP
-            taken = budget = 0
-            while queue and taken < share and (taken == 0 or budget + len(queue[0])
-                                               <= MAX_SOURCE_BYTES_PER_ROUND):
+            taken: list[tuple[bytes, Address]] = []
+            budget = cut = 0
+            while queue and len(taken) < share and (not taken or budget + len(queue[0])
+                                                    <= MAX_SOURCE_BYTES_PER_ROUND):
                 data = queue.popleft()
-                taken += 1
+                taken.append((data, addr))
                 budget += len(data)
-                (urgent if priority is not None and priority(data) else normal).append((data, addr))
+                if priority is not None and priority(data):
+                    cut = len(taken)
+            # One source's order is kept: what it sent before its last prioritised datagram
+            # goes ahead with it (a signed stream refuses a packet older than one it took).
+            urgent += taken[:cut]
+            normal += taken[cut:]
             entry[1] -= budget
             handed_bytes += budget
             if not queue:
