@@ -144,3 +144,69 @@ def test_a_pushed_path_that_loses_a_link_is_rerouted_after_the_debounce():
     router.recompute_now(T0 + 2.2)
     assert router.flows[(1, 5)].path == [1, 2, 4, 5]
     assert QUEUES[2] > QUEUES[3]  # the detour is through the longer queue: only a loss moves it
+
+
+# --- drift checks driven by the measured change, the band relative to the route ------------
+
+DIAMOND = {1: (0, 0, 100), 2: (300, 200, 100), 3: (300, -200, 100), 4: (600, 0, 100)}
+"""1 -> 4 over 2 or over 3, the same distances: only the relays' queues choose."""
+
+
+def diamond(queues, cost_model="paper", **config):
+    config.setdefault("algorithm", "dijkstra")
+    config.setdefault("debounce_s", 0.2)
+    nodes = NodeTable(NetworkParams(cost_model=cost_model), origin=FRAME, node_timeout_s=5.0,
+                      max_speed_mps=None)
+    router = Router(nodes, RouterConfig(**config), [(1, 4)])
+    feed(router, T0, DIAMOND, queues)
+    return router
+
+
+@pytest.mark.parametrize("cost_model", ["paper", "own_transmission"])
+def test_a_detour_returns_once_its_cause_drained_and_it_costs_more_than_the_band(cost_model):
+    queues = {1: 0, 2: 0, 3: 1, 4: 0}
+    router = diamond(queues, cost_model)
+    router.recompute_now(T0)
+    assert router.flows[(1, 4)].path == [1, 2, 4]
+    feed(router, T0 + 1, DIAMOND, {**queues, 2: 20})  # 2's queue grows: detour over 3
+    router.tick(T0 + 1)
+    router.recompute_now(T0 + 1)
+    assert router.flows[(1, 4)].path == [1, 3, 4]
+    feed(router, T0 + 2, DIAMOND, queues)  # 2 drained: over 3 is 1.5x the optimum
+    router.tick(T0 + 2)
+    router.recompute_now(T0 + 2)
+    assert router.flows[(1, 4)].path == [1, 2, 4]
+    assert "cost drift" in router.reports[-1].line
+
+
+def test_a_queue_that_moves_is_priced_at_the_next_link_check_not_a_second_later():
+    queues = {1: 0, 2: 0, 3: 1, 4: 0}
+    router = diamond(queues)
+    router.recompute_now(T0)
+    feed(router, T0 + 0.2, DIAMOND, {**queues, 2: 20})
+    router.tick(T0 + 0.2)
+    job = router.start_recompute(T0 + 0.2)
+    assert job is not None and job.drift is not None
+    router.finish_recompute(job.run(), T0 + 0.2)
+    assert router.flows[(1, 4)].path == [1, 3, 4]
+
+
+@pytest.mark.parametrize("cost_model", ["paper", "own_transmission"])
+def test_gps_noise_alone_never_asks_for_a_drift_check(cost_model):
+    queues = {1: 0, 2: 0, 3: 1, 4: 0}
+    router = diamond(queues, cost_model)
+    router.recompute_now(T0)
+    rng = random.Random(0)
+    for k in range(1, 60):  # 6 s of fixes with 1 m of noise per axis
+        now = T0 + 0.1 * k
+        noisy = {s: (x + rng.gauss(0, 1), y + rng.gauss(0, 1), z + rng.gauss(0, 1))
+                 for s, (x, y, z) in DIAMOND.items()}
+        feed(router, now, noisy, queues)
+        router.tick(now)
+        router.recompute_now(now)
+    assert router.counters["drift_checks"] == 0 and router.route_version == 1
+    far = {s: (x + 40.0 * (s == 2), y, z) for s, (x, y, z) in DIAMOND.items()}
+    feed(router, T0 + 7, far, queues)  # 2 flies 40 m: that is a change to price
+    router.tick(T0 + 7)
+    router.recompute_now(T0 + 7)
+    assert router.counters["drift_checks"] == 1

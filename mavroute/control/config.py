@@ -24,7 +24,10 @@ DEFAULT_REPEATS = 2
 DEFAULT_REPEAT_INTERVAL_S = 0.15
 DEFAULT_DRIFT_CHECK_S = 1.0
 DEFAULT_DRIFT_RATIO = 0.2
-DEFAULT_DRIFT_MIN_EXCESS_S = 100e-6
+DEFAULT_DRIFT_MIN_EXCESS_S = 10e-6
+"""The drift band's floor: under the paper's cost model an idle route costs a few us, where 20 %
+is below the noise of the fixes; it was 100 us, which held a 400 us route 1.21x the optimum
+for good once the queue that made it detour had drained."""
 REPORT_MEMORY = 64
 """Recompute reports kept in :attr:`Router.reports`."""
 LEARNING_MODES = ("model", "online")
@@ -99,9 +102,12 @@ class RouterConfig:
         help="refuse unsigned attack notices and flow changes (the codec also refuses them)")
     drift_check_s: float = setting(DEFAULT_DRIFT_CHECK_S, unit="s", check=Number(0, 3600),
                                    no_flag=DRIFT_NO_FLAG,
-                                   help="how often (at most) the pushed paths are priced "
-                                        "against the optimum while queues and positions "
-                                        "change (0: never)")
+                                   help="0: never price the pushed paths against the "
+                                        "optimum; else they are priced when the measured "
+                                        "change since they last were could have moved one "
+                                        "past the drift band, looked at every link check; "
+                                        "the least time between two learned re-pushes with "
+                                        "--learning online, and twice the prepared round")
     drift_ratio: float = setting(DEFAULT_DRIFT_RATIO, check=Number(0, 100),
                                  no_flag=DRIFT_NO_FLAG,
                                  help="see drift_min_excess_s")

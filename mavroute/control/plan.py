@@ -12,7 +12,10 @@
   (:func:`~mavroute.topology.clear_attacked`);
 - online, a learned change (:mod:`~mavroute.control.online_trigger`): every flow;
 - a drift check, when asked for and nothing else is due: a job that prices every pushed path
-  against the optimum and re-learns every flow only if one drifted.
+  against the optimum and re-learns every flow only if one drifted. It is asked for when the
+  measured change since the last check or full recompute (:meth:`Planner.cost_moved`: the
+  queues, the displacements, the measured hop delays, links that came) could have moved a
+  hop's delay by more than :func:`drift_hysteresis` of the band, not on a clock.
 
 :class:`Planner` builds the :class:`~mavroute.control.recompute.RecomputeJob` (its inputs, the
 warm starts of the :class:`~mavroute.control.qstore.QStore`, the bound learner) and keeps what
@@ -29,9 +32,30 @@ from functools import partial
 import numpy as np
 
 from ..ids import MAX_UAV_SYSID, slot
-from ..topology import clear_attacked
+from ..topology import NetworkParams, clear_attacked, delay_matrix_s
 from .flows import Flow, FlowState
 from .recompute import DIJKSTRA, DriftCheck, RecomputeJob, dijkstra_learner, priced_delay_s
+
+
+def drift_hysteresis(ratio: float) -> float:
+    """The relative change of every hop's delay below which no pushed path can have drifted
+    past the band ``ratio``: a path that costs at most ``1 + t`` times what it did, against an
+    optimum at least ``1 - t`` times, is within ``(1 + t) / (1 - t) = 1 + ratio``.
+
+    >>> round(drift_hysteresis(0.2), 4)
+    0.0909
+    """
+    return ratio / (2.0 + ratio)
+
+
+def distance_sensitivity(params: NetworkParams) -> float:
+    """The largest relative change of a hop's delay per metre of distance, d ln T / dd, over
+    O_min..O_max (eq. (5); largest for an idle sender): a displacement of x metres changes a
+    hop's delay by at most a factor ``1 + x * this``."""
+    d = np.linspace(max(params.o_min_m, 1.0), params.o_max_m, 64)
+    links = np.ones((1, d.size), dtype=bool)
+    delay = delay_matrix_s(d[None, :], links, np.zeros(1), params)[0]
+    return float(np.max(np.abs(np.gradient(np.log(delay), d))))
 
 
 class Planner:
@@ -77,6 +101,10 @@ class Planner:
         to route at once)."""
         self.intact: tuple[tuple[int, int], np.ndarray] | None = None
         """(delay-inputs key, intact delay matrix) of the last job, reused while it holds."""
+        self._priced: tuple | None = None
+        """(positions, queue terms over every slot, measured version) the pushed paths were
+        last priced on (:meth:`cost_moved`); None: never, or a link came since."""
+        self._per_m = distance_sensitivity(nodes.params)
 
     def _bind_learner(self, learn: Callable | None):
         cfg = self._config
@@ -119,6 +147,8 @@ class Planner:
         if (links & ~routed).any() and any(
                 f.computed and f.path is None for f in self._flows.values()):
             return True  # an unreachable flow may have a path now
+        if (links & ~routed).any():
+            self._priced = None  # a link came: the drift check prices what it offers
         self._routed_on(now)
         return False
 
@@ -135,6 +165,54 @@ class Planner:
         self._routed_links = self._nodes.links(now)
         self._routed_attacked = frozenset(self._nodes.attacked)
         self._cut_since = set()
+
+    # --- the measured change ---------------------------------------------------------------
+
+    def _queue_terms(self, inputs) -> np.ndarray:
+        """The factor of each live UAV's queue term in eq. (5), over every slot (nan: not
+        live): eta, plus the packet itself with the own_transmission cost model."""
+        own = inputs.params.cost_model == "own_transmission"
+        terms = np.full(MAX_UAV_SYSID, np.nan)
+        terms[inputs.slots] = inputs.queue_packets + (1.0 if own else 0.0)
+        return terms
+
+    def _price_basis(self, inputs) -> None:
+        """The pushed paths are priced (a drift check or a full recompute) on ``inputs``."""
+        positions = np.full((MAX_UAV_SYSID, 3), np.nan)
+        positions[inputs.slots] = inputs.positions_m
+        self._priced = (positions, self._queue_terms(inputs), self._measured.version)
+
+    def cost_moved(self, now: float) -> bool:
+        """True when what prices the links moved enough since the pushed paths were last
+        priced that one may have drifted: some hop's delay may have changed by more than
+        :func:`drift_hysteresis` of the drift band (a queue term by that factor, or UAVs
+        moved far enough by :func:`distance_sensitivity`), a measured estimate moved (its
+        version), a UAV joined or left, or a link came; and only when twice that change of the
+        costliest pushed path exceeds the band's floor. GPS noise of a few metres moves a hop's
+        delay by about 1 % (own_transmission): it never asks for a check."""
+        if self._priced is None:
+            return True
+        positions, terms, measured = self._priced
+        if measured != self._measured.version:
+            return True
+        inputs = self._nodes.delay_inputs(now)
+        now_terms = self._queue_terms(inputs)
+        if not np.array_equal(np.isnan(terms), np.isnan(now_terms)):
+            return True  # the live set changed
+        live = inputs.slots
+        a, b = terms[live], now_terms[live]
+        low = np.minimum(a, b)
+        factor = np.where(low > 0, np.maximum(a, b) / np.where(low > 0, low, 1.0),
+                          np.where(a == b, 1.0, np.inf))
+        moved_m = np.linalg.norm(inputs.positions_m - positions[live], axis=1)
+        spread = 1.0 + self._per_m * (moved_m + (moved_m.max() if moved_m.size else 0.0))
+        change = float(np.max(factor * spread, initial=1.0)) - 1.0
+        cost_s = max((f.delay_s for f in self._flows.values()
+                      if f.computed and math.isfinite(f.delay_s)), default=0.0)
+        # a path and its optimum each moved by at most ``change``: past the band's floor only
+        # when 2 * change * cost exceeds it
+        return (change > drift_hysteresis(self._config.drift_ratio)
+                and 2.0 * change * cost_s > self._config.drift_min_excess_s)
 
     # --- due flows -------------------------------------------------------------------------
 
@@ -193,7 +271,10 @@ class Planner:
             schedule.drift_checked(now, self.cost_version)  # every flow sees the current costs
             if self._trigger is not None:
                 self._trigger.full_started(now)
-        return self.build_job(now, todo, recovered, reason, full)
+        job = self.build_job(now, todo, recovered, reason, full)
+        if full:
+            self._price_basis(job.inputs)
+        return job
 
     def _drift_check(self, now: float) -> RecomputeJob | None:
         """A job that prices every pushed path and re-learns every flow if one drifted."""
@@ -209,8 +290,10 @@ class Planner:
             excess[key] = gap if math.isfinite(gap) and gap > 0 else 0.0
         self._counters["drift_checks"] += 1
         drift = DriftCheck(priced, excess, cfg.drift_ratio, cfg.drift_min_excess_s)
-        return self.build_job(now, list(self._flows.values()), set(), "drift check", False,
-                              drift)
+        job = self.build_job(now, list(self._flows.values()), set(), "drift check", False,
+                             drift)
+        self._price_basis(job.inputs)
+        return job
 
     def build_job(self, now: float, todo: list[FlowState], recovered: set[Flow], reason: str,
                   full: bool, drift: DriftCheck | None = None, inputs=None) -> RecomputeJob:

@@ -208,7 +208,8 @@ class Router:
         schedule.fire_debounce(now)
         self.measured.expire(now)
         if not self.busy and schedule.drift_due(now, self.cost_version) and \
-                next(self.planner.pushed_paths(), None) is not None:
+                next(self.planner.pushed_paths(), None) is not None and \
+                self.planner.cost_moved(now):
             schedule.request(requests.DRIFT)
         if self.trigger is not None and self.trigger.tick(now):
             schedule.request(requests.LEARNED)

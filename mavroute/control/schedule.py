@@ -5,9 +5,10 @@
 - the debounce: a full recompute is due ``debounce_s`` after a link change was noticed;
 - the repeats of new updates, every ``repeat_interval_s``, and the refresh, every
   ``refresh_s``;
-- the drift check: at most once per ``drift_check_s``, and only when the node table changed
-  since the last check or full recompute, a job prices the pushed paths against the optimum
-  (:class:`~mavroute.control.recompute.DriftCheck`);
+- the drift check: at most once per link check, when the costs changed since the last check or
+  full recompute and the planner finds the change large enough
+  (:meth:`~mavroute.control.plan.Planner.cost_moved`), a job prices the pushed paths against
+  the optimum (:class:`~mavroute.control.recompute.DriftCheck`);
 - the job in flight (at most one) and whether a recompute may be due at once (an attack, a new
   flow, a passed debounce, a drift check): :attr:`Schedule.wake`.
 
@@ -51,10 +52,14 @@ class Schedule:
     wake: bool = False
     """A recompute may be due now; cleared when one is asked for while none is in flight."""
     drift_check_s: float = 0.0
-    """Least time between two drift checks (0: never)."""
+    """0: no drift checks; else the measured change is looked at once per ``link_check_s``
+    while the costs move (:meth:`drift_due`)."""
     last_drift_s: float = -math.inf
     drift_version: int = -1
-    """Node-table version at the last drift check or full recompute."""
+    """Cost version at the last drift check or full recompute."""
+    last_look_s: float = -math.inf
+    looked_version: int = -1
+    """Cost version at the last look at the measured change (:meth:`drift_due`)."""
     drift_requested: bool = False
     """A drift check is due: the next :meth:`Router.start_recompute` with nothing else to do
     starts one."""
@@ -110,11 +115,18 @@ class Schedule:
         """The due repeats were sent at ``now``; ``more``: some are left."""
         self.next_repeat_s = now + self.repeat_interval_s if more else None
 
+    def _may_look(self, version: int) -> bool:
+        return (self.drift_check_s > 0 and not self.drift_requested and self.links_due_s is None
+                and version != self.drift_version and version != self.looked_version)
+
     def drift_due(self, now: float, version: int) -> bool:
-        """True when a drift check should be asked for now."""
-        return (self.drift_check_s > 0 and not self.drift_requested
-                and self.links_due_s is None and version != self.drift_version
-                and now - self.last_drift_s >= self.drift_check_s)
+        """True when the measured change since the last drift check should be looked at now
+        (and record that it is): the costs (``version``) moved since the last look, which
+        was at least ``link_check_s`` ago."""
+        if not self._may_look(version) or now - self.last_look_s < self.link_check_s:
+            return False
+        self.last_look_s, self.looked_version = now, version
+        return True
 
     def drift_checked(self, now: float, version: int) -> None:
         """The pushed paths were priced (or all recomputed) on node-table ``version``."""
@@ -180,10 +192,8 @@ class Schedule:
         :attr:`wake`.
         """
         at = expiry_s
-        if cost_version is not None and self.in_flight is None and self.drift_check_s > 0 \
-                and not self.drift_requested and self.links_due_s is None \
-                and cost_version != self.drift_version:
-            at = min(at, self.last_drift_s + self.drift_check_s)
+        if cost_version is not None and self.in_flight is None and self._may_look(cost_version):
+            at = min(at, self.last_look_s + self.link_check_s)
         for t in (self.next_refresh_s, self.next_repeat_s):
             if t is not None and t < at:
                 at = t

@@ -410,8 +410,9 @@ def detail(nodes: int, flows, results: list[tuple[Condition, dict, dict]]) -> st
         "notice and installed only within the drift band). 'At the optimum': every recovered "
         "flow of that line within 0.005 % of Dijkstra's optimum on the delay matrix the "
         "service priced at the notice (its fixes, with their noise, and its queues); 'within "
-        "the drift band': at most max(100 us, 20 %) over it, the band within which the "
-        "service never moves a pushed route.",
+        f"the drift band': at most max({DEFAULT_DRIFT_MIN_EXCESS_S * 1e6:g} us, "
+        f"{DEFAULT_DRIFT_RATIO:.0%}) over it, the band within which the service never moves a "
+        f"pushed route.",
     ]
     for condition, m, base in results:
         prepared, optimal, in_band, done = hit_rate(m)

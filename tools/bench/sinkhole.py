@@ -20,7 +20,7 @@ and honest reports), over :data:`SEEDS` seeds:
   run; the 95 % Student-t interval, and "no difference" when it covers 0;
 - the time until the lie stops steering: from :data:`STOP_S`, the first sample after which no
   flow's path costs more on the true delays than the liar-free run's by more than the
-  service's drift band, max(100 us, 20 % of the optimum), to the end (:data:`END_S`). A route
+  service's drift band, max(10 us, 20 % of the optimum), to the end (:data:`END_S`). A route
   the lie chose that is within the band is kept, as the service keeps any such route (it is
   its hysteresis); the detail also gives the time until the flows' true delay is within 1 %
   of the liar-free run's ("back", :data:`END_S` - :data:`STOP_S` when never).
