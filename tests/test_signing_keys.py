@@ -498,3 +498,32 @@ def test_a_uavs_own_flow_does_not_overtake_its_telemetry(tmp_path):
         until(lambda: swarm.chain(2, 5) is not None, "flow 2 -> 5 routed")
         time.sleep(0.3)
         assert api_state(service.http)["drops"].get("replayed", 0) == 0
+
+
+# --- the codec's rules, without sockets -----------------------------------------------------
+
+def test_the_codec_checks_each_keyed_sysid_with_its_own_key_only():
+    keys = {3: UAV_KEYS[3], 5: UAV_KEYS[5]}
+    service = Codec(245, 191, signing_key=GROUND_KEY, signing_keys=keys)
+    queue = lambda codec: codec.encode(QueueReport(codec.sysid, 1, 2, 512))  # noqa: E731
+    assert service.receive(queue(Codec(3, 1, signing_key=UAV_KEYS[3])), "a")
+    assert service.receive(queue(Codec(5, 1, signing_key=UAV_KEYS[3])), "a") == []
+    assert service.receive(queue(Codec(5, 1, signing_key=GROUND_KEY)), "a") == []
+    assert service.receive(queue(Codec(5, 1)), "a") == []  # unsigned, though accepted from others
+    assert service.receive(queue(Codec(6, 1)), "a")  # no key of its own: the usual rule
+    assert service.receive(queue(Codec(6, 1, signing_key=GROUND_KEY)), "a")
+    assert service.drops == {"bad_signature": 2, "unsigned": 1}
+    (refused,) = service.receive(Codec(3, 1, signing_key=UAV_KEYS[3]).encode(
+        AttackNotice(3, 1, 0, 1, 5, 1)), "a")
+    assert refused.reason == "uav_key"
+    own, other = (service.receive(Codec(3, 1, signing_key=UAV_KEYS[3]).encode(
+        FlowRequest(3, 1, source, 9, ACTION_ADD)), "a")[0] for source in (3, 4))
+    assert isinstance(own, FlowRequest) and own.signed and other.reason == "uav_key"
+    # what it sends 3 is signed with 3's key, what it sends 250 with the ground key
+    to_3 = service.encode(AttackAck(3, 1, 5, ACCEPTED))
+    assert Codec(3, 1, signing_key=UAV_KEYS[3]).receive(to_3, "s")
+    assert Codec(3, 1, signing_key=GROUND_KEY).receive(to_3, "s") == []
+    to_gcs = service.encode(AttackAck(GCS, 1, 5, ACCEPTED))
+    assert Codec(GCS, 1, signing_key=GROUND_KEY).receive(to_gcs, "s")
+    with pytest.raises(ValueError, match="needs signing_key"):
+        Codec(245, 191, signing_keys=keys)
