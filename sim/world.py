@@ -303,9 +303,9 @@ class FieldConfig:
     control: ControlConfig = ControlConfig()
     """Latency and loss of every control message (:mod:`sim.control`); free by default."""
     route_wait_s: float = 0.0
-    """How long a UAV keeps a packet it has no usable next hop for (no route, a next hop that
-    is not its radio neighbour now, a link that went down) before dropping it; the same rule
-    for every mode. 0 drops at once."""
+    """How long a UAV keeps a packet it was forwarded and has no usable next hop for (no route,
+    a next hop that is not its radio neighbour now, a link that went down) before dropping it;
+    the same rule for every mode. 0 drops at once. A source drops its own packets at once."""
     route_retry_s: float = 0.05
     """While it keeps such a packet, how often the UAV asks its mode again."""
 
@@ -599,11 +599,14 @@ class FieldWorld:
             self._start(node, now_s)
 
     def _no_hop(self, packet: Packet, node: int, now_s: float, reason: str) -> None:
-        """``node`` has no usable next hop for ``packet``: keep it aside for up to
-        ``route_wait_s``, asking the mode again every ``route_retry_s`` (the first retry past
-        the wait drops it), or drop it for ``reason`` at once when the wait is 0."""
+        """``node`` has no usable next hop for ``packet``: if it was forwarded here, keep it
+        aside for up to ``route_wait_s``, asking the mode again every ``route_retry_s`` (the
+        first retry past the wait drops it); drop it for ``reason`` at once at its source or
+        when the wait is 0. (Holding a source's own packets behind a route that has not come
+        releases them in bursts into a loaded swarm: at 400 packets/s it tripled the service's
+        mean delay.)"""
         cfg = self.config
-        if cfg.route_wait_s <= 0:
+        if cfg.route_wait_s <= 0 or node == packet.source:
             self._drop(reason, packet, node)
             return
         if packet.held_until_s is None:

@@ -112,11 +112,12 @@ def test_a_next_hop_out_of_range_gets_no_packet_while_the_other_one_is_there():
     world.run_until(1.0)
     assert {h.next_hop for h in world.hops if h.uav == 0} == {2}
     assert world.counters["delivered"] == 10 and world.counters["held"] == 0
-    # with only the out-of-range hop, the packet waits for it (held), as on a single path
+    # with only the out-of-range hop, the packet goes nowhere, as on a single path (at its
+    # source it is dropped at once)
     pushed(mode, 0, 3, (1,), (), version=2)
     world.send(0, 3, at_s=1.0)
     world.run_until(1.1)
-    assert world.counters["held"] == 1
+    assert world.counters["dropped_not_a_neighbour"] == 1
 
 
 def test_paths_is_checked():

@@ -300,24 +300,32 @@ def test_a_packet_held_past_the_wait_is_dropped_and_counted_stranded(wait_s):
 
 
 def test_a_next_hop_out_of_range_is_held_until_it_is_a_neighbour_again():
-    # The mode points 0 at 2, linked only after t = 0.35 (the link is added by hand).
+    # 0 sends to 1, which the mode points at 3, linked only after t = 1.35 (added by hand).
     class Direct(RoutingMode):
         def next_hop(self, uav, destination, now_s):
-            return destination
+            return 1 if uav == 0 else destination
 
-    links = FixedLinks(3, [(0, 1), (1, 2)])
+    links = FixedLinks(4, [(0, 1), (1, 2), (2, 3)])
     world = FieldWorld(links, Direct(), FieldConfig(route_wait_s=1.0, route_retry_s=0.1))
-    world.send(0, 2, at_s=0.0)
+    world.send(0, 3, at_s=0.0)
 
     def link(now_s):
-        links.adjacency[0, 2] = links.adjacency[2, 0] = True
+        links.adjacency[1, 3] = links.adjacency[3, 1] = True
         links._refresh()
 
-    world.call_at(0.35, link)
+    world.call_at(1.35, link)
     world.run_until(5.0)
     (d,) = world.deliveries
-    assert d.path == (0, 2) and d.delivered_s == pytest.approx(1.4)
+    assert d.path == (0, 1, 3) and d.delivered_s == pytest.approx(2.4)
     assert world.counters["dropped_not_a_neighbour"] == 0
+
+
+def test_a_source_drops_its_own_packet_at_once():
+    world = FieldWorld(line(3), LateRoute(5.0), FieldConfig(route_wait_s=1.0))
+    world.send(1, 2, at_s=0.0)                      # 1 has no route before t = 5
+    world.run_until(0.01)
+    assert world.counters["dropped_no_route"] == 1 and world.counters["held"] == 0
+    assert world.counters["stranded"] == 0
 
 
 def test_a_destroyed_uav_drops_what_it_holds():

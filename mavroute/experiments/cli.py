@@ -90,11 +90,14 @@ def add_experiment(sub) -> None:
     v.add_argument("--conditions", default=None, metavar="C,C,...",
                    help="field: run only these conditions, by their labels in field.md "
                         "(base, speed 0 m/s, load light, loss off, attack static, ...)")
+    v.add_argument("--route-wait", type=non_negative_float, default=None, metavar="S",
+                   help="field: how long every UAV keeps a packet it was forwarded and has no "
+                        "usable next hop for, in seconds (default 1; 0 drops at once)")
     p.set_defaults(run=run_experiment)
 
 
 VARIANT_FLAGS = ("attack", "density", "queues", "budget", "epsilon", "gamma", "traces",
-                 "t_max_us", "nodes", "flows", "full", "modes", "conditions")
+                 "t_max_us", "nodes", "flows", "full", "modes", "conditions", "route_wait")
 """The variant flags, as :attr:`RunConfig.variant` keys; a flag left out, or given its
 default reading ("paper", or "accumulating" traces), is not recorded."""
 DEFAULT_READINGS = ("paper", "accumulating")

@@ -44,7 +44,8 @@ hops are priced with the packet's own transmission (``own_transmission``,
 state and Q-routing sense neighbours by hellos every :data:`HELLO_INTERVAL_S` with RFC 5148
 jitter and lose them after 3 silent intervals. An attack notice is sent over the channel and
 re-sent on the schedule of :mod:`mavroute.client` until its ACK comes back. Every UAV of
-every mode keeps a packet it has no usable next hop for up to :data:`ROUTE_WAIT_S` before
+every mode keeps a packet it was forwarded and has no usable next hop for up to
+:data:`ROUTE_WAIT_S` before
 dropping it (:attr:`sim.world.FieldConfig.route_wait_s`).
 
 Conditions: one factor at a time around :data:`BASE` (speed, offered load, loss, attack);
@@ -125,7 +126,8 @@ CONTROL_LOSS = 0.05
 """Each control transmission (one air hop, or the ground link) arrives 20-40 ms late or is
 lost with this probability (:class:`sim.control.ControlConfig`)."""
 ROUTE_WAIT_S = 1.0
-"""How long every UAV, in every mode, keeps a packet it has no usable next hop for before
+"""How long every UAV, in every mode, keeps a packet it was forwarded and has no usable next
+hop for before
 dropping it (:attr:`sim.world.FieldConfig.route_wait_s`), asking its mode again every
 :data:`ROUTE_RETRY_S`."""
 ROUTE_RETRY_S = 0.05
@@ -534,9 +536,10 @@ def data_plane_recovery(deliveries, created_s: np.ndarray, flow_of: np.ndarray,
 
 
 def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N_UAVS,
-            flows_count: int = FLOWS) -> dict:
+            flows_count: int = FLOWS, route_wait_s: float | None = None) -> dict:
     """One run of ``mode_name`` under ``condition`` (a :class:`Condition` as a dict) and
-    ``timing`` (a :class:`Timing` as a dict); the row of the raw CSV."""
+    ``timing`` (a :class:`Timing` as a dict); the row of the raw CSV. ``route_wait_s``:
+    ``--route-wait`` (default :data:`ROUTE_WAIT_S`)."""
     from sim.control import ControlConfig
     from sim.mobility import RandomWaypoint
     from sim.world import FieldConfig, FieldWorld
@@ -548,8 +551,9 @@ def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N
     links = scaled_links(mobility, cond.loss == "on")
     mode = make_mode(mode_name, flows, params)
     control = ControlConfig(CONTROL_LATENCY_S, CONTROL_JITTER_S, CONTROL_LOSS)
+    wait_s = ROUTE_WAIT_S if route_wait_s is None else float(route_wait_s)
     world = FieldWorld(links, mode, FieldConfig(packet_bytes=params.packet_bytes,
-                                                control=control, route_wait_s=ROUTE_WAIT_S,
+                                                control=control, route_wait_s=wait_s,
                                                 route_retry_s=ROUTE_RETRY_S, **TELEMETRY),
                        seed=seed)
     created_s, flow_of = arrivals(flows, LOADS_PPS[cond.load], tm.duration_s, seed)
@@ -598,7 +602,7 @@ def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N
            "over_optimum": mean(delay / optimum - 1, good),
            "mean_hops": mean(hops, got),
            "stranded": int(world.counters["stranded"]),
-           "held": int(world.counters["held"]), "held_routed": int(world.counters["held_routed"]),
+           "route_wait_s": wait_s, "held": int(world.counters["held"]), "held_routed": int(world.counters["held_routed"]),
            "control_per_s": mode.control_messages / end_s,
            "control_bytes_per_s": mode.control_bytes / end_s,
            "recovery_s": math.nan, "unrecovered_flows": 0,
@@ -634,7 +638,7 @@ COLUMNS = ["mode", "seed", "speed_mps", "load", "loss", "attack", "created", "de
            "control_per_s", "control_bytes_per_s", "attack_s", "recovery_data_s", "lost_in_recovery", "cut_flows",
            "recovery_s", "unrecovered_flows", "victims", "dropped_lost", "dropped_link_down",
            "dropped_no_route", "dropped_not_a_neighbour", "dropped_ttl", "dropped_destroyed",
-           "held", "held_routed", "episodes", "interactions", "plan_cpu_s"]
+           "route_wait_s", "held", "held_routed", "episodes", "interactions", "plan_cpu_s"]
 HEADLINE = [("delivery_ratio", "delivery ratio", 3, 1.0, False),
             ("goodput_per_s", "goodput (packets/s)", 1, 1.0, False),
             ("mean_delay_s", "mean end-to-end delay (ms)", 1, 1e3, True),
@@ -864,7 +868,9 @@ def run(config: RunConfig) -> list[Path]:
         print(f"{NAME}: {', '.join(missing)} left out: this tree's service cannot run "
               f"{'it' if len(missing) == 1 else 'them'} (sim.service_mode, serve --learning)",
               file=sys.stderr)
-    tasks = [(m, seed, asdict(c), asdict(timing), n, flows)
+    wait = config.variant.get("route_wait")
+    extra = () if wait is None else (float(wait),)
+    tasks = [(m, seed, asdict(c), asdict(timing), n, flows, *extra)
              for c in grid for m in modes for seed in range(config.seeds)]
     rows = config.map(run_one, tasks, desc=NAME)
     summary = summarise_t(rows)
