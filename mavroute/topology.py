@@ -111,14 +111,19 @@ def hysteretic_links(distance_m: np.ndarray, held: np.ndarray, known: np.ndarray
 
 def linked(distance_m: float, params: NetworkParams) -> bool:
     """The link rule of Sec. II-A for one pair of distinct UAVs ``distance_m`` apart: the
-    scalar form of :func:`geometric_links`, for a check that must not build a matrix.
+    scalar form of :func:`geometric_links`, for a check that must not build a matrix. With
+    ``params.link_hysteresis_m`` h, a pair may be linked from O_min - h to O_max + h (a held
+    link of :func:`hysteretic_links`).
 
     Examples
     --------
     >>> [linked(d, NetworkParams()) for d in (29.9, 30.0, 500.0, 500.1)]
     [False, True, True, False]
+    >>> linked(503.0, NetworkParams(link_hysteresis_m=5.0))
+    True
     """
-    return bool(_within(distance_m, params.o_min_m, params.o_max_m))
+    h = params.link_hysteresis_m
+    return bool(_within(distance_m, params.o_min_m - h, params.o_max_m + h))
 
 
 def clear_attacked(matrix: np.ndarray, indices, value=False) -> np.ndarray:

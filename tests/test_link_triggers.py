@@ -210,3 +210,22 @@ def test_gps_noise_alone_never_asks_for_a_drift_check(cost_model):
     router.tick(T0 + 7)
     router.recompute_now(T0 + 7)
     assert router.counters["drift_checks"] == 1
+
+
+def test_the_live_view_and_the_hop_report_check_see_the_held_links():
+    from mavroute.control.view import live_links
+    from mavroute.topology import linked
+
+    class Engine:
+        pass
+
+    nodes = nodes_table(5.0)
+    for k, x in enumerate((498.0, 503.0)):
+        now = T0 + 0.1 * k
+        nodes.observe_position(position(1, (0, 0, 100)), addr(1), now)
+        nodes.observe_position(position(2, (x, 0, 100)), addr(2), now)
+        nodes.links(now)
+    engine = Engine()
+    engine.nodes = nodes
+    assert live_links(engine, now) == [[1, 2]]  # held at 503 m, as the router holds it
+    assert linked(503.0, nodes.params)  # a hop report over it is not refused as no neighbour

@@ -610,7 +610,7 @@ class NodeTable:
         if cached is not None:
             return cached
         slots, positions = self._live_positions()
-        geometry = LinkGeometry.of(slots, positions, self.params, self._last_geometry())
+        geometry = LinkGeometry.of(slots, positions, self.params, self.last_geometry())
         self._geometry = (self._geometry_version, geometry)
         return geometry
 
@@ -630,7 +630,7 @@ class NodeTable:
         slots = np.fromiter(sorted(slot(s) for s in routed), dtype=np.intp, count=len(routed))
         return slots, self._enu_m[slots]
 
-    def _last_geometry(self) -> LinkGeometry | None:
+    def last_geometry(self) -> LinkGeometry | None:
         """The last geometry computed, current or not: the history of the links' hysteresis."""
         return None if self._geometry is None else self._geometry[1]
 
@@ -668,7 +668,7 @@ class NodeTable:
         return DelayInputs(slots, positions, queue, self.params,
                            tuple(sorted(slot(a) for a in self.attacked)),
                            (self._geometry_version, self._queue_version), geometry,
-                           None if geometry is not None else self._last_geometry())
+                           None if geometry is not None else self.last_geometry())
 
     def topology(self, now: float) -> Topology:
         """The swarm at ``now`` as a :class:`Topology` over :data:`SLOT_IDS` (for views).

@@ -22,9 +22,11 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from ..ids import slot
 from ..link.events import NOTICE_RESULTS
 from ..text import plural
 from ..topology import distance_matrix_m, geometric_links
+from .nodes import LinkGeometry
 
 RECOMPUTE_BUCKETS_S: tuple[float, ...] = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25,
                                           0.5, 1.0, 2.5, 5.0, 10.0)
@@ -111,8 +113,12 @@ def live_links(engine, now: float) -> list[list[int]]:
     if len(live) < 2:
         return []
     positions = np.array([nodes.node(s).position_m for s in live], dtype=float)
-    links = geometric_links(distance_matrix_m(positions), nodes.params.o_min_m,
-                            nodes.params.o_max_m)
+    params, last = nodes.params, nodes.last_geometry()
+    if last is None or params.link_hysteresis_m <= 0:
+        links = geometric_links(distance_matrix_m(positions), params.o_min_m, params.o_max_m)
+    else:  # the links held by the hysteresis, as the router's next link check sees them
+        slots = np.array([slot(s) for s in live], dtype=np.intp)
+        links = LinkGeometry.of(slots, positions, params, last).links
     a, b = np.nonzero(np.triu(links, k=1))
     return [[live[i], live[j]] for i, j in zip(a.tolist(), b.tolist())]
 
