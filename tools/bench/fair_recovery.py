@@ -154,6 +154,18 @@ class FairTrial:
 
 _JOB = re.compile(r"route v(\d+) attack on (\d+(?:,\d+)*)[^:]*: [\d.]+ ms( \(prepared)?(.*)$")
 _LINKS_CHANGED = re.compile(r"route v(\d+) [^|:]*links changed")
+_ROUTE = re.compile(r"route v(\d+) ([^|:]*?):")
+RECOMPUTE_KINDS = ("links changed", "cost drift", "attack")
+
+
+def recomputes(log: str) -> dict[str, int]:
+    """Route versions a service log installed, in all and by kind of reason (a version logged
+    twice, at its install and with its gap, counts once; a reason may name two kinds)."""
+    reasons = dict(_ROUTE.findall(log))
+    out = {"all": len(reasons)}
+    for kind in RECOMPUTE_KINDS:
+        out[kind] = sum(kind in r for r in reasons.values())
+    return out
 _PRICED = re.compile(r"([\d.]+)us \(opt ([\d.]+)us, gap")
 
 
@@ -304,6 +316,7 @@ async def fair_session(nodes: int, flows, condition: Condition, trials: int, see
         log = serve.log()
         return {"trials": results, "queue_changes": queue_changes, "late_ticks": late_ticks,
                 "attacks_s": attacks_s, "links_changed": len(set(_LINKS_CHANGED.findall(log))),
+                "recomputes": recomputes(log),
                 "exit": serve.exit_code, "final": serve.statuses()[-1]}
     finally:
         if restorer is not None:
@@ -348,12 +361,17 @@ def difference_text(pairs: int, mean: float, low: float, high: float) -> str:
 
 
 def link_change_rate(m: dict, base: dict) -> str:
-    """How often the service recomputed for a link change, as a sentence ('' if unknown)."""
-    if "links_changed" not in m:
+    """How often the service recomputed, in all and for a link change, a cost drift and an
+    attack, as a sentence ('' if unknown)."""
+    if "recomputes" not in m:
         return ""
-    return (f"Recomputes for a link change (the service's log): "
-            f"{fmt(m['links_changed'] / m['attacks_s'])}/s over the attacks "
-            f"({fmt(base['links_changed'] / base['attacks_s'])}/s with `--prepare 0`). ")
+
+    def rates(run):
+        r, s = run["recomputes"], run["attacks_s"]
+        return (f"{fmt(r['all'] / s)}/s (" + ", ".join(
+            f"{kind} {fmt(r[kind] / s)}" for kind in RECOMPUTE_KINDS) + ")")
+    return (f"Route versions installed (the service's log) over the attacks: {rates(m)}; with "
+            f"`--prepare 0` {rates(base)}. ")
 
 
 def _sentence(text: str) -> str:
