@@ -253,3 +253,20 @@ def test_control_bytes_are_billed_per_message_by_every_mode():
         row = field.run_one(mode, 1, cond, timing, 10, 3)
         per_message = row["control_bytes_per_s"] / row["control_per_s"]
         assert 14 < per_message < 60, (mode, per_message)
+
+
+def test_multipath_and_single_path_are_paired_in_their_own_table():
+    heavy = replace(field.BASE, load="heavy")
+    rows = []
+    for seed in range(4):
+        for mode, delivery in (("service_model", 0.95 + 0.01 * seed),
+                               ("service_model_paths1", 0.93 + 0.01 * seed)):
+            row = {"mode": mode, "seed": seed, **asdict(heavy)}
+            row.update({v: 1.0 for v in field.VALUES}, delivery_ratio=delivery)
+            rows.append(row)
+    table = field.markdown(field.summarise_t(rows), [heavy],
+                           ["service_model", "service_model_paths1"], rows)
+    line = next(x for x in table.splitlines() if x.startswith("| load heavy")
+                and "+0.020" in x)
+    assert "+0.020 [+0.020, +0.020] better" in line
+    assert "paired difference svc-m - svc-m1" in table

@@ -769,7 +769,36 @@ def markdown(summary: list[dict], grid: Sequence[Condition], modes: Sequence[str
                     lambda c, m, value=value, digits=digits: _paired_cell(
                         paired(rows, value, m, reference, c), digits, 1.0, True,
                         show_n=value == "recovery_data_s")))
+    pair = ("service_model", "service_model_paths1")
+    if rows and all(m in modes for m in pair) and len(seeds) >= 2:
+        parts.append(multipath_table(rows, grid, *pair))
     return "\n\n".join(parts) + "\n"
+
+
+PAIR_MEASURES = [("delivery_ratio", "delivery", 3, 1.0, False),
+                 ("goodput_per_s", "goodput/s", 1, 1.0, False),
+                 ("mean_delay_s", "mean delay (ms)", 1, 1e3, True),
+                 ("p95_delay_s", "p95 delay (ms)", 1, 1e3, True),
+                 ("over_zero_load", "over zero-load", 2, 1.0, True),
+                 ("stranded", "stranded", 0, 1.0, True),
+                 ("control_per_s", "control msgs/s", 0, 1.0, True),
+                 ("control_bytes_per_s", "control kB/s", 1, 1e-3, True)]
+"""The measures of :func:`multipath_table`: (column, head, digits, scale, lower is better)."""
+
+
+def multipath_table(rows: Sequence[dict], grid: Sequence[Condition], mode: str,
+                    single: str) -> str:
+    """``mode`` - ``single`` paired by seed, a row per condition, a column per measure of
+    :data:`PAIR_MEASURES` (multipath against ``--paths 1`` in the same run)."""
+    lines = [f"**paired difference {SHORT[mode]} - {SHORT[single]} ({mode} - {single}), mean "
+             "[95 % t interval] over seeds**", "",
+             "| condition | " + " | ".join(h for _, h, *_ in PAIR_MEASURES) + " |",
+             "| --- |" + " --- |" * len(PAIR_MEASURES)]
+    for cond in grid:
+        cells = [_paired_cell(paired(rows, v, mode, single, cond), d, s, lower)
+                 for v, _, d, s, lower in PAIR_MEASURES]
+        lines.append(f"| {cond.short(BASE)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def style(mode: str) -> dict:
