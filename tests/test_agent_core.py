@@ -176,3 +176,23 @@ def test_address_plan_round_trip_and_bad_plans():
             AddressPlan.parse(bad)
     with pytest.raises(ValueError, match="not a UAV sysid"):
         plan.address(255)
+
+
+def test_a_dump_the_kernel_interrupted_is_asked_again_then_refused_clearly():
+    pytest.importorskip("pyroute2")
+    from pyroute2.netlink.exceptions import NetlinkDumpInterrupted
+
+    from mavroute.agent.kernel import DUMP_TRIES, KernelError, dump
+
+    calls = []
+
+    def flaky(kind, fails):
+        calls.append(kind)
+        if len(calls) <= fails:
+            raise NetlinkDumpInterrupted(-1, "dump interrupted")
+        return iter([1, 2])
+
+    assert dump(flaky, "dump", fails=2) == [1, 2] and len(calls) == 3
+    calls.clear()
+    with pytest.raises(KernelError, match="interrupted"):
+        dump(flaky, "dump", fails=DUMP_TRIES)

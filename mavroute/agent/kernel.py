@@ -36,6 +36,24 @@ class KernelError(RuntimeError):
     """A netlink request the kernel refused; the message says which and why."""
 
 
+DUMP_TRIES = 5
+
+
+def dump(call, *args, **kwargs) -> list:
+    """``call(*args, **kwargs)`` (a netlink dump) as a list, asked again when the kernel says
+    that what it dumped changed meanwhile (NLM_F_DUMP_INTR), up to :data:`DUMP_TRIES` times:
+    routes and links change all the time in a swarm. KernelError after the last."""
+    from pyroute2.netlink.exceptions import NetlinkDumpInterrupted
+
+    for _ in range(DUMP_TRIES):
+        try:
+            return list(call(*args, **kwargs))
+        except NetlinkDumpInterrupted:
+            continue
+    raise KernelError(f"netlink dump {getattr(call, '__name__', call)}: interrupted "
+                      f"{DUMP_TRIES} times in a row (the kernel's tables kept changing)")
+
+
 class KernelRoutes:
     """One agent's routes in one network namespace (the one the process runs in).
 
@@ -83,7 +101,7 @@ class KernelRoutes:
             self._request("del", route="route", dst=f"{route.get('dst')}/{route['dst_len']}",
                           table=self.table, proto=self.proto)
             removed += 1
-        for rule in self._ipr.rule("dump"):
+        for rule in dump(self._ipr.rule, "dump"):
             if rule.get("table") == self.table and rule.get("protocol") == self.proto:
                 self._request("del", route="rule", table=self.table,
                               priority=rule.get("priority"), protocol=self.proto)
@@ -91,7 +109,7 @@ class KernelRoutes:
 
     def ensure_rule(self) -> None:
         """Add our ip rule unless it is there."""
-        for rule in self._ipr.rule("dump"):
+        for rule in dump(self._ipr.rule, "dump"):
             if rule.get("table") == self.table and rule.get("priority") == self.priority:
                 return
         self._request("add", route="rule", table=self.table, priority=self.priority,
@@ -156,7 +174,7 @@ class KernelRoutes:
         return out
 
     def _own_route_messages(self):
-        return [r for r in self._ipr.route("dump", family=2, table=self.table)
+        return [r for r in dump(self._ipr.route, "dump", family=2, table=self.table)
                 if r.get("table") == self.table and r["proto"] == self.proto]
 
     # --- what reaches a neighbour --------------------------------------------------------
@@ -171,7 +189,7 @@ class KernelRoutes:
         if self._oif_forced is not None:
             return {hop: self._oif_forced for hop in next_hops}
         connected = []
-        for route in self._ipr.route("dump", family=2, table=MAIN_TABLE):
+        for route in dump(self._ipr.route, "dump", family=2, table=MAIN_TABLE):
             if route["scope"] != SCOPE_LINK or route.get("gateway") or route.get("oif") is None:
                 continue
             connected.append((ipaddress.IPv4Network(
@@ -194,7 +212,7 @@ class KernelRoutes:
         """Packets waiting in the root qdiscs of the interfaces that reach ``next_hops``."""
         total = 0
         for oif in set(self.reachable(next_hops).values()):
-            for qdisc in self._ipr.get_qdiscs(index=oif):
+            for qdisc in dump(self._ipr.get_qdiscs, index=oif):
                 if qdisc["parent"] != 0xFFFFFFFF:
                     continue
                 stats = qdisc.get("TCA_STATS2")

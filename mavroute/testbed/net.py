@@ -17,6 +17,7 @@ import subprocess
 import time
 from contextlib import contextmanager
 
+from ..agent.kernel import dump
 from .plan import CONTROL_PREFIXLEN, SERVICE_ADDRESS, TestbedPlan, control_address, data_address
 
 PR_SET_PDEATHSIG = 1
@@ -123,7 +124,7 @@ def remove_temp_links(whose) -> list[str]:
 
     removed = []
     with IPRoute() as root:
-        for link in root.get_links():
+        for link in dump(root.get_links):
             name = link.get_attr("IFLA_IFNAME") or ""
             found = TEMP_LINK.match(name)
             if found and whose(found.group(1)):
@@ -410,7 +411,7 @@ class LinkControl:
             ipr = self._ipr[s]
             [link] = ipr.link("get", index=index)
             rate = None
-            for qdisc in ipr.get_qdiscs(index=index):
+            for qdisc in dump(ipr.get_qdiscs, index=index):
                 if qdisc.get_attr("TCA_KIND") == "tbf":
                     rate = qdisc.get_attr("TCA_OPTIONS").get_attr("TCA_TBF_PARMS")["rate"] * 8
             out[(s, peer)] = (bool(link["flags"] & 1), rate)
@@ -423,7 +424,7 @@ def counters(plan: TestbedPlan) -> dict[str, int]:
     total = {"bytes": 0, "packets": 0}
     for s in plan.ids:
         with netns_ipr(plan.ns(s)) as ipr:
-            for link in ipr.get_links():
+            for link in dump(ipr.get_links):
                 ifname = link.get("ifname")
                 if ifname == "lo":
                     continue
@@ -483,7 +484,7 @@ def routes_of(plan: TestbedPlan, sysid: int, proto: int) -> dict[int, int]:
 
     out: dict = {}
     with netns_ipr(plan.ns(sysid)) as ipr:
-        for route in ipr.get_routes(family=2):
+        for route in dump(ipr.get_routes, family=2):
             if route["proto"] != proto or route["dst_len"] != 32:
                 continue
             dest = addresses.sysid_of(route.get_attr("RTA_DST") or "")
