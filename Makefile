@@ -22,9 +22,12 @@ demo: $(RUNTIME)
 	$(BIN)/mavroute demo
 
 # The default run leaves out the tests marked slow (whole-system runs of tens of seconds);
-# `make test-slow` runs only those, `make test-all` both. CI runs both.
+# `make test-slow` runs only those, `make test-all` both. CI runs both. `make test` runs on
+# TEST_JOBS pytest-xdist workers (most of its time is tests waiting on sockets and real
+# `mavroute serve` subprocesses); TEST_JOBS=0 runs it in this process, one test at a time.
+TEST_JOBS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" -n $(TEST_JOBS) --dist worksteal
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow

@@ -204,6 +204,16 @@ class Harness:
         await until(lambda: self.chain(source, destination) == expected,
                     what=what or f"chain {source}->{destination} == {expected}")
 
+    async def settle(self):
+        """Wait until no recompute runs, is due or waits for a link check: a route the UAVs
+        were pushed can come from a first recompute while a fix that arrived during it
+        brings a second one (a loaded machine makes that likely)."""
+        schedule, nodes = self.service.router.schedule, self.service.router.nodes
+        await until(lambda: not schedule.busy and not schedule.wake
+                    and schedule.links_due_s is None
+                    and schedule.checked_version == nodes.version,
+                    what="no recompute running, due or to be checked for")
+
 
 # --- a real `mavroute serve` -------------------------------------------------------------
 

@@ -33,7 +33,10 @@ def until(predicate, what, timeout_s=WAIT_S):
 
 
 def start_serve(*args):
-    return start_serve_http("--flow", "1:5", "--node-timeout", "30", "--status", "0", *args)
+    """Serve with a probation of two of the swarm's fixes (its own 2 s is tested in
+    test_trust_reports.py)."""
+    return start_serve_http("--flow", "1:5", "--node-timeout", "30", "--status", "0",
+                            "--probation", "0.2", *args)
 
 
 @pytest.mark.parametrize("learning", ["model", "online"])

@@ -96,7 +96,9 @@ def test_mavsdk_vehicle_reports_its_fix_and_receives_its_next_hop():
                 await h.fly([s for s in LAYOUT if s != 1])
                 mine = lambda: [json.loads(m.fields_json) for m in hops
                                 if json.loads(m.fields_json)["target_system"] == 1]
-                await until(lambda: mine(), what="ROUTE_NEXT_HOP for the MAVSDK vehicle")
+                # the first may say "no route" (pushed before the others flew in)
+                await until(lambda: mine() and mine()[-1]["next_hop"] != 0,
+                            what="a routed ROUTE_NEXT_HOP for the MAVSDK vehicle")
                 hop = mine()[-1]
                 assert (hop["destination"], hop["next_hop"], hop["hops_to_go"]) == (5, 3, 3)
                 assert h.service.router.nodes.node(1).live

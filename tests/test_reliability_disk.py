@@ -49,7 +49,8 @@ async def _swarm(port):
 def test_serve_with_tlog_on_a_full_disk_routes_acks_and_exits_0(start_serve):
     port = free_udp_port()
     serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow",
-                  "1:5", "--debounce", "0.05", "--status", "0.5", "--tlog", "/dev/full")
+                  "1:5", "--debounce", "0.05", "--status", "0.5", "--tlog", "/dev/full",
+                  "--probation", "0.2")  # two of the swarm's fixes
 
     async def body():
         uavs, gcs = await _swarm(port)
@@ -114,7 +115,8 @@ def test_serve_on_a_state_dir_too_small_for_the_q_tables_keeps_the_attack_across
 def _kill_9_on_a_small_disk(state_dir):
     port = free_udp_port()
     command = ("--listen", f"udpin:127.0.0.1:{port}", "--origin", "47,8,100", "--flow", "1:5",
-               "--state-dir", str(state_dir), "--debounce", "0.05", "--status", "0.5")
+               "--state-dir", str(state_dir), "--debounce", "0.05", "--status", "0.5",
+               "--probation", "0.2")  # two of the swarm's fixes
     recovered = optimum(1, 5, attacked=[3])
 
     async def body():

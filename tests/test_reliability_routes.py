@@ -25,6 +25,8 @@ from mavroute.link.events import (
 )
 
 ORIGIN = "47,8,100"  # tests/fakes.py's FRAME
+PROBATION = ("--probation", "0.2")
+"""For swarms that report every 0.1 s: two fixes (serve's own 2 s is test_trust_reports.py's)."""
 
 
 def test_a_spoofed_heartbeat_does_not_bring_back_a_uav_that_left_the_graph(start_serve):
@@ -36,7 +38,8 @@ def test_a_spoofed_heartbeat_does_not_bring_back_a_uav_that_left_the_graph(start
         stop, silent = asyncio.Event(), set()
         reporter = asyncio.create_task(keep_reporting(uavs, silent, stop))
         serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
-                      "--node-timeout", "1.0", "--debounce", "0.05", "--refresh", "0.3")
+                      "--node-timeout", "1.0", "--debounce", "0.05", "--refresh", "0.3",
+                      *PROBATION)
         try:
             await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 3, 4, 5], WAIT_S, "1-3-4-5")
             silent.add(3)  # relay 3 crashes
@@ -126,7 +129,7 @@ def test_a_service_restarted_without_state_pushes_versions_above_its_previous_ru
 
     port = free_udp_port()
     command = ("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
-               "--debounce", "0.05", "--algorithm", "dijkstra")
+               "--debounce", "0.05", "--algorithm", "dijkstra", *PROBATION)
 
     def path():
         chain = follow_tables(route_tables(uavs), 1, 5)
@@ -185,7 +188,8 @@ def test_entries_on_no_route_are_withdrawn_after_a_restore_and_a_removed_flow(st
         stop = asyncio.Event()
         reporter = asyncio.create_task(keep_reporting(uavs, set(), stop))
         serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
-                      "--debounce", "0.05", "--refresh", "0.5", "--algorithm", "dijkstra")
+                      "--debounce", "0.05", "--refresh", "0.5", "--algorithm", "dijkstra",
+                      *PROBATION)
 
         def hop(sysid, destination):  # what a UAV keeping the newest version forwards to
             return route_tables(uavs)[sysid].next_hop(destination)
@@ -234,7 +238,7 @@ def test_a_congested_relay_is_routed_around_without_any_link_change(start_serve)
         stop = asyncio.Event()
         reporter = asyncio.create_task(reporting())
         serve = start_serve("--listen", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--flow", "1:5",
-                      "--algorithm", "dijkstra")
+                      "--algorithm", "dijkstra", *PROBATION)
         try:
             await until(lambda: chains(uavs, [(1, 5)])[(1, 5)] == [1, 3, 4, 5], WAIT_S, "1-3-4-5")
             queues[3] = 100  # relay 3 reports QUEUE_STATUS of 100 packets; no link changes

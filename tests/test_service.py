@@ -11,7 +11,8 @@ import threading
 import time
 
 import pytest
-from fakes import GCS, KEY, LAYOUT, LISTEN_ANY, WAIT_S, FakeUAV, Harness, optimum, run, until
+from fakes import (GCS, KEY, LAYOUT, LISTEN_ANY, WAIT_S, FakeUAV, Harness, keep_reporting, optimum,
+                   run, until)
 
 from mavroute.link.codec import Codec
 from mavroute.link.events import (
@@ -123,18 +124,12 @@ def test_silent_uav_times_out_and_the_route_moves_off_it():
     async def body():
         async with Harness(flows=((1, 5),), node_timeout_s=0.6) as h:
             await h.fly()
-            await h.until_chain(1, 5, [1, 3, 4, 5])
-            stop = asyncio.Event()
-
-            async def telemetry():  # everyone but 3 keeps talking
-                while not stop.is_set():
-                    for sysid, uav in h.uavs.items():
-                        if sysid != 3:
-                            uav.report()
-                    await asyncio.sleep(0.1)
-
-            task = asyncio.create_task(telemetry())
+            stop, silent = asyncio.Event(), set()
+            # everyone keeps talking (however slowly a loaded machine routes), then 3 stops
+            task = asyncio.create_task(keep_reporting(h.uavs, silent, stop))
             try:
+                await h.until_chain(1, 5, [1, 3, 4, 5])
+                silent.add(3)
                 await h.until_chain(1, 5, [1, 2, 4, 5], what="the route off silent UAV 3")
             finally:
                 stop.set()
@@ -188,9 +183,11 @@ def test_route_version_grows_on_every_recompute():
 
 def test_refresh_resends_the_table_so_a_lost_datagram_heals():
     async def body():
-        async with Harness(flows=((1, 5),), refresh_s=0.2, repeats=0) as h:
+        async with Harness(flows=((1, 5),), refresh_s=0.2, repeats=0,
+                           node_timeout_s=600) as h:  # UAVs that report once outlive it
             await h.fly()
             await h.until_chain(1, 5, [1, 3, 4, 5])
+            await h.settle()  # the version pushed is the one the refresh re-sends
             version = h.service.router.route_version
             lost = h.uavs[4].routes.pop(5)  # as if UAV 4's datagram had been lost
             await until(lambda: 5 in h.uavs[4].routes, what="the refresh")
@@ -273,9 +270,11 @@ def test_ingestion_keeps_draining_while_a_recompute_runs():
         return learn_route(*args, **kwargs)
 
     async def body():
-        async with Harness(flows=((1, 5), (7, 4), (6, 5)), learn=slow_learner) as h:
+        async with Harness(flows=((1, 5), (7, 4), (6, 5)), learn=slow_learner,
+                           node_timeout_s=600) as h:  # UAVs that report once outlive it
             await h.fly()
             await h.until_chain(1, 5, [1, 3, 4, 5])
+            await h.settle()  # the slow recompute is the attack's
             handled = []
             engine = h.service.engine
             receive_many = engine.receive_many  # the service hands on a round at a time
@@ -313,11 +312,15 @@ def test_a_small_recompute_runs_on_the_loop_within_its_budget_else_in_the_worker
     budget; over it, it is abandoned there and run in the worker thread, with the same route.
     (Nothing is prepared: a prepared recovery would need no job at all, test_prepared.py.)"""
     async def body():
-        async with Harness(flows=((1, 5),), prepare=0) as h:
+        # UAVs that report once outlive the test, and no refresh comes: the attack's is the
+        # only recompute, however slowly a loaded machine runs it
+        async with Harness(flows=((1, 5),), prepare=0, node_timeout_s=600,
+                           refresh_s=3600) as h:
             if budget_s is not None:
                 h.service.inline_budget_s = budget_s
             await h.fly()
             await h.until_chain(1, 5, [1, 3, 4, 5])
+            await h.settle()
             counters = h.service.counters
             before = counters[counter]
             gcs = await h.ground()

@@ -25,10 +25,17 @@ WAIT_S = 20.0
 HONEST, AROUND = [1, 3, 4, 5], [1, 2, 4, 5]
 
 
-class Served:
-    """A started service and its swarm, stopped on exit."""
+PROBATION_S = "0.2"
+"""The members' probation: two of the swarm's fixes (serve's own 2 s is the invented UAV's)."""
 
-    def __init__(self, *args):
+
+class Served:
+    """A started service and its swarm, stopped on exit; ``probation`` None is serve's
+    default."""
+
+    def __init__(self, *args, probation=PROBATION_S):
+        if probation is not None:
+            args = ("--probation", probation, *args)
         self.proc, self.udp, self.http = start_serve(*args)
         self.swarm = HopSwarm(self.udp)
         self.swarm.start()
@@ -94,11 +101,11 @@ def intrude(udp, sysid, xyz, reports):
 
 def test_an_invented_uav_with_one_fix_and_zero_delay_reports_never_relays():
     # sysid 200 at (450, 0): in range of 1 and of 5, so 1-200-5 would be a 2-hop route
-    with Served() as s:
+    with Served(probation=None) as s:
         until(lambda: s.route() == HONEST, "the model's route")
         intrude(s.udp, 200, (450, 0, 100),
                 [HopReport(200, 1, stamp_usec(), 0, 5, 5, 0) for _ in range(3)])
-        # well past the probation (2 s): one fix and no telemetry never admit it
+        # well past serve's probation (2 s): one fix and no telemetry never admit it
         assert holds(lambda: s.route() == HONEST, 4.0), f"route {s.route()}"
         state = s.state()
         (node,) = [n for n in state["nodes"] if n["id"] == 200]
