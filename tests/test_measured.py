@@ -268,3 +268,87 @@ def test_the_online_learner_learns_the_delay_times_the_loss_factor():
     assert m.learning_delay_s(lost) == pytest.approx(125e-6)
     m2 = MeasuredDelays()
     assert m2.learning_delay_s(m2.observe(report(2, 4, 0, lost=1), nodes, T0)) is None
+
+
+# --- the cross-check: a reporter against its own QUEUE_STATUS and the rest of the swarm ---
+
+def queues(nodes, now, **queue_of):
+    for sysid in DIAMOND:
+        nodes.observe_queue(QueueReport(sysid, 1, queue_of.get(f"q{sysid}", 0), 512), sysid, now)
+
+
+def honest_us(sender, next_hop, queue, params=NetworkParams()):
+    """The delay of a hop whose packet finds ``queue`` packets ahead (the truth)."""
+    d = math.dist(DIAMOND[sender], DIAMOND[next_hop])
+    tx = physics_floor_s(d, params) - d / SPEED_OF_LIGHT_M_S
+    return round((d / SPEED_OF_LIGHT_M_S + (queue + 1) * tx) * 1e6)
+
+
+def crosschecked(lie_us=None, slow_us=None, bias=0):
+    """A swarm of four reporters, each with queue 6 in its QUEUE_STATUS, for 4 s: 1, 3 and 4
+    report their hops at that queue (less ``bias`` packets after the first 2 s); 2 at
+    ``lie_us`` or ``slow_us``, or as they do."""
+    nodes = NodeTable(NetworkParams())
+    m = MeasuredDelays()
+    hops = {1: 2, 3: 4, 4: 3}
+    for k in range(40):
+        now = T0 + 0.1 * k
+        fixes(nodes, now)
+        queues(nodes, now, q1=6, q2=6, q3=6, q4=6)
+        ahead = 6 - (bias if k >= 20 else 0)
+        for sender, hop in hops.items():
+            m.observe(report(sender, hop, honest_us(sender, hop, ahead)), nodes, now)
+        m.observe(report(2, 4, lie_us or slow_us or honest_us(2, 4, ahead)), nodes, now)
+    return m, nodes, now
+
+
+def test_a_reporter_faster_than_its_own_queue_status_loses_its_weight_with_the_reason():
+    floor_us = math.ceil(physics_floor_s(math.dist(DIAMOND[2], DIAMOND[4]), NetworkParams()) * 1e6)
+    m, nodes, now = crosschecked(lie_us=floor_us)  # plausible, but an idle queue, not 6
+    assert m.drops["hop_below_physics"] == 0
+    assert m.reporter_weight(2) == 0.0
+    assert [m.reporter_weight(s) for s in (1, 3, 4)] == [1.0, 1.0, 1.0]
+    (row,) = m.trust_view()
+    assert row["uav"] == 2 and row["implausible"]["hop_out_of_line"] > 0
+    assert row["crosscheck"]["link"] == 4
+    assert row["crosscheck"]["excess_packets"] == pytest.approx(-6, abs=0.01)
+    assert row["crosscheck"]["swarm_packets"] == pytest.approx(0, abs=0.01)
+    assert "out of line with the rest" in row["reason"]
+    # its pull-in moves nothing; the honest reporters' links are priced as measured
+    inputs = nodes.delay_inputs(now)
+    model = inputs.intact_delay_s()
+    priced = m.costs(now).apply(model.copy(), inputs)
+    assert priced[slot(2), slot(4)] == pytest.approx(model[slot(2), slot(4)])
+
+
+def test_a_bias_every_reporter_shares_is_no_ones_fault_and_slow_hops_are_not_held_against():
+    # from 2 s on, every UAV's hops 3 packets faster than its QUEUE_STATUS (a radio faster
+    # than the model's): judged alone, each would be out of line (the tolerance is 2.5)
+    m, _, _ = crosschecked(bias=3)
+    assert [m.reporter_weight(s) for s in (1, 2, 3, 4)] == [1.0] * 4 and m.trust_view() == []
+    # 2's hops 30 packets slower than its QUEUE_STATUS: congestion, bounded, not a lie
+    m, _, _ = crosschecked(slow_us=honest_us(2, 4, 36))
+    assert m.reporter_weight(2) == 1.0 and m.trust_view() == []
+
+
+def test_a_few_reports_at_a_time_are_never_a_pull_in_and_the_weight_is_regained_slowly():
+    nodes = NodeTable(NetworkParams())
+    m = MeasuredDelays()
+    floor_us = math.ceil(physics_floor_s(math.dist(DIAMOND[2], DIAMOND[4]), NetworkParams()) * 1e6)
+    for k in range(7):  # 7 reports: fresh, not judged yet, so no cheaper
+        fixes(nodes, T0)
+        queues(nodes, T0 + 0.1 * k, q2=6)
+        assert m.observe(report(2, 4, floor_us), nodes, T0 + 0.1 * k).weight == 0.0
+    assert m.fresh(slot(2), slot(4), T0 + 1) and m.costs(T0 + 1).weight.tolist() == [0.0]
+    queues(nodes, T0 + 0.8, q2=6)
+    m.observe(report(2, 4, floor_us), nodes, T0 + 0.8)  # the 8th is judged
+    assert m.reporter_weight(2) == 0.0
+    # honest from now on (its hops at its queue): back by at most 0.1 a second
+    weights = []
+    for k in range(1, 121):
+        now = T0 + 0.8 + 0.1 * k
+        fixes(nodes, now)
+        queues(nodes, now, q2=6)
+        m.observe(report(2, 4, honest_us(2, 4, 6)), nodes, now)
+        weights.append(m.reporter_weight(2))
+    assert max(weights[:40]) <= 0.41 and weights[-1] == 1.0  # 4 s: at most 0.4 back

@@ -11,14 +11,19 @@ stop.
 
 from __future__ import annotations
 
+import math
 import socket
 import time
 
 import pytest
 
+from mavroute.channel import SPEED_OF_LIGHT_M_S
+from mavroute.control.engine import ServiceConfig
+from mavroute.control.measured import physics_floor_s
 from mavroute.link.codec import Codec
 from mavroute.link.events import HopReport, PositionReport
 from fakes import FRAME, HopSwarm, api_state, stamp_usec, start_serve_http
+from handplaced import LAYOUT
 
 WAIT_S = 20.0
 
@@ -60,6 +65,14 @@ class Served:
         for _ in range(count):
             self.swarm.send(sysid, HopReport(sysid, 1, stamp_usec(), delay_us, 5, next_hop, lost))
             time.sleep(gap_s)
+
+
+def hop_us(sender, next_hop, ahead):
+    """The delay of a hop of the hand-placed swarm whose packet finds ``ahead`` packets
+    queued: the truth of an honest report (``ahead`` -1: below the floor's own packet)."""
+    d = math.dist(LAYOUT[sender], LAYOUT[next_hop])
+    floor_s = physics_floor_s(d, ServiceConfig().network_params())
+    return round((floor_s + ahead * (floor_s - d / SPEED_OF_LIGHT_M_S)) * 1e6)
 
 
 def start_serve(*args):
@@ -156,7 +169,9 @@ def test_a_relay_reporting_9_9_s_is_bounded_by_its_queue_and_steers_only_while_i
         assert link["delay_s"] < 3e-3
         (liar,) = state["trust"]
         assert liar["uav"] == 3 and liar["implausible"] == {"hop_above_queue": 7}
-        assert liar["weight"] < 1
+        # a push is bounded, not a cost: a congested UAV's queue bursting between two
+        # QUEUE_STATUS looks the same (test_an_honest_relay_whose_queue_bursts_keeps_its_weight)
+        assert liar["weight"] == 1
         stopped = time.monotonic()
         until(lambda: s.route() == HONEST, "the honest route after the lie", timeout_s=15)
         assert time.monotonic() - stopped < 12
@@ -173,6 +188,55 @@ def test_one_outlying_report_among_honest_ones_moves_nothing():
         assert holds(lambda: s.route() == HONEST, 1.5), f"route {s.route()}"
         (link,) = [m for m in s.state()["measured"] if (m["from"], m["to"]) == (3, 4)]
         assert link["delay_s"] == pytest.approx(70e-6)
+
+
+# --- the cross-check: a plausible lie against the liar's own QUEUE_STATUS and the rest ----
+
+@pytest.mark.parametrize("learning", ["model", "online"])
+def test_a_plausible_pull_in_lie_out_of_line_with_its_queue_status_steers_nothing(learning):
+    # 3 says queue 4, 2 queue 5: 1 -> 5 goes 1-3-4-5. 2 reports its hop to 4 at the physics
+    # floor (plausible: 62 us at 300 m) while its QUEUE_STATUS says 5 packets: 1-2-4-5 would
+    # then cost 4 packets' transmission less. 1, 3 and 4 report their hops as they are.
+    with Served("--learning", learning) as s:
+        s.swarm.queues[3] = 4
+        until(lambda: s.route() == HONEST, "the model's route")
+        queue = s.swarm.queues
+        honest = [(1, 3), (3, 4), (4, 5)]
+
+        def round_of_reports():
+            for a, b in honest:
+                s.swarm.send(a, HopReport(a, 1, stamp_usec(), hop_us(a, b, queue[a]), 5, b, 0))
+            s.swarm.send(2, HopReport(2, 1, stamp_usec(), hop_us(2, 4, 0), 5, 4, 0))
+
+        def lying():
+            round_of_reports()
+            time.sleep(0.02)
+            return s.route() == HONEST
+
+        assert holds(lying, 4.0), f"route {s.route()}"
+        state = s.state()
+        (liar,) = state["trust"]
+        assert liar["uav"] == 2 and liar["weight"] == 0
+        assert liar["crosscheck"]["link"] == 4
+        assert liar["crosscheck"]["excess_packets"] == pytest.approx(-5, abs=0.1)
+        assert "out of line with the rest" in liar["reason"]
+        assert state["drops"].get("hop_below_physics", 0) == 0
+
+
+def test_an_honest_relay_whose_queue_bursts_keeps_its_weight():
+    # 3 (queue 1 in its QUEUE_STATUS) forwards on 1-3-4-5; between two of its QUEUE_STATUS
+    # its queue bursts to 60 packets, past its ceiling (4 x 3 + 32): the burst is bounded
+    # and moves the flow away while it lasts, but 3 is not a liar and keeps its weight
+    with Served() as s:
+        until(lambda: s.route() == HONEST, "the model's route")
+        for ahead in [1] * 10 + [60] * 6 + [1] * 10:
+            s.swarm.send(3, HopReport(3, 1, stamp_usec(), hop_us(3, 4, ahead), 5, 4, 0))
+            time.sleep(0.02)
+        until(lambda: s.state()["counters"].get("hop_reports") == 26, "26 reports")
+        state = s.state()
+        (row,) = state["trust"]
+        assert row["uav"] == 3 and row["implausible"] == {"hop_above_queue": 6}
+        assert row["weight"] == 1 and row["crosscheck"] is None
 
 
 # --- online mode kept a lie -----------------------------------------------------------

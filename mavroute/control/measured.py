@@ -28,11 +28,23 @@ and counted in :attr:`MeasuredDelays.bounded` (``hop_above_queue``). A UAV whose
 slower than it says keeps the traffic off it (its QUEUE_STATUS may be what is wrong), but no
 report can make a hop cost more than its ceiling.
 
-Each reporter has a *weight* in [0, 1]: 1 less twice the exponentially weighted fraction of
-its reports that were implausible (below physics, above its queue), so a reporter whose
-reports keep disagreeing with physics and with its own telemetry loses weight, and at half of
-them implausible its reports no longer make any link cheaper. The weight, with the reason, is in
+Each reporter has a *weight* in [0, 1], the least of two:
+
+- 1 less twice the exponentially weighted fraction of its reports below physics (at half of
+  them, 0);
+- the cross-check (:meth:`MeasuredDelays.crosscheck`): each of its links' mean *excess*, the
+  packets ahead its delays imply less the queue its own QUEUE_STATUS said, against the rest
+  of the swarm's. A reporter whose hops are faster than its own queue allows, by more than
+  the others' scatter and its queue's own noise tolerate, is out of line (the sinkhole's
+  direction); hops slower than its queue are not held against it (that is what congestion
+  looks like, and the ceiling bounds them).
+
+The weight falls at once and is regained by at most :data:`REGAIN_PER_S` a second. At 0 its
+reports no longer make any link cheaper. The weight, with the reason, is in
 :meth:`MeasuredDelays.trust_view` (``/api/state``'s ``trust``) and in the log when it changes.
+No other UAV reports a link i -> j (only i may, from its own address), and the protocol has
+no end-to-end report: the cross-check compares a reporter with its own telemetry and with how
+well the other reporters' hops agree with theirs.
 
 A link is *fresh* while it has at least :data:`DEFAULT_MIN_SAMPLES` reports, the last younger
 than :data:`DEFAULT_MAX_AGE_S`; a link no report refreshes falls back to the model's prior.
@@ -78,6 +90,7 @@ import numpy as np
 from ..channel import SPEED_OF_LIGHT_M_S, shannon_rate_bps
 from ..delay import BITS_PER_BYTE
 from ..ids import SLOT_IDS, is_uav_sysid, slot
+from .nodes import QUEUE_EVIDENCE_S
 from ..topology import linked
 
 logger = logging.getLogger(__name__)
@@ -119,9 +132,36 @@ TRUST_WEIGHT = 0.1
 """Weight of a new report in a reporter's fraction of implausible reports."""
 DISTRUST_AT = 0.5
 """A reporter with this fraction of its reports implausible has weight 0."""
+CROSSCHECK_MIN_PACKETS = 1.0
+"""The cross-check's tolerance (:meth:`MeasuredDelays.crosscheck`): a reporter is out of line
+when one of its links claims more than this many packets less queue than its QUEUE_STATUS
+says, relative to the rest of the swarm ..."""
+CROSSCHECK_QUEUE_SHARE = 0.25
+"""... plus this share of the queue it says it has (queues move between two QUEUE_STATUS) ..."""
+CROSSCHECK_SPREAD = 3.0
+"""... plus this many times the spread (1.4826 MAD) of the other reporters' excesses and the
+link's own standard error: in a swarm whose honest reports scatter, and on a busy link,
+only a larger disagreement counts. At twice the tolerance its weight is 0."""
+CROSSCHECK_MIN_SAMPLES = 8
+"""Samples with an excess a link needs (since it was last stale) before the cross-check judges
+it; until then its reports make it no cheaper (weight 0 for a pull-in), so that a liar cannot
+steer with a few reports at a time and never be judged. A link's standard error is its
+samples' deviation over the square root of the QUEUE_STATUS of the last seconds
+(:meth:`~mavroute.control.nodes.NodeTable.queue_evidence`): the samples between two
+QUEUE_STATUS share that one look at the queue."""
+CROSSCHECK_PEERS = 3
+"""Reporters with judged links needed for a swarm reference; with fewer, a reporter is judged
+against its own QUEUE_STATUS alone (the reference is 0 packets, the spread 0)."""
+CROSSCHECK_REFERENCE_S = 0.5
+"""How often the swarm reference is computed again (not per report: it reads every link)."""
+REGAIN_PER_S = 0.1
+"""A reporter's weight falls at once but rises by at most this much a second (from 0, 10 s of
+plausible reports in line with the rest)."""
 IMPLAUSIBLE = ("hop_below_physics", "hop_above_queue")
-"""The refusals that cost a reporter weight: its report contradicts physics or its own
-telemetry."""
+"""The reports flagged against a reporter (``/api/state``'s ``implausible``): below physics
+(refused, and costs it weight) and above its queue ceiling (bounded, not a cost: an honest UAV
+whose queue bursts between two QUEUE_STATUS looks the same, and a push only moves traffic off
+it)."""
 DROP_REASONS = ("hop_unknown_uav", "hop_not_admitted", "hop_destroyed", "hop_not_neighbour",
                 "hop_bad_destination", "hop_bad_lost", "hop_absurd_delay", "hop_time_off",
                 "hop_rate_limited", "hop_below_physics")
@@ -133,10 +173,12 @@ is above :data:`MAX_HOP_DELAY_S`; the stamp is too far from the wall clock; the 
 too many; the delay is below physics. (``hop_above_queue`` is a bound, not a drop.)"""
 _EXPLAINED = {"hop_below_physics": "delays below propagation plus one packet's transmission "
                                     "(refused)",
-              "hop_above_queue": "delays far above any queue it reported (bounded)"}
+              "hop_above_queue": "delays far above any queue it reported (bounded)",
+              "hop_out_of_line": "delays shorter than its own QUEUE_STATUS allows, out of "
+                                 "line with the rest of the swarm"}
 
 
-def physics_floor_s(distance_m: float, params) -> float:
+def physics_floor_s(distance_m: float, params, rate_bps: float | None = None) -> float:
     """The least delay of a hop over ``distance_m``: propagation plus the transmission of one
     packet at the link's rate (eq. (5) with an empty queue but the packet itself).
 
@@ -146,18 +188,47 @@ def physics_floor_s(distance_m: float, params) -> float:
     >>> round(physics_floor_s(300.0, NetworkParams()) * 1e6, 1)   # microseconds
     62.2
     """
-    rate = float(shannon_rate_bps(max(distance_m, 1e-9), params.channel))
+    rate = link_rate_bps(distance_m, params) if rate_bps is None else rate_bps
     return distance_m / SPEED_OF_LIGHT_M_S + params.packet_bytes * BITS_PER_BYTE / rate
 
 
-def queue_ceiling_s(distance_m: float, queue_packets: float, params) -> float:
+def link_rate_bps(distance_m: float, params) -> float:
+    """The link's rate over ``distance_m`` (Shannon, the model's), for the functions here
+    (each takes it as ``rate_bps`` so that a report computes it once)."""
+    return float(shannon_rate_bps(max(distance_m, 1e-9), params.channel))
+
+
+def queue_ceiling_s(distance_m: float, queue_packets: float, params,
+                    rate_bps: float | None = None) -> float:
     """The most a hop over ``distance_m`` can take from a sender whose highest recent queue
     is ``queue_packets``: :data:`QUEUE_FACTOR` times it plus :data:`QUEUE_SLACK_PACKETS`
     packets ahead, then the packet itself."""
-    rate = float(shannon_rate_bps(max(distance_m, 1e-9), params.channel))
+    rate = link_rate_bps(distance_m, params) if rate_bps is None else rate_bps
     ahead = QUEUE_FACTOR * queue_packets + QUEUE_SLACK_PACKETS
     bits = (ahead + 1) * params.packet_bytes * BITS_PER_BYTE
     return distance_m / SPEED_OF_LIGHT_M_S + bits / rate
+
+
+def packets_ahead(delay_s: float, distance_m: float, params,
+                  rate_bps: float | None = None) -> float:
+    """The packets a hop delay of ``delay_s`` over ``distance_m`` had queued ahead of it: its
+    wait after propagation, in transmissions at the link's rate, less its own (eq. (5) solved
+    for eta, whatever cost model prices the links).
+
+    Examples
+    --------
+    >>> from mavroute.topology import NetworkParams
+    >>> p = NetworkParams()
+    >>> round(packets_ahead(physics_floor_s(300.0, p), 300.0, p), 6)   # an idle queue
+    0.0
+    """
+    rate = link_rate_bps(distance_m, params) if rate_bps is None else rate_bps
+    wait_s = delay_s - distance_m / SPEED_OF_LIGHT_M_S
+    return wait_s * rate / (params.packet_bytes * BITS_PER_BYTE) - 1.0
+
+
+NO_EXCESS = (0.0, 0.0, 0.0, -math.inf)
+"""A link's :attr:`LinkEstimate.excess_sums` before its first sample."""
 
 
 @dataclass(slots=True)
@@ -180,6 +251,26 @@ class LinkEstimate:
     """The loss factor 1 / (1 - loss) at the last version bump."""
     recent: deque = field(default_factory=deque)
     """The last delay samples, oldest first."""
+    excess_n: int = 0
+    """Delay samples with an excess (the sender had sent a QUEUE_STATUS)."""
+    excess_sums: tuple = (0.0, 0.0, 0.0, -math.inf)  # NO_EXCESS
+    """(weight, sum, sum of squares, when) of the samples' *excess*, the packets ahead
+    (:func:`packets_ahead`) less the queue the sender said it had then, each weighted
+    e^(-age / :data:`~mavroute.control.nodes.QUEUE_EVIDENCE_S`): the cross-check's evidence."""
+
+    def add_excess(self, excess: float, now: float) -> None:
+        """One more sample's excess, at ``now``."""
+        weight, total, squares, at = self.excess_sums
+        decay = math.exp(-max(0.0, now - at) / QUEUE_EVIDENCE_S) if weight else 0.0
+        self.excess_sums = (weight * decay + 1.0, total * decay + excess,
+                            squares * decay + excess * excess, now)
+        self.excess_n += 1
+
+    def excess(self) -> tuple[float, float]:
+        """(mean, standard deviation) of the weighted excesses."""
+        weight, total, squares, _ = self.excess_sums
+        mean = total / weight
+        return mean, math.sqrt(max(0.0, squares / weight - mean * mean))
 
     @property
     def reports(self) -> int:
@@ -195,9 +286,21 @@ class Reporter:
     implausible: float = 0.0
     """Exponentially weighted fraction of its reports that were implausible."""
     weight: float = 1.0
+    """Its published weight (what prices its reports): :attr:`level` when that moved by a
+    tenth or more, or to 0 or 1."""
+    level: float = 1.0
+    """Its weight as judged at its last report (falls at once, regains slowly)."""
     reports: int = 0
     flagged: Counter = field(default_factory=Counter)
-    """Its implausible reports by reason (:data:`IMPLAUSIBLE`)."""
+    """Its implausible reports by reason (:data:`IMPLAUSIBLE`, ``hop_out_of_line``)."""
+    judged_s: float = -math.inf
+    """When its weight was last set (the regain is limited per second)."""
+    excess: dict = field(default_factory=dict)
+    """Next-hop slot -> (its link's mean excess in packets, its standard error, when): the
+    cross-check's evidence (:meth:`MeasuredDelays.crosscheck`)."""
+    out_of_line: dict | None = None
+    """The cross-check's last verdict when it cost weight: ``link`` (the next hop's sysid),
+    ``excess_packets``, ``swarm_packets``, ``tolerance_packets``; else None."""
 
 
 def trimmed_mean(samples) -> float:
@@ -326,9 +429,12 @@ class Accepted:
     delay_s: float
     lost: bool
     weight: float = 1.0
-    """The reporter's weight when it was accepted."""
+    """The weight of its link's reports when it was accepted
+    (:meth:`MeasuredDelays.link_weight`)."""
     bounded: bool = False
     """The delay was above the sender's queue ceiling and is that ceiling."""
+    excess_packets: float = math.nan
+    """Its packets ahead (:func:`packets_ahead`) less the sender's reported queue."""
 
 
 class MeasuredDelays:
@@ -393,6 +499,9 @@ class MeasuredDelays:
         """Grows when a published loss factor moved (a subset of :attr:`version`'s bumps):
         what the online learner cannot learn from delays (its prior prices it)."""
         self._next_stale_s = math.inf
+        self._reference: tuple[float, dict, dict] | None = None
+        """(when, reporter -> the median excess of its judged links, answers by ``exclude``),
+        for :meth:`reference`."""
 
     # --- input -------------------------------------------------------------------------
 
@@ -434,15 +543,21 @@ class MeasuredDelays:
         if wall_s is not None and report.time_usec and \
                 abs(report.time_usec / 1e6 - wall_s) > MAX_REPORT_SKEW_S:
             return "hop_time_off"
-        if not report.lost:
-            if delay_s < (1 - FLOOR_TOLERANCE) * physics_floor_s(distance_m, params):
-                return "hop_below_physics"
-            peak = max(nodes.queue_peak(sender, now), nodes.default_queue_packets)
-            ceiling_s = queue_ceiling_s(distance_m, peak, params)
-            if delay_s > ceiling_s:
-                return Accepted(slot(sender), slot(hop), slot(dest), ceiling_s, False,
-                                bounded=True)
-        return Accepted(slot(sender), slot(hop), slot(dest), delay_s, bool(report.lost))
+        if report.lost:
+            return Accepted(slot(sender), slot(hop), slot(dest), delay_s, True)
+        rate = link_rate_bps(distance_m, params)
+        if delay_s < (1 - FLOOR_TOLERANCE) * physics_floor_s(distance_m, params, rate):
+            return "hop_below_physics"
+        peak = max(nodes.queue_peak(sender, now), nodes.default_queue_packets)
+        ceiling_s = queue_ceiling_s(distance_m, peak, params, rate)
+        bounded = delay_s > ceiling_s
+        if bounded:
+            delay_s = ceiling_s
+        excess = math.nan  # the cross-check needs the UAV's word on its queue
+        if nodes.queue_reported(sender):
+            excess = packets_ahead(delay_s, distance_m, params, rate) - view.queue_packets
+        return Accepted(slot(sender), slot(hop), slot(dest), delay_s, False, bounded=bounded,
+                        excess_packets=excess)
 
     def observe(self, report, nodes, now: float, wall_s: float | None = None
                 ) -> Accepted | None:
@@ -467,10 +582,18 @@ class MeasuredDelays:
         if checked.bounded:
             self.bounded["hop_above_queue"] += 1
             reporter.flagged["hop_above_queue"] += 1
-        self._judge(report.sysid, reporter, checked.bounded, now)
-        self.record(checked.sender, checked.next_hop, checked.delay_s, checked.lost, now)
-        if reporter.weight != 1.0:
-            checked = dataclasses.replace(checked, weight=reporter.weight)
+        self.record(checked.sender, checked.next_hop, checked.delay_s, checked.lost, now,
+                    checked.excess_packets)
+        if not checked.lost:
+            est = self.links[(checked.sender, checked.next_hop)]
+            if est.excess_n >= CROSSCHECK_MIN_SAMPLES:
+                looks = max(1.0, nodes.queue_evidence(report.sysid, now))
+                mean, deviation = est.excess()
+                reporter.excess[checked.next_hop] = (mean, deviation / math.sqrt(looks), now)
+        self._judge(report.sysid, reporter, False, now, nodes.queue_packets(report.sysid))
+        weight = self.link_weight(checked.sender, checked.next_hop)
+        if weight != 1.0:
+            checked = dataclasses.replace(checked, weight=weight)
         return checked
 
     def _reporter(self, sysid: int, now: float) -> Reporter:
@@ -483,14 +606,26 @@ class MeasuredDelays:
             r.refill_s = now
         return r
 
-    def _judge(self, sysid: int, r: Reporter, implausible: bool, now: float) -> None:
-        """One more report of ``sysid``: its weight follows its fraction of implausible ones
-        (a change of a tenth or more, or to 0 or 1, bumps the version and is logged)."""
+    def _judge(self, sysid: int, r: Reporter, implausible: bool, now: float,
+               queue_packets: float | None = None) -> None:
+        """One more report of ``sysid``: its weight is the least of what its fraction of
+        implausible reports and the cross-check (:meth:`crosscheck`; ``queue_packets`` is
+        its reported queue, None: not judged) allow. It falls at once and rises by at most
+        :data:`REGAIN_PER_S` a second; a change of a tenth or more, or to 0 or 1, bumps the
+        version and is logged."""
         r.reports += 1
         r.implausible = (1 - TRUST_WEIGHT) * r.implausible + TRUST_WEIGHT * implausible
         weight = max(0.0, 1.0 - r.implausible / DISTRUST_AT)
         if weight > 0.98:
             weight = 1.0  # the fraction only tends to 0: call it whole again
+        if queue_packets is not None:
+            in_line, r.out_of_line = self.crosscheck(sysid, r, queue_packets, now)
+            if in_line < 1.0:
+                r.flagged["hop_out_of_line"] += 1
+            weight = min(weight, in_line)
+        if weight > r.level:
+            weight = min(weight, r.level + REGAIN_PER_S * max(0.0, now - r.judged_s))
+        r.level, r.judged_s = weight, now
         if abs(weight - r.weight) >= 0.1 or (weight != r.weight and weight in (0.0, 1.0)):
             level = logging.INFO if weight == 1.0 else logging.WARNING
             if weight == 1.0:
@@ -502,23 +637,101 @@ class MeasuredDelays:
             r.weight = weight
             self.version += 1
 
-    @staticmethod
-    def _reason(r: Reporter) -> str:
+    def crosscheck(self, sysid: int, r: Reporter, queue_packets: float, now: float
+                   ) -> tuple[float, dict | None]:
+        """How far ``sysid``'s hops are in line with its own QUEUE_STATUS and the rest of
+        the swarm: (the weight it allows, in [0, 1]; the verdict when below 1, else None).
+
+        Each judged link (``r.excess``: at least :data:`CROSSCHECK_MIN_SAMPLES` samples, the
+        last within ``max_age_s``) has an *excess*, the mean over its samples of the last
+        seconds of the packets ahead their delay implies less the queue the sender then said
+        it had, with a standard error (:data:`CROSSCHECK_MIN_LOOKS`): about 0 for
+        an honest UAV (a packet waits for the queue it finds), above 0 on a congested link
+        (that only moves traffic away, and the ceiling bounds it), below 0 when the hops are
+        faster than the UAV's own QUEUE_STATUS allows, the sinkhole's direction. The swarm
+        reference is the median over the other reporters of their links' median excess
+        (:meth:`reference`), so a bias every UAV shares (a radio faster than the model's) is
+        no one's fault. A link's shortfall D below the reference is out of line past the
+        tolerance t = :data:`CROSSCHECK_MIN_PACKETS` + :data:`CROSSCHECK_QUEUE_SHARE` x the
+        queue it reports + :data:`CROSSCHECK_SPREAD` x (the swarm's spread + the link's
+        standard error); for its worst link, the weight allowed falls from 1 at D = t to 0
+        at D = 2 t. Only a UAV that sent QUEUE_STATUS is judged (the default queue is the
+        service's guess, not its word).
+        """
+        horizon = now - self.max_age_s
+        stale = [j for j, (_, _, at) in r.excess.items() if at < horizon]
+        for j in stale:
+            del r.excess[j]
+        if not r.excess:
+            return 1.0, None
+        swarm, spread = self.reference(now, exclude=sysid)
+        base = (CROSSCHECK_MIN_PACKETS + CROSSCHECK_QUEUE_SHARE * max(queue_packets, 0.0)
+                + CROSSCHECK_SPREAD * spread)
+        ratio, link, worst, tolerance = max(
+            ((swarm - mean) / (base + CROSSCHECK_SPREAD * error), j, mean,
+             base + CROSSCHECK_SPREAD * error)
+            for j, (mean, error, _) in r.excess.items())
+        if ratio <= 1.0:
+            return 1.0, None
+        verdict = {"link": SLOT_IDS[link], "excess_packets": round(worst, 2) + 0.0,
+                   "swarm_packets": round(swarm, 2) + 0.0,  # + 0.0: never -0.0
+                   "tolerance_packets": round(tolerance, 2)}
+        return max(0.0, 2.0 - ratio), verdict
+
+    def reference(self, now: float, exclude: int | None = None) -> tuple[float, float]:
+        """(median, spread) of the reporters' excesses: each reporter's is the median of
+        its judged links', the spread 1.4826 x their median absolute deviation. Computed
+        at most every :data:`CROSSCHECK_REFERENCE_S` (``exclude`` is left out when it is
+        one of them and enough remain); (0, 0) with fewer than :data:`CROSSCHECK_PEERS`."""
+        cached = self._reference
+        if cached is None or now - cached[0] >= CROSSCHECK_REFERENCE_S or now < cached[0]:
+            horizon = now - self.max_age_s
+            per = {}
+            for sysid, r in self.reporters.items():
+                values = [v for v, _, at in r.excess.values() if at >= horizon]
+                if values:
+                    per[sysid] = float(np.median(values))
+            cached = self._reference = (now, per, {})
+        per, answers = cached[1], cached[2]
+        if exclude not in answers:
+            values = [v for s, v in per.items() if s != exclude]
+            if len(values) < CROSSCHECK_PEERS:
+                answers[exclude] = (0.0, 0.0)
+            else:
+                median = float(np.median(values))
+                spread = 1.4826 * float(np.median(np.abs(np.array(values) - median)))
+                answers[exclude] = (median, spread)
+        return answers[exclude]
+
+    def _reason(self, r: Reporter) -> str:
         """Why a reporter lost weight, in words."""
+        if r.out_of_line is not None:
+            v = r.out_of_line
+            return (f"its hops to {v['link']} imply {0.0 - v['excess_packets']:g} packets "
+                    f"less queue than its QUEUE_STATUS says, the rest of the swarm's "
+                    f"{0.0 - v['swarm_packets']:g} (tolerance {v['tolerance_packets']:g}): "
+                    f"{_EXPLAINED['hop_out_of_line']} (hop_out_of_line)")
         if not r.flagged:
             return "its recent reports are plausible"
-        reason, count = r.flagged.most_common(1)[0]
-        total = sum(r.flagged.values())
+        reasons = Counter({k: n for k, n in r.flagged.items() if k in IMPLAUSIBLE})
+        if not reasons:
+            return "its recent reports are plausible and in line with the rest"
+        reason, count = reasons.most_common(1)[0]
+        total = sum(reasons.values())
         return (f"{total} of its {r.reports} reports implausible, {count} for "
                 f"{_EXPLAINED[reason]} ({reason})")
 
-    def record(self, i: int, j: int, delay_s: float, lost: bool, now: float) -> None:
-        """One measurement of link (i, j) (slot indices) at ``now``, already checked."""
+    def record(self, i: int, j: int, delay_s: float, lost: bool, now: float,
+               excess_packets: float = math.nan) -> None:
+        """One measurement of link (i, j) (slot indices) at ``now``, already checked, with
+        its excess over the sender's queue (:attr:`Accepted.excess_packets`; nan: none)."""
         est = self.links.get((i, j))
         if est is None:
             est = self.links[(i, j)] = LinkEstimate(recent=deque(maxlen=self.window))
         w = self.weight
         self.accepted += 1
+        if now - est.last_s > self.max_age_s:
+            est.excess_n, est.excess_sums = 0, NO_EXCESS  # a stale link's evidence starts anew
         est.last_s = now
         est.loss = float(lost) if est.reports == 0 else (1 - w) * est.loss + w * float(lost)
         if lost:
@@ -526,6 +739,8 @@ class MeasuredDelays:
         else:
             est.recent.append(delay_s)
             est.delay_s = trimmed_mean(est.recent)
+            if math.isfinite(excess_packets):
+                est.add_excess(excess_packets, now)
             est.samples += 1
         self._next_stale_s = min(self._next_stale_s, now + self.max_age_s)
         if est.reports < self.min_samples:
@@ -574,6 +789,12 @@ class MeasuredDelays:
         for k in gone:
             if not math.isnan(self.links.pop(k).published_s):
                 self.version += 1
+        for reporter_id, r in self.reporters.items():
+            if reporter_id == sysid:
+                r.excess.clear()
+            else:
+                r.excess.pop(s, None)
+        self._reference = None
 
     def learning_delay_s(self, hop: Accepted) -> float | None:
         """What the online learner learns from an accepted report: its delay (for a lost
@@ -598,6 +819,14 @@ class MeasuredDelays:
         r = self.reporters.get(sysid)
         return 1.0 if r is None else r.weight
 
+    def link_weight(self, i: int, j: int) -> float:
+        """The weight of the reports of link (i, j) (slots): its reporter's, or 0 while the
+        cross-check has not judged it yet (:data:`CROSSCHECK_MIN_SAMPLES`)."""
+        est = self.links.get((i, j))
+        if est is not None and 0 < est.excess_n < CROSSCHECK_MIN_SAMPLES:
+            return 0.0
+        return self.reporter_weight(SLOT_IDS[i])
+
     def fresh(self, i: int, j: int, now: float) -> bool:
         """True when link (i, j) has enough reports, the last within ``max_age_s``."""
         est = self.links.get((i, j))
@@ -611,8 +840,7 @@ class MeasuredDelays:
         rows = []
         for (i, j), e in self.links.items():
             if self._fresh(e, now):
-                rows.append((i, j, e.delay_s, e.samples, e.loss,
-                             self.reporter_weight(SLOT_IDS[i])))
+                rows.append((i, j, e.delay_s, e.samples, e.loss, self.link_weight(i, j)))
         if not rows:
             return NO_COSTS
         i, j, d, n, loss, w = zip(*rows)
@@ -628,13 +856,16 @@ class MeasuredDelays:
                         "delay_s": None if math.isnan(e.delay_s) else e.delay_s,
                         "loss": round(e.loss, 6), "samples": e.samples, "lost": e.lost,
                         "age_s": round(now - e.last_s, 3), "fresh": self._fresh(e, now),
-                        "weight": round(self.reporter_weight(SLOT_IDS[i]), 3)})
+                        "weight": round(self.link_weight(i, j), 3)})
         return out
 
     def trust_view(self) -> list[dict]:
         """Every reporter with an implausible report or a weight below 1, as JSON-able rows:
-        ``uav``, ``weight``, ``reports``, ``implausible`` (reason -> count), ``reason``."""
+        ``uav``, ``weight``, ``reports``, ``implausible`` (reason -> count), ``reason``,
+        ``crosscheck`` (the cross-check's verdict while it costs weight, else None:
+        :meth:`crosscheck`)."""
         return [{"uav": sysid, "weight": round(r.weight, 3), "reports": r.reports,
-                 "implausible": dict(sorted(r.flagged.items())), "reason": self._reason(r)}
+                 "implausible": dict(sorted(r.flagged.items())), "reason": self._reason(r),
+                 "crosscheck": r.out_of_line}
                 for sysid, r in sorted(self.reporters.items())
                 if r.weight < 1.0 or r.flagged]

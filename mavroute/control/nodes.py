@@ -79,6 +79,10 @@ DEFAULT_PROBATION_S = 0.0
 QUEUE_PEAK_HOLD_S = 10.0
 """A reported queue counts towards :meth:`NodeTable.queue_peak` for this long after a lower
 one replaced it."""
+QUEUE_EVIDENCE_S = 4.0
+"""Time constant of :meth:`NodeTable.queue_evidence`: the QUEUE_STATUS of about the last
+this many seconds count as the evidence the cross-check of hop reports weighs
+(:mod:`mavroute.control.measured`)."""
 DROP_REASONS = ("too_fast", "address_conflict", "left_graph", "not_configured")
 """Reasons the node table drops an event (keys of :attr:`NodeTable.drops`)."""
 _METRES_PER_DEG = 2 * math.pi * 6_378_137.0 / 360  # WGS84 equator: 111 319.49 m
@@ -275,6 +279,7 @@ class NodeTable:
         self._fix_s = [-math.inf] * size  # when the last accepted fix arrived
         self._queue = [self.default_queue_packets] * size
         self._queue_reported = [False] * size
+        self._queue_evidence = [(0.0, -math.inf)] * size  # (decayed QUEUE_STATUS count, when)
         self._queue_peak = [(0.0, -math.inf)] * size  # (a higher queue replaced, when)
         self._stay_s = [math.inf] * size  # when the current stay in the graph began
         self._stay_fixes = [0] * size  # fixes in the current stay
@@ -482,6 +487,7 @@ class NodeTable:
         if event.packet_bytes:
             eta *= event.packet_bytes / self.params.packet_bytes
         self._queue_reported[sysid] = True
+        self._queue_evidence[sysid] = (self.queue_evidence(sysid, now) + 1.0, now)
         old = self._queue[sysid]
         if eta == old:
             return None
@@ -490,6 +496,21 @@ class NodeTable:
         self._queue[sysid] = eta
         self._queue_version += 1
         return old
+
+    def queue_reported(self, sysid: int) -> bool:
+        """True when ``sysid`` sent a QUEUE_STATUS (its queue is its word, not the default)."""
+        return self._queue_reported[sysid]
+
+    def queue_packets(self, sysid: int) -> float:
+        """``sysid``'s eta now: its last QUEUE_STATUS, or the default (cheaper than
+        :meth:`node`)."""
+        return self._queue[sysid]
+
+    def queue_evidence(self, sysid: int, now: float) -> float:
+        """The QUEUE_STATUS ``sysid`` sent, each weighted e^(-age / :data:`QUEUE_EVIDENCE_S`):
+        about how many independent looks at its queue the last seconds hold."""
+        count, at = self._queue_evidence[sysid]
+        return count * math.exp(-max(0.0, now - at) / QUEUE_EVIDENCE_S) if count else 0.0
 
     def queue_peak(self, sysid: int, now: float) -> float:
         """The highest queue ``sysid`` reported within :data:`QUEUE_PEAK_HOLD_S` (its current
