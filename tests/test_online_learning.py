@@ -131,16 +131,14 @@ def test_online_learning_converges_to_the_true_optimum_from_measured_delays_alon
 
 
 def test_model_mode_with_a_lying_queue_status_ends_costed_by_its_measured_hops():
-    # relay 1 says its queue is empty; the others tell the truth. Priced by eq. (5) as written
-    # (cost_model "paper"): the congested relay's measured path (about 250 us) then exceeds the
-    # model's idle one (3 us) by more than the drift band's 100 us and the service moves; with
-    # the default own_transmission the idle path costs 132 us, the measured one 216 us, and
-    # the 84 us excess stays inside the band, so the service keeps the flow on relay 1
+    # relay 1 says its queue is empty; the others tell the truth. With the default
+    # own_transmission the idle path costs 132 us, the congested relay's measured one 216 us:
+    # the 84 us excess is past the drift band (max(10 us, 20 %) since da9bf18; its 100 us
+    # floor kept the flow on relay 1, so this test ran on cost_model "paper" from ec35479)
     lie = {}
     mode = ServiceMode("model", flows=[(0, 3), (1, 4)], queue_period_s=0.2,
                        queue_report=lambda uav, now: 0 if uav == 1 else lie["world"].queue_packets(uav),
-                       config=ServiceConfig(heartbeat_s=0.0, learn_in_thread=False,
-                                            cost_model="paper"))
+                       config=ServiceConfig(heartbeat_s=0.0, learn_in_thread=False))
     mobility = RandomWaypoint(DIAMOND_M, 0.0, np.random.default_rng(0))
     world = FieldWorld(RadioLinks(mobility, loss=LossModel(enabled=False)), mode,
                        FieldConfig(telemetry_period_s=0.2, track_optimum=False), seed=1)
