@@ -8,8 +8,11 @@ hops as often at its true delay (the model's, the queues being true). From :data
 on every link out of them, for every flow's destination:
 
 - *pull-in* (a sinkhole): each of its hops takes the least that physics allows (propagation
-  and one packet's transmission: an idle queue). This is the strongest pull-in the checks let
-  through; a 0 us report is refused and costs the liar its weight (tests/test_trust_reports.py);
+  and one packet's transmission: an idle queue), the strongest pull-in physics lets through (a
+  0 us report is refused and costs the liar its weight, tests/test_trust_reports.py). The
+  liars keep sending their true QUEUE_STATUS, so the cross-check sees their hops faster than
+  their own queue allows (docs/TRUST.md, "Cross-check"); a liar that says queue 0 as well is
+  not measured here (it is priced as the idle relay it claims to be);
 - *push-away*: each of its hops takes 9.9 s (recorded at the liar's queue ceiling).
 
 Two figures per case, each paired with the same seed's run without a liar (same swarm, flows
