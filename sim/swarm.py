@@ -6,7 +6,8 @@ one datagram to the service holding GLOBAL_POSITION_INT (geodetic around ``origi
 ROUTE_NEXT_HOP per destination (:mod:`sim.routes`). The attacker (its own sysid and endpoint)
 sends ROUTE_ATTACK_NOTICE for its targets and retries until ROUTE_ATTACK_ACK
 (:mod:`sim.attacker`). Flow packets are forwarded hop by hop on the UAVs' own tables over
-the simulator's ground truth and measured there (:mod:`sim.traffic`); each UAV reports the
+the simulator's ground truth and measured there (:mod:`sim.traffic`), each UAV splitting per
+packet by weight where its entry names several next hops (``serve --paths``); each reports the
 hops it forwarded in ROUTE_HOP_REPORT (at most ``hop_report_hz`` a second per UAV), with the
 delay of the ground truth's model, T_ij of eq. (5) on its true queue, or ``lost`` when the
 next hop was gone.
@@ -28,6 +29,7 @@ import numpy as np
 
 from mavroute import importance
 from mavroute.client import DEFAULT_TIMEOUT_S
+from mavroute.control.multipath import Splitter
 from mavroute.geo import LocalFrame
 from mavroute.ids import MAX_UAV_SYSID, NOTIFIER_SYSID, SERVICE_SYSID, Flow
 from mavroute.link.codec import Codec
@@ -249,6 +251,8 @@ class SimulatedSwarm:
             self._check_flow(flow)
             self.flows.append((int(flow[0]), int(flow[1])))
         self.meter = FlowMeter()
+        self.splitters = {i: Splitter() for i in self.ids}
+        """Each UAV's per-packet split over the next hops of its entries (``serve --paths``)."""
         self.phase: str | None = None
         """Label under which flow packets are measured; None sends no flow packets."""
         self.attacks: list[AttackRecord] = []
@@ -703,7 +707,8 @@ class SimulatedSwarm:
         now = asyncio.get_running_loop().time()
         for flow in self.flows:
             trip = self.meter.send(self.phase, self.tables, truth, flow, self.config.ttl,
-                                   optimal_delay_s=self.optimal_delay_s(flow))
+                                   optimal_delay_s=self.optimal_delay_s(flow),
+                                   splitters=self.splitters)
             if self.config.hop_report_hz > 0:
                 self._report_hops(trip, truth, flow[1], now)
 

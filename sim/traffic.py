@@ -4,7 +4,11 @@
 happens only over a live radio link of the simulator's ground truth (a
 :class:`mavroute.topology.Topology` built from the true positions, queues and destroyed set).
 A TTL bounds the walk, so tables that point in a circle show up as a counted loop instead of
-a packet that never ends. A delivered packet's delay is eq. (6) over the path it took, on the
+a packet that never ends. With a :class:`~mavroute.control.multipath.Splitter` per UAV, a UAV
+whose entry names several next hops (``serve --paths``) splits per packet by their weights
+over the ones that are live radio links (per packet, not by flowlet: a trip here is
+instantaneous, so nothing is reordered, and the weights are met exactly over every 255
+packets); without, it uses the primary alone, as a receiver without multipath does. A delivered packet's delay is eq. (6) over the path it took, on the
 same ground truth; :class:`FlowMeter` sets it beside the Dijkstra optimum of that instant.
 """
 
@@ -17,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mavroute.control.multipath import Splitter
 from mavroute.delay import path_delay_s
 from mavroute.optimum import optimal_route
 from mavroute.topology import Topology
@@ -49,7 +54,7 @@ class Trip:
 
 
 def forward(tables: Mapping[int, RouteTable], truth: Topology, source: int, destination: int,
-            ttl: int = DEFAULT_TTL) -> Trip:
+            ttl: int = DEFAULT_TTL, splitters: Mapping[int, Splitter] | None = None) -> Trip:
     """Send one packet from ``source`` to ``destination`` along the UAVs' own tables.
 
     Parameters
@@ -60,6 +65,9 @@ def forward(tables: Mapping[int, RouteTable], truth: Topology, source: int, dest
         The simulator's ground truth; destroyed UAVs must be in ``truth.attacked``.
     ttl : int
         Hops allowed before the packet is declared looping.
+    splitters : mapping sysid -> Splitter, optional
+        Each UAV's split over the next hops of its entry (:func:`next_hop`); None: the
+        primary alone.
 
     Examples
     --------
@@ -79,7 +87,8 @@ def forward(tables: Mapping[int, RouteTable], truth: Topology, source: int, dest
         if node == destination:
             break
         table = tables.get(node)
-        hop = table.next_hop(destination) if table is not None else None
+        splitter = None if splitters is None else splitters.get(node)
+        hop = next_hop(table, truth, node, destination, splitter) if table is not None else None
         if hop is None:
             return Trip(Outcome.NO_ROUTE, tuple(path))
         if hop not in truth.ids or not truth.links[truth.index(node), truth.index(hop)]:
@@ -89,6 +98,42 @@ def forward(tables: Mapping[int, RouteTable], truth: Topology, source: int, dest
     if node != destination:
         return Trip(Outcome.LOOP, tuple(path))
     return Trip(Outcome.DELIVERED, tuple(path), path_delay_s(truth.delay_s, truth.indices(path)))
+
+
+def next_hop(table: RouteTable, truth: Topology, node: int, destination: int,
+             splitter: Splitter | None = None) -> int | None:
+    """Where ``node`` sends its next packet for ``destination``: the primary without a
+    ``splitter``; with one, a pick by weight among its entry's next hops that are live links
+    (a hop out of range gets no packet while another is in range; all out of range: the
+    primary, which the caller finds down). None: no route.
+
+    >>> from mavroute.ids import SERVICE_COMPID as COMPID, SERVICE_SYSID as SYSID
+    >>> from mavroute.link.events import RouteNextHop
+    >>> from mavroute.topology import build_topology
+    >>> truth = build_topology([1, 2, 3, 4], [[0, 0, 0], [300, 200, 0], [300, -200, 0],
+    ...                                        [600, 0, 0]], [1, 1, 1, 1])
+    >>> t = RouteTable(1)
+    >>> _ = t.accept(RouteNextHop(SYSID, COMPID, 0, 1, 0, 1, 0, 4, 2, 2, 0, False, (3,),
+    ...                           (170, 85)), 0.0)
+    >>> s = Splitter()
+    >>> [next_hop(t, truth, 1, 4, s) for _ in range(3)], next_hop(t, truth, 1, 4)
+    ([2, 3, 2], 2)
+    >>> next_hop(t, truth.with_attacked([3]), 1, 4, s)  # 3 is down: all to 2
+    2
+    """
+    if splitter is None:
+        return table.next_hop(destination)
+    hops, weights = table.next_hops(destination)
+    if len(hops) <= 1:
+        return hops[0] if hops else None
+    at = truth.index(node)
+    live = [(h, w) for h, w in zip(hops, weights)
+            if h in truth.ids and truth.links[at, truth.index(h)]]
+    if not live:
+        return hops[0]
+    if not any(w for _, w in live):
+        return live[0][0]
+    return splitter.pick(destination, [h for h, _ in live], [w for _, w in live])
 
 
 @dataclass
@@ -151,14 +196,16 @@ class FlowMeter:
 
     def send(self, phase: str, tables: Mapping[int, RouteTable], truth: Topology,
              flow: tuple[int, int], ttl: int = DEFAULT_TTL,
-             optimal_delay_s: float | None = None) -> Trip:
+             optimal_delay_s: float | None = None,
+             splitters: Mapping[int, Splitter] | None = None) -> Trip:
         """Forward one packet of ``flow`` and record it under ``phase``.
 
         ``optimal_delay_s`` may be passed in when the caller already ran Dijkstra on
         ``truth`` this instant; otherwise it is computed for a delivered packet.
+        ``splitters``: each UAV's multipath split (:func:`forward`).
         """
         source, destination = flow
-        trip = forward(tables, truth, source, destination, ttl)
+        trip = forward(tables, truth, source, destination, ttl, splitters)
         stats = self.phase(flow, phase)
         stats.sent += 1
         stats.outcomes[trip.outcome] += 1
