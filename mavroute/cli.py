@@ -202,7 +202,7 @@ def _print_route(out: dict) -> None:
 
 ROUTING_SETTINGS = ("flows", "origin", "o_min_m", "o_max_m", "default_queue", "cost_model",
                     "link_hysteresis_m", "node_timeout_s", "sysid", "compid", "algorithm", "episodes", "seed",
-                    "debounce_s", "max_speed_mps")
+                    "debounce_s", "max_speed_mps", "paths")
 """The settings of :class:`~mavroute.service.ServiceConfig` that ``serve`` and ``replay``
 share: what routes, not what is served."""
 

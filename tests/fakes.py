@@ -358,21 +358,23 @@ async def mavroute(*args):
 # --- a swarm that reports its hops (ROUTE_HOP_REPORT tests) ----------------------------
 
 class HopSwarm(threading.Thread):
-    """Every UAV of LAYOUT reports fix and queue every ``period_s`` from one socket each,
-    and keeps the ROUTE_NEXT_HOP it hears (the newest route_version per destination)."""
+    """Every UAV of ``layout`` (LAYOUT) reports fix and queue (``queues``, QUEUES) every
+    ``period_s`` from one socket each, and keeps the ROUTE_NEXT_HOP it hears (the newest
+    route_version per destination)."""
 
-    def __init__(self, address, period_s=0.1):
+    def __init__(self, address, period_s=0.1, layout=None, queues=None):
         super().__init__(daemon=True)
         self.address = address
         self.period_s = period_s
+        self.layout = LAYOUT if layout is None else layout
         self.stop = threading.Event()
-        self.codecs = {s: Codec(s, 1) for s in LAYOUT}
-        self.socks = {s: socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for s in LAYOUT}
+        self.codecs = {s: Codec(s, 1) for s in self.layout}
+        self.socks = {s: socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for s in self.layout}
         for sock in self.socks.values():
             sock.bind(("127.0.0.1", 0))
             sock.settimeout(0.01)
-        self.routes: dict[int, dict[int, RouteNextHop]] = {s: {} for s in LAYOUT}
-        self.queues = dict(QUEUES)
+        self.routes: dict[int, dict[int, RouteNextHop]] = {s: {} for s in self.layout}
+        self.queues = dict(QUEUES if queues is None else queues)
         """What each UAV's QUEUE_STATUS says (a test may change it while it runs)."""
         self.lock = threading.Lock()
 
@@ -382,7 +384,7 @@ class HopSwarm(threading.Thread):
 
     def run(self):
         while not self.stop.is_set():
-            for sysid, xyz in LAYOUT.items():
+            for sysid, xyz in self.layout.items():
                 lat, lon, alt = FRAME.to_geodetic(*xyz)
                 self.send(sysid, PositionReport(sysid, 1, 0, lat, lon, alt))
                 self.send(sysid, QueueReport(sysid, 1, self.queues[sysid], 512))

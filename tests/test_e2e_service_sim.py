@@ -288,7 +288,8 @@ def test_delivery_ratio_is_measured_and_a_dead_relay_loses_packets():
     flow = flows[0]
 
     async def scenario():
-        async with service_and_swarm(flows) as (service, swarm):
+        # one path: with --paths 2 the source may split to a second relay that stays alive
+        async with service_and_swarm(flows, paths=1) as (service, swarm):
             await swarm.wait_routes(DEADLINE_S)
             swarm.phase = "before"
             before = swarm.meter.phase(flow, "before")

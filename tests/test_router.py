@@ -238,7 +238,8 @@ def test_attack_on_a_uav_no_route_uses_recomputes_nothing():
 
 
 def test_link_change_recomputes_every_flow_after_the_debounce():
-    router = make_router(flows=((1, 5), (7, 4)), debounce_s=0.2)
+    # single path: with --paths 2, 3 would also have split 7 -> 4's traffic by then
+    router = make_router(flows=((1, 5), (7, 4)), debounce_s=0.2, paths=1)
     router.recompute_now(T0)
     moved = {**LAYOUT, 3: (300, -900, 100)}  # 3 flies out of range of everyone
     feed(router, T0 + 1, moved)

@@ -15,6 +15,7 @@ from ..rl.online import EXPLORE_FRACTION
 from ..rl.train import ALGORITHMS
 from ..settings import check_fields, setting
 from .flows import DEFAULT_MAX_FLOWS
+from .multipath import DEFAULT_PATHS, MAX_PATHS
 from .prepared import DEFAULT_PREPARED_RECOVERIES
 from .recompute import DIJKSTRA
 
@@ -137,6 +138,13 @@ class RouterConfig:
         help="while the swarm holds still, learn in advance the recovery from an attack on "
              "each of up to N relays of the pushed paths, so that such a notice installs it "
              "at once (the same routes as learning after it); 0 for never")
+
+    paths: int = setting(
+        DEFAULT_PATHS, flag="--paths", metavar="K", check=Number(1, MAX_PATHS, integer=True),
+        help="next hops per (UAV, destination): the learner's and up to K - 1 more, each "
+             "strictly closer to the destination, with split weights that move traffic off "
+             "hops of larger marginal delay at each drift check (Gallager's minimum-delay "
+             "routing); 1 is single-path, the paper's method")
 
     def __post_init__(self):
         check_fields(self)

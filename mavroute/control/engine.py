@@ -219,6 +219,7 @@ class ServiceConfig:
     learning: str = same_as(RouterConfig, "learning")
     explore: float = same_as(RouterConfig, "explore")
     prepare: int = same_as(RouterConfig, "prepare")
+    paths: int = same_as(RouterConfig, "paths")
 
     def __post_init__(self):
         check_fields(self)

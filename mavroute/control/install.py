@@ -14,6 +14,7 @@ import dataclasses
 import logging
 import math
 from collections import Counter, deque
+from collections.abc import Callable
 
 from ..ids import SLOT_IDS, slot
 from ..link.events import FLAG_RECOVERED, RouteUpdate
@@ -21,6 +22,7 @@ from .config import REPORT_MEMORY
 from .online_trigger import EXPLORE_REASON
 from .outgoing import Outgoing
 from .recompute import FlowResult, RecomputeReport, RecomputeResult
+from .splits import Splits, hop_marginal_s
 from .tables import address
 
 logger = logging.getLogger("mavroute.control.router")
@@ -43,7 +45,14 @@ class Installer:
         Re-sends of each new update, ``repeat_interval_s`` apart, while it is current.
     counters : collections.Counter
         The router's (``recomputes``, ``drift_recomputes``, ``learner_fallbacks``,
-        ``refreshes``, ``repeats``, messages with no known address).
+        ``refreshes``, ``repeats``, ``rebalances``, messages with no known address).
+    splits : Splits, optional
+        Multipath (``--paths`` above 1): an install keeps each UAV's weights where its next
+        hops stay; weight steps follow (:meth:`step`, :meth:`step_due`, :meth:`rebalance`).
+    load_version : callable
+        Grows when a queue or a measured hop delay changed: the load a weight step reacts to.
+    changed : callable
+        Called when a weight step pushed (a new route_version: state a restart keeps).
 
     Attributes
     ----------
@@ -52,7 +61,18 @@ class Installer:
     """
 
     def __init__(self, tables, registry, nodes, schedule, qstore, trigger, repeats: int,
-                 counters: Counter):
+                 counters: Counter, splits: Splits | None = None,
+                 load_version: Callable[[], int] = lambda: 0,
+                 changed: Callable[[], None] = lambda: None):
+        self._splits = splits if splits is not None and splits.enabled else None
+        self._load_version, self._changed = load_version, changed
+        self._basis = None
+        """(delay matrix, its inputs, load version) of the last install or drift check: what
+        the next weight step prices while the load has not moved since."""
+        self._moving = False
+        """The weights moved at the last step, or a tree was installed since: step again."""
+        self._step_s = -math.inf
+        """When the last weight step was taken or asked for."""
         self._tables = tables
         self._registry = registry
         self._nodes = nodes
@@ -76,10 +96,104 @@ class Installer:
         if self._trigger is not None:
             self._trigger.installed(online, result.delay_s)
         updates = self._install(result, self._nodes.attacked, wall_s, now)
+        if self._splits is not None:  # a new tree: its weights step next, on its delays
+            self._basis = (result.delay_s, result.job.inputs, self._load_version())
+            self._moving, self._step_s = True, now
+        return self._pushed(updates, now)
+
+    def _pushed(self, updates: list, now: float) -> list[Outgoing]:
+        """Start the refresh and the repeats of ``updates``; the updates, addressed."""
         self._schedule.installed(now, bool(self._repeats and updates))
         if self._repeats:
             self._tables.repeat(updates, self._repeats)
         return address(updates, self._nodes, self._counters)
+
+    def rebalance(self, result: RecomputeResult, now: float) -> list[Outgoing]:
+        """A drift check that re-routed nothing: a weight step on its delays (:meth:`step`)."""
+        if self._splits is None:
+            return []
+        self._basis = (result.delay_s, result.job.inputs, self._load_version())
+        return self._step(now)
+
+    def step(self, now: float) -> list[Outgoing]:
+        """The weight step due at ``now`` while the weights move and the load has not moved
+        since the delays of the last install or drift check (else :meth:`step_due` asks for a
+        drift check), on those delays; the updates it pushes."""
+        basis = self._basis
+        if self._splits is None or not self._moving or basis is None or \
+                basis[2] != self._load_version() or now < self._step_s + self._every_s:
+            return []
+        return self._step(now)
+
+    def step_due(self, now: float) -> bool:
+        """True when the load moved since the last install or drift check and a weight step
+        is due: the router asks for a drift check (off the event loop), and :meth:`rebalance`
+        steps on its delays. Apart from the planner's own drift checks, which come only when
+        a path could have left the drift band: the weights follow smaller changes."""
+        basis = self._basis
+        if self._splits is None or basis is None or basis[2] == self._load_version() or \
+                now < self._step_s + self._every_s or self._every_s <= 0:
+            return False
+        self._step_s = now
+        return True
+
+    def next_step_s(self) -> float | None:
+        """When :meth:`step` or :meth:`step_due` next has work (None: none)."""
+        basis = self._basis
+        if self._splits is None or basis is None or self._every_s <= 0 or \
+                not (self._moving or basis[2] != self._load_version()):
+            return None
+        return self._step_s + self._every_s
+
+    @property
+    def _every_s(self) -> float:
+        return self._schedule.drift_check_s
+
+    def _step(self, now: float) -> list[Outgoing]:
+        """One Gallager step of every destination's weights on the basis's hop delays
+        (:class:`~mavroute.control.splits.Splits`). When a weight moved, the entries that
+        changed are pushed at one new route_version and another step is due after
+        ``drift_check_s`` even if nothing changes (the weights go on moving until the
+        marginal delays are equal); else nothing is pushed."""
+        splits, (delay_s, inputs, _) = self._splits, self._basis
+        self._moving, self._step_s = False, now
+        if not self._registry.flows:
+            return []
+        marginal = hop_marginal_s(delay_s, inputs)
+        moved = []
+        for destination in dict.fromkeys(f.destination for f in self._registry.flows.values()):
+            sources = [f.source for f in self._registry.to(destination)]
+            tree = self._tables.tree(destination, sources)
+            plan = splits.plan(destination, tree, delay_s, marginal)
+            if splits.moved(plan, tree):
+                moved.append((destination, sources, plan))
+        if not moved:
+            return []
+        version = self._tables.next_version()
+        time_usec = max(0, int(now * 1e6))
+        updates = []
+        for destination, sources, plan in moved:
+            new, _ = self._tables.install(
+                destination, sources, [], delay_s, self._nodes.attacked, time_usec, now,
+                lambda tree, old, plan=plan: splits.spread(plan, tree, old, version, time_usec))
+            updates += new
+        self._counters["rebalances"] += 1
+        self._moving = True
+        self._changed()
+        return self._pushed(updates, now)
+
+    def _spread(self, destination: int, result: RecomputeResult, version: int, time_usec: int):
+        """The multipath ``spread`` of a destination's install (None: single path): the new
+        tree's sets, with the weights its UAVs had (the drift checks step them)."""
+        splits = self._splits
+        if splits is None:
+            return None
+
+        def spread(tree, old):
+            plan = splits.plan(destination, tree, result.delay_s, None)
+            return splits.spread(plan, tree, old, version, time_usec)
+
+        return spread
 
     def resend(self, now: float) -> list[Outgoing]:
         """The withdrawals of entries drained by ``now``
@@ -133,7 +247,8 @@ class Installer:
                 SLOT_IDS[d_idx], kept,
                 [(f.source, result.learned[f.key].path,
                   FLAG_RECOVERED if f.key in job.recovered else 0) for f in fresh],
-                result.delay_s, attacked, time_usec, now)
+                result.delay_s, attacked, time_usec, now,
+                self._spread(SLOT_IDS[d_idx], result, version, time_usec))
             updates += new
             for f, (path, delay_s) in zip(fresh, routes):
                 f.computed, f.delay_s, f.optimal_delay_s = True, delay_s, math.inf

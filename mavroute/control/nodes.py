@@ -592,6 +592,11 @@ class NodeTable:
         return self._geometry_version + self._queue_version + self._attack_version
 
     @property
+    def queue_version(self) -> int:
+        """Grows when a UAV's queue changed (what ``serve --paths``'s weight steps follow)."""
+        return self._queue_version
+
+    @property
     def cost_version(self) -> int:
         """Grows whenever a fix, the live set or a queue changes (what moves the delays);
         attacks aside."""

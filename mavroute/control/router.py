@@ -9,7 +9,8 @@ each owning its state, its verbs and its deadline: the
 the :class:`~mavroute.control.schedule.Schedule` (link check, debounce, repeats, refresh, drift
 check, the job in flight), the :class:`~mavroute.control.plan.Planner` (what is due and its
 job), the :class:`~mavroute.control.install.Installer` (a result into tables, flows and
-reports), the :class:`~mavroute.control.qstore.QStore` (a Q-table per destination), online the
+reports; ``--paths``' weight steps over the :class:`~mavroute.control.splits.Splits`), the
+:class:`~mavroute.control.qstore.QStore` (a Q-table per destination), online the
 :class:`~mavroute.control.online_trigger.OnlineTrigger` (its learned deadline), and the
 :class:`~mavroute.control.preparing.Preparations` (recoveries prepared before the notice).
 
@@ -46,6 +47,7 @@ from .preparing import Preparations
 from .qstore import ONLINE_TABLE, QStore  # noqa: F401 - re-exported
 from .recompute import RecomputeJob, RecomputeReport, RecomputeResult
 from .schedule import Schedule
+from .splits import Splits
 from .tables import NextHopTables, address
 
 logger = logging.getLogger(__name__)
@@ -97,8 +99,11 @@ class Router:
         self.qstore = QStore(online, config.sysid)
         self.planner = Planner(config, nodes, self.measured, self.flows, self.schedule,
                                self.qstore, self.trigger, self.counters, learn)
+        self.splits = Splits(config.paths, self.counters)
         self.installer = Installer(self.tables, self.registry, nodes, self.schedule, self.qstore,
-                                   self.trigger, config.repeats, self.counters)
+                                   self.trigger, config.repeats, self.counters, self.splits,
+                                   lambda: nodes.queue_version + self.measured.version,
+                                   self._changed)
         self.prepared = PreparedRecoveries(config.prepare, config.drift_check_s / 2,
                                            config.drift_ratio, config.drift_min_excess_s)
         self.preparations = Preparations(self.prepared, self.planner, nodes, self.measured,
@@ -211,10 +216,13 @@ class Router:
                 next(self.planner.pushed_paths(), None) is not None and \
                 self.planner.cost_moved(now):
             schedule.request(requests.DRIFT)
+        if not self.busy and self.installer.step_due(now):  # --paths: the load moved
+            schedule.request(requests.DRIFT)
         if self.trigger is not None and self.trigger.tick(now):
             schedule.request(requests.LEARNED)
         out = address(self.tables.take_unsent(), self.nodes, self.counters)  # flows removed
-        return out + self.installer.resend(now)
+        out += self.installer.resend(now)
+        return out + ([] if self.busy else self.installer.step(now))  # --paths: weights move
 
     def next_deadline_s(self) -> float | None:
         """The earliest deadline of every part (None: none), as aioquic's ``get_timer()``."""
@@ -223,13 +231,15 @@ class Router:
                                           self.cost_version if self.flows else None),
             self.measured.next_deadline_s(),
             None if self.trigger is None else self.trigger.next_deadline_s(),
-            self.preparations.next_deadline_s(), self.tables.next_drain_s())
+            self.preparations.next_deadline_s(), self.tables.next_drain_s(),
+            self.installer.next_step_s())
 
     def deadline_key(self) -> tuple:
         """Changes whenever an event can have moved :meth:`next_deadline_s` (the node table,
         the measured delays, a learned change): a caller may keep the deadline while it holds."""
         return (self.nodes.version, self.measured.version, self.measured.next_deadline_s(),
-                None if self.trigger is None else self.trigger.due_s, self.tables.next_drain_s())
+                None if self.trigger is None else self.trigger.due_s, self.tables.next_drain_s(),
+                self.installer.next_step_s())
 
     # --- recompute -------------------------------------------------------------------------
 
@@ -256,7 +266,7 @@ class Router:
         if not result.drifted:  # a drift check that found every pushed path close enough
             if self.schedule.drift_requested or self.planner.due_flows(now)[0]:
                 self.schedule.request(requests.RETRY)
-            return []
+            return self.installer.rebalance(result, now)  # --paths: a weight step
         wall_s = None if self._wall_clock is None else self._wall_clock()
         self.state_version += 1
         return self.installer.install(result, wall_s, now)

@@ -111,6 +111,39 @@ def merge_paths(paths: Iterable[Sequence[int] | None], destination: int
     return table, actual
 
 
+def hops_first(updates: Sequence[RouteUpdate]) -> list[RouteUpdate]:
+    """``updates`` (of one destination) reordered so that each comes after the updates of the
+    UAVs its next hops lead to (the primary and the multipath alternates), else in order.
+
+    >>> u = lambda t, *hops: RouteUpdate(t, 0, 9, hops[0], 1, 0, 1, alternates=hops[1:])
+    >>> [x.target_system for x in hops_first([u(1, 2, 3), u(2, 9), u(3, 2)])]
+    [2, 3, 1]
+    """
+    by_target = {u.target_system: u for u in updates}
+    out: list[RouteUpdate] = []
+    done: set[int] = set()
+    started: set[int] = set()  # a loop (never pushed) could not hang it
+    for first in updates:
+        stack = [(first, False)]
+        while stack:
+            u, expanded = stack.pop()
+            if u.target_system in done:
+                continue
+            if expanded:
+                done.add(u.target_system)
+                out.append(u)
+                continue
+            if u.target_system in started:
+                continue
+            started.add(u.target_system)
+            stack.append((u, True))
+            for hop in reversed((u.next_hop, *u.alternates)):
+                ahead = by_target.get(hop)
+                if ahead is not None and hop not in done and ahead is not u:
+                    stack.append((ahead, False))
+    return out
+
+
 def remaining_delays_s(delay_s: np.ndarray, path: Sequence[int]) -> list[float]:
     """Delay from each UAV of ``path`` (sysids) to its end along the path, eq. (6)."""
     idx = [slot(n) for n in path]
@@ -264,6 +297,18 @@ class NextHopTables:
             path.append(node)
         return path
 
+    def tree(self, destination: int, sources: Iterable[int]) -> dict[int, RouteUpdate]:
+        """The entries on the pushed paths of ``sources`` (a source with none: its own entry,
+        e.g. UNREACHABLE), the primary in-tree that :meth:`install` keeps for kept flows."""
+        entries = self._entries.get(destination, {})
+        out = {}
+        for s in sources:
+            path = self.path(s, destination)
+            for n in (path[:-1] if path else (s,)):
+                if n in entries:
+                    out[n] = entries[n]
+        return out
+
     def updates(self, held: Callable[[int], bool] | None = None) -> list[RouteUpdate]:
         """Every current entry and every pending withdrawal (what a refresh re-sends).
 
@@ -322,7 +367,8 @@ class NextHopTables:
 
     def install(self, destination: int, kept: Sequence[int],
                 fresh: Sequence[tuple[int, list[int] | None, int]], delay_s: np.ndarray,
-                attacked: set[int], time_usec: int, now: float | None = None
+                attacked: set[int], time_usec: int, now: float | None = None,
+                spread: Callable[[dict, dict], dict] | None = None
                 ) -> tuple[list[RouteUpdate], list[tuple[list[int] | None, float]]]:
         """Replace the table of ``destination`` with one in-tree of the kept and fresh routes,
         make-before-break.
@@ -340,6 +386,10 @@ class NextHopTables:
             links of the draining UAVs).
         attacked : sysids destroyed (an unreachable one is not told so).
         now : the router's clock, seconds (None: no draining).
+        spread : multipath (:meth:`~mavroute.control.splits.Splits.spread`), optional:
+            ``spread(tree, old)`` gives the entries of the primary in-tree ``tree`` with their
+            further next hops and the UAVs those lead to, the unchanged ones as the same
+            objects (of ``tree``, or of ``old`` the table before); the changed are pushed.
 
         Returns
         -------
@@ -377,14 +427,37 @@ class NextHopTables:
                                 delay_us(remaining[k]), version, flags, time_usec)
                 new[n] = u
                 updates.append(u)
+        if spread is not None:
+            new = self._spread(new, old, updates, spread)
         for n in new:
             self._drain_until.pop((destination, n), None)  # on a route again
         if now is not None:
             updates += self._drain(destination, old, new, delay_s, attacked, time_usec, now)
         updates.sort(key=lambda u: u.hops_to_go)  # nearest the destination first
+        if any(u.alternates for u in updates):
+            updates = hops_first(updates)
         self._entries[destination] = new
         updates += self._withdraw(destination, old, new, time_usec)
         return updates, routes
+
+    @staticmethod
+    def _spread(tree: dict[int, RouteUpdate], old: dict[int, RouteUpdate],
+                updates: list[RouteUpdate], spread: Callable[[dict, dict], dict]
+                ) -> dict[int, RouteUpdate]:
+        """The entries ``spread`` makes of ``tree``; each that changed replaces its update in
+        ``updates`` (a fresh entry) or joins them."""
+        entries = spread(tree, old)
+        index = {id(u): k for k, u in enumerate(updates)}
+        for target, u in entries.items():
+            before = tree.get(target, old.get(target))
+            if u is before:
+                continue
+            k = index.get(id(tree.get(target)))
+            if k is not None:
+                updates[k] = u
+            else:
+                updates.append(u)
+        return entries
 
     def _drain(self, destination: int, old: dict[int, RouteUpdate], tree: dict[int, RouteUpdate],
                delay_s: np.ndarray, attacked: set[int], time_usec: int, now: float
@@ -450,6 +523,13 @@ class NextHopTables:
         removed); the others are withdrawn (:meth:`take_unsent`)."""
         old = self._entries.get(destination, {})
         keep = {n for s in sources for n in (self.path(s, destination) or (s,))}
+        todo = [n for n in keep if n in old]
+        while todo:  # and the UAVs their further next hops (multipath) lead to
+            u = old[todo.pop()]
+            for hop in (u.next_hop, *u.alternates):
+                if hop not in keep and hop in old:
+                    keep.add(hop)
+                    todo.append(hop)
         keep.discard(destination)
         new = self._entries[destination] = {n: u for n, u in old.items() if n in keep}
         self._unsent += self._withdraw(destination, old, new)

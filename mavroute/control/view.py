@@ -147,6 +147,8 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         not computed yet), ``delay_s`` and ``optimal_delay_s`` (None when unknown),
         ``computed``, ``reachable``;
         ``next_hops``: {destination: {target: next hop (0: no route)}} as strings of ids;
+        ``paths`` (``--paths``); ``splits``: {destination: {target: [[next hop, weight], ...]}},
+        every next hop of each entry with its weight in 255ths, the primary first;
         ``attacked`` (ids); ``route_version``; ``counters`` (the engine's and the router's, the
         bounded hop reports, with ``decoded`` the messages decoded); ``drops`` (reason -> count);
         ``recomputes``: newest first, each ``route_version``, ``reason``, ``time_s`` (None
@@ -183,6 +185,7 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
     destinations = sorted({f.destination for f in router.flows.values()})
     next_hops = {str(d): {str(t): hop for t, hop in sorted(router.next_hops(d).items())}
                  for d in destinations}
+    splits = {str(d): router.splits.view(router.table(d)) for d in destinations}
     counters = {**dict(engine.counters), **dict(router.counters),
                 **(dict(router.online.counters) if router.online is not None else {}),
                 **dict(router.measured.bounded),
@@ -208,6 +211,8 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         "links": live_links(engine, now),
         "flows": flows,
         "next_hops": next_hops,
+        "paths": router.config.paths,
+        "splits": splits,
         "attacked": sorted(nodes.attacked),
         "route_version": router.route_version,
         "counters": dict(sorted(counters.items())),
