@@ -372,6 +372,13 @@ def _delay(delay_s) -> str:
     return "-" if delay_s is None else f"{delay_s * 1e6:.1f} us"
 
 
+def _split(hops) -> str:
+    """``2:78%|3:22%`` for an entry split over several next hops, else ''."""
+    if not hops or len(hops) < 2:
+        return ""
+    return "|".join(f"{h}:{100 * w / 255:.0f}%" for h, w in hops)
+
+
 def format_status(state: dict, where: str = "") -> str:
     """The readable ``mavroute status`` of an ``/api/state`` object.
 
@@ -379,13 +386,13 @@ def format_status(state: dict, where: str = "") -> str:
     --------
     >>> print(format_status({"route_version": 3, "nodes": [{"id": 1, "live": True}],
     ...     "attacked": [], "flows": [{"source": 1, "destination": 2, "path": [1, 2],
-    ...     "delay_s": 1e-4}], "next_hops": {"2": {"1": 2}}, "drops": {},
-    ...     "counters": {}, "recomputes": []}))
+    ...     "delay_s": 1e-4}], "next_hops": {"2": {"1": 2, "3": 2}}, "drops": {},
+    ...     "splits": {"2": {"3": [[2, 200], [1, 55]]}}, "counters": {}, "recomputes": []}))
     service: route v3, 1 uav live, 0 attacked, 1 flow
     flows:
       1->2  1-2  100.0 us
     next hops:
-      to 2: 1->2
+      to 2: 1->2, 3->2:78%|1:22%
     attacked: none
     drops: none
     recomputes: none yet
@@ -410,7 +417,8 @@ def format_status(state: dict, where: str = "") -> str:
     tables = state.get("next_hops", {})
     lines.append("next hops:" if tables else "next hops: none")
     for dest, table in sorted(tables.items(), key=lambda kv: int(kv[0])):
-        hops = ", ".join(f"{t}->{h if h else 'none'}"
+        splits = state.get("splits", {}).get(dest, {})  # serve --paths: split entries
+        hops = ", ".join(f"{t}->{_split(splits.get(t)) or (h if h else 'none')}"
                          for t, h in sorted(table.items(), key=lambda kv: int(kv[0])))
         lines.append(f"  to {dest}: {hops or 'none'}")
     lines.append(f"attacked: {', '.join(map(str, attacked)) or 'none'}")
@@ -421,7 +429,7 @@ def format_status(state: dict, where: str = "") -> str:
     counters = state.get("counters", {})
     shown = [k for k in ("datagrams_in", "decoded", "messages_out", "recomputes",
                          *(f"notices_{r}" for r in NOTICE_RESULTS), "flows_refused",
-                         "timeouts") if counters.get(k)]
+                         "timeouts", "rebalances") if counters.get(k)]
     if shown:
         lines.append("counters: " + ", ".join(f"{k} {counters[k]}" for k in shown))
     recomputes = state.get("recomputes", [])

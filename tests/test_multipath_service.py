@@ -10,6 +10,9 @@ against 7t). Then relay 2's QUEUE_STATUS grows to 6 packets: 1-2-4 costs 8t, mor
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
 import time
 
 import pytest
@@ -70,6 +73,10 @@ def test_a_growing_relay_queue_moves_traffic_to_the_other_relay_and_back(paths):
         assert state["paths"] == 2
         assert [h for h, _ in state["splits"]["4"]["1"]] == [2, 3]
         assert state["counters"]["rebalances"] >= 2
+        status = subprocess.run(
+            [sys.executable, "-m", "mavroute.cli", "status", "--http",
+             serve.http.removeprefix("http://")], capture_output=True, text=True, timeout=30)
+        assert status.returncode == 0 and re.search(r"1->2:\d+%\|3:\d+%", status.stdout)
         swarm.queues[2] = DRAINED
         until(lambda: split_of(swarm, 1) == ((2,), (255,)), "all traffic back on 2")
         assert swarm.routes[1][4].route_version != first
