@@ -28,6 +28,7 @@ refresh re-sends every entry as it was pushed.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
@@ -466,7 +467,8 @@ class NextHopTables:
         a path, or one draining already) that is not destroyed, not past its deadline and has
         a link into ``tree`` (:func:`into_tree`); returns the entries that changed.
 
-        The entry points straight into the tree, so the table stays loop-free; its deadline
+        The entry points straight into the tree, single-path (a multipath split's other hops
+        are dropped: they may drain and go first), so the table stays loop-free; its deadline
         is set when the UAV first leaves: ``now`` plus :func:`drain_bound_s` of its hop.
         """
         changed: list[RouteUpdate] = []
@@ -496,6 +498,10 @@ class NextHopTables:
                 u = RouteUpdate(target, 0, destination, next_hop,
                                 1 + (0 if ahead is None else ahead.hops_to_go), delay_us(cost),
                                 self.route_version, 0, time_usec)
+                changed.append(u)
+            elif before.alternates:  # a split's other hops may be withdrawn first: drop them
+                u = dataclasses.replace(before, alternates=(), weights=(),
+                                        route_version=self.route_version, time_usec=time_usec)
                 changed.append(u)
             tree[target] = u
         return changed
