@@ -10,7 +10,7 @@ import pytest
 from handplaced import QUEUES, T0, addr, feed, make_router
 
 from mavroute.control.engine import Engine, ServiceConfig
-from mavroute.control.view import state_view
+from mavroute.control.view import render_metrics, state_view
 from mavroute.link.codec import Codec
 from mavroute.link.events import QueueReport, RouteUpdate, route_version_older
 from mavroute.control.multipath import MAX_SHIFT
@@ -169,6 +169,7 @@ def test_api_state_shows_every_uavs_next_hops_and_weights():
     feed(router, T0)
     router.recompute_now(T0)
     state = state_view(engine, T0)
+    assert "mavroute_weight_steps_total 0\n" in render_metrics(engine, T0)
     assert state["paths"] == 2
     assert state["splits"]["5"] == {"1": [[3, 255]], "3": [[4, 255]], "4": [[5, 255]]}
 

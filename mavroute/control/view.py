@@ -296,6 +296,8 @@ def render_metrics(engine, now: float) -> str:
     _family(lines, "mavroute_prepared_recoveries_used_total", "counter",
             "Attack recomputes installed from a prepared recovery (no learning after the "
             "notice).", [("", rc["recoveries_from_prepared"])])
+    _family(lines, "mavroute_weight_steps_total", "counter",
+            "Split-weight steps that pushed (serve --paths above 1).", [("", rc["rebalances"])])
     log = getattr(engine, "recomputes", None)
     if log is not None:
         buckets = [(_labels(le=_number(b)), n) for b, n in log.cumulative()]
