@@ -198,10 +198,11 @@ def mm1_marginals(weights, rate, mu):
     return m
 
 
-def test_gallager_steps_equalise_the_marginal_delays_of_m_m_1_relays():
+@pytest.mark.parametrize("rate", [400.0, 700.0])  # 25 % and 44 % of the capacity
+def test_gallager_steps_equalise_the_marginal_delays_of_m_m_1_relays(rate):
+    # (from about 55 % on, the split swings by a step: the module docstring says so)
     sets = {1: (3,), 2: (3,), 0: (1, 2)}
     mu = {1: 1000.0, 2: 600.0}
-    rate = 400.0  # 25 % of the capacity (near saturation the split swings by a few quanta)
     weights = {0: (255, 0), 1: (255,), 2: (255,)}
     trace = []
     for _ in range(40):

@@ -30,10 +30,11 @@ as :mod:`mavroute.optimum` does; callers map sysids to indices. The steps:
    ``min(weight, step * excess / smallest, MAX_SHIFT)`` (Gallager's ``min(phi, eta a / t)``,
    with the excess taken relative to the smallest so that no traffic rate is needed, and
    capped), until the marginal delays of the hops in use are equal. Weights are integers
-   summing to :data:`WEIGHT_SCALE` (255, one byte each on the wire), so a step smaller than
-   half of 1/255 moves nothing and nothing needs pushing: the quantum is the hysteresis.
-   Near saturation (a queue that grows steeply with its share) the split can swing by a few
-   quanta between checks instead of settling (seen on M/M/1 relays at over 60 % load).
+   summing to :data:`WEIGHT_SCALE` (255, one byte each on the wire), and a step of less
+   than :data:`MIN_SHIFT` quanta moves nothing and nothing needs pushing: that is the
+   hysteresis. Near saturation (a queue that grows steeply with its share) the split can
+   swing by a step between checks instead of settling (seen on two M/M/1 relays from about
+   55 % load on: 16/255 back and forth).
 5. **Splitting** at the UAV (:class:`Splitter`): per packet, by smooth weighted round robin.
 
 The API (stable; the field world builds on it)::
@@ -76,6 +77,9 @@ gives up ``STEP * x`` of the node's traffic per drift check (at most :data:`MAX_
 MAX_SHIFT = 16
 """Most weight (of 255) a hop gives up in one drift check: from all on one hop to all on
 another takes 16 checks. Larger steps make the split swing between the hops at high load."""
+MIN_SHIFT = 2
+"""Least weight a step moves; a smaller one moves nothing. With single quanta, a split on
+M/M/1 relays at 40 % load flickered between two neighbouring values (a push every step)."""
 
 Sets = dict[int, tuple[int, ...]]
 """node -> its next hops towards one destination, primary first."""
@@ -328,8 +332,9 @@ def gallager_step(sets: Mapping[int, Sequence[int]], weights: Mapping[int, Seque
 
     At each node, with ``m_k = marginal(node, k) + D'_k`` (:func:`marginal_delays_s` on the
     current weights) and ``m*`` the smallest, every other hop gives the hop of ``m*``
-    ``min(w_k, round(255 * step * (m_k - m*) / m*), MAX_SHIFT)`` of its weight. Nothing moves
-    at a node whose marginal delays differ by less than about ``1 / (2 * 255 * step)`` of ``m*``;
+    ``min(w_k, round(255 * step * (m_k - m*) / m*), MAX_SHIFT)`` of its weight, when that is
+    at least :data:`MIN_SHIFT` (or all ``w_k``). Nothing moves at a node whose marginal delays
+    differ by less than about ``1.5 / (255 * step)`` of ``m*`` (2.4 % at the default step);
     repeated, the weights settle where the used hops' marginal delays are equal (to that
     quantum), or with all traffic on the least one.
 
@@ -359,6 +364,8 @@ def gallager_step(sets: Mapping[int, Sequence[int]], weights: Mapping[int, Seque
                 excess = (m_i - m[best]) / m[best] if m[best] > 0 else math.inf
                 shift = min(w[i], MAX_SHIFT) if not math.isfinite(excess) else \
                     min(w[i], MAX_SHIFT, round(WEIGHT_SCALE * step * excess))
+                if shift < min(MIN_SHIFT, w[i]):
+                    continue  # one quantum alone: the marginal delays are equal enough
                 w[i] -= shift
                 w[best] += shift
         out[node] = tuple(w)
