@@ -196,8 +196,10 @@ def _run_diamond(protocol: str, tmp_path) -> dict:
 def test_mavroute_agents_route_the_kernel_and_the_attack_moves_the_route(tmp_path):
     out = _run_diamond("mavroute", tmp_path)
     relay = out["flows"][0]["path_before"][1]
-    # the agents' own routes (protocol 77), read back through netlink before the attack
-    assert out["kernel_routes_before"]["1"] == {4: relay}
+    # the agents' own routes (protocol 77), read back through netlink before the attack:
+    # the relay, or a split over both relays (serve --paths 2) whose traced hop was it
+    hops = out["kernel_routes_before"]["1"][4]
+    assert hops == relay or hops == [2, 3], hops
     assert out["kernel_routes_before"][str(relay)].get(4) in (None, 4)
     assert out["notices"][0]["result"] == "ACCEPTED"
 
