@@ -192,3 +192,28 @@ def test_a_reporters_weight_scales_a_step_that_makes_a_hop_cheaper():
         full.observe(2, 3, 3, delay_s, next_hop=None)
         half.observe(2, 3, 3, delay_s, next_hop=None, weight=0.5)
         assert half.q[3][2, 3] - before == pytest.approx(share * (full.q[3][2, 3] - before))
+
+
+def test_a_learned_hop_is_compared_on_its_far_ends_best_continuation_not_the_pushed_one():
+    # 0 -> 4: 0-1-3-4 costs 3 ms, 0-5-4 4.5 ms, 0-1-2-4 7 ms. Reports taught 0 -> 1 on 1's
+    # pushed continuation through 2 (as while a lie kept 1 off 3): Sarsa's Q[0, 1] is 7 ms,
+    # worse than 5's prior, and the greedy walk would leave 1 for 0-5-4 (the sinkhole
+    # bench's seed 16 kept such a flow outside the band 5 s longer); 1's best continuation
+    # is 3 now, so the push compares 0 -> 1 on it
+    delay = np.full((254, 254), INF)
+    for a, b, ms in ((0, 1, 1), (1, 2, 1), (2, 4, 5), (1, 3, 1), (3, 4, 1), (0, 5, 1), (5, 4, 3.5)):
+        delay[a, b] = delay[b, a] = ms * 1e-3
+    learner = OnlineQ(OnlineParams(alpha=1.0, lam=0.0))
+    learner.adopt(4, learner.route(delay, 0, 4).q)
+    learner.observe(2, 4, 4, 5e-3, next_hop=None)
+    learner.observe(1, 2, 4, 1e-3, next_hop=4)
+    learner.observe(0, 1, 4, 1e-3, next_hop=2)
+    assert float(learner.q[4][0, 1]) == pytest.approx(-REWARD_SCALE * 7e-3)
+    route = learner.route(delay, 0, 4, warm_start=learner.table(4))
+    assert route.path == [0, 1, 3, 4]
+    assert float(route.q[0, 1]) == pytest.approx(-REWARD_SCALE * 3e-3)
+    assert learner.counters["online_improved"] >= 1
+    # a worse continuation is never read into it (the next reports teach that)
+    learner.observe(0, 1, 4, 1e-3, next_hop=3)
+    assert float(learner.route(delay, 0, 4, warm_start=learner.table(4)).q[0, 1]) == \
+        pytest.approx(float(learner.q[4][0, 1]))

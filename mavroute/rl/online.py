@@ -41,7 +41,10 @@ A learned value is evidence with an age (docs/TRUST.md): an entry no report has 
 ``forget_s`` goes back to the model's prior (:meth:`OnlineQ.expire`), and the router then
 re-pushes the flows, so a route abandoned because of reports is tried again (probed) and a
 lie cannot hold it once it stops; a UAV whose QUEUE_STATUS moves far has its learned entries
-returned to the prior too (:meth:`OnlineQ.forget_sender`). A report's step is scaled by its
+returned to the prior too (:meth:`OnlineQ.forget_sender`). A learned entry is the value of
+its pushed continuation a'; when a push finds its far end with a better one (a lie expired,
+a prior primed again), the entry is compared on that one (:meth:`OnlineQ._improve`), not on
+the old detour until it expires in turn. A report's step is scaled by its
 reporter's weight when it makes a hop cheaper, and a hop's cost is its delay times its loss
 factor 1 / (1 - p) (:mod:`mavroute.control.measured`).
 
@@ -152,6 +155,12 @@ class OnlineQ:
         """Destination slot -> float (254, 254): when each visited entry was last updated
         (``+inf`` for entries restored from a saved table until the first :meth:`expire`
         stamps them: they age from then)."""
+        self.continuation: dict[int, np.ndarray] = {}
+        """Destination slot -> int (254, 254): the next hop a' each directly updated entry
+        (x, y) bootstrapped on, -1 for none (terminal, trace-only or restored)."""
+        self._continued: dict[int, np.ndarray] = {}
+        """Destination slot -> the copy of :attr:`continuation` taken with :meth:`table`
+        (what the job's :meth:`route` corrects with)."""
         self.counters: Counter[str] = Counter()
         self._next_expiry_s = math.inf
         self._rng = np.random.default_rng(seed)
@@ -190,6 +199,7 @@ class OnlineQ:
         delta = r + p.gamma * q_next - float(q[x, y])                   # (19)
         alpha = p.alpha * (weight if delta > 0 else 1.0)  # only a pull-in is weighted
         q[x, y] += alpha * delta                                        # (21), E(x, y) = 1
+        self.continuation[d][x, y] = -1 if y == d else next_hop
         visited, updated = self.visited[d], self.updated_s[d]
         visited[x, y] = True
         updated[x, y] = now
@@ -298,6 +308,8 @@ class OnlineQ:
         q = self.prime(delay_s, d, warm_start, value_s)
         allowed = np.isfinite(delay_s)
         reach = np.isfinite(value_s)
+        if warm_start is not None and d in self._continued:
+            self._improve(q, ~np.isnan(warm_start), self._continued[d], allowed & reach, d)
         path = _greedy_path(q, allowed, reach, source, d)
         self.counters["online_pushes"] += 1
         explored = False
@@ -310,6 +322,30 @@ class OnlineQ:
                 path, explored = detour, True
                 self.counters["online_explored"] += 1
         return OnlineRoute(path, q, explored)
+
+    def _improve(self, q, learned, continuation, allowed, d, passes: int = 8) -> None:
+        """Raise each learned entry (x, y) whose continuation a' is no longer y's best by
+        gamma (max_a Q[y, a] - Q[y, a']), in place: Sarsa's value of x -> y is that of the
+        pushed continuation from y, and when y now has a better one (a lie on it expired, a
+        prior was primed again) the greedy walk must not compare x -> y on the old one.
+        Never lowers a value (a worse continuation is taught by the next reports); repeated
+        while it moves something (a chain of such entries), at most ``passes`` times."""
+        gamma = self.params.gamma
+        xs, ys = np.nonzero(learned & (continuation >= 0))
+        if not len(xs):
+            return
+        embedded = q[ys, continuation[xs, ys]]  # the continuation's value each entry holds
+        for _ in range(passes):
+            row = np.where(allowed[ys] & ~np.isnan(q[ys]), q[ys], -np.inf)
+            best = row.max(axis=1)
+            ok = np.isfinite(best) & np.isfinite(embedded) & (ys != d)
+            gain = np.where(ok, np.maximum(best - embedded, 0.0), 0.0)
+            moved = gain > 1e-12
+            if not np.any(moved):
+                return
+            q[xs, ys] += gamma * gain
+            embedded = np.where(moved, best, embedded)
+            self.counters["online_improved"] += int(np.count_nonzero(moved))
 
     def _explore(self, q, allowed, reach, path, d) -> list[int] | None:
         """``path`` with one UAV sending over a random non-greedy neighbour (None: no such
@@ -335,6 +371,7 @@ class OnlineQ:
             self.q[d] = primed.copy()
             self.visited[d] = np.zeros(primed.shape, dtype=bool)
             self.updated_s[d] = np.full(primed.shape, -math.inf)
+            self.continuation[d] = np.full(primed.shape, -1, dtype=np.int16)
             return
         prior = ~self.visited[d] & ~np.isnan(primed)
         q[prior] = primed[prior]
@@ -348,6 +385,7 @@ class OnlineQ:
             return None
         out = q.copy()
         out[~self.visited[d]] = np.nan
+        self._continued[d] = self.continuation[d].copy()
         return out
 
     def restore(self, d: int, values: np.ndarray) -> None:
@@ -369,6 +407,7 @@ class OnlineQ:
         self.q[d] = values
         self.visited[d] = ~np.isnan(values)
         self.updated_s[d] = np.full(values.shape, math.inf)
+        self.continuation[d] = np.full(values.shape, -1, dtype=np.int16)
         self._next_expiry_s = -math.inf  # restored values age from the first expiry
 
     def forget(self, d: int) -> None:
@@ -376,6 +415,8 @@ class OnlineQ:
         self.q.pop(d, None)
         self.visited.pop(d, None)
         self.updated_s.pop(d, None)
+        self.continuation.pop(d, None)
+        self._continued.pop(d, None)
 
 
 def _greedy_path(q: np.ndarray, allowed: np.ndarray, reach: np.ndarray, source: int,
