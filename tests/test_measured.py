@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mavroute.channel import SPEED_OF_LIGHT_M_S, shannon_rate_bps
+from mavroute.control import measured
 from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.control.measured import (
     MeasuredCosts,
@@ -284,10 +285,10 @@ def honest_us(sender, next_hop, queue, params=NetworkParams()):
     return round((d / SPEED_OF_LIGHT_M_S + (queue + 1) * tx) * 1e6)
 
 
-def crosschecked(lie_us=None, slow_us=None, bias=0):
+def crosschecked(lie_us=None, slow_us=None, bias=0, congested=0):
     """A swarm of four reporters, each with queue 6 in its QUEUE_STATUS, for 4 s: 1, 3 and 4
-    report their hops at that queue (less ``bias`` packets after the first 2 s); 2 at
-    ``lie_us`` or ``slow_us``, or as they do."""
+    report their hops at that queue (less ``bias`` packets after the first 2 s, plus
+    ``congested``); 2 at ``lie_us`` or ``slow_us``, or as they do without ``congested``."""
     nodes = NodeTable(NetworkParams())
     m = MeasuredDelays()
     hops = {1: 2, 3: 4, 4: 3}
@@ -297,7 +298,7 @@ def crosschecked(lie_us=None, slow_us=None, bias=0):
         queues(nodes, now, q1=6, q2=6, q3=6, q4=6)
         ahead = 6 - (bias if k >= 20 else 0)
         for sender, hop in hops.items():
-            m.observe(report(sender, hop, honest_us(sender, hop, ahead)), nodes, now)
+            m.observe(report(sender, hop, honest_us(sender, hop, ahead + congested)), nodes, now)
         m.observe(report(2, 4, lie_us or slow_us or honest_us(2, 4, ahead)), nodes, now)
     return m, nodes, now
 
@@ -329,6 +330,16 @@ def test_a_bias_every_reporter_shares_is_no_ones_fault_and_slow_hops_are_not_hel
     # 2's hops 30 packets slower than its QUEUE_STATUS: congestion, bounded, not a lie
     m, _, _ = crosschecked(slow_us=honest_us(2, 4, 36))
     assert m.reporter_weight(2) == 1.0 and m.trust_view() == []
+
+
+def test_an_honest_reporter_is_not_out_of_line_with_a_congested_swarm(monkeypatch):
+    # 1 and 3 are congested: their hops find 30 packets more than they reported; 2's hops
+    # match its QUEUE_STATUS, which is honest, not 30 packets short of the rest (two peers
+    # make the swarm reference here: 4's reports are to itself, dropped)
+    monkeypatch.setattr(measured, "CROSSCHECK_PEERS", 2)
+    m, _, now = crosschecked(congested=30)
+    assert m.reference(now, exclude=2)[0] == pytest.approx(30, abs=0.01)
+    assert [m.reporter_weight(s) for s in (1, 2, 3, 4)] == [1.0] * 4 and m.trust_view() == []
 
 
 def test_a_few_reports_at_a_time_are_never_a_pull_in_and_the_weight_is_regained_slowly():

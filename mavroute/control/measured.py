@@ -651,7 +651,8 @@ class MeasuredDelays:
         faster than the UAV's own QUEUE_STATUS allows, the sinkhole's direction. The swarm
         reference is the median over the other reporters of their links' median excess
         (:meth:`reference`), so a bias every UAV shares (a radio faster than the model's) is
-        no one's fault. A link's shortfall D below the reference is out of line past the
+        no one's fault; it is at most 0, since a swarm congested beyond its reports says
+        nothing against a UAV whose hops match its own. A link's shortfall D below the reference is out of line past the
         tolerance t = :data:`CROSSCHECK_MIN_PACKETS` + :data:`CROSSCHECK_QUEUE_SHARE` x the
         queue it reports + :data:`CROSSCHECK_SPREAD` x (the swarm's spread + the link's
         standard error); for its worst link, the weight allowed falls from 1 at D = t to 0
@@ -665,6 +666,7 @@ class MeasuredDelays:
         if not r.excess:
             return 1.0, None
         swarm, spread = self.reference(now, exclude=sysid)
+        swarm = min(swarm, 0.0)  # a congested swarm is no evidence against an honest 0
         base = (CROSSCHECK_MIN_PACKETS + CROSSCHECK_QUEUE_SHARE * max(queue_packets, 0.0)
                 + CROSSCHECK_SPREAD * spread)
         ratio, link, worst, tolerance = max(
