@@ -25,7 +25,8 @@ lossy; the fixes are the world's telemetry, already late and lossy), and a recom
 CPU time it really took (measured) in simulated time: its pushes leave that long after it
 started. Attack notices reach the engine through :meth:`ServiceMode.receive_notice`, which the
 caller drives over the same channel. The messages are counted by kind
-(:attr:`ServiceMode.messages`, a lost one too) and in :attr:`control_messages`.
+(:attr:`ServiceMode.messages`, a lost one too) and in :attr:`control_messages` (a notice and
+its ACK by their sender, the field experiment's attacker, once per send).
 
 ``learning`` is ``"model"`` (``serve --learning model``: routes learned on the model of fixes and
 QUEUE_STATUS, with the measured hop delays replacing the model's cost where fresh) or
@@ -307,8 +308,7 @@ class ServiceMode(RoutingMode):
         """An encoded attack notice from ``sender`` reached the service: the engine takes it
         and its pushes go out; returns what the engine sent back to ``sender`` (the ACK)."""
         outbox = self.engine.receive(data, sender, now_s)
-        self.messages["notice"] += 1
-        self.control_messages += 1
+        self.messages["notice"] += 1  # arrivals; the sender counts each send in control_messages
         self._deliver(outbox.messages, now_s)
         return [m for m in outbox.messages if m.address == sender]
 

@@ -270,3 +270,25 @@ def test_multipath_and_single_path_are_paired_in_their_own_table():
                 and "+0.020" in x)
     assert "+0.020 [+0.020, +0.020] better" in line
     assert "paired difference svc-m - svc-m1" in table
+
+
+def test_the_service_modes_notice_and_its_ack_are_each_counted_once():
+    from sim.control import ControlConfig
+    from sim.loss import LossModel
+    from sim.mobility import RandomWaypoint
+    from sim.service_mode import ServiceMode
+    from sim.world import FieldConfig, FieldWorld, RadioLinks
+
+    positions = [[0, 0, 130], [300, 200, 130], [300, -250, 130], [600, 0, 130]]
+    mode = ServiceMode(flows=[(0, 3)])
+    world = FieldWorld(RadioLinks(RandomWaypoint(positions, 0.0, np.random.default_rng(0)),
+                                  loss=LossModel(enabled=False)), mode,
+                       FieldConfig(telemetry_period_s=0.5,
+                                   control=ControlConfig(latency_s=0.01, loss=0.0)), seed=3)
+    world.run_until(1.5)
+    field.notify(world, [1], 1.5)
+    world.run_until(4.0)
+    sent = world.control.sent
+    assert sent["notice"] == 1 and sent["ack"] == 1
+    # every message once: the fixes (the world's telemetry) and what crossed the channel
+    assert mode.control_messages == mode.messages["fix"] + sum(sent.values())
