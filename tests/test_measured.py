@@ -342,6 +342,19 @@ def test_an_honest_reporter_is_not_out_of_line_with_a_congested_swarm(monkeypatc
     assert [m.reporter_weight(s) for s in (1, 2, 3, 4)] == [1.0] * 4 and m.trust_view() == []
 
 
+def test_a_reporter_whose_queue_grows_is_judged_on_what_its_packets_may_have_found():
+    # 2's queue grows by 400 packets a second; each hop report measures a packet that
+    # joined the queue 1.5 s before (the report lags the queue): honest, not a sinkhole
+    nodes, m = NodeTable(NetworkParams()), MeasuredDelays()
+    for k in range(40):
+        now = T0 + 0.1 * k
+        fixes(nodes, now)
+        queues(nodes, now, q2=6 + 40 * k)
+        m.observe(report(2, 4, honest_us(2, 4, 6 + 40 * max(0, k - 15))), nodes, now)
+    assert nodes.queue_trough(2, now) == 6 + 40 * 19  # the lowest in effect in the last 2 s
+    assert m.reporter_weight(2) == 1.0 and m.trust_view() == []
+
+
 def test_a_few_reports_at_a_time_are_never_a_pull_in_and_the_weight_is_regained_slowly():
     nodes = NodeTable(NetworkParams())
     m = MeasuredDelays()

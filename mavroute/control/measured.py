@@ -555,7 +555,8 @@ class MeasuredDelays:
             delay_s = ceiling_s
         excess = math.nan  # the cross-check needs the UAV's word on its queue
         if nodes.queue_reported(sender):
-            excess = packets_ahead(delay_s, distance_m, params, rate) - view.queue_packets
+            excess = (packets_ahead(delay_s, distance_m, params, rate)
+                      - nodes.queue_trough(sender, now))
         return Accepted(slot(sender), slot(hop), slot(dest), delay_s, False, bounded=bounded,
                         excess_packets=excess)
 

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Hashable, Iterable
 from dataclasses import dataclass
 
@@ -79,6 +79,12 @@ DEFAULT_PROBATION_S = 0.0
 QUEUE_PEAK_HOLD_S = 10.0
 """A reported queue counts towards :meth:`NodeTable.queue_peak` for this long after a lower
 one replaced it."""
+QUEUE_TROUGH_HOLD_S = 2.0
+"""A reported queue counts towards :meth:`NodeTable.queue_trough` for this long after a higher
+one replaced it: the packet a hop report measures joined the queue up to its delay and the
+report's lag before the report, when the queue may have been shorter."""
+QUEUE_WINDOW_CHANGES = 32
+"""Queue changes kept per UAV for :meth:`NodeTable.queue_trough` (a flood keeps the newest)."""
 QUEUE_EVIDENCE_S = 4.0
 """Time constant of :meth:`NodeTable.queue_evidence`: the QUEUE_STATUS of about the last
 this many seconds count as the evidence the cross-check of hop reports weighs
@@ -281,6 +287,8 @@ class NodeTable:
         self._queue_reported = [False] * size
         self._queue_evidence = [(0.0, -math.inf)] * size  # (decayed QUEUE_STATUS count, when)
         self._queue_peak = [(0.0, -math.inf)] * size  # (a higher queue replaced, when)
+        self._queue_window = [deque(maxlen=QUEUE_WINDOW_CHANGES) for _ in range(size)]
+        """Per UAV, its reported queue's changes (when, eta) of the last QUEUE_TROUGH_HOLD_S."""
         self._stay_s = [math.inf] * size  # when the current stay in the graph began
         self._stay_fixes = [0] * size  # fixes in the current stay
         self._stay_telemetry = [False] * size  # a HEARTBEAT or QUEUE_STATUS in the stay
@@ -486,13 +494,17 @@ class NodeTable:
         eta = float(event.queued_packets)
         if event.packet_bytes:
             eta *= event.packet_bytes / self.params.packet_bytes
-        self._queue_reported[sysid] = True
+        was_reported, self._queue_reported[sysid] = self._queue_reported[sysid], True
         self._queue_evidence[sysid] = (self.queue_evidence(sysid, now) + 1.0, now)
         old = self._queue[sysid]
         if eta == old:
             return None
         if old > eta and old >= self.queue_peak(sysid, now):
             self._queue_peak[sysid] = (old, now)
+        window = self._queue_window[sysid]
+        if not was_reported:
+            window.clear()  # the default before it was not its word
+        window.append((now, eta))
         self._queue[sysid] = eta
         self._queue_version += 1
         return old
@@ -518,6 +530,15 @@ class NodeTable:
         peak, since_s = self._queue_peak[sysid]
         current = self._queue[sysid]
         return max(current, peak) if now - since_s <= QUEUE_PEAK_HOLD_S else current
+
+    def queue_trough(self, sysid: int, now: float) -> float:
+        """The lowest queue ``sysid`` reported within :data:`QUEUE_TROUGH_HOLD_S` (its current
+        one at most; the default before its first QUEUE_STATUS is not one): what a packet of
+        a recent hop report may have found."""
+        window, start = self._queue_window[sysid], now - QUEUE_TROUGH_HOLD_S
+        while len(window) > 1 and window[1][0] <= start:
+            window.popleft()  # replaced before the window began
+        return min((eta for _, eta in window), default=self._queue[sysid])
 
     # --- attacks ---------------------------------------------------------------------------
 
