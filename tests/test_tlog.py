@@ -17,8 +17,9 @@ from mavroute.link.codec import Codec
 from mavroute.link.events import AttackNotice, FlowRequest, PositionReport, QueueReport, RouteUpdate
 from mavroute.link.tlog import TlogFormatError, TlogRecord, TlogWriter, read_tlog
 
+from fakes import REAL_LOG, needs_real_log
+
 REPO = Path(__file__).resolve().parent.parent
-REAL_TLOG = REPO.parent / "shared" / "data" / "tlogs" / "ardupilot-sitl-5-vehicles.tlog"
 T0_US = 1_760_000_000_000_000
 POS = PositionReport(3, 1, 1000, 473977420, 85455940, 488000, 12000, 1, 2, 3, 9000)
 
@@ -259,9 +260,9 @@ def test_mavlogdump_prints_our_messages(tmp_path, interop_dialect):
 # ---------------------------------------------------------------- the real SITL log
 
 
-@pytest.mark.skipif(not REAL_TLOG.exists(), reason="../shared/data/tlogs is not beside the repo")
+@needs_real_log
 def test_real_sitl_log_reads_with_positions_from_all_five_vehicles():
-    reader = read_tlog(REAL_TLOG)
+    reader = read_tlog(REAL_LOG)
     codec = Codec(245, 191)
     fixes: Counter[int] = Counter()
     for record in reader:
