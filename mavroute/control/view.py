@@ -161,42 +161,8 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         ``implausible`` (reason -> count) and ``reason`` (:meth:`~mavroute.control.measured.MeasuredDelays.trust_view`).
     """
     router, nodes, cfg = engine.router, engine.nodes, engine.config
-    live = set(nodes.live_sysids(now))
-    node_rows = []
-    for sysid in nodes.seen_sysids():
-        view = nodes.node(sysid)
-        x = y = z = None
-        if view.position_m is not None:
-            x, y, z = (round(v, 2) + 0.0 for v in view.position_m)  # no -0.0
-        node_rows.append({
-            "id": sysid, "x": x, "y": y, "z": z, "fix": view.position_m is not None,
-            "live": sysid in live, "attacked": view.attacked,
-            "timed_out": view.position_m is not None and sysid not in live,
-            "silent_s": _finite(round(now - view.last_seen_s, 3)),
-            "queue_packets": view.queue_packets, "admitted": view.admitted,
-        })
-    flows = []
-    for f in router.flows.values():
-        path = f.path
-        flows.append({"source": f.source, "destination": f.destination, "path": path,
-                      "delay_s": _finite(f.delay_s) if path is not None else None,
-                      "optimal_delay_s": _finite(f.optimal_delay_s), "computed": f.computed,
-                      "reachable": path is not None})
     destinations = sorted({f.destination for f in router.flows.values()})
-    next_hops = {str(d): {str(t): hop for t, hop in sorted(router.next_hops(d).items())}
-                 for d in destinations}
-    splits = {str(d): router.splits.view(router.table(d)) for d in destinations}
-    counters = {**dict(engine.counters), **dict(router.counters),
-                **(dict(router.online.counters) if router.online is not None else {}),
-                **dict(router.measured.bounded),
-                "decoded": sum(engine.codec.decoded.values())}
     origin = nodes.origin
-    log = getattr(engine, "recomputes", None)
-    reports = list(router.reports)[::-1][:recent]
-    recomputes = [{"route_version": r.route_version, "reason": r.reason,
-                   "time_s": None if log is None else log.time_of(r.route_version),
-                   "compute_s": r.compute_s, "updates": r.updates,
-                   "flows": [f.describe() for f in r.flows]} for r in reports]
     return {
         "time_s": now,
         "sysid": cfg.sysid,
@@ -207,21 +173,71 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         "o_min_m": nodes.params.o_min_m,
         "o_max_m": nodes.params.o_max_m,
         "node_timeout_s": nodes.node_timeout_s,
-        "nodes": node_rows,
+        "nodes": _node_rows(nodes, now),
         "links": live_links(engine, now),
-        "flows": flows,
-        "next_hops": next_hops,
+        "flows": _flow_rows(router),
+        "next_hops": {str(d): {str(t): hop for t, hop in sorted(router.next_hops(d).items())}
+                      for d in destinations},
         "paths": router.config.paths,
-        "splits": splits,
+        "splits": {str(d): router.splits.view(router.table(d)) for d in destinations},
         "attacked": sorted(nodes.attacked),
         "route_version": router.route_version,
-        "counters": dict(sorted(counters.items())),
+        "counters": _counters(engine),
         "drops": {k: v for k, v in sorted(engine.drops().items()) if v},
-        "recomputes": recomputes,
+        "recomputes": _recomputes(engine, recent),
         "learning": router.config.learning,
         "measured": router.measured.view(now),
         "trust": router.measured.trust_view(),
     }
+
+
+def _node_rows(nodes, now: float) -> list[dict]:
+    """``state_view``'s ``nodes``: one row per UAV ever heard."""
+    live = set(nodes.live_sysids(now))
+    rows = []
+    for sysid in nodes.seen_sysids():
+        view = nodes.node(sysid)
+        x = y = z = None
+        if view.position_m is not None:
+            x, y, z = (round(v, 2) + 0.0 for v in view.position_m)  # no -0.0
+        rows.append({
+            "id": sysid, "x": x, "y": y, "z": z, "fix": view.position_m is not None,
+            "live": sysid in live, "attacked": view.attacked,
+            "timed_out": view.position_m is not None and sysid not in live,
+            "silent_s": _finite(round(now - view.last_seen_s, 3)),
+            "queue_packets": view.queue_packets, "admitted": view.admitted,
+        })
+    return rows
+
+
+def _flow_rows(router) -> list[dict]:
+    """``state_view``'s ``flows``: each flow's path and delays."""
+    return [{"source": f.source, "destination": f.destination, "path": f.path,
+             "delay_s": _finite(f.delay_s) if f.path is not None else None,
+             "optimal_delay_s": _finite(f.optimal_delay_s), "computed": f.computed,
+             "reachable": f.path is not None}
+            for f in router.flows.values()]
+
+
+def _counters(engine) -> dict:
+    """``state_view``'s ``counters``: the engine's, the router's, the online learner's and the
+    bounded hop reports', with ``decoded`` the messages decoded, sorted by name."""
+    router = engine.router
+    counters = {**dict(engine.counters), **dict(router.counters),
+                **(dict(router.online.counters) if router.online is not None else {}),
+                **dict(router.measured.bounded),
+                "decoded": sum(engine.codec.decoded.values())}
+    return dict(sorted(counters.items()))
+
+
+def _recomputes(engine, recent: int) -> list[dict]:
+    """``state_view``'s ``recomputes``: the ``recent`` newest, newest first."""
+    log = getattr(engine, "recomputes", None)
+    return [{"route_version": r.route_version, "reason": r.reason,
+             "time_s": None if log is None else log.time_of(r.route_version),
+             "compute_s": r.compute_s, "updates": r.updates,
+             "flows": [f.describe() for f in r.flows]}
+            for r in list(engine.router.reports)[::-1][:recent]]
 
 
 def _labels(**labels: str) -> str:
