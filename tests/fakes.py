@@ -360,29 +360,42 @@ async def mavroute(*args):
 class HopSwarm(threading.Thread):
     """Every UAV of ``layout`` (LAYOUT) reports fix and queue (``queues``, QUEUES) every
     ``period_s`` from one socket each, and keeps the ROUTE_NEXT_HOP it hears (the newest
-    route_version per destination)."""
+    route_version per destination). ``keys``: each UAV signs with ``keys[sysid]`` (absent:
+    unsigned); ``shared`` sysids send from one socket (a companion router relaying them), each
+    checking what arrives with its own codec; ``signed_only`` keeps only verified routes.
+    A context: started on entry, stopped on exit."""
 
-    def __init__(self, address, period_s=0.1, layout=None, queues=None):
+    def __init__(self, address, period_s=0.1, layout=None, queues=None, keys=None, shared=(),
+                 signed_only=False):
         super().__init__(daemon=True)
         self.address = address
         self.period_s = period_s
         self.layout = LAYOUT if layout is None else layout
         self.stop = threading.Event()
-        self.codecs = {s: Codec(s, 1) for s in self.layout}
-        self.socks = {s: socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for s in self.layout}
-        for sock in self.socks.values():
+        keys = keys or {}
+        self.codecs = {s: Codec(s, 1, signing_key=keys.get(s)) for s in self.layout}
+        relay = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if shared else None
+        self.socks = {s: relay if s in shared else socket.socket(socket.AF_INET,
+                                                                 socket.SOCK_DGRAM)
+                      for s in self.layout}
+        for sock in set(self.socks.values()):
             sock.bind(("127.0.0.1", 0))
             sock.settimeout(0.01)
+        self.signed_only = signed_only
         self.routes: dict[int, dict[int, RouteNextHop]] = {s: {} for s in self.layout}
         self.queues = dict(QUEUES if queues is None else queues)
         """What each UAV's QUEUE_STATUS says (a test may change it while it runs)."""
         self.lock = threading.Lock()
 
-    def send(self, sysid, event):
+    def send(self, sysid, event, codec=None):
+        """``event`` from ``sysid``'s socket, encoded by its codec (or ``codec``)."""
         with self.lock:
-            self.socks[sysid].sendto(self.codecs[sysid].encode(event), self.address)
+            self.socks[sysid].sendto((codec or self.codecs[sysid]).encode(event), self.address)
 
     def run(self):
+        sockets = {}
+        for sysid, sock in self.socks.items():
+            sockets.setdefault(sock, []).append(sysid)
         while not self.stop.is_set():
             for sysid, xyz in self.layout.items():
                 lat, lon, alt = FRAME.to_geodetic(*xyz)
@@ -390,19 +403,33 @@ class HopSwarm(threading.Thread):
                 self.send(sysid, QueueReport(sysid, 1, self.queues[sysid], 512))
             deadline = time.monotonic() + self.period_s
             while time.monotonic() < deadline:
-                for sysid, sock in self.socks.items():
+                for sock, sysids in sockets.items():
                     try:
                         data = sock.recv(65536)
                     except (TimeoutError, socket.timeout, BlockingIOError):
                         continue
-                    for event in self.codecs[sysid].receive(data, "service"):
-                        if isinstance(event, RouteNextHop) and event.target_system == sysid:
-                            old = self.routes[sysid].get(event.destination)
-                            if old is None or not route_version_older(event.route_version,
-                                                                      old.route_version):
-                                self.routes[sysid][event.destination] = event
-        for sock in self.socks.values():
+                    for sysid in sysids:  # behind a relay, each UAV checks with its own codec
+                        for event in self.codecs[sysid].receive(data, "service"):
+                            self._keep(sysid, event)
+        for sock in sockets:
             sock.close()
+
+    def _keep(self, sysid, event):
+        """Keep ``event`` when it is the newest ROUTE_NEXT_HOP for ``sysid`` (and verified,
+        with ``signed_only``)."""
+        if isinstance(event, RouteNextHop) and event.target_system == sysid and \
+                (event.signed or not self.signed_only):
+            old = self.routes[sysid].get(event.destination)
+            if old is None or not route_version_older(event.route_version, old.route_version):
+                self.routes[sysid][event.destination] = event
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.join(5)
 
     def chain(self, source, destination):
         path, node = [source], source

@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import os
 import socket
-import threading
 import time
 from pathlib import Path
 
@@ -18,8 +17,7 @@ import pytest
 from mavroute.cli import main
 from mavroute.link.codec import Codec
 from mavroute.link.events import (ACCEPTED, ACTION_ADD, AttackAck, AttackNotice,
-                                  FlowRequest, HopReport, PositionReport, QueueReport,
-                                  RouteNextHop, route_version_older)
+                                  FlowRequest, HopReport, PositionReport, QueueReport)
 from fakes import (FRAME, GCS, KEY, LAYOUT, QUEUES, HopSwarm, api_state, serve_http,
                    stamp_usec)
 
@@ -47,22 +45,9 @@ def key_file(tmp_path, key=KEY, name="swarm.key"):
     return path
 
 
-class Swarm(HopSwarm):
-    """:class:`fakes.HopSwarm`, each UAV signing with ``keys[sysid]`` (None: unsigned),
-    started and stopped as a context."""
-
-    def __init__(self, address, keys=None):
-        super().__init__(address)
-        keys = keys or {}
-        self.codecs = {s: Codec(s, 1, signing_key=keys.get(s)) for s in LAYOUT}
-
-    def __enter__(self):
-        self.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.stop.set()
-        self.join(5)
+def Swarm(address, keys=None):
+    """:class:`fakes.HopSwarm`, each UAV signing with ``keys[sysid]`` (None: unsigned)."""
+    return HopSwarm(address, keys=keys)
 
 
 def send_as(swarm, sysid, codec, event):
@@ -149,76 +134,11 @@ def per_uav(tmp_path, *args):
                   str(key_file(tmp_path, GROUND_KEY, "ground.key")), *args)
 
 
-class KeyedSwarm(threading.Thread):
-    """Every UAV of LAYOUT reports fix and queue every 0.1 s, signed with its own key of
-    UAV_KEYS; ``shared`` sysids send from one socket (a companion router relaying them),
-    the others from one socket each. Keeps the newest ROUTE_NEXT_HOP each UAV verified."""
-
-    def __init__(self, address, shared=()):
-        super().__init__(daemon=True)
-        self.address = address
-        self.stop = threading.Event()
-        self.lock = threading.Lock()
-        self.codecs = {s: Codec(s, 1, signing_key=UAV_KEYS[s]) for s in LAYOUT}
-        relay = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.socks = {s: relay if s in shared else socket.socket(socket.AF_INET,
-                                                                 socket.SOCK_DGRAM)
-                      for s in LAYOUT}
-        for sock in set(self.socks.values()):
-            sock.bind(("127.0.0.1", 0))
-            sock.settimeout(0.01)
-        self.routes = {s: {} for s in LAYOUT}
-
-    def send(self, sysid, event, codec=None):
-        """``event`` from ``sysid``'s socket, encoded by its codec (or ``codec``)."""
-        with self.lock:
-            self.socks[sysid].sendto((codec or self.codecs[sysid]).encode(event), self.address)
-
-    def run(self):
-        sockets = {}
-        for sysid, sock in self.socks.items():
-            sockets.setdefault(sock, []).append(sysid)
-        while not self.stop.is_set():
-            for sysid, xyz in LAYOUT.items():
-                lat, lon, alt = FRAME.to_geodetic(*xyz)
-                self.send(sysid, PositionReport(sysid, 1, 0, lat, lon, alt))
-                self.send(sysid, QueueReport(sysid, 1, QUEUES[sysid], 512))
-            deadline = time.monotonic() + 0.1
-            while time.monotonic() < deadline:
-                for sock, sysids in sockets.items():
-                    try:
-                        data = sock.recv(65536)
-                    except (TimeoutError, socket.timeout, BlockingIOError):
-                        continue
-                    for sysid in sysids:  # behind a relay, each UAV checks with its own key
-                        for event in self.codecs[sysid].receive(data, "service"):
-                            self._keep(sysid, event)
-        for sock in set(self.socks.values()):
-            sock.close()
-
-    def _keep(self, sysid, event):
-        if isinstance(event, RouteNextHop) and event.target_system == sysid and event.signed:
-            old = self.routes[sysid].get(event.destination)
-            if old is None or not route_version_older(event.route_version, old.route_version):
-                self.routes[sysid][event.destination] = event
-
-    def chain(self, source, destination):
-        path, node = [source], source
-        while node != destination:
-            route = self.routes[node].get(destination)
-            if route is None or route.next_hop == 0 or route.next_hop in path:
-                return None
-            node = route.next_hop
-            path.append(node)
-        return path
-
-    def __enter__(self):
-        self.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.stop.set()
-        self.join(5)
+def KeyedSwarm(address, shared=()):
+    """Every UAV of LAYOUT signs with its own key of UAV_KEYS; ``shared`` sysids send from
+    one socket (a companion router relaying them). Keeps the newest ROUTE_NEXT_HOP each UAV
+    verified."""
+    return HopSwarm(address, keys=UAV_KEYS, shared=shared, signed_only=True)
 
 
 def far_fix(sysid):
