@@ -222,6 +222,18 @@ SERVE_WAIT_S = 20.0
 LISTEN_ANY = ("--listen", "udpin:127.0.0.1:0")
 
 
+def wait_until(predicate, what, timeout_s=SERVE_WAIT_S):
+    """``predicate()``'s first true value, asked every 20 ms; AssertionError naming ``what``
+    after ``timeout_s`` (the synchronous twin of :func:`until`, for tests beside a serve
+    subprocess)."""
+    deadline = time.monotonic() + timeout_s
+    while not (value := predicate()):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.02)
+    return value
+
+
 def free_tcp_port() -> int:
     """A loopback TCP port free now."""
     with socket.socket() as s:

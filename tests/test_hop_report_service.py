@@ -18,18 +18,11 @@ import pytest
 
 from mavroute.link.codec import Codec
 from mavroute.link.events import HopReport
+from fakes import wait_until as until
 from fakes import HopSwarm as Swarm
 from fakes import api_state, stamp_usec, start_serve_http
 
 WAIT_S = 20.0
-
-
-def until(predicate, what, timeout_s=WAIT_S):
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.02)
 
 
 def start_serve(*args):

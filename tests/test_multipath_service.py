@@ -17,6 +17,7 @@ import time
 
 import pytest
 
+from fakes import wait_until as until
 from fakes import HopSwarm, api_state, serve_http
 
 pytestmark = pytest.mark.loopback
@@ -27,15 +28,6 @@ IDLE = {1: 0, 2: 4, 3: 5, 4: 0}
 LOADED, DRAINED = 6, 4
 """Relay 2's queue when loaded and when drained."""
 WAIT_S = 20.0
-
-
-def until(predicate, what, timeout_s=WAIT_S):
-    deadline = time.monotonic() + timeout_s
-    while not (value := predicate()):
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.02)
-    return value
 
 
 def split_of(swarm, uav, destination=4):

@@ -18,6 +18,7 @@ from mavroute.cli import main
 from mavroute.link.codec import Codec
 from mavroute.link.events import (ACCEPTED, ACTION_ADD, AttackAck, AttackNotice,
                                   FlowRequest, HopReport, PositionReport, QueueReport)
+from fakes import wait_until as until
 from fakes import (FRAME, GCS, KEY, LAYOUT, QUEUES, HopSwarm, api_state, serve_http,
                    stamp_usec)
 
@@ -25,14 +26,6 @@ pytestmark = pytest.mark.loopback
 
 WAIT_S = 20.0
 HONEST = [1, 3, 4, 5]
-
-
-def until(predicate, what, timeout_s=WAIT_S):
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.02)
 
 
 def served(*args):

@@ -22,6 +22,7 @@ from mavroute.control.engine import ServiceConfig
 from mavroute.control.measured import physics_floor_s
 from mavroute.link.codec import Codec
 from mavroute.link.events import HopReport, PositionReport
+from fakes import wait_until as until
 from fakes import FRAME, HopSwarm, api_state, stamp_usec, start_serve_http
 from handplaced import LAYOUT
 
@@ -77,14 +78,6 @@ def hop_us(sender, next_hop, ahead):
 
 def start_serve(*args):
     return start_serve_http("--flow", "1:5", "--node-timeout", "30", "--status", "0", *args)
-
-
-def until(predicate, what, timeout_s=WAIT_S):
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.02)
 
 
 def holds(predicate, for_s):
