@@ -164,19 +164,27 @@ def test_attack_times_are_random_per_seed_and_the_same_for_every_mode():
     assert a["attack_s"] == b["attack_s"] == field.attack_time_s(4, field.QUICK_TIMING)
 
 
-def test_a_lost_notice_is_sent_again_until_its_ack_arrives():
+def diamond_world(mode, control_loss):
+    """A static 4-UAV diamond (0 and 3 linked through 1 or 2) flown by ``mode``, with a
+    control channel of 10 ms latency and ``control_loss``, no data loss."""
     from sim.control import ControlConfig
-    from sim.learner_modes import LearnerMode
+    from sim.loss import LossModel
     from sim.mobility import RandomWaypoint
     from sim.world import FieldConfig, FieldWorld, RadioLinks
-    from sim.loss import LossModel
 
     positions = [[0, 0, 130], [300, 200, 130], [300, -250, 130], [600, 0, 130]]
+    return FieldWorld(RadioLinks(RandomWaypoint(positions, 0.0, np.random.default_rng(0)),
+                                 loss=LossModel(enabled=False)), mode,
+                      FieldConfig(telemetry_period_s=0.5,
+                                  control=ControlConfig(latency_s=0.01, loss=control_loss)),
+                      seed=3)
+
+
+def test_a_lost_notice_is_sent_again_until_its_ack_arrives():
+    from sim.learner_modes import LearnerMode
+
     mode = LearnerMode([(0, 3)])
-    world = FieldWorld(RadioLinks(RandomWaypoint(positions, 0.0, np.random.default_rng(0)),
-                                  loss=LossModel(enabled=False)), mode,
-                       FieldConfig(telemetry_period_s=0.5,
-                                   control=ControlConfig(latency_s=0.01, loss=0.5)), seed=3)
+    world = diamond_world(mode, control_loss=0.5)
     world.run_until(1.5)
     field.notify(world, [1], 1.5)
     world.run_until(7.0)
@@ -273,18 +281,10 @@ def test_multipath_and_single_path_are_paired_in_their_own_table():
 
 
 def test_the_service_modes_notice_and_its_ack_are_each_counted_once():
-    from sim.control import ControlConfig
-    from sim.loss import LossModel
-    from sim.mobility import RandomWaypoint
     from sim.service_mode import ServiceMode
-    from sim.world import FieldConfig, FieldWorld, RadioLinks
 
-    positions = [[0, 0, 130], [300, 200, 130], [300, -250, 130], [600, 0, 130]]
     mode = ServiceMode(flows=[(0, 3)])
-    world = FieldWorld(RadioLinks(RandomWaypoint(positions, 0.0, np.random.default_rng(0)),
-                                  loss=LossModel(enabled=False)), mode,
-                       FieldConfig(telemetry_period_s=0.5,
-                                   control=ControlConfig(latency_s=0.01, loss=0.0)), seed=3)
+    world = diamond_world(mode, control_loss=0.0)
     world.run_until(1.5)
     field.notify(world, [1], 1.5)
     world.run_until(4.0)
