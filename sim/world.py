@@ -563,6 +563,8 @@ class FieldWorld:
         if node in self.links.down:
             self._drop("destroyed")
             return
+        if node in packet.path:
+            self.counters["looped_hops"] += 1
         packet.path.append(node)
         if node == packet.destination:
             self.counters["delivered"] += 1

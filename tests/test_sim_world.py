@@ -409,3 +409,21 @@ def test_every_packet_is_accounted_for_in_a_flying_lossy_swarm(mode_name, speed_
     assert 0.8 < s["delivery_ratio"] < 1.0
     if mode_name == "link_state" and speed_mps == 0.0:
         assert s["dropped"]["not_a_neighbour"] == 0   # a static picture is never stale
+
+
+class Bounce(RoutingMode):
+    """0 -> 2 over the line 0-1-2, but 1 sends the packet back to 0 once, before t = 1.5."""
+
+    def next_hop(self, uav, destination, now_s):
+        if uav == 1 and now_s < 1.5:
+            return 0
+        return uav + 1
+
+
+def test_a_packet_sent_back_to_a_uav_it_visited_counts_a_looped_hop():
+    world = FieldWorld(line(3), Bounce())
+    world.send(0, 2, at_s=0.0)
+    world.run_until(10.0)
+    (d,) = world.deliveries
+    assert d.path == (0, 1, 0, 1, 2)
+    assert world.counters["looped_hops"] == 2       # back at 0, then at 1 again

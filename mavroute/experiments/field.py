@@ -602,6 +602,7 @@ def run_one(mode_name: str, seed: int, condition: dict, timing: dict, n: int = N
            "over_optimum": mean(delay / optimum - 1, good),
            "mean_hops": mean(hops, got),
            "stranded": int(world.counters["stranded"]),
+           "looped_hops": int(world.counters["looped_hops"]),
            "route_wait_s": wait_s, "held": int(world.counters["held"]), "held_routed": int(world.counters["held_routed"]),
            "control_per_s": mode.control_messages / end_s,
            "control_bytes_per_s": mode.control_bytes / end_s,
@@ -629,13 +630,13 @@ KEYS = ["mode", "speed_mps", "load", "loss", "attack"]
 VALUES = ["delivery_ratio", "goodput_per_s", "mean_delay_s", "p95_delay_s", "over_zero_load",
           "zero_load_optimum_s", "over_optimum", "stranded", "recovery_data_s",
           "lost_in_recovery", "recovery_s", "control_per_s", "control_bytes_per_s", "mean_hops",
-          "unrecovered_flows"]
+          "unrecovered_flows", "looped_hops"]
 STATS = ("mean", "ci_lo", "ci_hi", "n")
 """``ci_lo``/``ci_hi``: the Student-t 95 % interval of the mean over seeds (:mod:`mavroute.stats`)."""
 COLUMNS = ["mode", "seed", "speed_mps", "load", "loss", "attack", "created", "delivered",
            "delivery_ratio", "goodput_per_s", "mean_delay_s", "p95_delay_s",
            "zero_load_optimum_s", "over_zero_load", "over_optimum", "mean_hops", "stranded",
-           "control_per_s", "control_bytes_per_s", "attack_s", "recovery_data_s", "lost_in_recovery", "cut_flows",
+           "looped_hops", "control_per_s", "control_bytes_per_s", "attack_s", "recovery_data_s", "lost_in_recovery", "cut_flows",
            "recovery_s", "unrecovered_flows", "victims", "dropped_lost", "dropped_link_down",
            "dropped_no_route", "dropped_not_a_neighbour", "dropped_ttl", "dropped_destroyed",
            "route_wait_s", "held", "held_routed", "episodes", "interactions", "plan_cpu_s"]
@@ -650,6 +651,8 @@ DIAGNOSTIC = [("over_optimum", "diagnostic: delay over the instantaneous optimum
                "denominator holds the sender's true queue, which the mode fills)", 2, 1.0),
               ("stranded", "stranded packets per run (no usable next hop past the source)",
                0, 1.0),
+              ("looped_hops", "looped hops per run (a packet sent back to a UAV it had "
+               "already visited: a forwarding loop)", 0, 1.0),
               ("control_per_s", "control messages per second", 0, 1.0),
               ("control_bytes_per_s", "control bytes per second (kB/s)", 1, 1e-3)]
 
