@@ -28,6 +28,27 @@ from .tables import address
 logger = logging.getLogger("mavroute.control.router")
 
 
+def path_cost_s(delay_s, path: list[int]) -> float:
+    """The delay of ``path`` (sysids) on the matrix ``delay_s``, eq. (6)."""
+    idx = [slot(n) for n in path]
+    return float(delay_s[idx[:-1], idx[1:]].sum())
+
+
+def beats_by_band(new_s: float, pushed_s: float, ratio: float, floor_s: float) -> bool:
+    """True when a path of delay ``new_s`` is worth moving a flow to from one of ``pushed_s``:
+    it costs less by more than ``max(floor_s, ratio * new_s)`` (the drift band), or the
+    pushed one is broken (``inf``).
+
+    >>> beats_by_band(1.0, 1.3, 0.2, 1e-5), beats_by_band(1.0, 1.1, 0.2, 1e-5)
+    (True, False)
+    >>> beats_by_band(1.0, float("inf"), 0.2, 1e-5)
+    True
+    """
+    if not math.isfinite(pushed_s):
+        return True
+    return pushed_s - new_s > max(floor_s, ratio * new_s)
+
+
 class Installer:
     """Installs results into the tables and flows; keeps the last reports.
 
@@ -53,6 +74,10 @@ class Installer:
         Grows when a queue or a measured hop delay changed: the load a weight step reacts to.
     changed : callable
         Called when a weight step pushed (a new route_version: state a restart keeps).
+    band : (ratio, floor_s)
+        The drift band (``drift_ratio``, ``drift_min_excess_s``): a learned path replaces a
+        flow's pushed one only when it costs less by more than the band
+        (:func:`beats_by_band`); (inf, inf) never, None always (the online learner's pushes).
 
     Attributes
     ----------
@@ -63,7 +88,9 @@ class Installer:
     def __init__(self, tables, registry, nodes, schedule, qstore, trigger, repeats: int,
                  counters: Counter, splits: Splits | None = None,
                  load_version: Callable[[], int] = lambda: 0,
-                 changed: Callable[[], None] = lambda: None):
+                 changed: Callable[[], None] = lambda: None,
+                 band: tuple[float, float] | None = None):
+        self._band = band
         self._splits = splits if splits is not None and splits.enabled else None
         self._load_version, self._changed = load_version, changed
         self._basis = None
@@ -236,16 +263,16 @@ class Installer:
         time_usec = max(0, int(now * 1e6))
         updates: list[RouteUpdate] = []
         results: list[FlowResult] = []
-        done = set(job.flows)
+        done = set(result.learned)  # a drift check learns only its most drifted flow
         for d_idx in job.groups:
             mine = self._registry.to(SLOT_IDS[d_idx])
-            if not mine:
-                continue
             kept = [f.source for f in mine if f.key not in done]
             fresh = [f for f in mine if f.key in done]
+            if not fresh:
+                continue
             new, routes = self._tables.install(
                 SLOT_IDS[d_idx], kept,
-                [(f.source, result.learned[f.key].path,
+                [(f.source, self._moved_path(f, result.learned[f.key].path, result.delay_s),
                   FLAG_RECOVERED if f.key in job.recovered else 0) for f in fresh],
                 result.delay_s, attacked, time_usec, now,
                 self._spread(SLOT_IDS[d_idx], result, version, time_usec))
@@ -267,6 +294,19 @@ class Installer:
         if result.optimum_s is not None:
             self.complete_report(result)
         return updates
+
+    def _moved_path(self, flow, learned: list[int] | None, delay_s) -> list[int] | None:
+        """The path ``flow`` is installed on: ``learned``, unless the flow's pushed path
+        still holds on ``delay_s`` and ``learned`` does not beat it by the band (then the
+        pushed one: a re-learn of a learner with a gap must not move a flow for nothing)."""
+        pushed = self._tables.path(flow.source, flow.destination)
+        if self._band is None or learned is None or pushed is None or pushed == learned:
+            return learned
+        if beats_by_band(path_cost_s(delay_s, learned), path_cost_s(delay_s, pushed),
+                         *self._band):
+            return learned
+        self._counters["moves_held"] += 1
+        return pushed
 
     def complete_report(self, result: RecomputeResult) -> RecomputeReport | None:
         """Add the optimality gap to the report of an installed ``result`` and log its line

@@ -524,6 +524,10 @@ class NodeTable:
         count, at = self._queue_evidence[sysid]
         return count * math.exp(-max(0.0, now - at) / QUEUE_EVIDENCE_S) if count else 0.0
 
+    def queue_heard_s(self, sysid: int) -> float:
+        """When ``sysid``'s last QUEUE_STATUS arrived (``-inf``: never)."""
+        return self._queue_evidence[sysid][1]
+
     def queue_peak(self, sysid: int, now: float) -> float:
         """The highest queue ``sysid`` reported within :data:`QUEUE_PEAK_HOLD_S` (its current
         one at least; the default for a UAV that never sent QUEUE_STATUS)."""

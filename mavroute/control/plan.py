@@ -12,7 +12,12 @@
   (:func:`~mavroute.topology.clear_attacked`);
 - online, a learned change (:mod:`~mavroute.control.online_trigger`): every flow;
 - a drift check, when asked for and nothing else is due: a job that prices every pushed path
-  against the optimum and re-learns every flow only if one drifted. It is asked for when the
+  against the optimum and re-learns the most drifted flow only
+  (:meth:`~mavroute.control.recompute.DriftCheck.most_drifted`). After a drift check moved a
+  flow, the next waits until every UAV the flow left or joined has sent a QUEUE_STATUS
+  :data:`SETTLE_LAG_S` after the move (or :data:`SETTLE_MAX_S` passed): the queues answer the
+  move before the next flow moves, so flows do not herd from one busy relay onto the same idle
+  one. A drift check is asked for when the
   measured change since the last check or full recompute (:meth:`Planner.cost_moved`: the
   queues, the displacements, the measured hop delays, links that came) could have moved a
   hop's delay by more than :func:`drift_hysteresis` of the band, not on a clock.
@@ -35,6 +40,14 @@ from ..ids import MAX_UAV_SYSID, slot
 from ..topology import NetworkParams, clear_attacked, delay_matrix_s
 from .flows import Flow, FlowState
 from .recompute import DIJKSTRA, DriftCheck, RecomputeJob, dijkstra_learner, priced_delay_s
+
+
+SETTLE_LAG_S = 0.1
+"""A QUEUE_STATUS that arrives this long after a move can tell the move's effect: the pushes
+went out and the report came back over the control channel (tens of ms each way)."""
+SETTLE_MAX_S = 1.0
+"""Longest a drift check waits for the queues to answer a move (two QUEUE_STATUS periods of
+the field world; a UAV that sends none never holds the checks for longer)."""
 
 
 def drift_hysteresis(ratio: float) -> float:
@@ -105,6 +118,9 @@ class Planner:
         """(positions, queue terms over every slot, measured version) the pushed paths were
         last priced on (:meth:`cost_moved`); None: never, or a link came since."""
         self._per_m = distance_sensitivity(nodes.params)
+        self._moved: tuple[float, dict] | None = None
+        """(when, flow -> its pushed path before) of the last drift check that re-learned a
+        flow, until the queues answered (:meth:`settled`)."""
 
     def _bind_learner(self, learn: Callable | None):
         cfg = self._config
@@ -283,6 +299,9 @@ class Planner:
         priced = dict(self.pushed_paths())
         if not priced:
             return None
+        if not self.settled(now):
+            self._counters["drift_settling"] += 1
+            return None
         excess = {}
         for key in priced:
             f = self._flows[key]
@@ -294,6 +313,26 @@ class Planner:
                              drift)
         self._price_basis(job.inputs)
         return job
+
+    def settled(self, now: float) -> bool:
+        """True when the last drift move is answered: every UAV (but the destination) of the
+        paths the moved flow left and joined sent a QUEUE_STATUS that arrived
+        :data:`SETTLE_LAG_S` after the move, or :data:`SETTLE_MAX_S` passed, or the flow did
+        not move."""
+        if self._moved is None:
+            return True
+        at, before = self._moved
+        uavs: set[int] = set()
+        for key, old in before.items():
+            state = self._flows.get(key)
+            new = None if state is None else state.path
+            if new != old:
+                uavs.update((old or [])[:-1], (new or [])[:-1])
+        heard = self._nodes.queue_heard_s
+        if now >= at + SETTLE_MAX_S or all(heard(n) >= at + SETTLE_LAG_S for n in uavs):
+            self._moved = None
+            return True
+        return False
 
     def build_job(self, now: float, todo: list[FlowState], recovered: set[Flow], reason: str,
                   full: bool, drift: DriftCheck | None = None, inputs=None) -> RecomputeJob:
@@ -312,10 +351,13 @@ class Planner:
                             learn, intact, drift, self.interruptible,
                             measured=self._measured.costs(now))
 
-    def finished(self, result) -> None:
-        """A job's result is being installed: its intact matrix and geometry are what the
-        next job starts from."""
+    def finished(self, result, now: float) -> None:
+        """A job's result is being installed at ``now``: its intact matrix and geometry are
+        what the next job starts from; a drift check's move waits for the queues' answer."""
         job = result.job
+        if job.drift is not None and result.drifted:
+            self._moved = (now, {key: self._flows[key].path for key in result.learned
+                                 if key in self._flows})
         self.intact = (result.intact_key or job.inputs.key, result.intact_delay_s)
         self._nodes.adopt_geometry(job.inputs.key[0], job.inputs.link_geometry())
 

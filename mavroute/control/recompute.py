@@ -38,7 +38,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ..ids import SLOT_IDS
+from ..ids import SLOT_IDS, slot
 from ..optimum import DelayGraph, is_valid_path, optimal_route, optimality_gap
 from ..text import plural
 from ..topology import clear_attacked
@@ -189,6 +189,8 @@ class DriftCheck:
     ``max(min_excess_s, ratio * optimum)`` beyond the excess it had when it was installed (a
     learner's own gap is not drift), or when its pushed path is broken while a path exists.
     The band below the threshold is the hysteresis: noise smaller than it never re-routes.
+    Only the most drifted flow is re-learned (:meth:`most_drifted`): flows that all left one
+    busy relay on one snapshot of the queues would herd onto the same idle one.
     """
 
     paths: dict[Flow, list[int]]
@@ -198,10 +200,10 @@ class DriftCheck:
     ratio: float
     min_excess_s: float
 
-    def drifted(self, delay_s: np.ndarray, optimum_s: dict[int, np.ndarray]) -> list[str]:
-        """A description of each drifted flow (empty: none drifted)."""
-        from ..ids import slot
-
+    def drifted(self, delay_s: np.ndarray, optimum_s: dict[int, np.ndarray]
+                ) -> list[tuple[float, Flow, str]]:
+        """(excess past the installed one in seconds, flow, description) of each drifted
+        flow (empty: none drifted); a broken path's excess is ``inf``."""
         out = []
         for (source, dest), path in self.paths.items():
             best = float(optimum_s[slot(dest)][slot(source)])
@@ -211,8 +213,14 @@ class DriftCheck:
                 continue  # nothing better exists: link changes handle a cut
             excess = now - best - self.installed_excess_s.get((source, dest), 0.0)
             if math.isinf(now) or excess > max(self.min_excess_s, self.ratio * best):
-                out.append(f"{source}->{dest} {now * 1e6:.1f}us vs opt {best * 1e6:.1f}us")
+                out.append((excess, (source, dest),
+                            f"{source}->{dest} {now * 1e6:.1f}us vs opt {best * 1e6:.1f}us"))
         return out
+
+    @staticmethod
+    def most_drifted(drifted: list[tuple[float, Flow, str]]) -> Flow:
+        """The flow of ``drifted`` that lost the most per packet (the first of a tie)."""
+        return max(drifted, key=lambda d: d[0])[1]
 
 
 @dataclass(eq=False)
@@ -320,7 +328,7 @@ class RecomputeJob:
             intact = self.intact_delay_s = self.inputs.intact_delay_s()
         delay = priced_delay_s(self.inputs, self.measured, intact)  # every learner call shares it
         graph = None  # built once, when a Dijkstra is needed
-        reason = None
+        reason, groups = None, self.groups
         if self.drift is not None:
             graph = DelayGraph(delay)
             optimum = {d: graph.delays_to(d) for d in self.groups}
@@ -328,10 +336,13 @@ class RecomputeJob:
             if not drifted:
                 return RecomputeResult(self, {}, {}, delay, intact, graph, timer() - start,
                                        optimum, drifted=False)
-            reason = "cost drift: " + ", ".join(drifted)
+            moved = DriftCheck.most_drifted(drifted)
+            reason = "cost drift: " + next(d[2] for d in drifted if d[1] == moved) + \
+                (f" (the most of {len(drifted)} drifted)" if len(drifted) > 1 else "")
+            groups = {slot(moved[1]): [slot(moved[0])]}
         q_out: dict[int, object] = {}
         learned: dict[Flow, Learned] = {}
-        for d, sources in self.groups.items():
+        for d, sources in groups.items():
             q = self.warm.get(d)
             for s in sources:
                 path, episodes, q = self._learn_one(delay, s, d, q, check)

@@ -103,7 +103,9 @@ class Router:
         self.installer = Installer(self.tables, self.registry, nodes, self.schedule, self.qstore,
                                    self.trigger, config.repeats, self.counters, self.splits,
                                    lambda: nodes.queue_version + self.measured.version,
-                                   self._changed)
+                                   self._changed,
+                                   None if online else (config.drift_ratio,
+                                                        config.drift_min_excess_s))
         self.prepared = PreparedRecoveries(config.prepare, config.drift_check_s / 2,
                                            config.drift_ratio, config.drift_min_excess_s)
         self.preparations = Preparations(self.prepared, self.planner, nodes, self.measured,
@@ -262,7 +264,7 @@ class Router:
         paths, one new route_version; returns the updates."""
         job = result.job
         self.schedule.job_finished(job)
-        self.planner.finished(result)
+        self.planner.finished(result, now)
         if not result.drifted:  # a drift check that found every pushed path close enough
             if self.schedule.drift_requested or self.planner.due_flows(now)[0]:
                 self.schedule.request(requests.RETRY)
