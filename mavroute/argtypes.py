@@ -286,6 +286,40 @@ class Number:
         return f"Number({self.describe()})"
 
 
+class NumberOr:
+    """An argparse type and a value check: the word ``word``, or a number that ``number``
+    (a :class:`Number`) accepts; returns the word or the number.
+
+    Examples
+    --------
+    >>> check = NumberOr("auto", Number(0, 100))
+    >>> check("auto"), check("5"), check(2)
+    ('auto', 5.0, 2.0)
+    >>> check("-1")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: expected auto or a number in [0, 100], got -1
+    """
+
+    def __init__(self, word: str, number: Number):
+        self.word, self.number = word, number
+        self.toml_types = (str, int, float)
+        self.__name__ = f"{word} or {number.__name__}"
+
+    def __call__(self, value) -> str | int | float:
+        if value == self.word:
+            return self.word
+        try:
+            return self.number(value)
+        except argparse.ArgumentTypeError:
+            shown = f"{value:g}" if isinstance(value, float) else value
+            raise argparse.ArgumentTypeError(
+                f"expected {self.word} or {self.number.describe()}, got {shown}") from None
+
+    def __repr__(self) -> str:
+        return f"NumberOr({self.word!r}, {self.number!r})"
+
+
 def positive_float(text: str) -> float:
     try:
         value = float(text)

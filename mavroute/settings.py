@@ -91,7 +91,7 @@ class Setting:
             return self.help
         else:
             shown = str(default)
-        unit = f" {self.unit}" if self.unit else ""
+        unit = f" {self.unit}" if self.unit and not isinstance(default, str) else ""
         return f"{self.help} (default {shown}{unit})"
 
 

@@ -23,6 +23,15 @@ COST_MODELS = ("paper", "own_transmission")
 ``d / c + (eta + 1) l_p / R``, the queue ahead plus the packet's own transmission."""
 
 
+HYSTERESIS_AUTO = "auto"
+"""``NetworkParams.link_hysteresis_m`` (``serve --link-hysteresis auto``): each link's h
+follows its two ends' reported accuracy (:func:`accuracy_hysteresis_m`)."""
+HYSTERESIS_PER_SIGMA = 5.0
+"""With :data:`HYSTERESIS_AUTO`, a link's h is this many times the larger 1-sigma error of its
+two ends' receivers (GPS_RAW_INT): a distance between two fixes with that noise wanders past
+a range limit and back by more than 5 sigma about once in 10^6 looks."""
+
+
 @dataclass(frozen=True, slots=True)
 class NetworkParams:
     """Link rule, radio and packet parameters. The defaults are the paper's (Sec. IV-A)."""
@@ -40,17 +49,22 @@ class NetworkParams:
     cost_model: str = "paper"
     """One of :data:`COST_MODELS`. The service's default is "own_transmission"
     (``ServiceConfig.cost_model``)."""
-    link_hysteresis_m: float = 0.0
+    link_hysteresis_m: float | str = 0.0
     """h of :func:`hysteretic_links`: a link that has a history appears within
     [O_min + h, O_max - h] and goes outside [O_min - h, O_max + h]. Only a link rule that
     remembers the last links uses it (the service's node table); a snapshot
-    (:func:`build_topology`) has no history and follows the rule as written."""
+    (:func:`build_topology`) has no history and follows the rule as written.
+    :data:`HYSTERESIS_AUTO`: each link's own h from its ends' accuracy
+    (:func:`accuracy_hysteresis_m`)."""
 
     def __post_init__(self):
         h = self.link_hysteresis_m
-        if not h >= 0 or (h > 0 and 2 * h >= self.o_max_m - self.o_min_m):
-            raise ValueError(f"link_hysteresis_m must be >= 0 and under half of O_max - O_min, "
-                             f"got {self.link_hysteresis_m!r}")
+        if h == HYSTERESIS_AUTO:
+            pass
+        elif isinstance(h, str) or not h >= 0 or \
+                (h > 0 and 2 * h >= self.o_max_m - self.o_min_m):
+            raise ValueError(f"link_hysteresis_m must be {HYSTERESIS_AUTO!r}, or >= 0 and under "
+                             f"half of O_max - O_min, got {self.link_hysteresis_m!r}")
         if self.cost_model not in COST_MODELS:
             raise ValueError(f"cost_model must be one of {', '.join(COST_MODELS)}, "
                              f"got {self.cost_model!r}")
@@ -80,9 +94,43 @@ def geometric_links(distance_m: np.ndarray, o_min_m: float, o_max_m: float) -> n
     return links
 
 
+def max_auto_hysteresis_m(params: NetworkParams) -> float:
+    """The largest h :func:`accuracy_hysteresis_m` gives: a quarter of O_max - O_min (a
+    receiver that coarse gets no more, so the band stays open)."""
+    return (params.o_max_m - params.o_min_m) / 4
+
+
+def accuracy_hysteresis_m(params: NetworkParams, sigma_m) -> float | np.ndarray:
+    """h of each pair of UAVs whose receivers report the 1-sigma errors ``sigma_m`` (metres,
+    0 where a UAV reports none): ``params.link_hysteresis_m`` when it is a number, else
+    (:data:`HYSTERESIS_AUTO`) :data:`HYSTERESIS_PER_SIGMA` times the larger sigma of the
+    pair, at most :func:`max_auto_hysteresis_m` (0 when neither end reports one). An (n, n)
+    array for an (n,) ``sigma_m``, a float for a pair ``(a, b)`` given as a 2-tuple.
+
+    Examples
+    --------
+    >>> auto = NetworkParams(link_hysteresis_m="auto")
+    >>> accuracy_hysteresis_m(auto, np.array([0.0, 1.0, 0.05])).tolist()
+    [[0.0, 5.0, 0.25], [5.0, 5.0, 5.0], [0.25, 5.0, 0.25]]
+    >>> accuracy_hysteresis_m(auto, (0.0, 0.0)), accuracy_hysteresis_m(auto, (100.0, 0.0))
+    (0.0, 117.5)
+    >>> accuracy_hysteresis_m(NetworkParams(link_hysteresis_m=3.0), (1.0, 2.0))
+    3.0
+    """
+    h = params.link_hysteresis_m
+    if h != HYSTERESIS_AUTO:
+        return float(h)
+    cap = max_auto_hysteresis_m(params)
+    if isinstance(sigma_m, tuple):
+        return min(HYSTERESIS_PER_SIGMA * max(sigma_m), cap)
+    s = np.asarray(sigma_m, dtype=float)
+    return np.minimum(HYSTERESIS_PER_SIGMA * np.maximum.outer(s, s), cap)
+
+
 def hysteretic_links(distance_m: np.ndarray, held: np.ndarray, known: np.ndarray,
-                     o_min_m: float, o_max_m: float, h_m: float) -> np.ndarray:
-    """The link rule of Sec. II-A with hysteresis ``h_m`` at both range limits.
+                     o_min_m: float, o_max_m: float, h_m) -> np.ndarray:
+    """The link rule of Sec. II-A with hysteresis ``h_m`` at both range limits (one h for
+    every pair, or an (n, n) array of each pair's).
 
     A pair linked before (``held``) stays linked while O_min - h <= d <= O_max + h; a pair not
     linked before is linked once O_min + h <= d <= O_max - h; a pair with no history
@@ -100,7 +148,7 @@ def hysteretic_links(distance_m: np.ndarray, held: np.ndarray, known: np.ndarray
     False
     """
     plain = geometric_links(distance_m, o_min_m, o_max_m)
-    if h_m <= 0 or not known.any():
+    if not np.any(np.asarray(h_m) > 0) or not known.any():
         return plain
     keep = _within(distance_m, o_min_m - h_m, o_max_m + h_m)
     appear = _within(distance_m, o_min_m + h_m, o_max_m - h_m)
@@ -109,11 +157,12 @@ def hysteretic_links(distance_m: np.ndarray, held: np.ndarray, known: np.ndarray
     return links
 
 
-def linked(distance_m: float, params: NetworkParams) -> bool:
+def linked(distance_m: float, params: NetworkParams, sigma_m: tuple[float, float] = (0.0, 0.0)
+           ) -> bool:
     """The link rule of Sec. II-A for one pair of distinct UAVs ``distance_m`` apart: the
-    scalar form of :func:`geometric_links`, for a check that must not build a matrix. With
-    ``params.link_hysteresis_m`` h, a pair may be linked from O_min - h to O_max + h (a held
-    link of :func:`hysteretic_links`).
+    scalar form of :func:`geometric_links`, for a check that must not build a matrix. With a
+    hysteresis h (:func:`accuracy_hysteresis_m` of the two ends' 1-sigma ``sigma_m``), a pair
+    may be linked from O_min - h to O_max + h (a held link of :func:`hysteretic_links`).
 
     Examples
     --------
@@ -121,8 +170,10 @@ def linked(distance_m: float, params: NetworkParams) -> bool:
     [False, True, True, False]
     >>> linked(503.0, NetworkParams(link_hysteresis_m=5.0))
     True
+    >>> [linked(503.0, NetworkParams(link_hysteresis_m="auto"), s) for s in ((0, 0), (1, 0))]
+    [False, True]
     """
-    h = params.link_hysteresis_m
+    h = accuracy_hysteresis_m(params, tuple(sigma_m))
     return bool(_within(distance_m, params.o_min_m - h, params.o_max_m + h))
 
 

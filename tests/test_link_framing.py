@@ -171,8 +171,9 @@ def _v1_frame(msgid: int, payload: bytes, sysid: int = 3, compid: int = 1, seq: 
 def test_v1_lengths_are_the_base_and_full_payloads():
     from mavroute.link._messages import V1_LENGTHS
 
-    # HEARTBEAT and GLOBAL_POSITION_INT have no extensions; AUTOPILOT_VERSION's uid2 is one.
-    assert V1_LENGTHS == {0: (9, 9), 33: (28, 28), 148: (60, 78)}
+    # HEARTBEAT and GLOBAL_POSITION_INT have no extensions; AUTOPILOT_VERSION's uid2 is one,
+    # GPS_RAW_INT's alt_ellipsoid to yaw are.
+    assert V1_LENGTHS == {0: (9, 9), 24: (30, 52), 33: (28, 28), 148: (60, 78)}
 
 
 def test_a_v1_frame_of_a_length_its_message_cannot_have_is_a_counted_bad_length_drop():

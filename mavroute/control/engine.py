@@ -30,13 +30,13 @@ from collections.abc import Callable, Hashable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from ..argtypes import Number, flow_spec, http_address, origin_spec, output_file, sysid_set
+from ..argtypes import Number, NumberOr, flow_spec, http_address, origin_spec, output_file, sysid_set
 from ..geo import LocalFrame
 from ..link.codec import Codec, SigningKeys, load_signing_key, load_signing_keys
 from ..link.events import Heartbeat, RouteUpdate
 from ..logutil import LogLimiter
 from ..settings import check_fields, copy_into, same_as, setting
-from ..topology import COST_MODELS, NetworkParams
+from ..topology import COST_MODELS, HYSTERESIS_AUTO, HYSTERESIS_PER_SIGMA, NetworkParams
 from .flows import Flow
 from .nodes import DEFAULT_MAX_SPEED_MPS, DEFAULT_NODE_TIMEOUT_S, DEFAULT_QUEUE_PACKETS, NodeTable
 from .outgoing import Outgoing
@@ -116,11 +116,14 @@ class ServiceConfig:
         "own_transmission", flag="--cost-model", choices=COST_MODELS,
         help="hop price: own_transmission = d/c + (eta+1) l_p/R, the queue and the packet's "
              "own transmission; paper = eq. (5) as written, d/c + eta l_p/R")
-    link_hysteresis_m: float = setting(
-        0.0, flag="--link-hysteresis", metavar="M", unit="m", check=Number(0, MAX_DISTANCE_M),
+    link_hysteresis_m: float | str = setting(
+        HYSTERESIS_AUTO, flag="--link-hysteresis", metavar="M|auto", unit="m",
+        check=NumberOr(HYSTERESIS_AUTO, Number(0, MAX_DISTANCE_M)),
         help="a link comes at O_max - M and goes at O_max + M (the same at O_min), so that "
-             "fixes wandering by GPS noise do not make links come and go; about 5 times the "
-             "receivers' 1-sigma error per axis (docs/OPERATING.md); 0: the rule as written")
+             "fixes wandering by GPS noise do not make links come and go; auto: each link's "
+             f"M is {HYSTERESIS_PER_SIGMA:g} times the larger 1-sigma error its two ends' "
+             "receivers report in GPS_RAW_INT (0 when neither reports one; "
+             "docs/OPERATING.md); 0: the rule as written")
     node_timeout_s: float = setting(DEFAULT_NODE_TIMEOUT_S, flag="--node-timeout", metavar="S",
                                     unit="s", check=Number(0, 86400, low_open=True),
                                     help="a UAV silent this long leaves the graph")
@@ -226,8 +229,8 @@ class ServiceConfig:
         if self.o_min_m > self.o_max_m:
             raise ValueError(f"--o-min {self.o_min_m:g} is larger than --o-max "
                              f"{self.o_max_m:g}")
-        if self.link_hysteresis_m > 0 and 2 * self.link_hysteresis_m >= \
-                self.o_max_m - self.o_min_m:
+        if self.link_hysteresis_m != HYSTERESIS_AUTO and self.link_hysteresis_m > 0 and \
+                2 * self.link_hysteresis_m >= self.o_max_m - self.o_min_m:
             raise ValueError(f"--link-hysteresis {self.link_hysteresis_m:g} must be under half "
                              f"of --o-max minus --o-min")
         for source, dest in self.flows:

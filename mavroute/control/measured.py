@@ -533,7 +533,7 @@ class MeasuredDelays:
             return "hop_not_neighbour"
         params = nodes.params
         distance_m = math.dist(view.position_m, far.position_m)
-        if not linked(distance_m, params):
+        if not linked(distance_m, params, (view.gps_sigma_m or 0.0, far.gps_sigma_m or 0.0)):
             return "hop_not_neighbour"
         if report.lost not in (0, 1):
             return "hop_bad_lost"

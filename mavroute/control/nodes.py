@@ -3,7 +3,8 @@
 For each UAV sysid the table holds its last fix (GLOBAL_POSITION_INT, turned into local ENU
 metres around the origin, z from ``alt`` MSL), its queue eta (QUEUE_STATUS, or a default), when
 it was last heard and the address it is heard from (as mavlink-router's server mode learns
-addresses). It also holds the attacked set. From that it gives the router the link geometry of
+addresses), and its receiver's accuracy (GPS_RAW_INT), which sets each link's hysteresis with
+``link_hysteresis_m`` "auto" (:func:`~mavroute.topology.accuracy_hysteresis_m`). It also holds the attacked set. From that it gives the router the link geometry of
 the live UAVs (:meth:`NodeTable.geometry`: one distance matrix per change of the fixes or of the
 live set, on the live UAVs only, cached) and the inputs of the delay matrix that the recompute
 job builds in its worker thread (:meth:`NodeTable.delay_inputs`).
@@ -52,8 +53,10 @@ from ..geo import LocalFrame
 from ..ids import MAX_UAV_SYSID, SERVICE_SYSID, SLOT_IDS, is_uav_sysid, slot
 from ..logutil import LogLimiter
 from ..topology import (
+    HYSTERESIS_AUTO,
     NetworkParams,
     Topology,
+    accuracy_hysteresis_m,
     clear_attacked,
     delay_matrix_s,
     distance_matrix_m,
@@ -109,6 +112,8 @@ class NodeView:
     attacked: bool
     admitted: bool = True
     """Past its probation (see the module docstring): it may relay and report hops."""
+    gps_sigma_m: float | None = None
+    """Its receiver's horizontal 1-sigma error (GPS_RAW_INT); None: never reported."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -130,20 +135,26 @@ class LinkGeometry:
 
     @classmethod
     def of(cls, slots: np.ndarray, positions_m: np.ndarray, params: NetworkParams,
-           previous: "LinkGeometry | None" = None) -> "LinkGeometry":
+           previous: "LinkGeometry | None" = None, sigma_m: np.ndarray | None = None
+           ) -> "LinkGeometry":
         """Compute the distances and the link rule once for ``positions_m``; with a
         ``previous`` geometry, the rule has its hysteresis
-        (:func:`~mavroute.topology.hysteretic_links`, ``params.link_hysteresis_m``)."""
+        (:func:`~mavroute.topology.hysteretic_links`): ``params.link_hysteresis_m``, or with
+        "auto" each pair's from its ends' 1-sigma errors ``sigma_m`` ((k,) metres, 0 where
+        none is known; None: none is)."""
         distance = distance_matrix_m(positions_m)
-        if previous is None or params.link_hysteresis_m <= 0:
+        h = params.link_hysteresis_m
+        if h == HYSTERESIS_AUTO:
+            h = 0.0 if sigma_m is None or not np.any(sigma_m > 0) else \
+                accuracy_hysteresis_m(params, sigma_m)
+        if previous is None or not np.any(np.asarray(h) > 0):
             links = geometric_links(distance, params.o_min_m, params.o_max_m)
         else:
             was = np.zeros(MAX_UAV_SYSID, dtype=bool)
             was[previous.slots] = True
             known = np.logical_and.outer(was[slots], was[slots])
             held = previous.slot_links()[np.ix_(slots, slots)]
-            links = hysteretic_links(distance, held, known, params.o_min_m, params.o_max_m,
-                                     params.link_hysteresis_m)
+            links = hysteretic_links(distance, held, known, params.o_min_m, params.o_max_m, h)
         for array in (slots, positions_m, distance, links):
             array.flags.writeable = False
         return cls(slots, positions_m, distance, links)
@@ -177,12 +188,15 @@ class DelayInputs:
     geometry: LinkGeometry | None = None
     previous: LinkGeometry | None = None
     """The node table's last geometry, when ``geometry`` is None: the links' history."""
+    sigma_m: np.ndarray | None = None
+    """(k,) each live UAV's reported 1-sigma GPS error (0: none), when ``geometry`` is None
+    (the "auto" hysteresis)."""
 
     def link_geometry(self) -> LinkGeometry:
         """The geometry of these positions (computed once, here, when not given)."""
         if self.geometry is None:
             object.__setattr__(self, "geometry", LinkGeometry.of(
-                self.slots, self.positions_m, self.params, self.previous))
+                self.slots, self.positions_m, self.params, self.previous, self.sigma_m))
         return self.geometry
 
     def intact_delay_s(self, size: int = MAX_UAV_SYSID) -> np.ndarray:
@@ -284,6 +298,7 @@ class NodeTable:
         self._fix: list[tuple[int, int, int] | None] = [None] * size
         self._fix_s = [-math.inf] * size  # when the last accepted fix arrived
         self._queue = [self.default_queue_packets] * size
+        self._sigma_m = [0.0] * size  # reported GPS 1-sigma (GPS_RAW_INT); 0: none
         self._queue_reported = [False] * size
         self._queue_evidence = [(0.0, -math.inf)] * size  # (decayed QUEUE_STATUS count, when)
         self._queue_peak = [(0.0, -math.inf)] * size  # (a higher queue replaced, when)
@@ -509,6 +524,33 @@ class NodeTable:
         self._queue_version += 1
         return old
 
+    def observe_accuracy(self, event, address: Hashable, now: float) -> None:
+        """GPS_RAW_INT (a :class:`~mavroute.link.events.GpsReport`): the sender's receiver
+        accuracy, its :attr:`~mavroute.link.events.GpsReport.sigma_m` (unknown: none). With
+        ``link_hysteresis_m`` "auto", a change moves the links' hysteresis, so the geometry
+        is computed again."""
+        sysid = event.sysid
+        if not self.observe(sysid, address, now):
+            return
+        self._stay_telemetry[sysid] = True
+        sigma = event.sigma_m or 0.0
+        if sigma != self._sigma_m[sysid]:
+            self._sigma_m[sysid] = sigma
+            if self.params.link_hysteresis_m == HYSTERESIS_AUTO and sysid in self._live:
+                self._geometry_version += 1
+
+    def gps_sigma_m(self, sysid: int) -> float | None:
+        """``sysid``'s last reported horizontal 1-sigma GPS error in metres (None: none)."""
+        return self._sigma_m[sysid] or None
+
+    def _sigma_of(self, slots: np.ndarray) -> np.ndarray | None:
+        """The reported 1-sigma errors of the UAVs at ``slots`` (0: none); None when the
+        hysteresis is not "auto" or none of them reported one."""
+        if self.params.link_hysteresis_m != HYSTERESIS_AUTO:
+            return None
+        sigma = np.array([self._sigma_m[s + 1] for s in slots.tolist()], dtype=float)
+        return sigma if sigma.any() else None
+
     def queue_reported(self, sysid: int) -> bool:
         """True when ``sysid`` sent a QUEUE_STATUS (its queue is its word, not the default)."""
         return self._queue_reported[sysid]
@@ -649,7 +691,7 @@ class NodeTable:
             position = tuple(float(v) for v in self._enu_m[slot(sysid)])
         return NodeView(sysid, position, self._queue[sysid], self._last_seen_s[sysid],
                         self.addresses.get(sysid), sysid in self._live, sysid in self.attacked,
-                        sysid in self._admitted)
+                        sysid in self._admitted, self.gps_sigma_m(sysid))
 
     def geometry(self, now: float) -> LinkGeometry:
         """Distances and links among the admitted UAVs live at ``now``, before attacks.
@@ -661,7 +703,8 @@ class NodeTable:
         if cached is not None:
             return cached
         slots, positions = self._live_positions()
-        geometry = LinkGeometry.of(slots, positions, self.params, self.last_geometry())
+        geometry = LinkGeometry.of(slots, positions, self.params, self.last_geometry(),
+                                   self._sigma_of(slots))
         self._geometry = (self._geometry_version, geometry)
         return geometry
 
@@ -719,7 +762,8 @@ class NodeTable:
         return DelayInputs(slots, positions, queue, self.params,
                            tuple(sorted(slot(a) for a in self.attacked)),
                            (self._geometry_version, self._queue_version), geometry,
-                           None if geometry is not None else self.last_geometry())
+                           None if geometry is not None else self.last_geometry(),
+                           None if geometry is not None else self._sigma_of(slots))
 
     def topology(self, now: float) -> Topology:
         """The swarm at ``now`` as a :class:`Topology` over :data:`SLOT_IDS` (for views).

@@ -28,8 +28,8 @@ import logging
 from collections import Counter
 from collections.abc import Callable, Hashable, Iterable
 
-from ..link.events import (MSG_ROUTE_ATTACK_NOTICE, AttackNotice, FlowRequest, Heartbeat,
-                           HopReport, PositionReport, QueueReport, Refused)
+from ..link.events import (MSG_ROUTE_ATTACK_NOTICE, AttackNotice, FlowRequest, GpsReport,
+                           Heartbeat, HopReport, PositionReport, QueueReport, Refused)
 from . import persist
 from . import schedule as requests
 from .config import DEFAULT_EXPLORE_S, LEARNING_MODES, RouterConfig  # noqa: F401 - re-exported
@@ -117,7 +117,7 @@ class Router:
             PositionReport: nodes.observe_position, Heartbeat: self._on_heartbeat,
             QueueReport: self._on_queue, AttackNotice: self._on_notice,
             FlowRequest: self.flow_requests.on_request, Refused: self._on_refused,
-            HopReport: self._on_hop_report,
+            HopReport: self._on_hop_report, GpsReport: nodes.observe_accuracy,
         }
         # the parts' verbs, under the names callers use
         self.check_flow, self.add_flow = self.registry.check, self.flow_requests.add

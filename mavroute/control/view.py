@@ -114,11 +114,12 @@ def live_links(engine, now: float) -> list[list[int]]:
         return []
     positions = np.array([nodes.node(s).position_m for s in live], dtype=float)
     params, last = nodes.params, nodes.last_geometry()
-    if last is None or params.link_hysteresis_m <= 0:
+    if last is None or params.link_hysteresis_m == 0:
         links = geometric_links(distance_matrix_m(positions), params.o_min_m, params.o_max_m)
     else:  # the links held by the hysteresis, as the router's next link check sees them
         slots = np.array([slot(s) for s in live], dtype=np.intp)
-        links = LinkGeometry.of(slots, positions, params, last).links
+        sigma = np.array([nodes.gps_sigma_m(s) or 0.0 for s in live])
+        links = LinkGeometry.of(slots, positions, params, last, sigma).links
     a, b = np.nonzero(np.triu(links, k=1))
     return [[live[i], live[j]] for i, j in zip(a.tolist(), b.tolist())]
 
@@ -141,7 +142,8 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         ``o_min_m``, ``o_max_m``, ``node_timeout_s``;
         ``nodes``: each ``id``, ``x``, ``y``, ``z`` (ENU metres, None before its first fix),
         ``fix``, ``live``, ``attacked``, ``timed_out`` (a fix, silent past the node timeout),
-        ``silent_s``, ``queue_packets``, ``admitted`` (past its probation);
+        ``silent_s``, ``queue_packets``, ``admitted`` (past its probation), ``gps_sigma_m``
+        (its receiver's reported 1-sigma error, GPS_RAW_INT; null: none);
         ``links``: [a, b] id pairs among the live UAVs (attacked ones cut);
         ``flows``: each ``source``, ``destination``, ``path`` (ids, None when unreachable or
         not computed yet), ``delay_s`` and ``optimal_delay_s`` (None when unknown),
@@ -206,6 +208,7 @@ def _node_rows(nodes, now: float) -> list[dict]:
             "timed_out": view.position_m is not None and sysid not in live,
             "silent_s": _finite(round(now - view.last_seen_s, 3)),
             "queue_packets": view.queue_packets, "admitted": view.admitted,
+            "gps_sigma_m": view.gps_sigma_m,
         })
     return rows
 

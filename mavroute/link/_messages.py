@@ -18,12 +18,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
+from . import _common
 from . import dialect as _dialect
 from ..ids import MAX_UAV_SYSID
 from .events import (
     AttackAck,
     AttackNotice,
     FlowRequest,
+    GpsReport,
     Heartbeat,
     HopReport,
     PositionReport,
@@ -44,6 +46,8 @@ UAV_ID = (1, MAX_UAV_SYSID)
 #: A 0/1 field (a state, an action, a flag).
 BIT = (0, 1)
 
+#: The largest believable GPS_RAW_INT.h_acc (1 km); UINT32_MAX (unknown) is taken too.
+MAX_H_ACC_MM = 1_000_000
 # Physical plausibility of a position fix.
 LAT_LIMIT_E7 = 900_000_000
 LON_LIMIT_E7 = 1_800_000_000
@@ -236,6 +240,13 @@ def _notice_decoder(row: Row) -> Decoder:
     return decode
 
 
+def _accuracy_is_believable(fields: list) -> bool:
+    """GPS_RAW_INT: h_acc (field 11) at most :data:`MAX_H_ACC_MM`, or 0 / UINT32_MAX
+    (absent, unknown)."""
+    h_acc_mm = fields[11]
+    return h_acc_mm <= MAX_H_ACC_MM or h_acc_mm == 0xFFFF_FFFF
+
+
 def _delay_is_zero_when_lost(fields: list) -> bool:
     """ROUTE_HOP_REPORT: a lost packet has no delay (fields: time_usec, delay_us, destination,
     next_hop, lost)."""
@@ -292,6 +303,14 @@ ROWS: tuple[Row, ...] = (
         ranges={"lat": (-LAT_LIMIT_E7, LAT_LIMIT_E7), "lon": (-LON_LIMIT_E7, LON_LIMIT_E7),
                 "alt": (ALT_MIN_MM, ALT_MAX_MM)},
         fast_decode=_position_decoder),
+    Row(_common.MAVLink_gps_raw_int_message, GpsReport,
+        make=lambda s, c, f, v: GpsReport(s, c, *f),
+        encode=lambda e: (e.time_usec, e.fix_type, e.lat_e7, e.lon_e7, e.alt_mm, e.eph, e.epv,
+                          e.vel_cms, e.cog_cdeg, e.satellites_visible, e.alt_ellipsoid_mm,
+                          e.h_acc_mm, e.v_acc_mm, e.vel_acc_mms, e.hdg_acc_dege5, e.yaw_cdeg),
+        sender=UAV_SENDER,
+        ranges={"lat": (-LAT_LIMIT_E7, LAT_LIMIT_E7), "lon": (-LON_LIMIT_E7, LON_LIMIT_E7)},
+        rule=_accuracy_is_believable),
     Row(_dialect.MAVLink_queue_status_message, QueueReport,
         make=lambda s, c, f, v: QueueReport(s, c, *f),
         encode=lambda e: (e.queued_packets, e.packet_bytes),
@@ -330,8 +349,11 @@ ROWS: tuple[Row, ...] = (
 BY_MSGID: dict[int, Row] = {row.msgid: row for row in ROWS}
 #: Outgoing event class -> row.
 BY_OUTGOING: dict[type, Row] = {cls: row for row in ROWS for cls in row.outgoing}
-#: msgid -> CRC extra of every message the dialect defines (handled or not).
-CRC_EXTRAS: dict[int, int] = {msgid: cls.crc_extra for msgid, cls in _dialect.mavlink_map.items()}
+#: msgid -> class of every message the codec knows: the dialect's and the common.xml ones it
+#: reads besides (:mod:`mavroute.link._common`).
+KNOWN: dict[int, type] = {**_dialect.mavlink_map, **_common.MESSAGES}
+#: msgid -> CRC extra of every message the codec knows (handled or not).
+CRC_EXTRAS: dict[int, int] = {msgid: cls.crc_extra for msgid, cls in KNOWN.items()}
 
 _TYPE_BYTES = {"char": 1, "int8_t": 1, "uint8_t": 1, "int16_t": 2, "uint16_t": 2, "int32_t": 4,
                "uint32_t": 4, "float": 4, "int64_t": 8, "uint64_t": 8, "double": 8}
@@ -380,7 +402,7 @@ def base_length(message: type) -> int:
 #: or every field (pymavlink), so a v1 frame of another length is not that message.
 V1_LENGTHS: dict[int, tuple[int, int]] = {
     msgid: (base_length(cls), cls.unpacker.size)
-    for msgid, cls in _dialect.mavlink_map.items() if msgid < 256}
+    for msgid, cls in KNOWN.items() if msgid < 256}
 
 
 def uav_may_sign(row: Row, payload: bytes, sysid: int) -> bool:

@@ -5,15 +5,15 @@ turns *outgoing* events into datagrams. Everything above the link layer (swarm s
 router, the learners) sees only these classes.
 
 Incoming (decoded by the service):
-    :class:`Heartbeat`, :class:`PositionReport`, :class:`QueueReport`, :class:`HopReport`,
-    :class:`AttackNotice`, :class:`FlowRequest`, and :class:`Refused` for a notice or flow
-    refused by signing.
+    :class:`Heartbeat`, :class:`PositionReport`, :class:`GpsReport`, :class:`QueueReport`,
+    :class:`HopReport`, :class:`AttackNotice`, :class:`FlowRequest`, and :class:`Refused` for a
+    notice or flow refused by signing.
 Incoming at the UAV / simulator side:
     :class:`RouteNextHop`, :class:`AttackAck`.
 Outgoing (encoded by the codec):
     :class:`RouteUpdate` (ROUTE_NEXT_HOP), :class:`AttackAck`, and for simulators and tests
-    :class:`Heartbeat`, :class:`PositionReport`, :class:`QueueReport`, :class:`HopReport`,
-    :class:`AttackNotice`, :class:`FlowRequest`.
+    :class:`Heartbeat`, :class:`PositionReport`, :class:`GpsReport`, :class:`QueueReport`,
+    :class:`HopReport`, :class:`AttackNotice`, :class:`FlowRequest`.
 
 Every class carries its MAVLink message id as the class attribute ``msgid`` (``event.msgid``
 or ``type(event).msgid``). :class:`Refused` is the exception: its ``msgid`` is a field, the
@@ -94,6 +94,7 @@ ACTION_ADD = 1
 
 # Message ids (standard.xml and mavroute.xml).
 MSG_HEARTBEAT = 0
+MSG_GPS_RAW_INT = 24
 MSG_GLOBAL_POSITION_INT = 33
 MSG_ROUTE_NEXT_HOP = 61500
 MSG_ROUTE_ATTACK_NOTICE = 61501
@@ -145,6 +146,64 @@ class PositionReport:
     def has_fix(self) -> bool:
         """False for the lat = lon = 0 placeholder that autopilots send before a GPS fix."""
         return self.lat_e7 != 0 or self.lon_e7 != 0
+
+
+UINT16_UNKNOWN = 0xFFFF
+UINT32_UNKNOWN = 0xFFFF_FFFF
+GPS_FIX_TYPE_2D_FIX = 2
+"""GPS_FIX_TYPE_2D_FIX of common.xml: below it (no GPS, no fix) a receiver knows no position."""
+
+
+@dataclass(frozen=True, slots=True)
+class GpsReport:
+    """GPS_RAW_INT (24): the receiver's raw fix; the service reads its accuracy only.
+
+    ``h_acc_mm`` (a MAVLink 2 extension: 0 when the sender's message ends before it) is the
+    horizontal position uncertainty; ``eph`` is the HDOP x 100 in today's common.xml and was
+    the horizontal error in cm in older versions, which is how it is read here when h_acc is
+    absent (see :attr:`sigma_m`). UINT16_MAX / UINT32_MAX: unknown.
+    """
+
+    msgid: ClassVar[int] = MSG_GPS_RAW_INT
+
+    sysid: int
+    compid: int
+    time_usec: int
+    fix_type: int
+    lat_e7: int
+    lon_e7: int
+    alt_mm: int
+    eph: int = UINT16_UNKNOWN
+    epv: int = UINT16_UNKNOWN
+    vel_cms: int = UINT16_UNKNOWN
+    cog_cdeg: int = UINT16_UNKNOWN
+    satellites_visible: int = 0xFF
+    alt_ellipsoid_mm: int = 0
+    h_acc_mm: int = 0
+    v_acc_mm: int = 0
+    vel_acc_mms: int = 0
+    hdg_acc_dege5: int = 0
+    yaw_cdeg: int = 0
+
+    @property
+    def sigma_m(self) -> Optional[float]:
+        """The receiver's horizontal 1-sigma error in metres: h_acc when given, else eph read
+        as cm; None when neither is known (0 or UINT*_MAX) or the receiver has no fix.
+
+        >>> GpsReport(1, 1, 0, 3, 0, 0, 0, eph=120, h_acc_mm=850).sigma_m
+        0.85
+        >>> GpsReport(1, 1, 0, 3, 0, 0, 0, eph=120).sigma_m
+        1.2
+        >>> GpsReport(1, 1, 0, 3, 0, 0, 0, h_acc_mm=UINT32_UNKNOWN).sigma_m is None
+        True
+        """
+        if self.fix_type < GPS_FIX_TYPE_2D_FIX:
+            return None
+        if 0 < self.h_acc_mm < UINT32_UNKNOWN:
+            return self.h_acc_mm / 1000.0
+        if 0 < self.eph < UINT16_UNKNOWN:
+            return self.eph / 100.0
+        return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -314,9 +373,11 @@ class Refused:
 
 #: Everything :meth:`Codec.receive` can return.
 IncomingEvent = Union[
-    Heartbeat, PositionReport, QueueReport, HopReport, AttackNotice, FlowRequest, RouteNextHop, AttackAck, Refused
+    Heartbeat, PositionReport, GpsReport, QueueReport, HopReport, AttackNotice, FlowRequest, RouteNextHop,
+    AttackAck, Refused
 ]
 #: Everything :meth:`Codec.encode` accepts.
 OutgoingEvent = Union[
-    RouteUpdate, AttackAck, Heartbeat, PositionReport, QueueReport, HopReport, AttackNotice, FlowRequest
+    RouteUpdate, AttackAck, Heartbeat, PositionReport, GpsReport, QueueReport, HopReport, AttackNotice,
+    FlowRequest
 ]
