@@ -53,7 +53,7 @@ from .attacker import Attacker
 from .mobility import Area, RandomWaypoint
 from .recovery_clock import RecoveryClock
 from .routes import RouteTable, follow_tables
-from .telemetry import geodetic_fixes, position_report
+from .telemetry import geodetic_fixes, gps_report, position_report
 from .traffic import DEFAULT_TTL, FlowMeter, Outcome
 
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
@@ -90,7 +90,8 @@ class SwarmConfig:
     gps_noise_m: float = 0.0
     """Standard deviation, per axis (east, north, up), of the error of each reported fix, in
     metres (5 cm: RTK; 1 m: a consumer GNSS receiver). Each fix draws its own error; the
-    ground truth keeps the true positions. 0 reports them exactly."""
+    ground truth keeps the true positions. 0 reports them exactly. With noise, each UAV also
+    sends GPS_RAW_INT with its heartbeat, h_acc this sigma (the receiver's own estimate)."""
     queue_change_hz: float = 0.0
     """Queues that change: each UAV's queue is drawn again, uniformly in
     :data:`CHANGED_QUEUE_RANGE`, at random times, this often a second on average per UAV
@@ -653,13 +654,14 @@ class SimulatedSwarm:
 
     def _send_telemetry(self, now: float, members: np.ndarray) -> None:
         """One datagram per live UAV of ``members`` (indices): position and queue, and a
-        heartbeat if due."""
+        heartbeat if due (with GPS_RAW_INT when the fixes have noise)."""
         heartbeat_due = now - self._last_heartbeat_s[members] >= 1.0 / self.config.heartbeat_hz
         self._last_heartbeat_s[members[heartbeat_due]] = now
         boot_ms = int((now - self._started_s) * 1000)
         positions, velocity = self.mobility.positions_m, self.mobility.velocity_mps
         fixes = self._fixes(members)
         lp = self.config.params.packet_bytes
+        sigma_m = self.config.gps_noise_m
         for k, fix, heartbeat in zip(members.tolist(), fixes, heartbeat_due.tolist()):
             sysid = self.ids[k]
             uav = self.uavs[sysid]
@@ -674,6 +676,9 @@ class SimulatedSwarm:
                 datagram += codec.encode(Heartbeat(sysid, UAV_COMPID, MAV_TYPE_QUADROTOR,
                                                    MAV_AUTOPILOT_INVALID,
                                                    system_status=MAV_STATE_ACTIVE))
+                if sigma_m > 0:
+                    datagram += codec.encode(gps_report(sysid, UAV_COMPID, boot_ms * 1000, fix,
+                                                        sigma_m))
             uav.endpoint.send(datagram)
 
     def _fixes(self, members: np.ndarray) -> np.ndarray:

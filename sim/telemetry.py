@@ -15,7 +15,7 @@ import numpy as np
 import pymap3d
 
 from mavroute.geo import LocalFrame
-from mavroute.link.events import PositionReport
+from mavroute.link.events import GpsReport, PositionReport
 
 _WGS84 = pymap3d.Ellipsoid.from_name("wgs84")
 HEADING_UNKNOWN = 65535  # GLOBAL_POSITION_INT.hdg when not moving
@@ -56,3 +56,15 @@ def position_report(sysid: int, compid: int, boot_ms: int, fix, position_m,
                           int(fix[2]), relative_alt_mm=round(float(position_m[2]) * 1000),
                           vx_cms=round(vn * 100), vy_cms=round(ve * 100),
                           vz_cms=round(-vu * 100), hdg_cdeg=heading)
+
+
+GPS_FIX_TYPE_3D_FIX = 3
+
+
+def gps_report(sysid: int, compid: int, time_usec: int, fix, sigma_m: float) -> GpsReport:
+    """GPS_RAW_INT of one UAV whose receiver's 1-sigma error per axis is ``sigma_m``: a 3D
+    fix at ``fix`` (lat_e7, lon_e7, alt_mm) with h_acc and v_acc of that sigma (eph and epv
+    unknown)."""
+    acc_mm = max(1, round(sigma_m * 1000))
+    return GpsReport(sysid, compid, time_usec, GPS_FIX_TYPE_3D_FIX, int(fix[0]), int(fix[1]),
+                     int(fix[2]), h_acc_mm=acc_mm, v_acc_mm=acc_mm)

@@ -22,7 +22,8 @@ from mavroute.control.prepared import (
     within_band,
 )
 from mavroute.control.view import render_metrics
-from mavroute.link.events import FLAG_RECOVERED, AttackNotice, FlowRequest
+from mavroute.ids import slot
+from mavroute.link.events import FLAG_RECOVERED, AttackNotice, FlowRequest, GpsReport
 from mavroute.rl import learn_route
 
 FLOWS = ((1, 5), (7, 4))
@@ -445,3 +446,61 @@ def test_a_real_service_never_installs_a_prepared_path_that_a_queue_change_made_
     assert found[1] == "-".join(map(str, path)) == "1-2-6-9"
     assert float(found[2]) == pytest.approx(best_s * 1e6, abs=0.2)
     assert float(found[3]) == pytest.approx(best_s * 1e6, abs=0.2)
+
+
+EDGE_LAYOUT = {1: (0.0, 0.0, 100.0), 2: (230.0, 335.56, 100.0), 3: (300.0, -200.0, 100.0),
+               4: (600.0, 0.0, 100.0), 5: (900.0, 0.0, 100.0)}
+"""1 -> 5 runs 1-3-4-5 (3's queue is short); an attack on 3 recovers over 1-2-4-5, whose link
+2-4 is 499.5 m long, 0.5 m inside O_max: with 0.5 m of GPS noise per axis it is gone in about
+a quarter of the fixes unless the link rule holds it."""
+
+
+def test_a_prepared_recovery_is_served_under_gps_noise_with_the_default_hysteresis():
+    """Over loopback, the service at its defaults (``--link-hysteresis auto``): the UAVs send
+    fixes with 0.5 m of noise per axis and GPS_RAW_INT with h_acc 0.5 m, so 2-4 is held (h =
+    2.5 m: it would go at 502.5 m, 4 sigma of the distance's noise away) and each of three
+    attacks on 3 is served from the recovery prepared before it."""
+    rng = np.random.default_rng(7)
+
+    async def body():
+        async with Harness(flows=((1, 5),)) as h:
+            assert h.service.config.link_hysteresis_m == "auto"
+            for sysid in EDGE_LAYOUT:  # (Harness.fly would first report the hand-placed fixes)
+                h.uavs[sysid] = await FakeUAV(sysid).connect(h.service.local_address)
+            stop, noisy, nodes = asyncio.Event(), [], h.service.router.nodes
+
+            async def report(sigma_m):
+                while not stop.is_set():
+                    for sysid, xyz in EDGE_LAYOUT.items():
+                        uav = h.uavs[sysid]
+                        uav.report(tuple(np.add(xyz, rng.normal(0.0, sigma_m, 3))))
+                        uav.send(GpsReport(sysid, 1, 0, 3, 0, 0, 0, h_acc_mm=500))
+                    await asyncio.sleep(0.1)
+                    noisy.append((sigma_m, bool(nodes.links(h.service.clock())[slot(2), slot(4)])))
+
+            task = asyncio.create_task(report(0.0))  # exact first: 2-4 begins linked
+            await h.until_chain(1, 5, [1, 3, 4, 5])
+            stop.set()
+            await task
+            stop.clear()
+            task = asyncio.create_task(report(0.5))
+            router, gcs = h.service.router, await h.ground()
+            await until(lambda: len(noisy) >= 30, WAIT_S, "3 s of noisy fixes")
+            try:
+                for k in range(3):
+                    await until(lambda: {slot(3)} in router.prepared.attacked_sets(), WAIT_S,
+                                "the recovery from an attack on 3 prepared")
+                    gcs.send(AttackNotice(GCS, 190, 0, 2 * k + 1, 3, 1))
+                    await h.until_chain(1, 5, [1, 2, 4, 5])
+                    assert router.counters["recoveries_from_prepared"] == k + 1, \
+                        "\n".join(r.line for r in router.reports)
+                    gcs.send(AttackNotice(GCS, 190, 0, 2 * k + 2, 3, 0))
+                    await h.until_chain(1, 5, [1, 3, 4, 5])
+            finally:
+                stop.set()
+                await task
+            assert nodes.gps_sigma_m(2) == 0.5
+            held = [linked for sigma, linked in noisy if sigma > 0]
+            assert len(held) >= 30 and all(held)  # 2-4 never went with the noise
+
+    run(body())

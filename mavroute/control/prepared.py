@@ -207,6 +207,11 @@ class PreparedRecoveries:
             self._tried.add(target)
         return target
 
+    def attacked_sets(self) -> list[frozenset[int]]:
+        """The attacked slots of each kept result (the attack it recovers from), oldest
+        first."""
+        return [key[1] for key in self._results]
+
     def keep(self, job: RecomputeJob, result: RecomputeResult, now: float) -> bool:
         """Keep ``result`` of a prepared ``job`` (made at ``now``), in place of an older one
         of the same structure; False (dropped) for a job that is never prepared, or when
