@@ -20,7 +20,8 @@ from .delay import hop_delay_s
 COST_MODELS = ("paper", "own_transmission")
 """How a hop prices the sender's queue (:func:`delay_matrix_s`): "paper", eq. (5) as written,
 ``d / c + eta l_p / R`` (an idle sender's hop costs its propagation only); "own_transmission",
-``d / c + (eta + 1) l_p / R``, the queue ahead plus the packet's own transmission."""
+``d / c + (eta + 1) l_p / R``, the queue ahead plus the packet's own transmission. l_p is the
+sender's packet length (:func:`sender_packet_bytes`) and eta counts its packets."""
 
 
 HYSTERESIS_AUTO = "auto"
@@ -45,7 +46,8 @@ class NetworkParams:
     bandwidth_hz: float = 4e6
     noise_w: float = 4e-13
     packet_bytes: int = 512
-    """l_p of eq. (12)."""
+    """l_p of eq. (12) for a UAV that states none (:func:`sender_packet_bytes`); a UAV whose
+    QUEUE_STATUS gives its packet length is priced with its own."""
     cost_model: str = "paper"
     """One of :data:`COST_MODELS`. The service's default is "own_transmission"
     (``ServiceConfig.cost_model``)."""
@@ -197,18 +199,40 @@ def clear_attacked(matrix: np.ndarray, indices, value=False) -> np.ndarray:
     return matrix
 
 
-def delay_matrix_s(distance_m, links, queue_packets, params: NetworkParams) -> np.ndarray:
+def sender_packet_bytes(reported: int, params: NetworkParams) -> int:
+    """l_p of a sender whose QUEUE_STATUS gives ``reported`` bytes: that, or the model's
+    ``params.packet_bytes`` when it gives 0 ("not given"). Its eta counts packets of this
+    size, and its own packet's transmission is one of them.
+
+    >>> sender_packet_bytes(51_200, NetworkParams()), sender_packet_bytes(0, NetworkParams())
+    (51200, 512)
+    """
+    return int(reported) if reported else params.packet_bytes
+
+
+def delay_matrix_s(distance_m, links, queue_packets, params: NetworkParams,
+                   packet_bytes=None) -> np.ndarray:
     """Per-hop delay T_ij of eq. (5) for every linked pair; ``inf`` elsewhere.
 
-    Row i is the sender, so its queue ``queue_packets[i]`` (eq. (12)) sets the row's queue term;
-    with ``params.cost_model == "own_transmission"`` the packet itself counts as one more.
+    Row i is the sender, so its queue ``queue_packets[i]`` of its own packets of
+    ``packet_bytes[i]`` bytes (eq. (12); None: ``params.packet_bytes`` for every sender) sets
+    the row's queue term; with ``params.cost_model == "own_transmission"`` the packet itself
+    counts as one more of them.
+
+    >>> d, on = np.array([[0.0, 300.0], [300.0, 0.0]]), ~np.eye(2, dtype=bool)
+    >>> t = delay_matrix_s(d, on, [0, 0], NetworkParams(cost_model="own_transmission"),
+    ...                    packet_bytes=[51_200, 512])
+    >>> round(float(t[0, 1] / t[1, 0]))   # an idle sender of 100x larger packets
+    98
     """
     d = np.where(links, distance_m, 1.0)  # any positive stand-in; masked below
     rate_bps = shannon_rate_bps(d, params.channel)
     eta = np.asarray(queue_packets, dtype=float)[:, None]
     if params.cost_model == "own_transmission":
         eta = eta + 1.0
-    delay = hop_delay_s(d, eta, params.packet_bytes, rate_bps)
+    lp = params.packet_bytes if packet_bytes is None else \
+        np.asarray(packet_bytes, dtype=float)[:, None]
+    delay = hop_delay_s(d, eta, lp, rate_bps)
     return np.where(links, delay, np.inf)
 
 
@@ -230,6 +254,9 @@ class Topology:
     attacked: frozenset[int] = frozenset()
     distance_m: np.ndarray | None = field(default=None, repr=False)
     """(n, n) float: d_ij in metres."""
+    packet_bytes: np.ndarray | None = field(default=None, repr=False)
+    """(n,) l_p of each node, the packets its ``queue_packets`` counts (None: every node's is
+    ``params.packet_bytes``)."""
     links: np.ndarray = field(init=False, repr=False)
     """(n, n) bool: ``base_links`` with the rows and columns of attacked nodes cleared."""
     delay_s: np.ndarray = field(init=False, repr=False)
@@ -247,7 +274,7 @@ class Topology:
         links = clear_attacked(self.base_links.copy(), (index[a] for a in self.attacked))
         for name, value in (("_index", index), ("distance_m", distance), ("links", links),
                             ("delay_s", delay_matrix_s(distance, links, self.queue_packets,
-                                                       self.params))):
+                                                       self.params, self.packet_bytes))):
             object.__setattr__(self, name, value)
 
     @property

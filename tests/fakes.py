@@ -397,6 +397,9 @@ class HopSwarm(threading.Thread):
         self.routes: dict[int, dict[int, RouteNextHop]] = {s: {} for s in self.layout}
         self.queues = dict(QUEUES if queues is None else queues)
         """What each UAV's QUEUE_STATUS says (a test may change it while it runs)."""
+        self.packet_bytes: dict[int, int] = {}
+        """The packet length each UAV's QUEUE_STATUS gives (absent: 512; a test may change
+        it while it runs)."""
         self.lock = threading.Lock()
 
     def send(self, sysid, event, codec=None):
@@ -412,7 +415,8 @@ class HopSwarm(threading.Thread):
             for sysid, xyz in self.layout.items():
                 lat, lon, alt = FRAME.to_geodetic(*xyz)
                 self.send(sysid, PositionReport(sysid, 1, 0, lat, lon, alt))
-                self.send(sysid, QueueReport(sysid, 1, self.queues[sysid], 512))
+                self.send(sysid, QueueReport(sysid, 1, self.queues[sysid],
+                                             self.packet_bytes.get(sysid, 512)))
             deadline = time.monotonic() + self.period_s
             while time.monotonic() < deadline:
                 for sock, sysids in sockets.items():

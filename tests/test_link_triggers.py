@@ -12,6 +12,7 @@ from mavroute.control.engine import ServiceConfig
 from mavroute.control.nodes import NodeTable
 from mavroute.control.router import Router, RouterConfig
 from mavroute.ids import slot
+from mavroute.link.events import QueueReport
 from mavroute.topology import NetworkParams
 
 
@@ -184,6 +185,22 @@ def test_a_queue_that_moves_is_priced_at_the_next_link_check_not_a_second_later(
     router = diamond(queues)
     router.recompute_now(T0)
     feed(router, T0 + 0.2, DIAMOND, {**queues, 2: 20})
+    router.tick(T0 + 0.2)
+    job = router.start_recompute(T0 + 0.2)
+    assert job is not None and job.drift is not None
+    router.finish_recompute(job.run(), T0 + 0.2)
+    assert router.flows[(1, 4)].path == [1, 3, 4]
+
+
+def test_a_relay_that_reports_larger_packets_is_priced_at_the_next_link_check():
+    """Its queue count stays 0, but its own packet is now 100 times longer: a drift check
+    prices that (own_transmission), and the flow moves off it."""
+    queues = {1: 0, 2: 0, 3: 1, 4: 0}
+    router = diamond(queues, "own_transmission")
+    router.recompute_now(T0)
+    assert router.flows[(1, 4)].path == [1, 2, 4]
+    feed(router, T0 + 0.2, DIAMOND, queues)
+    router.receive(QueueReport(2, 1, 0, 51_200), addr(2), T0 + 0.2)
     router.tick(T0 + 0.2)
     job = router.start_recompute(T0 + 0.2)
     assert job is not None and job.drift is not None

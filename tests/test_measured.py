@@ -376,3 +376,37 @@ def test_a_few_reports_at_a_time_are_never_a_pull_in_and_the_weight_is_regained_
         m.observe(report(2, 4, honest_us(2, 4, 6)), nodes, now)
         weights.append(m.reporter_weight(2))
     assert max(weights[:40]) <= 0.41 and weights[-1] == 1.0  # 4 s: at most 0.4 back
+
+
+# --- the sender's packet length: one packet is one of its own --------------------------------
+
+def tx_us(sender, next_hop, packet_bytes):
+    """One ``packet_bytes`` packet's transmission on ``sender -> next_hop``, microseconds."""
+    d = math.dist(DIAMOND[sender], DIAMOND[next_hop])
+    return packet_bytes * 8 / shannon_rate_bps(d, NetworkParams().channel) * 1e6
+
+
+def test_physics_and_the_queue_are_counted_in_the_senders_own_packets():
+    """The floor, the ceiling and the cross-check's packets ahead use the packet length the
+    sender's QUEUE_STATUS reports, not the model's 512 B."""
+    nodes = NodeTable(NetworkParams())
+    fixes(nodes)
+    nodes.observe_queue(QueueReport(2, 1, 0, 51_200), 2, T0)  # idle, 51,200-B packets
+    nodes.observe_queue(QueueReport(3, 1, 0, 100), 3, T0)  # idle, 100-B packets
+    prop_us = math.dist(DIAMOND[2], DIAMOND[4]) / SPEED_OF_LIGHT_M_S * 1e6
+    m = MeasuredDelays()
+    # 2's own packet takes 100 times a 512-B transmission: the truth, in line with queue 0
+    own = m.observe(report(2, 4, round(prop_us + tx_us(2, 4, 51_200))), nodes, T0)
+    assert own is not None and not own.bounded
+    assert own.excess_packets == pytest.approx(0.0, abs=0.01)
+    # half of one such packet is below physics; 10 of them ahead (queue 0, default 3 counts:
+    # ceiling 4 x 3 + 32 packets) are slow, not bounded
+    assert m.observe(report(2, 4, round(prop_us + tx_us(2, 4, 25_600))), nodes, T0) is None
+    assert m.drops["hop_below_physics"] == 1
+    slow = m.observe(report(2, 4, round(prop_us + 11 * tx_us(2, 4, 51_200))), nodes, T0)
+    assert not slow.bounded and slow.excess_packets == pytest.approx(10.0, abs=0.01)
+    # 3's 100-B packet is faster than a 512-B one, and honest
+    prop_us = math.dist(DIAMOND[3], DIAMOND[4]) / SPEED_OF_LIGHT_M_S * 1e6
+    small = m.observe(report(3, 4, math.ceil(prop_us + tx_us(3, 4, 100))), nodes, T0)
+    assert small is not None and small.excess_packets == pytest.approx(0.0, abs=0.1)
+    assert m.drops["hop_below_physics"] == 1

@@ -156,6 +156,11 @@ def test_transmission_time_is_the_packet_at_the_links_rate():
     delay = delay_matrix_s(dist, links, [0, 0], params)
     assert t[0, 1] == pytest.approx(delay[0, 1] - mp.propagation_s(300.0))
     assert math.isinf(t[0, 0])
+    # row i's packet is sender i's: 51,200 B from 0, the model's 512 B from 1
+    t = mp.transmission_s(dist, links, params, [51_200, 512])
+    delay = delay_matrix_s(dist, links, [0, 0], params, [51_200, 512])
+    assert t[0, 1] == pytest.approx(100 * t[1, 0])
+    assert t[0, 1] == pytest.approx(delay[0, 1] - mp.propagation_s(300.0))
 
 
 # --- weights --------------------------------------------------------------------------------

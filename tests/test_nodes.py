@@ -1,8 +1,12 @@
 """The swarm node table: fixes to ENU, queues, addresses, timeouts, attacks, snapshots."""
 
+import math
+
 import numpy as np
 import pytest
 
+from mavroute.channel import SPEED_OF_LIGHT_M_S, shannon_rate_bps
+from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.control.nodes import NodeTable
 from mavroute.geo import LocalFrame
 from mavroute.ids import SLOT_IDS, slot
@@ -75,10 +79,71 @@ def test_queue_defaults_then_follows_queue_status():
 
 
 def test_queue_of_other_packet_size_gives_the_same_queue_bits():
-    """eq. (12): L = eta * l_p; 4 packets of 1024 B are 8 packets of the 512 B default."""
-    s = NodeTable(origin=FRAME)
-    s.observe_queue(QueueReport(1, 1, queued_packets=4, packet_bytes=1024), "a", now=0.0)
-    assert s.node(1).queue_packets == 8
+    """eq. (12): L = eta * l_p; 4 packets of 1024 B are the bits of 8 of the 512 B default.
+    The queue stays the UAV's word, 4 of its packets."""
+    s = NodeTable(NetworkParams(o_min_m=1, o_max_m=1000, cost_model="paper"), origin=FRAME)
+    for sysid, x in ((1, 0.0), (2, 300.0)):
+        s.observe_position(at(sysid, (x, 0, 0)), sysid, now=0.0)
+    s.observe_queue(QueueReport(1, 1, queued_packets=4, packet_bytes=1024), 1, now=0.0)
+    s.observe_queue(QueueReport(2, 1, queued_packets=8, packet_bytes=512), 2, now=0.0)
+    assert (s.node(1).queue_packets, s.node(1).packet_bytes) == (4, 1024)
+    delay = s.delay_inputs(0.0).intact_delay_s()
+    assert delay[slot(1), slot(2)] == pytest.approx(delay[slot(2), slot(1)], rel=1e-9)
+
+
+def link_pair(params, reports, distance_m=300.0):
+    """A node table with UAVs 1 and 2 ``distance_m`` apart, each with its QUEUE_STATUS
+    (queued_packets, packet_bytes) from ``reports``."""
+    s = NodeTable(params, origin=FRAME)
+    for sysid, x in ((1, 0.0), (2, distance_m)):
+        s.observe_position(at(sysid, (x, 0, 0)), sysid, now=0.0)
+    for sysid, (queued, lp) in reports.items():
+        s.observe_queue(QueueReport(sysid, 1, queued, lp), sysid, now=0.0)
+    return s
+
+
+def test_own_transmission_is_one_packet_of_the_size_the_sender_reports():
+    """--cost-model own_transmission: an idle UAV that reports 51,200-B packets costs
+    d/c + 51,200 * 8 / R for its hop, not d/c + 512 * 8 / R (the model's l_p); a queue of 2
+    of them, three such transmissions. packet_bytes 0 is "not given": the model's l_p."""
+    params = NetworkParams(o_min_m=1, o_max_m=1000, cost_model="own_transmission")
+    s = link_pair(params, {1: (0, 51_200), 2: (2, 51_200)})
+    d = math.dist(s.node(1).position_m, s.node(2).position_m)
+    rate = shannon_rate_bps(d, params.channel)
+    delay = s.delay_inputs(0.0).intact_delay_s()
+    assert delay[slot(1), slot(2)] == pytest.approx(d / SPEED_OF_LIGHT_M_S + 51_200 * 8 / rate)
+    assert delay[slot(2), slot(1)] == pytest.approx(d / SPEED_OF_LIGHT_M_S
+                                                    + 3 * 51_200 * 8 / rate)
+    assert s.topology(0.0).delay_s[slot(1), slot(2)] == delay[slot(1), slot(2)]
+    s.observe_queue(QueueReport(1, 1, 0, 0), 1, now=1.0)  # no packet length given
+    assert s.packet_bytes(1) == 512
+    delay = s.delay_inputs(1.0).intact_delay_s()
+    assert delay[slot(1), slot(2)] == pytest.approx(d / SPEED_OF_LIGHT_M_S + 512 * 8 / rate)
+
+
+def test_packet_bytes_is_the_l_p_of_a_uav_that_states_none():
+    """serve --packet-bytes: a UAV with no QUEUE_STATUS (the default queue, 3) or one that
+    gives packet_bytes 0 is priced in packets of that size."""
+    engine = Engine(ServiceConfig(packet_bytes=1024, o_min_m=1, o_max_m=1000, heartbeat_s=0))
+    s = engine.nodes
+    for sysid, x in ((1, 0.0), (2, 300.0)):
+        s.observe_position(at(sysid, (x, 0, 0)), sysid, now=0.0)
+    s.observe_queue(QueueReport(2, 1, 3, 0), 2, now=0.0)
+    assert (s.packet_bytes(1), s.packet_bytes(2)) == (1024, 1024)
+    d = math.dist(s.node(1).position_m, s.node(2).position_m)
+    expected = d / SPEED_OF_LIGHT_M_S + 4 * 1024 * 8 / shannon_rate_bps(d, s.params.channel)
+    delay = s.delay_inputs(0.0).intact_delay_s()
+    assert delay[slot(1), slot(2)] == pytest.approx(expected)
+    assert delay[slot(2), slot(1)] == pytest.approx(expected)
+
+
+def test_a_new_packet_length_alone_is_a_cost_change():
+    s = link_pair(NetworkParams(o_min_m=1, o_max_m=1000), {1: (0, 512)})
+    version = s.cost_version
+    assert s.observe_queue(QueueReport(1, 1, 0, 512), 1, now=0.5) is None  # nothing new
+    assert s.observe_queue(QueueReport(1, 1, 0, 51_200), 1, now=1.0) == 0
+    assert s.cost_version == version + 1 and s.packet_bytes(1) == 51_200
+    assert s.queue_trough(1, now=1.0) == 0 and s.queue_peak(1, now=1.0) == 0
 
 
 def test_address_is_learned_from_the_sysids_own_traffic_and_follows_it_after_a_timeout():

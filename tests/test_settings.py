@@ -78,6 +78,7 @@ def test_the_router_settings_the_service_carries_are_declared_once():
     ({"flows": ((1, 1),)}, "--flow: (1, 1): source and destination are the same sysid"),
     ({"o_min_m": 600.0}, "--o-min 600 is larger than --o-max 500"),
     ({"heartbeat_s": -1.0}, "heartbeat_s: expected a number in [0, 3600], got -1"),
+    ({"packet_bytes": 0}, "--packet-bytes: expected an integer in 1..65535, got 0"),
 ])
 def test_a_config_built_in_code_is_refused_for_what_the_command_line_refuses(kwargs, message):
     with pytest.raises(ValueError) as info:
@@ -95,6 +96,8 @@ def test_the_learning_modes_are_one_constant():
     (["--max-flows", "0"], "argument --max-flows: expected an integer in 1..64262, got 0"),
     (["--explore", "0.5"], "--explore 0.5 needs --learning online"),
     (["--learning", "offline"], "argument --learning: invalid choice: 'offline'"),
+    (["--packet-bytes", "65536"],
+     "argument --packet-bytes: expected an integer in 1..65535, got 65536"),
 ])
 def test_a_bad_serve_value_exits_2_with_the_reason(argv, message, capsys):
     # In process: the command line is refused before the service would start.

@@ -57,6 +57,8 @@ MAX_DISTANCE_M = 100_000.0
 """Bound of ``--o-min`` and ``--o-max``: no radio link reaches 100 km."""
 MAX_QUEUE_PACKETS = 1_000_000
 """Bound of ``--default-queue``, far above what QUEUE_STATUS can carry (a uint16)."""
+MAX_PACKET_BYTES = 0xFFFF
+"""Bound of ``--packet-bytes``: the largest packet length QUEUE_STATUS can state (uint16)."""
 MAX_SPEED_MPS = 10_000.0
 """Bound of ``--max-speed``: ten times faster than any UAV."""
 RECEIVE_BUFFER_BYTES = 4 << 20
@@ -115,7 +117,14 @@ class ServiceConfig:
     cost_model: str = setting(
         "own_transmission", flag="--cost-model", choices=COST_MODELS,
         help="hop price: own_transmission = d/c + (eta+1) l_p/R, the queue and the packet's "
-             "own transmission; paper = eq. (5) as written, d/c + eta l_p/R")
+             "own transmission; paper = eq. (5) as written, d/c + eta l_p/R; l_p is the "
+             "sender's packet length from its QUEUE_STATUS, or --packet-bytes")
+    packet_bytes: int = setting(
+        NetworkParams().packet_bytes, flag="--packet-bytes", metavar="B", unit="bytes",
+        check=Number(1, MAX_PACKET_BYTES, integer=True),
+        help="l_p of a UAV whose QUEUE_STATUS gives no packet length (packet_bytes 0) or "
+             "that sent none: its queue's packets and its own transmission (default: the "
+             "paper's 512)")
     link_hysteresis_m: float | str = setting(
         HYSTERESIS_AUTO, flag="--link-hysteresis", metavar="M|auto", unit="m",
         check=NumberOr(HYSTERESIS_AUTO, Number(0, MAX_DISTANCE_M)),
@@ -279,7 +288,7 @@ class ServiceConfig:
 
     def network_params(self) -> NetworkParams:
         return NetworkParams(o_min_m=self.o_min_m, o_max_m=self.o_max_m,
-                             cost_model=self.cost_model,
+                             packet_bytes=self.packet_bytes, cost_model=self.cost_model,
                              link_hysteresis_m=self.link_hysteresis_m)
 
 

@@ -178,18 +178,30 @@ _EXPLAINED = {"hop_below_physics": "delays below propagation plus one packet's t
                                  "line with the rest of the swarm"}
 
 
-def physics_floor_s(distance_m: float, params, rate_bps: float | None = None) -> float:
+def transmission_bits(packets: float, params, packet_bytes: int | None = None) -> float:
+    """``packets`` packets of the sender's ``packet_bytes`` (its l_p,
+    :meth:`~mavroute.control.nodes.NodeTable.packet_bytes`; None: ``params.packet_bytes``),
+    in bits: what a hop's wait at the link's rate is counted in here."""
+    lp = params.packet_bytes if packet_bytes is None else packet_bytes
+    return packets * lp * BITS_PER_BYTE
+
+
+def physics_floor_s(distance_m: float, params, rate_bps: float | None = None,
+                    packet_bytes: int | None = None) -> float:
     """The least delay of a hop over ``distance_m``: propagation plus the transmission of one
-    packet at the link's rate (eq. (5) with an empty queue but the packet itself).
+    of the sender's packets (``packet_bytes``, its l_p) at the link's rate (eq. (5) with an
+    empty queue but the packet itself).
 
     Examples
     --------
     >>> from mavroute.topology import NetworkParams
     >>> round(physics_floor_s(300.0, NetworkParams()) * 1e6, 1)   # microseconds
     62.2
+    >>> round(physics_floor_s(300.0, NetworkParams(), packet_bytes=51_200) * 1e3, 2)  # ms
+    6.12
     """
     rate = link_rate_bps(distance_m, params) if rate_bps is None else rate_bps
-    return distance_m / SPEED_OF_LIGHT_M_S + params.packet_bytes * BITS_PER_BYTE / rate
+    return distance_m / SPEED_OF_LIGHT_M_S + transmission_bits(1.0, params, packet_bytes) / rate
 
 
 def link_rate_bps(distance_m: float, params) -> float:
@@ -199,21 +211,22 @@ def link_rate_bps(distance_m: float, params) -> float:
 
 
 def queue_ceiling_s(distance_m: float, queue_packets: float, params,
-                    rate_bps: float | None = None) -> float:
+                    rate_bps: float | None = None, packet_bytes: int | None = None) -> float:
     """The most a hop over ``distance_m`` can take from a sender whose highest recent queue
     is ``queue_packets``: :data:`QUEUE_FACTOR` times it plus :data:`QUEUE_SLACK_PACKETS`
-    packets ahead, then the packet itself."""
+    packets ahead, then the packet itself, all of the sender's ``packet_bytes``."""
     rate = link_rate_bps(distance_m, params) if rate_bps is None else rate_bps
     ahead = QUEUE_FACTOR * queue_packets + QUEUE_SLACK_PACKETS
-    bits = (ahead + 1) * params.packet_bytes * BITS_PER_BYTE
+    bits = transmission_bits(ahead + 1, params, packet_bytes)
     return distance_m / SPEED_OF_LIGHT_M_S + bits / rate
 
 
 def packets_ahead(delay_s: float, distance_m: float, params,
-                  rate_bps: float | None = None) -> float:
+                  rate_bps: float | None = None, packet_bytes: int | None = None) -> float:
     """The packets a hop delay of ``delay_s`` over ``distance_m`` had queued ahead of it: its
-    wait after propagation, in transmissions at the link's rate, less its own (eq. (5) solved
-    for eta, whatever cost model prices the links).
+    wait after propagation, in transmissions of the sender's packets (``packet_bytes``) at
+    the link's rate, less its own (eq. (5) solved for eta, whatever cost model prices the
+    links).
 
     Examples
     --------
@@ -224,7 +237,7 @@ def packets_ahead(delay_s: float, distance_m: float, params,
     """
     rate = link_rate_bps(distance_m, params) if rate_bps is None else rate_bps
     wait_s = delay_s - distance_m / SPEED_OF_LIGHT_M_S
-    return wait_s * rate / (params.packet_bytes * BITS_PER_BYTE) - 1.0
+    return wait_s * rate / transmission_bits(1.0, params, packet_bytes) - 1.0
 
 
 NO_EXCESS = (0.0, 0.0, 0.0, -math.inf)
@@ -356,7 +369,8 @@ class MeasuredCosts:
 
         ``distance_m`` is d_ij of each fresh link (same order). The eta of a link is
         ``max(0, T - d/c) R / (8 l_p)``; a sender's is the sample-weighted mean of its links'.
-        """
+        It counts ``params.packet_bytes`` packets, the own one included: a unit only, since
+        :meth:`apply` prices the sender's other links with the same l_p (its wait in bits)."""
         rate_bps = shannon_rate_bps(np.maximum(distance_m, 1e-9), params.channel)
         wait_s = np.maximum(0.0, self.delay_s - distance_m / SPEED_OF_LIGHT_M_S)
         eta = wait_s * rate_bps / (params.packet_bytes * BITS_PER_BYTE)
@@ -546,16 +560,17 @@ class MeasuredDelays:
         if report.lost:
             return Accepted(slot(sender), slot(hop), slot(dest), delay_s, True)
         rate = link_rate_bps(distance_m, params)
-        if delay_s < (1 - FLOOR_TOLERANCE) * physics_floor_s(distance_m, params, rate):
+        lp = nodes.packet_bytes(sender)  # the sender's packets: its own and its queue's
+        if delay_s < (1 - FLOOR_TOLERANCE) * physics_floor_s(distance_m, params, rate, lp):
             return "hop_below_physics"
         peak = max(nodes.queue_peak(sender, now), nodes.default_queue_packets)
-        ceiling_s = queue_ceiling_s(distance_m, peak, params, rate)
+        ceiling_s = queue_ceiling_s(distance_m, peak, params, rate, lp)
         bounded = delay_s > ceiling_s
         if bounded:
             delay_s = ceiling_s
         excess = math.nan  # the cross-check needs the UAV's word on its queue
         if nodes.queue_reported(sender):
-            excess = (packets_ahead(delay_s, distance_m, params, rate)
+            excess = (packets_ahead(delay_s, distance_m, params, rate, lp)
                       - nodes.queue_trough(sender, now))
         return Accepted(slot(sender), slot(hop), slot(dest), delay_s, False, bounded=bounded,
                         excess_packets=excess)

@@ -220,11 +220,15 @@ def used_nodes(sets: Mapping[int, Sequence[int]], sources: Iterable[int],
 # --- 3. marginal delays ---------------------------------------------------------------------
 
 def transmission_s(distance_m: np.ndarray, links: np.ndarray,
-                   params: NetworkParams = NetworkParams()) -> np.ndarray:
+                   params: NetworkParams = NetworkParams(), packet_bytes=None) -> np.ndarray:
     """t = l_p / R_ij: one packet's transmission time on each link (eq. (4)), ``inf`` off
-    the links. ``distance_m / c`` is the propagation delay to go with it."""
+    the links; row i's packet is the sender's, ``packet_bytes[i]`` (None:
+    ``params.packet_bytes`` for every sender). ``distance_m / c`` is the propagation delay
+    to go with it."""
     d = np.where(links, distance_m, 1.0)  # any positive stand-in; masked below
-    t = params.packet_bytes * BITS_PER_BYTE / shannon_rate_bps(d, params.channel)
+    lp = params.packet_bytes if packet_bytes is None else \
+        np.asarray(packet_bytes, dtype=float)[:, None]
+    t = lp * BITS_PER_BYTE / shannon_rate_bps(d, params.channel)
     return np.where(links, t, np.inf)
 
 

@@ -62,6 +62,7 @@ from ..topology import (
     distance_matrix_m,
     geometric_links,
     hysteretic_links,
+    sender_packet_bytes,
 )
 
 logger = logging.getLogger(__name__)
@@ -114,6 +115,8 @@ class NodeView:
     """Past its probation (see the module docstring): it may relay and report hops."""
     gps_sigma_m: float | None = None
     """Its receiver's horizontal 1-sigma error (GPS_RAW_INT); None: never reported."""
+    packet_bytes: int = NetworkParams().packet_bytes
+    """l_p of its packets, the unit of ``queue_packets`` (its QUEUE_STATUS's, or the model's)."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -180,7 +183,10 @@ class DelayInputs:
     positions_m: np.ndarray
     """(k, 3) their local ENU metres (a copy)."""
     queue_packets: np.ndarray
-    """(k,) eta of each live UAV, in the order of ``slots``."""
+    """(k,) eta of each live UAV, in the order of ``slots``: packets of its ``packet_bytes``."""
+    packet_bytes: np.ndarray
+    """(k,) l_p of each live UAV (:meth:`NodeTable.packet_bytes`): its queue's packets and the
+    one whose own transmission the own_transmission cost model prices."""
     params: NetworkParams
     attacked_slots: tuple[int, ...]
     key: tuple[int, int]
@@ -208,7 +214,8 @@ class DelayInputs:
         g = self.link_geometry()
         full = np.full((size, size), np.inf)
         full[np.ix_(g.slots, g.slots)] = delay_matrix_s(g.distance_m, g.links,
-                                                        self.queue_packets, self.params)
+                                                        self.queue_packets, self.params,
+                                                        self.packet_bytes)
         return full
 
 
@@ -299,6 +306,7 @@ class NodeTable:
         self._fix_s = [-math.inf] * size  # when the last accepted fix arrived
         self._queue = [self.default_queue_packets] * size
         self._sigma_m = [0.0] * size  # reported GPS 1-sigma (GPS_RAW_INT); 0: none
+        self._packet_bytes = [params.packet_bytes] * size  # l_p of each UAV's queue
         self._queue_reported = [False] * size
         self._queue_evidence = [(0.0, -math.inf)] * size  # (decayed QUEUE_STATUS count, when)
         self._queue_peak = [(0.0, -math.inf)] * size  # (a higher queue replaced, when)
@@ -495,28 +503,34 @@ class NodeTable:
         return True
 
     def observe_queue(self, event, address: Hashable, now: float) -> float | None:
-        """QUEUE_STATUS (a :class:`~mavroute.link.events.QueueReport`): the sender's eta.
+        """QUEUE_STATUS (a :class:`~mavroute.link.events.QueueReport`): the sender's eta and
+        its packet length l_p.
 
-        Eq. (12) charges L = eta * l_p. The topology uses one l_p for every node
-        (``params.packet_bytes``), so a UAV reporting another l_p has its eta scaled by
-        l_p / params.packet_bytes, which gives the same L. l_p = 0 means "not given".
-        Returns the queue it replaced when it changed, else None.
+        Eq. (12) charges L = eta * l_p with the sender's own l_p
+        (:func:`~mavroute.topology.sender_packet_bytes`: 0 means "not given", then the
+        model's ``params.packet_bytes``), and the own_transmission cost model prices one more
+        packet of that size. eta is kept in the sender's packets. Returns the queue it
+        replaced when the queue or its packet length changed, else None.
         """
         sysid = event.sysid
         if not self.observe(sysid, address, now):
             return None
         self._stay_telemetry[sysid] = True
         eta = float(event.queued_packets)
-        if event.packet_bytes:
-            eta *= event.packet_bytes / self.params.packet_bytes
+        lp = sender_packet_bytes(event.packet_bytes, self.params)
         was_reported, self._queue_reported[sysid] = self._queue_reported[sysid], True
         self._queue_evidence[sysid] = (self.queue_evidence(sysid, now) + 1.0, now)
         old = self._queue[sysid]
-        if eta == old:
+        resized = lp != self._packet_bytes[sysid]
+        if eta == old and not resized:
             return None
-        if old > eta and old >= self.queue_peak(sysid, now):
-            self._queue_peak[sysid] = (old, now)
         window = self._queue_window[sysid]
+        if resized:  # its queue's history counted packets of another size
+            self._packet_bytes[sysid] = lp
+            self._queue_peak[sysid] = (0.0, -math.inf)
+            window.clear()
+        elif old > eta and old >= self.queue_peak(sysid, now):
+            self._queue_peak[sysid] = (old, now)
         if not was_reported:
             window.clear()  # the default before it was not its word
         window.append((now, eta))
@@ -556,9 +570,15 @@ class NodeTable:
         return self._queue_reported[sysid]
 
     def queue_packets(self, sysid: int) -> float:
-        """``sysid``'s eta now: its last QUEUE_STATUS, or the default (cheaper than
-        :meth:`node`)."""
+        """``sysid``'s eta now, in its packets (:meth:`packet_bytes`): its last QUEUE_STATUS,
+        or the default (cheaper than :meth:`node`)."""
         return self._queue[sysid]
+
+    def packet_bytes(self, sysid: int) -> int:
+        """``sysid``'s l_p: the packet length its last QUEUE_STATUS gave, else the model's
+        ``params.packet_bytes``. Its queue counts these packets, and a hop it sends carries
+        one of them."""
+        return self._packet_bytes[sysid]
 
     def queue_evidence(self, sysid: int, now: float) -> float:
         """The QUEUE_STATUS ``sysid`` sent, each weighted e^(-age / :data:`QUEUE_EVIDENCE_S`):
@@ -691,7 +711,8 @@ class NodeTable:
             position = tuple(float(v) for v in self._enu_m[slot(sysid)])
         return NodeView(sysid, position, self._queue[sysid], self._last_seen_s[sysid],
                         self.addresses.get(sysid), sysid in self._live, sysid in self.attacked,
-                        sysid in self._admitted, self.gps_sigma_m(sysid))
+                        sysid in self._admitted, self.gps_sigma_m(sysid),
+                        self._packet_bytes[sysid])
 
     def geometry(self, now: float) -> LinkGeometry:
         """Distances and links among the admitted UAVs live at ``now``, before attacks.
@@ -758,8 +779,10 @@ class NodeTable:
             slots, positions = geometry.slots, geometry.positions_m
         else:
             slots, positions = self._live_positions()
-        queue = np.array([self._queue[s + 1] for s in slots.tolist()], dtype=float)
-        return DelayInputs(slots, positions, queue, self.params,
+        sysids = (slots + 1).tolist()
+        queue = np.array([self._queue[s] for s in sysids], dtype=float)
+        lp = np.array([self._packet_bytes[s] for s in sysids], dtype=float)
+        return DelayInputs(slots, positions, queue, lp, self.params,
                            tuple(sorted(slot(a) for a in self.attacked)),
                            (self._geometry_version, self._queue_version), geometry,
                            None if geometry is not None else self.last_geometry(),
@@ -777,7 +800,8 @@ class NodeTable:
             return self._topology[1]
         queue = np.asarray(self._queue[1:], dtype=float)
         topology = Topology(SLOT_IDS, self._enu_m.copy(), queue, self.params,
-                            geometry.slot_links(), frozenset(self.attacked))
+                            geometry.slot_links(), frozenset(self.attacked),
+                            packet_bytes=np.asarray(self._packet_bytes[1:], dtype=float))
         self._topology = (self.version, topology)
         return topology
 

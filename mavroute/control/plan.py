@@ -186,10 +186,12 @@ class Planner:
 
     def _queue_terms(self, inputs) -> np.ndarray:
         """The factor of each live UAV's queue term in eq. (5), over every slot (nan: not
-        live): eta, plus the packet itself with the own_transmission cost model."""
+        live): eta, plus the packet itself with the own_transmission cost model, times its
+        l_p (bytes)."""
         own = inputs.params.cost_model == "own_transmission"
         terms = np.full(MAX_UAV_SYSID, np.nan)
-        terms[inputs.slots] = inputs.queue_packets + (1.0 if own else 0.0)
+        eta = inputs.queue_packets + (1.0 if own else 0.0)
+        terms[inputs.slots] = eta * inputs.packet_bytes
         return terms
 
     def _price_basis(self, inputs) -> None:

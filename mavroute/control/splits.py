@@ -53,7 +53,8 @@ def hop_marginal_s(delay_s: np.ndarray, inputs) -> np.ndarray:
     transmission = np.full((size, size), np.inf)
     propagation = np.zeros((size, size))
     cells = np.ix_(g.slots, g.slots)
-    transmission[cells] = mp.transmission_s(g.distance_m, g.links, inputs.params)
+    transmission[cells] = mp.transmission_s(g.distance_m, g.links, inputs.params,
+                                            inputs.packet_bytes)
     propagation[cells] = mp.propagation_s(g.distance_m)
     return mp.hop_marginal_delay_s(delay_s, transmission, propagation)
 

@@ -142,8 +142,9 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         ``o_min_m``, ``o_max_m``, ``node_timeout_s``;
         ``nodes``: each ``id``, ``x``, ``y``, ``z`` (ENU metres, None before its first fix),
         ``fix``, ``live``, ``attacked``, ``timed_out`` (a fix, silent past the node timeout),
-        ``silent_s``, ``queue_packets``, ``admitted`` (past its probation), ``gps_sigma_m``
-        (its receiver's reported 1-sigma error, GPS_RAW_INT; null: none);
+        ``silent_s``, ``queue_packets`` (eta, in its own packets), ``packet_bytes`` (their
+        l_p: its QUEUE_STATUS's, or ``--packet-bytes``), ``admitted`` (past its probation),
+        ``gps_sigma_m`` (its receiver's reported 1-sigma error, GPS_RAW_INT; null: none);
         ``links``: [a, b] id pairs among the live UAVs (attacked ones cut);
         ``flows``: each ``source``, ``destination``, ``path`` (ids, None when unreachable or
         not computed yet), ``delay_s`` and ``optimal_delay_s`` (None when unknown),
@@ -207,8 +208,8 @@ def _node_rows(nodes, now: float) -> list[dict]:
             "live": sysid in live, "attacked": view.attacked,
             "timed_out": view.position_m is not None and sysid not in live,
             "silent_s": _finite(round(now - view.last_seen_s, 3)),
-            "queue_packets": view.queue_packets, "admitted": view.admitted,
-            "gps_sigma_m": view.gps_sigma_m,
+            "queue_packets": view.queue_packets, "packet_bytes": view.packet_bytes,
+            "admitted": view.admitted, "gps_sigma_m": view.gps_sigma_m,
         })
     return rows
 
