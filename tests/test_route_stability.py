@@ -128,3 +128,15 @@ def test_an_attack_moves_a_flow_whatever_the_band():
     router.recompute_now(T0 + 1)
     assert paths(router) == {(1, 4): [1, 3, 4]}
     assert router.counters["moves_held"] == 0
+
+
+def test_a_link_change_moves_the_flows_whose_paths_broke_and_leaves_the_others():
+    router = router_on(TWO_SOURCES, CALM, [(1, 4), (5, 4)], drift_check_s=0.0)
+    router.recompute_now(T0)
+    assert paths(router) == {(1, 4): [1, 2, 4], (5, 4): [5, 2, 4]}
+    away = {**TWO_SOURCES, 5: (0, -250, 100)}  # 5 leaves 2's range; 2 gets busy too
+    at(router, T0 + 1, away, {**CALM, 2: 30})
+    at(router, T0 + 1.2, away, {**CALM, 2: 30})  # the debounce passed: the link change
+    assert "links changed" in router.reports[-1].line
+    assert paths(router)[(5, 4)][1] == 3  # its path broke: it moves
+    assert paths(router)[(1, 4)] == [1, 2, 4]  # intact: the drift checks move it, one by one

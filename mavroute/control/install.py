@@ -264,6 +264,8 @@ class Installer:
         updates: list[RouteUpdate] = []
         results: list[FlowResult] = []
         done = set(result.learned)  # a drift check learns only its most drifted flow
+        if job.keep_intact and self._band is not None:  # a link change moves broken paths
+            done = {key for key in done if not self._holds(key, result.delay_s)}
         for d_idx in job.groups:
             mine = self._registry.to(SLOT_IDS[d_idx])
             kept = [f.source for f in mine if f.key not in done]
@@ -294,6 +296,12 @@ class Installer:
         if result.optimum_s is not None:
             self.complete_report(result)
         return updates
+
+    def _holds(self, key, delay_s) -> bool:
+        """True when flow ``key``'s pushed path has every link on ``delay_s`` (finite): a
+        link change leaves it where it is, and its cost is the drift checks' to judge."""
+        path = self._tables.path(*key)
+        return path is not None and math.isfinite(path_cost_s(delay_s, path))
 
     def _moved_path(self, flow, learned: list[int] | None, delay_s) -> list[int] | None:
         """The path ``flow`` is installed on: ``learned``, unless the flow's pushed path

@@ -5,7 +5,9 @@
 - a new flow: at once, only that flow;
 - a change of the link set that a route needs now: a link of a pushed path went (a UAV moved
   out of range or timed out), a UAV was restored, or a link came while a flow is unreachable:
-  every flow, ``debounce_s`` after the change was noticed. Any other change (a link came, a
+  every flow, ``debounce_s`` after the change was noticed; unless a UAV was restored, only the
+  flows whose pushed paths broke move (:attr:`~mavroute.control.recompute.RecomputeJob.
+  keep_intact`). Any other change (a link came, a
   link no pushed path uses went) becomes the routed link set without a recompute: the next
   drift check prices what it offers. An attack is not a link change: the link set is compared
   with the routed one with the attacked UAVs cut from both
@@ -13,8 +15,8 @@
 - online, a learned change (:mod:`~mavroute.control.online_trigger`): every flow;
 - a drift check, when asked for and nothing else is due: a job that prices every pushed path
   against the optimum and re-learns the most drifted flow only
-  (:meth:`~mavroute.control.recompute.DriftCheck.most_drifted`). After a drift check moved a
-  flow, the next waits until every UAV the flow left or joined has sent a QUEUE_STATUS
+  (:meth:`~mavroute.control.recompute.DriftCheck.most_drifted`). After a job moved flows,
+  the next drift check waits until every UAV they left or joined has sent a QUEUE_STATUS
   :data:`SETTLE_LAG_S` after the move (or :data:`SETTLE_MAX_S` passed): the queues answer the
   move before the next flow moves, so flows do not herd from one busy relay onto the same idle
   one. A drift check is asked for when the
@@ -119,8 +121,8 @@ class Planner:
         last priced on (:meth:`cost_moved`); None: never, or a link came since."""
         self._per_m = distance_sensitivity(nodes.params)
         self._moved: tuple[float, dict] | None = None
-        """(when, flow -> its pushed path before) of the last drift check that re-learned a
-        flow, until the queues answered (:meth:`settled`)."""
+        """(when, flow -> its pushed path before) of the last job that learned flows, until
+        the queues answered (:meth:`settled`)."""
 
     def _bind_learner(self, learn: Callable | None):
         cfg = self._config
@@ -284,12 +286,15 @@ class Planner:
                 return self._drift_check(now)
             return None
         full = full or len(todo) == len(self._flows)  # every flow sees the current links
+        keep = full and not recovered and reason == "links changed" and not \
+            (self._routed_attacked | self._cut_since) - self._nodes.attacked  # none restored
         if full:  # from now on, link changes are changes from what this job routes on
             self._routed_on(now)
             schedule.drift_checked(now, self.cost_version)  # every flow sees the current costs
             if self._trigger is not None:
                 self._trigger.full_started(now)
         job = self.build_job(now, todo, recovered, reason, full)
+        job.keep_intact = keep
         if full:
             self._price_basis(job.inputs)
         return job
@@ -317,10 +322,10 @@ class Planner:
         return job
 
     def settled(self, now: float) -> bool:
-        """True when the last drift move is answered: every UAV (but the destination) of the
-        paths the moved flow left and joined sent a QUEUE_STATUS that arrived
-        :data:`SETTLE_LAG_S` after the move, or :data:`SETTLE_MAX_S` passed, or the flow did
-        not move."""
+        """True when the last job's moves are answered: every UAV (but the destination) of
+        the paths its moved flows left and joined sent a QUEUE_STATUS that arrived
+        :data:`SETTLE_LAG_S` after the move, or :data:`SETTLE_MAX_S` passed, or no flow
+        moved."""
         if self._moved is None:
             return True
         at, before = self._moved
@@ -357,7 +362,7 @@ class Planner:
         """A job's result is being installed at ``now``: its intact matrix and geometry are
         what the next job starts from; a drift check's move waits for the queues' answer."""
         job = result.job
-        if job.drift is not None and result.drifted:
+        if result.learned:  # any job that may move flows, a drift check that drifted too
             self._moved = (now, {key: self._flows[key].path for key in result.learned
                                  if key in self._flows})
         self.intact = (result.intact_key or job.inputs.key, result.intact_delay_s)

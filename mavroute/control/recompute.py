@@ -289,6 +289,9 @@ class RecomputeJob:
     measured: object | None = None
     """A :class:`~mavroute.control.measured.MeasuredCosts`: the measured hop delays that
     price the model's links (:meth:`~mavroute.control.measured.MeasuredCosts.apply`)."""
+    keep_intact: bool = False
+    """A link change that restored no UAV: a flow whose pushed path still holds keeps it (the
+    drift checks judge its cost, one flow at a time)."""
     flows: tuple[Flow, ...] = field(init=False)
 
     def __post_init__(self):
