@@ -76,7 +76,8 @@ class Plan:
     noise_nodes: int = 40
     noise_flows: int = 10
     noise_trials: int = 40
-    """Attacks per session of the noise benchmark (each condition runs two sessions)."""
+    """Most attacks per session of the noise benchmark: the default service's session stops
+    once 20 attacks recovered a cut flow, its ``--prepare 0`` twin makes as many attacks."""
     noise_conditions: tuple = fair_recovery.CONDITIONS
     ingest_nodes: int = 250
     paced_s: float = 10.0

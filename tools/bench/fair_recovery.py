@@ -14,15 +14,21 @@ whose telemetry is what a swarm sends:
 - **NIRM attacks at random times**: attack k is due at a time drawn in advance from the
   seed, gaps uniform in :data:`GAP_S`, so it falls at any phase of the telemetry, the drift
   check and the preparation rounds; its k targets (1 or 3) are drawn at random among the top
-  2k of the NIRM ranking of the true swarm at that instant (flow endpoints never), so they do
-  not depend on which relays the router prepared. The flows (:func:`attacked_flows`) are
-  pairs whose optimal path on the intact swarm crosses one of its top 4 NIRM UAVs, flows
-  the attack can cut, as the paper's are chosen; an attack that cuts none is counted but
-  times nothing.
+  2k of the NIRM ranking of the true swarm at that instant, ranking only the relays of the
+  flows' optimal paths on the true swarm (:func:`nirm_targets`; flow endpoints never), so
+  that an attack cuts a flow also when the swarm has flown away from where the flows were
+  chosen, and the targets do not depend on which relays the router prepared (its paths are
+  priced on noisy fixes). The flows (:func:`attacked_flows`) are pairs whose optimal path on
+  the intact swarm crosses one of its top 4 NIRM UAVs, as the paper's are chosen; an attack
+  that cuts none is counted but times nothing.
+- **the receivers' accuracy**: with noise, each UAV sends GPS_RAW_INT with h_acc the noise's
+  sigma, as an autopilot reports its receiver's estimate.
 
-Each condition runs twice on the same trace, both with ``--link-hysteresis`` set for the
-condition's noise (:data:`HYSTERESIS_PER_NOISE`): the service as it runs by default, and the
-same with ``--prepare 0`` (every recovery learned after its notice): the same seed, so the
+Each condition runs twice on the same trace, both at the service's defaults (so
+``--link-hysteresis auto``, from those GPS_RAW_INT): the service as it runs by default, and
+the same with ``--prepare 0`` (every recovery learned after its notice). The default run
+attacks until :data:`MIN_RECOVERIES` attacks cut a flow and recovered (at most the trials
+given), and the ``--prepare 0`` run makes as many attacks: the same seed, so the
 same waypoints, noise draws, telemetry clocks, queue draws, attack times and target draws
 (a flying swarm is integrated in wall time, so the two runs' positions at an attack agree to
 within one tick's motion, and NIRM may rank a UAV differently; the pairs are the trials whose
@@ -30,9 +36,9 @@ targets agree). What each attack's job did is read from the service's log line: 
 came from a recovery prepared before the notice, and each recovered flow's delay and
 Dijkstra's optimum on the delay matrix the service priced at the notice (the state it sees).
 
-The static 1 m row is judged on the fair-measurement issue's must-show too: at least half of
-the recoveries from a prepared recovery, each within the drift band of the optimum on that
-state.
+The 1 m rows with single-relay attacks (the flying headline and the static one) are judged on
+the fair-measurement issue's must-show too: at least half of the recoveries from a prepared
+recovery, each within the drift band of the optimum on that state.
 """
 
 from __future__ import annotations
@@ -82,9 +88,8 @@ GAP_OPTIMAL = 5e-5
 """A path within this fraction of the optimum (the log's 0.00 %) is at the optimum."""
 P50_TARGET_MS = 50.0
 P99_TARGET_MS = 250.0
-HYSTERESIS_PER_NOISE = 5.0
-"""Both services run with ``--link-hysteresis`` this many times the GPS noise (1-sigma per
-axis), as docs/OPERATING.md tells an operator to set it for the receivers."""
+MIN_RECOVERIES = 20
+"""The default service's run attacks until this many attacks cut a flow and recovered."""
 
 
 @dataclass(frozen=True)
@@ -95,7 +100,7 @@ class Condition:
     gps_noise_m: float
     attack_k: int
     check_prepared: bool = False
-    """Judge the row on :data:`PREPARED_SHARE_TARGET` too (the static 1 m swarm)."""
+    """Judge the row on :data:`PREPARED_SHARE_TARGET` too (1 m of noise, one relay)."""
 
     @property
     def label(self) -> str:
@@ -106,7 +111,7 @@ class Condition:
 
 
 CONDITIONS = (
-    Condition(5.0, 1.0, 1),               # the headline: a flying swarm, consumer GNSS
+    Condition(5.0, 1.0, 1, check_prepared=True),  # the headline: flying, consumer GNSS
     Condition(0.0, 1.0, 1, check_prepared=True),
     Condition(0.0, 0.05, 1),
     Condition(5.0, 1.0, 3),
@@ -240,9 +245,19 @@ def schedule(trials: int, seed: int) -> list[tuple[float, int]]:
 
 
 def nirm_targets(swarm: SimulatedSwarm, k: int, draw: int) -> list[int]:
-    """``k`` UAVs drawn with ``draw`` among the top ``2 k`` NIRM UAVs of the true swarm now."""
-    ranked = swarm.choose_targets(RANKED_PER_TARGET * k)
-    return sorted(random.Random(draw).sample(ranked, min(k, len(ranked))))
+    """``k`` UAVs drawn with ``draw`` among the top ``2 k`` of the NIRM ranking of the true
+    swarm now, ranking only the relays of the flows' optimal paths on it (the whole swarm's
+    ranking when there are fewer than ``k`` such relays). Its queues are in those paths, and
+    the two runs of a pair draw them at other ticks, so a pair's targets may differ (such
+    trials are not paired)."""
+    relays = set()
+    for flow in swarm.flows:
+        path = swarm.optimal_path(flow)
+        relays.update(path[1:-1] if path else ())
+    ranked = swarm.choose_targets(len(swarm.ids))
+    on_paths = [i for i in ranked if i in relays]
+    pool = (on_paths if len(on_paths) >= k else ranked)[:RANKED_PER_TARGET * k]
+    return sorted(random.Random(draw).sample(pool, min(k, len(pool))))
 
 
 async def restore(swarm: SimulatedSwarm, restorer: Restorer, targets) -> None:
@@ -258,12 +273,12 @@ async def restore(swarm: SimulatedSwarm, restorer: Restorer, targets) -> None:
 
 
 async def fair_session(nodes: int, flows, condition: Condition, trials: int, seed: int,
-                       prepare: int | None = None) -> dict:
-    """One service (``--prepare`` when not None) and one swarm of ``condition``, the
-    attacks of :func:`schedule`; always cleans up."""
-    extra = ("--link-hysteresis", f"{HYSTERESIS_PER_NOISE * condition.gps_noise_m:g}")
+                       prepare: int | None = None, min_recoveries: int | None = None) -> dict:
+    """One service at its defaults (``--prepare`` when not None) and one swarm of
+    ``condition``, the attacks of :func:`schedule`: all ``trials``, or with
+    ``min_recoveries`` until that many recovered; always cleans up."""
     serve = Serve(flows, status_s=1.0,
-                  extra=extra if prepare is None else (*extra, "--prepare", str(prepare)))
+                  extra=() if prepare is None else ("--prepare", str(prepare)))
     restorer = None
     loop = asyncio.get_running_loop()
     try:
@@ -301,10 +316,15 @@ async def fair_session(nodes: int, flows, condition: Condition, trials: int, see
                     sum(r.recovered_s is None and r.unreachable_s is not None for r in hit),
                     []))
                 await restore(swarm, restorer, targets)
-                if (k + 1) % 10 == 0 or k + 1 == trials:
+                done = min_recoveries is not None and \
+                    sum(t.recovered for t in results) >= min_recoveries
+                if (k + 1) % 10 == 0 or k + 1 == trials or done:
                     progress(f"recovery, {condition.label}"
                              f"{'' if prepare is None else f', --prepare {prepare}'}: "
-                             f"{k + 1}/{trials} attacks")
+                             f"{k + 1}/{trials} attacks, "
+                             f"{sum(t.recovered for t in results)} recovered")
+                if done:
+                    break
             queue_changes, late_ticks = swarm.queue_changes, swarm.late_ticks
             attacks_s = loop.time() - start
         serve.stop()
@@ -417,10 +437,12 @@ def detail(nodes: int, flows, results: list[tuple[Condition, dict, dict]]) -> st
         f"10 Hz asynchronous (each period within +-{TELEMETRY_JITTER:.0%}), queues drawn "
         f"again at {QUEUE_CHANGE_HZ:g}/s per UAV, attacks due every {GAP_S[0]:g}-{GAP_S[1]:g} "
         f"s (uniform, drawn in advance), targets drawn among the top {RANKED_PER_TARGET}k of "
-        f"the true swarm's NIRM ranking at the attack. Each condition ran twice on the same "
-        f"trace, the second with `--prepare 0` (every recovery learned after its notice), "
-        f"both with `--link-hysteresis` {HYSTERESIS_PER_NOISE:g} times the condition's GPS "
-        f"noise.",
+        f"the true swarm's NIRM ranking at the attack among the relays of the flows' optimal "
+        f"paths on it (the pairs are the trials whose targets agree in both runs). With noise each UAV sends GPS_RAW_INT with h_acc the noise's sigma. "
+        f"Each condition ran twice on the same trace, both at the service's defaults "
+        f"(`--link-hysteresis auto`: 5 times the larger sigma of a link's ends), the first "
+        f"until {MIN_RECOVERIES} attacks recovered a cut flow, the second with `--prepare 0` "
+        f"(every recovery learned after its notice) for as many attacks.",
         "",
         "A recovery is an attack that cut a flow, timed from the notice sent to the last cut "
         "flow's recovered ROUTE_NEXT_HOP. 'From a prepared recovery': the service's log line "
@@ -476,8 +498,10 @@ def fair_recovery(nodes: int = 40, n_flows: int = 6, trials: int = 30, seed: int
     for condition in conditions:
         progress(f"recovery, {condition.label}: mavroute serve + SimulatedSwarm N={nodes}, "
                  f"{trials} attacks, then the same with --prepare 0")
-        m = asyncio.run(fair_session(nodes, flows, condition, trials, seed))
-        base = asyncio.run(fair_session(nodes, flows, condition, trials, seed, prepare=0))
+        m = asyncio.run(fair_session(nodes, flows, condition, trials, seed,
+                                     min_recoveries=MIN_RECOVERIES))
+        base = asyncio.run(fair_session(nodes, flows, condition, len(m["trials"]), seed,
+                                        prepare=0))
         results.append((condition, m, base))
     out = [r for c, m, base in results for r in rows(nodes, len(flows), c, m, base)]
     return Section("Recovery, as a swarm reports itself", out, detail(nodes, flows, results),
