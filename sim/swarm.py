@@ -277,6 +277,11 @@ class SimulatedSwarm:
         self._noise_rng = np.random.default_rng([config.seed, 2])
         self._telemetry_rng = np.random.default_rng([config.seed, 3])
         self._queue_rng = np.random.default_rng([config.seed, 4])
+        self._queue_clock_s = 0.0  # swarm time the queue changes have run to
+        self._queue_due_s = (self._queue_rng.exponential(1.0 / config.queue_change_hz,
+                                                         len(self.ids))
+                             if config.queue_change_hz > 0 else None)
+        """Swarm time of each UAV's next queue change (its Poisson clock)."""
         self._next_telemetry_s = np.zeros(len(self.ids))
         """Loop time each UAV's next telemetry is due (asynchronous telemetry only)."""
         self.queue_changes = 0
@@ -313,6 +318,7 @@ class SimulatedSwarm:
             await self.close()
             raise
         self._started_s = self._last_tick_s = loop.time()
+        self._queue_clock_s = 0.0
         period_s = 1.0 / self.config.telemetry_hz
         self._next_telemetry_s = self._started_s + self._telemetry_rng.uniform(
             0.0, period_s, len(self.ids))
@@ -403,6 +409,11 @@ class SimulatedSwarm:
             self.announce_flow(flow, ACTION_REMOVE)
 
     # --- ground truth -------------------------------------------------------------------
+
+    @property
+    def started_s(self) -> float:
+        """Loop time the swarm started (its mobility and queue clocks run from there)."""
+        return self._started_s
 
     def truth(self) -> Topology:
         """The true swarm now: positions, queues, and every silent UAV destroyed."""
@@ -640,16 +651,23 @@ class SimulatedSwarm:
         return members
 
     def _change_queues(self, dt_s: float) -> None:
-        """Draw again the queue of each UAV whose Poisson clock fired in the last ``dt_s``."""
-        rate = self.config.queue_change_hz
-        if rate == 0 or dt_s <= 0:
+        """Run the queues' Poisson clocks ``dt_s`` on: each UAV whose clock fired draws its
+        queue again, then its next gap. The changes are taken in the order of their times,
+        so the queues at a swarm time do not depend on how the ticks cut it (two runs of one
+        seed see the same queues at the same time since their start)."""
+        due = self._queue_due_s
+        if due is None or dt_s <= 0:
             return
-        rng = self._queue_rng
-        fired = np.flatnonzero(rng.random(len(self.ids)) < -math.expm1(-rate * dt_s))
-        if fired.size:
-            low, high = CHANGED_QUEUE_RANGE
-            self.queue_packets[fired] = rng.integers(low, high + 1, fired.size)
-            self.queue_changes += int(fired.size)
+        self._queue_clock_s += dt_s
+        rng, mean_gap_s = self._queue_rng, 1.0 / self.config.queue_change_hz
+        low, high = CHANGED_QUEUE_RANGE
+        while True:
+            k = int(np.argmin(due))
+            if due[k] > self._queue_clock_s:
+                break
+            self.queue_packets[k] = rng.integers(low, high + 1)
+            due[k] += rng.exponential(mean_gap_s)
+            self.queue_changes += 1
             self._truth = None
 
     def _send_telemetry(self, now: float, members: np.ndarray) -> None:

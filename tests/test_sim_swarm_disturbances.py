@@ -75,3 +75,15 @@ def test_queues_change_at_the_configured_rate_within_the_scenarios_range():
 def test_bad_disturbances_are_refused(bad):
     with pytest.raises(ValueError):
         swarm(**bad)
+
+
+def test_the_queues_at_a_swarm_time_do_not_depend_on_the_ticks():
+    """Two runs of one seed tick at other times; their queues agree at the same swarm time
+    (the paired runs of the noise benchmark rely on it)."""
+    fine, coarse = swarm(queue_change_hz=0.5), swarm(queue_change_hz=0.5)
+    for _ in range(1000):
+        fine._change_queues(0.01)
+    for dt in (0.5, 2.37, 3.13, 4.0):  # 10 s in uneven steps
+        coarse._change_queues(dt)
+    assert fine.queue_changes == coarse.queue_changes > 0
+    assert np.array_equal(fine.queue_packets, coarse.queue_packets)

@@ -28,11 +28,11 @@ Each condition runs twice on the same trace, both at the service's defaults (so
 ``--link-hysteresis auto``, from those GPS_RAW_INT): the service as it runs by default, and
 the same with ``--prepare 0`` (every recovery learned after its notice). The default run
 attacks until :data:`MIN_RECOVERIES` attacks cut a flow and recovered (at most the trials
-given), and the ``--prepare 0`` run makes as many attacks: the same seed, so the
-same waypoints, noise draws, telemetry clocks, queue draws, attack times and target draws
-(a flying swarm is integrated in wall time, so the two runs' positions at an attack agree to
-within one tick's motion, and NIRM may rank a UAV differently; the pairs are the trials whose
-targets agree). What each attack's job did is read from the service's log line: whether it
+given), and the ``--prepare 0`` run makes as many attacks, on the targets the first run drew:
+the same seed, so the same waypoints, telemetry clocks, queues, attack times (from
+:data:`ATTACKS_FROM_S` after the swarm started) and targets (a swarm is integrated in wall
+time, so the two runs' positions and queues at an attack agree to within one tick; the noise
+draws differ). The pairs are the trials that recovered in both runs. What each attack's job did is read from the service's log line: whether it
 came from a recovery prepared before the notice, and each recovered flow's delay and
 Dijkstra's optimum on the delay matrix the service priced at the notice (the state it sees).
 
@@ -75,6 +75,9 @@ from .serve import _STAMP, ATTACKER_SYSID, SERVICE_SYSID, Serve, parse_stamp
 
 TELEMETRY_JITTER = 0.2
 QUEUE_CHANGE_HZ = 0.2
+ATTACKS_FROM_S = 5.0
+"""The attack schedule starts this long after the swarm did (its routes are up by then), so
+that both runs of a pair attack at the same swarm time: the same positions and queues."""
 GAP_S = (1.5, 3.5)
 """Seconds from one attack's due time to the next (uniform): long enough on 2 cores for the
 recovery and the restore (counted as late when they are not)."""
@@ -247,9 +250,7 @@ def schedule(trials: int, seed: int) -> list[tuple[float, int]]:
 def nirm_targets(swarm: SimulatedSwarm, k: int, draw: int) -> list[int]:
     """``k`` UAVs drawn with ``draw`` among the top ``2 k`` of the NIRM ranking of the true
     swarm now, ranking only the relays of the flows' optimal paths on it (the whole swarm's
-    ranking when there are fewer than ``k`` such relays). Its queues are in those paths, and
-    the two runs of a pair draw them at other ticks, so a pair's targets may differ (such
-    trials are not paired)."""
+    ranking when there are fewer than ``k`` such relays)."""
     relays = set()
     for flow in swarm.flows:
         path = swarm.optimal_path(flow)
@@ -273,10 +274,13 @@ async def restore(swarm: SimulatedSwarm, restorer: Restorer, targets) -> None:
 
 
 async def fair_session(nodes: int, flows, condition: Condition, trials: int, seed: int,
-                       prepare: int | None = None, min_recoveries: int | None = None) -> dict:
+                       prepare: int | None = None, min_recoveries: int | None = None,
+                       targets_of: list[tuple[int, ...]] | None = None) -> dict:
     """One service at its defaults (``--prepare`` when not None) and one swarm of
     ``condition``, the attacks of :func:`schedule`: all ``trials``, or with
-    ``min_recoveries`` until that many recovered; always cleans up."""
+    ``min_recoveries`` until that many recovered; attack k strikes ``targets_of[k]`` when
+    given (the paired run: the targets its twin drew), else :func:`nirm_targets`. Always
+    cleans up."""
     serve = Serve(flows, status_s=1.0,
                   extra=() if prepare is None else ("--prepare", str(prepare)))
     restorer = None
@@ -293,11 +297,12 @@ async def fair_session(nodes: int, flows, condition: Condition, trials: int, see
             await swarm.wait_routes(ROUTES_TIMEOUT_S)
             restorer = Restorer(serve.endpoint)
             await restorer.open()
-            start = loop.time()
+            start = max(loop.time(), swarm.started_s + ATTACKS_FROM_S)  # else all late
             for k, (due_s, draw) in enumerate(schedule(trials, seed)):
                 await asyncio.sleep(max(0.0, start + due_s - loop.time()))
                 late_s = max(0.0, loop.time() - start - due_s)
-                targets = nirm_targets(swarm, condition.attack_k, draw)
+                targets = list(targets_of[k]) if targets_of is not None else \
+                    nirm_targets(swarm, condition.attack_k, draw)
                 wall = time.time()
                 record = swarm.attack(targets=targets)
                 try:
@@ -438,7 +443,7 @@ def detail(nodes: int, flows, results: list[tuple[Condition, dict, dict]]) -> st
         f"again at {QUEUE_CHANGE_HZ:g}/s per UAV, attacks due every {GAP_S[0]:g}-{GAP_S[1]:g} "
         f"s (uniform, drawn in advance), targets drawn among the top {RANKED_PER_TARGET}k of "
         f"the true swarm's NIRM ranking at the attack among the relays of the flows' optimal "
-        f"paths on it (the pairs are the trials whose targets agree in both runs). With noise each UAV sends GPS_RAW_INT with h_acc the noise's sigma. "
+        f"paths on it (the `--prepare 0` run strikes the same targets at the same times). With noise each UAV sends GPS_RAW_INT with h_acc the noise's sigma. "
         f"Each condition ran twice on the same trace, both at the service's defaults "
         f"(`--link-hysteresis auto`: 5 times the larger sigma of a link's ends), the first "
         f"until {MIN_RECOVERIES} attacks recovered a cut flow, the second with `--prepare 0` "
@@ -501,7 +506,7 @@ def fair_recovery(nodes: int = 40, n_flows: int = 6, trials: int = 30, seed: int
         m = asyncio.run(fair_session(nodes, flows, condition, trials, seed,
                                      min_recoveries=MIN_RECOVERIES))
         base = asyncio.run(fair_session(nodes, flows, condition, len(m["trials"]), seed,
-                                        prepare=0))
+                                        prepare=0, targets_of=[t.targets for t in m["trials"]]))
         results.append((condition, m, base))
     out = [r for c, m, base in results for r in rows(nodes, len(flows), c, m, base)]
     return Section("Recovery, as a swarm reports itself", out, detail(nodes, flows, results),
