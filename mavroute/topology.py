@@ -7,6 +7,7 @@ delay matrix, indexed by position in ``ids``, with ``inf`` where there is no lin
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -210,14 +211,29 @@ def sender_packet_bytes(reported: int, params: NetworkParams) -> int:
     return int(reported) if reported else params.packet_bytes
 
 
+def queue_work_s(queued_packets: int, queued_work_us: int) -> float:
+    """A QUEUE_STATUS's queue as airtime in seconds: ``queued_work_us``, or nan ("not
+    given") when it is 0 while packets are queued; an empty queue is 0 s.
+
+    >>> queue_work_s(4, 24_000), queue_work_s(0, 0), queue_work_s(4, 0)
+    (0.024, 0.0, nan)
+    """
+    if queued_work_us > 0 or queued_packets == 0:
+        return queued_work_us / 1e6
+    return math.nan
+
+
 def delay_matrix_s(distance_m, links, queue_packets, params: NetworkParams,
-                   packet_bytes=None) -> np.ndarray:
+                   packet_bytes=None, queue_work_s=None) -> np.ndarray:
     """Per-hop delay T_ij of eq. (5) for every linked pair; ``inf`` elsewhere.
 
     Row i is the sender, so its queue ``queue_packets[i]`` of its own packets of
     ``packet_bytes[i]`` bytes (eq. (12); None: ``params.packet_bytes`` for every sender) sets
     the row's queue term; with ``params.cost_model == "own_transmission"`` the packet itself
-    counts as one more of them.
+    counts as one more of them. Under that model a sender that gave its queue as airtime
+    (``queue_work_s[i]`` finite; None or nan: not given) has that as the row's queue term
+    instead: the packets ahead leave at the rates of their own hops, not at this link's,
+    so the wait is the same whichever hop the packet takes (what link state advertises).
 
     >>> d, on = np.array([[0.0, 300.0], [300.0, 0.0]]), ~np.eye(2, dtype=bool)
     >>> t = delay_matrix_s(d, on, [0, 0], NetworkParams(cost_model="own_transmission"),
@@ -233,6 +249,12 @@ def delay_matrix_s(distance_m, links, queue_packets, params: NetworkParams,
     lp = params.packet_bytes if packet_bytes is None else \
         np.asarray(packet_bytes, dtype=float)[:, None]
     delay = hop_delay_s(d, eta, lp, rate_bps)
+    if queue_work_s is not None and params.cost_model == "own_transmission":
+        work = np.asarray(queue_work_s, dtype=float)[:, None]
+        given = np.isfinite(work)
+        if given.any():
+            own = hop_delay_s(d, 1.0, lp, rate_bps)
+            delay = np.where(given, own + np.where(given, work, 0.0), delay)
     return np.where(links, delay, np.inf)
 
 

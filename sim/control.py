@@ -66,7 +66,7 @@ def mavlink_bytes(kind: str) -> int:
     event = {
         "fix": lambda: position_report(1, 1, 1000, (473977419, 85455938, 618000),
                                        (100.0, 200.0, 130.0), (1.0, 2.0, 0.0)),
-        "queue": lambda: QueueReport(1, 1, 3, 51_200),
+        "queue": lambda: QueueReport(1, 1, 3, 51_200, 18_000),
         "push": lambda: RouteUpdate(2, 0, 3, 4, 2, 12_000, 7, 0, 1_700_000_000_000_000),
         "notice": lambda: AttackNotice(252, 1, 1_700_000_000_000_000, 7, 5, 1),
         "ack": lambda: AttackAck(252, 7, 5, 0),

@@ -7,7 +7,8 @@ would over the air, with the world's simulated seconds as the engine's clock:
 - every fix the ground station receives (noisy, late, or lost by the world) becomes the UAV's
   GLOBAL_POSITION_INT (:func:`sim.telemetry.position_report`);
 - every ``queue_period_s`` each UAV sends QUEUE_STATUS with the packets queued at it now
-  (``world.queue_packets``), unless ``queue_period_s`` is None (the service is never told the
+  (``world.queue_packets``) and their airtime (``queued_work_us``: ``world.work_s``, the
+  unfinished work link state advertises), unless ``queue_period_s`` is None (the service is never told the
   queues and prices them at its default) or ``queue_report`` says something else (a liar);
 - every hop a UAV forwarded becomes its ROUTE_HOP_REPORT (:func:`sim.hop_report.hop_report`),
   unless ``report_hops`` is False;
@@ -317,11 +318,14 @@ class ServiceMode(RoutingMode):
         for uav in range(world.n):
             if uav in world.links.down:
                 continue
-            packets = (world.queue_packets(uav) if self.queue_report is None
-                       else self.queue_report(uav, now_s))
+            if self.queue_report is None:  # the truth: its packets and their airtime
+                packets = world.queue_packets(uav)
+                work_us = min(round(world.work_s(uav) * 1e6), 0xFFFFFFFF)
+            else:  # a liar's packets, airtime not given
+                packets, work_us = self.queue_report(uav, now_s), 0
             packets = min(max(0, int(packets)), 0xFFFF)
             self._send(uav, QueueReport(self.ids[uav], UAV_COMPID, packets,
-                                        world.config.packet_bytes), "queue")
+                                        world.config.packet_bytes, work_us), "queue")
 
     def _tick(self, now_s: float) -> None:
         engine = self.engine

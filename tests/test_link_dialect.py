@@ -71,6 +71,7 @@ EXTENSIONS = {
         ("uint8_t", "next_hop_weight"), ("uint8_t", "next_hop_2"), ("uint8_t", "next_hop_2_weight"),
         ("uint8_t", "next_hop_3"), ("uint8_t", "next_hop_3_weight"),
     ],
+    "QUEUE_STATUS": [("uint32_t", "queued_work_us")],
 }  # fmt: skip
 
 

@@ -128,6 +128,28 @@ def test_a_measured_uav_is_costed_by_what_was_measured_on_every_link_out_of_it()
     assert np.array_equal(np.isfinite(priced), np.isfinite(model))
 
 
+def test_own_transmission_prices_a_measured_senders_other_links_at_its_measured_wait():
+    """Under the own_transmission model the queue a measured sender's packets found is a wait
+    in seconds, the same whichever hop they take: its other links cost that wait plus their
+    own propagation and transmission, not its eta at their rates."""
+    params = NetworkParams(cost_model="own_transmission")
+    nodes = NodeTable(params)
+    fixes(nodes)
+    m = MeasuredDelays(min_samples=1)
+    m.record(slot(2), slot(4), 2e-3, False, now=T0)
+    inputs = nodes.delay_inputs(T0)
+    priced = m.costs(T0).apply(inputs.intact_delay_s(), inputs)
+    bits = params.packet_bytes * 8
+
+    def own(d):
+        return d / SPEED_OF_LIGHT_M_S + bits / shannon_rate_bps(d, params.channel)
+
+    d24, d21 = math.dist(DIAMOND[2], DIAMOND[4]), math.dist(DIAMOND[2], DIAMOND[1])
+    wait = 2e-3 - own(d24)
+    assert priced[slot(2), slot(4)] == pytest.approx(2e-3)
+    assert priced[slot(2), slot(1)] == pytest.approx(wait + own(d21), rel=1e-4)
+
+
 def uav_datagrams(sysid, *events):
     codec = Codec(sysid, 1)
     return b"".join(codec.encode(e) for e in events)

@@ -1,5 +1,6 @@
-"""ROUTE_NEXT_HOP's multipath extension interoperates: with pymavlink built from the new XML,
-and with a receiver built from the XML before the extension (kept here as test data)."""
+"""The dialect's MAVLink 2 extensions interoperate (ROUTE_NEXT_HOP's multipath fields and
+QUEUE_STATUS's queued_work_us): with pymavlink built from the new XML, and with a receiver
+built from the XML before the extensions (kept here as test data)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from mavroute.link.codec import Codec
-from mavroute.link.events import FLAG_RECOVERED, RouteNextHop, RouteUpdate
+from mavroute.link.events import FLAG_RECOVERED, QueueReport, RouteNextHop, RouteUpdate
 
 REPO = Path(__file__).resolve().parent.parent
 XML = REPO / "mavroute" / "link" / "mavroute.xml"
@@ -33,6 +34,15 @@ OLD_ROUTE_NEXT_HOP = """\
     </message>
 """
 
+# QUEUE_STATUS before queued_work_us (5c2db9e).
+OLD_QUEUE_STATUS = """\
+    <message id="61504" name="QUEUE_STATUS">
+      <description>UAV to service: the sender's forwarding queue (eta and l_p of the paper's delay model).</description>
+      <field type="uint16_t" name="queued_packets">Packets waiting in the sender's queue (eta).</field>
+      <field type="uint16_t" name="packet_bytes" units="bytes">Packet length used by the sender (l_p).</field>
+    </message>
+"""
+
 SPLIT = RouteUpdate(3, 0, 9, 4, 2, 12_345, 7, FLAG_RECOVERED, 1_700_000_000_000_000,
                     alternates=(5, 6), weights=(55, 150, 50))
 
@@ -52,7 +62,9 @@ def modules(tmp_path_factory):
     text = XML.read_text()
     old_text, count = re.subn(r'    <message id="61500".*?</message>\n', OLD_ROUTE_NEXT_HOP, text,
                               flags=re.S)
-    assert count == 1 and "      <extensions/>" not in old_text
+    old_text, queue_count = re.subn(r'    <message id="61504".*?</message>\n', OLD_QUEUE_STATUS,
+                                    old_text, flags=re.S)
+    assert count == queue_count == 1 and "      <extensions/>" not in old_text
     (tmp / "old.xml").write_text(old_text)
     built = []
     for name, xml in (("new", XML), ("old", tmp / "old.xml")):
@@ -126,3 +138,19 @@ def test_an_update_that_does_not_fit_the_extension_is_refused_by_the_encoder():
         codec.encode(RouteUpdate(3, 0, 9, 4, 2, 1, 7, alternates=(5, 6, 8)))
     with pytest.raises(ValueError, match="summing to 255"):
         codec.encode(RouteUpdate(3, 0, 9, 4, 2, 1, 7, alternates=(5,), weights=(100, 100)))
+
+
+def test_queue_status_airtime_reaches_a_new_receiver_and_an_old_one_still_gets_the_queue(modules):
+    new, old = modules
+    report = QueueReport(3, 1, 12, 51_200, 73_500)
+    (message,) = new.MAVLink(None).parse_buffer(Codec(3, 1).encode(report))
+    assert (message.queued_packets, message.packet_bytes, message.queued_work_us) == \
+        (12, 51_200, 73_500)
+    receiver = old.MAVLink(None)
+    (message,) = receiver.parse_buffer(Codec(3, 1).encode(report))
+    assert (message.queued_packets, message.packet_bytes) == (12, 51_200)
+    assert receiver.total_receive_errors == 0
+    old_sender = old.MAVLink(None, 3, 1)
+    (event,) = Codec(245, 191).receive(old_sender.queue_status_encode(12, 51_200)
+                                       .pack(old_sender), PEER)
+    assert event == QueueReport(3, 1, 12, 51_200, 0)   # airtime not given

@@ -146,6 +146,38 @@ def test_a_new_packet_length_alone_is_a_cost_change():
     assert s.queue_trough(1, now=1.0) == 0 and s.queue_peak(1, now=1.0) == 0
 
 
+def test_a_queue_given_as_airtime_is_the_same_wait_on_every_hop_of_its_sender():
+    """QUEUE_STATUS queued_work_us: under own_transmission the sender's queue term is that
+    airtime, whatever the hop's rate (the packets ahead leave at their own hops' rates), plus
+    the packet's own transmission. 0 with packets queued is "not given": eta at the link's
+    rate, as before. A new airtime alone is a cost change; the paper's model ignores it."""
+    params = NetworkParams(o_min_m=1, o_max_m=1000, cost_model="own_transmission")
+    s = NodeTable(params, origin=FRAME)
+    for sysid, x in ((1, 0.0), (2, 100.0), (3, -400.0)):
+        s.observe_position(at(sysid, (x, 0, 0)), sysid, now=0.0)
+    s.observe_queue(QueueReport(1, 1, 10, 51_200, 60_000), 1, now=0.0)
+    assert s.queue_work_s(1) == pytest.approx(0.06)
+    delay = s.delay_inputs(0.0).intact_delay_s()
+    for j in (2, 3):
+        d = math.dist(s.node(1).position_m, s.node(j).position_m)
+        own = d / SPEED_OF_LIGHT_M_S + 51_200 * 8 / shannon_rate_bps(d, params.channel)
+        assert delay[slot(1), slot(j)] == pytest.approx(0.06 + own)
+    version = s.cost_version
+    s.observe_queue(QueueReport(1, 1, 10, 51_200, 30_000), 1, now=0.5)
+    assert s.cost_version > version
+    s.observe_queue(QueueReport(1, 1, 10, 51_200, 0), 1, now=1.0)
+    assert math.isnan(s.queue_work_s(1))
+    d = math.dist(s.node(1).position_m, s.node(3).position_m)
+    eta_priced = d / SPEED_OF_LIGHT_M_S + 11 * 51_200 * 8 / shannon_rate_bps(d, params.channel)
+    assert s.delay_inputs(1.0).intact_delay_s()[slot(1), slot(3)] == pytest.approx(eta_priced)
+    paper = NodeTable(NetworkParams(o_min_m=1, o_max_m=1000), origin=FRAME)
+    for sysid, x in ((1, 0.0), (3, -400.0)):
+        paper.observe_position(at(sysid, (x, 0, 0)), sysid, now=0.0)
+    paper.observe_queue(QueueReport(1, 1, 10, 51_200, 60_000), 1, now=0.0)
+    eq5 = d / SPEED_OF_LIGHT_M_S + 10 * 51_200 * 8 / shannon_rate_bps(d, params.channel)
+    assert paper.delay_inputs(0.0).intact_delay_s()[slot(1), slot(3)] == pytest.approx(eq5)
+
+
 def test_address_is_learned_from_the_sysids_own_traffic_and_follows_it_after_a_timeout():
     s = NodeTable(origin=FRAME, node_timeout_s=5.0)
     s.observe_position(at(7, (0, 0, 0)), ("127.0.0.1", 5000), now=0.0)

@@ -382,14 +382,33 @@ class MeasuredCosts:
                 weight[i] = weight.get(i, 0.0) + w
         return {i: out[i] / weight[i] for i in out}
 
+    def measured_wait_s(self, distance_m: np.ndarray, packet_bytes: np.ndarray,
+                        params) -> dict[int, float]:
+        """Each measured sender's wait in its own queue, from its fresh links with delay
+        samples: ``max(0, T - d/c - 8 l_p / R)`` per link (the measured delay less the
+        packet's own propagation and transmission), the sample-weighted mean over the
+        sender's links. ``packet_bytes`` is the sender's l_p of each link (same order)."""
+        rate_bps = shannon_rate_bps(np.maximum(distance_m, 1e-9), params.channel)
+        own_s = distance_m / SPEED_OF_LIGHT_M_S + packet_bytes * BITS_PER_BYTE / rate_bps
+        wait_s = np.maximum(0.0, self.delay_s - own_s)
+        out: dict[int, float] = {}
+        weight: dict[int, float] = {}
+        for i, e, w in zip(self.senders.tolist(), wait_s.tolist(), self.samples.tolist()):
+            if w > 0 and math.isfinite(e):
+                out[i] = out.get(i, 0.0) + e * w
+                weight[i] = weight.get(i, 0.0) + w
+        return {i: out[i] / weight[i] for i in out}
+
     def apply(self, delay_s: np.ndarray, inputs) -> np.ndarray:
         """Price ``delay_s`` (the model's, over every slot, in place) by what was measured.
 
         ``inputs`` is the job's :class:`~mavroute.control.nodes.DelayInputs` (its geometry
         gives d_ij and R_ij). Only finite entries change: a link the model has not stays
         absent. A priced entry below the model's value moves towards it by its reporter's
-        weight, one above it moves whole; the loss factor is scaled by the weight.
-        Returns ``delay_s``.
+        weight, one above it moves whole; the loss factor is scaled by the weight. The
+        sender's other links cost its measured queue: under the own_transmission model its
+        measured wait plus each link's own transmission (:meth:`measured_wait_s`), under the
+        paper's its eta at each link's rate (:meth:`measured_eta`). Returns ``delay_s``.
         """
         if not len(self):
             return delay_s
@@ -405,16 +424,25 @@ class MeasuredCosts:
         pi = np.array([where[i] for i in senders.tolist()])
         pj = np.array([where[j] for j in receivers.tolist()])
         sub = MeasuredCosts(senders, receivers, self.delay_s[keep], self.samples[keep])
-        eta = sub.measured_eta(geometry.distance_m[pi, pj], inputs.params)
-        sender_weight = {int(i): float(w) for i, w in zip(senders.tolist(), weight.tolist())}
         params = inputs.params
-        for i, eta_i in eta.items():
+        own = params.cost_model == "own_transmission"
+        if own:
+            queue = sub.measured_wait_s(geometry.distance_m[pi, pj], inputs.packet_bytes[pi],
+                                        params)
+        else:
+            queue = sub.measured_eta(geometry.distance_m[pi, pj], params)
+        sender_weight = {int(i): float(w) for i, w in zip(senders.tolist(), weight.tolist())}
+        for i, q_i in queue.items():
             p = where[i]
             has_link = np.isfinite(model[i, geometry.slots])
             row = np.where(has_link, model[i, geometry.slots], 0.0)
             d = np.where(has_link, geometry.distance_m[p], 1.0)
             rate = shannon_rate_bps(np.maximum(d, 1e-9), params.channel)
-            priced = d / SPEED_OF_LIGHT_M_S + eta_i * params.packet_bytes * BITS_PER_BYTE / rate
+            if own:
+                priced = (d / SPEED_OF_LIGHT_M_S + q_i
+                          + inputs.packet_bytes[p] * BITS_PER_BYTE / rate)
+            else:
+                priced = d / SPEED_OF_LIGHT_M_S + q_i * params.packet_bytes * BITS_PER_BYTE / rate
             w = np.where(priced < row, sender_weight[i], 1.0)  # only a pull-in is weighted
             delay_s[i, geometry.slots] = np.where(has_link, row + w * (priced - row), np.inf)
         measured = self.delay_s[keep]

@@ -62,6 +62,7 @@ from ..topology import (
     distance_matrix_m,
     geometric_links,
     hysteretic_links,
+    queue_work_s,
     sender_packet_bytes,
 )
 
@@ -197,6 +198,9 @@ class DelayInputs:
     sigma_m: np.ndarray | None = None
     """(k,) each live UAV's reported 1-sigma GPS error (0: none), when ``geometry`` is None
     (the "auto" hysteresis)."""
+    queue_work_s: np.ndarray | None = None
+    """(k,) each live UAV's queue as airtime (QUEUE_STATUS ``queued_work_us``; nan: not
+    given): with the own_transmission cost model, the queue term of its hops."""
 
     def link_geometry(self) -> LinkGeometry:
         """The geometry of these positions (computed once, here, when not given)."""
@@ -215,7 +219,7 @@ class DelayInputs:
         full = np.full((size, size), np.inf)
         full[np.ix_(g.slots, g.slots)] = delay_matrix_s(g.distance_m, g.links,
                                                         self.queue_packets, self.params,
-                                                        self.packet_bytes)
+                                                        self.packet_bytes, self.queue_work_s)
         return full
 
 
@@ -307,6 +311,7 @@ class NodeTable:
         self._queue = [self.default_queue_packets] * size
         self._sigma_m = [0.0] * size  # reported GPS 1-sigma (GPS_RAW_INT); 0: none
         self._packet_bytes = [params.packet_bytes] * size  # l_p of each UAV's queue
+        self._work_s = [math.nan] * size  # its queue's airtime (QUEUE_STATUS); nan: not given
         self._queue_reported = [False] * size
         self._queue_evidence = [(0.0, -math.inf)] * size  # (decayed QUEUE_STATUS count, when)
         self._queue_peak = [(0.0, -math.inf)] * size  # (a higher queue replaced, when)
@@ -522,7 +527,13 @@ class NodeTable:
         self._queue_evidence[sysid] = (self.queue_evidence(sysid, now) + 1.0, now)
         old = self._queue[sysid]
         resized = lp != self._packet_bytes[sysid]
+        work_s = queue_work_s(event.queued_packets, event.queued_work_us)
+        reworked = not (work_s == self._work_s[sysid]
+                        or (math.isnan(work_s) and math.isnan(self._work_s[sysid])))
+        self._work_s[sysid] = work_s
         if eta == old and not resized:
+            if reworked:
+                self._queue_version += 1
             return None
         window = self._queue_window[sysid]
         if resized:  # its queue's history counted packets of another size
@@ -573,6 +584,11 @@ class NodeTable:
         """``sysid``'s eta now, in its packets (:meth:`packet_bytes`): its last QUEUE_STATUS,
         or the default (cheaper than :meth:`node`)."""
         return self._queue[sysid]
+
+    def queue_work_s(self, sysid: int) -> float:
+        """``sysid``'s queue as airtime (QUEUE_STATUS ``queued_work_us``), nan when it gives
+        none: its unfinished work, the same whichever hop a packet joining it will take."""
+        return self._work_s[sysid]
 
     def packet_bytes(self, sysid: int) -> int:
         """``sysid``'s l_p: the packet length its last QUEUE_STATUS gave, else the model's
@@ -782,11 +798,13 @@ class NodeTable:
         sysids = (slots + 1).tolist()
         queue = np.array([self._queue[s] for s in sysids], dtype=float)
         lp = np.array([self._packet_bytes[s] for s in sysids], dtype=float)
+        work = np.array([self._work_s[s] for s in sysids], dtype=float)
         return DelayInputs(slots, positions, queue, lp, self.params,
                            tuple(sorted(slot(a) for a in self.attacked)),
                            (self._geometry_version, self._queue_version), geometry,
                            None if geometry is not None else self.last_geometry(),
-                           None if geometry is not None else self._sigma_of(slots))
+                           None if geometry is not None else self._sigma_of(slots),
+                           work)
 
     def topology(self, now: float) -> Topology:
         """The swarm at ``now`` as a :class:`Topology` over :data:`SLOT_IDS` (for views).

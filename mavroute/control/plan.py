@@ -38,6 +38,8 @@ from functools import partial
 
 import numpy as np
 
+from ..channel import shannon_rate_bps
+from ..delay import BITS_PER_BYTE
 from ..ids import MAX_UAV_SYSID, slot
 from ..topology import NetworkParams, clear_attacked, delay_matrix_s
 from .flows import Flow, FlowState
@@ -187,13 +189,24 @@ class Planner:
     # --- the measured change ---------------------------------------------------------------
 
     def _queue_terms(self, inputs) -> np.ndarray:
-        """The factor of each live UAV's queue term in eq. (5), over every slot (nan: not
-        live): eta, plus the packet itself with the own_transmission cost model, times its
-        l_p (bytes)."""
-        own = inputs.params.cost_model == "own_transmission"
-        terms = np.full(MAX_UAV_SYSID, np.nan)
+        """Each live UAV's queue term of eq. (5), over every slot (nan: not live), in seconds
+        at the fastest link's rate (O_min): eta, plus the packet itself with the
+        own_transmission cost model, times its l_p; under that model a UAV that gives its
+        queue as airtime has that plus its packet. The fastest rate makes the packet's own
+        share the smallest, so a change of the airtime is never underrated."""
+        params = inputs.params
+        own = params.cost_model == "own_transmission"
+        second_per_byte = BITS_PER_BYTE / shannon_rate_bps(max(params.o_min_m, 1.0),
+                                                            params.channel)
         eta = inputs.queue_packets + (1.0 if own else 0.0)
-        terms[inputs.slots] = eta * inputs.packet_bytes
+        seconds = eta * inputs.packet_bytes * second_per_byte
+        work = inputs.queue_work_s
+        if own and work is not None:
+            given = np.isfinite(work)
+            seconds = np.where(given, np.where(given, work, 0.0)
+                               + inputs.packet_bytes * second_per_byte, seconds)
+        terms = np.full(MAX_UAV_SYSID, np.nan)
+        terms[inputs.slots] = seconds
         return terms
 
     def _price_basis(self, inputs) -> None:

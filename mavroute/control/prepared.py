@@ -76,14 +76,15 @@ def warm_key(job: RecomputeJob) -> tuple:
 
 
 def cost_key(inputs, measured) -> tuple:
-    """What prices a job's links besides the positions: the queues (eta) and packet lengths
-    (l_p) of its :class:`~mavroute.control.nodes.DelayInputs` and its measured hop delays (a
+    """What prices a job's links besides the positions: the queues (eta, and airtime where
+    given) and packet lengths (l_p) of its :class:`~mavroute.control.nodes.DelayInputs` and its measured hop delays (a
     :class:`~mavroute.control.measured.MeasuredCosts` or None). A change starts a new round
     of preparations (:meth:`PreparedRecoveries.next_target`)."""
     costs = None if measured is None else tuple(
         a.tobytes() for a in (measured.senders, measured.receivers, measured.delay_s,
                               measured.samples, measured.loss, measured.weight))
-    return inputs.queue_packets.tobytes(), inputs.packet_bytes.tobytes(), costs
+    work = b"" if inputs.queue_work_s is None else inputs.queue_work_s.tobytes()
+    return inputs.queue_packets.tobytes(), inputs.packet_bytes.tobytes(), work, costs
 
 
 def within_band(delay_s: float, optimum_s: float, ratio: float, min_excess_s: float) -> bool:

@@ -313,7 +313,7 @@ ROWS: tuple[Row, ...] = (
         rule=_accuracy_is_believable),
     Row(_dialect.MAVLink_queue_status_message, QueueReport,
         make=lambda s, c, f, v: QueueReport(s, c, *f),
-        encode=lambda e: (e.queued_packets, e.packet_bytes),
+        encode=lambda e: (e.queued_packets, e.packet_bytes, e.queued_work_us),
         sender=UAV_SENDER),
     Row(_dialect.MAVLink_route_hop_report_message, HopReport,
         make=lambda s, c, f, v: HopReport(s, c, *f),

@@ -165,7 +165,7 @@ class Codec:
     >>> service = Codec(sysid=245, compid=191)
     >>> packet = uav.encode(QueueReport(3, 1, queued_packets=4, packet_bytes=512))
     >>> service.receive(packet, ("127.0.0.1", 14551))
-    [QueueReport(sysid=3, compid=1, queued_packets=4, packet_bytes=512)]
+    [QueueReport(sysid=3, compid=1, queued_packets=4, packet_bytes=512, queued_work_us=0)]
     """
 
     def __init__(

@@ -1195,31 +1195,32 @@ class MAVLink_queue_status_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_QUEUE_STATUS
     msgname = "QUEUE_STATUS"
-    fieldnames = ["queued_packets", "packet_bytes"]
-    ordered_fieldnames = ["queued_packets", "packet_bytes"]
-    fieldtypes = ["uint16_t", "uint16_t"]
+    fieldnames = ["queued_packets", "packet_bytes", "queued_work_us"]
+    ordered_fieldnames = ["queued_packets", "packet_bytes", "queued_work_us"]
+    fieldtypes = ["uint16_t", "uint16_t", "uint32_t"]
     fielddisplays_by_name: Dict[str, str] = {}
     fieldenums_by_name: Dict[str, str] = {}
-    fieldunits_by_name: Dict[str, str] = {"packet_bytes": "bytes"}
-    native_format = bytearray(b"<HH")
-    orders = [0, 1]
-    lengths = [1, 1]
-    array_lengths = [0, 0]
+    fieldunits_by_name: Dict[str, str] = {"packet_bytes": "bytes", "queued_work_us": "us"}
+    native_format = bytearray(b"<HHI")
+    orders = [0, 1, 2]
+    lengths = [1, 1, 1]
+    array_lengths = [0, 0, 0]
     crc_extra = 70
-    unpacker = struct.Struct("<HH")
+    unpacker = struct.Struct("<HHI")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, queued_packets: int, packet_bytes: int):
+    def __init__(self, queued_packets: int, packet_bytes: int, queued_work_us: int = 0):
         MAVLink_message.__init__(self, MAVLink_queue_status_message.id, MAVLink_queue_status_message.msgname)
         self._fieldnames = MAVLink_queue_status_message.fieldnames
         self._instance_field = MAVLink_queue_status_message.instance_field
         self._instance_offset = MAVLink_queue_status_message.instance_offset
         self.queued_packets = queued_packets
         self.packet_bytes = packet_bytes
+        self.queued_work_us = queued_work_us
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.queued_packets, self.packet_bytes), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.queued_packets, self.packet_bytes, self.queued_work_us), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -1941,27 +1942,29 @@ class MAVLink(object):
         """
         self.send(self.route_flow_encode(source, destination, action), force_mavlink1=force_mavlink1)
 
-    def queue_status_encode(self, queued_packets: int, packet_bytes: int) -> MAVLink_queue_status_message:
+    def queue_status_encode(self, queued_packets: int, packet_bytes: int, queued_work_us: int = 0) -> MAVLink_queue_status_message:
         """
         UAV to service: the sender's forwarding queue (eta and l_p of the
         paper's delay model).
 
         queued_packets            : Packets waiting in the sender's queue (eta). (type:uint16_t)
         packet_bytes              : Packet length used by the sender (l_p). [bytes] (type:uint16_t)
+        queued_work_us            : Airtime of the packets now queued at the sender, each at the rate of the hop it will take (its unfinished work); 0 with queued_packets above 0: not given. [us] (type:uint32_t)
 
         """
-        return MAVLink_queue_status_message(queued_packets, packet_bytes)
+        return MAVLink_queue_status_message(queued_packets, packet_bytes, queued_work_us)
 
-    def queue_status_send(self, queued_packets: int, packet_bytes: int, force_mavlink1: bool = False) -> None:
+    def queue_status_send(self, queued_packets: int, packet_bytes: int, queued_work_us: int = 0, force_mavlink1: bool = False) -> None:
         """
         UAV to service: the sender's forwarding queue (eta and l_p of the
         paper's delay model).
 
         queued_packets            : Packets waiting in the sender's queue (eta). (type:uint16_t)
         packet_bytes              : Packet length used by the sender (l_p). [bytes] (type:uint16_t)
+        queued_work_us            : Airtime of the packets now queued at the sender, each at the rate of the hop it will take (its unfinished work); 0 with queued_packets above 0: not given. [us] (type:uint32_t)
 
         """
-        self.send(self.queue_status_encode(queued_packets, packet_bytes), force_mavlink1=force_mavlink1)
+        self.send(self.queue_status_encode(queued_packets, packet_bytes, queued_work_us), force_mavlink1=force_mavlink1)
 
     def route_hop_report_encode(self, time_usec: int, delay_us: int, destination: int, next_hop: int, lost: int) -> MAVLink_route_hop_report_message:
         """

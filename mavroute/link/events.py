@@ -208,7 +208,9 @@ class GpsReport:
 
 @dataclass(frozen=True, slots=True)
 class QueueReport:
-    """QUEUE_STATUS (61504): the sender's queue length eta and packet length l_p."""
+    """QUEUE_STATUS (61504): the sender's queue length eta and packet length l_p, and, in the
+    MAVLink 2 extension, the airtime of its queue (``queued_work_us``; 0 with a queue: not
+    given)."""
 
     msgid: ClassVar[int] = MSG_QUEUE_STATUS
 
@@ -216,6 +218,7 @@ class QueueReport:
     compid: int
     queued_packets: int
     packet_bytes: int
+    queued_work_us: int = 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -105,6 +105,8 @@
       <description>UAV to service: the sender's forwarding queue (eta and l_p of the paper's delay model).</description>
       <field type="uint16_t" name="queued_packets">Packets waiting in the sender's queue (eta).</field>
       <field type="uint16_t" name="packet_bytes" units="bytes">Packet length used by the sender (l_p).</field>
+      <extensions/>
+      <field type="uint32_t" name="queued_work_us" units="us">Airtime of the packets now queued at the sender, each at the rate of the hop it will take (its unfinished work); 0 with queued_packets above 0: not given.</field>
     </message>
     <message id="61505" name="ROUTE_HOP_REPORT">
       <description>UAV to service: the measured delay of one packet this UAV forwarded over one hop (the paper's T_ij, measured).</description>
