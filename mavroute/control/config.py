@@ -18,6 +18,7 @@ from .flows import DEFAULT_MAX_FLOWS
 from .multipath import DEFAULT_PATHS, MAX_PATHS
 from .prepared import DEFAULT_PREPARED_RECOVERIES
 from .recompute import DIJKSTRA
+from .selfload import SELF_LOAD_MODES
 
 DEFAULT_DEBOUNCE_S = 0.2
 DEFAULT_REFRESH_S = 1.0
@@ -145,6 +146,13 @@ class RouterConfig:
              "strictly closer to the destination, with split weights that move traffic off "
              "hops of larger marginal delay at each drift check (Gallager's minimum-delay "
              "routing); 1 is single-path, the paper's method")
+
+    self_load: str = setting(
+        "mm1", flag="--self-load", choices=SELF_LOAD_MODES,
+        help="mm1: a recompute prices each flow on the load the flows it placed before will "
+             "put on the relays (rates from ROUTE_HOP_REPORT, an M/M/1 queue's growth added "
+             "to the reported queue; --learning model); off: eq. (5) on the reported queues "
+             "alone, the paper's method")
 
     def __post_init__(self):
         check_fields(self)

@@ -232,6 +232,7 @@ class ServiceConfig:
     explore: float = same_as(RouterConfig, "explore")
     prepare: int = same_as(RouterConfig, "prepare")
     paths: int = same_as(RouterConfig, "paths")
+    self_load: str = same_as(RouterConfig, "self_load")
 
     def __post_init__(self):
         check_fields(self)
@@ -639,9 +640,11 @@ class Engine:
     # --- views and state -------------------------------------------------------------------
 
     def drops(self) -> Counter:
-        """Everything dropped, by reason: the codec's frames, the node table's events and the
-        hop reports refused (:data:`~mavroute.control.measured.DROP_REASONS`)."""
-        return self.codec.drops + self.nodes.drops + self.router.measured.drops
+        """Everything dropped, by reason: the codec's frames, the node table's events, the
+        hop reports refused (:data:`~mavroute.control.measured.DROP_REASONS`) and the hops
+        the forwarded rates could not count (:data:`~mavroute.control.selfload.DROP_REASONS`)."""
+        return (self.codec.drops + self.nodes.drops + self.router.measured.drops
+                + self.router.rates.drops)
 
     @property
     def state_version(self) -> int:

@@ -92,10 +92,12 @@ class Planner:
         The router's (``drift_checks``).
     learn : callable, optional
         The injected learner (None: the built-in one of ``config.algorithm``).
+    rates : ForwardRates, optional
+        The forwarded rates (:mod:`~mavroute.control.selfload`) a job prices its own load on.
     """
 
     def __init__(self, config, nodes, measured, flows, schedule, qstore, trigger, counters,
-                 learn: Callable | None = None):
+                 learn: Callable | None = None, rates=None):
         self._config = config
         self._counters = counters
         self._nodes = nodes
@@ -104,6 +106,9 @@ class Planner:
         self._schedule = schedule
         self._qstore = qstore
         self._trigger = trigger
+        self._rates = rates if config.self_load != "off" and trigger is None else None
+        """The :class:`~mavroute.control.selfload.ForwardRates` a job prices its own load
+        with (``--self-load mm1``, model learning), or None."""
         self.learn = self._bind_learner(learn)
         self.interruptible = learn is None and trigger is None
         """The built-in offline learners take after_episode; the online one has side effects
@@ -367,9 +372,11 @@ class Planner:
         learn = self.learn
         if self._trigger is not None and recovered:  # a recovery from an attack never explores
             learn = partial(self._trigger.online.route, explore=False)
+        load = None if self._rates is None else self._rates.snapshot(now)
         return RecomputeJob(reason, inputs, groups, warm, frozenset(recovered), full,
                             learn, intact, drift, self.interruptible,
-                            measured=self._measured.costs(now))
+                            measured=self._measured.costs(now), load=load,
+                            pushed={f.key: f.path for f in todo if f.path is not None})
 
     def finished(self, result, now: float) -> None:
         """A job's result is being installed at ``now``: its intact matrix and geometry are

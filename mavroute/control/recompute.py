@@ -17,6 +17,10 @@ and, with a learner that takes ``after_episode`` (``interruptible``), after ever
 service uses it to run a small job on its event loop and move one that turns out large to its
 worker thread.
 
+With ``--self-load mm1`` (:mod:`mavroute.control.selfload`) each flow is learned on the delay
+matrix priced for the load the flows placed before it will create, its own rate moved off its
+pushed path; the result's ``delay_s`` stays the matrix as the swarm reported it.
+
 The optimality gap of the log line needs one more Dijkstra per destination; it is measured
 apart (:meth:`RecomputeResult.measure_optimum`), so the service can send the new routes first.
 
@@ -43,6 +47,7 @@ from ..optimum import DelayGraph, is_valid_path, optimal_route, optimality_gap
 from ..text import plural
 from ..topology import clear_attacked
 from .nodes import DelayInputs
+from .selfload import LoadPrice
 
 logger = logging.getLogger("mavroute.control.router")
 
@@ -292,6 +297,11 @@ class RecomputeJob:
     keep_intact: bool = False
     """A link change that restored no UAV: a flow whose pushed path still holds keeps it (the
     drift checks judge its cost, one flow at a time)."""
+    load: object | None = None
+    """A :class:`~mavroute.control.selfload.SelfLoad` (``--self-load mm1``): each flow is
+    priced on the load the flows placed before it will create (None: eq. (5) as reported)."""
+    pushed: dict[Flow, list[int]] = field(default_factory=dict)
+    """(source, destination) -> the pushed path (sysids) whose relays carry its rate now."""
     flows: tuple[Flow, ...] = field(init=False)
 
     def __post_init__(self):
@@ -345,17 +355,24 @@ class RecomputeJob:
             groups = {slot(moved[1]): [slot(moved[0])]}
         q_out: dict[int, object] = {}
         learned: dict[Flow, Learned] = {}
+        price = None if self.load is None else LoadPrice(self.load, self.inputs, {
+            (slot(a), slot(b)): [slot(n) for n in p] for (a, b), p in self.pushed.items()})
         for d, sources in groups.items():
             q = self.warm.get(d)
             for s in sources:
-                path, episodes, q = self._learn_one(delay, s, d, q, check)
+                on = delay if price is None else price.priced(delay, s, d)
+                path, episodes, q = self._learn_one(on, s, d, q, check)
                 fallback = False
-                if path is not None and not is_valid_path(delay, path, s, d):
+                if path is not None and not is_valid_path(on, path, s, d):
                     path = None
                 if path is None:
-                    graph = graph or DelayGraph(delay)
-                    path = graph.route(s, d).path
+                    if on is delay:
+                        graph = graph or DelayGraph(delay)
+                    path = (graph if on is delay else DelayGraph(on)).route(s, d).path
                     fallback = path is not None
+                if price is not None:  # a flow the install keeps stays where its load is
+                    price.place(s, d, path if not self.keep_intact else
+                                price.kept(delay, s, d, path))
                 ids = None if path is None else [SLOT_IDS[i] for i in path]
                 learned[(SLOT_IDS[s], SLOT_IDS[d])] = Learned(ids, episodes, fallback)
                 if check is not None:

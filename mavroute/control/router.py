@@ -47,6 +47,7 @@ from .preparing import Preparations
 from .qstore import ONLINE_TABLE, QStore  # noqa: F401 - re-exported
 from .recompute import RecomputeJob, RecomputeReport, RecomputeResult
 from .schedule import Schedule
+from .selfload import ForwardRates
 from .splits import Splits
 from .tables import NextHopTables, address
 
@@ -82,6 +83,8 @@ class Router:
         self.flows: dict[Flow, FlowState] = self.registry.flows
         self.notices = Notices(nodes, config.signing_required, self.counters)
         self.measured = MeasuredDelays()
+        self.rates = ForwardRates()
+        """The packets per second each UAV forwards, from the accepted hop reports."""
         online = None
         if config.learning == "online":
             from ..rl.online import OnlineParams, OnlineQ
@@ -98,7 +101,8 @@ class Router:
                                                                  self.flows, self.measured)
         self.qstore = QStore(online, config.sysid)
         self.planner = Planner(config, nodes, self.measured, self.flows, self.schedule,
-                               self.qstore, self.trigger, self.counters, learn)
+                               self.qstore, self.trigger, self.counters, learn,
+                               rates=self.rates)
         self.splits = Splits(config.paths, self.counters)
         self.installer = Installer(self.tables, self.registry, nodes, self.schedule, self.qstore,
                                    self.trigger, config.repeats, self.counters, self.splits,
@@ -178,6 +182,7 @@ class Router:
         hop = self.measured.observe(report, self.nodes, now, wall_s)
         if hop is not None:
             self.counters["hop_reports"] += 1
+            self.rates.observe(hop.sender, hop.next_hop, hop.destination, now)
             if self.trigger is not None:
                 self.trigger.observe(hop, now)
         return []
