@@ -167,6 +167,8 @@ def test_the_router_counts_only_accepted_hop_reports_and_off_is_the_papers_eq5()
     router.receive(HopReport(1, 1, 0, 10_000, 4, 4, 0), 1, T0)  # no link 1 -> 4: refused
     assert router.rates.rate_pps(slot(1), slot(2), slot(4), T0) == pytest.approx(1.0)
     assert len(router.rates) == 1
+    assert router.rates.view(T0) == [{"from": 1, "to": 2, "destination": 4, "rate_pps": 1.0}]
+    assert router.rates.view(T0 + 10) == []  # decayed below MIN_RATE_PPS
     job_on = router.planner.build_job(T0, list(router.flows.values()), set(), "t", True)
     assert job_on.load is not None and len(job_on.load) == 1
     off = Router(swarm(), RouterConfig(self_load="off"), flows=[(1, 4)])

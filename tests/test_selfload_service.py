@@ -80,6 +80,10 @@ def test_two_flows_that_lose_their_relay_split_over_the_twins_priced_on_their_ow
             assert sorted(relays) == [2, 3]
         state = api_state(serve.http)
         assert state["counters"]["hop_reports"] > 100
+        assert state["self_load"] == self_load
+        rates = {(r["from"], r["to"], r["destination"]): r["rate_pps"]
+                 for r in state["forwarded"]}
+        assert 30 < rates[(relays[0], 4, 4)] <= 2 * FLOW_PPS  # the flows' rates, as reported
         assert not any(k.startswith("rate_") for k in state["drops"])
         assert serve.proc.poll() is None
     finally:

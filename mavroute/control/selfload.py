@@ -45,7 +45,7 @@ import numpy as np
 
 from ..channel import SPEED_OF_LIGHT_M_S, shannon_rate_bps
 from ..delay import BITS_PER_BYTE
-from ..ids import MAX_UAV_SYSID
+from ..ids import MAX_UAV_SYSID, SLOT_IDS
 
 SELF_LOAD_MODES = ("off", "mm1")
 """``serve --self-load``: off is the paper's eq. (5) on the reported queues; mm1 prices the
@@ -159,6 +159,17 @@ class ForwardRates:
     def _forget(self, now: float) -> None:
         self._rates = {k: v for k, v in self._rates.items()
                        if self._decayed(v[0], v[1], now) >= MIN_RATE_PPS}
+
+    def view(self, now: float) -> list[dict]:
+        """Each rate of at least :data:`MIN_RATE_PPS` at ``now`` as JSON-able rows (sysids),
+        for ``/api/state``: ``from``, ``to`` (the next hop), ``destination``, ``rate_pps``."""
+        rows = []
+        for (i, j, d), (rate, when) in sorted(self._rates.items()):
+            pps = self._decayed(rate, when, now)
+            if pps >= MIN_RATE_PPS:
+                rows.append({"from": SLOT_IDS[i], "to": SLOT_IDS[j],
+                             "destination": SLOT_IDS[d], "rate_pps": round(pps, 3)})
+        return rows
 
     def snapshot(self, now: float) -> SelfLoad:
         """The live rates at ``now`` for a job (decayed ones are forgotten here)."""

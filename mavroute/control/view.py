@@ -161,7 +161,10 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         ``lost``, ``age_s``, ``fresh``, ``weight`` (the reporter's)
         (:meth:`~mavroute.control.measured.MeasuredDelays.view`); ``trust``: each reporter
         with an implausible report or a weight below 1, its ``uav``, ``weight``, ``reports``,
-        ``implausible`` (reason -> count) and ``reason`` (:meth:`~mavroute.control.measured.MeasuredDelays.trust_view`).
+        ``implausible`` (reason -> count) and ``reason`` (:meth:`~mavroute.control.measured.MeasuredDelays.trust_view`);
+        ``self_load`` (``--self-load``); ``forwarded``: the packets per second each UAV
+        forwards, from its hop reports, each ``from``, ``to`` (the next hop), ``destination``,
+        ``rate_pps`` (:meth:`~mavroute.control.selfload.ForwardRates.view`).
     """
     router, nodes, cfg = engine.router, engine.nodes, engine.config
     destinations = sorted({f.destination for f in router.flows.values()})
@@ -191,6 +194,8 @@ def state_view(engine, now: float, recent: int = RECENT_RECOMPUTES) -> dict:
         "learning": router.config.learning,
         "measured": router.measured.view(now),
         "trust": router.measured.trust_view(),
+        "self_load": router.config.self_load,
+        "forwarded": router.rates.view(now),
     }
 
 
