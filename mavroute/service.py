@@ -608,12 +608,16 @@ class RoutingService:
         """Learn recoveries before their notices in the worker thread, one at a time, while
         the engine has one to prepare (:mod:`mavroute.control.prepared`): after every job,
         and when the engine's deadline says so (twice per round while the costs move). A job
-        that fails is logged and the rest of its round left unprepared."""
+        that fails is logged and the rest of its round left unprepared. A recompute due or
+        running comes first: the worker thread runs one job at a time, so a notice's job
+        would wait behind the preparations; the round goes on after that job (its install
+        wakes this loop again)."""
         engine = self.engine
         while True:
             await self._prepare_wake.wait()
             self._prepare_wake.clear()
-            while (job := engine.next_preparation(self.clock())) is not None:
+            while not (self._wake.is_set() or engine.busy) and \
+                    (job := engine.next_preparation(self.clock())) is not None:
                 try:
                     result = await self._in_worker(job.run)
                 except asyncio.CancelledError:
