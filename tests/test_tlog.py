@@ -252,7 +252,7 @@ def test_mavlogdump_prints_our_messages(tmp_path, interop_dialect):
         "ROUTE_NEXT_HOP {time_usec : 0, route_version : 7, est_delay_us : 12345, target_system : 3",
         "ROUTE_ATTACK_NOTICE {time_usec : 5, seq : 42, attacked_system : 7, state : 1}",
         "ROUTE_FLOW {source : 1, destination : 9, action : 1}",
-        "QUEUE_STATUS {queued_packets : 6, packet_bytes : 512}",
+        "QUEUE_STATUS {queued_packets : 6, packet_bytes : 512, queued_work_us : 0}",
     ):
         assert text in done.stdout
 
