@@ -517,8 +517,6 @@ SECTIONS: list[tuple[str, str, Callable[[Path], str]]] = [
      "(mean [95 % bootstrap CI], seeds NIRM lower/higher)", robustness_paired),
     ("robustness", "Robustness at 30 % and 50 % attacked", robustness),
     ("field", "The field experiment (docs/FIELD.md)", field_tables),
-    ("field-load", "The field experiment under load: multipath, single path, link state, "
-     "Q-routing (docs/FIELD.md)", lambda out: field_tables(out / "variants" / "load")),
 ]
 """(marker id, title, renderer) of every table."""
 
