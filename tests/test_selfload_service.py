@@ -91,3 +91,4 @@ def test_two_flows_that_lose_their_relay_split_over_the_twins_priced_on_their_ow
         swarm.stop.set()
         reporter.join(5)
         swarm.join(5)
+        serve.stop()
