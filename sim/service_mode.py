@@ -108,6 +108,10 @@ class ServiceMode(RoutingMode):
     online_params : mavroute.rl.online.OnlineParams, optional
         The online learner's alpha, gamma, lambda (``serve`` has no flag for them; its
         defaults are these' defaults); ``explore`` above still applies.
+    cpu_clock : callable, optional
+        What a recompute's CPU time is read from (default ``time.process_time``: the time
+        it really took, so that repeats of a seed differ by it). A constant makes every
+        recompute take no simulated time and a run repeat bit for bit (for tests).
 
     Attributes
     ----------
@@ -127,7 +131,8 @@ class ServiceMode(RoutingMode):
                  queue_report: Callable[[int, float], int] | None = None,
                  report_hops: bool = True, auto_flows: bool = True,
                  tick_s: float = DEFAULT_TICK_S, config=None, online_params=None,
-                 hop_report_hz: float | None = None, paths: int | None = None):
+                 hop_report_hz: float | None = None, paths: int | None = None,
+                 cpu_clock: Callable[[], float] = time.process_time):
         super().__init__()
         if learning not in LEARNING_MODES:
             raise ValueError(f"learning must be one of {', '.join(LEARNING_MODES)}, "
@@ -158,6 +163,7 @@ class ServiceMode(RoutingMode):
         self.tick_s = float(tick_s)
         self._config = config
         self.online_params = online_params
+        self._cpu_clock = cpu_clock
         self.messages: Counter[str] = Counter()
         self.fix_bytes = 0
         """Bytes of the GLOBAL_POSITION_INT frames the UAVs sent (not on the control channel)."""
@@ -332,9 +338,9 @@ class ServiceMode(RoutingMode):
         out = engine.tick(now_s)
         self._deliver(out.messages, now_s)
         if out.recompute_due:
-            start = time.process_time()
+            start = self._cpu_clock()
             messages = engine.recompute_now(now_s).messages
-            cpu_s = time.process_time() - start
+            cpu_s = self._cpu_clock() - start
             self.recompute_cpu_s += cpu_s
             if messages:
                 self.world.call_at(now_s + cpu_s, lambda t: self._deliver(messages, t))

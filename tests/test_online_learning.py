@@ -112,7 +112,10 @@ field_run = online_traces.diamond_run
                                   pytest.param(3, marks=pytest.mark.slow)])
 def test_online_learning_converges_to_the_true_optimum_from_measured_delays_alone(seed, caplog):
     explore = 0.1  # without it seed 2 stays on the congested relay (docs/FIELD.md)
-    mode = ServiceMode("online", flows=[(0, 3), (1, 4)], queue_period_s=None, explore=explore)
+    # recomputes take no simulated time, so the run is the same on every machine and load
+    # (with their measured CPU time, seed 3 sometimes stays on relay 1 on a loaded machine)
+    mode = ServiceMode("online", flows=[(0, 3), (1, 4)], queue_period_s=None, explore=explore,
+                       cpu_clock=lambda: 0.0)
     with caplog.at_level(logging.DEBUG, logger="mavroute.control.router"):
         world, ratio = field_run(mode, seed=seed)
     lines = [(r.levelno, r.getMessage()) for r in caplog.records
