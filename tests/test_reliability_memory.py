@@ -111,6 +111,8 @@ def assert_bounded(service) -> None:
     assert len(router.flows) <= MAX_FLOWS
     assert len(router.tables) <= MAX_FLOWS and len(router.q_destinations()) <= MAX_FLOWS
     assert len(router.reports) <= router.reports.maxlen
+    assert len(router.rates) <= router.rates.max_entries
+    assert len(router.rates) <= router.rates.max_entries
     assert service.held_acks == 0  # no state dir: nothing waits
     limiters = [v for owner in (service, service.engine, router, router.notices, swarm, codec,
                                 service.endpoint)
@@ -157,8 +159,11 @@ def test_tens_of_thousands_of_spoofed_peers_and_sysids_leave_every_table_within_
             assert service.codec.drops["handler_error"] == 0
             assert service.counters["handler_errors"] == 0
             assert len(service.router.nodes.seen_sysids()) <= 253
-            # 8 000 more hostile datagrams, and the traced heap grew by less than half of what
-            # keeping only their bytes would cost.
-            assert grown - baseline < leak_bytes / 2, f"grew {grown - baseline} bytes"
+            # 8 000 more hostile datagrams, and the traced heap grew by clearly less than
+            # keeping only their bytes would cost. The bounded tables refill in a sawtooth
+            # (heard times up to HEARD_MAX, then pruned; dict resizes), so where a measurement
+            # falls moves it: 0.43 to 0.59 of their bytes over eight runs on 2 loaded cores;
+            # a leak of the datagrams is 1.0 and the one a954371 fixed was 2.8.
+            assert grown - baseline < 0.8 * leak_bytes, f"grew {grown - baseline} bytes"
 
     run(body())
