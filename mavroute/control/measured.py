@@ -373,14 +373,7 @@ class MeasuredCosts:
         :meth:`apply` prices the sender's other links with the same l_p (its wait in bits)."""
         rate_bps = shannon_rate_bps(np.maximum(distance_m, 1e-9), params.channel)
         wait_s = np.maximum(0.0, self.delay_s - distance_m / SPEED_OF_LIGHT_M_S)
-        eta = wait_s * rate_bps / (params.packet_bytes * BITS_PER_BYTE)
-        out: dict[int, float] = {}
-        weight: dict[int, float] = {}
-        for i, e, w in zip(self.senders.tolist(), eta.tolist(), self.samples.tolist()):
-            if w > 0 and math.isfinite(e):
-                out[i] = out.get(i, 0.0) + e * w
-                weight[i] = weight.get(i, 0.0) + w
-        return {i: out[i] / weight[i] for i in out}
+        return self._per_sender(wait_s * rate_bps / (params.packet_bytes * BITS_PER_BYTE))
 
     def measured_wait_s(self, distance_m: np.ndarray, packet_bytes: np.ndarray,
                         params) -> dict[int, float]:
@@ -390,12 +383,16 @@ class MeasuredCosts:
         sender's links. ``packet_bytes`` is the sender's l_p of each link (same order)."""
         rate_bps = shannon_rate_bps(np.maximum(distance_m, 1e-9), params.channel)
         own_s = distance_m / SPEED_OF_LIGHT_M_S + packet_bytes * BITS_PER_BYTE / rate_bps
-        wait_s = np.maximum(0.0, self.delay_s - own_s)
+        return self._per_sender(np.maximum(0.0, self.delay_s - own_s))
+
+    def _per_sender(self, values: np.ndarray) -> dict[int, float]:
+        """Each sender's mean of ``values`` (one per fresh link, same order) weighted by the
+        links' delay samples; links without samples or with a non-finite value are skipped."""
         out: dict[int, float] = {}
         weight: dict[int, float] = {}
-        for i, e, w in zip(self.senders.tolist(), wait_s.tolist(), self.samples.tolist()):
-            if w > 0 and math.isfinite(e):
-                out[i] = out.get(i, 0.0) + e * w
+        for i, v, w in zip(self.senders.tolist(), values.tolist(), self.samples.tolist()):
+            if w > 0 and math.isfinite(v):
+                out[i] = out.get(i, 0.0) + v * w
                 weight[i] = weight.get(i, 0.0) + w
         return {i: out[i] / weight[i] for i in out}
 
