@@ -18,7 +18,12 @@ would over the air, with the world's simulated seconds as the engine's clock:
   several next hops (``serve --paths``: the multipath extension) a UAV splits per packet by
   their weights (:class:`mavroute.control.multipath.Splitter`, smooth weighted round robin)
   over those that are its radio neighbours now; a hop out of range gets no packet until it is
-  back, and when none is a neighbour the packet waits for the primary like a single path's.
+  back, and when none is a neighbour the packet waits for the primary like a single path's;
+- a UAV whose next hop is not its radio neighbour now (a link the service still believes in,
+  from fixes a few metres off) reports that hop lost (ROUTE_HOP_REPORT ``lost`` 1, as a radio
+  whose transmission got no acknowledgement would, and as :class:`sim.swarm.SimulatedSwarm`
+  reports a hop over a link that was down), at most once every ``unreachable_report_s`` per
+  next hop, so the measured loss prices that link out of the routes.
 
 Control traffic costs what it costs every mode of the world: each QUEUE_STATUS, hop report,
 ROUTE_FLOW and ROUTE_NEXT_HOP crosses the world's control channel (:mod:`sim.control`: late,
@@ -49,7 +54,7 @@ from mavroute.control.multipath import Splitter
 from mavroute.geo import LocalFrame
 from mavroute.ids import is_uav_sysid
 from mavroute.link.codec import Codec
-from mavroute.link.events import ACTION_ADD, FlowRequest, QueueReport, RouteNextHop
+from mavroute.link.events import ACTION_ADD, FlowRequest, HopReport, QueueReport, RouteNextHop
 from mavroute.rl.online import EXPLORE_FRACTION
 
 from .hop_report import hop_report
@@ -59,6 +64,10 @@ from .telemetry import geodetic_fixes, position_report
 
 DEFAULT_QUEUE_PERIOD_S = 0.5
 """QUEUE_STATUS period of each UAV (the field world's default for this mode)."""
+DEFAULT_UNREACHABLE_REPORT_S = 0.05
+"""Least time between two lost reports of one UAV for one next hop out of its radio range (a
+held packet asks again every 50 ms: :attr:`sim.world.FieldConfig.route_retry_s` of the field
+experiment)."""
 EPOCH_S = 1_700_000_000.0
 """The wall-clock instant of world time 0 (UNIX seconds), for time_usec stamps."""
 ORIGIN = LocalFrame(47.3977419, 8.5455938, 488.0)
@@ -112,6 +121,10 @@ class ServiceMode(RoutingMode):
         What a recompute's CPU time is read from (default ``time.process_time``: the time
         it really took, so that repeats of a seed differ by it). A constant makes every
         recompute take no simulated time and a run repeat bit for bit (for tests).
+    unreachable_report_s : float or None
+        Least time between two lost reports of one UAV for one next hop that is not its radio
+        neighbour when a packet needs it (sent only with ``report_hops``); None sends none, and
+        the service learns of such a link only from the fixes.
 
     Attributes
     ----------
@@ -121,6 +134,8 @@ class ServiceMode(RoutingMode):
     messages : collections.Counter
         Control messages by kind: ``fix``, ``queue``, ``hop_report``, ``flow`` (sent to the
         service) and ``push`` (ROUTE_NEXT_HOP received by a UAV).
+    unreachable_reports : int
+        Of the ``hop_report`` messages, the lost reports of next hops out of radio range.
     """
 
     name = "service"
@@ -132,7 +147,8 @@ class ServiceMode(RoutingMode):
                  report_hops: bool = True, auto_flows: bool = True,
                  tick_s: float = DEFAULT_TICK_S, config=None, online_params=None,
                  hop_report_hz: float | None = None, paths: int | None = None,
-                 cpu_clock: Callable[[], float] = time.process_time):
+                 cpu_clock: Callable[[], float] = time.process_time,
+                 unreachable_report_s: float | None = DEFAULT_UNREACHABLE_REPORT_S):
         super().__init__()
         if learning not in LEARNING_MODES:
             raise ValueError(f"learning must be one of {', '.join(LEARNING_MODES)}, "
@@ -159,6 +175,12 @@ class ServiceMode(RoutingMode):
             raise ValueError(f"hop_report_hz must be > 0 or None, got {hop_report_hz}")
         self.hop_report_hz = hop_report_hz
         self._next_report_s: dict[int, float] = {}
+        if unreachable_report_s is not None and not unreachable_report_s > 0:
+            raise ValueError(f"unreachable_report_s must be > 0 or None, "
+                             f"got {unreachable_report_s}")
+        self.unreachable_report_s = unreachable_report_s
+        self._next_unreachable_s: dict[tuple[int, int], float] = {}
+        self.unreachable_reports = 0
         self.auto_flows = auto_flows
         self.tick_s = float(tick_s)
         self._config = config
@@ -239,7 +261,7 @@ class ServiceMode(RoutingMode):
 
     def next_hop(self, uav: int, destination: int, now_s: float) -> int | None:
         """The next hop of this packet: the split's pick among the next hops in range."""
-        hops = self._hops(uav, destination)
+        hops = self._hops(uav, destination, now_s)
         if hops is None:
             return None
         near, weights = hops
@@ -247,16 +269,16 @@ class ServiceMode(RoutingMode):
 
     def provisional_hop(self, uav: int, destination: int, now_s: float) -> int | None:
         """The heaviest next hop in range, without counting a pick of the split."""
-        hops = self._hops(uav, destination)
+        hops = self._hops(uav, destination, now_s)
         if hops is None:
             return None
         near, weights = hops
         return near[max(range(len(near)), key=weights.__getitem__)]
 
-    def _hops(self, uav: int, destination: int):
+    def _hops(self, uav: int, destination: int, now_s: float):
         """(next hops of ``uav`` for ``destination`` that are its radio neighbours now, their
-        weights); the primary alone when none is in range; None without a route (the UAV then
-        asks for a flow, once)."""
+        weights); the primary alone when none is in range (each reported unreachable); None
+        without a route (the UAV then asks for a flow, once)."""
         hops, weights = self.tables[uav].next_hops(self.ids[destination])
         if not hops:
             if self.auto_flows and (uav, destination) not in self._asked:
@@ -264,14 +286,30 @@ class ServiceMode(RoutingMode):
             return None
         index = self.index
         primary = index.get(hops[0])
-        if len(hops) == 1:
-            return None if primary is None else ((primary,), (1,))
         linked = self.world.links.linked
         near = [(index[h], w) for h, w in zip(hops, weights)
                 if h in index and linked(uav, index[h])]
         if not near:
+            for h in hops:
+                if h in index:
+                    self._report_unreachable(uav, index[h], destination, now_s)
             return None if primary is None else ((primary,), (1,))
         return tuple(h for h, _ in near), tuple(w for _, w in near)
+
+    def _report_unreachable(self, uav: int, next_hop: int, destination: int,
+                            now_s: float) -> None:
+        """``uav`` could not reach ``next_hop`` (not its radio neighbour now): a lost
+        ROUTE_HOP_REPORT, at most once every ``unreachable_report_s`` for that link."""
+        if not self.report_hops or self.unreachable_report_s is None:
+            return
+        key = (uav, next_hop)
+        if now_s < self._next_unreachable_s.get(key, -1.0):
+            return
+        self._next_unreachable_s[key] = now_s + self.unreachable_report_s
+        self.unreachable_reports += 1
+        report = HopReport(self.ids[uav], UAV_COMPID, round((EPOCH_S + now_s) * 1e6), 0,
+                           self.ids[destination], self.ids[next_hop], 1)
+        self._send(uav, report, "hop_report")
 
     def on_hop(self, hop, now_s: float) -> None:
         if self.report_hops:

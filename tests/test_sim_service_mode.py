@@ -146,3 +146,43 @@ def test_a_route_table_keeps_the_next_hop_set_and_its_weights():
     assert not table.accept(msg(1, 8), 2.0)                   # older: dropped
     table.accept(msg(3, 0, flags=FLAG_UNREACHABLE), 3.0)
     assert table.next_hops(9) == ((), ()) and table.next_hop(9) is None
+
+
+def test_a_next_hop_out_of_radio_range_is_reported_lost_and_the_flow_moves_off_it():
+    # The service believes in links up to 600 m, the radio reaches 500: it routes 0 -> 3 over
+    # relay 1 (508 m from 0, on the short side of the diamond), a link that is not there. The
+    # packets 0 sends find no neighbour; 0 reports the hop lost (at most every 50 ms), the
+    # measured loss prices the link out, and the flow moves to relay 2.
+    from mavroute.control.engine import ServiceConfig
+
+    config = ServiceConfig(heartbeat_s=0.0, learn_in_thread=False, o_max_m=600.0)
+    mode = ServiceMode("model", flows=[(0, 3)], config=config, auto_flows=False)
+    positions = [[0, 0, 100], [505, 60, 100], [400, -90, 100], [800, 0, 100]]
+    mobility = RandomWaypoint(positions, 0.0, np.random.default_rng(0))
+    world = FieldWorld(RadioLinks(mobility, loss=LossModel(enabled=False)), mode,
+                       FieldConfig(telemetry_period_s=0.2, track_optimum=False))
+    assert not world.links.linked(0, 1) and world.links.linked(0, 2)
+    world.run_until(0.6)
+    assert mode.route(0, 3) == [0, 1, 3]                  # the belief: the shorter side
+    world.poisson_traffic(200, 3.0, pairs=[(0, 3)])
+    world.run_until(3.6)
+    assert mode.route(0, 3) == [0, 2, 3]
+    assert 0 < mode.unreachable_reports <= 3.0 / 0.05 + 1
+    assert mode.unreachable_reports <= mode.messages["hop_report"]
+    measured = {(r["from"], r["to"]): r for r in mode.engine.router.measured.view(world.now_s)}
+    assert measured[(1, 2)]["lost"] == mode.unreachable_reports
+    late = [d for d in world.deliveries if d.created_s > 2.0]
+    assert late and all(d.path == (0, 2, 3) for d in late)
+
+
+def test_a_uav_reports_no_unreachable_hop_when_told_not_to():
+    mode = ServiceMode("model", auto_flows=False, unreachable_report_s=None)
+    world = diamond_world(mode)
+    pushed(mode, 0, 3, (3,), ())                         # 800 m: out of range
+    for k in range(5):
+        world.send(0, 3, at_s=0.1 * k)
+    world.run_until(1.0)
+    assert world.counters["dropped_not_a_neighbour"] == 5
+    assert mode.unreachable_reports == 0 and mode.messages["hop_report"] == 0
+    with pytest.raises(ValueError, match="unreachable_report_s"):
+        ServiceMode("model", unreachable_report_s=0)
