@@ -5,13 +5,15 @@ loop-free entry until its queue can have drained, then is withdrawn; a removed f
 are withdrawn at once.
 """
 
+import numpy as np
 import pytest
 from handplaced import FRAME, GCS, GCS_ADDR, LAYOUT, QUEUES, T0, addr, make_router
 
 from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.control.view import state_view
 from mavroute.link.codec import Codec
-from mavroute.control.tables import DRAIN_MARGIN_S, drain_bound_s
+from mavroute.control.tables import DRAIN_KEEP_RATIO, DRAIN_MARGIN_S, NextHopTables, drain_bound_s
+from mavroute.ids import MAX_UAV_SYSID, slot
 from mavroute.link.events import (FLAG_UNREACHABLE, AttackNotice, PositionReport, QueueReport,
                                   RouteUpdate)
 from mavroute.topology import build_topology
@@ -118,3 +120,28 @@ def test_the_engine_ticks_at_the_drain_deadline_and_api_state_counts_it():
     assert (3, 0) in {(u.target_system, u.next_hop) for u in updates(out.messages)}
     counters = state_view(engine, until)["counters"]
     assert counters["drain_kept"] == 1 and counters["drain_withdrawn"] == 1
+
+
+def _drain_after_reroute(delay_3_4_s):
+    """Tables of 1 -> 5 moved from 1-3-4-5 to 1-2-4-5 on a delay matrix where 3 -> 4 costs
+    ``delay_3_4_s`` and 3 -> 2 one millisecond: 3's entry while it drains."""
+    delay = np.full((MAX_UAV_SYSID, MAX_UAV_SYSID), np.inf)
+    for (i, j), d in {(1, 3): 1e-3, (3, 4): 1e-3, (4, 5): 1e-3, (1, 2): 1e-3,
+                      (2, 4): 1e-3, (3, 2): 1e-3}.items():
+        delay[slot(i), slot(j)] = d
+    tables = NextHopTables()
+    tables.install(5, (), [(1, [1, 3, 4, 5], 0)], delay, set(), 0, now=0.0)
+    delay[slot(3), slot(4)] = delay_3_4_s
+    tables.install(5, (), [(1, [1, 2, 4, 5], 0)], delay, set(), 0, now=1.0)
+    return tables.table(5)[3]
+
+
+def test_a_draining_uav_keeps_its_next_hop_unless_the_hop_is_priced_far_above_the_best():
+    # 3 -> 4 -> 5 costs 2 ms, 3 -> 2 -> 4 -> 5 costs 3 ms: the old hop stays (no push)
+    assert _drain_after_reroute(1e-3).next_hop == 4
+    # within the keep ratio of the best (3 ms) it stays too
+    assert _drain_after_reroute(3e-3 * (1 + DRAIN_KEEP_RATIO) - 1.001e-3).next_hop == 4
+    # 3 -> 4 priced up a hundredfold by its measured loss (a link out of radio range): 3
+    # drains through 2 instead, still loop-free into the tree
+    moved = _drain_after_reroute(0.1)
+    assert (moved.next_hop, moved.hops_to_go) == (2, 3)

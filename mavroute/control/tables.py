@@ -58,6 +58,10 @@ DRAIN_SLACK = 2.0
 """Times the hop delay a draining UAV keeps its entry (:func:`drain_bound_s`)."""
 DRAIN_MARGIN_S = 0.5
 """Seconds a draining UAV keeps its entry beyond its scaled hop delay: reports are late."""
+DRAIN_KEEP_RATIO = 0.2
+"""A draining UAV keeps its old next hop (no push) while the delay through it is at most this
+much above the best hop into the tree; past it the entry moves to the best hop (a hop priced
+up by its measured loss, such as one out of radio range, is left)."""
 WITHDRAW_MEMORY = 512
 """Pending withdrawals kept at most (the oldest is forgotten first): a flood of attacks and
 flows cannot grow them."""
@@ -468,7 +472,9 @@ class NextHopTables:
         a link into ``tree`` (:func:`into_tree`); returns the entries that changed.
 
         The entry points straight into the tree, single-path (a multipath split's other hops
-        are dropped: they may drain and go first), so the table stays loop-free; its deadline
+        are dropped: they may drain and go first), so the table stays loop-free: through its
+        old next hop while that still leads in within :data:`DRAIN_KEEP_RATIO` of the best
+        hop's delay (no push), else through the best (:func:`into_tree`); its deadline
         is set when the UAV first leaves: ``now`` plus :func:`drain_bound_s` of its hop.
         """
         changed: list[RouteUpdate] = []
@@ -480,9 +486,11 @@ class NextHopTables:
             hop = into_tree(target, routed, destination, delay_s, attacked)
             ahead = routed.get(before.next_hop)
             if hop is not None and before.next_hop not in attacked and \
-                    (before.next_hop == destination or (ahead is not None and ahead.next_hop)) \
-                    and math.isfinite(delay_s[slot(target), slot(before.next_hop)]):
-                hop = (before.next_hop, hop[1])  # its next hop still leads in: no push
+                    (before.next_hop == destination or (ahead is not None and ahead.next_hop)):
+                old_s = float(delay_s[slot(target), slot(before.next_hop)]) + \
+                    (0.0 if ahead is None else ahead.est_delay_us / 1e6)
+                if old_s <= hop[1] * (1.0 + DRAIN_KEEP_RATIO):
+                    hop = (before.next_hop, hop[1])  # its next hop still leads in: no push
             if hop is None or self._drain_until.get(key, math.inf) <= now:
                 if key in self._drain_until:
                     self.counters["drain_withdrawn"] += 1
