@@ -271,11 +271,6 @@ def test_loss_enters_the_cost_and_a_reporters_weight_bounds_its_move():
     priced = m.costs(T0).apply(model.copy(), inputs)
     assert priced[slot(2), slot(4)] == pytest.approx(100 * model[slot(2), slot(4)], rel=1e-3)
     t = model[slot(2), slot(4)]
-    # a reporter of weight 0 still prices its own link's loss whole: it can only push away
-    costs = m.costs(T0)
-    zero = MeasuredCosts(costs.senders, costs.receivers, costs.delay_s, costs.samples,
-                         costs.loss, np.array([0.0]))
-    assert zero.apply(model.copy(), inputs)[slot(2), slot(4)] == pytest.approx(priced[slot(2), slot(4)])
     for measured_s, expected_s in ((t / 2, 0.75 * t), (2e-3, 2e-3)):
         # weight 0.5: a pull-in moves half way, a push-away (bounded by the ceiling) whole
         m = MeasuredDelays(min_samples=1)

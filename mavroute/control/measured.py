@@ -61,8 +61,7 @@ model's T_ij (one that pulls traffic in) moves the cost by the reporter's weight
 3. every other link keeps the model's T_ij (its QUEUE_STATUS, or the default queue);
 4. loss enters the cost: a fresh link with loss p costs T / (1 - p) (the expected delay with
    retransmissions), p capped at :data:`MAX_LOSS`; a link with only lost reports is the
-   model's T so priced. The factor is taken whole from a reporter of any weight: it can only
-   push traffic off the reporter's own link, never pull it in.
+   model's T so priced.
 
 A link the model says is down (out of range, a silent, attacked or unadmitted UAV) stays
 down: measurements never add a link.
@@ -403,11 +402,10 @@ class MeasuredCosts:
         ``inputs`` is the job's :class:`~mavroute.control.nodes.DelayInputs` (its geometry
         gives d_ij and R_ij). Only finite entries change: a link the model has not stays
         absent. A priced entry below the model's value moves towards it by its reporter's
-        weight, one above it moves whole, and so does the loss factor, whatever the weight:
-        it only ever makes the reporter's own link dearer. The sender's other links cost its
-        measured queue: under the own_transmission model its measured wait plus each link's
-        own transmission (:meth:`measured_wait_s`), under the paper's its eta at each link's
-        rate (:meth:`measured_eta`). Returns ``delay_s``.
+        weight, one above it moves whole; the loss factor is scaled by the weight. The
+        sender's other links cost its measured queue: under the own_transmission model its
+        measured wait plus each link's own transmission (:meth:`measured_wait_s`), under the
+        paper's its eta at each link's rate (:meth:`measured_eta`). Returns ``delay_s``.
         """
         if not len(self):
             return delay_s
@@ -451,7 +449,8 @@ class MeasuredCosts:
         pull = np.where(measured < prior, weight, 1.0)
         value = np.where(has_delay, prior + pull * (measured - prior),
                          delay_s[senders, receivers])
-        delay_s[senders, receivers] = value * loss_factor(self.loss[keep])
+        factor = 1.0 + weight * (loss_factor(self.loss[keep]) - 1.0)
+        delay_s[senders, receivers] = value * factor
         return delay_s
 
 
