@@ -30,15 +30,33 @@ def hop_report(hop, ids: Sequence[int], epoch_usec: int = 0, compid: int = 1) ->
     >>> r.sysid, r.time_usec, r.delay_us, r.destination, r.next_hop, r.lost
     (10, 2500000, 1500000, 12, 11, 0)
     """
+    if hop.lost:
+        return lost_hop_report(hop.uav, hop.next_hop, hop.destination, hop.time_s, ids,
+                               epoch_usec, compid)
     return HopReport(
         sysid=int(ids[hop.uav]),
         compid=compid,
         time_usec=epoch_usec + round(hop.time_s * 1e6),
-        delay_us=0 if hop.lost else min(UINT32_MAX, round(hop.delay_s * 1e6)),
+        delay_us=min(UINT32_MAX, round(hop.delay_s * 1e6)),
         destination=int(ids[hop.destination]),
         next_hop=int(ids[hop.next_hop]),
-        lost=int(hop.lost),
+        lost=0,
     )
+
+
+def lost_hop_report(uav: int, next_hop: int, destination: int, time_s: float,
+                    ids: Sequence[int], epoch_usec: int = 0, compid: int = 1) -> HopReport:
+    """The report UAV ``ids[uav]`` sends for a packet to ``destination`` that ``next_hop``
+    did not get at world time ``time_s``: lost on the hop, or not sent at all because
+    ``next_hop`` is out of its radio range.
+
+    >>> r = lost_hop_report(0, 1, 2, 0.25, ids=[10, 11, 12])
+    >>> r.sysid, r.time_usec, r.delay_us, r.destination, r.next_hop, r.lost
+    (10, 250000, 0, 12, 11, 1)
+    """
+    return HopReport(sysid=int(ids[uav]), compid=compid,
+                     time_usec=epoch_usec + round(time_s * 1e6), delay_us=0,
+                     destination=int(ids[destination]), next_hop=int(ids[next_hop]), lost=1)
 
 
 def encode_hop_report(codec, report: HopReport) -> bytes:

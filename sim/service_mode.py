@@ -54,10 +54,10 @@ from mavroute.control.multipath import Splitter
 from mavroute.geo import LocalFrame
 from mavroute.ids import is_uav_sysid
 from mavroute.link.codec import Codec
-from mavroute.link.events import ACTION_ADD, FlowRequest, HopReport, QueueReport, RouteNextHop
+from mavroute.link.events import ACTION_ADD, FlowRequest, QueueReport, RouteNextHop
 from mavroute.rl.online import EXPLORE_FRACTION
 
-from .hop_report import hop_report
+from .hop_report import hop_report, lost_hop_report
 from .modes import RoutingMode
 from .routes import RouteTable
 from .telemetry import geodetic_fixes, position_report
@@ -70,6 +70,7 @@ held packet asks again every 50 ms: :attr:`sim.world.FieldConfig.route_retry_s` 
 experiment)."""
 EPOCH_S = 1_700_000_000.0
 """The wall-clock instant of world time 0 (UNIX seconds), for time_usec stamps."""
+EPOCH_USEC = round(EPOCH_S * 1e6)
 ORIGIN = LocalFrame(47.3977419, 8.5455938, 488.0)
 """Where the world's ENU origin is on the globe (the fixes are geodetic)."""
 UAV_COMPID = 1
@@ -307,8 +308,8 @@ class ServiceMode(RoutingMode):
             return
         self._next_unreachable_s[key] = now_s + self.unreachable_report_s
         self.unreachable_reports += 1
-        report = HopReport(self.ids[uav], UAV_COMPID, round((EPOCH_S + now_s) * 1e6), 0,
-                           self.ids[destination], self.ids[next_hop], 1)
+        report = lost_hop_report(uav, next_hop, destination, now_s, self.ids,
+                                 epoch_usec=EPOCH_USEC, compid=UAV_COMPID)
         self._send(uav, report, "hop_report")
 
     def on_hop(self, hop, now_s: float) -> None:
@@ -318,7 +319,7 @@ class ServiceMode(RoutingMode):
                     self.messages["hop_unreported"] += 1
                     return
                 self._next_report_s[hop.uav] = now_s + 1.0 / self.hop_report_hz
-            report = hop_report(hop, self.ids, epoch_usec=round(EPOCH_S * 1e6))
+            report = hop_report(hop, self.ids, epoch_usec=EPOCH_USEC, compid=UAV_COMPID)
             self._send(hop.uav, report, "hop_report")
 
     def on_fix(self, fix, now_s: float) -> None:
