@@ -112,7 +112,6 @@ def assert_bounded(service) -> None:
     assert len(router.tables) <= MAX_FLOWS and len(router.q_destinations()) <= MAX_FLOWS
     assert len(router.reports) <= router.reports.maxlen
     assert len(router.rates) <= router.rates.max_entries
-    assert len(router.rates) <= router.rates.max_entries
     assert service.held_acks == 0  # no state dir: nothing waits
     limiters = [v for owner in (service, service.engine, router, router.notices, swarm, codec,
                                 service.endpoint)
