@@ -14,6 +14,7 @@ from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.control.measured import (
     MeasuredCosts,
     MeasuredDelays,
+    loss_factor,
     physics_floor_s,
     queue_ceiling_s,
 )
@@ -279,6 +280,27 @@ def test_loss_enters_the_cost_and_a_reporters_weight_bounds_its_move():
         half = MeasuredCosts(costs.senders, costs.receivers, costs.delay_s, costs.samples,
                              costs.loss, np.array([0.5]))
         assert half.apply(model.copy(), inputs)[slot(2), slot(4)] == pytest.approx(expected_s)
+
+
+def test_a_link_the_cross_check_holds_still_prices_its_loss():
+    # a few delay samples put the link under the cross-check's hold (delay weight 0); lost
+    # reports add no delay sample, so the hold would last while the link is lost
+    nodes = NodeTable(NetworkParams())
+    fixes(nodes)
+    inputs = nodes.delay_inputs(T0)
+    model = inputs.intact_delay_s()
+    t = model[slot(2), slot(4)]
+    m = MeasuredDelays(min_samples=1)
+    for _ in range(3):
+        m.record(slot(2), slot(4), t, False, now=T0, excess_packets=0.0)
+    for _ in range(40):
+        m.record(slot(2), slot(4), 0.0, True, now=T0)
+    assert m.link_weight(slot(2), slot(4)) == 0.0
+    costs = m.costs(T0)
+    assert costs.weight.tolist() == [0.0] and costs.loss_weight.tolist() == [1.0]
+    priced = costs.apply(model.copy(), inputs)[slot(2), slot(4)]
+    assert priced == pytest.approx(t * loss_factor(m.estimate(slot(2), slot(4)).loss))
+    assert priced > 50 * t
 
 
 def test_the_online_learner_learns_the_delay_times_the_loss_factor():

@@ -61,7 +61,9 @@ model's T_ij (one that pulls traffic in) moves the cost by the reporter's weight
 3. every other link keeps the model's T_ij (its QUEUE_STATUS, or the default queue);
 4. loss enters the cost: a fresh link with loss p costs T / (1 - p) (the expected delay with
    retransmissions), p capped at :data:`MAX_LOSS`; a link with only lost reports is the
-   model's T so priced.
+   model's T so priced. The factor is scaled by the reporter's weight, not held at 0 while
+   the cross-check judges the link's delays: a lost report carries no delay, so a link lost
+   from its first samples on would stay held, and unpriced, as long as it is lost.
 
 A link the model says is down (out of range, a silent, attacked or unadmitted UAV) stays
 down: measurements never add a link.
@@ -343,7 +345,9 @@ class MeasuredCosts:
 
     ``senders``, ``receivers``: slot indices of the fresh links; ``delay_s`` their estimates
     (nan: only lost reports); ``samples`` their delay sample counts; ``loss`` their loss
-    means; ``weight`` their reporter's weight.
+    means; ``weight`` the weight of their delays (:meth:`MeasuredDelays.link_weight`: 0 while
+    the cross-check has not judged the link); ``loss_weight`` the weight of their loss (the
+    reporter's, which the cross-check's hold does not zero; ``weight`` when not given).
     """
 
     senders: np.ndarray
@@ -352,6 +356,7 @@ class MeasuredCosts:
     samples: np.ndarray
     loss: np.ndarray = None
     weight: np.ndarray = None
+    loss_weight: np.ndarray = None
 
     def __post_init__(self):
         n = len(self.delay_s)
@@ -359,6 +364,8 @@ class MeasuredCosts:
             object.__setattr__(self, "loss", np.zeros(n))
         if self.weight is None:
             object.__setattr__(self, "weight", np.ones(n))
+        if self.loss_weight is None:
+            object.__setattr__(self, "loss_weight", self.weight)
 
     def __len__(self) -> int:
         return len(self.delay_s)
@@ -402,7 +409,7 @@ class MeasuredCosts:
         ``inputs`` is the job's :class:`~mavroute.control.nodes.DelayInputs` (its geometry
         gives d_ij and R_ij). Only finite entries change: a link the model has not stays
         absent. A priced entry below the model's value moves towards it by its reporter's
-        weight, one above it moves whole; the loss factor is scaled by the weight. The
+        weight, one above it moves whole; the loss factor is scaled by ``loss_weight``. The
         sender's other links cost its measured queue: under the own_transmission model its
         measured wait plus each link's own transmission (:meth:`measured_wait_s`), under the
         paper's its eta at each link's rate (:meth:`measured_eta`). Returns ``delay_s``.
@@ -449,7 +456,7 @@ class MeasuredCosts:
         pull = np.where(measured < prior, weight, 1.0)
         value = np.where(has_delay, prior + pull * (measured - prior),
                          delay_s[senders, receivers])
-        factor = 1.0 + weight * (loss_factor(self.loss[keep]) - 1.0)
+        factor = 1.0 + self.loss_weight[keep] * (loss_factor(self.loss[keep]) - 1.0)
         delay_s[senders, receivers] = value * factor
         return delay_s
 
@@ -883,13 +890,15 @@ class MeasuredDelays:
         rows = []
         for (i, j), e in self.links.items():
             if self._fresh(e, now):
-                rows.append((i, j, e.delay_s, e.samples, e.loss, self.link_weight(i, j)))
+                rows.append((i, j, e.delay_s, e.samples, e.loss, self.link_weight(i, j),
+                             self.reporter_weight(SLOT_IDS[i])))
         if not rows:
             return NO_COSTS
-        i, j, d, n, loss, w = zip(*rows)
+        i, j, d, n, loss, w, lw = zip(*rows)
         return MeasuredCosts(np.array(i, dtype=np.intp), np.array(j, dtype=np.intp),
                              np.array(d, dtype=float), np.array(n, dtype=np.int64),
-                             np.array(loss, dtype=float), np.array(w, dtype=float))
+                             np.array(loss, dtype=float), np.array(w, dtype=float),
+                             np.array(lw, dtype=float))
 
     def view(self, now: float) -> list[dict]:
         """Every estimate as JSON-able rows (sysids), for ``/api/state``."""
