@@ -9,7 +9,7 @@ from mavroute.control.plan import SETTLE_LAG_S, SETTLE_MAX_S
 from mavroute.control.recompute import DijkstraRoute
 from mavroute.control.router import Router, RouterConfig
 from mavroute.ids import slot
-from mavroute.link.events import AttackNotice
+from mavroute.link.events import AttackNotice, HopReport
 from mavroute.topology import NetworkParams
 
 TWO_SOURCES = {1: (0, 0, 100), 5: (0, 40, 100), 2: (300, 200, 100), 3: (300, -200, 100),
@@ -82,6 +82,21 @@ def test_a_uav_that_never_answers_holds_the_next_move_for_settle_max_s_at_most()
             assert sum(path[1] == 3 for path in paths(router).values()) == 1
         moved = {s: (x + 1.0 * (s == 2), y, z) for s, (x, y, z) in moved.items()}
     assert all(path[1] == 3 for path in paths(router).values()), paths(router)
+
+
+def test_a_hop_reported_lost_is_left_without_waiting_for_the_queues():
+    router = router_on(TWO_SOURCES, CALM, [(1, 4), (5, 4)])
+    router.recompute_now(T0)
+    busy = {**CALM, 2: 30}
+    at(router, T0 + 1, TWO_SOURCES, busy)  # one flow moves to 3; the other waits for queues
+    (stayed,) = [key for key, path in paths(router).items() if path[1] == 2]
+    assert not router.planner.settled(T0 + 1.1)
+    for k in range(4):  # 2 cannot reach 4 any more: every packet it forwards is lost
+        router.receive(HopReport(2, 1, 0, 0, 4, 4, lost=1), addr(2), T0 + 1.1 + 0.01 * k)
+    router.tick(T0 + 1.15)
+    router.recompute_now(T0 + 1.15)
+    assert paths(router)[stayed][1] == 3, paths(router)
+    assert router.counters["drift_lost_hop"] >= 1
 
 
 FIVE = {1: (0, 0, 100), 2: (300, 200, 100), 3: (300, -200, 100), 6: (300, 0, 100),

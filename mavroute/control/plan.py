@@ -52,6 +52,10 @@ went out and the report came back over the control channel (tens of ms each way)
 SETTLE_MAX_S = 1.0
 """Longest a drift check waits for the queues to answer a move (two QUEUE_STATUS periods of
 the field world; a UAV that sends none never holds the checks for longer)."""
+LOST_HOP_LOSS = 0.5
+"""A hop of a pushed path whose fresh measured loss is at least this (the last three or so of
+its reports lost) is broken, not loaded: a drift check does not wait for the queues to settle
+(:meth:`Planner.settled`) before moving traffic off it."""
 
 
 def drift_hysteresis(ratio: float) -> float:
@@ -325,8 +329,10 @@ class Planner:
         if not priced:
             return None
         if not self.settled(now):
-            self._counters["drift_settling"] += 1
-            return None
+            if not self.lost_hop(priced.values(), now):
+                self._counters["drift_settling"] += 1
+                return None
+            self._counters["drift_lost_hop"] += 1
         excess = {}
         for key in priced:
             f = self._flows[key]
@@ -357,6 +363,18 @@ class Planner:
         if now >= at + SETTLE_MAX_S or all(heard(n) >= at + SETTLE_LAG_S for n in uavs):
             self._moved = None
             return True
+        return False
+
+    def lost_hop(self, paths, now: float) -> bool:
+        """True when a hop of one of ``paths`` (sysids) has a fresh measured loss of at least
+        :data:`LOST_HOP_LOSS`: its sender keeps reporting it lost (e.g. its next hop flew out
+        of radio range while the fixes still put it within)."""
+        measured = self._measured
+        for path in paths:
+            for a, b in zip(path, path[1:]):
+                i, j = slot(a), slot(b)
+                if measured.fresh(i, j, now) and measured.estimate(i, j).loss >= LOST_HOP_LOSS:
+                    return True
         return False
 
     def build_job(self, now: float, todo: list[FlowState], recovered: set[Flow], reason: str,
