@@ -54,7 +54,8 @@ from mavroute.control.multipath import Splitter
 from mavroute.geo import LocalFrame
 from mavroute.ids import is_uav_sysid
 from mavroute.link.codec import Codec
-from mavroute.link.events import ACTION_ADD, FlowRequest, QueueReport, RouteNextHop
+from mavroute.link.events import (ACTION_ADD, FLAG_UNREACHABLE, FlowRequest, QueueReport,
+                                  RouteNextHop)
 from mavroute.rl.online import EXPLORE_FRACTION
 
 from .hop_report import hop_report, lost_hop_report
@@ -68,6 +69,10 @@ DEFAULT_UNREACHABLE_REPORT_S = 0.05
 """Least time between two lost reports of one UAV for one next hop out of its radio range (a
 held packet asks again every 50 ms: :attr:`sim.world.FieldConfig.route_retry_s` of the field
 experiment)."""
+FLOW_REASK_S = 0.2
+"""A UAV still without an entry this long after its ROUTE_FLOW asks again (then after twice
+as long each time, up to :data:`FLOW_REASK_MAX_S`): a few control-channel latencies."""
+FLOW_REASK_MAX_S = 3.2
 EPOCH_S = 1_700_000_000.0
 """The wall-clock instant of world time 0 (UNIX seconds), for time_usec stamps."""
 EPOCH_USEC = round(EPOCH_S * 1e6)
@@ -85,8 +90,12 @@ class ServiceMode(RoutingMode):
         ``serve --learning``.
     flows : iterable of (source, destination), optional
         World indices of the flows the service routes from the start (``--flow``). A packet
-        at a UAV with no route to its destination asks for one: the UAV sends ROUTE_FLOW
-        (uav, destination) once (``auto_flows``), and the packet is dropped (``no_route``).
+        at a UAV with no entry for its destination asks for one: the UAV sends ROUTE_FLOW
+        (uav, destination) (``auto_flows``), and asks again while it still has none,
+        :data:`FLOW_REASK_S` after the first ask and twice as long after each further one (a
+        lost request or a lost push; the service answers an ask with the entry it has for the
+        UAV). An UNREACHABLE entry (the service's answer) is not asked again. The packet
+        waits or is dropped as the world says (``no_route``).
     ids : sequence of int, optional
         The sysid of each world index; default ``index + 1``. Never the service's sysid.
     explore : float
@@ -194,8 +203,11 @@ class ServiceMode(RoutingMode):
         """CPU time of every recompute so far (each delays its pushes by its own)."""
         self.engine = None
         self.tables: dict[int, RouteTable] = {}
-        self._asked: set[tuple[int, int]] = set(self.initial_flows)
-        """Flows the service was given or asked for (a UAV asks once)."""
+        self._asked: dict[tuple[int, int], tuple[float, float]] = {
+            f: (FLOW_REASK_MAX_S, FLOW_REASK_MAX_S) for f in self.initial_flows}
+        """(uav, destination) -> (when the UAV may ask again, the wait after that) of the
+        flows the service was given (their sources ask only if no entry came in the first
+        :data:`FLOW_REASK_MAX_S`) or asked for."""
 
     @property
     def control_bytes(self) -> int:
@@ -252,8 +264,12 @@ class ServiceMode(RoutingMode):
             world.every(self.queue_period_s, self._send_queues)
 
     def add_flow(self, source: int, destination: int) -> None:
-        """Ask the service to route ``source -> destination`` (world indices): a ROUTE_FLOW."""
-        self._asked.add((source, destination))
+        """Ask the service to route ``source -> destination`` (world indices): a ROUTE_FLOW.
+        The next ask of this flow waits :data:`FLOW_REASK_S`, doubling up to
+        :data:`FLOW_REASK_MAX_S` (see ``flows``)."""
+        _, wait_s = self._asked.get((source, destination), (0.0, FLOW_REASK_S))
+        now_s = self.world.now_s if self.world is not None else 0.0
+        self._asked[(source, destination)] = (now_s + wait_s, min(2 * wait_s, FLOW_REASK_MAX_S))
         ids = self.ids
         self._send(source, FlowRequest(ids[source], UAV_COMPID, ids[source], ids[destination],
                                        ACTION_ADD), "flow")
@@ -280,9 +296,10 @@ class ServiceMode(RoutingMode):
         """(next hops of ``uav`` for ``destination`` that are its radio neighbours now, their
         weights); the primary alone when none is in range (each reported unreachable); None
         without a route (the UAV then asks for a flow, once)."""
-        hops, weights = self.tables[uav].next_hops(self.ids[destination])
+        table = self.tables[uav]
+        hops, weights = table.next_hops(self.ids[destination])
         if not hops:
-            if self.auto_flows and (uav, destination) not in self._asked:
+            if self.auto_flows and self._may_ask(uav, destination, table, now_s):
                 self.add_flow(uav, destination)
             return None
         index = self.index
@@ -296,6 +313,17 @@ class ServiceMode(RoutingMode):
                     self._report_unreachable(uav, index[h], destination, now_s)
             return None if primary is None else ((primary,), (1,))
         return tuple(h for h, _ in near), tuple(w for _, w in near)
+
+    def _may_ask(self, uav: int, destination: int, table: RouteTable, now_s: float) -> bool:
+        """True when ``uav``, without a usable entry for ``destination``, should send a
+        ROUTE_FLOW now: it never asked, or it still has no entry (not even UNREACHABLE) and
+        its wait since the last ask is over."""
+        asked = self._asked.get((uav, destination))
+        if asked is None:
+            return True
+        entry = table.entry(self.ids[destination])
+        unreachable = entry is not None and entry.flags & FLAG_UNREACHABLE
+        return not unreachable and now_s >= asked[0]
 
     def _report_unreachable(self, uav: int, next_hop: int, destination: int,
                             now_s: float) -> None:

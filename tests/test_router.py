@@ -346,6 +346,21 @@ def test_route_flow_add_computes_only_the_new_flow_and_remove_stops_it():
     assert {u.destination for u in refreshed if not u.next_hop} == {4}  # re-sent a few times
 
 
+def test_a_uav_on_a_route_that_asks_for_a_flow_gets_its_entry_again_at_once():
+    router = make_router(flows=((1, 5),))
+    router.recompute_now(T0)
+    path = chain(router, 1, 5)
+    relay = path[1]
+    entry = router.table(5)[relay]
+    # the relay's pushes were lost: a packet for 5 finds no entry there, and it asks
+    out = router.receive(FlowRequest(relay, 1, relay, 5, 1), addr(relay), T0 + 1)
+    assert [(o.event, o.address) for o in out] == [(entry, addr(relay))]
+    assert router.counters["flow_resends"] == 1
+    # a UAV off every route gets nothing now; its flow is computed at the next recompute
+    assert router.receive(FlowRequest(7, 1, 7, 5, 1), addr(7), T0 + 1) == []
+    assert router.counters["flow_resends"] == 1
+
+
 def test_removing_one_of_two_flows_to_a_destination_keeps_the_other():
     router = make_router(flows=((1, 5), (6, 5)))
     router.recompute_now(T0)

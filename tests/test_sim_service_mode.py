@@ -37,7 +37,7 @@ def test_model_mode_routes_round_a_relay_its_queue_status_shows_congested():
     assert mode.control_messages == sum(kinds.values())
 
 
-def test_a_packet_with_no_route_asks_for_a_flow_once():
+def test_a_packet_with_no_route_asks_for_a_flow_once_when_the_entry_comes():
     mode = ServiceMode("model")
     world = diamond_world(mode)
     world.send(0, 3, at_s=0.505)
@@ -47,6 +47,22 @@ def test_a_packet_with_no_route_asks_for_a_flow_once():
     assert mode.messages["flow"] == 1
     assert world.counters["dropped_no_route"] == 2
     assert world.counters["delivered"] == 1
+
+
+def test_a_uav_whose_entry_never_comes_asks_again_ever_less_often():
+    mode = ServiceMode("model")
+    world = diamond_world(mode)
+    asks = []
+    send = mode._send
+    mode._send = lambda uav, event, kind: (asks.append(round(world.now_s, 3)) if kind == "flow"
+                                           else None, send(uav, event, kind))
+    mode.tables[0].accept = lambda msg, t: False  # every push to UAV 0 is lost
+    for k in range(31):
+        world.send(0, 3, at_s=0.5 + 0.05 * k)
+    world.run_until(2.1)
+    assert asks == [0.5, 0.7, 1.1, 1.9]  # waits of 0.2, 0.4, 0.8 s
+    assert world.counters["delivered"] == 0
+    assert mode.engine.count("flow_resends") == 3  # the service answered each ask with it
 
 
 def test_service_mode_needs_positions_and_telemetry():

@@ -69,20 +69,36 @@ class FlowRequests:
         return True
 
     def on_request(self, request: FlowRequest, where, now: float) -> list[Outgoing]:
-        """ROUTE_FLOW from ``where``: add or remove; returns the withdrawals to send."""
+        """ROUTE_FLOW from ``where``: add or remove; returns the withdrawals to send, and for
+        an add the entry the flow's source already has, if any (:meth:`resend`)."""
         self._nodes.observe(request.sysid, where, now)
         who = f"ROUTE_FLOW (61503) from sysid {request.sysid}"
         if self._signing_required and not request.signed:
             self._refuse(now, "unsigned flow", "%s refused: unsigned", who)
             return []
         try:
+            resend = []
             if request.action == ACTION_ADD:
                 self.add(request.source, request.destination)
+                resend = self.resend(request.source, request.destination)
             else:
                 self.remove(request.source, request.destination)
         except ValueError as exc:
             self._refuse(now, "bad flow", "%s refused: %s", who, exc)
-        return address(self._tables.take_unsent(), self._nodes, self._counters)
+        return address(self._tables.take_unsent() + resend, self._nodes, self._counters)
+
+    def resend(self, source: int, destination: int) -> list:
+        """The entry ``source`` has for ``destination`` (none: []), to send again at once.
+
+        A UAV asks for a flow when a packet for ``destination`` finds no entry at it: when it
+        is on a route already, its entry's pushes and repeats were lost (or it restarted), and
+        the next recompute would keep that entry as it is and not push it again. Counted in
+        ``flow_resends``."""
+        entry = self._tables.entry(destination, source)
+        if entry is None:
+            return []
+        self._counters["flow_resends"] += 1
+        return [entry]
 
     def on_refused(self, event: Refused, now: float) -> None:
         """A ROUTE_FLOW the codec refused (signing)."""

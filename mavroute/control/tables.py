@@ -284,6 +284,10 @@ class NextHopTables:
         """The current entries for ``destination``: target sysid -> its last pushed update."""
         return dict(self._entries.get(destination, {}))
 
+    def entry(self, destination: int, target: int) -> RouteUpdate | None:
+        """``target``'s current entry for ``destination``, or None."""
+        return self._entries.get(destination, {}).get(target)
+
     def next_hops(self, destination: int) -> dict[int, int]:
         """target sysid -> next hop for ``destination`` (0 for UNREACHABLE)."""
         return {n: u.next_hop for n, u in self._entries.get(destination, {}).items()}
