@@ -54,8 +54,7 @@ from mavroute.control.multipath import Splitter
 from mavroute.geo import LocalFrame
 from mavroute.ids import is_uav_sysid
 from mavroute.link.codec import Codec
-from mavroute.link.events import (ACTION_ADD, FLAG_UNREACHABLE, FlowRequest, QueueReport,
-                                  RouteNextHop)
+from mavroute.link.events import ACTION_ADD, FlowRequest, QueueReport, RouteNextHop
 from mavroute.rl.online import EXPLORE_FRACTION
 
 from .hop_report import hop_report, lost_hop_report
@@ -92,10 +91,11 @@ class ServiceMode(RoutingMode):
         World indices of the flows the service routes from the start (``--flow``). A packet
         at a UAV with no entry for its destination asks for one: the UAV sends ROUTE_FLOW
         (uav, destination) (``auto_flows``), and asks again while it still has none,
-        :data:`FLOW_REASK_S` after the first ask and twice as long after each further one (a
-        lost request or a lost push; the service answers an ask with the entry it has for the
-        UAV). An UNREACHABLE entry (the service's answer) is not asked again. The packet
-        waits or is dropped as the world says (``no_route``).
+        :data:`FLOW_REASK_S` after the first ask and twice as long after each further one, up
+        to :data:`FLOW_REASK_MAX_S` (a lost request or a lost push; the service answers an
+        ask with the entry it has for the UAV); once it has a usable entry, the next time it
+        has none (a withdrawal, UNREACHABLE) it asks at once, with the waits from the start.
+        The packet waits or is dropped as the world says (``no_route``).
     ids : sequence of int, optional
         The sysid of each world index; default ``index + 1``. Never the service's sysid.
     explore : float
@@ -205,9 +205,9 @@ class ServiceMode(RoutingMode):
         self.tables: dict[int, RouteTable] = {}
         self._asked: dict[tuple[int, int], tuple[float, float]] = {
             f: (FLOW_REASK_MAX_S, FLOW_REASK_MAX_S) for f in self.initial_flows}
-        """(uav, destination) -> (when the UAV may ask again, the wait after that) of the
-        flows the service was given (their sources ask only if no entry came in the first
-        :data:`FLOW_REASK_MAX_S`) or asked for."""
+        """(uav, destination) -> (when the UAV may ask again, the wait after that) while it
+        has no usable entry: of the flows the service was given (their sources ask only if
+        none came in the first :data:`FLOW_REASK_MAX_S`), and of those it asked for."""
 
     @property
     def control_bytes(self) -> int:
@@ -267,10 +267,10 @@ class ServiceMode(RoutingMode):
         """Ask the service to route ``source -> destination`` (world indices): a ROUTE_FLOW.
         The next ask of this flow waits :data:`FLOW_REASK_S`, doubling up to
         :data:`FLOW_REASK_MAX_S` (see ``flows``)."""
+        ids = self.ids
         _, wait_s = self._asked.get((source, destination), (0.0, FLOW_REASK_S))
         now_s = self.world.now_s if self.world is not None else 0.0
         self._asked[(source, destination)] = (now_s + wait_s, min(2 * wait_s, FLOW_REASK_MAX_S))
-        ids = self.ids
         self._send(source, FlowRequest(ids[source], UAV_COMPID, ids[source], ids[destination],
                                        ACTION_ADD), "flow")
 
@@ -299,9 +299,11 @@ class ServiceMode(RoutingMode):
         table = self.tables[uav]
         hops, weights = table.next_hops(self.ids[destination])
         if not hops:
-            if self.auto_flows and self._may_ask(uav, destination, table, now_s):
+            if self.auto_flows and self._may_ask(uav, destination, now_s):
                 self.add_flow(uav, destination)
             return None
+        if self._asked:
+            self._asked.pop((uav, destination), None)  # the waits start again next time
         index = self.index
         primary = index.get(hops[0])
         linked = self.world.links.linked
@@ -314,16 +316,11 @@ class ServiceMode(RoutingMode):
             return None if primary is None else ((primary,), (1,))
         return tuple(h for h, _ in near), tuple(w for _, w in near)
 
-    def _may_ask(self, uav: int, destination: int, table: RouteTable, now_s: float) -> bool:
+    def _may_ask(self, uav: int, destination: int, now_s: float) -> bool:
         """True when ``uav``, without a usable entry for ``destination``, should send a
-        ROUTE_FLOW now: it never asked, or it still has no entry (not even UNREACHABLE) and
-        its wait since the last ask is over."""
+        ROUTE_FLOW now: it has not asked since it last had one, or its wait is over."""
         asked = self._asked.get((uav, destination))
-        if asked is None:
-            return True
-        entry = table.entry(self.ids[destination])
-        unreachable = entry is not None and entry.flags & FLAG_UNREACHABLE
-        return not unreachable and now_s >= asked[0]
+        return asked is None or now_s >= asked[0]
 
     def _report_unreachable(self, uav: int, next_hop: int, destination: int,
                             now_s: float) -> None:

@@ -7,6 +7,9 @@ import pytest
 
 from sim.loss import LossModel
 from sim.mobility import RandomWaypoint
+from mavroute.ids import SERVICE_COMPID, SERVICE_SYSID
+from mavroute.link.events import FLAG_UNREACHABLE, RouteNextHop
+from sim.routes import RouteTable
 from sim.service_mode import ServiceMode
 from sim.world import FieldConfig, FieldWorld, FixedLinks, RadioLinks
 
@@ -63,6 +66,17 @@ def test_a_uav_whose_entry_never_comes_asks_again_ever_less_often():
     assert asks == [0.5, 0.7, 1.1, 1.9]  # waits of 0.2, 0.4, 0.8 s
     assert world.counters["delivered"] == 0
     assert mode.engine.count("flow_resends") == 3  # the service answered each ask with it
+    # an entry reaches it at last, then its withdrawal: the next packet asks at once, and
+    # the waits start again
+    for version, hop, flags in ((99, 1, 0), (100, 0, FLAG_UNREACHABLE)):
+        entry = RouteNextHop(SERVICE_SYSID, SERVICE_COMPID, 0, version, 0, mode.ids[0], 0,
+                             mode.ids[3], 0 if hop == 0 else mode.ids[hop], 2, flags)
+        world.call_at(2.1 + 0.05 * (version - 99),
+                      lambda t, e=entry: RouteTable.accept(mode.tables[0], e, t))
+    for k in range(7):
+        world.send(0, 3, at_s=2.12 + 0.05 * k)
+    world.run_until(2.45)
+    assert asks[4:] == [2.17, 2.37]
 
 
 def test_service_mode_needs_positions_and_telemetry():
