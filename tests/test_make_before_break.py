@@ -7,7 +7,7 @@ are withdrawn at once.
 
 import numpy as np
 import pytest
-from handplaced import FRAME, GCS, GCS_ADDR, LAYOUT, QUEUES, T0, addr, make_router
+from handplaced import FRAME, GCS, GCS_ADDR, LAYOUT, QUEUES, T0, addr, make_router, position
 
 from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.control.view import state_view
@@ -88,6 +88,19 @@ def test_a_draining_uav_whose_next_hop_is_destroyed_is_withdrawn_at_the_recovery
     out = updates(router.recompute_now(now + 0.1))
     assert (3, 0) in {(u.target_system, u.next_hop) for u in out}  # 5 is out of its reach
     assert router.counters["drain_withdrawn"] == 1
+
+
+def test_a_draining_uav_whose_link_breaks_is_pointed_into_the_tree_again():
+    now = T0 + 2.0
+    router, _ = rerouted(now)
+    assert router.next_hops(5)[3] == 4  # 3 drains through 4, off every pushed path
+    # 3 flies out of 4's range; its only link left is to 1, which is on the route
+    router.receive(position(3, (-100, -250, 100)), addr(3), now + 0.1)
+    for t in (now + 0.1, now + 0.35):
+        router.tick(t)
+        router.recompute_now(t)
+    assert router.next_hops(5)[3] == 1
+    assert chain(router, 3, 5) == [3, 1, 2, 4, 5] and chain(router, 1, 5) == [1, 2, 4, 5]
 
 
 def test_a_removed_flow_is_withdrawn_at_once_draining_uavs_too():

@@ -264,6 +264,7 @@ class Installer:
         updates: list[RouteUpdate] = []
         results: list[FlowResult] = []
         done = set(result.learned)  # a drift check learns only its most drifted flow
+        installed: set[int] = set()
         if job.keep_intact and self._band is not None:  # a link change moves broken paths
             done = {key for key in done if not self._holds(key, result.delay_s)}
         for d_idx in job.groups:
@@ -272,6 +273,7 @@ class Installer:
             fresh = [f for f in mine if f.key in done]
             if not fresh:
                 continue
+            installed.add(SLOT_IDS[d_idx])
             new, routes = self._tables.install(
                 SLOT_IDS[d_idx], kept,
                 [(f.source, self._moved_path(f, result.learned[f.key].path, result.delay_s),
@@ -287,6 +289,10 @@ class Installer:
                                           learned.fallback))
                 if learned.fallback:
                     counters["learner_fallbacks"] += 1
+        for destination in self._tables.destinations():  # a link change no route needed
+            if destination not in installed:
+                updates += self._tables.repair_drained(destination, result.delay_s, attacked,
+                                                       time_usec)
         counters["recomputes"] += 1
         report = RecomputeReport(version, result.reason or job.reason, tuple(results),
                                  result.compute_s, len(updates), result.prepared_age_s,

@@ -3,8 +3,9 @@
 - an attack notice: at once, only the flows whose current path uses a destroyed UAV; their
   updates carry the RECOVERED flag;
 - a new flow: at once, only that flow;
-- a change of the link set that a route needs now: a link of a pushed path went (a UAV moved
-  out of range or timed out), a UAV was restored, or a link came while a flow is unreachable:
+- a change of the link set that a route needs now: a link of a pushed path or of any other
+  entry (a draining UAV's, a multipath hop) went (a UAV moved out of range or timed out), a
+  UAV was restored, or a link came while a flow is unreachable:
   every flow, ``debounce_s`` after the change was noticed; unless a UAV was restored, only the
   flows whose pushed paths broke move (:attr:`~mavroute.control.recompute.RecomputeJob.
   keep_intact`). Any other change (a link came, a
@@ -33,7 +34,7 @@ the last job.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Set
+from collections.abc import Callable, Iterable, Set
 from functools import partial
 
 import numpy as np
@@ -98,11 +99,17 @@ class Planner:
         The injected learner (None: the built-in one of ``config.algorithm``).
     rates : ForwardRates, optional
         The forwarded rates (:mod:`~mavroute.control.selfload`) a job prices its own load on.
+    hops : callable, optional
+        ``hops()`` gives (target, next hop) of every hop of every entry of the tables
+        (:meth:`~mavroute.control.tables.NextHopTables.hops`); without it only the pushed paths
+        are checked for a lost link.
     """
 
     def __init__(self, config, nodes, measured, flows, schedule, qstore, trigger, counters,
-                 learn: Callable | None = None, rates=None):
+                 learn: Callable | None = None, rates=None,
+                 hops: Callable[[], Iterable[tuple[int, int]]] | None = None):
         self._config = config
+        self._hops = hops
         self._counters = counters
         self._nodes = nodes
         self._measured = measured
@@ -160,9 +167,10 @@ class Planner:
 
     def links_changed(self, now: float) -> bool:
         """True when the link set differs from the routed one (attacks since aside) in a way a
-        route needs at once: a pushed path lost a link, a UAV was restored, or a link came
-        while a flow is unreachable. Any other difference is taken in as the routed link set
-        (no recompute: the next drift check prices a link that came)."""
+        route needs at once: a pushed path or any other entry (a draining UAV's, a multipath
+        hop) lost a link, a UAV was restored, or a link came while a flow is unreachable. Any
+        other difference is taken in as the routed link set (no recompute: the next drift
+        check prices a link that came)."""
         routed = self._routed_links
         if self._cut_since:
             routed = clear_attacked(routed.copy(), [slot(a) for a in self._cut_since])
@@ -171,7 +179,8 @@ class Planner:
             return False
         if (self._routed_attacked | self._cut_since) - self._nodes.attacked:
             return True  # restored: the operator's word that a UAV is back
-        if (routed & ~links).any() and self._path_lost(links):
+        lost = routed & ~links
+        if lost.any() and (self._path_lost(links) or self._entry_lost(lost)):
             return True
         if (links & ~routed).any() and any(
                 f.computed and f.path is None for f in self._flows.values()):
@@ -188,6 +197,15 @@ class Planner:
             if not links[idx[:-1], idx[1:]].all():
                 return True
         return False
+
+    def _entry_lost(self, lost: np.ndarray) -> bool:
+        """True when a hop of an entry (:attr:`_hops`) is a link of ``lost`` (slots): left
+        alone, a draining UAV would keep sending over it until its drain deadline."""
+        if self._hops is None:
+            return False
+        attacked = self._nodes.attacked
+        return any(lost[slot(t), slot(h)] for t, h in self._hops()
+                   if t not in attacked and h not in attacked)
 
     def _routed_on(self, now: float) -> None:
         """From now on, link changes are changes from the link set at ``now``."""

@@ -102,7 +102,7 @@ class Router:
         self.qstore = QStore(online, config.sysid)
         self.planner = Planner(config, nodes, self.measured, self.flows, self.schedule,
                                self.qstore, self.trigger, self.counters, learn,
-                               rates=self.rates)
+                               rates=self.rates, hops=self.tables.hops)
         self.splits = Splits(config.paths, self.counters)
         self.installer = Installer(self.tables, self.registry, nodes, self.schedule, self.qstore,
                                    self.trigger, config.repeats, self.counters, self.splits,

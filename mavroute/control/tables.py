@@ -31,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -284,6 +284,16 @@ class NextHopTables:
         """The current entries for ``destination``: target sysid -> its last pushed update."""
         return dict(self._entries.get(destination, {}))
 
+    def hops(self) -> Iterator[tuple[int, int]]:
+        """(target, next hop) of every hop of every entry, the multipath ones and the draining
+        ones included (withdrawals have none)."""
+        for entries in self._entries.values():
+            for target, u in entries.items():
+                if u.next_hop:
+                    yield target, u.next_hop
+                    for hop in u.alternates:
+                        yield target, hop
+
     def entry(self, destination: int, target: int) -> RouteUpdate | None:
         """``target``'s current entry for ``destination``, or None."""
         return self._entries.get(destination, {}).get(target)
@@ -517,6 +527,41 @@ class NextHopTables:
                 changed.append(u)
             tree[target] = u
         return changed
+
+    def repair_drained(self, destination: int, delay_s: np.ndarray, attacked: set[int],
+                       time_usec: int) -> list[RouteUpdate]:
+        """Re-point each draining entry of ``destination`` whose next hop has no link in
+        ``delay_s`` any more (a link change no route of it needed, so no install re-drained
+        it) straight into the tree as :meth:`_drain` does, keeping its deadline; withdraw it
+        when it has no link into the tree. Returns the changed entries and withdrawals."""
+        entries = self._entries.get(destination, {})
+        draining = [t for (d, t) in self._drain_until if d == destination and t in entries]
+        broken = [t for t in draining if not math.isfinite(
+            float(delay_s[slot(t), slot(entries[t].next_hop)]))]
+        if not broken:
+            return []
+        tree = {t: u for t, u in entries.items() if (destination, t) not in self._drain_until}
+        out: list[RouteUpdate] = []
+        for target in broken:
+            hop = into_tree(target, tree, destination, delay_s, attacked)
+            if hop is None:
+                del self._drain_until[(destination, target)]
+                self.counters["drain_withdrawn"] += 1
+                out += self._withdraw(destination, {target: entries.pop(target)}, entries,
+                                      time_usec)
+                continue
+            next_hop, cost = hop
+            ahead = tree.get(next_hop)
+            entries[target] = u = RouteUpdate(
+                target, 0, destination, next_hop, 1 + (0 if ahead is None else ahead.hops_to_go),
+                delay_us(cost), self.route_version, 0, time_usec)
+            self.counters["drain_repointed"] += 1
+            out.append(u)
+        return out
+
+    def destinations(self) -> list[int]:
+        """The destinations with entries."""
+        return list(self._entries)
 
     def next_drain_s(self) -> float | None:
         """When the next draining entry is due its withdrawal (None: none drains)."""
