@@ -7,7 +7,7 @@ traffic to 2.
 """
 
 import pytest
-from handplaced import QUEUES, T0, addr, feed, make_router
+from handplaced import QUEUES, T0, addr, feed, make_router, position
 
 from mavroute.control.engine import Engine, ServiceConfig
 from mavroute.control.view import render_metrics, state_view
@@ -141,6 +141,22 @@ def test_a_swarm_uneven_from_the_start_splits_at_the_drift_check_after_the_insta
     assert router.counters["drift_checks"] == 0
     assert [u.target_system for u in pushed] == [7, 3, 1]  # those ahead first
     assert pushed[-1].alternates == (3,) and pushed[-1].weights[1] > 0
+    assert_loop_free_and_complete(router, 5)
+
+
+def test_a_split_whose_other_way_loses_a_link_is_drawn_again_without_it():
+    router = make_router(layout=LADDER, queues=UNEVEN, algorithm="dijkstra", drift_check_s=1.0)
+    router.recompute_now(T0)
+    tick_pushes(router, T0 + 1.0)
+    assert router.table(5)[1].alternates == (3,) and router.table(5)[7].next_hop == 5
+    # 7 flies out of 5's range: the split's other way 1-3-7-5 is gone, the route 1-2-6-5 is not
+    router.receive(position(7, (600, -500, 100)), addr(7), T0 + 1.1)
+    for now in (T0 + 1.1, T0 + 1.35):
+        router.tick(now)
+        router.recompute_now(now)
+    assert router.flows[(1, 5)].path == [1, 2, 6, 5]
+    assert router.counters["lost_link_repairs"] == 1
+    assert router.table(5)[1].alternates == () and 7 not in router.table(5)
     assert_loop_free_and_complete(router, 5)
 
 

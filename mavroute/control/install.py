@@ -289,10 +289,10 @@ class Installer:
                                           learned.fallback))
                 if learned.fallback:
                     counters["learner_fallbacks"] += 1
-        for destination in self._tables.destinations():  # a link change no route needed
-            if destination not in installed:
-                updates += self._tables.repair_drained(destination, result.delay_s, attacked,
-                                                       time_usec)
+        for destination in self._tables.destinations():  # a link no route needed went
+            if destination not in installed and self._tables.lost_hop(destination,
+                                                                      result.delay_s):
+                updates += self._repair(destination, result, attacked, version, time_usec, now)
         counters["recomputes"] += 1
         report = RecomputeReport(version, result.reason or job.reason, tuple(results),
                                  result.compute_s, len(updates), result.prepared_age_s,
@@ -302,6 +302,19 @@ class Installer:
         if result.optimum_s is not None:
             self.complete_report(result)
         return updates
+
+    def _repair(self, destination: int, result: RecomputeResult, attacked, version: int,
+                time_usec: int, now: float) -> list[RouteUpdate]:
+        """Install ``destination`` again with every flow kept: an entry off its routes (a
+        draining UAV's, a multipath UAV's or hop) lost its link, and the flows' paths did not,
+        so no fresh flow installed it. Its draining UAVs point into the tree again and its
+        next-hop sets are drawn again on ``result``'s delays. Counted in ``lost_link_repairs``."""
+        self._counters["lost_link_repairs"] += 1
+        kept = [f.source for f in self._registry.to(destination)]
+        new, _ = self._tables.install(destination, kept, [], result.delay_s, attacked,
+                                      time_usec, now,
+                                      self._spread(destination, result, version, time_usec))
+        return new
 
     def _holds(self, key, delay_s) -> bool:
         """True when flow ``key``'s pushed path has every link on ``delay_s`` (finite): a

@@ -528,36 +528,14 @@ class NextHopTables:
             tree[target] = u
         return changed
 
-    def repair_drained(self, destination: int, delay_s: np.ndarray, attacked: set[int],
-                       time_usec: int) -> list[RouteUpdate]:
-        """Re-point each draining entry of ``destination`` whose next hop has no link in
-        ``delay_s`` any more (a link change no route of it needed, so no install re-drained
-        it) straight into the tree as :meth:`_drain` does, keeping its deadline; withdraw it
-        when it has no link into the tree. Returns the changed entries and withdrawals."""
-        entries = self._entries.get(destination, {})
-        draining = [t for (d, t) in self._drain_until if d == destination and t in entries]
-        broken = [t for t in draining if not math.isfinite(
-            float(delay_s[slot(t), slot(entries[t].next_hop)]))]
-        if not broken:
-            return []
-        tree = {t: u for t, u in entries.items() if (destination, t) not in self._drain_until}
-        out: list[RouteUpdate] = []
-        for target in broken:
-            hop = into_tree(target, tree, destination, delay_s, attacked)
-            if hop is None:
-                del self._drain_until[(destination, target)]
-                self.counters["drain_withdrawn"] += 1
-                out += self._withdraw(destination, {target: entries.pop(target)}, entries,
-                                      time_usec)
-                continue
-            next_hop, cost = hop
-            ahead = tree.get(next_hop)
-            entries[target] = u = RouteUpdate(
-                target, 0, destination, next_hop, 1 + (0 if ahead is None else ahead.hops_to_go),
-                delay_us(cost), self.route_version, 0, time_usec)
-            self.counters["drain_repointed"] += 1
-            out.append(u)
-        return out
+    def lost_hop(self, destination: int, delay_s: np.ndarray) -> bool:
+        """True when an entry of ``destination`` has a hop (its next hop or a multipath one)
+        with no link in ``delay_s`` (slot-indexed, ``inf``: no link)."""
+        for target, u in self._entries.get(destination, {}).items():
+            if u.next_hop and not all(math.isfinite(float(delay_s[slot(target), slot(h)]))
+                                      for h in (u.next_hop, *u.alternates)):
+                return True
+        return False
 
     def destinations(self) -> list[int]:
         """The destinations with entries."""
