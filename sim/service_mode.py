@@ -295,7 +295,7 @@ class ServiceMode(RoutingMode):
     def _hops(self, uav: int, destination: int, now_s: float):
         """(next hops of ``uav`` for ``destination`` that are its radio neighbours now, their
         weights); the primary alone when none is in range (each reported unreachable); None
-        without a route (the UAV then asks for a flow, once)."""
+        without a route (the UAV then asks for a flow: :meth:`_may_ask`)."""
         table = self.tables[uav]
         hops, weights = table.next_hops(self.ids[destination])
         if not hops:

@@ -12,7 +12,7 @@ import logging
 from collections import Counter
 from collections.abc import Callable
 
-from ..link.events import ACTION_ADD, FlowRequest, Refused
+from ..link.events import ACTION_ADD, FlowRequest, Refused, RouteUpdate
 from ..logutil import LogLimiter
 from .outgoing import Outgoing
 from .schedule import FLOW
@@ -87,7 +87,7 @@ class FlowRequests:
             self._refuse(now, "bad flow", "%s refused: %s", who, exc)
         return address(self._tables.take_unsent() + resend, self._nodes, self._counters)
 
-    def resend(self, source: int, destination: int) -> list:
+    def resend(self, source: int, destination: int) -> list[RouteUpdate]:
         """The entry ``source`` has for ``destination`` (none: []), to send again at once.
 
         A UAV asks for a flow when a packet for ``destination`` finds no entry at it: when it

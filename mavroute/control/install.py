@@ -290,8 +290,8 @@ class Installer:
                 if learned.fallback:
                     counters["learner_fallbacks"] += 1
         for destination in self._tables.destinations():  # a link no route needed went
-            if destination not in installed and self._tables.lost_hop(destination,
-                                                                      result.delay_s):
+            if destination not in installed and self._tables.unlinked_hop(destination,
+                                                                          result.delay_s):
                 updates += self._repair(destination, result, attacked, version, time_usec, now)
         counters["recomputes"] += 1
         report = RecomputeReport(version, result.reason or job.reason, tuple(results),

@@ -528,7 +528,7 @@ class NextHopTables:
             tree[target] = u
         return changed
 
-    def lost_hop(self, destination: int, delay_s: np.ndarray) -> bool:
+    def unlinked_hop(self, destination: int, delay_s: np.ndarray) -> bool:
         """True when an entry of ``destination`` has a hop (its next hop or a multipath one)
         with no link in ``delay_s`` (slot-indexed, ``inf``: no link)."""
         for target, u in self._entries.get(destination, {}).items():
